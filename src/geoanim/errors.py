@@ -1,0 +1,46 @@
+"""The one exception type geoanim raises for bad input, and its warnings."""
+
+from __future__ import annotations
+
+import sys
+
+
+class GeoanimError(Exception):
+    """Bad input or usage: the CLI prints ``geoanim: error: <path>: <message>`` and exits 2.
+
+    ``path`` is the file the problem is in (``None`` when it is not about a file).
+    """
+
+    exit_status = 2
+
+    def __init__(self, message: str, path: str | None = None):
+        super().__init__(message)
+        self.message = message
+        self.path = path
+
+    def with_path(self, path: str) -> "GeoanimError":
+        if self.path is None:
+            self.path = str(path)
+        return self
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.message}" if self.path else self.message
+
+
+class FormatError(GeoanimError):
+    """A file is malformed (BVH, glTF or .geoanim)."""
+
+
+def warn(message: str, path: str | None = None) -> None:
+    """Print ``geoanim: warning: <path>: <message>`` on stderr (silenced by ``-q``)."""
+    if _QUIET[0]:
+        return
+    where = f"{path}: " if path else ""
+    print(f"geoanim: warning: {where}{message}", file=sys.stderr)
+
+
+_QUIET = [False]
+
+
+def set_quiet(quiet: bool) -> None:
+    _QUIET[0] = bool(quiet)

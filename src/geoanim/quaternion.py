@@ -1,0 +1,219 @@
+"""Unit-quaternion math on NumPy arrays.
+
+Convention (the one used everywhere in geoanim)
+-----------------------------------------------
+A rotation is a unit quaternion stored as the last axis of a float64 array,
+in the order ``(w, x, y, z)`` (scalar first).  All functions broadcast over
+any leading axes.  ``q`` and ``-q`` are the same rotation; sequences along
+time are kept *hemisphere-continuous* (``dot(q[t], q[t+1]) >= 0``) by
+:func:`make_continuous`.  Composition ``mul(a, b)`` applies ``b`` first, then
+``a`` (as matrices: ``R(a) @ R(b)``).  Rotation vectors (``Exp``/``Log``) are
+axis times angle in radians.
+
+scipy's :class:`~scipy.spatial.transform.Rotation` stores ``(x, y, z, w)``;
+:func:`from_scipy` / :func:`to_scipy` convert.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+__all__ = [
+    "identity", "normalize", "mul", "conj", "inverse", "rotate",
+    "from_rotvec", "to_rotvec", "exp", "log", "to_matrix", "from_matrix",
+    "angle", "relative", "make_continuous", "slerp", "from_scipy", "to_scipy",
+    "from_euler", "to_euler", "canonical",
+]
+
+
+def identity(shape=()) -> np.ndarray:
+    """Identity quaternions of the given leading shape."""
+    q = np.zeros(tuple(np.atleast_1d(shape)) + (4,) if shape != () else (4,))
+    q[..., 0] = 1.0
+    return q
+
+
+def normalize(q: np.ndarray) -> np.ndarray:
+    """Scale quaternions to unit norm."""
+    q = np.asarray(q, dtype=np.float64)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` (rotation ``b`` first, then ``a``)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def conj(q: np.ndarray) -> np.ndarray:
+    """Conjugate ``(w, -x, -y, -z)``; the inverse of a unit quaternion."""
+    q = np.asarray(q, dtype=np.float64)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+inverse = conj
+
+
+def relative(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``p⁻¹ q``: the rotation that takes ``p`` to ``q`` by right multiplication."""
+    return mul(conj(p), q)
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate 3-vectors ``v`` by unit quaternions ``q``."""
+    q = np.asarray(q, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    w = q[..., :1]
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def from_rotvec(v: np.ndarray) -> np.ndarray:
+    """Exp: rotation vector (axis * angle, radians) to unit quaternion."""
+    v = np.asarray(v, dtype=np.float64)
+    th = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = 0.5 * th
+    # sin(th/2)/th, with its Taylor series near 0
+    small = th < 1e-4
+    th2 = th * th
+    s = np.where(small, 0.5 - th2 / 48.0 + th2 * th2 / 3840.0,
+                 np.sin(half) / np.where(small, 1.0, th))
+    return np.concatenate([np.cos(half), s * v], axis=-1)
+
+
+def to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Log: unit quaternion to rotation vector with angle in [0, π]."""
+    q = np.asarray(q, dtype=np.float64)
+    w = q[..., :1]
+    u = q[..., 1:]
+    sign = np.where(w < 0, -1.0, 1.0)
+    w = w * sign
+    u = u * sign
+    n = np.linalg.norm(u, axis=-1, keepdims=True)
+    th = 2.0 * np.arctan2(n, w)
+    small = n < 1e-8
+    # th / n  ->  2 / w  (plus O(n^2)) near 0
+    f = np.where(small, 2.0 / np.maximum(w, 1e-300) * (1.0 - n * n / (3.0 * w * w)),
+                 th / np.where(small, 1.0, n))
+    return f * u
+
+
+exp = from_rotvec
+log = to_rotvec
+
+
+def to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    m = np.empty(q.shape[:-1] + (3, 3))
+    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    m[..., 0, 1] = 2 * (x * y - w * z)
+    m[..., 0, 2] = 2 * (x * z + w * y)
+    m[..., 1, 0] = 2 * (x * y + w * z)
+    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    m[..., 1, 2] = 2 * (y * z - w * x)
+    m[..., 2, 0] = 2 * (x * z - w * y)
+    m[..., 2, 1] = 2 * (y * z + w * x)
+    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return m
+
+
+def from_scipy(r: Rotation) -> np.ndarray:
+    """Quaternions ``(w, x, y, z)`` of a scipy Rotation."""
+    return np.roll(r.as_quat(), 1, axis=-1)
+
+
+def to_scipy(q: np.ndarray) -> Rotation:
+    """scipy Rotation of quaternions ``(w, x, y, z)`` (flattened to 1-D stack if batched)."""
+    q = np.asarray(q, dtype=np.float64)
+    return Rotation.from_quat(np.roll(q.reshape(-1, 4) if q.ndim > 1 else q, -1, axis=-1))
+
+
+def from_matrix(m: np.ndarray) -> np.ndarray:
+    """Unit quaternions of rotation matrices ``(..., 3, 3)``."""
+    m = np.asarray(m, dtype=np.float64)
+    shape = m.shape[:-2]
+    q = from_scipy(Rotation.from_matrix(m.reshape(-1, 3, 3)))
+    return q.reshape(shape + (4,))
+
+
+def canonical(q: np.ndarray) -> np.ndarray:
+    """Representative with ``w >= 0`` (ties broken by the first non-zero component)."""
+    q = np.asarray(q, dtype=np.float64)
+    key = q[..., 0]
+    for i in range(1, 4):
+        key = np.where(key == 0, q[..., i], key)
+    return np.where((key < 0)[..., None], -q, q)
+
+
+def angle(a: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:
+    """Geodesic (bi-invariant) angle in radians between rotations ``a`` and ``b``.
+
+    With one argument, the rotation angle of ``a``.  Accurate for small angles
+    (uses ``atan2`` of the vector and scalar parts of ``a⁻¹ b``).
+    """
+    d = a if b is None else mul(conj(a), b)
+    n = np.linalg.norm(d[..., 1:], axis=-1)
+    return 2.0 * np.arctan2(n, np.abs(d[..., 0]))
+
+
+def make_continuous(q: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Flip signs so that consecutive quaternions along ``axis`` have ``dot >= 0``."""
+    q = np.array(q, dtype=np.float64, copy=True)
+    q = np.moveaxis(q, axis, 0)
+    if q.shape[0] > 1:
+        d = np.sum(q[1:] * q[:-1], axis=-1)
+        flips = np.cumsum(d < 0, axis=0) % 2
+        sign = np.concatenate([np.ones((1,) + flips.shape[1:]), 1.0 - 2.0 * flips], axis=0)
+        q = q * sign[..., None]
+    return np.moveaxis(q, 0, axis)
+
+
+def slerp(p: np.ndarray, q: np.ndarray, t) -> np.ndarray:
+    """Spherical linear interpolation ``p · Exp(t · Log(p⁻¹ q))`` (shortest arc).
+
+    ``t`` broadcasts against the leading axes of ``p`` and ``q``.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    v = to_rotvec(mul(conj(p), q))
+    return mul(p, from_rotvec(t[..., None] * v))
+
+
+def _scipy_seq(order: str) -> str:
+    return order.upper()  # intrinsic rotations, as BVH channels are applied
+
+
+def from_euler(order: str, angles_deg: np.ndarray) -> np.ndarray:
+    """Quaternions from intrinsic Euler angles in degrees, applied in channel order.
+
+    ``order`` is e.g. ``"ZXY"`` for channels ``Zrotation Xrotation Yrotation``:
+    the matrix is ``Rz @ Rx @ Ry`` (the BVH convention).
+    """
+    a = np.asarray(angles_deg, dtype=np.float64)
+    shape = a.shape[:-1]
+    r = Rotation.from_euler(_scipy_seq(order), a.reshape(-1, 3), degrees=True)
+    return from_scipy(r).reshape(shape + (4,))
+
+
+def to_euler(order: str, q: np.ndarray) -> np.ndarray:
+    """Intrinsic Euler angles in degrees (inverse of :func:`from_euler`)."""
+    q = np.asarray(q, dtype=np.float64)
+    shape = q.shape[:-1]
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gimbal-lock warning: the angles still compose to q
+        e = to_scipy(q.reshape(-1, 4)).as_euler(_scipy_seq(order), degrees=True)
+    return e.reshape(shape + (3,))
