@@ -5,72 +5,944 @@ input become one line ``geoanim: error: <file>: <what is wrong>`` and exit
 status 2; internal errors exit 1 with a short message (the traceback only with
 ``--debug``).  Data goes to stdout only when stdout is the output; summaries go
 to stderr.
+
+Batches (several inputs) run in worker processes (``-j N``); the workers only
+compute and hand back bytes, the main process writes every output atomically
+and prints the summary lines in input order, so an interrupted batch (Ctrl-C,
+SIGTERM) leaves no partial file behind.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
+import os
+import signal
+import struct
 import sys
+import time
+import traceback
 
 import click
 
 from . import __version__
-from .errors import GeoanimError, set_quiet
+from .errors import GeoanimError, FormatError, set_quiet
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
 
 class _State:
     debug = False
+    quiet = False
+    signal = None  # number of the signal that stopped us (SIGTERM), if any
+
+
+def _set_quiet(ctx, param, value):
+    if value:
+        _State.quiet = True
+        set_quiet(True)
+
+
+def _set_debug(ctx, param, value):
+    if value:
+        _State.debug = True
+
+
+def _common_options(f):
+    """``-q`` and ``--debug``, accepted before or after the command name."""
+    f = click.option("--debug", is_flag=True, expose_value=False, callback=_set_debug,
+                     help="Show the traceback of internal errors.")(f)
+    f = click.option("-q", "--quiet", is_flag=True, expose_value=False, callback=_set_quiet,
+                     help="Print nothing but errors.")(f)
+    return f
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="geoanim")
-@click.option("--debug", is_flag=True, help="Show the traceback of internal errors.")
-def cli(debug):
+@click.version_option(__version__, "--version", prog_name="geoanim")
+@_common_options
+def cli():
     """geoanim: skeletal animation codec with per-bone geodesic interpolation.
 
     Keyframes are joined by geodesics of an invariant Riemannian metric on SO(3),
     fitted per bone.  Exit status: 0 success, 2 bad input or usage, 1 internal error.
     """
-    _State.debug = debug
 
 
 # ---------------------------------------------------------------------------
-# Commands are added below, one function each (info, encode, decode, eval).
+# Small shared helpers
 # ---------------------------------------------------------------------------
+
+
+def _say(msg: str = "") -> None:
+    """A line on stderr (summaries, notes); silenced by -q."""
+    if not _State.quiet:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def _out(msg: str = "") -> None:
+    """A line of data on stdout."""
+    sys.stdout.write(msg + "\n")
+    sys.stdout.flush()
+
+
+def _name(path: str) -> str:
+    return "stdin" if path == "-" else path
+
+
+def _out_name(path: str) -> str:
+    return "stdout" if path == "-" else path
+
+
+def _jsonable(o):
+    try:
+        import numpy as np
+    except ImportError:  # pragma: no cover
+        np = None
+    if np is not None:
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, np.generic):
+            return o.item()
+    if isinstance(o, (set, frozenset, tuple)):
+        return list(o)
+    if isinstance(o, bytes):
+        return o.hex()
+    return str(o)
+
+
+def _dumps(obj) -> str:
+    return json.dumps(obj, default=_jsonable, allow_nan=True, separators=(",", ":"))
+
+
+def _float_list(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in value.split(",") if v.strip() != "")
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not a comma-separated list of numbers")
+    if not vals or any(not (v > 0) for v in vals):
+        raise click.BadParameter(f"{value!r}: give positive numbers, e.g. 2,4,8")
+    return vals
+
+
+def _int_list(ctx, param, value):
+    vals = _float_list(ctx, param, value)
+    if vals is None:
+        return None
+    if any(v != int(v) for v in vals):
+        raise click.BadParameter(f"{value!r}: steps are whole numbers of frames, e.g. 2,4,8")
+    return tuple(int(v) for v in vals)
+
+
+def _method_list(ctx, param, value):
+    """``m1,m2,...``; a fixed-metric method ``geodesic:BETA,GAMMA,SIDE`` keeps its
+    own three comma-separated fields."""
+    if value is None:
+        return None
+    toks = [v.strip() for v in value.split(",")]
+    vals, i = [], 0
+    while i < len(toks):
+        t = toks[i]
+        if ":" in t:
+            vals.append(",".join(toks[i:i + 3]))
+            i += 3
+        else:
+            if t:
+                vals.append(t)
+            i += 1
+    if not vals:
+        raise click.BadParameter("give at least one method name")
+    return tuple(vals)
+
+
+def _metric_arg(ctx, param, value):
+    """``BETA,GAMMA,SIDE`` -> (beta, gamma, side) with side "left" or "right"."""
+    if value is None:
+        return None
+    parts = [p.strip() for p in value.split(",")]
+    if len(parts) != 3:
+        raise click.BadParameter(f"{value!r}: expected BETA,GAMMA,SIDE, e.g. 1.2,0.8,left")
+    try:
+        beta, gamma = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: BETA and GAMMA must be numbers")
+    if not (beta > 0 and gamma > 0):
+        raise click.BadParameter(f"{value!r}: BETA and GAMMA must be positive")
+    side = {"left": "left", "l": "left", "0": "left", "right": "right", "r": "right",
+            "1": "right"}.get(parts[2].lower())
+    if side is None:
+        raise click.BadParameter(f"{value!r}: SIDE is left or right")
+    return (beta, gamma, side)
+
+
+def _animation_arg(value):
+    """glTF animation selector: an index when all digits, else a name."""
+    if value is None:
+        return None
+    return int(value) if value.isdigit() else value
+
+
+def _interp_modes() -> list:
+    """Names of the geodesic-family modes (``interpolation.GEODESIC_MODES``), looked
+    up when needed so modes registered by other modules (via the codec) appear."""
+    try:
+        from . import codec  # noqa: F401  (may register modes)
+    except Exception:
+        pass
+    try:
+        from .interpolation import GEODESIC_MODES
+        modes = list(GEODESIC_MODES)
+        if modes:
+            return modes
+    except Exception:
+        pass
+    return ["geodesic"]
+
+
+class _ModeChoice(click.Choice):
+    """A click.Choice whose choices are read when used (help, parsing), not at import."""
+
+    def __init__(self):
+        super().__init__(["geodesic"])
+
+    @property
+    def choices(self):
+        return tuple(_interp_modes())
+
+    @choices.setter
+    def choices(self, value):
+        pass
+
+
+def _worker_count(n):
+    if n is not None:
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _check_writable_folder(folder: str, shown: str) -> None:
+    folder = folder or "."
+    if not os.path.isdir(folder):
+        raise GeoanimError("output folder does not exist", shown)
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise GeoanimError("output folder is not writable", shown)
+
+
+def _write(out: str, data: bytes, inputs) -> None:
+    """Atomic write of one output; OS errors become GeoanimError (exit 2)."""
+    from .fileio import write_bytes_atomic
+    try:
+        write_bytes_atomic(out, data, inputs=tuple(i for i in inputs if i))
+    except GeoanimError as e:
+        raise e.with_path(out)
+    except BrokenPipeError:
+        raise
+    except OSError as e:
+        raise GeoanimError(f"cannot write: {e.strerror or e}", out) from None
+
+
+def _same_file(a: str, b: str) -> bool:
+    from .fileio import same_file
+    return a != "-" and b != "-" and same_file(a, b)
+
+
+def _plan_outputs(inputs, output: str, ext: str) -> list:
+    """Output path of each input.
+
+    One input and ``output`` not a folder: ``output`` itself (``-`` = stdout).
+    Otherwise ``output`` is a folder (created if missing) holding
+    ``<stem>.<ext>`` per input.
+    """
+    folder_mode = (len(inputs) > 1 or output.endswith(("/", os.sep))
+                   or (output != "-" and os.path.isdir(output)))
+    if not folder_mode:
+        if output != "-":
+            _check_writable_folder(os.path.dirname(os.path.abspath(output)), output)
+            for i in inputs:
+                if _same_file(i, output):
+                    raise GeoanimError("refusing to write the output over its own input", output)
+        return [output]
+    if output == "-":
+        raise click.UsageError("several inputs need -o FOLDER, not -o - (stdout)")
+    if os.path.exists(output) and not os.path.isdir(output):
+        raise click.UsageError(f"several inputs need -o FOLDER, and {output} is a file")
+    if "-" in inputs:
+        raise click.UsageError("stdin (-) can only be read when it is the only input")
+    try:
+        os.makedirs(output, exist_ok=True)
+    except OSError as e:
+        raise GeoanimError(f"cannot create the output folder: {e.strerror or e}", output) from None
+    _check_writable_folder(output, output)
+    outs, seen = [], {}
+    for i in inputs:
+        stem = os.path.splitext(os.path.basename(os.path.normpath(i)))[0] or "out"
+        o = os.path.join(output, f"{stem}.{ext}")
+        if o in seen:
+            raise click.UsageError(f"{seen[o]} and {i} would both be written to {o}")
+        seen[o] = i
+        if any(_same_file(x, o) for x in inputs):
+            raise GeoanimError("refusing to write the output over its own input", o)
+        outs.append(o)
+    return outs
+
+
+# ---------------------------------------------------------------------------
+# Running jobs (in-process, or in worker processes for batches)
+# ---------------------------------------------------------------------------
+
+
+def _job_result(fn, job, capture: bool):
+    """Run ``fn(job)``; never raises for errors (returns them), only for interrupts."""
+    t0 = time.perf_counter()
+    buf = io.StringIO() if capture else None
+    res = {"ok": False}
+    try:
+        with (contextlib.redirect_stderr(buf) if capture else contextlib.nullcontext()):
+            res = fn(job)
+            res["ok"] = True
+    except GeoanimError as e:
+        res = {"ok": False, "kind": "bad", "message": str(e.with_path(_name(job["input"])))}
+    except Exception as e:  # internal error
+        res = {"ok": False, "kind": "internal", "message": f"{type(e).__name__}: {e}",
+               "traceback": traceback.format_exc()}
+    res["elapsed_s"] = time.perf_counter() - t0
+    res["stderr"] = buf.getvalue() if buf is not None else ""
+    return res
+
+
+def _pool_call(args):
+    fn_name, job = args
+    return _job_result(globals()[fn_name], job, capture=True)
+
+
+def _worker_init(quiet: bool, debug: bool):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the main process handles Ctrl-C
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _State.quiet, _State.debug = quiet, debug
+    set_quiet(quiet)
+
+
+def _run_jobs(fn, jobs, workers: int, handle, label: str) -> None:
+    """Run ``fn`` over ``jobs``; ``handle(job, result)`` is called in input order."""
+    from .progress import Progress
+    bar = Progress(label, total=len(jobs))
+    try:
+        if workers <= 1 or len(jobs) <= 1:
+            for job in jobs:
+                if len(jobs) == 1:
+                    job = dict(job, progress=bar)
+                res = _job_result(fn, job, capture=False)
+                bar.clear()
+                handle(job, res)
+                bar.advance()
+            return
+        import multiprocessing
+        pool = multiprocessing.get_context().Pool(
+            min(workers, len(jobs)), initializer=_worker_init,
+            initargs=(_State.quiet, _State.debug))
+        try:
+            for job, res in zip(jobs, pool.imap(_pool_call, [(fn.__name__, j) for j in jobs])):
+                bar.clear()
+                handle(job, res)
+                bar.advance()
+            pool.close()
+        except BaseException:
+            pool.terminate()
+            raise
+        finally:
+            pool.join()
+    finally:
+        bar.close()
+
+
+class _Tally:
+    """Exit status of a batch: 0, 2 if every failure was bad input, 1 if any internal."""
+
+    def __init__(self):
+        self.bad = self.internal = 0
+
+    def fail(self, res) -> None:
+        if res.get("kind") == "bad":
+            self.bad += 1
+            print(f"geoanim: error: {res['message']}", file=sys.stderr, flush=True)
+        else:
+            self.internal += 1
+            if _State.debug and res.get("traceback"):
+                sys.stderr.write(res["traceback"])
+            where = res.get("where")
+            print(f"geoanim: internal error: {where + ': ' if where else ''}{res['message']}"
+                  " (run with --debug for the traceback)", file=sys.stderr, flush=True)
+
+    def error(self, exc: GeoanimError) -> None:
+        self.fail({"kind": "bad", "message": str(exc)})
+
+    @property
+    def status(self) -> int:
+        return EXIT_INTERNAL if self.internal else (EXIT_BAD_INPUT if self.bad else EXIT_OK)
+
+
+def _replay_stderr(res) -> None:
+    if res.get("stderr"):
+        sys.stderr.write(res["stderr"])
+        sys.stderr.flush()
+
+
+# ---------------------------------------------------------------------------
+# info
+# ---------------------------------------------------------------------------
+
+
+def _gltf_document(data: bytes, path: str) -> dict:
+    """The JSON of a .gltf or the JSON chunk of a .glb (without reading buffers)."""
+    if data[:4] == b"glTF":
+        if len(data) < 20:
+            raise FormatError("truncated GLB header", path)
+        length0, type0 = struct.unpack_from("<II", data, 12)
+        if type0 != 0x4E4F534A:
+            raise FormatError("GLB: the first chunk is not JSON", path)
+        raw = data[20:20 + length0]
+    else:
+        raw = data
+    try:
+        doc = json.loads(raw.decode("utf-8-sig"))
+    except (UnicodeDecodeError, ValueError) as e:
+        raise FormatError(f"invalid glTF JSON: {e}", path) from None
+    if not isinstance(doc, dict):
+        raise FormatError("glTF JSON is not an object", path)
+    return doc
+
+
+def _gltf_animations(doc: dict) -> list:
+    """Per animation: index, name, channels, keyframes (largest input count), start_s,
+    end_s (the extremes of its sampler inputs) and duration_s = end_s - start_s."""
+    acc = doc.get("accessors") if isinstance(doc.get("accessors"), list) else []
+    out = []
+    anims = doc.get("animations") if isinstance(doc.get("animations"), list) else []
+    for i, a in enumerate(anims):
+        if not isinstance(a, dict):
+            continue
+        keys, lo, hi = 0, None, None
+        for s in a.get("samplers") or []:
+            k = s.get("input") if isinstance(s, dict) else None
+            if not (isinstance(k, int) and 0 <= k < len(acc) and isinstance(acc[k], dict)):
+                continue
+            a_ = acc[k]
+            if isinstance(a_.get("count"), int):
+                keys = max(keys, a_["count"])
+            try:
+                mn, mx = float(a_["min"][0]), float(a_["max"][0])
+                lo = mn if lo is None else min(lo, mn)
+                hi = mx if hi is None else max(hi, mx)
+            except (KeyError, IndexError, TypeError, ValueError):
+                pass
+        out.append({"index": i, "name": str(a.get("name", "")),
+                    "channels": len(a.get("channels") or []), "keyframes": keys,
+                    "start_s": lo, "end_s": hi,
+                    "duration_s": (hi - lo) if hi is not None else None})
+    return out
+
+
+def _channel_record(clip) -> tuple[dict, list]:
+    sk = clip.skeleton
+    counts = {"rotation": int(clip.animated_rotation.sum()),
+              "translation": int(clip.animated_translation.sum()),
+              "scale": int(clip.animated_scale.sum())}
+    per = []
+    for j, name in enumerate(sk.names):
+        ch = [c for c, flags in (("rotation", clip.animated_rotation),
+                                  ("translation", clip.animated_translation),
+                                  ("scale", clip.animated_scale)) if flags[j]]
+        rec = {"name": name, "parent": (sk.names[sk.parents[j]] if sk.parents[j] >= 0 else None),
+               "channels": ch}
+        if sk.bvh_channels is not None and sk.bvh_channels[j] is not None:
+            rec["bvh_channels"] = list(sk.bvh_channels[j])
+        per.append(rec)
+    return counts, per
+
+
+def _info_record(path: str, animation, fps) -> dict:
+    from .fileio import read_bytes
+    from .formats import detect, read_clip
+    data = read_bytes(path)
+    try:
+        kind = detect(data)
+    except GeoanimError as e:
+        raise e.with_path(path)
+    rec = {"file": path, "format": kind, "bytes": len(data)}
+    if kind in ("gltf", "glb"):
+        anims = _gltf_animations(_gltf_document(data, path))
+        rec["animations"] = anims
+        if not anims:
+            doc = _gltf_document(data, path)
+            joints = sorted({j for s in (doc.get("skins") or []) if isinstance(s, dict)
+                             for j in (s.get("joints") or []) if isinstance(j, int)})
+            rec.update(joints=len(joints), frames=0, fps=None, duration_s=0.0, animation=None,
+                       channels={"rotation": 0, "translation": 0, "scale": 0}, joint_list=[])
+            return rec
+    if kind == "geoanim":
+        from .codec import container_info
+        try:
+            cinfo = container_info(data, path)
+        except GeoanimError as e:
+            raise e.with_path(path)
+    clip = read_clip(path, animation=animation, fps=fps, data=data)
+    counts, per = _channel_record(clip)
+    rec.update(joints=clip.joints, frames=clip.frames, fps=float(clip.fps),
+               duration_s=max(0.0, float(clip.duration)), channels=counts, joint_list=per)
+    if kind in ("gltf", "glb"):
+        rec["animation"] = clip.name
+    if kind == "geoanim":
+        for k, v in dict(cinfo).items():
+            rec.setdefault(k, v)
+    return rec
+
+
+def _fmt_fps(fps) -> str:
+    return "?" if fps is None else f"{round(float(fps), 3):g}"
+
+
+def _info_text(rec: dict) -> str:
+    fmt = {"bvh": "BVH", "gltf": "glTF", "glb": "GLB", "geoanim": "geoanim"}[rec["format"]]
+    lines = [f"{rec['file']}: {fmt}, {rec['joints']} joints, {rec['frames']} frames at "
+             f"{_fmt_fps(rec['fps'])} fps, {rec['duration_s']:.3f} s"]
+    c = rec["channels"]
+    lines.append(f"  animated joints: rotation {c['rotation']}, translation {c['translation']},"
+                 f" scale {c['scale']}")
+    if rec["format"] == "geoanim":
+        extra = []
+        for k in ("keyframes", "bits", "objective", "interp", "version"):
+            if k in rec and not isinstance(rec[k], (dict, list)):
+                extra.append(f"{k} {rec[k]}")
+        if extra:
+            lines.append("  " + ", ".join(extra))
+    if "animations" in rec:
+        anims = rec["animations"]
+        sel = rec.get("animation")
+        lines.append(f"  animations: {len(anims)}" + (f" (shown: {sel!r})" if anims else ""))
+        for a in anims:
+            dur = "?" if a["duration_s"] is None else f"{a['duration_s']:.3f} s"
+            lines.append(f"    {a['index']}: {a['name']!r}, {a['channels']} channels,"
+                         f" {a['keyframes']} keys, {dur}")
+    return "\n".join(lines)
+
+
+@cli.command()
+@click.argument("files", nargs=-1, required=True, metavar="FILE...")
+@click.option("--json", "as_json", is_flag=True,
+              help="One JSON object per file (one per line) on stdout.")
+@click.option("--animation", metavar="NAME|INDEX",
+              help="glTF: the animation to describe (default: the first).")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
+              help="glTF: sampling rate used to count frames.")
+@_common_options
+def info(files, as_json, animation, fps):
+    """Describe animation files: format, joints, frames, rate, animated channels.
+
+    Reads BVH, glTF/GLB (lists its animations) and .geoanim containers.
+    """
+    tally = _Tally()
+    for path in files:
+        try:
+            rec = _info_record(path, _animation_arg(animation), fps)
+        except GeoanimError as e:
+            tally.error(e.with_path(_name(path)))
+            continue
+        except Exception as e:
+            tally.fail({"kind": "internal", "message": f"{type(e).__name__}: {e}",
+                        "traceback": traceback.format_exc(), "where": _name(path)})
+            continue
+        if as_json:
+            _out(_dumps(rec))
+        else:
+            _out(_info_text(rec))
+    return tally.status
+
+
+# ---------------------------------------------------------------------------
+# encode
+# ---------------------------------------------------------------------------
+
+
+def _encode_job(job) -> dict:
+    from .fileio import read_bytes
+    from .formats import read_clip
+    inp = job["input"]
+    data = read_bytes(inp)
+    clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
+    from . import codec
+    try:
+        blob, report = codec.encode_clip(clip, progress=job.get("progress"), **job["options"])
+    except GeoanimError as e:
+        raise e.with_path(_name(inp))
+    return {"data": blob, "report": report, "source_bytes": len(data)}
+
+
+def _err_deg(block) -> str:
+    try:
+        return f"{float(block['q_rot_deg']):.2f}"
+    except (KeyError, TypeError, ValueError):
+        return "?"
+
+
+def _encode_summary(job, res) -> str:
+    r = res["report"]
+    src, out = res["source_bytes"], len(res["data"])
+    ratio = f"{src / out:.1f}x" if out else "inf"
+    return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
+            f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
+            f"rot {_err_deg(r.get('geodesic'))} deg (slerp {_err_deg(r.get('slerp'))}), "
+            f"{res['elapsed_s']:.1f} s")
+
+
+@cli.command()
+@click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
+@click.option("-o", "--output", required=True, metavar="OUTPUT",
+              help="Output .geoanim file, - for stdout, or a folder (required for several inputs).")
+@click.option("--step", type=click.IntRange(min=1), metavar="K",
+              help="A keyframe every K frames.")
+@click.option("--rate", type=click.FloatRange(min=0, max=1, min_open=True), metavar="S",
+              help="Keep this fraction of the frames as keyframes, 0 < S <= 1 (instead of --step).")
+@click.option("--objective", type=click.Choice(["rot", "pos", "hybrid"]), default="hybrid",
+              show_default=True, help="Error the per-bone metric fit minimises.")
+@click.option("--bits", type=click.IntRange(min=1, max=32), default=16, show_default=True,
+              metavar="B", help="Bits per quantised keyframe component.")
+@click.option("--animation", metavar="NAME|INDEX", help="glTF: the animation to encode (default: the first).")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
+              help="glTF: sampling rate of the source (BVH keeps its own).")
+@click.option("--interp", type=_ModeChoice(), default="geodesic", show_default=True,
+              help="Interpolation between keyframes.")
+@click.option("--json", "as_json", is_flag=True,
+              help="One JSON report per input on stdout (not with -o -).")
+@click.option("-j", "--jobs", type=click.IntRange(min=1), metavar="N",
+              help="Worker processes for several inputs (default: the core count).")
+@_common_options
+def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, as_json, jobs):
+    """Encode BVH or glTF/GLB clips into .geoanim containers.
+
+    One summary line per input on stderr; outputs are written atomically.
+    """
+    if step is not None and rate is not None:
+        raise click.UsageError("give --step or --rate, not both")
+    if as_json and output == "-":
+        raise click.UsageError("--json needs an output file: stdout (-o -) carries the data")
+    outs = _plan_outputs(list(inputs), output, "geoanim")
+    options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
+    jobs_ = [{"input": i, "output": o, "animation": _animation_arg(animation), "fps": fps,
+              "options": options} for i, o in zip(inputs, outs)]
+    tally = _Tally()
+
+    def handle(job, res):
+        _replay_stderr(res)
+        if res["ok"]:
+            try:
+                _write(job["output"], res["data"], (job["input"],))
+            except GeoanimError as e:
+                tally.error(e)
+                return
+            _say(_encode_summary(job, res))
+            if as_json:
+                rec = {"input": job["input"], "output": job["output"],
+                       "source_bytes": res["source_bytes"]}
+                rec.update(res["report"])
+                rec["elapsed_s"] = round(res["elapsed_s"], 3)
+                _out(_dumps(rec))
+        else:
+            res.setdefault("where", _name(job["input"]))
+            tally.fail(res)
+
+    _run_jobs(_encode_job, jobs_, _worker_count(jobs), handle, "encode")
+    return tally.status
+
+
+# ---------------------------------------------------------------------------
+# decode
+# ---------------------------------------------------------------------------
+
+
+def _decode_job(job) -> dict:
+    from .fileio import read_bytes
+    from .formats import detect, read_clip, write_clip
+    inp = job["input"]
+    data = read_bytes(inp)
+    try:
+        kind = detect(data)
+    except GeoanimError as e:
+        raise e.with_path(_name(inp))
+    if kind == "geoanim":
+        from .codec import decode_bytes
+        try:
+            clip = decode_bytes(data, inp, fps=job["fps"], metric=job["metric"], force=job["force"])
+        except GeoanimError as e:
+            raise e.with_path(_name(inp))
+    else:
+        if job["metric"] is not None:
+            raise GeoanimError("--metric applies to .geoanim input only", _name(inp))
+        clip = read_clip(inp, fps=job["fps"], data=data)
+    try:
+        blob = write_clip(clip, job["format"], base=job["base"])
+    except GeoanimError as e:
+        raise e.with_path(_out_name(job["output"]))
+    return {"data": blob, "source_bytes": len(data), "joints": clip.joints,
+            "frames": clip.frames, "fps": float(clip.fps)}
+
+
+@cli.command()
+@click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
+@click.option("-o", "--output", required=True, metavar="OUT",
+              help="Output .bvh/.gltf/.glb file, - for stdout (needs --format), or a folder.")
+@click.option("--format", "fmt", type=click.Choice(["bvh", "gltf", "glb"]),
+              help="Output format (default: from OUT's extension; required for - and folders).")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
+              help="Frame rate of the output (default: the source's).")
+@click.option("--base", type=click.Path(dir_okay=False), metavar="MODEL.glb",
+              help="glTF/GLB model whose meshes and skins are kept, with the animation written in.")
+@click.option("--metric", callback=_metric_arg, metavar="BETA,GAMMA,SIDE",
+              help="Decode every bone with this metric instead of the fitted ones (1,1,left = SLERP).")
+@click.option("--force", is_flag=True, help="Decode even above the safety limit on output size.")
+@click.option("-j", "--jobs", type=click.IntRange(min=1), metavar="N",
+              help="Worker processes for several inputs (default: the core count).")
+@_common_options
+def decode(inputs, output, fmt, fps, base, metric, force, jobs):
+    """Decode .geoanim containers (or convert BVH/glTF) to BVH, glTF or GLB."""
+    from .formats import output_format
+    inputs = list(inputs)
+    folder_mode = (len(inputs) > 1 or output.endswith(("/", os.sep))
+                   or (output != "-" and os.path.isdir(output)))
+    if output == "-" and not fmt:
+        raise click.UsageError("-o - (stdout) needs --format bvh|gltf|glb")
+    if folder_mode and not fmt:
+        raise click.UsageError("an output folder needs --format bvh|gltf|glb")
+    ofmt = fmt if (fmt or folder_mode) else output_format(output)
+    if base is not None and ofmt == "bvh":
+        raise click.UsageError("--base applies to glTF/GLB output only")
+    if base is not None and not os.path.isfile(base):
+        raise GeoanimError("no such file", base)
+    outs = _plan_outputs(inputs, output, ofmt)
+    if base is not None:
+        for o in outs:
+            if _same_file(base, o):
+                raise GeoanimError("refusing to write the output over its own input", o)
+    jobs_ = [{"input": i, "output": o, "format": ofmt, "fps": fps, "base": base,
+              "metric": metric, "force": force} for i, o in zip(inputs, outs)]
+    tally = _Tally()
+
+    def handle(job, res):
+        _replay_stderr(res)
+        if res["ok"]:
+            try:
+                _write(job["output"], res["data"], (job["input"], base))
+            except GeoanimError as e:
+                tally.error(e)
+                return
+            _say(f"{_name(job['input'])} -> {_out_name(job['output'])}: {res['joints']} joints, "
+                 f"{res['frames']} frames at {_fmt_fps(res['fps'])} fps, "
+                 f"{res['source_bytes']} -> {len(res['data'])} B, {res['elapsed_s']:.1f} s")
+        else:
+            res.setdefault("where", _name(job["input"]))
+            tally.fail(res)
+
+    _run_jobs(_decode_job, jobs_, _worker_count(jobs), handle, "decode")
+    return tally.status
+
+
+# ---------------------------------------------------------------------------
+# eval
+# ---------------------------------------------------------------------------
+
+
+def _csv_text(rows) -> str:
+    import csv
+    keys = []
+    for r in rows:
+        for k in r:
+            if k not in keys:
+                keys.append(k)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in keys})
+    return buf.getvalue()
+
+
+@cli.command("eval")
+@click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
+@click.option("--step", "steps", callback=_int_list, metavar="K,...",
+              help="Keyframe spacings in frames to compare [default: 2,4,8].")
+@click.option("--rate", "rates", callback=_float_list, metavar="R,...",
+              help="Keyframe rates: fractions of the frames kept, 0 < R <= 1 (instead of --step).")
+@click.option("--methods", callback=_method_list, metavar="M,...",
+              help="Methods to compare: step, linear, slerp, squad, spline, geodesic (and other"
+                   " geodesic modes), geodesic:BETA,GAMMA,SIDE (default: all but the fixed form).")
+@click.option("--objective", type=click.Choice(["rot", "pos", "hybrid"]), default="hybrid",
+              show_default=True, help="Error the per-bone metric fit minimises.")
+@click.option("--shell", type=click.FloatRange(min=0, min_open=True), metavar="D",
+              help="Virtual-vertex distance in file units (default: 2 % of the skeleton height).")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object per clip per line.")
+@click.option("--csv", "as_csv", is_flag=True, help="CSV rows with a header line.")
+@click.option("--plot", type=click.Path(dir_okay=False), metavar="FILE.png",
+              help="Also draw the errors into a PNG (needs matplotlib).")
+@click.option("--against", type=click.Path(dir_okay=False), metavar="X.geoanim",
+              help="Also score this encoded file against the (single) input.")
+@click.option("--animation", metavar="NAME|INDEX", help="glTF: the animation to evaluate.")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
+              help="glTF: sampling rate of the source.")
+@_common_options
+def eval_(inputs, steps, rates, methods, objective, shell, as_json, as_csv, plot, against,
+          animation, fps):
+    """Compare interpolation methods on clips: a table per clip on stdout.
+
+    With several inputs, an aggregate table follows (with --json: a last
+    line {"aggregate": ...}).
+    """
+    if steps is not None and rates is not None:
+        raise click.UsageError("give --step or --rate, not both")
+    if as_json and as_csv:
+        raise click.UsageError("give --json or --csv, not both")
+    if against is not None and len(inputs) != 1:
+        raise click.UsageError("--against compares with one input only")
+    from . import evaluate
+    from .formats import read_clip
+    from .progress import Progress
+    kw = {"objective": objective}
+    if steps is not None:
+        kw["steps"] = steps
+    if methods is not None:
+        kw["methods"] = methods
+    if shell is not None:
+        kw["shell"] = shell
+    if against is not None:
+        kw["against"] = against
+    tally = _Tally()
+    results = []
+    for path in inputs:
+        bar = Progress(f"eval {os.path.basename(path)}")
+        try:
+            clip = read_clip(path, animation=_animation_arg(animation), fps=fps)
+            try:
+                if rates is None:
+                    result = evaluate.evaluate_clip(clip, progress=bar, **kw)
+                else:  # one run per rate, rows joined
+                    result = None
+                    for r in rates:
+                        part = evaluate.evaluate_clip(clip, rate=r, progress=bar, **kw)
+                        if result is None:
+                            result = part
+                        else:
+                            result["results"].extend(part["results"])
+                            if hasattr(result, "series") and hasattr(part, "series"):
+                                result.series.update(part.series)
+            except GeoanimError as e:
+                raise e.with_path(_name(path))
+        except GeoanimError as e:
+            bar.close()
+            tally.error(e.with_path(_name(path)))
+            continue
+        except Exception as e:
+            bar.close()
+            tally.fail({"kind": "internal", "message": f"{type(e).__name__}: {e}",
+                        "traceback": traceback.format_exc(), "where": _name(path)})
+            continue
+        bar.close()
+        if isinstance(result, dict):
+            result.setdefault("input", path)
+        results.append(result)
+        if as_json:
+            _out(_dumps(result))
+        elif not as_csv:
+            _out(evaluate.format_table(result))
+    if results and as_csv:
+        sys.stdout.write(_csv_text(evaluate.csv_rows(results)))
+    if len(results) > 1 and not as_csv:
+        agg = evaluate.aggregate(results)
+        if as_json:
+            _out(_dumps({"aggregate": agg}))
+        else:
+            _out()
+            _out(evaluate.format_aggregate(agg))
+    if plot and results:
+        try:
+            evaluate.plot(results, plot)
+        except ImportError:
+            raise GeoanimError("--plot needs matplotlib: pip install '.[plot]'", plot) from None
+    return tally.status
+
+
+# ---------------------------------------------------------------------------
+# Entry point
+# ---------------------------------------------------------------------------
+
+
+def _on_signal(signum, frame):
+    _State.signal = signum
+    raise KeyboardInterrupt
+
+
+def _pacify_stdout() -> None:
+    """After a broken pipe: point stdout at /dev/null so the exit flush stays quiet."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
 
 
 def main(argv=None) -> int:
     """Entry point of the ``geoanim`` console script and ``python -m geoanim``."""
+    args = list(argv) if argv is not None else sys.argv[1:]
+    _State.debug = "--debug" in args
+    _State.quiet = False
+    _State.signal = None
+    set_quiet(False)
     try:
-        cli.main(args=argv, prog_name="geoanim", standalone_mode=False)
-        return EXIT_OK
+        old_term = signal.signal(signal.SIGTERM, _on_signal)
+    except ValueError:  # not in the main thread
+        old_term = None
+    try:
+        rv = cli.main(args=args, prog_name="geoanim", standalone_mode=False)
+        return rv if isinstance(rv, int) else EXIT_OK
     except GeoanimError as e:
         print(f"geoanim: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except click.exceptions.Exit as e:
         return e.exit_code
     except click.ClickException as e:
-        # usage errors: click's own message, status 2
+        # usage errors: click's own message (on stderr), status 2
         e.show()
         return EXIT_BAD_INPUT
-    except click.exceptions.Abort:
-        print("geoanim: error: interrupted", file=sys.stderr)
-        return 130
-    except KeyboardInterrupt:
-        print("geoanim: error: interrupted", file=sys.stderr)
-        return 130
+    except (click.exceptions.Abort, KeyboardInterrupt):
+        sig = _State.signal or signal.SIGINT
+        print(f"geoanim: error: interrupted ({signal.Signals(sig).name})", file=sys.stderr)
+        return 128 + int(sig)
     except BrokenPipeError:
+        _pacify_stdout()
         return EXIT_INTERNAL
+    except SystemExit as e:  # click's own handling of EPIPE
+        if e.code == 1:
+            _pacify_stdout()
+        return e.code if isinstance(e.code, int) else EXIT_INTERNAL
     except MemoryError:
         print("geoanim: error: out of memory", file=sys.stderr)
         return EXIT_INTERNAL
     except Exception as e:  # internal error
-        if _State.debug or "--debug" in (argv if argv is not None else sys.argv):
-            raise
+        if _State.debug:
+            traceback.print_exc()
         print(f"geoanim: internal error: {type(e).__name__}: {e} (run with --debug for the traceback)",
               file=sys.stderr)
         return EXIT_INTERNAL
+    finally:
+        _State.quiet = False
+        set_quiet(False)
+        if old_term is not None:
+            try:
+                signal.signal(signal.SIGTERM, old_term)
+            except ValueError:
+                pass
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,406 @@
+#!/usr/bin/env python3
+"""Fidelity of every interpolation method on the corpus -> docs/results.md.
+
+Evaluates every BVH clip and every glTF animation of the corpus
+(``$GEOANIM_CORPUS``, default ``../shared/corpus`` beside the checkout) with
+:func:`geoanim.evaluate.evaluate_clip` at key steps 2, 4, 8 (``--steps``), and
+for glTF also with the model's own key times as keys when they are sparser
+than the clip's frame grid (keyset ``source keys``: the union of the
+animation's rotation-sampler input times, rounded to the nearest frame).  Each
+model folder counts once (its ``glTF-Binary`` GLB, else its first ``.gltf``);
+``odd/`` is skipped.  Writes a deterministic Markdown report (``--out``,
+default ``docs/results.md``): the command, the core count, per-clip tables,
+aggregates (BVH, glTF, all) and a computed statement of where the fitted
+geodesic rows are ahead of and behind the other methods.
+
+Usage::
+
+    python benchmarks/fidelity.py [--steps 2,4,8] [--quick] [--window N] [--out PATH]
+
+``--quick``: a few clips, first 240 frames.  ``--window N``: evaluate the first
+``N`` frames of longer clips (0 = whole clips, the default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "src"))
+
+from geoanim import errors  # noqa: E402
+from geoanim import evaluate as E  # noqa: E402
+from geoanim import interpolation as ip  # noqa: E402
+from geoanim.formats import read_clip  # noqa: E402
+
+QUICK = ("bvh/games-105/walk60.bvh", "bvh/cmu-cgspeed/01_01.bvh", "bvh/animated-drawings/fair1_dab.bvh",
+         "gltf/khronos/CesiumMan/glTF-Binary/CesiumMan.glb",
+         "gltf/khronos/InterpolationTest/glTF-Binary/InterpolationTest.glb")
+QUICK_WINDOW = 240
+TIE = 1e-6          # relative difference below which two values count as a tie
+SHOWN = ("q_rot_deg", "q_loc_rel", "vv_max")
+
+
+def corpus_root() -> pathlib.Path:
+    return pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus")).resolve()
+
+
+def find_files(corpus: pathlib.Path):
+    """Sorted (relative path, kind) of the BVH files and one glTF/GLB per model folder."""
+    out = [(p.relative_to(corpus).as_posix(), "bvh") for p in sorted((corpus / "bvh").rglob("*.bvh"))]
+    models = {}
+    for p in sorted((corpus / "gltf").rglob("*")):
+        if p.suffix.lower() not in (".gltf", ".glb"):
+            continue
+        rel = p.relative_to(corpus)
+        parts = rel.parts
+        model = "/".join(parts[:3]) if len(parts) > 3 else str(rel.parent)
+        rank = (0 if p.suffix.lower() == ".glb" else 1, rel.as_posix())
+        if model not in models or rank < models[model][0]:
+            models[model] = (rank, rel.as_posix())
+    out += [(models[m][1], "gltf") for m in sorted(models)]
+    return out
+
+
+def gltf_animation_count(path: pathlib.Path) -> int:
+    import pygltflib
+    return len(pygltflib.GLTF2().load(str(path)).animations or [])
+
+
+def window(clip, n):
+    """The first ``n`` frames of ``clip`` (``n`` <= 0 or >= frames: the clip itself)."""
+    if n <= 0 or clip.frames <= n:
+        return clip
+    extra = dict(clip.extra)
+    if "bvh_euler_deg" in extra:
+        extra["bvh_euler_deg"] = np.asarray(extra["bvh_euler_deg"])[:n]
+    return clip.copy_with(rotations=clip.rotations[:n], translations=clip.translations[:n],
+                          scales=None if clip.scales is None else clip.scales[:n], extra=extra)
+
+
+def source_keys(clip):
+    """Frame indices of a glTF animation's own rotation key times, or None."""
+    ex = clip.extra if isinstance(clip.extra, dict) else {}
+    ch = ex.get("gltf_channels")
+    if not ch:
+        return None
+    t0 = float(ex.get("gltf_time_offset", 0.0) or 0.0)
+    ts = sorted({t for c in ch if c.get("path") == "rotation" for t in c.get("times", ())})
+    if not ts:
+        return None
+    idx = np.unique(np.clip(np.round((np.asarray(ts) - t0) * clip.fps), 0, clip.frames - 1).astype(np.int64))
+    return idx if len(idx) < clip.frames else None
+
+
+def fmt(v, metric):
+    if v is None:
+        return "–"
+    if metric in ("q_rot_deg", "max_rot_deg"):
+        return f"{v:.4f}"
+    if metric in ("q_loc_rel", "vv_max_rel", "q_hyb"):
+        return f"{v:.3e}"
+    if metric == "jerk_rel":
+        return f"{v:.3f}"
+    return f"{v:.4g}"
+
+
+def best_set(rows, metric):
+    return set(E._best(rows, metric, rel_tol=TIE))
+
+
+def md_table(rows, cols, extra_cols=()):
+    """Markdown table grouped by keyset; best value per keyset and column in bold."""
+    head = ["keys", "method"] + [h for _, h in extra_cols] + [h for _, h in cols]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * 2 + "---:|" * (len(head) - 2)]
+    keysets = []
+    for r in rows:
+        if r["keyset"] not in keysets:
+            keysets.append(r["keyset"])
+    for ks in keysets:
+        rs = [r for r in rows if r["keyset"] == ks]
+        best = {m: (best_set(rs, m) if len(rs) > 1 else set()) for m, _ in cols}
+        for r in rs:
+            cells = [ks, r["method"]] + [str(r.get(k, "")) for k, _ in extra_cols]
+            for m, _ in cols:
+                s = fmt(r.get(m), m)
+                if r["method"] in best[m] and r.get(m) is not None:
+                    s = f"**{s}**"
+                cells.append(s)
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def compare(results, mode, metric, keyset, against):
+    """(ahead, behind, tied, ratios) of ``mode`` vs ``against`` over clips.
+
+    ``against`` is a method name or ``"best other"`` (the best non-``mode`` row)."""
+    ahead = behind = tied = 0
+    ratios = []
+    key = E._better(metric)
+    for res in results:
+        rs = {r["method"]: r for r in res["results"] if r["keyset"] == keyset}
+        g = rs.get(mode)
+        if g is None or g.get(metric) is None:
+            continue
+        if against == "best other":
+            others = [r for m, r in rs.items() if m != mode and m != "container" and r.get(metric) is not None
+                      and not m.startswith(mode + ":")]
+            if not others:
+                continue
+            o = min(others, key=lambda r: (key(r[metric]), r["method"]))
+        else:
+            o = rs.get(against)
+            if o is None or o.get(metric) is None:
+                continue
+        a, b = key(g[metric]), key(o[metric])
+        if abs(a - b) <= TIE * max(abs(a), abs(b)) + 1e-15:
+            tied += 1
+        elif a < b:
+            ahead += 1
+        else:
+            behind += 1
+        if o[metric] and o[metric] > 0 and g[metric] is not None:
+            ratios.append(g[metric] / o[metric])
+    return ahead, behind, tied, ratios
+
+
+def gmean(x):
+    x = [v for v in x if v > 0]
+    return math.exp(sum(math.log(v) for v in x) / len(x)) if x else None
+
+
+def verdict_section(results, agg, modes, keysets):
+    out = ["## Where geodesic is ahead and where it is behind", "",
+           "Computed from the per-clip numbers above (aggregate clips only).  *ahead* / *behind*: "
+           f"lower / higher value than the other method on a clip (ties: relative difference ≤ {TIE:g}); "
+           "ratio: geometric mean over clips of geodesic ÷ other (< 1: geodesic lower).  "
+           "*best other*: per clip, the best of the other methods.", ""]
+    baselines = [m for m in ("slerp", "squad", "spline", "linear") if any(
+        r["method"] == m for res in results for r in res["results"])] + ["best other"]
+    for mode in modes:
+        out += [f"### {mode}", "",
+                "| keys | metric | vs | ahead | behind | tied | ratio |", "|---|---|---|---:|---:|---:|---:|"]
+        summary_ahead, summary_behind = [], []
+        for ks in keysets:
+            for metric in SHOWN:
+                for b in baselines:
+                    a, bh, t, rat = compare(results, mode, metric, ks, b)
+                    if a + bh + t == 0:
+                        continue
+                    g = gmean(rat)
+                    out.append(f"| {ks} | {metric} | {b} | {a} | {bh} | {t} | "
+                               f"{'–' if g is None else f'{g:.3f}'} |")
+                    n = a + bh + t
+                    if b == "best other":
+                        if a > bh:
+                            summary_ahead.append(f"{ks}, {metric}: ahead of the best other method on "
+                                                 f"{a} of {n} clips (behind on {bh})")
+                        else:
+                            summary_behind.append(f"{ks}, {metric}: behind the best other method on "
+                                                  f"{bh} of {n} clips (ahead on {a})")
+                    elif b == "slerp":
+                        if bh > a:
+                            summary_behind.append(f"{ks}, {metric}: behind slerp on {bh} of {n} clips "
+                                                  f"(ahead on {a})")
+                        elif a > bh:
+                            summary_ahead.append(f"{ks}, {metric}: ahead of slerp on {a} of {n} clips "
+                                                 f"(behind on {bh})")
+        # aggregate means
+        rows = {(r["method"], r["keyset"]): r for r in agg["rows"]}
+        for ks in keysets:
+            g = rows.get((mode, ks))
+            if g is None:
+                continue
+            others = [r for (m, k), r in rows.items() if k == ks and m != mode and not m.startswith(mode + ":")]
+            for metric in ("q_rot_deg", "q_loc_rel", "vv_max_rel"):
+                if g.get(metric) is None:
+                    continue
+                ok = [r for r in others if r.get(metric) is not None]
+                if not ok:
+                    continue
+                best = min(ok, key=lambda r: (r[metric], r["method"]))
+                if g[metric] < best[metric]:
+                    summary_ahead.append(f"{ks}, mean {metric}: lowest of all methods "
+                                         f"({fmt(g[metric], metric)} vs {best['method']} {fmt(best[metric], metric)})")
+                else:
+                    summary_behind.append(f"{ks}, mean {metric}: {fmt(g[metric], metric)}, behind "
+                                          f"{best['method']} ({fmt(best[metric], metric)})")
+        out += ["", f"**{mode} is ahead:**", ""]
+        out += [f"- {s}" for s in summary_ahead] or ["- nowhere"]
+        out += ["", f"**{mode} is behind:**", ""]
+        out += [f"- {s}" for s in summary_behind] or ["- nowhere"]
+        out.append("")
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", default="2,4,8", help="comma-separated key steps (default 2,4,8)")
+    ap.add_argument("--quick", action="store_true", help=f"a few clips, first {QUICK_WINDOW} frames")
+    ap.add_argument("--window", type=int, default=None,
+                    help="evaluate only the first N frames of each clip (0: whole clips; default 0, "
+                         f"{QUICK_WINDOW} with --quick)")
+    ap.add_argument("--methods", default=None, help="comma-separated methods (default: all)")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results.md"), help="output Markdown file")
+    args = ap.parse_args(argv)
+    steps = tuple(int(s) for s in args.steps.split(",") if s.strip())
+    win = args.window if args.window is not None else (QUICK_WINDOW if args.quick else 0)
+    methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+    errors.set_quiet(True)
+
+    shown, skip = [], False
+    for a in (sys.argv[1:] if argv is None else list(argv)):
+        if skip:
+            skip = False
+            continue
+        if a == "--out":
+            skip = True
+            continue
+        if not a.startswith("--out="):
+            shown.append(a)
+    cmd = " ".join(["python benchmarks/fidelity.py"] + shown)   # --out does not change the report
+    cores = os.cpu_count()
+    print(f"command: {cmd}", flush=True)
+    print(f"cores: {cores}", flush=True)
+    corpus = corpus_root()
+    if not corpus.is_dir():
+        print(f"fidelity: corpus not found at {corpus} (set GEOANIM_CORPUS)", file=sys.stderr)
+        return 2
+    files = find_files(corpus)
+    if args.quick:
+        files = [f for f in files if f[0] in QUICK]
+
+    results, clips_info, skipped = [], [], []
+    t_all = time.perf_counter()
+    for rel, kind in files:
+        path = corpus / rel
+        anims = range(gltf_animation_count(path)) if kind == "gltf" else [None]
+        for a in anims:
+            label = rel if a is None else f"{rel}#{a}"
+            try:
+                clip = read_clip(str(path), animation=a) if kind == "gltf" else read_clip(str(path))
+            except errors.GeoanimError as e:
+                skipped.append((label, f"not readable: {e.message}"))
+                continue
+            full = clip.frames
+            clip = window(clip, win)
+            key_sets = None
+            if kind == "gltf":
+                sk = source_keys(clip)
+                if sk is not None:
+                    key_sets = [("source keys", sk)]
+            t0 = time.perf_counter()
+            res = E.evaluate_clip(clip, steps=steps, methods=methods, key_sets=key_sets)
+            dt = time.perf_counter() - t0
+            res["clip"] = label + (f" ({clip.name})" if clip.name and kind == "gltf" else "")
+            res["kind"] = kind
+            res["full_frames"] = full
+            print(f"  {label}: {clip.frames} frames x {clip.joints} joints, {dt:.1f} s", file=sys.stderr,
+                  flush=True)
+            usable = res["animated_joints"] > 0 and clip.frames >= 3
+            clips_info.append((res, usable))
+            if usable:
+                results.append(res)
+            else:
+                why = "no animated rotation" if res["animated_joints"] == 0 else f"only {clip.frames} frames"
+                skipped.append((res["clip"], f"not in the aggregates: {why}"))
+    elapsed = time.perf_counter() - t_all
+    print(f"evaluated {len(clips_info)} clips in {elapsed:.0f} s", file=sys.stderr)
+
+    # ---- report -------------------------------------------------------------------
+    keysets = []
+    for res in results:
+        for r in res["results"]:
+            if r["keyset"] not in keysets:
+                keysets.append(r["keyset"])
+    modes = [m for m in (methods or E.default_methods()) if m in ip.GEODESIC_MODES
+             and any(r["method"] == m for res in results for r in res["results"])]
+    lines = ["# Fidelity of the interpolation methods on the corpus", "",
+             f"Generated by `{cmd}` ({cores} cores) from `benchmarks/fidelity.py`; do not edit by hand.",
+             "Metrics are defined in `docs/evaluate.md` (over in-between frames; translations and scales "
+             "are interpolated linearly for every method, so rows differ only in rotations).  "
+             "`geodesic` fits a metric per bone at the row's keys (`geoanim.fit.fit_clip`, objective "
+             "`hybrid`).  `linear` interpolates the stored channels: a BVH file's Euler angles as written "
+             "(a wrap at ±180° is interpolated the long way), glTF quaternion components (nlerp).  "
+             "Best value of each column per key setting in **bold**.", "",
+             f"Key settings: steps {', '.join(map(str, steps))} (every step-th frame plus the last); for glTF also "
+             "`source keys`, the model's own rotation key times rounded to frames, when they are sparser "
+             "than the clip's frame grid.  glTF clips are read at their key rate when the keys are uniform "
+             "(then the frame grid *is* the key grid and no `source keys` row appears).",
+             ""]
+    if win:
+        lines.append(f"**Windows:** clips longer than {win} frames are evaluated on their first {win} frames.")
+        lines.append("")
+    if args.quick:
+        lines.append("**Quick run:** a subset of the corpus only.")
+        lines.append("")
+    lines += ["## Clips", "", "| clip | frames (evaluated / file) | fps | joints (rotating) | height | in aggregates |",
+              "|---|---:|---:|---:|---:|---|"]
+    for res, usable in clips_info:
+        lines.append(f"| {res['clip']} | {res['frames']} / {res['full_frames']} | {res['fps']:.6g} | "
+                     f"{res['joints']} ({res['animated_joints']}) | {res['height']:.4g} | "
+                     f"{'yes' if usable else 'no'} |")
+    if skipped:
+        lines += ["", "Not in the aggregates:", ""] + [f"- `{c}`: {why}" for c, why in skipped]
+    lines.append("")
+
+    cols_agg = [("q_rot_deg", "q_rot°"), ("q_loc_rel", "q_loc_rel"), ("vv_max_rel", "vv_max_rel"),
+                ("jerk_rel", "jerk_rel")]
+    lines += ["## Aggregates", "",
+              "Mean over clips of each metric (`vv_max` is in file units, so its mean is given relative "
+              "to the skeleton height, `vv_max_rel`); *wins*: clips where the method is best "
+              "(ties: each tied method wins).", ""]
+    groups = [("BVH clips", [r for r in results if r["kind"] == "bvh"]),
+              ("glTF clips", [r for r in results if r["kind"] == "gltf"]),
+              ("all clips", results)]
+    agg_all = None
+    for title, rs in groups:
+        if not rs:
+            continue
+        agg = E.aggregate(rs)
+        if title == "all clips":
+            agg_all = agg
+        rows = []
+        for r in agg["rows"]:
+            d = dict(r)
+            for m in SHOWN:
+                d[f"w_{m}"] = agg["wins"][m].get(r["keyset"], {}).get(r["method"], "–")
+            rows.append(d)
+        lines += [f"### {title} ({len(rs)})", "",
+                  md_table(rows, cols_agg, extra_cols=[("clips", "clips"), ("w_q_rot_deg", "wins q_rot"),
+                                                       ("w_q_loc_rel", "wins q_loc"),
+                                                       ("w_vv_max", "wins vv_max")]), ""]
+    if agg_all is not None and modes:
+        lines += verdict_section(results, agg_all, modes, keysets)
+
+    lines += ["## Per clip", ""]
+    cols_clip = [("q_rot_deg", "q_rot°"), ("max_rot_deg", "max_rot°"), ("q_loc_rel", "q_loc_rel"),
+                 ("vv_max", "vv_max"), ("jerk_rel", "jerk_rel")]
+    for res, usable in clips_info:
+        lines += [f"### {res['clip']}", "",
+                  f"{res['frames']} frames at {res['fps']:.6g} fps, {res['joints']} joints "
+                  f"({res['animated_joints']} rotating), height {res['height']:.4g}, vv shell "
+                  f"{res['shell']:.4g} (file units).", ""]
+        fb = [f"{r['keyset']}: {r['log_fallbacks']}" for r in res["results"]
+              if r.get("log_fallbacks")]
+        lines.append(md_table(res["results"], cols_clip))
+        if fb:
+            lines += ["", "geodesic log fallbacks to slerp (segments × joints): " + ", ".join(fb)]
+        lines.append("")
+    text = "\n".join(lines).rstrip() + "\n"
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text, encoding="utf-8")
+    print(f"wrote {out}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

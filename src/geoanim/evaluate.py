@@ -1,0 +1,683 @@
+"""Error metrics and the comparison of interpolation methods on a clip.
+
+For each key setting (every ``step``-th frame, a key ``rate``, or explicit key
+frames) and each method, the clip's rotations are replaced by the method's
+interpolation of the key rotations (translations and scales: linear for every
+method) and compared with the source.  Metrics are over the *in-between*
+frames (frames that are not keys) unless a row says otherwise; see
+``docs/evaluate.md`` for the exact definitions:
+
+``q_rot_deg`` / ``max_rot_deg``
+    mean / max local geodesic angle ``angle(q_src, q_hat)`` in degrees over
+    in-between frames and joints with an animated rotation.
+``q_loc`` / ``max_loc``
+    mean / max world joint position error ``|p_src - p_hat|`` after forward
+    kinematics, file units, over in-between frames and all joints;
+    ``q_loc_rel = q_loc / height`` (``Skeleton.height()``).
+``q_hyb``
+    ``q_rot_deg · π/180 + q_loc_rel`` (radians plus skeleton heights): the
+    same balance as the fit's hybrid objective (:data:`HYBRID_LOC_WEIGHT`).
+``vv_max`` / ``vv_max_rel``
+    ACL's virtual-vertex error: the largest world displacement of the points
+    at local coordinates ``shell·e_x``, ``shell·e_y``, ``shell·e_z`` of every
+    joint (``shell`` default 2 % of the height), over in-between frames, all
+    joints and the three axes; ``vv_max_rel = vv_max / height``.
+``jerk_rel``
+    mean ``|Δ³ p_hat|`` over all frames and joints (third finite difference of
+    world joint positions along frames) divided by the same for the source.
+
+Methods: ``step linear slerp squad spline geodesic`` (plus any other mode in
+:data:`geoanim.interpolation.GEODESIC_MODES`) and the fixed-metric form
+``geodesic:BETA,GAMMA,SIDE``.  A geodesic-family row fits its per-bone metric
+with :func:`geoanim.fit.fit_clip` at that row's keys.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import interpolation as ip
+from . import quaternion as qm
+from .errors import GeoanimError, warn
+from .kinematics import forward
+
+__all__ = ["evaluate_clip", "evaluate", "aggregate", "format_table", "format_aggregate",
+           "csv_rows", "plot", "parse_method", "default_methods", "METRICS",
+           "HYBRID_LOC_WEIGHT", "hybrid"]
+
+BASIC_METHODS = ("step", "linear", "slerp", "squad", "spline")
+
+METRICS = ("q_rot_deg", "max_rot_deg", "q_loc", "max_loc", "q_loc_rel", "q_hyb",
+           "vv_max", "vv_max_rel", "jerk_rel")
+"""Metric names of a result row, in table order (lower is better; for
+``jerk_rel`` closer to 1 is better)."""
+
+HYBRID_LOC_WEIGHT = 1.0
+"""Weight of the relative position error in ``q_hyb = rot_rad + w · loc_rel``."""
+
+SHELL_FRACTION = 0.02
+"""Default virtual-vertex distance, as a fraction of the skeleton height."""
+
+
+def hybrid(rot_rad, loc_rel):
+    """Hybrid error ``rot_rad + HYBRID_LOC_WEIGHT · loc_rel`` (radians + skeleton heights)."""
+    return rot_rad + HYBRID_LOC_WEIGHT * loc_rel
+
+
+def _fit_hybrid():
+    """The fit's hybrid weight if ``geoanim.fit`` defines one, else ours."""
+    try:
+        from . import fit
+    except ImportError:
+        return HYBRID_LOC_WEIGHT
+    for name in ("HYBRID_LOC_WEIGHT", "HYBRID_WEIGHT"):
+        w = getattr(fit, name, None)
+        if isinstance(w, (int, float)):
+            return float(w)
+    return HYBRID_LOC_WEIGHT
+
+
+# ---------------------------------------------------------------------------
+# methods
+# ---------------------------------------------------------------------------
+
+def default_methods() -> list:
+    """``step linear slerp squad spline`` and every geodesic-family mode
+    (``geodesic`` first, the others sorted)."""
+    modes = [m for m in ip.GEODESIC_MODES if m != "geodesic"]
+    return list(BASIC_METHODS) + ["geodesic"] + sorted(modes)
+
+
+def parse_method(name: str) -> dict:
+    """``{"name", "kind", ...}`` of a method name.
+
+    kind ``basic`` (``step``, ``linear``, ...), ``fitted`` (a geodesic-family
+    mode fitted per bone) or ``fixed`` (``geodesic:BETA,GAMMA,SIDE``: one metric
+    for every bone; the label is normalised to ``geodesic:%g,%g,left|right``).
+    """
+    s = str(name).strip()
+    if s in BASIC_METHODS:
+        return {"name": s, "kind": "basic"}
+    if s in ip.GEODESIC_MODES:
+        return {"name": s, "kind": "fitted", "mode": s}
+    if ":" in s:
+        mode, _, arg = s.partition(":")
+        mode = mode.strip()
+        if mode in ip.GEODESIC_MODES:
+            parts = [p.strip() for p in arg.split(",")]
+            if len(parts) != 3:
+                raise GeoanimError(f"method {s!r}: expected {mode}:BETA,GAMMA,SIDE "
+                                   "(e.g. geodesic:1.5,0.8,left)")
+            try:
+                b, g = float(parts[0]), float(parts[1])
+            except ValueError:
+                raise GeoanimError(f"method {s!r}: BETA and GAMMA must be numbers") from None
+            if not (math.isfinite(b) and math.isfinite(g) and b > 0 and g > 0):
+                raise GeoanimError(f"method {s!r}: BETA and GAMMA must be finite and > 0")
+            side = parts[2].lower()
+            if side not in ("left", "right"):
+                raise GeoanimError(f"method {s!r}: SIDE must be left or right")
+            return {"name": f"{mode}:{b:g},{g:g},{side}", "kind": "fixed", "mode": mode,
+                    "beta": b, "gamma": g, "side": side}
+    known = ", ".join(default_methods() + ["geodesic:BETA,GAMMA,SIDE"])
+    raise GeoanimError(f"unknown method {s!r} (known: {known})")
+
+
+def _euler_channels(clip):
+    """(euler (F, J, 3) degrees, orders (J,)) of a BVH clip, else (None, None)."""
+    ex = clip.extra if isinstance(clip.extra, dict) else {}
+    e, orders = ex.get("bvh_euler_deg"), ex.get("bvh_rotation_orders")
+    if e is None or orders is None:
+        return None, None
+    e = np.asarray(e, dtype=np.float64)
+    if e.shape != (clip.frames, clip.joints, 3) or len(orders) != clip.joints:
+        return None, None
+    orders = [o if clip.animated_rotation[j] else None for j, o in enumerate(orders)]
+    return e, orders
+
+
+# ---------------------------------------------------------------------------
+# metrics
+# ---------------------------------------------------------------------------
+
+class _Source:
+    """World-space data of the source clip, computed once."""
+
+    def __init__(self, clip, shell):
+        self.clip = clip
+        self.height = float(clip.skeleton.height())
+        self.shell = float(shell) if shell is not None else SHELL_FRACTION * self.height
+        if not (math.isfinite(self.shell) and self.shell >= 0):
+            raise GeoanimError(f"virtual-vertex shell {shell!r} must be a number >= 0")
+        self.pos, self.wrot, self.lin = forward(clip.skeleton.parents, clip.rotations,
+                                                clip.translations, clip.scales)
+        self.vv = _virtual_vertices(self.pos, self.wrot, self.lin, self.shell)
+        self.jerk = _mean_jerk(self.pos)
+
+
+def _virtual_vertices(pos, wrot, lin, shell):
+    """(F, J, 3 axes, 3) world points ``p_j + M_j (shell e_k)``; M = rotation (x scale)."""
+    m = qm.to_matrix(wrot) if lin is None else lin
+    # column k of M is the image of e_k
+    return pos[..., None, :] + shell * np.swapaxes(m, -1, -2)
+
+
+def _mean_jerk(pos):
+    if pos.shape[0] < 4:
+        return None
+    d3 = np.diff(pos, n=3, axis=0)
+    return float(np.mean(np.linalg.norm(d3, axis=-1)))
+
+
+def _f(x):
+    """JSON-ready float (None for NaN / missing)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _row_metrics(src: _Source, rot_hat, tra_hat, sca_hat, frames_mask, hyb_w):
+    """Metric dict of one reconstruction against the source."""
+    clip = src.clip
+    rot_err = np.degrees(qm.angle(clip.rotations, rot_hat))             # (F, J)
+    pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
+    loc_err = np.linalg.norm(pos - src.pos, axis=-1)                     # (F, J)
+    vv = _virtual_vertices(pos, wrot, lin, src.shell)
+    vv_err = np.linalg.norm(vv - src.vv, axis=-1)                        # (F, J, 3)
+    anim = clip.animated_rotation
+    fm = np.asarray(frames_mask, dtype=bool)
+    out = {}
+    r = rot_err[fm][:, anim]
+    out["q_rot_deg"] = _f(r.mean()) if r.size else None
+    out["max_rot_deg"] = _f(r.max()) if r.size else None
+    l = loc_err[fm]
+    out["q_loc"] = _f(l.mean()) if l.size else None
+    out["max_loc"] = _f(l.max()) if l.size else None
+    out["q_loc_rel"] = _f(out["q_loc"] / src.height) if out["q_loc"] is not None else None
+    if out["q_rot_deg"] is not None and out["q_loc_rel"] is not None:
+        out["q_hyb"] = _f(math.radians(out["q_rot_deg"]) + hyb_w * out["q_loc_rel"])
+    elif out["q_loc_rel"] is not None:
+        out["q_hyb"] = _f(hyb_w * out["q_loc_rel"])
+    else:
+        out["q_hyb"] = None
+    v = vv_err[fm]
+    out["vv_max"] = _f(v.max()) if v.size else None
+    out["vv_max_rel"] = _f(out["vv_max"] / src.height) if out["vv_max"] is not None else None
+    j = _mean_jerk(pos)
+    out["jerk_rel"] = _f(j / src.jerk) if (j is not None and src.jerk) else None
+    # series for plots and per-bone summaries (not JSON: kept on the result object)
+    with np.errstate(invalid="ignore"):
+        per_frame = rot_err[:, anim].mean(axis=1) if anim.any() else np.zeros(clip.frames)
+        per_joint = rot_err[fm].mean(axis=0) if fm.any() else np.zeros(clip.joints)
+    return out, per_frame, per_joint
+
+
+# ---------------------------------------------------------------------------
+# evaluation
+# ---------------------------------------------------------------------------
+
+class Evaluation(dict):
+    """A JSON-ready result dict; ``.series`` holds per-frame arrays for :func:`plot`.
+
+    ``series[(method, keyset)] = {"per_frame_rot_deg": (F,), "per_joint_rot_deg": (J,)}``.
+    """
+
+    series: dict
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        self.series = {}
+
+
+def _key_settings(frames, steps, rate, key_sets):
+    out = []
+    if rate is not None:
+        idx = ip.keyframe_indices(frames, rate=rate)
+        out.append({"keyset": f"rate {float(rate):g}", "step": None, "rate": float(rate), "keys": idx})
+    else:
+        seen = set()
+        for s in (steps if steps is not None else ()):
+            idx = ip.keyframe_indices(frames, step=s)
+            if int(s) in seen:
+                continue
+            seen.add(int(s))
+            out.append({"keyset": f"step {int(s)}", "step": int(s), "rate": None, "keys": idx})
+    for label, idx in (key_sets or ()):
+        idx = np.unique(np.asarray(idx, dtype=np.int64))
+        if idx.size == 0 or idx[0] < 0 or idx[-1] >= frames:
+            raise GeoanimError(f"key set {label!r}: key frames out of range")
+        if idx[0] != 0 or idx[-1] != frames - 1:
+            idx = np.unique(np.concatenate([[0], idx, [frames - 1]]))
+        out.append({"keyset": str(label), "step": None, "rate": None, "keys": idx})
+    return out
+
+
+def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="hybrid",
+                  shell=None, against=None, progress=None, key_sets=None) -> dict:
+    """Compare interpolation methods on one clip.
+
+    Parameters
+    ----------
+    clip : Clip
+    steps : iterable of int
+        Key steps (every ``step``-th frame plus the last, see
+        :func:`geoanim.interpolation.keyframe_indices`).  Ignored when ``rate``
+        is given.
+    rate : float, optional
+        Key rate in ``(0, 1]`` (fraction of frames kept); replaces ``steps``.
+    methods : list of str, optional
+        Method names (see :func:`parse_method`); default :func:`default_methods`.
+    objective : str
+        Objective of the per-bone metric fit (``geoanim.fit.fit_clip``).
+    shell : float, optional
+        Virtual-vertex distance in file units (default 2 % of the height).
+    against : str, optional
+        Path of a ``.geoanim`` container: adds a ``container`` row with its
+        decoded reconstruction (quantisation included) and its ``bytes``.
+    progress : callable, optional
+        ``progress(done, total)`` after each row.
+    key_sets : list of (label, frame indices), optional
+        Extra explicit key settings (e.g. a glTF model's own key frames);
+        frame 0 and the last frame are added when missing.
+
+    Returns
+    -------
+    dict (an :class:`Evaluation`), JSON-ready::
+
+        {clip, frames, fps, joints, animated_joints, height, shell, source_format,
+         results: [{method, keyset, step, rate, keys, inbetween, q_rot_deg, max_rot_deg,
+                    q_loc, max_loc, q_loc_rel, q_hyb, vv_max, vv_max_rel, jerk_rel, ...}]}
+
+    Geodesic-family rows add ``log_fallbacks`` (segments × joints interpolated
+    by slerp because ``geodesic.log`` failed) and ``sides`` (joints per metric
+    side); the ``container`` row adds ``bytes`` and ``frames_evaluated``.
+    Metrics with nothing to average (e.g. no in-between frame) are ``None``.
+    """
+    F, J = clip.frames, clip.joints
+    specs = [parse_method(m) for m in (methods if methods is not None else default_methods())]
+    seen, uniq = set(), []
+    for s in specs:
+        if s["name"] not in seen:
+            seen.add(s["name"])
+            uniq.append(s)
+    specs = uniq
+    settings = _key_settings(F, steps, rate, key_sets)
+    src = _Source(clip, shell)
+    hyb_w = _fit_hybrid()
+    times = clip.times
+    euler, orders = _euler_channels(clip)
+    res = Evaluation(
+        clip=clip.name or "", frames=int(F), fps=_f(clip.fps), joints=int(J),
+        animated_joints=int(np.count_nonzero(clip.animated_rotation)),
+        height=_f(src.height), shell=_f(src.shell), source_format=clip.source_format or "",
+        objective=str(objective), results=[])
+    total = len(settings) * len(specs) + (1 if against else 0)
+    done = 0
+    for st in settings:
+        ki = st["keys"]
+        kt = times[ki]
+        inb = np.ones(F, dtype=bool)
+        inb[ki] = False
+        tra = ip.interpolate_vectors(kt, clip.translations[ki], times)
+        sca = ip.interpolate_vectors(kt, clip.scales[ki], times) if clip.scales is not None else None
+        kq = clip.rotations[ki]
+        for spec in specs:
+            extra = {}
+            name = spec["name"]
+            if spec["kind"] == "basic":
+                params = {}
+                if name == "linear" and euler is not None:
+                    params = {"key_euler": euler[ki], "orders": orders}
+                rot = ip.interpolate(name, kt, kq, times, **params)
+            elif spec["kind"] == "fixed":
+                rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, np.full(J, spec["beta"]),
+                                         np.full(J, spec["gamma"]),
+                                         np.full(J, 0 if spec["side"] == "left" else 1))
+                extra["log_fallbacks"] = ok
+            else:
+                fitres = _fit(clip, ki, objective, spec["mode"])
+                if fitres is None:
+                    done += 1
+                    continue
+                b, g, sd = fitres
+                rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, b, g, sd)
+                extra["log_fallbacks"] = ok
+                extra["sides"] = {"left": int(np.count_nonzero(sd == 0)),
+                                  "right": int(np.count_nonzero(sd == 1))}
+            m, pf, pj = _row_metrics(src, rot, tra, sca, inb, hyb_w)
+            row = {"method": name, "keyset": st["keyset"], "step": st["step"], "rate": st["rate"],
+                   "keys": int(len(ki)), "inbetween": int(np.count_nonzero(inb))}
+            row.update(m)
+            row.update(extra)
+            res["results"].append(row)
+            res.series[(name, st["keyset"])] = {"per_frame_rot_deg": pf, "per_joint_rot_deg": pj}
+            done += 1
+            if progress is not None:
+                progress(done, total)
+    if against:
+        row, pf, pj = _container_row(clip, src, against, hyb_w)
+        res["results"].append(row)
+        res.series[("container", row["keyset"])] = {"per_frame_rot_deg": pf, "per_joint_rot_deg": pj}
+        done += 1
+        if progress is not None:
+            progress(done, total)
+    return res
+
+
+evaluate = evaluate_clip
+
+
+def _geodesic_rows(mode, kt, kq, times, beta, gamma, side):
+    """(rotations, number of log fallbacks) for a geodesic-family mode."""
+    if mode == "geodesic":
+        rot, ok = ip.geodesic_interpolate(kt, kq, times, beta, gamma, side, return_ok=True)
+        return rot, int(np.count_nonzero(~ok))
+    rot = ip.interpolate(mode, kt, kq, times, beta=beta, gamma=gamma, side=side)
+    return rot, None
+
+
+_WARNED: set = set()
+
+
+def _fit(clip, key_indices, objective, mode):
+    """(beta, gamma, side) arrays of the per-bone fit, or None (with a warning) without a fit."""
+    try:
+        from . import fit
+    except ImportError:
+        if mode not in _WARNED:
+            _WARNED.add(mode)
+            warn(f"no geoanim.fit module: the {mode!r} rows are skipped")
+        return None
+    fr = fit.fit_clip(clip, np.asarray(key_indices), objective=objective, interp=mode)
+    J = clip.joints
+    b = np.broadcast_to(np.asarray(fr.beta, dtype=np.float64), (J,))
+    g = np.broadcast_to(np.asarray(fr.gamma, dtype=np.float64), (J,))
+    sd = ip.side_array(fr.side, (J,))
+    return b, g, sd
+
+
+def _container_keys(dec, frames, fps):
+    """Source frame indices of the container's keys, if the decoded clip tells them."""
+    ex = dec.extra if isinstance(dec.extra, dict) else {}
+    for k in ("key_indices", "key_frames", "keyframes"):
+        v = ex.get(k)
+        if v is not None:
+            idx = np.asarray(v, dtype=np.int64).reshape(-1)
+            if idx.size and idx.min() >= 0 and idx.max() < frames:
+                return np.unique(idx)
+    v = ex.get("key_times")
+    if v is not None:
+        idx = np.unique(np.round(np.asarray(v, dtype=np.float64).reshape(-1) * fps).astype(np.int64))
+        if idx.size and idx.min() >= 0 and idx.max() < frames:
+            return idx
+    return None
+
+
+def _container_row(clip, src, path, hyb_w):
+    from .fileio import read_bytes
+    from .codec import decode_bytes
+    data = read_bytes(path)
+    try:
+        dec = decode_bytes(data, path, fps=clip.fps)
+    except GeoanimError as e:
+        raise e.with_path(path)
+    if dec.joints != clip.joints or list(dec.skeleton.names) != list(clip.skeleton.names):
+        raise GeoanimError("the container's skeleton does not match the clip's "
+                           f"({dec.joints} joints vs {clip.joints})", path)
+    if dec.frames != clip.frames:
+        raise GeoanimError(f"the container decodes to {dec.frames} frames, the clip has {clip.frames}",
+                           path)
+    ki = _container_keys(dec, clip.frames, clip.fps)
+    fm = np.ones(clip.frames, dtype=bool)
+    if ki is not None:
+        fm[ki] = False
+    sca = dec.scales
+    if clip.scales is not None and sca is None:
+        sca = np.ones(clip.translations.shape)
+    m, pf, pj = _row_metrics(src, dec.rotations, dec.translations, sca, fm, hyb_w)
+    step = None
+    if ki is not None and len(ki) > 2:
+        d = np.diff(ki[:-1]) if len(ki) > 2 else np.diff(ki)
+        if d.size and np.all(d == d[0]):
+            step = int(d[0])
+    row = {"method": "container", "keyset": "container", "step": step, "rate": None,
+           "keys": int(len(ki)) if ki is not None else None,
+           "inbetween": int(np.count_nonzero(fm))}
+    row.update(m)
+    row["bytes"] = int(len(data))
+    row["frames_evaluated"] = "inbetween" if ki is not None else "all"
+    return row, pf, pj
+
+
+# ---------------------------------------------------------------------------
+# aggregation and formatting
+# ---------------------------------------------------------------------------
+
+def _better(metric):
+    """Sort key: lower is better (jerk_rel: closer to 1, i.e. |log jerk_rel|)."""
+    if metric == "jerk_rel":
+        return lambda v: abs(math.log(v)) if v and v > 0 else math.inf
+    return lambda v: v
+
+
+def _best(rows, metric, rel_tol=1e-9):
+    """Methods (names) with the best value of ``metric`` among ``rows`` (ties all win)."""
+    key = _better(metric)
+    vals = [(key(r[metric]), r["method"]) for r in rows if r.get(metric) is not None]
+    if not vals:
+        return []
+    b = min(v for v, _ in vals)
+    return [m for v, m in vals if v <= b + rel_tol * abs(b) + 1e-15]
+
+
+def aggregate(per_clip_results: list) -> dict:
+    """Means over clips per (method, keyset) and win counts.
+
+    Returns ``{"clips": n, "rows": [{method, keyset, step, clips, <metric>: mean, ...}],
+    "wins": {metric: {keyset: {method: n}}}, "wins_total": {metric: {method: n}}}``.
+    A metric's mean is over the clips where it is defined (the row's ``clips``
+    counts the clips that have the row).  A method *wins* a clip and keyset for
+    a metric when its value is the best of that clip and keyset (ties: each
+    tied method wins); the ``container`` keyset is not counted.
+    """
+    order, groups = [], {}
+    for res in per_clip_results:
+        for r in res["results"]:
+            k = (r["method"], r["keyset"])
+            if k not in groups:
+                groups[k] = []
+                order.append(k)
+            groups[k].append(r)
+    keysets = []
+    for _, ks in order:
+        if ks not in keysets:
+            keysets.append(ks)
+    rows = []
+    for ks in keysets:
+        for (m, k) in order:
+            if k != ks:
+                continue
+            rs = groups[(m, k)]
+            row = {"method": m, "keyset": k, "step": rs[0].get("step"), "clips": len(rs)}
+            for met in METRICS:
+                v = [r[met] for r in rs if r.get(met) is not None]
+                row[met] = _f(np.mean(v)) if v else None
+            rows.append(row)
+    wins = {met: {} for met in METRICS}
+    wins_total = {met: {} for met in METRICS}
+    methods = []
+    for m, _ in order:
+        if m not in methods and m != "container":
+            methods.append(m)
+    for met in METRICS:
+        for ks in keysets:
+            if ks == "container":
+                continue
+            wins[met][ks] = {m: 0 for m in methods}
+        wins_total[met] = {m: 0 for m in methods}
+    for res in per_clip_results:
+        by_ks = {}
+        for r in res["results"]:
+            if r["keyset"] != "container":
+                by_ks.setdefault(r["keyset"], []).append(r)
+        for ks, rs in by_ks.items():
+            for met in METRICS:
+                for m in _best(rs, met):
+                    wins[met][ks][m] = wins[met][ks].get(m, 0) + 1
+                    wins_total[met][m] = wins_total[met].get(m, 0) + 1
+    return {"clips": len(per_clip_results), "rows": rows, "wins": wins, "wins_total": wins_total}
+
+
+_COLS = [("q_rot_deg", "q_rot°", "{:.4f}"), ("max_rot_deg", "max_rot°", "{:.3f}"),
+         ("q_loc", "q_loc", "{:.4g}"), ("max_loc", "max_loc", "{:.4g}"),
+         ("q_loc_rel", "q_loc_rel", "{:.3e}"), ("q_hyb", "q_hyb", "{:.3e}"),
+         ("vv_max", "vv_max", "{:.4g}"), ("vv_max_rel", "vv_rel", "{:.3e}"),
+         ("jerk_rel", "jerk_rel", "{:.3f}")]
+
+
+def _fmt(v, f):
+    return "-" if v is None else f.format(v)
+
+
+def _table(rows, head_extra=()):
+    """Plain-text table of rows grouped by keyset, best value of each column marked ``*``."""
+    cols = [("keyset", "keys", None), ("method", "method", None)] + list(head_extra) + _COLS
+    lines = []
+    cells = []
+    keysets = []
+    for r in rows:
+        if r["keyset"] not in keysets:
+            keysets.append(r["keyset"])
+    for ks in keysets:
+        rs = [r for r in rows if r["keyset"] == ks]
+        best = {c: set(_best(rs, c)) if len(rs) > 1 else set() for c, _, f in cols if f}
+        for r in rs:
+            line = []
+            for c, _, f in cols:
+                if f is None:
+                    line.append(str(r.get(c, "")))
+                else:
+                    s = _fmt(r.get(c), f)
+                    if r["method"] in best.get(c, ()) and r.get(c) is not None:
+                        s += "*"
+                    line.append(s)
+            cells.append(line)
+    widths = [max(len(h), *(len(c[i]) for c in cells)) if cells else len(h)
+              for i, (_, h, _) in enumerate(cols)]
+    lines.append("  ".join(h.ljust(w) if i < 2 else h.rjust(w)
+                           for i, ((_, h, _), w) in enumerate(zip(cols, widths))))
+    for c in cells:
+        lines.append("  ".join(x.ljust(w) if i < 2 else x.rjust(w)
+                               for i, (x, w) in enumerate(zip(c, widths))))
+    return "\n".join(lines)
+
+
+def format_table(result) -> str:
+    """A text table per clip (``result`` is one :func:`evaluate_clip` result or a
+    list of them); the best value of each column within a key setting is marked
+    ``*`` (lowest; ``jerk_rel``: closest to 1)."""
+    results = result if isinstance(result, list) else [result]
+    out = []
+    for r in results:
+        head = (f"{r['clip'] or '(unnamed)'}: {r['frames']} frames at {r['fps']:g} fps, "
+                f"{r['joints']} joints ({r['animated_joints']} rotating), height {r['height']:.4g}, "
+                f"vv shell {r['shell']:.4g}")
+        out.append(head + "\n" + _table(r["results"]))
+    return "\n\n".join(out) + "\n"
+
+
+def format_aggregate(agg) -> str:
+    """Text table of :func:`aggregate`'s means and q_rot_deg wins."""
+    rows = []
+    for r in agg["rows"]:
+        w = agg["wins"]["q_rot_deg"].get(r["keyset"], {}).get(r["method"])
+        rows.append(dict(r, wins="-" if w is None else str(w)))
+    head = f"mean over {agg['clips']} clip(s); wins = clips where the method has the lowest q_rot°"
+    tab = _table(rows, head_extra=[("clips", "clips", None), ("wins", "wins", None)])
+    return head + "\n" + tab + "\n"
+
+
+_CSV_HEAD = ("clip", "frames", "fps", "joints", "height")
+_CSV_ROW = ("method", "keyset", "step", "rate", "keys", "inbetween") + METRICS + (
+    "log_fallbacks", "bytes")
+
+
+def csv_rows(results) -> list:
+    """Flat dicts (one per clip and row) with fixed keys, for ``csv.DictWriter``.
+
+    ``results``: one :func:`evaluate_clip` result or a list of them.  Missing
+    values are ``""``.
+    """
+    results = results if isinstance(results, list) else [results]
+    out = []
+    for res in results:
+        for r in res["results"]:
+            d = {k: res.get(k) for k in _CSV_HEAD}
+            d.update({k: r.get(k) for k in _CSV_ROW})
+            out.append({k: ("" if v is None else v) for k, v in d.items()})
+    return out
+
+
+def plot(results, path) -> None:
+    """One PNG: per key setting, the mean rotation error per frame of every
+    method (left) and the mean error per bone of the best two methods by
+    ``q_rot_deg`` (right).  ``results``: one result or a list (one block of
+    rows per clip).  Needs matplotlib (Agg backend)."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise GeoanimError("--plot needs matplotlib: pip install 'geoanim[plot]'") from None
+    import io
+    from .fileio import write_bytes_atomic
+    results = results if isinstance(results, list) else [results]
+    blocks = []
+    for res in results:
+        keysets = []
+        for r in res["results"]:
+            if r["keyset"] not in keysets:
+                keysets.append(r["keyset"])
+        for ks in keysets:
+            blocks.append((res, ks))
+    blocks = blocks[:12]
+    if not blocks:
+        raise GeoanimError("nothing to plot")
+    fig, axes = plt.subplots(len(blocks), 2, figsize=(13, 3.2 * len(blocks)), squeeze=False)
+    for (res, ks), (a0, a1) in zip(blocks, axes):
+        series = getattr(res, "series", {}) or {}
+        rows = [r for r in res["results"] if r["keyset"] == ks]
+        fps = res.get("fps") or 1.0
+        for r in rows:
+            s = series.get((r["method"], ks))
+            if s is None:
+                continue
+            y = np.asarray(s["per_frame_rot_deg"])
+            a0.plot(np.arange(len(y)) / fps, y, lw=0.8, label=r["method"])
+        a0.set_title(f"{res['clip'] or '(unnamed)'} — {ks}: mean rotation error per frame", fontsize=9)
+        a0.set_xlabel("time (s)")
+        a0.set_ylabel("degrees")
+        a0.legend(fontsize=7, ncol=3)
+        ranked = sorted((r for r in rows if r.get("q_rot_deg") is not None),
+                        key=lambda r: (r["q_rot_deg"], r["method"]))[:2]
+        J = res["joints"]
+        w = 0.4
+        for i, r in enumerate(ranked):
+            s = series.get((r["method"], ks))
+            if s is None:
+                continue
+            a1.bar(np.arange(J) + (i - 0.5) * w, np.asarray(s["per_joint_rot_deg"]), width=w,
+                   label=f"{r['method']} (q_rot {r['q_rot_deg']:.3f}°)")
+        a1.set_title("mean rotation error per bone (in-between frames), best two", fontsize=9)
+        a1.set_xlabel("joint index")
+        a1.set_ylabel("degrees")
+        if ranked:
+            a1.legend(fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, metadata={"Software": None})
+    plt.close(fig)
+    write_bytes_atomic(str(path), buf.getvalue())

@@ -1,0 +1,1303 @@
+"""glTF 2.0 / GLB reader and writer.
+
+:func:`read_gltf` turns one animation of a glTF model (``.gltf`` JSON or
+``.glb``) into a :class:`~geoanim.clip.Clip`: the joints of a skin (or, for a
+model without skins, the animated nodes and their ancestors) with their rest
+pose from the node TRS, and the animation's channels resampled onto a uniform
+frame grid.  :func:`write_gltf` writes a clip either as a skeleton-only glTF or
+into a copy of a base model.  See ``docs/gltf.md`` for the rules.
+
+Conventions: glTF quaternions are ``(x, y, z, w)``; geoanim's are
+``(w, x, y, z)``.  Times are seconds.  The JSON is parsed with the standard
+library and every field is checked here before use (pygltflib's dataclass
+decoder is slow on large files and raises assorted exceptions on malformed
+ones); pygltflib's data classes build the objects written by
+:func:`write_gltf`.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import math
+import os
+import struct
+import urllib.parse
+
+import numpy as np
+import pygltflib
+
+from . import __version__
+from . import quaternion as qm
+from .clip import Clip, Skeleton
+from .errors import FormatError, GeoanimError, warn
+
+__all__ = ["read_gltf", "write_gltf", "DEFAULT_FPS"]
+
+DEFAULT_FPS = 30.0
+"""Frame rate used when the keys are not on a uniform grid and no ``fps`` is given."""
+
+MAX_FRAMES = 1_000_000
+MAX_SAMPLES = 60_000_000          # frames x joints
+MAX_ZERO_ACCESSOR = 10_000_000
+MAX_GRID_DIVISOR = 100            # key grid step may be the smallest key gap / 1..100
+MAX_KEY_RATE = 1000.0             # a finer key grid is not taken as the frame rate    # elements of an accessor without bufferView
+UNIT_TOL = 1e-3                   # |‖q‖ - 1| above this: warn "not unit"
+ZERO_TOL = 1e-6                   # ‖q‖ below this: refuse
+
+REFUSED_EXTENSIONS = ("EXT_meshopt_compression", "KHR_meshopt_compression",
+                      "KHR_draco_mesh_compression")
+# Extensions known not to hold accessor or bufferView indices: with only these
+# in a base model, the writer may drop and renumber accessors / bufferViews.
+_SAFE_EXTENSION_PREFIXES = ("KHR_materials_", "KHR_texture_transform", "KHR_lights_punctual",
+                            "KHR_mesh_quantization", "KHR_texture_basisu", "EXT_texture_webp",
+                            "EXT_texture_avif", "KHR_xmp", "EXT_lights_image_based",
+                            "KHR_animation_pointer", "EXT_mesh_gpu_instancing")
+
+_COMPONENTS = {5120: np.dtype("<i1"), 5121: np.dtype("<u1"), 5122: np.dtype("<i2"),
+               5123: np.dtype("<u2"), 5125: np.dtype("<u4"), 5126: np.dtype("<f4")}
+_NORM_DIV = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0, 5125: 4294967295.0}
+_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+_PATH_TYPE = {"translation": "VEC3", "rotation": "VEC4", "scale": "VEC3"}
+_INTERPOLATIONS = ("LINEAR", "STEP", "CUBICSPLINE")
+
+
+# ---------------------------------------------------------------------------
+# small checked accessors on the JSON document
+# ---------------------------------------------------------------------------
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _int(v, what: str, lo: int = 0, hi: int | None = None) -> int:
+    if not _is_int(v):
+        raise FormatError(f"{what} is {_show(v)}, not an integer")
+    if v < lo or (hi is not None and v >= hi):
+        if hi is not None:
+            raise FormatError(f"{what} is {v}, out of range (0..{hi - 1})"
+                              if hi > 0 else f"{what} is {v} but there are none")
+        raise FormatError(f"{what} is {v}, must be >= {lo}")
+    return v
+
+
+def _list(d: dict, key: str, what: str) -> list:
+    v = d.get(key, [])
+    if not isinstance(v, list):
+        raise FormatError(f"{what}.{key} is not an array")
+    return v
+
+
+def _dict(v, what: str) -> dict:
+    if not isinstance(v, dict):
+        raise FormatError(f"{what} is not a JSON object")
+    return v
+
+
+def _numbers(v, n: int, what: str) -> np.ndarray:
+    if (not isinstance(v, list) or len(v) != n
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+        raise FormatError(f"{what} must be an array of {n} numbers")
+    a = np.array(v, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise FormatError(f"{what} contains NaN or infinite values")
+    return a
+
+
+def _show(v) -> str:
+    s = json.dumps(v) if not isinstance(v, (bytes, bytearray)) else repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _few(items, n: int = 5) -> str:
+    items = [str(i) for i in items]
+    s = ", ".join(items[:n])
+    return s + (f" (and {len(items) - n} more)" if len(items) > n else "")
+
+
+# ---------------------------------------------------------------------------
+# container: GLB chunks, JSON
+# ---------------------------------------------------------------------------
+
+def _parse_container(data: bytes, warnings: list):
+    """(json dict, GLB BIN chunk bytes or None)."""
+    data = bytes(data)
+    bin_chunk = None
+    if data[:4] == b"glTF":
+        if len(data) < 12:
+            raise FormatError(f"GLB header truncated ({len(data)} bytes, need 12)")
+        _, version, length = struct.unpack_from("<4sII", data, 0)
+        if version != 2:
+            raise FormatError(f"GLB container version {version} is not supported (only 2)")
+        if length > len(data):
+            raise FormatError(f"GLB header says {length} bytes but the file has {len(data)} (truncated)")
+        if length < 12:
+            raise FormatError(f"GLB header length {length} is smaller than the header")
+        if length < len(data):
+            warnings.append(f"{len(data) - length} bytes after the end of the GLB ignored")
+        pos, index, json_bytes = 12, 0, None
+        while pos < length:
+            if pos + 8 > length:
+                raise FormatError(f"GLB chunk header at byte {pos} is truncated")
+            clen, ctype = struct.unpack_from("<I4s", data, pos)
+            if pos + 8 + clen > length:
+                raise FormatError(f"GLB chunk {index} at byte {pos} declares {clen} bytes, "
+                                  f"past the end of the file ({length} bytes)")
+            body = data[pos + 8:pos + 8 + clen]
+            if index == 0:
+                if ctype != b"JSON":
+                    raise FormatError("GLB first chunk is not JSON")
+                json_bytes = body
+            elif ctype == b"BIN\x00" and bin_chunk is None and index == 1:
+                bin_chunk = body
+            elif ctype == b"JSON":
+                raise FormatError("GLB has more than one JSON chunk")
+            pos += 8 + clen
+            index += 1
+        if json_bytes is None:
+            raise FormatError("GLB has no JSON chunk")
+        text = json_bytes
+    else:
+        text = data
+    if text.startswith(b"\xef\xbb\xbf"):
+        text = text[3:]
+    try:
+        s = text.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise FormatError(f"glTF JSON is not UTF-8 text (byte {e.start})") from None
+
+    def _no_constants(name):
+        raise ValueError(f"{name} is not valid JSON")
+
+    try:
+        doc = json.loads(s, parse_constant=_no_constants)
+    except json.JSONDecodeError as e:
+        raise FormatError(f"not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except ValueError as e:
+        raise FormatError(f"not valid JSON: {e}") from None
+    except RecursionError:
+        raise FormatError("not valid glTF: JSON nested too deeply") from None
+    if not isinstance(doc, dict):
+        raise FormatError("not a glTF file: the JSON top level is not an object")
+    asset = doc.get("asset")
+    if not isinstance(asset, dict) or not isinstance(asset.get("version"), str):
+        raise FormatError("not a glTF 2.0 file: asset.version is missing")
+    if not asset["version"].startswith("2"):
+        raise FormatError(f"glTF version {asset['version']} is not supported (only 2.x)")
+    req = doc.get("extensionsRequired", [])
+    if not isinstance(req, list):
+        raise FormatError("extensionsRequired is not an array")
+    for ext in req:
+        if ext in REFUSED_EXTENSIONS:
+            raise FormatError(f"the file requires extension {ext}: compressed data cannot be read "
+                              "(decompress it first, e.g. gltfpack -noq without -c / gltf-transform)")
+    return doc, bin_chunk
+
+
+class _Doc:
+    """Checked access to a parsed glTF document's binary data."""
+
+    def __init__(self, doc: dict, bin_chunk, base_dir, warnings: list):
+        self.j = doc
+        self.bin = bin_chunk
+        self.base_dir = base_dir
+        self.warnings = warnings
+        self._buffers = {}
+        self.buffers = _list(doc, "buffers", "glTF")
+        self.views = _list(doc, "bufferViews", "glTF")
+        self.accessors = _list(doc, "accessors", "glTF")
+
+    # -- buffers -----------------------------------------------------------
+    def buffer(self, i: int) -> bytes:
+        if i in self._buffers:
+            return self._buffers[i]
+        b = _dict(self.buffers[i], f"buffer {i}")
+        blen = _int(b.get("byteLength"), f"buffer {i} byteLength", lo=1 if b.get("uri") else 0)
+        uri = b.get("uri")
+        if uri is None:
+            if i != 0 or self.bin is None:
+                raise FormatError(f"buffer {i} has no uri and there is no GLB binary chunk")
+            raw = self.bin
+        elif not isinstance(uri, str):
+            raise FormatError(f"buffer {i} uri is not a string")
+        else:
+            raw = _load_uri(uri, self.base_dir, f"buffer {i}")
+        if len(raw) < blen:
+            raise FormatError(f"buffer {i} has {len(raw)} bytes, fewer than its byteLength {blen}")
+        if uri is None and len(raw) > blen + 3:
+            self.warnings.append(f"GLB binary chunk has {len(raw)} bytes, buffer 0 byteLength is {blen}")
+        raw = raw[:blen]
+        self._buffers[i] = raw
+        return raw
+
+    def view_bytes(self, v: int) -> tuple[bytes, int | None]:
+        """(the bytes of bufferView ``v``, its byteStride or None)."""
+        v = _int(v, "bufferView index", hi=len(self.views))
+        bv = _dict(self.views[v], f"bufferView {v}")
+        b = _int(bv.get("buffer"), f"bufferView {v} buffer", hi=len(self.buffers))
+        off = _int(bv.get("byteOffset", 0), f"bufferView {v} byteOffset")
+        ln = _int(bv.get("byteLength"), f"bufferView {v} byteLength", lo=1)
+        stride = bv.get("byteStride")
+        if stride is not None:
+            stride = _int(stride, f"bufferView {v} byteStride", lo=4)
+            if stride > 252:
+                raise FormatError(f"bufferView {v} byteStride {stride} is over 252")
+        raw = self.buffer(b)
+        if off + ln > len(raw):
+            raise FormatError(f"bufferView {v} (bytes {off}..{off + ln}) is past the end of "
+                              f"buffer {b} ({len(raw)} bytes)")
+        return raw[off:off + ln], stride
+
+    # -- accessors ---------------------------------------------------------
+    def accessor_info(self, a: int, what: str):
+        a = _int(a, f"{what} accessor", hi=len(self.accessors))
+        acc = _dict(self.accessors[a], f"accessor {a}")
+        ctype = acc.get("componentType")
+        if not _is_int(ctype) or ctype not in _COMPONENTS:
+            raise FormatError(f"accessor {a} componentType {_show(ctype)} is not valid")
+        atype = acc.get("type")
+        if not isinstance(atype, str) or atype not in _NCOMP:
+            raise FormatError(f"accessor {a} type {_show(atype)} is not valid")
+        count = _int(acc.get("count"), f"accessor {a} count", lo=1)
+        norm = acc.get("normalized", False)
+        if not isinstance(norm, bool):
+            raise FormatError(f"accessor {a} normalized is not a boolean")
+        return a, acc, ctype, atype, count, norm
+
+    def read_accessor(self, a: int, what: str) -> np.ndarray:
+        """Accessor ``a`` as float64 ``(count, components)``, normalized integers decoded."""
+        a, acc, ctype, atype, count, norm = self.accessor_info(a, what)
+        if atype.startswith("MAT"):
+            raise FormatError(f"accessor {a}: matrix accessors are not used by animations")
+        n = _NCOMP[atype]
+        dt = _COMPONENTS[ctype]
+        esize = dt.itemsize * n
+        if "bufferView" in acc:
+            raw, stride = self.view_bytes(acc["bufferView"])
+            off = _int(acc.get("byteOffset", 0), f"accessor {a} byteOffset")
+            stride = stride or esize
+            if stride < esize:
+                raise FormatError(f"accessor {a}: byteStride {stride} is smaller than an element ({esize})")
+            need = off + stride * (count - 1) + esize
+            if need > len(raw):
+                raise FormatError(f"accessor {a} needs {need} bytes but its bufferView has {len(raw)}")
+            arr = np.ndarray((count, n), dtype=dt, buffer=raw, offset=off,
+                             strides=(stride, dt.itemsize)).copy()
+        else:
+            if count > MAX_ZERO_ACCESSOR:
+                raise FormatError(f"accessor {a} has count {count} without data")
+            arr = np.zeros((count, n), dtype=dt)
+        if "sparse" in acc:
+            self._apply_sparse(a, acc, arr, dt, n)
+        out = arr.astype(np.float64)
+        if ctype != 5126 and norm:
+            out = out / _NORM_DIV[ctype]
+            if ctype in (5120, 5122):
+                out = np.maximum(out, -1.0)
+        return out
+
+    def _apply_sparse(self, a, acc, arr, dt, n):
+        sp = _dict(acc["sparse"], f"accessor {a} sparse")
+        k = _int(sp.get("count"), f"accessor {a} sparse count", lo=1)
+        if k > len(arr):
+            raise FormatError(f"accessor {a}: sparse count {k} exceeds count {len(arr)}")
+        ind = _dict(sp.get("indices"), f"accessor {a} sparse indices")
+        val = _dict(sp.get("values"), f"accessor {a} sparse values")
+        ict = ind.get("componentType")
+        if ict not in (5121, 5123, 5125):
+            raise FormatError(f"accessor {a}: sparse indices componentType {_show(ict)} is not valid")
+        idt = _COMPONENTS[ict]
+        raw, _ = self.view_bytes(ind.get("bufferView"))
+        off = _int(ind.get("byteOffset", 0), f"accessor {a} sparse indices byteOffset")
+        if off + k * idt.itemsize > len(raw):
+            raise FormatError(f"accessor {a}: sparse indices are past the end of their bufferView")
+        idx = np.frombuffer(raw, dtype=idt, count=k, offset=off).astype(np.int64)
+        if np.any(idx >= len(arr)) or np.any(np.diff(idx) <= 0):
+            raise FormatError(f"accessor {a}: sparse indices out of range or not increasing")
+        raw, _ = self.view_bytes(val.get("bufferView"))
+        off = _int(val.get("byteOffset", 0), f"accessor {a} sparse values byteOffset")
+        if off + k * n * dt.itemsize > len(raw):
+            raise FormatError(f"accessor {a}: sparse values are past the end of their bufferView")
+        arr[idx] = np.frombuffer(raw, dtype=dt, count=k * n, offset=off).reshape(k, n)
+
+
+def _load_uri(uri: str, base_dir, what: str) -> bytes:
+    if uri.startswith("data:"):
+        head, sep, payload = uri.partition(",")
+        if not sep:
+            raise FormatError(f"{what}: malformed data URI")
+        if head.endswith(";base64"):
+            try:
+                return base64.b64decode(payload, validate=True)
+            except (binascii.Error, ValueError):
+                raise FormatError(f"{what}: data URI is not valid base64") from None
+        return urllib.parse.unquote_to_bytes(payload)
+    parsed = urllib.parse.urlsplit(uri)
+    if parsed.scheme and len(parsed.scheme) > 1:
+        raise FormatError(f"{what}: URI scheme {parsed.scheme!r} is not supported ({uri[:60]})")
+    rel = urllib.parse.unquote(uri)
+    if base_dir is None:
+        raise FormatError(f"{what}: external file {rel!r} cannot be found (no folder known, "
+                          "e.g. when reading standard input)")
+    full = os.path.join(base_dir, rel)
+    try:
+        with open(full, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise FormatError(f"{what}: external file {rel!r} not found") from None
+    except (IsADirectoryError, PermissionError, OSError) as e:
+        raise FormatError(f"{what}: cannot read external file {rel!r} ({e.strerror or e})") from None
+
+
+# ---------------------------------------------------------------------------
+# node graph
+# ---------------------------------------------------------------------------
+
+def _node_parents(nodes: list) -> np.ndarray:
+    """Parent node of every node (-1 for roots); refuses shared children and cycles."""
+    N = len(nodes)
+    parent = np.full(N, -1, dtype=np.int64)
+    for n, node in enumerate(nodes):
+        node = _dict(node, f"node {n}")
+        ch = node.get("children", [])
+        if not isinstance(ch, list):
+            raise FormatError(f"node {n} children is not an array")
+        for c in ch:
+            c = _int(c, f"node {n} child", hi=N)
+            if c == n:
+                raise FormatError(f"node {n} is its own child (cycle in the node graph)")
+            if parent[c] >= 0:
+                raise FormatError(f"node {c} is a child of both node {parent[c]} and node {n}")
+            parent[c] = n
+    # cycle check: walking up from any node must reach a root within N steps
+    state = np.zeros(N, dtype=np.int8)  # 0 unseen, 1 on current path, 2 done
+    for start in range(N):
+        path = []
+        n = start
+        while n >= 0 and state[n] == 0:
+            state[n] = 1
+            path.append(n)
+            n = int(parent[n])
+        if n >= 0 and state[n] == 1:
+            raise FormatError(f"cycle in the node graph through node {n}")
+        for p in path:
+            state[p] = 2
+    return parent
+
+
+def _ancestors(n: int, parent) -> list:
+    out = []
+    n = int(parent[n])
+    while n >= 0:
+        out.append(n)
+        n = int(parent[n])
+    return out
+
+
+def _decompose(m16, what: str, warnings: list):
+    """TRS of a column-major 4x4 node matrix: (t (3,), q (4,) wxyz, s (3,))."""
+    M = np.asarray(m16, dtype=np.float64).reshape(4, 4).T
+    if np.max(np.abs(M[3] - [0, 0, 0, 1])) > 1e-6:
+        warnings.append(f"{what}: matrix is not affine (last row ignored)")
+    t = M[:3, 3].copy()
+    L = M[:3, :3]
+    s = np.linalg.norm(L, axis=0)
+    if np.linalg.det(L) < 0:
+        s[0] = -s[0]
+    if np.any(np.abs(s) < 1e-12):
+        warnings.append(f"{what}: matrix has a zero scale; rotation taken as identity")
+        return t, qm.identity(), s
+    R = L / s
+    u, _, vt = np.linalg.svd(R)
+    Rn = u @ vt
+    if np.max(np.abs(Rn - R)) > 1e-4:
+        warnings.append(f"{what}: matrix has shear, approximated by translation/rotation/scale")
+    return t, qm.from_matrix(Rn), s
+
+
+def _node_trs(node: dict, n: int, warnings: list):
+    what = f"node {n}"
+    if "matrix" in node:
+        m = _numbers(node["matrix"], 16, f"{what} matrix")
+        if any(k in node for k in ("translation", "rotation", "scale")):
+            warnings.append(f"{what} has both matrix and TRS; the matrix is used")
+        return _decompose(m, what, warnings)
+    t = _numbers(node["translation"], 3, f"{what} translation") if "translation" in node else np.zeros(3)
+    s = _numbers(node["scale"], 3, f"{what} scale") if "scale" in node else np.ones(3)
+    if "rotation" in node:
+        r = _numbers(node["rotation"], 4, f"{what} rotation")[[3, 0, 1, 2]]
+        nr = np.linalg.norm(r)
+        if nr < ZERO_TOL:
+            raise FormatError(f"{what} rotation is a zero quaternion")
+        if abs(nr - 1) > UNIT_TOL:
+            warnings.append(f"{what} rotation is not a unit quaternion (norm {nr:.6g}); normalised")
+        r = r / nr
+    else:
+        r = qm.identity()
+    return t, r, s
+
+
+def _node_name(node: dict, n: int) -> str:
+    nm = node.get("name")
+    return nm if isinstance(nm, str) and nm.strip() else f"node{n}"
+
+
+def _unique_names(nodes: list, order: list) -> list:
+    names, seen = [], set()
+    for n in order:
+        nm = _node_name(nodes[n], n)
+        if nm in seen:
+            base, k = f"{nm}.{n}", 1
+            nm = base
+            while nm in seen:
+                nm = f"{base}.{k}"
+                k += 1
+        seen.add(nm)
+        names.append(nm)
+    return names
+
+
+# ---------------------------------------------------------------------------
+# animation channels and sampling
+# ---------------------------------------------------------------------------
+
+def _pick_animation(anims: list, animation):
+    def listing():
+        return _few([f"{i} {_show(a.get('name', '')) if isinstance(a, dict) else '?'}"
+                     for i, a in enumerate(anims)], 12)
+    if not anims:
+        raise GeoanimError("the file has no animations")
+    if animation is None:
+        return 0
+    if isinstance(animation, (int, np.integer)) and not isinstance(animation, bool):
+        idx = int(animation)
+        if not 0 <= idx < len(anims):
+            raise GeoanimError(f"no animation {idx}: the file has {len(anims)} (available: {listing()})")
+        return idx
+    name = str(animation)
+    for i, a in enumerate(anims):
+        if isinstance(a, dict) and a.get("name") == name:
+            return i
+    if name.strip().isdigit() and int(name) < len(anims):
+        return int(name)
+    raise GeoanimError(f"no animation named {name!r} (available: {listing()})")
+
+
+def _parse_channels(anim: dict, ai: int, nnodes: int, warnings: list):
+    """[(node, path, sampler dict, sampler index)] for TRS channels with a target node."""
+    what = f"animation {ai}"
+    samplers = _list(anim, "samplers", what)
+    channels = _list(anim, "channels", what)
+    if not channels:
+        raise GeoanimError(f"{what} has no channels")
+    out, seen, skipped = [], {}, []
+    for c, ch in enumerate(channels):
+        ch = _dict(ch, f"{what} channel {c}")
+        s = _int(ch.get("sampler"), f"{what} channel {c} sampler", hi=len(samplers))
+        tgt = _dict(ch.get("target"), f"{what} channel {c} target")
+        path = tgt.get("path")
+        if "node" not in tgt:
+            skipped.append(f"channel {c} has no target node")
+            continue
+        node = _int(tgt.get("node"), f"{what} channel {c} target node", hi=nnodes)
+        if path == "weights":
+            skipped.append(f"channel {c} animates morph weights")
+            continue
+        if not isinstance(path, str) or path not in _PATH_TYPE:
+            skipped.append(f"channel {c} has unknown path {_show(path)}")
+            continue
+        key = (node, path)
+        if key in seen:
+            raise FormatError(f"{what}: channels {seen[key]} and {c} both animate node {node} {path}")
+        seen[key] = c
+        out.append((node, path, _dict(samplers[s], f"{what} sampler {s}"), s))
+    if skipped:
+        warnings.append(f"{what}: ignored {len(skipped)} channel(s): {_few(skipped, 3)}")
+    return out
+
+
+def _read_sampler(doc: _Doc, smp: dict, si: int, path: str, warnings: list, ai: int = 0):
+    """(times (K,), values (K, n), in-tangents, out-tangents (None unless CUBICSPLINE),
+    interpolation) of sampler ``si`` of animation ``ai``; rotations as (w, x, y, z)."""
+    what = f"animation {ai} sampler {si}"
+    interp = smp.get("interpolation", "LINEAR")
+    if interp not in _INTERPOLATIONS:
+        raise FormatError(f"{what}: unknown interpolation {_show(interp)}")
+    ia, iacc, ictype, iatype, _, _ = doc.accessor_info(smp.get("input"), f"{what} input")
+    if ictype != 5126 or iatype != "SCALAR":
+        raise FormatError(f"{what}: input accessor {ia} must be SCALAR FLOAT times")
+    oa, oacc, octype, oatype, _, onorm = doc.accessor_info(smp.get("output"), f"{what} output")
+    if oatype != _PATH_TYPE[path]:
+        raise FormatError(f"{what}: output accessor {oa} is {oatype}, {path} needs {_PATH_TYPE[path]}")
+    if octype != 5126 and not (onorm and octype in (5120, 5121, 5122, 5123)):
+        raise FormatError(f"{what}: output accessor {oa} must be FLOAT or a normalized byte/short")
+    if "min" not in iacc or "max" not in iacc:
+        warnings.append(f"{what}: input accessor {ia} has no min/max (computed from the data)")
+    t = doc.read_accessor(ia, f"{what} input")[:, 0]
+    v = doc.read_accessor(oa, f"{what} output")
+    if not np.all(np.isfinite(t)):
+        raise FormatError(f"{what}: keyframe times contain NaN or infinite values")
+    if not np.all(np.isfinite(v)):
+        raise FormatError(f"{what}: output values contain NaN or infinite values")
+    if t[0] < 0:
+        raise FormatError(f"{what}: keyframe time {t[0]:.6g} is negative")
+    d = np.diff(t)
+    if np.any(d < 0):
+        k = int(np.nonzero(d < 0)[0][0]) + 1
+        raise FormatError(f"{what}: keyframe times decrease at key {k} ({t[k]:.6g} after {t[k - 1]:.6g})")
+    if np.any(d == 0) and "bufferView" in iacc:
+        warnings.append(f"{what}: keyframe times are not strictly increasing (repeated times)")
+    K = len(t)
+    if interp == "CUBICSPLINE":
+        if K < 2:
+            raise FormatError(f"{what}: CUBICSPLINE needs at least 2 keyframes, found {K}")
+        if len(v) != 3 * K:
+            raise FormatError(f"{what}: CUBICSPLINE output has {len(v)} values for {K} keys "
+                              f"(needs {3 * K})")
+        v = v.reshape(K, 3, -1)
+        a, vals, b = v[:, 0], v[:, 1], v[:, 2]
+    else:
+        if len(v) != K:
+            raise FormatError(f"{what}: output has {len(v)} values for {K} keyframes")
+        a = b = None
+        vals = v
+    if path == "rotation":
+        perm = [3, 0, 1, 2]
+        vals = vals[:, perm]
+        if a is not None:
+            a, b = a[:, perm], b[:, perm]
+        nr = np.linalg.norm(vals, axis=1)
+        if np.any(nr < ZERO_TOL):
+            k = int(np.nonzero(nr < ZERO_TOL)[0][0])
+            raise FormatError(f"{what}: rotation key {k} is a zero quaternion")
+        bad = np.abs(nr - 1) > UNIT_TOL
+        if np.any(bad) and octype == 5126:
+            warnings.append(f"{what}: {int(bad.sum())} rotation key(s) are not unit quaternions; normalised")
+        if interp != "CUBICSPLINE":
+            vals = vals / nr[:, None]
+    return t, vals, a, b, interp
+
+
+def _evaluate(times, t, vals, a, b, interp, rotation: bool, snap: float = 0.0) -> np.ndarray:
+    """Sampler value at ``times`` (clamped outside the keys).
+
+    Query times within ``snap`` seconds of a key are moved onto the key, so that
+    frames on the key grid reproduce the key values exactly (float32 key times
+    are a few ulps off ``f / fps``).
+    """
+    K = len(t)
+    T = len(times)
+    if snap > 0 and K > 1:
+        j = np.clip(np.searchsorted(t, times), 1, K - 1)
+        j = np.where(np.abs(times - t[j - 1]) <= np.abs(times - t[j]), j - 1, j)
+        times = np.where(np.abs(times - t[j]) <= snap, t[j], times)
+    if K == 1:
+        out = np.repeat(vals[:1], T, axis=0)
+        return qm.normalize(out) if rotation else out
+    if interp == "STEP":
+        i = np.clip(np.searchsorted(t, times, side="right") - 1, 0, K - 1)
+        return vals[i]
+    i = np.clip(np.searchsorted(t, times, side="right") - 1, 0, K - 2)
+    t0, t1 = t[i], t[i + 1]
+    dt = t1 - t0
+    u = np.where(dt > 0, (times - t0) / np.where(dt > 0, dt, 1.0), 1.0)
+    u = np.clip(u, 0.0, 1.0)
+    if interp == "LINEAR":
+        if rotation:
+            return qm.slerp(vals[i], vals[i + 1], u)
+        return vals[i] + u[:, None] * (vals[i + 1] - vals[i])
+    # CUBICSPLINE (glTF 2.0 spec, Appendix C): tangents scaled by the key interval
+    u2, u3 = u * u, u * u * u
+    h00 = 2 * u3 - 3 * u2 + 1
+    h10 = u3 - 2 * u2 + u
+    h01 = -2 * u3 + 3 * u2
+    h11 = u3 - u2
+    d = dt[:, None]
+    out = (h00[:, None] * vals[i] + (h10[:, None] * d) * b[i]
+           + h01[:, None] * vals[i + 1] + (h11[:, None] * d) * a[i + 1])
+    if rotation:
+        nr = np.linalg.norm(out, axis=1, keepdims=True)
+        if np.any(nr < 1e-12):
+            raise FormatError("CUBICSPLINE rotation passes through a zero quaternion")
+        out = out / nr
+    return out
+
+
+def _frame_grid(all_times: list, fps, dense: bool):
+    """(t0, fps, frames, uniform) for the union of the channels' key times.
+
+    ``fps`` given: that rate.  Else, when every key time lies on one uniform
+    grid: the key rate, or (``dense``: a CUBICSPLINE sampler or a STEP sampler
+    whose value changes, whose curve between keys is not linear) the smallest
+    integer multiple of the key rate that is at least :data:`DEFAULT_FPS`, so
+    keys stay on frames.  Else :data:`DEFAULT_FPS`.
+    """
+    tt = np.concatenate(all_times)
+    t0, t1 = float(tt.min()), float(tt.max())
+    span = t1 - t0
+    if fps is not None:
+        try:
+            fps = float(fps)
+        except (TypeError, ValueError):
+            raise GeoanimError(f"frame rate {fps!r} is not a number") from None
+        if not (math.isfinite(fps) and fps > 0):
+            raise GeoanimError(f"frame rate {fps!r} is not a positive number")
+    uniform, rate, n = False, None, 0
+    if span > 1e-9:
+        u = np.unique(tt)
+        keep = np.concatenate([[True], np.diff(u) > 1e-6])
+        u = u[keep]
+        if len(u) >= 2:
+            # the coarsest grid t0 + k h with h = (smallest key gap) / m holding every key
+            gap = float(np.min(np.diff(u)))
+            for m in range(1, MAX_GRID_DIVISOR + 1):
+                n = int(round(span * m / gap))
+                if n <= 0 or n > MAX_FRAMES or n / span > MAX_KEY_RATE:
+                    break
+                h = span / n
+                tol = 1e-3 * h + 1e-6
+                k = (u - t0) / h
+                if np.max(np.abs(k - np.round(k))) * h <= tol:
+                    uniform = True
+                    rate = n / span
+                    snapped = round(rate)
+                    if snapped > 0 and abs(rate - snapped) <= 1e-4 * rate:
+                        k = (u - t0) * snapped
+                        if np.max(np.abs(k - np.round(k))) / snapped <= tol:
+                            rate = float(snapped)
+                    break
+    if fps is None and uniform:
+        m = max(1, int(math.ceil(DEFAULT_FPS / rate - 1e-9))) if dense else 1
+        return t0, rate * m, n * m + 1, True
+    use = fps if fps is not None else DEFAULT_FPS
+    frames = int(math.ceil(span * use - 1e-6)) + 1 if span > 1e-9 else 1
+    return t0, use, max(frames, 1), uniform
+
+
+# ---------------------------------------------------------------------------
+# read
+# ---------------------------------------------------------------------------
+
+def read_gltf(data: bytes, path: str, animation=None, fps=None, base_dir=None) -> Clip:
+    """Read one animation of a glTF 2.0 / GLB model into a :class:`~geoanim.clip.Clip`.
+
+    Parameters
+    ----------
+    data : bytes
+        The ``.gltf`` JSON or ``.glb`` file.
+    path : str
+        The file's name, for messages.
+    animation : int or str, optional
+        Animation index or name (default: the first).  An unknown name raises
+        :class:`~geoanim.errors.GeoanimError` listing the available ones.
+    fps : float, optional
+        Frame rate of the resampled clip.  Default: the key rate when all key
+        times lie on one uniform grid (and no sampler is CUBICSPLINE), else
+        :data:`DEFAULT_FPS` (30).
+    base_dir : str, optional
+        Folder that external buffer URIs are relative to.
+
+    Returns
+    -------
+    Clip
+        ``F`` frames at ``fps`` covering ``[min key time, max key time]`` shifted
+        to start at 0 (the start is ``clip.extra["gltf_time_offset"]``);
+        rotations ``(F, J, 4)`` as ``(w, x, y, z)``; ``skeleton.gltf_nodes`` the
+        node index of each joint.
+    """
+    warnings: list = []
+    try:
+        clip = _read(data, animation, fps, base_dir, warnings)
+    except GeoanimError:
+        _flush(warnings, path)
+        raise
+    except (RecursionError, MemoryError) as e:
+        _flush(warnings, path)
+        raise FormatError(f"glTF too large or deeply nested ({type(e).__name__})") from None
+    _flush(warnings, path)
+    return clip
+
+
+def _flush(warnings, path):
+    seen = set()
+    for w in warnings:
+        if w not in seen:
+            seen.add(w)
+            warn(w, path)
+
+
+def _read(data, animation, fps, base_dir, warnings) -> Clip:
+    j, bin_chunk = _parse_container(data, warnings)
+    doc = _Doc(j, bin_chunk, base_dir, warnings)
+    nodes = _list(j, "nodes", "glTF")
+    anims = _list(j, "animations", "glTF")
+    ai = _pick_animation(anims, animation)
+    anim = _dict(anims[ai], f"animation {ai}")
+    parent = _node_parents(nodes)
+    channels = _parse_channels(anim, ai, len(nodes), warnings)
+    anim_name = anim.get("name") if isinstance(anim.get("name"), str) else ""
+    label = f"animation {ai}" + (f" {anim_name!r}" if anim_name else "")
+    if not channels:
+        raise GeoanimError(f"{label} has no translation, rotation or scale channels")
+    animated = {n for n, *_ in channels}
+
+    # --- which nodes form the skeleton -------------------------------------
+    skins = _list(j, "skins", "glTF")
+    skin_index = None
+    if skins:
+        counts = []
+        for s, sk in enumerate(skins):
+            sk = _dict(sk, f"skin {s}")
+            jl = _list(sk, "joints", f"skin {s}")
+            js = {_int(x, f"skin {s} joint", hi=len(nodes)) for x in jl}
+            counts.append((sum(1 for n, *_ in channels if n in js), len(js), s, js))
+        usable = [c for c in counts if c[1] > 0]
+        if not usable:
+            raise FormatError("every skin has an empty joints list")
+        best = max(usable, key=lambda c: (c[0], -c[2]))
+        skin_index, joints0 = best[2], best[3]
+        # the joints plus the nodes between them and their lowest common ancestor
+        chains = {n: [n] + _ancestors(n, parent) for n in joints0}
+        tops = {ch[-1] for ch in chains.values()}
+        if len(tops) > 1:
+            raise FormatError(f"skin {skin_index}: its joints have no common root "
+                              f"(they lie in {len(tops)} separate node trees)")
+        common = None
+        for ch in chains.values():
+            cs = set(ch)
+            common = cs if common is None else common & cs
+        first = next(iter(chains.values()))
+        lca = next(n for n in first if n in common)
+        members = set()
+        for ch in chains.values():
+            for n in ch:
+                members.add(n)
+                if n == lca:
+                    break
+        # an animated ancestor of the root moves the whole character: include it
+        up = _ancestors(lca, parent)
+        top_animated = [k for k, n in enumerate(up) if n in animated]
+        if top_animated:
+            members.update(up[:top_animated[-1] + 1])
+    else:
+        members = set()
+        for n in animated:
+            members.add(n)
+            members.update(_ancestors(n, parent))
+
+    # parents-before-children order: depth-first from the roots, file order of children
+    roots = sorted(n for n in members if parent[n] < 0 or parent[n] not in members)
+    order, stack = [], list(reversed(roots))
+    while stack:
+        n = stack.pop()
+        order.append(n)
+        kids = [c for c in nodes[n].get("children", []) if c in members]
+        stack.extend(reversed(kids))
+    index = {n: i for i, n in enumerate(order)}
+    J = len(order)
+
+    outside = sorted({n for n, *_ in channels if n not in index})
+    if outside:
+        warnings.append(f"{label}: ignored channels on {len(outside)} node(s) outside the skeleton "
+                        f"(nodes {_few(outside)})")
+    used = [c for c in channels if c[0] in index]
+    if not used:
+        raise GeoanimError(f"{label} has no channels for the skeleton (skin {skin_index})")
+
+    # --- rest pose -----------------------------------------------------------
+    offsets = np.zeros((J, 3))
+    rest_q = np.zeros((J, 4))
+    rest_s = np.ones((J, 3))
+    for i, n in enumerate(order):
+        offsets[i], rest_q[i], rest_s[i] = _node_trs(nodes[n], n, warnings)
+    parents = np.array([index[int(parent[n])] if parent[n] in index else -1 for n in order])
+    names = _unique_names(nodes, order)
+    skeleton = Skeleton(names=names, parents=parents, offsets=offsets, rest_rotations=rest_q,
+                        rest_scales=rest_s, gltf_nodes=[int(n) for n in order])
+
+    # --- samplers ------------------------------------------------------------
+    sampled = []
+    cache = {}
+    for node, p, smp, si in used:
+        if "matrix" in nodes[node]:
+            raise FormatError(f"{label}: a channel animates {p} of node {node}, which has a matrix "
+                              "(glTF forbids animating such a node)")
+        key = (si, p)
+        if key not in cache:
+            cache[key] = _read_sampler(doc, smp, si, p, warnings, ai)
+        sampled.append((index[node], p, cache[key]))
+    dense = any(s[2][4] == "CUBICSPLINE" or (s[2][4] == "STEP" and np.ptp(s[2][1], axis=0).max() > 0)
+                for s in sampled)
+    t0, rate, F, uniform = _frame_grid([s[2][0] for s in sampled], fps, dense)
+    if F > MAX_FRAMES or F * J > MAX_SAMPLES:
+        raise GeoanimError(f"{label} would have {F} frames x {J} joints at {rate:g} fps, over the limit "
+                           "(use a lower --fps)")
+    times = t0 + np.arange(F) / rate
+
+    rot = np.repeat(rest_q[None], F, axis=0)
+    tra = np.repeat(offsets[None], F, axis=0)
+    sca = np.repeat(rest_s[None], F, axis=0)
+    mask = {p: np.zeros(J, dtype=bool) for p in _PATH_TYPE}
+    key_info = []
+    for jn, p, (t, vals, a, b, interp) in sampled:
+        val = _evaluate(times, t, vals, a, b, interp, p == "rotation", snap=1e-3 / rate + 1e-7)
+        {"rotation": rot, "translation": tra, "scale": sca}[p][:, jn] = val
+        mask[p][jn] = True
+        key_info.append({"joint": int(jn), "path": p, "interpolation": interp,
+                         "times": [float(x) for x in t]})
+    scales = sca if np.any(np.abs(sca - 1.0) > 1e-6) else None
+    extra = {
+        "gltf_animation_index": int(ai),
+        "gltf_time_offset": float(t0),
+        "gltf_skin": skin_index,
+        "gltf_uniform_keys": bool(uniform),
+        "gltf_channels": key_info,
+    }
+    return Clip(skeleton=skeleton, fps=float(rate), rotations=rot, translations=tra, scales=scales,
+                animated_rotation=mask["rotation"], animated_translation=mask["translation"],
+                animated_scale=mask["scale"], name=anim_name, source_format="gltf", extra=extra)
+
+
+# ---------------------------------------------------------------------------
+# write
+# ---------------------------------------------------------------------------
+
+class _Blob:
+    """Binary buffer under construction (4-byte aligned views)."""
+
+    def __init__(self):
+        self.parts = []
+        self.size = 0
+        self.views = []
+
+    def add_view(self, raw: bytes, **fields) -> int:
+        pad = -self.size % 4
+        if pad:
+            self.parts.append(b"\x00" * pad)
+            self.size += pad
+        bv = {"buffer": 0, "byteOffset": self.size, "byteLength": len(raw)}
+        bv.update({k: v for k, v in fields.items() if v is not None})
+        if bv["byteOffset"] == 0:
+            del bv["byteOffset"]
+        self.parts.append(bytes(raw))
+        self.size += len(raw)
+        self.views.append(bv)
+        return len(self.views) - 1
+
+    def data(self) -> bytes:
+        raw = b"".join(self.parts)
+        return raw + b"\x00" * (-len(raw) % 4)
+
+
+def _obj_dict(obj) -> dict:
+    """A pygltflib dataclass as a plain JSON dict without empty / None fields."""
+    return pygltflib.delete_empty_keys(pygltflib.gltf_asdict(obj))
+
+
+def _needs_track(clip: Clip):
+    """Per joint: write rotation / translation / scale channels?"""
+    sk = clip.skeleton
+    rot = np.array(clip.animated_rotation, dtype=bool)
+    d = qm.angle(clip.rotations, sk.rest_rotations[None])
+    rot |= np.max(d, axis=0) > 1e-9 if clip.frames else False
+    tra = np.array(clip.animated_translation, dtype=bool)
+    tra |= np.max(np.abs(clip.translations - sk.offsets[None]), axis=(0, 2)) > 1e-9
+    if clip.scales is not None:
+        sca = np.array(clip.animated_scale, dtype=bool)
+        sca |= np.max(np.abs(clip.scales - sk.rest_scales[None]), axis=(0, 2)) > 1e-9
+    else:
+        sca = np.zeros(sk.joints, dtype=bool)
+        # scales None means all ones: a joint whose rest scale is not one needs a track
+        sca |= np.max(np.abs(sk.rest_scales - 1.0), axis=1) > 1e-9
+    if not (rot.any() or tra.any() or sca.any()):
+        rot[0] = True  # an animation needs at least one channel
+    return rot, tra, sca
+
+
+def _animation_data(clip: Clip, targets, blob: _Blob, accessors: list, time_offset: float) -> dict:
+    """Append the clip's samplers to ``blob`` / ``accessors``; returns the animation dict.
+
+    ``targets``: node index per joint (None: joint not written).
+    """
+    F = clip.frames
+    times = (np.arange(F, dtype=np.float64) / clip.fps + time_offset).astype(np.float32)
+    if F > 1 and np.any(np.diff(times) <= 0):
+        raise GeoanimError(f"frame times are not strictly increasing in float32 "
+                           f"({F} frames at {clip.fps:g} fps, offset {time_offset:g} s)")
+
+    def add_accessor(arr: np.ndarray, atype: str, minmax: bool) -> int:
+        arr = np.ascontiguousarray(arr, dtype="<f4")
+        v = blob.add_view(arr.tobytes())
+        acc = pygltflib.Accessor(bufferView=v, byteOffset=None, componentType=pygltflib.FLOAT,
+                                 normalized=None, count=int(arr.shape[0]), type=atype)
+        if minmax:
+            flat = arr.reshape(arr.shape[0], -1)
+            acc.min = [float(x) for x in flat.min(axis=0)]
+            acc.max = [float(x) for x in flat.max(axis=0)]
+        accessors.append(_obj_dict(acc))
+        return len(accessors) - 1
+
+    t_acc = add_accessor(times[:, None], pygltflib.SCALAR, True)
+    rot, tra, sca = _needs_track(clip)
+    scales = clip.scales_or_ones()
+    samplers, channels = [], []
+    for j in range(clip.joints):
+        node = targets[j]
+        if node is None:
+            continue
+        for path, need in (("translation", tra[j]), ("rotation", rot[j]), ("scale", sca[j])):
+            if not need:
+                continue
+            if path == "rotation":
+                q = qm.make_continuous(qm.normalize(clip.rotations[:, j]), axis=0)
+                vals = q[:, [1, 2, 3, 0]].astype(np.float32)
+                vals = vals / np.linalg.norm(vals.astype(np.float64), axis=1, keepdims=True)
+                out = add_accessor(vals, pygltflib.VEC4, False)
+            elif path == "translation":
+                out = add_accessor(clip.translations[:, j], pygltflib.VEC3, False)
+            else:
+                out = add_accessor(scales[:, j], pygltflib.VEC3, False)
+            samplers.append(_obj_dict(pygltflib.AnimationSampler(input=t_acc, output=out,
+                                                                 interpolation=pygltflib.ANIM_LINEAR)))
+            channels.append(_obj_dict(pygltflib.AnimationChannel(
+                sampler=len(samplers) - 1,
+                target=pygltflib.AnimationChannelTarget(node=int(node), path=path))))
+    if not channels:
+        raise GeoanimError("nothing to write: no joint of the clip maps to a node")
+    anim = {"channels": channels, "samplers": samplers}
+    if clip.name:
+        anim["name"] = clip.name
+    return anim
+
+
+def _trs_fields(t, q, s) -> dict:
+    out = {}
+    if np.any(t != 0):
+        out["translation"] = [float(x) for x in t]
+    q = qm.normalize(q)
+    if q[0] < 0:
+        q = -q
+    if np.max(np.abs(q - [1, 0, 0, 0])) > 0:
+        out["rotation"] = [float(x) for x in q[[1, 2, 3, 0]]]
+    if np.any(s != 1):
+        out["scale"] = [float(x) for x in s]
+    return out
+
+
+def _finish(doc: dict, blob: bytes, binary: bool) -> bytes:
+    """Serialise ``doc`` with ``blob`` as its single buffer (GLB or embedded .gltf)."""
+    if blob:
+        buf = {"byteLength": len(blob)}
+        if not binary:
+            buf["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode("ascii")
+        doc["buffers"] = [buf]
+    else:
+        doc.pop("buffers", None)
+    try:
+        if binary:
+            text = json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
+                              allow_nan=False)
+        else:
+            text = json.dumps(doc, sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
+    except ValueError:
+        raise GeoanimError("cannot write glTF: the clip contains NaN or infinite values") from None
+    js = text.encode("utf-8")
+    if not binary:
+        return js
+    js += b" " * (-len(js) % 4)
+    chunks = struct.pack("<I4s", len(js), b"JSON") + js
+    if blob:
+        chunks += struct.pack("<I4s", len(blob), b"BIN\x00") + blob
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
+
+
+def _asset() -> dict:
+    return {"generator": f"geoanim {__version__}", "version": "2.0"}
+
+
+def write_gltf(clip: Clip, binary: bool = True, base: str | None = None) -> bytes:
+    """Serialise ``clip`` as GLB (``binary``) or glTF JSON with an embedded buffer.
+
+    Parameters
+    ----------
+    clip : Clip
+        The animation.  Rotations are written as float32 ``(x, y, z, w)``,
+        normalised and hemisphere-continuous; times as float32 ``f / fps``
+        (plus ``clip.extra["gltf_time_offset"]`` when writing into a base).
+    binary : bool
+        ``True``: a ``.glb``; ``False``: a ``.gltf`` whose buffer is a base64
+        ``data:`` URI, so the output is one self-contained file.
+    base : str, optional
+        Path of a glTF/GLB model.  The clip's animation is written into a copy
+        of it (meshes, skins, materials, textures and the other animations are
+        kept).  Without a base, a skeleton-only glTF is written: one node per
+        joint with its rest TRS, a scene, and the animation.
+
+    Returns
+    -------
+    bytes
+        Deterministic output (sorted JSON keys, no timestamps).
+    """
+    if base is None:
+        return _write_skeleton(clip, binary)
+    return _write_into_base(clip, binary, base)
+
+
+def _write_skeleton(clip: Clip, binary: bool) -> bytes:
+    sk = clip.skeleton
+    nodes = []
+    for j in range(sk.joints):
+        node = {"name": sk.names[j]}
+        node.update(_trs_fields(sk.offsets[j], sk.rest_rotations[j], sk.rest_scales[j]))
+        kids = sk.children(j)
+        if kids:
+            node["children"] = kids
+        nodes.append(node)
+    roots = [j for j in range(sk.joints) if sk.parents[j] < 0]
+    blob = _Blob()
+    accessors: list = []
+    anim = _animation_data(clip, list(range(sk.joints)), blob, accessors, 0.0)
+    doc = {
+        "asset": _asset(),
+        "scene": 0,
+        "scenes": [_obj_dict(pygltflib.Scene(nodes=roots))],
+        "nodes": nodes,
+        "animations": [anim],
+        "accessors": accessors,
+        "bufferViews": blob.views,
+    }
+    return _finish(doc, blob.data(), binary)
+
+
+def _doc_extensions(doc: dict) -> set:
+    found = set(x for x in doc.get("extensionsUsed", []) if isinstance(x, str))
+
+    def walk(v):
+        if isinstance(v, dict):
+            ext = v.get("extensions")
+            if isinstance(ext, dict):
+                found.update(k for k in ext if isinstance(k, str))
+            for x in v.values():
+                walk(x)
+        elif isinstance(v, list):
+            for x in v:
+                walk(x)
+    walk({k: v for k, v in doc.items() if k not in ("accessors", "bufferViews")})
+    return found
+
+
+def _accessor_refs(doc: dict, skip_anim: int | None):
+    """Yield (container, key) pairs holding accessor indices (core glTF + EXT_mesh_gpu_instancing)."""
+    for mesh in doc.get("meshes", []) or []:
+        for prim in (mesh.get("primitives", []) if isinstance(mesh, dict) else []):
+            if not isinstance(prim, dict):
+                continue
+            if isinstance(prim.get("attributes"), dict):
+                for k in prim["attributes"]:
+                    yield prim["attributes"], k
+            if "indices" in prim:
+                yield prim, "indices"
+            for tg in prim.get("targets", []) or []:
+                if isinstance(tg, dict):
+                    for k in tg:
+                        yield tg, k
+    for skin in doc.get("skins", []) or []:
+        if isinstance(skin, dict) and "inverseBindMatrices" in skin:
+            yield skin, "inverseBindMatrices"
+    for a, anim in enumerate(doc.get("animations", []) or []):
+        if a == skip_anim or not isinstance(anim, dict):
+            continue
+        for smp in anim.get("samplers", []) or []:
+            if isinstance(smp, dict):
+                for k in ("input", "output"):
+                    if k in smp:
+                        yield smp, k
+    for node in doc.get("nodes", []) or []:
+        inst = ((node.get("extensions") or {}).get("EXT_mesh_gpu_instancing")
+                if isinstance(node, dict) else None)
+        if isinstance(inst, dict) and isinstance(inst.get("attributes"), dict):
+            for k in inst["attributes"]:
+                yield inst["attributes"], k
+
+
+def _view_refs(doc: dict):
+    """Yield (container, key) pairs holding bufferView indices (core glTF)."""
+    for acc in doc.get("accessors", []):
+        if "bufferView" in acc:
+            yield acc, "bufferView"
+        sp = acc.get("sparse")
+        if isinstance(sp, dict):
+            for part in ("indices", "values"):
+                if isinstance(sp.get(part), dict) and "bufferView" in sp[part]:
+                    yield sp[part], "bufferView"
+    for img in doc.get("images", []) or []:
+        if isinstance(img, dict) and "bufferView" in img:
+            yield img, "bufferView"
+
+
+def _image_mime(raw: bytes, uri: str):
+    if raw.startswith(b"\x89PNG"):
+        return "image/png"
+    if raw.startswith(b"\xff\xd8"):
+        return "image/jpeg"
+    if raw[:4] == b"RIFF" and raw[8:12] == b"WEBP":
+        return "image/webp"
+    if raw.startswith(b"\xabKTX 20"):
+        return "image/ktx2"
+    return None
+
+
+def _map_joints(clip: Clip, doc: dict, nodes: list, need) -> list:
+    """Node index per joint (None for joints without tracks that have no node)."""
+    sk = clip.skeleton
+    N = len(nodes)
+    gl = sk.gltf_nodes
+    if gl is not None and len(gl) == sk.joints and all(_is_int(n) and 0 <= n < N for n in gl):
+        # same model?  node names must agree with the joint names (modulo the .index suffix)
+        def agrees(j):
+            nm = _node_name(nodes[gl[j]], gl[j])
+            return sk.names[j] == nm or sk.names[j].startswith(nm + ".")
+        if all(agrees(j) for j in range(sk.joints)):
+            return [int(n) for n in gl]
+    by_name = {}
+    for n, node in enumerate(nodes):
+        by_name.setdefault(_node_name(node, n), n)
+    out, missing = [], []
+    for j, nm in enumerate(sk.names):
+        n = by_name.get(nm)
+        if n is None and need[j]:
+            missing.append(nm)
+        out.append(n)
+    if missing:
+        raise GeoanimError(f"{len(missing)} joint(s) of the clip have no node of the same name in the "
+                           f"base model: {_few([repr(m) for m in missing])}")
+    return out
+
+
+def _write_into_base(clip: Clip, binary: bool, base: str) -> bytes:
+    from .fileio import read_bytes
+    base_data = read_bytes(base)
+    warnings: list = []
+    try:
+        try:
+            j, bin_chunk = _parse_container(base_data, warnings)
+        except GeoanimError as e:
+            raise e.with_path(base)
+        out = _merge(clip, j, bin_chunk, os.path.dirname(os.path.abspath(base)), binary, warnings, base)
+    finally:
+        _flush(warnings, base)
+    return out
+
+
+def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
+    doc = json.loads(json.dumps(j))  # private deep copy
+    src = _Doc(doc, bin_chunk, base_dir, warnings)
+    nodes = _list(doc, "nodes", "glTF")
+    for n, node in enumerate(nodes):
+        _dict(node, f"node {n}")
+    anims = _list(doc, "animations", "glTF")
+
+    # which animation to replace
+    target = None
+    if clip.name:
+        target = next((i for i, a in enumerate(anims) if isinstance(a, dict) and a.get("name") == clip.name),
+                      None)
+    idx = clip.extra.get("gltf_animation_index") if isinstance(clip.extra, dict) else None
+    if target is None and _is_int(idx) and 0 <= idx < len(anims):
+        target = idx
+
+    rot, tra, sca = _needs_track(clip)
+    need = rot | tra | sca
+    targets = _map_joints(clip, doc, nodes, need)
+
+    # accessors used only by the replaced animation are dropped (when safe)
+    exts = _doc_extensions(doc)
+    safe = all(e.startswith(_SAFE_EXTENSION_PREFIXES) for e in exts)
+    accessors = _list(doc, "accessors", "glTF")
+    drop = set()
+    if target is not None and safe:
+        old = set()
+        for smp in anims[target].get("samplers", []) or []:
+            if isinstance(smp, dict):
+                for k in ("input", "output"):
+                    if _is_int(smp.get(k)) and 0 <= smp[k] < len(accessors):
+                        old.add(smp[k])
+        used = {c[k] for c, k in _accessor_refs(doc, target) if _is_int(c[k])}
+        drop = old - used
+    if drop:
+        remap = {}
+        kept = []
+        for i, acc in enumerate(accessors):
+            if i not in drop:
+                remap[i] = len(kept)
+                kept.append(acc)
+        for c, k in list(_accessor_refs(doc, target)):
+            if _is_int(c[k]) and c[k] in remap:
+                c[k] = remap[c[k]]
+        accessors = kept
+    doc["accessors"] = accessors
+
+    # rebuild the binary buffer: every kept view, copied compactly into buffer 0
+    views = _list(doc, "bufferViews", "glTF")
+    used_views = {c[k] for c, k in _view_refs(doc) if _is_int(c[k])}
+    keep_views = [v for v in range(len(views)) if (v in used_views or not safe)]
+    blob = _Blob()
+    vmap = {}
+    for v in keep_views:
+        raw, _ = src.view_bytes(v)
+        old = views[v]
+        fields = {k: old[k] for k in old if k not in ("buffer", "byteOffset", "byteLength")}
+        vmap[v] = blob.add_view(raw, **fields)
+    for c, k in list(_view_refs(doc)):
+        if _is_int(c[k]) and c[k] in vmap:
+            c[k] = vmap[c[k]]
+    # external images go into the buffer so that the output is one file
+    for i, img in enumerate(doc.get("images", []) or []):
+        if not isinstance(img, dict) or not isinstance(img.get("uri"), str):
+            continue
+        uri = img["uri"]
+        if uri.startswith("data:"):
+            continue
+        try:
+            raw = _load_uri(uri, base_dir, f"image {i}")
+        except GeoanimError as e:
+            warnings.append(f"image {i} kept as a reference to {uri!r}: {e.message}")
+            continue
+        mime = img.get("mimeType") or _image_mime(raw, uri)
+        if mime is None:
+            warnings.append(f"image {i} kept as a reference to {uri!r} (unknown image type)")
+            continue
+        img["bufferView"] = blob.add_view(raw)
+        img["mimeType"] = mime
+        del img["uri"]
+
+    # the new animation
+    anim = _animation_data(clip, targets, blob, accessors,
+                           float(clip.extra.get("gltf_time_offset", 0.0) or 0.0)
+                           if isinstance(clip.extra, dict) else 0.0)
+    for ch in anim["channels"]:
+        node = nodes[ch["target"]["node"]]
+        if "matrix" in node:
+            t, q, s = _decompose(_numbers(node["matrix"], 16, "node matrix"),
+                                 f"node {ch['target']['node']}", warnings)
+            del node["matrix"]
+            node.update(_trs_fields(t, q, s))
+    if target is not None:
+        old = anims[target]
+        if isinstance(old.get("name"), str) and old["name"] and not clip.name:
+            anim["name"] = old["name"]
+        for k in ("extras",):
+            if k in old:
+                anim[k] = old[k]
+        anims[target] = anim
+    else:
+        anims.append(anim)
+    doc["animations"] = anims
+    doc["bufferViews"] = blob.views
+    if not doc["bufferViews"]:
+        del doc["bufferViews"]
+    asset = dict(doc.get("asset", {}))
+    asset["generator"] = f"geoanim {__version__}"
+    doc["asset"] = asset
+    return _finish(doc, blob.data(), binary)

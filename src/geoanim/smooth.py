@@ -1,0 +1,378 @@
+"""Smooth (C¹) interpolation built from the fitted metric's exp and log.
+
+The ``smooth`` geodesic-family mode: on each key segment a cubic Hermite curve
+in the *normal coordinates of the joint's metric* at the segment's first key,
+with key velocities from a cubic-spline (C²-type) condition written in those
+coordinates.  At ``beta = gamma = 1`` every segment has the form of scipy's
+:class:`~scipy.spatial.transform.RotationSpline` (``q_k Exp(cubic(t))``; with
+RotationSpline's key rates it *is* RotationSpline).  See ``docs/smooth.md``.
+
+Conventions
+-----------
+Quaternions ``(w, x, y, z)``, unit, last axis.  Velocities are rotation
+vectors in rad/s: body velocity ``p⁻¹ṗ`` for a left-invariant joint
+(``side = 0``), spatial velocity ``ṗp⁻¹`` for a right-invariant one
+(``side = 1``), as in :mod:`geoanim.geodesic`.  ``exp_p(v)`` and
+``log_p(q)`` are :func:`geoanim.geodesic.exp` / :func:`~geoanim.geodesic.log`
+of the joint's metric ``Z = diag(1, beta, gamma)`` and side.
+
+Construction (one joint, keys ``q_k`` at times ``t_k``, ``Δ_k = t_{k+1} - t_k``)
+--------------------------------------------------------------------------
+* Chart of key ``k``: ``φ_k(x) = exp_{q_k}(x)`` (normal coordinates).
+  ``X_k = log_{q_k}(q_{k+1})`` (one metric log per segment) and
+  ``Y_k = log_{q_{k+1}}(q_k)``, obtained without a second log from the
+  conserved momentum (``Y_k = -Z⁻¹ R(q_k⁻¹q_{k+1})ᵀ Z X_k`` for left,
+  ``-Z⁻¹ R(q_{k+1}q_k⁻¹) Z X_k`` for right).
+* ``D(x)``: the differential of ``exp_1`` at ``x`` in the side's
+  trivialisation, so that the velocity of ``φ_k(x(t))`` is ``D(x) ẋ``.  At
+  ``beta = gamma = 1`` it is the right (left) Jacobian of SO(3); otherwise it
+  is a central difference of the metric exp (step ``1e-4``).
+* Key velocities ``m_k`` solve, for inner keys, the cubic-spline condition in
+  chart ``k``:
+  ``Δ_k D(Y_{k-1})⁻¹ m_{k-1} + 2(Δ_{k-1} + Δ_k) m_k + Δ_{k-1} D(X_k)⁻¹ m_{k+1}
+  = 3(-Δ_k Y_{k-1} / Δ_{k-1} + Δ_{k-1} X_k / Δ_k)``,
+  with natural ends ``2 m_0 + D(X_0)⁻¹ m_1 = 3 X_0 / Δ_0`` and
+  ``D(Y_{K-2})⁻¹ m_{K-2} + 2 m_{K-1} = -3 Y_{K-2} / Δ_{K-2}``: one sparse
+  block-tridiagonal solve for all joints.
+* Segment ``k``, ``s = (t - t_k) / Δ_k``:
+  ``γ(s) = exp_{q_k}(x(s))``, ``x(s) = (s³ - 2s² + s) V0 + (3s² - 2s³) X_k + (s³ - s²) V1``
+  with ``V0 = Δ_k m_k`` and ``V1 = Δ_k D(X_k)⁻¹ m_{k+1}``.
+
+``γ(0) = q_k``, ``γ(1) = exp_{q_k}(X_k) = q_{k+1}``, velocity ``m_k`` at the
+start (``D(0) = I``) and ``D(X_k) V1 / Δ_k = m_{k+1}`` at the end, where the
+next segment starts with ``m_{k+1}``: C¹ at every key.  Cost per segment: one
+metric log and (unless ``beta = gamma = 1``) 12 metric exps for the two
+differentials; per sample: one metric exp.
+
+Joints whose metric log fails (``ok`` False) on any segment are interpolated
+with ``beta = gamma = 1`` (the same construction), which keeps them C¹.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import spsolve
+
+from . import quaternion as qm
+from .errors import GeoanimError
+
+__all__ = ["smooth_interpolate", "smooth_controls", "terminal_velocity", "exp_differential",
+           "hermite_basis", "MODE_NAME"]
+
+MODE_NAME = "smooth"
+FD_STEP = 1e-4
+
+
+# ---------------------------------------------------------------------------
+# small helpers
+# ---------------------------------------------------------------------------
+
+def hermite_basis(s):
+    """Cubic Hermite basis ``(h10, h01, h11)`` at ``s`` (``h00`` multiplies 0 here)."""
+    s = np.asarray(s, dtype=np.float64)
+    s2 = s * s
+    s3 = s2 * s
+    return s3 - 2.0 * s2 + s, 3.0 * s2 - 2.0 * s3, s3 - s2
+
+
+def _relative(p, q, right):
+    """``p⁻¹ q`` where left, ``q p⁻¹`` where right (``right`` (...,) bool)."""
+    return np.where(right[..., None], qm.mul(q, qm.conj(p)), qm.mul(qm.conj(p), q))
+
+
+def terminal_velocity(v, rel, beta, gamma, side):
+    """Velocity at time 1 of the geodesic with initial velocity ``v``.
+
+    Parameters
+    ----------
+    v : (..., 3) initial velocity (body for left, spatial for right).
+    rel : (..., 4) the geodesic's displacement at time 1, ``p(0)⁻¹ p(1)``
+        (left) or ``p(1) p(0)⁻¹`` (right), i.e. ``exp(identity, v)``.
+    beta, gamma, side : broadcastable to the leading shape (side 0/1 or bool).
+
+    Returns
+    -------
+    (..., 3) velocity at time 1 in the same trivialisation, from the conserved
+    momentum: ``Z⁻¹ R(rel)ᵀ Z v`` (left: the spatial angular momentum of the
+    free rigid body is constant) and ``Z⁻¹ R(rel) Z v`` (right: the body
+    momentum is constant), ``Z = diag(1, beta, gamma)``.  Minus this is
+    ``log_{p(1)}(p(0))``.
+    """
+    v = np.asarray(v, dtype=np.float64)
+    b = np.asarray(beta, dtype=np.float64)
+    zd = np.stack(np.broadcast_arrays(np.ones_like(b), b, np.asarray(gamma, dtype=np.float64)),
+                  axis=-1)
+    right = np.asarray(side).astype(bool)
+    rel = np.asarray(rel, dtype=np.float64)
+    r = np.where(right[..., None], rel, qm.conj(rel))
+    return qm.rotate(r, zd * v) / zd
+
+
+def _hat(x):
+    z = np.zeros(x.shape[:-1] + (3, 3))
+    z[..., 0, 1] = -x[..., 2]
+    z[..., 0, 2] = x[..., 1]
+    z[..., 1, 0] = x[..., 2]
+    z[..., 1, 2] = -x[..., 0]
+    z[..., 2, 0] = -x[..., 1]
+    z[..., 2, 1] = x[..., 0]
+    return z
+
+
+def _jacobian_inverse_biinvariant(x, right):
+    """``D(x)⁻¹`` for ``beta = gamma = 1``: ``J_r(x)⁻¹`` (left), ``J_l(x)⁻¹`` (right).
+
+    ``J_r(x)⁻¹ = I + ½[x]× + (1/θ² - (1 + cos θ)/(2θ sin θ))[x]×²`` and
+    ``J_l(x)⁻¹ = J_r(-x)⁻¹``.
+    """
+    th = np.linalg.norm(x, axis=-1)
+    small = th < 1e-4
+    ths = np.where(small, 1.0, th)
+    with np.errstate(all="ignore"):
+        c = np.where(small, 1.0 / 12.0 + th * th / 720.0,
+                     (1.0 - 0.5 * ths / np.tan(0.5 * ths)) / (ths * ths))
+    H = _hat(np.where(right[..., None], -x, x))
+    return np.eye(3) + 0.5 * H + c[..., None, None] * (H @ H)
+
+
+def exp_differential(x, beta, gamma, side, *, inverse=True):
+    """Differential ``D(x)`` of ``exp_1`` of the metric (or its inverse).
+
+    Parameters
+    ----------
+    x : (N, 3) velocities at the identity.
+    beta, gamma : (N,) metric ratios; side : (N,) bool (True = right).
+    inverse : return ``D(x)⁻¹`` (default) instead of ``D(x)``.
+
+    Returns
+    -------
+    (N, 3, 3): the curve ``exp_p(x + t ξ)`` has velocity ``D(x) ξ`` at ``t = 0``
+    (body velocity for left, spatial for right; the same for every base ``p``).
+    Elements with ``beta = gamma = 1`` use the closed form (the Jacobian of
+    SO(3)); the others a central difference of :func:`geoanim.geodesic.exp`
+    with step ``FD_STEP`` along each axis.
+    """
+    from . import geodesic as gd
+    x = np.asarray(x, dtype=np.float64)
+    N = x.shape[0]
+    b = np.asarray(beta, dtype=np.float64)
+    g = np.asarray(gamma, dtype=np.float64)
+    right = np.asarray(side).astype(bool)
+    out = np.empty((N, 3, 3))
+    bi = (b == 1.0) & (g == 1.0)
+    if np.any(bi):
+        Jinv = _jacobian_inverse_biinvariant(x[bi], right[bi])
+        out[bi] = Jinv if inverse else np.linalg.inv(Jinv)
+    gen = np.nonzero(~bi)[0]
+    if gen.size:
+        n = gen.size
+        xg = x[gen]
+        h = FD_STEP
+        steps = np.concatenate([np.eye(3) * h, -np.eye(3) * h])          # (6, 3)
+        pts = np.concatenate([xg[None], xg[None] + steps[:, None]])     # (7, n, 3)
+        bb = np.broadcast_to(b[gen], (7, n))
+        gg = np.broadcast_to(g[gen], (7, n))
+        ss = np.broadcast_to(right[gen], (7, n))
+        E = gd.exp(qm.identity((7, n)), pts, bb, gg, ss)                # (7, n, 4)
+        rel = _relative(E[0][None], E[1:], ss[1:])                      # (6, n, 4)
+        lg = qm.to_rotvec(rel)                                          # (6, n, 3)
+        D = np.moveaxis((lg[:3] - lg[3:]) / (2.0 * h), 0, -1)           # (n, 3, 3): column i
+        out[gen] = np.linalg.inv(D) if inverse else D
+    return out
+
+
+def _side_bool(side, J):
+    from .interpolation import side_array
+    return side_array(side, (J,)).astype(bool)
+
+
+# ---------------------------------------------------------------------------
+# key velocities and segment data
+# ---------------------------------------------------------------------------
+
+def _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b):
+    """Solve the block-tridiagonal spline system; returns m (K, J, 3)."""
+    Km1, J = X.shape[:2]
+    K = Km1 + 1
+    diag = np.empty(K)
+    up = np.zeros(K)                    # coefficient of D(X_k)⁻¹ m_{k+1} in row k
+    lo = np.zeros(K)                    # coefficient of D(Y_{k-1})⁻¹ m_{k-1} in row k
+    diag[0] = diag[-1] = 2.0
+    up[0] = 1.0
+    lo[-1] = 1.0
+    rhs = np.empty((K, J, 3))
+    rhs[0] = 3.0 * X[0] / dt[0]
+    rhs[-1] = -3.0 * Y[-1] / dt[-1]
+    if K > 2:
+        diag[1:-1] = 2.0 * (dt[:-1] + dt[1:])
+        up[1:-1] = dt[:-1]
+        lo[1:-1] = dt[1:]
+        rhs[1:-1] = 3.0 * (-(dt[1:] / dt[:-1])[:, None, None] * Y[:-1]
+                           + (dt[:-1] / dt[1:])[:, None, None] * X[1:])
+    # unknown index (j, k, c) -> (j * K + k) * 3 + c
+    jj, kk = np.meshgrid(np.arange(J), np.arange(K), indexing="ij")     # (J, K)
+    base = (jj * K + kk) * 3
+    rows = [(base[..., None] + np.arange(3)).ravel()]
+    cols = [rows[0]]
+    vals = [np.repeat(diag[None, :], J, axis=0)[..., None].repeat(3, axis=-1).ravel()]
+    ci = np.arange(3)
+    # upper blocks: row k, col k+1, k = 0..K-2 ; Dinv_f (K-1, J, 3, 3)
+    bu = base[:, :-1]                                                   # (J, K-1)
+    r = bu[..., None, None] + ci[:, None]
+    c = bu[..., None, None] + 3 + ci[None, :]
+    v = up[:-1][None, :, None, None] * np.moveaxis(Dinv_f, 0, 1)        # (J, K-1, 3, 3)
+    rows.append(np.broadcast_to(r, v.shape).ravel())
+    cols.append(np.broadcast_to(c, v.shape).ravel())
+    vals.append(v.ravel())
+    # lower blocks: row k, col k-1, k = 1..K-1 ; Dinv_b[k-1]
+    bl = base[:, 1:]
+    r = bl[..., None, None] + ci[:, None]
+    c = bl[..., None, None] - 3 + ci[None, :]
+    v = lo[1:][None, :, None, None] * np.moveaxis(Dinv_b, 0, 1)
+    rows.append(np.broadcast_to(r, v.shape).ravel())
+    cols.append(np.broadcast_to(c, v.shape).ravel())
+    vals.append(v.ravel())
+    N = 3 * K * J
+    A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(N, N))
+    b = np.moveaxis(rhs, 1, 0).ravel()                                  # (J, K, 3)
+    m = spsolve(A, b)
+    return np.moveaxis(m.reshape(J, K, 3), 0, 1)
+
+
+def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_velocities=None):
+    """Per-segment data of the smooth curve.
+
+    Parameters
+    ----------
+    key_times : (K,) strictly increasing seconds, K >= 2.
+    key_q : (K, J, 4) hemisphere-continuous unit keys.
+    beta, gamma : (J,) metric ratios, > 0.
+    side : (J,) bool, True = right-invariant.
+    scale : key-velocity scale (1 = the spline velocities).
+    key_velocities : optional (K, J, 3) key velocities to use instead of the
+        spline system (rad/s, each key's trivialisation).
+
+    Returns
+    -------
+    X : (K-1, J, 3) ``log_{q_k}(q_{k+1})``.
+    V0, V1 : (K-1, J, 3) chart velocities of the Hermite cubic at s = 0, 1.
+    m : (K, J, 3) key velocities (rad/s).
+    ok : (K-1, J) bool, False where the metric log did not converge.
+    """
+    from . import geodesic as gd
+    kt = np.asarray(key_times, dtype=np.float64)
+    kq = np.asarray(key_q, dtype=np.float64)
+    K, J = kq.shape[:2]
+    dt = np.diff(kt)
+    bb = np.broadcast_to(beta, (K - 1, J))
+    gg = np.broadcast_to(gamma, (K - 1, J))
+    ss = np.broadcast_to(side, (K - 1, J))
+    p, q = kq[:-1], kq[1:]
+    with np.errstate(all="ignore"):
+        X, ok = gd.log(p, q, bb, gg, ss)
+    X = np.asarray(X, dtype=np.float64)
+    ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(X), axis=-1)
+    X = np.where(ok[..., None], X, 0.0)
+    Y = -terminal_velocity(X, _relative(p, q, ss), bb, gg, ss)
+    n = (K - 1) * J
+    D = exp_differential(np.concatenate([X.reshape(n, 3), Y.reshape(n, 3)]),
+                         np.concatenate([bb.ravel(), bb.ravel()]),
+                         np.concatenate([gg.ravel(), gg.ravel()]),
+                         np.concatenate([ss.ravel(), ss.ravel()]))
+    Dinv_f = D[:n].reshape(K - 1, J, 3, 3)
+    Dinv_b = D[n:].reshape(K - 1, J, 3, 3)
+    if key_velocities is None:
+        m = _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b)
+    else:
+        m = np.asarray(key_velocities, dtype=np.float64).reshape(K, J, 3)
+    m = scale * m
+    h = dt[:, None, None]
+    V0 = h * m[:-1]
+    V1 = h * np.einsum("kjab,kjb->kja", Dinv_f, m[1:])
+    return X, V0, V1, m, ok
+
+
+# ---------------------------------------------------------------------------
+# the mode
+# ---------------------------------------------------------------------------
+
+def _evaluate(kq, X, V0, V1, seg, u, beta, gamma, side):
+    """Curve values (T, J, 4) at segment ``seg`` (T,), parameter ``u`` (T,)."""
+    from . import geodesic as gd
+    J = kq.shape[1]
+    out = kq[seg].copy()                                  # exact keys where u == 0
+    inner = (u > 0.0) & (u < 1.0)
+    if not np.any(inner):
+        return out
+    ti = np.nonzero(inner)[0]
+    sg = seg[ti]
+    h10, h01, h11 = hermite_basis(u[ti])
+    x = (h10[:, None, None] * V0[sg] + h01[:, None, None] * X[sg]
+         + h11[:, None, None] * V1[sg])
+    n = ti.shape[0]
+    out[ti] = gd.exp(kq[sg], x, np.broadcast_to(beta, (n, J)), np.broadcast_to(gamma, (n, J)),
+                     np.broadcast_to(side, (n, J)))
+    return out
+
+
+def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
+                       key_velocities=None, return_ok=False):
+    """Smooth (C¹) interpolation with per-joint invariant metrics.
+
+    Parameters
+    ----------
+    key_times : (K,) strictly increasing seconds, K >= 1 (any spacing).
+    key_q : (K, J, 4) key rotations (w, x, y, z).
+    times : (T,) query seconds, clamped to ``[key_times[0], key_times[-1]]``.
+    beta, gamma : (J,) or scalars, ratios of ``Z = diag(1, beta, gamma)``, > 0.
+    side : (J,) 0 = left-, 1 = right-invariant, or ``"left"`` / ``"right"``.
+    scale : key-velocity scale (1 for the curve of the module docstring).
+    key_velocities : optional (K, J, 3) key velocities (rad/s, body for left,
+        spatial for right) replacing the spline system (e.g. scipy
+        RotationSpline's rates, with which ``beta = gamma = 1`` reproduces it).
+    return_ok : also return the (J,) bool mask of joints whose metric logs all
+        converged (False joints were interpolated with ``beta = gamma = 1``).
+
+    Returns
+    -------
+    (T, J, 4) unit quaternions, hemisphere-continuous along time, equal to the
+    keys (up to sign) at the key times, C¹ at inner keys.  With two keys and
+    ``beta = gamma = 1`` it is slerp.
+    """
+    from .interpolation import _check_keys, segments, _finish, _metric_array, _align_next
+    kt, kq, t = _check_keys(key_times, key_q, times)
+    K, J = kq.shape[:2]
+    seg, u = segments(kt, t)
+    if K == 1:
+        out = _finish(kq[seg].copy(), kq, seg, u)
+        return (out, np.ones(J, dtype=bool)) if return_ok else out
+    try:
+        scale = float(scale)
+    except (TypeError, ValueError):
+        raise GeoanimError("tangent scale must be a number") from None
+    if not (np.isfinite(scale) and scale >= 0):
+        raise GeoanimError("tangent scale must be finite and >= 0")
+    if key_velocities is not None:
+        key_velocities = np.asarray(key_velocities, dtype=np.float64)
+        if key_velocities.shape != (K, J, 3) or not np.all(np.isfinite(key_velocities)):
+            raise GeoanimError(f"key velocities must be finite with shape ({K}, {J}, 3)")
+    b = _metric_array(beta, "beta", (J,))
+    g = _metric_array(gamma, "gamma", (J,))
+    sd = _side_bool(side, J)
+    a = _align_next(kq)
+    X, V0, V1, _, ok = smooth_controls(kt, a, b, g, sd, scale=scale, key_velocities=key_velocities)
+    good = np.all(ok, axis=0)                             # (J,)
+    if not np.all(good):
+        bad = ~good
+        one = np.ones(int(bad.sum()))
+        kv = None if key_velocities is None else key_velocities[:, bad]
+        X1, V01, V11, _, _ = smooth_controls(kt, a[:, bad], one, one, sd[bad], scale=scale,
+                                             key_velocities=kv)
+        X[:, bad], V0[:, bad], V1[:, bad] = X1, V01, V11
+        b = np.where(bad, 1.0, b)
+        g = np.where(bad, 1.0, g)
+    out = _evaluate(a, X, V0, V1, seg, u, b, g, sd)
+    out = _finish(out, kq, seg, u)
+    return (out, good) if return_ok else out

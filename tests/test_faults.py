@@ -1,0 +1,233 @@
+"""Faults: bad paths, outputs over inputs, unwritable folders, interrupted runs.
+
+Whatever goes wrong, geoanim prints one line ``geoanim: error: <file>: ...``,
+exits 2 (bad input) or 130/143 (interrupted), and never leaves a partial or
+clobbered file behind.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import ROOT
+from test_cli import make_bvh, needs_codec, one_error_line, run
+
+
+def listing(folder):
+    return sorted(p.name for p in folder.iterdir())
+
+
+@pytest.fixture
+def bvh_file(tmp_path):
+    p = tmp_path / "walk.bvh"
+    p.write_bytes(make_bvh(frames=30, joints=3))
+    return p
+
+
+# ---------------------------------------------------------------------------
+# the output is never written over an input
+# ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("cmd", ["encode", "decode"])
+def test_refuses_output_over_input(capsysbinary, bvh_file, cmd):
+    before = bvh_file.read_bytes()
+    rc, out, err = run(capsysbinary, cmd, bvh_file, "-o", bvh_file)
+    assert rc == 2
+    assert "over its own input" in one_error_line(err)
+    assert bvh_file.read_bytes() == before
+
+
+def test_refuses_output_over_input_by_another_name(capsysbinary, tmp_path, bvh_file):
+    before = bvh_file.read_bytes()
+    link = tmp_path / "same.bvh"
+    os.link(bvh_file, link)                                 # a hard link: same file, other name
+    rc, out, err = run(capsysbinary, "decode", bvh_file, "-o", link)
+    assert rc == 2 and "over its own input" in err
+    rc, out, err = run(capsysbinary, "decode", tmp_path / "." / "walk.bvh", "-o", bvh_file)
+    assert rc == 2 and "over its own input" in err
+    assert bvh_file.read_bytes() == before
+
+
+def test_refuses_output_over_input_in_a_batch(capsysbinary, tmp_path):
+    folder = tmp_path / "out"
+    folder.mkdir()
+    a = folder / "a.bvh"                                    # the input lives in the output folder
+    a.write_bytes(make_bvh(frames=10, joints=2))
+    b = tmp_path / "b.bvh"
+    b.write_bytes(make_bvh(frames=10, joints=2))
+    before = a.read_bytes()
+    rc, out, err = run(capsysbinary, "decode", a, b, "-o", folder, "--format", "bvh", "-j", "1")
+    assert rc == 2 and "over its own input" in err
+    assert a.read_bytes() == before
+    assert listing(folder) == ["a.bvh"]
+
+
+def test_refuses_output_over_base_model(capsysbinary, tmp_path, bvh_file):
+    base = tmp_path / "model.glb"
+    base.write_bytes(b"glTF\x02\x00\x00\x00" + b"\x00" * 12)
+    rc, out, err = run(capsysbinary, "decode", bvh_file, "-o", base, "--base", base)
+    assert rc == 2 and "over its own input" in err
+    assert base.read_bytes() == b"glTF\x02\x00\x00\x00" + b"\x00" * 12
+
+
+def test_batch_names_must_not_collide(capsysbinary, tmp_path):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "y").mkdir()
+    for d in ("x", "y"):
+        (tmp_path / d / "walk.bvh").write_bytes(make_bvh(frames=5, joints=2))
+    rc, out, err = run(capsysbinary, "decode", tmp_path / "x" / "walk.bvh", tmp_path / "y" / "walk.bvh",
+                       "-o", tmp_path / "out", "--format", "bvh")
+    assert rc == 2 and "would both be written" in err
+
+
+# ---------------------------------------------------------------------------
+# bad input paths
+# ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("cmd", ["info", "encode", "decode", "eval"])
+def test_nonexistent_input(capsysbinary, tmp_path, cmd):
+    missing = tmp_path / "missing.bvh"
+    extra = [] if cmd in ("info", "eval") else ["-o", tmp_path / "o.bvh"]
+    rc, out, err = run(capsysbinary, cmd, missing, *extra)
+    assert rc == 2
+    assert one_error_line(err) == f"geoanim: error: {missing}: no such file"
+    assert listing(tmp_path) == []
+
+
+@pytest.mark.parametrize("cmd", ["info", "encode", "decode"])
+def test_folder_as_input(capsysbinary, tmp_path, cmd):
+    d = tmp_path / "clips"
+    d.mkdir()
+    extra = [] if cmd == "info" else ["-o", tmp_path / "o.bvh"]
+    rc, out, err = run(capsysbinary, cmd, d, *extra)
+    assert rc == 2
+    line = one_error_line(err)
+    assert line.startswith(f"geoanim: error: {d}: ") and "folder" in line
+
+
+def test_nonexistent_output_folder(capsysbinary, tmp_path, bvh_file):
+    rc, out, err = run(capsysbinary, "decode", bvh_file, "-o", tmp_path / "no" / "such" / "x.bvh")
+    assert rc == 2 and "output folder does not exist" in one_error_line(err)
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    rc, out, err = run(capsysbinary, "decode", bvh_file, "-o", plain / "x.bvh")
+    assert rc == 2 and one_error_line(err).startswith("geoanim: error: ")
+    rc, out, err = run(capsysbinary, "decode", bvh_file, bvh_file, "-o", plain, "--format", "bvh")
+    assert rc == 2 and "is a file" in err
+
+
+def _unwritable_folder(tmp_path):
+    """A folder this process cannot create files in (chmod for users, /sys for root)."""
+    if os.geteuid() != 0:
+        d = tmp_path / "ro"
+        d.mkdir()
+        d.chmod(0o555)
+        return d
+    import tempfile
+    try:
+        fd, name = tempfile.mkstemp(dir="/sys")
+    except OSError:
+        return "/sys"
+    os.close(fd)
+    os.unlink(name)
+    pytest.skip("running as root and /sys is writable: no unwritable folder available")
+
+
+def test_unwritable_output_folder(capsysbinary, tmp_path, bvh_file):
+    d = _unwritable_folder(tmp_path)
+    try:
+        rc, out, err = run(capsysbinary, "decode", bvh_file, "-o", os.path.join(d, "x.bvh"))
+        assert rc == 2
+        line = one_error_line(err)
+        assert line.startswith("geoanim: error: ") and "writ" in line
+        rc, out, err = run(capsysbinary, "decode", bvh_file, bvh_file.with_name("walk.bvh"),
+                           "-o", os.path.join(d, "sub"), "--format", "bvh")
+        assert rc == 2 and "Traceback" not in err
+    finally:
+        if not isinstance(d, str):
+            d.chmod(0o755)
+
+
+# ---------------------------------------------------------------------------
+# interruption: no partial output files
+# ---------------------------------------------------------------------------
+
+def test_interrupted_write_removes_the_temporary_file(capsysbinary, tmp_path, bvh_file, monkeypatch):
+    """Ctrl-C while the output is being written: the temporary file is removed."""
+    import geoanim.fileio as fileio
+    out = tmp_path / "out"
+    out.mkdir()
+
+    def boom(src, dst):
+        assert os.path.exists(src)                          # the temporary file was written...
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fileio.os, "replace", boom)
+    rc, so, err = run(capsysbinary, "decode", bvh_file, "-o", out / "x.bvh")
+    monkeypatch.undo()
+    assert rc == 130 and "interrupted" in err
+    assert listing(out) == []                               # ...and removed
+
+
+def _long_clip(tmp_path, name="long.bvh", frames=12000, joints=20):
+    p = tmp_path / name
+    if not p.exists():
+        p.write_bytes(make_bvh(frames=frames, joints=joints))
+    return p
+
+
+def _start(args, tmp_path):
+    env = dict(os.environ)
+    env.setdefault("PYTHONPATH", str(ROOT / "src"))
+    return subprocess.Popen([sys.executable, "-m", "geoanim", *map(str, args)], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+
+
+def _interrupt(proc, sig, after=2.0):
+    time.sleep(after)
+    if proc.poll() is not None:
+        out, err = proc.communicate()
+        pytest.skip(f"the run ended before the signal (rc {proc.returncode}); clip too short here")
+    os.kill(proc.pid, sig)
+    try:
+        out, err = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise AssertionError("geoanim did not stop within 30 s of the signal")
+    # no worker is left behind in the process group
+    time.sleep(0.2)
+    with pytest.raises(ProcessLookupError):
+        os.killpg(proc.pid, 0)
+    return proc.returncode, err.decode(errors="replace")
+
+
+@needs_codec
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_during_encode_leaves_nothing(tmp_path, sig):
+    src = _long_clip(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = _start(["encode", src, "-o", out / "long.geoanim", "--step", "2"], tmp_path)
+    rc, err = _interrupt(proc, sig)
+    assert rc == 128 + sig, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert listing(out) == []
+
+
+@needs_codec
+def test_sigint_during_batch_leaves_nothing(tmp_path):
+    a = _long_clip(tmp_path, "a.bvh")
+    b = tmp_path / "b.bvh"
+    b.write_bytes(a.read_bytes())
+    out = tmp_path / "out"
+    proc = _start(["encode", a, b, "-o", out, "-j", "2", "--step", "2"], tmp_path)
+    rc, err = _interrupt(proc, signal.SIGINT)
+    assert rc == 130, err
+    assert "Traceback" not in err
+    assert [n for n in listing(out) if not n.endswith(".geoanim")] == []   # no temporary files
+    for n in listing(out):                                  # a finished output is complete
+        assert (out / n).read_bytes().startswith(b"GEOANIM\x00")
