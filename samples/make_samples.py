@@ -4,7 +4,9 @@
     python samples/make_samples.py [--out DIR]
 
 Writes ``walk.bvh`` and (when :func:`geoanim.gltf.write_gltf` is available)
-``walk.glb`` into DIR (default: this folder).
+``walk.glb`` into DIR (default: this folder).  ``walk.glb`` is the same clip
+written by ``write_gltf`` into a skinned model built here: the skeleton's
+nodes, a skin and a mesh of one box per bone, each rigidly bound to its joint.
 
 The clip: a procedural 22-joint humanoid in metres (Y up, facing +Z, T-pose rest,
 about 1.72 m tall) walking for 4 s at 60 fps (241 frames, 4 strides of 1 s)
@@ -143,6 +145,125 @@ def make_clip() -> Clip:
                 source_format="bvh", extra={"bvh_euler_deg": euler, "bvh_rotation_orders": orders})
 
 
+# ---------------------------------------------------------------------------
+# a skinned body for walk.glb: one box per bone, rigidly bound to the bone
+# ---------------------------------------------------------------------------
+
+BONE_HALF_WIDTH = {"Hips": 0.07, "Spine": 0.08, "Spine1": 0.09, "Chest": 0.09, "Neck": 0.035,
+                   "Head": 0.08, "LeftUpLeg": 0.06, "RightUpLeg": 0.06, "LeftLeg": 0.045,
+                   "RightLeg": 0.045, "LeftFoot": 0.04, "RightFoot": 0.04}
+DEFAULT_HALF_WIDTH = 0.03
+
+
+def _box(a, b, w):
+    """8 corners and 12 triangles (outward winding) of a box of half-width w around a->b."""
+    d = np.asarray(b, float) - np.asarray(a, float)
+    d = d / np.linalg.norm(d)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u = np.cross(d, ref)
+    u /= np.linalg.norm(u)
+    v = np.cross(d, u)
+    corners = []
+    for end in (a, b):
+        for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+            corners.append(np.asarray(end, float) + w * (su * u + sv * v))
+    quads = [(0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)]
+    tris = []
+    for q0, q1, q2, q3 in quads:
+        tris += [(q0, q1, q2), (q0, q2, q3)]
+    return np.array(corners), np.array(tris)
+
+
+def _glb(doc: dict, blob: bytes) -> bytes:
+    import json
+    import struct
+    js = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    blob += b"\0" * (-len(blob) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
+            + struct.pack("<II", len(blob), 0x004E4942) + blob)
+
+
+def base_model(clip: Clip) -> bytes:
+    """A GLB with the rest skeleton (one node per joint, named as the joints), a
+    skin and a mesh of boxes, each rigidly bound to one joint; no animation."""
+    sk = clip.skeleton
+    J = sk.joints
+    world = np.zeros((J, 3))
+    for j in range(J):
+        p = sk.parents[j]
+        world[j] = sk.offsets[j] + (world[p] if p >= 0 else 0.0)
+    positions, joints, indices = [], [], []
+    for j in range(J):
+        ends = [world[c] for c in sk.children(j)]
+        if sk.end_sites[j] is not None:
+            ends.append(world[j] + sk.end_sites[j])
+        for e in ends:
+            w = BONE_HALF_WIDTH.get(sk.names[j], DEFAULT_HALF_WIDTH)
+            corners, tris = _box(world[j], e, w)
+            indices.append(tris + sum(len(c) for c in positions))
+            positions.append(corners)
+            joints.append(np.full(len(corners), j))
+    pos = np.concatenate(positions).astype("<f4")
+    jnt = np.zeros((len(pos), 4), dtype=np.uint8)
+    jnt[:, 0] = np.concatenate(joints)
+    wgt = np.zeros((len(pos), 4), dtype="<f4")
+    wgt[:, 0] = 1.0
+    idx = np.concatenate(indices).astype("<u2").ravel()
+    ibm = np.zeros((J, 4, 4), dtype="<f4")
+    ibm[:] = np.eye(4)
+    ibm[:, 3, :3] = -world  # column-major: translation in the last column
+    chunks, views, accessors = [], [], []
+
+    def add(arr, target=None):
+        off = sum(len(c) for c in chunks)
+        data = arr.tobytes()
+        chunks.append(data + b"\0" * (-len(data) % 4))
+        view = {"buffer": 0, "byteOffset": off, "byteLength": len(data)}
+        if target:
+            view["target"] = target
+        views.append(view)
+        return len(views) - 1
+
+    accessors.append({"bufferView": add(pos, 34962), "componentType": 5126, "count": len(pos),
+                      "type": "VEC3", "min": [float(x) for x in pos.min(0)],
+                      "max": [float(x) for x in pos.max(0)]})
+    accessors.append({"bufferView": add(jnt, 34962), "componentType": 5121, "count": len(pos),
+                      "type": "VEC4"})
+    accessors.append({"bufferView": add(wgt, 34962), "componentType": 5126, "count": len(pos),
+                      "type": "VEC4"})
+    accessors.append({"bufferView": add(idx, 34963), "componentType": 5123, "count": len(idx),
+                      "type": "SCALAR"})
+    accessors.append({"bufferView": add(ibm), "componentType": 5126, "count": J, "type": "MAT4"})
+    nodes = []
+    for j in range(J):
+        node = {"name": sk.names[j], "translation": [float(x) for x in sk.offsets[j]]}
+        kids = sk.children(j)
+        if kids:
+            node["children"] = kids
+        nodes.append(node)
+    nodes.append({"name": "Body", "mesh": 0, "skin": 0})
+    roots = [j for j in range(J) if sk.parents[j] < 0]
+    doc = {
+        "asset": {"version": "2.0", "generator": "geoanim samples/make_samples.py"},
+        "scene": 0,
+        "scenes": [{"name": "walk", "nodes": roots + [J]}],
+        "nodes": nodes,
+        "skins": [{"name": "Armature", "joints": list(range(J)), "skeleton": roots[0],
+                   "inverseBindMatrices": 4}],
+        "meshes": [{"name": "Body", "primitives": [{
+            "attributes": {"POSITION": 0, "JOINTS_0": 1, "WEIGHTS_0": 2}, "indices": 3,
+            "material": 0}]}],
+        "materials": [{"name": "Skin", "pbrMetallicRoughness": {
+            "baseColorFactor": [0.8, 0.62, 0.5, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.8}}],
+        "accessors": accessors,
+        "bufferViews": views,
+        "buffers": [{"byteLength": sum(len(c) for c in chunks)}],
+    }
+    return _glb(doc, b"".join(chunks))
+
+
 def write_samples(out_dir: str) -> list:
     written = []
     bvh = write_bvh(make_clip())
@@ -155,9 +276,15 @@ def write_samples(out_dir: str) -> list:
     except ImportError:
         print("geoanim.gltf.write_gltf not available: walk.glb not written", file=sys.stderr)
         return written
-    # the GLB is what converting walk.bvh gives
+    # the GLB's animation is what converting walk.bvh gives, written into a
+    # skinned model of the same skeleton
+    import tempfile
     clip = read_bvh(bvh, path)
-    glb = write_gltf(clip, binary=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        base = os.path.join(tmp, "base.glb")
+        with open(base, "wb") as f:
+            f.write(base_model(clip))
+        glb = write_gltf(clip, binary=True, base=base)
     path = os.path.join(out_dir, "walk.glb")
     with open(path, "wb") as f:
         f.write(glb)

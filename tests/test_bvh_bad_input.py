@@ -4,9 +4,10 @@ one ``geoanim: error:`` line and no traceback."""
 
 import time
 
+import numpy as np
 import pytest
 
-from geoanim.bvh import MAX_JOINTS, read_bvh
+from geoanim.bvh import MAX_JOINTS, read_bvh, write_bvh
 from geoanim.errors import GeoanimError, set_quiet
 
 from conftest import run_cli
@@ -151,6 +152,40 @@ def test_huge_declared_frames_do_not_allocate():
     data = _sub(b"Frames: 2", b"Frames: 1000000000000")
     with pytest.raises(GeoanimError, match="holds 2 frames"):
         read_bvh(data, "big.bvh")
+
+
+def test_random_mutations_never_escape():
+    """Deterministic fuzz: 2000 random edits (deletions, insertions of BVH-ish
+    bytes, truncations, duplicated spans) of a good file either read (and then
+    write and read back) or raise GeoanimError with a one-line message."""
+    rng = np.random.default_rng(7)
+    alphabet = b"{} \n\t\r0123456789.-+eEnaiXYZpositionrtROOTJOINTEndSite:MOTIONFrames"
+    read = refused = 0
+    for _ in range(2000):
+        d = bytearray(GOOD)
+        for _ in range(int(rng.integers(1, 4))):
+            if not d:
+                break
+            op, k = int(rng.integers(0, 4)), int(rng.integers(0, len(d)))
+            if op == 0:
+                del d[k]
+            elif op == 1:
+                d[k:k] = alphabet[int(rng.integers(0, len(alphabet)))].to_bytes(1, "little")
+            elif op == 2:
+                del d[k:]
+            else:
+                m = int(rng.integers(0, len(d)))
+                d[k:k] = d[m:m + int(rng.integers(1, 20))]
+        try:
+            clip = read_bvh(bytes(d), "f.bvh")
+        except GeoanimError as e:
+            assert "\n" not in str(e)
+            refused += 1
+            continue
+        back = read_bvh(write_bvh(clip), "g.bvh")
+        assert back.frames == clip.frames and back.joints == clip.joints
+        read += 1
+    assert read > 20 and refused > 1000
 
 
 CLI_CASES = ["empty", "no-motion", "frames-text", "frame-time-zero", "fewer-numbers", "nan-value",

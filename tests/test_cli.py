@@ -408,3 +408,32 @@ def test_progress_waits_before_showing():
     p.advance()
     p.close()
     assert s.getvalue() == ""
+
+
+# ---------------------------------------------------------------------------
+# internal errors: exit 1, one line; the traceback only with --debug
+# ---------------------------------------------------------------------------
+
+def _broken_reader(*a, **k):
+    raise RuntimeError("simulated bug")
+
+
+@pytest.mark.parametrize("cmd", ["info", "encode", "decode", "eval"])
+def test_internal_error_one_line_exit_1(capsysbinary, monkeypatch, tmp_path, bvh_file, cmd):
+    import geoanim.formats
+    monkeypatch.setattr(geoanim.formats, "read_clip", _broken_reader)
+    if cmd in ("info", "eval"):
+        import geoanim.cli
+        monkeypatch.setattr(geoanim.cli, "_info_record", _broken_reader, raising=True)
+    extra = ["-o", tmp_path / "o.bvh"] if cmd in ("encode", "decode") else []
+    if cmd == "encode":
+        extra = ["-o", tmp_path / "o.geoanim"]
+    rc, out, err = run(capsysbinary, cmd, bvh_file, *extra)
+    assert rc == 1, err
+    line = one_error_line(err)
+    assert line.startswith("geoanim: internal error: ") and "simulated bug" in line
+    assert "--debug" in line
+    rc, out, err = run(capsysbinary, "--debug", cmd, bvh_file, *extra)
+    assert rc == 1
+    assert "Traceback" in err and "RuntimeError: simulated bug" in err
+    assert not (tmp_path / "o.bvh").exists() and not (tmp_path / "o.geoanim").exists()

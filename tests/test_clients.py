@@ -67,6 +67,20 @@ def yup_to_blender(p: np.ndarray) -> np.ndarray:
     return np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
 
 
+def blender_env(exe: str) -> dict:
+    """Environment for Blender.  Debian's Blender embeds the system libpython and
+    lets Python find its home from the first ``python3`` on PATH: run from a
+    virtualenv or pyenv, it would pick up *that* interpreter's standard library
+    (and not Debian's numpy, which its glTF importer needs).  So Blender's own
+    folder (``/usr/bin``, next to Debian's ``python3``) goes first on PATH, and
+    our Python's variables are dropped."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("PYTHONHOME", "PYTHONPATH", "VIRTUAL_ENV", "PYTHONSTARTUP")}
+    env["PATH"] = os.path.dirname(exe) + os.pathsep + env.get("PATH", "")
+    env["PYTHONNOUSERSITE"] = "1"
+    return env
+
+
 def run_blender(path, frames, tmp_path, scene_fps=None) -> dict:
     """Import ``path`` in headless Blender and dump world bone heads at Blender
     frame numbers ``frames`` (floats allowed).  One Blender process per call."""
@@ -77,8 +91,11 @@ def run_blender(path, frames, tmp_path, scene_fps=None) -> dict:
            "--frames", ",".join(repr(float(f)) for f in frames)]
     if scene_fps is not None:
         cmd += ["--scene-fps", str(int(scene_fps))]
-    p = subprocess.run(cmd, capture_output=True, timeout=300, env=dict(os.environ, PYTHONNOUSERSITE="1"))
+    p = subprocess.run(cmd, capture_output=True, timeout=300, env=blender_env(exe))
     log = (p.stdout + p.stderr).decode(errors="replace")
+    if p.returncode == 4:  # dump_pose.NO_NUMPY_EXIT
+        _missing("Blender's Python has no numpy, which its glTF importer needs "
+                 "(Debian: apt-get install python3-numpy)")
     if p.returncode != 0 or not out.exists():
         raise AssertionError(f"Blender failed on {path} (exit {p.returncode}):\n{log[-4000:]}")
     return json.loads(out.read_text())
@@ -395,3 +412,36 @@ def check_gltf_in_blender(path, clip, tmp_path, label=""):
     assert dev <= TOL_REL, (f"{path}: joint {names[j]!r} at frame {k[fi]} differs by {dev:.3g} x height "
                             f"(Blender {bpos[fi, j]}, geoanim {yup_to_blender(pos[fi, j])})")
     return dev, dump
+
+
+CESIUM = "khronos/CesiumMan/glTF-Binary/CesiumMan.glb"
+
+
+def _gltf_cases():
+    return [pytest.param("corpus", CESIUM, True, id="CesiumMan-into-base"),
+            pytest.param("corpus", CESIUM, False, id="CesiumMan-skeleton-only"),
+            pytest.param("sample", "walk.bvh", False, id="sample-walk-bvh-skeleton-only")]
+
+
+@pytest.mark.parametrize("kind,rel,with_base", _gltf_cases())
+def test_decoded_gltf_validator_and_blender(kind, rel, with_base, tmp_path):
+    """`geoanim decode` GLB (into the source model with --base, or skeleton-only):
+    the Khronos glTF-Validator reports 0 errors, and Blender's glTF importer
+    shows the clip's frame count and every joint where geoanim's FK puts it."""
+    pytest.importorskip("geoanim.codec")
+    import validator
+    src = corpus_dir("gltf") / rel if kind == "corpus" else _source(kind, rel)
+    container = _encode(src, tmp_path)
+    clip = _decoded(container)
+    out = tmp_path / "decoded.glb"
+    base = ["--base", src] if with_base else []
+    run_cli("decode", container, "-o", out, *base, check=True)
+    data = out.read_bytes()
+    report = validator.validate(data, out.name)
+    errs = validator.errors(report)
+    assert report["issues"]["numErrors"] == 0, f"glTF-Validator errors in {out.name}: {errs[:10]}"
+    doc = _gltf_json(data)
+    if with_base:   # the model is kept: mesh and skin still there
+        assert doc.get("meshes") and doc.get("skins"), "decode --base dropped the mesh or the skin"
+    blender_exe()
+    check_gltf_in_blender(out, clip, tmp_path, label=f"{rel} decoded to GLB" + (" (--base)" if with_base else ""))

@@ -75,7 +75,7 @@ def test_rotation_location_and_vv_metrics_by_hand():
         assert r["q_loc"] == pytest.approx(2 * S2 / 3)
         assert r["max_loc"] == pytest.approx(S2)
         assert r["q_loc_rel"] == pytest.approx(2 * S2 / 3 / 2.0)
-        assert r["q_hyb"] == pytest.approx(math.pi / 2 + E.HYBRID_LOC_WEIGHT * S2 / 3)
+        assert r["q_hyb"] == pytest.approx((math.pi / 2 + S2 / 3) / 2)
         # j1's vertex along y: (-1,0,0)+(-.5,0,0) vs (0,1,0)+(0,.5,0): |(-1.5,-1.5,0)|
         assert r["vv_max"] == pytest.approx(1.5 * S2)
         assert r["vv_max_rel"] == pytest.approx(1.5 * S2 / 2.0)
@@ -234,6 +234,12 @@ def test_fitted_geodesic_row():
 def test_bad_methods(bad):
     with pytest.raises(GeoanimError):
         E.evaluate_clip(moving_clip(), methods=[bad])
+
+
+def test_split_methods():
+    assert E.split_methods("slerp, geodesic:1,1,left,squad") == ["slerp", "geodesic:1,1,left", "squad"]
+    res = E.evaluate_clip(moving_clip(), steps=4, methods="step,slerp")
+    assert [r["method"] for r in res["results"]] == ["step", "slerp"]
 
 
 def test_parse_method_normalises():

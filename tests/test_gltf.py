@@ -269,6 +269,19 @@ def test_interpolation_test_all_animations():
             np.testing.assert_allclose(got[f, j], v, atol=1e-6)
         if interp in ("CUBICSPLINE", "STEP"):
             assert clip.fps >= DEFAULT_FPS  # the curve between keys is sampled densely
+        # written back into the model: that animation replaced (by name), the others kept
+        out = write_gltf(clip, base=str(path))
+        doc = _doc_bytes(out)
+        assert [a["name"] for a in doc["animations"]] == names
+        back = read_gltf(out, "w", animation=name)
+        assert back.frames == clip.frames
+        assert np.max(deg(back.rotations, clip.rotations)) < 1e-5
+        np.testing.assert_allclose(back.scales_or_ones(), clip.scales_or_ones(), atol=1e-6)
+        np.testing.assert_allclose(back.translations, clip.translations, atol=1e-6)
+        other = (i + 1) % len(names)
+        before, after = read_gltf(path.read_bytes(), "o", animation=other), read_gltf(out, "w", animation=other)
+        np.testing.assert_array_equal(before.rotations, after.rotations)
+        np.testing.assert_array_equal(before.scales_or_ones(), after.scales_or_ones())
 
 
 # ---------------------------------------------------------------------------
@@ -470,9 +483,10 @@ def test_normalized_integer_quaternions(ctype, div):
 
 def test_byte_minus_128_decodes_to_minus_one():
     times = np.array([0.0, 1.0])
-    ints = np.array([[-128, 0, 0, 0], [0, 0, 0, 127]])
+    ints = np.array([[-128, 0, 0, 127], [0, 0, 0, 127]])  # xyzw
     clip = read_gltf(_one_joint([(0, "rotation", times, ints, "STEP", 5120, True)]).glb(), "t")
-    assert np.max(deg(clip.rotations[0, 0], [0, 1, 0, 0])) < 1e-9
+    expect = np.array([1.0, -1.0, 0, 0]) / np.sqrt(2)  # wxyz of max(-128/127, -1) = -1
+    assert np.max(deg(clip.rotations[0, 0], expect)) < 1e-9
 
 
 def test_uniform_keys_detection_and_time_offset():
@@ -625,6 +639,20 @@ def test_skeleton_only_round_trip_and_layout(binary):
     assert deg(back.skeleton.rest_rotations, clip.skeleton.rest_rotations).max() < 1e-5
     r = validator.validate(data, "s.glb" if binary else "s.gltf")
     assert r["issues"]["numErrors"] == 0, validator.errors(r)
+
+
+def test_skeleton_only_keeps_joints_without_tracks():
+    clip = _synthetic_clip()
+    rot = clip.rotations.copy()
+    rot[:, 2] = clip.skeleton.rest_rotations[2]  # the hand does not move
+    clip = clip.copy_with(rotations=rot, animated_rotation=[True, True, False])
+    data = write_gltf(clip)
+    doc = _doc_bytes(data)
+    assert len(doc["animations"][0]["channels"]) == 3  # root rotation + translation, arm
+    back = read_gltf(data, "t")
+    assert back.skeleton.names == clip.skeleton.names  # kept through the skin
+    assert back.animated_rotation.tolist() == [True, True, False]
+    assert validator.validate(data, "k.glb")["issues"]["numErrors"] == 0
 
 
 def test_write_into_base_by_joint_name_appends_or_replaces(tmp_path):

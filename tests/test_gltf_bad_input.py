@@ -159,7 +159,7 @@ def test_accessor_without_view_huge_count_and_sparse_out_of_range():
     refuse(edited(huge), "count .* without data")
 
     def sparse(doc):
-        doc["accessors"][0]["sparse"] = {"count": 1, "indices": {"bufferView": 0, "componentType": 5125},
+        doc["accessors"][0]["sparse"] = {"count": 2, "indices": {"bufferView": 0, "componentType": 5125},
                                          "values": {"bufferView": 0}}
     refuse(edited(sparse), "sparse indices out of range")
 
@@ -226,6 +226,9 @@ def test_node_graph_problems():
     b.animation([(n - 1, "rotation", [0.0, 1.0], random_quats(2, 8), "LINEAR")])
     clip = read_gltf(b.glb(), "chain.glb")
     assert clip.joints == n
+    b.skin(list(range(n - 1, 0, -1)))  # a skin over the chain below the top node
+    clip = read_gltf(b.glb(), "chain.glb")
+    assert clip.joints == n - 1 and clip.skeleton.names[0] == "j1"
 
 
 def test_animation_without_skeleton_channels_and_no_animations():
@@ -249,8 +252,9 @@ def test_required_compression_extensions_are_refused(ext):
     refuse(edited(req), ext)
 
 
-def test_mutated_files_never_raise_anything_else():
-    """Byte-level truncations / flips and JSON-level type changes: read or GeoanimError."""
+def test_mutated_files_never_raise_anything_else(tmp_path):
+    """Byte-level truncations / flips and JSON-level type changes: read or GeoanimError
+    (also when the file is the base model of write_gltf)."""
     good = base_builder().glb()
     rng = np.random.default_rng(0)
     cases = [good[:k] for k in range(0, len(good), max(1, len(good) // 60))]
@@ -287,6 +291,42 @@ def test_mutated_files_never_raise_anything_else():
         except GeoanimError as e:
             assert "\n" not in str(e)
     assert 0 < read < len(cases)
+    from geoanim.gltf import write_gltf
+    clip = read_gltf(good, "good.glb")
+    base = tmp_path / "base.glb"
+    written = 0
+    for data in cases[::3]:
+        base.write_bytes(data)
+        try:
+            write_gltf(clip, base=str(base))
+            written += 1
+        except GeoanimError as e:
+            assert "\n" not in str(e)
+    assert written > 0
+
+
+def test_bad_base_models(tmp_path):
+    from geoanim.clip import Clip, Skeleton
+    from geoanim.gltf import write_gltf
+    sk = Skeleton(names=["hips", "spine"], parents=[-1, 0], offsets=[[0, 1, 0], [0, 0.5, 0]])
+    clip = Clip(skeleton=sk, fps=10, rotations=np.tile([1.0, 0, 0, 0], (3, 2, 1)),
+                translations=np.tile(sk.offsets, (3, 1, 1)))
+    with pytest.raises(GeoanimError, match="no such file"):
+        write_gltf(clip, base=str(tmp_path / "missing.glb"))
+    (tmp_path / "junk.glb").write_bytes(b"glTF\x02\x00\x00\x00")
+    with pytest.raises(GeoanimError, match="junk.glb: GLB header truncated"):
+        write_gltf(clip, base=str(tmp_path / "junk.glb"))
+
+    def req(doc):
+        doc["extensionsRequired"] = ["KHR_draco_mesh_compression"]
+    (tmp_path / "draco.glb").write_bytes(edited(req))
+    with pytest.raises(GeoanimError, match="KHR_draco_mesh_compression"):
+        write_gltf(clip, base=str(tmp_path / "draco.glb"))
+    (tmp_path / "ok.glb").write_bytes(edited(lambda d: None))
+    assert write_gltf(clip, base=str(tmp_path / "ok.glb"))[:4] == b"glTF"
+    nan = clip.copy_with(translations=np.full((3, 2, 3), np.nan))
+    with pytest.raises(GeoanimError, match="NaN"):
+        write_gltf(nan)
 
 
 # --- the validator's test files ----------------------------------------------------
@@ -333,14 +373,29 @@ def test_validator_test_files(path):
 
 
 def test_validator_test_files_through_the_cli():
+    """``geoanim info FILE``: status 0 or 2, exactly one ``geoanim: error:`` line, no traceback."""
     corpus_dir("odd/gltf-validator")
     if run_cli("info", "--help").returncode != 0:
         pytest.skip("geoanim info is not available")
-    for path in ODD:
+    # one file at a time for a few files (subprocesses are slow), then all at once
+    picks = [p for p in ODD if p.name in ("valid.gltf", "sampler_output_count_invalid.gltf",
+                                          "unresolved_channel_target.gltf")]
+    for path in picks:
         p = run_cli("info", path)
         err = p.stderr.decode(errors="replace")
-        assert p.returncode in (0, 2), (path.name, p.returncode, err)
+        assert p.returncode == (0 if EXPECTED[path.name] is None else 2), (path.name, err)
         assert "Traceback" not in err
         lines = [ln for ln in err.splitlines() if ln.startswith("geoanim: error: ")]
         assert len(lines) == (1 if p.returncode == 2 else 0), (path.name, err)
         assert all(ln.startswith("geoanim: ") for ln in err.splitlines()), (path.name, err)
+    p = run_cli("info", *ODD)
+    err = p.stderr.decode(errors="replace")
+    assert p.returncode in (0, 2) and "Traceback" not in err, err
+    assert all(ln.startswith("geoanim: ") for ln in err.splitlines()), err
+    for path in ODD:
+        n = sum(1 for ln in err.splitlines() if ln.startswith(f"geoanim: error: {path}: "))
+        refused = EXPECTED.get(path.name, "") is not None
+        if path.name == "empty_array.gltf":
+            assert n <= 1  # info describes a file without animations without reading a clip
+        else:
+            assert n == (1 if refused else 0), (path.name, err)

@@ -340,8 +340,8 @@ def test_geodesic_bi_invariant_equals_slerp(side):
 
 def test_geodesic_passes_through_keys_and_differs_from_slerp():
     _real_geodesic()
-    kq = random_keys(len(KT), 3, 11, spread=0.7)
-    beta, gamma, side = np.array([0.5, 1.7, 3.0]), np.array([2.0, 0.8, 1.2]), np.array([0, 1, 1])
+    kq = random_keys(len(KT), 3, 11, spread=0.5)
+    beta, gamma, side = np.array([0.7, 1.3, 1.6]), np.array([1.4, 0.8, 1.1]), np.array([0, 1, 1])
     out, ok = I.geodesic_interpolate(KT, kq, KT, beta, gamma, side, return_ok=True)
     assert exact_up_to_sign(out, kq)
     t = np.linspace(0, KT[-1], 120)

@@ -57,9 +57,8 @@ _VALUE = re.compile(rb"[^\s]+")
 _ANGLE_TOL_DEG = 1e-7
 _RAW_TOL_RAD = 1e-9
 _POS_TOL_REL = 1e-7
-# Number formats: 12 significant digits keep angles (even unwrapped to thousands of
-# degrees) within 1e-8 degree and
-# lengths within 1e-11 relative.
+# Number format: 12 significant digits keep angles (even unwrapped to thousands of
+# degrees) within 1e-8 degree and lengths within 1e-11 relative.
 _NUM = "%.12g"
 _MAX_INDENT = 64
 # A file without channels cannot prove its frame count: bound frames x joints.
@@ -103,7 +102,6 @@ class _Tokens:
         if t is None:
             raise FormatError(f"unexpected end of file: expected {what}", self.path)
         self.peeked = None
-        self.newline_before = self.data.count(b"\n", self.prev_end, t[1]) > 0
         self.prev_end = t[2]
         self.last_line = self._line_at(t[1])
         return t[0]
@@ -306,19 +304,33 @@ def _header_value(regex, data: bytes, pos: int, what: str, line: int, path):
     return v.group(), v.end(), line
 
 
+_NUMBER = rb"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf(?:inity)?)"
+_BAD_TOKEN = re.compile(rb"(?<!\S)(?!(?:" + _NUMBER + rb")(?!\S))\S+", re.I)
+
+
 def _motion_error(data: bytes, start: int, line0: int, path):
-    """Locate the first token of the MOTION data that is not a number (slow path)."""
-    pos = start
-    line = line0
-    for m in _VALUE.finditer(data, start):
-        tok = m.group()
-        try:
-            float(tok)
-            continue
-        except ValueError:
-            line += data.count(b"\n", pos, m.start())
-            raise FormatError(f"MOTION data: {_show(tok)} is not a number (line {line})", path) from None
-    raise FormatError("MOTION data could not be read as numbers", path)
+    """Locate the first token of the MOTION data that is not a number (error path;
+    one regex scan, linear in the size)."""
+    m = _BAD_TOKEN.search(data, start)
+    if m is None:
+        raise FormatError("MOTION data could not be read as numbers", path)
+    line = line0 + data.count(b"\n", start, m.start())
+    raise FormatError(f"MOTION data: {_show(m.group())} is not a number (line {line})", path)
+
+
+def _from_euler(order: str, deg: np.ndarray) -> np.ndarray:
+    """``quaternion.from_euler(order, deg)`` (intrinsic: ``R = R_a1 R_a2 R_a3``) as
+    the product of the three axis quaternions; vectorised NumPy, several times
+    faster than scipy on long clips.  deg (..., 3) -> (..., 4)."""
+    half = np.radians(np.asarray(deg, dtype=np.float64)) * 0.5
+    c, s = np.cos(half), np.sin(half)
+    q = None
+    for i, axis in enumerate(order):
+        qa = np.zeros(half.shape[:-1] + (4,))
+        qa[..., 0] = c[..., i]
+        qa[..., 1 + _AXES.index(axis)] = s[..., i]
+        q = qa if q is None else qm.mul(q, qa)
+    return q
 
 
 def read_bvh(data: bytes, path: str = "") -> Clip:
@@ -346,6 +358,9 @@ def read_bvh(data: bytes, path: str = "") -> Clip:
         For any malformed file, with a one-line message.
     """
     where = path or None
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+    data = bytes(data)
     if data.startswith(b"\xef\xbb\xbf"):
         data = data[3:]
     if not data.strip():
@@ -439,7 +454,7 @@ def read_bvh(data: bytes, path: str = "") -> Clip:
     rotations = np.empty((F, J, 4))
     for order in sorted(set(orders)):
         idx = [j for j in range(J) if orders[j] == order]
-        rotations[:, idx, :] = qm.from_euler(order, euler[:, idx, :]) if F else np.zeros((0, len(idx), 4))
+        rotations[:, idx, :] = _from_euler(order, euler[:, idx, :])
 
     skeleton = Skeleton(names=names, parents=np.array(parents, dtype=np.int64), offsets=offsets,
                         bvh_channels=list(chans), end_sites=end_sites)

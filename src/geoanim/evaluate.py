@@ -15,8 +15,8 @@ frames (frames that are not keys) unless a row says otherwise; see
     kinematics, file units, over in-between frames and all joints;
     ``q_loc_rel = q_loc / height`` (``Skeleton.height()``).
 ``q_hyb``
-    ``q_rot_deg · π/180 + q_loc_rel`` (radians plus skeleton heights): the
-    same balance as the fit's hybrid objective (:data:`HYBRID_LOC_WEIGHT`).
+    ``(q_rot_deg · π/180 + q_loc_rel) / 2`` (radians and skeleton heights): the
+    clip-level form of the fit's hybrid objective ``(rot + pos / height) / 2``.
 ``vv_max`` / ``vv_max_rel``
     ACL's virtual-vertex error: the largest world displacement of the points
     at local coordinates ``shell·e_x``, ``shell·e_y``, ``shell·e_z`` of every
@@ -44,8 +44,8 @@ from .errors import GeoanimError, warn
 from .kinematics import forward
 
 __all__ = ["evaluate_clip", "evaluate", "aggregate", "format_table", "format_aggregate",
-           "csv_rows", "plot", "parse_method", "default_methods", "METRICS",
-           "HYBRID_LOC_WEIGHT", "hybrid"]
+           "csv_rows", "plot", "parse_method", "split_methods", "default_methods", "METRICS",
+           "hybrid"]
 
 BASIC_METHODS = ("step", "linear", "slerp", "squad", "spline")
 
@@ -54,29 +54,18 @@ METRICS = ("q_rot_deg", "max_rot_deg", "q_loc", "max_loc", "q_loc_rel", "q_hyb",
 """Metric names of a result row, in table order (lower is better; for
 ``jerk_rel`` closer to 1 is better)."""
 
-HYBRID_LOC_WEIGHT = 1.0
-"""Weight of the relative position error in ``q_hyb = rot_rad + w · loc_rel``."""
-
 SHELL_FRACTION = 0.02
 """Default virtual-vertex distance, as a fraction of the skeleton height."""
 
 
 def hybrid(rot_rad, loc_rel):
-    """Hybrid error ``rot_rad + HYBRID_LOC_WEIGHT · loc_rel`` (radians + skeleton heights)."""
-    return rot_rad + HYBRID_LOC_WEIGHT * loc_rel
+    """Hybrid error ``(rot_rad + loc_rel) / 2`` (radians and skeleton heights).
 
-
-def _fit_hybrid():
-    """The fit's hybrid weight if ``geoanim.fit`` defines one, else ours."""
-    try:
-        from . import fit
-    except ImportError:
-        return HYBRID_LOC_WEIGHT
-    for name in ("HYBRID_LOC_WEIGHT", "HYBRID_WEIGHT"):
-        w = getattr(fit, name, None)
-        if isinstance(w, (int, float)):
-            return float(w)
-    return HYBRID_LOC_WEIGHT
+    The clip-level form of the fit's hybrid objective, ``(rot + pos / height) / 2``
+    (:mod:`geoanim.fit`): here ``rot_rad`` is ``q_rot_deg`` in radians and
+    ``loc_rel`` is ``q_loc_rel``.
+    """
+    return 0.5 * (rot_rad + loc_rel)
 
 
 # ---------------------------------------------------------------------------
@@ -123,6 +112,25 @@ def parse_method(name: str) -> dict:
                     "beta": b, "gamma": g, "side": side}
     known = ", ".join(default_methods() + ["geodesic:BETA,GAMMA,SIDE"])
     raise GeoanimError(f"unknown method {s!r} (known: {known})")
+
+
+def split_methods(text: str) -> list:
+    """Method names from a comma-separated string, keeping ``geodesic:B,G,S`` whole.
+
+    ``"slerp,geodesic:1,1,left,squad"`` -> ``["slerp", "geodesic:1,1,left", "squad"]``.
+    """
+    out, parts = [], [p.strip() for p in str(text).split(",")]
+    i = 0
+    while i < len(parts):
+        p = parts[i]
+        if ":" in p:
+            out.append(",".join(parts[i:i + 3]))
+            i += 3
+        else:
+            if p:
+                out.append(p)
+            i += 1
+    return out
 
 
 def _euler_channels(clip):
@@ -179,7 +187,7 @@ def _f(x):
     return x if math.isfinite(x) else None
 
 
-def _row_metrics(src: _Source, rot_hat, tra_hat, sca_hat, frames_mask, hyb_w):
+def _row_metrics(src: _Source, rot_hat, tra_hat, sca_hat, frames_mask):
     """Metric dict of one reconstruction against the source."""
     clip = src.clip
     rot_err = np.degrees(qm.angle(clip.rotations, rot_hat))             # (F, J)
@@ -198,9 +206,7 @@ def _row_metrics(src: _Source, rot_hat, tra_hat, sca_hat, frames_mask, hyb_w):
     out["max_loc"] = _f(l.max()) if l.size else None
     out["q_loc_rel"] = _f(out["q_loc"] / src.height) if out["q_loc"] is not None else None
     if out["q_rot_deg"] is not None and out["q_loc_rel"] is not None:
-        out["q_hyb"] = _f(math.radians(out["q_rot_deg"]) + hyb_w * out["q_loc_rel"])
-    elif out["q_loc_rel"] is not None:
-        out["q_hyb"] = _f(hyb_w * out["q_loc_rel"])
+        out["q_hyb"] = _f(hybrid(math.radians(out["q_rot_deg"]), out["q_loc_rel"]))
     else:
         out["q_hyb"] = None
     v = vv_err[fm]
@@ -264,12 +270,13 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
     clip : Clip
     steps : iterable of int
         Key steps (every ``step``-th frame plus the last, see
-        :func:`geoanim.interpolation.keyframe_indices`).  Ignored when ``rate``
-        is given.
+        :func:`geoanim.interpolation.keyframe_indices`); ``None``: (2, 4, 8).
+        Ignored when ``rate`` is given.
     rate : float, optional
         Key rate in ``(0, 1]`` (fraction of frames kept); replaces ``steps``.
     methods : list of str, optional
-        Method names (see :func:`parse_method`); default :func:`default_methods`.
+        Method names (see :func:`parse_method`; a comma-separated string is
+        split by :func:`split_methods`); default :func:`default_methods`.
     objective : str
         Objective of the per-bone metric fit (``geoanim.fit.fit_clip``).
     shell : float, optional
@@ -297,7 +304,15 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
     Metrics with nothing to average (e.g. no in-between frame) are ``None``.
     """
     F, J = clip.frames, clip.joints
-    specs = [parse_method(m) for m in (methods if methods is not None else default_methods())]
+    if methods is None:
+        methods = default_methods()
+    elif isinstance(methods, str):
+        methods = split_methods(methods)
+    if steps is None:
+        steps = (2, 4, 8)
+    elif isinstance(steps, (int, np.integer)):
+        steps = (int(steps),)
+    specs = [parse_method(m) for m in methods]
     seen, uniq = set(), []
     for s in specs:
         if s["name"] not in seen:
@@ -306,7 +321,6 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
     specs = uniq
     settings = _key_settings(F, steps, rate, key_sets)
     src = _Source(clip, shell)
-    hyb_w = _fit_hybrid()
     times = clip.times
     euler, orders = _euler_channels(clip)
     res = Evaluation(
@@ -347,7 +361,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                 extra["log_fallbacks"] = ok
                 extra["sides"] = {"left": int(np.count_nonzero(sd == 0)),
                                   "right": int(np.count_nonzero(sd == 1))}
-            m, pf, pj = _row_metrics(src, rot, tra, sca, inb, hyb_w)
+            m, pf, pj = _row_metrics(src, rot, tra, sca, inb)
             row = {"method": name, "keyset": st["keyset"], "step": st["step"], "rate": st["rate"],
                    "keys": int(len(ki)), "inbetween": int(np.count_nonzero(inb))}
             row.update(m)
@@ -358,7 +372,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
             if progress is not None:
                 progress(done, total)
     if against:
-        row, pf, pj = _container_row(clip, src, against, hyb_w)
+        row, pf, pj = _container_row(clip, src, against)
         res["results"].append(row)
         res.series[("container", row["keyset"])] = {"per_frame_rot_deg": pf, "per_joint_rot_deg": pj}
         done += 1
@@ -416,7 +430,7 @@ def _container_keys(dec, frames, fps):
     return None
 
 
-def _container_row(clip, src, path, hyb_w):
+def _container_row(clip, src, path):
     from .fileio import read_bytes
     from .codec import decode_bytes
     data = read_bytes(path)
@@ -437,7 +451,7 @@ def _container_row(clip, src, path, hyb_w):
     sca = dec.scales
     if clip.scales is not None and sca is None:
         sca = np.ones(clip.translations.shape)
-    m, pf, pj = _row_metrics(src, dec.rotations, dec.translations, sca, fm, hyb_w)
+    m, pf, pj = _row_metrics(src, dec.rotations, dec.translations, sca, fm)
     step = None
     if ki is not None and len(ki) > 2:
         d = np.diff(ki[:-1]) if len(ki) > 2 else np.diff(ki)

@@ -46,6 +46,7 @@ See ``docs/geodesic.md`` for the mathematics, the method and its accuracy.
 from __future__ import annotations
 
 import numpy as np
+from scipy import special
 
 from .errors import GeoanimError
 
@@ -178,6 +179,157 @@ def _exp_sym(ux, uy, uz, I1, I2, I3, c):
     return _qmul(a, b)
 
 
+_AX = np.arange(3)
+
+
+def _ell_H(x, m, m1, kap, aa, bb):
+    """∫_0^x κ / (1 + κ sqrt(1 - m sin²θ)) dθ for x in [0, π/2] (Carlson form).
+
+    aa = 1 - κ², bb = κ² m (both > 0).
+    """
+    sx = np.sin(x)
+    cx = np.cos(x)
+    c2 = cx * cx
+    s2 = sx * sx
+    d2 = c2 + m1 * s2
+    rf = special.elliprf(c2, d2, 1.0)
+    rj = special.elliprj(c2, d2, 1.0, 1.0 + (bb / aa) * s2)
+    t1 = np.arctan2(np.sqrt(aa + bb) * sx, np.sqrt(aa) * cx) / np.sqrt(aa * (aa + bb))
+    return kap * t1 - (kap * kap / aa) * sx * rf + (bb / (3.0 * aa * aa)) * (s2 * sx) * rj
+
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(32)
+
+
+def _gl_H(x, m, kap):
+    """Same integral as :func:`_ell_H` by 32-point Gauss-Legendre (for 1 - κ² small,
+    where the Carlson form cancels; then m is small and the integrand smooth)."""
+    th = (0.5 * x)[:, None] * (1.0 + _GL_X)[None, :]
+    s = np.sin(th)
+    h = kap[:, None] / (1.0 + kap[:, None] * np.sqrt(1.0 - m[:, None] * s * s))
+    return 0.5 * x * (h @ _GL_W)
+
+
+_AA_SMALL = 1e-4
+
+
+def _H_any(x, m, m1, kap, aa, bb):
+    small = aa < _AA_SMALL
+    out = _ell_H(x, m, m1, kap, np.where(small, 1.0, aa), bb)
+    if np.any(small):
+        j = np.nonzero(small)[0]
+        out[j] = _gl_H(x[j], m[j], kap[j])
+    return out
+
+
+def _ell_Hfull(phi, m, m1, kap, aa, bb, Hhalf):
+    k = np.round(phi / np.pi)
+    r = phi - k * np.pi
+    return 2.0 * k * Hhalf + np.sign(r) * _H_any(np.abs(r), m, m1, kap, aa, bb)
+
+
+def _exp_ell(ux, uy, uz, I1, I2, I3):
+    """Exact solution (Jacobi elliptic functions) for three distinct inertias.
+
+    Returns quaternion components and a mask of elements where the elliptic
+    form is ill-conditioned (caller falls back to a numerical integrator).
+    """
+    n = ux.shape[0]
+    I = np.stack([I1, I2, I3], axis=1)
+    W = np.stack([ux, uy, uz], axis=1)
+    order = np.argsort(I, axis=1, kind="stable")
+    r = np.arange(n)
+    i_lo, i_mid, i_hi = order[:, 0], order[:, 1], order[:, 2]
+    J = I[r[:, None], order]
+    Ws = W[r[:, None], order]
+    Jl, Jm, Jh = J[:, 0], J[:, 1], J[:, 2]
+    T = J * Ws * Ws                      # I_i Ω_i²
+    twoE = T[:, 0] + T[:, 1] + T[:, 2]
+    M2 = (J[:, 0] * T[:, 0] + J[:, 1] * T[:, 1] + J[:, 2] * T[:, 2])
+    G = np.sqrt(M2)
+    Db = T[:, 0] * (Jl - Jm) + T[:, 2] * (Jh - Jm)      # M² - 2E I_mid
+    high = Db >= 0
+    # regime axis c, other extreme a
+    ia = np.where(high, i_lo, i_hi)
+    ic = np.where(high, i_hi, i_lo)
+    ib = i_mid
+    Ia = np.where(high, Jl, Jh)
+    Ic = np.where(high, Jh, Jl)
+    Ib = Jm
+    Wa = W[r, ia]
+    Wb = W[r, ib]
+    Wc = W[r, ic]
+    Ta = Ia * Wa * Wa
+    Tb = Ib * Wb * Wb
+    Tc = Ic * Wc * Wc
+    # |2E I_c - M²| and |M² - 2E I_a| as sums of non-negative terms
+    Dc = np.abs(Ta * (Ic - Ia) + Tb * (Ic - Ib))
+    Da = np.abs(Tb * (Ib - Ia) + Tc * (Ic - Ia))
+    dca = np.abs(Ic - Ia)
+    dcb = np.abs(Ic - Ib)
+    dba = np.abs(Ib - Ia)
+    absDb = np.abs(Db)
+    Gs = np.where(G > 0, G, 1.0)
+    Das = np.where(Da > 0, Da, 1.0)
+    m = dba * Dc / (dcb * Das)
+    m1 = dca * absDb / (dcb * Das)
+    m = np.minimum(m, 1.0)
+    Ac = np.sqrt(Da / (Ic * dca))
+    s = np.where(Wc < 0, -1.0, 1.0)
+    chi = np.where((ib - ia) % 3 == 1, 1.0, -1.0)
+    sgn_cb = np.where(Ic > Ib, 1.0, -1.0)
+    nu = chi * s * sgn_cb * np.sqrt(dcb * Da / (Ia * Ib * Ic))
+    Aa = np.sqrt(Dc / (Ia * dca))
+    Ab = np.sqrt(Dc / (Ib * dcb))
+    phi0 = np.arctan2(Wb * np.sqrt(Ib * dcb), Wa * np.sqrt(Ia * dca))
+    bad = (m1 < 1e-12) | (G == 0)
+    ms = np.where(bad, 0.5, m)
+    m1s = np.where(bad, 0.5, m1)
+    u0 = special.ellipkinc(phi0, ms)
+    u1 = u0 + nu
+    sn, cn, dn, phi1 = special.ellipj(u1, ms)
+    # body momentum at time 1
+    Ma = Ia * Aa * cn
+    Mb = Ib * Ab * sn
+    Mc = s * Ic * Ac * dn
+    # rotation angle about s e_c
+    kap = np.minimum(Ic * Ac / Gs, 1.0)
+    aa = Ia * Dc / (Gs * Gs * dca)
+    bb = kap * kap * ms
+    Hhalf = _H_any(np.full(n, 0.5 * np.pi), ms, m1s, kap, aa, bb)
+    Jint = (_ell_Hfull(phi1, ms, m1s, kap, aa, bb, Hhalf)
+            - _ell_Hfull(phi0, ms, m1s, kap, aa, bb, Hhalf))
+    nus = np.where(nu == 0, 1.0, nu)
+    psi = twoE / Gs - (twoE / Gs - Gs / Ic) * Jint / nus
+    # scatter M(1) back to x, y, z
+    M1 = np.empty((n, 3))
+    M1[r, ia] = Ma
+    M1[r, ib] = Mb
+    M1[r, ic] = Mc
+    M0 = I * W
+    e = np.zeros((n, 3))
+    e[r, ic] = s
+    # B(u) = minimal rotation from e to u (unit): (1 + e·u, e × u) normalised
+    def B(Mv):
+        ux_, uy_, uz_ = Mv[:, 0] / Gs, Mv[:, 1] / Gs, Mv[:, 2] / Gs
+        w = 1.0 + e[:, 0] * ux_ + e[:, 1] * uy_ + e[:, 2] * uz_
+        x = e[:, 1] * uz_ - e[:, 2] * uy_
+        y = e[:, 2] * ux_ - e[:, 0] * uz_
+        z = e[:, 0] * uy_ - e[:, 1] * ux_
+        nn = np.sqrt(w * w + x * x + y * y + z * z)
+        return (w / nn, x / nn, y / nn, z / nn)
+    B0 = B(M0)
+    B1 = B(M1)
+    ch = np.cos(0.5 * psi)
+    shh = np.sin(0.5 * psi)
+    Z = (ch, shh * e[:, 0], shh * e[:, 1], shh * e[:, 2])
+    q = _qmul(_qmul(B0, Z), _qconj(B1))
+    ident = G == 0
+    q = (np.where(ident, 1.0, q[0]),) + tuple(np.where(ident, 0.0, c) for c in q[1:])
+    bad &= ~ident
+    return q, bad
+
+
 def _euler_rhs(wx, wy, wz, a1, a2, a3):
     return a1 * wy * wz, a2 * wz * wx, a3 * wx * wy
 
@@ -214,7 +366,7 @@ def _exp_rk(ux, uy, uz, I1, I2, I3, nsteps):
     return q
 
 
-def _exp_id(ux, uy, uz, I1, I2, I3, nsteps=None):
+def _exp_id(ux, uy, uz, I1, I2, I3):
     """End point at time 1 of the left-invariant geodesic from the identity.
 
     1-D component arrays; returns quaternion components (w, x, y, z).
@@ -234,14 +386,17 @@ def _exp_id(ux, uy, uz, I1, I2, I3, nsteps=None):
     gen = ~sym
     if np.any(gen):
         idx = np.nonzero(gen)[0]
-        if nsteps is None:
-            nsteps = _steps(ux, uy, uz, I1, I2, I3)
-        ns = nsteps[idx]
-        for N in np.unique(ns):
-            j = idx[ns == N]
-            r = _exp_rk(ux[j], uy[j], uz[j], I1[j], I2[j], I3[j], int(N))
-            for k in range(4):
-                out[k][j] = r[k]
+        r, bad = _exp_ell(ux[idx], uy[idx], uz[idx], I1[idx], I2[idx], I3[idx])
+        for k in range(4):
+            out[k][idx] = r[k]
+        if np.any(bad):
+            idx = idx[bad]
+            ns = _steps(ux[idx], uy[idx], uz[idx], I1[idx], I2[idx], I3[idx])
+            for N in np.unique(ns):
+                j = idx[ns == N]
+                r = _exp_rk(ux[j], uy[j], uz[j], I1[j], I2[j], I3[j], int(N))
+                for k in range(4):
+                    out[k][j] = r[k]
     return tuple(out)
 
 
@@ -250,7 +405,7 @@ def _steps(ux, uy, uz, I1, I2, I3):
     imax = np.maximum(np.maximum(I1, I2), I3)
     imin = np.minimum(np.minimum(I1, I2), I3)
     rate = np.sqrt(ux * ux + uy * uy + uz * uz) * np.sqrt(imax / imin)
-    n = np.maximum(8.0, np.ceil(rate * 60.0))
+    n = np.maximum(64.0, np.ceil(rate * 400.0))
     return (2.0 ** np.ceil(np.log2(n))).astype(np.int64)
 
 
@@ -274,81 +429,176 @@ def _solve3(J, r):
     return x, det
 
 
-def _residual(ux, uy, uz, I1, I2, I3, r, nsteps):
-    e = _exp_id(ux, uy, uz, I1, I2, I3, nsteps)
+def _residual(ux, uy, uz, I1, I2, I3, r):
+    e = _exp_id(ux, uy, uz, I1, I2, I3)
     return _qlog(*_qmul(_qconj(e), r))
 
 
-def _log_id(r, I1, I2, I3, tol=1e-12, max_iter=30):
-    """Shooting log from the identity: u with exp_id(u) = r.  Returns (u 3-tuple, ok)."""
-    n = r[0].shape[0]
-    w0 = _qlog(*r)
-    # second-order initial guess: Log exp(u) ≈ u + ½ I⁻¹((I u) × u)
-    ux, uy, uz = w0
-    mx, my, mz = I1 * ux, I2 * uy, I3 * uz
-    ux = ux - 0.5 * (my * uz - mz * uy) / I1
-    uy = uy - 0.5 * (mz * ux - mx * uz) / I2
-    uz = uz - 0.5 * (mx * uy - my * ux) / I3
-    nsteps = _steps(ux, uy, uz, I1, I2, I3) * 2
-    u = [ux.copy(), uy.copy(), uz.copy()]
-    ok = np.zeros(n, dtype=bool)
-    act = np.arange(n)
-    res = _residual(u[0], u[1], u[2], I1, I2, I3, r, nsteps)
-    rn = np.sqrt(res[0] ** 2 + res[1] ** 2 + res[2] ** 2)
-    for it in range(max_iter):
-        done = rn[act] <= tol
-        ok[act[done]] = True
-        act = act[~done]
+def _norm3(f):
+    return np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+
+
+def _newton(r, I1, I2, I3, u, tol, max_iter, res=None):
+    """Damped Newton on F(u) = Log(exp_id(u)⁻¹ r) = 0 with a forward-difference
+    Jacobian of the exact exp.  Works on 1-D component arrays; returns
+    (u, residual norm)."""
+    u = [c.copy() for c in u]
+    if res is None:
+        res = _residual(u[0], u[1], u[2], I1, I2, I3, r)
+    res = [c.copy() for c in res]
+    rn = _norm3(res)
+    act = np.nonzero(rn > tol)[0]
+    for _it in range(max_iter):
         if act.size == 0:
             break
         a = act
         ua = [u[k][a] for k in range(3)]
         Ia = (I1[a], I2[a], I3[a])
         ra = tuple(r[k][a] for k in range(4))
-        na = nsteps[a]
         f0 = tuple(res[k][a] for k in range(3))
-        hstep = 1e-7 * np.maximum(1.0, np.sqrt(ua[0] ** 2 + ua[1] ** 2 + ua[2] ** 2))
+        rn0 = rn[a]
+        hstep = 1e-7 * np.maximum(1.0, _norm3(ua))
         cols = []
         for j in range(3):
             up = list(ua)
             up[j] = up[j] + hstep
-            fj = _residual(up[0], up[1], up[2], *Ia, ra, na)
+            fj = _residual(up[0], up[1], up[2], *Ia, ra)
             cols.append(tuple((fj[k] - f0[k]) / hstep for k in range(3)))
-        J = (cols[0][0], cols[1][0], cols[2][0],
-             cols[0][1], cols[1][1], cols[2][1],
-             cols[0][2], cols[1][2], cols[2][2])
-        d, det = _solve3(J, f0)
+        Jm = (cols[0][0], cols[1][0], cols[2][0],
+              cols[0][1], cols[1][1], cols[2][1],
+              cols[0][2], cols[1][2], cols[2][2])
+        d, det = _solve3(Jm, f0)
+        # limit the step to 1 rad of velocity change per iteration
+        dn = _norm3(d)
+        sc = np.where(dn > 1.0, 1.0 / np.maximum(dn, 1e-300), 1.0)
+        d = tuple(c * sc for c in d)
         lam = np.ones(a.size)
-        rn0 = rn[a]
-        best = None
-        for _ls in range(8):
-            cand = [ua[k] - lam * d[k] for k in range(3)]
-            fc = _residual(cand[0], cand[1], cand[2], *Ia, ra, na)
-            rc = np.sqrt(fc[0] ** 2 + fc[1] ** 2 + fc[2] ** 2)
-            better = (rc < rn0) | (rc <= tol)
-            if best is None:
-                best = (cand, fc, rc, better.copy())
-            else:
-                for k in range(3):
-                    best[0][k] = np.where(best[3], best[0][k], cand[k])
-                bf = tuple(np.where(best[3], best[1][k], fc[k]) for k in range(3))
-                brc = np.where(best[3], best[2], rc)
-                best = (best[0], bf, brc, best[3] | better)
-            if np.all(best[3]):
+        pend = np.arange(a.size)          # positions in a still line-searching
+        newu = [c.copy() for c in ua]
+        newf = [c.copy() for c in f0]
+        newrn = rn0.copy()
+        moved = np.zeros(a.size, dtype=bool)
+        for _ls in range(6):
+            cand = [ua[k][pend] - lam[pend] * d[k][pend] for k in range(3)]
+            fc = _residual(cand[0], cand[1], cand[2], *(x[pend] for x in Ia),
+                           tuple(x[pend] for x in ra))
+            rc = _norm3(fc)
+            good = (rc < rn0[pend]) & np.isfinite(rc)
+            gp = pend[good]
+            for k in range(3):
+                newu[k][gp] = cand[k][good]
+                newf[k][gp] = fc[k][good]
+            newrn[gp] = rc[good]
+            moved[gp] = True
+            pend = pend[~good]
+            if pend.size == 0:
                 break
-            lam = np.where(best[3], lam, 0.5 * lam)
-        acc = best[3] & np.isfinite(best[2])
+            lam[pend] *= 0.25
         for k in range(3):
-            u[k][a] = np.where(acc, best[0][k], ua[k])
-            res[k][a] = np.where(acc, best[1][k], f0[k])
-        rn[a] = np.where(acc, best[2], rn0)
-        # elements that made no progress stop iterating
-        act = a[acc]
-    ok |= rn <= tol
-    bad = ~ok | ~np.isfinite(u[0]) | ~np.isfinite(u[1]) | ~np.isfinite(u[2])
+            u[k][a] = newu[k]
+            res[k][a] = newf[k]
+        rn[a] = newrn
+        act = a[moved & (newrn > tol)]
+    return u, res, rn
+
+
+def _sub(t, j):
+    return tuple(c[j] for c in t)
+
+
+def _energy3(u, I1, I2, I3):
+    return 0.5 * (I1 * u[0] * u[0] + I2 * u[1] * u[1] + I3 * u[2] * u[2])
+
+
+def _cont_target(r, w, I, u_start, K, tol, max_iter):
+    """Continuation in the target: solve exp_id(u) = Exp(s w), s = 1/K, ..., 1."""
+    u = u_start
+    for k in range(1, K + 1):
+        s = k / K
+        rs = r if k == K else _qexp(s * w[0], s * w[1], s * w[2])
+        u, res, rn = _newton(rs, *I, u, tol if k == K else 1e-8, max_iter)
+    return u, rn
+
+
+def _cont_metric(r, w, I, K, tol, max_iter):
+    """Continuation in the metric from the bi-invariant one: I(s) = I^s."""
+    L = tuple(np.log(c) for c in I)
+    u = w
+    for k in range(1, K + 1):
+        s = k / K
+        Is = tuple(np.exp(s * c) for c in L)
+        u, res, rn = _newton(r, *Is, u, tol if k == K else 1e-8, max_iter)
+    return u, rn
+
+
+def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
+    """Shooting log from the identity: u with exp_id(u) = r.  Returns (u 3-tuple, ok).
+
+    Candidates (each a damped Newton solve), in this fixed order: Newton from
+    the bi-invariant Log r; for elements that failed or whose energy exceeds
+    that of the one-parameter-subgroup path (an upper bound of the minimum),
+    continuation in the target (8 then 32 stages) and in the metric (4 then 16
+    stages), and for angles > 90° Newton from the long-way Log.  The converged
+    candidate of least energy wins (ties: first in that order).
+    """
+    I = (I1, I2, I3)
+    w0 = _qlog(*r)
+    Ebound = _energy3(w0, *I) * (1.0 + 1e-9)
+    u, res, rn = _newton(r, I1, I2, I3, w0, tol, max_iter)
+    u = list(u)
+    ok = rn <= tol
+    E = np.where(ok, _energy3(u, *I), np.inf)
+
+    def consider(j, uc, rnc):
+        okc = rnc <= tol
+        Ec = np.where(okc, _energy3(uc, *(c[j] for c in I)), np.inf)
+        take = okc & (Ec < E[j] * (1.0 - 1e-9))
+        jj = j[take]
+        for c in range(3):
+            u[c][jj] = uc[c][take]
+        E[jj] = Ec[take]
+        # keep the best residual for elements with nothing converged
+        nob = ~ok[j] & ~okc & (rnc < rn[j])
+        jn = j[nob]
+        for c in range(3):
+            u[c][jn] = uc[c][nob]
+        rn[jn] = rnc[nob]
+        ok[j[okc]] = True
+
+    # 1. continuation in the target for failures and suspicious energies
+    j = np.nonzero(~ok | (E > Ebound))[0]
+    for K in (8, 32):
+        if j.size == 0:
+            break
+        zero = np.zeros(j.size)
+        uc, rnc = _cont_target(_sub(r, j), _sub(w0, j), _sub(I, j), [zero, zero, zero], K, tol, max_iter)
+        consider(j, uc, rnc)
+        j = np.nonzero(~ok | (E > Ebound))[0]
+    # 2. continuation in the metric
+    for K in (4, 16):
+        j = np.nonzero(~ok)[0]
+        if j.size == 0:
+            break
+        uc, rnc = _cont_metric(_sub(r, j), _sub(w0, j), _sub(I, j), K, tol, max_iter)
+        consider(j, uc, rnc)
+    # 3. the long way round for large angles
+    th = _norm3(w0)
+    j = np.nonzero(th > 0.5 * np.pi)[0]
+    if j.size:
+        f = (th[j] - 2.0 * np.pi) / th[j]
+        wl = tuple(c[j] * f for c in w0)
+        uc, resc, rnc = _newton(_sub(r, j), *_sub(I, j), wl, tol, max_iter)
+        consider(j, uc, rnc)
+        jf = j[~ok[j]]
+        if jf.size:
+            f = (th[jf] - 2.0 * np.pi) / th[jf]
+            zero = np.zeros(jf.size)
+            uc, rnc = _cont_target(_sub(r, jf), tuple(c[jf] * f for c in w0), _sub(I, jf),
+                                   [zero, zero, zero], 16, tol, max_iter)
+            consider(jf, uc, rnc)
+    bad = ~ok & ~(np.isfinite(u[0]) & np.isfinite(u[1]) & np.isfinite(u[2]))
     for k in range(3):
-        u[k] = np.where(bad & ~np.isfinite(u[k]), w0[k], u[k])
-    ok &= ~bad
+        u[k] = np.where(bad, w0[k], u[k])
     return tuple(u), ok
 
 
@@ -414,7 +664,7 @@ def _exp_flat(p, v, b, g, s, shape):
     return out
 
 
-def log(p, q, beta, gamma, side, *, tol=1e-12, max_iter=30):
+def log(p, q, beta, gamma, side, *, tol=1e-11, max_iter=30):
     """Riemannian logarithm by shooting: initial velocity of the geodesic from
     ``p`` to ``q``.
 
@@ -485,7 +735,7 @@ def geodesic(p, q, beta, gamma, side, t):
     if t.ndim > 1:
         raise GeoanimError("t must be a scalar or a 1-D array")
     b, g, s, shape = _prep(p, beta, gamma, side, [q.shape[:-1]], "p, q, beta, gamma, side")
-    v, ok = _log_flat(p, q, b, g, s, shape, 1e-12, 30)
+    v, ok = _log_flat(p, q, b, g, s, shape, 1e-11, 30)
     v = v.reshape(shape + (3,))
     pb = np.broadcast_to(p, shape + (4,))
     if t.ndim == 0:

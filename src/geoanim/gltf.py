@@ -438,6 +438,35 @@ def _node_trs(node: dict, n: int, warnings: list):
     return t, r, s
 
 
+def _skin_tree(joints: list, parent, skin_index) -> tuple[set, int]:
+    """(nodes from the joints up to their lowest common ancestor, that ancestor).
+
+    O(nodes visited): every node is walked over once.  Joints in different trees
+    raise "no common root".
+    """
+    first = joints[0]
+    path0 = [first] + _ancestors(first, parent)
+    pos = {n: k for k, n in enumerate(path0)}  # position on the first joint's root path
+    join = dict(pos)                           # visited node -> where it meets path0
+    best = 0                                   # highest meeting position so far
+    for jn in joints[1:]:
+        walk = []
+        n = jn
+        while n >= 0 and n not in join:
+            walk.append(n)
+            n = int(parent[n])
+        if n < 0:
+            raise FormatError(f"skin {skin_index}: its joints have no common root "
+                              f"(joints {first} and {jn} lie in separate node trees)")
+        k = join[n]
+        best = max(best, k)
+        for w in walk:
+            join[w] = k
+    lca = path0[best]
+    members = {n for n, k in join.items() if k <= best and not (n in pos and pos[n] > best)}
+    return members, lca
+
+
 def _node_name(node: dict, n: int) -> str:
     nm = node.get("name")
     return nm if isinstance(nm, str) and nm.strip() else f"node{n}"
@@ -754,27 +783,13 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
             counts.append((sum(1 for n, *_ in channels if n in js), len(js), s, js))
         usable = [c for c in counts if c[1] > 0]
         if not usable:
-            raise FormatError("every skin has an empty joints list")
+            warnings.append("every skin has an empty joints list; reading the animated nodes instead")
+            skins = []
+    if skins:
         best = max(usable, key=lambda c: (c[0], -c[2]))
         skin_index, joints0 = best[2], best[3]
         # the joints plus the nodes between them and their lowest common ancestor
-        chains = {n: [n] + _ancestors(n, parent) for n in joints0}
-        tops = {ch[-1] for ch in chains.values()}
-        if len(tops) > 1:
-            raise FormatError(f"skin {skin_index}: its joints have no common root "
-                              f"(they lie in {len(tops)} separate node trees)")
-        common = None
-        for ch in chains.values():
-            cs = set(ch)
-            common = cs if common is None else common & cs
-        first = next(iter(chains.values()))
-        lca = next(n for n in first if n in common)
-        members = set()
-        for ch in chains.values():
-            for n in ch:
-                members.add(n)
-                if n == lca:
-                    break
+        members, lca = _skin_tree(sorted(joints0), parent, skin_index)
         # an animated ancestor of the root moves the whole character: include it
         up = _ancestors(lca, parent)
         top_animated = [k for k, n in enumerate(up) if n in animated]
@@ -1039,6 +1054,14 @@ def write_gltf(clip: Clip, binary: bool = True, base: str | None = None) -> byte
     bytes
         Deterministic output (sorted JSON keys, no timestamps).
     """
+    if clip.frames < 1:
+        raise GeoanimError("cannot write glTF: the clip has no frames")
+    for what, arr in (("rotations", clip.rotations), ("translations", clip.translations),
+                      ("scales", clip.scales), ("rest offsets", clip.skeleton.offsets),
+                      ("rest rotations", clip.skeleton.rest_rotations),
+                      ("rest scales", clip.skeleton.rest_scales)):
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise GeoanimError(f"cannot write glTF: the clip's {what} contain NaN or infinite values")
     if base is None:
         return _write_skeleton(clip, binary)
     return _write_into_base(clip, binary, base)
@@ -1067,6 +1090,11 @@ def _write_skeleton(clip: Clip, binary: bool) -> bytes:
         "accessors": accessors,
         "bufferViews": blob.views,
     }
+    if len(roots) == 1:
+        # a skin lists every joint, so that reading the file back keeps the joints
+        # without tracks (a skin's joints need one common root)
+        doc["skins"] = [_obj_dict(pygltflib.Skin(joints=list(range(sk.joints)), skeleton=roots[0],
+                                                 name="geoanim"))]
     return _finish(doc, blob.data(), binary)
 
 
@@ -1087,43 +1115,47 @@ def _doc_extensions(doc: dict) -> set:
     return found
 
 
+def _seq(v) -> list:
+    return v if isinstance(v, list) else []
+
+
+def _dicts(v) -> list:
+    return [x for x in _seq(v) if isinstance(x, dict)]
+
+
 def _accessor_refs(doc: dict, skip_anim: int | None):
     """Yield (container, key) pairs holding accessor indices (core glTF + EXT_mesh_gpu_instancing)."""
-    for mesh in doc.get("meshes", []) or []:
-        for prim in (mesh.get("primitives", []) if isinstance(mesh, dict) else []):
-            if not isinstance(prim, dict):
-                continue
+    for mesh in _dicts(doc.get("meshes")):
+        for prim in _dicts(mesh.get("primitives")):
             if isinstance(prim.get("attributes"), dict):
-                for k in prim["attributes"]:
+                for k in list(prim["attributes"]):
                     yield prim["attributes"], k
             if "indices" in prim:
                 yield prim, "indices"
-            for tg in prim.get("targets", []) or []:
-                if isinstance(tg, dict):
-                    for k in tg:
-                        yield tg, k
-    for skin in doc.get("skins", []) or []:
-        if isinstance(skin, dict) and "inverseBindMatrices" in skin:
+            for tg in _dicts(prim.get("targets")):
+                for k in list(tg):
+                    yield tg, k
+    for skin in _dicts(doc.get("skins")):
+        if "inverseBindMatrices" in skin:
             yield skin, "inverseBindMatrices"
-    for a, anim in enumerate(doc.get("animations", []) or []):
+    for a, anim in enumerate(_seq(doc.get("animations"))):
         if a == skip_anim or not isinstance(anim, dict):
             continue
-        for smp in anim.get("samplers", []) or []:
-            if isinstance(smp, dict):
-                for k in ("input", "output"):
-                    if k in smp:
-                        yield smp, k
-    for node in doc.get("nodes", []) or []:
-        inst = ((node.get("extensions") or {}).get("EXT_mesh_gpu_instancing")
-                if isinstance(node, dict) else None)
+        for smp in _dicts(anim.get("samplers")):
+            for k in ("input", "output"):
+                if k in smp:
+                    yield smp, k
+    for node in _dicts(doc.get("nodes")):
+        ext = node.get("extensions")
+        inst = ext.get("EXT_mesh_gpu_instancing") if isinstance(ext, dict) else None
         if isinstance(inst, dict) and isinstance(inst.get("attributes"), dict):
-            for k in inst["attributes"]:
+            for k in list(inst["attributes"]):
                 yield inst["attributes"], k
 
 
 def _view_refs(doc: dict):
     """Yield (container, key) pairs holding bufferView indices (core glTF)."""
-    for acc in doc.get("accessors", []):
+    for acc in _dicts(doc.get("accessors")):
         if "bufferView" in acc:
             yield acc, "bufferView"
         sp = acc.get("sparse")
@@ -1131,8 +1163,8 @@ def _view_refs(doc: dict):
             for part in ("indices", "values"):
                 if isinstance(sp.get(part), dict) and "bufferView" in sp[part]:
                     yield sp[part], "bufferView"
-    for img in doc.get("images", []) or []:
-        if isinstance(img, dict) and "bufferView" in img:
+    for img in _dicts(doc.get("images")):
+        if "bufferView" in img:
             yield img, "bufferView"
 
 
@@ -1175,19 +1207,40 @@ def _map_joints(clip: Clip, doc: dict, nodes: list, need) -> list:
     return out
 
 
+def _check_targets(clip: Clip, targets: list, need) -> None:
+    seen = {}
+    for j, n in enumerate(targets):
+        if n is None or not need[j]:
+            continue
+        if n in seen:
+            raise GeoanimError(f"joints {clip.skeleton.names[seen[n]]!r} and {clip.skeleton.names[j]!r} "
+                               f"both map to node {n} of the base model")
+        seen[n] = j
+
+
+def _time_offset(clip: Clip) -> float:
+    """The source's start time (``clip.extra["gltf_time_offset"]``), 0 when absent or invalid."""
+    v = clip.extra.get("gltf_time_offset", 0.0) if isinstance(clip.extra, dict) else 0.0
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return 0.0
+    return v if math.isfinite(v) and v >= 0 else 0.0
+
+
 def _write_into_base(clip: Clip, binary: bool, base: str) -> bytes:
     from .fileio import read_bytes
     base_data = read_bytes(base)
     warnings: list = []
     try:
-        try:
-            j, bin_chunk = _parse_container(base_data, warnings)
-        except GeoanimError as e:
-            raise e.with_path(base)
-        out = _merge(clip, j, bin_chunk, os.path.dirname(os.path.abspath(base)), binary, warnings, base)
+        j, bin_chunk = _parse_container(base_data, warnings)
+        return _merge(clip, j, bin_chunk, os.path.dirname(os.path.abspath(base)), binary, warnings, base)
+    except GeoanimError as e:
+        raise e.with_path(base)
+    except (RecursionError, MemoryError) as e:
+        raise FormatError(f"base model too large or deeply nested ({type(e).__name__})", base) from None
     finally:
         _flush(warnings, base)
-    return out
 
 
 def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
@@ -1197,6 +1250,9 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
     for n, node in enumerate(nodes):
         _dict(node, f"node {n}")
     anims = _list(doc, "animations", "glTF")
+    for key in ("accessors", "bufferViews", "images", "animations", "meshes", "skins"):
+        for i, obj in enumerate(_list(doc, key, "glTF")):
+            _dict(obj, f"{key}[{i}]")
 
     # which animation to replace
     target = None
@@ -1210,19 +1266,24 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
     rot, tra, sca = _needs_track(clip)
     need = rot | tra | sca
     targets = _map_joints(clip, doc, nodes, need)
+    _check_targets(clip, targets, need)
 
     # accessors used only by the replaced animation are dropped (when safe)
     exts = _doc_extensions(doc)
     safe = all(e.startswith(_SAFE_EXTENSION_PREFIXES) for e in exts)
     accessors = _list(doc, "accessors", "glTF")
+    nviews = len(_list(doc, "bufferViews", "glTF"))
+    for c, k in _accessor_refs(doc, target):
+        _int(c[k], f"accessor reference {k!r}", hi=len(accessors))
+    for c, k in _view_refs(doc):
+        _int(c[k], "bufferView reference", hi=nviews)
     drop = set()
     if target is not None and safe:
         old = set()
-        for smp in anims[target].get("samplers", []) or []:
-            if isinstance(smp, dict):
-                for k in ("input", "output"):
-                    if _is_int(smp.get(k)) and 0 <= smp[k] < len(accessors):
-                        old.add(smp[k])
+        for smp in _dicts(anims[target].get("samplers")):
+            for k in ("input", "output"):
+                if _is_int(smp.get(k)) and 0 <= smp[k] < len(accessors):
+                    old.add(smp[k])
         used = {c[k] for c, k in _accessor_refs(doc, target) if _is_int(c[k])}
         drop = old - used
     if drop:
@@ -1273,9 +1334,7 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
         del img["uri"]
 
     # the new animation
-    anim = _animation_data(clip, targets, blob, accessors,
-                           float(clip.extra.get("gltf_time_offset", 0.0) or 0.0)
-                           if isinstance(clip.extra, dict) else 0.0)
+    anim = _animation_data(clip, targets, blob, accessors, _time_offset(clip))
     for ch in anim["channels"]:
         node = nodes[ch["target"]["node"]]
         if "matrix" in node:

@@ -458,6 +458,16 @@ def register_geodesic_mode(name: str, fn) -> None:
     GEODESIC_MODES[str(name)] = fn
 
 
+# --- issue 10: the smooth mode lives in geoanim.smooth (imported lazily) ---
+def _smooth_mode(key_times, key_q, times, beta, gamma, side, **kw):
+    from .smooth import smooth_mode
+    return smooth_mode(key_times, key_q, times, beta, gamma, side, **kw)
+
+
+GEODESIC_MODES["smooth"] = _smooth_mode
+# --- end issue 10 ---
+
+
 _BASIC = {"step": _step, "linear": _linear, "slerp": _slerp, "squad": _squad, "spline": _spline}
 
 

@@ -57,8 +57,8 @@ from scipy.sparse.linalg import spsolve
 from . import quaternion as qm
 from .errors import GeoanimError
 
-__all__ = ["smooth_interpolate", "smooth_controls", "terminal_velocity", "exp_differential",
-           "hermite_basis", "MODE_NAME"]
+__all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "smooth_controls",
+           "terminal_velocity", "exp_differential", "hermite_basis", "MODE_NAME", "SCALE_GRID"]
 
 MODE_NAME = "smooth"
 FD_STEP = 1e-4
@@ -298,23 +298,80 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
 # the mode
 # ---------------------------------------------------------------------------
 
-def _evaluate(kq, X, V0, V1, seg, u, beta, gamma, side):
-    """Curve values (T, J, 4) at segment ``seg`` (T,), parameter ``u`` (T,)."""
-    from . import geodesic as gd
-    J = kq.shape[1]
-    out = kq[seg].copy()                                  # exact keys where u == 0
-    inner = (u > 0.0) & (u < 1.0)
-    if not np.any(inner):
+SCALE_GRID = np.arange(13) / 8.0
+"""Key-velocity scales the per-bone scale fit tries: 0, 1/8, ..., 3/2 (1 = the
+spline velocities).  A fitted scale is one of these, so it can be stored as
+the byte ``round(8 * scale)``."""
+
+
+class _Prepared:
+    """Segment data of one clip: keys, metric, chart data at scale 1."""
+
+    def __init__(self, kt, kq, beta, gamma, side, key_velocities=None):
+        self.kt, self.kq = kt, kq
+        K, J = kq.shape[:2]
+        self.beta, self.gamma, self.side = beta, gamma, side
+        X, V0, V1, _, ok = smooth_controls(kt, kq, beta, gamma, side, key_velocities=key_velocities)
+        good = np.all(ok, axis=0)                         # (J,)
+        if not np.all(good):
+            bad = ~good
+            one = np.ones(int(bad.sum()))
+            kv = None if key_velocities is None else key_velocities[:, bad]
+            X1, V01, V11, _, _ = smooth_controls(kt, kq[:, bad], one, one, side[bad],
+                                                 key_velocities=kv)
+            X[:, bad], V0[:, bad], V1[:, bad] = X1, V01, V11
+            self.beta = np.where(bad, 1.0, beta)
+            self.gamma = np.where(bad, 1.0, gamma)
+        self.X, self.V0, self.V1, self.good = X, V0, V1, good
+
+    def evaluate(self, seg, u, scale):
+        """Curve values (T, J, 4) at segments ``seg`` (T,), parameters ``u`` (T,),
+        key-velocity scale ``scale`` (J,)."""
+        from . import geodesic as gd
+        kq = self.kq
+        J = kq.shape[1]
+        out = kq[seg].copy()                              # exact keys where u == 0
+        inner = (u > 0.0) & (u < 1.0)
+        if not np.any(inner):
+            return out
+        ti = np.nonzero(inner)[0]
+        sg = seg[ti]
+        h10, h01, h11 = hermite_basis(u[ti])
+        sc = np.asarray(scale, dtype=np.float64)[None, :, None]
+        x = (h10[:, None, None] * sc * self.V0[sg] + h01[:, None, None] * self.X[sg]
+             + h11[:, None, None] * sc * self.V1[sg])
+        n = ti.shape[0]
+        out[ti] = gd.exp(kq[sg], x, np.broadcast_to(self.beta, (n, J)),
+                         np.broadcast_to(self.gamma, (n, J)), np.broadcast_to(self.side, (n, J)))
         return out
-    ti = np.nonzero(inner)[0]
-    sg = seg[ti]
-    h10, h01, h11 = hermite_basis(u[ti])
-    x = (h10[:, None, None] * V0[sg] + h01[:, None, None] * X[sg]
-         + h11[:, None, None] * V1[sg])
-    n = ti.shape[0]
-    out[ti] = gd.exp(kq[sg], x, np.broadcast_to(beta, (n, J)), np.broadcast_to(gamma, (n, J)),
-                     np.broadcast_to(side, (n, J)))
-    return out
+
+
+def _scale_array(scale, J):
+    try:
+        s = np.asarray(scale, dtype=np.float64)
+        s = np.broadcast_to(s, (J,)).copy()
+    except (TypeError, ValueError):
+        raise GeoanimError(f"key-velocity scale must be a number or {J} numbers") from None
+    if not np.all(np.isfinite(s)) or np.any(s < 0):
+        raise GeoanimError("key-velocity scale must be finite and >= 0")
+    return s
+
+
+def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None):
+    from .interpolation import _check_keys, segments, _metric_array, _align_next
+    kt, kq, t = _check_keys(key_times, key_q, times)
+    K, J = kq.shape[:2]
+    seg, u = segments(kt, t)
+    if K == 1:
+        return kt, kq, seg, u, None
+    if key_velocities is not None:
+        key_velocities = np.asarray(key_velocities, dtype=np.float64)
+        if key_velocities.shape != (K, J, 3) or not np.all(np.isfinite(key_velocities)):
+            raise GeoanimError(f"key velocities must be finite with shape ({K}, {J}, 3)")
+    b = _metric_array(beta, "beta", (J,))
+    g = _metric_array(gamma, "gamma", (J,))
+    sd = _side_bool(side, J)
+    return kt, kq, seg, u, _Prepared(kt, _align_next(kq), b, g, sd, key_velocities)
 
 
 def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
@@ -328,7 +385,8 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     times : (T,) query seconds, clamped to ``[key_times[0], key_times[-1]]``.
     beta, gamma : (J,) or scalars, ratios of ``Z = diag(1, beta, gamma)``, > 0.
     side : (J,) 0 = left-, 1 = right-invariant, or ``"left"`` / ``"right"``.
-    scale : key-velocity scale (1 for the curve of the module docstring).
+    scale : scalar or (J,) key-velocity scale, >= 0 (1 for the curve of the
+        module docstring; 0 stops at every key).  See :func:`fit_scale`.
     key_velocities : optional (K, J, 3) key velocities (rad/s, body for left,
         spatial for right) replacing the spline system (e.g. scipy
         RotationSpline's rates, with which ``beta = gamma = 1`` reproduces it).
@@ -338,41 +396,69 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     Returns
     -------
     (T, J, 4) unit quaternions, hemisphere-continuous along time, equal to the
-    keys (up to sign) at the key times, C¹ at inner keys.  With two keys and
-    ``beta = gamma = 1`` it is slerp.
+    keys (up to sign) at the key times, C¹ at inner keys.  With two keys,
+    ``beta = gamma = 1`` and scale 1 it is slerp.
     """
-    from .interpolation import _check_keys, segments, _finish, _metric_array, _align_next
-    kt, kq, t = _check_keys(key_times, key_q, times)
-    K, J = kq.shape[:2]
-    seg, u = segments(kt, t)
-    if K == 1:
+    from .interpolation import _finish
+    kt, kq, seg, u, prep = _prepare(key_times, key_q, times, beta, gamma, side, key_velocities)
+    J = kq.shape[1]
+    s = _scale_array(scale, J)
+    if prep is None:
         out = _finish(kq[seg].copy(), kq, seg, u)
         return (out, np.ones(J, dtype=bool)) if return_ok else out
-    try:
-        scale = float(scale)
-    except (TypeError, ValueError):
-        raise GeoanimError("tangent scale must be a number") from None
-    if not (np.isfinite(scale) and scale >= 0):
-        raise GeoanimError("tangent scale must be finite and >= 0")
-    if key_velocities is not None:
-        key_velocities = np.asarray(key_velocities, dtype=np.float64)
-        if key_velocities.shape != (K, J, 3) or not np.all(np.isfinite(key_velocities)):
-            raise GeoanimError(f"key velocities must be finite with shape ({K}, {J}, 3)")
-    b = _metric_array(beta, "beta", (J,))
-    g = _metric_array(gamma, "gamma", (J,))
-    sd = _side_bool(side, J)
-    a = _align_next(kq)
-    X, V0, V1, _, ok = smooth_controls(kt, a, b, g, sd, scale=scale, key_velocities=key_velocities)
-    good = np.all(ok, axis=0)                             # (J,)
-    if not np.all(good):
-        bad = ~good
-        one = np.ones(int(bad.sum()))
-        kv = None if key_velocities is None else key_velocities[:, bad]
-        X1, V01, V11, _, _ = smooth_controls(kt, a[:, bad], one, one, sd[bad], scale=scale,
-                                             key_velocities=kv)
-        X[:, bad], V0[:, bad], V1[:, bad] = X1, V01, V11
-        b = np.where(bad, 1.0, b)
-        g = np.where(bad, 1.0, g)
-    out = _evaluate(a, X, V0, V1, seg, u, b, g, sd)
-    out = _finish(out, kq, seg, u)
-    return (out, good) if return_ok else out
+    out = _finish(prep.evaluate(seg, u, s), kq, seg, u)
+    return (out, prep.good) if return_ok else out
+
+
+def fit_scale(key_times, key_q, times, target_q, beta, gamma, side, *, candidates=None,
+              objective=None, mask=None):
+    """Per-joint key-velocity scale minimising an error against the source.
+
+    Parameters
+    ----------
+    key_times, key_q, beta, gamma, side : as in :func:`smooth_interpolate`.
+    times : (T,) times of the source frames.
+    target_q : (T, J, 4) source rotations at ``times``.
+    candidates : 1-D scales to try (default :data:`SCALE_GRID`); 1 is always
+        tried, and wins ties.
+    objective : optional ``f(rot_hat (T, J, 4)) -> (J,)`` per-joint error to
+        minimise; default the mean local angle (radians) over ``mask``.
+    mask : (T,) bool, frames entering the default objective (default: all).
+
+    Returns
+    -------
+    scale : (J,) the chosen scale of every joint.
+    errors : (len(candidates), J) objective of every candidate (row order of
+        the sorted candidates, with 1 first).
+    candidates : the candidate scales in that row order.
+
+    By construction the chosen scale is never worse on the objective than
+    scale 1, joint by joint.  The chart data are computed once; each candidate
+    costs one metric exp per (time, joint).
+    """
+    from .interpolation import _finish
+    kt, kq, seg, u, prep = _prepare(key_times, key_q, times, beta, gamma, side)
+    J = kq.shape[1]
+    tq = np.asarray(target_q, dtype=np.float64)
+    if tq.shape != (seg.shape[0], J, 4):
+        raise GeoanimError(f"target rotations have shape {tq.shape}, expected ({seg.shape[0]}, {J}, 4)")
+    c = SCALE_GRID if candidates is None else np.asarray(candidates, dtype=np.float64).ravel()
+    c = np.concatenate([[1.0], np.sort(c[c != 1.0])])
+    _scale_array(c, c.shape[0])
+    if prep is None:
+        return np.ones(J), np.zeros((c.shape[0], J)), c
+    m = np.ones(seg.shape[0], dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    err = np.empty((c.shape[0], J))
+    for i, s in enumerate(c):
+        rot = _finish(prep.evaluate(seg, u, np.full(J, s)), kq, seg, u)
+        if objective is None:
+            err[i] = qm.angle(rot[m], tq[m]).mean(axis=0) if np.any(m) else 0.0
+        else:
+            err[i] = np.asarray(objective(rot), dtype=np.float64).reshape(J)
+    best = np.argmin(err, axis=0)                         # first minimum: 1 wins ties
+    return c[best], err, c
+
+
+def smooth_mode(key_times, key_q, times, beta, gamma, side, scale=1.0):
+    """Registry entry of :data:`geoanim.interpolation.GEODESIC_MODES` (``"smooth"``)."""
+    return smooth_interpolate(key_times, key_q, times, beta, gamma, side, scale=scale)

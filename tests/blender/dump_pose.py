@@ -27,6 +27,11 @@ Blender's files: the importer module's global name ``open`` is shadowed by a
 wrapper that drops ``'U'`` from the mode (text mode already uses universal
 newlines, so nothing else changes).
 
+Blender 3.4's glTF importer needs numpy in Blender's Python (Debian:
+``python3-numpy``) and uses ``np.bool``, which NumPy 1.24 (Debian 12's) no
+longer has: the alias is restored in this process before the import (again
+without touching Blender's files).
+
 Output JSON::
 
     {"blender": "3.4.1", "format": "bvh"|"gltf", "settings": {...},
@@ -89,7 +94,25 @@ def import_bvh(bpy, path):
     return dict(BVH_SETTINGS)
 
 
+NO_NUMPY_EXIT = 4  # exit status when Blender's Python lacks numpy (glTF import needs it)
+
+
+def _numpy_aliases():
+    """Blender 3.4's glTF mesh importer uses ``np.bool`` (gltf2_blender_mesh.py),
+    an alias NumPy 1.24 removed; Debian 12 ships NumPy 1.24.  Restore the alias
+    (it was exactly the builtin ``bool``) in the running process only."""
+    try:
+        import numpy
+    except ImportError:
+        print(f"dump_pose.py: Blender's Python ({sys.prefix}) has no numpy; "
+              "Debian: apt-get install python3-numpy", file=sys.stderr)
+        sys.exit(NO_NUMPY_EXIT)
+    if "bool" not in numpy.__dict__:
+        numpy.bool = bool
+
+
 def import_gltf(bpy, path):
+    _numpy_aliases()
     settings = dict(bone_heuristic="TEMPERANCE", guess_original_bind_pose=True)
     r = bpy.ops.import_scene.gltf(filepath=path, **settings)
     if "FINISHED" not in r:

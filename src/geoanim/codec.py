@@ -1,0 +1,296 @@
+"""Encode a clip into a ``.geoanim`` container and decode it at any frame rate.
+
+* :func:`encode_clip` selects uniform keyframes, quantizes them, fits a metric
+  per bone on the *quantized* keys (:mod:`geoanim.fit`), packs the container
+  (:mod:`geoanim.container`) and reports the errors of the decoded result.
+* :func:`decode_bytes` samples every bone's keyframe-to-keyframe geodesic of
+  its stored metric at ``k / fps`` (any ``fps > 0``) and returns a Clip
+  carrying the skeleton and writer hints of the source.
+* :func:`container_info` summarises a container (``geoanim info --json``).
+
+See ``docs/codec.md`` (behaviour, errors, speed) and ``docs/format.md`` (bytes).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from . import container as ct
+from . import interpolation as ip
+from . import quaternion as qm
+from .clip import Clip
+from .errors import GeoanimError
+from .fit import constant_tracks, fit_metrics, sample_rotations, sample_vectors
+
+__all__ = ["encode_clip", "decode_bytes", "decode_contents", "container_info", "clip_errors",
+           "DEFAULT_BITS"]
+
+DEFAULT_BITS = 16
+_SIDES = ("left", "right")
+
+
+def _parse_side(s) -> int:
+    if isinstance(s, str):
+        t = s.strip().lower()
+        if t in ("left", "l", "0"):
+            return 0
+        if t in ("right", "r", "1"):
+            return 1
+        raise GeoanimError(f"metric side {s!r} is not 'left' or 'right'")
+    if s in (0, 1):
+        return int(s)
+    raise GeoanimError(f"metric side {s!r} is not 'left' or 'right'")
+
+
+def _check_metric(metric):
+    try:
+        b, g, s = metric
+        b, g = float(b), float(g)
+    except (TypeError, ValueError):
+        raise GeoanimError("metric must be BETA,GAMMA,SIDE (e.g. 2,0.5,left)") from None
+    if not (math.isfinite(b) and math.isfinite(g) and b > 0 and g > 0):
+        raise GeoanimError("metric BETA and GAMMA must be finite and > 0")
+    return b, g, _parse_side(s)
+
+
+# ---------------------------------------------------------------------------
+# errors
+# ---------------------------------------------------------------------------
+
+def clip_errors(src: Clip, dec: Clip, frames=None) -> dict:
+    """Mean errors of ``dec`` against ``src`` (same frame grid) over ``frames``.
+
+    Returns ``q_rot_deg`` (mean local geodesic angle over frames and joints,
+    degrees), ``q_rot_deg_max``, ``q_loc`` (mean world joint position error,
+    file units), ``q_loc_max`` and ``q_loc_rel`` (``q_loc`` / skeleton height).
+    With no frames every figure is 0.
+    """
+    if frames is None:
+        frames = np.arange(src.frames)
+    frames = np.asarray(frames, dtype=np.int64)
+    if len(frames) == 0:
+        return {"q_rot_deg": 0.0, "q_rot_deg_max": 0.0, "q_loc": 0.0, "q_loc_max": 0.0,
+                "q_loc_rel": 0.0}
+    from .kinematics import forward
+    ang = np.degrees(qm.angle(dec.rotations[frames], src.rotations[frames]))
+    sk = src.skeleton
+    ps, _, _ = forward(sk.parents, src.rotations[frames], src.translations[frames],
+                       None if src.scales is None else src.scales[frames])
+    pd, _, _ = forward(sk.parents, dec.rotations[frames], dec.translations[frames],
+                       None if dec.scales is None else dec.scales[frames])
+    d = np.linalg.norm(pd - ps, axis=-1)
+    h = sk.height()
+    return {"q_rot_deg": float(ang.mean()), "q_rot_deg_max": float(ang.max()),
+            "q_loc": float(d.mean()), "q_loc_max": float(d.max()), "q_loc_rel": float(d.mean() / h)}
+
+
+# ---------------------------------------------------------------------------
+# encode
+# ---------------------------------------------------------------------------
+
+def _contents(clip: Clip, kf, bits, interp, objective) -> ct.Contents:
+    J = clip.joints
+    rc = constant_tracks(clip.rotations)
+    tc = constant_tracks(clip.translations)
+    rot = clip.rotations[kf].copy()
+    rot[:, rc] = clip.rotations[0, rc][None]
+    tr = clip.translations[kf].copy()
+    scales = scale_const = None
+    if clip.scales is not None:
+        scale_const = constant_tracks(clip.scales)
+        scales = clip.scales[kf].copy()
+    src = clip.source_format if clip.source_format in ct.SOURCE_CODES else ""
+    if clip.source_format == "geoanim":
+        src = str(clip.extra.get("geoanim_source_format", "")) if clip.extra else ""
+        src = src if src in ct.SOURCE_CODES else ""
+    return ct.Contents(
+        fps=float(clip.fps), frames=clip.frames, key_frames=np.asarray(kf, dtype=np.int64),
+        skeleton=clip.skeleton, animated_rotation=clip.animated_rotation,
+        animated_translation=clip.animated_translation, animated_scale=clip.animated_scale,
+        beta=np.ones(J), gamma=np.ones(J), side=np.zeros(J, dtype=np.int8),
+        rotations=rot, rot_const=rc, translations=tr, trans_const=tc, scales=scales,
+        scale_const=scale_const, bits=int(bits), interp=interp, objective=objective,
+        name=clip.name or "", source_format=src, extra=dict(clip.extra or {}))
+
+
+def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DEFAULT_BITS,
+                interp="geodesic", progress=None):
+    """Encode ``clip`` into ``.geoanim`` bytes.
+
+    Parameters
+    ----------
+    clip : the source :class:`~geoanim.clip.Clip`.
+    step, rate : keyframe selection (every ``step``-th frame, or the fraction
+        ``rate`` in (0, 1] of the frames; the last frame is always a key).
+        Default: step :data:`geoanim.interpolation.DEFAULT_STEP` (4).
+    objective : fit objective, ``rot``, ``pos`` or ``hybrid`` (default).
+    bits : rotation bits per stored smallest-three component, 8..16 or 32.
+    interp : interpolation mode (``geodesic`` = piecewise geodesic).
+    progress : optional ``callable(done, total)``.
+
+    Returns
+    -------
+    data : bytes of the container.
+    report : JSON-ready dict: ``bones``, ``frames``, ``keyframes``, ``bytes``,
+        ``raw_bytes`` (frames x joints x 40), ``fps``, ``seconds``,
+        ``objective``, ``bits``, ``step``, ``rate``, ``interp``,
+        ``compression``, ``geodesic`` and ``slerp`` (each ``q_rot_deg``,
+        ``q_rot_deg_max``, ``q_loc``, ``q_loc_max``, ``q_loc_rel``, measured on
+        the decoded container at the source's in-between frames),
+        ``translation_error_max`` / ``scale_error_max`` (decoded key values vs
+        source, file units), ``fit`` (objective means) and ``metrics`` (list
+        of ``{name, beta, gamma, side}``).
+    """
+    t0 = time.perf_counter()
+    if objective not in ("rot", "pos", "hybrid"):
+        raise GeoanimError(f"unknown objective {objective!r} (use rot, pos or hybrid)")
+    try:
+        bits = int(bits)
+    except (TypeError, ValueError):
+        raise GeoanimError(f"--bits must be an integer, got {bits!r}") from None
+    if bits not in ct.ROT_BITS:
+        raise GeoanimError(f"--bits must be 8 to 16 or 32, got {bits}")
+    if interp not in ct.INTERP_CODES or interp not in ip.GEODESIC_MODES:
+        raise GeoanimError(f"unknown interpolation mode {interp!r}")
+    if clip.joints < 1:
+        raise GeoanimError("the clip has no joints")
+    kf = ip.keyframe_indices(clip.frames, step=step, rate=rate)
+    c = _contents(clip, kf, bits, interp, objective)
+    dec = ct.roundtrip(c)          # exactly the keys every decoder reconstructs
+    fit = fit_metrics(clip, kf, dec.rotations, dec.translations, dec.scales, rot_const=c.rot_const,
+                      objective=objective, interp=interp, progress=progress)
+    c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
+    data = ct.pack(c)
+    # measure on the container itself, with the decoder
+    got = decode_bytes(data, "<encoded>", max_samples=1 << 62)
+    sl = decode_bytes(data, "<encoded>", metric=(1.0, 1.0, 0), max_samples=1 << 62)
+    inb = np.setdiff1d(np.arange(clip.frames), kf)
+    eg = clip_errors(clip, got, inb)
+    es = clip_errors(clip, sl, inb)
+    kt = ~c.trans_const
+    terr = float(np.max(np.abs(dec.translations[:, kt] - clip.translations[kf][:, kt]))) if kt.any() else 0.0
+    serr = 0.0
+    if clip.scales is not None and (~c.scale_const).any():
+        ks = ~c.scale_const
+        serr = float(np.max(np.abs(dec.scales[:, ks] - clip.scales[kf][:, ks])))
+    J = clip.joints
+    names = clip.skeleton.names
+    report = {
+        "bones": J, "frames": clip.frames, "keyframes": int(len(kf)), "bytes": len(data),
+        "raw_bytes": clip.frames * J * 40, "fps": float(clip.fps),
+        "duration_s": float(clip.duration), "objective": objective, "bits": bits,
+        "step": None if step is None and rate is not None else
+        (int(step) if step is not None else ip.DEFAULT_STEP),
+        "rate": None if rate is None else float(rate), "interp": interp,
+        "compression": c.stored_compression,
+        "geodesic": eg, "slerp": es,
+        "translation_error_max": terr, "scale_error_max": serr,
+        "rotation_error_bound_deg": math.degrees(ct.rotation_error_bound(bits)),
+        "fit": {"score": float(np.mean(fit.score)), "score_slerp": float(np.mean(fit.score_slerp)),
+                "bones_fitted": int(np.sum((fit.beta != 1.0) | (fit.gamma != 1.0))),
+                "bones_searched": int(np.sum(fit.searched)), "evaluations": int(fit.evaluations)},
+        "metrics": [{"name": names[j], "beta": float(fit.beta[j]), "gamma": float(fit.gamma[j]),
+                     "side": _SIDES[int(fit.side[j])]} for j in range(J)],
+    }
+    report["seconds"] = time.perf_counter() - t0
+    return data, report
+
+
+# ---------------------------------------------------------------------------
+# decode
+# ---------------------------------------------------------------------------
+
+def _output_positions(frames: int, src_fps: float, fps: float) -> np.ndarray:
+    """Output sample positions in source frames: ``k * src_fps / fps`` for every
+    ``k`` with ``k / fps <= (frames - 1) / src_fps`` (1e-9 frame tolerance)."""
+    r = src_fps / fps
+    n = int(math.floor((frames - 1) / r + 1e-9)) + 1
+    x = np.arange(n, dtype=np.float64) * r
+    return np.minimum(x, frames - 1)
+
+
+def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=10 ** 8, force=False,
+                    path=None) -> Clip:
+    """Decode unpacked :class:`~geoanim.container.Contents` (see :func:`decode_bytes`)."""
+    if fps is None:
+        fps = c.fps
+    try:
+        fps = float(fps)
+    except (TypeError, ValueError):
+        raise GeoanimError(f"frame rate {fps!r} is not a number", path) from None
+    if not (math.isfinite(fps) and fps > 0):
+        raise GeoanimError(f"frame rate {fps!r} must be a positive number", path)
+    J = c.joints
+    n_est = (c.frames - 1) * fps / c.fps + 1
+    if not force and n_est * J > max_samples:
+        raise GeoanimError(f"decoding at {fps:g} fps gives {int(n_est)} frames x {J} joints,"
+                           f" more than {max_samples} samples (use --force)", path)
+    x = _output_positions(c.frames, c.fps, fps)
+    if metric is not None:
+        b, g, s = _check_metric(metric)
+        beta, gamma, side = np.full(J, b), np.full(J, g), np.full(J, s, dtype=np.int8)
+    else:
+        beta, gamma, side = c.beta, c.gamma, c.side
+    kf = c.key_frames
+    T = len(x)
+    rot = np.empty((T, J, 4))
+    const = np.asarray(c.rot_const, dtype=bool)
+    rot[:, const] = c.rotations[0, const][None]
+    keyed = np.nonzero(~const)[0]
+    if len(keyed):
+        rot[:, keyed] = sample_rotations(c.interp, kf, c.rotations[:, keyed], x,
+                                         beta[keyed], gamma[keyed], side[keyed])
+    tr = sample_vectors(kf, c.translations, x)
+    sc = sample_vectors(kf, c.scales, x) if c.scales is not None else None
+    extra = dict(c.extra)
+    return Clip(skeleton=c.skeleton, fps=fps, rotations=rot, translations=tr, scales=sc,
+                animated_rotation=c.animated_rotation, animated_translation=c.animated_translation,
+                animated_scale=c.animated_scale, name=c.name, source_format="geoanim", extra=extra)
+
+
+def decode_bytes(data: bytes, path=None, *, fps=None, metric=None, max_samples=10 ** 8,
+                 force=False) -> Clip:
+    """Decode a ``.geoanim`` container into a :class:`~geoanim.clip.Clip`.
+
+    Parameters
+    ----------
+    data : the container bytes.
+    path : file name for error messages.
+    fps : output frame rate (> 0, any value; default the source rate).  The
+        output has frames at ``k / fps`` for every ``k`` with
+        ``k / fps <= duration``; at the source rate these are the source frames.
+    metric : ``(beta, gamma, side)`` overriding every bone's stored metric
+        (side ``"left"``/``"right"`` or 0/1).
+    max_samples : refuse when output frames x joints exceeds this, unless ``force``.
+
+    Returns a Clip whose skeleton (names, parents, rest pose, BVH channels,
+    End Sites, glTF nodes), animated-track flags, name and ``extra`` are the
+    source's; ``source_format`` is ``"geoanim"``.  It passes through every
+    keyframe exactly.  Raises :class:`~geoanim.errors.GeoanimError` for a
+    malformed container or bad arguments.
+    """
+    c = ct.unpack(data, path)
+    try:
+        return decode_contents(c, fps=fps, metric=metric, max_samples=max_samples, force=force)
+    except GeoanimError as e:
+        raise e.with_path(path) if path else e
+
+
+def container_info(data: bytes, path=None) -> dict:
+    """Summary of a container, JSON-ready (``geoanim info X.geoanim --json``)."""
+    c = ct.unpack(data, path)
+    J = c.joints
+    K = c.keyframes
+    return {
+        "format": "geoanim", "version": f"{c.version[0]}.{c.version[1]}", "bytes": len(data),
+        "compression": c.stored_compression, "name": c.name, "source_format": c.source_format,
+        "joints": J, "frames": c.frames, "fps": c.fps, "source_fps": c.fps,
+        "duration_s": (c.frames - 1) / c.fps, "keyframes": K, "bits": c.bits,
+        "interp": c.interp, "objective": c.objective, "scales": c.scales is not None,
+        "bones": [{"name": c.skeleton.names[j], "beta": float(c.beta[j]),
+                   "gamma": float(c.gamma[j]), "side": _SIDES[int(c.side[j])],
+                   "keyframes": 1 if c.rot_const[j] else K} for j in range(J)],
+    }

@@ -1,0 +1,824 @@
+"""The ``.geoanim`` container: byte layout, quantization, validation.
+
+The format is specified in ``docs/format.md``; this module is its reference
+implementation.  :func:`pack` turns a :class:`Contents` into bytes and
+:func:`unpack` turns bytes back into a :class:`Contents` whose key arrays are
+exactly what every decoder reconstructs (the encoder fits its metrics on
+``unpack(pack(c))``, so decoder and encoder see the same numbers).
+
+Everything is little-endian.  A file is a fixed 32-byte header, a stored
+payload (optionally zlib- or xz-compressed) holding a sequence of tagged
+sections, and a CRC-32 of all preceding bytes.  Every length is checked
+against the bytes actually present before anything is allocated; any
+malformed file raises :class:`~geoanim.errors.FormatError`.
+
+Quantization (see ``docs/format.md`` for the formulas and error bounds):
+rotations by smallest-three with ``bits`` (8..16 or 32) bits per stored
+component; translations and scales by ``tbits`` (16, or 32 when ``bits`` is
+32) bits per component relative to each keyed track's [min, max] range.
+Constant tracks are stored once as float64.
+"""
+
+from __future__ import annotations
+
+import json
+import lzma
+import math
+import struct
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import quaternion as qm
+from .clip import Skeleton
+from .errors import FormatError, GeoanimError
+
+__all__ = [
+    "MAGIC", "VERSION", "Contents", "pack", "unpack", "peek",
+    "quantize_quaternions", "dequantize_quaternions", "rotation_error_bound",
+    "translation_bits", "INTERP_CODES", "OBJECTIVE_CODES",
+]
+
+MAGIC = b"GEOANIM\x00"
+VERSION = (1, 0)
+HEADER_SIZE = 32
+TRAILER_SIZE = 4
+SECTION_HEADER = 16
+
+COMPRESSION = {0: "none", 1: "zlib", 2: "xz"}
+INTERP_CODES = {"geodesic": 0, "smooth": 1}
+"""Container byte of each interpolation mode (0 = piecewise geodesic)."""
+OBJECTIVE_CODES = {"rot": 0, "pos": 1, "hybrid": 2}
+SOURCE_CODES = {"": 0, "bvh": 1, "gltf": 2, "glb": 3, "geoanim": 4}
+
+ROT_BITS = tuple(range(8, 17)) + (32,)
+MAX_JOINTS = 1 << 16
+MAX_FRAMES = 1 << 28
+MAX_RAW = 1 << 30          # largest decompressed payload accepted (1 GiB)
+SQRT1_2 = math.sqrt(0.5)
+
+FLAG_REQUIRED = 1
+
+
+# ---------------------------------------------------------------------------
+# contents
+# ---------------------------------------------------------------------------
+
+@dataclass
+class Contents:
+    """Everything a container holds (decoded values).
+
+    fps:          source frame rate (> 0).
+    frames:       source frame count F (>= 1).
+    key_frames:   (K,) int64 source frame index of each key, strictly
+                  increasing, ``key_frames[0] == 0`` and ``key_frames[-1] == F - 1``.
+    skeleton:     :class:`~geoanim.clip.Skeleton` (names, parents, rest pose,
+                  BVH channels, End Sites, glTF node indices).
+    animated_rotation / animated_translation / animated_scale: (J,) bool.
+    beta, gamma:  (J,) float64 metric ratios (> 0); side: (J,) int8 0 left, 1 right.
+    rotations:    (K, J, 4) key rotations.  ``rot_const[j]``: joint j's track
+                  is constant, stored once (``rotations[:, j]`` all equal).
+    translations: (K, J, 3) key translations; ``trans_const`` likewise.
+    scales:       (K, J, 3) key scales or ``None``; ``scale_const`` likewise.
+    bits:         rotation bits per stored component (8..16, or 32).
+    interp:       interpolation mode name (key of :data:`INTERP_CODES`).
+    objective:    the fit objective (``rot``, ``pos``, ``hybrid``), informational.
+    name:         source animation name.
+    source_format: ``bvh``, ``gltf``, ``glb`` or ``""``.
+    extra:        JSON-serialisable writer hints (``Clip.extra``).
+    filter:       1 = delta-code keyed integer streams along keys (0 = none).
+    compression:  ``"auto"`` (smallest of none/zlib/xz), ``"none"``, ``"zlib"``, ``"xz"``.
+    """
+
+    fps: float
+    frames: int
+    key_frames: np.ndarray
+    skeleton: Skeleton
+    animated_rotation: np.ndarray
+    animated_translation: np.ndarray
+    animated_scale: np.ndarray
+    beta: np.ndarray
+    gamma: np.ndarray
+    side: np.ndarray
+    rotations: np.ndarray
+    rot_const: np.ndarray
+    translations: np.ndarray
+    trans_const: np.ndarray
+    scales: np.ndarray | None = None
+    scale_const: np.ndarray | None = None
+    bits: int = 16
+    interp: str = "geodesic"
+    objective: str = "hybrid"
+    name: str = ""
+    source_format: str = ""
+    extra: dict = field(default_factory=dict)
+    filter: int = 1
+    compression: str = "auto"
+    version: tuple = VERSION
+    stored_compression: str = ""   # set by unpack / pack: the method actually used
+
+    @property
+    def joints(self) -> int:
+        return self.skeleton.joints
+
+    @property
+    def keyframes(self) -> int:
+        return int(len(self.key_frames))
+
+
+# ---------------------------------------------------------------------------
+# quantization
+# ---------------------------------------------------------------------------
+
+def translation_bits(bits: int) -> int:
+    """Bits per translation / scale component for a rotation ``bits`` setting."""
+    return 32 if bits > 16 else 16
+
+
+def rotation_error_bound(bits: int) -> float:
+    """Worst-case rotation angle (radians) of smallest-three with ``bits`` bits.
+
+    Each stored component has error at most ``d = 1 / (sqrt(2) (2^bits - 1))``;
+    the reconstructed largest component then errs by at most ``3 d`` (its
+    partial derivatives are bounded by 1 because it is the largest), so the
+    quaternion moves by at most ``sqrt(12) d`` and the rotation angle by at
+    most ``4 asin(sqrt(12) d / 2)`` (normalisation only shrinks the error).
+    """
+    d = SQRT1_2 / (2.0 ** bits - 1.0)
+    return 4.0 * math.asin(min(1.0, math.sqrt(12.0) * d / 2.0))
+
+
+def quantize_quaternions(q: np.ndarray, bits: int):
+    """Smallest-three quantization.
+
+    q: (N, 4) unit quaternions.  Returns ``(index (N,) uint8, codes (N, 3)
+    uint64)``: ``index`` is the position (0..3 of w, x, y, z) of the largest
+    magnitude component, made positive by flipping the sign of q; ``codes``
+    the other three components in increasing position order, each
+    ``round((c * sqrt(2) + 1) / 2 * (2^bits - 1))`` clipped to
+    ``[0, 2^bits - 1]`` (round half to even).
+    """
+    q = qm.normalize(np.asarray(q, dtype=np.float64).reshape(-1, 4))
+    idx = np.argmax(np.abs(q), axis=1)
+    big = q[np.arange(len(q)), idx]
+    q = np.where((big < 0)[:, None], -q, q)
+    keep = np.ones((len(q), 4), dtype=bool)
+    keep[np.arange(len(q)), idx] = False
+    others = q[keep].reshape(-1, 3)
+    scale = float(2 ** bits - 1)
+    n = np.rint((others / SQRT1_2 + 1.0) * 0.5 * scale)
+    n = np.clip(n, 0.0, scale).astype(np.uint64)
+    return idx.astype(np.uint8), n
+
+
+def dequantize_quaternions(idx: np.ndarray, codes: np.ndarray, bits: int) -> np.ndarray:
+    """Inverse of :func:`quantize_quaternions`: (N,) index, (N, 3) codes -> (N, 4) unit.
+
+    ``c = (2 n / (2^bits - 1) - 1) / sqrt(2)`` for the three stored
+    components, the largest is ``sqrt(max(0, 1 - sum c^2))``, then the
+    quaternion is divided by its norm.
+    """
+    idx = np.asarray(idx, dtype=np.int64)
+    scale = float(2 ** bits - 1)
+    c = (2.0 * (codes.astype(np.float64) / scale) - 1.0) * SQRT1_2
+    big = np.sqrt(np.maximum(0.0, 1.0 - np.sum(c * c, axis=1)))
+    N = len(idx)
+    out = np.empty((N, 4))
+    keep = np.ones((N, 4), dtype=bool)
+    keep[np.arange(N), idx] = False
+    out[keep] = c.reshape(-1)
+    out[np.arange(N), idx] = big
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def _quantize_range(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, bits: int) -> np.ndarray:
+    scale = float(2 ** bits - 1)
+    span = hi - lo
+    safe = np.where(span > 0, span, 1.0)
+    n = np.rint((v - lo) / safe * scale)
+    n = np.where(span > 0, n, 0.0)
+    return np.clip(n, 0.0, scale).astype(np.uint64)
+
+
+def _dequantize_range(n: np.ndarray, lo: np.ndarray, hi: np.ndarray, bits: int) -> np.ndarray:
+    scale = float(2 ** bits - 1)
+    return lo + (hi - lo) * (n.astype(np.float64) / scale)
+
+
+# ---------------------------------------------------------------------------
+# bit streams
+# ---------------------------------------------------------------------------
+
+def _pack_bits(values: np.ndarray, bits: int) -> bytes:
+    """Values (uint64, < 2^bits) as an LSB-first bit stream, zero-padded to a byte."""
+    v = np.ascontiguousarray(values, dtype=np.uint64).reshape(-1)
+    if bits in (8, 16, 32):
+        return v.astype(f"<u{bits // 8}").tobytes()
+    b = ((v[:, None] >> np.arange(bits, dtype=np.uint64)[None, :]) & np.uint64(1)).astype(np.uint8)
+    return np.packbits(b.reshape(-1), bitorder="little").tobytes()
+
+
+def _stream_len(n: int, bits: int) -> int:
+    return (n * bits + 7) // 8
+
+
+def _unpack_bits(buf: bytes, n: int, bits: int) -> np.ndarray:
+    need = _stream_len(n, bits)
+    if len(buf) != need:
+        raise FormatError(f"bit stream has {len(buf)} bytes, expected {need}")
+    if bits in (8, 16, 32):
+        return np.frombuffer(buf, dtype=f"<u{bits // 8}", count=n).astype(np.uint64)
+    raw = np.unpackbits(np.frombuffer(buf, dtype=np.uint8), bitorder="little", count=n * bits)
+    w = (np.uint64(1) << np.arange(bits, dtype=np.uint64))
+    return raw.reshape(n, bits).astype(np.uint64) @ w
+
+
+def _delta(n: np.ndarray, bits: int, T: int, K: int) -> np.ndarray:
+    """Per track (T rows of K keys): first value raw, then differences mod 2^bits."""
+    a = n.reshape(T, K).astype(np.uint64)
+    d = a.copy()
+    d[:, 1:] = a[:, 1:] - a[:, :-1]          # wraps modulo 2^64
+    mask = np.uint64((1 << bits) - 1) if bits < 64 else np.uint64(-1)
+    return (d & mask).reshape(-1)
+
+
+def _undelta(d: np.ndarray, bits: int, T: int, K: int) -> np.ndarray:
+    a = np.cumsum(d.reshape(T, K).astype(np.uint64), axis=1, dtype=np.uint64)
+    mask = np.uint64((1 << bits) - 1)
+    return (a & mask).reshape(-1)
+
+
+# ---------------------------------------------------------------------------
+# byte reader
+# ---------------------------------------------------------------------------
+
+class _Reader:
+    """Bounds-checked reader over a bytes object (every read checks the length first)."""
+
+    def __init__(self, data: bytes, what: str):
+        self.data = data
+        self.pos = 0
+        self.what = what
+
+    def remaining(self) -> int:
+        return len(self.data) - self.pos
+
+    def take(self, n: int) -> bytes:
+        if n < 0 or n > self.remaining():
+            raise FormatError(f"{self.what}: needs {n} more bytes, only {self.remaining()} left")
+        b = self.data[self.pos:self.pos + n]
+        self.pos += n
+        return b
+
+    def unpack(self, fmt: str):
+        return struct.unpack("<" + fmt, self.take(struct.calcsize("<" + fmt)))
+
+    def u8(self) -> int:
+        return self.unpack("B")[0]
+
+    def u16(self) -> int:
+        return self.unpack("H")[0]
+
+    def u32(self) -> int:
+        return self.unpack("I")[0]
+
+    def i32(self) -> int:
+        return self.unpack("i")[0]
+
+    def f64(self, n: int = 1) -> np.ndarray:
+        return np.frombuffer(self.take(8 * n), dtype="<f8").astype(np.float64)
+
+    def string(self, width: str = "H") -> str:
+        n = self.unpack(width)[0]
+        try:
+            return self.take(n).decode("utf-8")
+        except UnicodeDecodeError:
+            raise FormatError(f"{self.what}: a name is not valid UTF-8") from None
+
+    def done(self):
+        if self.remaining():
+            raise FormatError(f"{self.what}: {self.remaining()} unexpected trailing bytes")
+
+
+def _s(text: str, width: str = "H") -> bytes:
+    b = text.encode("utf-8")
+    limit = 0xFFFF if width == "H" else 0xFFFFFFFF
+    if len(b) > limit:
+        raise GeoanimError(f"name too long for the container ({len(b)} bytes)")
+    return struct.pack("<" + width, len(b)) + b
+
+
+def _finite(a: np.ndarray, what: str):
+    if not np.all(np.isfinite(a)):
+        raise FormatError(f"{what} contains a non-finite number")
+
+
+# ---------------------------------------------------------------------------
+# sections
+# ---------------------------------------------------------------------------
+
+def _head(c: Contents) -> bytes:
+    flags = 1 if c.scales is not None else 0
+    return (struct.pack("<dIIIBBBBB", float(c.fps), int(c.frames), c.joints, c.keyframes,
+                        int(c.bits), INTERP_CODES[c.interp], OBJECTIVE_CODES.get(c.objective, 255),
+                        SOURCE_CODES.get(c.source_format, 0), flags)
+            + _s(c.name, "I"))
+
+
+def _keys(c: Contents) -> bytes:
+    return np.asarray(c.key_frames, dtype="<u4").tobytes()
+
+
+def _skel(c: Contents) -> bytes:
+    sk = c.skeleton
+    J = sk.joints
+    out = [struct.pack("<B", (1 if sk.bvh_channels is not None else 0)
+                       | (2 if sk.gltf_nodes is not None else 0))]
+    for j in range(J):
+        end = sk.end_sites[j] if sk.end_sites is not None else None
+        node = sk.gltf_nodes[j] if sk.gltf_nodes is not None else None
+        chans = sk.bvh_channels[j] if sk.bvh_channels is not None else None
+        f = ((1 if c.animated_rotation[j] else 0) | (2 if c.animated_translation[j] else 0)
+             | (4 if c.animated_scale[j] else 0) | (8 if end is not None else 0)
+             | (16 if node is not None else 0) | (32 if chans is not None else 0))
+        out.append(_s(sk.names[j]))
+        out.append(struct.pack("<iB", int(sk.parents[j]), f))
+        out.append(np.concatenate([sk.offsets[j], sk.rest_rotations[j], sk.rest_scales[j]])
+                   .astype("<f8").tobytes())
+        if end is not None:
+            out.append(np.asarray(end, dtype="<f8").reshape(3).tobytes())
+        if node is not None:
+            out.append(struct.pack("<I", int(node)))
+        if chans is not None:
+            chans = list(chans)
+            if len(chans) > 255:
+                raise GeoanimError(f"joint {sk.names[j]!r} has more than 255 BVH channels")
+            out.append(struct.pack("<B", len(chans)))
+            for ch in chans:
+                out.append(_s(str(ch)))
+    return b"".join(out)
+
+
+def _metr(c: Contents) -> bytes:
+    J = c.joints
+    rec = np.zeros(J, dtype=np.dtype([("b", "<f8"), ("g", "<f8"), ("s", "u1")]))
+    rec["b"] = c.beta
+    rec["g"] = c.gamma
+    rec["s"] = c.side
+    return rec.tobytes()
+
+
+def _keyed_streams(codes_list, bits: int, T: int, K: int, filt: int) -> bytes:
+    out = []
+    for n in codes_list:
+        if filt:
+            n = _delta(n, bits, T, K)
+        out.append(_pack_bits(n, bits))
+    return b"".join(out)
+
+
+def _rots(c: Contents) -> bytes:
+    J, K, bits = c.joints, c.keyframes, int(c.bits)
+    const = np.asarray(c.rot_const, dtype=bool)
+    keyed = np.nonzero(~const)[0]
+    T = len(keyed)
+    out = [struct.pack("<B", c.filter), const.astype(np.uint8).tobytes()]
+    out.append(np.asarray(c.rotations[0, const], dtype="<f8").tobytes())
+    if T:
+        q = np.asarray(c.rotations[:, keyed], dtype=np.float64).transpose(1, 0, 2).reshape(-1, 4)
+        idx, n = quantize_quaternions(q, bits)
+        out.append(_keyed_streams([idx.astype(np.uint64)], 2, T, K, c.filter))
+        out.append(_keyed_streams([n[:, 0], n[:, 1], n[:, 2]], bits, T, K, c.filter))
+    return b"".join(out)
+
+
+def _vecs(values: np.ndarray, const: np.ndarray, K: int, tbits: int, filt: int) -> bytes:
+    const = np.asarray(const, dtype=bool)
+    keyed = np.nonzero(~const)[0]
+    T = len(keyed)
+    out = [struct.pack("<BB", filt, tbits), const.astype(np.uint8).tobytes()]
+    out.append(np.asarray(values[0, const], dtype="<f8").tobytes())
+    if T:
+        v = np.asarray(values[:, keyed], dtype=np.float64).transpose(1, 0, 2)   # (T, K, 3)
+        lo = v.min(axis=1)
+        hi = v.max(axis=1)
+        out.append(np.concatenate([lo, hi], axis=1).astype("<f8").tobytes())
+        n = _quantize_range(v, lo[:, None, :], hi[:, None, :], tbits)         # (T, K, 3)
+        out.append(_keyed_streams([n[..., a].reshape(-1) for a in range(3)], tbits, T, K, filt))
+    return b"".join(out)
+
+
+def _xtra(c: Contents) -> bytes:
+    return json.dumps(_jsonable(c.extra), sort_keys=True, separators=(",", ":"),
+                      ensure_ascii=False, allow_nan=False).encode("utf-8")
+
+
+def _jsonable(x):
+    """A JSON-ready copy of ``x`` (numpy to lists); unserialisable leaves are dropped."""
+    if isinstance(x, dict):
+        out = {}
+        for k, v in x.items():
+            v2 = _jsonable(v)
+            if v2 is not _DROP:
+                out[str(k)] = v2
+        return out
+    if isinstance(x, (list, tuple)):
+        return [v for v in (_jsonable(e) for e in x) if v is not _DROP]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(float(x)) else _DROP
+    if isinstance(x, str) or x is None:
+        return x
+    return _DROP
+
+
+_DROP = object()
+
+
+def _section(tag: bytes, body: bytes, required: bool = True) -> bytes:
+    return tag + struct.pack("<IQ", FLAG_REQUIRED if required else 0, len(body)) + body
+
+
+# ---------------------------------------------------------------------------
+# pack
+# ---------------------------------------------------------------------------
+
+def _validate(c: Contents):
+    J, K, F = c.joints, c.keyframes, int(c.frames)
+    if int(c.bits) not in ROT_BITS:
+        raise GeoanimError(f"rotation bits must be 8 to 16 or 32, got {c.bits}")
+    if c.interp not in INTERP_CODES:
+        raise GeoanimError(f"unknown interpolation mode {c.interp!r}")
+    kf = np.asarray(c.key_frames)
+    if not (1 <= K <= F and kf[0] == 0 and kf[-1] == F - 1 and np.all(np.diff(kf) > 0)):
+        raise GeoanimError("key frames must be strictly increasing from 0 to frames - 1")
+    if c.rotations.shape != (K, J, 4) or c.translations.shape != (K, J, 3):
+        raise GeoanimError("key arrays do not match the key and joint counts")
+    if c.scales is not None and c.scales.shape != (K, J, 3):
+        raise GeoanimError("key scales do not match the key and joint counts")
+    if not (np.all(np.isfinite(c.beta)) and np.all(np.isfinite(c.gamma))
+            and np.all(c.beta > 0) and np.all(c.gamma > 0)):
+        raise GeoanimError("metric parameters must be finite and positive")
+    for a in (c.rotations, c.translations, c.scales):
+        if a is not None and not np.all(np.isfinite(a)):
+            raise GeoanimError("the clip contains non-finite values")
+
+
+def pack(c: Contents) -> bytes:
+    """Serialise ``c`` (see ``docs/format.md``).  Deterministic: the same contents
+    give the same bytes.  Sets ``c.stored_compression``."""
+    _validate(c)
+    K = c.keyframes
+    tb = translation_bits(int(c.bits))
+    parts = [
+        _section(b"HEAD", _head(c)),
+        _section(b"KEYS", _keys(c)),
+        _section(b"SKEL", _skel(c)),
+        _section(b"METR", _metr(c)),
+        _section(b"ROTS", _rots(c)),
+        _section(b"TRAN", _vecs(c.translations, c.trans_const, K, tb, c.filter)),
+    ]
+    if c.scales is not None:
+        parts.append(_section(b"SCAL", _vecs(c.scales, c.scale_const, K, tb, c.filter)))
+    if c.extra:
+        parts.append(_section(b"XTRA", _xtra(c), required=False))
+    payload = b"".join(parts)
+    candidates = {}
+    if c.compression in ("auto", "none"):
+        candidates[0] = payload
+    if c.compression in ("auto", "zlib"):
+        candidates[1] = zlib.compress(payload, 9)
+    if c.compression in ("auto", "xz"):
+        candidates[2] = lzma.compress(payload, format=lzma.FORMAT_XZ, check=lzma.CHECK_NONE,
+                                      preset=9 | lzma.PRESET_EXTREME)
+    if not candidates:
+        raise GeoanimError(f"unknown compression {c.compression!r}")
+    method = min(candidates, key=lambda m: (len(candidates[m]), m))
+    stored = candidates[method]
+    c.stored_compression = COMPRESSION[method]
+    header = (MAGIC + struct.pack("<HHB3xQQ", VERSION[0], VERSION[1], method,
+                                  len(stored), len(payload)))
+    body = header + stored
+    return body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)
+
+
+def payload_sizes(c: Contents) -> dict:
+    """Size in bytes of the container with each entropy stage (for measurements)."""
+    out = {}
+    for m in ("none", "zlib", "xz"):
+        saved = c.compression
+        c.compression = m
+        try:
+            out[m] = len(pack(c))
+        finally:
+            c.compression = saved
+    return out
+
+
+# ---------------------------------------------------------------------------
+# unpack
+# ---------------------------------------------------------------------------
+
+def peek(data: bytes, path: str | None = None):
+    """Check magic, version, lengths and checksum; return ``(version, method, payload)``
+    with the payload decompressed.  Raises FormatError on any problem."""
+    try:
+        return _peek(data)
+    except GeoanimError as e:
+        raise e.with_path(path) if path else e
+
+
+def _peek(data: bytes):
+    data = bytes(data)
+    if len(data) < len(MAGIC) or not data.startswith(MAGIC):
+        raise FormatError("not a .geoanim container (wrong magic)")
+    if len(data) < HEADER_SIZE + TRAILER_SIZE:
+        raise FormatError(f"truncated .geoanim container ({len(data)} bytes)")
+    major, minor, method, stored_len, raw_len = struct.unpack("<HHB3xQQ", data[8:HEADER_SIZE])
+    if major != VERSION[0]:
+        raise FormatError(f"unsupported .geoanim major version {major}.{minor}"
+                          f" (this geoanim reads version {VERSION[0]}.x)")
+    expect = HEADER_SIZE + stored_len + TRAILER_SIZE
+    if stored_len > len(data) or expect != len(data):
+        if expect > len(data):
+            raise FormatError(f"truncated .geoanim container: header announces {expect} bytes,"
+                              f" the file has {len(data)}")
+        raise FormatError(f".geoanim container has {len(data) - expect} bytes after its end")
+    crc = struct.unpack("<I", data[-4:])[0]
+    if zlib.crc32(data[:-4]) & 0xFFFFFFFF != crc:
+        raise FormatError("corrupted .geoanim container (checksum mismatch)")
+    if method not in COMPRESSION:
+        raise FormatError(f"unknown compression method {method}")
+    if raw_len > MAX_RAW:
+        raise FormatError(f"payload of {raw_len} bytes is larger than the limit")
+    stored = data[HEADER_SIZE:HEADER_SIZE + stored_len]
+    if method == 0:
+        if raw_len != stored_len:
+            raise FormatError("uncompressed payload length does not match the header")
+        payload = stored
+    else:
+        try:
+            if method == 1:
+                d = zlib.decompressobj()
+                payload = d.decompress(stored, raw_len + 1)
+                ok = d.eof and not d.unused_data
+            else:
+                d = lzma.LZMADecompressor(format=lzma.FORMAT_XZ, memlimit=1 << 28)
+                payload = d.decompress(stored, max_length=raw_len + 1)
+                ok = d.eof and not d.unused_data
+        except (zlib.error, lzma.LZMAError) as e:
+            raise FormatError(f"payload does not decompress: {e}") from None
+        if not ok or len(payload) != raw_len:
+            raise FormatError("decompressed payload length does not match the header")
+    return (major, minor), COMPRESSION[method], payload
+
+
+def _sections(payload: bytes):
+    r = _Reader(payload, "payload")
+    out = {}
+    while r.remaining():
+        tag = r.take(4)
+        flags, length = r.unpack("IQ")
+        if length > r.remaining():
+            raise FormatError(f"section {tag!r} claims {length} bytes, only {r.remaining()} left")
+        body = r.take(length)
+        try:
+            name = tag.decode("ascii")
+        except UnicodeDecodeError:
+            raise FormatError(f"bad section tag {tag!r}") from None
+        if name in out:
+            raise FormatError(f"duplicate section {name}")
+        out[name] = (flags, body)
+    return out
+
+
+KNOWN = ("HEAD", "KEYS", "SKEL", "METR", "ROTS", "TRAN", "SCAL", "XTRA")
+
+
+def unpack(data: bytes, path: str | None = None) -> Contents:
+    """Parse and validate a container; returns its :class:`Contents` (decoded keys).
+
+    Raises :class:`~geoanim.errors.FormatError` (with ``path``) for a wrong
+    magic, an unknown major version, a length mismatch, a checksum mismatch
+    or any inconsistent field.  Unknown optional sections are skipped.
+    """
+    try:
+        return _unpack(data)
+    except GeoanimError as e:
+        raise e.with_path(path) if path else e
+
+
+def _unpack(data: bytes) -> Contents:
+    version, method, payload = _peek(data)
+    secs = _sections(payload)
+    for name, (flags, _) in secs.items():
+        if name not in KNOWN and flags & FLAG_REQUIRED:
+            raise FormatError(f"unknown required section {name!r} (written by a newer geoanim)")
+    for name in ("HEAD", "KEYS", "SKEL", "METR", "ROTS", "TRAN"):
+        if name not in secs:
+            raise FormatError(f"missing section {name}")
+
+    r = _Reader(secs["HEAD"][1], "HEAD")
+    fps, F, J, K, bits, interp, objective, source, flags = r.unpack("dIIIBBBBB")
+    name = r.string("I")
+    r.done()
+    if not (math.isfinite(fps) and fps > 0):
+        raise FormatError(f"frame rate {fps!r} is not positive")
+    if not (1 <= F <= MAX_FRAMES and 1 <= K <= F and 1 <= J <= MAX_JOINTS):
+        raise FormatError(f"bad counts: {F} frames, {K} keys, {J} joints")
+    if bits not in ROT_BITS:
+        raise FormatError(f"bad rotation bit count {bits}")
+    interp_names = {v: k for k, v in INTERP_CODES.items()}
+    if interp not in interp_names:
+        raise FormatError(f"unknown interpolation mode {interp}")
+    if flags & ~1:
+        raise FormatError(f"unknown clip flags {flags:#x}")
+    has_scales = bool(flags & 1)
+    if has_scales and "SCAL" not in secs:
+        raise FormatError("missing section SCAL")
+
+    kb = secs["KEYS"][1]
+    if len(kb) != 4 * K:
+        raise FormatError(f"KEYS has {len(kb)} bytes, expected {4 * K}")
+    key_frames = np.frombuffer(kb, dtype="<u4").astype(np.int64)
+    if key_frames[0] != 0 or key_frames[-1] != F - 1 or np.any(np.diff(key_frames) <= 0):
+        raise FormatError("key frames are not strictly increasing from 0 to frames - 1")
+
+    skeleton, anim = _read_skel(secs["SKEL"][1], J)
+
+    mb = secs["METR"][1]
+    if len(mb) != 17 * J:
+        raise FormatError(f"METR has {len(mb)} bytes, expected {17 * J}")
+    rec = np.frombuffer(mb, dtype=np.dtype([("b", "<f8"), ("g", "<f8"), ("s", "u1")]))
+    beta = rec["b"].astype(np.float64)
+    gamma = rec["g"].astype(np.float64)
+    side = rec["s"].astype(np.int8)
+    if not (np.all(np.isfinite(beta)) and np.all(np.isfinite(gamma))
+            and np.all(beta > 0) and np.all(gamma > 0)):
+        raise FormatError("metric parameters are not finite and positive")
+    if np.any(side > 1):
+        raise FormatError("metric side is not 0 or 1")
+
+    rotations, rot_const, filt = _read_rots(secs["ROTS"][1], J, K, bits)
+    tb = translation_bits(bits)
+    translations, trans_const = _read_vecs(secs["TRAN"][1], J, K, tb, "TRAN")
+    scales = scale_const = None
+    if has_scales:
+        scales, scale_const = _read_vecs(secs["SCAL"][1], J, K, tb, "SCAL")
+    extra = {}
+    if "XTRA" in secs:
+        try:
+            extra = json.loads(secs["XTRA"][1].decode("utf-8"))
+        except (UnicodeDecodeError, ValueError):
+            raise FormatError("XTRA is not valid JSON") from None
+        if not isinstance(extra, dict):
+            raise FormatError("XTRA is not a JSON object")
+    src_names = {v: k for k, v in SOURCE_CODES.items()}
+    obj_names = {v: k for k, v in OBJECTIVE_CODES.items()}
+    return Contents(
+        fps=float(fps), frames=int(F), key_frames=key_frames, skeleton=skeleton,
+        animated_rotation=anim[0], animated_translation=anim[1], animated_scale=anim[2],
+        beta=beta, gamma=gamma, side=side, rotations=rotations, rot_const=rot_const,
+        translations=translations, trans_const=trans_const, scales=scales,
+        scale_const=scale_const, bits=int(bits), interp=interp_names[interp],
+        objective=obj_names.get(objective, "unknown"), name=name,
+        source_format=src_names.get(source, ""), extra=extra, filter=filt,
+        compression=method, version=version, stored_compression=method)
+
+
+def _read_skel(body: bytes, J: int):
+    r = _Reader(body, "SKEL")
+    sflags = r.u8()
+    if sflags & ~3:
+        raise FormatError(f"unknown skeleton flags {sflags:#x}")
+    names, parents, offsets, rest_r, rest_s = [], [], [], [], []
+    ends, nodes, chans = [], [], []
+    anim = np.zeros((3, J), dtype=bool)
+    for j in range(J):
+        names.append(r.string())
+        p, f = r.unpack("iB")
+        if not (-1 <= p < j):
+            raise FormatError(f"joint {j}: parent {p} is not before it")
+        if f & ~63:
+            raise FormatError(f"joint {j}: unknown flags {f:#x}")
+        parents.append(p)
+        v = r.f64(10)
+        _finite(v, "SKEL")
+        offsets.append(v[:3])
+        rr = v[3:7]
+        if not (0.5 < np.linalg.norm(rr) < 2.0):
+            raise FormatError(f"joint {j}: rest rotation is not a unit quaternion")
+        rest_r.append(rr / np.linalg.norm(rr))
+        rest_s.append(v[7:10])
+        anim[:, j] = [bool(f & 1), bool(f & 2), bool(f & 4)]
+        if f & 8:
+            e = r.f64(3)
+            _finite(e, "SKEL")
+            ends.append(e)
+        else:
+            ends.append(None)
+        nodes.append(r.u32() if f & 16 else None)
+        if f & 32:
+            n = r.u8()
+            chans.append(tuple(r.string() for _ in range(n)))
+        else:
+            chans.append(None)
+    r.done()
+    if len(set(names)) != J:
+        raise FormatError("duplicate joint names")
+    try:
+        sk = Skeleton(names=names, parents=np.array(parents, dtype=np.int64),
+                      offsets=np.array(offsets), rest_rotations=np.array(rest_r),
+                      rest_scales=np.array(rest_s), end_sites=ends,
+                      bvh_channels=chans if sflags & 1 else None,
+                      gltf_nodes=nodes if sflags & 2 else None)
+    except GeoanimError as e:
+        raise FormatError(e.message) from None
+    return sk, anim
+
+
+def _const_mask(r: _Reader, J: int) -> np.ndarray:
+    m = np.frombuffer(r.take(J), dtype=np.uint8)
+    if np.any(m > 1):
+        raise FormatError(f"{r.what}: track mode is not 0 or 1")
+    return m.astype(bool)
+
+
+def _read_rots(body: bytes, J: int, K: int, bits: int):
+    r = _Reader(body, "ROTS")
+    filt = r.u8()
+    if filt > 1:
+        raise FormatError(f"ROTS: unknown filter {filt}")
+    const = _const_mask(r, J)
+    C = int(const.sum())
+    T = J - C
+    need = 32 * C + (_stream_len(T * K, 2) + 3 * _stream_len(T * K, bits) if T else 0)
+    if r.remaining() != need:
+        raise FormatError(f"ROTS has {r.remaining()} bytes of data, expected {need}")
+    cv = r.f64(4 * C).reshape(C, 4)
+    _finite(cv, "ROTS")
+    nrm = np.linalg.norm(cv, axis=1)
+    if np.any((nrm < 0.5) | (nrm > 2.0)):
+        raise FormatError("ROTS: constant rotation is not a unit quaternion")
+    out = np.empty((K, J, 4))
+    out[:, const] = (cv / nrm[:, None])[None]
+    if T:
+        idx = _unpack_bits(r.take(_stream_len(T * K, 2)), T * K, 2)
+        comps = [_unpack_bits(r.take(_stream_len(T * K, bits)), T * K, bits) for _ in range(3)]
+        if filt:
+            idx = _undelta(idx, 2, T, K)
+            comps = [_undelta(n, bits, T, K) for n in comps]
+        q = dequantize_quaternions(idx, np.stack(comps, axis=1), bits)     # (T*K, 4)
+        q = qm.make_continuous(q.reshape(T, K, 4), axis=1)
+        out[:, ~const] = q.transpose(1, 0, 2)
+    r.done()
+    return out, const, filt
+
+
+def _read_vecs(body: bytes, J: int, K: int, tbits: int, what: str):
+    r = _Reader(body, what)
+    filt, tb = r.unpack("BB")
+    if filt > 1:
+        raise FormatError(f"{what}: unknown filter {filt}")
+    if tb != tbits:
+        raise FormatError(f"{what}: {tb} bits per component, expected {tbits}")
+    const = _const_mask(r, J)
+    C = int(const.sum())
+    T = J - C
+    need = 24 * C + (48 * T + 3 * _stream_len(T * K, tb) if T else 0)
+    if r.remaining() != need:
+        raise FormatError(f"{what} has {r.remaining()} bytes of data, expected {need}")
+    cv = r.f64(3 * C).reshape(C, 3)
+    _finite(cv, what)
+    out = np.empty((K, J, 3))
+    out[:, const] = cv[None]
+    if T:
+        lohi = r.f64(6 * T).reshape(T, 6)
+        _finite(lohi, what)
+        lo, hi = lohi[:, :3], lohi[:, 3:]
+        if np.any(hi < lo):
+            raise FormatError(f"{what}: track range with max < min")
+        comps = [_unpack_bits(r.take(_stream_len(T * K, tb)), T * K, tb) for _ in range(3)]
+        if filt:
+            comps = [_undelta(n, tb, T, K) for n in comps]
+        n = np.stack([c.reshape(T, K) for c in comps], axis=-1)              # (T, K, 3)
+        v = _dequantize_range(n, lo[:, None, :], hi[:, None, :], tb)
+        out[:, ~const] = v.transpose(1, 0, 2)
+    r.done()
+    return out, const
+
+
+def roundtrip(c: Contents) -> Contents:
+    """``unpack(pack(c))`` without the entropy stage: the key values every decoder sees."""
+    saved = c.compression
+    c.compression = "none"
+    try:
+        return unpack(pack(c))
+    finally:
+        c.compression = saved

@@ -1,0 +1,598 @@
+"""Per-bone metric fit: choose (beta, gamma, side) for every bone of a clip.
+
+For every bone ``j`` the fit picks the invariant metric ``Z = diag(1, beta,
+gamma)`` (left- or right-invariant) whose keyframe-to-keyframe interpolation
+minimises an objective over the clip's *in-between* frames (the frames that
+are not keys).  See ``docs/codec.md`` for the full description; in short:
+
+Objectives (per bone ``j``, means over the in-between frames ``f``)
+    ``rot``     mean local geodesic angle ``angle(q̂_j(f), q_j(f))`` (radians).
+    ``pos``     mean world-space position error of the points carried by the
+                bone: every joint of ``j``'s subtree below ``j`` and every End
+                Site in it.  Bones interact, so the fit goes **from the root
+                down**: bone ``j``'s error is computed with its ancestors at
+                their already fitted (decoded) interpolation, ``j`` at the
+                candidate, and everything below ``j`` at the source pose.
+                Decoded translations and scales are used for ``j`` and its
+                ancestors.  A bone carrying no point has ``pos = 0``.
+    ``hybrid``  ``(rot + pos / height) / 2`` with ``height`` =
+                :meth:`Skeleton.height` (unit-free).  The default.
+
+Search
+    1. coarse: all bones at once, a log-spaced grid ``{1/20, 1/sqrt(20), 1,
+       sqrt(20), 20}²`` on both sides (49 distinct candidates, the first being
+       ``beta = gamma = 1`` = SLERP), evaluated on a deterministic subset of
+       the in-between frames (at most :data:`COARSE_SEGMENTS` segments, at
+       most 3 in-betweens each); winners picked root-down.
+    2. refinement: a pattern search in ``(ln beta, ln gamma)`` on the winning
+       side, batched over all bones (each bone's context: its ancestors'
+       current choice), step halving from half the grid spacing, clamped to
+       ``[1/20, 20]``.
+    3. validation on *all* in-between frames with the interpolation the
+       decoder uses, root-down: a bone keeps its metric only if its objective
+       is strictly below SLERP's (relative margin 1e-9); otherwise it gets
+       ``(1, 1, left)``.  Hence, bone by bone, the fitted objective is never
+       worse than SLERP's, and ties go to SLERP.
+
+The interpolator is pluggable: ``interp`` names a mode of
+:data:`geoanim.interpolation.GEODESIC_MODES` (``"geodesic"``: piecewise
+geodesic; ``"smooth"``: the C¹ mode).  :data:`SEGMENT_SAMPLERS` may hold a
+fast sampler for the search stages; modes without one are evaluated through
+:func:`geoanim.interpolation.interpolate`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import interpolation as ip
+from . import quaternion as qm
+from .errors import GeoanimError
+
+__all__ = ["FitResult", "fit_clip", "fit_metrics", "bone_objectives", "sample_rotations",
+           "sample_vectors", "constant_tracks", "OBJECTIVES", "SEGMENT_SAMPLERS", "BOUNDS",
+           "COARSE_GRID"]
+
+OBJECTIVES = ("rot", "pos", "hybrid")
+BOUNDS = (1.0 / 20.0, 20.0)
+COARSE_GRID = tuple(float(x) for x in np.exp(np.linspace(math.log(BOUNDS[0]), math.log(BOUNDS[1]), 5)))
+COARSE_GRID = tuple(1.0 if abs(x - 1.0) < 1e-12 else x for x in COARSE_GRID)
+COARSE_SEGMENTS = 64
+COARSE_PER_SEGMENT = 3
+REFINE_ITERATIONS = 8
+REFINE_MIN_STEP = 0.04
+MARGIN = 1e-9
+_CHUNK = 1 << 16            # elements per geodesic call (bounds the memory of temporaries)
+
+
+# ---------------------------------------------------------------------------
+# sampling (shared with the decoder)
+# ---------------------------------------------------------------------------
+
+def constant_tracks(values: np.ndarray) -> np.ndarray:
+    """(J,) bool: joints whose track ``values`` (F, J, n) is exactly constant in time."""
+    v = np.asarray(values)
+    return np.all(v == v[:1], axis=tuple(i for i in range(v.ndim) if i != 1))
+
+
+def sample_rotations(interp, key_frames, key_q, x, beta, gamma, side) -> np.ndarray:
+    """Interpolated rotations at source-frame positions ``x``.
+
+    interp:      mode name in :data:`geoanim.interpolation.GEODESIC_MODES`.
+    key_frames:  (K,) key frame indices (the key "times", in frames).
+    key_q:       (K, J, 4) key rotations.
+    x:           (T,) positions in source frames (``k * fps_source / fps_out``).
+    beta, gamma: (J,) metric ratios; side: (J,) 0 left, 1 right.
+
+    Returns (T, J, 4).  This is the decoder's rotation path; the fit's final
+    validation calls it with the same arguments, so the encoder measures
+    exactly what the decoder produces.
+    """
+    if interp not in ip.GEODESIC_MODES:
+        raise GeoanimError(f"unknown interpolation mode {interp!r}")
+    kt = np.asarray(key_frames, dtype=np.float64)
+    return ip.interpolate(interp, kt, key_q, np.asarray(x, dtype=np.float64),
+                          beta=beta, gamma=gamma, side=side)
+
+
+def sample_vectors(key_frames, key_v, x) -> np.ndarray:
+    """Linear interpolation of (K, J, 3) key translations / scales at positions ``x``."""
+    return ip.interpolate_vectors(np.asarray(key_frames, dtype=np.float64), key_v,
+                                  np.asarray(x, dtype=np.float64))
+
+
+def _geodesic_segments(key_frames, key_q, beta, gamma, side, x):
+    """Fast piecewise-geodesic sampler for the search: one log per used segment.
+
+    key_q (K, N, 4) hemisphere-aligned; beta, gamma, side (N,); x (M,)
+    positions strictly inside segments.  Returns ``(q (M, N, 4), ok (N,))``.
+    """
+    from . import geodesic as gd
+    seg, u = ip.segments(np.asarray(key_frames, dtype=np.float64), x)
+    useg, inv = np.unique(seg, return_inverse=True)
+    K, N = key_q.shape[:2]
+    M, S = len(x), len(useg)
+    out = np.empty((M, N, 4))
+    ok = np.ones(N, dtype=bool)
+    step = max(1, _CHUNK // max(M, S, 1))
+    for a in range(0, N, step):
+        b = min(N, a + step)
+        n = b - a
+        p = key_q[useg, a:b]
+        q = key_q[useg + 1, a:b]
+        B = np.broadcast_to(beta[a:b], (S, n))
+        G = np.broadcast_to(gamma[a:b], (S, n))
+        D = np.broadcast_to(side[a:b], (S, n))
+        with np.errstate(all="ignore"):
+            v, okk = gd.log(p, q, B, G, D)
+            v = np.asarray(v, dtype=np.float64)
+            okk = np.asarray(okk, dtype=bool) & np.all(np.isfinite(v), axis=-1)
+            ok[a:b] = np.all(okk, axis=0)
+            v = np.where(okk[..., None], v, 0.0)
+            uu = np.broadcast_to(u[:, None], (M, n))
+            out[:, a:b] = gd.sample(p[inv], v[inv], B[inv], G[inv], D[inv], uu)
+    return out, ok
+
+
+def _generic_segments(interp):
+    def sampler(key_frames, key_q, beta, gamma, side, x):
+        N = key_q.shape[1]
+        out = np.empty((len(x), N, 4))
+        step = max(1, _CHUNK // max(len(x), key_q.shape[0], 1))
+        for a in range(0, N, step):
+            b = min(N, a + step)
+            out[:, a:b] = sample_rotations(interp, key_frames, key_q[:, a:b], x,
+                                           beta[a:b], gamma[a:b], side[a:b])
+        return out, np.ones(N, dtype=bool)
+    return sampler
+
+
+SEGMENT_SAMPLERS = {"geodesic": _geodesic_segments}
+"""Mode name -> fast sampler ``fn(key_frames, key_q (K, N, 4), beta, gamma, side, x) -> (q (M, N, 4), ok (N,))``
+used by the search stages (modes without an entry use :func:`sample_rotations`)."""
+
+
+def _sampler(interp):
+    return SEGMENT_SAMPLERS.get(interp) or _generic_segments(interp)
+
+
+# ---------------------------------------------------------------------------
+# the objective
+# ---------------------------------------------------------------------------
+
+def _levels(parents) -> np.ndarray:
+    lev = np.zeros(len(parents), dtype=np.int64)
+    for j, p in enumerate(parents):
+        lev[j] = 0 if p < 0 else lev[p] + 1
+    return lev
+
+
+def _mat(q):
+    return qm.to_matrix(q)
+
+
+class _Evaluator:
+    """Per-bone objective on a fixed set of in-between frames.
+
+    clip:       the source clip.
+    frames:     (M,) frame indices (in-between frames).
+    t_hat:      (M, J, 3) decoded translations at those frames.
+    s_hat:      (M, J, 3) decoded scales, or None.
+    kind:       objective name.
+    """
+
+    def __init__(self, clip, frames, t_hat, s_hat, kind):
+        sk = clip.skeleton
+        self.kind = kind
+        self.parents = np.asarray(sk.parents)
+        self.J = sk.joints
+        self.M = len(frames)
+        self.q_src = clip.rotations[frames]
+        self.height = sk.height()
+        self.use_pos = kind in ("pos", "hybrid")
+        if not self.use_pos:
+            return
+        self.t_hat = t_hat
+        self.s_hat = s_hat if s_hat is not None else np.ones((self.M, self.J, 3))
+        rot = clip.rotations[frames]
+        tr = clip.translations[frames]
+        sc = clip.scales[frames] if clip.scales is not None else None
+        from .kinematics import forward
+        pos, wrot, lin = forward(self.parents, rot, tr, sc)
+        if lin is None:
+            lin = _mat(wrot)
+        loc = _mat(rot)
+        if sc is not None:
+            loc = loc * sc[..., None, :]
+        # relative positions z[(a, point)] in a's (post-scale) frame, per joint d:
+        # Z[d] (M, n_anc(d), 3), L[d] (M, n_anc(d), 3, 3), ancestors ordered parent first
+        Z, L, anc = {}, {}, {}
+        for d in range(self.J):
+            p = self.parents[d]
+            if p < 0:
+                anc[d] = []
+                continue
+            zs = [tr[:, d][:, None, :]]
+            ls = [loc[:, d][:, None]]
+            if anc[p]:
+                zs.append(Z[p] + np.einsum("mkab,mb->mka", L[p], tr[:, d]))
+                ls.append(np.einsum("mkab,mbc->mkac", L[p], loc[:, d]))
+            anc[d] = [p] + anc[p]
+            Z[d] = np.concatenate(zs, axis=1)
+            L[d] = np.concatenate(ls, axis=1)
+        pb, zz, tg = [], [], []
+        for d in range(self.J):                      # joints as points
+            if anc[d]:
+                pb.extend(anc[d])
+                zz.append(Z[d])
+                tg.append(np.repeat(pos[:, d][:, None], len(anc[d]), axis=1))
+        for k, e in enumerate(sk.end_sites):          # End Sites as points
+            if e is None:
+                continue
+            e = np.asarray(e, dtype=np.float64)
+            pb.append(k)
+            zz.append(np.broadcast_to(e, (self.M, 1, 3)))
+            tgt = pos[:, k] + np.einsum("mab,b->ma", lin[:, k], e)
+            tg.append(tgt[:, None])
+            if anc[k]:
+                pb.extend(anc[k])
+                zz.append(Z[k] + np.einsum("mkab,b->mka", L[k], e))
+                tg.append(np.repeat(tgt[:, None], len(anc[k]), axis=1))
+        self.pair_bone = np.asarray(pb, dtype=np.int64)
+        P = len(pb)
+        self.z = np.concatenate(zz, axis=1) if P else np.zeros((self.M, 0, 3))
+        self.target = np.concatenate(tg, axis=1) if P else np.zeros((self.M, 0, 3))
+        self.points = np.bincount(self.pair_bone, minlength=self.J)
+        order = np.argsort(self.pair_bone, kind="stable")
+        self.pair_bone = self.pair_bone[order]
+        self.z = np.ascontiguousarray(self.z[:, order])
+        self.target = np.ascontiguousarray(self.target[:, order])
+        starts = np.searchsorted(self.pair_bone, np.arange(self.J + 1))
+        self.pair_slices = [(int(starts[j]), int(starts[j + 1])) for j in range(self.J)]
+        # reconstructed context (filled by update_context)
+        self.G = np.empty((self.M, self.J, 3, 3))     # parent world linear map
+        self.P = np.empty((self.M, self.J, 3))        # joint world position
+        self.Lh = np.empty((self.M, self.J, 3, 3))    # joint world linear map
+
+    def update_context(self, joints, q_hat):
+        """Recompute the decoded world transforms of ``joints`` (ascending order,
+        parents first) from their decoded rotations ``q_hat`` (M, J, 4)."""
+        if not self.use_pos:
+            return
+        for j in joints:
+            p = self.parents[j]
+            if p < 0:
+                self.G[:, j] = np.eye(3)
+                self.P[:, j] = self.t_hat[:, j]
+            else:
+                self.G[:, j] = self.Lh[:, p]
+                self.P[:, j] = self.P[:, p] + np.einsum("mab,mb->ma", self.Lh[:, p], self.t_hat[:, j])
+            self.Lh[:, j] = np.einsum("mab,mbc->mac", self.G[:, j], _mat(q_hat[:, j])) \
+                * self.s_hat[:, j][:, None, :]
+
+    def score(self, bones, cand):
+        """Objective of candidates ``cand`` (M, len(bones), C, 4) for ``bones``.
+
+        Context (ancestors) must be current.  Returns ``(score, rot, pos)``,
+        each (len(bones), C).
+        """
+        bones = np.asarray(bones, dtype=np.int64)
+        nb, C = len(bones), cand.shape[2]
+        rot = np.mean(qm.angle(cand, self.q_src[:, bones][:, :, None, :]), axis=0) if self.M else \
+            np.zeros((nb, C))
+        pos = np.zeros((nb, C))
+        if self.use_pos and self.M:
+            for i, j in enumerate(bones):
+                a, b = self.pair_slices[j]
+                if b == a:
+                    continue
+                n = b - a
+                v = self.z[:, a:b] * self.s_hat[:, j][:, None, :]              # (M, n, 3)
+                cstep = max(1, (1 << 18) // (self.M * n))
+                for c0 in range(0, C, cstep):
+                    c1 = min(C, c0 + cstep)
+                    qc = cand[:, i, c0:c1]                                     # (M, c, 4)
+                    r = qm.rotate(qc[:, None, :, :], v[:, :, None, :])         # (M, n, c, 3)
+                    w = np.einsum("mab,mncb->mnca", self.G[:, j], r) + self.P[:, j][:, None, None, :]
+                    e = np.linalg.norm(w - self.target[:, a:b][:, :, None, :], axis=-1)
+                    pos[i, c0:c1] = e.mean(axis=(0, 1))
+        if self.kind == "rot":
+            s = rot
+        elif self.kind == "pos":
+            s = pos
+        else:
+            s = 0.5 * (rot + pos / self.height)
+        return s, rot, pos
+
+
+def bone_objectives(clip, key_frames, q_self, q_context, t_hat=None, s_hat=None, *,
+                    objective="hybrid"):
+    """Per-bone objective of a decoded clip, as the fit defines it (for checks).
+
+    clip:       the source clip.
+    key_frames: (K,) key frame indices; the objective averages over the other frames.
+    q_self:     (F, J, 4) decoded rotations whose bone-``j`` column is scored.
+    q_context:  (F, J, 4) decoded rotations used for ``j``'s ancestors.
+    t_hat, s_hat: (F, J, 3) decoded translations / scales (default: the source's).
+
+    Returns ``(score, rot, pos)``, each (J,): bone ``j``'s objective with its
+    ancestors from ``q_context``, itself from ``q_self`` and its subtree at
+    the source pose.
+    """
+    if objective not in OBJECTIVES:
+        raise GeoanimError(f"unknown objective {objective!r}")
+    F, J = clip.frames, clip.joints
+    inb = np.setdiff1d(np.arange(F), np.asarray(key_frames))
+    th = (clip.translations if t_hat is None else t_hat)[inb]
+    sh = None
+    if clip.scales is not None or s_hat is not None:
+        sh = (clip.scales_or_ones() if s_hat is None else s_hat)[inb]
+    ev = _Evaluator(clip, inb, th, sh, objective)
+    qs = np.asarray(q_self)[inb]
+    qc = np.asarray(q_context)[inb]
+    ev.update_context(range(J), qc)
+    s, r, p = ev.score(np.arange(J), qs[:, :, None, :])
+    return s[:, 0], r[:, 0], p[:, 0]
+
+
+# ---------------------------------------------------------------------------
+# the fit
+# ---------------------------------------------------------------------------
+
+@dataclass
+class FitResult:
+    """Result of :func:`fit_metrics` / :func:`fit_clip`.
+
+    beta, gamma:  (J,) float64 fitted ratios (1 where SLERP was kept).
+    side:         (J,) int8, 0 left, 1 right.
+    objective:    the objective name.
+    searched:     (J,) bool, bones the search ran on (animated between keys).
+    score, score_slerp: (J,) final objective of the fitted metric and of SLERP,
+                  on all in-between frames with the decoder's interpolation and
+                  the final (fitted) ancestors; ``score <= score_slerp``.
+    rot, rot_slerp: (J,) the ``rot`` parts (radians); pos, pos_slerp: (J,)
+                  the ``pos`` parts (file units; 0 for ``rot``).
+    evaluations:  number of (bone, candidate) evaluations of the search.
+    """
+
+    beta: np.ndarray
+    gamma: np.ndarray
+    side: np.ndarray
+    objective: str = "hybrid"
+    searched: np.ndarray = None
+    score: np.ndarray = None
+    score_slerp: np.ndarray = None
+    rot: np.ndarray = None
+    rot_slerp: np.ndarray = None
+    pos: np.ndarray = None
+    pos_slerp: np.ndarray = None
+    evaluations: int = 0
+    info: dict = field(default_factory=dict)
+
+
+def _candidates():
+    c = [(1.0, 1.0, 0)]
+    for s in (0, 1):
+        for b in COARSE_GRID:
+            for g in COARSE_GRID:
+                if b == 1.0 and g == 1.0:
+                    continue
+                c.append((b, g, s))
+    return np.array([x[0] for x in c]), np.array([x[1] for x in c]), np.array([x[2] for x in c])
+
+
+def _search_frames(key_frames, inb):
+    """A deterministic subset of the in-between frames for the search stages."""
+    kf = np.asarray(key_frames)
+    seg = np.searchsorted(kf, inb, side="right") - 1
+    useg = np.unique(seg)
+    if len(useg) > COARSE_SEGMENTS:
+        pick = np.floor(np.arange(COARSE_SEGMENTS) * (len(useg) / COARSE_SEGMENTS) + 0.5)
+        useg = useg[np.unique(pick.astype(np.int64).clip(0, len(useg) - 1))]
+    out = []
+    for s in useg:
+        fr = inb[seg == s]
+        if len(fr) > COARSE_PER_SEGMENT:
+            u = (fr - kf[s]) / (kf[s + 1] - kf[s])
+            want = np.arange(1, COARSE_PER_SEGMENT + 1) / (COARSE_PER_SEGMENT + 1)
+            fr = np.unique(fr[np.argmin(np.abs(u[None, :] - want[:, None]), axis=1)])
+        out.append(fr)
+    return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+
+
+def fit_clip(clip, key_indices, *, objective="hybrid", interp="geodesic", progress=None) -> FitResult:
+    """The per-bone fit that ``geoanim encode`` performs, on unquantized keys.
+
+    clip:         the source :class:`~geoanim.clip.Clip`.
+    key_indices:  (K,) key frame indices (e.g. from
+                  :func:`geoanim.interpolation.keyframe_indices`), strictly
+                  increasing, first 0, last F - 1.
+    objective:    ``rot``, ``pos`` or ``hybrid``.
+    interp:       interpolation mode (``geodesic``, ``smooth``).
+    progress:     optional ``callable(done, total)``.
+
+    The keys are the clip's own values at ``key_indices`` (encode fits on the
+    quantized keys instead).  Returns a :class:`FitResult`; decode the keys
+    with ``sample_rotations(interp, key_indices, clip.rotations[key_indices],
+    x, r.beta, r.gamma, r.side)``.
+    """
+    kf = np.asarray(key_indices, dtype=np.int64)
+    s = clip.scales[kf] if clip.scales is not None else None
+    return fit_metrics(clip, kf, clip.rotations[kf], clip.translations[kf], s,
+                       rot_const=constant_tracks(clip.rotations),
+                       objective=objective, interp=interp, progress=progress)
+
+
+def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=None,
+                objective="hybrid", interp="geodesic", progress=None) -> FitResult:
+    """Fit (beta, gamma, side) per bone for keys ``key_q`` of ``clip``.
+
+    clip:        source clip (its frames are the targets).
+    key_frames:  (K,) key frame indices.
+    key_q:       (K, J, 4) key rotations as the decoder will see them.
+    key_t, key_s: (K, J, 3) decoded key translations / scales (default: the
+                 source values at the keys; ``key_s`` None without scales).
+    rot_const:   (J,) bool, joints the decoder treats as constant (not
+                 interpolated); default: exactly constant source tracks.
+    objective, interp, progress: see :func:`fit_clip`.
+
+    Returns a :class:`FitResult`.  Deterministic.
+    """
+    if objective not in OBJECTIVES:
+        raise GeoanimError(f"unknown objective {objective!r} (use rot, pos or hybrid)")
+    if interp not in ip.GEODESIC_MODES:
+        raise GeoanimError(f"unknown interpolation mode {interp!r}")
+    F, J = clip.frames, clip.joints
+    kf = np.asarray(key_frames, dtype=np.int64)
+    K = len(kf)
+    key_q = np.asarray(key_q, dtype=np.float64)
+    if key_t is None:
+        key_t = clip.translations[kf]
+    if key_s is None and clip.scales is not None:
+        key_s = clip.scales[kf]
+    if rot_const is None:
+        rot_const = constant_tracks(clip.rotations)
+    rot_const = np.asarray(rot_const, dtype=bool)
+    keyed = np.nonzero(~rot_const)[0]
+    inb = np.setdiff1d(np.arange(F), kf)
+    beta = np.ones(J)
+    gamma = np.ones(J)
+    side = np.zeros(J, dtype=np.int8)
+    aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
+    moving = ~rot_const & ~np.all(np.abs(aligned - aligned[:1]) == 0, axis=(0, 2))
+    if K < 2 or len(inb) == 0:
+        moving[:] = False
+    lev = _levels(clip.skeleton.parents)
+    levels = [np.nonzero(lev == L)[0] for L in range(int(lev.max()) + 1)] if J else []
+    total = 2 + REFINE_ITERATIONS
+    done = 0
+    tick = (lambda: progress(done, total)) if progress else (lambda: None)
+    evaluations = 0
+    sampler = _sampler(interp)
+    mv = np.nonzero(moving)[0]
+    info = {"coarse_frames": 0, "refine_iterations": 0}
+
+    if len(mv):
+        # ---- coarse, all bones at once ------------------------------------
+        xs = _search_frames(kf, inb)
+        info["coarse_frames"] = int(len(xs))
+        M = len(xs)
+        th = sample_vectors(kf, key_t, xs)
+        sh = sample_vectors(kf, key_s, xs) if key_s is not None else None
+        ev = _Evaluator(clip, xs, th, sh, objective)
+        cb, cg, cs = _candidates()
+        C = len(cb)
+        nm = len(mv)
+        kq = aligned[:, mv][:, :, None, :].repeat(C, axis=2).reshape(K, nm * C, 4)
+        q, ok = sampler(kf, kq, np.tile(cb, nm), np.tile(cg, nm), np.tile(cs, nm), xs)
+        q = q.reshape(M, nm, C, 4)
+        ok = ok.reshape(nm, C)
+        evaluations += nm * C
+        done += 1
+        tick()
+        pos_in_mv = -np.ones(J, dtype=np.int64)
+        pos_in_mv[mv] = np.arange(nm)
+        cur = aligned[0][None].repeat(M, axis=0)                 # (M, J, 4) constant tracks
+        choice = np.zeros(nm, dtype=np.int64)
+        for L in levels:
+            bl = L[moving[L]]
+            if len(bl):
+                ii = pos_in_mv[bl]
+                s, _, _ = ev.score(bl, q[:, ii])
+                s = np.where(ok[ii], s, np.inf)
+                s[:, 0] = np.where(np.isfinite(s[:, 0]), s[:, 0], np.inf)
+                c = np.argmin(s, axis=1)
+                # ties and near-ties go to SLERP (index 0)
+                c = np.where(s[np.arange(len(bl)), c] < s[:, 0] * (1.0 - MARGIN), c, 0)
+                choice[ii] = c
+                cur[:, bl] = q[:, ii, c]
+            ev.update_context(L, cur)
+        lb = np.log(cb[choice])
+        lg = np.log(cg[choice])
+        sd = cs[choice].astype(np.int8)
+        del q
+        # ---- refinement: pattern search, all bones at once ----------------
+        lo, hi = math.log(BOUNDS[0]), math.log(BOUNDS[1])
+        h = np.full(nm, (hi - lo) / (len(COARSE_GRID) - 1) / 2.0)
+        dirs = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.float64)
+        for it in range(REFINE_ITERATIONS):
+            act = np.nonzero(h >= REFINE_MIN_STEP)[0]
+            if len(act) == 0:
+                break
+            info["refine_iterations"] = it + 1
+            ev.update_context(range(J), cur)
+            nb_ = np.clip(lb[act, None] + h[act, None] * dirs[None, :, 0], lo, hi)   # (na, 4)
+            ng_ = np.clip(lg[act, None] + h[act, None] * dirs[None, :, 1], lo, hi)
+            na = len(act)
+            kq = aligned[:, mv[act]][:, :, None, :].repeat(4, axis=2).reshape(K, na * 4, 4)
+            qn, okn = sampler(kf, kq, np.exp(nb_).reshape(-1), np.exp(ng_).reshape(-1),
+                              np.repeat(sd[act], 4), xs)
+            evaluations += na * 4
+            cand = np.concatenate([cur[:, mv[act]][:, :, None, :], qn.reshape(M, na, 4, 4)], axis=2)
+            s, _, _ = ev.score(mv[act], cand)
+            s[:, 1:] = np.where(okn.reshape(na, 4), s[:, 1:], np.inf)
+            best = np.argmin(s, axis=1)
+            improved = (best > 0) & (s[np.arange(na), best] < s[:, 0] * (1.0 - MARGIN))
+            for i in np.nonzero(improved)[0]:
+                k = best[i] - 1
+                j = act[i]
+                lb[j] = nb_[i, k]
+                lg[j] = ng_[i, k]
+                cur[:, mv[j]] = qn.reshape(M, na, 4, 4)[:, i, k]
+            h[act[~improved]] *= 0.5
+            done += 1
+            tick()
+        beta[mv] = np.exp(lb)
+        gamma[mv] = np.exp(lg)
+        side[mv] = sd
+        # exact 1 for SLERP choices (log/exp round trip)
+        slerp_like = (np.abs(lb) < 1e-15) & (np.abs(lg) < 1e-15)
+        beta[mv[slerp_like]] = 1.0
+        gamma[mv[slerp_like]] = 1.0
+        side[mv[slerp_like]] = 0
+    done = total - 1
+    tick()
+
+    # ---- validation with the decoder's interpolation, root-down ----------
+    res = FitResult(beta=beta, gamma=gamma, side=side, objective=objective, searched=moving.copy(),
+                    score=np.zeros(J), score_slerp=np.zeros(J), rot=np.zeros(J),
+                    rot_slerp=np.zeros(J), pos=np.zeros(J), pos_slerp=np.zeros(J),
+                    evaluations=evaluations, info=info)
+    if len(inb) and K >= 2:
+        xall = np.arange(F, dtype=np.float64)
+        qf = aligned[0][None].repeat(F, axis=0)
+        qs = qf.copy()
+        if len(keyed):
+            qf[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xall,
+                                            beta[keyed], gamma[keyed], side[keyed])
+            one = np.ones(len(keyed))
+            qs[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xall, one, one,
+                                            np.zeros(len(keyed), dtype=np.int8))
+        qf, qs = qf[inb], qs[inb]
+        th = sample_vectors(kf, key_t, inb)
+        sh = sample_vectors(kf, key_s, inb) if key_s is not None else None
+        ev = _Evaluator(clip, inb, th, sh, objective)
+        final = qs.copy()
+        for L in levels:
+            s, r, p = ev.score(L, np.stack([qs[:, L], qf[:, L]], axis=2))
+            keep = moving[L] & (s[:, 1] < s[:, 0] * (1.0 - MARGIN))
+            revert = L[~keep]
+            beta[revert] = 1.0
+            gamma[revert] = 1.0
+            side[revert] = 0
+            pick = keep.astype(np.int64)
+            idx = np.arange(len(L))
+            res.score[L] = s[idx, pick]
+            res.rot[L] = r[idx, pick]
+            res.pos[L] = p[idx, pick]
+            res.score_slerp[L] = s[:, 0]
+            res.rot_slerp[L] = r[:, 0]
+            res.pos_slerp[L] = p[:, 0]
+            final[:, L[keep]] = qf[:, L[keep]]
+            ev.update_context(L, final)
+    done = total
+    tick()
+    return res
