@@ -31,7 +31,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from conftest import CORPUS, ROOT, SAMPLES, corpus_dir, run_cli
+from conftest import SAMPLES, corpus_dir, run_cli
 
 BLENDER_SCRIPT = pathlib.Path(__file__).resolve().parent / "blender" / "dump_pose.py"
 TOL_REL = 1e-4          # max |Blender - geoanim| / skeleton height
@@ -196,11 +196,13 @@ def test_blender_bvh_importer_agrees_with_reader(rel, tmp_path):
     blender_exe()
     clip = read_clip(str(path))
     dev, dump, k = check_bvh_in_blender(path, clip, tmp_path)
-    # The comparison can fail: the same pose one frame later is far off.
-    shifted = blender_positions(dump, clip.skeleton.names)[1:]
-    pos = clip.world()[0][k[:-1]]
-    moved = np.linalg.norm(shifted - yup_to_blender(pos), axis=-1).max() / clip.skeleton.height()
-    assert moved > 10 * TOL_REL, "clip barely moves: the comparison would not notice a wrong frame"
+    # The comparison can fail: compared with the clip one frame later (Blender frame
+    # 1 + k against geoanim frame k + 1), the same data is far outside the tolerance.
+    ok = k + 1 < clip.frames
+    later = clip.world()[0][k[ok] + 1]
+    off = np.linalg.norm(blender_positions(dump, clip.skeleton.names)[ok] - yup_to_blender(later),
+                         axis=-1).max() / clip.skeleton.height()
+    assert off > 10 * TOL_REL, "clip barely moves: the comparison would not notice an off-by-one frame"
 
 
 def _edge_case_bvh(frames=12, seed=7) -> bytes:
@@ -258,10 +260,21 @@ def test_blender_bvh_importer_agrees_with_reader_on_edge_cases(tmp_path):
 # Stage 2: geoanim encode -> decode -> Blender
 # ---------------------------------------------------------------------------
 
-def _encode(src, tmp_path) -> pathlib.Path:
-    out = pathlib.Path(tmp_path) / (pathlib.Path(src).stem + ".geoanim")
-    run_cli("encode", src, "-o", out, check=True)
-    return out
+@pytest.fixture(scope="module")
+def encoded(tmp_path_factory):
+    """``encoded(src) -> path of src.geoanim``: `geoanim encode` with default
+    options, once per source file for the whole module."""
+    folder = tmp_path_factory.mktemp("encoded")
+    done = {}
+
+    def get(src) -> pathlib.Path:
+        src = pathlib.Path(src)
+        if src not in done:
+            out = folder / f"{len(done)}_{src.stem}.geoanim"
+            run_cli("encode", src, "-o", out, check=True)
+            done[src] = out
+        return done[src]
+    return get
 
 
 def _decoded(container: pathlib.Path, fps=None):
@@ -270,28 +283,35 @@ def _decoded(container: pathlib.Path, fps=None):
     return decode_bytes(container.read_bytes(), str(container), fps=fps)
 
 
+CESIUM = "khronos/CesiumMan/glTF-Binary/CesiumMan.glb"
+
+
 def _bvh_sources():
+    # a BVH clip, the bundled sample, and a glTF clip (its rest rotations must be
+    # baked into BVH channels, which have none)
     return [pytest.param("corpus", "games-105/walk60.bvh", id="walk60"),
-            pytest.param("sample", "walk.bvh", id="sample-walk")]
+            pytest.param("sample", "walk.bvh", id="sample-walk"),
+            pytest.param("corpus-gltf", CESIUM, id="CesiumMan-glb")]
 
 
 def _source(kind, rel) -> pathlib.Path:
     if kind == "corpus":
         return corpus_dir("bvh") / rel
+    if kind == "corpus-gltf":
+        return corpus_dir("gltf") / rel
     p = SAMPLES / rel
     assert p.is_file(), f"bundled sample {p} is missing"
     return p
 
 
 @pytest.mark.parametrize("kind,rel", _bvh_sources())
-def test_decoded_bvh_in_blender(kind, rel, tmp_path):
+def test_decoded_bvh_in_blender(kind, rel, tmp_path, encoded):
     """`geoanim decode` BVH at the source rate and at 2x: Blender's importer
     poses every joint where geoanim's FK of the decoded clip puts it, and
     Blender frame 1 + k is decoded frame k at both rates."""
-    pytest.importorskip("geoanim.codec")
     blender_exe()
     src = _source(kind, rel)
-    container = _encode(src, tmp_path)
+    container = encoded(src)
     clip1 = _decoded(container)
     fps2 = 2 * clip1.fps
     clip2 = _decoded(container, fps=fps2)
@@ -401,11 +421,14 @@ def check_gltf_in_blender(path, clip, tmp_path, label=""):
     for j in range(clip.joints):
         p = clip.skeleton.parents[j]
         root_of[j] = j if p < 0 else root_of[p]
+    scale = None
     for r in roots:
         A = _parent_world(doc, names[r])
         sel = root_of == r
         pos[:, sel] = pos[:, sel] @ A[:3, :3].T + A[:3, 3]
-    h = clip.skeleton.height() * np.abs(np.linalg.det(A[:3, :3])) ** (1 / 3)
+        if scale is None:  # the height in scene units: times the parent's (mean) scale
+            scale = abs(np.linalg.det(A[:3, :3])) ** (1 / 3)
+    h = clip.skeleton.height() * scale
     dev, (fi, j) = deviation(bpos, pos, h)
     print(f"{label or path}: Blender glTF vs geoanim FK over {len(k)} frames x {len(names)} joints: "
           f"max deviation / height = {dev:.3g} (frame {k[fi]}, joint {names[j]!r})")
@@ -414,34 +437,37 @@ def check_gltf_in_blender(path, clip, tmp_path, label=""):
     return dev, dump
 
 
-CESIUM = "khronos/CesiumMan/glTF-Binary/CesiumMan.glb"
-
-
 def _gltf_cases():
-    return [pytest.param("corpus", CESIUM, True, id="CesiumMan-into-base"),
-            pytest.param("corpus", CESIUM, False, id="CesiumMan-skeleton-only"),
+    return [pytest.param("corpus-gltf", CESIUM, True, id="CesiumMan-into-base"),
+            pytest.param("corpus-gltf", CESIUM, False, id="CesiumMan-skeleton-only"),
             pytest.param("sample", "walk.bvh", False, id="sample-walk-bvh-skeleton-only")]
 
 
 @pytest.mark.parametrize("kind,rel,with_base", _gltf_cases())
-def test_decoded_gltf_validator_and_blender(kind, rel, with_base, tmp_path):
+def test_decoded_gltf_validator_and_blender(kind, rel, with_base, tmp_path, encoded):
     """`geoanim decode` GLB (into the source model with --base, or skeleton-only):
-    the Khronos glTF-Validator reports 0 errors, and Blender's glTF importer
+    the Khronos glTF-Validator reports 0 errors (for the .glb and the .gltf
+    form), and Blender's glTF importer
     shows the clip's frame count and every joint where geoanim's FK puts it."""
-    pytest.importorskip("geoanim.codec")
     import validator
-    src = corpus_dir("gltf") / rel if kind == "corpus" else _source(kind, rel)
-    container = _encode(src, tmp_path)
+    blender_exe()
+    reason = validator.available()
+    if reason:                       # before the (slow) encode
+        _missing(f"the glTF-Validator cannot run: {reason}")
+    src = _source(kind, rel)
+    container = encoded(src)
     clip = _decoded(container)
     out = tmp_path / "decoded.glb"
     base = ["--base", src] if with_base else []
+    out_json = tmp_path / "decoded.gltf"     # the JSON form too (validator only)
     run_cli("decode", container, "-o", out, *base, check=True)
+    run_cli("decode", container, "-o", out_json, *base, check=True)
     data = out.read_bytes()
-    report = validator.validate(data, out.name)
-    errs = validator.errors(report)
-    assert report["issues"]["numErrors"] == 0, f"glTF-Validator errors in {out.name}: {errs[:10]}"
+    reports = validator.validate_many([data, out_json.read_bytes()], [out.name, out_json.name])
+    for name, report in zip((out.name, out_json.name), reports):
+        errs = validator.errors(report)
+        assert report["issues"]["numErrors"] == 0, f"glTF-Validator errors in {name}: {errs[:10]}"
     doc = _gltf_json(data)
     if with_base:   # the model is kept: mesh and skin still there
         assert doc.get("meshes") and doc.get("skins"), "decode --base dropped the mesh or the skin"
-    blender_exe()
     check_gltf_in_blender(out, clip, tmp_path, label=f"{rel} decoded to GLB" + (" (--base)" if with_base else ""))

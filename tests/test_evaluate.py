@@ -327,3 +327,24 @@ def test_corpus_bvh_window():
         a, b = row(res, m, "step 2"), row(res, m, "step 8")
         assert 0 < a["q_rot_deg"] < b["q_rot_deg"] < row(res, "step", "step 8")["q_rot_deg"]
         assert a["jerk_rel"] > 0 and a["q_loc_rel"] < 0.05
+
+
+def test_against_container_row(tmp_path):
+    codec = pytest.importorskip("geoanim.codec")
+    clip = moving_clip()
+    data, report = codec.encode_clip(clip, step=4)
+    path = tmp_path / "m.geoanim"
+    path.write_bytes(data)
+    res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", "geodesic"], against=str(path))
+    c = row(res, "container", "container")
+    assert c["bytes"] == len(data) and c["keys"] == 11 and c["step"] == 4
+    assert c["frames_evaluated"] == "inbetween" and c["inbetween"] == 30
+    # quantisation: close to the unquantised fitted geodesic row, not identical
+    g = row(res, "geodesic", "step 4")
+    assert c["q_rot_deg"] == pytest.approx(g["q_rot_deg"], rel=0.2, abs=0.05)
+    agg = E.aggregate([res])
+    assert "container" not in agg["wins"]["q_rot_deg"]
+    # a container of another clip is refused
+    other = moving_clip(F=30)
+    with pytest.raises(GeoanimError):
+        E.evaluate_clip(other, steps=(4,), methods=["slerp"], against=str(path))

@@ -353,3 +353,12 @@ def test_geodesic_passes_through_keys_and_differs_from_slerp():
     assert np.max(qm.angle(o[near_end], kq[seg[near_end] + 1])) < 0.01
     if ok.all():
         assert np.max(qm.angle(o, I.interpolate("slerp", KT, kq, t))) > 1e-4
+
+
+@pytest.mark.parametrize("mode", sorted(I.GEODESIC_MODES))
+def test_every_geodesic_mode_passes_through_keys(mode):
+    _real_geodesic()
+    kq = random_keys(4, 2, 12, spread=0.4)
+    kt = KT[:4]
+    out = I.interpolate(mode, kt, kq, kt, beta=[1.2, 0.9], gamma=[0.8, 1.1], side=[0, 1])
+    assert exact_up_to_sign(out, kq)

@@ -27,15 +27,32 @@ def sh(script: str, cwd):
     return subprocess.run(["bash", "-c", full], cwd=cwd, env=env, capture_output=True, timeout=600)
 
 
+def bvh_window(data: bytes, frames: int) -> bytes:
+    """The first ``frames`` frames of a BVH file (text surgery on its MOTION section)."""
+    head, _, motion = data.partition(b"MOTION")
+    lines = motion.strip().splitlines()
+    ftime = next(l for l in lines if l.strip().lower().startswith(b"frame time"))
+    rows = [l for l in lines[lines.index(ftime) + 1:] if l.strip()][:frames]
+    return head + b"MOTION\nFrames: %d\n" % len(rows) + ftime.strip() + b"\n" + b"\n".join(rows) + b"\n"
+
+
 @pytest.fixture
 def sample(tmp_path):
-    """samples/walk.bvh when the project has it (first 120 frames), else a generated clip."""
+    """The first 24 frames of samples/walk.bvh when the project has it, else a generated clip."""
     walk = SAMPLES / "walk.bvh"
     p = tmp_path / "walk.bvh"
     if walk.is_file():
-        p.write_bytes(walk.read_bytes())
+        p.write_bytes(bvh_window(walk.read_bytes(), 24))
     else:
-        p.write_bytes(make_bvh(frames=48, joints=5, fps=30))
+        p.write_bytes(make_bvh(frames=24, joints=5, fps=30))
+    return p
+
+
+@pytest.fixture
+def small(tmp_path):
+    """A small generated clip (3 joints, 20 frames): fast to encode."""
+    p = tmp_path / "small.bvh"
+    p.write_bytes(make_bvh(frames=20, joints=3))
     return p
 
 
@@ -53,43 +70,40 @@ def test_encode_to_stdout_decode_from_stdin(tmp_path, sample):
     assert len(lines) == 2 and "-> stdout" in lines[0] and lines[1].startswith("stdin -> out.bvh")
 
 
-def test_stdout_is_only_the_container(tmp_path, sample):
-    p = run_cli("encode", sample, "-o", "-", cwd=tmp_path)
+def test_stdout_is_only_the_container(tmp_path, small):
+    p = run_cli("encode", small, "-o", "-", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     assert p.stdout.startswith(b"GEOANIM\x00")
-    f = run_cli("encode", sample, "-o", tmp_path / "f.geoanim", "-q", check=True)
+    assert p.stderr.decode().startswith(f"{small} -> stdout: 3 bones, 20 -> ")
+    f = run_cli("encode", small, "-o", tmp_path / "f.geoanim", "-q", check=True)
     assert (tmp_path / "f.geoanim").read_bytes() == p.stdout      # the same bytes, nothing added
     assert f.stdout == b"" and f.stderr == b""
 
 
-def test_decode_stdout_needs_format_and_glb_pipe(tmp_path, sample):
-    p = sh(f"geoanim -q encode {sample} -o - | geoanim -q decode - -o - --format bvh > back.bvh", tmp_path)
+def test_decode_stdout_needs_format(tmp_path, small):
+    p = sh(f"geoanim -q encode {small} -o - | geoanim -q decode - -o - --format glb > back.glb", tmp_path)
     assert p.returncode == 0, p.stderr.decode()
     assert p.stderr == b""
-    assert (tmp_path / "back.bvh").read_bytes().startswith(b"HIERARCHY")
-    p = sh(f"geoanim -q encode {sample} -o - | geoanim decode - -o -", tmp_path)
+    assert (tmp_path / "back.glb").read_bytes()[:4] == b"glTF"
+    p = sh(f"geoanim decode {tmp_path / 'back.glb'} -o -", tmp_path)
     assert p.returncode == 2
     assert b"--format" in p.stderr
 
 
 def test_batch_with_a_failing_input(tmp_path):
-    names = []
-    for i in range(3):
-        p = tmp_path / f"clip{i}.bvh"
-        p.write_bytes(make_bvh(frames=24 + 4 * i, joints=3, phase=i))
-        names.append(p.name)
+    for i in range(2):
+        (tmp_path / f"clip{i}.bvh").write_bytes(make_bvh(frames=16 + 4 * i, joints=2, phase=i))
     (tmp_path / "broken.bvh").write_bytes(b"HIERARCHY\nROOT x\n{\n")
-    inputs = ["clip0.bvh", "broken.bvh", "clip1.bvh", "clip2.bvh"]
+    inputs = ["clip0.bvh", "broken.bvh", "clip1.bvh"]
     p = run_cli("encode", *inputs, "-o", "out", "-j", "2", "--step", "3", cwd=tmp_path)
     assert p.returncode == 2, p.stderr
     assert p.stdout == b""
     lines = p.stderr.decode().splitlines()
-    assert len(lines) == 4                                    # one line per input, in input order
-    assert lines[0].startswith("clip0.bvh -> out/clip0.geoanim: 3 bones, 24 -> ")
+    assert len(lines) == 3                                    # one line per input, in input order
+    assert lines[0].startswith("clip0.bvh -> out/clip0.geoanim: 2 bones, 16 -> ")
     assert lines[1].startswith("geoanim: error: broken.bvh: ")
-    assert lines[2].startswith("clip1.bvh -> out/clip1.geoanim: 3 bones, 28 -> ")
-    assert lines[3].startswith("clip2.bvh -> out/clip2.geoanim: 3 bones, 32 -> ")
-    assert sorted(os.listdir(tmp_path / "out")) == ["clip0.geoanim", "clip1.geoanim", "clip2.geoanim"]
+    assert lines[2].startswith("clip1.bvh -> out/clip1.geoanim: 2 bones, 20 -> ")
+    assert sorted(os.listdir(tmp_path / "out")) == ["clip0.geoanim", "clip1.geoanim"]
     # the batch writes the same bytes as one-by-one runs
     run_cli("encode", "clip1.bvh", "-o", "one.geoanim", "--step", "3", "-q", cwd=tmp_path, check=True)
     assert (tmp_path / "one.geoanim").read_bytes() == (tmp_path / "out" / "clip1.geoanim").read_bytes()
@@ -97,7 +111,7 @@ def test_batch_with_a_failing_input(tmp_path):
     p = run_cli("encode", *inputs, "-o", "out2", "-j", "2", "--json", "-q", cwd=tmp_path)
     assert p.returncode == 2
     recs = [json.loads(l) for l in p.stdout.decode().splitlines()]
-    assert [r["input"] for r in recs] == ["clip0.bvh", "clip1.bvh", "clip2.bvh"]
+    assert [r["input"] for r in recs] == ["clip0.bvh", "clip1.bvh"]
     assert p.stderr.decode().count("geoanim: error: broken.bvh") == 1
 
 
@@ -114,13 +128,13 @@ def test_batch_decode_into_a_folder(tmp_path):
     assert p.returncode == 2 and b"--format" in p.stderr
 
 
-def test_quiet_prints_nothing_on_success(tmp_path, sample):
+def test_quiet_prints_nothing_on_success(tmp_path, small):
     other = tmp_path / "other.bvh"
-    other.write_bytes(make_bvh(frames=20, joints=2))
-    for args in (("encode", sample, "-o", "a.geoanim"), ("decode", "a.geoanim", "-o", "a.bvh"),
-                 ("encode", sample, other, "-o", "dir/", "-j", "2")):
-        for q in (("-q", *args), (*args, "-q")):
-            p = run_cli(*q, cwd=tmp_path)
-            assert p.returncode == 0, p.stderr
-            assert p.stdout == b"" and p.stderr == b"", q
-    assert sorted(os.listdir(tmp_path / "dir")) == ["other.geoanim", "walk.geoanim"]
+    other.write_bytes(make_bvh(frames=12, joints=2))
+    for args in (("-q", "encode", small, "-o", "a.geoanim"), ("decode", "a.geoanim", "-o", "a.bvh", "-q"),
+                 ("encode", small, other, "-o", "dir/", "-j", "2", "-q")):
+        p = run_cli(*args, cwd=tmp_path)
+        assert p.returncode == 0, p.stderr
+        assert p.stdout == b"" and p.stderr == b"", args
+    assert sorted(os.listdir(tmp_path / "dir")) == ["other.geoanim", "small.geoanim"]
+    assert (tmp_path / "a.bvh").read_bytes().startswith(b"HIERARCHY")

@@ -17,7 +17,8 @@ import subprocess
 
 import pytest
 
-PACKAGE = os.environ.get("GLTF_VALIDATOR_JS", "/opt/geoanim-tools/node_modules/gltf-validator")
+PACKAGE = os.environ.get("GLTF_VALIDATOR_JS") or os.path.join(
+    os.environ.get("GEOANIM_TOOLS", "/opt/geoanim-tools"), "node_modules", "gltf-validator")  # as .ci/run
 
 _SCRIPT = r"""
 const v = require(process.argv[1]);

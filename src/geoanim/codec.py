@@ -113,7 +113,27 @@ def _contents(clip: Clip, kf, bits, interp, objective) -> ct.Contents:
         beta=np.ones(J), gamma=np.ones(J), side=np.zeros(J, dtype=np.int8),
         rotations=rot, rot_const=rc, translations=tr, trans_const=tc, scales=scales,
         scale_const=scale_const, bits=int(bits), interp=interp, objective=objective,
-        name=clip.name or "", source_format=src, extra=dict(clip.extra or {}))
+        name=clip.name or "", source_format=src, extra=writer_extra(clip))
+
+
+SOURCE_SAMPLE_KEYS = ("bvh_euler_deg", "gltf_channels")
+"""``Clip.extra`` entries describing the source's own samples (not stored: they do
+not apply to a decoded clip, and storing them would defeat the compression)."""
+
+
+def writer_extra(clip: Clip) -> dict:
+    """The part of ``clip.extra`` the container keeps: writer hints such as
+    ``bvh_rotation_orders``, ``gltf_time_offset``, ``gltf_animation_index``,
+    ``gltf_skin``; without :data:`SOURCE_SAMPLE_KEYS` and without per-frame
+    arrays (first axis of length ``clip.frames`` > 1)."""
+    out = {}
+    for k, v in (clip.extra or {}).items():
+        if k in SOURCE_SAMPLE_KEYS or k == "geoanim":
+            continue
+        if isinstance(v, np.ndarray) and v.ndim >= 1 and clip.frames > 1 and v.shape[0] == clip.frames:
+            continue
+        out[str(k)] = v
+    return out
 
 
 def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DEFAULT_BITS,
@@ -241,8 +261,15 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=10 ** 
     rot[:, const] = c.rotations[0, const][None]
     keyed = np.nonzero(~const)[0]
     if len(keyed):
-        rot[:, keyed] = sample_rotations(c.interp, kf, c.rotations[:, keyed], x,
-                                         beta[keyed], gamma[keyed], side[keyed])
+        # output samples on a key take the key itself; the others are interpolated
+        ki = np.clip(np.searchsorted(kf, x), 0, len(kf) - 1)
+        hit = kf[ki] == x
+        if np.any(hit):
+            rot[np.ix_(np.nonzero(hit)[0], keyed)] = c.rotations[ki[hit]][:, keyed]
+        if not np.all(hit):
+            miss = np.nonzero(~hit)[0]
+            rot[np.ix_(miss, keyed)] = sample_rotations(c.interp, kf, c.rotations[:, keyed], x[miss],
+                                                        beta[keyed], gamma[keyed], side[keyed])
     tr = sample_vectors(kf, c.translations, x)
     sc = sample_vectors(kf, c.scales, x) if c.scales is not None else None
     extra = dict(c.extra)

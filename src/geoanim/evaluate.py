@@ -438,13 +438,21 @@ def _container_row(clip, src, path):
         dec = decode_bytes(data, path, fps=clip.fps)
     except GeoanimError as e:
         raise e.with_path(path)
+    stored_keys = None
+    try:  # the container's own key frames (source frames), when its grid is the clip's
+        from .container import unpack
+        c = unpack(data, path)
+        if c.frames == clip.frames and abs(float(c.fps) - float(clip.fps)) <= 1e-9 * float(clip.fps):
+            stored_keys = np.asarray(c.key_frames, dtype=np.int64)
+    except (ImportError, AttributeError):
+        pass
     if dec.joints != clip.joints or list(dec.skeleton.names) != list(clip.skeleton.names):
         raise GeoanimError("the container's skeleton does not match the clip's "
                            f"({dec.joints} joints vs {clip.joints})", path)
     if dec.frames != clip.frames:
         raise GeoanimError(f"the container decodes to {dec.frames} frames, the clip has {clip.frames}",
                            path)
-    ki = _container_keys(dec, clip.frames, clip.fps)
+    ki = stored_keys if stored_keys is not None else _container_keys(dec, clip.frames, clip.fps)
     fm = np.ones(clip.frames, dtype=bool)
     if ki is not None:
         fm[ki] = False
@@ -453,9 +461,9 @@ def _container_row(clip, src, path):
         sca = np.ones(clip.translations.shape)
     m, pf, pj = _row_metrics(src, dec.rotations, dec.translations, sca, fm)
     step = None
-    if ki is not None and len(ki) > 2:
+    if ki is not None and len(ki) >= 2:
         d = np.diff(ki[:-1]) if len(ki) > 2 else np.diff(ki)
-        if d.size and np.all(d == d[0]):
+        if d.size and np.all(d == d[0]) and ki[-1] - ki[-2] <= d[0]:
             step = int(d[0])
     row = {"method": "container", "keyset": "container", "step": step, "rate": None,
            "keys": int(len(ki)) if ki is not None else None,
@@ -695,3 +703,40 @@ def plot(results, path) -> None:
     fig.savefig(buf, format="png", dpi=90, metadata={"Software": None})
     plt.close(fig)
     write_bytes_atomic(str(path), buf.getvalue())
+
+
+# ---------------------------------------------------------------------------
+# compare two clips on one frame grid (added for benchmarks/compare_peers.py, issue 8)
+# ---------------------------------------------------------------------------
+
+def compare_clips(reference, candidate, *, shell=None, frames=None) -> dict:
+    """The metrics of :data:`METRICS` of ``candidate`` against ``reference``.
+
+    Both clips must have the same joints (in the same order: the candidate is
+    evaluated with the reference's hierarchy) and the same frame count; frame
+    ``f`` of one is compared with frame ``f`` of the other.  ``frames``: a
+    (F,) bool mask or frame indices to average over (default: every frame).
+    ``shell``: virtual-vertex distance in file units (default 2 % of the
+    reference's height).  Returns the same keys as a result row of
+    :func:`evaluate_clip` (``q_rot_deg`` over the reference's animated
+    rotations, ``q_loc_rel``, ``vv_max``, ...).
+    """
+    F, J = reference.frames, reference.joints
+    if candidate.joints != J or candidate.frames != F:
+        raise GeoanimError(f"cannot compare clips of {candidate.frames} frames x {candidate.joints} "
+                           f"joints with {F} frames x {J} joints")
+    if frames is None:
+        mask = np.ones(F, dtype=bool)
+    else:
+        fr = np.asarray(frames)
+        if fr.dtype == bool:
+            mask = fr.reshape(F)
+        else:
+            mask = np.zeros(F, dtype=bool)
+            mask[fr.astype(np.int64)] = True
+    src = _Source(reference, shell)
+    sca = candidate.scales
+    if reference.scales is not None and sca is None:
+        sca = np.ones(candidate.translations.shape)
+    m, _, _ = _row_metrics(src, candidate.rotations, candidate.translations, sca, mask)
+    return m

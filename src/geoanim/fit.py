@@ -60,11 +60,13 @@ OBJECTIVES = ("rot", "pos", "hybrid")
 BOUNDS = (1.0 / 20.0, 20.0)
 COARSE_GRID = tuple(float(x) for x in np.exp(np.linspace(math.log(BOUNDS[0]), math.log(BOUNDS[1]), 5)))
 COARSE_GRID = tuple(1.0 if abs(x - 1.0) < 1e-12 else x for x in COARSE_GRID)
-COARSE_SEGMENTS = 64
+COARSE_SEGMENTS = 24
 COARSE_PER_SEGMENT = 3
 REFINE_ITERATIONS = 8
 REFINE_MIN_STEP = 0.04
+REFINE_EXPAND = 1.0        # step factor after a successful move (1: keep the step)
 MARGIN = 1e-9
+SEARCH_TOL = 1e-8          # log tolerance (radians) of the search stages
 _CHUNK = 1 << 16            # elements per geodesic call (bounds the memory of temporaries)
 
 
@@ -94,8 +96,9 @@ def sample_rotations(interp, key_frames, key_q, x, beta, gamma, side) -> np.ndar
     if interp not in ip.GEODESIC_MODES:
         raise GeoanimError(f"unknown interpolation mode {interp!r}")
     kt = np.asarray(key_frames, dtype=np.float64)
-    return ip.interpolate(interp, kt, key_q, np.asarray(x, dtype=np.float64),
-                          beta=beta, gamma=gamma, side=side)
+    with np.errstate(all="ignore"):
+        return ip.interpolate(interp, kt, key_q, np.asarray(x, dtype=np.float64),
+                              beta=beta, gamma=gamma, side=side)
 
 
 def sample_vectors(key_frames, key_v, x) -> np.ndarray:
@@ -127,7 +130,7 @@ def _geodesic_segments(key_frames, key_q, beta, gamma, side, x):
         G = np.broadcast_to(gamma[a:b], (S, n))
         D = np.broadcast_to(side[a:b], (S, n))
         with np.errstate(all="ignore"):
-            v, okk = gd.log(p, q, B, G, D)
+            v, okk = gd.log(p, q, B, G, D, tol=SEARCH_TOL)
             v = np.asarray(v, dtype=np.float64)
             okk = np.asarray(okk, dtype=bool) & np.all(np.isfinite(v), axis=-1)
             ok[a:b] = np.all(okk, axis=0)
@@ -257,19 +260,23 @@ class _Evaluator:
         self.P = np.empty((self.M, self.J, 3))        # joint world position
         self.Lh = np.empty((self.M, self.J, 3, 3))    # joint world linear map
 
+    def _place(self, j):
+        """Decoded parent linear map and position of joint ``j`` (parent's must be current)."""
+        p = self.parents[j]
+        if p < 0:
+            self.G[:, j] = np.eye(3)
+            self.P[:, j] = self.t_hat[:, j]
+        else:
+            self.G[:, j] = self.Lh[:, p]
+            self.P[:, j] = self.P[:, p] + np.einsum("mab,mb->ma", self.Lh[:, p], self.t_hat[:, j])
+
     def update_context(self, joints, q_hat):
         """Recompute the decoded world transforms of ``joints`` (ascending order,
         parents first) from their decoded rotations ``q_hat`` (M, J, 4)."""
         if not self.use_pos:
             return
         for j in joints:
-            p = self.parents[j]
-            if p < 0:
-                self.G[:, j] = np.eye(3)
-                self.P[:, j] = self.t_hat[:, j]
-            else:
-                self.G[:, j] = self.Lh[:, p]
-                self.P[:, j] = self.P[:, p] + np.einsum("mab,mb->ma", self.Lh[:, p], self.t_hat[:, j])
+            self._place(j)
             self.Lh[:, j] = np.einsum("mab,mbc->mac", self.G[:, j], _mat(q_hat[:, j])) \
                 * self.s_hat[:, j][:, None, :]
 
@@ -289,6 +296,7 @@ class _Evaluator:
                 a, b = self.pair_slices[j]
                 if b == a:
                     continue
+                self._place(j)
                 n = b - a
                 v = self.z[:, a:b] * self.s_hat[:, j][:, None, :]              # (M, n, 3)
                 cstep = max(1, (1 << 18) // (self.M * n))
@@ -516,24 +524,28 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
         del q
         # ---- refinement: pattern search, all bones at once ----------------
         lo, hi = math.log(BOUNDS[0]), math.log(BOUNDS[1])
-        h = np.full(nm, (hi - lo) / (len(COARSE_GRID) - 1) / 2.0)
-        dirs = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.float64)
+        h0 = (hi - lo) / (len(COARSE_GRID) - 1) / 2.0
+        h = np.full(nm, h0)
+        dirs = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [-1, -1], [1, -1], [-1, 1]],
+                        dtype=np.float64)
+        nd = len(dirs)
         for it in range(REFINE_ITERATIONS):
             act = np.nonzero(h >= REFINE_MIN_STEP)[0]
             if len(act) == 0:
                 break
             info["refine_iterations"] = it + 1
             ev.update_context(range(J), cur)
-            nb_ = np.clip(lb[act, None] + h[act, None] * dirs[None, :, 0], lo, hi)   # (na, 4)
+            nb_ = np.clip(lb[act, None] + h[act, None] * dirs[None, :, 0], lo, hi)   # (na, nd)
             ng_ = np.clip(lg[act, None] + h[act, None] * dirs[None, :, 1], lo, hi)
             na = len(act)
-            kq = aligned[:, mv[act]][:, :, None, :].repeat(4, axis=2).reshape(K, na * 4, 4)
+            kq = aligned[:, mv[act]][:, :, None, :].repeat(nd, axis=2).reshape(K, na * nd, 4)
             qn, okn = sampler(kf, kq, np.exp(nb_).reshape(-1), np.exp(ng_).reshape(-1),
-                              np.repeat(sd[act], 4), xs)
-            evaluations += na * 4
-            cand = np.concatenate([cur[:, mv[act]][:, :, None, :], qn.reshape(M, na, 4, 4)], axis=2)
+                              np.repeat(sd[act], nd), xs)
+            qn = qn.reshape(M, na, nd, 4)
+            evaluations += na * nd
+            cand = np.concatenate([cur[:, mv[act]][:, :, None, :], qn], axis=2)
             s, _, _ = ev.score(mv[act], cand)
-            s[:, 1:] = np.where(okn.reshape(na, 4), s[:, 1:], np.inf)
+            s[:, 1:] = np.where(okn.reshape(na, nd), s[:, 1:], np.inf)
             best = np.argmin(s, axis=1)
             improved = (best > 0) & (s[np.arange(na), best] < s[:, 0] * (1.0 - MARGIN))
             for i in np.nonzero(improved)[0]:
@@ -541,8 +553,9 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
                 j = act[i]
                 lb[j] = nb_[i, k]
                 lg[j] = ng_[i, k]
-                cur[:, mv[j]] = qn.reshape(M, na, 4, 4)[:, i, k]
+                cur[:, mv[j]] = qn[:, i, k]
             h[act[~improved]] *= 0.5
+            h[act[improved]] = np.minimum(h[act[improved]] * REFINE_EXPAND, h0)
             done += 1
             tick()
         beta[mv] = np.exp(lb)
@@ -562,16 +575,16 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
                     rot_slerp=np.zeros(J), pos=np.zeros(J), pos_slerp=np.zeros(J),
                     evaluations=evaluations, info=info)
     if len(inb) and K >= 2:
-        xall = np.arange(F, dtype=np.float64)
-        qf = aligned[0][None].repeat(F, axis=0)
+        # exactly the decoder's call at the source rate: keyed joints, in-between frames
+        xin = inb.astype(np.float64)
+        qf = aligned[0][None].repeat(len(inb), axis=0)
         qs = qf.copy()
         if len(keyed):
-            qf[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xall,
+            qf[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xin,
                                             beta[keyed], gamma[keyed], side[keyed])
             one = np.ones(len(keyed))
-            qs[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xall, one, one,
+            qs[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xin, one, one,
                                             np.zeros(len(keyed), dtype=np.int8))
-        qf, qs = qf[inb], qs[inb]
         th = sample_vectors(kf, key_t, inb)
         sh = sample_vectors(kf, key_s, inb) if key_s is not None else None
         ev = _Evaluator(clip, inb, th, sh, objective)

@@ -211,6 +211,7 @@ def _gl_H(x, m, kap):
 
 
 _AA_SMALL = 1e-4
+_TIERS = [(N, np.polynomial.legendre.leggauss(N)) for N in (6, 10, 20)]
 
 
 def _H_any(x, m, m1, kap, aa, bb):
@@ -228,105 +229,170 @@ def _ell_Hfull(phi, m, m1, kap, aa, bb, Hhalf):
     return 2.0 * k * Hhalf + np.sign(r) * _H_any(np.abs(r), m, m1, kap, aa, bb)
 
 
-def _exp_ell(ux, uy, uz, I1, I2, I3):
-    """Exact solution (Jacobi elliptic functions) for three distinct inertias.
+def _sel(k0, k1, x, y, z):
+    """Per element pick x, y or z by index masks (k0: index 0, k1: index 1)."""
+    return np.where(k0, x, np.where(k1, y, z))
 
-    Returns quaternion components and a mask of elements where the elliptic
-    form is ill-conditioned (caller falls back to a numerical integrator).
+
+def _exp_ell(ux, uy, uz, I1, I2, I3):
+    """Exact end point at time 1 (Jacobi elliptic functions), three distinct inertias.
+
+    1-D component arrays.  Returns quaternion components and a mask of
+    elements where the elliptic form is not usable (rotation exactly about the
+    middle axis, m = 1; the caller integrates those numerically).
     """
     n = ux.shape[0]
-    I = np.stack([I1, I2, I3], axis=1)
-    W = np.stack([ux, uy, uz], axis=1)
-    order = np.argsort(I, axis=1, kind="stable")
-    r = np.arange(n)
-    i_lo, i_mid, i_hi = order[:, 0], order[:, 1], order[:, 2]
-    J = I[r[:, None], order]
-    Ws = W[r[:, None], order]
-    Jl, Jm, Jh = J[:, 0], J[:, 1], J[:, 2]
-    T = J * Ws * Ws                      # I_i Ω_i²
-    twoE = T[:, 0] + T[:, 1] + T[:, 2]
-    M2 = (J[:, 0] * T[:, 0] + J[:, 1] * T[:, 1] + J[:, 2] * T[:, 2])
-    G = np.sqrt(M2)
-    Db = T[:, 0] * (Jl - Jm) + T[:, 2] * (Jh - Jm)      # M² - 2E I_mid
+    # per-element axis order: lo < mid < hi
+    h0 = (I1 >= I2) & (I1 >= I3)
+    h1 = ~h0 & (I2 >= I3)
+    l0 = (I1 < I2) & (I1 < I3)
+    l1 = ~l0 & (I2 < I3)
+    i_hi = np.where(h0, 0, np.where(h1, 1, 2))
+    i_lo = np.where(l0, 0, np.where(l1, 1, 2))
+    Ilo = _sel(l0, l1, I1, I2, I3)
+    Ihi = _sel(h0, h1, I1, I2, I3)
+    Ib = I1 + I2 + I3 - Ilo - Ihi
+    ib = 3 - i_lo - i_hi
+    b0 = ib == 0
+    b1 = ib == 1
+    Wlo = _sel(l0, l1, ux, uy, uz)
+    Whi = _sel(h0, h1, ux, uy, uz)
+    Wb = _sel(b0, b1, ux, uy, uz)
+    Tlo = Ilo * Wlo * Wlo
+    Thi = Ihi * Whi * Whi
+    Tb = Ib * Wb * Wb
+    twoE = Tlo + Tb + Thi
+    G = np.sqrt(Ilo * Tlo + Ib * Tb + Ihi * Thi)
+    Db = Tlo * (Ilo - Ib) + Thi * (Ihi - Ib)      # M² - 2E I_mid
     high = Db >= 0
-    # regime axis c, other extreme a
+    # regime axis c (M precesses about it), other extreme a, middle b
     ia = np.where(high, i_lo, i_hi)
     ic = np.where(high, i_hi, i_lo)
-    ib = i_mid
-    Ia = np.where(high, Jl, Jh)
-    Ic = np.where(high, Jh, Jl)
-    Ib = Jm
-    Wa = W[r, ia]
-    Wb = W[r, ib]
-    Wc = W[r, ic]
-    Ta = Ia * Wa * Wa
-    Tb = Ib * Wb * Wb
-    Tc = Ic * Wc * Wc
-    # |2E I_c - M²| and |M² - 2E I_a| as sums of non-negative terms
-    Dc = np.abs(Ta * (Ic - Ia) + Tb * (Ic - Ib))
-    Da = np.abs(Tb * (Ib - Ia) + Tc * (Ic - Ia))
+    Ia = np.where(high, Ilo, Ihi)
+    Ic = np.where(high, Ihi, Ilo)
+    Wa = np.where(high, Wlo, Whi)
+    Wc = np.where(high, Whi, Wlo)
+    Ta = np.where(high, Tlo, Thi)
+    Tc = np.where(high, Thi, Tlo)
     dca = np.abs(Ic - Ia)
     dcb = np.abs(Ic - Ib)
     dba = np.abs(Ib - Ia)
-    absDb = np.abs(Db)
-    Gs = np.where(G > 0, G, 1.0)
-    Das = np.where(Da > 0, Da, 1.0)
-    m = dba * Dc / (dcb * Das)
-    m1 = dca * absDb / (dcb * Das)
-    m = np.minimum(m, 1.0)
-    Ac = np.sqrt(Da / (Ic * dca))
+    # |2E I_c - M²| and |M² - 2E I_a| as sums of non-negative terms
+    Dc = Ta * dca + Tb * dcb
+    Da = Tb * dba + Tc * dca
+    ident = G == 0
+    Gs = np.where(ident, 1.0, G)
+    Das = np.where(ident, 1.0, Da)
+    m = np.minimum(dba * Dc / (dcb * Das), 1.0)
+    m1 = dca * np.abs(Db) / (dcb * Das)
+    bad = (m1 < 1e-12) & ~ident
+    ms = np.where(bad | ident, 0.5, m)
+    m1s = np.where(bad | ident, 0.5, m1)
     s = np.where(Wc < 0, -1.0, 1.0)
     chi = np.where((ib - ia) % 3 == 1, 1.0, -1.0)
-    sgn_cb = np.where(Ic > Ib, 1.0, -1.0)
-    nu = chi * s * sgn_cb * np.sqrt(dcb * Da / (Ia * Ib * Ic))
-    Aa = np.sqrt(Dc / (Ia * dca))
-    Ab = np.sqrt(Dc / (Ib * dcb))
-    phi0 = np.arctan2(Wb * np.sqrt(Ib * dcb), Wa * np.sqrt(Ia * dca))
-    bad = (m1 < 1e-12) | (G == 0)
-    ms = np.where(bad, 0.5, m)
-    m1s = np.where(bad, 0.5, m1)
-    u0 = special.ellipkinc(phi0, ms)
-    u1 = u0 + nu
-    sn, cn, dn, phi1 = special.ellipj(u1, ms)
-    # body momentum at time 1
-    Ma = Ia * Aa * cn
-    Mb = Ib * Ab * sn
-    Mc = s * Ic * Ac * dn
-    # rotation angle about s e_c
+    sgn = np.where(Ic > Ib, chi, -chi) * s
+    IaIbIc = Ia * Ib * Ic
+    nu = sgn * np.sqrt(dcb * Da / IaIbIc)
+    sa = np.sqrt(Ia * dca)
+    sb = np.sqrt(Ib * dcb)
+    rDc = np.sqrt(Dc)
+    Aa = rDc / sa
+    Ab = rDc / sb
+    Ac = np.sqrt(Da / (Ic * dca))
+    # phase at t = 0: sn, cn, dn of u0 straight from Ω(0)
+    X = Wa * sa
+    Y = Wb * sb
+    phi0 = np.arctan2(Y, X)
+    rho = np.sqrt(X * X + Y * Y)
+    rz = rho == 0
+    rhos = np.where(rz, 1.0, rho)
+    cn0 = np.where(rz, 1.0, X / rhos)
+    sn0 = Y / rhos
+    dn0 = np.sqrt(1.0 - ms * sn0 * sn0)
+    # phase at t = 1 by the addition theorem (|Δφ| <= |nu| < π resolves the branch)
+    snv, cnv, dnv, _ = special.ellipj(nu, ms)
+    den = 1.0 / (1.0 - ms * (sn0 * snv) ** 2)
+    sd = snv * dnv
+    sn1 = (sn0 * cnv * dnv + snv * cn0 * dn0) * den
+    cn1 = (cn0 * cnv - sn0 * dn0 * sd) * den
+    dn1 = (dn0 * dnv - ms * sn0 * cn0 * snv * cnv) * den
+    dphi = np.arctan2(sn1 * cn0 - cn1 * sn0, cn1 * cn0 + sn1 * sn0)
+    phi1 = phi0 + dphi
     kap = np.minimum(Ic * Ac / Gs, 1.0)
-    aa = Ia * Dc / (Gs * Gs * dca)
-    bb = kap * kap * ms
-    Hhalf = _H_any(np.full(n, 0.5 * np.pi), ms, m1s, kap, aa, bb)
-    Jint = (_ell_Hfull(phi1, ms, m1s, kap, aa, bb, Hhalf)
-            - _ell_Hfull(phi0, ms, m1s, kap, aa, bb, Hhalf))
+    # ψ integral ∫_{φ0}^{φ1} κ / (1 + κ Δ(θ)) dθ by Gauss-Legendre where the
+    # branch points θ = π/2 + kπ ± i acosh(m^-1/2) of Δ lie outside the
+    # Bernstein ellipse that gives 1e-16
+    cen = phi0 + 0.5 * dphi
+    L = np.maximum(0.5 * np.abs(dphi), 1e-30)
+    d = np.arccosh(1.0 / np.sqrt(np.maximum(ms, 1e-300)))
+    x = (0.5 * np.pi + np.pi * np.round((cen - 0.5 * np.pi) / np.pi) - cen) / L
+    y = d / L
+    y2 = y * y
+    ea = 0.5 * (np.sqrt((x + 1.0) ** 2 + y2) + np.sqrt((x - 1.0) ** 2 + y2))
+    lrho = np.log(ea + np.sqrt(ea * ea - 1.0))
+    near = np.abs(nu) < 3.0
+    Jint = np.zeros(n)
+    fast = np.zeros(n, dtype=bool)
+    lo_ = np.inf
+    for N, (gx, gw) in _TIERS:
+        thr = 36.0 / (2 * N)
+        sel = near & (lrho > thr) & (lrho <= lo_)
+        lo_ = thr
+        if not np.any(sel):
+            continue
+        j = np.nonzero(sel)[0]
+        fast[j] = True
+        hd = 0.5 * dphi[j]
+        kc = kap[j, None]
+        sth = np.sin(cen[j, None] + hd[:, None] * gx[None, :])
+        hq = kc / (1.0 + kc * np.sqrt(1.0 - ms[j, None] * (sth * sth)))
+        Jint[j] = hd * (hq @ gw)
+    slow = ~fast & ~ident
+    if np.any(slow):
+        j = np.nonzero(slow)[0]
+        far = np.abs(nu[j]) >= 3.0
+        if np.any(far):
+            jf = j[far]
+            u0 = special.ellipkinc(phi0[jf], ms[jf])
+            sn1[jf], cn1[jf], dn1[jf], phi1[jf] = special.ellipj(u0 + nu[jf], ms[jf])
+        aa = Ia[j] * Dc[j] / (Gs[j] * Gs[j] * dca[j])
+        a_ = (ms[j], m1s[j], kap[j], aa, kap[j] * kap[j] * ms[j])
+        Hhalf = _H_any(np.full(j.size, 0.5 * np.pi), *a_)
+        Jint[j] = _ell_Hfull(phi1[j], *a_, Hhalf) - _ell_Hfull(phi0[j], *a_, Hhalf)
     nus = np.where(nu == 0, 1.0, nu)
-    psi = twoE / Gs - (twoE / Gs - Gs / Ic) * Jint / nus
-    # scatter M(1) back to x, y, z
-    M1 = np.empty((n, 3))
-    M1[r, ia] = Ma
-    M1[r, ib] = Mb
-    M1[r, ic] = Mc
-    M0 = I * W
-    e = np.zeros((n, 3))
-    e[r, ic] = s
-    # B(u) = minimal rotation from e to u (unit): (1 + e·u, e × u) normalised
-    def B(Mv):
-        ux_, uy_, uz_ = Mv[:, 0] / Gs, Mv[:, 1] / Gs, Mv[:, 2] / Gs
-        w = 1.0 + e[:, 0] * ux_ + e[:, 1] * uy_ + e[:, 2] * uz_
-        x = e[:, 1] * uz_ - e[:, 2] * uy_
-        y = e[:, 2] * ux_ - e[:, 0] * uz_
-        z = e[:, 0] * uy_ - e[:, 1] * ux_
-        nn = np.sqrt(w * w + x * x + y * y + z * z)
-        return (w / nn, x / nn, y / nn, z / nn)
-    B0 = B(M0)
-    B1 = B(M1)
+    psi = (twoE - (twoE - Gs * Gs / Ic) * Jint / nus) / Gs
+    # body momentum at 0 and 1, unit, in x, y, z
+    iG = 1.0 / Gs
+    Ma = (Ia * Aa * iG) * cn1
+    Mb = (Ib * Ab * iG) * sn1
+    Mc = (s * Ic * Ac * iG) * dn1
+    a0, a1 = ia == 0, ia == 1
+    c0, c1 = ic == 0, ic == 1
+    m1x = np.where(a0, Ma, np.where(b0, Mb, Mc))
+    m1y = np.where(a1, Ma, np.where(b1, Mb, Mc))
+    m1z = np.where(a0 | a1, np.where(b0 | b1, Mc, Mb), Ma)
+    m0x, m0y, m0z = I1 * ux * iG, I2 * uy * iG, I3 * uz * iG
+    # e = s e_c; B(u) = minimal rotation e -> u: (1 + e·u, e × u) normalised
+    ex = np.where(c0, s, 0.0)
+    ey = np.where(c1, s, 0.0)
+    ez = np.where(c0 | c1, 0.0, s)
+
+    def B(px, py, pz):
+        w = 1.0 + ex * px + ey * py + ez * pz
+        bx = ey * pz - ez * py
+        by = ez * px - ex * pz
+        bz = ex * py - ey * px
+        k = 1.0 / np.sqrt(2.0 * w)      # |(w, b)|² = 2 w for unit u
+        return (w * k, bx * k, by * k, bz * k)
+
+    B0 = B(m0x, m0y, m0z)
+    B1 = B(m1x, m1y, m1z)
     ch = np.cos(0.5 * psi)
     shh = np.sin(0.5 * psi)
-    Z = (ch, shh * e[:, 0], shh * e[:, 1], shh * e[:, 2])
+    Z = (ch, shh * ex, shh * ey, shh * ez)
     q = _qmul(_qmul(B0, Z), _qconj(B1))
-    ident = G == 0
-    q = (np.where(ident, 1.0, q[0]),) + tuple(np.where(ident, 0.0, c) for c in q[1:])
-    bad &= ~ident
+    if np.any(ident):
+        q = (np.where(ident, 1.0, q[0]),) + tuple(np.where(ident, 0.0, c) for c in q[1:])
     return q, bad
 
 
@@ -413,92 +479,184 @@ def _steps(ux, uy, uz, I1, I2, I3):
 # log from the identity by shooting
 # ---------------------------------------------------------------------------
 
-def _solve3(J, r):
-    """Solve J x = r for batched 3x3 (J as 9-tuple row-major, r 3-tuple); returns x, det."""
-    a, b, c, d, e, f, g, h, i = J
-    A = e * i - f * h
-    B = -(d * i - f * g)
-    C = d * h - e * g
-    det = a * A + b * B + c * C
-    sdet = np.where(det == 0, 1.0, det)
-    inv = (A, -(b * i - c * h), b * f - c * e,
-           B, a * i - c * g, -(a * f - c * d),
-           C, -(a * h - b * g), a * e - b * d)
-    x = tuple((inv[3 * k] * r[0] + inv[3 * k + 1] * r[1] + inv[3 * k + 2] * r[2]) / sdet
-              for k in range(3))
-    return x, det
+def _rot_inv(q, v):
+    """Rotate 3-vectors by the inverse of quaternions q (component tuples)."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    # t = 2 (-qv) × v ; v' = v + w t + (-qv) × t
+    tx = 2.0 * (-y * vz + z * vy)
+    ty = 2.0 * (-z * vx + x * vz)
+    tz = 2.0 * (-x * vy + y * vx)
+    return (vx + w * tx + (-y * tz + z * ty),
+            vy + w * ty + (-z * tx + x * tz),
+            vz + w * tz + (-x * ty + y * tx))
 
 
-def _residual(ux, uy, uz, I1, I2, I3, r):
-    e = _exp_id(ux, uy, uz, I1, I2, I3)
-    return _qlog(*_qmul(_qconj(e), r))
+def _eval(u, I, r):
+    """End point q = exp_id(u) and residual F = Log(q⁻¹ r)."""
+    q = _exp_id(u[0], u[1], u[2], *I)
+    return _qlog(*_qmul(_qconj(q), r)), q
 
 
 def _norm3(f):
     return np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
 
 
-def _newton(r, I1, I2, I3, u, tol, max_iter, res=None):
-    """Damped Newton on F(u) = Log(exp_id(u)⁻¹ r) = 0 with a forward-difference
-    Jacobian of the exact exp.  Works on 1-D component arrays; returns
-    (u, residual norm)."""
+def _inv3(J):
+    a, b, c, d, e, f, g, h, i = J
+    A = e * i - f * h
+    B = f * g - d * i
+    C = d * h - e * g
+    det = a * A + b * B + c * C
+    k = 1.0 / np.where(det == 0, 1e-300, det)
+    return (A * k, (c * h - b * i) * k, (b * f - c * e) * k,
+            B * k, (a * i - c * g) * k, (c * d - a * f) * k,
+            C * k, (b * g - a * h) * k, (a * e - b * d) * k)
+
+
+def _mat3(A, B):
+    return tuple(A[3 * i] * B[j] + A[3 * i + 1] * B[3 + j] + A[3 * i + 2] * B[6 + j]
+                 for i in range(3) for j in range(3))
+
+
+def _step_matrix(u, I, q):
+    """K with Newton step d = K F (u_new = u + d), K = Δ Ξ⁻¹.
+
+    Ξ holds body-frame derivatives ξ = q⁻¹ dq of the end point along the
+    directions in Δ.  Two are exact from the symmetries of the problem:
+    scaling u -> (1+ε) u moves the end point along the geodesic (ξ = Ω(1));
+    shifting the start along the geodesic (u -> Ω(ε)) gives
+    δ = I⁻¹((I u) × u), ξ = Ω(1) - q⁻¹ u q.  The third, δ = δ1 × δ2, is a
+    forward difference.  Where δ1, δ2 are (nearly) parallel, all three are
+    forward differences along x, y, z.
+    """
+    I1, I2, I3 = I
+    ux, uy, uz = u
+    mx, my, mz = I1 * ux, I2 * uy, I3 * uz
+    M1 = _rot_inv(q, (mx, my, mz))
+    W1 = (M1[0] / I1, M1[1] / I2, M1[2] / I3)
+    d2 = ((my * uz - mz * uy) / I1, (mz * ux - mx * uz) / I2, (mx * uy - my * ux) / I3)
+    uq = _rot_inv(q, u)
+    x2 = (W1[0] - uq[0], W1[1] - uq[1], W1[2] - uq[2])
+    d3 = (uy * d2[2] - uz * d2[1], uz * d2[0] - ux * d2[2], ux * d2[1] - uy * d2[0])
+    nu_ = _norm3(u)
+    n2 = _norm3(d2)
+    n3 = _norm3(d3)
+    good = (n3 > 1e-3 * nu_ * n2) & (nu_ > 1e-6)
+    n = ux.shape[0]
+    K = [np.zeros(n) for _ in range(9)]
+    qc = _qconj(q)
+    hs = 1e-7 * np.maximum(1.0, nu_)
+    j = np.nonzero(good)[0]
+    if j.size:
+        s3 = hs[j] / n3[j]
+        up = tuple(u[k][j] + s3 * d3[k][j] for k in range(3))
+        qp = _exp_id(*up, *_sub(I, j))
+        x3 = _qlog(*_qmul(_sub(qc, j), qp))
+        x3 = tuple(c / hs[j] for c in x3)
+        e3 = tuple(d3[k][j] / n3[j] for k in range(3))      # unit direction
+        Xi = (W1[0][j], x2[0][j], x3[0], W1[1][j], x2[1][j], x3[1], W1[2][j], x2[2][j], x3[2])
+        De = (ux[j], d2[0][j], e3[0], uy[j], d2[1][j], e3[1], uz[j], d2[2][j], e3[2])
+        Kj = _mat3(De, _inv3(Xi))
+        for k in range(9):
+            K[k][j] = Kj[k]
+    j = np.nonzero(~good)[0]
+    if j.size:
+        cols = []
+        for c in range(3):
+            up = [u[k][j] for k in range(3)]
+            up[c] = up[c] + hs[j]
+            qp = _exp_id(*up, *_sub(I, j))
+            cols.append(tuple(x / hs[j] for x in _qlog(*_qmul(_sub(qc, j), qp))))
+        Xi = (cols[0][0], cols[1][0], cols[2][0],
+              cols[0][1], cols[1][1], cols[2][1],
+              cols[0][2], cols[1][2], cols[2][2])
+        Kj = _inv3(Xi)
+        for k in range(9):
+            K[k][j] = Kj[k]
+    return K
+
+
+_REUSE = 0.05   # reuse the step matrix while each step shrinks the residual by this factor
+
+
+def _newton(r, I1, I2, I3, u, tol, max_iter):
+    """Damped Newton on F(u) = Log(exp_id(u)⁻¹ r) = 0.
+
+    With ξ = q⁻¹ dq the body-frame derivative of the end point,
+    dF = -J_l(F)⁻¹ ξ, and J_l(F) F = F, so the exact Newton step is
+    d = J⁻¹ F with J the Jacobian of u -> ξ (see :func:`_step_matrix`).  The
+    step matrix is reused (chord steps) while the residual keeps falling by
+    ``_REUSE`` per step; steps are capped at 1 rad and shortened (x 1/4) until
+    the residual decreases.  Whole-batch, with the active set compressed as
+    elements converge.  Returns (u, residual, residual norm).
+    """
+    I = (I1, I2, I3)
+    n = u[0].shape[0]
     u = [c.copy() for c in u]
-    if res is None:
-        res = _residual(u[0], u[1], u[2], I1, I2, I3, r)
-    res = [c.copy() for c in res]
+    res, q = _eval(u, I, r)
+    res = list(res)
+    q = list(q)
     rn = _norm3(res)
+    Kall = [np.zeros(n) for _ in range(9)]
+    fresh = np.zeros(n, dtype=bool)
     act = np.nonzero(rn > tol)[0]
     for _it in range(max_iter):
         if act.size == 0:
             break
         a = act
         ua = [u[k][a] for k in range(3)]
-        Ia = (I1[a], I2[a], I3[a])
-        ra = tuple(r[k][a] for k in range(4))
-        f0 = tuple(res[k][a] for k in range(3))
+        Ia = _sub(I, a)
+        ra = _sub(r, a)
+        f0 = _sub(res, a)
         rn0 = rn[a]
-        hstep = 1e-7 * np.maximum(1.0, _norm3(ua))
-        cols = []
-        for j in range(3):
-            up = list(ua)
-            up[j] = up[j] + hstep
-            fj = _residual(up[0], up[1], up[2], *Ia, ra)
-            cols.append(tuple((fj[k] - f0[k]) / hstep for k in range(3)))
-        Jm = (cols[0][0], cols[1][0], cols[2][0],
-              cols[0][1], cols[1][1], cols[2][1],
-              cols[0][2], cols[1][2], cols[2][2])
-        d, det = _solve3(Jm, f0)
-        # limit the step to 1 rad of velocity change per iteration
+        need = ~fresh[a]
+        if np.any(need):
+            jn = np.nonzero(need)[0]
+            an = a[jn]
+            Kn = _step_matrix([c[jn] for c in ua], _sub(Ia, jn), _sub(q, an))
+            for k in range(9):
+                Kall[k][an] = Kn[k]
+        K = _sub(Kall, a)
+        d = tuple(K[3 * i] * f0[0] + K[3 * i + 1] * f0[1] + K[3 * i + 2] * f0[2] for i in range(3))
         dn = _norm3(d)
         sc = np.where(dn > 1.0, 1.0 / np.maximum(dn, 1e-300), 1.0)
         d = tuple(c * sc for c in d)
         lam = np.ones(a.size)
-        pend = np.arange(a.size)          # positions in a still line-searching
+        pend = np.arange(a.size)
         newu = [c.copy() for c in ua]
         newf = [c.copy() for c in f0]
+        newq = [c.copy() for c in _sub(q, a)]
         newrn = rn0.copy()
         moved = np.zeros(a.size, dtype=bool)
+        first = np.ones(a.size, dtype=bool)
         for _ls in range(6):
-            cand = [ua[k][pend] - lam[pend] * d[k][pend] for k in range(3)]
-            fc = _residual(cand[0], cand[1], cand[2], *(x[pend] for x in Ia),
-                           tuple(x[pend] for x in ra))
+            cand = [ua[k][pend] + lam[pend] * d[k][pend] for k in range(3)]
+            fc, qc = _eval(cand, _sub(Ia, pend), _sub(ra, pend))
             rc = _norm3(fc)
             good = (rc < rn0[pend]) & np.isfinite(rc)
             gp = pend[good]
             for k in range(3):
                 newu[k][gp] = cand[k][good]
                 newf[k][gp] = fc[k][good]
+            for k in range(4):
+                newq[k][gp] = qc[k][good]
             newrn[gp] = rc[good]
             moved[gp] = True
             pend = pend[~good]
             if pend.size == 0:
                 break
+            first[pend] = False
             lam[pend] *= 0.25
         for k in range(3):
             u[k][a] = newu[k]
             res[k][a] = newf[k]
+        for k in range(4):
+            q[k][a] = newq[k]
         rn[a] = newrn
-        act = a[moved & (newrn > tol)]
+        fresh[a] = first & moved & (newrn <= _REUSE * rn0)
+        retry = ~moved & ~need
+        act = a[(moved | retry) & (newrn > tol)]
     return u, res, rn
 
 
@@ -516,7 +674,8 @@ def _cont_target(r, w, I, u_start, K, tol, max_iter):
     for k in range(1, K + 1):
         s = k / K
         rs = r if k == K else _qexp(s * w[0], s * w[1], s * w[2])
-        u, res, rn = _newton(rs, *I, u, tol if k == K else 1e-8, max_iter)
+        u, res, rn = _newton(rs, *I, u, tol if k == K else _STAGE_TOL,
+                             max_iter if k == K else _STAGE_ITER)
     return u, rn
 
 
@@ -527,8 +686,34 @@ def _cont_metric(r, w, I, K, tol, max_iter):
     for k in range(1, K + 1):
         s = k / K
         Is = tuple(np.exp(s * c) for c in L)
-        u, res, rn = _newton(r, *Is, u, tol if k == K else 1e-8, max_iter)
+        u, res, rn = _newton(r, *Is, u, tol if k == K else _STAGE_TOL,
+                             max_iter if k == K else _STAGE_ITER)
     return u, rn
+
+
+_FIRST_ITER = 8
+_CHUNK = 8192   # elementwise work in blocks that stay in cache
+
+
+def _newton_chunked(r, I, u, tol, max_iter):
+    n = u[0].shape[0]
+    if n <= _CHUNK:
+        return _newton(r, *I, u, tol, max_iter)
+    U = [np.empty(n) for _ in range(3)]
+    F = [np.empty(n) for _ in range(3)]
+    RN = np.empty(n)
+    for s in range(0, n, _CHUNK):
+        sl = slice(s, s + _CHUNK)
+        uc, fc, rc = _newton(tuple(c[sl] for c in r), *(c[sl] for c in I),
+                             [c[sl] for c in u], tol, max_iter)
+        for k in range(3):
+            U[k][sl] = uc[k]
+            F[k][sl] = fc[k]
+        RN[sl] = rc
+    return U, F, RN
+_STAGE_TOL = 1e-6
+_STAGE_ITER = 8
+_TARGET_K = (8, 32)
 
 
 def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
@@ -544,7 +729,15 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
     I = (I1, I2, I3)
     w0 = _qlog(*r)
     Ebound = _energy3(w0, *I) * (1.0 + 1e-9)
-    u, res, rn = _newton(r, I1, I2, I3, w0, tol, max_iter)
+    # second-order start where the correction is small: Log exp(u) = u + ½ I⁻¹((I u) × u) + O(u³)
+    mx, my, mz = I1 * w0[0], I2 * w0[1], I3 * w0[2]
+    cx = 0.5 * (my * w0[2] - mz * w0[1]) / I1
+    cy = 0.5 * (mz * w0[0] - mx * w0[2]) / I2
+    cz = 0.5 * (mx * w0[1] - my * w0[0]) / I3
+    safe = (cx * cx + cy * cy + cz * cz) <= 0.09 * (w0[0] ** 2 + w0[1] ** 2 + w0[2] ** 2)
+    g0 = (np.where(safe, w0[0] - cx, w0[0]), np.where(safe, w0[1] - cy, w0[1]),
+          np.where(safe, w0[2] - cz, w0[2]))
+    u, res, rn = _newton_chunked(r, I, g0, tol, min(max_iter, _FIRST_ITER))
     u = list(u)
     ok = rn <= tol
     E = np.where(ok, _energy3(u, *I), np.inf)
@@ -567,7 +760,7 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
 
     # 1. continuation in the target for failures and suspicious energies
     j = np.nonzero(~ok | (E > Ebound))[0]
-    for K in (8, 32):
+    for K in _TARGET_K:
         if j.size == 0:
             break
         zero = np.zeros(j.size)

@@ -462,3 +462,103 @@ def fit_scale(key_times, key_q, times, target_q, beta, gamma, side, *, candidate
 def smooth_mode(key_times, key_q, times, beta, gamma, side, scale=1.0):
     """Registry entry of :data:`geoanim.interpolation.GEODESIC_MODES` (``"smooth"``)."""
     return smooth_interpolate(key_times, key_q, times, beta, gamma, side, scale=scale)
+
+
+def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hybrid",
+                   key_t=None, key_s=None, rot_const=None, candidates=None, pareto=False):
+    """Per-bone key-velocity scale of the smooth mode, on the fit's own objective.
+
+    Parameters
+    ----------
+    clip : the source :class:`~geoanim.clip.Clip` (its frames are the targets).
+    key_frames : (K,) key frame indices (the curve's time unit is the frame).
+    key_q : (K, J, 4) key rotations as the decoder sees them.
+    beta, gamma, side : (J,) the fitted metric (:func:`geoanim.fit.fit_metrics`
+        with ``interp="smooth"``).
+    objective : ``rot``, ``pos`` or ``hybrid``, as in :mod:`geoanim.fit`.
+    key_t, key_s : (K, J, 3) decoded key translations / scales (default: source).
+    rot_const : (J,) bool, joints the decoder holds constant (default: exactly
+        constant source tracks); they keep scale 1 and ``(1, 1, left)``.
+    candidates : scales to try (default :data:`SCALE_GRID`).
+    pareto : only accept a candidate that is no worse than the reference on
+        both the rotation and the position part of the objective (``pos`` is
+        computed whatever ``objective`` is, when this is set).
+
+    Returns
+    -------
+    dict with ``scale``, ``beta``, ``gamma``, ``side`` (J,) and ``score``,
+    ``score_reference`` (J,).  Every bone chooses among the fitted metric and
+    ``beta = gamma = 1`` (left), each with every candidate scale, root-down on
+    all in-between frames (each bone with its ancestors at their final choice
+    and its subtree at the source pose, as the fit's final validation).  The
+    reference is ``(1, 1, left)`` at scale 1, the mode's own ``beta = gamma =
+    1`` case; a bone leaves it only when its objective drops by more than the
+    fit's relative margin, so ``score <= score_reference`` bone by bone.
+    """
+    from . import fit as ft
+    from .interpolation import _finish
+    F, J = clip.frames, clip.joints
+    kf = np.asarray(key_frames, dtype=np.int64)
+    inb = np.setdiff1d(np.arange(F), kf)
+    beta = np.array(np.broadcast_to(np.asarray(beta, dtype=np.float64), (J,)))
+    gamma = np.array(np.broadcast_to(np.asarray(gamma, dtype=np.float64), (J,)))
+    side = np.array(np.broadcast_to(np.asarray(side), (J,))).astype(np.int8)
+    res = {"scale": np.ones(J), "beta": beta.copy(), "gamma": gamma.copy(), "side": side.copy(),
+           "score": np.zeros(J), "score_reference": np.zeros(J)}
+    if len(inb) == 0 or len(kf) < 2:
+        return res
+    key_q = np.asarray(key_q, dtype=np.float64)
+    if key_t is None:
+        key_t = clip.translations[kf]
+    if key_s is None and clip.scales is not None:
+        key_s = clip.scales[kf]
+    if rot_const is None:
+        rot_const = ft.constant_tracks(clip.rotations)
+    keyed = np.nonzero(~np.asarray(rot_const, dtype=bool))[0]
+    c = SCALE_GRID if candidates is None else np.asarray(candidates, dtype=np.float64).ravel()
+    c = np.concatenate([[1.0], np.sort(c[c != 1.0])])
+    _scale_array(c, c.shape[0])
+    C = c.shape[0]
+    x = inb.astype(np.float64)
+    aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
+    # candidate columns: [0, C) reference metric (1, 1, left); [C, 2C) fitted metric
+    cand = np.empty((len(inb), J, 2 * C, 4))
+    cand[:] = aligned[0][None, :, None, :]
+    if len(keyed):
+        n = len(keyed)
+        for block, (b, g, sd) in enumerate([(np.ones(n), np.ones(n), np.zeros(n, np.int8)),
+                                            (beta[keyed], gamma[keyed], side[keyed])]):
+            kt, kq, seg, u, prep = _prepare(kf.astype(np.float64), key_q[:, keyed], x, b, g, sd)
+            with np.errstate(all="ignore"):
+                for i, s in enumerate(c):
+                    cand[:, keyed, block * C + i] = _finish(prep.evaluate(seg, u, np.full(n, s)),
+                                                            kq, seg, u)
+    th = ft.sample_vectors(kf, key_t, x)
+    sh = ft.sample_vectors(kf, key_s, x) if key_s is not None else None
+    ev = ft._Evaluator(clip, inb, th, sh, "hybrid" if pareto and objective == "rot" else objective)
+    lev = ft._levels(clip.skeleton.parents)
+    final = cand[:, :, 0].copy()
+    movable = np.zeros(J, dtype=bool)
+    movable[keyed] = True
+    for L in range(int(lev.max()) + 1):
+        bones = np.nonzero(lev == L)[0]
+        s, rot, pos = ev.score(bones, cand[:, bones])
+        if pareto:
+            # only candidates no worse than the reference on both parts
+            worse = (rot > rot[:, :1] * (1.0 + ft.MARGIN)) | (pos > pos[:, :1] * (1.0 + ft.MARGIN))
+            s = np.where(worse, np.inf, s)
+            s[:, 0] = np.where(np.isfinite(s[:, 0]), s[:, 0], 0.0)
+        best = np.argmin(s, axis=1)
+        idx = np.arange(len(bones))
+        keep = movable[bones] & (s[idx, best] < s[:, 0] * (1.0 - ft.MARGIN))
+        pick = np.where(keep, best, 0)
+        fitted = pick >= C
+        res["scale"][bones] = c[pick % C]
+        res["beta"][bones] = np.where(fitted, beta[bones], 1.0)
+        res["gamma"][bones] = np.where(fitted, gamma[bones], 1.0)
+        res["side"][bones] = np.where(fitted, side[bones], 0)
+        res["score"][bones] = s[idx, pick]
+        res["score_reference"][bones] = s[:, 0]
+        final[:, bones] = cand[:, bones][:, idx, pick]
+        ev.update_context(bones, final)
+    return res

@@ -1,0 +1,339 @@
+"""Tests of the smooth geodesic-family mode (geoanim.smooth, issue 10)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation, RotationSpline
+
+from geoanim import geodesic as gd
+from geoanim import interpolation as ip
+from geoanim import quaternion as qm
+from geoanim import smooth
+from geoanim.errors import GeoanimError
+
+from conftest import corpus_dir
+
+METRICS = [  # (beta, gamma, side) per joint
+    (1.0, 1.0, 0), (1.0, 1.0, 1), (0.5, 1.7, 0), (2.0, 0.6, 1), (1.3, 0.4, 0), (0.7, 2.5, 1),
+]
+
+
+def _keys(K=9, seed=0, spread=0.35):
+    rng = np.random.default_rng(seed)
+    J = len(METRICS)
+    kt = np.cumsum(np.r_[0.0, rng.uniform(0.04, 0.16, K - 1)])          # non-uniform spacing
+    drift = np.linspace(0, 1.2, K)[:, None, None] * rng.normal(size=(1, J, 3))
+    kq = qm.make_continuous(qm.from_rotvec(drift + spread * rng.normal(size=(K, J, 3))), axis=0)
+    b, g, s = (np.array(c) for c in zip(*METRICS))
+    return kt, kq, b, g, s
+
+
+def _one_sided_velocity(fn, t0, h):
+    """Body angular velocity just before and just after t0 (second-order one-sided FD)."""
+    T = np.concatenate([t0 - 2 * h, t0 - h, t0, t0 + h, t0 + 2 * h])
+    q = fn(T)
+    n = t0.shape[0]
+    qm2, qm1, q0, qp1, qp2 = (q[i * n:(i + 1) * n] for i in range(5))
+    qm2, qm1, qp1, qp2 = (qm.make_continuous(np.stack([q0, x]), axis=0)[1] for x in (qm2, qm1, qp1, qp2))
+    dl = (3 * q0 - 4 * qm1 + qm2) / (2 * h)
+    dr = (-3 * q0 + 4 * qp1 - qp2) / (2 * h)
+    wl = 2 * qm.mul(qm.conj(q0), dl)[..., 1:]
+    wr = 2 * qm.mul(qm.conj(q0), dr)[..., 1:]
+    return wl, wr
+
+
+# ---------------------------------------------------------------------------
+# interpolation properties
+# ---------------------------------------------------------------------------
+
+def test_passes_through_keyframes():
+    kt, kq, b, g, s = _keys()
+    out = smooth.smooth_interpolate(kt, kq, kt, b, g, s)
+    assert np.max(qm.angle(out, kq)) < 1e-9
+    # and just next to the keys (the telescoped end of each segment, not the exact copy)
+    eps = 1e-9
+    near = smooth.smooth_interpolate(kt, kq, np.r_[kt[1:] - eps], b, g, s)
+    assert np.max(qm.angle(near, kq[1:])) < 1e-6
+
+
+def test_registry_and_interpolate():
+    kt, kq, b, g, s = _keys(K=5)
+    assert "smooth" in ip.GEODESIC_MODES
+    t = np.linspace(kt[0] - 0.1, kt[-1] + 0.1, 37)
+    a = ip.interpolate("smooth", kt, kq, t, beta=b, gamma=g, side=s)
+    c = smooth.smooth_interpolate(kt, kq, t, b, g, s)
+    assert a.shape == (37, len(METRICS), 4)
+    np.testing.assert_allclose(a, c, atol=0)
+    assert np.all(np.sum(a[1:] * a[:-1], axis=-1) >= 0)            # hemisphere-continuous
+
+
+@pytest.mark.parametrize("h_big,h_small", [(1e-3, 1e-4)])
+def test_c1_at_keyframes(h_big, h_small):
+    """Angular velocity from the left and from the right of every inner key agree; the
+    difference shrinks like h² with the FD step (O(h²) one-sided differences), and is
+    below 1e-4 of the speed at h = 1e-4.  The piecewise geodesic fails the same check."""
+    kt, kq, b, g, s = _keys()
+    fn = lambda T: smooth.smooth_interpolate(kt, kq, T, b, g, s)
+    inner = kt[1:-1]
+    jumps = []
+    for h in (h_big, h_small):
+        wl, wr = _one_sided_velocity(fn, inner, h)
+        jumps.append(np.max(np.linalg.norm(wl - wr, axis=-1)))
+        speed = np.max(np.linalg.norm(wl, axis=-1))
+    assert jumps[1] < 1e-4 * speed
+    assert jumps[1] < 0.05 * jumps[0]
+    geo = lambda T: ip.geodesic_interpolate(kt, kq, T, b, g, s)
+    wl, wr = _one_sided_velocity(geo, inner, h_small)
+    assert np.max(np.linalg.norm(wl - wr, axis=-1)) > 0.1 * speed     # corners
+
+
+def test_key_velocity_is_the_spline_velocity():
+    """The curve's velocity at key k (body frame for left, spatial for right) is m_k."""
+    kt, kq, b, g, s = _keys(K=6)
+    _, _, _, m, ok = smooth.smooth_controls(kt, kq, b, g, s.astype(bool))
+    assert ok.all()
+    h = 1e-5
+    fn = lambda T: smooth.smooth_interpolate(kt, kq, T, b, g, s)
+    wl, wr = _one_sided_velocity(fn, kt[1:-1], h)
+    q0 = kq[1:-1]
+    # body velocity -> spatial for right-invariant joints
+    spatial = qm.rotate(q0, wr)
+    w = np.where(s.astype(bool)[None, :, None], spatial, wr)
+    np.testing.assert_allclose(w, m[1:-1], atol=1e-4 * np.abs(m).max())
+
+
+def test_biinvariant_equals_exponential_chart_spline_reference():
+    """beta = gamma = 1: independent implementation with scipy Rotation of the curve
+    q_k · Exp(Hermite(0, X_k, Δ m_k, Δ J_r⁻¹(X_k) m_{k+1})) with the key rates of the
+    linear exponential-chart spline system (natural ends)."""
+    kt, kq, _, _, _ = _keys(K=8, seed=3)
+    J = kq.shape[1]
+    t = np.linspace(kt[0], kt[-1], 101)
+    got = smooth.smooth_interpolate(kt, kq, t, np.ones(J), np.ones(J), np.zeros(J, int))
+
+    def jr_inv(x):  # (3,) -> (3, 3), inverse right Jacobian of SO(3)
+        th = np.linalg.norm(x)
+        H = np.array([[0, -x[2], x[1]], [x[2], 0, -x[0]], [-x[1], x[0], 0]])
+        c = 1 / 12 if th < 1e-6 else 1 / th**2 - (1 + np.cos(th)) / (2 * th * np.sin(th))
+        return np.eye(3) + 0.5 * H + c * H @ H
+
+    K = len(kt)
+    dt = np.diff(kt)
+    ref = np.empty((len(t), J, 4))
+    for j in range(J):
+        R = Rotation.from_quat(np.roll(kq[:, j], -1, axis=-1))
+        X = [(R[k].inv() * R[k + 1]).as_rotvec() for k in range(K - 1)]
+        Y = [(R[k + 1].inv() * R[k]).as_rotvec() for k in range(K - 1)]
+        A = np.zeros((3 * K, 3 * K))
+        rhs = np.zeros(3 * K)
+        for k in range(K):
+            sl = slice(3 * k, 3 * k + 3)
+            if k == 0:
+                A[sl, sl] = 2 * np.eye(3)
+                A[sl, 3:6] = jr_inv(X[0])
+                rhs[sl] = 3 * X[0] / dt[0]
+            elif k == K - 1:
+                A[sl, sl] = 2 * np.eye(3)
+                A[sl, 3 * k - 3:3 * k] = jr_inv(Y[-1])
+                rhs[sl] = -3 * Y[-1] / dt[-1]
+            else:
+                A[sl, sl] = 2 * (dt[k - 1] + dt[k]) * np.eye(3)
+                A[sl, 3 * k - 3:3 * k] = dt[k] * jr_inv(Y[k - 1])
+                A[sl, 3 * k + 3:3 * k + 6] = dt[k - 1] * jr_inv(X[k])
+                rhs[sl] = 3 * (-dt[k] / dt[k - 1] * Y[k - 1] + dt[k - 1] / dt[k] * X[k])
+        m = np.linalg.solve(A, rhs).reshape(K, 3)
+        for i, ti in enumerate(t):
+            k = min(np.searchsorted(kt, ti, side="right") - 1, K - 2)
+            u = (ti - kt[k]) / dt[k]
+            x = ((u**3 - 2 * u**2 + u) * dt[k] * m[k] + (3 * u**2 - 2 * u**3) * X[k]
+                 + (u**3 - u**2) * dt[k] * jr_inv(X[k]) @ m[k + 1])
+            ref[i, j] = np.roll((R[k] * Rotation.from_rotvec(x)).as_quat(), 1)
+    assert np.max(qm.angle(got, ref)) < 1e-12
+
+
+def test_biinvariant_with_rotationspline_rates_is_rotationspline():
+    """Given scipy RotationSpline's key rates, the beta = gamma = 1 curve is RotationSpline."""
+    kt, kq, _, _, _ = _keys(K=7, seed=5)
+    J = kq.shape[1]
+    t = np.linspace(kt[0], kt[-1], 83)
+    rates = np.empty((len(kt), J, 3))
+    ref = np.empty((len(t), J, 4))
+    for j in range(J):
+        spl = RotationSpline(kt, qm.to_scipy(kq[:, j]))
+        rates[:, j] = spl(kt, 1)
+        ref[:, j] = qm.from_scipy(spl(t))
+    got = smooth.smooth_interpolate(kt, kq, t, np.ones(J), np.ones(J), np.zeros(J, int),
+                                    key_velocities=rates)
+    assert np.max(qm.angle(got, ref)) < 1e-12
+
+
+def test_two_keys_biinvariant_is_slerp():
+    kt, kq, _, _, _ = _keys(K=2)
+    J = kq.shape[1]
+    t = np.linspace(kt[0], kt[-1], 11)
+    for side in (0, 1):
+        got = smooth.smooth_interpolate(kt, kq, t, np.ones(J), np.ones(J), np.full(J, side))
+        ref = ip.interpolate("slerp", kt, kq, t)
+        assert np.max(qm.angle(got, ref)) < 1e-12
+
+
+def test_left_right_consistency():
+    """Inversion maps the right-invariant metric to the left-invariant one: the right
+    curve through q_k is the inverse of the left curve through q_k⁻¹."""
+    kt, kq, b, g, _ = _keys(K=7, seed=2)
+    J = kq.shape[1]
+    t = np.linspace(kt[0], kt[-1], 57)
+    right = smooth.smooth_interpolate(kt, kq, t, b, g, np.ones(J, int))
+    left = smooth.smooth_interpolate(kt, qm.conj(kq), t, b, g, np.zeros(J, int))
+    assert np.max(qm.angle(right, qm.conj(left))) < 1e-9
+    # and the two sides differ for a non-bi-invariant metric
+    other = smooth.smooth_interpolate(kt, kq, t, b, g, np.zeros(J, int))
+    assert np.max(qm.angle(right[:, 2:], other[:, 2:])) > 1e-4
+
+
+def test_fourth_order_convergence():
+    """On a smooth curve the error falls at least ~h⁴ (halving h: factor >= 10),
+    for bi-invariant and fitted-like metrics (the piecewise geodesic falls ~h²)."""
+    def curve(t):
+        a = np.stack([np.sin(1.3 * t), 0.7 * np.cos(0.9 * t), 0.5 * t], -1)
+        c = np.stack([0.3 * t**2, np.sin(2.1 * t + 0.3), 0.2 * np.cos(t)], -1)
+        return qm.mul(qm.from_rotvec(a), qm.from_rotvec(c))
+    tt = np.linspace(1.0, 3.0, 401)
+    ref = curve(tt)[:, None]
+    for b, g, s in [(1, 1, 0), (1.5, 0.7, 1)]:
+        errs = []
+        for h in (0.2, 0.1):
+            kt = np.arange(0, 4 + 1e-9, h)
+            kq = qm.make_continuous(curve(kt)[:, None], axis=0)
+            out = smooth.smooth_interpolate(kt, kq, tt, b, g, s)
+            errs.append(np.max(qm.angle(out, ref)))
+        assert errs[1] < errs[0] / 10
+
+
+# ---------------------------------------------------------------------------
+# ingredients
+# ---------------------------------------------------------------------------
+
+def test_terminal_velocity_is_minus_back_log():
+    kt, kq, b, g, s = _keys(K=5)
+    a, ok = gd.log(kq[:-1], kq[1:], b, g, s)
+    back, ok2 = gd.log(kq[1:], kq[:-1], b, g, s)
+    assert ok.all() and ok2.all()
+    rel = np.where(s.astype(bool)[None, :, None], qm.mul(kq[1:], qm.conj(kq[:-1])),
+                   qm.mul(qm.conj(kq[:-1]), kq[1:]))
+    tv = smooth.terminal_velocity(a, rel, b, g, s)
+    np.testing.assert_allclose(tv, -back, atol=1e-9)
+
+
+def test_exp_differential_matches_closed_form_and_exp():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(8, 3)) * 0.6
+    right = np.arange(8) % 2 == 1
+    one = np.ones(8)
+    closed = smooth.exp_differential(x, one, one, right, inverse=False)
+    fd = smooth.exp_differential(x, one + 1e-15, one, right, inverse=False)   # FD path
+    np.testing.assert_allclose(fd, closed, atol=1e-8)
+    # general metric: D(x) ξ is the velocity of exp(p, x + tξ) at t = 0
+    b, g = np.full(8, 1.8), np.full(8, 0.6)
+    D = smooth.exp_differential(x, b, g, right, inverse=False)
+    xi = rng.normal(size=(8, 3))
+    h = 1e-6
+    p = qm.from_rotvec(rng.normal(size=(8, 3)))
+    e0 = gd.exp(p, x, b, g, right.astype(int))
+    e1 = gd.exp(p, x + h * xi, b, g, right.astype(int))
+    rel = np.where(right[:, None], qm.mul(e1, qm.conj(e0)), qm.mul(qm.conj(e0), e1))
+    np.testing.assert_allclose(qm.to_rotvec(rel) / h, np.einsum("nab,nb->na", D, xi), atol=1e-4)
+
+
+def test_log_failure_falls_back_to_biinvariant(monkeypatch):
+    kt, kq, b, g, s = _keys(K=5)
+    real = gd.log
+
+    def failing(p, q, beta, gamma, side, **kw):
+        v, ok = real(p, q, beta, gamma, side, **kw)
+        ok = np.array(ok, copy=True)
+        if ok.shape[-1] == len(METRICS):
+            ok[..., 2] = False                   # joint 2 never converges
+        return v, ok
+    monkeypatch.setattr(gd, "log", failing)
+    t = np.linspace(kt[0], kt[-1], 31)
+    out, good = smooth.smooth_interpolate(kt, kq, t, b, g, s, return_ok=True)
+    monkeypatch.setattr(gd, "log", real)
+    assert list(np.nonzero(~good)[0]) == [2]
+    ref = smooth.smooth_interpolate(kt, kq[:, 2:3], t, 1.0, 1.0, s[2:3])
+    assert np.max(qm.angle(out[:, 2:3], ref)) < 1e-12
+
+
+def test_bad_input():
+    kt, kq, b, g, s = _keys(K=4)
+    with pytest.raises(GeoanimError):
+        smooth.smooth_interpolate(kt, kq, kt, b, g, s, scale=-1.0)
+    with pytest.raises(GeoanimError):
+        smooth.smooth_interpolate(kt, kq, kt, b, g, s, scale=np.ones(2))
+    with pytest.raises(GeoanimError):
+        smooth.smooth_interpolate(kt, kq, kt, -b, g, s)
+    with pytest.raises(GeoanimError):
+        smooth.smooth_interpolate(kt[::-1], kq, kt, b, g, s)
+    with pytest.raises(GeoanimError):
+        smooth.smooth_interpolate(kt, kq, kt, b, g, s, key_velocities=np.zeros((2, 2, 3)))
+    one = smooth.smooth_interpolate(kt[:1], kq[:1], np.array([0.0, 1.0]), b, g, s)
+    assert np.max(qm.angle(one, kq[:1])) < 1e-15
+
+
+# ---------------------------------------------------------------------------
+# fitting on a real clip
+# ---------------------------------------------------------------------------
+
+def _corpus_window(frames=120):
+    from geoanim.formats import read_clip
+    path = corpus_dir("bvh") / "games-105" / "walk60.bvh"
+    if not path.is_file():
+        pytest.skip(f"{path} not in the corpus")
+    clip = read_clip(str(path))
+    F = min(frames, clip.frames)
+    return clip, F
+
+
+def test_fit_scale_never_worse_than_scale_one():
+    clip, F = _corpus_window()
+    rot = clip.rotations[:F]
+    times = np.arange(F) / clip.fps
+    ki = ip.keyframe_indices(F, step=6)
+    J = clip.joints
+    mask = np.ones(F, dtype=bool)
+    mask[ki] = False
+    b, g, sd = np.full(J, 1.2), np.full(J, 0.8), np.arange(J) % 2
+    scale, err, cand = smooth.fit_scale(times[ki], rot[ki], times, rot, b, g, sd, mask=mask)
+    assert cand[0] == 1.0 and scale.shape == (J,)
+    assert np.all(err.min(axis=0) <= err[0])
+    out = smooth.smooth_interpolate(times[ki], rot[ki], times, b, g, sd, scale=scale)
+    base = smooth.smooth_interpolate(times[ki], rot[ki], times, b, g, sd)
+    e_fit = qm.angle(out[mask], rot[mask]).mean(axis=0)
+    e_one = qm.angle(base[mask], rot[mask]).mean(axis=0)
+    assert np.all(e_fit <= e_one + 1e-15)
+    np.testing.assert_allclose(e_fit, err.min(axis=0), rtol=1e-12, atol=1e-15)
+
+
+def test_fitted_metric_never_worse_than_its_biinvariant_case():
+    """The codec's per-bone fit with the smooth mode: bone by bone, the fitted metric's
+    objective is at most that of beta = gamma = 1 in the same mode."""
+    fit = pytest.importorskip("geoanim.fit")
+    clip, F = _corpus_window(90)
+    clip = clip.copy_with(rotations=clip.rotations[:F], translations=clip.translations[:F],
+                          scales=None if clip.scales is None else clip.scales[:F])
+    ki = ip.keyframe_indices(F, step=6)
+    fr = fit.fit_clip(clip, ki, objective="rot", interp="smooth")
+    J = clip.joints
+    times = clip.times
+    mask = np.ones(F, dtype=bool)
+    mask[ki] = False
+    b = np.broadcast_to(np.asarray(fr.beta, dtype=float), (J,))
+    g = np.broadcast_to(np.asarray(fr.gamma, dtype=float), (J,))
+    sd = ip.side_array(fr.side, (J,))
+    kt, kq = times[ki], clip.rotations[ki]
+    fitted = smooth.smooth_interpolate(kt, kq, times, b, g, sd)
+    base = smooth.smooth_interpolate(kt, kq, times, np.ones(J), np.ones(J), sd)
+    base_l = smooth.smooth_interpolate(kt, kq, times, np.ones(J), np.ones(J), np.zeros(J, int))
+    e_fit = qm.angle(fitted[mask], clip.rotations[mask]).mean(axis=0)
+    e_one = np.minimum(qm.angle(base[mask], clip.rotations[mask]).mean(axis=0),
+                       qm.angle(base_l[mask], clip.rotations[mask]).mean(axis=0))
+    assert np.all(e_fit <= e_one * (1 + 1e-9) + 1e-12)
