@@ -323,12 +323,14 @@ def _base_name(name: str) -> str:
     return head if dot and tail.isdigit() else name
 
 
-def joint_map(ref_names, cand_names) -> tuple[list, list]:
+def joint_map(ref_names, cand_names, fixed=None) -> tuple[list, list]:
     """(candidate index or None per reference joint, names of unmatched joints).
 
-    Matched by name; a name geoanim made unique with a ``.<node>`` suffix (node
-    indices differ between tools) is matched by its base name when that is
-    unique on both sides."""
+    ``fixed`` (reference joint -> candidate joint) is used first (e.g. unnamed
+    nodes matched by skin position).  The others are matched by name; a name
+    geoanim made unique with a ``.<node>`` suffix (node indices differ between
+    tools) is matched by its base name when that is unique on both sides."""
+    fixed = fixed or {}
     exact = {n: i for i, n in enumerate(cand_names)}
     base_c = {}
     for i, n in enumerate(cand_names):
@@ -337,9 +339,9 @@ def joint_map(ref_names, cand_names) -> tuple[list, list]:
     for n in ref_names:
         base_r[_base_name(n)] = base_r.get(_base_name(n), 0) + 1
     out, missing = [], []
-    for n in ref_names:
-        i = exact.get(n)
-        if i is None:
+    for j, n in enumerate(ref_names):
+        i = fixed[j] if j in fixed else exact.get(n)
+        if i is None and j not in fixed:
             b = _base_name(n)
             if base_r.get(b) == 1 and len(base_c.get(b, ())) == 1:
                 i = base_c[b][0]
@@ -372,7 +374,7 @@ def _take(arr: np.ndarray, x: np.ndarray, rotation: bool) -> np.ndarray:
     return arr[i0] + u.reshape((-1,) + (1,) * (arr.ndim - 1)) * (arr[i1] - arr[i0])
 
 
-def align_candidate(ref: Clip, cand: Clip) -> tuple[Clip, list]:
+def align_candidate(ref: Clip, cand: Clip, fixed=None) -> tuple[Clip, list]:
     """``cand`` on ``ref``'s joints and frames: (clip, notes).
 
     Joints are matched by name (:func:`joint_map`); a reference joint that the
@@ -381,7 +383,7 @@ def align_candidate(ref: Clip, cand: Clip) -> tuple[Clip, list]:
     reference is frame ``f + (t0_ref - t0_cand) * fps`` of the candidate (held
     at the ends; interpolated if the start times differ by a fraction of a frame)."""
     notes = []
-    idx, missing = joint_map(ref.skeleton.names, cand.skeleton.names)
+    idx, missing = joint_map(ref.skeleton.names, cand.skeleton.names, fixed)
     if missing:
         notes.append(f"{len(missing)} joint(s) not found by name, rest pose used: "
                      + ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
@@ -408,11 +410,37 @@ def align_candidate(ref: Clip, cand: Clip) -> tuple[Clip, list]:
     return out, notes
 
 
-def read_back(path: pathlib.Path, ref: Clip, animation=None) -> tuple[Clip, list]:
-    """Read a (decompressed) glTF result at ``ref``'s rate and align it to ``ref``."""
+def skin_matches(ref: Clip, ref_skin: list, unnamed, cand: Clip, cand_doc: dict) -> dict:
+    """{reference joint: candidate joint} for the reference joints whose node has
+    no name (geoanim calls them ``node<index>``, and indices change between
+    tools), matched by their position in the skin's ``joints`` list.
+
+    ``ref_skin``: the reference skin's joint nodes; ``unnamed``: reference node
+    indices without a name."""
+    skins = cand_doc.get("skins") or []
+    si = cand.extra.get("gltf_skin") if isinstance(cand.extra, dict) else None
+    if not ref_skin or not isinstance(si, int) or not 0 <= si < len(skins):
+        return {}
+    cj = skins[si].get("joints") or []
+    if len(cj) != len(ref_skin):
+        return {}
+    cnode = {n: i for i, n in enumerate(cand.skeleton.gltf_nodes or ())}
+    out = {}
+    for j, node in enumerate(ref.skeleton.gltf_nodes or ()):
+        if node in unnamed and node in ref_skin:
+            c = cnode.get(cj[ref_skin.index(node)])
+            if c is not None:
+                out[j] = c
+    return out
+
+
+def read_back(path: pathlib.Path, ref: Clip, ref_skin=None, unnamed=()) -> tuple[Clip, list]:
+    """Read a (decompressed) glTF result at ``ref``'s rate and align it to
+    ``ref`` (joints by name, unnamed skin joints by skin position)."""
     data = path.read_bytes()
-    cand = read_gltf(data, str(path), animation=animation, fps=ref.fps, base_dir=str(path.parent))
-    return align_candidate(ref, cand)
+    cand = read_gltf(data, str(path), fps=ref.fps, base_dir=str(path.parent))
+    fixed = skin_matches(ref, list(ref_skin or ()), set(unnamed), cand, gltf_json(data)) if unnamed else {}
+    return align_candidate(ref, cand, fixed)
 
 
 def metrics(ref: Clip, cand: Clip) -> dict:
@@ -453,6 +481,19 @@ def skinned_models(corpus: pathlib.Path) -> list:
         if doc.get("skins") and doc.get("animations"):
             out.append((m, p))
     return out
+
+
+def near_constant_tracks(clip: Clip) -> int:
+    """Translation and scale tracks that change over time, but by less than
+    1e-5 x the skeleton height (translations) or 1e-5 (scales)."""
+    h = clip.skeleton.height()
+    n = 0
+    for arr, tol in ((clip.translations, 1e-5 * h), (clip.scales, 1e-5)):
+        if arr is None or clip.frames < 2:
+            continue
+        ptp = np.ptp(arr, axis=0).max(axis=-1)
+        n += int(np.count_nonzero((ptp > 0) & (ptp < tol)))
+    return n
 
 
 def window(clip: Clip, n: int) -> Clip:
@@ -510,7 +551,8 @@ def _row(tool, setting, order, **kw) -> dict:
     return r
 
 
-def _measure_gltf(row, out: pathlib.Path, dec: pathlib.Path, ref: Clip, run: Runner, tools: dict):
+def _measure_gltf(row, out: pathlib.Path, dec: pathlib.Path, model: dict, run: Runner, tools: dict):
+    ref = model["ref"]
     doc = gltf_json(out.read_bytes())
     ab = animation_bytes(doc)
     row["bytes"] = ab["bytes"]
@@ -524,7 +566,7 @@ def _measure_gltf(row, out: pathlib.Path, dec: pathlib.Path, ref: Clip, run: Run
         path = dec
     else:
         path = out
-    cand, notes = read_back(path, ref)
+    cand, notes = read_back(path, ref, model.get("skin_joints"), model.get("unnamed", ()))
     row["notes"].extend(notes)
     row.update(metrics(ref, cand))
 
@@ -540,7 +582,7 @@ def run_gltfpack(model, run: Runner, tools: dict) -> list:
         try:
             run([tools["gltfpack"], "-i", model["input"], "-o", out, "-cc", "-kn",
                  "-af", af, "-ar", ar])
-            _measure_gltf(row, out, dec, model["ref"], run, tools)
+            _measure_gltf(row, out, dec, model, run, tools)
         except GeoanimError as e:
             row["error"] = e.message if hasattr(e, "message") else str(e)
         rows.append(row)
@@ -561,7 +603,7 @@ def run_transform(model, run: Runner, tools: dict) -> list:
         try:
             run([gt, "resample", model["input"], res, "--tolerance", f"{tol:g}"])
             run([gt, "meshopt", res, out])
-            _measure_gltf(row, out, dec, model["ref"], run, tools)
+            _measure_gltf(row, out, dec, model, run, tools)
         except GeoanimError as e:
             row["error"] = e.message if hasattr(e, "message") else str(e)
         rows.append(row)
@@ -850,7 +892,9 @@ def write_markdown(path, models, summ, info) -> None:
              "compared with `geoanim.evaluate.compare_clips` over **every frame** (keys included): "
              "`q_rot_deg` mean local rotation angle over animated joints, `q_loc_rel` mean world joint "
              "position error / skeleton height, `vv_max` largest virtual-vertex displacement (shell 2 % "
-             "of the height, file units).  See `docs/evaluate.md` for the definitions.")
+             "of the height, file units).  See `docs/evaluate.md` for the definitions.  `vv_max` is a "
+             "worst case over all frames and joints: one joint that turns fast between two frames "
+             "decides it (`max_rot_deg` shows when that happens).")
     L.append("- BVH clips are converted by geoanim (`geoanim.formats.write_clip(clip, \"glb\")`, a "
              "skeleton-only GLB with float32 tracks at the BVH rate), windows of at most "
              f"{info['max_frames']} frames to keep the run short; the reference is that GLB as "
@@ -1002,7 +1046,22 @@ def main(argv=None) -> int:
                 continue
             m["label"] = label
             m["ref_dir"] = work / name
-            m["orig_bytes"] = animation_bytes(gltf_json(pathlib.Path(m["input"]).read_bytes()))["bytes"]
+            idoc = gltf_json(pathlib.Path(m["input"]).read_bytes())
+            m["orig_bytes"] = animation_bytes(idoc)["bytes"]
+            skins = idoc.get("skins") or []
+            si = m["ref"].extra.get("gltf_skin")
+            m["skin_joints"] = list(skins[si].get("joints") or []) if isinstance(si, int) else []
+            m["unnamed"] = {i for i, n in enumerate(idoc.get("nodes") or [])
+                            if not (isinstance(n.get("name"), str) and n["name"].strip())}
+            nc = near_constant_tracks(m["ref"])
+            if nc:
+                m["notes"].append(f"{nc} translation/scale track(s) vary by less than 1e-5 of the "
+                                  "skeleton height (scale: 1e-5) but are not exactly constant "
+                                  "(float noise); geoanim stores them keyed, gltfpack drops or "
+                                  "collapses them")
+            if m["unnamed"] & set(m["ref"].skeleton.gltf_nodes or ()):
+                m["notes"].append("some joints have no node name: they are matched to the results' "
+                                  "joints by their position in the skin's joint list")
             rows = run_gltfpack(m, run, tools) + run_transform(m, run, tools)
             rows += run_geoanim(m)
             m["rows"] = rows

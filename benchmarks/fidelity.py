@@ -176,66 +176,68 @@ def gmean(x):
     return math.exp(sum(math.log(v) for v in x) / len(x)) if x else None
 
 
+def _tied(a, b):
+    return abs(a - b) <= TIE * max(abs(a), abs(b)) + 1e-15
+
+
 def verdict_section(results, agg, modes, keysets):
     out = ["## Where geodesic is ahead and where it is behind", "",
-           "Computed from the per-clip numbers above (aggregate clips only).  *ahead* / *behind*: "
-           f"lower / higher value than the other method on a clip (ties: relative difference ≤ {TIE:g}); "
-           "ratio: geometric mean over clips of geodesic ÷ other (< 1: geodesic lower).  "
-           "*best other*: per clip, the best of the other methods.", ""]
+           "Computed from the per-clip numbers (aggregate clips only).  A cell `A/B/T ×r`: the mode is "
+           "*ahead* (lower value) on A clips, *behind* on B, *tied* on T (relative difference ≤ "
+           f"{TIE:g}); r = geometric mean over clips of mode ÷ other (< 1: the mode is lower).  "
+           "*best other*: per clip, the best of all other methods.", ""]
     baselines = [m for m in ("slerp", "squad", "spline", "linear") if any(
-        r["method"] == m for res in results for r in res["results"])] + ["best other"]
+        r["method"] == m for res in results for r in res["results"])]
+    others = [m for m in modes]
     for mode in modes:
+        vs = baselines + [m for m in others if m != mode] + ["best other"]
         out += [f"### {mode}", "",
-                "| keys | metric | vs | ahead | behind | tied | ratio |", "|---|---|---|---:|---:|---:|---:|"]
-        summary_ahead, summary_behind = [], []
+                "| keys | metric | " + " | ".join(f"vs {b}" for b in vs) + " |",
+                "|---|---|" + "---:|" * len(vs)]
+        ahead, behind, level = [], [], []
         for ks in keysets:
             for metric in SHOWN:
-                for b in baselines:
+                cells, any_cell = [], False
+                for b in vs:
                     a, bh, t, rat = compare(results, mode, metric, ks, b)
                     if a + bh + t == 0:
+                        cells.append("–")
                         continue
+                    any_cell = True
                     g = gmean(rat)
-                    out.append(f"| {ks} | {metric} | {b} | {a} | {bh} | {t} | "
-                               f"{'–' if g is None else f'{g:.3f}'} |")
-                    n = a + bh + t
-                    if b == "best other":
-                        if a > bh:
-                            summary_ahead.append(f"{ks}, {metric}: ahead of the best other method on "
-                                                 f"{a} of {n} clips (behind on {bh})")
-                        else:
-                            summary_behind.append(f"{ks}, {metric}: behind the best other method on "
-                                                  f"{bh} of {n} clips (ahead on {a})")
-                    elif b == "slerp":
-                        if bh > a:
-                            summary_behind.append(f"{ks}, {metric}: behind slerp on {bh} of {n} clips "
-                                                  f"(ahead on {a})")
-                        elif a > bh:
-                            summary_ahead.append(f"{ks}, {metric}: ahead of slerp on {a} of {n} clips "
-                                                 f"(behind on {bh})")
-        # aggregate means
+                    cells.append(f"{a}/{bh}/{t}" + ("" if g is None else f" ×{g:.3f}"))
+                    if b in ("slerp", "best other"):
+                        n = a + bh + t
+                        what = "slerp" if b == "slerp" else "the best other method"
+                        txt = f"{ks}, {metric}: vs {what}: ahead on {a} of {n} clips, behind on {bh}, tied on {t}"
+                        (ahead if a > bh else behind if bh > a else level).append(txt)
+                if any_cell:
+                    out.append(f"| {ks} | {metric} | " + " | ".join(cells) + " |")
         rows = {(r["method"], r["keyset"]): r for r in agg["rows"]}
         for ks in keysets:
             g = rows.get((mode, ks))
             if g is None:
                 continue
-            others = [r for (m, k), r in rows.items() if k == ks and m != mode and not m.startswith(mode + ":")]
+            cand = [r for (m, k), r in rows.items() if k == ks and m != mode and not m.startswith(mode + ":")]
             for metric in ("q_rot_deg", "q_loc_rel", "vv_max_rel"):
-                if g.get(metric) is None:
-                    continue
-                ok = [r for r in others if r.get(metric) is not None]
-                if not ok:
+                ok = [r for r in cand if r.get(metric) is not None]
+                if g.get(metric) is None or not ok:
                     continue
                 best = min(ok, key=lambda r: (r[metric], r["method"]))
-                if g[metric] < best[metric]:
-                    summary_ahead.append(f"{ks}, mean {metric}: lowest of all methods "
-                                         f"({fmt(g[metric], metric)} vs {best['method']} {fmt(best[metric], metric)})")
+                gv, bv = g[metric], best[metric]
+                if _tied(gv, bv):
+                    level.append(f"{ks}, mean {metric}: {fmt(gv, metric)}, tied with {best['method']}")
+                elif gv < bv:
+                    ahead.append(f"{ks}, mean {metric}: lowest of all methods ({fmt(gv, metric)}; "
+                                 f"next {best['method']} {fmt(bv, metric)})")
                 else:
-                    summary_behind.append(f"{ks}, mean {metric}: {fmt(g[metric], metric)}, behind "
-                                          f"{best['method']} ({fmt(best[metric], metric)})")
-        out += ["", f"**{mode} is ahead:**", ""]
-        out += [f"- {s}" for s in summary_ahead] or ["- nowhere"]
-        out += ["", f"**{mode} is behind:**", ""]
-        out += [f"- {s}" for s in summary_behind] or ["- nowhere"]
+                    behind.append(f"{ks}, mean {metric}: {fmt(gv, metric)}, behind {best['method']} "
+                                  f"({fmt(bv, metric)}, ratio {gv / bv:.3f})" if bv else
+                                  f"{ks}, mean {metric}: {fmt(gv, metric)}, behind {best['method']} ({fmt(bv, metric)})")
+        for title, items in ((f"{mode} is ahead", ahead), (f"{mode} is behind", behind),
+                             (f"{mode} is level", level)):
+            out += ["", f"**{title}:**", ""]
+            out += [f"- {x}" for x in items] or ["- nowhere"]
         out.append("")
     return out
 
@@ -252,7 +254,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     steps = tuple(int(s) for s in args.steps.split(",") if s.strip())
     win = args.window if args.window is not None else (QUICK_WINDOW if args.quick else 0)
-    methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+    methods = E.split_methods(args.methods) if args.methods else None   # keeps mode:B,G,S whole
     errors.set_quiet(True)
 
     shown, skip = [], False

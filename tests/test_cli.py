@@ -338,6 +338,14 @@ def test_decode_to_glb(capsysbinary, tmp_path, bvh_file):
     rc, so, err = run(capsysbinary, "info", "--json", tmp_path / "w.glb")
     assert rc == 0, err
     assert json.loads(so)["frames"] == 40
+    # a generated .gltf (JSON, buffers embedded or beside it), also by content from a BVH
+    rc, _, err = run(capsysbinary, "-q", "decode", bvh_file, "-o", tmp_path / "conv.gltf")
+    assert rc == 0, err
+    rc, so, err = run(capsysbinary, "info", "--json", tmp_path / "conv.gltf")
+    assert rc == 0, err
+    rec = json.loads(so)
+    assert rec["format"] == "gltf" and rec["joints"] == 4 and rec["frames"] == 40
+    assert len(rec["animations"]) == 1 and rec["animations"][0]["duration_s"] == pytest.approx(39 / 30)
 
 
 @needs_eval
@@ -371,6 +379,39 @@ def test_eval_outputs(capsysbinary, tmp_path, bvh_file):
         assert r["q_rot_deg"] == pytest.approx(twin["q_rot_deg"], rel=1e-6, abs=1e-9)
     rc, so, err = run(capsysbinary, "eval", bvh_file, "--methods", "nope")
     assert rc == 2 and one_error_line(err).startswith(f"geoanim: error: {bvh_file}: ")
+
+
+@needs_eval
+@needs_codec
+def test_eval_against_container_and_plot(capsysbinary, tmp_path, bvh_file):
+    pytest.importorskip("matplotlib")
+    enc = tmp_path / "w.geoanim"
+    assert run(capsysbinary, "-q", "encode", bvh_file, "-o", enc, "--step", "4")[0] == 0
+    png = tmp_path / "w.png"
+    rc, so, err = run(capsysbinary, "eval", bvh_file, "--step", "4", "--methods", "slerp",
+                      "--against", enc, "--plot", png, "--json")
+    assert rc == 0, err
+    rows = json.loads(so)["results"]
+    cont = [r for r in rows if r["method"] == "container"]
+    assert len(cont) == 1 and cont[0]["bytes"] == enc.stat().st_size
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rc, so, err = run(capsysbinary, "eval", bvh_file, bvh_file, "--against", enc)
+    assert rc == 2 and "one input" in err
+
+
+@needs_codec
+@needs_gltf
+def test_encode_gltf_animation_by_name_and_index(capsysbinary, tmp_path):
+    src = corpus_dir("gltf/khronos") / "InterpolationTest/glTF-Binary/InterpolationTest.glb"
+    a, b = tmp_path / "a.geoanim", tmp_path / "b.geoanim"
+    rc, _, err = run(capsysbinary, "-q", "encode", src, "-o", a, "--animation", "Linear Rotation")
+    assert rc == 0, err
+    rc, _, err = run(capsysbinary, "-q", "encode", src, "-o", b, "--animation", "5")
+    assert rc == 0, err
+    assert a.read_bytes() == b.read_bytes()               # index 5 is "Linear Rotation"
+    rc, _, err = run(capsysbinary, "encode", src, "-o", tmp_path / "c.geoanim", "--animation", "nope")
+    assert rc == 2 and one_error_line(err).startswith(f"geoanim: error: {src}: ")
+    assert not (tmp_path / "c.geoanim").exists()
 
 
 # ---------------------------------------------------------------------------

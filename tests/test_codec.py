@@ -279,3 +279,32 @@ def test_cli_refuses_corrupted_containers(tmp_path):
         assert p.returncode == 2, (k, p.stderr)
         assert b"error" in p.stderr and p.stderr.count(b"\n") <= 2
         assert not out.exists()
+
+
+def _animations(path):
+    """Every animation of a glTF file (index 0.. until the reader refuses)."""
+    out = []
+    for i in range(64):
+        try:
+            out.append(_window(formats.read_clip(str(path), animation=i)))
+        except GeoanimError:
+            break
+    return out
+
+
+@pytest.mark.parametrize("path", [p for p in GLTF if "InterpolationTest" in str(p)] or GLTF[:1], ids=_id)
+def test_every_animation_of_a_gltf_file(path, small_search):
+    clips = _animations(path)
+    assert clips
+    for clip in clips:
+        data, rep = codec.encode_clip(clip, step=1, bits=32)
+        dec = codec.decode_bytes(data, "x")
+        assert math.degrees(_angle_max(dec.rotations, clip.rotations)) <= 1e-6
+        assert dec.name == clip.name and dec.extra.get("gltf_animation_index") == clip.extra.get("gltf_animation_index")
+        data, rep = codec.encode_clip(clip, step=4)
+        kf = ct.unpack(data).key_frames
+        inb = np.setdiff1d(np.arange(clip.frames), kf)
+        dec = codec.decode_bytes(data, "x")
+        assert codec.clip_errors(clip, dec, inb) == rep["geodesic"]
+        four = codec.decode_bytes(data, "x", fps=4 * clip.fps)
+        assert _angle_max(four.rotations[::4], dec.rotations) <= 1e-9

@@ -252,3 +252,47 @@ def test_find_tools_says_what_to_install(tmp_path):
     msg = str(e.value)
     assert "npm install --prefix" in msg and str(tmp_path) in msg
     assert "gltfpack" in msg and "@gltf-transform/cli" in msg
+
+
+def test_unnamed_joints_matched_by_skin_position(tmp_path):
+    # reference: unnamed nodes 1 (root joint) and 2 (child); the "result" gained a node in
+    # front, so geoanim's generated names node1/node2 point at other nodes there
+    from geoanim.gltf import read_gltf
+    ref_clip = small_clip(frames=5)
+    glb = write_gltf(ref_clip)
+    doc = cp.gltf_json(glb)
+    for n in doc["nodes"]:
+        n.pop("name", None)
+
+    def pack(d, blob):
+        js = json.dumps(d).encode()
+        js += b" " * (-len(js) % 4)
+        body = (struct.pack("<I4s", len(js), b"JSON") + js
+                + struct.pack("<I4s", len(blob), b"BIN\x00") + blob)
+        return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+    n = struct.unpack_from("<I", glb, 12)[0]
+    blob = glb[20 + n + 8:]
+    ref = read_gltf(pack(doc, blob), "ref.glb")
+    shifted = json.loads(json.dumps(doc))
+    shifted["nodes"].insert(0, {"children": [1]})
+    for node in shifted["nodes"][1:]:
+        if "children" in node:
+            node["children"] = [c + 1 for c in node["children"]]
+    shifted["scenes"] = [{"nodes": [0]}]
+    for s in shifted.get("skins", []):
+        s["joints"] = [j + 1 for j in s["joints"]]
+        if "skeleton" in s:
+            s["skeleton"] += 1
+    for ch in shifted["animations"][0]["channels"]:
+        ch["target"]["node"] += 1
+    p = tmp_path / "shifted.glb"
+    p.write_bytes(pack(shifted, blob))
+    unnamed = set(range(len(doc["nodes"])))
+    skin = doc["skins"][0]["joints"]
+    cand, notes = cp.read_back(p, ref, skin, unnamed)
+    assert notes == []
+    assert cp.metrics(ref, cand)["vv_max"] < 1e-9
+    # by generated names alone the joints would be mismatched
+    bad, _ = cp.read_back(p, ref)
+    assert cp.metrics(ref, bad)["vv_max"] > 1e-3

@@ -173,10 +173,11 @@ def test_interrupted_write_removes_the_temporary_file(capsysbinary, tmp_path, bv
     assert listing(out) == []                               # ...and removed
 
 
-def _long_clip(tmp_path, name="long.bvh", frames=12000, joints=20):
-    p = tmp_path / name
-    if not p.exists():
-        p.write_bytes(make_bvh(frames=frames, joints=joints))
+@pytest.fixture(scope="module")
+def long_clip(tmp_path_factory):
+    """A clip long enough that encoding it takes several seconds (8000 frames, 20 joints)."""
+    p = tmp_path_factory.mktemp("long") / "long.bvh"
+    p.write_bytes(make_bvh(frames=8000, joints=20))
     return p
 
 
@@ -207,8 +208,8 @@ def _interrupt(proc, sig, after=2.0):
 
 @needs_codec
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_signal_during_encode_leaves_nothing(tmp_path, sig):
-    src = _long_clip(tmp_path)
+def test_signal_during_encode_leaves_nothing(tmp_path, long_clip, sig):
+    src = long_clip
     out = tmp_path / "out"
     out.mkdir()
     proc = _start(["encode", src, "-o", out / "long.geoanim", "--step", "2"], tmp_path)
@@ -219,10 +220,10 @@ def test_signal_during_encode_leaves_nothing(tmp_path, sig):
 
 
 @needs_codec
-def test_sigint_during_batch_leaves_nothing(tmp_path):
-    a = _long_clip(tmp_path, "a.bvh")
-    b = tmp_path / "b.bvh"
-    b.write_bytes(a.read_bytes())
+def test_sigint_during_batch_leaves_nothing(tmp_path, long_clip):
+    a, b = tmp_path / "a.bvh", tmp_path / "b.bvh"
+    os.symlink(long_clip, a)
+    os.symlink(long_clip, b)
     out = tmp_path / "out"
     proc = _start(["encode", a, b, "-o", out, "-j", "2", "--step", "2"], tmp_path)
     rc, err = _interrupt(proc, signal.SIGINT)
@@ -231,3 +232,51 @@ def test_sigint_during_batch_leaves_nothing(tmp_path):
     assert [n for n in listing(out) if not n.endswith(".geoanim")] == []   # no temporary files
     for n in listing(out):                                  # a finished output is complete
         assert (out / n).read_bytes().startswith(b"GEOANIM\x00")
+        assert f"-> {out / n}: " in err                     # ...and reported
+
+
+@needs_codec
+def test_sigterm_batch_keeps_finished_outputs(tmp_path, long_clip):
+    """A short input after a long one is written (and reported) before the signal."""
+    small = tmp_path / "small.bvh"
+    small.write_bytes(make_bvh(frames=12, joints=2))
+    out = tmp_path / "out"
+    proc = _start(["encode", long_clip, small, "-o", out, "-j", "2"], tmp_path)
+    deadline = time.time() + 60
+    while not (out / "small.geoanim").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    rc, err = _interrupt(proc, signal.SIGTERM, after=0.2)
+    assert rc == 143, err
+    assert listing(out) == ["small.geoanim"]
+    assert err.splitlines()[0].startswith(f"{small} -> {out / 'small.geoanim'}: 2 bones")
+
+
+def _dying_job(job):
+    if job["input"].endswith("die.bvh"):
+        os._exit(9)                                         # a worker killed mid-job (OOM killer, ...)
+    return _real_encode_job(job)
+
+
+_real_encode_job = None
+
+
+@needs_codec
+def test_dead_worker_is_an_internal_error_not_a_hang(capsysbinary, monkeypatch, tmp_path):
+    global _real_encode_job
+    import geoanim.cli as gcli
+    _real_encode_job = gcli._encode_job
+    monkeypatch.setattr(gcli, "_encode_job", _dying_job)    # the forked workers inherit it
+    (tmp_path / "die.bvh").write_bytes(make_bvh(frames=10, joints=2))
+    (tmp_path / "ok.bvh").write_bytes(make_bvh(frames=10, joints=2))
+    old = signal.signal(signal.SIGALRM, lambda *a: (_ for _ in ()).throw(AssertionError("hang")))
+    signal.alarm(120)
+    try:
+        rc, out, err = run(capsysbinary, "encode", tmp_path / "die.bvh", tmp_path / "ok.bvh",
+                           "-o", tmp_path / "out", "-j", "2")
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    assert rc == 1, err
+    assert "geoanim: internal error: " in err and "worker process died" in err
+    assert "Traceback" not in err
+    assert [n for n in listing(tmp_path / "out") if not n.endswith(".geoanim")] == []

@@ -137,6 +137,84 @@ def test_symmetric_top_closed_form():
         assert Q.angle(got, near).max() < 1e-5
 
 
+def test_exp_matches_dop853_special_regions():
+    """Near-separatrix (rotation close to the middle axis), near-symmetric
+    metrics, tiny and exactly principal-axis velocities, times t != 1."""
+    rng = np.random.default_rng(15)
+    cases = []
+    for _ in range(8):   # near the middle axis: I = (1, 3, 9), u ~ e_y + small
+        e = rng.normal(size=3) * 10.0 ** rng.uniform(-9, -2)
+        cases.append((np.array([0.0, 2.5, 0.0]) + e, 3.0, 9.0))
+    for _ in range(8):   # middle axis x: I = (1, 0.2, 7)
+        e = rng.normal(size=3) * 10.0 ** rng.uniform(-9, -2)
+        cases.append((np.array([3.0, 0.0, 0.0]) + e, 0.2, 7.0))
+    for _ in range(8):   # near-symmetric
+        u = rand_rotvec(rng, 1, np.pi)[0]
+        b = float(loguniform(rng, 0.05, 20, 1)[0])
+        cases.append((u, b, b * (1 + 10.0 ** rng.uniform(-12, -3))))
+        cases.append((u, 1.0 + 10.0 ** rng.uniform(-12, -3), b))
+    cases.append((np.array([1e-9, 2e-9, -1e-9]), 5.0, 0.1))
+    cases.append((np.array([0.0, 0.0, 3.0]), 5.0, 0.1))
+    cases.append((np.array([0.0, 3.0, 0.0]), 5.0, 0.1))   # exactly the middle axis
+    cases.append((np.array([0.0, 0.0, 0.0]), 5.0, 0.1))
+    u = np.array([c[0] for c in cases])
+    b = np.array([c[1] for c in cases])
+    g = np.array([c[2] for c in cases])
+    for t in (1.0, 0.37):
+        got = G.sample(Q.identity((len(cases),)), u, b, g, "left", t)
+        for i in range(len(cases)):
+            ref, _ = ref_exp_id(u[i], [1.0, b[i], g[i]], t=t)
+            assert Q.angle(got[i], ref) < 1e-9, cases[i]
+
+
+def _body_velocity(p, v, b, g, t, h):
+    """Ω(t) = d/ds Log(q(t)⁻¹ q(t+s)) at s=0 by an 8th-order central stencil."""
+    c = np.array([1 / 280, -4 / 105, 1 / 5, -4 / 5, 0, 4 / 5, -1 / 5, 4 / 105, -1 / 280])
+    q0 = G.sample(p, v, b, g, "left", t)
+    om = 0.0
+    for k, ck in zip(range(-4, 5), c):
+        if ck:
+            qk = G.sample(p, v, b, g, "left", t + k * h)
+            om = om + ck * Q.to_rotvec(Q.mul(Q.conj(q0), qk))
+    return q0, om / h[..., None]
+
+
+def test_energy_and_spatial_momentum_conserved():
+    rng = np.random.default_rng(9)
+    n = 200
+    v = rand_rotvec(rng, n, np.pi)
+    b = loguniform(rng, 0.05, 20, n)
+    g = loguniform(rng, 0.05, 20, n)
+    p = Q.identity((n,))
+    Imat = np.stack([np.ones(n), b, g], axis=1)
+    rate = np.linalg.norm(v, axis=1) * np.sqrt(np.maximum(np.maximum(b, g), 1) / np.minimum(np.minimum(b, g), 1))
+    h = 0.02 / np.maximum(rate, 1.0)
+    E0 = G.energy(v, b, g)
+    m0 = Imat * v
+    for t in (0.5, 1.0):
+        q, om = _body_velocity(p, v, b, g, np.full(n, t), h)
+        E = 0.5 * np.sum(om * Imat * om, axis=1)
+        m = Q.rotate(q, Imat * om)
+        assert np.max(np.abs(E - E0) / E0) < 1e-10
+        assert np.max(np.linalg.norm(m - m0, axis=1) / np.linalg.norm(m0, axis=1)) < 1e-10
+
+
+def test_energy_function():
+    rng = np.random.default_rng(10)
+    v = rng.normal(size=(4, 5, 3))
+    b, g = 0.3, np.full((4, 5), 2.0)
+    e = G.energy(v, b, g)
+    assert e.shape == (4, 5)
+    assert np.allclose(e, 0.5 * (v[..., 0] ** 2 + 0.3 * v[..., 1] ** 2 + 2.0 * v[..., 2] ** 2))
+    # right: energy of the spatial velocity equals that of the inverted left curve
+    p = rand_quat(rng, 20)
+    q = Q.mul(Q.from_rotvec(rand_rotvec(rng, 20, 1.0)), p)
+    vr, ok = G.log(p, q, 3.0, 0.2, "right")
+    vl, ok2 = G.log(Q.conj(p), Q.conj(q), 3.0, 0.2, "left")
+    assert ok.all() and ok2.all()
+    assert np.allclose(G.energy(vr, 3.0, 0.2), G.energy(vl, 3.0, 0.2), rtol=1e-9)
+
+
 # ---------------------------------------------------------------------------
 # log
 # ---------------------------------------------------------------------------
@@ -152,6 +230,76 @@ def test_log_roundtrip_small_batch_mixed():
     v, ok = G.log(p, q, b, g, s)
     assert ok.all()
     assert Q.angle(G.exp(p, v, b, g, s), q).max() < 1e-9
+
+
+def _pairs(rng, n, max_angle, lo, hi):
+    p = rand_quat(rng, n)
+    q = Q.mul(p, Q.from_rotvec(rand_rotvec(rng, n, max_angle)))
+    return p, q, loguniform(rng, lo, hi, n), loguniform(rng, lo, hi, n), rng.integers(0, 2, n)
+
+
+def test_log_roundtrip_100k_up_to_90deg():
+    rng = np.random.default_rng(11)
+    p, q, b, g, s = _pairs(rng, 100_000, np.pi / 2, 0.1, 10)
+    v, ok = G.log(p, q, b, g, s)
+    assert ok.all()
+    assert np.isfinite(v).all()
+    assert Q.angle(G.exp(p, v, b, g, s), q).max() < 1e-9
+
+
+def test_log_roundtrip_up_to_170deg_extreme_metrics():
+    rng = np.random.default_rng(12)
+    n = 20_000
+    p, q, b, g, s = _pairs(rng, n, np.radians(170), 0.05, 20)
+    v, ok = G.log(p, q, b, g, s)
+    assert np.isfinite(v).all()
+    assert ok.mean() >= 0.999
+    err = Q.angle(G.exp(p, v, b, g, s), q)
+    assert err[ok].max() < 1e-9          # every ok one is right,
+    assert np.all(err[~ok] > 1e-11)      # every wrong one is reported
+
+
+def test_log_least_energy_among_candidates():
+    # exp along a long velocity lands on q; log must return a geodesic to q with
+    # energy no larger than the one we started from
+    rng = np.random.default_rng(13)
+    n = 300
+    v0 = rand_rotvec(rng, n, 1.0) * 3.0
+    b = loguniform(rng, 0.2, 5, n)
+    g = loguniform(rng, 0.2, 5, n)
+    p = rand_quat(rng, n)
+    q = G.exp(p, v0, b, g, "left")
+    v, ok = G.log(p, q, b, g, "left")
+    assert ok.all()
+    assert Q.angle(G.exp(p, v, b, g, "left"), q).max() < 1e-9
+    assert np.all(G.energy(v, b, g) <= G.energy(v0, b, g) * (1 + 1e-9))
+
+
+def test_not_ok_is_reported_not_nan():
+    rng = np.random.default_rng(14)
+    p, q, b, g, s = _pairs(rng, 50, np.radians(170), 0.05, 20)
+    q[0] = p[0]    # trivially solvable one
+    v, ok = G.log(p, q, b, g, s, tol=0.0)    # a tolerance no iterate can meet
+    assert np.isfinite(v).all() and not ok[1:].any()
+    v, ok = G.log(p, q, b, g, s, max_iter=0)  # no iterations allowed
+    assert np.isfinite(v).all() and not ok[1:].all()
+    pts = G.geodesic(p, q, b, g, s, np.linspace(0, 1, 3))
+    assert np.isfinite(pts).all()
+
+
+def test_deterministic_and_elementwise():
+    rng = np.random.default_rng(16)
+    p, q, b, g, s = _pairs(rng, 3000, np.radians(150), 0.05, 20)
+    v1, ok1 = G.log(p, q, b, g, s)
+    v2, ok2 = G.log(p, q, b, g, s)
+    assert v1.tobytes() == v2.tobytes() and ok1.tobytes() == ok2.tobytes()
+    idx = np.arange(0, 3000, 7)
+    v3, ok3 = G.log(p[idx], q[idx], b[idx], g[idx], s[idx])
+    assert v3.tobytes() == v1[idx].tobytes() and (ok3 == ok1[idx]).all()
+    t = rng.uniform(0, 1, 3000)
+    a1 = G.sample(p, v1, b, g, s, t)
+    a2 = G.sample(p[idx], v1[idx], b[idx], g[idx], s[idx], t[idx])
+    assert a1[idx].tobytes() == a2.tobytes()
 
 
 def test_shapes_and_broadcasting():

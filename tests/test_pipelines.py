@@ -59,12 +59,12 @@ def small(tmp_path):
 def test_encode_to_stdout_decode_from_stdin(tmp_path, sample):
     p = sh(f"geoanim encode {sample} -o - | geoanim decode - --fps 60 -o out.bvh", tmp_path)
     assert p.returncode == 0, p.stderr.decode()
-    info = run_cli("info", "--json", tmp_path / "out.bvh", check=True)
-    rec = json.loads(info.stdout)
-    src = json.loads(run_cli("info", "--json", sample, check=True).stdout)
-    assert rec["fps"] == pytest.approx(60, rel=1e-6)
-    assert rec["joints"] == src["joints"]
-    assert rec["duration_s"] == pytest.approx(src["duration_s"], abs=1.5 / 60)
+    from geoanim.bvh import read_bvh
+    out = read_bvh((tmp_path / "out.bvh").read_bytes(), "out.bvh")
+    src = read_bvh(sample.read_bytes(), str(sample))
+    assert out.fps == pytest.approx(60, rel=1e-6)
+    assert out.skeleton.names == src.skeleton.names
+    assert out.duration == pytest.approx(src.duration, abs=1.5 / 60)
     # one summary line from encode, one from decode, nothing else
     lines = p.stderr.decode().splitlines()
     assert len(lines) == 2 and "-> stdout" in lines[0] and lines[1].startswith("stdin -> out.bvh")

@@ -66,13 +66,13 @@ def test_registry_and_interpolate():
     assert np.all(np.sum(a[1:] * a[:-1], axis=-1) >= 0)            # hemisphere-continuous
 
 
-@pytest.mark.parametrize("h_big,h_small", [(1e-3, 1e-4)])
-def test_c1_at_keyframes(h_big, h_small):
+@pytest.mark.parametrize("scale", [1.0, np.array([0.5, 1.25, 0.875, 1.5, 0.25, 1.0])])
+def test_c1_at_keyframes(scale, h_big=1e-3, h_small=1e-4):
     """Angular velocity from the left and from the right of every inner key agree; the
     difference shrinks like h² with the FD step (O(h²) one-sided differences), and is
     below 1e-4 of the speed at h = 1e-4.  The piecewise geodesic fails the same check."""
     kt, kq, b, g, s = _keys()
-    fn = lambda T: smooth.smooth_interpolate(kt, kq, T, b, g, s)
+    fn = lambda T: smooth.smooth_interpolate(kt, kq, T, b, g, s, scale=scale)
     inner = kt[1:-1]
     jumps = []
     for h in (h_big, h_small):
@@ -337,3 +337,58 @@ def test_fitted_metric_never_worse_than_its_biinvariant_case():
     e_one = np.minimum(qm.angle(base[mask], clip.rotations[mask]).mean(axis=0),
                        qm.angle(base_l[mask], clip.rotations[mask]).mean(axis=0))
     assert np.all(e_fit <= e_one * (1 + 1e-9) + 1e-12)
+
+
+# ---------------------------------------------------------------------------
+# the codec path: fitted scale stored in the container (section VSCL)
+# ---------------------------------------------------------------------------
+
+def _synthetic_clip(F=41, J=3, seed=7):
+    from geoanim.clip import Clip, Skeleton
+    rng = np.random.default_rng(seed)
+    sk = Skeleton(names=[f"j{i}" for i in range(J)], parents=np.arange(J) - 1,
+                  offsets=np.r_[[[0.0, 0.0, 0.0]], np.tile([[0.0, 1.0, 0.0]], (J - 1, 1))])
+    t = np.arange(F) / 30.0
+    w = rng.normal(size=(J, 3, 3))
+    rv = (np.sin(t[:, None, None, None] * np.array([2.0, 3.1, 4.7])[None, None, None, :])
+          * w[None]).sum(-1) * 0.6 + 0.01 * rng.normal(size=(F, J, 3))
+    tr = np.broadcast_to(sk.offsets, (F, J, 3)).copy()
+    return Clip(skeleton=sk, fps=30.0, rotations=qm.from_rotvec(rv), translations=tr)
+
+
+def test_container_stores_scale():
+    from geoanim import codec, container
+    clip = _synthetic_clip()
+    data, rep = codec.encode_clip(clip, step=4, interp="smooth", objective="rot")
+    c = container.unpack(data)
+    assert c.interp == "smooth"
+    dec = codec.decode_bytes(data)
+    kf = c.key_frames
+    x = np.arange(clip.frames, dtype=np.float64)
+    vs = c.vscale if c.vscale is not None else np.ones(clip.joints)
+    ref = smooth.smooth_interpolate(kf.astype(float), c.rotations, x, c.beta, c.gamma, c.side, scale=vs)
+    assert np.max(qm.angle(dec.rotations, ref)) < 1e-12
+    assert np.max(qm.angle(dec.rotations[kf], c.rotations)) < 1e-9
+    # round trip of the section, and a file without it reads as scale 1
+    if c.vscale is not None:
+        assert np.all(np.round(c.vscale * 8) == c.vscale * 8)
+        c2 = container.unpack(container.pack(c))
+        np.testing.assert_array_equal(c2.vscale, c.vscale)
+    c.vscale = None
+    assert container.unpack(container.pack(c)).vscale is None
+    c.vscale = np.full(clip.joints, 0.3)
+    with pytest.raises(GeoanimError):
+        container.pack(c)
+
+
+def test_encoded_scale_never_worse_than_scale_one():
+    from geoanim import codec, container, fit
+    clip = _synthetic_clip(seed=11)
+    data, _ = codec.encode_clip(clip, step=5, interp="smooth", objective="rot")
+    c = container.unpack(data)
+    inb = np.setdiff1d(np.arange(clip.frames), c.key_frames)
+    dec = codec.decode_bytes(data)
+    one = codec.decode_bytes(data, metric=(1.0, 1.0, "left"))      # the beta = gamma = 1 case
+    e_fit = qm.angle(dec.rotations[inb], clip.rotations[inb]).mean(axis=0)
+    e_one = qm.angle(one.rotations[inb], clip.rotations[inb]).mean(axis=0)
+    assert np.all(e_fit <= e_one * (1 + 1e-9) + 1e-15)

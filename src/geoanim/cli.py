@@ -111,8 +111,21 @@ def _jsonable(o):
     return str(o)
 
 
+def _finite(o):
+    """NaN and infinities become null (strict JSON)."""
+    if isinstance(o, float):
+        return o if o == o and o not in (float("inf"), float("-inf")) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    return o
+
+
 def _dumps(obj) -> str:
-    return json.dumps(obj, default=_jsonable, allow_nan=True, separators=(",", ":"))
+    """One line of strict JSON (numpy values converted, NaN -> null)."""
+    return json.dumps(_finite(json.loads(json.dumps(obj, default=_jsonable))), allow_nan=False,
+                      separators=(",", ":"))
 
 
 def _float_list(ctx, param, value):
@@ -272,7 +285,7 @@ def _plan_outputs(inputs, output: str, ext: str) -> list:
     if os.path.exists(output) and not os.path.isdir(output):
         raise click.UsageError(f"several inputs need -o FOLDER, and {output} is a file")
     if "-" in inputs:
-        raise click.UsageError("stdin (-) can only be read when it is the only input")
+        raise click.UsageError("stdin (-) as input needs -o FILE (one input, not a folder)")
     try:
         os.makedirs(output, exist_ok=True)
     except OSError as e:
@@ -316,8 +329,8 @@ def _job_result(fn, job, capture: bool):
 
 
 def _pool_call(args):
-    fn_name, job = args
-    return _job_result(globals()[fn_name], job, capture=True)
+    fn, index, job = args
+    return index, _job_result(fn, job, capture=True)
 
 
 def _worker_init(quiet: bool, debug: bool):
@@ -328,34 +341,59 @@ def _worker_init(quiet: bool, debug: bool):
 
 
 def _run_jobs(fn, jobs, workers: int, handle, label: str) -> None:
-    """Run ``fn`` over ``jobs``; ``handle(job, result)`` is called in input order."""
+    """Run ``fn`` over ``jobs`` and call ``handle(job, result)`` for each as soon as
+    it is done (it writes the output) ; ``handle`` returns a callable that prints
+    the job's lines, and these are called in input order."""
     from .progress import Progress
     bar = Progress(label, total=len(jobs))
     try:
         if workers <= 1 or len(jobs) <= 1:
+            if len(jobs) == 1:  # the library reports its own progress (e.g. bones fitted)
+                job = dict(jobs[0], progress=bar)
+                res = _job_result(fn, job, capture=False)
+                bar.close()
+                handle(job, res)()
+                return
             for job in jobs:
-                if len(jobs) == 1:
-                    job = dict(job, progress=bar)
                 res = _job_result(fn, job, capture=False)
                 bar.clear()
-                handle(job, res)
+                handle(job, res)()
                 bar.advance()
             return
         import multiprocessing
-        pool = multiprocessing.get_context().Pool(
-            min(workers, len(jobs)), initializer=_worker_init,
-            initargs=(_State.quiet, _State.debug))
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures.process import BrokenProcessPool
+        ex = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context(),
+                                 initializer=_worker_init, initargs=(_State.quiet, _State.debug))
+        pending, nxt = {}, 0
         try:
-            for job, res in zip(jobs, pool.imap(_pool_call, [(fn.__name__, j) for j in jobs])):
+            futs = {ex.submit(_pool_call, (fn, i, j)): i for i, j in enumerate(jobs)}
+            for fut in as_completed(futs):
+                i = futs[fut]
+                try:
+                    res = fut.result()[1]
+                except BrokenProcessPool:
+                    res = {"ok": False, "kind": "internal", "elapsed_s": 0.0, "stderr": "",
+                           "message": "a worker process died (killed, or out of memory?)"}
+                pending[i] = handle(jobs[i], res)
                 bar.clear()
-                handle(job, res)
+                while nxt in pending:
+                    pending.pop(nxt)()
+                    nxt += 1
                 bar.advance()
-            pool.close()
+            ex.shutdown(wait=True)
         except BaseException:
-            pool.terminate()
+            # stop now: kill the workers (the executor has no public way before 3.14)
+            for proc in list((getattr(ex, "_processes", None) or {}).values()):
+                try:
+                    proc.terminate()
+                except Exception:
+                    pass
+            ex.shutdown(wait=False, cancel_futures=True)
+            bar.clear()
+            for i in sorted(pending):  # outputs already written: still say so, in order
+                pending[i]()
             raise
-        finally:
-            pool.join()
     finally:
         bar.close()
 
@@ -609,8 +647,8 @@ def _encode_summary(job, res) -> str:
               help="Keep this fraction of the frames as keyframes, 0 < S <= 1 (instead of --step).")
 @click.option("--objective", type=click.Choice(["rot", "pos", "hybrid"]), default="hybrid",
               show_default=True, help="Error the per-bone metric fit minimises.")
-@click.option("--bits", type=click.IntRange(min=1, max=32), default=16, show_default=True,
-              metavar="B", help="Bits per quantised keyframe component.")
+@click.option("--bits", type=click.IntRange(min=8, max=32), default=16, show_default=True,
+              metavar="B", help="Bits per stored rotation component: 8 to 16, or 32.")
 @click.option("--animation", metavar="NAME|INDEX", help="glTF: the animation to encode (default: the first).")
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
               help="glTF: sampling rate of the source (BVH keeps its own).")
@@ -637,12 +675,17 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
     tally = _Tally()
 
     def handle(job, res):
-        _replay_stderr(res)
         if res["ok"]:
             try:
                 _write(job["output"], res["data"], (job["input"],))
             except GeoanimError as e:
-                tally.error(e)
+                res = {"ok": False, "kind": "bad", "message": str(e), "stderr": res.get("stderr")}
+
+        def emit():
+            _replay_stderr(res)
+            if not res["ok"]:
+                res.setdefault("where", _name(job["input"]))
+                tally.fail(res)
                 return
             _say(_encode_summary(job, res))
             if as_json:
@@ -651,9 +694,7 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
                 rec.update(res["report"])
                 rec["elapsed_s"] = round(res["elapsed_s"], 3)
                 _out(_dumps(rec))
-        else:
-            res.setdefault("where", _name(job["input"]))
-            tally.fail(res)
+        return emit
 
     _run_jobs(_encode_job, jobs_, _worker_count(jobs), handle, "encode")
     return tally.status
@@ -732,19 +773,22 @@ def decode(inputs, output, fmt, fps, base, metric, force, jobs):
     tally = _Tally()
 
     def handle(job, res):
-        _replay_stderr(res)
         if res["ok"]:
             try:
                 _write(job["output"], res["data"], (job["input"], base))
             except GeoanimError as e:
-                tally.error(e)
+                res = {"ok": False, "kind": "bad", "message": str(e), "stderr": res.get("stderr")}
+
+        def emit():
+            _replay_stderr(res)
+            if not res["ok"]:
+                res.setdefault("where", _name(job["input"]))
+                tally.fail(res)
                 return
             _say(f"{_name(job['input'])} -> {_out_name(job['output'])}: {res['joints']} joints, "
                  f"{res['frames']} frames at {_fmt_fps(res['fps'])} fps, "
                  f"{res['source_bytes']} -> {len(res['data'])} B, {res['elapsed_s']:.1f} s")
-        else:
-            res.setdefault("where", _name(job["input"]))
-            tally.fail(res)
+        return emit
 
     _run_jobs(_decode_job, jobs_, _worker_count(jobs), handle, "decode")
     return tally.status
@@ -855,7 +899,9 @@ def eval_(inputs, steps, rates, methods, objective, shell, as_json, as_csv, plot
         if as_json:
             _out(_dumps(result))
         elif not as_csv:
-            _out(evaluate.format_table(result))
+            if len(results) > 1:
+                _out()
+            _out(evaluate.format_table(result).rstrip("\n"))
     if results and as_csv:
         sys.stdout.write(_csv_text(evaluate.csv_rows(results)))
     if len(results) > 1 and not as_csv:
@@ -864,7 +910,7 @@ def eval_(inputs, steps, rates, methods, objective, shell, as_json, as_csv, plot
             _out(_dumps({"aggregate": agg}))
         else:
             _out()
-            _out(evaluate.format_aggregate(agg))
+            _out(evaluate.format_aggregate(agg).rstrip("\n"))
     if plot and results:
         try:
             evaluate.plot(results, plot)

@@ -157,9 +157,12 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     report : JSON-ready dict: ``bones``, ``frames``, ``keyframes``, ``bytes``,
         ``raw_bytes`` (frames x joints x 40), ``fps``, ``seconds``,
         ``objective``, ``bits``, ``step``, ``rate``, ``interp``,
-        ``compression``, ``geodesic`` and ``slerp`` (each ``q_rot_deg``,
+        ``compression``, ``geodesic`` (the stored metrics and mode) and
+        ``slerp`` (plain SLERP of the same keys), each ``q_rot_deg``,
         ``q_rot_deg_max``, ``q_loc``, ``q_loc_max``, ``q_loc_rel``, measured on
-        the decoded container at the source's in-between frames),
+        the decoded container at the source's in-between frames (for a mode
+        other than ``geodesic`` also ``<mode>_bi_invariant``: that mode with
+        ``beta = gamma = 1``),
         ``translation_error_max`` / ``scale_error_max`` (decoded key values vs
         source, file units), ``fit`` (objective means) and ``metrics`` (list
         of ``{name, beta, gamma, side}``).
@@ -183,13 +186,24 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     fit = fit_metrics(clip, kf, dec.rotations, dec.translations, dec.scales, rot_const=c.rot_const,
                       objective=objective, interp=interp, progress=progress)
     c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
+    if interp == "smooth":       # issue 10: per-bone key-velocity scale (geoanim.smooth)
+        from .smooth import fit_clip_scale
+        sc = fit_clip_scale(clip, kf, dec.rotations, c.beta, c.gamma, c.side, objective=objective,
+                            key_t=dec.translations, key_s=dec.scales, rot_const=c.rot_const)
+        c.beta, c.gamma, c.side, c.vscale = sc["beta"], sc["gamma"], sc["side"].astype(np.int8), sc["scale"]
+        fit.beta, fit.gamma, fit.side = c.beta, c.gamma, c.side
     data = ct.pack(c)
     # measure on the container itself, with the decoder
     got = decode_bytes(data, "<encoded>", max_samples=1 << 62)
-    sl = decode_bytes(data, "<encoded>", metric=(1.0, 1.0, 0), max_samples=1 << 62)
+    packed = ct.unpack(data)
+    sl = decode_contents(packed, metric=(1.0, 1.0, 0), interp="geodesic", max_samples=1 << 62)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     eg = clip_errors(clip, got, inb)
     es = clip_errors(clip, sl, inb)
+    extra_rows = {}
+    if interp != "geodesic":
+        bi = decode_contents(packed, metric=(1.0, 1.0, 0), max_samples=1 << 62)
+        extra_rows[f"{interp}_bi_invariant"] = clip_errors(clip, bi, inb)
     kt = ~c.trans_const
     terr = float(np.max(np.abs(dec.translations[:, kt] - clip.translations[kf][:, kt]))) if kt.any() else 0.0
     serr = 0.0
@@ -206,7 +220,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         (int(step) if step is not None else ip.DEFAULT_STEP),
         "rate": None if rate is None else float(rate), "interp": interp,
         "compression": c.stored_compression,
-        "geodesic": eg, "slerp": es,
+        "geodesic": eg, "slerp": es, **extra_rows,
         "translation_error_max": terr, "scale_error_max": serr,
         "rotation_error_bound_deg": math.degrees(ct.rotation_error_bound(bits)),
         "fit": {"score": float(np.mean(fit.score)), "score_slerp": float(np.mean(fit.score_slerp)),
@@ -233,8 +247,11 @@ def _output_positions(frames: int, src_fps: float, fps: float) -> np.ndarray:
 
 
 def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=10 ** 8, force=False,
-                    path=None) -> Clip:
-    """Decode unpacked :class:`~geoanim.container.Contents` (see :func:`decode_bytes`)."""
+                    path=None, interp=None) -> Clip:
+    """Decode unpacked :class:`~geoanim.container.Contents` (see :func:`decode_bytes`).
+
+    ``interp`` overrides the stored interpolation mode (for comparisons: with
+    ``metric=(1, 1, 0)`` and ``interp="geodesic"`` the result is plain SLERP)."""
     if fps is None:
         fps = c.fps
     try:
@@ -268,8 +285,16 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=10 ** 
             rot[np.ix_(np.nonzero(hit)[0], keyed)] = c.rotations[ki[hit]][:, keyed]
         if not np.all(hit):
             miss = np.nonzero(~hit)[0]
-            rot[np.ix_(miss, keyed)] = sample_rotations(c.interp, kf, c.rotations[:, keyed], x[miss],
-                                                        beta[keyed], gamma[keyed], side[keyed])
+            vs = getattr(c, "vscale", None)
+            if c.interp == "smooth" and vs is not None and metric is None:   # issue 10
+                from .smooth import smooth_interpolate
+                with np.errstate(all="ignore"):
+                    rot[np.ix_(miss, keyed)] = smooth_interpolate(
+                        kf.astype(np.float64), c.rotations[:, keyed], x[miss], beta[keyed],
+                        gamma[keyed], side[keyed], scale=np.asarray(vs)[keyed])
+            else:
+                rot[np.ix_(miss, keyed)] = sample_rotations(interp or c.interp, kf, c.rotations[:, keyed], x[miss],
+                                                            beta[keyed], gamma[keyed], side[keyed])
     tr = sample_vectors(kf, c.translations, x)
     sc = sample_vectors(kf, c.scales, x) if c.scales is not None else None
     extra = dict(c.extra)

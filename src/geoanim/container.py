@@ -87,7 +87,8 @@ class Contents:
     name:         source animation name.
     source_format: ``bvh``, ``gltf``, ``glb`` or ``""``.
     extra:        JSON-serialisable writer hints (``Clip.extra``).
-    filter:       1 = delta-code keyed integer streams along keys (0 = none).
+    filter:       1 = delta-code keyed integer streams along keys, 0 = none,
+                  -1 = auto (the smaller file; the default).
     compression:  ``"auto"`` (smallest of none/zlib/xz), ``"none"``, ``"zlib"``, ``"xz"``.
     """
 
@@ -113,10 +114,13 @@ class Contents:
     name: str = ""
     source_format: str = ""
     extra: dict = field(default_factory=dict)
-    filter: int = 1
+    filter: int = -1
     compression: str = "auto"
     version: tuple = VERSION
     stored_compression: str = ""   # set by unpack / pack: the method actually used
+    # issue 10: (J,) key-velocity scales of the smooth mode (multiples of 1/8 in
+    # [0, 31.875]; section VSCL, written only when some scale is not 1), or None = all 1.
+    vscale: np.ndarray | None = None
 
     @property
     def joints(self) -> int:
@@ -441,6 +445,17 @@ def _jsonable(x):
 _DROP = object()
 
 
+def _vscl(c: Contents) -> bytes:
+    """Issue 10: one byte ``round(8 * scale)`` per joint (smooth-mode key-velocity scale)."""
+    v = np.asarray(c.vscale, dtype=np.float64)
+    if v.shape != (c.joints,) or not np.all(np.isfinite(v)):
+        raise GeoanimError(f"key-velocity scales must be {c.joints} finite numbers")
+    n = np.round(v * 8.0)
+    if np.any(n < 0) or np.any(n > 255) or np.any(np.abs(n - v * 8.0) > 1e-9):
+        raise GeoanimError("key-velocity scales must be multiples of 1/8 in [0, 31.875]")
+    return n.astype(np.uint8).tobytes()
+
+
 def _section(tag: bytes, body: bytes, required: bool = True) -> bytes:
     return tag + struct.pack("<IQ", FLAG_REQUIRED if required else 0, len(body)) + body
 
@@ -472,7 +487,26 @@ def _validate(c: Contents):
 
 def pack(c: Contents) -> bytes:
     """Serialise ``c`` (see ``docs/format.md``).  Deterministic: the same contents
-    give the same bytes.  Sets ``c.stored_compression``."""
+    give the same bytes.  ``c.filter`` -1 (auto) tries both filters and keeps
+    the smaller file (ties: no filter).  Sets ``c.stored_compression``."""
+    if c.filter not in (-1, 0, 1):
+        raise GeoanimError(f"unknown stream filter {c.filter!r}")
+    if c.filter == -1:
+        best = None
+        for f in (0, 1):
+            c.filter = f
+            try:
+                data = _pack(c)
+            finally:
+                c.filter = -1
+            if best is None or len(data) < len(best[0]):
+                best = (data, c.stored_compression)
+        c.stored_compression = best[1]
+        return best[0]
+    return _pack(c)
+
+
+def _pack(c: Contents) -> bytes:
     _validate(c)
     K = c.keyframes
     tb = translation_bits(int(c.bits))
@@ -488,6 +522,8 @@ def pack(c: Contents) -> bytes:
         parts.append(_section(b"SCAL", _vecs(c.scales, c.scale_const, K, tb, c.filter)))
     if c.extra:
         parts.append(_section(b"XTRA", _xtra(c), required=False))
+    if c.vscale is not None and np.any(np.asarray(c.vscale, dtype=np.float64) != 1.0):
+        parts.append(_section(b"VSCL", _vscl(c)))          # issue 10 (smooth mode)
     payload = b"".join(parts)
     candidates = {}
     if c.compression in ("auto", "none"):
@@ -598,7 +634,7 @@ def _sections(payload: bytes):
     return out
 
 
-KNOWN = ("HEAD", "KEYS", "SKEL", "METR", "ROTS", "TRAN", "SCAL", "XTRA")
+KNOWN = ("HEAD", "KEYS", "SKEL", "METR", "ROTS", "TRAN", "SCAL", "XTRA", "VSCL")
 
 
 def unpack(data: bytes, path: str | None = None) -> Contents:
@@ -679,6 +715,12 @@ def _unpack(data: bytes) -> Contents:
             raise FormatError("XTRA is not valid JSON") from None
         if not isinstance(extra, dict):
             raise FormatError("XTRA is not a JSON object")
+    vscale = None
+    if "VSCL" in secs:                                       # issue 10 (smooth mode)
+        vb = secs["VSCL"][1]
+        if len(vb) != J:
+            raise FormatError(f"VSCL has {len(vb)} bytes, expected {J}")
+        vscale = np.frombuffer(vb, dtype=np.uint8).astype(np.float64) / 8.0
     src_names = {v: k for k, v in SOURCE_CODES.items()}
     obj_names = {v: k for k, v in OBJECTIVE_CODES.items()}
     return Contents(
@@ -689,7 +731,7 @@ def _unpack(data: bytes) -> Contents:
         scale_const=scale_const, bits=int(bits), interp=interp_names[interp],
         objective=obj_names.get(objective, "unknown"), name=name,
         source_format=src_names.get(source, ""), extra=extra, filter=filt,
-        compression=method, version=version, stored_compression=method)
+        compression=method, version=version, stored_compression=method, vscale=vscale)
 
 
 def _read_skel(body: bytes, J: int):
@@ -816,9 +858,10 @@ def _read_vecs(body: bytes, J: int, K: int, tbits: int, what: str):
 
 def roundtrip(c: Contents) -> Contents:
     """``unpack(pack(c))`` without the entropy stage: the key values every decoder sees."""
-    saved = c.compression
+    saved = c.compression, c.filter
     c.compression = "none"
+    c.filter = 0 if c.filter == -1 else c.filter
     try:
         return unpack(pack(c))
     finally:
-        c.compression = saved
+        c.compression, c.filter = saved

@@ -357,7 +357,12 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                     done += 1
                     continue
                 b, g, sd = fitres
-                rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, b, g, sd)
+                if spec["mode"] == "smooth":      # issue 10: plus the fitted key-velocity scale
+                    from .smooth import fitted_rows
+                    rot, choice = fitted_rows(clip, ki, b, g, sd, objective=objective, times=times)
+                    b, g, sd, ok = choice["beta"], choice["gamma"], choice["side"], None
+                else:
+                    rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, b, g, sd)
                 extra["log_fallbacks"] = ok
                 extra["sides"] = {"left": int(np.count_nonzero(sd == 0)),
                                   "right": int(np.count_nonzero(sd == 1))}

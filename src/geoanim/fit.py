@@ -25,9 +25,10 @@ Search
        the in-between frames (at most :data:`COARSE_SEGMENTS` segments, at
        most 3 in-betweens each); winners picked root-down.
     2. refinement: a pattern search in ``(ln beta, ln gamma)`` on the winning
-       side, batched over all bones (each bone's context: its ancestors'
-       current choice), step halving from half the grid spacing, clamped to
-       ``[1/20, 20]``.
+       side (8 neighbours: axes and diagonals), batched over all bones (Jacobi
+       style: each bone's context is its ancestors' current choice), the step
+       halving after a failed iteration from half the grid spacing, at most
+       :data:`REFINE_ITERATIONS` iterations, clamped to ``[1/20, 20]``.
     3. validation on *all* in-between frames with the interpolation the
        decoder uses, root-down: a bone keeps its metric only if its objective
        is strictly below SLERP's (relative margin 1e-9); otherwise it gets
@@ -58,11 +59,11 @@ __all__ = ["FitResult", "fit_clip", "fit_metrics", "bone_objectives", "sample_ro
 
 OBJECTIVES = ("rot", "pos", "hybrid")
 BOUNDS = (1.0 / 20.0, 20.0)
-COARSE_GRID = tuple(float(x) for x in np.exp(np.linspace(math.log(BOUNDS[0]), math.log(BOUNDS[1]), 5)))
-COARSE_GRID = tuple(1.0 if abs(x - 1.0) < 1e-12 else x for x in COARSE_GRID)
-COARSE_SEGMENTS = 24
+COARSE_GRID = (1.0 / 20.0, 1.0 / math.sqrt(20.0), 1.0, math.sqrt(20.0), 20.0)
+"""Coarse values of beta and gamma (log-uniform over :data:`BOUNDS`)."""
+COARSE_SEGMENTS = 16
 COARSE_PER_SEGMENT = 3
-REFINE_ITERATIONS = 8
+REFINE_ITERATIONS = 6
 REFINE_MIN_STEP = 0.04
 REFINE_EXPAND = 1.0        # step factor after a successful move (1: keep the step)
 MARGIN = 1e-9
@@ -381,6 +382,14 @@ class FitResult:
     info: dict = field(default_factory=dict)
 
 
+def _snap(logv):
+    """exp(logv), with values within 1e-12 of a grid value set to that value exactly."""
+    v = np.exp(logv)
+    for g in COARSE_GRID:
+        v = np.where(np.abs(logv - math.log(g)) < 1e-12, g, v)
+    return v
+
+
 def _candidates():
     c = [(1.0, 1.0, 0)]
     for s in (0, 1):
@@ -558,8 +567,8 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
             h[act[improved]] = np.minimum(h[act[improved]] * REFINE_EXPAND, h0)
             done += 1
             tick()
-        beta[mv] = np.exp(lb)
-        gamma[mv] = np.exp(lg)
+        beta[mv] = _snap(lb)
+        gamma[mv] = _snap(lg)
         side[mv] = sd
         # exact 1 for SLERP choices (log/exp round trip)
         slerp_like = (np.abs(lb) < 1e-15) & (np.abs(lg) < 1e-15)

@@ -201,13 +201,21 @@ def _ell_H(x, m, m1, kap, aa, bb):
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(32)
 
 
+def _wsum(h, w):
+    """Σ_k h[:, k] w[k] in a fixed order (no BLAS: bitwise reproducible per row)."""
+    out = h[:, 0] * w[0]
+    for k in range(1, w.shape[0]):
+        out += h[:, k] * w[k]
+    return out
+
+
 def _gl_H(x, m, kap):
     """Same integral as :func:`_ell_H` by 32-point Gauss-Legendre (for 1 - κ² small,
     where the Carlson form cancels; then m is small and the integrand smooth)."""
     th = (0.5 * x)[:, None] * (1.0 + _GL_X)[None, :]
     s = np.sin(th)
     h = kap[:, None] / (1.0 + kap[:, None] * np.sqrt(1.0 - m[:, None] * s * s))
-    return 0.5 * x * (h @ _GL_W)
+    return 0.5 * x * _wsum(h, _GL_W)
 
 
 _AA_SMALL = 1e-4
@@ -232,6 +240,16 @@ def _ell_Hfull(phi, m, m1, kap, aa, bb, Hhalf):
 def _sel(k0, k1, x, y, z):
     """Per element pick x, y or z by index masks (k0: index 0, k1: index 1)."""
     return np.where(k0, x, np.where(k1, y, z))
+
+
+def _add_step(s, c, d, sv, cv, dv, m, m1):
+    """Jacobi addition theorem: (sn, cn, dn)(u + v) from those of u and v, and
+    the phase increment am(u + v) - am(u) (in (-π, π))."""
+    den = 1.0 / (c * c + (s * s) * (cv * cv + m1 * (sv * sv)))   # 1 - m sn²u sn²v
+    s1 = (s * cv * dv + sv * c * d) * den
+    c1 = (c * cv - s * d * sv * dv) * den
+    d1 = (d * dv - m * s * c * sv * cv) * den
+    return s1, c1, d1, np.arctan2(s1 * c - c1 * s, c1 * c + s1 * s)
 
 
 def _exp_ell(ux, uy, uz, I1, I2, I3):
@@ -285,7 +303,7 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     Das = np.where(ident, 1.0, Da)
     m = np.minimum(dba * Dc / (dcb * Das), 1.0)
     m1 = dca * np.abs(Db) / (dcb * Das)
-    bad = (m1 < 1e-12) & ~ident
+    bad = (m1 <= 0.0) & ~ident       # exactly on the separatrix: numerical fallback
     ms = np.where(bad | ident, 0.5, m)
     m1s = np.where(bad | ident, 0.5, m1)
     s = np.where(Wc < 0, -1.0, 1.0)
@@ -308,15 +326,26 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     rhos = np.where(rz, 1.0, rho)
     cn0 = np.where(rz, 1.0, X / rhos)
     sn0 = Y / rhos
-    dn0 = np.sqrt(1.0 - ms * sn0 * sn0)
+    dn0 = np.sqrt(cn0 * cn0 + m1s * (sn0 * sn0))      # 1 - m sn0², no cancellation near m = 1
     # phase at t = 1 by the addition theorem (|Δφ| <= |nu| < π resolves the branch)
-    snv, cnv, dnv, _ = special.ellipj(nu, ms)
-    den = 1.0 / (1.0 - ms * (sn0 * snv) ** 2)
-    sd = snv * dnv
-    sn1 = (sn0 * cnv * dnv + snv * cn0 * dn0) * den
-    cn1 = (cn0 * cnv - sn0 * dn0 * sd) * den
-    dn1 = (dn0 * dnv - ms * sn0 * cn0 * snv * cnv) * den
-    dphi = np.arctan2(sn1 * cn0 - cn1 * sn0, cn1 * cn0 + sn1 * sn0)
+    # in pieces of |ν| <= 2.5 so that each |Δφ| < π resolves the branch
+    nsub = np.maximum(np.ceil(np.abs(nu) * 0.4), 1.0)
+    snv, cnv, dnv, _ = special.ellipj(nu / nsub, ms)
+    sn1, cn1, dn1, dphi = _add_step(sn0, cn0, dn0, snv, cnv, dnv, ms, m1s)
+    multi = nsub > 1.0
+    if np.any(multi):
+        j = np.nonzero(multi)[0]
+        s_, c_, d_, p_ = sn1[j], cn1[j], dn1[j], dphi[j]
+        a_ = (snv[j], cnv[j], dnv[j], ms[j], m1s[j])
+        nj = nsub[j]
+        for k in range(1, int(nj.max())):
+            s2, c2, d2, dp = _add_step(s_, c_, d_, *a_)
+            more = k < nj
+            s_ = np.where(more, s2, s_)
+            c_ = np.where(more, c2, c_)
+            d_ = np.where(more, d2, d_)
+            p_ = p_ + np.where(more, dp, 0.0)
+        sn1[j], cn1[j], dn1[j], dphi[j] = s_, c_, d_, p_
     phi1 = phi0 + dphi
     kap = np.minimum(Ic * Ac / Gs, 1.0)
     # ψ integral ∫_{φ0}^{φ1} κ / (1 + κ Δ(θ)) dθ by Gauss-Legendre where the
@@ -330,7 +359,7 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     y2 = y * y
     ea = 0.5 * (np.sqrt((x + 1.0) ** 2 + y2) + np.sqrt((x - 1.0) ** 2 + y2))
     lrho = np.log(ea + np.sqrt(ea * ea - 1.0))
-    near = np.abs(nu) < 3.0
+    near = ~multi
     Jint = np.zeros(n)
     fast = np.zeros(n, dtype=bool)
     lo_ = np.inf
@@ -345,16 +374,12 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
         hd = 0.5 * dphi[j]
         kc = kap[j, None]
         sth = np.sin(cen[j, None] + hd[:, None] * gx[None, :])
-        hq = kc / (1.0 + kc * np.sqrt(1.0 - ms[j, None] * (sth * sth)))
-        Jint[j] = hd * (hq @ gw)
+        s2 = sth * sth
+        hq = kc / (1.0 + kc * np.sqrt((1.0 - s2) + m1s[j, None] * s2))
+        Jint[j] = hd * _wsum(hq, gw)
     slow = ~fast & ~ident
     if np.any(slow):
         j = np.nonzero(slow)[0]
-        far = np.abs(nu[j]) >= 3.0
-        if np.any(far):
-            jf = j[far]
-            u0 = special.ellipkinc(phi0[jf], ms[jf])
-            sn1[jf], cn1[jf], dn1[jf], phi1[jf] = special.ellipj(u0 + nu[jf], ms[jf])
         aa = Ia[j] * Dc[j] / (Gs[j] * Gs[j] * dca[j])
         a_ = (ms[j], m1s[j], kap[j], aa, kap[j] * kap[j] * ms[j])
         Hhalf = _H_any(np.full(j.size, 0.5 * np.pi), *a_)
@@ -519,16 +544,17 @@ def _mat3(A, B):
                  for i in range(3) for j in range(3))
 
 
-def _step_matrix(u, I, q):
-    """K with Newton step d = K F (u_new = u + d), K = Δ Ξ⁻¹.
+def _step_matrix(u, I, q, JE_old=None, have_old=None, sy=None):
+    """Newton step matrix K (d = K F, u_new = u + d) and the Jacobian J_E of
+    u -> end point (body frame), both as row-major 9-tuples.
 
-    Ξ holds body-frame derivatives ξ = q⁻¹ dq of the end point along the
-    directions in Δ.  Two are exact from the symmetries of the problem:
-    scaling u -> (1+ε) u moves the end point along the geodesic (ξ = Ω(1));
-    shifting the start along the geodesic (u -> Ω(ε)) gives
-    δ = I⁻¹((I u) × u), ξ = Ω(1) - q⁻¹ u q.  The third, δ = δ1 × δ2, is a
-    forward difference.  Where δ1, δ2 are (nearly) parallel, all three are
-    forward differences along x, y, z.
+    With ξ = q⁻¹ dq: two directions are exact from the symmetries of the
+    problem: scaling u -> (1+ε) u moves the end point along the geodesic
+    (δ1 = u, ξ1 = Ω(1) = I⁻¹ q⁻¹ (I u) q), and shifting the start along the
+    geodesic (u -> Ω(ε)) gives δ2 = I⁻¹((I u) × u), ξ2 = Ω(1) - q⁻¹ u q.  The
+    third direction δ3 ∝ δ1 × δ2 uses the previous iterate's J_E where given
+    (``have_old``), else a forward difference.  Where δ1, δ2 are (nearly)
+    parallel all three columns are forward differences along x, y, z.
     """
     I1, I2, I3 = I
     ux, uy, uz = u
@@ -545,21 +571,51 @@ def _step_matrix(u, I, q):
     good = (n3 > 1e-3 * nu_ * n2) & (nu_ > 1e-6)
     n = ux.shape[0]
     K = [np.zeros(n) for _ in range(9)]
+    JE = [np.zeros(n) for _ in range(9)]
     qc = _qconj(q)
     hs = 1e-7 * np.maximum(1.0, nu_)
     j = np.nonzero(good)[0]
     if j.size:
-        s3 = hs[j] / n3[j]
-        up = tuple(u[k][j] + s3 * d3[k][j] for k in range(3))
-        qp = _exp_id(*up, *_sub(I, j))
-        x3 = _qlog(*_qmul(_sub(qc, j), qp))
-        x3 = tuple(c / hs[j] for c in x3)
         e3 = tuple(d3[k][j] / n3[j] for k in range(3))      # unit direction
+        x3 = [np.empty(j.size) for _ in range(3)]
+        if have_old is None:
+            fd = np.ones(j.size, dtype=bool)
+        else:
+            fd = ~have_old[j]
+            o = np.nonzero(~fd)[0]
+            if o.size:
+                Jo = tuple(c[j[o]] for c in JE_old)
+                eo = tuple(c[o] for c in e3)
+                for k in range(3):
+                    x3[k][o] = Jo[3 * k] * eo[0] + Jo[3 * k + 1] * eo[1] + Jo[3 * k + 2] * eo[2]
+                if sy is not None:
+                    # secant (Broyden) correction of the carried column: J s = y,
+                    # applied along e3 only, so the exact columns stay exact
+                    jo = j[o]
+                    s_ = tuple(c[jo] for c in sy[:3])
+                    y_ = tuple(c[jo] for c in sy[3:])
+                    es = eo[0] * s_[0] + eo[1] * s_[1] + eo[2] * s_[2]
+                    ok_ = np.abs(es) > 0.2 * _norm3(s_)
+                    inv = np.where(ok_, 1.0 / np.where(ok_, es, 1.0), 0.0)
+                    for k in range(3):
+                        Js = Jo[3 * k] * s_[0] + Jo[3 * k + 1] * s_[1] + Jo[3 * k + 2] * s_[2]
+                        x3[k][o] += (y_[k] - Js) * inv
+        f = np.nonzero(fd)[0]
+        if f.size:
+            jf = j[f]
+            h = hs[jf]
+            up = tuple(u[k][jf] + h * e3[k][f] for k in range(3))
+            qp = _exp_id(*up, *_sub(I, jf))
+            xf = _qlog(*_qmul(_sub(qc, jf), qp))
+            for k in range(3):
+                x3[k][f] = xf[k] / h
         Xi = (W1[0][j], x2[0][j], x3[0], W1[1][j], x2[1][j], x3[1], W1[2][j], x2[2][j], x3[2])
         De = (ux[j], d2[0][j], e3[0], uy[j], d2[1][j], e3[1], uz[j], d2[2][j], e3[2])
         Kj = _mat3(De, _inv3(Xi))
+        Jj = _mat3(Xi, _inv3(De))
         for k in range(9):
             K[k][j] = Kj[k]
+            JE[k][j] = Jj[k]
     j = np.nonzero(~good)[0]
     if j.size:
         cols = []
@@ -574,10 +630,8 @@ def _step_matrix(u, I, q):
         Kj = _inv3(Xi)
         for k in range(9):
             K[k][j] = Kj[k]
-    return K
-
-
-_REUSE = 0.05   # reuse the step matrix while each step shrinks the residual by this factor
+            JE[k][j] = Xi[k]
+    return K, JE
 
 
 def _newton(r, I1, I2, I3, u, tol, max_iter):
@@ -585,10 +639,10 @@ def _newton(r, I1, I2, I3, u, tol, max_iter):
 
     With ξ = q⁻¹ dq the body-frame derivative of the end point,
     dF = -J_l(F)⁻¹ ξ, and J_l(F) F = F, so the exact Newton step is
-    d = J⁻¹ F with J the Jacobian of u -> ξ (see :func:`_step_matrix`).  The
-    step matrix is reused (chord steps) while the residual keeps falling by
-    ``_REUSE`` per step; steps are capped at 1 rad and shortened (x 1/4) until
-    the residual decreases.  Whole-batch, with the active set compressed as
+    d = J⁻¹ F with J the Jacobian of u -> ξ (see :func:`_step_matrix`: two
+    columns exact, the third by one forward difference at the first iterate and
+    carried over from the previous iterate afterwards).  Steps are capped at
+    1 rad and shortened (x 1/4, up to 5 times) until the residual decreases.  Whole-batch, with the active set compressed as
     elements converge.  Returns (u, residual, residual norm).
     """
     I = (I1, I2, I3)
@@ -598,8 +652,9 @@ def _newton(r, I1, I2, I3, u, tol, max_iter):
     res = list(res)
     q = list(q)
     rn = _norm3(res)
-    Kall = [np.zeros(n) for _ in range(9)]
-    fresh = np.zeros(n, dtype=bool)
+    JEall = [np.zeros(n) for _ in range(9)]
+    have = np.zeros(n, dtype=bool)        # J_E of an earlier iterate stored
+    SY = [np.zeros(n) for _ in range(6)]  # last step s and end-point change y
     act = np.nonzero(rn > tol)[0]
     for _it in range(max_iter):
         if act.size == 0:
@@ -610,14 +665,9 @@ def _newton(r, I1, I2, I3, u, tol, max_iter):
         ra = _sub(r, a)
         f0 = _sub(res, a)
         rn0 = rn[a]
-        need = ~fresh[a]
-        if np.any(need):
-            jn = np.nonzero(need)[0]
-            an = a[jn]
-            Kn = _step_matrix([c[jn] for c in ua], _sub(Ia, jn), _sub(q, an))
-            for k in range(9):
-                Kall[k][an] = Kn[k]
-        K = _sub(Kall, a)
+        K, JEa = _step_matrix(ua, Ia, _sub(q, a), _sub(JEall, a), have[a], _sub(SY, a))
+        for k in range(9):
+            JEall[k][a] = JEa[k]
         d = tuple(K[3 * i] * f0[0] + K[3 * i + 1] * f0[1] + K[3 * i + 2] * f0[2] for i in range(3))
         dn = _norm3(d)
         sc = np.where(dn > 1.0, 1.0 / np.maximum(dn, 1e-300), 1.0)
@@ -648,14 +698,20 @@ def _newton(r, I1, I2, I3, u, tol, max_iter):
                 break
             first[pend] = False
             lam[pend] *= 0.25
+        yv = _qlog(*_qmul(_qconj(_sub(q, a)), newq))
         for k in range(3):
+            SY[k][a] = newu[k] - ua[k]
+            SY[3 + k][a] = yv[k]
             u[k][a] = newu[k]
             res[k][a] = newf[k]
         for k in range(4):
             q[k][a] = newq[k]
         rn[a] = newrn
-        fresh[a] = first & moved & (newrn <= _REUSE * rn0)
-        retry = ~moved & ~need
+        # a failed line search with a transported column retries with a fresh one
+        retry = ~moved & have[a]
+        # carry J_E over only after a short step (its error is O(step))
+        have[a] = moved & (_norm3(tuple(c[a] for c in SY[:3]))
+                           <= _CARRY * np.maximum(_norm3(newu), 0.1))
         act = a[(moved | retry) & (newrn > tol)]
     return u, res, rn
 
@@ -692,7 +748,8 @@ def _cont_metric(r, w, I, K, tol, max_iter):
 
 
 _FIRST_ITER = 8
-_CHUNK = 8192   # elementwise work in blocks that stay in cache
+_CARRY = 0.02
+_CHUNK = 1 << 30   # elementwise work in blocks that stay in cache
 
 
 def _newton_chunked(r, I, u, tol, max_iter):
@@ -711,8 +768,8 @@ def _newton_chunked(r, I, u, tol, max_iter):
             F[k][sl] = fc[k]
         RN[sl] = rc
     return U, F, RN
-_STAGE_TOL = 1e-6
-_STAGE_ITER = 8
+_STAGE_TOL = 1e-3
+_STAGE_ITER = 4
 _TARGET_K = (8, 32)
 
 

@@ -562,3 +562,24 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
         final[:, bones] = cand[:, bones][:, idx, pick]
         ev.update_context(bones, final)
     return res
+
+
+def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", times=None):
+    """The smooth mode as the encoder stores it: fitted metric plus fitted scale.
+
+    clip, key_indices : source clip and key frame indices (keys = source rotations).
+    beta, gamma, side : (J,) the metric fit (``fit.fit_clip(..., interp="smooth")``).
+    times : (F,) output times (default ``clip.times``).
+
+    Returns ``(rotations (F, J, 4), choice)`` with ``choice`` the dict of
+    :func:`fit_clip_scale` (``scale``, ``beta``, ``gamma``, ``side``, scores).
+    Used by :mod:`geoanim.evaluate` for the ``smooth`` row.
+    """
+    ki = np.asarray(key_indices, dtype=np.int64)
+    times = clip.times if times is None else np.asarray(times, dtype=np.float64)
+    kq = clip.rotations[ki]
+    with np.errstate(all="ignore"):
+        r = fit_clip_scale(clip, ki, kq, beta, gamma, side, objective=objective)
+        rot = smooth_interpolate(times[ki], kq, times, r["beta"], r["gamma"], r["side"],
+                                 scale=r["scale"])
+    return rot, r
