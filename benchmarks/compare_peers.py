@@ -28,8 +28,15 @@ folder; ``node`` must be on ``PATH``.
 
 Usage::
 
-    python benchmarks/compare_peers.py [--tools DIR] [--out-md PATH] [--out-png PATH]
-                                       [--max-frames 600] [--quick] [--keep DIR]
+    python benchmarks/compare_peers.py [--tools DIR] [--corpus DIR] [--bvh A.bvh,B.bvh]
+                                       [--max-frames 600] [--out-md PATH] [--out-png PATH]
+                                       [--readme PATH] [--quick] [--keep DIR]
+
+A full run also regenerates the block between the ``rate-distortion`` markers of
+``README.md`` (``--readme ''`` leaves it alone).  ``--quick`` (CesiumMan and 120
+frames of walk60) writes ``./rate-distortion-quick.{md,png}`` instead.  About
+6-8 minutes on the 2-core machine for the default set; every peer command is
+printed as it runs.
 """
 
 from __future__ import annotations
@@ -496,12 +503,25 @@ def near_constant_tracks(clip: Clip) -> int:
     return n
 
 
-def window(clip: Clip, n: int) -> Clip:
-    """The first ``n`` frames (``n <= 0``: all), without writer hints."""
-    if n <= 0 or clip.frames <= n:
-        n = clip.frames
-    return clip.copy_with(rotations=clip.rotations[:n], translations=clip.translations[:n],
-                          scales=None if clip.scales is None else clip.scales[:n], extra={})
+def window(clip: Clip, n: int, start: int = 0) -> Clip:
+    """``n`` frames from ``start`` (``n <= 0``: all), without writer hints."""
+    if n <= 0 or clip.frames - start <= n:
+        n = clip.frames - start
+    sl = slice(start, start + n)
+    return clip.copy_with(rotations=clip.rotations[sl], translations=clip.translations[sl],
+                          scales=None if clip.scales is None else clip.scales[sl], extra={})
+
+
+def pose_jump(clip: Clip, limit_deg: float = 30.0, factor: float = 3.0):
+    """(first-step angle, largest later step angle) in degrees when frame 0 is
+    a different pose (e.g. a T-pose before the motion): some joint turns more
+    than ``limit_deg`` from frame 0 to 1 and more than ``factor`` times the
+    largest turn of any joint between later frames; else None."""
+    if clip.frames < 3:
+        return None
+    step = np.degrees(qm.angle(clip.rotations[1:], clip.rotations[:-1])).max(axis=1)
+    first, later = float(step[0]), float(step[1:].max())
+    return (first, later) if first > limit_deg and first > factor * later else None
 
 
 def prepare(kind: str, name: str, src: pathlib.Path, work: pathlib.Path, max_frames: int) -> dict:
@@ -529,9 +549,15 @@ def prepare(kind: str, name: str, src: pathlib.Path, work: pathlib.Path, max_fra
     else:
         clip = read_clip(str(src))
     total = clip.frames
-    w = window(clip, max_frames)
+    start = 0
+    jump = pose_jump(window(clip, max_frames)) if kind == "bvh" else None
+    if jump:
+        start = 1
+        notes.append(f"frame 0 is another pose (a joint turns {jump[0]:.0f}° from frame 0 to 1, "
+                     f"at most {jump[1]:.0f}° between later frames): the window starts at frame 1")
+    w = window(clip, max_frames, start)
     if w.frames < total:
-        notes.append(f"first {w.frames} of {total} frames")
+        notes.append(f"frames {start}..{start + w.frames - 1} of {total}")
     inp = mdir / "input.glb"
     inp.write_bytes(write_clip(w, "glb"))
     ref = read_gltf(inp.read_bytes(), str(inp), base_dir=str(mdir))
@@ -796,6 +822,15 @@ def summary_text(models, summ) -> list:
                 best[t] = f"{t} {r['vv_max']:.3g} ({_f(r['bytes'], 'int')} B)"
         lo.append(f"{m['name']}: " + ", ".join(best[t] for t in TOOLS if t in best))
     L.append("- Lowest `vv_max` each tool reaches (bytes): " + "; ".join(lo) + ".")
+    over = []
+    for m in models:
+        d = [r["bytes"] - r["core_bytes"] for r in m["rows"]
+             if r["tool"] == "geoanim" and r["error"] is None and r["core_bytes"] is not None]
+        if d:
+            over.append(f"{m['name']} {int(np.median(d))} B ({m['ref'].joints} joints)")
+    if over:
+        L.append("- Skeleton section of the container (whole − w/o skeleton, median over settings): "
+                 + "; ".join(over) + ".")
     return L
 
 
@@ -897,8 +932,9 @@ def write_markdown(path, models, summ, info) -> None:
              "decides it (`max_rot_deg` shows when that happens).")
     L.append("- BVH clips are converted by geoanim (`geoanim.formats.write_clip(clip, \"glb\")`, a "
              "skeleton-only GLB with float32 tracks at the BVH rate), windows of at most "
-             f"{info['max_frames']} frames to keep the run short; the reference is that GLB as "
-             "geoanim reads it.")
+             f"{info['max_frames']} frames to keep the run short (from frame 1 when frame 0 is a "
+             "different pose, e.g. a T-pose: a note says so); the reference is that GLB as geoanim "
+             "reads it.")
     L.append("")
     L.append("## Summary")
     L.append("")
@@ -998,8 +1034,10 @@ def main(argv=None) -> int:
     ap.add_argument("--bvh", default=",".join(DEFAULT_BVH),
                     help="comma-separated BVH clips, relative to the corpus")
     ap.add_argument("--max-frames", type=int, default=600, help="window of frames per clip")
-    ap.add_argument("--out-md", default=str(ROOT / "docs" / "rate-distortion.md"))
-    ap.add_argument("--out-png", default=str(ROOT / "docs" / "rate-distortion.png"))
+    ap.add_argument("--out-md", default=None,
+                    help="default docs/rate-distortion.md (--quick: ./rate-distortion-quick.md)")
+    ap.add_argument("--out-png", default=None,
+                    help="default docs/rate-distortion.png (--quick: ./rate-distortion-quick.png)")
     ap.add_argument("--readme", default=str(ROOT / "README.md"),
                     help="README whose rate-distortion block (between markers) is regenerated; "
                          "'' to leave it alone")
@@ -1008,6 +1046,10 @@ def main(argv=None) -> int:
                     help=f"CesiumMan and walk60 ({QUICK_WINDOW} frames) only, for a smoke test")
     a = ap.parse_args(argv)
     t_start = time.perf_counter()
+    if a.out_md is None:
+        a.out_md = "rate-distortion-quick.md" if a.quick else str(ROOT / "docs" / "rate-distortion.md")
+    if a.out_png is None:
+        a.out_png = "rate-distortion-quick.png" if a.quick else str(ROOT / "docs" / "rate-distortion.png")
     try:
         tools = find_tools(a.tools)
     except GeoanimError as e:

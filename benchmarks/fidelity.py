@@ -184,7 +184,8 @@ def verdict_section(results, agg, modes, keysets):
     out = ["## Where geodesic is ahead and where it is behind", "",
            "Computed from the per-clip numbers (aggregate clips only).  A cell `A/B/T ×r`: the mode is "
            "*ahead* (lower value) on A clips, *behind* on B, *tied* on T (relative difference ≤ "
-           f"{TIE:g}); r = geometric mean over clips of mode ÷ other (< 1: the mode is lower).  "
+           f"{TIE:g}); r = geometric mean of mode ÷ other over the clips where both are > 0 (< 1: the mode "
+           "is lower).  "
            "*best other*: per clip, the best of all other methods.", ""]
     baselines = [m for m in ("slerp", "squad", "spline", "linear") if any(
         r["method"] == m for res in results for r in res["results"])]

@@ -8,12 +8,10 @@ in-process (fast); the ones about real streams run a subprocess.
 import io
 import json
 import math
-import os
-import pathlib
 
 import pytest
 
-from conftest import SAMPLES, corpus_dir, corpus_files, run_cli
+from conftest import corpus_dir, corpus_files, run_cli
 from geoanim.cli import main
 from geoanim.progress import Progress
 
@@ -198,7 +196,12 @@ def test_info_gltf_several_animations(capsysbinary):
     assert len(names) == 9 and "Step Rotation" in names
     rc, out, err = run(capsysbinary, "info", "--json", "--animation", "Linear Rotation", path)
     assert rc == 0, err
-    assert json.loads(out)["animation"] == "Linear Rotation"
+    rec = json.loads(out)
+    assert rec["animation"] == "Linear Rotation" and rec["animation_index"] == 5
+    rc, out, err = run(capsysbinary, "info", "--json", "--animation", "3", path)
+    assert rc == 0 and json.loads(out)["animation"] == "Step Rotation"
+    rc, out, err = run(capsysbinary, "info", "--animation", "nope", path)
+    assert rc == 2 and one_error_line(err).startswith(f"geoanim: error: {path}: ")
 
 
 # ---------------------------------------------------------------------------

@@ -308,3 +308,16 @@ def test_every_animation_of_a_gltf_file(path, small_search):
         assert codec.clip_errors(clip, dec, inb) == rep["geodesic"]
         four = codec.decode_bytes(data, "x", fps=4 * clip.fps)
         assert _angle_max(four.rotations[::4], dec.rotations) <= 1e-9
+
+
+def test_chunked_decode_is_identical(monkeypatch):
+    path = BVH[0] if BVH else None
+    if path is None:
+        corpus_dir("bvh")
+    clip = _clip(path)
+    data, _ = _encoded(path)
+    whole = codec.decode_bytes(data, "x", fps=4 * clip.fps)
+    for n in (300, 7):                      # by joints, then by time within a joint
+        monkeypatch.setattr(codec, "CHUNK_SAMPLES", n)
+        part = codec.decode_bytes(data, "x", fps=4 * clip.fps)
+        assert np.array_equal(np.abs(part.rotations), np.abs(whole.rotations))

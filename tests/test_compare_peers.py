@@ -296,3 +296,37 @@ def test_unnamed_joints_matched_by_skin_position(tmp_path):
     # by generated names alone the joints would be mismatched
     bad, _ = cp.read_back(p, ref)
     assert cp.metrics(ref, bad)["vv_max"] > 1e-3
+
+
+def test_main_without_peers_exits_2_with_the_install_line(tmp_path, capsys):
+    rc = cp.main(["--tools", str(tmp_path / "none"), "--out-md", str(tmp_path / "x.md"),
+                  "--out-png", str(tmp_path / "x.png")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "npm install --prefix" in err
+    assert not (tmp_path / "x.md").exists()
+
+
+def test_update_readme_replaces_only_the_marked_block(tmp_path):
+    p = tmp_path / "README.md"
+    p.write_text(f"# x\n\nbefore\n{cp.README_BEGIN}\nold\n{cp.README_END}\nafter\n")
+    assert cp.update_readme(p, "new text")
+    t = p.read_text()
+    assert "old" not in t and "new text" in t and t.startswith("# x") and t.endswith("after\n")
+    q = tmp_path / "other.md"
+    q.write_text("no markers\n")
+    assert not cp.update_readme(q, "new text")
+    assert q.read_text() == "no markers\n"
+
+
+def test_pose_jump_detects_a_different_first_frame():
+    clip = small_clip(frames=20)
+    assert cp.pose_jump(clip) is None
+    rot = clip.rotations.copy()
+    rot[0, 1] = qm.from_rotvec(np.array([0.0, 0.0, np.radians(120)]))
+    jumped = clip.copy_with(rotations=rot)
+    first, later = cp.pose_jump(jumped)
+    assert first > 90 and later < 30
+    w = cp.window(jumped, 10, start=1)
+    assert w.frames == 10 and np.allclose(w.rotations, jumped.rotations[1:11])
+    assert cp.pose_jump(w) is None

@@ -18,7 +18,8 @@ from test_cli import make_bvh, needs_codec, one_error_line, run
 
 
 def listing(folder):
-    return sorted(p.name for p in folder.iterdir())
+    """Names in ``folder`` (none when it was never created)."""
+    return sorted(p.name for p in folder.iterdir()) if os.path.isdir(folder) else []
 
 
 @pytest.fixture
@@ -175,9 +176,9 @@ def test_interrupted_write_removes_the_temporary_file(capsysbinary, tmp_path, bv
 
 @pytest.fixture(scope="module")
 def long_clip(tmp_path_factory):
-    """A clip long enough that encoding it takes several seconds (8000 frames, 20 joints)."""
+    """A clip long enough that encoding it takes several seconds (10000 frames, 20 joints)."""
     p = tmp_path_factory.mktemp("long") / "long.bvh"
-    p.write_bytes(make_bvh(frames=8000, joints=20))
+    p.write_bytes(make_bvh(frames=10000, joints=20))
     return p
 
 
@@ -188,7 +189,7 @@ def _start(args, tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
 
 
-def _interrupt(proc, sig, after=2.0):
+def _interrupt(proc, sig, after=1.0):
     time.sleep(after)
     if proc.poll() is not None:
         out, err = proc.communicate()
@@ -200,9 +201,15 @@ def _interrupt(proc, sig, after=2.0):
         os.killpg(proc.pid, signal.SIGKILL)
         raise AssertionError("geoanim did not stop within 30 s of the signal")
     # no worker is left behind in the process group
-    time.sleep(0.2)
-    with pytest.raises(ProcessLookupError):
-        os.killpg(proc.pid, 0)
+    for _ in range(50):
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise AssertionError("worker processes still alive 5 s after geoanim exited")
     return proc.returncode, err.decode(errors="replace")
 
 

@@ -168,15 +168,20 @@ def test_exp_matches_dop853_special_regions():
 
 
 def _body_velocity(p, v, b, g, t, h):
-    """Ω(t) = d/ds Log(q(t)⁻¹ q(t+s)) at s=0 by an 8th-order central stencil."""
+    """Ω(t) = d/ds Log(q(t)⁻¹ q(t+s)) at s=0: 8th-order central stencil at h
+    and h/2, Richardson-combined (error O(h^10))."""
     c = np.array([1 / 280, -4 / 105, 1 / 5, -4 / 5, 0, 4 / 5, -1 / 5, 4 / 105, -1 / 280])
     q0 = G.sample(p, v, b, g, "left", t)
-    om = 0.0
-    for k, ck in zip(range(-4, 5), c):
-        if ck:
-            qk = G.sample(p, v, b, g, "left", t + k * h)
-            om = om + ck * Q.to_rotvec(Q.mul(Q.conj(q0), qk))
-    return q0, om / h[..., None]
+
+    def d(hh):
+        om = 0.0
+        for k, ck in zip(range(-4, 5), c):
+            if ck:
+                qk = G.sample(p, v, b, g, "left", t + k * hh)
+                om = om + ck * Q.to_rotvec(Q.mul(Q.conj(q0), qk))
+        return om / hh[..., None]
+
+    return q0, (256.0 * d(0.5 * h) - d(h)) / 255.0
 
 
 def test_energy_and_spatial_momentum_conserved():
@@ -188,7 +193,7 @@ def test_energy_and_spatial_momentum_conserved():
     p = Q.identity((n,))
     Imat = np.stack([np.ones(n), b, g], axis=1)
     rate = np.linalg.norm(v, axis=1) * np.sqrt(np.maximum(np.maximum(b, g), 1) / np.minimum(np.minimum(b, g), 1))
-    h = 0.02 / np.maximum(rate, 1.0)
+    h = 0.1 / np.maximum(rate, 1.0)
     E0 = G.energy(v, b, g)
     m0 = Imat * v
     for t in (0.5, 1.0):
@@ -279,10 +284,13 @@ def test_not_ok_is_reported_not_nan():
     rng = np.random.default_rng(14)
     p, q, b, g, s = _pairs(rng, 50, np.radians(170), 0.05, 20)
     q[0] = p[0]    # trivially solvable one
-    v, ok = G.log(p, q, b, g, s, tol=0.0)    # a tolerance no iterate can meet
-    assert np.isfinite(v).all() and not ok[1:].any()
-    v, ok = G.log(p, q, b, g, s, max_iter=0)  # no iterations allowed
-    assert np.isfinite(v).all() and not ok[1:].all()
+    v, ok = G.log(p, q, b, g, s, max_iter=0)  # no Newton iteration allowed: cannot converge
+    assert ok[0] and not ok[1:].any()
+    assert np.isfinite(v).all()
+    with pytest.raises(GeoanimError):
+        G.log(p, q, b, g, s, tol=-1.0)
+    with pytest.raises(GeoanimError):
+        G.log(p, q, b, g, s, max_iter=-1)
     pts = G.geodesic(p, q, b, g, s, np.linspace(0, 1, 3))
     assert np.isfinite(pts).all()
 

@@ -138,3 +138,24 @@ def test_quiet_prints_nothing_on_success(tmp_path, small):
         assert p.stdout == b"" and p.stderr == b"", args
     assert sorted(os.listdir(tmp_path / "dir")) == ["other.geoanim", "small.geoanim"]
     assert (tmp_path / "a.bvh").read_bytes().startswith(b"HIERARCHY")
+
+
+def test_no_binary_on_a_terminal(tmp_path, small):
+    import pty
+    env = dict(os.environ)
+    env.setdefault("PYTHONPATH", str(ROOT / "src"))
+    master, slave = pty.openpty()
+    try:
+        p = subprocess.run([sys.executable, "-m", "geoanim", "encode", str(small), "-o", "-"],
+                           stdout=slave, stderr=subprocess.PIPE, env=env, timeout=120)
+        os.set_blocking(master, False)
+        try:
+            shown = os.read(master, 1 << 16)
+        except (BlockingIOError, OSError):
+            shown = b""
+    finally:
+        os.close(slave)
+        os.close(master)
+    assert p.returncode == 2
+    assert b"terminal" in p.stderr
+    assert b"GEOANIM" not in shown

@@ -392,3 +392,21 @@ def test_encoded_scale_never_worse_than_scale_one():
     e_fit = qm.angle(dec.rotations[inb], clip.rotations[inb]).mean(axis=0)
     e_one = qm.angle(one.rotations[inb], clip.rotations[inb]).mean(axis=0)
     assert np.all(e_fit <= e_one * (1 + 1e-9) + 1e-15)
+
+
+def test_extreme_metrics_stay_finite():
+    """Strongly anisotropic metrics (the fit's grid corners) with large key steps: the
+    differential can be near-singular; those joints fall back to beta = gamma = 1."""
+    rng = np.random.default_rng(0)
+    K, J = 12, 6
+    kt = np.arange(K) / 10.0
+    kq = qm.make_continuous(qm.from_rotvec(rng.normal(size=(K, J, 3)) * 0.8), axis=0)
+    b = np.array([20, 1 / 20, 20, 1 / 20, 1, 4.47])
+    g = np.array([1 / 20, 20, 20, 1 / 20, 1, 1 / 4.47])
+    s = np.array([0, 1, 0, 1, 0, 1])
+    t = np.linspace(0, 1.1, 50)
+    out, good = smooth.smooth_interpolate(kt, kq, t, b, g, s, return_ok=True)
+    assert np.all(np.isfinite(out)) and good[4]
+    assert np.max(qm.angle(smooth.smooth_interpolate(kt, kq, kt, b, g, s), kq)) < 1e-9
+    ref = smooth.smooth_interpolate(kt, kq[:, ~good], t, 1.0, 1.0, s[~good])
+    assert np.max(qm.angle(out[:, ~good], ref)) < 1e-12

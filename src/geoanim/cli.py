@@ -259,6 +259,13 @@ def _write(out: str, data: bytes, inputs) -> None:
         raise GeoanimError(f"cannot write: {e.strerror or e}", out) from None
 
 
+def _stdout_is_terminal() -> bool:
+    try:
+        return sys.stdout.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
 def _same_file(a: str, b: str) -> bool:
     from .fileio import same_file
     return a != "-" and b != "-" and same_file(a, b)
@@ -384,9 +391,15 @@ def _run_jobs(fn, jobs, workers: int, handle, label: str) -> None:
             ex.shutdown(wait=True)
         except BaseException:
             # stop now: kill the workers (the executor has no public way before 3.14)
-            for proc in list((getattr(ex, "_processes", None) or {}).values()):
+            procs = list((getattr(ex, "_processes", None) or {}).values())
+            for proc in procs:
                 try:
                     proc.terminate()
+                except Exception:
+                    pass
+            for proc in procs:
+                try:
+                    proc.join(timeout=2)
                 except Exception:
                     pass
             ex.shutdown(wait=False, cancel_futures=True)
@@ -534,6 +547,11 @@ def _info_record(path: str, animation, fps) -> dict:
                duration_s=max(0.0, float(clip.duration)), channels=counts, joint_list=per)
     if kind in ("gltf", "glb"):
         rec["animation"] = clip.name
+        if isinstance(animation, int):
+            rec["animation_index"] = animation
+        else:
+            rec["animation_index"] = next((a["index"] for a in rec["animations"]
+                                           if animation is not None and a["name"] == animation), 0)
     if kind == "geoanim":
         for k, v in dict(cinfo).items():
             rec.setdefault(k, v)
@@ -560,8 +578,8 @@ def _info_text(rec: dict) -> str:
             lines.append("  " + ", ".join(extra))
     if "animations" in rec:
         anims = rec["animations"]
-        sel = rec.get("animation")
-        lines.append(f"  animations: {len(anims)}" + (f" (shown: {sel!r})" if anims else ""))
+        lines.append(f"  animations: {len(anims)}"
+                     + (f" (shown: {rec.get('animation_index', 0)})" if anims else ""))
         for a in anims:
             dur = "?" if a["duration_s"] is None else f"{a['duration_s']:.3f} s"
             lines.append(f"    {a['index']}: {a['name']!r}, {a['channels']} channels,"
@@ -668,6 +686,9 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         raise click.UsageError("give --step or --rate, not both")
     if as_json and output == "-":
         raise click.UsageError("--json needs an output file: stdout (-o -) carries the data")
+    if output == "-" and _stdout_is_terminal():
+        raise click.UsageError("refusing to write binary .geoanim data to a terminal:"
+                               " redirect stdout or use -o FILE")
     outs = _plan_outputs(list(inputs), output, "geoanim")
     options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
     jobs_ = [{"input": i, "output": o, "animation": _animation_arg(animation), "fps": fps,
@@ -759,6 +780,9 @@ def decode(inputs, output, fmt, fps, base, metric, force, jobs):
     if folder_mode and not fmt:
         raise click.UsageError("an output folder needs --format bvh|gltf|glb")
     ofmt = fmt if (fmt or folder_mode) else output_format(output)
+    if output == "-" and ofmt == "glb" and _stdout_is_terminal():
+        raise click.UsageError("refusing to write binary GLB data to a terminal:"
+                               " redirect stdout or use -o FILE")
     if base is not None and ofmt == "bvh":
         raise click.UsageError("--base applies to glTF/GLB output only")
     if base is not None and not os.path.isfile(base):

@@ -59,6 +59,8 @@ MAX_RAW = 1 << 30          # largest decompressed payload accepted (1 GiB)
 SQRT1_2 = math.sqrt(0.5)
 
 FLAG_REQUIRED = 1
+METRIC_RANGE = (1e-6, 1e6)
+"""Accepted range of a stored (or overriding) beta and gamma."""
 
 
 # ---------------------------------------------------------------------------
@@ -477,9 +479,11 @@ def _validate(c: Contents):
         raise GeoanimError("key arrays do not match the key and joint counts")
     if c.scales is not None and c.scales.shape != (K, J, 3):
         raise GeoanimError("key scales do not match the key and joint counts")
-    if not (np.all(np.isfinite(c.beta)) and np.all(np.isfinite(c.gamma))
-            and np.all(c.beta > 0) and np.all(c.gamma > 0)):
-        raise GeoanimError("metric parameters must be finite and positive")
+    lo, hi = METRIC_RANGE
+    b, g = np.asarray(c.beta), np.asarray(c.gamma)
+    if not (np.all(np.isfinite(b)) and np.all(np.isfinite(g)) and np.all(b >= lo)
+            and np.all(g >= lo) and np.all(b <= hi) and np.all(g <= hi)):
+        raise GeoanimError(f"metric parameters must be between {lo:g} and {hi:g}")
     for a in (c.rotations, c.translations, c.scales):
         if a is not None and not np.all(np.isfinite(a)):
             raise GeoanimError("the clip contains non-finite values")
@@ -695,9 +699,10 @@ def _unpack(data: bytes) -> Contents:
     beta = rec["b"].astype(np.float64)
     gamma = rec["g"].astype(np.float64)
     side = rec["s"].astype(np.int8)
-    if not (np.all(np.isfinite(beta)) and np.all(np.isfinite(gamma))
-            and np.all(beta > 0) and np.all(gamma > 0)):
-        raise FormatError("metric parameters are not finite and positive")
+    lo, hi = METRIC_RANGE
+    if not (np.all(np.isfinite(beta)) and np.all(np.isfinite(gamma)) and np.all(beta >= lo)
+            and np.all(gamma >= lo) and np.all(beta <= hi) and np.all(gamma <= hi)):
+        raise FormatError(f"metric parameters are not between {lo:g} and {hi:g}")
     if np.any(side > 1):
         raise FormatError("metric side is not 0 or 1")
 

@@ -234,7 +234,8 @@ def _H_any(x, m, m1, kap, aa, bb):
 def _ell_Hfull(phi, m, m1, kap, aa, bb, Hhalf):
     k = np.round(phi / np.pi)
     r = phi - k * np.pi
-    return 2.0 * k * Hhalf + np.sign(r) * _H_any(np.abs(r), m, m1, kap, aa, bb)
+    full = np.where(k == 0, 0.0, 2.0 * k * Hhalf)
+    return full + np.sign(r) * _H_any(np.abs(r), m, m1, kap, aa, bb)
 
 
 def _sel(k0, k1, x, y, z):
@@ -303,9 +304,8 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     Das = np.where(ident, 1.0, Da)
     m = np.minimum(dba * Dc / (dcb * Das), 1.0)
     m1 = dca * np.abs(Db) / (dcb * Das)
-    bad = (m1 <= 0.0) & ~ident       # exactly on the separatrix: numerical fallback
-    ms = np.where(bad | ident, 0.5, m)
-    m1s = np.where(bad | ident, 0.5, m1)
+    ms = np.where(ident, 0.5, m)
+    m1s = np.where(ident, 0.5, m1)
     s = np.where(Wc < 0, -1.0, 1.0)
     chi = np.where((ib - ia) % 3 == 1, 1.0, -1.0)
     sgn = np.where(Ic > Ib, chi, -chi) * s
@@ -329,8 +329,12 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     dn0 = np.sqrt(cn0 * cn0 + m1s * (sn0 * sn0))      # 1 - m sn0², no cancellation near m = 1
     # phase at t = 1 by the addition theorem (|Δφ| <= |nu| < π resolves the branch)
     # in pieces of |ν| <= 2.5 so that each |Δφ| < π resolves the branch
-    nsub = np.maximum(np.ceil(np.abs(nu) * 0.4), 1.0)
-    snv, cnv, dnv, _ = special.ellipj(nu / nsub, ms)
+    # after removing whole periods: (sn, cn, dn)(u + 2K) = (-sn, -cn, dn), am(u + 2K) = am(u) + π
+    Kq = special.ellipkm1(m1s)
+    jper = np.round(nu / (2.0 * Kq))                # K = ∞ on the separatrix: jper = 0
+    nur = np.where(jper == 0, nu, nu - jper * np.where(jper == 0, 0.0, 2.0 * Kq))
+    nsub = np.maximum(np.ceil(np.abs(nur) * 0.4), 1.0)
+    snv, cnv, dnv, _ = special.ellipj(nur / nsub, ms)
     sn1, cn1, dn1, dphi = _add_step(sn0, cn0, dn0, snv, cnv, dnv, ms, m1s)
     multi = nsub > 1.0
     if np.any(multi):
@@ -346,6 +350,12 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
             d_ = np.where(more, d2, d_)
             p_ = p_ + np.where(more, dp, 0.0)
         sn1[j], cn1[j], dn1[j], dphi[j] = s_, c_, d_, p_
+    wrap = jper != 0
+    if np.any(wrap):
+        sg = np.where(np.fmod(jper, 2.0) == 0, 1.0, -1.0)
+        sn1 *= sg
+        cn1 *= sg
+        dphi += jper * np.pi
     phi1 = phi0 + dphi
     kap = np.minimum(Ic * Ac / Gs, 1.0)
     # ψ integral ∫_{φ0}^{φ1} κ / (1 + κ Δ(θ)) dθ by Gauss-Legendre where the
@@ -359,7 +369,7 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     y2 = y * y
     ea = 0.5 * (np.sqrt((x + 1.0) ** 2 + y2) + np.sqrt((x - 1.0) ** 2 + y2))
     lrho = np.log(ea + np.sqrt(ea * ea - 1.0))
-    near = ~multi
+    near = ~multi & ~wrap
     Jint = np.zeros(n)
     fast = np.zeros(n, dtype=bool)
     lo_ = np.inf
@@ -418,6 +428,9 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     q = _qmul(_qmul(B0, Z), _qconj(B1))
     if np.any(ident):
         q = (np.where(ident, 1.0, q[0]),) + tuple(np.where(ident, 0.0, c) for c in q[1:])
+    # non-finite only in degenerate corners (e.g. exactly on the separatrix
+    # with the phase at its limit): the caller integrates those numerically
+    bad = ~(np.isfinite(q[0]) & np.isfinite(q[1]) & np.isfinite(q[2]) & np.isfinite(q[3]))
     return q, bad
 
 
@@ -780,8 +793,10 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
     the bi-invariant Log r; for elements that failed or whose energy exceeds
     that of the one-parameter-subgroup path (an upper bound of the minimum),
     continuation in the target (8 then 32 stages) and in the metric (4 then 16
-    stages), and for angles > 90° Newton from the long-way Log.  The converged
-    candidate of least energy wins (ties: first in that order).
+    stages), for angles > 90° Newton from the long-way Log, and for what is
+    still unsolved Newton from 8 fixed offsets around Log r (stopping at the
+    first success).  The converged candidate of least energy wins (ties:
+    first in that order).
     """
     I = (I1, I2, I3)
     w0 = _qlog(*r)
@@ -846,10 +861,25 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
             uc, rnc = _cont_target(_sub(r, jf), tuple(c[jf] * f for c in w0), _sub(I, jf),
                                    [zero, zero, zero], 16, tol, max_iter)
             consider(jf, uc, rnc)
+    # 4. fixed restarts around Log r for what is left (folds of the continuation paths)
+    j = np.nonzero(~ok)[0]
+    if j.size:
+        scale = np.maximum(th[j], 0.3)
+        for dlt in _RESTARTS:
+            if j.size == 0:
+                break
+            st = tuple(w0[k][j] + scale * dlt[k] for k in range(3))
+            uc, resc, rnc = _newton(_sub(r, j), *_sub(I, j), st, tol, min(max_iter, 15))
+            consider(j, uc, rnc)
+            j = j[~ok[j]]
     bad = ~ok & ~(np.isfinite(u[0]) & np.isfinite(u[1]) & np.isfinite(u[2]))
     for k in range(3):
         u[k] = np.where(bad, w0[k], u[k])
     return tuple(u), ok
+
+
+# deterministic restart offsets (relative to max(|Log r|, 0.3)), fixed once
+_RESTARTS = tuple(tuple(c) for c in 0.7 * np.random.default_rng(20261213).normal(size=(8, 3)))
 
 
 # ---------------------------------------------------------------------------
@@ -896,22 +926,35 @@ def exp(p, v, beta, gamma, side):
     return _exp_flat(p, v, b, g, s, shape).reshape(shape + (4,))
 
 
+_EXP_CHUNK = 8192   # exp works in blocks of this many elements (cache-sized)
+
+
 def _exp_flat(p, v, b, g, s, shape):
-    P = _flat(p, shape, 4)
-    V = _flat(v, shape, 3)
+    P = np.ascontiguousarray(_flat(p, shape, 4).T)
+    V = np.ascontiguousarray(_flat(v, shape, 3).T)
     B = _flat(b, shape)
     G = _flat(g, shape)
     S = _flat(s, shape)
-    sg = np.where(S, -1.0, 1.0)
-    one = np.ones_like(B)
-    e = _exp_id(sg * V[:, 0], sg * V[:, 1], sg * V[:, 2], one, B, G)
-    pw, px, py, pz = P[:, 0], P[:, 1], P[:, 2], P[:, 3]
-    left = _qmul((pw, px, py, pz), e)
-    right = _qmul(_qconj(e), (pw, px, py, pz))
-    out = np.empty((P.shape[0], 4))
-    for k in range(4):
-        out[:, k] = np.where(S, right[k], left[k])
-    return out
+    n = B.shape[0]
+    out = np.empty((4, n))
+    for a in range(0, n, _EXP_CHUNK):
+        sl = slice(a, a + _EXP_CHUNK)
+        Sc = S[sl]
+        sg = np.where(Sc, -1.0, 1.0)
+        Bc = B[sl]
+        e = _exp_id(sg * V[0, sl], sg * V[1, sl], sg * V[2, sl], np.ones_like(Bc), Bc, G[sl])
+        pc = (P[0, sl], P[1, sl], P[2, sl], P[3, sl])
+        if not Sc.any():
+            res = _qmul(pc, e)
+        elif Sc.all():
+            res = _qmul(_qconj(e), pc)
+        else:
+            left = _qmul(pc, e)
+            right = _qmul(_qconj(e), pc)
+            res = tuple(np.where(Sc, right[k], left[k]) for k in range(4))
+        for k in range(4):
+            out[k, sl] = res[k]
+    return out.T
 
 
 def log(p, q, beta, gamma, side, *, tol=1e-11, max_iter=30):
@@ -934,6 +977,13 @@ def log(p, q, beta, gamma, side, *, tol=1e-11, max_iter=30):
     """
     p = _unit(p, "p")
     q = _unit(q, "q")
+    try:
+        tol = float(tol)
+        max_iter = int(max_iter)
+    except (TypeError, ValueError):
+        raise GeoanimError("tol must be a float and max_iter an int") from None
+    if not (tol >= 0.0) or max_iter < 0:
+        raise GeoanimError("tol must be >= 0 and max_iter >= 0")
     b, g, s, shape = _prep(p, beta, gamma, side, [q.shape[:-1]], "p, q, beta, gamma, side")
     v, ok = _log_flat(p, q, b, g, s, shape, tol, max_iter)
     return v.reshape(shape + (3,)), ok.reshape(shape)

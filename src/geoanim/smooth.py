@@ -62,6 +62,8 @@ __all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "smooth_controls",
 
 MODE_NAME = "smooth"
 FD_STEP = 1e-4
+DOMINANCE = 1.95
+"""Largest accepted spectral norm of ``D(x)⁻¹`` (see :func:`smooth_controls`)."""
 
 
 # ---------------------------------------------------------------------------
@@ -178,7 +180,15 @@ def exp_differential(x, beta, gamma, side, *, inverse=True):
         rel = _relative(E[0][None], E[1:], ss[1:])                      # (6, n, 4)
         lg = qm.to_rotvec(rel)                                          # (6, n, 3)
         D = np.moveaxis((lg[:3] - lg[3:]) / (2.0 * h), 0, -1)           # (n, 3, 3): column i
-        out[gen] = np.linalg.inv(D) if inverse else D
+        if inverse:
+            det = np.linalg.det(D)
+            sing = ~np.isfinite(det) | (np.abs(det) < 1e-12)
+            D = np.where(sing[:, None, None], np.nan, D)
+            with np.errstate(all="ignore"):
+                inv = np.linalg.inv(np.where(sing[:, None, None], np.eye(3), D))
+            out[gen] = np.where(sing[:, None, None], np.nan, inv)   # NaN marks a singular D
+        else:
+            out[gen] = D
     return out
 
 
@@ -283,8 +293,26 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
                          np.concatenate([ss.ravel(), ss.ravel()]))
     Dinv_f = D[:n].reshape(K - 1, J, 3, 3)
     Dinv_b = D[n:].reshape(K - 1, J, 3, 3)
+    # The key-velocity system is block diagonally dominant (hence regular) when every
+    # |D⁻¹|₂ < 2 (at beta = gamma = 1, |J_r⁻¹|₂ <= π/2).  Segments beyond that (near
+    # conjugate points of a strongly anisotropic metric) count as failed: their joint is
+    # interpolated with beta = gamma = 1.
+    with np.errstate(all="ignore"):
+        nf = np.sqrt(np.abs(np.linalg.eigvalsh(np.nan_to_num(
+            np.swapaxes(Dinv_f, -1, -2) @ Dinv_f, nan=1e300))[..., -1]))
+        nb = np.sqrt(np.abs(np.linalg.eigvalsh(np.nan_to_num(
+            np.swapaxes(Dinv_b, -1, -2) @ Dinv_b, nan=1e300))[..., -1]))
+    good_d = np.isfinite(nf) & np.isfinite(nb) & (nf < DOMINANCE) & (nb < DOMINANCE)
+    ok &= good_d
+    eye = np.eye(3)
+    Dinv_f = np.where(ok[..., None, None], Dinv_f, eye)
+    Dinv_b = np.where(ok[..., None, None], Dinv_b, eye)
     if key_velocities is None:
         m = _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b)
+        fin = np.all(np.isfinite(m), axis=(0, 2))                     # (J,)
+        if not np.all(fin):
+            ok &= fin[None, :]
+            m = np.where(fin[None, :, None], m, 0.0)
     else:
         m = np.asarray(key_velocities, dtype=np.float64).reshape(K, J, 3)
     m = scale * m
