@@ -55,6 +55,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import traceback
 import zlib
 
 import numpy as np
@@ -611,6 +612,9 @@ def run_gltfpack(model, run: Runner, tools: dict) -> list:
             _measure_gltf(row, out, dec, model, run, tools)
         except GeoanimError as e:
             row["error"] = e.message if hasattr(e, "message") else str(e)
+        except Exception as e:          # an internal error: recorded, the run goes on
+            traceback.print_exc()
+            row["error"] = f"internal error {type(e).__name__}: {e}"
         rows.append(row)
     return rows
 
@@ -632,6 +636,9 @@ def run_transform(model, run: Runner, tools: dict) -> list:
             _measure_gltf(row, out, dec, model, run, tools)
         except GeoanimError as e:
             row["error"] = e.message if hasattr(e, "message") else str(e)
+        except Exception as e:          # an internal error: recorded, the run goes on
+            traceback.print_exc()
+            row["error"] = f"internal error {type(e).__name__}: {e}"
         rows.append(row)
     return rows
 
@@ -651,6 +658,9 @@ def run_geoanim(model, settings=GEOANIM_SETTINGS) -> list:
             row.update(metrics(ref, dec))
         except GeoanimError as e:
             row["error"] = e.message if hasattr(e, "message") else str(e)
+        except Exception as e:          # an internal error: recorded, the run goes on
+            traceback.print_exc()
+            row["error"] = f"internal error {type(e).__name__}: {e}"
         rows.append(row)
     return rows
 
@@ -828,6 +838,10 @@ def summary_text(models, summ) -> list:
              if r["tool"] == "geoanim" and r["error"] is None and r["core_bytes"] is not None]
         if d:
             over.append(f"{m['name']} {int(np.median(d))} B ({m['ref'].joints} joints)")
+    failed = sorted({f"{m['name']} {r['tool']} `{r['setting']}`" for m in models for r in m["rows"]
+                     if r["error"]})
+    if failed:
+        L.append(f"- **{len(failed)} result(s) failed** and are left out: " + "; ".join(failed) + ".")
     if over:
         L.append("- Skeleton section of the container (whole − w/o skeleton, median over settings): "
                  + "; ".join(over) + ".")

@@ -318,6 +318,6 @@ def test_chunked_decode_is_identical(monkeypatch):
     data, _ = _encoded(path)
     whole = codec.decode_bytes(data, "x", fps=4 * clip.fps)
     for n in (300, 7):                      # by joints, then by time within a joint
-        monkeypatch.setattr(codec, "CHUNK_SAMPLES", n)
+        monkeypatch.setattr(fit, "CHUNK_SAMPLES", n)
         part = codec.decode_bytes(data, "x", fps=4 * clip.fps)
         assert np.array_equal(np.abs(part.rotations), np.abs(whole.rotations))

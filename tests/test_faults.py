@@ -189,6 +189,11 @@ def _start(args, tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
 
 
+# Exit status after a signal: 128 + signal number, or death by that signal (CPython does
+# that when the KeyboardInterrupt hit certain C-level code, e.g. during an import, even
+# though geoanim handled it); a shell shows 130 / 143 for both.
+
+
 def _interrupt(proc, sig, after=1.0):
     time.sleep(after)
     if proc.poll() is not None:
@@ -221,20 +226,21 @@ def test_signal_during_encode_leaves_nothing(tmp_path, long_clip, sig):
     out.mkdir()
     proc = _start(["encode", src, "-o", out / "long.geoanim", "--step", "2"], tmp_path)
     rc, err = _interrupt(proc, sig)
-    assert rc == 128 + sig, err
+    assert rc in (128 + sig, -sig), err
     assert "interrupted" in err and "Traceback" not in err
     assert listing(out) == []
 
 
 @needs_codec
-def test_sigint_during_batch_leaves_nothing(tmp_path, long_clip):
+@pytest.mark.parametrize("after", [0.6, 0.9, 1.2])       # before, around and after the workers start
+def test_sigint_during_batch_leaves_nothing(tmp_path, long_clip, after):
     a, b = tmp_path / "a.bvh", tmp_path / "b.bvh"
     os.symlink(long_clip, a)
     os.symlink(long_clip, b)
     out = tmp_path / "out"
     proc = _start(["encode", a, b, "-o", out, "-j", "2", "--step", "2"], tmp_path)
-    rc, err = _interrupt(proc, signal.SIGINT)
-    assert rc == 130, err
+    rc, err = _interrupt(proc, signal.SIGINT, after=after)
+    assert rc in (130, -signal.SIGINT), err
     assert "Traceback" not in err
     assert [n for n in listing(out) if not n.endswith(".geoanim")] == []   # no temporary files
     for n in listing(out):                                  # a finished output is complete
@@ -253,7 +259,7 @@ def test_sigterm_batch_keeps_finished_outputs(tmp_path, long_clip):
     while not (out / "small.geoanim").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.1)
     rc, err = _interrupt(proc, signal.SIGTERM, after=0.2)
-    assert rc == 143, err
+    assert rc in (143, -signal.SIGTERM), err
     assert listing(out) == ["small.geoanim"]
     assert err.splitlines()[0].startswith(f"{small} -> {out / 'small.geoanim'}: 2 bones")
 

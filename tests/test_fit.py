@@ -139,3 +139,19 @@ def test_bad_arguments():
         fit.fit_clip(clip, np.array([0, 8]), objective="speed")
     with pytest.raises(GeoanimError, match="interpolation"):
         fit.fit_clip(clip, np.array([0, 8]), interp="nope")
+
+
+def test_validation_in_frame_chunks_is_the_same(monkeypatch):
+    clip = _chain_clip(F=41, seed=7, scales=True)
+    kf = ip.keyframe_indices(clip.frames, step=4)
+    a = fit.fit_clip(clip, kf, objective="hybrid")
+    monkeypatch.setattr(fit, "VALIDATION_CHUNK", 7)
+    b = fit.fit_clip(clip, kf, objective="hybrid")
+    assert np.array_equal(a.beta, b.beta) and np.array_equal(a.side, b.side)
+    assert np.allclose(a.score, b.score, rtol=1e-12) and np.allclose(a.score_slerp, b.score_slerp, rtol=1e-12)
+    x = np.arange(clip.frames)
+    q = fit.sample_rotations("geodesic", kf, clip.rotations[kf], x, a.beta, a.gamma, a.side)
+    s1 = fit.bone_objectives(clip, kf, q, q)[0]
+    monkeypatch.setattr(fit, "VALIDATION_CHUNK", 4096)
+    s2 = fit.bone_objectives(clip, kf, q, q)[0]
+    assert np.allclose(s1, s2, rtol=1e-12)

@@ -390,13 +390,14 @@ def read_bvh(data: bytes, path: str = "") -> Clip:
 
     # --- the number stream -------------------------------------------------
     body = data[pos:]
-    if body.strip():
+    if body and not body.isspace():  # issue 7 (helper "robustness"): no copy, unlike strip()
         try:
             values = np.fromstring(body, dtype=np.float64, sep=" ")
         except ValueError:
             _motion_error(data, pos, line, where)
     else:
         values = np.zeros(0)
+    del body
     J = len(names)
     C = sum(len(c) for c in chans)
     N = values.size
@@ -454,7 +455,11 @@ def read_bvh(data: bytes, path: str = "") -> Clip:
     rotations = np.empty((F, J, 4))
     for order in sorted(set(orders)):
         idx = [j for j in range(J) if orders[j] == order]
-        rotations[:, idx, :] = _from_euler(order, euler[:, idx, :])
+        # issue 7 (helper "robustness"): in pieces of frames, so that the temporaries
+        # of the conversion stay small (same values element by element)
+        step = max(1, (1 << 16) // max(len(idx), 1))
+        for f0 in range(0, F, step):
+            rotations[f0:f0 + step, idx, :] = _from_euler(order, euler[f0:f0 + step, idx, :])
 
     skeleton = Skeleton(names=names, parents=np.array(parents, dtype=np.int64), offsets=offsets,
                         bvh_channels=list(chans), end_sites=end_sites)

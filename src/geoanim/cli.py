@@ -340,9 +340,28 @@ def _pool_call(args):
     return index, _job_result(fn, job, capture=True)
 
 
+_HELD = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Block SIGINT and SIGTERM in this block; a signal that came meanwhile is
+    delivered (as KeyboardInterrupt) when it ends."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def _worker_init(quiet: bool, debug: bool):
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the main process handles Ctrl-C
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "pthread_sigmask"):         # forked while _signals_held()
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _HELD)
     _State.quiet, _State.debug = quiet, debug
     set_quiet(quiet)
 
@@ -370,11 +389,16 @@ def _run_jobs(fn, jobs, workers: int, handle, label: str) -> None:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
         from concurrent.futures.process import BrokenProcessPool
-        ex = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context(),
-                                 initializer=_worker_init, initargs=(_State.quiet, _State.debug))
-        pending, nxt = {}, 0
+        pending, nxt, ex = {}, 0, None
         try:
-            futs = {ex.submit(_pool_call, (fn, i, j)): i for i, j in enumerate(jobs)}
+            # Ctrl-C / SIGTERM while the workers are forked could be swallowed by an
+            # at-fork handler: hold the signals until every worker is started.
+            with _signals_held():
+                ex = ProcessPoolExecutor(min(workers, len(jobs)),
+                                         mp_context=multiprocessing.get_context(),
+                                         initializer=_worker_init,
+                                         initargs=(_State.quiet, _State.debug))
+                futs = {ex.submit(_pool_call, (fn, i, j)): i for i, j in enumerate(jobs)}
             for fut in as_completed(futs):
                 i = futs[fut]
                 try:
@@ -391,7 +415,7 @@ def _run_jobs(fn, jobs, workers: int, handle, label: str) -> None:
             ex.shutdown(wait=True)
         except BaseException:
             # stop now: kill the workers (the executor has no public way before 3.14)
-            procs = list((getattr(ex, "_processes", None) or {}).values())
+            procs = list((getattr(ex, "_processes", None) or {}).values()) if ex else []
             for proc in procs:
                 try:
                     proc.terminate()
@@ -402,7 +426,8 @@ def _run_jobs(fn, jobs, workers: int, handle, label: str) -> None:
                     proc.join(timeout=2)
                 except Exception:
                     pass
-            ex.shutdown(wait=False, cancel_futures=True)
+            if ex is not None:
+                ex.shutdown(wait=False, cancel_futures=True)
             bar.clear()
             for i in sorted(pending):  # outputs already written: still say so, in order
                 pending[i]()

@@ -244,37 +244,6 @@ def _output_positions(frames: int, src_fps: float, fps: float) -> np.ndarray:
     return np.minimum(x, frames - 1)
 
 
-CHUNK_SAMPLES = 1 << 19
-"""Samples (output frames x joints) per interpolation call: bounds the decoder's memory."""
-
-
-def _sample_chunked(interp, kf, kq, x, beta, gamma, side):
-    """:func:`fit.sample_rotations` in pieces of at most :data:`CHUNK_SAMPLES` samples:
-    by joints (every mode is per joint), and for the piecewise geodesic mode also by
-    time, each time piece with only the keys it needs (the mode is local per segment),
-    so no segment's log is solved twice except at piece boundaries."""
-    T, J = len(x), kq.shape[1]
-    if T * J <= CHUNK_SAMPLES:
-        return sample_rotations(interp, kf, kq, x, beta, gamma, side)
-    out = np.empty((T, J, 4))
-    jstep = max(1, CHUNK_SAMPLES // max(T, 1))
-    tstep = T if (interp != "geodesic" or jstep > 1) else max(2, CHUNK_SAMPLES)
-    for a in range(0, J, jstep):
-        b = min(J, a + jstep)
-        for t0 in range(0, T, tstep):
-            t1 = min(T, t0 + tstep)
-            xs = x[t0:t1]
-            if tstep == T:
-                k0, k1 = 0, len(kf)
-            else:
-                k0 = max(0, int(np.searchsorted(kf, xs[0], side="right")) - 1)
-                k1 = min(len(kf), int(np.searchsorted(kf, xs[-1], side="left")) + 1)
-                k1 = max(k1, min(len(kf), k0 + 2))
-            out[t0:t1, a:b] = sample_rotations(interp, kf[k0:k1], kq[k0:k1, a:b], xs,
-                                               beta[a:b], gamma[a:b], side[a:b])
-    return out
-
-
 def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=10 ** 8, force=False,
                     path=None, interp=None) -> Clip:
     """Decode unpacked :class:`~geoanim.container.Contents` (see :func:`decode_bytes`).
@@ -322,8 +291,8 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=10 ** 
                         kf.astype(np.float64), c.rotations[:, keyed], x[miss], beta[keyed],
                         gamma[keyed], side[keyed], scale=np.asarray(vs)[keyed])
             else:
-                rot[np.ix_(miss, keyed)] = _sample_chunked(interp or c.interp, kf, c.rotations[:, keyed],
-                                                           x[miss], beta[keyed], gamma[keyed], side[keyed])
+                rot[np.ix_(miss, keyed)] = sample_rotations(interp or c.interp, kf, c.rotations[:, keyed],
+                                                            x[miss], beta[keyed], gamma[keyed], side[keyed])
     if not np.all(np.isfinite(rot)):
         raise GeoanimError("decoding produced non-finite rotations", path)
     tr = sample_vectors(kf, c.translations, x)

@@ -67,6 +67,7 @@ REFINE_ITERATIONS = 6
 REFINE_MIN_STEP = 0.04
 REFINE_EXPAND = 1.0        # step factor after a successful move (1: keep the step)
 MARGIN = 1e-9
+VALIDATION_CHUNK = 4096    # in-between frames per objective evaluation in the validation (memory)
 SEARCH_TOL = 1e-8          # log tolerance (radians) of the search stages
 _CHUNK = 1 << 16            # elements per geodesic call (bounds the memory of temporaries)
 
@@ -79,6 +80,10 @@ def constant_tracks(values: np.ndarray) -> np.ndarray:
     """(J,) bool: joints whose track ``values`` (F, J, n) is exactly constant in time."""
     v = np.asarray(values)
     return np.all(v == v[:1], axis=tuple(i for i in range(v.ndim) if i != 1))
+
+
+CHUNK_SAMPLES = 1 << 19
+"""Samples (positions x joints) per interpolation call: bounds the decoder's memory."""
 
 
 def sample_rotations(interp, key_frames, key_q, x, beta, gamma, side) -> np.ndarray:
@@ -96,10 +101,37 @@ def sample_rotations(interp, key_frames, key_q, x, beta, gamma, side) -> np.ndar
     """
     if interp not in ip.GEODESIC_MODES:
         raise GeoanimError(f"unknown interpolation mode {interp!r}")
-    kt = np.asarray(key_frames, dtype=np.float64)
+    kf = np.asarray(key_frames, dtype=np.float64)
+    kq = np.asarray(key_q, dtype=np.float64)
+    x = np.asarray(x, dtype=np.float64)
+    beta, gamma, side = (np.broadcast_to(np.asarray(a), (kq.shape[1],)) for a in (beta, gamma, side))
+    T, J = len(x), kq.shape[1]
+    if T * J <= CHUNK_SAMPLES:
+        return _interp(interp, kf, kq, x, beta, gamma, side)
+    # in pieces of at most CHUNK_SAMPLES samples: by joints (every mode is per joint),
+    # and for the piecewise geodesic mode also by time, each piece with only the keys
+    # it needs (the mode is local per segment); results are the same element by element
+    out = np.empty((T, J, 4))
+    jstep = max(1, CHUNK_SAMPLES // max(T, 1))
+    tstep = T if (interp != "geodesic" or jstep > 1) else max(2, CHUNK_SAMPLES)
+    for a in range(0, J, jstep):
+        b = min(J, a + jstep)
+        for t0 in range(0, T, tstep):
+            t1 = min(T, t0 + tstep)
+            xs = x[t0:t1]
+            k0, k1 = 0, len(kf)
+            if tstep < T:
+                k0 = max(0, int(np.searchsorted(kf, xs.min(), side="right")) - 1)
+                k1 = min(len(kf), int(np.searchsorted(kf, xs.max(), side="left")) + 1)
+                k1 = max(k1, min(len(kf), k0 + 2))
+            out[t0:t1, a:b] = _interp(interp, kf[k0:k1], kq[k0:k1, a:b], xs,
+                                      beta[a:b], gamma[a:b], side[a:b])
+    return out
+
+
+def _interp(interp, kf, kq, x, beta, gamma, side):
     with np.errstate(all="ignore"):
-        return ip.interpolate(interp, kt, key_q, np.asarray(x, dtype=np.float64),
-                              beta=beta, gamma=gamma, side=side)
+        return ip.interpolate(interp, kf, kq, x, beta=beta, gamma=gamma, side=side)
 
 
 def sample_vectors(key_frames, key_v, x) -> np.ndarray:
@@ -178,6 +210,20 @@ def _mat(q):
     return qm.to_matrix(q)
 
 
+def _source_fk(clip, frames):
+    """Source world positions (M, J, 3), world linear maps and local linear maps (M, J, 3, 3)."""
+    from .kinematics import forward
+    rot = clip.rotations[frames]
+    sc = clip.scales[frames] if clip.scales is not None else None
+    pos, wrot, lin = forward(clip.skeleton.parents, rot, clip.translations[frames], sc)
+    if lin is None:
+        lin = _mat(wrot)
+    loc = _mat(rot)
+    if sc is not None:
+        loc = loc * sc[..., None, :]
+    return pos, lin, loc
+
+
 class _Evaluator:
     """Per-bone objective on a fixed set of in-between frames.
 
@@ -186,9 +232,11 @@ class _Evaluator:
     t_hat:      (M, J, 3) decoded translations at those frames.
     s_hat:      (M, J, 3) decoded scales, or None.
     kind:       objective name.
+    bones:      score only these bones (default all): the subtree data of the
+                others is not built (saves memory for long clips).
     """
 
-    def __init__(self, clip, frames, t_hat, s_hat, kind):
+    def __init__(self, clip, frames, t_hat, s_hat, kind, bones=None, fk=None):
         sk = clip.skeleton
         self.kind = kind
         self.parents = np.asarray(sk.parents)
@@ -201,32 +249,29 @@ class _Evaluator:
             return
         self.t_hat = t_hat
         self.s_hat = s_hat if s_hat is not None else np.ones((self.M, self.J, 3))
-        rot = clip.rotations[frames]
         tr = clip.translations[frames]
-        sc = clip.scales[frames] if clip.scales is not None else None
-        from .kinematics import forward
-        pos, wrot, lin = forward(self.parents, rot, tr, sc)
-        if lin is None:
-            lin = _mat(wrot)
-        loc = _mat(rot)
-        if sc is not None:
-            loc = loc * sc[..., None, :]
+        pos, lin, loc = fk if fk is not None else _source_fk(clip, frames)
+        scored = np.ones(self.J, dtype=bool) if bones is None else np.isin(np.arange(self.J), bones)
         # relative positions z[(a, point)] in a's (post-scale) frame, per joint d:
-        # Z[d] (M, n_anc(d), 3), L[d] (M, n_anc(d), 3, 3), ancestors ordered parent first
+        # Z[d] (M, n_anc(d), 3), L[d] (M, n_anc(d), 3, 3), over the scored ancestors a
+        # of d, parent first
         Z, L, anc = {}, {}, {}
         for d in range(self.J):
             p = self.parents[d]
             if p < 0:
                 anc[d] = []
                 continue
-            zs = [tr[:, d][:, None, :]]
-            ls = [loc[:, d][:, None]]
+            zs, ls = [], []
+            if scored[p]:
+                zs.append(tr[:, d][:, None, :])
+                ls.append(loc[:, d][:, None])
             if anc[p]:
                 zs.append(Z[p] + np.einsum("mkab,mb->mka", L[p], tr[:, d]))
                 ls.append(np.einsum("mkab,mbc->mkac", L[p], loc[:, d]))
-            anc[d] = [p] + anc[p]
-            Z[d] = np.concatenate(zs, axis=1)
-            L[d] = np.concatenate(ls, axis=1)
+            anc[d] = ([p] if scored[p] else []) + anc[p]
+            if anc[d]:
+                Z[d] = np.concatenate(zs, axis=1)
+                L[d] = np.concatenate(ls, axis=1)
         pb, zz, tg = [], [], []
         for d in range(self.J):                      # joints as points
             if anc[d]:
@@ -237,10 +282,11 @@ class _Evaluator:
             if e is None:
                 continue
             e = np.asarray(e, dtype=np.float64)
-            pb.append(k)
-            zz.append(np.broadcast_to(e, (self.M, 1, 3)))
             tgt = pos[:, k] + np.einsum("mab,b->ma", lin[:, k], e)
-            tg.append(tgt[:, None])
+            if scored[k]:
+                pb.append(k)
+                zz.append(np.broadcast_to(e, (self.M, 1, 3)))
+                tg.append(tgt[:, None])
             if anc[k]:
                 pb.extend(anc[k])
                 zz.append(Z[k] + np.einsum("mkab,b->mka", L[k], e))
@@ -339,12 +385,20 @@ def bone_objectives(clip, key_frames, q_self, q_context, t_hat=None, s_hat=None,
     sh = None
     if clip.scales is not None or s_hat is not None:
         sh = (clip.scales_or_ones() if s_hat is None else s_hat)[inb]
-    ev = _Evaluator(clip, inb, th, sh, objective)
     qs = np.asarray(q_self)[inb]
     qc = np.asarray(q_context)[inb]
-    ev.update_context(range(J), qc)
-    s, r, p = ev.score(np.arange(J), qs[:, :, None, :])
-    return s[:, 0], r[:, 0], p[:, 0]
+    n = len(inb)
+    acc = np.zeros((3, J))
+    for c0 in range(0, n, VALIDATION_CHUNK):
+        ci = np.arange(c0, min(n, c0 + VALIDATION_CHUNK))
+        ev = _Evaluator(clip, inb[ci], th[ci], None if sh is None else sh[ci], objective)
+        ev.update_context(range(J), qc[ci])
+        out = ev.score(np.arange(J), qs[ci][:, :, None, :])
+        for k in range(3):
+            acc[k] += out[k][:, 0] * len(ci)
+    if n:
+        acc /= n
+    return acc[0], acc[1], acc[2]
 
 
 # ---------------------------------------------------------------------------
@@ -596,10 +650,22 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
                                             np.zeros(len(keyed), dtype=np.int8))
         th = sample_vectors(kf, key_t, inb)
         sh = sample_vectors(kf, key_s, inb) if key_s is not None else None
-        ev = _Evaluator(clip, inb, th, sh, objective)
         final = qs.copy()
-        for L in levels:
-            s, r, p = ev.score(L, np.stack([qs[:, L], qf[:, L]], axis=2))
+        n = len(inb)
+        chunks = [np.arange(c0, min(n, c0 + VALIDATION_CHUNK)) for c0 in range(0, n, VALIDATION_CHUNK)]
+        fk = _source_fk(clip, inb) if len(chunks) == 1 and objective != "rot" else None
+        for Lv, L in enumerate(levels):
+            above = np.nonzero(lev < Lv)[0]
+            acc = np.zeros((3, len(L), 2))
+            for ci in chunks:
+                # each level's bones with their ancestors' final decisions, frame chunk by chunk
+                ev = _Evaluator(clip, inb[ci], th[ci], None if sh is None else sh[ci], objective,
+                                bones=L, fk=fk)
+                ev.update_context(above, final[ci])
+                out = ev.score(L, np.stack([qs[ci][:, L], qf[ci][:, L]], axis=2))
+                for k in range(3):
+                    acc[k] += out[k] * len(ci)
+            s, r, p = acc / n
             keep = moving[L] & (s[:, 1] < s[:, 0] * (1.0 - MARGIN))
             revert = L[~keep]
             beta[revert] = 1.0
@@ -614,7 +680,6 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
             res.rot_slerp[L] = r[:, 0]
             res.pos_slerp[L] = p[:, 0]
             final[:, L[keep]] = qf[:, L[keep]]
-            ev.update_context(L, final)
     done = total
     tick()
     return res

@@ -40,6 +40,18 @@ Functions
 and ``side`` broadcast against them (``side`` is ``"left"``/``"right"`` or an
 int/bool array, 0 = left, 1 = right).  Quaternions are ``(w, x, y, z)``.
 
+Method
+------
+``exp`` is exact: closed form for two equal inertias, Jacobi elliptic
+functions (plus a Gauss-Legendre / Carlson evaluation of the precession
+angle) otherwise; accurate to ~1e-13 rad at any ``|v|`` and anisotropy.
+``log`` shoots: damped Newton on the end point from a series start, with two
+Jacobian columns exact from the symmetries of the problem and one by a
+forward difference; continuation in the target and in the metric, the long
+way round and fixed restarts for the pairs where plain Newton fails; the
+converged candidate of least energy wins.  ``ok`` is False where no
+candidate reached ``tol``; ``v`` is then a finite best effort, never NaN.
+
 See ``docs/geodesic.md`` for the mathematics, the method and its accuracy.
 """
 
@@ -219,7 +231,8 @@ def _gl_H(x, m, kap):
 
 
 _AA_SMALL = 1e-4
-_TIERS = [(N, np.polynomial.legendre.leggauss(N)) for N in (6, 10, 20)]
+_TIERS = [(N, np.polynomial.legendre.leggauss(N)) for N in (6, 10, 20, 40)]
+_TRAP = [(N, np.sin(np.arange(N) * (np.pi / N)) ** 2) for N in (16, 32, 64)]
 
 
 def _H_any(x, m, m1, kap, aa, bb):
@@ -257,8 +270,8 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     """Exact end point at time 1 (Jacobi elliptic functions), three distinct inertias.
 
     1-D component arrays.  Returns quaternion components and a mask of
-    elements where the elliptic form is not usable (rotation exactly about the
-    middle axis, m = 1; the caller integrates those numerically).
+    elements whose result is not finite (degenerate corners; the caller
+    integrates those numerically).
     """
     n = ux.shape[0]
     # per-element axis order: lo < mid < hi
@@ -327,14 +340,25 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     cn0 = np.where(rz, 1.0, X / rhos)
     sn0 = Y / rhos
     dn0 = np.sqrt(cn0 * cn0 + m1s * (sn0 * sn0))      # 1 - m sn0², no cancellation near m = 1
-    # phase at t = 1 by the addition theorem (|Δφ| <= |nu| < π resolves the branch)
-    # in pieces of |ν| <= 2.5 so that each |Δφ| < π resolves the branch
-    # after removing whole periods: (sn, cn, dn)(u + 2K) = (-sn, -cn, dn), am(u + 2K) = am(u) + π
-    Kq = special.ellipkm1(m1s)
-    jper = np.round(nu / (2.0 * Kq))                # K = ∞ on the separatrix: jper = 0
-    nur = np.where(jper == 0, nu, nu - jper * np.where(jper == 0, 0.0, 2.0 * Kq))
-    nsub = np.maximum(np.ceil(np.abs(nur) * 0.4), 1.0)
-    snv, cnv, dnv, _ = special.ellipj(nur / nsub, ms)
+    # phase at t = 1 by the addition theorem, after removing whole periods
+    # ((sn, cn, dn)(u + 2K) = (-sn, -cn, dn), am(u + 2K) = am(u) + π), in pieces
+    # of |ν| <= 2.5 so that each |Δφ| <= |piece| < π resolves the branch
+    # (K >= π/2, so |ν| < π/2 never wraps and needs one piece)
+    jper = np.zeros(n)
+    nur = nu
+    nsub = np.ones(n)
+    longv = np.abs(nu) >= 0.5 * np.pi
+    if np.any(longv):
+        j = np.nonzero(longv)[0]
+        Kq = special.ellipkm1(m1s[j])
+        jj = np.round(nu[j] / (2.0 * Kq))             # K = ∞ on the separatrix: jper = 0
+        jper[j] = jj
+        nur = nu.copy()
+        nur[j] = np.where(jj == 0, nu[j], nu[j] - jj * np.where(jj == 0, 0.0, 2.0 * Kq))
+        nsub[j] = np.maximum(np.ceil(np.abs(nur[j]) * 0.4), 1.0)
+        snv, cnv, dnv, _ = special.ellipj(nur / nsub, ms)
+    else:
+        snv, cnv, dnv, _ = special.ellipj(nu, ms)
     sn1, cn1, dn1, dphi = _add_step(sn0, cn0, dn0, snv, cnv, dnv, ms, m1s)
     multi = nsub > 1.0
     if np.any(multi):
@@ -355,8 +379,7 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
         sg = np.where(np.fmod(jper, 2.0) == 0, 1.0, -1.0)
         sn1 *= sg
         cn1 *= sg
-        dphi += jper * np.pi
-    phi1 = phi0 + dphi
+    phi1 = phi0 + dphi + jper * np.pi       # dphi: the part within one period
     kap = np.minimum(Ic * Ac / Gs, 1.0)
     # ψ integral ∫_{φ0}^{φ1} κ / (1 + κ Δ(θ)) dθ by Gauss-Legendre where the
     # branch points θ = π/2 + kπ ± i acosh(m^-1/2) of Δ lie outside the
@@ -369,9 +392,28 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     y2 = y * y
     ea = 0.5 * (np.sqrt((x + 1.0) ** 2 + y2) + np.sqrt((x - 1.0) ** 2 + y2))
     lrho = np.log(ea + np.sqrt(ea * ea - 1.0))
-    near = ~multi & ~wrap
+    near = ~ident
     Jint = np.zeros(n)
     fast = np.zeros(n, dtype=bool)
+    if np.any(wrap):
+        # whole periods: jper ∫_0^π h by the trapezoidal rule (periodic analytic
+        # integrand: error ~ exp(-2 N d))
+        fullok = ~wrap
+        lo_ = np.inf
+        for NT, s2T in _TRAP:
+            thr = 18.0 / NT
+            sel = wrap & (d > thr) & (d <= lo_)
+            lo_ = thr
+            if not np.any(sel):
+                continue
+            j = np.nonzero(sel)[0]
+            kc, mj = kap[j], m1s[j]
+            acc = np.zeros(j.size)
+            for s2 in s2T:
+                acc += 1.0 / (1.0 + kc * np.sqrt((1.0 - s2) + mj * s2))
+            Jint[j] = jper[j] * (np.pi / NT) * kc * acc
+            fullok[j] = True
+        near &= fullok
     lo_ = np.inf
     for N, (gx, gw) in _TIERS:
         thr = 36.0 / (2 * N)
@@ -381,12 +423,22 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
             continue
         j = np.nonzero(sel)[0]
         fast[j] = True
-        hd = 0.5 * dphi[j]
-        kc = kap[j, None]
-        sth = np.sin(cen[j, None] + hd[:, None] * gx[None, :])
-        s2 = sth * sth
-        hq = kc / (1.0 + kc * np.sqrt((1.0 - s2) + m1s[j, None] * s2))
-        Jint[j] = hd * _wsum(hq, gw)
+        if j.size == n:
+            hd, kc, cj, mj = 0.5 * dphi, kap, cen, m1s
+        else:
+            hd, kc, cj, mj = 0.5 * dphi[j], kap[j], cen[j], m1s[j]
+        acc = np.zeros(j.size)
+        # symmetric nodes ±x: one sin and one cos of the centre serve both
+        sc, cc = np.sin(cj), np.cos(cj)
+        for k in range(N // 2):
+            x = hd * gx[N - 1 - k]
+            sx, cx = np.sin(x), np.cos(x)
+            a1 = sc * cx
+            a2 = cc * sx
+            for sth in (a1 + a2, a1 - a2):
+                s2 = sth * sth
+                acc += gw[k] / (1.0 + kc * np.sqrt((1.0 - s2) + mj * s2))
+        Jint[j] += (hd * kc) * acc
     slow = ~fast & ~ident
     if np.any(slow):
         j = np.nonzero(slow)[0]
@@ -471,6 +523,21 @@ def _exp_rk(ux, uy, uz, I1, I2, I3, nsteps):
 
 
 def _exp_id(ux, uy, uz, I1, I2, I3):
+    """End point at time 1 of the left-invariant geodesic from the identity
+    (1-D component arrays -> quaternion components), in cache-sized blocks."""
+    n = ux.shape[0]
+    if n <= _EXP_CHUNK:
+        return _exp_id_block(ux, uy, uz, I1, I2, I3)
+    out = [np.empty(n) for _ in range(4)]
+    for a in range(0, n, _EXP_CHUNK):
+        sl = slice(a, a + _EXP_CHUNK)
+        r = _exp_id_block(ux[sl], uy[sl], uz[sl], I1[sl], I2[sl], I3[sl])
+        for k in range(4):
+            out[k][sl] = r[k]
+    return tuple(out)
+
+
+def _exp_id_block(ux, uy, uz, I1, I2, I3):
     """End point at time 1 of the left-invariant geodesic from the identity.
 
     1-D component arrays; returns quaternion components (w, x, y, z).
@@ -481,18 +548,27 @@ def _exp_id(ux, uy, uz, I1, I2, I3):
     e13 = I1 == I3
     e23 = I2 == I3
     sym = e12 | e13 | e23
-    c = np.where(e23, 0, np.where(e13, 1, 2))
     if np.any(sym):
+        c = np.where(e23, 0, np.where(e13, 1, 2))
         idx = np.nonzero(sym)[0]
         r = _exp_sym(ux[idx], uy[idx], uz[idx], I1[idx], I2[idx], I3[idx], c[idx])
         for k in range(4):
             out[k][idx] = r[k]
     gen = ~sym
-    if np.any(gen):
+    if not np.any(sym):                  # common case: no gather / scatter
+        r, bad = _exp_ell(ux, uy, uz, I1, I2, I3)
+        if not np.any(bad):
+            return r
+        out = [c.copy() for c in r]
+        idx = np.arange(n)
+        bad_all = bad
+    elif np.any(gen):
         idx = np.nonzero(gen)[0]
-        r, bad = _exp_ell(ux[idx], uy[idx], uz[idx], I1[idx], I2[idx], I3[idx])
+        r, bad_all = _exp_ell(ux[idx], uy[idx], uz[idx], I1[idx], I2[idx], I3[idx])
         for k in range(4):
             out[k][idx] = r[k]
+    if np.any(gen):
+        bad = bad_all
         if np.any(bad):
             idx = idx[bad]
             ns = _steps(ux[idx], uy[idx], uz[idx], I1[idx], I2[idx], I3[idx])
@@ -786,6 +862,39 @@ _STAGE_ITER = 4
 _TARGET_K = (8, 32)
 
 
+def _series_start(w, I1, I2, I3):
+    """Start for Newton from the series Log exp_id(u) = u + Ω1/2 + Ω2/6 + u×Ω1/12 + O(u⁴)
+    (Ω1 = I⁻¹((Iu)×u), Ω2 = I⁻¹((IΩ1)×u + (Iu)×Ω1)), inverted by three
+    fixed-point sweeps; used where the correction is < 0.3 |w| and the sweeps
+    settle, else w itself."""
+    def corr(u):
+        ux, uy, uz = u
+        mx, my, mz = I1 * ux, I2 * uy, I3 * uz
+        ax = (my * uz - mz * uy) / I1
+        ay = (mz * ux - mx * uz) / I2
+        az = (mx * uy - my * ux) / I3
+        nx, ny, nz = I1 * ax, I2 * ay, I3 * az
+        bx = (ny * uz - nz * uy + my * az - mz * ay) / I1
+        by = (nz * ux - nx * uz + mz * ax - mx * az) / I2
+        bz = (nx * uy - ny * ux + mx * ay - my * ax) / I3
+        cx = uy * az - uz * ay
+        cy = uz * ax - ux * az
+        cz = ux * ay - uy * ax
+        return (0.5 * ax + bx / 6.0 + cx / 12.0, 0.5 * ay + by / 6.0 + cy / 12.0,
+                0.5 * az + bz / 6.0 + cz / 12.0)
+    u = w
+    prev = w
+    for _ in range(3):
+        prev = u
+        c = corr(u)
+        u = (w[0] - c[0], w[1] - c[1], w[2] - c[2])
+    c2 = _norm3(c)
+    moved = _norm3(tuple(u[k] - prev[k] for k in range(3)))
+    wn = _norm3(w)
+    safe = (c2 <= 0.3 * wn) & (moved <= 0.1 * c2 + 1e-300)
+    return tuple(np.where(safe, u[k], w[k]) for k in range(3))
+
+
 def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
     """Shooting log from the identity: u with exp_id(u) = r.  Returns (u 3-tuple, ok).
 
@@ -801,14 +910,7 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
     I = (I1, I2, I3)
     w0 = _qlog(*r)
     Ebound = _energy3(w0, *I) * (1.0 + 1e-9)
-    # second-order start where the correction is small: Log exp(u) = u + ½ I⁻¹((I u) × u) + O(u³)
-    mx, my, mz = I1 * w0[0], I2 * w0[1], I3 * w0[2]
-    cx = 0.5 * (my * w0[2] - mz * w0[1]) / I1
-    cy = 0.5 * (mz * w0[0] - mx * w0[2]) / I2
-    cz = 0.5 * (mx * w0[1] - my * w0[0]) / I3
-    safe = (cx * cx + cy * cy + cz * cz) <= 0.09 * (w0[0] ** 2 + w0[1] ** 2 + w0[2] ** 2)
-    g0 = (np.where(safe, w0[0] - cx, w0[0]), np.where(safe, w0[1] - cy, w0[1]),
-          np.where(safe, w0[2] - cz, w0[2]))
+    g0 = _series_start(w0, I1, I2, I3)
     u, res, rn = _newton_chunked(r, I, g0, tol, min(max_iter, _FIRST_ITER))
     u = list(u)
     ok = rn <= tol
@@ -864,10 +966,10 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
     # 4. fixed restarts around Log r for what is left (folds of the continuation paths)
     j = np.nonzero(~ok)[0]
     if j.size:
-        scale = np.maximum(th[j], 0.3)
         for dlt in _RESTARTS:
             if j.size == 0:
                 break
+            scale = np.maximum(th[j], 0.3)   # (codec helper: recomputed as j shrinks)
             st = tuple(w0[k][j] + scale * dlt[k] for k in range(3))
             uc, resc, rnc = _newton(_sub(r, j), *_sub(I, j), st, tol, min(max_iter, 15))
             consider(j, uc, rnc)

@@ -942,7 +942,12 @@ def _animation_data(clip: Clip, targets, blob: _Blob, accessors: list, time_offs
                            f"({F} frames at {clip.fps:g} fps, offset {time_offset:g} s)")
 
     def add_accessor(arr: np.ndarray, atype: str, minmax: bool) -> int:
-        arr = np.ascontiguousarray(arr, dtype="<f4")
+        # --- issue 7 (helper "robustness"): values beyond float32 would be written as inf
+        with np.errstate(over="ignore"):
+            arr = np.ascontiguousarray(arr, dtype="<f4")
+        if not np.all(np.isfinite(arr)):
+            raise GeoanimError("cannot write glTF: a value exceeds the float32 range (|x| > 3.4e38)")
+        # --- end issue 7
         v = blob.add_view(arr.tobytes())
         acc = pygltflib.Accessor(bufferView=v, byteOffset=None, componentType=pygltflib.FLOAT,
                                  normalized=None, count=int(arr.shape[0]), type=atype)

@@ -44,8 +44,14 @@ next segment starts with ``m_{k+1}``: C¹ at every key.  Cost per segment: one
 metric log and (unless ``beta = gamma = 1``) 12 metric exps for the two
 differentials; per sample: one metric exp.
 
-Joints whose metric log fails (``ok`` False) on any segment are interpolated
-with ``beta = gamma = 1`` (the same construction), which keeps them C¹.
+Per-joint key-velocity scale ``λ`` (``m_k -> λ m_k``, from :data:`SCALE_GRID`):
+fitted by :func:`fit_clip_scale` and stored by the codec (container section
+``VSCL``); C¹ for every ``λ``.
+
+Joints whose metric log fails on any segment, or whose differential is too
+far from the identity for the key-velocity system to be regular
+(``|D⁻¹|₂ >= DOMINANCE``), are interpolated with ``beta = gamma = 1`` (the
+same construction), which keeps them C¹.
 """
 
 from __future__ import annotations
@@ -57,8 +63,9 @@ from scipy.sparse.linalg import spsolve
 from . import quaternion as qm
 from .errors import GeoanimError
 
-__all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "smooth_controls",
-           "terminal_velocity", "exp_differential", "hermite_basis", "MODE_NAME", "SCALE_GRID"]
+__all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "fit_clip_scale", "fitted_rows",
+           "smooth_controls", "terminal_velocity", "exp_differential", "hermite_basis",
+           "MODE_NAME", "SCALE_GRID", "DOMINANCE"]
 
 MODE_NAME = "smooth"
 FD_STEP = 1e-4
