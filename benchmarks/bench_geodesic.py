@@ -9,7 +9,8 @@ uniform axis, beta and gamma log-uniform in [0.1, 10], side 0/1 at random.
 Prints the command, the core count and load, then
   * log solves per second (one batched ``log`` call over the whole batch),
   * geodesic samples per second: ``sample`` at 10 random times per pair on the
-    solved geodesics, gathered per sample (the decoder's access pattern),
+    solved geodesics, gathered per sample (the decoder's access pattern), and
+    the same samples through the prepared ``Geodesics(...).sample(t, index)``,
   * ``geodesic`` (log + 10 samples per pair) pairs per second.
 Both wall-clock and process CPU time are shown: on a shared machine the CPU
 figure is the stable one.  Best of ``--repeat`` runs.
@@ -137,6 +138,12 @@ def main(argv=None):
     pi, vi, bi, gi, si = p[idx], v[idx], b[idx], g[idx], s[idx]
     pts, w, c = timed(lambda: G.sample(pi, vi, bi, gi, si, t), a.repeat)
     print(f"sample:   {rate(idx.size, w, c, 'samples')}   target >= 2,000,000/s")
+    geo = G.Geodesics(p, v, b, g, s)
+    pts2, w, c = timed(lambda: geo.sample(t, index=idx), a.repeat)
+    print(f"prepared: {rate(idx.size, w, c, 'samples')}   (Geodesics(...).sample(t, index), same samples;"
+          f" max diff {Q.angle(pts, pts2).max():.0e} rad)")
+    _, w, c = timed(lambda: G.Geodesics(p, v, b, g, s), a.repeat)
+    print(f"          preparing the {a.n:,} geodesics: {w:.3f} s wall, {c:.3f} s CPU")
     tt = np.linspace(0.0, 1.0, T)
     _, w, c = timed(lambda: G.geodesic(p, q, b, g, s, tt), 1)
     print(f"geodesic: {rate(a.n, w, c, 'pairs')} (log + {T} samples each)")

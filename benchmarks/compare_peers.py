@@ -670,7 +670,7 @@ def run_geoanim(model, settings=GEOANIM_SETTINGS) -> list:
 # ---------------------------------------------------------------------------
 
 VARIANTS = (("container", "bytes", "bytes"), ("core", "core_bytes", "bytes"),
-            ("self-contained", "bytes", "bin_json"))
+            ("bin+JSON", "bytes", "bin_json"))
 """Byte comparisons (name, geoanim key, peer key): the whole container against the
 peers' animation binary data; the container without its skeleton section
 against the same; the whole container against the peers' binary data plus
@@ -787,7 +787,7 @@ def _verdicts(models, summ, var="container"):
 def _total_line(peer, summ, models):
     t = summ["total"][(peer, "container")]
     tc = summ["total"][(peer, "core")]
-    ts = summ["total"][(peer, "self-contained")]
+    ts = summ["total"][(peer, "bin+JSON")]
     return (f"**vs {peer}** ({t['points']} results on {len(models)} models): geoanim needs fewer "
             f"bytes at equal or lower `vv_max` for {t['ahead']}, more for {t['behind']}, and cannot "
             f"reach the error of {t['unreached']}; median ratio {_pct(t['median'])} (without the "
@@ -803,15 +803,15 @@ def summary_text(models, summ) -> list:
          "that low.  Ratios: the whole container against the peer's animation binary data "
          "(*container*), the container without its skeleton section against the same (*w/o "
          "skeleton*), and the whole container against the peer's binary data plus its animation "
-         "JSON (*self-contained*).", ""]
+         "JSON (*bin+JSON*).", ""]
     L.append("| model | peer | peer results | geoanim ahead | unreached | median ratio (container) "
-             "| best | worst | median (w/o skeleton) | median (self-contained) |")
+             "| best | worst | median (w/o skeleton) | median (bin+JSON) |")
     L.append("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for m in models:
         for peer in ("gltfpack", "gltf-transform"):
             a = summ["per"][(m["name"], peer, "container")]
             c = summ["per"][(m["name"], peer, "core")]
-            sc = summ["per"][(m["name"], peer, "self-contained")]
+            sc = summ["per"][(m["name"], peer, "bin+JSON")]
             L.append(f"| {m['name']} | {peer} | {a['points']} | {a['ahead']} | {a['unreached']} | "
                      f"{_pct(a['median'])} | {_pct(a['best'])} | {_pct(a['worst'])} | "
                      f"{_pct(c['median'])} | {_pct(sc['median'])} |")
@@ -964,8 +964,10 @@ def write_markdown(path, models, summ, info) -> None:
                  f"({int(np.count_nonzero(ref.animated_rotation))} with rotation tracks), "
                  f"height {ref.skeleton.height():.4g}.  Original animation data: "
                  f"{_f(m['orig_bytes'], 'int')} bytes.")
+        if m["notes"]:
+            L.append("")
         for n in m["notes"]:
-            L.append(f"Note: {n}.")
+            L.append(f"- Note: {n}.")
         L.append("")
         L.append(model_table(m))
         extra = sorted({f"{r['tool']} `{r['setting']}`: {n}" for r in m["rows"] for n in r["notes"]})

@@ -252,7 +252,12 @@ def main(argv=None):
                          f"{QUICK_WINDOW} with --quick)")
     ap.add_argument("--methods", default=None, help="comma-separated methods (default: all)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results.md"), help="output Markdown file")
+    ap.add_argument("--save-json", metavar="FILE", help="also save the raw per-clip results as JSON")
+    ap.add_argument("--from-json", metavar="FILE",
+                    help="rewrite the report from results saved by --save-json (no evaluation)")
     args = ap.parse_args(argv)
+    if args.from_json:
+        return report_from_json(args.from_json, args.out)
     steps = tuple(int(s) for s in args.steps.split(",") if s.strip())
     win = args.window if args.window is not None else (QUICK_WINDOW if args.quick else 0)
     methods = E.split_methods(args.methods) if args.methods else None   # keeps mode:B,G,S whole
@@ -263,10 +268,10 @@ def main(argv=None):
         if skip:
             skip = False
             continue
-        if a == "--out":
+        if a in ("--out", "--save-json"):
             skip = True
             continue
-        if not a.startswith("--out="):
+        if not a.startswith(("--out=", "--save-json=")):
             shown.append(a)
     cmd = " ".join(["python benchmarks/fidelity.py"] + shown)   # --out does not change the report
     cores = os.cpu_count()
@@ -280,7 +285,7 @@ def main(argv=None):
     if args.quick:
         files = [f for f in files if f[0] in QUICK]
 
-    results, clips_info, skipped = [], [], []
+    clips_info, skipped = [], []
     t_all = time.perf_counter()
     for rel, kind in files:
         path = corpus / rel
@@ -307,15 +312,41 @@ def main(argv=None):
             res["full_frames"] = full
             print(f"  {label}: {clip.frames} frames x {clip.joints} joints, {dt:.1f} s", file=sys.stderr,
                   flush=True)
-            usable = res["animated_joints"] > 0 and clip.frames >= 3
-            clips_info.append((res, usable))
-            if usable:
-                results.append(res)
-            else:
-                why = "no animated rotation" if res["animated_joints"] == 0 else f"only {clip.frames} frames"
-                skipped.append((res["clip"], f"not in the aggregates: {why}"))
+            clips_info.append(res)
     elapsed = time.perf_counter() - t_all
     print(f"evaluated {len(clips_info)} clips in {elapsed:.0f} s", file=sys.stderr)
+    if args.save_json:
+        import json
+        pathlib.Path(args.save_json).write_text(json.dumps(
+            {"cmd": cmd, "cores": cores, "steps": list(steps), "window": win, "quick": args.quick,
+             "methods": methods, "clips": clips_info, "skipped": skipped}, sort_keys=True), encoding="utf-8")
+    write_report(args.out, cmd, cores, steps, win, args.quick, methods, clips_info, skipped)
+    return 0
+
+
+def report_from_json(path, out):
+    import json
+    d = json.loads(pathlib.Path(path).read_text(encoding="utf-8"))
+    write_report(out, d["cmd"], d["cores"], tuple(d["steps"]), d["window"], d["quick"], d["methods"],
+                 d["clips"], [tuple(x) for x in d["skipped"]])
+    return 0
+
+
+def write_report(out_path, cmd, cores, steps, win, quick, methods, clips_info, skipped):
+    """The Markdown report from per-clip results (see the module docstring)."""
+    min_frames = max(steps) + 1 if steps else 3
+    results = []
+    skipped = list(skipped)
+    usable_of = {}
+    for res in clips_info:
+        usable = res["animated_joints"] > 0 and res["frames"] >= min_frames
+        usable_of[id(res)] = usable
+        if usable:
+            results.append(res)
+        else:
+            why = ("no animated rotation" if res["animated_joints"] == 0
+                   else f"only {res['frames']} frames (fewer than {min_frames})")
+            skipped.append((res["clip"], why))
 
     # ---- report -------------------------------------------------------------------
     keysets = []
@@ -341,12 +372,15 @@ def main(argv=None):
     if win:
         lines.append(f"**Windows:** clips longer than {win} frames are evaluated on their first {win} frames.")
         lines.append("")
-    if args.quick:
+    if quick:
         lines.append("**Quick run:** a subset of the corpus only.")
         lines.append("")
+    lines += [f"Clips enter the aggregates when they have a rotating joint and at least {min_frames} frames "
+              "(the largest step + 1).", ""]
     lines += ["## Clips", "", "| clip | frames (evaluated / file) | fps | joints (rotating) | height | in aggregates |",
               "|---|---:|---:|---:|---:|---|"]
-    for res, usable in clips_info:
+    for res in clips_info:
+        usable = usable_of[id(res)]
         lines.append(f"| {res['clip']} | {res['frames']} / {res['full_frames']} | {res['fps']:.6g} | "
                      f"{res['joints']} ({res['animated_joints']}) | {res['height']:.4g} | "
                      f"{'yes' if usable else 'no'} |")
@@ -386,7 +420,7 @@ def main(argv=None):
     lines += ["## Per clip", ""]
     cols_clip = [("q_rot_deg", "q_rot°"), ("max_rot_deg", "max_rot°"), ("q_loc_rel", "q_loc_rel"),
                  ("vv_max", "vv_max"), ("jerk_rel", "jerk_rel")]
-    for res, usable in clips_info:
+    for res in clips_info:
         lines += [f"### {res['clip']}", "",
                   f"{res['frames']} frames at {res['fps']:.6g} fps, {res['joints']} joints "
                   f"({res['animated_joints']} rotating), height {res['height']:.4g}, vv shell "
@@ -398,11 +432,10 @@ def main(argv=None):
             lines += ["", "geodesic log fallbacks to slerp (segments × joints): " + ", ".join(fb)]
         lines.append("")
     text = "\n".join(lines).rstrip() + "\n"
-    out = pathlib.Path(args.out)
+    out = pathlib.Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
     print(f"wrote {out}", flush=True)
-    return 0
 
 
 if __name__ == "__main__":

@@ -340,3 +340,30 @@ def test_bad_input_raises():
         G.exp(p, np.zeros((3, 3)), 1.0, 1.0, "left")
     with pytest.raises(GeoanimError):
         G.log(p, p * 2.0, 1.0, 1.0, "left")
+
+
+def test_prepared_geodesics_match_sample():
+    rng = np.random.default_rng(17)
+    n = 3000
+    p = rand_quat(rng, n)
+    v = rand_rotvec(rng, n, 3.0)
+    b = loguniform(rng, 0.05, 20, n)
+    g = loguniform(rng, 0.05, 20, n)
+    b[:300] = g[:300]                       # some symmetric tops in the batch
+    g[300:400] = 1.0
+    s = rng.integers(0, 2, n)
+    geo = G.Geodesics(p, v, b, g, s)
+    assert geo.shape == (n,)
+    t = rng.uniform(-0.5, 1.5, n)
+    assert Q.angle(geo.sample(t), G.sample(p, v, b, g, s, t)).max() < 1e-12
+    assert Q.angle(geo.sample(0.0), p).max() < 1e-14
+    idx = rng.integers(0, n, (40, 250))
+    tt = rng.uniform(0, 1, (40, 250))
+    got = geo.sample(tt, index=idx)
+    assert got.shape == (40, 250, 4)
+    ref = G.sample(p[idx], v[idx], b[idx], g[idx], s[idx], tt)
+    assert Q.angle(got, ref).max() < 1e-12
+    with pytest.raises(GeoanimError):
+        geo.sample(tt, index=idx + n)
+    with pytest.raises(GeoanimError):
+        geo.sample(np.zeros(7))

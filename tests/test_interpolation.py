@@ -5,7 +5,7 @@ import types
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation, RotationSpline, Slerp
+from scipy.spatial.transform import RotationSpline, Slerp
 
 import geoanim
 from geoanim import interpolation as I

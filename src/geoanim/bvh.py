@@ -62,7 +62,7 @@ _POS_TOL_REL = 1e-7
 _NUM = "%.12g"
 _MAX_INDENT = 64
 # A file without channels cannot prove its frame count: bound frames x joints.
-_MAX_EMPTY_VALUES = 10_000_000
+_MAX_EMPTY_VALUES = 100_000  # issue 7 (helper "robustness"): was 10**7 = 2.4 GB, 40 s from 75 bytes
 
 
 # ---------------------------------------------------------------------------

@@ -61,7 +61,7 @@ OBJECTIVES = ("rot", "pos", "hybrid")
 BOUNDS = (1.0 / 20.0, 20.0)
 COARSE_GRID = (1.0 / 20.0, 1.0 / math.sqrt(20.0), 1.0, math.sqrt(20.0), 20.0)
 """Coarse values of beta and gamma (log-uniform over :data:`BOUNDS`)."""
-COARSE_SEGMENTS = 16
+COARSE_SEGMENTS = 32
 COARSE_PER_SEGMENT = 3
 REFINE_ITERATIONS = 6
 REFINE_MIN_STEP = 0.04

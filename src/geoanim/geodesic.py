@@ -36,7 +36,9 @@ Functions
 ---------
 ``exp(p, v, beta, gamma, side)``, ``log(p, q, beta, gamma, side) -> (v, ok)``,
 ``geodesic(p, q, beta, gamma, side, t)``, ``sample(p, v, beta, gamma, side, t)``,
-``energy(v, beta, gamma)``.  All batch over leading axes; ``beta``, ``gamma``
+``energy(v, beta, gamma)``, and the prepared form
+``Geodesics(p, v, beta, gamma, side).sample(t, index=None)`` for repeated
+sampling of the same geodesics.  All batch over leading axes; ``beta``, ``gamma``
 and ``side`` broadcast against them (``side`` is ``"left"``/``"right"`` or an
 int/bool array, 0 = left, 1 = right).  Quaternions are ``(w, x, y, z)``.
 
@@ -62,7 +64,7 @@ from scipy import special
 
 from .errors import GeoanimError
 
-__all__ = ["exp", "log", "geodesic", "sample", "energy"]
+__all__ = ["exp", "log", "geodesic", "sample", "energy", "Geodesics"]
 
 
 # ---------------------------------------------------------------------------
@@ -273,6 +275,12 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     elements whose result is not finite (degenerate corners; the caller
     integrates those numerically).
     """
+    return _ell_eval(_ell_setup(ux, uy, uz, I1, I2, I3), None)
+
+
+def _ell_setup(ux, uy, uz, I1, I2, I3):
+    """Per-geodesic constants of the elliptic solution from the identity with
+    velocity u (time scale 1); :func:`_ell_eval` gives the point at time t."""
     n = ux.shape[0]
     # per-element axis order: lo < mid < hi
     h0 = (I1 >= I2) & (I1 >= I3)
@@ -340,6 +348,46 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     cn0 = np.where(rz, 1.0, X / rhos)
     sn0 = Y / rhos
     dn0 = np.sqrt(cn0 * cn0 + m1s * (sn0 * sn0))      # 1 - m sn0², no cancellation near m = 1
+    kap = np.minimum(Ic * Ac / Gs, 1.0)
+    d = np.arccosh(1.0 / np.sqrt(np.maximum(ms, 1e-300)))
+    iG = 1.0 / Gs
+    a0, a1 = ia == 0, ia == 1
+    c0, c1 = ic == 0, ic == 1
+    ex = np.where(c0, s, 0.0)
+    ey = np.where(c1, s, 0.0)
+    ez = np.where(c0 | c1, 0.0, s)
+    B0 = _Bmin(ex, ey, ez, I1 * ux * iG, I2 * uy * iG, I3 * uz * iG)
+    return dict(n=n, ident=ident, sn0=sn0, cn0=cn0, dn0=dn0, phi0=phi0, ms=ms, m1s=m1s,
+                nu=nu, kap=kap, d=d, P=twoE / Gs, Q=(twoE - Gs * Gs / Ic) / Gs,
+                aa=Ia * Dc / (Gs * Gs * dca), ka=Ia * Aa * iG, kb=Ib * Ab * iG,
+                kc=s * Ic * Ac * iG, a0=a0, a1=a1, b0=b0, b1=b1, ex=ex, ey=ey, ez=ez,
+                B0w=B0[0], B0x=B0[1], B0y=B0[2], B0z=B0[3])
+
+
+def _ell_take(C, j):
+    """Constants of the elements j (index array)."""
+    out = {k: v[j] for k, v in C.items() if k != "n"}
+    out["n"] = int(np.size(j))
+    return out
+
+
+def _Bmin(ex, ey, ez, px, py, pz):
+    """Minimal rotation taking the unit axis e to the unit vector p: (1 + e·p, e × p) normalised."""
+    w = 1.0 + ex * px + ey * py + ez * pz
+    bx = ey * pz - ez * py
+    by = ez * px - ex * pz
+    bz = ex * py - ey * px
+    k = 1.0 / np.sqrt(2.0 * w)      # |(w, b)|² = 2 w for unit p
+    return (w * k, bx * k, by * k, bz * k)
+
+
+def _ell_eval(C, t):
+    """Point at time t (array, or None for 1) on the prepared elliptic geodesics."""
+    n = C["n"]
+    ident = C["ident"]
+    sn0, cn0, dn0, phi0 = C["sn0"], C["cn0"], C["dn0"], C["phi0"]
+    ms, m1s, kap, d = C["ms"], C["m1s"], C["kap"], C["d"]
+    nu = C["nu"] if t is None else C["nu"] * t
     # phase at t = 1 by the addition theorem, after removing whole periods
     # ((sn, cn, dn)(u + 2K) = (-sn, -cn, dn), am(u + 2K) = am(u) + π), in pieces
     # of |ν| <= 2.5 so that each |Δφ| <= |piece| < π resolves the branch
@@ -380,13 +428,11 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
         sn1 *= sg
         cn1 *= sg
     phi1 = phi0 + dphi + jper * np.pi       # dphi: the part within one period
-    kap = np.minimum(Ic * Ac / Gs, 1.0)
     # ψ integral ∫_{φ0}^{φ1} κ / (1 + κ Δ(θ)) dθ by Gauss-Legendre where the
     # branch points θ = π/2 + kπ ± i acosh(m^-1/2) of Δ lie outside the
     # Bernstein ellipse that gives 1e-16
     cen = phi0 + 0.5 * dphi
     L = np.maximum(0.5 * np.abs(dphi), 1e-30)
-    d = np.arccosh(1.0 / np.sqrt(np.maximum(ms, 1e-300)))
     x = (0.5 * np.pi + np.pi * np.round((cen - 0.5 * np.pi) / np.pi) - cen) / L
     y = d / L
     y2 = y * y
@@ -442,42 +488,29 @@ def _exp_ell(ux, uy, uz, I1, I2, I3):
     slow = ~fast & ~ident
     if np.any(slow):
         j = np.nonzero(slow)[0]
-        aa = Ia[j] * Dc[j] / (Gs[j] * Gs[j] * dca[j])
-        a_ = (ms[j], m1s[j], kap[j], aa, kap[j] * kap[j] * ms[j])
+        a_ = (ms[j], m1s[j], kap[j], C["aa"][j], kap[j] * kap[j] * ms[j])
         Hhalf = _H_any(np.full(j.size, 0.5 * np.pi), *a_)
         Jint[j] = _ell_Hfull(phi1[j], *a_, Hhalf) - _ell_Hfull(phi0[j], *a_, Hhalf)
-    nus = np.where(nu == 0, 1.0, nu)
-    psi = (twoE - (twoE - Gs * Gs / Ic) * Jint / nus) / Gs
-    # body momentum at 0 and 1, unit, in x, y, z
-    iG = 1.0 / Gs
-    Ma = (Ia * Aa * iG) * cn1
-    Mb = (Ib * Ab * iG) * sn1
-    Mc = (s * Ic * Ac * iG) * dn1
-    a0, a1 = ia == 0, ia == 1
-    c0, c1 = ic == 0, ic == 1
+    nu1 = C["nu"]                                  # ψ(t) = t P - Q J(t) / ν(1)
+    nus = np.where(nu1 == 0, 1.0, nu1)
+    if t is None:
+        psi = C["P"] - C["Q"] * Jint / nus
+    else:
+        psi = C["P"] * t - C["Q"] * Jint / nus
+    # unit body momentum at t, in x, y, z
+    Ma = C["ka"] * cn1
+    Mb = C["kb"] * sn1
+    Mc = C["kc"] * dn1
+    a0, a1, b0, b1 = C["a0"], C["a1"], C["b0"], C["b1"]
     m1x = np.where(a0, Ma, np.where(b0, Mb, Mc))
     m1y = np.where(a1, Ma, np.where(b1, Mb, Mc))
     m1z = np.where(a0 | a1, np.where(b0 | b1, Mc, Mb), Ma)
-    m0x, m0y, m0z = I1 * ux * iG, I2 * uy * iG, I3 * uz * iG
-    # e = s e_c; B(u) = minimal rotation e -> u: (1 + e·u, e × u) normalised
-    ex = np.where(c0, s, 0.0)
-    ey = np.where(c1, s, 0.0)
-    ez = np.where(c0 | c1, 0.0, s)
-
-    def B(px, py, pz):
-        w = 1.0 + ex * px + ey * py + ez * pz
-        bx = ey * pz - ez * py
-        by = ez * px - ex * pz
-        bz = ex * py - ey * px
-        k = 1.0 / np.sqrt(2.0 * w)      # |(w, b)|² = 2 w for unit u
-        return (w * k, bx * k, by * k, bz * k)
-
-    B0 = B(m0x, m0y, m0z)
-    B1 = B(m1x, m1y, m1z)
+    ex, ey, ez = C["ex"], C["ey"], C["ez"]
+    B1 = _Bmin(ex, ey, ez, m1x, m1y, m1z)
     ch = np.cos(0.5 * psi)
     shh = np.sin(0.5 * psi)
     Z = (ch, shh * ex, shh * ey, shh * ez)
-    q = _qmul(_qmul(B0, Z), _qconj(B1))
+    q = _qmul(_qmul((C["B0w"], C["B0x"], C["B0y"], C["B0z"]), Z), _qconj(B1))
     if np.any(ident):
         q = (np.where(ident, 1.0, q[0]),) + tuple(np.where(ident, 0.0, c) for c in q[1:])
     # non-finite only in degenerate corners (e.g. exactly on the separatrix
@@ -1067,7 +1100,8 @@ def log(p, q, beta, gamma, side, *, tol=1e-11, max_iter=30):
     ----------
     p, q : (..., 4) unit quaternions.
     beta, gamma, side : as in :func:`exp`.
-    tol : convergence threshold on the end-point error (radians).
+    tol : convergence threshold on the end-point error (radians); 1e-11 by
+        default (the exact exp rounds at ~1e-13 to 1e-12 for large ``|v|``).
     max_iter : maximum Newton iterations.
 
     Returns
@@ -1115,13 +1149,134 @@ def sample(p, v, beta, gamma, side, t):
     """Points ``exp(p, t·v)`` on the geodesics from ``p`` with velocity ``v``.
 
     ``t`` broadcasts elementwise against the leading shape of ``p``/``v``
-    (e.g. a different time per pair).  Returns (..., 4).
+    (e.g. a different time per pair).  Returns (..., 4).  Equivalent to
+    ``exp(p, t[..., None] * v, ...)``; for many samples of the same
+    geodesics, :class:`Geodesics` is faster.
     """
     p = _unit(p, "p")
     v = _float_array(v, "v", 3)
     t = _float_array(t, "t")
     b, g, s, shape = _prep(p, beta, gamma, side, [v.shape[:-1], t.shape], "p, v, beta, gamma, side, t")
     return _exp_flat(p, v * t[..., None], b, g, s, shape).reshape(shape + (4,))
+
+
+class Geodesics:
+    """Prepared geodesics ``t ↦ exp(p, t·v)`` for repeated sampling.
+
+    ``Geodesics(p, v, beta, gamma, side)`` takes the arguments of :func:`exp`
+    (leading shape ``S``) and computes the per-geodesic constants of the
+    exact solution once; :meth:`sample` then costs about 60 % of an ``exp``.
+    ``shape`` is ``S``.
+    """
+
+    def __init__(self, p, v, beta, gamma, side):
+        p = _unit(p, "p")
+        v = _float_array(v, "v", 3)
+        b, g, s, shape = _prep(p, beta, gamma, side, [v.shape[:-1]], "p, v, beta, gamma, side")
+        self.shape = shape
+        self._P = np.ascontiguousarray(_flat(p, shape, 4).T)
+        S = _flat(s, shape)
+        sg = np.where(S, -1.0, 1.0)
+        V = _flat(v, shape, 3)
+        self._S = S
+        self._U = (sg * V[:, 0], sg * V[:, 1], sg * V[:, 2])
+        B = _flat(b, shape)
+        G = _flat(g, shape)
+        self._I = (np.ones_like(B), B, G)
+        I1, I2, I3 = self._I
+        self._sym = (I1 == I2) | (I1 == I3) | (I2 == I3)
+        gen = np.nonzero(~self._sym)[0]
+        self._gpos = np.full(B.shape[0], -1, dtype=np.int64)
+        self._gpos[gen] = np.arange(gen.size)
+        with np.errstate(all="ignore"):
+            self._C = _ell_setup(*(c[gen] for c in self._U), *(c[gen] for c in self._I))
+
+    def sample(self, t, index=None):
+        """Points at times ``t``.
+
+        Parameters
+        ----------
+        t : array broadcastable to ``shape`` (``index`` None) or to ``index.shape``.
+        index : optional int array of flat indices (row-major into ``shape``)
+            choosing the geodesic of each sample (e.g. per-frame segment
+            indices in a decoder).
+
+        Returns
+        -------
+        (..., 4) unit quaternions: shape ``shape + (4,)`` or ``index.shape + (4,)``.
+        """
+        t = _float_array(t, "t")
+        n = self._S.shape[0]
+        if index is None:
+            out_shape = _broadcast([self.shape, t.shape], "t and the geodesics")
+            if out_shape != self.shape:
+                raise GeoanimError(f"t of shape {t.shape} does not broadcast to {self.shape}")
+            idx = None
+            tf = _flat(t, self.shape)
+        else:
+            try:
+                index = np.asarray(index)
+            except Exception:  # pragma: no cover
+                raise GeoanimError("index must be an integer array") from None
+            if index.dtype.kind not in "iu":
+                raise GeoanimError("index must be an integer array")
+            if index.size and (index.min() < 0 or index.max() >= n):
+                raise GeoanimError(f"index out of range for {n} geodesics")
+            out_shape = _broadcast([index.shape, t.shape], "t and index")
+            idx = _flat(index, out_shape).astype(np.int64)
+            tf = _flat(t, out_shape)
+        m = tf.shape[0]
+        out = np.empty((4, m))
+        for a in range(0, m, _EXP_CHUNK):
+            sl = slice(a, a + _EXP_CHUNK)
+            tt = tf[sl]
+            gi = np.arange(a, min(a + _EXP_CHUNK, m)) if idx is None else idx[sl]
+            res = self._eval(gi, tt, None if idx is not None else sl)
+            for k in range(4):
+                out[k, sl] = res[k]
+        return out.T.reshape(out_shape + (4,))
+
+    def _eval(self, gi, tt, sl):
+        k = gi.shape[0]
+        e = [np.empty(k) for _ in range(4)]
+        sym = self._sym[gi]
+        if np.any(sym):
+            j = np.nonzero(sym)[0]
+            g = gi[j]
+            I1, I2, I3 = (c[g] for c in self._I)
+            c = np.where(I2 == I3, 0, np.where(I1 == I3, 1, 2))
+            r = _exp_sym(*(u[g] * tt[j] for u in self._U), I1, I2, I3, c)
+            for q in range(4):
+                e[q][j] = r[q]
+        if not np.all(sym):
+            j = np.nonzero(~sym)[0]
+            if sl is not None and j.size == k and np.all(self._gpos[gi] == gi):
+                C = {key: (val[sl] if key != "n" else k) for key, val in self._C.items()}
+            else:
+                C = _ell_take(self._C, self._gpos[gi[j]])
+            r, bad = _ell_eval(C, tt[j])
+            for q in range(4):
+                e[q][j] = r[q]
+            if np.any(bad):
+                jb = j[bad]
+                g = gi[jb]
+                uu = tuple(u[g] * tt[jb] for u in self._U)
+                ii = tuple(c[g] for c in self._I)
+                ns = _steps(*uu, *ii)
+                for N in np.unique(ns):
+                    w = ns == N
+                    r = _exp_rk(*(x[w] for x in uu), *(x[w] for x in ii), int(N))
+                    for q in range(4):
+                        e[q][jb[w]] = r[q]
+        S = self._S[gi]
+        pc = tuple(self._P[q][gi] for q in range(4))
+        if not S.any():
+            return _qmul(pc, tuple(e))
+        if S.all():
+            return _qmul(_qconj(tuple(e)), pc)
+        left = _qmul(pc, tuple(e))
+        right = _qmul(_qconj(tuple(e)), pc)
+        return tuple(np.where(S, right[q], left[q]) for q in range(4))
 
 
 def geodesic(p, q, beta, gamma, side, t):
@@ -1142,12 +1297,9 @@ def geodesic(p, q, beta, gamma, side, t):
     pb = np.broadcast_to(p, shape + (4,))
     if t.ndim == 0:
         return sample(pb, v, b, g, s, t)
+    geo = Geodesics(pb, v, b, g, s)
     T = t.shape[0]
-    ex = (slice(None),) * 0
-    pb = pb[..., None, :]
-    vb = v[..., None, :]
-    bb = np.asarray(b)[..., None]
-    gb = np.asarray(g)[..., None]
-    sb = np.asarray(s)[..., None]
-    del ex, T
-    return sample(pb, vb, bb, gb, sb, t)
+    n = int(np.prod(shape, dtype=np.int64))
+    idx = np.repeat(np.arange(n), T)
+    pts = geo.sample(np.tile(t, n), index=idx)
+    return pts.reshape(shape + (T, 4))

@@ -39,7 +39,8 @@ DEFAULT_FPS = 30.0
 """Frame rate used when the keys are not on a uniform grid and no ``fps`` is given."""
 
 MAX_FRAMES = 1_000_000
-MAX_SAMPLES = 60_000_000          # frames x joints
+MAX_SAMPLES = 10_000_000          # frames x joints (issue 7: ~165 B/sample while resampling,
+                                  # so a few-kB file with far-apart keys stays under ~2 GB)
 MAX_ZERO_ACCESSOR = 10_000_000
 MAX_GRID_DIVISOR = 100            # key grid step may be the smallest key gap / 1..100
 MAX_KEY_RATE = 1000.0             # a finer key grid is not taken as the frame rate    # elements of an accessor without bufferView
