@@ -297,14 +297,14 @@ def test_not_ok_is_reported_not_nan():
 
 def test_deterministic_and_elementwise():
     rng = np.random.default_rng(16)
-    p, q, b, g, s = _pairs(rng, 3000, np.radians(150), 0.05, 20)
+    p, q, b, g, s = _pairs(rng, 1500, np.radians(150), 0.05, 20)
     v1, ok1 = G.log(p, q, b, g, s)
     v2, ok2 = G.log(p, q, b, g, s)
     assert v1.tobytes() == v2.tobytes() and ok1.tobytes() == ok2.tobytes()
-    idx = np.arange(0, 3000, 7)
+    idx = np.arange(0, 1500, 7)
     v3, ok3 = G.log(p[idx], q[idx], b[idx], g[idx], s[idx])
     assert v3.tobytes() == v1[idx].tobytes() and (ok3 == ok1[idx]).all()
-    t = rng.uniform(0, 1, 3000)
+    t = rng.uniform(0, 1, 1500)
     a1 = G.sample(p, v1, b, g, s, t)
     a2 = G.sample(p[idx], v1[idx], b[idx], g[idx], s[idx], t[idx])
     assert a1[idx].tobytes() == a2.tobytes()

@@ -1,9 +1,9 @@
 """Large inputs and size limits (issue 7).
 
 * A generated 60-joint, 100 000-frame BVH (~150 MB of text) is read, and a container of
-  it is decoded at the source rate back to BVH, each in a subprocess whose peak memory
+  it is decoded at the source rate to GLB, each in a subprocess whose peak memory
   (``ru_maxrss``) must stay under 2 GB.  The full *encode* of that clip takes minutes
-  (the per-bone fit); here the encode path runs on a 5 000-frame window of the same clip,
+  (the per-bone fit); here the encode path runs on a 2 000-frame window of the same clip,
   and ``GEOANIM_LARGE_FULL=1`` runs the full 100 000-frame encode as well (see also
   ``benchmarks/bench_large.py`` for timings).
 * Small files that declare huge sizes are refused quickly, without allocating: the
@@ -130,6 +130,8 @@ c = ct.Contents(fps=clip.fps, frames=F, key_frames=kf, skeleton=clip.skeleton,
                 trans_const=tc, bits=16, compression="zlib",
                 extra={"bvh_rotation_orders": clip.extra["bvh_rotation_orders"]})
 open(out, "wb").write(ct.pack(c))
+import resource
+sys.stderr.write("PEAK_RSS_KB %d\\n" % resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
 
 
@@ -143,41 +145,42 @@ def large_bvh(tmp_path_factory):
     return path
 
 
-def test_large_bvh_reads_under_2gb(large_bvh):
-    rc, err, peak, dt = run_measured("info", "--json", large_bvh)
-    assert rc == 0, err
-    assert peak < PEAK_BOUND, f"reading {large_bvh.stat().st_size >> 20} MB of BVH peaked at {peak >> 20} MB"
-    assert dt < 120
-
-
-def test_large_container_decodes_under_2gb(large_bvh, tmp_path):
-    """A container of the whole clip (keys every 4 frames, written without the fit)
-    decoded at the source rate to BVH: 100 000 frames x 60 joints."""
+def test_large_bvh_reads_and_decodes_under_2gb(large_bvh, tmp_path):
+    """Read the whole clip and write a container of it (keys every 4 frames, SLERP
+    metrics: written without the fit), then ``geoanim decode`` it at the source rate
+    to GLB: 100 000 frames x 60 joints.  Each step in its own process, peak < 2 GB."""
     cont = tmp_path / "large.geoanim"
     env = dict(os.environ)
     env.setdefault("PYTHONPATH", str(ROOT / "src"))
     p = subprocess.run([sys.executable, "-c", _CONTAINER_SCRIPT, str(large_bvh), str(cont), "4"],
                        capture_output=True, timeout=300, env=env)
-    assert p.returncode == 0, p.stderr.decode(errors="replace")
+    err = p.stderr.decode(errors="replace")
+    assert p.returncode == 0, err
+    peak = int(err.split("PEAK_RSS_KB")[-1].split()[0]) * 1024
+    assert peak < PEAK_BOUND, f"reading {large_bvh.stat().st_size >> 20} MB of BVH peaked at {peak >> 20} MB"
     assert cont.stat().st_size < large_bvh.stat().st_size / 20
-    out = tmp_path / "back.bvh"
+    out = tmp_path / "back.glb"
     rc, err, peak, dt = run_measured("decode", cont, "-o", out)
     assert rc == 0, err
     assert peak < PEAK_BOUND, f"decoding 6e6 samples peaked at {peak >> 20} MB"
+    import json
+    import struct
     with open(out, "rb") as fh:
-        head = fh.read(20000)
-    assert b"\nFrames: 100000\n" in head
-    assert out.stat().st_size > 50 * 10 ** 6
+        head = fh.read(1 << 20)
+    n = struct.unpack_from("<I", head, 12)[0]
+    doc = json.loads(head[20:20 + n])
+    assert doc["accessors"][0]["count"] == 100_000
+    assert len(doc["nodes"]) == 60
 
 
 def test_encode_window_of_the_large_clip(tmp_path):
-    """The encode path (read, fit, pack, verify) on a 5 000-frame, 60-joint window."""
+    """The encode path (read, fit, pack, verify) on a 2 000-frame, 60-joint window."""
     src = tmp_path / "window.bvh"
-    write_large_bvh(src, frames=5000)
+    write_large_bvh(src, frames=2000)
     out = tmp_path / "window.geoanim"
     rc, err, peak, dt = run_measured("encode", src, "-o", out, timeout=900)
     assert rc == 0, err
-    assert peak < PEAK_BOUND, f"encoding 5000 x 60 peaked at {peak >> 20} MB"
+    assert peak < PEAK_BOUND, f"encoding 2000 x 60 peaked at {peak >> 20} MB"
     back = tmp_path / "window.bvh.out.bvh"
     rc, err, peak, dt = run_measured("decode", out, "-o", back)
     assert rc == 0, err

@@ -674,6 +674,12 @@ def _encode_summary(job, res) -> str:
     r = res["report"]
     src, out = res["source_bytes"], len(res["data"])
     ratio = f"{src / out:.1f}x" if out else "inf"
+    me = r.get("max_error")
+    if isinstance(me, dict):      # issue 9: achieved maximum error vs the bound
+        return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
+                f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys (slerp "
+                f"{me.get('keyframes_slerp', '?')}), {src} -> {out} B ({ratio}), max {me['metric']} "
+                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}, {res['elapsed_s']:.1f} s")
     return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
             f"rot {_err_deg(r.get('geodesic'))} deg (slerp {_err_deg(r.get('slerp'))}), "
@@ -701,8 +707,18 @@ def _encode_summary(job, res) -> str:
               help="One JSON report per input on stdout (not with -o -).")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), metavar="N",
               help="Worker processes for several inputs (default: the core count).")
+# --- issue 9: error-bounded encoding (geoanim.keyselect) ---
+@click.option("--max-error", "max_error", metavar="E",
+              help="Choose keyframes so the decoded error stays <= E on every frame (vv/pos: file "
+                   "units or P% of the skeleton height; rot: degrees). Not with --step/--rate.")
+@click.option("--error-metric", "error_metric", type=click.Choice(["vv", "rot", "pos"]), default="vv",
+              show_default=True, help="Error bounded by --max-error.")
+@click.option("--shell", "shell", metavar="D",
+              help="vv: distance of the virtual vertices, file units or P% (default 2%).")
+# --- end issue 9 ---
 @_common_options
-def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, as_json, jobs):
+def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, as_json, jobs,
+           max_error=None, error_metric="vv", shell=None):
     """Encode BVH or glTF/GLB clips into .geoanim containers.
 
     One summary line per input on stderr; outputs are written atomically.
@@ -716,6 +732,12 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
                                " redirect stdout or use -o FILE")
     outs = _plan_outputs(list(inputs), output, "geoanim")
     options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
+    if max_error is not None:     # issue 9
+        if step is not None or rate is not None:
+            raise click.UsageError("give --max-error or --step/--rate, not both")
+        options.update(max_error=max_error, error_metric=error_metric, shell=shell)
+    elif shell is not None:
+        raise click.UsageError("--shell needs --max-error")
     jobs_ = [{"input": i, "output": o, "animation": _animation_arg(animation), "fps": fps,
               "options": options} for i, o in zip(inputs, outs)]
     tally = _Tally()

@@ -135,7 +135,7 @@ def writer_extra(clip: Clip) -> dict:
 
 
 def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DEFAULT_BITS,
-                interp="geodesic", progress=None):
+                interp="geodesic", progress=None, max_error=None, error_metric="vv", shell=None):
     """Encode ``clip`` into ``.geoanim`` bytes.
 
     Parameters
@@ -148,6 +148,11 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     bits : rotation bits per stored smallest-three component, 8..16 or 32.
     interp : interpolation mode (``geodesic`` = piecewise geodesic).
     progress : optional ``callable(done, total)``.
+    max_error, error_metric, shell : issue 9, error-bounded encoding: with
+        ``max_error`` (not with ``step``/``rate``) the keys are chosen by
+        :func:`geoanim.keyselect.encode_bounded` so that the decoded clip's
+        ``error_metric`` error (``vv`` default, ``rot``, ``pos``) stays
+        ``<= max_error`` on every frame; the report gains ``max_error``.
 
     Returns
     -------
@@ -178,6 +183,12 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         raise GeoanimError(f"unknown interpolation mode {interp!r}")
     if clip.joints < 1:
         raise GeoanimError("the clip has no joints")
+    if max_error is not None:     # issue 9: error-bounded key selection (geoanim.keyselect)
+        if step is not None or rate is not None:
+            raise GeoanimError("give --max-error or --step/--rate, not both")
+        from .keyselect import encode_bounded
+        return encode_bounded(clip, max_error, metric=error_metric, shell=shell, objective=objective,
+                              bits=bits, interp=interp, progress=progress)
     kf = ip.keyframe_indices(clip.frames, step=step, rate=rate)
     c = _contents(clip, kf, bits, interp, objective)
     dec = ct.roundtrip(c)          # exactly the keys every decoder reconstructs

@@ -364,9 +364,12 @@ def _ell_setup(ux, uy, uz, I1, I2, I3):
                 B0w=B0[0], B0x=B0[1], B0y=B0[2], B0z=B0[3])
 
 
-def _ell_take(C, j):
+_NO_B0 = ("n", "B0w", "B0x", "B0y", "B0z")
+
+
+def _ell_take(C, j, skip=("n",)):
     """Constants of the elements j (index array)."""
-    out = {k: v[j] for k, v in C.items() if k != "n"}
+    out = {k: v[j] for k, v in C.items() if k not in skip}
     out["n"] = int(np.size(j))
     return out
 
@@ -381,8 +384,12 @@ def _Bmin(ex, ey, ez, px, py, pz):
     return (w * k, bx * k, by * k, bz * k)
 
 
-def _ell_eval(C, t):
-    """Point at time t (array, or None for 1) on the prepared elliptic geodesics."""
+def _ell_eval(C, t, pre=None):
+    """Point at time t (array, or None for 1) on the prepared elliptic geodesics.
+
+    With ``pre`` (quaternion components, see :class:`Geodesics`) returns
+    ``pre ⊗ Rot(n, ψ) ⊗ B(M(t))ᵀ`` instead, i.e. with ``B(m)`` replaced by
+    ``pre`` (and ``pre`` itself where G = 0)."""
     n = C["n"]
     ident = C["ident"]
     sn0, cn0, dn0, phi0 = C["sn0"], C["cn0"], C["dn0"], C["phi0"]
@@ -510,9 +517,14 @@ def _ell_eval(C, t):
     ch = np.cos(0.5 * psi)
     shh = np.sin(0.5 * psi)
     Z = (ch, shh * ex, shh * ey, shh * ez)
-    q = _qmul(_qmul((C["B0w"], C["B0x"], C["B0y"], C["B0z"]), Z), _qconj(B1))
-    if np.any(ident):
-        q = (np.where(ident, 1.0, q[0]),) + tuple(np.where(ident, 0.0, c) for c in q[1:])
+    if pre is None:
+        q = _qmul(_qmul((C["B0w"], C["B0x"], C["B0y"], C["B0z"]), Z), _qconj(B1))
+        if np.any(ident):
+            q = (np.where(ident, 1.0, q[0]),) + tuple(np.where(ident, 0.0, c) for c in q[1:])
+    else:
+        q = _qmul(_qmul(pre, Z), _qconj(B1))
+        if np.any(ident):
+            q = tuple(np.where(ident, pre[k], q[k]) for k in range(4))
     # non-finite only in degenerate corners (e.g. exactly on the separatrix
     # with the phase at its limit): the caller integrates those numerically
     bad = ~(np.isfinite(q[0]) & np.isfinite(q[1]) & np.isfinite(q[2]) & np.isfinite(q[3]))
@@ -893,6 +905,7 @@ def _newton_chunked(r, I, u, tol, max_iter):
 _STAGE_TOL = 1e-3
 _STAGE_ITER = 4
 _TARGET_K = (8, 32)
+_METRIC_K = (4,)
 
 
 def _series_start(w, I1, I2, I3):
@@ -934,7 +947,7 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
     Candidates (each a damped Newton solve), in this fixed order: Newton from
     the bi-invariant Log r; for elements that failed or whose energy exceeds
     that of the one-parameter-subgroup path (an upper bound of the minimum),
-    continuation in the target (8 then 32 stages) and in the metric (4 then 16
+    continuation in the target (8 then 32 stages) and in the metric (4
     stages), for angles > 90° Newton from the long-way Log, and for what is
     still unsolved Newton from 8 fixed offsets around Log r (stopping at the
     first success).  The converged candidate of least energy wins (ties:
@@ -975,7 +988,7 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
         consider(j, uc, rnc)
         j = np.nonzero(~ok | (E > Ebound))[0]
     # 2. continuation in the metric
-    for K in (4, 16):
+    for K in _METRIC_K:
         j = np.nonzero(~ok)[0]
         if j.size == 0:
             break
@@ -1190,6 +1203,14 @@ class Geodesics:
         self._gpos[gen] = np.arange(gen.size)
         with np.errstate(all="ignore"):
             self._C = _ell_setup(*(c[gen] for c in self._U), *(c[gen] for c in self._I))
+        # fold p into the constant factor: left p·B(m), right conj(p)·B(m) (then conjugate)
+        C = self._C
+        pg = tuple(self._P[k][gen] for k in range(4))
+        Sg = S[gen]
+        pin = tuple(np.where(Sg & (k > 0), -pg[k], pg[k]) for k in range(4))
+        pre = _qmul(pin, (C["B0w"], C["B0x"], C["B0y"], C["B0z"]))
+        idg = C["ident"]
+        self._pre = tuple(np.where(idg, pin[k], pre[k]) for k in range(4))
 
     def sample(self, t, index=None):
         """Points at times ``t``.
@@ -1252,11 +1273,26 @@ class Geodesics:
             j = np.nonzero(~sym)[0]
             if sl is not None and j.size == k and np.all(self._gpos[gi] == gi):
                 C = {key: (val[sl] if key != "n" else k) for key, val in self._C.items()}
+                pre = tuple(c[sl] for c in self._pre)
             else:
-                C = _ell_take(self._C, self._gpos[gi[j]])
-            r, bad = _ell_eval(C, tt[j])
+                gp = self._gpos[gi[j]]
+                C = _ell_take(self._C, gp, _NO_B0)
+                pre = tuple(c[gp] for c in self._pre)
+            h, bad = _ell_eval(C, tt[j], pre)
+            Sj = self._S[gi[j]]
+            if j.size == k and not np.any(sym) and not np.any(bad):
+                # all elliptic: done (conjugate for right)
+                sg = np.where(Sj, -1.0, 1.0)
+                return (h[0], sg * h[1], sg * h[2], sg * h[3])
+            done = np.zeros(k, dtype=bool)
+            ok_ = ~bad
+            jo = j[ok_]
+            sg = np.where(Sj[ok_], -1.0, 1.0)
+            fin = (h[0][ok_], sg * h[1][ok_], sg * h[2][ok_], sg * h[3][ok_])
+            done[jo] = True
+            # placeholders for the elliptic ones; composed results written at the end
             for q in range(4):
-                e[q][j] = r[q]
+                e[q][j] = 1.0 if q == 0 else 0.0
             if np.any(bad):
                 jb = j[bad]
                 g = gi[jb]
@@ -1268,15 +1304,17 @@ class Geodesics:
                     r = _exp_rk(*(x[w] for x in uu), *(x[w] for x in ii), int(N))
                     for q in range(4):
                         e[q][jb[w]] = r[q]
+        else:
+            done = np.zeros(k, dtype=bool)
         S = self._S[gi]
         pc = tuple(self._P[q][gi] for q in range(4))
-        if not S.any():
-            return _qmul(pc, tuple(e))
-        if S.all():
-            return _qmul(_qconj(tuple(e)), pc)
         left = _qmul(pc, tuple(e))
         right = _qmul(_qconj(tuple(e)), pc)
-        return tuple(np.where(S, right[q], left[q]) for q in range(4))
+        out = [np.where(S, right[q], left[q]) for q in range(4)]
+        if np.any(done):
+            for q in range(4):
+                out[q][jo] = fin[q]
+        return tuple(out)
 
 
 def geodesic(p, q, beta, gamma, side, t):

@@ -389,7 +389,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
         keyset = np.zeros(F, dtype=bool)
         keyset[kf] = True
         if np.any(bad & keyset) or len(kf) == F:
-            worst = float(e[bad].max())
+            worst = float(e[keyset].max())
             raise GeoanimError(
                 f"--max-error {E:.6g} ({prob.metric}) cannot be reached with {bits}-bit keys: the "
                 f"quantized keys alone err by {worst:.6g}; raise --bits or the bound")
@@ -404,7 +404,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
 
 
 def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
-                   interp="geodesic", progress=None):
+                   interp="geodesic", progress=None, refit=False, fit=True):
     """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E.
 
     Parameters
@@ -417,6 +417,10 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         (default 2 % of the height).
     objective, bits, interp, progress : as :func:`geoanim.codec.encode_clip`
         (``interp`` must be ``geodesic``: the bound is checked segment by segment).
+    refit : also re-fit the metrics on the keys chosen with the first fit and
+        keep whichever needs fewer keys (one more fit; rarely wins, see
+        ``docs/max-error.md``).
+    fit : False = plain SLERP selection and metrics (the baseline).
 
     Returns
     -------
@@ -455,7 +459,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     s1 = np.zeros(J, dtype=np.int8)
     cands = [(len(kf_s), 0, kf_s, b1, g1, s1, "slerp")]
     refit = "none"
-    if F > 2 and len(kf_s) < F:
+    if fit and F > 2 and len(kf_s) < F:
         # 2. fit on the SLERP keys, 3. select with the fitted geodesics
         fit1 = _fit(clip, kf_s, bits, interp, objective)
         tick(2, 5)
@@ -463,7 +467,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         cands.append((len(kf_1), 1, kf_1, fit1.beta, fit1.gamma, fit1.side, "fit on slerp keys"))
         tick(3, 5)
         # 4. re-fit on the chosen keys, repair (insert where the new metrics exceed the target)
-        if len(kf_1) < F:
+        if refit and len(kf_1) < F:
             fit2 = _fit(clip, kf_1, bits, interp, objective)
             kf_2, _ = _insert(prob, kf_1, target, fit2.beta, fit2.gamma, fit2.side)
             kf_2 = _remove(prob, kf_2, target, fit2.beta, fit2.gamma, fit2.side)

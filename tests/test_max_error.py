@@ -1,0 +1,190 @@
+"""Issue 9: error-bounded encoding (``geoanim encode --max-error E``, geoanim.keyselect).
+
+The guarantee is checked independently of the encoder: the container is decoded with
+``codec.decode_bytes`` at the source rate and measured with ``evaluate.compare_clips`` over
+every frame.  Long corpus clips are cut to windows of WINDOW frames (speed).
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import SAMPLES, corpus_dir, corpus_files, run_cli
+from geoanim import codec, keyselect as ks
+from geoanim import container as ct
+from geoanim import quaternion as qm
+from geoanim.clip import Clip
+from geoanim.errors import GeoanimError
+from geoanim.evaluate import compare_clips
+from geoanim.formats import read_clip
+
+WINDOW = 200
+CLIPS = (corpus_files("bvh", "*.bvh") + corpus_files("gltf", "*.glb")
+         + [p for p in corpus_files("gltf", "*.gltf") if "SimpleSkin" in str(p)][:1])
+
+
+def window(clip, n=WINDOW):
+    """Frames [m, m + n) around the middle of a long clip (the clip itself if short)."""
+    if clip.frames <= n:
+        return clip
+    a = (clip.frames - n) // 2
+    sl = slice(a, a + n)
+    extra = {k: v for k, v in (clip.extra or {}).items()
+             if not (isinstance(v, np.ndarray) and v.ndim and v.shape[0] == clip.frames)}
+    return clip.copy_with(rotations=clip.rotations[sl], translations=clip.translations[sl],
+                          scales=None if clip.scales is None else clip.scales[sl], extra=extra)
+
+
+def measured(clip, data, metric, shell=None):
+    dec = codec.decode_bytes(data, "<test>", fps=clip.fps)
+    assert dec.frames == clip.frames
+    return compare_clips(clip, dec, shell=shell)[ks.REPORT_KEY[metric]]
+
+
+@pytest.mark.parametrize("path", CLIPS, ids=lambda p: p.name)
+def test_corpus_bound_holds(path):
+    corpus_dir()
+    clip = window(read_clip(str(path)))
+    h = clip.skeleton.height()
+    for pct in (2.0, 0.5):
+        E = pct / 100.0 * h
+        data, rep = codec.encode_clip(clip, max_error=f"{pct}%")
+        got = measured(clip, data, "vv")
+        assert got <= E, f"{path.name} at {pct}%: vv_max {got} > {E}"
+        me = rep["max_error"]
+        assert me["bound"] == pytest.approx(E) and me["within_bound"]
+        assert me["achieved"] == pytest.approx(got, rel=1e-9, abs=1e-12)
+        c = ct.unpack(data)
+        assert rep["keyframes"] == c.keyframes == me["keyframes"]
+        assert rep["bytes"] == len(data)
+        assert me["keyframes_before_verify"] <= me["keyframes_slerp"]
+
+
+def test_rot_and_pos_metrics():
+    corpus_dir()
+    clip = window(read_clip(str(corpus_dir("bvh") / "games-105" / "walk60.bvh")), 120)
+    data, rep = codec.encode_clip(clip, max_error=0.5, error_metric="rot")
+    assert measured(clip, data, "rot") <= 0.5
+    assert rep["max_error"]["units"] == "degrees"
+    k_rot = rep["keyframes"]
+    data2, rep2 = codec.encode_clip(clip, max_error=2.0, error_metric="rot")
+    assert measured(clip, data2, "rot") <= 2.0
+    assert rep2["keyframes"] <= k_rot          # a looser bound never needs more keys here
+    E = 0.005 * clip.skeleton.height()
+    data3, rep3 = codec.encode_clip(clip, max_error="0.5%", error_metric="pos")
+    assert measured(clip, data3, "pos") <= E
+    assert 2 <= rep3["keyframes"] < clip.frames
+
+
+def test_shell_changes_the_vv_metric():
+    clip = window(read_clip(str(SAMPLES / "walk.bvh")), 120)
+    h = clip.skeleton.height()
+    E = 0.01 * h
+    data, rep = codec.encode_clip(clip, max_error=E, shell="10%")
+    assert rep["max_error"]["shell"] == pytest.approx(0.1 * h)
+    assert measured(clip, data, "vv", shell=0.1 * h) <= E
+
+
+def test_fitted_selection_needs_no_more_keys_than_slerp():
+    """On the sample walk: selecting with the fitted geodesics (the fit made on the SLERP
+    keys) never needs more keys than the same greedy selection with SLERP."""
+    clip = read_clip(str(SAMPLES / "walk.bvh"))
+    h = clip.skeleton.height()
+    prob = ks.Problem(clip, "vv", None, 16)
+    for pct in (2.0, 0.5):
+        E = pct / 100 * h
+        k_s, _ = ks.select_keys(prob, E)
+        fit = ks._fit(clip, k_s, 16, "geodesic", "hybrid")
+        assert np.any(fit.beta != 1.0)             # the fit does choose non-SLERP metrics
+        k_g, _ = ks.select_keys(prob, E, fit.beta, fit.gamma, fit.side)
+        assert len(k_g) <= len(k_s), (pct, len(k_g), len(k_s))
+        # and the selection's own claim holds segment by segment
+        err, _ = prob.segment_errors(k_g[:-1], k_g[1:], fit.beta, fit.gamma, fit.side)
+        assert err.max() <= E
+
+
+def _piecewise_slerp_clip(breaks, F=97):
+    """One joint whose rotation is exactly SLERP between rotations at ``breaks``."""
+    from geoanim.clip import Skeleton
+    rng = np.random.default_rng(9)
+    kq = qm.make_continuous(qm.from_rotvec(rng.normal(size=(len(breaks), 1, 3)) * 0.8), axis=0)
+    seg = np.clip(np.searchsorted(breaks, np.arange(F), side="right") - 1, 0, len(breaks) - 2)
+    u = (np.arange(F) - np.asarray(breaks)[seg]) / np.diff(breaks)[seg]
+    rot = qm.slerp(kq[seg], kq[seg + 1], u[:, None])
+    sk = Skeleton(names=["a", "b"], parents=np.array([-1, 0]),
+                  offsets=np.array([[0.0, 0, 0], [0, 1.0, 0]]),
+                  rest_rotations=np.tile([1.0, 0, 0, 0], (2, 1)), rest_scales=np.ones((2, 3)),
+                  end_sites=[None, np.array([0, 1.0, 0])])
+    rots = np.concatenate([rot, np.tile([1.0, 0, 0, 0], (F, 1, 1))], axis=1)
+    tr = np.zeros((F, 2, 3))
+    tr[:, 1, 1] = 1.0
+    return Clip(skeleton=sk, fps=30.0, rotations=rots, translations=tr, name="pw")
+
+
+def test_piecewise_slerp_motion_needs_only_its_breakpoints():
+    breaks = [0, 20, 55, 96]
+    clip = _piecewise_slerp_clip(breaks)
+    data, rep = codec.encode_clip(clip, max_error=1e-3)
+    keys = ct.unpack(data).key_frames
+    assert set(breaks) <= set(keys.tolist()) and len(keys) <= len(breaks) + 1, keys
+    assert measured(clip, data, "vv") <= 1e-3
+
+
+def test_cli_max_error_json_and_summary(tmp_path):
+    out = tmp_path / "w.geoanim"
+    p = run_cli("encode", SAMPLES / "walk.bvh", "-o", out, "--max-error", "1%", "--json")
+    assert p.returncode == 0, p.stderr
+    rec = json.loads(p.stdout.decode())
+    me = rec["max_error"]
+    clip = read_clip(str(SAMPLES / "walk.bvh"))
+    E = 0.01 * clip.skeleton.height()
+    assert me["bound"] == pytest.approx(E) and me["achieved"] <= E
+    assert rec["keyframes"] == me["keyframes"] and rec["bytes"] == out.stat().st_size
+    assert measured(clip, out.read_bytes(), "vv") <= E
+    assert b"max vv error" in p.stderr
+    # deterministic
+    out2 = tmp_path / "w2.geoanim"
+    run_cli("encode", SAMPLES / "walk.bvh", "-o", out2, "--max-error", "1%", check=True)
+    assert out2.read_bytes() == out.read_bytes()
+
+
+@pytest.mark.parametrize("args", [
+    ["--max-error", "1%", "--step", "4"],
+    ["--max-error", "abc"],
+    ["--max-error", "-1"],
+    ["--max-error", "2%", "--error-metric", "rot"],
+    ["--max-error", "1%", "--interp", "smooth"],
+    ["--max-error", "1e-12"],                       # below the 16-bit quantization floor
+    ["--shell", "3"],                               # --shell without --max-error
+])
+def test_cli_bad_max_error_arguments(tmp_path, args):
+    out = tmp_path / "x.geoanim"
+    p = run_cli("encode", SAMPLES / "walk.bvh", "-o", out, *args)
+    assert p.returncode == 2, (args, p.stderr)
+    assert not out.exists()
+
+
+def test_uniform_encoding_unchanged():
+    """Without --max-error the codec's uniform path and its containers are untouched:
+    same bytes as before (no new section, version 1.0), and they decode."""
+    clip = window(read_clip(str(SAMPLES / "walk.bvh")), 80)
+    a, rep = codec.encode_clip(clip, step=4)
+    b, _ = codec.encode_clip(clip, step=4, max_error=None)
+    assert a == b and "max_error" not in rep
+    c = ct.unpack(a)
+    assert c.version == (1, 0) and np.all(np.diff(c.key_frames[:-1]) == 4)
+    assert codec.decode_bytes(a).frames == clip.frames
+
+
+def test_parse_helpers():
+    assert ks.parse_max_error("2%", "vv", 50.0) == pytest.approx(1.0)
+    assert ks.parse_max_error(0.3, "rot") == 0.3
+    with pytest.raises(GeoanimError):
+        ks.parse_max_error("1%", "rot")
+    with pytest.raises(GeoanimError):
+        ks.parse_max_error(float("nan"), "vv")
+    with pytest.raises(GeoanimError):
+        ks.parse_max_error(1.0, "angle")
+    assert ks.parse_shell(None, 100.0) == pytest.approx(2.0)
+    assert ks.parse_shell("5%", 100.0) == pytest.approx(5.0)
