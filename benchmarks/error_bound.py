@@ -21,7 +21,7 @@ Needs ``@gltf-transform/cli`` (the benchmark installs nothing)::
 
     npm install --prefix /opt/geoanim-peers @gltf-transform/cli
 
-Run:  python benchmarks/error_bound.py [--window 600] [--bounds 2,0.5] [--clips SUBSTR,...]
+Run:  python benchmarks/error_bound.py [--window 300] [--bounds 2,0.5] [--clips SUBSTR,...]
 """
 
 from __future__ import annotations
@@ -134,10 +134,11 @@ def clips(filters):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--window", type=int, default=600)
+    ap.add_argument("--window", type=int, default=300)
     ap.add_argument("--bounds", default="2,0.5", help="percent of the skeleton height (vv)")
     ap.add_argument("--clips", default="", help="comma-separated substrings of corpus paths")
     ap.add_argument("--no-gltf", action="store_true", help="skip the glTF-Transform column")
+    ap.add_argument("--no-per-bone", action="store_true", help="skip the per-bone key measurement")
     a = ap.parse_args()
     bounds = [float(x) for x in a.bounds.split(",") if x]
     exe = None if a.no_gltf else gltf_transform()
@@ -146,7 +147,8 @@ def main():
     if not a.no_gltf and exe is None:
         print("# glTF-Transform not found: npm install --prefix /opt/geoanim-peers @gltf-transform/cli")
     print("clip | frames | joints | E (% h) | geoanim keys / bytes / vv_rel | slerp keys / bytes / vv_rel"
-          " | gltf-tf T / keys (keys/ch) / anim bytes / vv_rel | geoanim s")
+          " | gltf-tf T / keys (keys/ch) / anim bytes / vv_rel | key-tracks per-clip K*T / per-bone alone"
+          " / per-bone budget | geoanim s")
     tot = {}
     for path in clips([f for f in a.clips.split(",") if f]):
         try:
@@ -182,23 +184,38 @@ def main():
                     if r is not None:
                         T, (vv, (keys, nch, nb)) = r
                         col = f"{T:.3g} / {keys} ({keys / nch:.1f}) / {nb} / {vv / h:.4f}"
-                        t = tot.setdefault(pct, [0, 0, 0, 0, 0, 0, 0])
+                        t = tot.setdefault(pct, [0, 0, 0, 0, 0, 0, 0, 0, 0, 0])
                         t[4] += nb
                         t[5] += keys / nch
                         t[6] += 1
                     elif col == "-":
                         col = "not reached at T = 1e-6"
-                t = tot.setdefault(pct, [0, 0, 0, 0, 0, 0, 0])
+                pb = "-"
+                t = tot.setdefault(pct, [0, 0, 0, 0, 0, 0, 0, 0, 0, 0])
+                if not a.no_per_bone:
+                    prob = keyselect.Problem(clip, "vv", None, 16)
+                    m = rep["metrics"]
+                    bb = np.array([x["beta"] for x in m])
+                    gg = np.array([x["gamma"] for x in m])
+                    ss = np.array([0 if x["side"] == "left" else 1 for x in m], dtype=np.int8)
+                    kt = rep["keyframes"] * len(prob.keyed)
+                    al = int(keyselect.per_bone_keys(prob, E, bb, gg, ss, "alone")[prob.keyed].sum())
+                    bu = int(keyselect.per_bone_keys(prob, E, bb, gg, ss, "budget")[prob.keyed].sum())
+                    pb = f"{kt} / {al} / {bu}"
+                    t[7] += kt
+                    t[8] += al
+                    t[9] += bu
                 t[0] += rep["keyframes"]
                 t[1] += len(data)
                 t[2] += rs["keyframes"]
                 t[3] += len(ds)
                 print(f"{path.name} | {clip.frames} | {clip.joints} | {pct:g} | {rep['keyframes']} / "
                       f"{len(data)} / {vg / h:.4f} | {rs['keyframes']} / {len(ds)} / {vs / h:.4f} | "
-                      f"{col} | {sec:.1f}", flush=True)
+                      f"{col} | {pb} | {sec:.1f}", flush=True)
     for pct, t in tot.items():
         g = f", gltf-tf keys/ch sum {t[5]:.0f} anim bytes {t[4]} ({t[6]} clips)" if t[6] else ""
-        print(f"# total at {pct:g} %: geoanim {t[0]} keys {t[1]} B, slerp {t[2]} keys {t[3]} B{g}")
+        p = f", key-tracks per-clip {t[7]} / per-bone alone {t[8]} / budget {t[9]}" if t[7] else ""
+        print(f"# total at {pct:g} %: geoanim {t[0]} keys {t[1]} B, slerp {t[2]} keys {t[3]} B{g}{p}")
 
 
 if __name__ == "__main__":

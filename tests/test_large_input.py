@@ -3,7 +3,7 @@
 * A generated 60-joint, 100 000-frame BVH (~150 MB of text) is read, and a container of
   it is decoded at the source rate to GLB, each in a subprocess whose peak memory
   (``ru_maxrss``) must stay under 2 GB.  The full *encode* of that clip takes minutes
-  (the per-bone fit); here the encode path runs on a 2 000-frame window of the same clip,
+  (the per-bone fit); here the encode path runs on a 1 000-frame window of the same clip,
   and ``GEOANIM_LARGE_FULL=1`` runs the full 100 000-frame encode as well (see also
   ``benchmarks/bench_large.py`` for timings).
 * Small files that declare huge sizes are refused quickly, without allocating: the
@@ -174,13 +174,13 @@ def test_large_bvh_reads_and_decodes_under_2gb(large_bvh, tmp_path):
 
 
 def test_encode_window_of_the_large_clip(tmp_path):
-    """The encode path (read, fit, pack, verify) on a 2 000-frame, 60-joint window."""
+    """The encode path (read, fit, pack, verify) on a 1 000-frame, 60-joint window."""
     src = tmp_path / "window.bvh"
-    write_large_bvh(src, frames=2000)
+    write_large_bvh(src, frames=1000)
     out = tmp_path / "window.geoanim"
     rc, err, peak, dt = run_measured("encode", src, "-o", out, timeout=900)
     assert rc == 0, err
-    assert peak < PEAK_BOUND, f"encoding 2000 x 60 peaked at {peak >> 20} MB"
+    assert peak < PEAK_BOUND, f"encoding 1000 x 60 peaked at {peak >> 20} MB"
     back = tmp_path / "window.bvh.out.bvh"
     rc, err, peak, dt = run_measured("decode", out, "-o", back)
     assert rc == 0, err

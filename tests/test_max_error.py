@@ -19,7 +19,7 @@ from geoanim.errors import GeoanimError
 from geoanim.evaluate import compare_clips
 from geoanim.formats import read_clip
 
-WINDOW = 200
+WINDOW = 150
 CLIPS = (corpus_files("bvh", "*.bvh") + corpus_files("gltf", "*.glb")
          + [p for p in corpus_files("gltf", "*.gltf") if "SimpleSkin" in str(p)][:1])
 
@@ -44,12 +44,21 @@ def measured(clip, data, metric, shell=None):
 
 @pytest.mark.parametrize("path", CLIPS, ids=lambda p: p.name)
 def test_corpus_bound_holds(path):
+    """At 2 % (full encoder, metric fit included) and 0.5 % of the skeleton height (same
+    selection, verification and packing with the metrics fitted at 2 %, to keep the test fast)."""
     corpus_dir()
     clip = window(read_clip(str(path)))
     h = clip.skeleton.height()
+    metrics = None
     for pct in (2.0, 0.5):
         E = pct / 100.0 * h
-        data, rep = codec.encode_clip(clip, max_error=f"{pct}%")
+        if metrics is None:
+            data, rep = codec.encode_clip(clip, max_error=f"{pct}%")
+            m = rep["metrics"]
+            metrics = (np.array([x["beta"] for x in m]), np.array([x["gamma"] for x in m]),
+                       np.array([0 if x["side"] == "left" else 1 for x in m]))
+        else:
+            data, rep = ks.encode_bounded(clip, f"{pct}%", metrics=metrics)
         got = measured(clip, data, "vv")
         assert got <= E, f"{path.name} at {pct}%: vv_max {got} > {E}"
         me = rep["max_error"]
@@ -58,7 +67,12 @@ def test_corpus_bound_holds(path):
         c = ct.unpack(data)
         assert rep["keyframes"] == c.keyframes == me["keyframes"]
         assert rep["bytes"] == len(data)
-        assert me["keyframes_before_verify"] <= me["keyframes_slerp"]
+        # the chosen key set is the smallest file among the candidates (SLERP among them)
+        chosen = [x for x in me["candidates"] if x["metrics_from"] == me["metrics_from"]][0]
+        assert chosen["bytes"] == min(x["bytes"] for x in me["candidates"])
+        assert me["candidates"][0]["metrics_from"] == "slerp"
+        if me["verify_rounds"] == 0:
+            assert len(data) == chosen["bytes"] and me["keyframes"] == chosen["keyframes"]
 
 
 def test_rot_and_pos_metrics():

@@ -404,7 +404,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
 
 
 def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
-                   interp="geodesic", progress=None, refit=False, fit=True):
+                   interp="geodesic", progress=None, refit=False, fit=True, metrics=None):
     """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E.
 
     Parameters
@@ -421,6 +421,8 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         keep whichever needs fewer keys (one more fit; rarely wins, see
         ``docs/max-error.md``).
     fit : False = plain SLERP selection and metrics (the baseline).
+    metrics : optional ``(beta (J,), gamma (J,), side (J,))`` to select with instead of
+        fitting (e.g. the metrics an earlier encode of the same clip fitted).
 
     Returns
     -------
@@ -429,8 +431,10 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         ``bytes``, ``geodesic``, ``slerp``, ``metrics``, ...) plus
         ``max_error``: ``{metric, bound, bound_rel, shell, achieved,
         achieved_rel, within_bound, selection ("per-clip"),
-        keyframes_slerp, keyframes_fitted_first, refit, verify_rounds,
-        frames_evaluated}``.  ``achieved`` is the evaluator's maximum
+        keyframes_slerp, keyframes_before_verify, metrics_from, verify_rounds,
+        frames_evaluated, candidates}`` (``candidates``: the key sets compared
+        before verification, ``{metrics_from, keyframes, bytes}``; the fewest bytes
+        wins).  ``achieved`` is the evaluator's maximum
         (:func:`geoanim.evaluate.compare_clips`) over all frames of the decoded
         container at the source rate.
     """
@@ -458,8 +462,11 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     g1 = np.ones(J)
     s1 = np.zeros(J, dtype=np.int8)
     cands = [(len(kf_s), 0, kf_s, b1, g1, s1, "slerp")]
-    refit = "none"
-    if fit and F > 2 and len(kf_s) < F:
+    if metrics is not None and F > 2 and len(kf_s) < F:
+        mb, mg, msd = _metric_arrays(J, *metrics)
+        kf_m, _ = select_keys(prob, target, mb, mg, msd)
+        cands.append((len(kf_m), 1, kf_m, mb, mg, msd, "given metrics"))
+    elif fit and F > 2 and len(kf_s) < F:
         # 2. fit on the SLERP keys, 3. select with the fitted geodesics
         fit1 = _fit(clip, kf_s, bits, interp, objective)
         tick(2, 5)
@@ -473,7 +480,10 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
             kf_2 = _remove(prob, kf_2, target, fit2.beta, fit2.gamma, fit2.side)
             cands.append((len(kf_2), 2, kf_2, fit2.beta, fit2.gamma, fit2.side, "re-fit on own keys"))
         tick(4, 5)
-    _, _, kf, b, g, s, refit = min(cands, key=lambda c: (c[0], c[1]))
+    # the candidate giving the fewest bytes (then fewest keys, then SLERP first)
+    sized = [(len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5])[1]),) + x
+             for x in cands]
+    _, _, _, kf, b, g, s, origin = min(sized, key=lambda c: (c[0], c[1], c[2]))
     k_before = len(kf)
     # 5. the guarantee: decode and measure, insert keys where the bound is violated
     kf, c, data, dec, e, vrounds = _verify(prob, clip, kf, E, bits, interp, objective, b, g, s)
@@ -489,8 +499,10 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         "achieved": achieved, "achieved_rel": achieved / h if metric != "rot" else None,
         "within_bound": bool(achieved <= E), "selection": "per-clip",
         "keyframes": int(len(kf)), "keyframes_slerp": int(len(kf_s)),
-        "keyframes_before_verify": int(k_before), "metrics_from": refit,
+        "keyframes_before_verify": int(k_before), "metrics_from": origin,
         "verify_rounds": int(vrounds), "frames_evaluated": int(prob.evaluations),
+        "candidates": [{"metrics_from": x[7], "keyframes": int(x[1]), "bytes": int(x[0])}
+                       for x in sized],
     }
     rep["seconds"] = time.perf_counter() - t0
     return data, rep
@@ -523,3 +535,116 @@ def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
         "metrics": [{"name": names[j], "beta": float(b[j]), "gamma": float(g[j]),
                      "side": _SIDES[int(s[j])]} for j in range(J)],
     }
+
+
+# ---------------------------------------------------------------------------
+# per-bone key times: measurement only (docs/max-error.md, "per clip or per bone")
+# ---------------------------------------------------------------------------
+
+def _bone_errors(prob, j, a, b, beta, gamma, side, mode, eps):
+    """Worst error per segment when only bone ``j`` is interpolated between keys a, b.
+
+    mode ``alone``: the clip's metric with every other bone at the source pose;
+    mode ``budget``: bone j's local angle (radians) divided by its budget ``eps[j]``
+    (radians per unit of the bound), compared with the bound like the clip's metric."""
+    clip = prob.clip
+    S = len(a)
+    n = np.maximum(b - a - 1, 0)
+    tot = int(n.sum())
+    if tot == 0:
+        return np.zeros(S), -np.ones(S, dtype=np.int64)
+    seg = np.repeat(np.arange(S), n)
+    start = np.cumsum(n) - n
+    f = a[seg] + (np.arange(tot) - start[seg]) + 1
+    u = (f - a[seg]) / (b - a)[seg]
+    ki = int(np.nonzero(prob.keyed == j)[0][0])
+    p, q = prob.qk[a, ki], prob.qk[b, ki]
+    q = np.where((np.sum(p * q, axis=-1) < 0)[..., None], -q, q)
+    if beta[j] == 1.0 and gamma[j] == 1.0:
+        r = qm.slerp(p[seg], q[seg], u)
+    else:
+        with np.errstate(all="ignore"):
+            v, ok = gd.log(p, q, np.full(S, beta[j]), np.full(S, gamma[j]), np.full(S, side[j]),
+                           tol=SEL_TOL)
+            v = np.where(ok[:, None], v, 0.0)
+            r = gd.sample(p[seg], v[seg], np.full(tot, beta[j]), np.full(tot, gamma[j]),
+                          np.full(tot, side[j]), u)
+        bad = ~ok[seg]
+        if bad.any():
+            r[bad] = qm.slerp(p[seg][bad], q[seg][bad], u[bad])
+    if mode == "budget":
+        e = qm.angle(clip.rotations[f, j], r) / eps[j]
+    else:
+        rot = clip.rotations[f].copy()
+        rot[:, j] = r
+        sca = None if clip.scales is None else clip.scales[f]
+        e = _errors_from(prob.src, prob.metric, f, rot, clip.translations[f], sca)
+    emax = np.full(S, -np.inf)
+    np.maximum.at(emax, seg, e)
+    hit = e >= emax[seg]
+    first = np.full(S, tot, dtype=np.int64)
+    np.minimum.at(first, seg[hit], np.nonzero(hit)[0])
+    return np.where(n > 0, emax, 0.0), np.where(n > 0, f[np.minimum(first, tot - 1)], -1)
+
+
+def chain_budget(prob) -> np.ndarray:
+    """(J,) conservative per-bone angle budgets (radians per unit of the bound) for ``vv``/``pos``:
+    a rotation error ``δ_a`` of ancestor ``a`` moves a point ``x`` by at most ``δ_a |x - p_a|``,
+    so with ``δ_a <= eps E`` for every bone the error of every point is at most
+    ``eps E Σ_a |x - p_a| <= E`` when ``eps = 1 / max_x Σ_{a ∈ chain(x)} |x - p_a|``
+    (max over frames and the metric's points).  ``rot``: ``eps = 1`` degree-to-radian."""
+    J = prob.J
+    if prob.metric == "rot":
+        return np.full(J, np.pi / 180.0)
+    par = prob.clip.skeleton.parents
+    pts = prob.src.vv if prob.metric == "vv" else prob.src.pos[:, :, None, :]   # (F, J, k, 3)
+    worst = 0.0
+    for j in range(J):
+        a, s = j, np.zeros(pts.shape[0])
+        while a >= 0:
+            s = s + np.linalg.norm(pts[:, j] - prob.src.pos[:, a][:, None, :], axis=-1).max(axis=1)
+            a = par[a]
+        worst = max(worst, float(s.max()))
+    return np.full(J, 1.0 / max(worst, 1e-12))
+
+
+def per_bone_keys(prob, target, beta=None, gamma=None, side=None, mode="alone"):
+    """(J,) key counts of a per-bone greedy selection (insertion then removal), bone by bone.
+
+    mode ``alone``: each bone must keep the clip's metric within ``target`` with every other
+    bone exact -- an optimistic estimate (errors of bones on a chain add up);
+    mode ``budget``: each bone's local angle within its :func:`chain_budget` share --
+    a conservative selection that guarantees the bound for rotations.
+    Constant tracks count 1.  Measurement only: the container stores common key times.
+    """
+    b, g, s = _metric_arrays(prob.J, beta, gamma, side)
+    eps = chain_budget(prob) if mode == "budget" else None
+    lim = target
+    out = np.ones(prob.J, dtype=np.int64)
+    F = prob.F
+    for j in prob.keyed:
+        keys = np.array([0, F - 1], dtype=np.int64)
+        a, bb = keys[:-1], keys[1:]
+        while len(a):
+            err, worst = _bone_errors(prob, j, a, bb, b, g, s, mode, eps)
+            bad = err > lim
+            if not bad.any():
+                break
+            w = worst[bad]
+            keys = np.union1d(keys, w)
+            a, bb = np.concatenate([a[bad], w]), np.concatenate([w, bb[bad]])
+        for _ in range(REMOVAL_SWEEPS):
+            moved = False
+            for parity in (1, 2):
+                i = np.arange(parity, len(keys) - 1, 2)
+                if len(i) == 0:
+                    continue
+                err, _ = _bone_errors(prob, j, keys[i - 1], keys[i + 1], b, g, s, mode, eps)
+                drop = i[err <= lim]
+                if len(drop):
+                    keys = np.delete(keys, drop)
+                    moved = True
+            if not moved:
+                break
+        out[j] = len(keys)
+    return out
