@@ -915,31 +915,13 @@ def _cont_metric(r, w, I, K, tol, max_iter):
     return u, rn
 
 
-_FIRST_ITER = 8
-_CARRY = 0.02
-_CHUNK = 1 << 30   # elementwise work in blocks that stay in cache
-
-
-def _newton_chunked(r, I, u, tol, max_iter):
-    n = u[0].shape[0]
-    if n <= _CHUNK:
-        return _newton(r, *I, u, tol, max_iter)
-    U = [np.empty(n) for _ in range(3)]
-    F = [np.empty(n) for _ in range(3)]
-    RN = np.empty(n)
-    for s in range(0, n, _CHUNK):
-        sl = slice(s, s + _CHUNK)
-        uc, fc, rc = _newton(tuple(c[sl] for c in r), *(c[sl] for c in I),
-                             [c[sl] for c in u], tol, max_iter)
-        for k in range(3):
-            U[k][sl] = uc[k]
-            F[k][sl] = fc[k]
-        RN[sl] = rc
-    return U, F, RN
-_STAGE_TOL = 1e-3
-_STAGE_ITER = 4
-_TARGET_K = (8, 32)
-_METRIC_K = (4,)
+# shooting parameters (tuned on the benchmark batch and the 170° / [0.05, 20] test set)
+_FIRST_ITER = 8        # Newton iterations before an element goes to continuation
+_CARRY = 0.02          # carry J_E over steps shorter than this fraction of |u|
+_STAGE_TOL = 1e-3      # intermediate continuation stages: residual target ...
+_STAGE_ITER = 4        # ... and iteration cap
+_TARGET_K = (8, 32)    # stage counts of the continuation in the target
+_METRIC_K = (4,)       # stage counts of the continuation in the metric
 
 
 def _series_start(w, I1, I2, I3):
@@ -991,7 +973,7 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
     w0 = _qlog(*r)
     Ebound = _energy3(w0, *I) * (1.0 + 1e-9)
     g0 = _series_start(w0, I1, I2, I3)
-    u, res, rn = _newton_chunked(r, I, g0, tol, min(max_iter, _FIRST_ITER))
+    u, res, rn = _newton(r, *I, g0, tol, min(max_iter, _FIRST_ITER))
     u = list(u)
     ok = rn <= tol
     E = np.where(ok, _energy3(u, *I), np.inf)
