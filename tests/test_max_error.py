@@ -100,22 +100,30 @@ def test_shell_changes_the_vv_metric():
     assert measured(clip, data, "vv", shell=0.1 * h) <= E
 
 
-def test_fitted_selection_needs_no_more_keys_than_slerp():
-    """On the sample walk: selecting with the fitted geodesics (the fit made on the SLERP
-    keys) never needs more keys than the same greedy selection with SLERP."""
+def test_fitted_selection_vs_slerp_on_the_sample_walk():
+    """The greedy selection with the fitted geodesics (fit made on the SLERP keys) needs
+    fewer keys than with SLERP at 2 % on the sample walk (37 vs 39 when written).  It is not
+    guaranteed at every bound (the fit minimises the mean hybrid error, not the maximum vv
+    error: at 0.5 % it can need one key more), hence the encoder packs both and keeps the
+    smaller file: its output is never larger than the SLERP-only encoding."""
     clip = read_clip(str(SAMPLES / "walk.bvh"))
     h = clip.skeleton.height()
     prob = ks.Problem(clip, "vv", None, 16)
-    for pct in (2.0, 0.5):
-        E = pct / 100 * h
-        k_s, _ = ks.select_keys(prob, E)
-        fit = ks._fit(clip, k_s, 16, "geodesic", "hybrid")
-        assert np.any(fit.beta != 1.0)             # the fit does choose non-SLERP metrics
-        k_g, _ = ks.select_keys(prob, E, fit.beta, fit.gamma, fit.side)
-        assert len(k_g) <= len(k_s), (pct, len(k_g), len(k_s))
-        # and the selection's own claim holds segment by segment
-        err, _ = prob.segment_errors(k_g[:-1], k_g[1:], fit.beta, fit.gamma, fit.side)
-        assert err.max() <= E
+    E = 0.02 * h
+    k_s, _ = ks.select_keys(prob, E)
+    fit = ks._fit(clip, k_s, 16, "geodesic", "hybrid")
+    assert np.any(fit.beta != 1.0)                 # the fit does choose non-SLERP metrics
+    k_g, _ = ks.select_keys(prob, E, fit.beta, fit.gamma, fit.side)
+    assert len(k_g) < len(k_s), (len(k_g), len(k_s))
+    # the selection's own claim holds segment by segment
+    err, _ = prob.segment_errors(k_g[:-1], k_g[1:], fit.beta, fit.gamma, fit.side)
+    assert err.max() <= E
+    short = window(clip, 120)
+    for pct in ("2%", "0.5%"):
+        d_g, r_g = ks.encode_bounded(short, pct)
+        d_s, r_s = ks.encode_bounded(short, pct, fit=False)
+        assert len(d_g) <= len(d_s)
+        assert r_s["max_error"]["metrics_from"] == "slerp"
 
 
 def _piecewise_slerp_clip(breaks, F=97):

@@ -430,3 +430,43 @@ def test_every_single_byte_flip_and_truncation_of_the_seed_container():
         assert outcome(codec.decode_bytes, bytes(bad), "flip.geoanim") == "refused", i
     for n in range(len(seed)):
         assert outcome(codec.decode_bytes, seed[:n], "cut.geoanim") == "refused", n
+
+
+# ---------------------------------------------------------------------------
+# the same through the CLI (in-process): one error line, exit 2, nothing written
+# ---------------------------------------------------------------------------
+
+@settings(max_examples=80, **dict(SETTINGS, suppress_health_check=SETTINGS["suppress_health_check"]
+                                   + [HealthCheck.function_scoped_fixture]))
+@given(data=st.data())
+def test_mutated_inputs_through_the_cli(data, tmp_path, capsys):
+    from geoanim.cli import main
+    kind = data.draw(st.sampled_from(["bvh", "glb", "gltf", "geoanim"]))
+    seed = seeds()[kind]
+    if kind == "geoanim":
+        bad = _rebuild(data.draw(payload_edit(ct.peek(seed)[2])))
+    elif kind == "glb":
+        bad = data.draw(byte_edit(seed))
+    else:
+        bad = data.draw(text_mutations(seed))
+    src = tmp_path / f"in.{kind}"
+    src.write_bytes(bad)
+    out = tmp_path / "out.glb"
+    capsys.readouterr()
+    t0 = time.perf_counter()
+    rc = main(["-q", "decode", str(src), "-o", str(out)])
+    assert time.perf_counter() - t0 < TIME_BOUND
+    _, err = capsys.readouterr()
+    if rc == 0:
+        assert out.is_file() and err == ""
+        check_clip(read_clip(str(out)))
+        out.unlink()
+    else:
+        assert rc == 2, err
+        lines = err.splitlines()
+        # the file the problem is in: the input, or the output it cannot be written as
+        assert len(lines) == 1 and lines[0].startswith((f"geoanim: error: {src}: ",
+                                                        f"geoanim: error: {out}: ")), err
+        assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [src.name]  # no temporary file
+    src.unlink()

@@ -802,7 +802,7 @@ def _step_matrix(u, I, q, JE_old=None, have_old=None, sy=None):
     return K, JE
 
 
-def _newton(r, I1, I2, I3, u, tol, max_iter):
+def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
     """Damped Newton on F(u) = Log(exp_id(u)⁻¹ r) = 0.
 
     With ξ = q⁻¹ dq the body-frame derivative of the end point,
@@ -816,13 +816,23 @@ def _newton(r, I1, I2, I3, u, tol, max_iter):
     I = (I1, I2, I3)
     n = u[0].shape[0]
     u = [c.copy() for c in u]
-    res, q = _eval(u, I, r)
+    if state is None:
+        res, q = _eval(u, I, r)
+        JEall = [np.zeros(n) for _ in range(9)]
+        have = np.zeros(n, dtype=bool)        # J_E of an earlier iterate stored
+        SY = [np.zeros(n) for _ in range(6)]  # last step s and end-point change y
+    else:
+        # same u and metric as the end of a previous solve (continuation in the
+        # target): its end point and Jacobian state carry over, only r changed
+        q, JEall, have, SY = state
+        q = tuple(c.copy() for c in q)
+        JEall = [c.copy() for c in JEall]
+        have = have.copy()
+        SY = [c.copy() for c in SY]
+        res = _qlog(*_qmul(_qconj(q), r))
     res = list(res)
     q = list(q)
     rn = _norm3(res)
-    JEall = [np.zeros(n) for _ in range(9)]
-    have = np.zeros(n, dtype=bool)        # J_E of an earlier iterate stored
-    SY = [np.zeros(n) for _ in range(6)]  # last step s and end-point change y
     act = np.nonzero(rn > tol)[0]
     for _it in range(max_iter):
         if act.size == 0:
@@ -866,6 +876,31 @@ def _newton(r, I1, I2, I3, u, tol, max_iter):
                 break
             first[pend] = False
             lam[pend] *= 0.25
+            nrest = 5 - _ls
+            if 0 < nrest and pend.size * nrest <= _LS_FUSE:
+                # few left: all remaining step lengths in one exp call (the
+                # per-call overhead dominates); the first that decreases |F|
+                # wins, exactly as the sequential search would choose
+                m_ = pend.size
+                lk = np.concatenate([lam[pend] * 0.25 ** i for i in range(nrest)])
+                cand = [np.tile(ua[k][pend], nrest) + lk * np.tile(d[k][pend], nrest)
+                        for k in range(3)]
+                fc, qc = _eval(cand, tuple(np.tile(c[pend], nrest) for c in Ia),
+                               tuple(np.tile(c[pend], nrest) for c in ra))
+                rc = _norm3(fc)
+                goodm = ((rc < np.tile(rn0[pend], nrest)) & np.isfinite(rc)).reshape(nrest, m_)
+                anyg = goodm.any(axis=0)
+                sel = np.argmax(goodm, axis=0) * m_ + np.arange(m_)
+                sel = sel[anyg]
+                gp = pend[anyg]
+                for k in range(3):
+                    newu[k][gp] = cand[k][sel]
+                    newf[k][gp] = fc[k][sel]
+                for k in range(4):
+                    newq[k][gp] = qc[k][sel]
+                newrn[gp] = rc[sel]
+                moved[gp] = True
+                break
         yv = _qlog(*_qmul(_qconj(_sub(q, a)), newq))
         for k in range(3):
             SY[k][a] = newu[k] - ua[k]
@@ -881,6 +916,8 @@ def _newton(r, I1, I2, I3, u, tol, max_iter):
         have[a] = moved & (_norm3(tuple(c[a] for c in SY[:3]))
                            <= _CARRY * np.maximum(_norm3(newu), 0.1))
         act = a[(moved | retry) & (newrn > tol)]
+    if want_state:
+        return u, res, rn, (q, JEall, have, SY)
     return u, res, rn
 
 
@@ -895,11 +932,12 @@ def _energy3(u, I1, I2, I3):
 def _cont_target(r, w, I, u_start, K, tol, max_iter):
     """Continuation in the target: solve exp_id(u) = Exp(s w), s = 1/K, ..., 1."""
     u = u_start
+    st = None
     for k in range(1, K + 1):
         s = k / K
         rs = r if k == K else _qexp(s * w[0], s * w[1], s * w[2])
-        u, res, rn = _newton(rs, *I, u, tol if k == K else _STAGE_TOL,
-                             max_iter if k == K else _STAGE_ITER)
+        u, res, rn, st = _newton(rs, *I, u, tol if k == K else _STAGE_TOL,
+                                 max_iter if k == K else _STAGE_ITER, st, True)
     return u, rn
 
 
@@ -918,6 +956,7 @@ def _cont_metric(r, w, I, K, tol, max_iter):
 # shooting parameters (tuned on the benchmark batch and the 170° / [0.05, 20] test set)
 _FIRST_ITER = 8        # Newton iterations before an element goes to continuation
 _CARRY = 0.02          # carry J_E over steps shorter than this fraction of |u|
+_LS_FUSE = 4096       # line search: fuse the remaining step lengths below this many evaluations
 _STAGE_TOL = 1e-3      # intermediate continuation stages: residual target ...
 _STAGE_ITER = 4        # ... and iteration cap
 _TARGET_K = (8, 32)    # stage counts of the continuation in the target

@@ -102,9 +102,11 @@ def to_rotvec(q: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(u, axis=-1, keepdims=True)
     th = 2.0 * np.arctan2(n, w)
     small = n < 1e-8
-    # th / n  ->  2 / w  (plus O(n^2)) near 0
-    f = np.where(small, 2.0 / np.maximum(w, 1e-300) * (1.0 - n * n / (3.0 * w * w)),
-                 th / np.where(small, 1.0, n))
+    # th / n  ->  2 / w  (1 - n^2 / (3 w^2)) near 0 (w > 0.99 there)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        ws = np.where(small, w, 1.0)
+        f = np.where(small, 2.0 / ws * (1.0 - n * n / (3.0 * ws * ws)),
+                     th / np.where(small, 1.0, n))
     return f * u
 
 
