@@ -323,3 +323,22 @@ def test_pack_refuses_bad_contents():
     c.beta = c.beta * 0
     with pytest.raises(GeoanimError, match="metric"):
         ct.pack(c)
+
+
+def test_mutated_payloads_with_valid_checksums_raise_only_format_errors():
+    """Random byte changes inside the payload, with the checksum recomputed (so the
+    parser itself is exercised): unpack succeeds or raises GeoanimError, nothing else."""
+    rng = np.random.default_rng(0)
+    base = ct.peek(ct.pack(_contents(K=4, J=3, compression="none")))[2]
+    refused = 0
+    for _ in range(3000):
+        p = bytearray(base)
+        for _ in range(rng.integers(1, 4)):
+            p[rng.integers(0, len(p))] = rng.integers(0, 256)
+        if rng.random() < 0.1:
+            p = p[:rng.integers(0, len(p))]
+        try:
+            ct.unpack(_rebuild(bytes(p)))
+        except GeoanimError:
+            refused += 1
+    assert refused > 1000

@@ -367,3 +367,87 @@ def test_prepared_geodesics_match_sample():
         geo.sample(tt, index=idx + n)
     with pytest.raises(GeoanimError):
         geo.sample(np.zeros(7))
+
+
+# ---------------------------------------------------------------------------
+# speed paths (benchmarks/bench_geodesic.py): each agrees with the plain path
+# ---------------------------------------------------------------------------
+
+def test_fused_line_search_matches_sequential(monkeypatch):
+    # the line search evaluates the remaining step lengths in one exp call when
+    # few elements are left; it must choose exactly what the sequential one does
+    rng = np.random.default_rng(21)
+    p, q, b, g, s = _pairs(rng, 600, np.radians(120), 0.05, 20)
+    v1, ok1 = G.log(p, q, b, g, s)
+    monkeypatch.setattr(G, "_LS_FUSE", 0)
+    v2, ok2 = G.log(p, q, b, g, s)
+    assert ok1.mean() > 0.99
+    assert (ok1 == ok2).all()
+    assert v1.tobytes() == v2.tobytes()
+
+
+def test_series_start_newton_inverts_series_and_falls_back():
+    rng = np.random.default_rng(22)
+    n = 4000
+    w = tuple(rand_rotvec(rng, n, 0.8).T.copy())
+    I = (np.ones(n), loguniform(rng, 0.1, 10, n), loguniform(rng, 0.1, 10, n))
+    u, used = G._series_start(w, *I, want_mask=True)
+    assert 0 < used.sum() < n
+    c = G._series_corr(u, *I)
+    res = np.sqrt(sum((u[k] + c[k] - w[k]) ** 2 for k in range(3)))
+    wn = np.sqrt(sum(x * x for x in w))
+    assert (res[used] <= 1e-8 * wn[used]).all()
+    # the start is a better guess than Log r where used: smaller exact residual
+    r = G._qexp(*w)
+    f_u = G._qlog(*G._qmul(G._qconj(G._exp_id(*u, *I)), r))
+    f_w = G._qlog(*G._qmul(G._qconj(G._exp_id(*w, *I)), r))
+    nu_ = np.sqrt(sum(x * x for x in f_u))[used]
+    nw_ = np.sqrt(sum(x * x for x in f_w))[used]
+    assert np.median(nu_ / nw_) < 0.5
+    # log results: the lowest-energy solution is not worse than from Log r alone
+    p = rand_quat(rng, 3000)
+    q = Q.mul(p, Q.from_rotvec(rand_rotvec(rng, 3000, 1.2)))
+    b, g = loguniform(rng, 0.1, 10, 3000), loguniform(rng, 0.1, 10, 3000)
+    v, ok = G.log(p, q, b, g, "left")
+    assert ok.all()
+    assert Q.angle(G.exp(p, v, b, g, "left"), q).max() < 1e-10
+
+
+def test_sncndn_fixed_duplications_match_ellipj():
+    from scipy import special
+    rng = np.random.default_rng(23)
+    x = rng.uniform(-2.5, 2.5, 50_000)
+    x[:2000] *= 1e-7
+    m = rng.uniform(0, 1, x.size)
+    m[:1000] = 1 - 1e-12
+    m[1000:1500] = 0.0
+    s, c, d = G._sncndn(x, m)
+    S, C, D, _ = special.ellipj(x, m)
+    assert max(np.abs(s - S).max(), np.abs(c - C).max(), np.abs(d - D).max()) < 5e-14
+    # elementwise: a sub-block gives the same bits
+    s2, c2, d2 = G._sncndn(x[::13], m[::13])
+    assert s2.tobytes() == s[::13].tobytes() and d2.tobytes() == d[::13].tobytes()
+    # out-of-range arguments take per-element duplication counts
+    xl = np.array([0.01, 1.0, 5.0, -7.0])
+    ml = np.array([0.3, 0.9, 0.5, 0.1])
+    sl, cl, dl = G._sncndn(xl, ml)
+    Sl, Cl, Dl, _ = special.ellipj(xl, ml)
+    assert np.abs(sl - Sl).max() < 1e-12 and np.abs(dl - Dl).max() < 1e-12
+
+
+def test_exp_mixed_sides_one_pass_composition():
+    rng = np.random.default_rng(24)
+    n = 2000
+    p = rand_quat(rng, n)
+    v = rand_rotvec(rng, n, 2.5)
+    b, g = loguniform(rng, 0.1, 10, n), loguniform(rng, 0.1, 10, n)
+    s = rng.integers(0, 2, n)
+    got = G.exp(p, v, b, g, s)
+    for side in (0, 1):
+        j = s == side
+        e = G._exp_id(*(((-1.0) ** side) * v[j]).T.copy(), np.ones(j.sum()), b[j], g[j])
+        e = np.stack(e, axis=-1)
+        ref = Q.mul(p[j], e) if side == 0 else Q.mul(Q.conj(e), p[j])
+        assert Q.angle(got[j], ref).max() < 1e-14
+    t = rng.uniform(-1, 2, n)
+    assert G.sample(p, v, b, g, s, t).tobytes() == G.exp(p, v * t[:, None], b, g, s).tobytes()

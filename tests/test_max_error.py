@@ -101,23 +101,24 @@ def test_shell_changes_the_vv_metric():
 
 
 def test_fitted_selection_vs_slerp_on_the_sample_walk():
-    """The greedy selection with the fitted geodesics (fit made on the SLERP keys) needs
-    fewer keys than with SLERP at 2 % on the sample walk (37 vs 39 when written).  It is not
-    guaranteed at every bound (the fit minimises the mean hybrid error, not the maximum vv
-    error: at 0.5 % it can need one key more), hence the encoder packs both and keeps the
-    smaller file: its output is never larger than the SLERP-only encoding."""
+    """On the sample walk, the selection with the fitted geodesics (fit made on the SLERP
+    keys) needs no more keys than the same selection with SLERP, at 2 % and 0.5 %.  This is
+    not a theorem (the fit minimises the mean hybrid error, not the maximum vv error; with the
+    insertion-only selection it once needed one key more), hence the encoder packs both and
+    keeps the smaller file: its output is never larger than the SLERP-only encoding."""
     clip = read_clip(str(SAMPLES / "walk.bvh"))
     h = clip.skeleton.height()
     prob = ks.Problem(clip, "vv", None, 16)
-    E = 0.02 * h
-    k_s, _ = ks.select_keys(prob, E)
-    fit = ks._fit(clip, k_s, 16, "geodesic", "hybrid")
-    assert np.any(fit.beta != 1.0)                 # the fit does choose non-SLERP metrics
-    k_g, _ = ks.select_keys(prob, E, fit.beta, fit.gamma, fit.side)
-    assert len(k_g) < len(k_s), (len(k_g), len(k_s))
-    # the selection's own claim holds segment by segment
-    err, _ = prob.segment_errors(k_g[:-1], k_g[1:], fit.beta, fit.gamma, fit.side)
-    assert err.max() <= E
+    for pct in (2.0, 0.5):
+        E = pct / 100 * h
+        k_s, _ = ks.select_keys(prob, E)
+        fit = ks._fit(clip, k_s, 16, "geodesic", "hybrid")
+        assert np.any(fit.beta != 1.0)             # the fit does choose non-SLERP metrics
+        k_g, _ = ks.select_keys(prob, E, fit.beta, fit.gamma, fit.side)
+        assert len(k_g) <= len(k_s), (pct, len(k_g), len(k_s))
+        # the selection's own claim holds segment by segment
+        err, _ = prob.segment_errors(k_g[:-1], k_g[1:], fit.beta, fit.gamma, fit.side)
+        assert err.max() <= E
     short = window(clip, 120)
     for pct in ("2%", "0.5%"):
         d_g, r_g = ks.encode_bounded(short, pct)
@@ -144,6 +145,21 @@ def _piecewise_slerp_clip(breaks, F=97):
     return Clip(skeleton=sk, fps=30.0, rotations=rots, translations=tr, name="pw")
 
 
+def test_reach_and_insertion_both_respect_the_target():
+    clip = window(read_clip(str(SAMPLES / "walk.bvh")), 150)
+    prob = ks.Problem(clip, "pos", None, 16)
+    E = 0.004 * clip.skeleton.height()
+    keys, info = ks.select_keys(prob, E)
+    assert info["method"] in ("reach", "insertion")
+    assert len(keys) == min(info["keys_reach"], info["keys_insertion"])
+    one = np.ones(clip.joints)
+    kr = ks._reach(prob, E, one, one, np.zeros(clip.joints, dtype=np.int8))
+    for k in (keys, kr):
+        assert k[0] == 0 and k[-1] == clip.frames - 1 and np.all(np.diff(k) > 0)
+        err, _ = prob.segment_errors(k[:-1], k[1:], one, one, np.zeros(clip.joints, dtype=np.int8))
+        assert err.max() <= E
+
+
 def test_piecewise_slerp_motion_needs_only_its_breakpoints():
     breaks = [0, 20, 55, 96]
     clip = _piecewise_slerp_clip(breaks)
@@ -151,6 +167,19 @@ def test_piecewise_slerp_motion_needs_only_its_breakpoints():
     keys = ct.unpack(data).key_frames
     assert set(breaks) <= set(keys.tolist()) and len(keys) <= len(breaks) + 1, keys
     assert measured(clip, data, "vv") <= 1e-3
+
+
+def test_verification_loop_restores_the_bound(monkeypatch):
+    """With the selection aiming at 3 E, only the decode-and-measure loop can bring the
+    error back under E: it must insert keys and end within the bound."""
+    clip = window(read_clip(str(SAMPLES / "walk.bvh")), 120)
+    E = 0.005 * clip.skeleton.height()
+    monkeypatch.setattr(ks, "SELECTION_MARGIN", 3.0)
+    data, rep = ks.encode_bounded(clip, E, fit=False)
+    me = rep["max_error"]
+    assert me["verify_rounds"] > 0
+    assert me["keyframes"] > me["keyframes_before_verify"]
+    assert measured(clip, data, "vv") <= E
 
 
 def test_cli_max_error_json_and_summary(tmp_path):

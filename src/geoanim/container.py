@@ -649,7 +649,8 @@ def unpack(data: bytes, path: str | None = None) -> Contents:
     or any inconsistent field.  Unknown optional sections are skipped.
     """
     try:
-        return _unpack(data)
+        with np.errstate(all="ignore"):      # absurd stored numbers are refused, not warned about
+            return _unpack(data)
     except GeoanimError as e:
         raise e.with_path(path) if path else e
 
@@ -856,6 +857,8 @@ def _read_vecs(body: bytes, J: int, K: int, tbits: int, what: str):
             comps = [_undelta(n, tb, T, K) for n in comps]
         n = np.stack([c.reshape(T, K) for c in comps], axis=-1)              # (T, K, 3)
         v = _dequantize_range(n, lo[:, None, :], hi[:, None, :], tb)
+        if not np.all(np.isfinite(v)):
+            raise FormatError(f"{what}: track range too large")
         out[:, ~const] = v.transpose(1, 0, 2)
     r.done()
     return out, const

@@ -115,7 +115,9 @@ def _metric(beta, gamma):
 
 def _unit(q, name):
     q = _float_array(q, name, 4)
-    n = np.sqrt(np.sum(q * q, axis=-1))
+    # ((w² + x²) + y²) + z², the order of sum(axis=-1), ~3x faster than it
+    n = np.sqrt(q[..., 0] * q[..., 0] + q[..., 1] * q[..., 1] + q[..., 2] * q[..., 2]
+                + q[..., 3] * q[..., 3])
     if np.any(np.abs(n - 1.0) > 1e-6):
         raise GeoanimError(f"{name} must be unit quaternions (|q| = 1 within 1e-6)")
     return q / n[..., None]
@@ -262,10 +264,20 @@ def _sncndn(x, m):
     """sn, cn, dn(x | m) for |x| <= 2.5: Maclaurin series (to x^9) at x / 2^k,
     |x / 2^k| <= 0.05, then k duplications (1 - m sn⁴ = cn² + sn² dn²).  Agrees
     with scipy.special.ellipj to ~2e-14 and is ~1.6x faster on short arguments."""
-    ax = np.abs(x)
-    k = np.maximum(np.ceil(np.log2(np.maximum(ax, 1e-300) / 0.05)), 0.0)
-    kmax = int(k.max()) if k.size else 0
-    y = x * np.exp2(-k)
+    # The callers pass |x| <= 2.5: then a fixed 6 duplications for every element
+    # (|x / 64| <= 0.04, where the series is exact to rounding; each duplication
+    # keeps the relative error at rounding level) - no per-element masks, and
+    # each element's result independent of the rest of the block.  Larger
+    # arguments (not produced by the callers) take per-element counts.
+    if x.size == 0 or float(np.abs(x).max()) <= 3.2:
+        kmax = 6
+        k = None
+        y = x * (1.0 / 64.0)
+    else:
+        ax = np.abs(x)
+        k = np.maximum(np.ceil(np.log2(np.maximum(ax, 1e-300) / 0.05)), 0.0)
+        kmax = int(k.max())
+        y = x * np.exp2(-k)
     y2 = y * y
     m2 = m * m
     m3 = m2 * m
@@ -282,7 +294,7 @@ def _sncndn(x, m):
         s_n = 2.0 * s * c * d * den
         c_n = (c * c - s2 * (d * d)) * den
         d_n = (d * d - m * s2 * (c * c)) * den
-        if it >= k.min():
+        if k is not None and it >= k.min():
             more = it < k
             s = np.where(more, s_n, s)
             c = np.where(more, c_n, c)
@@ -321,14 +333,12 @@ def _ell_setup(ux, uy, uz, I1, I2, I3):
     h1 = ~h0 & (I2 >= I3)
     l0 = (I1 < I2) & (I1 < I3)
     l1 = ~l0 & (I2 < I3)
-    i_hi = np.where(h0, 0, np.where(h1, 1, 2))
-    i_lo = np.where(l0, 0, np.where(l1, 1, 2))
+    # index masks (booleans, not int index arrays: cheaper): hi, lo, mid axis
     Ilo = _sel(l0, l1, I1, I2, I3)
     Ihi = _sel(h0, h1, I1, I2, I3)
     Ib = I1 + I2 + I3 - Ilo - Ihi
-    ib = 3 - i_lo - i_hi
-    b0 = ib == 0
-    b1 = ib == 1
+    b0 = ~(h0 | l0)                  # hi and lo are always different axes
+    b1 = ~(h1 | l1)
     Wlo = _sel(l0, l1, ux, uy, uz)
     Whi = _sel(h0, h1, ux, uy, uz)
     Wb = _sel(b0, b1, ux, uy, uz)
@@ -340,8 +350,6 @@ def _ell_setup(ux, uy, uz, I1, I2, I3):
     Db = Tlo * (Ilo - Ib) + Thi * (Ihi - Ib)      # M² - 2E I_mid
     high = Db >= 0
     # regime axis c (M precesses about it), other extreme a, middle b
-    ia = np.where(high, i_lo, i_hi)
-    ic = np.where(high, i_hi, i_lo)
     Ia = np.where(high, Ilo, Ihi)
     Ic = np.where(high, Ihi, Ilo)
     Wa = np.where(high, Wlo, Whi)
@@ -362,7 +370,13 @@ def _ell_setup(ux, uy, uz, I1, I2, I3):
     ms = np.where(ident, 0.5, m)
     m1s = np.where(ident, 0.5, m1)
     s = np.where(Wc < 0, -1.0, 1.0)
-    chi = np.where((ib - ia) % 3 == 1, 1.0, -1.0)
+    a0 = np.where(high, l0, h0)
+    a1 = np.where(high, l1, h1)
+    c0 = np.where(high, h0, l0)
+    c1 = np.where(high, h1, l1)
+    b2 = ~(b0 | b1)
+    # (ib - ia) mod 3 == 1: (a, b) in {(0, 1), (1, 2), (2, 0)}
+    chi = np.where((a0 & b1) | (a1 & b2) | (b0 & ~(a0 | a1)), 1.0, -1.0)
     sgn = np.where(Ic > Ib, chi, -chi) * s
     IaIbIc = Ia * Ib * Ic
     nu = sgn * np.sqrt(dcb * Da / IaIbIc)
@@ -385,8 +399,6 @@ def _ell_setup(ux, uy, uz, I1, I2, I3):
     kap = np.minimum(Ic * Ac / Gs, 1.0)
     d = np.arccosh(1.0 / np.sqrt(np.maximum(ms, 1e-300)))
     iG = 1.0 / Gs
-    a0, a1 = ia == 0, ia == 1
-    c0, c1 = ic == 0, ic == 1
     ex = np.where(c0, s, 0.0)
     ey = np.where(c1, s, 0.0)
     ez = np.where(c0 | c1, 0.0, s)
@@ -712,7 +724,29 @@ def _mat3(A, B):
                  for i in range(3) for j in range(3))
 
 
-def _step_matrix(u, I, q, JE_old=None, have_old=None, sy=None):
+def _fd_dir(u, I):
+    """Unit direction e3 ∝ u × I⁻¹((I u) × u) of the forward-difference column,
+    its step h and the mask where it is used (the expressions of
+    :func:`_step_matrix`, so that an end point evaluated ahead has the same bits)."""
+    I1, I2, I3 = I
+    ux, uy, uz = u
+    mx, my, mz = I1 * ux, I2 * uy, I3 * uz
+    d2 = ((my * uz - mz * uy) / I1, (mz * ux - mx * uz) / I2, (mx * uy - my * ux) / I3)
+    d3 = (uy * d2[2] - uz * d2[1], uz * d2[0] - ux * d2[2], ux * d2[1] - uy * d2[0])
+    nu_ = _norm3(u)
+    n2 = _norm3(d2)
+    n3 = _norm3(d3)
+    good = (n3 > 1e-3 * nu_ * n2) & (nu_ > 1e-6)
+    hs = 1e-7 * np.maximum(1.0, nu_)
+    n3s = np.where(good, n3, 1.0)
+    return tuple(d3[k] / n3s for k in range(3)), hs, good
+
+
+_SPEC_MAX = 2048     # line search: evaluate the next Jacobian's end point ahead below this batch size ...
+_SPEC_RN = 1e-7      # ... for elements whose residual is above this (else they converge)
+
+
+def _step_matrix(u, I, q, JE_old=None, have_old=None, sy=None, pre=None):
     """Newton step matrix K (d = K F, u_new = u + d) and the Jacobian J_E of
     u -> end point (body frame), both as row-major 9-tuples.
 
@@ -772,8 +806,21 @@ def _step_matrix(u, I, q, JE_old=None, have_old=None, sy=None):
         if f.size:
             jf = j[f]
             h = hs[jf]
-            up = tuple(u[k][jf] + h * e3[k][f] for k in range(3))
-            qp = _exp_id(*up, *_sub(I, jf))
+            if pre is not None and pre[1][jf].any():
+                # end points exp(u + h e3) computed ahead by the line search
+                # (same u, same expressions: the same bits)
+                hp = pre[1][jf]
+                qp = [c[jf].copy() for c in pre[0]]
+                nf = np.nonzero(~hp)[0]
+                if nf.size:
+                    jn = jf[nf]
+                    up = tuple(u[k][jn] + h[nf] * e3[k][f[nf]] for k in range(3))
+                    qn = _exp_id(*up, *_sub(I, jn))
+                    for k in range(4):
+                        qp[k][nf] = qn[k]
+            else:
+                up = tuple(u[k][jf] + h * e3[k][f] for k in range(3))
+                qp = _exp_id(*up, *_sub(I, jf))
             xf = _qlog(*_qmul(_sub(qc, jf), qp))
             for k in range(3):
                 x3[k][f] = xf[k] / h
@@ -833,6 +880,8 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
     res = list(res)
     q = list(q)
     rn = _norm3(res)
+    PQ = None                             # end points exp(u + h e3) evaluated ahead ...
+    pre_ok = np.zeros(n, dtype=bool)      # ... valid for the current u
     act = np.nonzero(rn > tol)[0]
     for _it in range(max_iter):
         if act.size == 0:
@@ -843,7 +892,9 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
         ra = _sub(r, a)
         f0 = _sub(res, a)
         rn0 = rn[a]
-        K, JEa = _step_matrix(ua, Ia, _sub(q, a), _sub(JEall, a), have[a], _sub(SY, a))
+        K, JEa = _step_matrix(ua, Ia, _sub(q, a), _sub(JEall, a), have[a], _sub(SY, a),
+                              None if PQ is None else (_sub(PQ, a), pre_ok[a]))
+        pre_ok[a] = False
         for k in range(9):
             JEall[k][a] = JEa[k]
         d = tuple(K[3 * i] * f0[0] + K[3 * i + 1] * f0[1] + K[3 * i + 2] * f0[2] for i in range(3))
@@ -858,12 +909,39 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
         newrn = rn0.copy()
         moved = np.zeros(a.size, dtype=bool)
         first = np.ones(a.size, dtype=bool)
+        spec = None
         for _ls in range(6):
             cand = [ua[k][pend] + lam[pend] * d[k][pend] for k in range(3)]
-            fc, qc = _eval(cand, _sub(Ia, pend), _sub(ra, pend))
+            if _ls == 0 and a.size <= _SPEC_MAX:
+                # small batch (per-call overhead dominates): evaluate ahead, in
+                # the same exp call, the forward-difference end point that the
+                # next iteration's Jacobian needs at the full step
+                e3c, hc, gc = _fd_dir(cand, Ia)
+                long_ = (_norm3(tuple(cand[k] - ua[k] for k in range(3)))
+                         > _CARRY * np.maximum(_norm3(cand), 0.1))
+                spec = np.nonzero(gc & long_ & (rn0 > _SPEC_RN))[0]
+                m_ = a.size
+                allu = [np.concatenate((cand[k], cand[k][spec] + hc[spec] * e3c[k][spec]))
+                        for k in range(3)]
+                Iall = tuple(np.concatenate((c, c[spec])) for c in Ia)
+                qall = _exp_id(*allu, *Iall)
+                qc = tuple(c[:m_] for c in qall)
+                qs = tuple(c[m_:] for c in qall)
+                fc = _qlog(*_qmul(_qconj(qc), ra))
+            else:
+                fc, qc = _eval(cand, _sub(Ia, pend), _sub(ra, pend))
             rc = _norm3(fc)
             good = (rc < rn0[pend]) & np.isfinite(rc)
             gp = pend[good]
+            if spec is not None and _ls == 0:
+                # keep the speculative end points of the elements that moved
+                if PQ is None:
+                    PQ = tuple(np.zeros(n) for _ in range(4))
+                acc_ = good[spec]
+                ja = a[spec[acc_]]
+                for k in range(4):
+                    PQ[k][ja] = qs[k][acc_]
+                pre_ok[ja] = True
             for k in range(3):
                 newu[k][gp] = cand[k][good]
                 newf[k][gp] = fc[k][good]
@@ -963,7 +1041,7 @@ _TARGET_K = (8, 32)    # stage counts of the continuation in the target
 _METRIC_K = (4,)       # stage counts of the continuation in the metric
 
 
-def _series_start(w, I1, I2, I3):
+def _series_start(w, I1, I2, I3, want_mask=False):
     """Start for Newton from the series Log exp_id(u) = u + Ω1/2 + Ω2/6 + u×Ω1/12 + O(u⁴)
     (Ω1 = I⁻¹((Iu)×u), Ω2 = I⁻¹((IΩ1)×u + (Iu)×Ω1)), inverted by three
     fixed-point sweeps; used where the correction is < 0.3 |w| and the sweeps
@@ -993,7 +1071,77 @@ def _series_start(w, I1, I2, I3):
     moved = _norm3(tuple(u[k] - prev[k] for k in range(3)))
     wn = _norm3(w)
     safe = (c2 <= 0.3 * wn) & (moved <= 0.1 * c2 + 1e-300)
-    return tuple(np.where(safe, u[k], w[k]) for k in range(3))
+    out = [np.where(safe, u[k], w[k]) for k in range(3)]
+    # where the sweeps do not settle (strong anisotropy: their contraction
+    # factor exceeds 1), invert the same series by Newton (cheap: no special
+    # functions); used where that converges to a small correction
+    j = np.nonzero(~safe & (wn > 0))[0]
+    if j.size:
+        wj = tuple(c[j] for c in w)
+        Ij = (I1[j], I2[j], I3[j])
+        uj = _series_newton(wj, Ij, _SERIES_NEWTON_ITER)
+        cj = _norm3(tuple(uj[k] - wj[k] for k in range(3)))
+        fj = _series_corr(uj, *Ij)
+        rj = _norm3(tuple(uj[k] + fj[k] - wj[k] for k in range(3)))
+        use = np.isfinite(rj) & (rj <= 1e-8 * wn[j]) & (cj <= _SERIES_NEWTON_MAX * wn[j])
+        ju = j[use]
+        for k in range(3):
+            out[k][ju] = uj[k][use]
+        if want_mask:
+            mask = np.zeros(wn.shape, dtype=bool)
+            mask[ju] = True
+            return tuple(out), mask
+    if want_mask:
+        return tuple(out), np.zeros(wn.shape, dtype=bool)
+    return tuple(out)
+
+
+_SERIES_NEWTON_ITER = 6     # Newton iterations inverting the series start
+_FAR = 0.3                  # (see _log_id)
+_SERIES_NEWTON_MAX = 0.5    # ... used where its correction is below this fraction of |w|
+
+
+def _series_corr(u, I1, I2, I3):
+    """Ω1/2 + Ω2/6 + u×Ω1/12 (the series of Log exp_id(u) - u to third order)."""
+    ux, uy, uz = u
+    mx, my, mz = I1 * ux, I2 * uy, I3 * uz
+    ax = (my * uz - mz * uy) / I1
+    ay = (mz * ux - mx * uz) / I2
+    az = (mx * uy - my * ux) / I3
+    nx, ny, nz = I1 * ax, I2 * ay, I3 * az
+    bx = (ny * uz - nz * uy + my * az - mz * ay) / I1
+    by = (nz * ux - nx * uz + mz * ax - mx * az) / I2
+    bz = (nx * uy - ny * ux + mx * ay - my * ax) / I3
+    cx = uy * az - uz * ay
+    cy = uz * ax - ux * az
+    cz = ux * ay - uy * ax
+    return (0.5 * ax + bx / 6.0 + cx / 12.0, 0.5 * ay + by / 6.0 + cy / 12.0,
+            0.5 * az + bz / 6.0 + cz / 12.0)
+
+
+def _series_newton(w, I, iters):
+    """Solve u + corr(u) = w by Newton from u = w (Jacobian by central differences
+    of the cubic series: exact up to rounding for its quadratic part)."""
+    u = tuple(c.copy() for c in w)
+    for _ in range(iters):
+        f = _series_corr(u, *I)
+        F = tuple(u[k] + f[k] - w[k] for k in range(3))
+        h = 1e-5 * np.maximum(_norm3(u), 1e-3)
+        cols = []
+        for c in range(3):
+            up = list(u)
+            um = list(u)
+            up[c] = u[c] + h
+            um[c] = u[c] - h
+            fp = _series_corr(up, *I)
+            fm = _series_corr(um, *I)
+            cols.append(tuple((fp[k] - fm[k]) / (2.0 * h) + (1.0 if k == c else 0.0) for k in range(3)))
+        J = (cols[0][0], cols[1][0], cols[2][0],
+             cols[0][1], cols[1][1], cols[2][1],
+             cols[0][2], cols[1][2], cols[2][2])
+        K = _inv3(J)
+        u = tuple(u[i] - (K[3 * i] * F[0] + K[3 * i + 1] * F[1] + K[3 * i + 2] * F[2]) for i in range(3))
+    return u
 
 
 def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
@@ -1011,11 +1159,30 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
     I = (I1, I2, I3)
     w0 = _qlog(*r)
     Ebound = _energy3(w0, *I) * (1.0 + 1e-9)
-    g0 = _series_start(w0, I1, I2, I3)
+    g0, gn = _series_start(w0, I1, I2, I3, want_mask=True)
     u, res, rn = _newton(r, *I, g0, tol, min(max_iter, _FIRST_ITER))
     u = list(u)
     ok = rn <= tol
     E = np.where(ok, _energy3(u, *I), np.inf)
+    # starts from the series inverted by Newton (strong anisotropy) that failed
+    # or ended far from where they started: also Newton from Log r (the start
+    # the sweeps fall back to), the least energy wins
+    far = gn & (~ok | (_norm3(tuple(u[k] - g0[k] for k in range(3))) > _FAR * _norm3(w0)))
+    j = np.nonzero(far)[0]
+    suspect = np.zeros(far.shape, dtype=bool)
+    if j.size:
+        uc, resc, rnc = _newton(_sub(r, j), *_sub(I, j), _sub(w0, j), tol, min(max_iter, _FIRST_ITER))
+        okc = rnc <= tol
+        Ec = np.where(okc, _energy3(uc, *_sub(I, j)), np.inf)
+        take = (okc & (Ec < E[j] * (1.0 - 1e-9))) | (~ok[j] & ~okc & (rnc < rn[j]))
+        jj = j[take]
+        for c in range(3):
+            u[c][jj] = uc[c][take]
+        E[jj] = Ec[take]
+        rn[jj] = rnc[take]
+        ok[jj] = okc[take]
+        # where Newton from Log r fails, continuation runs as it would have
+        suspect[j[~okc]] = True
 
     def consider(j, uc, rnc):
         okc = rnc <= tol
@@ -1034,13 +1201,14 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
         ok[j[okc]] = True
 
     # 1. continuation in the target for failures and suspicious energies
-    j = np.nonzero(~ok | (E > Ebound))[0]
+    j = np.nonzero(~ok | (E > Ebound) | suspect)[0]
     for K in _TARGET_K:
         if j.size == 0:
             break
         zero = np.zeros(j.size)
         uc, rnc = _cont_target(_sub(r, j), _sub(w0, j), _sub(I, j), [zero, zero, zero], K, tol, max_iter)
         consider(j, uc, rnc)
+        suspect[:] = False
         j = np.nonzero(~ok | (E > Ebound))[0]
     # 2. continuation in the metric
     for K in _METRIC_K:
@@ -1132,12 +1300,16 @@ def exp(p, v, beta, gamma, side):
 _EXP_CHUNK = 8192   # exp works in blocks of this many elements (cache-sized)
 
 
-def _exp_flat(p, v, b, g, s, shape):
-    P = np.ascontiguousarray(_flat(p, shape, 4).T)
-    V = np.ascontiguousarray(_flat(v, shape, 3).T)
+def _exp_flat(p, v, b, g, s, shape, t=None):
+    """exp(p, v) (or exp(p, t·v) with ``t`` given) on flattened, broadcast inputs -> (n, 4)."""
+    # row-major (n, 4) / (n, 3) views (no copy when the inputs already have the
+    # full shape); the chunks read their columns with a stride
+    P = _flat(p, shape, 4)
+    V = _flat(v, shape, 3)
     B = _flat(b, shape)
     G = _flat(g, shape)
     S = _flat(s, shape)
+    T = None if t is None else _flat(t, shape)
     n = B.shape[0]
     out = np.empty((4, n))
     for a in range(0, n, _EXP_CHUNK):
@@ -1145,18 +1317,20 @@ def _exp_flat(p, v, b, g, s, shape):
         Sc = S[sl]
         sg = np.where(Sc, -1.0, 1.0)
         Bc = B[sl]
-        e = _exp_id(sg * V[0, sl], sg * V[1, sl], sg * V[2, sl], np.ones_like(Bc), Bc, G[sl])
-        pc = (P[0, sl], P[1, sl], P[2, sl], P[3, sl])
-        if not Sc.any():
-            res = _qmul(pc, e)
-        elif Sc.all():
-            res = _qmul(_qconj(e), pc)
-        else:
-            left = _qmul(pc, e)
-            right = _qmul(_qconj(e), pc)
-            res = tuple(np.where(Sc, right[k], left[k]) for k in range(4))
-        for k in range(4):
-            out[k, sl] = res[k]
+        Vc = V[sl]
+        # sg = ±1: (sg·t)·v is bitwise sg·(t·v)
+        f = sg if T is None else sg * T[sl]
+        e = _exp_id(f * Vc[:, 0], f * Vc[:, 1], f * Vc[:, 2], np.ones_like(Bc), Bc, G[sl])
+        Pc = P[sl]
+        pw, px, py, pz = Pc[:, 0], Pc[:, 1], Pc[:, 2], Pc[:, 3]
+        ew, ex, ey, ez = e
+        # left p·e, right conj(e)·p in one pass: both are
+        # (pw ew - sg pv·ev, sg pw ev + ew pv + pv × ev), sg = +1 left, -1 right
+        spw = sg * pw
+        out[0, sl] = pw * ew - sg * (px * ex + py * ey + pz * ez)
+        out[1, sl] = spw * ex + ew * px + (py * ez - pz * ey)
+        out[2, sl] = spw * ey + ew * py + (pz * ex - px * ez)
+        out[3, sl] = spw * ez + ew * pz + (px * ey - py * ex)
     return out.T
 
 
@@ -1225,7 +1399,7 @@ def sample(p, v, beta, gamma, side, t):
     v = _float_array(v, "v", 3)
     t = _float_array(t, "t")
     b, g, s, shape = _prep(p, beta, gamma, side, [v.shape[:-1], t.shape], "p, v, beta, gamma, side, t")
-    return _exp_flat(p, v * t[..., None], b, g, s, shape).reshape(shape + (4,))
+    return _exp_flat(p, v, b, g, s, shape, t).reshape(shape + (4,))
 
 
 class Geodesics:

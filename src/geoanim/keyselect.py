@@ -21,6 +21,8 @@ it, so segments are independent)
        only the split segments are re-evaluated in the next round.
     2. batched removal: keys of alternating parity (never two neighbours) whose
        merged segment stays within the target are dropped, until nothing moves.
+    3. greedy farthest reach (each key's candidate successors in one batch), then
+       the same removal; the smaller of the two key sets is kept.
     Key values are the smallest-three quantized source rotations (exactly
     what the decoder reads), so rotation quantization is accounted for.
 
@@ -349,7 +351,38 @@ def select_keys(prob: Problem, target, beta=None, gamma=None, side=None, *, star
     keys, rounds = _insert(prob, keys, target, b, g, s)
     k_ins = len(keys)
     keys = _remove(prob, keys, target, b, g, s)
-    return keys, {"rounds": rounds, "keys_after_insertion": int(k_ins)}
+    info = {"rounds": rounds, "keys_after_insertion": int(k_ins), "method": "insertion"}
+    if start is None:
+        kr = _remove(prob, _reach(prob, target, b, g, s), target, b, g, s)
+        info["keys_insertion"] = int(len(keys))
+        info["keys_reach"] = int(len(kr))
+        if len(kr) <= len(keys):
+            keys, info["method"] = kr, "reach"
+    return keys, info
+
+
+def _reach(prob, target, b, g, s):
+    """Greedy farthest reach: from each key, the next key is the farthest frame whose
+    segment stays within ``target``; all candidate ends of a key are evaluated in one batch
+    (window doubled until a candidate fails or the clip ends)."""
+    F = prob.F
+    keys = [0]
+    a, cap = 0, 8
+    while a < F - 1:
+        while True:
+            hi = min(F - 1, a + cap)
+            ends = np.arange(a + 1, hi + 1)
+            err, _ = prob.segment_errors(np.full(len(ends), a), ends, b, g, s)
+            ok = err <= target
+            if ok.all() and hi < F - 1:
+                cap *= 2
+                continue
+            break
+        nxt = int(ends[ok].max()) if ok.any() else a + 1
+        keys.append(nxt)
+        cap = max(8, 2 * (nxt - a))
+        a = nxt
+    return np.asarray(keys, dtype=np.int64)
 
 
 # ---------------------------------------------------------------------------
