@@ -61,31 +61,88 @@ def _check_metric(metric):
 # errors
 # ---------------------------------------------------------------------------
 
+ERROR_CHUNK = 4096
+"""Frames per piece of :func:`clip_errors` (memory does not grow with the clip)."""
+
+
+def _errors_chunked(src: Clip, frames, decoded) -> dict:
+    """Errors of decoded frames against ``src`` over ``frames``, ERROR_CHUNK frames at a time.
+
+    ``decoded(i0, i1)`` returns ``(rot (m, J, 4), tr (m, J, 3), sc (m, J, 3) or None)``, the
+    decoded values at ``frames[i0:i1]``.  Sums are accumulated chunk by chunk in a fixed
+    order, so the figures depend only on the values (not on how they were computed)."""
+    frames = np.asarray(frames, dtype=np.int64)
+    n = len(frames)
+    if n == 0:
+        return {"q_rot_deg": 0.0, "q_rot_deg_max": 0.0, "q_loc": 0.0, "q_loc_max": 0.0,
+                "q_loc_rel": 0.0}
+    from .kinematics import forward
+    sk = src.skeleton
+    sa = sd = 0.0
+    ma = md = -np.inf
+    count = 0
+    for i0 in range(0, n, ERROR_CHUNK):
+        i1 = min(n, i0 + ERROR_CHUNK)
+        fr = frames[i0:i1]
+        rot, tr, sc = decoded(i0, i1)
+        ang = np.degrees(qm.angle(rot, src.rotations[fr]))
+        ps, _, _ = forward(sk.parents, src.rotations[fr], src.translations[fr],
+                           None if src.scales is None else src.scales[fr])
+        pd, _, _ = forward(sk.parents, rot, tr, sc)
+        d = np.linalg.norm(pd - ps, axis=-1)
+        sa += float(np.sum(ang))
+        sd += float(np.sum(d))
+        ma = max(ma, float(ang.max()))
+        md = max(md, float(d.max()))
+        count += ang.size
+    h = sk.height()
+    return {"q_rot_deg": sa / count, "q_rot_deg_max": ma, "q_loc": sd / count, "q_loc_max": md,
+            "q_loc_rel": sd / count / h}
+
+
 def clip_errors(src: Clip, dec: Clip, frames=None) -> dict:
     """Mean errors of ``dec`` against ``src`` (same frame grid) over ``frames``.
 
     Returns ``q_rot_deg`` (mean local geodesic angle over frames and joints,
     degrees), ``q_rot_deg_max``, ``q_loc`` (mean world joint position error,
     file units), ``q_loc_max`` and ``q_loc_rel`` (``q_loc`` / skeleton height).
-    With no frames every figure is 0.
+    With no frames every figure is 0.  Computed :data:`ERROR_CHUNK` frames at a time.
     """
     if frames is None:
         frames = np.arange(src.frames)
     frames = np.asarray(frames, dtype=np.int64)
-    if len(frames) == 0:
-        return {"q_rot_deg": 0.0, "q_rot_deg_max": 0.0, "q_loc": 0.0, "q_loc_max": 0.0,
-                "q_loc_rel": 0.0}
-    from .kinematics import forward
-    ang = np.degrees(qm.angle(dec.rotations[frames], src.rotations[frames]))
-    sk = src.skeleton
-    ps, _, _ = forward(sk.parents, src.rotations[frames], src.translations[frames],
-                       None if src.scales is None else src.scales[frames])
-    pd, _, _ = forward(sk.parents, dec.rotations[frames], dec.translations[frames],
-                       None if dec.scales is None else dec.scales[frames])
-    d = np.linalg.norm(pd - ps, axis=-1)
-    h = sk.height()
-    return {"q_rot_deg": float(ang.mean()), "q_rot_deg_max": float(ang.max()),
-            "q_loc": float(d.mean()), "q_loc_max": float(d.max()), "q_loc_rel": float(d.mean() / h)}
+
+    def decoded(i0, i1):
+        fr = frames[i0:i1]
+        return (dec.rotations[fr], dec.translations[fr],
+                None if dec.scales is None else dec.scales[fr])
+    return _errors_chunked(src, frames, decoded)
+
+
+def _report_errors(clip: Clip, packed: ct.Contents, samples) -> tuple:
+    """``(geodesic, slerp)`` errors at the in-between frames from the fit's samples.
+
+    ``samples`` = ``FitResult.info["samples"]``: the rotations that
+    :func:`fit.sample_rotations` gives the decoder at the source rate (same call,
+    same arguments), so the figures equal ``clip_errors`` of ``decode_bytes``
+    without decoding (twice) again."""
+    inb = samples["frames"]
+    const = np.asarray(packed.rot_const, dtype=bool)
+    c0 = packed.rotations[0, const][None]
+    kf = packed.key_frames
+
+    def from_(q):
+        def decoded(i0, i1):
+            fr = inb[i0:i1].astype(np.float64)
+            rot = np.array(q[i0:i1])
+            rot[:, const] = c0
+            rot = qm.normalize(rot)          # as Clip() does (its sign flips change no figure)
+            tr = sample_vectors(kf, packed.translations, fr)
+            sc = sample_vectors(kf, packed.scales, fr) if packed.scales is not None else None
+            return rot, tr, sc
+        return decoded
+    return (_errors_chunked(clip, inb, from_(samples["final"])),
+            _errors_chunked(clip, inb, from_(samples["slerp"])))
 
 
 # ---------------------------------------------------------------------------
@@ -193,7 +250,9 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     c = _contents(clip, kf, bits, interp, objective)
     dec = ct.roundtrip(c)          # exactly the keys every decoder reconstructs
     fit = fit_metrics(clip, kf, dec.rotations, dec.translations, dec.scales, rot_const=c.rot_const,
-                      objective=objective, interp=interp, progress=progress)
+                      objective=objective, interp=interp, progress=progress,
+                      keep_samples=(interp == "geodesic"))
+    samples = fit.info.pop("samples", None)
     c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
     if interp == "smooth":       # issue 10: per-bone key-velocity scale (geoanim.smooth)
         from .smooth import fit_clip_scale
@@ -202,13 +261,23 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         c.beta, c.gamma, c.side, c.vscale = sc["beta"], sc["gamma"], sc["side"].astype(np.int8), sc["scale"]
         fit.beta, fit.gamma, fit.side = c.beta, c.gamma, c.side
     data = ct.pack(c)
-    # measure on the container itself, with the decoder
-    got = decode_bytes(data, "<encoded>", max_samples=1 << 62)
+    # measure on the container itself: its decoded in-betweens at the source rate
     packed = ct.unpack(data)
-    sl = decode_contents(packed, metric=(1.0, 1.0, 0), interp="geodesic", max_samples=1 << 62)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
-    eg = clip_errors(clip, got, inb)
-    es = clip_errors(clip, sl, inb)
+    if samples is not None and np.array_equal(samples["frames"], inb) \
+            and all(np.array_equal(u, v) for u, v in zip(samples["metric"],
+                                                         (packed.beta, packed.gamma, packed.side))) \
+            and np.array_equal(packed.rotations[:, ~c.rot_const], dec.rotations[:, ~c.rot_const]):
+        # the fit's validation already made the decoder's sample_rotations calls
+        eg, es = _report_errors(clip, packed, samples)
+    else:
+        got = decode_contents(packed, max_samples=1 << 62)
+        eg = clip_errors(clip, got, inb)
+        del got
+        sl = decode_contents(packed, metric=(1.0, 1.0, 0), interp="geodesic", max_samples=1 << 62)
+        es = clip_errors(clip, sl, inb)
+        del sl
+    del samples
     extra_rows = {}
     if interp != "geodesic":
         bi = decode_contents(packed, metric=(1.0, 1.0, 0), max_samples=1 << 62)

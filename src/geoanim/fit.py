@@ -498,7 +498,8 @@ def fit_clip(clip, key_indices, *, objective="hybrid", interp="geodesic", progre
 
 
 def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=None,
-                objective="hybrid", interp="geodesic", progress=None) -> FitResult:
+                objective="hybrid", interp="geodesic", progress=None,
+                keep_samples=False) -> FitResult:
     """Fit (beta, gamma, side) per bone for keys ``key_q`` of ``clip``.
 
     clip:        source clip (its frames are the targets).
@@ -509,6 +510,13 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
     rot_const:   (J,) bool, joints the decoder treats as constant (not
                  interpolated); default: exactly constant source tracks.
     objective, interp, progress: see :func:`fit_clip`.
+    keep_samples: also return, in ``info["samples"]``, the validation's
+                 decoded rotations at the in-between frames (what
+                 :func:`sample_rotations` gives the decoder at the source
+                 rate): ``frames`` (N,), ``final`` (N, J, 4) with the returned
+                 metrics and ``slerp`` (N, J, 4) with ``(1, 1, left)``; keyed
+                 joints interpolated, the others at their first key.  Lets
+                 ``encode`` report errors without decoding again.
 
     Returns a :class:`FitResult`.  Deterministic.
     """
@@ -557,8 +565,16 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
         cb, cg, cs = _candidates()
         C = len(cb)
         nm = len(mv)
-        kq = aligned[:, mv][:, :, None, :].repeat(C, axis=2).reshape(K, nm * C, 4)
-        q, ok = sampler(kf, kq, np.tile(cb, nm), np.tile(cg, nm), np.tile(cs, nm), xs)
+        # memory: the piecewise sampler needs only the keys around the search frames
+        # (same segments, same arithmetic); the candidates' copies are of those keys only
+        skf, sal = kf, aligned
+        if sampler is _geodesic_segments:
+            sx = np.searchsorted(kf, xs, side="right") - 1
+            ku = np.unique(np.concatenate([sx, sx + 1]))
+            skf, sal = kf[ku], aligned[ku]
+        Ks = len(skf)
+        kq = sal[:, mv][:, :, None, :].repeat(C, axis=2).reshape(Ks, nm * C, 4)
+        q, ok = sampler(skf, kq, np.tile(cb, nm), np.tile(cg, nm), np.tile(cs, nm), xs)
         q = q.reshape(M, nm, C, 4)
         ok = ok.reshape(nm, C)
         evaluations += nm * C
@@ -601,8 +617,8 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
             nb_ = np.clip(lb[act, None] + h[act, None] * dirs[None, :, 0], lo, hi)   # (na, nd)
             ng_ = np.clip(lg[act, None] + h[act, None] * dirs[None, :, 1], lo, hi)
             na = len(act)
-            kq = aligned[:, mv[act]][:, :, None, :].repeat(nd, axis=2).reshape(K, na * nd, 4)
-            qn, okn = sampler(kf, kq, np.exp(nb_).reshape(-1), np.exp(ng_).reshape(-1),
+            kq = sal[:, mv[act]][:, :, None, :].repeat(nd, axis=2).reshape(Ks, na * nd, 4)
+            qn, okn = sampler(skf, kq, np.exp(nb_).reshape(-1), np.exp(ng_).reshape(-1),
                               np.repeat(sd[act], nd), xs)
             qn = qn.reshape(M, na, nd, 4)
             evaluations += na * nd
@@ -639,18 +655,23 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
                     evaluations=evaluations, info=info)
     if len(inb) and K >= 2:
         # exactly the decoder's call at the source rate: keyed joints, in-between frames
+        # memory: only qf and qs span all in-between frames; translations and scales are
+        # interpolated chunk by chunk (element-wise the same values)
         xin = inb.astype(np.float64)
-        qf = aligned[0][None].repeat(len(inb), axis=0)
-        qs = qf.copy()
-        if len(keyed):
-            qf[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xin,
-                                            beta[keyed], gamma[keyed], side[keyed])
-            one = np.ones(len(keyed))
-            qs[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xin, one, one,
-                                            np.zeros(len(keyed), dtype=np.int8))
-        th = sample_vectors(kf, key_t, inb)
-        sh = sample_vectors(kf, key_s, inb) if key_s is not None else None
-        final = qs.copy()
+        one = np.ones(len(keyed))
+        zero = np.zeros(len(keyed), dtype=np.int8)
+
+        def _sampled(b_, g_, s_):
+            if len(keyed) == J:
+                return sample_rotations(interp, kf, key_q, xin, b_, g_, s_)
+            out = aligned[0][None].repeat(len(inb), axis=0)
+            if len(keyed):
+                out[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xin, b_, g_, s_)
+            return out
+
+        used = (beta.copy(), gamma.copy(), side.copy())
+        qf = _sampled(beta[keyed], gamma[keyed], side[keyed])
+        qs = _sampled(one, one, zero)
         n = len(inb)
         chunks = [np.arange(c0, min(n, c0 + VALIDATION_CHUNK)) for c0 in range(0, n, VALIDATION_CHUNK)]
         fk = _source_fk(clip, inb) if len(chunks) == 1 and objective != "rot" else None
@@ -659,9 +680,12 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
             acc = np.zeros((3, len(L), 2))
             for ci in chunks:
                 # each level's bones with their ancestors' final decisions, frame chunk by chunk
-                ev = _Evaluator(clip, inb[ci], th[ci], None if sh is None else sh[ci], objective,
-                                bones=L, fk=fk)
-                ev.update_context(above, final[ci])
+                # (qf holds the final decisions of the levels above: reverted bones are set to qs)
+                fr = inb[ci]
+                th = sample_vectors(kf, key_t, fr)
+                sh = sample_vectors(kf, key_s, fr) if key_s is not None else None
+                ev = _Evaluator(clip, fr, th, sh, objective, bones=L, fk=fk)
+                ev.update_context(above, qf[ci])
                 out = ev.score(L, np.stack([qs[ci][:, L], qf[ci][:, L]], axis=2))
                 for k in range(3):
                     acc[k] += out[k] * len(ci)
@@ -679,7 +703,17 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
             res.score_slerp[L] = s[:, 0]
             res.rot_slerp[L] = r[:, 0]
             res.pos_slerp[L] = p[:, 0]
-            final[:, L[keep]] = qf[:, L[keep]]
+            qf[:, L[~keep]] = qs[:, L[~keep]]
+        if keep_samples:
+            # the decoder's rotations at the in-between frames: final metrics, and SLERP.
+            # The log solver's iterations depend on the batch, so a bone reverted to SLERP
+            # in a batch of fitted bones may differ from qs in the last bits: the decoder's
+            # exact call is repeated then (one more pass; none when no fitted bone reverted)
+            if not all(np.array_equal(u, v) for u, v in zip(used, (beta, gamma, side))):
+                del qf
+                qf = _sampled(beta[keyed], gamma[keyed], side[keyed])
+            res.info["samples"] = {"frames": inb, "final": qf, "slerp": qs,
+                                   "metric": (beta.copy(), gamma.copy(), side.copy())}
     done = total
     tick()
     return res

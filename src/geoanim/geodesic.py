@@ -235,7 +235,8 @@ def _gl_H(x, m, kap):
 
 
 _AA_SMALL = 1e-4
-_TIERS = [(N, np.polynomial.legendre.leggauss(N)) for N in (6, 10, 20, 40)]
+_TIERS = [(N, tuple(tuple(float(v) for v in a) for a in np.polynomial.legendre.leggauss(N)))
+          for N in (6, 10, 20, 40)]
 _TRAP = [(N, np.sin(np.arange(N) * (np.pi / N)) ** 2) for N in (16, 32, 64)]
 
 
@@ -290,10 +291,13 @@ def _sncndn(x, m):
              - y2 * (64.0 + 912.0 * m + 408.0 * m2 + m3) / 40320.0)))
     for it in range(kmax):
         s2 = s * s
-        den = 1.0 / (c * c + s2 * (d * d))     # 1 - m s^4 = c² + s² d²
+        cc = c * c
+        dd = d * d
+        s2dd = s2 * dd
+        den = 1.0 / (cc + s2dd)                # 1 - m s^4 = c² + s² d²
         s_n = 2.0 * s * c * d * den
-        c_n = (c * c - s2 * (d * d)) * den
-        d_n = (d * d - m * s2 * (c * c)) * den
+        c_n = (cc - s2dd) * den
+        d_n = (dd - m * s2 * cc) * den
         if k is not None and it >= k.min():
             more = it < k
             s = np.where(more, s_n, s)
@@ -870,12 +874,13 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
         SY = [np.zeros(n) for _ in range(6)]  # last step s and end-point change y
     else:
         # same u and metric as the end of a previous solve (continuation in the
-        # target): its end point and Jacobian state carry over, only r changed
-        q, JEall, have, SY = state
-        q = tuple(c.copy() for c in q)
-        JEall = [c.copy() for c in JEall]
-        have = have.copy()
-        SY = [c.copy() for c in SY]
+        # target): its end point carries over (the same bits as re-evaluating
+        # it), only r changed.  (Carrying the Jacobian over too was tried: it
+        # changes the continuation path and lost pairs at 170°.)
+        q = tuple(c.copy() for c in state[0])
+        JEall = [np.zeros(n) for _ in range(9)]
+        have = np.zeros(n, dtype=bool)
+        SY = [np.zeros(n) for _ in range(6)]
         res = _qlog(*_qmul(_qconj(q), r))
     res = list(res)
     q = list(q)
@@ -995,7 +1000,7 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
                            <= _CARRY * np.maximum(_norm3(newu), 0.1))
         act = a[(moved | retry) & (newrn > tol)]
     if want_state:
-        return u, res, rn, (q, JEall, have, SY)
+        return u, res, rn, (q,)
     return u, res, rn
 
 
@@ -1120,28 +1125,41 @@ def _series_corr(u, I1, I2, I3):
 
 
 def _series_newton(w, I, iters):
-    """Solve u + corr(u) = w by Newton from u = w (Jacobian by central differences
-    of the cubic series: exact up to rounding for its quadratic part)."""
-    u = tuple(c.copy() for c in w)
+    """Solve u + corr(u) = w by Newton from u = w (Jacobian by forward differences
+    of the cubic series), elements leaving once |F| <= 1e-10 |w|."""
+    uf = [c.copy() for c in w]
+    wn = _norm3(w)
+    act = np.arange(w[0].shape[0])
     for _ in range(iters):
-        f = _series_corr(u, *I)
-        F = tuple(u[k] + f[k] - w[k] for k in range(3))
-        h = 1e-5 * np.maximum(_norm3(u), 1e-3)
+        # elements drop out once converged (elementwise: no batch dependence)
+        u = tuple(c[act] for c in uf)
+        Ia = tuple(c[act] for c in I)
+        f = _series_corr(u, *Ia)
+        F = tuple(u[k] + f[k] - w[k][act] for k in range(3))
+        more = ~(_norm3(F) <= 1e-10 * wn[act])      # (the series itself is far less exact)
+        if not more.all():
+            act = act[more]
+            if act.size == 0:
+                break
+            u = tuple(c[more] for c in u)
+            F = tuple(c[more] for c in F)
+            Ia = tuple(c[more] for c in Ia)
+            f = tuple(c[more] for c in f)
+        h = 1e-6 * np.maximum(_norm3(u), 1e-3)
+        ih = 1.0 / h
         cols = []
         for c in range(3):
             up = list(u)
-            um = list(u)
             up[c] = u[c] + h
-            um[c] = u[c] - h
-            fp = _series_corr(up, *I)
-            fm = _series_corr(um, *I)
-            cols.append(tuple((fp[k] - fm[k]) / (2.0 * h) + (1.0 if k == c else 0.0) for k in range(3)))
+            fp = _series_corr(up, *Ia)
+            cols.append(tuple((fp[k] - f[k]) * ih + (1.0 if k == c else 0.0) for k in range(3)))
         J = (cols[0][0], cols[1][0], cols[2][0],
              cols[0][1], cols[1][1], cols[2][1],
              cols[0][2], cols[1][2], cols[2][2])
         K = _inv3(J)
-        u = tuple(u[i] - (K[3 * i] * F[0] + K[3 * i + 1] * F[1] + K[3 * i + 2] * F[2]) for i in range(3))
-    return u
+        for i in range(3):
+            uf[i][act] = u[i] - (K[3 * i] * F[0] + K[3 * i + 1] * F[1] + K[3 * i + 2] * F[2])
+    return tuple(uf)
 
 
 def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
