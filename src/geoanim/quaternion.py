@@ -17,7 +17,6 @@ scipy's :class:`~scipy.spatial.transform.Rotation` stores ``(x, y, z, w)``;
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 __all__ = [
     "identity", "normalize", "mul", "conj", "inverse", "rotate",
@@ -131,22 +130,29 @@ def to_matrix(q: np.ndarray) -> np.ndarray:
     return m
 
 
-def from_scipy(r: Rotation) -> np.ndarray:
+def _Rotation():
+    # scipy.spatial costs ~0.2-0.4 s to import: load it only when a conversion needs it,
+    # so that decoding (which never does) starts fast.
+    from scipy.spatial.transform import Rotation
+    return Rotation
+
+
+def from_scipy(r) -> np.ndarray:
     """Quaternions ``(w, x, y, z)`` of a scipy Rotation."""
     return np.roll(r.as_quat(), 1, axis=-1)
 
 
-def to_scipy(q: np.ndarray) -> Rotation:
+def to_scipy(q: np.ndarray):
     """scipy Rotation of quaternions ``(w, x, y, z)`` (flattened to 1-D stack if batched)."""
     q = np.asarray(q, dtype=np.float64)
-    return Rotation.from_quat(np.roll(q.reshape(-1, 4) if q.ndim > 1 else q, -1, axis=-1))
+    return _Rotation().from_quat(np.roll(q.reshape(-1, 4) if q.ndim > 1 else q, -1, axis=-1))
 
 
 def from_matrix(m: np.ndarray) -> np.ndarray:
     """Unit quaternions of rotation matrices ``(..., 3, 3)``."""
     m = np.asarray(m, dtype=np.float64)
     shape = m.shape[:-2]
-    q = from_scipy(Rotation.from_matrix(m.reshape(-1, 3, 3)))
+    q = from_scipy(_Rotation().from_matrix(m.reshape(-1, 3, 3)))
     return q.reshape(shape + (4,))
 
 
@@ -206,7 +212,7 @@ def from_euler(order: str, angles_deg: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(angles_deg, dtype=np.float64)
     shape = a.shape[:-1]
-    r = Rotation.from_euler(_scipy_seq(order), a.reshape(-1, 3), degrees=True)
+    r = _Rotation().from_euler(_scipy_seq(order), a.reshape(-1, 3), degrees=True)
     return from_scipy(r).reshape(shape + (4,))
 
 
