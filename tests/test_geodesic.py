@@ -451,3 +451,26 @@ def test_exp_mixed_sides_one_pass_composition():
         assert Q.angle(got[j], ref).max() < 1e-14
     t = rng.uniform(-1, 2, n)
     assert G.sample(p, v, b, g, s, t).tobytes() == G.exp(p, v * t[:, None], b, g, s).tobytes()
+
+
+def test_stacked_restarts_match_sequential(monkeypatch):
+    # the fixed restarts run as one stacked batch for few elements; the result
+    # must be the one of the sequential loop (first success in order)
+    rng = np.random.default_rng(25)
+    p, q, b, g, s = _pairs(rng, 4000, np.radians(170), 0.05, 20)
+    calls = []
+    orig = G._newton
+
+    def counting(r, *a, **k):
+        calls.append(r[0].shape[0])
+        return orig(r, *a, **k)
+
+    monkeypatch.setattr(G, "_newton", counting)
+    v1, ok1 = G.log(p, q, b, g, s)
+    n_stacked = len(calls)
+    monkeypatch.setattr(G, "_RESTART_STACK", 0)
+    calls.clear()
+    v2, ok2 = G.log(p, q, b, g, s)
+    assert len(calls) > n_stacked          # the restarts were reached and stacked
+    assert (ok1 == ok2).all()
+    assert v1.tobytes() == v2.tobytes()

@@ -68,6 +68,7 @@ REFINE_MIN_STEP = 0.04
 REFINE_EXPAND = 1.0        # step factor after a successful move (1: keep the step)
 MARGIN = 1e-9
 VALIDATION_CHUNK = 4096    # in-between frames per objective evaluation in the validation (memory)
+FK_CACHE_BYTES = 1 << 28   # validation: source forward kinematics kept between levels (speed)
 SEARCH_TOL = 1e-8          # log tolerance (radians) of the search stages
 _CHUNK = 1 << 16            # elements per geodesic call (bounds the memory of temporaries)
 
@@ -674,14 +675,23 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
         qs = _sampled(one, one, zero)
         n = len(inb)
         chunks = [np.arange(c0, min(n, c0 + VALIDATION_CHUNK)) for c0 in range(0, n, VALIDATION_CHUNK)]
-        fk = _source_fk(clip, inb) if len(chunks) == 1 and objective != "rot" else None
+        # the source's forward kinematics of a chunk is the same for every level: kept for
+        # as many chunks as FK_CACHE_BYTES allows, recomputed for the others
+        fk_cache, budget = {}, FK_CACHE_BYTES
         for Lv, L in enumerate(levels):
             above = np.nonzero(lev < Lv)[0]
             acc = np.zeros((3, len(L), 2))
-            for ci in chunks:
+            for ic, ci in enumerate(chunks):
                 # each level's bones with their ancestors' final decisions, frame chunk by chunk
                 # (qf holds the final decisions of the levels above: reverted bones are set to qs)
                 fr = inb[ci]
+                fk = fk_cache.get(ic)
+                if fk is None and objective != "rot":
+                    fk = _source_fk(clip, fr)
+                    size = sum(a.nbytes for a in fk)
+                    if size <= budget:
+                        fk_cache[ic] = fk
+                        budget -= size
                 th = sample_vectors(kf, key_t, fr)
                 sh = sample_vectors(kf, key_s, fr) if key_s is not None else None
                 ev = _Evaluator(clip, fr, th, sh, objective, bones=L, fk=fk)

@@ -1037,6 +1037,7 @@ def _cont_metric(r, w, I, K, tol, max_iter):
 
 
 # shooting parameters (tuned on the benchmark batch and the 170° / [0.05, 20] test set)
+_RESTART_STACK = 64    # fixed restarts: one stacked Newton batch up to this many elements
 _FIRST_ITER = 8        # Newton iterations before an element goes to continuation
 _CARRY = 0.02          # carry J_E over steps shorter than this fraction of |u|
 _LS_FUSE = 4096       # line search: fuse the remaining step lengths below this many evaluations
@@ -1252,6 +1253,23 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
             consider(jf, uc, rnc)
     # 4. fixed restarts around Log r for what is left (folds of the continuation paths)
     j = np.nonzero(~ok)[0]
+    if 0 < j.size <= _RESTART_STACK:
+        # few left: all restarts in one Newton batch (per-call overhead
+        # dominates), then taken in order for the elements still failing:
+        # the same results as the sequential loop below
+        nr = len(_RESTARTS)
+        m_ = j.size
+        scale = np.maximum(th[j], 0.3)
+        st = tuple(np.concatenate([w0[k][j] + scale * dlt[k] for dlt in _RESTARTS]) for k in range(3))
+        jt = np.tile(j, nr)
+        uc, resc, rnc = _newton(_sub(r, jt), *_sub(I, jt), st, tol, min(max_iter, 15))
+        for i in range(nr):
+            if j.size == 0:
+                break
+            rows = i * m_ + np.searchsorted(jt[:m_], j)   # rows of the still-failing elements
+            consider(j, tuple(c[rows] for c in uc), rnc[rows])
+            j = j[~ok[j]]
+        j = j[:0]
     if j.size:
         for dlt in _RESTARTS:
             if j.size == 0:
