@@ -1,6 +1,7 @@
 """Speed of geoanim.geodesic (not a unit test).
 
     python benchmarks/bench_geodesic.py [--n 100000] [--repeat 3] [--seed 0] [--vs-geomstats]
+                                        [--before OLD_GEODESIC_PY]
 
 A batch of ``--n`` keyframe pairs drawn like real animation: p uniform on SO(3),
 q = p · Exp(angle · axis) with the relative angle half-normal (σ = 0.3 rad) and a
@@ -20,6 +21,11 @@ on ``SpecialOrthogonal(3)``, its default exp/log solvers) and through geoanim,
 in one run: both times, the ratio, and both residuals (angle between
 exp(p, log(p, q)) and q, each library's own exp).  geomstats is only needed for
 this option: ``pip install geomstats==2.8.0``.
+
+``--before FILE``: another version of ``geodesic.py`` (e.g. ``git show
+HEAD:src/geoanim/geodesic.py > /tmp/old.py``), timed against the current one in
+the same run, interleaved (CPU time, best of two rounds): before/after ratios for
+log, sample, prepared sample and the 20-pair log.
 """
 
 from __future__ import annotations
@@ -113,12 +119,42 @@ def vs_geomstats(p, q, b, g, s, repeat):
     print(f"  max |v_geomstats - v_geoanim|: {np.abs(vg - v).max():.2e} rad/s")
 
 
+def compare_before(path, p, q, b, g, s, T=10):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("geoanim._geodesic_before", path)
+    old = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(old)
+    n = p.shape[0]
+    rng = np.random.default_rng(1)
+    idx = np.repeat(np.arange(n), T)
+    t = rng.uniform(0.0, 1.0, idx.size)
+    best = {}
+    for _ in range(2):
+        for name, M in (("before", old), ("after", G)):
+            (v, ok), _, c = timed(lambda: M.log(p, q, b, g, s), 1)
+            best[name, "log"] = min(best.get((name, "log"), np.inf), c)
+            _, _, c = timed(lambda: M.log(p[:20], q[:20], b[:20], g[:20], s[:20]), 5)
+            best[name, "log20"] = min(best.get((name, "log20"), np.inf), c)
+            pi, vi, bi, gi, si = p[idx], v[idx], b[idx], g[idx], s[idx]
+            _, _, c = timed(lambda: M.sample(pi, vi, bi, gi, si, t), 1)
+            best[name, "sample"] = min(best.get((name, "sample"), np.inf), c)
+            geo = M.Geodesics(p, v, b, g, s)
+            _, _, c = timed(lambda: geo.sample(t, index=idx), 1)
+            best[name, "prepared"] = min(best.get((name, "prepared"), np.inf), c)
+    print(f"before ({path}) vs after, same run, CPU time:")
+    for key, m, unit in (("log", n, "solves"), ("sample", idx.size, "samples"),
+                         ("prepared", idx.size, "samples"), ("log20", 20, "solves")):
+        cb, ca = best["before", key], best["after", key]
+        print(f"  {key:9s} before {m / cb:>12,.0f} {unit}/s   after {m / ca:>12,.0f} {unit}/s   ratio {cb / ca:.2f}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--vs-geomstats", action="store_true")
+    ap.add_argument("--before", metavar="FILE", help="another geodesic.py to compare with in the same run")
     a = ap.parse_args(argv)
     print("command:", " ".join([os.path.basename(sys.executable)] + sys.argv))
     load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
@@ -149,6 +185,8 @@ def main(argv=None):
     print(f"geodesic: {rate(a.n, w, c, 'pairs')} (log + {T} samples each)")
     if a.vs_geomstats:
         vs_geomstats(p[:20], q[:20], b[:20], g[:20], s[:20], a.repeat)
+    if a.before:
+        compare_before(a.before, p, q, b, g, s)
 
 
 if __name__ == "__main__":

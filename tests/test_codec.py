@@ -321,3 +321,39 @@ def test_chunked_decode_is_identical(monkeypatch):
         monkeypatch.setattr(fit, "CHUNK_SAMPLES", n)
         part = codec.decode_bytes(data, "x", fps=4 * clip.fps)
         assert np.array_equal(np.abs(part.rotations), np.abs(whole.rotations))
+
+
+def test_near_constant_translations_and_scales_are_stored_constant():
+    """Float noise on still translation / scale tracks (as in CesiumMan) is stored as one
+    value when below the keyed quantizer's relative resolution; real motion stays keyed;
+    with --bits 32 the tolerance (1.2e-10 relative) keeps the lossless round trip."""
+    from test_fit import _chain_clip
+    clip = _chain_clip(F=41, scales=True)
+    rng = np.random.default_rng(3)
+    tr = clip.translations.copy()
+    sc = clip.scales.copy()
+    tr[:, 1] += rng.uniform(-1, 1, (41, 3)) * 1e-7          # noisy-constant offset
+    tr[:, 2] += rng.uniform(-1, 1, (41, 3)) * 1e-3          # small but real motion
+    sc[:, 2] += rng.uniform(-1, 1, (41, 3)) * 5e-7          # noisy-constant scale
+    clip = clip.copy_with(translations=tr, scales=sc)
+    tol = codec.vector_const_tolerance(16)
+    assert tol == pytest.approx(7.63e-6, rel=1e-3)
+    data, rep = codec.encode_clip(clip, step=4)
+    c = ct.unpack(data)
+    assert list(c.trans_const) == [False, True, False]
+    assert list(c.scale_const) == [True, False, True]        # scale 0 exactly constant, 1 moves
+    dec = codec.decode_bytes(data, "x")
+    h = clip.skeleton.height()
+    err_t = np.abs(dec.translations[:, 1] - clip.translations[:, 1]).max()
+    assert 0 < err_t <= tol * max(np.abs(clip.translations[:, 1]).max(), h)
+    err_s = np.abs(dec.scales[:, 2] - clip.scales[:, 2]).max()
+    assert 0 < err_s <= tol * np.abs(clip.scales[:, 2]).max()
+    assert rep["translation_error_max"] >= np.abs(dec.translations[::4, 1] - clip.translations[::4, 1]).max()
+    assert rep["scale_error_max"] > 0
+    # at 32 bits the same noise stays keyed and round-trips within 1e-9
+    data32, _ = codec.encode_clip(clip, step=1, bits=32)
+    c32 = ct.unpack(data32)
+    assert not c32.trans_const[1] and not c32.scale_const[2]
+    d32 = codec.decode_bytes(data32, "x")
+    assert np.allclose(d32.translations, clip.translations, rtol=0, atol=1e-9)
+    assert np.allclose(d32.scales, clip.scales, rtol=0, atol=1e-9)

@@ -155,3 +155,45 @@ def test_validation_in_frame_chunks_is_the_same(monkeypatch):
     monkeypatch.setattr(fit, "VALIDATION_CHUNK", 4096)
     s2 = fit.bone_objectives(clip, kf, q, q)[0]
     assert np.allclose(s1, s2, rtol=1e-12)
+
+
+def test_search_on_the_keys_it_needs_is_the_same(monkeypatch):
+    """The coarse / refinement stages give the piecewise sampler only the keys around
+    the search frames (memory); a sampler given every key finds exactly the same."""
+    clip = _chain_clip(F=81)
+    kf = np.arange(0, 81, 4)
+    a = fit.fit_clip(clip, kf)
+    full = fit._geodesic_segments
+    monkeypatch.setitem(fit.SEGMENT_SAMPLERS, "geodesic", lambda *args: full(*args))
+    b = fit.fit_clip(clip, kf)
+    for k in ("beta", "gamma", "side", "score", "score_slerp"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+
+
+def test_keep_samples_are_the_decoders_rotations():
+    clip = _chain_clip(F=41)
+    kf = np.arange(0, 41, 4)
+    r = fit.fit_metrics(clip, kf, clip.rotations[kf], keep_samples=True)
+    s = r.info["samples"]
+    inb = np.setdiff1d(np.arange(41), kf)
+    assert np.array_equal(s["frames"], inb)
+    q = fit.sample_rotations("geodesic", kf, clip.rotations[kf], inb.astype(float), r.beta, r.gamma, r.side)
+    assert np.array_equal(s["final"], q)
+    one = np.ones(clip.joints)
+    q1 = fit.sample_rotations("geodesic", kf, clip.rotations[kf], inb.astype(float), one, one,
+                              np.zeros(clip.joints, dtype=np.int8))
+    assert np.array_equal(s["slerp"], q1)
+    assert "samples" not in fit.fit_metrics(clip, kf, clip.rotations[kf]).info
+
+
+def test_constant_tracks_tolerance():
+    v = np.zeros((5, 4, 3))
+    v[:] = [0.5, -0.2, 1.0]
+    v[2, 1, 0] += 1e-7          # relative 1e-7 of |v| = 1: constant at rel_tol 7.6e-6
+    v[3, 2, 1] += 1e-4          # too much
+    v[:, 3] = 0.0
+    v[1, 3, 2] = 1e-9           # magnitude ~0: only constant relative to a given size
+    assert list(fit.constant_tracks(v)) == [True, False, False, False]
+    assert list(fit.constant_tracks(v, 7.6e-6)) == [True, True, False, False]
+    assert list(fit.constant_tracks(v, 7.6e-6, size=1.0)) == [True, True, False, True]
+    assert list(fit.constant_tracks(v, 1e-10, size=1.0)) == [True, False, False, False]

@@ -7,7 +7,7 @@
   and ``GEOANIM_LARGE_FULL=1`` runs the full 100 000-frame encode as well (see also
   ``benchmarks/bench_large.py`` for timings).
 * Small files that declare huge sizes are refused quickly, without allocating: the
-  decode limit ``max_samples`` (10^8 frames x joints, ``--force`` overrides), a BVH
+  decode limit ``max_samples`` (10^7 frames x joints, ``--force`` overrides), a BVH
   without channels declaring millions of frames, a glTF whose three keys span nine
   hours, a container whose header claims 2^28 frames.
 """
@@ -243,6 +243,20 @@ def test_decode_limit_refuses_huge_frame_rates(small_container):
                               max_samples=int(n_frames * c.joints) - 1, force=True)
     assert clip.frames == round(n_frames) and np.all(np.isfinite(clip.rotations))
     assert codec.decode_bytes(small_container, fps=300, max_samples=int(n_frames * c.joints)).frames == 81
+
+
+def test_default_decode_limit_is_ten_million_samples(small_container):
+    """The default bound (10^7 frames x joints, ~2-3 GB of decode memory) refuses a rate
+    just above it, at once and without allocating; explicitly raising the bound lifts it."""
+    assert codec.DEFAULT_MAX_SAMPLES == 10 ** 7
+    c = ct.unpack(small_container)
+    dur = (c.frames - 1) / c.fps
+    fps = (10 ** 7 / c.joints) / dur * 1.001                   # ~1.001e7 samples
+    msg = _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=fps)
+    assert "10000000 samples" in msg and "--force" in msg
+    # the same rate is not refused by a higher bound (refused instead by a lower one)
+    _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=fps / 10,
+                     max_samples=10 ** 5)
 
 
 def test_decode_limit_through_the_cli(small_container, tmp_path):

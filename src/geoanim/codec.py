@@ -26,9 +26,13 @@ from .errors import GeoanimError
 from .fit import constant_tracks, fit_metrics, sample_rotations, sample_vectors
 
 __all__ = ["encode_clip", "decode_bytes", "decode_contents", "container_info", "clip_errors",
-           "DEFAULT_BITS"]
+           "DEFAULT_BITS", "DEFAULT_MAX_SAMPLES"]
 
 DEFAULT_BITS = 16
+DEFAULT_MAX_SAMPLES = 10 ** 7
+"""Default decode bound on output frames x joints (``--force`` lifts it): decoding
+costs ~180 B per sample to GLB and ~300 B to BVH, so the bound keeps a tiny container
+from asking for more than ~2-3 GB."""
 _SIDES = ("left", "right")
 
 
@@ -152,13 +156,17 @@ def _report_errors(clip: Clip, packed: ct.Contents, samples) -> tuple:
 def _contents(clip: Clip, kf, bits, interp, objective) -> ct.Contents:
     J = clip.joints
     rc = constant_tracks(clip.rotations)
-    tc = constant_tracks(clip.translations)
+    # translations / scales varying less than the relative resolution of a keyed track of
+    # tbits bits (docs/format.md, TRAN) of their magnitude (translations: or of the
+    # skeleton height) are stored constant (their first value)
+    tol = vector_const_tolerance(bits)
+    tc = constant_tracks(clip.translations, tol, clip.skeleton.height())
     rot = clip.rotations[kf].copy()
     rot[:, rc] = clip.rotations[0, rc][None]
     tr = clip.translations[kf].copy()
     scales = scale_const = None
     if clip.scales is not None:
-        scale_const = constant_tracks(clip.scales)
+        scale_const = constant_tracks(clip.scales, tol)
         scales = clip.scales[kf].copy()
     src = clip.source_format if clip.source_format in ct.SOURCE_CODES else ""
     return ct.Contents(
@@ -169,6 +177,14 @@ def _contents(clip: Clip, kf, bits, interp, objective) -> ct.Contents:
         rotations=rot, rot_const=rc, translations=tr, trans_const=tc, scales=scales,
         scale_const=scale_const, bits=int(bits), interp=interp, objective=objective,
         name=clip.name or "", source_format=src, extra=writer_extra(clip))
+
+
+def vector_const_tolerance(bits) -> float:
+    """Relative tolerance under which a translation / scale track is stored constant:
+    ``1 / (2 (2^tbits - 1))`` (``tbits`` = 16, or 32 with ``bits = 32``), the worst-case
+    error of a keyed track relative to its range: 7.6e-6 at 16 bits, 1.2e-10 at 32."""
+    tbits = 32 if int(bits) == 32 else 16
+    return 1.0 / (2.0 * (2.0 ** tbits - 1.0))
 
 
 SOURCE_SAMPLE_KEYS = ("bvh_euler_deg", "gltf_channels")
@@ -282,12 +298,11 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     if interp != "geodesic":
         bi = decode_contents(packed, metric=(1.0, 1.0, 0), max_samples=1 << 62)
         extra_rows[f"{interp}_bi_invariant"] = clip_errors(clip, bi, inb)
-    kt = ~c.trans_const
-    terr = float(np.max(np.abs(dec.translations[:, kt] - clip.translations[kf][:, kt]))) if kt.any() else 0.0
+    # over every track (near-constant ones stored constant included), at the keys
+    terr = float(np.max(np.abs(dec.translations - clip.translations[kf])))
     serr = 0.0
-    if clip.scales is not None and (~c.scale_const).any():
-        ks = ~c.scale_const
-        serr = float(np.max(np.abs(dec.scales[:, ks] - clip.scales[kf][:, ks])))
+    if clip.scales is not None:
+        serr = float(np.max(np.abs(dec.scales - clip.scales[kf])))
     J = clip.joints
     names = clip.skeleton.names
     report = {
@@ -324,7 +339,7 @@ def _output_positions(frames: int, src_fps: float, fps: float) -> np.ndarray:
     return np.minimum(x, frames - 1)
 
 
-def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=10 ** 8, force=False,
+def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAULT_MAX_SAMPLES, force=False,
                     path=None, interp=None) -> Clip:
     """Decode unpacked :class:`~geoanim.container.Contents` (see :func:`decode_bytes`).
 
@@ -383,7 +398,7 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=10 ** 
                 animated_scale=c.animated_scale, name=c.name, source_format="geoanim", extra=extra)
 
 
-def decode_bytes(data: bytes, path=None, *, fps=None, metric=None, max_samples=10 ** 8,
+def decode_bytes(data: bytes, path=None, *, fps=None, metric=None, max_samples=DEFAULT_MAX_SAMPLES,
                  force=False) -> Clip:
     """Decode a ``.geoanim`` container into a :class:`~geoanim.clip.Clip`.
 
@@ -396,7 +411,8 @@ def decode_bytes(data: bytes, path=None, *, fps=None, metric=None, max_samples=1
         ``k / fps <= duration``; at the source rate these are the source frames.
     metric : ``(beta, gamma, side)`` overriding every bone's stored metric
         (side ``"left"``/``"right"`` or 0/1).
-    max_samples : refuse when output frames x joints exceeds this, unless ``force``.
+    max_samples : refuse when output frames x joints exceeds this, unless ``force``
+        (default :data:`DEFAULT_MAX_SAMPLES` = 10^7, about 2-3 GB of peak memory).
 
     Returns a Clip whose skeleton (names, parents, rest pose, BVH channels,
     End Sites, glTF nodes), animated-track flags, name and ``extra`` are the

@@ -77,10 +77,23 @@ _CHUNK = 1 << 16            # elements per geodesic call (bounds the memory of t
 # sampling (shared with the decoder)
 # ---------------------------------------------------------------------------
 
-def constant_tracks(values: np.ndarray) -> np.ndarray:
-    """(J,) bool: joints whose track ``values`` (F, J, n) is exactly constant in time."""
+def constant_tracks(values: np.ndarray, rel_tol: float = 0.0, size: float = 0.0) -> np.ndarray:
+    """(J,) bool: joints whose track ``values`` (F, J, n) is constant in time.
+
+    rel_tol = 0 (default): exactly constant.  rel_tol > 0: a track is constant
+    when ``max |v(f) - v(0)| <= rel_tol * max(max |v(f)|, size)`` (maxima over
+    frames and components), i.e. it varies less than the relative resolution
+    ``rel_tol`` of its own magnitude or of ``size`` (e.g. the skeleton height
+    for translations): float noise on a still translation or scale.
+    """
     v = np.asarray(values)
-    return np.all(v == v[:1], axis=tuple(i for i in range(v.ndim) if i != 1))
+    ax = tuple(i for i in range(v.ndim) if i != 1)
+    exact = np.all(v == v[:1], axis=ax)
+    if not rel_tol or v.shape[0] == 0:
+        return exact
+    dev = np.max(np.abs(v - v[:1]), axis=ax)
+    mag = np.maximum(np.max(np.abs(v), axis=ax), float(size) if np.isfinite(size) else 0.0)
+    return exact | (dev <= float(rel_tol) * mag)
 
 
 CHUNK_SAMPLES = 1 << 19

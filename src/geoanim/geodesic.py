@@ -120,6 +120,8 @@ def _unit(q, name):
                 + q[..., 3] * q[..., 3])
     if np.any(np.abs(n - 1.0) > 1e-6):
         raise GeoanimError(f"{name} must be unit quaternions (|q| = 1 within 1e-6)")
+    if (n == 1.0).all():         # already unit to the last bit: q / 1.0 is q
+        return q
     return q / n[..., None]
 
 
@@ -862,7 +864,15 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
     columns exact, the third by one forward difference at the first iterate and
     carried over from the previous iterate afterwards).  Steps are capped at
     1 rad and shortened (x 1/4, up to 5 times) until the residual decreases.  Whole-batch, with the active set compressed as
-    elements converge.  Returns (u, residual, residual norm).
+    elements converge.  Returns (u, residual, residual norm), and with
+    ``want_state`` also ``(q,)``, the end points at u, which a following solve
+    from the same u and metric takes as ``state`` instead of re-evaluating them.
+
+    Small batches (per-call overhead dominates): the remaining step lengths of
+    a line search are evaluated in one exp call (``_LS_FUSE``), and the
+    full-step candidates' call also evaluates the forward-difference end point
+    the next Jacobian needs (``_SPEC_MAX``); both give the same bits as the
+    plain path.
     """
     I = (I1, I2, I3)
     n = u[0].shape[0]
