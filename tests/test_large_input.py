@@ -2,10 +2,10 @@
 
 * A generated 60-joint, 100 000-frame BVH (~150 MB of text) is read, and a container of
   it is decoded at the source rate to GLB, each in a subprocess whose peak memory
-  (``ru_maxrss``) must stay under 2 GB.  The full *encode* of that clip takes minutes
-  (the per-bone fit); here the encode path runs on a 1 000-frame window of the same clip,
-  and ``GEOANIM_LARGE_FULL=1`` runs the full 100 000-frame encode as well (see also
-  ``benchmarks/bench_large.py`` for timings).
+  (``ru_maxrss``) must stay under 2 GB.  The full ``geoanim encode --step 4`` of that clip
+  and the decode of its result to BVH run too (~2.5 min here: 1.5 GB encode peak);
+  ``GEOANIM_LARGE_FULL=0`` skips them (a 1 000-frame window of the same clip still runs the
+  encode path).  See ``benchmarks/bench_large.py`` for timings.
 * Small files that declare huge sizes are refused quickly, without allocating: the
   decode limit ``max_samples`` (10^7 frames x joints, ``--force`` overrides), a BVH
   without channels declaring millions of frames, a glTF whose three keys span nine
@@ -187,8 +187,8 @@ def test_encode_window_of_the_large_clip(tmp_path):
     assert peak < PEAK_BOUND
 
 
-@pytest.mark.skipif(os.environ.get("GEOANIM_LARGE_FULL") != "1",
-                    reason="the full 100 000-frame encode takes ~15 min here; set GEOANIM_LARGE_FULL=1")
+@pytest.mark.skipif(os.environ.get("GEOANIM_LARGE_FULL") == "0",
+                    reason="GEOANIM_LARGE_FULL=0: the full 100 000-frame encode (~2.5 min) is skipped")
 def test_full_large_encode_and_decode_under_2gb(large_bvh, tmp_path):
     out = tmp_path / "full.geoanim"
     rc, err, peak, dt = run_measured("encode", large_bvh, "-o", out, timeout=3600)

@@ -68,7 +68,7 @@ REFINE_MIN_STEP = 0.04
 REFINE_EXPAND = 1.0        # step factor after a successful move (1: keep the step)
 MARGIN = 1e-9
 VALIDATION_CHUNK = 4096    # in-between frames per objective evaluation in the validation (memory)
-FK_CACHE_BYTES = 1 << 28   # validation: source forward kinematics kept between levels (speed)
+FK_CACHE_BYTES = 1 << 27   # validation: source forward kinematics kept between levels (speed)
 SEARCH_TOL = 1e-8          # log tolerance (radians) of the search stages
 _CHUNK = 1 << 16            # elements per geodesic call (bounds the memory of temporaries)
 
