@@ -3,7 +3,7 @@
 * A generated 60-joint, 100 000-frame BVH (~150 MB of text) is read, and a container of
   it is decoded at the source rate to GLB, each in a subprocess whose peak memory
   (``ru_maxrss``) must stay under 2 GB.  The full ``geoanim encode --step 4`` of that clip
-  and the decode of its result to BVH run too (~2.5 min here: 1.5 GB encode peak);
+  and the decode of its result to BVH run too (~2 min here: 1.6 GB encode peak);
   ``GEOANIM_LARGE_FULL=0`` skips them (a 1 000-frame window of the same clip still runs the
   encode path).  See ``benchmarks/bench_large.py`` for timings.
 * Small files that declare huge sizes are refused quickly, without allocating: the
@@ -188,7 +188,7 @@ def test_encode_window_of_the_large_clip(tmp_path):
 
 
 @pytest.mark.skipif(os.environ.get("GEOANIM_LARGE_FULL") == "0",
-                    reason="GEOANIM_LARGE_FULL=0: the full 100 000-frame encode (~2.5 min) is skipped")
+                    reason="GEOANIM_LARGE_FULL=0: the full 100 000-frame encode (~2 min) is skipped")
 def test_full_large_encode_and_decode_under_2gb(large_bvh, tmp_path):
     out = tmp_path / "full.geoanim"
     rc, err, peak, dt = run_measured("encode", large_bvh, "-o", out, timeout=3600)
