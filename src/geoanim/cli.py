@@ -154,17 +154,8 @@ def _method_list(ctx, param, value):
     own three comma-separated fields."""
     if value is None:
         return None
-    toks = [v.strip() for v in value.split(",")]
-    vals, i = [], 0
-    while i < len(toks):
-        t = toks[i]
-        if ":" in t:
-            vals.append(",".join(toks[i:i + 3]))
-            i += 3
-        else:
-            if t:
-                vals.append(t)
-            i += 1
+    from .evaluate import split_methods
+    vals = split_methods(value)
     if not vals:
         raise click.BadParameter("give at least one method name")
     return tuple(vals)

@@ -1062,26 +1062,11 @@ def _series_start(w, I1, I2, I3, want_mask=False):
     (Ω1 = I⁻¹((Iu)×u), Ω2 = I⁻¹((IΩ1)×u + (Iu)×Ω1)), inverted by three
     fixed-point sweeps; used where the correction is < 0.3 |w| and the sweeps
     settle, else w itself."""
-    def corr(u):
-        ux, uy, uz = u
-        mx, my, mz = I1 * ux, I2 * uy, I3 * uz
-        ax = (my * uz - mz * uy) / I1
-        ay = (mz * ux - mx * uz) / I2
-        az = (mx * uy - my * ux) / I3
-        nx, ny, nz = I1 * ax, I2 * ay, I3 * az
-        bx = (ny * uz - nz * uy + my * az - mz * ay) / I1
-        by = (nz * ux - nx * uz + mz * ax - mx * az) / I2
-        bz = (nx * uy - ny * ux + mx * ay - my * ax) / I3
-        cx = uy * az - uz * ay
-        cy = uz * ax - ux * az
-        cz = ux * ay - uy * ax
-        return (0.5 * ax + bx / 6.0 + cx / 12.0, 0.5 * ay + by / 6.0 + cy / 12.0,
-                0.5 * az + bz / 6.0 + cz / 12.0)
     u = w
     prev = w
     for _ in range(3):
         prev = u
-        c = corr(u)
+        c = _series_corr(u, I1, I2, I3)
         u = (w[0] - c[0], w[1] - c[1], w[2] - c[2])
     c2 = _norm3(c)
     moved = _norm3(tuple(u[k] - prev[k] for k in range(3)))
