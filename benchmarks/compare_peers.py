@@ -508,9 +508,7 @@ def window(clip: Clip, n: int, start: int = 0) -> Clip:
     """``n`` frames from ``start`` (``n <= 0``: all), without writer hints."""
     if n <= 0 or clip.frames - start <= n:
         n = clip.frames - start
-    sl = slice(start, start + n)
-    return clip.copy_with(rotations=clip.rotations[sl], translations=clip.translations[sl],
-                          scales=None if clip.scales is None else clip.scales[sl], extra={})
+    return clip.window(start, start + n).copy_with(extra={})
 
 
 def pose_jump(clip: Clip, limit_deg: float = 30.0, factor: float = 3.0):

@@ -55,11 +55,7 @@ def window(clip, n):
     if clip.frames <= n:
         return clip
     a = (clip.frames - n) // 2
-    sl = slice(a, a + n)
-    extra = {k: v for k, v in (clip.extra or {}).items()
-             if not (isinstance(v, np.ndarray) and v.ndim and v.shape[0] == clip.frames)}
-    return clip.copy_with(rotations=clip.rotations[sl], translations=clip.translations[sl],
-                          scales=None if clip.scales is None else clip.scales[sl], extra=extra)
+    return clip.window(a, a + n)
 
 
 def gltf_transform():

@@ -78,11 +78,7 @@ def window(clip, n):
     """The first ``n`` frames of ``clip`` (``n`` <= 0 or >= frames: the clip itself)."""
     if n <= 0 or clip.frames <= n:
         return clip
-    extra = dict(clip.extra)
-    if "bvh_euler_deg" in extra:
-        extra["bvh_euler_deg"] = np.asarray(extra["bvh_euler_deg"])[:n]
-    return clip.copy_with(rotations=clip.rotations[:n], translations=clip.translations[:n],
-                          scales=None if clip.scales is None else clip.scales[:n], extra=extra)
+    return clip.window(0, n)
 
 
 def source_keys(clip):

@@ -31,10 +31,7 @@ def _id(p):
 def _window(clip, n=WINDOW, start=0):
     if clip.frames <= n:
         return clip
-    sl = slice(start, start + n)
-    return clip.copy_with(rotations=clip.rotations[sl], translations=clip.translations[sl],
-                          scales=None if clip.scales is None else clip.scales[sl],
-                          extra={k: v for k, v in clip.extra.items() if k != "bvh_euler_deg"})
+    return clip.window(start, start + n)
 
 
 _CLIPS = {}

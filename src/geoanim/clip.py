@@ -188,5 +188,17 @@ class Clip:
         from .kinematics import forward
         return forward(self.skeleton.parents, self.rotations, self.translations, self.scales)
 
+    def window(self, start: int, stop: int) -> "Clip":
+        """Frames ``[start, stop)`` as a new clip (same skeleton and rate).
+
+        Per-frame arrays in ``extra`` (NumPy arrays whose first axis is the frame
+        axis, e.g. ``bvh_euler_deg``) are sliced with the tracks; other entries are
+        kept as they are."""
+        sl = slice(int(start), int(stop))
+        extra = {k: (v[sl] if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == self.frames else v)
+                 for k, v in (self.extra or {}).items()}
+        return replace(self, rotations=self.rotations[sl], translations=self.translations[sl],
+                       scales=None if self.scales is None else self.scales[sl], extra=extra)
+
     def copy_with(self, **changes) -> "Clip":
         return replace(self, **changes)
