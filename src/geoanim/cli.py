@@ -640,6 +640,28 @@ def info(files, as_json, animation, fps):
 # ---------------------------------------------------------------------------
 
 
+def _writer(tally, protect, done):
+    """A ``_run_jobs`` handler: write the job's output (never over its input or
+    the paths in ``protect``), then, in input order, replay the worker's
+    stderr and report a failure to ``tally`` or call ``done(job, res)``."""
+    def handle(job, res):
+        if res["ok"]:
+            try:
+                _write(job["output"], res["data"], (job["input"],) + tuple(protect))
+            except GeoanimError as e:
+                res = {"ok": False, "kind": "bad", "message": str(e), "stderr": res.get("stderr")}
+
+        def emit():
+            _replay_stderr(res)
+            if not res["ok"]:
+                res.setdefault("where", _name(job["input"]))
+                tally.fail(res)
+                return
+            done(job, res)
+        return emit
+    return handle
+
+
 def _encode_job(job) -> dict:
     from .fileio import read_bytes
     from .formats import read_clip
@@ -673,7 +695,8 @@ def _encode_summary(job, res) -> str:
                 f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}, {res['elapsed_s']:.1f} s")
     return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
-            f"rot {_err_deg(r.get('geodesic'))} deg (slerp {_err_deg(r.get('slerp'))}), "
+            f"rot {_err_deg(r.get('geodesic'))} deg {r.get('interp', 'geodesic')} "
+            f"(slerp {_err_deg(r.get('slerp'))}), "
             f"{res['elapsed_s']:.1f} s")
 
 
@@ -733,29 +756,16 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
               "options": options} for i, o in zip(inputs, outs)]
     tally = _Tally()
 
-    def handle(job, res):
-        if res["ok"]:
-            try:
-                _write(job["output"], res["data"], (job["input"],))
-            except GeoanimError as e:
-                res = {"ok": False, "kind": "bad", "message": str(e), "stderr": res.get("stderr")}
+    def done(job, res):
+        _say(_encode_summary(job, res))
+        if as_json:
+            rec = {"input": job["input"], "output": job["output"],
+                   "source_bytes": res["source_bytes"]}
+            rec.update(res["report"])
+            rec["elapsed_s"] = round(res["elapsed_s"], 3)
+            _out(_dumps(rec))
 
-        def emit():
-            _replay_stderr(res)
-            if not res["ok"]:
-                res.setdefault("where", _name(job["input"]))
-                tally.fail(res)
-                return
-            _say(_encode_summary(job, res))
-            if as_json:
-                rec = {"input": job["input"], "output": job["output"],
-                       "source_bytes": res["source_bytes"]}
-                rec.update(res["report"])
-                rec["elapsed_s"] = round(res["elapsed_s"], 3)
-                _out(_dumps(rec))
-        return emit
-
-    _run_jobs(_encode_job, jobs_, _worker_count(jobs), handle, "encode")
+    _run_jobs(_encode_job, jobs_, _worker_count(jobs), _writer(tally, (), done), "encode")
     return tally.status
 
 
@@ -834,25 +844,12 @@ def decode(inputs, output, fmt, fps, base, metric, force, jobs):
               "metric": metric, "force": force} for i, o in zip(inputs, outs)]
     tally = _Tally()
 
-    def handle(job, res):
-        if res["ok"]:
-            try:
-                _write(job["output"], res["data"], (job["input"], base))
-            except GeoanimError as e:
-                res = {"ok": False, "kind": "bad", "message": str(e), "stderr": res.get("stderr")}
+    def done(job, res):
+        _say(f"{_name(job['input'])} -> {_out_name(job['output'])}: {res['joints']} joints, "
+             f"{res['frames']} frames at {_fmt_fps(res['fps'])} fps, "
+             f"{res['source_bytes']} -> {len(res['data'])} B, {res['elapsed_s']:.1f} s")
 
-        def emit():
-            _replay_stderr(res)
-            if not res["ok"]:
-                res.setdefault("where", _name(job["input"]))
-                tally.fail(res)
-                return
-            _say(f"{_name(job['input'])} -> {_out_name(job['output'])}: {res['joints']} joints, "
-                 f"{res['frames']} frames at {_fmt_fps(res['fps'])} fps, "
-                 f"{res['source_bytes']} -> {len(res['data'])} B, {res['elapsed_s']:.1f} s")
-        return emit
-
-    _run_jobs(_decode_job, jobs_, _worker_count(jobs), handle, "decode")
+    _run_jobs(_decode_job, jobs_, _worker_count(jobs), _writer(tally, (base,), done), "decode")
     return tally.status
 
 
