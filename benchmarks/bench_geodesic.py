@@ -1,13 +1,14 @@
 """Speed of geoanim.geodesic (not a unit test).
 
     python benchmarks/bench_geodesic.py [--n 100000] [--repeat 3] [--seed 0] [--vs-geomstats]
-                                        [--before OLD_GEODESIC_PY]
+                                        [--before OLD_GEODESIC_PY] [--numpy]
 
 A batch of ``--n`` keyframe pairs drawn like real animation: p uniform on SO(3),
 q = p · Exp(angle · axis) with the relative angle half-normal (σ = 0.3 rad) and a
 uniform axis, beta and gamma log-uniform in [0.1, 10], side 0/1 at random.
 
-Prints the command, the core count and load, then
+Prints the command, the core count and load, which path ran (the C kernel
+``geoanim._ckernel`` or NumPy; ``--numpy`` or ``GEOANIM_NO_CKERNEL=1`` force NumPy), then
   * log solves per second (one batched ``log`` call over the whole batch),
   * geodesic samples per second: ``sample`` at 10 random times per pair on the
     solved geodesics, gathered per sample (the decoder's access pattern), and
@@ -155,11 +156,20 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--vs-geomstats", action="store_true")
     ap.add_argument("--before", metavar="FILE", help="another geodesic.py to compare with in the same run")
+    ap.add_argument("--numpy", action="store_true", help="force the NumPy path (as GEOANIM_NO_CKERNEL=1)")
     a = ap.parse_args(argv)
+    if a.numpy:
+        G._CK = None
     print("command:", " ".join([os.path.basename(sys.executable)] + sys.argv))
     load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f}, {platform.processor() or platform.machine()},"
           f" python {platform.python_version()}, numpy {np.__version__}")
+    if G._CK is not None:
+        print(f"path: C kernel ({os.path.basename(G._CK.__file__)})")
+    else:
+        why = ("--numpy" if a.numpy else "GEOANIM_NO_CKERNEL=1" if os.environ.get("GEOANIM_NO_CKERNEL") == "1"
+               else "geoanim._ckernel not built")
+        print(f"path: NumPy ({why})")
     p, q, b, g, s, rng = draw(a.n, a.seed)
     print(f"batch: {a.n:,} pairs, relative angle half-normal sigma 0.3 rad (mean {np.degrees(Q.angle(p, q)).mean():.1f} deg),"
           f" beta, gamma log-uniform [0.1, 10], sides mixed")

@@ -190,8 +190,9 @@ def _start(args, tmp_path):
 
 
 # Exit status after a signal: 128 + signal number, or death by that signal (CPython does
-# that when the KeyboardInterrupt hit certain C-level code, e.g. during an import, even
-# though geoanim handled it); a shell shows 130 / 143 for both.
+# that after a SIGINT whose KeyboardInterrupt hit certain C-level code, e.g. during an
+# import, even though geoanim handled it; SIGTERM is raised as another exception so that
+# it cannot become a death by SIGINT); a shell shows 130 / 143 for both.
 
 
 def _interrupt(proc, sig, after=1.0):

@@ -983,9 +983,16 @@ def eval_(inputs, steps, rates, methods, objective, shell, as_json, as_csv, plot
 # ---------------------------------------------------------------------------
 
 
+class _Terminated(BaseException):
+    """SIGTERM, raised in the main thread by :func:`_on_signal`.  Not a
+    KeyboardInterrupt: CPython ends a process whose KeyboardInterrupt reached
+    certain C-level code by killing itself with SIGINT, which would turn
+    SIGTERM's status 143 into a death by SIGINT."""
+
+
 def _on_signal(signum, frame):
     _State.signal = signum
-    raise KeyboardInterrupt
+    raise _Terminated
 
 
 def _pacify_stdout() -> None:
@@ -1020,7 +1027,7 @@ def main(argv=None) -> int:
         # usage errors: click's own message (on stderr), status 2
         e.show()
         return EXIT_BAD_INPUT
-    except (click.exceptions.Abort, KeyboardInterrupt):
+    except (click.exceptions.Abort, KeyboardInterrupt, _Terminated):
         sig = _State.signal or signal.SIGINT
         print(f"geoanim: error: interrupted ({signal.Signals(sig).name})", file=sys.stderr)
         return 128 + int(sig)

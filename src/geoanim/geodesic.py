@@ -54,15 +54,44 @@ way round and fixed restarts for the pairs where plain Newton fails; the
 converged candidate of least energy wins.  ``ok`` is False where no
 candidate reached ``tol``; ``v`` is then a finite best effort, never NaN.
 
+Implementation
+--------------
+Two paths give the same results to rounding (~1e-14 rad; log velocities
+identical or within the last Newton residual, the same ``ok`` flags): the
+NumPy code of this module, and the optional C extension
+``geoanim._ckernel`` (built by ``pip install``; plain CPython C API, no
+NumPy headers), which ports the exact exp, the prepared sampling and every
+log candidate, element by element.  A log the C kernel does not solve, and an
+exp whose exact solution is not finite, are recomputed here by the NumPy
+path.  The C kernel is used when importable, unless the environment variable
+``GEOANIM_NO_CKERNEL=1`` is set at import.
+
 See ``docs/geodesic.md`` for the mathematics, the method and its accuracy.
 """
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from scipy import special
 
 from .errors import GeoanimError
+
+
+def _load_ckernel():
+    """The compiled kernels (``geoanim._ckernel``), or None: not built, or
+    ``GEOANIM_NO_CKERNEL=1`` (read at import)."""
+    if os.environ.get("GEOANIM_NO_CKERNEL") == "1":
+        return None
+    try:
+        from . import _ckernel
+    except ImportError:
+        return None
+    return _ckernel
+
+
+_CK = _load_ckernel()
 
 __all__ = ["exp", "log", "geodesic", "sample", "energy", "Geodesics"]
 
@@ -1284,6 +1313,103 @@ def _log_id(r, I1, I2, I3, tol=1e-11, max_iter=30):
 _RESTARTS = tuple(tuple(c) for c in 0.7 * np.random.default_rng(20261213).normal(size=(8, 3)))
 
 
+
+# ---------------------------------------------------------------------------
+# compiled kernels (geoanim._ckernel): dispatch, fallbacks, lean entry points
+# ---------------------------------------------------------------------------
+
+_F64 = np.dtype(np.float64)
+_MAXI = 1 << 30
+
+
+def _take(x, j, n):
+    """Rows j of a flat per-element argument (array of n values, or a scalar)."""
+    return np.broadcast_to(np.asarray(x), (n,))[j]
+
+
+def _exp_ck(P, V, B, G, S, T, normalize):
+    """exp(p, t·v) by the C kernel on flat inputs (P (n, 4), V (n, 3); B, G, S,
+    T arrays of n values or scalars; ``normalize``: P not yet normalised).
+    Elements whose exact solution is not finite are recomputed by the NumPy
+    path.  Returns (n, 4), or None where the inputs are invalid (the caller
+    validates them in Python and raises)."""
+    n = P.shape[0]
+    out = np.empty((n, 4))
+    bad = np.empty(n, dtype=np.int8)
+    code, nbad = _CK.exp(P, V, B, G, S, T, normalize, out, bad)
+    if code:
+        return None
+    if nbad:
+        j = np.flatnonzero(bad)
+        Pj = _unit(P[j], "p") if normalize else P[j]
+        out[j] = _exp_flat_np(Pj, V[j], _take(B, j, n), _take(G, j, n), _take(S, j, n), (j.size,),
+                              None if T is None else _take(T, j, n))
+    return out
+
+
+def _log_ck(P, Q, B, G, S, tol, max_iter, normalize):
+    """log by the C kernel (every candidate of :func:`_log_id`, element by
+    element); the elements it did not solve (no candidate converged, or a
+    non-finite exp on the way) are solved again by the NumPy
+    :func:`_log_flat_np`, which decides their ``ok`` and best-effort ``v``.
+    Returns (v (n, 3), ok (n,)), or None where the inputs are invalid."""
+    n = P.shape[0]
+    v = np.empty((n, 3))
+    ok = np.empty(n, dtype=bool)
+    code, nrej = _CK.log(P, Q, B, G, S, tol, min(max_iter, _MAXI), normalize, v, ok)
+    if code:
+        return None
+    if nrej:
+        j = np.flatnonzero(~ok)
+        Pj, Qj = P[j], Q[j]
+        if normalize:
+            Pj, Qj = _unit(Pj, "p"), _unit(Qj, "q")
+        vj, okj = _log_flat_np(Pj, Qj, _take(B, j, n), _take(G, j, n), _take(S, j, n), (j.size,),
+                               tol, max_iter)
+        v[j] = vj
+        ok[j] = okj
+    return v, ok
+
+
+def _lean_q(x):
+    return type(x) is np.ndarray and x.dtype == _F64 and x.ndim >= 1 and x.flags.c_contiguous
+
+
+def _lean_par(x, lead):
+    """beta / gamma / t for the lean path: a Python number or a float64
+    C-contiguous array of the leading shape; None otherwise."""
+    tx = type(x)
+    if tx is float or tx is int or tx is np.float64:
+        return float(x)
+    if tx is np.ndarray and x.dtype == _F64 and x.shape == lead and x.flags.c_contiguous:
+        return x.reshape(-1)
+    return None
+
+
+def _lean_side(side, lead):
+    if type(side) is str:
+        return 0 if side == "left" else (1 if side == "right" else None)
+    if (type(side) is np.ndarray and side.dtype.kind in "biu" and side.dtype.isnative
+            and side.shape == lead and side.flags.c_contiguous):
+        return side.reshape(-1)
+    return None
+
+
+def _lean_args(p, other, beta, gamma, side, width):
+    """Arguments for the C kernel straight from the caller's arrays when they
+    need no broadcasting or conversion (the validation is done in C); else None."""
+    if not (_lean_q(p) and _lean_q(other) and p.shape[-1] == 4 and other.shape[-1] == width
+            and p.shape[:-1] == other.shape[:-1]):
+        return None
+    lead = p.shape[:-1]
+    b = _lean_par(beta, lead)
+    g = _lean_par(gamma, lead)
+    s = _lean_side(side, lead)
+    if b is None or g is None or s is None:
+        return None
+    return lead, p.reshape(-1, 4), other.reshape(-1, width), b, g, s
+
+
 # ---------------------------------------------------------------------------
 # public API
 # ---------------------------------------------------------------------------
@@ -1322,6 +1448,12 @@ def exp(p, v, beta, gamma, side):
     -------
     (..., 4) unit quaternions (hemisphere not canonicalised).
     """
+    if _CK is not None:
+        a = _lean_args(p, v, beta, gamma, side, 3)
+        if a is not None:
+            out = _exp_ck(*a[1:], None, True)
+            if out is not None:
+                return out.reshape(a[0] + (4,))
     p = _unit(p, "p")
     v = _float_array(v, "v", 3)
     b, g, s, shape = _prep(p, beta, gamma, side, [v.shape[:-1]], "p, v, beta, gamma, side")
@@ -1333,6 +1465,15 @@ _EXP_CHUNK = 16384  # exp works in blocks of this many elements (16384: ~6 % fas
 
 def _exp_flat(p, v, b, g, s, shape, t=None):
     """exp(p, v) (or exp(p, t·v) with ``t`` given) on flattened, broadcast inputs -> (n, 4)."""
+    if _CK is None:
+        return _exp_flat_np(p, v, b, g, s, shape, t)
+    T = None if t is None else _flat(t, shape)
+    return _exp_ck(_flat(p, shape, 4), _flat(v, shape, 3), _flat(b, shape), _flat(g, shape),
+                   _flat(s, shape), T, False)
+
+
+def _exp_flat_np(p, v, b, g, s, shape, t=None):
+    """The NumPy path of :func:`_exp_flat`."""
     # row-major (n, 4) / (n, 3) views (no copy when the inputs already have the
     # full shape); the chunks read their columns with a stride
     P = _flat(p, shape, 4)
@@ -1384,6 +1525,12 @@ def log(p, q, beta, gamma, side, *, tol=1e-11, max_iter=30):
         best-effort value.
     ok : (...) bool, True where the end point matched ``q`` within ``tol``.
     """
+    if _CK is not None and type(tol) is float and type(max_iter) is int and tol >= 0.0 and max_iter >= 0:
+        a = _lean_args(p, q, beta, gamma, side, 4)
+        if a is not None:
+            r = _log_ck(*a[1:], tol, max_iter, True)
+            if r is not None:
+                return r[0].reshape(a[0] + (3,)), r[1].reshape(a[0])
     p = _unit(p, "p")
     q = _unit(q, "q")
     try:
@@ -1399,6 +1546,14 @@ def log(p, q, beta, gamma, side, *, tol=1e-11, max_iter=30):
 
 
 def _log_flat(p, q, b, g, s, shape, tol, max_iter):
+    if _CK is None:
+        return _log_flat_np(p, q, b, g, s, shape, tol, max_iter)
+    return _log_ck(_flat(p, shape, 4), _flat(q, shape, 4), _flat(b, shape), _flat(g, shape),
+                   _flat(s, shape), tol, max_iter, False)
+
+
+def _log_flat_np(p, q, b, g, s, shape, tol, max_iter):
+    """The NumPy path of :func:`_log_flat`."""
     P = _flat(p, shape, 4)
     Q = _flat(q, shape, 4)
     B = _flat(b, shape)
@@ -1426,6 +1581,14 @@ def sample(p, v, beta, gamma, side, t):
     ``exp(p, t[..., None] * v, ...)``; for many samples of the same
     geodesics, :class:`Geodesics` is faster.
     """
+    if _CK is not None:
+        a = _lean_args(p, v, beta, gamma, side, 3)
+        if a is not None:
+            tl = _lean_par(t, a[0])
+            if tl is not None:
+                out = _exp_ck(*a[1:], tl, True)
+                if out is not None:
+                    return out.reshape(a[0] + (4,))
     p = _unit(p, "p")
     v = _float_array(v, "v", 3)
     t = _float_array(t, "t")
@@ -1455,6 +1618,17 @@ class Geodesics:
         self._U = (sg * V[:, 0], sg * V[:, 1], sg * V[:, 2])
         B = _flat(b, shape)
         G = _flat(g, shape)
+        self._ckc = None
+        if _CK is not None:
+            # the C kernel's per-geodesic constants; the flat inputs are kept
+            # for the (rare) elements whose exact solution is not finite
+            P = _flat(p, shape, 4)
+            ckc = np.empty((B.shape[0], _CK.PREP_NC))
+            if _CK.prep(P, V, B, G, S, False, ckc) == 0:
+                self._ck = _CK
+                self._ckc = ckc
+                self._fb = (P, V, B, G, S)
+                return
         self._I = (np.ones_like(B), B, G)
         I1, I2, I3 = self._I
         self._sym = (I1 == I2) | (I1 == I3) | (I2 == I3)
@@ -1486,8 +1660,22 @@ class Geodesics:
         -------
         (..., 4) unit quaternions: shape ``shape + (4,)`` or ``index.shape + (4,)``.
         """
+        if self._ckc is not None and (type(t) is float or (
+                type(t) is np.ndarray and t.dtype == _F64 and t.flags.c_contiguous)):
+            # lean path: no broadcasting needed, the checks are done in C
+            scalar = type(t) is float
+            tl = t if scalar else t.reshape(-1)
+            if index is None and (scalar or t.shape == self.shape):
+                r = self._eval_ck(None, tl)
+                if r is not None:
+                    return r.reshape(self.shape + (4,))
+            elif (type(index) is np.ndarray and index.dtype == np.int64 and index.flags.c_contiguous
+                  and (scalar or t.shape == index.shape)):
+                r = self._eval_ck(index.reshape(-1), tl)
+                if r is not None:
+                    return r.reshape(index.shape + (4,))
         t = _float_array(t, "t")
-        n = self._S.shape[0]
+        n = self._fb[0].shape[0] if self._ckc is not None else self._S.shape[0]
         if index is None:
             out_shape = _broadcast([self.shape, t.shape], "t and the geodesics")
             if out_shape != self.shape:
@@ -1506,6 +1694,8 @@ class Geodesics:
             out_shape = _broadcast([index.shape, t.shape], "t and index")
             idx = _flat(index, out_shape).astype(np.int64)
             tf = _flat(t, out_shape)
+        if self._ckc is not None:
+            return self._eval_ck(idx, tf).reshape(out_shape + (4,))
         m = tf.shape[0]
         out = np.empty((4, m))
         for a in range(0, m, _EXP_CHUNK):
@@ -1516,6 +1706,22 @@ class Geodesics:
             for k in range(4):
                 out[k, sl] = res[k]
         return out.T.reshape(out_shape + (4,))
+
+    def _eval_ck(self, idx, tf):
+        """C kernel: samples at flat indices ``idx`` (None: one per geodesic)
+        and times ``tf`` -> (m, 4); None where the checks fail."""
+        m = self._ckc.shape[0] if idx is None else idx.shape[0]
+        out = np.empty((m, 4))
+        bad = np.empty(m, dtype=np.int8)
+        code, nbad = self._ck.prep_eval(self._ckc, idx, tf, out, bad)
+        if code:
+            return None
+        if nbad:
+            j = np.flatnonzero(bad)
+            gi = j if idx is None else idx[j]
+            P, V, B, G, S = self._fb
+            out[j] = _exp_flat_np(P[gi], V[gi], B[gi], G[gi], S[gi], (j.size,), _take(tf, j, m))
+        return out
 
     def _eval(self, gi, tt, sl):
         k = gi.shape[0]

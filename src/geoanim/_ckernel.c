@@ -1,0 +1,1435 @@
+/*
+ * geoanim._ckernel: compiled kernels of geoanim.geodesic (optional).
+ *
+ * Plain CPython C API and the buffer protocol (no NumPy headers).  Every
+ * function works elementwise on flat, C-contiguous float64 buffers; each
+ * element's result depends only on that element (no threads, no reductions
+ * across elements), so results are deterministic and independent of the batch.
+ * The arithmetic follows geodesic.py's NumPy code expression by expression
+ * (same evaluation order, no fast-math, no FMA contraction), so both paths
+ * agree to rounding (~1e-15); see docs/geodesic.md.
+ *
+ *   exp(P, V, B, G, S, T, normalize, OUT, BAD) -> (code, nbad)
+ *   log(P, Q, B, G, S, tol, max_iter, normalize, V, ST) -> (code, nrejected)
+ *   prep(P, V, B, G, S, normalize, CONST) -> code
+ *   prep_eval(CONST, IDX, T, OUT, BAD) -> (code, nbad)
+ *
+ * P, Q (n*4), V (n*3), OUT (n*4 / m*4), CONST (n*PREP_NC) float64; B, G, T
+ * float64 of n (or 1) values, or Python floats; S any integer/bool buffer of n
+ * (or 1) values, or a Python int; BAD, ST 1-byte buffers (int8/bool).  code 0:
+ * fine; 1 non-finite input, 2 non-unit quaternion, 3 beta/gamma not > 0,
+ * 4 side not 0/1, 5 index out of range: the caller re-validates in Python and
+ * raises.  BAD[i] = 1: the exact solution was not finite (degenerate corner),
+ * the caller recomputes that element with the NumPy path.  ST[i] = 1: the log
+ * of element i was accepted here (converged, energy within the
+ * one-parameter-subgroup bound, not suspect); ST[i] = 0: the caller solves it
+ * with the full NumPy shooting (continuations, long way round, restarts).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+#include <stdint.h>
+
+#define PI 3.141592653589793
+
+/* Gauss-Legendre nodes/weights (numpy.polynomial.legendre.leggauss) and the
+   trapezoid tables sin(k pi / N)^2 of geodesic.py, the same double values. */
+static const double GLX6[6] = {
+    -0.9324695142031519, -0.6612093864662645, -0.2386191860831969, 0.2386191860831969,
+    0.6612093864662645, 0.9324695142031519};
+static const double GLW6[6] = {
+    0.17132449237917027, 0.3607615730481387, 0.46791393457269104, 0.46791393457269104,
+    0.3607615730481387, 0.17132449237917027};
+static const double GLX10[10] = {
+    -0.9739065285171717, -0.8650633666889845, -0.6794095682990244, -0.4333953941292472,
+    -0.14887433898163122, 0.14887433898163122, 0.4333953941292472, 0.6794095682990244,
+    0.8650633666889845, 0.9739065285171717};
+static const double GLW10[10] = {
+    0.06667134430868814, 0.1494513491505804, 0.219086362515982, 0.2692667193099965,
+    0.2955242247147528, 0.2955242247147528, 0.2692667193099965, 0.219086362515982,
+    0.1494513491505804, 0.06667134430868814};
+static const double GLX20[20] = {
+    -0.993128599185095, -0.9639719272779138, -0.912234428251326, -0.8391169718222188,
+    -0.7463319064601508, -0.636053680726515, -0.5108670019508271, -0.37370608871541955,
+    -0.22778585114164507, -0.07652652113349734, 0.07652652113349734, 0.22778585114164507,
+    0.37370608871541955, 0.5108670019508271, 0.636053680726515, 0.7463319064601508,
+    0.8391169718222188, 0.912234428251326, 0.9639719272779138, 0.993128599185095};
+static const double GLW20[20] = {
+    0.017614007139150893, 0.040601429800386446, 0.06267204833410879, 0.08327674157670471,
+    0.1019301198172407, 0.1181945319615186, 0.1316886384491769, 0.1420961093183824,
+    0.14917298647260424, 0.15275338713072628, 0.15275338713072628, 0.14917298647260424,
+    0.1420961093183824, 0.1316886384491769, 0.1181945319615186, 0.1019301198172407,
+    0.08327674157670471, 0.06267204833410879, 0.040601429800386446, 0.017614007139150893};
+static const double GLX40[40] = {
+    -0.9982377097105591, -0.990726238699457, -0.9772599499837743, -0.9579168192137917,
+    -0.9328128082786765, -0.9020988069688742, -0.8659595032122595, -0.8246122308333117,
+    -0.7783056514265194, -0.7273182551899271, -0.6719566846141796, -0.6125538896679802,
+    -0.5494671250951282, -0.4830758016861787, -0.413779204371605, -0.3419940908257585,
+    -0.2681521850072537, -0.1926975807013711, -0.11608407067525521, -0.038772417506050816,
+    0.038772417506050816, 0.11608407067525521, 0.1926975807013711, 0.2681521850072537,
+    0.3419940908257585, 0.413779204371605, 0.4830758016861787, 0.5494671250951282,
+    0.6125538896679802, 0.6719566846141796, 0.7273182551899271, 0.7783056514265194,
+    0.8246122308333117, 0.8659595032122595, 0.9020988069688742, 0.9328128082786765,
+    0.9579168192137917, 0.9772599499837743, 0.990726238699457, 0.9982377097105591};
+static const double GLW40[40] = {
+    0.004521277098536349, 0.010498284531153814, 0.016421058381906828, 0.022245849194166653,
+    0.027937006980023434, 0.03346019528254789, 0.03878216797447219, 0.04387090818567321,
+    0.04869580763507193, 0.0532278469839367, 0.05743976909939129, 0.061306242492928834,
+    0.06480401345660076, 0.06791204581523368, 0.07061164739128656, 0.07288658239580377,
+    0.07472316905796794, 0.07611036190062598, 0.07703981816424763, 0.07750594797842451,
+    0.07750594797842451, 0.07703981816424763, 0.07611036190062598, 0.07472316905796794,
+    0.07288658239580377, 0.07061164739128656, 0.06791204581523368, 0.06480401345660076,
+    0.061306242492928834, 0.05743976909939129, 0.0532278469839367, 0.04869580763507193,
+    0.04387090818567321, 0.03878216797447219, 0.03346019528254789, 0.027937006980023434,
+    0.022245849194166653, 0.016421058381906828, 0.010498284531153814, 0.004521277098536349};
+static const double GLX32[32] = {
+    -0.9972638618494816, -0.9856115115452684, -0.9647622555875064, -0.9349060759377397,
+    -0.8963211557660521, -0.84936761373257, -0.7944837959679424, -0.7321821187402897,
+    -0.6630442669302152, -0.5877157572407623, -0.5068999089322294, -0.42135127613063533,
+    -0.33186860228212767, -0.23928736225213706, -0.1444719615827965, -0.048307665687738324,
+    0.048307665687738324, 0.1444719615827965, 0.23928736225213706, 0.33186860228212767,
+    0.42135127613063533, 0.5068999089322294, 0.5877157572407623, 0.6630442669302152,
+    0.7321821187402897, 0.7944837959679424, 0.84936761373257, 0.8963211557660521,
+    0.9349060759377397, 0.9647622555875064, 0.9856115115452684, 0.9972638618494816};
+static const double GLW32[32] = {
+    0.007018610009470506, 0.016274394730905743, 0.025392065309262024, 0.034273862913021765,
+    0.042835898022226836, 0.05099805926237609, 0.058684093478535565, 0.06582222277636168,
+    0.07234579410884834, 0.07819389578707023, 0.08331192422694671, 0.08765209300440378,
+    0.09117387869576378, 0.09384439908080451, 0.09563872007927471, 0.09654008851472766,
+    0.09654008851472766, 0.09563872007927471, 0.09384439908080451, 0.09117387869576378,
+    0.08765209300440378, 0.08331192422694671, 0.07819389578707023, 0.07234579410884834,
+    0.06582222277636168, 0.058684093478535565, 0.05099805926237609, 0.042835898022226836,
+    0.034273862913021765, 0.025392065309262024, 0.016274394730905743, 0.007018610009470506};
+static const double TRAP16[16] = {
+    0.0, 0.03806023374435662, 0.14644660940672624, 0.3086582838174551,
+    0.4999999999999999, 0.6913417161825449, 0.8535533905932737, 0.9619397662556434,
+    1.0, 0.9619397662556434, 0.8535533905932737, 0.6913417161825453,
+    0.5000000000000001, 0.3086582838174551, 0.14644660940672632, 0.038060233744356756};
+static const double TRAP32[32] = {
+    0.0, 0.009607359798384776, 0.03806023374435662, 0.08426519384872735,
+    0.14644660940672624, 0.22221488349019888, 0.3086582838174551, 0.40245483899193585,
+    0.4999999999999999, 0.5975451610080642, 0.6913417161825449, 0.777785116509801,
+    0.8535533905932737, 0.9157348061512728, 0.9619397662556434, 0.9903926402016151,
+    1.0, 0.9903926402016153, 0.9619397662556434, 0.9157348061512728,
+    0.8535533905932737, 0.7777851165098012, 0.6913417161825453, 0.5975451610080643,
+    0.5000000000000001, 0.40245483899193585, 0.3086582838174551, 0.22221488349019908,
+    0.14644660940672632, 0.0842651938487274, 0.038060233744356756, 0.00960735979838482};
+static const double TRAP64[64] = {
+    0.0, 0.002407636663901557, 0.009607359798384776, 0.021529832133895567,
+    0.03806023374435662, 0.059039367825822475, 0.08426519384872735, 0.11349477331863152,
+    0.14644660940672624, 0.18280335791817726, 0.22221488349019888, 0.2643016315870011,
+    0.3086582838174551, 0.3548576613727688, 0.40245483899193585, 0.4509914298352196,
+    0.4999999999999999, 0.5490085701647803, 0.5975451610080642, 0.645142338627231,
+    0.6913417161825449, 0.735698368412999, 0.777785116509801, 0.8171966420818227,
+    0.8535533905932737, 0.8865052266813686, 0.9157348061512728, 0.9409606321741775,
+    0.9619397662556434, 0.9784701678661045, 0.9903926402016151, 0.9975923633360985,
+    1.0, 0.9975923633360985, 0.9903926402016153, 0.9784701678661045,
+    0.9619397662556434, 0.9409606321741775, 0.9157348061512728, 0.8865052266813686,
+    0.8535533905932737, 0.817196642081823, 0.7777851165098012, 0.735698368412999,
+    0.6913417161825453, 0.6451423386272312, 0.5975451610080643, 0.5490085701647801,
+    0.5000000000000001, 0.4509914298352199, 0.40245483899193585, 0.354857661372769,
+    0.3086582838174551, 0.2643016315870012, 0.22221488349019908, 0.1828033579181772,
+    0.14644660940672632, 0.11349477331863171, 0.0842651938487274, 0.05903936782582257,
+    0.038060233744356756, 0.021529832133895584, 0.00960735979838482, 0.002407636663901552};
+
+/* ------------------------------------------------------------------------ */
+/* small helpers with NumPy semantics                                       */
+/* ------------------------------------------------------------------------ */
+
+static inline double nmin(double a, double b) { return (a != a) ? a : ((b != b) ? b : (a < b ? a : b)); }
+static inline double nmax(double a, double b) { return (a != a) ? a : ((b != b) ? b : (a > b ? a : b)); }
+static inline double nsign(double x) { return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }
+/* np.round: half to even (default rounding mode) */
+static inline double nround(double x) { return nearbyint(x); }
+static inline int finite4(const double *q) { return isfinite(q[0]) && isfinite(q[1]) && isfinite(q[2]) && isfinite(q[3]); }
+
+typedef struct { double w, x, y, z; } quat;
+
+static inline quat qmul(quat a, quat b)
+{
+    quat r;
+    r.w = a.w * b.w - a.x * b.x - a.y * b.y - a.z * b.z;
+    r.x = a.w * b.x + a.x * b.w + a.y * b.z - a.z * b.y;
+    r.y = a.w * b.y - a.x * b.z + a.y * b.w + a.z * b.x;
+    r.z = a.w * b.z + a.x * b.y - a.y * b.x + a.z * b.w;
+    return r;
+}
+
+static inline quat qconj(quat a) { quat r = {a.w, -a.x, -a.y, -a.z}; return r; }
+
+static inline quat qexp3(double x, double y, double z)
+{
+    double th2 = x * x + y * y + z * z;
+    double th = sqrt(th2), s, c;
+    if (th < 1e-3) {
+        s = 0.5 - th2 / 48.0 + th2 * th2 / 3840.0;
+        c = 1.0 - th2 / 8.0 + th2 * th2 / 384.0;
+    } else {
+        s = sin(0.5 * th) / th;
+        c = cos(0.5 * th);
+    }
+    quat r = {c, s * x, s * y, s * z};
+    return r;
+}
+
+static inline void qlog3(quat q, double *o)
+{
+    double sgn = q.w < 0 ? -1.0 : 1.0;
+    double w = q.w * sgn;
+    double n = sqrt(q.x * q.x + q.y * q.y + q.z * q.z);
+    double th = 2.0 * atan2(n, w);
+    double f = (n < 1e-8 ? 2.0 / nmax(w, 1e-300) : th / n) * sgn;
+    o[0] = f * q.x; o[1] = f * q.y; o[2] = f * q.z;
+}
+
+static inline double norm3(const double *f) { return sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]); }
+
+/* ------------------------------------------------------------------------ */
+/* exp from the identity: symmetric top                                     */
+/* ------------------------------------------------------------------------ */
+
+static quat exp_sym(double ux, double uy, double uz, double I1, double I2, double I3, int c)
+{
+    double Ip = c == 0 ? I2 : I1;
+    double Ic = c == 0 ? I1 : (c == 1 ? I2 : I3);
+    double mx = I1 * ux, my = I2 * uy, mz = I3 * uz;
+    double Mc = c == 0 ? mx : (c == 1 ? my : mz);
+    double w = (1.0 / Ic - 1.0 / Ip) * Mc;
+    quat a = qexp3(mx / Ip, my / Ip, mz / Ip);
+    quat b = qexp3(c == 0 ? w : 0.0, c == 1 ? w : 0.0, c == 2 ? w : 0.0);
+    return qmul(a, b);
+}
+
+/* ------------------------------------------------------------------------ */
+/* Jacobi elliptic functions, K(m), Carlson R_F, R_J                        */
+/* ------------------------------------------------------------------------ */
+
+static void sncndn(double x, double m, double *S, double *C, double *D)
+{
+    int k;
+    double y;
+    double ax = fabs(x);
+    if (ax <= 3.2) {
+        k = 6;
+        y = x * (1.0 / 64.0);
+    } else {
+        double kk = nmax(ceil(log2(nmax(ax, 1e-300) / 0.05)), 0.0);
+        if (!(kk <= 2000.0)) { *S = *C = *D = NAN; return; }     /* not finite */
+        k = (int)kk;
+        y = x * exp2(-kk);
+    }
+    double y2 = y * y, m2 = m * m, m3 = m2 * m;
+    double s = y * (1.0 - y2 * ((1.0 + m) / 6.0 - y2 * ((1.0 + 14.0 * m + m2) / 120.0
+               - y2 * ((1.0 + 135.0 * m + 135.0 * m2 + m3) / 5040.0
+               - y2 * (1.0 + 1228.0 * m + 5478.0 * m2 + 1228.0 * m3 + m2 * m2) / 362880.0))));
+    double c = 1.0 - y2 * (0.5 - y2 * ((1.0 + 4.0 * m) / 24.0 - y2 * ((1.0 + 44.0 * m + 16.0 * m2) / 720.0
+               - y2 * (1.0 + 408.0 * m + 912.0 * m2 + 64.0 * m3) / 40320.0)));
+    double d = 1.0 - m * y2 * (0.5 - y2 * ((4.0 + m) / 24.0 - y2 * ((16.0 + 44.0 * m + m2) / 720.0
+               - y2 * (64.0 + 912.0 * m + 408.0 * m2 + m3) / 40320.0)));
+    for (int it = 0; it < k; it++) {
+        double s2 = s * s, cc = c * c, dd = d * d;
+        double s2dd = s2 * dd;
+        double den = 1.0 / (cc + s2dd);
+        double sn = 2.0 * s * c * d * den;
+        double cn = (cc - s2dd) * den;
+        double dn = (dd - m * s2 * cc) * den;
+        s = sn; c = cn; d = dn;
+    }
+    *S = s; *C = c; *D = d;
+}
+
+static inline void add_step(double *s, double *c, double *d, double *dphi,
+                            double sv, double cv, double dv, double m, double m1)
+{
+    double S = *s, Cc = *c, Dd = *d;
+    double den = 1.0 / (Cc * Cc + (S * S) * (cv * cv + m1 * (sv * sv)));
+    double s1 = (S * cv * dv + sv * Cc * Dd) * den;
+    double c1 = (Cc * cv - S * Dd * sv * dv) * den;
+    double d1 = (Dd * dv - m * S * Cc * sv * cv) * den;
+    *dphi = atan2(s1 * Cc - c1 * S, c1 * Cc + s1 * S);
+    *s = s1; *c = c1; *d = d1;
+}
+
+/* K(m) from p = 1 - m by the arithmetic-geometric mean; inf for p = 0 */
+static double ellipkm1(double p)
+{
+    if (!(p > 0)) return p == 0 ? INFINITY : NAN;
+    double a = 1.0, b = sqrt(p);
+    for (int i = 0; i < 60; i++) {
+        double an = 0.5 * (a + b);
+        if (fabs(a - b) <= 1e-15 * a) { a = an; break; }
+        b = sqrt(a * b);
+        a = an;
+    }
+    return PI / (2.0 * a);
+}
+
+/* Carlson's duplication algorithms (Carlson 1995), relative error ~1e-16 */
+static double carlson_rf(double x, double y, double z)
+{
+    double A0 = (x + y + z) / 3.0, A = A0;
+    double Q = nmax(nmax(fabs(A0 - x), fabs(A0 - y)), fabs(A0 - z)) * 468.0;   /* (3 r)^(-1/6), r = 1.1e-16 */
+    double fac = 1.0;
+    double xm = x, ym = y, zm = z;
+    for (int it = 0; it < 200 && Q * fac >= fabs(A); it++) {
+        double sx = sqrt(xm), sy = sqrt(ym), sz = sqrt(zm);
+        double lam = sx * sy + sx * sz + sy * sz;
+        xm = 0.25 * (xm + lam); ym = 0.25 * (ym + lam); zm = 0.25 * (zm + lam);
+        A = 0.25 * (A + lam);
+        fac *= 0.25;
+    }
+    double X = (A0 - x) * fac / A, Y = (A0 - y) * fac / A, Z = -(X + Y);
+    double E2 = X * Y - Z * Z, E3 = X * Y * Z;
+    return (1.0 - E2 / 10.0 + E3 / 14.0 + E2 * E2 / 24.0 - 3.0 * E2 * E3 / 44.0) / sqrt(A);
+}
+
+static double rc1(double e)     /* R_C(1, 1 + e), e > -1 */
+{
+    if (fabs(e) < 1e-4) return 1.0 - e / 3.0 + e * e / 5.0 - e * e * e / 7.0 + e * e * e * e / 9.0;
+    if (e > 0) { double r = sqrt(e); return atan(r) / r; }
+    double r = sqrt(-e);
+    return atanh(r) / r;
+}
+
+static double carlson_rj(double x, double y, double z, double p)
+{
+    double A0 = (x + y + z + 2.0 * p) / 5.0, A = A0;
+    double delta = (p - x) * (p - y) * (p - z);
+    double Q = nmax(nmax(fabs(A0 - x), fabs(A0 - y)), nmax(fabs(A0 - z), fabs(A0 - p))) * 592.0;  /* (r/4)^(-1/6) */
+    double fac = 1.0, sum = 0.0;
+    double xm = x, ym = y, zm = z, pm = p;
+    for (int it = 0; it < 200 && Q * fac >= fabs(A); it++) {
+        double sx = sqrt(xm), sy = sqrt(ym), sz = sqrt(zm), sp = sqrt(pm);
+        double lam = sx * sy + sx * sz + sy * sz;
+        double dm = (sp + sx) * (sp + sy) * (sp + sz);
+        double em = fac * fac * fac * delta / (dm * dm);
+        sum += fac / dm * rc1(em);
+        xm = 0.25 * (xm + lam); ym = 0.25 * (ym + lam); zm = 0.25 * (zm + lam); pm = 0.25 * (pm + lam);
+        A = 0.25 * (A + lam);
+        fac *= 0.25;
+    }
+    double X = (A0 - x) * fac / A, Y = (A0 - y) * fac / A, Z = (A0 - z) * fac / A;
+    double P = -(X + Y + Z) / 2.0;
+    double XYZ = X * Y * Z, P2 = P * P;
+    double E2 = X * Y + X * Z + Y * Z - 3.0 * P2;
+    double E3 = XYZ + 2.0 * E2 * P + 4.0 * P2 * P;
+    double E4 = (2.0 * XYZ + E2 * P + 3.0 * P2 * P) * P;
+    double E5 = XYZ * P2;
+    return fac / (A * sqrt(A)) * (1.0 - 3.0 * E2 / 14.0 + E3 / 6.0 + 9.0 * E2 * E2 / 88.0 - 3.0 * E4 / 22.0
+                                   - 9.0 * E2 * E3 / 52.0 + 3.0 * E5 / 26.0) + 6.0 * sum;
+}
+
+/* ∫_0^x κ / (1 + κ sqrt(1 - m sin²θ)) dθ, x in [0, π/2] (see geodesic._ell_H, _gl_H, _H_any) */
+static double H_any(double x, double m, double m1, double kap, double aa, double bb)
+{
+    if (aa < 1e-4) {
+        double hx = 0.5 * x, acc = 0.0;
+        for (int k = 0; k < 32; k++) {
+            double s = sin(hx * (1.0 + GLX32[k]));
+            double h = kap / (1.0 + kap * sqrt(1.0 - m * s * s));
+            acc = (k == 0) ? h * GLW32[0] : acc + h * GLW32[k];
+        }
+        return 0.5 * x * acc;
+    }
+    double sx = sin(x), cx = cos(x);
+    double c2 = cx * cx, s2 = sx * sx;
+    double d2 = c2 + m1 * s2;
+    double rf = carlson_rf(c2, d2, 1.0);
+    double rj = carlson_rj(c2, d2, 1.0, 1.0 + (bb / aa) * s2);
+    double t1 = atan2(sqrt(aa + bb) * sx, sqrt(aa) * cx) / sqrt(aa * (aa + bb));
+    return kap * t1 - (kap * kap / aa) * sx * rf + (bb / (3.0 * aa * aa)) * (s2 * sx) * rj;
+}
+
+static double H_full(double phi, double m, double m1, double kap, double aa, double bb, double Hhalf)
+{
+    double k = nround(phi / PI);
+    double r = phi - k * PI;
+    double full = k == 0 ? 0.0 : 2.0 * k * Hhalf;
+    return full + nsign(r) * H_any(fabs(r), m, m1, kap, aa, bb);
+}
+
+/* ------------------------------------------------------------------------ */
+/* elliptic solution: per-geodesic constants and evaluation                 */
+/* ------------------------------------------------------------------------ */
+
+typedef struct {
+    double ident, sn0, cn0, dn0, phi0, ms, m1s, nu, kap, d, P, Q, aa, ka, kb, kc;
+    double a0, a1, b0, b1, ex, ey, ez, B0w, B0x, B0y, B0z;
+} ellc;
+
+static inline quat bmin(double ex, double ey, double ez, double px, double py, double pz)
+{
+    double w = 1.0 + ex * px + ey * py + ez * pz;
+    double bx = ey * pz - ez * py;
+    double by = ez * px - ex * pz;
+    double bz = ex * py - ey * px;
+    double k = 1.0 / sqrt(2.0 * w);
+    quat r = {w * k, bx * k, by * k, bz * k};
+    return r;
+}
+
+#define SEL(k0, k1, x, y, z) ((k0) ? (x) : ((k1) ? (y) : (z)))
+
+static void ell_setup(double ux, double uy, double uz, double I1, double I2, double I3, ellc *C)
+{
+    int h0 = (I1 >= I2) && (I1 >= I3);
+    int h1 = !h0 && (I2 >= I3);
+    int l0 = (I1 < I2) && (I1 < I3);
+    int l1 = !l0 && (I2 < I3);
+    double Ilo = SEL(l0, l1, I1, I2, I3);
+    double Ihi = SEL(h0, h1, I1, I2, I3);
+    double Ib = I1 + I2 + I3 - Ilo - Ihi;
+    int b0 = !(h0 || l0), b1 = !(h1 || l1);
+    double Wlo = SEL(l0, l1, ux, uy, uz);
+    double Whi = SEL(h0, h1, ux, uy, uz);
+    double Wb = SEL(b0, b1, ux, uy, uz);
+    double Tlo = Ilo * Wlo * Wlo, Thi = Ihi * Whi * Whi, Tb = Ib * Wb * Wb;
+    double twoE = Tlo + Tb + Thi;
+    double G = sqrt(Ilo * Tlo + Ib * Tb + Ihi * Thi);
+    double Db = Tlo * (Ilo - Ib) + Thi * (Ihi - Ib);
+    int high = Db >= 0;
+    double Ia = high ? Ilo : Ihi, Ic = high ? Ihi : Ilo;
+    double Wa = high ? Wlo : Whi, Wc = high ? Whi : Wlo;
+    double Ta = high ? Tlo : Thi, Tc = high ? Thi : Tlo;
+    double dca = fabs(Ic - Ia), dcb = fabs(Ic - Ib), dba = fabs(Ib - Ia);
+    double Dc = Ta * dca + Tb * dcb;
+    double Da = Tb * dba + Tc * dca;
+    int ident = G == 0;
+    double Gs = ident ? 1.0 : G;
+    double Das = ident ? 1.0 : Da;
+    double m = nmin(dba * Dc / (dcb * Das), 1.0);
+    double m1 = dca * fabs(Db) / (dcb * Das);
+    double ms = ident ? 0.5 : m, m1s = ident ? 0.5 : m1;
+    double s = Wc < 0 ? -1.0 : 1.0;
+    int a0 = high ? l0 : h0, a1 = high ? l1 : h1;
+    int c0 = high ? h0 : l0, c1 = high ? h1 : l1;
+    int b2 = !(b0 || b1);
+    double chi = ((a0 && b1) || (a1 && b2) || (b0 && !(a0 || a1))) ? 1.0 : -1.0;
+    double sgn = (Ic > Ib ? chi : -chi) * s;
+    double IaIbIc = Ia * Ib * Ic;
+    double nu = sgn * sqrt(dcb * Da / IaIbIc);
+    double sa = sqrt(Ia * dca), sb = sqrt(Ib * dcb), rDc = sqrt(Dc);
+    double Aa = rDc / sa, Ab = rDc / sb, Ac = sqrt(Da / (Ic * dca));
+    double X = Wa * sa, Y = Wb * sb;
+    double phi0 = atan2(Y, X);
+    double rho = sqrt(X * X + Y * Y);
+    int rz = rho == 0;
+    double rhos = rz ? 1.0 : rho;
+    double cn0 = rz ? 1.0 : X / rhos;
+    double sn0 = Y / rhos;
+    double dn0 = sqrt(cn0 * cn0 + m1s * (sn0 * sn0));
+    double kap = nmin(Ic * Ac / Gs, 1.0);
+    double d = acosh(1.0 / sqrt(nmax(ms, 1e-300)));
+    double iG = 1.0 / Gs;
+    double ex = c0 ? s : 0.0, ey = c1 ? s : 0.0, ez = (c0 || c1) ? 0.0 : s;
+    quat B0 = bmin(ex, ey, ez, I1 * ux * iG, I2 * uy * iG, I3 * uz * iG);
+    C->ident = ident; C->sn0 = sn0; C->cn0 = cn0; C->dn0 = dn0; C->phi0 = phi0;
+    C->ms = ms; C->m1s = m1s; C->nu = nu; C->kap = kap; C->d = d;
+    C->P = twoE / Gs; C->Q = (twoE - Gs * Gs / Ic) / Gs;
+    C->aa = Ia * Dc / (Gs * Gs * dca);
+    C->ka = Ia * Aa * iG; C->kb = Ib * Ab * iG; C->kc = s * Ic * Ac * iG;
+    C->a0 = a0; C->a1 = a1; C->b0 = b0; C->b1 = b1;
+    C->ex = ex; C->ey = ey; C->ez = ez;
+    C->B0w = B0.w; C->B0x = B0.x; C->B0y = B0.y; C->B0z = B0.z;
+}
+
+/* point at time t (has_t) or 1; with pre != NULL: pre ⊗ Rot(n, ψ) ⊗ B(M(t))ᵀ (pre where G = 0) */
+static quat ell_eval(const ellc *C, int has_t, double t, const quat *pre)
+{
+    double ms = C->ms, m1s = C->m1s, kap = C->kap, d = C->d;
+    double nu = has_t ? C->nu * t : C->nu;
+    double jper = 0.0, nur = nu, nsub = 1.0;
+    double snv, cnv, dnv;
+    if (fabs(nu) >= 0.5 * PI) {
+        double Kq = ellipkm1(m1s);
+        double jj = nround(nu / (2.0 * Kq));
+        jper = jj;
+        nur = jj == 0 ? nu : nu - jj * (2.0 * Kq);
+        nsub = nmax(ceil(fabs(nur) * 0.4), 1.0);
+        if (!(nsub <= 1e7)) { quat bad = {NAN, NAN, NAN, NAN}; return bad; }   /* the caller falls back */
+        sncndn(nur / nsub, ms, &snv, &cnv, &dnv);
+    } else {
+        sncndn(nu, ms, &snv, &cnv, &dnv);
+    }
+    double sn1 = C->sn0, cn1 = C->cn0, dn1 = C->dn0, dphi;
+    add_step(&sn1, &cn1, &dn1, &dphi, snv, cnv, dnv, ms, m1s);
+    for (int k = 1; k < (int)nsub; k++) {
+        double dp;
+        add_step(&sn1, &cn1, &dn1, &dp, snv, cnv, dnv, ms, m1s);
+        dphi = dphi + dp;
+    }
+    int wrap = jper != 0;
+    if (wrap) {
+        double sg = fmod(jper, 2.0) == 0 ? 1.0 : -1.0;
+        sn1 *= sg;
+        cn1 *= sg;
+    }
+    double phi0 = C->phi0;
+    double phi1 = phi0 + dphi + jper * PI;
+    double cen = phi0 + 0.5 * dphi;
+    double L = nmax(0.5 * fabs(dphi), 1e-30);
+    double x = (0.5 * PI + PI * nround((cen - 0.5 * PI) / PI) - cen) / L;
+    double y = d / L;
+    double y2 = y * y;
+    double ea = 0.5 * (sqrt((x + 1.0) * (x + 1.0) + y2) + sqrt((x - 1.0) * (x - 1.0) + y2));
+    double lrho = log(ea + sqrt(ea * ea - 1.0));
+    int ident = C->ident != 0;
+    int near_ = !ident;
+    double Jint = 0.0;
+    int fast = 0;
+    if (wrap) {
+        int fullok = 0;
+        static const int NT[3] = {16, 32, 64};
+        static const double *TT[3] = {TRAP16, TRAP32, TRAP64};
+        double lo_ = INFINITY;
+        for (int i = 0; i < 3; i++) {
+            double thr = 18.0 / NT[i];
+            int sel = (d > thr) && (d <= lo_);
+            lo_ = thr;
+            if (!sel) continue;
+            double acc = 0.0;
+            for (int k = 0; k < NT[i]; k++) {
+                double s2 = TT[i][k];
+                acc += 1.0 / (1.0 + kap * sqrt((1.0 - s2) + m1s * s2));
+            }
+            Jint = jper * (PI / NT[i]) * kap * acc;
+            fullok = 1;
+        }
+        near_ = near_ && fullok;
+    }
+    {
+        static const int NG[4] = {6, 10, 20, 40};
+        static const double *GX[4] = {GLX6, GLX10, GLX20, GLX40};
+        static const double *GW[4] = {GLW6, GLW10, GLW20, GLW40};
+        double lo_ = INFINITY;
+        for (int i = 0; i < 4; i++) {
+            int N = NG[i];
+            double thr = 36.0 / (2 * N);
+            int sel = near_ && (lrho > thr) && (lrho <= lo_);
+            lo_ = thr;
+            if (!sel) continue;
+            fast = 1;
+            double hd = 0.5 * dphi;
+            double acc = 0.0;
+            double sc = sin(cen), cc = cos(cen);
+            for (int k = 0; k < N / 2; k++) {
+                double xx = hd * GX[i][N - 1 - k];
+                double sx = sin(xx), cx = cos(xx);
+                double a1 = sc * cx, a2 = cc * sx;
+                double sth = a1 + a2, s2 = sth * sth;
+                acc += GW[i][k] / (1.0 + kap * sqrt((1.0 - s2) + m1s * s2));
+                sth = a1 - a2; s2 = sth * sth;
+                acc += GW[i][k] / (1.0 + kap * sqrt((1.0 - s2) + m1s * s2));
+            }
+            Jint += (hd * kap) * acc;
+        }
+    }
+    if (!fast && !ident) {
+        double bb = kap * kap * ms;
+        double Hhalf = H_any(0.5 * PI, ms, m1s, kap, C->aa, bb);
+        Jint = H_full(phi1, ms, m1s, kap, C->aa, bb, Hhalf) - H_full(phi0, ms, m1s, kap, C->aa, bb, Hhalf);
+    }
+    double nus = C->nu == 0 ? 1.0 : C->nu;
+    double psi = has_t ? C->P * t - C->Q * Jint / nus : C->P - C->Q * Jint / nus;
+    double Ma = C->ka * cn1, Mb = C->kb * sn1, Mc = C->kc * dn1;
+    int a0 = C->a0 != 0, a1 = C->a1 != 0, b0 = C->b0 != 0, b1 = C->b1 != 0;
+    double m1x = a0 ? Ma : (b0 ? Mb : Mc);
+    double m1y = a1 ? Ma : (b1 ? Mb : Mc);
+    double m1z = (a0 || a1) ? ((b0 || b1) ? Mc : Mb) : Ma;
+    quat B1 = bmin(C->ex, C->ey, C->ez, m1x, m1y, m1z);
+    double ch = cos(0.5 * psi), shh = sin(0.5 * psi);
+    quat Z = {ch, shh * C->ex, shh * C->ey, shh * C->ez};
+    if (pre == NULL) {
+        if (ident) { quat one = {1.0, 0.0, 0.0, 0.0}; return one; }
+        quat B0 = {C->B0w, C->B0x, C->B0y, C->B0z};
+        return qmul(qmul(B0, Z), qconj(B1));
+    }
+    if (ident) return *pre;
+    return qmul(qmul(*pre, Z), qconj(B1));
+}
+
+/* symmetric-axis index as geodesic._exp_id_block: -1 if three distinct inertias */
+static inline int sym_axis(double I1, double I2, double I3)
+{
+    int e12 = I1 == I2, e13 = I1 == I3, e23 = I2 == I3;
+    if (!(e12 || e13 || e23)) return -1;
+    return e23 ? 0 : (e13 ? 1 : 2);
+}
+
+/* end point at time 1 from the identity; returns 0 where not finite */
+static inline int exp_id(double ux, double uy, double uz, double I1, double I2, double I3, quat *q)
+{
+    int c = sym_axis(I1, I2, I3);
+    if (c >= 0) {
+        *q = exp_sym(ux, uy, uz, I1, I2, I3, c);
+    } else {
+        ellc C;
+        ell_setup(ux, uy, uz, I1, I2, I3, &C);
+        *q = ell_eval(&C, 0, 1.0, NULL);
+    }
+    return finite4(&q->w);
+}
+
+/* ------------------------------------------------------------------------ */
+/* log from the identity: series start and damped Newton (geodesic._newton)  */
+/* ------------------------------------------------------------------------ */
+
+#define CARRY 0.02
+#define FIRST_ITER 8
+#define FAR 0.3
+#define SERIES_NEWTON_ITER 6
+#define SERIES_NEWTON_MAX 0.5
+#define STAGE_TOL 1e-3
+#define STAGE_ITER 4
+
+static inline void rot_inv(quat q, const double *v, double *o)
+{
+    double x = q.x, y = q.y, z = q.z, w = q.w;
+    double vx = v[0], vy = v[1], vz = v[2];
+    double tx = 2.0 * (-y * vz + z * vy);
+    double ty = 2.0 * (-z * vx + x * vz);
+    double tz = 2.0 * (-x * vy + y * vx);
+    o[0] = vx + w * tx + (-y * tz + z * ty);
+    o[1] = vy + w * ty + (-z * tx + x * tz);
+    o[2] = vz + w * tz + (-x * ty + y * tx);
+}
+
+static void inv3(const double *J, double *o)
+{
+    double a = J[0], b = J[1], c = J[2], d = J[3], e = J[4], f = J[5], g = J[6], h = J[7], i = J[8];
+    double A = e * i - f * h, B = f * g - d * i, C = d * h - e * g;
+    double det = a * A + b * B + c * C;
+    double k = 1.0 / (det == 0 ? 1e-300 : det);
+    o[0] = A * k; o[1] = (c * h - b * i) * k; o[2] = (b * f - c * e) * k;
+    o[3] = B * k; o[4] = (a * i - c * g) * k; o[5] = (c * d - a * f) * k;
+    o[6] = C * k; o[7] = (b * g - a * h) * k; o[8] = (a * e - b * d) * k;
+}
+
+static void mat3(const double *A, const double *B, double *o)
+{
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            o[3 * i + j] = A[3 * i] * B[j] + A[3 * i + 1] * B[3 + j] + A[3 * i + 2] * B[6 + j];
+}
+
+static inline double energy3(const double *u, const double *I)
+{
+    return 0.5 * (I[0] * u[0] * u[0] + I[1] * u[1] * u[1] + I[2] * u[2] * u[2]);
+}
+
+/* residual F = Log(q⁻¹ r) at u; returns 0 if exp is not finite */
+static inline int eval_u(const double *u, const double *I, quat r, quat *q, double *F)
+{
+    if (!exp_id(u[0], u[1], u[2], I[0], I[1], I[2], q)) return 0;
+    qlog3(qmul(qconj(*q), r), F);
+    return 1;
+}
+
+/* Newton step matrix K and J_E (geodesic._step_matrix); returns 0 on a non-finite exp */
+static int step_matrix(const double *u, const double *I, quat q, const double *JEold, int have,
+                       const double *SY, double *K, double *JE)
+{
+    double I1 = I[0], I2 = I[1], I3 = I[2];
+    double ux = u[0], uy = u[1], uz = u[2];
+    double mv[3] = {I1 * ux, I2 * uy, I3 * uz};
+    double mx = mv[0], my = mv[1], mz = mv[2];
+    double M1[3], uq[3];
+    rot_inv(q, mv, M1);
+    double W1[3] = {M1[0] / I1, M1[1] / I2, M1[2] / I3};
+    double d2[3] = {(my * uz - mz * uy) / I1, (mz * ux - mx * uz) / I2, (mx * uy - my * ux) / I3};
+    rot_inv(q, u, uq);
+    double x2[3] = {W1[0] - uq[0], W1[1] - uq[1], W1[2] - uq[2]};
+    double d3[3] = {uy * d2[2] - uz * d2[1], uz * d2[0] - ux * d2[2], ux * d2[1] - uy * d2[0]};
+    double nu_ = norm3(u), n2 = norm3(d2), n3 = norm3(d3);
+    int good = (n3 > 1e-3 * nu_ * n2) && (nu_ > 1e-6);
+    quat qc = qconj(q);
+    double hs = 1e-7 * nmax(1.0, nu_);
+    if (good) {
+        double e3[3] = {d3[0] / n3, d3[1] / n3, d3[2] / n3};
+        double x3[3];
+        if (have) {
+            const double *Jo = JEold;
+            for (int k = 0; k < 3; k++)
+                x3[k] = Jo[3 * k] * e3[0] + Jo[3 * k + 1] * e3[1] + Jo[3 * k + 2] * e3[2];
+            const double *s_ = SY, *y_ = SY + 3;
+            double es = e3[0] * s_[0] + e3[1] * s_[1] + e3[2] * s_[2];
+            int ok_ = fabs(es) > 0.2 * norm3(s_);
+            double inv = ok_ ? 1.0 / es : 0.0;
+            for (int k = 0; k < 3; k++) {
+                double Js = Jo[3 * k] * s_[0] + Jo[3 * k + 1] * s_[1] + Jo[3 * k + 2] * s_[2];
+                x3[k] += (y_[k] - Js) * inv;
+            }
+        } else {
+            double h = hs;
+            quat qp;
+            if (!exp_id(ux + h * e3[0], uy + h * e3[1], uz + h * e3[2], I1, I2, I3, &qp)) return 0;
+            double xf[3];
+            qlog3(qmul(qc, qp), xf);
+            for (int k = 0; k < 3; k++) x3[k] = xf[k] / h;
+        }
+        double Xi[9] = {W1[0], x2[0], x3[0], W1[1], x2[1], x3[1], W1[2], x2[2], x3[2]};
+        double De[9] = {ux, d2[0], e3[0], uy, d2[1], e3[1], uz, d2[2], e3[2]};
+        double iXi[9], iDe[9];
+        inv3(Xi, iXi);
+        inv3(De, iDe);
+        mat3(De, iXi, K);
+        mat3(Xi, iDe, JE);
+    } else {
+        double cols[3][3];
+        for (int c = 0; c < 3; c++) {
+            double up[3] = {ux, uy, uz};
+            up[c] = up[c] + hs;
+            quat qp;
+            if (!exp_id(up[0], up[1], up[2], I1, I2, I3, &qp)) return 0;
+            double xf[3];
+            qlog3(qmul(qc, qp), xf);
+            for (int k = 0; k < 3; k++) cols[c][k] = xf[k] / hs;
+        }
+        double Xi[9] = {cols[0][0], cols[1][0], cols[2][0], cols[0][1], cols[1][1], cols[2][1],
+                        cols[0][2], cols[1][2], cols[2][2]};
+        inv3(Xi, K);
+        memcpy(JE, Xi, sizeof Xi);
+    }
+    return 1;
+}
+
+/* damped Newton on one element (geodesic._newton, no state); returns 0 on a non-finite exp */
+static int newton(quat r, const double *I, double *u, double tol, int max_iter, double *rn_out)
+{
+    quat q;
+    double res[3];
+    if (!eval_u(u, I, r, &q, res)) return 0;
+    double rn = norm3(res);
+    double JE[9] = {0}, SY[6] = {0};
+    int have = 0;
+    int act = rn > tol;
+    for (int it = 0; it < max_iter && act; it++) {
+        double K[9], JEn[9];
+        if (!step_matrix(u, I, q, JE, have, SY, K, JEn)) return 0;
+        memcpy(JE, JEn, sizeof JE);
+        double d[3];
+        for (int i = 0; i < 3; i++) d[i] = K[3 * i] * res[0] + K[3 * i + 1] * res[1] + K[3 * i + 2] * res[2];
+        double dn = norm3(d);
+        double sc = dn > 1.0 ? 1.0 / nmax(dn, 1e-300) : 1.0;
+        for (int i = 0; i < 3; i++) d[i] = d[i] * sc;
+        double lam = 1.0;
+        double newu[3] = {u[0], u[1], u[2]}, newf[3] = {res[0], res[1], res[2]};
+        quat newq = q;
+        double newrn = rn;
+        int moved = 0;
+        for (int ls = 0; ls < 6; ls++) {
+            double cand[3] = {u[0] + lam * d[0], u[1] + lam * d[1], u[2] + lam * d[2]};
+            quat qc;
+            double fc[3];
+            if (!eval_u(cand, I, r, &qc, fc)) return 0;
+            double rc = norm3(fc);
+            if (rc < rn && isfinite(rc)) {
+                memcpy(newu, cand, sizeof cand);
+                memcpy(newf, fc, sizeof fc);
+                newq = qc;
+                newrn = rc;
+                moved = 1;
+                break;
+            }
+            lam *= 0.25;
+        }
+        double yv[3];
+        qlog3(qmul(qconj(q), newq), yv);
+        for (int k = 0; k < 3; k++) {
+            SY[k] = newu[k] - u[k];
+            SY[3 + k] = yv[k];
+            u[k] = newu[k];
+            res[k] = newf[k];
+        }
+        q = newq;
+        rn = newrn;
+        int retry = !moved && have;
+        have = moved && (norm3(SY) <= CARRY * nmax(norm3(newu), 0.1));
+        act = (moved || retry) && (newrn > tol);
+    }
+    *rn_out = rn;
+    return 1;
+}
+
+static inline void series_corr(const double *u, const double *I, double *o)
+{
+    double I1 = I[0], I2 = I[1], I3 = I[2];
+    double ux = u[0], uy = u[1], uz = u[2];
+    double mx = I1 * ux, my = I2 * uy, mz = I3 * uz;
+    double ax = (my * uz - mz * uy) / I1;
+    double ay = (mz * ux - mx * uz) / I2;
+    double az = (mx * uy - my * ux) / I3;
+    double nx = I1 * ax, ny = I2 * ay, nz = I3 * az;
+    double bx = (ny * uz - nz * uy + my * az - mz * ay) / I1;
+    double by = (nz * ux - nx * uz + mz * ax - mx * az) / I2;
+    double bz = (nx * uy - ny * ux + mx * ay - my * ax) / I3;
+    double cx = uy * az - uz * ay;
+    double cy = uz * ax - ux * az;
+    double cz = ux * ay - uy * ax;
+    o[0] = 0.5 * ax + bx / 6.0 + cx / 12.0;
+    o[1] = 0.5 * ay + by / 6.0 + cy / 12.0;
+    o[2] = 0.5 * az + bz / 6.0 + cz / 12.0;
+}
+
+static void series_newton(const double *w, const double *I, int iters, double *uf)
+{
+    double wn = norm3(w);
+    uf[0] = w[0]; uf[1] = w[1]; uf[2] = w[2];
+    for (int it = 0; it < iters; it++) {
+        double u[3] = {uf[0], uf[1], uf[2]}, f[3], F[3];
+        series_corr(u, I, f);
+        for (int k = 0; k < 3; k++) F[k] = u[k] + f[k] - w[k];
+        if (norm3(F) <= 1e-10 * wn) break;
+        double h = 1e-6 * nmax(norm3(u), 1e-3);
+        double ih = 1.0 / h;
+        double cols[3][3];
+        for (int c = 0; c < 3; c++) {
+            double up[3] = {u[0], u[1], u[2]}, fp[3];
+            up[c] = u[c] + h;
+            series_corr(up, I, fp);
+            for (int k = 0; k < 3; k++) cols[c][k] = (fp[k] - f[k]) * ih + (k == c ? 1.0 : 0.0);
+        }
+        double J[9] = {cols[0][0], cols[1][0], cols[2][0], cols[0][1], cols[1][1], cols[2][1],
+                       cols[0][2], cols[1][2], cols[2][2]};
+        double Kk[9];
+        inv3(J, Kk);
+        for (int i = 0; i < 3; i++)
+            uf[i] = u[i] - (Kk[3 * i] * F[0] + Kk[3 * i + 1] * F[1] + Kk[3 * i + 2] * F[2]);
+    }
+}
+
+static void series_start(const double *w, const double *I, double *out, int *gn)
+{
+    double u[3] = {w[0], w[1], w[2]}, prev[3], c[3] = {0, 0, 0};
+    for (int it = 0; it < 3; it++) {
+        memcpy(prev, u, sizeof u);
+        series_corr(u, I, c);
+        for (int k = 0; k < 3; k++) u[k] = w[k] - c[k];
+    }
+    double c2 = norm3(c);
+    double dm[3] = {u[0] - prev[0], u[1] - prev[1], u[2] - prev[2]};
+    double moved = norm3(dm);
+    double wn = norm3(w);
+    int safe = (c2 <= 0.3 * wn) && (moved <= 0.1 * c2 + 1e-300);
+    *gn = 0;
+    for (int k = 0; k < 3; k++) out[k] = safe ? u[k] : w[k];
+    if (!safe && wn > 0) {
+        double uj[3], fj[3], dj[3], rj3[3];
+        series_newton(w, I, SERIES_NEWTON_ITER, uj);
+        for (int k = 0; k < 3; k++) dj[k] = uj[k] - w[k];
+        double cj = norm3(dj);
+        series_corr(uj, I, fj);
+        for (int k = 0; k < 3; k++) rj3[k] = uj[k] + fj[k] - w[k];
+        double rj = norm3(rj3);
+        if (isfinite(rj) && (rj <= 1e-8 * wn) && (cj <= SERIES_NEWTON_MAX * wn)) {
+            for (int k = 0; k < 3; k++) out[k] = uj[k];
+            *gn = 1;
+        }
+    }
+}
+
+/* continuation in the target (geodesic._cont_target) from u = 0: exp_id(u) = Exp(s w), s = k/K */
+static int cont_target(quat r, const double *w, const double *I, int K, double tol, int max_iter,
+                       double *u, double *rn)
+{
+    u[0] = u[1] = u[2] = 0.0;
+    for (int k = 1; k <= K; k++) {
+        double s = (double)k / (double)K;
+        quat rs = k == K ? r : qexp3(s * w[0], s * w[1], s * w[2]);
+        if (!newton(rs, I, u, k == K ? tol : STAGE_TOL, k == K ? max_iter : STAGE_ITER, rn)) return 0;
+    }
+    return 1;
+}
+
+/* continuation in the metric (geodesic._cont_metric) from the bi-invariant one: I(s) = I^s */
+static int cont_metric(quat r, const double *w, const double *I, int K, double tol, int max_iter,
+                       double *u, double *rn)
+{
+    double L[3] = {log(I[0]), log(I[1]), log(I[2])};
+    memcpy(u, w, 3 * sizeof(double));
+    for (int k = 1; k <= K; k++) {
+        double s = (double)k / (double)K;
+        double Is[3] = {exp(s * L[0]), exp(s * L[1]), exp(s * L[2])};
+        if (!newton(r, Is, u, k == K ? tol : STAGE_TOL, k == K ? max_iter : STAGE_ITER, rn)) return 0;
+    }
+    return 1;
+}
+
+/* geodesic._RESTARTS (0.7 * numpy.random.default_rng(20261213).normal(size=(8, 3))) */
+static const double RESTARTS[8][3] = {
+    {0.3485495665931821, 0.04580957330500433, -1.086915836555327},
+    {2.0491956668092492, 0.2956245432899199, -0.6682054477843351},
+    {1.2137496064611102, -0.4384714918564209, 1.3651970865572256},
+    {-0.6786879179008736, 0.28285455968935475, 0.20771958565058704},
+    {0.9359680038896424, -0.3449840627900583, -0.7644517496822497},
+    {0.6880350110980076, -0.5189242120267029, 0.41835919926565046},
+    {-0.8234034865435885, 0.4699930461545812, 0.1575725240215944},
+    {-0.6634365315357728, 0.32811767169038053, 0.1842517243308899}};
+
+/* geodesic._log_id for one element: the same candidates in the same order
+   (series start, Newton from Log r where that start is suspect, continuation
+   in the target, in the metric, the long way round, fixed restarts), the
+   converged one of least energy wins; 1 = accepted (u set, converged to tol).
+   Not accepted (0): a non-finite exp on the way, or no candidate converged:
+   the caller runs the NumPy _log_id (which then reports ok = False with its
+   best-effort velocity). */
+/* candidate uc with residual rnc (geodesic._log_id's consider): the converged one of least energy wins */
+static inline void consider(const double *uc, double rnc, const double *I, double tol,
+                            double *u, double *E, double *rn, int *ok)
+{
+    int okc = rnc <= tol;
+    double Ec = okc ? energy3(uc, I) : INFINITY;
+    if (okc && Ec < *E * (1.0 - 1e-9)) { memcpy(u, uc, 3 * sizeof(double)); *E = Ec; }
+    if (!*ok && !okc && rnc < *rn) { memcpy(u, uc, 3 * sizeof(double)); *rn = rnc; }
+    if (okc) *ok = 1;
+}
+
+static int log_id_one(quat r, const double *I, double tol, int max_iter, double *u)
+{
+    double w0[3];
+    qlog3(r, w0);
+    double th = norm3(w0);
+    double Ebound = energy3(w0, I) * (1.0 + 1e-9);
+    int it1 = max_iter < FIRST_ITER ? max_iter : FIRST_ITER;
+    double g0[3];
+    int gn;
+    series_start(w0, I, g0, &gn);
+    memcpy(u, g0, sizeof g0);
+    double rn;
+    /* 0. Newton from the series start */
+    if (!newton(r, I, u, tol, it1, &rn)) return 0;
+    int ok = rn <= tol;
+    double E = ok ? energy3(u, I) : INFINITY;
+    int suspect = 0;
+    if (gn) {
+        double dd[3] = {u[0] - g0[0], u[1] - g0[1], u[2] - g0[2]};
+        if (!ok || norm3(dd) > FAR * th) {
+            /* the Newton-inverted series start failed or ended far from it: also Newton from Log r */
+            double uc[3] = {w0[0], w0[1], w0[2]}, rnc;
+            if (!newton(r, I, uc, tol, it1, &rnc)) return 0;
+            int okc = rnc <= tol;
+            double Ec = okc ? energy3(uc, I) : INFINITY;
+            if ((okc && Ec < E * (1.0 - 1e-9)) || (!ok && !okc && rnc < rn)) {
+                memcpy(u, uc, sizeof uc);
+                E = Ec; rn = rnc; ok = okc;
+            }
+            if (!okc) suspect = 1;
+        }
+    }
+    double uc[3], rnc;
+    /* 1. continuation in the target (8, then 32 stages) */
+    if (!ok || E > Ebound || suspect) {
+        static const int TK[2] = {8, 32};
+        for (int i = 0; i < 2; i++) {
+            if (!cont_target(r, w0, I, TK[i], tol, max_iter, uc, &rnc)) return 0;
+            consider(uc, rnc, I, tol, u, &E, &rn, &ok);
+            if (!(!ok || E > Ebound)) break;
+        }
+    }
+    /* 2. continuation in the metric (4 stages) */
+    if (!ok) {
+        if (!cont_metric(r, w0, I, 4, tol, max_iter, uc, &rnc)) return 0;
+        consider(uc, rnc, I, tol, u, &E, &rn, &ok);
+    }
+    /* 3. the long way round for angles > 90° */
+    if (th > 0.5 * PI) {
+        double f = (th - 2.0 * PI) / th;
+        double wl[3] = {w0[0] * f, w0[1] * f, w0[2] * f};
+        memcpy(uc, wl, sizeof wl);
+        if (!newton(r, I, uc, tol, max_iter, &rnc)) return 0;
+        consider(uc, rnc, I, tol, u, &E, &rn, &ok);
+        if (!ok) {
+            if (!cont_target(r, wl, I, 16, tol, max_iter, uc, &rnc)) return 0;
+            consider(uc, rnc, I, tol, u, &E, &rn, &ok);
+        }
+    }
+    /* 4. fixed restarts around Log r, the first success wins */
+    for (int i = 0; i < 8 && !ok; i++) {
+        double scale = nmax(th, 0.3);
+        uc[0] = w0[0] + scale * RESTARTS[i][0];
+        uc[1] = w0[1] + scale * RESTARTS[i][1];
+        uc[2] = w0[2] + scale * RESTARTS[i][2];
+        if (!newton(r, I, uc, tol, max_iter < 15 ? max_iter : 15, &rnc)) return 0;
+        consider(uc, rnc, I, tol, u, &E, &rn, &ok);
+    }
+    if (!ok) return 0;
+    return isfinite(u[0]) && isfinite(u[1]) && isfinite(u[2]);
+}
+
+/* ------------------------------------------------------------------------ */
+/* argument handling                                                        */
+/* ------------------------------------------------------------------------ */
+
+typedef struct {
+    Py_buffer buf;
+    int held;
+    const double *p;
+    Py_ssize_t step;      /* elements per item: width or 0 (broadcast) */
+    double val[4];
+} farg;
+
+typedef struct {
+    Py_buffer buf;
+    int held;
+    const char *p;
+    Py_ssize_t step;      /* bytes per item or 0 */
+    int size;             /* itemsize */
+    int sgn;              /* signed */
+    long val;
+} iarg;
+
+static void frel(farg *a) { if (a->held) { PyBuffer_Release(&a->buf); a->held = 0; } }
+static void irel(iarg *a) { if (a->held) { PyBuffer_Release(&a->buf); a->held = 0; } }
+
+static int fmt_is(const char *f, const char *chars)
+{
+    if (f == NULL) return strchr(chars, 'B') != NULL;
+    if (*f == '<' || *f == '=' || *f == '@' || *f == '|') f++;
+    return f[0] != 0 && f[1] == 0 && strchr(chars, f[0]) != NULL;
+}
+
+/* float64 array of n*width (step width) or width (step 0) values, or a Python number (width 1) */
+static int get_f(PyObject *o, Py_ssize_t n, Py_ssize_t width, farg *a, const char *name)
+{
+    a->held = 0;
+    if (width == 1 && (PyFloat_Check(o) || PyLong_Check(o))) {
+        a->val[0] = PyFloat_AsDouble(o);
+        if (a->val[0] == -1.0 && PyErr_Occurred()) return -1;
+        a->p = a->val;
+        a->step = 0;
+        return 0;
+    }
+    if (PyObject_GetBuffer(o, &a->buf, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return -1;
+    a->held = 1;
+    if (a->buf.itemsize != 8 || !fmt_is(a->buf.format, "d")) {
+        PyErr_Format(PyExc_TypeError, "%s: float64 buffer expected", name);
+        frel(a);
+        return -1;
+    }
+    Py_ssize_t len = a->buf.len / 8;
+    a->p = (const double *)a->buf.buf;
+    if (len == n * width) a->step = width;
+    else if (len == width) a->step = 0;
+    else {
+        PyErr_Format(PyExc_ValueError, "%s: %zd values for %zd elements", name, len, n);
+        frel(a);
+        return -1;
+    }
+    return 0;
+}
+
+static int get_w(PyObject *o, Py_ssize_t nbytes, Py_buffer *b, const char *name)
+{
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) return -1;
+    if (b->len != nbytes) {
+        PyErr_Format(PyExc_ValueError, "%s: output buffer of %zd bytes, %zd expected", name, b->len, nbytes);
+        PyBuffer_Release(b);
+        return -1;
+    }
+    return 0;
+}
+
+/* integer/bool array of n (or 1) values, or a Python int */
+static int get_i(PyObject *o, Py_ssize_t n, iarg *a, const char *name)
+{
+    a->held = 0;
+    if (PyLong_Check(o)) {
+        a->val = PyLong_AsLong(o);
+        if (a->val == -1 && PyErr_Occurred()) return -1;
+        a->p = (const char *)&a->val;
+        a->step = 0;
+        a->size = sizeof(long);
+        a->sgn = 1;
+        return 0;
+    }
+    if (PyObject_GetBuffer(o, &a->buf, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return -1;
+    a->held = 1;
+    a->size = (int)a->buf.itemsize;
+    const char *f = a->buf.format;
+    if (fmt_is(f, "?BHILQN")) a->sgn = 0;
+    else if (fmt_is(f, "bhilqn")) a->sgn = 1;
+    else a->size = 0;
+    if (a->size != 1 && a->size != 2 && a->size != 4 && a->size != 8) {
+        PyErr_Format(PyExc_TypeError, "%s: integer or bool buffer expected", name);
+        irel(a);
+        return -1;
+    }
+    Py_ssize_t len = a->buf.len / a->size;
+    a->p = (const char *)a->buf.buf;
+    if (len == n) a->step = a->size;
+    else if (len == 1) a->step = 0;
+    else {
+        PyErr_Format(PyExc_ValueError, "%s: %zd values for %zd elements", name, len, n);
+        irel(a);
+        return -1;
+    }
+    return 0;
+}
+
+static inline int64_t iget(const iarg *a, Py_ssize_t i)
+{
+    const char *p = a->p + a->step * i;
+    switch (a->size) {
+    case 1: return a->sgn ? (int64_t)*(const int8_t *)p : (int64_t)*(const uint8_t *)p;
+    case 2: return a->sgn ? (int64_t)*(const int16_t *)p : (int64_t)*(const uint16_t *)p;
+    case 4: return a->sgn ? (int64_t)*(const int32_t *)p : (int64_t)*(const uint32_t *)p;
+    default:
+        if (a->sgn) return *(const int64_t *)p;
+        { uint64_t v = *(const uint64_t *)p; return v > (uint64_t)INT64_MAX ? -1 : (int64_t)v; }
+    }
+}
+
+/* validation of the inputs, as geodesic._unit / _float_array / _metric / _side_array */
+static int check_quats(const farg *a, Py_ssize_t n)
+{
+    Py_ssize_t m = a->step ? n : 1;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const double *q = a->p + 4 * i;
+        if (!finite4(q)) return 1;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const double *q = a->p + 4 * i;
+        double nn = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+        if (fabs(nn - 1.0) > 1e-6) return 2;
+    }
+    return 0;
+}
+
+static int check_finite(const farg *a, Py_ssize_t n, Py_ssize_t width)
+{
+    Py_ssize_t m = (a->step ? n : 1) * width;
+    for (Py_ssize_t i = 0; i < m; i++)
+        if (!isfinite(a->p[i])) return 1;
+    return 0;
+}
+
+static int check_metric(const farg *b, const farg *g, Py_ssize_t n)
+{
+    if (check_finite(b, n, 1) || check_finite(g, n, 1)) return 1;
+    Py_ssize_t mb = b->step ? n : 1, mg = g->step ? n : 1;
+    for (Py_ssize_t i = 0; i < mb; i++) if (!(b->p[i] > 0)) return 3;
+    for (Py_ssize_t i = 0; i < mg; i++) if (!(g->p[i] > 0)) return 3;
+    return 0;
+}
+
+static int check_side(const iarg *s, Py_ssize_t n)
+{
+    Py_ssize_t m = s->step ? n : 1;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        int64_t v = iget(s, i);
+        if (v != 0 && v != 1) return 4;
+    }
+    return 0;
+}
+
+/* unit quaternion i, normalised as geodesic._unit (q / |q|; |q| = 1 leaves q unchanged) */
+static inline quat get_quat(const farg *a, Py_ssize_t i, int normalize)
+{
+    const double *q = a->p + a->step * i;
+    quat r = {q[0], q[1], q[2], q[3]};
+    if (normalize) {
+        double nn = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+        r.w = q[0] / nn; r.x = q[1] / nn; r.y = q[2] / nn; r.z = q[3] / nn;
+    }
+    return r;
+}
+
+/* ------------------------------------------------------------------------ */
+/* exp(p, t v) with composition (geodesic._exp_flat)                        */
+/* ------------------------------------------------------------------------ */
+
+static PyObject *ck_exp(PyObject *self, PyObject *args)
+{
+    PyObject *oP, *oV, *oB, *oG, *oS, *oT, *oOut, *oBad;
+    int normalize;
+    if (!PyArg_ParseTuple(args, "OOOOOOpOO", &oP, &oV, &oB, &oG, &oS, &oT, &normalize, &oOut, &oBad))
+        return NULL;
+    farg P = {0}, V = {0}, B = {0}, G = {0}, T = {0};
+    iarg S = {0};
+    Py_buffer out, bad;
+    int hout = 0, hbad = 0;
+    PyObject *ret = NULL;
+    if (PyObject_GetBuffer(oP, &P.buf, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t n = P.buf.len / 32;
+    PyBuffer_Release(&P.buf);
+    int hasT = oT != Py_None;
+    if (get_f(oP, n, 4, &P, "P") || get_f(oV, n, 3, &V, "V") || get_f(oB, n, 1, &B, "B")
+        || get_f(oG, n, 1, &G, "G") || get_i(oS, n, &S, "S") || (hasT && get_f(oT, n, 1, &T, "T")))
+        goto done;
+    if (get_w(oOut, n * 32, &out, "OUT")) goto done;
+    hout = 1;
+    if (get_w(oBad, n, &bad, "BAD")) goto done;
+    hbad = 1;
+    int code = check_quats(&P, n);
+    if (!code) code = check_finite(&V, n, 3);
+    if (!code && hasT) code = check_finite(&T, n, 1);
+    if (!code) code = check_metric(&B, &G, n);
+    if (!code) code = check_side(&S, n);
+    Py_ssize_t nbad = 0;
+    if (!code) {
+        double *o = (double *)out.buf;
+        char *bd = (char *)bad.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double sg = iget(&S, i) ? -1.0 : 1.0;
+            double f = hasT ? sg * T.p[T.step * i] : sg;
+            const double *v = V.p + V.step * i;
+            quat e;
+            int fin = exp_id(f * v[0], f * v[1], f * v[2], 1.0, B.p[B.step * i], G.p[G.step * i], &e);
+            quat p = get_quat(&P, i, normalize);
+            double spw = sg * p.w;
+            o[4 * i + 0] = p.w * e.w - sg * (p.x * e.x + p.y * e.y + p.z * e.z);
+            o[4 * i + 1] = spw * e.x + e.w * p.x + (p.y * e.z - p.z * e.y);
+            o[4 * i + 2] = spw * e.y + e.w * p.y + (p.z * e.x - p.x * e.z);
+            o[4 * i + 3] = spw * e.z + e.w * p.z + (p.x * e.y - p.y * e.x);
+            bd[i] = !fin;
+            nbad += !fin;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    ret = Py_BuildValue("in", code, nbad);
+done:
+    frel(&P); frel(&V); frel(&B); frel(&G); frel(&T); irel(&S);
+    if (hout) PyBuffer_Release(&out);
+    if (hbad) PyBuffer_Release(&bad);
+    return ret;
+}
+
+/* ------------------------------------------------------------------------ */
+/* log (geodesic._log_flat, common path of _log_id)                         */
+/* ------------------------------------------------------------------------ */
+
+static PyObject *ck_log(PyObject *self, PyObject *args)
+{
+    PyObject *oP, *oQ, *oB, *oG, *oS, *oV, *oSt;
+    double tol;
+    int max_iter, normalize;
+    if (!PyArg_ParseTuple(args, "OOOOOdipOO", &oP, &oQ, &oB, &oG, &oS, &tol, &max_iter, &normalize, &oV, &oSt))
+        return NULL;
+    farg P = {0}, Q = {0}, B = {0}, G = {0};
+    iarg S = {0};
+    Py_buffer vb, st;
+    int hv = 0, hst = 0;
+    PyObject *ret = NULL;
+    if (PyObject_GetBuffer(oP, &P.buf, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t n = P.buf.len / 32;
+    PyBuffer_Release(&P.buf);
+    if (get_f(oP, n, 4, &P, "P") || get_f(oQ, n, 4, &Q, "Q") || get_f(oB, n, 1, &B, "B")
+        || get_f(oG, n, 1, &G, "G") || get_i(oS, n, &S, "S"))
+        goto done;
+    if (get_w(oV, n * 24, &vb, "V")) goto done;
+    hv = 1;
+    if (get_w(oSt, n, &st, "ST")) goto done;
+    hst = 1;
+    int code = check_quats(&P, n);
+    if (!code) code = check_quats(&Q, n);
+    if (!code) code = check_metric(&B, &G, n);
+    if (!code) code = check_side(&S, n);
+    Py_ssize_t nrej = 0;
+    if (!code) {
+        double *v = (double *)vb.buf;
+        char *sp = (char *)st.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++) {
+            quat p = get_quat(&P, i, normalize), q = get_quat(&Q, i, normalize);
+            int right = iget(&S, i) != 0;
+            quat r = right ? qmul(p, qconj(q)) : qmul(qconj(p), q);
+            double I[3] = {1.0, B.p[B.step * i], G.p[G.step * i]};
+            double u[3];
+            int acc = log_id_one(r, I, tol, max_iter, u);
+            double sg = right ? -1.0 : 1.0;
+            if (acc) {
+                v[3 * i] = sg * u[0]; v[3 * i + 1] = sg * u[1]; v[3 * i + 2] = sg * u[2];
+            } else {
+                v[3 * i] = v[3 * i + 1] = v[3 * i + 2] = 0.0;
+                nrej++;
+            }
+            sp[i] = (char)acc;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    ret = Py_BuildValue("in", code, nrej);
+done:
+    frel(&P); frel(&Q); frel(&B); frel(&G); irel(&S);
+    if (hv) PyBuffer_Release(&vb);
+    if (hst) PyBuffer_Release(&st);
+    return ret;
+}
+
+/* ------------------------------------------------------------------------ */
+/* prepared geodesics (geodesic.Geodesics)                                  */
+/* ------------------------------------------------------------------------ */
+
+typedef struct {
+    double kind;          /* 0, 1, 2: symmetric top with that distinct axis; 3: elliptic */
+    double right;
+    double p[4];          /* p (symmetric), or pre = (left p, right conj(p)) ⊗ B(m) */
+    double u[3];          /* ±v */
+    double I[3];
+    ellc C;
+} prepc;
+
+#define PREP_NC ((Py_ssize_t)(sizeof(prepc) / sizeof(double)))
+
+static PyObject *ck_prep(PyObject *self, PyObject *args)
+{
+    PyObject *oP, *oV, *oB, *oG, *oS, *oC;
+    int normalize;
+    if (!PyArg_ParseTuple(args, "OOOOOpO", &oP, &oV, &oB, &oG, &oS, &normalize, &oC)) return NULL;
+    farg P = {0}, V = {0}, B = {0}, G = {0};
+    iarg S = {0};
+    Py_buffer cb;
+    int hc = 0;
+    PyObject *ret = NULL;
+    if (PyObject_GetBuffer(oP, &P.buf, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t n = P.buf.len / 32;
+    PyBuffer_Release(&P.buf);
+    if (get_f(oP, n, 4, &P, "P") || get_f(oV, n, 3, &V, "V") || get_f(oB, n, 1, &B, "B")
+        || get_f(oG, n, 1, &G, "G") || get_i(oS, n, &S, "S"))
+        goto done;
+    if (get_w(oC, n * (Py_ssize_t)sizeof(prepc), &cb, "CONST")) goto done;
+    hc = 1;
+    int code = check_quats(&P, n);
+    if (!code) code = check_finite(&V, n, 3);
+    if (!code) code = check_metric(&B, &G, n);
+    if (!code) code = check_side(&S, n);
+    if (!code) {
+        prepc *C = (prepc *)cb.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++) {
+            prepc *c = C + i;
+            memset(c, 0, sizeof *c);
+            int right = iget(&S, i) != 0;
+            double sg = right ? -1.0 : 1.0;
+            const double *v = V.p + V.step * i;
+            quat p = get_quat(&P, i, normalize);
+            c->right = right;
+            c->u[0] = sg * v[0]; c->u[1] = sg * v[1]; c->u[2] = sg * v[2];
+            c->I[0] = 1.0; c->I[1] = B.p[B.step * i]; c->I[2] = G.p[G.step * i];
+            int ax = sym_axis(c->I[0], c->I[1], c->I[2]);
+            if (ax >= 0) {
+                c->kind = ax;
+                c->p[0] = p.w; c->p[1] = p.x; c->p[2] = p.y; c->p[3] = p.z;
+            } else {
+                c->kind = 3;
+                ell_setup(c->u[0], c->u[1], c->u[2], c->I[0], c->I[1], c->I[2], &c->C);
+                quat pin = right ? qconj(p) : p;
+                quat B0 = {c->C.B0w, c->C.B0x, c->C.B0y, c->C.B0z};
+                quat pre = c->C.ident ? pin : qmul(pin, B0);
+                c->p[0] = pre.w; c->p[1] = pre.x; c->p[2] = pre.y; c->p[3] = pre.z;
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    ret = PyLong_FromLong(code);
+done:
+    frel(&P); frel(&V); frel(&B); frel(&G); irel(&S);
+    if (hc) PyBuffer_Release(&cb);
+    return ret;
+}
+
+static PyObject *ck_prep_eval(PyObject *self, PyObject *args)
+{
+    PyObject *oC, *oIdx, *oT, *oOut, *oBad;
+    if (!PyArg_ParseTuple(args, "OOOOO", &oC, &oIdx, &oT, &oOut, &oBad)) return NULL;
+    Py_buffer cb, out, bad;
+    int hc = 0, hout = 0, hbad = 0;
+    farg T = {0};
+    iarg X = {0};
+    PyObject *ret = NULL;
+    if (PyObject_GetBuffer(oC, &cb, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    hc = 1;
+    Py_ssize_t ng = cb.len / (Py_ssize_t)sizeof(prepc);
+    if (cb.len != ng * (Py_ssize_t)sizeof(prepc)) {
+        PyErr_SetString(PyExc_ValueError, "CONST: not a whole number of geodesics");
+        goto done;
+    }
+    if (PyObject_GetBuffer(oOut, &out, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto done;
+    hout = 1;
+    Py_ssize_t m = out.len / 32;
+    int hasX = oIdx != Py_None;
+    if (!hasX && m != ng) {
+        PyErr_SetString(PyExc_ValueError, "OUT: one sample per geodesic expected without IDX");
+        goto done;
+    }
+    if ((hasX && get_i(oIdx, m, &X, "IDX")) || get_f(oT, m, 1, &T, "T")) goto done;
+    if (get_w(oBad, m, &bad, "BAD")) goto done;
+    hbad = 1;
+    int code = check_finite(&T, m, 1);
+    if (!code && hasX) {
+        Py_ssize_t mx = X.step ? m : 1;
+        for (Py_ssize_t i = 0; i < mx; i++) {
+            int64_t k = iget(&X, i);
+            if (k < 0 || k >= ng) { code = 5; break; }
+        }
+    }
+    Py_ssize_t nbad = 0;
+    if (!code) {
+        const prepc *C = (const prepc *)cb.buf;
+        double *o = (double *)out.buf;
+        char *bd = (char *)bad.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < m; i++) {
+            const prepc *c = C + (hasX ? iget(&X, i) : i);
+            double t = T.p[T.step * i];
+            quat r;
+            if (c->kind < 3) {
+                quat p = {c->p[0], c->p[1], c->p[2], c->p[3]};
+                quat e = exp_sym(c->u[0] * t, c->u[1] * t, c->u[2] * t, c->I[0], c->I[1], c->I[2], (int)c->kind);
+                r = c->right ? qmul(qconj(e), p) : qmul(p, e);
+            } else {
+                quat pre = {c->p[0], c->p[1], c->p[2], c->p[3]};
+                quat h = ell_eval(&c->C, 1, t, &pre);
+                double sg = c->right ? -1.0 : 1.0;
+                r.w = h.w; r.x = sg * h.x; r.y = sg * h.y; r.z = sg * h.z;
+            }
+            o[4 * i] = r.w; o[4 * i + 1] = r.x; o[4 * i + 2] = r.y; o[4 * i + 3] = r.z;
+            int fin = finite4(&r.w);
+            bd[i] = !fin;
+            nbad += !fin;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    ret = Py_BuildValue("in", code, nbad);
+done:
+    if (hc) PyBuffer_Release(&cb);
+    if (hout) PyBuffer_Release(&out);
+    if (hbad) PyBuffer_Release(&bad);
+    frel(&T); irel(&X);
+    return ret;
+}
+
+/* ------------------------------------------------------------------------ */
+/* internals exposed for the tests                                          */
+/* ------------------------------------------------------------------------ */
+
+static PyObject *ck_carlson(PyObject *self, PyObject *args)
+{
+    double x, y, z, p;
+    if (!PyArg_ParseTuple(args, "dddd", &x, &y, &z, &p)) return NULL;
+    return Py_BuildValue("ddd", carlson_rf(x, y, z), carlson_rj(x, y, z, p), ellipkm1(p));
+}
+
+static PyMethodDef methods[] = {
+    {"exp", ck_exp, METH_VARARGS, "exp(P, V, B, G, S, T, normalize, OUT, BAD) -> (code, nbad)"},
+    {"log", ck_log, METH_VARARGS, "log(P, Q, B, G, S, tol, max_iter, normalize, V, ST) -> (code, nrejected)"},
+    {"prep", ck_prep, METH_VARARGS, "prep(P, V, B, G, S, normalize, CONST) -> code"},
+    {"prep_eval", ck_prep_eval, METH_VARARGS, "prep_eval(CONST, IDX, T, OUT, BAD) -> (code, nbad)"},
+    {"_carlson", ck_carlson, METH_VARARGS, "_carlson(x, y, z, p) -> (R_F(x,y,z), R_J(x,y,z,p), K(1-p)) (tests)"},
+    {NULL, NULL, 0, NULL}
+};
+
+static struct PyModuleDef moddef = {
+    PyModuleDef_HEAD_INIT, "_ckernel",
+    "Compiled kernels of geoanim.geodesic (exact exp, prepared sampling, the common log path).",
+    -1, methods, NULL, NULL, NULL, NULL
+};
+
+PyMODINIT_FUNC PyInit__ckernel(void)
+{
+    PyObject *m = PyModule_Create(&moddef);
+    if (m == NULL) return NULL;
+    if (PyModule_AddIntConstant(m, "PREP_NC", (long)PREP_NC) < 0) { Py_DECREF(m); return NULL; }
+    return m;
+}
