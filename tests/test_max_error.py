@@ -17,9 +17,9 @@ from geoanim import quaternion as qm
 from geoanim.clip import Clip
 from geoanim.errors import GeoanimError
 from geoanim.evaluate import compare_clips
-from geoanim.formats import read_clip
+from geoanim.formats import read_clip, write_clip
 
-WINDOW = 150
+WINDOW = 100
 CLIPS = (corpus_files("bvh", "*.bvh") + corpus_files("gltf", "*.glb")
          + [p for p in corpus_files("gltf", "*.gltf") if "SimpleSkin" in str(p)][:1])
 
@@ -96,31 +96,124 @@ def test_shell_changes_the_vv_metric():
     assert measured(clip, data, "vv", shell=0.1 * h) <= E
 
 
-def test_fitted_selection_vs_slerp_on_the_sample_walk():
-    """On the sample walk, the selection with the fitted geodesics (fit made on the SLERP
-    keys) needs no more keys than the same selection with SLERP, at 2 % and 0.5 %.  This is
-    not a theorem (the fit minimises the mean hybrid error, not the maximum vv error; with the
-    insertion-only selection it once needed one key more), hence the encoder packs both and
-    keeps the smaller file: its output is never larger than the SLERP-only encoding."""
-    clip = read_clip(str(SAMPLES / "walk.bvh"))
-    h = clip.skeleton.height()
-    prob = ks.Problem(clip, "vv", None, 16)
-    for pct in (2.0, 0.5):
-        E = pct / 100 * h
-        k_s, _ = ks.select_keys(prob, E)
-        fit = ks._fit(clip, k_s, 16, "geodesic", "hybrid")
-        assert np.any(fit.beta != 1.0)             # the fit does choose non-SLERP metrics
-        k_g, _ = ks.select_keys(prob, E, fit.beta, fit.gamma, fit.side)
-        assert len(k_g) <= len(k_s), (pct, len(k_g), len(k_s))
-        # the selection's own claim holds segment by segment
-        err, _ = prob.segment_errors(k_g[:-1], k_g[1:], fit.beta, fit.gamma, fit.side)
-        assert err.max() <= E
-    short = window(clip, 120)
+# (corpus clip, window, bound in % of the height): the metric-aware selection is compared with
+# the SLERP selection on each; at least one must need fewer keys (measured, docs/max-error.md)
+METRIC_CASES = [("games-105/run_forward.bvh", 45, 2.0), ("games-105/run_forward.bvh", 45, 0.5),
+                ("games-105/walk60.bvh", 150, 2.0), ("pymo/AV_8Walk_Meredith_HVHA_Rep1.bvh", 150, 0.5)]
+
+
+def test_metric_aware_selection_never_needs_more_keys_than_slerp():
+    """select_metric_aware (metrics chosen per bone for the maximum error, with the keys) vs
+    select_keys with SLERP, same target: never more keys, its own segments within the target
+    under the metrics it returns, and strictly fewer keys on at least one corpus window."""
+    corpus_dir()
+    fewer = []
+    for rel, n, pct in METRIC_CASES:
+        clip = window(read_clip(str(corpus_dir("bvh") / rel)), n)
+        prob = ks.Problem(clip, "vv", None, 16)
+        E = pct / 100 * clip.skeleton.height()
+        target = prob.target(E)
+        assert 0.5 * E <= target < E
+        k_s, _ = ks.select_keys(prob, target)
+        k_m, (b, g, s), info = ks.select_metric_aware(prob, target, k_s)
+        assert len(k_m) <= len(k_s), (rel, pct, len(k_m), len(k_s))
+        assert k_m[0] == 0 and k_m[-1] == clip.frames - 1 and np.all(np.diff(k_m) > 0)
+        err, _ = prob.segment_errors(k_m[:-1], k_m[1:], b, g, s)
+        assert err.max() <= target
+        if len(k_m) < len(k_s):
+            assert info["bones_non_slerp"] > 0 and np.any((b != 1.0) | (g != 1.0))
+            fewer.append((rel, pct, len(k_s), len(k_m)))
+    assert fewer, "the metric-aware selection never needed fewer keys than SLERP"
+
+
+def test_encoder_keeps_the_smaller_file_and_the_bound():
+    """The encoder packs the SLERP and the metric-aware key sets and keeps the smaller file:
+    never larger than the SLERP-only encoding; both within the bound."""
+    corpus_dir()
+    clip = read_clip(str(corpus_dir("bvh") / "games-105" / "run_forward.bvh"))
     for pct in ("2%", "0.5%"):
-        d_g, r_g = ks.encode_bounded(short, pct)
-        d_s, r_s = ks.encode_bounded(short, pct, fit=False)
+        d_g, r_g = ks.encode_bounded(clip, pct)
+        d_s, r_s = ks.encode_bounded(clip, pct, fit=False)
         assert len(d_g) <= len(d_s)
-        assert r_s["max_error"]["metrics_from"] == "slerp"
+        assert r_s["max_error"]["metrics_from"] == "slerp" and len(r_s["max_error"]["candidates"]) == 1
+        E = r_g["max_error"]["bound"]
+        assert measured(clip, d_g, "vv") <= E and measured(clip, d_s, "vv") <= E
+        names = [x["metrics_from"] for x in r_g["max_error"]["candidates"]]
+        assert names[0] == "slerp"
+        if r_g["max_error"]["metrics_from"] != "slerp":
+            assert any((x["beta"], x["gamma"]) != (1.0, 1.0) for x in r_g["metrics"])
+    # the optional mean-error fit candidate (one fit) joins the comparison
+    short = window(clip, 30)
+    d_f, r_f = ks.encode_bounded(short, "1%", mean_fit=True)
+    names = [x["metrics_from"] for x in r_f["max_error"]["candidates"]]
+    assert "fit on slerp keys" in names
+    assert len(d_f) == min(x["bytes"] for x in r_f["max_error"]["candidates"]) or \
+        r_f["max_error"]["verify_rounds"] > 0
+    assert measured(short, d_f, "vv") <= r_f["max_error"]["bound"]
+
+
+@pytest.mark.parametrize("name", ["walk.bvh", "CesiumMan.glb"])
+def test_candidate_table_matches_the_segment_evaluation(name):
+    """The batched candidate evaluation (every keyed bone x every candidate metric x every
+    probe segment, subtrees moved rigidly, state updated in place) gives the same worst
+    segment errors as the plain evaluation of the chosen metrics (exact arithmetic, no stride)."""
+    if name == "walk.bvh":
+        clip = window(read_clip(str(SAMPLES / "walk.bvh")), 90)
+    else:
+        corpus_dir()
+        clip = read_clip(str(corpus_dir("gltf") / "khronos" / "CesiumMan" / "glTF-Binary" / name))
+        assert clip.scales is not None            # the linear-map path
+    for metric in ("vv", "pos", "rot"):
+        prob = ks.Problem(clip, metric, None, 16)
+        E = {"vv": 0.01 * clip.skeleton.height(), "pos": 0.01 * clip.skeleton.height(), "rot": 1.0}[metric]
+        keys, _ = ks.select_keys(prob, prob.target(E))
+        cands = ks.candidate_metrics()
+        a, b, L, stride = ks._probe_segments(prob, keys, len(cands[0]))
+        assert stride == 1
+        tab = ks._CandidateTable(prob, a, b, cands, stride)
+        sub = ks._subtrees(clip.skeleton.parents)
+        rng = np.random.default_rng(3)
+        T = len(prob.keyed)
+        choice = np.zeros(T, dtype=np.int64)
+        st = tab.state(choice)
+        for t in rng.permutation(T)[:6]:
+            es, s, A = tab.joint_errors(st, t, sub)
+            c = int(rng.integers(1, len(cands[0])))
+            choice[t] = c
+            fresh = tab.state(choice)
+            if len(s):
+                np.testing.assert_allclose(es[:, c], tab.seg_max(fresh["ej"][:, s]), rtol=1e-9, atol=1e-9)
+            tab.apply(st, t, c, A, sub)
+            np.testing.assert_allclose(st["ej"], fresh["ej"], rtol=1e-9, atol=1e-9)
+        m = ks._choice_metrics(prob, choice, cands)
+        err, _ = prob.segment_errors(a, b, *m)
+        np.testing.assert_allclose(tab.seg_max(st["ej"].max(axis=1)), err, rtol=1e-9, atol=1e-9)
+
+
+def test_per_bone_removal_is_realizable():
+    """The per-bone measurement (keyselect.per_bone_removal): each bone's keys are a subset of
+    the common keys, never more key-tracks than per clip, and with every bone interpolated
+    between its own keys the clip's error stays within the target on every frame."""
+    corpus_dir()
+    clip = window(read_clip(str(corpus_dir("bvh") / "games-105" / "walk60.bvh")), 120)
+    prob = ks.Problem(clip, "vv", None, 16)
+    target = prob.target(0.01 * clip.skeleton.height())
+    k, _ = ks.select_keys(prob, target)
+    cnt, own = ks.per_bone_removal(prob, k, target)
+    assert cnt[prob.keyed].sum() < len(k) * len(prob.keyed)
+    F = clip.frames
+    rot = np.broadcast_to(clip.rotations[0], (F, clip.joints, 4)).copy()
+    for t, j in enumerate(prob.keyed):
+        kt = own[int(j)]
+        assert set(kt.tolist()) <= set(k.tolist()) and kt[0] == 0 and kt[-1] == F - 1
+        assert cnt[j] == len(kt)
+        rot[:, j] = ks._bone_track(prob, t, kt, 1.0, 1.0, 0, np.arange(F))
+        np.testing.assert_allclose(rot[kt, j], prob.qk[kt, t])
+    i = np.clip(np.searchsorted(k, np.arange(F), side="right") - 1, 0, len(k) - 2)
+    w = ((np.arange(F) - k[i]) / (k[i + 1] - k[i]))[:, None, None]
+    tra = prob.tra[k[i]] + w * (prob.tra[k[i + 1]] - prob.tra[k[i]])
+    e = ks._errors_from(prob.src, "vv", np.arange(F), rot, tra, None)
+    assert e.max() <= target
 
 
 def _piecewise_slerp_clip(breaks, F=97):
@@ -179,20 +272,23 @@ def test_verification_loop_restores_the_bound(monkeypatch):
 
 
 def test_cli_max_error_json_and_summary(tmp_path):
+    src = tmp_path / "walk80.bvh"          # a short fixture: the CLI path, not the selection, is tested
+    src.write_bytes(write_clip(window(read_clip(str(SAMPLES / "walk.bvh")), 80), "bvh"))
+    clip = read_clip(str(src))
     out = tmp_path / "w.geoanim"
-    p = run_cli("encode", SAMPLES / "walk.bvh", "-o", out, "--max-error", "1%", "--json")
+    p = run_cli("encode", src, "-o", out, "--max-error", "1%", "--json")
     assert p.returncode == 0, p.stderr
     rec = json.loads(p.stdout.decode())
     me = rec["max_error"]
-    clip = read_clip(str(SAMPLES / "walk.bvh"))
     E = 0.01 * clip.skeleton.height()
     assert me["bound"] == pytest.approx(E) and me["achieved"] <= E
+    assert me["target"] < E and me["keyframes_slerp"] >= 2
     assert rec["keyframes"] == me["keyframes"] and rec["bytes"] == out.stat().st_size
     assert measured(clip, out.read_bytes(), "vv") <= E
     assert b"max vv error" in p.stderr
     # deterministic
     out2 = tmp_path / "w2.geoanim"
-    run_cli("encode", SAMPLES / "walk.bvh", "-o", out2, "--max-error", "1%", check=True)
+    run_cli("encode", src, "-o", out2, "--max-error", "1%", check=True)
     assert out2.read_bytes() == out.read_bytes()
 
 

@@ -24,13 +24,20 @@ it, so segments are independent)
     3. greedy farthest reach (each key's candidate successors in one batch), then
        the same removal; the smaller of the two key sets is kept.
     Key values are the smallest-three quantized source rotations (exactly
-    what the decoder reads), so rotation quantization is accounted for.
+    what the decoder reads), translations / scales of constant tracks their
+    stored value; the quantization of keyed translation tracks is bounded and
+    subtracted from the target (:meth:`Problem.target`).
 
-Fit interaction
-    SLERP selection -> per-bone metric fit on those keys -> selection with the
-    fitted geodesics (a key needed under SLERP may be droppable) -> re-fit on
-    the new keys and repair -> the smaller of the two.  The target during
-    selection is :data:`SELECTION_MARGIN` · E.
+Metrics chosen for the maximum error (:func:`select_metric_aware`)
+    SLERP selection -> per-bone metric choice on those keys
+    (:func:`choose_metrics`: coordinate descent over the bones, root first,
+    among the fit's 49 grid metrics, evaluated in one batch bones x candidates
+    x probe segments, the probes being the current segments lengthened by
+    :data:`PROBE_EXTEND`; a bone takes the candidate that lets the most probe
+    frames be reached within the target while every current segment stays
+    within it) -> selection again with those metrics -> repeated while the key
+    count drops.  The encoder packs the SLERP and the metric-aware key sets and
+    keeps the smaller file.  No candidate key triggers a re-fit.
 
 Guarantee
     The chosen keys are packed, the container is decoded at the source rate
@@ -58,7 +65,8 @@ from .fit import constant_tracks
 from .kinematics import forward
 
 __all__ = ["ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
-           "encode_bounded", "frame_errors", "achieved_error", "REPORT_KEY"]
+           "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded",
+           "frame_errors", "achieved_error", "REPORT_KEY"]
 
 ERROR_METRICS = ("vv", "rot", "pos")
 """``--error-metric`` names."""
@@ -66,8 +74,10 @@ REPORT_KEY = {"vv": "vv_max", "rot": "max_rot_deg", "pos": "max_loc"}
 """The :func:`geoanim.evaluate.compare_clips` field that is each metric's maximum."""
 UNITS = {"vv": "file units", "rot": "degrees", "pos": "file units"}
 
-SELECTION_MARGIN = 0.97
-"""Selection aims at this fraction of E (room for the re-fit and translation quantization)."""
+SELECTION_MARGIN = 1.0
+"""Factor on the selection's target (:meth:`Problem.target`; > 1 only to exercise the verification)."""
+SCALES_MARGIN = 0.97
+"""With scale tracks the target is this fraction of E (room for translation / scale quantization)."""
 REMOVAL_SWEEPS = 4
 VERIFY_ROUNDS = 32
 SEL_TOL = 1e-10              # geodesic.log tolerance during selection (radians)
@@ -192,7 +202,51 @@ class Problem:
             self.qk = ct.dequantize_quaternions(idx, n, int(bits)).reshape(self.F, T, 4)
         else:
             self.qk = np.zeros((self.F, 0, 4))
+        # translations / scales as the decoder reads them: tracks the container stores
+        # constant hold their first value; keyed tracks are the source values, their
+        # range quantization is bounded by ``vector_slack`` (subtracted from the target)
+        from .codec import vector_const_tolerance
+        tol = vector_const_tolerance(bits)
+        self.tra = clip.translations.copy()
+        tc = constant_tracks(clip.translations, tol, clip.skeleton.height())
+        self.tra[:, tc] = clip.translations[0, tc][None]
+        self.sca = None
+        if clip.scales is not None:
+            self.sca = clip.scales.copy()
+            sc = constant_tracks(clip.scales, tol)
+            self.sca[:, sc] = clip.scales[0, sc][None]
+        self.vector_slack = self._vector_slack(tc, bits)
         self.evaluations = 0          # frames evaluated (for the report)
+
+    def _vector_slack(self, tc, bits):
+        """Upper bound of the metric error the quantization of the keyed translation tracks
+        can add (``vv``/``pos``; ``rot``: 0): a keyed track's component errs by at most
+        ``range / (2 (2^tbits - 1))`` on its keys, hence between them (linear interpolation);
+        a translation error of joint ``a`` moves the points below it rigidly (no scales), so
+        a point's error grows by at most the sum of those bounds along its chain.  With
+        scales, ``inf``: the target then keeps the fixed margin :data:`SELECTION_MARGIN`."""
+        if self.metric == "rot":
+            return 0.0
+        if self.clip.scales is not None:
+            return math.inf
+        tb = ct.translation_bits(int(bits))
+        tr = self.clip.translations
+        rng = tr.max(axis=0) - tr.min(axis=0)                                  # (J, 3)
+        d = np.linalg.norm(rng, axis=-1) / (2.0 * (2.0 ** tb - 1.0))
+        d = np.where(tc, 0.0, d) * (1.0 + 1e-6)
+        par = self.clip.skeleton.parents
+        chain = np.zeros(self.J)
+        for j in range(self.J):
+            chain[j] = d[j] + (chain[par[j]] if par[j] >= 0 else 0.0)
+        return float(chain.max()) if self.J else 0.0
+
+    def target(self, E):
+        """The selection's target for the bound E: ``SELECTION_MARGIN (E (1 - 1e-6) - slack)``
+        with ``slack`` = :meth:`_vector_slack` (at least ``E / 2``); with scales (slack not
+        bounded here) ``SCALES_MARGIN E``.  The verification loop guarantees E in any case."""
+        if not math.isfinite(self.vector_slack):
+            return SCALES_MARGIN * E
+        return SELECTION_MARGIN * max(E * (1.0 - 1e-6) - self.vector_slack, 0.5 * E)
 
     def segment_errors(self, a, b, beta, gamma, side):
         """Worst error of each segment between keys ``a[i] < b[i]`` (frames strictly inside).
@@ -260,11 +314,11 @@ class Problem:
                 out[:, gj] = r
             rot[:, self.keyed] = out
         w = u[:, None, None]
-        tr = clip.translations
+        tr = self.tra
         tra = tr[a][seg] + w * (tr[b][seg] - tr[a][seg])
         sca = None
-        if clip.scales is not None:
-            sc = clip.scales
+        if self.sca is not None:
+            sc = self.sca
             sca = sc[a][seg] + w * (sc[b][seg] - sc[a][seg])
         e = _errors_from(self.src, self.metric, f, rot, tra, sca)
         emax = np.full(S, -np.inf)
@@ -386,6 +440,401 @@ def _reach(prob, target, b, g, s):
 
 
 # ---------------------------------------------------------------------------
+# metric choice aimed at the bound (the selection's use of the metric freedom)
+# ---------------------------------------------------------------------------
+
+METRIC_ROUNDS = 3
+"""Rounds of (choose metrics on the current keys -> select again with them)."""
+METRIC_SWEEPS = 2
+"""Coordinate-descent sweeps over the bones per metric choice."""
+PROBE_EXTEND = (0.0, 0.1, 0.2, 0.35)
+"""Probe segments: each current segment ``[k_i, k_{i+1}]`` lengthened by these fractions (>= 1
+frame; 0 = the segment itself, which must stay within the target)."""
+REFINE_STEPS = ()
+"""Steps in ``(ln beta, ln gamma)`` of optional local refinements after the grid, e.g.
+``(ln 20 / 8, ln 20 / 16)`` (half and a quarter of the grid spacing).  Off: on six corpus
+windows they saved 1 key of 676 and cost time and incompressible metric bytes."""
+PROBE_SEGMENTS = 48
+"""At most this many probe segments (evenly spread, deterministic) per metric choice."""
+_PROBE_ELEMENTS = 1 << 21    # probe frames x keyed bones x candidates in one candidate table (memory)
+_PTS_ELEMENTS = 1 << 20      # frames x candidates x subtree points per block of the candidate errors
+
+
+def candidate_metrics():
+    """The metric candidates of the choice: ``(beta (C,), gamma (C,), side (C,))``.
+
+    The fit's coarse grid (:data:`geoanim.fit.COARSE_GRID` squared, both sides): 49 distinct
+    metrics, candidate 0 is ``(1, 1, left)`` = SLERP."""
+    from .fit import COARSE_GRID
+    c = [(1.0, 1.0, 0)]
+    for sd in (0, 1):
+        for b in COARSE_GRID:
+            for g in COARSE_GRID:
+                if not (b == 1.0 and g == 1.0):
+                    c.append((b, g, sd))
+    c = np.array(c)
+    return c[:, 0].copy(), c[:, 1].copy(), c[:, 2].astype(np.int8)
+
+
+def _subtrees(parents):
+    J = len(parents)
+    sub = [[j] for j in range(J)]
+    for j in range(J - 1, -1, -1):
+        if parents[j] >= 0:
+            sub[parents[j]] = sub[parents[j]] + sub[j]
+    return [np.array(sorted(s), dtype=np.int64) for s in sub]
+
+
+class _CandidateTable:
+    """The interpolated rotation of every keyed bone under every candidate metric on a set
+    of segments ``(a[i], b[i])`` (frames strictly inside, possibly a stride of them).
+
+    ``R`` (N, T, C, 4): N in-between frames, T keyed bones (``prob.keyed``), C candidates,
+    computed with one batched :func:`geodesic.log` per (segment, bone, candidate) and one
+    batched :func:`geodesic.sample`; a failed log falls back to SLERP as the decoder does."""
+
+    def __init__(self, prob, a, b, cands, stride=1):
+        self.prob = prob
+        cb, cg, cs = cands
+        a = np.asarray(a, dtype=np.int64)
+        b = np.asarray(b, dtype=np.int64)
+        rel = [np.arange(1, max(int(y - x), 1), stride) for x, y in zip(a, b)]
+        n = np.array([len(r) for r in rel], dtype=np.int64)
+        S = len(a)
+        seg = np.repeat(np.arange(S), n)
+        off = np.concatenate(rel) if S else np.zeros(0, dtype=np.int64)
+        f = a[seg] + off
+        u = off / (b - a)[seg]
+        self.S, self.n, self.seg, self.f, self.N = S, n, seg, f, len(f)
+        T = len(prob.keyed)
+        cb, cg, cs = (np.broadcast_to(np.asarray(x), (T, np.shape(x)[-1])) for x in (cb, cg, cs))
+        C = cb.shape[1]
+        prob.evaluations += self.N * C
+        p, q = prob.qk[a], prob.qk[b]
+        q = np.where((np.sum(p * q, axis=-1) < 0)[..., None], -q, q)
+        sl = qm.slerp(p[seg], q[seg], u[:, None])                       # (N, T, 4)
+        R = np.broadcast_to(sl[:, :, None], (self.N, T, C, 4)).copy()
+        geo = (cb != 1.0) | (cg != 1.0)                                 # (T, C); SLERP: the decoder's
+        ti, ci = np.nonzero(geo)
+        if len(ti):
+            B, G, D = (np.broadcast_to(x[ti, ci], (S, len(ti))) for x in (cb, cg, cs))
+            P, Q = p[:, ti], q[:, ti]
+            with np.errstate(all="ignore"):
+                v, ok = gd.log(P, Q, B, G, D, tol=SEL_TOL)
+                v = np.asarray(v, dtype=np.float64)
+                ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(v), axis=-1)
+                v = np.where(ok[..., None], v, 0.0)
+                r = gd.sample(P[seg], v[seg], B[seg], G[seg], D[seg],
+                              np.broadcast_to(u[:, None], (self.N, len(ti))))
+            R[:, ti, ci] = np.where(ok[seg][..., None], r, sl[:, ti])
+        self.R = R
+        w = u[:, None, None]
+        tr = prob.tra
+        self.tra = tr[a][seg] + w * (tr[b][seg] - tr[a][seg])
+        self.sca = None
+        if prob.sca is not None:
+            sc = prob.sca
+            self.sca = sc[a][seg] + w * (sc[b][seg] - sc[a][seg])
+
+    def seg_max(self, e):
+        """(N, ...) per-frame values -> (S, ...) maximum per segment (0 for empty segments)."""
+        out = np.zeros((self.S,) + e.shape[1:])
+        nz = self.n > 0
+        if nz.any():
+            out[nz] = np.maximum.reduceat(e, (np.cumsum(self.n) - self.n)[nz], axis=0)
+        return out
+
+    def state(self, choice):
+        """Forward kinematics of the reconstruction with keyed bone ``t`` on candidate
+        ``choice[t]``: local and world rotations, positions, the metric's points and their
+        per-joint error (N, J)."""
+        prob = self.prob
+        rot = np.broadcast_to(prob.clip.rotations[0], (self.N, prob.J, 4)).copy()
+        ch = np.broadcast_to(np.asarray(choice)[None, :, None, None], (self.N, len(prob.keyed), 1, 4))
+        rot[:, prob.keyed] = np.take_along_axis(self.R, ch, axis=2)[:, :, 0]
+        pos, wrot, lin = forward(prob.clip.skeleton.parents, rot, self.tra, self.sca)
+        st = {"rot": rot, "pos": pos, "wrot": wrot, "lin": lin}
+        if prob.metric == "rot":
+            e = np.degrees(qm.angle(prob.clip.rotations[self.f], rot))
+            st["ej"] = np.where(prob.clip.animated_rotation[None], e, 0.0)
+            return st
+        if prob.metric == "vv":
+            pts, ref = _virtual_vertices(pos, wrot, lin, prob.src.shell), prob.src.vv[self.f]
+        else:
+            pts, ref = pos[:, :, None, :].copy(), prob.src.pos[self.f][:, :, None, :]
+        st.update(pts=pts, ref=ref)
+        st["ej"] = np.linalg.norm(pts - ref, axis=-1).max(axis=-1)          # (N, J)
+        return st
+
+    def joint_errors(self, st, t, subtrees):
+        """Per-segment, per-candidate error of the joints whose error depends on keyed bone
+        ``t``, every other bone as in ``st``: ``(err (S, C, n), joints (n,), A)``.
+
+        vv / pos: the points of ``t``'s subtree move rigidly about the joint,
+        ``x_c = p_j + A_c (x - p_j)`` with ``A_c = L_par Rot(R_c R^-1) L_par^-1``
+        (``L_par`` the parent's world linear map; ``A`` (N, C, 3, 3) is returned for
+        :meth:`apply`), exact; rot: the bone's own angle (``A`` None)."""
+        prob = self.prob
+        j = int(prob.keyed[t])
+        Rc = self.R[:, t]                                            # (N, C, 4)
+        C = Rc.shape[1]
+        if prob.metric == "rot":
+            if not prob.clip.animated_rotation[j]:
+                return np.zeros((self.S, C, 0)), np.zeros(0, dtype=np.int64), None
+            e = np.degrees(qm.angle(prob.clip.rotations[self.f, j][:, None], Rc))
+            return self.seg_max(e[..., None]), np.array([j]), None
+        s = subtrees[j]
+        if prob.metric == "pos":
+            s = s[s != j]
+        if len(s) == 0:
+            return np.zeros((self.S, C, 0)), s, None
+        par = int(prob.clip.skeleton.parents[j])
+        D = qm.mul(Rc, qm.conj(st["rot"][:, j])[:, None])              # local change (N, C, 4)
+        pj = st["pos"][:, j]
+        lin = st["lin"]
+        if lin is None:
+            Q = D if par < 0 else qm.mul(qm.mul(st["wrot"][:, par][:, None], D),
+                                        qm.conj(st["wrot"][:, par])[:, None])
+            A = qm.to_matrix(Q)
+        else:
+            A = qm.to_matrix(D)
+            if par >= 0:
+                Lp = lin[:, par]
+                with np.errstate(all="ignore"):
+                    Li = np.linalg.pinv(Lp)
+                A = Lp[:, None] @ A @ Li[:, None]
+        k = st["pts"].shape[2]
+        n_pts = len(s) * k
+        e = np.empty((self.N, C, n_pts))
+        step = max(1, _PTS_ELEMENTS // max(1, C * n_pts))
+        for i0 in range(0, self.N, step):
+            sl = slice(i0, i0 + step)
+            m = len(range(*sl.indices(self.N)))
+            rel = (st["pts"][sl][:, s] - pj[sl][:, None, None]).reshape(m, n_pts, 3)
+            dd = (st["ref"][sl][:, s] - pj[sl][:, None, None]).reshape(m, n_pts, 3)
+            if lin is None:
+                # |A r - d|^2 = |r|^2 + |d|^2 - 2 <A, d r^T> (A a rotation): one matmul
+                outer = (dd[:, :, :, None] * rel[:, :, None, :]).reshape(m, n_pts, 9)
+                dot = A[sl].reshape(m, C, 9) @ np.swapaxes(outer, 1, 2)          # (m, C, n_pts)
+                base = np.sum(rel * rel, axis=-1) + np.sum(dd * dd, axis=-1)      # (m, n_pts)
+                d2 = np.maximum(base[:, None, :] - 2.0 * dot, 0.0)
+            else:
+                mv = A[sl] @ np.swapaxes(rel, 1, 2)[:, None]                      # (m, C, 3, n_pts)
+                d2 = np.sum((mv - np.swapaxes(dd, 1, 2)[:, None]) ** 2, axis=2)
+            e[sl] = np.sqrt(np.where(np.isfinite(d2), d2, np.inf))
+        e = e.reshape(self.N, C, len(s), k).max(axis=-1)
+        return self.seg_max(e), s, A
+
+    def apply(self, st, t, c, A, subtrees):
+        """Update ``st`` in place for keyed bone ``t`` switched to candidate ``c`` (``A`` from
+        :meth:`joint_errors`): the subtree moves rigidly about the joint (exact, no new
+        forward kinematics)."""
+        prob = self.prob
+        j = int(prob.keyed[t])
+        st["rot"][:, j] = self.R[:, t, c]
+        if prob.metric == "rot":            # the bone's own angle; world quantities unused
+            e = np.degrees(qm.angle(prob.clip.rotations[self.f, j], st["rot"][:, j]))
+            st["ej"][:, j] = e if prob.clip.animated_rotation[j] else 0.0
+            return
+        if A is None:                       # pos, a leaf: only its own world rotation changes
+            par = int(prob.clip.skeleton.parents[j])
+            st["wrot"][:, j] = st["rot"][:, j] if par < 0 else qm.mul(st["wrot"][:, par], st["rot"][:, j])
+            if st["lin"] is not None:
+                sc = self.sca[:, j][:, None, :] if self.sca is not None else 1.0
+                loc = qm.to_matrix(st["rot"][:, j]) * sc
+                st["lin"][:, j] = loc if par < 0 else st["lin"][:, par] @ loc
+            return
+        s = subtrees[j]
+        Ac = A[:, c]                                                     # (N, 3, 3)
+        pj = st["pos"][:, j][:, None]
+        st["pos"][:, s] = pj + np.einsum("nab,nsb->nsa", Ac, st["pos"][:, s] - pj)
+        if st["lin"] is None:
+            par = int(prob.clip.skeleton.parents[j])
+            wq = st["rot"][:, j] if par < 0 else qm.mul(st["wrot"][:, par], st["rot"][:, j])
+            # the world rotations below j: Q W with Q = W_j,new W_j,old^-1
+            Q = qm.mul(wq, qm.conj(st["wrot"][:, j]))
+            st["wrot"][:, s] = qm.mul(Q[:, None], st["wrot"][:, s])
+        else:                   # world rotations are not used with linear maps
+            st["lin"][:, s] = Ac[:, None] @ st["lin"][:, s]
+        pts = st["pts"][:, s]
+        st["pts"][:, s] = pj[:, :, None] + np.einsum("nab,nskb->nska", Ac, pts - pj[:, :, None])
+        st["ej"][:, s] = np.linalg.norm(st["pts"][:, s] - st["ref"][:, s], axis=-1).max(axis=-1)
+
+
+def _probe_segments(prob, keys, ncand):
+    """Probe segments for the metric choice: from every current key ``k_i`` (at most
+    :data:`PROBE_SEGMENTS` of them, evenly spread) to ``k_{i+1} + x L_i`` for each
+    ``x`` in :data:`PROBE_EXTEND` (``L_i = k_{i+1} - k_i``; at least one frame apart),
+    and the frame stride that keeps the candidate table within its memory budget.
+
+    Returns ``(a (P*X,), b (P*X,), length L (P,), stride)``, probe ``k*P + i`` = start i, extent k."""
+    keys = np.asarray(keys, dtype=np.int64)
+    a = keys[:-1]
+    L = np.diff(keys)
+    if len(a) > PROBE_SEGMENTS:
+        pick = np.unique(np.rint(np.linspace(0, len(a) - 1, PROBE_SEGMENTS)).astype(np.int64))
+        a, L = a[pick], L[pick]
+    bs = []
+    for x in PROBE_EXTEND:
+        d = np.rint(x * L).astype(np.int64)
+        d = np.maximum(d, 1) if x > 0 else (np.minimum(d, -1) if x < 0 else d)
+        bs.append(np.clip(a + L + d, a + 1, prob.F - 1))
+    b = np.concatenate(bs)
+    aa = np.tile(a, len(PROBE_EXTEND))
+    frames = int(np.sum(np.maximum(b - aa - 1, 0)))
+    per = _PROBE_ELEMENTS // max(1, len(prob.keyed) * ncand)
+    stride = max(1, -(-frames // max(1, per)))
+    return aa, b, L, stride
+
+
+def choose_metrics(prob, keys, target, cands=None, init=None):
+    """Per-bone metrics aimed at the **maximum** error, for the key set ``keys``.
+
+    keys:   current key frames (within ``target`` under candidate ``init`` of every bone).
+    cands:  ``(beta, gamma, side)``, each (C,) shared by all keyed bones or (T, C) per keyed
+            bone (default :func:`candidate_metrics`).
+    init:   (T,) starting candidate per keyed bone (default 0).
+
+    Probe segments (:func:`_probe_segments`): from each key to the next one lengthened by
+    each fraction of :data:`PROBE_EXTEND` (0: the segment itself).  Coordinate descent over
+    the keyed bones, root first, for :data:`METRIC_SWEEPS` sweeps; bone ``t``'s candidates
+    are all evaluated at once with every other bone at its current choice (ancestors as
+    decoded, exact forward kinematics; :meth:`_CandidateTable.joint_errors`).  A probe is
+    *within* when every joint's worst error over its frames is ``<= target``.  Bone ``t``
+    takes the candidate that
+
+    1. keeps within every current segment (extent 0) that is within now (hard constraint),
+    2. maximises the probe frames reached, ``Σ_i L_i · max{x : probe (i, x) within}``,
+    3. then minimises ``Σ_probes Σ_joints log(max(e, target) / target)`` (relative excess,
+       0 when within: rewards a bone for bringing any joint closer to the bound, which
+       matters where several bones of a chain must change together);
+
+    ties keep the current candidate.
+    Returns ``choice (T,)``: candidate index per keyed bone."""
+    cands = candidate_metrics() if cands is None else cands
+    T = len(prob.keyed)
+    choice = np.zeros(T, dtype=np.int64) if init is None else np.array(init, dtype=np.int64)
+    if T == 0 or len(keys) < 2:
+        return choice
+    a, b, L, stride = _probe_segments(prob, keys, int(np.shape(cands[0])[-1]))
+    P, X = len(L), len(PROBE_EXTEND)
+    ext = np.asarray(PROBE_EXTEND, dtype=np.float64)
+    # short segments give the same probe for several extents: evaluate each pair once
+    uniq, inv = np.unique(a * prob.F + b, return_inverse=True)
+    tab = _CandidateTable(prob, uniq // prob.F, uniq % prob.F, cands, stride)
+    sub = _subtrees(prob.clip.skeleton.parents)
+    st = tab.state(choice)
+    J = prob.J
+    keep = int(np.nonzero(ext == 0.0)[0][0]) if np.any(ext == 0.0) else None
+    for _ in range(METRIC_SWEEPS):
+        moved = False
+        for t in range(T):                      # keyed bones in index order: parents first
+            es, s, A = tab.joint_errors(st, t, sub)
+            if len(s) == 0:
+                continue
+            es = es[inv]                                                      # (P*X, C, n)
+            out = np.ones(J, dtype=bool)
+            out[s] = False
+            eo = tab.seg_max(st["ej"][:, out]).max(axis=1)[inv] if out.any() else np.zeros(len(inv))
+            feas = (eo[:, None] <= target) & (es.max(axis=2) <= target)      # (P*X, C)
+            feas = feas.reshape(X, P, -1)
+            reach = np.where(feas, ext[:, None, None], -np.inf).max(axis=0)    # (P, C)
+            reach = np.where(np.isfinite(reach), reach, ext.min() - 0.1)
+            gain = (L[:, None] * reach).sum(axis=0)                            # frames reached
+            if keep is not None:        # the current segments that are within target stay so
+                now = feas[keep, :, choice[t]]
+                gain = np.where(np.all(feas[keep] | ~now[:, None], axis=0), gain, -np.inf)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                cost = np.log(np.maximum(es, target) / target).sum(axis=(0, 2))
+            cost = np.where(np.isfinite(cost), cost, np.inf)
+            order = np.lexsort((cost, -gain))          # most frames reached, then least excess
+            c, cur = int(order[0]), int(choice[t])
+            if gain[c] > gain[cur] + 1e-9 or (gain[c] >= gain[cur] - 1e-9 and
+                                                cost[c] < cost[cur] - 1e-12 * max(1.0, abs(cost[cur]))):
+                choice[t] = c
+                moved = True
+                tab.apply(st, t, c, A, sub)
+        if not moved:
+            break
+    return choice
+
+
+def _choice_metrics(prob, choice, cands):
+    """(J,) beta, gamma, side of candidate ``choice[t]`` for keyed bone ``t`` (others SLERP);
+    ``cands`` (C,) shared or (T, C) per keyed bone."""
+    b, g, s = _metric_arrays(prob.J)
+    T = len(prob.keyed)
+    cb, cg, cs = (np.broadcast_to(np.asarray(x), (T, np.shape(x)[-1])) for x in cands)
+    t = np.arange(T)
+    b[prob.keyed], g[prob.keyed], s[prob.keyed] = cb[t, choice], cg[t, choice], cs[t, choice]
+    return b, g, s
+
+
+def _local_candidates(prob, m, h):
+    """(T, 10) per keyed bone: its current metric (candidate 0), the 8 neighbours at step
+    ``h`` in ``(ln beta, ln gamma)`` on the same side (clamped to :data:`geoanim.fit.BOUNDS`)
+    and the same ``(beta, gamma)`` on the other side."""
+    from .fit import BOUNDS
+    b0, g0, s0 = (x[prob.keyed] for x in m)
+    lo, hi = math.log(BOUNDS[0]), math.log(BOUNDS[1])
+    steps = [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1)]
+    cb = np.stack([np.exp(np.clip(np.log(b0) + h * i, lo, hi)) for i, _ in steps] + [b0], axis=1)
+    cg = np.stack([np.exp(np.clip(np.log(g0) + h * k, lo, hi)) for _, k in steps] + [g0], axis=1)
+    cs = np.stack([s0] * len(steps) + [1 - s0], axis=1).astype(np.int8)
+    cb[:, 0], cg[:, 0] = b0, g0                   # bitwise the current metric
+    cb[:, -1], cg[:, -1] = b0, g0
+    slerp = (cb == 1.0) & (cg == 1.0)
+    cs = np.where(slerp, 0, cs).astype(np.int8)   # SLERP has no side
+    return cb, cg, cs
+
+
+def _with_current(prob, m, grid):
+    """(T, 1 + C) per keyed bone: its current metric ``m`` (candidate 0), then the grid."""
+    T = len(prob.keyed)
+    return tuple(np.concatenate([x[prob.keyed][:, None], np.broadcast_to(gx, (T, len(gx)))], axis=1)
+                 for x, gx in zip(m, grid))
+
+
+def select_metric_aware(prob, target, keys=None):
+    """Keys and per-bone metrics chosen together (the bound is on the maximum error).
+
+    From ``keys`` (default: the SLERP selection) and SLERP, up to :data:`METRIC_ROUNDS`
+    rounds of: :func:`choose_metrics` on the current keys over :func:`candidate_metrics`,
+    then over the local neighbourhoods of :func:`_local_candidates` at the steps
+    :data:`REFINE_STEPS`; :func:`select_keys` with the chosen metrics.  A round is kept
+    when it needs fewer keys (the next round starts from its keys and metrics); the loop
+    stops at the first round that does not.
+
+    Returns ``(keys, (beta, gamma, side) (J,), info)``; the metrics are SLERP if no round
+    gained.  ``info["rounds"]``: the key count each round's selection reached."""
+    grid = candidate_metrics()
+    if keys is None:
+        keys, _ = select_keys(prob, target)
+    best_k = np.asarray(keys, dtype=np.int64)
+    best_m = _metric_arrays(prob.J)
+    T = len(prob.keyed)
+    rounds = []
+    for _ in range(METRIC_ROUNDS):
+        if len(best_k) <= 2 or T == 0:
+            break
+        zero = np.zeros(T, dtype=np.int64)
+        cands = _with_current(prob, best_m, grid)
+        m = _choice_metrics(prob, choose_metrics(prob, best_k, target, cands, zero), cands)
+        for h in REFINE_STEPS:
+            cands = _local_candidates(prob, m, h)
+            m = _choice_metrics(prob, choose_metrics(prob, best_k, target, cands, zero), cands)
+        if all(np.array_equal(x, y) for x, y in zip(m, best_m)):
+            break
+        k, _ = select_keys(prob, target, *m)
+        rounds.append(int(len(k)))
+        if len(k) >= len(best_k):
+            break
+        best_k, best_m = k, m
+    info = {"rounds": rounds, "bones_non_slerp": int(np.sum((best_m[0] != 1.0) | (best_m[1] != 1.0)))}
+    return best_k, best_m, info
+
+
+# ---------------------------------------------------------------------------
 # encoding
 # ---------------------------------------------------------------------------
 
@@ -437,7 +886,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
 
 
 def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
-                   interp="geodesic", progress=None, refit=False, fit=True, metrics=None):
+                   interp="geodesic", progress=None, mean_fit=False, fit=True, metrics=None):
     """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E.
 
     Parameters
@@ -450,9 +899,9 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         (default 2 % of the height).
     objective, bits, interp, progress : as :func:`geoanim.codec.encode_clip`
         (``interp`` must be ``geodesic``: the bound is checked segment by segment).
-    refit : also re-fit the metrics on the keys chosen with the first fit and
-        keep whichever needs fewer keys (one more fit; rarely wins, see
-        ``docs/max-error.md``).
+    mean_fit : also select with the metrics of :func:`geoanim.fit.fit_metrics` (the
+        mean-error fit) on the SLERP keys as one more candidate (one fit; it never won
+        on the corpus, see ``docs/max-error.md``).
     fit : False = plain SLERP selection and metrics (the baseline).
     metrics : optional ``(beta (J,), gamma (J,), side (J,))`` to select with instead of
         fitting (e.g. the metrics an earlier encode of the same clip fitted).
@@ -486,32 +935,29 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     d = parse_shell(shell, h)
     prob = Problem(clip, metric, d, bits)
     J, F = clip.joints, clip.frames
-    target = SELECTION_MARGIN * E
+    target = prob.target(E)
     tick = progress or (lambda done, total: None)
     # 1. SLERP selection (also the baseline)
     kf_s, info_s = select_keys(prob, target)
     tick(1, 5)
-    b1 = np.ones(J)
-    g1 = np.ones(J)
-    s1 = np.zeros(J, dtype=np.int8)
+    b1, g1, s1 = _metric_arrays(J)
     cands = [(len(kf_s), 0, kf_s, b1, g1, s1, "slerp")]
+    minfo = None
     if metrics is not None and F > 2 and len(kf_s) < F:
         mb, mg, msd = _metric_arrays(J, *metrics)
         kf_m, _ = select_keys(prob, target, mb, mg, msd)
         cands.append((len(kf_m), 1, kf_m, mb, mg, msd, "given metrics"))
     elif fit and F > 2 and len(kf_s) < F:
-        # 2. fit on the SLERP keys, 3. select with the fitted geodesics
-        fit1 = _fit(clip, kf_s, bits, interp, objective)
-        tick(2, 5)
-        kf_1, _ = select_keys(prob, target, fit1.beta, fit1.gamma, fit1.side)
-        cands.append((len(kf_1), 1, kf_1, fit1.beta, fit1.gamma, fit1.side, "fit on slerp keys"))
+        # 2.-3. metrics aimed at the maximum error, chosen with the keys (select_metric_aware)
+        kf_1, m1, minfo = select_metric_aware(prob, target, kf_s)
+        if minfo["bones_non_slerp"]:
+            cands.append((len(kf_1), 1, kf_1, *m1, "max-error choice"))
         tick(3, 5)
-        # 4. re-fit on the chosen keys, repair (insert where the new metrics exceed the target)
-        if refit and len(kf_1) < F:
-            fit2 = _fit(clip, kf_1, bits, interp, objective)
-            kf_2, _ = _insert(prob, kf_1, target, fit2.beta, fit2.gamma, fit2.side)
-            kf_2 = _remove(prob, kf_2, target, fit2.beta, fit2.gamma, fit2.side)
-            cands.append((len(kf_2), 2, kf_2, fit2.beta, fit2.gamma, fit2.side, "re-fit on own keys"))
+        # 4. optional: the mean-error fit (fit.fit_metrics) on the SLERP keys, select with it
+        if mean_fit:
+            fit1 = _fit(clip, kf_s, bits, interp, objective)
+            kf_2, _ = select_keys(prob, target, fit1.beta, fit1.gamma, fit1.side)
+            cands.append((len(kf_2), 2, kf_2, fit1.beta, fit1.gamma, fit1.side, "fit on slerp keys"))
         tick(4, 5)
     # the candidate giving the fewest bytes (then fewest keys, then SLERP first)
     sized = [(len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5])[1]),) + x
@@ -534,6 +980,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         "keyframes": int(len(kf)), "keyframes_slerp": int(len(kf_s)),
         "keyframes_before_verify": int(k_before), "metrics_from": origin,
         "verify_rounds": int(vrounds), "frames_evaluated": int(prob.evaluations),
+        "target": float(target), "metric_rounds": None if minfo is None else minfo["rounds"],
         "candidates": [{"metrics_from": x[7], "keyframes": int(x[1]), "bytes": int(x[0])}
                        for x in sized],
     }
@@ -681,3 +1128,94 @@ def per_bone_keys(prob, target, beta=None, gamma=None, side=None, mode="alone"):
                 break
         out[j] = len(keys)
     return out
+
+
+def _bone_track(prob, t, keys, b, g, s, frames):
+    """(len(frames), 4) rotation of keyed bone ``t`` interpolated between its own ``keys``
+    (quantized values; SLERP or the geodesic of ``(b, g, s)``, the decoder's SLERP fallback)."""
+    q = prob.qk[:, t]
+    frames = np.asarray(frames, dtype=np.int64)
+    i = np.clip(np.searchsorted(keys, frames, side="right") - 1, 0, len(keys) - 2)
+    ka, kb = keys[i], keys[i + 1]
+    u = (frames - ka) / (kb - ka)
+    p0, p1 = q[ka], q[kb]
+    p1 = np.where((np.sum(p0 * p1, axis=-1) < 0)[:, None], -p1, p1)
+    if b == 1.0 and g == 1.0:
+        out = qm.slerp(p0, p1, u)
+    else:
+        seg, inv = np.unique(i, return_inverse=True)
+        pa, pb = q[keys[seg]], q[keys[seg + 1]]
+        pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
+        n = len(seg)
+        with np.errstate(all="ignore"):
+            v, ok = gd.log(pa, pb, np.full(n, b), np.full(n, g), np.full(n, s), tol=SEL_TOL)
+            v = np.where(ok[:, None], v, 0.0)
+            out = gd.sample(pa[inv], v[inv], np.full(len(frames), b), np.full(len(frames), g),
+                            np.full(len(frames), s), u)
+        bad = ~ok[inv]
+        if bad.any():
+            out[bad] = qm.slerp(p0[bad], p1[bad], u[bad])
+    at = frames == ka
+    out[at] = q[frames[at]]
+    return out
+
+
+def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None):
+    """``(counts (J,), {joint: keys})`` of a **realizable** per-bone selection: from the common ``keys``, each
+    keyed bone (root first) drops keys of its own while the clip's error with **every** bone
+    interpolated between its own current keys stays within ``target`` (batched removal of
+    alternating keys of one bone, whose merged segments are then independent; at most
+    :data:`REMOVAL_SWEEPS` sweeps per bone).  Translations keep the common keys.  The result
+    satisfies the bound as the per-clip selection does (same target), unlike the ``alone``
+    estimate of :func:`per_bone_keys`.  Constant tracks count 1.  Measurement only: the
+    container stores common key times (docs/max-error.md)."""
+    b, g, s = _metric_arrays(prob.J, beta, gamma, side)
+    F = prob.F
+    keys = np.asarray(keys, dtype=np.int64)
+    allf = np.arange(F)
+    rot = np.broadcast_to(prob.clip.rotations[0], (F, prob.J, 4)).copy()
+    own = []
+    for t, j in enumerate(prob.keyed):
+        rot[:, j] = _bone_track(prob, t, keys, b[j], g[j], s[j], allf)
+        own.append(keys.copy())
+    i = np.clip(np.searchsorted(keys, allf, side="right") - 1, 0, max(len(keys) - 2, 0))
+    if len(keys) >= 2:
+        w = ((allf - keys[i]) / (keys[i + 1] - keys[i]))[:, None, None]
+        tra = prob.tra[keys[i]] + w * (prob.tra[keys[i + 1]] - prob.tra[keys[i]])
+        sca = None if prob.sca is None else \
+            prob.sca[keys[i]] + w * (prob.sca[keys[i + 1]] - prob.sca[keys[i]])
+    else:
+        tra, sca = prob.tra.copy(), None if prob.sca is None else prob.sca.copy()
+    out = np.ones(prob.J, dtype=np.int64)
+    for t, j in enumerate(prob.keyed):
+        kt = own[t]
+        for _ in range(REMOVAL_SWEEPS):
+            moved = False
+            for parity in (1, 2):
+                if len(kt) <= 2:
+                    break
+                idx = np.arange(parity, len(kt) - 1, 2)
+                if len(idx) == 0:
+                    continue
+                a, c = kt[idx - 1], kt[idx + 1]
+                n = c - a - 1
+                seg = np.repeat(np.arange(len(idx)), n)
+                f = a[seg] + (np.arange(int(n.sum())) - (np.cumsum(n) - n)[seg]) + 1
+                merged = np.delete(kt, idx)
+                cand = rot[f].copy()
+                cand[:, j] = _bone_track(prob, t, merged, b[j], g[j], s[j], f)
+                e = _errors_from(prob.src, prob.metric, f, cand, tra[f], None if sca is None else sca[f])
+                prob.evaluations += len(f)
+                emax = np.full(len(idx), -np.inf)
+                np.maximum.at(emax, seg, e)
+                drop = emax <= target
+                if drop.any():
+                    kt = np.delete(kt, idx[drop])
+                    fr = f[drop[seg]]
+                    rot[fr, j] = _bone_track(prob, t, kt, b[j], g[j], s[j], fr)
+                    moved = True
+            if not moved:
+                break
+        own[t] = kt
+        out[j] = len(kt)
+    return out, dict(zip(prob.keyed.tolist(), own))
