@@ -15,16 +15,22 @@ Two parts (both print the command and the core count first):
     local angle, in-between frames, animated joints, degrees) and
     ``q_loc_rel`` (mean world joint position error / skeleton height, in-between
     frames) of ``slerp``, ``squad``, ``spline``, ``smooth:1,1`` (beta = gamma = 1,
-    scale 1), ``smooth`` (metric fitted per bone by ``geoanim.fit``, scale 1)
-    and ``smooth+scale`` (plus the per-bone key-velocity scale of
-    :func:`geoanim.smooth.fit_clip_scale`).  Then, per step, the fraction of
-    clips where each smooth row is below both squad and spline (each metric)
-    and its mean ratio to slerp.
+    scale 1), ``smooth`` (metric fitted per bone by ``geoanim.fit``, scale 1),
+    ``smooth+scale:source`` (plus the per-bone choice of metric and key-velocity
+    scale of :func:`geoanim.smooth.fit_clip_scale` judged as the metric fit does,
+    ``context="source"``: the issue-10 version before the pose context) and
+    ``smooth+scale`` (the same choice in the decoded pose, ``context="pose"``:
+    what the codec stores).  Then, per step, the number of clips where each
+    smooth row is below both squad and spline (each metric), its mean ratio to
+    slerp and the geometric mean of its per-clip ratios to slerp.
+    ``--proxy``: the development proxy, 8 BVH clips (:data:`PROXY`) on 300-frame
+    windows.
 
 Usage::
 
     python benchmarks/bench_smooth.py decode [--clip REL] [--step 4] [--repeat 5]
     python benchmarks/bench_smooth.py fidelity [--steps 4,8] [--window N] [--objective hybrid]
+                                               [--clips REL,REL] [--proxy] [--position-weight W]
 """
 
 from __future__ import annotations
@@ -100,10 +106,14 @@ def metrics(clip, rot_hat, tra_hat, sca_hat, inb, src_pos, height):
     return float(ang.mean()) if ang.size else None, float(loc.mean() / height) if loc.size else None
 
 
-ROWS = ("slerp", "squad", "spline", "smooth:1,1", "smooth", "smooth+scale")
+ROWS = ("slerp", "squad", "spline", "smooth:1,1", "smooth", "smooth+scale:source", "smooth+scale")
+PROXY = ("bvh/games-105/walk60.bvh", "bvh/animated-drawings/fair1_zombie.bvh", "bvh/assimp/Boxing_Toes.bvh",
+         "bvh/games-105/idle.bvh", "bvh/pymo/AV_8Walk_Meredith_HVHA_Rep1.bvh", "bvh/cmu-cgspeed/01_01.bvh",
+         "bvh/animated-drawings/fair1_dab.bvh", "bvh/animated-drawings/cmu1_jumping_jacks.bvh")
+PROXY_WINDOW = 300
 
 
-def evaluate(clip, step, objective):
+def evaluate(clip, step, objective, position_weight=None):
     F, J = clip.frames, clip.joints
     ki = ip.keyframe_indices(F, step=step)
     inb = np.setdiff1d(np.arange(F), ki)
@@ -124,10 +134,12 @@ def evaluate(clip, step, objective):
     fr = fit.fit_clip(clip, ki, objective=objective, interp="smooth")
     rot = smooth.smooth_interpolate(kt, kq, times, fr.beta, fr.gamma, fr.side)
     out["smooth"] = metrics(clip, rot, tra, sca, inb, src_pos, h)
-    sc = smooth.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective=objective)
-    rot = smooth.smooth_interpolate(kt, kq, times, sc["beta"], sc["gamma"], sc["side"],
-                                    scale=sc["scale"])
-    out["smooth+scale"] = metrics(clip, rot, tra, sca, inb, src_pos, h)
+    for row, ctx in (("smooth+scale:source", "source"), ("smooth+scale", "pose")):
+        sc = smooth.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective=objective,
+                                   context=ctx, position_weight=position_weight)
+        rot = smooth.smooth_interpolate(kt, kq, times, sc["beta"], sc["gamma"], sc["side"],
+                                        scale=sc["scale"], rule=sc["rule"])
+        out[row] = metrics(clip, rot, tra, sca, inb, src_pos, h)
     return out
 
 
@@ -137,6 +149,12 @@ def run_fidelity(args):
     steps = tuple(int(s) for s in args.steps.split(",") if s.strip())
     corpus = corpus_root()
     files = fidelity.find_files(corpus)
+    if args.proxy:
+        args.clips = args.clips or ",".join(PROXY)
+        args.window = args.window or PROXY_WINDOW
+    if args.clips:
+        want = [c.strip() for c in args.clips.split(",") if c.strip()]
+        files = [f for f in files if f[0] in want]
     table = {s: [] for s in steps}
     t_all = time.perf_counter()
     for rel, kind in files:
@@ -153,7 +171,7 @@ def run_fidelity(args):
             for s in steps:
                 t0 = time.perf_counter()
                 with np.errstate(all="ignore"):
-                    r = evaluate(clip, s, args.objective)
+                    r = evaluate(clip, s, args.objective, args.position_weight)
                 if r is None:
                     continue
                 if r["slerp"][0] is None or r["slerp"][0] <= 0:
@@ -165,22 +183,24 @@ def run_fidelity(args):
                       flush=True)
     print(f"\nall clips: {time.perf_counter() - t_all:.0f} s\n")
     print("| step | row | clips | below squad & spline: q_rot_deg | q_loc_rel | both | "
-          "mean ratio to slerp: q_rot_deg | q_loc_rel |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+          "mean ratio to slerp: q_rot_deg | q_loc_rel | gmean ratio: q_rot_deg | q_loc_rel |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for s in steps:
         rows = table[s]
         n = len(rows)
-        for m in ("smooth:1,1", "smooth", "smooth+scale", "squad", "spline"):
+        for m in ("smooth:1,1", "smooth", "smooth+scale:source", "smooth+scale", "squad", "spline"):
             br = [r[m][0] < min(r["squad"][0], r["spline"][0]) for _, r in rows]
             bl = [r[m][1] < min(r["squad"][1], r["spline"][1]) for _, r in rows]
             both = [x and y for x, y in zip(br, bl)]
             rr = np.mean([r[m][0] / r["slerp"][0] for _, r in rows])
             rl = np.mean([r[m][1] / r["slerp"][1] for _, r in rows if r["slerp"][1]])
+            gr = np.exp(np.mean([np.log(r[m][0] / r["slerp"][0]) for _, r in rows]))
+            gl = np.exp(np.mean([np.log(r[m][1] / r["slerp"][1]) for _, r in rows if r["slerp"][1]]))
             if m in ("squad", "spline"):
-                print(f"| {s} | {m} | {n} | – | – | – | {rr:.3f} | {rl:.3f} |")
+                print(f"| {s} | {m} | {n} | – | – | – | {rr:.3f} | {rl:.3f} | {gr:.3f} | {gl:.3f} |")
             else:
                 print(f"| {s} | {m} | {n} | {sum(br)}/{n} | {sum(bl)}/{n} | {sum(both)}/{n} | "
-                      f"{rr:.3f} | {rl:.3f} |")
+                      f"{rr:.3f} | {rl:.3f} | {gr:.3f} | {gl:.3f} |")
     return 0
 
 
@@ -197,6 +217,12 @@ def main(argv=None):
     f.add_argument("--steps", default="4,8")
     f.add_argument("--window", type=int, default=0, help="first N frames of each clip (0: whole)")
     f.add_argument("--objective", default="hybrid")
+    f.add_argument("--clips", default="", help="comma-separated corpus paths (default: all)")
+    f.add_argument("--position-weight", type=float, default=None,
+                   help="w of the pose-context objective q_rot/R0 + w q_loc_rel/L0 (default "
+                        "geoanim.smooth.POSITION_WEIGHT)")
+    f.add_argument("--proxy", action="store_true",
+                   help=f"the development proxy: {len(PROXY)} BVH clips, first {PROXY_WINDOW} frames")
     args = ap.parse_args(argv)
     header(argv)
     return run_decode(args) if args.part == "decode" else run_fidelity(args)

@@ -10,8 +10,12 @@ animation's rotation-sampler input times, rounded to the nearest frame).  Each
 model folder counts once (its ``glTF-Binary`` GLB, else its first ``.gltf``);
 ``odd/`` is skipped.  Writes a deterministic Markdown report (``--out``,
 default ``docs/results.md``): the command, the core count, per-clip tables,
-aggregates (BVH, glTF, all) and a computed statement of where the fitted
-geodesic rows are ahead of and behind the other methods.
+aggregates (BVH, glTF, all), a computed statement of where the fitted
+geodesic rows are ahead of and behind the other methods and, when the
+``smooth`` row is present, issue 10's criteria per key step (clips below squad
+and below spline for ``q_rot_deg`` and ``q_loc_rel``, over the clips where the
+metric is not the same for every method; geometric mean of the per-clip ratios
+to slerp and ratio of the means).
 
 Usage::
 
@@ -239,6 +243,61 @@ def verdict_section(results, agg, modes, keysets):
     return out
 
 
+ISSUE10_METRICS = ("q_rot_deg", "q_loc_rel")
+ISSUE10_AGAINST = ("squad", "spline")
+
+
+def issue10_section(results, keysets, mode="smooth"):
+    """Issue 10's must-show criteria for ``mode``, per key setting (computed lines)."""
+    out = [f"## Issue 10 criteria ({mode})", "",
+           f"Per key setting and metric, over the aggregate clips: *clips* = clips where the metric is "
+           f"not the same for every method (within {TIE:g} relative; e.g. `q_loc_rel` is 0 for every "
+           "method on single-joint glTF animations, and both metrics are 0 on a static clip: such clips "
+           f"cannot be below anything and are left out); *below X* = clips where {mode} is strictly below "
+           "X (not tied); *both* = below squad and below spline.  Criterion (≥ 90 %): *both* on at least "
+           "90 % of the clips.  Ratio to slerp over clips with slerp > 0: *gmean* = geometric "
+           f"mean of the per-clip ratios {mode} ÷ slerp, *ratio of means* = mean {mode} ÷ mean slerp; "
+           "criterion: at least 30 % below slerp on average (≤ 0.70).", "",
+           "| keys | metric | clips | below squad | below spline | both | ≥ 90 % | gmean ÷ slerp | "
+           "ratio of means ÷ slerp | ≤ 0.70 |", "|---|---|---:|---:|---:|---:|---|---:|---:|---|"]
+    for ks in keysets:
+        if not ks.startswith("step "):
+            continue
+        for metric in ISSUE10_METRICS:
+            n = below_sq = below_sp = both = 0
+            rat, num, den = [], 0.0, 0.0
+            for res in results:
+                rs = {r["method"]: r for r in res["results"] if r["keyset"] == ks}
+                g = rs.get(mode)
+                if g is None or g.get(metric) is None or any(
+                        rs.get(b) is None or rs[b].get(metric) is None for b in ISSUE10_AGAINST):
+                    continue
+                vals = [r[metric] for m, r in rs.items() if m != "container" and r.get(metric) is not None]
+                if all(_tied(v, vals[0]) for v in vals):
+                    continue
+                n += 1
+                bl = [g[metric] < rs[b][metric] and not _tied(g[metric], rs[b][metric]) for b in ISSUE10_AGAINST]
+                below_sq += bl[0]
+                below_sp += bl[1]
+                both += all(bl)
+                sl = rs.get("slerp", {}).get(metric)
+                if sl:
+                    rat.append(g[metric] / sl)
+                    num += g[metric]
+                    den += sl
+            if not n:
+                continue
+            gm = gmean(rat)
+            rm = num / den if den else None
+            ok90 = both >= 0.9 * n
+            ok30 = gm is not None and rm is not None and gm <= 0.70 and rm <= 0.70
+            out.append(f"| {ks} | {metric} | {n} | {below_sq} | {below_sp} | {both} | "
+                       f"{'yes' if ok90 else 'no'} | {'–' if gm is None else f'{gm:.3f}'} | "
+                       f"{'–' if rm is None else f'{rm:.3f}'} | {'yes' if ok30 else 'no'} |")
+    out.append("")
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", default="2,4,8", help="comma-separated key steps (default 2,4,8)")
@@ -412,6 +471,8 @@ def write_report(out_path, cmd, cores, steps, win, quick, methods, clips_info, s
                                                        ("w_vv_max", "wins vv_max")]), ""]
     if agg_all is not None and modes:
         lines += verdict_section(results, agg_all, modes, keysets)
+    if "smooth" in modes:
+        lines += issue10_section(results, keysets)
 
     lines += ["## Per clip", ""]
     cols_clip = [("q_rot_deg", "q_rot°"), ("max_rot_deg", "max_rot°"), ("q_loc_rel", "q_loc_rel"),

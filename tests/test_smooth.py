@@ -366,17 +366,32 @@ def test_container_stores_scale():
     kf = c.key_frames
     x = np.arange(clip.frames, dtype=np.float64)
     vs = c.vscale if c.vscale is not None else np.ones(clip.joints)
-    ref = smooth.smooth_interpolate(kf.astype(float), c.rotations, x, c.beta, c.gamma, c.side, scale=vs)
+    vr = c.vrule if c.vrule is not None else np.zeros(clip.joints, int)
+    ref = smooth.smooth_interpolate(kf.astype(float), c.rotations, x, c.beta, c.gamma, c.side, scale=vs,
+                                    rule=vr)
     assert np.max(qm.angle(dec.rotations, ref)) < 1e-12
     assert np.max(qm.angle(dec.rotations[kf], c.rotations)) < 1e-9
-    # round trip of the section, and a file without it reads as scale 1
+    # round trip of the sections, and a file without them reads as scale 1, rule 0
     if c.vscale is not None:
         assert np.all(np.round(c.vscale * 8) == c.vscale * 8)
         c2 = container.unpack(container.pack(c))
         np.testing.assert_array_equal(c2.vscale, c.vscale)
+    c.vrule = np.arange(clip.joints) % 2
+    c2 = container.unpack(container.pack(c))
+    np.testing.assert_array_equal(c2.vrule, c.vrule)
+    d2 = codec.decode_contents(c2)
+    ref2 = smooth.smooth_interpolate(kf.astype(float), c.rotations, x, c.beta, c.gamma, c.side,
+                                     scale=vs, rule=c.vrule)
+    assert np.max(qm.angle(d2.rotations, ref2)) < 1e-12
     c.vscale = None
-    assert container.unpack(container.pack(c)).vscale is None
+    c.vrule = np.zeros(clip.joints, int)
+    c3 = container.unpack(container.pack(c))
+    assert c3.vscale is None and c3.vrule is None
     c.vscale = np.full(clip.joints, 0.3)
+    with pytest.raises(GeoanimError):
+        container.pack(c)
+    c.vscale = None
+    c.vrule = np.full(clip.joints, 2)
     with pytest.raises(GeoanimError):
         container.pack(c)
 
@@ -410,3 +425,135 @@ def test_extreme_metrics_stay_finite():
     assert np.max(qm.angle(smooth.smooth_interpolate(kt, kq, kt, b, g, s), kq)) < 1e-9
     ref = smooth.smooth_interpolate(kt, kq[:, ~good], t, 1.0, 1.0, s[~good])
     assert np.max(qm.angle(out[:, ~good], ref)) < 1e-12
+
+
+# ---------------------------------------------------------------------------
+# the pose-context choice of fit_clip_scale (default)
+# ---------------------------------------------------------------------------
+
+def _clip_q(clip, rot_hat, kf):
+    """Independent clip-level (q_rot [rad], q_loc_rel) on the in-between frames."""
+    from geoanim.kinematics import forward
+    inb = np.setdiff1d(np.arange(clip.frames), kf)
+    x = np.arange(clip.frames, dtype=float)
+    tra = ip.interpolate_vectors(kf.astype(float), clip.translations[kf], x)
+    src, _, _ = forward(clip.skeleton.parents, clip.rotations, clip.translations)
+    pos, _, _ = forward(clip.skeleton.parents, rot_hat, tra)
+    anim = clip.animated_rotation
+    r = qm.angle(clip.rotations[inb][:, anim], rot_hat[inb][:, anim]).mean()
+    l = np.linalg.norm(pos[inb] - src[inb], axis=-1).mean() / clip.skeleton.height()
+    return r, l
+
+
+def _decode_choice(clip, kf, ch):
+    x = np.arange(clip.frames, dtype=float)
+    return smooth.smooth_interpolate(kf.astype(float), clip.rotations[kf], x, ch["beta"], ch["gamma"],
+                                     ch["side"], scale=ch["scale"], rule=ch.get("rule", 0))
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_pose_choice_lowers_the_clip_objective(seed):
+    """context="pose": bone by bone the score is at most the reference's ((1, 1, left), scale 1),
+    the clip-level q_rot/R0 + q_loc_rel/L0 is at most the reference's (2), and each moved bone's
+    score difference is exactly the change of that clip-level objective in its context
+    (ancestors at their choice, subtree at the reference): one root-down pass, spline rule."""
+    clip = _synthetic_clip(F=49, J=4, seed=seed)
+    kf = ip.keyframe_indices(clip.frames, step=4)
+    J = clip.joints
+    b, g, sd = np.full(J, 1.6), np.full(J, 0.7), np.arange(J) % 2
+    ch = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid",
+                               rules=(0,), passes=1)
+    assert np.all(ch["score"] <= ch["score_reference"])
+    ref = {"beta": np.ones(J), "gamma": np.ones(J), "side": np.zeros(J, int), "scale": np.ones(J)}
+    r0, l0 = _clip_q(clip, _decode_choice(clip, kf, ref), kf)
+    r1, l1 = _clip_q(clip, _decode_choice(clip, kf, ch), kf)
+    moved = ch["score"] < ch["score_reference"]
+    assert moved.any()                         # the test clip is not a trivial case
+    assert r1 / r0 + l1 / l0 < 2.0
+    parents = clip.skeleton.parents
+    for j in np.nonzero(moved)[0]:
+        anc, p = [], parents[j]
+        while p >= 0:
+            anc.append(p)
+            p = parents[p]
+        ctx = {k: v.copy() for k, v in ref.items()}
+        for k in ctx:
+            ctx[k][anc] = ch[k][anc]
+        qa = _clip_q(clip, _decode_choice(clip, kf, ctx), kf)
+        for k in ctx:
+            ctx[k][j] = ch[k][j]
+        qb = _clip_q(clip, _decode_choice(clip, kf, ctx), kf)
+        np.testing.assert_allclose((qb[0] - qa[0]) / r0 + (qb[1] - qa[1]) / l0,
+                                   ch["score"][j] - ch["score_reference"][j], rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [3, 11, 19])
+def test_pose_choice_default_never_above_reference(seed):
+    """Default choice (spline and bessel rules, two starts, two passes): bone by bone the score is
+    at most the reference's in its context, and the returned clip-level objective is the
+    independently computed q_rot/R0 + q_loc_rel/L0, at most the reference's 2."""
+    clip = _synthetic_clip(F=49, J=4, seed=seed)
+    kf = ip.keyframe_indices(clip.frames, step=4)
+    J = clip.joints
+    b, g, sd = np.full(J, 0.6), np.full(J, 1.8), np.arange(J) % 2
+    ch = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid")
+    assert set(np.unique(ch["rule"])) <= {0, 1}
+    assert np.all(ch["score"] <= ch["score_reference"])
+    ref = {"beta": np.ones(J), "gamma": np.ones(J), "side": np.zeros(J, int), "scale": np.ones(J)}
+    r0, l0 = _clip_q(clip, _decode_choice(clip, kf, ref), kf)
+    r1, l1 = _clip_q(clip, _decode_choice(clip, kf, ch), kf)
+    np.testing.assert_allclose(ch["objective_reference"], 2.0, rtol=1e-9)
+    np.testing.assert_allclose(r1 / r0 + l1 / l0, ch["objective"], rtol=1e-9)
+    assert ch["objective"] <= 2.0
+
+
+def test_bessel_rule_is_squad_tangent_hermite():
+    """Rule 1 at beta = gamma = 1 on uniform keys: the key velocities are Catmull-Rom's
+    (Squad's) tangents, the curve is C1 and passes through the keys."""
+    kt, kq, _, _, _ = _keys(K=8, seed=2)
+    kt = np.arange(len(kt)) * 0.1
+    J = kq.shape[1]
+    one = np.ones(J)
+    X, V0, V1, m, ok = smooth.smooth_controls(kt, kq, one, one, np.zeros(J, bool), rule=1)
+    r = np.stack([qm.to_rotvec(qm.mul(qm.conj(kq[k]), kq[k + 1])) for k in range(len(kt) - 1)])
+    cr = (r[1:] + r[:-1]) / (2 * 0.1)                 # Catmull-Rom: mean of the two chords
+    np.testing.assert_allclose(m[1:-1], cr, atol=1e-12)
+    np.testing.assert_allclose(m[0], r[0] / 0.1, atol=1e-12)
+    out = smooth.smooth_interpolate(kt, kq, kt, one, one, 0, rule=1)
+    assert np.max(qm.angle(out, kq)) < 1e-9
+    b, g, s = (np.array(c) for c in zip(*METRICS))
+    fn = lambda t: smooth.smooth_interpolate(kt, kq, t, b, g, s, rule=1)
+    t0 = kt[1:-1]
+    wl, wr = _one_sided_velocity(fn, t0, 1e-4)
+    sp = np.linalg.norm(wl, axis=-1)
+    assert np.all(np.linalg.norm(wl - wr, axis=-1) <= 1e-4 * np.maximum(sp, 1e-3))
+    with pytest.raises(GeoanimError):
+        smooth.smooth_interpolate(kt, kq, kt, one, one, 0, rule=2)
+
+
+def test_pose_choice_rot_objective_matches_source_context():
+    """With the rot objective the bone choices are separable: both contexts agree (spline rule)."""
+    clip = _synthetic_clip(F=41, J=3, seed=5)
+    kf = ip.keyframe_indices(clip.frames, step=5)
+    J = clip.joints
+    b, g, sd = np.full(J, 0.6), np.full(J, 1.9), np.zeros(J, int)
+    a = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", rules=(0,))
+    c = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", context="source")
+    for k in ("scale", "beta", "gamma", "side"):
+        np.testing.assert_array_equal(a[k], c[k])
+    with pytest.raises(GeoanimError):
+        smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, context="nope")
+
+
+def test_pose_choice_zero_scale_is_handled():
+    """A zero scale above a bone makes its parent map singular: no error, still <= reference."""
+    from geoanim.clip import Clip
+    base = _synthetic_clip(F=41, J=4, seed=3)
+    sc = np.ones((41, 4, 3))
+    sc[:, 1] = 0.0
+    clip = Clip(skeleton=base.skeleton, fps=30.0, rotations=base.rotations,
+                translations=base.translations, scales=sc)
+    kf = ip.keyframe_indices(clip.frames, step=4)
+    ch = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], np.full(4, 1.5), np.full(4, 0.7),
+                               np.zeros(4, int))
+    assert np.all(np.isfinite(ch["score"])) and ch["objective"] <= ch["objective_reference"]

@@ -44,9 +44,12 @@ next segment starts with ``m_{k+1}``: C¹ at every key.  Cost per segment: one
 metric log and (unless ``beta = gamma = 1``) 12 metric exps for the two
 differentials; per sample: one metric exp.
 
-Per-joint key-velocity scale ``λ`` (``m_k -> λ m_k``, from :data:`SCALE_GRID`):
-fitted by :func:`fit_clip_scale` and stored by the codec (container section
-``VSCL``); C¹ for every ``λ``.
+Per-joint key-velocity rule (:data:`KEY_RULES`): 0 the spline system above,
+1 the local Bessel rates of :func:`bessel_rates` (at ``beta = gamma = 1`` on
+uniform keys: Squad's Catmull-Rom tangents), and per-joint key-velocity scale
+``λ`` (``m_k -> λ m_k``, from :data:`SCALE_GRID`): chosen by
+:func:`fit_clip_scale` in the decoded pose and stored by the codec (container
+sections ``VRUL`` and ``VSCL``); C¹ for every rule and ``λ``.
 
 Joints whose metric log fails on any segment, or whose differential is too
 far from the identity for the key-velocity system to be regular
@@ -65,7 +68,7 @@ from .errors import GeoanimError
 
 __all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "fit_clip_scale", "fitted_rows",
            "smooth_controls", "terminal_velocity", "exp_differential", "hermite_basis",
-           "MODE_NAME", "SCALE_GRID", "DOMINANCE"]
+           "bessel_rates", "MODE_NAME", "SCALE_GRID", "DOMINANCE", "KEY_RULES"]
 
 MODE_NAME = "smooth"
 FD_STEP = 1e-4
@@ -87,7 +90,11 @@ def hermite_basis(s):
 
 def _relative(p, q, right):
     """``p⁻¹ q`` where left, ``q p⁻¹`` where right (``right`` (...,) bool)."""
-    return np.where(right[..., None], qm.mul(q, qm.conj(p)), qm.mul(qm.conj(p), q))
+    r = np.asarray(right)[..., None]
+    pc = qm.conj(p)
+    if not np.any(r):
+        return qm.mul(pc, q)
+    return qm.mul(np.where(r, q, pc), np.where(r, pc, q))
 
 
 def terminal_velocity(v, rel, beta, gamma, side):
@@ -145,7 +152,7 @@ def _jacobian_inverse_biinvariant(x, right):
     return np.eye(3) + 0.5 * H + c[..., None, None] * (H @ H)
 
 
-def exp_differential(x, beta, gamma, side, *, inverse=True):
+def exp_differential(x, beta, gamma, side, *, inverse=True, base=None):
     """Differential ``D(x)`` of ``exp_1`` of the metric (or its inverse).
 
     Parameters
@@ -153,6 +160,9 @@ def exp_differential(x, beta, gamma, side, *, inverse=True):
     x : (N, 3) velocities at the identity.
     beta, gamma : (N,) metric ratios; side : (N,) bool (True = right).
     inverse : return ``D(x)⁻¹`` (default) instead of ``D(x)``.
+    base : optional (N, 4) ``exp_1(x)`` when known (e.g. the key displacement
+        of a segment, equal to it up to the log's tolerance): saves one metric
+        exp per element of the central difference.
 
     Returns
     -------
@@ -179,24 +189,37 @@ def exp_differential(x, beta, gamma, side, *, inverse=True):
         xg = x[gen]
         h = FD_STEP
         steps = np.concatenate([np.eye(3) * h, -np.eye(3) * h])          # (6, 3)
-        pts = np.concatenate([xg[None], xg[None] + steps[:, None]])     # (7, n, 3)
-        bb = np.broadcast_to(b[gen], (7, n))
-        gg = np.broadcast_to(g[gen], (7, n))
-        ss = np.broadcast_to(right[gen], (7, n))
-        E = gd.exp(qm.identity((7, n)), pts, bb, gg, ss)                # (7, n, 4)
-        rel = _relative(E[0][None], E[1:], ss[1:])                      # (6, n, 4)
+        m = 7 if base is None else 6
+        pts = xg[None] + steps[:, None]                                 # (6, n, 3)
+        if base is None:
+            pts = np.concatenate([xg[None], pts])                       # (7, n, 3)
+        bb = np.broadcast_to(b[gen], (m, n))
+        gg = np.broadcast_to(g[gen], (m, n))
+        ss = np.broadcast_to(right[gen], (m, n))
+        E = gd.exp(qm.identity((m, n)), pts, bb, gg, ss)                # (m, n, 4)
+        E0 = E[0] if base is None else np.asarray(base, dtype=np.float64)[gen]
+        rel = _relative(E0[None], E[m - 6:], ss[:6])                    # (6, n, 4)
         lg = qm.to_rotvec(rel)                                          # (6, n, 3)
         D = np.moveaxis((lg[:3] - lg[3:]) / (2.0 * h), 0, -1)           # (n, 3, 3): column i
         if inverse:
-            det = np.linalg.det(D)
-            sing = ~np.isfinite(det) | (np.abs(det) < 1e-12)
-            D = np.where(sing[:, None, None], np.nan, D)
-            with np.errstate(all="ignore"):
-                inv = np.linalg.inv(np.where(sing[:, None, None], np.eye(3), D))
-            out[gen] = np.where(sing[:, None, None], np.nan, inv)   # NaN marks a singular D
+            out[gen] = _inv3(D)                                         # NaN marks a singular D
         else:
             out[gen] = D
     return out
+
+
+def _inv3(D):
+    """Inverses of (n, 3, 3) matrices by the adjugate; NaN where singular (|det| < 1e-12)."""
+    a, b, c = D[:, 0], D[:, 1], D[:, 2]                                 # rows
+    c0 = np.cross(b, c)
+    c1 = np.cross(c, a)
+    c2 = np.cross(a, b)
+    det = np.einsum("ni,ni->n", a, c0)
+    with np.errstate(all="ignore"):
+        inv = np.stack([c0, c1, c2], axis=-1) / det[:, None, None]
+    sing = ~np.isfinite(det) | (np.abs(det) < 1e-12) | ~np.all(np.isfinite(inv), axis=(1, 2))
+    inv[sing] = np.nan
+    return inv
 
 
 def _side_bool(side, J):
@@ -207,6 +230,36 @@ def _side_bool(side, J):
 # ---------------------------------------------------------------------------
 # key velocities and segment data
 # ---------------------------------------------------------------------------
+
+KEY_RULES = ("spline", "bessel")
+"""Key-velocity rules of the smooth mode (index = the stored code): ``spline``
+the cubic-spline system of the module docstring, ``bessel`` the local rates of
+:func:`bessel_rates`."""
+
+
+def bessel_rates(dt, X, Y):
+    """Local (Bessel / Catmull-Rom) key velocities in the metric's charts.
+
+    dt : (K-1,) key intervals; X : (K-1, J, 3) ``log_{q_k}(q_{k+1})``;
+    Y : (K-1, J, 3) ``log_{q_{k+1}}(q_k)``.  Returns m (K, J, 3):
+    ``m_k = (Δ_k (−Y_{k−1}/Δ_{k−1}) + Δ_{k−1} X_k/Δ_k) / (Δ_{k−1} + Δ_k)`` for inner
+    keys (the two chord velocities at ``q_k``, weighted as Bessel's parabola),
+    the chord velocities ``X_0/Δ_0`` and ``−Y_{K−2}/Δ_{K−2}`` at the ends.  For
+    uniform keys and ``beta = gamma = 1`` these are Squad's (Catmull-Rom) key
+    tangents.
+    """
+    Km1, J = X.shape[:2]
+    h = np.asarray(dt, dtype=np.float64)[:, None, None]
+    out_f = X / h                     # chord velocity leaving key k, k = 0 .. K-2
+    in_b = -Y / h                     # chord velocity arriving at key k+1
+    m = np.empty((Km1 + 1, J, 3))
+    m[0] = out_f[0]
+    m[-1] = in_b[-1]
+    if Km1 > 1:
+        d0, d1 = h[:-1], h[1:]
+        m[1:-1] = (d1 * in_b[:-1] + d0 * out_f[1:]) / (d0 + d1)
+    return m
+
 
 def _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b):
     """Solve the block-tridiagonal spline system; returns m (K, J, 3)."""
@@ -227,38 +280,51 @@ def _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b):
         lo[1:-1] = dt[1:]
         rhs[1:-1] = 3.0 * (-(dt[1:] / dt[:-1])[:, None, None] * Y[:-1]
                            + (dt[:-1] / dt[1:])[:, None, None] * X[1:])
-    # unknown index (j, k, c) -> (j * K + k) * 3 + c
-    jj, kk = np.meshgrid(np.arange(J), np.arange(K), indexing="ij")     # (J, K)
-    base = (jj * K + kk) * 3
-    rows = [(base[..., None] + np.arange(3)).ravel()]
-    cols = [rows[0]]
-    vals = [np.repeat(diag[None, :], J, axis=0)[..., None].repeat(3, axis=-1).ravel()]
-    ci = np.arange(3)
-    # upper blocks: row k, col k+1, k = 0..K-2 ; Dinv_f (K-1, J, 3, 3)
-    bu = base[:, :-1]                                                   # (J, K-1)
-    r = bu[..., None, None] + ci[:, None]
-    c = bu[..., None, None] + 3 + ci[None, :]
-    v = up[:-1][None, :, None, None] * np.moveaxis(Dinv_f, 0, 1)        # (J, K-1, 3, 3)
-    rows.append(np.broadcast_to(r, v.shape).ravel())
-    cols.append(np.broadcast_to(c, v.shape).ravel())
-    vals.append(v.ravel())
-    # lower blocks: row k, col k-1, k = 1..K-1 ; Dinv_b[k-1]
-    bl = base[:, 1:]
-    r = bl[..., None, None] + ci[:, None]
-    c = bl[..., None, None] - 3 + ci[None, :]
-    v = lo[1:][None, :, None, None] * np.moveaxis(Dinv_b, 0, 1)
-    rows.append(np.broadcast_to(r, v.shape).ravel())
-    cols.append(np.broadcast_to(c, v.shape).ravel())
-    vals.append(v.ravel())
+    # unknown index (j, k, c) -> (j * K + k) * 3 + c: block tridiagonal, so the whole system
+    # (all joints) is banded with 5 sub- and 5 super-diagonals; LAPACK's banded solver.
     N = 3 * K * J
-    A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(N, N))
+    A = np.zeros((J, K, 3, 3, 3))          # (j, k, row c, block -1/0/+1, col c')
+    A[:, :, np.arange(3), 1, np.arange(3)] = diag[None, :, None]
+    A[:, :-1, :, 2, :] = up[:-1][None, :, None, None] * np.moveaxis(Dinv_f, 0, 1)
+    A[:, 1:, :, 0, :] = lo[1:][None, :, None, None] * np.moveaxis(Dinv_b, 0, 1)
+    base = (np.arange(J)[:, None] * K + np.arange(K)[None, :]) * 3          # (J, K)
+    row = base[:, :, None, None, None] + np.arange(3)[None, None, :, None, None]
+    col = (base[:, :, None, None, None] + 3 * (np.arange(3) - 1)[None, None, None, :, None]
+           + np.arange(3)[None, None, None, None, :])
+    row, col = np.broadcast_arrays(row, col)
+    # entries outside the matrix (first key's block -1, last key's block +1) are dropped; those
+    # between joints are zero
+    inside = (col >= 0) & (col < N)
+    ab = np.zeros((11, N))
+    ab[5 + row[inside] - col[inside], col[inside]] = A[inside]
     b = np.moveaxis(rhs, 1, 0).ravel()                                  # (J, K, 3)
-    m = spsolve(A, b)
+    from scipy.linalg import solve_banded
+    try:
+        m = solve_banded((5, 5), ab, b, check_finite=False)
+    except (ValueError, np.linalg.LinAlgError):
+        m = np.full(N, np.nan)
     return np.moveaxis(m.reshape(J, K, 3), 0, 1)
 
 
-def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_velocities=None):
+def _spectral_norm(A):
+    """(...,) spectral norms of (..., 3, 3) matrices (inf where not finite); exact where the
+    Frobenius bound reaches :data:`DOMINANCE`, else the Frobenius norm (an upper bound)."""
+    with np.errstate(all="ignore"):
+        fro = np.sqrt(np.einsum("...ab,...ab->...", A, A))
+        fro = np.where(np.isfinite(fro), fro, np.inf)
+        big = (fro >= DOMINANCE) & np.isfinite(fro)
+        if np.any(big):
+            Ab = A[big] / fro[big][:, None, None]          # unit Frobenius norm: well scaled
+            try:
+                ev = np.linalg.eigvalsh(np.swapaxes(Ab, -1, -2) @ Ab)[..., -1]
+                fro[big] = np.sqrt(np.abs(ev)) * fro[big]
+            except np.linalg.LinAlgError:
+                pass                                        # keep the (upper) Frobenius bound
+    return fro
+
+
+def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_velocities=None,
+                    rule=0):
     """Per-segment data of the smooth curve.
 
     Parameters
@@ -270,6 +336,8 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
     scale : key-velocity scale (1 = the spline velocities).
     key_velocities : optional (K, J, 3) key velocities to use instead of the
         spline system (rad/s, each key's trivialisation).
+    rule : scalar or (J,) key-velocity rule per joint (:data:`KEY_RULES`):
+        0 the spline system, 1 the local Bessel rates (:func:`bessel_rates`).
 
     Returns
     -------
@@ -292,30 +360,48 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
     X = np.asarray(X, dtype=np.float64)
     ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(X), axis=-1)
     X = np.where(ok[..., None], X, 0.0)
-    Y = -terminal_velocity(X, _relative(p, q, ss), bb, gg, ss)
+    rel = _relative(p, q, ss)                       # exp_1(X) (and exp_1(Y) = its inverse)
+    Y = -terminal_velocity(X, rel, bb, gg, ss)
     n = (K - 1) * J
-    D = exp_differential(np.concatenate([X.reshape(n, 3), Y.reshape(n, 3)]),
-                         np.concatenate([bb.ravel(), bb.ravel()]),
-                         np.concatenate([gg.ravel(), gg.ravel()]),
-                         np.concatenate([ss.ravel(), ss.ravel()]))
+    # D(Y)⁻¹ enters only the spline system: not computed for bessel joints or given velocities
+    need_b = np.zeros(J, dtype=bool)
+    if key_velocities is None:
+        need_b = np.broadcast_to(np.asarray(rule), (J,)) == 0
+    nbj = int(need_b.sum())
+    Yb = Y[:, need_b]
+    nb_ = (K - 1) * nbj
+    D = exp_differential(np.concatenate([X.reshape(n, 3), Yb.reshape(nb_, 3)]),
+                         np.concatenate([bb.ravel(), bb[:, need_b].ravel()]),
+                         np.concatenate([gg.ravel(), gg[:, need_b].ravel()]),
+                         np.concatenate([ss.ravel(), ss[:, need_b].ravel()]),
+                         base=np.concatenate([rel.reshape(n, 4),
+                                              qm.conj(rel[:, need_b]).reshape(nb_, 4)]))
     Dinv_f = D[:n].reshape(K - 1, J, 3, 3)
-    Dinv_b = D[n:].reshape(K - 1, J, 3, 3)
+    Dinv_b = np.broadcast_to(np.eye(3), (K - 1, J, 3, 3)).copy()
+    Dinv_b[:, need_b] = D[n:].reshape(K - 1, nbj, 3, 3)
     # The key-velocity system is block diagonally dominant (hence regular) when every
     # |D⁻¹|₂ < 2 (at beta = gamma = 1, |J_r⁻¹|₂ <= π/2).  Segments beyond that (near
     # conjugate points of a strongly anisotropic metric) count as failed: their joint is
     # interpolated with beta = gamma = 1.
-    with np.errstate(all="ignore"):
-        nf = np.sqrt(np.abs(np.linalg.eigvalsh(np.nan_to_num(
-            np.swapaxes(Dinv_f, -1, -2) @ Dinv_f, nan=1e300))[..., -1]))
-        nb = np.sqrt(np.abs(np.linalg.eigvalsh(np.nan_to_num(
-            np.swapaxes(Dinv_b, -1, -2) @ Dinv_b, nan=1e300))[..., -1]))
+    nf = _spectral_norm(Dinv_f)
+    nb = _spectral_norm(Dinv_b)
     good_d = np.isfinite(nf) & np.isfinite(nb) & (nf < DOMINANCE) & (nb < DOMINANCE)
     ok &= good_d
     eye = np.eye(3)
     Dinv_f = np.where(ok[..., None, None], Dinv_f, eye)
     Dinv_b = np.where(ok[..., None, None], Dinv_b, eye)
     if key_velocities is None:
-        m = _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b)
+        rl = np.broadcast_to(np.asarray(rule), (J,))
+        if not np.any(rl):
+            m = _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b)
+        else:
+            m = np.empty((K, J, 3))
+            bes = rl == 1
+            m[:, bes] = bessel_rates(dt, X[:, bes], Y[:, bes])
+            if not np.all(bes):
+                sp_ = ~bes
+                m[:, sp_] = _solve_key_velocities(dt, X[:, sp_], Y[:, sp_], Dinv_f[:, sp_],
+                                                  Dinv_b[:, sp_])
         fin = np.all(np.isfinite(m), axis=(0, 2))                     # (J,)
         if not np.all(fin):
             ok &= fin[None, :]
@@ -342,18 +428,20 @@ the byte ``round(8 * scale)``."""
 class _Prepared:
     """Segment data of one clip: keys, metric, chart data at scale 1."""
 
-    def __init__(self, kt, kq, beta, gamma, side, key_velocities=None):
+    def __init__(self, kt, kq, beta, gamma, side, key_velocities=None, rule=None):
         self.kt, self.kq = kt, kq
         K, J = kq.shape[:2]
         self.beta, self.gamma, self.side = beta, gamma, side
-        X, V0, V1, _, ok = smooth_controls(kt, kq, beta, gamma, side, key_velocities=key_velocities)
+        rule = np.zeros(J, dtype=np.int64) if rule is None else rule
+        X, V0, V1, _, ok = smooth_controls(kt, kq, beta, gamma, side, key_velocities=key_velocities,
+                                           rule=rule)
         good = np.all(ok, axis=0)                         # (J,)
         if not np.all(good):
             bad = ~good
             one = np.ones(int(bad.sum()))
             kv = None if key_velocities is None else key_velocities[:, bad]
             X1, V01, V11, _, _ = smooth_controls(kt, kq[:, bad], one, one, side[bad],
-                                                 key_velocities=kv)
+                                                 key_velocities=kv, rule=rule[bad])
             X[:, bad], V0[:, bad], V1[:, bad] = X1, V01, V11
             self.beta = np.where(bad, 1.0, beta)
             self.gamma = np.where(bad, 1.0, gamma)
@@ -392,7 +480,22 @@ def _scale_array(scale, J):
     return s
 
 
-def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None):
+def _rule_array(rule, J):
+    try:
+        r = np.asarray(rule)
+        r = np.array(np.broadcast_to(r, (J,)))
+    except (TypeError, ValueError):
+        raise GeoanimError(f"key-velocity rule must be 0, 1 or {J} of them") from None
+    if r.dtype.kind not in "iub" and not (r.dtype.kind == "f" and np.all(np.isfinite(r))
+                                          and np.all(r == np.round(r))):
+        raise GeoanimError("key-velocity rule must be 0 (spline) or 1 (bessel)")
+    r = r.astype(np.int64)
+    if np.any((r < 0) | (r >= len(KEY_RULES))):
+        raise GeoanimError("key-velocity rule must be 0 (spline) or 1 (bessel)")
+    return r
+
+
+def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None, rule=0):
     from .interpolation import _check_keys, segments, _metric_array, _align_next
     kt, kq, t = _check_keys(key_times, key_q, times)
     K, J = kq.shape[:2]
@@ -406,11 +509,12 @@ def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None):
     b = _metric_array(beta, "beta", (J,))
     g = _metric_array(gamma, "gamma", (J,))
     sd = _side_bool(side, J)
-    return kt, kq, seg, u, _Prepared(kt, _align_next(kq), b, g, sd, key_velocities)
+    rl = _rule_array(rule, J)
+    return kt, kq, seg, u, _Prepared(kt, _align_next(kq), b, g, sd, key_velocities, rl)
 
 
 def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
-                       key_velocities=None, return_ok=False):
+                       key_velocities=None, rule=0, return_ok=False):
     """Smooth (C¹) interpolation with per-joint invariant metrics.
 
     Parameters
@@ -425,6 +529,9 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     key_velocities : optional (K, J, 3) key velocities (rad/s, body for left,
         spatial for right) replacing the spline system (e.g. scipy
         RotationSpline's rates, with which ``beta = gamma = 1`` reproduces it).
+    rule : scalar or (J,) key-velocity rule (:data:`KEY_RULES`): 0 the spline
+        system of the module docstring (default), 1 the local Bessel rates
+        (:func:`bessel_rates`; at ``beta = gamma = 1`` Squad's key tangents).
     return_ok : also return the (J,) bool mask of joints whose metric logs all
         converged (False joints were interpolated with ``beta = gamma = 1``).
 
@@ -435,7 +542,7 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     ``beta = gamma = 1`` and scale 1 it is slerp.
     """
     from .interpolation import _finish
-    kt, kq, seg, u, prep = _prepare(key_times, key_q, times, beta, gamma, side, key_velocities)
+    kt, kq, seg, u, prep = _prepare(key_times, key_q, times, beta, gamma, side, key_velocities, rule)
     J = kq.shape[1]
     s = _scale_array(scale, J)
     if prep is None:
@@ -494,14 +601,15 @@ def fit_scale(key_times, key_q, times, target_q, beta, gamma, side, *, candidate
     return c[best], err, c
 
 
-def smooth_mode(key_times, key_q, times, beta, gamma, side, scale=1.0):
+def smooth_mode(key_times, key_q, times, beta, gamma, side, scale=1.0, rule=0):
     """Registry entry of :data:`geoanim.interpolation.GEODESIC_MODES` (``"smooth"``)."""
-    return smooth_interpolate(key_times, key_q, times, beta, gamma, side, scale=scale)
+    return smooth_interpolate(key_times, key_q, times, beta, gamma, side, scale=scale, rule=rule)
 
 
 def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hybrid",
-                   key_t=None, key_s=None, rot_const=None, candidates=None, pareto=False):
-    """Per-bone key-velocity scale of the smooth mode, on the fit's own objective.
+                   key_t=None, key_s=None, rot_const=None, candidates=None, pareto=False,
+                   context="pose", rules=(0, 1), passes=2, position_weight=None):
+    """Per-bone key-velocity scale and metric choice of the smooth mode.
 
     Parameters
     ----------
@@ -515,20 +623,37 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     rot_const : (J,) bool, joints the decoder holds constant (default: exactly
         constant source tracks); they keep scale 1 and ``(1, 1, left)``.
     candidates : scales to try (default :data:`SCALE_GRID`).
-    pareto : only accept a candidate that is no worse than the reference on
-        both the rotation and the position part of the objective (``pos`` is
-        computed whatever ``objective`` is, when this is set).
+    pareto : (``context="source"`` only) only accept a candidate that is no
+        worse than the reference on both the rotation and the position part of
+        the objective.
+    context : ``"pose"`` (default) judges every bone in the *decoded* pose
+        (see below); ``"source"`` as the metric fit does, with the bone's
+        subtree at the source pose and :mod:`geoanim.fit`'s per-bone objective.
 
     Returns
     -------
     dict with ``scale``, ``beta``, ``gamma``, ``side`` (J,) and ``score``,
     ``score_reference`` (J,).  Every bone chooses among the fitted metric and
     ``beta = gamma = 1`` (left), each with every candidate scale, root-down on
-    all in-between frames (each bone with its ancestors at their final choice
-    and its subtree at the source pose, as the fit's final validation).  The
-    reference is ``(1, 1, left)`` at scale 1, the mode's own ``beta = gamma =
-    1`` case; a bone leaves it only when its objective drops by more than the
+    all in-between frames, each bone with its ancestors at their final choice.
+    The reference is ``(1, 1, left)`` at scale 1, the mode's own ``beta = gamma
+    = 1`` case; a bone leaves it only when its score drops by more than the
     fit's relative margin, so ``score <= score_reference`` bone by bone.
+
+    ``context="pose"``: the score of bone ``j`` is its share of the clip-level
+    objective in the decoded pose, with its subtree at its current (decoded)
+    choice: for ``hybrid``
+    ``rot_j / (A R0) + sum_{d below j} e_d / (J H L0)``, where ``rot_j`` is
+    its mean local angle, ``e_d`` the mean world position error of joint ``d``
+    (decoded translations and scales), ``A`` the number of joints with a
+    rotation channel, ``H`` the skeleton height and ``R0``, ``L0`` the
+    clip-level mean angle and mean position error / ``H`` of the reference
+    (every bone at ``(1, 1, left)``, scale 1).  With every other bone fixed,
+    ``Q = q_rot / R0 + q_loc_rel / L0`` (the clip means of ``docs/evaluate.md``,
+    angles in radians) changes by exactly the change of bone ``j``'s score, so
+    every accepted choice lowers ``Q``: the clip's relative rotation plus
+    relative position error is never above the reference's.  ``pos``: the
+    position part only; ``rot``: the angle only (then both contexts agree).
     """
     from . import fit as ft
     from .interpolation import _finish
@@ -539,7 +664,7 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     gamma = np.array(np.broadcast_to(np.asarray(gamma, dtype=np.float64), (J,)))
     side = np.array(np.broadcast_to(np.asarray(side), (J,))).astype(np.int8)
     res = {"scale": np.ones(J), "beta": beta.copy(), "gamma": gamma.copy(), "side": side.copy(),
-           "score": np.zeros(J), "score_reference": np.zeros(J)}
+           "rule": np.zeros(J, dtype=np.int64), "score": np.zeros(J), "score_reference": np.zeros(J)}
     if len(inb) == 0 or len(kf) < 2:
         return res
     key_q = np.asarray(key_q, dtype=np.float64)
@@ -556,20 +681,37 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     C = c.shape[0]
     x = inb.astype(np.float64)
     aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
-    # candidate columns: [0, C) reference metric (1, 1, left); [C, 2C) fitted metric
-    cand = np.empty((len(inb), J, 2 * C, 4))
+    if context == "source":
+        rules = (0,)
+    rules = tuple(int(r) for r in rules)
+    if not rules or rules[0] != 0 or any(r not in (0, 1) for r in rules) or len(set(rules)) != len(rules):
+        raise GeoanimError("rules must start with 0 (spline) and may add 1 (bessel)")
+    # candidate columns, blocks of C scales: block 2r = reference metric (1, 1, left) with
+    # rule rules[r], block 2r + 1 = fitted metric with rule rules[r]
+    NB = 2 * len(rules)
+    cand = np.empty((len(inb), J, NB * C, 4))
     cand[:] = aligned[0][None, :, None, :]
     if len(keyed):
         n = len(keyed)
-        for block, (b, g, sd) in enumerate([(np.ones(n), np.ones(n), np.zeros(n, np.int8)),
-                                            (beta[keyed], gamma[keyed], side[keyed])]):
-            kt, kq, seg, u, prep = _prepare(kf.astype(np.float64), key_q[:, keyed], x, b, g, sd)
+        blocks = []
+        for r in rules:
+            blocks += [(np.ones(n), np.ones(n), np.zeros(n, np.int8), r),
+                       (beta[keyed], gamma[keyed], side[keyed], r)]
+        for block, (b, g, sd, rl) in enumerate(blocks):
+            kt, kq, seg, u, prep = _prepare(kf.astype(np.float64), key_q[:, keyed], x, b, g, sd,
+                                            rule=rl)
             with np.errstate(all="ignore"):
                 for i, s in enumerate(c):
                     cand[:, keyed, block * C + i] = _finish(prep.evaluate(seg, u, np.full(n, s)),
                                                             kq, seg, u)
     th = ft.sample_vectors(kf, key_t, x)
     sh = ft.sample_vectors(kf, key_s, x) if key_s is not None else None
+    if context == "pose":
+        return _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res,
+                            rules, passes, POSITION_WEIGHT if position_weight is None
+                            else float(position_weight))
+    if context != "source":
+        raise GeoanimError(f"unknown context {context!r} (use pose or source)")
     ev = ft._Evaluator(clip, inb, th, sh, "hybrid" if pareto and objective == "rot" else objective)
     lev = ft._levels(clip.skeleton.parents)
     final = cand[:, :, 0].copy()
@@ -599,6 +741,142 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     return res
 
 
+def _world(parents, q, t, s):
+    """Decoded world linear maps (M, J, 3, 3) and positions (M, J, 3)."""
+    M, J = q.shape[:2]
+    loc = qm.to_matrix(q)
+    if s is not None:
+        loc = loc * s[..., None, :]
+    lin = np.empty((M, J, 3, 3))
+    pos = np.empty((M, J, 3))
+    for j in range(J):
+        p = parents[j]
+        if p < 0:
+            lin[:, j] = loc[:, j]
+            pos[:, j] = t[:, j]
+        else:
+            lin[:, j] = lin[:, p] @ loc[:, j]
+            pos[:, j] = pos[:, p] + np.einsum("mab,mb->ma", lin[:, p], t[:, j])
+    return lin, pos
+
+
+POSITION_WEIGHT = 1.0
+"""Weight ``w`` of the relative position error in the pose-context objective
+``q_rot / R0 + w q_loc_rel / L0`` (:func:`fit_clip_scale`)."""
+
+POSE_CHUNK = 1 << 21
+"""Elements (frames x points x candidates) per block of the pose-context score (memory)."""
+
+
+def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res, rules,
+                 passes, wpos=1.0):
+    """Choice in the decoded pose (``context="pose"`` of :func:`fit_clip_scale`)."""
+    from . import fit as ft
+    parents = np.asarray(clip.skeleton.parents)
+    M, J, NC = cand.shape[:3]
+    C = len(c)
+    H = clip.skeleton.height()
+    anim = np.asarray(clip.animated_rotation, dtype=bool)
+    A = max(1, int(np.count_nonzero(anim)))
+    use_rot = objective in ("rot", "hybrid")
+    use_pos = objective in ("pos", "hybrid") and J > 1
+    rot = np.mean(qm.angle(cand, clip.rotations[inb][:, :, None, :]), axis=0)      # (J, NC)
+    rot = np.where(anim[:, None], rot, 0.0)
+    desc = [[] for _ in range(J)]
+    for d in range(J):
+        p = parents[d]
+        while p >= 0:
+            desc[p].append(d)
+            p = parents[p]
+    p_src = L0 = None
+    if use_pos:
+        src = clip.scales[inb] if clip.scales is not None else None
+        _, p_src = _world(parents, clip.rotations[inb], clip.translations[inb], src)
+        _, pos = _world(parents, cand[:, :, 0], th, sh)
+        L0 = float(np.linalg.norm(pos - p_src, axis=-1).mean()) / H
+        use_pos = L0 > 0
+    R0 = float(rot[:, 0].sum()) / A
+    if not (R0 > 0):
+        use_rot = False
+    wr = 1.0 / (A * R0) if use_rot else 0.0
+    wp = wpos / (J * H * L0) if use_pos else 0.0
+    movable = np.zeros(J, dtype=bool)
+    movable[keyed] = True
+    lev = ft._levels(parents)
+    eye = np.broadcast_to(np.eye(3), (M, 3, 3))
+
+    def clip_q(pick):
+        q = wr * float(rot[np.arange(J), pick].sum())
+        if use_pos:
+            _, pos = _world(parents, cand[:, np.arange(J), pick], th, sh)
+            q += wp * float(np.linalg.norm(pos - p_src, axis=-1).mean(axis=0).sum())
+        return q
+
+    def run(start):
+        pick = start.copy()
+        cur = cand[:, np.arange(J), pick].copy()
+        score = np.zeros(J)
+        score_ref = np.zeros(J)
+        for _ in range(max(1, int(passes))):
+            before = pick.copy()
+            for L in range(int(lev.max()) + 1):
+                if use_pos:
+                    lin, pos = _world(parents, cur, th, sh)
+                for j in np.nonzero(lev == L)[0]:
+                    s = wr * rot[j]
+                    dd = desc[j]
+                    if use_pos and dd:
+                        p = parents[j]
+                        G = lin[:, p] if p >= 0 else eye
+                        # subtree joints in j's rotated frame: p_d = P_j + G R_j v_d
+                        rel = pos[:, dd] - pos[:, j][:, None]
+                        try:
+                            v = np.linalg.solve(G[:, None], rel[..., None])[..., 0]
+                        except np.linalg.LinAlgError:        # a zero scale above j
+                            v = np.einsum("mab,mnb->mna", np.linalg.pinv(G), rel)
+                        v = qm.rotate(qm.conj(cur[:, j])[:, None], v)                    # (M, n, 3)
+                        e = np.zeros(NC)
+                        step = max(1, POSE_CHUNK // max(1, len(dd) * NC))
+                        for m0 in range(0, M, step):
+                            m1 = min(M, m0 + step)
+                            w = qm.rotate(cand[m0:m1, j][:, None], v[m0:m1][:, :, None])   # (m, n, NC, 3)
+                            w = np.einsum("mab,mncb->mnca", G[m0:m1], w) + pos[m0:m1, j][:, None, None]
+                            e += np.linalg.norm(w - p_src[m0:m1, dd][:, :, None], axis=-1).sum(axis=(0, 1))
+                        s = s + wp * e / M
+                    b = int(np.argmin(s))
+                    k = b if (movable[j] and s[b] < s[0] * (1.0 - ft.MARGIN)) else 0
+                    pick[j] = k
+                    score[j], score_ref[j] = s[k], s[0]
+                    cur[:, j] = cand[:, j, k]
+            if np.array_equal(pick, before):
+                break
+        return pick, score, score_ref
+
+    starts = [np.zeros(J, dtype=np.int64)]
+    if 1 in rules:       # second start: every keyed bone at (1, 1, left), bessel, scale 1
+        st = np.zeros(J, dtype=np.int64)
+        st[keyed] = 2 * rules.index(1) * C
+        starts.append(st)
+    best = None
+    for st in starts:
+        pick, score, score_ref = run(st)
+        q = clip_q(pick)
+        if best is None or q < best[0]:
+            best = (q, pick, score, score_ref)
+    q, pick, score, score_ref = best
+    block = pick // C
+    fitted = (block % 2) == 1
+    res["scale"] = c[pick % C].astype(np.float64)
+    res["beta"] = np.where(fitted, beta, 1.0)
+    res["gamma"] = np.where(fitted, gamma, 1.0)
+    res["side"] = np.where(fitted, side, 0).astype(np.int8)
+    res["rule"] = np.asarray(rules, dtype=np.int64)[block // 2]
+    res["score"], res["score_reference"] = score, score_ref
+    res["objective"] = q
+    res["objective_reference"] = clip_q(np.zeros(J, dtype=np.int64))
+    return res
+
+
 def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", times=None):
     """The smooth mode as the encoder stores it: fitted metric plus fitted scale.
 
@@ -616,5 +894,5 @@ def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", tim
     with np.errstate(all="ignore"):
         r = fit_clip_scale(clip, ki, kq, beta, gamma, side, objective=objective)
         rot = smooth_interpolate(times[ki], kq, times, r["beta"], r["gamma"], r["side"],
-                                 scale=r["scale"])
+                                 scale=r["scale"], rule=r["rule"])
     return rot, r
