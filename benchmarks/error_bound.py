@@ -4,14 +4,17 @@ For every corpus clip (BVH and GLB; clips longer than --window frames are cut to
 that many frames around the middle) and every bound E (default 2 % and 0.5 % of the skeleton
 height, vv metric = ACL's virtual-vertex error, shell 2 % of the height):
 
-* ``geoanim``  ``codec.encode_clip(clip, max_error=E)``: per-clip key times, per-bone metrics
-               chosen with the keys for the maximum error (``keyselect.select_metric_aware``),
-               the smaller file of that and SLERP;
-* ``slerp``    the same greedy selection and verification with SLERP (``keyselect.encode_bounded(...,
-               fit=False)``), same container;
+* ``geoanim``  ``codec.encode_clip(clip, max_error=E)``: per-bone metrics chosen with the keys
+               for the maximum error (``keyselect.select_metric_aware``) or SLERP, and per-clip or
+               per-bone key times (KMSK key mask, container 1.1), whichever file is smallest;
+               ``geoanim per-clip bytes``: the smallest per-clip file of the same run (what
+               ``encode_bounded(..., per_bone=False)`` writes when no verification key is added);
+               rotation key-tracks (sum over keyed bones of their key count) per clip / per bone;
+* ``slerp``    the same selection and verification with SLERP (``keyselect.encode_bounded(...,
+               fit=False)``): its per-bone (chosen if smaller) and per-clip bytes;
 * ``mean-fit`` keys of the same selection with the metrics of the mean-error fit
                (``fit.fit_metrics`` on the SLERP keys; before verification), for comparison
-               (``--no-mean-fit`` skips it);
+               (only with ``--mean-fit``);
 * ``gltf-tf``  ``gltf-transform resample in.glb out.glb --tolerance T`` on the clip written as a
                GLB with a key on every frame (``formats.write_clip(clip, "glb")``), read back at the
                source frame times; T is the largest tolerance (log-bisection) whose vv_max <= E.
@@ -22,20 +25,16 @@ height, vv metric = ACL's virtual-vertex error, shell 2 % of the height):
 Every error is measured independently: decode (or read back) at the source rate, then
 ``evaluate.compare_clips`` over all frames.
 
-Per-bone key times (measurement only, the container stores common keys), as rotation
-key-tracks (sum over keyed bones of their key count): ``per-clip K*T``; ``alone`` and
-``budget`` (``keyselect.per_bone_keys``: optimistic / conservative estimates); ``removal``
-(``keyselect.per_bone_removal``: realizable, each bone drops its own keys from the common ones
-while the exact error with every bone at its own keys stays within the target).
-``--per-bone-only`` prints just the SLERP per-clip keys vs ``removal`` (fast), checking the
-bound on every frame.
+``--per-bone-only`` prints the earlier measurement: SLERP per-clip keys vs
+``keyselect.per_bone_removal`` as rotation key-tracks and raw bytes, checking the bound on every
+frame with each bone at its own keys (fast, no container).
 
 Needs ``@gltf-transform/cli`` (the benchmark installs nothing)::
 
     npm install --prefix /opt/geoanim-peers @gltf-transform/cli
 
 Run:  python benchmarks/error_bound.py [--window 300] [--bounds 2,0.5] [--clips SUBSTR,...]
-      [--no-gltf] [--no-mean-fit] [--no-per-bone] [--per-bone-only]
+      [--no-gltf] [--mean-fit] [--per-bone-only]
 """
 
 from __future__ import annotations
@@ -149,8 +148,7 @@ def main():
     ap.add_argument("--bounds", default="2,0.5", help="percent of the skeleton height (vv)")
     ap.add_argument("--clips", default="", help="comma-separated substrings of corpus paths")
     ap.add_argument("--no-gltf", action="store_true", help="skip the glTF-Transform column")
-    ap.add_argument("--no-per-bone", action="store_true", help="skip the per-bone key measurement")
-    ap.add_argument("--no-mean-fit", action="store_true", help="skip the mean-error-fit column")
+    ap.add_argument("--mean-fit", action="store_true", help="add the mean-error-fit column")
     ap.add_argument("--per-bone-only", action="store_true",
                     help="only the per-bone measurement: SLERP per-clip keys vs the realizable "
                          "per-bone removal (keyselect.per_bone_removal), key-tracks and raw bytes")
@@ -163,9 +161,11 @@ def main():
     print(f"# cores: {os.cpu_count()}, windows of <= {a.window} frames, metric vv (shell 2 % of height)")
     if not a.no_gltf and exe is None:
         print("# glTF-Transform not found: npm install --prefix /opt/geoanim-peers @gltf-transform/cli")
-    print("clip | frames | joints | E (% h) | geoanim keys / bytes / vv_rel (metrics, rounds) | slerp keys"
-          " / bytes / vv_rel | mean-fit keys | gltf-tf T / keys (keys/ch) / anim bytes / vv_rel"
-          " | key-tracks per-clip K*T / per-bone alone / budget / removal | geoanim s / slerp s")
+    print("clip | frames | joints | E (% h) | geoanim keys / key times / bytes / vv_rel (metrics, rounds)"
+          " | geoanim per-clip bytes | rotation key-tracks per-clip / per-bone"
+          " | slerp keys / per-bone bytes / per-clip bytes / vv_rel"
+          + (" | mean-fit keys" if a.mean_fit else "")
+          + " | gltf-tf T / keys (keys/ch) / anim bytes / vv_rel | geoanim s / slerp s")
     tot = {}
     for path in clips([f for f in a.clips.split(",") if f]):
         try:
@@ -194,18 +194,29 @@ def main():
                 ds, rs = keyselect.encode_bounded(clip, E, fit=False)
                 sec_s = time.perf_counter() - t0
                 vs = compare_clips(clip, codec.decode_bytes(ds))["vv_max"]
-                me = rep["max_error"]
+                me, ms = rep["max_error"], rs["max_error"]
+                if vg > E or vs > E:
+                    print(f"# BOUND VIOLATED: {path.name} {pct} %: {vg / h:.6f} / {vs / h:.6f}")
+                # the per-clip file: the smallest per-clip candidate (what encode_bounded(...,
+                # per_bone=False) writes when its verification adds no key), else the chosen one's
+                pc = min(x["bytes"] for x in me["candidates"]) if me["verify_rounds"] == 0 \
+                    else me["bytes_per_clip"]
+                kt = me["key_tracks"]
+                kt_pb = kt["per-bone"] if me["key_times"] == "per-bone" else kt["per-clip"]
                 how = f"{me['metrics_from']}, {me['metric_rounds']}"
-                mf = "-"
-                t = tot.setdefault(pct, [0] * 13)
-                if not a.no_mean_fit and clip.frames > 2 and rs["keyframes"] < clip.frames:
+                t = tot.setdefault(pct, {k: 0 for k in ("keys", "bytes", "pc", "ktc", "ktb", "sk", "sb",
+                                                        "sc", "gb", "gk", "gn", "mf", "mfs", "rows", "pb")})
+                t["rows"] += 1
+                t["pb"] += me["key_times"] == "per-bone"
+                mf = ""
+                if a.mean_fit and clip.frames > 2 and rs["keyframes"] < clip.frames:
                     prob = keyselect.Problem(clip, "vv", None, 16)
                     ks0, _ = keyselect.select_keys(prob, prob.target(E))
                     fit = keyselect._fit(clip, ks0, 16, "geodesic", "hybrid")
                     kmf, _ = keyselect.select_keys(prob, prob.target(E), fit.beta, fit.gamma, fit.side)
-                    mf = str(len(kmf))
-                    t[10] += len(kmf)
-                    t[11] += len(ks0)
+                    mf = f" | {len(kmf)}"
+                    t["mf"] += len(kmf)
+                    t["mfs"] += len(ks0)
                 col = "-"
                 if exe:
                     try:
@@ -215,43 +226,32 @@ def main():
                     if r is not None:
                         T, (vv, (keys, nch, nb)) = r
                         col = f"{T:.3g} / {keys} ({keys / nch:.1f}) / {nb} / {vv / h:.4f}"
-                        t[4] += nb
-                        t[5] += keys / nch
-                        t[6] += 1
+                        t["gb"] += nb
+                        t["gk"] += keys / nch
+                        t["gn"] += 1
                     elif col == "-":
                         col = "not reached at T = 1e-6"
-                pb = "-"
-                if not a.no_per_bone:
-                    prob = keyselect.Problem(clip, "vv", None, 16)
-                    m = rep["metrics"]
-                    bb = np.array([x["beta"] for x in m])
-                    gg = np.array([x["gamma"] for x in m])
-                    ss = np.array([0 if x["side"] == "left" else 1 for x in m], dtype=np.int8)
-                    kt = rep["keyframes"] * len(prob.keyed)
-                    al = int(keyselect.per_bone_keys(prob, E, bb, gg, ss, "alone")[prob.keyed].sum())
-                    bu = int(keyselect.per_bone_keys(prob, E, bb, gg, ss, "budget")[prob.keyed].sum())
-                    kf = np.asarray(ct_unpack(data).key_frames)
-                    rm = keyselect.per_bone_removal(prob, kf, prob.target(E), bb, gg, ss)[0]
-                    rm = int(rm[prob.keyed].sum())
-                    pb = f"{kt} / {al} / {bu} / {rm}"
-                    t[12] += rm
-                    t[7] += kt
-                    t[8] += al
-                    t[9] += bu
-                t[0] += rep["keyframes"]
-                t[1] += len(data)
-                t[2] += rs["keyframes"]
-                t[3] += len(ds)
+                t["keys"] += rep["keyframes"]
+                t["bytes"] += len(data)
+                t["pc"] += pc
+                t["ktc"] += kt["per-clip"]
+                t["ktb"] += kt_pb
+                t["sk"] += rs["keyframes"]
+                t["sb"] += len(ds)
+                t["sc"] += ms["bytes_per_clip"]
                 print(f"{path.name} | {clip.frames} | {clip.joints} | {pct:g} | {rep['keyframes']} / "
-                      f"{len(data)} / {vg / h:.4f} ({how}) | {rs['keyframes']} / {len(ds)} / {vs / h:.4f} | "
-                      f"{mf} | {col} | {pb} | {sec:.1f} / {sec_s:.1f}", flush=True)
+                      f"{me['key_times']} / {len(data)} / {vg / h:.4f} ({how}) | {pc} | "
+                      f"{kt['per-clip']} / {kt_pb} | {rs['keyframes']} / {len(ds)} / "
+                      f"{ms['bytes_per_clip']} / {vs / h:.4f}{mf} | {col} | {sec:.1f} / {sec_s:.1f}",
+                      flush=True)
     for pct, t in tot.items():
-        g = f", gltf-tf keys/ch sum {t[5]:.0f} anim bytes {t[4]} ({t[6]} clips)" if t[6] else ""
-        p = (f", key-tracks per-clip {t[7]} / per-bone alone {t[8]} / budget {t[9]} / removal {t[12]}"
-             if t[7] else "")
-        m = f", mean-fit {t[10]} keys (its slerp {t[11]})" if t[11] else ""
-        print(f"# total at {pct:g} %: geoanim {t[0]} keys {t[1]} B, slerp {t[2]} keys {t[3]} B "
-              f"(geoanim/slerp keys {t[0] / max(t[2], 1):.3f}, bytes {t[1] / max(t[3], 1):.3f}){m}{g}{p}")
+        g = f", gltf-tf keys/ch sum {t['gk']:.0f} anim bytes {t['gb']} ({t['gn']} clips)" if t["gn"] else ""
+        m = f", mean-fit {t['mf']} keys (its slerp {t['mfs']})" if t["mfs"] else ""
+        print(f"# total at {pct:g} %: geoanim {t['keys']} keys {t['bytes']} B (per-bone chosen on "
+              f"{t['pb']} of {t['rows']} rows; per-clip {t['pc']} B, per-bone/per-clip bytes "
+              f"{t['bytes'] / max(t['pc'], 1):.3f}; rotation key-tracks {t['ktb']} of {t['ktc']}), "
+              f"slerp {t['sk']} keys {t['sb']} B (per-clip {t['sc']} B), geoanim/slerp bytes "
+              f"{t['bytes'] / max(t['sb'], 1):.3f}{m}{g}")
 
 
 def per_bone_only(a, bounds):

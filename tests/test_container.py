@@ -342,3 +342,112 @@ def test_mutated_payloads_with_valid_checksums_raise_only_format_errors():
         except GeoanimError:
             refused += 1
     assert refused > 1000
+
+
+# ---------------------------------------------------------------------------
+# issue 9: per-bone key mask (section KMSK, version 1.1)
+# ---------------------------------------------------------------------------
+
+def _masked(K=9, J=4, bits=16, filt=1, scales=False):
+    c = _contents(K=K, J=J, bits=bits, filt=filt, scales=scales)
+    m = np.ones((K, J), dtype=bool)
+    m[[2, 3, 5], 0] = False
+    m[[1, 7], 2] = False
+    m[4, 1] = False                 # joint 1 is constant: its column is ignored
+    c.key_mask = m
+    return c
+
+
+@pytest.mark.parametrize("bits", [8, 11, 16, 32])
+@pytest.mark.parametrize("filt", [0, 1])
+def test_key_mask_roundtrip(bits, filt):
+    c = _masked(bits=bits, filt=filt)
+    data = ct.pack(c)
+    d = ct.unpack(data)
+    assert d.version == (1, 1) and "KMSK" in ct._sections(ct.peek(data)[2])
+    keyed = ~c.rot_const
+    assert np.array_equal(d.key_mask[:, keyed], c.key_mask[:, keyed])
+    assert d.key_mask[:, ~keyed].all()
+    # kept entries: the same values as the unmasked container's; masked entries are NaN
+    ref = ct.unpack(ct.pack(_contents(K=9, J=4, bits=bits, filt=filt, scales=False)))
+    km = d.key_mask
+    assert np.all(np.isnan(d.rotations[~km])) and np.all(np.isfinite(d.rotations[km]))
+    assert qm.angle(d.rotations[km], ref.rotations[km]).max() <= 1e-12
+    # hemisphere-continuous along each joint's own keys
+    for j in range(4):
+        q = d.rotations[km[:, j], j]
+        assert np.all(np.sum(q[1:] * q[:-1], axis=-1) >= 0)
+    # fewer stored rotations: smaller uncompressed ROTS
+    assert len(ct._sections(ct.peek(ct.pack(_masked(bits=bits, filt=filt)))[2])["ROTS"][1]) < \
+        len(ct._sections(ct.peek(ct.pack(_contents(K=9, J=4, bits=bits, filt=filt, scales=False)))[2])["ROTS"][1])
+    # re-packing the unpacked contents is a fixed point (the NaN entries are not stored)
+    d2 = ct.unpack(ct.pack(d))
+    assert np.array_equal(d2.key_mask, d.key_mask)
+    assert np.array_equal(d2.rotations[km], d.rotations[km])
+
+
+def test_key_mask_all_true_writes_version_1_0_unchanged():
+    c = _contents()
+    ref = ct.pack(c)
+    c.key_mask = np.ones((c.keyframes, c.joints), dtype=bool)
+    c.key_mask[2, 1] = False        # a constant joint's bits do not count
+    assert ct.pack(c) == ref
+    d = ct.unpack(ref)
+    assert d.version == (1, 0) and d.key_mask is None
+
+
+def test_pack_refuses_bad_key_masks():
+    c = _masked()
+    c.key_mask[0, 0] = False
+    with pytest.raises(GeoanimError, match="first and the last key"):
+        ct.pack(c)
+    c = _masked()
+    c.key_mask = c.key_mask[:-1]
+    with pytest.raises(GeoanimError, match="key mask"):
+        ct.pack(c)
+    c = _masked()
+    c.interp = "smooth"
+    with pytest.raises(GeoanimError, match="piecewise geodesic"):
+        ct.pack(c)
+
+
+def test_malformed_key_masks_are_refused():
+    c = _masked(filt=0)
+    c.compression = "none"
+    p = _payload(ct.pack(c))
+    secs = ct._sections(p)
+    kmsk = secs["KMSK"][1]
+    T, row = 3, 2                    # 3 keyed joints, 9 keys -> 2 bytes per joint
+    assert len(kmsk) == T * row
+    assert ct.unpack(_rebuild(p, minor=1)).key_mask is not None
+    for body, msg in ((kmsk[:-1], "KMSK has"), (kmsk + b"\x00", "KMSK has"),
+                      (bytes([kmsk[0] & 0xFE]) + kmsk[1:], "first or last"),         # first key
+                      (kmsk[:1] + bytes([kmsk[1] & 0xFE]) + kmsk[2:], "first or last"),  # key 8
+                      (kmsk[:1] + bytes([kmsk[1] | 0x02]) + kmsk[2:], "padding"),
+                      (bytes([kmsk[0] | 0x0C]) + kmsk[1:], "ROTS has")):             # popcount
+        with pytest.raises(FormatError, match=msg):
+            ct.unpack(_rebuild(_replace_section(p, b"KMSK", body), minor=1))
+    # ROTS one byte short of the popcount, and KMSK in a smooth-mode file
+    with pytest.raises(FormatError, match="ROTS"):
+        ct.unpack(_rebuild(_replace_section(p, b"ROTS", secs["ROTS"][1][:-1]), minor=1))
+    head = bytearray(secs["HEAD"][1])
+    head[21] = 1                     # interp = smooth
+    with pytest.raises(FormatError, match="KMSK"):
+        ct.unpack(_rebuild(_replace_section(p, b"HEAD", bytes(head)), minor=1))
+    # without KMSK the shorter ROTS does not match the full key count either
+    without = b"".join(ct._section(n.encode(), b, bool(f & 1)) for n, (f, b) in secs.items() if n != "KMSK")
+    with pytest.raises(FormatError, match="ROTS"):
+        ct.unpack(_rebuild(without))
+
+
+def test_key_mask_cli_exit_status(tmp_path):
+    """A corrupt mask through the CLI: exit status 2 with a message."""
+    from conftest import run_cli
+    c = _masked(filt=0)
+    c.compression = "none"
+    p = _payload(ct.pack(c))
+    kmsk = ct._sections(p)["KMSK"][1]
+    bad = tmp_path / "bad.geoanim"
+    bad.write_bytes(_rebuild(_replace_section(p, b"KMSK", bytes([kmsk[0] & 0xFE]) + kmsk[1:]), minor=1))
+    r = run_cli("info", bad)
+    assert r.returncode == 2 and b"KMSK" in r.stderr

@@ -65,10 +65,21 @@ def test_corpus_bound_holds(path):
         assert rep["bytes"] == len(data)
         # the chosen key set is the smallest file among the candidates (SLERP among them)
         chosen = [x for x in me["candidates"] if x["metrics_from"] == me["metrics_from"]][0]
-        assert chosen["bytes"] == min(x["bytes"] for x in me["candidates"])
+        def smallest(x):
+            return min(x["bytes"], x["bytes_per_bone"] or x["bytes"])
+        assert smallest(chosen) == min(smallest(x) for x in me["candidates"])
         assert me["candidates"][0]["metrics_from"] == "slerp"
         if me["verify_rounds"] == 0:
-            assert len(data) == chosen["bytes"] and me["keyframes"] == chosen["keyframes"]
+            assert me["bytes_per_clip"] == chosen["bytes"] and me["keyframes"] == chosen["keyframes"]
+        # per-bone key times (KMSK) only when the verified per-bone container is smaller
+        assert c.version == ((1, 1) if me["key_times"] == "per-bone" else (1, 0))
+        assert (c.key_mask is not None) == (me["key_times"] == "per-bone")
+        if me["key_times"] == "per-bone":
+            assert len(data) < me["bytes_per_clip"]
+            assert me["key_tracks"]["per-bone"] == int(c.key_mask[:, ~c.rot_const].sum()) \
+                < me["key_tracks"]["per-clip"]
+        else:
+            assert len(data) == me["bytes_per_clip"]
 
 
 def test_rot_and_pos_metrics():
@@ -147,7 +158,8 @@ def test_encoder_keeps_the_smaller_file_and_the_bound():
     d_f, r_f = ks.encode_bounded(short, "1%", mean_fit=True)
     names = [x["metrics_from"] for x in r_f["max_error"]["candidates"]]
     assert "fit on slerp keys" in names
-    assert len(d_f) == min(x["bytes"] for x in r_f["max_error"]["candidates"]) or \
+    assert len(d_f) == min(min(x["bytes"], x["bytes_per_bone"] or x["bytes"])
+                           for x in r_f["max_error"]["candidates"]) or \
         r_f["max_error"]["verify_rounds"] > 0
     assert measured(short, d_f, "vv") <= r_f["max_error"]["bound"]
 
@@ -331,3 +343,97 @@ def test_parse_helpers():
         ks.parse_max_error(1.0, "angle")
     assert ks.parse_shell(None, 100.0) == pytest.approx(2.0)
     assert ks.parse_shell("5%", 100.0) == pytest.approx(5.0)
+
+
+# ---------------------------------------------------------------------------
+# per-bone key times (KMSK key mask over the common keys, container version 1.1)
+# ---------------------------------------------------------------------------
+
+PER_BONE_CASES = [("games-105/walk60.bvh", 100, "2%"), ("cmu-cgspeed/01_01.bvh", 100, "0.5%")]
+
+
+def test_per_bone_key_times_chosen_smaller_and_within_the_bound():
+    """On corpus windows the encoder compares the per-clip and the per-bone container and
+    keeps the smaller verified one; per-bone must win (smaller than the same encode with
+    per_bone=False) on at least one, and every result holds the bound when decoded and
+    measured independently."""
+    corpus_dir()
+    won = []
+    for rel, n, pct in PER_BONE_CASES:
+        clip = window(read_clip(str(corpus_dir("bvh") / rel)), n)
+        d_pb, r_pb = ks.encode_bounded(clip, pct)
+        d_pc, r_pc = ks.encode_bounded(clip, pct, per_bone=False)
+        E = r_pb["max_error"]["bound"]
+        assert measured(clip, d_pb, "vv") <= E and measured(clip, d_pc, "vv") <= E
+        me = r_pb["max_error"]
+        assert r_pc["max_error"]["key_times"] == "per-clip" and ct.unpack(d_pc).version == (1, 0)
+        # (the per-bone encoder may pick another metric candidate, whose per-clip file is larger)
+        assert len(d_pb) <= len(d_pc) <= me["bytes_per_clip"]
+        if me["key_times"] == "per-bone":
+            c = ct.unpack(d_pb)
+            assert c.version == (1, 1) and len(d_pb) < len(d_pc)
+            kt = int(c.key_mask[:, ~c.rot_const].sum())
+            assert kt == me["key_tracks"]["per-bone"] < me["key_tracks"]["per-clip"]
+            assert codec.container_info(d_pb)["key_times"] == "per-bone"
+            won.append((rel, pct, len(d_pc), len(d_pb)))
+    assert won, "per-bone key times never gave the smaller container"
+
+
+def test_masked_container_decodes_to_the_per_bone_curve():
+    """Filling the dropped keys (each joint's own geodesic between its kept keys, sampled at
+    the dropped key times) and decoding the full key grid gives the per-bone curve itself:
+    within 1e-9 rad of each joint interpolated directly between its own keys, for non-SLERP
+    metrics of both sides, at the source rate and at another rate."""
+    from geoanim.interpolation import geodesic_interpolate
+    clip = window(read_clip(str(SAMPLES / "walk.bvh")), 90)
+    prob = ks.Problem(clip, "vv", None, 16)
+    target = prob.target(0.01 * clip.skeleton.height())
+    J = clip.joints
+    rng = np.random.default_rng(5)
+    b, g = np.exp(rng.uniform(-2, 2, J)), np.exp(rng.uniform(-2, 2, J))
+    s = (np.arange(J) % 2).astype(np.int8)
+    kf, _ = ks.select_keys(prob, target, b, g, s)
+    _, own = ks.per_bone_removal(prob, kf, target, b, g, s)
+    mask = ks.key_mask_from(prob, kf, own)
+    assert not mask.all()
+    _, data = ks._pack(clip, kf, 16, "geodesic", "hybrid", b, g, s, mask)
+    c = ct.unpack(data)
+    assert c.version == (1, 1) and np.array_equal(c.key_mask[:, prob.keyed], mask[:, prob.keyed])
+    for fps in (clip.fps, 0.37 * clip.fps):
+        dec = codec.decode_bytes(data, fps=fps)
+        x = np.arange(dec.frames) * clip.fps / fps
+        worst = 0.0
+        for j in prob.keyed:
+            kk = c.key_mask[:, j]
+            q = geodesic_interpolate(c.key_frames[kk].astype(np.float64), c.rotations[kk, j:j + 1],
+                                     x, c.beta[j:j + 1], c.gamma[j:j + 1], c.side[j:j + 1])[:, 0]
+            worst = max(worst, float(qm.angle(q, dec.rotations[:, j]).max()))
+        assert worst <= 1e-9, worst
+    # and the selection's own view of the per-bone curve (keyselect._bone_track) agrees
+    dec = codec.decode_bytes(data)
+    for t, j in enumerate(prob.keyed):
+        r = ks._bone_track(prob, t, own[int(j)], b[j], g[j], s[j], np.arange(clip.frames))
+        assert qm.angle(r, dec.rotations[:, j]).max() <= 1e-8
+
+
+def test_per_bone_verification_restores_the_bound(monkeypatch):
+    """With the per-bone removal aiming above the target, only the decode-and-measure loop
+    of the per-bone container (restoring mask bits) or the fallback to the per-clip
+    container can keep the bound: it must run, and the result must hold the bound."""
+    clip = window(read_clip(str(SAMPLES / "walk.bvh")), 120)
+    E = 0.005 * clip.skeleton.height()
+    real = ks.per_bone_removal
+    for factor in (1.1, 1.6):
+        monkeypatch.setattr(ks, "per_bone_removal",
+                            lambda prob, keys, target, *a: real(prob, keys, factor * target, *a))
+        data, rep = ks.encode_bounded(clip, E, fit=False)
+        me = rep["max_error"]
+        pb = me["per_bone"]
+        assert pb is not None and (pb["verify_rounds"] is None or pb["verify_rounds"] > 0)
+        c = ct.unpack(data)
+        if me["key_times"] == "per-bone":
+            assert pb["key_tracks"] > pb["key_tracks_before_verify"]
+            assert pb["key_tracks"] == int(c.key_mask[:, ~c.rot_const].sum())
+        else:
+            assert c.key_mask is None and len(data) == me["bytes_per_clip"]
+        assert measured(clip, data, "vv") <= E

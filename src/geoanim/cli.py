@@ -587,7 +587,7 @@ def _info_text(rec: dict) -> str:
                  f" scale {c['scale']}")
     if rec["format"] == "geoanim":
         extra = []
-        for k in ("keyframes", "bits", "objective", "interp", "version"):
+        for k in ("keyframes", "key_times", "bits", "objective", "interp", "version"):  # key_times: issue 9
             if k in rec and not isinstance(rec[k], (dict, list)):
                 extra.append(f"{k} {rec[k]}")
         if extra:
@@ -691,7 +691,10 @@ def _encode_summary(job, res) -> str:
     if isinstance(me, dict):      # issue 9: achieved maximum error vs the bound
         return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
                 f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys (slerp "
-                f"{me.get('keyframes_slerp', '?')}), {src} -> {out} B ({ratio}), max {me['metric']} "
+                f"{me.get('keyframes_slerp', '?')}"
+                + (f"; per-bone {me['key_tracks']['per-bone']} of {me['key_tracks']['per-clip']} key-tracks"
+                   if me.get("key_times") == "per-bone" else "")     # issue 9: per-bone key times
+                + f"), {src} -> {out} B ({ratio}), max {me['metric']} "
                 f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}, {res['elapsed_s']:.1f} s")
     return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "

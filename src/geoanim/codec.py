@@ -26,7 +26,7 @@ from .errors import GeoanimError
 from .fit import constant_tracks, fit_metrics, sample_rotations, sample_vectors
 
 __all__ = ["encode_clip", "decode_bytes", "decode_contents", "container_info", "clip_errors",
-           "DEFAULT_BITS", "DEFAULT_MAX_SAMPLES"]
+           "fill_masked_keys", "DEFAULT_BITS", "DEFAULT_MAX_SAMPLES"]
 
 DEFAULT_BITS = 16
 DEFAULT_MAX_SAMPLES = 10 ** 7
@@ -275,6 +275,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         sc = fit_clip_scale(clip, kf, dec.rotations, c.beta, c.gamma, c.side, objective=objective,
                             key_t=dec.translations, key_s=dec.scales, rot_const=c.rot_const)
         c.beta, c.gamma, c.side, c.vscale = sc["beta"], sc["gamma"], sc["side"].astype(np.int8), sc["scale"]
+        c.vrule = sc["rule"]
         fit.beta, fit.gamma, fit.side = c.beta, c.gamma, c.side
     data = ct.pack(c)
     # measure on the container itself: its decoded in-betweens at the source rate
@@ -339,6 +340,33 @@ def _output_positions(frames: int, src_fps: float, fps: float) -> np.ndarray:
     return np.minimum(x, frames - 1)
 
 
+def fill_masked_keys(c: ct.Contents, beta=None, gamma=None, side=None) -> np.ndarray:
+    """(K, J, 4) key rotations with the entries a per-bone key mask drops filled in (issue 9).
+
+    ``c.key_mask`` (K, J) bool or None (then ``c.rotations`` is returned as is).  Each joint
+    with dropped keys is interpolated between its own kept keys, by its piecewise geodesic
+    (``beta``, ``gamma``, ``side``: (J,) metrics, default the stored ones; the decoder's
+    :func:`geoanim.fit.sample_rotations` path), at the dropped key times.  Decoding the full
+    grid afterwards follows sub-arcs of the same geodesics: the same curve as interpolating
+    each joint between its own keys (docs/format.md, KMSK)."""
+    m = getattr(c, "key_mask", None)
+    if m is None:
+        return c.rotations
+    m = np.asarray(m, dtype=bool)
+    beta = c.beta if beta is None else beta
+    gamma = c.gamma if gamma is None else gamma
+    side = c.side if side is None else side
+    rot = np.array(c.rotations, dtype=np.float64)
+    kf = np.asarray(c.key_frames)
+    keyed = ~np.asarray(c.rot_const, dtype=bool)
+    for j in np.nonzero(keyed & ~m.all(axis=0))[0]:          # per joint: its own key times
+        kk = m[:, j]
+        rot[~kk, j] = sample_rotations("geodesic", kf[kk], rot[kk, j:j + 1],
+                                       kf[~kk].astype(np.float64), beta[j:j + 1],
+                                       gamma[j:j + 1], side[j:j + 1])[:, 0]
+    return rot
+
+
 def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAULT_MAX_SAMPLES, force=False,
                     path=None, interp=None) -> Clip:
     """Decode unpacked :class:`~geoanim.container.Contents` (see :func:`decode_bytes`).
@@ -368,25 +396,29 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAUL
     T = len(x)
     rot = np.empty((T, J, 4))
     const = np.asarray(c.rot_const, dtype=bool)
-    rot[:, const] = c.rotations[0, const][None]
+    krot = fill_masked_keys(c, beta, gamma, side)   # issue 9: per-bone key mask (else c.rotations)
+    rot[:, const] = krot[0, const][None]
     keyed = np.nonzero(~const)[0]
     if len(keyed):
         # output samples on a key take the key itself; the others are interpolated
         ki = np.clip(np.searchsorted(kf, x), 0, len(kf) - 1)
         hit = kf[ki] == x
         if np.any(hit):
-            rot[np.ix_(np.nonzero(hit)[0], keyed)] = c.rotations[ki[hit]][:, keyed]
+            rot[np.ix_(np.nonzero(hit)[0], keyed)] = krot[ki[hit]][:, keyed]
         if not np.all(hit):
             miss = np.nonzero(~hit)[0]
             vs = getattr(c, "vscale", None)
-            if c.interp == "smooth" and vs is not None and metric is None:   # issue 10
+            vr = getattr(c, "vrule", None)
+            if (interp or c.interp) == "smooth" and (vs is not None or vr is not None) and metric is None:  # issue 10
                 from .smooth import smooth_interpolate
+                vs = np.ones(c.joints) if vs is None else np.asarray(vs)
+                vr = np.zeros(c.joints, dtype=np.int64) if vr is None else np.asarray(vr)
                 with np.errstate(all="ignore"):
                     rot[np.ix_(miss, keyed)] = smooth_interpolate(
-                        kf.astype(np.float64), c.rotations[:, keyed], x[miss], beta[keyed],
-                        gamma[keyed], side[keyed], scale=np.asarray(vs)[keyed])
+                        kf.astype(np.float64), krot[:, keyed], x[miss], beta[keyed],
+                        gamma[keyed], side[keyed], scale=vs[keyed], rule=vr[keyed])
             else:
-                rot[np.ix_(miss, keyed)] = sample_rotations(interp or c.interp, kf, c.rotations[:, keyed],
+                rot[np.ix_(miss, keyed)] = sample_rotations(interp or c.interp, kf, krot[:, keyed],
                                                             x[miss], beta[keyed], gamma[keyed], side[keyed])
     if not np.all(np.isfinite(rot)):
         raise GeoanimError("decoding produced non-finite rotations", path)
@@ -432,13 +464,15 @@ def container_info(data: bytes, path=None) -> dict:
     c = ct.unpack(data, path)
     J = c.joints
     K = c.keyframes
+    km = c.key_mask if c.key_mask is not None else np.ones((K, J), dtype=bool)   # issue 9
     return {
         "format": "geoanim", "version": f"{c.version[0]}.{c.version[1]}", "bytes": len(data),
         "compression": c.stored_compression, "name": c.name, "source_format": c.source_format,
         "joints": J, "frames": c.frames, "fps": c.fps, "source_fps": c.fps,
         "duration_s": (c.frames - 1) / c.fps, "keyframes": K, "bits": c.bits,
         "interp": c.interp, "objective": c.objective, "scales": c.scales is not None,
+        "key_times": "per-bone" if c.key_mask is not None else "per-clip",        # issue 9
         "bones": [{"name": c.skeleton.names[j], "beta": float(c.beta[j]),
                    "gamma": float(c.gamma[j]), "side": _SIDES[int(c.side[j])],
-                   "keyframes": 1 if c.rot_const[j] else K} for j in range(J)],
+                   "keyframes": 1 if c.rot_const[j] else int(km[:, j].sum())} for j in range(J)],
     }

@@ -42,6 +42,9 @@ __all__ = [
 
 MAGIC = b"GEOANIM\x00"
 VERSION = (1, 0)
+VERSION_KEY_MASK = (1, 1)
+"""Version written when the file has a section that 1.1 added: the per-bone key mask
+(KMSK, issue 9) or the smooth mode's key-velocity rules (VRUL, issue 10)."""
 HEADER_SIZE = 32
 TRAILER_SIZE = 4
 SECTION_HEADER = 16
@@ -123,6 +126,14 @@ class Contents:
     # issue 10: (J,) key-velocity scales of the smooth mode (multiples of 1/8 in
     # [0, 31.875]; section VSCL, written only when some scale is not 1), or None = all 1.
     vscale: np.ndarray | None = None
+    # issue 10: (J,) key-velocity rules of the smooth mode (0 spline, 1 bessel; section
+    # VRUL, written only when some rule is not 0), or None = all 0.
+    vrule: np.ndarray | None = None
+    # issue 9: (K, J) bool per-bone key mask over KEYS (True: joint j has a rotation key at
+    # KEYS[k]; section KMSK, version 1.1, written only when some keyed joint drops a key;
+    # piecewise geodesic mode only), or None = every joint has every key.  After unpack the
+    # masked rotation entries are NaN: codec.decode_contents fills them (fill_masked_keys).
+    key_mask: np.ndarray | None = None
 
     @property
     def joints(self) -> int:
@@ -384,19 +395,103 @@ def _keyed_streams(codes_list, bits: int, T: int, K: int, filt: int) -> bytes:
     return b"".join(out)
 
 
-def _rots(c: Contents) -> bytes:
+def _rots(c: Contents, sel=None) -> bytes:
     J, K, bits = c.joints, c.keyframes, int(c.bits)
     const = np.asarray(c.rot_const, dtype=bool)
     keyed = np.nonzero(~const)[0]
     T = len(keyed)
     out = [struct.pack("<B", c.filter), const.astype(np.uint8).tobytes()]
     out.append(np.asarray(c.rotations[0, const], dtype="<f8").tobytes())
-    if T:
+    if T and sel is not None:     # issue 9: per-bone key mask, only the kept entries (KMSK)
+        q = np.asarray(c.rotations[:, keyed], dtype=np.float64).transpose(1, 0, 2)[sel]
+        idx, n = quantize_quaternions(q, bits)
+        first = np.nonzero(sel)[1] == 0
+        out.append(_ragged_streams([idx.astype(np.uint64)], 2, first, c.filter))
+        out.append(_ragged_streams([n[:, 0], n[:, 1], n[:, 2]], bits, first, c.filter))
+    elif T:
         q = np.asarray(c.rotations[:, keyed], dtype=np.float64).transpose(1, 0, 2).reshape(-1, 4)
         idx, n = quantize_quaternions(q, bits)
         out.append(_keyed_streams([idx.astype(np.uint64)], 2, T, K, c.filter))
         out.append(_keyed_streams([n[:, 0], n[:, 1], n[:, 2]], bits, T, K, c.filter))
     return b"".join(out)
+
+
+# --- issue 9: per-bone key mask (section KMSK, version 1.1) ---------------------------------
+
+def _key_selection(c: Contents):
+    """(T, K) bool mask of the keyed joints (ROTS order), or None when every keyed joint has
+    every key (then no KMSK is written and the file is version 1.0, byte for byte as before)."""
+    m = getattr(c, "key_mask", None)
+    if m is None:
+        return None
+    m = np.asarray(m, dtype=bool)
+    if m.shape != (c.keyframes, c.joints):
+        raise GeoanimError(f"key mask has shape {m.shape}, expected {(c.keyframes, c.joints)}")
+    sel = m[:, ~np.asarray(c.rot_const, dtype=bool)].T
+    if sel.size == 0 or sel.all():
+        return None
+    if not (sel[:, 0].all() and sel[:, -1].all()):
+        raise GeoanimError("key mask: every joint must keep the first and the last key")
+    if c.interp != "geodesic":
+        raise GeoanimError("per-bone key times (key mask) need the piecewise geodesic mode")
+    return sel
+
+
+def _kmsk(sel: np.ndarray) -> bytes:
+    """T rows of K bits (LSB first), each row padded with zero bits to whole bytes."""
+    return np.packbits(sel.astype(np.uint8), axis=1, bitorder="little").tobytes()
+
+
+def _read_kmsk(body: bytes, T: int, K: int) -> np.ndarray:
+    row = (K + 7) // 8
+    if T == 0 or len(body) != T * row:
+        raise FormatError(f"KMSK has {len(body)} bytes, expected {T * row} "
+                          f"({T} keyed joints x {row} bytes)")
+    b = np.unpackbits(np.frombuffer(body, dtype=np.uint8).reshape(T, row), axis=1,
+                      bitorder="little")
+    if np.any(b[:, K:]):
+        raise FormatError("KMSK: padding bits are not 0")
+    sel = b[:, :K].astype(bool)
+    if not (sel[:, 0].all() and sel[:, -1].all()):
+        raise FormatError("KMSK: a joint's first or last key is masked")
+    return sel
+
+
+def _track_start(first: np.ndarray) -> np.ndarray:
+    """Index of the first value of each value's track (``first``: (N,) bool, first[0] True)."""
+    return np.maximum.accumulate(np.where(first, np.arange(len(first)), 0))
+
+
+def _ragged_streams(codes_list, bits: int, first: np.ndarray, filt: int) -> bytes:
+    out = []
+    for n in codes_list:
+        n = np.asarray(n, dtype=np.uint64)
+        if filt:
+            d = n.copy()
+            d[1:] = n[1:] - n[:-1]                            # wraps modulo 2^64
+            d[first] = n[first]
+            n = d & np.uint64((1 << bits) - 1)
+        out.append(_pack_bits(n, bits))
+    return b"".join(out)
+
+
+def _ragged_undelta(d: np.ndarray, bits: int, first: np.ndarray) -> np.ndarray:
+    cs = np.cumsum(d.astype(np.uint64), dtype=np.uint64)
+    s = _track_start(first)
+    base = cs[s] - d[s]                                      # sum before the track (mod 2^64)
+    return (cs - base) & np.uint64((1 << bits) - 1)
+
+
+def _ragged_continuous(q: np.ndarray, first: np.ndarray) -> np.ndarray:
+    """Hemisphere continuity along each track's kept keys (as ``make_continuous``)."""
+    flip = np.zeros(len(q), dtype=np.int64)
+    flip[1:] = np.sum(q[1:] * q[:-1], axis=-1) < 0
+    flip[first] = 0
+    par = np.cumsum(flip)
+    par = (par - par[_track_start(first)]) % 2
+    return np.where(par[:, None] == 1, -q, q)
+
+# --- end issue 9 ------------------------------------------------------------------------------
 
 
 def _vecs(values: np.ndarray, const: np.ndarray, K: int, tbits: int, filt: int) -> bytes:
@@ -458,6 +553,14 @@ def _vscl(c: Contents) -> bytes:
     return n.astype(np.uint8).tobytes()
 
 
+def _vrul(c: Contents) -> bytes:
+    """Issue 10: one byte per joint, the smooth mode's key-velocity rule (0 spline, 1 bessel)."""
+    v = np.asarray(c.vrule)
+    if v.shape != (c.joints,) or not np.all(np.isin(v, (0, 1))):
+        raise GeoanimError(f"key-velocity rules must be {c.joints} values 0 or 1")
+    return v.astype(np.uint8).tobytes()
+
+
 def _section(tag: bytes, body: bytes, required: bool = True) -> bytes:
     return tag + struct.pack("<IQ", FLAG_REQUIRED if required else 0, len(body)) + body
 
@@ -484,7 +587,9 @@ def _validate(c: Contents):
     if not (np.all(np.isfinite(b)) and np.all(np.isfinite(g)) and np.all(b >= lo)
             and np.all(g >= lo) and np.all(b <= hi) and np.all(g <= hi)):
         raise GeoanimError(f"metric parameters must be between {lo:g} and {hi:g}")
-    for a in (c.rotations, c.translations, c.scales):
+    km = getattr(c, "key_mask", None)     # issue 9: masked rotation entries are not stored
+    rv = c.rotations if km is None or np.shape(km) != (K, J) else c.rotations[np.asarray(km, bool)]
+    for a in (rv, c.translations, c.scales):
         if a is not None and not np.all(np.isfinite(a)):
             raise GeoanimError("the clip contains non-finite values")
 
@@ -514,12 +619,14 @@ def _pack(c: Contents) -> bytes:
     _validate(c)
     K = c.keyframes
     tb = translation_bits(int(c.bits))
+    sel = _key_selection(c)           # issue 9: per-bone key mask (None: version 1.0 layout)
     parts = [
         _section(b"HEAD", _head(c)),
         _section(b"KEYS", _keys(c)),
         _section(b"SKEL", _skel(c)),
         _section(b"METR", _metr(c)),
-        _section(b"ROTS", _rots(c)),
+    ] + ([_section(b"KMSK", _kmsk(sel))] if sel is not None else []) + [
+        _section(b"ROTS", _rots(c, sel)),
         _section(b"TRAN", _vecs(c.translations, c.trans_const, K, tb, c.filter)),
     ]
     if c.scales is not None:
@@ -528,6 +635,8 @@ def _pack(c: Contents) -> bytes:
         parts.append(_section(b"XTRA", _xtra(c), required=False))
     if c.vscale is not None and np.any(np.asarray(c.vscale, dtype=np.float64) != 1.0):
         parts.append(_section(b"VSCL", _vscl(c)))          # issue 10 (smooth mode)
+    if c.vrule is not None and np.any(np.asarray(c.vrule) != 0):
+        parts.append(_section(b"VRUL", _vrul(c)))          # issue 10 (smooth mode)
     payload = b"".join(parts)
     candidates = {}
     if c.compression in ("auto", "none"):
@@ -542,7 +651,9 @@ def _pack(c: Contents) -> bytes:
     method = min(candidates, key=lambda m: (len(candidates[m]), m))
     stored = candidates[method]
     c.stored_compression = COMPRESSION[method]
-    header = (MAGIC + struct.pack("<HHB3xQQ", VERSION[0], VERSION[1], method,
+    has_vrul = c.vrule is not None and bool(np.any(np.asarray(c.vrule) != 0))
+    ver = VERSION if sel is None and not has_vrul else VERSION_KEY_MASK
+    header = (MAGIC + struct.pack("<HHB3xQQ", ver[0], ver[1], method,
                                   len(stored), len(payload)))
     body = header + stored
     return body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)
@@ -638,7 +749,7 @@ def _sections(payload: bytes):
     return out
 
 
-KNOWN = ("HEAD", "KEYS", "SKEL", "METR", "ROTS", "TRAN", "SCAL", "XTRA", "VSCL")
+KNOWN = ("HEAD", "KEYS", "SKEL", "METR", "ROTS", "TRAN", "SCAL", "XTRA", "VSCL", "VRUL", "KMSK")
 
 
 def unpack(data: bytes, path: str | None = None) -> Contents:
@@ -707,7 +818,10 @@ def _unpack(data: bytes) -> Contents:
     if np.any(side > 1):
         raise FormatError("metric side is not 0 or 1")
 
-    rotations, rot_const, filt = _read_rots(secs["ROTS"][1], J, K, bits)
+    kmsk = secs["KMSK"][1] if "KMSK" in secs else None      # issue 9: per-bone key mask
+    if kmsk is not None and interp_names[interp] != "geodesic":
+        raise FormatError("KMSK (per-bone key times) is only defined for the piecewise geodesic mode")
+    rotations, rot_const, filt, key_mask = _read_rots(secs["ROTS"][1], J, K, bits, kmsk)
     tb = translation_bits(bits)
     translations, trans_const = _read_vecs(secs["TRAN"][1], J, K, tb, "TRAN")
     scales = scale_const = None
@@ -727,6 +841,14 @@ def _unpack(data: bytes) -> Contents:
         if len(vb) != J:
             raise FormatError(f"VSCL has {len(vb)} bytes, expected {J}")
         vscale = np.frombuffer(vb, dtype=np.uint8).astype(np.float64) / 8.0
+    vrule = None
+    if "VRUL" in secs:                                       # issue 10 (smooth mode)
+        rb = secs["VRUL"][1]
+        if len(rb) != J:
+            raise FormatError(f"VRUL has {len(rb)} bytes, expected {J}")
+        vrule = np.frombuffer(rb, dtype=np.uint8).astype(np.int64)
+        if np.any(vrule > 1):
+            raise FormatError("VRUL holds a key-velocity rule other than 0 or 1")
     src_names = {v: k for k, v in SOURCE_CODES.items()}
     obj_names = {v: k for k, v in OBJECTIVE_CODES.items()}
     return Contents(
@@ -737,7 +859,8 @@ def _unpack(data: bytes) -> Contents:
         scale_const=scale_const, bits=int(bits), interp=interp_names[interp],
         objective=obj_names.get(objective, "unknown"), name=name,
         source_format=src_names.get(source, ""), extra=extra, filter=filt,
-        compression=method, version=version, stored_compression=method, vscale=vscale)
+        compression=method, version=version, stored_compression=method, vscale=vscale,
+        vrule=vrule, key_mask=key_mask)
 
 
 def _read_skel(body: bytes, J: int):
@@ -798,7 +921,7 @@ def _const_mask(r: _Reader, J: int) -> np.ndarray:
     return m.astype(bool)
 
 
-def _read_rots(body: bytes, J: int, K: int, bits: int):
+def _read_rots(body: bytes, J: int, K: int, bits: int, kmsk: bytes | None = None):
     r = _Reader(body, "ROTS")
     filt = r.u8()
     if filt > 1:
@@ -806,6 +929,9 @@ def _read_rots(body: bytes, J: int, K: int, bits: int):
     const = _const_mask(r, J)
     C = int(const.sum())
     T = J - C
+    if kmsk is not None:              # issue 9: only the entries whose KMSK bit is 1
+        sel = _read_kmsk(kmsk, T, K)
+        return _read_rots_masked(r, const, sel, J, K, bits, filt)
     need = 32 * C + (_stream_len(T * K, 2) + 3 * _stream_len(T * K, bits) if T else 0)
     if r.remaining() != need:
         raise FormatError(f"ROTS has {r.remaining()} bytes of data, expected {need}")
@@ -826,7 +952,38 @@ def _read_rots(body: bytes, J: int, K: int, bits: int):
         q = qm.make_continuous(q.reshape(T, K, 4), axis=1)
         out[:, ~const] = q.transpose(1, 0, 2)
     r.done()
-    return out, const, filt
+    return out, const, filt, None
+
+
+def _read_rots_masked(r, const, sel, J, K, bits, filt):
+    """ROTS with a key mask (issue 9): N = popcount(sel) stored entries; masked entries NaN."""
+    C = int(const.sum())
+    N = int(sel.sum())
+    need = 32 * C + _stream_len(N, 2) + 3 * _stream_len(N, bits)
+    if r.remaining() != need:
+        raise FormatError(f"ROTS has {r.remaining()} bytes of data, expected {need} "
+                          f"(KMSK keeps {N} keys)")
+    cv = r.f64(4 * C).reshape(C, 4)
+    _finite(cv, "ROTS")
+    nrm = np.linalg.norm(cv, axis=1)
+    if np.any((nrm < 0.5) | (nrm > 2.0)):
+        raise FormatError("ROTS: constant rotation is not a unit quaternion")
+    out = np.full((K, J, 4), np.nan)
+    out[:, const] = (cv / nrm[:, None])[None]
+    first = np.nonzero(sel)[1] == 0
+    idx = _unpack_bits(r.take(_stream_len(N, 2)), N, 2)
+    comps = [_unpack_bits(r.take(_stream_len(N, bits)), N, bits) for _ in range(3)]
+    if filt:
+        idx = _ragged_undelta(idx, 2, first)
+        comps = [_ragged_undelta(n, bits, first) for n in comps]
+    q = _ragged_continuous(dequantize_quaternions(idx, np.stack(comps, axis=1), bits), first)
+    full = np.full((sel.shape[0], K, 4), np.nan)
+    full[sel] = q
+    out[:, ~const] = full.transpose(1, 0, 2)
+    r.done()
+    mask = np.ones((K, J), dtype=bool)
+    mask[:, ~const] = sel.T
+    return out, const, filt, mask
 
 
 def _read_vecs(body: bytes, J: int, K: int, tbits: int, what: str):

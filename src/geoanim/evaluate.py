@@ -449,6 +449,9 @@ def _container_row(clip, src, path):
         c = unpack(data, path)
         if c.frames == clip.frames and abs(float(c.fps) - float(clip.fps)) <= 1e-9 * float(clip.fps):
             stored_keys = np.asarray(c.key_frames, dtype=np.int64)
+            km = getattr(c, "key_mask", None)      # issue 9: per-bone key times (KMSK)
+            if km is not None:                     # a key frame only where every keyed bone has it
+                stored_keys = stored_keys[np.asarray(km)[:, ~np.asarray(c.rot_const, bool)].all(axis=1)]
     except (ImportError, AttributeError):
         pass
     if dec.joints != clip.joints or list(dec.skeleton.names) != list(clip.skeleton.names):

@@ -1,8 +1,10 @@
 """Error-bounded keyframe selection (issue 9): ``geoanim encode --max-error E``.
 
 Instead of a sampling step the user states the largest error they accept; the
-encoder picks **common key times for all bones** (per clip) so that the
-*decoded* clip stays within the bound on every source frame and joint.  See
+encoder picks **common key times for all bones** (per clip), then lets each bone
+drop common keys of its own (per bone, a KMSK key mask, container version 1.1)
+and keeps the smaller file, so that the *decoded* clip stays within the bound on
+every source frame and joint.  See
 ``docs/max-error.md`` for the full description; in short:
 
 Metrics (the evaluator's, :mod:`geoanim.evaluate`, over **all** frames)
@@ -39,6 +41,13 @@ Metrics chosen for the maximum error (:func:`select_metric_aware`)
     count drops.  The encoder packs the SLERP and the metric-aware key sets and
     keeps the smaller file.  No candidate key triggers a re-fit.
 
+Per-bone key times (:func:`per_bone_removal`)
+    From the common keys each keyed bone, root first, drops keys of its own
+    (batched, alternating) while the clip's exact error with every bone
+    interpolated between its own keys stays within the same target; stored as a
+    mask over the common keys.  Each candidate key set is packed per clip and
+    per bone; the smallest file wins (then verified as below).
+
 Guarantee
     The chosen keys are packed, the container is decoded at the source rate
     with :func:`geoanim.codec.decode_bytes`, and the error of every frame is
@@ -46,7 +55,10 @@ Guarantee
     inserted at the worst frame of each violated segment and the loop repeats.
     The encoder never returns a container that violates the bound: if even
     keys on every frame do not reach it (E below the quantization floor), it
-    raises :class:`~geoanim.errors.GeoanimError`.
+    raises :class:`~geoanim.errors.GeoanimError`.  A per-bone container is
+    verified the same way by decoding it (:func:`_verify_per_bone`: restoring
+    mask bits where a frame exceeds E); if that does not converge, or the result
+    is not smaller, the verified per-clip container is written.
 """
 
 from __future__ import annotations
@@ -66,7 +78,7 @@ from .kinematics import forward
 
 __all__ = ["ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
            "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded",
-           "frame_errors", "achieved_error", "REPORT_KEY"]
+           "frame_errors", "achieved_error", "REPORT_KEY", "per_bone_removal", "key_mask_from"]
 
 ERROR_METRICS = ("vv", "rot", "pos")
 """``--error-metric`` names."""
@@ -80,6 +92,11 @@ SCALES_MARGIN = 0.97
 """With scale tracks the target is this fraction of E (room for translation / scale quantization)."""
 REMOVAL_SWEEPS = 4
 VERIFY_ROUNDS = 32
+PER_BONE = True
+"""Try per-bone key times (a KMSK key mask over the common keys, version 1.1) in
+:func:`encode_bounded` and keep the smaller verified file (docs/max-error.md)."""
+PER_BONE_ROUNDS = 24
+"""Rounds of the per-bone verification before falling back to the per-clip container."""
 SEL_TOL = 1e-10              # geodesic.log tolerance during selection (radians)
 _CHUNK = 1 << 17             # (frames x joints) evaluated per batch (memory bound)
 
@@ -847,12 +864,97 @@ def _fit(clip, kf, bits, interp, objective, progress=None):
                        objective=objective, interp=interp, progress=progress)
 
 
-def _pack(clip, kf, bits, interp, objective, b, g, s):
+def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None):
     from .codec import _contents
     c = _contents(clip, kf, bits, interp, objective)
     c.beta, c.gamma, c.side = np.asarray(b, dtype=np.float64), np.asarray(g, dtype=np.float64), \
         np.asarray(s).astype(np.int8)
+    c.key_mask = mask
     return c, ct.pack(c)
+
+
+def key_mask_from(prob, kf, own):
+    """(K, J) bool per-bone key mask over the common keys ``kf`` from ``{joint: keys}``
+    (:func:`per_bone_removal`); joints not in ``own`` (constant tracks) keep every key."""
+    kf = np.asarray(kf, dtype=np.int64)
+    m = np.ones((len(kf), prob.J), dtype=bool)
+    for j, kt in own.items():
+        m[:, int(j)] = np.isin(kf, kt)
+    return m
+
+
+def _joint_errors(src: _Source, metric, frames, rot_hat, tra_hat, sca_hat):
+    """(M, J) error of every joint at source ``frames`` (the arithmetic of :func:`_errors_from`
+    before its maximum over joints; ``rot``: 0 for joints without an animated rotation)."""
+    clip = src.clip
+    if metric == "rot":
+        e = np.degrees(qm.angle(clip.rotations[frames], rot_hat))
+        return np.where(clip.animated_rotation[None, :], e, 0.0)
+    pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
+    if metric == "pos":
+        return np.linalg.norm(pos - src.pos[frames], axis=-1)
+    vv = _virtual_vertices(pos, wrot, lin, src.shell)
+    return np.linalg.norm(vv - src.vv[frames], axis=-1).max(axis=2)
+
+
+def _chains(parents, metric) -> np.ndarray:
+    """(J, J) bool: ``[x, a]`` = bone a's rotation moves joint x's error (a on x's chain,
+    x included; ``rot``: only x itself)."""
+    J = len(parents)
+    out = np.eye(J, dtype=bool)
+    if metric != "rot":
+        for x in range(J):
+            if parents[x] >= 0:
+                out[x] |= out[parents[x]]
+    return out
+
+
+def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s):
+    """The per-bone container's guarantee: pack with ``mask``, decode the real container,
+    measure every frame; in every common segment with a frame over E, take its worst frame
+    and joint x: of the bones on x's chain (the bones whose rotation moves x's error) missing
+    one of the segment's two keys, the one with the longest own segment there gets both back
+    (once every bone of the chain has both, x's error on that segment is the per-clip
+    container's, which the per-clip verification measured within E); repeat.
+    Returns ``(mask, contents, data, decoded, errors, rounds)`` or None when
+    :data:`PER_BONE_ROUNDS` rounds did not reach E (the caller keeps the per-clip container)."""
+    from .codec import decode_bytes
+    K = len(kf)
+    chains = _chains(clip.skeleton.parents, prob.metric)
+    for rnd in range(PER_BONE_ROUNDS):
+        c, data = _pack(clip, kf, bits, interp, objective, b, g, s, mask)
+        dec = decode_bytes(data, "<encoded>", max_samples=1 << 62)
+        e = frame_errors(prob.src, dec, prob.metric)
+        bad = np.nonzero(e > E)[0]
+        if not len(bad):
+            return mask, c, data, dec, e, rnd
+        sca = dec.scales
+        if clip.scales is not None and sca is None:
+            sca = np.ones(dec.translations.shape)
+        ej = _joint_errors(prob.src, prob.metric, bad, dec.rotations[bad], dec.translations[bad],
+                           None if sca is None else sca[bad])
+        seg = np.clip(np.searchsorted(kf, bad, side="right") - 1, 0, K - 2)
+        new = mask.copy()
+        # per violated common segment: its worst frame and joint; of the bones on that joint's
+        # chain missing one of the segment's two keys, the one with the longest own segment
+        # around the frame gets both back
+        for i in np.unique(seg):
+            rows = np.nonzero(seg == i)[0]
+            r, x = np.unravel_index(int(np.argmax(ej[rows])), (len(rows), ej.shape[1]))
+            cand = np.nonzero(chains[x] & ~(mask[i] & mask[i + 1]))[0]
+            if not len(cand):
+                continue
+            span = []
+            for a in cand:
+                lo = i - int(np.argmax(mask[i::-1, a]))                    # own key at or before i
+                hi = i + 1 + int(np.argmax(mask[i + 1:, a]))               # own key at or after i+1
+                span.append(int(kf[hi] - kf[lo]))
+            a = cand[int(np.argmax(span))]
+            new[i, a] = new[i + 1, a] = True
+        if np.array_equal(new, mask):
+            return None
+        mask = new
+    return None
 
 
 def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
@@ -886,7 +988,8 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
 
 
 def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
-                   interp="geodesic", progress=None, mean_fit=False, fit=True, metrics=None):
+                   interp="geodesic", progress=None, mean_fit=False, fit=True, metrics=None,
+                   per_bone=None):
     """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E.
 
     Parameters
@@ -903,6 +1006,9 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         mean-error fit) on the SLERP keys as one more candidate (one fit; it never won
         on the corpus, see ``docs/max-error.md``).
     fit : False = plain SLERP selection and metrics (the baseline).
+    per_bone : try per-bone key times (default :data:`PER_BONE`): from the verified common
+        keys, :func:`per_bone_removal` drops keys per bone; the container with the key mask
+        (section KMSK, version 1.1) is verified by decoding it and kept if smaller.
     metrics : optional ``(beta (J,), gamma (J,), side (J,))`` to select with instead of
         fitting (e.g. the metrics an earlier encode of the same clip fitted).
 
@@ -912,7 +1018,8 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     report : :func:`geoanim.codec.encode_clip`'s report (``keyframes``,
         ``bytes``, ``geodesic``, ``slerp``, ``metrics``, ...) plus
         ``max_error``: ``{metric, bound, bound_rel, shell, achieved,
-        achieved_rel, within_bound, selection ("per-clip"),
+        achieved_rel, within_bound, selection and key_times ("per-clip" or
+        "per-bone"), key_tracks ({per-clip, per-bone}), per_bone, bytes_per_clip,
         keyframes_slerp, keyframes_before_verify, metrics_from, verify_rounds,
         frames_evaluated, candidates}`` (``candidates``: the key sets compared
         before verification, ``{metrics_from, keyframes, bytes}``; the fewest bytes
@@ -959,13 +1066,41 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
             kf_2, _ = select_keys(prob, target, fit1.beta, fit1.gamma, fit1.side)
             cands.append((len(kf_2), 2, kf_2, fit1.beta, fit1.gamma, fit1.side, "fit on slerp keys"))
         tick(4, 5)
-    # the candidate giving the fewest bytes (then fewest keys, then SLERP first)
-    sized = [(len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5])[1]),) + x
-             for x in cands]
-    _, _, _, kf, b, g, s, origin = min(sized, key=lambda c: (c[0], c[1], c[2]))
-    k_before = len(kf)
+    # the candidate giving the fewest bytes (then fewest keys, then SLERP first); with
+    # per-bone key times each candidate is also packed with its per-bone key mask
+    T = len(prob.keyed)
+    use_pb = bool(PER_BONE if per_bone is None else per_bone) and T > 0 and clip.frames > 2
+    sized, masks = [], []
+    for x in cands:
+        n_clip = len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5])[1])
+        n_pb, m = None, None
+        if use_pb and len(x[2]) > 2:
+            m = key_mask_from(prob, x[2], per_bone_removal(prob, x[2], target, *x[3:6])[1])
+            n_pb = len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5], m)[1])
+        sized.append((n_clip if n_pb is None else min(n_clip, n_pb),) + x + (n_clip, n_pb))
+        masks.append(m)
+    best = min(range(len(sized)), key=lambda i: (sized[i][0], sized[i][1], sized[i][2]))
+    _, _, _, kf0, b, g, s, origin, _, n_pb = sized[best]
+    k_before = len(kf0)
     # 5. the guarantee: decode and measure, insert keys where the bound is violated
-    kf, c, data, dec, e, vrounds = _verify(prob, clip, kf, E, bits, interp, objective, b, g, s)
+    kf, c, data, dec, e, vrounds = _verify(prob, clip, kf0, E, bits, interp, objective, b, g, s)
+    # 6. per-bone key times (KMSK), when the candidate's per-bone file was the smaller: from
+    # the verified common keys, decode-and-verify the real per-bone container; kept if smaller
+    key_times, pb, bytes_per_clip = "per-clip", None, len(data)
+    kt_clip = int(len(kf) * T)
+    if n_pb is not None and n_pb < sized[best][-2] and len(kf) > 2:
+        mask = masks[best]
+        if not np.array_equal(kf, kf0):        # the verification added common keys
+            mask = key_mask_from(prob, kf, per_bone_removal(prob, kf, target, b, g, s)[1])
+        pb = {"key_tracks_before_verify": int(mask[:, prob.keyed].sum()),
+              "verify_rounds": None, "key_tracks": None, "bytes": None}
+        r = _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s)
+        if r is not None:
+            pb.update(verify_rounds=int(r[5]), key_tracks=int(r[0][:, prob.keyed].sum()),
+                      bytes=len(r[2]))
+            if len(r[2]) < len(data):
+                _, c, data, dec, e, _ = r
+                key_times = "per-bone"
     achieved = achieved_error(clip, dec, metric, d)
     if achieved > E:            # cannot happen: frame_errors is compare_clips' arithmetic
         raise GeoanimError(f"internal error: achieved {metric} error {achieved:.6g} > {E:.6g}")
@@ -976,13 +1111,15 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         "bound_rel": E / h if metric != "rot" else None,
         "shell": d if metric == "vv" else None,
         "achieved": achieved, "achieved_rel": achieved / h if metric != "rot" else None,
-        "within_bound": bool(achieved <= E), "selection": "per-clip",
+        "within_bound": bool(achieved <= E), "selection": key_times, "key_times": key_times,
+        "key_tracks": {"per-clip": kt_clip, "per-bone": None if pb is None else pb["key_tracks"]},
+        "per_bone": pb, "bytes_per_clip": int(bytes_per_clip),
         "keyframes": int(len(kf)), "keyframes_slerp": int(len(kf_s)),
         "keyframes_before_verify": int(k_before), "metrics_from": origin,
         "verify_rounds": int(vrounds), "frames_evaluated": int(prob.evaluations),
         "target": float(target), "metric_rounds": None if minfo is None else minfo["rounds"],
-        "candidates": [{"metrics_from": x[7], "keyframes": int(x[1]), "bytes": int(x[0])}
-                       for x in sized],
+        "candidates": [{"metrics_from": x[7], "keyframes": int(x[1]), "bytes": int(x[8]),
+                        "bytes_per_bone": None if x[9] is None else int(x[9])} for x in sized],
     }
     rep["seconds"] = time.perf_counter() - t0
     return data, rep
@@ -1018,7 +1155,7 @@ def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
 
 
 # ---------------------------------------------------------------------------
-# per-bone key times: measurement only (docs/max-error.md, "per clip or per bone")
+# per-bone key times (docs/max-error.md, "per clip or per bone"): estimates and the removal
 # ---------------------------------------------------------------------------
 
 def _bone_errors(prob, j, a, b, beta, gamma, side, mode, eps):
@@ -1167,8 +1304,8 @@ def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None):
     alternating keys of one bone, whose merged segments are then independent; at most
     :data:`REMOVAL_SWEEPS` sweeps per bone).  Translations keep the common keys.  The result
     satisfies the bound as the per-clip selection does (same target), unlike the ``alone``
-    estimate of :func:`per_bone_keys`.  Constant tracks count 1.  Measurement only: the
-    container stores common key times (docs/max-error.md)."""
+    estimate of :func:`per_bone_keys`.  Constant tracks count 1.  Used by
+    :func:`encode_bounded` for per-bone key times (:func:`key_mask_from`, section KMSK)."""
     b, g, s = _metric_arrays(prob.J, beta, gamma, side)
     F = prob.F
     keys = np.asarray(keys, dtype=np.int64)
