@@ -44,3 +44,24 @@ def run_cli(*args, input=None, check=False, cwd=None, env=None):
         raise AssertionError(f"geoanim {' '.join(map(str, args))} exited {p.returncode}:\n"
                              f"{p.stderr.decode(errors='replace')}")
     return p
+
+
+# random draws shared by the geodesic tests (numpy imported here only for them)
+def rand_quat(rng, n):
+    """(n, 4) unit quaternions, uniform on SO(3)."""
+    import numpy as np
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def rand_rotvec(rng, n, max_angle):
+    """(n, 3) rotation vectors, uniform direction, angle uniform in [0, max_angle)."""
+    import numpy as np
+    d = rng.normal(size=(n, 3))
+    return d / np.linalg.norm(d, axis=-1, keepdims=True) * rng.uniform(0, max_angle, (n, 1))
+
+
+def loguniform(rng, lo, hi, n):
+    """(n,) draws log-uniform in [lo, hi)."""
+    import numpy as np
+    return np.exp(rng.uniform(np.log(lo), np.log(hi), n))

@@ -12,6 +12,7 @@ import pytest
 from geoanim import geodesic as G
 from geoanim import quaternion as Q
 from geoanim.errors import GeoanimError
+from conftest import loguniform, rand_quat, rand_rotvec
 
 CK = G._CK
 REQUIRE = os.environ.get("GEOANIM_REQUIRE_CKERNEL") == "1"
@@ -38,16 +39,6 @@ def numpy_path(monkeypatch):
     return call
 
 
-def rand_quat(rng, n):
-    return Q.normalize(rng.normal(size=(n, 4)))
-
-
-def rand_rotvec(rng, n, max_angle):
-    return Q.normalize(rng.normal(size=(n, 3))) * rng.uniform(0, max_angle, (n, 1))
-
-
-def loguniform(rng, lo, hi, n):
-    return np.exp(rng.uniform(np.log(lo), np.log(hi), n))
 
 
 def edge_batch(rng, n=6000, vmax=3.5):

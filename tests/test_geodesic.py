@@ -7,6 +7,7 @@ from scipy.integrate import solve_ivp
 from geoanim import geodesic as G
 from geoanim import quaternion as Q
 from geoanim.errors import GeoanimError
+from conftest import loguniform, rand_quat, rand_rotvec
 
 
 # ---------------------------------------------------------------------------
@@ -31,16 +32,6 @@ def ref_exp_id(u, I, t=1.0, rtol=1e-13, atol=1e-13):
     return q / np.linalg.norm(q), sol.y[4:, -1]
 
 
-def rand_quat(rng, n):
-    return Q.normalize(rng.normal(size=(n, 4)))
-
-
-def rand_rotvec(rng, n, max_angle):
-    return Q.normalize(rng.normal(size=(n, 3))) * rng.uniform(0, max_angle, (n, 1))
-
-
-def loguniform(rng, lo, hi, n):
-    return np.exp(rng.uniform(np.log(lo), np.log(hi), n))
 
 
 # ---------------------------------------------------------------------------
