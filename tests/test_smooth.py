@@ -379,6 +379,7 @@ def test_container_stores_scale():
     c.vrule = np.arange(clip.joints) % 2
     c2 = container.unpack(container.pack(c))
     np.testing.assert_array_equal(c2.vrule, c.vrule)
+    assert c2.version == (1, 1)                       # VRUL is a 1.1 section
     d2 = codec.decode_contents(c2)
     ref2 = smooth.smooth_interpolate(kf.astype(float), c.rotations, x, c.beta, c.gamma, c.side,
                                      scale=vs, rule=c.vrule)
@@ -387,6 +388,7 @@ def test_container_stores_scale():
     c.vrule = np.zeros(clip.joints, int)
     c3 = container.unpack(container.pack(c))
     assert c3.vscale is None and c3.vrule is None
+    assert c3.version == (1, 0)
     c.vscale = np.full(clip.joints, 0.3)
     with pytest.raises(GeoanimError):
         container.pack(c)

@@ -45,6 +45,7 @@ fast sampler for the search stages; modes without one are evaluated through
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -187,15 +188,32 @@ def _geodesic_segments(key_frames, key_q, beta, gamma, side, x):
     return out, ok
 
 
+SEARCH_THREADS = 2
+"""Threads of the search's generic sampler (its column chunks are independent and the C
+kernel releases the GIL; the chunks are the same for any thread count, so the values are)."""
+
+
 def _generic_segments(interp):
     def sampler(key_frames, key_q, beta, gamma, side, x):
         N = key_q.shape[1]
         out = np.empty((len(x), N, 4))
         step = max(1, _CHUNK // max(len(x), key_q.shape[0], 1))
-        for a in range(0, N, step):
+
+        def one(a):
             b = min(N, a + step)
             out[:, a:b] = sample_rotations(interp, key_frames, key_q[:, a:b], x,
                                            beta[a:b], gamma[a:b], side[a:b])
+
+        starts = list(range(0, N, step))
+        nt = min(SEARCH_THREADS, len(starts), os.cpu_count() or 1)
+        if nt > 1:
+            from concurrent.futures import ThreadPoolExecutor
+            with ThreadPoolExecutor(max_workers=nt) as ex:
+                for f in [ex.submit(one, a) for a in starts]:
+                    f.result()
+        else:
+            for a in starts:
+                one(a)
         return out, np.ones(N, dtype=bool)
     return sampler
 
@@ -349,7 +367,7 @@ class _Evaluator:
         """
         bones = np.asarray(bones, dtype=np.int64)
         nb, C = len(bones), cand.shape[2]
-        rot = np.mean(qm.angle(cand, self.q_src[:, bones][:, :, None, :]), axis=0) if self.M else \
+        rot = np.mean(qm.angle(self.q_src[:, bones][:, :, None, :], cand), axis=0) if self.M else \
             np.zeros((nb, C))
         pos = np.zeros((nb, C))
         if self.use_pos and self.M:
@@ -614,6 +632,14 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
         lb = np.log(cb[choice])
         lg = np.log(cg[choice])
         sd = cs[choice].astype(np.int8)
+        # every sampled curve, by (bone, side, log beta, log gamma): the refinement revisits
+        # points (its neighbours after a move, the coarse grid); a curve depends only on its
+        # bone's keys and its metric, so a revisited point is not sampled again
+        seen = {}
+        lcb, lcg = np.round(np.log(cb), 9), np.round(np.log(cg), 9)
+        for i in range(nm):
+            for c in range(C):
+                seen[(int(mv[i]), int(cs[c]), float(lcb[c]), float(lcg[c]))] = (q[:, i, c], bool(ok[i, c]))
         del q
         # ---- refinement: pattern search, all bones at once ----------------
         lo, hi = math.log(BOUNDS[0]), math.log(BOUNDS[1])
@@ -631,9 +657,20 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
             nb_ = np.clip(lb[act, None] + h[act, None] * dirs[None, :, 0], lo, hi)   # (na, nd)
             ng_ = np.clip(lg[act, None] + h[act, None] * dirs[None, :, 1], lo, hi)
             na = len(act)
-            kq = sal[:, mv[act]][:, :, None, :].repeat(nd, axis=2).reshape(Ks, na * nd, 4)
-            qn, okn = sampler(skf, kq, np.exp(nb_).reshape(-1), np.exp(ng_).reshape(-1),
-                              np.repeat(sd[act], nd), xs)
+            keys = [(int(mv[act[i]]), int(sd[act[i]]), float(np.round(nb_[i, k], 9)),
+                     float(np.round(ng_[i, k], 9))) for i in range(na) for k in range(nd)]
+            new = [t for t, key in enumerate(keys) if key not in seen]
+            qn = np.empty((M, na * nd, 4))
+            okn = np.empty(na * nd, dtype=bool)
+            if new:
+                nw = np.asarray(new, dtype=np.int64)
+                kq = sal[:, mv[act[nw // nd]]]
+                qs_, oks_ = sampler(skf, kq, np.exp(nb_.reshape(-1)[nw]), np.exp(ng_.reshape(-1)[nw]),
+                                    sd[act[nw // nd]], xs)
+                for t, col in enumerate(new):
+                    seen[keys[col]] = (qs_[:, t], bool(oks_[t]))
+            for t, key in enumerate(keys):
+                qn[:, t], okn[t] = seen[key]
             qn = qn.reshape(M, na, nd, 4)
             evaluations += na * nd
             cand = np.concatenate([cur[:, mv[act]][:, :, None, :], qn], axis=2)

@@ -43,20 +43,23 @@ def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` (rotation ``b`` first, then ``a``)."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (4,))
+    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
 
 
 def conj(q: np.ndarray) -> np.ndarray:
     """Conjugate ``(w, -x, -y, -z)``; the inverse of a unit quaternion."""
     q = np.asarray(q, dtype=np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+    out = np.empty(q.shape)
+    out[..., 0] = q[..., 0]
+    np.negative(q[..., 1:], out=out[..., 1:])
+    return out
 
 
 inverse = conj
@@ -71,10 +74,18 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate 3-vectors ``v`` by unit quaternions ``q``."""
     q = np.asarray(q, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    # v + w t + u × t with t = 2 u × v, component by component (the same operations as
+    # np.cross, so the same values to the last bit, without its temporaries)
+    w, ux, uy, uz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    tx = 2.0 * (uy * vz - uz * vy)
+    ty = 2.0 * (uz * vx - ux * vz)
+    tz = 2.0 * (ux * vy - uy * vx)
+    out = np.empty(np.broadcast_shapes(q.shape[:-1], v.shape[:-1]) + (3,))
+    out[..., 0] = vx + w * tx + (uy * tz - uz * ty)
+    out[..., 1] = vy + w * ty + (uz * tx - ux * tz)
+    out[..., 2] = vz + w * tz + (ux * ty - uy * tx)
+    return out
 
 
 def from_rotvec(v: np.ndarray) -> np.ndarray:
@@ -171,9 +182,20 @@ def angle(a: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:
     With one argument, the rotation angle of ``a``.  Accurate for small angles
     (uses ``atan2`` of the vector and scalar parts of ``a⁻¹ b``).
     """
-    d = a if b is None else mul(conj(a), b)
-    n = np.linalg.norm(d[..., 1:], axis=-1)
-    return 2.0 * np.arctan2(n, np.abs(d[..., 0]))
+    a = np.asarray(a, dtype=np.float64)
+    if b is None:
+        w, x, y, z = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    else:
+        # the components of mul(conj(a), b), without the stacked array
+        b = np.asarray(b, dtype=np.float64)
+        aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+        bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+        w = aw * bw + ax * bx + ay * by + az * bz
+        x = aw * bx - ax * bw - ay * bz + az * by
+        y = aw * by + ax * bz - ay * bw - az * bx
+        z = aw * bz - ax * by + ay * bx - az * bw
+    n = np.sqrt((x * x + y * y) + z * z)
+    return 2.0 * np.arctan2(n, np.abs(w))
 
 
 def make_continuous(q: np.ndarray, axis: int = 0) -> np.ndarray:

@@ -73,6 +73,8 @@ __all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "fit_clip_scale", "
 MODE_NAME = "smooth"
 FD_STEP = 1e-4
 DOMINANCE = 1.95
+FAIL_FAST_SEGMENTS = 8
+"""Segments per joint tested first when failed joints are discarded anyway (speed)."""
 """Largest accepted spectral norm of ``D(x)⁻¹`` (see :func:`smooth_controls`)."""
 
 
@@ -188,23 +190,69 @@ def exp_differential(x, beta, gamma, side, *, inverse=True, base=None):
         n = gen.size
         xg = x[gen]
         h = FD_STEP
-        steps = np.concatenate([np.eye(3) * h, -np.eye(3) * h])          # (6, 3)
         m = 7 if base is None else 6
-        pts = xg[None] + steps[:, None]                                 # (6, n, 3)
-        if base is None:
-            pts = np.concatenate([xg[None], pts])                       # (7, n, 3)
-        bb = np.broadcast_to(b[gen], (m, n))
-        gg = np.broadcast_to(g[gen], (m, n))
-        ss = np.broadcast_to(right[gen], (m, n))
+        pts = np.empty((m, n, 3))                                       # x ± h e_i (and x)
+        pts[:] = xg[None]
+        for i in range(3):
+            pts[m - 6 + i, :, i] += h
+            pts[m - 3 + i, :, i] -= h
+        bb = np.ascontiguousarray(np.broadcast_to(b[gen], (m, n)))
+        gg = np.ascontiguousarray(np.broadcast_to(g[gen], (m, n)))
+        ss = np.ascontiguousarray(np.broadcast_to(right[gen], (m, n))).astype(np.int8)
         E = gd.exp(qm.identity((m, n)), pts, bb, gg, ss)                # (m, n, 4)
         E0 = E[0] if base is None else np.asarray(base, dtype=np.float64)[gen]
-        rel = _relative(E0[None], E[m - 6:], ss[:6])                    # (6, n, 4)
-        lg = qm.to_rotvec(rel)                                          # (6, n, 3)
-        D = np.moveaxis((lg[:3] - lg[3:]) / (2.0 * h), 0, -1)           # (n, 3, 3): column i
+        D = _fd_columns(E0, E[m - 6:], right[gen], h)                   # (n, 3, 3): column i
         if inverse:
             out[gen] = _inv3(D)                                         # NaN marks a singular D
         else:
             out[gen] = D
+    return out
+
+
+def _fd_columns(E0, E, right, h):
+    """Central-difference columns ``(to_rotvec(rel(E0, E[i])) - to_rotvec(rel(E0, E[3+i]))) / 2h``.
+
+    E0 (n, 4), E (6, n, 4), right (n,) bool; ``rel`` is ``E0⁻¹E`` (left) or ``E E0⁻¹``
+    (right).  Component by component, with the operations of :func:`quaternion.mul` and
+    :func:`quaternion.to_rotvec` (the same values), on contiguous planes.  Returns (n, 3, 3).
+    """
+    n = E0.shape[0]
+    Et = np.ascontiguousarray(np.moveaxis(E, -1, 0))                    # (4, 6, n)
+    ew, ex, ey, ez = Et[0], Et[1], Et[2], Et[3]
+    b0 = np.ascontiguousarray(E0.T)
+    w0, x0, y0, z0 = b0[0], b0[1], b0[2], b0[3]
+    r = np.asarray(right, dtype=bool)
+    # rel = conj(E0) * E (left) / E * conj(E0) (right): the cross terms swap order
+    w = w0 * ew + x0 * ex + y0 * ey + z0 * ez
+    comps = []
+    for a, pa, pb, qa, qb in ((w0 * ex - x0 * ew, y0, ez, z0, ey),
+                              (w0 * ey - y0 * ew, z0, ex, x0, ez),
+                              (w0 * ez - z0 * ew, x0, ey, y0, ex)):
+        P = pa * pb
+        Q = qa * qb
+        left = (a - P) + Q
+        if np.any(r):
+            left = np.where(r, (a - Q) + P, left)
+        comps.append(left)
+    ux, uy, uz = comps
+    neg = w < 0
+    if np.any(neg):
+        sg = np.where(neg, -1.0, 1.0)
+        w, ux, uy, uz = w * sg, ux * sg, uy * sg, uz * sg
+    nn = np.sqrt((ux * ux + uy * uy) + uz * uz)
+    th = 2.0 * np.arctan2(nn, w)
+    small = nn < 1e-8
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        if np.any(small):
+            ws = np.where(small, w, 1.0)
+            f = np.where(small, 2.0 / ws * (1.0 - nn * nn / (3.0 * ws * ws)),
+                         th / np.where(small, 1.0, nn))
+        else:
+            f = th / nn
+    out = np.empty((n, 3, 3))
+    for a, u in enumerate((ux, uy, uz)):
+        lg = f * u                                                      # (6, n)
+        out[:, a, :] = ((lg[:3] - lg[3:]) / (2.0 * h)).T
     return out
 
 
@@ -283,20 +331,22 @@ def _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b):
     # unknown index (j, k, c) -> (j * K + k) * 3 + c: block tridiagonal, so the whole system
     # (all joints) is banded with 5 sub- and 5 super-diagonals; LAPACK's banded solver.
     N = 3 * K * J
-    A = np.zeros((J, K, 3, 3, 3))          # (j, k, row c, block -1/0/+1, col c')
-    A[:, :, np.arange(3), 1, np.arange(3)] = diag[None, :, None]
-    A[:, :-1, :, 2, :] = up[:-1][None, :, None, None] * np.moveaxis(Dinv_f, 0, 1)
-    A[:, 1:, :, 0, :] = lo[1:][None, :, None, None] * np.moveaxis(Dinv_b, 0, 1)
-    base = (np.arange(J)[:, None] * K + np.arange(K)[None, :]) * 3          # (J, K)
-    row = base[:, :, None, None, None] + np.arange(3)[None, None, :, None, None]
-    col = (base[:, :, None, None, None] + 3 * (np.arange(3) - 1)[None, None, None, :, None]
-           + np.arange(3)[None, None, None, None, :])
-    row, col = np.broadcast_arrays(row, col)
-    # entries outside the matrix (first key's block -1, last key's block +1) are dropped; those
-    # between joints are zero
-    inside = (col >= 0) & (col < N)
-    ab = np.zeros((11, N))
-    ab[5 + row[inside] - col[inside], col[inside]] = A[inside]
+    # band storage ab[5 + row - col, col]: the entry (row c, col c') of block d (-1, 0, +1)
+    # of key k sits at row (j K + k) 3 + c, col (j K + k + d) 3 + c', i.e. on band
+    # 5 + c - c' - 3 d; entries outside the matrix (first key's block -1, last key's block
+    # +1) are not stored, those between joints are zero
+    ab = np.zeros((11, J, K, 3))
+    for c in range(3):
+        ab[5, :, :, c] = diag[None, :]
+    Df = np.moveaxis(Dinv_f, 0, 1)                                      # (J, K-1, 3, 3)
+    Db = np.moveaxis(Dinv_b, 0, 1)
+    for c in range(3):
+        for c2 in range(3):
+            # block +1 of key k (k < K-1) at column key k+1
+            ab[5 + c - c2 - 3, :, 1:, c2] = up[:-1][None, :] * Df[:, :, c, c2]
+            # block -1 of key k (k >= 1) at column key k-1
+            ab[5 + c - c2 + 3, :, :-1, c2] = lo[1:][None, :] * Db[:, :, c, c2]
+    ab = ab.reshape(11, N)
     b = np.moveaxis(rhs, 1, 0).ravel()                                  # (J, K, 3)
     from scipy.linalg import solve_banded
     try:
@@ -324,7 +374,7 @@ def _spectral_norm(A):
 
 
 def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_velocities=None,
-                    rule=0):
+                    rule=0, _fail_fast=False):
     """Per-segment data of the smooth curve.
 
     Parameters
@@ -355,8 +405,35 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
     gg = np.broadcast_to(gamma, (K - 1, J))
     ss = np.broadcast_to(side, (K - 1, J))
     p, q = kq[:-1], kq[1:]
+    live = np.ones(J, dtype=bool)
+    if _fail_fast and K - 1 > FAIL_FAST_SEGMENTS:
+        # the joints that fail are discarded by the caller: test each joint on its
+        # FAIL_FAST_SEGMENTS largest key displacements first (log, then |D(X)⁻¹|, which grows
+        # with the displacement), and compute the survivors on all segments (element by
+        # element as in the full call, so the survivors get the same values)
+        T = FAIL_FAST_SEGMENTS
+        top = np.argpartition(-qm.angle(p, q), T - 1, axis=0)[:T]                        # (T, J)
+        jj = np.broadcast_to(np.arange(J), (T, J))
+        pt, qt = p[top, jj], q[top, jj]
+        bt, gt, st = bb[top, jj], gg[top, jj], ss[top, jj]
+        with np.errstate(all="ignore"):
+            Xt, okt = gd.log(pt, qt, bt, gt, st)
+        Xt = np.asarray(Xt, dtype=np.float64)
+        okt = np.asarray(okt, dtype=bool) & np.all(np.isfinite(Xt), axis=-1)
+        Xt = np.where(okt[..., None], Xt, 0.0)
+        Dt = exp_differential(Xt.reshape(T * J, 3), bt.ravel(), gt.ravel(), st.ravel(),
+                              base=_relative(pt, qt, st).reshape(T * J, 4))
+        nt = _spectral_norm(Dt).reshape(T, J)
+        live = np.all(okt & np.isfinite(nt) & (nt < DOMINANCE), axis=0)
     with np.errstate(all="ignore"):
-        X, ok = gd.log(p, q, bb, gg, ss)
+        if np.all(live):
+            X, ok = gd.log(p, q, bb, gg, ss)
+        else:
+            X = np.zeros((K - 1, J, 3))
+            ok = np.zeros((K - 1, J), dtype=bool)
+            if np.any(live):
+                X[:, live], ok[:, live] = gd.log(p[:, live], q[:, live], bb[:, live], gg[:, live],
+                                                 ss[:, live])
     X = np.asarray(X, dtype=np.float64)
     ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(X), axis=-1)
     X = np.where(ok[..., None], X, 0.0)
@@ -367,23 +444,34 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
     need_b = np.zeros(J, dtype=bool)
     if key_velocities is None:
         need_b = np.broadcast_to(np.asarray(rule), (J,)) == 0
-    nbj = int(need_b.sum())
-    Yb = Y[:, need_b]
-    nb_ = (K - 1) * nbj
-    D = exp_differential(np.concatenate([X.reshape(n, 3), Yb.reshape(nb_, 3)]),
-                         np.concatenate([bb.ravel(), bb[:, need_b].ravel()]),
-                         np.concatenate([gg.ravel(), gg[:, need_b].ravel()]),
-                         np.concatenate([ss.ravel(), ss[:, need_b].ravel()]),
-                         base=np.concatenate([rel.reshape(n, 4),
-                                              qm.conj(rel[:, need_b]).reshape(nb_, 4)]))
-    Dinv_f = D[:n].reshape(K - 1, J, 3, 3)
-    Dinv_b = np.broadcast_to(np.eye(3), (K - 1, J, 3, 3)).copy()
-    Dinv_b[:, need_b] = D[n:].reshape(K - 1, nbj, 3, 3)
     # The key-velocity system is block diagonally dominant (hence regular) when every
     # |D⁻¹|₂ < 2 (at beta = gamma = 1, |J_r⁻¹|₂ <= π/2).  Segments beyond that (near
     # conjugate points of a strongly anisotropic metric) count as failed: their joint is
     # interpolated with beta = gamma = 1.
+    if _fail_fast:
+        live &= np.all(ok, axis=0)
+    if np.all(live):
+        Dinv_f = exp_differential(X.reshape(n, 3), bb.ravel(), gg.ravel(), ss.ravel(),
+                                  base=rel.reshape(n, 4)).reshape(K - 1, J, 3, 3)
+    else:
+        Dinv_f = np.broadcast_to(np.eye(3), (K - 1, J, 3, 3)).copy()
+        nl = (K - 1) * int(live.sum())
+        if nl:
+            Dinv_f[:, live] = exp_differential(
+                X[:, live].reshape(nl, 3), bb[:, live].ravel(), gg[:, live].ravel(),
+                ss[:, live].ravel(), base=rel[:, live].reshape(nl, 4)).reshape(K - 1, -1, 3, 3)
     nf = _spectral_norm(Dinv_f)
+    if _fail_fast:
+        # joints that already failed (log or D(X)) are discarded by the caller: no D(Y)
+        need_b = need_b & np.all(ok & np.isfinite(nf) & (nf < DOMINANCE), axis=0)
+    nbj = int(need_b.sum())
+    Dinv_b = np.broadcast_to(np.eye(3), (K - 1, J, 3, 3)).copy()
+    if nbj:
+        nb_ = (K - 1) * nbj
+        Dinv_b[:, need_b] = exp_differential(
+            Y[:, need_b].reshape(nb_, 3), bb[:, need_b].ravel(), gg[:, need_b].ravel(),
+            ss[:, need_b].ravel(), base=qm.conj(rel[:, need_b]).reshape(nb_, 4)
+        ).reshape(K - 1, nbj, 3, 3)
     nb = _spectral_norm(Dinv_b)
     good_d = np.isfinite(nf) & np.isfinite(nb) & (nf < DOMINANCE) & (nb < DOMINANCE)
     ok &= good_d
@@ -392,7 +480,19 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
     Dinv_b = np.where(ok[..., None, None], Dinv_b, eye)
     if key_velocities is None:
         rl = np.broadcast_to(np.asarray(rule), (J,))
-        if not np.any(rl):
+        dead = ~np.all(ok, axis=0) if _fail_fast else np.zeros(J, dtype=bool)
+        if np.any(dead):
+            # failed joints (discarded by the caller): no solve; the system is block
+            # diagonal per joint, so the others get the same values
+            m = np.zeros((K, J, 3))
+            bes = (rl == 1) & ~dead
+            if np.any(bes):
+                m[:, bes] = bessel_rates(dt, X[:, bes], Y[:, bes])
+            sp_ = (rl == 0) & ~dead
+            if np.any(sp_):
+                m[:, sp_] = _solve_key_velocities(dt, X[:, sp_], Y[:, sp_], Dinv_f[:, sp_],
+                                                  Dinv_b[:, sp_])
+        elif not np.any(rl):
             m = _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b)
         else:
             m = np.empty((K, J, 3))
@@ -433,8 +533,9 @@ class _Prepared:
         K, J = kq.shape[:2]
         self.beta, self.gamma, self.side = beta, gamma, side
         rule = np.zeros(J, dtype=np.int64) if rule is None else rule
+        # _fail_fast: the joints that fail are recomputed below, their values are not used
         X, V0, V1, _, ok = smooth_controls(kt, kq, beta, gamma, side, key_velocities=key_velocities,
-                                           rule=rule)
+                                           rule=rule, _fail_fast=True)
         good = np.all(ok, axis=0)                         # (J,)
         if not np.all(good):
             bad = ~good
@@ -741,6 +842,23 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     return res
 
 
+def _matrix_rows(q):
+    """Rotation matrices of (M, C, 4) quaternions in the layout (M, 3 rows, C, 3 columns)
+    (the entries of :func:`geoanim.quaternion.to_matrix`, written in place)."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    m = np.empty((q.shape[0], 3, q.shape[1], 3))
+    m[:, 0, :, 0] = 1 - 2 * (y * y + z * z)
+    m[:, 0, :, 1] = 2 * (x * y - w * z)
+    m[:, 0, :, 2] = 2 * (x * z + w * y)
+    m[:, 1, :, 0] = 2 * (x * y + w * z)
+    m[:, 1, :, 1] = 1 - 2 * (x * x + z * z)
+    m[:, 1, :, 2] = 2 * (y * z - w * x)
+    m[:, 2, :, 0] = 2 * (x * z - w * y)
+    m[:, 2, :, 1] = 2 * (y * z + w * x)
+    m[:, 2, :, 2] = 1 - 2 * (x * x + y * y)
+    return m
+
+
 def _world(parents, q, t, s):
     """Decoded world linear maps (M, J, 3, 3) and positions (M, J, 3)."""
     M, J = q.shape[:2]
@@ -749,23 +867,48 @@ def _world(parents, q, t, s):
         loc = loc * s[..., None, :]
     lin = np.empty((M, J, 3, 3))
     pos = np.empty((M, J, 3))
-    for j in range(J):
-        p = parents[j]
-        if p < 0:
-            lin[:, j] = loc[:, j]
-            pos[:, j] = t[:, j]
+    parents = np.asarray(parents)
+    lev = _fk_levels(tuple(int(p) for p in parents))
+    for L, jj in enumerate(lev):
+        if L == 0:
+            lin[:, jj] = loc[:, jj]
+            pos[:, jj] = t[:, jj]
         else:
-            lin[:, j] = lin[:, p] @ loc[:, j]
-            pos[:, j] = pos[:, p] + np.einsum("mab,mb->ma", lin[:, p], t[:, j])
+            pp = parents[jj]
+            lp = lin[:, pp]                                                 # (M, n, 3, 3)
+            lin[:, jj] = np.matmul(lp, loc[:, jj])
+            tj = t[:, jj]
+            pos[:, jj] = pos[:, pp] + (lp[..., 0] * tj[..., 0, None] + lp[..., 1] * tj[..., 1, None]
+                                       + lp[..., 2] * tj[..., 2, None])
     return lin, pos
+
+
+_FK_LEVELS = {}
+
+
+def _fk_levels(parents):
+    """Joint indices by depth (roots first) of a parent tuple (cached)."""
+    out = _FK_LEVELS.get(parents)
+    if out is None:
+        depth = []
+        for j, p in enumerate(parents):
+            depth.append(0 if p < 0 else depth[p] + 1)
+        depth = np.asarray(depth, dtype=np.int64)
+        out = [np.nonzero(depth == L)[0] for L in range(int(depth.max()) + 1)] if len(parents) else []
+        _FK_LEVELS[parents] = out
+    return out
 
 
 POSITION_WEIGHT = 1.0
 """Weight ``w`` of the relative position error in the pose-context objective
 ``q_rot / R0 + w q_loc_rel / L0`` (:func:`fit_clip_scale`)."""
 
-POSE_CHUNK = 1 << 21
+POSE_CHUNK = 1 << 17
 """Elements (frames x points x candidates) per block of the pose-context score (memory)."""
+
+
+POSE_MATRIX_BYTES = 1 << 29
+"""Bytes of candidate rotation matrices the pose-context choice keeps between visits (speed)."""
 
 
 def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res, rules,
@@ -780,7 +923,13 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
     A = max(1, int(np.count_nonzero(anim)))
     use_rot = objective in ("rot", "hybrid")
     use_pos = objective in ("pos", "hybrid") and J > 1
-    rot = np.mean(qm.angle(cand, clip.rotations[inb][:, :, None, :]), axis=0)      # (J, NC)
+    src_q = clip.rotations[inb]
+    rot = np.zeros((J, NC))
+    mstep = max(1, POSE_CHUNK // max(1, J * NC))
+    for m0 in range(0, M, mstep):            # in blocks of frames (temporaries stay small)
+        m1 = min(M, m0 + mstep)
+        rot += qm.angle(src_q[m0:m1, :, None, :], cand[m0:m1]).sum(axis=0)
+    rot /= M                                                                        # (J, NC)
     rot = np.where(anim[:, None], rot, 0.0)
     desc = [[] for _ in range(J)]
     for d in range(J):
@@ -812,42 +961,107 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
             q += wp * float(np.linalg.norm(pos - p_src, axis=-1).mean(axis=0).sum())
         return q
 
+    anc = [[] for _ in range(J)]
+    for d in range(J):
+        p = parents[d]
+        while p >= 0:
+            anc[d].append(p)
+            p = parents[p]
+    # a bone's score depends only on the choices of its ancestors, itself and its subtree:
+    # scores are kept per bone under that key, shared by the passes and the starts (the
+    # world transforms are the same function of the choices, so the same values)
+    memo = [dict() for _ in range(J)]
+    rmat, budget = {}, [POSE_MATRIX_BYTES]        # candidate rotation matrices per bone
+
+    def pos_error(j, dd, lin, pos, cur):
+        """Position part (NC,): sum over frames and the subtree of the world position error."""
+        p = parents[j]
+        G = lin[:, p] if p >= 0 else eye
+        # subtree joints in j's rotated frame: p_d = P_j + G R_j v_d
+        rel = pos[:, dd] - pos[:, j][:, None]
+        if p < 0:
+            v = rel                              # G = I
+        else:
+            try:
+                v = np.linalg.solve(G[:, None], rel[..., None])[..., 0]
+            except np.linalg.LinAlgError:        # a zero scale above j
+                v = np.einsum("mab,mnb->mna", np.linalg.pinv(G), rel)
+        v = qm.rotate(qm.conj(cur[:, j])[:, None], v)                        # (M, n, 3)
+        vt = np.ascontiguousarray(np.swapaxes(v, 1, 2))                      # (M, 3, n)
+        # offsets P_j - p_src_d, as (M, 3, 1, n)
+        off = np.swapaxes(pos[:, j][:, None] - p_src[:, dd], 1, 2)[:, :, None]
+        n = len(dd)
+        e = np.zeros(NC)
+        Rj = rmat.get(j)
+        if Rj is None:
+            # rows (a, c): R_c[a, :] of every candidate c, so that one product per frame
+            # gives (R_c v)_a for all c
+            Rj = _matrix_rows(cand[:, j]).reshape(M, 3 * NC, 3)
+            if budget[0] >= Rj.nbytes:
+                rmat[j] = Rj
+                budget[0] -= Rj.nbytes
+        ident = p < 0
+        step = max(1, POSE_CHUNK // max(1, n * NC))
+        for m0 in range(0, M, step):
+            m1 = min(M, m0 + step)
+            mm = m1 - m0
+            u = np.matmul(Rj[m0:m1], vt[m0:m1]).reshape(mm, 3, NC * n)      # R_c v
+            w = u if ident else np.matmul(G[m0:m1], u)                       # G R_c v
+            w = w.reshape(mm, 3, NC, n)
+            np.add(w, off[m0:m1], out=w)
+            np.multiply(w, w, out=w)
+            r2 = w[:, 0] + w[:, 1]
+            r2 += w[:, 2]
+            np.sqrt(r2, out=r2)
+            e += r2.sum(axis=(0, 2))
+        return e
+
+    def update_world(lin, pos, cur, j):
+        """Decoded world transforms of ``j`` and its subtree after ``j``'s choice changed
+        (as :func:`_world`, joint by joint)."""
+        for d in [j] + desc[j]:
+            p = parents[d]
+            loc = qm.to_matrix(cur[:, d])
+            if sh is not None:
+                loc = loc * sh[:, d][:, None, :]
+            if p < 0:
+                lin[:, d] = loc
+                pos[:, d] = th[:, d]
+            else:
+                lp = lin[:, p]
+                lin[:, d] = np.matmul(lp, loc)
+                td = th[:, d]
+                pos[:, d] = pos[:, p] + (lp[..., 0] * td[..., 0, None] + lp[..., 1] * td[..., 1, None]
+                                         + lp[..., 2] * td[..., 2, None])
+
     def run(start):
         pick = start.copy()
         cur = cand[:, np.arange(J), pick].copy()
         score = np.zeros(J)
         score_ref = np.zeros(J)
+        # decoded world transforms of the current choice, updated per changed subtree
+        world = _world(parents, cur, th, sh) if use_pos else None
         for _ in range(max(1, int(passes))):
             before = pick.copy()
             for L in range(int(lev.max()) + 1):
-                if use_pos:
-                    lin, pos = _world(parents, cur, th, sh)
                 for j in np.nonzero(lev == L)[0]:
                     s = wr * rot[j]
                     dd = desc[j]
                     if use_pos and dd:
-                        p = parents[j]
-                        G = lin[:, p] if p >= 0 else eye
-                        # subtree joints in j's rotated frame: p_d = P_j + G R_j v_d
-                        rel = pos[:, dd] - pos[:, j][:, None]
-                        try:
-                            v = np.linalg.solve(G[:, None], rel[..., None])[..., 0]
-                        except np.linalg.LinAlgError:        # a zero scale above j
-                            v = np.einsum("mab,mnb->mna", np.linalg.pinv(G), rel)
-                        v = qm.rotate(qm.conj(cur[:, j])[:, None], v)                    # (M, n, 3)
-                        e = np.zeros(NC)
-                        step = max(1, POSE_CHUNK // max(1, len(dd) * NC))
-                        for m0 in range(0, M, step):
-                            m1 = min(M, m0 + step)
-                            w = qm.rotate(cand[m0:m1, j][:, None], v[m0:m1][:, :, None])   # (m, n, NC, 3)
-                            w = np.einsum("mab,mncb->mnca", G[m0:m1], w) + pos[m0:m1, j][:, None, None]
-                            e += np.linalg.norm(w - p_src[m0:m1, dd][:, :, None], axis=-1).sum(axis=(0, 1))
+                        key = (tuple(pick[anc[j]]), int(pick[j]), tuple(pick[dd]))
+                        e = memo[j].get(key)
+                        if e is None:
+                            e = pos_error(j, dd, world[0], world[1], cur)
+                            memo[j][key] = e
                         s = s + wp * e / M
                     b = int(np.argmin(s))
                     k = b if (movable[j] and s[b] < s[0] * (1.0 - ft.MARGIN)) else 0
+                    changed = k != pick[j]
                     pick[j] = k
                     score[j], score_ref[j] = s[k], s[0]
                     cur[:, j] = cand[:, j, k]
+                    if changed and use_pos:
+                        update_world(world[0], world[1], cur, j)
             if np.array_equal(pick, before):
                 break
         return pick, score, score_ref
