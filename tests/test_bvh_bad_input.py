@@ -107,6 +107,11 @@ CASES = [
     ("many-end-sites", b"HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\n" + b"End Site { OFFSET 0 0 0 }\n" * 10_001,
      "more than 10000 End Sites"),
     ("binary-garbage", b"HIERARCHY\n\x00\xff\xfe{}}}", "expected ROOT"),
+    # finite but so large that forward kinematics would overflow
+    ("huge-offset", _sub(b"OFFSET 0 1 0\n    CHANNELS", b"OFFSET 0 1e308 0\n    CHANNELS"),
+     "joint offsets: value 1e\\+308 is out of range"),
+    ("huge-end-site", _sub(b"      OFFSET 0 1 0", b"      OFFSET 0 -3e200 0"), "End Site offset: value -3e\\+200"),
+    ("huge-translation", _sub(b"1 2 3 4", b"1 2e300 3 4"), "translations: value 2e\\+300 is out of range"),
 ]
 
 

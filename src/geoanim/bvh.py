@@ -461,13 +461,16 @@ def read_bvh(data: bytes, path: str = "") -> Clip:
         for f0 in range(0, F, step):
             rotations[f0:f0 + step, idx, :] = _from_euler(order, euler[f0:f0 + step, idx, :])
 
-    skeleton = Skeleton(names=names, parents=np.array(parents, dtype=np.int64), offsets=offsets,
-                        bvh_channels=list(chans), end_sites=end_sites)
     name = os.path.splitext(os.path.basename(path))[0] if path and path != "-" else ""
-    return Clip(skeleton=skeleton, fps=fps, rotations=rotations, translations=translations,
-                animated_rotation=anim_r, animated_translation=anim_t, name=name,
-                source_format="bvh",
-                extra={"bvh_euler_deg": euler, "bvh_rotation_orders": orders})
+    try:
+        skeleton = Skeleton(names=names, parents=np.array(parents, dtype=np.int64), offsets=offsets,
+                            bvh_channels=list(chans), end_sites=end_sites)
+        return Clip(skeleton=skeleton, fps=fps, rotations=rotations, translations=translations,
+                    animated_rotation=anim_r, animated_translation=anim_t, name=name,
+                    source_format="bvh",
+                    extra={"bvh_euler_deg": euler, "bvh_rotation_orders": orders})
+    except GeoanimError as e:      # e.g. values out of range (clip.MAX_COORDINATE)
+        raise FormatError(e.message, where) from None
 
 
 # ---------------------------------------------------------------------------

@@ -21,6 +21,21 @@ from . import quaternion as qm
 __all__ = ["Skeleton", "Clip"]
 
 
+MAX_COORDINATE = 1e12
+"""Largest accepted magnitude of an offset, translation or scale component: far
+beyond any real scene in any unit, and small enough that forward kinematics and
+squared distances over a whole skeleton stay finite in float64."""
+
+
+def _check_range(what: str, a: np.ndarray) -> None:
+    """Refuse finite values beyond MAX_COORDINATE and infinities (NaN is left to the
+    readers and writers, which report it in their own terms)."""
+    big = np.abs(a) > MAX_COORDINATE
+    if big.any():
+        bad = a[big].flat[0]
+        raise GeoanimError(f"{what}: value {bad:.6g} is out of range (|v| <= {MAX_COORDINATE:g})")
+
+
 @dataclass
 class Skeleton:
     """Joint hierarchy and rest pose.
@@ -64,6 +79,11 @@ class Skeleton:
                 raise GeoanimError(f"joint {self.names[j]!r}: parent index {p} is not before it")
         if len(set(self.names)) != J:
             raise GeoanimError("duplicate joint names")
+        _check_range("joint offsets", self.offsets)
+        _check_range("rest scales", self.rest_scales)
+        for j, e in enumerate(self.end_sites):
+            if e is not None:
+                _check_range(f"joint {self.names[j]!r}: End Site offset", np.asarray(e, dtype=np.float64))
 
     @property
     def joints(self) -> int:
@@ -154,6 +174,9 @@ class Clip:
                 raise GeoanimError(f"scales have shape {self.scales.shape}, expected ({F}, {J}, 3)")
         if not (np.isfinite(self.fps) and self.fps > 0):
             raise GeoanimError(f"frame rate {self.fps!r} is not a positive number")
+        _check_range("translations", self.translations)
+        if self.scales is not None:
+            _check_range("scales", self.scales)
         for attr in ("animated_rotation", "animated_translation", "animated_scale"):
             v = getattr(self, attr)
             if v is None:
