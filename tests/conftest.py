@@ -65,3 +65,12 @@ def loguniform(rng, lo, hi, n):
     """(n,) draws log-uniform in [lo, hi)."""
     import numpy as np
     return np.exp(rng.uniform(np.log(lo), np.log(hi), n))
+
+
+def rand_pairs(rng, n, max_angle, lo, hi):
+    """``(p, q, beta, gamma, side)``: n random keyframe pairs, relative angle uniform in
+    [0, max_angle), metrics log-uniform in [lo, hi), sides 0/1."""
+    from geoanim import quaternion as Q
+    p = rand_quat(rng, n)
+    q = Q.mul(p, Q.from_rotvec(rand_rotvec(rng, n, max_angle)))
+    return p, q, loguniform(rng, lo, hi, n), loguniform(rng, lo, hi, n), rng.integers(0, 2, n)

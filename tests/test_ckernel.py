@@ -12,7 +12,7 @@ import pytest
 from geoanim import geodesic as G
 from geoanim import quaternion as Q
 from geoanim.errors import GeoanimError
-from conftest import loguniform, rand_quat, rand_rotvec
+from conftest import loguniform, rand_pairs as _pairs, rand_quat, rand_rotvec
 
 CK = G._CK
 REQUIRE = os.environ.get("GEOANIM_REQUIRE_CKERNEL") == "1"
@@ -121,12 +121,6 @@ def test_sample_and_prepared_match_numpy_path(ck, numpy_path):
     assert a32.tobytes() == a.tobytes()
     assert geo.sample(0.25).tobytes() == geo.sample(np.full(4000, 0.25)).tobytes()
     assert Q.angle(geo.sample(0.0), p).max() < 1e-14
-
-
-def _pairs(rng, n, max_angle, lo, hi):
-    p = rand_quat(rng, n)
-    q = Q.mul(p, Q.from_rotvec(rand_rotvec(rng, n, max_angle)))
-    return p, q, loguniform(rng, lo, hi, n), loguniform(rng, lo, hi, n), rng.integers(0, 2, n)
 
 
 def _check_log_agrees(p, q, b, g, s, numpy_path, **kw):

@@ -7,7 +7,7 @@ from scipy.integrate import solve_ivp
 from geoanim import geodesic as G
 from geoanim import quaternion as Q
 from geoanim.errors import GeoanimError
-from conftest import loguniform, rand_quat, rand_rotvec
+from conftest import loguniform, rand_pairs as _pairs, rand_quat, rand_rotvec
 
 
 # ---------------------------------------------------------------------------
@@ -226,12 +226,6 @@ def test_log_roundtrip_small_batch_mixed():
     v, ok = G.log(p, q, b, g, s)
     assert ok.all()
     assert Q.angle(G.exp(p, v, b, g, s), q).max() < 1e-9
-
-
-def _pairs(rng, n, max_angle, lo, hi):
-    p = rand_quat(rng, n)
-    q = Q.mul(p, Q.from_rotvec(rand_rotvec(rng, n, max_angle)))
-    return p, q, loguniform(rng, lo, hi, n), loguniform(rng, lo, hi, n), rng.integers(0, 2, n)
 
 
 def test_log_roundtrip_100k_up_to_90deg():

@@ -635,7 +635,8 @@ def _pack(c: Contents) -> bytes:
         parts.append(_section(b"XTRA", _xtra(c), required=False))
     if c.vscale is not None and np.any(np.asarray(c.vscale, dtype=np.float64) != 1.0):
         parts.append(_section(b"VSCL", _vscl(c)))          # issue 10 (smooth mode)
-    if c.vrule is not None and np.any(np.asarray(c.vrule) != 0):
+    has_vrul = c.vrule is not None and bool(np.any(np.asarray(c.vrule) != 0))
+    if has_vrul:
         parts.append(_section(b"VRUL", _vrul(c)))          # issue 10 (smooth mode)
     payload = b"".join(parts)
     candidates = {}
@@ -651,7 +652,6 @@ def _pack(c: Contents) -> bytes:
     method = min(candidates, key=lambda m: (len(candidates[m]), m))
     stored = candidates[method]
     c.stored_compression = COMPRESSION[method]
-    has_vrul = c.vrule is not None and bool(np.any(np.asarray(c.vrule) != 0))
     ver = VERSION if sel is None and not has_vrul else VERSION_KEY_MASK
     header = (MAGIC + struct.pack("<HHB3xQQ", ver[0], ver[1], method,
                                   len(stored), len(payload)))

@@ -761,8 +761,8 @@ def _mat3(A, B):
 
 def _fd_dir(u, I):
     """Unit direction e3 ∝ u × I⁻¹((I u) × u) of the forward-difference column,
-    its step h and the mask where it is used (the expressions of
-    :func:`_step_matrix`, so that an end point evaluated ahead has the same bits)."""
+    its step h and the mask where it is used (:func:`_step_matrix` and the line
+    search's end points evaluated ahead both take them from here: the same bits)."""
     I1, I2, I3 = I
     ux, uy, uz = u
     mx, my, mz = I1 * ux, I2 * uy, I3 * uz
@@ -801,19 +801,14 @@ def _step_matrix(u, I, q, JE_old=None, have_old=None, sy=None, pre=None):
     d2 = ((my * uz - mz * uy) / I1, (mz * ux - mx * uz) / I2, (mx * uy - my * ux) / I3)
     uq = _rot_inv(q, u)
     x2 = (W1[0] - uq[0], W1[1] - uq[1], W1[2] - uq[2])
-    d3 = (uy * d2[2] - uz * d2[1], uz * d2[0] - ux * d2[2], ux * d2[1] - uy * d2[0])
-    nu_ = _norm3(u)
-    n2 = _norm3(d2)
-    n3 = _norm3(d3)
-    good = (n3 > 1e-3 * nu_ * n2) & (nu_ > 1e-6)
+    e3all, hs, good = _fd_dir(u, I)
     n = ux.shape[0]
     K = [np.zeros(n) for _ in range(9)]
     JE = [np.zeros(n) for _ in range(9)]
     qc = _qconj(q)
-    hs = 1e-7 * np.maximum(1.0, nu_)
     j = np.nonzero(good)[0]
     if j.size:
-        e3 = tuple(d3[k][j] / n3[j] for k in range(3))      # unit direction
+        e3 = tuple(c[j] for c in e3all)                     # unit direction
         x3 = [np.empty(j.size) for _ in range(3)]
         if have_old is None:
             fd = np.ones(j.size, dtype=bool)
@@ -906,20 +901,17 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
     I = (I1, I2, I3)
     n = u[0].shape[0]
     u = [c.copy() for c in u]
+    JEall = [np.zeros(n) for _ in range(9)]
+    have = np.zeros(n, dtype=bool)        # J_E of an earlier iterate stored
+    SY = [np.zeros(n) for _ in range(6)]  # last step s and end-point change y
     if state is None:
         res, q = _eval(u, I, r)
-        JEall = [np.zeros(n) for _ in range(9)]
-        have = np.zeros(n, dtype=bool)        # J_E of an earlier iterate stored
-        SY = [np.zeros(n) for _ in range(6)]  # last step s and end-point change y
     else:
         # same u and metric as the end of a previous solve (continuation in the
         # target): its end point carries over (the same bits as re-evaluating
         # it), only r changed.  (Carrying the Jacobian over too was tried: it
         # changes the continuation path and lost pairs at 170°.)
         q = tuple(c.copy() for c in state[0])
-        JEall = [np.zeros(n) for _ in range(9)]
-        have = np.zeros(n, dtype=bool)
-        SY = [np.zeros(n) for _ in range(6)]
         res = _qlog(*_qmul(_qconj(q), r))
     res = list(res)
     q = list(q)
@@ -952,7 +944,17 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
         newq = [c.copy() for c in _sub(q, a)]
         newrn = rn0.copy()
         moved = np.zeros(a.size, dtype=bool)
-        first = np.ones(a.size, dtype=bool)
+
+        def accept(gp, rows, cand, fc, qc, rc):
+            """Elements ``gp`` take the candidates ``rows`` (a mask or indices)."""
+            for k in range(3):
+                newu[k][gp] = cand[k][rows]
+                newf[k][gp] = fc[k][rows]
+            for k in range(4):
+                newq[k][gp] = qc[k][rows]
+            newrn[gp] = rc[rows]
+            moved[gp] = True
+
         spec = None
         for _ls in range(6):
             cand = [ua[k][pend] + lam[pend] * d[k][pend] for k in range(3)]
@@ -986,17 +988,10 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
                 for k in range(4):
                     PQ[k][ja] = qs[k][acc_]
                 pre_ok[ja] = True
-            for k in range(3):
-                newu[k][gp] = cand[k][good]
-                newf[k][gp] = fc[k][good]
-            for k in range(4):
-                newq[k][gp] = qc[k][good]
-            newrn[gp] = rc[good]
-            moved[gp] = True
+            accept(gp, good, cand, fc, qc, rc)
             pend = pend[~good]
             if pend.size == 0:
                 break
-            first[pend] = False
             lam[pend] *= 0.25
             nrest = 5 - _ls
             if 0 < nrest and pend.size * nrest <= _LS_FUSE:
@@ -1014,14 +1009,7 @@ def _newton(r, I1, I2, I3, u, tol, max_iter, state=None, want_state=False):
                 anyg = goodm.any(axis=0)
                 sel = np.argmax(goodm, axis=0) * m_ + np.arange(m_)
                 sel = sel[anyg]
-                gp = pend[anyg]
-                for k in range(3):
-                    newu[k][gp] = cand[k][sel]
-                    newf[k][gp] = fc[k][sel]
-                for k in range(4):
-                    newq[k][gp] = qc[k][sel]
-                newrn[gp] = rc[sel]
-                moved[gp] = True
+                accept(pend[anyg], sel, cand, fc, qc, rc)
                 break
         yv = _qlog(*_qmul(_qconj(_sub(q, a)), newq))
         for k in range(3):

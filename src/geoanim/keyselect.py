@@ -467,10 +467,6 @@ METRIC_SWEEPS = 2
 PROBE_EXTEND = (0.0, 0.1, 0.2, 0.35)
 """Probe segments: each current segment ``[k_i, k_{i+1}]`` lengthened by these fractions (>= 1
 frame; 0 = the segment itself, which must stay within the target)."""
-REFINE_STEPS = ()
-"""Steps in ``(ln beta, ln gamma)`` of optional local refinements after the grid, e.g.
-``(ln 20 / 8, ln 20 / 16)`` (half and a quarter of the grid spacing).  Off: on six corpus
-windows they saved 1 key of 676 and cost time and incompressible metric bytes."""
 PROBE_SEGMENTS = 48
 """At most this many probe segments (evenly spread, deterministic) per metric choice."""
 _PROBE_ELEMENTS = 1 << 21    # probe frames x keyed bones x candidates in one candidate table (memory)
@@ -787,24 +783,6 @@ def _choice_metrics(prob, choice, cands):
     return b, g, s
 
 
-def _local_candidates(prob, m, h):
-    """(T, 10) per keyed bone: its current metric (candidate 0), the 8 neighbours at step
-    ``h`` in ``(ln beta, ln gamma)`` on the same side (clamped to :data:`geoanim.fit.BOUNDS`)
-    and the same ``(beta, gamma)`` on the other side."""
-    from .fit import BOUNDS
-    b0, g0, s0 = (x[prob.keyed] for x in m)
-    lo, hi = math.log(BOUNDS[0]), math.log(BOUNDS[1])
-    steps = [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1)]
-    cb = np.stack([np.exp(np.clip(np.log(b0) + h * i, lo, hi)) for i, _ in steps] + [b0], axis=1)
-    cg = np.stack([np.exp(np.clip(np.log(g0) + h * k, lo, hi)) for _, k in steps] + [g0], axis=1)
-    cs = np.stack([s0] * len(steps) + [1 - s0], axis=1).astype(np.int8)
-    cb[:, 0], cg[:, 0] = b0, g0                   # bitwise the current metric
-    cb[:, -1], cg[:, -1] = b0, g0
-    slerp = (cb == 1.0) & (cg == 1.0)
-    cs = np.where(slerp, 0, cs).astype(np.int8)   # SLERP has no side
-    return cb, cg, cs
-
-
 def _with_current(prob, m, grid):
     """(T, 1 + C) per keyed bone: its current metric ``m`` (candidate 0), then the grid."""
     T = len(prob.keyed)
@@ -816,9 +794,8 @@ def select_metric_aware(prob, target, keys=None):
     """Keys and per-bone metrics chosen together (the bound is on the maximum error).
 
     From ``keys`` (default: the SLERP selection) and SLERP, up to :data:`METRIC_ROUNDS`
-    rounds of: :func:`choose_metrics` on the current keys over :func:`candidate_metrics`,
-    then over the local neighbourhoods of :func:`_local_candidates` at the steps
-    :data:`REFINE_STEPS`; :func:`select_keys` with the chosen metrics.  A round is kept
+    rounds of: :func:`choose_metrics` on the current keys over :func:`candidate_metrics`
+    (the current metric first); :func:`select_keys` with the chosen metrics.  A round is kept
     when it needs fewer keys (the next round starts from its keys and metrics); the loop
     stops at the first round that does not.
 
@@ -837,9 +814,6 @@ def select_metric_aware(prob, target, keys=None):
         zero = np.zeros(T, dtype=np.int64)
         cands = _with_current(prob, best_m, grid)
         m = _choice_metrics(prob, choose_metrics(prob, best_k, target, cands, zero), cands)
-        for h in REFINE_STEPS:
-            cands = _local_candidates(prob, m, h)
-            m = _choice_metrics(prob, choose_metrics(prob, best_k, target, cands, zero), cands)
         if all(np.array_equal(x, y) for x, y in zip(m, best_m)):
             break
         k, _ = select_keys(prob, target, *m)
@@ -1155,117 +1129,8 @@ def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
 
 
 # ---------------------------------------------------------------------------
-# per-bone key times (docs/max-error.md, "per clip or per bone"): estimates and the removal
+# per-bone key times (docs/max-error.md, "per clip or per bone"): the removal
 # ---------------------------------------------------------------------------
-
-def _bone_errors(prob, j, a, b, beta, gamma, side, mode, eps):
-    """Worst error per segment when only bone ``j`` is interpolated between keys a, b.
-
-    mode ``alone``: the clip's metric with every other bone at the source pose;
-    mode ``budget``: bone j's local angle (radians) divided by its budget ``eps[j]``
-    (radians per unit of the bound), compared with the bound like the clip's metric."""
-    clip = prob.clip
-    S = len(a)
-    n = np.maximum(b - a - 1, 0)
-    tot = int(n.sum())
-    if tot == 0:
-        return np.zeros(S), -np.ones(S, dtype=np.int64)
-    seg = np.repeat(np.arange(S), n)
-    start = np.cumsum(n) - n
-    f = a[seg] + (np.arange(tot) - start[seg]) + 1
-    u = (f - a[seg]) / (b - a)[seg]
-    ki = int(np.nonzero(prob.keyed == j)[0][0])
-    p, q = prob.qk[a, ki], prob.qk[b, ki]
-    q = np.where((np.sum(p * q, axis=-1) < 0)[..., None], -q, q)
-    if beta[j] == 1.0 and gamma[j] == 1.0:
-        r = qm.slerp(p[seg], q[seg], u)
-    else:
-        with np.errstate(all="ignore"):
-            v, ok = gd.log(p, q, np.full(S, beta[j]), np.full(S, gamma[j]), np.full(S, side[j]),
-                           tol=SEL_TOL)
-            v = np.where(ok[:, None], v, 0.0)
-            r = gd.sample(p[seg], v[seg], np.full(tot, beta[j]), np.full(tot, gamma[j]),
-                          np.full(tot, side[j]), u)
-        bad = ~ok[seg]
-        if bad.any():
-            r[bad] = qm.slerp(p[seg][bad], q[seg][bad], u[bad])
-    if mode == "budget":
-        e = qm.angle(clip.rotations[f, j], r) / eps[j]
-    else:
-        rot = clip.rotations[f].copy()
-        rot[:, j] = r
-        sca = None if clip.scales is None else clip.scales[f]
-        e = _errors_from(prob.src, prob.metric, f, rot, clip.translations[f], sca)
-    emax = np.full(S, -np.inf)
-    np.maximum.at(emax, seg, e)
-    hit = e >= emax[seg]
-    first = np.full(S, tot, dtype=np.int64)
-    np.minimum.at(first, seg[hit], np.nonzero(hit)[0])
-    return np.where(n > 0, emax, 0.0), np.where(n > 0, f[np.minimum(first, tot - 1)], -1)
-
-
-def chain_budget(prob) -> np.ndarray:
-    """(J,) conservative per-bone angle budgets (radians per unit of the bound) for ``vv``/``pos``:
-    a rotation error ``δ_a`` of ancestor ``a`` moves a point ``x`` by at most ``δ_a |x - p_a|``,
-    so with ``δ_a <= eps E`` for every bone the error of every point is at most
-    ``eps E Σ_a |x - p_a| <= E`` when ``eps = 1 / max_x Σ_{a ∈ chain(x)} |x - p_a|``
-    (max over frames and the metric's points).  ``rot``: ``eps = 1`` degree-to-radian."""
-    J = prob.J
-    if prob.metric == "rot":
-        return np.full(J, np.pi / 180.0)
-    par = prob.clip.skeleton.parents
-    pts = prob.src.vv if prob.metric == "vv" else prob.src.pos[:, :, None, :]   # (F, J, k, 3)
-    worst = 0.0
-    for j in range(J):
-        a, s = j, np.zeros(pts.shape[0])
-        while a >= 0:
-            s = s + np.linalg.norm(pts[:, j] - prob.src.pos[:, a][:, None, :], axis=-1).max(axis=1)
-            a = par[a]
-        worst = max(worst, float(s.max()))
-    return np.full(J, 1.0 / max(worst, 1e-12))
-
-
-def per_bone_keys(prob, target, beta=None, gamma=None, side=None, mode="alone"):
-    """(J,) key counts of a per-bone greedy selection (insertion then removal), bone by bone.
-
-    mode ``alone``: each bone must keep the clip's metric within ``target`` with every other
-    bone exact -- an optimistic estimate (errors of bones on a chain add up);
-    mode ``budget``: each bone's local angle within its :func:`chain_budget` share --
-    a conservative selection that guarantees the bound for rotations.
-    Constant tracks count 1.  Measurement only: the container stores common key times.
-    """
-    b, g, s = _metric_arrays(prob.J, beta, gamma, side)
-    eps = chain_budget(prob) if mode == "budget" else None
-    lim = target
-    out = np.ones(prob.J, dtype=np.int64)
-    F = prob.F
-    for j in prob.keyed:
-        keys = np.array([0, F - 1], dtype=np.int64)
-        a, bb = keys[:-1], keys[1:]
-        while len(a):
-            err, worst = _bone_errors(prob, j, a, bb, b, g, s, mode, eps)
-            bad = err > lim
-            if not bad.any():
-                break
-            w = worst[bad]
-            keys = np.union1d(keys, w)
-            a, bb = np.concatenate([a[bad], w]), np.concatenate([w, bb[bad]])
-        for _ in range(REMOVAL_SWEEPS):
-            moved = False
-            for parity in (1, 2):
-                i = np.arange(parity, len(keys) - 1, 2)
-                if len(i) == 0:
-                    continue
-                err, _ = _bone_errors(prob, j, keys[i - 1], keys[i + 1], b, g, s, mode, eps)
-                drop = i[err <= lim]
-                if len(drop):
-                    keys = np.delete(keys, drop)
-                    moved = True
-            if not moved:
-                break
-        out[j] = len(keys)
-    return out
-
 
 def _bone_track(prob, t, keys, b, g, s, frames):
     """(len(frames), 4) rotation of keyed bone ``t`` interpolated between its own ``keys``
@@ -1303,8 +1168,7 @@ def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None):
     interpolated between its own current keys stays within ``target`` (batched removal of
     alternating keys of one bone, whose merged segments are then independent; at most
     :data:`REMOVAL_SWEEPS` sweeps per bone).  Translations keep the common keys.  The result
-    satisfies the bound as the per-clip selection does (same target), unlike the ``alone``
-    estimate of :func:`per_bone_keys`.  Constant tracks count 1.  Used by
+    satisfies the bound as the per-clip selection does (same target).  Constant tracks count 1.  Used by
     :func:`encode_bounded` for per-bone key times (:func:`key_mask_from`, section KMSK)."""
     b, g, s = _metric_arrays(prob.J, beta, gamma, side)
     F = prob.F

@@ -867,9 +867,11 @@ def _world(parents, q, t, s):
         loc = loc * s[..., None, :]
     lin = np.empty((M, J, 3, 3))
     pos = np.empty((M, J, 3))
+    from .fit import _levels
     parents = np.asarray(parents)
-    lev = _fk_levels(tuple(int(p) for p in parents))
-    for L, jj in enumerate(lev):
+    depth = _levels(parents)
+    for L in range(int(depth.max()) + 1 if len(parents) else 0):
+        jj = np.nonzero(depth == L)[0]
         if L == 0:
             lin[:, jj] = loc[:, jj]
             pos[:, jj] = t[:, jj]
@@ -881,22 +883,6 @@ def _world(parents, q, t, s):
             pos[:, jj] = pos[:, pp] + (lp[..., 0] * tj[..., 0, None] + lp[..., 1] * tj[..., 1, None]
                                        + lp[..., 2] * tj[..., 2, None])
     return lin, pos
-
-
-_FK_LEVELS = {}
-
-
-def _fk_levels(parents):
-    """Joint indices by depth (roots first) of a parent tuple (cached)."""
-    out = _FK_LEVELS.get(parents)
-    if out is None:
-        depth = []
-        for j, p in enumerate(parents):
-            depth.append(0 if p < 0 else depth[p] + 1)
-        depth = np.asarray(depth, dtype=np.int64)
-        out = [np.nonzero(depth == L)[0] for L in range(int(depth.max()) + 1)] if len(parents) else []
-        _FK_LEVELS[parents] = out
-    return out
 
 
 POSITION_WEIGHT = 1.0
@@ -931,11 +917,13 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
         rot += qm.angle(src_q[m0:m1, :, None, :], cand[m0:m1]).sum(axis=0)
     rot /= M                                                                        # (J, NC)
     rot = np.where(anim[:, None], rot, 0.0)
-    desc = [[] for _ in range(J)]
+    desc = [[] for _ in range(J)]          # subtree of each joint (ascending)
+    anc = [[] for _ in range(J)]           # ancestors of each joint (parent first)
     for d in range(J):
         p = parents[d]
         while p >= 0:
             desc[p].append(d)
+            anc[d].append(p)
             p = parents[p]
     p_src = L0 = None
     if use_pos:
@@ -952,7 +940,6 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
     movable = np.zeros(J, dtype=bool)
     movable[keyed] = True
     lev = ft._levels(parents)
-    eye = np.broadcast_to(np.eye(3), (M, 3, 3))
 
     def clip_q(pick):
         q = wr * float(rot[np.arange(J), pick].sum())
@@ -961,12 +948,6 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
             q += wp * float(np.linalg.norm(pos - p_src, axis=-1).mean(axis=0).sum())
         return q
 
-    anc = [[] for _ in range(J)]
-    for d in range(J):
-        p = parents[d]
-        while p >= 0:
-            anc[d].append(p)
-            p = parents[p]
     # a bone's score depends only on the choices of its ancestors, itself and its subtree:
     # scores are kept per bone under that key, shared by the passes and the starts (the
     # world transforms are the same function of the choices, so the same values)
@@ -976,7 +957,7 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
     def pos_error(j, dd, lin, pos, cur):
         """Position part (NC,): sum over frames and the subtree of the world position error."""
         p = parents[j]
-        G = lin[:, p] if p >= 0 else eye
+        G = lin[:, p] if p >= 0 else None
         # subtree joints in j's rotated frame: p_d = P_j + G R_j v_d
         rel = pos[:, dd] - pos[:, j][:, None]
         if p < 0:
