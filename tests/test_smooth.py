@@ -314,28 +314,32 @@ def test_fit_scale_never_worse_than_scale_one():
 
 
 def test_fitted_metric_never_worse_than_its_biinvariant_case():
-    """The codec's per-bone fit with the smooth mode: bone by bone, the fitted metric's
-    objective is at most that of beta = gamma = 1 in the same mode."""
+    """The codec's per-bone fit with the smooth mode (the fitted-rate metric search, then
+    the choice on all in-between frames): bone by bone, the stored curve's objective is at
+    most that of the mode's own beta = gamma = 1 case ((1, 1, left), fitted rates)."""
     fit = pytest.importorskip("geoanim.fit")
     clip, F = _corpus_window(90)
     clip = clip.copy_with(rotations=clip.rotations[:F], translations=clip.translations[:F],
                           scales=None if clip.scales is None else clip.scales[:F])
     ki = ip.keyframe_indices(F, step=6)
     fr = fit.fit_clip(clip, ki, objective="rot", interp="smooth")
+    assert np.all(fr.score <= fr.score_slerp)
+    assert np.any(fr.beta != 1.0) or np.any(fr.gamma != 1.0)     # the search moved some bone
     J = clip.joints
-    times = clip.times
+    kq = clip.rotations[ki]
+    ch = smooth.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective="rot")
+    x = np.arange(F, dtype=float)
     mask = np.ones(F, dtype=bool)
     mask[ki] = False
-    b = np.broadcast_to(np.asarray(fr.beta, dtype=float), (J,))
-    g = np.broadcast_to(np.asarray(fr.gamma, dtype=float), (J,))
-    sd = ip.side_array(fr.side, (J,))
-    kt, kq = times[ki], clip.rotations[ki]
-    fitted = smooth.smooth_interpolate(kt, kq, times, b, g, sd)
-    base = smooth.smooth_interpolate(kt, kq, times, np.ones(J), np.ones(J), sd)
-    base_l = smooth.smooth_interpolate(kt, kq, times, np.ones(J), np.ones(J), np.zeros(J, int))
+    kt = ki.astype(float)
+    fitted = smooth.smooth_interpolate(kt, kq, x, ch["beta"], ch["gamma"], ch["side"],
+                                       scale=ch["scale"], rule=ch["rule"],
+                                       rate_offsets=ch["rate_offsets"])
+    one, zero = np.ones(J), np.zeros(J, int)
+    o1, _ = smooth.fit_rate_offsets(kt, kq, x[mask], clip.rotations[mask], one, one, zero)
+    base = smooth.smooth_interpolate(kt, kq, x, one, one, zero, rule=2, rate_offsets=o1)
     e_fit = qm.angle(fitted[mask], clip.rotations[mask]).mean(axis=0)
-    e_one = np.minimum(qm.angle(base[mask], clip.rotations[mask]).mean(axis=0),
-                       qm.angle(base_l[mask], clip.rotations[mask]).mean(axis=0))
+    e_one = qm.angle(base[mask], clip.rotations[mask]).mean(axis=0)
     assert np.all(e_fit <= e_one * (1 + 1e-9) + 1e-12)
 
 
@@ -367,8 +371,9 @@ def test_container_stores_scale():
     x = np.arange(clip.frames, dtype=np.float64)
     vs = c.vscale if c.vscale is not None else np.ones(clip.joints)
     vr = c.vrule if c.vrule is not None else np.zeros(clip.joints, int)
+    ro = None if c.vrate is None else smooth.dequantize_rate_offsets(c.vrate, c.vrate_quantum)
     ref = smooth.smooth_interpolate(kf.astype(float), c.rotations, x, c.beta, c.gamma, c.side, scale=vs,
-                                    rule=vr)
+                                    rule=vr, rate_offsets=ro)
     assert np.max(qm.angle(dec.rotations, ref)) < 1e-12
     assert np.max(qm.angle(dec.rotations[kf], c.rotations)) < 1e-9
     # round trip of the sections, and a file without them reads as scale 1, rule 0
@@ -393,7 +398,7 @@ def test_container_stores_scale():
     with pytest.raises(GeoanimError):
         container.pack(c)
     c.vscale = None
-    c.vrule = np.full(clip.joints, 2)
+    c.vrule = np.full(clip.joints, 3)
     with pytest.raises(GeoanimError):
         container.pack(c)
 
@@ -450,7 +455,8 @@ def _clip_q(clip, rot_hat, kf):
 def _decode_choice(clip, kf, ch):
     x = np.arange(clip.frames, dtype=float)
     return smooth.smooth_interpolate(kf.astype(float), clip.rotations[kf], x, ch["beta"], ch["gamma"],
-                                     ch["side"], scale=ch["scale"], rule=ch.get("rule", 0))
+                                     ch["side"], scale=ch["scale"], rule=ch.get("rule", 0),
+                                     rate_offsets=ch.get("rate_offsets"))
 
 
 @pytest.mark.parametrize("seed", [3, 11])
@@ -491,17 +497,22 @@ def test_pose_choice_lowers_the_clip_objective(seed):
 
 @pytest.mark.parametrize("seed", [3, 11, 19])
 def test_pose_choice_default_never_above_reference(seed):
-    """Default choice (spline and bessel rules, two starts, two passes): bone by bone the score is
-    at most the reference's in its context, and the returned clip-level objective is the
-    independently computed q_rot/R0 + q_loc_rel/L0, at most the reference's 2."""
+    """Default choice (spline and fitted rules, two passes): bone by bone the score is at most
+    the reference's ((1, 1, left) with fitted rates) in its context, and the returned clip-level
+    objective is the independently computed q_rot/R0 + q_loc_rel/L0, at most the reference's 2."""
     clip = _synthetic_clip(F=49, J=4, seed=seed)
     kf = ip.keyframe_indices(clip.frames, step=4)
     J = clip.joints
     b, g, sd = np.full(J, 0.6), np.full(J, 1.8), np.arange(J) % 2
     ch = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid")
-    assert set(np.unique(ch["rule"])) <= {0, 1}
+    assert set(np.unique(ch["rule"])) <= {0, 2}
     assert np.all(ch["score"] <= ch["score_reference"])
-    ref = {"beta": np.ones(J), "gamma": np.ones(J), "side": np.zeros(J, int), "scale": np.ones(J)}
+    inb = np.setdiff1d(np.arange(clip.frames), kf)
+    one, zero = np.ones(J), np.zeros(J, int)
+    o1, _ = smooth.fit_rate_offsets(kf.astype(float), clip.rotations[kf], inb.astype(float),
+                                    clip.rotations[inb], one, one, zero)
+    ref = {"beta": one, "gamma": one, "side": zero, "scale": one, "rule": np.full(J, 2),
+           "rate_offsets": o1}
     r0, l0 = _clip_q(clip, _decode_choice(clip, kf, ref), kf)
     r1, l1 = _clip_q(clip, _decode_choice(clip, kf, ch), kf)
     np.testing.assert_allclose(ch["objective_reference"], 2.0, rtol=1e-9)
@@ -530,7 +541,7 @@ def test_bessel_rule_is_squad_tangent_hermite():
     sp = np.linalg.norm(wl, axis=-1)
     assert np.all(np.linalg.norm(wl - wr, axis=-1) <= 1e-4 * np.maximum(sp, 1e-3))
     with pytest.raises(GeoanimError):
-        smooth.smooth_interpolate(kt, kq, kt, one, one, 0, rule=2)
+        smooth.smooth_interpolate(kt, kq, kt, one, one, 0, rule=3)
 
 
 def test_pose_choice_rot_objective_matches_source_context():

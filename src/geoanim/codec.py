@@ -273,9 +273,11 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     if interp == "smooth":       # issue 10: per-bone key-velocity scale (geoanim.smooth)
         from .smooth import fit_clip_scale
         sc = fit_clip_scale(clip, kf, dec.rotations, c.beta, c.gamma, c.side, objective=objective,
-                            key_t=dec.translations, key_s=dec.scales, rot_const=c.rot_const)
+                            key_t=dec.translations, key_s=dec.scales, rot_const=c.rot_const,
+                            quantum=c.vrate_quantum)
         c.beta, c.gamma, c.side, c.vscale = sc["beta"], sc["gamma"], sc["side"].astype(np.int8), sc["scale"]
         c.vrule = sc["rule"]
+        c.vrate = sc["rate_codes"] if np.any(sc["rule"] == 2) else None
         fit.beta, fit.gamma, fit.side = c.beta, c.gamma, c.side
     data = ct.pack(c)
     # measure on the container itself: its decoded in-betweens at the source rate
@@ -413,10 +415,16 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAUL
                 from .smooth import smooth_interpolate
                 vs = np.ones(c.joints) if vs is None else np.asarray(vs)
                 vr = np.zeros(c.joints, dtype=np.int64) if vr is None else np.asarray(vr)
+                vt = getattr(c, "vrate", None)
+                ro = None
+                if vt is not None:        # rule 2: the stored rate offsets (VRAT)
+                    from .smooth import dequantize_rate_offsets
+                    ro = dequantize_rate_offsets(np.asarray(vt)[:, keyed], c.vrate_quantum)
                 with np.errstate(all="ignore"):
                     rot[np.ix_(miss, keyed)] = smooth_interpolate(
                         kf.astype(np.float64), krot[:, keyed], x[miss], beta[keyed],
-                        gamma[keyed], side[keyed], scale=vs[keyed], rule=vr[keyed])
+                        gamma[keyed], side[keyed], scale=vs[keyed], rule=vr[keyed],
+                        rate_offsets=ro)
             else:
                 rot[np.ix_(miss, keyed)] = sample_rotations(interp or c.interp, kf, krot[:, keyed],
                                                             x[miss], beta[keyed], gamma[keyed], side[keyed])

@@ -37,7 +37,7 @@ from .errors import FormatError, GeoanimError
 __all__ = [
     "MAGIC", "VERSION", "Contents", "pack", "unpack", "peek",
     "quantize_quaternions", "dequantize_quaternions", "rotation_error_bound",
-    "translation_bits", "INTERP_CODES", "OBJECTIVE_CODES",
+    "translation_bits", "RATE_QUANTUM", "INTERP_CODES", "OBJECTIVE_CODES",
 ]
 
 MAGIC = b"GEOANIM\x00"
@@ -45,6 +45,9 @@ VERSION = (1, 0)
 VERSION_KEY_MASK = (1, 1)
 """Version written when the file has a section that 1.1 added: the per-bone key mask
 (KMSK, issue 9) or the smooth mode's key-velocity rules (VRUL, issue 10)."""
+VERSION_RATES = (1, 2)
+"""Version written when the file has the smooth mode's fitted key-velocity corrections
+(VRAT, rule 2 in VRUL; issue 10)."""
 HEADER_SIZE = 32
 TRAILER_SIZE = 4
 SECTION_HEADER = 16
@@ -54,6 +57,12 @@ INTERP_CODES = {"geodesic": 0, "smooth": 1}
 """Container byte of each interpolation mode (0 = piecewise geodesic)."""
 OBJECTIVE_CODES = {"rot": 0, "pos": 1, "hybrid": 2}
 SOURCE_CODES = {"": 0, "bvh": 1, "gltf": 2, "glb": 3, "geoanim": 4}
+
+RATE_QUANTUM = 2.0 ** -7
+"""Step (rad) in which writers store the smooth mode's rule-2 rate offsets (VRAT):
+rounding an offset moves an in-between by at most ``0.26 * RATE_QUANTUM`` (2.0e-3
+rad, 0.12 deg); measured on walk60 at step 8, 1.4 % more mean error than unquantized
+offsets for a third fewer bytes than the step of the 16-bit key bound."""
 
 ROT_BITS = tuple(range(8, 17)) + (32,)
 MAX_JOINTS = 1 << 16
@@ -129,6 +138,11 @@ class Contents:
     # issue 10: (J,) key-velocity rules of the smooth mode (0 spline, 1 bessel; section
     # VRUL, written only when some rule is not 0), or None = all 0.
     vrule: np.ndarray | None = None
+    # issue 10: (K, J, 3) int64 stored rate offsets of the smooth mode's rule-2 joints (units of
+    # vrate_quantum rad; section VRAT, version 1.2, written only when some rule is 2; the
+    # entries of the other joints are ignored and read as 0), or None.
+    vrate: np.ndarray | None = None
+    vrate_quantum: float = RATE_QUANTUM
     # issue 9: (K, J) bool per-bone key mask over KEYS (True: joint j has a rotation key at
     # KEYS[k]; section KMSK, version 1.1, written only when some keyed joint drops a key;
     # piecewise geodesic mode only), or None = every joint has every key.  After unpack the
@@ -164,6 +178,8 @@ def rotation_error_bound(bits: int) -> float:
     """
     d = SQRT1_2 / (2.0 ** bits - 1.0)
     return 4.0 * math.asin(min(1.0, math.sqrt(12.0) * d / 2.0))
+
+
 
 
 def quantize_quaternions(q: np.ndarray, bits: int):
@@ -554,11 +570,61 @@ def _vscl(c: Contents) -> bytes:
 
 
 def _vrul(c: Contents) -> bytes:
-    """Issue 10: one byte per joint, the smooth mode's key-velocity rule (0 spline, 1 bessel)."""
+    """Issue 10: one byte per joint, the smooth mode's key-velocity rule (0 spline, 1 bessel,
+    2 fitted)."""
     v = np.asarray(c.vrule)
-    if v.shape != (c.joints,) or not np.all(np.isin(v, (0, 1))):
-        raise GeoanimError(f"key-velocity rules must be {c.joints} values 0 or 1")
+    if v.shape != (c.joints,) or not np.all(np.isin(v, (0, 1, 2))):
+        raise GeoanimError(f"key-velocity rules must be {c.joints} values 0, 1 or 2")
     return v.astype(np.uint8).tobytes()
+
+
+def _rate_joints(c: Contents) -> np.ndarray:
+    """Joints whose rate offsets VRAT stores: keyed joints with rule 2, ascending."""
+    if c.vrule is None:
+        return np.zeros(0, dtype=np.int64)
+    return np.nonzero((np.asarray(c.vrule) == 2) & ~np.asarray(c.rot_const, dtype=bool))[0]
+
+
+_RATE_WIDTHS = {1: "<i1", 2: "<i2", 4: "<i4"}
+
+
+def _vrat(c: Contents) -> bytes:
+    """Issue 10: ``f64`` quantum, ``u8`` width (1, 2 or 4), then the rule-2 joints' offsets,
+    each joint's K keys x 3 components as signed little-endian integers of that width."""
+    qn = float(c.vrate_quantum)
+    if not (math.isfinite(qn) and 0.0 < qn <= 1.0):
+        raise GeoanimError("the rate-offset quantum must be in (0, 1] rad")
+    jj = _rate_joints(c)
+    K = c.keyframes
+    v = np.asarray(c.vrate)
+    if v.shape != (K, c.joints, 3):
+        raise GeoanimError(f"rate offsets must have shape ({K}, {c.joints}, 3)")
+    n = np.ascontiguousarray(np.moveaxis(v[:, jj], 1, 0)).astype(np.int64)      # (T2, K, 3)
+    big = int(np.max(np.abs(n))) if n.size else 0
+    if big > 2 ** 31 - 1:
+        raise GeoanimError("rate offsets exceed the 32-bit range")
+    width = 1 if big <= 127 else 2 if big <= 32767 else 4
+    return struct.pack("<dB", qn, width) + n.astype(_RATE_WIDTHS[width]).tobytes()
+
+
+def _read_vrat(body: bytes, jj: np.ndarray, J: int, K: int):
+    """(offsets (K, J, 3) int64, quantum) of a VRAT body."""
+    if len(body) < 9:
+        raise FormatError(f"VRAT has {len(body)} bytes, fewer than its 9-byte head")
+    qn, width = struct.unpack_from("<dB", body)
+    if not (math.isfinite(qn) and 0.0 < qn <= 1.0):
+        raise FormatError("VRAT: the quantum is not in (0, 1] rad")
+    if width not in _RATE_WIDTHS:
+        raise FormatError(f"VRAT: the integer width {width} is not 1, 2 or 4")
+    T2 = len(jj)
+    if len(body) != 9 + width * 3 * K * T2:
+        raise FormatError(f"VRAT has {len(body)} bytes, expected {9 + width * 3 * K * T2}"
+                          f" ({T2} joints with rule 2, {K} keys, width {width})")
+    out = np.zeros((K, J, 3), dtype=np.int64)
+    if T2:
+        n = np.frombuffer(body, dtype=_RATE_WIDTHS[width], offset=9).astype(np.int64)
+        out[:, jj] = np.moveaxis(n.reshape(T2, K, 3), 0, 1)
+    return out, float(qn)
 
 
 def _section(tag: bytes, body: bytes, required: bool = True) -> bytes:
@@ -638,6 +704,11 @@ def _pack(c: Contents) -> bytes:
     has_vrul = c.vrule is not None and bool(np.any(np.asarray(c.vrule) != 0))
     if has_vrul:
         parts.append(_section(b"VRUL", _vrul(c)))          # issue 10 (smooth mode)
+    has_vrat = len(_rate_joints(c)) > 0
+    if has_vrat:
+        if c.vrate is None:
+            raise GeoanimError("rule-2 joints need rate offsets")
+        parts.append(_section(b"VRAT", _vrat(c)))          # issue 10 (smooth mode, rule 2)
     payload = b"".join(parts)
     candidates = {}
     if c.compression in ("auto", "none"):
@@ -652,7 +723,7 @@ def _pack(c: Contents) -> bytes:
     method = min(candidates, key=lambda m: (len(candidates[m]), m))
     stored = candidates[method]
     c.stored_compression = COMPRESSION[method]
-    ver = VERSION if sel is None and not has_vrul else VERSION_KEY_MASK
+    ver = VERSION_RATES if has_vrat else VERSION if sel is None and not has_vrul else VERSION_KEY_MASK
     header = (MAGIC + struct.pack("<HHB3xQQ", ver[0], ver[1], method,
                                   len(stored), len(payload)))
     body = header + stored
@@ -749,7 +820,8 @@ def _sections(payload: bytes):
     return out
 
 
-KNOWN = ("HEAD", "KEYS", "SKEL", "METR", "ROTS", "TRAN", "SCAL", "XTRA", "VSCL", "VRUL", "KMSK")
+KNOWN = ("HEAD", "KEYS", "SKEL", "METR", "ROTS", "TRAN", "SCAL", "XTRA", "VSCL", "VRUL", "KMSK",
+         "VRAT")
 
 
 def unpack(data: bytes, path: str | None = None) -> Contents:
@@ -847,8 +919,19 @@ def _unpack(data: bytes) -> Contents:
         if len(rb) != J:
             raise FormatError(f"VRUL has {len(rb)} bytes, expected {J}")
         vrule = np.frombuffer(rb, dtype=np.uint8).astype(np.int64)
-        if np.any(vrule > 1):
-            raise FormatError("VRUL holds a key-velocity rule other than 0 or 1")
+        if np.any(vrule > 2):
+            raise FormatError("VRUL holds a key-velocity rule other than 0, 1 or 2")
+    if (vscale is not None or vrule is not None) and interp_names[interp] != "smooth":
+        raise FormatError("VSCL / VRUL are only defined for the smooth mode")
+    rate_jj = np.zeros(0, dtype=np.int64) if vrule is None else \
+        np.nonzero((vrule == 2) & ~np.asarray(rot_const, dtype=bool))[0]
+    vrate, vq = None, RATE_QUANTUM
+    if "VRAT" in secs:                                       # issue 10 (smooth mode, rule 2)
+        if len(rate_jj) == 0:
+            raise FormatError("VRAT without a keyed joint of key-velocity rule 2")
+        vrate, vq = _read_vrat(secs["VRAT"][1], rate_jj, J, K)
+    elif len(rate_jj):
+        raise FormatError("key-velocity rule 2 without its VRAT section")
     src_names = {v: k for k, v in SOURCE_CODES.items()}
     obj_names = {v: k for k, v in OBJECTIVE_CODES.items()}
     return Contents(
@@ -860,7 +943,7 @@ def _unpack(data: bytes) -> Contents:
         objective=obj_names.get(objective, "unknown"), name=name,
         source_format=src_names.get(source, ""), extra=extra, filter=filt,
         compression=method, version=version, stored_compression=method, vscale=vscale,
-        vrule=vrule, key_mask=key_mask)
+        vrule=vrule, vrate=vrate, vrate_quantum=vq, key_mask=key_mask)
 
 
 def _read_skel(body: bytes, J: int):

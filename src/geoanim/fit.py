@@ -529,6 +529,26 @@ def fit_clip(clip, key_indices, *, objective="hybrid", interp="geodesic", progre
                        objective=objective, interp=interp, progress=progress)
 
 
+def _fit_smooth(clip, key_frames, key_q, rot_const, objective, progress):
+    """The smooth mode's metric fit: :func:`geoanim.smooth.search_metrics` (the
+    fitted-rate curve's per-bone grid search on local angles); positions are
+    judged by :func:`geoanim.smooth.fit_clip_scale` in the decoded pose.  ``score``
+    and ``rot`` are the chosen metric's mean local angle on the search frames,
+    ``score_slerp`` / ``rot_slerp`` those of ``(1, 1, left)`` (the mode's own
+    ``beta = gamma = 1`` case); ``pos`` parts 0."""
+    from .smooth import search_metrics
+    if progress:
+        progress(0, 1)
+    r = search_metrics(clip, key_frames, key_q, rot_const=rot_const)
+    if progress:
+        progress(1, 1)
+    J = clip.joints
+    return FitResult(beta=r["beta"], gamma=r["gamma"], side=r["side"], objective=objective,
+                     searched=r["searched"], score=r["rot"].copy(), score_slerp=r["rot_reference"].copy(),
+                     rot=r["rot"], rot_slerp=r["rot_reference"], pos=np.zeros(J), pos_slerp=np.zeros(J),
+                     evaluations=r["evaluations"], info={"search": "fitted-rate grid"})
+
+
 def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=None,
                 objective="hybrid", interp="geodesic", progress=None,
                 keep_samples=False) -> FitResult:
@@ -556,6 +576,8 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
         raise GeoanimError(f"unknown objective {objective!r} (use rot, pos or hybrid)")
     if interp not in ip.GEODESIC_MODES:
         raise GeoanimError(f"unknown interpolation mode {interp!r}")
+    if interp == "smooth":
+        return _fit_smooth(clip, key_frames, key_q, rot_const, objective, progress)
     F, J = clip.frames, clip.joints
     kf = np.asarray(key_frames, dtype=np.int64)
     K = len(kf)

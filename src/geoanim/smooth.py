@@ -59,6 +59,8 @@ same construction), which keeps them C¹.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
@@ -68,7 +70,9 @@ from .errors import GeoanimError
 
 __all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "fit_clip_scale", "fitted_rows",
            "smooth_controls", "terminal_velocity", "exp_differential", "hermite_basis",
-           "bessel_rates", "MODE_NAME", "SCALE_GRID", "DOMINANCE", "KEY_RULES"]
+           "bessel_rates", "fit_rate_offsets", "key_spans", "quantize_rate_offsets",
+           "dequantize_rate_offsets", "MODE_NAME", "SCALE_GRID", "DOMINANCE", "KEY_RULES",
+           "RATE_RIDGE"]
 
 MODE_NAME = "smooth"
 FD_STEP = 1e-4
@@ -279,10 +283,156 @@ def _side_bool(side, J):
 # key velocities and segment data
 # ---------------------------------------------------------------------------
 
-KEY_RULES = ("spline", "bessel")
+KEY_RULES = ("spline", "bessel", "fitted")
 """Key-velocity rules of the smooth mode (index = the stored code): ``spline``
 the cubic-spline system of the module docstring, ``bessel`` the local rates of
-:func:`bessel_rates`."""
+:func:`bessel_rates`, ``fitted`` the Bessel rates plus stored per-key
+corrections fitted by the encoder to the source frames
+(:func:`fit_rate_offsets`)."""
+
+RATE_RIDGE = 1e-3
+"""Ridge weight of :func:`fit_rate_offsets` (per key, on the unit-free offsets):
+keeps the least-squares system regular where a key has few in-between frames
+(step 2, the clip's ends) and pulls those offsets towards 0, the Bessel rates."""
+
+
+def key_spans(key_times):
+    """(K,) ``Δ̄_k``: the mean of key ``k``'s adjacent intervals (the one interval at
+    the ends; 1 for a single key), the unit of the rule-2 rate offsets."""
+    kt = np.asarray(key_times, dtype=np.float64)
+    K = kt.shape[0]
+    if K < 2:
+        return np.ones(K)
+    d = np.diff(kt)
+    out = np.empty(K)
+    out[0], out[-1] = d[0], d[-1]
+    out[1:-1] = 0.5 * (d[:-1] + d[1:])
+    return out
+
+
+def quantize_rate_offsets(offsets, quantum):
+    """Integers ``round(o / quantum)`` (round half to even) of unit-free rate offsets,
+    clipped to the int32 range; :func:`dequantize_rate_offsets` inverts it."""
+    n = np.rint(np.asarray(offsets, dtype=np.float64) / float(quantum))
+    return np.clip(n, -(2 ** 31 - 1), 2 ** 31 - 1).astype(np.int64)
+
+
+def dequantize_rate_offsets(n, quantum):
+    """Rate offsets ``n * quantum`` (rad) of stored integers."""
+    return np.asarray(n, dtype=np.float64) * float(quantum)
+
+
+def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ridge=RATE_RIDGE):
+    """Least-squares key-velocity corrections of the ``fitted`` rule (rule 2).
+
+    Parameters
+    ----------
+    key_times : (K,) strictly increasing, K >= 2; key_q : (K, J, 4) keys.
+    times : (T,) times of the source frames to fit (frames at a key time are
+        ignored); target_q : (T, J, 4) source rotations at ``times``.
+    beta, gamma, side : (J,) the joint metrics (as :func:`smooth_interpolate`).
+    ridge : weight of ``Σ |o_k|²`` (:data:`RATE_RIDGE`).
+
+    Returns
+    -------
+    offsets : (K, J, 3) unit-free corrections ``o_k`` (rad) such that the
+        rule-2 curve's key velocities ``m_k = bessel_k + o_k / Δ̄_k`` minimise
+
+            Σ_frames |x_k(s) − log_{q_k}(target)|² + ridge Σ_keys |o_k|²
+
+        with ``x_k(s)`` the segment's Hermite cubic in the normal coordinates of
+        ``q_k`` (``docs/smooth.md``): linear in the ``o_k`` (``V0``, ``V1`` are),
+        so one banded solve per clip (block tridiagonal, SPD).
+    good : (J,) bool, joints whose metric logs and differentials are valid; the
+        others are fitted (and, by the decoder, interpolated) with
+        ``beta = gamma = 1``, as every smooth curve falls back.
+
+    Frames whose metric log fails get weight 0.  The chart distance is the
+    metric's geodesic distance to first order near ``q_k``.
+    """
+    from . import geodesic as gd
+    from .interpolation import _check_keys, segments, _metric_array, _align_next
+    kt, kq, t = _check_keys(key_times, key_q, times)
+    K, J = kq.shape[:2]
+    tq = np.asarray(target_q, dtype=np.float64)
+    if tq.shape != (t.shape[0], J, 4):
+        raise GeoanimError(f"target rotations have shape {tq.shape}, expected ({t.shape[0]}, {J}, 4)")
+    out = np.zeros((K, J, 3))
+    if K < 2:
+        return out, np.ones(J, dtype=bool)
+    kq = _align_next(kq)
+    b = np.array(_metric_array(beta, "beta", (J,)))
+    g = np.array(_metric_array(gamma, "gamma", (J,)))
+    sd = _side_bool(side, J)
+    X, V0, V1, _, ok, A = smooth_controls(kt, kq, b, g, sd, rule=2, return_differential=True)
+    good = np.all(ok, axis=0)
+    if not np.all(good):
+        bad = ~good
+        one = np.ones(int(bad.sum()))
+        X1, V01, V11, _, _, A1 = smooth_controls(kt, kq[:, bad], one, one, sd[bad], rule=2,
+                                                 return_differential=True)
+        X[:, bad], V0[:, bad], V1[:, bad], A[:, bad] = X1, V01, V11, A1
+        b, g = np.where(bad, 1.0, b), np.where(bad, 1.0, g)
+    seg, u = segments(kt, t)
+    inner = (u > 0.0) & (u < 1.0)
+    if not np.any(inner):
+        return out, good
+    seg, u, tq = seg[inner], u[inner], tq[inner]
+    n = seg.shape[0]
+    h10, h01, h11 = hermite_basis(u)
+    with np.errstate(all="ignore"):
+        y, oky = gd.log(kq[seg], tq, np.broadcast_to(b, (n, J)), np.broadcast_to(g, (n, J)),
+                        np.broadcast_to(sd, (n, J)))
+    y = np.asarray(y, dtype=np.float64)
+    w = (np.asarray(oky, dtype=bool) & np.all(np.isfinite(y), axis=-1)).astype(np.float64)
+    y = np.where(w[..., None] > 0, y, 0.0)
+    # base residual r0 = x_bessel(s) - y; the offsets enter as h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}
+    r0 = (h10[:, None, None] * V0[seg] + h01[:, None, None] * X[seg]
+          + h11[:, None, None] * V1[seg] - y) * w[..., None]
+    dt = np.diff(kt)
+    span = key_spans(kt)
+    rho0 = dt / span[:-1]
+    rho1 = dt / span[1:]
+    # per-segment sums over frames (weights per joint)
+    S00 = np.zeros((K - 1, J))
+    S01 = np.zeros((K - 1, J))
+    S11 = np.zeros((K - 1, J))
+    np.add.at(S00, seg, w * (h10 * h10)[:, None])
+    np.add.at(S01, seg, w * (h10 * h11)[:, None])
+    np.add.at(S11, seg, w * (h11 * h11)[:, None])
+    R0 = np.zeros((K - 1, J, 3))
+    R1 = np.zeros((K - 1, J, 3))
+    np.add.at(R0, seg, h10[:, None, None] * r0)
+    np.add.at(R1, seg, h11[:, None, None] * r0)
+    eye = np.eye(3)
+    # blocks: G_k (diagonal), U_k (row key k, column key k+1); rhs -Σ aᵀ r0, -Σ cᵀ r0
+    G = np.zeros((K, J, 3, 3)) + ridge * eye
+    G[:-1] += (rho0 ** 2)[:, None, None, None] * S00[..., None, None] * eye
+    AtA = np.einsum("kjba,kjbc->kjac", A, A)
+    G[1:] += (rho1 ** 2)[:, None, None, None] * S11[..., None, None] * AtA
+    U = (rho0 * rho1)[:, None, None, None] * S01[..., None, None] * A
+    rhs = np.zeros((K, J, 3))
+    rhs[:-1] -= rho0[:, None, None] * R0
+    rhs[1:] -= rho1[:, None, None] * np.einsum("kjba,kjb->kja", A, R1)
+    # banded storage as in _solve_key_velocities: unknown (j, k, c) -> (j K + k) 3 + c
+    ab = np.zeros((11, J, K, 3))
+    Gm = np.moveaxis(G, 0, 1)                                              # (J, K, 3, 3)
+    Um = np.moveaxis(U, 0, 1)                                              # (J, K-1, 3, 3)
+    for c in range(3):
+        for c2 in range(3):
+            ab[5 + c - c2, :, :, c2] = Gm[:, :, c, c2]
+            ab[5 + c - c2 - 3, :, 1:, c2] = Um[:, :, c, c2]                 # block +1 of key k
+            ab[5 + c - c2 + 3, :, :-1, c2] = Um[:, :, c2, c]                # block -1: U_{k-1}ᵀ
+    from scipy.linalg import solve_banded
+    try:
+        o = solve_banded((5, 5), ab.reshape(11, J * K * 3), np.moveaxis(rhs, 1, 0).ravel(),
+                         check_finite=False)
+    except (ValueError, np.linalg.LinAlgError):
+        return out, good
+    o = np.moveaxis(o.reshape(J, K, 3), 0, 1)
+    fin = np.all(np.isfinite(o), axis=(0, 2))
+    out[:, fin] = o[:, fin]
+    return out, good
 
 
 def bessel_rates(dt, X, Y):
@@ -374,7 +524,7 @@ def _spectral_norm(A):
 
 
 def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_velocities=None,
-                    rule=0, _fail_fast=False):
+                    rule=0, rate_offsets=None, return_differential=False, _fail_fast=False):
     """Per-segment data of the smooth curve.
 
     Parameters
@@ -387,7 +537,14 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
     key_velocities : optional (K, J, 3) key velocities to use instead of the
         spline system (rad/s, each key's trivialisation).
     rule : scalar or (J,) key-velocity rule per joint (:data:`KEY_RULES`):
-        0 the spline system, 1 the local Bessel rates (:func:`bessel_rates`).
+        0 the spline system, 1 the local Bessel rates (:func:`bessel_rates`),
+        2 the Bessel rates plus ``rate_offsets`` (the encoder's fitted rates).
+    rate_offsets : optional (K, J, 3) corrections of the rule-2 joints' key
+        velocities, unit-free (rad): ``m_k = bessel_k + o_k / Δ̄_k`` with
+        ``Δ̄_k`` the mean of the key's adjacent intervals (:func:`key_spans`);
+        ignored for the other joints (None: zero).
+    return_differential : also return ``Dinv`` (K-1, J, 3, 3), ``D(X_k)⁻¹``
+        (identity where ``ok`` is False).
 
     Returns
     -------
@@ -485,7 +642,7 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
             # failed joints (discarded by the caller): no solve; the system is block
             # diagonal per joint, so the others get the same values
             m = np.zeros((K, J, 3))
-            bes = (rl == 1) & ~dead
+            bes = (rl >= 1) & ~dead
             if np.any(bes):
                 m[:, bes] = bessel_rates(dt, X[:, bes], Y[:, bes])
             sp_ = (rl == 0) & ~dead
@@ -496,12 +653,16 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
             m = _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b)
         else:
             m = np.empty((K, J, 3))
-            bes = rl == 1
+            bes = rl >= 1
             m[:, bes] = bessel_rates(dt, X[:, bes], Y[:, bes])
             if not np.all(bes):
                 sp_ = ~bes
                 m[:, sp_] = _solve_key_velocities(dt, X[:, sp_], Y[:, sp_], Dinv_f[:, sp_],
                                                   Dinv_b[:, sp_])
+        fit2 = rl == 2
+        if rate_offsets is not None and np.any(fit2):
+            o = np.asarray(rate_offsets, dtype=np.float64)[:, fit2]
+            m[:, fit2] += o / key_spans(kt)[:, None, None]
         fin = np.all(np.isfinite(m), axis=(0, 2))                     # (J,)
         if not np.all(fin):
             ok &= fin[None, :]
@@ -512,6 +673,8 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
     h = dt[:, None, None]
     V0 = h * m[:-1]
     V1 = h * np.einsum("kjab,kjb->kja", Dinv_f, m[1:])
+    if return_differential:
+        return X, V0, V1, m, ok, Dinv_f
     return X, V0, V1, m, ok
 
 
@@ -525,24 +688,35 @@ spline velocities).  A fitted scale is one of these, so it can be stored as
 the byte ``round(8 * scale)``."""
 
 
+DEFAULT_RULES = (0, 2)
+"""Key-velocity rules :func:`fit_clip_scale` offers by default: the spline system
+and the fitted rates (the Bessel rule and the scales hardly ever win once fitted
+rates are offered: on the proxy clips the choice was the same with and without
+them, at a quarter of the time)."""
+
+DEFAULT_SCALES = (1.0,)
+"""Key-velocity scales offered by default together with the fitted rates."""
+
+
 class _Prepared:
     """Segment data of one clip: keys, metric, chart data at scale 1."""
 
-    def __init__(self, kt, kq, beta, gamma, side, key_velocities=None, rule=None):
+    def __init__(self, kt, kq, beta, gamma, side, key_velocities=None, rule=None, rate_offsets=None):
         self.kt, self.kq = kt, kq
         K, J = kq.shape[:2]
         self.beta, self.gamma, self.side = beta, gamma, side
         rule = np.zeros(J, dtype=np.int64) if rule is None else rule
         # _fail_fast: the joints that fail are recomputed below, their values are not used
         X, V0, V1, _, ok = smooth_controls(kt, kq, beta, gamma, side, key_velocities=key_velocities,
-                                           rule=rule, _fail_fast=True)
+                                           rule=rule, rate_offsets=rate_offsets, _fail_fast=True)
         good = np.all(ok, axis=0)                         # (J,)
         if not np.all(good):
             bad = ~good
             one = np.ones(int(bad.sum()))
             kv = None if key_velocities is None else key_velocities[:, bad]
+            ro = None if rate_offsets is None else np.asarray(rate_offsets)[:, bad]
             X1, V01, V11, _, _ = smooth_controls(kt, kq[:, bad], one, one, side[bad],
-                                                 key_velocities=kv, rule=rule[bad])
+                                                 key_velocities=kv, rule=rule[bad], rate_offsets=ro)
             X[:, bad], V0[:, bad], V1[:, bad] = X1, V01, V11
             self.beta = np.where(bad, 1.0, beta)
             self.gamma = np.where(bad, 1.0, gamma)
@@ -586,17 +760,18 @@ def _rule_array(rule, J):
         r = np.asarray(rule)
         r = np.array(np.broadcast_to(r, (J,)))
     except (TypeError, ValueError):
-        raise GeoanimError(f"key-velocity rule must be 0, 1 or {J} of them") from None
+        raise GeoanimError(f"key-velocity rule must be 0, 1, 2 or {J} of them") from None
     if r.dtype.kind not in "iub" and not (r.dtype.kind == "f" and np.all(np.isfinite(r))
                                           and np.all(r == np.round(r))):
-        raise GeoanimError("key-velocity rule must be 0 (spline) or 1 (bessel)")
+        raise GeoanimError("key-velocity rule must be 0 (spline), 1 (bessel) or 2 (fitted)")
     r = r.astype(np.int64)
     if np.any((r < 0) | (r >= len(KEY_RULES))):
-        raise GeoanimError("key-velocity rule must be 0 (spline) or 1 (bessel)")
+        raise GeoanimError("key-velocity rule must be 0 (spline), 1 (bessel) or 2 (fitted)")
     return r
 
 
-def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None, rule=0):
+def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None, rule=0,
+             rate_offsets=None):
     from .interpolation import _check_keys, segments, _metric_array, _align_next
     kt, kq, t = _check_keys(key_times, key_q, times)
     K, J = kq.shape[:2]
@@ -611,11 +786,16 @@ def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None, ru
     g = _metric_array(gamma, "gamma", (J,))
     sd = _side_bool(side, J)
     rl = _rule_array(rule, J)
-    return kt, kq, seg, u, _Prepared(kt, _align_next(kq), b, g, sd, key_velocities, rl)
+    if rate_offsets is not None:
+        rate_offsets = np.asarray(rate_offsets, dtype=np.float64)
+        if rate_offsets.shape != (K, J, 3) or not np.all(np.isfinite(rate_offsets)):
+            raise GeoanimError(f"rate offsets must be finite with shape ({K}, {J}, 3)")
+    return kt, kq, seg, u, _Prepared(kt, _align_next(kq), b, g, sd, key_velocities, rl,
+                                     rate_offsets)
 
 
 def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
-                       key_velocities=None, rule=0, return_ok=False):
+                       key_velocities=None, rule=0, rate_offsets=None, return_ok=False):
     """Smooth (C¹) interpolation with per-joint invariant metrics.
 
     Parameters
@@ -632,7 +812,10 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
         RotationSpline's rates, with which ``beta = gamma = 1`` reproduces it).
     rule : scalar or (J,) key-velocity rule (:data:`KEY_RULES`): 0 the spline
         system of the module docstring (default), 1 the local Bessel rates
-        (:func:`bessel_rates`; at ``beta = gamma = 1`` Squad's key tangents).
+        (:func:`bessel_rates`; at ``beta = gamma = 1`` Squad's key tangents),
+        2 the Bessel rates plus ``rate_offsets``.
+    rate_offsets : optional (K, J, 3) unit-free corrections of the rule-2
+        joints' key velocities (:func:`fit_rate_offsets`, :func:`key_spans`).
     return_ok : also return the (J,) bool mask of joints whose metric logs all
         converged (False joints were interpolated with ``beta = gamma = 1``).
 
@@ -643,7 +826,8 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     ``beta = gamma = 1`` and scale 1 it is slerp.
     """
     from .interpolation import _finish
-    kt, kq, seg, u, prep = _prepare(key_times, key_q, times, beta, gamma, side, key_velocities, rule)
+    kt, kq, seg, u, prep = _prepare(key_times, key_q, times, beta, gamma, side, key_velocities, rule,
+                                    rate_offsets)
     J = kq.shape[1]
     s = _scale_array(scale, J)
     if prep is None:
@@ -702,14 +886,161 @@ def fit_scale(key_times, key_q, times, target_q, beta, gamma, side, *, candidate
     return c[best], err, c
 
 
-def smooth_mode(key_times, key_q, times, beta, gamma, side, scale=1.0, rule=0):
+RATE_SEARCH_ELEMENTS = 1 << 21
+"""Frames x columns per batch of :func:`search_metrics` (memory)."""
+
+
+def _rate_errors(kf, key_q, frames, target, jidx, b, g, sd):
+    """Mean local angle (N,) of the rule-2 curve of joint ``jidx[i]`` with metric
+    ``(b[i], g[i], sd[i])``, its offsets fitted on ``frames`` and evaluated there
+    (inf where the metric failed and the curve fell back to beta = gamma = 1)."""
+    N = len(jidx)
+    M = max(1, len(frames))
+    step = max(1, RATE_SEARCH_ELEMENTS // M)
+    err = np.empty(N)
+    kfx = kf.astype(np.float64)
+    x = frames.astype(np.float64)
+    for i0 in range(0, N, step):
+        i1 = min(N, i0 + step)
+        jj = jidx[i0:i1]
+        kq, tq = key_q[:, jj], target[:, jj]
+        bb, gg, ss = b[i0:i1], g[i0:i1], sd[i0:i1]
+        with np.errstate(all="ignore"):
+            o, good = fit_rate_offsets(kfx, kq, x, tq, bb, gg, ss)
+            r = smooth_interpolate(kfx, kq, x, bb, gg, ss, rule=2, rate_offsets=o)
+        e = qm.angle(r, tq).mean(axis=0)
+        err[i0:i1] = np.where(good | ((bb == 1.0) & (gg == 1.0)), e, np.inf)
+    return err
+
+
+SEARCH_WINDOWS = 8
+"""Windows of consecutive key segments on which :func:`search_metrics` judges its
+finalists (all their in-between frames; a clip with at most
+``SEARCH_WINDOWS * SEARCH_RUN`` segments is judged whole)."""
+SEARCH_RUN = 6
+"""Key segments per search window."""
+SEARCH_FINALISTS = 6
+"""Candidates per bone (besides ``(1, 1, left)``) that the first stage keeps."""
+
+
+def _search_windows(kf, inb):
+    """[(key index range (a, b), frames)] of the windows of :func:`search_metrics`."""
+    S = len(kf) - 1
+    if S <= SEARCH_WINDOWS * SEARCH_RUN:
+        starts = [0]
+        run = S
+    else:
+        run = SEARCH_RUN
+        starts = np.floor(np.arange(SEARCH_WINDOWS) * ((S - run) / (SEARCH_WINDOWS - 1)) + 0.5)
+        starts = np.unique(starts.astype(np.int64))
+    out = []
+    for a in starts:
+        a = int(a)
+        b = a + run
+        fr = inb[(inb > kf[a]) & (inb < kf[b])]
+        if len(fr):
+            out.append(((a, b), fr))
+    return out
+
+
+def _window_errors(clip, kf, key_q, windows, jidx, b, g, sd, subsample=False):
+    """Frame-weighted mean of :func:`_rate_errors` over the windows (``subsample``: on
+    :func:`geoanim.fit._search_frames` of each window instead of all its frames)."""
+    from . import fit as ft
+    tot = np.zeros(len(jidx))
+    n = 0
+    for (a, e), fr in windows:
+        if subsample:
+            fr = ft._search_frames(kf[a:e + 1], fr)
+        err = _rate_errors(kf[a:e + 1], key_q[a:e + 1], fr, clip.rotations[fr], jidx, b, g, sd)
+        tot += err * len(fr)
+        n += len(fr)
+    return tot / max(n, 1)
+
+
+def search_metrics(clip, key_frames, key_q, *, rot_const=None):
+    """Per-bone metric search for the fitted-rate curve (rule 2).
+
+    Parameters
+    ----------
+    clip : the source :class:`~geoanim.clip.Clip`.
+    key_frames : (K,) key frame indices; key_q : (K, J, 4) keys as decoded.
+    rot_const : (J,) bool, joints the decoder holds constant (default: exactly
+        constant source tracks).
+
+    Returns
+    -------
+    dict with ``beta``, ``gamma``, ``side`` (J,), ``rot`` and ``rot_reference``
+    (J,, radians: the mean local angle of the chosen metric's and of
+    ``(1, 1, left)``'s rule-2 curve on the judging windows), ``searched`` (J,)
+    and ``evaluations``.
+
+    The candidates are :mod:`geoanim.fit`'s coarse grid of ``(beta, gamma)`` on
+    both sides (``(1, 1, left)`` first).  A bone's local curve depends only on
+    its own metric, so each bone is searched independently, on local angles:
+on up to :data:`SEARCH_WINDOWS` runs of :data:`SEARCH_RUN` consecutive key
+    segments (the whole clip when it is short), each run fitted as a clip of its
+    own: first every candidate on at most 3 frames per segment
+    (:func:`geoanim.fit._search_frames`; offsets fitted on those frames), then the
+    :data:`SEARCH_FINALISTS` best and ``(1, 1, left)`` on every in-between frame
+    of the runs.  (Judging on the subsampled frames alone overfits: their few
+    frames per segment let every metric's offsets fit them.)  A bone keeps
+    ``(1, 1, left)`` unless the best finalist is lower by the fit's relative
+    margin.  Positions are judged afterwards by :func:`fit_clip_scale`, in the
+    decoded pose, on all frames.
+    """
+    from . import fit as ft
+    F, J = clip.frames, clip.joints
+    kf = np.asarray(key_frames, dtype=np.int64)
+    key_q = qm.make_continuous(qm.normalize(np.asarray(key_q, dtype=np.float64)), axis=0)
+    if rot_const is None:
+        rot_const = ft.constant_tracks(clip.rotations)
+    moving = ~np.asarray(rot_const, dtype=bool) & ~np.all(np.abs(key_q - key_q[:1]) == 0, axis=(0, 2))
+    inb = np.setdiff1d(np.arange(F), kf)
+    out = {"beta": np.ones(J), "gamma": np.ones(J), "side": np.zeros(J, dtype=np.int8),
+           "rot": np.zeros(J), "rot_reference": np.zeros(J), "searched": np.zeros(J, dtype=bool),
+           "evaluations": 0}
+    if len(kf) < 2 or len(inb) == 0 or not np.any(moving):
+        return out
+    mv = np.nonzero(moving)[0]
+    nm = len(mv)
+    out["searched"][mv] = True
+    windows = _search_windows(kf, inb)
+    cb, cg, cs = ft._candidates()
+    C = len(cb)
+    err = _window_errors(clip, kf, key_q, windows, np.repeat(mv, C), np.tile(cb, nm),
+                         np.tile(cg, nm), np.tile(cs, nm).astype(np.int8),
+                         subsample=True).reshape(nm, C)
+    T = min(SEARCH_FINALISTS, C - 1)
+    # finalists: the T best other candidates (stable order: ties by grid index)
+    order = np.argsort(err[:, 1:], axis=1, kind="stable")[:, :T] + 1
+    fin = np.concatenate([np.zeros((nm, 1), dtype=np.int64), order], axis=1)      # (nm, T + 1)
+    e2 = _window_errors(clip, kf, key_q, windows, np.repeat(mv, T + 1), cb[fin].ravel(),
+                        cg[fin].ravel(), cs[fin].ravel().astype(np.int8)).reshape(nm, T + 1)
+    out["evaluations"] = int(err.size + e2.size)
+    ref = e2[:, 0]
+    best = np.argmin(e2, axis=1)
+    i = np.arange(nm)
+    be = e2[i, best]
+    keep = be < ref * (1.0 - ft.MARGIN)
+    pick = fin[i, best]
+    out["beta"][mv] = np.where(keep, cb[pick], 1.0)
+    out["gamma"][mv] = np.where(keep, cg[pick], 1.0)
+    out["side"][mv] = np.where(keep, cs[pick], 0)
+    out["rot"][mv] = np.where(keep, be, ref)
+    out["rot_reference"][mv] = ref
+    return out
+
+
+def smooth_mode(key_times, key_q, times, beta, gamma, side, scale=1.0, rule=0, rate_offsets=None):
     """Registry entry of :data:`geoanim.interpolation.GEODESIC_MODES` (``"smooth"``)."""
-    return smooth_interpolate(key_times, key_q, times, beta, gamma, side, scale=scale, rule=rule)
+    return smooth_interpolate(key_times, key_q, times, beta, gamma, side, scale=scale, rule=rule,
+                              rate_offsets=rate_offsets)
 
 
 def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hybrid",
                    key_t=None, key_s=None, rot_const=None, candidates=None, pareto=False,
-                   context="pose", rules=(0, 1), passes=2, position_weight=None):
+                   context="pose", rules=None, passes=2, position_weight=None, quantum=None):
     """Per-bone key-velocity scale and metric choice of the smooth mode.
 
     Parameters
@@ -730,11 +1061,19 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     context : ``"pose"`` (default) judges every bone in the *decoded* pose
         (see below); ``"source"`` as the metric fit does, with the bone's
         subtree at the source pose and :mod:`geoanim.fit`'s per-bone objective.
+    rules : key-velocity rules offered (:data:`KEY_RULES`), starting with 0;
+        rule 2 (fitted rates, :func:`fit_rate_offsets`) adds one candidate per
+        metric, at scale 1, fitted to the bone's source rotations.
+    quantum : step of the stored rule-2 offsets (:func:`quantize_rate_offsets`;
+        the candidates use the dequantized offsets, as the decoder will); None:
+        not quantized.
 
     Returns
     -------
-    dict with ``scale``, ``beta``, ``gamma``, ``side`` (J,) and ``score``,
-    ``score_reference`` (J,).  Every bone chooses among the fitted metric and
+    dict with ``scale``, ``beta``, ``gamma``, ``side``, ``rule`` (J,),
+    ``rate_offsets`` (K, J, 3; dequantized, zero but on rule-2 bones),
+    ``rate_codes`` (K, J, 3 int64, the stored integers; only with ``quantum``)
+    and ``score``, ``score_reference`` (J,).  Every bone chooses among the fitted metric and
     ``beta = gamma = 1`` (left), each with every candidate scale, root-down on
     all in-between frames, each bone with its ancestors at their final choice.
     The reference is ``(1, 1, left)`` at scale 1, the mode's own ``beta = gamma
@@ -764,8 +1103,12 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     beta = np.array(np.broadcast_to(np.asarray(beta, dtype=np.float64), (J,)))
     gamma = np.array(np.broadcast_to(np.asarray(gamma, dtype=np.float64), (J,)))
     side = np.array(np.broadcast_to(np.asarray(side), (J,))).astype(np.int8)
+    K = len(kf)
     res = {"scale": np.ones(J), "beta": beta.copy(), "gamma": gamma.copy(), "side": side.copy(),
-           "rule": np.zeros(J, dtype=np.int64), "score": np.zeros(J), "score_reference": np.zeros(J)}
+           "rule": np.zeros(J, dtype=np.int64), "score": np.zeros(J), "score_reference": np.zeros(J),
+           "rate_offsets": np.zeros((K, J, 3))}
+    if quantum is not None:
+        res["rate_codes"] = np.zeros((K, J, 3), dtype=np.int64)
     if len(inb) == 0 or len(kf) < 2:
         return res
     key_q = np.asarray(key_q, dtype=np.float64)
@@ -776,7 +1119,11 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     if rot_const is None:
         rot_const = ft.constant_tracks(clip.rotations)
     keyed = np.nonzero(~np.asarray(rot_const, dtype=bool))[0]
-    c = SCALE_GRID if candidates is None else np.asarray(candidates, dtype=np.float64).ravel()
+    if rules is None:
+        rules = (0,) if context == "source" else DEFAULT_RULES
+    if candidates is None:
+        candidates = SCALE_GRID if context == "source" or 2 not in rules else DEFAULT_SCALES
+    c = np.asarray(candidates, dtype=np.float64).ravel()
     c = np.concatenate([[1.0], np.sort(c[c != 1.0])])
     _scale_array(c, c.shape[0])
     C = c.shape[0]
@@ -785,32 +1132,67 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     if context == "source":
         rules = (0,)
     rules = tuple(int(r) for r in rules)
-    if not rules or rules[0] != 0 or any(r not in (0, 1) for r in rules) or len(set(rules)) != len(rules):
-        raise GeoanimError("rules must start with 0 (spline) and may add 1 (bessel)")
-    # candidate columns, blocks of C scales: block 2r = reference metric (1, 1, left) with
-    # rule rules[r], block 2r + 1 = fitted metric with rule rules[r]
+    if not rules or rules[0] != 0 or any(r not in (0, 1, 2) for r in rules) \
+            or len(set(rules)) != len(rules):
+        raise GeoanimError("rules must start with 0 (spline) and may add 1 (bessel), 2 (fitted)")
+    fitted_rates = 2 in rules
+    rules = tuple(r for r in rules if r != 2)
+    # candidate columns: with rule 2 first (scale 1) column 0 = (1, 1, left), column 1 = the
+    # fitted metric; then (from column P) blocks of C scales: block 2r = (1, 1, left) with
+    # rule rules[r], block 2r + 1 = fitted metric with rule rules[r].  Column 0 is the
+    # reference: the mode's own beta = gamma = 1 case ((1, 1, left), rule 2 if offered, else
+    # rule 0, scale 1)
     NB = 2 * len(rules)
-    cand = np.empty((len(inb), J, NB * C, 4))
+    P = 2 if fitted_rates else 0
+    NC = P + NB * C
+    cand = np.empty((len(inb), J, NC, 4))
     cand[:] = aligned[0][None, :, None, :]
+    rate = {}
     if len(keyed):
         n = len(keyed)
+        ref = (np.ones(n), np.ones(n), np.zeros(n, np.int8))
+        fit_m = (beta[keyed], gamma[keyed], side[keyed])
         blocks = []
         for r in rules:
-            blocks += [(np.ones(n), np.ones(n), np.zeros(n, np.int8), r),
-                       (beta[keyed], gamma[keyed], side[keyed], r)]
+            blocks += [ref + (r,), fit_m + (r,)]
+        kfx = kf.astype(np.float64)
         for block, (b, g, sd, rl) in enumerate(blocks):
-            kt, kq, seg, u, prep = _prepare(kf.astype(np.float64), key_q[:, keyed], x, b, g, sd,
-                                            rule=rl)
+            kt, kq, seg, u, prep = _prepare(kfx, key_q[:, keyed], x, b, g, sd, rule=rl)
             with np.errstate(all="ignore"):
                 for i, s in enumerate(c):
-                    cand[:, keyed, block * C + i] = _finish(prep.evaluate(seg, u, np.full(n, s)),
-                                                            kq, seg, u)
+                    cand[:, keyed, P + block * C + i] = _finish(
+                        prep.evaluate(seg, u, np.full(n, s)), kq, seg, u)
+        if fitted_rates:
+            src_k = clip.rotations[inb][:, keyed]
+            for col, (b, g, sd) in enumerate((ref, fit_m)):
+                with np.errstate(all="ignore"):
+                    o, _ = fit_rate_offsets(kfx, key_q[:, keyed], x, src_k, b, g, sd)
+                codes = None
+                if quantum is not None:
+                    codes = quantize_rate_offsets(o, quantum)
+                    o = dequantize_rate_offsets(codes, quantum)
+                rate[col] = (o, codes)
+                kt, kq, seg, u, prep = _prepare(kfx, key_q[:, keyed], x, b, g, sd, rule=2,
+                                                rate_offsets=o)
+                with np.errstate(all="ignore"):
+                    cand[:, keyed, col] = _finish(prep.evaluate(seg, u, np.ones(n)), kq, seg, u)
     th = ft.sample_vectors(kf, key_t, x)
     sh = ft.sample_vectors(kf, key_s, x) if key_s is not None else None
     if context == "pose":
-        return _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res,
-                            rules, passes, POSITION_WEIGHT if position_weight is None
-                            else float(position_weight))
+        res = _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res,
+                           rules, passes, POSITION_WEIGHT if position_weight is None
+                           else float(position_weight), fitted_rates)
+        if fitted_rates and len(keyed):
+            r2 = res["rule"][keyed] == 2
+            for col in (0, 1):
+                o, codes = rate[col]
+                sel = r2 & (res["fitted_column"][keyed] == col)
+                js = keyed[sel]
+                res["rate_offsets"][:, js] = o[:, sel]
+                if codes is not None:
+                    res["rate_codes"][:, js] = codes[:, sel]
+        res.pop("fitted_column", None)
+        return res
     if context != "source":
         raise GeoanimError(f"unknown context {context!r} (use pose or source)")
     ev = ft._Evaluator(clip, inb, th, sh, "hybrid" if pareto and objective == "rot" else objective)
@@ -898,7 +1280,7 @@ POSE_MATRIX_BYTES = 1 << 29
 
 
 def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res, rules,
-                 passes, wpos=1.0):
+                 passes, wpos=1.0, fitted_rates=False):
     """Choice in the decoded pose (``context="pose"`` of :func:`fit_clip_scale`)."""
     from . import fit as ft
     parents = np.asarray(clip.skeleton.parents)
@@ -1047,10 +1429,11 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
                 break
         return pick, score, score_ref
 
+    P = 2 if fitted_rates else 0              # first column of the scale blocks
     starts = [np.zeros(J, dtype=np.int64)]
     if 1 in rules:       # second start: every keyed bone at (1, 1, left), bessel, scale 1
         st = np.zeros(J, dtype=np.int64)
-        st[keyed] = 2 * rules.index(1) * C
+        st[keyed] = P + 2 * rules.index(1) * C
         starts.append(st)
     best = None
     for st in starts:
@@ -1059,13 +1442,16 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
         if best is None or q < best[0]:
             best = (q, pick, score, score_ref)
     q, pick, score, score_ref = best
-    block = pick // C
-    fitted = (block % 2) == 1
-    res["scale"] = c[pick % C].astype(np.float64)
+    r2 = pick < P
+    rest = np.maximum(pick - P, 0)
+    block = np.where(r2, 0, rest // C)
+    fitted = np.where(r2, pick == 1, (block % 2) == 1)
+    res["scale"] = np.where(r2, 1.0, c[rest % C]).astype(np.float64)
     res["beta"] = np.where(fitted, beta, 1.0)
     res["gamma"] = np.where(fitted, gamma, 1.0)
     res["side"] = np.where(fitted, side, 0).astype(np.int8)
-    res["rule"] = np.asarray(rules, dtype=np.int64)[block // 2]
+    res["rule"] = np.where(r2, 2, np.asarray(rules, dtype=np.int64)[block // 2])
+    res["fitted_column"] = np.where(r2, pick, -1)
     res["score"], res["score_reference"] = score, score_ref
     res["objective"] = q
     res["objective_reference"] = clip_q(np.zeros(J, dtype=np.int64))
@@ -1089,5 +1475,5 @@ def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", tim
     with np.errstate(all="ignore"):
         r = fit_clip_scale(clip, ki, kq, beta, gamma, side, objective=objective)
         rot = smooth_interpolate(times[ki], kq, times, r["beta"], r["gamma"], r["side"],
-                                 scale=r["scale"], rule=r["rule"])
+                                 scale=r["scale"], rule=r["rule"], rate_offsets=r["rate_offsets"])
     return rot, r
