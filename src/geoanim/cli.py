@@ -592,6 +592,10 @@ def _info_text(rec: dict) -> str:
                 extra.append(f"{k} {rec[k]}")
         if extra:
             lines.append("  " + ", ".join(extra))
+        kr = rec.get("key_rates")                     # issue 10: smooth-mode key-velocity rules
+        if isinstance(kr, dict) and any(kr.values()):
+            lines.append("  key velocities: " + ", ".join(f"{k} {v}" for k, v in kr.items() if v)
+                         + " (keyed bones)")
     if "animations" in rec:
         anims = rec["animations"]
         lines.append(f"  animations: {len(anims)}"

@@ -207,6 +207,42 @@ def writer_extra(clip: Clip) -> dict:
     return out
 
 
+TRANSLATION_RATE_QUANTUM = 2.0 ** -12
+"""Step of the smooth mode's stored translation slope offsets (TRAT), relative to
+:func:`translation_scale` (rounding moves an in-between by at most ~0.26 step)."""
+
+
+def translation_scale(clip: Clip, kt: np.ndarray, keyed: np.ndarray) -> float:
+    """Length that sets the translation-offset step: the skeleton height, or the largest
+    range of a keyed translation track when that is larger (1 when both are 0)."""
+    h = float(clip.skeleton.height()) if clip.joints else 0.0
+    r = float(np.max(np.ptp(kt[:, keyed], axis=0))) if np.any(keyed) else 0.0
+    s = max(h, r)
+    return s if math.isfinite(s) and s > 0 else 1.0
+
+
+def _smooth_translations(clip: Clip, kf, dec: ct.Contents, c: ct.Contents, inb) -> np.ndarray:
+    """Issue 10: fit, quantize and store (``c.trate``) the translation slope offsets of the
+    smooth mode; returns the decoded translations at the in-between frames ``inb``."""
+    from .smooth import fit_vector_offsets, smooth_vectors, quantize_rate_offsets, \
+        dequantize_rate_offsets
+    x = inb.astype(np.float64)
+    kfx = np.asarray(kf, dtype=np.float64)
+    th = sample_vectors(kf, dec.translations, x)
+    keyed = ~np.asarray(c.trans_const, dtype=bool)
+    if not np.any(keyed) or len(kf) < 2 or len(inb) == 0:
+        return th
+    c.trate_quantum = TRANSLATION_RATE_QUANTUM * translation_scale(clip, dec.translations, keyed)
+    jj = np.nonzero(keyed)[0]
+    o = fit_vector_offsets(kfx, dec.translations[:, jj], x, clip.translations[inb][:, jj])
+    codes = np.zeros((len(kf), clip.joints, 3), dtype=np.int64)
+    codes[:, jj] = quantize_rate_offsets(o, c.trate_quantum)
+    c.trate = codes
+    th[:, jj] = smooth_vectors(kfx, dec.translations[:, jj], x,
+                               dequantize_rate_offsets(codes[:, jj], c.trate_quantum))
+    return th
+
+
 def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DEFAULT_BITS,
                 interp="geodesic", progress=None, max_error=None, error_metric="vv", shell=None):
     """Encode ``clip`` into ``.geoanim`` bytes.
@@ -270,11 +306,13 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
                       keep_samples=(interp == "geodesic"))
     samples = fit.info.pop("samples", None)
     c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
-    if interp == "smooth":       # issue 10: per-bone key-velocity scale (geoanim.smooth)
+    if interp == "smooth":       # issue 10: fitted key rates (geoanim.smooth)
         from .smooth import fit_clip_scale
+        inb = np.setdiff1d(np.arange(clip.frames), kf)
+        t_hat = _smooth_translations(clip, kf, dec, c, inb)
         sc = fit_clip_scale(clip, kf, dec.rotations, c.beta, c.gamma, c.side, objective=objective,
                             key_t=dec.translations, key_s=dec.scales, rot_const=c.rot_const,
-                            quantum=c.vrate_quantum)
+                            quantum=c.vrate_quantum, t_hat=t_hat)
         c.beta, c.gamma, c.side, c.vscale = sc["beta"], sc["gamma"], sc["side"].astype(np.int8), sc["scale"]
         c.vrule = sc["rule"]
         c.vrate = sc["rate_codes"] if np.any(sc["rule"] == 2) else None
@@ -431,6 +469,12 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAUL
     if not np.all(np.isfinite(rot)):
         raise GeoanimError("decoding produced non-finite rotations", path)
     tr = sample_vectors(kf, c.translations, x)
+    trt = getattr(c, "trate", None)
+    if trt is not None and (interp or c.interp) == "smooth" and len(kf) > 1:   # issue 10 (TRAT)
+        from .smooth import smooth_vectors, dequantize_rate_offsets
+        tk = np.nonzero(~np.asarray(c.trans_const, dtype=bool))[0]
+        tr[:, tk] = smooth_vectors(kf.astype(np.float64), c.translations[:, tk], x,
+                                   dequantize_rate_offsets(np.asarray(trt)[:, tk], c.trate_quantum))
     sc = sample_vectors(kf, c.scales, x) if c.scales is not None else None
     extra = dict(c.extra)
     return Clip(skeleton=c.skeleton, fps=fps, rotations=rot, translations=tr, scales=sc,
@@ -473,6 +517,13 @@ def container_info(data: bytes, path=None) -> dict:
     J = c.joints
     K = c.keyframes
     km = c.key_mask if c.key_mask is not None else np.ones((K, J), dtype=bool)   # issue 9
+    rules = np.zeros(J, dtype=np.int64) if c.vrule is None else np.asarray(c.vrule)
+    from .smooth import KEY_RULES
+    keyed = ~np.asarray(c.rot_const, dtype=bool)
+    extra = {}
+    if c.interp == "smooth":
+        extra["key_rates"] = {name: int(np.count_nonzero(keyed & (rules == i)))
+                              for i, name in enumerate(KEY_RULES)}
     return {
         "format": "geoanim", "version": f"{c.version[0]}.{c.version[1]}", "bytes": len(data),
         "compression": c.stored_compression, "name": c.name, "source_format": c.source_format,
@@ -483,4 +534,5 @@ def container_info(data: bytes, path=None) -> dict:
         "bones": [{"name": c.skeleton.names[j], "beta": float(c.beta[j]),
                    "gamma": float(c.gamma[j]), "side": _SIDES[int(c.side[j])],
                    "keyframes": 1 if c.rot_const[j] else int(km[:, j].sum())} for j in range(J)],
+        **extra,
     }

@@ -143,6 +143,11 @@ class Contents:
     # entries of the other joints are ignored and read as 0), or None.
     vrate: np.ndarray | None = None
     vrate_quantum: float = RATE_QUANTUM
+    # issue 10: (K, J, 3) int64 stored slope offsets of the smooth mode's translation tracks
+    # (units of trate_quantum, file units; section TRAT, version 1.2; entries of constant
+    # tracks ignored and read as 0), or None = Bessel slopes (no TRAT) / linear (other modes).
+    trate: np.ndarray | None = None
+    trate_quantum: float = 1.0
     # issue 9: (K, J) bool per-bone key mask over KEYS (True: joint j has a rotation key at
     # KEYS[k]; section KMSK, version 1.1, written only when some keyed joint drops a key;
     # piecewise geodesic mode only), or None = every joint has every key.  After unpack the
@@ -599,12 +604,57 @@ def _vrat(c: Contents) -> bytes:
     v = np.asarray(c.vrate)
     if v.shape != (K, c.joints, 3):
         raise GeoanimError(f"rate offsets must have shape ({K}, {c.joints}, 3)")
-    n = np.ascontiguousarray(np.moveaxis(v[:, jj], 1, 0)).astype(np.int64)      # (T2, K, 3)
-    big = int(np.max(np.abs(n))) if n.size else 0
-    if big > 2 ** 31 - 1:
-        raise GeoanimError("rate offsets exceed the 32-bit range")
+    return _ints(qn, np.ascontiguousarray(np.moveaxis(v[:, jj], 1, 0)), "rate")
+
+
+def _ints(qn: float, n: np.ndarray, what: str) -> bytes:
+    """``f64 quantum``, ``u8 width``, then ``n`` as signed little-endian ints of that width
+    (the smallest of 1, 2, 4 bytes that holds every value; non-integers and values beyond
+    ±(2^31 - 1) are refused)."""
+    a = np.asarray(n)
+    if a.dtype.kind not in "iu":
+        if a.dtype.kind != "f" or not np.all(np.isfinite(a)) or not np.all(a == np.round(a)):
+            raise GeoanimError(f"{what} offsets must be integers")
+    lim = 2 ** 31 - 1
+    if a.size and not (np.all(a >= -lim) and np.all(a <= lim)):
+        raise GeoanimError(f"{what} offsets exceed the 32-bit range")
+    a = a.astype(np.int64)
+    big = int(np.max(np.abs(a))) if a.size else 0
     width = 1 if big <= 127 else 2 if big <= 32767 else 4
-    return struct.pack("<dB", qn, width) + n.astype(_RATE_WIDTHS[width]).tobytes()
+    return struct.pack("<dB", qn, width) + a.astype(_RATE_WIDTHS[width]).tobytes()
+
+
+def _trat(c: Contents) -> bytes:
+    """Issue 10: the smooth mode's translation slope offsets (TRAT), laid out as VRAT with
+    the translation-keyed joints (TRAN track mode 0) and a quantum in file units."""
+    qn = float(c.trate_quantum)
+    if not (math.isfinite(qn) and qn > 0.0):
+        raise GeoanimError("the translation-offset quantum must be finite and > 0")
+    jj = np.nonzero(~np.asarray(c.trans_const, dtype=bool))[0]
+    v = np.asarray(c.trate)
+    if v.shape != (c.keyframes, c.joints, 3):
+        raise GeoanimError(f"translation offsets must have shape ({c.keyframes}, {c.joints}, 3)")
+    return _ints(qn, np.ascontiguousarray(np.moveaxis(v[:, jj], 1, 0)), "translation")
+
+
+def _read_trat(body: bytes, jj: np.ndarray, J: int, K: int):
+    """(offsets (K, J, 3) int64, quantum) of a TRAT body."""
+    if len(body) < 9:
+        raise FormatError(f"TRAT has {len(body)} bytes, fewer than its 9-byte head")
+    qn, width = struct.unpack_from("<dB", body)
+    if not (math.isfinite(qn) and qn > 0.0):
+        raise FormatError("TRAT: the quantum is not a finite number > 0")
+    if width not in _RATE_WIDTHS:
+        raise FormatError(f"TRAT: the integer width {width} is not 1, 2 or 4")
+    T = len(jj)
+    if len(body) != 9 + width * 3 * K * T:
+        raise FormatError(f"TRAT has {len(body)} bytes, expected {9 + width * 3 * K * T}"
+                          f" ({T} keyed translation tracks, {K} keys, width {width})")
+    out = np.zeros((K, J, 3), dtype=np.int64)
+    if T:
+        n = np.frombuffer(body, dtype=_RATE_WIDTHS[width], offset=9).astype(np.int64)
+        out[:, jj] = np.moveaxis(n.reshape(T, K, 3), 0, 1)
+    return out, float(qn)
 
 
 def _read_vrat(body: bytes, jj: np.ndarray, J: int, K: int):
@@ -699,6 +749,10 @@ def _pack(c: Contents) -> bytes:
         parts.append(_section(b"SCAL", _vecs(c.scales, c.scale_const, K, tb, c.filter)))
     if c.extra:
         parts.append(_section(b"XTRA", _xtra(c), required=False))
+    smooth_only = ((c.vscale is not None and np.any(np.asarray(c.vscale, dtype=np.float64) != 1.0))
+                   or (c.vrule is not None and np.any(np.asarray(c.vrule) != 0)))
+    if smooth_only and c.interp != "smooth":
+        raise GeoanimError("key-velocity scales and rules are only defined for the smooth mode")
     if c.vscale is not None and np.any(np.asarray(c.vscale, dtype=np.float64) != 1.0):
         parts.append(_section(b"VSCL", _vscl(c)))          # issue 10 (smooth mode)
     has_vrul = c.vrule is not None and bool(np.any(np.asarray(c.vrule) != 0))
@@ -709,6 +763,11 @@ def _pack(c: Contents) -> bytes:
         if c.vrate is None:
             raise GeoanimError("rule-2 joints need rate offsets")
         parts.append(_section(b"VRAT", _vrat(c)))          # issue 10 (smooth mode, rule 2)
+    has_trat = c.trate is not None and bool(np.any(~np.asarray(c.trans_const, dtype=bool)))
+    if has_trat:
+        if c.interp != "smooth":
+            raise GeoanimError("translation slope offsets are only defined for the smooth mode")
+        parts.append(_section(b"TRAT", _trat(c)))          # issue 10 (smooth translations)
     payload = b"".join(parts)
     candidates = {}
     if c.compression in ("auto", "none"):
@@ -723,7 +782,7 @@ def _pack(c: Contents) -> bytes:
     method = min(candidates, key=lambda m: (len(candidates[m]), m))
     stored = candidates[method]
     c.stored_compression = COMPRESSION[method]
-    ver = VERSION_RATES if has_vrat else VERSION if sel is None and not has_vrul else VERSION_KEY_MASK
+    ver = VERSION_RATES if has_vrat or has_trat else VERSION if sel is None and not has_vrul else VERSION_KEY_MASK
     header = (MAGIC + struct.pack("<HHB3xQQ", ver[0], ver[1], method,
                                   len(stored), len(payload)))
     body = header + stored
@@ -821,7 +880,7 @@ def _sections(payload: bytes):
 
 
 KNOWN = ("HEAD", "KEYS", "SKEL", "METR", "ROTS", "TRAN", "SCAL", "XTRA", "VSCL", "VRUL", "KMSK",
-         "VRAT")
+         "VRAT", "TRAT")
 
 
 def unpack(data: bytes, path: str | None = None) -> Contents:
@@ -932,6 +991,14 @@ def _unpack(data: bytes) -> Contents:
         vrate, vq = _read_vrat(secs["VRAT"][1], rate_jj, J, K)
     elif len(rate_jj):
         raise FormatError("key-velocity rule 2 without its VRAT section")
+    trate, tq = None, 1.0
+    if "TRAT" in secs:                                       # issue 10 (smooth translations)
+        if interp_names[interp] != "smooth":
+            raise FormatError("TRAT is only defined for the smooth mode")
+        tj = np.nonzero(~np.asarray(trans_const, dtype=bool))[0]
+        if len(tj) == 0:
+            raise FormatError("TRAT without a keyed translation track")
+        trate, tq = _read_trat(secs["TRAT"][1], tj, J, K)
     src_names = {v: k for k, v in SOURCE_CODES.items()}
     obj_names = {v: k for k, v in OBJECTIVE_CODES.items()}
     return Contents(
@@ -943,7 +1010,8 @@ def _unpack(data: bytes) -> Contents:
         objective=obj_names.get(objective, "unknown"), name=name,
         source_format=src_names.get(source, ""), extra=extra, filter=filt,
         compression=method, version=version, stored_compression=method, vscale=vscale,
-        vrule=vrule, vrate=vrate, vrate_quantum=vq, key_mask=key_mask)
+        vrule=vrule, vrate=vrate, vrate_quantum=vq, trate=trate, trate_quantum=tq,
+        key_mask=key_mask)
 
 
 def _read_skel(body: bytes, J: int):

@@ -73,10 +73,11 @@ def hybrid(rot_rad, loc_rel):
 # ---------------------------------------------------------------------------
 
 def default_methods() -> list:
-    """``step linear slerp squad spline`` and every geodesic-family mode
-    (``geodesic`` first, the others sorted)."""
-    modes = [m for m in ip.GEODESIC_MODES if m != "geodesic"]
-    return list(BASIC_METHODS) + ["geodesic"] + sorted(modes)
+    """``step linear slerp squad spline``, every geodesic-family mode (``geodesic``
+    first, the others sorted) and, for every mode other than ``geodesic`` (whose
+    ``beta = gamma = 1`` case is ``slerp``), its ``MODE:1,1,left`` row."""
+    modes = sorted(m for m in ip.GEODESIC_MODES if m != "geodesic")
+    return list(BASIC_METHODS) + ["geodesic"] + modes + [f"{m}:1,1,left" for m in modes]
 
 
 def parse_method(name: str) -> dict:
@@ -347,9 +348,15 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                     params = {"key_euler": euler[ki], "orders": orders}
                 rot = ip.interpolate(name, kt, kq, times, **params)
             elif spec["kind"] == "fixed":
-                rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, np.full(J, spec["beta"]),
-                                         np.full(J, spec["gamma"]),
-                                         np.full(J, 0 if spec["side"] == "left" else 1))
+                fb, fg = np.full(J, spec["beta"]), np.full(J, spec["gamma"])
+                fs = np.full(J, 0 if spec["side"] == "left" else 1)
+                if spec["mode"] == "smooth":     # issue 10: with its rates fitted to this clip
+                    from .smooth import fixed_rows
+                    rot, good = fixed_rows(clip, ki, fb, fg, fs, times=times)
+                    ok = None
+                    extra["values_per_key"] = 6.0
+                else:
+                    rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, fb, fg, fs)
                 extra["log_fallbacks"] = ok
             else:
                 fitres = _fit(clip, ki, objective, spec["mode"])
@@ -361,6 +368,9 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                     from .smooth import fitted_rows
                     rot, choice = fitted_rows(clip, ki, b, g, sd, objective=objective, times=times)
                     b, g, sd, ok = choice["beta"], choice["gamma"], choice["side"], None
+                    anim = np.asarray(clip.animated_rotation, dtype=bool)
+                    if np.any(anim):
+                        extra["values_per_key"] = 3.0 + 3.0 * float(np.mean(choice["rule"][anim] == 2))
                 else:
                     rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, b, g, sd)
                 extra["log_fallbacks"] = ok
@@ -615,8 +625,20 @@ def format_table(result) -> str:
         head = (f"{r['clip'] or '(unnamed)'}: {r['frames']} frames at {r['fps']:g} fps, "
                 f"{r['joints']} joints ({r['animated_joints']} rotating), height {r['height']:.4g}, "
                 f"vv shell {r['shell']:.4g}")
-        out.append(head + "\n" + _table(r["results"]))
+        out.append(head + "\n" + _table(r["results"]) + _values_note(r["results"]))
     return "\n\n".join(out) + "\n"
+
+
+def _values_note(rows) -> str:
+    """A footnote when some row stores more than the key rotation per key (fitted rates)."""
+    more = sorted({(r["method"], r["values_per_key"]) for r in rows
+                   if (r.get("values_per_key") or 3.0) > 3.0})
+    if not more:
+        return ""
+    names = ", ".join(sorted({m for m, _ in more}))
+    vmax = max(v for _, v in more)
+    return (f"\nnote: {names} store a fitted key velocity with the keys (up to {vmax:g} numbers per"
+            f" key and bone, the other rows 3): compare file sizes with `geoanim encode`")
 
 
 def format_aggregate(agg) -> str:

@@ -69,9 +69,11 @@ from . import quaternion as qm
 from .errors import GeoanimError
 
 __all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "fit_clip_scale", "fitted_rows",
+           "fixed_rows", "search_metrics",
            "smooth_controls", "terminal_velocity", "exp_differential", "hermite_basis",
            "bessel_rates", "fit_rate_offsets", "key_spans", "quantize_rate_offsets",
-           "dequantize_rate_offsets", "MODE_NAME", "SCALE_GRID", "DOMINANCE", "KEY_RULES",
+           "dequantize_rate_offsets", "smooth_vectors", "vector_rates", "fit_vector_offsets",
+           "MODE_NAME", "SCALE_GRID", "DOMINANCE", "KEY_RULES",
            "RATE_RIDGE"]
 
 MODE_NAME = "smooth"
@@ -322,6 +324,142 @@ def dequantize_rate_offsets(n, quantum):
     return np.asarray(n, dtype=np.float64) * float(quantum)
 
 
+def _offset_solve(kt, seg, h10, h11, r0, w, A, ridge):
+    """Least-squares offsets (K, J, 3) of ``Σ |r0 + h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}|² w
+    + ridge Σ |o_k|²`` (one banded solve; None if it fails).
+
+    kt (K,) key times; seg, h10, h11 (n,) segment and Hermite weights of each frame;
+    r0 (n, J, 3) base residuals (already multiplied by ``w``); w (n, J) frame weights;
+    A (K-1, J, 3, 3) the end-velocity maps ``D(X_k)⁻¹`` (None: identity, vectors);
+    ``ρ0 = Δ_k / Δ̄_k``, ``ρ1 = Δ_k / Δ̄_{k+1}``."""
+    K = kt.shape[0]
+    J = r0.shape[1]
+    dt = np.diff(kt)
+    span = key_spans(kt)
+    rho0 = dt / span[:-1]
+    rho1 = dt / span[1:]
+    # per-segment sums over frames (weights per joint)
+    S00 = np.zeros((K - 1, J))
+    S01 = np.zeros((K - 1, J))
+    S11 = np.zeros((K - 1, J))
+    np.add.at(S00, seg, w * (h10 * h10)[:, None])
+    np.add.at(S01, seg, w * (h10 * h11)[:, None])
+    np.add.at(S11, seg, w * (h11 * h11)[:, None])
+    R0 = np.zeros((K - 1, J, 3))
+    R1 = np.zeros((K - 1, J, 3))
+    np.add.at(R0, seg, h10[:, None, None] * r0)
+    np.add.at(R1, seg, h11[:, None, None] * r0)
+    eye = np.eye(3)
+    if A is None:
+        A = np.broadcast_to(eye, (K - 1, J, 3, 3))
+    # blocks: G_k (diagonal), U_k (row key k, column key k+1); rhs -Σ aᵀ r0, -Σ cᵀ r0
+    G = np.zeros((K, J, 3, 3)) + ridge * eye
+    G[:-1] += (rho0 ** 2)[:, None, None, None] * S00[..., None, None] * eye
+    AtA = np.einsum("kjba,kjbc->kjac", A, A)
+    G[1:] += (rho1 ** 2)[:, None, None, None] * S11[..., None, None] * AtA
+    U = (rho0 * rho1)[:, None, None, None] * S01[..., None, None] * A
+    rhs = np.zeros((K, J, 3))
+    rhs[:-1] -= rho0[:, None, None] * R0
+    rhs[1:] -= rho1[:, None, None] * np.einsum("kjba,kjb->kja", A, R1)
+    # banded storage as in _solve_key_velocities: unknown (j, k, c) -> (j K + k) 3 + c
+    ab = np.zeros((11, J, K, 3))
+    Gm = np.moveaxis(G, 0, 1)                                              # (J, K, 3, 3)
+    Um = np.moveaxis(U, 0, 1)                                              # (J, K-1, 3, 3)
+    for c in range(3):
+        for c2 in range(3):
+            ab[5 + c - c2, :, :, c2] = Gm[:, :, c, c2]
+            ab[5 + c - c2 - 3, :, 1:, c2] = Um[:, :, c, c2]                 # block +1 of key k
+            ab[5 + c - c2 + 3, :, :-1, c2] = Um[:, :, c2, c]                # block -1: U_{k-1}ᵀ
+    from scipy.linalg import solve_banded
+    try:
+        o = solve_banded((5, 5), ab.reshape(11, J * K * 3), np.moveaxis(rhs, 1, 0).ravel(),
+                         check_finite=False)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    return np.moveaxis(o.reshape(J, K, 3), 0, 1)
+
+
+def vector_rates(key_times, key_v):
+    """(K, J, 3) Bessel slopes of vector keys (translations): the three-point rates of
+    :func:`bessel_rates` with chords ``v_{k+1} - v_k`` (the chord slopes at the ends)."""
+    kt = np.asarray(key_times, dtype=np.float64)
+    kv = np.asarray(key_v, dtype=np.float64)
+    d = np.diff(kv, axis=0)
+    return bessel_rates(np.diff(kt), d, -d)
+
+
+def smooth_vectors(key_times, key_v, times, rate_offsets=None):
+    """C¹ cubic Hermite interpolation of vector keys (the smooth mode's translations).
+
+    Parameters
+    ----------
+    key_times : (K,) strictly increasing; key_v : (K, J, 3) keys; times : (T,)
+        query times, clamped to the key range.
+    rate_offsets : optional (K, J, 3) corrections of the key slopes, in the
+        vectors' unit: ``m_k = vector_rates_k + o_k / Δ̄_k`` (:func:`key_spans`).
+
+    Returns
+    -------
+    (T, J, 3): ``h00 v_k + h01 v_{k+1} + Δ_k (h10 m_k + h11 m_{k+1})`` on segment
+    ``k``; the keys at the key times.  Without offsets the slopes are the
+    Bessel (Catmull-Rom on uniform keys) ones.
+    """
+    from .interpolation import segments
+    kt = np.asarray(key_times, dtype=np.float64)
+    kv = np.asarray(key_v, dtype=np.float64)
+    t = np.asarray(times, dtype=np.float64)
+    K = kt.shape[0]
+    seg, u = segments(kt, t)
+    if K < 2:
+        return kv[seg].copy()
+    m = vector_rates(kt, kv)
+    if rate_offsets is not None:
+        m = m + np.asarray(rate_offsets, dtype=np.float64) / key_spans(kt)[:, None, None]
+    h10, h01, h11 = hermite_basis(u)
+    D = np.diff(kt)[seg][:, None, None]
+    out = ((1.0 - h01)[:, None, None] * kv[seg] + h01[:, None, None] * kv[seg + 1]
+           + D * (h10[:, None, None] * m[seg] + h11[:, None, None] * m[seg + 1]))
+    at0, at1 = u == 0.0, u == 1.0
+    out[at0] = kv[seg[at0]]
+    out[at1] = kv[seg[at1] + 1]
+    return out
+
+
+def fit_vector_offsets(key_times, key_v, times, target_v, *, ridge=RATE_RIDGE):
+    """Least-squares slope corrections of :func:`smooth_vectors` (translations).
+
+    key_times (K,), key_v (K, J, 3); times (T,) source frame times (frames at key
+    times are ignored), target_v (T, J, 3) source values.  Returns the (K, J, 3)
+    offsets (the vectors' unit) minimising
+    ``Σ_frames |curve − target|² + ridge Σ_keys |o_k|²``: the curve is linear in
+    the offsets, so one banded solve (as :func:`fit_rate_offsets`, with
+    ``D⁻¹ = I``).
+    """
+    from .interpolation import segments
+    kt = np.asarray(key_times, dtype=np.float64)
+    kv = np.asarray(key_v, dtype=np.float64)
+    t = np.asarray(times, dtype=np.float64)
+    tv = np.asarray(target_v, dtype=np.float64)
+    K, J = kv.shape[:2]
+    out = np.zeros((K, J, 3))
+    if K < 2 or J == 0:
+        return out
+    seg, u = segments(kt, t)
+    inner = (u > 0.0) & (u < 1.0)
+    if not np.any(inner):
+        return out
+    seg, u, tv, t = seg[inner], u[inner], tv[inner], t[inner]
+    h10, _, h11 = hermite_basis(u)
+    r0 = smooth_vectors(kt, kv, t) - tv
+    w = np.ones((len(seg), J))
+    o = _offset_solve(kt, seg, h10, h11, r0, w, None, ridge)
+    if o is None:
+        return out
+    fin = np.all(np.isfinite(o), axis=(0, 2))
+    out[:, fin] = o[:, fin]
+    return out
+
+
 def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ridge=RATE_RIDGE):
     """Least-squares key-velocity corrections of the ``fitted`` rule (rule 2).
 
@@ -389,47 +527,9 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
     # base residual r0 = x_bessel(s) - y; the offsets enter as h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}
     r0 = (h10[:, None, None] * V0[seg] + h01[:, None, None] * X[seg]
           + h11[:, None, None] * V1[seg] - y) * w[..., None]
-    dt = np.diff(kt)
-    span = key_spans(kt)
-    rho0 = dt / span[:-1]
-    rho1 = dt / span[1:]
-    # per-segment sums over frames (weights per joint)
-    S00 = np.zeros((K - 1, J))
-    S01 = np.zeros((K - 1, J))
-    S11 = np.zeros((K - 1, J))
-    np.add.at(S00, seg, w * (h10 * h10)[:, None])
-    np.add.at(S01, seg, w * (h10 * h11)[:, None])
-    np.add.at(S11, seg, w * (h11 * h11)[:, None])
-    R0 = np.zeros((K - 1, J, 3))
-    R1 = np.zeros((K - 1, J, 3))
-    np.add.at(R0, seg, h10[:, None, None] * r0)
-    np.add.at(R1, seg, h11[:, None, None] * r0)
-    eye = np.eye(3)
-    # blocks: G_k (diagonal), U_k (row key k, column key k+1); rhs -Σ aᵀ r0, -Σ cᵀ r0
-    G = np.zeros((K, J, 3, 3)) + ridge * eye
-    G[:-1] += (rho0 ** 2)[:, None, None, None] * S00[..., None, None] * eye
-    AtA = np.einsum("kjba,kjbc->kjac", A, A)
-    G[1:] += (rho1 ** 2)[:, None, None, None] * S11[..., None, None] * AtA
-    U = (rho0 * rho1)[:, None, None, None] * S01[..., None, None] * A
-    rhs = np.zeros((K, J, 3))
-    rhs[:-1] -= rho0[:, None, None] * R0
-    rhs[1:] -= rho1[:, None, None] * np.einsum("kjba,kjb->kja", A, R1)
-    # banded storage as in _solve_key_velocities: unknown (j, k, c) -> (j K + k) 3 + c
-    ab = np.zeros((11, J, K, 3))
-    Gm = np.moveaxis(G, 0, 1)                                              # (J, K, 3, 3)
-    Um = np.moveaxis(U, 0, 1)                                              # (J, K-1, 3, 3)
-    for c in range(3):
-        for c2 in range(3):
-            ab[5 + c - c2, :, :, c2] = Gm[:, :, c, c2]
-            ab[5 + c - c2 - 3, :, 1:, c2] = Um[:, :, c, c2]                 # block +1 of key k
-            ab[5 + c - c2 + 3, :, :-1, c2] = Um[:, :, c2, c]                # block -1: U_{k-1}ᵀ
-    from scipy.linalg import solve_banded
-    try:
-        o = solve_banded((5, 5), ab.reshape(11, J * K * 3), np.moveaxis(rhs, 1, 0).ravel(),
-                         check_finite=False)
-    except (ValueError, np.linalg.LinAlgError):
+    o = _offset_solve(kt, seg, h10, h11, r0, w, A, ridge)
+    if o is None:
         return out, good
-    o = np.moveaxis(o.reshape(J, K, 3), 0, 1)
     fin = np.all(np.isfinite(o), axis=(0, 2))
     out[:, fin] = o[:, fin]
     return out, good
@@ -1040,7 +1140,8 @@ def smooth_mode(key_times, key_q, times, beta, gamma, side, scale=1.0, rule=0, r
 
 def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hybrid",
                    key_t=None, key_s=None, rot_const=None, candidates=None, pareto=False,
-                   context="pose", rules=None, passes=2, position_weight=None, quantum=None):
+                   context="pose", rules=None, passes=2, position_weight=None, quantum=None,
+                   t_hat=None):
     """Per-bone key-velocity scale and metric choice of the smooth mode.
 
     Parameters
@@ -1064,6 +1165,8 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     rules : key-velocity rules offered (:data:`KEY_RULES`), starting with 0;
         rule 2 (fitted rates, :func:`fit_rate_offsets`) adds one candidate per
         metric, at scale 1, fitted to the bone's source rotations.
+    t_hat : (M, J, 3) decoded translations at the in-between frames (default: the
+        key translations interpolated linearly; the codec passes its smooth ones).
     quantum : step of the stored rule-2 offsets (:func:`quantize_rate_offsets`;
         the candidates use the dequantized offsets, as the decoder will); None:
         not quantized.
@@ -1176,7 +1279,7 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
                                                 rate_offsets=o)
                 with np.errstate(all="ignore"):
                     cand[:, keyed, col] = _finish(prep.evaluate(seg, u, np.ones(n)), kq, seg, u)
-    th = ft.sample_vectors(kf, key_t, x)
+    th = ft.sample_vectors(kf, key_t, x) if t_hat is None else np.asarray(t_hat, dtype=np.float64)
     sh = ft.sample_vectors(kf, key_s, x) if key_s is not None else None
     if context == "pose":
         res = _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res,
@@ -1456,6 +1559,33 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
     res["objective"] = q
     res["objective_reference"] = clip_q(np.zeros(J, dtype=np.int64))
     return res
+
+
+def fixed_rows(clip, key_indices, beta, gamma, side, *, times=None):
+    """The smooth mode with one given metric per bone and its fitted rates (rule 2).
+
+    clip, key_indices : source clip and key frame indices (keys = source rotations).
+    beta, gamma, side : (J,) the metric of every bone.
+    times : (F,) output times (default ``clip.times``).
+
+    Returns ``(rotations (F, J, 4), good (J,))``: the rule-2 curve with offsets
+    fitted (unquantized) on the clip's in-between frames; ``good`` False where
+    the metric failed and the bone fell back to ``beta = gamma = 1``.  Used by
+    :mod:`geoanim.evaluate` for rows such as ``smooth:1,1,left`` (the mode's own
+    ``beta = gamma = 1`` case).
+    """
+    ki = np.asarray(key_indices, dtype=np.int64)
+    times = clip.times if times is None else np.asarray(times, dtype=np.float64)
+    kq = clip.rotations[ki]
+    J = clip.joints
+    if len(ki) < 2:
+        return smooth_interpolate(times[ki], kq, times, beta, gamma, side), np.ones(J, dtype=bool)
+    inb = np.setdiff1d(np.arange(clip.frames), ki)
+    kt = clip.times[ki]
+    with np.errstate(all="ignore"):
+        o, good = fit_rate_offsets(kt, kq, clip.times[inb], clip.rotations[inb], beta, gamma, side)
+        rot = smooth_interpolate(kt, kq, times, beta, gamma, side, rule=2, rate_offsets=o)
+    return rot, good
 
 
 def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", times=None):

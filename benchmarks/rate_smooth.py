@@ -1,0 +1,131 @@
+"""Issue 10: the smooth mode against the piecewise geodesic at equal file size.
+
+The smooth mode stores fitted key rates (rotations: VRAT; translations: TRAT) besides the keys,
+so comparing it with other methods on the *same keys* flatters it.  This benchmark compares
+containers by size: for every corpus BVH clip (cut to a window of ``--window`` frames around the
+middle) and every key step of each mode (``--geodesic-steps``, ``--smooth-steps``) it writes the
+container with ``codec.encode_clip(clip, step=S, interp=MODE)`` (default flags otherwise),
+decodes it at the source rate and measures over **all** frames (keys too, so that different key
+sets are comparable) with ``evaluate.compare_clips``: ``q_rot_deg``, ``q_loc_rel`` and
+``vv_max_rel`` (the virtual-vertex maximum / height).
+
+Equal-size comparison: for each smooth container, the geodesic error at the same byte count is
+interpolated (piecewise linear in log bytes and log error) between the geodesic containers of the
+clip; rows outside the geodesic byte range are left out.  Printed per clip and, per smooth step,
+the geometric mean over clips of smooth error / geodesic error at equal bytes (below 1: the
+smooth mode is more accurate for the same size) and the number of clips where it is below 1.
+
+Run:  python benchmarks/rate_smooth.py [--window 600] [--clips SUBSTR,...]
+      [--geodesic-steps 2,3,4,6,8,12] [--smooth-steps 4,6,8,12,16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import sys
+import time
+import warnings
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "src"))
+
+from geoanim import codec  # noqa: E402
+from geoanim.evaluate import compare_clips  # noqa: E402
+from geoanim.formats import read_clip  # noqa: E402
+
+CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus")).resolve()
+METRICS = ("q_rot_deg", "q_loc_rel", "vv_max_rel")
+
+
+def measure(clip, mode, step):
+    t0 = time.perf_counter()
+    data, _ = codec.encode_clip(clip, step=step, interp=mode)
+    enc = time.perf_counter() - t0
+    dec = codec.decode_bytes(data)
+    m = compare_clips(clip, dec)
+    h = clip.skeleton.height()
+    return {"bytes": len(data), "q_rot_deg": m["q_rot_deg"], "q_loc_rel": m["q_loc_rel"],
+            "vv_max_rel": m["vv_max"] / h if h > 0 else m["vv_max"], "encode_s": enc}
+
+
+def at_bytes(rows, b, metric):
+    """Geodesic ``metric`` at ``b`` bytes: log-log interpolation between the geodesic rows
+    (None outside their byte range or where an error is 0)."""
+    pts = sorted((r["bytes"], r[metric]) for r in rows)
+    xs = np.log([p[0] for p in pts])
+    ys = [p[1] for p in pts]
+    if not (xs[0] <= np.log(b) <= xs[-1]) or min(ys) <= 0:
+        return None
+    return float(np.exp(np.interp(np.log(b), xs, np.log(ys))))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--window", type=int, default=600)
+    ap.add_argument("--clips", default="", help="comma-separated substrings of corpus paths")
+    ap.add_argument("--geodesic-steps", default="2,3,4,6,8,12")
+    ap.add_argument("--smooth-steps", default="4,6,8,12,16")
+    args = ap.parse_args(argv)
+    print("$ python benchmarks/rate_smooth.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    print(f"cores: {os.cpu_count()}", flush=True)
+    if not CORPUS.is_dir():
+        sys.exit(f"corpus not found: {CORPUS} (set GEOANIM_CORPUS)")
+    gsteps = [int(s) for s in args.geodesic_steps.split(",")]
+    ssteps = [int(s) for s in args.smooth_steps.split(",")]
+    want = [s for s in args.clips.split(",") if s]
+    paths = [p for p in sorted((CORPUS / "bvh").rglob("*.bvh"))
+             if not want or any(w in str(p) for w in want)]
+    ratios = {s: {m: [] for m in METRICS} for s in ssteps}
+    enc_t = {"geodesic": 0.0, "smooth": 0.0}
+    for p in paths:
+        rel = p.relative_to(CORPUS)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                clip = read_clip(str(p))
+            except Exception as e:                       # noqa: BLE001 (report and go on)
+                print(f"{rel}: skipped ({e})")
+                continue
+        if clip.frames > args.window:
+            a = (clip.frames - args.window) // 2
+            clip = clip.window(a, a + args.window)
+        if clip.frames < 2 * max(ssteps + gsteps) or not np.any(clip.animated_rotation):
+            print(f"{rel}: skipped ({clip.frames} frames)")
+            continue
+        geo = [measure(clip, "geodesic", s) for s in gsteps]
+        smo = [measure(clip, "smooth", s) for s in ssteps]
+        enc_t["geodesic"] += sum(r["encode_s"] for r in geo)
+        enc_t["smooth"] += sum(r["encode_s"] for r in smo)
+        print(f"{rel} ({clip.frames} frames, {clip.joints} joints)")
+        for mode, steps, rows in (("geodesic", gsteps, geo), ("smooth", ssteps, smo)):
+            for s, r in zip(steps, rows):
+                line = (f"  {mode:8s} step {s:2d} {r['bytes']:7d} B  q_rot {r['q_rot_deg']:.4f}  "
+                        f"q_loc_rel {r['q_loc_rel']:.3e}  vv_max_rel {r['vv_max_rel']:.3e}")
+                if mode == "smooth":
+                    rr = []
+                    for m in METRICS:
+                        g = at_bytes(geo, r["bytes"], m)
+                        if g is not None and r[m] > 0:
+                            ratios[s][m].append(r[m] / g)
+                            rr.append(f"{m} {r[m] / g:.3f}")
+                    if rr:
+                        line += "  | vs geodesic at equal bytes: " + ", ".join(rr)
+                print(line, flush=True)
+    print("\n# smooth / geodesic error at equal bytes (gmean over clips; below 1: smooth better)")
+    for s in ssteps:
+        cells = []
+        for m in METRICS:
+            v = ratios[s][m]
+            if v:
+                cells.append(f"{m} {float(np.exp(np.mean(np.log(v)))):.3f} "
+                             f"(below 1 on {sum(x < 1 for x in v)} of {len(v)})")
+        print(f"smooth step {s:2d}: " + ("; ".join(cells) if cells else "outside the geodesic range"))
+    print(f"# encode time, all rows: geodesic {enc_t['geodesic']:.1f} s, smooth {enc_t['smooth']:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
