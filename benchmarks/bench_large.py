@@ -21,6 +21,7 @@ Usage::
 
     python benchmarks/bench_large.py [--frames 100000] [--joints 60] [--step 4]
                                      [--stages read,container,decode-glb,decode-bvh]
+                                     [--interp geodesic|smooth]
                                      [--dir /tmp/geoanim-large]
 
 Prints the command line, the core count, then one line per stage:
@@ -49,6 +50,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=100_000)
     ap.add_argument("--joints", type=int, default=60)
     ap.add_argument("--step", type=int, default=4)
+    ap.add_argument("--interp", default=None, help="encode: --interp MODE (default: the CLI's)")
     ap.add_argument("--stages", default="read,container,decode-glb,decode-bvh")
     ap.add_argument("--dir", default=None, help="work folder (default: a temporary one)")
     args = ap.parse_args(argv)
@@ -86,7 +88,9 @@ def main(argv=None) -> int:
             out = work / ("back.glb" if stage == "decode-glb" else "back.bvh")
             report(stage, *run_measured("decode", cont, "-o", out, timeout=3600))
         elif stage == "encode":
-            report(stage, *run_measured("-q", "encode", src, "-o", enc, "--step", args.step, timeout=7200))
+            extra = ("--interp", args.interp) if args.interp else ()
+            report(stage, *run_measured("-q", "encode", src, "-o", enc, "--step", args.step, *extra,
+                                        timeout=7200))
         elif stage == "roundtrip":
             report(stage, *run_measured("decode", enc, "-o", work / "roundtrip.bvh", timeout=3600))
         else:

@@ -266,7 +266,7 @@ def test_encode_decode_roundtrip(capsysbinary, tmp_path, bvh_file):
     assert out.read_bytes().startswith(b"GEOANIM\x00")
     line = one_error_line(err)                     # exactly one summary line
     assert line.startswith(f"{bvh_file} -> {out}: 4 bones, 40 -> ")
-    assert " B (" in line and "deg geodesic (slerp" in line
+    assert " B (" in line and "deg smooth (slerp" in line     # the default mode (issue 10)
     back = tmp_path / "back.bvh"
     rc, so, err = run(capsysbinary, "decode", out, "-o", back)
     assert rc == 0, err

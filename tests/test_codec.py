@@ -70,7 +70,7 @@ def _encoded(path):
         saved = fit.COARSE_SEGMENTS, fit.REFINE_ITERATIONS
         fit.COARSE_SEGMENTS, fit.REFINE_ITERATIONS = 6, 2
         try:
-            _ENC[key] = codec.encode_clip(_clip(path), step=4)
+            _ENC[key] = codec.encode_clip(_clip(path), step=4, interp="geodesic")
         finally:
             fit.COARSE_SEGMENTS, fit.REFINE_ITERATIONS = saved
     return _ENC[key]

@@ -332,7 +332,7 @@ def test_corpus_bvh_window():
 def test_against_container_row(tmp_path):
     codec = pytest.importorskip("geoanim.codec")
     clip = moving_clip()
-    data, report = codec.encode_clip(clip, step=4)
+    data, report = codec.encode_clip(clip, step=4, interp="geodesic")
     path = tmp_path / "m.geoanim"
     path.write_bytes(data)
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", "geodesic"], against=str(path))

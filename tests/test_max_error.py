@@ -324,8 +324,8 @@ def test_uniform_encoding_unchanged():
     """Without --max-error the codec's uniform path and its containers are untouched:
     same bytes as before (no new section, version 1.0), and they decode."""
     clip = window(read_clip(str(SAMPLES / "walk.bvh")), 80)
-    a, rep = codec.encode_clip(clip, step=4)
-    b, _ = codec.encode_clip(clip, step=4, max_error=None)
+    a, rep = codec.encode_clip(clip, step=4, interp="geodesic")
+    b, _ = codec.encode_clip(clip, step=4, interp="geodesic", max_error=None)
     assert a == b and "max_error" not in rep
     c = ct.unpack(a)
     assert c.version == (1, 0) and np.all(np.diff(c.key_frames[:-1]) == 4)

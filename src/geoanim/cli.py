@@ -722,8 +722,9 @@ def _encode_summary(job, res) -> str:
 @click.option("--animation", metavar="NAME|INDEX", help="glTF: the animation to encode (default: the first).")
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
               help="glTF: sampling rate of the source (BVH keeps its own).")
-@click.option("--interp", type=_ModeChoice(), default="geodesic", show_default=True,
-              help="Interpolation between keyframes.")
+@click.option("--interp", type=_ModeChoice(), default=None,
+              help="Interpolation between keyframes: smooth (default; C1, fitted key rates) or "
+                   "geodesic (piecewise; the default with --max-error, which needs it).")
 @click.option("--json", "as_json", is_flag=True,
               help="One JSON report per input on stdout (not with -o -).")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), metavar="N",
@@ -752,6 +753,8 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         raise click.UsageError("refusing to write binary .geoanim data to a terminal:"
                                " redirect stdout or use -o FILE")
     outs = _plan_outputs(list(inputs), output, "geoanim")
+    if interp is None:            # issue 10: smooth by default; --max-error bounds the piecewise mode
+        interp = "geodesic" if max_error is not None else "smooth"
     options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
     if max_error is not None:     # issue 9
         if step is not None or rate is not None:

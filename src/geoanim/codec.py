@@ -13,6 +13,7 @@ See ``docs/codec.md`` (behaviour, errors, speed) and ``docs/format.md`` (bytes).
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 
@@ -244,7 +245,7 @@ def _smooth_translations(clip: Clip, kf, dec: ct.Contents, c: ct.Contents, inb) 
 
 
 def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DEFAULT_BITS,
-                interp="geodesic", progress=None, max_error=None, error_metric="vv", shell=None):
+                interp=None, progress=None, max_error=None, error_metric="vv", shell=None):
     """Encode ``clip`` into ``.geoanim`` bytes.
 
     Parameters
@@ -255,7 +256,8 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         Default: step :data:`geoanim.interpolation.DEFAULT_STEP` (4).
     objective : fit objective, ``rot``, ``pos`` or ``hybrid`` (default).
     bits : rotation bits per stored smallest-three component, 8..16 or 32.
-    interp : interpolation mode (``geodesic`` = piecewise geodesic).
+    interp : interpolation mode: ``smooth`` (default; C¹, fitted key rates, ``docs/smooth.md``)
+        or ``geodesic`` (piecewise geodesic; the default with ``max_error``, which needs it).
     progress : optional ``callable(done, total)``.
     max_error, error_metric, shell : issue 9, error-bounded encoding: with
         ``max_error`` (not with ``step``/``rate``) the keys are chosen by
@@ -288,6 +290,8 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         raise GeoanimError(f"--bits must be an integer, got {bits!r}") from None
     if bits not in ct.ROT_BITS:
         raise GeoanimError(f"--bits must be 8 to 16 or 32, got {bits}")
+    if interp is None:
+        interp = "geodesic" if max_error is not None else "smooth"
     if interp not in ct.INTERP_CODES or interp not in ip.GEODESIC_MODES:
         raise GeoanimError(f"unknown interpolation mode {interp!r}")
     if clip.joints < 1:
@@ -337,7 +341,16 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     del samples
     extra_rows = {}
     if interp != "geodesic":
-        bi = decode_contents(packed, metric=(1.0, 1.0, 0), max_samples=1 << 62)
+        # the mode's own beta = gamma = 1 case: (1, 1, left) with its fitted rates, as the choice
+        # was guaranteed not to lose to (without fitted rates: the plain curve)
+        ref = copy.copy(packed)
+        J_ = clip.joints
+        ref.beta, ref.gamma, ref.side = np.ones(J_), np.ones(J_), np.zeros(J_, dtype=np.int8)
+        ref.vscale = None
+        codes = sc.get("reference_rate_codes") if interp == "smooth" else None
+        ref.vrule = None if codes is None else np.full(J_, 2, dtype=np.int64)
+        ref.vrate = codes
+        bi = decode_contents(ref, max_samples=1 << 62)
         extra_rows[f"{interp}_bi_invariant"] = clip_errors(clip, bi, inb)
     # over every track (near-constant ones stored constant included), at the keys
     terr = float(np.max(np.abs(dec.translations - clip.translations[kf])))

@@ -324,31 +324,39 @@ def dequantize_rate_offsets(n, quantum):
     return np.asarray(n, dtype=np.float64) * float(quantum)
 
 
-def _offset_solve(kt, seg, h10, h11, r0, w, A, ridge):
-    """Least-squares offsets (K, J, 3) of ``Σ |r0 + h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}|² w
-    + ridge Σ |o_k|²`` (one banded solve; None if it fails).
+RATE_CHUNK = 1 << 18
+"""Frames x joints per block when the rate fits accumulate their normal equations (memory)."""
 
-    kt (K,) key times; seg, h10, h11 (n,) segment and Hermite weights of each frame;
-    r0 (n, J, 3) base residuals (already multiplied by ``w``); w (n, J) frame weights;
-    A (K-1, J, 3, 3) the end-velocity maps ``D(X_k)⁻¹`` (None: identity, vectors);
-    ``ρ0 = Δ_k / Δ̄_k``, ``ρ1 = Δ_k / Δ̄_{k+1}``."""
+
+def _offset_sums(K, J):
+    """Zero per-segment sums of the offsets' normal equations (see :func:`_offset_add`)."""
+    return [np.zeros((K - 1, J)), np.zeros((K - 1, J)), np.zeros((K - 1, J)),
+            np.zeros((K - 1, J, 3)), np.zeros((K - 1, J, 3))]
+
+
+def _offset_add(sums, seg, h10, h11, r0, w):
+    """Add frames to the sums: seg, h10, h11 (n,) segment and Hermite weights of each
+    frame; r0 (n, J, 3) base residuals (already multiplied by ``w``); w (n, J) weights."""
+    S00, S01, S11, R0, R1 = sums
+    np.add.at(S00, seg, w * (h10 * h10)[:, None])
+    np.add.at(S01, seg, w * (h10 * h11)[:, None])
+    np.add.at(S11, seg, w * (h11 * h11)[:, None])
+    np.add.at(R0, seg, h10[:, None, None] * r0)
+    np.add.at(R1, seg, h11[:, None, None] * r0)
+
+
+def _offset_solve(kt, sums, A, ridge):
+    """Least-squares offsets (K, J, 3) of ``Σ |r0 + h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}|² w
+    + ridge Σ |o_k|²`` from the per-segment sums of :func:`_offset_add` (one banded
+    solve; None if it fails).  kt (K,) key times; A (K-1, J, 3, 3) the end-velocity maps
+    ``D(X_k)⁻¹`` (None: identity, vectors); ``ρ0 = Δ_k / Δ̄_k``, ``ρ1 = Δ_k / Δ̄_{k+1}``."""
+    S00, S01, S11, R0, R1 = sums
     K = kt.shape[0]
-    J = r0.shape[1]
+    J = S00.shape[1]
     dt = np.diff(kt)
     span = key_spans(kt)
     rho0 = dt / span[:-1]
     rho1 = dt / span[1:]
-    # per-segment sums over frames (weights per joint)
-    S00 = np.zeros((K - 1, J))
-    S01 = np.zeros((K - 1, J))
-    S11 = np.zeros((K - 1, J))
-    np.add.at(S00, seg, w * (h10 * h10)[:, None])
-    np.add.at(S01, seg, w * (h10 * h11)[:, None])
-    np.add.at(S11, seg, w * (h11 * h11)[:, None])
-    R0 = np.zeros((K - 1, J, 3))
-    R1 = np.zeros((K - 1, J, 3))
-    np.add.at(R0, seg, h10[:, None, None] * r0)
-    np.add.at(R1, seg, h11[:, None, None] * r0)
     eye = np.eye(3)
     if A is None:
         A = np.broadcast_to(eye, (K - 1, J, 3, 3))
@@ -449,10 +457,14 @@ def fit_vector_offsets(key_times, key_v, times, target_v, *, ridge=RATE_RIDGE):
     if not np.any(inner):
         return out
     seg, u, tv, t = seg[inner], u[inner], tv[inner], t[inner]
-    h10, _, h11 = hermite_basis(u)
-    r0 = smooth_vectors(kt, kv, t) - tv
-    w = np.ones((len(seg), J))
-    o = _offset_solve(kt, seg, h10, h11, r0, w, None, ridge)
+    sums = _offset_sums(K, J)
+    step = max(1, RATE_CHUNK // max(J, 1))
+    for i0 in range(0, len(seg), step):
+        sl = slice(i0, i0 + step)
+        h10, _, h11 = hermite_basis(u[sl])
+        _offset_add(sums, seg[sl], h10, h11, smooth_vectors(kt, kv, t[sl]) - tv[sl],
+                    np.ones((len(h10), J)))
+    o = _offset_solve(kt, sums, None, ridge)
     if o is None:
         return out
     fin = np.all(np.isfinite(o), axis=(0, 2))
@@ -515,19 +527,25 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
     inner = (u > 0.0) & (u < 1.0)
     if not np.any(inner):
         return out, good
-    seg, u, tq = seg[inner], u[inner], tq[inner]
-    n = seg.shape[0]
-    h10, h01, h11 = hermite_basis(u)
-    with np.errstate(all="ignore"):
-        y, oky = gd.log(kq[seg], tq, np.broadcast_to(b, (n, J)), np.broadcast_to(g, (n, J)),
-                        np.broadcast_to(sd, (n, J)))
-    y = np.asarray(y, dtype=np.float64)
-    w = (np.asarray(oky, dtype=bool) & np.all(np.isfinite(y), axis=-1)).astype(np.float64)
-    y = np.where(w[..., None] > 0, y, 0.0)
-    # base residual r0 = x_bessel(s) - y; the offsets enter as h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}
-    r0 = (h10[:, None, None] * V0[seg] + h01[:, None, None] * X[seg]
-          + h11[:, None, None] * V1[seg] - y) * w[..., None]
-    o = _offset_solve(kt, seg, h10, h11, r0, w, A, ridge)
+    fi = np.nonzero(inner)[0]
+    sums = _offset_sums(K, J)
+    step = max(1, RATE_CHUNK // max(J, 1))
+    for i0 in range(0, len(fi), step):          # normal equations, frame block by block
+        ii = fi[i0:i0 + step]
+        sg = seg[ii]
+        n = len(ii)
+        h10, h01, h11 = hermite_basis(u[ii])
+        with np.errstate(all="ignore"):
+            y, oky = gd.log(kq[sg], tq[ii], np.broadcast_to(b, (n, J)), np.broadcast_to(g, (n, J)),
+                            np.broadcast_to(sd, (n, J)))
+        y = np.asarray(y, dtype=np.float64)
+        w = (np.asarray(oky, dtype=bool) & np.all(np.isfinite(y), axis=-1)).astype(np.float64)
+        y = np.where(w[..., None] > 0, y, 0.0)
+        # base residual r0 = x_bessel(s) - y; the offsets enter as h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}
+        r0 = (h10[:, None, None] * V0[sg] + h01[:, None, None] * X[sg]
+              + h11[:, None, None] * V1[sg] - y) * w[..., None]
+        _offset_add(sums, sg, h10, h11, r0, w)
+    o = _offset_solve(kt, sums, A, ridge)
     if o is None:
         return out, good
     fin = np.all(np.isfinite(o), axis=(0, 2))
@@ -794,6 +812,10 @@ and the fitted rates (the Bessel rule and the scales hardly ever win once fitted
 rates are offered: on the proxy clips the choice was the same with and without
 them, at a quarter of the time)."""
 
+CHOICE_FRAMES = 1 << 14
+"""In-between frames on which :func:`fit_clip_scale` judges its choice at most (evenly
+spaced; memory of long clips); the rates are fitted on every frame."""
+
 DEFAULT_SCALES = (1.0,)
 """Key-velocity scales offered by default together with the fitted rates."""
 
@@ -894,6 +916,10 @@ def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None, ru
                                      rate_offsets)
 
 
+EVAL_CHUNK = 1 << 19
+"""Times x joints per block of :func:`smooth_interpolate` (memory; same values)."""
+
+
 def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
                        key_velocities=None, rule=0, rate_offsets=None, return_ok=False):
     """Smooth (C¹) interpolation with per-joint invariant metrics.
@@ -933,7 +959,15 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     if prep is None:
         out = _finish(kq[seg].copy(), kq, seg, u)
         return (out, np.ones(J, dtype=bool)) if return_ok else out
-    out = _finish(prep.evaluate(seg, u, s), kq, seg, u)
+    T = seg.shape[0]
+    step = max(1, EVAL_CHUNK // max(J, 1))
+    if T <= step:
+        raw = prep.evaluate(seg, u, s)
+    else:                                  # in blocks of times (temporaries stay small)
+        raw = np.empty((T, J, 4))
+        for i0 in range(0, T, step):
+            raw[i0:i0 + step] = prep.evaluate(seg[i0:i0 + step], u[i0:i0 + step], s)
+    out = _finish(raw, kq, seg, u)
     return (out, prep.good) if return_ok else out
 
 
@@ -1165,7 +1199,7 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     rules : key-velocity rules offered (:data:`KEY_RULES`), starting with 0;
         rule 2 (fitted rates, :func:`fit_rate_offsets`) adds one candidate per
         metric, at scale 1, fitted to the bone's source rotations.
-    t_hat : (M, J, 3) decoded translations at the in-between frames (default: the
+    t_hat : (M, J, 3) decoded translations at all in-between frames (default: the
         key translations interpolated linearly; the codec passes its smooth ones).
     quantum : step of the stored rule-2 offsets (:func:`quantize_rate_offsets`;
         the candidates use the dequantized offsets, as the decoder will); None:
@@ -1230,6 +1264,13 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     c = np.concatenate([[1.0], np.sort(c[c != 1.0])])
     _scale_array(c, c.shape[0])
     C = c.shape[0]
+    # the rates are fitted on every in-between frame; the choice is judged on at most
+    # CHOICE_FRAMES of them (evenly spaced; all of them for clips of up to that many)
+    inb_all = inb
+    pick_t = np.arange(len(inb))
+    if len(inb) > CHOICE_FRAMES:
+        pick_t = np.unique(np.round(np.linspace(0, len(inb) - 1, CHOICE_FRAMES)).astype(np.int64))
+        inb = inb[pick_t]
     x = inb.astype(np.float64)
     aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
     if context == "source":
@@ -1266,10 +1307,11 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
                     cand[:, keyed, P + block * C + i] = _finish(
                         prep.evaluate(seg, u, np.full(n, s)), kq, seg, u)
         if fitted_rates:
-            src_k = clip.rotations[inb][:, keyed]
+            src_k = clip.rotations[inb_all][:, keyed]
             for col, (b, g, sd) in enumerate((ref, fit_m)):
                 with np.errstate(all="ignore"):
-                    o, _ = fit_rate_offsets(kfx, key_q[:, keyed], x, src_k, b, g, sd)
+                    o, _ = fit_rate_offsets(kfx, key_q[:, keyed], inb_all.astype(np.float64),
+                                            src_k, b, g, sd)
                 codes = None
                 if quantum is not None:
                     codes = quantize_rate_offsets(o, quantum)
@@ -1279,13 +1321,20 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
                                                 rate_offsets=o)
                 with np.errstate(all="ignore"):
                     cand[:, keyed, col] = _finish(prep.evaluate(seg, u, np.ones(n)), kq, seg, u)
-    th = ft.sample_vectors(kf, key_t, x) if t_hat is None else np.asarray(t_hat, dtype=np.float64)
+    th = ft.sample_vectors(kf, key_t, x) if t_hat is None else \
+        np.asarray(t_hat, dtype=np.float64)[pick_t]
     sh = ft.sample_vectors(kf, key_s, x) if key_s is not None else None
     if context == "pose":
         res = _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res,
                            rules, passes, POSITION_WEIGHT if position_weight is None
                            else float(position_weight), fitted_rates)
         if fitted_rates and len(keyed):
+            o, codes = rate[0]          # the reference: (1, 1, left) with fitted rates
+            res["reference_rate_offsets"] = np.zeros((K, J, 3))
+            res["reference_rate_offsets"][:, keyed] = o
+            if codes is not None:
+                res["reference_rate_codes"] = np.zeros((K, J, 3), dtype=np.int64)
+                res["reference_rate_codes"][:, keyed] = codes
             r2 = res["rule"][keyed] == 2
             for col in (0, 1):
                 o, codes = rate[col]
