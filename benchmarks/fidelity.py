@@ -416,7 +416,11 @@ def write_report(out_path, cmd, cores, steps, win, quick, methods, clips_info, s
              "Metrics are defined in `docs/evaluate.md` (over in-between frames; translations and scales "
              "are interpolated linearly for every method, so rows differ only in rotations).  "
              "`geodesic` fits a metric per bone at the row's keys (`geoanim.fit.fit_clip`, objective "
-             "`hybrid`).  `linear` interpolates the stored channels: a BVH file's Euler angles as written "
+             "`hybrid`).  `smooth` is the smooth mode on rotations as `geoanim encode` writes it (the "
+             "fitted metric and fitted key rates, `docs/smooth.md`) and `smooth:1,1,left` the same at "
+             "beta = gamma = 1: both store a fitted key velocity with every key (6 numbers per key and "
+             "bone instead of 3), so equal keys flatter them; sizes are compared in README (Results) "
+             "and `benchmarks/rate_smooth.py`.  `linear` interpolates the stored channels: a BVH file's Euler angles as written "
              "(a wrap at ±180° is interpolated the long way), glTF quaternion components (nlerp).  "
              "Best value of each column per key setting in **bold**.", "",
              f"Key settings: steps {', '.join(map(str, steps))} (every step-th frame plus the last); for glTF also "

@@ -145,7 +145,7 @@ class Contents:
     vrate_quantum: float = RATE_QUANTUM
     # issue 10: (K, J, 3) int64 stored slope offsets of the smooth mode's translation tracks
     # (units of trate_quantum, file units; section TRAT, version 1.2; entries of constant
-    # tracks ignored and read as 0), or None = Bessel slopes (no TRAT) / linear (other modes).
+    # tracks ignored and read as 0), or None = no TRAT: translations are interpolated linearly.
     trate: np.ndarray | None = None
     trate_quantum: float = 1.0
     # issue 9: (K, J) bool per-bone key mask over KEYS (True: joint j has a rotation key at

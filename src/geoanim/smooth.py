@@ -191,8 +191,10 @@ def exp_differential(x, beta, gamma, side, *, inverse=True, base=None):
     if np.any(bi):
         Jinv = _jacobian_inverse_biinvariant(x[bi], right[bi])
         out[bi] = Jinv if inverse else np.linalg.inv(Jinv)
-    gen = np.nonzero(~bi)[0]
-    if gen.size:
+    gen_all = np.nonzero(~bi)[0]
+    # element blocks of DIFF_CHUNK (memory: the difference needs ~1.4 kB per element)
+    for c0 in range(0, gen_all.size, DIFF_CHUNK):
+        gen = gen_all[c0:c0 + DIFF_CHUNK]
         n = gen.size
         xg = x[gen]
         h = FD_STEP
@@ -213,6 +215,10 @@ def exp_differential(x, beta, gamma, side, *, inverse=True, base=None):
         else:
             out[gen] = D
     return out
+
+
+DIFF_CHUNK = 1 << 16
+"""Elements per block of :func:`exp_differential`'s central difference (memory; same values)."""
 
 
 def _fd_columns(E0, E, right, h):
@@ -369,22 +375,45 @@ def _offset_solve(kt, sums, A, ridge):
     rhs = np.zeros((K, J, 3))
     rhs[:-1] -= rho0[:, None, None] * R0
     rhs[1:] -= rho1[:, None, None] * np.einsum("kjba,kjb->kja", A, R1)
-    # banded storage as in _solve_key_velocities: unknown (j, k, c) -> (j K + k) 3 + c
-    ab = np.zeros((11, J, K, 3))
+    # banded storage as in _solve_key_velocities: unknown (j, k, c) -> (j K + k) 3 + c; the
+    # system is block diagonal over joints: solved in groups of joints (memory; the same values)
+    from scipy.linalg import solve_banded
+    o = np.empty((J, K, 3))
+    gs = max(1, SOLVE_UNKNOWNS // max(1, 3 * K))
     Gm = np.moveaxis(G, 0, 1)                                              # (J, K, 3, 3)
     Um = np.moveaxis(U, 0, 1)                                              # (J, K-1, 3, 3)
-    for c in range(3):
-        for c2 in range(3):
-            ab[5 + c - c2, :, :, c2] = Gm[:, :, c, c2]
-            ab[5 + c - c2 - 3, :, 1:, c2] = Um[:, :, c, c2]                 # block +1 of key k
-            ab[5 + c - c2 + 3, :, :-1, c2] = Um[:, :, c2, c]                # block -1: U_{k-1}ᵀ
-    from scipy.linalg import solve_banded
-    try:
-        o = solve_banded((5, 5), ab.reshape(11, J * K * 3), np.moveaxis(rhs, 1, 0).ravel(),
-                         check_finite=False)
-    except (ValueError, np.linalg.LinAlgError):
-        return None
-    return np.moveaxis(o.reshape(J, K, 3), 0, 1)
+    b = np.moveaxis(rhs, 1, 0)                                             # (J, K, 3)
+    for j0 in range(0, J, gs):
+        j1 = min(J, j0 + gs)
+        ab = np.zeros((11, j1 - j0, K, 3))
+        for c in range(3):
+            for c2 in range(3):
+                ab[5 + c - c2, :, :, c2] = Gm[j0:j1, :, c, c2]
+                ab[5 + c - c2 - 3, :, 1:, c2] = Um[j0:j1, :, c, c2]         # block +1 of key k
+                ab[5 + c - c2 + 3, :, :-1, c2] = Um[j0:j1, :, c2, c]        # block -1: U_{k-1}ᵀ
+        try:
+            o[j0:j1] = solve_banded((5, 5), ab.reshape(11, -1), b[j0:j1].ravel(),
+                                    check_finite=False).reshape(j1 - j0, K, 3)
+        except (ValueError, np.linalg.LinAlgError):
+            o[j0:j1] = np.nan                    # these joints keep zero offsets (caller)
+    return np.moveaxis(o, 0, 1)
+
+
+def _check_vectors(key_times, key_v, times):
+    """(kt, kv, t) as float arrays; GeoanimError unless kt is (K,) strictly increasing and
+    finite, kv (K, J, 3) finite and t (T,) finite."""
+    kt = np.asarray(key_times, dtype=np.float64)
+    kv = np.asarray(key_v, dtype=np.float64)
+    t = np.asarray(times, dtype=np.float64)
+    if kt.ndim != 1 or kt.shape[0] < 1 or not np.all(np.isfinite(kt)):
+        raise GeoanimError("key times must be a non-empty 1-D array of finite numbers")
+    if kt.shape[0] > 1 and not np.all(np.diff(kt) > 0):
+        raise GeoanimError("key times must be strictly increasing")
+    if kv.ndim != 3 or kv.shape[0] != kt.shape[0] or kv.shape[2] != 3 or not np.all(np.isfinite(kv)):
+        raise GeoanimError(f"key values have shape {kv.shape}, expected finite ({kt.shape[0]}, J, 3)")
+    if t.ndim != 1 or not np.all(np.isfinite(t)):
+        raise GeoanimError("query times must be a 1-D array of finite numbers")
+    return kt, kv, t
 
 
 def vector_rates(key_times, key_v):
@@ -413,16 +442,17 @@ def smooth_vectors(key_times, key_v, times, rate_offsets=None):
     Bessel (Catmull-Rom on uniform keys) ones.
     """
     from .interpolation import segments
-    kt = np.asarray(key_times, dtype=np.float64)
-    kv = np.asarray(key_v, dtype=np.float64)
-    t = np.asarray(times, dtype=np.float64)
+    kt, kv, t = _check_vectors(key_times, key_v, times)
     K = kt.shape[0]
     seg, u = segments(kt, t)
     if K < 2:
         return kv[seg].copy()
     m = vector_rates(kt, kv)
     if rate_offsets is not None:
-        m = m + np.asarray(rate_offsets, dtype=np.float64) / key_spans(kt)[:, None, None]
+        ro = np.asarray(rate_offsets, dtype=np.float64)
+        if ro.shape != kv.shape or not np.all(np.isfinite(ro)):
+            raise GeoanimError(f"rate offsets must be finite with shape {kv.shape}")
+        m = m + ro / key_spans(kt)[:, None, None]
     h10, h01, h11 = hermite_basis(u)
     D = np.diff(kt)[seg][:, None, None]
     out = ((1.0 - h01)[:, None, None] * kv[seg] + h01[:, None, None] * kv[seg + 1]
@@ -444,11 +474,11 @@ def fit_vector_offsets(key_times, key_v, times, target_v, *, ridge=RATE_RIDGE):
     ``D⁻¹ = I``).
     """
     from .interpolation import segments
-    kt = np.asarray(key_times, dtype=np.float64)
-    kv = np.asarray(key_v, dtype=np.float64)
-    t = np.asarray(times, dtype=np.float64)
+    kt, kv, t = _check_vectors(key_times, key_v, times)
     tv = np.asarray(target_v, dtype=np.float64)
     K, J = kv.shape[:2]
+    if tv.shape != (t.shape[0], J, 3) or not np.all(np.isfinite(tv)):
+        raise GeoanimError(f"target values must be finite with shape ({t.shape[0]}, {J}, 3)")
     out = np.zeros((K, J, 3))
     if K < 2 or J == 0:
         return out
@@ -614,14 +644,25 @@ def _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b):
             ab[5 + c - c2 - 3, :, 1:, c2] = up[:-1][None, :] * Df[:, :, c, c2]
             # block -1 of key k (k >= 1) at column key k-1
             ab[5 + c - c2 + 3, :, :-1, c2] = lo[1:][None, :] * Db[:, :, c, c2]
-    ab = ab.reshape(11, N)
-    b = np.moveaxis(rhs, 1, 0).ravel()                                  # (J, K, 3)
+    b = np.moveaxis(rhs, 1, 0)                                          # (J, K, 3)
     from scipy.linalg import solve_banded
-    try:
-        m = solve_banded((5, 5), ab, b, check_finite=False)
-    except (ValueError, np.linalg.LinAlgError):
-        m = np.full(N, np.nan)
-    return np.moveaxis(m.reshape(J, K, 3), 0, 1)
+    # the system is block diagonal over joints: solved in groups of joints (memory; LAPACK's
+    # banded LU does not pivot across the zero blocks, so the same values)
+    m = np.empty((J, K, 3))
+    gs = max(1, SOLVE_UNKNOWNS // max(1, 3 * K))
+    for j0 in range(0, J, gs):
+        j1 = min(J, j0 + gs)
+        n_ = 3 * K * (j1 - j0)
+        try:
+            m[j0:j1] = solve_banded((5, 5), ab[:, j0:j1].reshape(11, n_), b[j0:j1].ravel(),
+                                    check_finite=False).reshape(j1 - j0, K, 3)
+        except (ValueError, np.linalg.LinAlgError):
+            m[j0:j1] = np.nan
+    return np.moveaxis(m, 0, 1)
+
+
+SOLVE_UNKNOWNS = 1 << 18
+"""Unknowns per banded solve of the spline key-velocity system (memory; same values)."""
 
 
 def _spectral_norm(A):
@@ -812,7 +853,7 @@ and the fitted rates (the Bessel rule and the scales hardly ever win once fitted
 rates are offered: on the proxy clips the choice was the same with and without
 them, at a quarter of the time)."""
 
-CHOICE_FRAMES = 1 << 14
+CHOICE_FRAMES = 1 << 13
 """In-between frames on which :func:`fit_clip_scale` judges its choice at most (evenly
 spaced; memory of long clips); the rates are fitted on every frame."""
 
@@ -962,12 +1003,20 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     T = seg.shape[0]
     step = max(1, EVAL_CHUNK // max(J, 1))
     if T <= step:
-        raw = prep.evaluate(seg, u, s)
-    else:                                  # in blocks of times (temporaries stay small)
-        raw = np.empty((T, J, 4))
+        out = _finish(prep.evaluate(seg, u, s), kq, seg, u)
+    else:
+        # in blocks of times (temporaries stay small): _finish per block, then the sign
+        # continuity along time carried across the blocks (the same values as one call)
+        out = np.empty((T, J, 4))
+        prev = None
         for i0 in range(0, T, step):
-            raw[i0:i0 + step] = prep.evaluate(seg[i0:i0 + step], u[i0:i0 + step], s)
-    out = _finish(raw, kq, seg, u)
+            blk = _finish(prep.evaluate(seg[i0:i0 + step], u[i0:i0 + step], s), kq,
+                          seg[i0:i0 + step], u[i0:i0 + step])
+            if prev is not None:
+                flip = np.sum(blk[0] * prev, axis=-1) < 0                 # (J,)
+                blk[:, flip] *= -1.0
+            out[i0:i0 + step] = blk
+            prev = blk[-1]
     return (out, prep.good) if return_ok else out
 
 
@@ -1427,7 +1476,7 @@ POSE_CHUNK = 1 << 17
 """Elements (frames x points x candidates) per block of the pose-context score (memory)."""
 
 
-POSE_MATRIX_BYTES = 1 << 29
+POSE_MATRIX_BYTES = 1 << 27
 """Bytes of candidate rotation matrices the pose-context choice keeps between visits (speed)."""
 
 
