@@ -672,12 +672,14 @@ def _encode_job(job) -> dict:
     inp = job["input"]
     data = read_bytes(inp)
     clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
+    source_bytes = len(data)
+    del data                       # memory: the parsed clip is all the encoder needs
     from . import codec
     try:
         blob, report = codec.encode_clip(clip, progress=job.get("progress"), **job["options"])
     except GeoanimError as e:
         raise e.with_path(_name(inp))
-    return {"data": blob, "report": report, "source_bytes": len(data)}
+    return {"data": blob, "report": report, "source_bytes": source_bytes}
 
 
 def _err_deg(block) -> str:

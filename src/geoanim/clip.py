@@ -184,7 +184,7 @@ class Clip:
                 if attr == "animated_rotation":
                     v[:] = True
             setattr(self, attr, np.asarray(v, dtype=bool).reshape(J))
-        self.rotations = qm.make_continuous(qm.normalize(self.rotations), axis=0)
+        self.rotations = qm.normalize_continuous(self.rotations)     # one copy (memory)
 
     @property
     def frames(self) -> int:

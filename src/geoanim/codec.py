@@ -321,6 +321,8 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         c.vrule = sc["rule"]
         c.vrate = sc["rate_codes"] if np.any(sc["rule"] == 2) else None
         fit.beta, fit.gamma, fit.side = c.beta, c.gamma, c.side
+        ref_codes = sc.get("reference_rate_codes")
+        del t_hat, sc                  # memory: the report's decodes come next
     data = ct.pack(c)
     # measure on the container itself: its decoded in-betweens at the source rate
     packed = ct.unpack(data)
@@ -347,7 +349,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         J_ = clip.joints
         ref.beta, ref.gamma, ref.side = np.ones(J_), np.ones(J_), np.zeros(J_, dtype=np.int8)
         ref.vscale = None
-        codes = sc.get("reference_rate_codes") if interp == "smooth" else None
+        codes = ref_codes if interp == "smooth" else None
         ref.vrule = None if codes is None else np.full(J_, 2, dtype=np.int64)
         ref.vrate = codes
         bi = decode_contents(ref, max_samples=1 << 62)

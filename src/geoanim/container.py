@@ -624,12 +624,17 @@ def _ints(qn: float, n: np.ndarray, what: str) -> bytes:
     return struct.pack("<dB", qn, width) + a.astype(_RATE_WIDTHS[width]).tobytes()
 
 
+_TRAT_QUANTUM_MAX = 1e12 / (2 ** 31 - 1)
+"""Largest TRAT quantum: every stored offset then stays within the coordinate range of
+:data:`geoanim.clip.MAX_COORDINATE` (1e12)."""
+
+
 def _trat(c: Contents) -> bytes:
     """Issue 10: the smooth mode's translation slope offsets (TRAT), laid out as VRAT with
     the translation-keyed joints (TRAN track mode 0) and a quantum in file units."""
     qn = float(c.trate_quantum)
-    if not (math.isfinite(qn) and qn > 0.0):
-        raise GeoanimError("the translation-offset quantum must be finite and > 0")
+    if not (math.isfinite(qn) and 0.0 < qn <= _TRAT_QUANTUM_MAX):
+        raise GeoanimError(f"the translation-offset quantum must be in (0, {_TRAT_QUANTUM_MAX:.3g}]")
     jj = np.nonzero(~np.asarray(c.trans_const, dtype=bool))[0]
     v = np.asarray(c.trate)
     if v.shape != (c.keyframes, c.joints, 3):
@@ -642,8 +647,8 @@ def _read_trat(body: bytes, jj: np.ndarray, J: int, K: int):
     if len(body) < 9:
         raise FormatError(f"TRAT has {len(body)} bytes, fewer than its 9-byte head")
     qn, width = struct.unpack_from("<dB", body)
-    if not (math.isfinite(qn) and qn > 0.0):
-        raise FormatError("TRAT: the quantum is not a finite number > 0")
+    if not (math.isfinite(qn) and 0.0 < qn <= _TRAT_QUANTUM_MAX):
+        raise FormatError(f"TRAT: the quantum is not a number in (0, {_TRAT_QUANTUM_MAX:.3g}]")
     if width not in _RATE_WIDTHS:
         raise FormatError(f"TRAT: the integer width {width} is not 1, 2 or 4")
     T = len(jj)

@@ -198,6 +198,26 @@ def angle(a: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:
     return 2.0 * np.arctan2(n, np.abs(w))
 
 
+def normalize_continuous(q: np.ndarray, block: int = 1 << 14) -> np.ndarray:
+    """``make_continuous(normalize(q), axis=0)`` with one copy of ``q`` and small
+    temporaries (blocks of ``block`` entries along axis 0): the same values."""
+    out = np.array(q, dtype=np.float64, copy=True)
+    F = out.shape[0]
+    prev = None
+    for f0 in range(0, F, block):
+        blk = out[f0:f0 + block]
+        blk /= np.linalg.norm(blk, axis=-1, keepdims=True)
+        # sign parity along axis 0, carried from the previous block's last (flipped) entry
+        ref = np.concatenate([prev[None], blk[:-1]], axis=0) if prev is not None else blk[:-1]
+        d = np.sum((blk if prev is not None else blk[1:]) * ref, axis=-1) < 0
+        flips = np.cumsum(d, axis=0) % 2
+        if prev is None:
+            flips = np.concatenate([np.zeros((1,) + flips.shape[1:], dtype=flips.dtype), flips], axis=0)
+        blk *= (1.0 - 2.0 * flips)[..., None]
+        prev = blk[-1].copy()
+    return out
+
+
 def make_continuous(q: np.ndarray, axis: int = 0) -> np.ndarray:
     """Flip signs so that consecutive quaternions along ``axis`` have ``dot >= 0``."""
     q = np.array(q, dtype=np.float64, copy=True)

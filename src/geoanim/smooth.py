@@ -41,15 +41,25 @@ Construction (one joint, keys ``q_k`` at times ``t_k``, ``Δ_k = t_{k+1} - t_k``
 ``γ(0) = q_k``, ``γ(1) = exp_{q_k}(X_k) = q_{k+1}``, velocity ``m_k`` at the
 start (``D(0) = I``) and ``D(X_k) V1 / Δ_k = m_{k+1}`` at the end, where the
 next segment starts with ``m_{k+1}``: C¹ at every key.  Cost per segment: one
-metric log and (unless ``beta = gamma = 1``) 12 metric exps for the two
-differentials; per sample: one metric exp.
+metric log and (unless ``beta = gamma = 1``) the metric exps of the
+differentials (see below); per sample: one metric exp.
 
 Per-joint key-velocity rule (:data:`KEY_RULES`): 0 the spline system above,
 1 the local Bessel rates of :func:`bessel_rates` (at ``beta = gamma = 1`` on
-uniform keys: Squad's Catmull-Rom tangents), and per-joint key-velocity scale
-``λ`` (``m_k -> λ m_k``, from :data:`SCALE_GRID`): chosen by
-:func:`fit_clip_scale` in the decoded pose and stored by the codec (container
-sections ``VRUL`` and ``VSCL``); C¹ for every rule and ``λ``.
+uniform keys: Squad's Catmull-Rom tangents), 2 the Bessel rates plus
+per-key corrections that the encoder fits to the source frames by linear
+least squares (:func:`fit_rate_offsets`; stored in container section
+``VRAT``), and per-joint key-velocity scale ``λ`` (``m_k -> λ m_k``, from
+:data:`SCALE_GRID`).  The codec's choice (:func:`fit_clip_scale`, in the
+decoded pose) offers rules 0 and 2 by default (:data:`DEFAULT_RULES`); the
+rules are stored in ``VRUL``, the scales in ``VSCL``.  C¹ for every rule and
+``λ``: only ``V1 = Δ_k D(X_k)⁻¹ m_{k+1}`` must use the true differential.
+Rule 0 costs 12 metric exps per segment for the two differentials, rules 1
+and 2 six.
+
+Translations (the smooth mode in the codec): C¹ cubic Hermite curves with the
+Bessel slopes plus fitted corrections (:func:`smooth_vectors`,
+:func:`fit_vector_offsets`; container section ``TRAT``).
 
 Joints whose metric log fails on any segment, or whose differential is too
 far from the identity for the key-velocity system to be regular
@@ -62,8 +72,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.linalg import spsolve
 
 from . import quaternion as qm
 from .errors import GeoanimError
@@ -527,8 +535,10 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
         others are fitted (and, by the decoder, interpolated) with
         ``beta = gamma = 1``, as every smooth curve falls back.
 
-    Frames whose metric log fails get weight 0.  The chart distance is the
-    metric's geodesic distance to first order near ``q_k``.
+    Frames whose metric log fails get weight 0.  The Euclidean norm of the
+    normal-coordinate difference is, to first order near ``q_k``, the rotation
+    angle between the curve and the target (not the metric's distance when
+    ``Z`` is not the identity): the fit minimises rotation angles.
     """
     from . import geodesic as gd
     from .interpolation import _check_keys, segments, _metric_array, _align_next
@@ -540,10 +550,18 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
     out = np.zeros((K, J, 3))
     if K < 2:
         return out, np.ones(J, dtype=bool)
-    kq = _align_next(kq)
     b = np.array(_metric_array(beta, "beta", (J,)))
     g = np.array(_metric_array(gamma, "gamma", (J,)))
     sd = _side_bool(side, J)
+    gs = max(1, CONTROL_CHUNK // max(1, K - 1))
+    if J > gs:                  # groups of joints (memory; every joint's fit is its own)
+        good = np.empty(J, dtype=bool)
+        for j0 in range(0, J, gs):
+            js = slice(j0, min(J, j0 + gs))
+            out[:, js], good[js] = fit_rate_offsets(kt, kq[:, js], t, tq[:, js], b[js], g[js],
+                                                    sd[js], ridge=ridge)
+        return out, good
+    kq = _align_next(kq)
     X, V0, V1, _, ok, A = smooth_controls(kt, kq, b, g, sd, rule=2, return_differential=True)
     good = np.all(ok, axis=0)
     if not np.all(good):
@@ -847,6 +865,10 @@ spline velocities).  A fitted scale is one of these, so it can be stored as
 the byte ``round(8 * scale)``."""
 
 
+CONTROL_CHUNK = 1 << 16
+"""Segments x joints per group of the smooth curve's set-up (:class:`_Prepared`,
+:func:`fit_rate_offsets`): memory on long clips, the same values."""
+
 DEFAULT_RULES = (0, 2)
 """Key-velocity rules :func:`fit_clip_scale` offers by default: the spline system
 and the fitted rates (the Bessel rule and the scales hardly ever win once fitted
@@ -865,10 +887,29 @@ class _Prepared:
     """Segment data of one clip: keys, metric, chart data at scale 1."""
 
     def __init__(self, kt, kq, beta, gamma, side, key_velocities=None, rule=None, rate_offsets=None):
-        self.kt, self.kq = kt, kq
         K, J = kq.shape[:2]
-        self.beta, self.gamma, self.side = beta, gamma, side
         rule = np.zeros(J, dtype=np.int64) if rule is None else rule
+        gs = max(1, CONTROL_CHUNK // max(1, K - 1))
+        if J > gs:
+            # groups of joints (memory: the differentials of all segments at once are large);
+            # every joint's data are its own, so the same values
+            parts = []
+            for j0 in range(0, J, gs):
+                js = slice(j0, min(J, j0 + gs))
+                parts.append(_Prepared(
+                    kt, kq[:, js], beta[js], gamma[js], side[js],
+                    None if key_velocities is None else key_velocities[:, js], rule[js],
+                    None if rate_offsets is None else np.asarray(rate_offsets)[:, js]))
+            self.kt, self.kq, self.side = kt, kq, side
+            self.beta = np.concatenate([p_.beta for p_ in parts])
+            self.gamma = np.concatenate([p_.gamma for p_ in parts])
+            self.X = np.concatenate([p_.X for p_ in parts], axis=1)
+            self.V0 = np.concatenate([p_.V0 for p_ in parts], axis=1)
+            self.V1 = np.concatenate([p_.V1 for p_ in parts], axis=1)
+            self.good = np.concatenate([p_.good for p_ in parts])
+            return
+        self.kt, self.kq = kt, kq
+        self.beta, self.gamma, self.side = beta, gamma, side
         # _fail_fast: the joints that fail are recomputed below, their values are not used
         X, V0, V1, _, ok = smooth_controls(kt, kq, beta, gamma, side, key_velocities=key_velocities,
                                            rule=rule, rate_offsets=rate_offsets, _fail_fast=True)
@@ -1238,16 +1279,19 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     key_t, key_s : (K, J, 3) decoded key translations / scales (default: source).
     rot_const : (J,) bool, joints the decoder holds constant (default: exactly
         constant source tracks); they keep scale 1 and ``(1, 1, left)``.
-    candidates : scales to try (default :data:`SCALE_GRID`).
+    candidates : scales to try with rules 0 and 1 (default :data:`DEFAULT_SCALES` when
+        rule 2 is offered, else :data:`SCALE_GRID`).
     pareto : (``context="source"`` only) only accept a candidate that is no
         worse than the reference on both the rotation and the position part of
         the objective.
     context : ``"pose"`` (default) judges every bone in the *decoded* pose
         (see below); ``"source"`` as the metric fit does, with the bone's
         subtree at the source pose and :mod:`geoanim.fit`'s per-bone objective.
-    rules : key-velocity rules offered (:data:`KEY_RULES`), starting with 0;
+    rules : key-velocity rules offered (:data:`KEY_RULES`), starting with 0
+        (default :data:`DEFAULT_RULES`; ``(0,)`` with ``context="source"``);
         rule 2 (fitted rates, :func:`fit_rate_offsets`) adds one candidate per
-        metric, at scale 1, fitted to the bone's source rotations.
+        metric, at scale 1, fitted to the bone's source rotations on every
+        in-between frame.
     t_hat : (M, J, 3) decoded translations at all in-between frames (default: the
         key translations interpolated linearly; the codec passes its smooth ones).
     quantum : step of the stored rule-2 offsets (:func:`quantize_rate_offsets`;
@@ -1259,11 +1303,14 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     dict with ``scale``, ``beta``, ``gamma``, ``side``, ``rule`` (J,),
     ``rate_offsets`` (K, J, 3; dequantized, zero but on rule-2 bones),
     ``rate_codes`` (K, J, 3 int64, the stored integers; only with ``quantum``)
-    and ``score``, ``score_reference`` (J,).  Every bone chooses among the fitted metric and
-    ``beta = gamma = 1`` (left), each with every candidate scale, root-down on
-    all in-between frames, each bone with its ancestors at their final choice.
-    The reference is ``(1, 1, left)`` at scale 1, the mode's own ``beta = gamma
-    = 1`` case; a bone leaves it only when its score drops by more than the
+    (with rule 2 also ``reference_rate_offsets`` / ``reference_rate_codes``, those of
+    the reference) and ``score``, ``score_reference`` (J,).  Every bone chooses
+    among the fitted metric and ``beta = gamma = 1`` (left), each with every
+    offered rule and scale, root-down on the in-between frames (at most
+    :data:`CHOICE_FRAMES` of them, evenly spaced), each bone with its ancestors
+    at their final choice.  The reference is the mode's own ``beta = gamma = 1``
+    case: ``(1, 1, left)`` with fitted rates when rule 2 is offered, else rule 0
+    at scale 1; a bone leaves it only when its score drops by more than the
     fit's relative margin, so ``score <= score_reference`` bone by bone.
 
     ``context="pose"``: the score of bone ``j`` is its share of the clip-level
@@ -1356,11 +1403,13 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
                     cand[:, keyed, P + block * C + i] = _finish(
                         prep.evaluate(seg, u, np.full(n, s)), kq, seg, u)
         if fitted_rates:
-            src_k = clip.rotations[inb_all][:, keyed]
+            # targets: every frame (frames at key times carry no weight); the source array
+            # itself when every joint is keyed (memory)
+            src_k = clip.rotations if len(keyed) == J else clip.rotations[:, keyed]
+            t_all = np.arange(F, dtype=np.float64)
             for col, (b, g, sd) in enumerate((ref, fit_m)):
                 with np.errstate(all="ignore"):
-                    o, _ = fit_rate_offsets(kfx, key_q[:, keyed], inb_all.astype(np.float64),
-                                            src_k, b, g, sd)
+                    o, _ = fit_rate_offsets(kfx, key_q[:, keyed], t_all, src_k, b, g, sd)
                 codes = None
                 if quantum is not None:
                     codes = quantize_rate_offsets(o, quantum)
@@ -1687,7 +1736,9 @@ def fixed_rows(clip, key_indices, beta, gamma, side, *, times=None):
 
 
 def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", times=None):
-    """The smooth mode as the encoder stores it: fitted metric plus fitted scale.
+    """The smooth mode's rotations as the encoder stores them: the per-bone choice of
+    :func:`fit_clip_scale` (fitted metric or ``(1, 1, left)``, fitted key rates or the
+    spline rule), unquantized.
 
     clip, key_indices : source clip and key frame indices (keys = source rotations).
     beta, gamma, side : (J,) the metric fit (``fit.fit_clip(..., interp="smooth")``).
