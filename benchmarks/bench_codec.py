@@ -143,7 +143,7 @@ def main(argv=None):
     tw4, _ = best(lambda: formats.write_clip(d4, "bvh"), 1)
     s1, q1 = best(lambda: scipy_slerp_decode(c, fps), a.repeat)
     s4, q4 = best(lambda: scipy_slerp_decode(c, 4 * fps), a.repeat)
-    tsl, dsl = best(lambda: codec.decode_bytes(data, "x", metric=(1, 1, 0)), a.repeat)
+    tsl, dsl = best(lambda: codec.decode_contents(c, metric=(1, 1, 0), interp="geodesic"), a.repeat)
     agree = float(np.max(qm.angle(dsl.rotations, q1)))
     print(f"  encode_clip          {t_enc:7.2f} s wall {cpu_enc:6.2f} s cpu  ({clip.joints} joints, "
           f"{clip.frames} frames, {rep['keyframes']} keys, fit {rep['fit']['evaluations']} bone-candidates)")
@@ -151,13 +151,14 @@ def main(argv=None):
           f"   ratio {t1 / s1:5.2f}   (then write_clip bvh {tw1:.3f} s)")
     print(f"  decode_bytes  {4 * fps:6.1f} fps {t4:7.3f} s wall {cpu4:6.3f} s cpu   scipy Slerp {s4:7.3f} s"
           f"   ratio {t4 / s4:5.2f}   (then write_clip bvh {tw4:.3f} s)")
-    print(f"  decode_bytes --metric 1,1,left {tsl:7.3f} s (max angle to scipy Slerp {agree:.1e} rad)")
+    print(f"  decode as SLERP (metric 1,1,left, piecewise) {tsl:7.3f} s (max angle to scipy Slerp "
+          f"{agree:.1e} rad)")
     print(f"\ncontainer: {len(data)} B, raw {rep['raw_bytes']} B (ratio {rep['raw_bytes'] / len(data):.1f}x), "
           f"source {clip_path.stat().st_size} B; {rep['compression']}")
-    print(f"errors at in-betweens: geodesic {rep['geodesic']['q_rot_deg']:.4f} deg / "
+    print(f"errors at in-betweens: {rep['interp']} {rep['geodesic']['q_rot_deg']:.4f} deg / "
           f"{rep['geodesic']['q_loc']:.4f} units; slerp {rep['slerp']['q_rot_deg']:.4f} deg / "
           f"{rep['slerp']['q_loc']:.4f} units")
-    cc = codec._contents(clip, c.key_frames, c.bits, c.interp, c.objective)
+    cc = ct.unpack(data)                   # the container's own contents (rates included)
     sizes = {}
     for f in (0, 1):
         cc.filter = f
