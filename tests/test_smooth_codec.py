@@ -690,3 +690,36 @@ def test_info_key_velocities(encoded, tmp_path):
         if cnt:
             assert f"{name} {cnt}" in kv[0]
     assert kv[0].rstrip().endswith("(keyed bones)")
+
+
+def test_huge_translation_range_clamps_the_quantum():
+    """A clip whose root travels millions of file units (within the 1e12 coordinate range) is
+    encoded by default: the TRAT step is clamped to the largest a reader accepts, and the decoded
+    translations follow the stored curve."""
+    base = _clip()
+    tr = base.translations.copy()
+    tr[:, 0] *= 5e6                                   # root range ~ several million units
+    clip = base.copy_with(translations=tr)
+    data, _ = codec.encode_clip(clip, step=4)
+    c = ct.unpack(data)
+    assert c.trate is not None and c.trate_quantum == ct.TRAT_QUANTUM_MAX
+    dec = codec.decode_bytes(data)
+    kf = c.key_frames
+    tk = np.nonzero(~np.asarray(c.trans_const))[0]
+    x = np.arange(clip.frames, dtype=float)
+    want = smooth.smooth_vectors(kf.astype(float), c.translations[:, tk], x,
+                                 smooth.dequantize_rate_offsets(c.trate[:, tk], c.trate_quantum))
+    np.testing.assert_allclose(dec.translations[:, tk], want, rtol=1e-12, atol=0)
+
+
+def test_constant_joints_store_rule_zero():
+    """Joints the decoder holds constant have no curve: they are stored with rule 0, so a clip
+    without any moving rotation is written without VRUL/VRAT."""
+    clip = _clip()
+    J = clip.joints
+    still = clip.copy_with(rotations=np.broadcast_to(clip.rotations[:1], clip.rotations.shape).copy())
+    c = ct.unpack(codec.encode_clip(still, step=4)[0])
+    assert c.vrule is None and c.vrate is None
+    c = ct.unpack(codec.encode_clip(clip, step=4)[0])
+    rules = np.zeros(J, dtype=np.int64) if c.vrule is None else c.vrule
+    assert np.all(rules[np.asarray(c.rot_const, dtype=bool)] == 0)

@@ -64,8 +64,9 @@ def _common_options(f):
 def cli():
     """geoanim: skeletal animation codec with per-bone geodesic interpolation.
 
-    Keyframes are joined by geodesics of an invariant Riemannian metric on SO(3),
-    fitted per bone.  Exit status: 0 success, 2 bad input or usage, 1 internal error.
+    Keyframes are joined with the exp and log of an invariant Riemannian metric on
+    SO(3) fitted per bone: a C1 curve with fitted key velocities (default) or the
+    piecewise geodesic.  Exit status: 0 success, 2 bad input or usage, 1 internal error.
     """
 
 
@@ -824,7 +825,9 @@ def _decode_job(job) -> dict:
 @click.option("--base", type=click.Path(dir_okay=False), metavar="MODEL.glb",
               help="glTF/GLB model whose meshes and skins are kept, with the animation written in.")
 @click.option("--metric", callback=_metric_arg, metavar="BETA,GAMMA,SIDE",
-              help="Decode every bone with this metric instead of the fitted ones (1,1,left = SLERP).")
+              help="Decode every bone with this metric instead of the fitted ones (geodesic files: "
+                   "1,1,left = SLERP; smooth files: the plain smooth curve, without the stored key "
+                   "rates).")
 @click.option("--force", is_flag=True, help="Decode even above the safety limit on output size.")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), metavar="N",
               help="Worker processes for several inputs (default: the core count).")
@@ -892,8 +895,9 @@ def _csv_text(rows) -> str:
 @click.option("--rate", "rates", callback=_float_list, metavar="R,...",
               help="Keyframe rates: fractions of the frames kept, 0 < R <= 1 (instead of --step).")
 @click.option("--methods", callback=_method_list, metavar="M,...",
-              help="Methods to compare: step, linear, slerp, squad, spline, geodesic (and other"
-                   " geodesic modes), geodesic:BETA,GAMMA,SIDE (default: all but the fixed form).")
+              help="Methods to compare: step, linear, slerp, squad, spline, geodesic, smooth,"
+                   " MODE:BETA,GAMMA,SIDE (default: all of them with smooth:1,1,left as the only"
+                   " fixed form).")
 @click.option("--objective", type=click.Choice(["rot", "pos", "hybrid"]), default="hybrid",
               show_default=True, help="Error the per-bone metric fit minimises.")
 @click.option("--shell", type=click.FloatRange(min=0, min_open=True), metavar="D",

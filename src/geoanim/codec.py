@@ -233,7 +233,8 @@ def _smooth_translations(clip: Clip, kf, dec: ct.Contents, c: ct.Contents, inb) 
     keyed = ~np.asarray(c.trans_const, dtype=bool)
     if not np.any(keyed) or len(kf) < 2 or len(inb) == 0:
         return th
-    c.trate_quantum = TRANSLATION_RATE_QUANTUM * translation_scale(clip, dec.translations, keyed)
+    c.trate_quantum = min(TRANSLATION_RATE_QUANTUM * translation_scale(clip, dec.translations, keyed),
+                          ct.TRAT_QUANTUM_MAX)
     jj = np.nonzero(keyed)[0]
     o = fit_vector_offsets(kfx, dec.translations[:, jj], x, clip.translations[inb][:, jj])
     codes = np.zeros((len(kf), clip.joints, 3), dtype=np.int64)
@@ -326,7 +327,8 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     data = ct.pack(c)
     # measure on the container itself: its decoded in-betweens at the source rate
     packed = ct.unpack(data)
-    inb = np.setdiff1d(np.arange(clip.frames), kf)
+    if interp != "smooth":
+        inb = np.setdiff1d(np.arange(clip.frames), kf)
     if samples is not None and np.array_equal(samples["frames"], inb) \
             and all(np.array_equal(u, v) for u, v in zip(samples["metric"],
                                                          (packed.beta, packed.gamma, packed.side))) \

@@ -185,8 +185,6 @@ def rotation_error_bound(bits: int) -> float:
     return 4.0 * math.asin(min(1.0, math.sqrt(12.0) * d / 2.0))
 
 
-
-
 def quantize_quaternions(q: np.ndarray, bits: int):
     """Smallest-three quantization.
 
@@ -624,17 +622,18 @@ def _ints(qn: float, n: np.ndarray, what: str) -> bytes:
     return struct.pack("<dB", qn, width) + a.astype(_RATE_WIDTHS[width]).tobytes()
 
 
-_TRAT_QUANTUM_MAX = 1e12 / (2 ** 31 - 1)
+TRAT_QUANTUM_MAX = 1e12 / (2 ** 31 - 1)
 """Largest TRAT quantum: every stored offset then stays within the coordinate range of
-:data:`geoanim.clip.MAX_COORDINATE` (1e12)."""
+:data:`geoanim.clip.MAX_COORDINATE` (1e12).  Writers clamp their step to it (clips of
+translation ranges beyond ~1.9e6 file units then get a relatively finer step)."""
 
 
 def _trat(c: Contents) -> bytes:
     """Issue 10: the smooth mode's translation slope offsets (TRAT), laid out as VRAT with
     the translation-keyed joints (TRAN track mode 0) and a quantum in file units."""
     qn = float(c.trate_quantum)
-    if not (math.isfinite(qn) and 0.0 < qn <= _TRAT_QUANTUM_MAX):
-        raise GeoanimError(f"the translation-offset quantum must be in (0, {_TRAT_QUANTUM_MAX:.3g}]")
+    if not (math.isfinite(qn) and 0.0 < qn <= TRAT_QUANTUM_MAX):
+        raise GeoanimError(f"the translation-offset quantum must be in (0, {TRAT_QUANTUM_MAX:.3g}]")
     jj = np.nonzero(~np.asarray(c.trans_const, dtype=bool))[0]
     v = np.asarray(c.trate)
     if v.shape != (c.keyframes, c.joints, 3):
@@ -642,43 +641,25 @@ def _trat(c: Contents) -> bytes:
     return _ints(qn, np.ascontiguousarray(np.moveaxis(v[:, jj], 1, 0)), "translation")
 
 
-def _read_trat(body: bytes, jj: np.ndarray, J: int, K: int):
-    """(offsets (K, J, 3) int64, quantum) of a TRAT body."""
+def _read_ints(tag: str, body: bytes, jj: np.ndarray, J: int, K: int, qmax: float, unit: str,
+               tracks: str):
+    """(offsets (K, J, 3) int64, quantum) of a VRAT / TRAT body: ``f64 quantum`` in
+    ``(0, qmax]``, ``u8 width`` (1, 2, 4), then ``len(jj)`` tracks of K x 3 integers."""
     if len(body) < 9:
-        raise FormatError(f"TRAT has {len(body)} bytes, fewer than its 9-byte head")
+        raise FormatError(f"{tag} has {len(body)} bytes, fewer than its 9-byte head")
     qn, width = struct.unpack_from("<dB", body)
-    if not (math.isfinite(qn) and 0.0 < qn <= _TRAT_QUANTUM_MAX):
-        raise FormatError(f"TRAT: the quantum is not a number in (0, {_TRAT_QUANTUM_MAX:.3g}]")
+    if not (math.isfinite(qn) and 0.0 < qn <= qmax):
+        raise FormatError(f"{tag}: the quantum is not in (0, {qmax:.3g}] {unit}")
     if width not in _RATE_WIDTHS:
-        raise FormatError(f"TRAT: the integer width {width} is not 1, 2 or 4")
+        raise FormatError(f"{tag}: the integer width {width} is not 1, 2 or 4")
     T = len(jj)
     if len(body) != 9 + width * 3 * K * T:
-        raise FormatError(f"TRAT has {len(body)} bytes, expected {9 + width * 3 * K * T}"
-                          f" ({T} keyed translation tracks, {K} keys, width {width})")
+        raise FormatError(f"{tag} has {len(body)} bytes, expected {9 + width * 3 * K * T}"
+                          f" ({T} {tracks}, {K} keys, width {width})")
     out = np.zeros((K, J, 3), dtype=np.int64)
     if T:
         n = np.frombuffer(body, dtype=_RATE_WIDTHS[width], offset=9).astype(np.int64)
         out[:, jj] = np.moveaxis(n.reshape(T, K, 3), 0, 1)
-    return out, float(qn)
-
-
-def _read_vrat(body: bytes, jj: np.ndarray, J: int, K: int):
-    """(offsets (K, J, 3) int64, quantum) of a VRAT body."""
-    if len(body) < 9:
-        raise FormatError(f"VRAT has {len(body)} bytes, fewer than its 9-byte head")
-    qn, width = struct.unpack_from("<dB", body)
-    if not (math.isfinite(qn) and 0.0 < qn <= 1.0):
-        raise FormatError("VRAT: the quantum is not in (0, 1] rad")
-    if width not in _RATE_WIDTHS:
-        raise FormatError(f"VRAT: the integer width {width} is not 1, 2 or 4")
-    T2 = len(jj)
-    if len(body) != 9 + width * 3 * K * T2:
-        raise FormatError(f"VRAT has {len(body)} bytes, expected {9 + width * 3 * K * T2}"
-                          f" ({T2} joints with rule 2, {K} keys, width {width})")
-    out = np.zeros((K, J, 3), dtype=np.int64)
-    if T2:
-        n = np.frombuffer(body, dtype=_RATE_WIDTHS[width], offset=9).astype(np.int64)
-        out[:, jj] = np.moveaxis(n.reshape(T2, K, 3), 0, 1)
     return out, float(qn)
 
 
@@ -754,13 +735,12 @@ def _pack(c: Contents) -> bytes:
         parts.append(_section(b"SCAL", _vecs(c.scales, c.scale_const, K, tb, c.filter)))
     if c.extra:
         parts.append(_section(b"XTRA", _xtra(c), required=False))
-    smooth_only = ((c.vscale is not None and np.any(np.asarray(c.vscale, dtype=np.float64) != 1.0))
-                   or (c.vrule is not None and np.any(np.asarray(c.vrule) != 0)))
-    if smooth_only and c.interp != "smooth":
-        raise GeoanimError("key-velocity scales and rules are only defined for the smooth mode")
-    if c.vscale is not None and np.any(np.asarray(c.vscale, dtype=np.float64) != 1.0):
-        parts.append(_section(b"VSCL", _vscl(c)))          # issue 10 (smooth mode)
+    has_vscl = c.vscale is not None and bool(np.any(np.asarray(c.vscale, dtype=np.float64) != 1.0))
     has_vrul = c.vrule is not None and bool(np.any(np.asarray(c.vrule) != 0))
+    if (has_vscl or has_vrul) and c.interp != "smooth":
+        raise GeoanimError("key-velocity scales and rules are only defined for the smooth mode")
+    if has_vscl:
+        parts.append(_section(b"VSCL", _vscl(c)))          # issue 10 (smooth mode)
     if has_vrul:
         parts.append(_section(b"VRUL", _vrul(c)))          # issue 10 (smooth mode)
     has_vrat = len(_rate_joints(c)) > 0
@@ -993,7 +973,8 @@ def _unpack(data: bytes) -> Contents:
     if "VRAT" in secs:                                       # issue 10 (smooth mode, rule 2)
         if len(rate_jj) == 0:
             raise FormatError("VRAT without a keyed joint of key-velocity rule 2")
-        vrate, vq = _read_vrat(secs["VRAT"][1], rate_jj, J, K)
+        vrate, vq = _read_ints("VRAT", secs["VRAT"][1], rate_jj, J, K, 1.0, "rad",
+                               "joints with rule 2")
     elif len(rate_jj):
         raise FormatError("key-velocity rule 2 without its VRAT section")
     trate, tq = None, 1.0
@@ -1003,7 +984,8 @@ def _unpack(data: bytes) -> Contents:
         tj = np.nonzero(~np.asarray(trans_const, dtype=bool))[0]
         if len(tj) == 0:
             raise FormatError("TRAT without a keyed translation track")
-        trate, tq = _read_trat(secs["TRAT"][1], tj, J, K)
+        trate, tq = _read_ints("TRAT", secs["TRAT"][1], tj, J, K, TRAT_QUANTUM_MAX, "file units",
+                               "keyed translation tracks")
     src_names = {v: k for k, v in SOURCE_CODES.items()}
     obj_names = {v: k for k, v in OBJECTIVE_CODES.items()}
     return Contents(

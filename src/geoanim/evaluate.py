@@ -353,8 +353,9 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                 if spec["mode"] == "smooth":     # issue 10: with its rates fitted to this clip
                     from .smooth import fixed_rows
                     rot, good = fixed_rows(clip, ki, fb, fg, fs, times=times)
-                    ok = None
-                    extra["values_per_key"] = 6.0
+                    ok = None          # (a joint whose metric failed fell back to beta = gamma = 1)
+                    if np.any(clip.animated_rotation):
+                        extra["values_per_key"] = 6.0
                 else:
                     rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, fb, fg, fs)
                 extra["log_fallbacks"] = ok

@@ -362,7 +362,7 @@ def _offset_add(sums, seg, h10, h11, r0, w):
 def _offset_solve(kt, sums, A, ridge):
     """Least-squares offsets (K, J, 3) of ``Σ |r0 + h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}|² w
     + ridge Σ |o_k|²`` from the per-segment sums of :func:`_offset_add` (one banded
-    solve; None if it fails).  kt (K,) key times; A (K-1, J, 3, 3) the end-velocity maps
+    solve per group of joints; NaN for joints whose solve failed).  kt (K,) key times; A (K-1, J, 3, 3) the end-velocity maps
     ``D(X_k)⁻¹`` (None: identity, vectors); ``ρ0 = Δ_k / Δ̄_k``, ``ρ1 = Δ_k / Δ̄_{k+1}``."""
     S00, S01, S11, R0, R1 = sums
     K = kt.shape[0]
@@ -383,28 +383,7 @@ def _offset_solve(kt, sums, A, ridge):
     rhs = np.zeros((K, J, 3))
     rhs[:-1] -= rho0[:, None, None] * R0
     rhs[1:] -= rho1[:, None, None] * np.einsum("kjba,kjb->kja", A, R1)
-    # banded storage as in _solve_key_velocities: unknown (j, k, c) -> (j K + k) 3 + c; the
-    # system is block diagonal over joints: solved in groups of joints (memory; the same values)
-    from scipy.linalg import solve_banded
-    o = np.empty((J, K, 3))
-    gs = max(1, SOLVE_UNKNOWNS // max(1, 3 * K))
-    Gm = np.moveaxis(G, 0, 1)                                              # (J, K, 3, 3)
-    Um = np.moveaxis(U, 0, 1)                                              # (J, K-1, 3, 3)
-    b = np.moveaxis(rhs, 1, 0)                                             # (J, K, 3)
-    for j0 in range(0, J, gs):
-        j1 = min(J, j0 + gs)
-        ab = np.zeros((11, j1 - j0, K, 3))
-        for c in range(3):
-            for c2 in range(3):
-                ab[5 + c - c2, :, :, c2] = Gm[j0:j1, :, c, c2]
-                ab[5 + c - c2 - 3, :, 1:, c2] = Um[j0:j1, :, c, c2]         # block +1 of key k
-                ab[5 + c - c2 + 3, :, :-1, c2] = Um[j0:j1, :, c2, c]        # block -1: U_{k-1}ᵀ
-        try:
-            o[j0:j1] = solve_banded((5, 5), ab.reshape(11, -1), b[j0:j1].ravel(),
-                                    check_finite=False).reshape(j1 - j0, K, 3)
-        except (ValueError, np.linalg.LinAlgError):
-            o[j0:j1] = np.nan                    # these joints keep zero offsets (caller)
-    return np.moveaxis(o, 0, 1)
+    return _block_tridiagonal_solve(G, U, np.swapaxes(U, -1, -2), rhs)
 
 
 def _check_vectors(key_times, key_v, times):
@@ -503,8 +482,6 @@ def fit_vector_offsets(key_times, key_v, times, target_v, *, ridge=RATE_RIDGE):
         _offset_add(sums, seg[sl], h10, h11, smooth_vectors(kt, kv, t[sl]) - tv[sl],
                     np.ones((len(h10), J)))
     o = _offset_solve(kt, sums, None, ridge)
-    if o is None:
-        return out
     fin = np.all(np.isfinite(o), axis=(0, 2))
     out[:, fin] = o[:, fin]
     return out
@@ -594,8 +571,6 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
               + h11[:, None, None] * V1[sg] - y) * w[..., None]
         _offset_add(sums, sg, h10, h11, r0, w)
     o = _offset_solve(kt, sums, A, ridge)
-    if o is None:
-        return out, good
     fin = np.all(np.isfinite(o), axis=(0, 2))
     out[:, fin] = o[:, fin]
     return out, good
@@ -644,36 +619,41 @@ def _solve_key_velocities(dt, X, Y, Dinv_f, Dinv_b):
         lo[1:-1] = dt[1:]
         rhs[1:-1] = 3.0 * (-(dt[1:] / dt[:-1])[:, None, None] * Y[:-1]
                            + (dt[:-1] / dt[1:])[:, None, None] * X[1:])
-    # unknown index (j, k, c) -> (j * K + k) * 3 + c: block tridiagonal, so the whole system
-    # (all joints) is banded with 5 sub- and 5 super-diagonals; LAPACK's banded solver.
-    N = 3 * K * J
-    # band storage ab[5 + row - col, col]: the entry (row c, col c') of block d (-1, 0, +1)
-    # of key k sits at row (j K + k) 3 + c, col (j K + k + d) 3 + c', i.e. on band
-    # 5 + c - c' - 3 d; entries outside the matrix (first key's block -1, last key's block
-    # +1) are not stored, those between joints are zero
-    ab = np.zeros((11, J, K, 3))
-    for c in range(3):
-        ab[5, :, :, c] = diag[None, :]
-    Df = np.moveaxis(Dinv_f, 0, 1)                                      # (J, K-1, 3, 3)
-    Db = np.moveaxis(Dinv_b, 0, 1)
-    for c in range(3):
-        for c2 in range(3):
-            # block +1 of key k (k < K-1) at column key k+1
-            ab[5 + c - c2 - 3, :, 1:, c2] = up[:-1][None, :] * Df[:, :, c, c2]
-            # block -1 of key k (k >= 1) at column key k-1
-            ab[5 + c - c2 + 3, :, :-1, c2] = lo[1:][None, :] * Db[:, :, c, c2]
-    b = np.moveaxis(rhs, 1, 0)                                          # (J, K, 3)
+    eye = np.eye(3)
+    return _block_tridiagonal_solve(diag[:, None, None, None] * eye,
+                                    up[:-1, None, None, None] * Dinv_f,
+                                    lo[1:, None, None, None] * Dinv_b, rhs)
+
+
+def _block_tridiagonal_solve(D, Up, Lo, rhs):
+    """Solve, for every joint, the block-tridiagonal system with 3x3 blocks ``D[k]`` (row k,
+    column k; (K, J or 1, 3, 3)), ``Up[k]`` (row k, column k+1) and ``Lo[k]`` (row k+1,
+    column k) ((K-1, J, 3, 3)): returns (K, J, 3), NaN for joints whose solve failed.
+
+    Unknown (j, k, c) is (j K + k) 3 + c, so the system is banded with 5 sub- and 5
+    super-diagonals (entry (c, c') of block d of key k on band 5 + c - c' - 3 d; LAPACK's
+    banded solver).  It is block diagonal over joints: solved in groups of joints of at most
+    :data:`SOLVE_UNKNOWNS` unknowns (memory; the banded LU does not pivot across the zero
+    blocks between joints, so the same values).
+    """
     from scipy.linalg import solve_banded
-    # the system is block diagonal over joints: solved in groups of joints (memory; LAPACK's
-    # banded LU does not pivot across the zero blocks, so the same values)
+    K, J = rhs.shape[:2]
+    D = np.broadcast_to(D, (K, J, 3, 3))
     m = np.empty((J, K, 3))
     gs = max(1, SOLVE_UNKNOWNS // max(1, 3 * K))
     for j0 in range(0, J, gs):
         j1 = min(J, j0 + gs)
-        n_ = 3 * K * (j1 - j0)
+        g = j1 - j0
+        ab = np.zeros((11, g, K, 3))
+        for c in range(3):
+            for c2 in range(3):
+                ab[5 + c - c2, :, :, c2] = D[:, j0:j1, c, c2].T
+                ab[5 + c - c2 - 3, :, 1:, c2] = Up[:, j0:j1, c, c2].T        # block +1 of key k
+                ab[5 + c - c2 + 3, :, :-1, c2] = Lo[:, j0:j1, c, c2].T       # block -1 of key k+1
         try:
-            m[j0:j1] = solve_banded((5, 5), ab[:, j0:j1].reshape(11, n_), b[j0:j1].ravel(),
-                                    check_finite=False).reshape(j1 - j0, K, 3)
+            m[j0:j1] = solve_banded((5, 5), ab.reshape(11, 3 * K * g),
+                                    np.moveaxis(rhs[:, j0:j1], 1, 0).ravel(),
+                                    check_finite=False).reshape(g, K, 3)
         except (ValueError, np.linalg.LinAlgError):
             m[j0:j1] = np.nan
     return np.moveaxis(m, 0, 1)
@@ -1442,6 +1422,8 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
                 if codes is not None:
                     res["rate_codes"][:, js] = codes[:, sel]
         res.pop("fitted_column", None)
+        # joints the decoder holds constant have no curve: rule 0 (nothing stored for them)
+        res["rule"][~np.isin(np.arange(J), keyed)] = 0
         return res
     if context != "source":
         raise GeoanimError(f"unknown context {context!r} (use pose or source)")
