@@ -1107,13 +1107,11 @@ def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     J = clip.joints
     names = clip.skeleton.names
-    kt = ~c.trans_const
-    terr = float(np.max(np.abs(packed.translations[:, kt] - clip.translations[kf][:, kt]))) \
-        if kt.any() else 0.0
+    # as codec.encode_clip: over every track (near-constant ones stored constant included)
+    terr = float(np.max(np.abs(packed.translations - clip.translations[kf])))
     serr = 0.0
-    if clip.scales is not None and (~c.scale_const).any():
-        ks = ~c.scale_const
-        serr = float(np.max(np.abs(packed.scales[:, ks] - clip.scales[kf][:, ks])))
+    if clip.scales is not None:
+        serr = float(np.max(np.abs(packed.scales - clip.scales[kf])))
     return {
         "bones": J, "frames": clip.frames, "keyframes": int(len(kf)), "bytes": len(data),
         "raw_bytes": clip.frames * J * 40, "fps": float(clip.fps),
