@@ -177,12 +177,9 @@ def _geodesic_segments(key_frames, key_q, beta, gamma, side, x):
         B = np.broadcast_to(beta[a:b], (S, n))
         G = np.broadcast_to(gamma[a:b], (S, n))
         D = np.broadcast_to(side[a:b], (S, n))
+        v, okk = gd.log_or_zero(p, q, B, G, D, tol=SEARCH_TOL)
+        ok[a:b] = np.all(okk, axis=0)
         with np.errstate(all="ignore"):
-            v, okk = gd.log(p, q, B, G, D, tol=SEARCH_TOL)
-            v = np.asarray(v, dtype=np.float64)
-            okk = np.asarray(okk, dtype=bool) & np.all(np.isfinite(v), axis=-1)
-            ok[a:b] = np.all(okk, axis=0)
-            v = np.where(okk[..., None], v, 0.0)
             uu = np.broadcast_to(u[:, None], (M, n))
             out[:, a:b] = gd.sample(p[inv], v[inv], B[inv], G[inv], D[inv], uu)
     return out, ok

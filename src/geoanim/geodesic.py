@@ -93,7 +93,7 @@ def _load_ckernel():
 
 _CK = _load_ckernel()
 
-__all__ = ["exp", "log", "geodesic", "sample", "energy", "Geodesics"]
+__all__ = ["exp", "log", "log_or_zero", "geodesic", "sample", "energy", "Geodesics"]
 
 
 # ---------------------------------------------------------------------------
@@ -1531,6 +1531,21 @@ def log(p, q, beta, gamma, side, *, tol=1e-11, max_iter=30):
     b, g, s, shape = _prep(p, beta, gamma, side, [q.shape[:-1]], "p, q, beta, gamma, side")
     v, ok = _log_flat(p, q, b, g, s, shape, tol, max_iter)
     return v.reshape(shape + (3,)), ok.reshape(shape)
+
+
+def log_or_zero(p, q, beta, gamma, side, **kw):
+    """:func:`log` for callers that fall back where it fails.
+
+    Same arguments (``tol``, ``max_iter`` as keywords).  Returns ``(v, ok)``:
+    ``v`` (..., 3) float64 with 0 where ``ok`` is False, ``ok`` (...) bool, False
+    where the shooting did not converge or ``v`` is not finite.  Floating-point
+    warnings of failed solves are silenced.
+    """
+    with np.errstate(all="ignore"):
+        v, ok = log(p, q, beta, gamma, side, **kw)
+    v = np.asarray(v, dtype=np.float64)
+    ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(v), axis=-1)
+    return np.where(ok[..., None], v, 0.0), ok
 
 
 def _log_flat(p, q, b, g, s, shape, tol, max_iter):

@@ -428,11 +428,7 @@ def geodesic_interpolate(key_times, key_q, times, beta, gamma, side, *, return_o
     bb = np.broadcast_to(b, (K - 1, J))
     gg = np.broadcast_to(g, (K - 1, J))
     ss = np.broadcast_to(sd, (K - 1, J))
-    with np.errstate(all="ignore"):
-        v, ok = gd.log(p, q, bb, gg, ss)
-    v = np.asarray(v, dtype=np.float64)
-    ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(v), axis=-1)
-    v = np.where(ok[..., None], v, 0.0)
+    v, ok = gd.log_or_zero(p, q, bb, gg, ss)
     T = t.shape[0]
     uu = np.ascontiguousarray(np.broadcast_to(u[:, None], (T, J)))
     out = np.asarray(gd.sample(p[seg], v[seg], bb[seg], gg[seg], ss[seg], uu), dtype=np.float64)

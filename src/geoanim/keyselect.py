@@ -316,11 +316,7 @@ class Problem:
                 G = np.broadcast_to(gk[gj], (S, len(gj)))
                 D = np.broadcast_to(sk[gj], (S, len(gj)))
                 pg, qg = p[:, gj], q[:, gj]
-                with np.errstate(all="ignore"):
-                    v, ok = gd.log(pg, qg, B, G, D, tol=SEL_TOL)
-                v = np.asarray(v, dtype=np.float64)
-                ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(v), axis=-1)
-                v = np.where(ok[..., None], v, 0.0)
+                v, ok = gd.log_or_zero(pg, qg, B, G, D, tol=SEL_TOL)
                 uu = np.broadcast_to(u[:, None], (tot, len(gj)))
                 with np.errstate(all="ignore"):
                     r = gd.sample(pg[seg], v[seg], B[seg], G[seg], D[seg], uu)
@@ -532,11 +528,8 @@ class _CandidateTable:
         if len(ti):
             B, G, D = (np.broadcast_to(x[ti, ci], (S, len(ti))) for x in (cb, cg, cs))
             P, Q = p[:, ti], q[:, ti]
+            v, ok = gd.log_or_zero(P, Q, B, G, D, tol=SEL_TOL)
             with np.errstate(all="ignore"):
-                v, ok = gd.log(P, Q, B, G, D, tol=SEL_TOL)
-                v = np.asarray(v, dtype=np.float64)
-                ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(v), axis=-1)
-                v = np.where(ok[..., None], v, 0.0)
                 r = gd.sample(P[seg], v[seg], B[seg], G[seg], D[seg],
                               np.broadcast_to(u[:, None], (self.N, len(ti))))
             R[:, ti, ci] = np.where(ok[seg][..., None], r, sl[:, ti])
@@ -1147,9 +1140,8 @@ def _bone_track(prob, t, keys, b, g, s, frames):
         pa, pb = q[keys[seg]], q[keys[seg + 1]]
         pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
         n = len(seg)
+        v, ok = gd.log_or_zero(pa, pb, np.full(n, b), np.full(n, g), np.full(n, s), tol=SEL_TOL)
         with np.errstate(all="ignore"):
-            v, ok = gd.log(pa, pb, np.full(n, b), np.full(n, g), np.full(n, s), tol=SEL_TOL)
-            v = np.where(ok[:, None], v, 0.0)
             out = gd.sample(pa[inv], v[inv], np.full(len(frames), b), np.full(len(frames), g),
                             np.full(len(frames), s), u)
         bad = ~ok[inv]

@@ -560,12 +560,9 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
         sg = seg[ii]
         n = len(ii)
         h10, h01, h11 = hermite_basis(u[ii])
-        with np.errstate(all="ignore"):
-            y, oky = gd.log(kq[sg], tq[ii], np.broadcast_to(b, (n, J)), np.broadcast_to(g, (n, J)),
-                            np.broadcast_to(sd, (n, J)))
-        y = np.asarray(y, dtype=np.float64)
-        w = (np.asarray(oky, dtype=bool) & np.all(np.isfinite(y), axis=-1)).astype(np.float64)
-        y = np.where(w[..., None] > 0, y, 0.0)
+        y, oky = gd.log_or_zero(kq[sg], tq[ii], np.broadcast_to(b, (n, J)),
+                                np.broadcast_to(g, (n, J)), np.broadcast_to(sd, (n, J)))
+        w = oky.astype(np.float64)
         # base residual r0 = x_bessel(s) - y; the offsets enter as h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}
         r0 = (h10[:, None, None] * V0[sg] + h01[:, None, None] * X[sg]
               + h11[:, None, None] * V1[sg] - y) * w[..., None]
@@ -730,27 +727,19 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
         jj = np.broadcast_to(np.arange(J), (T, J))
         pt, qt = p[top, jj], q[top, jj]
         bt, gt, st = bb[top, jj], gg[top, jj], ss[top, jj]
-        with np.errstate(all="ignore"):
-            Xt, okt = gd.log(pt, qt, bt, gt, st)
-        Xt = np.asarray(Xt, dtype=np.float64)
-        okt = np.asarray(okt, dtype=bool) & np.all(np.isfinite(Xt), axis=-1)
-        Xt = np.where(okt[..., None], Xt, 0.0)
+        Xt, okt = gd.log_or_zero(pt, qt, bt, gt, st)
         Dt = exp_differential(Xt.reshape(T * J, 3), bt.ravel(), gt.ravel(), st.ravel(),
                               base=_relative(pt, qt, st).reshape(T * J, 4))
         nt = _spectral_norm(Dt).reshape(T, J)
         live = np.all(okt & np.isfinite(nt) & (nt < DOMINANCE), axis=0)
-    with np.errstate(all="ignore"):
-        if np.all(live):
-            X, ok = gd.log(p, q, bb, gg, ss)
-        else:
-            X = np.zeros((K - 1, J, 3))
-            ok = np.zeros((K - 1, J), dtype=bool)
-            if np.any(live):
-                X[:, live], ok[:, live] = gd.log(p[:, live], q[:, live], bb[:, live], gg[:, live],
-                                                 ss[:, live])
-    X = np.asarray(X, dtype=np.float64)
-    ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(X), axis=-1)
-    X = np.where(ok[..., None], X, 0.0)
+    if np.all(live):
+        X, ok = gd.log_or_zero(p, q, bb, gg, ss)
+    else:
+        X = np.zeros((K - 1, J, 3))
+        ok = np.zeros((K - 1, J), dtype=bool)
+        if np.any(live):
+            X[:, live], ok[:, live] = gd.log_or_zero(p[:, live], q[:, live], bb[:, live],
+                                                     gg[:, live], ss[:, live])
     rel = _relative(p, q, ss)                       # exp_1(X) (and exp_1(Y) = its inverse)
     Y = -terminal_velocity(X, rel, bb, gg, ss)
     n = (K - 1) * J
