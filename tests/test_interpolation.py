@@ -282,7 +282,9 @@ def _fake_geodesic(bad=None):
         assert np.all(np.isfinite(v))
         return qm.mul(p, qm.from_rotvec(np.asarray(t)[..., None] * v))
 
+    from geoanim.geodesic import _or_zero
     m.log, m.sample, m.calls = log, sample, calls
+    m.log_or_zero = lambda *a, **k: _or_zero(*log(*a, **k))     # as the real module's
     return m
 
 

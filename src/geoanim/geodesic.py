@@ -1542,7 +1542,11 @@ def log_or_zero(p, q, beta, gamma, side, **kw):
     warnings of failed solves are silenced.
     """
     with np.errstate(all="ignore"):
-        v, ok = log(p, q, beta, gamma, side, **kw)
+        return _or_zero(*log(p, q, beta, gamma, side, **kw))
+
+
+def _or_zero(v, ok):
+    """``(v, ok)`` of a log with ``ok`` also False where ``v`` is not finite, ``v`` 0 there."""
     v = np.asarray(v, dtype=np.float64)
     ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(v), axis=-1)
     return np.where(ok[..., None], v, 0.0), ok
