@@ -74,3 +74,83 @@ def rand_pairs(rng, n, max_angle, lo, hi):
     p = rand_quat(rng, n)
     q = Q.mul(p, Q.from_rotvec(rand_rotvec(rng, n, max_angle)))
     return p, q, loguniform(rng, lo, hi, n), loguniform(rng, lo, hi, n), rng.integers(0, 2, n)
+
+
+# ---------------------------------------------------------------------------
+# smooth-mode helpers shared by test_smooth.py, test_rates.py, test_smooth_codec.py
+# ---------------------------------------------------------------------------
+
+def chain_clip(F=41, J=4, seed=7, const=(), move_root=False):
+    """A chain of J joints (unit offsets along y) at 30 fps with smooth random rotations;
+    the joints in ``const`` hold their first rotation; with ``move_root`` the root has a
+    smoothly varying translation."""
+    import numpy as np
+    from geoanim import quaternion as qm
+    from geoanim.clip import Clip, Skeleton
+    rng = np.random.default_rng(seed)
+    sk = Skeleton(names=[f"j{i}" for i in range(J)], parents=np.arange(J) - 1,
+                  offsets=np.r_[[[0.0, 0.0, 0.0]], np.tile([[0.0, 1.0, 0.0]], (J - 1, 1))])
+    t = np.arange(F) / 30.0
+    w = rng.normal(size=(J, 3, 3))
+    rv = (np.sin(t[:, None, None, None] * np.array([2.0, 3.1, 4.7])[None, None, None, :])
+          * w[None]).sum(-1) * 0.6 + 0.01 * rng.normal(size=(F, J, 3))
+    for j in const:
+        rv[:, j] = rv[0, j]
+    tr = np.broadcast_to(sk.offsets, (F, J, 3)).copy()
+    if move_root:
+        tr[:, 0] = np.stack([0.8 * np.sin(2.3 * t), 0.5 + 0.3 * np.cos(3.7 * t), 1.5 * t + 0.2 * t ** 2],
+                            -1)
+    return Clip(skeleton=sk, fps=30.0, rotations=qm.from_rotvec(rv), translations=tr)
+
+
+def one_sided_velocity(fn, t0, h):
+    """Body angular velocities ``(left, right, q(t0))`` just before and just after the
+    times ``t0`` of the curve ``fn(times) -> (T, J, 4)`` (second-order one-sided FD)."""
+    import numpy as np
+    from geoanim import quaternion as qm
+    T = np.concatenate([t0 - 2 * h, t0 - h, t0, t0 + h, t0 + 2 * h])
+    q = fn(T)
+    n = t0.shape[0]
+    qm2, qm1, q0, qp1, qp2 = (q[i * n:(i + 1) * n] for i in range(5))
+    qm2, qm1, qp1, qp2 = (qm.make_continuous(np.stack([q0, x]), axis=0)[1] for x in (qm2, qm1, qp1, qp2))
+    dl = (3 * q0 - 4 * qm1 + qm2) / (2 * h)
+    dr = (-3 * q0 + 4 * qp1 - qp2) / (2 * h)
+    wl = 2 * qm.mul(qm.conj(q0), dl)[..., 1:]
+    wr = 2 * qm.mul(qm.conj(q0), dr)[..., 1:]
+    return wl, wr, q0
+
+
+def rebuild_container(payload: bytes, major=1, minor=2) -> bytes:
+    """An uncompressed container with the given payload and a valid checksum."""
+    import struct
+    import zlib
+    from geoanim import container as ct
+    head = ct.MAGIC + struct.pack("<HHB3xQQ", major, minor, 0, len(payload), len(payload))
+    body = head + payload
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def with_sections(payload: bytes, replace=None, drop=(), add=None) -> bytes:
+    """The payload with some section bodies replaced (tag -> body), dropped or added."""
+    from geoanim import container as ct
+    replace = replace or {}
+    out = []
+    for name, (flags, body) in ct._sections(payload).items():
+        if name in drop:
+            continue
+        out.append(ct._section(name.encode(), replace.get(name, body), bool(flags & 1)))
+    for name, body in (add or {}).items():
+        out.append(ct._section(name.encode(), body, False))
+    return b"".join(out)
+
+
+def assert_refused_by_cli(bad, tmp_path):
+    """``geoanim info`` and ``geoanim decode`` of the file ``bad`` (in ``tmp_path``) exit 2 with
+    one ``geoanim: error:`` line naming it, and leave no other file in ``tmp_path``."""
+    for args in (("info", bad), ("decode", bad, "-o", tmp_path / "x.bvh")):
+        r = run_cli(*args)
+        err = r.stderr.decode(errors="replace").strip().splitlines()
+        assert r.returncode == 2, (args, r.stderr)
+        assert len(err) == 1 and err[0].startswith("geoanim: error:"), err
+        assert bad.name in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [bad.name]    # no output, no temp

@@ -4,7 +4,6 @@ the rule-2 metric search and the corpus property against squad / spline."""
 
 import math
 import struct
-import zlib
 
 import numpy as np
 import pytest
@@ -16,10 +15,10 @@ from geoanim import geodesic as gd
 from geoanim import interpolation as ip
 from geoanim import quaternion as qm
 from geoanim import smooth
-from geoanim.clip import Clip, Skeleton
 from geoanim.errors import FormatError, GeoanimError
 
-from conftest import corpus_dir, corpus_files, run_cli
+from conftest import (assert_refused_by_cli, chain_clip, corpus_dir, corpus_files, one_sided_velocity,
+                      rebuild_container, run_cli, with_sections)
 
 METRICS = [  # (beta, gamma, side) per joint: bi-invariant on both sides and anisotropic ones
     (1.0, 1.0, 0), (1.0, 1.0, 1), (0.5, 1.7, 0), (2.0, 0.6, 1), (1.3, 0.4, 0), (0.7, 2.5, 1),
@@ -45,20 +44,6 @@ def _spans(kt):
     """Independent key spans: the one interval at the ends, the mean of the two inside."""
     d = np.diff(kt)
     return np.r_[d[0], [(d[k - 1] + d[k]) / 2 for k in range(1, len(d))], d[-1]]
-
-
-def _one_sided_velocity(fn, t0, h):
-    """Body angular velocity just before and just after t0 (second-order one-sided FD)."""
-    T = np.concatenate([t0 - 2 * h, t0 - h, t0, t0 + h, t0 + 2 * h])
-    q = fn(T)
-    n = t0.shape[0]
-    qm2, qm1, q0, qp1, qp2 = (q[i * n:(i + 1) * n] for i in range(5))
-    qm2, qm1, qp1, qp2 = (qm.make_continuous(np.stack([q0, x]), axis=0)[1] for x in (qm2, qm1, qp1, qp2))
-    dl = (3 * q0 - 4 * qm1 + qm2) / (2 * h)
-    dr = (-3 * q0 + 4 * qp1 - qp2) / (2 * h)
-    wl = 2 * qm.mul(qm.conj(q0), dl)[..., 1:]
-    wr = 2 * qm.mul(qm.conj(q0), dr)[..., 1:]
-    return wl, wr, q0
 
 
 def _bessel_independent(kt, kq, b, g, s):
@@ -102,7 +87,7 @@ def test_rule2_passes_through_keys_and_is_c1(rows):
     assert np.max(qm.angle(fn(kt), kq)) < 1e-9
     near = fn(kt[1:] - 1e-9)                       # the end of each segment, not the key copy
     assert np.max(qm.angle(near, kq[1:])) < 1e-6
-    wl, wr, _ = _one_sided_velocity(fn, kt[1:-1], 1e-4)
+    wl, wr, _ = one_sided_velocity(fn, kt[1:-1], 1e-4)
     speed = np.max(np.linalg.norm(wl, axis=-1))
     assert speed > 0.1
     assert np.max(np.linalg.norm(wl - wr, axis=-1)) < 1e-4 * speed
@@ -124,7 +109,7 @@ def test_rule2_key_velocity_is_bessel_plus_offset_over_span():
     m = _bessel_independent(kt, kq, b, g, s) + o / _spans(kt)[:, None, None]
     np.testing.assert_allclose(smooth.key_spans(kt), _spans(kt), rtol=1e-15)
     fn = lambda T: smooth.smooth_interpolate(kt, kq, T, b, g, s, rule=2, rate_offsets=o)
-    _, wr, q0 = _one_sided_velocity(fn, kt[1:-1], 1e-5)
+    _, wr, q0 = one_sided_velocity(fn, kt[1:-1], 1e-5)
     w = np.where(s.astype(bool)[None, :, None], qm.rotate(q0, wr), wr)
     np.testing.assert_allclose(w, m[1:-1], atol=2e-5 * np.abs(m).max())
 
@@ -403,17 +388,7 @@ def test_quantize_round_trip(quantum):
 # ---------------------------------------------------------------------------
 
 def _synthetic_clip(F=41, J=4, seed=7, const=(2,)):
-    rng = np.random.default_rng(seed)
-    sk = Skeleton(names=[f"j{i}" for i in range(J)], parents=np.arange(J) - 1,
-                  offsets=np.r_[[[0.0, 0.0, 0.0]], np.tile([[0.0, 1.0, 0.0]], (J - 1, 1))])
-    t = np.arange(F) / 30.0
-    w = rng.normal(size=(J, 3, 3))
-    rv = (np.sin(t[:, None, None, None] * np.array([2.0, 3.1, 4.7])[None, None, None, :])
-          * w[None]).sum(-1) * 0.6 + 0.01 * rng.normal(size=(F, J, 3))
-    for j in const:                                 # a joint without rotation animation
-        rv[:, j] = rv[0, j]
-    tr = np.broadcast_to(sk.offsets, (F, J, 3)).copy()
-    return Clip(skeleton=sk, fps=30.0, rotations=qm.from_rotvec(rv), translations=tr)
+    return chain_clip(F, J, seed, const=const)         # joint 2: no rotation animation
 
 
 @pytest.fixture(scope="module")
@@ -524,24 +499,6 @@ def test_rate_code_widths_round_trip(encoded, big):
 # 7. malformed containers
 # ---------------------------------------------------------------------------
 
-def _rebuild(payload: bytes, major=1, minor=2) -> bytes:
-    """An uncompressed container with the given payload and a valid checksum."""
-    head = ct.MAGIC + struct.pack("<HHB3xQQ", major, minor, 0, len(payload), len(payload))
-    body = head + payload
-    return body + struct.pack("<I", zlib.crc32(body))
-
-
-def _with_sections(payload: bytes, replace=None, drop=()):
-    """The payload with some section bodies replaced (dict tag -> body) or dropped."""
-    replace = replace or {}
-    out = []
-    for name, (flags, body) in ct._sections(payload).items():
-        if name in drop:
-            continue
-        out.append(ct._section(name.encode(), replace.get(name, body), bool(flags & 1)))
-    return b"".join(out)
-
-
 def _malformed(data):
     """(label, file bytes, message fragment) of VRAT / VRUL damage, each with a valid CRC."""
     p = ct.peek(data)[2]
@@ -557,44 +514,44 @@ def _malformed(data):
     geo_head[21] = ct.INTERP_CODES["geodesic"]
     n_codes = (len(vrat) - 9) // width                # K keys x 3 x rule-2 joints
     return [
-        ("width 3", _with_sections(p, {"VRAT": vrat[:8] + b"\x03" + vrat[9:]}), "width"),
+        ("width 3", with_sections(p, {"VRAT": vrat[:8] + b"\x03" + vrat[9:]}), "width"),
         ("width 3, matching length",
-         _with_sections(p, {"VRAT": vrat[:8] + b"\x03" + bytes(3 * n_codes)}), "width 3"),
+         with_sections(p, {"VRAT": vrat[:8] + b"\x03" + bytes(3 * n_codes)}), "width 3"),
         ("width 8, matching length",
-         _with_sections(p, {"VRAT": vrat[:8] + b"\x08" + bytes(8 * n_codes)}), "width 8"),
-        ("width 0", _with_sections(p, {"VRAT": vrat[:8] + b"\x00" + vrat[9:]}), "width"),
-        ("width 8", _with_sections(p, {"VRAT": vrat[:8] + b"\x08" + vrat[9:]}), "width"),
-        ("one byte short", _with_sections(p, {"VRAT": vrat[:-1]}), "VRAT has"),
-        ("one key short", _with_sections(p, {"VRAT": vrat[:-3 * width]}), "VRAT has"),
-        ("one byte long", _with_sections(p, {"VRAT": vrat + b"\x00"}), "VRAT has"),
-        ("head only", _with_sections(p, {"VRAT": vrat[:9]}), "VRAT has"),
-        ("truncated head", _with_sections(p, {"VRAT": vrat[:5]}), "VRAT has"),
-        ("quantum 0", _with_sections(p, {"VRAT": struct.pack("<d", 0.0) + vrat[8:]}), "quantum"),
-        ("quantum -q", _with_sections(p, {"VRAT": struct.pack("<d", -ct.RATE_QUANTUM) + vrat[8:]}),
+         with_sections(p, {"VRAT": vrat[:8] + b"\x08" + bytes(8 * n_codes)}), "width 8"),
+        ("width 0", with_sections(p, {"VRAT": vrat[:8] + b"\x00" + vrat[9:]}), "width"),
+        ("width 8", with_sections(p, {"VRAT": vrat[:8] + b"\x08" + vrat[9:]}), "width"),
+        ("one byte short", with_sections(p, {"VRAT": vrat[:-1]}), "VRAT has"),
+        ("one key short", with_sections(p, {"VRAT": vrat[:-3 * width]}), "VRAT has"),
+        ("one byte long", with_sections(p, {"VRAT": vrat + b"\x00"}), "VRAT has"),
+        ("head only", with_sections(p, {"VRAT": vrat[:9]}), "VRAT has"),
+        ("truncated head", with_sections(p, {"VRAT": vrat[:5]}), "VRAT has"),
+        ("quantum 0", with_sections(p, {"VRAT": struct.pack("<d", 0.0) + vrat[8:]}), "quantum"),
+        ("quantum -q", with_sections(p, {"VRAT": struct.pack("<d", -ct.RATE_QUANTUM) + vrat[8:]}),
          "quantum"),
-        ("quantum nan", _with_sections(p, {"VRAT": struct.pack("<d", math.nan) + vrat[8:]}), "quantum"),
-        ("quantum inf", _with_sections(p, {"VRAT": struct.pack("<d", math.inf) + vrat[8:]}), "quantum"),
-        ("quantum 2", _with_sections(p, {"VRAT": struct.pack("<d", 2.0) + vrat[8:]}), "quantum"),
-        ("VRAT without rule 2", _with_sections(p, {"VRUL": no2}), "VRAT without"),
-        ("VRAT without VRUL", _with_sections(p, drop=("VRUL",)), "VRAT without"),
-        ("rule 2 without VRAT", _with_sections(p, drop=("VRAT",)), "without its VRAT"),
-        ("VRUL 3", _with_sections(p, {"VRUL": bytes(three)}), "VRUL"),
-        ("VRUL in a geodesic file", _with_sections(p, {"HEAD": bytes(geo_head)}), "smooth mode"),
+        ("quantum nan", with_sections(p, {"VRAT": struct.pack("<d", math.nan) + vrat[8:]}), "quantum"),
+        ("quantum inf", with_sections(p, {"VRAT": struct.pack("<d", math.inf) + vrat[8:]}), "quantum"),
+        ("quantum 2", with_sections(p, {"VRAT": struct.pack("<d", 2.0) + vrat[8:]}), "quantum"),
+        ("VRAT without rule 2", with_sections(p, {"VRUL": no2}), "VRAT without"),
+        ("VRAT without VRUL", with_sections(p, drop=("VRUL",)), "VRAT without"),
+        ("rule 2 without VRAT", with_sections(p, drop=("VRAT",)), "without its VRAT"),
+        ("VRUL 3", with_sections(p, {"VRUL": bytes(three)}), "VRUL"),
+        ("VRUL in a geodesic file", with_sections(p, {"HEAD": bytes(geo_head)}), "smooth mode"),
     ]
 
 
 def test_malformed_rate_sections_are_refused(encoded):
     _, data = encoded
     p = ct.peek(data)[2]
-    ok = ct.unpack(_rebuild(p))                      # the rebuilt control file is fine
+    ok = ct.unpack(rebuild_container(p))                      # the rebuilt control file is fine
     np.testing.assert_array_equal(ok.vrate, ct.unpack(data).vrate)
     cases = _malformed(data)
     for label, payload, msg in cases:
         with pytest.raises(FormatError, match=msg):
-            ct.unpack(_rebuild(payload))
+            ct.unpack(rebuild_container(payload))
     # the path is named in the message
     with pytest.raises(FormatError, match="bad.geoanim"):
-        ct.unpack(_rebuild(cases[0][1]), "bad.geoanim")
+        ct.unpack(rebuild_container(cases[0][1]), "bad.geoanim")
 
 
 CLI_CASES = ["width 3, matching length", "one byte short", "quantum 0", "quantum nan", "quantum 2",
@@ -606,14 +563,8 @@ def test_malformed_rate_sections_cli(encoded, tmp_path, label):
     _, data = encoded
     payload = dict((lab, pl) for lab, pl, _ in _malformed(data))[label]
     bad = tmp_path / "bad.geoanim"
-    bad.write_bytes(_rebuild(payload))
-    for args in (("info", bad), ("decode", bad, "-o", tmp_path / "x.bvh")):
-        r = run_cli(*args)
-        err = r.stderr.decode(errors="replace").strip().splitlines()
-        assert r.returncode == 2, (args, r.stderr)
-        assert len(err) == 1 and err[0].startswith("geoanim: error:"), err
-        assert "bad.geoanim" in err[0]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.geoanim"]    # no output, no temp
+    bad.write_bytes(rebuild_container(payload))
+    assert_refused_by_cli(bad, tmp_path)
 
 
 def test_cli_round_trip_of_a_fitted_rate_file(tmp_path):
@@ -686,7 +637,7 @@ def test_older_versions(encoded):
         ref = smooth.smooth_interpolate(kt, c.rotations, x, c.beta, c.gamma, c.side, rule=rule)
         assert np.max(qm.angle(dec.rotations, ref)) < 1e-12
         # the same payload under the header an older writer put on it reads the same
-        c3 = ct.unpack(_rebuild(ct.peek(packed)[2], minor=version[1]))
+        c3 = ct.unpack(rebuild_container(ct.peek(packed)[2], minor=version[1]))
         assert c3.version == version
         assert np.max(qm.angle(codec.decode_contents(c3).rotations, ref)) < 1e-12
     # rule 2 on a constant joint only: nothing to store, no VRAT, version 1.1

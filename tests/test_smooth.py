@@ -10,7 +10,7 @@ from geoanim import quaternion as qm
 from geoanim import smooth
 from geoanim.errors import GeoanimError
 
-from conftest import corpus_dir
+from conftest import chain_clip, corpus_dir, one_sided_velocity
 
 METRICS = [  # (beta, gamma, side) per joint
     (1.0, 1.0, 0), (1.0, 1.0, 1), (0.5, 1.7, 0), (2.0, 0.6, 1), (1.3, 0.4, 0), (0.7, 2.5, 1),
@@ -26,24 +26,6 @@ def _keys(K=9, seed=0, spread=0.35):
     b, g, s = (np.array(c) for c in zip(*METRICS))
     return kt, kq, b, g, s
 
-
-def _one_sided_velocity(fn, t0, h):
-    """Body angular velocity just before and just after t0 (second-order one-sided FD)."""
-    T = np.concatenate([t0 - 2 * h, t0 - h, t0, t0 + h, t0 + 2 * h])
-    q = fn(T)
-    n = t0.shape[0]
-    qm2, qm1, q0, qp1, qp2 = (q[i * n:(i + 1) * n] for i in range(5))
-    qm2, qm1, qp1, qp2 = (qm.make_continuous(np.stack([q0, x]), axis=0)[1] for x in (qm2, qm1, qp1, qp2))
-    dl = (3 * q0 - 4 * qm1 + qm2) / (2 * h)
-    dr = (-3 * q0 + 4 * qp1 - qp2) / (2 * h)
-    wl = 2 * qm.mul(qm.conj(q0), dl)[..., 1:]
-    wr = 2 * qm.mul(qm.conj(q0), dr)[..., 1:]
-    return wl, wr
-
-
-# ---------------------------------------------------------------------------
-# interpolation properties
-# ---------------------------------------------------------------------------
 
 def test_passes_through_keyframes():
     kt, kq, b, g, s = _keys()
@@ -76,13 +58,13 @@ def test_c1_at_keyframes(scale, h_big=1e-3, h_small=1e-4):
     inner = kt[1:-1]
     jumps = []
     for h in (h_big, h_small):
-        wl, wr = _one_sided_velocity(fn, inner, h)
+        wl, wr, _ = one_sided_velocity(fn, inner, h)
         jumps.append(np.max(np.linalg.norm(wl - wr, axis=-1)))
         speed = np.max(np.linalg.norm(wl, axis=-1))
     assert jumps[1] < 1e-4 * speed
     assert jumps[1] < 0.05 * jumps[0]
     geo = lambda T: ip.geodesic_interpolate(kt, kq, T, b, g, s)
-    wl, wr = _one_sided_velocity(geo, inner, h_small)
+    wl, wr, _ = one_sided_velocity(geo, inner, h_small)
     assert np.max(np.linalg.norm(wl - wr, axis=-1)) > 0.1 * speed     # corners
 
 
@@ -93,7 +75,7 @@ def test_key_velocity_is_the_spline_velocity():
     assert ok.all()
     h = 1e-5
     fn = lambda T: smooth.smooth_interpolate(kt, kq, T, b, g, s)
-    wl, wr = _one_sided_velocity(fn, kt[1:-1], h)
+    wl, wr, _ = one_sided_velocity(fn, kt[1:-1], h)
     q0 = kq[1:-1]
     # body velocity -> spatial for right-invariant joints
     spatial = qm.rotate(q0, wr)
@@ -348,16 +330,7 @@ def test_fitted_metric_never_worse_than_its_biinvariant_case():
 # ---------------------------------------------------------------------------
 
 def _synthetic_clip(F=41, J=3, seed=7):
-    from geoanim.clip import Clip, Skeleton
-    rng = np.random.default_rng(seed)
-    sk = Skeleton(names=[f"j{i}" for i in range(J)], parents=np.arange(J) - 1,
-                  offsets=np.r_[[[0.0, 0.0, 0.0]], np.tile([[0.0, 1.0, 0.0]], (J - 1, 1))])
-    t = np.arange(F) / 30.0
-    w = rng.normal(size=(J, 3, 3))
-    rv = (np.sin(t[:, None, None, None] * np.array([2.0, 3.1, 4.7])[None, None, None, :])
-          * w[None]).sum(-1) * 0.6 + 0.01 * rng.normal(size=(F, J, 3))
-    tr = np.broadcast_to(sk.offsets, (F, J, 3)).copy()
-    return Clip(skeleton=sk, fps=30.0, rotations=qm.from_rotvec(rv), translations=tr)
+    return chain_clip(F, J, seed)
 
 
 def test_container_stores_scale():
@@ -404,7 +377,7 @@ def test_container_stores_scale():
 
 
 def test_encoded_scale_never_worse_than_scale_one():
-    from geoanim import codec, container, fit
+    from geoanim import codec, container
     clip = _synthetic_clip(seed=11)
     data, _ = codec.encode_clip(clip, step=5, interp="smooth", objective="rot")
     c = container.unpack(data)
@@ -537,7 +510,7 @@ def test_bessel_rule_is_squad_tangent_hermite():
     b, g, s = (np.array(c) for c in zip(*METRICS))
     fn = lambda t: smooth.smooth_interpolate(kt, kq, t, b, g, s, rule=1)
     t0 = kt[1:-1]
-    wl, wr = _one_sided_velocity(fn, t0, 1e-4)
+    wl, wr, _ = one_sided_velocity(fn, t0, 1e-4)
     sp = np.linalg.norm(wl, axis=-1)
     assert np.all(np.linalg.norm(wl - wr, axis=-1) <= 1e-4 * np.maximum(sp, 1e-3))
     with pytest.raises(GeoanimError):

@@ -7,7 +7,6 @@ are tested in tests/test_rates.py."""
 import json
 import math
 import struct
-import zlib
 
 import numpy as np
 import pytest
@@ -19,11 +18,11 @@ from geoanim import formats
 from geoanim import interpolation as ip
 from geoanim import quaternion as qm
 from geoanim import smooth
-from geoanim.clip import Clip, Skeleton
 from geoanim.errors import FormatError, GeoanimError
 from geoanim.fit import sample_vectors
 
-from conftest import SAMPLES, run_cli
+from conftest import (SAMPLES, assert_refused_by_cli, chain_clip, rebuild_container, run_cli,
+                      with_sections)
 
 WALK = SAMPLES / "walk.bvh"
 
@@ -33,22 +32,8 @@ WALK = SAMPLES / "walk.bvh"
 # ---------------------------------------------------------------------------
 
 def _clip(F=41, J=4, seed=7, move_root=True, const=(2,)):
-    """Chain of J joints with smooth rotations; the root has a smoothly varying translation
-    (unless ``move_root`` is False); joint ``const`` has no rotation animation."""
-    rng = np.random.default_rng(seed)
-    sk = Skeleton(names=[f"j{i}" for i in range(J)], parents=np.arange(J) - 1,
-                  offsets=np.r_[[[0.0, 0.0, 0.0]], np.tile([[0.0, 1.0, 0.0]], (J - 1, 1))])
-    t = np.arange(F) / 30.0
-    w = rng.normal(size=(J, 3, 3))
-    rv = (np.sin(t[:, None, None, None] * np.array([2.0, 3.1, 4.7])[None, None, None, :])
-          * w[None]).sum(-1) * 0.6 + 0.01 * rng.normal(size=(F, J, 3))
-    for j in const:
-        rv[:, j] = rv[0, j]
-    tr = np.broadcast_to(sk.offsets, (F, J, 3)).copy()
-    if move_root:
-        tr[:, 0] = np.stack([0.8 * np.sin(2.3 * t), 0.5 + 0.3 * np.cos(3.7 * t), 1.5 * t + 0.2 * t ** 2],
-                            -1)
-    return Clip(skeleton=sk, fps=30.0, rotations=qm.from_rotvec(rv), translations=tr)
+    """The chain clip with a moving root; joint ``const`` has no rotation animation."""
+    return chain_clip(F, J, seed, const=const, move_root=move_root)
 
 
 def _vec_keys(K=8, J=3, seed=0, uniform=False):
@@ -56,26 +41,6 @@ def _vec_keys(K=8, J=3, seed=0, uniform=False):
     kt = np.arange(K) * 0.1 if uniform else np.cumsum(np.r_[0.0, rng.uniform(0.05, 0.2, K - 1)])
     kv = np.cumsum(rng.normal(size=(K, J, 3)), axis=0)
     return kt, kv
-
-
-def _rebuild(payload: bytes, major=1, minor=2) -> bytes:
-    """An uncompressed container with the given payload and a valid checksum."""
-    head = ct.MAGIC + struct.pack("<HHB3xQQ", major, minor, 0, len(payload), len(payload))
-    body = head + payload
-    return body + struct.pack("<I", zlib.crc32(body))
-
-
-def _with_sections(payload: bytes, replace=None, drop=(), add=None):
-    """The payload with some section bodies replaced (tag -> body), dropped or added."""
-    replace = replace or {}
-    out = []
-    for name, (flags, body) in ct._sections(payload).items():
-        if name in drop:
-            continue
-        out.append(ct._section(name.encode(), replace.get(name, body), bool(flags & 1)))
-    for name, body in (add or {}).items():
-        out.append(ct._section(name.encode(), body, False))
-    return b"".join(out)
 
 
 @pytest.fixture(scope="module")
@@ -412,22 +377,22 @@ def _trat_cases(data, geo_data, still_data):
     assert "TRAT" not in ct._sections(geo_p) and "TRAT" not in ct._sections(still_p)
     n_codes = (len(trat) - 9) // width
     return [
-        ("width 3", _with_sections(p, {"TRAT": trat[:8] + b"\x03" + trat[9:]}), "width"),
-        ("width 3 matching", _with_sections(p, {"TRAT": q + b"\x03" + bytes(3 * n_codes)}), "width"),
-        ("width 0", _with_sections(p, {"TRAT": q + b"\x00" + trat[9:]}), "width"),
-        ("width 8 matching", _with_sections(p, {"TRAT": q + b"\x08" + bytes(8 * n_codes)}), "width"),
-        ("byte short", _with_sections(p, {"TRAT": trat[:-1]}), "TRAT has"),
-        ("byte long", _with_sections(p, {"TRAT": trat + b"\x00"}), "TRAT has"),
-        ("key short", _with_sections(p, {"TRAT": trat[:-3 * width]}), "TRAT has"),
-        ("head only", _with_sections(p, {"TRAT": trat[:9]}), "TRAT has"),
-        ("truncated head", _with_sections(p, {"TRAT": trat[:4]}), "TRAT has"),
-        ("quantum 0", _with_sections(p, {"TRAT": struct.pack("<d", 0.0) + trat[8:]}), "quantum"),
-        ("quantum nan", _with_sections(p, {"TRAT": struct.pack("<d", math.nan) + trat[8:]}), "quantum"),
-        ("quantum inf", _with_sections(p, {"TRAT": struct.pack("<d", math.inf) + trat[8:]}), "quantum"),
-        ("quantum -1", _with_sections(p, {"TRAT": struct.pack("<d", -1.0) + trat[8:]}), "quantum"),
-        ("TRAT in a geodesic file", _with_sections(geo_p, add={"TRAT": trat}), "smooth mode"),
+        ("width 3", with_sections(p, {"TRAT": trat[:8] + b"\x03" + trat[9:]}), "width"),
+        ("width 3 matching", with_sections(p, {"TRAT": q + b"\x03" + bytes(3 * n_codes)}), "width"),
+        ("width 0", with_sections(p, {"TRAT": q + b"\x00" + trat[9:]}), "width"),
+        ("width 8 matching", with_sections(p, {"TRAT": q + b"\x08" + bytes(8 * n_codes)}), "width"),
+        ("byte short", with_sections(p, {"TRAT": trat[:-1]}), "TRAT has"),
+        ("byte long", with_sections(p, {"TRAT": trat + b"\x00"}), "TRAT has"),
+        ("key short", with_sections(p, {"TRAT": trat[:-3 * width]}), "TRAT has"),
+        ("head only", with_sections(p, {"TRAT": trat[:9]}), "TRAT has"),
+        ("truncated head", with_sections(p, {"TRAT": trat[:4]}), "TRAT has"),
+        ("quantum 0", with_sections(p, {"TRAT": struct.pack("<d", 0.0) + trat[8:]}), "quantum"),
+        ("quantum nan", with_sections(p, {"TRAT": struct.pack("<d", math.nan) + trat[8:]}), "quantum"),
+        ("quantum inf", with_sections(p, {"TRAT": struct.pack("<d", math.inf) + trat[8:]}), "quantum"),
+        ("quantum -1", with_sections(p, {"TRAT": struct.pack("<d", -1.0) + trat[8:]}), "quantum"),
+        ("TRAT in a geodesic file", with_sections(geo_p, add={"TRAT": trat}), "smooth mode"),
         ("TRAT without keyed translation",
-         _with_sections(still_p, add={"TRAT": q + b"\x01"}), "keyed translation"),
+         with_sections(still_p, add={"TRAT": q + b"\x01"}), "keyed translation"),
     ]
 
 
@@ -441,12 +406,12 @@ def trat_cases(encoded):
 
 def test_malformed_trat_is_refused(encoded, trat_cases):
     _, data, _ = encoded
-    ok = ct.unpack(_rebuild(ct.peek(data)[2]))                  # the rebuilt control reads
+    ok = ct.unpack(rebuild_container(ct.peek(data)[2]))                  # the rebuilt control reads
     np.testing.assert_array_equal(ok.trate, ct.unpack(data).trate)
     for label, payload, msg in trat_cases:
         for minor in (2, 0):
             with pytest.raises(FormatError, match=msg):
-                ct.unpack(_rebuild(payload, minor=minor))
+                ct.unpack(rebuild_container(payload, minor=minor))
 
 
 CLI_CASES = ["width 3", "byte short", "quantum 0", "quantum nan", "quantum -1",
@@ -457,14 +422,8 @@ CLI_CASES = ["width 3", "byte short", "quantum 0", "quantum nan", "quantum -1",
 def test_malformed_trat_cli(trat_cases, tmp_path, label):
     payload = {lab: pl for lab, pl, _ in trat_cases}[label]
     bad = tmp_path / "bad.geoanim"
-    bad.write_bytes(_rebuild(payload))
-    for args in (("info", bad), ("decode", bad, "-o", tmp_path / "x.bvh")):
-        r = run_cli(*args)
-        err = r.stderr.decode(errors="replace").strip().splitlines()
-        assert r.returncode == 2, (args, r.stderr)
-        assert len(err) == 1 and err[0].startswith("geoanim: error:"), err
-        assert "bad.geoanim" in err[0]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.geoanim"]
+    bad.write_bytes(rebuild_container(payload))
+    assert_refused_by_cli(bad, tmp_path)
 
 
 # ---------------------------------------------------------------------------
