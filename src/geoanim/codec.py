@@ -311,9 +311,9 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
                       keep_samples=(interp == "geodesic"))
     samples = fit.info.pop("samples", None)
     c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
+    inb = np.setdiff1d(np.arange(clip.frames), kf)
     if interp == "smooth":       # issue 10: fitted key rates (geoanim.smooth)
         from .smooth import fit_clip_scale
-        inb = np.setdiff1d(np.arange(clip.frames), kf)
         t_hat = _smooth_translations(clip, kf, dec, c, inb)
         sc = fit_clip_scale(clip, kf, dec.rotations, c.beta, c.gamma, c.side, objective=objective,
                             key_t=dec.translations, key_s=dec.scales, rot_const=c.rot_const,
@@ -327,8 +327,6 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     data = ct.pack(c)
     # measure on the container itself: its decoded in-betweens at the source rate
     packed = ct.unpack(data)
-    if interp != "smooth":
-        inb = np.setdiff1d(np.arange(clip.frames), kf)
     if samples is not None and np.array_equal(samples["frames"], inb) \
             and all(np.array_equal(u, v) for u, v in zip(samples["metric"],
                                                          (packed.beta, packed.gamma, packed.side))) \
