@@ -17,6 +17,14 @@ and below spline for ``q_rot_deg`` and ``q_loc_rel``, over the clips where the
 metric is not the same for every method; geometric mean of the per-clip ratios
 to slerp and ratio of the means).
 
+Translations: every row uses its method's own rule (``evaluate_clip``'s
+default ``translations="own"``; ``--translations linear``: linear for every
+row).  With the ``smooth`` row in an ``own`` run, a second pass evaluates
+slerp, squad, spline, smooth and ``exact`` (source rotations) with linear
+translations for every row, and the issue-10 section gives the criteria under
+that convention too, with the number of clips where the exact rotations are
+below squad and spline on ``q_loc_rel`` (on the others the translations decide).
+
 Usage::
 
     python benchmarks/fidelity.py [--steps 2,4,8] [--quick] [--window N] [--out PATH]
@@ -50,6 +58,7 @@ QUICK = ("bvh/games-105/walk60.bvh", "bvh/cmu-cgspeed/01_01.bvh", "bvh/animated-
 QUICK_WINDOW = 240
 TIE = 1e-6          # relative difference below which two values count as a tie
 SHOWN = ("q_rot_deg", "q_loc_rel", "vv_max")
+LINEAR_PASS = ("slerp", "squad", "spline", "smooth", "exact")   # the shared-linear-translation pass
 
 
 def corpus_root() -> pathlib.Path:
@@ -248,7 +257,9 @@ ISSUE10_AGAINST = ("squad", "spline")
 
 
 def issue10_section(results, keysets, mode="smooth"):
-    """Issue 10's must-show criteria for ``mode``, per key setting (computed lines)."""
+    """Issue 10's must-show criteria for ``mode``, per key setting (computed lines): with each
+    row's own translations (``results``' rows) and, when present, with linear translations for
+    every row (``linear_translations``)."""
     out = [f"## Issue 10 criteria ({mode})", "",
            f"Per key setting and metric, over the aggregate clips: *clips* = clips where the metric is "
            f"not the same for every method (within {TIE:g} relative; e.g. `q_loc_rel` is 0 for every "
@@ -257,22 +268,51 @@ def issue10_section(results, keysets, mode="smooth"):
            "X (not tied); *both* = below squad and below spline.  Criterion (≥ 90 %): *both* on at least "
            "90 % of the clips.  Ratio to slerp over clips with slerp > 0: *gmean* = geometric "
            f"mean of the per-clip ratios {mode} ÷ slerp, *ratio of means* = mean {mode} ÷ mean slerp; "
-           "criterion: at least 30 % below slerp on average (≤ 0.70).", "",
-           "| keys | metric | clips | below squad | below spline | both | ≥ 90 % | gmean ÷ slerp | "
-           "ratio of means ÷ slerp | ≤ 0.70 |", "|---|---|---:|---:|---:|---:|---|---:|---:|---|"]
+           "criterion: at least 30 % below slerp on average (≤ 0.70).", ""]
+    own = [res for res in results if res.get("translations", "linear") == "own"]
+    lin_key = "results" if len(own) < len(results) else "linear_translations"
+    if own and len(own) == len(results):
+        out += ["Translations: each row's own rule (`geoanim eval`'s default; `docs/evaluate.md`): "
+                "squad and spline their flat-space forms, slerp linear, the smooth rows the smooth "
+                "mode's cubic with slopes **fitted to the source and stored** in the file, which "
+                "the key-only rules of the other rows cannot use: on `q_loc_rel` this table "
+                "measures those stored slopes as much as the rotations.  The rotation-only "
+                "comparison is the next table.", ""]
+        out += _issue10_table(results, keysets, mode, "results", floor=False)
+    lin = [res for res in results if res.get(lin_key)]
+    if lin:
+        out += ["### With linear translations for every row" if own else
+                "Translations: linear for every row.", "",
+                ("The same criteria, with" if own else "The criteria, with") +
+                " every row interpolating the key translations linearly "
+                "(`--translations linear`), so that rows differ only in rotations.  *exact below both* "
+                "counts the clips where the `exact` row (the source rotations at every frame: no "
+                "rotation error at all) is itself below squad and spline: on the other clips the "
+                "position error of the linear translations decides the comparison, and no rotation "
+                "interpolation can be below both there except by a cancellation of errors.", ""]
+        out += _issue10_table(lin, keysets, mode, lin_key,
+                              floor=any(r["method"] == "exact" for res in lin for r in res[lin_key]))
+    return out
+
+
+def _issue10_table(results, keysets, mode, key, floor):
+    head = ("| keys | metric | clips | below squad | below spline | both | ≥ 90 % | gmean ÷ slerp | "
+            "ratio of means ÷ slerp | ≤ 0.70 |" + (" exact below both |" if floor else ""))
+    out = [head, "|---|---|---:|---:|---:|---:|---|---:|---:|---|" + ("---:|" if floor else "")]
     for ks in keysets:
         if not ks.startswith("step "):
             continue
         for metric in ISSUE10_METRICS:
-            n = below_sq = below_sp = both = 0
+            n = below_sq = below_sp = both = ex_both = 0
             rat, num, den = [], 0.0, 0.0
             for res in results:
-                rs = {r["method"]: r for r in res["results"] if r["keyset"] == ks}
+                rs = {r["method"]: r for r in res[key] if r["keyset"] == ks}
                 g = rs.get(mode)
                 if g is None or g.get(metric) is None or any(
                         rs.get(b) is None or rs[b].get(metric) is None for b in ISSUE10_AGAINST):
                     continue
-                vals = [r[metric] for m, r in rs.items() if m != "container" and r.get(metric) is not None]
+                vals = [r[metric] for m, r in rs.items() if m != "container"
+                        and m not in E.REFERENCE_METHODS and r.get(metric) is not None]
                 if all(_tied(v, vals[0]) for v in vals):
                     continue
                 n += 1
@@ -280,6 +320,10 @@ def issue10_section(results, keysets, mode="smooth"):
                 below_sq += bl[0]
                 below_sp += bl[1]
                 both += all(bl)
+                ex = rs.get("exact", {}).get(metric)
+                if ex is not None:
+                    ex_both += all(ex < rs[b][metric] and not _tied(ex, rs[b][metric])
+                                   for b in ISSUE10_AGAINST)
                 sl = rs.get("slerp", {}).get(metric)
                 if sl:
                     rat.append(g[metric] / sl)
@@ -293,7 +337,8 @@ def issue10_section(results, keysets, mode="smooth"):
             ok30 = gm is not None and rm is not None and gm <= 0.70 and rm <= 0.70
             out.append(f"| {ks} | {metric} | {n} | {below_sq} | {below_sp} | {both} | "
                        f"{'yes' if ok90 else 'no'} | {'–' if gm is None else f'{gm:.3f}'} | "
-                       f"{'–' if rm is None else f'{rm:.3f}'} | {'yes' if ok30 else 'no'} |")
+                       f"{'–' if rm is None else f'{rm:.3f}'} | {'yes' if ok30 else 'no'} |"
+                       + ((f" {ex_both} |" if metric == "q_loc_rel" else " – |") if floor else ""))
     out.append("")
     return out
 
@@ -306,6 +351,8 @@ def main(argv=None):
                     help="evaluate only the first N frames of each clip (0: whole clips; default 0, "
                          f"{QUICK_WINDOW} with --quick)")
     ap.add_argument("--methods", default=None, help="comma-separated methods (default: all)")
+    ap.add_argument("--translations", choices=E.TRANSLATION_RULES, default="own",
+                    help="each row's own translation rule (default) or linear for every row")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results.md"), help="output Markdown file")
     ap.add_argument("--save-json", metavar="FILE", help="also save the raw per-clip results as JSON")
     ap.add_argument("--from-json", metavar="FILE",
@@ -360,7 +407,12 @@ def main(argv=None):
                 if sk is not None:
                     key_sets = [("source keys", sk)]
             t0 = time.perf_counter()
-            res = E.evaluate_clip(clip, steps=steps, methods=methods, key_sets=key_sets)
+            res = E.evaluate_clip(clip, steps=steps, methods=methods, key_sets=key_sets,
+                                  translations=args.translations)
+            if args.translations == "own" and any(r["method"] == "smooth" for r in res["results"]):
+                res["linear_translations"] = E.evaluate_clip(
+                    clip, steps=steps, methods=LINEAR_PASS, key_sets=key_sets,
+                    translations="linear")["results"]
             dt = time.perf_counter() - t0
             res["clip"] = label + (f" ({clip.name})" if clip.name and kind == "gltf" else "")
             res["kind"] = kind
@@ -413,8 +465,13 @@ def write_report(out_path, cmd, cores, steps, win, quick, methods, clips_info, s
              and any(r["method"] == m for res in results for r in res["results"])]
     lines = ["# Fidelity of the interpolation methods on the corpus", "",
              f"Generated by `{cmd}` ({cores} cores) from `benchmarks/fidelity.py`; do not edit by hand.",
-             "Metrics are defined in `docs/evaluate.md` (over in-between frames; translations and scales "
-             "are interpolated linearly for every method, so rows differ only in rotations).  "
+             "Metrics are defined in `docs/evaluate.md` (over in-between frames).  "
+             + ("Translations: each row's own rule (squad and spline their flat-space forms, step "
+                "held, the smooth rows the smooth mode's fitted cubic as the container stores it, the "
+                "other rows linear); scales linear for every row.  "
+                if (clips_info and clips_info[0].get("translations") == "own") else
+                "Translations and scales are interpolated linearly for every method, so rows differ "
+                "only in rotations.  ") +
              "`geodesic` fits a metric per bone at the row's keys (`geoanim.fit.fit_clip`, objective "
              "`hybrid`).  `smooth` is the smooth mode on rotations as `geoanim encode` writes it (the "
              "fitted metric and fitted key rates, `docs/smooth.md`) and `smooth:1,1,left` the same at "

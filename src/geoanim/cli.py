@@ -896,8 +896,13 @@ def _csv_text(rows) -> str:
               help="Keyframe rates: fractions of the frames kept, 0 < R <= 1 (instead of --step).")
 @click.option("--methods", callback=_method_list, metavar="M,...",
               help="Methods to compare: step, linear, slerp, squad, spline, geodesic, smooth,"
-                   " MODE:BETA,GAMMA,SIDE (default: all of them with smooth:1,1,left as the only"
-                   " fixed form).")
+                   " MODE:BETA,GAMMA,SIDE (default: these, with smooth:1,1,left as the only"
+                   " fixed form); also exact (source rotations, linear translations: the error of"
+                   " the translations alone).")
+@click.option("--translations", type=click.Choice(["own", "linear"]), default="own",
+              show_default=True,
+              help="Translations of each row: its method's own rule (squad, spline, step and smooth"
+                   " have theirs; the others are linear), or linear for every row.")
 @click.option("--objective", type=click.Choice(["rot", "pos", "hybrid"]), default="hybrid",
               show_default=True, help="Error the per-bone metric fit minimises.")
 @click.option("--shell", type=click.FloatRange(min=0, min_open=True), metavar="D",
@@ -912,8 +917,8 @@ def _csv_text(rows) -> str:
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
               help="glTF: sampling rate of the source.")
 @_common_options
-def eval_(inputs, steps, rates, methods, objective, shell, as_json, as_csv, plot, against,
-          animation, fps):
+def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json, as_csv, plot,
+          against, animation, fps):
     """Compare interpolation methods on clips: a table per clip on stdout.
 
     With several inputs, an aggregate table follows (with --json: a last
@@ -928,7 +933,7 @@ def eval_(inputs, steps, rates, methods, objective, shell, as_json, as_csv, plot
     from . import evaluate
     from .formats import read_clip
     from .progress import Progress
-    kw = {"objective": objective}
+    kw = {"objective": objective, "translations": translations}
     if steps is not None:
         kw["steps"] = steps
     if methods is not None:

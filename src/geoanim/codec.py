@@ -225,8 +225,7 @@ def translation_scale(clip: Clip, kt: np.ndarray, keyed: np.ndarray) -> float:
 def _smooth_translations(clip: Clip, kf, dec: ct.Contents, c: ct.Contents, inb) -> np.ndarray:
     """Issue 10: fit, quantize and store (``c.trate``) the translation slope offsets of the
     smooth mode; returns the decoded translations at the in-between frames ``inb``."""
-    from .smooth import fit_vector_offsets, smooth_vectors, quantize_rate_offsets, \
-        dequantize_rate_offsets
+    from .smooth import fitted_vectors
     x = inb.astype(np.float64)
     kfx = np.asarray(kf, dtype=np.float64)
     th = sample_vectors(kf, dec.translations, x)
@@ -236,12 +235,10 @@ def _smooth_translations(clip: Clip, kf, dec: ct.Contents, c: ct.Contents, inb) 
     c.trate_quantum = min(TRANSLATION_RATE_QUANTUM * translation_scale(clip, dec.translations, keyed),
                           ct.TRAT_QUANTUM_MAX)
     jj = np.nonzero(keyed)[0]
-    o = fit_vector_offsets(kfx, dec.translations[:, jj], x, clip.translations[inb][:, jj])
     codes = np.zeros((len(kf), clip.joints, 3), dtype=np.int64)
-    codes[:, jj] = quantize_rate_offsets(o, c.trate_quantum)
+    th[:, jj], codes[:, jj] = fitted_vectors(kfx, dec.translations[:, jj], x,
+                                             clip.translations[inb][:, jj], quantum=c.trate_quantum)
     c.trate = codes
-    th[:, jj] = smooth_vectors(kfx, dec.translations[:, jj], x,
-                               dequantize_rate_offsets(codes[:, jj], c.trate_quantum))
     return th
 
 

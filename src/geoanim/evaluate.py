@@ -2,8 +2,12 @@
 
 For each key setting (every ``step``-th frame, a key ``rate``, or explicit key
 frames) and each method, the clip's rotations are replaced by the method's
-interpolation of the key rotations (translations and scales: linear for every
-method) and compared with the source.  Metrics are over the *in-between*
+interpolation of the key rotations and compared with the source.  Translations
+follow each method's own rule (``translations="own"``, the default: the
+method's flat-space form, :func:`geoanim.interpolation.interpolate_vectors`,
+and for the smooth rows the smooth mode's fitted cubic, as the codec stores
+it) or are linear for every row (``translations="linear"``, so that rows
+differ only in rotations); scales are linear for every row.  Metrics are over the *in-between*
 frames (frames that are not keys) unless a row says otherwise; see
 ``docs/evaluate.md`` for the exact definitions:
 
@@ -27,8 +31,9 @@ frames (frames that are not keys) unless a row says otherwise; see
     world joint positions along frames) divided by the same for the source.
 
 Methods: ``step linear slerp squad spline geodesic`` (plus any other mode in
-:data:`geoanim.interpolation.GEODESIC_MODES`) and the fixed-metric form
-``geodesic:BETA,GAMMA,SIDE``.  A geodesic-family row fits its per-bone metric
+:data:`geoanim.interpolation.GEODESIC_MODES`), the fixed-metric form
+``geodesic:BETA,GAMMA,SIDE``, and on request the reference row ``exact``
+(source rotations at every frame: the error of the keyed translations alone).  A geodesic-family row fits its per-bone metric
 with :func:`geoanim.fit.fit_clip` at that row's keys.
 """
 
@@ -48,6 +53,16 @@ __all__ = ["evaluate_clip", "evaluate", "aggregate", "format_table", "format_agg
            "hybrid"]
 
 BASIC_METHODS = ("step", "linear", "slerp", "squad", "spline")
+
+REFERENCE_METHODS = ("exact",)
+"""Rows offered on request only, never marked best nor counted as wins: ``exact``
+keeps the source rotation at every frame (no rotation error), so its position
+errors are those of the keys' linear translations alone; under
+``translations="linear"`` it is the floor of every row's ``q_loc`` up to a
+cancellation of errors."""
+
+TRANSLATION_RULES = ("own", "linear")
+"""``translations=`` of :func:`evaluate_clip`: each row's own rule, or linear for every row."""
 
 METRICS = ("q_rot_deg", "max_rot_deg", "q_loc", "max_loc", "q_loc_rel", "q_hyb",
            "vv_max", "vv_max_rel", "jerk_rel")
@@ -88,7 +103,7 @@ def parse_method(name: str) -> dict:
     for every bone; the label is normalised to ``geodesic:%g,%g,left|right``).
     """
     s = str(name).strip()
-    if s in BASIC_METHODS:
+    if s in BASIC_METHODS or s in REFERENCE_METHODS:
         return {"name": s, "kind": "basic"}
     if s in ip.GEODESIC_MODES:
         return {"name": s, "kind": "fitted", "mode": s}
@@ -111,7 +126,7 @@ def parse_method(name: str) -> dict:
                 raise GeoanimError(f"method {s!r}: SIDE must be left or right")
             return {"name": f"{mode}:{b:g},{g:g},{side}", "kind": "fixed", "mode": mode,
                     "beta": b, "gamma": g, "side": side}
-    known = ", ".join(default_methods() + ["geodesic:BETA,GAMMA,SIDE"])
+    known = ", ".join(default_methods() + ["geodesic:BETA,GAMMA,SIDE"] + list(REFERENCE_METHODS))
     raise GeoanimError(f"unknown method {s!r} (known: {known})")
 
 
@@ -263,7 +278,8 @@ def _key_settings(frames, steps, rate, key_sets):
 
 
 def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="hybrid",
-                  shell=None, against=None, progress=None, key_sets=None) -> dict:
+                  shell=None, against=None, progress=None, key_sets=None,
+                  translations="own") -> dict:
     """Compare interpolation methods on one clip.
 
     Parameters
@@ -290,13 +306,22 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
     key_sets : list of (label, frame indices), optional
         Extra explicit key settings (e.g. a glTF model's own key frames);
         frame 0 and the last frame are added when missing.
+    translations : ``"own"`` (default) or ``"linear"``
+        How each row interpolates the key translations.  ``own``: the row's own
+        rule (:func:`_translation_rule`): ``step`` holds the previous key,
+        ``squad`` and ``spline`` their flat-space forms
+        (:func:`geoanim.interpolation.interpolate_vectors`), the smooth-mode
+        rows the smooth mode's cubic with slopes fitted to the clip (what the
+        codec stores in ``TRAT``), every other row linear.  ``linear``: linear
+        for every row, so that the rows differ only in rotations.  Scales are
+        linear for every row either way.
 
     Returns
     -------
     dict (an :class:`Evaluation`), JSON-ready::
 
         {clip, frames, fps, joints, animated_joints, height, shell, source_format,
-         results: [{method, keyset, step, rate, keys, inbetween, q_rot_deg, max_rot_deg,
+         translations, results: [{method, keyset, step, rate, keys, inbetween, q_rot_deg, max_rot_deg,
                     q_loc, max_loc, q_loc_rel, q_hyb, vv_max, vv_max_rel, jerk_rel, ...}]}
 
     Geodesic-family rows add ``log_fallbacks`` (segments × joints interpolated
@@ -313,6 +338,9 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
         steps = (2, 4, 8)
     elif isinstance(steps, (int, np.integer)):
         steps = (int(steps),)
+    if translations not in TRANSLATION_RULES:
+        raise GeoanimError(f"translations {translations!r}: expected one of "
+                           f"{', '.join(TRANSLATION_RULES)}")
     specs = [parse_method(m) for m in methods]
     seen, uniq = set(), []
     for s in specs:
@@ -328,7 +356,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
         clip=clip.name or "", frames=int(F), fps=_f(clip.fps), joints=int(J),
         animated_joints=int(np.count_nonzero(clip.animated_rotation)),
         height=_f(src.height), shell=_f(src.shell), source_format=clip.source_format or "",
-        objective=str(objective), results=[])
+        objective=str(objective), translations=str(translations), results=[])
     total = len(settings) * len(specs) + (1 if against else 0)
     done = 0
     for st in settings:
@@ -336,17 +364,21 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
         kt = times[ki]
         inb = np.ones(F, dtype=bool)
         inb[ki] = False
-        tra = ip.interpolate_vectors(kt, clip.translations[ki], times)
         sca = ip.interpolate_vectors(kt, clip.scales[ki], times) if clip.scales is not None else None
         kq = clip.rotations[ki]
+        tras = {}                              # translation rule -> (F, J, 3), computed once
         for spec in specs:
             extra = {}
             name = spec["name"]
+            rule = "linear" if translations == "linear" else _translation_rule(spec)
+            if rule not in tras:
+                tras[rule] = _translations(clip, ki, rule)
+            tra = tras[rule]
             if spec["kind"] == "basic":
                 params = {}
                 if name == "linear" and euler is not None:
                     params = {"key_euler": euler[ki], "orders": orders}
-                rot = ip.interpolate(name, kt, kq, times, **params)
+                rot = clip.rotations if name == "exact" else ip.interpolate(name, kt, kq, times, **params)
             elif spec["kind"] == "fixed":
                 fb, fg = np.full(J, spec["beta"]), np.full(J, spec["gamma"])
                 fs = np.full(J, 0 if spec["side"] == "left" else 1)
@@ -367,7 +399,8 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                 b, g, sd = fitres
                 if spec["mode"] == "smooth":      # issue 10: plus the fitted key-velocity scale
                     from .smooth import fitted_rows
-                    rot, choice = fitted_rows(clip, ki, b, g, sd, objective=objective, times=times)
+                    rot, choice = fitted_rows(clip, ki, b, g, sd, objective=objective, times=times,
+                                              t_hat=tra[inb])
                     b, g, sd, ok = choice["beta"], choice["gamma"], choice["side"], None
                     anim = np.asarray(clip.animated_rotation, dtype=bool)
                     if np.any(anim):
@@ -398,6 +431,40 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
 
 
 evaluate = evaluate_clip
+
+
+def _translation_rule(spec) -> str:
+    """The ``translations="own"`` rule of a parsed method: a
+    :data:`geoanim.interpolation.VECTOR_METHODS` name, or ``"smooth"``."""
+    if spec["kind"] == "basic":
+        return spec["name"] if spec["name"] in ip.VECTOR_METHODS else "linear"   # slerp: linear
+    return "smooth" if spec["mode"] == "smooth" else "linear"                    # geodesic: linear
+
+
+def _translations(clip, key_indices, rule):
+    """(F, J, 3) translations of every frame from the keys ``key_indices`` by ``rule``.
+
+    ``smooth``: :func:`geoanim.smooth.smooth_vectors` with the slope offsets of
+    :func:`geoanim.smooth.fit_vector_offsets` fitted (unquantized) to the
+    source on the in-between frames (:func:`geoanim.smooth.fitted_vectors`, as
+    the codec's ``TRAT``), on the tracks that are not exactly constant (the codec
+    also holds tracks constant within its quantization tolerance).
+    """
+    ki = np.asarray(key_indices, dtype=np.int64)
+    times = clip.times
+    kt, kv = times[ki], clip.translations[ki]
+    if rule != "smooth":
+        return ip.interpolate_vectors(kt, kv, times, method=rule)
+    from .smooth import fitted_vectors
+    out = ip.interpolate_vectors(kt, kv, times)
+    moving = np.any(clip.translations != clip.translations[:1], axis=(0, 2))
+    if len(ki) < 2 or not np.any(moving):
+        return out
+    jj = np.nonzero(moving)[0]
+    inb = np.setdiff1d(np.arange(clip.frames), ki)
+    out[:, jj] = fitted_vectors(kt, kv[:, jj], times[inb], clip.translations[inb][:, jj],
+                                out_times=times)[0]
+    return out
 
 
 def _geodesic_rows(mode, kt, kq, times, beta, gamma, side):
@@ -505,9 +572,11 @@ def _better(metric):
 
 
 def _best(rows, metric, rel_tol=1e-9):
-    """Methods (names) with the best value of ``metric`` among ``rows`` (ties all win)."""
+    """Methods (names) with the best value of ``metric`` among ``rows`` (ties all win;
+    :data:`REFERENCE_METHODS` rows never)."""
     key = _better(metric)
-    vals = [(key(r[metric]), r["method"]) for r in rows if r.get(metric) is not None]
+    vals = [(key(r[metric]), r["method"]) for r in rows
+            if r.get(metric) is not None and r["method"] not in REFERENCE_METHODS]
     if not vals:
         return []
     b = min(v for v, _ in vals)
@@ -522,7 +591,8 @@ def aggregate(per_clip_results: list) -> dict:
     A metric's mean is over the clips where it is defined (the row's ``clips``
     counts the clips that have the row).  A method *wins* a clip and keyset for
     a metric when its value is the best of that clip and keyset (ties: each
-    tied method wins); the ``container`` keyset is not counted.
+    tied method wins); the ``container`` keyset and :data:`REFERENCE_METHODS` are
+    not counted.
     """
     order, groups = [], {}
     for res in per_clip_results:
@@ -551,7 +621,7 @@ def aggregate(per_clip_results: list) -> dict:
     wins_total = {met: {} for met in METRICS}
     methods = []
     for m, _ in order:
-        if m not in methods and m != "container":
+        if m not in methods and m != "container" and m not in REFERENCE_METHODS:
             methods.append(m)
     for met in METRICS:
         for ks in keysets:
@@ -625,12 +695,13 @@ def format_table(result) -> str:
     for r in results:
         head = (f"{r['clip'] or '(unnamed)'}: {r['frames']} frames at {r['fps']:g} fps, "
                 f"{r['joints']} joints ({r['animated_joints']} rotating), height {r['height']:.4g}, "
-                f"vv shell {r['shell']:.4g}")
-        out.append(head + "\n" + _table(r["results"]) + _values_note(r["results"]))
+                f"vv shell {r['shell']:.4g}, translations {r.get('translations', 'linear')}")
+        out.append(head + "\n" + _table(r["results"]) + _values_note(r["results"],
+                                                                     r.get("translations")))
     return "\n\n".join(out) + "\n"
 
 
-def _values_note(rows) -> str:
+def _values_note(rows, translations=None) -> str:
     """A footnote when some row stores more than the key rotation per key (fitted rates)."""
     more = sorted({(r["method"], r["values_per_key"]) for r in rows
                    if (r.get("values_per_key") or 3.0) > 3.0})
@@ -638,8 +709,10 @@ def _values_note(rows) -> str:
         return ""
     names = ", ".join(sorted({m for m, _ in more}))
     vmax = max(v for _, v in more)
-    return (f"\nnote: {names} store a fitted key velocity with the keys (up to {vmax:g} numbers per"
-            f" key and bone, the other rows 3): compare file sizes with `geoanim encode`")
+    tra = "; moving translations: a slope too" if translations == "own" else ""
+    return (f"\nnote: {names} store a fitted velocity with every key (rotations: up to {vmax:g}"
+            f" numbers per key and bone, the other rows 3{tra}): compare file sizes with"
+            f" `geoanim encode`")
 
 
 def format_aggregate(agg) -> str:
@@ -653,9 +726,9 @@ def format_aggregate(agg) -> str:
     return head + "\n" + tab + "\n"
 
 
-_CSV_HEAD = ("clip", "frames", "fps", "joints", "height")
+_CSV_HEAD = ("clip", "frames", "fps", "joints", "height", "translations")
 _CSV_ROW = ("method", "keyset", "step", "rate", "keys", "inbetween") + METRICS + (
-    "log_fallbacks", "bytes")
+    "log_fallbacks", "bytes", "values_per_key")
 
 
 def csv_rows(results) -> list:

@@ -71,8 +71,16 @@ Geodesic-family modes are registered in :data:`GEODESIC_MODES` (name ->
 ``fn(key_times, key_q, times, beta, gamma, side) -> (T, J, 4)``); other
 modules (the smooth mode, the codec, the fit) add and look up modes there.
 
-Translations and scales are interpolated linearly for every method
-(:func:`interpolate_vectors`), so methods differ only in rotations.
+Translations and scales: :func:`interpolate_vectors` interpolates vectors
+with each rotation method's *flat-space form* (``VECTOR_METHODS``): the rule
+the rotation method reduces to when every key rotation is about one fixed axis,
+where rotations add like numbers.  ``step`` holds the previous key; ``linear``,
+``slerp`` and ``geodesic`` are linear; ``squad`` is Shoemake's formula with
+straight lines for slerps (a cubic Hermite with Catmull-Rom slopes in the
+segment parameter); ``spline`` is the C² cubic spline with the end slopes of
+RotationSpline (the first and last chords).  :mod:`geoanim.evaluate` uses
+these for each row's translations (``translations="own"``) or linear for
+every row (``translations="linear"``).
 
 Keyframe selection: :func:`keyframe_indices`; callers use step
 :data:`DEFAULT_STEP` (4) when neither a step nor a rate is given.
@@ -88,7 +96,7 @@ from .errors import GeoanimError
 __all__ = [
     "DEFAULT_STEP", "METHODS", "GEODESIC_MODES", "keyframe_indices", "segments",
     "interpolate", "interpolate_vectors", "geodesic_interpolate", "squad_controls",
-    "side_array", "register_geodesic_mode",
+    "side_array", "register_geodesic_mode", "VECTOR_METHODS",
 ]
 
 DEFAULT_STEP = 4
@@ -278,11 +286,14 @@ def _metric_array(x, name, shape):
 # the methods
 # ---------------------------------------------------------------------------
 
-def _step(kt, kq, t, **_):
-    K = kq.shape[0]
+def _previous_key(kt, t):
+    """Index of the key at or before each (clamped) query time."""
     tc = np.clip(t, kt[0], kt[-1])
-    idx = np.clip(np.searchsorted(kt, tc, side="right") - 1, 0, K - 1)
-    return qm.make_continuous(kq[idx].copy(), axis=0)
+    return np.clip(np.searchsorted(kt, tc, side="right") - 1, 0, kt.shape[0] - 1)
+
+
+def _step(kt, kq, t, **_):
+    return qm.make_continuous(kq[_previous_key(kt, t)].copy(), axis=0)
 
 
 def _nlerp(kq, seg, u):
@@ -503,13 +514,42 @@ def interpolate(method, key_times, key_q, times, **params) -> np.ndarray:
     return _BASIC[m](kt, kq, t, **params)
 
 
-def interpolate_vectors(key_times, key_v, times) -> np.ndarray:
-    """Linear interpolation of vectors (translations, scales) at query times.
+VECTOR_METHODS = ("step", "linear", "squad", "spline")
+"""Vector rules of :func:`interpolate_vectors` (see the module docstring)."""
 
-    key_times : (K,) strictly increasing seconds; key_v : (K, ...) values;
-    times : (T,) seconds, clamped to the key range.  Returns (T, ...), equal
-    to the keys at the key times.  Used for translations and scales with every
-    rotation method.
+
+def interpolate_vectors(key_times, key_v, times, method="linear") -> np.ndarray:
+    """Interpolation of vectors (translations, scales) at query times.
+
+    Parameters
+    ----------
+    key_times : (K,) strictly increasing seconds.
+    key_v : (K, ...) values.
+    times : (T,) seconds, clamped to the key range.
+    method : one of :data:`VECTOR_METHODS`, the flat-space form of the rotation
+        method of the same name (``slerp`` and ``geodesic`` are ``linear``):
+
+        ``step``
+            the previous key (as the rotation ``step``).
+        ``linear`` (default)
+            ``v_i + u (v_{i+1} - v_i)``.
+        ``squad``
+            ``L(L(v_i, v_{i+1}, u), L(s_i, s_{i+1}, u), 2u(1-u))`` with ``L`` the
+            straight line and ``s_i = v_i - (v_{i+1} - 2 v_i + v_{i-1}) / 4``
+            (``s_0 = v_0``, ``s_{K-1} = v_{K-1}``): Shoemake's squad in a flat
+            space, a cubic Hermite in ``u`` with slopes ``(v_{i+1} - v_{i-1}) / 2``
+            per segment (the chord at the ends); key spacing not compensated,
+            as the rotation ``squad``.
+        ``spline``
+            the C² cubic spline through the keys at the key times with end
+            slopes ``(v_1 - v_0) / Δ_0`` and ``(v_{K-1} - v_{K-2}) / Δ_{K-2}``:
+            what :class:`~scipy.spatial.transform.RotationSpline` computes for
+            rotations about one axis (its first and last angular rates are the
+            end chords'); linear with two keys.
+
+    Returns
+    -------
+    (T, ...): equal to the keys at the key times (bit for bit).
     """
     kt = np.asarray(key_times, dtype=np.float64)
     kv = np.asarray(key_v, dtype=np.float64)
@@ -518,11 +558,29 @@ def interpolate_vectors(key_times, key_v, times) -> np.ndarray:
         raise GeoanimError(f"key values of shape {kv.shape} do not match key times of shape {kt.shape}")
     if kt.shape[0] > 1 and not np.all(np.diff(kt) > 0):
         raise GeoanimError("key times must be strictly increasing")
+    if method not in VECTOR_METHODS:
+        raise GeoanimError(f"unknown vector interpolation {method!r} (known: {', '.join(VECTOR_METHODS)})")
     seg, u = segments(kt, t)
-    if kt.shape[0] == 1:
+    K = kt.shape[0]
+    if K == 1:
         return kv[seg].copy()
+    if method == "step":
+        return kv[_previous_key(kt, t)].copy()
     w = u.reshape(u.shape + (1,) * (kv.ndim - 1))
     a, b = kv[seg], kv[seg + 1]
-    out = a + w * (b - a)
-    out[u == 1.0] = b[u == 1.0]
+    if method == "linear" or K == 2:
+        out = a + w * (b - a)
+    elif method == "squad":
+        s = kv.copy()
+        s[1:-1] = kv[1:-1] - 0.25 * (kv[2:] - 2.0 * kv[1:-1] + kv[:-2])
+        lin = a + w * (b - a)
+        out = lin + (2.0 * w * (1.0 - w)) * ((s[seg] + w * (s[seg + 1] - s[seg])) - lin)
+    else:
+        from scipy.interpolate import CubicSpline
+        d0 = (kv[1] - kv[0]) / (kt[1] - kt[0])
+        d1 = (kv[-1] - kv[-2]) / (kt[-1] - kt[-2])
+        out = CubicSpline(kt, kv, axis=0, bc_type=((1, d0), (1, d1)))(np.clip(t, kt[0], kt[-1]))
+    at0, at1 = u == 0.0, u == 1.0
+    out[at0] = a[at0]
+    out[at1] = b[at1]
     return out

@@ -450,6 +450,24 @@ def smooth_vectors(key_times, key_v, times, rate_offsets=None):
     return out
 
 
+def fitted_vectors(key_times, key_v, times, target_v, *, quantum=None, out_times=None):
+    """The smooth mode's translations: :func:`smooth_vectors` with the slope offsets of
+    :func:`fit_vector_offsets` fitted to ``target_v`` at ``times``.
+
+    quantum : optional step: the offsets are quantized (:func:`quantize_rate_offsets`)
+        and the curve uses the dequantized ones, as the decoder will (the codec's ``TRAT``).
+    out_times : where to evaluate the curve (default ``times``).
+
+    Returns ``(curve (T', J, 3), codes (K, J, 3) int64 or None)``.
+    """
+    o = fit_vector_offsets(key_times, key_v, times, target_v)
+    codes = None
+    if quantum is not None:
+        codes = quantize_rate_offsets(o, quantum)
+        o = dequantize_rate_offsets(codes, quantum)
+    return smooth_vectors(key_times, key_v, times if out_times is None else out_times, o), codes
+
+
 def fit_vector_offsets(key_times, key_v, times, target_v, *, ridge=RATE_RIDGE):
     """Least-squares slope corrections of :func:`smooth_vectors` (translations).
 
@@ -1706,7 +1724,8 @@ def fixed_rows(clip, key_indices, beta, gamma, side, *, times=None):
     return rot, good
 
 
-def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", times=None):
+def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", times=None,
+                t_hat=None):
     """The smooth mode's rotations as the encoder stores them: the per-bone choice of
     :func:`fit_clip_scale` (fitted metric or ``(1, 1, left)``, fitted key rates or the
     spline rule), unquantized.
@@ -1714,6 +1733,8 @@ def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", tim
     clip, key_indices : source clip and key frame indices (keys = source rotations).
     beta, gamma, side : (J,) the metric fit (``fit.fit_clip(..., interp="smooth")``).
     times : (F,) output times (default ``clip.times``).
+    t_hat : (M, J, 3) translations at the M in-between frames that the choice is
+        judged with (:func:`fit_clip_scale`; default: linear from the keys).
 
     Returns ``(rotations (F, J, 4), choice)`` with ``choice`` the dict of
     :func:`fit_clip_scale` (``scale``, ``beta``, ``gamma``, ``side``, scores).
@@ -1723,7 +1744,7 @@ def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", tim
     times = clip.times if times is None else np.asarray(times, dtype=np.float64)
     kq = clip.rotations[ki]
     with np.errstate(all="ignore"):
-        r = fit_clip_scale(clip, ki, kq, beta, gamma, side, objective=objective)
+        r = fit_clip_scale(clip, ki, kq, beta, gamma, side, objective=objective, t_hat=t_hat)
         rot = smooth_interpolate(times[ki], kq, times, r["beta"], r["gamma"], r["side"],
                                  scale=r["scale"], rule=r["rule"], rate_offsets=r["rate_offsets"])
     return rot, r
