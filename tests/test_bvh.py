@@ -443,6 +443,12 @@ def test_odd_names():
     assert latin.skeleton.names == ["caf\u00e9"]
     brace = read_bvh(_simple(root=b"ROOT Hips{").replace(b"\n{\n\tOFFSET", b"\n\tOFFSET", 1), "b.bvh")
     assert brace.skeleton.names == ["Hips"]
+    # words that spell keywords belong to the name (it runs to the end of the line or the brace)
+    for words, want in ((b"Hips root", "Hips_root"), (b"Spine End", "Spine_End"),
+                        (b"Offset Joint Channels", "Offset_Joint_Channels")):
+        kw = read_bvh(_simple(root=b"ROOT " + words), "k.bvh")
+        assert kw.skeleton.names == [want]
+        assert read_bvh(write_bvh(kw), "k2.bvh").skeleton.names == [want]
 
 
 def test_several_end_sites_keep_first():

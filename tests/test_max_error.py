@@ -437,3 +437,16 @@ def test_per_bone_verification_restores_the_bound(monkeypatch):
         else:
             assert c.key_mask is None and len(data) == me["bytes_per_clip"]
         assert measured(clip, data, "vv") <= E
+
+
+@pytest.mark.parametrize("extra", [[], ["--max-error", "0.01"], ["--interp", "geodesic"]])
+def test_zero_frame_clip_is_refused_in_every_mode(tmp_path, extra):
+    src = tmp_path / "z.bvh"
+    src.write_bytes(b"HIERARCHY\nROOT a\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n"
+                    b" End Site\n {\n  OFFSET 0 1 0\n }\n}\nMOTION\nFrames: 0\nFrame Time: 0.0333333\n")
+    out = tmp_path / "z.geoanim"
+    p = run_cli("encode", src, "-o", out, *extra)
+    assert p.returncode == 2
+    lines = p.stderr.decode().strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("geoanim: error: ") and "frame count 0" in lines[0]
+    assert not out.exists()

@@ -162,7 +162,9 @@ def _parse_hierarchy(tokens: _Tokens, path):
         if first in (b"{", b"}"):
             raise tokens.error(f"{keyword} without a name")
         parts = [first]
-        while tokens.same_line_next() and tokens.peek()[0].lower() not in _KEYWORDS:
+        # the name runs to the end of the line or the brace: a word that spells a keyword
+        # ("Hips root", "Spine End") is part of it
+        while tokens.same_line_next() and tokens.peek()[0] not in (b"{", b"}"):
             parts.append(tokens.next("name"))
             if len(parts) > 64:
                 raise tokens.error(f"{keyword} name of more than 64 words")

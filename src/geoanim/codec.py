@@ -294,6 +294,8 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         raise GeoanimError(f"unknown interpolation mode {interp!r}")
     if clip.joints < 1:
         raise GeoanimError("the clip has no joints")
+    if clip.frames < 1:
+        raise GeoanimError(f"frame count {clip.frames} must be a positive integer")
     if max_error is not None:     # issue 9: error-bounded key selection (geoanim.keyselect)
         if step is not None or rate is not None:
             raise GeoanimError("give --max-error or --step/--rate, not both")
