@@ -183,10 +183,9 @@ def _metric_arg(ctx, param, value):
 
 
 def _animation_arg(value):
-    """glTF animation selector: an index when all digits, else a name."""
-    if value is None:
-        return None
-    return int(value) if value.isdigit() else value
+    """glTF animation selector, passed on as given: the reader takes a name first and
+    a string of digits that is no animation's name as an index (docs/gltf.md)."""
+    return value
 
 
 def _interp_modes() -> list:
@@ -564,11 +563,8 @@ def _info_record(path: str, animation, fps) -> dict:
                duration_s=max(0.0, float(clip.duration)), channels=counts, joint_list=per)
     if kind in ("gltf", "glb"):
         rec["animation"] = clip.name
-        if isinstance(animation, int):
-            rec["animation_index"] = animation
-        else:
-            rec["animation_index"] = next((a["index"] for a in rec["animations"]
-                                           if animation is not None and a["name"] == animation), 0)
+        ex = clip.extra if isinstance(clip.extra, dict) else {}
+        rec["animation_index"] = int(ex.get("gltf_animation_index", 0))
     if kind == "geoanim":
         for k, v in dict(cinfo).items():
             rec.setdefault(k, v)
@@ -604,7 +600,7 @@ def _info_text(rec: dict) -> str:
         for a in anims:
             dur = "?" if a["duration_s"] is None else f"{a['duration_s']:.3f} s"
             lines.append(f"    {a['index']}: {a['name']!r}, {a['channels']} channels,"
-                         f" {a['keyframes']} keys, {dur}")
+                         f" up to {a['keyframes']} keys per channel, {dur}")
     return "\n".join(lines)
 
 

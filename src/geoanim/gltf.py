@@ -509,8 +509,11 @@ def _pick_animation(anims: list, animation):
     for i, a in enumerate(anims):
         if isinstance(a, dict) and a.get("name") == name:
             return i
-    if name.strip().isdigit() and int(name) < len(anims):
-        return int(name)
+    if name.strip().isdigit():
+        idx = int(name)
+        if idx < len(anims):
+            return idx
+        raise GeoanimError(f"no animation {idx}: the file has {len(anims)} (available: {listing()})")
     raise GeoanimError(f"no animation named {name!r} (available: {listing()})")
 
 
@@ -1249,6 +1252,38 @@ def _write_into_base(clip: Clip, binary: bool, base: str) -> bytes:
         _flush(warnings, base)
 
 
+def _uncovered_channels(anim, joint_nodes: set, nnodes: int, naccessors: int):
+    """``(channels, samplers)`` of ``anim`` that a clip writing TRS channels on
+    ``joint_nodes`` does not replace: channels on other nodes and ``weights``
+    channels, each with a valid sampler (input and output accessors in range) and
+    target node (in range, or none); ``channel["sampler"]`` indexes the returned
+    samplers (the sampler dicts are the document's own).  Malformed ones are left out."""
+    if not isinstance(anim, dict):
+        return [], []
+    smps = _seq(anim.get("samplers"))
+    chans, out = [], []
+    index = {}
+    for ch in _dicts(anim.get("channels")):
+        tg = ch.get("target")
+        si = ch.get("sampler")
+        if not isinstance(tg, dict) or not _is_int(si) or not 0 <= si < len(smps) \
+                or not isinstance(smps[si], dict):
+            continue
+        node = tg.get("node")
+        if node is not None and not (_is_int(node) and 0 <= node < nnodes):
+            continue
+        if not all(_is_int(smps[si].get(k)) and 0 <= smps[si][k] < naccessors
+                   for k in ("input", "output")):
+            continue
+        if tg.get("node") in joint_nodes and tg.get("path") in ("translation", "rotation", "scale"):
+            continue
+        if si not in index:
+            index[si] = len(out)
+            out.append(smps[si])
+        chans.append(dict(ch, sampler=index[si]))
+    return chans, out
+
+
 def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
     doc = json.loads(json.dumps(j))  # private deep copy
     src = _Doc(doc, bin_chunk, base_dir, warnings)
@@ -1260,12 +1295,14 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
         for i, obj in enumerate(_list(doc, key, "glTF")):
             _dict(obj, f"{key}[{i}]")
 
-    # which animation to replace
+    # which animation to replace: the one of the clip's name (the source's own index when
+    # several share that name), else the source's index, else none (appended)
     target = None
-    if clip.name:
-        target = next((i for i, a in enumerate(anims) if isinstance(a, dict) and a.get("name") == clip.name),
-                      None)
     idx = clip.extra.get("gltf_animation_index") if isinstance(clip.extra, dict) else None
+    if clip.name:
+        same = [i for i, a in enumerate(anims) if isinstance(a, dict) and a.get("name") == clip.name]
+        if same:
+            target = idx if _is_int(idx) and idx in same else same[0]
     if target is None and _is_int(idx) and 0 <= idx < len(anims):
         target = idx
 
@@ -1273,6 +1310,11 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
     need = rot | tra | sca
     targets = _map_joints(clip, doc, nodes, need)
     _check_targets(clip, targets, need)
+    # channels of the replaced animation that the clip does not cover (morph weights, nodes
+    # that are not joints of the clip) are kept with their samplers
+    keep_ch, keep_smp = _uncovered_channels(anims[target] if target is not None else None,
+                                           {n for n in targets if n is not None}, len(nodes),
+                                           len(_list(doc, "accessors", "glTF")))
 
     # accessors used only by the replaced animation are dropped (when safe)
     exts = _doc_extensions(doc)
@@ -1291,6 +1333,7 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
                 if _is_int(smp.get(k)) and 0 <= smp[k] < len(accessors):
                     old.add(smp[k])
         used = {c[k] for c, k in _accessor_refs(doc, target) if _is_int(c[k])}
+        used |= {smp[k] for smp in keep_smp for k in ("input", "output") if _is_int(smp.get(k))}
         drop = old - used
     if drop:
         remap = {}
@@ -1299,7 +1342,8 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
             if i not in drop:
                 remap[i] = len(kept)
                 kept.append(acc)
-        for c, k in list(_accessor_refs(doc, target)):
+        for c, k in list(_accessor_refs(doc, target)) + [(smp, k) for smp in keep_smp
+                                                          for k in ("input", "output") if k in smp]:
             if _is_int(c[k]) and c[k] in remap:
                 c[k] = remap[c[k]]
         accessors = kept
@@ -1341,7 +1385,11 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
 
     # the new animation
     anim = _animation_data(clip, targets, blob, accessors, _time_offset(clip))
-    for ch in anim["channels"]:
+    new_channels = list(anim["channels"])
+    first = len(anim["samplers"])
+    anim["samplers"] += keep_smp
+    anim["channels"] += [dict(ch, sampler=first + ch["sampler"]) for ch in keep_ch]
+    for ch in new_channels:
         node = nodes[ch["target"]["node"]]
         if "matrix" in node:
             t, q, s = _decompose(_numbers(node["matrix"], 16, "node matrix"),

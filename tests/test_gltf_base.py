@@ -1,0 +1,99 @@
+"""Writing a clip back into its base model (``decode --base``): what is kept, which
+animation is replaced, and animation names made of digits."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+import pytest
+
+import validator
+from conftest import run_cli
+from geoanim.gltf import read_gltf, write_gltf
+from test_gltf import Builder, random_quats
+
+
+def glb_json(data: bytes) -> dict:
+    n = struct.unpack_from("<I", data, 12)[0]
+    return json.loads(data[20:20 + n])
+
+
+def channel_set(anim):
+    return sorted((c["target"].get("node"), c["target"]["path"]) for c in anim["channels"])
+
+
+def model_with_extras(names=("walk",)):
+    """A 2-joint skin plus a prop node outside it and a mesh-less morph target channel:
+    0 hips -> 1 spine; 2 prop; the animations drive 1 (rotation), 2 (rotation), 2 (weights)."""
+    b = Builder()
+    b.node(name="hips", children=[1], translation=[0, 1, 0])
+    b.node(name="spine", translation=[0, 0.5, 0])
+    b.node(name="prop", translation=[1, 0, 0])
+    b.skin([0, 1])
+    for k, nm in enumerate(names):
+        t = [0.0, 0.5, 1.0]
+        b.animation([(1, "rotation", t, random_quats(3, 10 + k), "LINEAR"),
+                     (2, "rotation", t, random_quats(3, 20 + k), "LINEAR"),
+                     (2, "weights", t, np.array([[0.0], [0.5 + 0.1 * k], [1.0]]), "LINEAR")], name=nm)
+    return b
+
+
+def written_into_base(tmp_path, data, animation=None, change=1.0):
+    src = tmp_path / "m.glb"
+    src.write_bytes(data)
+    clip = read_gltf(data, str(src), animation=animation)
+    clip = clip.copy_with(rotations=clip.rotations * change)       # sign flip: same rotations
+    return clip, write_gltf(clip, binary=True, base=str(src))
+
+
+def test_channels_the_clip_does_not_cover_are_kept(tmp_path):
+    data = model_with_extras().glb()
+    _, out = written_into_base(tmp_path, data)
+    src, got = glb_json(data)["animations"][0], glb_json(out)["animations"][0]
+    assert channel_set(got) == channel_set(src) == [(1, "rotation"), (2, "rotation"), (2, "weights")]
+    # the kept channels still read back as the source's values
+    (tmp_path / "o.glb").write_bytes(out)
+    b = read_gltf(out, "o.glb")
+    a = read_gltf(data, "m.glb")
+    np.testing.assert_allclose(np.abs(np.sum(a.rotations * b.rotations, axis=-1)), 1.0, atol=1e-6)
+    acc = glb_json(out)["accessors"]
+    for ch in got["channels"]:
+        smp = got["samplers"][ch["sampler"]]
+        assert 0 <= smp["input"] < len(acc) and 0 <= smp["output"] < len(acc)
+    if validator.available() is None:
+        # the fixture's weights channel has no morph targets to drive: the output keeps
+        # exactly the base's own validator errors, and adds none
+        e_src, e_out = (validator.errors(r) for r in validator.validate_many([data, out]))
+        assert e_out == e_src and len(e_src) == 1 and "WEIGHTS" in e_src[0]
+
+
+def test_duplicate_animation_names_replace_the_source_index(tmp_path):
+    data = model_with_extras(names=("A", "A")).glb()
+    _, out = written_into_base(tmp_path, data, animation=1)
+    src, got = glb_json(data)["animations"], glb_json(out)["animations"]
+    assert len(got) == 2
+    # animation 0 untouched: same sampler accessors' contents as the source
+    a0 = read_gltf(out, "o.glb", animation=0)
+    s0 = read_gltf(data, "m.glb", animation=0)
+    np.testing.assert_allclose(np.abs(np.sum(a0.rotations * s0.rotations, axis=-1)), 1.0, atol=1e-6)
+    # animation 1 is the one rewritten (by geoanim: a new sampler layout)
+    assert got[1]["samplers"] != src[1]["samplers"]
+    assert [a["name"] for a in got] == ["A", "A"]
+
+
+def test_animation_named_with_digits_is_found_by_name_from_the_cli(tmp_path):
+    b = Builder()
+    b.node(name="J")
+    for k, nm in enumerate(("idle", "run", "123")):
+        b.animation([(0, "rotation", [0, 1 + k], random_quats(2, 30 + k), "LINEAR")], name=nm)
+    path = tmp_path / "d.glb"
+    path.write_bytes(b.glb())
+    p = run_cli("info", path, "--animation", "123", "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["animation_index"] == 2
+    p = run_cli("info", path, "--animation", "1", "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["animation_index"] == 1
+    p = run_cli("info", path, "--animation", "7")
+    assert p.returncode == 2 and b"no animation 7: the file has 3" in p.stderr
