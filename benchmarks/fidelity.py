@@ -407,12 +407,13 @@ def main(argv=None):
                 if sk is not None:
                     key_sets = [("source keys", sk)]
             t0 = time.perf_counter()
+            fits = {}                  # the metric fits, shared by both passes
             res = E.evaluate_clip(clip, steps=steps, methods=methods, key_sets=key_sets,
-                                  translations=args.translations)
+                                  translations=args.translations, fits=fits)
             if args.translations == "own" and any(r["method"] == "smooth" for r in res["results"]):
                 res["linear_translations"] = E.evaluate_clip(
                     clip, steps=steps, methods=LINEAR_PASS, key_sets=key_sets,
-                    translations="linear")["results"]
+                    translations="linear", fits=fits)["results"]
             dt = time.perf_counter() - t0
             res["clip"] = label + (f" ({clip.name})" if clip.name and kind == "gltf" else "")
             res["kind"] = kind

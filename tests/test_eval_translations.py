@@ -275,3 +275,21 @@ def test_fidelity_issue10_tables_count_by_hand():
     assert cells[:7] == ["step 4", "q_loc_rel", "2", "1", "2", "1", "no"]
     assert cells[-1] == "1"                     # exact below both on clip b only
     assert [x.strip() for x in rows[2].strip("|").split("|")][-1] == "–"
+
+
+def test_fit_cache_is_shared_between_translation_rules(monkeypatch):
+    clip = walking_clip()
+    calls = []
+    real = E._fit
+    monkeypatch.setattr(E, "_fit", lambda *a: calls.append(a[2:]) or real(*a))
+    fits = {}
+    a = E.evaluate_clip(clip, steps=(4, 8), methods=["geodesic", "smooth"], fits=fits)
+    n = len(calls)
+    assert n == 4 and len(fits) == 4
+    b = E.evaluate_clip(clip, steps=(4, 8), methods=["geodesic", "smooth"], fits=fits,
+                        translations="linear")
+    assert len(calls) == n                      # no fit the second time
+    c = E.evaluate_clip(clip, steps=(4, 8), methods=["geodesic", "smooth"], translations="linear")
+    assert json.dumps(b, sort_keys=True) == json.dumps(c, sort_keys=True)
+    assert [r["q_rot_deg"] for r in a["results"] if r["method"] == "geodesic"] == \
+        [r["q_rot_deg"] for r in b["results"] if r["method"] == "geodesic"]

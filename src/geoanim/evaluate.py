@@ -279,7 +279,7 @@ def _key_settings(frames, steps, rate, key_sets):
 
 def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="hybrid",
                   shell=None, against=None, progress=None, key_sets=None,
-                  translations="own") -> dict:
+                  translations="own", fits=None) -> dict:
     """Compare interpolation methods on one clip.
 
     Parameters
@@ -315,6 +315,11 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
         codec stores in ``TRAT``), every other row linear.  ``linear``: linear
         for every row, so that the rows differ only in rotations.  Scales are
         linear for every row either way.
+    fits : dict, optional
+        A cache of the per-bone metric fits, filled and reused (keyed by the
+        key frames, mode and objective; the fits do not depend on
+        ``translations``): pass the same dict to two calls on the same clip, e.g.
+        with both translation rules.
 
     Returns
     -------
@@ -392,7 +397,13 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                     rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, fb, fg, fs)
                 extra["log_fallbacks"] = ok
             else:
-                fitres = _fit(clip, ki, objective, spec["mode"])
+                fkey = (ki.tobytes(), spec["mode"], objective)
+                if fits is not None and fkey in fits:
+                    fitres = fits[fkey]
+                else:
+                    fitres = _fit(clip, ki, objective, spec["mode"])
+                    if fits is not None:
+                        fits[fkey] = fitres
                 if fitres is None:
                     done += 1
                     continue
