@@ -15,6 +15,13 @@ clip; rows outside the geodesic byte range are left out.  Printed per clip and, 
 the geometric mean over clips of smooth error / geodesic error at equal bytes (below 1: the
 smooth mode is more accurate for the same size) and the number of clips where it is below 1.
 
+Against Squad and RotationSpline at equal size: each geodesic container's keys (quantized, as
+decoded) are also interpolated by ``squad`` and ``spline``, with their own translation rules
+(``interpolation.interpolate_vectors``, as ``geoanim eval`` does by default), and charged the
+size of that container with one metric for every bone (``beta = gamma = 1``: what a key-only
+codec would store; the per-bone metric section then compresses to almost nothing).  The smooth
+error is compared with theirs at equal bytes in the same way.
+
 Run:  python benchmarks/rate_smooth.py [--window 600] [--clips SUBSTR,...]
       [--geodesic-steps 2,3,4,6,8,12] [--smooth-steps 4,6,8,12,16]
 """
@@ -34,22 +41,51 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
 from geoanim import codec  # noqa: E402
+from geoanim import container as ct  # noqa: E402
+from geoanim import interpolation as ip  # noqa: E402
 from geoanim.evaluate import compare_clips  # noqa: E402
 from geoanim.formats import read_clip  # noqa: E402
 
 CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus")).resolve()
 METRICS = ("q_rot_deg", "q_loc_rel", "vv_max_rel")
+KEY_ONLY = ("squad", "spline")
+
+
+def errors_of(clip, rec):
+    m = compare_clips(clip, rec)
+    h = clip.skeleton.height()
+    return {"q_rot_deg": m["q_rot_deg"], "q_loc_rel": m["q_loc_rel"],
+            "vv_max_rel": m["vv_max"] / h if h > 0 else m["vv_max"]}
+
+
+def key_only(clip, data):
+    """``{method: row}`` for Squad and RotationSpline on the keys of the (geodesic) container
+    ``data``, each row with the bytes of that container at ``beta = gamma = 1``."""
+    c = ct.unpack(data)
+    c.beta, c.gamma, c.side = np.ones_like(c.beta), np.ones_like(c.gamma), np.zeros_like(c.side)
+    size = len(ct.pack(c))
+    dec = codec.decode_bytes(data)                  # at the source rate: the keys exactly
+    kf = np.asarray(c.key_frames)
+    t = clip.times
+    kt = t[kf]
+    out = {}
+    for m in KEY_ONLY:
+        rec = clip.copy_with(
+            rotations=ip.interpolate(m, kt, dec.rotations[kf], t),
+            translations=ip.interpolate_vectors(kt, dec.translations[kf], t, method=m),
+            scales=None if dec.scales is None else ip.interpolate_vectors(kt, dec.scales[kf], t))
+        out[m] = dict(errors_of(clip, rec), bytes=size)
+    return out
 
 
 def measure(clip, mode, step):
     t0 = time.perf_counter()
     data, _ = codec.encode_clip(clip, step=step, interp=mode)
     enc = time.perf_counter() - t0
-    dec = codec.decode_bytes(data)
-    m = compare_clips(clip, dec)
-    h = clip.skeleton.height()
-    return {"bytes": len(data), "q_rot_deg": m["q_rot_deg"], "q_loc_rel": m["q_loc_rel"],
-            "vv_max_rel": m["vv_max"] / h if h > 0 else m["vv_max"], "encode_s": enc}
+    row = dict(errors_of(clip, codec.decode_bytes(data)), bytes=len(data), encode_s=enc)
+    if mode == "geodesic":
+        row["key_only"] = key_only(clip, data)
+    return row
 
 
 def at_bytes(rows, b, metric):
@@ -80,6 +116,7 @@ def main(argv=None):
     paths = [p for p in sorted((CORPUS / "bvh").rglob("*.bvh"))
              if not want or any(w in str(p) for w in want)]
     ratios = {s: {m: [] for m in METRICS} for s in ssteps}
+    vs_key = {k: {s: {m: [] for m in METRICS} for s in ssteps} for k in KEY_ONLY}
     enc_t = {"geodesic": 0.0, "smooth": 0.0}
     for p in paths:
         rel = p.relative_to(CORPUS)
@@ -114,7 +151,18 @@ def main(argv=None):
                             rr.append(f"{m} {r[m] / g:.3f}")
                     if rr:
                         line += "  | vs geodesic at equal bytes: " + ", ".join(rr)
+                    for k in KEY_ONLY:
+                        rows = [g["key_only"][k] for g in geo]
+                        for m in METRICS:
+                            o = at_bytes(rows, r["bytes"], m)
+                            if o is not None and r[m] > 0:
+                                vs_key[k][s][m].append(r[m] / o)
                 print(line, flush=True)
+                if mode == "geodesic":
+                    for k in KEY_ONLY:
+                        o = r["key_only"][k]
+                        print(f"    {k:6s} same keys {o['bytes']:7d} B  q_rot {o['q_rot_deg']:.4f}  "
+                              f"q_loc_rel {o['q_loc_rel']:.3e}  vv_max_rel {o['vv_max_rel']:.3e}")
     print("\n# smooth / geodesic error at equal bytes (gmean over clips; below 1: smooth better)")
     for s in ssteps:
         cells = []
@@ -124,6 +172,17 @@ def main(argv=None):
                 cells.append(f"{m} {float(np.exp(np.mean(np.log(v)))):.3f} "
                              f"(below 1 on {sum(x < 1 for x in v)} of {len(v)})")
         print(f"smooth step {s:2d}: " + ("; ".join(cells) if cells else "outside the geodesic range"))
+    for k in KEY_ONLY:
+        print(f"\n# smooth / {k} error at equal bytes ({k} on the keys of a geodesic container at "
+              "beta = gamma = 1, own translations; gmean over clips; below 1: smooth better)")
+        for s in ssteps:
+            cells = []
+            for m in METRICS:
+                v = vs_key[k][s][m]
+                if v:
+                    cells.append(f"{m} {float(np.exp(np.mean(np.log(v)))):.3f} "
+                                 f"(below 1 on {sum(x < 1 for x in v)} of {len(v)})")
+            print(f"smooth step {s:2d}: " + ("; ".join(cells) if cells else f"outside the {k} range"))
     print(f"# encode time, all rows: geodesic {enc_t['geodesic']:.1f} s, smooth {enc_t['smooth']:.1f} s")
 
 
