@@ -11,6 +11,7 @@ import pytest
 
 import validator
 from conftest import run_cli
+from geoanim.formats import read_clip
 from geoanim.gltf import read_gltf, write_gltf
 from test_gltf import Builder, random_quats
 
@@ -97,3 +98,24 @@ def test_animation_named_with_digits_is_found_by_name_from_the_cli(tmp_path):
     assert p.returncode == 0 and json.loads(p.stdout)["animation_index"] == 1
     p = run_cli("info", path, "--animation", "7")
     assert p.returncode == 2 and b"no animation 7: the file has 3" in p.stderr
+
+
+def test_decode_converts_the_chosen_animation(tmp_path):
+    b = Builder()
+    b.node(name="J")
+    b.animation([(0, "rotation", [0, 1], random_quats(2, 40), "LINEAR")], name="idle")
+    b.animation([(0, "rotation", [0, 1, 2, 3], random_quats(4, 41), "LINEAR")], name="run")
+    path = tmp_path / "a.glb"
+    path.write_bytes(b.glb())
+    for sel in ("run", "1"):
+        out = tmp_path / f"o{sel}.bvh"
+        p = run_cli("decode", path, "-o", out, "--animation", sel, "-q")
+        assert p.returncode == 0, p.stderr
+        got = read_gltf(path.read_bytes(), str(path), animation="run")
+        back = read_clip(str(out))
+        assert back.frames == got.frames
+        np.testing.assert_allclose(np.abs(np.sum(back.rotations * got.rotations, axis=-1)), 1.0,
+                                   atol=1e-9)
+    p = run_cli("decode", tmp_path / "orun.bvh", "-o", tmp_path / "x.bvh", "--animation", "0")
+    assert p.returncode == 2 and b"--animation applies to glTF/GLB input only" in p.stderr
+    assert not (tmp_path / "x.bvh").exists()

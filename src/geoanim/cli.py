@@ -792,6 +792,8 @@ def _decode_job(job) -> dict:
         kind = detect(data)
     except GeoanimError as e:
         raise e.with_path(_name(inp))
+    if job["animation"] is not None and kind not in ("gltf", "glb"):
+        raise GeoanimError("--animation applies to glTF/GLB input only", _name(inp))
     if kind == "geoanim":
         from .codec import decode_bytes
         try:
@@ -801,7 +803,7 @@ def _decode_job(job) -> dict:
     else:
         if job["metric"] is not None:
             raise GeoanimError("--metric applies to .geoanim input only", _name(inp))
-        clip = read_clip(inp, fps=job["fps"], data=data)
+        clip = read_clip(inp, fps=job["fps"], data=data, animation=job["animation"])
     try:
         blob = write_clip(clip, job["format"], base=job["base"])
     except GeoanimError as e:
@@ -825,10 +827,12 @@ def _decode_job(job) -> dict:
                    "1,1,left = SLERP; smooth files: the plain smooth curve, without the stored key "
                    "rates).")
 @click.option("--force", is_flag=True, help="Decode even above the safety limit on output size.")
+@click.option("--animation", metavar="NAME|INDEX",
+              help="glTF/GLB input (converted directly): the animation to convert (default: the first).")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), metavar="N",
               help="Worker processes for several inputs (default: the core count).")
 @_common_options
-def decode(inputs, output, fmt, fps, base, metric, force, jobs):
+def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
     """Decode .geoanim containers (or convert BVH/glTF) to BVH, glTF or GLB."""
     from .formats import output_format
     inputs = list(inputs)
@@ -852,7 +856,8 @@ def decode(inputs, output, fmt, fps, base, metric, force, jobs):
             if _same_file(base, o):
                 raise GeoanimError("refusing to write the output over its own input", o)
     jobs_ = [{"input": i, "output": o, "format": ofmt, "fps": fps, "base": base,
-              "metric": metric, "force": force} for i, o in zip(inputs, outs)]
+              "metric": metric, "force": force, "animation": _animation_arg(animation)}
+             for i, o in zip(inputs, outs)]
     tally = _Tally()
 
     def done(job, res):
