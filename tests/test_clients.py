@@ -154,6 +154,18 @@ READER_CLIPS = [
 ]
 
 
+def scene_world(clip):
+    """``(positions (F, J, 3), scale)``: ``clip.world()[0]`` moved by the static glTF
+    transform above its root (``clip.extra["gltf_root_parent"]``, which the BVH writer
+    bakes into the root; identity when absent) and that transform's mean scale."""
+    pos = clip.world()[0]
+    rp = clip.extra.get("gltf_root_parent") if isinstance(clip.extra, dict) else None
+    if not rp:
+        return pos, 1.0
+    m = np.asarray(rp["matrix"], dtype=np.float64).reshape(4, 4).T
+    return pos @ m[:3, :3].T + m[:3, 3], abs(np.linalg.det(m[:3, :3])) ** (1 / 3)
+
+
 def check_bvh_in_blender(bvh_path, clip, tmp_path, frames=None, label=""):
     """Import ``bvh_path`` in Blender and compare with ``clip`` (the clip the
     file is meant to hold) frame by frame; returns the max deviation / height."""
@@ -176,9 +188,10 @@ def check_bvh_in_blender(bvh_path, clip, tmp_path, frames=None, label=""):
     for j, n in enumerate(names):
         p = clip.skeleton.parents[j]
         assert got_parent[blender_name(n)] == (None if p < 0 else blender_name(names[p])), n
-    pos = clip.world()[0][k]
+    pos, scale = scene_world(clip)
+    pos = pos[k]
     bpos = blender_positions(dump, names)
-    h = clip.skeleton.height()
+    h = clip.skeleton.height() * scale
     dev, (fi, j) = deviation(bpos, pos, h)
     print(f"{label or bvh_path}: Blender vs geoanim FK over {len(k)} frames x {len(names)} joints: "
           f"max deviation / height = {dev:.3g} (frame {k[fi]}, joint {names[j]!r})")
@@ -335,12 +348,13 @@ def test_decoded_bvh_in_blender(kind, rel, tmp_path, encoded):
     even = np.isin(k2, 2 * k1)
     m = k2[even] // 2
     rows1 = np.searchsorted(k1, m)
-    h = clip1.skeleton.height()
+    h = clip1.skeleton.height() * scene_world(clip1)[1]
     d = np.linalg.norm(b2[even] - b1[rows1], axis=-1).max() / h
     assert d <= TOL_REL, f"2x Blender frame 1+2m differs from 1x frame 1+m by {d:.3g} x height"
     # and the frames between are new poses, not repeats (so a shift by one would be seen)
     odd = ~even
-    between = np.linalg.norm(b2[odd] - yup_to_blender(clip2.world()[0][k2[odd] - 1]), axis=-1).max() / h
+    between = np.linalg.norm(b2[odd] - yup_to_blender(scene_world(clip2)[0][k2[odd] - 1]),
+                             axis=-1).max() / h
     assert between > 10 * TOL_REL, "in-between frames equal their neighbours: timing not tested"
 
 

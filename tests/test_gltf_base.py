@@ -119,3 +119,31 @@ def test_decode_converts_the_chosen_animation(tmp_path):
     p = run_cli("decode", tmp_path / "orun.bvh", "-o", tmp_path / "x.bvh", "--animation", "0")
     assert p.returncode == 2 and b"--animation applies to glTF/GLB input only" in p.stderr
     assert not (tmp_path / "x.bvh").exists()
+
+
+def test_info_reports_the_transform_above_the_root(tmp_path):
+    b = Builder()
+    h = np.sqrt(0.5)
+    b.node(name="Armature", children=[1], rotation=[h, 0, 0, h], scale=[0.01, 0.01, 0.01],
+           translation=[0, 0, 2])
+    b.node(name="hips", children=[2], translation=[0, 100, 0])
+    b.node(name="spine", translation=[0, 50, 0])
+    b.skin([1, 2])
+    b.animation([(2, "rotation", [0, 1], random_quats(2, 50), "LINEAR")])
+    path = tmp_path / "arm.glb"
+    path.write_bytes(b.glb())
+    p = run_cli("info", path, "--json")
+    assert p.returncode == 0, p.stderr
+    rp = json.loads(p.stdout)["root_parent"]
+    assert rp["name"] == "Armature"
+    assert rp["scale"] == pytest.approx(0.01, rel=1e-6)
+    assert rp["rotation_deg"] == pytest.approx(90.0, abs=1e-4)
+    np.testing.assert_allclose(rp["translation"], [0, 0, 2], atol=1e-9)
+    p = run_cli("info", path)
+    assert b"above the root: Armature (scale 0.01, rotation 90.0 deg)" in p.stdout
+    b2 = Builder()
+    b2.node(name="hips")
+    b2.animation([(0, "rotation", [0, 1], random_quats(2, 51), "LINEAR")])
+    (tmp_path / "plain.glb").write_bytes(b2.glb())
+    p = run_cli("info", tmp_path / "plain.glb", "--json")
+    assert "root_parent" not in json.loads(p.stdout)

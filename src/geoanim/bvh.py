@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import re
+from dataclasses import replace
 
 import numpy as np
 
@@ -518,6 +519,47 @@ def _euler_by_order(q: np.ndarray, orders: list) -> np.ndarray:
     return e
 
 
+def _bake_root_parent(clip: Clip) -> Clip:
+    """``clip`` with the static transform above its roots (glTF,
+    ``clip.extra["gltf_root_parent"]``, ``x -> L x + t``) baked in, since BVH has
+    no node above ``ROOT``.  With ``L = s R`` (``s > 0``, ``R`` a rotation; within
+    1e-6 relative): every offset, End Site and translation is multiplied by
+    ``s``, then the roots' offsets and translations become ``t + s R x`` and their
+    rotations (and rest rotations) ``R q``, so world positions are exactly the
+    glTF ones.  Otherwise (non-uniform scale, shear, mirror) the nearest
+    similarity is baked (``R`` the rotation nearest ``L``, ``s = |det L|^(1/3)``)
+    and the rest is dropped with a warning."""
+    from .gltf import root_parent
+    m, name = root_parent(clip)
+    if m is None:
+        return clip
+    lin, t = m[:3, :3], m[:3, 3]
+    u, sv, vt = np.linalg.svd(lin)
+    det = float(np.linalg.det(lin))
+    R = u @ np.diag([1.0, 1.0, np.sign(det)]) @ vt           # the rotation nearest lin
+    s = abs(det) ** (1.0 / 3.0)
+    dev = float(np.max(np.abs(lin - s * R))) / s
+    if det <= 0 or dev > 1e-6:
+        warn(f"the static transform above the root{f' ({name!r})' if name else ''} is not a "
+             f"similarity (non-uniform scale, shear or mirror; |L - sR| / s = {dev:.3g}): BVH gets its "
+             f"translation, nearest rotation and mean scale {s:.6g}, the rest is dropped")
+    sk = clip.skeleton
+    roots = sk.parents < 0
+    qr = qm.from_matrix(R)
+    off = sk.offsets * s
+    off[roots] = t + off[roots] @ R.T
+    tr = clip.translations * s
+    tr[:, roots] = t + tr[:, roots] @ R.T
+    rot = clip.rotations.copy()
+    rot[:, roots] = qm.mul(qr, rot[:, roots])
+    rest = sk.rest_rotations.copy()
+    rest[roots] = qm.mul(qr, rest[roots])
+    ends = [None if e is None else np.asarray(e, dtype=np.float64) * s for e in sk.end_sites]
+    extra = {k: v for k, v in clip.extra.items() if k != "gltf_root_parent"}
+    return clip.copy_with(skeleton=replace(sk, offsets=off, rest_rotations=rest, end_sites=ends),
+                          rotations=rot, translations=tr, extra=extra)
+
+
 def write_bvh(clip: Clip) -> bytes:
     """Serialise ``clip`` as BVH text (UTF-8, ``\\n`` line endings, deterministic).
 
@@ -528,8 +570,13 @@ def write_bvh(clip: Clip) -> bytes:
     Yrotation Xrotation`` on roots and ``Zrotation Yrotation Xrotation`` elsewhere,
     with position channels also on joints with an animated translation.
     Joints are written depth-first (children in index order).  Scales are not
-    representable and are dropped with a warning.
+    representable and are dropped with a warning.  A static transform above the
+    roots (``clip.extra["gltf_root_parent"]``, from glTF) is baked into the
+    roots, see :func:`_bake_root_parent`.
     """
+    if clip.skeleton.joints == 0:
+        raise GeoanimError("cannot write a BVH file without joints")
+    clip = _bake_root_parent(clip)
     sk = clip.skeleton
     J, F = sk.joints, clip.frames
     if J == 0:

@@ -561,6 +561,9 @@ def _info_record(path: str, animation, fps) -> dict:
     counts, per = _channel_record(clip)
     rec.update(joints=clip.joints, frames=clip.frames, fps=float(clip.fps),
                duration_s=max(0.0, float(clip.duration)), channels=counts, joint_list=per)
+    above = _root_parent_record(clip)
+    if above is not None:
+        rec["root_parent"] = above
     if kind in ("gltf", "glb"):
         rec["animation"] = clip.name
         ex = clip.extra if isinstance(clip.extra, dict) else {}
@@ -575,6 +578,25 @@ def _fmt_fps(fps) -> str:
     return "?" if fps is None else f"{round(float(fps), 3):g}"
 
 
+def _root_parent_record(clip):
+    """``{name, scale, rotation_deg, translation}`` of a glTF clip's static transform above
+    the skeleton root (``clip.extra["gltf_root_parent"]``), or None."""
+    if not (isinstance(clip.extra, dict) and "gltf_root_parent" in clip.extra):
+        return None
+    import numpy as np
+    from .gltf import root_parent
+    m, name = root_parent(clip)
+    if m is None:
+        return None
+    lin = m[:3, :3]
+    s = abs(float(np.linalg.det(lin))) ** (1.0 / 3.0)
+    u, _, vt = np.linalg.svd(lin)
+    r = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+    return {"name": name, "scale": s, "rotation_deg": ang,
+            "translation": [float(x) for x in m[:3, 3]]}
+
+
 def _info_text(rec: dict) -> str:
     fmt = {"bvh": "BVH", "gltf": "glTF", "glb": "GLB", "geoanim": "geoanim"}[rec["format"]]
     lines = [f"{rec['file']}: {fmt}, {rec['joints']} joints, {rec['frames']} frames at "
@@ -582,6 +604,10 @@ def _info_text(rec: dict) -> str:
     c = rec["channels"]
     lines.append(f"  animated joints: rotation {c['rotation']}, translation {c['translation']},"
                  f" scale {c['scale']}")
+    rp = rec.get("root_parent")
+    if rp:
+        lines.append(f"  above the root: {rp['name'] or 'a node'!s} (scale {rp['scale']:.4g}, rotation"
+                     f" {rp['rotation_deg']:.1f} deg), kept for BVH and skeleton-only glTF output")
     if rec["format"] == "geoanim":
         extra = []
         for k in ("keyframes", "key_times", "bits", "objective", "interp", "version"):  # key_times: issue 9

@@ -439,6 +439,82 @@ def _node_trs(node: dict, n: int, warnings: list):
     return t, r, s
 
 
+def _trs_matrix(t, q, s) -> np.ndarray:
+    """The 4x4 matrix of ``x -> t + R(q) (s * x)`` (glTF's ``T * R * S``)."""
+    m = np.eye(4)
+    m[:3, :3] = qm.to_matrix(np.asarray(q, dtype=np.float64)) * np.asarray(s, dtype=np.float64)
+    m[:3, 3] = t
+    return m
+
+
+def _local_matrix(node: dict, n: int, warnings: list) -> np.ndarray:
+    """A node's local 4x4 matrix: its ``matrix`` (column-major; a projective last
+    row is ignored with a warning) or ``T * R * S`` of its TRS."""
+    if "matrix" not in node:
+        return _trs_matrix(*_node_trs(node, n, warnings))
+    m = _numbers(node["matrix"], 16, f"node {n} matrix").reshape(4, 4).T
+    if np.max(np.abs(m[3] - [0, 0, 0, 1])) > 1e-6:
+        warnings.append(f"node {n}: matrix is not affine (last row ignored)")
+    m[3] = [0, 0, 0, 1]
+    return m
+
+
+def _usable_affine(m: np.ndarray) -> bool:
+    """Is the 4x4 ``m`` finite, within 1e12, affine (last row 0 0 0 1 within 1e-6)
+    and invertible (``|det| > 1e-300``)?"""
+    with np.errstate(all="ignore"):
+        return bool(np.all(np.isfinite(m)) and np.max(np.abs(m)) <= 1e12
+                    and np.max(np.abs(m[3] - [0, 0, 0, 1])) <= 1e-6
+                    and abs(np.linalg.det(m[:3, :3])) > 1e-300)
+
+
+def _root_parent(nodes: list, parent, root: int, warnings: list):
+    """``clip.extra["gltf_root_parent"]`` for skeleton root node ``root``: the
+    static world matrix of its parent node (the product of the ancestors' local
+    matrices from the scene root down) as 16 floats, column-major, and the
+    parent's name; ``None`` for a scene root or an identity (within 1e-12).
+    Malformed or degenerate ancestors are not joints, so they do not make the
+    file unreadable: the transform is then dropped with a warning."""
+    up = _ancestors(root, parent)
+    m = np.eye(4)
+    try:
+        for n in reversed(up):
+            m = m @ _local_matrix(nodes[n], n, warnings)
+    except FormatError as e:
+        warnings.append(f"the transform above the skeleton root is not kept: {e.message}")
+        return None
+    if np.max(np.abs(m - np.eye(4))) <= 1e-12:
+        return None
+    if not _usable_affine(m):
+        warnings.append("the transform above the skeleton root is not kept: it is singular, "
+                        "infinite or beyond 1e12")
+        return None
+    name = nodes[up[0]].get("name")
+    return {"matrix": [float(x) for x in m.T.reshape(16)], "name": name if isinstance(name, str) else ""}
+
+
+def root_parent(clip: Clip):
+    """``(M (4, 4), name)`` of ``clip.extra["gltf_root_parent"]``: the static
+    transform above the skeleton's roots (``x -> M[:3, :3] x + M[:3, 3]``), or
+    ``(None, "")`` when absent.  A malformed entry (e.g. from a hand-edited
+    container) is ignored with a warning."""
+    v = clip.extra.get("gltf_root_parent") if isinstance(clip.extra, dict) else None
+    if v is None:
+        return None, ""
+    m = v.get("matrix") if isinstance(v, dict) else None
+    ok = (isinstance(m, list) and len(m) == 16
+          and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in m))
+    if ok:
+        M = np.array(m, dtype=np.float64).reshape(4, 4).T
+        ok = _usable_affine(M)
+    if not ok:
+        warn("clip.extra['gltf_root_parent'] is not a valid invertible 4x4 affine matrix; ignored")
+        return None, ""
+    M[3] = [0, 0, 0, 1]
+    name = v.get("name")
+    return M, name if isinstance(name, str) else ""
+
+
 def _skin_tree(joints: list, parent, skin_index) -> tuple[set, int]:
     """(nodes from the joints up to their lowest common ancestor, that ancestor).
 
@@ -873,6 +949,9 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
         "gltf_uniform_keys": bool(uniform),
         "gltf_channels": key_info,
     }
+    above = _root_parent(nodes, parent, roots[0], warnings) if len(roots) == 1 else None
+    if above is not None:
+        extra["gltf_root_parent"] = above
     return Clip(skeleton=skeleton, fps=float(rate), rotations=rot, translations=tra, scales=scales,
                 animated_rotation=mask["rotation"], animated_translation=mask["translation"],
                 animated_scale=mask["scale"], name=anim_name, source_format="gltf", extra=extra)
@@ -1056,7 +1135,9 @@ def write_gltf(clip: Clip, binary: bool = True, base: str | None = None) -> byte
         Path of a glTF/GLB model.  The clip's animation is written into a copy
         of it (meshes, skins, materials, textures and the other animations are
         kept).  Without a base, a skeleton-only glTF is written: one node per
-        joint with its rest TRS, a scene, and the animation.
+        joint with its rest TRS, a scene, and the animation; the roots are
+        the children of a static parent node carrying
+        ``clip.extra["gltf_root_parent"]`` when the clip has one.
 
     Returns
     -------
@@ -1076,6 +1157,33 @@ def write_gltf(clip: Clip, binary: bool = True, base: str | None = None) -> byte
     return _write_into_base(clip, binary, base)
 
 
+def _parent_chain(m: np.ndarray, name: str) -> list:
+    """Nodes (outermost first) whose product is the 4x4 affine ``m``: one TRS node
+    when ``m`` decomposes exactly (1e-12 relative), one ``matrix`` node when it
+    decomposes within 1e-6 (float32 noise, accepted by the glTF validator), else
+    (shear) two TRS nodes from the SVD ``m[:3, :3] = U diag(s) V^T``: translation,
+    rotation U and scale s, then rotation V^T.  The innermost node has ``name``."""
+    size = max(1.0, float(np.max(np.abs(m))))
+    t, q, s = _decompose(m.T.reshape(16), "root parent", [])
+    s = np.where(np.abs(s - 1) <= 1e-12, 1.0, s)      # e.g. norms 1 + 1e-15 of float32 cos(90°) columns
+    err = np.max(np.abs(_trs_matrix(t, q, s) - m)) / size
+    if err <= 1e-12:
+        chain = [_trs_fields(t, q, s)]
+    elif err <= 1e-6:
+        chain = [{"matrix": [float(x) for x in m.T.reshape(16)]}]
+    else:
+        u, sv, vt = np.linalg.svd(m[:3, :3])
+        if np.linalg.det(u) < 0:
+            u[:, 2], sv[2] = -u[:, 2], -sv[2]
+        if np.linalg.det(vt) < 0:
+            vt[2], sv[2] = -vt[2], -sv[2]
+        chain = [_trs_fields(m[:3, 3], qm.from_matrix(u), sv),
+                 _trs_fields(np.zeros(3), qm.from_matrix(vt), np.ones(3))]
+    if name:
+        chain[-1]["name"] = name
+    return chain
+
+
 def _write_skeleton(clip: Clip, binary: bool) -> bytes:
     sk = clip.skeleton
     nodes = []
@@ -1087,13 +1195,22 @@ def _write_skeleton(clip: Clip, binary: bool) -> bytes:
             node["children"] = kids
         nodes.append(node)
     roots = [j for j in range(sk.joints) if sk.parents[j] < 0]
+    scene_roots = roots
+    m, name = root_parent(clip)
+    if m is not None:
+        # the static transform the source had above the skeleton, as parent node(s) after the joints
+        chain = _parent_chain(m, name)
+        for k, node in enumerate(chain):
+            node["children"] = [len(nodes) + k + 1] if k + 1 < len(chain) else roots
+        scene_roots = [len(nodes)]
+        nodes.extend(chain)
     blob = _Blob()
     accessors: list = []
     anim = _animation_data(clip, list(range(sk.joints)), blob, accessors, 0.0)
     doc = {
         "asset": _asset(),
         "scene": 0,
-        "scenes": [_obj_dict(pygltflib.Scene(nodes=roots))],
+        "scenes": [_obj_dict(pygltflib.Scene(nodes=scene_roots))],
         "nodes": nodes,
         "animations": [anim],
         "accessors": accessors,
