@@ -682,3 +682,27 @@ def test_constant_joints_store_rule_zero():
     c = ct.unpack(codec.encode_clip(clip, step=4)[0])
     rules = np.zeros(J, dtype=np.int64) if c.vrule is None else c.vrule
     assert np.all(rules[np.asarray(c.rot_const, dtype=bool)] == 0)
+
+
+@pytest.mark.parametrize("kw,spacing", [({"step": 8}, 8.0), ({"step": 2}, 2.0), ({"rate": 0.1}, None)])
+def test_rate_steps_grow_with_the_key_spacing(kw, spacing):
+    clip = _clip(F=81)
+    data, _ = codec.encode_clip(clip, **kw)
+    c = ct.unpack(data)
+    kf = c.key_frames
+    s = (kf[-1] - kf[0]) / (len(kf) - 1)
+    if spacing is not None:
+        assert s == spacing
+    keyed_t = ~np.asarray(c.trans_const, dtype=bool)
+    assert c.vrate is not None and c.trate is not None
+    np.testing.assert_allclose(c.vrate_quantum, ct.RATE_QUANTUM * s / 4, rtol=1e-15)
+    np.testing.assert_allclose(c.trate_quantum, codec.TRANSLATION_RATE_QUANTUM * s / 4
+                               * codec.translation_scale(clip, c.translations, keyed_t), rtol=1e-15)
+    assert (c.vrate_quantum, c.trate_quantum)[0] == codec.rate_quanta(kf, clip, c.translations,
+                                                                       keyed_t)[0]
+    # the decoder uses the stored steps: its error is the encoder's report
+    dec = codec.decode_contents(c)
+    o = smooth.dequantize_rate_offsets(c.trate[:, keyed_t], c.trate_quantum)
+    ref = smooth.smooth_vectors(kf.astype(float), c.translations[:, keyed_t],
+                                np.arange(clip.frames, dtype=float), o)
+    np.testing.assert_allclose(dec.translations[:, keyed_t], ref, atol=1e-12, rtol=0)

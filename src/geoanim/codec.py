@@ -209,8 +209,31 @@ def writer_extra(clip: Clip) -> dict:
 
 
 TRANSLATION_RATE_QUANTUM = 2.0 ** -12
-"""Step of the smooth mode's stored translation slope offsets (TRAT), relative to
-:func:`translation_scale` (rounding moves an in-between by at most ~0.26 step)."""
+"""Step of the smooth mode's stored translation slope offsets (TRAT) at the mean key
+spacing :data:`RATE_SPACING_REFERENCE`, relative to :func:`translation_scale` (rounding
+moves an in-between by at most ~0.26 step); it grows with the spacing, see
+:func:`rate_quanta`."""
+
+RATE_SPACING_REFERENCE = 4.0
+"""Mean key spacing (frames) at which the stored rate steps are ``container.RATE_QUANTUM``
+and :data:`TRANSLATION_RATE_QUANTUM`."""
+
+
+def rate_quanta(kf, clip: Clip, key_t: np.ndarray, keyed: np.ndarray) -> tuple:
+    """``(rotation step (rad), translation step (file units))`` of the smooth mode's stored
+    rate offsets (VRAT, TRAT) for key frames ``kf``: both proportional to the mean key
+    spacing ``s = (kf[-1] - kf[0]) / (K - 1)``, ``RATE_QUANTUM · s / 4`` and
+    ``TRANSLATION_RATE_QUANTUM · translation_scale · s / 4`` (clamped to what readers
+    accept).  The interpolation error grows with the spacing, so a coarser step costs
+    proportionally little accuracy and saves bytes: measured with
+    ``benchmarks/rate_smooth.py`` against fixed steps, the error at equal bytes drops by
+    9–17 % at spacing 8 and 12 and is unchanged at 4 (``docs/smooth.md``)."""
+    kf = np.asarray(kf, dtype=np.float64)
+    s = (kf[-1] - kf[0]) / (len(kf) - 1) if len(kf) > 1 else RATE_SPACING_REFERENCE
+    f = max(float(s), 1.0) / RATE_SPACING_REFERENCE
+    return (min(ct.RATE_QUANTUM * f, 1.0),
+            min(TRANSLATION_RATE_QUANTUM * f * translation_scale(clip, key_t, keyed),
+                ct.TRAT_QUANTUM_MAX))
 
 
 def translation_scale(clip: Clip, kt: np.ndarray, keyed: np.ndarray) -> float:
@@ -232,8 +255,7 @@ def _smooth_translations(clip: Clip, kf, dec: ct.Contents, c: ct.Contents, inb) 
     keyed = ~np.asarray(c.trans_const, dtype=bool)
     if not np.any(keyed) or len(kf) < 2 or len(inb) == 0:
         return th
-    c.trate_quantum = min(TRANSLATION_RATE_QUANTUM * translation_scale(clip, dec.translations, keyed),
-                          ct.TRAT_QUANTUM_MAX)
+    c.trate_quantum = rate_quanta(kf, clip, dec.translations, keyed)[1]
     jj = np.nonzero(keyed)[0]
     codes = np.zeros((len(kf), clip.joints, 3), dtype=np.int64)
     th[:, jj], codes[:, jj] = fitted_vectors(kfx, dec.translations[:, jj], x,
@@ -313,6 +335,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     if interp == "smooth":       # issue 10: fitted key rates (geoanim.smooth)
         from .smooth import fit_clip_scale
+        c.vrate_quantum = rate_quanta(kf, clip, dec.translations, ~np.asarray(c.trans_const))[0]
         t_hat = _smooth_translations(clip, kf, dec, c, inb)
         sc = fit_clip_scale(clip, kf, dec.rotations, c.beta, c.gamma, c.side, objective=objective,
                             key_t=dec.translations, key_s=dec.scales, rot_const=c.rot_const,

@@ -59,10 +59,12 @@ OBJECTIVE_CODES = {"rot": 0, "pos": 1, "hybrid": 2}
 SOURCE_CODES = {"": 0, "bvh": 1, "gltf": 2, "glb": 3, "geoanim": 4}
 
 RATE_QUANTUM = 2.0 ** -7
-"""Step (rad) in which writers store the smooth mode's rule-2 rate offsets (VRAT):
-rounding an offset moves an in-between by at most ``0.26 * RATE_QUANTUM`` (2.0e-3
-rad, 0.12 deg); measured on walk60 at step 8, 1.4 % more mean error than unquantized
-offsets for a third fewer bytes than the step of the 16-bit key bound."""
+"""Step (rad) in which the writer stores the smooth mode's rule-2 rate offsets (VRAT) at
+a mean key spacing of 4 frames; it scales with the spacing (``codec.rate_quanta``).
+Rounding an offset moves an in-between by at most ``0.26 *`` the step (2.0e-3 rad,
+0.12 deg, at this one); measured on walk60 at step 8, 1.4 % more mean error than
+unquantized offsets for a third fewer bytes than the step of the 16-bit key bound.
+Also the value read for a file without ``VRAT``."""
 
 ROT_BITS = tuple(range(8, 17)) + (32,)
 MAX_JOINTS = 1 << 16
