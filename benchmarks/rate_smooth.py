@@ -22,8 +22,12 @@ size of that container with one metric for every bone (``beta = gamma = 1``: wha
 codec would store; the per-bone metric section then compresses to almost nothing).  The smooth
 error is compared with theirs at equal bytes in the same way.
 
+``--fixed-rate-steps``: store the smooth mode's rates with the fixed steps ``2^-7`` rad and
+``2^-12 · translation_scale`` at every key spacing (the rule before ``codec.rate_quanta``), to
+compare the two rules.
+
 Run:  python benchmarks/rate_smooth.py [--window 600] [--clips SUBSTR,...]
-      [--geodesic-steps 2,3,4,6,8,12] [--smooth-steps 4,6,8,12,16]
+      [--geodesic-steps 2,3,4,6,8,12] [--smooth-steps 4,6,8,12,16] [--fixed-rate-steps]
 """
 
 from __future__ import annotations
@@ -105,7 +109,14 @@ def main(argv=None):
     ap.add_argument("--clips", default="", help="comma-separated substrings of corpus paths")
     ap.add_argument("--geodesic-steps", default="2,3,4,6,8,12")
     ap.add_argument("--smooth-steps", default="4,6,8,12,16")
+    ap.add_argument("--fixed-rate-steps", action="store_true",
+                    help="the fixed rate steps of earlier versions instead of codec.rate_quanta")
     args = ap.parse_args(argv)
+    if args.fixed_rate_steps:
+        def fixed(kf, clip, key_t, keyed):
+            return (ct.RATE_QUANTUM, min(codec.TRANSLATION_RATE_QUANTUM
+                                         * codec.translation_scale(clip, key_t, keyed), ct.TRAT_QUANTUM_MAX))
+        codec.rate_quanta = fixed
     print("$ python benchmarks/rate_smooth.py " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(f"cores: {os.cpu_count()}", flush=True)
     if not CORPUS.is_dir():

@@ -21,6 +21,29 @@ def glb_json(data: bytes) -> dict:
     return json.loads(data[20:20 + n])
 
 
+def accessor_bytes(data: bytes, i: int) -> bytes:
+    """The raw bytes of float accessor ``i`` of a GLB (tightly packed views, as both writers make)."""
+    doc = glb_json(data)
+    n = struct.unpack_from("<I", data, 12)[0]
+    bin_at = 20 + n + 8
+    acc = doc["accessors"][i]
+    view = doc["bufferViews"][acc["bufferView"]]
+    comps = {"SCALAR": 1, "VEC3": 3, "VEC4": 4}[acc["type"]]
+    off = bin_at + view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+    return data[off:off + 4 * comps * acc["count"]]
+
+
+def kept_data(data: bytes, anim) -> dict:
+    """(node, path) -> (input bytes, output bytes) of the channels that are not on joints 0, 1."""
+    out = {}
+    for ch in anim["channels"]:
+        key = (ch["target"]["node"], ch["target"]["path"])
+        if key[0] == 2:
+            smp = anim["samplers"][ch["sampler"]]
+            out[key] = (accessor_bytes(data, smp["input"]), accessor_bytes(data, smp["output"]))
+    return out
+
+
 def channel_set(anim):
     return sorted((c["target"].get("node"), c["target"]["path"]) for c in anim["channels"])
 
@@ -59,6 +82,9 @@ def test_channels_the_clip_does_not_cover_are_kept(tmp_path):
     b = read_gltf(out, "o.glb")
     a = read_gltf(data, "m.glb")
     np.testing.assert_allclose(np.abs(np.sum(a.rotations * b.rotations, axis=-1)), 1.0, atol=1e-6)
+    # the kept channels' data is the source's, byte for byte (accessors renumbered, views rebuilt)
+    ks, ko = kept_data(data, src), kept_data(out, got)
+    assert sorted(ks) == [(2, "rotation"), (2, "weights")] and ks == ko
     acc = glb_json(out)["accessors"]
     for ch in got["channels"]:
         smp = got["samplers"][ch["sampler"]]

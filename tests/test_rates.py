@@ -405,7 +405,8 @@ def test_container_stores_rate_codes(encoded):
     assert c.interp == "smooth" and c.version == (1, 2)
     assert c.vrule is not None and c.vrate is not None
     assert c.vrate.shape == (K, J, 3) and c.vrate.dtype == np.int64
-    assert c.vrate_quantum == ct.RATE_QUANTUM
+    keyed_t = ~np.asarray(c.trans_const, dtype=bool)
+    assert c.vrate_quantum == codec.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[0]
     r2 = (c.vrule == 2) & ~c.rot_const
     assert r2.any() and c.rot_const[2] and not r2[2]
     assert np.all(c.vrate[:, ~r2] == 0)             # other joints read as 0

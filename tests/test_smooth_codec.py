@@ -233,8 +233,7 @@ def test_smooth_encode_writes_trat(encoded):
     K, J = c.keyframes, c.joints
     assert c.trate.shape == (K, J, 3) and c.trate.dtype == np.int64
     assert np.all(c.trate[:, ~keyed_t] == 0) and np.any(c.trate[:, keyed_t] != 0)
-    np.testing.assert_allclose(c.trate_quantum, codec.TRANSLATION_RATE_QUANTUM
-                               * codec.translation_scale(clip, c.translations, keyed_t), rtol=1e-15)
+    assert c.trate_quantum == codec.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[1]
     # pack / unpack round trip, exactly
     c2 = ct.unpack(ct.pack(c))
     np.testing.assert_array_equal(c2.trate, c.trate)
@@ -698,11 +697,23 @@ def test_rate_steps_grow_with_the_key_spacing(kw, spacing):
     np.testing.assert_allclose(c.vrate_quantum, ct.RATE_QUANTUM * s / 4, rtol=1e-15)
     np.testing.assert_allclose(c.trate_quantum, codec.TRANSLATION_RATE_QUANTUM * s / 4
                                * codec.translation_scale(clip, c.translations, keyed_t), rtol=1e-15)
-    assert (c.vrate_quantum, c.trate_quantum)[0] == codec.rate_quanta(kf, clip, c.translations,
-                                                                       keyed_t)[0]
+    assert (c.vrate_quantum, c.trate_quantum) == codec.rate_quanta(kf, clip, c.translations, keyed_t)
     # the decoder uses the stored steps: its error is the encoder's report
     dec = codec.decode_contents(c)
     o = smooth.dequantize_rate_offsets(c.trate[:, keyed_t], c.trate_quantum)
     ref = smooth.smooth_vectors(kf.astype(float), c.translations[:, keyed_t],
                                 np.arange(clip.frames, dtype=float), o)
     np.testing.assert_allclose(dec.translations[:, keyed_t], ref, atol=1e-12, rtol=0)
+
+
+def test_rate_step_is_clamped_to_what_readers_accept():
+    clip = _clip(F=1201)
+    kf = np.array([0, 600, 1200])
+    keyed = np.ones(clip.joints, dtype=bool)
+    q_r, q_t = codec.rate_quanta(kf, clip, clip.translations[kf], keyed)
+    assert q_r == 1.0                                       # 2^-7 * 600 / 4 > 1 rad
+    assert 0 < q_t <= ct.TRAT_QUANTUM_MAX
+    data, _ = codec.encode_clip(clip, step=600)
+    c = ct.unpack(data)
+    assert c.vrate_quantum == 1.0 and ct.unpack(ct.pack(c)).vrate_quantum == 1.0
+    assert codec.rate_quanta(np.array([0]), clip, clip.translations[:1], keyed)[0] == ct.RATE_QUANTUM

@@ -225,9 +225,10 @@ def rate_quanta(kf, clip: Clip, key_t: np.ndarray, keyed: np.ndarray) -> tuple:
     spacing ``s = (kf[-1] - kf[0]) / (K - 1)``, ``RATE_QUANTUM · s / 4`` and
     ``TRANSLATION_RATE_QUANTUM · translation_scale · s / 4`` (clamped to what readers
     accept).  The interpolation error grows with the spacing, so a coarser step costs
-    proportionally little accuracy and saves bytes: measured with
-    ``benchmarks/rate_smooth.py`` against fixed steps, the error at equal bytes drops by
-    9–17 % at spacing 8 and 12 and is unchanged at 4 (``docs/smooth.md``)."""
+    little accuracy there and saves bytes: measured with ``benchmarks/rate_smooth.py``
+    against the fixed steps (``--fixed-rate-steps``), the equal-bytes error ratios drop by
+    8–17 % (geometric means) at spacing 8 and 12 and are unchanged at 4; clips whose error is
+    small lose (``docs/smooth.md``, "Step of the stored rates")."""
     kf = np.asarray(kf, dtype=np.float64)
     s = (kf[-1] - kf[0]) / (len(kf) - 1) if len(kf) > 1 else RATE_SPACING_REFERENCE
     f = max(float(s), 1.0) / RATE_SPACING_REFERENCE

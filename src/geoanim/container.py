@@ -62,8 +62,9 @@ RATE_QUANTUM = 2.0 ** -7
 """Step (rad) in which the writer stores the smooth mode's rule-2 rate offsets (VRAT) at
 a mean key spacing of 4 frames; it scales with the spacing (``codec.rate_quanta``).
 Rounding an offset moves an in-between by at most ``0.26 *`` the step (2.0e-3 rad,
-0.12 deg, at this one); measured on walk60 at step 8, 1.4 % more mean error than
-unquantized offsets for a third fewer bytes than the step of the 16-bit key bound.
+0.12 deg, at this one); measured (when the writer used this step at every spacing) on
+walk60 at step 8: 1.4 % more mean error than unquantized offsets, for a third fewer bytes
+than the step of the 16-bit key bound.
 Also the value read for a file without ``VRAT``."""
 
 ROT_BITS = tuple(range(8, 17)) + (32,)

@@ -585,8 +585,9 @@ def _pick_animation(anims: list, animation):
     for i, a in enumerate(anims):
         if isinstance(a, dict) and a.get("name") == name:
             return i
-    if name.strip().isdigit():
-        idx = int(name)
+    digits = name.strip()
+    if digits.isascii() and digits.isdecimal() and len(digits) <= 18:
+        idx = int(digits)
         if idx < len(anims):
             return idx
         raise GeoanimError(f"no animation {idx}: the file has {len(anims)} (available: {listing()})")
