@@ -103,6 +103,15 @@ def chain_clip(F=41, J=4, seed=7, const=(), move_root=False):
     return Clip(skeleton=sk, fps=30.0, rotations=qm.from_rotvec(rv), translations=tr)
 
 
+def perturbations(f, o, rng, scales, n):
+    """``(d, f(o + d), f(o - d))`` for ``n`` random directions ``d`` (normal, times each of
+    ``scales``) drawn from ``rng``: the probes of a least-squares minimum check."""
+    for sc in scales:
+        for _ in range(n):
+            d = rng.normal(size=o.shape) * sc
+            yield d, f(o + d), f(o - d)
+
+
 def one_sided_velocity(fn, t0, h):
     """Body angular velocities ``(left, right, q(t0))`` just before and just after the
     times ``t0`` of the curve ``fn(times) -> (T, J, 4)`` (second-order one-sided FD)."""

@@ -18,7 +18,7 @@ from geoanim import smooth
 from geoanim.errors import FormatError, GeoanimError
 
 from conftest import (assert_refused_by_cli, chain_clip, corpus_dir, corpus_files, one_sided_velocity,
-                      rebuild_container, run_cli, with_sections)
+                      perturbations, rebuild_container, run_cli, with_sections)
 
 METRICS = [  # (beta, gamma, side) per joint: bi-invariant on both sides and anisotropic ones
     (1.0, 1.0, 0), (1.0, 1.0, 1), (0.5, 1.7, 0), (2.0, 0.6, 1), (1.3, 0.4, 0), (0.7, 2.5, 1),
@@ -274,15 +274,12 @@ def test_fit_rate_offsets_is_the_least_squares_minimum(rows, ridge):
     f = lambda oo: _chart_objective(kt, kq, t, target, b, g, s, oo, ridge)
     f0 = f(o)
     rng = np.random.default_rng(7)
-    for scale in (1e-2, 1e-1):
-        for _ in range(4):
-            d = rng.normal(size=o.shape) * scale
-            fp, fm = f(o + d), f(o - d)
-            quad = 0.5 * (fp + fm) - f0              # dᵀHd >= ridge |d|²
-            lin = 0.5 * (fp - fm)                    # gradient · d, 0 at the minimum
-            assert fp > f0 and fm > f0
-            assert quad >= ridge * np.sum(d ** 2) * (1 - 1e-6)
-            assert abs(lin) <= 1e-6 * quad
+    for d, fp, fm in perturbations(f, o, rng, (1e-2, 1e-1), 4):
+        quad = 0.5 * (fp + fm) - f0              # dᵀHd >= ridge |d|²
+        lin = 0.5 * (fp - fm)                    # gradient · d, 0 at the minimum
+        assert fp > f0 and fm > f0
+        assert quad >= ridge * np.sum(d ** 2) * (1 - 1e-6)
+        assert abs(lin) <= 1e-6 * quad
     # one key at a time too (a wrong block of the banded system would show here)
     for k in range(K):
         d = np.zeros_like(o)

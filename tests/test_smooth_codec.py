@@ -21,8 +21,8 @@ from geoanim import smooth
 from geoanim.errors import FormatError, GeoanimError
 from geoanim.fit import sample_vectors
 
-from conftest import (SAMPLES, assert_refused_by_cli, chain_clip, rebuild_container, run_cli,
-                      with_sections)
+from conftest import (SAMPLES, assert_refused_by_cli, chain_clip, perturbations, rebuild_container,
+                      run_cli, with_sections)
 
 WALK = SAMPLES / "walk.bvh"
 
@@ -174,12 +174,9 @@ def test_fit_vector_offsets_is_least_squares(ridge):
     f = lambda oo: _vec_objective(kt, kv, t, tv, oo, ridge)
     f0 = f(o)
     rng = np.random.default_rng(1)
-    for sc in (1e-3, 1e-1):
-        for _ in range(5):
-            d = rng.normal(size=o.shape) * sc
-            fp, fm = f(o + d), f(o - d)
-            assert fp > f0 and fm > f0
-            assert abs(fp - fm) <= 1e-6 * (fp + fm - 2 * f0)    # zero gradient
+    for _, fp, fm in perturbations(f, o, rng, (1e-3, 1e-1), 5):
+        assert fp > f0 and fm > f0
+        assert abs(fp - fm) <= 1e-6 * (fp + fm - 2 * f0)        # zero gradient
     for k in range(len(kt)):                                     # key by key
         d = np.zeros_like(o)
         d[k] = 1e-2 * rng.normal(size=(J, 3))

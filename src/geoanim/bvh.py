@@ -529,17 +529,13 @@ def _bake_root_parent(clip: Clip) -> Clip:
     glTF ones.  Otherwise (non-uniform scale, shear, mirror) the nearest
     similarity is baked (``R`` the rotation nearest ``L``, ``s = |det L|^(1/3)``)
     and the rest is dropped with a warning."""
-    from .gltf import root_parent
+    from .gltf import nearest_similarity, root_parent
     m, name = root_parent(clip)
     if m is None:
         return clip
     lin, t = m[:3, :3], m[:3, 3]
-    u, sv, vt = np.linalg.svd(lin)
-    det = float(np.linalg.det(lin))
-    R = u @ np.diag([1.0, 1.0, np.sign(det)]) @ vt           # the rotation nearest lin
-    s = abs(det) ** (1.0 / 3.0)
-    dev = float(np.max(np.abs(lin - s * R))) / s
-    if det <= 0 or dev > 1e-6:
+    R, s, dev = nearest_similarity(lin)
+    if np.linalg.det(lin) <= 0 or dev > 1e-6:
         warn(f"the static transform above the root{f' ({name!r})' if name else ''} is not a "
              f"similarity (non-uniform scale, shear or mirror; |L - sR| / s = {dev:.3g}): BVH gets its "
              f"translation, nearest rotation and mean scale {s:.6g}, the rest is dropped")

@@ -584,14 +584,11 @@ def _root_parent_record(clip):
     if not (isinstance(clip.extra, dict) and "gltf_root_parent" in clip.extra):
         return None
     import numpy as np
-    from .gltf import root_parent
+    from .gltf import nearest_similarity, root_parent
     m, name = root_parent(clip)
     if m is None:
         return None
-    lin = m[:3, :3]
-    s = abs(float(np.linalg.det(lin))) ** (1.0 / 3.0)
-    u, _, vt = np.linalg.svd(lin)
-    r = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    r, s, _ = nearest_similarity(m[:3, :3])
     ang = float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
     return {"name": name, "scale": s, "rotation_deg": ang,
             "translation": [float(x) for x in m[:3, 3]]}

@@ -493,6 +493,16 @@ def _root_parent(nodes: list, parent, root: int, warnings: list):
     return {"matrix": [float(x) for x in m.T.reshape(16)], "name": name if isinstance(name, str) else ""}
 
 
+def nearest_similarity(lin: np.ndarray) -> tuple:
+    """``(R, s, dev)`` of a 3x3 linear map: ``R`` the proper rotation nearest it (SVD),
+    ``s = |det|^(1/3)`` its mean scale and ``dev = max|lin - s R| / s`` (0 for a
+    similarity ``s R``); used for the transform above the root."""
+    u, _, vt = np.linalg.svd(lin)
+    R = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(lin))]) @ vt
+    s = abs(float(np.linalg.det(lin))) ** (1.0 / 3.0)
+    return R, s, float(np.max(np.abs(lin - s * R))) / s
+
+
 def root_parent(clip: Clip):
     """``(M (4, 4), name)`` of ``clip.extra["gltf_root_parent"]``: the static
     transform above the skeleton's roots (``x -> M[:3, :3] x + M[:3, 3]``), or
