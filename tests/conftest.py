@@ -16,7 +16,8 @@ def corpus_dir(sub: str = "") -> pathlib.Path:
     """The corpus folder (or a sub-folder); skips the test when it is absent."""
     d = CORPUS / sub if sub else CORPUS
     if not d.is_dir():
-        pytest.skip(f"corpus not found at {d} (set GEOANIM_CORPUS to the shared corpus folder)")
+        pytest.skip(f"corpus not found at {d} (set GEOANIM_CORPUS to the shared corpus folder;"
+                    " default ../shared/corpus beside the checkout)")
     return d
 
 
@@ -30,6 +31,28 @@ def corpus_files(sub: str, *patterns):
     for pat in patterns:
         out.update(d.rglob(pat))
     return sorted(out)
+
+
+def corpus_skip_reason(sub: str = "") -> str:
+    """Why a test over corpus files has no input: the folder searched and the variable."""
+    d = CORPUS / sub if sub else CORPUS
+    if not CORPUS.is_dir():
+        return (f"corpus not found at {CORPUS} (set GEOANIM_CORPUS to the shared corpus folder;"
+                " default ../shared/corpus beside the checkout)")
+    return (f"no matching files in the corpus at {d} (GEOANIM_CORPUS={CORPUS}; is it the"
+            " complete shared corpus?)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test parametrized over corpus files gets an empty parameter set when the corpus
+    is absent; pytest's own skip reason for it ("got empty parameter set ...") names
+    neither the cause nor the variable, so it is replaced by :func:`corpus_skip_reason`."""
+    for item in items:
+        for mark in item.iter_markers(name="skip"):
+            reason = mark.kwargs.get("reason", mark.args[0] if mark.args else "")
+            if str(reason).startswith("got empty parameter set"):
+                item.add_marker(pytest.mark.skip(reason=corpus_skip_reason()), append=False)
+                break
 
 
 def run_cli(*args, input=None, check=False, cwd=None, env=None):

@@ -46,7 +46,8 @@ process.stdin.on('end', async () => {
 def _unavailable(reason: str):
     if os.environ.get("GEOANIM_REQUIRE_CLIENTS") == "1":
         pytest.fail(f"glTF-Validator required (GEOANIM_REQUIRE_CLIENTS=1) but {reason}")
-    pytest.skip(f"glTF-Validator not available: {reason}")
+    pytest.skip(f"glTF-Validator not available: {reason}; GEOANIM_REQUIRE_CLIENTS=1 makes this a"
+                " failure")
 
 
 def available() -> str | None:
@@ -54,7 +55,9 @@ def available() -> str | None:
     if shutil.which("node") is None:
         return "node is not on PATH"
     if not os.path.isfile(os.path.join(PACKAGE, "package.json")):
-        return f"npm package gltf-validator not found at {PACKAGE}"
+        return (f"npm package gltf-validator not found at {PACKAGE} (install it with"
+                " `npm install gltf-validator` in $GEOANIM_TOOLS, default /opt/geoanim-tools,"
+                " or set GLTF_VALIDATOR_JS to the package folder)")
     return None
 
 

@@ -182,6 +182,72 @@ def _metric_arg(ctx, param, value):
     return (beta, gamma, side)
 
 
+def _amount_arg(ctx, param, value):
+    """``--max-error`` / ``--shell``: a finite number > 0, or ``P%`` (percent of the
+    skeleton height).  Checked here, so a bad value is a usage error (click's
+    ``Invalid value for '--max-error': ...``), not a fault of an input file; the
+    string is passed on and converted per clip."""
+    if value is None:
+        return None
+    import math
+    s = value.strip()
+    num = s[:-1].strip() if s.endswith("%") else s
+    try:
+        x = float(num)
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not a number or a percentage like 2%") from None
+    if not (math.isfinite(x) and x > 0):
+        raise click.BadParameter(f"{value!r}: give a finite number > 0 (or a percentage like 2%)")
+    return s
+
+
+def _amount_units(value, height: float) -> float:
+    """The value of :func:`_amount_arg` in file units (``P%`` = P percent of ``height``)."""
+    if value.endswith("%"):
+        return float(value[:-1]) * float(height) / 100.0
+    return float(value)
+
+
+# Input files taken from a folder given as input, by command (lower-case extensions).
+FOLDER_INPUTS = {
+    "encode": (".bvh", ".gltf", ".glb"),
+    "eval": (".bvh", ".gltf", ".glb"),
+    "decode": (".geoanim",),
+    "info": (".bvh", ".gltf", ".glb", ".geoanim"),
+}
+
+
+def _expand_inputs(inputs, exts, skip=None) -> tuple[list, list]:
+    """Inputs with every folder replaced by the files under it (recursively, sorted,
+    hidden files and folders skipped) whose extension is in ``exts``.  Returns
+    ``(paths, rels)``: ``rels[i]`` is the path of ``paths[i]`` relative to its folder
+    input (mirrored under an output folder), or None for an input given as a file.
+    ``skip``: a folder not to walk into (the output folder).  A folder holding no
+    such file is bad input."""
+    paths, rels = [], []
+    skip_real = os.path.realpath(skip) if skip and skip != "-" else None
+    for i in inputs:
+        if i == "-" or not os.path.isdir(i):
+            paths.append(i)
+            rels.append(None)
+            continue
+        found = []
+        for root, dirs, files in os.walk(i):
+            dirs[:] = sorted(d for d in dirs if not d.startswith(".")
+                             and os.path.realpath(os.path.join(root, d)) != skip_real)
+            for f in sorted(files):
+                if not f.startswith(".") and f.lower().endswith(exts):
+                    full = os.path.join(root, f)
+                    found.append((full, os.path.relpath(full, i)))
+        if not found:
+            raise GeoanimError(f"is a folder holding no {', '.join(exts)} file"
+                               " (searched recursively)", i)
+        for full, rel in found:
+            paths.append(full)
+            rels.append(rel)
+    return paths, rels
+
+
 def _animation_arg(value):
     """glTF animation selector, passed on as given: the reader takes a name first and
     a string of digits that is no animation's name as an index (docs/gltf.md)."""
@@ -262,15 +328,18 @@ def _same_file(a: str, b: str) -> bool:
     return a != "-" and b != "-" and same_file(a, b)
 
 
-def _plan_outputs(inputs, output: str, ext: str) -> list:
+def _plan_outputs(inputs, output: str, ext: str, rels=None) -> list:
     """Output path of each input.
 
     One input and ``output`` not a folder: ``output`` itself (``-`` = stdout).
     Otherwise ``output`` is a folder (created if missing) holding
-    ``<stem>.<ext>`` per input.
+    ``<stem>.<ext>`` per input; an input found in a folder input (``rels[i]``, its
+    path relative to that folder) keeps its sub-folders: ``OUT/<rel minus ext>.<ext>``.
     """
+    rels = list(rels) if rels is not None else [None] * len(inputs)
     folder_mode = (len(inputs) > 1 or output.endswith(("/", os.sep))
-                   or (output != "-" and os.path.isdir(output)))
+                   or (output != "-" and os.path.isdir(output))
+                   or any(r is not None for r in rels))
     if not folder_mode:
         if output != "-":
             _check_writable_folder(os.path.dirname(os.path.abspath(output)), output)
@@ -290,9 +359,12 @@ def _plan_outputs(inputs, output: str, ext: str) -> list:
         raise GeoanimError(f"cannot create the output folder: {e.strerror or e}", output) from None
     _check_writable_folder(output, output)
     outs, seen = [], {}
-    for i in inputs:
-        stem = os.path.splitext(os.path.basename(os.path.normpath(i)))[0] or "out"
-        o = os.path.join(output, f"{stem}.{ext}")
+    for i, rel in zip(inputs, rels):
+        if rel is not None:
+            o = os.path.join(output, f"{os.path.splitext(rel)[0]}.{ext}")
+        else:
+            stem = os.path.splitext(os.path.basename(os.path.normpath(i)))[0] or "out"
+            o = os.path.join(output, f"{stem}.{ext}")
         if o in seen:
             raise click.UsageError(f"{seen[o]} and {i} would both be written to {o}")
         seen[o] = i
@@ -452,6 +524,14 @@ class _Tally:
     def status(self) -> int:
         return EXIT_INTERNAL if self.internal else (EXIT_BAD_INPUT if self.bad else EXIT_OK)
 
+    def summary(self, total: int) -> int:
+        """With several inputs and any failure, the closing line ``geoanim: N of M inputs
+        failed`` on stderr (also with -q: it is about errors); returns :attr:`status`."""
+        failed = self.bad + self.internal
+        if total > 1 and failed:
+            print(f"geoanim: {failed} of {total} inputs failed", file=sys.stderr, flush=True)
+        return self.status
+
 
 def _replay_stderr(res) -> None:
     if res.get("stderr"):
@@ -465,23 +545,13 @@ def _replay_stderr(res) -> None:
 
 
 def _gltf_document(data: bytes, path: str) -> dict:
-    """The JSON of a .gltf or the JSON chunk of a .glb (without reading buffers)."""
-    if data[:4] == b"glTF":
-        if len(data) < 20:
-            raise FormatError("truncated GLB header", path)
-        length0, type0 = struct.unpack_from("<II", data, 12)
-        if type0 != 0x4E4F534A:
-            raise FormatError("GLB: the first chunk is not JSON", path)
-        raw = data[20:20 + length0]
-    else:
-        raw = data
+    """The JSON of a .gltf or the JSON chunk of a .glb (without reading buffers),
+    checked by the glTF reader's own container parser (the same messages as encode)."""
+    from .gltf import _parse_container
     try:
-        doc = json.loads(raw.decode("utf-8-sig"))
-    except (UnicodeDecodeError, ValueError) as e:
-        raise FormatError(f"invalid glTF JSON: {e}", path) from None
-    if not isinstance(doc, dict):
-        raise FormatError("glTF JSON is not an object", path)
-    return doc
+        return _parse_container(data, [])[0]
+    except GeoanimError as e:
+        raise e.with_path(_name(path))
 
 
 def _gltf_animations(doc: dict) -> list:
@@ -539,7 +609,7 @@ def _info_record(path: str, animation, fps) -> dict:
     try:
         kind = detect(data)
     except GeoanimError as e:
-        raise e.with_path(path)
+        raise e.with_path(_name(path))
     rec = {"file": path, "format": kind, "bytes": len(data)}
     if kind in ("gltf", "glb"):
         anims = _gltf_animations(_gltf_document(data, path))
@@ -556,7 +626,7 @@ def _info_record(path: str, animation, fps) -> dict:
         try:
             cinfo = container_info(data, path)
         except GeoanimError as e:
-            raise e.with_path(path)
+            raise e.with_path(_name(path))
     clip = read_clip(path, animation=animation, fps=fps, data=data)
     counts, per = _channel_record(clip)
     rec.update(joints=clip.joints, frames=clip.frames, fps=float(clip.fps),
@@ -642,6 +712,7 @@ def info(files, as_json, animation, fps):
     Reads BVH, glTF/GLB (lists its animations) and .geoanim containers.
     """
     tally = _Tally()
+    files = _expand_inputs(files, FOLDER_INPUTS["info"])[0]
     for path in files:
         try:
             rec = _info_record(path, _animation_arg(animation), fps)
@@ -656,7 +727,7 @@ def info(files, as_json, animation, fps):
             _out(_dumps(rec))
         else:
             _out(_info_text(rec))
-    return tally.status
+    return tally.summary(len(files))
 
 
 # ---------------------------------------------------------------------------
@@ -671,6 +742,12 @@ def _writer(tally, protect, done):
     def handle(job, res):
         if res["ok"]:
             try:
+                if job.get("subdir"):      # a mirrored sub-folder of a folder input
+                    try:
+                        os.makedirs(os.path.dirname(job["output"]), exist_ok=True)
+                    except OSError as e:
+                        raise GeoanimError(f"cannot create the output folder: {e.strerror or e}",
+                                           os.path.dirname(job["output"])) from None
                 _write(job["output"], res["data"], (job["input"],) + tuple(protect))
             except GeoanimError as e:
                 res = {"ok": False, "kind": "bad", "message": str(e), "stderr": res.get("stderr")}
@@ -689,8 +766,15 @@ def _writer(tally, protect, done):
 def _encode_job(job) -> dict:
     from .fileio import read_bytes
     from .formats import read_clip
+    from .formats import detect
     inp = job["input"]
     data = read_bytes(inp)
+    try:
+        kind = detect(data)
+    except GeoanimError as e:
+        raise e.with_path(_name(inp))
+    if kind == "geoanim" and not job.get("force"):
+        raise GeoanimError(REENCODE_REFUSED, _name(inp))
     clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
     source_bytes = len(data)
     del data                       # memory: the parsed clip is all the encoder needs
@@ -699,7 +783,14 @@ def _encode_job(job) -> dict:
         blob, report = codec.encode_clip(clip, progress=job.get("progress"), **job["options"])
     except GeoanimError as e:
         raise e.with_path(_name(inp))
-    return {"data": blob, "report": report, "source_bytes": source_bytes}
+    return {"data": blob, "report": report, "source_bytes": source_bytes,
+            "reencoded": kind == "geoanim"}
+
+
+REENCODE_REFUSED = ("is already a .geoanim container: encoding it again adds a second generation"
+                    " of loss, and the error shown would be measured against its own decode, not"
+                    " the original clip (encode the original, or give --force)")
+REENCODE_NOTE = "; error vs the decoded .geoanim input, not its original"
 
 
 def _err_deg(block) -> str:
@@ -721,11 +812,12 @@ def _encode_summary(job, res) -> str:
                 + (f"; per-bone {me['key_tracks']['per-bone']} of {me['key_tracks']['per-clip']} key-tracks"
                    if me.get("key_times") == "per-bone" else "")     # issue 9: per-bone key times
                 + f"), {src} -> {out} B ({ratio}), max {me['metric']} "
-                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}, {res['elapsed_s']:.1f} s")
+                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}"
+                f"{REENCODE_NOTE if res.get('reencoded') else ''}, {res['elapsed_s']:.1f} s")
     return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
             f"rot {_err_deg(r.get('geodesic'))} deg {r.get('interp', 'geodesic')} "
-            f"(slerp {_err_deg(r.get('slerp'))}), "
+            f"(slerp {_err_deg(r.get('slerp'))}{REENCODE_NOTE if res.get('reencoded') else ''}), "
             f"{res['elapsed_s']:.1f} s")
 
 
@@ -748,33 +840,38 @@ def _encode_summary(job, res) -> str:
               help="Interpolation between keyframes: smooth (default; C1, fitted key rates) or "
                    "geodesic (piecewise; the default with --max-error, which needs it).")
 @click.option("--json", "as_json", is_flag=True,
-              help="One JSON report per input on stdout (not with -o -).")
+              help="One JSON report per input on stdout; with -o - on stderr, instead of the"
+                   " summary line.")
+@click.option("--force", is_flag=True,
+              help="Encode a .geoanim input again (refused without: generation loss).")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), metavar="N",
               help="Worker processes for several inputs (default: the core count).")
 # --- issue 9: error-bounded encoding (geoanim.keyselect) ---
-@click.option("--max-error", "max_error", metavar="E",
+@click.option("--max-error", "max_error", metavar="E", callback=_amount_arg,
               help="Choose keyframes so the decoded error stays <= E on every frame (vv/pos: file "
                    "units or P% of the skeleton height; rot: degrees). Not with --step/--rate.")
 @click.option("--error-metric", "error_metric", type=click.Choice(["vv", "rot", "pos"]), default="vv",
               show_default=True, help="Error bounded by --max-error.")
-@click.option("--shell", "shell", metavar="D",
+@click.option("--shell", "shell", metavar="D", callback=_amount_arg,
               help="vv: distance of the virtual vertices, file units or P% (default 2%).")
 # --- end issue 9 ---
 @_common_options
 def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, as_json, jobs,
-           max_error=None, error_metric="vv", shell=None):
+           max_error=None, error_metric="vv", shell=None, force=False):
     """Encode BVH or glTF/GLB clips into .geoanim containers.
 
     One summary line per input on stderr; outputs are written atomically.
     """
     if step is not None and rate is not None:
         raise click.UsageError("give --step or --rate, not both")
-    if as_json and output == "-":
-        raise click.UsageError("--json needs an output file: stdout (-o -) carries the data")
     if output == "-" and _stdout_is_terminal():
         raise click.UsageError("refusing to write binary .geoanim data to a terminal:"
                                " redirect stdout or use -o FILE")
-    outs = _plan_outputs(list(inputs), output, "geoanim")
+    if max_error is not None and error_metric == "rot" and max_error.endswith("%"):
+        raise click.BadParameter(f"{max_error!r}: a percentage (of the skeleton height) is for the"
+                                 " vv and pos metrics; rot takes degrees", param_hint="'--max-error'")
+    inputs, rels = _expand_inputs(inputs, FOLDER_INPUTS["encode"], skip=output)
+    outs = _plan_outputs(inputs, output, "geoanim", rels)
     if interp is None:            # issue 10: smooth by default; --max-error bounds the piecewise mode
         interp = "geodesic" if max_error is not None else "smooth"
     options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
@@ -785,20 +882,27 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
     elif shell is not None:
         raise click.UsageError("--shell needs --max-error")
     jobs_ = [{"input": i, "output": o, "animation": _animation_arg(animation), "fps": fps,
-              "options": options} for i, o in zip(inputs, outs)]
+              "options": options, "force": force, "subdir": r is not None}
+             for i, o, r in zip(inputs, outs, rels)]
     tally = _Tally()
 
     def done(job, res):
-        _say(_encode_summary(job, res))
+        if not (as_json and job["output"] == "-"):
+            _say(_encode_summary(job, res))
         if as_json:
             rec = {"input": job["input"], "output": job["output"],
                    "source_bytes": res["source_bytes"]}
             rec.update(res["report"])
             rec["elapsed_s"] = round(res["elapsed_s"], 3)
-            _out(_dumps(rec))
+            if res.get("reencoded"):
+                rec["reencoded"] = True
+            if job["output"] == "-":     # stdout carries the container: the report goes to stderr
+                print(_dumps(rec), file=sys.stderr, flush=True)
+            else:
+                _out(_dumps(rec))
 
     _run_jobs(_encode_job, jobs_, _worker_count(jobs), _writer(tally, (), done), "encode")
-    return tally.status
+    return tally.summary(len(jobs_))
 
 
 # ---------------------------------------------------------------------------
@@ -873,14 +977,18 @@ def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
         raise click.UsageError("--base applies to glTF/GLB output only")
     if base is not None and not os.path.isfile(base):
         raise GeoanimError("no such file", base)
-    outs = _plan_outputs(inputs, output, ofmt)
+    inputs, rels = _expand_inputs(inputs, FOLDER_INPUTS["decode"], skip=output)
+    if any(r is not None for r in rels) and not fmt:
+        raise click.UsageError("an output folder needs --format bvh|gltf|glb")
+    outs = _plan_outputs(inputs, output, ofmt, rels)
     if base is not None:
         for o in outs:
             if _same_file(base, o):
                 raise GeoanimError("refusing to write the output over its own input", o)
     jobs_ = [{"input": i, "output": o, "format": ofmt, "fps": fps, "base": base,
-              "metric": metric, "force": force, "animation": _animation_arg(animation)}
-             for i, o in zip(inputs, outs)]
+              "metric": metric, "force": force, "animation": _animation_arg(animation),
+              "subdir": r is not None}
+             for i, o, r in zip(inputs, outs, rels)]
     tally = _Tally()
 
     def done(job, res):
@@ -889,7 +997,7 @@ def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
              f"{res['source_bytes']} -> {len(res['data'])} B, {res['elapsed_s']:.1f} s")
 
     _run_jobs(_decode_job, jobs_, _worker_count(jobs), _writer(tally, (base,), done), "decode")
-    return tally.status
+    return tally.summary(len(jobs_))
 
 
 # ---------------------------------------------------------------------------
@@ -929,8 +1037,8 @@ def _csv_text(rows) -> str:
                    " have theirs; the others are linear), or linear for every row.")
 @click.option("--objective", type=click.Choice(["rot", "pos", "hybrid"]), default="hybrid",
               show_default=True, help="Error the per-bone metric fit minimises.")
-@click.option("--shell", type=click.FloatRange(min=0, min_open=True), metavar="D",
-              help="Virtual-vertex distance in file units (default: 2 % of the skeleton height).")
+@click.option("--shell", metavar="D", callback=_amount_arg,
+              help="Virtual-vertex distance: file units or P% of the skeleton height (default 2%).")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object per clip per line.")
 @click.option("--csv", "as_csv", is_flag=True, help="CSV rows with a header line.")
 @click.option("--plot", type=click.Path(dir_okay=False), metavar="FILE.png",
@@ -957,13 +1065,16 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
     from . import evaluate
     from .formats import read_clip
     from .progress import Progress
+    if plot:                       # before any work: the tool and the target folder
+        if not evaluate.have_matplotlib():
+            raise GeoanimError(evaluate.PLOT_HINT)
+        _check_writable_folder(os.path.dirname(os.path.abspath(plot)), plot)
+    inputs = _expand_inputs(inputs, FOLDER_INPUTS["eval"])[0]
     kw = {"objective": objective, "translations": translations}
     if steps is not None:
         kw["steps"] = steps
     if methods is not None:
         kw["methods"] = methods
-    if shell is not None:
-        kw["shell"] = shell
     if against is not None:
         kw["against"] = against
     tally = _Tally()
@@ -972,6 +1083,8 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
         bar = Progress(f"eval {os.path.basename(path)}")
         try:
             clip = read_clip(path, animation=_animation_arg(animation), fps=fps)
+            if shell is not None:
+                kw["shell"] = _amount_units(shell, clip.skeleton.height())
             try:
                 if rates is None:
                     result = evaluate.evaluate_clip(clip, progress=bar, **kw)
@@ -1019,8 +1132,8 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
         try:
             evaluate.plot(results, plot)
         except ImportError:
-            raise GeoanimError("--plot needs matplotlib: pip install '.[plot]'", plot) from None
-    return tally.status
+            raise GeoanimError(evaluate.PLOT_HINT) from None
+    return tally.summary(len(inputs))
 
 
 # ---------------------------------------------------------------------------

@@ -252,6 +252,7 @@ class Evaluation(dict):
     def __init__(self, *a, **k):
         super().__init__(*a, **k)
         self.series = {}
+        self.joint_names = []    # the clip's joint names, for the plot's bone labels
 
 
 def _key_settings(frames, steps, rate, key_sets):
@@ -362,6 +363,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
         animated_joints=int(np.count_nonzero(clip.animated_rotation)),
         height=_f(src.height), shell=_f(src.shell), source_format=clip.source_format or "",
         objective=str(objective), translations=str(translations), results=[])
+    res.joint_names = list(clip.skeleton.names)
     total = len(settings) * len(specs) + (1 if against else 0)
     done = 0
     for st in settings:
@@ -758,6 +760,28 @@ def csv_rows(results) -> list:
     return out
 
 
+PLOT_HINT = ("--plot needs matplotlib, which is not installed: pip install matplotlib"
+             " (or pip install '.[plot]' in the geoanim checkout)")
+
+
+def have_matplotlib() -> bool:
+    """Whether :func:`plot` can run (matplotlib importable)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def bone_labels(res) -> list:
+    """The x labels of the per-bone panel of :func:`plot`: the joint names of the
+    evaluated clip (``res.joint_names``), else the joint indices."""
+    names = list(getattr(res, "joint_names", None) or [])
+    if len(names) == res["joints"]:
+        return [str(n) for n in names]
+    return [str(j) for j in range(res["joints"])]
+
+
 def plot(results, path) -> None:
     """One PNG: per key setting, the mean rotation error per frame of every
     method (left) and the mean error per bone of the best two methods by
@@ -768,7 +792,7 @@ def plot(results, path) -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise GeoanimError("--plot needs matplotlib: pip install 'geoanim[plot]'") from None
+        raise GeoanimError(PLOT_HINT) from None
     import io
     from .fileio import write_bytes_atomic
     results = results if isinstance(results, list) else [results]
@@ -809,7 +833,9 @@ def plot(results, path) -> None:
             a1.bar(np.arange(J) + (i - 0.5) * w, np.asarray(s["per_joint_rot_deg"]), width=w,
                    label=f"{r['method']} (q_rot {r['q_rot_deg']:.3f}°)")
         a1.set_title("mean rotation error per bone (in-between frames), best two", fontsize=9)
-        a1.set_xlabel("joint index")
+        a1.set_xticks(np.arange(J))
+        a1.set_xticklabels(bone_labels(res), rotation=90, fontsize=max(4, min(7, 400 // max(J, 1))))
+        a1.set_xlabel("bone")
         a1.set_ylabel("degrees")
         if ranked:
             a1.legend(fontsize=7)

@@ -54,7 +54,7 @@ def read_clip(path: str, *, animation=None, fps: float | None = None, data: byte
         from .codec import decode_bytes
         return decode_bytes(data, path, fps=fps)
     except GeoanimError as e:
-        raise e.with_path(path)
+        raise e.with_path("stdin" if path == "-" else path)
 
 
 def output_format(path: str, explicit: str | None = None) -> str:

@@ -132,7 +132,7 @@ def _parse_container(data: bytes, warnings: list):
         if version != 2:
             raise FormatError(f"GLB container version {version} is not supported (only 2)")
         if length > len(data):
-            raise FormatError(f"GLB header says {length} bytes but the file has {len(data)} (truncated)")
+            raise FormatError(f"truncated GLB: the header says {length} bytes, the file has {len(data)}")
         if length < 12:
             raise FormatError(f"GLB header length {length} is smaller than the header")
         if length < len(data):

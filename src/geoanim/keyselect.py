@@ -783,7 +783,7 @@ def _with_current(prob, m, grid):
                  for x, gx in zip(m, grid))
 
 
-def select_metric_aware(prob, target, keys=None):
+def select_metric_aware(prob, target, keys=None, progress=None):
     """Keys and per-bone metrics chosen together (the bound is on the maximum error).
 
     From ``keys`` (default: the SLERP selection) and SLERP, up to :data:`METRIC_ROUNDS`
@@ -793,7 +793,9 @@ def select_metric_aware(prob, target, keys=None):
     stops at the first round that does not.
 
     Returns ``(keys, (beta, gamma, side) (J,), info)``; the metrics are SLERP if no round
-    gained.  ``info["rounds"]``: the key count each round's selection reached."""
+    gained.  ``info["rounds"]``: the key count each round's selection reached.
+    ``progress(done, total)``: called after each half round, ``total = 2 * METRIC_ROUNDS``."""
+    tick = progress or (lambda done, total: None)
     grid = candidate_metrics()
     if keys is None:
         keys, _ = select_keys(prob, target)
@@ -801,15 +803,17 @@ def select_metric_aware(prob, target, keys=None):
     best_m = _metric_arrays(prob.J)
     T = len(prob.keyed)
     rounds = []
-    for _ in range(METRIC_ROUNDS):
+    for r in range(METRIC_ROUNDS):
         if len(best_k) <= 2 or T == 0:
             break
         zero = np.zeros(T, dtype=np.int64)
         cands = _with_current(prob, best_m, grid)
         m = _choice_metrics(prob, choose_metrics(prob, best_k, target, cands, zero), cands)
+        tick(2 * r + 1, 2 * METRIC_ROUNDS)
         if all(np.array_equal(x, y) for x, y in zip(m, best_m)):
             break
         k, _ = select_keys(prob, target, *m)
+        tick(2 * r + 2, 2 * METRIC_ROUNDS)
         rounds.append(int(len(k)))
         if len(k) >= len(best_k):
             break
@@ -1011,9 +1015,12 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     J, F = clip.joints, clip.frames
     target = prob.target(E)
     tick = progress or (lambda done, total: None)
+    # progress in percent, weighted by the measured share of each stage (walk.bvh, 1 %):
+    # SLERP selection 0-8, metric-aware rounds 8-80, candidate sizes and verification 80-100
+    tick(0, 100)
     # 1. SLERP selection (also the baseline)
     kf_s, info_s = select_keys(prob, target)
-    tick(1, 5)
+    tick(8, 100)
     b1, g1, s1 = _metric_arrays(J)
     cands = [(len(kf_s), 0, kf_s, b1, g1, s1, "slerp")]
     minfo = None
@@ -1023,16 +1030,17 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         cands.append((len(kf_m), 1, kf_m, mb, mg, msd, "given metrics"))
     elif fit and F > 2 and len(kf_s) < F:
         # 2.-3. metrics aimed at the maximum error, chosen with the keys (select_metric_aware)
-        kf_1, m1, minfo = select_metric_aware(prob, target, kf_s)
+        kf_1, m1, minfo = select_metric_aware(
+            prob, target, kf_s, progress=lambda d, t: tick(8 + (72 * d) // t, 100))
         if minfo["bones_non_slerp"]:
             cands.append((len(kf_1), 1, kf_1, *m1, "max-error choice"))
-        tick(3, 5)
+        tick(80, 100)
         # 4. optional: the mean-error fit (fit.fit_metrics) on the SLERP keys, select with it
         if mean_fit:
             fit1 = _fit(clip, kf_s, bits, interp, objective)
             kf_2, _ = select_keys(prob, target, fit1.beta, fit1.gamma, fit1.side)
             cands.append((len(kf_2), 2, kf_2, fit1.beta, fit1.gamma, fit1.side, "fit on slerp keys"))
-        tick(4, 5)
+    tick(80, 100)
     # the candidate giving the fewest bytes (then fewest keys, then SLERP first); with
     # per-bone key times each candidate is also packed with its per-bone key mask
     T = len(prob.keyed)
@@ -1049,6 +1057,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     best = min(range(len(sized)), key=lambda i: (sized[i][0], sized[i][1], sized[i][2]))
     _, _, _, kf0, b, g, s, origin, _, n_pb = sized[best]
     k_before = len(kf0)
+    tick(85, 100)
     # 5. the guarantee: decode and measure, insert keys where the bound is violated
     kf, c, data, dec, e, vrounds = _verify(prob, clip, kf0, E, bits, interp, objective, b, g, s)
     # 6. per-bone key times (KMSK), when the candidate's per-bone file was the smaller: from
@@ -1071,7 +1080,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     achieved = achieved_error(clip, dec, metric, d)
     if achieved > E:            # cannot happen: frame_errors is compare_clips' arithmetic
         raise GeoanimError(f"internal error: achieved {metric} error {achieved:.6g} > {E:.6g}")
-    tick(5, 5)
+    tick(100, 100)
     rep = _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s)
     rep["max_error"] = {
         "metric": metric, "units": UNITS[metric], "bound": E,
