@@ -74,4 +74,6 @@ def test_readme_links_and_commands():
     assert "pip install '.[test]' && pytest" in readme
     assert "## Results" in readme
     ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
-    assert "pip install -q '.[test]' && pytest" in ci or "pip install '.[test]' && pytest" in ci
+    # CI runs README's set-up commands, read from README.md by .ci/readme_check
+    assert "bash .ci/readme_check" in ci
+    assert "README.md" in (ROOT / ".ci" / "readme_check").read_text(encoding="utf-8")
