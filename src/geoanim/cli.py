@@ -727,7 +727,7 @@ def info(files, as_json, animation, fps):
             _out(_dumps(rec))
         else:
             _out(_info_text(rec))
-    return tally.summary(len(files))
+    return tally.status
 
 
 # ---------------------------------------------------------------------------
