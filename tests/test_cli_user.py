@@ -388,3 +388,12 @@ def test_reencoding_a_container_needs_force(tmp_path):
     assert "error vs the decoded .geoanim input, not its original" in p.stderr.decode()
     assert json.loads(p.stdout)["reencoded"] is True
     assert again.read_bytes()[:8] == b"GEOANIM\x00"
+
+
+def test_decode_folder_input_needs_format(tmp_path):
+    (tmp_path / "enc").mkdir()
+    assert run_cli("encode", short_bvh(tmp_path / "s.bvh"), "-o", tmp_path / "enc" / "s.geoanim",
+                   "--step", "4").returncode == 0
+    p = run_cli("decode", tmp_path / "enc", "-o", tmp_path / "back")
+    assert p.returncode == 2 and "Error: an output folder needs --format" in p.stderr.decode()
+    assert not (tmp_path / "back").exists()

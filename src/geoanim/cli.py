@@ -962,9 +962,9 @@ def _decode_job(job) -> dict:
 def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
     """Decode .geoanim containers (or convert BVH/glTF) to BVH, glTF or GLB."""
     from .formats import output_format
-    inputs = list(inputs)
+    inputs, rels = _expand_inputs(inputs, FOLDER_INPUTS["decode"], skip=output)
     folder_mode = (len(inputs) > 1 or output.endswith(("/", os.sep))
-                   or (output != "-" and os.path.isdir(output)))
+                   or (output != "-" and os.path.isdir(output)) or any(r is not None for r in rels))
     if output == "-" and not fmt:
         raise click.UsageError("-o - (stdout) needs --format bvh|gltf|glb")
     if folder_mode and not fmt:
@@ -977,9 +977,6 @@ def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
         raise click.UsageError("--base applies to glTF/GLB output only")
     if base is not None and not os.path.isfile(base):
         raise GeoanimError("no such file", base)
-    inputs, rels = _expand_inputs(inputs, FOLDER_INPUTS["decode"], skip=output)
-    if any(r is not None for r in rels) and not fmt:
-        raise click.UsageError("an output folder needs --format bvh|gltf|glb")
     outs = _plan_outputs(inputs, output, ofmt, rels)
     if base is not None:
         for o in outs:
