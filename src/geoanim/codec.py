@@ -279,7 +279,8 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     bits : rotation bits per stored smallest-three component, 8..16 or 32.
     interp : interpolation mode: ``smooth`` (default; C¹, fitted key rates, ``docs/smooth.md``)
         or ``geodesic`` (piecewise geodesic; the default with ``max_error``, which needs it).
-    progress : optional ``callable(done, total)``.
+    progress : optional ``callable(done, total)``: the percent of the encode done
+        (``total`` 100), by stage.
     max_error, error_metric, shell : issue 9, error-bounded encoding: with
         ``max_error`` (not with ``step``/``rate``) the keys are chosen by
         :func:`geoanim.keyselect.encode_bounded` so that the decoded clip's
@@ -326,10 +327,17 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         return encode_bounded(clip, max_error, metric=error_metric, shell=shell, objective=objective,
                               bits=bits, interp=interp, progress=progress)
     kf = ip.keyframe_indices(clip.frames, step=step, rate=rate)
+    # progress in percent of the whole encode, by the measured share of each stage (01_01,
+    # step 8): smooth fit 0-45, key-velocity scales 45-82, container and report 82-100;
+    # geodesic fit 0-90, the rest 90-100
+    tick = progress or (lambda done, total: None)
+    share = 45 if interp == "smooth" else 90
+    tick(0, 100)
     c = _contents(clip, kf, bits, interp, objective)
     dec = ct.roundtrip(c)          # exactly the keys every decoder reconstructs
     fit = fit_metrics(clip, kf, dec.rotations, dec.translations, dec.scales, rot_const=c.rot_const,
-                      objective=objective, interp=interp, progress=progress,
+                      objective=objective, interp=interp,
+                      progress=lambda d, t: tick((share * d) // max(t, 1), 100),
                       keep_samples=(interp == "geodesic"))
     samples = fit.info.pop("samples", None)
     c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
@@ -347,6 +355,9 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         fit.beta, fit.gamma, fit.side = c.beta, c.gamma, c.side
         ref_codes = sc.get("reference_rate_codes")
         del t_hat, sc                  # memory: the report's decodes come next
+        tick(82, 100)
+    if interp != "smooth":
+        tick(share, 100)
     data = ct.pack(c)
     # measure on the container itself: its decoded in-betweens at the source rate
     packed = ct.unpack(data)
@@ -402,6 +413,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
                      "side": _SIDES[int(fit.side[j])]} for j in range(J)],
     }
     report["seconds"] = time.perf_counter() - t0
+    tick(100, 100)
     return data, report
 
 
