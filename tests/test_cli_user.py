@@ -351,12 +351,19 @@ def test_progress_on_a_terminal_with_time_left_and_not_on_a_pipe(tmp_path):
     rc, tty = _run_on_pty(*args)
     assert rc == 0, tty
     assert "\r" in tty and "elapsed" in tty and " left" in tty, tty
-    assert re.search(r"encode \[[#-]{24}\] \d+/100 ", tty), tty
+    assert re.search(r"encode walk\.bvh \[[#-]{24}\] \d+/100 ", tty), tty
     assert tty.rstrip("\r\n").endswith("s") or "->" in tty     # the summary line follows
     piped = run_cli(*args[:3], tmp_path / "w2.geoanim", *args[4:], env={"GEOANIM_PROGRESS_DELAY": "0"})
     assert piped.returncode == 0
     err = piped.stderr.decode()
     assert "\r" not in err and "elapsed" not in err and len(_err_lines(piped)) == 1
+
+
+def test_progress_of_default_encode_has_time_left(tmp_path):
+    rc, tty = _run_on_pty("encode", WALK, "-o", tmp_path / "w.geoanim", "--step", "4")
+    assert rc == 0, tty
+    assert re.search(r"encode walk\.bvh \[[#-]{24}\] ([1-9]|[1-9]\d)/100  \d+:\d\d elapsed, \d+:\d\d left",
+                     tty), tty
 
 
 def test_progress_of_eval_and_batch_on_a_terminal(tmp_path, clip_tree):

@@ -437,7 +437,8 @@ def _run_jobs(fn, jobs, workers: int, handle, label: str) -> None:
     bar = Progress(label, total=len(jobs))
     try:
         if workers <= 1 or len(jobs) <= 1:
-            if len(jobs) == 1:  # the library reports its own progress (e.g. bones fitted)
+            if len(jobs) == 1:  # the library reports its own progress (percent of the encode)
+                bar.label = f"{label} {os.path.basename(_name(jobs[0]['input']))}"
                 job = dict(jobs[0], progress=bar)
                 res = _job_result(fn, job, capture=False)
                 bar.close()
