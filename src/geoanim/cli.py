@@ -218,9 +218,9 @@ FOLDER_INPUTS = {
 
 
 def _expand_inputs(inputs, exts, skip=None) -> tuple[list, list]:
-    """Inputs with every folder replaced by the files under it (recursively: a folder's
-    files sorted by name, then its sub-folders, sorted; hidden files and folders skipped) whose extension is in ``exts``.  Returns
-    ``(paths, rels)``: ``rels[i]`` is the path of ``paths[i]`` relative to its folder
+    """Inputs with every folder replaced by the files under it whose extension is in
+    ``exts`` (recursively: a folder's files sorted by name, then its sub-folders, sorted;
+    hidden files and folders skipped).  Returns ``(paths, rels)``: ``rels[i]`` is the path of ``paths[i]`` relative to its folder
     input (mirrored under an output folder), or None for an input given as a file.
     ``skip``: a folder not to walk into (the output folder).  A folder holding no
     such file is bad input."""
