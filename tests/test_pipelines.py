@@ -99,10 +99,11 @@ def test_batch_with_a_failing_input(tmp_path):
     assert p.returncode == 2, p.stderr
     assert p.stdout == b""
     lines = p.stderr.decode().splitlines()
-    assert len(lines) == 3                                    # one line per input, in input order
+    assert len(lines) == 4                  # one line per input, in input order, then the count
     assert lines[0].startswith("clip0.bvh -> out/clip0.geoanim: 2 bones, 16 -> ")
     assert lines[1].startswith("geoanim: error: broken.bvh: ")
     assert lines[2].startswith("clip1.bvh -> out/clip1.geoanim: 2 bones, 20 -> ")
+    assert lines[3] == "geoanim: 1 of 3 inputs failed"
     assert sorted(os.listdir(tmp_path / "out")) == ["clip0.geoanim", "clip1.geoanim"]
     # the batch writes the same bytes as one-by-one runs
     run_cli("encode", "clip1.bvh", "-o", "one.geoanim", "--step", "3", "-q", cwd=tmp_path, check=True)
