@@ -26,7 +26,7 @@ import traceback
 
 import click
 
-from . import __version__
+from . import __version__, batch
 from .errors import GeoanimError, FormatError, set_quiet
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
@@ -183,69 +183,13 @@ def _metric_arg(ctx, param, value):
 
 
 def _amount_arg(ctx, param, value):
-    """``--max-error`` / ``--shell``: a finite number > 0, or ``P%`` (percent of the
-    skeleton height).  Checked here, so a bad value is a usage error (click's
-    ``Invalid value for '--max-error': ...``), not a fault of an input file; the
-    string is passed on and converted per clip."""
-    if value is None:
-        return None
-    import math
-    s = value.strip()
-    num = s[:-1].strip() if s.endswith("%") else s
+    """``--max-error`` / ``--shell``: a number > 0 or ``P%`` (:func:`batch.parse_amount`),
+    checked here so that a bad value is a usage error, not a fault of an input file."""
+    from .batch import parse_amount
     try:
-        x = float(num)
-    except ValueError:
-        raise click.BadParameter(f"{value!r} is not a number or a percentage like 2%") from None
-    if not (math.isfinite(x) and x > 0):
-        raise click.BadParameter(f"{value!r}: give a finite number > 0 (or a percentage like 2%)")
-    return s
-
-
-def _amount_units(value, height: float) -> float:
-    """The value of :func:`_amount_arg` in file units (``P%`` = P percent of ``height``)."""
-    if value.endswith("%"):
-        return float(value[:-1]) * float(height) / 100.0
-    return float(value)
-
-
-# Input files taken from a folder given as input, by command (lower-case extensions).
-FOLDER_INPUTS = {
-    "encode": (".bvh", ".gltf", ".glb"),
-    "eval": (".bvh", ".gltf", ".glb"),
-    "decode": (".geoanim",),
-    "info": (".bvh", ".gltf", ".glb", ".geoanim"),
-}
-
-
-def _expand_inputs(inputs, exts, skip=None) -> tuple[list, list]:
-    """Inputs with every folder replaced by the files under it whose extension is in
-    ``exts`` (recursively: a folder's files sorted by name, then its sub-folders, sorted;
-    hidden files and folders skipped).  Returns ``(paths, rels)``: ``rels[i]`` is the path of ``paths[i]`` relative to its folder
-    input (mirrored under an output folder), or None for an input given as a file.
-    ``skip``: a folder not to walk into (the output folder).  A folder holding no
-    such file is bad input."""
-    paths, rels = [], []
-    skip_real = os.path.realpath(skip) if skip and skip != "-" else None
-    for i in inputs:
-        if i == "-" or not os.path.isdir(i):
-            paths.append(i)
-            rels.append(None)
-            continue
-        found = []
-        for root, dirs, files in os.walk(i):
-            dirs[:] = sorted(d for d in dirs if not d.startswith(".")
-                             and os.path.realpath(os.path.join(root, d)) != skip_real)
-            for f in sorted(files):
-                if not f.startswith(".") and f.lower().endswith(exts):
-                    full = os.path.join(root, f)
-                    found.append((full, os.path.relpath(full, i)))
-        if not found:
-            raise GeoanimError(f"is a folder holding no {', '.join(exts)} file"
-                               " (searched recursively)", i)
-        for full, rel in found:
-            paths.append(full)
-            rels.append(rel)
-    return paths, rels
+        return None if value is None else parse_amount(value)
+    except ValueError as e:
+        raise click.BadParameter(str(e)) from None
 
 
 def _animation_arg(value):
@@ -713,7 +657,7 @@ def info(files, as_json, animation, fps):
     Reads BVH, glTF/GLB (lists its animations) and .geoanim containers.
     """
     tally = _Tally()
-    files = _expand_inputs(files, FOLDER_INPUTS["info"])[0]
+    files = batch.expand_inputs(files, batch.FOLDER_INPUTS["info"])[0]
     for path in files:
         try:
             rec = _info_record(path, _animation_arg(animation), fps)
@@ -871,7 +815,7 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
     if max_error is not None and error_metric == "rot" and max_error.endswith("%"):
         raise click.BadParameter(f"{max_error!r}: a percentage (of the skeleton height) is for the"
                                  " vv and pos metrics; rot takes degrees", param_hint="'--max-error'")
-    inputs, rels = _expand_inputs(inputs, FOLDER_INPUTS["encode"], skip=output)
+    inputs, rels = batch.expand_inputs(inputs, batch.FOLDER_INPUTS["encode"], skip=output)
     outs = _plan_outputs(inputs, output, "geoanim", rels)
     if interp is None:            # issue 10: smooth by default; --max-error bounds the piecewise mode
         interp = "geodesic" if max_error is not None else "smooth"
@@ -963,7 +907,7 @@ def _decode_job(job) -> dict:
 def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
     """Decode .geoanim containers (or convert BVH/glTF) to BVH, glTF or GLB."""
     from .formats import output_format
-    inputs, rels = _expand_inputs(inputs, FOLDER_INPUTS["decode"], skip=output)
+    inputs, rels = batch.expand_inputs(inputs, batch.FOLDER_INPUTS["decode"], skip=output)
     folder_mode = (len(inputs) > 1 or output.endswith(("/", os.sep))
                    or (output != "-" and os.path.isdir(output)) or any(r is not None for r in rels))
     if output == "-" and not fmt:
@@ -1067,7 +1011,7 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
         if not evaluate.have_matplotlib():
             raise GeoanimError(evaluate.PLOT_HINT)
         _check_writable_folder(os.path.dirname(os.path.abspath(plot)), plot)
-    inputs = _expand_inputs(inputs, FOLDER_INPUTS["eval"])[0]
+    inputs = batch.expand_inputs(inputs, batch.FOLDER_INPUTS["eval"])[0]
     kw = {"objective": objective, "translations": translations}
     if steps is not None:
         kw["steps"] = steps
@@ -1082,7 +1026,7 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
         try:
             clip = read_clip(path, animation=_animation_arg(animation), fps=fps)
             if shell is not None:
-                kw["shell"] = _amount_units(shell, clip.skeleton.height())
+                kw["shell"] = batch.amount_units(shell, clip.skeleton.height())
             try:
                 if rates is None:
                     result = evaluate.evaluate_clip(clip, progress=bar, **kw)
