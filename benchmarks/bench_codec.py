@@ -39,9 +39,10 @@ sys.path.insert(0, str(ROOT / "src"))
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation, Slerp  # noqa: E402
 
-from geoanim import codec, formats  # noqa: E402
-from geoanim import container as ct  # noqa: E402
-from geoanim import quaternion as qm  # noqa: E402
+from geoanim.encoder import encode as codec  # noqa: E402
+from geoanim.io import formats  # noqa: E402
+from geoanim.format import container as ct  # noqa: E402
+from geoanim.core import quaternion as qm  # noqa: E402
 
 CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus"))
 

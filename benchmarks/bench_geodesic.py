@@ -1,4 +1,4 @@
-"""Speed of geoanim.geodesic (not a unit test).
+"""Speed of geoanim.core.geodesic (not a unit test).
 
     python benchmarks/bench_geodesic.py [--n 100000] [--repeat 3] [--seed 0] [--vs-geomstats]
                                         [--before OLD_GEODESIC_PY] [--numpy]
@@ -8,7 +8,7 @@ q = p · Exp(angle · axis) with the relative angle half-normal (σ = 0.3 rad) a
 uniform axis, beta and gamma log-uniform in [0.1, 10], side 0/1 at random.
 
 Prints the command, the core count and load, which path ran (the C kernel
-``geoanim._ckernel`` or NumPy; ``--numpy`` or ``GEOANIM_NO_CKERNEL=1`` force NumPy), then
+``geoanim.core._ckernel`` or NumPy; ``--numpy`` or ``GEOANIM_NO_CKERNEL=1`` force NumPy), then
   * log solves per second (one batched ``log`` call over the whole batch),
   * geodesic samples per second: ``sample`` at 10 random times per pair on the
     solved geodesics, gathered per sample (the decoder's access pattern), and
@@ -24,7 +24,7 @@ exp(p, log(p, q)) and q, each library's own exp).  geomstats is only needed for
 this option: ``pip install geomstats==2.8.0``.
 
 ``--before FILE``: another version of ``geodesic.py`` (e.g. ``git show
-HEAD:src/geoanim/geodesic.py > /tmp/old.py``), timed against the current one in
+HEAD:src/geoanim/core/geodesic.py > /tmp/old.py``), timed against the current one in
 the same run, interleaved (CPU time, best of two rounds): before/after ratios for
 log, sample, prepared sample and the 20-pair log.
 """
@@ -39,8 +39,8 @@ import time
 
 import numpy as np
 
-from geoanim import geodesic as G
-from geoanim import quaternion as Q
+from geoanim.core import geodesic as G
+from geoanim.core import quaternion as Q
 
 
 def draw(n, seed):
@@ -168,7 +168,7 @@ def main(argv=None):
         print(f"path: C kernel ({os.path.basename(G._CK.__file__)})")
     else:
         why = ("--numpy" if a.numpy else "GEOANIM_NO_CKERNEL=1" if os.environ.get("GEOANIM_NO_CKERNEL") == "1"
-               else "geoanim._ckernel not built")
+               else "geoanim.core._ckernel not built")
         print(f"path: NumPy ({why})")
     p, q, b, g, s, rng = draw(a.n, a.seed)
     print(f"batch: {a.n:,} pairs, relative angle half-normal sigma 0.3 rad (mean {np.degrees(Q.angle(p, q)).mean():.1f} deg),"

@@ -15,9 +15,9 @@ Two parts (both print the command and the core count first):
     local angle, in-between frames, animated joints, degrees) and
     ``q_loc_rel`` (mean world joint position error / skeleton height, in-between
     frames) of ``slerp``, ``squad``, ``spline``, ``smooth:1,1`` (beta = gamma = 1,
-    scale 1), ``smooth`` (metric fitted per bone by ``geoanim.fit``, scale 1),
+    scale 1), ``smooth`` (metric fitted per bone by ``geoanim.encoder.fit``, scale 1),
     ``smooth+scale:source`` (plus the per-bone choice of metric and key-velocity
-    scale of :func:`geoanim.smooth.fit_clip_scale` judged as the metric fit does,
+    scale of :func:`geoanim.curves.smooth.fit_clip_scale` judged as the metric fit does,
     ``context="source"``: the issue-10 version before the pose context) and
     ``smooth+scale`` (the same choice in the decoded pose, ``context="pose"``:
     what the codec stores).  Then, per step, the number of clips where each
@@ -48,11 +48,15 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from geoanim import codec, container, errors, fit, smooth  # noqa: E402
-from geoanim import interpolation as ip  # noqa: E402
-from geoanim import quaternion as qm  # noqa: E402
-from geoanim.formats import read_clip  # noqa: E402
-from geoanim.kinematics import forward  # noqa: E402
+from geoanim.encoder import encode as codec  # noqa: E402
+from geoanim.format import container  # noqa: E402
+from geoanim import errors  # noqa: E402
+from geoanim.encoder import fit  # noqa: E402
+from geoanim.curves import smooth  # noqa: E402
+from geoanim.curves import interpolation as ip  # noqa: E402
+from geoanim.core import quaternion as qm  # noqa: E402
+from geoanim.io.formats import read_clip  # noqa: E402
+from geoanim.core.kinematics import forward  # noqa: E402
 
 
 def corpus_root() -> pathlib.Path:
@@ -220,7 +224,7 @@ def main(argv=None):
     f.add_argument("--clips", default="", help="comma-separated corpus paths (default: all)")
     f.add_argument("--position-weight", type=float, default=None,
                    help="w of the pose-context objective q_rot/R0 + w q_loc_rel/L0 (default "
-                        "geoanim.smooth.POSITION_WEIGHT)")
+                        "geoanim.curves.smooth.POSITION_WEIGHT)")
     f.add_argument("--proxy", action="store_true",
                    help=f"the development proxy: {len(PROXY)} BVH clips, first {PROXY_WINDOW} frames")
     args = ap.parse_args(argv)

@@ -12,9 +12,9 @@ GLB by geoanim, this script
   for glTF, the whole container for geoanim);
 * reads every result back at the original clip's frame times (meshopt output is
   decompressed with ``gltf-transform copy`` first; quantized outputs use
-  normalized-integer accessors, which :func:`geoanim.gltf.read_gltf` decodes)
+  normalized-integer accessors, which :func:`geoanim.io.gltf.read_gltf` decodes)
   and measures ``q_rot_deg``, ``q_loc_rel`` and ``vv_max`` against the original
-  with :func:`geoanim.evaluate.compare_clips`;
+  with :func:`geoanim.evaluate.methods.compare_clips`;
 * writes ``docs/rate-distortion.md`` (tables, a computed summary) and
   ``docs/rate-distortion.png`` (bytes against ``vv_max``, one curve per tool).
 
@@ -64,14 +64,14 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
-from geoanim import codec  # noqa: E402
-from geoanim import container as ct  # noqa: E402
-from geoanim import quaternion as qm  # noqa: E402
+from geoanim.encoder import encode as codec  # noqa: E402
+from geoanim.format import container as ct  # noqa: E402
+from geoanim.core import quaternion as qm  # noqa: E402
 from geoanim.clip import Clip  # noqa: E402
 from geoanim.errors import GeoanimError  # noqa: E402
-from geoanim.evaluate import compare_clips  # noqa: E402
-from geoanim.formats import read_clip, write_clip  # noqa: E402
-from geoanim.gltf import read_gltf  # noqa: E402
+from geoanim.evaluate.methods import compare_clips  # noqa: E402
+from geoanim.io.formats import read_clip, write_clip  # noqa: E402
+from geoanim.io.gltf import read_gltf  # noqa: E402
 
 DEFAULT_TOOLS = "/opt/geoanim-peers"
 INSTALL = "npm install --prefix {dir} gltfpack @gltf-transform/cli"
@@ -303,7 +303,7 @@ def container_sections(data: bytes) -> dict:
 def container_core_bytes(data: bytes, drop=("SKEL", "XTRA")) -> int:
     """Size of the container without the sections ``drop`` (skeleton, writer hints):
     header + the smallest of the remaining payload stored / zlib / xz (as
-    :func:`geoanim.container.pack` chooses) + checksum.  An estimate of the
+    :func:`geoanim.format.container.pack` chooses) + checksum.  An estimate of the
     bytes that hold only the animation, for comparison with glTF, whose
     skeleton (nodes) is not counted either."""
     _, _, payload = ct.peek(data)
@@ -919,7 +919,7 @@ def write_markdown(path, models, summ, info) -> None:
              "glTF-Transform's `meshopt` quantizes rotations to normalized 16-bit integers before "
              "compressing.  `gltf-transform copy` decodes EXT_meshopt_compression and writes the "
              "file without it (quantized accessors stay normalized integers, which "
-             "`geoanim.gltf.read_gltf` decodes as the glTF spec says).")
+             "`geoanim.io.gltf.read_gltf` decodes as the glTF spec says).")
     L.append("")
     L.append("## What is counted and measured")
     L.append("")
@@ -936,13 +936,13 @@ def write_markdown(path, models, summ, info) -> None:
              "excludes the nodes too.")
     L.append("- **Errors**: every result is read back at the original clip's frame times (the "
              "original's key grid, read by geoanim at its key rate), joints matched by node name, and "
-             "compared with `geoanim.evaluate.compare_clips` over **every frame** (keys included): "
+             "compared with `geoanim.evaluate.methods.compare_clips` over **every frame** (keys included): "
              "`q_rot_deg` mean local rotation angle over animated joints, `q_loc_rel` mean world joint "
              "position error / skeleton height, `vv_max` largest virtual-vertex displacement (shell 2 % "
              "of the height, file units).  See `docs/evaluate.md` for the definitions.  `vv_max` is a "
              "worst case over all frames and joints: one joint that turns fast between two frames "
              "decides it (`max_rot_deg` shows when that happens).")
-    L.append("- BVH clips are converted by geoanim (`geoanim.formats.write_clip(clip, \"glb\")`, a "
+    L.append("- BVH clips are converted by geoanim (`geoanim.io.formats.write_clip(clip, \"glb\")`, a "
              "skeleton-only GLB with float32 tracks at the BVH rate), windows of at most "
              f"{info['max_frames']} frames to keep the run short (from frame 1 when frame 0 is a "
              "different pose, e.g. a T-pose: a note says so); the reference is that GLB as geoanim "

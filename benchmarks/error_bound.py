@@ -55,11 +55,12 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
-from geoanim import codec, keyselect  # noqa: E402
-from geoanim.container import unpack as ct_unpack  # noqa: E402
-from geoanim.evaluate import compare_clips  # noqa: E402
-from geoanim.formats import read_clip, write_clip  # noqa: E402
-from geoanim.gltf import read_gltf  # noqa: E402
+from geoanim.encoder import encode as codec  # noqa: E402
+from geoanim.encoder import keyselect  # noqa: E402
+from geoanim.format.container import unpack as ct_unpack  # noqa: E402
+from geoanim.evaluate.methods import compare_clips  # noqa: E402
+from geoanim.io.formats import read_clip, write_clip  # noqa: E402
+from geoanim.io.gltf import read_gltf  # noqa: E402
 
 CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus"))
 PEERS = pathlib.Path(os.environ.get("GEOANIM_PEERS", "/opt/geoanim-peers"))

@@ -3,7 +3,7 @@
 
 Evaluates every BVH clip and every glTF animation of the corpus
 (``$GEOANIM_CORPUS``, default ``../shared/corpus`` beside the checkout) with
-:func:`geoanim.evaluate.evaluate_clip` at key steps 2, 4, 8 (``--steps``), and
+:func:`geoanim.evaluate.methods.evaluate_clip` at key steps 2, 4, 8 (``--steps``), and
 for glTF also with the model's own key times as keys when they are sparser
 than the clip's frame grid (keyset ``source keys``: the union of the
 animation's rotation-sampler input times, rounded to the nearest frame).  Each
@@ -48,9 +48,9 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
 from geoanim import errors  # noqa: E402
-from geoanim import evaluate as E  # noqa: E402
-from geoanim import interpolation as ip  # noqa: E402
-from geoanim.formats import read_clip  # noqa: E402
+from geoanim.evaluate import methods as E  # noqa: E402
+from geoanim.curves import interpolation as ip  # noqa: E402
+from geoanim.io.formats import read_clip  # noqa: E402
 
 QUICK = ("bvh/games-105/walk60.bvh", "bvh/cmu-cgspeed/01_01.bvh", "bvh/animated-drawings/fair1_dab.bvh",
          "gltf/khronos/CesiumMan/glTF-Binary/CesiumMan.glb",
@@ -474,7 +474,7 @@ def write_report(out_path, cmd, cores, steps, win, quick, methods, clips_info, s
                 if (clips_info and clips_info[0].get("translations") == "own") else
                 "Translations and scales are interpolated linearly for every method, so rows differ "
                 "only in rotations.  ") +
-             "`geodesic` fits a metric per bone at the row's keys (`geoanim.fit.fit_clip`, objective "
+             "`geodesic` fits a metric per bone at the row's keys (`geoanim.encoder.fit.fit_clip`, objective "
              "`hybrid`).  `smooth` is the smooth mode on rotations as `geoanim encode` writes it (the "
              "fitted metric and fitted key rates, `docs/smooth.md`) and `smooth:1,1,left` the same at "
              "beta = gamma = 1: both store a fitted key velocity with every key (6 numbers per key and "

@@ -44,11 +44,11 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
-from geoanim import codec  # noqa: E402
-from geoanim import container as ct  # noqa: E402
-from geoanim import interpolation as ip  # noqa: E402
-from geoanim.evaluate import compare_clips  # noqa: E402
-from geoanim.formats import read_clip  # noqa: E402
+from geoanim.encoder import encode as codec  # noqa: E402
+from geoanim.format import container as ct  # noqa: E402
+from geoanim.curves import interpolation as ip  # noqa: E402
+from geoanim.evaluate.methods import compare_clips  # noqa: E402
+from geoanim.io.formats import read_clip  # noqa: E402
 
 CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus")).resolve()
 METRICS = ("q_rot_deg", "q_loc_rel", "vv_max_rel")

@@ -70,7 +70,7 @@ def loguniform(rng, lo, hi, n):
 def rand_pairs(rng, n, max_angle, lo, hi):
     """``(p, q, beta, gamma, side)``: n random keyframe pairs, relative angle uniform in
     [0, max_angle), metrics log-uniform in [lo, hi), sides 0/1."""
-    from geoanim import quaternion as Q
+    from geoanim.core import quaternion as Q
     p = rand_quat(rng, n)
     q = Q.mul(p, Q.from_rotvec(rand_rotvec(rng, n, max_angle)))
     return p, q, loguniform(rng, lo, hi, n), loguniform(rng, lo, hi, n), rng.integers(0, 2, n)
@@ -85,7 +85,7 @@ def chain_clip(F=41, J=4, seed=7, const=(), move_root=False):
     the joints in ``const`` hold their first rotation; with ``move_root`` the root has a
     smoothly varying translation."""
     import numpy as np
-    from geoanim import quaternion as qm
+    from geoanim.core import quaternion as qm
     from geoanim.clip import Clip, Skeleton
     rng = np.random.default_rng(seed)
     sk = Skeleton(names=[f"j{i}" for i in range(J)], parents=np.arange(J) - 1,
@@ -116,7 +116,7 @@ def one_sided_velocity(fn, t0, h):
     """Body angular velocities ``(left, right, q(t0))`` just before and just after the
     times ``t0`` of the curve ``fn(times) -> (T, J, 4)`` (second-order one-sided FD)."""
     import numpy as np
-    from geoanim import quaternion as qm
+    from geoanim.core import quaternion as qm
     T = np.concatenate([t0 - 2 * h, t0 - h, t0, t0 + h, t0 + 2 * h])
     q = fn(T)
     n = t0.shape[0]
@@ -133,7 +133,7 @@ def rebuild_container(payload: bytes, major=1, minor=2) -> bytes:
     """An uncompressed container with the given payload and a valid checksum."""
     import struct
     import zlib
-    from geoanim import container as ct
+    from geoanim.format import container as ct
     head = ct.MAGIC + struct.pack("<HHB3xQQ", major, minor, 0, len(payload), len(payload))
     body = head + payload
     return body + struct.pack("<I", zlib.crc32(body))
@@ -141,7 +141,7 @@ def rebuild_container(payload: bytes, major=1, minor=2) -> bytes:
 
 def with_sections(payload: bytes, replace=None, drop=(), add=None) -> bytes:
     """The payload with some section bodies replaced (tag -> body), dropped or added."""
-    from geoanim import container as ct
+    from geoanim.format import container as ct
     replace = replace or {}
     out = []
     for name, (flags, body) in ct._sections(payload).items():

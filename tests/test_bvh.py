@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from geoanim import quaternion as qm
-from geoanim.bvh import read_bvh, write_bvh
+from geoanim.core import quaternion as qm
+from geoanim.io.bvh import read_bvh, write_bvh
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError, set_quiet
-from geoanim.formats import read_clip
-from geoanim.kinematics import forward
+from geoanim.io.formats import read_clip
+from geoanim.core.kinematics import forward
 
 from conftest import corpus_dir, corpus_files, run_cli
 

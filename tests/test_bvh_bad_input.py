@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from geoanim.bvh import MAX_JOINTS, read_bvh, write_bvh
+from geoanim.io.bvh import MAX_JOINTS, read_bvh, write_bvh
 from geoanim.errors import GeoanimError, set_quiet
 
 from conftest import run_cli

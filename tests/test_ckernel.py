@@ -1,4 +1,4 @@
-"""The compiled kernels (geoanim._ckernel) against the NumPy path of geoanim.geodesic.
+"""The compiled kernels (geoanim.core._ckernel) against the NumPy path of geoanim.core.geodesic.
 
 Skipped when the extension is not built, unless GEOANIM_REQUIRE_CKERNEL=1 (CI): then
 these tests fail.
@@ -9,14 +9,14 @@ import os
 import numpy as np
 import pytest
 
-from geoanim import geodesic as G
-from geoanim import quaternion as Q
+from geoanim.core import geodesic as G
+from geoanim.core import quaternion as Q
 from geoanim.errors import GeoanimError
 from conftest import loguniform, rand_pairs as _pairs, rand_quat, rand_rotvec
 
 CK = G._CK
 REQUIRE = os.environ.get("GEOANIM_REQUIRE_CKERNEL") == "1"
-WHY = ("geoanim._ckernel is not importable (not built: `pip install -e .` or "
+WHY = ("geoanim.core._ckernel is not importable (not built: `pip install -e .` or "
        "`python setup.py build_ext --inplace`, or GEOANIM_NO_CKERNEL=1)")
 
 
@@ -344,7 +344,7 @@ def test_carlson_and_period_against_scipy(ck):
 def test_env_switch_forces_numpy_path(ck):
     import subprocess
     import sys
-    code = "from geoanim import geodesic as G; print(G._CK is None)"
+    code = "from geoanim.core import geodesic as G; print(G._CK is None)"
     env = dict(os.environ, GEOANIM_NO_CKERNEL="1")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"

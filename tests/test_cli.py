@@ -76,9 +76,9 @@ def _has(module: str) -> bool:
         return False
 
 
-needs_codec = pytest.mark.skipif(not _has("codec"), reason="geoanim.codec not there yet")
-needs_gltf = pytest.mark.skipif(not _has("gltf"), reason="geoanim.gltf not there yet")
-needs_eval = pytest.mark.skipif(not _has("evaluate"), reason="geoanim.evaluate not there yet")
+needs_codec = pytest.mark.skipif(not _has("codec"), reason="geoanim.encoder.encode not there yet")
+needs_gltf = pytest.mark.skipif(not _has("gltf"), reason="geoanim.io.gltf not there yet")
+needs_eval = pytest.mark.skipif(not _has("evaluate"), reason="geoanim.evaluate.methods not there yet")
 
 
 # ---------------------------------------------------------------------------
@@ -464,8 +464,8 @@ def _broken_reader(*a, **k):
 
 @pytest.mark.parametrize("cmd", ["info", "encode", "decode", "eval"])
 def test_internal_error_one_line_exit_1(capsysbinary, monkeypatch, tmp_path, bvh_file, cmd):
-    import geoanim.formats
-    monkeypatch.setattr(geoanim.formats, "read_clip", _broken_reader)
+    import geoanim.io.formats
+    monkeypatch.setattr(geoanim.io.formats, "read_clip", _broken_reader)
     if cmd in ("info", "eval"):
         import geoanim.cli
         monkeypatch.setattr(geoanim.cli, "_info_record", _broken_reader, raising=True)

@@ -204,7 +204,7 @@ def check_bvh_in_blender(bvh_path, clip, tmp_path, frames=None, label=""):
 def test_blender_bvh_importer_agrees_with_reader(rel, tmp_path):
     """Blender's BVH importer and geoanim's reader + FK place every joint at the
     same world position (after Blender's axis conversion) on a real clip."""
-    from geoanim.formats import read_clip
+    from geoanim.io.formats import read_clip
     path = corpus_dir("bvh") / rel
     blender_exe()
     clip = read_clip(str(path))
@@ -260,7 +260,7 @@ def _edge_case_bvh(frames=12, seed=7) -> bytes:
 def test_blender_bvh_importer_agrees_with_reader_on_edge_cases(tmp_path):
     """Position channels on non-root joints and partial position channels
     replace the OFFSET in both geoanim and Blender; every rotation order."""
-    from geoanim.formats import read_clip
+    from geoanim.io.formats import read_clip
     blender_exe()
     path = tmp_path / "edge_cases.bvh"
     path.write_bytes(_edge_case_bvh())
@@ -292,7 +292,7 @@ def encoded(tmp_path_factory):
 
 def _decoded(container: pathlib.Path, fps=None):
     """The decoded clip, in memory (what `geoanim decode` then writes)."""
-    from geoanim.codec import decode_bytes
+    from geoanim.encoder.encode import decode_bytes
     return decode_bytes(container.read_bytes(), str(container), fps=fps)
 
 
@@ -373,7 +373,7 @@ def _node_matrix(node: dict) -> np.ndarray:
     """Local 4x4 matrix of a glTF node (column-major ``matrix`` or T @ R @ S)."""
     if "matrix" in node:
         return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T
-    from geoanim import quaternion as qm
+    from geoanim.core import quaternion as qm
     m = np.eye(4)
     x, y, z, w = node.get("rotation", [0.0, 0.0, 0.0, 1.0])
     m[:3, :3] = qm.to_matrix(np.array([w, x, y, z])) * np.asarray(node.get("scale", [1.0, 1.0, 1.0]))
@@ -401,7 +401,7 @@ def check_gltf_in_blender(path, clip, tmp_path, label=""):
     """Import glTF/GLB ``path`` in Blender and compare with ``clip`` (the clip
     written into it).  Frame f of the clip is at ``t0 + f / fps`` seconds in the
     file (``t0`` read back from the file) and Blender frame ``t * scene_fps``."""
-    from geoanim.formats import read_clip
+    from geoanim.io.formats import read_clip
     back = read_clip(str(path))
     assert back.frames == clip.frames, (back.frames, clip.frames)
     assert abs(back.fps - clip.fps) <= 1e-6 * clip.fps, (back.fps, clip.fps)

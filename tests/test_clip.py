@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from geoanim import quaternion as qm
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
 
 

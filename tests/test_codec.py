@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 
 from conftest import corpus_dir, corpus_files, run_cli
-from geoanim import codec, fit, formats
-from geoanim import container as ct
-from geoanim import quaternion as qm
+from geoanim.encoder import encode as codec
+from geoanim.encoder import fit
+from geoanim.io import formats
+from geoanim.format import container as ct
+from geoanim.core import quaternion as qm
 from geoanim.errors import GeoanimError
 
 BVH = corpus_files("bvh", "*.bvh")

@@ -1,5 +1,5 @@
 """The pure parts of benchmarks/compare_peers.py: animation-bytes accounting,
-reading quantized (normalized-integer) glTF results back through geoanim.gltf,
+reading quantized (normalized-integer) glTF results back through geoanim.io.gltf,
 aligning a result to the reference, the byte-ratio summary."""
 
 import importlib.util
@@ -10,10 +10,10 @@ import struct
 import numpy as np
 import pytest
 
-from geoanim import quaternion as qm
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
-from geoanim.gltf import write_gltf
+from geoanim.io.gltf import write_gltf
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("compare_peers", ROOT / "benchmarks" / "compare_peers.py")
@@ -95,7 +95,7 @@ def test_gltf_json_reads_glb_and_json():
 
 
 # ---------------------------------------------------------------------------
-# normalized accessors read back through geoanim.gltf
+# normalized accessors read back through geoanim.io.gltf
 # ---------------------------------------------------------------------------
 
 def _requantize(glb: bytes, path: str, ctype: int) -> bytes:
@@ -145,7 +145,7 @@ def test_read_back_normalized_rotations_and_translations(tmp_path, ctype, tol_de
              for a in doc["accessors"]}
     assert (ctype, True) in kinds
     # the reference as geoanim reads the float file (same frame grid, same time offset)
-    from geoanim.gltf import read_gltf
+    from geoanim.io.gltf import read_gltf
     ref_r = read_gltf(glb, "ref.glb")
     cand, notes = cp.read_back(p, ref_r)
     assert notes == []
@@ -236,7 +236,7 @@ def test_compare_tools_ratios_and_unreached():
 
 
 def test_container_core_bytes_drops_the_skeleton():
-    from geoanim import codec
+    from geoanim.encoder import encode as codec
     clip = small_clip(frames=9)
     data, _ = codec.encode_clip(clip, step=4, bits=12)
     secs = cp.container_sections(data)
@@ -257,7 +257,7 @@ def test_find_tools_says_what_to_install(tmp_path):
 def test_unnamed_joints_matched_by_skin_position(tmp_path):
     # reference: unnamed nodes 1 (root joint) and 2 (child); the "result" gained a node in
     # front, so geoanim's generated names node1/node2 point at other nodes there
-    from geoanim.gltf import read_gltf
+    from geoanim.io.gltf import read_gltf
     ref_clip = small_clip(frames=5)
     glb = write_gltf(ref_clip)
     doc = cp.gltf_json(glb)

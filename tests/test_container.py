@@ -7,8 +7,8 @@ import zlib
 import numpy as np
 import pytest
 
-from geoanim import container as ct
-from geoanim import quaternion as qm
+from geoanim.format import container as ct
+from geoanim.core import quaternion as qm
 from geoanim.clip import Skeleton
 from geoanim.errors import FormatError, GeoanimError
 

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, RotationSpline
 
-from geoanim import codec
-from geoanim import evaluate as E
-from geoanim import interpolation as I
-from geoanim import quaternion as qm
-from geoanim import smooth as S
+from geoanim.encoder import encode as codec
+from geoanim.evaluate import methods as E
+from geoanim.curves import interpolation as I
+from geoanim.core import quaternion as qm
+from geoanim.curves import smooth as S
 from geoanim.cli import main
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
-from geoanim.kinematics import forward
+from geoanim.core.kinematics import forward
 
 
 def one_axis_keys(K=7, seed=0):
@@ -149,7 +149,7 @@ def run_cli(capsysbinary, *args):
 
 
 def test_cli_translations_flag_exact_row_and_csv(tmp_path, capsysbinary):
-    from geoanim import bvh
+    from geoanim.io import bvh
     path = tmp_path / "w.bvh"
     path.write_bytes(bvh.write_bvh(walking_clip()))
     rc, so, err = run_cli(capsysbinary, "eval", str(path), "--step", "4", "--methods",

@@ -1,4 +1,4 @@
-"""Error metrics and the method comparison (geoanim.evaluate)."""
+"""Error metrics and the method comparison (geoanim.evaluate.methods)."""
 
 import json
 import math
@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from conftest import corpus_dir
-from geoanim import evaluate as E
-from geoanim import interpolation as I
-from geoanim import quaternion as qm
+from geoanim.evaluate import methods as E
+from geoanim.curves import interpolation as I
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
-from geoanim.kinematics import forward
+from geoanim.core.kinematics import forward
 
 S2 = math.sqrt(2.0)
 
@@ -145,7 +145,7 @@ Frame Time: 0.1
 
 
 def test_linear_uses_the_bvh_channels():
-    from geoanim.bvh import read_bvh
+    from geoanim.io.bvh import read_bvh
     clip = read_bvh(BVH, "t.bvh")
     res = E.evaluate_clip(clip, steps=(2,), methods=["linear", "slerp"])
     # lerp of the stored Zrotation 170 -> -170 gives 0 at frame 1 (source: 180)
@@ -203,7 +203,7 @@ def test_rate_replaces_steps_and_key_sets():
 
 @pytest.mark.parametrize("side", ["left", "right"])
 def test_fixed_bi_invariant_geodesic_equals_slerp(side):
-    pytest.importorskip("geoanim.geodesic")
+    pytest.importorskip("geoanim.core.geodesic")
     clip = moving_clip()
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", f"geodesic:1,1,{side}"])
     a, b = row(res, "slerp", "step 4"), row(res, f"geodesic:1,1,{side}", "step 4")
@@ -213,7 +213,7 @@ def test_fixed_bi_invariant_geodesic_equals_slerp(side):
 
 
 def test_fixed_geodesic_differs_from_slerp():
-    pytest.importorskip("geoanim.geodesic")
+    pytest.importorskip("geoanim.core.geodesic")
     clip = moving_clip()
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", "geodesic:0.9,1.2,right"])
     assert row(res, "geodesic:0.9,1.2,right", "step 4")["q_rot_deg"] != pytest.approx(
@@ -221,7 +221,7 @@ def test_fixed_geodesic_differs_from_slerp():
 
 
 def test_fitted_geodesic_row():
-    pytest.importorskip("geoanim.fit")
+    pytest.importorskip("geoanim.encoder.fit")
     clip = moving_clip()
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", "geodesic"])
     r = row(res, "geodesic", "step 4")
@@ -316,7 +316,7 @@ def test_plot_without_matplotlib(monkeypatch, tmp_path):
 # --- real files ---------------------------------------------------------------
 
 def test_corpus_bvh_window():
-    from geoanim.formats import read_clip
+    from geoanim.io.formats import read_clip
     path = corpus_dir("bvh") / "games-105" / "walk60.bvh"
     clip = read_clip(str(path))
     F = min(clip.frames, 120)
@@ -330,7 +330,7 @@ def test_corpus_bvh_window():
 
 
 def test_against_container_row(tmp_path):
-    codec = pytest.importorskip("geoanim.codec")
+    codec = pytest.importorskip("geoanim.encoder.encode")
     clip = moving_clip()
     data, report = codec.encode_clip(clip, step=4, interp="geodesic")
     path = tmp_path / "m.geoanim"

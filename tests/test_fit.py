@@ -1,14 +1,14 @@
-"""The per-bone metric fit (geoanim.fit)."""
+"""The per-bone metric fit (geoanim.encoder.fit)."""
 
 import numpy as np
 import pytest
 
-from geoanim import fit
-from geoanim import geodesic as gd
-from geoanim import interpolation as ip
-from geoanim import quaternion as qm
+from geoanim.encoder import fit
+from geoanim.core import geodesic as gd
+from geoanim.curves import interpolation as ip
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
-from geoanim.kinematics import forward
+from geoanim.core.kinematics import forward
 
 
 def _chain_clip(F=41, J=3, metrics=None, seed=0, scales=False, end_site=True):

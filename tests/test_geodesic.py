@@ -1,11 +1,11 @@
-"""Tests of geoanim.geodesic: exp / log / geodesic of invariant metrics on SO(3)."""
+"""Tests of geoanim.core.geodesic: exp / log / geodesic of invariant metrics on SO(3)."""
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from geoanim import geodesic as G
-from geoanim import quaternion as Q
+from geoanim.core import geodesic as G
+from geoanim.core import quaternion as Q
 from geoanim.errors import GeoanimError
 from conftest import loguniform, rand_pairs as _pairs, rand_quat, rand_rotvec
 

@@ -1,4 +1,4 @@
-"""glTF 2.0 / GLB reading and writing (geoanim.gltf).
+"""glTF 2.0 / GLB reading and writing (geoanim.io.gltf).
 
 Checks against the corpus models (every model reads, .gltf == .glb, write-back
 into the same model reproduces the keys), against small glTF files built here
@@ -20,11 +20,11 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from conftest import corpus_dir, corpus_files
 from geoanim import __version__
-from geoanim import quaternion as qm
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
-from geoanim.formats import read_clip
-from geoanim.gltf import DEFAULT_FPS, read_gltf, write_gltf
+from geoanim.io.formats import read_clip
+from geoanim.io.gltf import DEFAULT_FPS, read_gltf, write_gltf
 
 import validator
 
@@ -32,7 +32,7 @@ MODELS = corpus_files("gltf", "*.gltf", "*.glb")
 
 
 # ---------------------------------------------------------------------------
-# a small glTF builder (hand JSON + bytes), independent of geoanim.gltf
+# a small glTF builder (hand JSON + bytes), independent of geoanim.io.gltf
 # ---------------------------------------------------------------------------
 
 class Builder:

@@ -11,8 +11,8 @@ import pytest
 
 import validator
 from conftest import run_cli
-from geoanim.formats import read_clip
-from geoanim.gltf import read_gltf, write_gltf
+from geoanim.io.formats import read_clip
+from geoanim.io.gltf import read_gltf, write_gltf
 from test_gltf import Builder, random_quats
 
 

@@ -1,4 +1,4 @@
-"""Interpolation methods and keyframe selection (geoanim.interpolation)."""
+"""Interpolation methods and keyframe selection (geoanim.curves.interpolation)."""
 
 import sys
 import types
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import RotationSpline, Slerp
 
-import geoanim
-from geoanim import interpolation as I
-from geoanim import quaternion as qm
+import geoanim.core
+from geoanim.curves import interpolation as I
+from geoanim.core import quaternion as qm
 from geoanim.errors import GeoanimError
 
 
@@ -264,7 +264,7 @@ def _fake_geodesic(bad=None):
     """A geodesic module whose metric is ignored (bi-invariant): log/sample = slerp.
 
     ``bad``: (segment, joint) pairs for which log reports not ok (and returns NaN)."""
-    m = types.ModuleType("geoanim.geodesic")
+    m = types.ModuleType("geoanim.core.geodesic")
     calls = {"log": 0, "sample": 0}
 
     def log(p, q, beta, gamma, side):
@@ -282,7 +282,7 @@ def _fake_geodesic(bad=None):
         assert np.all(np.isfinite(v))
         return qm.mul(p, qm.from_rotvec(np.asarray(t)[..., None] * v))
 
-    from geoanim.geodesic import _or_zero
+    from geoanim.core.geodesic import _or_zero
     m.log, m.sample, m.calls = log, sample, calls
     m.log_or_zero = lambda *a, **k: _or_zero(*log(*a, **k))     # as the real module's
     return m
@@ -290,8 +290,8 @@ def _fake_geodesic(bad=None):
 
 def test_geodesic_plumbing_and_fallback(monkeypatch):
     fake = _fake_geodesic(bad=[(1, 0), (3, 2)])
-    monkeypatch.setitem(sys.modules, "geoanim.geodesic", fake)
-    monkeypatch.setattr(geoanim, "geodesic", fake, raising=False)
+    monkeypatch.setitem(sys.modules, "geoanim.core.geodesic", fake)
+    monkeypatch.setattr(geoanim.core, "geodesic", fake, raising=False)
     kq = random_keys(len(KT), 3, 8)
     t = np.linspace(-0.2, 3.3, 90)
     out, ok = I.geodesic_interpolate(KT, kq, t, [1.0, 2, 3], 1.5, ["left", "right", "left"],
@@ -325,9 +325,9 @@ def test_registry_extension():
 
 def _real_geodesic():
     try:
-        import geoanim.geodesic as gd  # noqa: F401
+        import geoanim.core.geodesic as gd  # noqa: F401
     except ImportError:
-        pytest.skip("geoanim.geodesic is not there yet")
+        pytest.skip("geoanim.core.geodesic is not there yet")
     return gd
 
 

@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from geoanim import codec
-from geoanim import container as ct
+from geoanim.encoder import encode as codec
+from geoanim.format import container as ct
 from geoanim.errors import GeoanimError, set_quiet
 
 GB = 1 << 30
@@ -111,9 +111,9 @@ def write_large_bvh(path, joints: int = 60, frames: int = 100_000, fps: float = 
 _CONTAINER_SCRIPT = """
 import sys
 import numpy as np
-from geoanim import container as ct
-from geoanim.fit import constant_tracks
-from geoanim.formats import read_clip
+from geoanim.format import container as ct
+from geoanim.encoder.fit import constant_tracks
+from geoanim.io.formats import read_clip
 src, out, step = sys.argv[1], sys.argv[2], int(sys.argv[3])
 clip = read_clip(src)
 F, J = clip.frames, clip.joints
@@ -299,7 +299,7 @@ def test_container_claiming_huge_frame_count(small_container):
 
 
 def test_bvh_without_channels_declaring_millions_of_frames():
-    from geoanim.bvh import read_bvh
+    from geoanim.io.bvh import read_bvh
     data = b"HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\n}\nMOTION\nFrames: 10000000\nFrame Time: 0.01\n"
     msg = _quick_and_small(read_bvh, data, "nochan.bvh")
     assert "too many" in msg
@@ -309,7 +309,7 @@ def test_gltf_with_far_apart_keys():
     """Three keys spanning 9 hours on 60 nodes would resample to 1e6 frames x 60 joints."""
     import base64
     import json
-    from geoanim.gltf import read_gltf
+    from geoanim.io.gltf import read_gltf
     times = np.array([0.0, 1.0 / 30, 33333.0], dtype="<f4").tobytes()
     rot = np.array([[0, 0, 0, 1], [0, 0.1, 0, 0.995], [0, 0, 0.7071068, 0.7071068]], dtype="<f4").tobytes()
     blob = times + rot

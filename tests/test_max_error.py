@@ -1,4 +1,4 @@
-"""Issue 9: error-bounded encoding (``geoanim encode --max-error E``, geoanim.keyselect).
+"""Issue 9: error-bounded encoding (``geoanim encode --max-error E``, geoanim.encoder.keyselect).
 
 The guarantee is checked independently of the encoder: the container is decoded with
 ``codec.decode_bytes`` at the source rate and measured with ``evaluate.compare_clips`` over
@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLES, corpus_dir, corpus_files, run_cli
-from geoanim import codec, keyselect as ks
-from geoanim import container as ct
-from geoanim import quaternion as qm
+from geoanim.encoder import encode as codec
+from geoanim.encoder import keyselect as ks
+from geoanim.format import container as ct
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip
 from geoanim.errors import GeoanimError
-from geoanim.evaluate import compare_clips
-from geoanim.formats import read_clip, write_clip
+from geoanim.evaluate.methods import compare_clips
+from geoanim.io.formats import read_clip, write_clip
 
 WINDOW = 100
 CLIPS = (corpus_files("bvh", "*.bvh") + corpus_files("gltf", "*.glb")
@@ -384,7 +385,7 @@ def test_masked_container_decodes_to_the_per_bone_curve():
     the dropped key times) and decoding the full key grid gives the per-bone curve itself:
     within 1e-9 rad of each joint interpolated directly between its own keys, for non-SLERP
     metrics of both sides, at the source rate and at another rate."""
-    from geoanim.interpolation import geodesic_interpolate
+    from geoanim.curves.interpolation import geodesic_interpolate
     clip = window(read_clip(str(SAMPLES / "walk.bvh")), 90)
     prob = ks.Problem(clip, "vv", None, 16)
     target = prob.target(0.01 * clip.skeleton.height())

@@ -59,7 +59,7 @@ def small(tmp_path):
 def test_encode_to_stdout_decode_from_stdin(tmp_path, sample):
     p = sh(f"geoanim encode {sample} -o - | geoanim decode - --fps 60 -o out.bvh", tmp_path)
     assert p.returncode == 0, p.stderr.decode()
-    from geoanim.bvh import read_bvh
+    from geoanim.io.bvh import read_bvh
     out = read_bvh((tmp_path / "out.bvh").read_bytes(), "out.bvh")
     src = read_bvh(sample.read_bytes(), str(sample))
     assert out.fps == pytest.approx(60, rel=1e-6)

@@ -35,14 +35,14 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from geoanim import codec  # noqa: E402
-from geoanim import container as ct  # noqa: E402
-from geoanim import quaternion as qm  # noqa: E402
-from geoanim.bvh import write_bvh  # noqa: E402
+from geoanim.encoder import encode as codec  # noqa: E402
+from geoanim.format import container as ct  # noqa: E402
+from geoanim.core import quaternion as qm  # noqa: E402
+from geoanim.io.bvh import write_bvh  # noqa: E402
 from geoanim.clip import Clip, Skeleton  # noqa: E402
 from geoanim.errors import GeoanimError, set_quiet  # noqa: E402
-from geoanim.formats import read_clip  # noqa: E402
-from geoanim.gltf import write_gltf  # noqa: E402
+from geoanim.io.formats import read_clip  # noqa: E402
+from geoanim.io.gltf import write_gltf  # noqa: E402
 
 #: Wall-clock bound of one read / decode of a mutated seed (seconds).  The seeds are
 #: tiny (< 4 kB, 9 frames); a good run takes ~10 ms.  The bound is generous because

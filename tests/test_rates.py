@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from geoanim import codec
-from geoanim import container as ct
-from geoanim import geodesic as gd
-from geoanim import interpolation as ip
-from geoanim import quaternion as qm
-from geoanim import smooth
+from geoanim.encoder import encode as codec
+from geoanim.format import container as ct
+from geoanim.core import geodesic as gd
+from geoanim.curves import interpolation as ip
+from geoanim.core import quaternion as qm
+from geoanim.curves import smooth
 from geoanim.errors import FormatError, GeoanimError
 
 from conftest import (assert_refused_by_cli, chain_clip, corpus_dir, corpus_files, one_sided_velocity,
@@ -567,7 +567,7 @@ def test_malformed_rate_sections_cli(encoded, tmp_path, label):
 
 def test_cli_round_trip_of_a_fitted_rate_file(tmp_path):
     """End to end: encode --interp smooth writes a 1.2 file with VRAT, info and decode read it."""
-    from geoanim import formats
+    from geoanim.io import formats
     clip = _synthetic_clip()
     src = tmp_path / "syn.bvh"
     src.write_bytes(formats.write_clip(clip, "bvh"))
@@ -651,7 +651,7 @@ def test_older_versions(encoded):
 # ---------------------------------------------------------------------------
 
 def _corpus_clip(rel, frames):
-    from geoanim.formats import read_clip
+    from geoanim.io.formats import read_clip
     path = corpus_dir("bvh") / rel
     if not path.is_file():
         pytest.skip(f"{path} not in the corpus")
@@ -707,7 +707,7 @@ def test_search_metrics_on_a_corpus_window():
         e = qm.angle(cur, tq).mean(axis=0)
         np.testing.assert_allclose(r[key][jj], e, rtol=1e-9, atol=1e-12)
     # where a bone moved, it is better by the margin
-    from geoanim import fit as ft
+    from geoanim.encoder import fit as ft
     assert np.all(r["rot"][moved] < r["rot_reference"][moved] * (1 - ft.MARGIN))
 
 
@@ -735,7 +735,7 @@ EVAL_FILES = [p for p in corpus_files("bvh", "walk60.bvh", "run_forward.bvh", "0
 @pytest.mark.parametrize("path", EVAL_FILES or [None],
                          ids=[p.name for p in EVAL_FILES] or ["corpus-absent"])
 def test_smooth_beats_squad_and_spline_on_corpus(path):
-    from geoanim import evaluate
+    from geoanim.evaluate import methods as evaluate
     if path is None:
         corpus_dir("bvh")
         pytest.skip("none of walk60, run_forward, 01_01 in the corpus")

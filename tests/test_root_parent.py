@@ -22,11 +22,11 @@ from scipy.spatial.transform import Rotation
 
 from conftest import corpus_dir, run_cli
 from geoanim import errors
-from geoanim.bvh import read_bvh, write_bvh
-from geoanim.codec import decode_bytes, encode_clip
-from geoanim.formats import read_clip
-from geoanim.gltf import read_gltf, write_gltf
-from geoanim.kinematics import forward
+from geoanim.io.bvh import read_bvh, write_bvh
+from geoanim.encoder.encode import decode_bytes, encode_clip
+from geoanim.io.formats import read_clip
+from geoanim.io.gltf import read_gltf, write_gltf
+from geoanim.core.kinematics import forward
 
 import validator
 

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from geoanim import quaternion as qm
-from geoanim.formats import read_clip
+from geoanim.core import quaternion as qm
+from geoanim.io.formats import read_clip
 
 from conftest import ROOT, SAMPLES
 
@@ -28,7 +28,7 @@ def regenerated(tmp_path_factory):
 
 def _has_gltf_writer():
     try:
-        from geoanim.gltf import write_gltf  # noqa: F401
+        from geoanim.io.gltf import write_gltf  # noqa: F401
         return True
     except ImportError:
         return False
@@ -37,7 +37,7 @@ def _has_gltf_writer():
 @pytest.mark.parametrize("name", ["walk.bvh", "walk.glb"])
 def test_samples_are_reproducible(regenerated, name):
     if name.endswith(".glb") and not _has_gltf_writer():
-        pytest.skip("geoanim.gltf.write_gltf not available")
+        pytest.skip("geoanim.io.gltf.write_gltf not available")
     committed = SAMPLES / name
     assert committed.exists(), f"{committed} missing: run python samples/make_samples.py"
     fresh = (regenerated / name).read_bytes()

@@ -1,13 +1,13 @@
-"""Tests of the smooth geodesic-family mode (geoanim.smooth, issue 10)."""
+"""Tests of the smooth geodesic-family mode (geoanim.curves.smooth, issue 10)."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, RotationSpline
 
-from geoanim import geodesic as gd
-from geoanim import interpolation as ip
-from geoanim import quaternion as qm
-from geoanim import smooth
+from geoanim.core import geodesic as gd
+from geoanim.curves import interpolation as ip
+from geoanim.core import quaternion as qm
+from geoanim.curves import smooth
 from geoanim.errors import GeoanimError
 
 from conftest import chain_clip, corpus_dir, one_sided_velocity
@@ -266,7 +266,7 @@ def test_bad_input():
 # ---------------------------------------------------------------------------
 
 def _corpus_window(frames=120):
-    from geoanim.formats import read_clip
+    from geoanim.io.formats import read_clip
     path = corpus_dir("bvh") / "games-105" / "walk60.bvh"
     if not path.is_file():
         pytest.skip(f"{path} not in the corpus")
@@ -299,7 +299,7 @@ def test_fitted_metric_never_worse_than_its_biinvariant_case():
     """The codec's per-bone fit with the smooth mode (the fitted-rate metric search, then
     the choice on all in-between frames): bone by bone, the stored curve's objective is at
     most that of the mode's own beta = gamma = 1 case ((1, 1, left), fitted rates)."""
-    fit = pytest.importorskip("geoanim.fit")
+    fit = pytest.importorskip("geoanim.encoder.fit")
     clip, F = _corpus_window(90)
     clip = clip.copy_with(rotations=clip.rotations[:F], translations=clip.translations[:F],
                           scales=None if clip.scales is None else clip.scales[:F])
@@ -334,7 +334,8 @@ def _synthetic_clip(F=41, J=3, seed=7):
 
 
 def test_container_stores_scale():
-    from geoanim import codec, container
+    from geoanim.encoder import encode as codec
+    from geoanim.format import container
     clip = _synthetic_clip()
     data, rep = codec.encode_clip(clip, step=4, interp="smooth", objective="rot")
     c = container.unpack(data)
@@ -377,7 +378,8 @@ def test_container_stores_scale():
 
 
 def test_encoded_scale_never_worse_than_scale_one():
-    from geoanim import codec, container
+    from geoanim.encoder import encode as codec
+    from geoanim.format import container
     clip = _synthetic_clip(seed=11)
     data, _ = codec.encode_clip(clip, step=5, interp="smooth", objective="rot")
     c = container.unpack(data)
@@ -413,7 +415,7 @@ def test_extreme_metrics_stay_finite():
 
 def _clip_q(clip, rot_hat, kf):
     """Independent clip-level (q_rot [rad], q_loc_rel) on the in-between frames."""
-    from geoanim.kinematics import forward
+    from geoanim.core.kinematics import forward
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     x = np.arange(clip.frames, dtype=float)
     tra = ip.interpolate_vectors(kf.astype(float), clip.translations[kf], x)

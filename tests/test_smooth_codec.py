@@ -11,15 +11,15 @@ import struct
 import numpy as np
 import pytest
 
-from geoanim import codec
-from geoanim import container as ct
-from geoanim import evaluate
-from geoanim import formats
-from geoanim import interpolation as ip
-from geoanim import quaternion as qm
-from geoanim import smooth
+from geoanim.encoder import encode as codec
+from geoanim.format import container as ct
+from geoanim.evaluate import methods as evaluate
+from geoanim.io import formats
+from geoanim.curves import interpolation as ip
+from geoanim.core import quaternion as qm
+from geoanim.curves import smooth
 from geoanim.errors import FormatError, GeoanimError
-from geoanim.fit import sample_vectors
+from geoanim.encoder.fit import sample_vectors
 
 from conftest import (SAMPLES, assert_refused_by_cli, chain_clip, perturbations, rebuild_container,
                       run_cli, with_sections)

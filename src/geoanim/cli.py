@@ -155,7 +155,7 @@ def _method_list(ctx, param, value):
     own three comma-separated fields."""
     if value is None:
         return None
-    from .evaluate import split_methods
+    from .evaluate.methods import split_methods
     vals = split_methods(value)
     if not vals:
         raise click.BadParameter("give at least one method name")
@@ -192,11 +192,11 @@ def _interp_modes() -> list:
     """Names of the geodesic-family modes (``interpolation.GEODESIC_MODES``), looked
     up when needed so modes registered by other modules (via the codec) appear."""
     try:
-        from . import codec  # noqa: F401  (may register modes)
+        from .encoder import encode as codec  # noqa: F401  (may register modes)
     except Exception:
         pass
     try:
-        from .interpolation import GEODESIC_MODES
+        from .curves.interpolation import GEODESIC_MODES
         modes = list(GEODESIC_MODES)
         if modes:
             return modes
@@ -534,7 +534,7 @@ def _channel_record(clip) -> tuple[dict, list]:
 
 def _info_record(path: str, animation, fps) -> dict:
     from .fileio import read_bytes
-    from .formats import detect, read_clip
+    from .io.formats import detect, read_clip
     data = read_bytes(path)
     try:
         kind = detect(data)
@@ -552,7 +552,7 @@ def _info_record(path: str, animation, fps) -> dict:
                        channels={"rotation": 0, "translation": 0, "scale": 0}, joint_list=[])
             return rec
     if kind == "geoanim":
-        from .codec import container_info
+        from .encoder.encode import container_info
         try:
             cinfo = container_info(data, path)
         except GeoanimError as e:
@@ -584,7 +584,7 @@ def _root_parent_record(clip):
     if not (isinstance(clip.extra, dict) and "gltf_root_parent" in clip.extra):
         return None
     import numpy as np
-    from .gltf import nearest_similarity, root_parent
+    from .io.gltf import nearest_similarity, root_parent
     m, name = root_parent(clip)
     if m is None:
         return None
@@ -688,13 +688,13 @@ def _writer(tally, protect, done):
 
 def _encode_job(job) -> dict:
     from .fileio import read_bytes
-    from .formats import read_clip
+    from .io.formats import read_clip
     inp = job["input"]
     data = read_bytes(inp)
     clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
     source_bytes = len(data)
     del data                       # memory: the parsed clip is all the encoder needs
-    from . import codec
+    from .encoder import encode as codec
     try:
         blob, report = codec.encode_clip(clip, progress=job.get("progress"), **job["options"])
     except GeoanimError as e:
@@ -808,7 +808,7 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
 
 def _decode_job(job) -> dict:
     from .fileio import read_bytes
-    from .formats import detect, read_clip, write_clip
+    from .io.formats import detect, read_clip, write_clip
     inp = job["input"]
     data = read_bytes(inp)
     try:
@@ -818,7 +818,7 @@ def _decode_job(job) -> dict:
     if job["animation"] is not None and kind not in ("gltf", "glb"):
         raise GeoanimError("--animation applies to glTF/GLB input only", _name(inp))
     if kind == "geoanim":
-        from .codec import decode_bytes
+        from .encoder.encode import decode_bytes
         try:
             clip = decode_bytes(data, inp, fps=job["fps"], metric=job["metric"], force=job["force"])
         except GeoanimError as e:
@@ -857,7 +857,7 @@ def _decode_job(job) -> dict:
 @_common_options
 def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
     """Decode .geoanim containers (or convert BVH/glTF) to BVH, glTF or GLB."""
-    from .formats import output_format
+    from .io.formats import output_format
     inputs = list(inputs)
     folder_mode = (len(inputs) > 1 or output.endswith(("/", os.sep))
                    or (output != "-" and os.path.isdir(output)))
@@ -954,8 +954,8 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
         raise click.UsageError("give --json or --csv, not both")
     if against is not None and len(inputs) != 1:
         raise click.UsageError("--against compares with one input only")
-    from . import evaluate
-    from .formats import read_clip
+    from .evaluate import methods as evaluate
+    from .io.formats import read_clip
     from .progress import Progress
     kw = {"objective": objective, "translations": translations}
     if steps is not None:

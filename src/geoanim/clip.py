@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .errors import GeoanimError
-from . import quaternion as qm
+from .core import quaternion as qm
 
 __all__ = ["Skeleton", "Clip"]
 
@@ -94,7 +94,7 @@ class Skeleton:
 
     def rest_positions(self, include_end_sites: bool = True) -> np.ndarray:
         """World positions of the joints (and End Sites) in the rest pose."""
-        from .kinematics import forward
+        from .core.kinematics import forward
         pos, rot, _ = forward(self.parents, self.rest_rotations[None], self.offsets[None],
                               self.rest_scales[None])
         pts = [pos[0]]
@@ -208,7 +208,7 @@ class Clip:
 
     def world(self):
         """World positions (F, J, 3), rotations (F, J, 4) and scales by forward kinematics."""
-        from .kinematics import forward
+        from .core.kinematics import forward
         return forward(self.skeleton.parents, self.rotations, self.translations, self.scales)
 
     def window(self, start: int, stop: int) -> "Clip":

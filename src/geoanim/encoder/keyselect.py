@@ -68,13 +68,13 @@ import time
 
 import numpy as np
 
-from . import container as ct
-from . import geodesic as gd
-from . import quaternion as qm
-from .errors import GeoanimError
-from .evaluate import SHELL_FRACTION, _Source, _virtual_vertices, compare_clips
+from ..format import container as ct
+from ..core import geodesic as gd
+from ..core import quaternion as qm
+from ..errors import GeoanimError
+from ..evaluate.methods import SHELL_FRACTION, _Source, _virtual_vertices, compare_clips
 from .fit import constant_tracks
-from .kinematics import forward
+from ..core.kinematics import forward
 
 __all__ = ["ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
            "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded",
@@ -222,7 +222,7 @@ class Problem:
         # translations / scales as the decoder reads them: tracks the container stores
         # constant hold their first value; keyed tracks are the source values, their
         # range quantization is bounded by ``vector_slack`` (subtracted from the target)
-        from .codec import vector_const_tolerance
+        from .encode import vector_const_tolerance
         tol = vector_const_tolerance(bits)
         self.tra = clip.translations.copy()
         tc = constant_tracks(clip.translations, tol, clip.skeleton.height())
@@ -823,7 +823,7 @@ def select_metric_aware(prob, target, keys=None):
 # ---------------------------------------------------------------------------
 
 def _fit(clip, kf, bits, interp, objective, progress=None):
-    from .codec import _contents
+    from .encode import _contents
     from .fit import fit_metrics
     c = _contents(clip, kf, bits, interp, objective)
     dec = ct.roundtrip(c)
@@ -832,7 +832,7 @@ def _fit(clip, kf, bits, interp, objective, progress=None):
 
 
 def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None):
-    from .codec import _contents
+    from .encode import _contents
     c = _contents(clip, kf, bits, interp, objective)
     c.beta, c.gamma, c.side = np.asarray(b, dtype=np.float64), np.asarray(g, dtype=np.float64), \
         np.asarray(s).astype(np.int8)
@@ -885,7 +885,7 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s):
     container's, which the per-clip verification measured within E); repeat.
     Returns ``(mask, contents, data, decoded, errors, rounds)`` or None when
     :data:`PER_BONE_ROUNDS` rounds did not reach E (the caller keeps the per-clip container)."""
-    from .codec import decode_bytes
+    from .encode import decode_bytes
     K = len(kf)
     chains = _chains(clip.skeleton.parents, prob.metric)
     for rnd in range(PER_BONE_ROUNDS):
@@ -928,7 +928,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
     """Pack, decode, measure; insert keys until every frame is within E.
 
     Returns ``(keys, contents, data, decoded clip, per-frame errors, rounds)``."""
-    from .codec import decode_bytes
+    from .encode import decode_bytes
     F = clip.frames
     for rnd in range(VERIFY_ROUNDS):
         c, data = _pack(clip, kf, bits, interp, objective, b, g, s)
@@ -1094,7 +1094,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
 
 def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
     """The fields of :func:`geoanim.codec.encode_clip`'s report for these keys."""
-    from .codec import _SIDES, clip_errors, decode_contents
+    from .encode import _SIDES, clip_errors, decode_contents
     packed = ct.unpack(data)
     sl = decode_contents(packed, metric=(1.0, 1.0, 0), interp="geodesic", max_samples=1 << 62)
     inb = np.setdiff1d(np.arange(clip.frames), kf)

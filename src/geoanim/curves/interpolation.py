@@ -90,8 +90,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import quaternion as qm
-from .errors import GeoanimError
+from ..core import quaternion as qm
+from ..errors import GeoanimError
 
 __all__ = [
     "DEFAULT_STEP", "METHODS", "GEODESIC_MODES", "keyframe_indices", "segments",
@@ -423,7 +423,7 @@ def geodesic_interpolate(key_times, key_q, times, beta, gamma, side, *, return_o
     One ``geodesic.log`` per segment and joint (vectorised), then one
     ``geodesic.sample`` over all (time, joint) pairs, gathered by segment.
     """
-    from . import geodesic as gd
+    from ..core import geodesic as gd
     kt, kq, t = _check_keys(key_times, key_q, times)
     K, J = kq.shape[:2]
     seg, u = segments(kt, t)

@@ -50,9 +50,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import interpolation as ip
-from . import quaternion as qm
-from .errors import GeoanimError
+from ..curves import interpolation as ip
+from ..core import quaternion as qm
+from ..errors import GeoanimError
 
 __all__ = ["FitResult", "fit_clip", "fit_metrics", "bone_objectives", "sample_rotations",
            "sample_vectors", "constant_tracks", "OBJECTIVES", "SEGMENT_SAMPLERS", "BOUNDS",
@@ -161,7 +161,7 @@ def _geodesic_segments(key_frames, key_q, beta, gamma, side, x):
     key_q (K, N, 4) hemisphere-aligned; beta, gamma, side (N,); x (M,)
     positions strictly inside segments.  Returns ``(q (M, N, 4), ok (N,))``.
     """
-    from . import geodesic as gd
+    from ..core import geodesic as gd
     seg, u = ip.segments(np.asarray(key_frames, dtype=np.float64), x)
     useg, inv = np.unique(seg, return_inverse=True)
     K, N = key_q.shape[:2]
@@ -241,7 +241,7 @@ def _mat(q):
 
 def _source_fk(clip, frames):
     """Source world positions (M, J, 3), world linear maps and local linear maps (M, J, 3, 3)."""
-    from .kinematics import forward
+    from ..core.kinematics import forward
     rot = clip.rotations[frames]
     sc = clip.scales[frames] if clip.scales is not None else None
     pos, wrot, lin = forward(clip.skeleton.parents, rot, clip.translations[frames], sc)
@@ -533,7 +533,7 @@ def _fit_smooth(clip, key_frames, key_q, rot_const, objective, progress):
     and ``rot`` are the chosen metric's mean local angle on the search frames,
     ``score_slerp`` / ``rot_slerp`` those of ``(1, 1, left)`` (the mode's own
     ``beta = gamma = 1`` case); ``pos`` parts 0."""
-    from .smooth import search_metrics
+    from ..curves.smooth import search_metrics
     if progress:
         progress(0, 1)
     r = search_metrics(clip, key_frames, key_q, rot_const=rot_const)

@@ -28,10 +28,10 @@ import urllib.parse
 import numpy as np
 import pygltflib
 
-from . import __version__
-from . import quaternion as qm
-from .clip import Clip, Skeleton
-from .errors import FormatError, GeoanimError, warn
+from .. import __version__
+from ..core import quaternion as qm
+from ..clip import Clip, Skeleton
+from ..errors import FormatError, GeoanimError, warn
 
 __all__ = ["read_gltf", "write_gltf", "DEFAULT_FPS"]
 
@@ -1366,7 +1366,7 @@ def _time_offset(clip: Clip) -> float:
 
 
 def _write_into_base(clip: Clip, binary: bool, base: str) -> bytes:
-    from .fileio import read_bytes
+    from ..fileio import read_bytes
     base_data = read_bytes(base)
     warnings: list = []
     try:

@@ -37,9 +37,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from . import quaternion as qm
-from .clip import Clip, Skeleton
-from .errors import FormatError, GeoanimError, warn
+from ..core import quaternion as qm
+from ..clip import Clip, Skeleton
+from ..errors import FormatError, GeoanimError, warn
 
 __all__ = ["read_bvh", "write_bvh", "MAX_JOINTS"]
 

@@ -76,7 +76,7 @@ import os
 import numpy as np
 from scipy import special
 
-from .errors import GeoanimError
+from ..errors import GeoanimError
 
 
 def _load_ckernel():

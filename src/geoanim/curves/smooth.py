@@ -73,8 +73,8 @@ import math
 
 import numpy as np
 
-from . import quaternion as qm
-from .errors import GeoanimError
+from ..core import quaternion as qm
+from ..errors import GeoanimError
 
 __all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "fit_clip_scale", "fitted_rows",
            "fixed_rows", "search_metrics",
@@ -188,7 +188,7 @@ def exp_differential(x, beta, gamma, side, *, inverse=True, base=None):
     SO(3)); the others a central difference of :func:`geoanim.geodesic.exp`
     with step ``FD_STEP`` along each axis.
     """
-    from . import geodesic as gd
+    from ..core import geodesic as gd
     x = np.asarray(x, dtype=np.float64)
     N = x.shape[0]
     b = np.asarray(beta, dtype=np.float64)
@@ -535,7 +535,7 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
     angle between the curve and the target (not the metric's distance when
     ``Z`` is not the identity): the fit minimises rotation angles.
     """
-    from . import geodesic as gd
+    from ..core import geodesic as gd
     from .interpolation import _check_keys, segments, _metric_array, _align_next
     kt, kq, t = _check_keys(key_times, key_q, times)
     K, J = kq.shape[:2]
@@ -725,7 +725,7 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
     m : (K, J, 3) key velocities (rad/s).
     ok : (K-1, J) bool, False where the metric log did not converge.
     """
-    from . import geodesic as gd
+    from ..core import geodesic as gd
     kt = np.asarray(key_times, dtype=np.float64)
     kq = np.asarray(key_q, dtype=np.float64)
     K, J = kq.shape[:2]
@@ -916,7 +916,7 @@ class _Prepared:
     def evaluate(self, seg, u, scale):
         """Curve values (T, J, 4) at segments ``seg`` (T,), parameters ``u`` (T,),
         key-velocity scale ``scale`` (J,)."""
-        from . import geodesic as gd
+        from ..core import geodesic as gd
         kq = self.kq
         J = kq.shape[1]
         out = kq[seg].copy()                              # exact keys where u == 0
@@ -1157,7 +1157,7 @@ def _search_windows(kf, inb):
 def _window_errors(clip, kf, key_q, windows, jidx, b, g, sd, subsample=False):
     """Frame-weighted mean of :func:`_rate_errors` over the windows (``subsample``: on
     :func:`geoanim.fit._search_frames` of each window instead of all its frames)."""
-    from . import fit as ft
+    from ..encoder import fit as ft
     tot = np.zeros(len(jidx))
     n = 0
     for (a, e), fr in windows:
@@ -1200,7 +1200,7 @@ on up to :data:`SEARCH_WINDOWS` runs of :data:`SEARCH_RUN` consecutive key
     margin.  Positions are judged afterwards by :func:`fit_clip_scale`, in the
     decoded pose, on all frames.
     """
-    from . import fit as ft
+    from ..encoder import fit as ft
     F, J = clip.frames, clip.joints
     kf = np.asarray(key_frames, dtype=np.int64)
     key_q = qm.make_continuous(qm.normalize(np.asarray(key_q, dtype=np.float64)), axis=0)
@@ -1315,7 +1315,7 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     relative position error is never above the reference's.  ``pos``: the
     position part only; ``rot``: the angle only (then both contexts agree).
     """
-    from . import fit as ft
+    from ..encoder import fit as ft
     from .interpolation import _finish
     F, J = clip.frames, clip.joints
     kf = np.asarray(key_frames, dtype=np.int64)
@@ -1488,7 +1488,7 @@ def _world(parents, q, t, s):
         loc = loc * s[..., None, :]
     lin = np.empty((M, J, 3, 3))
     pos = np.empty((M, J, 3))
-    from .fit import _levels
+    from ..encoder.fit import _levels
     parents = np.asarray(parents)
     depth = _levels(parents)
     for L in range(int(depth.max()) + 1 if len(parents) else 0):
@@ -1521,7 +1521,7 @@ POSE_MATRIX_BYTES = 1 << 27
 def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res, rules,
                  passes, wpos=1.0, fitted_rates=False):
     """Choice in the decoded pose (``context="pose"`` of :func:`fit_clip_scale`)."""
-    from . import fit as ft
+    from ..encoder import fit as ft
     parents = np.asarray(clip.skeleton.parents)
     M, J, NC = cand.shape[:3]
     C = len(c)

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import os
 
-from .errors import GeoanimError
-from .fileio import read_bytes
+from ..errors import GeoanimError
+from ..fileio import read_bytes
 
 __all__ = ["detect", "read_clip", "write_clip", "output_format"]
 
@@ -51,7 +51,7 @@ def read_clip(path: str, *, animation=None, fps: float | None = None, data: byte
             from .gltf import read_gltf
             base_dir = os.path.dirname(os.path.abspath(path)) if path != "-" else os.getcwd()
             return read_gltf(data, path, animation=animation, fps=fps, base_dir=base_dir)
-        from .codec import decode_bytes
+        from ..encoder.encode import decode_bytes
         return decode_bytes(data, path, fps=fps)
     except GeoanimError as e:
         raise e.with_path(path)

@@ -43,10 +43,10 @@ import math
 
 import numpy as np
 
-from . import interpolation as ip
-from . import quaternion as qm
-from .errors import GeoanimError, warn
-from .kinematics import forward
+from ..curves import interpolation as ip
+from ..core import quaternion as qm
+from ..errors import GeoanimError, warn
+from ..core.kinematics import forward
 
 __all__ = ["evaluate_clip", "evaluate", "aggregate", "format_table", "format_aggregate",
            "csv_rows", "plot", "parse_method", "split_methods", "default_methods", "METRICS",
@@ -388,7 +388,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                 fb, fg = np.full(J, spec["beta"]), np.full(J, spec["gamma"])
                 fs = np.full(J, 0 if spec["side"] == "left" else 1)
                 if spec["mode"] == "smooth":     # issue 10: with its rates fitted to this clip
-                    from .smooth import fixed_rows
+                    from ..curves.smooth import fixed_rows
                     rot, good = fixed_rows(clip, ki, fb, fg, fs, times=times)
                     ok = None          # (a joint whose metric failed fell back to beta = gamma = 1)
                     if np.any(clip.animated_rotation):
@@ -409,7 +409,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                     continue
                 b, g, sd = fitres
                 if spec["mode"] == "smooth":      # issue 10: plus the fitted key-velocity scale
-                    from .smooth import fitted_rows
+                    from ..curves.smooth import fitted_rows
                     rot, choice = fitted_rows(clip, ki, b, g, sd, objective=objective, times=times,
                                               t_hat=tra[inb])
                     b, g, sd, ok = choice["beta"], choice["gamma"], choice["side"], None
@@ -466,7 +466,7 @@ def _translations(clip, key_indices, rule):
     kt, kv = times[ki], clip.translations[ki]
     if rule != "smooth":
         return ip.interpolate_vectors(kt, kv, times, method=rule)
-    from .smooth import fitted_vectors
+    from ..curves.smooth import fitted_vectors
     out = ip.interpolate_vectors(kt, kv, times)
     moving = np.any(clip.translations != clip.translations[:1], axis=(0, 2))
     if len(ki) < 2 or not np.any(moving):
@@ -493,7 +493,7 @@ _WARNED: set = set()
 def _fit(clip, key_indices, objective, mode):
     """(beta, gamma, side) arrays of the per-bone fit, or None (with a warning) without a fit."""
     try:
-        from . import fit
+        from ..encoder import fit
     except ImportError:
         if mode not in _WARNED:
             _WARNED.add(mode)
@@ -525,8 +525,8 @@ def _container_keys(dec, frames, fps):
 
 
 def _container_row(clip, src, path):
-    from .fileio import read_bytes
-    from .codec import decode_bytes
+    from ..fileio import read_bytes
+    from ..encoder.encode import decode_bytes
     data = read_bytes(path)
     try:
         dec = decode_bytes(data, path, fps=clip.fps)
@@ -534,7 +534,7 @@ def _container_row(clip, src, path):
         raise e.with_path(path)
     stored_keys = None
     try:  # the container's own key frames (source frames), when its grid is the clip's
-        from .container import unpack
+        from ..format.container import unpack
         c = unpack(data, path)
         if c.frames == clip.frames and abs(float(c.fps) - float(clip.fps)) <= 1e-9 * float(clip.fps):
             stored_keys = np.asarray(c.key_frames, dtype=np.int64)
@@ -770,7 +770,7 @@ def plot(results, path) -> None:
     except ImportError:
         raise GeoanimError("--plot needs matplotlib: pip install 'geoanim[plot]'") from None
     import io
-    from .fileio import write_bytes_atomic
+    from ..fileio import write_bytes_atomic
     results = results if isinstance(results, list) else [results]
     blocks = []
     for res in results:

@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import quaternion as qm
-from .clip import Skeleton
-from .errors import FormatError, GeoanimError
+from ..core import quaternion as qm
+from ..clip import Skeleton
+from ..errors import FormatError, GeoanimError
 
 __all__ = [
     "MAGIC", "VERSION", "Contents", "pack", "unpack", "peek",

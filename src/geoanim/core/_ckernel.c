@@ -1,5 +1,5 @@
 /*
- * geoanim._ckernel: compiled kernels of geoanim.geodesic (optional).
+ * geoanim.core._ckernel: compiled kernels of geoanim.core.geodesic (optional).
  *
  * Plain CPython C API and the buffer protocol (no NumPy headers).  Every
  * function works elementwise on flat, C-contiguous float64 buffers; each
@@ -1421,7 +1421,7 @@ static PyMethodDef methods[] = {
 };
 
 static struct PyModuleDef moddef = {
-    PyModuleDef_HEAD_INIT, "_ckernel",
+    PyModuleDef_HEAD_INIT, "geoanim.core._ckernel",
     "Compiled kernels of geoanim.geodesic (exact exp, prepared sampling, the common log path).",
     -1, methods, NULL, NULL, NULL, NULL
 };

@@ -19,11 +19,11 @@ import time
 
 import numpy as np
 
-from . import container as ct
-from . import interpolation as ip
-from . import quaternion as qm
-from .clip import Clip
-from .errors import GeoanimError
+from ..format import container as ct
+from ..curves import interpolation as ip
+from ..core import quaternion as qm
+from ..clip import Clip
+from ..errors import GeoanimError
 from .fit import constant_tracks, fit_metrics, sample_rotations, sample_vectors
 
 __all__ = ["encode_clip", "decode_bytes", "decode_contents", "container_info", "clip_errors",
@@ -81,7 +81,7 @@ def _errors_chunked(src: Clip, frames, decoded) -> dict:
     if n == 0:
         return {"q_rot_deg": 0.0, "q_rot_deg_max": 0.0, "q_loc": 0.0, "q_loc_max": 0.0,
                 "q_loc_rel": 0.0}
-    from .kinematics import forward
+    from ..core.kinematics import forward
     sk = src.skeleton
     sa = sd = 0.0
     ma = md = -np.inf
@@ -249,7 +249,7 @@ def translation_scale(clip: Clip, kt: np.ndarray, keyed: np.ndarray) -> float:
 def _smooth_translations(clip: Clip, kf, dec: ct.Contents, c: ct.Contents, inb) -> np.ndarray:
     """Issue 10: fit, quantize and store (``c.trate``) the translation slope offsets of the
     smooth mode; returns the decoded translations at the in-between frames ``inb``."""
-    from .smooth import fitted_vectors
+    from ..curves.smooth import fitted_vectors
     x = inb.astype(np.float64)
     kfx = np.asarray(kf, dtype=np.float64)
     th = sample_vectors(kf, dec.translations, x)
@@ -335,7 +335,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     if interp == "smooth":       # issue 10: fitted key rates (geoanim.smooth)
-        from .smooth import fit_clip_scale
+        from ..curves.smooth import fit_clip_scale
         c.vrate_quantum = rate_quanta(kf, clip, dec.translations, ~np.asarray(c.trans_const))[0]
         t_hat = _smooth_translations(clip, kf, dec, c, inb)
         sc = fit_clip_scale(clip, kf, dec.rotations, c.beta, c.gamma, c.side, objective=objective,
@@ -488,13 +488,13 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAUL
             vs = getattr(c, "vscale", None)
             vr = getattr(c, "vrule", None)
             if (interp or c.interp) == "smooth" and (vs is not None or vr is not None) and metric is None:  # issue 10
-                from .smooth import smooth_interpolate
+                from ..curves.smooth import smooth_interpolate
                 vs = np.ones(c.joints) if vs is None else np.asarray(vs)
                 vr = np.zeros(c.joints, dtype=np.int64) if vr is None else np.asarray(vr)
                 vt = getattr(c, "vrate", None)
                 ro = None
                 if vt is not None:        # rule 2: the stored rate offsets (VRAT)
-                    from .smooth import dequantize_rate_offsets
+                    from ..curves.smooth import dequantize_rate_offsets
                     ro = dequantize_rate_offsets(np.asarray(vt)[:, keyed], c.vrate_quantum)
                 with np.errstate(all="ignore"):
                     rot[np.ix_(miss, keyed)] = smooth_interpolate(
@@ -509,7 +509,7 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAUL
     tr = sample_vectors(kf, c.translations, x)
     trt = getattr(c, "trate", None)
     if trt is not None and (interp or c.interp) == "smooth" and len(kf) > 1:   # issue 10 (TRAT)
-        from .smooth import smooth_vectors, dequantize_rate_offsets
+        from ..curves.smooth import smooth_vectors, dequantize_rate_offsets
         tk = np.nonzero(~np.asarray(c.trans_const, dtype=bool))[0]
         tr[:, tk] = smooth_vectors(kf.astype(np.float64), c.translations[:, tk], x,
                                    dequantize_rate_offsets(np.asarray(trt)[:, tk], c.trate_quantum))
@@ -556,7 +556,7 @@ def container_info(data: bytes, path=None) -> dict:
     K = c.keyframes
     km = c.key_mask if c.key_mask is not None else np.ones((K, J), dtype=bool)   # issue 9
     rules = np.zeros(J, dtype=np.int64) if c.vrule is None else np.asarray(c.vrule)
-    from .smooth import KEY_RULES
+    from ..curves.smooth import KEY_RULES
     keyed = ~np.asarray(c.rot_const, dtype=bool)
     extra = {}
     if c.interp == "smooth":
