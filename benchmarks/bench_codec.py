@@ -8,7 +8,7 @@ from the same run:
 * wall time and peak resident memory of ``geoanim encode`` and of
   ``geoanim decode`` at the source rate and at 4x the source rate (each a fresh
   process, measured with ``/usr/bin/time`` when available, else ``getrusage``);
-* in-process times of ``codec.encode_clip`` and ``codec.decode_bytes`` (120 and
+* in-process times of ``codec.encode_clip`` and ``decode_bytes`` (120 and
   480 fps), and of a plain SLERP decode of the same (quantized) keys with
   ``scipy.spatial.transform.Slerp`` (one Slerp per joint), for the ratio;
 * the container size and the entropy-stage measurement (none / zlib / xz,
@@ -43,6 +43,7 @@ from geoanim.encoder import encode as codec  # noqa: E402
 from geoanim.io import formats  # noqa: E402
 from geoanim.format import container as ct  # noqa: E402
 from geoanim.core import quaternion as qm  # noqa: E402
+from geoanim.decode import _output_positions, decode_bytes, decode_contents  # noqa: E402
 
 CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus"))
 
@@ -71,7 +72,7 @@ def run(cmd, env):
 
 def scipy_slerp_decode(c, fps):
     """Plain SLERP of the same keys with scipy, one Slerp per keyed joint."""
-    x = codec._output_positions(c.frames, c.fps, fps)
+    x = _output_positions(c.frames, c.fps, fps)
     out = np.empty((len(x), c.joints, 4))
     kt = c.key_frames.astype(np.float64)
     for j in range(c.joints):
@@ -135,16 +136,16 @@ def main(argv=None):
     c = ct.unpack(data)
     fps = c.fps
     c0 = time.process_time()
-    t1, d1 = best(lambda: codec.decode_bytes(data, "x"), a.repeat)
+    t1, d1 = best(lambda: decode_bytes(data, "x"), a.repeat)
     cpu1 = (time.process_time() - c0) / a.repeat
     c0 = time.process_time()
-    t4, d4 = best(lambda: codec.decode_bytes(data, "x", fps=4 * fps), a.repeat)
+    t4, d4 = best(lambda: decode_bytes(data, "x", fps=4 * fps), a.repeat)
     cpu4 = (time.process_time() - c0) / a.repeat
     tw1, _ = best(lambda: formats.write_clip(d1, "bvh"), 1)
     tw4, _ = best(lambda: formats.write_clip(d4, "bvh"), 1)
     s1, q1 = best(lambda: scipy_slerp_decode(c, fps), a.repeat)
     s4, q4 = best(lambda: scipy_slerp_decode(c, 4 * fps), a.repeat)
-    tsl, dsl = best(lambda: codec.decode_contents(c, metric=(1, 1, 0), interp="geodesic"), a.repeat)
+    tsl, dsl = best(lambda: decode_contents(c, metric=(1, 1, 0), interp="geodesic"), a.repeat)
     agree = float(np.max(qm.angle(dsl.rotations, q1)))
     print(f"  encode_clip          {t_enc:7.2f} s wall {cpu_enc:6.2f} s cpu  ({clip.joints} joints, "
           f"{clip.frames} frames, {rep['keyframes']} keys, fit {rep['fit']['evaluations']} bone-candidates)")

@@ -17,7 +17,7 @@ Two parts (both print the command and the core count first):
     frames) of ``slerp``, ``squad``, ``spline``, ``smooth:1,1`` (beta = gamma = 1,
     scale 1), ``smooth`` (metric fitted per bone by ``geoanim.encoder.fit``, scale 1),
     ``smooth+scale:source`` (plus the per-bone choice of metric and key-velocity
-    scale of :func:`geoanim.curves.smooth.fit_clip_scale` judged as the metric fit does,
+    scale of :func:`geoanim.curves.smooth_fit.fit_clip_scale` judged as the metric fit does,
     ``context="source"``: the issue-10 version before the pose context) and
     ``smooth+scale`` (the same choice in the decoded pose, ``context="pose"``:
     what the codec stores).  Then, per step, the number of clips where each
@@ -57,6 +57,8 @@ from geoanim.curves import interpolation as ip  # noqa: E402
 from geoanim.core import quaternion as qm  # noqa: E402
 from geoanim.io.formats import read_clip  # noqa: E402
 from geoanim.core.kinematics import forward  # noqa: E402
+from geoanim.decode import decode_contents  # noqa: E402
+from geoanim.encoder import smooth_fit  # noqa: E402
 
 
 def corpus_root() -> pathlib.Path:
@@ -89,7 +91,7 @@ def run_decode(args):
     for _ in range(args.repeat):
         for name, cc in (("geodesic", g), ("smooth", c)):
             t = time.perf_counter()
-            codec.decode_contents(cc)
+            decode_contents(cc)
             best[name] = min(best[name], time.perf_counter() - t)
     ratio = best["smooth"] / best["geodesic"]
     print(f"decode (best of {args.repeat}): geodesic {best['geodesic'] * 1e3:.1f} ms, "
@@ -135,11 +137,11 @@ def evaluate(clip, step, objective, position_weight=None):
     one = np.ones(J)
     out["smooth:1,1"] = metrics(clip, smooth.smooth_interpolate(kt, kq, times, one, one, 0),
                                 tra, sca, inb, src_pos, h)
-    fr = fit.fit_clip(clip, ki, objective=objective, interp="smooth")
+    fr = smooth_fit.fit_clip_smooth(clip, ki, objective=objective)
     rot = smooth.smooth_interpolate(kt, kq, times, fr.beta, fr.gamma, fr.side)
     out["smooth"] = metrics(clip, rot, tra, sca, inb, src_pos, h)
     for row, ctx in (("smooth+scale:source", "source"), ("smooth+scale", "pose")):
-        sc = smooth.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective=objective,
+        sc = smooth_fit.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective=objective,
                                    context=ctx, position_weight=position_weight)
         rot = smooth.smooth_interpolate(kt, kq, times, sc["beta"], sc["gamma"], sc["side"],
                                         scale=sc["scale"], rule=sc["rule"])
@@ -224,7 +226,7 @@ def main(argv=None):
     f.add_argument("--clips", default="", help="comma-separated corpus paths (default: all)")
     f.add_argument("--position-weight", type=float, default=None,
                    help="w of the pose-context objective q_rot/R0 + w q_loc_rel/L0 (default "
-                        "geoanim.curves.smooth.POSITION_WEIGHT)")
+                        "geoanim.curves.smooth_fit.POSITION_WEIGHT)")
     f.add_argument("--proxy", action="store_true",
                    help=f"the development proxy: {len(PROXY)} BVH clips, first {PROXY_WINDOW} frames")
     args = ap.parse_args(argv)

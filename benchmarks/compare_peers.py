@@ -69,9 +69,10 @@ from geoanim.format import container as ct  # noqa: E402
 from geoanim.core import quaternion as qm  # noqa: E402
 from geoanim.clip import Clip  # noqa: E402
 from geoanim.errors import GeoanimError  # noqa: E402
-from geoanim.evaluate.methods import compare_clips  # noqa: E402
+from geoanim.metrics import compare_clips  # noqa: E402
 from geoanim.io.formats import read_clip, write_clip  # noqa: E402
 from geoanim.io.gltf import read_gltf  # noqa: E402
+from geoanim.decode import decode_bytes  # noqa: E402
 
 DEFAULT_TOOLS = "/opt/geoanim-peers"
 INSTALL = "npm install --prefix {dir} gltfpack @gltf-transform/cli"
@@ -650,7 +651,7 @@ def run_geoanim(model, settings=GEOANIM_SETTINGS) -> list:
             data, _ = codec.encode_clip(ref, step=step, bits=bits)
             row["bytes"] = len(data)
             row["core_bytes"] = container_core_bytes(data)
-            dec = codec.decode_bytes(data, "<container>", fps=ref.fps)
+            dec = decode_bytes(data, "<container>", fps=ref.fps)
             if dec.frames != ref.frames:
                 raise GeoanimError(f"decoded {dec.frames} frames, the source has {ref.frames}")
             row.update(metrics(ref, dec))
@@ -911,7 +912,7 @@ def write_markdown(path, models, summ, info) -> None:
              "`gltf-transform copy OUT.glb DEC.glb` |")
     L.append("| geoanim | STEP 1, 2, 4, 8, 16 × BITS 12, 10, and STEP 1 at BITS 16 | `codec.encode_clip(clip, step=STEP, "
              "bits=BITS)` (= `geoanim encode IN.glb -o OUT.geoanim --step STEP --bits BITS`), "
-             "read back with `codec.decode_bytes(data, fps=clip.fps)` |")
+             "read back with `decode_bytes(data, fps=clip.fps)` |")
     L.append("")
     L.append("Every peer command the script ran is printed on its standard output.  "
              "`-kn` keeps named nodes so that joints are matched to the original by node name; "

@@ -23,7 +23,7 @@ height, vv metric = ACL's virtual-vertex error, shell 2 % of the height):
                inputs and outputs, uncompressed, as glTF stores them).
 
 Every error is measured independently: decode (or read back) at the source rate, then
-``evaluate.compare_clips`` over all frames.
+``metrics.compare_clips`` over all frames.
 
 ``--per-bone-only`` prints the earlier measurement: SLERP per-clip keys vs
 ``keyselect.per_bone_removal`` as rotation key-tracks and raw bytes, checking the bound on every
@@ -58,9 +58,11 @@ sys.path.insert(0, str(ROOT / "src"))
 from geoanim.encoder import encode as codec  # noqa: E402
 from geoanim.encoder import keyselect  # noqa: E402
 from geoanim.format.container import unpack as ct_unpack  # noqa: E402
-from geoanim.evaluate.methods import compare_clips  # noqa: E402
+from geoanim.metrics import compare_clips  # noqa: E402
 from geoanim.io.formats import read_clip, write_clip  # noqa: E402
 from geoanim.io.gltf import read_gltf  # noqa: E402
+from geoanim.decode import decode_bytes  # noqa: E402
+from geoanim import metrics  # noqa: E402
 
 CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus"))
 PEERS = pathlib.Path(os.environ.get("GEOANIM_PEERS", "/opt/geoanim-peers"))
@@ -190,11 +192,11 @@ def main():
                 t0 = time.perf_counter()
                 data, rep = codec.encode_clip(clip, max_error=E)
                 sec = time.perf_counter() - t0
-                vg = compare_clips(clip, codec.decode_bytes(data))["vv_max"]
+                vg = compare_clips(clip, decode_bytes(data))["vv_max"]
                 t0 = time.perf_counter()
                 ds, rs = keyselect.encode_bounded(clip, E, fit=False)
                 sec_s = time.perf_counter() - t0
-                vs = compare_clips(clip, codec.decode_bytes(ds))["vv_max"]
+                vs = compare_clips(clip, decode_bytes(ds))["vv_max"]
                 me, ms = rep["max_error"], rs["max_error"]
                 if vg > E or vs > E:
                     print(f"# BOUND VIOLATED: {path.name} {pct} %: {vg / h:.6f} / {vs / h:.6f}")

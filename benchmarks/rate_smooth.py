@@ -6,7 +6,7 @@ containers by size: for every corpus BVH clip (cut to a window of ``--window`` f
 middle) and every key step of each mode (``--geodesic-steps``, ``--smooth-steps``) it writes the
 container with ``codec.encode_clip(clip, step=S, interp=MODE)`` (default flags otherwise),
 decodes it at the source rate and measures over **all** frames (keys too, so that different key
-sets are comparable) with ``evaluate.compare_clips``: ``q_rot_deg``, ``q_loc_rel`` and
+sets are comparable) with ``metrics.compare_clips``: ``q_rot_deg``, ``q_loc_rel`` and
 ``vv_max_rel`` (the virtual-vertex maximum / height).
 
 Equal-size comparison: for each smooth container, the geodesic error at the same byte count is
@@ -23,7 +23,7 @@ codec would store; the per-bone metric section then compresses to almost nothing
 error is compared with theirs at equal bytes in the same way.
 
 ``--fixed-rate-steps``: store the smooth mode's rates with the fixed steps ``2^-7`` rad and
-``2^-12 · translation_scale`` at every key spacing (the rule before ``codec.rate_quanta``), to
+``2^-12 · translation_scale`` at every key spacing (the rule before ``contents.rate_quanta``), to
 compare the two rules.
 
 Run:  python benchmarks/rate_smooth.py [--window 600] [--clips SUBSTR,...]
@@ -47,8 +47,11 @@ sys.path.insert(0, str(ROOT / "src"))
 from geoanim.encoder import encode as codec  # noqa: E402
 from geoanim.format import container as ct  # noqa: E402
 from geoanim.curves import interpolation as ip  # noqa: E402
-from geoanim.evaluate.methods import compare_clips  # noqa: E402
+from geoanim.metrics import compare_clips  # noqa: E402
 from geoanim.io.formats import read_clip  # noqa: E402
+from geoanim.decode import decode_bytes  # noqa: E402
+from geoanim.encoder import contents  # noqa: E402
+from geoanim import metrics  # noqa: E402
 
 CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus")).resolve()
 METRICS = ("q_rot_deg", "q_loc_rel", "vv_max_rel")
@@ -68,7 +71,7 @@ def key_only(clip, data):
     c = ct.unpack(data)
     c.beta, c.gamma, c.side = np.ones_like(c.beta), np.ones_like(c.gamma), np.zeros_like(c.side)
     size = len(ct.pack(c))
-    dec = codec.decode_bytes(data)                  # at the source rate: the keys exactly
+    dec = decode_bytes(data)                  # at the source rate: the keys exactly
     kf = np.asarray(c.key_frames)
     t = clip.times
     kt = t[kf]
@@ -86,7 +89,7 @@ def measure(clip, mode, step):
     t0 = time.perf_counter()
     data, _ = codec.encode_clip(clip, step=step, interp=mode)
     enc = time.perf_counter() - t0
-    row = dict(errors_of(clip, codec.decode_bytes(data)), bytes=len(data), encode_s=enc)
+    row = dict(errors_of(clip, decode_bytes(data)), bytes=len(data), encode_s=enc)
     if mode == "geodesic":
         row["key_only"] = key_only(clip, data)
     return row
@@ -110,13 +113,13 @@ def main(argv=None):
     ap.add_argument("--geodesic-steps", default="2,3,4,6,8,12")
     ap.add_argument("--smooth-steps", default="4,6,8,12,16")
     ap.add_argument("--fixed-rate-steps", action="store_true",
-                    help="the fixed rate steps of earlier versions instead of codec.rate_quanta")
+                    help="the fixed rate steps of earlier versions instead of contents.rate_quanta")
     args = ap.parse_args(argv)
     if args.fixed_rate_steps:
         def fixed(kf, clip, key_t, keyed):
-            return (ct.RATE_QUANTUM, min(codec.TRANSLATION_RATE_QUANTUM
-                                         * codec.translation_scale(clip, key_t, keyed), ct.TRAT_QUANTUM_MAX))
-        codec.rate_quanta = fixed
+            return (ct.RATE_QUANTUM, min(contents.TRANSLATION_RATE_QUANTUM
+                                         * contents.translation_scale(clip, key_t, keyed), ct.TRAT_QUANTUM_MAX))
+        contents.rate_quanta = fixed
     print("$ python benchmarks/rate_smooth.py " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(f"cores: {os.cpu_count()}", flush=True)
     if not CORPUS.is_dir():

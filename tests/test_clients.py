@@ -292,7 +292,7 @@ def encoded(tmp_path_factory):
 
 def _decoded(container: pathlib.Path, fps=None):
     """The decoded clip, in memory (what `geoanim decode` then writes)."""
-    from geoanim.encoder.encode import decode_bytes
+    from geoanim.decode import decode_bytes
     return decode_bytes(container.read_bytes(), str(container), fps=fps)
 
 

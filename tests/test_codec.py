@@ -19,6 +19,9 @@ from geoanim.io import formats
 from geoanim.format import container as ct
 from geoanim.core import quaternion as qm
 from geoanim.errors import GeoanimError
+from geoanim.decode import container_info, decode_bytes
+from geoanim.encoder import contents
+from geoanim.curves import sampling
 
 BVH = corpus_files("bvh", "*.bvh")
 GLTF = corpus_files("gltf", "*.glb", "*.gltf")
@@ -62,7 +65,7 @@ def _content_key(clip):
         if a is not None:
             h.update(np.ascontiguousarray(a).tobytes())
     h.update(repr((clip.fps, clip.name, clip.skeleton.names, clip.skeleton.bvh_channels,
-                   clip.skeleton.gltf_nodes, sorted(codec.writer_extra(clip)))).encode())
+                   clip.skeleton.gltf_nodes, sorted(contents.writer_extra(clip)))).encode())
     return h.hexdigest()
 
 
@@ -87,7 +90,7 @@ def test_step1_bits32_roundtrip(path):
     clip = _clip(path)
     data, rep = codec.encode_clip(clip, step=1, bits=32)
     assert rep["keyframes"] == clip.frames
-    dec = codec.decode_bytes(data, "x")
+    dec = decode_bytes(data, "x")
     assert dec.frames == clip.frames and dec.joints == clip.joints
     assert math.degrees(_angle_max(dec.rotations, clip.rotations)) <= 1e-6
     assert np.allclose(dec.translations, clip.translations, rtol=0, atol=1e-6 * (1 + np.abs(clip.translations).max()))
@@ -109,8 +112,8 @@ def test_step4_reports_what_the_decoder_gives_and_beats_slerp(path):
     assert rep["bones"] == clip.joints and rep["frames"] == clip.frames
     kf = ct.unpack(data).key_frames
     inb = np.setdiff1d(np.arange(clip.frames), kf)
-    dec = codec.decode_bytes(data, "x")
-    sl = codec.decode_bytes(data, "x", metric=(1, 1, "left"))
+    dec = decode_bytes(data, "x")
+    sl = decode_bytes(data, "x", metric=(1, 1, "left"))
     # exactly the in-betweens whose errors encode reported
     assert codec.clip_errors(clip, dec, inb) == rep["geodesic"]
     assert codec.clip_errors(clip, sl, inb) == rep["slerp"]
@@ -123,7 +126,7 @@ def test_step4_reports_what_the_decoder_gives_and_beats_slerp(path):
     keys = ct.unpack(data).rotations
     assert _angle_max(dec.rotations[kf], keys) <= 1e-12
     # metrics in the report are the stored ones
-    info = codec.container_info(data, "x")
+    info = container_info(data, "x")
     assert [b["beta"] for b in info["bones"]] == [m["beta"] for m in rep["metrics"]]
 
 
@@ -131,8 +134,8 @@ def test_step4_reports_what_the_decoder_gives_and_beats_slerp(path):
 def test_decode_at_four_times_the_rate_passes_through(path):
     clip = _clip(path)
     data, _ = _encoded(path)
-    one = codec.decode_bytes(data, "x")
-    four = codec.decode_bytes(data, "x", fps=4 * clip.fps)
+    one = decode_bytes(data, "x")
+    four = decode_bytes(data, "x", fps=4 * clip.fps)
     assert four.frames == 4 * (clip.frames - 1) + 1
     assert four.fps == 4 * clip.fps
     assert _angle_max(four.rotations[::4], one.rotations) <= 1e-9
@@ -146,19 +149,19 @@ def test_fractional_rate_and_limits():
     clip = _clip(path)
     data, _ = _encoded(path)
     f = 7.3
-    dec = codec.decode_bytes(data, "x", fps=f)
+    dec = decode_bytes(data, "x", fps=f)
     assert dec.frames == math.floor(clip.duration * f + 1e-9) + 1
     assert dec.fps == f and np.all(np.isfinite(dec.rotations))
     with pytest.raises(GeoanimError, match="samples"):
-        codec.decode_bytes(data, "x", fps=1e6, max_samples=10 ** 6)
-    big = codec.decode_bytes(data, "x", fps=clip.fps * 2, max_samples=10, force=True)
+        decode_bytes(data, "x", fps=1e6, max_samples=10 ** 6)
+    big = decode_bytes(data, "x", fps=clip.fps * 2, max_samples=10, force=True)
     assert big.frames == 2 * (clip.frames - 1) + 1
     for bad in (0, -1, float("nan"), float("inf"), "abc"):
         with pytest.raises(GeoanimError):
-            codec.decode_bytes(data, "x", fps=bad)
+            decode_bytes(data, "x", fps=bad)
     for bad in ((0, 1, "left"), (1, 1, "up"), (1, float("inf"), 0), (1, 2)):
         with pytest.raises(GeoanimError):
-            codec.decode_bytes(data, "x", metric=bad)
+            decode_bytes(data, "x", metric=bad)
 
 
 def test_metric_override_slerp_is_slerp():
@@ -168,7 +171,7 @@ def test_metric_override_slerp_is_slerp():
     clip = _clip(path)
     data, _ = _encoded(path)
     c = ct.unpack(data)
-    sl = codec.decode_bytes(data, "x", metric=(1.0, 1.0, "right"))
+    sl = decode_bytes(data, "x", metric=(1.0, 1.0, "right"))
     kf = c.key_frames
     seg = np.clip(np.searchsorted(kf, np.arange(clip.frames), side="right") - 1, 0, len(kf) - 2)
     u = (np.arange(clip.frames) - kf[seg]) / (kf[seg + 1] - kf[seg])
@@ -204,8 +207,8 @@ def test_deterministic_containers_and_decoded_files(pick, small_search):
     ra.pop("seconds"), rb.pop("seconds")
     assert ra == rb
     fmt = "bvh" if pick == "bvh" else pick
-    oa = formats.write_clip(codec.decode_bytes(a, "a", fps=2.5 * clip.fps), fmt)
-    ob = formats.write_clip(codec.decode_bytes(b, "b", fps=2.5 * clip.fps), fmt)
+    oa = formats.write_clip(decode_bytes(a, "a", fps=2.5 * clip.fps), fmt)
+    ob = formats.write_clip(decode_bytes(b, "b", fps=2.5 * clip.fps), fmt)
     assert oa == ob
 
 
@@ -214,7 +217,7 @@ def test_extra_keeps_writer_hints_only():
     if path is None:
         corpus_dir("bvh")
     clip = formats.read_clip(str(path))
-    ex = codec.writer_extra(clip)
+    ex = contents.writer_extra(clip)
     assert "bvh_euler_deg" not in ex
     for k, v in ex.items():
         assert not (isinstance(v, np.ndarray) and v.shape[:1] == (clip.frames,))
@@ -226,7 +229,7 @@ def test_info_fields():
         corpus_dir("gltf")
     clip = _clip(path)
     data, rep = _encoded(path)
-    info = codec.container_info(data, "x")
+    info = container_info(data, "x")
     for k in ("format", "version", "joints", "frames", "fps", "source_fps", "duration_s",
               "keyframes", "bits", "interp", "objective", "name", "bones"):
         assert k in info
@@ -255,7 +258,7 @@ def test_low_bits_error_bound(bits, small_search):
         corpus_dir("bvh")
     clip = _window(_clip(path), 9)
     data, rep = codec.encode_clip(clip, step=1, bits=bits)
-    dec = codec.decode_bytes(data, "x")
+    dec = decode_bytes(data, "x")
     assert _angle_max(dec.rotations, clip.rotations) <= ct.rotation_error_bound(bits)
 
 
@@ -297,15 +300,15 @@ def test_every_animation_of_a_gltf_file(path, small_search):
     assert clips
     for clip in clips:
         data, rep = codec.encode_clip(clip, step=1, bits=32)
-        dec = codec.decode_bytes(data, "x")
+        dec = decode_bytes(data, "x")
         assert math.degrees(_angle_max(dec.rotations, clip.rotations)) <= 1e-6
         assert dec.name == clip.name and dec.extra.get("gltf_animation_index") == clip.extra.get("gltf_animation_index")
         data, rep = codec.encode_clip(clip, step=4)
         kf = ct.unpack(data).key_frames
         inb = np.setdiff1d(np.arange(clip.frames), kf)
-        dec = codec.decode_bytes(data, "x")
+        dec = decode_bytes(data, "x")
         assert codec.clip_errors(clip, dec, inb) == rep["geodesic"]
-        four = codec.decode_bytes(data, "x", fps=4 * clip.fps)
+        four = decode_bytes(data, "x", fps=4 * clip.fps)
         assert _angle_max(four.rotations[::4], dec.rotations) <= 1e-9
 
 
@@ -315,10 +318,10 @@ def test_chunked_decode_is_identical(monkeypatch):
         corpus_dir("bvh")
     clip = _clip(path)
     data, _ = _encoded(path)
-    whole = codec.decode_bytes(data, "x", fps=4 * clip.fps)
+    whole = decode_bytes(data, "x", fps=4 * clip.fps)
     for n in (300, 7):                      # by joints, then by time within a joint
-        monkeypatch.setattr(fit, "CHUNK_SAMPLES", n)
-        part = codec.decode_bytes(data, "x", fps=4 * clip.fps)
+        monkeypatch.setattr(sampling, "CHUNK_SAMPLES", n)
+        part = decode_bytes(data, "x", fps=4 * clip.fps)
         assert np.array_equal(np.abs(part.rotations), np.abs(whole.rotations))
 
 
@@ -335,13 +338,13 @@ def test_near_constant_translations_and_scales_are_stored_constant():
     tr[:, 2] += rng.uniform(-1, 1, (41, 3)) * 1e-3          # small but real motion
     sc[:, 2] += rng.uniform(-1, 1, (41, 3)) * 5e-7          # noisy-constant scale
     clip = clip.copy_with(translations=tr, scales=sc)
-    tol = codec.vector_const_tolerance(16)
+    tol = contents.vector_const_tolerance(16)
     assert tol == pytest.approx(7.63e-6, rel=1e-3)
     data, rep = codec.encode_clip(clip, step=4)
     c = ct.unpack(data)
     assert list(c.trans_const) == [False, True, False]
     assert list(c.scale_const) == [True, False, True]        # scale 0 exactly constant, 1 moves
-    dec = codec.decode_bytes(data, "x")
+    dec = decode_bytes(data, "x")
     h = clip.skeleton.height()
     err_t = np.abs(dec.translations[:, 1] - clip.translations[:, 1]).max()
     assert 0 < err_t <= tol * max(np.abs(clip.translations[:, 1]).max(), h)
@@ -353,6 +356,6 @@ def test_near_constant_translations_and_scales_are_stored_constant():
     data32, _ = codec.encode_clip(clip, step=1, bits=32)
     c32 = ct.unpack(data32)
     assert not c32.trans_const[1] and not c32.scale_const[2]
-    d32 = codec.decode_bytes(data32, "x")
+    d32 = decode_bytes(data32, "x")
     assert np.allclose(d32.translations, clip.translations, rtol=0, atol=1e-9)
     assert np.allclose(d32.scales, clip.scales, rtol=0, atol=1e-9)

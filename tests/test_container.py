@@ -13,7 +13,7 @@ from geoanim.clip import Skeleton
 from geoanim.errors import FormatError, GeoanimError
 
 
-def _contents(K=5, J=4, bits=16, scales=True, seed=0, filt=1, extra=None, compression="auto"):
+def build_contents(K=5, J=4, bits=16, scales=True, seed=0, filt=1, extra=None, compression="auto"):
     rng = np.random.default_rng(seed)
     F = 3 * (K - 1) + 1
     kf = np.arange(K) * 3
@@ -70,7 +70,7 @@ def _payload(data: bytes) -> bytes:
 @pytest.mark.parametrize("bits", [8, 11, 16, 32])
 @pytest.mark.parametrize("filt", [0, 1])
 def test_roundtrip_fields(bits, filt):
-    c = _contents(bits=bits, filt=filt)
+    c = build_contents(bits=bits, filt=filt)
     data = ct.pack(c)
     d = ct.unpack(data, "x.geoanim")
     assert d.fps == c.fps and d.frames == c.frames and d.bits == bits and d.filter == filt
@@ -107,7 +107,7 @@ def test_roundtrip_fields(bits, filt):
 
 def test_unpack_is_a_fixed_point():
     """Re-packing decoded contents gives the same decoded values (the encoder fits on these)."""
-    c = _contents()
+    c = build_contents()
     d1 = ct.roundtrip(c)
     d2 = ct.unpack(ct.pack(c))
     assert np.array_equal(d1.rotations, d2.rotations)
@@ -115,18 +115,18 @@ def test_unpack_is_a_fixed_point():
 
 
 def test_deterministic_and_compression_choice():
-    a = ct.pack(_contents())
-    b = ct.pack(_contents())
+    a = ct.pack(build_contents())
+    b = ct.pack(build_contents())
     assert a == b
-    sizes = ct.payload_sizes(_contents())
+    sizes = ct.payload_sizes(build_contents())
     assert len(a) == min(sizes.values())
     for m in ("none", "zlib", "xz"):
-        d = ct.unpack(ct.pack(_contents(compression=m)))
+        d = ct.unpack(ct.pack(build_contents(compression=m)))
         assert d.stored_compression == m
 
 
 def test_no_scales_and_single_key():
-    c = _contents(K=1, scales=False)
+    c = build_contents(K=1, scales=False)
     c.frames = 1
     d = ct.unpack(ct.pack(c))
     assert d.scales is None and d.keyframes == 1 and d.frames == 1
@@ -185,7 +185,7 @@ def test_documented_bounds():
 
 @pytest.fixture(scope="module")
 def small():
-    return ct.pack(_contents(K=3, J=2, scales=False, extra={"a": 1}))
+    return ct.pack(build_contents(K=3, J=2, scales=False, extra={"a": 1}))
 
 
 def test_small_container_is_small(small):
@@ -315,11 +315,11 @@ def test_bad_values_are_refused(small):
 
 
 def test_pack_refuses_bad_contents():
-    c = _contents()
+    c = build_contents()
     c.bits = 17
     with pytest.raises(GeoanimError, match="bits"):
         ct.pack(c)
-    c = _contents()
+    c = build_contents()
     c.beta = c.beta * 0
     with pytest.raises(GeoanimError, match="metric"):
         ct.pack(c)
@@ -329,7 +329,7 @@ def test_mutated_payloads_with_valid_checksums_raise_only_format_errors():
     """Random byte changes inside the payload, with the checksum recomputed (so the
     parser itself is exercised): unpack succeeds or raises GeoanimError, nothing else."""
     rng = np.random.default_rng(0)
-    base = ct.peek(ct.pack(_contents(K=4, J=3, compression="none")))[2]
+    base = ct.peek(ct.pack(build_contents(K=4, J=3, compression="none")))[2]
     refused = 0
     for _ in range(3000):
         p = bytearray(base)
@@ -349,7 +349,7 @@ def test_mutated_payloads_with_valid_checksums_raise_only_format_errors():
 # ---------------------------------------------------------------------------
 
 def _masked(K=9, J=4, bits=16, filt=1, scales=False):
-    c = _contents(K=K, J=J, bits=bits, filt=filt, scales=scales)
+    c = build_contents(K=K, J=J, bits=bits, filt=filt, scales=scales)
     m = np.ones((K, J), dtype=bool)
     m[[2, 3, 5], 0] = False
     m[[1, 7], 2] = False
@@ -369,7 +369,7 @@ def test_key_mask_roundtrip(bits, filt):
     assert np.array_equal(d.key_mask[:, keyed], c.key_mask[:, keyed])
     assert d.key_mask[:, ~keyed].all()
     # kept entries: the same values as the unmasked container's; masked entries are NaN
-    ref = ct.unpack(ct.pack(_contents(K=9, J=4, bits=bits, filt=filt, scales=False)))
+    ref = ct.unpack(ct.pack(build_contents(K=9, J=4, bits=bits, filt=filt, scales=False)))
     km = d.key_mask
     assert np.all(np.isnan(d.rotations[~km])) and np.all(np.isfinite(d.rotations[km]))
     assert qm.angle(d.rotations[km], ref.rotations[km]).max() <= 1e-12
@@ -379,7 +379,7 @@ def test_key_mask_roundtrip(bits, filt):
         assert np.all(np.sum(q[1:] * q[:-1], axis=-1) >= 0)
     # fewer stored rotations: smaller uncompressed ROTS
     assert len(ct._sections(ct.peek(ct.pack(_masked(bits=bits, filt=filt)))[2])["ROTS"][1]) < \
-        len(ct._sections(ct.peek(ct.pack(_contents(K=9, J=4, bits=bits, filt=filt, scales=False)))[2])["ROTS"][1])
+        len(ct._sections(ct.peek(ct.pack(build_contents(K=9, J=4, bits=bits, filt=filt, scales=False)))[2])["ROTS"][1])
     # re-packing the unpacked contents is a fixed point (the NaN entries are not stored)
     d2 = ct.unpack(ct.pack(d))
     assert np.array_equal(d2.key_mask, d.key_mask)
@@ -387,7 +387,7 @@ def test_key_mask_roundtrip(bits, filt):
 
 
 def test_key_mask_all_true_writes_version_1_0_unchanged():
-    c = _contents()
+    c = build_contents()
     ref = ct.pack(c)
     c.key_mask = np.ones((c.keyframes, c.joints), dtype=bool)
     c.key_mask[2, 1] = False        # a constant joint's bits do not count

@@ -13,6 +13,7 @@ from geoanim.evaluate import methods as E
 from geoanim.curves import interpolation as I
 from geoanim.core import quaternion as qm
 from geoanim.curves import smooth as S
+from geoanim.encoder import smooth_fit
 from geoanim.cli import main
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
@@ -202,13 +203,13 @@ def test_smooth_row_choice_is_judged_with_its_own_translations(monkeypatch):
     inb[ki] = False
     want = E._translations(clip, ki, "smooth")[inb]
     seen = []
-    real = S.fit_clip_scale
+    real = smooth_fit.fit_clip_scale
 
     def spy(*a, **k):
         seen.append(k.get("t_hat"))
         return real(*a, **k)
 
-    monkeypatch.setattr(S, "fit_clip_scale", spy)
+    monkeypatch.setattr(smooth_fit, "fit_clip_scale", spy)
     E.evaluate_clip(clip, steps=(4,), methods=["smooth"])
     E.evaluate_clip(clip, steps=(4,), methods=["smooth"], translations="linear")
     assert len(seen) == 2

@@ -13,6 +13,7 @@ from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
 from geoanim.core.kinematics import forward
+from geoanim import metrics
 
 S2 = math.sqrt(2.0)
 
@@ -178,7 +179,7 @@ def test_result_structure_json_and_determinism():
     assert [(r["method"], r["step"]) for r in a["results"]] == [
         (m, s) for s in (2, 4, 8) for m in methods]
     for r in a["results"]:
-        for k in E.METRICS:
+        for k in metrics.METRICS:
             assert isinstance(r[k], float) and r[k] >= 0, (r["method"], k)
     # more keys, less error; step is the worst rotation error
     for m in methods:
@@ -208,7 +209,7 @@ def test_fixed_bi_invariant_geodesic_equals_slerp(side):
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", f"geodesic:1,1,{side}"])
     a, b = row(res, "slerp", "step 4"), row(res, f"geodesic:1,1,{side}", "step 4")
     assert b["log_fallbacks"] == 0
-    for k in E.METRICS:
+    for k in metrics.METRICS:
         assert b[k] == pytest.approx(a[k], rel=1e-6, abs=1e-9), k
 
 
@@ -254,7 +255,7 @@ def fake_result(name, vals):
     rows = []
     for (m, ks), v in vals.items():
         r = {"method": m, "keyset": ks, "step": int(ks.split()[1])}
-        for k in E.METRICS:
+        for k in metrics.METRICS:
             r[k] = v
         r["jerk_rel"] = 1.0 + v
         rows.append(r)
@@ -285,7 +286,7 @@ def test_format_table_marks_best_and_csv():
     best = min(res["results"], key=lambda r: r["q_rot_deg"])
     line = [l for l in txt.splitlines() if l.startswith("step 4") and f" {best['method']} " in l][0]
     assert f"{best['q_rot_deg']:.4f}*" in line
-    assert txt.count("*") >= len(E.METRICS)
+    assert txt.count("*") >= len(metrics.METRICS)
     rows = E.csv_rows([res, res])
     assert len(rows) == 6 and rows[0]["clip"] == "moving" and rows[0]["method"] == "step"
     assert set(rows[0]) >= {"clip", "method", "keyset", "q_rot_deg", "vv_max", "jerk_rel"}

@@ -119,13 +119,13 @@ def test_trivial_cases_keep_slerp():
 def test_search_frames_subset():
     kf = np.arange(0, 2001, 8)
     inb = np.setdiff1d(np.arange(2001), kf)
-    xs = fit._search_frames(kf, inb)
+    xs = fit.search_frames(kf, inb)
     assert len(np.unique(np.searchsorted(kf, xs, side="right"))) == fit.COARSE_SEGMENTS
     assert np.all(np.isin(xs, inb)) and np.all(np.diff(xs) > 0)
 
 
 def test_candidates_contain_slerp_first():
-    b, g, s = fit._candidates()
+    b, g, s = fit.candidates()
     assert (b[0], g[0], s[0]) == (1.0, 1.0, 0)
     assert len(b) == 2 * len(fit.COARSE_GRID) ** 2 - 1
     assert b.min() == pytest.approx(fit.BOUNDS[0]) and b.max() == pytest.approx(fit.BOUNDS[1])

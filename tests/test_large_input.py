@@ -112,8 +112,9 @@ _CONTAINER_SCRIPT = """
 import sys
 import numpy as np
 from geoanim.format import container as ct
-from geoanim.encoder.fit import constant_tracks
+from geoanim.curves.sampling import constant_tracks
 from geoanim.io.formats import read_clip
+from geoanim.decode import DEFAULT_MAX_SAMPLES, decode_bytes
 src, out, step = sys.argv[1], sys.argv[2], int(sys.argv[3])
 clip = read_clip(src)
 F, J = clip.frames, clip.joints
@@ -231,31 +232,31 @@ def _quick_and_small(fn, *args, **kwargs):
 
 
 def test_decode_limit_refuses_huge_frame_rates(small_container):
-    msg = _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=1e9)
+    msg = _quick_and_small(decode_bytes, small_container, "s.geoanim", fps=1e9)
     assert "--force" in msg and "s.geoanim" in msg
     # the bound is max_samples = frames x joints
     c = ct.unpack(small_container)
     n_frames = (c.frames - 1) * 300 / c.fps + 1                 # 81 frames at 300 fps
-    _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=300,
+    _quick_and_small(decode_bytes, small_container, "s.geoanim", fps=300,
                      max_samples=int(n_frames * c.joints) - 1)
     # --force proceeds
-    clip = codec.decode_bytes(small_container, "s.geoanim", fps=300,
+    clip = decode_bytes(small_container, "s.geoanim", fps=300,
                               max_samples=int(n_frames * c.joints) - 1, force=True)
     assert clip.frames == round(n_frames) and np.all(np.isfinite(clip.rotations))
-    assert codec.decode_bytes(small_container, fps=300, max_samples=int(n_frames * c.joints)).frames == 81
+    assert decode_bytes(small_container, fps=300, max_samples=int(n_frames * c.joints)).frames == 81
 
 
 def test_default_decode_limit_is_ten_million_samples(small_container):
     """The default bound (10^7 frames x joints, ~2-3 GB of decode memory) refuses a rate
     just above it, at once and without allocating; explicitly raising the bound lifts it."""
-    assert codec.DEFAULT_MAX_SAMPLES == 10 ** 7
+    assert DEFAULT_MAX_SAMPLES == 10 ** 7
     c = ct.unpack(small_container)
     dur = (c.frames - 1) / c.fps
     fps = (10 ** 7 / c.joints) / dur * 1.001                   # ~1.001e7 samples
-    msg = _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=fps)
+    msg = _quick_and_small(decode_bytes, small_container, "s.geoanim", fps=fps)
     assert "10000000 samples" in msg and "--force" in msg
     # the same rate is not refused by a higher bound (refused instead by a lower one)
-    _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=fps / 10,
+    _quick_and_small(decode_bytes, small_container, "s.geoanim", fps=fps / 10,
                      max_samples=10 ** 5)
 
 
@@ -294,7 +295,7 @@ def test_container_claiming_huge_frame_count(small_container):
     body = ct.MAGIC + struct.pack("<HHB3xQQ", 1, 0, 0, len(p), len(p)) + p
     data = body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)
     assert ct.unpack(data).frames == F                          # a well-formed container...
-    msg = _quick_and_small(codec.decode_bytes, data, "big.geoanim")
+    msg = _quick_and_small(decode_bytes, data, "big.geoanim")
     assert "--force" in msg                                     # ...refused by the limit
 
 

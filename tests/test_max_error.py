@@ -1,7 +1,7 @@
 """Issue 9: error-bounded encoding (``geoanim encode --max-error E``, geoanim.encoder.keyselect).
 
 The guarantee is checked independently of the encoder: the container is decoded with
-``codec.decode_bytes`` at the source rate and measured with ``evaluate.compare_clips`` over
+``decode_bytes`` at the source rate and measured with ``metrics.compare_clips`` over
 every frame.  Long corpus clips are cut to windows of WINDOW frames (speed).
 """
 
@@ -17,8 +17,10 @@ from geoanim.format import container as ct
 from geoanim.core import quaternion as qm
 from geoanim.clip import Clip
 from geoanim.errors import GeoanimError
-from geoanim.evaluate.methods import compare_clips
+from geoanim.metrics import compare_clips
 from geoanim.io.formats import read_clip, write_clip
+from geoanim.decode import container_info, decode_bytes
+from geoanim import metrics
 
 WINDOW = 100
 CLIPS = (corpus_files("bvh", "*.bvh") + corpus_files("gltf", "*.glb")
@@ -34,7 +36,7 @@ def window(clip, n=WINDOW):
 
 
 def measured(clip, data, metric, shell=None):
-    dec = codec.decode_bytes(data, "<test>", fps=clip.fps)
+    dec = decode_bytes(data, "<test>", fps=clip.fps)
     assert dec.frames == clip.frames
     return compare_clips(clip, dec, shell=shell)[ks.REPORT_KEY[metric]]
 
@@ -330,7 +332,7 @@ def test_uniform_encoding_unchanged():
     assert a == b and "max_error" not in rep
     c = ct.unpack(a)
     assert c.version == (1, 0) and np.all(np.diff(c.key_frames[:-1]) == 4)
-    assert codec.decode_bytes(a).frames == clip.frames
+    assert decode_bytes(a).frames == clip.frames
 
 
 def test_parse_helpers():
@@ -375,7 +377,7 @@ def test_per_bone_key_times_chosen_smaller_and_within_the_bound():
             assert c.version == (1, 1) and len(d_pb) < len(d_pc)
             kt = int(c.key_mask[:, ~c.rot_const].sum())
             assert kt == me["key_tracks"]["per-bone"] < me["key_tracks"]["per-clip"]
-            assert codec.container_info(d_pb)["key_times"] == "per-bone"
+            assert container_info(d_pb)["key_times"] == "per-bone"
             won.append((rel, pct, len(d_pc), len(d_pb)))
     assert won, "per-bone key times never gave the smaller container"
 
@@ -401,7 +403,7 @@ def test_masked_container_decodes_to_the_per_bone_curve():
     c = ct.unpack(data)
     assert c.version == (1, 1) and np.array_equal(c.key_mask[:, prob.keyed], mask[:, prob.keyed])
     for fps in (clip.fps, 0.37 * clip.fps):
-        dec = codec.decode_bytes(data, fps=fps)
+        dec = decode_bytes(data, fps=fps)
         x = np.arange(dec.frames) * clip.fps / fps
         worst = 0.0
         for j in prob.keyed:
@@ -411,7 +413,7 @@ def test_masked_container_decodes_to_the_per_bone_curve():
             worst = max(worst, float(qm.angle(q, dec.rotations[:, j]).max()))
         assert worst <= 1e-9, worst
     # and the selection's own view of the per-bone curve (keyselect._bone_track) agrees
-    dec = codec.decode_bytes(data)
+    dec = decode_bytes(data)
     for t, j in enumerate(prob.keyed):
         r = ks._bone_track(prob, t, own[int(j)], b[j], g[j], s[j], np.arange(clip.frames))
         assert qm.angle(r, dec.rotations[:, j]).max() <= 1e-8

@@ -14,7 +14,7 @@ A result that is returned must be finite, unit and on a positive frame grid; the
 and GLB writers either refuse it with GeoanimError or write a file that reads back.
 
 Runs in-process through ``formats.read_clip(path, data=...)`` and
-``codec.decode_bytes``; hypothesis is derandomized (same examples on every run) and
+``decode_bytes``; hypothesis is derandomized (same examples on every run) and
 each example has a deadline (a hang or a pathological slowdown fails the test).
 """
 
@@ -43,6 +43,7 @@ from geoanim.clip import Clip, Skeleton  # noqa: E402
 from geoanim.errors import GeoanimError, set_quiet  # noqa: E402
 from geoanim.io.formats import read_clip  # noqa: E402
 from geoanim.io.gltf import write_gltf  # noqa: E402
+from geoanim.decode import decode_bytes  # noqa: E402
 
 #: Wall-clock bound of one read / decode of a mutated seed (seconds).  The seeds are
 #: tiny (< 4 kB, 9 frames); a good run takes ~10 ms.  The bound is generous because
@@ -388,7 +389,7 @@ def payload_edit(draw, payload: bytes) -> bytes:
 def test_mutated_container_bytes(data):
     """Raw byte edits of the container (almost all stop at the checksum or the lengths)."""
     bad = data.draw(byte_edit(seeds()["geoanim"]))
-    outcome(codec.decode_bytes, bad, "fuzz.geoanim")
+    outcome(decode_bytes, bad, "fuzz.geoanim")
 
 
 @settings(max_examples=200, **SETTINGS)
@@ -398,7 +399,7 @@ def test_mutated_container_payload(data):
     see the damage.  Also through ``read_clip`` (content detection)."""
     _, _, payload = ct.peek(seeds()["geoanim"])
     bad = _rebuild(data.draw(payload_edit(payload)))
-    outcome(codec.decode_bytes, bad, "fuzz.geoanim")
+    outcome(decode_bytes, bad, "fuzz.geoanim")
 
 
 @settings(max_examples=100, **SETTINGS)
@@ -416,9 +417,9 @@ def test_mutated_container_header(data):
 
 
 def test_container_seed_decodes():
-    assert outcome(codec.decode_bytes, seeds()["geoanim"], "seed.geoanim") == "ok"
+    assert outcome(decode_bytes, seeds()["geoanim"], "seed.geoanim") == "ok"
     _, _, payload = ct.peek(seeds()["geoanim"])
-    assert outcome(codec.decode_bytes, _rebuild(payload), "rebuilt.geoanim") == "ok"
+    assert outcome(decode_bytes, _rebuild(payload), "rebuilt.geoanim") == "ok"
 
 
 def test_every_single_byte_flip_and_truncation_of_the_seed_container():
@@ -427,9 +428,9 @@ def test_every_single_byte_flip_and_truncation_of_the_seed_container():
     for i in range(len(seed)):
         bad = bytearray(seed)
         bad[i] ^= 0xFF
-        assert outcome(codec.decode_bytes, bytes(bad), "flip.geoanim") == "refused", i
+        assert outcome(decode_bytes, bytes(bad), "flip.geoanim") == "refused", i
     for n in range(len(seed)):
-        assert outcome(codec.decode_bytes, seed[:n], "cut.geoanim") == "refused", n
+        assert outcome(decode_bytes, seed[:n], "cut.geoanim") == "refused", n
 
 
 # ---------------------------------------------------------------------------

@@ -16,6 +16,9 @@ from geoanim.curves import interpolation as ip
 from geoanim.core import quaternion as qm
 from geoanim.curves import smooth
 from geoanim.errors import FormatError, GeoanimError
+from geoanim.decode import decode_bytes, decode_contents
+from geoanim.encoder import contents
+from geoanim.encoder import smooth_fit
 
 from conftest import (assert_refused_by_cli, chain_clip, corpus_dir, corpus_files, one_sided_velocity,
                       perturbations, rebuild_container, run_cli, with_sections)
@@ -403,7 +406,7 @@ def test_container_stores_rate_codes(encoded):
     assert c.vrule is not None and c.vrate is not None
     assert c.vrate.shape == (K, J, 3) and c.vrate.dtype == np.int64
     keyed_t = ~np.asarray(c.trans_const, dtype=bool)
-    assert c.vrate_quantum == codec.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[0]
+    assert c.vrate_quantum == contents.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[0]
     r2 = (c.vrule == 2) & ~c.rot_const
     assert r2.any() and c.rot_const[2] and not r2[2]
     assert np.all(c.vrate[:, ~r2] == 0)             # other joints read as 0
@@ -414,7 +417,7 @@ def test_container_stores_rate_codes(encoded):
     assert c2.vrate_quantum == c.vrate_quantum and c2.version == (1, 2)
     np.testing.assert_array_equal(c2.vrule, c.vrule)
     # the decode is the rule-2 curve with the dequantized offsets
-    dec = codec.decode_bytes(data)
+    dec = decode_bytes(data)
     x = np.arange(clip.frames, dtype=float)
     vs = c.vscale if c.vscale is not None else np.ones(J)
     ro = smooth.dequantize_rate_offsets(c.vrate, c.vrate_quantum)
@@ -580,7 +583,7 @@ def test_cli_round_trip_of_a_fitted_rate_file(tmp_path):
     bvh = tmp_path / "back.bvh"
     run_cli("decode", out, "-o", bvh, check=True)
     back = formats.read_clip(str(bvh))
-    ref = codec.decode_bytes(data)
+    ref = decode_bytes(data)
     assert back.frames == clip.frames
     assert np.max(qm.angle(back.rotations, ref.rotations)) < 1e-4       # BVH text precision
 
@@ -600,7 +603,7 @@ def test_extreme_but_valid_rate_codes_decode_cleanly(encoded, tmp_path):
     assert r.returncode in (0, 2), r.stderr
     assert b"Traceback" not in r.stderr
     if r.returncode == 0:
-        dec = codec.decode_bytes(f.read_bytes())
+        dec = decode_bytes(f.read_bytes())
         assert np.all(np.isfinite(dec.rotations))
         np.testing.assert_allclose(np.linalg.norm(dec.rotations, axis=-1), 1.0, atol=1e-9)
 
@@ -615,7 +618,7 @@ def test_older_versions(encoded):
     cg = ct.unpack(geo)
     assert cg.version == (1, 0) and cg.interp == "geodesic"
     assert cg.vrule is None and cg.vrate is None
-    dg = codec.decode_bytes(geo)
+    dg = decode_bytes(geo)
     assert dg.rotations.shape == clip.rotations.shape
     assert np.max(qm.angle(dg.rotations[cg.key_frames], cg.rotations)) < 1e-9
     x = np.arange(clip.frames, dtype=float)
@@ -631,13 +634,13 @@ def test_older_versions(encoded):
         assert c2.version == version
         assert c2.vrate is None
         assert (c2.vrule is None) if rule == 0 else np.all(c2.vrule == 1)
-        dec = codec.decode_contents(c2)
+        dec = decode_contents(c2)
         ref = smooth.smooth_interpolate(kt, c.rotations, x, c.beta, c.gamma, c.side, rule=rule)
         assert np.max(qm.angle(dec.rotations, ref)) < 1e-12
         # the same payload under the header an older writer put on it reads the same
         c3 = ct.unpack(rebuild_container(ct.peek(packed)[2], minor=version[1]))
         assert c3.version == version
-        assert np.max(qm.angle(codec.decode_contents(c3).rotations, ref)) < 1e-12
+        assert np.max(qm.angle(decode_contents(c3).rotations, ref)) < 1e-12
     # rule 2 on a constant joint only: nothing to store, no VRAT, version 1.1
     c = ct.unpack(data)
     c.vrule = np.where(c.rot_const, 2, 0)
@@ -680,10 +683,10 @@ def test_search_metrics_on_a_corpus_window():
     rot[:, J - 1] = rot[0, J - 1]
     clip = clip.copy_with(rotations=rot)
     kf = ip.keyframe_indices(F, step=6)
-    assert len(kf) - 1 <= smooth.SEARCH_WINDOWS * smooth.SEARCH_RUN     # judged whole
+    assert len(kf) - 1 <= smooth_fit.SEARCH_WINDOWS * smooth_fit.SEARCH_RUN     # judged whole
     rc = np.all(rot == rot[:1], axis=(0, 2))
     rc[1] = True
-    r = smooth.search_metrics(clip, kf, clip.rotations[kf], rot_const=rc)
+    r = smooth_fit.search_metrics(clip, kf, clip.rotations[kf], rot_const=rc)
     assert np.all(r["rot"] <= r["rot_reference"])
     assert np.all(r["searched"] == ~rc)
     ns = ~r["searched"]
@@ -714,7 +717,7 @@ def test_search_metrics_on_a_corpus_window():
 def test_search_metrics_constant_clip():
     clip = _synthetic_clip(F=31, J=3, const=(0, 1, 2))
     kf = ip.keyframe_indices(clip.frames, step=5)
-    r = smooth.search_metrics(clip, kf, clip.rotations[kf])
+    r = smooth_fit.search_metrics(clip, kf, clip.rotations[kf])
     assert not r["searched"].any()
     assert np.all(r["beta"] == 1) and np.all(r["gamma"] == 1) and np.all(r["side"] == 0)
     assert r["evaluations"] == 0
@@ -722,7 +725,7 @@ def test_search_metrics_constant_clip():
     data, _ = codec.encode_clip(clip, step=5, interp="smooth")
     c = ct.unpack(data)
     assert c.vrate is None and c.version in ((1, 0), (1, 1))
-    assert np.max(qm.angle(codec.decode_bytes(data).rotations, clip.rotations)) < 1e-3
+    assert np.max(qm.angle(decode_bytes(data).rotations, clip.rotations)) < 1e-3
 
 
 # ---------------------------------------------------------------------------

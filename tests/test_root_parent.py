@@ -23,7 +23,8 @@ from scipy.spatial.transform import Rotation
 from conftest import corpus_dir, run_cli
 from geoanim import errors
 from geoanim.io.bvh import read_bvh, write_bvh
-from geoanim.encoder.encode import decode_bytes, encode_clip
+from geoanim.decode import decode_bytes
+from geoanim.encoder.encode import encode_clip
 from geoanim.io.formats import read_clip
 from geoanim.io.gltf import read_gltf, write_gltf
 from geoanim.core.kinematics import forward

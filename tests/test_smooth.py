@@ -9,6 +9,8 @@ from geoanim.curves import interpolation as ip
 from geoanim.core import quaternion as qm
 from geoanim.curves import smooth
 from geoanim.errors import GeoanimError
+from geoanim.decode import decode_bytes, decode_contents
+from geoanim.encoder import smooth_fit
 
 from conftest import chain_clip, corpus_dir, one_sided_velocity
 
@@ -275,26 +277,6 @@ def _corpus_window(frames=120):
     return clip, F
 
 
-def test_fit_scale_never_worse_than_scale_one():
-    clip, F = _corpus_window()
-    rot = clip.rotations[:F]
-    times = np.arange(F) / clip.fps
-    ki = ip.keyframe_indices(F, step=6)
-    J = clip.joints
-    mask = np.ones(F, dtype=bool)
-    mask[ki] = False
-    b, g, sd = np.full(J, 1.2), np.full(J, 0.8), np.arange(J) % 2
-    scale, err, cand = smooth.fit_scale(times[ki], rot[ki], times, rot, b, g, sd, mask=mask)
-    assert cand[0] == 1.0 and scale.shape == (J,)
-    assert np.all(err.min(axis=0) <= err[0])
-    out = smooth.smooth_interpolate(times[ki], rot[ki], times, b, g, sd, scale=scale)
-    base = smooth.smooth_interpolate(times[ki], rot[ki], times, b, g, sd)
-    e_fit = qm.angle(out[mask], rot[mask]).mean(axis=0)
-    e_one = qm.angle(base[mask], rot[mask]).mean(axis=0)
-    assert np.all(e_fit <= e_one + 1e-15)
-    np.testing.assert_allclose(e_fit, err.min(axis=0), rtol=1e-12, atol=1e-15)
-
-
 def test_fitted_metric_never_worse_than_its_biinvariant_case():
     """The codec's per-bone fit with the smooth mode (the fitted-rate metric search, then
     the choice on all in-between frames): bone by bone, the stored curve's objective is at
@@ -304,12 +286,12 @@ def test_fitted_metric_never_worse_than_its_biinvariant_case():
     clip = clip.copy_with(rotations=clip.rotations[:F], translations=clip.translations[:F],
                           scales=None if clip.scales is None else clip.scales[:F])
     ki = ip.keyframe_indices(F, step=6)
-    fr = fit.fit_clip(clip, ki, objective="rot", interp="smooth")
+    fr = smooth_fit.fit_clip_smooth(clip, ki, objective="rot")
     assert np.all(fr.score <= fr.score_slerp)
     assert np.any(fr.beta != 1.0) or np.any(fr.gamma != 1.0)     # the search moved some bone
     J = clip.joints
     kq = clip.rotations[ki]
-    ch = smooth.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective="rot")
+    ch = smooth_fit.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective="rot")
     x = np.arange(F, dtype=float)
     mask = np.ones(F, dtype=bool)
     mask[ki] = False
@@ -340,7 +322,7 @@ def test_container_stores_scale():
     data, rep = codec.encode_clip(clip, step=4, interp="smooth", objective="rot")
     c = container.unpack(data)
     assert c.interp == "smooth"
-    dec = codec.decode_bytes(data)
+    dec = decode_bytes(data)
     kf = c.key_frames
     x = np.arange(clip.frames, dtype=np.float64)
     vs = c.vscale if c.vscale is not None else np.ones(clip.joints)
@@ -359,7 +341,7 @@ def test_container_stores_scale():
     c2 = container.unpack(container.pack(c))
     np.testing.assert_array_equal(c2.vrule, c.vrule)
     assert c2.version == (1, 1)                       # VRUL is a 1.1 section
-    d2 = codec.decode_contents(c2)
+    d2 = decode_contents(c2)
     ref2 = smooth.smooth_interpolate(kf.astype(float), c.rotations, x, c.beta, c.gamma, c.side,
                                      scale=vs, rule=c.vrule)
     assert np.max(qm.angle(d2.rotations, ref2)) < 1e-12
@@ -384,8 +366,8 @@ def test_encoded_scale_never_worse_than_scale_one():
     data, _ = codec.encode_clip(clip, step=5, interp="smooth", objective="rot")
     c = container.unpack(data)
     inb = np.setdiff1d(np.arange(clip.frames), c.key_frames)
-    dec = codec.decode_bytes(data)
-    one = codec.decode_bytes(data, metric=(1.0, 1.0, "left"))      # the beta = gamma = 1 case
+    dec = decode_bytes(data)
+    one = decode_bytes(data, metric=(1.0, 1.0, "left"))      # the beta = gamma = 1 case
     e_fit = qm.angle(dec.rotations[inb], clip.rotations[inb]).mean(axis=0)
     e_one = qm.angle(one.rotations[inb], clip.rotations[inb]).mean(axis=0)
     assert np.all(e_fit <= e_one * (1 + 1e-9) + 1e-15)
@@ -444,7 +426,7 @@ def test_pose_choice_lowers_the_clip_objective(seed):
     kf = ip.keyframe_indices(clip.frames, step=4)
     J = clip.joints
     b, g, sd = np.full(J, 1.6), np.full(J, 0.7), np.arange(J) % 2
-    ch = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid",
+    ch = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid",
                                rules=(0,), passes=1)
     assert np.all(ch["score"] <= ch["score_reference"])
     ref = {"beta": np.ones(J), "gamma": np.ones(J), "side": np.zeros(J, int), "scale": np.ones(J)}
@@ -479,7 +461,7 @@ def test_pose_choice_default_never_above_reference(seed):
     kf = ip.keyframe_indices(clip.frames, step=4)
     J = clip.joints
     b, g, sd = np.full(J, 0.6), np.full(J, 1.8), np.arange(J) % 2
-    ch = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid")
+    ch = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid")
     assert set(np.unique(ch["rule"])) <= {0, 2}
     assert np.all(ch["score"] <= ch["score_reference"])
     inb = np.setdiff1d(np.arange(clip.frames), kf)
@@ -525,12 +507,12 @@ def test_pose_choice_rot_objective_matches_source_context():
     kf = ip.keyframe_indices(clip.frames, step=5)
     J = clip.joints
     b, g, sd = np.full(J, 0.6), np.full(J, 1.9), np.zeros(J, int)
-    a = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", rules=(0,))
-    c = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", context="source")
+    a = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", rules=(0,))
+    c = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", context="source")
     for k in ("scale", "beta", "gamma", "side"):
         np.testing.assert_array_equal(a[k], c[k])
     with pytest.raises(GeoanimError):
-        smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, context="nope")
+        smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, context="nope")
 
 
 def test_pose_choice_zero_scale_is_handled():
@@ -542,6 +524,6 @@ def test_pose_choice_zero_scale_is_handled():
     clip = Clip(skeleton=base.skeleton, fps=30.0, rotations=base.rotations,
                 translations=base.translations, scales=sc)
     kf = ip.keyframe_indices(clip.frames, step=4)
-    ch = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], np.full(4, 1.5), np.full(4, 0.7),
+    ch = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], np.full(4, 1.5), np.full(4, 0.7),
                                np.zeros(4, int))
     assert np.all(np.isfinite(ch["score"])) and ch["objective"] <= ch["objective_reference"]

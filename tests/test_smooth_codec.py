@@ -19,7 +19,10 @@ from geoanim.curves import interpolation as ip
 from geoanim.core import quaternion as qm
 from geoanim.curves import smooth
 from geoanim.errors import FormatError, GeoanimError
-from geoanim.encoder.fit import sample_vectors
+from geoanim.curves.sampling import sample_vectors
+from geoanim.decode import decode_bytes, decode_contents
+from geoanim.encoder import contents
+from geoanim.encoder import smooth_fit
 
 from conftest import (SAMPLES, assert_refused_by_cli, chain_clip, perturbations, rebuild_container,
                       run_cli, with_sections)
@@ -230,7 +233,7 @@ def test_smooth_encode_writes_trat(encoded):
     K, J = c.keyframes, c.joints
     assert c.trate.shape == (K, J, 3) and c.trate.dtype == np.int64
     assert np.all(c.trate[:, ~keyed_t] == 0) and np.any(c.trate[:, keyed_t] != 0)
-    assert c.trate_quantum == codec.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[1]
+    assert c.trate_quantum == contents.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[1]
     # pack / unpack round trip, exactly
     c2 = ct.unpack(ct.pack(c))
     np.testing.assert_array_equal(c2.trate, c.trate)
@@ -243,7 +246,7 @@ def test_decoded_translations_are_the_stored_curve(encoded):
     kf = c.key_frames
     x = np.arange(clip.frames, dtype=float)
     keyed_t = ~np.asarray(c.trans_const, dtype=bool)
-    dec = codec.decode_contents(c)
+    dec = decode_contents(c)
     o = smooth.dequantize_rate_offsets(c.trate[:, keyed_t], c.trate_quantum)
     ref = smooth.smooth_vectors(kf.astype(float), c.translations[:, keyed_t], x, o)
     np.testing.assert_allclose(dec.translations[:, keyed_t], ref, atol=1e-12, rtol=0)
@@ -256,10 +259,10 @@ def test_decoded_translations_are_the_stored_curve(encoded):
     e_l = np.abs(lin[inb, 0] - clip.translations[inb, 0]).mean()
     assert e_s < 0.5 * e_l
     # an interp="geodesic" override gives linear translations
-    geo = codec.decode_contents(c, interp="geodesic")
+    geo = decode_contents(c, interp="geodesic")
     np.testing.assert_allclose(geo.translations, lin, atol=1e-12, rtol=0)
     # non-source rates: the same curve at other times
-    d2 = codec.decode_contents(c, fps=47.0)
+    d2 = decode_contents(c, fps=47.0)
     x2 = np.minimum(np.arange(d2.frames) * 30.0 / 47.0, clip.frames - 1)
     ref2 = smooth.smooth_vectors(kf.astype(float), c.translations[:, keyed_t], x2, o)
     np.testing.assert_allclose(d2.translations[:, keyed_t], ref2, atol=1e-12, rtol=0)
@@ -306,7 +309,7 @@ def test_trat_layout_with_several_tracks(tmp_path):
     bvh = tmp_path / "t.bvh"
     run_cli("decode", f, "-o", bvh, check=True)
     back = formats.read_clip(str(bvh))
-    dec = codec.decode_bytes(data)
+    dec = decode_bytes(data)
     assert np.abs(back.translations[:, 0] - dec.translations[:, 0]).max() < 1e-4   # BVH text
     assert np.abs(dec.translations - sample_vectors(kf, c.translations,
                                                     np.arange(41.0))).max() > 1e-3
@@ -336,7 +339,7 @@ def test_smooth_file_without_trat_has_linear_translations(encoded):
     c.trate = None
     c2 = ct.unpack(ct.pack(c))
     assert c2.trate is None and "TRAT" not in ct._sections(ct.peek(ct.pack(c))[2])
-    dec = codec.decode_contents(c2)
+    dec = decode_contents(c2)
     lin = sample_vectors(c2.key_frames, c2.translations, np.arange(c2.frames, dtype=float))
     np.testing.assert_allclose(dec.translations, lin, atol=1e-12, rtol=0)
 
@@ -355,7 +358,7 @@ def test_constant_translations_write_no_trat():
     assert np.all(c.trans_const)
     assert c.trate is None
     assert "TRAT" not in ct._sections(ct.peek(data)[2])
-    dec = codec.decode_bytes(data)
+    dec = decode_bytes(data)
     np.testing.assert_allclose(dec.translations, clip.translations, atol=1e-12)
 
 
@@ -526,9 +529,9 @@ def test_choice_frames_small(monkeypatch):
     assert len(inb) > 16
     J = clip.joints
     b, g, s = np.full(J, 1.4), np.full(J, 0.7), np.zeros(J, int)
-    r = smooth.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, s, quantum=ct.RATE_QUANTUM)
+    r = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, s, quantum=ct.RATE_QUANTUM)
     assert set(np.unique(r["rule"])) <= {0, 1, 2}
-    assert np.all(np.isin(r["scale"], smooth.SCALE_GRID))
+    assert np.all(np.isin(r["scale"], smooth_fit.SCALE_GRID))
     assert np.all(r["score"] <= r["score_reference"] * (1 + 1e-12))
     for j in range(J):
         m = (r["beta"][j], r["gamma"][j], r["side"][j])
@@ -537,7 +540,7 @@ def test_choice_frames_small(monkeypatch):
     # the codec with it still decodes its chosen curve at every frame
     data, rep = codec.encode_clip(clip, step=4)
     c = ct.unpack(data)
-    dec = codec.decode_contents(c)
+    dec = decode_contents(c)
     x = np.arange(clip.frames, dtype=float)
     vs = np.ones(J) if c.vscale is None else c.vscale
     vr = np.zeros(J, int) if c.vrule is None else c.vrule
@@ -559,7 +562,7 @@ def test_report_rows(encoded):
     c = ct.unpack(data)
     kf = c.key_frames
     inb = np.setdiff1d(np.arange(clip.frames), kf)
-    dec = codec.decode_bytes(data)
+    dec = decode_bytes(data)
     own = codec.clip_errors(clip, dec, inb)
     for k, v in own.items():
         assert rep["geodesic"][k] == pytest.approx(v, rel=1e-12, abs=1e-15), k
@@ -587,7 +590,7 @@ def test_report_rows(encoded):
     assert g["q_rot_deg"] < rep["slerp"]["q_rot_deg"]
     assert r["q_rot_deg"] < rep["slerp"]["q_rot_deg"]
     # the slerp row is slerp of the keys with linear translations
-    sl = codec.decode_contents(c, metric=(1.0, 1.0, 0), interp="geodesic")
+    sl = decode_contents(c, metric=(1.0, 1.0, 0), interp="geodesic")
     assert rep["slerp"]["q_rot_deg"] == pytest.approx(codec.clip_errors(clip, sl, inb)["q_rot_deg"],
                                                       rel=1e-12)
 
@@ -604,10 +607,10 @@ def test_eval_smooth_rows(tmp_path):
     rows = {r["method"]: r for r in ev["results"]}
     assert rows["smooth:1,1,left"]["values_per_key"] == 6
     assert rows["smooth:1,1,left"]["q_rot_deg"] < rows["slerp"]["q_rot_deg"]
-    # the fixed row is smooth.fixed_rows: rule 2 with the rates fitted to the clip
+    # the fixed row is smooth_fit.fixed_rows: rule 2 with the rates fitted to the clip
     kf = ip.keyframe_indices(clip.frames, step=4)
     J = clip.joints
-    rot, good = smooth.fixed_rows(clip, kf, np.ones(J), np.ones(J), np.zeros(J, int))
+    rot, good = smooth_fit.fixed_rows(clip, kf, np.ones(J), np.ones(J), np.zeros(J, int))
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     anim = np.asarray(clip.animated_rotation, dtype=bool)
     e = np.degrees(qm.angle(rot[inb][:, anim], clip.rotations[inb][:, anim])).mean()
@@ -658,7 +661,7 @@ def test_huge_translation_range_clamps_the_quantum():
     data, _ = codec.encode_clip(clip, step=4)
     c = ct.unpack(data)
     assert c.trate is not None and c.trate_quantum == ct.TRAT_QUANTUM_MAX
-    dec = codec.decode_bytes(data)
+    dec = decode_bytes(data)
     kf = c.key_frames
     tk = np.nonzero(~np.asarray(c.trans_const))[0]
     x = np.arange(clip.frames, dtype=float)
@@ -692,11 +695,11 @@ def test_rate_steps_grow_with_the_key_spacing(kw, spacing):
     keyed_t = ~np.asarray(c.trans_const, dtype=bool)
     assert c.vrate is not None and c.trate is not None
     np.testing.assert_allclose(c.vrate_quantum, ct.RATE_QUANTUM * s / 4, rtol=1e-15)
-    np.testing.assert_allclose(c.trate_quantum, codec.TRANSLATION_RATE_QUANTUM * s / 4
-                               * codec.translation_scale(clip, c.translations, keyed_t), rtol=1e-15)
-    assert (c.vrate_quantum, c.trate_quantum) == codec.rate_quanta(kf, clip, c.translations, keyed_t)
+    np.testing.assert_allclose(c.trate_quantum, contents.TRANSLATION_RATE_QUANTUM * s / 4
+                               * contents.translation_scale(clip, c.translations, keyed_t), rtol=1e-15)
+    assert (c.vrate_quantum, c.trate_quantum) == contents.rate_quanta(kf, clip, c.translations, keyed_t)
     # the decoder uses the stored steps: its error is the encoder's report
-    dec = codec.decode_contents(c)
+    dec = decode_contents(c)
     o = smooth.dequantize_rate_offsets(c.trate[:, keyed_t], c.trate_quantum)
     ref = smooth.smooth_vectors(kf.astype(float), c.translations[:, keyed_t],
                                 np.arange(clip.frames, dtype=float), o)
@@ -707,10 +710,10 @@ def test_rate_step_is_clamped_to_what_readers_accept():
     clip = _clip(F=1201)
     kf = np.array([0, 600, 1200])
     keyed = np.ones(clip.joints, dtype=bool)
-    q_r, q_t = codec.rate_quanta(kf, clip, clip.translations[kf], keyed)
+    q_r, q_t = contents.rate_quanta(kf, clip, clip.translations[kf], keyed)
     assert q_r == 1.0                                       # 2^-7 * 600 / 4 > 1 rad
     assert 0 < q_t <= ct.TRAT_QUANTUM_MAX
     data, _ = codec.encode_clip(clip, step=600)
     c = ct.unpack(data)
     assert c.vrate_quantum == 1.0 and ct.unpack(ct.pack(c)).vrate_quantum == 1.0
-    assert codec.rate_quanta(np.array([0]), clip, clip.translations[:1], keyed)[0] == ct.RATE_QUANTUM
+    assert contents.rate_quanta(np.array([0]), clip, clip.translations[:1], keyed)[0] == ct.RATE_QUANTUM

@@ -189,12 +189,7 @@ def _animation_arg(value):
 
 
 def _interp_modes() -> list:
-    """Names of the geodesic-family modes (``interpolation.GEODESIC_MODES``), looked
-    up when needed so modes registered by other modules (via the codec) appear."""
-    try:
-        from .encoder import encode as codec  # noqa: F401  (may register modes)
-    except Exception:
-        pass
+    """Names of the geodesic-family modes (``curves.interpolation.GEODESIC_MODES``)."""
     try:
         from .curves.interpolation import GEODESIC_MODES
         modes = list(GEODESIC_MODES)
@@ -552,7 +547,7 @@ def _info_record(path: str, animation, fps) -> dict:
                        channels={"rotation": 0, "translation": 0, "scale": 0}, joint_list=[])
             return rec
     if kind == "geoanim":
-        from .encoder.encode import container_info
+        from .decode import container_info
         try:
             cinfo = container_info(data, path)
         except GeoanimError as e:
@@ -818,7 +813,7 @@ def _decode_job(job) -> dict:
     if job["animation"] is not None and kind not in ("gltf", "glb"):
         raise GeoanimError("--animation applies to glTF/GLB input only", _name(inp))
     if kind == "geoanim":
-        from .encoder.encode import decode_bytes
+        from .decode import decode_bytes
         try:
             clip = decode_bytes(data, inp, fps=job["fps"], metric=job["metric"], force=job["force"])
         except GeoanimError as e:

@@ -44,3 +44,8 @@ _QUIET = [False]
 
 def set_quiet(quiet: bool) -> None:
     _QUIET[0] = bool(quiet)
+
+
+def is_quiet() -> bool:
+    """True after ``set_quiet(True)`` (``-q``): warnings and progress are silenced."""
+    return _QUIET[0]

@@ -18,6 +18,8 @@ from __future__ import annotations
 import sys
 import time
 
+from .errors import is_quiet
+
 __all__ = ["Progress"]
 
 
@@ -38,11 +40,10 @@ class Progress:
 
     def __init__(self, label: str, total: int | None = None, *, enabled: bool | None = None,
                  stream=None, delay: float = 1.0):
-        from .errors import _QUIET
         self.stream = stream if stream is not None else sys.stderr
         if enabled is None:
             try:
-                enabled = bool(self.stream.isatty()) and not _QUIET[0]
+                enabled = bool(self.stream.isatty()) and not is_quiet()
             except (AttributeError, ValueError):
                 enabled = False
         self.enabled = enabled

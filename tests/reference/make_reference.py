@@ -72,7 +72,7 @@ def source_file(source: str, frames, folder: pathlib.Path) -> pathlib.Path:
 
 def decoded_frames(blob: bytes) -> dict:
     """The arrays a container decodes to at its source rate."""
-    from geoanim.encoder.encode import decode_bytes
+    from geoanim.decode import decode_bytes
     clip = decode_bytes(blob)
     out = {"rotations": clip.rotations, "translations": clip.translations}
     if clip.scales is not None:

@@ -57,3 +57,11 @@ def forward(parents, rotations, translations, scales=None):
             rot[..., j, :] = qm.mul(rot[..., p, :], rotations[..., j, :])
             lin[..., j, :, :] = lin[..., p, :, :] @ local[..., j, :, :]
     return pos, rot, lin
+
+
+def depths(parents) -> np.ndarray:
+    """(J,) depth of each joint in its tree (roots 0); ``parents[j] < j``."""
+    lev = np.zeros(len(parents), dtype=np.int64)
+    for j, p in enumerate(parents):
+        lev[j] = 0 if p < 0 else lev[p] + 1
+    return lev

@@ -92,19 +92,17 @@ import numpy as np
 
 from ..core import quaternion as qm
 from ..errors import GeoanimError
+from .keys import align_next, check_keys, finish_segments, metric_array, segments, side_array
+from .smooth import smooth_mode
 
 __all__ = [
-    "DEFAULT_STEP", "METHODS", "GEODESIC_MODES", "keyframe_indices", "segments",
+    "DEFAULT_STEP", "GEODESIC_MODES", "keyframe_indices", "segments",
     "interpolate", "interpolate_vectors", "geodesic_interpolate", "squad_controls",
-    "side_array", "register_geodesic_mode", "VECTOR_METHODS",
+    "side_array", "VECTOR_METHODS",
 ]
 
 DEFAULT_STEP = 4
 """Keyframe step used by the codec and ``geoanim eval`` when none is given."""
-
-METHODS = ("step", "linear", "slerp", "squad", "spline", "geodesic")
-"""The basic method names (geodesic-family modes are in :data:`GEODESIC_MODES`)."""
-
 
 # ---------------------------------------------------------------------------
 # keyframe selection
@@ -170,117 +168,6 @@ def keyframe_indices(frames, step=None, rate=None) -> np.ndarray:
 # helpers
 # ---------------------------------------------------------------------------
 
-def _check_keys(key_times, key_q, times):
-    kt = np.asarray(key_times, dtype=np.float64)
-    kq = np.asarray(key_q, dtype=np.float64)
-    t = np.asarray(times, dtype=np.float64)
-    if kt.ndim != 1 or kt.shape[0] < 1:
-        raise GeoanimError(f"key times must be a non-empty 1-D array, got shape {kt.shape}")
-    if kq.ndim != 3 or kq.shape[0] != kt.shape[0] or kq.shape[2] != 4:
-        raise GeoanimError(f"key rotations have shape {kq.shape}, expected ({kt.shape[0]}, J, 4)")
-    if t.ndim != 1:
-        raise GeoanimError(f"query times must be a 1-D array, got shape {t.shape}")
-    if not np.all(np.isfinite(kt)) or not np.all(np.isfinite(t)):
-        raise GeoanimError("key or query times are not finite")
-    if kt.shape[0] > 1 and not np.all(np.diff(kt) > 0):
-        raise GeoanimError("key times must be strictly increasing")
-    if not np.all(np.isfinite(kq)):
-        raise GeoanimError("key rotations are not finite")
-    n = np.linalg.norm(kq, axis=-1, keepdims=True)
-    if np.any(n < 1e-12):
-        raise GeoanimError("key rotations contain a zero quaternion")
-    # keys that are unit to 1e-12 are kept bit for bit (so outputs pass exactly through them)
-    return kt, np.where(np.abs(n - 1.0) < 1e-12, kq, kq / n), t
-
-
-def segments(key_times, times):
-    """Segment index and parameter of each query time.
-
-    Parameters
-    ----------
-    key_times : (K,) strictly increasing seconds.
-    times : (T,) seconds (clamped to ``[key_times[0], key_times[-1]]``).
-
-    Returns
-    -------
-    seg : (T,) int64 in ``[0, max(K - 2, 0)]``; ``key_times[seg] <= t <=
-        key_times[seg + 1]`` (``t`` equal to an inner key time gets the later
-        segment with ``u = 0``; the last key time gets ``u = 1``).
-    u : (T,) float64 in ``[0, 1]`` (all zero when ``K == 1``).
-    """
-    kt = np.asarray(key_times, dtype=np.float64)
-    t = np.clip(np.asarray(times, dtype=np.float64), kt[0], kt[-1])
-    K = kt.shape[0]
-    if K == 1:
-        return np.zeros(t.shape, dtype=np.int64), np.zeros(t.shape)
-    seg = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, K - 2).astype(np.int64)
-    t0 = kt[seg]
-    u = (t - t0) / (kt[seg + 1] - t0)
-    return seg, np.clip(u, 0.0, 1.0)
-
-
-def _align_next(kq):
-    """Keys with each ``q[i + 1]`` flipped into ``q[i]``'s hemisphere (cumulative)."""
-    return qm.make_continuous(kq, axis=0)
-
-
-def _finish(out, kq, seg, u):
-    """Exact keys at u == 0 / u == 1, unit norm, hemisphere-continuous in time."""
-    K = kq.shape[0]
-    n = np.linalg.norm(out, axis=-1, keepdims=True)
-    out = np.where(np.abs(n - 1.0) < 1e-15, out, out / n)
-    at0 = u == 0.0
-    if np.any(at0):
-        out[at0] = kq[seg[at0]]
-    if K > 1:
-        at1 = u == 1.0
-        if np.any(at1):
-            out[at1] = kq[seg[at1] + 1]
-    return qm.make_continuous(out, axis=0)
-
-
-def side_array(side, shape) -> np.ndarray:
-    """Metric sides as an int64 array of ``shape`` (0 = left, 1 = right).
-
-    ``side`` may be ``"left"``/``"right"``, 0/1, or an array of either.
-    """
-    a = np.asarray(side)
-    if a.dtype.kind in "USO":
-        flat = a.reshape(-1)
-        out = np.empty(flat.shape, dtype=np.int64)
-        for i, s in enumerate(flat):
-            s = str(s).strip().lower()
-            if s in ("left", "l", "0"):
-                out[i] = 0
-            elif s in ("right", "r", "1"):
-                out[i] = 1
-            else:
-                raise GeoanimError(f"metric side {s!r} is not 'left' or 'right'")
-        a = out.reshape(a.shape)
-    else:
-        if a.dtype.kind == "b":
-            a = a.astype(np.int64)
-        if a.size and not np.all((a == 0) | (a == 1)):
-            raise GeoanimError("metric side must be 0 (left) or 1 (right)")
-        a = a.astype(np.int64)
-    try:
-        return np.broadcast_to(a, shape).astype(np.int64)
-    except ValueError:
-        raise GeoanimError(f"metric sides of shape {a.shape} do not match {shape}") from None
-
-
-def _metric_array(x, name, shape):
-    try:
-        a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise GeoanimError(f"metric parameter {name} is not numeric") from None
-    if not np.all(np.isfinite(a)) or np.any(a <= 0):
-        raise GeoanimError(f"metric parameter {name} must be finite and > 0")
-    try:
-        return np.broadcast_to(a, shape).astype(np.float64)
-    except ValueError:
-        raise GeoanimError(f"metric parameter {name} of shape {a.shape} does not match {shape}") from None
-
 
 # ---------------------------------------------------------------------------
 # the methods
@@ -297,7 +184,7 @@ def _step(kt, kq, t, **_):
 
 
 def _nlerp(kq, seg, u):
-    a = _align_next(kq)
+    a = align_next(kq)
     p = a[seg]
     q = a[np.minimum(seg + 1, a.shape[0] - 1)]
     w = u[:, None, None]
@@ -329,15 +216,15 @@ def _linear(kt, kq, t, key_euler=None, orders=None, **_):
         for o in sorted(groups):
             js = np.asarray(groups[o])
             out[:, js] = qm.from_euler(o, ang[:, js])
-    return _finish(out, kq, seg, u)
+    return finish_segments(out, kq, seg, u)
 
 
 def _slerp(kt, kq, t, **_):
     seg, u = segments(kt, t)
     if kq.shape[0] == 1:
-        return _finish(kq[seg].copy(), kq, seg, u)
+        return finish_segments(kq[seg].copy(), kq, seg, u)
     out = qm.slerp(kq[seg], kq[seg + 1], u[:, None])
-    return _finish(out, kq, seg, u)
+    return finish_segments(out, kq, seg, u)
 
 
 def _slerp_s3(p, q, t):
@@ -364,7 +251,7 @@ def squad_controls(key_q) -> np.ndarray:
     keys, ``s_0 = q_0`` and ``s_{K-1} = q_{K-1}`` (see the module docstring).
     The keys are made hemisphere-continuous first; ``s`` matches their signs.
     """
-    kq = _align_next(np.asarray(key_q, dtype=np.float64))
+    kq = align_next(np.asarray(key_q, dtype=np.float64))
     s = kq.copy()
     if kq.shape[0] >= 3:
         qi = kq[1:-1]
@@ -378,14 +265,14 @@ def squad_controls(key_q) -> np.ndarray:
 def _squad(kt, kq, t, **_):
     seg, u = segments(kt, t)
     if kq.shape[0] == 1:
-        return _finish(kq[seg].copy(), kq, seg, u)
-    q = _align_next(kq)
+        return finish_segments(kq[seg].copy(), kq, seg, u)
+    q = align_next(kq)
     s = squad_controls(q)
     uu = u[:, None, None]
     a = _slerp_s3(q[seg], q[seg + 1], uu)
     b = _slerp_s3(s[seg], s[seg + 1], uu)
     out = _slerp_s3(a, b, 2.0 * uu * (1.0 - uu))
-    return _finish(out, kq, seg, u)
+    return finish_segments(out, kq, seg, u)
 
 
 def _spline(kt, kq, t, **_):
@@ -399,7 +286,7 @@ def _spline(kt, kq, t, **_):
     for j in range(J):  # RotationSpline is one sequence at a time
         sp = RotationSpline(kt, qm.to_scipy(kq[:, j]))
         out[:, j] = qm.from_scipy(sp(tc))
-    return _finish(out, kq, seg, u)
+    return finish_segments(out, kq, seg, u)
 
 
 def geodesic_interpolate(key_times, key_q, times, beta, gamma, side, *, return_ok=False):
@@ -424,17 +311,17 @@ def geodesic_interpolate(key_times, key_q, times, beta, gamma, side, *, return_o
     ``geodesic.sample`` over all (time, joint) pairs, gathered by segment.
     """
     from ..core import geodesic as gd
-    kt, kq, t = _check_keys(key_times, key_q, times)
+    kt, kq, t = check_keys(key_times, key_q, times)
     K, J = kq.shape[:2]
     seg, u = segments(kt, t)
     if K == 1:
-        out = _finish(kq[seg].copy(), kq, seg, u)
+        out = finish_segments(kq[seg].copy(), kq, seg, u)
         ok = np.ones((0, J), dtype=bool)
         return (out, ok) if return_ok else out
-    b = _metric_array(beta, "beta", (J,))
-    g = _metric_array(gamma, "gamma", (J,))
+    b = metric_array(beta, "beta", (J,))
+    g = metric_array(gamma, "gamma", (J,))
     sd = side_array(side, (J,))
-    a = _align_next(kq)
+    a = align_next(kq)
     p, q = a[:-1], a[1:]
     bb = np.broadcast_to(b, (K - 1, J))
     gg = np.broadcast_to(g, (K - 1, J))
@@ -448,7 +335,7 @@ def geodesic_interpolate(key_times, key_q, times, beta, gamma, side, *, return_o
         ti, ji = np.nonzero(bad)
         si = seg[ti]
         out[ti, ji] = qm.slerp(p[si, ji], q[si, ji], u[ti])
-    out = _finish(out, kq, seg, u)
+    out = finish_segments(out, kq, seg, u)
     return (out, ok) if return_ok else out
 
 
@@ -456,23 +343,8 @@ def _geodesic_mode(key_times, key_q, times, beta, gamma, side):
     return geodesic_interpolate(key_times, key_q, times, beta, gamma, side)
 
 
-GEODESIC_MODES = {"geodesic": _geodesic_mode}
+GEODESIC_MODES = {"geodesic": _geodesic_mode, "smooth": smooth_mode}
 """Geodesic-family modes: name -> ``fn(key_times, key_q, times, beta, gamma, side) -> (T, J, 4)``."""
-
-
-def register_geodesic_mode(name: str, fn) -> None:
-    """Add a geodesic-family mode (``fn(key_times, key_q, times, beta, gamma, side)``)."""
-    GEODESIC_MODES[str(name)] = fn
-
-
-# --- issue 10: the smooth mode lives in geoanim.smooth (imported lazily) ---
-def _smooth_mode(key_times, key_q, times, beta, gamma, side, **kw):
-    from .smooth import smooth_mode
-    return smooth_mode(key_times, key_q, times, beta, gamma, side, **kw)
-
-
-GEODESIC_MODES["smooth"] = _smooth_mode
-# --- end issue 10 ---
 
 
 _BASIC = {"step": _step, "linear": _linear, "slerp": _slerp, "squad": _squad, "spline": _spline}
@@ -505,12 +377,12 @@ def interpolate(method, key_times, key_q, times, **params) -> np.ndarray:
         missing = [k for k in ("beta", "gamma", "side") if k not in params]
         if missing:
             raise GeoanimError(f"interpolation mode {m!r} needs metric parameters {', '.join(missing)}")
-        kt, kq, t = _check_keys(key_times, key_q, times)
+        kt, kq, t = check_keys(key_times, key_q, times)
         return GEODESIC_MODES[m](kt, kq, t, params["beta"], params["gamma"], params["side"])
     if m not in _BASIC:
         known = ", ".join(list(_BASIC) + sorted(k for k in GEODESIC_MODES if k not in _BASIC))
         raise GeoanimError(f"unknown interpolation method {m!r} (known: {known})")
-    kt, kq, t = _check_keys(key_times, key_q, times)
+    kt, kq, t = check_keys(key_times, key_q, times)
     return _BASIC[m](kt, kq, t, **params)
 
 

@@ -73,8 +73,10 @@ import math
 
 import numpy as np
 
+from ..core import geodesic as gd
 from ..core import quaternion as qm
 from ..errors import GeoanimError
+from .keys import align_next, check_keys, finish_segments, metric_array, segments, side_array
 
 __all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "fit_clip_scale", "fitted_rows",
            "fixed_rows", "search_metrics",
@@ -84,7 +86,6 @@ __all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "fit_clip_scale", "
            "MODE_NAME", "SCALE_GRID", "DOMINANCE", "KEY_RULES",
            "RATE_RIDGE"]
 
-MODE_NAME = "smooth"
 FD_STEP = 1e-4
 DOMINANCE = 1.95
 FAIL_FAST_SEGMENTS = 8
@@ -188,7 +189,6 @@ def exp_differential(x, beta, gamma, side, *, inverse=True, base=None):
     SO(3)); the others a central difference of :func:`geoanim.geodesic.exp`
     with step ``FD_STEP`` along each axis.
     """
-    from ..core import geodesic as gd
     x = np.asarray(x, dtype=np.float64)
     N = x.shape[0]
     b = np.asarray(beta, dtype=np.float64)
@@ -291,7 +291,6 @@ def _inv3(D):
 
 
 def _side_bool(side, J):
-    from .interpolation import side_array
     return side_array(side, (J,)).astype(bool)
 
 
@@ -428,7 +427,6 @@ def smooth_vectors(key_times, key_v, times, rate_offsets=None):
     ``k``; the keys at the key times.  Without offsets the slopes are the
     Bessel (Catmull-Rom on uniform keys) ones.
     """
-    from .interpolation import segments
     kt, kv, t = _check_vectors(key_times, key_v, times)
     K = kt.shape[0]
     seg, u = segments(kt, t)
@@ -478,7 +476,6 @@ def fit_vector_offsets(key_times, key_v, times, target_v, *, ridge=RATE_RIDGE):
     the offsets, so one banded solve (as :func:`fit_rate_offsets`, with
     ``D⁻¹ = I``).
     """
-    from .interpolation import segments
     kt, kv, t = _check_vectors(key_times, key_v, times)
     tv = np.asarray(target_v, dtype=np.float64)
     K, J = kv.shape[:2]
@@ -535,9 +532,7 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
     angle between the curve and the target (not the metric's distance when
     ``Z`` is not the identity): the fit minimises rotation angles.
     """
-    from ..core import geodesic as gd
-    from .interpolation import _check_keys, segments, _metric_array, _align_next
-    kt, kq, t = _check_keys(key_times, key_q, times)
+    kt, kq, t = check_keys(key_times, key_q, times)
     K, J = kq.shape[:2]
     tq = np.asarray(target_q, dtype=np.float64)
     if tq.shape != (t.shape[0], J, 4):
@@ -545,8 +540,8 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
     out = np.zeros((K, J, 3))
     if K < 2:
         return out, np.ones(J, dtype=bool)
-    b = np.array(_metric_array(beta, "beta", (J,)))
-    g = np.array(_metric_array(gamma, "gamma", (J,)))
+    b = np.array(metric_array(beta, "beta", (J,)))
+    g = np.array(metric_array(gamma, "gamma", (J,)))
     sd = _side_bool(side, J)
     gs = max(1, CONTROL_CHUNK // max(1, K - 1))
     if J > gs:                  # groups of joints (memory; every joint's fit is its own)
@@ -556,7 +551,7 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
             out[:, js], good[js] = fit_rate_offsets(kt, kq[:, js], t, tq[:, js], b[js], g[js],
                                                     sd[js], ridge=ridge)
         return out, good
-    kq = _align_next(kq)
+    kq = align_next(kq)
     X, V0, V1, _, ok, A = smooth_controls(kt, kq, b, g, sd, rule=2, return_differential=True)
     good = np.all(ok, axis=0)
     if not np.all(good):
@@ -725,7 +720,6 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
     m : (K, J, 3) key velocities (rad/s).
     ok : (K-1, J) bool, False where the metric log did not converge.
     """
-    from ..core import geodesic as gd
     kt = np.asarray(key_times, dtype=np.float64)
     kq = np.asarray(key_q, dtype=np.float64)
     K, J = kq.shape[:2]
@@ -846,28 +840,10 @@ def smooth_controls(key_times, key_q, beta, gamma, side, *, scale=1.0, key_veloc
 # the mode
 # ---------------------------------------------------------------------------
 
-SCALE_GRID = np.arange(13) / 8.0
-"""Key-velocity scales the per-bone scale fit tries: 0, 1/8, ..., 3/2 (1 = the
-spline velocities).  A fitted scale is one of these, so it can be stored as
-the byte ``round(8 * scale)``."""
-
 
 CONTROL_CHUNK = 1 << 16
 """Segments x joints per group of the smooth curve's set-up (:class:`_Prepared`,
 :func:`fit_rate_offsets`): memory on long clips, the same values."""
-
-DEFAULT_RULES = (0, 2)
-"""Key-velocity rules :func:`fit_clip_scale` offers by default: the spline system
-and the fitted rates (the Bessel rule and the scales hardly ever win once fitted
-rates are offered: on the proxy clips the choice was the same with and without
-them, at a quarter of the time)."""
-
-CHOICE_FRAMES = 1 << 13
-"""In-between frames on which :func:`fit_clip_scale` judges its choice at most (evenly
-spaced; memory of long clips); the rates are fitted on every frame."""
-
-DEFAULT_SCALES = (1.0,)
-"""Key-velocity scales offered by default together with the fitted rates."""
 
 
 class _Prepared:
@@ -916,7 +892,6 @@ class _Prepared:
     def evaluate(self, seg, u, scale):
         """Curve values (T, J, 4) at segments ``seg`` (T,), parameters ``u`` (T,),
         key-velocity scale ``scale`` (J,)."""
-        from ..core import geodesic as gd
         kq = self.kq
         J = kq.shape[1]
         out = kq[seg].copy()                              # exact keys where u == 0
@@ -935,7 +910,7 @@ class _Prepared:
         return out
 
 
-def _scale_array(scale, J):
+def scale_array(scale, J):
     try:
         s = np.asarray(scale, dtype=np.float64)
         s = np.broadcast_to(s, (J,)).copy()
@@ -961,10 +936,9 @@ def _rule_array(rule, J):
     return r
 
 
-def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None, rule=0,
+def prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None, rule=0,
              rate_offsets=None):
-    from .interpolation import _check_keys, segments, _metric_array, _align_next
-    kt, kq, t = _check_keys(key_times, key_q, times)
+    kt, kq, t = check_keys(key_times, key_q, times)
     K, J = kq.shape[:2]
     seg, u = segments(kt, t)
     if K == 1:
@@ -973,15 +947,15 @@ def _prepare(key_times, key_q, times, beta, gamma, side, key_velocities=None, ru
         key_velocities = np.asarray(key_velocities, dtype=np.float64)
         if key_velocities.shape != (K, J, 3) or not np.all(np.isfinite(key_velocities)):
             raise GeoanimError(f"key velocities must be finite with shape ({K}, {J}, 3)")
-    b = _metric_array(beta, "beta", (J,))
-    g = _metric_array(gamma, "gamma", (J,))
+    b = metric_array(beta, "beta", (J,))
+    g = metric_array(gamma, "gamma", (J,))
     sd = _side_bool(side, J)
     rl = _rule_array(rule, J)
     if rate_offsets is not None:
         rate_offsets = np.asarray(rate_offsets, dtype=np.float64)
         if rate_offsets.shape != (K, J, 3) or not np.all(np.isfinite(rate_offsets)):
             raise GeoanimError(f"rate offsets must be finite with shape ({K}, {J}, 3)")
-    return kt, kq, seg, u, _Prepared(kt, _align_next(kq), b, g, sd, key_velocities, rl,
+    return kt, kq, seg, u, _Prepared(kt, align_next(kq), b, g, sd, key_velocities, rl,
                                      rate_offsets)
 
 
@@ -1020,25 +994,24 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     keys (up to sign) at the key times, C¹ at inner keys.  With two keys,
     ``beta = gamma = 1`` and scale 1 it is slerp.
     """
-    from .interpolation import _finish
-    kt, kq, seg, u, prep = _prepare(key_times, key_q, times, beta, gamma, side, key_velocities, rule,
+    kt, kq, seg, u, prep = prepare(key_times, key_q, times, beta, gamma, side, key_velocities, rule,
                                     rate_offsets)
     J = kq.shape[1]
-    s = _scale_array(scale, J)
+    s = scale_array(scale, J)
     if prep is None:
-        out = _finish(kq[seg].copy(), kq, seg, u)
+        out = finish_segments(kq[seg].copy(), kq, seg, u)
         return (out, np.ones(J, dtype=bool)) if return_ok else out
     T = seg.shape[0]
     step = max(1, EVAL_CHUNK // max(J, 1))
     if T <= step:
-        out = _finish(prep.evaluate(seg, u, s), kq, seg, u)
+        out = finish_segments(prep.evaluate(seg, u, s), kq, seg, u)
     else:
         # in blocks of times (temporaries stay small): _finish per block, then the sign
         # continuity along time carried across the blocks (the same values as one call)
         out = np.empty((T, J, 4))
         prev = None
         for i0 in range(0, T, step):
-            blk = _finish(prep.evaluate(seg[i0:i0 + step], u[i0:i0 + step], s), kq,
+            blk = finish_segments(prep.evaluate(seg[i0:i0 + step], u[i0:i0 + step], s), kq,
                           seg[i0:i0 + step], u[i0:i0 + step])
             if prev is not None:
                 flip = np.sum(blk[0] * prev, axis=-1) < 0                 # (J,)
@@ -1048,703 +1021,9 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     return (out, prep.good) if return_ok else out
 
 
-def fit_scale(key_times, key_q, times, target_q, beta, gamma, side, *, candidates=None,
-              objective=None, mask=None):
-    """Per-joint key-velocity scale minimising an error against the source.
-
-    Parameters
-    ----------
-    key_times, key_q, beta, gamma, side : as in :func:`smooth_interpolate`.
-    times : (T,) times of the source frames.
-    target_q : (T, J, 4) source rotations at ``times``.
-    candidates : 1-D scales to try (default :data:`SCALE_GRID`); 1 is always
-        tried, and wins ties.
-    objective : optional ``f(rot_hat (T, J, 4)) -> (J,)`` per-joint error to
-        minimise; default the mean local angle (radians) over ``mask``.
-    mask : (T,) bool, frames entering the default objective (default: all).
-
-    Returns
-    -------
-    scale : (J,) the chosen scale of every joint.
-    errors : (len(candidates), J) objective of every candidate (row order of
-        the sorted candidates, with 1 first).
-    candidates : the candidate scales in that row order.
-
-    By construction the chosen scale is never worse on the objective than
-    scale 1, joint by joint.  The chart data are computed once; each candidate
-    costs one metric exp per (time, joint).
-    """
-    from .interpolation import _finish
-    kt, kq, seg, u, prep = _prepare(key_times, key_q, times, beta, gamma, side)
-    J = kq.shape[1]
-    tq = np.asarray(target_q, dtype=np.float64)
-    if tq.shape != (seg.shape[0], J, 4):
-        raise GeoanimError(f"target rotations have shape {tq.shape}, expected ({seg.shape[0]}, {J}, 4)")
-    c = SCALE_GRID if candidates is None else np.asarray(candidates, dtype=np.float64).ravel()
-    c = np.concatenate([[1.0], np.sort(c[c != 1.0])])
-    _scale_array(c, c.shape[0])
-    if prep is None:
-        return np.ones(J), np.zeros((c.shape[0], J)), c
-    m = np.ones(seg.shape[0], dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-    err = np.empty((c.shape[0], J))
-    for i, s in enumerate(c):
-        rot = _finish(prep.evaluate(seg, u, np.full(J, s)), kq, seg, u)
-        if objective is None:
-            err[i] = qm.angle(rot[m], tq[m]).mean(axis=0) if np.any(m) else 0.0
-        else:
-            err[i] = np.asarray(objective(rot), dtype=np.float64).reshape(J)
-    best = np.argmin(err, axis=0)                         # first minimum: 1 wins ties
-    return c[best], err, c
-
-
-RATE_SEARCH_ELEMENTS = 1 << 21
-"""Frames x columns per batch of :func:`search_metrics` (memory)."""
-
-
-def _rate_errors(kf, key_q, frames, target, jidx, b, g, sd):
-    """Mean local angle (N,) of the rule-2 curve of joint ``jidx[i]`` with metric
-    ``(b[i], g[i], sd[i])``, its offsets fitted on ``frames`` and evaluated there
-    (inf where the metric failed and the curve fell back to beta = gamma = 1)."""
-    N = len(jidx)
-    M = max(1, len(frames))
-    step = max(1, RATE_SEARCH_ELEMENTS // M)
-    err = np.empty(N)
-    kfx = kf.astype(np.float64)
-    x = frames.astype(np.float64)
-    for i0 in range(0, N, step):
-        i1 = min(N, i0 + step)
-        jj = jidx[i0:i1]
-        kq, tq = key_q[:, jj], target[:, jj]
-        bb, gg, ss = b[i0:i1], g[i0:i1], sd[i0:i1]
-        with np.errstate(all="ignore"):
-            o, good = fit_rate_offsets(kfx, kq, x, tq, bb, gg, ss)
-            r = smooth_interpolate(kfx, kq, x, bb, gg, ss, rule=2, rate_offsets=o)
-        e = qm.angle(r, tq).mean(axis=0)
-        err[i0:i1] = np.where(good | ((bb == 1.0) & (gg == 1.0)), e, np.inf)
-    return err
-
-
-SEARCH_WINDOWS = 8
-"""Windows of consecutive key segments on which :func:`search_metrics` judges its
-finalists (all their in-between frames; a clip with at most
-``SEARCH_WINDOWS * SEARCH_RUN`` segments is judged whole)."""
-SEARCH_RUN = 6
-"""Key segments per search window."""
-SEARCH_FINALISTS = 6
-"""Candidates per bone (besides ``(1, 1, left)``) that the first stage keeps."""
-
-
-def _search_windows(kf, inb):
-    """[(key index range (a, b), frames)] of the windows of :func:`search_metrics`."""
-    S = len(kf) - 1
-    if S <= SEARCH_WINDOWS * SEARCH_RUN:
-        starts = [0]
-        run = S
-    else:
-        run = SEARCH_RUN
-        starts = np.floor(np.arange(SEARCH_WINDOWS) * ((S - run) / (SEARCH_WINDOWS - 1)) + 0.5)
-        starts = np.unique(starts.astype(np.int64))
-    out = []
-    for a in starts:
-        a = int(a)
-        b = a + run
-        fr = inb[(inb > kf[a]) & (inb < kf[b])]
-        if len(fr):
-            out.append(((a, b), fr))
-    return out
-
-
-def _window_errors(clip, kf, key_q, windows, jidx, b, g, sd, subsample=False):
-    """Frame-weighted mean of :func:`_rate_errors` over the windows (``subsample``: on
-    :func:`geoanim.fit._search_frames` of each window instead of all its frames)."""
-    from ..encoder import fit as ft
-    tot = np.zeros(len(jidx))
-    n = 0
-    for (a, e), fr in windows:
-        if subsample:
-            fr = ft._search_frames(kf[a:e + 1], fr)
-        err = _rate_errors(kf[a:e + 1], key_q[a:e + 1], fr, clip.rotations[fr], jidx, b, g, sd)
-        tot += err * len(fr)
-        n += len(fr)
-    return tot / max(n, 1)
-
-
-def search_metrics(clip, key_frames, key_q, *, rot_const=None):
-    """Per-bone metric search for the fitted-rate curve (rule 2).
-
-    Parameters
-    ----------
-    clip : the source :class:`~geoanim.clip.Clip`.
-    key_frames : (K,) key frame indices; key_q : (K, J, 4) keys as decoded.
-    rot_const : (J,) bool, joints the decoder holds constant (default: exactly
-        constant source tracks).
-
-    Returns
-    -------
-    dict with ``beta``, ``gamma``, ``side`` (J,), ``rot`` and ``rot_reference``
-    (J,, radians: the mean local angle of the chosen metric's and of
-    ``(1, 1, left)``'s rule-2 curve on the judging windows), ``searched`` (J,)
-    and ``evaluations``.
-
-    The candidates are :mod:`geoanim.fit`'s coarse grid of ``(beta, gamma)`` on
-    both sides (``(1, 1, left)`` first).  A bone's local curve depends only on
-    its own metric, so each bone is searched independently, on local angles:
-on up to :data:`SEARCH_WINDOWS` runs of :data:`SEARCH_RUN` consecutive key
-    segments (the whole clip when it is short), each run fitted as a clip of its
-    own: first every candidate on at most 3 frames per segment
-    (:func:`geoanim.fit._search_frames`; offsets fitted on those frames), then the
-    :data:`SEARCH_FINALISTS` best and ``(1, 1, left)`` on every in-between frame
-    of the runs.  (Judging on the subsampled frames alone overfits: their few
-    frames per segment let every metric's offsets fit them.)  A bone keeps
-    ``(1, 1, left)`` unless the best finalist is lower by the fit's relative
-    margin.  Positions are judged afterwards by :func:`fit_clip_scale`, in the
-    decoded pose, on all frames.
-    """
-    from ..encoder import fit as ft
-    F, J = clip.frames, clip.joints
-    kf = np.asarray(key_frames, dtype=np.int64)
-    key_q = qm.make_continuous(qm.normalize(np.asarray(key_q, dtype=np.float64)), axis=0)
-    if rot_const is None:
-        rot_const = ft.constant_tracks(clip.rotations)
-    moving = ~np.asarray(rot_const, dtype=bool) & ~np.all(np.abs(key_q - key_q[:1]) == 0, axis=(0, 2))
-    inb = np.setdiff1d(np.arange(F), kf)
-    out = {"beta": np.ones(J), "gamma": np.ones(J), "side": np.zeros(J, dtype=np.int8),
-           "rot": np.zeros(J), "rot_reference": np.zeros(J), "searched": np.zeros(J, dtype=bool),
-           "evaluations": 0}
-    if len(kf) < 2 or len(inb) == 0 or not np.any(moving):
-        return out
-    mv = np.nonzero(moving)[0]
-    nm = len(mv)
-    out["searched"][mv] = True
-    windows = _search_windows(kf, inb)
-    cb, cg, cs = ft._candidates()
-    C = len(cb)
-    err = _window_errors(clip, kf, key_q, windows, np.repeat(mv, C), np.tile(cb, nm),
-                         np.tile(cg, nm), np.tile(cs, nm).astype(np.int8),
-                         subsample=True).reshape(nm, C)
-    T = min(SEARCH_FINALISTS, C - 1)
-    # finalists: the T best other candidates (stable order: ties by grid index)
-    order = np.argsort(err[:, 1:], axis=1, kind="stable")[:, :T] + 1
-    fin = np.concatenate([np.zeros((nm, 1), dtype=np.int64), order], axis=1)      # (nm, T + 1)
-    e2 = _window_errors(clip, kf, key_q, windows, np.repeat(mv, T + 1), cb[fin].ravel(),
-                        cg[fin].ravel(), cs[fin].ravel().astype(np.int8)).reshape(nm, T + 1)
-    out["evaluations"] = int(err.size + e2.size)
-    ref = e2[:, 0]
-    best = np.argmin(e2, axis=1)
-    i = np.arange(nm)
-    be = e2[i, best]
-    keep = be < ref * (1.0 - ft.MARGIN)
-    pick = fin[i, best]
-    out["beta"][mv] = np.where(keep, cb[pick], 1.0)
-    out["gamma"][mv] = np.where(keep, cg[pick], 1.0)
-    out["side"][mv] = np.where(keep, cs[pick], 0)
-    out["rot"][mv] = np.where(keep, be, ref)
-    out["rot_reference"][mv] = ref
-    return out
-
-
 def smooth_mode(key_times, key_q, times, beta, gamma, side, scale=1.0, rule=0, rate_offsets=None):
     """Registry entry of :data:`geoanim.interpolation.GEODESIC_MODES` (``"smooth"``)."""
     return smooth_interpolate(key_times, key_q, times, beta, gamma, side, scale=scale, rule=rule,
                               rate_offsets=rate_offsets)
 
 
-def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hybrid",
-                   key_t=None, key_s=None, rot_const=None, candidates=None, pareto=False,
-                   context="pose", rules=None, passes=2, position_weight=None, quantum=None,
-                   t_hat=None):
-    """Per-bone key-velocity scale and metric choice of the smooth mode.
-
-    Parameters
-    ----------
-    clip : the source :class:`~geoanim.clip.Clip` (its frames are the targets).
-    key_frames : (K,) key frame indices (the curve's time unit is the frame).
-    key_q : (K, J, 4) key rotations as the decoder sees them.
-    beta, gamma, side : (J,) the fitted metric (:func:`geoanim.fit.fit_metrics`
-        with ``interp="smooth"``).
-    objective : ``rot``, ``pos`` or ``hybrid``, as in :mod:`geoanim.fit`.
-    key_t, key_s : (K, J, 3) decoded key translations / scales (default: source).
-    rot_const : (J,) bool, joints the decoder holds constant (default: exactly
-        constant source tracks); they keep scale 1 and ``(1, 1, left)``.
-    candidates : scales to try with rules 0 and 1 (default :data:`DEFAULT_SCALES` when
-        rule 2 is offered, else :data:`SCALE_GRID`).
-    pareto : (``context="source"`` only) only accept a candidate that is no
-        worse than the reference on both the rotation and the position part of
-        the objective.
-    context : ``"pose"`` (default) judges every bone in the *decoded* pose
-        (see below); ``"source"`` as the metric fit does, with the bone's
-        subtree at the source pose and :mod:`geoanim.fit`'s per-bone objective.
-    rules : key-velocity rules offered (:data:`KEY_RULES`), starting with 0
-        (default :data:`DEFAULT_RULES`; ``(0,)`` with ``context="source"``);
-        rule 2 (fitted rates, :func:`fit_rate_offsets`) adds one candidate per
-        metric, at scale 1, fitted to the bone's source rotations on every
-        in-between frame.
-    t_hat : (M, J, 3) decoded translations at all in-between frames (default: the
-        key translations interpolated linearly; the codec passes its smooth ones).
-    quantum : step of the stored rule-2 offsets (:func:`quantize_rate_offsets`;
-        the candidates use the dequantized offsets, as the decoder will); None:
-        not quantized.
-
-    Returns
-    -------
-    dict with ``scale``, ``beta``, ``gamma``, ``side``, ``rule`` (J,),
-    ``rate_offsets`` (K, J, 3; dequantized, zero but on rule-2 bones),
-    ``rate_codes`` (K, J, 3 int64, the stored integers; only with ``quantum``)
-    (with rule 2 also ``reference_rate_offsets`` / ``reference_rate_codes``, those of
-    the reference) and ``score``, ``score_reference`` (J,).  Every bone chooses
-    among the fitted metric and ``beta = gamma = 1`` (left), each with every
-    offered rule and scale, root-down on the in-between frames (at most
-    :data:`CHOICE_FRAMES` of them, evenly spaced), each bone with its ancestors
-    at their final choice.  The reference is the mode's own ``beta = gamma = 1``
-    case: ``(1, 1, left)`` with fitted rates when rule 2 is offered, else rule 0
-    at scale 1; a bone leaves it only when its score drops by more than the
-    fit's relative margin, so ``score <= score_reference`` bone by bone.
-
-    ``context="pose"``: the score of bone ``j`` is its share of the clip-level
-    objective in the decoded pose, with its subtree at its current (decoded)
-    choice: for ``hybrid``
-    ``rot_j / (A R0) + sum_{d below j} e_d / (J H L0)``, where ``rot_j`` is
-    its mean local angle, ``e_d`` the mean world position error of joint ``d``
-    (decoded translations and scales), ``A`` the number of joints with a
-    rotation channel, ``H`` the skeleton height and ``R0``, ``L0`` the
-    clip-level mean angle and mean position error / ``H`` of the reference
-    (every bone at ``(1, 1, left)``, scale 1).  With every other bone fixed,
-    ``Q = q_rot / R0 + q_loc_rel / L0`` (the clip means of ``docs/evaluate.md``,
-    angles in radians) changes by exactly the change of bone ``j``'s score, so
-    every accepted choice lowers ``Q``: the clip's relative rotation plus
-    relative position error is never above the reference's.  ``pos``: the
-    position part only; ``rot``: the angle only (then both contexts agree).
-    """
-    from ..encoder import fit as ft
-    from .interpolation import _finish
-    F, J = clip.frames, clip.joints
-    kf = np.asarray(key_frames, dtype=np.int64)
-    inb = np.setdiff1d(np.arange(F), kf)
-    beta = np.array(np.broadcast_to(np.asarray(beta, dtype=np.float64), (J,)))
-    gamma = np.array(np.broadcast_to(np.asarray(gamma, dtype=np.float64), (J,)))
-    side = np.array(np.broadcast_to(np.asarray(side), (J,))).astype(np.int8)
-    K = len(kf)
-    res = {"scale": np.ones(J), "beta": beta.copy(), "gamma": gamma.copy(), "side": side.copy(),
-           "rule": np.zeros(J, dtype=np.int64), "score": np.zeros(J), "score_reference": np.zeros(J),
-           "rate_offsets": np.zeros((K, J, 3))}
-    if quantum is not None:
-        res["rate_codes"] = np.zeros((K, J, 3), dtype=np.int64)
-    if len(inb) == 0 or len(kf) < 2:
-        return res
-    key_q = np.asarray(key_q, dtype=np.float64)
-    if key_t is None:
-        key_t = clip.translations[kf]
-    if key_s is None and clip.scales is not None:
-        key_s = clip.scales[kf]
-    if rot_const is None:
-        rot_const = ft.constant_tracks(clip.rotations)
-    keyed = np.nonzero(~np.asarray(rot_const, dtype=bool))[0]
-    if rules is None:
-        rules = (0,) if context == "source" else DEFAULT_RULES
-    if candidates is None:
-        candidates = SCALE_GRID if context == "source" or 2 not in rules else DEFAULT_SCALES
-    c = np.asarray(candidates, dtype=np.float64).ravel()
-    c = np.concatenate([[1.0], np.sort(c[c != 1.0])])
-    _scale_array(c, c.shape[0])
-    C = c.shape[0]
-    # the rates are fitted on every in-between frame; the choice is judged on at most
-    # CHOICE_FRAMES of them (evenly spaced; all of them for clips of up to that many)
-    inb_all = inb
-    pick_t = np.arange(len(inb))
-    if len(inb) > CHOICE_FRAMES:
-        pick_t = np.unique(np.round(np.linspace(0, len(inb) - 1, CHOICE_FRAMES)).astype(np.int64))
-        inb = inb[pick_t]
-    x = inb.astype(np.float64)
-    aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
-    if context == "source":
-        rules = (0,)
-    rules = tuple(int(r) for r in rules)
-    if not rules or rules[0] != 0 or any(r not in (0, 1, 2) for r in rules) \
-            or len(set(rules)) != len(rules):
-        raise GeoanimError("rules must start with 0 (spline) and may add 1 (bessel), 2 (fitted)")
-    fitted_rates = 2 in rules
-    rules = tuple(r for r in rules if r != 2)
-    # candidate columns: with rule 2 first (scale 1) column 0 = (1, 1, left), column 1 = the
-    # fitted metric; then (from column P) blocks of C scales: block 2r = (1, 1, left) with
-    # rule rules[r], block 2r + 1 = fitted metric with rule rules[r].  Column 0 is the
-    # reference: the mode's own beta = gamma = 1 case ((1, 1, left), rule 2 if offered, else
-    # rule 0, scale 1)
-    NB = 2 * len(rules)
-    P = 2 if fitted_rates else 0
-    NC = P + NB * C
-    cand = np.empty((len(inb), J, NC, 4))
-    cand[:] = aligned[0][None, :, None, :]
-    rate = {}
-    if len(keyed):
-        n = len(keyed)
-        ref = (np.ones(n), np.ones(n), np.zeros(n, np.int8))
-        fit_m = (beta[keyed], gamma[keyed], side[keyed])
-        blocks = []
-        for r in rules:
-            blocks += [ref + (r,), fit_m + (r,)]
-        kfx = kf.astype(np.float64)
-        for block, (b, g, sd, rl) in enumerate(blocks):
-            kt, kq, seg, u, prep = _prepare(kfx, key_q[:, keyed], x, b, g, sd, rule=rl)
-            with np.errstate(all="ignore"):
-                for i, s in enumerate(c):
-                    cand[:, keyed, P + block * C + i] = _finish(
-                        prep.evaluate(seg, u, np.full(n, s)), kq, seg, u)
-        if fitted_rates:
-            # targets: every frame (frames at key times carry no weight); the source array
-            # itself when every joint is keyed (memory)
-            src_k = clip.rotations if len(keyed) == J else clip.rotations[:, keyed]
-            t_all = np.arange(F, dtype=np.float64)
-            for col, (b, g, sd) in enumerate((ref, fit_m)):
-                with np.errstate(all="ignore"):
-                    o, _ = fit_rate_offsets(kfx, key_q[:, keyed], t_all, src_k, b, g, sd)
-                codes = None
-                if quantum is not None:
-                    codes = quantize_rate_offsets(o, quantum)
-                    o = dequantize_rate_offsets(codes, quantum)
-                rate[col] = (o, codes)
-                kt, kq, seg, u, prep = _prepare(kfx, key_q[:, keyed], x, b, g, sd, rule=2,
-                                                rate_offsets=o)
-                with np.errstate(all="ignore"):
-                    cand[:, keyed, col] = _finish(prep.evaluate(seg, u, np.ones(n)), kq, seg, u)
-    th = ft.sample_vectors(kf, key_t, x) if t_hat is None else \
-        np.asarray(t_hat, dtype=np.float64)[pick_t]
-    sh = ft.sample_vectors(kf, key_s, x) if key_s is not None else None
-    if context == "pose":
-        res = _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res,
-                           rules, passes, POSITION_WEIGHT if position_weight is None
-                           else float(position_weight), fitted_rates)
-        if fitted_rates and len(keyed):
-            o, codes = rate[0]          # the reference: (1, 1, left) with fitted rates
-            res["reference_rate_offsets"] = np.zeros((K, J, 3))
-            res["reference_rate_offsets"][:, keyed] = o
-            if codes is not None:
-                res["reference_rate_codes"] = np.zeros((K, J, 3), dtype=np.int64)
-                res["reference_rate_codes"][:, keyed] = codes
-            r2 = res["rule"][keyed] == 2
-            for col in (0, 1):
-                o, codes = rate[col]
-                sel = r2 & (res["fitted_column"][keyed] == col)
-                js = keyed[sel]
-                res["rate_offsets"][:, js] = o[:, sel]
-                if codes is not None:
-                    res["rate_codes"][:, js] = codes[:, sel]
-        res.pop("fitted_column", None)
-        # joints the decoder holds constant have no curve: rule 0 (nothing stored for them)
-        res["rule"][~np.isin(np.arange(J), keyed)] = 0
-        return res
-    if context != "source":
-        raise GeoanimError(f"unknown context {context!r} (use pose or source)")
-    ev = ft._Evaluator(clip, inb, th, sh, "hybrid" if pareto and objective == "rot" else objective)
-    lev = ft._levels(clip.skeleton.parents)
-    final = cand[:, :, 0].copy()
-    movable = np.zeros(J, dtype=bool)
-    movable[keyed] = True
-    for L in range(int(lev.max()) + 1):
-        bones = np.nonzero(lev == L)[0]
-        s, rot, pos = ev.score(bones, cand[:, bones])
-        if pareto:
-            # only candidates no worse than the reference on both parts
-            worse = (rot > rot[:, :1] * (1.0 + ft.MARGIN)) | (pos > pos[:, :1] * (1.0 + ft.MARGIN))
-            s = np.where(worse, np.inf, s)
-            s[:, 0] = np.where(np.isfinite(s[:, 0]), s[:, 0], 0.0)
-        best = np.argmin(s, axis=1)
-        idx = np.arange(len(bones))
-        keep = movable[bones] & (s[idx, best] < s[:, 0] * (1.0 - ft.MARGIN))
-        pick = np.where(keep, best, 0)
-        fitted = pick >= C
-        res["scale"][bones] = c[pick % C]
-        res["beta"][bones] = np.where(fitted, beta[bones], 1.0)
-        res["gamma"][bones] = np.where(fitted, gamma[bones], 1.0)
-        res["side"][bones] = np.where(fitted, side[bones], 0)
-        res["score"][bones] = s[idx, pick]
-        res["score_reference"][bones] = s[:, 0]
-        final[:, bones] = cand[:, bones][:, idx, pick]
-        ev.update_context(bones, final)
-    return res
-
-
-def _matrix_rows(q):
-    """Rotation matrices of (M, C, 4) quaternions in the layout (M, 3 rows, C, 3 columns)
-    (the entries of :func:`geoanim.quaternion.to_matrix`, written in place)."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    m = np.empty((q.shape[0], 3, q.shape[1], 3))
-    m[:, 0, :, 0] = 1 - 2 * (y * y + z * z)
-    m[:, 0, :, 1] = 2 * (x * y - w * z)
-    m[:, 0, :, 2] = 2 * (x * z + w * y)
-    m[:, 1, :, 0] = 2 * (x * y + w * z)
-    m[:, 1, :, 1] = 1 - 2 * (x * x + z * z)
-    m[:, 1, :, 2] = 2 * (y * z - w * x)
-    m[:, 2, :, 0] = 2 * (x * z - w * y)
-    m[:, 2, :, 1] = 2 * (y * z + w * x)
-    m[:, 2, :, 2] = 1 - 2 * (x * x + y * y)
-    return m
-
-
-def _world(parents, q, t, s):
-    """Decoded world linear maps (M, J, 3, 3) and positions (M, J, 3)."""
-    M, J = q.shape[:2]
-    loc = qm.to_matrix(q)
-    if s is not None:
-        loc = loc * s[..., None, :]
-    lin = np.empty((M, J, 3, 3))
-    pos = np.empty((M, J, 3))
-    from ..encoder.fit import _levels
-    parents = np.asarray(parents)
-    depth = _levels(parents)
-    for L in range(int(depth.max()) + 1 if len(parents) else 0):
-        jj = np.nonzero(depth == L)[0]
-        if L == 0:
-            lin[:, jj] = loc[:, jj]
-            pos[:, jj] = t[:, jj]
-        else:
-            pp = parents[jj]
-            lp = lin[:, pp]                                                 # (M, n, 3, 3)
-            lin[:, jj] = np.matmul(lp, loc[:, jj])
-            tj = t[:, jj]
-            pos[:, jj] = pos[:, pp] + (lp[..., 0] * tj[..., 0, None] + lp[..., 1] * tj[..., 1, None]
-                                       + lp[..., 2] * tj[..., 2, None])
-    return lin, pos
-
-
-POSITION_WEIGHT = 1.0
-"""Weight ``w`` of the relative position error in the pose-context objective
-``q_rot / R0 + w q_loc_rel / L0`` (:func:`fit_clip_scale`)."""
-
-POSE_CHUNK = 1 << 17
-"""Elements (frames x points x candidates) per block of the pose-context score (memory)."""
-
-
-POSE_MATRIX_BYTES = 1 << 27
-"""Bytes of candidate rotation matrices the pose-context choice keeps between visits (speed)."""
-
-
-def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res, rules,
-                 passes, wpos=1.0, fitted_rates=False):
-    """Choice in the decoded pose (``context="pose"`` of :func:`fit_clip_scale`)."""
-    from ..encoder import fit as ft
-    parents = np.asarray(clip.skeleton.parents)
-    M, J, NC = cand.shape[:3]
-    C = len(c)
-    H = clip.skeleton.height()
-    anim = np.asarray(clip.animated_rotation, dtype=bool)
-    A = max(1, int(np.count_nonzero(anim)))
-    use_rot = objective in ("rot", "hybrid")
-    use_pos = objective in ("pos", "hybrid") and J > 1
-    src_q = clip.rotations[inb]
-    rot = np.zeros((J, NC))
-    mstep = max(1, POSE_CHUNK // max(1, J * NC))
-    for m0 in range(0, M, mstep):            # in blocks of frames (temporaries stay small)
-        m1 = min(M, m0 + mstep)
-        rot += qm.angle(src_q[m0:m1, :, None, :], cand[m0:m1]).sum(axis=0)
-    rot /= M                                                                        # (J, NC)
-    rot = np.where(anim[:, None], rot, 0.0)
-    desc = [[] for _ in range(J)]          # subtree of each joint (ascending)
-    anc = [[] for _ in range(J)]           # ancestors of each joint (parent first)
-    for d in range(J):
-        p = parents[d]
-        while p >= 0:
-            desc[p].append(d)
-            anc[d].append(p)
-            p = parents[p]
-    p_src = L0 = None
-    if use_pos:
-        src = clip.scales[inb] if clip.scales is not None else None
-        _, p_src = _world(parents, clip.rotations[inb], clip.translations[inb], src)
-        _, pos = _world(parents, cand[:, :, 0], th, sh)
-        L0 = float(np.linalg.norm(pos - p_src, axis=-1).mean()) / H
-        use_pos = L0 > 0
-    R0 = float(rot[:, 0].sum()) / A
-    if not (R0 > 0):
-        use_rot = False
-    wr = 1.0 / (A * R0) if use_rot else 0.0
-    wp = wpos / (J * H * L0) if use_pos else 0.0
-    movable = np.zeros(J, dtype=bool)
-    movable[keyed] = True
-    lev = ft._levels(parents)
-
-    def clip_q(pick):
-        q = wr * float(rot[np.arange(J), pick].sum())
-        if use_pos:
-            _, pos = _world(parents, cand[:, np.arange(J), pick], th, sh)
-            q += wp * float(np.linalg.norm(pos - p_src, axis=-1).mean(axis=0).sum())
-        return q
-
-    # a bone's score depends only on the choices of its ancestors, itself and its subtree:
-    # scores are kept per bone under that key, shared by the passes and the starts (the
-    # world transforms are the same function of the choices, so the same values)
-    memo = [dict() for _ in range(J)]
-    rmat, budget = {}, [POSE_MATRIX_BYTES]        # candidate rotation matrices per bone
-
-    def pos_error(j, dd, lin, pos, cur):
-        """Position part (NC,): sum over frames and the subtree of the world position error."""
-        p = parents[j]
-        G = lin[:, p] if p >= 0 else None
-        # subtree joints in j's rotated frame: p_d = P_j + G R_j v_d
-        rel = pos[:, dd] - pos[:, j][:, None]
-        if p < 0:
-            v = rel                              # G = I
-        else:
-            try:
-                v = np.linalg.solve(G[:, None], rel[..., None])[..., 0]
-            except np.linalg.LinAlgError:        # a zero scale above j
-                v = np.einsum("mab,mnb->mna", np.linalg.pinv(G), rel)
-        v = qm.rotate(qm.conj(cur[:, j])[:, None], v)                        # (M, n, 3)
-        vt = np.ascontiguousarray(np.swapaxes(v, 1, 2))                      # (M, 3, n)
-        # offsets P_j - p_src_d, as (M, 3, 1, n)
-        off = np.swapaxes(pos[:, j][:, None] - p_src[:, dd], 1, 2)[:, :, None]
-        n = len(dd)
-        e = np.zeros(NC)
-        Rj = rmat.get(j)
-        if Rj is None:
-            # rows (a, c): R_c[a, :] of every candidate c, so that one product per frame
-            # gives (R_c v)_a for all c
-            Rj = _matrix_rows(cand[:, j]).reshape(M, 3 * NC, 3)
-            if budget[0] >= Rj.nbytes:
-                rmat[j] = Rj
-                budget[0] -= Rj.nbytes
-        ident = p < 0
-        step = max(1, POSE_CHUNK // max(1, n * NC))
-        for m0 in range(0, M, step):
-            m1 = min(M, m0 + step)
-            mm = m1 - m0
-            u = np.matmul(Rj[m0:m1], vt[m0:m1]).reshape(mm, 3, NC * n)      # R_c v
-            w = u if ident else np.matmul(G[m0:m1], u)                       # G R_c v
-            w = w.reshape(mm, 3, NC, n)
-            np.add(w, off[m0:m1], out=w)
-            np.multiply(w, w, out=w)
-            r2 = w[:, 0] + w[:, 1]
-            r2 += w[:, 2]
-            np.sqrt(r2, out=r2)
-            e += r2.sum(axis=(0, 2))
-        return e
-
-    def update_world(lin, pos, cur, j):
-        """Decoded world transforms of ``j`` and its subtree after ``j``'s choice changed
-        (as :func:`_world`, joint by joint)."""
-        for d in [j] + desc[j]:
-            p = parents[d]
-            loc = qm.to_matrix(cur[:, d])
-            if sh is not None:
-                loc = loc * sh[:, d][:, None, :]
-            if p < 0:
-                lin[:, d] = loc
-                pos[:, d] = th[:, d]
-            else:
-                lp = lin[:, p]
-                lin[:, d] = np.matmul(lp, loc)
-                td = th[:, d]
-                pos[:, d] = pos[:, p] + (lp[..., 0] * td[..., 0, None] + lp[..., 1] * td[..., 1, None]
-                                         + lp[..., 2] * td[..., 2, None])
-
-    def run(start):
-        pick = start.copy()
-        cur = cand[:, np.arange(J), pick].copy()
-        score = np.zeros(J)
-        score_ref = np.zeros(J)
-        # decoded world transforms of the current choice, updated per changed subtree
-        world = _world(parents, cur, th, sh) if use_pos else None
-        for _ in range(max(1, int(passes))):
-            before = pick.copy()
-            for L in range(int(lev.max()) + 1):
-                for j in np.nonzero(lev == L)[0]:
-                    s = wr * rot[j]
-                    dd = desc[j]
-                    if use_pos and dd:
-                        key = (tuple(pick[anc[j]]), int(pick[j]), tuple(pick[dd]))
-                        e = memo[j].get(key)
-                        if e is None:
-                            e = pos_error(j, dd, world[0], world[1], cur)
-                            memo[j][key] = e
-                        s = s + wp * e / M
-                    b = int(np.argmin(s))
-                    k = b if (movable[j] and s[b] < s[0] * (1.0 - ft.MARGIN)) else 0
-                    changed = k != pick[j]
-                    pick[j] = k
-                    score[j], score_ref[j] = s[k], s[0]
-                    cur[:, j] = cand[:, j, k]
-                    if changed and use_pos:
-                        update_world(world[0], world[1], cur, j)
-            if np.array_equal(pick, before):
-                break
-        return pick, score, score_ref
-
-    P = 2 if fitted_rates else 0              # first column of the scale blocks
-    starts = [np.zeros(J, dtype=np.int64)]
-    if 1 in rules:       # second start: every keyed bone at (1, 1, left), bessel, scale 1
-        st = np.zeros(J, dtype=np.int64)
-        st[keyed] = P + 2 * rules.index(1) * C
-        starts.append(st)
-    best = None
-    for st in starts:
-        pick, score, score_ref = run(st)
-        q = clip_q(pick)
-        if best is None or q < best[0]:
-            best = (q, pick, score, score_ref)
-    q, pick, score, score_ref = best
-    r2 = pick < P
-    rest = np.maximum(pick - P, 0)
-    block = np.where(r2, 0, rest // C)
-    fitted = np.where(r2, pick == 1, (block % 2) == 1)
-    res["scale"] = np.where(r2, 1.0, c[rest % C]).astype(np.float64)
-    res["beta"] = np.where(fitted, beta, 1.0)
-    res["gamma"] = np.where(fitted, gamma, 1.0)
-    res["side"] = np.where(fitted, side, 0).astype(np.int8)
-    res["rule"] = np.where(r2, 2, np.asarray(rules, dtype=np.int64)[block // 2])
-    res["fitted_column"] = np.where(r2, pick, -1)
-    res["score"], res["score_reference"] = score, score_ref
-    res["objective"] = q
-    res["objective_reference"] = clip_q(np.zeros(J, dtype=np.int64))
-    return res
-
-
-def fixed_rows(clip, key_indices, beta, gamma, side, *, times=None):
-    """The smooth mode with one given metric per bone and its fitted rates (rule 2).
-
-    clip, key_indices : source clip and key frame indices (keys = source rotations).
-    beta, gamma, side : (J,) the metric of every bone.
-    times : (F,) output times (default ``clip.times``).
-
-    Returns ``(rotations (F, J, 4), good (J,))``: the rule-2 curve with offsets
-    fitted (unquantized) on the clip's in-between frames; ``good`` False where
-    the metric failed and the bone fell back to ``beta = gamma = 1``.  Used by
-    :mod:`geoanim.evaluate` for rows such as ``smooth:1,1,left`` (the mode's own
-    ``beta = gamma = 1`` case).
-    """
-    ki = np.asarray(key_indices, dtype=np.int64)
-    times = clip.times if times is None else np.asarray(times, dtype=np.float64)
-    kq = clip.rotations[ki]
-    J = clip.joints
-    if len(ki) < 2:
-        return smooth_interpolate(times[ki], kq, times, beta, gamma, side), np.ones(J, dtype=bool)
-    inb = np.setdiff1d(np.arange(clip.frames), ki)
-    kt = clip.times[ki]
-    with np.errstate(all="ignore"):
-        o, good = fit_rate_offsets(kt, kq, clip.times[inb], clip.rotations[inb], beta, gamma, side)
-        rot = smooth_interpolate(kt, kq, times, beta, gamma, side, rule=2, rate_offsets=o)
-    return rot, good
-
-
-def fitted_rows(clip, key_indices, beta, gamma, side, *, objective="hybrid", times=None,
-                t_hat=None):
-    """The smooth mode's rotations as the encoder stores them: the per-bone choice of
-    :func:`fit_clip_scale` (fitted metric or ``(1, 1, left)``, fitted key rates or the
-    spline rule), unquantized.
-
-    clip, key_indices : source clip and key frame indices (keys = source rotations).
-    beta, gamma, side : (J,) the metric fit (``fit.fit_clip(..., interp="smooth")``).
-    times : (F,) output times (default ``clip.times``).
-    t_hat : (M, J, 3) translations at the M in-between frames that the choice is
-        judged with (:func:`fit_clip_scale`; default: linear from the keys).
-
-    Returns ``(rotations (F, J, 4), choice)`` with ``choice`` the dict of
-    :func:`fit_clip_scale` (``scale``, ``beta``, ``gamma``, ``side``, scores).
-    Used by :mod:`geoanim.evaluate` for the ``smooth`` row.
-    """
-    ki = np.asarray(key_indices, dtype=np.int64)
-    times = clip.times if times is None else np.asarray(times, dtype=np.float64)
-    kq = clip.rotations[ki]
-    with np.errstate(all="ignore"):
-        r = fit_clip_scale(clip, ki, kq, beta, gamma, side, objective=objective, t_hat=t_hat)
-        rot = smooth_interpolate(times[ki], kq, times, r["beta"], r["gamma"], r["side"],
-                                 scale=r["scale"], rule=r["rule"], rate_offsets=r["rate_offsets"])
-    return rot, r

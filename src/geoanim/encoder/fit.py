@@ -50,8 +50,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..curves import interpolation as ip
 from ..core import quaternion as qm
+from ..core.kinematics import depths, forward
+from ..curves import interpolation as ip
+from ..curves.sampling import constant_tracks, sample_rotations, sample_vectors
 from ..errors import GeoanimError
 
 __all__ = ["FitResult", "fit_clip", "fit_metrics", "bone_objectives", "sample_rotations",
@@ -77,82 +79,6 @@ _CHUNK = 1 << 16            # elements per geodesic call (bounds the memory of t
 # ---------------------------------------------------------------------------
 # sampling (shared with the decoder)
 # ---------------------------------------------------------------------------
-
-def constant_tracks(values: np.ndarray, rel_tol: float = 0.0, size: float = 0.0) -> np.ndarray:
-    """(J,) bool: joints whose track ``values`` (F, J, n) is constant in time.
-
-    rel_tol = 0 (default): exactly constant.  rel_tol > 0: a track is constant
-    when ``max |v(f) - v(0)| <= rel_tol * max(max |v(f)|, size)`` (maxima over
-    frames and components), i.e. it varies less than the relative resolution
-    ``rel_tol`` of its own magnitude or of ``size`` (e.g. the skeleton height
-    for translations): float noise on a still translation or scale.
-    """
-    v = np.asarray(values)
-    ax = tuple(i for i in range(v.ndim) if i != 1)
-    exact = np.all(v == v[:1], axis=ax)
-    if not rel_tol or v.shape[0] == 0:
-        return exact
-    dev = np.max(np.abs(v - v[:1]), axis=ax)
-    mag = np.maximum(np.max(np.abs(v), axis=ax), float(size) if np.isfinite(size) else 0.0)
-    return exact | (dev <= float(rel_tol) * mag)
-
-
-CHUNK_SAMPLES = 1 << 19
-"""Samples (positions x joints) per interpolation call: bounds the decoder's memory."""
-
-
-def sample_rotations(interp, key_frames, key_q, x, beta, gamma, side) -> np.ndarray:
-    """Interpolated rotations at source-frame positions ``x``.
-
-    interp:      mode name in :data:`geoanim.interpolation.GEODESIC_MODES`.
-    key_frames:  (K,) key frame indices (the key "times", in frames).
-    key_q:       (K, J, 4) key rotations.
-    x:           (T,) positions in source frames (``k * fps_source / fps_out``).
-    beta, gamma: (J,) metric ratios; side: (J,) 0 left, 1 right.
-
-    Returns (T, J, 4).  This is the decoder's rotation path; the fit's final
-    validation calls it with the same arguments, so the encoder measures
-    exactly what the decoder produces.
-    """
-    if interp not in ip.GEODESIC_MODES:
-        raise GeoanimError(f"unknown interpolation mode {interp!r}")
-    kf = np.asarray(key_frames, dtype=np.float64)
-    kq = np.asarray(key_q, dtype=np.float64)
-    x = np.asarray(x, dtype=np.float64)
-    beta, gamma, side = (np.broadcast_to(np.asarray(a), (kq.shape[1],)) for a in (beta, gamma, side))
-    T, J = len(x), kq.shape[1]
-    if T * J <= CHUNK_SAMPLES:
-        return _interp(interp, kf, kq, x, beta, gamma, side)
-    # in pieces of at most CHUNK_SAMPLES samples: by joints (every mode is per joint),
-    # and for the piecewise geodesic mode also by time, each piece with only the keys
-    # it needs (the mode is local per segment); results are the same element by element
-    out = np.empty((T, J, 4))
-    jstep = max(1, CHUNK_SAMPLES // max(T, 1))
-    tstep = T if (interp != "geodesic" or jstep > 1) else max(2, CHUNK_SAMPLES)
-    for a in range(0, J, jstep):
-        b = min(J, a + jstep)
-        for t0 in range(0, T, tstep):
-            t1 = min(T, t0 + tstep)
-            xs = x[t0:t1]
-            k0, k1 = 0, len(kf)
-            if tstep < T:
-                k0 = max(0, int(np.searchsorted(kf, xs.min(), side="right")) - 1)
-                k1 = min(len(kf), int(np.searchsorted(kf, xs.max(), side="left")) + 1)
-                k1 = max(k1, min(len(kf), k0 + 2))
-            out[t0:t1, a:b] = _interp(interp, kf[k0:k1], kq[k0:k1, a:b], xs,
-                                      beta[a:b], gamma[a:b], side[a:b])
-    return out
-
-
-def _interp(interp, kf, kq, x, beta, gamma, side):
-    with np.errstate(all="ignore"):
-        return ip.interpolate(interp, kf, kq, x, beta=beta, gamma=gamma, side=side)
-
-
-def sample_vectors(key_frames, key_v, x) -> np.ndarray:
-    """Linear interpolation of (K, J, 3) key translations / scales at positions ``x``."""
-    return ip.interpolate_vectors(np.asarray(key_frames, dtype=np.float64), key_v,
-                                  np.asarray(x, dtype=np.float64))
 
 
 def _geodesic_segments(key_frames, key_q, beta, gamma, side, x):
@@ -228,12 +154,6 @@ def _sampler(interp):
 # the objective
 # ---------------------------------------------------------------------------
 
-def _levels(parents) -> np.ndarray:
-    lev = np.zeros(len(parents), dtype=np.int64)
-    for j, p in enumerate(parents):
-        lev[j] = 0 if p < 0 else lev[p] + 1
-    return lev
-
 
 def _mat(q):
     return qm.to_matrix(q)
@@ -241,7 +161,6 @@ def _mat(q):
 
 def _source_fk(clip, frames):
     """Source world positions (M, J, 3), world linear maps and local linear maps (M, J, 3, 3)."""
-    from ..core.kinematics import forward
     rot = clip.rotations[frames]
     sc = clip.scales[frames] if clip.scales is not None else None
     pos, wrot, lin = forward(clip.skeleton.parents, rot, clip.translations[frames], sc)
@@ -253,7 +172,7 @@ def _source_fk(clip, frames):
     return pos, lin, loc
 
 
-class _Evaluator:
+class Evaluator:
     """Per-bone objective on a fixed set of in-between frames.
 
     clip:       the source clip.
@@ -420,7 +339,7 @@ def bone_objectives(clip, key_frames, q_self, q_context, t_hat=None, s_hat=None,
     acc = np.zeros((3, J))
     for c0 in range(0, n, VALIDATION_CHUNK):
         ci = np.arange(c0, min(n, c0 + VALIDATION_CHUNK))
-        ev = _Evaluator(clip, inb[ci], th[ci], None if sh is None else sh[ci], objective)
+        ev = Evaluator(clip, inb[ci], th[ci], None if sh is None else sh[ci], objective)
         ev.update_context(range(J), qc[ci])
         out = ev.score(np.arange(J), qs[ci][:, :, None, :])
         for k in range(3):
@@ -473,7 +392,7 @@ def _snap(logv):
     return v
 
 
-def _candidates():
+def candidates():
     c = [(1.0, 1.0, 0)]
     for s in (0, 1):
         for b in COARSE_GRID:
@@ -484,7 +403,7 @@ def _candidates():
     return np.array([x[0] for x in c]), np.array([x[1] for x in c]), np.array([x[2] for x in c])
 
 
-def _search_frames(key_frames, inb):
+def search_frames(key_frames, inb):
     """A deterministic subset of the in-between frames for the search stages."""
     kf = np.asarray(key_frames)
     seg = np.searchsorted(kf, inb, side="right") - 1
@@ -511,7 +430,8 @@ def fit_clip(clip, key_indices, *, objective="hybrid", interp="geodesic", progre
                   :func:`geoanim.interpolation.keyframe_indices`), strictly
                   increasing, first 0, last F - 1.
     objective:    ``rot``, ``pos`` or ``hybrid``.
-    interp:       interpolation mode (``geodesic``, ``smooth``).
+    interp:       piecewise interpolation mode (``geodesic``; the smooth mode's fit is
+                  :func:`geoanim.encoder.smooth_fit.fit_clip_smooth`).
     progress:     optional ``callable(done, total)``.
 
     The keys are the clip's own values at ``key_indices`` (encode fits on the
@@ -524,26 +444,6 @@ def fit_clip(clip, key_indices, *, objective="hybrid", interp="geodesic", progre
     return fit_metrics(clip, kf, clip.rotations[kf], clip.translations[kf], s,
                        rot_const=constant_tracks(clip.rotations),
                        objective=objective, interp=interp, progress=progress)
-
-
-def _fit_smooth(clip, key_frames, key_q, rot_const, objective, progress):
-    """The smooth mode's metric fit: :func:`geoanim.smooth.search_metrics` (the
-    fitted-rate curve's per-bone grid search on local angles); positions are
-    judged by :func:`geoanim.smooth.fit_clip_scale` in the decoded pose.  ``score``
-    and ``rot`` are the chosen metric's mean local angle on the search frames,
-    ``score_slerp`` / ``rot_slerp`` those of ``(1, 1, left)`` (the mode's own
-    ``beta = gamma = 1`` case); ``pos`` parts 0."""
-    from ..curves.smooth import search_metrics
-    if progress:
-        progress(0, 1)
-    r = search_metrics(clip, key_frames, key_q, rot_const=rot_const)
-    if progress:
-        progress(1, 1)
-    J = clip.joints
-    return FitResult(beta=r["beta"], gamma=r["gamma"], side=r["side"], objective=objective,
-                     searched=r["searched"], score=r["rot"].copy(), score_slerp=r["rot_reference"].copy(),
-                     rot=r["rot"], rot_slerp=r["rot_reference"], pos=np.zeros(J), pos_slerp=np.zeros(J),
-                     evaluations=r["evaluations"], info={"search": "fitted-rate grid"})
 
 
 def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=None,
@@ -574,7 +474,7 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
     if interp not in ip.GEODESIC_MODES:
         raise GeoanimError(f"unknown interpolation mode {interp!r}")
     if interp == "smooth":
-        return _fit_smooth(clip, key_frames, key_q, rot_const, objective, progress)
+        raise GeoanimError("the smooth mode's metrics are fitted by encoder.smooth_fit.fit_metrics_smooth")
     F, J = clip.frames, clip.joints
     kf = np.asarray(key_frames, dtype=np.int64)
     K = len(kf)
@@ -595,7 +495,7 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
     moving = ~rot_const & ~np.all(np.abs(aligned - aligned[:1]) == 0, axis=(0, 2))
     if K < 2 or len(inb) == 0:
         moving[:] = False
-    lev = _levels(clip.skeleton.parents)
+    lev = depths(clip.skeleton.parents)
     levels = [np.nonzero(lev == L)[0] for L in range(int(lev.max()) + 1)] if J else []
     total = 2 + REFINE_ITERATIONS
     done = 0
@@ -607,13 +507,13 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
 
     if len(mv):
         # ---- coarse, all bones at once ------------------------------------
-        xs = _search_frames(kf, inb)
+        xs = search_frames(kf, inb)
         info["coarse_frames"] = int(len(xs))
         M = len(xs)
         th = sample_vectors(kf, key_t, xs)
         sh = sample_vectors(kf, key_s, xs) if key_s is not None else None
-        ev = _Evaluator(clip, xs, th, sh, objective)
-        cb, cg, cs = _candidates()
+        ev = Evaluator(clip, xs, th, sh, objective)
+        cb, cg, cs = candidates()
         C = len(cb)
         nm = len(mv)
         # memory: the piecewise sampler needs only the keys around the search frames
@@ -763,7 +663,7 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
                         budget -= size
                 th = sample_vectors(kf, key_t, fr)
                 sh = sample_vectors(kf, key_s, fr) if key_s is not None else None
-                ev = _Evaluator(clip, fr, th, sh, objective, bones=L, fk=fk)
+                ev = Evaluator(clip, fr, th, sh, objective, bones=L, fk=fk)
                 ev.update_context(above, qf[ci])
                 out = ev.score(L, np.stack([qs[ci][:, L], qf[ci][:, L]], axis=2))
                 for k in range(3):

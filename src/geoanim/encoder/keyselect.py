@@ -68,13 +68,17 @@ import time
 
 import numpy as np
 
-from ..format import container as ct
 from ..core import geodesic as gd
 from ..core import quaternion as qm
-from ..errors import GeoanimError
-from ..evaluate.methods import SHELL_FRACTION, _Source, _virtual_vertices, compare_clips
-from .fit import constant_tracks
 from ..core.kinematics import forward
+from ..curves.keys import SIDES
+from ..curves.sampling import constant_tracks
+from ..decode import decode_bytes, decode_contents
+from ..errors import GeoanimError
+from ..format import container as ct
+from ..metrics import SHELL_FRACTION, Source, clip_errors, compare_clips, virtual_vertices
+from .contents import build_contents, vector_const_tolerance
+from .fit import COARSE_GRID, fit_metrics
 
 __all__ = ["ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
            "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded",
@@ -145,12 +149,12 @@ def parse_shell(value, height) -> float:
 # per-frame errors (the evaluator's metric functions)
 # ---------------------------------------------------------------------------
 
-def _errors_from(src: _Source, metric, frames, rot_hat, tra_hat, sca_hat):
+def _errors_from(src: Source, metric, frames, rot_hat, tra_hat, sca_hat):
     """(M,) per-frame maximum error of a reconstruction at source ``frames``.
 
-    The same arithmetic as :func:`geoanim.evaluate._row_metrics`: ``rot`` the
+    The same arithmetic as :func:`geoanim.evaluate.row_metrics`: ``rot`` the
     local angle (degrees) over animated rotations, ``pos`` world joint
-    positions, ``vv`` the virtual vertices of :func:`evaluate._virtual_vertices`."""
+    positions, ``vv`` the virtual vertices of :func:`evaluate.virtual_vertices`."""
     clip = src.clip
     if metric == "rot":
         anim = clip.animated_rotation
@@ -161,11 +165,11 @@ def _errors_from(src: _Source, metric, frames, rot_hat, tra_hat, sca_hat):
     pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
     if metric == "pos":
         return np.linalg.norm(pos - src.pos[frames], axis=-1).max(axis=1)
-    vv = _virtual_vertices(pos, wrot, lin, src.shell)
+    vv = virtual_vertices(pos, wrot, lin, src.shell)
     return np.linalg.norm(vv - src.vv[frames], axis=-1).max(axis=(1, 2))
 
 
-def frame_errors(src: _Source, decoded, metric) -> np.ndarray:
+def frame_errors(src: Source, decoded, metric) -> np.ndarray:
     """(F,) per-frame maximum ``metric`` error of a decoded clip on the source's frame grid."""
     F = src.clip.frames
     if decoded.frames != F or decoded.joints != src.clip.joints:
@@ -209,7 +213,7 @@ class Problem:
         self.clip = clip
         self.metric = metric
         self.F, self.J = clip.frames, clip.joints
-        self.src = _Source(clip, shell)
+        self.src = Source(clip, shell)
         self.rc = constant_tracks(clip.rotations)
         self.keyed = np.nonzero(~self.rc)[0]
         T = len(self.keyed)
@@ -222,7 +226,6 @@ class Problem:
         # translations / scales as the decoder reads them: tracks the container stores
         # constant hold their first value; keyed tracks are the source values, their
         # range quantization is bounded by ``vector_slack`` (subtracted from the target)
-        from .encode import vector_const_tolerance
         tol = vector_const_tolerance(bits)
         self.tra = clip.translations.copy()
         tc = constant_tracks(clip.translations, tol, clip.skeleton.height())
@@ -474,7 +477,6 @@ def candidate_metrics():
 
     The fit's coarse grid (:data:`geoanim.fit.COARSE_GRID` squared, both sides): 49 distinct
     metrics, candidate 0 is ``(1, 1, left)`` = SLERP."""
-    from .fit import COARSE_GRID
     c = [(1.0, 1.0, 0)]
     for sd in (0, 1):
         for b in COARSE_GRID:
@@ -565,7 +567,7 @@ class _CandidateTable:
             st["ej"] = np.where(prob.clip.animated_rotation[None], e, 0.0)
             return st
         if prob.metric == "vv":
-            pts, ref = _virtual_vertices(pos, wrot, lin, prob.src.shell), prob.src.vv[self.f]
+            pts, ref = virtual_vertices(pos, wrot, lin, prob.src.shell), prob.src.vv[self.f]
         else:
             pts, ref = pos[:, :, None, :].copy(), prob.src.pos[self.f][:, :, None, :]
         st.update(pts=pts, ref=ref)
@@ -823,17 +825,14 @@ def select_metric_aware(prob, target, keys=None):
 # ---------------------------------------------------------------------------
 
 def _fit(clip, kf, bits, interp, objective, progress=None):
-    from .encode import _contents
-    from .fit import fit_metrics
-    c = _contents(clip, kf, bits, interp, objective)
+    c = build_contents(clip, kf, bits, interp, objective)
     dec = ct.roundtrip(c)
     return fit_metrics(clip, kf, dec.rotations, dec.translations, dec.scales, rot_const=c.rot_const,
                        objective=objective, interp=interp, progress=progress)
 
 
 def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None):
-    from .encode import _contents
-    c = _contents(clip, kf, bits, interp, objective)
+    c = build_contents(clip, kf, bits, interp, objective)
     c.beta, c.gamma, c.side = np.asarray(b, dtype=np.float64), np.asarray(g, dtype=np.float64), \
         np.asarray(s).astype(np.int8)
     c.key_mask = mask
@@ -850,7 +849,7 @@ def key_mask_from(prob, kf, own):
     return m
 
 
-def _joint_errors(src: _Source, metric, frames, rot_hat, tra_hat, sca_hat):
+def _joint_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat):
     """(M, J) error of every joint at source ``frames`` (the arithmetic of :func:`_errors_from`
     before its maximum over joints; ``rot``: 0 for joints without an animated rotation)."""
     clip = src.clip
@@ -860,7 +859,7 @@ def _joint_errors(src: _Source, metric, frames, rot_hat, tra_hat, sca_hat):
     pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
     if metric == "pos":
         return np.linalg.norm(pos - src.pos[frames], axis=-1)
-    vv = _virtual_vertices(pos, wrot, lin, src.shell)
+    vv = virtual_vertices(pos, wrot, lin, src.shell)
     return np.linalg.norm(vv - src.vv[frames], axis=-1).max(axis=2)
 
 
@@ -885,7 +884,6 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s):
     container's, which the per-clip verification measured within E); repeat.
     Returns ``(mask, contents, data, decoded, errors, rounds)`` or None when
     :data:`PER_BONE_ROUNDS` rounds did not reach E (the caller keeps the per-clip container)."""
-    from .encode import decode_bytes
     K = len(kf)
     chains = _chains(clip.skeleton.parents, prob.metric)
     for rnd in range(PER_BONE_ROUNDS):
@@ -928,7 +926,6 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
     """Pack, decode, measure; insert keys until every frame is within E.
 
     Returns ``(keys, contents, data, decoded clip, per-frame errors, rounds)``."""
-    from .encode import decode_bytes
     F = clip.frames
     for rnd in range(VERIFY_ROUNDS):
         c, data = _pack(clip, kf, bits, interp, objective, b, g, s)
@@ -1094,7 +1091,6 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
 
 def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
     """The fields of :func:`geoanim.codec.encode_clip`'s report for these keys."""
-    from .encode import _SIDES, clip_errors, decode_contents
     packed = ct.unpack(data)
     sl = decode_contents(packed, metric=(1.0, 1.0, 0), interp="geodesic", max_samples=1 << 62)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
@@ -1115,7 +1111,7 @@ def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
         "rotation_error_bound_deg": math.degrees(ct.rotation_error_bound(int(bits))),
         "fit": {"bones_fitted": int(np.sum((b != 1.0) | (g != 1.0)))},
         "metrics": [{"name": names[j], "beta": float(b[j]), "gamma": float(g[j]),
-                     "side": _SIDES[int(s[j])]} for j in range(J)],
+                     "side": SIDES[int(s[j])]} for j in range(J)],
     }
 
 

@@ -43,10 +43,18 @@ import math
 
 import numpy as np
 
-from ..curves import interpolation as ip
 from ..core import quaternion as qm
-from ..errors import GeoanimError, warn
 from ..core.kinematics import forward
+from ..curves import interpolation as ip
+from ..curves.keys import side_array
+from ..curves.smooth import fitted_vectors
+from ..decode import decode_bytes
+from ..encoder.fit import fit_clip
+from ..encoder.smooth_fit import fit_clip_smooth, fitted_rows, fixed_rows
+from ..errors import GeoanimError, warn
+from ..fileio import read_bytes, write_bytes_atomic
+from ..format.container import unpack
+from ..metrics import METRICS, SHELL_FRACTION, Source, json_float, row_metrics
 
 __all__ = ["evaluate_clip", "evaluate", "aggregate", "format_table", "format_aggregate",
            "csv_rows", "plot", "parse_method", "split_methods", "default_methods", "METRICS",
@@ -63,24 +71,6 @@ cancellation of errors."""
 
 TRANSLATION_RULES = ("own", "linear")
 """``translations=`` of :func:`evaluate_clip`: each row's own rule, or linear for every row."""
-
-METRICS = ("q_rot_deg", "max_rot_deg", "q_loc", "max_loc", "q_loc_rel", "q_hyb",
-           "vv_max", "vv_max_rel", "jerk_rel")
-"""Metric names of a result row, in table order (lower is better; for
-``jerk_rel`` closer to 1 is better)."""
-
-SHELL_FRACTION = 0.02
-"""Default virtual-vertex distance, as a fraction of the skeleton height."""
-
-
-def hybrid(rot_rad, loc_rel):
-    """Hybrid error ``(rot_rad + loc_rel) / 2`` (radians and skeleton heights).
-
-    The clip-level form of the fit's hybrid objective, ``(rot + pos / height) / 2``
-    (:mod:`geoanim.fit`): here ``rot_rad`` is ``q_rot_deg`` in radians and
-    ``loc_rel`` is ``q_loc_rel``.
-    """
-    return 0.5 * (rot_rad + loc_rel)
 
 
 # ---------------------------------------------------------------------------
@@ -165,76 +155,6 @@ def _euler_channels(clip):
 # ---------------------------------------------------------------------------
 # metrics
 # ---------------------------------------------------------------------------
-
-class _Source:
-    """World-space data of the source clip, computed once."""
-
-    def __init__(self, clip, shell):
-        self.clip = clip
-        self.height = float(clip.skeleton.height())
-        self.shell = float(shell) if shell is not None else SHELL_FRACTION * self.height
-        if not (math.isfinite(self.shell) and self.shell >= 0):
-            raise GeoanimError(f"virtual-vertex shell {shell!r} must be a number >= 0")
-        self.pos, self.wrot, self.lin = forward(clip.skeleton.parents, clip.rotations,
-                                                clip.translations, clip.scales)
-        self.vv = _virtual_vertices(self.pos, self.wrot, self.lin, self.shell)
-        self.jerk = _mean_jerk(self.pos)
-
-
-def _virtual_vertices(pos, wrot, lin, shell):
-    """(F, J, 3 axes, 3) world points ``p_j + M_j (shell e_k)``; M = rotation (x scale)."""
-    m = qm.to_matrix(wrot) if lin is None else lin
-    # column k of M is the image of e_k
-    return pos[..., None, :] + shell * np.swapaxes(m, -1, -2)
-
-
-def _mean_jerk(pos):
-    if pos.shape[0] < 4:
-        return None
-    d3 = np.diff(pos, n=3, axis=0)
-    return float(np.mean(np.linalg.norm(d3, axis=-1)))
-
-
-def _f(x):
-    """JSON-ready float (None for NaN / missing)."""
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def _row_metrics(src: _Source, rot_hat, tra_hat, sca_hat, frames_mask):
-    """Metric dict of one reconstruction against the source."""
-    clip = src.clip
-    rot_err = np.degrees(qm.angle(clip.rotations, rot_hat))             # (F, J)
-    pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
-    loc_err = np.linalg.norm(pos - src.pos, axis=-1)                     # (F, J)
-    vv = _virtual_vertices(pos, wrot, lin, src.shell)
-    vv_err = np.linalg.norm(vv - src.vv, axis=-1)                        # (F, J, 3)
-    anim = clip.animated_rotation
-    fm = np.asarray(frames_mask, dtype=bool)
-    out = {}
-    r = rot_err[fm][:, anim]
-    out["q_rot_deg"] = _f(r.mean()) if r.size else None
-    out["max_rot_deg"] = _f(r.max()) if r.size else None
-    l = loc_err[fm]
-    out["q_loc"] = _f(l.mean()) if l.size else None
-    out["max_loc"] = _f(l.max()) if l.size else None
-    out["q_loc_rel"] = _f(out["q_loc"] / src.height) if out["q_loc"] is not None else None
-    if out["q_rot_deg"] is not None and out["q_loc_rel"] is not None:
-        out["q_hyb"] = _f(hybrid(math.radians(out["q_rot_deg"]), out["q_loc_rel"]))
-    else:
-        out["q_hyb"] = None
-    v = vv_err[fm]
-    out["vv_max"] = _f(v.max()) if v.size else None
-    out["vv_max_rel"] = _f(out["vv_max"] / src.height) if out["vv_max"] is not None else None
-    j = _mean_jerk(pos)
-    out["jerk_rel"] = _f(j / src.jerk) if (j is not None and src.jerk) else None
-    # series for plots and per-bone summaries (not JSON: kept on the result object)
-    with np.errstate(invalid="ignore"):
-        per_frame = rot_err[:, anim].mean(axis=1) if anim.any() else np.zeros(clip.frames)
-        per_joint = rot_err[fm].mean(axis=0) if fm.any() else np.zeros(clip.joints)
-    return out, per_frame, per_joint
 
 
 # ---------------------------------------------------------------------------
@@ -354,13 +274,13 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
             uniq.append(s)
     specs = uniq
     settings = _key_settings(F, steps, rate, key_sets)
-    src = _Source(clip, shell)
+    src = Source(clip, shell)
     times = clip.times
     euler, orders = _euler_channels(clip)
     res = Evaluation(
-        clip=clip.name or "", frames=int(F), fps=_f(clip.fps), joints=int(J),
+        clip=clip.name or "", frames=int(F), fps=json_float(clip.fps), joints=int(J),
         animated_joints=int(np.count_nonzero(clip.animated_rotation)),
-        height=_f(src.height), shell=_f(src.shell), source_format=clip.source_format or "",
+        height=json_float(src.height), shell=json_float(src.shell), source_format=clip.source_format or "",
         objective=str(objective), translations=str(translations), results=[])
     total = len(settings) * len(specs) + (1 if against else 0)
     done = 0
@@ -388,7 +308,6 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                 fb, fg = np.full(J, spec["beta"]), np.full(J, spec["gamma"])
                 fs = np.full(J, 0 if spec["side"] == "left" else 1)
                 if spec["mode"] == "smooth":     # issue 10: with its rates fitted to this clip
-                    from ..curves.smooth import fixed_rows
                     rot, good = fixed_rows(clip, ki, fb, fg, fs, times=times)
                     ok = None          # (a joint whose metric failed fell back to beta = gamma = 1)
                     if np.any(clip.animated_rotation):
@@ -409,7 +328,6 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                     continue
                 b, g, sd = fitres
                 if spec["mode"] == "smooth":      # issue 10: plus the fitted key-velocity scale
-                    from ..curves.smooth import fitted_rows
                     rot, choice = fitted_rows(clip, ki, b, g, sd, objective=objective, times=times,
                                               t_hat=tra[inb])
                     b, g, sd, ok = choice["beta"], choice["gamma"], choice["side"], None
@@ -421,7 +339,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                 extra["log_fallbacks"] = ok
                 extra["sides"] = {"left": int(np.count_nonzero(sd == 0)),
                                   "right": int(np.count_nonzero(sd == 1))}
-            m, pf, pj = _row_metrics(src, rot, tra, sca, inb)
+            m, pf, pj = row_metrics(src, rot, tra, sca, inb)
             row = {"method": name, "keyset": st["keyset"], "step": st["step"], "rate": st["rate"],
                    "keys": int(len(ki)), "inbetween": int(np.count_nonzero(inb))}
             row.update(m)
@@ -466,7 +384,6 @@ def _translations(clip, key_indices, rule):
     kt, kv = times[ki], clip.translations[ki]
     if rule != "smooth":
         return ip.interpolate_vectors(kt, kv, times, method=rule)
-    from ..curves.smooth import fitted_vectors
     out = ip.interpolate_vectors(kt, kv, times)
     moving = np.any(clip.translations != clip.translations[:1], axis=(0, 2))
     if len(ki) < 2 or not np.any(moving):
@@ -487,23 +404,15 @@ def _geodesic_rows(mode, kt, kq, times, beta, gamma, side):
     return rot, None
 
 
-_WARNED: set = set()
-
-
 def _fit(clip, key_indices, objective, mode):
-    """(beta, gamma, side) arrays of the per-bone fit, or None (with a warning) without a fit."""
-    try:
-        from ..encoder import fit
-    except ImportError:
-        if mode not in _WARNED:
-            _WARNED.add(mode)
-            warn(f"no geoanim.fit module: the {mode!r} rows are skipped")
-        return None
-    fr = fit.fit_clip(clip, np.asarray(key_indices), objective=objective, interp=mode)
+    """(beta, gamma, side) arrays of the per-bone fit of ``mode`` on the clip's own keys."""
+    fitter = fit_clip_smooth if mode == "smooth" else fit_clip
+    kw = {} if mode == "smooth" else {"interp": mode}
+    fr = fitter(clip, np.asarray(key_indices), objective=objective, **kw)
     J = clip.joints
     b = np.broadcast_to(np.asarray(fr.beta, dtype=np.float64), (J,))
     g = np.broadcast_to(np.asarray(fr.gamma, dtype=np.float64), (J,))
-    sd = ip.side_array(fr.side, (J,))
+    sd = side_array(fr.side, (J,))
     return b, g, sd
 
 
@@ -525,8 +434,6 @@ def _container_keys(dec, frames, fps):
 
 
 def _container_row(clip, src, path):
-    from ..fileio import read_bytes
-    from ..encoder.encode import decode_bytes
     data = read_bytes(path)
     try:
         dec = decode_bytes(data, path, fps=clip.fps)
@@ -534,7 +441,6 @@ def _container_row(clip, src, path):
         raise e.with_path(path)
     stored_keys = None
     try:  # the container's own key frames (source frames), when its grid is the clip's
-        from ..format.container import unpack
         c = unpack(data, path)
         if c.frames == clip.frames and abs(float(c.fps) - float(clip.fps)) <= 1e-9 * float(clip.fps):
             stored_keys = np.asarray(c.key_frames, dtype=np.int64)
@@ -556,7 +462,7 @@ def _container_row(clip, src, path):
     sca = dec.scales
     if clip.scales is not None and sca is None:
         sca = np.ones(clip.translations.shape)
-    m, pf, pj = _row_metrics(src, dec.rotations, dec.translations, sca, fm)
+    m, pf, pj = row_metrics(src, dec.rotations, dec.translations, sca, fm)
     step = None
     if ki is not None and len(ki) >= 2:
         d = np.diff(ki[:-1]) if len(ki) > 2 else np.diff(ki)
@@ -626,7 +532,7 @@ def aggregate(per_clip_results: list) -> dict:
             row = {"method": m, "keyset": k, "step": rs[0].get("step"), "clips": len(rs)}
             for met in METRICS:
                 v = [r[met] for r in rs if r.get(met) is not None]
-                row[met] = _f(np.mean(v)) if v else None
+                row[met] = json_float(np.mean(v)) if v else None
             rows.append(row)
     wins = {met: {} for met in METRICS}
     wins_total = {met: {} for met in METRICS}
@@ -770,7 +676,6 @@ def plot(results, path) -> None:
     except ImportError:
         raise GeoanimError("--plot needs matplotlib: pip install 'geoanim[plot]'") from None
     import io
-    from ..fileio import write_bytes_atomic
     results = results if isinstance(results, list) else [results]
     blocks = []
     for res in results:
@@ -824,34 +729,3 @@ def plot(results, path) -> None:
 # compare two clips on one frame grid (added for benchmarks/compare_peers.py, issue 8)
 # ---------------------------------------------------------------------------
 
-def compare_clips(reference, candidate, *, shell=None, frames=None) -> dict:
-    """The metrics of :data:`METRICS` of ``candidate`` against ``reference``.
-
-    Both clips must have the same joints (in the same order: the candidate is
-    evaluated with the reference's hierarchy) and the same frame count; frame
-    ``f`` of one is compared with frame ``f`` of the other.  ``frames``: a
-    (F,) bool mask or frame indices to average over (default: every frame).
-    ``shell``: virtual-vertex distance in file units (default 2 % of the
-    reference's height).  Returns the same keys as a result row of
-    :func:`evaluate_clip` (``q_rot_deg`` over the reference's animated
-    rotations, ``q_loc_rel``, ``vv_max``, ...).
-    """
-    F, J = reference.frames, reference.joints
-    if candidate.joints != J or candidate.frames != F:
-        raise GeoanimError(f"cannot compare clips of {candidate.frames} frames x {candidate.joints} "
-                           f"joints with {F} frames x {J} joints")
-    if frames is None:
-        mask = np.ones(F, dtype=bool)
-    else:
-        fr = np.asarray(frames)
-        if fr.dtype == bool:
-            mask = fr.reshape(F)
-        else:
-            mask = np.zeros(F, dtype=bool)
-            mask[fr.astype(np.int64)] = True
-    src = _Source(reference, shell)
-    sca = candidate.scales
-    if reference.scales is not None and sca is None:
-        sca = np.ones(candidate.translations.shape)
-    m, _, _ = _row_metrics(src, candidate.rotations, candidate.translations, sca, mask)
-    return m

@@ -51,7 +51,7 @@ def read_clip(path: str, *, animation=None, fps: float | None = None, data: byte
             from .gltf import read_gltf
             base_dir = os.path.dirname(os.path.abspath(path)) if path != "-" else os.getcwd()
             return read_gltf(data, path, animation=animation, fps=fps, base_dir=base_dir)
-        from ..encoder.encode import decode_bytes
+        from ..decode import decode_bytes
         return decode_bytes(data, path, fps=fps)
     except GeoanimError as e:
         raise e.with_path(path)
