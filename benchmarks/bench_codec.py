@@ -157,8 +157,8 @@ def main(argv=None):
           f"{agree:.1e} rad)")
     print(f"\ncontainer: {len(data)} B, raw {rep['raw_bytes']} B (ratio {rep['raw_bytes'] / len(data):.1f}x), "
           f"source {clip_path.stat().st_size} B; {rep['compression']}")
-    print(f"errors at in-betweens: {rep['interp']} {rep['geodesic']['q_rot_deg']:.4f} deg / "
-          f"{rep['geodesic']['q_loc']:.4f} units; slerp {rep['slerp']['q_rot_deg']:.4f} deg / "
+    print(f"errors at in-betweens: {rep['interp']} {rep['decoded']['q_rot_deg']:.4f} deg / "
+          f"{rep['decoded']['q_loc']:.4f} units; slerp {rep['slerp']['q_rot_deg']:.4f} deg / "
           f"{rep['slerp']['q_loc']:.4f} units")
     cc = ct.unpack(data)                   # the container's own contents (rates included)
     sizes = {}

@@ -294,7 +294,7 @@ def per_bone_only(a, bounds):
             w = ((allf - k[i]) / np.maximum(k[i + 1] - k[i], 1))[:, None, None]
             tra = prob.tra[k[i]] + w * (prob.tra[k[i + 1]] - prob.tra[k[i]])
             sca = None if prob.sca is None else prob.sca[k[i]] + w * (prob.sca[k[i + 1]] - prob.sca[k[i]])
-            e = keyselect._errors_from(prob.src, "vv", allf, rot, tra, sca)
+            e = metrics.frame_max_errors(prob.src, "vv", allf, rot, tra, sca)
             kt, pbt = len(k) * T, int(cnt[prob.keyed].sum())
             mask = (T * len(k) + 7) // 8
             x = tot.setdefault(pct, [0, 0, 0, 0])

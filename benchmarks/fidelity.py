@@ -21,7 +21,7 @@ Translations: every row uses its method's own rule (``evaluate_clip``'s
 default ``translations="own"``; ``--translations linear``: linear for every
 row).  With the ``smooth`` row in an ``own`` run, a second pass evaluates
 slerp, squad, spline, smooth and ``exact`` (source rotations) with linear
-translations for every row, and the issue-10 section gives the criteria under
+translations for every row, and the smooth-mode section gives the criteria under
 that convention too, with the number of clips where the exact rotations are
 below squad and spline on ``q_loc_rel`` (on the others the translations decide).
 
@@ -260,7 +260,7 @@ def issue10_section(results, keysets, mode="smooth"):
     """Issue 10's must-show criteria for ``mode``, per key setting (computed lines): with each
     row's own translations (``results``' rows) and, when present, with linear translations for
     every row (``linear_translations``)."""
-    out = [f"## Issue 10 criteria ({mode})", "",
+    out = [f"## Smooth mode criteria ({mode})", "",
            f"Per key setting and metric, over the aggregate clips: *clips* = clips where the metric is "
            f"not the same for every method (within {TIE:g} relative; e.g. `q_loc_rel` is 0 for every "
            "method on single-joint glTF animations, and both metrics are 0 on a static clip: such clips "

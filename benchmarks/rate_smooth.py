@@ -23,7 +23,7 @@ codec would store; the per-bone metric section then compresses to almost nothing
 error is compared with theirs at equal bytes in the same way.
 
 ``--fixed-rate-steps``: store the smooth mode's rates with the fixed steps ``2^-7`` rad and
-``2^-12 · translation_scale`` at every key spacing (the rule before ``contents.rate_quanta``), to
+``2^-12 · translation_scale`` at every key spacing (the rule before ``quantize.rate_quanta``), to
 compare the two rules.
 
 Run:  python benchmarks/rate_smooth.py [--window 600] [--clips SUBSTR,...]
@@ -50,7 +50,8 @@ from geoanim.curves import interpolation as ip  # noqa: E402
 from geoanim.metrics import compare_clips  # noqa: E402
 from geoanim.io.formats import read_clip  # noqa: E402
 from geoanim.decode import decode_bytes  # noqa: E402
-from geoanim.encoder import contents  # noqa: E402
+from geoanim.encoder import contents
+from geoanim.format import quantize  # noqa: E402
 from geoanim import metrics  # noqa: E402
 
 CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus")).resolve()
@@ -113,13 +114,13 @@ def main(argv=None):
     ap.add_argument("--geodesic-steps", default="2,3,4,6,8,12")
     ap.add_argument("--smooth-steps", default="4,6,8,12,16")
     ap.add_argument("--fixed-rate-steps", action="store_true",
-                    help="the fixed rate steps of earlier versions instead of contents.rate_quanta")
+                    help="the fixed rate steps of earlier versions instead of quantize.rate_quanta")
     args = ap.parse_args(argv)
     if args.fixed_rate_steps:
         def fixed(kf, clip, key_t, keyed):
-            return (ct.RATE_QUANTUM, min(contents.TRANSLATION_RATE_QUANTUM
-                                         * contents.translation_scale(clip, key_t, keyed), ct.TRAT_QUANTUM_MAX))
-        contents.rate_quanta = fixed
+            return (ct.RATE_QUANTUM, min(quantize.TRANSLATION_RATE_QUANTUM
+                                         * quantize.translation_scale(clip, key_t, keyed), ct.TRAT_QUANTUM_MAX))
+        quantize.rate_quanta = fixed
     print("$ python benchmarks/rate_smooth.py " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(f"cores: {os.cpu_count()}", flush=True)
     if not CORPUS.is_dir():

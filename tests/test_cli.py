@@ -300,7 +300,7 @@ def test_encode_json_report(capsysbinary, tmp_path, bvh_file):
     assert rec["bones"] == 4 and rec["frames"] == 40
     assert rec["bytes"] == out.stat().st_size
     assert rec["objective"] == "rot"
-    assert "q_rot_deg" in rec["geodesic"] and "q_rot_deg" in rec["slerp"]
+    assert "q_rot_deg" in rec["decoded"] and "q_rot_deg" in rec["slerp"]
 
 
 @needs_codec

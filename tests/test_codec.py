@@ -115,7 +115,7 @@ def test_step4_reports_what_the_decoder_gives_and_beats_slerp(path):
     dec = decode_bytes(data, "x")
     sl = decode_bytes(data, "x", metric=(1, 1, "left"))
     # exactly the in-betweens whose errors encode reported
-    assert codec.clip_errors(clip, dec, inb) == rep["geodesic"]
+    assert codec.clip_errors(clip, dec, inb) == rep["decoded"]
     assert codec.clip_errors(clip, sl, inb) == rep["slerp"]
     # per bone, the fitted objective is not worse than SLERP's (same ancestors)
     th, sh = dec.translations, dec.scales
@@ -190,7 +190,7 @@ def test_full_search_budget_on_one_clip():
     data, rep = codec.encode_clip(clip, step=4)
     assert rep["fit"]["score"] <= rep["fit"]["score_slerp"]
     assert rep["fit"]["bones_fitted"] >= 1
-    assert rep["geodesic"]["q_rot_deg"] <= rep["slerp"]["q_rot_deg"] * 1.05
+    assert rep["decoded"]["q_rot_deg"] <= rep["slerp"]["q_rot_deg"] * 1.05
 
 
 @pytest.mark.parametrize("pick", ["bvh", "glb", "gltf"])
@@ -307,7 +307,7 @@ def test_every_animation_of_a_gltf_file(path, small_search):
         kf = ct.unpack(data).key_frames
         inb = np.setdiff1d(np.arange(clip.frames), kf)
         dec = decode_bytes(data, "x")
-        assert codec.clip_errors(clip, dec, inb) == rep["geodesic"]
+        assert codec.clip_errors(clip, dec, inb) == rep["decoded"]
         four = decode_bytes(data, "x", fps=4 * clip.fps)
         assert _angle_max(four.rotations[::4], dec.rotations) <= 1e-9
 

@@ -13,7 +13,7 @@ import pytest
 from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
-from geoanim.io.gltf import write_gltf
+from geoanim.io.gltf_write import write_gltf
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location("compare_peers", ROOT / "benchmarks" / "compare_peers.py")

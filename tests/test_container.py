@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from geoanim.format import container as ct
+from geoanim.format import quantize
 from geoanim.core import quaternion as qm
 from geoanim.clip import Skeleton
 from geoanim.errors import FormatError, GeoanimError
@@ -137,11 +138,11 @@ def test_bit_streams(bits):
     rng = np.random.default_rng(bits)
     v = rng.integers(0, 2 ** bits, size=37, dtype=np.uint64)
     v[0] = 2 ** bits - 1
-    b = ct._pack_bits(v, bits)
+    b = quantize.pack_bits(v, bits)
     assert len(b) == (37 * bits + 7) // 8
-    assert np.array_equal(ct._unpack_bits(b, 37, bits), v)
-    d = ct._delta(v, bits, 1, 37)
-    assert np.array_equal(ct._undelta(d, bits, 1, 37), v)
+    assert np.array_equal(quantize.unpack_bits(b, 37, bits), v)
+    d = quantize.delta_codes(v, bits, 1, 37)
+    assert np.array_equal(quantize.undelta_codes(d, bits, 1, 37), v)
 
 
 # ---------------------------------------------------------------------------

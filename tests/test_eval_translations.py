@@ -18,6 +18,7 @@ from geoanim.cli import main
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
 from geoanim.core.kinematics import forward
+from geoanim.curves import smooth_vectors as SV
 
 
 def one_axis_keys(K=7, seed=0):
@@ -127,10 +128,10 @@ def test_smooth_rows_translations_are_the_containers(tmp_path):
     path.write_bytes(codec.encode_clip(clip, step=4, interp="smooth")[0])
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", "smooth", "smooth:1,1,left"],
                           against=str(path))
-    o = S.fit_vector_offsets(kt, clip.translations[ki][:, :1], clip.times[inb],
+    o = SV.fit_vector_offsets(kt, clip.translations[ki][:, :1], clip.times[inb],
                              clip.translations[inb][:, :1])
     tra = clip.translations.copy()
-    tra[:, :1] = S.smooth_vectors(kt, clip.translations[ki][:, :1], clip.times, o)
+    tra[:, :1] = SV.smooth_vectors(kt, clip.translations[ki][:, :1], clip.times, o)
     want = loc_error(clip, clip.rotations, tra, ki)
     for m in ("smooth", "smooth:1,1,left"):
         assert row(res, m)["q_loc"] == pytest.approx(want, rel=1e-9)

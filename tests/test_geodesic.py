@@ -5,6 +5,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from geoanim.core import geodesic as G
+from geoanim.core import log_solve as LS
+from geoanim.core import rigid_body as RB
 from geoanim.core import quaternion as Q
 from geoanim.errors import GeoanimError
 from conftest import loguniform, rand_pairs as _pairs, rand_quat, rand_rotvec
@@ -364,7 +366,7 @@ def test_fused_line_search_matches_sequential(monkeypatch):
     rng = np.random.default_rng(21)
     p, q, b, g, s = _pairs(rng, 600, np.radians(120), 0.05, 20)
     v1, ok1 = G.log(p, q, b, g, s)
-    monkeypatch.setattr(G, "_LS_FUSE", 0)
+    monkeypatch.setattr(LS, "_LS_FUSE", 0)
     v2, ok2 = G.log(p, q, b, g, s)
     assert ok1.mean() > 0.99
     assert (ok1 == ok2).all()
@@ -376,16 +378,16 @@ def test_series_start_newton_inverts_series_and_falls_back():
     n = 4000
     w = tuple(rand_rotvec(rng, n, 0.8).T.copy())
     I = (np.ones(n), loguniform(rng, 0.1, 10, n), loguniform(rng, 0.1, 10, n))
-    u, used = G._series_start(w, *I, want_mask=True)
+    u, used = LS._series_start(w, *I, want_mask=True)
     assert 0 < used.sum() < n
-    c = G._series_corr(u, *I)
+    c = LS._series_corr(u, *I)
     res = np.sqrt(sum((u[k] + c[k] - w[k]) ** 2 for k in range(3)))
     wn = np.sqrt(sum(x * x for x in w))
     assert (res[used] <= 1e-8 * wn[used]).all()
     # the start is a better guess than Log r where used: smaller exact residual
-    r = G._qexp(*w)
-    f_u = G._qlog(*G._qmul(G._qconj(G._exp_id(*u, *I)), r))
-    f_w = G._qlog(*G._qmul(G._qconj(G._exp_id(*w, *I)), r))
+    r = RB.qexp(*w)
+    f_u = RB.qlog(*RB.qmul(RB.qconj(RB.exp_id(*u, *I)), r))
+    f_w = RB.qlog(*RB.qmul(RB.qconj(RB.exp_id(*w, *I)), r))
     nu_ = np.sqrt(sum(x * x for x in f_u))[used]
     nw_ = np.sqrt(sum(x * x for x in f_w))[used]
     assert np.median(nu_ / nw_) < 0.5
@@ -406,16 +408,16 @@ def test_sncndn_fixed_duplications_match_ellipj():
     m = rng.uniform(0, 1, x.size)
     m[:1000] = 1 - 1e-12
     m[1000:1500] = 0.0
-    s, c, d = G._sncndn(x, m)
+    s, c, d = RB._sncndn(x, m)
     S, C, D, _ = special.ellipj(x, m)
     assert max(np.abs(s - S).max(), np.abs(c - C).max(), np.abs(d - D).max()) < 5e-14
     # elementwise: a sub-block gives the same bits
-    s2, c2, d2 = G._sncndn(x[::13], m[::13])
+    s2, c2, d2 = RB._sncndn(x[::13], m[::13])
     assert s2.tobytes() == s[::13].tobytes() and d2.tobytes() == d[::13].tobytes()
     # out-of-range arguments take per-element duplication counts
     xl = np.array([0.01, 1.0, 5.0, -7.0])
     ml = np.array([0.3, 0.9, 0.5, 0.1])
-    sl, cl, dl = G._sncndn(xl, ml)
+    sl, cl, dl = RB._sncndn(xl, ml)
     Sl, Cl, Dl, _ = special.ellipj(xl, ml)
     assert np.abs(sl - Sl).max() < 1e-12 and np.abs(dl - Dl).max() < 1e-12
 
@@ -430,7 +432,7 @@ def test_exp_mixed_sides_one_pass_composition():
     got = G.exp(p, v, b, g, s)
     for side in (0, 1):
         j = s == side
-        e = G._exp_id(*(((-1.0) ** side) * v[j]).T.copy(), np.ones(j.sum()), b[j], g[j])
+        e = RB.exp_id(*(((-1.0) ** side) * v[j]).T.copy(), np.ones(j.sum()), b[j], g[j])
         e = np.stack(e, axis=-1)
         ref = Q.mul(p[j], e) if side == 0 else Q.mul(Q.conj(e), p[j])
         assert Q.angle(got[j], ref).max() < 1e-14
@@ -444,16 +446,16 @@ def test_stacked_restarts_match_sequential(monkeypatch):
     rng = np.random.default_rng(25)
     p, q, b, g, s = _pairs(rng, 4000, np.radians(170), 0.05, 20)
     calls = []
-    orig = G._newton
+    orig = LS._newton
 
     def counting(r, *a, **k):
         calls.append(r[0].shape[0])
         return orig(r, *a, **k)
 
-    monkeypatch.setattr(G, "_newton", counting)
+    monkeypatch.setattr(LS, "_newton", counting)
     v1, ok1 = G.log(p, q, b, g, s)
     n_stacked = len(calls)
-    monkeypatch.setattr(G, "_RESTART_STACK", 0)
+    monkeypatch.setattr(LS, "_RESTART_STACK", 0)
     calls.clear()
     v2, ok2 = G.log(p, q, b, g, s)
     assert len(calls) > n_stacked          # the restarts were reached and stacked

@@ -24,7 +24,8 @@ from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
 from geoanim.io.formats import read_clip
-from geoanim.io.gltf import DEFAULT_FPS, read_gltf, write_gltf
+from geoanim.io.gltf import DEFAULT_FPS, read_gltf
+from geoanim.io.gltf_write import write_gltf
 
 import validator
 

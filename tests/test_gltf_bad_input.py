@@ -291,7 +291,7 @@ def test_mutated_files_never_raise_anything_else(tmp_path):
         except GeoanimError as e:
             assert "\n" not in str(e)
     assert 0 < read < len(cases)
-    from geoanim.io.gltf import write_gltf
+    from geoanim.io.gltf_write import write_gltf
     clip = read_gltf(good, "good.glb")
     base = tmp_path / "base.glb"
     written = 0
@@ -307,7 +307,7 @@ def test_mutated_files_never_raise_anything_else(tmp_path):
 
 def test_bad_base_models(tmp_path):
     from geoanim.clip import Clip, Skeleton
-    from geoanim.io.gltf import write_gltf
+    from geoanim.io.gltf_write import write_gltf
     sk = Skeleton(names=["hips", "spine"], parents=[-1, 0], offsets=[[0, 1, 0], [0, 0.5, 0]])
     clip = Clip(skeleton=sk, fps=10, rotations=np.tile([1.0, 0, 0, 0], (3, 2, 1)),
                 translations=np.tile(sk.offsets, (3, 1, 1)))

@@ -12,7 +12,8 @@ import pytest
 import validator
 from conftest import run_cli
 from geoanim.io.formats import read_clip
-from geoanim.io.gltf import read_gltf, write_gltf
+from geoanim.io.gltf import read_gltf
+from geoanim.io.gltf_write import write_gltf
 from test_gltf import Builder, random_quats
 
 

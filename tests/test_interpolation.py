@@ -305,22 +305,6 @@ def test_geodesic_plumbing_and_fallback(monkeypatch):
     assert I.GEODESIC_MODES["geodesic"](KT, kq, t, 1.0, 1.0, 0).shape == (len(t), 3, 4)
 
 
-def test_registry_extension():
-    called = {}
-
-    def mode(kt, kq, t, beta, gamma, side):
-        called["yes"] = True
-        return I.interpolate("slerp", kt, kq, t)
-
-    I.register_geodesic_mode("_test_mode", mode)
-    try:
-        kq = random_keys(3, 1, 9)
-        I.interpolate("_test_mode", [0, 1, 2], kq, [0.5], beta=1, gamma=1, side="left")
-        assert called
-    finally:
-        del I.GEODESIC_MODES["_test_mode"]
-
-
 # --- the real geodesic module ---------------------------------------------------
 
 def _real_geodesic():

@@ -13,6 +13,7 @@ import pytest
 from conftest import SAMPLES, corpus_dir, corpus_files, run_cli
 from geoanim.encoder import encode as codec
 from geoanim.encoder import keyselect as ks
+from geoanim.encoder import key_problem as kp
 from geoanim.format import container as ct
 from geoanim.core import quaternion as qm
 from geoanim.clip import Clip
@@ -38,7 +39,7 @@ def window(clip, n=WINDOW):
 def measured(clip, data, metric, shell=None):
     dec = decode_bytes(data, "<test>", fps=clip.fps)
     assert dec.frames == clip.frames
-    return compare_clips(clip, dec, shell=shell)[ks.REPORT_KEY[metric]]
+    return compare_clips(clip, dec, shell=shell)[metrics.REPORT_KEY[metric]]
 
 
 @pytest.mark.parametrize("path", CLIPS, ids=lambda p: p.name)
@@ -227,7 +228,7 @@ def test_per_bone_removal_is_realizable():
     i = np.clip(np.searchsorted(k, np.arange(F), side="right") - 1, 0, len(k) - 2)
     w = ((np.arange(F) - k[i]) / (k[i + 1] - k[i]))[:, None, None]
     tra = prob.tra[k[i]] + w * (prob.tra[k[i + 1]] - prob.tra[k[i]])
-    e = ks._errors_from(prob.src, "vv", np.arange(F), rot, tra, None)
+    e = metrics.frame_max_errors(prob.src, "vv", np.arange(F), rot, tra, None)
     assert e.max() <= target
 
 
@@ -257,7 +258,7 @@ def test_reach_and_insertion_both_respect_the_target():
     assert info["method"] in ("reach", "insertion")
     assert len(keys) == min(info["keys_reach"], info["keys_insertion"])
     one = np.ones(clip.joints)
-    kr = ks._reach(prob, E, one, one, np.zeros(clip.joints, dtype=np.int8))
+    kr = kp.reach(prob, E, one, one, np.zeros(clip.joints, dtype=np.int8))
     for k in (keys, kr):
         assert k[0] == 0 and k[-1] == clip.frames - 1 and np.all(np.diff(k) > 0)
         err, _ = prob.segment_errors(k[:-1], k[1:], one, one, np.zeros(clip.joints, dtype=np.int8))
@@ -278,7 +279,7 @@ def test_verification_loop_restores_the_bound(monkeypatch):
     error back under E: it must insert keys and end within the bound."""
     clip = window(read_clip(str(SAMPLES / "walk.bvh")), 120)
     E = 0.005 * clip.skeleton.height()
-    monkeypatch.setattr(ks, "SELECTION_MARGIN", 3.0)
+    monkeypatch.setattr(kp, "SELECTION_MARGIN", 3.0)
     data, rep = ks.encode_bounded(clip, E, fit=False)
     me = rep["max_error"]
     assert me["verify_rounds"] > 0

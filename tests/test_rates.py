@@ -18,6 +18,7 @@ from geoanim.curves import smooth
 from geoanim.errors import FormatError, GeoanimError
 from geoanim.decode import decode_bytes, decode_contents
 from geoanim.encoder import contents
+from geoanim.format import quantize
 from geoanim.encoder import smooth_fit
 
 from conftest import (assert_refused_by_cli, chain_clip, corpus_dir, corpus_files, one_sided_velocity,
@@ -406,7 +407,7 @@ def test_container_stores_rate_codes(encoded):
     assert c.vrule is not None and c.vrate is not None
     assert c.vrate.shape == (K, J, 3) and c.vrate.dtype == np.int64
     keyed_t = ~np.asarray(c.trans_const, dtype=bool)
-    assert c.vrate_quantum == contents.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[0]
+    assert c.vrate_quantum == quantize.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[0]
     r2 = (c.vrule == 2) & ~c.rot_const
     assert r2.any() and c.rot_const[2] and not r2[2]
     assert np.all(c.vrate[:, ~r2] == 0)             # other joints read as 0

@@ -26,7 +26,8 @@ from geoanim.io.bvh import read_bvh, write_bvh
 from geoanim.decode import decode_bytes
 from geoanim.encoder.encode import encode_clip
 from geoanim.io.formats import read_clip
-from geoanim.io.gltf import read_gltf, write_gltf
+from geoanim.io.gltf import read_gltf
+from geoanim.io.gltf_write import write_gltf
 from geoanim.core.kinematics import forward
 
 import validator

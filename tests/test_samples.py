@@ -37,7 +37,7 @@ def _has_gltf_writer():
 @pytest.mark.parametrize("name", ["walk.bvh", "walk.glb"])
 def test_samples_are_reproducible(regenerated, name):
     if name.endswith(".glb") and not _has_gltf_writer():
-        pytest.skip("geoanim.io.gltf.write_gltf not available")
+        pytest.skip("geoanim.io.gltf_write.write_gltf not available")
     committed = SAMPLES / name
     assert committed.exists(), f"{committed} missing: run python samples/make_samples.py"
     fresh = (regenerated / name).read_bytes()

@@ -22,7 +22,9 @@ from geoanim.errors import FormatError, GeoanimError
 from geoanim.curves.sampling import sample_vectors
 from geoanim.decode import decode_bytes, decode_contents
 from geoanim.encoder import contents
+from geoanim.format import quantize
 from geoanim.encoder import smooth_fit
+from geoanim.curves import smooth_vectors as SV
 
 from conftest import (SAMPLES, assert_refused_by_cli, chain_clip, perturbations, rebuild_container,
                       run_cli, with_sections)
@@ -62,12 +64,12 @@ def test_smooth_vectors_passes_through_keys_and_is_c1():
     K, J = kv.shape[:2]
     o = np.random.default_rng(1).normal(size=(K, J, 3)) * 0.3
     for off in (None, o):
-        assert np.array_equal(smooth.smooth_vectors(kt, kv, kt, off), kv)
-        near = smooth.smooth_vectors(kt, kv, kt[1:] - 1e-10, off)
+        assert np.array_equal(SV.smooth_vectors(kt, kv, kt, off), kv)
+        near = SV.smooth_vectors(kt, kv, kt[1:] - 1e-10, off)
         np.testing.assert_allclose(near, kv[1:], atol=1e-7)
         h = 1e-6
         inner = kt[1:-1]
-        f = lambda T: smooth.smooth_vectors(kt, kv, T, off)
+        f = lambda T: SV.smooth_vectors(kt, kv, T, off)
         left = (f(inner) - f(inner - h)) / h
         right = (f(inner + h) - f(inner)) / h
         scale = np.abs(left).max()
@@ -83,14 +85,14 @@ def test_smooth_vectors_c1_tight():
     kt, kv = _vec_keys(seed=3)
     K, J = kv.shape[:2]
     o = np.random.default_rng(2).normal(size=(K, J, 3)) * 0.3
-    f = lambda T: smooth.smooth_vectors(kt, kv, T, o)
+    f = lambda T: SV.smooth_vectors(kt, kv, T, o)
     t0 = kt[1:-1]
     h = 1e-5
     dl = (3 * f(t0) - 4 * f(t0 - h) + f(t0 - 2 * h)) / (2 * h)
     dr = (-3 * f(t0) + 4 * f(t0 + h) - f(t0 + 2 * h)) / (2 * h)
     assert np.max(np.abs(dl - dr)) < 1e-6 * np.abs(dl).max()
     # and the slope is vector_rates + o / span
-    m = smooth.vector_rates(kt, kv) + o / smooth.key_spans(kt)[:, None, None]
+    m = SV.vector_rates(kt, kv) + o / smooth.key_spans(kt)[:, None, None]
     np.testing.assert_allclose(dr, m[1:-1], atol=1e-6 * np.abs(m).max())
 
 
@@ -98,12 +100,12 @@ def test_smooth_vectors_zero_offsets_uniform_is_catmull_rom():
     kt, kv = _vec_keys(uniform=True)
     d = 0.1
     cr = (kv[2:] - kv[:-2]) / (2 * d)
-    m = smooth.vector_rates(kt, kv)
+    m = SV.vector_rates(kt, kv)
     np.testing.assert_allclose(m[1:-1], cr, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(m[0], (kv[1] - kv[0]) / d, rtol=1e-12)
     np.testing.assert_allclose(m[-1], (kv[-1] - kv[-2]) / d, rtol=1e-12)
     # the curve's slope at inner keys is Catmull-Rom's, and its segment is the Hermite cubic
-    f = lambda T: smooth.smooth_vectors(kt, kv, T, np.zeros_like(kv))
+    f = lambda T: SV.smooth_vectors(kt, kv, T, np.zeros_like(kv))
     h = 1e-5
     t0 = kt[1:-1]
     dr = (-3 * f(t0) + 4 * f(t0 + h) - f(t0 + 2 * h)) / (2 * h)       # second-order one-sided
@@ -114,7 +116,7 @@ def test_smooth_vectors_zero_offsets_uniform_is_catmull_rom():
     p = kv[k] * (2 * s**3 - 3 * s**2 + 1) + kv[k + 1] * (3 * s**2 - 2 * s**3) \
         + d * ((s**3 - 2 * s**2 + s) * cr[k - 1] + (s**3 - s**2) * cr[k])
     np.testing.assert_allclose(f(np.array([kt[k] + s * d]))[0], p, atol=1e-12)
-    assert np.array_equal(f(kt[:3] + 0.03), smooth.smooth_vectors(kt, kv, kt[:3] + 0.03))
+    assert np.array_equal(f(kt[:3] + 0.03), SV.smooth_vectors(kt, kv, kt[:3] + 0.03))
 
 
 def test_smooth_vectors_is_linear_in_offsets():
@@ -122,10 +124,10 @@ def test_smooth_vectors_is_linear_in_offsets():
     rng = np.random.default_rng(3)
     o1, o2 = rng.normal(size=(2,) + kv.shape)
     t = np.linspace(kt[0], kt[-1], 57)
-    c0 = smooth.smooth_vectors(kt, kv, t, np.zeros_like(kv))
-    c1 = smooth.smooth_vectors(kt, kv, t, o1)
-    c2 = smooth.smooth_vectors(kt, kv, t, o2)
-    c12 = smooth.smooth_vectors(kt, kv, t, o1 + o2)
+    c0 = SV.smooth_vectors(kt, kv, t, np.zeros_like(kv))
+    c1 = SV.smooth_vectors(kt, kv, t, o1)
+    c2 = SV.smooth_vectors(kt, kv, t, o2)
+    c12 = SV.smooth_vectors(kt, kv, t, o1 + o2)
     np.testing.assert_allclose(c12 - c0, (c1 - c0) + (c2 - c0), atol=1e-12)
     assert np.abs(c1 - c0).max() > 1e-2                       # the offsets are not ignored
 
@@ -139,11 +141,11 @@ def test_smooth_vectors_reproduces_a_cubic_with_its_slopes():
     dP = lambda t: a[1] + 2 * a[2] * t[..., None, None] + 3 * a[3] * t[..., None, None] ** 2
     kv = P(kt)
     span = smooth.key_spans(kt)[:, None, None]
-    o = dP(kt) * span - smooth.vector_rates(kt, kv) * span
+    o = dP(kt) * span - SV.vector_rates(kt, kv) * span
     t = np.linspace(kt[0], kt[-1], 101)
-    np.testing.assert_allclose(smooth.smooth_vectors(kt, kv, t, o), P(t), atol=1e-10)
+    np.testing.assert_allclose(SV.smooth_vectors(kt, kv, t, o), P(t), atol=1e-10)
     # without the right slopes it does not (the test can fail)
-    assert np.abs(smooth.smooth_vectors(kt, kv, t) - P(t)).max() > 1e-3
+    assert np.abs(SV.smooth_vectors(kt, kv, t) - P(t)).max() > 1e-3
 
 
 # ---------------------------------------------------------------------------
@@ -159,7 +161,7 @@ def _vec_objective(kt, kv, t, target, o, ridge):
     """Σ |curve − target|² over frames not at key times + ridge Σ |o|² (independent:
     evaluates smooth_vectors)."""
     inner = ~np.isin(t, kt)
-    c = smooth.smooth_vectors(kt, kv, t[inner], o)
+    c = SV.smooth_vectors(kt, kv, t[inner], o)
     return float(np.sum((c - target[inner]) ** 2) + ridge * np.sum(o ** 2))
 
 
@@ -172,7 +174,7 @@ def test_fit_vector_offsets_is_least_squares(ridge):
     kf = np.cumsum(np.r_[0, gaps])
     kf = np.r_[kf[kf < F - 2], F - 1]
     kt, kv = t[kf], tv[kf]
-    o = smooth.fit_vector_offsets(kt, kv, t, tv, ridge=ridge)
+    o = SV.fit_vector_offsets(kt, kv, t, tv, ridge=ridge)
     assert o.shape == kv.shape and np.all(np.isfinite(o)) and np.abs(o).max() > 1e-3
     f = lambda oo: _vec_objective(kt, kv, t, tv, oo, ridge)
     f0 = f(o)
@@ -188,7 +190,7 @@ def test_fit_vector_offsets_is_least_squares(ridge):
     assert f0 < f(np.zeros_like(o))
     # in-between frames only: frames at key times change nothing
     inb = np.setdiff1d(np.arange(F), kf)
-    np.testing.assert_allclose(smooth.fit_vector_offsets(kt, kv, t[inb], tv[inb], ridge=ridge), o,
+    np.testing.assert_allclose(SV.fit_vector_offsets(kt, kv, t[inb], tv[inb], ridge=ridge), o,
                                atol=1e-12)
 
 
@@ -199,12 +201,12 @@ def test_fit_vector_offsets_beats_linear_on_dense_trajectory():
     kf = ip.keyframe_indices(F, step=6)
     inb = np.setdiff1d(np.arange(F), kf)
     kt, kv = t[kf], tv[kf]
-    o = smooth.fit_vector_offsets(kt, kv, t[inb], tv[inb])
-    fit = smooth.smooth_vectors(kt, kv, t[inb], o)
+    o = SV.fit_vector_offsets(kt, kv, t[inb], tv[inb])
+    fit = SV.smooth_vectors(kt, kv, t[inb], o)
     lin = sample_vectors(kt, kv, t[inb])
     e_fit = np.linalg.norm(fit - tv[inb], axis=-1).mean()
     e_lin = np.linalg.norm(lin - tv[inb], axis=-1).mean()
-    e_bes = np.linalg.norm(smooth.smooth_vectors(kt, kv, t[inb]) - tv[inb], axis=-1).mean()
+    e_bes = np.linalg.norm(SV.smooth_vectors(kt, kv, t[inb]) - tv[inb], axis=-1).mean()
     assert e_lin > 1e-4
     assert e_fit < 0.5 * e_lin
     assert e_fit <= e_bes
@@ -212,9 +214,9 @@ def test_fit_vector_offsets_beats_linear_on_dense_trajectory():
 
 def test_fit_vector_offsets_without_inbetweens_is_zero():
     kt, kv = _vec_keys()
-    o = smooth.fit_vector_offsets(kt, kv, kt, kv)
+    o = SV.fit_vector_offsets(kt, kv, kt, kv)
     assert o.shape == kv.shape and np.all(o == 0)
-    o = smooth.fit_vector_offsets(kt, kv, np.zeros(0), np.zeros((0,) + kv.shape[1:]))
+    o = SV.fit_vector_offsets(kt, kv, np.zeros(0), np.zeros((0,) + kv.shape[1:]))
     assert np.all(o == 0)
 
 
@@ -233,7 +235,7 @@ def test_smooth_encode_writes_trat(encoded):
     K, J = c.keyframes, c.joints
     assert c.trate.shape == (K, J, 3) and c.trate.dtype == np.int64
     assert np.all(c.trate[:, ~keyed_t] == 0) and np.any(c.trate[:, keyed_t] != 0)
-    assert c.trate_quantum == contents.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[1]
+    assert c.trate_quantum == quantize.rate_quanta(c.key_frames, clip, c.translations, keyed_t)[1]
     # pack / unpack round trip, exactly
     c2 = ct.unpack(ct.pack(c))
     np.testing.assert_array_equal(c2.trate, c.trate)
@@ -248,7 +250,7 @@ def test_decoded_translations_are_the_stored_curve(encoded):
     keyed_t = ~np.asarray(c.trans_const, dtype=bool)
     dec = decode_contents(c)
     o = smooth.dequantize_rate_offsets(c.trate[:, keyed_t], c.trate_quantum)
-    ref = smooth.smooth_vectors(kf.astype(float), c.translations[:, keyed_t], x, o)
+    ref = SV.smooth_vectors(kf.astype(float), c.translations[:, keyed_t], x, o)
     np.testing.assert_allclose(dec.translations[:, keyed_t], ref, atol=1e-12, rtol=0)
     np.testing.assert_array_equal(dec.translations[kf], c.translations)       # through the keys
     lin = sample_vectors(kf, c.translations, x)
@@ -264,7 +266,7 @@ def test_decoded_translations_are_the_stored_curve(encoded):
     # non-source rates: the same curve at other times
     d2 = decode_contents(c, fps=47.0)
     x2 = np.minimum(np.arange(d2.frames) * 30.0 / 47.0, clip.frames - 1)
-    ref2 = smooth.smooth_vectors(kf.astype(float), c.translations[:, keyed_t], x2, o)
+    ref2 = SV.smooth_vectors(kf.astype(float), c.translations[:, keyed_t], x2, o)
     np.testing.assert_allclose(d2.translations[:, keyed_t], ref2, atol=1e-12, rtol=0)
 
 
@@ -274,7 +276,7 @@ def test_trat_codes_are_the_quantized_fit(encoded):
     kf = c.key_frames
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     keyed_t = ~np.asarray(c.trans_const, dtype=bool)
-    o = smooth.fit_vector_offsets(kf.astype(float), c.translations[:, keyed_t], inb.astype(float),
+    o = SV.fit_vector_offsets(kf.astype(float), c.translations[:, keyed_t], inb.astype(float),
                                   clip.translations[inb][:, keyed_t])
     back = smooth.dequantize_rate_offsets(c.trate[:, keyed_t], c.trate_quantum)
     assert np.max(np.abs(back - o)) <= c.trate_quantum / 2 * (1 + 1e-9)
@@ -299,7 +301,7 @@ def test_trat_layout_with_several_tracks(tmp_path):
     kf = c.key_frames
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     for j in (0, 1, 3):
-        o = smooth.fit_vector_offsets(kf.astype(float), c.translations[:, j:j + 1], inb.astype(float),
+        o = SV.fit_vector_offsets(kf.astype(float), c.translations[:, j:j + 1], inb.astype(float),
                                       clip.translations[inb][:, j:j + 1])[:, 0]
         back = c.trate[:, j] * c.trate_quantum
         assert np.max(np.abs(back - o)) <= c.trate_quantum / 2 * (1 + 1e-9), j
@@ -510,11 +512,11 @@ def test_rate_chunk_same_fits(monkeypatch):
     J = clip.joints
     b, g, s = np.array([1.0, 0.6, 1.0, 1.8]), np.array([1.0, 1.5, 1.0, 0.7]), np.array([0, 1, 0, 0])
     ro, good = smooth.fit_rate_offsets(kt, clip.rotations[kf], x, clip.rotations[inb], b, g, s)
-    vo = smooth.fit_vector_offsets(kt, clip.translations[kf], x, clip.translations[inb])
+    vo = SV.fit_vector_offsets(kt, clip.translations[kf], x, clip.translations[inb])
     monkeypatch.setattr(smooth, "RATE_CHUNK", 9)
     assert 9 // J < len(inb)
     ro2, good2 = smooth.fit_rate_offsets(kt, clip.rotations[kf], x, clip.rotations[inb], b, g, s)
-    vo2 = smooth.fit_vector_offsets(kt, clip.translations[kf], x, clip.translations[inb])
+    vo2 = SV.fit_vector_offsets(kt, clip.translations[kf], x, clip.translations[inb])
     np.testing.assert_array_equal(good2, good)
     np.testing.assert_allclose(ro2, ro, atol=1e-10, rtol=0)
     np.testing.assert_allclose(vo2, vo, atol=1e-10, rtol=0)
@@ -550,7 +552,7 @@ def test_choice_frames_small(monkeypatch):
     keyed = ~c.rot_const
     assert np.max(qm.angle(dec.rotations[:, keyed], ref[:, keyed])) < 1e-12
     assert np.all(np.isfinite(dec.rotations))
-    assert rep["geodesic"]["q_rot_deg"] < rep["slerp"]["q_rot_deg"]
+    assert rep["decoded"]["q_rot_deg"] < rep["slerp"]["q_rot_deg"]
 
 
 # ---------------------------------------------------------------------------
@@ -565,7 +567,7 @@ def test_report_rows(encoded):
     dec = decode_bytes(data)
     own = codec.clip_errors(clip, dec, inb)
     for k, v in own.items():
-        assert rep["geodesic"][k] == pytest.approx(v, rel=1e-12, abs=1e-15), k
+        assert rep["decoded"][k] == pytest.approx(v, rel=1e-12, abs=1e-15), k
     # the bi-invariant row, rebuilt independently: (1, 1, left), rule 2, offsets fitted on
     # the decoded keys against the source in-betweens, quantized with the VRAT quantum
     keyed = np.nonzero(~c.rot_const)[0]
@@ -585,7 +587,7 @@ def test_report_rows(encoded):
         assert rep["smooth_bi_invariant"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
     # the guarantee: the stored curve is no worse than the mode's own bi-invariant case
     # in the clip objective, and here below slerp in angle
-    g, r = rep["geodesic"], rep["smooth_bi_invariant"]
+    g, r = rep["decoded"], rep["smooth_bi_invariant"]
     assert g["q_rot_deg"] / r["q_rot_deg"] + g["q_loc_rel"] / r["q_loc_rel"] <= 2.0 * (1 + 1e-9)
     assert g["q_rot_deg"] < rep["slerp"]["q_rot_deg"]
     assert r["q_rot_deg"] < rep["slerp"]["q_rot_deg"]
@@ -665,7 +667,7 @@ def test_huge_translation_range_clamps_the_quantum():
     kf = c.key_frames
     tk = np.nonzero(~np.asarray(c.trans_const))[0]
     x = np.arange(clip.frames, dtype=float)
-    want = smooth.smooth_vectors(kf.astype(float), c.translations[:, tk], x,
+    want = SV.smooth_vectors(kf.astype(float), c.translations[:, tk], x,
                                  smooth.dequantize_rate_offsets(c.trate[:, tk], c.trate_quantum))
     np.testing.assert_allclose(dec.translations[:, tk], want, rtol=1e-12, atol=0)
 
@@ -695,13 +697,13 @@ def test_rate_steps_grow_with_the_key_spacing(kw, spacing):
     keyed_t = ~np.asarray(c.trans_const, dtype=bool)
     assert c.vrate is not None and c.trate is not None
     np.testing.assert_allclose(c.vrate_quantum, ct.RATE_QUANTUM * s / 4, rtol=1e-15)
-    np.testing.assert_allclose(c.trate_quantum, contents.TRANSLATION_RATE_QUANTUM * s / 4
-                               * contents.translation_scale(clip, c.translations, keyed_t), rtol=1e-15)
-    assert (c.vrate_quantum, c.trate_quantum) == contents.rate_quanta(kf, clip, c.translations, keyed_t)
+    np.testing.assert_allclose(c.trate_quantum, quantize.TRANSLATION_RATE_QUANTUM * s / 4
+                               * quantize.translation_scale(clip, c.translations, keyed_t), rtol=1e-15)
+    assert (c.vrate_quantum, c.trate_quantum) == quantize.rate_quanta(kf, clip, c.translations, keyed_t)
     # the decoder uses the stored steps: its error is the encoder's report
     dec = decode_contents(c)
     o = smooth.dequantize_rate_offsets(c.trate[:, keyed_t], c.trate_quantum)
-    ref = smooth.smooth_vectors(kf.astype(float), c.translations[:, keyed_t],
+    ref = SV.smooth_vectors(kf.astype(float), c.translations[:, keyed_t],
                                 np.arange(clip.frames, dtype=float), o)
     np.testing.assert_allclose(dec.translations[:, keyed_t], ref, atol=1e-12, rtol=0)
 
@@ -710,10 +712,10 @@ def test_rate_step_is_clamped_to_what_readers_accept():
     clip = _clip(F=1201)
     kf = np.array([0, 600, 1200])
     keyed = np.ones(clip.joints, dtype=bool)
-    q_r, q_t = contents.rate_quanta(kf, clip, clip.translations[kf], keyed)
+    q_r, q_t = quantize.rate_quanta(kf, clip, clip.translations[kf], keyed)
     assert q_r == 1.0                                       # 2^-7 * 600 / 4 > 1 rad
     assert 0 < q_t <= ct.TRAT_QUANTUM_MAX
     data, _ = codec.encode_clip(clip, step=600)
     c = ct.unpack(data)
     assert c.vrate_quantum == 1.0 and ct.unpack(ct.pack(c)).vrate_quantum == 1.0
-    assert contents.rate_quanta(np.array([0]), clip, clip.translations[:1], keyed)[0] == ct.RATE_QUANTUM
+    assert quantize.rate_quanta(np.array([0]), clip, clip.translations[:1], keyed)[0] == ct.RATE_QUANTUM

@@ -19,7 +19,6 @@ import io
 import json
 import os
 import signal
-import struct
 import sys
 import time
 import traceback
@@ -27,7 +26,8 @@ import traceback
 import click
 
 from . import __version__
-from .errors import GeoanimError, FormatError, set_quiet
+from .errors import GeoanimError, set_quiet
+from .io.formats import info_record as _info_record
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -459,134 +459,8 @@ def _replay_stderr(res) -> None:
 # ---------------------------------------------------------------------------
 
 
-def _gltf_document(data: bytes, path: str) -> dict:
-    """The JSON of a .gltf or the JSON chunk of a .glb (without reading buffers)."""
-    if data[:4] == b"glTF":
-        if len(data) < 20:
-            raise FormatError("truncated GLB header", path)
-        length0, type0 = struct.unpack_from("<II", data, 12)
-        if type0 != 0x4E4F534A:
-            raise FormatError("GLB: the first chunk is not JSON", path)
-        raw = data[20:20 + length0]
-    else:
-        raw = data
-    try:
-        doc = json.loads(raw.decode("utf-8-sig"))
-    except (UnicodeDecodeError, ValueError) as e:
-        raise FormatError(f"invalid glTF JSON: {e}", path) from None
-    if not isinstance(doc, dict):
-        raise FormatError("glTF JSON is not an object", path)
-    return doc
-
-
-def _gltf_animations(doc: dict) -> list:
-    """Per animation: index, name, channels, keyframes (largest input count), start_s,
-    end_s (the extremes of its sampler inputs) and duration_s = end_s - start_s."""
-    acc = doc.get("accessors") if isinstance(doc.get("accessors"), list) else []
-    out = []
-    anims = doc.get("animations") if isinstance(doc.get("animations"), list) else []
-    for i, a in enumerate(anims):
-        if not isinstance(a, dict):
-            continue
-        keys, lo, hi = 0, None, None
-        for s in a.get("samplers") or []:
-            k = s.get("input") if isinstance(s, dict) else None
-            if not (isinstance(k, int) and 0 <= k < len(acc) and isinstance(acc[k], dict)):
-                continue
-            a_ = acc[k]
-            if isinstance(a_.get("count"), int):
-                keys = max(keys, a_["count"])
-            try:
-                mn, mx = float(a_["min"][0]), float(a_["max"][0])
-                lo = mn if lo is None else min(lo, mn)
-                hi = mx if hi is None else max(hi, mx)
-            except (KeyError, IndexError, TypeError, ValueError):
-                pass
-        out.append({"index": i, "name": str(a.get("name", "")),
-                    "channels": len(a.get("channels") or []), "keyframes": keys,
-                    "start_s": lo, "end_s": hi,
-                    "duration_s": (hi - lo) if hi is not None else None})
-    return out
-
-
-def _channel_record(clip) -> tuple[dict, list]:
-    sk = clip.skeleton
-    counts = {"rotation": int(clip.animated_rotation.sum()),
-              "translation": int(clip.animated_translation.sum()),
-              "scale": int(clip.animated_scale.sum())}
-    per = []
-    for j, name in enumerate(sk.names):
-        ch = [c for c, flags in (("rotation", clip.animated_rotation),
-                                  ("translation", clip.animated_translation),
-                                  ("scale", clip.animated_scale)) if flags[j]]
-        rec = {"name": name, "parent": (sk.names[sk.parents[j]] if sk.parents[j] >= 0 else None),
-               "channels": ch}
-        if sk.bvh_channels is not None and sk.bvh_channels[j] is not None:
-            rec["bvh_channels"] = list(sk.bvh_channels[j])
-        per.append(rec)
-    return counts, per
-
-
-def _info_record(path: str, animation, fps) -> dict:
-    from .fileio import read_bytes
-    from .io.formats import detect, read_clip
-    data = read_bytes(path)
-    try:
-        kind = detect(data)
-    except GeoanimError as e:
-        raise e.with_path(path)
-    rec = {"file": path, "format": kind, "bytes": len(data)}
-    if kind in ("gltf", "glb"):
-        anims = _gltf_animations(_gltf_document(data, path))
-        rec["animations"] = anims
-        if not anims:
-            doc = _gltf_document(data, path)
-            joints = sorted({j for s in (doc.get("skins") or []) if isinstance(s, dict)
-                             for j in (s.get("joints") or []) if isinstance(j, int)})
-            rec.update(joints=len(joints), frames=0, fps=None, duration_s=0.0, animation=None,
-                       channels={"rotation": 0, "translation": 0, "scale": 0}, joint_list=[])
-            return rec
-    if kind == "geoanim":
-        from .decode import container_info
-        try:
-            cinfo = container_info(data, path)
-        except GeoanimError as e:
-            raise e.with_path(path)
-    clip = read_clip(path, animation=animation, fps=fps, data=data)
-    counts, per = _channel_record(clip)
-    rec.update(joints=clip.joints, frames=clip.frames, fps=float(clip.fps),
-               duration_s=max(0.0, float(clip.duration)), channels=counts, joint_list=per)
-    above = _root_parent_record(clip)
-    if above is not None:
-        rec["root_parent"] = above
-    if kind in ("gltf", "glb"):
-        rec["animation"] = clip.name
-        ex = clip.extra if isinstance(clip.extra, dict) else {}
-        rec["animation_index"] = int(ex.get("gltf_animation_index", 0))
-    if kind == "geoanim":
-        for k, v in dict(cinfo).items():
-            rec.setdefault(k, v)
-    return rec
-
-
 def _fmt_fps(fps) -> str:
     return "?" if fps is None else f"{round(float(fps), 3):g}"
-
-
-def _root_parent_record(clip):
-    """``{name, scale, rotation_deg, translation}`` of a glTF clip's static transform above
-    the skeleton root (``clip.extra["gltf_root_parent"]``), or None."""
-    if not (isinstance(clip.extra, dict) and "gltf_root_parent" in clip.extra):
-        return None
-    import numpy as np
-    from .io.gltf import nearest_similarity, root_parent
-    m, name = root_parent(clip)
-    if m is None:
-        return None
-    r, s, _ = nearest_similarity(m[:3, :3])
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
-    return {"name": name, "scale": s, "rotation_deg": ang,
-            "translation": [float(x) for x in m[:3, 3]]}
 
 
 def _info_text(rec: dict) -> str:
@@ -602,12 +476,12 @@ def _info_text(rec: dict) -> str:
                      f" {rp['rotation_deg']:.1f} deg), kept for BVH and skeleton-only glTF output")
     if rec["format"] == "geoanim":
         extra = []
-        for k in ("keyframes", "key_times", "bits", "objective", "interp", "version"):  # key_times: issue 9
+        for k in ("keyframes", "key_times", "bits", "objective", "interp", "version"):  # key_times: per-bone or per-clip
             if k in rec and not isinstance(rec[k], (dict, list)):
                 extra.append(f"{k} {rec[k]}")
         if extra:
             lines.append("  " + ", ".join(extra))
-        kr = rec.get("key_rates")                     # issue 10: smooth-mode key-velocity rules
+        kr = rec.get("key_rates")                     # smooth-mode key-velocity rules
         if isinstance(kr, dict) and any(kr.values()):
             lines.append("  key velocities: " + ", ".join(f"{k} {v}" for k, v in kr.items() if v)
                          + " (keyed bones)")
@@ -709,17 +583,17 @@ def _encode_summary(job, res) -> str:
     src, out = res["source_bytes"], len(res["data"])
     ratio = f"{src / out:.1f}x" if out else "inf"
     me = r.get("max_error")
-    if isinstance(me, dict):      # issue 9: achieved maximum error vs the bound
+    if isinstance(me, dict):      # achieved maximum error vs the bound
         return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
                 f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys (slerp "
                 f"{me.get('keyframes_slerp', '?')}"
                 + (f"; per-bone {me['key_tracks']['per-bone']} of {me['key_tracks']['per-clip']} key-tracks"
-                   if me.get("key_times") == "per-bone" else "")     # issue 9: per-bone key times
+                   if me.get("key_times") == "per-bone" else "")     # per-bone key times
                 + f"), {src} -> {out} B ({ratio}), max {me['metric']} "
                 f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}, {res['elapsed_s']:.1f} s")
     return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
-            f"rot {_err_deg(r.get('geodesic'))} deg {r.get('interp', 'geodesic')} "
+            f"rot {_err_deg(r.get('decoded'))} deg {r.get('interp', 'geodesic')} "
             f"(slerp {_err_deg(r.get('slerp'))}), "
             f"{res['elapsed_s']:.1f} s")
 
@@ -746,7 +620,6 @@ def _encode_summary(job, res) -> str:
               help="One JSON report per input on stdout (not with -o -).")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), metavar="N",
               help="Worker processes for several inputs (default: the core count).")
-# --- issue 9: error-bounded encoding (geoanim.keyselect) ---
 @click.option("--max-error", "max_error", metavar="E",
               help="Choose keyframes so the decoded error stays <= E on every frame (vv/pos: file "
                    "units or P% of the skeleton height; rot: degrees). Not with --step/--rate.")
@@ -754,7 +627,6 @@ def _encode_summary(job, res) -> str:
               show_default=True, help="Error bounded by --max-error.")
 @click.option("--shell", "shell", metavar="D",
               help="vv: distance of the virtual vertices, file units or P% (default 2%).")
-# --- end issue 9 ---
 @_common_options
 def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, as_json, jobs,
            max_error=None, error_metric="vv", shell=None):
@@ -770,10 +642,10 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         raise click.UsageError("refusing to write binary .geoanim data to a terminal:"
                                " redirect stdout or use -o FILE")
     outs = _plan_outputs(list(inputs), output, "geoanim")
-    if interp is None:            # issue 10: smooth by default; --max-error bounds the piecewise mode
+    if interp is None:            # smooth by default; --max-error bounds the piecewise mode
         interp = "geodesic" if max_error is not None else "smooth"
     options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
-    if max_error is not None:     # issue 9
+    if max_error is not None:
         if step is not None or rate is not None:
             raise click.UsageError("give --max-error or --step/--rate, not both")
         options.update(max_error=max_error, error_metric=error_metric, shell=shell)

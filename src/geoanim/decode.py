@@ -13,7 +13,8 @@ import numpy as np
 from .clip import Clip
 from .curves.keys import SIDES, parse_side
 from .curves.sampling import sample_rotations, sample_vectors
-from .curves.smooth import KEY_RULES, dequantize_rate_offsets, smooth_interpolate, smooth_vectors
+from .curves.smooth import KEY_RULES, dequantize_rate_offsets, smooth_interpolate
+from .curves.smooth_vectors import smooth_vectors
 from .errors import GeoanimError
 from .format import container as ct
 
@@ -48,7 +49,7 @@ def _output_positions(frames: int, src_fps: float, fps: float) -> np.ndarray:
 
 
 def fill_masked_keys(c: ct.Contents, beta=None, gamma=None, side=None) -> np.ndarray:
-    """(K, J, 4) key rotations with the entries a per-bone key mask drops filled in (issue 9).
+    """(K, J, 4) key rotations with the entries a per-bone key mask drops filled in.
 
     ``c.key_mask`` (K, J) bool or None (then ``c.rotations`` is returned as is).  Each joint
     with dropped keys is interpolated between its own kept keys, by its piecewise geodesic
@@ -103,7 +104,7 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAUL
     T = len(x)
     rot = np.empty((T, J, 4))
     const = np.asarray(c.rot_const, dtype=bool)
-    krot = fill_masked_keys(c, beta, gamma, side)   # issue 9: per-bone key mask (else c.rotations)
+    krot = fill_masked_keys(c, beta, gamma, side)   # per-bone key mask (else c.rotations)
     rot[:, const] = krot[0, const][None]
     keyed = np.nonzero(~const)[0]
     if len(keyed):
@@ -116,7 +117,7 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAUL
             miss = np.nonzero(~hit)[0]
             vs = getattr(c, "vscale", None)
             vr = getattr(c, "vrule", None)
-            if (interp or c.interp) == "smooth" and (vs is not None or vr is not None) and metric is None:  # issue 10
+            if (interp or c.interp) == "smooth" and (vs is not None or vr is not None) and metric is None:
                 vs = np.ones(c.joints) if vs is None else np.asarray(vs)
                 vr = np.zeros(c.joints, dtype=np.int64) if vr is None else np.asarray(vr)
                 vt = getattr(c, "vrate", None)
@@ -135,7 +136,7 @@ def decode_contents(c: ct.Contents, *, fps=None, metric=None, max_samples=DEFAUL
         raise GeoanimError("decoding produced non-finite rotations", path)
     tr = sample_vectors(kf, c.translations, x)
     trt = getattr(c, "trate", None)
-    if trt is not None and (interp or c.interp) == "smooth" and len(kf) > 1:   # issue 10 (TRAT)
+    if trt is not None and (interp or c.interp) == "smooth" and len(kf) > 1:
         tk = np.nonzero(~np.asarray(c.trans_const, dtype=bool))[0]
         tr[:, tk] = smooth_vectors(kf.astype(np.float64), c.translations[:, tk], x,
                                    dequantize_rate_offsets(np.asarray(trt)[:, tk], c.trate_quantum))
@@ -180,7 +181,7 @@ def container_info(data: bytes, path=None) -> dict:
     c = ct.unpack(data, path)
     J = c.joints
     K = c.keyframes
-    km = c.key_mask if c.key_mask is not None else np.ones((K, J), dtype=bool)   # issue 9
+    km = c.key_mask if c.key_mask is not None else np.ones((K, J), dtype=bool)
     rules = np.zeros(J, dtype=np.int64) if c.vrule is None else np.asarray(c.vrule)
     keyed = ~np.asarray(c.rot_const, dtype=bool)
     extra = {}
@@ -193,7 +194,7 @@ def container_info(data: bytes, path=None) -> dict:
         "joints": J, "frames": c.frames, "fps": c.fps, "source_fps": c.fps,
         "duration_s": (c.frames - 1) / c.fps, "keyframes": K, "bits": c.bits,
         "interp": c.interp, "objective": c.objective, "scales": c.scales is not None,
-        "key_times": "per-bone" if c.key_mask is not None else "per-clip",        # issue 9
+        "key_times": "per-bone" if c.key_mask is not None else "per-clip",
         "bones": [{"name": c.skeleton.names[j], "beta": float(c.beta[j]),
                    "gamma": float(c.gamma[j]), "side": SIDES[int(c.side[j])],
                    "keyframes": 1 if c.rot_const[j] else int(km[:, j].sum())} for j in range(J)],

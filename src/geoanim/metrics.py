@@ -198,3 +198,72 @@ def clip_errors(src: Clip, dec: Clip, frames=None) -> dict:
         return (dec.rotations[fr], dec.translations[fr],
                 None if dec.scales is None else dec.scales[fr])
     return chunked_errors(src, frames, decoded)
+
+
+FRAME_CHUNK = 1 << 17
+"""(frames x joints) evaluated per batch by :func:`frame_errors` (memory bound)."""
+
+ERROR_METRICS = ("vv", "rot", "pos")
+"""``--error-metric`` names."""
+
+
+REPORT_KEY = {"vv": "vv_max", "rot": "max_rot_deg", "pos": "max_loc"}
+"""The :func:`geoanim.evaluate.compare_clips` field that is each metric's maximum."""
+
+
+def frame_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat):
+    """(M,) per-frame maximum error of a reconstruction at source ``frames``.
+
+    The same arithmetic as :func:`geoanim.evaluate.row_metrics`: ``rot`` the
+    local angle (degrees) over animated rotations, ``pos`` world joint
+    positions, ``vv`` the virtual vertices of :func:`evaluate.virtual_vertices`."""
+    clip = src.clip
+    if metric == "rot":
+        anim = clip.animated_rotation
+        if not anim.any():
+            return np.zeros(len(frames))
+        e = np.degrees(qm.angle(clip.rotations[frames][:, anim], rot_hat[:, anim]))
+        return e.max(axis=1)
+    pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
+    if metric == "pos":
+        return np.linalg.norm(pos - src.pos[frames], axis=-1).max(axis=1)
+    vv = virtual_vertices(pos, wrot, lin, src.shell)
+    return np.linalg.norm(vv - src.vv[frames], axis=-1).max(axis=(1, 2))
+
+
+def joint_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat):
+    """(M, J) error of every joint at source ``frames`` (the arithmetic of :func:`frame_max_errors`
+    before its maximum over joints; ``rot``: 0 for joints without an animated rotation)."""
+    clip = src.clip
+    if metric == "rot":
+        e = np.degrees(qm.angle(clip.rotations[frames], rot_hat))
+        return np.where(clip.animated_rotation[None, :], e, 0.0)
+    pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
+    if metric == "pos":
+        return np.linalg.norm(pos - src.pos[frames], axis=-1)
+    vv = virtual_vertices(pos, wrot, lin, src.shell)
+    return np.linalg.norm(vv - src.vv[frames], axis=-1).max(axis=2)
+
+
+def frame_errors(src: Source, decoded, metric) -> np.ndarray:
+    """(F,) per-frame maximum ``metric`` error of a decoded clip on the source's frame grid."""
+    F = src.clip.frames
+    if decoded.frames != F or decoded.joints != src.clip.joints:
+        raise GeoanimError("the decoded clip does not match the source's frames and joints")
+    sca = decoded.scales
+    if src.clip.scales is not None and sca is None:
+        sca = np.ones(decoded.translations.shape)
+    out = np.empty(F)
+    step = max(1, FRAME_CHUNK // max(1, decoded.joints))
+    for a in range(0, F, step):
+        fr = np.arange(a, min(F, a + step))
+        out[fr] = frame_max_errors(src, metric, fr, decoded.rotations[fr], decoded.translations[fr],
+                               None if sca is None else sca[fr])
+    return out
+
+
+def achieved_error(clip, decoded, metric, shell=None) -> float:
+    """The maximum ``metric`` error over all frames, by :func:`geoanim.evaluate.compare_clips`."""
+    m = compare_clips(clip, decoded, shell=shell)
+    v = m.get(REPORT_KEY[metric])
+    return 0.0 if v is None else float(v)

@@ -22,7 +22,7 @@ __all__ = [
     "identity", "normalize", "mul", "conj", "inverse", "rotate",
     "from_rotvec", "to_rotvec", "exp", "log", "to_matrix", "from_matrix",
     "angle", "relative", "make_continuous", "slerp", "from_scipy", "to_scipy",
-    "from_euler", "to_euler", "canonical",
+    "from_euler", "to_euler",
 ]
 
 
@@ -165,15 +165,6 @@ def from_matrix(m: np.ndarray) -> np.ndarray:
     shape = m.shape[:-2]
     q = from_scipy(_Rotation().from_matrix(m.reshape(-1, 3, 3)))
     return q.reshape(shape + (4,))
-
-
-def canonical(q: np.ndarray) -> np.ndarray:
-    """Representative with ``w >= 0`` (ties broken by the first non-zero component)."""
-    q = np.asarray(q, dtype=np.float64)
-    key = q[..., 0]
-    for i in range(1, 4):
-        key = np.where(key == 0, q[..., i], key)
-    return np.where((key < 0)[..., None], -q, q)
 
 
 def angle(a: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:

@@ -69,7 +69,6 @@ same construction), which keeps them C¹.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
@@ -78,12 +77,10 @@ from ..core import quaternion as qm
 from ..errors import GeoanimError
 from .keys import align_next, check_keys, finish_segments, metric_array, segments, side_array
 
-__all__ = ["smooth_interpolate", "smooth_mode", "fit_scale", "fit_clip_scale", "fitted_rows",
-           "fixed_rows", "search_metrics",
-           "smooth_controls", "terminal_velocity", "exp_differential", "hermite_basis",
+__all__ = ["smooth_interpolate", "smooth_mode", "smooth_controls", "terminal_velocity", "exp_differential", "hermite_basis",
            "bessel_rates", "fit_rate_offsets", "key_spans", "quantize_rate_offsets",
-           "dequantize_rate_offsets", "smooth_vectors", "vector_rates", "fit_vector_offsets",
-           "MODE_NAME", "SCALE_GRID", "DOMINANCE", "KEY_RULES",
+           "dequantize_rate_offsets",
+           "DOMINANCE", "KEY_RULES",
            "RATE_RIDGE"]
 
 FD_STEP = 1e-4
@@ -341,13 +338,13 @@ RATE_CHUNK = 1 << 18
 """Frames x joints per block when the rate fits accumulate their normal equations (memory)."""
 
 
-def _offset_sums(K, J):
-    """Zero per-segment sums of the offsets' normal equations (see :func:`_offset_add`)."""
+def offset_sums(K, J):
+    """Zero per-segment sums of the offsets' normal equations (see :func:`offset_add`)."""
     return [np.zeros((K - 1, J)), np.zeros((K - 1, J)), np.zeros((K - 1, J)),
             np.zeros((K - 1, J, 3)), np.zeros((K - 1, J, 3))]
 
 
-def _offset_add(sums, seg, h10, h11, r0, w):
+def offset_add(sums, seg, h10, h11, r0, w):
     """Add frames to the sums: seg, h10, h11 (n,) segment and Hermite weights of each
     frame; r0 (n, J, 3) base residuals (already multiplied by ``w``); w (n, J) weights."""
     S00, S01, S11, R0, R1 = sums
@@ -358,9 +355,9 @@ def _offset_add(sums, seg, h10, h11, r0, w):
     np.add.at(R1, seg, h11[:, None, None] * r0)
 
 
-def _offset_solve(kt, sums, A, ridge):
+def offset_solve(kt, sums, A, ridge):
     """Least-squares offsets (K, J, 3) of ``Σ |r0 + h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}|² w
-    + ridge Σ |o_k|²`` from the per-segment sums of :func:`_offset_add` (one banded
+    + ridge Σ |o_k|²`` from the per-segment sums of :func:`offset_add` (one banded
     solve per group of joints; NaN for joints whose solve failed).  kt (K,) key times; A (K-1, J, 3, 3) the end-velocity maps
     ``D(X_k)⁻¹`` (None: identity, vectors); ``ρ0 = Δ_k / Δ̄_k``, ``ρ1 = Δ_k / Δ̄_{k+1}``."""
     S00, S01, S11, R0, R1 = sums
@@ -383,123 +380,6 @@ def _offset_solve(kt, sums, A, ridge):
     rhs[:-1] -= rho0[:, None, None] * R0
     rhs[1:] -= rho1[:, None, None] * np.einsum("kjba,kjb->kja", A, R1)
     return _block_tridiagonal_solve(G, U, np.swapaxes(U, -1, -2), rhs)
-
-
-def _check_vectors(key_times, key_v, times):
-    """(kt, kv, t) as float arrays; GeoanimError unless kt is (K,) strictly increasing and
-    finite, kv (K, J, 3) finite and t (T,) finite."""
-    kt = np.asarray(key_times, dtype=np.float64)
-    kv = np.asarray(key_v, dtype=np.float64)
-    t = np.asarray(times, dtype=np.float64)
-    if kt.ndim != 1 or kt.shape[0] < 1 or not np.all(np.isfinite(kt)):
-        raise GeoanimError("key times must be a non-empty 1-D array of finite numbers")
-    if kt.shape[0] > 1 and not np.all(np.diff(kt) > 0):
-        raise GeoanimError("key times must be strictly increasing")
-    if kv.ndim != 3 or kv.shape[0] != kt.shape[0] or kv.shape[2] != 3 or not np.all(np.isfinite(kv)):
-        raise GeoanimError(f"key values have shape {kv.shape}, expected finite ({kt.shape[0]}, J, 3)")
-    if t.ndim != 1 or not np.all(np.isfinite(t)):
-        raise GeoanimError("query times must be a 1-D array of finite numbers")
-    return kt, kv, t
-
-
-def vector_rates(key_times, key_v):
-    """(K, J, 3) Bessel slopes of vector keys (translations): the three-point rates of
-    :func:`bessel_rates` with chords ``v_{k+1} - v_k`` (the chord slopes at the ends)."""
-    kt = np.asarray(key_times, dtype=np.float64)
-    kv = np.asarray(key_v, dtype=np.float64)
-    d = np.diff(kv, axis=0)
-    return bessel_rates(np.diff(kt), d, -d)
-
-
-def smooth_vectors(key_times, key_v, times, rate_offsets=None):
-    """C¹ cubic Hermite interpolation of vector keys (the smooth mode's translations).
-
-    Parameters
-    ----------
-    key_times : (K,) strictly increasing; key_v : (K, J, 3) keys; times : (T,)
-        query times, clamped to the key range.
-    rate_offsets : optional (K, J, 3) corrections of the key slopes, in the
-        vectors' unit: ``m_k = vector_rates_k + o_k / Δ̄_k`` (:func:`key_spans`).
-
-    Returns
-    -------
-    (T, J, 3): ``h00 v_k + h01 v_{k+1} + Δ_k (h10 m_k + h11 m_{k+1})`` on segment
-    ``k``; the keys at the key times.  Without offsets the slopes are the
-    Bessel (Catmull-Rom on uniform keys) ones.
-    """
-    kt, kv, t = _check_vectors(key_times, key_v, times)
-    K = kt.shape[0]
-    seg, u = segments(kt, t)
-    if K < 2:
-        return kv[seg].copy()
-    m = vector_rates(kt, kv)
-    if rate_offsets is not None:
-        ro = np.asarray(rate_offsets, dtype=np.float64)
-        if ro.shape != kv.shape or not np.all(np.isfinite(ro)):
-            raise GeoanimError(f"rate offsets must be finite with shape {kv.shape}")
-        m = m + ro / key_spans(kt)[:, None, None]
-    h10, h01, h11 = hermite_basis(u)
-    D = np.diff(kt)[seg][:, None, None]
-    out = ((1.0 - h01)[:, None, None] * kv[seg] + h01[:, None, None] * kv[seg + 1]
-           + D * (h10[:, None, None] * m[seg] + h11[:, None, None] * m[seg + 1]))
-    at0, at1 = u == 0.0, u == 1.0
-    out[at0] = kv[seg[at0]]
-    out[at1] = kv[seg[at1] + 1]
-    return out
-
-
-def fitted_vectors(key_times, key_v, times, target_v, *, quantum=None, out_times=None):
-    """The smooth mode's translations: :func:`smooth_vectors` with the slope offsets of
-    :func:`fit_vector_offsets` fitted to ``target_v`` at ``times``.
-
-    quantum : optional step: the offsets are quantized (:func:`quantize_rate_offsets`)
-        and the curve uses the dequantized ones, as the decoder will (the codec's ``TRAT``).
-    out_times : where to evaluate the curve (default ``times``).
-
-    Returns ``(curve (T', J, 3), codes (K, J, 3) int64 or None)``.
-    """
-    o = fit_vector_offsets(key_times, key_v, times, target_v)
-    codes = None
-    if quantum is not None:
-        codes = quantize_rate_offsets(o, quantum)
-        o = dequantize_rate_offsets(codes, quantum)
-    return smooth_vectors(key_times, key_v, times if out_times is None else out_times, o), codes
-
-
-def fit_vector_offsets(key_times, key_v, times, target_v, *, ridge=RATE_RIDGE):
-    """Least-squares slope corrections of :func:`smooth_vectors` (translations).
-
-    key_times (K,), key_v (K, J, 3); times (T,) source frame times (frames at key
-    times are ignored), target_v (T, J, 3) source values.  Returns the (K, J, 3)
-    offsets (the vectors' unit) minimising
-    ``Σ_frames |curve − target|² + ridge Σ_keys |o_k|²``: the curve is linear in
-    the offsets, so one banded solve (as :func:`fit_rate_offsets`, with
-    ``D⁻¹ = I``).
-    """
-    kt, kv, t = _check_vectors(key_times, key_v, times)
-    tv = np.asarray(target_v, dtype=np.float64)
-    K, J = kv.shape[:2]
-    if tv.shape != (t.shape[0], J, 3) or not np.all(np.isfinite(tv)):
-        raise GeoanimError(f"target values must be finite with shape ({t.shape[0]}, {J}, 3)")
-    out = np.zeros((K, J, 3))
-    if K < 2 or J == 0:
-        return out
-    seg, u = segments(kt, t)
-    inner = (u > 0.0) & (u < 1.0)
-    if not np.any(inner):
-        return out
-    seg, u, tv, t = seg[inner], u[inner], tv[inner], t[inner]
-    sums = _offset_sums(K, J)
-    step = max(1, RATE_CHUNK // max(J, 1))
-    for i0 in range(0, len(seg), step):
-        sl = slice(i0, i0 + step)
-        h10, _, h11 = hermite_basis(u[sl])
-        _offset_add(sums, seg[sl], h10, h11, smooth_vectors(kt, kv, t[sl]) - tv[sl],
-                    np.ones((len(h10), J)))
-    o = _offset_solve(kt, sums, None, ridge)
-    fin = np.all(np.isfinite(o), axis=(0, 2))
-    out[:, fin] = o[:, fin]
-    return out
 
 
 def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ridge=RATE_RIDGE):
@@ -566,7 +446,7 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
     if not np.any(inner):
         return out, good
     fi = np.nonzero(inner)[0]
-    sums = _offset_sums(K, J)
+    sums = offset_sums(K, J)
     step = max(1, RATE_CHUNK // max(J, 1))
     for i0 in range(0, len(fi), step):          # normal equations, frame block by block
         ii = fi[i0:i0 + step]
@@ -579,8 +459,8 @@ def fit_rate_offsets(key_times, key_q, times, target_q, beta, gamma, side, *, ri
         # base residual r0 = x_bessel(s) - y; the offsets enter as h10 ρ0 o_k + h11 ρ1 A_k o_{k+1}
         r0 = (h10[:, None, None] * V0[sg] + h01[:, None, None] * X[sg]
               + h11[:, None, None] * V1[sg] - y) * w[..., None]
-        _offset_add(sums, sg, h10, h11, r0, w)
-    o = _offset_solve(kt, sums, A, ridge)
+        offset_add(sums, sg, h10, h11, r0, w)
+    o = offset_solve(kt, sums, A, ridge)
     fin = np.all(np.isfinite(o), axis=(0, 2))
     out[:, fin] = o[:, fin]
     return out, good
@@ -975,7 +855,7 @@ def smooth_interpolate(key_times, key_q, times, beta, gamma, side, *, scale=1.0,
     beta, gamma : (J,) or scalars, ratios of ``Z = diag(1, beta, gamma)``, > 0.
     side : (J,) 0 = left-, 1 = right-invariant, or ``"left"`` / ``"right"``.
     scale : scalar or (J,) key-velocity scale, >= 0 (1 for the curve of the
-        module docstring; 0 stops at every key).  See :func:`fit_scale`.
+        module docstring; 0 stops at every key).
     key_velocities : optional (K, J, 3) key velocities (rad/s, body for left,
         spatial for right) replacing the spline system (e.g. scipy
         RotationSpline's rates, with which ``beta = gamma = 1`` reproduces it).

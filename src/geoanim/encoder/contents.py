@@ -3,8 +3,6 @@ stored constant, the writer hints it keeps, and the steps of the smooth mode's s
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from ..clip import Clip
@@ -66,40 +64,3 @@ def writer_extra(clip: Clip) -> dict:
     return out
 
 
-TRANSLATION_RATE_QUANTUM = 2.0 ** -12
-"""Step of the smooth mode's stored translation slope offsets (TRAT) at the mean key
-spacing :data:`RATE_SPACING_REFERENCE`, relative to :func:`translation_scale` (rounding
-moves an in-between by at most ~0.26 step); it grows with the spacing, see
-:func:`rate_quanta`."""
-
-
-RATE_SPACING_REFERENCE = 4.0
-"""Mean key spacing (frames) at which the stored rate steps are ``container.RATE_QUANTUM``
-and :data:`TRANSLATION_RATE_QUANTUM`."""
-
-
-def rate_quanta(kf, clip: Clip, key_t: np.ndarray, keyed: np.ndarray) -> tuple:
-    """``(rotation step (rad), translation step (file units))`` of the smooth mode's stored
-    rate offsets (VRAT, TRAT) for key frames ``kf``: both proportional to the mean key
-    spacing ``s = (kf[-1] - kf[0]) / (K - 1)``, ``RATE_QUANTUM · s / 4`` and
-    ``TRANSLATION_RATE_QUANTUM · translation_scale · s / 4`` (clamped to what readers
-    accept).  The interpolation error grows with the spacing, so a coarser step costs
-    little accuracy there and saves bytes: measured with ``benchmarks/rate_smooth.py``
-    against the fixed steps (``--fixed-rate-steps``), the equal-bytes error ratios drop by
-    8–17 % (geometric means) at spacing 8 and 12 and are unchanged at 4; clips whose error is
-    small lose (``docs/smooth.md``, "Step of the stored rates")."""
-    kf = np.asarray(kf, dtype=np.float64)
-    s = (kf[-1] - kf[0]) / (len(kf) - 1) if len(kf) > 1 else RATE_SPACING_REFERENCE
-    f = max(float(s), 1.0) / RATE_SPACING_REFERENCE
-    return (min(ct.RATE_QUANTUM * f, 1.0),
-            min(TRANSLATION_RATE_QUANTUM * f * translation_scale(clip, key_t, keyed),
-                ct.TRAT_QUANTUM_MAX))
-
-
-def translation_scale(clip: Clip, kt: np.ndarray, keyed: np.ndarray) -> float:
-    """Length that sets the translation-offset step: the skeleton height, or the largest
-    range of a keyed translation track when that is larger (1 when both are 0)."""
-    h = float(clip.skeleton.height()) if clip.joints else 0.0
-    r = float(np.max(np.ptp(kt[:, keyed], axis=0))) if np.any(keyed) else 0.0
-    s = max(h, r)
-    return s if math.isfinite(s) and s > 0 else 1.0

@@ -1,14 +1,10 @@
-"""Encode a clip into a ``.geoanim`` container and decode it at any frame rate.
+"""Encode a clip into a ``.geoanim`` container (:func:`encode_clip`).
 
-* :func:`encode_clip` selects uniform keyframes, quantizes them, fits a metric
-  per bone on the *quantized* keys (:mod:`geoanim.fit`), packs the container
-  (:mod:`geoanim.container`) and reports the errors of the decoded result.
-* :func:`decode_bytes` samples every bone's keyframe-to-keyframe geodesic of
-  its stored metric at ``k / fps`` (any ``fps > 0``) and returns a Clip
-  carrying the skeleton and writer hints of the source.
-* :func:`container_info` summarises a container (``geoanim info --json``).
-
-See ``docs/codec.md`` (behaviour, errors, speed) and ``docs/format.md`` (bytes).
+Selects uniform keyframes (or, with ``max_error``, hands over to
+:func:`geoanim.encoder.keyselect.encode_bounded`), quantizes them, fits a metric per bone on the
+*quantized* keys (:mod:`geoanim.encoder.fit`, :mod:`geoanim.encoder.smooth_fit`), packs the
+container (:mod:`geoanim.format.container`) and reports the errors of the decoded result
+(:mod:`geoanim.metrics`).  Decoding is :mod:`geoanim.decode`.  See ``docs/codec.md``.
 """
 
 from __future__ import annotations
@@ -24,12 +20,13 @@ from ..core import quaternion as qm
 from ..curves import interpolation as ip
 from ..curves.keys import SIDES
 from ..curves.sampling import sample_vectors
-from ..curves.smooth import fitted_vectors
+from ..curves.smooth_vectors import fitted_vectors
 from ..decode import decode_contents
 from ..errors import GeoanimError
 from ..format import container as ct
 from ..metrics import chunked_errors, clip_errors
-from .contents import build_contents, rate_quanta
+from ..format.quantize import rate_quanta
+from .contents import build_contents
 from .fit import fit_metrics
 from .keyselect import encode_bounded
 from .smooth_fit import fit_clip_scale, fit_metrics_smooth
@@ -45,7 +42,7 @@ DEFAULT_BITS = 16
 
 
 def _report_errors(clip: Clip, packed: ct.Contents, samples) -> tuple:
-    """``(geodesic, slerp)`` errors at the in-between frames from the fit's samples.
+    """``(decoded, slerp)`` errors at the in-between frames from the fit's samples.
 
     ``samples`` = ``FitResult.info["samples"]``: the rotations that
     :func:`fit.sample_rotations` gives the decoder at the source rate (same call,
@@ -76,7 +73,7 @@ def _report_errors(clip: Clip, packed: ct.Contents, samples) -> tuple:
 
 
 def _smooth_translations(clip: Clip, kf, dec: ct.Contents, c: ct.Contents, inb) -> np.ndarray:
-    """Issue 10: fit, quantize and store (``c.trate``) the translation slope offsets of the
+    """Fit, quantize and store (``c.trate``) the translation slope offsets of the
     smooth mode; returns the decoded translations at the in-between frames ``inb``."""
     x = inb.astype(np.float64)
     kfx = np.asarray(kf, dtype=np.float64)
@@ -108,7 +105,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     interp : interpolation mode: ``smooth`` (default; C¹, fitted key rates, ``docs/smooth.md``)
         or ``geodesic`` (piecewise geodesic; the default with ``max_error``, which needs it).
     progress : optional ``callable(done, total)``.
-    max_error, error_metric, shell : issue 9, error-bounded encoding: with
+    max_error, error_metric, shell : error-bounded encoding: with
         ``max_error`` (not with ``step``/``rate``) the keys are chosen by
         :func:`geoanim.keyselect.encode_bounded` so that the decoded clip's
         ``error_metric`` error (``vv`` default, ``rot``, ``pos``) stays
@@ -120,7 +117,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     report : JSON-ready dict: ``bones``, ``frames``, ``keyframes``, ``bytes``,
         ``raw_bytes`` (frames x joints x 40), ``fps``, ``seconds``,
         ``objective``, ``bits``, ``step``, ``rate``, ``interp``,
-        ``compression``, ``geodesic`` (the stored metrics and mode) and
+        ``compression``, ``decoded`` (the container as decoded, its stored metrics and mode) and
         ``slerp`` (plain SLERP of the same keys), each ``q_rot_deg``,
         ``q_rot_deg_max``, ``q_loc``, ``q_loc_max``, ``q_loc_rel``, measured on
         the decoded container at the source's in-between frames (for a mode
@@ -147,7 +144,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         raise GeoanimError("the clip has no joints")
     if clip.frames < 1:
         raise GeoanimError(f"frame count {clip.frames} must be a positive integer")
-    if max_error is not None:     # issue 9: error-bounded key selection (geoanim.keyselect)
+    if max_error is not None:     # error-bounded key selection (geoanim.keyselect)
         if step is not None or rate is not None:
             raise GeoanimError("give --max-error or --step/--rate, not both")
         return encode_bounded(clip, max_error, metric=error_metric, shell=shell, objective=objective,
@@ -164,7 +161,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     samples = fit.info.pop("samples", None)
     c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
-    if interp == "smooth":       # issue 10: fitted key rates (geoanim.smooth)
+    if interp == "smooth":       # fitted key rates (geoanim.smooth)
         c.vrate_quantum = rate_quanta(kf, clip, dec.translations, ~np.asarray(c.trans_const))[0]
         t_hat = _smooth_translations(clip, kf, dec, c, inb)
         sc = fit_clip_scale(clip, kf, dec.rotations, c.beta, c.gamma, c.side, objective=objective,
@@ -221,7 +218,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         (int(step) if step is not None else ip.DEFAULT_STEP),
         "rate": None if rate is None else float(rate), "interp": interp,
         "compression": c.stored_compression,
-        "geodesic": eg, "slerp": es, **extra_rows,
+        "decoded": eg, "slerp": es, **extra_rows,
         "translation_error_max": terr, "scale_error_max": serr,
         "rotation_error_bound_deg": math.degrees(ct.rotation_error_bound(bits)),
         "fit": {"score": float(np.mean(fit.score)), "score_slerp": float(np.mean(fit.score_slerp)),

@@ -1,4 +1,4 @@
-"""Error-bounded keyframe selection (issue 9): ``geoanim encode --max-error E``.
+"""Error-bounded keyframe selection: ``geoanim encode --max-error E``.
 
 Instead of a sampling step the user states the largest error they accept; the
 encoder picks **common key times for all bones** (per clip), then lets each bone
@@ -72,37 +72,27 @@ from ..core import geodesic as gd
 from ..core import quaternion as qm
 from ..core.kinematics import forward
 from ..curves.keys import SIDES
-from ..curves.sampling import constant_tracks
 from ..decode import decode_bytes, decode_contents
 from ..errors import GeoanimError
 from ..format import container as ct
-from ..metrics import SHELL_FRACTION, Source, clip_errors, compare_clips, virtual_vertices
-from .contents import build_contents, vector_const_tolerance
+from ..metrics import (ERROR_METRICS, REPORT_KEY, SHELL_FRACTION, achieved_error, clip_errors, frame_errors,
+                       frame_max_errors, joint_max_errors, virtual_vertices)
+from .contents import build_contents
 from .fit import COARSE_GRID, fit_metrics
+from .key_problem import REMOVAL_SWEEPS, SEL_TOL, Problem, metric_arrays, select_keys
 
 __all__ = ["ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
            "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded",
            "frame_errors", "achieved_error", "REPORT_KEY", "per_bone_removal", "key_mask_from"]
 
-ERROR_METRICS = ("vv", "rot", "pos")
-"""``--error-metric`` names."""
-REPORT_KEY = {"vv": "vv_max", "rot": "max_rot_deg", "pos": "max_loc"}
-"""The :func:`geoanim.evaluate.compare_clips` field that is each metric's maximum."""
 UNITS = {"vv": "file units", "rot": "degrees", "pos": "file units"}
 
-SELECTION_MARGIN = 1.0
-"""Factor on the selection's target (:meth:`Problem.target`; > 1 only to exercise the verification)."""
-SCALES_MARGIN = 0.97
-"""With scale tracks the target is this fraction of E (room for translation / scale quantization)."""
-REMOVAL_SWEEPS = 4
 VERIFY_ROUNDS = 32
 PER_BONE = True
 """Try per-bone key times (a KMSK key mask over the common keys, version 1.1) in
 :func:`encode_bounded` and keep the smaller verified file (docs/max-error.md)."""
 PER_BONE_ROUNDS = 24
 """Rounds of the per-bone verification before falling back to the per-clip container."""
-SEL_TOL = 1e-10              # geodesic.log tolerance during selection (radians)
-_CHUNK = 1 << 17             # (frames x joints) evaluated per batch (memory bound)
 
 
 # ---------------------------------------------------------------------------
@@ -149,310 +139,10 @@ def parse_shell(value, height) -> float:
 # per-frame errors (the evaluator's metric functions)
 # ---------------------------------------------------------------------------
 
-def _errors_from(src: Source, metric, frames, rot_hat, tra_hat, sca_hat):
-    """(M,) per-frame maximum error of a reconstruction at source ``frames``.
-
-    The same arithmetic as :func:`geoanim.evaluate.row_metrics`: ``rot`` the
-    local angle (degrees) over animated rotations, ``pos`` world joint
-    positions, ``vv`` the virtual vertices of :func:`evaluate.virtual_vertices`."""
-    clip = src.clip
-    if metric == "rot":
-        anim = clip.animated_rotation
-        if not anim.any():
-            return np.zeros(len(frames))
-        e = np.degrees(qm.angle(clip.rotations[frames][:, anim], rot_hat[:, anim]))
-        return e.max(axis=1)
-    pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
-    if metric == "pos":
-        return np.linalg.norm(pos - src.pos[frames], axis=-1).max(axis=1)
-    vv = virtual_vertices(pos, wrot, lin, src.shell)
-    return np.linalg.norm(vv - src.vv[frames], axis=-1).max(axis=(1, 2))
-
-
-def frame_errors(src: Source, decoded, metric) -> np.ndarray:
-    """(F,) per-frame maximum ``metric`` error of a decoded clip on the source's frame grid."""
-    F = src.clip.frames
-    if decoded.frames != F or decoded.joints != src.clip.joints:
-        raise GeoanimError("the decoded clip does not match the source's frames and joints")
-    sca = decoded.scales
-    if src.clip.scales is not None and sca is None:
-        sca = np.ones(decoded.translations.shape)
-    out = np.empty(F)
-    step = max(1, _CHUNK // max(1, decoded.joints))
-    for a in range(0, F, step):
-        fr = np.arange(a, min(F, a + step))
-        out[fr] = _errors_from(src, metric, fr, decoded.rotations[fr], decoded.translations[fr],
-                               None if sca is None else sca[fr])
-    return out
-
-
-def achieved_error(clip, decoded, metric, shell=None) -> float:
-    """The maximum ``metric`` error over all frames, by :func:`geoanim.evaluate.compare_clips`."""
-    m = compare_clips(clip, decoded, shell=shell)
-    v = m.get(REPORT_KEY[metric])
-    return 0.0 if v is None else float(v)
-
 
 # ---------------------------------------------------------------------------
 # the selection problem
 # ---------------------------------------------------------------------------
-
-class Problem:
-    """Source data for fast segment evaluation.
-
-    clip:    the source clip.
-    metric:  ``vv``, ``rot`` or ``pos``.
-    shell:   virtual-vertex distance (file units; None: 2 % of the height).
-    bits:    rotation bits: key values are the smallest-three round trip of
-             the source rotations (what the decoder reads), constant tracks exact.
-    """
-
-    def __init__(self, clip, metric="vv", shell=None, bits=16):
-        if metric not in ERROR_METRICS:
-            raise GeoanimError(f"unknown error metric {metric!r} (use vv, rot or pos)")
-        self.clip = clip
-        self.metric = metric
-        self.F, self.J = clip.frames, clip.joints
-        self.src = Source(clip, shell)
-        self.rc = constant_tracks(clip.rotations)
-        self.keyed = np.nonzero(~self.rc)[0]
-        T = len(self.keyed)
-        if T:
-            q = clip.rotations[:, self.keyed].reshape(-1, 4)
-            idx, n = ct.quantize_quaternions(q, int(bits))
-            self.qk = ct.dequantize_quaternions(idx, n, int(bits)).reshape(self.F, T, 4)
-        else:
-            self.qk = np.zeros((self.F, 0, 4))
-        # translations / scales as the decoder reads them: tracks the container stores
-        # constant hold their first value; keyed tracks are the source values, their
-        # range quantization is bounded by ``vector_slack`` (subtracted from the target)
-        tol = vector_const_tolerance(bits)
-        self.tra = clip.translations.copy()
-        tc = constant_tracks(clip.translations, tol, clip.skeleton.height())
-        self.tra[:, tc] = clip.translations[0, tc][None]
-        self.sca = None
-        if clip.scales is not None:
-            self.sca = clip.scales.copy()
-            sc = constant_tracks(clip.scales, tol)
-            self.sca[:, sc] = clip.scales[0, sc][None]
-        self.vector_slack = self._vector_slack(tc, bits)
-        self.evaluations = 0          # frames evaluated (for the report)
-
-    def _vector_slack(self, tc, bits):
-        """Upper bound of the metric error the quantization of the keyed translation tracks
-        can add (``vv``/``pos``; ``rot``: 0): a keyed track's component errs by at most
-        ``range / (2 (2^tbits - 1))`` on its keys, hence between them (linear interpolation);
-        a translation error of joint ``a`` moves the points below it rigidly (no scales), so
-        a point's error grows by at most the sum of those bounds along its chain.  With
-        scales, ``inf``: the target then keeps the fixed margin :data:`SELECTION_MARGIN`."""
-        if self.metric == "rot":
-            return 0.0
-        if self.clip.scales is not None:
-            return math.inf
-        tb = ct.translation_bits(int(bits))
-        tr = self.clip.translations
-        rng = tr.max(axis=0) - tr.min(axis=0)                                  # (J, 3)
-        d = np.linalg.norm(rng, axis=-1) / (2.0 * (2.0 ** tb - 1.0))
-        d = np.where(tc, 0.0, d) * (1.0 + 1e-6)
-        par = self.clip.skeleton.parents
-        chain = np.zeros(self.J)
-        for j in range(self.J):
-            chain[j] = d[j] + (chain[par[j]] if par[j] >= 0 else 0.0)
-        return float(chain.max()) if self.J else 0.0
-
-    def target(self, E):
-        """The selection's target for the bound E: ``SELECTION_MARGIN (E (1 - 1e-6) - slack)``
-        with ``slack`` = :meth:`_vector_slack` (at least ``E / 2``); with scales (slack not
-        bounded here) ``SCALES_MARGIN E``.  The verification loop guarantees E in any case."""
-        if not math.isfinite(self.vector_slack):
-            return SCALES_MARGIN * E
-        return SELECTION_MARGIN * max(E * (1.0 - 1e-6) - self.vector_slack, 0.5 * E)
-
-    def segment_errors(self, a, b, beta, gamma, side):
-        """Worst error of each segment between keys ``a[i] < b[i]`` (frames strictly inside).
-
-        beta, gamma, side: (J,) metrics of the geodesic between the keys.
-        Returns ``(err (S,), worst (S,) frame index; -1 for empty segments)``."""
-        a = np.asarray(a, dtype=np.int64)
-        b = np.asarray(b, dtype=np.int64)
-        S = len(a)
-        err = np.zeros(S)
-        worst = -np.ones(S, dtype=np.int64)
-        n = np.maximum(b - a - 1, 0)
-        per = max(1, _CHUNK // max(1, self.J))
-        i = 0
-        while i < S:
-            j, tot = i, 0
-            while j < S and (tot == 0 or tot + n[j] <= per):
-                tot += n[j]
-                j += 1
-            if tot:
-                e, w = self._chunk(a[i:j], b[i:j], n[i:j], beta, gamma, side)
-                err[i:j], worst[i:j] = e, w
-            i = j
-        return err, worst
-
-    def _chunk(self, a, b, n, beta, gamma, side):
-        clip = self.clip
-        S = len(a)
-        tot = int(n.sum())
-        seg = np.repeat(np.arange(S), n)
-        start = np.cumsum(n) - n
-        f = a[seg] + (np.arange(tot) - start[seg]) + 1
-        u = (f - a[seg]) / (b - a)[seg]
-        self.evaluations += tot
-        rot = np.broadcast_to(clip.rotations[0], (tot, self.J, 4)).copy()
-        T = len(self.keyed)
-        if T:
-            p = self.qk[a]                                    # (S, T, 4)
-            q = self.qk[b]
-            q = np.where((np.sum(p * q, axis=-1) < 0)[..., None], -q, q)
-            bk, gk, sk = beta[self.keyed], gamma[self.keyed], side[self.keyed]
-            fitted = (bk != 1.0) | (gk != 1.0)
-            out = np.empty((tot, T, 4))
-            sl = np.nonzero(~fitted)[0]
-            if len(sl):
-                out[:, sl] = qm.slerp(p[seg][:, sl], q[seg][:, sl], u[:, None])
-            gj = np.nonzero(fitted)[0]
-            if len(gj):
-                B = np.broadcast_to(bk[gj], (S, len(gj)))
-                G = np.broadcast_to(gk[gj], (S, len(gj)))
-                D = np.broadcast_to(sk[gj], (S, len(gj)))
-                pg, qg = p[:, gj], q[:, gj]
-                v, ok = gd.log_or_zero(pg, qg, B, G, D, tol=SEL_TOL)
-                uu = np.broadcast_to(u[:, None], (tot, len(gj)))
-                with np.errstate(all="ignore"):
-                    r = gd.sample(pg[seg], v[seg], B[seg], G[seg], D[seg], uu)
-                bad = ~ok[seg]
-                if np.any(bad):             # the decoder's fallback: slerp
-                    ti, ji = np.nonzero(bad)
-                    r[ti, ji] = qm.slerp(pg[seg[ti], ji], qg[seg[ti], ji], u[ti])
-                out[:, gj] = r
-            rot[:, self.keyed] = out
-        w = u[:, None, None]
-        tr = self.tra
-        tra = tr[a][seg] + w * (tr[b][seg] - tr[a][seg])
-        sca = None
-        if self.sca is not None:
-            sc = self.sca
-            sca = sc[a][seg] + w * (sc[b][seg] - sc[a][seg])
-        e = _errors_from(self.src, self.metric, f, rot, tra, sca)
-        emax = np.full(S, -np.inf)
-        np.maximum.at(emax, seg, e)
-        # first frame reaching the maximum of its segment
-        hit = e >= emax[seg]
-        first = np.full(S, tot, dtype=np.int64)
-        np.minimum.at(first, seg[hit], np.nonzero(hit)[0])
-        worst = np.where(n > 0, f[np.minimum(first, tot - 1)], -1)
-        return np.where(n > 0, emax, 0.0), worst
-
-
-def _metric_arrays(J, beta=None, gamma=None, side=None):
-    b = np.ones(J) if beta is None else np.asarray(beta, dtype=np.float64)
-    g = np.ones(J) if gamma is None else np.asarray(gamma, dtype=np.float64)
-    s = np.zeros(J, dtype=np.int8) if side is None else np.asarray(side).astype(np.int8)
-    return b, g, s
-
-
-def _insert(prob, keys, target, b, g, s, check=None):
-    """Greedy insertion: split every segment over ``target`` at its worst frame.
-
-    keys: sorted key frames; check: (S,) bool, segments to evaluate (default all).
-    Returns ``(keys, rounds)``."""
-    keys = np.asarray(keys, dtype=np.int64)
-    a, bb = keys[:-1], keys[1:]
-    if check is not None:
-        a, bb = a[check], bb[check]
-    rounds = 0
-    while len(a):
-        rounds += 1
-        err, worst = prob.segment_errors(a, bb, b, g, s)
-        bad = err > target
-        if not bad.any():
-            break
-        w = worst[bad]
-        keys = np.union1d(keys, w)
-        a = np.concatenate([a[bad], w])
-        bb = np.concatenate([w, bb[bad]])
-        o = np.argsort(a, kind="stable")
-        a, bb = a[o], bb[o]
-    return keys, rounds
-
-
-def _remove(prob, keys, target, b, g, s):
-    """Batched removal: drop keys (alternating parity) whose merged segment stays within target."""
-    keys = np.asarray(keys, dtype=np.int64)
-    for _ in range(REMOVAL_SWEEPS):
-        moved = False
-        for parity in (1, 2):
-            if len(keys) <= 2:
-                break
-            i = np.arange(parity, len(keys) - 1, 2)
-            if len(i) == 0:
-                continue
-            err, _ = prob.segment_errors(keys[i - 1], keys[i + 1], b, g, s)
-            drop = i[err <= target]
-            if len(drop):
-                keys = np.delete(keys, drop)
-                moved = True
-        if not moved:
-            break
-    return keys
-
-
-def select_keys(prob: Problem, target, beta=None, gamma=None, side=None, *, start=None):
-    """Common key frames whose interpolation stays within ``target`` (``prob.metric``).
-
-    prob:   a :class:`Problem`.
-    target: the error bound used by the selection (units of the metric).
-    beta, gamma, side: (J,) per-bone metrics of the geodesics (default SLERP).
-    start:  initial keys (default ``{0, F-1}``).
-
-    Returns ``(keys (K,) int64 sorted, info dict)``.  Translations and scales
-    are the unquantized source values between keys (the final verification in
-    :func:`encode_bounded` accounts for their quantization).
-    """
-    F = prob.F
-    b, g, s = _metric_arrays(prob.J, beta, gamma, side)
-    if F == 1:
-        return np.zeros(1, dtype=np.int64), {"rounds": 0}
-    keys = np.array([0, F - 1], dtype=np.int64) if start is None else \
-        np.union1d(np.asarray(start, dtype=np.int64), [0, F - 1])
-    keys, rounds = _insert(prob, keys, target, b, g, s)
-    k_ins = len(keys)
-    keys = _remove(prob, keys, target, b, g, s)
-    info = {"rounds": rounds, "keys_after_insertion": int(k_ins), "method": "insertion"}
-    if start is None:
-        kr = _remove(prob, _reach(prob, target, b, g, s), target, b, g, s)
-        info["keys_insertion"] = int(len(keys))
-        info["keys_reach"] = int(len(kr))
-        if len(kr) <= len(keys):
-            keys, info["method"] = kr, "reach"
-    return keys, info
-
-
-def _reach(prob, target, b, g, s):
-    """Greedy farthest reach: from each key, the next key is the farthest frame whose
-    segment stays within ``target``; all candidate ends of a key are evaluated in one batch
-    (window doubled until a candidate fails or the clip ends)."""
-    F = prob.F
-    keys = [0]
-    a, cap = 0, 8
-    while a < F - 1:
-        while True:
-            hi = min(F - 1, a + cap)
-            ends = np.arange(a + 1, hi + 1)
-            err, _ = prob.segment_errors(np.full(len(ends), a), ends, b, g, s)
-            ok = err <= target
-            if ok.all() and hi < F - 1:
-                cap *= 2
-                continue
-            break
-        nxt = int(ends[ok].max()) if ok.any() else a + 1
-        keys.append(nxt)
-        cap = max(8, 2 * (nxt - a))
-        a = nxt
-    return np.asarray(keys, dtype=np.int64)
 
 
 # ---------------------------------------------------------------------------
@@ -770,7 +460,7 @@ def choose_metrics(prob, keys, target, cands=None, init=None):
 def _choice_metrics(prob, choice, cands):
     """(J,) beta, gamma, side of candidate ``choice[t]`` for keyed bone ``t`` (others SLERP);
     ``cands`` (C,) shared or (T, C) per keyed bone."""
-    b, g, s = _metric_arrays(prob.J)
+    b, g, s = metric_arrays(prob.J)
     T = len(prob.keyed)
     cb, cg, cs = (np.broadcast_to(np.asarray(x), (T, np.shape(x)[-1])) for x in cands)
     t = np.arange(T)
@@ -800,7 +490,7 @@ def select_metric_aware(prob, target, keys=None):
     if keys is None:
         keys, _ = select_keys(prob, target)
     best_k = np.asarray(keys, dtype=np.int64)
-    best_m = _metric_arrays(prob.J)
+    best_m = metric_arrays(prob.J)
     T = len(prob.keyed)
     rounds = []
     for _ in range(METRIC_ROUNDS):
@@ -849,20 +539,6 @@ def key_mask_from(prob, kf, own):
     return m
 
 
-def _joint_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat):
-    """(M, J) error of every joint at source ``frames`` (the arithmetic of :func:`_errors_from`
-    before its maximum over joints; ``rot``: 0 for joints without an animated rotation)."""
-    clip = src.clip
-    if metric == "rot":
-        e = np.degrees(qm.angle(clip.rotations[frames], rot_hat))
-        return np.where(clip.animated_rotation[None, :], e, 0.0)
-    pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
-    if metric == "pos":
-        return np.linalg.norm(pos - src.pos[frames], axis=-1)
-    vv = virtual_vertices(pos, wrot, lin, src.shell)
-    return np.linalg.norm(vv - src.vv[frames], axis=-1).max(axis=2)
-
-
 def _chains(parents, metric) -> np.ndarray:
     """(J, J) bool: ``[x, a]`` = bone a's rotation moves joint x's error (a on x's chain,
     x included; ``rot``: only x itself)."""
@@ -896,7 +572,7 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s):
         sca = dec.scales
         if clip.scales is not None and sca is None:
             sca = np.ones(dec.translations.shape)
-        ej = _joint_errors(prob.src, prob.metric, bad, dec.rotations[bad], dec.translations[bad],
+        ej = joint_max_errors(prob.src, prob.metric, bad, dec.rotations[bad], dec.translations[bad],
                            None if sca is None else sca[bad])
         seg = np.clip(np.searchsorted(kf, bad, side="right") - 1, 0, K - 2)
         new = mask.copy()
@@ -1011,11 +687,11 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     # 1. SLERP selection (also the baseline)
     kf_s, info_s = select_keys(prob, target)
     tick(1, 5)
-    b1, g1, s1 = _metric_arrays(J)
+    b1, g1, s1 = metric_arrays(J)
     cands = [(len(kf_s), 0, kf_s, b1, g1, s1, "slerp")]
     minfo = None
     if metrics is not None and F > 2 and len(kf_s) < F:
-        mb, mg, msd = _metric_arrays(J, *metrics)
+        mb, mg, msd = metric_arrays(J, *metrics)
         kf_m, _ = select_keys(prob, target, mb, mg, msd)
         cands.append((len(kf_m), 1, kf_m, mb, mg, msd, "given metrics"))
     elif fit and F > 2 and len(kf_s) < F:
@@ -1106,7 +782,7 @@ def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
         "raw_bytes": clip.frames * J * 40, "fps": float(clip.fps),
         "duration_s": float(clip.duration), "objective": objective, "bits": int(bits),
         "step": None, "rate": None, "interp": interp, "compression": c.stored_compression,
-        "geodesic": clip_errors(clip, dec, inb), "slerp": clip_errors(clip, sl, inb),
+        "decoded": clip_errors(clip, dec, inb), "slerp": clip_errors(clip, sl, inb),
         "translation_error_max": terr, "scale_error_max": serr,
         "rotation_error_bound_deg": math.degrees(ct.rotation_error_bound(int(bits))),
         "fit": {"bones_fitted": int(np.sum((b != 1.0) | (g != 1.0)))},
@@ -1156,7 +832,7 @@ def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None):
     :data:`REMOVAL_SWEEPS` sweeps per bone).  Translations keep the common keys.  The result
     satisfies the bound as the per-clip selection does (same target).  Constant tracks count 1.  Used by
     :func:`encode_bounded` for per-bone key times (:func:`key_mask_from`, section KMSK)."""
-    b, g, s = _metric_arrays(prob.J, beta, gamma, side)
+    b, g, s = metric_arrays(prob.J, beta, gamma, side)
     F = prob.F
     keys = np.asarray(keys, dtype=np.int64)
     allf = np.arange(F)
@@ -1191,7 +867,7 @@ def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None):
                 merged = np.delete(kt, idx)
                 cand = rot[f].copy()
                 cand[:, j] = _bone_track(prob, t, merged, b[j], g[j], s[j], f)
-                e = _errors_from(prob.src, prob.metric, f, cand, tra[f], None if sca is None else sca[f])
+                e = frame_max_errors(prob.src, prob.metric, f, cand, tra[f], None if sca is None else sca[f])
                 prob.evaluations += len(f)
                 emax = np.full(len(idx), -np.inf)
                 np.maximum.at(emax, seg, e)

@@ -6,7 +6,6 @@ stored rate offsets judged in the decoded pose (:func:`fit_clip_scale`); the smo
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

@@ -43,18 +43,16 @@ import math
 
 import numpy as np
 
-from ..core import quaternion as qm
-from ..core.kinematics import forward
 from ..curves import interpolation as ip
 from ..curves.keys import side_array
-from ..curves.smooth import fitted_vectors
+from ..curves.smooth_vectors import fitted_vectors
 from ..decode import decode_bytes
 from ..encoder.fit import fit_clip
 from ..encoder.smooth_fit import fit_clip_smooth, fitted_rows, fixed_rows
-from ..errors import GeoanimError, warn
+from ..errors import GeoanimError
 from ..fileio import read_bytes, write_bytes_atomic
 from ..format.container import unpack
-from ..metrics import METRICS, SHELL_FRACTION, Source, json_float, row_metrics
+from ..metrics import METRICS, Source, json_float, row_metrics
 
 __all__ = ["evaluate_clip", "evaluate", "aggregate", "format_table", "format_aggregate",
            "csv_rows", "plot", "parse_method", "split_methods", "default_methods", "METRICS",
@@ -307,7 +305,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
             elif spec["kind"] == "fixed":
                 fb, fg = np.full(J, spec["beta"]), np.full(J, spec["gamma"])
                 fs = np.full(J, 0 if spec["side"] == "left" else 1)
-                if spec["mode"] == "smooth":     # issue 10: with its rates fitted to this clip
+                if spec["mode"] == "smooth":     # with its rates fitted to this clip
                     rot, good = fixed_rows(clip, ki, fb, fg, fs, times=times)
                     ok = None          # (a joint whose metric failed fell back to beta = gamma = 1)
                     if np.any(clip.animated_rotation):
@@ -327,7 +325,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
                     done += 1
                     continue
                 b, g, sd = fitres
-                if spec["mode"] == "smooth":      # issue 10: plus the fitted key-velocity scale
+                if spec["mode"] == "smooth":      # plus the fitted key-velocity scale
                     rot, choice = fitted_rows(clip, ki, b, g, sd, objective=objective, times=times,
                                               t_hat=tra[inb])
                     b, g, sd, ok = choice["beta"], choice["gamma"], choice["side"], None
@@ -444,7 +442,7 @@ def _container_row(clip, src, path):
         c = unpack(data, path)
         if c.frames == clip.frames and abs(float(c.fps) - float(clip.fps)) <= 1e-9 * float(clip.fps):
             stored_keys = np.asarray(c.key_frames, dtype=np.int64)
-            km = getattr(c, "key_mask", None)      # issue 9: per-bone key times (KMSK)
+            km = getattr(c, "key_mask", None)      # per-bone key times (KMSK)
             if km is not None:                     # a key frame only where every keyed bone has it
                 stored_keys = stored_keys[np.asarray(km)[:, ~np.asarray(c.rot_const, bool)].all(axis=1)]
     except (ImportError, AttributeError):
@@ -726,6 +724,6 @@ def plot(results, path) -> None:
 
 
 # ---------------------------------------------------------------------------
-# compare two clips on one frame grid (added for benchmarks/compare_peers.py, issue 8)
+# compare two clips on one frame grid (added for benchmarks/compare_peers.py)
 # ---------------------------------------------------------------------------
 

@@ -26,13 +26,18 @@ import lzma
 import math
 import struct
 import zlib
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..core import quaternion as qm
 from ..clip import Skeleton
 from ..errors import FormatError, GeoanimError
+from .contents import (COMPRESSION, FLAG_REQUIRED, HEADER_SIZE, INTERP_CODES, MAGIC, MAX_FRAMES, MAX_JOINTS, MAX_RAW,
+                       METRIC_RANGE, OBJECTIVE_CODES, ROT_BITS, SOURCE_CODES, TRAILER_SIZE, VERSION, VERSION_KEY_MASK,
+                       VERSION_RATES, Contents)
+from .quantize import (RATE_QUANTUM, TRAT_QUANTUM_MAX, delta_codes, dequantize_quaternions, dequantize_range,
+                       pack_bits, quantize_quaternions, quantize_range, rotation_error_bound, stream_len,
+                       translation_bits, undelta_codes, unpack_bits)
 
 __all__ = [
     "MAGIC", "VERSION", "Contents", "pack", "unpack", "peek",
@@ -40,252 +45,20 @@ __all__ = [
     "translation_bits", "RATE_QUANTUM", "INTERP_CODES", "OBJECTIVE_CODES",
 ]
 
-MAGIC = b"GEOANIM\x00"
-VERSION = (1, 0)
-VERSION_KEY_MASK = (1, 1)
-"""Version written when the file has a section that 1.1 added: the per-bone key mask
-(KMSK, issue 9) or the smooth mode's key-velocity rules (VRUL, issue 10)."""
-VERSION_RATES = (1, 2)
-"""Version written when the file has the smooth mode's fitted key-velocity corrections
-(VRAT, rule 2 in VRUL; issue 10)."""
-HEADER_SIZE = 32
-TRAILER_SIZE = 4
-SECTION_HEADER = 16
-
-COMPRESSION = {0: "none", 1: "zlib", 2: "xz"}
-INTERP_CODES = {"geodesic": 0, "smooth": 1}
-"""Container byte of each interpolation mode (0 = piecewise geodesic)."""
-OBJECTIVE_CODES = {"rot": 0, "pos": 1, "hybrid": 2}
-SOURCE_CODES = {"": 0, "bvh": 1, "gltf": 2, "glb": 3, "geoanim": 4}
-
-RATE_QUANTUM = 2.0 ** -7
-"""Step (rad) in which the writer stores the smooth mode's rule-2 rate offsets (VRAT) at
-a mean key spacing of 4 frames; it scales with the spacing (``codec.rate_quanta``).
-Rounding an offset moves an in-between by at most ``0.26 *`` the step (2.0e-3 rad,
-0.12 deg, at this one); measured (when the writer used this step at every spacing) on
-walk60 at step 8: 1.4 % more mean error than unquantized offsets, for a third fewer bytes
-than the step of the 16-bit key bound.
-Also the value read for a file without ``VRAT``."""
-
-ROT_BITS = tuple(range(8, 17)) + (32,)
-MAX_JOINTS = 1 << 16
-MAX_FRAMES = 1 << 28
-MAX_RAW = 1 << 30          # largest decompressed payload accepted (1 GiB)
-SQRT1_2 = math.sqrt(0.5)
-
-FLAG_REQUIRED = 1
-METRIC_RANGE = (1e-6, 1e6)
-"""Accepted range of a stored (or overriding) beta and gamma."""
-
 
 # ---------------------------------------------------------------------------
 # contents
 # ---------------------------------------------------------------------------
-
-@dataclass
-class Contents:
-    """Everything a container holds (decoded values).
-
-    fps:          source frame rate (> 0).
-    frames:       source frame count F (>= 1).
-    key_frames:   (K,) int64 source frame index of each key, strictly
-                  increasing, ``key_frames[0] == 0`` and ``key_frames[-1] == F - 1``.
-    skeleton:     :class:`~geoanim.clip.Skeleton` (names, parents, rest pose,
-                  BVH channels, End Sites, glTF node indices).
-    animated_rotation / animated_translation / animated_scale: (J,) bool.
-    beta, gamma:  (J,) float64 metric ratios (> 0); side: (J,) int8 0 left, 1 right.
-    rotations:    (K, J, 4) key rotations.  ``rot_const[j]``: joint j's track
-                  is constant, stored once (``rotations[:, j]`` all equal).
-    translations: (K, J, 3) key translations; ``trans_const`` likewise.
-    scales:       (K, J, 3) key scales or ``None``; ``scale_const`` likewise.
-    bits:         rotation bits per stored component (8..16, or 32).
-    interp:       interpolation mode name (key of :data:`INTERP_CODES`).
-    objective:    the fit objective (``rot``, ``pos``, ``hybrid``), informational.
-    name:         source animation name.
-    source_format: ``bvh``, ``gltf``, ``glb`` or ``""``.
-    extra:        JSON-serialisable writer hints (``Clip.extra``).
-    filter:       1 = delta-code keyed integer streams along keys, 0 = none,
-                  -1 = auto (the smaller file; the default).
-    compression:  ``"auto"`` (smallest of none/zlib/xz), ``"none"``, ``"zlib"``, ``"xz"``.
-    """
-
-    fps: float
-    frames: int
-    key_frames: np.ndarray
-    skeleton: Skeleton
-    animated_rotation: np.ndarray
-    animated_translation: np.ndarray
-    animated_scale: np.ndarray
-    beta: np.ndarray
-    gamma: np.ndarray
-    side: np.ndarray
-    rotations: np.ndarray
-    rot_const: np.ndarray
-    translations: np.ndarray
-    trans_const: np.ndarray
-    scales: np.ndarray | None = None
-    scale_const: np.ndarray | None = None
-    bits: int = 16
-    interp: str = "geodesic"
-    objective: str = "hybrid"
-    name: str = ""
-    source_format: str = ""
-    extra: dict = field(default_factory=dict)
-    filter: int = -1
-    compression: str = "auto"
-    version: tuple = VERSION
-    stored_compression: str = ""   # set by unpack / pack: the method actually used
-    # issue 10: (J,) key-velocity scales of the smooth mode (multiples of 1/8 in
-    # [0, 31.875]; section VSCL, written only when some scale is not 1), or None = all 1.
-    vscale: np.ndarray | None = None
-    # issue 10: (J,) key-velocity rules of the smooth mode (0 spline, 1 bessel; section
-    # VRUL, written only when some rule is not 0), or None = all 0.
-    vrule: np.ndarray | None = None
-    # issue 10: (K, J, 3) int64 stored rate offsets of the smooth mode's rule-2 joints (units of
-    # vrate_quantum rad; section VRAT, version 1.2, written only when some rule is 2; the
-    # entries of the other joints are ignored and read as 0), or None.
-    vrate: np.ndarray | None = None
-    vrate_quantum: float = RATE_QUANTUM
-    # issue 10: (K, J, 3) int64 stored slope offsets of the smooth mode's translation tracks
-    # (units of trate_quantum, file units; section TRAT, version 1.2; entries of constant
-    # tracks ignored and read as 0), or None = no TRAT: translations are interpolated linearly.
-    trate: np.ndarray | None = None
-    trate_quantum: float = 1.0
-    # issue 9: (K, J) bool per-bone key mask over KEYS (True: joint j has a rotation key at
-    # KEYS[k]; section KMSK, version 1.1, written only when some keyed joint drops a key;
-    # piecewise geodesic mode only), or None = every joint has every key.  After unpack the
-    # masked rotation entries are NaN: codec.decode_contents fills them (fill_masked_keys).
-    key_mask: np.ndarray | None = None
-
-    @property
-    def joints(self) -> int:
-        return self.skeleton.joints
-
-    @property
-    def keyframes(self) -> int:
-        return int(len(self.key_frames))
 
 
 # ---------------------------------------------------------------------------
 # quantization
 # ---------------------------------------------------------------------------
 
-def translation_bits(bits: int) -> int:
-    """Bits per translation / scale component for a rotation ``bits`` setting."""
-    return 32 if bits > 16 else 16
-
-
-def rotation_error_bound(bits: int) -> float:
-    """Worst-case rotation angle (radians) of smallest-three with ``bits`` bits.
-
-    Each stored component has error at most ``d = 1 / (sqrt(2) (2^bits - 1))``;
-    the reconstructed largest component then errs by at most ``3 d`` (its
-    partial derivatives are bounded by 1 because it is the largest), so the
-    quaternion moves by at most ``sqrt(12) d`` and the rotation angle by at
-    most ``4 asin(sqrt(12) d / 2)`` (normalisation only shrinks the error).
-    """
-    d = SQRT1_2 / (2.0 ** bits - 1.0)
-    return 4.0 * math.asin(min(1.0, math.sqrt(12.0) * d / 2.0))
-
-
-def quantize_quaternions(q: np.ndarray, bits: int):
-    """Smallest-three quantization.
-
-    q: (N, 4) unit quaternions.  Returns ``(index (N,) uint8, codes (N, 3)
-    uint64)``: ``index`` is the position (0..3 of w, x, y, z) of the largest
-    magnitude component, made positive by flipping the sign of q; ``codes``
-    the other three components in increasing position order, each
-    ``round((c * sqrt(2) + 1) / 2 * (2^bits - 1))`` clipped to
-    ``[0, 2^bits - 1]`` (round half to even).
-    """
-    q = qm.normalize(np.asarray(q, dtype=np.float64).reshape(-1, 4))
-    idx = np.argmax(np.abs(q), axis=1)
-    big = q[np.arange(len(q)), idx]
-    q = np.where((big < 0)[:, None], -q, q)
-    keep = np.ones((len(q), 4), dtype=bool)
-    keep[np.arange(len(q)), idx] = False
-    others = q[keep].reshape(-1, 3)
-    scale = float(2 ** bits - 1)
-    n = np.rint((others / SQRT1_2 + 1.0) * 0.5 * scale)
-    n = np.clip(n, 0.0, scale).astype(np.uint64)
-    return idx.astype(np.uint8), n
-
-
-def dequantize_quaternions(idx: np.ndarray, codes: np.ndarray, bits: int) -> np.ndarray:
-    """Inverse of :func:`quantize_quaternions`: (N,) index, (N, 3) codes -> (N, 4) unit.
-
-    ``c = (2 n / (2^bits - 1) - 1) / sqrt(2)`` for the three stored
-    components, the largest is ``sqrt(max(0, 1 - sum c^2))``, then the
-    quaternion is divided by its norm.
-    """
-    idx = np.asarray(idx, dtype=np.int64)
-    scale = float(2 ** bits - 1)
-    c = (2.0 * (codes.astype(np.float64) / scale) - 1.0) * SQRT1_2
-    big = np.sqrt(np.maximum(0.0, 1.0 - np.sum(c * c, axis=1)))
-    N = len(idx)
-    out = np.empty((N, 4))
-    keep = np.ones((N, 4), dtype=bool)
-    keep[np.arange(N), idx] = False
-    out[keep] = c.reshape(-1)
-    out[np.arange(N), idx] = big
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
-def _quantize_range(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, bits: int) -> np.ndarray:
-    scale = float(2 ** bits - 1)
-    span = hi - lo
-    safe = np.where(span > 0, span, 1.0)
-    n = np.rint((v - lo) / safe * scale)
-    n = np.where(span > 0, n, 0.0)
-    return np.clip(n, 0.0, scale).astype(np.uint64)
-
-
-def _dequantize_range(n: np.ndarray, lo: np.ndarray, hi: np.ndarray, bits: int) -> np.ndarray:
-    scale = float(2 ** bits - 1)
-    return lo + (hi - lo) * (n.astype(np.float64) / scale)
-
 
 # ---------------------------------------------------------------------------
 # bit streams
 # ---------------------------------------------------------------------------
-
-def _pack_bits(values: np.ndarray, bits: int) -> bytes:
-    """Values (uint64, < 2^bits) as an LSB-first bit stream, zero-padded to a byte."""
-    v = np.ascontiguousarray(values, dtype=np.uint64).reshape(-1)
-    if bits in (8, 16, 32):
-        return v.astype(f"<u{bits // 8}").tobytes()
-    b = ((v[:, None] >> np.arange(bits, dtype=np.uint64)[None, :]) & np.uint64(1)).astype(np.uint8)
-    return np.packbits(b.reshape(-1), bitorder="little").tobytes()
-
-
-def _stream_len(n: int, bits: int) -> int:
-    return (n * bits + 7) // 8
-
-
-def _unpack_bits(buf: bytes, n: int, bits: int) -> np.ndarray:
-    need = _stream_len(n, bits)
-    if len(buf) != need:
-        raise FormatError(f"bit stream has {len(buf)} bytes, expected {need}")
-    if bits in (8, 16, 32):
-        return np.frombuffer(buf, dtype=f"<u{bits // 8}", count=n).astype(np.uint64)
-    raw = np.unpackbits(np.frombuffer(buf, dtype=np.uint8), bitorder="little", count=n * bits)
-    w = (np.uint64(1) << np.arange(bits, dtype=np.uint64))
-    return raw.reshape(n, bits).astype(np.uint64) @ w
-
-
-def _delta(n: np.ndarray, bits: int, T: int, K: int) -> np.ndarray:
-    """Per track (T rows of K keys): first value raw, then differences mod 2^bits."""
-    a = n.reshape(T, K).astype(np.uint64)
-    d = a.copy()
-    d[:, 1:] = a[:, 1:] - a[:, :-1]          # wraps modulo 2^64
-    mask = np.uint64((1 << bits) - 1) if bits < 64 else np.uint64(-1)
-    return (d & mask).reshape(-1)
-
-
-def _undelta(d: np.ndarray, bits: int, T: int, K: int) -> np.ndarray:
-    a = np.cumsum(d.reshape(T, K).astype(np.uint64), axis=1, dtype=np.uint64)
-    mask = np.uint64((1 << bits) - 1)
-    return (a & mask).reshape(-1)
 
 
 # ---------------------------------------------------------------------------
@@ -412,8 +185,8 @@ def _keyed_streams(codes_list, bits: int, T: int, K: int, filt: int) -> bytes:
     out = []
     for n in codes_list:
         if filt:
-            n = _delta(n, bits, T, K)
-        out.append(_pack_bits(n, bits))
+            n = delta_codes(n, bits, T, K)
+        out.append(pack_bits(n, bits))
     return b"".join(out)
 
 
@@ -424,7 +197,7 @@ def _rots(c: Contents, sel=None) -> bytes:
     T = len(keyed)
     out = [struct.pack("<B", c.filter), const.astype(np.uint8).tobytes()]
     out.append(np.asarray(c.rotations[0, const], dtype="<f8").tobytes())
-    if T and sel is not None:     # issue 9: per-bone key mask, only the kept entries (KMSK)
+    if T and sel is not None:     # per-bone key mask, only the kept entries (KMSK)
         q = np.asarray(c.rotations[:, keyed], dtype=np.float64).transpose(1, 0, 2)[sel]
         idx, n = quantize_quaternions(q, bits)
         first = np.nonzero(sel)[1] == 0
@@ -438,11 +211,9 @@ def _rots(c: Contents, sel=None) -> bytes:
     return b"".join(out)
 
 
-# --- issue 9: per-bone key mask (section KMSK, version 1.1) ---------------------------------
-
 def _key_selection(c: Contents):
     """(T, K) bool mask of the keyed joints (ROTS order), or None when every keyed joint has
-    every key (then no KMSK is written and the file is version 1.0, byte for byte as before)."""
+    every key (then no KMSK is written and the file is version 1.0)."""
     m = getattr(c, "key_mask", None)
     if m is None:
         return None
@@ -493,7 +264,7 @@ def _ragged_streams(codes_list, bits: int, first: np.ndarray, filt: int) -> byte
             d[1:] = n[1:] - n[:-1]                            # wraps modulo 2^64
             d[first] = n[first]
             n = d & np.uint64((1 << bits) - 1)
-        out.append(_pack_bits(n, bits))
+        out.append(pack_bits(n, bits))
     return b"".join(out)
 
 
@@ -513,8 +284,6 @@ def _ragged_continuous(q: np.ndarray, first: np.ndarray) -> np.ndarray:
     par = (par - par[_track_start(first)]) % 2
     return np.where(par[:, None] == 1, -q, q)
 
-# --- end issue 9 ------------------------------------------------------------------------------
-
 
 def _vecs(values: np.ndarray, const: np.ndarray, K: int, tbits: int, filt: int) -> bytes:
     const = np.asarray(const, dtype=bool)
@@ -527,7 +296,7 @@ def _vecs(values: np.ndarray, const: np.ndarray, K: int, tbits: int, filt: int) 
         lo = v.min(axis=1)
         hi = v.max(axis=1)
         out.append(np.concatenate([lo, hi], axis=1).astype("<f8").tobytes())
-        n = _quantize_range(v, lo[:, None, :], hi[:, None, :], tbits)         # (T, K, 3)
+        n = quantize_range(v, lo[:, None, :], hi[:, None, :], tbits)         # (T, K, 3)
         out.append(_keyed_streams([n[..., a].reshape(-1) for a in range(3)], tbits, T, K, filt))
     return b"".join(out)
 
@@ -565,7 +334,7 @@ _DROP = object()
 
 
 def _vscl(c: Contents) -> bytes:
-    """Issue 10: one byte ``round(8 * scale)`` per joint (smooth-mode key-velocity scale)."""
+    """One byte ``round(8 * scale)`` per joint (smooth-mode key-velocity scale)."""
     v = np.asarray(c.vscale, dtype=np.float64)
     if v.shape != (c.joints,) or not np.all(np.isfinite(v)):
         raise GeoanimError(f"key-velocity scales must be {c.joints} finite numbers")
@@ -576,7 +345,7 @@ def _vscl(c: Contents) -> bytes:
 
 
 def _vrul(c: Contents) -> bytes:
-    """Issue 10: one byte per joint, the smooth mode's key-velocity rule (0 spline, 1 bessel,
+    """One byte per joint, the smooth mode's key-velocity rule (0 spline, 1 bessel,
     2 fitted)."""
     v = np.asarray(c.vrule)
     if v.shape != (c.joints,) or not np.all(np.isin(v, (0, 1, 2))):
@@ -595,7 +364,7 @@ _RATE_WIDTHS = {1: "<i1", 2: "<i2", 4: "<i4"}
 
 
 def _vrat(c: Contents) -> bytes:
-    """Issue 10: ``f64`` quantum, ``u8`` width (1, 2 or 4), then the rule-2 joints' offsets,
+    """``f64`` quantum, ``u8`` width (1, 2 or 4), then the rule-2 joints' offsets,
     each joint's K keys x 3 components as signed little-endian integers of that width."""
     qn = float(c.vrate_quantum)
     if not (math.isfinite(qn) and 0.0 < qn <= 1.0):
@@ -625,14 +394,8 @@ def _ints(qn: float, n: np.ndarray, what: str) -> bytes:
     return struct.pack("<dB", qn, width) + a.astype(_RATE_WIDTHS[width]).tobytes()
 
 
-TRAT_QUANTUM_MAX = 1e12 / (2 ** 31 - 1)
-"""Largest TRAT quantum: every stored offset then stays within the coordinate range of
-:data:`geoanim.clip.MAX_COORDINATE` (1e12).  Writers clamp their step to it (clips of
-translation ranges beyond ~1.9e6 file units then get a relatively finer step)."""
-
-
 def _trat(c: Contents) -> bytes:
-    """Issue 10: the smooth mode's translation slope offsets (TRAT), laid out as VRAT with
+    """The smooth mode's translation slope offsets (TRAT), laid out as VRAT with
     the translation-keyed joints (TRAN track mode 0) and a quantum in file units."""
     qn = float(c.trate_quantum)
     if not (math.isfinite(qn) and 0.0 < qn <= TRAT_QUANTUM_MAX):
@@ -692,7 +455,7 @@ def _validate(c: Contents):
     if not (np.all(np.isfinite(b)) and np.all(np.isfinite(g)) and np.all(b >= lo)
             and np.all(g >= lo) and np.all(b <= hi) and np.all(g <= hi)):
         raise GeoanimError(f"metric parameters must be between {lo:g} and {hi:g}")
-    km = getattr(c, "key_mask", None)     # issue 9: masked rotation entries are not stored
+    km = getattr(c, "key_mask", None)     # masked rotation entries are not stored
     rv = c.rotations if km is None or np.shape(km) != (K, J) else c.rotations[np.asarray(km, bool)]
     for a in (rv, c.translations, c.scales):
         if a is not None and not np.all(np.isfinite(a)):
@@ -724,7 +487,7 @@ def _pack(c: Contents) -> bytes:
     _validate(c)
     K = c.keyframes
     tb = translation_bits(int(c.bits))
-    sel = _key_selection(c)           # issue 9: per-bone key mask (None: version 1.0 layout)
+    sel = _key_selection(c)           # per-bone key mask (None: version 1.0 layout)
     parts = [
         _section(b"HEAD", _head(c)),
         _section(b"KEYS", _keys(c)),
@@ -743,19 +506,19 @@ def _pack(c: Contents) -> bytes:
     if (has_vscl or has_vrul) and c.interp != "smooth":
         raise GeoanimError("key-velocity scales and rules are only defined for the smooth mode")
     if has_vscl:
-        parts.append(_section(b"VSCL", _vscl(c)))          # issue 10 (smooth mode)
+        parts.append(_section(b"VSCL", _vscl(c)))
     if has_vrul:
-        parts.append(_section(b"VRUL", _vrul(c)))          # issue 10 (smooth mode)
+        parts.append(_section(b"VRUL", _vrul(c)))
     has_vrat = len(_rate_joints(c)) > 0
     if has_vrat:
         if c.vrate is None:
             raise GeoanimError("rule-2 joints need rate offsets")
-        parts.append(_section(b"VRAT", _vrat(c)))          # issue 10 (smooth mode, rule 2)
+        parts.append(_section(b"VRAT", _vrat(c)))
     has_trat = c.trate is not None and bool(np.any(~np.asarray(c.trans_const, dtype=bool)))
     if has_trat:
         if c.interp != "smooth":
             raise GeoanimError("translation slope offsets are only defined for the smooth mode")
-        parts.append(_section(b"TRAT", _trat(c)))          # issue 10 (smooth translations)
+        parts.append(_section(b"TRAT", _trat(c)))
     payload = b"".join(parts)
     candidates = {}
     if c.compression in ("auto", "none"):
@@ -937,7 +700,7 @@ def _unpack(data: bytes) -> Contents:
     if np.any(side > 1):
         raise FormatError("metric side is not 0 or 1")
 
-    kmsk = secs["KMSK"][1] if "KMSK" in secs else None      # issue 9: per-bone key mask
+    kmsk = secs["KMSK"][1] if "KMSK" in secs else None      # per-bone key mask
     if kmsk is not None and interp_names[interp] != "geodesic":
         raise FormatError("KMSK (per-bone key times) is only defined for the piecewise geodesic mode")
     rotations, rot_const, filt, key_mask = _read_rots(secs["ROTS"][1], J, K, bits, kmsk)
@@ -955,13 +718,13 @@ def _unpack(data: bytes) -> Contents:
         if not isinstance(extra, dict):
             raise FormatError("XTRA is not a JSON object")
     vscale = None
-    if "VSCL" in secs:                                       # issue 10 (smooth mode)
+    if "VSCL" in secs:
         vb = secs["VSCL"][1]
         if len(vb) != J:
             raise FormatError(f"VSCL has {len(vb)} bytes, expected {J}")
         vscale = np.frombuffer(vb, dtype=np.uint8).astype(np.float64) / 8.0
     vrule = None
-    if "VRUL" in secs:                                       # issue 10 (smooth mode)
+    if "VRUL" in secs:
         rb = secs["VRUL"][1]
         if len(rb) != J:
             raise FormatError(f"VRUL has {len(rb)} bytes, expected {J}")
@@ -973,7 +736,7 @@ def _unpack(data: bytes) -> Contents:
     rate_jj = np.zeros(0, dtype=np.int64) if vrule is None else \
         np.nonzero((vrule == 2) & ~np.asarray(rot_const, dtype=bool))[0]
     vrate, vq = None, RATE_QUANTUM
-    if "VRAT" in secs:                                       # issue 10 (smooth mode, rule 2)
+    if "VRAT" in secs:
         if len(rate_jj) == 0:
             raise FormatError("VRAT without a keyed joint of key-velocity rule 2")
         vrate, vq = _read_ints("VRAT", secs["VRAT"][1], rate_jj, J, K, 1.0, "rad",
@@ -981,7 +744,7 @@ def _unpack(data: bytes) -> Contents:
     elif len(rate_jj):
         raise FormatError("key-velocity rule 2 without its VRAT section")
     trate, tq = None, 1.0
-    if "TRAT" in secs:                                       # issue 10 (smooth translations)
+    if "TRAT" in secs:
         if interp_names[interp] != "smooth":
             raise FormatError("TRAT is only defined for the smooth mode")
         tj = np.nonzero(~np.asarray(trans_const, dtype=bool))[0]
@@ -1070,10 +833,10 @@ def _read_rots(body: bytes, J: int, K: int, bits: int, kmsk: bytes | None = None
     const = _const_mask(r, J)
     C = int(const.sum())
     T = J - C
-    if kmsk is not None:              # issue 9: only the entries whose KMSK bit is 1
+    if kmsk is not None:              # only the entries whose KMSK bit is 1
         sel = _read_kmsk(kmsk, T, K)
         return _read_rots_masked(r, const, sel, J, K, bits, filt)
-    need = 32 * C + (_stream_len(T * K, 2) + 3 * _stream_len(T * K, bits) if T else 0)
+    need = 32 * C + (stream_len(T * K, 2) + 3 * stream_len(T * K, bits) if T else 0)
     if r.remaining() != need:
         raise FormatError(f"ROTS has {r.remaining()} bytes of data, expected {need}")
     cv = r.f64(4 * C).reshape(C, 4)
@@ -1084,11 +847,11 @@ def _read_rots(body: bytes, J: int, K: int, bits: int, kmsk: bytes | None = None
     out = np.empty((K, J, 4))
     out[:, const] = (cv / nrm[:, None])[None]
     if T:
-        idx = _unpack_bits(r.take(_stream_len(T * K, 2)), T * K, 2)
-        comps = [_unpack_bits(r.take(_stream_len(T * K, bits)), T * K, bits) for _ in range(3)]
+        idx = unpack_bits(r.take(stream_len(T * K, 2)), T * K, 2)
+        comps = [unpack_bits(r.take(stream_len(T * K, bits)), T * K, bits) for _ in range(3)]
         if filt:
-            idx = _undelta(idx, 2, T, K)
-            comps = [_undelta(n, bits, T, K) for n in comps]
+            idx = undelta_codes(idx, 2, T, K)
+            comps = [undelta_codes(n, bits, T, K) for n in comps]
         q = dequantize_quaternions(idx, np.stack(comps, axis=1), bits)     # (T*K, 4)
         q = qm.make_continuous(q.reshape(T, K, 4), axis=1)
         out[:, ~const] = q.transpose(1, 0, 2)
@@ -1097,10 +860,10 @@ def _read_rots(body: bytes, J: int, K: int, bits: int, kmsk: bytes | None = None
 
 
 def _read_rots_masked(r, const, sel, J, K, bits, filt):
-    """ROTS with a key mask (issue 9): N = popcount(sel) stored entries; masked entries NaN."""
+    """ROTS with a key mask: N = popcount(sel) stored entries; masked entries NaN."""
     C = int(const.sum())
     N = int(sel.sum())
-    need = 32 * C + _stream_len(N, 2) + 3 * _stream_len(N, bits)
+    need = 32 * C + stream_len(N, 2) + 3 * stream_len(N, bits)
     if r.remaining() != need:
         raise FormatError(f"ROTS has {r.remaining()} bytes of data, expected {need} "
                           f"(KMSK keeps {N} keys)")
@@ -1112,8 +875,8 @@ def _read_rots_masked(r, const, sel, J, K, bits, filt):
     out = np.full((K, J, 4), np.nan)
     out[:, const] = (cv / nrm[:, None])[None]
     first = np.nonzero(sel)[1] == 0
-    idx = _unpack_bits(r.take(_stream_len(N, 2)), N, 2)
-    comps = [_unpack_bits(r.take(_stream_len(N, bits)), N, bits) for _ in range(3)]
+    idx = unpack_bits(r.take(stream_len(N, 2)), N, 2)
+    comps = [unpack_bits(r.take(stream_len(N, bits)), N, bits) for _ in range(3)]
     if filt:
         idx = _ragged_undelta(idx, 2, first)
         comps = [_ragged_undelta(n, bits, first) for n in comps]
@@ -1137,7 +900,7 @@ def _read_vecs(body: bytes, J: int, K: int, tbits: int, what: str):
     const = _const_mask(r, J)
     C = int(const.sum())
     T = J - C
-    need = 24 * C + (48 * T + 3 * _stream_len(T * K, tb) if T else 0)
+    need = 24 * C + (48 * T + 3 * stream_len(T * K, tb) if T else 0)
     if r.remaining() != need:
         raise FormatError(f"{what} has {r.remaining()} bytes of data, expected {need}")
     cv = r.f64(3 * C).reshape(C, 3)
@@ -1150,11 +913,11 @@ def _read_vecs(body: bytes, J: int, K: int, tbits: int, what: str):
         lo, hi = lohi[:, :3], lohi[:, 3:]
         if np.any(hi < lo):
             raise FormatError(f"{what}: track range with max < min")
-        comps = [_unpack_bits(r.take(_stream_len(T * K, tb)), T * K, tb) for _ in range(3)]
+        comps = [unpack_bits(r.take(stream_len(T * K, tb)), T * K, tb) for _ in range(3)]
         if filt:
-            comps = [_undelta(n, tb, T, K) for n in comps]
+            comps = [undelta_codes(n, tb, T, K) for n in comps]
         n = np.stack([c.reshape(T, K) for c in comps], axis=-1)              # (T, K, 3)
-        v = _dequantize_range(n, lo[:, None, :], hi[:, None, :], tb)
+        v = dequantize_range(n, lo[:, None, :], hi[:, None, :], tb)
         if not np.all(np.isfinite(v)):
             raise FormatError(f"{what}: track range too large")
         out[:, ~const] = v.transpose(1, 0, 2)

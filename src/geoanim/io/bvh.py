@@ -63,7 +63,7 @@ _POS_TOL_REL = 1e-7
 _NUM = "%.12g"
 _MAX_INDENT = 64
 # A file without channels cannot prove its frame count: bound frames x joints.
-_MAX_EMPTY_VALUES = 100_000  # issue 7 (helper "robustness"): was 10**7 = 2.4 GB, 40 s from 75 bytes
+_MAX_EMPTY_VALUES = 100_000  # was 10**7 = 2.4 GB, 40 s from 75 bytes
 
 
 # ---------------------------------------------------------------------------
@@ -393,7 +393,7 @@ def read_bvh(data: bytes, path: str = "") -> Clip:
 
     # --- the number stream -------------------------------------------------
     body = data[pos:]
-    if body and not body.isspace():  # issue 7 (helper "robustness"): no copy, unlike strip()
+    if body and not body.isspace():  # no copy, unlike strip()
         try:
             values = np.fromstring(body, dtype=np.float64, sep=" ")
         except ValueError:
@@ -458,7 +458,7 @@ def read_bvh(data: bytes, path: str = "") -> Clip:
     rotations = np.empty((F, J, 4))
     for order in sorted(set(orders)):
         idx = [j for j in range(J) if orders[j] == order]
-        # issue 7 (helper "robustness"): in pieces of frames, so that the temporaries
+        # in pieces of frames, so that the temporaries
         # of the conversion stay small (same values element by element)
         step = max(1, (1 << 16) // max(len(idx), 1))
         for f0 in range(0, F, step):

@@ -26,9 +26,7 @@ import struct
 import urllib.parse
 
 import numpy as np
-import pygltflib
 
-from .. import __version__
 from ..core import quaternion as qm
 from ..clip import Clip, Skeleton
 from ..errors import FormatError, GeoanimError, warn
@@ -39,7 +37,7 @@ DEFAULT_FPS = 30.0
 """Frame rate used when the keys are not on a uniform grid and no ``fps`` is given."""
 
 MAX_FRAMES = 1_000_000
-MAX_SAMPLES = 10_000_000          # frames x joints (issue 7: ~165 B/sample while resampling,
+MAX_SAMPLES = 10_000_000          # frames x joints (~165 B/sample while resampling,
                                   # so a few-kB file with far-apart keys stays under ~2 GB)
 MAX_ZERO_ACCESSOR = 10_000_000
 MAX_GRID_DIVISOR = 100            # key grid step may be the smallest key gap / 1..100
@@ -51,7 +49,7 @@ REFUSED_EXTENSIONS = ("EXT_meshopt_compression", "KHR_meshopt_compression",
                       "KHR_draco_mesh_compression")
 # Extensions known not to hold accessor or bufferView indices: with only these
 # in a base model, the writer may drop and renumber accessors / bufferViews.
-_SAFE_EXTENSION_PREFIXES = ("KHR_materials_", "KHR_texture_transform", "KHR_lights_punctual",
+SAFE_EXTENSION_PREFIXES = ("KHR_materials_", "KHR_texture_transform", "KHR_lights_punctual",
                             "KHR_mesh_quantization", "KHR_texture_basisu", "EXT_texture_webp",
                             "EXT_texture_avif", "KHR_xmp", "EXT_lights_image_based",
                             "KHR_animation_pointer", "EXT_mesh_gpu_instancing")
@@ -68,12 +66,12 @@ _INTERPOLATIONS = ("LINEAR", "STEP", "CUBICSPLINE")
 # small checked accessors on the JSON document
 # ---------------------------------------------------------------------------
 
-def _is_int(v) -> bool:
+def is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _int(v, what: str, lo: int = 0, hi: int | None = None) -> int:
-    if not _is_int(v):
+def as_int(v, what: str, lo: int = 0, hi: int | None = None) -> int:
+    if not is_int(v):
         raise FormatError(f"{what} is {_show(v)}, not an integer")
     if v < lo or (hi is not None and v >= hi):
         if hi is not None:
@@ -83,20 +81,20 @@ def _int(v, what: str, lo: int = 0, hi: int | None = None) -> int:
     return v
 
 
-def _list(d: dict, key: str, what: str) -> list:
+def as_list(d: dict, key: str, what: str) -> list:
     v = d.get(key, [])
     if not isinstance(v, list):
         raise FormatError(f"{what}.{key} is not an array")
     return v
 
 
-def _dict(v, what: str) -> dict:
+def as_dict(v, what: str) -> dict:
     if not isinstance(v, dict):
         raise FormatError(f"{what} is not a JSON object")
     return v
 
 
-def _numbers(v, n: int, what: str) -> np.ndarray:
+def as_numbers(v, n: int, what: str) -> np.ndarray:
     if (not isinstance(v, list) or len(v) != n
             or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
         raise FormatError(f"{what} must be an array of {n} numbers")
@@ -111,7 +109,7 @@ def _show(v) -> str:
     return s if len(s) <= 40 else s[:37] + "..."
 
 
-def _few(items, n: int = 5) -> str:
+def few(items, n: int = 5) -> str:
     items = [str(i) for i in items]
     s = ", ".join(items[:n])
     return s + (f" (and {len(items) - n} more)" if len(items) > n else "")
@@ -121,7 +119,7 @@ def _few(items, n: int = 5) -> str:
 # container: GLB chunks, JSON
 # ---------------------------------------------------------------------------
 
-def _parse_container(data: bytes, warnings: list):
+def parse_container(data: bytes, warnings: list):
     """(json dict, GLB BIN chunk bytes or None)."""
     data = bytes(data)
     bin_chunk = None
@@ -196,7 +194,7 @@ def _parse_container(data: bytes, warnings: list):
     return doc, bin_chunk
 
 
-class _Doc:
+class GltfDoc:
     """Checked access to a parsed glTF document's binary data."""
 
     def __init__(self, doc: dict, bin_chunk, base_dir, warnings: list):
@@ -205,16 +203,16 @@ class _Doc:
         self.base_dir = base_dir
         self.warnings = warnings
         self._buffers = {}
-        self.buffers = _list(doc, "buffers", "glTF")
-        self.views = _list(doc, "bufferViews", "glTF")
-        self.accessors = _list(doc, "accessors", "glTF")
+        self.buffers = as_list(doc, "buffers", "glTF")
+        self.views = as_list(doc, "bufferViews", "glTF")
+        self.accessors = as_list(doc, "accessors", "glTF")
 
     # -- buffers -----------------------------------------------------------
     def buffer(self, i: int) -> bytes:
         if i in self._buffers:
             return self._buffers[i]
-        b = _dict(self.buffers[i], f"buffer {i}")
-        blen = _int(b.get("byteLength"), f"buffer {i} byteLength", lo=1 if b.get("uri") else 0)
+        b = as_dict(self.buffers[i], f"buffer {i}")
+        blen = as_int(b.get("byteLength"), f"buffer {i} byteLength", lo=1 if b.get("uri") else 0)
         uri = b.get("uri")
         if uri is None:
             if i != 0 or self.bin is None:
@@ -223,7 +221,7 @@ class _Doc:
         elif not isinstance(uri, str):
             raise FormatError(f"buffer {i} uri is not a string")
         else:
-            raw = _load_uri(uri, self.base_dir, f"buffer {i}")
+            raw = load_uri(uri, self.base_dir, f"buffer {i}")
         if len(raw) < blen:
             raise FormatError(f"buffer {i} has {len(raw)} bytes, fewer than its byteLength {blen}")
         if uri is None and len(raw) > blen + 3:
@@ -234,14 +232,14 @@ class _Doc:
 
     def view_bytes(self, v: int) -> tuple[bytes, int | None]:
         """(the bytes of bufferView ``v``, its byteStride or None)."""
-        v = _int(v, "bufferView index", hi=len(self.views))
-        bv = _dict(self.views[v], f"bufferView {v}")
-        b = _int(bv.get("buffer"), f"bufferView {v} buffer", hi=len(self.buffers))
-        off = _int(bv.get("byteOffset", 0), f"bufferView {v} byteOffset")
-        ln = _int(bv.get("byteLength"), f"bufferView {v} byteLength", lo=1)
+        v = as_int(v, "bufferView index", hi=len(self.views))
+        bv = as_dict(self.views[v], f"bufferView {v}")
+        b = as_int(bv.get("buffer"), f"bufferView {v} buffer", hi=len(self.buffers))
+        off = as_int(bv.get("byteOffset", 0), f"bufferView {v} byteOffset")
+        ln = as_int(bv.get("byteLength"), f"bufferView {v} byteLength", lo=1)
         stride = bv.get("byteStride")
         if stride is not None:
-            stride = _int(stride, f"bufferView {v} byteStride", lo=4)
+            stride = as_int(stride, f"bufferView {v} byteStride", lo=4)
             if stride > 252:
                 raise FormatError(f"bufferView {v} byteStride {stride} is over 252")
         raw = self.buffer(b)
@@ -252,15 +250,15 @@ class _Doc:
 
     # -- accessors ---------------------------------------------------------
     def accessor_info(self, a: int, what: str):
-        a = _int(a, f"{what} accessor", hi=len(self.accessors))
-        acc = _dict(self.accessors[a], f"accessor {a}")
+        a = as_int(a, f"{what} accessor", hi=len(self.accessors))
+        acc = as_dict(self.accessors[a], f"accessor {a}")
         ctype = acc.get("componentType")
-        if not _is_int(ctype) or ctype not in _COMPONENTS:
+        if not is_int(ctype) or ctype not in _COMPONENTS:
             raise FormatError(f"accessor {a} componentType {_show(ctype)} is not valid")
         atype = acc.get("type")
         if not isinstance(atype, str) or atype not in _NCOMP:
             raise FormatError(f"accessor {a} type {_show(atype)} is not valid")
-        count = _int(acc.get("count"), f"accessor {a} count", lo=1)
+        count = as_int(acc.get("count"), f"accessor {a} count", lo=1)
         norm = acc.get("normalized", False)
         if not isinstance(norm, bool):
             raise FormatError(f"accessor {a} normalized is not a boolean")
@@ -276,7 +274,7 @@ class _Doc:
         esize = dt.itemsize * n
         if "bufferView" in acc:
             raw, stride = self.view_bytes(acc["bufferView"])
-            off = _int(acc.get("byteOffset", 0), f"accessor {a} byteOffset")
+            off = as_int(acc.get("byteOffset", 0), f"accessor {a} byteOffset")
             stride = stride or esize
             if stride < esize:
                 raise FormatError(f"accessor {a}: byteStride {stride} is smaller than an element ({esize})")
@@ -299,31 +297,31 @@ class _Doc:
         return out
 
     def _apply_sparse(self, a, acc, arr, dt, n):
-        sp = _dict(acc["sparse"], f"accessor {a} sparse")
-        k = _int(sp.get("count"), f"accessor {a} sparse count", lo=1)
+        sp = as_dict(acc["sparse"], f"accessor {a} sparse")
+        k = as_int(sp.get("count"), f"accessor {a} sparse count", lo=1)
         if k > len(arr):
             raise FormatError(f"accessor {a}: sparse count {k} exceeds count {len(arr)}")
-        ind = _dict(sp.get("indices"), f"accessor {a} sparse indices")
-        val = _dict(sp.get("values"), f"accessor {a} sparse values")
+        ind = as_dict(sp.get("indices"), f"accessor {a} sparse indices")
+        val = as_dict(sp.get("values"), f"accessor {a} sparse values")
         ict = ind.get("componentType")
         if ict not in (5121, 5123, 5125):
             raise FormatError(f"accessor {a}: sparse indices componentType {_show(ict)} is not valid")
         idt = _COMPONENTS[ict]
         raw, _ = self.view_bytes(ind.get("bufferView"))
-        off = _int(ind.get("byteOffset", 0), f"accessor {a} sparse indices byteOffset")
+        off = as_int(ind.get("byteOffset", 0), f"accessor {a} sparse indices byteOffset")
         if off + k * idt.itemsize > len(raw):
             raise FormatError(f"accessor {a}: sparse indices are past the end of their bufferView")
         idx = np.frombuffer(raw, dtype=idt, count=k, offset=off).astype(np.int64)
         if np.any(idx >= len(arr)) or np.any(np.diff(idx) <= 0):
             raise FormatError(f"accessor {a}: sparse indices out of range or not increasing")
         raw, _ = self.view_bytes(val.get("bufferView"))
-        off = _int(val.get("byteOffset", 0), f"accessor {a} sparse values byteOffset")
+        off = as_int(val.get("byteOffset", 0), f"accessor {a} sparse values byteOffset")
         if off + k * n * dt.itemsize > len(raw):
             raise FormatError(f"accessor {a}: sparse values are past the end of their bufferView")
         arr[idx] = np.frombuffer(raw, dtype=dt, count=k * n, offset=off).reshape(k, n)
 
 
-def _load_uri(uri: str, base_dir, what: str) -> bytes:
+def load_uri(uri: str, base_dir, what: str) -> bytes:
     if uri.startswith("data:"):
         head, sep, payload = uri.partition(",")
         if not sep:
@@ -360,12 +358,12 @@ def _node_parents(nodes: list) -> np.ndarray:
     N = len(nodes)
     parent = np.full(N, -1, dtype=np.int64)
     for n, node in enumerate(nodes):
-        node = _dict(node, f"node {n}")
+        node = as_dict(node, f"node {n}")
         ch = node.get("children", [])
         if not isinstance(ch, list):
             raise FormatError(f"node {n} children is not an array")
         for c in ch:
-            c = _int(c, f"node {n} child", hi=N)
+            c = as_int(c, f"node {n} child", hi=N)
             if c == n:
                 raise FormatError(f"node {n} is its own child (cycle in the node graph)")
             if parent[c] >= 0:
@@ -396,7 +394,7 @@ def _ancestors(n: int, parent) -> list:
     return out
 
 
-def _decompose(m16, what: str, warnings: list):
+def decompose_matrix(m16, what: str, warnings: list):
     """TRS of a column-major 4x4 node matrix: (t (3,), q (4,) wxyz, s (3,))."""
     M = np.asarray(m16, dtype=np.float64).reshape(4, 4).T
     if np.max(np.abs(M[3] - [0, 0, 0, 1])) > 1e-6:
@@ -420,14 +418,14 @@ def _decompose(m16, what: str, warnings: list):
 def _node_trs(node: dict, n: int, warnings: list):
     what = f"node {n}"
     if "matrix" in node:
-        m = _numbers(node["matrix"], 16, f"{what} matrix")
+        m = as_numbers(node["matrix"], 16, f"{what} matrix")
         if any(k in node for k in ("translation", "rotation", "scale")):
             warnings.append(f"{what} has both matrix and TRS; the matrix is used")
-        return _decompose(m, what, warnings)
-    t = _numbers(node["translation"], 3, f"{what} translation") if "translation" in node else np.zeros(3)
-    s = _numbers(node["scale"], 3, f"{what} scale") if "scale" in node else np.ones(3)
+        return decompose_matrix(m, what, warnings)
+    t = as_numbers(node["translation"], 3, f"{what} translation") if "translation" in node else np.zeros(3)
+    s = as_numbers(node["scale"], 3, f"{what} scale") if "scale" in node else np.ones(3)
     if "rotation" in node:
-        r = _numbers(node["rotation"], 4, f"{what} rotation")[[3, 0, 1, 2]]
+        r = as_numbers(node["rotation"], 4, f"{what} rotation")[[3, 0, 1, 2]]
         nr = np.linalg.norm(r)
         if nr < ZERO_TOL:
             raise FormatError(f"{what} rotation is a zero quaternion")
@@ -439,7 +437,7 @@ def _node_trs(node: dict, n: int, warnings: list):
     return t, r, s
 
 
-def _trs_matrix(t, q, s) -> np.ndarray:
+def trs_matrix(t, q, s) -> np.ndarray:
     """The 4x4 matrix of ``x -> t + R(q) (s * x)`` (glTF's ``T * R * S``)."""
     m = np.eye(4)
     m[:3, :3] = qm.to_matrix(np.asarray(q, dtype=np.float64)) * np.asarray(s, dtype=np.float64)
@@ -451,8 +449,8 @@ def _local_matrix(node: dict, n: int, warnings: list) -> np.ndarray:
     """A node's local 4x4 matrix: its ``matrix`` (column-major; a projective last
     row is ignored with a warning) or ``T * R * S`` of its TRS."""
     if "matrix" not in node:
-        return _trs_matrix(*_node_trs(node, n, warnings))
-    m = _numbers(node["matrix"], 16, f"node {n} matrix").reshape(4, 4).T
+        return trs_matrix(*_node_trs(node, n, warnings))
+    m = as_numbers(node["matrix"], 16, f"node {n} matrix").reshape(4, 4).T
     if np.max(np.abs(m[3] - [0, 0, 0, 1])) > 1e-6:
         warnings.append(f"node {n}: matrix is not affine (last row ignored)")
     m[3] = [0, 0, 0, 1]
@@ -554,7 +552,7 @@ def _skin_tree(joints: list, parent, skin_index) -> tuple[set, int]:
     return members, lca
 
 
-def _node_name(node: dict, n: int) -> str:
+def node_name(node: dict, n: int) -> str:
     nm = node.get("name")
     return nm if isinstance(nm, str) and nm.strip() else f"node{n}"
 
@@ -562,7 +560,7 @@ def _node_name(node: dict, n: int) -> str:
 def _unique_names(nodes: list, order: list) -> list:
     names, seen = [], set()
     for n in order:
-        nm = _node_name(nodes[n], n)
+        nm = node_name(nodes[n], n)
         if nm in seen:
             base, k = f"{nm}.{n}", 1
             nm = base
@@ -580,7 +578,7 @@ def _unique_names(nodes: list, order: list) -> list:
 
 def _pick_animation(anims: list, animation):
     def listing():
-        return _few([f"{i} {_show(a.get('name', '')) if isinstance(a, dict) else '?'}"
+        return few([f"{i} {_show(a.get('name', '')) if isinstance(a, dict) else '?'}"
                      for i, a in enumerate(anims)], 12)
     if not anims:
         raise GeoanimError("the file has no animations")
@@ -607,20 +605,20 @@ def _pick_animation(anims: list, animation):
 def _parse_channels(anim: dict, ai: int, nnodes: int, warnings: list):
     """[(node, path, sampler dict, sampler index)] for TRS channels with a target node."""
     what = f"animation {ai}"
-    samplers = _list(anim, "samplers", what)
-    channels = _list(anim, "channels", what)
+    samplers = as_list(anim, "samplers", what)
+    channels = as_list(anim, "channels", what)
     if not channels:
         raise GeoanimError(f"{what} has no channels")
     out, seen, skipped = [], {}, []
     for c, ch in enumerate(channels):
-        ch = _dict(ch, f"{what} channel {c}")
-        s = _int(ch.get("sampler"), f"{what} channel {c} sampler", hi=len(samplers))
-        tgt = _dict(ch.get("target"), f"{what} channel {c} target")
+        ch = as_dict(ch, f"{what} channel {c}")
+        s = as_int(ch.get("sampler"), f"{what} channel {c} sampler", hi=len(samplers))
+        tgt = as_dict(ch.get("target"), f"{what} channel {c} target")
         path = tgt.get("path")
         if "node" not in tgt:
             skipped.append(f"channel {c} has no target node")
             continue
-        node = _int(tgt.get("node"), f"{what} channel {c} target node", hi=nnodes)
+        node = as_int(tgt.get("node"), f"{what} channel {c} target node", hi=nnodes)
         if path == "weights":
             skipped.append(f"channel {c} animates morph weights")
             continue
@@ -631,13 +629,13 @@ def _parse_channels(anim: dict, ai: int, nnodes: int, warnings: list):
         if key in seen:
             raise FormatError(f"{what}: channels {seen[key]} and {c} both animate node {node} {path}")
         seen[key] = c
-        out.append((node, path, _dict(samplers[s], f"{what} sampler {s}"), s))
+        out.append((node, path, as_dict(samplers[s], f"{what} sampler {s}"), s))
     if skipped:
-        warnings.append(f"{what}: ignored {len(skipped)} channel(s): {_few(skipped, 3)}")
+        warnings.append(f"{what}: ignored {len(skipped)} channel(s): {few(skipped, 3)}")
     return out
 
 
-def _read_sampler(doc: _Doc, smp: dict, si: int, path: str, warnings: list, ai: int = 0):
+def _read_sampler(doc: GltfDoc, smp: dict, si: int, path: str, warnings: list, ai: int = 0):
     """(times (K,), values (K, n), in-tangents, out-tangents (None unless CUBICSPLINE),
     interpolation) of sampler ``si`` of animation ``ai``; rotations as (w, x, y, z)."""
     what = f"animation {ai} sampler {si}"
@@ -830,16 +828,16 @@ def read_gltf(data: bytes, path: str, animation=None, fps=None, base_dir=None) -
     try:
         clip = _read(data, animation, fps, base_dir, warnings)
     except GeoanimError:
-        _flush(warnings, path)
+        flush_warnings(warnings, path)
         raise
     except (RecursionError, MemoryError) as e:
-        _flush(warnings, path)
+        flush_warnings(warnings, path)
         raise FormatError(f"glTF too large or deeply nested ({type(e).__name__})") from None
-    _flush(warnings, path)
+    flush_warnings(warnings, path)
     return clip
 
 
-def _flush(warnings, path):
+def flush_warnings(warnings, path):
     seen = set()
     for w in warnings:
         if w not in seen:
@@ -848,12 +846,12 @@ def _flush(warnings, path):
 
 
 def _read(data, animation, fps, base_dir, warnings) -> Clip:
-    j, bin_chunk = _parse_container(data, warnings)
-    doc = _Doc(j, bin_chunk, base_dir, warnings)
-    nodes = _list(j, "nodes", "glTF")
-    anims = _list(j, "animations", "glTF")
+    j, bin_chunk = parse_container(data, warnings)
+    doc = GltfDoc(j, bin_chunk, base_dir, warnings)
+    nodes = as_list(j, "nodes", "glTF")
+    anims = as_list(j, "animations", "glTF")
     ai = _pick_animation(anims, animation)
-    anim = _dict(anims[ai], f"animation {ai}")
+    anim = as_dict(anims[ai], f"animation {ai}")
     parent = _node_parents(nodes)
     channels = _parse_channels(anim, ai, len(nodes), warnings)
     anim_name = anim.get("name") if isinstance(anim.get("name"), str) else ""
@@ -863,14 +861,14 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
     animated = {n for n, *_ in channels}
 
     # --- which nodes form the skeleton -------------------------------------
-    skins = _list(j, "skins", "glTF")
+    skins = as_list(j, "skins", "glTF")
     skin_index = None
     if skins:
         counts = []
         for s, sk in enumerate(skins):
-            sk = _dict(sk, f"skin {s}")
-            jl = _list(sk, "joints", f"skin {s}")
-            js = {_int(x, f"skin {s} joint", hi=len(nodes)) for x in jl}
+            sk = as_dict(sk, f"skin {s}")
+            jl = as_list(sk, "joints", f"skin {s}")
+            js = {as_int(x, f"skin {s} joint", hi=len(nodes)) for x in jl}
             counts.append((sum(1 for n, *_ in channels if n in js), len(js), s, js))
         usable = [c for c in counts if c[1] > 0]
         if not usable:
@@ -906,7 +904,7 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
     outside = sorted({n for n, *_ in channels if n not in index})
     if outside:
         warnings.append(f"{label}: ignored channels on {len(outside)} node(s) outside the skeleton "
-                        f"(nodes {_few(outside)})")
+                        f"(nodes {few(outside)})")
     used = [c for c in channels if c[0] in index]
     if not used:
         raise GeoanimError(f"{label} has no channels for the skeleton (skin {skin_index})")
@@ -972,573 +970,4 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
 # write
 # ---------------------------------------------------------------------------
 
-class _Blob:
-    """Binary buffer under construction (4-byte aligned views)."""
 
-    def __init__(self):
-        self.parts = []
-        self.size = 0
-        self.views = []
-
-    def add_view(self, raw: bytes, **fields) -> int:
-        pad = -self.size % 4
-        if pad:
-            self.parts.append(b"\x00" * pad)
-            self.size += pad
-        bv = {"buffer": 0, "byteOffset": self.size, "byteLength": len(raw)}
-        bv.update({k: v for k, v in fields.items() if v is not None})
-        if bv["byteOffset"] == 0:
-            del bv["byteOffset"]
-        self.parts.append(bytes(raw))
-        self.size += len(raw)
-        self.views.append(bv)
-        return len(self.views) - 1
-
-    def data(self) -> bytes:
-        raw = b"".join(self.parts)
-        return raw + b"\x00" * (-len(raw) % 4)
-
-
-def _obj_dict(obj) -> dict:
-    """A pygltflib dataclass as a plain JSON dict without empty / None fields."""
-    return pygltflib.delete_empty_keys(pygltflib.gltf_asdict(obj))
-
-
-def _needs_track(clip: Clip):
-    """Per joint: write rotation / translation / scale channels?"""
-    sk = clip.skeleton
-    rot = np.array(clip.animated_rotation, dtype=bool)
-    d = qm.angle(clip.rotations, sk.rest_rotations[None])
-    rot |= np.max(d, axis=0) > 1e-9 if clip.frames else False
-    tra = np.array(clip.animated_translation, dtype=bool)
-    tra |= np.max(np.abs(clip.translations - sk.offsets[None]), axis=(0, 2)) > 1e-9
-    if clip.scales is not None:
-        sca = np.array(clip.animated_scale, dtype=bool)
-        sca |= np.max(np.abs(clip.scales - sk.rest_scales[None]), axis=(0, 2)) > 1e-9
-    else:
-        sca = np.zeros(sk.joints, dtype=bool)
-        # scales None means all ones: a joint whose rest scale is not one needs a track
-        sca |= np.max(np.abs(sk.rest_scales - 1.0), axis=1) > 1e-9
-    if not (rot.any() or tra.any() or sca.any()):
-        rot[0] = True  # an animation needs at least one channel
-    return rot, tra, sca
-
-
-def _animation_data(clip: Clip, targets, blob: _Blob, accessors: list, time_offset: float) -> dict:
-    """Append the clip's samplers to ``blob`` / ``accessors``; returns the animation dict.
-
-    ``targets``: node index per joint (None: joint not written).
-    """
-    F = clip.frames
-    times = (np.arange(F, dtype=np.float64) / clip.fps + time_offset).astype(np.float32)
-    if F > 1 and np.any(np.diff(times) <= 0):
-        raise GeoanimError(f"frame times are not strictly increasing in float32 "
-                           f"({F} frames at {clip.fps:g} fps, offset {time_offset:g} s)")
-
-    def add_accessor(arr: np.ndarray, atype: str, minmax: bool) -> int:
-        # --- issue 7 (helper "robustness"): values beyond float32 would be written as inf
-        with np.errstate(over="ignore"):
-            arr = np.ascontiguousarray(arr, dtype="<f4")
-        if not np.all(np.isfinite(arr)):
-            raise GeoanimError("cannot write glTF: a value exceeds the float32 range (|x| > 3.4e38)")
-        # --- end issue 7
-        v = blob.add_view(arr.tobytes())
-        acc = pygltflib.Accessor(bufferView=v, byteOffset=None, componentType=pygltflib.FLOAT,
-                                 normalized=None, count=int(arr.shape[0]), type=atype)
-        if minmax:
-            flat = arr.reshape(arr.shape[0], -1)
-            acc.min = [float(x) for x in flat.min(axis=0)]
-            acc.max = [float(x) for x in flat.max(axis=0)]
-        accessors.append(_obj_dict(acc))
-        return len(accessors) - 1
-
-    t_acc = add_accessor(times[:, None], pygltflib.SCALAR, True)
-    rot, tra, sca = _needs_track(clip)
-    scales = clip.scales_or_ones()
-    samplers, channels = [], []
-    for j in range(clip.joints):
-        node = targets[j]
-        if node is None:
-            continue
-        for path, need in (("translation", tra[j]), ("rotation", rot[j]), ("scale", sca[j])):
-            if not need:
-                continue
-            if path == "rotation":
-                q = qm.make_continuous(qm.normalize(clip.rotations[:, j]), axis=0)
-                vals = q[:, [1, 2, 3, 0]].astype(np.float32)
-                vals = vals / np.linalg.norm(vals.astype(np.float64), axis=1, keepdims=True)
-                out = add_accessor(vals, pygltflib.VEC4, False)
-            elif path == "translation":
-                out = add_accessor(clip.translations[:, j], pygltflib.VEC3, False)
-            else:
-                out = add_accessor(scales[:, j], pygltflib.VEC3, False)
-            samplers.append(_obj_dict(pygltflib.AnimationSampler(input=t_acc, output=out,
-                                                                 interpolation=pygltflib.ANIM_LINEAR)))
-            channels.append(_obj_dict(pygltflib.AnimationChannel(
-                sampler=len(samplers) - 1,
-                target=pygltflib.AnimationChannelTarget(node=int(node), path=path))))
-    if not channels:
-        raise GeoanimError("nothing to write: no joint of the clip maps to a node")
-    anim = {"channels": channels, "samplers": samplers}
-    if clip.name:
-        anim["name"] = clip.name
-    return anim
-
-
-def _trs_fields(t, q, s) -> dict:
-    out = {}
-    if np.any(t != 0):
-        out["translation"] = [float(x) for x in t]
-    q = qm.normalize(q)
-    if q[0] < 0:
-        q = -q
-    if np.max(np.abs(q - [1, 0, 0, 0])) > 0:
-        out["rotation"] = [float(x) for x in q[[1, 2, 3, 0]]]
-    if np.any(s != 1):
-        out["scale"] = [float(x) for x in s]
-    return out
-
-
-def _finish(doc: dict, blob: bytes, binary: bool) -> bytes:
-    """Serialise ``doc`` with ``blob`` as its single buffer (GLB or embedded .gltf)."""
-    if blob:
-        buf = {"byteLength": len(blob)}
-        if not binary:
-            buf["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode("ascii")
-        doc["buffers"] = [buf]
-    else:
-        doc.pop("buffers", None)
-    try:
-        if binary:
-            text = json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
-                              allow_nan=False)
-        else:
-            text = json.dumps(doc, sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
-    except ValueError:
-        raise GeoanimError("cannot write glTF: the clip contains NaN or infinite values") from None
-    js = text.encode("utf-8")
-    if not binary:
-        return js
-    js += b" " * (-len(js) % 4)
-    chunks = struct.pack("<I4s", len(js), b"JSON") + js
-    if blob:
-        chunks += struct.pack("<I4s", len(blob), b"BIN\x00") + blob
-    return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
-
-
-def _asset() -> dict:
-    return {"generator": f"geoanim {__version__}", "version": "2.0"}
-
-
-def write_gltf(clip: Clip, binary: bool = True, base: str | None = None) -> bytes:
-    """Serialise ``clip`` as GLB (``binary``) or glTF JSON with an embedded buffer.
-
-    Parameters
-    ----------
-    clip : Clip
-        The animation.  Rotations are written as float32 ``(x, y, z, w)``,
-        normalised and hemisphere-continuous; times as float32 ``f / fps``
-        (plus ``clip.extra["gltf_time_offset"]`` when writing into a base).
-    binary : bool
-        ``True``: a ``.glb``; ``False``: a ``.gltf`` whose buffer is a base64
-        ``data:`` URI, so the output is one self-contained file.
-    base : str, optional
-        Path of a glTF/GLB model.  The clip's animation is written into a copy
-        of it (meshes, skins, materials, textures and the other animations are
-        kept).  Without a base, a skeleton-only glTF is written: one node per
-        joint with its rest TRS, a scene, and the animation; the roots are
-        the children of a static parent node carrying
-        ``clip.extra["gltf_root_parent"]`` when the clip has one.
-
-    Returns
-    -------
-    bytes
-        Deterministic output (sorted JSON keys, no timestamps).
-    """
-    if clip.frames < 1:
-        raise GeoanimError("cannot write glTF: the clip has no frames")
-    for what, arr in (("rotations", clip.rotations), ("translations", clip.translations),
-                      ("scales", clip.scales), ("rest offsets", clip.skeleton.offsets),
-                      ("rest rotations", clip.skeleton.rest_rotations),
-                      ("rest scales", clip.skeleton.rest_scales)):
-        if arr is not None and not np.all(np.isfinite(arr)):
-            raise GeoanimError(f"cannot write glTF: the clip's {what} contain NaN or infinite values")
-    if base is None:
-        return _write_skeleton(clip, binary)
-    return _write_into_base(clip, binary, base)
-
-
-def _parent_chain(m: np.ndarray, name: str) -> list:
-    """Nodes (outermost first) whose product is the 4x4 affine ``m``: one TRS node
-    when ``m`` decomposes exactly (1e-12 relative), one ``matrix`` node when it
-    decomposes within 1e-6 (float32 noise, accepted by the glTF validator), else
-    (shear) two TRS nodes from the SVD ``m[:3, :3] = U diag(s) V^T``: translation,
-    rotation U and scale s, then rotation V^T.  The innermost node has ``name``."""
-    size = max(1.0, float(np.max(np.abs(m))))
-    t, q, s = _decompose(m.T.reshape(16), "root parent", [])
-    s = np.where(np.abs(s - 1) <= 1e-12, 1.0, s)      # e.g. norms 1 + 1e-15 of float32 cos(90°) columns
-    err = np.max(np.abs(_trs_matrix(t, q, s) - m)) / size
-    if err <= 1e-12:
-        chain = [_trs_fields(t, q, s)]
-    elif err <= 1e-6:
-        chain = [{"matrix": [float(x) for x in m.T.reshape(16)]}]
-    else:
-        u, sv, vt = np.linalg.svd(m[:3, :3])
-        if np.linalg.det(u) < 0:
-            u[:, 2], sv[2] = -u[:, 2], -sv[2]
-        if np.linalg.det(vt) < 0:
-            vt[2], sv[2] = -vt[2], -sv[2]
-        chain = [_trs_fields(m[:3, 3], qm.from_matrix(u), sv),
-                 _trs_fields(np.zeros(3), qm.from_matrix(vt), np.ones(3))]
-    if name:
-        chain[-1]["name"] = name
-    return chain
-
-
-def _write_skeleton(clip: Clip, binary: bool) -> bytes:
-    sk = clip.skeleton
-    nodes = []
-    for j in range(sk.joints):
-        node = {"name": sk.names[j]}
-        node.update(_trs_fields(sk.offsets[j], sk.rest_rotations[j], sk.rest_scales[j]))
-        kids = sk.children(j)
-        if kids:
-            node["children"] = kids
-        nodes.append(node)
-    roots = [j for j in range(sk.joints) if sk.parents[j] < 0]
-    scene_roots = roots
-    m, name = root_parent(clip)
-    if m is not None:
-        # the static transform the source had above the skeleton, as parent node(s) after the joints
-        chain = _parent_chain(m, name)
-        for k, node in enumerate(chain):
-            node["children"] = [len(nodes) + k + 1] if k + 1 < len(chain) else roots
-        scene_roots = [len(nodes)]
-        nodes.extend(chain)
-    blob = _Blob()
-    accessors: list = []
-    anim = _animation_data(clip, list(range(sk.joints)), blob, accessors, 0.0)
-    doc = {
-        "asset": _asset(),
-        "scene": 0,
-        "scenes": [_obj_dict(pygltflib.Scene(nodes=scene_roots))],
-        "nodes": nodes,
-        "animations": [anim],
-        "accessors": accessors,
-        "bufferViews": blob.views,
-    }
-    if len(roots) == 1:
-        # a skin lists every joint, so that reading the file back keeps the joints
-        # without tracks (a skin's joints need one common root)
-        doc["skins"] = [_obj_dict(pygltflib.Skin(joints=list(range(sk.joints)), skeleton=roots[0],
-                                                 name="geoanim"))]
-    return _finish(doc, blob.data(), binary)
-
-
-def _doc_extensions(doc: dict) -> set:
-    found = set(x for x in doc.get("extensionsUsed", []) if isinstance(x, str))
-
-    def walk(v):
-        if isinstance(v, dict):
-            ext = v.get("extensions")
-            if isinstance(ext, dict):
-                found.update(k for k in ext if isinstance(k, str))
-            for x in v.values():
-                walk(x)
-        elif isinstance(v, list):
-            for x in v:
-                walk(x)
-    walk({k: v for k, v in doc.items() if k not in ("accessors", "bufferViews")})
-    return found
-
-
-def _seq(v) -> list:
-    return v if isinstance(v, list) else []
-
-
-def _dicts(v) -> list:
-    return [x for x in _seq(v) if isinstance(x, dict)]
-
-
-def _accessor_refs(doc: dict, skip_anim: int | None):
-    """Yield (container, key) pairs holding accessor indices (core glTF + EXT_mesh_gpu_instancing)."""
-    for mesh in _dicts(doc.get("meshes")):
-        for prim in _dicts(mesh.get("primitives")):
-            if isinstance(prim.get("attributes"), dict):
-                for k in list(prim["attributes"]):
-                    yield prim["attributes"], k
-            if "indices" in prim:
-                yield prim, "indices"
-            for tg in _dicts(prim.get("targets")):
-                for k in list(tg):
-                    yield tg, k
-    for skin in _dicts(doc.get("skins")):
-        if "inverseBindMatrices" in skin:
-            yield skin, "inverseBindMatrices"
-    for a, anim in enumerate(_seq(doc.get("animations"))):
-        if a == skip_anim or not isinstance(anim, dict):
-            continue
-        for smp in _dicts(anim.get("samplers")):
-            for k in ("input", "output"):
-                if k in smp:
-                    yield smp, k
-    for node in _dicts(doc.get("nodes")):
-        ext = node.get("extensions")
-        inst = ext.get("EXT_mesh_gpu_instancing") if isinstance(ext, dict) else None
-        if isinstance(inst, dict) and isinstance(inst.get("attributes"), dict):
-            for k in list(inst["attributes"]):
-                yield inst["attributes"], k
-
-
-def _view_refs(doc: dict):
-    """Yield (container, key) pairs holding bufferView indices (core glTF)."""
-    for acc in _dicts(doc.get("accessors")):
-        if "bufferView" in acc:
-            yield acc, "bufferView"
-        sp = acc.get("sparse")
-        if isinstance(sp, dict):
-            for part in ("indices", "values"):
-                if isinstance(sp.get(part), dict) and "bufferView" in sp[part]:
-                    yield sp[part], "bufferView"
-    for img in _dicts(doc.get("images")):
-        if "bufferView" in img:
-            yield img, "bufferView"
-
-
-def _image_mime(raw: bytes, uri: str):
-    if raw.startswith(b"\x89PNG"):
-        return "image/png"
-    if raw.startswith(b"\xff\xd8"):
-        return "image/jpeg"
-    if raw[:4] == b"RIFF" and raw[8:12] == b"WEBP":
-        return "image/webp"
-    if raw.startswith(b"\xabKTX 20"):
-        return "image/ktx2"
-    return None
-
-
-def _map_joints(clip: Clip, doc: dict, nodes: list, need) -> list:
-    """Node index per joint (None for joints without tracks that have no node)."""
-    sk = clip.skeleton
-    N = len(nodes)
-    gl = sk.gltf_nodes
-    if gl is not None and len(gl) == sk.joints and all(_is_int(n) and 0 <= n < N for n in gl):
-        # same model?  node names must agree with the joint names (modulo the .index suffix)
-        def agrees(j):
-            nm = _node_name(nodes[gl[j]], gl[j])
-            return sk.names[j] == nm or sk.names[j].startswith(nm + ".")
-        if all(agrees(j) for j in range(sk.joints)):
-            return [int(n) for n in gl]
-    by_name = {}
-    for n, node in enumerate(nodes):
-        by_name.setdefault(_node_name(node, n), n)
-    out, missing = [], []
-    for j, nm in enumerate(sk.names):
-        n = by_name.get(nm)
-        if n is None and need[j]:
-            missing.append(nm)
-        out.append(n)
-    if missing:
-        raise GeoanimError(f"{len(missing)} joint(s) of the clip have no node of the same name in the "
-                           f"base model: {_few([repr(m) for m in missing])}")
-    return out
-
-
-def _check_targets(clip: Clip, targets: list, need) -> None:
-    seen = {}
-    for j, n in enumerate(targets):
-        if n is None or not need[j]:
-            continue
-        if n in seen:
-            raise GeoanimError(f"joints {clip.skeleton.names[seen[n]]!r} and {clip.skeleton.names[j]!r} "
-                               f"both map to node {n} of the base model")
-        seen[n] = j
-
-
-def _time_offset(clip: Clip) -> float:
-    """The source's start time (``clip.extra["gltf_time_offset"]``), 0 when absent or invalid."""
-    v = clip.extra.get("gltf_time_offset", 0.0) if isinstance(clip.extra, dict) else 0.0
-    try:
-        v = float(v)
-    except (TypeError, ValueError):
-        return 0.0
-    return v if math.isfinite(v) and v >= 0 else 0.0
-
-
-def _write_into_base(clip: Clip, binary: bool, base: str) -> bytes:
-    from ..fileio import read_bytes
-    base_data = read_bytes(base)
-    warnings: list = []
-    try:
-        j, bin_chunk = _parse_container(base_data, warnings)
-        return _merge(clip, j, bin_chunk, os.path.dirname(os.path.abspath(base)), binary, warnings, base)
-    except GeoanimError as e:
-        raise e.with_path(base)
-    except (RecursionError, MemoryError) as e:
-        raise FormatError(f"base model too large or deeply nested ({type(e).__name__})", base) from None
-    finally:
-        _flush(warnings, base)
-
-
-def _uncovered_channels(anim, joint_nodes: set, nnodes: int, naccessors: int):
-    """``(channels, samplers)`` of ``anim`` that a clip writing TRS channels on
-    ``joint_nodes`` does not replace: channels on other nodes and ``weights``
-    channels, each with a valid sampler (input and output accessors in range) and
-    target node (in range, or none); ``channel["sampler"]`` indexes the returned
-    samplers (the sampler dicts are the document's own).  Malformed ones are left out."""
-    if not isinstance(anim, dict):
-        return [], []
-    smps = _seq(anim.get("samplers"))
-    chans, out = [], []
-    index = {}
-    for ch in _dicts(anim.get("channels")):
-        tg = ch.get("target")
-        si = ch.get("sampler")
-        if not isinstance(tg, dict) or not _is_int(si) or not 0 <= si < len(smps) \
-                or not isinstance(smps[si], dict):
-            continue
-        node = tg.get("node")
-        if node is not None and not (_is_int(node) and 0 <= node < nnodes):
-            continue
-        if not all(_is_int(smps[si].get(k)) and 0 <= smps[si][k] < naccessors
-                   for k in ("input", "output")):
-            continue
-        if tg.get("node") in joint_nodes and tg.get("path") in ("translation", "rotation", "scale"):
-            continue
-        if si not in index:
-            index[si] = len(out)
-            out.append(smps[si])
-        chans.append(dict(ch, sampler=index[si]))
-    return chans, out
-
-
-def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
-    doc = json.loads(json.dumps(j))  # private deep copy
-    src = _Doc(doc, bin_chunk, base_dir, warnings)
-    nodes = _list(doc, "nodes", "glTF")
-    for n, node in enumerate(nodes):
-        _dict(node, f"node {n}")
-    anims = _list(doc, "animations", "glTF")
-    for key in ("accessors", "bufferViews", "images", "animations", "meshes", "skins"):
-        for i, obj in enumerate(_list(doc, key, "glTF")):
-            _dict(obj, f"{key}[{i}]")
-
-    # which animation to replace: the one of the clip's name (the source's own index when
-    # several share that name), else the source's index, else none (appended)
-    target = None
-    idx = clip.extra.get("gltf_animation_index") if isinstance(clip.extra, dict) else None
-    if clip.name:
-        same = [i for i, a in enumerate(anims) if isinstance(a, dict) and a.get("name") == clip.name]
-        if same:
-            target = idx if _is_int(idx) and idx in same else same[0]
-    if target is None and _is_int(idx) and 0 <= idx < len(anims):
-        target = idx
-
-    rot, tra, sca = _needs_track(clip)
-    need = rot | tra | sca
-    targets = _map_joints(clip, doc, nodes, need)
-    _check_targets(clip, targets, need)
-    # channels of the replaced animation that the clip does not cover (morph weights, nodes
-    # that are not joints of the clip) are kept with their samplers
-    keep_ch, keep_smp = _uncovered_channels(anims[target] if target is not None else None,
-                                           {n for n in targets if n is not None}, len(nodes),
-                                           len(_list(doc, "accessors", "glTF")))
-
-    # accessors used only by the replaced animation are dropped (when safe)
-    exts = _doc_extensions(doc)
-    safe = all(e.startswith(_SAFE_EXTENSION_PREFIXES) for e in exts)
-    accessors = _list(doc, "accessors", "glTF")
-    nviews = len(_list(doc, "bufferViews", "glTF"))
-    for c, k in _accessor_refs(doc, target):
-        _int(c[k], f"accessor reference {k!r}", hi=len(accessors))
-    for c, k in _view_refs(doc):
-        _int(c[k], "bufferView reference", hi=nviews)
-    drop = set()
-    if target is not None and safe:
-        old = set()
-        for smp in _dicts(anims[target].get("samplers")):
-            for k in ("input", "output"):
-                if _is_int(smp.get(k)) and 0 <= smp[k] < len(accessors):
-                    old.add(smp[k])
-        used = {c[k] for c, k in _accessor_refs(doc, target) if _is_int(c[k])}
-        used |= {smp[k] for smp in keep_smp for k in ("input", "output") if _is_int(smp.get(k))}
-        drop = old - used
-    if drop:
-        remap = {}
-        kept = []
-        for i, acc in enumerate(accessors):
-            if i not in drop:
-                remap[i] = len(kept)
-                kept.append(acc)
-        for c, k in list(_accessor_refs(doc, target)) + [(smp, k) for smp in keep_smp
-                                                          for k in ("input", "output") if k in smp]:
-            if _is_int(c[k]) and c[k] in remap:
-                c[k] = remap[c[k]]
-        accessors = kept
-    doc["accessors"] = accessors
-
-    # rebuild the binary buffer: every kept view, copied compactly into buffer 0
-    views = _list(doc, "bufferViews", "glTF")
-    used_views = {c[k] for c, k in _view_refs(doc) if _is_int(c[k])}
-    keep_views = [v for v in range(len(views)) if (v in used_views or not safe)]
-    blob = _Blob()
-    vmap = {}
-    for v in keep_views:
-        raw, _ = src.view_bytes(v)
-        old = views[v]
-        fields = {k: old[k] for k in old if k not in ("buffer", "byteOffset", "byteLength")}
-        vmap[v] = blob.add_view(raw, **fields)
-    for c, k in list(_view_refs(doc)):
-        if _is_int(c[k]) and c[k] in vmap:
-            c[k] = vmap[c[k]]
-    # external images go into the buffer so that the output is one file
-    for i, img in enumerate(doc.get("images", []) or []):
-        if not isinstance(img, dict) or not isinstance(img.get("uri"), str):
-            continue
-        uri = img["uri"]
-        if uri.startswith("data:"):
-            continue
-        try:
-            raw = _load_uri(uri, base_dir, f"image {i}")
-        except GeoanimError as e:
-            warnings.append(f"image {i} kept as a reference to {uri!r}: {e.message}")
-            continue
-        mime = img.get("mimeType") or _image_mime(raw, uri)
-        if mime is None:
-            warnings.append(f"image {i} kept as a reference to {uri!r} (unknown image type)")
-            continue
-        img["bufferView"] = blob.add_view(raw)
-        img["mimeType"] = mime
-        del img["uri"]
-
-    # the new animation
-    anim = _animation_data(clip, targets, blob, accessors, _time_offset(clip))
-    new_channels = list(anim["channels"])
-    first = len(anim["samplers"])
-    anim["samplers"] += keep_smp
-    anim["channels"] += [dict(ch, sampler=first + ch["sampler"]) for ch in keep_ch]
-    for ch in new_channels:
-        node = nodes[ch["target"]["node"]]
-        if "matrix" in node:
-            t, q, s = _decompose(_numbers(node["matrix"], 16, "node matrix"),
-                                 f"node {ch['target']['node']}", warnings)
-            del node["matrix"]
-            node.update(_trs_fields(t, q, s))
-    if target is not None:
-        old = anims[target]
-        if isinstance(old.get("name"), str) and old["name"] and not clip.name:
-            anim["name"] = old["name"]
-        for k in ("extras",):
-            if k in old:
-                anim[k] = old[k]
-        anims[target] = anim
-    else:
-        anims.append(anim)
-    doc["animations"] = anims
-    doc["bufferViews"] = blob.views
-    if not doc["bufferViews"]:
-        del doc["bufferViews"]
-    asset = dict(doc.get("asset", {}))
-    asset["generator"] = f"geoanim {__version__}"
-    doc["asset"] = asset
-    return _finish(doc, blob.data(), binary)

@@ -1,0 +1,292 @@
+"""The key-selection problem under an error bound: the source, the target error and the
+per-frame errors of candidate key sets (:class:`Problem`), and the greedy insertion and
+removal of keys (:func:`select_keys`) that :mod:`geoanim.encoder.keyselect` builds on."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..core import geodesic as gd
+from ..core import quaternion as qm
+from ..curves.sampling import constant_tracks
+from ..errors import GeoanimError
+from ..format import container as ct
+from ..metrics import ERROR_METRICS, Source, frame_max_errors
+from .contents import vector_const_tolerance
+
+
+SELECTION_MARGIN = 1.0
+"""Factor on the selection's target (:meth:`Problem.target`; > 1 only to exercise the verification)."""
+
+
+SCALES_MARGIN = 0.97
+"""With scale tracks the target is this fraction of E (room for translation / scale quantization)."""
+
+
+REMOVAL_SWEEPS = 4
+
+
+SEL_TOL = 1e-10              # geodesic.log tolerance during selection (radians)
+
+
+CHUNK = 1 << 17             # (frames x joints) evaluated per batch (memory bound)
+
+
+class Problem:
+    """Source data for fast segment evaluation.
+
+    clip:    the source clip.
+    metric:  ``vv``, ``rot`` or ``pos``.
+    shell:   virtual-vertex distance (file units; None: 2 % of the height).
+    bits:    rotation bits: key values are the smallest-three round trip of
+             the source rotations (what the decoder reads), constant tracks exact.
+    """
+
+    def __init__(self, clip, metric="vv", shell=None, bits=16):
+        if metric not in ERROR_METRICS:
+            raise GeoanimError(f"unknown error metric {metric!r} (use vv, rot or pos)")
+        self.clip = clip
+        self.metric = metric
+        self.F, self.J = clip.frames, clip.joints
+        self.src = Source(clip, shell)
+        self.rc = constant_tracks(clip.rotations)
+        self.keyed = np.nonzero(~self.rc)[0]
+        T = len(self.keyed)
+        if T:
+            q = clip.rotations[:, self.keyed].reshape(-1, 4)
+            idx, n = ct.quantize_quaternions(q, int(bits))
+            self.qk = ct.dequantize_quaternions(idx, n, int(bits)).reshape(self.F, T, 4)
+        else:
+            self.qk = np.zeros((self.F, 0, 4))
+        # translations / scales as the decoder reads them: tracks the container stores
+        # constant hold their first value; keyed tracks are the source values, their
+        # range quantization is bounded by ``vector_slack`` (subtracted from the target)
+        tol = vector_const_tolerance(bits)
+        self.tra = clip.translations.copy()
+        tc = constant_tracks(clip.translations, tol, clip.skeleton.height())
+        self.tra[:, tc] = clip.translations[0, tc][None]
+        self.sca = None
+        if clip.scales is not None:
+            self.sca = clip.scales.copy()
+            sc = constant_tracks(clip.scales, tol)
+            self.sca[:, sc] = clip.scales[0, sc][None]
+        self.vector_slack = self._vector_slack(tc, bits)
+        self.evaluations = 0          # frames evaluated (for the report)
+
+    def _vector_slack(self, tc, bits):
+        """Upper bound of the metric error the quantization of the keyed translation tracks
+        can add (``vv``/``pos``; ``rot``: 0): a keyed track's component errs by at most
+        ``range / (2 (2^tbits - 1))`` on its keys, hence between them (linear interpolation);
+        a translation error of joint ``a`` moves the points below it rigidly (no scales), so
+        a point's error grows by at most the sum of those bounds along its chain.  With
+        scales, ``inf``: the target then keeps the fixed margin :data:`SELECTION_MARGIN`."""
+        if self.metric == "rot":
+            return 0.0
+        if self.clip.scales is not None:
+            return math.inf
+        tb = ct.translation_bits(int(bits))
+        tr = self.clip.translations
+        rng = tr.max(axis=0) - tr.min(axis=0)                                  # (J, 3)
+        d = np.linalg.norm(rng, axis=-1) / (2.0 * (2.0 ** tb - 1.0))
+        d = np.where(tc, 0.0, d) * (1.0 + 1e-6)
+        par = self.clip.skeleton.parents
+        chain = np.zeros(self.J)
+        for j in range(self.J):
+            chain[j] = d[j] + (chain[par[j]] if par[j] >= 0 else 0.0)
+        return float(chain.max()) if self.J else 0.0
+
+    def target(self, E):
+        """The selection's target for the bound E: ``SELECTION_MARGIN (E (1 - 1e-6) - slack)``
+        with ``slack`` = :meth:`_vector_slack` (at least ``E / 2``); with scales (slack not
+        bounded here) ``SCALES_MARGIN E``.  The verification loop guarantees E in any case."""
+        if not math.isfinite(self.vector_slack):
+            return SCALES_MARGIN * E
+        return SELECTION_MARGIN * max(E * (1.0 - 1e-6) - self.vector_slack, 0.5 * E)
+
+    def segment_errors(self, a, b, beta, gamma, side):
+        """Worst error of each segment between keys ``a[i] < b[i]`` (frames strictly inside).
+
+        beta, gamma, side: (J,) metrics of the geodesic between the keys.
+        Returns ``(err (S,), worst (S,) frame index; -1 for empty segments)``."""
+        a = np.asarray(a, dtype=np.int64)
+        b = np.asarray(b, dtype=np.int64)
+        S = len(a)
+        err = np.zeros(S)
+        worst = -np.ones(S, dtype=np.int64)
+        n = np.maximum(b - a - 1, 0)
+        per = max(1, CHUNK // max(1, self.J))
+        i = 0
+        while i < S:
+            j, tot = i, 0
+            while j < S and (tot == 0 or tot + n[j] <= per):
+                tot += n[j]
+                j += 1
+            if tot:
+                e, w = self._chunk(a[i:j], b[i:j], n[i:j], beta, gamma, side)
+                err[i:j], worst[i:j] = e, w
+            i = j
+        return err, worst
+
+    def _chunk(self, a, b, n, beta, gamma, side):
+        clip = self.clip
+        S = len(a)
+        tot = int(n.sum())
+        seg = np.repeat(np.arange(S), n)
+        start = np.cumsum(n) - n
+        f = a[seg] + (np.arange(tot) - start[seg]) + 1
+        u = (f - a[seg]) / (b - a)[seg]
+        self.evaluations += tot
+        rot = np.broadcast_to(clip.rotations[0], (tot, self.J, 4)).copy()
+        T = len(self.keyed)
+        if T:
+            p = self.qk[a]                                    # (S, T, 4)
+            q = self.qk[b]
+            q = np.where((np.sum(p * q, axis=-1) < 0)[..., None], -q, q)
+            bk, gk, sk = beta[self.keyed], gamma[self.keyed], side[self.keyed]
+            fitted = (bk != 1.0) | (gk != 1.0)
+            out = np.empty((tot, T, 4))
+            sl = np.nonzero(~fitted)[0]
+            if len(sl):
+                out[:, sl] = qm.slerp(p[seg][:, sl], q[seg][:, sl], u[:, None])
+            gj = np.nonzero(fitted)[0]
+            if len(gj):
+                B = np.broadcast_to(bk[gj], (S, len(gj)))
+                G = np.broadcast_to(gk[gj], (S, len(gj)))
+                D = np.broadcast_to(sk[gj], (S, len(gj)))
+                pg, qg = p[:, gj], q[:, gj]
+                v, ok = gd.log_or_zero(pg, qg, B, G, D, tol=SEL_TOL)
+                uu = np.broadcast_to(u[:, None], (tot, len(gj)))
+                with np.errstate(all="ignore"):
+                    r = gd.sample(pg[seg], v[seg], B[seg], G[seg], D[seg], uu)
+                bad = ~ok[seg]
+                if np.any(bad):             # the decoder's fallback: slerp
+                    ti, ji = np.nonzero(bad)
+                    r[ti, ji] = qm.slerp(pg[seg[ti], ji], qg[seg[ti], ji], u[ti])
+                out[:, gj] = r
+            rot[:, self.keyed] = out
+        w = u[:, None, None]
+        tr = self.tra
+        tra = tr[a][seg] + w * (tr[b][seg] - tr[a][seg])
+        sca = None
+        if self.sca is not None:
+            sc = self.sca
+            sca = sc[a][seg] + w * (sc[b][seg] - sc[a][seg])
+        e = frame_max_errors(self.src, self.metric, f, rot, tra, sca)
+        emax = np.full(S, -np.inf)
+        np.maximum.at(emax, seg, e)
+        # first frame reaching the maximum of its segment
+        hit = e >= emax[seg]
+        first = np.full(S, tot, dtype=np.int64)
+        np.minimum.at(first, seg[hit], np.nonzero(hit)[0])
+        worst = np.where(n > 0, f[np.minimum(first, tot - 1)], -1)
+        return np.where(n > 0, emax, 0.0), worst
+
+
+def metric_arrays(J, beta=None, gamma=None, side=None):
+    b = np.ones(J) if beta is None else np.asarray(beta, dtype=np.float64)
+    g = np.ones(J) if gamma is None else np.asarray(gamma, dtype=np.float64)
+    s = np.zeros(J, dtype=np.int8) if side is None else np.asarray(side).astype(np.int8)
+    return b, g, s
+
+
+def _insert(prob, keys, target, b, g, s, check=None):
+    """Greedy insertion: split every segment over ``target`` at its worst frame.
+
+    keys: sorted key frames; check: (S,) bool, segments to evaluate (default all).
+    Returns ``(keys, rounds)``."""
+    keys = np.asarray(keys, dtype=np.int64)
+    a, bb = keys[:-1], keys[1:]
+    if check is not None:
+        a, bb = a[check], bb[check]
+    rounds = 0
+    while len(a):
+        rounds += 1
+        err, worst = prob.segment_errors(a, bb, b, g, s)
+        bad = err > target
+        if not bad.any():
+            break
+        w = worst[bad]
+        keys = np.union1d(keys, w)
+        a = np.concatenate([a[bad], w])
+        bb = np.concatenate([w, bb[bad]])
+        o = np.argsort(a, kind="stable")
+        a, bb = a[o], bb[o]
+    return keys, rounds
+
+
+def _remove(prob, keys, target, b, g, s):
+    """Batched removal: drop keys (alternating parity) whose merged segment stays within target."""
+    keys = np.asarray(keys, dtype=np.int64)
+    for _ in range(REMOVAL_SWEEPS):
+        moved = False
+        for parity in (1, 2):
+            if len(keys) <= 2:
+                break
+            i = np.arange(parity, len(keys) - 1, 2)
+            if len(i) == 0:
+                continue
+            err, _ = prob.segment_errors(keys[i - 1], keys[i + 1], b, g, s)
+            drop = i[err <= target]
+            if len(drop):
+                keys = np.delete(keys, drop)
+                moved = True
+        if not moved:
+            break
+    return keys
+
+
+def select_keys(prob: Problem, target, beta=None, gamma=None, side=None, *, start=None):
+    """Common key frames whose interpolation stays within ``target`` (``prob.metric``).
+
+    prob:   a :class:`Problem`.
+    target: the error bound used by the selection (units of the metric).
+    beta, gamma, side: (J,) per-bone metrics of the geodesics (default SLERP).
+    start:  initial keys (default ``{0, F-1}``).
+
+    Returns ``(keys (K,) int64 sorted, info dict)``.  Translations and scales
+    are the unquantized source values between keys (the final verification in
+    :func:`encode_bounded` accounts for their quantization).
+    """
+    F = prob.F
+    b, g, s = metric_arrays(prob.J, beta, gamma, side)
+    if F == 1:
+        return np.zeros(1, dtype=np.int64), {"rounds": 0}
+    keys = np.array([0, F - 1], dtype=np.int64) if start is None else \
+        np.union1d(np.asarray(start, dtype=np.int64), [0, F - 1])
+    keys, rounds = _insert(prob, keys, target, b, g, s)
+    k_ins = len(keys)
+    keys = _remove(prob, keys, target, b, g, s)
+    info = {"rounds": rounds, "keys_after_insertion": int(k_ins), "method": "insertion"}
+    if start is None:
+        kr = _remove(prob, reach(prob, target, b, g, s), target, b, g, s)
+        info["keys_insertion"] = int(len(keys))
+        info["keys_reach"] = int(len(kr))
+        if len(kr) <= len(keys):
+            keys, info["method"] = kr, "reach"
+    return keys, info
+
+
+def reach(prob, target, b, g, s):
+    """Greedy farthest reach: from each key, the next key is the farthest frame whose
+    segment stays within ``target``; all candidate ends of a key are evaluated in one batch
+    (window doubled until a candidate fails or the clip ends)."""
+    F = prob.F
+    keys = [0]
+    a, cap = 0, 8
+    while a < F - 1:
+        while True:
+            hi = min(F - 1, a + cap)
+            ends = np.arange(a + 1, hi + 1)
+            err, _ = prob.segment_errors(np.full(len(ends), a), ends, b, g, s)
+            ok = err <= target
+            if ok.all() and hi < F - 1:
+                cap *= 2
+                continue
+            break
+        nxt = int(ends[ok].max()) if ok.any() else a + 1
+        keys.append(nxt)
+        cap = max(8, 2 * (nxt - a))
+        a = nxt
+    return np.asarray(keys, dtype=np.int64)

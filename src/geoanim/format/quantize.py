@@ -1,0 +1,185 @@
+"""Every quantization step and clamp of the ``.geoanim`` format in one place: rotations by
+smallest-three, translations and scales relative to each keyed track's range, the bit
+streams and their deltas, and the steps of the smooth mode's stored rate offsets
+(``docs/format.md`` gives the formulas and error bounds)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..clip import Clip
+from ..core import quaternion as qm
+from ..errors import FormatError
+
+SQRT1_2 = math.sqrt(0.5)
+
+
+RATE_QUANTUM = 2.0 ** -7
+"""Step (rad) in which the writer stores the smooth mode's rule-2 rate offsets (VRAT) at
+a mean key spacing of 4 frames; it scales with the spacing (``codec.rate_quanta``).
+Rounding an offset moves an in-between by at most ``0.26 *`` the step (2.0e-3 rad,
+0.12 deg, at this one); measured (when the writer used this step at every spacing) on
+walk60 at step 8: 1.4 % more mean error than unquantized offsets, for a third fewer bytes
+than the step of the 16-bit key bound.
+Also the value read for a file without ``VRAT``."""
+
+
+TRAT_QUANTUM_MAX = 1e12 / (2 ** 31 - 1)
+"""Largest TRAT quantum: every stored offset then stays within the coordinate range of
+:data:`geoanim.clip.MAX_COORDINATE` (1e12).  Writers clamp their step to it (clips of
+translation ranges beyond ~1.9e6 file units then get a relatively finer step)."""
+
+
+def translation_bits(bits: int) -> int:
+    """Bits per translation / scale component for a rotation ``bits`` setting."""
+    return 32 if bits > 16 else 16
+
+
+def rotation_error_bound(bits: int) -> float:
+    """Worst-case rotation angle (radians) of smallest-three with ``bits`` bits.
+
+    Each stored component has error at most ``d = 1 / (sqrt(2) (2^bits - 1))``;
+    the reconstructed largest component then errs by at most ``3 d`` (its
+    partial derivatives are bounded by 1 because it is the largest), so the
+    quaternion moves by at most ``sqrt(12) d`` and the rotation angle by at
+    most ``4 asin(sqrt(12) d / 2)`` (normalisation only shrinks the error).
+    """
+    d = SQRT1_2 / (2.0 ** bits - 1.0)
+    return 4.0 * math.asin(min(1.0, math.sqrt(12.0) * d / 2.0))
+
+
+def quantize_quaternions(q: np.ndarray, bits: int):
+    """Smallest-three quantization.
+
+    q: (N, 4) unit quaternions.  Returns ``(index (N,) uint8, codes (N, 3)
+    uint64)``: ``index`` is the position (0..3 of w, x, y, z) of the largest
+    magnitude component, made positive by flipping the sign of q; ``codes``
+    the other three components in increasing position order, each
+    ``round((c * sqrt(2) + 1) / 2 * (2^bits - 1))`` clipped to
+    ``[0, 2^bits - 1]`` (round half to even).
+    """
+    q = qm.normalize(np.asarray(q, dtype=np.float64).reshape(-1, 4))
+    idx = np.argmax(np.abs(q), axis=1)
+    big = q[np.arange(len(q)), idx]
+    q = np.where((big < 0)[:, None], -q, q)
+    keep = np.ones((len(q), 4), dtype=bool)
+    keep[np.arange(len(q)), idx] = False
+    others = q[keep].reshape(-1, 3)
+    scale = float(2 ** bits - 1)
+    n = np.rint((others / SQRT1_2 + 1.0) * 0.5 * scale)
+    n = np.clip(n, 0.0, scale).astype(np.uint64)
+    return idx.astype(np.uint8), n
+
+
+def dequantize_quaternions(idx: np.ndarray, codes: np.ndarray, bits: int) -> np.ndarray:
+    """Inverse of :func:`quantize_quaternions`: (N,) index, (N, 3) codes -> (N, 4) unit.
+
+    ``c = (2 n / (2^bits - 1) - 1) / sqrt(2)`` for the three stored
+    components, the largest is ``sqrt(max(0, 1 - sum c^2))``, then the
+    quaternion is divided by its norm.
+    """
+    idx = np.asarray(idx, dtype=np.int64)
+    scale = float(2 ** bits - 1)
+    c = (2.0 * (codes.astype(np.float64) / scale) - 1.0) * SQRT1_2
+    big = np.sqrt(np.maximum(0.0, 1.0 - np.sum(c * c, axis=1)))
+    N = len(idx)
+    out = np.empty((N, 4))
+    keep = np.ones((N, 4), dtype=bool)
+    keep[np.arange(N), idx] = False
+    out[keep] = c.reshape(-1)
+    out[np.arange(N), idx] = big
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def quantize_range(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, bits: int) -> np.ndarray:
+    scale = float(2 ** bits - 1)
+    span = hi - lo
+    safe = np.where(span > 0, span, 1.0)
+    n = np.rint((v - lo) / safe * scale)
+    n = np.where(span > 0, n, 0.0)
+    return np.clip(n, 0.0, scale).astype(np.uint64)
+
+
+def dequantize_range(n: np.ndarray, lo: np.ndarray, hi: np.ndarray, bits: int) -> np.ndarray:
+    scale = float(2 ** bits - 1)
+    return lo + (hi - lo) * (n.astype(np.float64) / scale)
+
+
+def pack_bits(values: np.ndarray, bits: int) -> bytes:
+    """Values (uint64, < 2^bits) as an LSB-first bit stream, zero-padded to a byte."""
+    v = np.ascontiguousarray(values, dtype=np.uint64).reshape(-1)
+    if bits in (8, 16, 32):
+        return v.astype(f"<u{bits // 8}").tobytes()
+    b = ((v[:, None] >> np.arange(bits, dtype=np.uint64)[None, :]) & np.uint64(1)).astype(np.uint8)
+    return np.packbits(b.reshape(-1), bitorder="little").tobytes()
+
+
+def stream_len(n: int, bits: int) -> int:
+    return (n * bits + 7) // 8
+
+
+def unpack_bits(buf: bytes, n: int, bits: int) -> np.ndarray:
+    need = stream_len(n, bits)
+    if len(buf) != need:
+        raise FormatError(f"bit stream has {len(buf)} bytes, expected {need}")
+    if bits in (8, 16, 32):
+        return np.frombuffer(buf, dtype=f"<u{bits // 8}", count=n).astype(np.uint64)
+    raw = np.unpackbits(np.frombuffer(buf, dtype=np.uint8), bitorder="little", count=n * bits)
+    w = (np.uint64(1) << np.arange(bits, dtype=np.uint64))
+    return raw.reshape(n, bits).astype(np.uint64) @ w
+
+
+def delta_codes(n: np.ndarray, bits: int, T: int, K: int) -> np.ndarray:
+    """Per track (T rows of K keys): first value raw, then differences mod 2^bits."""
+    a = n.reshape(T, K).astype(np.uint64)
+    d = a.copy()
+    d[:, 1:] = a[:, 1:] - a[:, :-1]          # wraps modulo 2^64
+    mask = np.uint64((1 << bits) - 1) if bits < 64 else np.uint64(-1)
+    return (d & mask).reshape(-1)
+
+
+def undelta_codes(d: np.ndarray, bits: int, T: int, K: int) -> np.ndarray:
+    a = np.cumsum(d.reshape(T, K).astype(np.uint64), axis=1, dtype=np.uint64)
+    mask = np.uint64((1 << bits) - 1)
+    return (a & mask).reshape(-1)
+
+
+TRANSLATION_RATE_QUANTUM = 2.0 ** -12
+"""Step of the smooth mode's stored translation slope offsets (TRAT) at the mean key
+spacing :data:`RATE_SPACING_REFERENCE`, relative to :func:`translation_scale` (rounding
+moves an in-between by at most ~0.26 step); it grows with the spacing, see
+:func:`rate_quanta`."""
+
+
+RATE_SPACING_REFERENCE = 4.0
+"""Mean key spacing (frames) at which the stored rate steps are ``container.RATE_QUANTUM``
+and :data:`TRANSLATION_RATE_QUANTUM`."""
+
+
+def rate_quanta(kf, clip: Clip, key_t: np.ndarray, keyed: np.ndarray) -> tuple:
+    """``(rotation step (rad), translation step (file units))`` of the smooth mode's stored
+    rate offsets (VRAT, TRAT) for key frames ``kf``: both proportional to the mean key
+    spacing ``s = (kf[-1] - kf[0]) / (K - 1)``, ``RATE_QUANTUM · s / 4`` and
+    ``TRANSLATION_RATE_QUANTUM · translation_scale · s / 4`` (clamped to what readers
+    accept).  The interpolation error grows with the spacing, so a coarser step costs
+    little accuracy there and saves bytes: measured with ``benchmarks/rate_smooth.py``
+    against the fixed steps (``--fixed-rate-steps``), the equal-bytes error ratios drop by
+    8–17 % (geometric means) at spacing 8 and 12 and are unchanged at 4; clips whose error is
+    small lose (``docs/smooth.md``, "Step of the stored rates")."""
+    kf = np.asarray(kf, dtype=np.float64)
+    s = (kf[-1] - kf[0]) / (len(kf) - 1) if len(kf) > 1 else RATE_SPACING_REFERENCE
+    f = max(float(s), 1.0) / RATE_SPACING_REFERENCE
+    return (min(RATE_QUANTUM * f, 1.0),
+            min(TRANSLATION_RATE_QUANTUM * f * translation_scale(clip, key_t, keyed),
+                TRAT_QUANTUM_MAX))
+
+
+def translation_scale(clip: Clip, kt: np.ndarray, keyed: np.ndarray) -> float:
+    """Length that sets the translation-offset step: the skeleton height, or the largest
+    range of a keyed translation track when that is larger (1 when both are 0)."""
+    h = float(clip.skeleton.height()) if clip.joints else 0.0
+    r = float(np.max(np.ptp(kt[:, keyed], axis=0))) if np.any(keyed) else 0.0
+    s = max(h, r)
+    return s if math.isfinite(s) and s > 0 else 1.0
