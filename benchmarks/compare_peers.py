@@ -6,7 +6,7 @@ GLB by geoanim, this script
 
 * runs **gltfpack** (``-cc -kn -af RATE -ar BITS`` for RATE 30, 15, 10 and BITS
   12, 8), **glTF-Transform** (``resample --tolerance T`` then ``meshopt``, for
-  T 1e-4, 1e-3, 1e-2) and **geoanim** (``codec.encode_clip`` at key steps
+  T 1e-4, 1e-3, 1e-2) and **geoanim** (``encoder.encode.encode_clip`` at key steps
   1, 2, 4, 8, 16 and rotation bits 12, 10, plus step 1 at 16 bits);
 * counts the bytes each output spends on animation data (:func:`animation_bytes`
   for glTF, the whole container for geoanim);
@@ -14,7 +14,7 @@ GLB by geoanim, this script
   decompressed with ``gltf-transform copy`` first; quantized outputs use
   normalized-integer accessors, which :func:`geoanim.io.gltf.read_gltf` decodes)
   and measures ``q_rot_deg``, ``q_loc_rel`` and ``vv_max`` against the original
-  with :func:`geoanim.evaluate.methods.compare_clips`;
+  with :func:`geoanim.metrics.compare_clips`;
 * writes ``docs/rate-distortion.md`` (tables, a computed summary) and
   ``docs/rate-distortion.png`` (bytes against ``vv_max``, one curve per tool).
 
@@ -910,9 +910,9 @@ def write_markdown(path, models, summ, info) -> None:
     L.append("| glTF-Transform | T 0.0001 (its default), 0.001, 0.01 | `gltf-transform resample IN.glb "
              "R.glb --tolerance T`, `gltf-transform meshopt R.glb OUT.glb`, read back after "
              "`gltf-transform copy OUT.glb DEC.glb` |")
-    L.append("| geoanim | STEP 1, 2, 4, 8, 16 × BITS 12, 10, and STEP 1 at BITS 16 | `codec.encode_clip(clip, step=STEP, "
+    L.append("| geoanim | STEP 1, 2, 4, 8, 16 × BITS 12, 10, and STEP 1 at BITS 16 | `encoder.encode.encode_clip(clip, step=STEP, "
              "bits=BITS)` (= `geoanim encode IN.glb -o OUT.geoanim --step STEP --bits BITS`), "
-             "read back with `decode_bytes(data, fps=clip.fps)` |")
+             "read back with `decode.decode_bytes(data, fps=clip.fps)` |")
     L.append("")
     L.append("Every peer command the script ran is printed on its standard output.  "
              "`-kn` keeps named nodes so that joints are matched to the original by node name; "
@@ -937,7 +937,7 @@ def write_markdown(path, models, summ, info) -> None:
              "excludes the nodes too.")
     L.append("- **Errors**: every result is read back at the original clip's frame times (the "
              "original's key grid, read by geoanim at its key rate), joints matched by node name, and "
-             "compared with `geoanim.evaluate.methods.compare_clips` over **every frame** (keys included): "
+             "compared with `geoanim.metrics.compare_clips` over **every frame** (keys included): "
              "`q_rot_deg` mean local rotation angle over animated joints, `q_loc_rel` mean world joint "
              "position error / skeleton height, `vv_max` largest virtual-vertex displacement (shell 2 % "
              "of the height, file units).  See `docs/evaluate.md` for the definitions.  `vv_max` is a "
@@ -1151,6 +1151,8 @@ def main(argv=None) -> int:
     if a.readme and not a.quick:
         if update_readme(a.readme, readme_block(models, summ)):
             print(f"updated the rate-distortion block of {a.readme}")
+            import readme_summary           # the README's summary lines read the new tables
+            readme_summary.main(["--readme", a.readme])
         else:
             print(f"{a.readme}: no rate-distortion markers, left alone")
     print(f"wrote {a.out_md} and {a.out_png} ({run.count} peer commands, "

@@ -556,6 +556,9 @@ def write_report(out_path, cmd, cores, steps, win, quick, methods, clips_info, s
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
     print(f"wrote {out}", flush=True)
+    if out.resolve() == (ROOT / "docs" / "results.md").resolve():
+        import readme_summary               # the README's summary lines read the new tables
+        readme_summary.main([])
 
 
 if __name__ == "__main__":

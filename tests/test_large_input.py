@@ -27,6 +27,7 @@ import pytest
 from conftest import ROOT
 from geoanim.encoder import encode as codec
 from geoanim.format import container as ct
+from geoanim.decode import DEFAULT_MAX_SAMPLES, decode_bytes
 from geoanim.errors import GeoanimError, set_quiet
 
 GB = 1 << 30
@@ -114,7 +115,6 @@ import numpy as np
 from geoanim.format import container as ct
 from geoanim.curves.sampling import constant_tracks
 from geoanim.io.formats import read_clip
-from geoanim.decode import DEFAULT_MAX_SAMPLES, decode_bytes
 src, out, step = sys.argv[1], sys.argv[2], int(sys.argv[3])
 clip = read_clip(src)
 F, J = clip.frames, clip.joints

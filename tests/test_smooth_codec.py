@@ -514,6 +514,7 @@ def test_rate_chunk_same_fits(monkeypatch):
     ro, good = smooth.fit_rate_offsets(kt, clip.rotations[kf], x, clip.rotations[inb], b, g, s)
     vo = SV.fit_vector_offsets(kt, clip.translations[kf], x, clip.translations[inb])
     monkeypatch.setattr(smooth, "RATE_CHUNK", 9)
+    monkeypatch.setattr(SV, "RATE_CHUNK", 9)          # the translations' fit reads its own copy
     assert 9 // J < len(inb)
     ro2, good2 = smooth.fit_rate_offsets(kt, clip.rotations[kf], x, clip.rotations[inb], b, g, s)
     vo2 = SV.fit_vector_offsets(kt, clip.translations[kf], x, clip.translations[inb])
@@ -527,7 +528,7 @@ def test_choice_frames_small(monkeypatch):
     clip = _clip(F=81)
     kf = ip.keyframe_indices(clip.frames, step=4)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
-    monkeypatch.setattr(smooth, "CHOICE_FRAMES", 16)
+    monkeypatch.setattr(smooth_fit, "CHOICE_FRAMES", 16)
     assert len(inb) > 16
     J = clip.joints
     b, g, s = np.full(J, 1.4), np.full(J, 0.7), np.zeros(J, int)

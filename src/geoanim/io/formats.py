@@ -14,10 +14,10 @@ import struct
 
 from ..errors import FormatError, GeoanimError
 from ..fileio import read_bytes
+from ..format.contents import MAGIC as GEOANIM_MAGIC
 
 __all__ = ["detect", "read_clip", "write_clip", "output_format"]
 
-GEOANIM_MAGIC = b"GEOANIM\x00"
 
 
 def detect(data: bytes) -> str:
