@@ -3,7 +3,7 @@
 
     python samples/make_samples.py [--out DIR]
 
-Writes ``walk.bvh`` and (when :func:`geoanim.io.gltf.write_gltf` is available)
+Writes ``walk.bvh`` and (when :func:`geoanim.io.gltf_write.write_gltf` is available)
 ``walk.glb`` into DIR (default: this folder).  ``walk.glb`` is the same clip
 written by ``write_gltf`` into a skinned model built here: the skeleton's
 nodes, a skin and a mesh of one box per bone, each rigidly bound to its joint.
@@ -28,7 +28,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(HERE), "src"))
 
-from geoanim import quaternion as qm  # noqa: E402
+from geoanim.core import quaternion as qm  # noqa: E402
 from geoanim.io.bvh import read_bvh, write_bvh  # noqa: E402
 from geoanim.clip import Clip, Skeleton  # noqa: E402
 
@@ -272,9 +272,9 @@ def write_samples(out_dir: str) -> list:
         f.write(bvh)
     written.append(path)
     try:
-        from geoanim.io.gltf import write_gltf
+        from geoanim.io.gltf_write import write_gltf
     except ImportError:
-        print("geoanim.io.gltf.write_gltf not available: walk.glb not written", file=sys.stderr)
+        print("geoanim.io.gltf_write.write_gltf not available: walk.glb not written", file=sys.stderr)
         return written
     # the GLB's animation is what converting walk.bvh gives, written into a
     # skinned model of the same skeleton

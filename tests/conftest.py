@@ -11,6 +11,11 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus")).resolve()
 SAMPLES = ROOT / "samples"
 
+# subprocesses run in other folders: a relative PYTHONPATH (``PYTHONPATH=src pytest``) is made absolute
+if os.environ.get("PYTHONPATH"):
+    os.environ["PYTHONPATH"] = os.pathsep.join(str(pathlib.Path(p).resolve())
+                                               for p in os.environ["PYTHONPATH"].split(os.pathsep) if p)
+
 
 def corpus_dir(sub: str = "") -> pathlib.Path:
     """The corpus folder (or a sub-folder); skips the test when it is absent."""

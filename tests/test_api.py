@@ -55,10 +55,13 @@ def test_bad_input_is_a_geoanim_error(tmp_path):
         raise AssertionError("a truncated container was read")
 
 
-def test_import_loads_no_encoder():
-    code = "import geoanim, sys; print(' '.join(sorted(m for m in sys.modules if m.startswith('geoanim'))))"
+def test_import_is_light_and_decode_stays_the_function():
+    code = ("import sys, geoanim\n"
+            "print(' '.join(sorted(m for m in sys.modules if m.startswith('geoanim'))), 'numpy' in sys.modules)\n"
+            "import geoanim.decode\n"
+            "print(callable(geoanim.decode), sys.modules['geoanim.decode'].__name__)\n")
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
-    loaded = out.split()
-    assert "geoanim.decode" in loaded
-    assert not [m for m in loaded if m.startswith(("geoanim.encoder", "geoanim.io", "geoanim.evaluate"))], loaded
+    first, second = out.splitlines()
+    assert first == "geoanim geoanim.errors False"          # no NumPy before the first call
+    assert second == "True geoanim.decode"

@@ -76,9 +76,9 @@ def _has(module: str) -> bool:
         return False
 
 
-needs_codec = pytest.mark.skipif(not _has("codec"), reason="geoanim.encoder.encode not there yet")
-needs_gltf = pytest.mark.skipif(not _has("gltf"), reason="geoanim.io.gltf not there yet")
-needs_eval = pytest.mark.skipif(not _has("evaluate"), reason="geoanim.evaluate.methods not there yet")
+needs_codec = pytest.mark.skipif(not _has("encoder.encode"), reason="geoanim.encoder.encode not there yet")
+needs_gltf = pytest.mark.skipif(not _has("io.gltf"), reason="geoanim.io.gltf not there yet")
+needs_eval = pytest.mark.skipif(not _has("evaluate.methods"), reason="geoanim.evaluate.methods not there yet")
 
 
 # ---------------------------------------------------------------------------

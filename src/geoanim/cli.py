@@ -27,7 +27,6 @@ import click
 
 from . import __version__
 from .errors import GeoanimError, set_quiet
-from .io.formats import info_record as _info_record
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -457,6 +456,11 @@ def _replay_stderr(res) -> None:
 # ---------------------------------------------------------------------------
 # info
 # ---------------------------------------------------------------------------
+
+
+def _info_record(path: str, animation, fps) -> dict:
+    from .io.formats import info_record
+    return info_record(path, animation, fps)
 
 
 def _fmt_fps(fps) -> str:
