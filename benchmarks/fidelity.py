@@ -3,7 +3,7 @@
 
 Evaluates every BVH clip and every glTF animation of the corpus
 (``$GEOANIM_CORPUS``, default ``../shared/corpus`` beside the checkout) with
-:func:`geoanim.evaluate.evaluate_clip` at key steps 2, 4, 8 (``--steps``), and
+:func:`geoanim.evaluate.methods.evaluate_clip` at key steps 2, 4, 8 (``--steps``), and
 for glTF also with the model's own key times as keys when they are sparser
 than the clip's frame grid (keyset ``source keys``: the union of the
 animation's rotation-sampler input times, rounded to the nearest frame).  Each
@@ -21,7 +21,7 @@ Translations: every row uses its method's own rule (``evaluate_clip``'s
 default ``translations="own"``; ``--translations linear``: linear for every
 row).  With the ``smooth`` row in an ``own`` run, a second pass evaluates
 slerp, squad, spline, smooth and ``exact`` (source rotations) with linear
-translations for every row, and the issue-10 section gives the criteria under
+translations for every row, and the smooth-mode section gives the criteria under
 that convention too, with the number of clips where the exact rotations are
 below squad and spline on ``q_loc_rel`` (on the others the translations decide).
 
@@ -48,9 +48,9 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
 
 from geoanim import errors  # noqa: E402
-from geoanim import evaluate as E  # noqa: E402
-from geoanim import interpolation as ip  # noqa: E402
-from geoanim.formats import read_clip  # noqa: E402
+from geoanim.evaluate import methods as E  # noqa: E402
+from geoanim.curves import interpolation as ip  # noqa: E402
+from geoanim.io.formats import read_clip  # noqa: E402
 
 QUICK = ("bvh/games-105/walk60.bvh", "bvh/cmu-cgspeed/01_01.bvh", "bvh/animated-drawings/fair1_dab.bvh",
          "gltf/khronos/CesiumMan/glTF-Binary/CesiumMan.glb",
@@ -260,7 +260,7 @@ def issue10_section(results, keysets, mode="smooth"):
     """Issue 10's must-show criteria for ``mode``, per key setting (computed lines): with each
     row's own translations (``results``' rows) and, when present, with linear translations for
     every row (``linear_translations``)."""
-    out = [f"## Issue 10 criteria ({mode})", "",
+    out = [f"## Smooth mode criteria ({mode})", "",
            f"Per key setting and metric, over the aggregate clips: *clips* = clips where the metric is "
            f"not the same for every method (within {TIE:g} relative; e.g. `q_loc_rel` is 0 for every "
            "method on single-joint glTF animations, and both metrics are 0 on a static clip: such clips "
@@ -474,7 +474,7 @@ def write_report(out_path, cmd, cores, steps, win, quick, methods, clips_info, s
                 if (clips_info and clips_info[0].get("translations") == "own") else
                 "Translations and scales are interpolated linearly for every method, so rows differ "
                 "only in rotations.  ") +
-             "`geodesic` fits a metric per bone at the row's keys (`geoanim.fit.fit_clip`, objective "
+             "`geodesic` fits a metric per bone at the row's keys (`geoanim.encoder.fit.fit_clip`, objective "
              "`hybrid`).  `smooth` is the smooth mode on rotations as `geoanim encode` writes it (the "
              "fitted metric and fitted key rates, `docs/smooth.md`) and `smooth:1,1,left` the same at "
              "beta = gamma = 1: both store a fitted key velocity with every key (6 numbers per key and "
@@ -556,6 +556,9 @@ def write_report(out_path, cmd, cores, steps, win, quick, methods, clips_info, s
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
     print(f"wrote {out}", flush=True)
+    if out.resolve() == (ROOT / "docs" / "results.md").resolve():
+        import readme_summary               # the README's summary lines read the new tables
+        readme_summary.main([])
 
 
 if __name__ == "__main__":

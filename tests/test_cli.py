@@ -76,9 +76,9 @@ def _has(module: str) -> bool:
         return False
 
 
-needs_codec = pytest.mark.skipif(not _has("codec"), reason="geoanim.codec not there yet")
-needs_gltf = pytest.mark.skipif(not _has("gltf"), reason="geoanim.gltf not there yet")
-needs_eval = pytest.mark.skipif(not _has("evaluate"), reason="geoanim.evaluate not there yet")
+needs_codec = pytest.mark.skipif(not _has("encoder.encode"), reason="geoanim.encoder.encode not there yet")
+needs_gltf = pytest.mark.skipif(not _has("io.gltf"), reason="geoanim.io.gltf not there yet")
+needs_eval = pytest.mark.skipif(not _has("evaluate.methods"), reason="geoanim.evaluate.methods not there yet")
 
 
 # ---------------------------------------------------------------------------
@@ -300,7 +300,7 @@ def test_encode_json_report(capsysbinary, tmp_path, bvh_file):
     assert rec["bones"] == 4 and rec["frames"] == 40
     assert rec["bytes"] == out.stat().st_size
     assert rec["objective"] == "rot"
-    assert "q_rot_deg" in rec["geodesic"] and "q_rot_deg" in rec["slerp"]
+    assert "q_rot_deg" in rec["decoded"] and "q_rot_deg" in rec["slerp"]
 
 
 @needs_codec
@@ -464,8 +464,8 @@ def _broken_reader(*a, **k):
 
 @pytest.mark.parametrize("cmd", ["info", "encode", "decode", "eval"])
 def test_internal_error_one_line_exit_1(capsysbinary, monkeypatch, tmp_path, bvh_file, cmd):
-    import geoanim.formats
-    monkeypatch.setattr(geoanim.formats, "read_clip", _broken_reader)
+    import geoanim.io.formats
+    monkeypatch.setattr(geoanim.io.formats, "read_clip", _broken_reader)
     if cmd in ("info", "eval"):
         import geoanim.cli
         monkeypatch.setattr(geoanim.cli, "_info_record", _broken_reader, raising=True)

@@ -116,7 +116,7 @@ def test_validator_skip_names_the_variables(tmp_path):
 # ---------------------------------------------------------------------------
 
 def test_eval_plot_without_matplotlib_fails_before_the_work(tmp_path):
-    from geoanim.evaluate import PLOT_HINT
+    from geoanim.evaluate.methods import PLOT_HINT
     block = tmp_path / "block" / "matplotlib"
     block.mkdir(parents=True)
     (block / "__init__.py").write_text("raise ImportError('blocked for the test')\n")
@@ -133,8 +133,8 @@ def test_eval_plot_without_matplotlib_fails_before_the_work(tmp_path):
 
 
 def test_plot_labels_bones_by_name(tmp_path, monkeypatch):
-    from geoanim import evaluate
-    from geoanim.formats import read_clip
+    from geoanim.evaluate import methods as evaluate
+    from geoanim.io.formats import read_clip
     clip = read_clip(str(short_bvh(tmp_path / "s.bvh", 30)))
     res = evaluate.evaluate_clip(clip, steps=(4,), methods=["slerp", "geodesic"])
     assert evaluate.bone_labels(res) == list(clip.skeleton.names)

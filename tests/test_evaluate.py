@@ -1,4 +1,4 @@
-"""Error metrics and the method comparison (geoanim.evaluate)."""
+"""Error metrics and the method comparison (geoanim.evaluate.methods)."""
 
 import json
 import math
@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 from conftest import corpus_dir
-from geoanim import evaluate as E
-from geoanim import interpolation as I
-from geoanim import quaternion as qm
+from geoanim.evaluate import methods as E
+from geoanim.curves import interpolation as I
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
-from geoanim.kinematics import forward
+from geoanim.core.kinematics import forward
+from geoanim import metrics
 
 S2 = math.sqrt(2.0)
 
@@ -145,7 +146,7 @@ Frame Time: 0.1
 
 
 def test_linear_uses_the_bvh_channels():
-    from geoanim.bvh import read_bvh
+    from geoanim.io.bvh import read_bvh
     clip = read_bvh(BVH, "t.bvh")
     res = E.evaluate_clip(clip, steps=(2,), methods=["linear", "slerp"])
     # lerp of the stored Zrotation 170 -> -170 gives 0 at frame 1 (source: 180)
@@ -178,7 +179,7 @@ def test_result_structure_json_and_determinism():
     assert [(r["method"], r["step"]) for r in a["results"]] == [
         (m, s) for s in (2, 4, 8) for m in methods]
     for r in a["results"]:
-        for k in E.METRICS:
+        for k in metrics.METRICS:
             assert isinstance(r[k], float) and r[k] >= 0, (r["method"], k)
     # more keys, less error; step is the worst rotation error
     for m in methods:
@@ -203,17 +204,17 @@ def test_rate_replaces_steps_and_key_sets():
 
 @pytest.mark.parametrize("side", ["left", "right"])
 def test_fixed_bi_invariant_geodesic_equals_slerp(side):
-    pytest.importorskip("geoanim.geodesic")
+    pytest.importorskip("geoanim.core.geodesic")
     clip = moving_clip()
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", f"geodesic:1,1,{side}"])
     a, b = row(res, "slerp", "step 4"), row(res, f"geodesic:1,1,{side}", "step 4")
     assert b["log_fallbacks"] == 0
-    for k in E.METRICS:
+    for k in metrics.METRICS:
         assert b[k] == pytest.approx(a[k], rel=1e-6, abs=1e-9), k
 
 
 def test_fixed_geodesic_differs_from_slerp():
-    pytest.importorskip("geoanim.geodesic")
+    pytest.importorskip("geoanim.core.geodesic")
     clip = moving_clip()
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", "geodesic:0.9,1.2,right"])
     assert row(res, "geodesic:0.9,1.2,right", "step 4")["q_rot_deg"] != pytest.approx(
@@ -221,7 +222,7 @@ def test_fixed_geodesic_differs_from_slerp():
 
 
 def test_fitted_geodesic_row():
-    pytest.importorskip("geoanim.fit")
+    pytest.importorskip("geoanim.encoder.fit")
     clip = moving_clip()
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", "geodesic"])
     r = row(res, "geodesic", "step 4")
@@ -254,7 +255,7 @@ def fake_result(name, vals):
     rows = []
     for (m, ks), v in vals.items():
         r = {"method": m, "keyset": ks, "step": int(ks.split()[1])}
-        for k in E.METRICS:
+        for k in metrics.METRICS:
             r[k] = v
         r["jerk_rel"] = 1.0 + v
         rows.append(r)
@@ -285,7 +286,7 @@ def test_format_table_marks_best_and_csv():
     best = min(res["results"], key=lambda r: r["q_rot_deg"])
     line = [l for l in txt.splitlines() if l.startswith("step 4") and f" {best['method']} " in l][0]
     assert f"{best['q_rot_deg']:.4f}*" in line
-    assert txt.count("*") >= len(E.METRICS)
+    assert txt.count("*") >= len(metrics.METRICS)
     rows = E.csv_rows([res, res])
     assert len(rows) == 6 and rows[0]["clip"] == "moving" and rows[0]["method"] == "step"
     assert set(rows[0]) >= {"clip", "method", "keyset", "q_rot_deg", "vv_max", "jerk_rel"}
@@ -316,7 +317,7 @@ def test_plot_without_matplotlib(monkeypatch, tmp_path):
 # --- real files ---------------------------------------------------------------
 
 def test_corpus_bvh_window():
-    from geoanim.formats import read_clip
+    from geoanim.io.formats import read_clip
     path = corpus_dir("bvh") / "games-105" / "walk60.bvh"
     clip = read_clip(str(path))
     F = min(clip.frames, 120)
@@ -330,7 +331,7 @@ def test_corpus_bvh_window():
 
 
 def test_against_container_row(tmp_path):
-    codec = pytest.importorskip("geoanim.codec")
+    codec = pytest.importorskip("geoanim.encoder.encode")
     clip = moving_clip()
     data, report = codec.encode_clip(clip, step=4, interp="geodesic")
     path = tmp_path / "m.geoanim"

@@ -1,8 +1,9 @@
-"""Inputs of the command line: folders given as inputs, and amounts like ``2%``.
+"""Inputs and outputs of the command line: folders given as inputs, the output
+path of each input, and amounts like ``2%``.
 
 A folder given as an input stands for the files under it (recursively) whose
 extension the command reads; their paths relative to the folder are mirrored
-under an output folder.  An amount (``--max-error``, ``--shell``) is a finite
+under an output folder (:func:`plan_outputs`; usage errors are click's).  An amount (``--max-error``, ``--shell``) is a finite
 number > 0 or ``P%``, P percent of a clip's skeleton height.
 """
 
@@ -11,9 +12,13 @@ from __future__ import annotations
 import math
 import os
 
-from .errors import GeoanimError
+import click
 
-__all__ = ["FOLDER_INPUTS", "expand_inputs", "parse_amount", "amount_units"]
+from .errors import GeoanimError
+from .fileio import same_file
+
+__all__ = ["FOLDER_INPUTS", "expand_inputs", "plan_outputs", "check_writable_folder", "parse_amount",
+           "amount_units"]
 
 # Input files taken from a folder given as input, by command (lower-case extensions).
 FOLDER_INPUTS = {
@@ -53,6 +58,65 @@ def expand_inputs(inputs, exts, skip=None) -> tuple[list, list]:
             paths.append(full)
             rels.append(rel)
     return paths, rels
+
+
+def check_writable_folder(folder: str, shown: str) -> None:
+    """An output folder (``shown`` in messages) that exists and can be written to."""
+    folder = folder or "."
+    if not os.path.isdir(folder):
+        raise GeoanimError("output folder does not exist", shown)
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise GeoanimError("output folder is not writable", shown)
+
+
+def _same_file(a: str, b: str) -> bool:
+    return a != "-" and b != "-" and same_file(a, b)
+
+
+def plan_outputs(inputs, output: str, ext: str, rels=None) -> list:
+    """Output path of each input.
+
+    One input and ``output`` not a folder: ``output`` itself (``-`` = stdout).
+    Otherwise ``output`` is a folder (created if missing) holding
+    ``<stem>.<ext>`` per input; an input found in a folder input (``rels[i]``, its
+    path relative to that folder) keeps its sub-folders: ``OUT/<rel minus ext>.<ext>``.
+    """
+    rels = list(rels) if rels is not None else [None] * len(inputs)
+    folder_mode = (len(inputs) > 1 or output.endswith(("/", os.sep))
+                   or (output != "-" and os.path.isdir(output))
+                   or any(r is not None for r in rels))
+    if not folder_mode:
+        if output != "-":
+            check_writable_folder(os.path.dirname(os.path.abspath(output)), output)
+            for i in inputs:
+                if _same_file(i, output):
+                    raise GeoanimError("refusing to write the output over its own input", output)
+        return [output]
+    if output == "-":
+        raise click.UsageError("several inputs need -o FOLDER, not -o - (stdout)")
+    if os.path.exists(output) and not os.path.isdir(output):
+        raise click.UsageError(f"several inputs need -o FOLDER, and {output} is a file")
+    if "-" in inputs:
+        raise click.UsageError("stdin (-) as input needs -o FILE (one input, not a folder)")
+    try:
+        os.makedirs(output, exist_ok=True)
+    except OSError as e:
+        raise GeoanimError(f"cannot create the output folder: {e.strerror or e}", output) from None
+    check_writable_folder(output, output)
+    outs, seen = [], {}
+    for i, rel in zip(inputs, rels):
+        if rel is not None:
+            o = os.path.join(output, f"{os.path.splitext(rel)[0]}.{ext}")
+        else:
+            stem = os.path.splitext(os.path.basename(os.path.normpath(i)))[0] or "out"
+            o = os.path.join(output, f"{stem}.{ext}")
+        if o in seen:
+            raise click.UsageError(f"{seen[o]} and {i} would both be written to {o}")
+        seen[o] = i
+        if any(_same_file(x, o) for x in inputs):
+            raise GeoanimError("refusing to write the output over its own input", o)
+        outs.append(o)
+    return outs
 
 
 def parse_amount(value: str) -> str:

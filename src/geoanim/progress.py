@@ -27,6 +27,8 @@ import sys
 import threading
 import time
 
+from .errors import is_quiet
+
 __all__ = ["Progress", "format_duration"]
 
 
@@ -63,11 +65,10 @@ class Progress:
 
     def __init__(self, label: str, total: int | None = None, *, enabled: bool | None = None,
                  stream=None, delay: float | None = None, clock=time.monotonic):
-        from .errors import _QUIET
         self.stream = stream if stream is not None else sys.stderr
         if enabled is None:
             try:
-                enabled = bool(self.stream.isatty()) and not _QUIET[0]
+                enabled = bool(self.stream.isatty()) and not is_quiet()
             except (AttributeError, ValueError):
                 enabled = False
         self.enabled = enabled
