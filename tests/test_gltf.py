@@ -267,7 +267,7 @@ def test_interpolation_test_all_animations():
         else:
             got = clip.translations if p == "translation" else clip.scales
             np.testing.assert_allclose(got[f, j], v, atol=1e-6)
-        if interp in ("CUBICSPLINE", "STEP"):
+        if interp == "CUBICSPLINE":
             assert clip.fps >= DEFAULT_FPS  # the curve between keys is sampled densely
         # written back into the model: that animation replaced (by name), the others kept
         out = write_gltf(clip, base=str(path))
@@ -412,8 +412,8 @@ def test_linear_and_step_translation_and_defaults():
     b.node(name="A", children=[1])
     b.node(name="B", translation=[0, 1, 0])
     b.animation([(0, "translation", times, v, "LINEAR"), (1, "translation", times, v, "STEP")])
-    clip = read_gltf(b.glb(), "t")  # keys not on a uniform grid: DEFAULT_FPS
-    assert clip.fps == DEFAULT_FPS
+    clip = read_gltf(b.glb(), "t")  # keys on a 0.2 s grid: its rate (STEP is exact on key frames)
+    assert clip.fps == 5.0 and clip.frames == 6
     t = clip.times
     lin = np.stack([np.interp(t, times, v[:, k]) for k in range(3)], axis=1)
     np.testing.assert_allclose(clip.translations[:, 0], lin, atol=1e-6)

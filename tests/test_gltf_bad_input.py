@@ -175,7 +175,6 @@ def _times_and_values(times=None, values=None, interp="LINEAR", path="rotation",
 
 def test_keyframe_times_values():
     refuse(_times_and_values(times=[0.0, 1.0, 0.5]), r"times decrease at key 2")
-    refuse(_times_and_values(times=[-0.5, 0.0, 1.0]), "negative")
     refuse(_times_and_values(times=[0.0, np.nan, 1.0]), "NaN or infinite")
     v = random_quats(3, 3)
     v[1, 2] = np.inf

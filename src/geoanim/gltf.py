@@ -44,6 +44,11 @@ MAX_SAMPLES = 10_000_000          # frames x joints (issue 7: ~165 B/sample whil
 MAX_ZERO_ACCESSOR = 10_000_000
 MAX_GRID_DIVISOR = 100            # key grid step may be the smallest key gap / 1..100
 MAX_KEY_RATE = 1000.0             # a finer key grid is not taken as the frame rate    # elements of an accessor without bufferView
+RESAMPLE_RATES = (24.0, 25.0, 30.0, 48.0, 50.0, 60.0, 120.0, 240.0)
+"""Frame rates tried, coarsest first, for keys that are not on one grid (or whose only
+grid is finer than one of these); the last is the cap."""
+RESAMPLE_MAX_ROT_DEG = 0.01       # resampling error bound: rotation angle, degrees
+RESAMPLE_MAX_REL = 1e-5           # ... translation / skeleton height, and scale (absolute)
 UNIT_TOL = 1e-3                   # |‖q‖ - 1| above this: warn "not unit"
 ZERO_TOL = 1e-6                   # ‖q‖ below this: refuse
 
@@ -660,8 +665,6 @@ def _read_sampler(doc: _Doc, smp: dict, si: int, path: str, warnings: list, ai: 
         raise FormatError(f"{what}: keyframe times contain NaN or infinite values")
     if not np.all(np.isfinite(v)):
         raise FormatError(f"{what}: output values contain NaN or infinite values")
-    if t[0] < 0:
-        raise FormatError(f"{what}: keyframe time {t[0]:.6g} is negative")
     d = np.diff(t)
     if np.any(d < 0):
         k = int(np.nonzero(d < 0)[0][0]) + 1
@@ -744,55 +747,167 @@ def _evaluate(times, t, vals, a, b, interp, rotation: bool, snap: float = 0.0) -
     return out
 
 
-def _frame_grid(all_times: list, fps, dense: bool):
-    """(t0, fps, frames, uniform) for the union of the channels' key times.
+def _check_fps(fps):
+    try:
+        fps = float(fps)
+    except (TypeError, ValueError):
+        raise GeoanimError(f"frame rate {fps!r} is not a number") from None
+    if not (math.isfinite(fps) and fps > 0):
+        raise GeoanimError(f"frame rate {fps!r} is not a positive number")
+    return fps
 
-    ``fps`` given: that rate.  Else, when every key time lies on one uniform
-    grid: the key rate, or (``dense``: a CUBICSPLINE sampler or a STEP sampler
-    whose value changes, whose curve between keys is not linear) the smallest
-    integer multiple of the key rate that is at least :data:`DEFAULT_FPS`, so
-    keys stay on frames.  Else :data:`DEFAULT_FPS`.
-    """
+
+def _key_grid(all_times: list):
+    """(t0, t1, rate, n, m) for the union of the channels' key times: the coarsest grid
+    ``t0 + k h`` holding every key (tolerance ``1e-3 h + 1e-6`` s), with
+    ``h = (smallest key gap) / m``, ``m`` in 1..:data:`MAX_GRID_DIVISOR`, ``n = (t1 - t0) / h``
+    steps; ``rate = 1 / h`` (snapped to an integer within 1e-4).  ``rate`` is None when
+    there is no such grid at or below :data:`MAX_KEY_RATE` (or fewer than two key times)."""
     tt = np.concatenate(all_times)
     t0, t1 = float(tt.min()), float(tt.max())
     span = t1 - t0
+    if span <= 1e-9:
+        return t0, t1, None, 0, 0
+    u = np.unique(tt)
+    u = u[np.concatenate([[True], np.diff(u) > 1e-6])]
+    if len(u) < 2:
+        return t0, t1, None, 0, 0
+    gap = float(np.min(np.diff(u)))
+    for m in range(1, MAX_GRID_DIVISOR + 1):
+        n = int(round(span * m / gap))
+        if n <= 0 or n > MAX_FRAMES or n / span > MAX_KEY_RATE:
+            break
+        h = span / n
+        tol = 1e-3 * h + 1e-6
+        k = (u - t0) / h
+        if np.max(np.abs(k - np.round(k))) * h <= tol:
+            rate = n / span
+            snapped = round(rate)
+            if snapped > 0 and abs(rate - snapped) <= 1e-4 * rate:
+                k = (u - t0) * snapped
+                if np.max(np.abs(k - np.round(k))) / snapped <= tol:
+                    rate = float(snapped)
+            return t0, t1, rate, n, m
+    return t0, t1, None, 0, 0
+
+
+def _resampling_error(sampled, t0: float, rate: float, frames: int, height: float,
+                      stop: bool = False):
+    """(max rotation error in degrees, max translation error / ``height`` or scale
+    error) of resampling the channels on the grid ``t0 + f / rate``, ``f < frames``:
+    each sampler is evaluated at the grid times with its own interpolation, the grid
+    values are interpolated back (slerp / lerp, as the written LINEAR samplers do) at
+    the sampler's key times (and, for CUBICSPLINE, the midpoints between keys) and
+    compared with the sampler there.  ``stop``: return as soon as a bound is exceeded."""
+    times = t0 + np.arange(frames) / rate
+    snap = 1e-3 / rate + 1e-7
+    rot_err = rel_err = 0.0
+    seen = set()
+    for _, p, smp in sampled:
+        if id(smp) in seen:
+            continue
+        seen.add(id(smp))
+        t, vals, a, b, interp = smp
+        rotation = p == "rotation"
+        grid = _evaluate(times, t, vals, a, b, interp, rotation, snap=snap)
+        probe = t
+        if interp == "CUBICSPLINE" and len(t) > 1:
+            probe = np.sort(np.concatenate([t, 0.5 * (t[1:] + t[:-1])]))
+        ref = _evaluate(probe, t, vals, a, b, interp, rotation)
+        u = (probe - t0) * rate
+        u = np.where(np.abs(u - np.round(u)) <= 1e-6, np.round(u), u)
+        if frames == 1:
+            back = grid[np.zeros(len(probe), dtype=np.int64)]
+        else:
+            i = np.clip(np.floor(u).astype(np.int64), 0, frames - 2)
+            w = np.clip(u - i, 0.0, 1.0)
+            if rotation:
+                back = qm.slerp(grid[i], grid[i + 1], w)
+            else:
+                back = grid[i] + w[:, None] * (grid[i + 1] - grid[i])
+        if rotation:
+            rot_err = max(rot_err, float(np.degrees(np.max(qm.angle(ref, back)))))
+        elif p == "translation":
+            rel_err = max(rel_err, float(np.max(np.linalg.norm(ref - back, axis=1))) / height)
+        else:
+            rel_err = max(rel_err, float(np.max(np.abs(ref - back))))
+        if stop and (rot_err > RESAMPLE_MAX_ROT_DEG or rel_err > RESAMPLE_MAX_REL):
+            break
+    return rot_err, rel_err
+
+
+def _resampled_frames(span: float, rate: float) -> int:
+    return int(math.ceil(span * rate - 1e-6)) + 1 if span > 1e-9 else 1
+
+
+def _choose_grid(sampled, fps, height: float):
+    """(t0, rate, frames, keys on one grid, info) of the clip's frame grid.
+
+    The clip starts at the earliest key ``t0`` (frame 0; negative times allowed).
+    1. ``fps`` given: that rate.
+    2. Every key on one grid whose step is the smallest key gap (``m = 1`` in
+       :func:`_key_grid`): the key rate; with a CUBICSPLINE sampler (not linear between
+       keys) the smallest integer multiple of it that is at least :data:`DEFAULT_FPS`.
+       STEP samplers change only at keys, so they are exact on the key grid.
+    3. Otherwise the coarsest of :data:`RESAMPLE_RATES` (below the keys' own finer
+       grid, when they have one) whose resampling error (:func:`_resampling_error`)
+       is within :data:`RESAMPLE_MAX_ROT_DEG` and :data:`RESAMPLE_MAX_REL`; if none is,
+       the keys' own grid when they have one at or below the last rate (error 0),
+       else the last rate (the cap), whatever its error.
+
+    ``info`` (``clip.extra["gltf_time_grid"]``): ``mode`` ``"keys"`` / ``"resampled"`` /
+    ``"fps"`` / ``"single"``, ``fps``, ``key_grid_fps`` (the keys' grid or None),
+    ``max_rot_deg`` and ``max_rel`` (resampling error), ``bound_rot_deg``, ``bound_rel``.
+    """
+    t0, t1, key_rate, n, m = _key_grid([s[2][0] for s in sampled])
+    span = t1 - t0
+    dense = any(s[2][4] == "CUBICSPLINE" for s in sampled)
+    h = height if height > 0 else 1.0
+    info = {"key_grid_fps": key_rate, "bound_rot_deg": RESAMPLE_MAX_ROT_DEG,
+            "bound_rel": RESAMPLE_MAX_REL}
+
+    def on_key_grid():
+        mult = max(1, int(math.ceil(DEFAULT_FPS / key_rate - 1e-9))) if dense else 1
+        info.update(mode="keys", fps=key_rate * mult, max_rot_deg=0.0, max_rel=0.0)
+        return t0, key_rate * mult, n * mult + 1, True, info
+
     if fps is not None:
-        try:
-            fps = float(fps)
-        except (TypeError, ValueError):
-            raise GeoanimError(f"frame rate {fps!r} is not a number") from None
-        if not (math.isfinite(fps) and fps > 0):
-            raise GeoanimError(f"frame rate {fps!r} is not a positive number")
-    uniform, rate, n = False, None, 0
-    if span > 1e-9:
-        u = np.unique(tt)
-        keep = np.concatenate([[True], np.diff(u) > 1e-6])
-        u = u[keep]
-        if len(u) >= 2:
-            # the coarsest grid t0 + k h with h = (smallest key gap) / m holding every key
-            gap = float(np.min(np.diff(u)))
-            for m in range(1, MAX_GRID_DIVISOR + 1):
-                n = int(round(span * m / gap))
-                if n <= 0 or n > MAX_FRAMES or n / span > MAX_KEY_RATE:
-                    break
-                h = span / n
-                tol = 1e-3 * h + 1e-6
-                k = (u - t0) / h
-                if np.max(np.abs(k - np.round(k))) * h <= tol:
-                    uniform = True
-                    rate = n / span
-                    snapped = round(rate)
-                    if snapped > 0 and abs(rate - snapped) <= 1e-4 * rate:
-                        k = (u - t0) * snapped
-                        if np.max(np.abs(k - np.round(k))) / snapped <= tol:
-                            rate = float(snapped)
-                    break
-    if fps is None and uniform:
-        m = max(1, int(math.ceil(DEFAULT_FPS / rate - 1e-9))) if dense else 1
-        return t0, rate * m, n * m + 1, True
-    use = fps if fps is not None else DEFAULT_FPS
-    frames = int(math.ceil(span * use - 1e-6)) + 1 if span > 1e-9 else 1
-    return t0, use, max(frames, 1), uniform
+        fps = _check_fps(fps)
+        F = _resampled_frames(span, fps)
+        if F <= MAX_FRAMES and F * len(sampled) <= MAX_SAMPLES:
+            e_rot, e_rel = _resampling_error(sampled, t0, fps, F, h)
+        else:
+            e_rot = e_rel = None
+        info.update(mode="fps", fps=fps, max_rot_deg=e_rot, max_rel=e_rel)
+        return t0, fps, F, key_rate is not None, info
+    if span <= 1e-9:
+        info.update(mode="single", fps=DEFAULT_FPS, max_rot_deg=0.0, max_rel=0.0)
+        return t0, DEFAULT_FPS, 1, False, info
+    if key_rate is not None and m == 1:
+        return on_key_grid()
+    cands = [r for r in RESAMPLE_RATES if key_rate is None or r < key_rate * (1 - 1e-9)]
+    last = None
+    for r in cands:
+        F = _resampled_frames(span, r)
+        if F > MAX_FRAMES or F * len(sampled) > MAX_SAMPLES:   # too long: the caller refuses
+            info.update(mode="resampled", fps=r, max_rot_deg=None, max_rel=None)
+            return t0, r, F, key_rate is not None, info
+        e_rot, e_rel = _resampling_error(sampled, t0, r, F, h, stop=True)
+        last = (r, F)
+        if e_rot <= RESAMPLE_MAX_ROT_DEG and e_rel <= RESAMPLE_MAX_REL:
+            info.update(mode="resampled", fps=r, max_rot_deg=e_rot, max_rel=e_rel)
+            return t0, r, F, key_rate is not None, info
+    if key_rate is not None and key_rate <= RESAMPLE_RATES[-1] * (1 + 1e-9):
+        return on_key_grid()
+    r = RESAMPLE_RATES[-1]
+    if last is None or last[0] != r:
+        last = (r, _resampled_frames(span, r))
+        if last[1] > MAX_FRAMES or last[1] * len(sampled) > MAX_SAMPLES:
+            info.update(mode="resampled", fps=r, max_rot_deg=None, max_rel=None)
+            return t0, r, last[1], key_rate is not None, info
+    e_rot, e_rel = _resampling_error(sampled, t0, r, last[1], h)
+    info.update(mode="resampled", fps=r, max_rot_deg=e_rot, max_rel=e_rel)
+    return t0, r, last[1], key_rate is not None, info
 
 
 # ---------------------------------------------------------------------------
@@ -933,9 +1048,16 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
         if key not in cache:
             cache[key] = _read_sampler(doc, smp, si, p, warnings, ai)
         sampled.append((index[node], p, cache[key]))
-    dense = any(s[2][4] == "CUBICSPLINE" or (s[2][4] == "STEP" and np.ptp(s[2][1], axis=0).max() > 0)
-                for s in sampled)
-    t0, rate, F, uniform = _frame_grid([s[2][0] for s in sampled], fps, dense)
+    t0, rate, F, uniform, grid_info = _choose_grid(sampled, fps, skeleton.height())
+    if (grid_info["mode"] == "resampled" and grid_info["max_rot_deg"] is not None
+            and (grid_info["max_rot_deg"] > RESAMPLE_MAX_ROT_DEG or grid_info["max_rel"] > RESAMPLE_MAX_REL)):
+        warnings.append(f"{label}: keys are not on one grid; resampled at {rate:g} fps (the highest rate "
+                        f"tried) with resampling error {grid_info['max_rot_deg']:.3g} deg / "
+                        f"{grid_info['max_rel']:.3g} of the skeleton height, over the bound "
+                        f"({RESAMPLE_MAX_ROT_DEG:g} deg / {RESAMPLE_MAX_REL:g}); --fps sets the rate")
+    if t0 < 0:
+        warnings.append(f"{label}: keyframe times start at {t0:.6g} s (negative); shifted to start "
+                        "at 0 (glTF output starts at 0 s: negative times are not valid glTF)")
     if F > MAX_FRAMES or F * J > MAX_SAMPLES:
         raise GeoanimError(f"{label} would have {F} frames x {J} joints at {rate:g} fps, over the limit "
                            "(use a lower --fps)")
@@ -958,6 +1080,7 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
         "gltf_time_offset": float(t0),
         "gltf_skin": skin_index,
         "gltf_uniform_keys": bool(uniform),
+        "gltf_time_grid": grid_info,
         "gltf_channels": key_info,
     }
     above = _root_parent(nodes, parent, roots[0], warnings) if len(roots) == 1 else None
@@ -1138,7 +1261,7 @@ def write_gltf(clip: Clip, binary: bool = True, base: str | None = None) -> byte
     clip : Clip
         The animation.  Rotations are written as float32 ``(x, y, z, w)``,
         normalised and hemisphere-continuous; times as float32 ``f / fps``
-        (plus ``clip.extra["gltf_time_offset"]`` when writing into a base).
+        (plus ``clip.extra["gltf_time_offset"]``, the source's first key time, when it is not negative).
     binary : bool
         ``True``: a ``.glb``; ``False``: a ``.gltf`` whose buffer is a base64
         ``data:`` URI, so the output is one self-contained file.
@@ -1217,7 +1340,7 @@ def _write_skeleton(clip: Clip, binary: bool) -> bytes:
         nodes.extend(chain)
     blob = _Blob()
     accessors: list = []
-    anim = _animation_data(clip, list(range(sk.joints)), blob, accessors, 0.0)
+    anim = _animation_data(clip, list(range(sk.joints)), blob, accessors, _time_offset(clip))
     doc = {
         "asset": _asset(),
         "scene": 0,
@@ -1362,6 +1485,9 @@ def _time_offset(clip: Clip) -> float:
         v = float(v)
     except (TypeError, ValueError):
         return 0.0
+    if math.isfinite(v) and v < 0:
+        warn(f"the source's keys started at {v:.6g} s; glTF key times must not be negative, "
+             "so the animation is written from 0 s")
     return v if math.isfinite(v) and v >= 0 else 0.0
 
 
