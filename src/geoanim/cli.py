@@ -564,6 +564,9 @@ def _info_record(path: str, animation, fps) -> dict:
     above = _root_parent_record(clip)
     if above is not None:
         rec["root_parent"] = above
+    ex = clip.extra if isinstance(clip.extra, dict) else {}
+    if isinstance(ex.get("gltf_time_grid"), dict):      # how the glTF key times became frames
+        rec["time_grid"] = dict(ex["gltf_time_grid"], time_offset_s=ex.get("gltf_time_offset"))
     if kind in ("gltf", "glb"):
         rec["animation"] = clip.name
         ex = clip.extra if isinstance(clip.extra, dict) else {}
@@ -594,6 +597,32 @@ def _root_parent_record(clip):
             "translation": [float(x) for x in m[:3, 3]]}
 
 
+def _time_grid_text(tg: dict) -> str:
+    """One line on how glTF key times became frames (``clip.extra["gltf_time_grid"]``)."""
+    def err():
+        if tg.get("max_rot_deg") is None:
+            return ""
+        return (f", max resampling error {tg['max_rot_deg']:.3g} deg / {tg['max_rel']:.3g} of the height"
+                f" (bound {tg.get('bound_rot_deg', 0):g} deg / {tg.get('bound_rel', 0):g})")
+    kg, mode = tg.get("key_grid_fps"), tg.get("mode")
+    if mode == "keys":
+        text = f"keys on a {_fmt_fps(kg)} fps grid"
+        if tg.get("fps") != kg:
+            text += f", sampled at {_fmt_fps(tg.get('fps'))} fps (CUBICSPLINE)"
+    elif mode == "resampled":
+        text = ("non-uniform keys" if kg is None else f"keys only on a fine {_fmt_fps(kg)} fps grid")
+        text += f" resampled at {_fmt_fps(tg.get('fps'))} fps" + err()
+    elif mode == "fps":
+        text = f"keys resampled at --fps {_fmt_fps(tg.get('fps'))}" + err()
+    else:
+        text = "one key time"
+    off = tg.get("time_offset_s")
+    if isinstance(off, (int, float)) and off != 0:
+        text += (f"; first key at {off:.6g} s, shifted to 0"
+                 + (" (restored on glTF output)" if off > 0 else " (glTF output starts at 0 s)"))
+    return text
+
+
 def _info_text(rec: dict) -> str:
     fmt = {"bvh": "BVH", "gltf": "glTF", "glb": "GLB", "geoanim": "geoanim"}[rec["format"]]
     lines = [f"{rec['file']}: {fmt}, {rec['joints']} joints, {rec['frames']} frames at "
@@ -605,6 +634,9 @@ def _info_text(rec: dict) -> str:
     if rp:
         lines.append(f"  above the root: {rp['name'] or 'a node'!s} (scale {rp['scale']:.4g}, rotation"
                      f" {rp['rotation_deg']:.1f} deg), kept for BVH and skeleton-only glTF output")
+    tg = rec.get("time_grid")
+    if tg:
+        lines.append("  " + ("source " if rec["format"] == "geoanim" else "") + _time_grid_text(tg))
     if rec["format"] == "geoanim":
         extra = []
         for k in ("keyframes", "key_times", "bits", "objective", "interp", "version"):  # key_times: issue 9
@@ -693,13 +725,31 @@ def _encode_job(job) -> dict:
     data = read_bytes(inp)
     clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
     source_bytes = len(data)
+    from .formats import animation_bytes
+    anim_bytes = animation_bytes(data, clip)     # what the ratio divides (None: the whole file)
     del data                       # memory: the parsed clip is all the encoder needs
     from . import codec
     try:
         blob, report = codec.encode_clip(clip, progress=job.get("progress"), **job["options"])
     except GeoanimError as e:
         raise e.with_path(_name(inp))
-    return {"data": blob, "report": report, "source_bytes": source_bytes}
+    return {"data": blob, "report": report, "source_bytes": source_bytes,
+            "source_animation_bytes": anim_bytes}
+
+
+def _ratio(res) -> tuple:
+    """(bytes divided, ``"12.3x"``): the source's animation data (the whole file when
+    unknown) over the output's size."""
+    src = res.get("source_animation_bytes") or res["source_bytes"]
+    out = len(res["data"])
+    return src, (f"{src / out:.1f}x" if out else "inf")
+
+
+def _err_pair(block) -> str:
+    try:
+        return f"worst {float(block['q_rot_deg_max']):.3g} / mean {float(block['q_rot_deg']):.3g} deg"
+    except (KeyError, TypeError, ValueError):
+        return "?"
 
 
 def _err_deg(block) -> str:
@@ -711,8 +761,9 @@ def _err_deg(block) -> str:
 
 def _encode_summary(job, res) -> str:
     r = res["report"]
-    src, out = res["source_bytes"], len(res["data"])
-    ratio = f"{src / out:.1f}x" if out else "inf"
+    out = len(res["data"])
+    src, ratio = _ratio(res)
+    src = f"animation data {src}" if res.get("source_animation_bytes") else f"{src}"
     me = r.get("max_error")
     if isinstance(me, dict):      # issue 9: achieved maximum error vs the bound
         return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
@@ -721,10 +772,11 @@ def _encode_summary(job, res) -> str:
                 + (f"; per-bone {me['key_tracks']['per-bone']} of {me['key_tracks']['per-clip']} key-tracks"
                    if me.get("key_times") == "per-bone" else "")     # issue 9: per-bone key times
                 + f"), {src} -> {out} B ({ratio}), max {me['metric']} "
-                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}, {res['elapsed_s']:.1f} s")
+                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']} (rot {_err_pair(r.get('geodesic'))}), "
+                f"{res['elapsed_s']:.1f} s")
     return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
-            f"rot {_err_deg(r.get('geodesic'))} deg {r.get('interp', 'geodesic')} "
+            f"rot {_err_pair(r.get('geodesic'))} {r.get('interp', 'geodesic')} "
             f"(slerp {_err_deg(r.get('slerp'))}), "
             f"{res['elapsed_s']:.1f} s")
 
@@ -792,7 +844,9 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         _say(_encode_summary(job, res))
         if as_json:
             rec = {"input": job["input"], "output": job["output"],
-                   "source_bytes": res["source_bytes"]}
+                   "source_bytes": res["source_bytes"],
+                   "source_animation_bytes": res["source_animation_bytes"],
+                   "ratio": round(_ratio(res)[0] / len(res["data"]), 3) if res["data"] else None}
             rec.update(res["report"])
             rec["elapsed_s"] = round(res["elapsed_s"], 3)
             _out(_dumps(rec))

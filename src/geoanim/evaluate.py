@@ -524,6 +524,29 @@ def _container_keys(dec, frames, fps):
     return None
 
 
+def _common_frames(clip, src, dec, stored_keys, path):
+    """Both clips cut to the frames they share, with a warning.  ``dec`` was decoded
+    at the reference's rate, so its frame ``f`` is at the reference's frame time
+    ``f / fps``; a count that differs (a duration rounded differently, e.g. a
+    source read at another ``--fps`` than it was encoded at) leaves frames at the
+    end of one clip with nothing to compare against: those are dropped."""
+    n = min(dec.frames, clip.frames)
+    if n < 1:
+        raise GeoanimError(f"the container decodes to {dec.frames} frames, the clip has {clip.frames}",
+                           path)
+    warn(f"the container decodes to {dec.frames} frames at {float(clip.fps):g} fps, the input has "
+         f"{clip.frames}: compared on the {n} frames both cover (0 to {(n - 1) / float(clip.fps):.4g} s)",
+         path)
+    if clip.frames != n:
+        clip = clip.window(0, n)
+        src = _Source(clip, src.shell)
+    if dec.frames != n:
+        dec = dec.window(0, n)
+    if stored_keys is not None:
+        stored_keys = stored_keys[stored_keys < n]
+    return clip, src, dec, stored_keys
+
+
 def _container_row(clip, src, path):
     from .fileio import read_bytes
     from .codec import decode_bytes
@@ -547,8 +570,7 @@ def _container_row(clip, src, path):
         raise GeoanimError("the container's skeleton does not match the clip's "
                            f"({dec.joints} joints vs {clip.joints})", path)
     if dec.frames != clip.frames:
-        raise GeoanimError(f"the container decodes to {dec.frames} frames, the clip has {clip.frames}",
-                           path)
+        clip, src, dec, stored_keys = _common_frames(clip, src, dec, stored_keys, path)
     ki = stored_keys if stored_keys is not None else _container_keys(dec, clip.frames, clip.fps)
     fm = np.ones(clip.frames, dtype=bool)
     if ki is not None:

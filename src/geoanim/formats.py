@@ -57,6 +57,22 @@ def read_clip(path: str, *, animation=None, fps: float | None = None, data: byte
         raise e.with_path(path)
 
 
+def animation_bytes(data: bytes, clip) -> int | None:
+    """Bytes of the source file's animation data, which compression ratios divide:
+    glTF/GLB: the animation accessors' bytes (:func:`geoanim.gltf.animation_data_bytes`);
+    BVH: the MOTION section (from the ``MOTION`` keyword to the end of the file);
+    None for other inputs."""
+    import re
+    kind = detect(data)
+    if kind in ("gltf", "glb"):
+        from .gltf import animation_data_bytes
+        return animation_data_bytes(data, clip)
+    if kind == "bvh":
+        m = re.search(rb"(?im)^[ \t]*MOTION\b", data)
+        return len(data) - m.start() if m else None
+    return None
+
+
 def output_format(path: str, explicit: str | None = None) -> str:
     """The output format for ``path``: ``bvh``, ``gltf`` or ``glb``."""
     if explicit:

@@ -1091,6 +1091,58 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
                 animated_scale=mask["scale"], name=anim_name, source_format="gltf", extra=extra)
 
 
+def animation_data_bytes(data: bytes, clip: Clip) -> int | None:
+    """Bytes of the source's animation data behind ``clip``: the union of the byte
+    ranges that the input and output accessors (element data, and sparse indices and
+    values) of the animation's samplers reference, for the translation / rotation /
+    scale channels on the clip's joints.  Accessors shared by several samplers, or
+    overlapping ranges, count once.  The same for ``.glb`` and ``.gltf`` (data URIs
+    count decoded).  None when the file does not tell (e.g. not the file the clip
+    came from)."""
+    try:
+        j, _ = _parse_container(data, [])
+        ex = clip.extra if isinstance(clip.extra, dict) else {}
+        anim = j["animations"][int(ex.get("gltf_animation_index", 0))]
+        joints = set(clip.skeleton.gltf_nodes or [])
+        accs, views = j.get("accessors", []), j.get("bufferViews", [])
+        used = set()
+        for ch in anim.get("channels", []):
+            tgt = ch.get("target", {})
+            if tgt.get("node") in joints and tgt.get("path") in _PATH_TYPE:
+                smp = anim["samplers"][ch["sampler"]]
+                used.update((smp["input"], smp["output"]))
+        ranges = {}
+
+        def add(view, offset, length):
+            bv = views[view]
+            start = int(bv.get("byteOffset", 0)) + int(offset)
+            ranges.setdefault(int(bv.get("buffer", 0)), []).append((start, start + int(length)))
+
+        for a in sorted(used):
+            acc = accs[a]
+            esize = _COMPONENTS[acc["componentType"]].itemsize * _NCOMP[acc["type"]]
+            count = int(acc["count"])
+            if "bufferView" in acc:
+                stride = views[acc["bufferView"]].get("byteStride") or esize
+                add(acc["bufferView"], acc.get("byteOffset", 0), stride * (count - 1) + esize)
+            sp = acc.get("sparse")
+            if isinstance(sp, dict):
+                n = int(sp["count"])
+                ind, val = sp["indices"], sp["values"]
+                add(ind["bufferView"], ind.get("byteOffset", 0), n * _COMPONENTS[ind["componentType"]].itemsize)
+                add(val["bufferView"], val.get("byteOffset", 0), n * esize)
+        total = 0
+        for rs in ranges.values():
+            end = -1
+            for a, b in sorted(rs):
+                if b > end:
+                    total += b - max(a, end)
+                    end = b
+        return total if used else None
+    except (GeoanimError, KeyError, IndexError, TypeError, ValueError, AttributeError):
+        return None
+
+
 # ---------------------------------------------------------------------------
 # write
 # ---------------------------------------------------------------------------
