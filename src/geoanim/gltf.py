@@ -837,7 +837,9 @@ def _resampling_error(sampled, t0: float, rate: float, frames: int, height: floa
 
 
 def _resampled_frames(span: float, rate: float) -> int:
-    return int(math.ceil(span * rate - 1e-6)) + 1 if span > 1e-9 else 1
+    """Frames of a grid from 0 covering ``span``: a last key within 1e-3 frame of a frame
+    (float32 times) ends there, as :func:`_evaluate` snaps it."""
+    return int(math.ceil(span * rate - 1e-3)) + 1 if span > 1e-9 else 1
 
 
 def _choose_grid(sampled, fps, height: float):
