@@ -524,16 +524,21 @@ def _container_keys(dec, frames, fps):
     return None
 
 
-def _common_frames(clip, src, dec, stored_keys, path):
+def _common_frames(clip, src, dec, stored_keys, path, stored_fps=None):
     """Both clips cut to the frames they share, with a warning.  ``dec`` was decoded
     at the reference's rate, so its frame ``f`` is at the reference's frame time
     ``f / fps``; a count that differs (a duration rounded differently, e.g. a
     source read at another ``--fps`` than it was encoded at) leaves frames at the
-    end of one clip with nothing to compare against: those are dropped."""
+    end of one clip with nothing to compare against: those are dropped.  Durations
+    that differ by more than one frame of the container's rate plus one of the
+    reference's (``stored_fps``; two reference frames when unknown) are another
+    clip: refused."""
     n = min(dec.frames, clip.frames)
-    if n < 1:
-        raise GeoanimError(f"the container decodes to {dec.frames} frames, the clip has {clip.frames}",
-                           path)
+    fps = float(clip.fps)
+    slack = (1.0 / stored_fps if stored_fps else 1.0 / fps) + 1.0 / fps + 1e-9
+    if n < 1 or abs(dec.frames - clip.frames) / fps > slack:
+        raise GeoanimError(f"the container decodes to {dec.frames} frames at {fps:g} fps, the clip has "
+                           f"{clip.frames}: durations differ by more than a frame (another clip?)", path)
     warn(f"the container decodes to {dec.frames} frames at {float(clip.fps):g} fps, the input has "
          f"{clip.frames}: compared on the {n} frames both cover (0 to {(n - 1) / float(clip.fps):.4g} s)",
          path)
@@ -556,9 +561,11 @@ def _container_row(clip, src, path):
     except GeoanimError as e:
         raise e.with_path(path)
     stored_keys = None
+    stored_fps = None
     try:  # the container's own key frames (source frames), when its grid is the clip's
         from .container import unpack
         c = unpack(data, path)
+        stored_fps = float(c.fps)
         if c.frames == clip.frames and abs(float(c.fps) - float(clip.fps)) <= 1e-9 * float(clip.fps):
             stored_keys = np.asarray(c.key_frames, dtype=np.int64)
             km = getattr(c, "key_mask", None)      # issue 9: per-bone key times (KMSK)
@@ -570,7 +577,7 @@ def _container_row(clip, src, path):
         raise GeoanimError("the container's skeleton does not match the clip's "
                            f"({dec.joints} joints vs {clip.joints})", path)
     if dec.frames != clip.frames:
-        clip, src, dec, stored_keys = _common_frames(clip, src, dec, stored_keys, path)
+        clip, src, dec, stored_keys = _common_frames(clip, src, dec, stored_keys, path, stored_fps)
     ki = stored_keys if stored_keys is not None else _container_keys(dec, clip.frames, clip.fps)
     fm = np.ones(clip.frames, dtype=bool)
     if ki is not None:
