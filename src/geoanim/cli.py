@@ -636,7 +636,7 @@ def _info_text(rec: dict) -> str:
                      f" {rp['rotation_deg']:.1f} deg), kept for BVH and skeleton-only glTF output")
     tg = rec.get("time_grid")
     if tg:
-        lines.append("  " + ("source " if rec["format"] == "geoanim" else "") + _time_grid_text(tg))
+        lines.append("  " + _time_grid_text(tg))
     if rec["format"] == "geoanim":
         extra = []
         for k in ("keyframes", "key_times", "bits", "objective", "interp", "version"):  # key_times: issue 9

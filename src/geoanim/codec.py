@@ -188,7 +188,7 @@ def vector_const_tolerance(bits) -> float:
     return 1.0 / (2.0 * (2.0 ** tbits - 1.0))
 
 
-SOURCE_SAMPLE_KEYS = ("bvh_euler_deg", "gltf_channels")
+SOURCE_SAMPLE_KEYS = ("bvh_euler_deg", "gltf_channels", "gltf_time_grid")
 """``Clip.extra`` entries describing the source's own samples (not stored: they do
 not apply to a decoded clip, and storing them would defeat the compression)."""
 
