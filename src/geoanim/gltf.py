@@ -36,7 +36,8 @@ from .errors import FormatError, GeoanimError, warn
 __all__ = ["read_gltf", "write_gltf", "DEFAULT_FPS"]
 
 DEFAULT_FPS = 30.0
-"""Frame rate used when the keys are not on a uniform grid and no ``fps`` is given."""
+"""Frame rate of a clip whose keys are all at one time; the least rate of CUBICSPLINE
+curves on a coarser key grid (sampled at a multiple of the key rate)."""
 
 MAX_FRAMES = 1_000_000
 MAX_SAMPLES = 10_000_000          # frames x joints (issue 7: ~165 B/sample while resampling,
@@ -930,8 +931,10 @@ def read_gltf(data: bytes, path: str, animation=None, fps=None, base_dir=None) -
         :class:`~geoanim.errors.GeoanimError` listing the available ones.
     fps : float, optional
         Frame rate of the resampled clip.  Default: the key rate when all key
-        times lie on one uniform grid (and no sampler is CUBICSPLINE), else
-        :data:`DEFAULT_FPS` (30).
+        times lie on one grid (a multiple of it >= :data:`DEFAULT_FPS` with a
+        CUBICSPLINE sampler), else the coarsest of :data:`RESAMPLE_RATES` within the
+        resampling bound (see :func:`_choose_grid`; ``clip.extra["gltf_time_grid"]``
+        says which).
     base_dir : str, optional
         Folder that external buffer URIs are relative to.
 
