@@ -231,7 +231,7 @@ def browser_results(tmp_path_factory):
 
 @pytest.mark.parametrize("model", MODELS, ids=lambda p: p.stem)
 def test_three_js_agrees_with_geoanim_decode(model, browser_results):
-    from geoanim.formats import read_clip
+    from geoanim.io.formats import read_clip
     if model not in browser_results:
         _missing(f"{model} is not there")
     encs, out, res = browser_results[model]

@@ -8,15 +8,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, RotationSpline
 
-from geoanim import codec
-from geoanim import evaluate as E
-from geoanim import interpolation as I
-from geoanim import quaternion as qm
-from geoanim import smooth as S
+from geoanim.encoder import encode as codec
+from geoanim.evaluate import methods as E
+from geoanim.curves import interpolation as I
+from geoanim.core import quaternion as qm
+from geoanim.curves import smooth as S
+from geoanim.encoder import smooth_fit
 from geoanim.cli import main
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
-from geoanim.kinematics import forward
+from geoanim.core.kinematics import forward
+from geoanim.curves import smooth_vectors as SV
 
 
 def one_axis_keys(K=7, seed=0):
@@ -126,10 +128,10 @@ def test_smooth_rows_translations_are_the_containers(tmp_path):
     path.write_bytes(codec.encode_clip(clip, step=4, interp="smooth")[0])
     res = E.evaluate_clip(clip, steps=(4,), methods=["slerp", "smooth", "smooth:1,1,left"],
                           against=str(path))
-    o = S.fit_vector_offsets(kt, clip.translations[ki][:, :1], clip.times[inb],
+    o = SV.fit_vector_offsets(kt, clip.translations[ki][:, :1], clip.times[inb],
                              clip.translations[inb][:, :1])
     tra = clip.translations.copy()
-    tra[:, :1] = S.smooth_vectors(kt, clip.translations[ki][:, :1], clip.times, o)
+    tra[:, :1] = SV.smooth_vectors(kt, clip.translations[ki][:, :1], clip.times, o)
     want = loc_error(clip, clip.rotations, tra, ki)
     for m in ("smooth", "smooth:1,1,left"):
         assert row(res, m)["q_loc"] == pytest.approx(want, rel=1e-9)
@@ -149,7 +151,7 @@ def run_cli(capsysbinary, *args):
 
 
 def test_cli_translations_flag_exact_row_and_csv(tmp_path, capsysbinary):
-    from geoanim import bvh
+    from geoanim.io import bvh
     path = tmp_path / "w.bvh"
     path.write_bytes(bvh.write_bvh(walking_clip()))
     rc, so, err = run_cli(capsysbinary, "eval", str(path), "--step", "4", "--methods",
@@ -202,13 +204,13 @@ def test_smooth_row_choice_is_judged_with_its_own_translations(monkeypatch):
     inb[ki] = False
     want = E._translations(clip, ki, "smooth")[inb]
     seen = []
-    real = S.fit_clip_scale
+    real = smooth_fit.fit_clip_scale
 
     def spy(*a, **k):
         seen.append(k.get("t_hat"))
         return real(*a, **k)
 
-    monkeypatch.setattr(S, "fit_clip_scale", spy)
+    monkeypatch.setattr(smooth_fit, "fit_clip_scale", spy)
     E.evaluate_clip(clip, steps=(4,), methods=["smooth"])
     E.evaluate_clip(clip, steps=(4,), methods=["smooth"], translations="linear")
     assert len(seen) == 2

@@ -16,8 +16,9 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from conftest import run_cli
-from geoanim import gltf as G
-from geoanim.gltf import read_gltf, write_gltf
+from geoanim.io import gltf_times as G
+from geoanim.io.gltf import read_gltf
+from geoanim.io.gltf_write import write_gltf
 from test_gltf import Builder, deg
 
 BOUND_DEG, BOUND_REL = G.RESAMPLE_MAX_ROT_DEG, G.RESAMPLE_MAX_REL

@@ -25,8 +25,9 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from geoanim import codec
-from geoanim import container as ct
+from geoanim.encoder import encode as codec
+from geoanim.format import container as ct
+from geoanim.decode import DEFAULT_MAX_SAMPLES, decode_bytes
 from geoanim.errors import GeoanimError, set_quiet
 
 GB = 1 << 30
@@ -111,9 +112,9 @@ def write_large_bvh(path, joints: int = 60, frames: int = 100_000, fps: float = 
 _CONTAINER_SCRIPT = """
 import sys
 import numpy as np
-from geoanim import container as ct
-from geoanim.fit import constant_tracks
-from geoanim.formats import read_clip
+from geoanim.format import container as ct
+from geoanim.curves.sampling import constant_tracks
+from geoanim.io.formats import read_clip
 src, out, step = sys.argv[1], sys.argv[2], int(sys.argv[3])
 clip = read_clip(src)
 F, J = clip.frames, clip.joints
@@ -231,31 +232,31 @@ def _quick_and_small(fn, *args, **kwargs):
 
 
 def test_decode_limit_refuses_huge_frame_rates(small_container):
-    msg = _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=1e9)
+    msg = _quick_and_small(decode_bytes, small_container, "s.geoanim", fps=1e9)
     assert "--force" in msg and "s.geoanim" in msg
     # the bound is max_samples = frames x joints
     c = ct.unpack(small_container)
     n_frames = (c.frames - 1) * 300 / c.fps + 1                 # 81 frames at 300 fps
-    _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=300,
+    _quick_and_small(decode_bytes, small_container, "s.geoanim", fps=300,
                      max_samples=int(n_frames * c.joints) - 1)
     # --force proceeds
-    clip = codec.decode_bytes(small_container, "s.geoanim", fps=300,
+    clip = decode_bytes(small_container, "s.geoanim", fps=300,
                               max_samples=int(n_frames * c.joints) - 1, force=True)
     assert clip.frames == round(n_frames) and np.all(np.isfinite(clip.rotations))
-    assert codec.decode_bytes(small_container, fps=300, max_samples=int(n_frames * c.joints)).frames == 81
+    assert decode_bytes(small_container, fps=300, max_samples=int(n_frames * c.joints)).frames == 81
 
 
 def test_default_decode_limit_is_ten_million_samples(small_container):
     """The default bound (10^7 frames x joints, ~2-3 GB of decode memory) refuses a rate
     just above it, at once and without allocating; explicitly raising the bound lifts it."""
-    assert codec.DEFAULT_MAX_SAMPLES == 10 ** 7
+    assert DEFAULT_MAX_SAMPLES == 10 ** 7
     c = ct.unpack(small_container)
     dur = (c.frames - 1) / c.fps
     fps = (10 ** 7 / c.joints) / dur * 1.001                   # ~1.001e7 samples
-    msg = _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=fps)
+    msg = _quick_and_small(decode_bytes, small_container, "s.geoanim", fps=fps)
     assert "10000000 samples" in msg and "--force" in msg
     # the same rate is not refused by a higher bound (refused instead by a lower one)
-    _quick_and_small(codec.decode_bytes, small_container, "s.geoanim", fps=fps / 10,
+    _quick_and_small(decode_bytes, small_container, "s.geoanim", fps=fps / 10,
                      max_samples=10 ** 5)
 
 
@@ -294,12 +295,12 @@ def test_container_claiming_huge_frame_count(small_container):
     body = ct.MAGIC + struct.pack("<HHB3xQQ", 1, 0, 0, len(p), len(p)) + p
     data = body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)
     assert ct.unpack(data).frames == F                          # a well-formed container...
-    msg = _quick_and_small(codec.decode_bytes, data, "big.geoanim")
+    msg = _quick_and_small(decode_bytes, data, "big.geoanim")
     assert "--force" in msg                                     # ...refused by the limit
 
 
 def test_bvh_without_channels_declaring_millions_of_frames():
-    from geoanim.bvh import read_bvh
+    from geoanim.io.bvh import read_bvh
     data = b"HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\n}\nMOTION\nFrames: 10000000\nFrame Time: 0.01\n"
     msg = _quick_and_small(read_bvh, data, "nochan.bvh")
     assert "too many" in msg
@@ -309,7 +310,7 @@ def test_gltf_with_far_apart_keys():
     """Three keys spanning 9 hours on 60 nodes would resample to 1e6 frames x 60 joints."""
     import base64
     import json
-    from geoanim.gltf import read_gltf
+    from geoanim.io.gltf import read_gltf
     times = np.array([0.0, 1.0 / 30, 33333.0], dtype="<f4").tobytes()
     rot = np.array([[0, 0, 0, 1], [0, 0.1, 0, 0.995], [0, 0, 0.7071068, 0.7071068]], dtype="<f4").tobytes()
     blob = times + rot

@@ -1,7 +1,7 @@
-"""Issue 9: error-bounded encoding (``geoanim encode --max-error E``, geoanim.keyselect).
+"""Issue 9: error-bounded encoding (``geoanim encode --max-error E``, geoanim.encoder.keyselect).
 
 The guarantee is checked independently of the encoder: the container is decoded with
-``codec.decode_bytes`` at the source rate and measured with ``evaluate.compare_clips`` over
+``decode_bytes`` at the source rate and measured with ``metrics.compare_clips`` over
 every frame.  Long corpus clips are cut to windows of WINDOW frames (speed).
 """
 
@@ -11,13 +11,17 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLES, corpus_dir, corpus_files, run_cli
-from geoanim import codec, keyselect as ks
-from geoanim import container as ct
-from geoanim import quaternion as qm
+from geoanim.encoder import encode as codec
+from geoanim.encoder import keyselect as ks
+from geoanim.encoder import key_problem as kp
+from geoanim.format import container as ct
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip
 from geoanim.errors import GeoanimError
-from geoanim.evaluate import compare_clips
-from geoanim.formats import read_clip, write_clip
+from geoanim.metrics import compare_clips
+from geoanim.io.formats import read_clip, write_clip
+from geoanim.decode import container_info, decode_bytes
+from geoanim import metrics
 
 WINDOW = 100
 CLIPS = (corpus_files("bvh", "*.bvh") + corpus_files("gltf", "*.glb")
@@ -33,9 +37,9 @@ def window(clip, n=WINDOW):
 
 
 def measured(clip, data, metric, shell=None):
-    dec = codec.decode_bytes(data, "<test>", fps=clip.fps)
+    dec = decode_bytes(data, "<test>", fps=clip.fps)
     assert dec.frames == clip.frames
-    return compare_clips(clip, dec, shell=shell)[ks.REPORT_KEY[metric]]
+    return compare_clips(clip, dec, shell=shell)[metrics.REPORT_KEY[metric]]
 
 
 @pytest.mark.parametrize("path", CLIPS, ids=lambda p: p.name)
@@ -224,7 +228,7 @@ def test_per_bone_removal_is_realizable():
     i = np.clip(np.searchsorted(k, np.arange(F), side="right") - 1, 0, len(k) - 2)
     w = ((np.arange(F) - k[i]) / (k[i + 1] - k[i]))[:, None, None]
     tra = prob.tra[k[i]] + w * (prob.tra[k[i + 1]] - prob.tra[k[i]])
-    e = ks._errors_from(prob.src, "vv", np.arange(F), rot, tra, None)
+    e = metrics.frame_max_errors(prob.src, "vv", np.arange(F), rot, tra, None)
     assert e.max() <= target
 
 
@@ -254,7 +258,7 @@ def test_reach_and_insertion_both_respect_the_target():
     assert info["method"] in ("reach", "insertion")
     assert len(keys) == min(info["keys_reach"], info["keys_insertion"])
     one = np.ones(clip.joints)
-    kr = ks._reach(prob, E, one, one, np.zeros(clip.joints, dtype=np.int8))
+    kr = kp.reach(prob, E, one, one, np.zeros(clip.joints, dtype=np.int8))
     for k in (keys, kr):
         assert k[0] == 0 and k[-1] == clip.frames - 1 and np.all(np.diff(k) > 0)
         err, _ = prob.segment_errors(k[:-1], k[1:], one, one, np.zeros(clip.joints, dtype=np.int8))
@@ -275,7 +279,7 @@ def test_verification_loop_restores_the_bound(monkeypatch):
     error back under E: it must insert keys and end within the bound."""
     clip = window(read_clip(str(SAMPLES / "walk.bvh")), 120)
     E = 0.005 * clip.skeleton.height()
-    monkeypatch.setattr(ks, "SELECTION_MARGIN", 3.0)
+    monkeypatch.setattr(kp, "SELECTION_MARGIN", 3.0)
     data, rep = ks.encode_bounded(clip, E, fit=False)
     me = rep["max_error"]
     assert me["verify_rounds"] > 0
@@ -329,7 +333,7 @@ def test_uniform_encoding_unchanged():
     assert a == b and "max_error" not in rep
     c = ct.unpack(a)
     assert c.version == (1, 0) and np.all(np.diff(c.key_frames[:-1]) == 4)
-    assert codec.decode_bytes(a).frames == clip.frames
+    assert decode_bytes(a).frames == clip.frames
 
 
 def test_parse_helpers():
@@ -374,7 +378,7 @@ def test_per_bone_key_times_chosen_smaller_and_within_the_bound():
             assert c.version == (1, 1) and len(d_pb) < len(d_pc)
             kt = int(c.key_mask[:, ~c.rot_const].sum())
             assert kt == me["key_tracks"]["per-bone"] < me["key_tracks"]["per-clip"]
-            assert codec.container_info(d_pb)["key_times"] == "per-bone"
+            assert container_info(d_pb)["key_times"] == "per-bone"
             won.append((rel, pct, len(d_pc), len(d_pb)))
     assert won, "per-bone key times never gave the smaller container"
 
@@ -384,7 +388,7 @@ def test_masked_container_decodes_to_the_per_bone_curve():
     the dropped key times) and decoding the full key grid gives the per-bone curve itself:
     within 1e-9 rad of each joint interpolated directly between its own keys, for non-SLERP
     metrics of both sides, at the source rate and at another rate."""
-    from geoanim.interpolation import geodesic_interpolate
+    from geoanim.curves.interpolation import geodesic_interpolate
     clip = window(read_clip(str(SAMPLES / "walk.bvh")), 90)
     prob = ks.Problem(clip, "vv", None, 16)
     target = prob.target(0.01 * clip.skeleton.height())
@@ -400,7 +404,7 @@ def test_masked_container_decodes_to_the_per_bone_curve():
     c = ct.unpack(data)
     assert c.version == (1, 1) and np.array_equal(c.key_mask[:, prob.keyed], mask[:, prob.keyed])
     for fps in (clip.fps, 0.37 * clip.fps):
-        dec = codec.decode_bytes(data, fps=fps)
+        dec = decode_bytes(data, fps=fps)
         x = np.arange(dec.frames) * clip.fps / fps
         worst = 0.0
         for j in prob.keyed:
@@ -410,7 +414,7 @@ def test_masked_container_decodes_to_the_per_bone_curve():
             worst = max(worst, float(qm.angle(q, dec.rotations[:, j]).max()))
         assert worst <= 1e-9, worst
     # and the selection's own view of the per-bone curve (keyselect._bone_track) agrees
-    dec = codec.decode_bytes(data)
+    dec = decode_bytes(data)
     for t, j in enumerate(prob.keyed):
         r = ks._bone_track(prob, t, own[int(j)], b[j], g[j], s[j], np.arange(clip.frames))
         assert qm.angle(r, dec.rotations[:, j]).max() <= 1e-8
