@@ -17,8 +17,14 @@ import click
 from .errors import GeoanimError
 from .fileio import same_file
 
-__all__ = ["FOLDER_INPUTS", "expand_inputs", "plan_outputs", "check_writable_folder", "parse_amount",
-           "amount_units"]
+__all__ = ["FOLDER_INPUTS", "REENCODE_REFUSED", "REENCODE_NOTE", "expand_inputs", "plan_outputs",
+           "check_writable_folder", "parse_amount", "amount_option", "amount_units"]
+
+# A .geoanim container as input of encode: refused without --force, noted with it.
+REENCODE_REFUSED = ("is already a .geoanim container: encoding it again adds a second generation"
+                    " of loss, and the error shown would be measured against its own decode, not"
+                    " the original clip (encode the original, or give --force)")
+REENCODE_NOTE = "; error vs the decoded .geoanim input, not its original"
 
 # Input files taken from a folder given as input, by command (lower-case extensions).
 FOLDER_INPUTS = {
@@ -131,6 +137,15 @@ def parse_amount(value: str) -> str:
     if not (math.isfinite(x) and x > 0):
         raise ValueError(f"{value!r}: give a finite number > 0 (or a percentage like 2%)")
     return s
+
+
+def amount_option(ctx, param, value):
+    """click callback of ``--max-error`` / ``--shell``: :func:`parse_amount`, so that a bad
+    value is a usage error (``Invalid value for '--max-error': ...``), not a fault of an input."""
+    try:
+        return None if value is None else parse_amount(value)
+    except ValueError as e:
+        raise click.BadParameter(str(e)) from None
 
 
 def amount_units(value: str, height: float) -> float:

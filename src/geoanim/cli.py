@@ -181,14 +181,7 @@ def _metric_arg(ctx, param, value):
     return (beta, gamma, side)
 
 
-def _amount_arg(ctx, param, value):
-    """``--max-error`` / ``--shell``: a number > 0 or ``P%`` (:func:`batch.parse_amount`),
-    checked here so that a bad value is a usage error, not a fault of an input file."""
-    from .batch import parse_amount
-    try:
-        return None if value is None else parse_amount(value)
-    except ValueError as e:
-        raise click.BadParameter(str(e)) from None
+_amount_arg = batch.amount_option   # --max-error / --shell: bad values are usage errors
 
 
 def _animation_arg(value):
@@ -455,6 +448,9 @@ def _info_text(rec: dict) -> str:
     if rp:
         lines.append(f"  above the root: {rp['name'] or 'a node'!s} (scale {rp['scale']:.4g}, rotation"
                      f" {rp['rotation_deg']:.1f} deg), kept for BVH and skeleton-only glTF output")
+    if rec.get("time_grid"):
+        from .io.formats import time_grid_text
+        lines.append("  " + time_grid_text(rec["time_grid"]))
     if rec["format"] == "geoanim":
         extra = []
         for k in ("keyframes", "key_times", "bits", "objective", "interp", "version"):  # key_times: per-bone or per-clip
@@ -545,17 +541,16 @@ def _writer(tally, protect, done):
 
 def _encode_job(job) -> dict:
     from .fileio import read_bytes
-    from .io.formats import detect, read_clip
+    from .format.contents import MAGIC
+    from .io.formats import read_clip
     inp = job["input"]
     data = read_bytes(inp)
-    try:
-        kind = detect(data)
-    except GeoanimError as e:
-        raise e.with_path(_name(inp))
-    if kind == "geoanim" and not job.get("force"):
-        raise GeoanimError(REENCODE_REFUSED, _name(inp))
+    if (reencoded := data.startswith(MAGIC)) and not job.get("force"):   # generation loss
+        raise GeoanimError(batch.REENCODE_REFUSED, _name(inp))
     clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
     source_bytes = len(data)
+    from .io.formats import animation_bytes
+    anim_bytes = animation_bytes(data, clip)     # what the ratio divides (None: the whole file)
     del data                       # memory: the parsed clip is all the encoder needs
     from .encoder import encode as codec
     try:
@@ -563,13 +558,20 @@ def _encode_job(job) -> dict:
     except GeoanimError as e:
         raise e.with_path(_name(inp))
     return {"data": blob, "report": report, "source_bytes": source_bytes,
-            "reencoded": kind == "geoanim"}
+            "source_animation_bytes": anim_bytes, "reencoded": reencoded}
 
 
-REENCODE_REFUSED = ("is already a .geoanim container: encoding it again adds a second generation"
-                    " of loss, and the error shown would be measured against its own decode, not"
-                    " the original clip (encode the original, or give --force)")
-REENCODE_NOTE = "; error vs the decoded .geoanim input, not its original"
+def _ratio(res) -> tuple:
+    """(bytes divided: the source's animation data, else the whole file; ``"12.3x"``)."""
+    src, out = res.get("source_animation_bytes") or res["source_bytes"], len(res["data"])
+    return src, (f"{src / out:.1f}x" if out else "inf")
+
+
+def _err_pair(block) -> str:
+    try:
+        return f"worst {float(block['q_rot_deg_max']):.3g} / mean {float(block['q_rot_deg']):.3g} deg"
+    except (KeyError, TypeError, ValueError):
+        return "?"
 
 
 def _err_deg(block) -> str:
@@ -581,8 +583,9 @@ def _err_deg(block) -> str:
 
 def _encode_summary(job, res) -> str:
     r = res["report"]
-    src, out = res["source_bytes"], len(res["data"])
-    ratio = f"{src / out:.1f}x" if out else "inf"
+    out = len(res["data"])
+    src, ratio = _ratio(res)
+    src = f"animation data {src}" if res.get("source_animation_bytes") else f"{src}"
     me = r.get("max_error")
     if isinstance(me, dict):      # achieved maximum error vs the bound
         return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
@@ -591,12 +594,12 @@ def _encode_summary(job, res) -> str:
                 + (f"; per-bone {me['key_tracks']['per-bone']} of {me['key_tracks']['per-clip']} key-tracks"
                    if me.get("key_times") == "per-bone" else "")     # per-bone key times
                 + f"), {src} -> {out} B ({ratio}), max {me['metric']} "
-                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}"
-                f"{REENCODE_NOTE if res.get('reencoded') else ''}, {res['elapsed_s']:.1f} s")
+                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']} (rot {_err_pair(r.get('decoded'))})"
+                f"{batch.REENCODE_NOTE if res.get('reencoded') else ''}, {res['elapsed_s']:.1f} s")
     return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
-            f"rot {_err_deg(r.get('decoded'))} deg {r.get('interp', 'geodesic')} "
-            f"(slerp {_err_deg(r.get('slerp'))}{REENCODE_NOTE if res.get('reencoded') else ''}), "
+            f"rot {_err_pair(r.get('decoded'))} {r.get('interp', 'geodesic')} "
+            f"(slerp {_err_deg(r.get('slerp'))}{batch.REENCODE_NOTE if res.get('reencoded') else ''}), "
             f"{res['elapsed_s']:.1f} s")
 
 
@@ -668,7 +671,9 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
             _say(_encode_summary(job, res))
         if as_json:
             rec = {"input": job["input"], "output": job["output"],
-                   "source_bytes": res["source_bytes"]}
+                   "source_bytes": res["source_bytes"],
+                   "source_animation_bytes": res["source_animation_bytes"],
+                   "ratio": round(_ratio(res)[0] / len(res["data"]), 3) if res["data"] else None}
             rec.update(res["report"])
             rec["elapsed_s"] = round(res["elapsed_s"], 3)
             if res.get("reencoded"):

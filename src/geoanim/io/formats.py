@@ -57,6 +57,22 @@ def read_clip(path: str, *, animation=None, fps: float | None = None, data: byte
         raise e.with_path(_shown(path))
 
 
+def animation_bytes(data: bytes, clip) -> int | None:
+    """Bytes of the source file's animation data, which compression ratios divide:
+    glTF/GLB: the animation accessors' bytes (:func:`geoanim.io.gltf.animation_data_bytes`);
+    BVH: the MOTION section (from the ``MOTION`` keyword to the end of the file);
+    None for other inputs."""
+    import re
+    kind = detect(data)
+    if kind in ("gltf", "glb"):
+        from .gltf import animation_data_bytes
+        return animation_data_bytes(data, clip)
+    if kind == "bvh":
+        m = re.search(rb"(?im)^[ \t]*MOTION\b", data)
+        return len(data) - m.start() if m else None
+    return None
+
+
 def output_format(path: str, explicit: str | None = None) -> str:
     """The output format for ``path``: ``bvh``, ``gltf`` or ``glb``."""
     if explicit:
@@ -132,6 +148,9 @@ def info_record(path: str, animation, fps) -> dict:
     above = root_parent_record(clip)
     if above is not None:
         rec["root_parent"] = above
+    ex = clip.extra if isinstance(clip.extra, dict) else {}
+    if isinstance(ex.get("gltf_time_grid"), dict):      # how the glTF key times became frames
+        rec["time_grid"] = dict(ex["gltf_time_grid"], time_offset_s=ex.get("gltf_time_offset"))
     if kind in ("gltf", "glb"):
         rec["animation"] = clip.name
         ex = clip.extra if isinstance(clip.extra, dict) else {}
@@ -140,6 +159,36 @@ def info_record(path: str, animation, fps) -> dict:
         for k, v in dict(cinfo).items():
             rec.setdefault(k, v)
     return rec
+
+
+def time_grid_text(tg: dict) -> str:
+    """One line on how glTF key times became frames (``clip.extra["gltf_time_grid"]``)."""
+    def err():
+        if tg.get("max_rot_deg") is None:
+            return ""
+        return (f", max resampling error {tg['max_rot_deg']:.3g} deg / {tg['max_rel']:.3g} of the height"
+                f" (bound {tg.get('bound_rot_deg', 0):g} deg / {tg.get('bound_rel', 0):g})")
+    kg, mode = tg.get("key_grid_fps"), tg.get("mode")
+    if mode == "keys":
+        text = f"keys on a {_fps_text(kg)} fps grid"
+        if tg.get("fps") != kg:
+            text += f", sampled at {_fps_text(tg.get('fps'))} fps (CUBICSPLINE)"
+    elif mode == "resampled":
+        text = ("non-uniform keys" if kg is None else f"keys only on a fine {_fps_text(kg)} fps grid")
+        text += f" resampled at {_fps_text(tg.get('fps'))} fps" + err()
+    elif mode == "fps":
+        text = f"keys resampled at --fps {_fps_text(tg.get('fps'))}" + err()
+    else:
+        text = "one key time"
+    off = tg.get("time_offset_s")
+    if isinstance(off, (int, float)) and off != 0:
+        text += (f"; first key at {off:.6g} s, shifted to 0"
+                 + (" (restored on glTF output)" if off > 0 else " (glTF output starts at 0 s)"))
+    return text
+
+
+def _fps_text(fps) -> str:
+    return "?" if fps is None else f"{round(float(fps), 3):g}"
 
 
 def root_parent_record(clip):

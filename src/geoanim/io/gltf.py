@@ -33,15 +33,10 @@ from ..errors import FormatError, GeoanimError, warn
 
 __all__ = ["read_gltf", "write_gltf", "DEFAULT_FPS"]
 
-DEFAULT_FPS = 30.0
-"""Frame rate used when the keys are not on a uniform grid and no ``fps`` is given."""
+from .gltf_times import (DEFAULT_FPS, MAX_FRAMES, MAX_GRID_DIVISOR, MAX_KEY_RATE, MAX_SAMPLES,  # noqa: F401
+                         RESAMPLE_MAX_REL, RESAMPLE_MAX_ROT_DEG, RESAMPLE_RATES, choose_grid, evaluate_sampler)
 
-MAX_FRAMES = 1_000_000
-MAX_SAMPLES = 10_000_000          # frames x joints (~165 B/sample while resampling,
-                                  # so a few-kB file with far-apart keys stays under ~2 GB)
-MAX_ZERO_ACCESSOR = 10_000_000
-MAX_GRID_DIVISOR = 100            # key grid step may be the smallest key gap / 1..100
-MAX_KEY_RATE = 1000.0             # a finer key grid is not taken as the frame rate    # elements of an accessor without bufferView
+MAX_ZERO_ACCESSOR = 10_000_000    # elements of an accessor without bufferView
 UNIT_TOL = 1e-3                   # |‖q‖ - 1| above this: warn "not unit"
 ZERO_TOL = 1e-6                   # ‖q‖ below this: refuse
 
@@ -658,8 +653,6 @@ def _read_sampler(doc: GltfDoc, smp: dict, si: int, path: str, warnings: list, a
         raise FormatError(f"{what}: keyframe times contain NaN or infinite values")
     if not np.all(np.isfinite(v)):
         raise FormatError(f"{what}: output values contain NaN or infinite values")
-    if t[0] < 0:
-        raise FormatError(f"{what}: keyframe time {t[0]:.6g} is negative")
     d = np.diff(t)
     if np.any(d < 0):
         k = int(np.nonzero(d < 0)[0][0]) + 1
@@ -697,102 +690,6 @@ def _read_sampler(doc: GltfDoc, smp: dict, si: int, path: str, warnings: list, a
     return t, vals, a, b, interp
 
 
-def _evaluate(times, t, vals, a, b, interp, rotation: bool, snap: float = 0.0) -> np.ndarray:
-    """Sampler value at ``times`` (clamped outside the keys).
-
-    Query times within ``snap`` seconds of a key are moved onto the key, so that
-    frames on the key grid reproduce the key values exactly (float32 key times
-    are a few ulps off ``f / fps``).
-    """
-    K = len(t)
-    T = len(times)
-    if snap > 0 and K > 1:
-        j = np.clip(np.searchsorted(t, times), 1, K - 1)
-        j = np.where(np.abs(times - t[j - 1]) <= np.abs(times - t[j]), j - 1, j)
-        times = np.where(np.abs(times - t[j]) <= snap, t[j], times)
-    if K == 1:
-        out = np.repeat(vals[:1], T, axis=0)
-        return qm.normalize(out) if rotation else out
-    if interp == "STEP":
-        i = np.clip(np.searchsorted(t, times, side="right") - 1, 0, K - 1)
-        return vals[i]
-    i = np.clip(np.searchsorted(t, times, side="right") - 1, 0, K - 2)
-    t0, t1 = t[i], t[i + 1]
-    dt = t1 - t0
-    u = np.where(dt > 0, (times - t0) / np.where(dt > 0, dt, 1.0), 1.0)
-    u = np.clip(u, 0.0, 1.0)
-    if interp == "LINEAR":
-        if rotation:
-            return qm.slerp(vals[i], vals[i + 1], u)
-        return vals[i] + u[:, None] * (vals[i + 1] - vals[i])
-    # CUBICSPLINE (glTF 2.0 spec, Appendix C): tangents scaled by the key interval
-    u2, u3 = u * u, u * u * u
-    h00 = 2 * u3 - 3 * u2 + 1
-    h10 = u3 - 2 * u2 + u
-    h01 = -2 * u3 + 3 * u2
-    h11 = u3 - u2
-    d = dt[:, None]
-    out = (h00[:, None] * vals[i] + (h10[:, None] * d) * b[i]
-           + h01[:, None] * vals[i + 1] + (h11[:, None] * d) * a[i + 1])
-    if rotation:
-        nr = np.linalg.norm(out, axis=1, keepdims=True)
-        if np.any(nr < 1e-12):
-            raise FormatError("CUBICSPLINE rotation passes through a zero quaternion")
-        out = out / nr
-    return out
-
-
-def _frame_grid(all_times: list, fps, dense: bool):
-    """(t0, fps, frames, uniform) for the union of the channels' key times.
-
-    ``fps`` given: that rate.  Else, when every key time lies on one uniform
-    grid: the key rate, or (``dense``: a CUBICSPLINE sampler or a STEP sampler
-    whose value changes, whose curve between keys is not linear) the smallest
-    integer multiple of the key rate that is at least :data:`DEFAULT_FPS`, so
-    keys stay on frames.  Else :data:`DEFAULT_FPS`.
-    """
-    tt = np.concatenate(all_times)
-    t0, t1 = float(tt.min()), float(tt.max())
-    span = t1 - t0
-    if fps is not None:
-        try:
-            fps = float(fps)
-        except (TypeError, ValueError):
-            raise GeoanimError(f"frame rate {fps!r} is not a number") from None
-        if not (math.isfinite(fps) and fps > 0):
-            raise GeoanimError(f"frame rate {fps!r} is not a positive number")
-    uniform, rate, n = False, None, 0
-    if span > 1e-9:
-        u = np.unique(tt)
-        keep = np.concatenate([[True], np.diff(u) > 1e-6])
-        u = u[keep]
-        if len(u) >= 2:
-            # the coarsest grid t0 + k h with h = (smallest key gap) / m holding every key
-            gap = float(np.min(np.diff(u)))
-            for m in range(1, MAX_GRID_DIVISOR + 1):
-                n = int(round(span * m / gap))
-                if n <= 0 or n > MAX_FRAMES or n / span > MAX_KEY_RATE:
-                    break
-                h = span / n
-                tol = 1e-3 * h + 1e-6
-                k = (u - t0) / h
-                if np.max(np.abs(k - np.round(k))) * h <= tol:
-                    uniform = True
-                    rate = n / span
-                    snapped = round(rate)
-                    if snapped > 0 and abs(rate - snapped) <= 1e-4 * rate:
-                        k = (u - t0) * snapped
-                        if np.max(np.abs(k - np.round(k))) / snapped <= tol:
-                            rate = float(snapped)
-                    break
-    if fps is None and uniform:
-        m = max(1, int(math.ceil(DEFAULT_FPS / rate - 1e-9))) if dense else 1
-        return t0, rate * m, n * m + 1, True
-    use = fps if fps is not None else DEFAULT_FPS
-    frames = int(math.ceil(span * use - 1e-6)) + 1 if span > 1e-9 else 1
-    return t0, use, max(frames, 1), uniform
-
-
 # ---------------------------------------------------------------------------
 # read
 # ---------------------------------------------------------------------------
@@ -811,8 +708,10 @@ def read_gltf(data: bytes, path: str, animation=None, fps=None, base_dir=None) -
         :class:`~geoanim.errors.GeoanimError` listing the available ones.
     fps : float, optional
         Frame rate of the resampled clip.  Default: the key rate when all key
-        times lie on one uniform grid (and no sampler is CUBICSPLINE), else
-        :data:`DEFAULT_FPS` (30).
+        times lie on one grid (a multiple of it >= :data:`DEFAULT_FPS` with a
+        CUBICSPLINE sampler), else the coarsest of :data:`RESAMPLE_RATES` within the
+        resampling bound (see :func:`~geoanim.io.gltf_times.choose_grid`; ``clip.extra["gltf_time_grid"]``
+        says which).
     base_dir : str, optional
         Folder that external buffer URIs are relative to.
 
@@ -931,9 +830,16 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
         if key not in cache:
             cache[key] = _read_sampler(doc, smp, si, p, warnings, ai)
         sampled.append((index[node], p, cache[key]))
-    dense = any(s[2][4] == "CUBICSPLINE" or (s[2][4] == "STEP" and np.ptp(s[2][1], axis=0).max() > 0)
-                for s in sampled)
-    t0, rate, F, uniform = _frame_grid([s[2][0] for s in sampled], fps, dense)
+    t0, rate, F, uniform, grid_info = choose_grid(sampled, fps, skeleton.height())
+    if (grid_info["mode"] == "resampled" and grid_info["max_rot_deg"] is not None
+            and (grid_info["max_rot_deg"] > RESAMPLE_MAX_ROT_DEG or grid_info["max_rel"] > RESAMPLE_MAX_REL)):
+        warnings.append(f"{label}: keys are not on one grid; resampled at {rate:g} fps (the highest rate "
+                        f"tried) with resampling error {grid_info['max_rot_deg']:.3g} deg / "
+                        f"{grid_info['max_rel']:.3g} of the skeleton height, over the bound "
+                        f"({RESAMPLE_MAX_ROT_DEG:g} deg / {RESAMPLE_MAX_REL:g}); --fps sets the rate")
+    if t0 < 0:
+        warnings.append(f"{label}: keyframe times start at {t0:.6g} s (negative); shifted to start "
+                        "at 0 (glTF output starts at 0 s: negative times are not valid glTF)")
     if F > MAX_FRAMES or F * J > MAX_SAMPLES:
         raise GeoanimError(f"{label} would have {F} frames x {J} joints at {rate:g} fps, over the limit "
                            "(use a lower --fps)")
@@ -945,7 +851,7 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
     mask = {p: np.zeros(J, dtype=bool) for p in _PATH_TYPE}
     key_info = []
     for jn, p, (t, vals, a, b, interp) in sampled:
-        val = _evaluate(times, t, vals, a, b, interp, p == "rotation", snap=1e-3 / rate + 1e-7)
+        val = evaluate_sampler(times, t, vals, a, b, interp, p == "rotation", snap=1e-3 / rate + 1e-7)
         {"rotation": rot, "translation": tra, "scale": sca}[p][:, jn] = val
         mask[p][jn] = True
         key_info.append({"joint": int(jn), "path": p, "interpolation": interp,
@@ -956,6 +862,7 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
         "gltf_time_offset": float(t0),
         "gltf_skin": skin_index,
         "gltf_uniform_keys": bool(uniform),
+        "gltf_time_grid": grid_info,
         "gltf_channels": key_info,
     }
     above = _root_parent(nodes, parent, roots[0], warnings) if len(roots) == 1 else None
@@ -964,6 +871,58 @@ def _read(data, animation, fps, base_dir, warnings) -> Clip:
     return Clip(skeleton=skeleton, fps=float(rate), rotations=rot, translations=tra, scales=scales,
                 animated_rotation=mask["rotation"], animated_translation=mask["translation"],
                 animated_scale=mask["scale"], name=anim_name, source_format="gltf", extra=extra)
+
+
+def animation_data_bytes(data: bytes, clip: Clip) -> int | None:
+    """Bytes of the source's animation data behind ``clip``: the union of the byte
+    ranges that the input and output accessors (element data, and sparse indices and
+    values) of the animation's samplers reference, for the translation / rotation /
+    scale channels on the clip's joints.  Accessors shared by several samplers, or
+    overlapping ranges, count once.  The same for ``.glb`` and ``.gltf`` (data URIs
+    count decoded).  None when the file does not tell (e.g. not the file the clip
+    came from)."""
+    try:
+        j, _ = parse_container(data, [])
+        ex = clip.extra if isinstance(clip.extra, dict) else {}
+        anim = j["animations"][int(ex.get("gltf_animation_index", 0))]
+        joints = set(clip.skeleton.gltf_nodes or [])
+        accs, views = j.get("accessors", []), j.get("bufferViews", [])
+        used = set()
+        for ch in anim.get("channels", []):
+            tgt = ch.get("target", {})
+            if tgt.get("node") in joints and tgt.get("path") in _PATH_TYPE:
+                smp = anim["samplers"][ch["sampler"]]
+                used.update((smp["input"], smp["output"]))
+        ranges = {}
+
+        def add(view, offset, length):
+            bv = views[view]
+            start = int(bv.get("byteOffset", 0)) + int(offset)
+            ranges.setdefault(int(bv.get("buffer", 0)), []).append((start, start + int(length)))
+
+        for a in sorted(used):
+            acc = accs[a]
+            esize = _COMPONENTS[acc["componentType"]].itemsize * _NCOMP[acc["type"]]
+            count = int(acc["count"])
+            if "bufferView" in acc:
+                stride = views[acc["bufferView"]].get("byteStride") or esize
+                add(acc["bufferView"], acc.get("byteOffset", 0), stride * (count - 1) + esize)
+            sp = acc.get("sparse")
+            if isinstance(sp, dict):
+                n = int(sp["count"])
+                ind, val = sp["indices"], sp["values"]
+                add(ind["bufferView"], ind.get("byteOffset", 0), n * _COMPONENTS[ind["componentType"]].itemsize)
+                add(val["bufferView"], val.get("byteOffset", 0), n * esize)
+        total = 0
+        for rs in ranges.values():
+            end = -1
+            for a, b in sorted(rs):
+                if b > end:
+                    total += b - max(a, end)
+                    end = b
+        return total if used else None
+    except (GeoanimError, KeyError, IndexError, TypeError, ValueError, AttributeError):
+        return None
 
 
 # ---------------------------------------------------------------------------

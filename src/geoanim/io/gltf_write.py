@@ -15,7 +15,7 @@ import pygltflib
 from .. import __version__
 from ..clip import Clip
 from ..core import quaternion as qm
-from ..errors import FormatError, GeoanimError
+from ..errors import FormatError, GeoanimError, warn
 from ..fileio import read_bytes
 from .gltf import (SAFE_EXTENSION_PREFIXES, GltfDoc, as_dict, as_int, as_list, as_numbers, decompose_matrix, few,
                    flush_warnings, is_int, load_uri, node_name, parse_container, root_parent, trs_matrix)
@@ -185,7 +185,7 @@ def write_gltf(clip: Clip, binary: bool = True, base: str | None = None) -> byte
     clip : Clip
         The animation.  Rotations are written as float32 ``(x, y, z, w)``,
         normalised and hemisphere-continuous; times as float32 ``f / fps``
-        (plus ``clip.extra["gltf_time_offset"]`` when writing into a base).
+        (plus ``clip.extra["gltf_time_offset"]``, the source's first key time, when it is not negative).
     binary : bool
         ``True``: a ``.glb``; ``False``: a ``.gltf`` whose buffer is a base64
         ``data:`` URI, so the output is one self-contained file.
@@ -264,7 +264,7 @@ def _write_skeleton(clip: Clip, binary: bool) -> bytes:
         nodes.extend(chain)
     blob = _Blob()
     accessors: list = []
-    anim = _animation_data(clip, list(range(sk.joints)), blob, accessors, 0.0)
+    anim = _animation_data(clip, list(range(sk.joints)), blob, accessors, _time_offset(clip))
     doc = {
         "asset": _asset(),
         "scene": 0,
@@ -409,6 +409,9 @@ def _time_offset(clip: Clip) -> float:
         v = float(v)
     except (TypeError, ValueError):
         return 0.0
+    if math.isfinite(v) and v < 0:
+        warn(f"the source's keys started at {v:.6g} s; glTF key times must not be negative, "
+             "so the animation is written from 0 s")
     return v if math.isfinite(v) and v >= 0 else 0.0
 
 
