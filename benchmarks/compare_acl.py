@@ -374,11 +374,12 @@ def run_geoanim(clip, path: pathlib.Path, max_error: float, shell: float, out: p
     if dec.rotations.shape != clip.rotations.shape:
         return {"error": f"decoded shape {dec.rotations.shape} != source {clip.rotations.shape}",
                 "wall": wall}
-    err = te.transform_error(clip.skeleton.parents, clip.rotations, clip.translations, clip.scales,
-                             dec.rotations, dec.translations, dec.scales, shell)
-    v, f, j = te.worst(err)
+    pe = te.point_errors(clip.skeleton.parents, clip.rotations, clip.translations, clip.scales,
+                         dec.rotations, dec.translations, dec.scales, shell)
+    v, f, j = te.worst(pe.max(axis=-1))
     return {"bytes": out.stat().st_size, "wall": wall, "measured_error": v, "measured_frame": f,
-            "measured_joint": j, "error": None}
+            "measured_joint": j, "measured_error_shell": float(pe[..., 1:].max()),
+            "measured_error_origin": float(pe[..., 0].max()), "error": None}
 
 
 def python_startup() -> float:
@@ -415,7 +416,7 @@ def point(task) -> dict:
     rel, path, precision, shell, acl, dump_exe, out_dir = task
     clip = read_clip(str(path))
     r = {"clip": rel, "precision": precision, "frames": clip.frames, "joints": clip.joints,
-         "fps": clip.fps}
+         "fps": clip.fps, "height": clip.skeleton.height()}
     try:
         r["acl"] = run_acl(clip, rel, precision, shell, acl, dump_exe, out_dir)
     except Exception as e:  # noqa: BLE001  (reported in the table)
@@ -443,6 +444,8 @@ def derive(r: dict) -> dict:
     d["time_ratio_wall"] = g["wall"] / a["wall_stats"]
     d["err_ok"] = g["measured_error"] <= a["measured_error"] * (1 + 1e-9)
     d["ahead"] = d["err_ok"] and g["bytes"] < a["bytes"]
+    gs = g.get("measured_error_shell")
+    d["err_ok_shell"] = None if gs is None else gs <= a["measured_error"] * (1 + 1e-9)
     d["check_rel"] = abs(a["measured_error_shell"] - a["reported_max_error"]) / a["reported_max_error"] \
         if a["reported_max_error"] > 0 else abs(a["measured_error_shell"])
     return d
@@ -464,6 +467,7 @@ def summary(rows, precisions) -> dict:
                 "ahead": sum(d["ahead"] for d in ok),
                 "behind": sum(not d["ahead"] for d in ok),
                 "err_over": sum(not d["err_ok"] for d in ok),
+                "err_over_shell": sum(d["err_ok_shell"] is False for d in ok),
                 "check_max_rel": max((d["check_rel"] for d in ok), default=None)}
     for p in precisions:
         out["per_precision"][p] = agg([r for r in rows if r["precision"] == p])
@@ -475,27 +479,30 @@ def table(rows, precisions, info) -> list:
     """Markdown lines of the generated block."""
     L = ["Command (" + info["when"] + f", {info['cores']} cores, geoanim {info['geoanim']}, "
          f"ACL {info['acl_version']}):", "", "```", info["command"], "```", "",
-         f"Shell distance {info['shell']:g} clip units on every bone, ACL level `{LEVEL}`; Python "
+         f"Shell distance {info['shell']:g} clip units on every bone, ACL level `{LEVEL}`; P, errors "
+         "and the skeleton height (largest rest-pose extent) are in each clip's own units; Python "
          f"start-up (`python -m geoanim --help`) {info['startup']:.2f} s, included in geoanim's times.",
          "",
-         "| clip | P | frames × joints | ACL B | ACL err reported | ACL err (shell pts) | ACL err | "
-         "geoanim B | geoanim err | B ratio | ACL time s (wall) | geoanim s | time ratio |",
-         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+         "| clip | P | frames × joints | height | ACL B | ACL err reported | ACL err (shell pts) | ACL err | "
+         "geoanim B | geoanim err | geoanim err (shell pts) | B ratio | ACL time s (wall) | geoanim s | "
+         "time ratio |",
+         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         a, g, d = r.get("acl", {}), r.get("geoanim", {}), derive(r)
-        head = f"| {r['clip']} | {r['precision']:g} | {r['frames']} × {r['joints']} |"
+        head = (f"| {r['clip']} | {r['precision']:g} | {r['frames']} × {r['joints']} | "
+                f"{fmt(r.get('height'), '.3g')} |")
         if a.get("error"):
-            L.append(head + f" ACL failed: {a['error'][:80]} |" + " |" * 9)
+            L.append(head + f" ACL failed: {a['error'][:80]} |" + " |" * 10)
             continue
         acl_cells = (f" {a['bytes']} | {a['reported_max_error']:.4g} | {a['measured_error_shell']:.4g} | "
                      f"{a['measured_error']:.4g} |")
         if g.get("error") or not d["ok"]:
-            L.append(head + acl_cells + f" geoanim failed: {str(g.get('error'))[:80]} | | | "
+            L.append(head + acl_cells + f" geoanim failed: {str(g.get('error'))[:80]} | | | | "
                      f"{a['compression_time']:.3g} ({a['wall_stats']:.2f}) | | |")
             continue
         flag = "" if d["err_ok"] else " **error above ACL's**"
         L.append(head + acl_cells + f" {g['bytes']} | {g['measured_error']:.4g}{flag} | "
-                 f"{d['bytes_ratio']:.3f} | {a['compression_time']:.3g} ({a['wall_stats']:.2f}) | "
+                 f"{fmt(g.get('measured_error_shell'))} | {d['bytes_ratio']:.3f} | {a['compression_time']:.3g} ({a['wall_stats']:.2f}) | "
                  f"{g['wall']:.1f} | {fmt(d['time_ratio'], '.3g')} |")
     s = summary(rows, precisions)
     L += ["", "Geometric means over clips (B ratio = geoanim bytes / ACL bytes; time ratio = geoanim "
@@ -513,7 +520,9 @@ def table(rows, precisions, info) -> list:
     o = s["overall"]
     L += ["", f"geoanim is ahead at {o['ahead']} of {o['ok']} points and behind at {o['behind']}; its "
           f"measured error exceeds ACL's at {o['err_over']} point(s)."
-          + (" Those rows are marked **error above ACL's**." if o["err_over"] else "")
+          + (" Those rows are marked **error above ACL's**; over the three shell points alone "
+             f"(geoanim's own `--max-error` measure, which has no origin term) geoanim's error exceeds "
+             f"ACL's at {o['err_over_shell']} point(s)." if o["err_over"] else "")
           + f" ACL's reported max error and this script's measure of ACL's output over the shell "
           f"points differ by at most {fmt(o['check_max_rel'], '.2e')} (relative)."]
     return L
@@ -632,7 +641,8 @@ def print_row(r):
         print(f"  geoanim failed: {g['error']}")
     elif d["ok"]:
         print(f"  geoanim {g['bytes']} B, measured {g['measured_error']:.5g}"
-              f"{'' if d['err_ok'] else ' (ABOVE ACL)'}, {g['wall']:.1f} s; bytes ratio "
+              f"{'' if d['err_ok'] else ' (ABOVE ACL)'} (shell points {fmt(g.get('measured_error_shell'), '.5g')}, "
+              f"origin {fmt(g.get('measured_error_origin'), '.5g')}), {g['wall']:.1f} s; bytes ratio "
               f"{d['bytes_ratio']:.3f}, time ratio {fmt(d['time_ratio'], '.3g')}", flush=True)
 
 
