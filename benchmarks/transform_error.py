@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 # geoanim internals used here (one place, so a module move is a one-line change)
+from geoanim import quaternion as qm
 from geoanim.kinematics import forward
 
 __all__ = ["point_errors", "transform_error", "worst"]
@@ -39,7 +40,6 @@ __all__ = ["point_errors", "transform_error", "worst"]
 def _shell_points(pos, rot, lin, shell):
     """(..., J, 4, 3) world images of the origin and of ``shell * e_k``, k = x, y, z."""
     if lin is None:
-        from geoanim import quaternion as qm
         lin = qm.to_matrix(rot)
     shell = np.asarray(shell, dtype=np.float64)
     d = shell[..., None, None] if shell.ndim else shell       # per joint (J,) or scalar

@@ -11,8 +11,10 @@ import sys
 import numpy as np
 import pytest
 
+# geoanim internals used here (one place, so a module move is a one-line change)
 from geoanim import quaternion as qm
 from geoanim.clip import Clip, Skeleton
+from geoanim.formats import write_clip
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -122,7 +124,6 @@ def test_end_to_end_point(tmp_path):
     assert r["measured_error"] >= r["measured_error_shell"]
     again = ca.run_acl(clip, "small", 0.01, 3.0, acl, dump, tmp_path, verbose=False)
     assert again["cached"] and again["bytes"] == r["bytes"]
-    from geoanim.formats import write_clip
     src = tmp_path / "small.bvh"
     src.write_bytes(write_clip(clip, "bvh"))
     ref = ca.read_clip(str(src))
