@@ -1,7 +1,7 @@
 // acl_dump: decompress an ACL transform clip (a binary `.acl` file as written by
 // `acl_compressor -out=FILE.acl`) and dump its local pose at every sample.
 //
-// Usage: acl_dump IN.acl OUT.bin
+// Usage: acl_dump IN.acl OUT.bin [NUM_SAMPLES]
 //
 // It uses ACL's public header-only decompression API: a
 // `acl::decompression_context<acl::default_transform_decompression_settings>`
@@ -12,6 +12,13 @@
 // are filled from the bind pose in the clip's track descriptions
 // (`default_value`); acl_compressor stores the descriptions in the file when it
 // writes one with `-out`.
+//
+// NUM_SAMPLES (default: the number of samples ACL stores) is how many samples
+// are written.  ACL's pre-processing drops the last sample of a clip whose last
+// and first samples agree and marks the clip as looping (wrap); passing the
+// source's frame count then also writes that last frame, which the
+// decompression context reconstructs from the first sample (duration F / rate
+// under wrap).
 //
 // OUT.bin layout (little endian):
 //   char[8]   "ACLDUMP1"
@@ -109,9 +116,9 @@ namespace
 
 int main(int argc, char** argv)
 {
-	if (argc != 3)
+	if (argc != 3 && argc != 4)
 	{
-		std::fprintf(stderr, "usage: acl_dump IN.acl OUT.bin\n");
+		std::fprintf(stderr, "usage: acl_dump IN.acl OUT.bin [NUM_SAMPLES]\n");
 		return 1;
 	}
 
@@ -138,7 +145,18 @@ int main(int argc, char** argv)
 	}
 
 	const uint32_t num_tracks = tracks->get_num_tracks();
-	const uint32_t num_samples = tracks->get_num_samples_per_track();
+	uint32_t num_samples = tracks->get_num_samples_per_track();
+	if (argc == 4)
+	{
+		char* end = nullptr;
+		const unsigned long n = std::strtoul(argv[3], &end, 10);
+		if (end == argv[3] || *end != '\0' || n == 0 || n > 100000000UL)
+		{
+			std::fprintf(stderr, "acl_dump: bad NUM_SAMPLES %s\n", argv[3]);
+			return 1;
+		}
+		num_samples = uint32_t(n);
+	}
 	const float sample_rate = tracks->get_sample_rate();
 	const float duration = tracks->get_finite_duration();
 

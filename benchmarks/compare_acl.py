@@ -318,7 +318,8 @@ def run_acl(clip, rel: str, precision: float, shell: float, acl: dict, dump_exe:
         if p.returncode != 0:
             raise RuntimeError(f"acl_compressor exited {p.returncode}: {(p.stdout + p.stderr)[-2000:]}")
     stats = parse_sjson(stats_path.read_text())["runs"][0]
-    p = subprocess.run([dump_exe, str(bin_path), str(dump_path)], capture_output=True, text=True)
+    p = subprocess.run([dump_exe, str(bin_path), str(dump_path), str(clip.frames)],
+                       capture_output=True, text=True)
     if p.returncode != 0:
         raise RuntimeError(f"acl_dump failed: {p.stderr.strip()}")
     parents, rot, tra, sca, rate = read_dump(dump_path)
@@ -339,7 +340,8 @@ def run_acl(clip, rel: str, precision: float, shell: float, acl: dict, dump_exe:
          "reported_worst_track": int(stats.get("worst_track", stats.get("worst_bone", -1))), "reported_worst_time": float(stats["worst_time"]),
          "measured_error": v, "measured_frame": f, "measured_joint": j,
          "measured_error_shell": vs, "measured_frame_shell": fs, "measured_joint_shell": js,
-         "has_scale": bool(stats.get("has_scale", False)), "cached": False}
+         "has_scale": bool(stats.get("has_scale", False)), "acl_samples": int(stats["num_samples"]),
+         "looping": bool(stats.get("looping", False)), "cached": False}
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(r))
     return r
@@ -462,6 +464,8 @@ def summary(rows, precisions) -> dict:
         ok = [d for d in ds if d["ok"]]
         return {"points": len(sel), "ok": len(ok),
                 "bytes_ratio": gmean([d["bytes_ratio"] for d in ok]),
+                "bytes_ratio_within": gmean([d["bytes_ratio"] for d in ok if d["err_ok"]]),
+                "within": sum(d["err_ok"] for d in ok),
                 "time_ratio": gmean([d["time_ratio"] for d in ok]),
                 "time_ratio_wall": gmean([d["time_ratio_wall"] for d in ok]),
                 "ahead": sum(d["ahead"] for d in ok),
@@ -489,7 +493,8 @@ def table(rows, precisions, info) -> list:
          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         a, g, d = r.get("acl", {}), r.get("geoanim", {}), derive(r)
-        head = (f"| {r['clip']} | {r['precision']:g} | {r['frames']} × {r['joints']} | "
+        loop = " (loop)" if a.get("looping") else ""
+        head = (f"| {r['clip']} | {r['precision']:g} | {r['frames']} × {r['joints']}{loop} | "
                 f"{fmt(r.get('height'), '.3g')} |")
         if a.get("error"):
             L.append(head + f" ACL failed: {a['error'][:80]} |" + " |" * 10)
@@ -505,15 +510,20 @@ def table(rows, precisions, info) -> list:
                  f"{fmt(g.get('measured_error_shell'))} | {d['bytes_ratio']:.3f} | {a['compression_time']:.3g} ({a['wall_stats']:.2f}) | "
                  f"{g['wall']:.1f} | {fmt(d['time_ratio'], '.3g')} |")
     s = summary(rows, precisions)
+    if any(r.get("acl", {}).get("looping") for r in rows):
+        L += ["", "(loop): ACL's pre-processing found the last frame equal to the first, dropped it "
+              "and stored the clip as looping; its reported error covers the frames it stores, the "
+              "measured errors cover every source frame (the last one decoded from the first)."]
     L += ["", "Geometric means over clips (B ratio = geoanim bytes / ACL bytes; time ratio = geoanim "
           "encode wall time / ACL's reported compression time, in brackets / the acl_compressor "
           "process's wall time); *ahead* = geoanim smaller at equal or lower measured error:", "",
-          "| P | points | B ratio | time ratio (vs ACL wall) | ahead | behind | geoanim err > ACL err | "
-          "max rel. diff. measured vs ACL reported |",
-          "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "| P | points | B ratio | B ratio where geoanim err ≤ ACL err (points) | time ratio (vs ACL wall) | "
+          "ahead | behind | geoanim err > ACL err | max rel. diff. measured vs ACL reported |",
+          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for key, agg in list(s["per_precision"].items()) + [("all", s["overall"])]:
         label = f"{key:g}" if key != "all" else "**all**"
         L.append(f"| {label} | {agg['ok']} of {agg['points']} | {fmt(agg['bytes_ratio'], '.3f')} | "
+                 f"{fmt(agg['bytes_ratio_within'], '.3f')} ({agg['within']}) | "
                  f"{fmt(agg['time_ratio'], '.3g')} ({fmt(agg['time_ratio_wall'], '.3g')}) | "
                  f"{agg['ahead']} | {agg['behind']} | {agg['err_over']} | "
                  f"{fmt(agg['check_max_rel'], '.2e')} |")

@@ -129,3 +129,26 @@ def test_end_to_end_point(tmp_path):
     ref = ca.read_clip(str(src))
     g = ca.run_geoanim(ref, src, r["measured_error"], 3.0, tmp_path / "small.geoanim", verbose=False)
     assert g["error"] is None and g["bytes"] > 0 and math.isfinite(g["measured_error"])
+
+
+def test_end_to_end_looping_clip(tmp_path):
+    """A clip whose last frame equals its first: ACL stores one sample fewer and a
+    looping clip; acl_dump still writes every source frame, the last decoded
+    from the first, and the measure still matches ACL's report."""
+    acl = _acl_or_skip()
+    acl["bin_sha"] = ca.file_sha(acl["compressor"])
+    dump = ca.build_dump(acl, tmp_path)
+    F = 33
+    clip = small_clip(frames=F)
+    phase = 2 * np.pi * np.arange(F) / (F - 1)
+    rv = np.stack([0.4 * np.sin(phase), 0.2 * np.sin(2 * phase), 0.1 * np.cos(phase) - 0.1], -1)
+    rot = clip.rotations.copy()
+    rot[:, 1] = qm.from_rotvec(rv)
+    rot[-1] = rot[0]
+    tra = clip.translations.copy()
+    tra[:, 0] = np.stack([5 * np.sin(phase), 90 + np.cos(phase), 0 * phase], -1)
+    tra[-1] = tra[0]
+    clip = Clip(skeleton=clip.skeleton, fps=clip.fps, rotations=rot, translations=tra)
+    r = ca.run_acl(clip, "loop", 0.01, 3.0, acl, dump, tmp_path, verbose=False)
+    assert r["looping"] and r["acl_samples"] == F - 1
+    assert r["measured_error_shell"] == pytest.approx(r["reported_max_error"], rel=1e-3, abs=1e-6)
