@@ -448,6 +448,7 @@ def derive(r: dict) -> dict:
     d["ahead"] = d["err_ok"] and g["bytes"] < a["bytes"]
     gs = g.get("measured_error_shell")
     d["err_ok_shell"] = None if gs is None else gs <= a["measured_error"] * (1 + 1e-9)
+    # relative difference; absolute where ACL reports 0 (a clip ACL stores without animated tracks)
     d["check_rel"] = abs(a["measured_error_shell"] - a["reported_max_error"]) / a["reported_max_error"] \
         if a["reported_max_error"] > 0 else abs(a["measured_error_shell"])
     return d
@@ -643,8 +644,11 @@ def print_row(r):
     if a.get("error"):
         print(f"  ACL failed: {a['error']}")
         return
+    diff = abs(a["measured_error_shell"] - a["reported_max_error"])
+    diff = (f"rel. diff {diff / a['reported_max_error']:.2e}" if a["reported_max_error"] > 0
+            else f"abs. diff {diff:.2e}")
     print(f"  ACL {a['bytes']} B, reported {a['reported_max_error']:.5g}, measured shell "
-          f"{a['measured_error_shell']:.5g} (rel. diff {abs(a['measured_error_shell'] - a['reported_max_error']) / max(a['reported_max_error'], 1e-300):.2e}), "
+          f"{a['measured_error_shell']:.5g} ({diff}), "
           f"with origin {a['measured_error']:.5g}; compression_time {a['compression_time']:.4f} s, "
           f"wall {a['wall_stats']:.3f} s{' (cached)' if a.get('cached') else ''}")
     if g.get("error"):
