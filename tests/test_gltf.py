@@ -1,4 +1,4 @@
-"""glTF 2.0 / GLB reading and writing (geoanim.gltf).
+"""glTF 2.0 / GLB reading and writing (geoanim.io.gltf).
 
 Checks against the corpus models (every model reads, .gltf == .glb, write-back
 into the same model reproduces the keys), against small glTF files built here
@@ -20,11 +20,12 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from conftest import corpus_dir, corpus_files
 from geoanim import __version__
-from geoanim import quaternion as qm
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
 from geoanim.errors import GeoanimError
-from geoanim.formats import read_clip
-from geoanim.gltf import DEFAULT_FPS, read_gltf, write_gltf
+from geoanim.io.formats import read_clip
+from geoanim.io.gltf import DEFAULT_FPS, read_gltf
+from geoanim.io.gltf_write import write_gltf
 
 import validator
 
@@ -32,7 +33,7 @@ MODELS = corpus_files("gltf", "*.gltf", "*.glb")
 
 
 # ---------------------------------------------------------------------------
-# a small glTF builder (hand JSON + bytes), independent of geoanim.gltf
+# a small glTF builder (hand JSON + bytes), independent of geoanim.io.gltf
 # ---------------------------------------------------------------------------
 
 class Builder:
@@ -267,7 +268,7 @@ def test_interpolation_test_all_animations():
         else:
             got = clip.translations if p == "translation" else clip.scales
             np.testing.assert_allclose(got[f, j], v, atol=1e-6)
-        if interp in ("CUBICSPLINE", "STEP"):
+        if interp == "CUBICSPLINE":
             assert clip.fps >= DEFAULT_FPS  # the curve between keys is sampled densely
         # written back into the model: that animation replaced (by name), the others kept
         out = write_gltf(clip, base=str(path))
@@ -412,8 +413,8 @@ def test_linear_and_step_translation_and_defaults():
     b.node(name="A", children=[1])
     b.node(name="B", translation=[0, 1, 0])
     b.animation([(0, "translation", times, v, "LINEAR"), (1, "translation", times, v, "STEP")])
-    clip = read_gltf(b.glb(), "t")  # keys not on a uniform grid: DEFAULT_FPS
-    assert clip.fps == DEFAULT_FPS
+    clip = read_gltf(b.glb(), "t")  # keys on a 0.2 s grid: its rate (STEP is exact on key frames)
+    assert clip.fps == 5.0 and clip.frames == 6
     t = clip.times
     lin = np.stack([np.interp(t, times, v[:, k]) for k in range(3)], axis=1)
     np.testing.assert_allclose(clip.translations[:, 0], lin, atol=1e-6)

@@ -1,0 +1,66 @@
+"""The container contents an encoder starts from: the clip's keys with near-constant tracks
+stored constant, the writer hints it keeps, and the steps of the smooth mode's stored rates."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..clip import Clip
+from ..curves.sampling import constant_tracks
+from ..format import container as ct
+
+
+def build_contents(clip: Clip, kf, bits, interp, objective) -> ct.Contents:
+    J = clip.joints
+    rc = constant_tracks(clip.rotations)
+    # translations / scales varying less than the relative resolution of a keyed track of
+    # tbits bits (docs/format.md, TRAN) of their magnitude (translations: or of the
+    # skeleton height) are stored constant (their first value)
+    tol = vector_const_tolerance(bits)
+    tc = constant_tracks(clip.translations, tol, clip.skeleton.height())
+    rot = clip.rotations[kf].copy()
+    rot[:, rc] = clip.rotations[0, rc][None]
+    tr = clip.translations[kf].copy()
+    scales = scale_const = None
+    if clip.scales is not None:
+        scale_const = constant_tracks(clip.scales, tol)
+        scales = clip.scales[kf].copy()
+    src = clip.source_format if clip.source_format in ct.SOURCE_CODES else ""
+    return ct.Contents(
+        fps=float(clip.fps), frames=clip.frames, key_frames=np.asarray(kf, dtype=np.int64),
+        skeleton=clip.skeleton, animated_rotation=clip.animated_rotation,
+        animated_translation=clip.animated_translation, animated_scale=clip.animated_scale,
+        beta=np.ones(J), gamma=np.ones(J), side=np.zeros(J, dtype=np.int8),
+        rotations=rot, rot_const=rc, translations=tr, trans_const=tc, scales=scales,
+        scale_const=scale_const, bits=int(bits), interp=interp, objective=objective,
+        name=clip.name or "", source_format=src, extra=writer_extra(clip))
+
+
+def vector_const_tolerance(bits) -> float:
+    """Relative tolerance under which a translation / scale track is stored constant:
+    ``1 / (2 (2^tbits - 1))`` (``tbits`` = 16, or 32 with ``bits = 32``), the worst-case
+    error of a keyed track relative to its range: 7.6e-6 at 16 bits, 1.2e-10 at 32."""
+    tbits = 32 if int(bits) == 32 else 16
+    return 1.0 / (2.0 * (2.0 ** tbits - 1.0))
+
+
+SOURCE_SAMPLE_KEYS = ("bvh_euler_deg", "gltf_channels", "gltf_time_grid")
+"""``Clip.extra`` entries describing the source's own samples (not stored: they do
+not apply to a decoded clip, and storing them would defeat the compression)."""
+
+
+def writer_extra(clip: Clip) -> dict:
+    """The part of ``clip.extra`` the container keeps: writer hints such as
+    ``bvh_rotation_orders``, ``gltf_time_offset``, ``gltf_animation_index``,
+    ``gltf_skin``; without :data:`SOURCE_SAMPLE_KEYS` and without per-frame
+    arrays (first axis of length ``clip.frames`` > 1)."""
+    out = {}
+    for k, v in (clip.extra or {}).items():
+        if k in SOURCE_SAMPLE_KEYS or k == "geoanim":
+            continue
+        if isinstance(v, np.ndarray) and v.ndim >= 1 and clip.frames > 1 and v.shape[0] == clip.frames:
+            continue
+        out[str(k)] = v
+    return out
+
+
