@@ -70,7 +70,7 @@ for _p in (str(ROOT / "src"), str(HERE)):
         sys.path.insert(0, _p)
 
 # geoanim internals used here (one place, so a module move is a one-line change)
-from geoanim.formats import read_clip  # noqa: E402  (reads BVH and .geoanim)
+from geoanim.io.formats import read_clip  # noqa: E402  (reads BVH and .geoanim)
 
 import transform_error as te  # noqa: E402
 

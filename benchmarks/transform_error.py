@@ -31,8 +31,8 @@ from __future__ import annotations
 import numpy as np
 
 # geoanim internals used here (one place, so a module move is a one-line change)
-from geoanim import quaternion as qm
-from geoanim.kinematics import forward
+from geoanim.core import quaternion as qm
+from geoanim.core.kinematics import forward
 
 __all__ = ["point_errors", "transform_error", "worst"]
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 # geoanim internals used here (one place, so a module move is a one-line change)
-from geoanim import quaternion as qm
+from geoanim.core import quaternion as qm
 from geoanim.clip import Clip, Skeleton
-from geoanim.formats import write_clip
+from geoanim.io.formats import write_clip
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
