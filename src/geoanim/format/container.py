@@ -662,8 +662,8 @@ def _unpack(data: bytes) -> Contents:
     fps, F, J, K, bits, interp, objective, source, flags = r.unpack("dIIIBBBBB")
     name = r.string("I")
     r.done()
-    if not (math.isfinite(fps) and fps > 0):
-        raise FormatError(f"frame rate {fps!r} is not positive")
+    if not (math.isfinite(fps) and fps > 0 and math.isfinite(1.0 / fps)):
+        raise FormatError(f"frame rate {fps!r} is not positive with a finite frame time")
     if not (1 <= F <= MAX_FRAMES and 1 <= K <= F and 1 <= J <= MAX_JOINTS):
         raise FormatError(f"bad counts: {F} frames, {K} keys, {J} joints")
     if bits not in ROT_BITS:
