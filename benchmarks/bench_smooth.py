@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The smooth mode (issue 10): decode cost and fidelity on the corpus.
+"""The smooth mode: decode cost and fidelity on the corpus.
 
 Two parts (both print the command and the core count first):
 
@@ -16,11 +16,9 @@ Two parts (both print the command and the core count first):
     ``q_loc_rel`` (mean world joint position error / skeleton height, in-between
     frames) of ``slerp``, ``squad``, ``spline``, ``smooth:1,1`` (beta = gamma = 1,
     scale 1), ``smooth`` (metric fitted per bone by ``geoanim.encoder.fit``, scale 1),
-    ``smooth+scale:source`` (plus the per-bone choice of metric and key-velocity
-    scale of :func:`geoanim.curves.smooth_fit.fit_clip_scale` judged as the metric fit does,
-    ``context="source"``: the issue-10 version before the pose context) and
-    ``smooth+scale`` (the same choice in the decoded pose, ``context="pose"``:
-    what the codec stores).  Then, per step, the number of clips where each
+    ``smooth+scale`` (plus the per-bone choice of metric, key-velocity rule and
+    scale of :func:`geoanim.encoder.smooth_fit.fit_clip_scale`, judged in the
+    decoded pose: what the codec stores).  Then, per step, the number of clips where each
     smooth row is below both squad and spline (each metric), its mean ratio to
     slerp and the geometric mean of its per-clip ratios to slerp.
     ``--proxy``: the development proxy, 8 BVH clips (:data:`PROXY`) on 300-frame
@@ -52,6 +50,7 @@ from geoanim.encoder import encode as codec  # noqa: E402
 from geoanim.format import container  # noqa: E402
 from geoanim import errors  # noqa: E402
 from geoanim.encoder import fit  # noqa: E402
+from geoanim.encoder import smooth_fit  # noqa: E402
 from geoanim.curves import smooth  # noqa: E402
 from geoanim.curves import interpolation as ip  # noqa: E402
 from geoanim.core import quaternion as qm  # noqa: E402
@@ -112,7 +111,7 @@ def metrics(clip, rot_hat, tra_hat, sca_hat, inb, src_pos, height):
     return float(ang.mean()) if ang.size else None, float(loc.mean() / height) if loc.size else None
 
 
-ROWS = ("slerp", "squad", "spline", "smooth:1,1", "smooth", "smooth+scale:source", "smooth+scale")
+ROWS = ("slerp", "squad", "spline", "smooth:1,1", "smooth", "smooth+scale")
 PROXY = ("bvh/games-105/walk60.bvh", "bvh/animated-drawings/fair1_zombie.bvh", "bvh/assimp/Boxing_Toes.bvh",
          "bvh/games-105/idle.bvh", "bvh/pymo/AV_8Walk_Meredith_HVHA_Rep1.bvh", "bvh/cmu-cgspeed/01_01.bvh",
          "bvh/animated-drawings/fair1_dab.bvh", "bvh/animated-drawings/cmu1_jumping_jacks.bvh")
@@ -140,12 +139,11 @@ def evaluate(clip, step, objective, position_weight=None):
     fr = smooth_fit.fit_clip_smooth(clip, ki, objective=objective)
     rot = smooth.smooth_interpolate(kt, kq, times, fr.beta, fr.gamma, fr.side)
     out["smooth"] = metrics(clip, rot, tra, sca, inb, src_pos, h)
-    for row, ctx in (("smooth+scale:source", "source"), ("smooth+scale", "pose")):
-        sc = smooth_fit.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective=objective,
-                                   context=ctx, position_weight=position_weight)
-        rot = smooth.smooth_interpolate(kt, kq, times, sc["beta"], sc["gamma"], sc["side"],
-                                        scale=sc["scale"], rule=sc["rule"])
-        out[row] = metrics(clip, rot, tra, sca, inb, src_pos, h)
+    sc = smooth_fit.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective=objective,
+                                   position_weight=position_weight)
+    rot = smooth.smooth_interpolate(kt, kq, times, sc["beta"], sc["gamma"], sc["side"],
+                                    scale=sc["scale"], rule=sc["rule"], rate_offsets=sc["rate_offsets"])
+    out["smooth+scale"] = metrics(clip, rot, tra, sca, inb, src_pos, h)
     return out
 
 
@@ -194,7 +192,7 @@ def run_fidelity(args):
     for s in steps:
         rows = table[s]
         n = len(rows)
-        for m in ("smooth:1,1", "smooth", "smooth+scale:source", "smooth+scale", "squad", "spline"):
+        for m in ("smooth:1,1", "smooth", "smooth+scale", "squad", "spline"):
             br = [r[m][0] < min(r["squad"][0], r["spline"][0]) for _, r in rows]
             bl = [r[m][1] < min(r["squad"][1], r["spline"][1]) for _, r in rows]
             both = [x and y for x, y in zip(br, bl)]

@@ -418,7 +418,7 @@ def _decode_choice(clip, kf, ch):
 
 @pytest.mark.parametrize("seed", [3, 11])
 def test_pose_choice_lowers_the_clip_objective(seed):
-    """context="pose": bone by bone the score is at most the reference's ((1, 1, left), scale 1),
+    """Bone by bone the score is at most the reference's ((1, 1, left), scale 1),
     the clip-level q_rot/R0 + q_loc_rel/L0 is at most the reference's (2), and each moved bone's
     score difference is exactly the change of that clip-level objective in its context
     (ancestors at their choice, subtree at the reference): one root-down pass, spline rule."""
@@ -499,20 +499,6 @@ def test_bessel_rule_is_squad_tangent_hermite():
     assert np.all(np.linalg.norm(wl - wr, axis=-1) <= 1e-4 * np.maximum(sp, 1e-3))
     with pytest.raises(GeoanimError):
         smooth.smooth_interpolate(kt, kq, kt, one, one, 0, rule=3)
-
-
-def test_pose_choice_rot_objective_matches_source_context():
-    """With the rot objective the bone choices are separable: both contexts agree (spline rule)."""
-    clip = _synthetic_clip(F=41, J=3, seed=5)
-    kf = ip.keyframe_indices(clip.frames, step=5)
-    J = clip.joints
-    b, g, sd = np.full(J, 0.6), np.full(J, 1.9), np.zeros(J, int)
-    a = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", rules=(0,))
-    c = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", context="source")
-    for k in ("scale", "beta", "gamma", "side"):
-        np.testing.assert_array_equal(a[k], c[k])
-    with pytest.raises(GeoanimError):
-        smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, context="nope")
 
 
 def test_pose_choice_zero_scale_is_handled():

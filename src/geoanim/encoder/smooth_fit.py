@@ -16,7 +16,7 @@ from ..curves.sampling import constant_tracks, sample_vectors
 from ..curves.smooth import (dequantize_rate_offsets, fit_rate_offsets, prepare, quantize_rate_offsets,
                              scale_array, smooth_interpolate)
 from ..errors import GeoanimError
-from .fit import MARGIN, Evaluator, FitResult, candidates, search_frames
+from .fit import MARGIN, FitResult, candidates, search_frames
 
 
 RATE_SEARCH_ELEMENTS = 1 << 21
@@ -168,9 +168,8 @@ on up to :data:`SEARCH_WINDOWS` runs of :data:`SEARCH_RUN` consecutive key
 
 
 def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hybrid",
-                   key_t=None, key_s=None, rot_const=None, candidates=None, pareto=False,
-                   context="pose", rules=None, passes=2, position_weight=None, quantum=None,
-                   t_hat=None):
+                   key_t=None, key_s=None, rot_const=None, candidates=None, rules=None, passes=2,
+                   position_weight=None, quantum=None, t_hat=None):
     """Per-bone key-velocity scale and metric choice of the smooth mode.
 
     Parameters
@@ -186,14 +185,8 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
         constant source tracks); they keep scale 1 and ``(1, 1, left)``.
     candidates : scales to try with rules 0 and 1 (default :data:`DEFAULT_SCALES` when
         rule 2 is offered, else :data:`SCALE_GRID`).
-    pareto : (``context="source"`` only) only accept a candidate that is no
-        worse than the reference on both the rotation and the position part of
-        the objective.
-    context : ``"pose"`` (default) judges every bone in the *decoded* pose
-        (see below); ``"source"`` as the metric fit does, with the bone's
-        subtree at the source pose and :mod:`geoanim.fit`'s per-bone objective.
     rules : key-velocity rules offered (:data:`KEY_RULES`), starting with 0
-        (default :data:`DEFAULT_RULES`; ``(0,)`` with ``context="source"``);
+        (default :data:`DEFAULT_RULES`);
         rule 2 (fitted rates, :func:`fit_rate_offsets`) adds one candidate per
         metric, at scale 1, fitted to the bone's source rotations on every
         in-between frame.
@@ -218,7 +211,7 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     at scale 1; a bone leaves it only when its score drops by more than the
     fit's relative margin, so ``score <= score_reference`` bone by bone.
 
-    ``context="pose"``: the score of bone ``j`` is its share of the clip-level
+    The score of bone ``j`` is its share of the clip-level
     objective in the decoded pose, with its subtree at its current (decoded)
     choice: for ``hybrid``
     ``rot_j / (A R0) + sum_{d below j} e_d / (J H L0)``, where ``rot_j`` is
@@ -231,7 +224,7 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     angles in radians) changes by exactly the change of bone ``j``'s score, so
     every accepted choice lowers ``Q``: the clip's relative rotation plus
     relative position error is never above the reference's.  ``pos``: the
-    position part only; ``rot``: the angle only (then both contexts agree).
+    position part only; ``rot``: the angle only.
     """
     F, J = clip.frames, clip.joints
     kf = np.asarray(key_frames, dtype=np.int64)
@@ -256,9 +249,9 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
         rot_const = constant_tracks(clip.rotations)
     keyed = np.nonzero(~np.asarray(rot_const, dtype=bool))[0]
     if rules is None:
-        rules = (0,) if context == "source" else DEFAULT_RULES
+        rules = DEFAULT_RULES
     if candidates is None:
-        candidates = SCALE_GRID if context == "source" or 2 not in rules else DEFAULT_SCALES
+        candidates = SCALE_GRID if 2 not in rules else DEFAULT_SCALES
     c = np.asarray(candidates, dtype=np.float64).ravel()
     c = np.concatenate([[1.0], np.sort(c[c != 1.0])])
     scale_array(c, c.shape[0])
@@ -272,8 +265,6 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
         inb = inb[pick_t]
     x = inb.astype(np.float64)
     aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
-    if context == "source":
-        rules = (0,)
     rules = tuple(int(r) for r in rules)
     if not rules or rules[0] != 0 or any(r not in (0, 1, 2) for r in rules) \
             or len(set(rules)) != len(rules):
@@ -325,57 +316,27 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     th = sample_vectors(kf, key_t, x) if t_hat is None else \
         np.asarray(t_hat, dtype=np.float64)[pick_t]
     sh = sample_vectors(kf, key_s, x) if key_s is not None else None
-    if context == "pose":
-        res = _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res,
-                           rules, passes, POSITION_WEIGHT if position_weight is None
-                           else float(position_weight), fitted_rates)
-        if fitted_rates and len(keyed):
-            o, codes = rate[0]          # the reference: (1, 1, left) with fitted rates
-            res["reference_rate_offsets"] = np.zeros((K, J, 3))
-            res["reference_rate_offsets"][:, keyed] = o
+    res = _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res,
+                       rules, passes, POSITION_WEIGHT if position_weight is None
+                       else float(position_weight), fitted_rates)
+    if fitted_rates and len(keyed):
+        o, codes = rate[0]          # the reference: (1, 1, left) with fitted rates
+        res["reference_rate_offsets"] = np.zeros((K, J, 3))
+        res["reference_rate_offsets"][:, keyed] = o
+        if codes is not None:
+            res["reference_rate_codes"] = np.zeros((K, J, 3), dtype=np.int64)
+            res["reference_rate_codes"][:, keyed] = codes
+        r2 = res["rule"][keyed] == 2
+        for col in (0, 1):
+            o, codes = rate[col]
+            sel = r2 & (res["fitted_column"][keyed] == col)
+            js = keyed[sel]
+            res["rate_offsets"][:, js] = o[:, sel]
             if codes is not None:
-                res["reference_rate_codes"] = np.zeros((K, J, 3), dtype=np.int64)
-                res["reference_rate_codes"][:, keyed] = codes
-            r2 = res["rule"][keyed] == 2
-            for col in (0, 1):
-                o, codes = rate[col]
-                sel = r2 & (res["fitted_column"][keyed] == col)
-                js = keyed[sel]
-                res["rate_offsets"][:, js] = o[:, sel]
-                if codes is not None:
-                    res["rate_codes"][:, js] = codes[:, sel]
-        res.pop("fitted_column", None)
-        # joints the decoder holds constant have no curve: rule 0 (nothing stored for them)
-        res["rule"][~np.isin(np.arange(J), keyed)] = 0
-        return res
-    if context != "source":
-        raise GeoanimError(f"unknown context {context!r} (use pose or source)")
-    ev = Evaluator(clip, inb, th, sh, "hybrid" if pareto and objective == "rot" else objective)
-    lev = depths(clip.skeleton.parents)
-    final = cand[:, :, 0].copy()
-    movable = np.zeros(J, dtype=bool)
-    movable[keyed] = True
-    for L in range(int(lev.max()) + 1):
-        bones = np.nonzero(lev == L)[0]
-        s, rot, pos = ev.score(bones, cand[:, bones])
-        if pareto:
-            # only candidates no worse than the reference on both parts
-            worse = (rot > rot[:, :1] * (1.0 + MARGIN)) | (pos > pos[:, :1] * (1.0 + MARGIN))
-            s = np.where(worse, np.inf, s)
-            s[:, 0] = np.where(np.isfinite(s[:, 0]), s[:, 0], 0.0)
-        best = np.argmin(s, axis=1)
-        idx = np.arange(len(bones))
-        keep = movable[bones] & (s[idx, best] < s[:, 0] * (1.0 - MARGIN))
-        pick = np.where(keep, best, 0)
-        fitted = pick >= C
-        res["scale"][bones] = c[pick % C]
-        res["beta"][bones] = np.where(fitted, beta[bones], 1.0)
-        res["gamma"][bones] = np.where(fitted, gamma[bones], 1.0)
-        res["side"][bones] = np.where(fitted, side[bones], 0)
-        res["score"][bones] = s[idx, pick]
-        res["score_reference"][bones] = s[:, 0]
-        final[:, bones] = cand[:, bones][:, idx, pick]
-        ev.update_context(bones, final)
+                res["rate_codes"][:, js] = codes[:, sel]
+    res.pop("fitted_column", None)
+    # joints the decoder holds constant have no curve: rule 0 (nothing stored for them)
+    res["rule"][~np.isin(np.arange(J), keyed)] = 0
     return res
 
 
@@ -422,21 +383,21 @@ def _world(parents, q, t, s):
 
 
 POSITION_WEIGHT = 1.0
-"""Weight ``w`` of the relative position error in the pose-context objective
+"""Weight ``w`` of the relative position error in the decoded-pose objective
 ``q_rot / R0 + w q_loc_rel / L0`` (:func:`fit_clip_scale`)."""
 
 
 POSE_CHUNK = 1 << 17
-"""Elements (frames x points x candidates) per block of the pose-context score (memory)."""
+"""Elements (frames x points x candidates) per block of the decoded-pose score (memory)."""
 
 
 POSE_MATRIX_BYTES = 1 << 27
-"""Bytes of candidate rotation matrices the pose-context choice keeps between visits (speed)."""
+"""Bytes of candidate rotation matrices the decoded-pose choice keeps between visits (speed)."""
 
 
 def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side, res, rules,
                  passes, wpos=1.0, fitted_rates=False):
-    """Choice in the decoded pose (``context="pose"`` of :func:`fit_clip_scale`)."""
+    """Choice in the decoded pose (:func:`fit_clip_scale`)."""
     parents = np.asarray(clip.skeleton.parents)
     M, J, NC = cand.shape[:3]
     C = len(c)
