@@ -56,7 +56,7 @@ from ..curves import interpolation as ip
 from ..curves.sampling import constant_tracks, sample_rotations, sample_vectors
 from ..errors import GeoanimError
 
-__all__ = ["FitResult", "fit_clip", "fit_metrics", "bone_objectives", "sample_rotations",
+__all__ = ["FitResult", "fit_clip", "fit_on_own_keys", "fit_metrics", "bone_objectives", "sample_rotations",
            "sample_vectors", "constant_tracks", "OBJECTIVES", "SEGMENT_SAMPLERS", "BOUNDS",
            "COARSE_GRID"]
 
@@ -439,11 +439,16 @@ def fit_clip(clip, key_indices, *, objective="hybrid", interp="geodesic", progre
     with ``sample_rotations(interp, key_indices, clip.rotations[key_indices],
     x, r.beta, r.gamma, r.side)``.
     """
+    return fit_on_own_keys(fit_metrics, clip, key_indices, objective=objective, interp=interp,
+                           progress=progress)
+
+
+def fit_on_own_keys(metric_fit, clip, key_indices, **options) -> FitResult:
+    """``metric_fit(clip, key_frames, key_q, rot_const=, **options)`` (:func:`fit_metrics`
+    or :func:`geoanim.encoder.smooth_fit.fit_metrics_smooth`) on the clip's own values at
+    ``key_indices``, the exactly constant source tracks held constant."""
     kf = np.asarray(key_indices, dtype=np.int64)
-    s = clip.scales[kf] if clip.scales is not None else None
-    return fit_metrics(clip, kf, clip.rotations[kf], clip.translations[kf], s,
-                       rot_const=constant_tracks(clip.rotations),
-                       objective=objective, interp=interp, progress=progress)
+    return metric_fit(clip, kf, clip.rotations[kf], rot_const=constant_tracks(clip.rotations), **options)
 
 
 def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=None,

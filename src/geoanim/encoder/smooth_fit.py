@@ -10,13 +10,13 @@ from __future__ import annotations
 import numpy as np
 
 from ..core import quaternion as qm
-from ..core.kinematics import depths
+from ..core.kinematics import depths, linear_forward, update_linear_forward
 from ..curves.keys import finish_segments
 from ..curves.sampling import constant_tracks, sample_vectors
 from ..curves.smooth import (dequantize_rate_offsets, fit_rate_offsets, prepare, quantize_rate_offsets,
                              scale_array, smooth_interpolate)
 from ..errors import GeoanimError
-from .fit import MARGIN, FitResult, candidates, search_frames
+from .fit import MARGIN, FitResult, candidates, fit_on_own_keys, search_frames
 
 
 RATE_SEARCH_ELEMENTS = 1 << 21
@@ -340,48 +340,6 @@ def fit_clip_scale(clip, key_frames, key_q, beta, gamma, side, *, objective="hyb
     return res
 
 
-def _matrix_rows(q):
-    """Rotation matrices of (M, C, 4) quaternions in the layout (M, 3 rows, C, 3 columns)
-    (the entries of :func:`geoanim.quaternion.to_matrix`, written in place)."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    m = np.empty((q.shape[0], 3, q.shape[1], 3))
-    m[:, 0, :, 0] = 1 - 2 * (y * y + z * z)
-    m[:, 0, :, 1] = 2 * (x * y - w * z)
-    m[:, 0, :, 2] = 2 * (x * z + w * y)
-    m[:, 1, :, 0] = 2 * (x * y + w * z)
-    m[:, 1, :, 1] = 1 - 2 * (x * x + z * z)
-    m[:, 1, :, 2] = 2 * (y * z - w * x)
-    m[:, 2, :, 0] = 2 * (x * z - w * y)
-    m[:, 2, :, 1] = 2 * (y * z + w * x)
-    m[:, 2, :, 2] = 1 - 2 * (x * x + y * y)
-    return m
-
-
-def _world(parents, q, t, s):
-    """Decoded world linear maps (M, J, 3, 3) and positions (M, J, 3)."""
-    M, J = q.shape[:2]
-    loc = qm.to_matrix(q)
-    if s is not None:
-        loc = loc * s[..., None, :]
-    lin = np.empty((M, J, 3, 3))
-    pos = np.empty((M, J, 3))
-    parents = np.asarray(parents)
-    depth = depths(parents)
-    for L in range(int(depth.max()) + 1 if len(parents) else 0):
-        jj = np.nonzero(depth == L)[0]
-        if L == 0:
-            lin[:, jj] = loc[:, jj]
-            pos[:, jj] = t[:, jj]
-        else:
-            pp = parents[jj]
-            lp = lin[:, pp]                                                 # (M, n, 3, 3)
-            lin[:, jj] = np.matmul(lp, loc[:, jj])
-            tj = t[:, jj]
-            pos[:, jj] = pos[:, pp] + (lp[..., 0] * tj[..., 0, None] + lp[..., 1] * tj[..., 1, None]
-                                       + lp[..., 2] * tj[..., 2, None])
-    return lin, pos
-
-
 POSITION_WEIGHT = 1.0
 """Weight ``w`` of the relative position error in the decoded-pose objective
 ``q_rot / R0 + w q_loc_rel / L0`` (:func:`fit_clip_scale`)."""
@@ -425,8 +383,8 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
     p_src = L0 = None
     if use_pos:
         src = clip.scales[inb] if clip.scales is not None else None
-        _, p_src = _world(parents, clip.rotations[inb], clip.translations[inb], src)
-        _, pos = _world(parents, cand[:, :, 0], th, sh)
+        _, p_src = linear_forward(parents, clip.rotations[inb], clip.translations[inb], src)
+        _, pos = linear_forward(parents, cand[:, :, 0], th, sh)
         L0 = float(np.linalg.norm(pos - p_src, axis=-1).mean()) / H
         use_pos = L0 > 0
     R0 = float(rot[:, 0].sum()) / A
@@ -441,7 +399,7 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
     def clip_q(pick):
         q = wr * float(rot[np.arange(J), pick].sum())
         if use_pos:
-            _, pos = _world(parents, cand[:, np.arange(J), pick], th, sh)
+            _, pos = linear_forward(parents, cand[:, np.arange(J), pick], th, sh)
             q += wp * float(np.linalg.norm(pos - p_src, axis=-1).mean(axis=0).sum())
         return q
 
@@ -474,7 +432,7 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
         if Rj is None:
             # rows (a, c): R_c[a, :] of every candidate c, so that one product per frame
             # gives (R_c v)_a for all c
-            Rj = _matrix_rows(cand[:, j]).reshape(M, 3 * NC, 3)
+            Rj = np.ascontiguousarray(np.swapaxes(qm.to_matrix(cand[:, j]), 1, 2)).reshape(M, 3 * NC, 3)
             if budget[0] >= Rj.nbytes:
                 rmat[j] = Rj
                 budget[0] -= Rj.nbytes
@@ -494,31 +452,13 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
             e += r2.sum(axis=(0, 2))
         return e
 
-    def update_world(lin, pos, cur, j):
-        """Decoded world transforms of ``j`` and its subtree after ``j``'s choice changed
-        (as :func:`_world`, joint by joint)."""
-        for d in [j] + desc[j]:
-            p = parents[d]
-            loc = qm.to_matrix(cur[:, d])
-            if sh is not None:
-                loc = loc * sh[:, d][:, None, :]
-            if p < 0:
-                lin[:, d] = loc
-                pos[:, d] = th[:, d]
-            else:
-                lp = lin[:, p]
-                lin[:, d] = np.matmul(lp, loc)
-                td = th[:, d]
-                pos[:, d] = pos[:, p] + (lp[..., 0] * td[..., 0, None] + lp[..., 1] * td[..., 1, None]
-                                         + lp[..., 2] * td[..., 2, None])
-
     def run(start):
         pick = start.copy()
         cur = cand[:, np.arange(J), pick].copy()
         score = np.zeros(J)
         score_ref = np.zeros(J)
         # decoded world transforms of the current choice, updated per changed subtree
-        world = _world(parents, cur, th, sh) if use_pos else None
+        world = linear_forward(parents, cur, th, sh) if use_pos else None
         for _ in range(max(1, int(passes))):
             before = pick.copy()
             for L in range(int(lev.max()) + 1):
@@ -539,7 +479,7 @@ def _pose_select(clip, inb, cand, th, sh, keyed, objective, c, beta, gamma, side
                     score[j], score_ref[j] = s[k], s[0]
                     cur[:, j] = cand[:, j, k]
                     if changed and use_pos:
-                        update_world(world[0], world[1], cur, j)
+                        update_linear_forward(parents, [j] + desc[j], world[0], world[1], cur, th, sh)
             if np.array_equal(pick, before):
                 break
         return pick, score, score_ref
@@ -670,6 +610,4 @@ def fit_metrics_smooth(clip, key_frames, key_q, *, rot_const=None, objective="hy
 def fit_clip_smooth(clip, key_indices, *, objective="hybrid", progress=None) -> FitResult:
     """:func:`geoanim.encoder.fit.fit_clip` for the smooth mode: the fit on the clip's own
     (unquantized) keys at ``key_indices``."""
-    kf = np.asarray(key_indices, dtype=np.int64)
-    return fit_metrics_smooth(clip, kf, clip.rotations[kf], rot_const=constant_tracks(clip.rotations),
-                              objective=objective, progress=progress)
+    return fit_on_own_keys(fit_metrics_smooth, clip, key_indices, objective=objective, progress=progress)

@@ -32,6 +32,7 @@ import numpy as np
 from ..core import quaternion as qm
 from ..clip import Skeleton
 from ..errors import FormatError, GeoanimError
+from ..jsonio import json_ready
 from .contents import (COMPRESSION, FLAG_REQUIRED, HEADER_SIZE, INTERP_CODES, MAGIC, MAX_FRAMES, MAX_JOINTS, MAX_RAW,
                        METRIC_RANGE, OBJECTIVE_CODES, ROT_BITS, SOURCE_CODES, TRAILER_SIZE, VERSION, VERSION_KEY_MASK,
                        VERSION_RATES, Contents)
@@ -302,35 +303,8 @@ def _vecs(values: np.ndarray, const: np.ndarray, K: int, tbits: int, filt: int) 
 
 
 def _xtra(c: Contents) -> bytes:
-    return json.dumps(_jsonable(c.extra), sort_keys=True, separators=(",", ":"),
+    return json.dumps(json_ready(c.extra), sort_keys=True, separators=(",", ":"),
                       ensure_ascii=False, allow_nan=False).encode("utf-8")
-
-
-def _jsonable(x):
-    """A JSON-ready copy of ``x`` (numpy to lists); unserialisable leaves are dropped."""
-    if isinstance(x, dict):
-        out = {}
-        for k, v in x.items():
-            v2 = _jsonable(v)
-            if v2 is not _DROP:
-                out[str(k)] = v2
-        return out
-    if isinstance(x, (list, tuple)):
-        return [v for v in (_jsonable(e) for e in x) if v is not _DROP]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(float(x)) else _DROP
-    if isinstance(x, str) or x is None:
-        return x
-    return _DROP
-
-
-_DROP = object()
 
 
 def _vscl(c: Contents) -> bytes:
