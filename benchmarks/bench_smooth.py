@@ -17,7 +17,7 @@ Two parts (both print the command and the core count first):
     frames) of ``slerp``, ``squad``, ``spline``, ``smooth:1,1`` (beta = gamma = 1,
     scale 1), ``smooth`` (metric fitted per bone by ``geoanim.encoder.fit``, scale 1),
     ``smooth+scale`` (plus the per-bone choice of metric, key-velocity rule and
-    scale of :func:`geoanim.encoder.smooth_fit.fit_clip_scale`, judged in the
+    scale of :func:`geoanim.encoder.bone_curves.choose_bone_curves`, judged in the
     decoded pose: what the codec stores).  Then, per step, the number of clips where each
     smooth row is below both squad and spline (each metric), its mean ratio to
     slerp and the geometric mean of its per-clip ratios to slerp.
@@ -50,14 +50,13 @@ from geoanim.encoder import encode as codec  # noqa: E402
 from geoanim.format import container  # noqa: E402
 from geoanim import errors  # noqa: E402
 from geoanim.encoder import fit  # noqa: E402
-from geoanim.encoder import smooth_fit  # noqa: E402
 from geoanim.curves import smooth  # noqa: E402
 from geoanim.curves import interpolation as ip  # noqa: E402
 from geoanim.core import quaternion as qm  # noqa: E402
 from geoanim.io.formats import read_clip  # noqa: E402
 from geoanim.core.kinematics import forward  # noqa: E402
 from geoanim.decode import decode_contents  # noqa: E402
-from geoanim.encoder import smooth_fit  # noqa: E402
+from geoanim.encoder import bone_curves, smooth_fit  # noqa: E402
 
 
 def corpus_root() -> pathlib.Path:
@@ -139,7 +138,7 @@ def evaluate(clip, step, objective, position_weight=None):
     fr = smooth_fit.fit_clip_smooth(clip, ki, objective=objective)
     rot = smooth.smooth_interpolate(kt, kq, times, fr.beta, fr.gamma, fr.side)
     out["smooth"] = metrics(clip, rot, tra, sca, inb, src_pos, h)
-    sc = smooth_fit.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective=objective,
+    sc = bone_curves.choose_bone_curves(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective=objective,
                                    position_weight=position_weight)
     rot = smooth.smooth_interpolate(kt, kq, times, sc["beta"], sc["gamma"], sc["side"],
                                     scale=sc["scale"], rule=sc["rule"], rate_offsets=sc["rate_offsets"])
@@ -224,7 +223,7 @@ def main(argv=None):
     f.add_argument("--clips", default="", help="comma-separated corpus paths (default: all)")
     f.add_argument("--position-weight", type=float, default=None,
                    help="w of the pose-context objective q_rot/R0 + w q_loc_rel/L0 (default "
-                        "geoanim.curves.smooth_fit.POSITION_WEIGHT)")
+                        "geoanim.encoder.bone_curves.POSITION_WEIGHT)")
     f.add_argument("--proxy", action="store_true",
                    help=f"the development proxy: {len(PROXY)} BVH clips, first {PROXY_WINDOW} frames")
     args = ap.parse_args(argv)

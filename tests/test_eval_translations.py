@@ -197,20 +197,20 @@ def test_vector_rules_with_one_key_hold_it():
 
 
 def test_smooth_row_choice_is_judged_with_its_own_translations(monkeypatch):
-    # the smooth row's per-bone choice (fit_clip_scale) must see the row's translations
+    # the smooth row's per-bone choice (choose_bone_curves) must see the row's translations
     clip = walking_clip(F=65, seed=7)
     ki = I.keyframe_indices(clip.frames, step=4)
     inb = np.ones(clip.frames, dtype=bool)
     inb[ki] = False
     want = E._translations(clip, ki, "smooth")[inb]
     seen = []
-    real = smooth_fit.fit_clip_scale
+    real = smooth_fit.choose_bone_curves
 
     def spy(*a, **k):
         seen.append(k.get("t_hat"))
         return real(*a, **k)
 
-    monkeypatch.setattr(smooth_fit, "fit_clip_scale", spy)
+    monkeypatch.setattr(smooth_fit, "choose_bone_curves", spy)
     E.evaluate_clip(clip, steps=(4,), methods=["smooth"])
     E.evaluate_clip(clip, steps=(4,), methods=["smooth"], translations="linear")
     assert len(seen) == 2

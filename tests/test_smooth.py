@@ -10,7 +10,7 @@ from geoanim.core import quaternion as qm
 from geoanim.curves import smooth
 from geoanim.errors import GeoanimError
 from geoanim.decode import decode_bytes, decode_contents
-from geoanim.encoder import smooth_fit
+from geoanim.encoder import bone_curves, smooth_fit
 
 from conftest import chain_clip, corpus_dir, one_sided_velocity
 
@@ -291,7 +291,7 @@ def test_fitted_metric_never_worse_than_its_biinvariant_case():
     assert np.any(fr.beta != 1.0) or np.any(fr.gamma != 1.0)     # the search moved some bone
     J = clip.joints
     kq = clip.rotations[ki]
-    ch = smooth_fit.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective="rot")
+    ch = bone_curves.choose_bone_curves(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective="rot")
     x = np.arange(F, dtype=float)
     mask = np.ones(F, dtype=bool)
     mask[ki] = False
@@ -392,7 +392,7 @@ def test_extreme_metrics_stay_finite():
 
 
 # ---------------------------------------------------------------------------
-# the pose-context choice of fit_clip_scale (default)
+# the pose-context choice of choose_bone_curves
 # ---------------------------------------------------------------------------
 
 def _clip_q(clip, rot_hat, kf):
@@ -426,7 +426,7 @@ def test_pose_choice_lowers_the_clip_objective(seed):
     kf = ip.keyframe_indices(clip.frames, step=4)
     J = clip.joints
     b, g, sd = np.full(J, 1.6), np.full(J, 0.7), np.arange(J) % 2
-    ch = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid",
+    ch = bone_curves.choose_bone_curves(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid",
                                rules=(0,), passes=1)
     assert np.all(ch["score"] <= ch["score_reference"])
     ref = {"beta": np.ones(J), "gamma": np.ones(J), "side": np.zeros(J, int), "scale": np.ones(J)}
@@ -461,7 +461,7 @@ def test_pose_choice_default_never_above_reference(seed):
     kf = ip.keyframe_indices(clip.frames, step=4)
     J = clip.joints
     b, g, sd = np.full(J, 0.6), np.full(J, 1.8), np.arange(J) % 2
-    ch = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid")
+    ch = bone_curves.choose_bone_curves(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid")
     assert set(np.unique(ch["rule"])) <= {0, 2}
     assert np.all(ch["score"] <= ch["score_reference"])
     inb = np.setdiff1d(np.arange(clip.frames), kf)
@@ -510,6 +510,6 @@ def test_pose_choice_zero_scale_is_handled():
     clip = Clip(skeleton=base.skeleton, fps=30.0, rotations=base.rotations,
                 translations=base.translations, scales=sc)
     kf = ip.keyframe_indices(clip.frames, step=4)
-    ch = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], np.full(4, 1.5), np.full(4, 0.7),
+    ch = bone_curves.choose_bone_curves(clip, kf, clip.rotations[kf], np.full(4, 1.5), np.full(4, 0.7),
                                np.zeros(4, int))
     assert np.all(np.isfinite(ch["score"])) and ch["objective"] <= ch["objective_reference"]

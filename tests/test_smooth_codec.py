@@ -23,7 +23,7 @@ from geoanim.curves.sampling import sample_vectors
 from geoanim.decode import decode_bytes, decode_contents
 from geoanim.encoder import contents
 from geoanim.format import quantize
-from geoanim.encoder import smooth_fit
+from geoanim.encoder import bone_curves, smooth_fit
 from geoanim.curves import smooth_vectors as SV
 
 from conftest import (SAMPLES, assert_refused_by_cli, chain_clip, perturbations, rebuild_container,
@@ -528,13 +528,13 @@ def test_choice_frames_small(monkeypatch):
     clip = _clip(F=81)
     kf = ip.keyframe_indices(clip.frames, step=4)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
-    monkeypatch.setattr(smooth_fit, "CHOICE_FRAMES", 16)
+    monkeypatch.setattr(bone_curves, "CHOICE_FRAMES", 16)
     assert len(inb) > 16
     J = clip.joints
     b, g, s = np.full(J, 1.4), np.full(J, 0.7), np.zeros(J, int)
-    r = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, s, quantum=ct.RATE_QUANTUM)
+    r = bone_curves.choose_bone_curves(clip, kf, clip.rotations[kf], b, g, s, quantum=ct.RATE_QUANTUM)
     assert set(np.unique(r["rule"])) <= {0, 1, 2}
-    assert np.all(np.isin(r["scale"], smooth_fit.SCALE_GRID))
+    assert np.all(np.isin(r["scale"], bone_curves.SCALE_GRID))
     assert np.all(r["score"] <= r["score_reference"] * (1 + 1e-12))
     for j in range(J):
         m = (r["beta"][j], r["gamma"][j], r["side"][j])

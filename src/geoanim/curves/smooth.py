@@ -50,7 +50,7 @@ uniform keys: Squad's Catmull-Rom tangents), 2 the Bessel rates plus
 per-key corrections that the encoder fits to the source frames by linear
 least squares (:func:`fit_rate_offsets`; stored in container section
 ``VRAT``), and per-joint key-velocity scale ``λ`` (``m_k -> λ m_k``, from
-:data:`SCALE_GRID`).  The codec's choice (:func:`fit_clip_scale`, in the
+:data:`SCALE_GRID`).  The codec's choice (:func:`choose_bone_curves`, in the
 decoded pose) offers rules 0 and 2 by default (:data:`DEFAULT_RULES`); the
 rules are stored in ``VRUL``, the scales in ``VSCL``.  C¹ for every rule and
 ``λ``: only ``V1 = Δ_k D(X_k)⁻¹ m_{k+1}`` must use the true differential.
