@@ -474,144 +474,21 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
 
     Returns a :class:`FitResult`.  Deterministic.
     """
-    if objective not in OBJECTIVES:
-        raise GeoanimError(f"unknown objective {objective!r} (use rot, pos or hybrid)")
-    if interp not in ip.GEODESIC_MODES:
-        raise GeoanimError(f"unknown interpolation mode {interp!r}")
-    if interp == "smooth":
-        raise GeoanimError("the smooth mode's metrics are fitted by encoder.smooth_fit.fit_metrics_smooth")
-    F, J = clip.frames, clip.joints
-    kf = np.asarray(key_frames, dtype=np.int64)
-    K = len(kf)
-    key_q = np.asarray(key_q, dtype=np.float64)
-    if key_t is None:
-        key_t = clip.translations[kf]
-    if key_s is None and clip.scales is not None:
-        key_s = clip.scales[kf]
-    if rot_const is None:
-        rot_const = constant_tracks(clip.rotations)
-    rot_const = np.asarray(rot_const, dtype=bool)
-    keyed = np.nonzero(~rot_const)[0]
-    inb = np.setdiff1d(np.arange(F), kf)
+    prob = FitProblem.of(clip, key_frames, key_q, key_t, key_s, rot_const, objective, interp)
+    J = clip.joints
+    ticks = _Ticks(progress, 2 + REFINE_ITERATIONS)
     beta = np.ones(J)
     gamma = np.ones(J)
     side = np.zeros(J, dtype=np.int8)
-    aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
-    moving = ~rot_const & ~np.all(np.abs(aligned - aligned[:1]) == 0, axis=(0, 2))
-    if K < 2 or len(inb) == 0:
-        moving[:] = False
-    lev = depths(clip.skeleton.parents)
-    levels = [np.nonzero(lev == L)[0] for L in range(int(lev.max()) + 1)] if J else []
-    total = 2 + REFINE_ITERATIONS
-    done = 0
-    tick = (lambda: progress(done, total)) if progress else (lambda: None)
-    evaluations = 0
-    sampler = _sampler(interp)
-    mv = np.nonzero(moving)[0]
     info = {"coarse_frames": 0, "refine_iterations": 0}
-
+    evaluations = 0
+    mv = np.nonzero(prob.moving)[0]
     if len(mv):
-        # ---- coarse, all bones at once ------------------------------------
-        xs = search_frames(kf, inb)
-        info["coarse_frames"] = int(len(xs))
-        M = len(xs)
-        th = sample_vectors(kf, key_t, xs)
-        sh = sample_vectors(kf, key_s, xs) if key_s is not None else None
-        ev = Evaluator(clip, xs, th, sh, objective)
-        cb, cg, cs = candidates()
-        C = len(cb)
-        nm = len(mv)
-        # memory: the piecewise sampler needs only the keys around the search frames
-        # (same segments, same arithmetic); the candidates' copies are of those keys only
-        skf, sal = kf, aligned
-        if sampler is _geodesic_segments:
-            sx = np.searchsorted(kf, xs, side="right") - 1
-            ku = np.unique(np.concatenate([sx, sx + 1]))
-            skf, sal = kf[ku], aligned[ku]
-        Ks = len(skf)
-        kq = sal[:, mv][:, :, None, :].repeat(C, axis=2).reshape(Ks, nm * C, 4)
-        q, ok = sampler(skf, kq, np.tile(cb, nm), np.tile(cg, nm), np.tile(cs, nm), xs)
-        q = q.reshape(M, nm, C, 4)
-        ok = ok.reshape(nm, C)
-        evaluations += nm * C
-        done += 1
-        tick()
-        pos_in_mv = -np.ones(J, dtype=np.int64)
-        pos_in_mv[mv] = np.arange(nm)
-        cur = aligned[0][None].repeat(M, axis=0)                 # (M, J, 4) constant tracks
-        choice = np.zeros(nm, dtype=np.int64)
-        for L in levels:
-            bl = L[moving[L]]
-            if len(bl):
-                ii = pos_in_mv[bl]
-                s, _, _ = ev.score(bl, q[:, ii])
-                s = np.where(ok[ii], s, np.inf)
-                s[:, 0] = np.where(np.isfinite(s[:, 0]), s[:, 0], np.inf)
-                c = np.argmin(s, axis=1)
-                # ties and near-ties go to SLERP (index 0)
-                c = np.where(s[np.arange(len(bl)), c] < s[:, 0] * (1.0 - MARGIN), c, 0)
-                choice[ii] = c
-                cur[:, bl] = q[:, ii, c]
-            ev.update_context(L, cur)
-        lb = np.log(cb[choice])
-        lg = np.log(cg[choice])
-        sd = cs[choice].astype(np.int8)
-        # every sampled curve, by (bone, side, log beta, log gamma): the refinement revisits
-        # points (its neighbours after a move, the coarse grid); a curve depends only on its
-        # bone's keys and its metric, so a revisited point is not sampled again
-        seen = {}
-        lcb, lcg = np.round(np.log(cb), 9), np.round(np.log(cg), 9)
-        for i in range(nm):
-            for c in range(C):
-                seen[(int(mv[i]), int(cs[c]), float(lcb[c]), float(lcg[c]))] = (q[:, i, c], bool(ok[i, c]))
-        del q
-        # ---- refinement: pattern search, all bones at once ----------------
-        lo, hi = math.log(BOUNDS[0]), math.log(BOUNDS[1])
-        h0 = (hi - lo) / (len(COARSE_GRID) - 1) / 2.0
-        h = np.full(nm, h0)
-        dirs = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [-1, -1], [1, -1], [-1, 1]],
-                        dtype=np.float64)
-        nd = len(dirs)
-        for it in range(REFINE_ITERATIONS):
-            act = np.nonzero(h >= REFINE_MIN_STEP)[0]
-            if len(act) == 0:
-                break
-            info["refine_iterations"] = it + 1
-            ev.update_context(range(J), cur)
-            nb_ = np.clip(lb[act, None] + h[act, None] * dirs[None, :, 0], lo, hi)   # (na, nd)
-            ng_ = np.clip(lg[act, None] + h[act, None] * dirs[None, :, 1], lo, hi)
-            na = len(act)
-            keys = [(int(mv[act[i]]), int(sd[act[i]]), float(np.round(nb_[i, k], 9)),
-                     float(np.round(ng_[i, k], 9))) for i in range(na) for k in range(nd)]
-            new = [t for t, key in enumerate(keys) if key not in seen]
-            qn = np.empty((M, na * nd, 4))
-            okn = np.empty(na * nd, dtype=bool)
-            if new:
-                nw = np.asarray(new, dtype=np.int64)
-                kq = sal[:, mv[act[nw // nd]]]
-                qs_, oks_ = sampler(skf, kq, np.exp(nb_.reshape(-1)[nw]), np.exp(ng_.reshape(-1)[nw]),
-                                    sd[act[nw // nd]], xs)
-                for t, col in enumerate(new):
-                    seen[keys[col]] = (qs_[:, t], bool(oks_[t]))
-            for t, key in enumerate(keys):
-                qn[:, t], okn[t] = seen[key]
-            qn = qn.reshape(M, na, nd, 4)
-            evaluations += na * nd
-            cand = np.concatenate([cur[:, mv[act]][:, :, None, :], qn], axis=2)
-            s, _, _ = ev.score(mv[act], cand)
-            s[:, 1:] = np.where(okn.reshape(na, nd), s[:, 1:], np.inf)
-            best = np.argmin(s, axis=1)
-            improved = (best > 0) & (s[np.arange(na), best] < s[:, 0] * (1.0 - MARGIN))
-            for i in np.nonzero(improved)[0]:
-                k = best[i] - 1
-                j = act[i]
-                lb[j] = nb_[i, k]
-                lg[j] = ng_[i, k]
-                cur[:, mv[j]] = qn[:, i, k]
-            h[act[~improved]] *= 0.5
-            h[act[improved]] = np.minimum(h[act[improved]] * REFINE_EXPAND, h0)
-            done += 1
-            tick()
+        search = _coarse_search(prob, mv, info)
+        ticks.step()
+        _refine(prob, search, info, ticks)
+        evaluations = search.evaluations
+        lb, lg, sd = search.lb, search.lg, search.sd
         beta[mv] = _snap(lb)
         gamma[mv] = _snap(lg)
         side[mv] = sd
@@ -620,84 +497,295 @@ def fit_metrics(clip, key_frames, key_q, key_t=None, key_s=None, *, rot_const=No
         beta[mv[slerp_like]] = 1.0
         gamma[mv[slerp_like]] = 1.0
         side[mv[slerp_like]] = 0
-    done = total - 1
-    tick()
-
-    # ---- validation with the decoder's interpolation, root-down ----------
-    res = FitResult(beta=beta, gamma=gamma, side=side, objective=objective, searched=moving.copy(),
+    ticks.set(ticks.total - 1)
+    res = FitResult(beta=beta, gamma=gamma, side=side, objective=objective, searched=prob.moving.copy(),
                     score=np.zeros(J), score_slerp=np.zeros(J), rot=np.zeros(J),
                     rot_slerp=np.zeros(J), pos=np.zeros(J), pos_slerp=np.zeros(J),
                     evaluations=evaluations, info=info)
-    if len(inb) and K >= 2:
-        # exactly the decoder's call at the source rate: keyed joints, in-between frames
-        # memory: only qf and qs span all in-between frames; translations and scales are
-        # interpolated chunk by chunk (element-wise the same values)
-        xin = inb.astype(np.float64)
-        one = np.ones(len(keyed))
-        zero = np.zeros(len(keyed), dtype=np.int8)
-
-        def _sampled(b_, g_, s_):
-            if len(keyed) == J:
-                return sample_rotations(interp, kf, key_q, xin, b_, g_, s_)
-            out = aligned[0][None].repeat(len(inb), axis=0)
-            if len(keyed):
-                out[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xin, b_, g_, s_)
-            return out
-
-        used = (beta.copy(), gamma.copy(), side.copy())
-        qf = _sampled(beta[keyed], gamma[keyed], side[keyed])
-        qs = _sampled(one, one, zero)
-        n = len(inb)
-        chunks = [np.arange(c0, min(n, c0 + VALIDATION_CHUNK)) for c0 in range(0, n, VALIDATION_CHUNK)]
-        # the source's forward kinematics of a chunk is the same for every level: kept for
-        # as many chunks as FK_CACHE_BYTES allows, recomputed for the others
-        fk_cache, budget = {}, FK_CACHE_BYTES
-        for Lv, L in enumerate(levels):
-            above = np.nonzero(lev < Lv)[0]
-            acc = np.zeros((3, len(L), 2))
-            for ic, ci in enumerate(chunks):
-                # each level's bones with their ancestors' final decisions, frame chunk by chunk
-                # (qf holds the final decisions of the levels above: reverted bones are set to qs)
-                fr = inb[ci]
-                fk = fk_cache.get(ic)
-                if fk is None and objective != "rot":
-                    fk = _source_fk(clip, fr)
-                    size = sum(a.nbytes for a in fk)
-                    if size <= budget:
-                        fk_cache[ic] = fk
-                        budget -= size
-                th = sample_vectors(kf, key_t, fr)
-                sh = sample_vectors(kf, key_s, fr) if key_s is not None else None
-                ev = Evaluator(clip, fr, th, sh, objective, bones=L, fk=fk)
-                ev.update_context(above, qf[ci])
-                out = ev.score(L, np.stack([qs[ci][:, L], qf[ci][:, L]], axis=2))
-                for k in range(3):
-                    acc[k] += out[k] * len(ci)
-            s, r, p = acc / n
-            keep = moving[L] & (s[:, 1] < s[:, 0] * (1.0 - MARGIN))
-            revert = L[~keep]
-            beta[revert] = 1.0
-            gamma[revert] = 1.0
-            side[revert] = 0
-            pick = keep.astype(np.int64)
-            idx = np.arange(len(L))
-            res.score[L] = s[idx, pick]
-            res.rot[L] = r[idx, pick]
-            res.pos[L] = p[idx, pick]
-            res.score_slerp[L] = s[:, 0]
-            res.rot_slerp[L] = r[:, 0]
-            res.pos_slerp[L] = p[:, 0]
-            qf[:, L[~keep]] = qs[:, L[~keep]]
-        if keep_samples:
-            # the decoder's rotations at the in-between frames: final metrics, and SLERP.
-            # The log solver's iterations depend on the batch, so a bone reverted to SLERP
-            # in a batch of fitted bones may differ from qs in the last bits: the decoder's
-            # exact call is repeated then (one more pass; none when no fitted bone reverted)
-            if not all(np.array_equal(u, v) for u, v in zip(used, (beta, gamma, side))):
-                del qf
-                qf = _sampled(beta[keyed], gamma[keyed], side[keyed])
-            res.info["samples"] = {"frames": inb, "final": qf, "slerp": qs,
-                                   "metric": (beta.copy(), gamma.copy(), side.copy())}
-    done = total
-    tick()
+    if len(prob.inb) and len(prob.kf) >= 2:
+        _validate(prob, res, keep_samples)
+    ticks.set(ticks.total)
     return res
+
+
+class _Ticks:
+    """Progress of :func:`fit_metrics`: ``progress(done, total)`` after every stage."""
+
+    def __init__(self, progress, total):
+        self.progress, self.total, self.done = progress, total, 0
+
+    def step(self):
+        self.set(self.done + 1)
+
+    def set(self, done):
+        self.done = done
+        if self.progress:
+            self.progress(self.done, self.total)
+
+
+@dataclass
+class FitProblem:
+    """The inputs of :func:`fit_metrics`, checked and with their defaults filled in.
+
+    ``aligned`` (K, J, 4): the keys normalized and hemisphere-continuous; ``keyed``: the joints
+    the decoder interpolates; ``moving`` (J,): keyed joints whose keys change (none when there
+    is nothing to fit); ``inb``: the in-between frames; ``levels``: the joints of each tree
+    depth; ``sampler``: the search's sampler of the piecewise mode.
+    """
+
+    clip: object
+    kf: np.ndarray
+    key_q: np.ndarray
+    key_t: np.ndarray
+    key_s: np.ndarray | None
+    aligned: np.ndarray
+    keyed: np.ndarray
+    moving: np.ndarray
+    inb: np.ndarray
+    lev: np.ndarray
+    levels: list
+    objective: str
+    interp: str
+    sampler: object
+
+    @classmethod
+    def of(cls, clip, key_frames, key_q, key_t, key_s, rot_const, objective, interp) -> "FitProblem":
+        if objective not in OBJECTIVES:
+            raise GeoanimError(f"unknown objective {objective!r} (use rot, pos or hybrid)")
+        if interp not in ip.GEODESIC_MODES:
+            raise GeoanimError(f"unknown interpolation mode {interp!r}")
+        if interp == "smooth":
+            raise GeoanimError("the smooth mode's metrics are fitted by encoder.smooth_fit.fit_metrics_smooth")
+        F, J = clip.frames, clip.joints
+        kf = np.asarray(key_frames, dtype=np.int64)
+        key_q = np.asarray(key_q, dtype=np.float64)
+        if key_t is None:
+            key_t = clip.translations[kf]
+        if key_s is None and clip.scales is not None:
+            key_s = clip.scales[kf]
+        if rot_const is None:
+            rot_const = constant_tracks(clip.rotations)
+        rot_const = np.asarray(rot_const, dtype=bool)
+        keyed = np.nonzero(~rot_const)[0]
+        inb = np.setdiff1d(np.arange(F), kf)
+        aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
+        moving = ~rot_const & ~np.all(np.abs(aligned - aligned[:1]) == 0, axis=(0, 2))
+        if len(kf) < 2 or len(inb) == 0:
+            moving[:] = False
+        lev = depths(clip.skeleton.parents)
+        levels = [np.nonzero(lev == L)[0] for L in range(int(lev.max()) + 1)] if J else []
+        return cls(clip, kf, key_q, key_t, key_s, aligned, keyed, moving, inb, lev, levels,
+                   objective, interp, _sampler(interp))
+
+
+@dataclass
+class _Search:
+    """State of the search over the moving bones ``mv``: the search frames ``xs``, their
+    :class:`Evaluator`, the keys the sampler needs (``skf``, ``sal``), the current decoded
+    rotations ``cur`` (M, J, 4), the current metrics (``lb``, ``lg`` log beta / gamma, ``sd``
+    side) and every curve sampled so far (``seen``)."""
+
+    mv: np.ndarray
+    xs: np.ndarray
+    ev: Evaluator
+    skf: np.ndarray
+    sal: np.ndarray
+    cur: np.ndarray
+    lb: np.ndarray
+    lg: np.ndarray
+    sd: np.ndarray
+    seen: dict
+    evaluations: int
+
+
+def _coarse_search(prob: FitProblem, mv, info) -> _Search:
+    """Every bone of ``mv`` on the coarse grid, all bones at once, root-down: each level
+    with its ancestors at their choice (ties and near-ties go to SLERP)."""
+    clip, kf, aligned = prob.clip, prob.kf, prob.aligned
+    J = clip.joints
+    xs = search_frames(kf, prob.inb)
+    info["coarse_frames"] = int(len(xs))
+    M = len(xs)
+    th = sample_vectors(kf, prob.key_t, xs)
+    sh = sample_vectors(kf, prob.key_s, xs) if prob.key_s is not None else None
+    ev = Evaluator(clip, xs, th, sh, prob.objective)
+    cb, cg, cs = candidates()
+    C = len(cb)
+    nm = len(mv)
+    # memory: the piecewise sampler needs only the keys around the search frames
+    # (same segments, same arithmetic); the candidates' copies are of those keys only
+    skf, sal = kf, aligned
+    if prob.sampler is _geodesic_segments:
+        sx = np.searchsorted(kf, xs, side="right") - 1
+        ku = np.unique(np.concatenate([sx, sx + 1]))
+        skf, sal = kf[ku], aligned[ku]
+    Ks = len(skf)
+    kq = sal[:, mv][:, :, None, :].repeat(C, axis=2).reshape(Ks, nm * C, 4)
+    q, ok = prob.sampler(skf, kq, np.tile(cb, nm), np.tile(cg, nm), np.tile(cs, nm), xs)
+    q = q.reshape(M, nm, C, 4)
+    ok = ok.reshape(nm, C)
+    pos_in_mv = -np.ones(J, dtype=np.int64)
+    pos_in_mv[mv] = np.arange(nm)
+    cur = aligned[0][None].repeat(M, axis=0)                 # (M, J, 4) constant tracks
+    choice = np.zeros(nm, dtype=np.int64)
+    for L in prob.levels:
+        bl = L[prob.moving[L]]
+        if len(bl):
+            ii = pos_in_mv[bl]
+            s, _, _ = ev.score(bl, q[:, ii])
+            s = np.where(ok[ii], s, np.inf)
+            s[:, 0] = np.where(np.isfinite(s[:, 0]), s[:, 0], np.inf)
+            c = np.argmin(s, axis=1)
+            # ties and near-ties go to SLERP (index 0)
+            c = np.where(s[np.arange(len(bl)), c] < s[:, 0] * (1.0 - MARGIN), c, 0)
+            choice[ii] = c
+            cur[:, bl] = q[:, ii, c]
+        ev.update_context(L, cur)
+    # every sampled curve, by (bone, side, log beta, log gamma): the refinement revisits
+    # points (its neighbours after a move, the coarse grid); a curve depends only on its
+    # bone's keys and its metric, so a revisited point is not sampled again
+    seen = {}
+    lcb, lcg = np.round(np.log(cb), 9), np.round(np.log(cg), 9)
+    for i in range(nm):
+        for c in range(C):
+            seen[(int(mv[i]), int(cs[c]), float(lcb[c]), float(lcg[c]))] = (q[:, i, c], bool(ok[i, c]))
+    return _Search(mv=mv, xs=xs, ev=ev, skf=skf, sal=sal, cur=cur, lb=np.log(cb[choice]),
+                   lg=np.log(cg[choice]), sd=cs[choice].astype(np.int8), seen=seen,
+                   evaluations=nm * C)
+
+
+REFINE_DIRECTIONS = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [-1, -1], [1, -1], [-1, 1]],
+                             dtype=np.float64)
+"""Steps (log beta, log gamma) of the refinement's pattern search."""
+
+
+def _refine(prob: FitProblem, search: _Search, info, ticks):
+    """Pattern search in (log beta, log gamma) from the coarse choice, all bones at once: each
+    bone moves to its best neighbour when that is lower by the margin, else halves its step."""
+    J = prob.clip.joints
+    mv, ev, cur, seen = search.mv, search.ev, search.cur, search.seen
+    lb, lg, sd = search.lb, search.lg, search.sd
+    M = len(search.xs)
+    lo, hi = math.log(BOUNDS[0]), math.log(BOUNDS[1])
+    h0 = (hi - lo) / (len(COARSE_GRID) - 1) / 2.0
+    h = np.full(len(mv), h0)
+    dirs = REFINE_DIRECTIONS
+    nd = len(dirs)
+    for it in range(REFINE_ITERATIONS):
+        act = np.nonzero(h >= REFINE_MIN_STEP)[0]
+        if len(act) == 0:
+            break
+        info["refine_iterations"] = it + 1
+        ev.update_context(range(J), cur)
+        nb_ = np.clip(lb[act, None] + h[act, None] * dirs[None, :, 0], lo, hi)   # (na, nd)
+        ng_ = np.clip(lg[act, None] + h[act, None] * dirs[None, :, 1], lo, hi)
+        na = len(act)
+        keys = [(int(mv[act[i]]), int(sd[act[i]]), float(np.round(nb_[i, k], 9)),
+                 float(np.round(ng_[i, k], 9))) for i in range(na) for k in range(nd)]
+        new = [t for t, key in enumerate(keys) if key not in seen]
+        qn = np.empty((M, na * nd, 4))
+        okn = np.empty(na * nd, dtype=bool)
+        if new:
+            nw = np.asarray(new, dtype=np.int64)
+            kq = search.sal[:, mv[act[nw // nd]]]
+            qs_, oks_ = prob.sampler(search.skf, kq, np.exp(nb_.reshape(-1)[nw]),
+                                     np.exp(ng_.reshape(-1)[nw]), sd[act[nw // nd]], search.xs)
+            for t, col in enumerate(new):
+                seen[keys[col]] = (qs_[:, t], bool(oks_[t]))
+        for t, key in enumerate(keys):
+            qn[:, t], okn[t] = seen[key]
+        qn = qn.reshape(M, na, nd, 4)
+        search.evaluations += na * nd
+        cand = np.concatenate([cur[:, mv[act]][:, :, None, :], qn], axis=2)
+        s, _, _ = ev.score(mv[act], cand)
+        s[:, 1:] = np.where(okn.reshape(na, nd), s[:, 1:], np.inf)
+        best = np.argmin(s, axis=1)
+        improved = (best > 0) & (s[np.arange(na), best] < s[:, 0] * (1.0 - MARGIN))
+        for i in np.nonzero(improved)[0]:
+            k = best[i] - 1
+            j = act[i]
+            lb[j] = nb_[i, k]
+            lg[j] = ng_[i, k]
+            cur[:, mv[j]] = qn[:, i, k]
+        h[act[~improved]] *= 0.5
+        h[act[improved]] = np.minimum(h[act[improved]] * REFINE_EXPAND, h0)
+        ticks.step()
+
+
+def _validate(prob: FitProblem, res: FitResult, keep_samples):
+    """Validation with the decoder's interpolation, root-down: a bone keeps its fitted metric
+    only when it beats ``(1, 1, left)`` by the margin on every in-between frame, its ancestors
+    at their final decision; fills the scores of ``res`` (and ``info["samples"]``)."""
+    clip, kf, key_q, key_t, key_s = prob.clip, prob.kf, prob.key_q, prob.key_t, prob.key_s
+    keyed, inb, interp, objective = prob.keyed, prob.inb, prob.interp, prob.objective
+    beta, gamma, side = res.beta, res.gamma, res.side
+    J = clip.joints
+    # exactly the decoder's call at the source rate: keyed joints, in-between frames
+    # memory: only qf and qs span all in-between frames; translations and scales are
+    # interpolated chunk by chunk (element-wise the same values)
+    xin = inb.astype(np.float64)
+    one = np.ones(len(keyed))
+    zero = np.zeros(len(keyed), dtype=np.int8)
+
+    def _sampled(b_, g_, s_):
+        if len(keyed) == J:
+            return sample_rotations(interp, kf, key_q, xin, b_, g_, s_)
+        out = prob.aligned[0][None].repeat(len(inb), axis=0)
+        if len(keyed):
+            out[:, keyed] = sample_rotations(interp, kf, key_q[:, keyed], xin, b_, g_, s_)
+        return out
+
+    used = (beta.copy(), gamma.copy(), side.copy())
+    qf = _sampled(beta[keyed], gamma[keyed], side[keyed])
+    qs = _sampled(one, one, zero)
+    n = len(inb)
+    chunks = [np.arange(c0, min(n, c0 + VALIDATION_CHUNK)) for c0 in range(0, n, VALIDATION_CHUNK)]
+    # the source's forward kinematics of a chunk is the same for every level: kept for
+    # as many chunks as FK_CACHE_BYTES allows, recomputed for the others
+    fk_cache, budget = {}, FK_CACHE_BYTES
+    for Lv, L in enumerate(prob.levels):
+        above = np.nonzero(prob.lev < Lv)[0]
+        acc = np.zeros((3, len(L), 2))
+        for ic, ci in enumerate(chunks):
+            # each level's bones with their ancestors' final decisions, frame chunk by chunk
+            # (qf holds the final decisions of the levels above: reverted bones are set to qs)
+            fr = inb[ci]
+            fk = fk_cache.get(ic)
+            if fk is None and objective != "rot":
+                fk = _source_fk(clip, fr)
+                size = sum(a.nbytes for a in fk)
+                if size <= budget:
+                    fk_cache[ic] = fk
+                    budget -= size
+            th = sample_vectors(kf, key_t, fr)
+            sh = sample_vectors(kf, key_s, fr) if key_s is not None else None
+            ev = Evaluator(clip, fr, th, sh, objective, bones=L, fk=fk)
+            ev.update_context(above, qf[ci])
+            out = ev.score(L, np.stack([qs[ci][:, L], qf[ci][:, L]], axis=2))
+            for k in range(3):
+                acc[k] += out[k] * len(ci)
+        s, r, p = acc / n
+        keep = prob.moving[L] & (s[:, 1] < s[:, 0] * (1.0 - MARGIN))
+        revert = L[~keep]
+        beta[revert] = 1.0
+        gamma[revert] = 1.0
+        side[revert] = 0
+        pick = keep.astype(np.int64)
+        idx = np.arange(len(L))
+        res.score[L] = s[idx, pick]
+        res.rot[L] = r[idx, pick]
+        res.pos[L] = p[idx, pick]
+        res.score_slerp[L] = s[:, 0]
+        res.rot_slerp[L] = r[:, 0]
+        res.pos_slerp[L] = p[:, 0]
+        qf[:, L[~keep]] = qs[:, L[~keep]]
+    if keep_samples:
+        # the decoder's rotations at the in-between frames: final metrics, and SLERP.
+        # The log solver's iterations depend on the batch, so a bone reverted to SLERP
+        # in a batch of fitted bones may differ from qs in the last bits: the decoder's
+        # exact call is repeated then (one more pass; none when no fitted bone reverted)
+        if not all(np.array_equal(u, v) for u, v in zip(used, (beta, gamma, side))):
+            del qf
+            qf = _sampled(beta[keyed], gamma[keyed], side[keyed])
+        res.info["samples"] = {"frames": inb, "final": qf, "slerp": qs,
+                               "metric": (beta.copy(), gamma.copy(), side.copy())}
