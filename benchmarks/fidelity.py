@@ -49,6 +49,7 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from geoanim import errors  # noqa: E402
 from geoanim.evaluate import methods as E  # noqa: E402
+from geoanim.evaluate.aggregation import best_methods, better_key  # noqa: E402
 from geoanim.curves import interpolation as ip  # noqa: E402
 from geoanim.io.formats import read_clip  # noqa: E402
 
@@ -121,7 +122,7 @@ def fmt(v, metric):
 
 
 def best_set(rows, metric):
-    return set(E._best(rows, metric, rel_tol=TIE))
+    return set(best_methods(rows, metric, rel_tol=TIE))
 
 
 def md_table(rows, cols, extra_cols=()):
@@ -152,7 +153,7 @@ def compare(results, mode, metric, keyset, against):
     ``against`` is a method name or ``"best other"`` (the best non-``mode`` row)."""
     ahead = behind = tied = 0
     ratios = []
-    key = E._better(metric)
+    key = better_key(metric)
     for res in results:
         rs = {r["method"]: r for r in res["results"] if r["keyset"] == keyset}
         g = rs.get(mode)

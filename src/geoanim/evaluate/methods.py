@@ -39,7 +39,7 @@ with :func:`geoanim.fit.fit_clip` at that row's keys.
 
 from __future__ import annotations
 
-import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -50,91 +50,19 @@ from ..decode import decode_bytes
 from ..encoder.fit import fit_clip
 from ..encoder.smooth_fit import fit_clip_smooth, fitted_rows, fixed_rows
 from ..errors import GeoanimError
-from ..fileio import read_bytes, write_bytes_atomic
+from ..fileio import read_bytes
 from ..format.container import unpack
 from ..metrics import METRICS, Source, json_float, row_metrics
+# the whole of ``geoanim eval`` through this module: the command line calls these names here
+from .aggregation import aggregate
+from .method_names import (BASIC_METHODS, REFERENCE_METHODS, TRANSLATION_RULES, default_methods,
+                           parse_method, split_methods)
+from .plot import plot
+from .tables import csv_rows, format_aggregate, format_table
 
 __all__ = ["evaluate_clip", "evaluate", "aggregate", "format_table", "format_aggregate",
            "csv_rows", "plot", "parse_method", "split_methods", "default_methods", "METRICS",
-           "hybrid"]
-
-BASIC_METHODS = ("step", "linear", "slerp", "squad", "spline")
-
-REFERENCE_METHODS = ("exact",)
-"""Rows offered on request only, never marked best nor counted as wins: ``exact``
-keeps the source rotation at every frame (no rotation error), so its position
-errors are those of the keys' linear translations alone; under
-``translations="linear"`` it is the floor of every row's ``q_loc`` up to a
-cancellation of errors."""
-
-TRANSLATION_RULES = ("own", "linear")
-"""``translations=`` of :func:`evaluate_clip`: each row's own rule, or linear for every row."""
-
-
-# ---------------------------------------------------------------------------
-# methods
-# ---------------------------------------------------------------------------
-
-def default_methods() -> list:
-    """``step linear slerp squad spline``, every geodesic-family mode (``geodesic``
-    first, the others sorted) and, for every mode other than ``geodesic`` (whose
-    ``beta = gamma = 1`` case is ``slerp``), its ``MODE:1,1,left`` row."""
-    modes = sorted(m for m in ip.GEODESIC_MODES if m != "geodesic")
-    return list(BASIC_METHODS) + ["geodesic"] + modes + [f"{m}:1,1,left" for m in modes]
-
-
-def parse_method(name: str) -> dict:
-    """``{"name", "kind", ...}`` of a method name.
-
-    kind ``basic`` (``step``, ``linear``, ...), ``fitted`` (a geodesic-family
-    mode fitted per bone) or ``fixed`` (``geodesic:BETA,GAMMA,SIDE``: one metric
-    for every bone; the label is normalised to ``geodesic:%g,%g,left|right``).
-    """
-    s = str(name).strip()
-    if s in BASIC_METHODS or s in REFERENCE_METHODS:
-        return {"name": s, "kind": "basic"}
-    if s in ip.GEODESIC_MODES:
-        return {"name": s, "kind": "fitted", "mode": s}
-    if ":" in s:
-        mode, _, arg = s.partition(":")
-        mode = mode.strip()
-        if mode in ip.GEODESIC_MODES:
-            parts = [p.strip() for p in arg.split(",")]
-            if len(parts) != 3:
-                raise GeoanimError(f"method {s!r}: expected {mode}:BETA,GAMMA,SIDE "
-                                   "(e.g. geodesic:1.5,0.8,left)")
-            try:
-                b, g = float(parts[0]), float(parts[1])
-            except ValueError:
-                raise GeoanimError(f"method {s!r}: BETA and GAMMA must be numbers") from None
-            if not (math.isfinite(b) and math.isfinite(g) and b > 0 and g > 0):
-                raise GeoanimError(f"method {s!r}: BETA and GAMMA must be finite and > 0")
-            side = parts[2].lower()
-            if side not in ("left", "right"):
-                raise GeoanimError(f"method {s!r}: SIDE must be left or right")
-            return {"name": f"{mode}:{b:g},{g:g},{side}", "kind": "fixed", "mode": mode,
-                    "beta": b, "gamma": g, "side": side}
-    known = ", ".join(default_methods() + ["geodesic:BETA,GAMMA,SIDE"] + list(REFERENCE_METHODS))
-    raise GeoanimError(f"unknown method {s!r} (known: {known})")
-
-
-def split_methods(text: str) -> list:
-    """Method names from a comma-separated string, keeping ``geodesic:B,G,S`` whole.
-
-    ``"slerp,geodesic:1,1,left,squad"`` -> ``["slerp", "geodesic:1,1,left", "squad"]``.
-    """
-    out, parts = [], [p.strip() for p in str(text).split(",")]
-    i = 0
-    while i < len(parts):
-        p = parts[i]
-        if ":" in p:
-            out.append(",".join(parts[i:i + 3]))
-            i += 3
-        else:
-            if p:
-                out.append(p)
-            i += 1
-    return out
+           "BASIC_METHODS", "REFERENCE_METHODS", "TRANSLATION_RULES", "Evaluation"]
 
 
 def _euler_channels(clip):
@@ -148,11 +76,6 @@ def _euler_channels(clip):
         return None, None
     orders = [o if clip.animated_rotation[j] else None for j, o in enumerate(orders)]
     return e, orders
-
-
-# ---------------------------------------------------------------------------
-# metrics
-# ---------------------------------------------------------------------------
 
 
 # ---------------------------------------------------------------------------
@@ -252,109 +175,185 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
     side); the ``container`` row adds ``bytes`` and ``frames_evaluated``.
     Metrics with nothing to average (e.g. no in-between frame) are ``None``.
     """
-    F, J = clip.frames, clip.joints
+    F = clip.frames
+    specs = _method_specs(methods)
+    steps = _steps(steps)
+    if translations not in TRANSLATION_RULES:
+        raise GeoanimError(f"translations {translations!r}: expected one of "
+                           f"{', '.join(TRANSLATION_RULES)}")
+    settings = _key_settings(F, steps, rate, key_sets)
+    src = Source(clip, shell)
+    euler, orders = _euler_channels(clip)
+    res = _header(clip, src, objective, translations)
+    total = len(settings) * len(specs) + (1 if against else 0)
+    done = 0
+    for st in settings:
+        ks = KeySetting.of(clip, st, euler, orders, objective, fits)
+        for spec in specs:
+            rule = "linear" if translations == "linear" else _translation_rule(spec)
+            tra = ks.translations(rule)
+            out = _row_rotations(clip, spec, ks, tra)
+            done += 1
+            if out is None:            # the fit failed: no row
+                continue
+            rot, extra = out
+            m, pf, pj = row_metrics(src, rot, tra, ks.scales, ks.inb)
+            row = {"method": spec["name"], "keyset": st["keyset"], "step": st["step"], "rate": st["rate"],
+                   "keys": int(len(ks.ki)), "inbetween": int(np.count_nonzero(ks.inb))}
+            row.update(m)
+            row.update(extra)
+            _add_row(res, row, spec["name"], pf, pj)
+            if progress is not None:
+                progress(done, total)
+    if against:
+        row, pf, pj = _container_row(clip, src, against)
+        _add_row(res, row, "container", pf, pj)
+        done += 1
+        if progress is not None:
+            progress(done, total)
+    return res
+
+
+def _method_specs(methods) -> list:
+    """Parsed methods (:func:`parse_method`), each name once, in order."""
     if methods is None:
         methods = default_methods()
     elif isinstance(methods, str):
         methods = split_methods(methods)
-    if steps is None:
-        steps = (2, 4, 8)
-    elif isinstance(steps, (int, np.integer)):
-        steps = (int(steps),)
-    if translations not in TRANSLATION_RULES:
-        raise GeoanimError(f"translations {translations!r}: expected one of "
-                           f"{', '.join(TRANSLATION_RULES)}")
     specs = [parse_method(m) for m in methods]
     seen, uniq = set(), []
     for s in specs:
         if s["name"] not in seen:
             seen.add(s["name"])
             uniq.append(s)
-    specs = uniq
-    settings = _key_settings(F, steps, rate, key_sets)
-    src = Source(clip, shell)
-    times = clip.times
-    euler, orders = _euler_channels(clip)
-    res = Evaluation(
-        clip=clip.name or "", frames=int(F), fps=json_float(clip.fps), joints=int(J),
+    return uniq
+
+
+def _steps(steps):
+    if steps is None:
+        return (2, 4, 8)
+    if isinstance(steps, (int, np.integer)):
+        return (int(steps),)
+    return steps
+
+
+def _header(clip, src, objective, translations) -> "Evaluation":
+    """The result of :func:`evaluate_clip` without rows."""
+    return Evaluation(
+        clip=clip.name or "", frames=int(clip.frames), fps=json_float(clip.fps), joints=int(clip.joints),
         animated_joints=int(np.count_nonzero(clip.animated_rotation)),
         height=json_float(src.height), shell=json_float(src.shell), source_format=clip.source_format or "",
         objective=str(objective), translations=str(translations), results=[])
-    total = len(settings) * len(specs) + (1 if against else 0)
-    done = 0
-    for st in settings:
+
+
+def _add_row(res, row, name, per_frame, per_joint):
+    res["results"].append(row)
+    res.series[(name, row["keyset"])] = {"per_frame_rot_deg": per_frame, "per_joint_rot_deg": per_joint}
+
+
+@dataclass
+class KeySetting:
+    """One key setting of :func:`evaluate_clip` on a clip: key frames ``ki``, their times and
+    rotations, the in-between mask, the linear scales of every frame, the translations of
+    every rule asked so far (computed once), and what the rows need besides (the BVH Euler
+    channels, the fit's objective and cache)."""
+
+    clip: object
+    ki: np.ndarray
+    kt: np.ndarray
+    kq: np.ndarray
+    inb: np.ndarray
+    scales: np.ndarray | None
+    euler: np.ndarray | None
+    orders: list | None
+    objective: str
+    fits: dict | None
+    by_rule: dict
+
+    @classmethod
+    def of(cls, clip, st, euler, orders, objective, fits) -> "KeySetting":
         ki = st["keys"]
+        times = clip.times
         kt = times[ki]
-        inb = np.ones(F, dtype=bool)
+        inb = np.ones(clip.frames, dtype=bool)
         inb[ki] = False
         sca = ip.interpolate_vectors(kt, clip.scales[ki], times) if clip.scales is not None else None
-        kq = clip.rotations[ki]
-        tras = {}                              # translation rule -> (F, J, 3), computed once
-        for spec in specs:
-            extra = {}
-            name = spec["name"]
-            rule = "linear" if translations == "linear" else _translation_rule(spec)
-            if rule not in tras:
-                tras[rule] = _translations(clip, ki, rule)
-            tra = tras[rule]
-            if spec["kind"] == "basic":
-                params = {}
-                if name == "linear" and euler is not None:
-                    params = {"key_euler": euler[ki], "orders": orders}
-                rot = clip.rotations if name == "exact" else ip.interpolate(name, kt, kq, times, **params)
-            elif spec["kind"] == "fixed":
-                fb, fg = np.full(J, spec["beta"]), np.full(J, spec["gamma"])
-                fs = np.full(J, 0 if spec["side"] == "left" else 1)
-                if spec["mode"] == "smooth":     # with its rates fitted to this clip
-                    rot, good = fixed_rows(clip, ki, fb, fg, fs, times=times)
-                    ok = None          # (a joint whose metric failed fell back to beta = gamma = 1)
-                    if np.any(clip.animated_rotation):
-                        extra["values_per_key"] = 6.0
-                else:
-                    rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, fb, fg, fs)
-                extra["log_fallbacks"] = ok
-            else:
-                fkey = (ki.tobytes(), spec["mode"], objective)
-                if fits is not None and fkey in fits:
-                    fitres = fits[fkey]
-                else:
-                    fitres = _fit(clip, ki, objective, spec["mode"])
-                    if fits is not None:
-                        fits[fkey] = fitres
-                if fitres is None:
-                    done += 1
-                    continue
-                b, g, sd = fitres
-                if spec["mode"] == "smooth":      # plus the fitted key-velocity scale
-                    rot, choice = fitted_rows(clip, ki, b, g, sd, objective=objective, times=times,
-                                              t_hat=tra[inb])
-                    b, g, sd, ok = choice["beta"], choice["gamma"], choice["side"], None
-                    anim = np.asarray(clip.animated_rotation, dtype=bool)
-                    if np.any(anim):
-                        extra["values_per_key"] = 3.0 + 3.0 * float(np.mean(choice["rule"][anim] == 2))
-                else:
-                    rot, ok = _geodesic_rows(spec["mode"], kt, kq, times, b, g, sd)
-                extra["log_fallbacks"] = ok
-                extra["sides"] = {"left": int(np.count_nonzero(sd == 0)),
-                                  "right": int(np.count_nonzero(sd == 1))}
-            m, pf, pj = row_metrics(src, rot, tra, sca, inb)
-            row = {"method": name, "keyset": st["keyset"], "step": st["step"], "rate": st["rate"],
-                   "keys": int(len(ki)), "inbetween": int(np.count_nonzero(inb))}
-            row.update(m)
-            row.update(extra)
-            res["results"].append(row)
-            res.series[(name, st["keyset"])] = {"per_frame_rot_deg": pf, "per_joint_rot_deg": pj}
-            done += 1
-            if progress is not None:
-                progress(done, total)
-    if against:
-        row, pf, pj = _container_row(clip, src, against)
-        res["results"].append(row)
-        res.series[("container", row["keyset"])] = {"per_frame_rot_deg": pf, "per_joint_rot_deg": pj}
-        done += 1
-        if progress is not None:
-            progress(done, total)
-    return res
+        return cls(clip, ki, kt, clip.rotations[ki], inb, sca, euler, orders, objective, fits, {})
+
+    def translations(self, rule):
+        """(F, J, 3) translations of every frame by ``rule`` (:func:`_translations`)."""
+        if rule not in self.by_rule:
+            self.by_rule[rule] = _translations(self.clip, self.ki, rule)
+        return self.by_rule[rule]
+
+    def fit(self, mode):
+        """(beta, gamma, side) of the per-bone fit of ``mode`` at these keys (cached in ``fits``)."""
+        fkey = (self.ki.tobytes(), mode, self.objective)
+        if self.fits is not None and fkey in self.fits:
+            return self.fits[fkey]
+        fitres = _fit(self.clip, self.ki, self.objective, mode)
+        if self.fits is not None:
+            self.fits[fkey] = fitres
+        return fitres
+
+
+def _row_rotations(clip, spec, ks: KeySetting, tra):
+    """``(rotations (F, J, 4), extra row fields)`` of one method at one key setting, or None
+    when its fit failed.  ``tra``: the row's translations (the smooth row's choice is judged
+    with them)."""
+    if spec["kind"] == "basic":
+        return _basic_rotations(clip, spec["name"], ks), {}
+    if spec["kind"] == "fixed":
+        return _fixed_rotations(clip, spec, ks)
+    return _fitted_rotations(clip, spec["mode"], ks, tra)
+
+
+def _basic_rotations(clip, name, ks: KeySetting):
+    if name == "exact":
+        return clip.rotations
+    params = {}
+    if name == "linear" and ks.euler is not None:
+        params = {"key_euler": ks.euler[ks.ki], "orders": ks.orders}
+    return ip.interpolate(name, ks.kt, ks.kq, clip.times, **params)
+
+
+def _fixed_rotations(clip, spec, ks: KeySetting):
+    """A ``MODE:BETA,GAMMA,SIDE`` row: one metric for every bone."""
+    J = clip.joints
+    extra = {}
+    fb, fg = np.full(J, spec["beta"]), np.full(J, spec["gamma"])
+    fs = np.full(J, 0 if spec["side"] == "left" else 1)
+    if spec["mode"] == "smooth":     # with its rates fitted to this clip
+        rot, good = fixed_rows(clip, ks.ki, fb, fg, fs, times=clip.times)
+        ok = None          # (a joint whose metric failed fell back to beta = gamma = 1)
+        if np.any(clip.animated_rotation):
+            extra["values_per_key"] = 6.0
+    else:
+        rot, ok = _geodesic_rows(spec["mode"], ks.kt, ks.kq, clip.times, fb, fg, fs)
+    extra["log_fallbacks"] = ok
+    return rot, extra
+
+
+def _fitted_rotations(clip, mode, ks: KeySetting, tra):
+    """A fitted geodesic-family row: the per-bone fit (for the smooth mode plus the encoder's
+    per-bone curve choice, judged with the row's translations ``tra``)."""
+    fitres = ks.fit(mode)
+    if fitres is None:
+        return None
+    extra = {}
+    b, g, sd = fitres
+    if mode == "smooth":      # plus the fitted key-velocity scale
+        rot, choice = fitted_rows(clip, ks.ki, b, g, sd, objective=ks.objective, times=clip.times,
+                                  t_hat=tra[ks.inb])
+        b, g, sd, ok = choice["beta"], choice["gamma"], choice["side"], None
+        anim = np.asarray(clip.animated_rotation, dtype=bool)
+        if np.any(anim):
+            extra["values_per_key"] = 3.0 + 3.0 * float(np.mean(choice["rule"][anim] == 2))
+    else:
+        rot, ok = _geodesic_rows(mode, ks.kt, ks.kq, clip.times, b, g, sd)
+    extra["log_fallbacks"] = ok
+    extra["sides"] = {"left": int(np.count_nonzero(sd == 0)), "right": int(np.count_nonzero(sd == 1))}
+    return rot, extra
 
 
 evaluate = evaluate_clip
@@ -475,255 +474,4 @@ def _container_row(clip, src, path):
     return row, pf, pj
 
 
-# ---------------------------------------------------------------------------
-# aggregation and formatting
-# ---------------------------------------------------------------------------
-
-def _better(metric):
-    """Sort key: lower is better (jerk_rel: closer to 1, i.e. |log jerk_rel|)."""
-    if metric == "jerk_rel":
-        return lambda v: abs(math.log(v)) if v and v > 0 else math.inf
-    return lambda v: v
-
-
-def _best(rows, metric, rel_tol=1e-9):
-    """Methods (names) with the best value of ``metric`` among ``rows`` (ties all win;
-    :data:`REFERENCE_METHODS` rows never)."""
-    key = _better(metric)
-    vals = [(key(r[metric]), r["method"]) for r in rows
-            if r.get(metric) is not None and r["method"] not in REFERENCE_METHODS]
-    if not vals:
-        return []
-    b = min(v for v, _ in vals)
-    return [m for v, m in vals if v <= b + rel_tol * abs(b) + 1e-15]
-
-
-def aggregate(per_clip_results: list) -> dict:
-    """Means over clips per (method, keyset) and win counts.
-
-    Returns ``{"clips": n, "rows": [{method, keyset, step, clips, <metric>: mean, ...}],
-    "wins": {metric: {keyset: {method: n}}}, "wins_total": {metric: {method: n}}}``.
-    A metric's mean is over the clips where it is defined (the row's ``clips``
-    counts the clips that have the row).  A method *wins* a clip and keyset for
-    a metric when its value is the best of that clip and keyset (ties: each
-    tied method wins); the ``container`` keyset and :data:`REFERENCE_METHODS` are
-    not counted.
-    """
-    order, groups = [], {}
-    for res in per_clip_results:
-        for r in res["results"]:
-            k = (r["method"], r["keyset"])
-            if k not in groups:
-                groups[k] = []
-                order.append(k)
-            groups[k].append(r)
-    keysets = []
-    for _, ks in order:
-        if ks not in keysets:
-            keysets.append(ks)
-    rows = []
-    for ks in keysets:
-        for (m, k) in order:
-            if k != ks:
-                continue
-            rs = groups[(m, k)]
-            row = {"method": m, "keyset": k, "step": rs[0].get("step"), "clips": len(rs)}
-            for met in METRICS:
-                v = [r[met] for r in rs if r.get(met) is not None]
-                row[met] = json_float(np.mean(v)) if v else None
-            rows.append(row)
-    wins = {met: {} for met in METRICS}
-    wins_total = {met: {} for met in METRICS}
-    methods = []
-    for m, _ in order:
-        if m not in methods and m != "container" and m not in REFERENCE_METHODS:
-            methods.append(m)
-    for met in METRICS:
-        for ks in keysets:
-            if ks == "container":
-                continue
-            wins[met][ks] = {m: 0 for m in methods}
-        wins_total[met] = {m: 0 for m in methods}
-    for res in per_clip_results:
-        by_ks = {}
-        for r in res["results"]:
-            if r["keyset"] != "container":
-                by_ks.setdefault(r["keyset"], []).append(r)
-        for ks, rs in by_ks.items():
-            for met in METRICS:
-                for m in _best(rs, met):
-                    wins[met][ks][m] = wins[met][ks].get(m, 0) + 1
-                    wins_total[met][m] = wins_total[met].get(m, 0) + 1
-    return {"clips": len(per_clip_results), "rows": rows, "wins": wins, "wins_total": wins_total}
-
-
-_COLS = [("q_rot_deg", "q_rot°", "{:.4f}"), ("max_rot_deg", "max_rot°", "{:.3f}"),
-         ("q_loc", "q_loc", "{:.4g}"), ("max_loc", "max_loc", "{:.4g}"),
-         ("q_loc_rel", "q_loc_rel", "{:.3e}"), ("q_hyb", "q_hyb", "{:.3e}"),
-         ("vv_max", "vv_max", "{:.4g}"), ("vv_max_rel", "vv_rel", "{:.3e}"),
-         ("jerk_rel", "jerk_rel", "{:.3f}")]
-
-
-def _fmt(v, f):
-    return "-" if v is None else f.format(v)
-
-
-def _table(rows, head_extra=()):
-    """Plain-text table of rows grouped by keyset, best value of each column marked ``*``."""
-    cols = [("keyset", "keys", None), ("method", "method", None)] + list(head_extra) + _COLS
-    lines = []
-    cells = []
-    keysets = []
-    for r in rows:
-        if r["keyset"] not in keysets:
-            keysets.append(r["keyset"])
-    for ks in keysets:
-        rs = [r for r in rows if r["keyset"] == ks]
-        best = {c: set(_best(rs, c)) if len(rs) > 1 else set() for c, _, f in cols if f}
-        for r in rs:
-            line = []
-            for c, _, f in cols:
-                if f is None:
-                    line.append(str(r.get(c, "")))
-                else:
-                    s = _fmt(r.get(c), f)
-                    if r["method"] in best.get(c, ()) and r.get(c) is not None:
-                        s += "*"
-                    line.append(s)
-            cells.append(line)
-    widths = [max(len(h), *(len(c[i]) for c in cells)) if cells else len(h)
-              for i, (_, h, _) in enumerate(cols)]
-    lines.append("  ".join(h.ljust(w) if i < 2 else h.rjust(w)
-                           for i, ((_, h, _), w) in enumerate(zip(cols, widths))))
-    for c in cells:
-        lines.append("  ".join(x.ljust(w) if i < 2 else x.rjust(w)
-                               for i, (x, w) in enumerate(zip(c, widths))))
-    return "\n".join(lines)
-
-
-def format_table(result) -> str:
-    """A text table per clip (``result`` is one :func:`evaluate_clip` result or a
-    list of them); the best value of each column within a key setting is marked
-    ``*`` (lowest; ``jerk_rel``: closest to 1)."""
-    results = result if isinstance(result, list) else [result]
-    out = []
-    for r in results:
-        head = (f"{r['clip'] or '(unnamed)'}: {r['frames']} frames at {r['fps']:g} fps, "
-                f"{r['joints']} joints ({r['animated_joints']} rotating), height {r['height']:.4g}, "
-                f"vv shell {r['shell']:.4g}, translations {r.get('translations', 'linear')}")
-        out.append(head + "\n" + _table(r["results"]) + _values_note(r["results"],
-                                                                     r.get("translations")))
-    return "\n\n".join(out) + "\n"
-
-
-def _values_note(rows, translations=None) -> str:
-    """A footnote when some row stores more than the key rotation per key (fitted rates)."""
-    more = sorted({(r["method"], r["values_per_key"]) for r in rows
-                   if (r.get("values_per_key") or 3.0) > 3.0})
-    if not more:
-        return ""
-    names = ", ".join(sorted({m for m, _ in more}))
-    vmax = max(v for _, v in more)
-    tra = "; moving translations: a slope too" if translations == "own" else ""
-    return (f"\nnote: {names} store a fitted velocity with every key (rotations: up to {vmax:g}"
-            f" numbers per key and bone, the other rows 3{tra}): compare file sizes with"
-            f" `geoanim encode`")
-
-
-def format_aggregate(agg) -> str:
-    """Text table of :func:`aggregate`'s means and q_rot_deg wins."""
-    rows = []
-    for r in agg["rows"]:
-        w = agg["wins"]["q_rot_deg"].get(r["keyset"], {}).get(r["method"])
-        rows.append(dict(r, wins="-" if w is None else str(w)))
-    head = f"mean over {agg['clips']} clip(s); wins = clips where the method has the lowest q_rot°"
-    tab = _table(rows, head_extra=[("clips", "clips", None), ("wins", "wins", None)])
-    return head + "\n" + tab + "\n"
-
-
-_CSV_HEAD = ("clip", "frames", "fps", "joints", "height", "translations")
-_CSV_ROW = ("method", "keyset", "step", "rate", "keys", "inbetween") + METRICS + (
-    "log_fallbacks", "bytes", "values_per_key")
-
-
-def csv_rows(results) -> list:
-    """Flat dicts (one per clip and row) with fixed keys, for ``csv.DictWriter``.
-
-    ``results``: one :func:`evaluate_clip` result or a list of them.  Missing
-    values are ``""``.
-    """
-    results = results if isinstance(results, list) else [results]
-    out = []
-    for res in results:
-        for r in res["results"]:
-            d = {k: res.get(k) for k in _CSV_HEAD}
-            d.update({k: r.get(k) for k in _CSV_ROW})
-            out.append({k: ("" if v is None else v) for k, v in d.items()})
-    return out
-
-
-def plot(results, path) -> None:
-    """One PNG: per key setting, the mean rotation error per frame of every
-    method (left) and the mean error per bone of the best two methods by
-    ``q_rot_deg`` (right).  ``results``: one result or a list (one block of
-    rows per clip).  Needs matplotlib (Agg backend)."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise GeoanimError("--plot needs matplotlib: pip install 'geoanim[plot]'") from None
-    import io
-    results = results if isinstance(results, list) else [results]
-    blocks = []
-    for res in results:
-        keysets = []
-        for r in res["results"]:
-            if r["keyset"] not in keysets:
-                keysets.append(r["keyset"])
-        for ks in keysets:
-            blocks.append((res, ks))
-    blocks = blocks[:12]
-    if not blocks:
-        raise GeoanimError("nothing to plot")
-    fig, axes = plt.subplots(len(blocks), 2, figsize=(13, 3.2 * len(blocks)), squeeze=False)
-    for (res, ks), (a0, a1) in zip(blocks, axes):
-        series = getattr(res, "series", {}) or {}
-        rows = [r for r in res["results"] if r["keyset"] == ks]
-        fps = res.get("fps") or 1.0
-        for r in rows:
-            s = series.get((r["method"], ks))
-            if s is None:
-                continue
-            y = np.asarray(s["per_frame_rot_deg"])
-            a0.plot(np.arange(len(y)) / fps, y, lw=0.8, label=r["method"])
-        a0.set_title(f"{res['clip'] or '(unnamed)'} — {ks}: mean rotation error per frame", fontsize=9)
-        a0.set_xlabel("time (s)")
-        a0.set_ylabel("degrees")
-        a0.legend(fontsize=7, ncol=3)
-        ranked = sorted((r for r in rows if r.get("q_rot_deg") is not None),
-                        key=lambda r: (r["q_rot_deg"], r["method"]))[:2]
-        J = res["joints"]
-        w = 0.4
-        for i, r in enumerate(ranked):
-            s = series.get((r["method"], ks))
-            if s is None:
-                continue
-            a1.bar(np.arange(J) + (i - 0.5) * w, np.asarray(s["per_joint_rot_deg"]), width=w,
-                   label=f"{r['method']} (q_rot {r['q_rot_deg']:.3f}°)")
-        a1.set_title("mean rotation error per bone (in-between frames), best two", fontsize=9)
-        a1.set_xlabel("joint index")
-        a1.set_ylabel("degrees")
-        if ranked:
-            a1.legend(fontsize=7)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, metadata={"Software": None})
-    plt.close(fig)
-    write_bytes_atomic(str(path), buf.getvalue())
-
-
-# ---------------------------------------------------------------------------
-# compare two clips on one frame grid (added for benchmarks/compare_peers.py)
-# ---------------------------------------------------------------------------
 
