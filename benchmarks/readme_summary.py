@@ -2,9 +2,10 @@
 
 Reads ``docs/results.md`` (``benchmarks/fidelity.py``: the smooth mode against SLERP, Squad and
 scipy's RotationSpline at the same keys) and ``docs/rate-distortion.md``
-(``benchmarks/compare_peers.py``: bytes at equal error against gltfpack and glTF-Transform), and
-writes the block between the ``summary`` markers of README.md.  The ACL comparison and the speed
-figures point to their own documents.  Run after either benchmark:
+(``benchmarks/compare_peers.py``: bytes at equal error against gltfpack and glTF-Transform) and
+the ``rate-smooth`` block of ``docs/smooth.md`` (``benchmarks/rate_smooth.py``: encode times of
+both modes), and writes the block between the ``summary`` markers of README.md.  The ACL
+comparison points to its own document.  Run after any of these benchmarks:
 
     python benchmarks/readme_summary.py            # rewrite the block
     python benchmarks/readme_summary.py --check    # exit 1 when the block is stale
@@ -47,9 +48,30 @@ def peer_medians(rd: str) -> dict:
     return out
 
 
-def block(results: str, rd: str) -> str:
+def encode_times(smooth_md: str):
+    """``(clips, geodesic s, smooth s, cores)`` of the encode line of the ``rate-smooth`` block
+    of docs/smooth.md, or None before the block is generated."""
+    sec = smooth_md.split("<!-- rate-smooth:begin", 1)[-1].split("<!-- rate-smooth:end -->", 1)[0]
+    m = re.search(r"# encode time, all rows \((\d+) clips\): geodesic ([0-9.]+) s, smooth ([0-9.]+) s", sec)
+    c = re.search(r"cores: (\d+)", sec)
+    if not m:
+        return None
+    return int(m.group(1)), float(m.group(2)), float(m.group(3)), int(c.group(1)) if c else None
+
+
+def block(results: str, rd: str, smooth_md: str = "") -> str:
     s = smooth_ratios(results)
     p = peer_medians(rd)
+    t = encode_times(smooth_md)
+    if t is None:
+        fast = ("- **How fast:** encode times of both modes in [docs/smooth.md](docs/smooth.md), \"At equal "
+                "bytes\" (`benchmarks/rate_smooth.py`); decode time: \"Cost\" (`benchmarks/bench_smooth.py`).")
+    else:
+        n, tg, ts, cores = t
+        fast = (f"- **How fast:** encoding {n} corpus clips (600-frame windows) at every step of "
+                f"`benchmarks/rate_smooth.py` took {ts:.0f} s in the smooth mode and {tg:.0f} s in the "
+                f"piecewise geodesic ({cores} shared cores; [docs/smooth.md](docs/smooth.md), \"At equal "
+                "bytes\"); decode time: \"Cost\" (`benchmarks/bench_smooth.py`).")
 
     def same_keys(name, label):
         r, a, n = s[name]
@@ -67,8 +89,7 @@ def block(results: str, rd: str) -> str:
                     for k, v in sorted(p.items()))
         + " ([docs/rate-distortion.md](docs/rate-distortion.md), from `benchmarks/compare_peers.py`).",
         "- **Against ACL at equal error:** [docs/acl.md](docs/acl.md), from `benchmarks/compare_acl.py`.",
-        "- **How fast:** encode and decode times per clip in [docs/smooth.md](docs/smooth.md), \"Cost\" "
-        "(`benchmarks/bench_smooth.py`, `benchmarks/bench_large.py`).",
+        fast,
     ]
     return "\n".join(lines)
 
@@ -80,7 +101,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     text = pathlib.Path(args.readme).read_text(encoding="utf-8")
     new = block((ROOT / "docs" / "results.md").read_text(encoding="utf-8"),
-                (ROOT / "docs" / "rate-distortion.md").read_text(encoding="utf-8"))
+                (ROOT / "docs" / "rate-distortion.md").read_text(encoding="utf-8"),
+                (ROOT / "docs" / "smooth.md").read_text(encoding="utf-8"))
     i, j = text.find(BEGIN), text.find(END)
     if i < 0 or j < i:
         print(f"{args.readme}: no summary markers", file=sys.stderr)
