@@ -17,11 +17,11 @@ import numpy as np
 from ..core import quaternion as qm
 from ..core.kinematics import depths, linear_forward, update_linear_forward
 from ..curves.keys import finish_segments
-from ..curves.sampling import constant_tracks, sample_vectors
+from ..curves.sampling import sample_vectors
 from ..curves.smooth import (dequantize_rate_offsets, fit_rate_offsets, prepare, quantize_rate_offsets,
                              scale_array)
 from ..errors import GeoanimError
-from .fit import MARGIN
+from .fit import MARGIN, decoded_key_defaults
 
 __all__ = ["choose_bone_curves", "Offer", "choice_frames", "candidate_curves", "choose_in_decoded_pose",
            "store_rates", "SCALE_GRID", "DEFAULT_RULES", "DEFAULT_SCALES", "CHOICE_FRAMES",
@@ -286,13 +286,8 @@ def choose_bone_curves(clip, key_frames, key_q, beta, gamma, side, *, objective=
     if len(inb) == 0 or len(kf) < 2:
         return res
     key_q = np.asarray(key_q, dtype=np.float64)
-    if key_t is None:
-        key_t = clip.translations[kf]
-    if key_s is None and clip.scales is not None:
-        key_s = clip.scales[kf]
-    if rot_const is None:
-        rot_const = constant_tracks(clip.rotations)
-    keyed = np.nonzero(~np.asarray(rot_const, dtype=bool))[0]
+    key_t, key_s, rot_const = decoded_key_defaults(clip, kf, key_t, key_s, rot_const)
+    keyed = np.nonzero(~rot_const)[0]
     offer = Offer.make(rules, candidates)
     inb, pick_t = choice_frames(inb)
     x = inb.astype(np.float64)

@@ -56,7 +56,7 @@ from ..curves import interpolation as ip
 from ..curves.sampling import constant_tracks, sample_rotations, sample_vectors
 from ..errors import GeoanimError
 
-__all__ = ["FitResult", "fit_clip", "fit_on_own_keys", "fit_metrics", "bone_objectives", "sample_rotations",
+__all__ = ["FitResult", "fit_clip", "fit_on_own_keys", "decoded_key_defaults", "fit_metrics", "bone_objectives", "sample_rotations",
            "sample_vectors", "constant_tracks", "OBJECTIVES", "SEGMENT_SAMPLERS", "BOUNDS",
            "COARSE_GRID"]
 
@@ -523,6 +523,19 @@ class _Ticks:
             self.progress(self.done, self.total)
 
 
+def decoded_key_defaults(clip, kf, key_t=None, key_s=None, rot_const=None):
+    """``(key_t, key_s, rot_const)`` as the decoder sees them, defaults filled in: the source
+    translations / scales at the key frames ``kf`` (``key_s`` None without scales) and the
+    exactly constant source tracks (a (J,) bool array)."""
+    if key_t is None:
+        key_t = clip.translations[kf]
+    if key_s is None and clip.scales is not None:
+        key_s = clip.scales[kf]
+    if rot_const is None:
+        rot_const = constant_tracks(clip.rotations)
+    return key_t, key_s, np.asarray(rot_const, dtype=bool)
+
+
 @dataclass
 class FitProblem:
     """The inputs of :func:`fit_metrics`, checked and with their defaults filled in.
@@ -559,13 +572,7 @@ class FitProblem:
         F, J = clip.frames, clip.joints
         kf = np.asarray(key_frames, dtype=np.int64)
         key_q = np.asarray(key_q, dtype=np.float64)
-        if key_t is None:
-            key_t = clip.translations[kf]
-        if key_s is None and clip.scales is not None:
-            key_s = clip.scales[kf]
-        if rot_const is None:
-            rot_const = constant_tracks(clip.rotations)
-        rot_const = np.asarray(rot_const, dtype=bool)
+        key_t, key_s, rot_const = decoded_key_defaults(clip, kf, key_t, key_s, rot_const)
         keyed = np.nonzero(~rot_const)[0]
         inb = np.setdiff1d(np.arange(F), kf)
         aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
