@@ -150,7 +150,7 @@ def main(argv=None):
             return (ct.RATE_QUANTUM, min(quantize.TRANSLATION_RATE_QUANTUM
                                          * quantize.translation_scale(clip, key_t, keyed), ct.TRAT_QUANTUM_MAX))
         quantize.rate_quanta = fixed
-    summary = ["$ python benchmarks/rate_smooth.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    summary = [("$ python benchmarks/rate_smooth.py " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip(),
                f"cores: {os.cpu_count()}"]
     print("\n".join(summary), flush=True)
     if not CORPUS.is_dir():
