@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import os
 import signal
 import sys
@@ -94,38 +93,10 @@ def _out_name(path: str) -> str:
     return "stdout" if path == "-" else path
 
 
-def _jsonable(o):
-    try:
-        import numpy as np
-    except ImportError:  # pragma: no cover
-        np = None
-    if np is not None:
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        if isinstance(o, np.generic):
-            return o.item()
-    if isinstance(o, (set, frozenset, tuple)):
-        return list(o)
-    if isinstance(o, bytes):
-        return o.hex()
-    return str(o)
-
-
-def _finite(o):
-    """NaN and infinities become null (strict JSON)."""
-    if isinstance(o, float):
-        return o if o == o and o not in (float("inf"), float("-inf")) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    return o
-
-
 def _dumps(obj) -> str:
-    """One line of strict JSON (numpy values converted, NaN -> null)."""
-    return json.dumps(_finite(json.loads(json.dumps(obj, default=_jsonable))), allow_nan=False,
-                      separators=(",", ":"))
+    """One line of strict JSON (:func:`geoanim.jsonio.dumps_line`; NumPy is loaded on use)."""
+    from .jsonio import dumps_line
+    return dumps_line(obj)
 
 
 def _float_list(ctx, param, value):
