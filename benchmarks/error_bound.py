@@ -197,7 +197,7 @@ def main():
                 ds, rs = keyselect.encode_bounded(clip, E, fit=False)
                 sec_s = time.perf_counter() - t0
                 vs = compare_clips(clip, decode_bytes(ds))["vv_max"]
-                me, ms = rep["max_error"], rs["max_error"]
+                me, ms = rep["bounded"], rs["bounded"]
                 if vg > E or vs > E:
                     print(f"# BOUND VIOLATED: {path.name} {pct} %: {vg / h:.6f} / {vs / h:.6f}")
                 # the per-clip file: the smallest per-clip candidate (what encode_bounded(...,

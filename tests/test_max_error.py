@@ -39,6 +39,8 @@ def window(clip, n=WINDOW):
 def measured(clip, data, metric, shell=None):
     dec = decode_bytes(data, "<test>", fps=clip.fps)
     assert dec.frames == clip.frames
+    if metric == "vv":        # the transform error: joint origin and three shell points
+        return metrics.clip_transform_error(clip, dec, shell)["error_max"]
     return compare_clips(clip, dec, shell=shell)[metrics.REPORT_KEY[metric]]
 
 
@@ -61,7 +63,7 @@ def test_corpus_bound_holds(path):
             data, rep = ks.encode_bounded(clip, f"{pct}%", metrics=metrics)
         got = measured(clip, data, "vv")
         assert got <= E, f"{path.name} at {pct}%: vv_max {got} > {E}"
-        me = rep["max_error"]
+        me = rep["bounded"]
         assert me["bound"] == pytest.approx(E) and me["within_bound"]
         assert me["achieved"] == pytest.approx(got, rel=1e-9, abs=1e-12)
         c = ct.unpack(data)
@@ -91,7 +93,7 @@ def test_rot_and_pos_metrics():
     clip = window(read_clip(str(corpus_dir("bvh") / "games-105" / "walk60.bvh")), 120)
     data, rep = codec.encode_clip(clip, max_error=0.5, error_metric="rot")
     assert measured(clip, data, "rot") <= 0.5
-    assert rep["max_error"]["units"] == "degrees"
+    assert rep["bounded"]["units"] == "degrees"
     k_rot = rep["keyframes"]
     data2, rep2 = codec.encode_clip(clip, max_error=2.0, error_metric="rot")
     assert measured(clip, data2, "rot") <= 2.0
@@ -107,7 +109,7 @@ def test_shell_changes_the_vv_metric():
     h = clip.skeleton.height()
     E = 0.01 * h
     data, rep = codec.encode_clip(clip, max_error=E, shell="10%")
-    assert rep["max_error"]["shell"] == pytest.approx(0.1 * h)
+    assert rep["bounded"]["shell"] == pytest.approx(0.1 * h)
     assert measured(clip, data, "vv", shell=0.1 * h) <= E
 
 
@@ -147,25 +149,25 @@ def test_encoder_keeps_the_smaller_file_and_the_bound():
     corpus_dir()
     clip = read_clip(str(corpus_dir("bvh") / "games-105" / "run_forward.bvh"))
     for pct in ("2%", "0.5%"):
-        d_g, r_g = ks.encode_bounded(clip, pct)
+        d_g, r_g = ks.encode_bounded(clip, pct, fit=True)
         d_s, r_s = ks.encode_bounded(clip, pct, fit=False)
         assert len(d_g) <= len(d_s)
-        assert r_s["max_error"]["metrics_from"] == "slerp" and len(r_s["max_error"]["candidates"]) == 1
-        E = r_g["max_error"]["bound"]
+        assert r_s["bounded"]["metrics_from"] == "slerp" and len(r_s["bounded"]["candidates"]) == 1
+        E = r_g["bounded"]["bound"]
         assert measured(clip, d_g, "vv") <= E and measured(clip, d_s, "vv") <= E
-        names = [x["metrics_from"] for x in r_g["max_error"]["candidates"]]
+        names = [x["metrics_from"] for x in r_g["bounded"]["candidates"]]
         assert names[0] == "slerp"
-        if r_g["max_error"]["metrics_from"] != "slerp":
+        if r_g["bounded"]["metrics_from"] != "slerp":
             assert any((x["beta"], x["gamma"]) != (1.0, 1.0) for x in r_g["metrics"])
     # the optional mean-error fit candidate (one fit) joins the comparison
     short = window(clip, 30)
-    d_f, r_f = ks.encode_bounded(short, "1%", mean_fit=True)
-    names = [x["metrics_from"] for x in r_f["max_error"]["candidates"]]
+    d_f, r_f = ks.encode_bounded(short, "1%", mean_fit=True, fit=True)
+    names = [x["metrics_from"] for x in r_f["bounded"]["candidates"]]
     assert "fit on slerp keys" in names
     assert len(d_f) == min(min(x["bytes"], x["bytes_per_bone"] or x["bytes"])
-                           for x in r_f["max_error"]["candidates"]) or \
-        r_f["max_error"]["verify_rounds"] > 0
-    assert measured(short, d_f, "vv") <= r_f["max_error"]["bound"]
+                           for x in r_f["bounded"]["candidates"]) or \
+        r_f["bounded"]["verify_rounds"] > 0
+    assert measured(short, d_f, "vv") <= r_f["bounded"]["bound"]
 
 
 @pytest.mark.parametrize("name", ["walk.bvh", "CesiumMan.glb"])
@@ -281,7 +283,7 @@ def test_verification_loop_restores_the_bound(monkeypatch):
     E = 0.005 * clip.skeleton.height()
     monkeypatch.setattr(kp, "SELECTION_MARGIN", 3.0)
     data, rep = ks.encode_bounded(clip, E, fit=False)
-    me = rep["max_error"]
+    me = rep["bounded"]
     assert me["verify_rounds"] > 0
     assert me["keyframes"] > me["keyframes_before_verify"]
     assert measured(clip, data, "vv") <= E
@@ -295,13 +297,13 @@ def test_cli_max_error_json_and_summary(tmp_path):
     p = run_cli("encode", src, "-o", out, "--max-error", "1%", "--json")
     assert p.returncode == 0, p.stderr
     rec = json.loads(p.stdout.decode())
-    me = rec["max_error"]
+    me = rec["bounded"]
     E = 0.01 * clip.skeleton.height()
     assert me["bound"] == pytest.approx(E) and me["achieved"] <= E
     assert me["target"] < E and me["keyframes_slerp"] >= 2
     assert rec["keyframes"] == me["keyframes"] and rec["bytes"] == out.stat().st_size
     assert measured(clip, out.read_bytes(), "vv") <= E
-    assert b"max vv error" in p.stderr
+    assert b"worst vv error" in p.stderr and b"mean" in p.stderr
     # deterministic
     out2 = tmp_path / "w2.geoanim"
     run_cli("encode", src, "-o", out2, "--max-error", "1%", check=True)
@@ -330,7 +332,7 @@ def test_uniform_encoding_unchanged():
     clip = window(read_clip(str(SAMPLES / "walk.bvh")), 80)
     a, rep = codec.encode_clip(clip, step=4, interp="geodesic")
     b, _ = codec.encode_clip(clip, step=4, interp="geodesic", max_error=None)
-    assert a == b and "max_error" not in rep
+    assert a == b and rep["max_error"] is None and "bounded" not in rep
     c = ct.unpack(a)
     assert c.version == (1, 0) and np.all(np.diff(c.key_frames[:-1]) == 4)
     assert decode_bytes(a).frames == clip.frames
@@ -367,10 +369,10 @@ def test_per_bone_key_times_chosen_smaller_and_within_the_bound():
         clip = window(read_clip(str(corpus_dir("bvh") / rel)), n)
         d_pb, r_pb = ks.encode_bounded(clip, pct)
         d_pc, r_pc = ks.encode_bounded(clip, pct, per_bone=False)
-        E = r_pb["max_error"]["bound"]
+        E = r_pb["bounded"]["bound"]
         assert measured(clip, d_pb, "vv") <= E and measured(clip, d_pc, "vv") <= E
-        me = r_pb["max_error"]
-        assert r_pc["max_error"]["key_times"] == "per-clip" and ct.unpack(d_pc).version == (1, 0)
+        me = r_pb["bounded"]
+        assert r_pc["bounded"]["key_times"] == "per-clip" and ct.unpack(d_pc).version == (1, 0)
         # (the per-bone encoder may pick another metric candidate, whose per-clip file is larger)
         assert len(d_pb) <= len(d_pc) <= me["bytes_per_clip"]
         if me["key_times"] == "per-bone":
@@ -431,7 +433,7 @@ def test_per_bone_verification_restores_the_bound(monkeypatch):
         monkeypatch.setattr(ks, "per_bone_removal",
                             lambda prob, keys, target, *a: real(prob, keys, factor * target, *a))
         data, rep = ks.encode_bounded(clip, E, fit=False)
-        me = rep["max_error"]
+        me = rep["bounded"]
         pb = me["per_bone"]
         assert pb is not None and (pb["verify_rounds"] is None or pb["verify_rounds"] > 0)
         c = ct.unpack(data)

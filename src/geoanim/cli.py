@@ -582,20 +582,31 @@ def _encode_summary(job, res) -> str:
     r = res["report"]
     src, out = res["source_bytes"], len(res["data"])
     ratio = f"{src / out:.1f}x" if out else "inf"
-    me = r.get("max_error")
+    me = r.get("bounded")
+    worst = ""
+    if r.get("error_max") is not None:      # worst error (frame, joint) beside the mean
+        worst = (f"worst {r['error_metric']} error {r['error_max']:.4g} (frame {r['error_frame']}, "
+                 f"{r['error_joint']})" + (f" <= {r['max_error']:.4g}" if r.get("max_error") is not None
+                                           else "")
+                 + f", mean {r['error_mean']:.4g} {r['error_units']}, ")
     if isinstance(me, dict):      # achieved maximum error vs the bound
         return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
                 f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys (slerp "
                 f"{me.get('keyframes_slerp', '?')}"
                 + (f"; per-bone {me['key_tracks']['per-bone']} of {me['key_tracks']['per-clip']} key-tracks"
                    if me.get("key_times") == "per-bone" else "")     # per-bone key times
-                + f"), {src} -> {out} B ({ratio}), max {me['metric']} "
-                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}, {res['elapsed_s']:.1f} s")
-    return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
+                + f"), {src} -> {out} B ({ratio}), {worst}{res['elapsed_s']:.1f} s")
+    line = (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
             f"rot {_err_deg(r.get('decoded'))} deg {r.get('interp', 'geodesic')} "
-            f"(slerp {_err_deg(r.get('slerp'))}), "
+            f"(slerp {_err_deg(r.get('slerp'))}), {worst}"
             f"{res['elapsed_s']:.1f} s")
+    db = r.get("default_bound")
+    if db is not None and r.get("error_max") is not None and r["error_max"] > db:
+        line += (f"\ngeoanim: warning: {_name(job['input'])}: worst {r['error_metric']} error "
+                 f"{r['error_max']:.4g} exceeds the default bound {db:.4g} {r['error_units']} "
+                 f"(0.1 % of the skeleton height); --max-error bounds it")
+    return line
 
 
 @cli.command()

@@ -4,7 +4,10 @@
   encode report), computed :data:`ERROR_CHUNK` frames at a time;
 - :class:`Source` and :func:`row_metrics`: the ``geoanim eval`` metrics (:data:`METRICS`:
   rotation, position, hybrid, virtual vertices, jerk) of one reconstruction;
-- :func:`compare_clips`: those metrics for two clips on one frame grid.
+- :func:`compare_clips`: those metrics for two clips on one frame grid;
+- :func:`transform_error` and :func:`clip_transform_error`: the transform error that
+  ``--max-error`` bounds (joint origin and three shell points, object space, every frame
+  and joint).
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import numpy as np
 
 from .clip import Clip
 from .core import quaternion as qm
-from .core.kinematics import forward
+from .core.kinematics import forward, joint_point_errors, points
 from .errors import GeoanimError
 
 
@@ -50,7 +53,9 @@ class Source:
             raise GeoanimError(f"virtual-vertex shell {shell!r} must be a number >= 0")
         self.pos, self.wrot, self.lin = forward(clip.skeleton.parents, clip.rotations,
                                                 clip.translations, clip.scales)
-        self.vv = virtual_vertices(self.pos, self.wrot, self.lin, self.shell)
+        # (F, J, 4, 3): origin, then the three virtual vertices (``vv`` is a view of them)
+        self.pts = shell_points(self.pos, self.wrot, self.lin, self.shell)
+        self.vv = self.pts[..., 1:, :]
         self.jerk = mean_jerk(self.pos)
 
 
@@ -59,6 +64,83 @@ def virtual_vertices(pos, wrot, lin, shell):
     m = qm.to_matrix(wrot) if lin is None else lin
     # column k of M is the image of e_k
     return pos[..., None, :] + shell * np.swapaxes(m, -1, -2)
+
+
+def shell_points(pos, wrot, lin, shell):
+    """(..., J, 4, 3) world points of every joint: its origin ``p_j`` (index 0), then
+    ``p_j + M_j (D e_k)``, ``k = x, y, z`` (indices 1..3); ``M`` = the world rotation
+    (``wrot``) or, with scales, the world linear map ``lin``.  ``shell`` = D: a number or
+    (J,) per joint, file units (:func:`geoanim.core.kinematics.points`)."""
+    return points(pos, wrot, lin, shell, 4)
+
+
+def transform_error(parents, src_rot, src_trans, src_scale, dec_rot, dec_trans, dec_scale, shell):
+    """(..., J) transform error of a decoded pose sequence against its source.
+
+    For every frame and joint the largest distance between the source and the decoded
+    **object-space** (world) images of four points fixed to the joint: its origin and the
+    three points at distance ``D = shell`` along its local x, y and z axes::
+
+        e[f, j] = max_{p in {0, D e_x, D e_y, D e_z}} | W_src[f, j](p) - W_dec[f, j](p) |
+
+    with ``W[f, j](p) = pos[f, j] + M[f, j] p`` from :func:`geoanim.core.kinematics.forward`
+    (``M`` the world rotation, or the world rotation-times-scale map with scales, so scale
+    applies to the shell points).  This is ACL's transform error (``qvvf_transform_error_metric``,
+    three shell points) with the joint origin added, so it is never below ACL's value.
+
+    parents:  (J,) parent index, -1 for a root, parents first.
+    *_rot:    (..., J, 4) local unit quaternions (w, x, y, z).
+    *_trans:  (..., J, 3) local translations.
+    *_scale:  (..., J, 3) local scales or None (all ones).  If only one side has scales, the
+              other is evaluated with ones (the same linear-map arithmetic on both sides).
+    shell:    D, a number or (J,), file units.
+
+    Pure; clip units.
+    """
+    ps, rs, ls = forward(parents, src_rot, src_trans, src_scale)
+    pd, rd, ld = forward(parents, dec_rot, dec_trans, dec_scale)
+    if (ls is None) != (ld is None):
+        ones = np.ones(np.shape(src_trans))
+        ps, rs, ls = forward(parents, src_rot, src_trans, ones if src_scale is None else src_scale)
+        pd, rd, ld = forward(parents, dec_rot, dec_trans, ones if dec_scale is None else dec_scale)
+    a = shell_points(ps, rs, ls, shell)
+    b = shell_points(pd, rd, ld, shell)
+    return np.sqrt(np.sum((a - b) ** 2, axis=-1)).max(axis=-1)
+
+
+def clip_transform_error(reference, candidate, shell=None) -> dict:
+    """Worst and mean :func:`transform_error` of ``candidate`` against ``reference`` (same
+    joints and frame count; frame f against frame f), over every frame and joint, computed
+    :data:`ERROR_CHUNK` frames at a time (memory does not grow with the clip).
+
+    ``shell``: D in file units (default :data:`SHELL_FRACTION` of the reference's height).
+    Returns ``{"error_max", "error_frame", "error_joint" (index), "error_mean", "shell"}``;
+    ``error_mean`` is the mean over frames and joints of the per-joint error.  Evaluated
+    :data:`FRAME_CHUNK` frames x joints at a time (memory does not grow with the clip)."""
+    F, J = reference.frames, reference.joints
+    if candidate.joints != J or candidate.frames != F:
+        raise GeoanimError(f"cannot compare clips of {candidate.frames} frames x {candidate.joints} "
+                           f"joints with {F} frames x {J} joints")
+    d = SHELL_FRACTION * float(reference.skeleton.height()) if shell is None else float(shell)
+    par = reference.skeleton.parents
+    worst, wf, wj, total = -1.0, 0, 0, 0.0
+    step = max(1, FRAME_CHUNK // max(1, J))
+    for a in range(0, F, step):
+        b = min(F, a + step)
+        sl = slice(a, b)
+        e = transform_error(par, reference.rotations[sl], reference.translations[sl],
+                            None if reference.scales is None else reference.scales[sl],
+                            candidate.rotations[sl], candidate.translations[sl],
+                            None if candidate.scales is None else candidate.scales[sl], d)
+        i = int(np.argmax(e))
+        if e.flat[i] > worst:
+            worst = float(e.flat[i])
+            wf, wj = a + i // J, i % J
+        total += float(np.sum(e))
+    if F == 0:
+        worst = 0.0
+    return {"error_max": max(worst, 0.0), "error_frame": int(wf), "error_joint": int(wj),
+            "error_mean": total / max(1, F * J), "shell": d}
 
 
 def mean_jerk(pos):
@@ -211,12 +293,12 @@ REPORT_KEY = {"vv": "vv_max", "rot": "max_rot_deg", "pos": "max_loc"}
 """The :func:`geoanim.evaluate.compare_clips` field that is each metric's maximum."""
 
 
-def frame_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat):
+def frame_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat, use_c=True):
     """(M,) per-frame maximum error of a reconstruction at source ``frames``.
 
-    The same arithmetic as :func:`geoanim.evaluate.row_metrics`: ``rot`` the
-    local angle (degrees) over animated rotations, ``pos`` world joint
-    positions, ``vv`` the virtual vertices of :func:`evaluate.virtual_vertices`."""
+    ``rot`` the local angle (degrees) over animated rotations (as
+    :func:`row_metrics`), ``pos`` world joint positions, ``vv`` the transform error of
+    :func:`transform_error` (origin and three shell points, :func:`shell_points`)."""
     clip = src.clip
     if metric == "rot":
         anim = clip.animated_rotation
@@ -224,29 +306,25 @@ def frame_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat):
             return np.zeros(len(frames))
         e = np.degrees(qm.angle(clip.rotations[frames][:, anim], rot_hat[:, anim]))
         return e.max(axis=1)
-    pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
-    if metric == "pos":
-        return np.linalg.norm(pos - src.pos[frames], axis=-1).max(axis=1)
-    vv = virtual_vertices(pos, wrot, lin, src.shell)
-    return np.linalg.norm(vv - src.vv[frames], axis=-1).max(axis=(1, 2))
+    return joint_max_errors(src, metric, frames, rot_hat, tra_hat, sca_hat, use_c).max(axis=1)
 
 
-def joint_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat):
+def joint_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat, use_c=True):
     """(M, J) error of every joint at source ``frames`` (the arithmetic of :func:`frame_max_errors`
-    before its maximum over joints; ``rot``: 0 for joints without an animated rotation)."""
+    before its maximum over joints; ``rot``: 0 for joints without an animated rotation).
+    ``vv`` / ``pos``: :func:`geoanim.core.kinematics.joint_point_errors` (compiled when built
+    and ``use_c``; the NumPy path is the reference)."""
     clip = src.clip
     if metric == "rot":
         e = np.degrees(qm.angle(clip.rotations[frames], rot_hat))
         return np.where(clip.animated_rotation[None, :], e, 0.0)
-    pos, wrot, lin = forward(clip.skeleton.parents, rot_hat, tra_hat, sca_hat)
-    if metric == "pos":
-        return np.linalg.norm(pos - src.pos[frames], axis=-1)
-    vv = virtual_vertices(pos, wrot, lin, src.shell)
-    return np.linalg.norm(vv - src.vv[frames], axis=-1).max(axis=2)
+    ref = src.pts[frames] if metric == "vv" else src.pos[frames][..., None, :]
+    return joint_point_errors(clip.skeleton.parents, rot_hat, tra_hat, sca_hat, ref, src.shell, use_c)
 
 
 def frame_errors(src: Source, decoded, metric) -> np.ndarray:
-    """(F,) per-frame maximum ``metric`` error of a decoded clip on the source's frame grid."""
+    """(F,) per-frame maximum ``metric`` error of a decoded clip on the source's frame grid
+    (the NumPy reference arithmetic: this is the encoder's check of the file it writes)."""
     F = src.clip.frames
     if decoded.frames != F or decoded.joints != src.clip.joints:
         raise GeoanimError("the decoded clip does not match the source's frames and joints")
@@ -258,12 +336,40 @@ def frame_errors(src: Source, decoded, metric) -> np.ndarray:
     for a in range(0, F, step):
         fr = np.arange(a, min(F, a + step))
         out[fr] = frame_max_errors(src, metric, fr, decoded.rotations[fr], decoded.translations[fr],
-                               None if sca is None else sca[fr])
+                                   None if sca is None else sca[fr], use_c=False)
     return out
 
 
+def joint_error_summary(src: Source, decoded, metric) -> dict:
+    """Worst and mean per-joint ``metric`` error of a decoded clip on the source's frame grid
+    (:func:`joint_max_errors` over every frame and joint, :data:`FRAME_CHUNK` frames x joints
+    at a time): ``{"error_max", "error_frame", "error_joint" (index), "error_mean"}``.  For
+    ``vv`` the figures equal :func:`clip_transform_error`'s."""
+    F, J = src.clip.frames, src.clip.joints
+    if decoded.frames != F or decoded.joints != J:
+        raise GeoanimError("the decoded clip does not match the source's frames and joints")
+    sca = decoded.scales
+    if src.clip.scales is not None and sca is None:
+        sca = np.ones(decoded.translations.shape)
+    worst, wf, wj, total = 0.0, 0, 0, 0.0
+    step = max(1, FRAME_CHUNK // max(1, J))
+    for a in range(0, F, step):
+        fr = np.arange(a, min(F, a + step))
+        e = joint_max_errors(src, metric, fr, decoded.rotations[fr], decoded.translations[fr],
+                             None if sca is None else sca[fr], use_c=False)
+        i = int(np.argmax(e))
+        if e.flat[i] > worst:
+            worst, wf, wj = float(e.flat[i]), a + i // J, i % J
+        total += float(np.sum(e))
+    return {"error_max": worst, "error_frame": int(wf), "error_joint": int(wj),
+            "error_mean": total / max(1, F * J)}
+
+
 def achieved_error(clip, decoded, metric, shell=None) -> float:
-    """The maximum ``metric`` error over all frames, by :func:`geoanim.evaluate.compare_clips`."""
+    """The maximum ``metric`` error over all frames: ``vv`` by :func:`clip_transform_error`,
+    ``rot`` / ``pos`` by :func:`compare_clips`."""
+    if metric == "vv":
+        return clip_transform_error(clip, decoded, shell)["error_max"]
     m = compare_clips(clip, decoded, shell=shell)
     v = m.get(REPORT_KEY[metric])
     return 0.0 if v is None else float(v)

@@ -13,6 +13,11 @@
  *   log(P, Q, B, G, S, tol, max_iter, normalize, V, ST) -> (code, nrejected)
  *   prep(P, V, B, G, S, normalize, CONST) -> code
  *   prep_eval(CONST, IDX, T, OUT, BAD) -> (code, nbad)
+ *   joint_errors(PARENTS, ROT, TRA, REF, shell, K, OUT) -> code
+ *       forward kinematics without scales and the per-joint error against the source
+ *       points REF (N*J*K*3; K = 1: the origin, K = 4: origin and the three shell points
+ *       at distance shell): OUT (N*J) = max_k |x_k - REF_k|; the arithmetic of
+ *       kinematics.forward, metrics.shell_points and metrics.joint_max_errors.
  *
  * P, Q (n*4), V (n*3), OUT (n*4 / m*4), CONST (n*PREP_NC) float64; B, G, T
  * float64 of n (or 1) values, or Python floats; S any integer/bool buffer of n
@@ -1411,11 +1416,113 @@ static PyObject *ck_carlson(PyObject *self, PyObject *args)
     return Py_BuildValue("ddd", carlson_rf(x, y, z), carlson_rj(x, y, z, p), ellipkm1(p));
 }
 
+/* ------------------------------------------------------------------------ */
+/* forward kinematics and the transform error (metrics.joint_max_errors)     */
+
+static PyObject *ck_joint_errors(PyObject *self, PyObject *args)
+{
+    PyObject *oPar, *oR, *oT, *oRef, *oOut;
+    double shell;
+    int K;
+    if (!PyArg_ParseTuple(args, "OOOOdiO", &oPar, &oR, &oT, &oRef, &shell, &K, &oOut)) return NULL;
+    Py_buffer bp, br, bt, bf, bo;
+    int got = 0;
+    PyObject *ret = NULL;
+    if (PyObject_GetBuffer(oPar, &bp, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    got = 1;
+    if (PyObject_GetBuffer(oR, &br, PyBUF_C_CONTIGUOUS) < 0) goto done;
+    got = 2;
+    if (PyObject_GetBuffer(oT, &bt, PyBUF_C_CONTIGUOUS) < 0) goto done;
+    got = 3;
+    if (PyObject_GetBuffer(oRef, &bf, PyBUF_C_CONTIGUOUS) < 0) goto done;
+    got = 4;
+    if (PyObject_GetBuffer(oOut, &bo, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto done;
+    got = 5;
+    if (K != 1 && K != 4) { PyErr_SetString(PyExc_ValueError, "K must be 1 or 4"); goto done; }
+    Py_ssize_t J = bp.len / 8;
+    if (J < 1 || bp.len != J * 8 || br.len % (J * 32)) {
+        PyErr_SetString(PyExc_ValueError, "joint_errors: PARENTS / ROT sizes"); goto done;
+    }
+    Py_ssize_t N = br.len / (J * 32);
+    if (bt.len != N * J * 24 || bf.len != N * J * K * 24 || bo.len != N * J * 8) {
+        PyErr_SetString(PyExc_ValueError, "joint_errors: TRA / REF / OUT sizes"); goto done;
+    }
+    const int64_t *par = (const int64_t *)bp.buf;
+    for (Py_ssize_t j = 0; j < J; j++)
+        if (par[j] >= j) { PyErr_SetString(PyExc_ValueError, "joint_errors: parents must come first"); goto done; }
+    const double *R = (const double *)br.buf, *T = (const double *)bt.buf, *F = (const double *)bf.buf;
+    double *O = (double *)bo.buf;
+    double *wq = (double *)PyMem_Malloc((size_t)J * 7 * sizeof(double));
+    if (!wq) { PyErr_NoMemory(); goto done; }
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t n = 0; n < N; n++) {
+        for (Py_ssize_t j = 0; j < J; j++) {
+            const double *r = R + (n * J + j) * 4, *t = T + (n * J + j) * 3;
+            double *w = wq + j * 7;              /* world quaternion (4), position (3) */
+            int64_t p = par[j];
+            if (p < 0) {
+                w[0] = r[0]; w[1] = r[1]; w[2] = r[2]; w[3] = r[3];
+                w[4] = t[0]; w[5] = t[1]; w[6] = t[2];
+            } else {
+                const double *a = wq + p * 7;
+                double qw = a[0], ux = a[1], uy = a[2], uz = a[3];
+                double vx = t[0], vy = t[1], vz = t[2];
+                double tx = 2.0 * (uy * vz - uz * vy);
+                double ty = 2.0 * (uz * vx - ux * vz);
+                double tz = 2.0 * (ux * vy - uy * vx);
+                w[4] = a[4] + (vx + qw * tx + (uy * tz - uz * ty));
+                w[5] = a[5] + (vy + qw * ty + (uz * tx - ux * tz));
+                w[6] = a[6] + (vz + qw * tz + (ux * ty - uy * tx));
+                double bw = r[0], bx = r[1], by = r[2], bz = r[3];
+                w[0] = qw * bw - ux * bx - uy * by - uz * bz;
+                w[1] = qw * bx + ux * bw + uy * bz - uz * by;
+                w[2] = qw * by - ux * bz + uy * bw + uz * bx;
+                w[3] = qw * bz + ux * by - uy * bx + uz * bw;
+            }
+            const double *f = F + (n * J + j) * K * 3;
+            double dx = w[4] - f[0], dy = w[5] - f[1], dz = w[6] - f[2];
+            double e = sqrt(dx * dx + dy * dy + dz * dz);
+            if (K == 4) {
+                double qw = w[0], x = w[1], y = w[2], z = w[3];
+                double m[3][3];
+                m[0][0] = 1 - 2 * (y * y + z * z);
+                m[0][1] = 2 * (x * y - qw * z);
+                m[0][2] = 2 * (x * z + qw * y);
+                m[1][0] = 2 * (x * y + qw * z);
+                m[1][1] = 1 - 2 * (x * x + z * z);
+                m[1][2] = 2 * (y * z - qw * x);
+                m[2][0] = 2 * (x * z - qw * y);
+                m[2][1] = 2 * (y * z + qw * x);
+                m[2][2] = 1 - 2 * (x * x + y * y);
+                for (int k = 0; k < 3; k++) {
+                    const double *g = f + 3 * (k + 1);
+                    double px = w[4] + shell * m[0][k], py = w[5] + shell * m[1][k], pz = w[6] + shell * m[2][k];
+                    double ex = px - g[0], ey = py - g[1], ez = pz - g[2];
+                    double d = sqrt(ex * ex + ey * ey + ez * ez);
+                    if (!(d <= e)) e = d;       /* NaN propagates as the maximum */
+                }
+            }
+            O[n * J + j] = e;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_Free(wq);
+    ret = PyLong_FromLong(0);
+done:
+    if (got >= 5) PyBuffer_Release(&bo);
+    if (got >= 4) PyBuffer_Release(&bf);
+    if (got >= 3) PyBuffer_Release(&bt);
+    if (got >= 2) PyBuffer_Release(&br);
+    if (got >= 1) PyBuffer_Release(&bp);
+    return ret;
+}
+
 static PyMethodDef methods[] = {
     {"exp", ck_exp, METH_VARARGS, "exp(P, V, B, G, S, T, normalize, OUT, BAD) -> (code, nbad)"},
     {"log", ck_log, METH_VARARGS, "log(P, Q, B, G, S, tol, max_iter, normalize, V, ST) -> (code, nrejected)"},
     {"prep", ck_prep, METH_VARARGS, "prep(P, V, B, G, S, normalize, CONST) -> code"},
     {"prep_eval", ck_prep_eval, METH_VARARGS, "prep_eval(CONST, IDX, T, OUT, BAD) -> (code, nbad)"},
+    {"joint_errors", ck_joint_errors, METH_VARARGS, "joint_errors(PARENTS, ROT, TRA, REF, shell, K, OUT) -> code"},
     {"_carlson", ck_carlson, METH_VARARGS, "_carlson(x, y, z, p) -> (R_F(x,y,z), R_J(x,y,z,p), K(1-p)) (tests)"},
     {NULL, NULL, 0, NULL}
 };

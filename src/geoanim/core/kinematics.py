@@ -7,11 +7,27 @@ before children, so one pass over the joints suffices.  Vectorised over frames.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from . import quaternion as qm
 
-__all__ = ["forward"]
+__all__ = ["forward", "joint_point_errors"]
+
+
+def _load_ckernel():
+    """The compiled kernels, or None (not built, or ``GEOANIM_NO_CKERNEL=1``, read at import)."""
+    if os.environ.get("GEOANIM_NO_CKERNEL") == "1":
+        return None
+    try:
+        from . import _ckernel
+    except ImportError:
+        return None
+    return _ckernel if hasattr(_ckernel, "joint_errors") else None
+
+
+_CK = _load_ckernel()
 
 
 def forward(parents, rotations, translations, scales=None):
@@ -65,3 +81,41 @@ def depths(parents) -> np.ndarray:
     for j, p in enumerate(parents):
         lev[j] = 0 if p < 0 else lev[p] + 1
     return lev
+
+
+def points(pos, wrot, lin, shell, k):
+    """(..., J, k, 3) world points of every joint: ``k = 1`` its origin; ``k = 4`` the origin,
+    then ``p + M (shell e_x)``, ``p + M (shell e_y)``, ``p + M (shell e_z)`` (``M`` the world
+    rotation ``wrot``, or the linear map ``lin`` with scales); ``shell`` a number or (J,)."""
+    if k == 1:
+        return pos[..., None, :]
+    m = qm.to_matrix(wrot) if lin is None else lin
+    d = np.asarray(shell, dtype=np.float64)
+    d = d[..., None, None] if d.ndim else d
+    return np.concatenate([pos[..., None, :], pos[..., None, :] + d * np.swapaxes(m, -1, -2)],
+                          axis=-2)
+
+
+def joint_point_errors(parents, rotations, translations, scales, ref, shell, use_c=True):
+    """(..., J) per-joint error of a pose sequence against reference world points.
+
+    Forward kinematics of ``rotations`` / ``translations`` / ``scales`` (as :func:`forward`),
+    the points of :func:`points` (``k = ref.shape[-2]``: 1 = origin, 4 = origin and the three
+    shell points at distance ``shell``), and ``max_k |x_k - ref_k|`` per joint.  ``ref``
+    (..., J, k, 3).  Without scales, a scalar shell and the compiled kernel built (and
+    ``use_c``), one C pass (``_ckernel.joint_errors``, the same arithmetic); otherwise NumPy,
+    the reference."""
+    ref = np.asarray(ref, dtype=np.float64)
+    k = ref.shape[-2]
+    if (use_c and _CK is not None and scales is None and np.ndim(shell) == 0 and k in (1, 4)):
+        par = np.ascontiguousarray(parents, dtype=np.int64)
+        rot = np.ascontiguousarray(rotations, dtype=np.float64)
+        tra = np.ascontiguousarray(translations, dtype=np.float64)
+        lead = rot.shape[:-1]
+        if tra.shape == lead + (3,) and ref.shape == lead + (k, 3) and rot.size:
+            out = np.empty(lead)
+            _CK.joint_errors(par, rot, tra, np.ascontiguousarray(ref), float(shell), int(k), out)
+            return out
+    pos, wrot, lin = forward(parents, rotations, translations, scales)
+    pts = points(pos, wrot, lin, shell, k)
+    return np.sqrt(np.sum((pts - ref) ** 2, axis=-1)).max(axis=-1)

@@ -21,19 +21,24 @@ from ..curves import interpolation as ip
 from ..curves.keys import SIDES
 from ..curves.sampling import sample_vectors
 from ..curves.smooth_vectors import fitted_vectors
-from ..decode import decode_contents
+from ..decode import decode_bytes, decode_contents
 from ..errors import GeoanimError
 from ..format import container as ct
-from ..metrics import chunked_errors, clip_errors
+from ..metrics import SHELL_FRACTION, chunked_errors, clip_errors, clip_transform_error
 from ..format.quantize import rate_quanta
 from .contents import build_contents
 from .fit import fit_metrics
-from .keyselect import encode_bounded
+from .keyselect import encode_bounded, error_report
 from .smooth_fit import fit_clip_scale, fit_metrics_smooth
 
-__all__ = ["encode_clip", "DEFAULT_BITS"]
+__all__ = ["encode_clip", "DEFAULT_BITS", "DEFAULT_MAX_ERROR_REL"]
 
 DEFAULT_BITS = 16
+
+DEFAULT_MAX_ERROR_REL = 0.001
+"""The default bound of the transform error, as a fraction of the skeleton height (0.1 %;
+shell 2 % of the height); ``--step`` / ``--rate`` encodes report whether they exceed it
+(``docs/max-error.md``)."""
 
 
 # ---------------------------------------------------------------------------
@@ -227,6 +232,11 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         "metrics": [{"name": names[j], "beta": float(fit.beta[j]), "gamma": float(fit.gamma[j]),
                      "side": SIDES[int(fit.side[j])]} for j in range(J)],
     }
+    # the worst transform error of the written container, decoded by the real decoder
+    shell_d = SHELL_FRACTION * float(clip.skeleton.height())
+    summ = clip_transform_error(clip, decode_bytes(data, "<encoded>", max_samples=1 << 62), shell_d)
+    report.update(error_report(clip, summ, "vv", None, shell_d))
+    report["default_bound"] = DEFAULT_MAX_ERROR_REL * float(clip.skeleton.height())
     report["seconds"] = time.perf_counter() - t0
     return data, report
 

@@ -75,13 +75,14 @@ from ..curves.keys import SIDES
 from ..decode import decode_bytes, decode_contents
 from ..errors import GeoanimError
 from ..format import container as ct
-from ..metrics import (ERROR_METRICS, REPORT_KEY, SHELL_FRACTION, achieved_error, clip_errors, frame_errors,
-                       frame_max_errors, joint_max_errors, virtual_vertices)
+from ..metrics import (ERROR_METRICS, REPORT_KEY, SHELL_FRACTION, achieved_error, clip_errors,
+                       clip_transform_error, frame_errors, frame_max_errors, joint_error_summary,
+                       joint_max_errors, shell_points)
 from .contents import build_contents
 from .fit import COARSE_GRID, fit_metrics
 from .key_problem import REMOVAL_SWEEPS, SEL_TOL, Problem, metric_arrays, select_keys
 
-__all__ = ["ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
+__all__ = ["error_report", "ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
            "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded",
            "frame_errors", "achieved_error", "REPORT_KEY", "per_bone_removal", "key_mask_from"]
 
@@ -91,6 +92,9 @@ VERIFY_ROUNDS = 32
 PER_BONE = True
 """Try per-bone key times (a KMSK key mask over the common keys, version 1.1) in
 :func:`encode_bounded` and keep the smaller verified file (docs/max-error.md)."""
+METRIC_CHOICE = False
+"""Default of ``encode_bounded(fit=...)``: the metric-aware candidate costs about half of the
+encode time and saved 0.1 % of the bytes on the corpus (docs/max-error.md), so it is off."""
 PER_BONE_ROUNDS = 24
 """Rounds of the per-bone verification before falling back to the per-clip container."""
 
@@ -257,7 +261,7 @@ class _CandidateTable:
             st["ej"] = np.where(prob.clip.animated_rotation[None], e, 0.0)
             return st
         if prob.metric == "vv":
-            pts, ref = virtual_vertices(pos, wrot, lin, prob.src.shell), prob.src.vv[self.f]
+            pts, ref = shell_points(pos, wrot, lin, prob.src.shell), prob.src.pts[self.f]
         else:
             pts, ref = pos[:, :, None, :].copy(), prob.src.pos[self.f][:, :, None, :]
         st.update(pts=pts, ref=ref)
@@ -628,7 +632,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
 
 
 def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
-                   interp="geodesic", progress=None, mean_fit=False, fit=True, metrics=None,
+                   interp="geodesic", progress=None, mean_fit=False, fit=None, metrics=None,
                    per_bone=None):
     """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E.
 
@@ -645,7 +649,8 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     mean_fit : also select with the metrics of :func:`geoanim.fit.fit_metrics` (the
         mean-error fit) on the SLERP keys as one more candidate (one fit; it never won
         on the corpus, see ``docs/max-error.md``).
-    fit : False = plain SLERP selection and metrics (the baseline).
+    fit : True = also the metric-aware key set (:func:`select_metric_aware`) as a candidate;
+        False = plain SLERP selection and metrics; None = :data:`METRIC_CHOICE`.
     per_bone : try per-bone key times (default :data:`PER_BONE`): from the verified common
         keys, :func:`per_bone_removal` drops keys per bone; the container with the key mask
         (section KMSK, version 1.1) is verified by decoding it and kept if smaller.
@@ -668,6 +673,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         container at the source rate.
     """
     t0 = time.perf_counter()
+    fit = METRIC_CHOICE if fit is None else bool(fit)
     if metric not in ERROR_METRICS:
         raise GeoanimError(f"unknown error metric {metric!r} (use vv, rot or pos)")
     if interp != "geodesic":
@@ -741,12 +747,17 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
             if len(r[2]) < len(data):
                 _, c, data, dec, e, _ = r
                 key_times = "per-bone"
-    achieved = achieved_error(clip, dec, metric, d)
-    if achieved > E:            # cannot happen: frame_errors is compare_clips' arithmetic
+    # the written container, decoded by the real decoder, measured again over every frame
+    # and joint by the metric's own function (independent of the loop's frame_errors)
+    summ = clip_transform_error(clip, dec, d) if metric == "vv" else \
+        joint_error_summary(prob.src, dec, metric)
+    achieved = summ["error_max"]
+    if achieved > E:            # cannot happen: frame_errors is the same arithmetic
         raise GeoanimError(f"internal error: achieved {metric} error {achieved:.6g} > {E:.6g}")
     tick(5, 5)
     rep = _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s)
-    rep["max_error"] = {
+    rep.update(error_report(clip, summ, metric, E, d))
+    rep["bounded"] = {
         "metric": metric, "units": UNITS[metric], "bound": E,
         "bound_rel": E / h if metric != "rot" else None,
         "shell": d if metric == "vv" else None,
@@ -763,6 +774,22 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     }
     rep["seconds"] = time.perf_counter() - t0
     return data, rep
+
+
+def error_report(clip, summ, metric, bound, shell) -> dict:
+    """The report's worst-case error fields: ``error_metric``, ``error_units``, ``max_error``
+    (the bound E, or None), ``error_max`` (achieved, the same measure) with ``error_frame`` and
+    ``error_joint`` (name) where it occurs, ``error_mean``, ``error_max_rel`` (of the skeleton
+    height; None for ``rot``) and ``shell`` (``vv``)."""
+    h = float(clip.skeleton.height())
+    rel = metric != "rot" and h > 0
+    return {"error_metric": metric, "error_units": UNITS[metric],
+            "max_error": None if bound is None else float(bound),
+            "error_max": float(summ["error_max"]), "error_frame": int(summ["error_frame"]),
+            "error_joint": clip.skeleton.names[int(summ["error_joint"])],
+            "error_mean": float(summ["error_mean"]),
+            "error_max_rel": float(summ["error_max"]) / h if rel else None,
+            "shell": float(shell) if metric == "vv" else None}
 
 
 def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):

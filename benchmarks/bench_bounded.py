@@ -1,0 +1,84 @@
+"""Encode time, bytes and worst transform error of the error-bounded encoder (``--max-error``).
+
+    python benchmarks/bench_bounded.py [--clips NAME ...] [--bounds E ...] [--repeat N] [--profile]
+
+For each corpus clip and bound, the encode as ``geoanim encode CLIP -o OUT --max-error E``
+does it (``encode_clip(clip, max_error=E)``), timed wall-clock (the best of ``--repeat``
+runs; reading the file is not timed), then decoded with ``geoanim.decode.decode_bytes`` and
+measured with ``metrics.clip_transform_error`` (every frame and joint): the line shows
+``error_max <= E``.  Bounds in file units or ``P%`` of the skeleton height.  Also the bytes of
+today's default (``--step 4``, smooth) for comparison.  Prints the command, the core count and
+one line per run.  ``GEOANIM_CORPUS`` (default ``../shared/corpus``) locates the corpus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import pstats
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from geoanim import metrics  # noqa: E402
+from geoanim.decode import decode_bytes  # noqa: E402
+from geoanim.encoder import encode as codec  # noqa: E402
+from geoanim.io.formats import read_clip  # noqa: E402
+
+CORPUS = Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / "corpus"))
+DEFAULT_CLIPS = ("bvh/cmu-cgspeed/01_01.bvh", "bvh/animated-drawings/rokoko_jesse_dance.bvh")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clips", nargs="*", default=list(DEFAULT_CLIPS),
+                    help="corpus-relative paths (default: 01_01 and rokoko_jesse_dance)")
+    ap.add_argument("--bounds", nargs="*", default=["0.01"], help="E values (default 0.01)")
+    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--step4", action="store_true", help="also time today's --step 4 default")
+    ap.add_argument("--profile", action="store_true", help="cProfile each encode (top 25, cumulative)")
+    a = ap.parse_args(argv)
+    print("# python " + " ".join(["benchmarks/bench_bounded.py"] + sys.argv[1:]))
+    print(f"# cores: {os.cpu_count()}, corpus {CORPUS}")
+    print("clip | frames | joints | E | seconds | keys | bytes | error_max | error_mean | "
+          "frame, joint | within | step4 bytes / s")
+    for rel in a.clips:
+        path = CORPUS / rel
+        if not path.exists():
+            print(f"{rel}: missing (set GEOANIM_CORPUS)")
+            continue
+        clip = read_clip(str(path))
+        s4 = ""
+        if a.step4:
+            t0 = time.perf_counter()
+            d4, _ = codec.encode_clip(clip)
+            s4 = f"{len(d4)} / {time.perf_counter() - t0:.2f}"
+        for E in a.bounds:
+            best = None
+            for _ in range(max(1, a.repeat)):
+                prof = cProfile.Profile() if a.profile else None
+                t0 = time.perf_counter()
+                if prof:
+                    prof.enable()
+                data, rep = codec.encode_clip(clip, max_error=E)
+                if prof:
+                    prof.disable()
+                dt = time.perf_counter() - t0
+                best = dt if best is None else min(best, dt)
+            dec = decode_bytes(data, "<bench>", fps=clip.fps)
+            m = metrics.clip_transform_error(clip, dec, rep["shell"])
+            bound = rep["max_error"]
+            print(f"{path.name} | {clip.frames} | {clip.joints} | {E} | {best:.2f} | {rep['keyframes']} | "
+                  f"{len(data)} | {m['error_max']:.6g} | {m['error_mean']:.4g} | "
+                  f"{m['error_frame']}, {clip.skeleton.names[m['error_joint']]} | "
+                  f"{m['error_max'] <= bound} (E = {bound:.6g}) | {s4}", flush=True)
+            if prof:
+                pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
+
+
+if __name__ == "__main__":
+    main()
