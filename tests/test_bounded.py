@@ -256,3 +256,51 @@ def test_compiled_joint_errors_equal_numpy():
     n = kin.joint_point_errors(parents, rot.reshape(3, 3, 8, 4), tra.reshape(3, 3, 8, 3), None, ref, 0.7,
                                use_c=False)
     np.testing.assert_allclose(c, n, rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("metric", ["vv", "pos"])
+def test_subtree_removal_equals_the_full_evaluation(metric):
+    """The per-bone removal evaluating only the tried bone's subtree takes the same keys as
+    the evaluation of every joint."""
+    from geoanim.encoder.key_problem import Problem, select_keys
+    clip = read_clip(str(SAMPLES / "walk.bvh")).window(0, 90)
+    h = clip.skeleton.height()
+    prob = Problem(clip, metric, 0.02 * h, 16)
+    target = prob.target(0.003 * h)
+    keys, _ = select_keys(prob, target)
+    assert len(keys) > 4
+    c1, o1 = ks.per_bone_removal(prob, keys, target)
+    c2, o2 = ks.per_bone_removal(prob, keys, target, subtree=False)
+    assert np.array_equal(c1, c2)
+    assert all(np.array_equal(o1[j], o2[j]) for j in o1)
+    assert c1.sum() < len(keys) * clip.joints         # some bone dropped keys
+
+
+def test_reach_equals_the_sequential_reach():
+    """The block-batched farthest reach takes the same keys as the plain sequential one
+    (one batch of candidate ends per key, window doubled while every candidate is within)."""
+    from geoanim.encoder import key_problem as kp
+
+    def sequential(prob, target, b, g, s):
+        F, keys, a, cap = prob.F, [0], 0, 8
+        while a < F - 1:
+            while True:
+                hi = min(F - 1, a + cap)
+                ends = np.arange(a + 1, hi + 1)
+                err, _ = prob.segment_errors(np.full(len(ends), a), ends, b, g, s)
+                ok = err <= target
+                if ok.all() and hi < F - 1:
+                    cap *= 2
+                    continue
+                break
+            nxt = int(ends[ok].max()) if ok.any() else a + 1
+            keys.append(nxt)
+            cap, a = max(8, 2 * (nxt - a)), nxt
+        return np.asarray(keys)
+    clip = read_clip(str(SAMPLES / "walk.bvh"))
+    h = clip.skeleton.height()
+    for pct in (1.0, 0.05):
+        prob = kp.Problem(clip, "vv", 0.02 * h, 16)
+        t = prob.target(pct / 100 * h)
+        m = kp.metric_arrays(clip.joints)
+        assert np.array_equal(kp.reach(prob, t, *m), sequential(prob, t, *m))

@@ -189,7 +189,7 @@ def test_candidate_table_matches_the_segment_evaluation(name):
         a, b, L, stride = ks._probe_segments(prob, keys, len(cands[0]))
         assert stride == 1
         tab = ks._CandidateTable(prob, a, b, cands, stride)
-        sub = ks._subtrees(clip.skeleton.parents)
+        sub = ks.subtrees(clip.skeleton.parents)
         rng = np.random.default_rng(3)
         T = len(prob.keyed)
         choice = np.zeros(T, dtype=np.int64)
@@ -225,7 +225,7 @@ def test_per_bone_removal_is_realizable():
         kt = own[int(j)]
         assert set(kt.tolist()) <= set(k.tolist()) and kt[0] == 0 and kt[-1] == F - 1
         assert cnt[j] == len(kt)
-        rot[:, j] = ks._bone_track(prob, t, kt, 1.0, 1.0, 0, np.arange(F))
+        rot[:, j] = ks.bone_track(prob, t, kt, 1.0, 1.0, 0, np.arange(F))
         np.testing.assert_allclose(rot[kt, j], prob.qk[kt, t])
     i = np.clip(np.searchsorted(k, np.arange(F), side="right") - 1, 0, len(k) - 2)
     w = ((np.arange(F) - k[i]) / (k[i + 1] - k[i]))[:, None, None]
@@ -418,7 +418,7 @@ def test_masked_container_decodes_to_the_per_bone_curve():
     # and the selection's own view of the per-bone curve (keyselect._bone_track) agrees
     dec = decode_bytes(data)
     for t, j in enumerate(prob.keyed):
-        r = ks._bone_track(prob, t, own[int(j)], b[j], g[j], s[j], np.arange(clip.frames))
+        r = ks.bone_track(prob, t, own[int(j)], b[j], g[j], s[j], np.arange(clip.frames))
         assert qm.angle(r, dec.rotations[:, j]).max() <= 1e-8
 
 

@@ -149,7 +149,10 @@ class Problem:
             out = np.empty((tot, T, 4))
             sl = np.nonzero(~fitted)[0]
             if len(sl):
-                out[:, sl] = qm.slerp(p[seg][:, sl], q[seg][:, sl], u[:, None])
+                # qm.slerp with the log taken once per segment (not per frame): same values
+                ps = p[:, sl]
+                v = qm.to_rotvec(qm.mul(qm.conj(ps), q[:, sl]))              # (S, n, 3)
+                out[:, sl] = qm.mul(ps[seg], qm.from_rotvec(u[:, None, None] * v[seg]))
             gj = np.nonzero(fitted)[0]
             if len(gj):
                 B = np.broadcast_to(bk[gj], (S, len(gj)))
@@ -268,14 +271,52 @@ def select_keys(prob: Problem, target, beta=None, gamma=None, side=None, *, star
     return keys, info
 
 
+REACH_WINDOW = 8
+"""Smallest candidate window of :func:`reach` (ends ``a+1 .. a+REACH_WINDOW``)."""
+REACH_BLOCK = 256
+"""Starts whose smallest windows :func:`reach` evaluates in one batch."""
+
+
 def reach(prob, target, b, g, s):
     """Greedy farthest reach: from each key, the next key is the farthest frame whose
-    segment stays within ``target``; all candidate ends of a key are evaluated in one batch
-    (window doubled until a candidate fails or the clip ends)."""
+    segment stays within ``target`` among the candidate ends ``a+1 .. a+cap``; the window
+    ``cap`` starts at ``max(8, 2 × the previous step)`` and doubles while every candidate is
+    within and the clip goes on.  All candidate ends of a key are evaluated in one batch;
+    the smallest windows (``cap = 8``, where keys are dense) of :data:`REACH_BLOCK`
+    consecutive starts are evaluated together ahead of need (the same segments, so the same
+    keys, with far fewer batches)."""
     F = prob.F
+    W = REACH_WINDOW
     keys = [0]
-    a, cap = 0, 8
+    a, cap = 0, W
+    pre = {}
+
+    def window_ok(a):
+        blk = a // REACH_BLOCK
+        if blk not in pre:
+            starts = np.arange(blk * REACH_BLOCK, min(F - 1, (blk + 1) * REACH_BLOCK))
+            A = np.repeat(starts, W)
+            B = A + np.tile(np.arange(1, W + 1), len(starts))
+            valid = B <= F - 1
+            err, _ = prob.segment_errors(A[valid], B[valid], b, g, s)
+            okm = np.zeros(len(A), dtype=bool)
+            okm[valid] = err <= target
+            pre[blk] = (int(starts[0]), okm.reshape(len(starts), W))
+        s0, okm = pre[blk]
+        return okm[a - s0, :min(F - 1, a + W) - a]
+
     while a < F - 1:
+        if cap == W:
+            ok = window_ok(a)
+            hi = min(F - 1, a + W)
+            if not (ok.all() and hi < F - 1):
+                ends = np.arange(a + 1, hi + 1)
+                nxt = int(ends[ok].max()) if ok.any() else a + 1
+                keys.append(nxt)
+                cap = max(W, 2 * (nxt - a))
+                a = nxt
+                continue
+            cap *= 2
         while True:
             hi = min(F - 1, a + cap)
             ends = np.arange(a + 1, hi + 1)
@@ -287,6 +328,6 @@ def reach(prob, target, b, g, s):
             break
         nxt = int(ends[ok].max()) if ok.any() else a + 1
         keys.append(nxt)
-        cap = max(8, 2 * (nxt - a))
+        cap = max(W, 2 * (nxt - a))
         a = nxt
     return np.asarray(keys, dtype=np.int64)

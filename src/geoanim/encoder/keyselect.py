@@ -76,15 +76,17 @@ from ..decode import decode_bytes, decode_contents
 from ..errors import GeoanimError
 from ..format import container as ct
 from ..metrics import (ERROR_METRICS, REPORT_KEY, SHELL_FRACTION, achieved_error, clip_errors,
-                       clip_transform_error, frame_errors, frame_max_errors, joint_error_summary,
+                       clip_transform_error, frame_errors, joint_error_summary,
                        joint_max_errors, shell_points)
 from .contents import build_contents
 from .fit import COARSE_GRID, fit_metrics
-from .key_problem import REMOVAL_SWEEPS, SEL_TOL, Problem, metric_arrays, select_keys
+from .key_problem import SEL_TOL, Problem, metric_arrays, select_keys
+from .per_bone import bone_track, key_mask_from, per_bone_removal, subtrees
 
 __all__ = ["error_report", "ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
            "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded",
-           "frame_errors", "achieved_error", "REPORT_KEY", "per_bone_removal", "key_mask_from"]
+           "frame_errors", "achieved_error", "REPORT_KEY", "per_bone_removal", "key_mask_from",
+           "bone_track", "subtrees"]
 
 UNITS = {"vv": "file units", "rot": "degrees", "pos": "file units"}
 
@@ -179,15 +181,6 @@ def candidate_metrics():
                     c.append((b, g, sd))
     c = np.array(c)
     return c[:, 0].copy(), c[:, 1].copy(), c[:, 2].astype(np.int8)
-
-
-def _subtrees(parents):
-    J = len(parents)
-    sub = [[j] for j in range(J)]
-    for j in range(J - 1, -1, -1):
-        if parents[j] >= 0:
-            sub[parents[j]] = sub[parents[j]] + sub[j]
-    return [np.array(sorted(s), dtype=np.int64) for s in sub]
 
 
 class _CandidateTable:
@@ -424,7 +417,7 @@ def choose_metrics(prob, keys, target, cands=None, init=None):
     # short segments give the same probe for several extents: evaluate each pair once
     uniq, inv = np.unique(a * prob.F + b, return_inverse=True)
     tab = _CandidateTable(prob, uniq // prob.F, uniq % prob.F, cands, stride)
-    sub = _subtrees(prob.clip.skeleton.parents)
+    sub = subtrees(prob.clip.skeleton.parents)
     st = tab.state(choice)
     J = prob.J
     keep = int(np.nonzero(ext == 0.0)[0][0]) if np.any(ext == 0.0) else None
@@ -525,22 +518,24 @@ def _fit(clip, kf, bits, interp, objective, progress=None):
                        objective=objective, interp=interp, progress=progress)
 
 
-def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None):
+def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None, cache=None):
+    """``(contents, bytes)`` of the geodesic container with keys ``kf``, metrics ``(b, g, s)``
+    and per-bone ``mask``.  ``cache``: a dict of earlier results of the same encode (the key is
+    every input that varies), so that the candidate comparison and the verification pack (and
+    compress) each distinct container once."""
+    if cache is not None:
+        key = (np.asarray(kf, dtype=np.int64).tobytes(), np.asarray(b, dtype=np.float64).tobytes(),
+               np.asarray(g, dtype=np.float64).tobytes(), np.asarray(s).astype(np.int8).tobytes(),
+               None if mask is None else np.packbits(np.asarray(mask, dtype=bool)).tobytes() +
+               str(np.shape(mask)).encode())
+        if key not in cache:
+            cache[key] = _pack(clip, kf, bits, interp, objective, b, g, s, mask)
+        return cache[key]
     c = build_contents(clip, kf, bits, interp, objective)
     c.beta, c.gamma, c.side = np.asarray(b, dtype=np.float64), np.asarray(g, dtype=np.float64), \
         np.asarray(s).astype(np.int8)
     c.key_mask = mask
     return c, ct.pack(c)
-
-
-def key_mask_from(prob, kf, own):
-    """(K, J) bool per-bone key mask over the common keys ``kf`` from ``{joint: keys}``
-    (:func:`per_bone_removal`); joints not in ``own`` (constant tracks) keep every key."""
-    kf = np.asarray(kf, dtype=np.int64)
-    m = np.ones((len(kf), prob.J), dtype=bool)
-    for j, kt in own.items():
-        m[:, int(j)] = np.isin(kf, kt)
-    return m
 
 
 def _chains(parents, metric) -> np.ndarray:
@@ -555,7 +550,7 @@ def _chains(parents, metric) -> np.ndarray:
     return out
 
 
-def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s):
+def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, cache=None):
     """The per-bone container's guarantee: pack with ``mask``, decode the real container,
     measure every frame; in every common segment with a frame over E, take its worst frame
     and joint x: of the bones on x's chain (the bones whose rotation moves x's error) missing
@@ -567,7 +562,7 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s):
     K = len(kf)
     chains = _chains(clip.skeleton.parents, prob.metric)
     for rnd in range(PER_BONE_ROUNDS):
-        c, data = _pack(clip, kf, bits, interp, objective, b, g, s, mask)
+        c, data = _pack(clip, kf, bits, interp, objective, b, g, s, mask, cache)
         dec = decode_bytes(data, "<encoded>", max_samples=1 << 62)
         e = frame_errors(prob.src, dec, prob.metric)
         bad = np.nonzero(e > E)[0]
@@ -602,13 +597,13 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s):
     return None
 
 
-def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s):
+def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s, cache=None):
     """Pack, decode, measure; insert keys until every frame is within E.
 
     Returns ``(keys, contents, data, decoded clip, per-frame errors, rounds)``."""
     F = clip.frames
     for rnd in range(VERIFY_ROUNDS):
-        c, data = _pack(clip, kf, bits, interp, objective, b, g, s)
+        c, data = _pack(clip, kf, bits, interp, objective, b, g, s, cache=cache)
         dec = decode_bytes(data, "<encoded>", max_samples=1 << 62)
         e = frame_errors(prob.src, dec, prob.metric)
         bad = e > E
@@ -716,20 +711,20 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     # per-bone key times each candidate is also packed with its per-bone key mask
     T = len(prob.keyed)
     use_pb = bool(PER_BONE if per_bone is None else per_bone) and T > 0 and clip.frames > 2
-    sized, masks = [], []
+    sized, masks, packs = [], [], {}
     for x in cands:
-        n_clip = len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5])[1])
+        n_clip = len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5], cache=packs)[1])
         n_pb, m = None, None
         if use_pb and len(x[2]) > 2:
             m = key_mask_from(prob, x[2], per_bone_removal(prob, x[2], target, *x[3:6])[1])
-            n_pb = len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5], m)[1])
+            n_pb = len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5], m, packs)[1])
         sized.append((n_clip if n_pb is None else min(n_clip, n_pb),) + x + (n_clip, n_pb))
         masks.append(m)
     best = min(range(len(sized)), key=lambda i: (sized[i][0], sized[i][1], sized[i][2]))
     _, _, _, kf0, b, g, s, origin, _, n_pb = sized[best]
     k_before = len(kf0)
     # 5. the guarantee: decode and measure, insert keys where the bound is violated
-    kf, c, data, dec, e, vrounds = _verify(prob, clip, kf0, E, bits, interp, objective, b, g, s)
+    kf, c, data, dec, e, vrounds = _verify(prob, clip, kf0, E, bits, interp, objective, b, g, s, packs)
     # 6. per-bone key times (KMSK), when the candidate's per-bone file was the smaller: from
     # the verified common keys, decode-and-verify the real per-bone container; kept if smaller
     key_times, pb, bytes_per_clip = "per-clip", None, len(data)
@@ -740,7 +735,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
             mask = key_mask_from(prob, kf, per_bone_removal(prob, kf, target, b, g, s)[1])
         pb = {"key_tracks_before_verify": int(mask[:, prob.keyed].sum()),
               "verify_rounds": None, "key_tracks": None, "bytes": None}
-        r = _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s)
+        r = _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, packs)
         if r is not None:
             pb.update(verify_rounds=int(r[5]), key_tracks=int(r[0][:, prob.keyed].sum()),
                       bytes=len(r[2]))
@@ -816,96 +811,3 @@ def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
         "metrics": [{"name": names[j], "beta": float(b[j]), "gamma": float(g[j]),
                      "side": SIDES[int(s[j])]} for j in range(J)],
     }
-
-
-# ---------------------------------------------------------------------------
-# per-bone key times (docs/max-error.md, "per clip or per bone"): the removal
-# ---------------------------------------------------------------------------
-
-def _bone_track(prob, t, keys, b, g, s, frames):
-    """(len(frames), 4) rotation of keyed bone ``t`` interpolated between its own ``keys``
-    (quantized values; SLERP or the geodesic of ``(b, g, s)``, the decoder's SLERP fallback)."""
-    q = prob.qk[:, t]
-    frames = np.asarray(frames, dtype=np.int64)
-    i = np.clip(np.searchsorted(keys, frames, side="right") - 1, 0, len(keys) - 2)
-    ka, kb = keys[i], keys[i + 1]
-    u = (frames - ka) / (kb - ka)
-    p0, p1 = q[ka], q[kb]
-    p1 = np.where((np.sum(p0 * p1, axis=-1) < 0)[:, None], -p1, p1)
-    if b == 1.0 and g == 1.0:
-        out = qm.slerp(p0, p1, u)
-    else:
-        seg, inv = np.unique(i, return_inverse=True)
-        pa, pb = q[keys[seg]], q[keys[seg + 1]]
-        pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
-        n = len(seg)
-        v, ok = gd.log_or_zero(pa, pb, np.full(n, b), np.full(n, g), np.full(n, s), tol=SEL_TOL)
-        with np.errstate(all="ignore"):
-            out = gd.sample(pa[inv], v[inv], np.full(len(frames), b), np.full(len(frames), g),
-                            np.full(len(frames), s), u)
-        bad = ~ok[inv]
-        if bad.any():
-            out[bad] = qm.slerp(p0[bad], p1[bad], u[bad])
-    at = frames == ka
-    out[at] = q[frames[at]]
-    return out
-
-
-def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None):
-    """``(counts (J,), {joint: keys})`` of a **realizable** per-bone selection: from the common ``keys``, each
-    keyed bone (root first) drops keys of its own while the clip's error with **every** bone
-    interpolated between its own current keys stays within ``target`` (batched removal of
-    alternating keys of one bone, whose merged segments are then independent; at most
-    :data:`REMOVAL_SWEEPS` sweeps per bone).  Translations keep the common keys.  The result
-    satisfies the bound as the per-clip selection does (same target).  Constant tracks count 1.  Used by
-    :func:`encode_bounded` for per-bone key times (:func:`key_mask_from`, section KMSK)."""
-    b, g, s = metric_arrays(prob.J, beta, gamma, side)
-    F = prob.F
-    keys = np.asarray(keys, dtype=np.int64)
-    allf = np.arange(F)
-    rot = np.broadcast_to(prob.clip.rotations[0], (F, prob.J, 4)).copy()
-    own = []
-    for t, j in enumerate(prob.keyed):
-        rot[:, j] = _bone_track(prob, t, keys, b[j], g[j], s[j], allf)
-        own.append(keys.copy())
-    i = np.clip(np.searchsorted(keys, allf, side="right") - 1, 0, max(len(keys) - 2, 0))
-    if len(keys) >= 2:
-        w = ((allf - keys[i]) / (keys[i + 1] - keys[i]))[:, None, None]
-        tra = prob.tra[keys[i]] + w * (prob.tra[keys[i + 1]] - prob.tra[keys[i]])
-        sca = None if prob.sca is None else \
-            prob.sca[keys[i]] + w * (prob.sca[keys[i + 1]] - prob.sca[keys[i]])
-    else:
-        tra, sca = prob.tra.copy(), None if prob.sca is None else prob.sca.copy()
-    out = np.ones(prob.J, dtype=np.int64)
-    for t, j in enumerate(prob.keyed):
-        kt = own[t]
-        for _ in range(REMOVAL_SWEEPS):
-            moved = False
-            for parity in (1, 2):
-                if len(kt) <= 2:
-                    break
-                idx = np.arange(parity, len(kt) - 1, 2)
-                if len(idx) == 0:
-                    continue
-                a, c = kt[idx - 1], kt[idx + 1]
-                n = c - a - 1
-                seg = np.repeat(np.arange(len(idx)), n)
-                f = a[seg] + (np.arange(int(n.sum())) - (np.cumsum(n) - n)[seg]) + 1
-                merged = np.delete(kt, idx)
-                cand = rot[f].copy()
-                cand[:, j] = _bone_track(prob, t, merged, b[j], g[j], s[j], f)
-                e = frame_max_errors(prob.src, prob.metric, f, cand, tra[f], None if sca is None else sca[f])
-                prob.evaluations += len(f)
-                emax = np.full(len(idx), -np.inf)
-                np.maximum.at(emax, seg, e)
-                drop = emax <= target
-                if drop.any():
-                    kt = np.delete(kt, idx[drop])
-                    fr = f[drop[seg]]
-                    rot[fr, j] = _bone_track(prob, t, kt, b[j], g[j], s[j], fr)
-                    moved = True
-            if not moved:
-                break
-        own[t] = kt
-        out[j] = len(kt)
-    return out, dict(zip(prob.keyed.tolist(), own))

@@ -1,0 +1,214 @@
+"""Per-bone key times under an error bound: from the common keys, each keyed bone drops keys
+of its own while the clip's exact error stays within the target (:func:`per_bone_removal`),
+stored as a mask over the common keys (:func:`key_mask_from`, section KMSK).  Used by
+:func:`geoanim.encoder.keyselect.encode_bounded`; see ``docs/max-error.md``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..core import geodesic as gd
+from ..core import quaternion as qm
+from ..core.kinematics import forward, joint_point_errors
+from ..metrics import frame_max_errors
+from .key_problem import REMOVAL_SWEEPS, SEL_TOL, metric_arrays
+
+__all__ = ["bone_track", "key_mask_from", "per_bone_removal", "subtrees"]
+
+
+def subtrees(parents):
+    """(J,) sorted joint indices of each joint's subtree (itself included)."""
+    J = len(parents)
+    sub = [[j] for j in range(J)]
+    for j in range(J - 1, -1, -1):
+        if parents[j] >= 0:
+            sub[parents[j]] = sub[parents[j]] + sub[j]
+    return [np.array(sorted(s), dtype=np.int64) for s in sub]
+
+
+def key_mask_from(prob, kf, own):
+    """(K, J) bool per-bone key mask over the common keys ``kf`` from ``{joint: keys}``
+    (:func:`per_bone_removal`); joints not in ``own`` (constant tracks) keep every key."""
+    kf = np.asarray(kf, dtype=np.int64)
+    m = np.ones((len(kf), prob.J), dtype=bool)
+    for j, kt in own.items():
+        m[:, int(j)] = np.isin(kf, kt)
+    return m
+
+
+def bone_track(prob, t, keys, b, g, s, frames):
+    """(len(frames), 4) rotation of keyed bone ``t`` interpolated between its own ``keys``
+    (quantized values; SLERP or the geodesic of ``(b, g, s)``, the decoder's SLERP fallback)."""
+    q = prob.qk[:, t]
+    frames = np.asarray(frames, dtype=np.int64)
+    i = np.clip(np.searchsorted(keys, frames, side="right") - 1, 0, len(keys) - 2)
+    ka, kb = keys[i], keys[i + 1]
+    u = (frames - ka) / (kb - ka)
+    p0, p1 = q[ka], q[kb]
+    p1 = np.where((np.sum(p0 * p1, axis=-1) < 0)[:, None], -p1, p1)
+    if b == 1.0 and g == 1.0:
+        out = qm.slerp(p0, p1, u)
+    else:
+        seg, inv = np.unique(i, return_inverse=True)
+        pa, pb = q[keys[seg]], q[keys[seg + 1]]
+        pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
+        n = len(seg)
+        v, ok = gd.log_or_zero(pa, pb, np.full(n, b), np.full(n, g), np.full(n, s), tol=SEL_TOL)
+        with np.errstate(all="ignore"):
+            out = gd.sample(pa[inv], v[inv], np.full(len(frames), b), np.full(len(frames), g),
+                            np.full(len(frames), s), u)
+        bad = ~ok[inv]
+        if bad.any():
+            out[bad] = qm.slerp(p0[bad], p1[bad], u[bad])
+    at = frames == ka
+    out[at] = q[frames[at]]
+    return out
+
+
+def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None, subtree=True):
+    """``(counts (J,), {joint: keys})`` of a **realizable** per-bone selection: from the common ``keys``, each
+    keyed bone (root first) drops keys of its own while the clip's error with **every** bone
+    interpolated between its own current keys stays within ``target`` (batched removal of
+    alternating keys of one bone, whose merged segments are then independent; at most
+    :data:`REMOVAL_SWEEPS` sweeps per bone).  Translations keep the common keys.  The result
+    satisfies the bound as the per-clip selection does (same target).  Constant tracks count 1.  Used by
+    :func:`encode_bounded` for per-bone key times (:func:`key_mask_from`, section KMSK).
+    ``subtree``: for ``vv`` / ``pos`` without scales evaluate only the tried bone's subtree
+    (:func:`_subtree_removal`, the same decisions); False = every joint (the reference)."""
+    b, g, s = metric_arrays(prob.J, beta, gamma, side)
+    F = prob.F
+    keys = np.asarray(keys, dtype=np.int64)
+    allf = np.arange(F)
+    rot = np.broadcast_to(prob.clip.rotations[0], (F, prob.J, 4)).copy()
+    own = []
+    for t, j in enumerate(prob.keyed):
+        rot[:, j] = bone_track(prob, t, keys, b[j], g[j], s[j], allf)
+        own.append(keys.copy())
+    i = np.clip(np.searchsorted(keys, allf, side="right") - 1, 0, max(len(keys) - 2, 0))
+    if len(keys) >= 2:
+        w = ((allf - keys[i]) / (keys[i + 1] - keys[i]))[:, None, None]
+        tra = prob.tra[keys[i]] + w * (prob.tra[keys[i + 1]] - prob.tra[keys[i]])
+        sca = None if prob.sca is None else \
+            prob.sca[keys[i]] + w * (prob.sca[keys[i + 1]] - prob.sca[keys[i]])
+    else:
+        tra, sca = prob.tra.copy(), None if prob.sca is None else prob.sca.copy()
+    out = np.ones(prob.J, dtype=np.int64)
+    if subtree and prob.metric != "rot" and sca is None:
+        # world-space metrics without scales: only bone j's subtree is evaluated (ancestors fixed)
+        _subtree_removal(prob, own, rot, tra, target, b, g, s)
+        for t, j in enumerate(prob.keyed):
+            out[j] = len(own[t])
+        return out, dict(zip(prob.keyed.tolist(), own))
+    for t, j in enumerate(prob.keyed):
+        kt = own[t]
+        for _ in range(REMOVAL_SWEEPS):
+            moved = False
+            for parity in (1, 2):
+                if len(kt) <= 2:
+                    break
+                idx = np.arange(parity, len(kt) - 1, 2)
+                if len(idx) == 0:
+                    continue
+                a, c = kt[idx - 1], kt[idx + 1]
+                n = c - a - 1
+                seg = np.repeat(np.arange(len(idx)), n)
+                f = a[seg] + (np.arange(int(n.sum())) - (np.cumsum(n) - n)[seg]) + 1
+                merged = np.delete(kt, idx)
+                cand = rot[f].copy()
+                cand[:, j] = bone_track(prob, t, merged, b[j], g[j], s[j], f)
+                e = frame_max_errors(prob.src, prob.metric, f, cand, tra[f], None if sca is None else sca[f])
+                prob.evaluations += len(f)
+                emax = np.full(len(idx), -np.inf)
+                np.maximum.at(emax, seg, e)
+                drop = emax <= target
+                if drop.any():
+                    kt = np.delete(kt, idx[drop])
+                    fr = f[drop[seg]]
+                    rot[fr, j] = bone_track(prob, t, kt, b[j], g[j], s[j], fr)
+                    moved = True
+            if not moved:
+                break
+        own[t] = kt
+        out[j] = len(kt)
+    return out, dict(zip(prob.keyed.tolist(), own))
+
+
+def _subtree_removal(prob, own, rot, tra, target, b, g, s):
+    """:func:`per_bone_removal` for ``vv`` / ``pos`` without scales, the same decisions with
+    less work: while bone ``j``'s keys are tried, the joints outside its subtree keep their
+    current errors (kept per frame and joint) and its parent's world transform is fixed, so
+    only the subtree is evaluated, with the parent's world transform as the root of a
+    sub-skeleton (:func:`geoanim.core.kinematics.joint_point_errors`, compiled when built).
+    ``own`` (per keyed bone) and ``rot`` (the current reconstruction) are updated in place."""
+    F, J = prob.F, prob.J
+    par = np.asarray(prob.clip.skeleton.parents, dtype=np.int64)
+    allf = np.arange(F)
+    k = 4 if prob.metric == "vv" else 1
+    ref_all = prob.src.pts if k == 4 else prob.src.pos[:, :, None, :]
+    ecur = joint_point_errors(par, rot, tra, None, ref_all, prob.src.shell)       # (F, J)
+    wpos, wrot, _ = forward(par, rot, tra)
+    subs = subtrees(par)
+    for t, j in enumerate(prob.keyed):
+        j = int(j)
+        sub = subs[j]
+        p = int(par[j])
+        # sub-skeleton: [pseudo-root = parent's world transform] + subtree (remapped parents)
+        where = {int(x): i + 1 for i, x in enumerate(sub)}
+        spar = np.array([-1] + [where.get(int(par[x]), 0) for x in sub], dtype=np.int64)
+        if p < 0:
+            spar[1] = -1
+        out_mask = np.ones(J, dtype=bool)
+        out_mask[sub] = False
+        eout = ecur[:, out_mask].max(axis=1) if out_mask.any() else np.zeros(F)
+
+        def sub_state(fr, rj=None):
+            rs = np.empty((len(fr), len(sub) + 1, 4))
+            ts = np.empty((len(fr), len(sub) + 1, 3))
+            if p >= 0:
+                rs[:, 0], ts[:, 0] = wrot[fr, p], wpos[fr, p]
+            else:
+                rs[:, 0], ts[:, 0] = (1.0, 0.0, 0.0, 0.0), 0.0
+            rs[:, 1:], ts[:, 1:] = rot[fr[:, None], sub], tra[fr[:, None], sub]
+            if rj is not None:
+                rs[:, 1] = rj
+            return rs, ts
+
+        kt = own[t]
+        for _ in range(REMOVAL_SWEEPS):
+            moved = False
+            for parity in (1, 2):
+                if len(kt) <= 2:
+                    break
+                idx = np.arange(parity, len(kt) - 1, 2)
+                if len(idx) == 0:
+                    continue
+                a, c = kt[idx - 1], kt[idx + 1]
+                n = c - a - 1
+                seg = np.repeat(np.arange(len(idx)), n)
+                f = a[seg] + (np.arange(int(n.sum())) - (np.cumsum(n) - n)[seg]) + 1
+                merged = np.delete(kt, idx)
+                rj = bone_track(prob, t, merged, b[j], g[j], s[j], f)
+                rs, ts = sub_state(f, rj)
+                ref = np.empty((len(f), len(sub) + 1, k, 3))
+                ref[:, 0] = 0.0
+                ref[:, 1:] = ref_all[f[:, None], sub]
+                es = joint_point_errors(spar, rs, ts, None, ref, prob.src.shell)[:, 1:]
+                prob.evaluations += len(f)
+                e = np.maximum(eout[f], es.max(axis=1))
+                emax = np.full(len(idx), -np.inf)
+                np.maximum.at(emax, seg, e)
+                drop = emax <= target
+                if drop.any():
+                    kt = np.delete(kt, idx[drop])
+                    keep = drop[seg]
+                    fr = f[keep]
+                    rot[fr, j] = rj[keep]
+                    ecur[np.ix_(fr, sub)] = es[keep]
+                    moved = True
+            if not moved:
+                break
+        own[t] = kt
+        # the subtree's world transforms under bone j's final keys (for the bones below)
+        rs, ts = sub_state(allf)
+        wp, wr, _ = forward(spar, rs, ts)
+        wpos[:, sub], wrot[:, sub] = wp[:, 1:], wr[:, 1:]
