@@ -17,7 +17,9 @@ import argparse
 import cProfile
 import os
 import pstats
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -41,11 +43,14 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--step4", action="store_true", help="also time today's --step 4 default")
     ap.add_argument("--profile", action="store_true", help="cProfile each encode (top 25, cumulative)")
+    ap.add_argument("--before", metavar="SRC",
+                    help="also time the encoder of another source tree (its src/ folder, e.g. an "
+                         "exported earlier commit) in a subprocess; its file is measured here")
     a = ap.parse_args(argv)
     print("# python " + " ".join(["benchmarks/bench_bounded.py"] + sys.argv[1:]))
     print(f"# cores: {os.cpu_count()}, corpus {CORPUS}")
     print("clip | frames | joints | E | seconds | keys | bytes | error_max | error_mean | "
-          "frame, joint | within | step4 bytes / s")
+          "frame, joint | within | step4 bytes / s / error_max | before s / bytes / error_max")
     for rel in a.clips:
         path = CORPUS / rel
         if not path.exists():
@@ -56,7 +61,9 @@ def main(argv=None):
         if a.step4:
             t0 = time.perf_counter()
             d4, _ = codec.encode_clip(clip)
-            s4 = f"{len(d4)} / {time.perf_counter() - t0:.2f}"
+            dt4 = time.perf_counter() - t0
+            m4 = metrics.clip_transform_error(clip, decode_bytes(d4, "<bench>", fps=clip.fps))
+            s4 = f"{len(d4)} / {dt4:.2f} / {m4['error_max']:.4g}"
         for E in a.bounds:
             best = None
             for _ in range(max(1, a.repeat)):
@@ -72,12 +79,42 @@ def main(argv=None):
             dec = decode_bytes(data, "<bench>", fps=clip.fps)
             m = metrics.clip_transform_error(clip, dec, rep["shell"])
             bound = rep["max_error"]
+            before = ""
+            if a.before:
+                before = _before(a.before, path, E, clip, rep["shell"])
             print(f"{path.name} | {clip.frames} | {clip.joints} | {E} | {best:.2f} | {rep['keyframes']} | "
                   f"{len(data)} | {m['error_max']:.6g} | {m['error_mean']:.4g} | "
                   f"{m['error_frame']}, {clip.skeleton.names[m['error_joint']]} | "
-                  f"{m['error_max'] <= bound} (E = {bound:.6g}) | {s4}", flush=True)
+                  f"{m['error_max'] <= bound} (E = {bound:.6g}) | {s4} | {before}", flush=True)
             if prof:
                 pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
+
+
+_BEFORE = """
+import sys, time
+sys.path.insert(0, sys.argv[1])
+from geoanim.encoder import encode as codec
+from geoanim.io.formats import read_clip
+clip = read_clip(sys.argv[2])
+t0 = time.perf_counter()
+data, rep = codec.encode_clip(clip, max_error=sys.argv[3])
+print(time.perf_counter() - t0)
+open(sys.argv[4], "wb").write(data)
+"""
+
+
+def _before(src, path, E, clip, shell):
+    """``seconds / bytes / error_max`` of the encoder in ``src`` (a subprocess), measured here."""
+    with tempfile.TemporaryDirectory() as d:
+        out = os.path.join(d, "x.geoanim")
+        p = subprocess.run([sys.executable, "-c", _BEFORE, src, str(path), str(E), out],
+                           capture_output=True, text=True)
+        if p.returncode:
+            return "failed: " + p.stderr.strip().splitlines()[-1]
+        dt = float(p.stdout.strip().splitlines()[-1])
+        data = open(out, "rb").read()
+    m = metrics.clip_transform_error(clip, decode_bytes(data, "<before>", fps=clip.fps), shell)
+    return f"{dt:.2f} / {len(data)} / {m['error_max']:.6g}"
 
 
 if __name__ == "__main__":

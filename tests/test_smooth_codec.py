@@ -442,11 +442,24 @@ def walk_smooth(tmp_path_factory):
         pytest.skip(f"{WALK} missing (run samples/make_samples.py)")
     d = tmp_path_factory.mktemp("walk")
     out = d / "x.geoanim"
-    run_cli("encode", WALK, "-o", out, check=True)
+    run_cli("encode", WALK, "-o", out, "--step", "4", check=True)
     return out
 
 
-def test_cli_default_is_smooth(walk_smooth):
+def test_cli_default_is_bounded(tmp_path):
+    """No key flags: keys chosen for the default bound (piecewise geodesic)."""
+    if not WALK.is_file():
+        pytest.skip(f"{WALK} missing")
+    out = tmp_path / "b.geoanim"
+    p = run_cli("encode", WALK, "-o", out, "--json", check=True)
+    rec = json.loads(p.stdout.decode())
+    h = formats.read_clip(str(WALK)).skeleton.height()
+    assert rec["max_error"] == pytest.approx(codec.DEFAULT_MAX_ERROR_REL * h)
+    assert rec["error_max"] <= rec["max_error"] and rec["interp"] == "geodesic"
+    assert _info_json(out)["interp"] == "geodesic"
+
+
+def test_cli_step_4_is_smooth(walk_smooth):
     info = _info_json(walk_smooth)
     assert info["interp"] == "smooth"
     assert info["version"] == "1.2"                  # TRAT (walk's root moves)

@@ -604,8 +604,8 @@ def _encode_summary(job, res) -> str:
     db = r.get("default_bound")
     if db is not None and r.get("error_max") is not None and r["error_max"] > db:
         line += (f"\ngeoanim: warning: {_name(job['input'])}: worst {r['error_metric']} error "
-                 f"{r['error_max']:.4g} exceeds the default bound {db:.4g} {r['error_units']} "
-                 f"(0.1 % of the skeleton height); --max-error bounds it")
+                 f"{r['error_max']:.4g} exceeds the default bound {db:.4g} {r['error_units']}; "
+                 f"without --step/--rate (or with --max-error) the encoder bounds it")
     return line
 
 
@@ -614,7 +614,7 @@ def _encode_summary(job, res) -> str:
 @click.option("-o", "--output", required=True, metavar="OUTPUT",
               help="Output .geoanim file, - for stdout, or a folder (required for several inputs).")
 @click.option("--step", type=click.IntRange(min=1), metavar="K",
-              help="A keyframe every K frames.")
+              help="A keyframe every K frames (default: keys chosen for --max-error 0.1%).")
 @click.option("--rate", type=click.FloatRange(min=0, max=1, min_open=True), metavar="S",
               help="Keep this fraction of the frames as keyframes, 0 < S <= 1 (instead of --step).")
 @click.option("--objective", type=click.Choice(["rot", "pos", "hybrid"]), default="hybrid",
@@ -633,7 +633,8 @@ def _encode_summary(job, res) -> str:
               help="Worker processes for several inputs (default: the core count).")
 @click.option("--max-error", "max_error", metavar="E",
               help="Choose keyframes so the decoded error stays <= E on every frame (vv/pos: file "
-                   "units or P% of the skeleton height; rot: degrees). Not with --step/--rate.")
+                   "units or P% of the skeleton height; rot: degrees; default 0.1% without "
+                   "--step/--rate/--interp). Not with --step/--rate.")
 @click.option("--error-metric", "error_metric", type=click.Choice(["vv", "rot", "pos"]), default="vv",
               show_default=True, help="Error bounded by --max-error.")
 @click.option("--shell", "shell", metavar="D",
@@ -653,7 +654,10 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         raise click.UsageError("refusing to write binary .geoanim data to a terminal:"
                                " redirect stdout or use -o FILE")
     outs = _plan_outputs(list(inputs), output, "geoanim")
-    if interp is None:            # smooth by default; --max-error bounds the piecewise mode
+    if max_error is None and step is None and rate is None and interp is None:
+        from .encoder.encode import DEFAULT_MAX_ERROR_REL      # bounded by default
+        max_error = f"{100.0 * DEFAULT_MAX_ERROR_REL:g}%"
+    if interp is None:            # --max-error (the default) bounds the piecewise mode
         interp = "geodesic" if max_error is not None else "smooth"
     options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
     if max_error is not None:
@@ -661,7 +665,7 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
             raise click.UsageError("give --max-error or --step/--rate, not both")
         options.update(max_error=max_error, error_metric=error_metric, shell=shell)
     elif shell is not None:
-        raise click.UsageError("--shell needs --max-error")
+        raise click.UsageError("--shell needs --max-error (or no --step/--rate/--interp)")
     jobs_ = [{"input": i, "output": o, "animation": _animation_arg(animation), "fps": fps,
               "options": options} for i, o in zip(inputs, outs)]
     tally = _Tally()

@@ -28,15 +28,15 @@ CORPUS = pathlib.Path(os.environ.get("GEOANIM_CORPUS", ROOT.parent / "shared" / 
 
 # name -> (source, frames of the window or None for the whole file, encode flags)
 CASES = {
-    "walk_smooth": ("samples/walk.bvh", None, []),
+    "walk_smooth": ("samples/walk.bvh", None, ["--step", "4"]),
     "walk_geodesic": ("samples/walk.bvh", None, ["--interp", "geodesic", "--step", "6"]),
     "walk_max_error": ("samples/walk.bvh", None, ["--max-error", "2%"]),
-    "walk_glb_smooth": ("samples/walk.glb", None, ["--bits", "12"]),
+    "walk_glb_smooth": ("samples/walk.glb", None, ["--bits", "12", "--step", "4"]),
     "walk_glb_geodesic": ("samples/walk.glb", None, ["--interp", "geodesic", "--objective", "rot"]),
     "games105_walk_smooth": ("corpus:bvh/games-105/walk60.bvh", 90, ["--rate", "0.2"]),
     "cmu_01_01_geodesic": ("corpus:bvh/cmu-cgspeed/01_01.bvh", 120, ["--interp", "geodesic"]),
     "cmu_01_01_max_error": ("corpus:bvh/cmu-cgspeed/01_01.bvh", 120, ["--max-error", "3%", "--error-metric", "pos"]),
-    "cesiumman_smooth": ("corpus:gltf/khronos/CesiumMan/glTF-Binary/CesiumMan.glb", None, []),
+    "cesiumman_smooth": ("corpus:gltf/khronos/CesiumMan/glTF-Binary/CesiumMan.glb", None, ["--step", "4"]),
     "riggedsimple_max_error": ("corpus:gltf/khronos/RiggedSimple/glTF-Binary/RiggedSimple.glb", None,
                                ["--max-error", "1", "--error-metric", "rot"]),
 }
