@@ -28,7 +28,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(HERE), "src"))
 
-from geoanim import quaternion as qm  # noqa: E402
+from geoanim.core import quaternion as qm  # noqa: E402
 from geoanim.io.bvh import read_bvh, write_bvh  # noqa: E402
 from geoanim.clip import Clip, Skeleton  # noqa: E402
 

@@ -540,7 +540,7 @@ def test_choice_frames_small(monkeypatch):
     clip = _clip(F=81)
     kf = ip.keyframe_indices(clip.frames, step=4)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
-    monkeypatch.setattr(smooth, "CHOICE_FRAMES", 16)
+    monkeypatch.setattr(smooth_fit, "CHOICE_FRAMES", 16)
     assert len(inb) > 16
     J = clip.joints
     b, g, s = np.full(J, 1.4), np.full(J, 0.7), np.zeros(J, int)
