@@ -43,12 +43,22 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--step4", action="store_true", help="also time today's --step 4 default")
     ap.add_argument("--profile", action="store_true", help="cProfile each encode (top 25, cumulative)")
+    ap.add_argument("--memory", action="store_true",
+                    help="peak memory of the default encode (0.1%%) of a 5-minute 120 fps 60-joint "
+                         "clip: rokoko_jesse_dance (60 joints) repeated back and forth to 36 000 "
+                         "frames at 120 fps, in a fresh process (ru_maxrss)")
     ap.add_argument("--before", metavar="SRC",
                     help="also time the encoder of another source tree (its src/ folder, e.g. an "
                          "exported earlier commit) in a subprocess; its file is measured here")
     a = ap.parse_args(argv)
     print("# python " + " ".join(["benchmarks/bench_bounded.py"] + sys.argv[1:]))
     print(f"# cores: {os.cpu_count()}, corpus {CORPUS}")
+    if a.memory:
+        p = subprocess.run([sys.executable, "-c", _MEMORY, str(ROOT / "src"),
+                            str(CORPUS / "bvh/animated-drawings/rokoko_jesse_dance.bvh")],
+                           capture_output=True, text=True)
+        print(p.stdout.strip() or p.stderr.strip().splitlines()[-1])
+        return
     print("clip | frames | joints | E | seconds | keys | bytes | error_max | error_mean | "
           "frame, joint | within | step4 bytes / s / error_max | before s / bytes / error_max")
     for rel in a.clips:
@@ -88,6 +98,31 @@ def main(argv=None):
                   f"{m['error_max'] <= bound} (E = {bound:.6g}) | {s4} | {before}", flush=True)
             if prof:
                 pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
+
+
+_MEMORY = """
+import resource, sys, time
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from geoanim.clip import Clip
+from geoanim.encoder import encode as codec
+from geoanim.io.formats import read_clip
+c = read_clip(sys.argv[2])
+n = 36000
+idx = np.arange(n) % (2 * c.frames - 2)
+idx = np.where(idx < c.frames, idx, 2 * c.frames - 2 - idx)        # back and forth
+big = Clip(c.skeleton, 120.0, c.rotations[idx], c.translations[idx], None, c.animated_rotation,
+           c.animated_translation, None)
+del c
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+t0 = time.perf_counter()
+data, rep = codec.encode_clip(big, max_error="0.1%")
+dt = time.perf_counter() - t0
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(f"memory: {big.frames} frames x {big.joints} joints, --max-error 0.1%: {dt:.1f} s, "
+      f"{rep['keyframes']} keys, {len(data)} B, error_max {rep['error_max']:.4g} <= {rep['max_error']:.4g}, "
+      f"peak RSS {peak:.0f} MB (before the encode {base:.0f} MB)")
+"""
 
 
 _BEFORE = """

@@ -256,7 +256,7 @@ def test_reach_and_insertion_both_respect_the_target():
     clip = window(read_clip(str(SAMPLES / "walk.bvh")), 150)
     prob = ks.Problem(clip, "pos", None, 16)
     E = 0.004 * clip.skeleton.height()
-    keys, info = ks.select_keys(prob, E)
+    keys, info = ks.select_keys(prob, E, methods=("insertion", "reach"))
     assert info["method"] in ("reach", "insertion")
     assert len(keys) == min(info["keys_reach"], info["keys_insertion"])
     one = np.ones(clip.joints)

@@ -240,13 +240,25 @@ def _remove(prob, keys, target, b, g, s):
     return keys
 
 
-def select_keys(prob: Problem, target, beta=None, gamma=None, side=None, *, start=None):
+SELECT_METHODS = ("reach",)
+"""Selections :func:`select_keys` runs from ``{0, F-1}`` (the smallest result is kept):
+``"reach"`` (farthest reach, then removal) and/or ``"insertion"`` (greedy insertion, then
+removal).  The reach needed no more keys than the insertion on every corpus BVH clip at 1 %,
+0.1 % and 0.03 % of the height (45 of 45, 600-frame windows; fewer on 27), so the insertion
+is not run by default (``docs/max-error.md``)."""
+
+
+def select_keys(prob: Problem, target, beta=None, gamma=None, side=None, *, start=None,
+                methods=None):
     """Common key frames whose interpolation stays within ``target`` (``prob.metric``).
 
     prob:   a :class:`Problem`.
     target: the error bound used by the selection (units of the metric).
     beta, gamma, side: (J,) per-bone metrics of the geodesics (default SLERP).
     start:  initial keys (default ``{0, F-1}``).
+
+    methods: selections run from ``{0, F-1}`` (default :data:`SELECT_METHODS`); with
+            ``start`` the insertion from those keys.
 
     Returns ``(keys (K,) int64 sorted, info dict)``.  Translations and scales
     are the unquantized source values between keys (the final verification in
@@ -256,17 +268,21 @@ def select_keys(prob: Problem, target, beta=None, gamma=None, side=None, *, star
     b, g, s = metric_arrays(prob.J, beta, gamma, side)
     if F == 1:
         return np.zeros(1, dtype=np.int64), {"rounds": 0}
-    keys = np.array([0, F - 1], dtype=np.int64) if start is None else \
-        np.union1d(np.asarray(start, dtype=np.int64), [0, F - 1])
-    keys, rounds = _insert(prob, keys, target, b, g, s)
-    k_ins = len(keys)
-    keys = _remove(prob, keys, target, b, g, s)
-    info = {"rounds": rounds, "keys_after_insertion": int(k_ins), "method": "insertion"}
-    if start is None:
+    methods = SELECT_METHODS if methods is None else tuple(methods)
+    if start is not None or "insertion" in methods or "reach" not in methods:
+        keys = np.array([0, F - 1], dtype=np.int64) if start is None else \
+            np.union1d(np.asarray(start, dtype=np.int64), [0, F - 1])
+        keys, rounds = _insert(prob, keys, target, b, g, s)
+        k_ins = len(keys)
+        keys = _remove(prob, keys, target, b, g, s)
+        info = {"rounds": rounds, "keys_after_insertion": int(k_ins), "method": "insertion",
+                "keys_insertion": int(len(keys))}
+    else:
+        keys, info = None, {"rounds": 0}
+    if start is None and "reach" in methods:
         kr = _remove(prob, reach(prob, target, b, g, s), target, b, g, s)
-        info["keys_insertion"] = int(len(keys))
         info["keys_reach"] = int(len(kr))
-        if len(kr) <= len(keys):
+        if keys is None or len(kr) <= len(keys):
             keys, info["method"] = kr, "reach"
     return keys, info
 
