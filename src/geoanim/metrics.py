@@ -53,10 +53,28 @@ class Source:
             raise GeoanimError(f"virtual-vertex shell {shell!r} must be a number >= 0")
         self.pos, self.wrot, self.lin = forward(clip.skeleton.parents, clip.rotations,
                                                 clip.translations, clip.scales)
-        # (F, J, 4, 3): origin, then the three virtual vertices (``vv`` is a view of them)
-        self.pts = shell_points(self.pos, self.wrot, self.lin, self.shell)
-        self.vv = self.pts[..., 1:, :]
+        self._vv = None
         self.jerk = mean_jerk(self.pos)
+
+    @property
+    def vv(self):
+        """(F, J, 3, 3) source virtual vertices (:func:`virtual_vertices`), computed on first use."""
+        if self._vv is None:
+            self._vv = virtual_vertices(self.pos, self.wrot, self.lin, self.shell)
+        return self._vv
+
+    def points(self, frames, joints=None):
+        """(len(frames), J or len(joints), 4, 3) source :func:`shell_points` at ``frames``
+        (of ``joints``), computed on demand (memory: never for the whole clip at once)."""
+        frames = np.asarray(frames, dtype=np.int64)
+        if joints is None:
+            pos, wrot = self.pos[frames], self.wrot[frames]
+            lin = None if self.lin is None else self.lin[frames]
+        else:
+            ix = (frames[:, None], np.asarray(joints, dtype=np.int64))
+            pos, wrot = self.pos[ix], self.wrot[ix]
+            lin = None if self.lin is None else self.lin[ix]
+        return shell_points(pos, wrot, lin, self.shell)
 
 
 def virtual_vertices(pos, wrot, lin, shell):
@@ -318,7 +336,7 @@ def joint_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat, use
     if metric == "rot":
         e = np.degrees(qm.angle(clip.rotations[frames], rot_hat))
         return np.where(clip.animated_rotation[None, :], e, 0.0)
-    ref = src.pts[frames] if metric == "vv" else src.pos[frames][..., None, :]
+    ref = src.points(frames) if metric == "vv" else src.pos[frames][..., None, :]
     return joint_point_errors(clip.skeleton.parents, rot_hat, tra_hat, sca_hat, ref, src.shell, use_c)
 
 

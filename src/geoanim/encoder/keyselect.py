@@ -254,7 +254,7 @@ class _CandidateTable:
             st["ej"] = np.where(prob.clip.animated_rotation[None], e, 0.0)
             return st
         if prob.metric == "vv":
-            pts, ref = shell_points(pos, wrot, lin, prob.src.shell), prob.src.pts[self.f]
+            pts, ref = shell_points(pos, wrot, lin, prob.src.shell), prob.src.points(self.f)
         else:
             pts, ref = pos[:, :, None, :].copy(), prob.src.pos[self.f][:, :, None, :]
         st.update(pts=pts, ref=ref)

@@ -11,7 +11,7 @@ from ..core import geodesic as gd
 from ..core import quaternion as qm
 from ..core.kinematics import forward, joint_point_errors
 from ..metrics import frame_max_errors
-from .key_problem import REMOVAL_SWEEPS, SEL_TOL, metric_arrays
+from .key_problem import CHUNK, REMOVAL_SWEEPS, SEL_TOL, metric_arrays
 
 __all__ = ["bone_track", "key_mask_from", "per_bone_removal", "subtrees"]
 
@@ -144,9 +144,22 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
     par = np.asarray(prob.clip.skeleton.parents, dtype=np.int64)
     allf = np.arange(F)
     k = 4 if prob.metric == "vv" else 1
-    ref_all = prob.src.pts if k == 4 else prob.src.pos[:, :, None, :]
-    ecur = joint_point_errors(par, rot, tra, None, ref_all, prob.src.shell)       # (F, J)
-    wpos, wrot, _ = forward(par, rot, tra)
+    shell = prob.src.shell
+    step = max(1, CHUNK // max(1, J))
+
+    def ref_at(fr, joints):
+        if k == 4:
+            return prob.src.points(fr, joints)
+        return prob.src.pos[fr[:, None], joints][:, :, None, :]
+
+    ecur = np.empty((F, J))                                            # current error per joint
+    for i0 in range(0, F, step):
+        fr = allf[i0:i0 + step]
+        ecur[fr] = joint_point_errors(par, rot[fr], tra[fr], None, ref_at(fr, np.arange(J)), shell)
+    wpos, wrot = np.empty((F, J, 3)), np.empty((F, J, 4))
+    for i0 in range(0, F, step):
+        fr = allf[i0:i0 + step]
+        wpos[fr], wrot[fr], _ = forward(par, rot[fr], tra[fr])
     subs = subtrees(par)
     for t, j in enumerate(prob.keyed):
         j = int(j)
@@ -188,11 +201,15 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
                 f = a[seg] + (np.arange(int(n.sum())) - (np.cumsum(n) - n)[seg]) + 1
                 merged = np.delete(kt, idx)
                 rj = bone_track(prob, t, merged, b[j], g[j], s[j], f)
-                rs, ts = sub_state(f, rj)
-                ref = np.empty((len(f), len(sub) + 1, k, 3))
-                ref[:, 0] = 0.0
-                ref[:, 1:] = ref_all[f[:, None], sub]
-                es = joint_point_errors(spar, rs, ts, None, ref, prob.src.shell)[:, 1:]
+                es = np.empty((len(f), len(sub)))
+                per = max(1, CHUNK // (len(sub) + 1))         # memory: frames x joints per batch
+                for i0 in range(0, len(f), per):
+                    fc = f[i0:i0 + per]
+                    rs, ts = sub_state(fc, rj[i0:i0 + per])
+                    ref = np.empty((len(fc), len(sub) + 1, k, 3))
+                    ref[:, 0] = 0.0
+                    ref[:, 1:] = ref_at(fc, sub)
+                    es[i0:i0 + per] = joint_point_errors(spar, rs, ts, None, ref, shell)[:, 1:]
                 prob.evaluations += len(f)
                 e = np.maximum(eout[f], es.max(axis=1))
                 emax = np.full(len(idx), -np.inf)
@@ -209,6 +226,8 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
                 break
         own[t] = kt
         # the subtree's world transforms under bone j's final keys (for the bones below)
-        rs, ts = sub_state(allf)
-        wp, wr, _ = forward(spar, rs, ts)
-        wpos[:, sub], wrot[:, sub] = wp[:, 1:], wr[:, 1:]
+        for i0 in range(0, F, step):
+            fr = allf[i0:i0 + step]
+            rs, ts = sub_state(fr)
+            wp, wr, _ = forward(spar, rs, ts)
+            wpos[fr[:, None], sub], wrot[fr[:, None], sub] = wp[:, 1:], wr[:, 1:]
