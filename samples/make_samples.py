@@ -272,7 +272,7 @@ def write_samples(out_dir: str) -> list:
         f.write(bvh)
     written.append(path)
     try:
-        from geoanim.io.gltf import write_gltf
+        from geoanim.io.gltf_write import write_gltf
     except ImportError:
         print("geoanim.io.gltf.write_gltf not available: walk.glb not written", file=sys.stderr)
         return written

@@ -42,7 +42,7 @@ from geoanim.io.bvh import write_bvh  # noqa: E402
 from geoanim.clip import Clip, Skeleton  # noqa: E402
 from geoanim.errors import GeoanimError, set_quiet  # noqa: E402
 from geoanim.io.formats import read_clip  # noqa: E402
-from geoanim.io.gltf import write_gltf  # noqa: E402
+from geoanim.io.gltf_write import write_gltf  # noqa: E402
 from geoanim.decode import decode_bytes  # noqa: E402
 
 #: Wall-clock bound of one read / decode of a mutated seed (seconds).  The seeds are

@@ -28,7 +28,7 @@ def regenerated(tmp_path_factory):
 
 def _has_gltf_writer():
     try:
-        from geoanim.io.gltf import write_gltf  # noqa: F401
+        from geoanim.io.gltf_write import write_gltf  # noqa: F401
         return True
     except ImportError:
         return False
