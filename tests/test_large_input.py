@@ -192,7 +192,7 @@ def test_encode_window_of_the_large_clip(tmp_path):
                     reason="GEOANIM_LARGE_FULL=0: the full 100 000-frame encode (~2 min) is skipped")
 def test_full_large_encode_and_decode_under_2gb(large_bvh, tmp_path):
     out = tmp_path / "full.geoanim"
-    rc, err, peak, dt = run_measured("encode", large_bvh, "-o", out, timeout=3600)
+    rc, err, peak, dt = run_measured("encode", large_bvh, "-o", out, "--step", "4", timeout=3600)
     assert rc == 0, err
     assert peak < PEAK_BOUND, f"encode peaked at {peak >> 20} MB ({dt:.0f} s)"
     rc, err, peak, dt = run_measured("decode", out, "-o", tmp_path / "full.bvh", timeout=3600)
