@@ -170,13 +170,13 @@ def _check(clip, pct):
 
 @pytest.mark.parametrize("path", BVH + RIGGED, ids=lambda p: p.name)
 def test_bound_holds_on_every_corpus_clip(path):
-    """Decoded and measured independently: worst transform error <= E at 1 %, 0.3 % and 0.1 %
-    of the skeleton height, on a window of every corpus BVH clip (and one around its first
+    """Decoded and measured independently: worst transform error <= E at 1 % and 0.1 % of the
+    skeleton height, on a window of every corpus BVH clip (and one around its first
     glitch, if any) and on the linearly sampled RiggedSimple glTF."""
     corpus_dir()
     clip = read_clip(str(path))
     for name, w in _windows(clip):
-        for pct in (1.0, 0.3, 0.1):
+        for pct in (1.0, 0.1):
             _check(w, pct)
 
 

@@ -28,6 +28,7 @@ from conftest import ROOT
 from geoanim.encoder import encode as codec
 from geoanim.format import container as ct
 from geoanim.errors import GeoanimError, set_quiet
+from geoanim.decode import DEFAULT_MAX_SAMPLES, decode_bytes
 
 GB = 1 << 30
 PEAK_BOUND = 2 * GB

@@ -317,7 +317,7 @@ def test_cli_max_error_json_and_summary(tmp_path):
     ["--max-error", "2%", "--error-metric", "rot"],
     ["--max-error", "1%", "--interp", "smooth"],
     ["--max-error", "1e-12"],                       # below the 16-bit quantization floor
-    ["--shell", "3"],                               # --shell without --max-error
+    ["--shell", "3", "--step", "4"],                # --shell without a bound
 ])
 def test_cli_bad_max_error_arguments(tmp_path, args):
     out = tmp_path / "x.geoanim"

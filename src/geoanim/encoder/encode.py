@@ -208,6 +208,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         ref.vrate = codes
         bi = decode_contents(ref, max_samples=1 << 62)
         extra_rows[f"{interp}_bi_invariant"] = clip_errors(clip, bi, inb)
+        del bi, ref                    # memory: the worst-error decode comes next
     # over every track (near-constant ones stored constant included), at the keys
     terr = float(np.max(np.abs(dec.translations - clip.translations[kf])))
     serr = 0.0
