@@ -52,7 +52,9 @@ def test_gltf_ratio_is_against_the_animation_accessors(tmp_path):
         assert rec["source_animation_bytes"] == expected, (name, rec["source_animation_bytes"], expected)
         out = (tmp_path / (name + ".geoanim")).stat().st_size
         assert rec["ratio"] == round(expected / out, 3)
-        m = re.search(r"animation data (\d+) -> (\d+) B \(([\d.]+)x\), rot worst ([\d.e+-]+) / mean ([\d.e+-]+) deg",
+        m = re.search(r"animation data (\d+) -> (\d+) B \(([\d.]+)x\), "
+                      r"(?:worst \w+ error [\d.e+-]+ \(frame \d+, [^)]*\)(?: <= [\d.e+-]+)?, mean [\d.e+-]+ [^,]+, )?"
+                      r"rot worst ([\d.e+-]+) / mean ([\d.e+-]+) deg",
                       err)
         assert m, err
         assert int(m.group(1)) == expected and int(m.group(2)) == out

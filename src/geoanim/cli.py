@@ -557,21 +557,32 @@ def _encode_summary(job, res) -> str:
     out = len(res["data"])
     src, ratio = _ratio(res)
     src = f"animation data {src}" if res.get("source_animation_bytes") else f"{src}"
-    me = r.get("max_error")
+    me = r.get("bounded")
+    worst = ""
+    if r.get("error_max") is not None:      # worst error (frame, joint) beside the mean
+        worst = (f"worst {r['error_metric']} error {r['error_max']:.4g} (frame {r['error_frame']}, "
+                 f"{r['error_joint']})" + (f" <= {r['max_error']:.4g}" if r.get("max_error") is not None
+                                           else "")
+                 + f", mean {r['error_mean']:.4g} {r['error_units']}, ")
     if isinstance(me, dict):      # achieved maximum error vs the bound
         return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
                 f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys (slerp "
                 f"{me.get('keyframes_slerp', '?')}"
                 + (f"; per-bone {me['key_tracks']['per-bone']} of {me['key_tracks']['per-clip']} key-tracks"
                    if me.get("key_times") == "per-bone" else "")     # per-bone key times
-                + f"), {src} -> {out} B ({ratio}), max {me['metric']} "
-                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']} (rot {_err_pair(r.get('decoded'))})"
+                + f"), {src} -> {out} B ({ratio}), {worst}rot {_err_pair(r.get('decoded'))}"
                 f"{batch.REENCODE_NOTE if res.get('reencoded') else ''}, {res['elapsed_s']:.1f} s")
-    return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
+    line = (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
             f"rot {_err_pair(r.get('decoded'))} {r.get('interp', 'geodesic')} "
-            f"(slerp {_err_deg(r.get('slerp'))}{batch.REENCODE_NOTE if res.get('reencoded') else ''}), "
+            f"(slerp {_err_deg(r.get('slerp'))}{batch.REENCODE_NOTE if res.get('reencoded') else ''}), {worst}"
             f"{res['elapsed_s']:.1f} s")
+    db = r.get("default_bound")
+    if db is not None and r.get("error_max") is not None and r["error_max"] > db:
+        line += (f"\ngeoanim: warning: {_name(job['input'])}: worst {r['error_metric']} error "
+                 f"{r['error_max']:.4g} exceeds the default bound {db:.4g} {r['error_units']}; "
+                 f"without --step/--rate (or with --max-error) the encoder bounds it")
+    return line
 
 
 @cli.command()
@@ -579,7 +590,7 @@ def _encode_summary(job, res) -> str:
 @click.option("-o", "--output", required=True, metavar="OUTPUT",
               help="Output .geoanim file, - for stdout, or a folder (required for several inputs).")
 @click.option("--step", type=click.IntRange(min=1), metavar="K",
-              help="A keyframe every K frames.")
+              help="A keyframe every K frames (default: keys chosen for --max-error 0.1%).")
 @click.option("--rate", type=click.FloatRange(min=0, max=1, min_open=True), metavar="S",
               help="Keep this fraction of the frames as keyframes, 0 < S <= 1 (instead of --step).")
 @click.option("--objective", type=click.Choice(["rot", "pos", "hybrid"]), default="hybrid",
@@ -601,7 +612,8 @@ def _encode_summary(job, res) -> str:
               help="Worker processes for several inputs (default: the core count).")
 @click.option("--max-error", "max_error", metavar="E", callback=_amount_arg,
               help="Choose keyframes so the decoded error stays <= E on every frame (vv/pos: file "
-                   "units or P% of the skeleton height; rot: degrees). Not with --step/--rate.")
+                   "units or P% of the skeleton height; rot: degrees; default 0.1% without "
+                   "--step/--rate/--interp). Not with --step/--rate.")
 @click.option("--error-metric", "error_metric", type=click.Choice(["vv", "rot", "pos"]), default="vv",
               show_default=True, help="Error bounded by --max-error.")
 @click.option("--shell", "shell", metavar="D", callback=_amount_arg,
@@ -623,7 +635,10 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
                                  " vv and pos metrics; rot takes degrees", param_hint="'--max-error'")
     inputs, rels = batch.expand_inputs(inputs, batch.FOLDER_INPUTS["encode"], skip=output)
     outs = _plan_outputs(inputs, output, "geoanim", rels)
-    if interp is None:            # smooth by default; --max-error bounds the piecewise mode
+    if max_error is None and step is None and rate is None and interp is None:
+        from .encoder.encode import DEFAULT_MAX_ERROR_REL      # bounded by default
+        max_error = f"{100.0 * DEFAULT_MAX_ERROR_REL:g}%"
+    if interp is None:            # --max-error (the default) bounds the piecewise mode
         interp = "geodesic" if max_error is not None else "smooth"
     options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
     if max_error is not None:
@@ -631,7 +646,7 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
             raise click.UsageError("give --max-error or --step/--rate, not both")
         options.update(max_error=max_error, error_metric=error_metric, shell=shell)
     elif shell is not None:
-        raise click.UsageError("--shell needs --max-error")
+        raise click.UsageError("--shell needs --max-error (or no --step/--rate/--interp)")
     jobs_ = [{"input": i, "output": o, "animation": _animation_arg(animation), "fps": fps,
               "options": options, "force": force, "subdir": r is not None}
              for i, o, r in zip(inputs, outs, rels)]
