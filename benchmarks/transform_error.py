@@ -19,7 +19,8 @@ the origin, composing object-space qvv transforms with ``rtm::qvv_mul`` (equal t
 the matrix product here when scales are uniform and positive).  The origin term
 can only raise the value: :func:`point_errors` returns the four terms separately
 (index 0 = origin, 1..3 = x, y, z) so that ``point_errors(...)[..., 1:].max(-1)``
-is ACL's definition and ``point_errors(...).max(-1)`` (= :func:`transform_error`)
+is ACL's definition and ``point_errors(...).max(-1)`` (= :func:`transform_error`, which is
+:func:`geoanim.metrics.transform_error`, the measure ``geoanim encode --max-error`` bounds)
 the one this benchmark reports for both codecs.
 
 Quaternions are ``(w, x, y, z)`` (geoanim's order).  The functions are pure: no
@@ -30,21 +31,12 @@ from __future__ import annotations
 
 import numpy as np
 
-# geoanim internals used here (one place, so a module move is a one-line change)
-from geoanim.core import quaternion as qm
+# geoanim internals used here (one place, so a module move is a one-line change): the
+# encoder's own measure, so that both codecs are judged by the function that bounds geoanim
 from geoanim.core.kinematics import forward
+from geoanim.metrics import shell_points, transform_error
 
 __all__ = ["point_errors", "transform_error", "worst"]
-
-
-def _shell_points(pos, rot, lin, shell):
-    """(..., J, 4, 3) world images of the origin and of ``shell * e_k``, k = x, y, z."""
-    if lin is None:
-        lin = qm.to_matrix(rot)
-    shell = np.asarray(shell, dtype=np.float64)
-    d = shell[..., None, None] if shell.ndim else shell       # per joint (J,) or scalar
-    axes = np.swapaxes(lin, -1, -2) * d                        # row k = M (D e_k)
-    return np.concatenate([pos[..., None, :], pos[..., None, :] + axes], axis=-2)
 
 
 def point_errors(parents, src_rot, src_trans, src_scale, dec_rot, dec_trans, dec_scale, shell):
@@ -65,16 +57,9 @@ def point_errors(parents, src_rot, src_trans, src_scale, dec_rot, dec_trans, dec
         ones = np.ones(np.shape(src_trans))
         ps, rs, ls = forward(parents, src_rot, src_trans, ones if src_scale is None else src_scale)
         pd, rd, ld = forward(parents, dec_rot, dec_trans, ones if dec_scale is None else dec_scale)
-    a = _shell_points(ps, rs, ls, shell)
-    b = _shell_points(pd, rd, ld, shell)
+    a = shell_points(ps, rs, ls, shell)
+    b = shell_points(pd, rd, ld, shell)
     return np.linalg.norm(a - b, axis=-1)
-
-
-def transform_error(parents, src_rot, src_trans, src_scale, dec_rot, dec_trans, dec_scale, shell):
-    """(F, J) transform error: the largest of :func:`point_errors` over the origin and
-    the three shell points, per frame and joint (clip units)."""
-    return point_errors(parents, src_rot, src_trans, src_scale,
-                        dec_rot, dec_trans, dec_scale, shell).max(axis=-1)
 
 
 def worst(errors):
