@@ -1,0 +1,305 @@
+"""Compact glTF samplers for a clip: LINEAR keys only where the curve needs them, rotations as
+normalized int8 / int16 where the error bound allows, constant channels as one key.
+
+The curve a glTF runtime plays is modelled exactly: key values decoded as the spec says
+(``c / 127``, ``c / 32767``, float32), then per segment both spherical (slerp, the spec's LINEAR
+rotation; three.js, Babylon) and component-wise interpolation followed by normalisation (nlerp,
+the form some runtimes use); the error of a channel is the larger of the two.  Keys are chosen per
+channel by a greedy search (the longest segment whose every source frame stays within the
+channel's tolerance, found by doubling and bisection), and the whole animation is then judged in
+world space against the source clip with :func:`geoanim.metrics.frame_errors` (virtual vertices by
+default) — the channel tolerances are scaled by the largest factor of two whose result stays within
+the bound (``docs/gltf.md``, "Compact output").
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..clip import Clip
+from ..core import quaternion as qm
+from ..core.kinematics import forward
+from ..metrics import SHELL_FRACTION, Source, frame_errors
+
+__all__ = ["Channel", "fit_clip", "evaluate_channel", "DEFAULT_BOUND_REL"]
+
+DEFAULT_BOUND_REL = 0.001
+"""Default worst virtual-vertex error of compact glTF output: 0.1 % of the skeleton height."""
+
+FLOAT, BYTE, SHORT = 5126, 5120, 5122
+_QUANT = {BYTE: (127.0, "<i1"), SHORT: (32767.0, "<i2")}
+_FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0)
+_FACTORS_DOWN = (0.5, 0.25, 0.125, 0.0625, 0.03125)
+
+
+class Channel:
+    """One written channel: ``joint``, ``path``, key frame indices ``keys``, stored ``values``
+    (the accessor's array: float32 or normalized integers, ``(x, y, z, w)`` for rotations),
+    ``ctype`` (its componentType) and ``decoded`` (the values a runtime reads, float64)."""
+
+    __slots__ = ("joint", "path", "keys", "values", "ctype", "decoded")
+
+    def __init__(self, joint, path, keys, values, ctype, decoded):
+        self.joint, self.path, self.keys = int(joint), path, np.asarray(keys, dtype=np.int64)
+        self.values, self.ctype, self.decoded = values, ctype, decoded
+
+    def nbytes(self) -> int:
+        return int(self.values.nbytes)
+
+
+def _store(vals: np.ndarray, path: str, ctype: int):
+    """(stored array, decoded float64) of key values; rotations ``(x, y, z, w)``."""
+    if ctype == FLOAT:
+        st = np.ascontiguousarray(vals, dtype="<f4")
+        dec = st.astype(np.float64)
+    else:
+        div, dt = _QUANT[ctype]
+        st = np.ascontiguousarray(np.clip(np.round(vals * div), -div, div), dtype=dt)
+        dec = np.maximum(st.astype(np.float64) / div, -1.0)
+    if path == "rotation":
+        n = np.linalg.norm(dec, axis=-1, keepdims=True)
+        dec = dec / np.where(n > 0, n, 1.0)
+    return st, dec
+
+
+def _lerp_rot(qa, qb, u):
+    """slerp and nlerp of unit ``(x, y, z, w)`` rows ``qa``, ``qb`` at fractions ``u``."""
+    d = np.clip(np.sum(qa * qb, axis=-1), -1.0, 1.0)
+    lin = qa[None] * (1 - u)[:, None] + qb[None] * u[:, None]
+    nl = lin / np.maximum(np.linalg.norm(lin, axis=-1, keepdims=True), 1e-300)
+    th = math.acos(float(d))
+    if th < 1e-6:
+        return nl, nl
+    s = math.sin(th)
+    sl = (qa[None] * (np.sin((1 - u) * th) / s)[:, None] + qb[None] * (np.sin(u * th) / s)[:, None])
+    return sl, nl
+
+
+def _rot_err(a, b):
+    """Angle (radians) between unit ``(x, y, z, w)`` rows."""
+    d = np.abs(np.sum(a * b, axis=-1))
+    return 2.0 * np.arccos(np.clip(d, -1.0, 1.0))
+
+
+def evaluate_channel(ch: Channel, frames: int, spherical: bool = True) -> np.ndarray:
+    """(frames, n) values a runtime plays at every source frame (rotations ``(x, y, z, w)``)."""
+    k, v = ch.keys, ch.decoded
+    out = np.empty((frames, v.shape[1]))
+    out[: k[0] + 1] = v[0]
+    out[k[-1]:] = v[-1]
+    for i in range(len(k) - 1):
+        a, b = k[i], k[i + 1]
+        u = (np.arange(a, b + 1) - a) / float(b - a)
+        if ch.path == "rotation":
+            sl, nl = _lerp_rot(v[i], v[i + 1], u)
+            out[a:b + 1] = sl if spherical else nl
+        else:
+            out[a:b + 1] = v[i][None] * (1 - u)[:, None] + v[i + 1][None] * u[:, None]
+    return out
+
+
+def _segment_ok(target, dec_a, dec_b, a, b, path, tol) -> bool:
+    u = (np.arange(a, b + 1) - a) / float(b - a) if b > a else np.zeros(1)
+    seg = target[a:b + 1]
+    if path == "rotation":
+        if np.dot(dec_a, dec_b) < 0:
+            return False
+        sl, nl = _lerp_rot(dec_a, dec_b, u)
+        return bool(max(_rot_err(sl, seg).max(), _rot_err(nl, seg).max()) <= tol)
+    val = dec_a[None] * (1 - u)[:, None] + dec_b[None] * u[:, None]
+    return bool(np.abs(val - seg).max() <= tol)
+
+
+def _fit_channel(target: np.ndarray, path: str, ctype: int, tol: float):
+    """Greedy keys of one channel (``target`` (F, n), rotations unit, hemisphere-continuous),
+    or None when even adjacent frames exceed ``tol`` after quantization."""
+    F = target.shape[0]
+    _, dec = _store(target, path, ctype)
+    # constant channel: one key
+    if _segment_ok(target, dec[0], dec[0], 0, F - 1, path, tol):
+        return [0]
+    keys, a = [0], 0
+    while a < F - 1:
+        if not _segment_ok(target, dec[a], dec[a + 1], a, a + 1, path, tol):
+            return None
+        lo, step, hi = a + 1, 1, None
+        while True:                                   # doubling
+            step *= 2
+            b = min(a + step, F - 1)
+            if b == lo:
+                break
+            if _segment_ok(target, dec[a], dec[b], a, b, path, tol):
+                lo = b
+                if b == F - 1:
+                    break
+            else:
+                hi = b
+                break
+        while hi is not None and hi - lo > 1:         # bisection
+            mid = (lo + hi) // 2
+            if _segment_ok(target, dec[a], dec[mid], a, mid, path, tol):
+                lo = mid
+            else:
+                hi = mid
+        keys.append(lo)
+        a = lo
+    return keys
+
+
+def _targets(clip: Clip):
+    """Per (joint, path) of an animated channel: the (F, n) source values the runtime must play."""
+    out = []
+    rot = qm.make_continuous(qm.normalize(clip.rotations), axis=0)
+    sca = clip.scales_or_ones()
+    for j in range(clip.joints):
+        if clip.animated_translation[j]:
+            out.append((j, "translation", clip.translations[:, j].astype(np.float64)))
+        if clip.animated_rotation[j]:
+            out.append((j, "rotation", rot[:, j][:, [1, 2, 3, 0]]))
+        if clip.animated_scale[j]:
+            out.append((j, "scale", sca[:, j].astype(np.float64)))
+    return out
+
+
+def _weights(clip: Clip, src: Source, metric: str, shell: float):
+    """Per joint: world distance moved per radian (or unit relative scale) of its local
+    rotation (``reach``), per unit of its local translation (``tscale``), and the largest
+    number of animated channels on one root-to-leaf chain."""
+    sk = clip.skeleton
+    J = sk.joints
+    lin = src.lin
+    if lin is None:
+        gscale = np.ones((clip.frames, J))
+    else:
+        gscale = np.linalg.norm(lin, ord=2, axis=(-2, -1))
+    reach = np.zeros(J)
+    chans = (clip.animated_rotation.astype(int) + clip.animated_translation.astype(int)
+             + clip.animated_scale.astype(int))
+    chain = np.zeros(J, dtype=int)
+    shell_w = (shell if metric == "vv" else 0.0) * gscale.max(axis=0)
+    for j in range(J):
+        sub = [j]
+        k = 0
+        while k < len(sub):
+            sub.extend(sk.children(sub[k]))
+            k += 1
+        d = np.linalg.norm(src.pos[:, sub] - src.pos[:, j:j + 1], axis=-1)
+        reach[j] = float(d.max()) + float(shell_w[sub].max())
+        p, c = j, 0
+        while p >= 0:
+            c += int(chans[p])
+            p = int(sk.parents[p])
+        chain[j] = c
+    tscale = np.ones(J)
+    for j in range(J):
+        p = int(sk.parents[j])
+        if p >= 0:
+            tscale[j] = float(gscale[:, p].max())
+    return reach, tscale, max(1, int(chain.max()))
+
+
+def _decoded_clip(clip: Clip, chans: list, spherical: bool) -> Clip:
+    rot = np.array(clip.rotations, dtype=np.float64, copy=True)
+    tra = np.array(clip.translations, dtype=np.float64, copy=True)
+    sca = None if clip.scales is None else np.array(clip.scales, dtype=np.float64, copy=True)
+    for ch in chans:
+        v = evaluate_channel(ch, clip.frames, spherical)
+        if ch.path == "rotation":
+            rot[:, ch.joint] = v[:, [3, 0, 1, 2]]
+        elif ch.path == "translation":
+            tra[:, ch.joint] = v
+        else:
+            if sca is None:
+                sca = np.ones(tra.shape)
+            sca[:, ch.joint] = v
+    return clip.copy_with(rotations=rot, translations=tra, scales=sca)
+
+
+def achieved(clip: Clip, chans: list, metric: str, src: Source) -> float:
+    """Worst ``metric`` error over every source frame of the runtime's curve (slerp and nlerp)."""
+    e = 0.0
+    for spherical in (True, False):
+        e = max(e, float(frame_errors(src, _decoded_clip(clip, chans, spherical), metric).max()))
+    return e
+
+
+def _fit_all(targets, reach, tscale, budget, metric, bound):
+    chans = []
+    for j, path, tg in targets:
+        if metric == "rot":
+            tol = math.radians(bound) if path == "rotation" else 1e-7 * max(1.0, float(np.abs(tg).max()))
+        elif path == "translation":
+            tol = budget / tscale[j]
+        else:
+            tol = budget / max(reach[j], 1e-12)
+        if path == "rotation":
+            modes = [SHORT, FLOAT]
+            if reach[j] * 0.016 < budget:
+                modes.insert(0, BYTE)
+        else:
+            modes = [FLOAT]
+        best = None
+        for ct in modes:
+            keys = _fit_channel(tg, path, ct, tol)
+            if keys is None:
+                continue
+            st, dec = _store(tg[keys], path, ct)
+            cost = st.nbytes + 4 * len(keys)
+            if best is None or cost < best[0]:
+                best = (cost, Channel(j, path, keys, st, ct, dec))
+        if best is None:
+            keys = list(range(tg.shape[0]))
+            st, dec = _store(tg, path, FLOAT)
+            best = (0, Channel(j, path, keys, st, FLOAT, dec))
+        chans.append(best[1])
+    return chans
+
+
+def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: float | None = None):
+    """Compact channels of ``clip``'s animated tracks within ``bound``.
+
+    ``bound``: worst ``metric`` error (``vv``/``pos`` file units, ``rot`` degrees); default
+    :data:`DEFAULT_BOUND_REL` times the skeleton height.  Returns ``(channels, report)``,
+    ``report = {"metric", "bound", "achieved", "keys", "channels"}``.
+    """
+    h = float(clip.skeleton.height()) or 1.0
+    if bound is None:
+        bound = DEFAULT_BOUND_REL * h
+    if shell is None:
+        shell = SHELL_FRACTION * h
+    src = Source(clip, shell)
+    targets = _targets(clip)
+    reach, tscale, nchain = _weights(clip, src, metric, shell)
+    base = bound / nchain
+    best, best_err = None, None
+    chans = _fit_all(targets, reach, tscale, base, metric, bound)
+    err = achieved(clip, chans, metric, src)
+    if err <= bound:
+        best, best_err = chans, err
+        if metric != "rot":
+            for f in _FACTORS_UP:
+                c2 = _fit_all(targets, reach, tscale, base * f, metric, bound)
+                e2 = achieved(clip, c2, metric, src)
+                if e2 > bound:
+                    break
+                if sum(c.nbytes() + 4 * len(c.keys) for c in c2) <= \
+                        sum(c.nbytes() + 4 * len(c.keys) for c in best):
+                    best, best_err = c2, e2
+    else:
+        for f in _FACTORS_DOWN:
+            c2 = _fit_all(targets, reach, tscale, base * f, metric, bound)
+            e2 = achieved(clip, c2, metric, src)
+            if e2 <= bound:
+                best, best_err = c2, e2
+                break
+    if best is None:                       # every frame, float32: the source's own values
+        best = []
+        for j, path, tg in targets:
+            st, dec = _store(tg, path, FLOAT)
+            best.append(Channel(j, path, list(range(clip.frames)), st, FLOAT, dec))
+        best_err = achieved(clip, best, metric, src)
+    report = {"metric": metric, "bound": float(bound), "achieved": float(best_err),
+              "keys": int(sum(len(c.keys) for c in best)), "channels": len(best)}
+    return best, report
