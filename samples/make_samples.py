@@ -28,7 +28,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(HERE), "src"))
 
-from geoanim import quaternion as qm  # noqa: E402
+from geoanim.core import quaternion as qm  # noqa: E402
 from geoanim.io.bvh import read_bvh, write_bvh  # noqa: E402
 from geoanim.clip import Clip, Skeleton  # noqa: E402
 
@@ -272,7 +272,7 @@ def write_samples(out_dir: str) -> list:
         f.write(bvh)
     written.append(path)
     try:
-        from geoanim.io.gltf import write_gltf
+        from geoanim.io.gltf_write import write_gltf
     except ImportError:
         print("geoanim.io.gltf.write_gltf not available: walk.glb not written", file=sys.stderr)
         return written
@@ -290,6 +290,34 @@ def write_samples(out_dir: str) -> list:
         f.write(glb)
     written.append(path)
     return written
+
+
+def three_animation_model() -> bytes:
+    """A GLB with the skinned body of ``walk.glb`` and three animations, "Walk" (the first two
+    seconds of the walk), "Run" (the walk at twice the speed) and "Idle" (a fifth of the walk's
+    motion around the rest pose, with a root that does not advance)."""
+    import tempfile
+    from geoanim.io.gltf_write import write_gltf
+    clip = read_bvh(write_bvh(make_clip()), "walk.bvh")
+    sk = clip.skeleton
+    walk = clip.window(0, 121).copy_with(name="Walk")
+    run = clip.copy_with(rotations=clip.rotations[::2], translations=clip.translations[::2],
+                         name="Run")
+    rest = np.broadcast_to(sk.rest_rotations, clip.rotations.shape)
+    idle_rot = qm.slerp(rest, clip.rotations, 0.2)
+    idle_tra = clip.translations.copy()
+    idle_tra[:, 0, 2] = idle_tra[0, 0, 2]
+    idle = clip.copy_with(rotations=idle_rot, translations=idle_tra, name="Idle")
+    with tempfile.TemporaryDirectory() as tmp:
+        cur = os.path.join(tmp, "base.glb")
+        with open(cur, "wb") as f:
+            f.write(base_model(clip))
+        for k, c in enumerate((walk, run, idle)):
+            data = write_gltf(c, binary=True, base=cur)
+            cur = os.path.join(tmp, f"m{k}.glb")
+            with open(cur, "wb") as f:
+                f.write(data)
+    return data
 
 
 def main(argv=None) -> int:

@@ -490,6 +490,10 @@ def _info_text(rec: dict) -> str:
         lines.append(f"  animations: {len(anims)}"
                      + (f" (shown: {rec.get('animation_index', 0)})" if anims else ""))
         for a in anims:
+            if "duration_s" not in a:       # an animation of a several-animation .geoanim
+                lines.append(f"    {a['index']}: {a['name']!r}, {a['frames']} frames at "
+                             f"{_fmt_fps(a['fps'])} fps, {a['bytes']} B")
+                continue
             dur = "?" if a["duration_s"] is None else f"{a['duration_s']:.3f} s"
             lines.append(f"    {a['index']}: {a['name']!r}, {a['channels']} channels,"
                          f" up to {a['keyframes']} keys per channel, {dur}")
@@ -560,6 +564,15 @@ def _encode_job(job) -> dict:
     from .io.formats import read_clip
     inp = job["input"]
     data = read_bytes(inp)
+    if job.get("kind") in ("glb", "gltf"):
+        return _encode_model_job(job, data)
+    if job.get("kind") == "geoanim" and len(job["animation"] or ()) != 1:
+        from .io.multi import encode_animations
+        multi = encode_animations(data, inp, job["animation"], job["fps"], job["options"])
+        if multi is not None:
+            return multi
+    if job["animation"] is not None and not isinstance(job["animation"], str):
+        job = dict(job, animation=(job["animation"][0] if job["animation"] else None))
     clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
     source_bytes = len(data)
     del data                       # memory: the parsed clip is all the encoder needs
@@ -568,7 +581,52 @@ def _encode_job(job) -> dict:
         blob, report = codec.encode_clip(clip, progress=job.get("progress"), **job["options"])
     except GeoanimError as e:
         raise e.with_path(_name(inp))
+    if job.get("kind") == "bvh":              # the decoded clip, as the output's name says
+        from .decode import decode_bytes
+        from .io.formats import write_clip
+        blob = write_clip(decode_bytes(blob, inp), "bvh")
     return {"data": blob, "report": report, "source_bytes": source_bytes}
+
+
+def _encode_model_job(job, data) -> dict:
+    """``encode MODEL.glb -o SMALL.glb``: the whole model, every skeletal animation compact."""
+    from .io.formats import detect
+    from .io.gltf_model import encode_model
+    inp = job["input"]
+    try:
+        kind = detect(data)
+    except GeoanimError as e:
+        raise e.with_path(_name(inp))
+    if kind not in ("glb", "gltf"):
+        raise GeoanimError(f"a .{job['kind']} output keeps a glTF model, and this is a {kind} file "
+                           "(write .geoanim, or .bvh)", _name(inp))
+    opts = job["options"]
+    blob, report = encode_model(data, inp, binary=(job["kind"] == "glb"),
+                                animations=job["animation"] or None, fps=job["fps"],
+                                max_error=opts.get("max_error"), metric=opts.get("error_metric", "vv"),
+                                shell=opts.get("shell"))
+    return {"data": blob, "report": report, "source_bytes": len(data)}
+
+
+def _model_summary(job, res) -> str:
+    r = res["report"]
+    parts = [f"{a['name'] or a['index']!s}: {a['frames']} frames -> {a['keys']} keys, "
+             f"max {a['metric']} {a['achieved']:.3g} <= {a['bound']:.3g}" for a in r["animations"]]
+    return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {len(parts)} animation(s) "
+            f"({'; '.join(parts)}), {res['source_bytes']} -> {len(res['data'])} B, "
+            f"{res['elapsed_s']:.1f} s")
+
+
+def _encode_output_kind(output: str, folder: bool) -> str:
+    """What ``encode`` writes for the name ``output``: ``geoanim`` (``.geoanim``, no extension,
+    stdout, folders), ``glb``, ``gltf`` or ``bvh``; any other extension is refused."""
+    if folder or output == "-":
+        return "geoanim"
+    ext = os.path.splitext(output)[1].lower().lstrip(".")
+    if ext in ("", "geoanim", "glb", "gltf", "bvh"):
+        return ext or "geoanim"
+    raise GeoanimError(f"cannot tell what to write from the name: use .geoanim (container), "
+                       f".glb / .gltf (the whole model, compact) or .bvh", output)
 
 
 def _err_deg(block) -> str:
@@ -610,7 +668,8 @@ def _encode_summary(job, res) -> str:
               show_default=True, help="Error the per-bone metric fit minimises.")
 @click.option("--bits", type=click.IntRange(min=8, max=32), default=16, show_default=True,
               metavar="B", help="Bits per stored rotation component: 8 to 16, or 32.")
-@click.option("--animation", metavar="NAME|INDEX", help="glTF: the animation to encode (default: the first).")
+@click.option("--animation", metavar="NAME|INDEX", multiple=True,
+              help="glTF: an animation to encode (repeatable; default: every skeletal animation).")
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
               help="glTF: sampling rate of the source (BVH keeps its own).")
 @click.option("--interp", type=_ModeChoice(), default=None,
@@ -641,6 +700,16 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
     if output == "-" and _stdout_is_terminal():
         raise click.UsageError("refusing to write binary .geoanim data to a terminal:"
                                " redirect stdout or use -o FILE")
+    folder = (len(inputs) > 1 or output.endswith(("/", os.sep))
+              or (output != "-" and os.path.isdir(output)))
+    kind = _encode_output_kind(output, folder)
+    if kind in ("glb", "gltf"):
+        src_of = click.get_current_context().get_parameter_source
+        given = [f"--{n}" for n in ("step", "rate", "interp", "objective", "bits")
+                 if src_of(n) not in (None, click.core.ParameterSource.DEFAULT)]
+        if given:
+            raise click.UsageError(f"{', '.join(given)} applies to .geoanim output; a .{kind} output "
+                                   "takes --max-error, --error-metric and --shell")
     outs = _plan_outputs(list(inputs), output, "geoanim")
     if interp is None:            # smooth by default; --max-error bounds the piecewise mode
         interp = "geodesic" if max_error is not None else "smooth"
@@ -649,14 +718,16 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         if step is not None or rate is not None:
             raise click.UsageError("give --max-error or --step/--rate, not both")
         options.update(max_error=max_error, error_metric=error_metric, shell=shell)
+    elif kind in ("glb", "gltf"):
+        options.update(error_metric=error_metric, shell=shell)
     elif shell is not None:
         raise click.UsageError("--shell needs --max-error")
-    jobs_ = [{"input": i, "output": o, "animation": _animation_arg(animation), "fps": fps,
+    jobs_ = [{"input": i, "output": o, "animation": tuple(animation), "fps": fps, "kind": kind,
               "options": options} for i, o in zip(inputs, outs)]
     tally = _Tally()
 
     def done(job, res):
-        _say(_encode_summary(job, res))
+        _say(_model_summary(job, res) if kind in ("glb", "gltf") else _encode_summary(job, res))
         if as_json:
             rec = {"input": job["input"], "output": job["output"],
                    "source_bytes": res["source_bytes"]}
@@ -682,10 +753,24 @@ def _decode_job(job) -> dict:
         kind = detect(data)
     except GeoanimError as e:
         raise e.with_path(_name(inp))
-    if job["animation"] is not None and kind not in ("gltf", "glb"):
+    if job["animation"] is not None and kind not in ("gltf", "glb", "geoanim"):
         raise GeoanimError("--animation applies to glTF/GLB input only", _name(inp))
     if kind == "geoanim":
         from .decode import decode_bytes
+        from .io import multi
+        if multi.is_multi(data):            # several animations: all into one glTF, or the chosen one
+            kw = {"fps": job["fps"], "metric": job["metric"], "force": job["force"]}
+            try:
+                if job["animation"] is None:
+                    blob, clips = multi.decode_all(data, inp, job["format"], job["base"], kw)
+                    return {"data": blob, "source_bytes": len(data), "joints": clips[0].joints,
+                            "frames": sum(c.frames for c in clips), "fps": float(clips[0].fps)}
+                data = multi.pick(data, inp, job["animation"])
+            except GeoanimError as e:
+                raise e.with_path(_name(inp))
+        elif job["animation"] is not None:
+            raise GeoanimError("--animation applies to glTF/GLB input or several-animation "
+                               ".geoanim files only", _name(inp))
         try:
             clip = decode_bytes(data, inp, fps=job["fps"], metric=job["metric"], force=job["force"])
         except GeoanimError as e:

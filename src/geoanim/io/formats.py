@@ -123,6 +123,13 @@ def info_record(path: str, animation, fps) -> dict:
             return rec
     if kind == "geoanim":
         from ..decode import container_info
+        from .multi import is_multi, multi_info, pick
+        if is_multi(data):                  # several animations: list them, describe one
+            try:
+                rec.update(multi_info(data, path))
+                data = pick(data, path, animation if animation is not None else 0)
+            except GeoanimError as e:
+                raise e.with_path(path)
         try:
             cinfo = container_info(data, path)
         except GeoanimError as e:

@@ -1,0 +1,111 @@
+"""Several animations in one ``.geoanim`` (version 2.0, :mod:`geoanim.format.multi`): encoding
+every skeletal animation of a glTF model, choosing one, decoding all, the ``info`` listing."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+from ..errors import GeoanimError
+from ..format.multi import is_multi, pack_multi, unpack_multi
+
+__all__ = ["encode_animations", "entries", "pick", "decode_all", "multi_info", "is_multi"]
+
+
+def encode_animations(data: bytes, path: str, animations, fps, options):
+    """The encode job result for a glTF input with several skeletal animations (every one, or
+    those in ``animations``), or None when there is one (the single-animation path applies)."""
+    from .formats import detect
+    try:
+        kind = detect(data)
+    except GeoanimError as e:
+        raise e.with_path(path)
+    if kind not in ("glb", "gltf"):
+        if animations:
+            raise GeoanimError("--animation applies to glTF/GLB input only", path)
+        return None
+    from .gltf_model import skeletal_animations
+    base_dir = os.path.dirname(os.path.abspath(path)) if path != "-" else os.getcwd()
+    clips = skeletal_animations(data, path, animations or None, fps, base_dir)
+    if len(clips) < 2 and not (animations and len(animations) > 1):
+        return None
+    from ..encoder import encode as codec
+    out, reports = [], []
+    for _, clip in clips:
+        try:
+            blob, report = codec.encode_clip(clip, **options)
+        except GeoanimError as e:
+            raise e.with_path(path)
+        out.append((clip.name, blob))
+        reports.append(dict(report, animation=clip.name))
+    if len(out) == 1:
+        return {"data": out[0][1], "report": reports[0], "source_bytes": len(data)}
+    report = dict(reports[0])
+    report["animations"] = reports
+    report["bones"] = reports[0].get("bones")
+    report["frames"] = sum(int(r.get("frames", 0)) for r in reports)
+    report["keyframes"] = sum(int(r.get("keyframes", 0)) for r in reports)
+    return {"data": pack_multi(out), "report": report, "source_bytes": len(data)}
+
+
+def entries(data: bytes, path=None) -> list:
+    """``[(name, version-1 container bytes)]``; a version-1 file is one unnamed entry."""
+    if is_multi(data):
+        return unpack_multi(data, path)
+    return [("", bytes(data))]
+
+
+def pick(data: bytes, path, animation) -> bytes:
+    """The entry of a version-2 file named ``animation`` (or at that index)."""
+    items = entries(data, path)
+    names = [n for n, _ in items]
+    if animation in names:
+        return items[names.index(animation)][1]
+    if str(animation).isdigit() and int(animation) < len(items):
+        return items[int(animation)][1]
+    raise GeoanimError(f"no animation {animation!r} (available: "
+                       + ", ".join(f"{i} {n!r}" for i, n in enumerate(names)) + ")", path)
+
+
+def decode_all(data: bytes, path, fmt: str, base, decode_kw: dict) -> tuple[bytes, list]:
+    """Every animation of a version-2 file into one glTF/GLB (``fmt``), into ``base`` when
+    given (else a skeleton-only file of the first, the others merged into it)."""
+    from ..decode import decode_bytes
+    from .gltf_write import write_gltf
+    if fmt == "bvh":
+        raise GeoanimError("a BVH holds one animation: choose one with --animation NAME", path)
+    clips = []
+    for name, blob in entries(data, path):
+        clip = decode_bytes(blob, path, **decode_kw)
+        if name and not clip.name:
+            clip = clip.copy_with(name=name)
+        clips.append(clip)
+    binary = fmt == "glb"
+    with tempfile.TemporaryDirectory(prefix="geoanim-") as tmp:
+        cur = base
+        out = None
+        for k, clip in enumerate(clips):
+            if cur is None:
+                out = write_gltf(clip, binary=True)
+            else:
+                extra = dict(clip.extra) if isinstance(clip.extra, dict) else {}
+                if k and cur != base:
+                    extra.pop("gltf_animation_index", None)   # appended / matched by name
+                out = write_gltf(clip.copy_with(extra=extra), binary=True, base=cur)
+            cur = os.path.join(tmp, f"step{k}.glb")
+            with open(cur, "wb") as f:
+                f.write(out)
+        if not binary:
+            out = write_gltf(clips[-1], binary=False, base=cur)
+    return out, clips
+
+
+def multi_info(data: bytes, path) -> dict:
+    """``{"animations": [...]}`` for ``geoanim info``: per entry name, bytes, frames, fps, joints."""
+    from ..decode import container_info
+    out = []
+    for i, (name, blob) in enumerate(entries(data, path)):
+        ci = container_info(blob, path)
+        out.append({"index": i, "name": name, "bytes": len(blob),
+                    "frames": ci.get("frames"), "fps": ci.get("fps"), "joints": ci.get("joints")})
+    return {"version": "2.0", "animations": out}
