@@ -564,15 +564,10 @@ def _encode_job(job) -> dict:
     from .io.formats import read_clip
     inp = job["input"]
     data = read_bytes(inp)
-    if job.get("kind") in ("glb", "gltf"):
-        return _encode_model_job(job, data)
-    if job.get("kind") == "geoanim" and len(job["animation"] or ()) != 1:
-        from .io.multi import encode_animations
-        multi = encode_animations(data, inp, job["animation"], job["fps"], job["options"])
-        if multi is not None:
-            return multi
-    if job["animation"] is not None and not isinstance(job["animation"], str):
-        job = dict(job, animation=(job["animation"][0] if job["animation"] else None))
+    from .io.multi import encode_outputs       # whole models, several animations (or one)
+    job, res = encode_outputs(job, data, _name(inp))
+    if res is not None:
+        return res
     clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
     source_bytes = len(data)
     del data                       # memory: the parsed clip is all the encoder needs
@@ -582,51 +577,9 @@ def _encode_job(job) -> dict:
     except GeoanimError as e:
         raise e.with_path(_name(inp))
     if job.get("kind") == "bvh":              # the decoded clip, as the output's name says
-        from .decode import decode_bytes
-        from .io.formats import write_clip
-        blob = write_clip(decode_bytes(blob, inp), "bvh")
+        from .io.formats import decoded_bvh
+        blob = decoded_bvh(blob, inp)
     return {"data": blob, "report": report, "source_bytes": source_bytes}
-
-
-def _encode_model_job(job, data) -> dict:
-    """``encode MODEL.glb -o SMALL.glb``: the whole model, every skeletal animation compact."""
-    from .io.formats import detect
-    from .io.gltf_model import encode_model
-    inp = job["input"]
-    try:
-        kind = detect(data)
-    except GeoanimError as e:
-        raise e.with_path(_name(inp))
-    if kind not in ("glb", "gltf"):
-        raise GeoanimError(f"a .{job['kind']} output keeps a glTF model, and this is a {kind} file "
-                           "(write .geoanim, or .bvh)", _name(inp))
-    opts = job["options"]
-    blob, report = encode_model(data, inp, binary=(job["kind"] == "glb"),
-                                animations=job["animation"] or None, fps=job["fps"],
-                                max_error=opts.get("max_error"), metric=opts.get("error_metric", "vv"),
-                                shell=opts.get("shell"))
-    return {"data": blob, "report": report, "source_bytes": len(data)}
-
-
-def _model_summary(job, res) -> str:
-    r = res["report"]
-    parts = [f"{a['name'] or a['index']!s}: {a['frames']} frames -> {a['keys']} keys, "
-             f"max {a['metric']} {a['achieved']:.3g} <= {a['bound']:.3g}" for a in r["animations"]]
-    return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {len(parts)} animation(s) "
-            f"({'; '.join(parts)}), {res['source_bytes']} -> {len(res['data'])} B, "
-            f"{res['elapsed_s']:.1f} s")
-
-
-def _encode_output_kind(output: str, folder: bool) -> str:
-    """What ``encode`` writes for the name ``output``: ``geoanim`` (``.geoanim``, no extension,
-    stdout, folders), ``glb``, ``gltf`` or ``bvh``; any other extension is refused."""
-    if folder or output == "-":
-        return "geoanim"
-    ext = os.path.splitext(output)[1].lower().lstrip(".")
-    if ext in ("", "geoanim", "glb", "gltf", "bvh"):
-        return ext or "geoanim"
-    raise GeoanimError(f"cannot tell what to write from the name: use .geoanim (container), "
-                       f".glb / .gltf (the whole model, compact) or .bvh", output)
 
 
 def _err_deg(block) -> str:
@@ -700,16 +653,11 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
     if output == "-" and _stdout_is_terminal():
         raise click.UsageError("refusing to write binary .geoanim data to a terminal:"
                                " redirect stdout or use -o FILE")
-    folder = (len(inputs) > 1 or output.endswith(("/", os.sep))
-              or (output != "-" and os.path.isdir(output)))
-    kind = _encode_output_kind(output, folder)
-    if kind in ("glb", "gltf"):
-        src_of = click.get_current_context().get_parameter_source
-        given = [f"--{n}" for n in ("step", "rate", "interp", "objective", "bits")
-                 if src_of(n) not in (None, click.core.ParameterSource.DEFAULT)]
-        if given:
-            raise click.UsageError(f"{', '.join(given)} applies to .geoanim output; a .{kind} output "
-                                   "takes --max-error, --error-metric and --shell")
+    from .io.formats import encode_output_kind
+    src_of = click.get_current_context().get_parameter_source
+    kind = encode_output_kind(output, len(inputs) > 1 or output.endswith(("/", os.sep)) or os.path.isdir(output),
+                              [n for n in ("step", "rate", "interp", "objective", "bits")
+                               if src_of(n) not in (None, click.core.ParameterSource.DEFAULT)])
     outs = _plan_outputs(list(inputs), output, "geoanim")
     if interp is None:            # smooth by default; --max-error bounds the piecewise mode
         interp = "geodesic" if max_error is not None else "smooth"
@@ -727,7 +675,9 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
     tally = _Tally()
 
     def done(job, res):
-        _say(_model_summary(job, res) if kind in ("glb", "gltf") else _encode_summary(job, res))
+        from .io.gltf_model import model_summary
+        _say(model_summary(_name(job["input"]), _out_name(job["output"]), res)
+             if kind in ("glb", "gltf") else _encode_summary(job, res))
         if as_json:
             rec = {"input": job["input"], "output": job["output"],
                    "source_bytes": res["source_bytes"]}
@@ -758,19 +708,10 @@ def _decode_job(job) -> dict:
     if kind == "geoanim":
         from .decode import decode_bytes
         from .io import multi
-        if multi.is_multi(data):            # several animations: all into one glTF, or the chosen one
-            kw = {"fps": job["fps"], "metric": job["metric"], "force": job["force"]}
-            try:
-                if job["animation"] is None:
-                    blob, clips = multi.decode_all(data, inp, job["format"], job["base"], kw)
-                    return {"data": blob, "source_bytes": len(data), "joints": clips[0].joints,
-                            "frames": sum(c.frames for c in clips), "fps": float(clips[0].fps)}
-                data = multi.pick(data, inp, job["animation"])
-            except GeoanimError as e:
-                raise e.with_path(_name(inp))
-        elif job["animation"] is not None:
-            raise GeoanimError("--animation applies to glTF/GLB input or several-animation "
-                               ".geoanim files only", _name(inp))
+        if multi.is_multi(data) or job["animation"] is not None:   # several animations, or one of them
+            data, res = multi.decode_job(job, data, _name(inp))
+            if res is not None:
+                return res
         try:
             clip = decode_bytes(data, inp, fps=job["fps"], metric=job["metric"], force=job["force"])
         except GeoanimError as e:

@@ -215,3 +215,29 @@ def animation_summaries(doc: dict) -> list:
                     "start_s": lo, "end_s": hi,
                     "duration_s": (hi - lo) if hi is not None else None})
     return out
+
+
+def encode_output_kind(output: str, folder: bool, container_options=()) -> str:
+    """What ``geoanim encode`` writes for the name ``output``: ``geoanim`` (``.geoanim``, a name
+    without extension, stdout, folders), ``glb`` / ``gltf`` (the whole model, compact) or ``bvh``
+    (the decoded clip); any other extension is refused (GeoanimError), and so are the
+    ``container_options`` given (``--step`` ...) with a glTF output (click.UsageError)."""
+    if folder or output == "-":
+        return "geoanim"
+    ext = os.path.splitext(output)[1].lower().lstrip(".")
+    if ext not in ("", "geoanim", "glb", "gltf", "bvh"):
+        raise GeoanimError("cannot tell what to write from the name: use .geoanim (container), "
+                           ".glb / .gltf (the whole model, compact) or .bvh", output)
+    if ext in ("glb", "gltf") and container_options:
+        import click
+        raise click.UsageError(f"{', '.join('--' + n for n in container_options)} applies to "
+                               f".geoanim output; a .{ext} output takes --max-error, --error-metric "
+                               "and --shell")
+    return ext or "geoanim"
+
+
+def decoded_bvh(blob: bytes, path: str) -> bytes:
+    """The BVH of a container's decoded clip (``geoanim encode X -o Y.bvh``)."""
+    from ..decode import decode_bytes
+    from .bvh import write_bvh
+    return write_bvh(decode_bytes(blob, path))

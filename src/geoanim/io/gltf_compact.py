@@ -30,7 +30,7 @@ DEFAULT_BOUND_REL = 0.001
 
 FLOAT, BYTE, SHORT = 5126, 5120, 5122
 _QUANT = {BYTE: (127.0, "<i1"), SHORT: (32767.0, "<i2")}
-_FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0)
+_FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 _FACTORS_DOWN = (0.5, 0.25, 0.125, 0.0625, 0.03125)
 
 
@@ -39,11 +39,12 @@ class Channel:
     (the accessor's array: float32 or normalized integers, ``(x, y, z, w)`` for rotations),
     ``ctype`` (its componentType) and ``decoded`` (the values a runtime reads, float64)."""
 
-    __slots__ = ("joint", "path", "keys", "values", "ctype", "decoded")
+    __slots__ = ("joint", "path", "keys", "values", "ctype", "decoded", "interp")
 
-    def __init__(self, joint, path, keys, values, ctype, decoded):
+    def __init__(self, joint, path, keys, values, ctype, decoded, interp="LINEAR"):
         self.joint, self.path, self.keys = int(joint), path, np.asarray(keys, dtype=np.int64)
         self.values, self.ctype, self.decoded = values, ctype, decoded
+        self.interp = interp
 
     def nbytes(self) -> int:
         return int(self.values.nbytes)
@@ -91,6 +92,9 @@ def evaluate_channel(ch: Channel, frames: int, spherical: bool = True) -> np.nda
     out[k[-1]:] = v[-1]
     for i in range(len(k) - 1):
         a, b = k[i], k[i + 1]
+        if ch.interp == "STEP":
+            out[a:b] = v[i]
+            continue
         u = (np.arange(a, b + 1) - a) / float(b - a)
         if ch.path == "rotation":
             sl, nl = _lerp_rot(v[i], v[i + 1], u)
@@ -146,6 +150,31 @@ def _fit_channel(target: np.ndarray, path: str, ctype: int, tol: float):
         keys.append(lo)
         a = lo
     return keys
+
+
+def _step_keys(target: np.ndarray, path: str, ctype: int, tol: float):
+    """STEP keys: a new key at every frame whose value is not within ``tol`` of the held one."""
+    _, dec = _store(target, path, ctype)
+    keys, cur = [0], dec[0]
+    for f in range(1, target.shape[0]):
+        e = (_rot_err(cur[None], target[f:f + 1])[0] if path == "rotation"
+             else float(np.abs(cur - target[f]).max()))
+        if e > tol:
+            if path == "rotation" and _rot_err(dec[f:f + 1], target[f:f + 1])[0] > tol:
+                return None
+            keys.append(f)
+            cur = dec[f]
+    return keys
+
+
+def _source_interp(clip: Clip) -> dict:
+    """``{(joint, path): interpolation}`` of the source's channels (glTF input)."""
+    ex = clip.extra if isinstance(clip.extra, dict) else {}
+    out = {}
+    for ch in ex.get("gltf_channels") or []:
+        if isinstance(ch, dict) and "joint" in ch:
+            out[(ch.get("joint"), ch.get("path"))] = ch.get("interpolation")
+    return out
 
 
 def _targets(clip: Clip):
@@ -225,8 +254,9 @@ def achieved(clip: Clip, chans: list, metric: str, src: Source) -> float:
     return e
 
 
-def _fit_all(targets, reach, tscale, budget, metric, bound):
+def _fit_all(targets, reach, tscale, budget, metric, bound, step=None):
     chans = []
+    step = step or {}
     for j, path, tg in targets:
         if metric == "rot":
             tol = math.radians(bound) if path == "rotation" else 1e-7 * max(1.0, float(np.abs(tg).max()))
@@ -241,20 +271,25 @@ def _fit_all(targets, reach, tscale, budget, metric, bound):
         else:
             modes = [FLOAT]
         best = None
-        for ct in modes:
-            keys = _fit_channel(tg, path, ct, tol)
-            if keys is None:
-                continue
-            st, dec = _store(tg[keys], path, ct)
-            cost = st.nbytes + 4 * len(keys)
-            if best is None or cost < best[0]:
-                best = (cost, Channel(j, path, keys, st, ct, dec))
+        for interp in (("STEP", "LINEAR") if step.get((j, path)) == "STEP" else ("LINEAR",)):
+            for ct in modes:
+                keys = (_step_keys if interp == "STEP" else _fit_channel)(tg, path, ct, tol)
+                if keys is None:
+                    continue
+                st, dec = _store(tg[keys], path, ct)
+                cost = st.nbytes + 4 * len(keys)
+                if best is None or cost < best[0]:
+                    best = (cost, Channel(j, path, keys, st, ct, dec, interp))
         if best is None:
             keys = list(range(tg.shape[0]))
             st, dec = _store(tg, path, FLOAT)
             best = (0, Channel(j, path, keys, st, FLOAT, dec))
         chans.append(best[1])
     return chans
+
+
+def _cost(chans) -> int:
+    return sum(c.nbytes() + 4 * len(c.keys) for c in chans)
 
 
 def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: float | None = None):
@@ -271,25 +306,33 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
         shell = SHELL_FRACTION * h
     src = Source(clip, shell)
     targets = _targets(clip)
+    step = _source_interp(clip)
     reach, tscale, nchain = _weights(clip, src, metric, shell)
     base = bound / nchain
     best, best_err = None, None
-    chans = _fit_all(targets, reach, tscale, base, metric, bound)
+    chans = _fit_all(targets, reach, tscale, base, metric, bound, step)
     err = achieved(clip, chans, metric, src)
     if err <= bound:
         best, best_err = chans, err
         if metric != "rot":
+            lo, hi = 1.0, None
             for f in _FACTORS_UP:
-                c2 = _fit_all(targets, reach, tscale, base * f, metric, bound)
+                c2 = _fit_all(targets, reach, tscale, base * f, metric, bound, step)
                 e2 = achieved(clip, c2, metric, src)
                 if e2 > bound:
+                    hi = f
                     break
-                if sum(c.nbytes() + 4 * len(c.keys) for c in c2) <= \
-                        sum(c.nbytes() + 4 * len(c.keys) for c in best):
+                lo = f
+                if _cost(c2) <= _cost(best):
+                    best, best_err = c2, e2
+            if hi is not None:                     # one more step between the last pass and the fail
+                c2 = _fit_all(targets, reach, tscale, base * lo * math.sqrt(2.0), metric, bound, step)
+                e2 = achieved(clip, c2, metric, src)
+                if e2 <= bound and _cost(c2) <= _cost(best):
                     best, best_err = c2, e2
     else:
         for f in _FACTORS_DOWN:
-            c2 = _fit_all(targets, reach, tscale, base * f, metric, bound)
+            c2 = _fit_all(targets, reach, tscale, base * f, metric, bound, step)
             e2 = achieved(clip, c2, metric, src)
             if e2 <= bound:
                 best, best_err = c2, e2

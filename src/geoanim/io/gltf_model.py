@@ -310,6 +310,17 @@ def skeletal_animations(data: bytes, path: str, animations=None, fps=None, base_
     return out
 
 
+def animation_data_bytes(doc: dict, anim: dict) -> int:
+    """Bytes of the accessors (inputs and outputs, each counted once) of ``anim``'s samplers."""
+    accessors = doc.get("accessors") or []
+    seen = set()
+    for smp in _dicts(anim.get("samplers")):
+        for k in ("input", "output"):
+            if is_int(smp.get(k)) and 0 <= smp[k] < len(accessors):
+                seen.add(smp[k])
+    return sum(_span(accessors[a]) for a in seen if isinstance(accessors[a], dict))
+
+
 def _quant_fields(ctype: int) -> dict:
     return {} if ctype == FLOAT else {"normalized": True}
 
@@ -346,7 +357,7 @@ def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
         atype = "VEC4" if ch.path == "rotation" else "VEC3"
         out = _add_accessor(doc, new_data, ch.values.tobytes(), ch.ctype, len(ch.keys), atype,
                             **_quant_fields(ch.ctype))
-        samplers.append({"input": inputs[key], "output": out, "interpolation": "LINEAR"})
+        samplers.append({"input": inputs[key], "output": out, "interpolation": ch.interp})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": n, "path": ch.path}})
         covered.add((n, ch.path))
     old_samplers = old.get("samplers") if isinstance(old.get("samplers"), list) else []
@@ -397,9 +408,22 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
             bound = None if max_error is None else parse_max_error(max_error, metric, h)
             sh = parse_shell(shell, h)
             chans, rep = fit_clip(clip, bound, metric, sh)
-            anims[i] = _compact_animation(doc, new_data, clip, chans, anims[i] if isinstance(anims[i], dict) else {})
+            old = anims[i] if isinstance(anims[i], dict) else {}
+            n_acc = len(doc.get("accessors") or [])
+            new_anim = _compact_animation(doc, new_data, clip, chans, old)
+            added = sum(len(new_data[k][0]) for k in range(n_acc, len(doc.get("accessors") or [])))
+            before = animation_data_bytes(doc, old)
+            if added >= before:                    # the source's samplers are smaller: kept exact
+                for k in range(n_acc, len(doc["accessors"])):
+                    new_data.pop(k, None)
+                del doc["accessors"][n_acc:]
+                rep.update(achieved=0.0, keys=None, kept=True)
+            else:
+                anims[i] = new_anim
+                rep["kept"] = False
             rep.update(index=i, name=clip.name, frames=clip.frames, fps=float(clip.fps),
-                       joints=clip.joints)
+                       joints=clip.joints, source_animation_bytes=before,
+                       animation_bytes=before if rep["kept"] else added)
             report["animations"].append(rep)
             if progress is not None:
                 progress(len(report["animations"]), len(clips))
@@ -428,3 +452,32 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
     report["source_bytes"] = len(data)
     report["bytes"] = len(out)
     return out, report
+
+
+def encode_model_job(job: dict, data: bytes, shown: str) -> dict:
+    """The ``geoanim encode`` job of a ``.glb`` / ``.gltf`` output (``job["kind"]``)."""
+    head = data[:4096].lstrip(b"\xef\xbb\xbf \t\r\n")
+    if not (data.startswith(b"glTF") or head.startswith(b"{")):
+        raise GeoanimError(f"a .{job['kind']} output keeps the input's glTF model, and this is not a "
+                           "glTF/GLB file (write .geoanim or .bvh)", shown)
+    opts = job["options"]
+    blob, report = encode_model(data, job["input"], binary=(job["kind"] == "glb"),
+                                animations=job["animation"] or None, fps=job["fps"],
+                                max_error=opts.get("max_error"), metric=opts.get("error_metric", "vv"),
+                                shell=opts.get("shell"))
+    return {"data": blob, "report": report, "source_bytes": len(data)}
+
+
+def model_summary(src: str, out: str, res: dict) -> str:
+    """The one-line summary of a whole-model encode."""
+    parts = []
+    for a in res["report"]["animations"]:
+        label = a["name"] or str(a["index"])
+        if a.get("kept"):
+            parts.append(f"{label}: kept ({a['source_animation_bytes']} B, the source's is smaller)")
+        else:
+            parts.append(f"{label}: {a['frames']} frames -> {a['keys']} keys, "
+                         f"{a['source_animation_bytes']} -> {a['animation_bytes']} B, "
+                         f"max {a['metric']} {a['achieved']:.3g} <= {a['bound']:.3g}")
+    return (f"{src} -> {out}: {len(parts)} animation(s) ({'; '.join(parts)}), "
+            f"{res['source_bytes']} -> {len(res['data'])} B, {res['elapsed_s']:.1f} s")

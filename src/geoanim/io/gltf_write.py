@@ -17,6 +17,7 @@ from ..clip import Clip
 from ..core import quaternion as qm
 from ..errors import FormatError, GeoanimError
 from ..fileio import read_bytes
+from .gltf_model import compact_views
 from .gltf import (SAFE_EXTENSION_PREFIXES, GltfDoc, as_dict, as_int, as_list, as_numbers, decompose_matrix, few,
                    flush_warnings, is_int, load_uri, node_name, parse_container, root_parent, trs_matrix)
 
@@ -523,20 +524,11 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
         accessors = kept
     doc["accessors"] = accessors
 
-    # rebuild the binary buffer: every kept view, copied compactly into buffer 0
-    views = as_list(doc, "bufferViews", "glTF")
-    used_views = {c[k] for c, k in _view_refs(doc) if is_int(c[k])}
-    keep_views = [v for v in range(len(views)) if (v in used_views or not safe)]
+    # rebuild the binary buffer into buffer 0: only the bytes that kept accessors and images
+    # reference (a view shared with the replaced animation's data keeps only the other spans)
+    as_list(doc, "bufferViews", "glTF")
     blob = _Blob()
-    vmap = {}
-    for v in keep_views:
-        raw, _ = src.view_bytes(v)
-        old = views[v]
-        fields = {k: old[k] for k in old if k not in ("buffer", "byteOffset", "byteLength")}
-        vmap[v] = blob.add_view(raw, **fields)
-    for c, k in list(_view_refs(doc)):
-        if is_int(c[k]) and c[k] in vmap:
-            c[k] = vmap[c[k]]
+    compact_views(doc, src, blob, keep_all=not safe)
     # external images go into the buffer so that the output is one file
     for i, img in enumerate(doc.get("images", []) or []):
         if not isinstance(img, dict) or not isinstance(img.get("uri"), str):

@@ -15,12 +15,8 @@ __all__ = ["encode_animations", "entries", "pick", "decode_all", "multi_info", "
 def encode_animations(data: bytes, path: str, animations, fps, options):
     """The encode job result for a glTF input with several skeletal animations (every one, or
     those in ``animations``), or None when there is one (the single-animation path applies)."""
-    from .formats import detect
-    try:
-        kind = detect(data)
-    except GeoanimError as e:
-        raise e.with_path(path)
-    if kind not in ("glb", "gltf"):
+    head = data[:4096].lstrip(b"\xef\xbb\xbf \t\r\n")
+    if not (data.startswith(b"glTF") or head.startswith(b"{")):
         if animations:
             raise GeoanimError("--animation applies to glTF/GLB input only", path)
         return None
@@ -46,6 +42,21 @@ def encode_animations(data: bytes, path: str, animations, fps, options):
     report["frames"] = sum(int(r.get("frames", 0)) for r in reports)
     report["keyframes"] = sum(int(r.get("keyframes", 0)) for r in reports)
     return {"data": pack_multi(out), "report": report, "source_bytes": len(data)}
+
+
+def encode_outputs(job: dict, data: bytes, shown: str):
+    """``(job, result)`` of ``geoanim encode`` before the single-animation path: a ``.glb`` /
+    ``.gltf`` output (the whole model) or several animations (a version-2 file) give the result;
+    otherwise the job with ``animation`` as one selector (or None) and no result."""
+    if job.get("kind") in ("glb", "gltf"):
+        from .gltf_model import encode_model_job
+        return job, encode_model_job(job, data, shown)
+    sel = tuple(job["animation"] or ())
+    if job.get("kind", "geoanim") == "geoanim" and len(sel) != 1:
+        res = encode_animations(data, job["input"], sel, job["fps"], job["options"])
+        if res is not None:
+            return job, res
+    return dict(job, animation=(sel[0] if sel else None)), None
 
 
 def entries(data: bytes, path=None) -> list:
@@ -109,3 +120,21 @@ def multi_info(data: bytes, path) -> dict:
         out.append({"index": i, "name": name, "bytes": len(blob),
                     "frames": ci.get("frames"), "fps": ci.get("fps"), "joints": ci.get("joints")})
     return {"version": "2.0", "animations": out}
+
+
+def decode_job(job: dict, data: bytes, shown: str):
+    """``(data, result)`` for ``geoanim decode`` of a ``.geoanim``: a version-2 file without
+    ``--animation`` gives the finished result (every animation in one glTF); with it, the chosen
+    entry's bytes and None (decoded as a version-1 file)."""
+    try:
+        if not is_multi(data):
+            raise GeoanimError("--animation applies to glTF/GLB input or several-animation "
+                               ".geoanim files only")
+        if job["animation"] is None:
+            kw = {"fps": job["fps"], "metric": job["metric"], "force": job["force"]}
+            blob, clips = decode_all(data, job["input"], job["format"], job["base"], kw)
+            return data, {"data": blob, "source_bytes": len(data), "joints": clips[0].joints,
+                          "frames": sum(c.frames for c in clips), "fps": float(clips[0].fps)}
+        return pick(data, job["input"], job["animation"]), None
+    except GeoanimError as e:
+        raise e.with_path(shown)
