@@ -334,6 +334,21 @@ def _add_accessor(doc, new_data, raw: bytes, ctype: int, count: int, atype: str,
     return i
 
 
+def _frame_times(clip, offset: float) -> np.ndarray:
+    """float32 time of every frame: the source's own key times when the frames are the source's
+    keys (so kept keys are bit-identical), else ``offset + f / fps``."""
+    t = (np.arange(clip.frames, dtype=np.float64) / clip.fps + offset).astype("<f4")
+    ex = clip.extra if isinstance(clip.extra, dict) else {}
+    src = set()
+    for ch in ex.get("gltf_channels") or []:
+        if isinstance(ch, dict):
+            src.update(float(x) for x in np.asarray(ch.get("times", ()), dtype=np.float64).ravel())
+    src = np.array(sorted(src), dtype=np.float64)
+    if len(src) == clip.frames and np.all(np.abs(src - t) <= 1e-3 / clip.fps):
+        return src.astype("<f4")
+    return t
+
+
 def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
     """The animation dict of ``chans`` (new accessors appended to ``doc``), with the channels of
     ``old`` that the clip does not cover kept as they are."""
@@ -345,10 +360,11 @@ def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
         offset = 0.0
     if not np.isfinite(offset):
         offset = 0.0
+    table = _frame_times(clip, offset)
     inputs = {}
     samplers, channels, covered = [], [], set()
     for ch in chans:
-        t = (ch.keys.astype(np.float64) / clip.fps + offset).astype("<f4")
+        t = table[ch.keys]
         key = t.tobytes()
         if key not in inputs:
             inputs[key] = _add_accessor(doc, new_data, key, FLOAT, len(t), "SCALAR",

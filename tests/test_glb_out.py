@@ -1,0 +1,274 @@
+"""``geoanim encode X.glb -o Y.glb``: the whole model with compact animations.
+
+On every corpus glTF model, ``samples/walk.glb`` and a generated model with a mesh and three
+animations (``samples/make_samples.py``): Y is smaller than X, valid for the Khronos
+glTF-Validator (0 errors, no warning X does not have), has every animation under its name, no
+accessor or bufferView that nothing references, rotations stored as normalized integers where
+the bound allows, and every animation within the bound at every source frame; Blender's glTF
+importer plays every animation (one action each, the written key frames, the bone positions of
+the source within the bound).  Also: the output-name rule and ``decode --base`` cleanliness.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SAMPLES, corpus_dir, run_cli
+
+sys.path.insert(0, str(SAMPLES))
+
+from geoanim.io.gltf import read_gltf  # noqa: E402
+from geoanim.io.gltf_compact import DEFAULT_BOUND_REL  # noqa: E402
+from geoanim.io.gltf_model import skeletal_animations  # noqa: E402
+from geoanim.metrics import compare_clips  # noqa: E402
+
+BLENDER_ACTIONS = pathlib.Path(__file__).resolve().parent / "blender" / "dump_actions.py"
+
+
+def gltf_json(data: bytes) -> dict:
+    if data[:4] == b"glTF":
+        n = int.from_bytes(data[12:16], "little")
+        return json.loads(data[20:20 + n])
+    return json.loads(data)
+
+
+def _models(tmp) -> list:
+    out = sorted(corpus_dir("gltf/khronos").glob("*/glTF-Binary/*.glb"))
+    out.append(SAMPLES / "walk.glb")
+    import make_samples
+    three = tmp / "ThreeAnimations.glb"
+    three.write_bytes(make_samples.three_animation_model())
+    out.append(three)
+    return out
+
+
+@pytest.fixture(scope="module")
+def compact(tmp_path_factory):
+    """{stem: (X path, Y path)} for every model, Y = ``geoanim encode X -o Y.glb``."""
+    tmp = tmp_path_factory.mktemp("glb_out")
+    res = {}
+    for x in _models(tmp):
+        y = tmp / f"{x.stem}.small.glb"
+        run_cli("-q", "encode", x, "-o", y, check=True)
+        res[x.stem] = (x, y)
+    return res
+
+
+def orphans(doc: dict) -> tuple[set, set]:
+    """(accessor indices, bufferView indices) that nothing references."""
+    used_acc = set()
+    for m in doc.get("meshes", []):
+        for p in m.get("primitives", []):
+            used_acc |= set(p.get("attributes", {}).values())
+            if "indices" in p:
+                used_acc.add(p["indices"])
+            for t in p.get("targets", []):
+                used_acc |= set(t.values())
+    for s in doc.get("skins", []):
+        if "inverseBindMatrices" in s:
+            used_acc.add(s["inverseBindMatrices"])
+    for a in doc.get("animations", []):
+        for s in a.get("samplers", []):
+            used_acc |= {s["input"], s["output"]}
+    used_view = {a["bufferView"] for a in doc.get("accessors", []) if "bufferView" in a}
+    used_view |= {i["bufferView"] for i in doc.get("images", []) if "bufferView" in i}
+    return (set(range(len(doc.get("accessors", [])))) - used_acc,
+            set(range(len(doc.get("bufferViews", [])))) - used_view)
+
+
+def test_output_name_rule(tmp_path):
+    src = SAMPLES / "walk.glb"
+    for name in ("oops.xyz", "oops.geoanim.tmp"):
+        p = run_cli("encode", src, "-o", tmp_path / name)
+        err = p.stderr.decode()
+        assert p.returncode == 2 and err.count("\n") == 1 and err.startswith("geoanim: error: "), err
+        assert "Traceback" not in err and not (tmp_path / name).exists()
+    p = run_cli("encode", SAMPLES / "walk.bvh", "-o", tmp_path / "w.glb")      # no model to keep
+    assert p.returncode == 2 and "glTF" in p.stderr.decode() and not (tmp_path / "w.glb").exists()
+    p = run_cli("encode", src, "-o", tmp_path / "s.glb", "--step", "4")      # container-only flag
+    assert p.returncode == 2 and "--step" in p.stderr.decode() and not (tmp_path / "s.glb").exists()
+    run_cli("-q", "encode", src, "-o", tmp_path / "w.bvh", check=True)          # .bvh: a BVH
+    assert (tmp_path / "w.bvh").read_bytes().startswith(b"HIERARCHY")
+    run_cli("-q", "encode", src, "-o", tmp_path / "w.gltf", check=True)         # .gltf: glTF JSON
+    assert gltf_json((tmp_path / "w.gltf").read_bytes())["asset"]["version"] == "2.0"
+
+
+def test_compact_models(compact):
+    import validator
+    reason = validator.available()
+    if reason:
+        pytest.skip(reason)
+    names = sorted(compact)
+    blobs = []
+    for n in names:
+        blobs += [compact[n][0].read_bytes(), compact[n][1].read_bytes()]
+    reports = validator.validate_many(blobs)
+    quantized = 0
+    for k, n in enumerate(names):
+        x, y = compact[n]
+        xd, yd = x.read_bytes(), y.read_bytes()
+        assert len(yd) < len(xd), f"{n}: {len(xd)} -> {len(yd)} bytes"
+        rx, ry = reports[2 * k], reports[2 * k + 1]
+        assert ry["issues"]["numErrors"] == 0, (n, validator.errors(ry)[:5])
+        warn = lambda r: {m["code"] for m in r["issues"]["messages"] if m["severity"] == 1}  # noqa: E731
+        assert warn(ry) <= warn(rx), (n, warn(ry) - warn(rx))
+        dx, dy = gltf_json(xd), gltf_json(yd)
+        assert [a.get("name") for a in dx["animations"]] == [a.get("name") for a in dy["animations"]]
+        assert len(dy.get("buffers", [])) == 1
+        assert orphans(dy) == (set(), set()), f"{n}: orphaned accessors / bufferViews {orphans(dy)}"
+        assert len(dy.get("meshes", [])) == len(dx.get("meshes", []))
+        assert len(dy.get("skins", [])) == len(dx.get("skins", []))
+        out_types = [dy["accessors"][s["output"]]["componentType"]
+                     for a in dy["animations"] for s in a["samplers"]]
+        quantized += sum(t in (5120, 5122) for t in out_types)
+        # every animation within the bound at every source frame, read back by name
+        for i, ref in skeletal_animations(xd, str(x), base_dir=str(x.parent)):
+            back = read_gltf(yd, str(y), animation=i, fps=ref.fps)
+            # an explicit rate may add one held frame past the last key (float32 times)
+            assert back.name == ref.name and back.frames in (ref.frames, ref.frames + 1)
+            back = back.window(0, ref.frames)
+            bound = DEFAULT_BOUND_REL * ref.skeleton.height()
+            vv = compare_clips(ref, back)["vv_max"] or 0.0
+            assert vv <= bound * (1 + 1e-6) + 1e-9, f"{n} animation {i}: vv {vv} > {bound}"
+    assert quantized > 0, "no rotation stored as normalized integers"
+
+
+def test_deterministic_and_bound(tmp_path, compact):
+    x, y = compact["RiggedSimple"] if "RiggedSimple" in compact else compact["walk"]
+    y2 = tmp_path / "again.glb"
+    run_cli("-q", "encode", x, "-o", y2, check=True)
+    assert y2.read_bytes() == y.read_bytes()
+    y3 = tmp_path / "loose.glb"                                   # a looser bound: fewer bytes
+    run_cli("-q", "encode", x, "-o", y3, "--max-error", "2%", check=True)
+    assert len(y3.read_bytes()) < len(y.read_bytes())
+
+
+def test_three_animations_container(tmp_path, compact):
+    x, _ = compact["ThreeAnimations"]
+    c = tmp_path / "three.geoanim"
+    run_cli("-q", "encode", x, "-o", c, "--max-error", "1%", check=True)
+    data = c.read_bytes()
+    assert data[8:10] == b"\x02\x00"                             # version 2: several animations
+    info = json.loads(run_cli("info", c, "--json", check=True).stdout)
+    assert [a["name"] for a in info["animations"]] == ["Walk", "Run", "Idle"]
+    out = tmp_path / "all.glb"
+    run_cli("-q", "decode", c, "-o", out, "--base", x, check=True)
+    doc = gltf_json(out.read_bytes())
+    assert [a["name"] for a in doc["animations"]] == ["Walk", "Run", "Idle"]
+    assert orphans(doc) == (set(), set())
+    one = tmp_path / "run.bvh"
+    run_cli("-q", "decode", c, "-o", one, "--animation", "Run", check=True)
+    assert one.read_bytes().startswith(b"HIERARCHY")
+    sel = tmp_path / "two.geoanim"                                # --animation repeatable
+    run_cli("-q", "encode", x, "-o", sel, "--animation", "Idle", "--animation", "Walk",
+            "--max-error", "1%", check=True)
+    info = json.loads(run_cli("info", sel, "--json", check=True).stdout)
+    assert [a["name"] for a in info["animations"]] == ["Walk", "Idle"]
+    single = tmp_path / "walk.geoanim"                            # one animation: version 1
+    run_cli("-q", "encode", x, "-o", single, "--animation", "Walk", "--max-error", "1%", check=True)
+    assert single.read_bytes()[8:10] == b"\x01\x00"
+    for bad in (data[:-1], data[:40] + bytes([data[40] ^ 1]) + data[41:]):   # truncated, flipped
+        b = tmp_path / "bad.geoanim"
+        b.write_bytes(bad)
+        p = run_cli("decode", b, "-o", tmp_path / "bad.glb")
+        err = p.stderr.decode()
+        assert p.returncode == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+        assert not (tmp_path / "bad.glb").exists()
+
+
+def test_decode_base_keeps_no_replaced_data(tmp_path):
+    src = corpus_dir("gltf/khronos") / "CesiumMan/glTF-Binary/CesiumMan.glb"
+    c = tmp_path / "c.geoanim"
+    run_cli("-q", "encode", src, "-o", c, check=True)
+    out = tmp_path / "d.glb"
+    run_cli("-q", "decode", c, "-o", out, "--base", src, check=True)
+    doc = gltf_json(out.read_bytes())
+    assert orphans(doc) == (set(), set())
+    # dense float frames (the source's own key count) in no more bytes than the source
+    assert len(out.read_bytes()) <= src.stat().st_size
+
+
+# ---------------------------------------------------------------------------
+# Blender
+# ---------------------------------------------------------------------------
+
+def _blender_actions(path, frames, scene_fps, tmp_path) -> dict:
+    from test_clients import blender_env, blender_exe
+    exe = blender_exe()
+    out = tmp_path / (path.name + ".actions.json")
+    cmd = [exe, "-b", "--factory-startup", "--python-exit-code", "3", "--python", str(BLENDER_ACTIONS),
+           "--", "--input", str(path), "--output", str(out), "--frames",
+           ",".join(repr(float(f)) for f in frames), "--scene-fps", str(int(scene_fps))]
+    p = subprocess.run(cmd, capture_output=True, timeout=300, env=blender_env(exe))
+    if p.returncode == 4:
+        pytest.skip("Blender's Python has no numpy")
+    assert p.returncode == 0 and out.exists(), (p.stdout + p.stderr).decode(errors="replace")[-3000:]
+    return json.loads(out.read_text())
+
+
+@pytest.mark.parametrize("stem", ["CesiumMan", "RiggedSimple", "RiggedFigure", "walk", "ThreeAnimations"])
+def test_compact_in_blender(stem, compact, tmp_path):
+    """Blender imports one action per animation, with the written key frames, and plays each
+    within the bound of the source at its frames (bone heads vs the source's FK)."""
+    from test_clients import _parent_world, yup_to_blender
+    if stem not in compact:
+        pytest.skip(f"{stem} not in the corpus")
+    x, y = compact[stem]
+    xd, yd = x.read_bytes(), y.read_bytes()
+    refs = skeletal_animations(xd, str(x), base_dir=str(x.parent))
+    fps = refs[0][1].fps
+    if any(abs(r.fps - fps) > 1e-9 for _, r in refs):
+        pytest.skip("animations at different rates")
+    scene_fps = int(round(fps)) if abs(fps - round(fps)) < 1e-9 and fps >= 1 else 24
+    F = max(int(np.ceil(float(r.extra.get("gltf_time_offset", 0.0)) * fps - 1e-6)) + r.frames
+            for _, r in refs)
+    dump = _blender_actions(y, np.arange(F) / fps * scene_fps, scene_fps, tmp_path)
+    doc = gltf_json(yd)
+    actions = dump["actions"]
+    assert len(actions) >= len(refs), (sorted(actions), [r.name for _, r in refs])
+    for i, ref in refs:
+        anim = doc["animations"][i]
+        name = anim.get("name") or ""
+        hits = [a for a in actions if name and a.startswith(name)] or \
+               [a for a in actions if not name]
+        assert hits, f"no Blender action for animation {name!r}: {sorted(actions)}"
+        act = actions[hits[0]]
+        times = set()
+        for s in anim["samplers"]:
+            a = doc["accessors"][s["input"]]
+            off = a.get("byteOffset", 0) + doc["bufferViews"][a["bufferView"]].get("byteOffset", 0)
+            bin_start = 20 + int.from_bytes(yd[12:16], "little") + 8
+            t = np.frombuffer(yd, "<f4", a["count"], bin_start + off)
+            times |= {round(float(v) * scene_fps, 3) for v in t}
+        t0 = float(ref.extra.get("gltf_time_offset", 0.0))
+        assert len(act["key_frames"]) == len(times), (name, len(act["key_frames"]), len(times))
+        # pose: Blender's bone heads at the source frames vs the source's FK, in scene space
+        frames = np.arange(ref.frames)
+        k = np.round(t0 * fps + frames).astype(int)        # rows of the dump: frames / fps
+        names = ref.skeleton.names
+        heads = act["heads"]
+        missing = [n for n in names if n not in heads]
+        assert not missing, missing[:5]
+        bpos = np.stack([np.asarray(heads[n])[k] for n in names], axis=1)
+        pos = ref.world()[0]
+        roots = np.nonzero(ref.skeleton.parents < 0)[0]
+        root_of = np.arange(ref.joints)
+        for j in range(ref.joints):
+            p = ref.skeleton.parents[j]
+            root_of[j] = j if p < 0 else root_of[p]
+        scale = 1.0
+        for r in roots:
+            A = _parent_world(doc, names[r])
+            sel = root_of == r
+            pos[:, sel] = pos[:, sel] @ A[:3, :3].T + A[:3, 3]
+            scale = abs(np.linalg.det(A[:3, :3])) ** (1 / 3)
+        h = ref.skeleton.height()
+        tol = (2 * DEFAULT_BOUND_REL + 1e-4) * h * scale
+        dev = np.linalg.norm(bpos - yup_to_blender(pos), axis=-1).max()
+        assert dev <= tol, f"{stem} {name!r}: Blender differs from the source by {dev:.3g} > {tol:.3g}"
