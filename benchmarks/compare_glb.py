@@ -9,7 +9,8 @@ For every corpus glTF model (``$GEOANIM_CORPUS/gltf/khronos/*/glTF-Binary/*.glb`
 2. every skeletal animation of X (the reference, read by geoanim at its key rate) against the same
    animation of P, by name: ``vv_max`` (worst virtual-vertex error, shell 2 % of the height);
 3. ``geoanim encode X.glb -o Y.glb --max-error E`` with E = the smallest ``vv_max`` gltfpack reached
-   over the model's animations (so geoanim's bound is at most gltfpack's error on every animation),
+   over the model's animations, at most 1 % of the skeleton height (so geoanim's bound is at most
+   gltfpack's error on every animation),
    read back and measured the same way;
 4. animation bytes of both files (``compare_peers.animation_bytes``: the bufferViews holding
    animation accessors, as stored, meshopt-compressed length for gltfpack).
@@ -73,9 +74,17 @@ def run_model(name, src: pathlib.Path, work: pathlib.Path, tools: dict) -> dict:
                 [tools["gltf-transform"], "copy", str(pk), str(dec)]):
         print("$", " ".join(os.path.basename(c) if k == 0 else c for k, c in enumerate(cmd)), flush=True)
         subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+    plain = mdir / "gltfpack-plain.glb"                # the same without meshopt compression
+    cmd = [tools["gltfpack"], "-i", str(src), "-o", str(plain), "-kn"]
+    print("$", " ".join(["gltfpack"] + cmd[1:]), flush=True)
+    subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+    plain_bytes = cp.animation_bytes(cp.gltf_json(plain.read_bytes()))["bytes"]
     pk_err = measure(refs, dec)
     pk_bytes = cp.animation_bytes(cp.gltf_json(pk.read_bytes()))["bytes"]
-    bound = max(min(e for e in pk_err if e is not None), 1e-9)
+    # E: gltfpack's lowest worst error over the animations, capped at geoanim's default bound
+    h = min(r.skeleton.height() for _, r in refs)
+    from geoanim.io.gltf_compact import DEFAULT_BOUND_REL
+    bound = max(min(min(e for e in pk_err if e is not None), 10 * DEFAULT_BOUND_REL * h), 1e-9)
     t = time.perf_counter()
     out, rep = encode_model(data, str(src), max_error=bound)
     el = time.perf_counter() - t
@@ -86,6 +95,7 @@ def run_model(name, src: pathlib.Path, work: pathlib.Path, tools: dict) -> dict:
     src_bytes = cp.animation_bytes(cp.gltf_json(data))["bytes"]
     return {"name": name, "x": len(data), "y": len(out), "p": pk.stat().st_size,
             "anims": len(refs), "src_anim": src_bytes, "ga_anim": ga_bytes, "pk_anim": pk_bytes,
+            "pk_plain": plain_bytes,
             "ga_vv": max(ga_err), "pk_vv": max(pk_err), "pk_vv_min": bound,
             "ok": all(g <= p * (1 + 1e-9) for g, p in zip(ga_err, pk_err)), "seconds": el}
 
@@ -93,18 +103,21 @@ def run_model(name, src: pathlib.Path, work: pathlib.Path, tools: dict) -> dict:
 def table(rows) -> str:
     L = [BEGIN, "",
          "| model | animations | X bytes | Y bytes (geoanim) | gltfpack -cc file | anim bytes X | "
-         "anim bytes Y | anim bytes gltfpack | Y / gltfpack | worst vv Y | worst vv gltfpack | "
-         "Y ≤ gltfpack error on every animation | encode s |",
-         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+         "anim bytes Y | anim bytes gltfpack -cc | Y / gltfpack -cc | anim bytes gltfpack (no -c) | "
+         "worst vv Y | worst vv gltfpack | Y ≤ gltfpack error on every animation | encode s |",
+         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     for r in rows:
         L.append(f"| {r['name']} | {r['anims']} | {r['x']:,} | {r['y']:,} | {r['p']:,} | "
                  f"{r['src_anim']:,} | {r['ga_anim']:,} | {r['pk_anim']:,} | "
-                 f"{100 * r['ga_anim'] / max(r['pk_anim'], 1):.0f} % | {r['ga_vv']:.3g} | "
+                 f"{100 * r['ga_anim'] / max(r['pk_anim'], 1):.0f} % | {r['pk_plain']:,} | {r['ga_vv']:.3g} | "
                  f"{r['pk_vv']:.3g} | {'yes' if r['ok'] else 'no'} | {r['seconds']:.1f} |")
     fewer = sum(r["ga_anim"] < r["pk_anim"] for r in rows)
     smaller = sum(r["y"] < r["x"] for r in rows)
+    plain = sum(r["ga_anim"] < r["pk_plain"] for r in rows)
     L += ["", f"geoanim's animation bytes are fewer than gltfpack -cc's on {fewer} of {len(rows)} "
-          f"models, at a worst virtual-vertex error at most gltfpack's on "
+          f"models and fewer than gltfpack's without meshopt compression on {plain} of {len(rows)}, "
+          "each "
+          f"at a worst virtual-vertex error at most gltfpack's on "
           f"{sum(r['ok'] for r in rows)} of {len(rows)}; Y is smaller than X on {smaller} of "
           f"{len(rows)}.", "", END]
     return "\n".join(L)
@@ -130,7 +143,9 @@ def main(argv=None) -> int:
             f"@gltf-transform/cli {versions.get('gltf-transform')}, node {versions.get('node')}.", "",
             "Commands: `gltfpack -i X.glb -o P.glb -cc -kn` (read back after `gltf-transform copy`), "
             "`geoanim encode X.glb -o Y.glb --max-error E` with E the smallest worst virtual-vertex "
-            "error gltfpack reached on the model's animations.  *anim bytes*: the bufferViews "
+            "error gltfpack reached on the model's animations (at most 1 % of the skeleton height). "
+            "*no -c*: `gltfpack -i X.glb -o P.glb -kn`, the same quantized animation without "
+            "meshopt compression (a file any glTF runtime reads without a decoder, as Y).  *anim bytes*: the bufferViews "
             "holding animation accessors as stored (meshopt-compressed length for gltfpack); the "
             "other columns are whole files (gltfpack also compresses meshes and textures' "
             "containers, geoanim keeps them as they are).  *worst vv*: largest virtual-vertex "

@@ -83,7 +83,7 @@ def orphans(doc: dict) -> tuple[set, set]:
 
 
 def test_output_name_rule(tmp_path):
-    src = SAMPLES / "walk.glb"
+    src = corpus_dir("gltf/khronos") / "RiggedSimple/glTF-Binary/RiggedSimple.glb"
     for name in ("oops.xyz", "oops.geoanim.tmp"):
         p = run_cli("encode", src, "-o", tmp_path / name)
         err = p.stderr.decode()
@@ -152,7 +152,7 @@ def test_deterministic_and_bound(tmp_path, compact):
 def test_three_animations_container(tmp_path, compact):
     x, _ = compact["ThreeAnimations"]
     c = tmp_path / "three.geoanim"
-    run_cli("-q", "encode", x, "-o", c, "--max-error", "1%", check=True)
+    run_cli("-q", "encode", x, "-o", c, "--step", "8", "--interp", "geodesic", check=True)
     data = c.read_bytes()
     assert data[8:10] == b"\x02\x00"                             # version 2: several animations
     info = json.loads(run_cli("info", c, "--json", check=True).stdout)
@@ -167,11 +167,12 @@ def test_three_animations_container(tmp_path, compact):
     assert one.read_bytes().startswith(b"HIERARCHY")
     sel = tmp_path / "two.geoanim"                                # --animation repeatable
     run_cli("-q", "encode", x, "-o", sel, "--animation", "Idle", "--animation", "Walk",
-            "--max-error", "1%", check=True)
+            "--step", "8", "--interp", "geodesic", check=True)
     info = json.loads(run_cli("info", sel, "--json", check=True).stdout)
     assert [a["name"] for a in info["animations"]] == ["Walk", "Idle"]
     single = tmp_path / "walk.geoanim"                            # one animation: version 1
-    run_cli("-q", "encode", x, "-o", single, "--animation", "Walk", "--max-error", "1%", check=True)
+    run_cli("-q", "encode", x, "-o", single, "--animation", "Walk", "--step", "8", "--interp", "geodesic",
+            check=True)
     assert single.read_bytes()[8:10] == b"\x01\x00"
     for bad in (data[:-1], data[:40] + bytes([data[40] ^ 1]) + data[41:]):   # truncated, flipped
         b = tmp_path / "bad.geoanim"

@@ -28,6 +28,10 @@ __all__ = ["Channel", "fit_clip", "evaluate_channel", "DEFAULT_BOUND_REL"]
 DEFAULT_BOUND_REL = 0.001
 """Default worst virtual-vertex error of compact glTF output: 0.1 % of the skeleton height."""
 
+REST_TOL = 1e-6
+"""A track this close to its rest value on every frame is not written (the node's rest TRS
+plays it); the result is still verified against the source."""
+
 FLOAT, BYTE, SHORT = 5126, 5120, 5122
 _QUANT = {BYTE: (127.0, "<i1"), SHORT: (32767.0, "<i2")}
 _FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
@@ -117,16 +121,26 @@ def _segment_ok(target, dec_a, dec_b, a, b, path, tol) -> bool:
 
 
 def _fit_channel(target: np.ndarray, path: str, ctype: int, tol: float):
-    """Greedy keys of one channel (``target`` (F, n), rotations unit, hemisphere-continuous),
-    or None when even adjacent frames exceed ``tol`` after quantization."""
+    """Keys of one channel (``target`` (F, n), rotations unit, hemisphere-continuous), or
+    None when even adjacent frames exceed ``tol`` after quantization.
+
+    Greedy: from each key ``a`` the next is ``reach(a)``, the farthest frame ``b`` such that the
+    segment ``a..b`` is within ``tol`` (doubling, then bisection)."""
     F = target.shape[0]
     _, dec = _store(target, path, ctype)
     # constant channel: one key
     if _segment_ok(target, dec[0], dec[0], 0, F - 1, path, tol):
         return [0]
-    keys, a = [0], 0
-    while a < F - 1:
+    memo = {}
+
+    def reach(a):
+        if a in memo:
+            return memo[a]
+        if a >= F - 1:
+            memo[a] = F - 1
+            return F - 1
         if not _segment_ok(target, dec[a], dec[a + 1], a, a + 1, path, tol):
+            memo[a] = None
             return None
         lo, step, hi = a + 1, 1, None
         while True:                                   # doubling
@@ -147,8 +161,16 @@ def _fit_channel(target: np.ndarray, path: str, ctype: int, tol: float):
                 lo = mid
             else:
                 hi = mid
-        keys.append(lo)
-        a = lo
+        memo[a] = lo
+        return lo
+
+    keys, a = [0], 0
+    while a < F - 1:
+        r = reach(a)
+        if r is None:
+            return None
+        keys.append(r)
+        a = r
     return keys
 
 
@@ -177,25 +199,41 @@ def _source_interp(clip: Clip) -> dict:
     return out
 
 
-def _targets(clip: Clip):
-    """Per (joint, path) of an animated channel: the (F, n) source values the runtime must play."""
+def _at_rest(clip: Clip, j: int, path: str) -> bool:
+    """Whether joint ``j``'s ``path`` track is its rest value on every frame (within
+    :data:`REST_TOL`: radians, skeleton heights, relative scale)."""
+    sk = clip.skeleton
+    h = float(sk.height()) or 1.0
+    if path == "rotation":
+        return bool(np.max(qm.angle(clip.rotations[:, j], sk.rest_rotations[j][None])) <= REST_TOL)
+    if path == "translation":
+        return bool(np.max(np.abs(clip.translations[:, j] - sk.offsets[j])) <= REST_TOL * h)
+    return bool(np.max(np.abs(clip.scales_or_ones()[:, j] - sk.rest_scales[j])) <= REST_TOL)
+
+
+def _targets(clip: Clip, keep=None):
+    """Per (joint, path) of an animated channel: the (F, n) source values the runtime must play.
+    A track at its rest value on every frame is left out (the node keeps its rest TRS) unless
+    ``(joint, path)`` is in ``keep`` (another animation moves it: the channel resets it)."""
     out = []
+    keep = None if keep is None else set(keep)
     rot = qm.make_continuous(qm.normalize(clip.rotations), axis=0)
     sca = clip.scales_or_ones()
     for j in range(clip.joints):
-        if clip.animated_translation[j]:
-            out.append((j, "translation", clip.translations[:, j].astype(np.float64)))
-        if clip.animated_rotation[j]:
-            out.append((j, "rotation", rot[:, j][:, [1, 2, 3, 0]]))
-        if clip.animated_scale[j]:
-            out.append((j, "scale", sca[:, j].astype(np.float64)))
+        for path, flags, vals in (("translation", clip.animated_translation, clip.translations),
+                                  ("rotation", clip.animated_rotation, None),
+                                  ("scale", clip.animated_scale, sca)):
+            if not flags[j] or (keep is not None and (j, path) not in keep and _at_rest(clip, j, path)):
+                continue
+            out.append((j, path, rot[:, j][:, [1, 2, 3, 0]] if vals is None
+                        else vals[:, j].astype(np.float64)))
     return out
 
 
 def _weights(clip: Clip, src: Source, metric: str, shell: float):
     """Per joint: world distance moved per radian (or unit relative scale) of its local
     rotation (``reach``), per unit of its local translation (``tscale``), and the largest
-    number of animated channels on one root-to-leaf chain."""
+    number of animated channels on a root-to-leaf chain through it (``through``)."""
     sk = clip.skeleton
     J = sk.joints
     lin = src.lin
@@ -207,6 +245,7 @@ def _weights(clip: Clip, src: Source, metric: str, shell: float):
     chans = (clip.animated_rotation.astype(int) + clip.animated_translation.astype(int)
              + clip.animated_scale.astype(int))
     chain = np.zeros(J, dtype=int)
+    subtrees = []
     shell_w = (shell if metric == "vv" else 0.0) * gscale.max(axis=0)
     for j in range(J):
         sub = [j]
@@ -216,6 +255,7 @@ def _weights(clip: Clip, src: Source, metric: str, shell: float):
             k += 1
         d = np.linalg.norm(src.pos[:, sub] - src.pos[:, j:j + 1], axis=-1)
         reach[j] = float(d.max()) + float(shell_w[sub].max())
+        subtrees.append(sub)
         p, c = j, 0
         while p >= 0:
             c += int(chans[p])
@@ -226,13 +266,24 @@ def _weights(clip: Clip, src: Source, metric: str, shell: float):
         p = int(sk.parents[j])
         if p >= 0:
             tscale[j] = float(gscale[:, p].max())
-    return reach, tscale, max(1, int(chain.max()))
+    through = np.array([max(1, int(chain[sub].max())) for sub in subtrees], dtype=np.float64)
+    return reach, tscale, through
 
 
 def _decoded_clip(clip: Clip, chans: list, spherical: bool) -> Clip:
+    """The clip a runtime plays: written channels evaluated, the other animated tracks at rest."""
+    sk = clip.skeleton
     rot = np.array(clip.rotations, dtype=np.float64, copy=True)
     tra = np.array(clip.translations, dtype=np.float64, copy=True)
     sca = None if clip.scales is None else np.array(clip.scales, dtype=np.float64, copy=True)
+    written = {(c.joint, c.path) for c in chans}
+    for j in range(clip.joints):
+        if clip.animated_rotation[j] and (j, "rotation") not in written:
+            rot[:, j] = sk.rest_rotations[j]
+        if clip.animated_translation[j] and (j, "translation") not in written:
+            tra[:, j] = sk.offsets[j]
+        if sca is not None and clip.animated_scale[j] and (j, "scale") not in written:
+            sca[:, j] = sk.rest_scales[j]
     for ch in chans:
         v = evaluate_channel(ch, clip.frames, spherical)
         if ch.path == "rotation":
@@ -261,18 +312,20 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None):
         if metric == "rot":
             tol = math.radians(bound) if path == "rotation" else 1e-7 * max(1.0, float(np.abs(tg).max()))
         elif path == "translation":
-            tol = budget / tscale[j]
+            tol = budget[j] / tscale[j]
         else:
-            tol = budget / max(reach[j], 1e-12)
+            tol = budget[j] / max(reach[j], 1e-12)
         if path == "rotation":
             modes = [SHORT, FLOAT]
-            if reach[j] * 0.016 < budget:
+            if reach[j] * 0.016 < budget[j]:
                 modes.insert(0, BYTE)
         else:
             modes = [FLOAT]
         best = None
         for interp in (("STEP", "LINEAR") if step.get((j, path)) == "STEP" else ("LINEAR",)):
             for ct in modes:
+                if ct == FLOAT and best is not None:      # int16 fits: float32 costs more
+                    continue
                 keys = (_step_keys if interp == "STEP" else _fit_channel)(tg, path, ct, tol)
                 if keys is None:
                     continue
@@ -285,19 +338,69 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None):
             st, dec = _store(tg, path, FLOAT)
             best = (0, Channel(j, path, keys, st, FLOAT, dec))
         chans.append(best[1])
-    return chans
+    return _share_times(chans, {(j, path): tg for j, path, tg in targets})
+
+
+def _with_keys(ch: Channel, keys, target) -> Channel:
+    st, dec = _store(target[keys], ch.path, ch.ctype)
+    return Channel(ch.joint, ch.path, keys, st, ch.ctype, dec, ch.interp)
+
+
+def _share_times(chans: list, targets: dict) -> list:
+    """Fewer bytes by sharing input accessors: a LINEAR channel takes the keys of a key set that
+    is already written (or every frame) when that costs less than its own times; adding keys at
+    the target's values keeps every frame as close or closer (it is verified with the rest)."""
+    if not chans:
+        return chans
+    F = next(iter(targets.values())).shape[0]
+    full = np.arange(F)
+    out = list(chans)
+
+    def trial(i, keys):
+        c = list(out)
+        c[i] = _with_keys(out[i], keys, targets[(out[i].joint, out[i].path)])
+        return c
+    # every frame as one shared input, for every channel it makes cheaper, taken as a group
+    group = list(out)
+    for i, c in enumerate(out):
+        vb = c.values.itemsize * c.values.shape[1]
+        if c.interp == "LINEAR" and 1 < len(c.keys) < F and vb * F < (vb + 4) * len(c.keys):
+            group[i] = _with_keys(c, full, targets[(c.joint, c.path)])
+    if _cost(group) < _cost(out):
+        out = group
+    cands = [full] + sorted({tuple(c.keys): c.keys for c in out}.values(), key=len)
+    for i in sorted(range(len(out)), key=lambda i: -len(out[i].keys)):
+        if out[i].interp != "LINEAR" or len(out[i].keys) in (1, F):
+            continue
+        own = set(out[i].keys.tolist())
+        base = _cost(out)
+        best = None
+        for keys in cands:
+            if len(keys) <= len(own) or not own <= set(keys.tolist()):
+                continue
+            c = trial(i, keys)
+            cost = _cost(c)
+            if cost < base and (best is None or cost < best[0]):
+                best = (cost, c)
+        if best is not None:
+            out = best[1]
+    return out
 
 
 def _cost(chans) -> int:
-    return sum(c.nbytes() + 4 * len(c.keys) for c in chans)
+    """Bytes of the channels' outputs plus their distinct inputs (shared key times count once)."""
+    times = {tuple(c.keys.tolist()) for c in chans}
+    return sum(c.nbytes() for c in chans) + 4 * sum(len(t) for t in times)
 
 
-def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: float | None = None):
+def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: float | None = None,
+             keep=None):
     """Compact channels of ``clip``'s animated tracks within ``bound``.
 
     ``bound``: worst ``metric`` error (``vv``/``pos`` file units, ``rot`` degrees); default
     :data:`DEFAULT_BOUND_REL` times the skeleton height.  Returns ``(channels, report)``,
-    ``report = {"metric", "bound", "achieved", "keys", "channels"}``.
+    ``report = {"metric", "bound", "achieved", "keys", "channels"}``.  ``keep``: ``(joint, path)``
+    pairs written even when at their rest value (default: all; see :func:`_targets`).
     """
     h = float(clip.skeleton.height()) or 1.0
     if bound is None:
@@ -305,38 +408,42 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
     if shell is None:
         shell = SHELL_FRACTION * h
     src = Source(clip, shell)
-    targets = _targets(clip)
+    targets = _targets(clip, keep)
     step = _source_interp(clip)
-    reach, tscale, nchain = _weights(clip, src, metric, shell)
-    base = bound / nchain
-    best, best_err = None, None
-    chans = _fit_all(targets, reach, tscale, base, metric, bound, step)
-    err = achieved(clip, chans, metric, src)
-    if err <= bound:
-        best, best_err = chans, err
+    reach, tscale, through = _weights(clip, src, metric, shell)
+    base = bound / through
+    tried = {}
+
+    def attempt(f):
+        if f not in tried:
+            c = _fit_all(targets, reach, tscale, base * f, metric, bound, step)
+            tried[f] = (c, achieved(clip, c, metric, src))
+        return tried[f]
+    lo, hi = None, None
+    if attempt(1.0)[1] <= bound:
+        lo = 1.0
         if metric != "rot":
-            lo, hi = 1.0, None
             for f in _FACTORS_UP:
-                c2 = _fit_all(targets, reach, tscale, base * f, metric, bound, step)
-                e2 = achieved(clip, c2, metric, src)
-                if e2 > bound:
+                if attempt(f)[1] > bound:
                     hi = f
                     break
                 lo = f
-                if _cost(c2) <= _cost(best):
-                    best, best_err = c2, e2
-            if hi is not None:                     # one more step between the last pass and the fail
-                c2 = _fit_all(targets, reach, tscale, base * lo * math.sqrt(2.0), metric, bound, step)
-                e2 = achieved(clip, c2, metric, src)
-                if e2 <= bound and _cost(c2) <= _cost(best):
-                    best, best_err = c2, e2
     else:
+        hi = 1.0
         for f in _FACTORS_DOWN:
-            c2 = _fit_all(targets, reach, tscale, base * f, metric, bound, step)
-            e2 = achieved(clip, c2, metric, src)
-            if e2 <= bound:
-                best, best_err = c2, e2
+            if attempt(f)[1] <= bound:
+                lo = f
                 break
+            hi = f
+    if lo is not None and hi is not None:          # bisection in log scale between pass and fail
+        for _ in range(2):
+            mid = math.sqrt(lo * hi)
+            if attempt(mid)[1] <= bound:
+                lo = mid
+            else:
+                hi = mid
+    ok = [(_cost(c), f, c, e) for f, (c, e) in tried.items() if e <= bound]
+    best, best_err = (min(ok, key=lambda t: (t[0], -t[1]))[2:] if ok else (None, None))
     if best is None:                       # every frame, float32: the source's own values
         best = []
         for j, path, tg in targets:

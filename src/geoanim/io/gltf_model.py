@@ -376,6 +376,10 @@ def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
         samplers.append({"input": inputs[key], "output": out, "interpolation": ch.interp})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": n, "path": ch.path}})
         covered.add((n, ch.path))
+    # every channel the clip was read from is replaced (a track at rest is simply not written)
+    for flags, path in ((clip.animated_rotation, "rotation"), (clip.animated_translation, "translation"),
+                        (clip.animated_scale, "scale")):
+        covered |= {(int(nodes[j]), path) for j in np.nonzero(flags)[0]}
     old_samplers = old.get("samplers") if isinstance(old.get("samplers"), list) else []
     moved = {}
     for och in _dicts(old.get("channels")):
@@ -423,7 +427,14 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
             h = float(clip.skeleton.height()) or 1.0
             bound = None if max_error is None else parse_max_error(max_error, metric, h)
             sh = parse_shell(shell, h)
-            chans, rep = fit_clip(clip, bound, metric, sh)
+            # channels at rest may be left out unless another animation moves that node and path
+            others = {(c.get("target", {}).get("node"), c.get("target", {}).get("path"))
+                      for k, a in enumerate(anims) if k != i and isinstance(a, dict)
+                      for c in _dicts(a.get("channels"))}
+            nodes = clip.skeleton.gltf_nodes or ()
+            keep = {(j, p) for j, n in enumerate(nodes) for p in ("translation", "rotation", "scale")
+                    if (n, p) in others}
+            chans, rep = fit_clip(clip, bound, metric, sh, keep=keep)
             old = anims[i] if isinstance(anims[i], dict) else {}
             n_acc = len(doc.get("accessors") or [])
             new_anim = _compact_animation(doc, new_data, clip, chans, old)
