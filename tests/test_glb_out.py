@@ -273,3 +273,56 @@ def test_compact_in_blender(stem, compact, tmp_path):
         tol = (2 * DEFAULT_BOUND_REL + 1e-4) * h * scale
         dev = np.linalg.norm(bpos - yup_to_blender(pos), axis=-1).max()
         assert dev <= tol, f"{stem} {name!r}: Blender differs from the source by {dev:.3g} > {tol:.3g}"
+
+
+# ---------------------------------------------------------------------------
+# a real browser (three.js GLTFLoader + AnimationMixer in headless Chromium)
+# ---------------------------------------------------------------------------
+
+def test_compact_in_browser(compact, tmp_path):
+    """three.js plays every animation of every Y within the bound of the source: joint positions
+    and the virtual-vertex points (shell 2 % of the height) at ten times per animation, against
+    the source's frames interpolated as its LINEAR samplers say (``test_browser.points_at``).
+    Uses the browser harness of ``tests/test_browser.py`` / ``tests/browser/``."""
+    try:
+        import test_browser as tb
+    except ImportError:
+        pytest.skip("the browser harness (tests/test_browser.py, tests/browser/) is not in this tree")
+    node, chromium = tb._tools()
+    stems = sorted(compact)
+    files = tmp_path / "files"
+    files.mkdir()
+    for n in stems:
+        (files / f"{n}.glb").write_bytes(compact[n][1].read_bytes())
+    server = tb._Server(files)
+    try:
+        jsonl = tmp_path / "three.jsonl"
+        p = subprocess.run([node, str(tb.PAGE_DIR / "run.cjs"), str(tb.TOOLS), chromium,
+                            str(tmp_path / "profile"), str(jsonl), *[server.url(f"{n}.glb") for n in stems]],
+                           capture_output=True, timeout=600)
+        assert p.returncode == 0 and jsonl.exists(), (p.stdout + p.stderr).decode(errors="replace")[-3000:]
+        results = [json.loads(x) for x in jsonl.read_text().splitlines() if x.strip()]
+    finally:
+        server.close()
+    for n, res in zip(stems, results):
+        x, _ = compact[n]
+        assert "error" not in res, (n, res.get("error"))
+        refs = dict(skeletal_animations(x.read_bytes(), str(x), base_dir=str(x.parent)))
+        by_index = {a["index"]: a for a in res["animations"]}
+        for i, ref in refs.items():
+            anim = by_index[i]
+            interps = {c.get("interpolation") for c in ref.extra.get("gltf_channels", [])}
+            if interps != {"LINEAR"}:      # STEP / CUBICSPLINE sources: compared at frames above
+                continue
+            assert anim["name"] == (ref.name or f"animation_{i}")      # three.js names unnamed ones
+            times = np.asarray(anim["times"], dtype=np.float64)
+            h = ref.skeleton.height() * tb._scale(ref)
+            shell = 0.02 * ref.skeleton.height()
+            want = tb.points_at(ref, times, shell * tb._scale(ref))
+            nodes = ref.skeleton.gltf_nodes
+            got = np.stack([tb.three_points(anim["nodes"][str(k)], shell * tb._scale(ref)) for k in nodes],
+                           axis=1)
+            d = float(np.linalg.norm(got - want, axis=-1).max())
+            tol = (DEFAULT_BOUND_REL * 1.05 + 1e-4) * h
+            print(f"{n} animation {i} {ref.name!r}: max |three.js - source| = {d:.3g} (bound {tol:.3g})")
+            assert d <= tol, f"{n} animation {i}: three.js differs from the source by {d:.3g} > {tol:.3g}"
