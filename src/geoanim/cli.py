@@ -1,15 +1,11 @@
 """Command-line interface: ``geoanim encode | decode | eval | info``.
 
-The CLI is an edge: it parses flags, calls the library and prints.  Errors in
-input become one line ``geoanim: error: <file>: <what is wrong>`` and exit
-status 2; internal errors exit 1 with a short message (the traceback only with
-``--debug``).  Data goes to stdout only when stdout is the output; summaries go
-to stderr.
-
-Batches (several inputs) run in worker processes (``-j N``); the workers only
-compute and hand back bytes, the main process writes every output atomically
-and prints the summary lines in input order, so an interrupted batch (Ctrl-C,
-SIGTERM) leaves no partial file behind.
+The CLI is an edge: it parses flags, calls the library and prints.  Errors in input become one
+line ``geoanim: error: <file>: <what is wrong>`` and exit status 2; internal errors exit 1 with a
+short message (the traceback only with ``--debug``).  Data goes to stdout only when stdout is the
+output; summaries go to stderr.  Batches (several inputs) run in worker processes (``-j N``); the
+workers only compute and hand back bytes, the main process writes every output atomically and prints
+the summary lines in input order, so an interrupted batch (Ctrl-C, SIGTERM) leaves no partial file.
 """
 
 from __future__ import annotations
@@ -25,9 +21,9 @@ import traceback
 
 import click
 
-from . import __version__
+from . import __version__, batch
 from .errors import GeoanimError, set_quiet
-from .io.formats import info_record as _info_record
+from .io.multi import decode_job, encode_output_kind, encode_outputs   # glTF models, .bvh, N animations
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -182,6 +178,9 @@ def _metric_arg(ctx, param, value):
     return (beta, gamma, side)
 
 
+_amount_arg = batch.amount_option   # --max-error / --shell: bad values are usage errors
+
+
 def _animation_arg(value):
     """glTF animation selector, passed on as given: the reader takes a name first and
     a string of digits that is no animation's name as an index (docs/gltf.md)."""
@@ -224,12 +223,7 @@ def _worker_count(n):
         return max(1, os.cpu_count() or 1)
 
 
-def _check_writable_folder(folder: str, shown: str) -> None:
-    folder = folder or "."
-    if not os.path.isdir(folder):
-        raise GeoanimError("output folder does not exist", shown)
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise GeoanimError("output folder is not writable", shown)
+_check_writable_folder = batch.check_writable_folder
 
 
 def _write(out: str, data: bytes, inputs) -> None:
@@ -257,44 +251,7 @@ def _same_file(a: str, b: str) -> bool:
     return a != "-" and b != "-" and same_file(a, b)
 
 
-def _plan_outputs(inputs, output: str, ext: str) -> list:
-    """Output path of each input.
-
-    One input and ``output`` not a folder: ``output`` itself (``-`` = stdout).
-    Otherwise ``output`` is a folder (created if missing) holding
-    ``<stem>.<ext>`` per input.
-    """
-    folder_mode = (len(inputs) > 1 or output.endswith(("/", os.sep))
-                   or (output != "-" and os.path.isdir(output)))
-    if not folder_mode:
-        if output != "-":
-            _check_writable_folder(os.path.dirname(os.path.abspath(output)), output)
-            for i in inputs:
-                if _same_file(i, output):
-                    raise GeoanimError("refusing to write the output over its own input", output)
-        return [output]
-    if output == "-":
-        raise click.UsageError("several inputs need -o FOLDER, not -o - (stdout)")
-    if os.path.exists(output) and not os.path.isdir(output):
-        raise click.UsageError(f"several inputs need -o FOLDER, and {output} is a file")
-    if "-" in inputs:
-        raise click.UsageError("stdin (-) as input needs -o FILE (one input, not a folder)")
-    try:
-        os.makedirs(output, exist_ok=True)
-    except OSError as e:
-        raise GeoanimError(f"cannot create the output folder: {e.strerror or e}", output) from None
-    _check_writable_folder(output, output)
-    outs, seen = [], {}
-    for i in inputs:
-        stem = os.path.splitext(os.path.basename(os.path.normpath(i)))[0] or "out"
-        o = os.path.join(output, f"{stem}.{ext}")
-        if o in seen:
-            raise click.UsageError(f"{seen[o]} and {i} would both be written to {o}")
-        seen[o] = i
-        if any(_same_file(x, o) for x in inputs):
-            raise GeoanimError("refusing to write the output over its own input", o)
-        outs.append(o)
-    return outs
+_plan_outputs = batch.plan_outputs
 
 
 # ---------------------------------------------------------------------------
@@ -360,7 +317,8 @@ def _run_jobs(fn, jobs, workers: int, handle, label: str) -> None:
     bar = Progress(label, total=len(jobs))
     try:
         if workers <= 1 or len(jobs) <= 1:
-            if len(jobs) == 1:  # the library reports its own progress (e.g. bones fitted)
+            if len(jobs) == 1:  # the library reports its own progress (percent of the encode)
+                bar.label = f"{label} {os.path.basename(_name(jobs[0]['input']))}"
                 job = dict(jobs[0], progress=bar)
                 res = _job_result(fn, job, capture=False)
                 bar.close()
@@ -447,6 +405,14 @@ class _Tally:
     def status(self) -> int:
         return EXIT_INTERNAL if self.internal else (EXIT_BAD_INPUT if self.bad else EXIT_OK)
 
+    def summary(self, total: int) -> int:
+        """With several inputs and any failure, the closing line ``geoanim: N of M inputs
+        failed`` on stderr (also with -q: it is about errors); returns :attr:`status`."""
+        failed = self.bad + self.internal
+        if total > 1 and failed:
+            print(f"geoanim: {failed} of {total} inputs failed", file=sys.stderr, flush=True)
+        return self.status
+
 
 def _replay_stderr(res) -> None:
     if res.get("stderr"):
@@ -457,6 +423,11 @@ def _replay_stderr(res) -> None:
 # ---------------------------------------------------------------------------
 # info
 # ---------------------------------------------------------------------------
+
+
+def _info_record(path: str, animation, fps) -> dict:
+    from .io.formats import info_record
+    return info_record(path, animation, fps)
 
 
 def _fmt_fps(fps) -> str:
@@ -474,6 +445,9 @@ def _info_text(rec: dict) -> str:
     if rp:
         lines.append(f"  above the root: {rp['name'] or 'a node'!s} (scale {rp['scale']:.4g}, rotation"
                      f" {rp['rotation_deg']:.1f} deg), kept for BVH and skeleton-only glTF output")
+    if rec.get("time_grid"):
+        from .io.formats import time_grid_text
+        lines.append("  " + time_grid_text(rec["time_grid"]))
     if rec["format"] == "geoanim":
         extra = []
         for k in ("keyframes", "key_times", "bits", "objective", "interp", "version"):  # key_times: per-bone or per-clip
@@ -490,10 +464,6 @@ def _info_text(rec: dict) -> str:
         lines.append(f"  animations: {len(anims)}"
                      + (f" (shown: {rec.get('animation_index', 0)})" if anims else ""))
         for a in anims:
-            if "duration_s" not in a:       # an animation of a several-animation .geoanim
-                lines.append(f"    {a['index']}: {a['name']!r}, {a['frames']} frames at "
-                             f"{_fmt_fps(a['fps'])} fps, {a['bytes']} B")
-                continue
             dur = "?" if a["duration_s"] is None else f"{a['duration_s']:.3f} s"
             lines.append(f"    {a['index']}: {a['name']!r}, {a['channels']} channels,"
                          f" up to {a['keyframes']} keys per channel, {dur}")
@@ -515,6 +485,7 @@ def info(files, as_json, animation, fps):
     Reads BVH, glTF/GLB (lists its animations) and .geoanim containers.
     """
     tally = _Tally()
+    files = batch.expand_inputs(files, batch.FOLDER_INPUTS["info"])[0]
     for path in files:
         try:
             rec = _info_record(path, _animation_arg(animation), fps)
@@ -544,6 +515,12 @@ def _writer(tally, protect, done):
     def handle(job, res):
         if res["ok"]:
             try:
+                if job.get("subdir"):      # a mirrored sub-folder of a folder input
+                    try:
+                        os.makedirs(os.path.dirname(job["output"]), exist_ok=True)
+                    except OSError as e:
+                        raise GeoanimError(f"cannot create the output folder: {e.strerror or e}",
+                                           os.path.dirname(job["output"])) from None
                 _write(job["output"], res["data"], (job["input"],) + tuple(protect))
             except GeoanimError as e:
                 res = {"ok": False, "kind": "bad", "message": str(e), "stderr": res.get("stderr")}
@@ -561,25 +538,39 @@ def _writer(tally, protect, done):
 
 def _encode_job(job) -> dict:
     from .fileio import read_bytes
+    from .format.contents import MAGIC
     from .io.formats import read_clip
     inp = job["input"]
     data = read_bytes(inp)
-    from .io.multi import encode_outputs       # whole models, several animations (or one)
-    job, res = encode_outputs(job, data, _name(inp))
-    if res is not None:
+    if (reencoded := data.startswith(MAGIC)) and not job.get("force"):   # generation loss
+        raise GeoanimError(batch.REENCODE_REFUSED, _name(inp))
+    if (res := encode_outputs(job, data, _name(inp))) is not None:      # sets job["animation"]
         return res
     clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
     source_bytes = len(data)
+    from .io.formats import animation_bytes
+    anim_bytes = animation_bytes(data, clip)     # what the ratio divides (None: the whole file)
     del data                       # memory: the parsed clip is all the encoder needs
     from .encoder import encode as codec
     try:
         blob, report = codec.encode_clip(clip, progress=job.get("progress"), **job["options"])
     except GeoanimError as e:
         raise e.with_path(_name(inp))
-    if job.get("kind") == "bvh":              # the decoded clip, as the output's name says
-        from .io.formats import decoded_bvh
-        blob = decoded_bvh(blob, inp)
-    return {"data": blob, "report": report, "source_bytes": source_bytes}
+    return {"data": blob, "report": report, "source_bytes": source_bytes,
+            "source_animation_bytes": anim_bytes, "reencoded": reencoded}
+
+
+def _ratio(res) -> tuple:
+    """(bytes divided: the source's animation data, else the whole file; ``"12.3x"``)."""
+    src, out = res.get("source_animation_bytes") or res["source_bytes"], len(res["data"])
+    return src, (f"{src / out:.1f}x" if out else "inf")
+
+
+def _err_pair(block) -> str:
+    try:
+        return f"worst {float(block['q_rot_deg_max']):.3g} / mean {float(block['q_rot_deg']):.3g} deg"
+    except (KeyError, TypeError, ValueError):
+        return "?"
 
 
 def _err_deg(block) -> str:
@@ -591,8 +582,9 @@ def _err_deg(block) -> str:
 
 def _encode_summary(job, res) -> str:
     r = res["report"]
-    src, out = res["source_bytes"], len(res["data"])
-    ratio = f"{src / out:.1f}x" if out else "inf"
+    out = len(res["data"])
+    src, ratio = _ratio(res)
+    src = f"animation data {src}" if res.get("source_animation_bytes") else f"{src}"
     me = r.get("max_error")
     if isinstance(me, dict):      # achieved maximum error vs the bound
         return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
@@ -601,11 +593,12 @@ def _encode_summary(job, res) -> str:
                 + (f"; per-bone {me['key_tracks']['per-bone']} of {me['key_tracks']['per-clip']} key-tracks"
                    if me.get("key_times") == "per-bone" else "")     # per-bone key times
                 + f"), {src} -> {out} B ({ratio}), max {me['metric']} "
-                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']}, {res['elapsed_s']:.1f} s")
+                f"error {me['achieved']:.4g} <= {me['bound']:.4g} {me['units']} (rot {_err_pair(r.get('decoded'))})"
+                f"{batch.REENCODE_NOTE if res.get('reencoded') else ''}, {res['elapsed_s']:.1f} s")
     return (f"{_name(job['input'])} -> {_out_name(job['output'])}: {r.get('bones', '?')} bones, "
             f"{r.get('frames', '?')} -> {r.get('keyframes', '?')} keys, {src} -> {out} B ({ratio}), "
-            f"rot {_err_deg(r.get('decoded'))} deg {r.get('interp', 'geodesic')} "
-            f"(slerp {_err_deg(r.get('slerp'))}), "
+            f"rot {_err_pair(r.get('decoded'))} {r.get('interp', 'geodesic')} "
+            f"(slerp {_err_deg(r.get('slerp'))}{batch.REENCODE_NOTE if res.get('reencoded') else ''}), "
             f"{res['elapsed_s']:.1f} s")
 
 
@@ -621,44 +614,44 @@ def _encode_summary(job, res) -> str:
               show_default=True, help="Error the per-bone metric fit minimises.")
 @click.option("--bits", type=click.IntRange(min=8, max=32), default=16, show_default=True,
               metavar="B", help="Bits per stored rotation component: 8 to 16, or 32.")
-@click.option("--animation", metavar="NAME|INDEX", multiple=True,
-              help="glTF: an animation to encode (repeatable; default: every skeletal animation).")
+@click.option("--animation", metavar="NAME|INDEX", multiple=True, help="glTF: an animation to encode (repeatable).")
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
               help="glTF: sampling rate of the source (BVH keeps its own).")
 @click.option("--interp", type=_ModeChoice(), default=None,
               help="Interpolation between keyframes: smooth (default; C1, fitted key rates) or "
                    "geodesic (piecewise; the default with --max-error, which needs it).")
 @click.option("--json", "as_json", is_flag=True,
-              help="One JSON report per input on stdout (not with -o -).")
+              help="One JSON report per input on stdout; with -o - on stderr, instead of the"
+                   " summary line.")
+@click.option("--force", is_flag=True,
+              help="Encode a .geoanim input again (refused without: generation loss).")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), metavar="N",
               help="Worker processes for several inputs (default: the core count).")
-@click.option("--max-error", "max_error", metavar="E",
+@click.option("--max-error", "max_error", metavar="E", callback=_amount_arg,
               help="Choose keyframes so the decoded error stays <= E on every frame (vv/pos: file "
                    "units or P% of the skeleton height; rot: degrees). Not with --step/--rate.")
 @click.option("--error-metric", "error_metric", type=click.Choice(["vv", "rot", "pos"]), default="vv",
               show_default=True, help="Error bounded by --max-error.")
-@click.option("--shell", "shell", metavar="D",
+@click.option("--shell", "shell", metavar="D", callback=_amount_arg,
               help="vv: distance of the virtual vertices, file units or P% (default 2%).")
 @_common_options
 def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, as_json, jobs,
-           max_error=None, error_metric="vv", shell=None):
+           max_error=None, error_metric="vv", shell=None, force=False):
     """Encode BVH or glTF/GLB clips into .geoanim containers.
 
     One summary line per input on stderr; outputs are written atomically.
     """
     if step is not None and rate is not None:
         raise click.UsageError("give --step or --rate, not both")
-    if as_json and output == "-":
-        raise click.UsageError("--json needs an output file: stdout (-o -) carries the data")
     if output == "-" and _stdout_is_terminal():
         raise click.UsageError("refusing to write binary .geoanim data to a terminal:"
                                " redirect stdout or use -o FILE")
-    from .io.formats import encode_output_kind
-    src_of = click.get_current_context().get_parameter_source
-    kind = encode_output_kind(output, len(inputs) > 1 or output.endswith(("/", os.sep)) or os.path.isdir(output),
-                              [n for n in ("step", "rate", "interp", "objective", "bits")
-                               if src_of(n) not in (None, click.core.ParameterSource.DEFAULT)])
-    outs = _plan_outputs(list(inputs), output, "geoanim")
+    if max_error is not None and error_metric == "rot" and max_error.endswith("%"):
+        raise click.BadParameter(f"{max_error!r}: a percentage (of the skeleton height) is for the"
+                                 " vv and pos metrics; rot takes degrees", param_hint="'--max-error'")
+    inputs, rels = batch.expand_inputs(inputs, batch.FOLDER_INPUTS["encode"], skip=output)
+    kind = encode_output_kind(output, len(inputs) > 1 or output.endswith(("/", os.sep)) or os.path.isdir(output))
+    outs = _plan_outputs(inputs, output, "geoanim", rels)
     if interp is None:            # smooth by default; --max-error bounds the piecewise mode
         interp = "geodesic" if max_error is not None else "smooth"
     options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
@@ -666,27 +659,32 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         if step is not None or rate is not None:
             raise click.UsageError("give --max-error or --step/--rate, not both")
         options.update(max_error=max_error, error_metric=error_metric, shell=shell)
-    elif kind in ("glb", "gltf"):
-        options.update(error_metric=error_metric, shell=shell)
     elif shell is not None:
         raise click.UsageError("--shell needs --max-error")
     jobs_ = [{"input": i, "output": o, "animation": tuple(animation), "fps": fps, "kind": kind,
-              "options": options} for i, o in zip(inputs, outs)]
+              "options": options, "force": force, "subdir": r is not None}
+             for i, o, r in zip(inputs, outs, rels)]
     tally = _Tally()
 
     def done(job, res):
-        from .io.gltf_model import model_summary
-        _say(model_summary(_name(job["input"]), _out_name(job["output"]), res)
-             if kind in ("glb", "gltf") else _encode_summary(job, res))
+        if not (as_json and job["output"] == "-"):
+            _say(res["summary"] % res["elapsed_s"] if "summary" in res else _encode_summary(job, res))
         if as_json:
             rec = {"input": job["input"], "output": job["output"],
-                   "source_bytes": res["source_bytes"]}
+                   "source_bytes": res["source_bytes"],
+                   "source_animation_bytes": res["source_animation_bytes"],
+                   "ratio": round(_ratio(res)[0] / len(res["data"]), 3) if res["data"] else None}
             rec.update(res["report"])
             rec["elapsed_s"] = round(res["elapsed_s"], 3)
-            _out(_dumps(rec))
+            if res.get("reencoded"):
+                rec["reencoded"] = True
+            if job["output"] == "-":     # stdout carries the container: the report goes to stderr
+                print(_dumps(rec), file=sys.stderr, flush=True)
+            else:
+                _out(_dumps(rec))
 
     _run_jobs(_encode_job, jobs_, _worker_count(jobs), _writer(tally, (), done), "encode")
-    return tally.status
+    return tally.summary(len(jobs_))
 
 
 # ---------------------------------------------------------------------------
@@ -707,11 +705,8 @@ def _decode_job(job) -> dict:
         raise GeoanimError("--animation applies to glTF/GLB input only", _name(inp))
     if kind == "geoanim":
         from .decode import decode_bytes
-        from .io import multi
-        if multi.is_multi(data) or job["animation"] is not None:   # several animations, or one of them
-            data, res = multi.decode_job(job, data, _name(inp))
-            if res is not None:
-                return res
+        if isinstance(data := decode_job(job, data, _name(inp)), dict):  # every animation of a 2.0
+            return data
         try:
             clip = decode_bytes(data, inp, fps=job["fps"], metric=job["metric"], force=job["force"])
         except GeoanimError as e:
@@ -751,9 +746,9 @@ def _decode_job(job) -> dict:
 def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
     """Decode .geoanim containers (or convert BVH/glTF) to BVH, glTF or GLB."""
     from .io.formats import output_format
-    inputs = list(inputs)
+    inputs, rels = batch.expand_inputs(inputs, batch.FOLDER_INPUTS["decode"], skip=output)
     folder_mode = (len(inputs) > 1 or output.endswith(("/", os.sep))
-                   or (output != "-" and os.path.isdir(output)))
+                   or (output != "-" and os.path.isdir(output)) or any(r is not None for r in rels))
     if output == "-" and not fmt:
         raise click.UsageError("-o - (stdout) needs --format bvh|gltf|glb")
     if folder_mode and not fmt:
@@ -766,14 +761,15 @@ def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
         raise click.UsageError("--base applies to glTF/GLB output only")
     if base is not None and not os.path.isfile(base):
         raise GeoanimError("no such file", base)
-    outs = _plan_outputs(inputs, output, ofmt)
+    outs = _plan_outputs(inputs, output, ofmt, rels)
     if base is not None:
         for o in outs:
             if _same_file(base, o):
                 raise GeoanimError("refusing to write the output over its own input", o)
     jobs_ = [{"input": i, "output": o, "format": ofmt, "fps": fps, "base": base,
-              "metric": metric, "force": force, "animation": _animation_arg(animation)}
-             for i, o in zip(inputs, outs)]
+              "metric": metric, "force": force, "animation": _animation_arg(animation),
+              "subdir": r is not None}
+             for i, o, r in zip(inputs, outs, rels)]
     tally = _Tally()
 
     def done(job, res):
@@ -782,7 +778,7 @@ def decode(inputs, output, fmt, fps, base, metric, force, animation, jobs):
              f"{res['source_bytes']} -> {len(res['data'])} B, {res['elapsed_s']:.1f} s")
 
     _run_jobs(_decode_job, jobs_, _worker_count(jobs), _writer(tally, (base,), done), "decode")
-    return tally.status
+    return tally.summary(len(jobs_))
 
 
 # ---------------------------------------------------------------------------
@@ -822,8 +818,8 @@ def _csv_text(rows) -> str:
                    " have theirs; the others are linear), or linear for every row.")
 @click.option("--objective", type=click.Choice(["rot", "pos", "hybrid"]), default="hybrid",
               show_default=True, help="Error the per-bone metric fit minimises.")
-@click.option("--shell", type=click.FloatRange(min=0, min_open=True), metavar="D",
-              help="Virtual-vertex distance in file units (default: 2 % of the skeleton height).")
+@click.option("--shell", metavar="D", callback=_amount_arg,
+              help="Virtual-vertex distance: file units or P% of the skeleton height (default 2%).")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object per clip per line.")
 @click.option("--csv", "as_csv", is_flag=True, help="CSV rows with a header line.")
 @click.option("--plot", type=click.Path(dir_okay=False), metavar="FILE.png",
@@ -850,13 +846,16 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
     from .evaluate import methods as evaluate
     from .io.formats import read_clip
     from .progress import Progress
+    if plot:                       # before any work: the tool and the target folder
+        if not evaluate.have_matplotlib():
+            raise GeoanimError(evaluate.PLOT_HINT)
+        _check_writable_folder(os.path.dirname(os.path.abspath(plot)), plot)
+    inputs = batch.expand_inputs(inputs, batch.FOLDER_INPUTS["eval"])[0]
     kw = {"objective": objective, "translations": translations}
     if steps is not None:
         kw["steps"] = steps
     if methods is not None:
         kw["methods"] = methods
-    if shell is not None:
-        kw["shell"] = shell
     if against is not None:
         kw["against"] = against
     tally = _Tally()
@@ -865,6 +864,8 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
         bar = Progress(f"eval {os.path.basename(path)}")
         try:
             clip = read_clip(path, animation=_animation_arg(animation), fps=fps)
+            if shell is not None:
+                kw["shell"] = batch.amount_units(shell, clip.skeleton.height())
             try:
                 if rates is None:
                     result = evaluate.evaluate_clip(clip, progress=bar, **kw)
@@ -912,8 +913,8 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
         try:
             evaluate.plot(results, plot)
         except ImportError:
-            raise GeoanimError("--plot needs matplotlib: pip install '.[plot]'", plot) from None
-    return tally.status
+            raise GeoanimError(evaluate.PLOT_HINT) from None
+    return tally.summary(len(inputs))
 
 
 # ---------------------------------------------------------------------------

@@ -104,7 +104,8 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     bits : rotation bits per stored smallest-three component, 8..16 or 32.
     interp : interpolation mode: ``smooth`` (default; C¹, fitted key rates, ``docs/smooth.md``)
         or ``geodesic`` (piecewise geodesic; the default with ``max_error``, which needs it).
-    progress : optional ``callable(done, total)``.
+    progress : optional ``callable(done, total)``: the percent of the encode done
+        (``total`` 100), by stage.
     max_error, error_metric, shell : error-bounded encoding: with
         ``max_error`` (not with ``step``/``rate``) the keys are chosen by
         :func:`geoanim.keyselect.encode_bounded` so that the decoded clip's
@@ -150,14 +151,24 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         return encode_bounded(clip, max_error, metric=error_metric, shell=shell, objective=objective,
                               bits=bits, interp=interp, progress=progress)
     kf = ip.keyframe_indices(clip.frames, step=step, rate=rate)
+    # progress in percent of the whole encode, by the measured share of each stage (01_01,
+    # step 8): smooth fit 0-45, key-velocity scales 45-82, container and report 82-100;
+    # geodesic fit 0-90, the rest 90-100
+    tick = progress or (lambda done, total: None)
+    share = 45 if interp == "smooth" else 90
+    tick(0, 100)
+
+    def fit_tick(done, total):
+        tick((share * done) // max(total, 1), 100)
+
     c = build_contents(clip, kf, bits, interp, objective)
     dec = ct.roundtrip(c)          # exactly the keys every decoder reconstructs
     if interp == "smooth":
         fit = fit_metrics_smooth(clip, kf, dec.rotations, rot_const=c.rot_const, objective=objective,
-                                 progress=progress)
+                                 progress=fit_tick)
     else:
         fit = fit_metrics(clip, kf, dec.rotations, dec.translations, dec.scales, rot_const=c.rot_const,
-                          objective=objective, interp=interp, progress=progress, keep_samples=True)
+                          objective=objective, interp=interp, progress=fit_tick, keep_samples=True)
     samples = fit.info.pop("samples", None)
     c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
@@ -173,6 +184,9 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         fit.beta, fit.gamma, fit.side = c.beta, c.gamma, c.side
         ref_codes = sc.get("reference_rate_codes")
         del t_hat, sc                  # memory: the report's decodes come next
+        tick(82, 100)
+    else:
+        tick(share, 100)
     data = ct.pack(c)
     # measure on the container itself: its decoded in-betweens at the source rate
     packed = ct.unpack(data)
@@ -228,6 +242,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
                      "side": SIDES[int(fit.side[j])]} for j in range(J)],
     }
     report["seconds"] = time.perf_counter() - t0
+    tick(100, 100)
     return data, report
 
 

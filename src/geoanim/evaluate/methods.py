@@ -49,7 +49,7 @@ from ..curves.smooth_vectors import fitted_vectors
 from ..decode import decode_bytes
 from ..encoder.fit import fit_clip
 from ..encoder.smooth_fit import fit_clip_smooth, fitted_rows, fixed_rows
-from ..errors import GeoanimError
+from ..errors import GeoanimError, warn
 from ..fileio import read_bytes, write_bytes_atomic
 from ..format.container import unpack
 from ..metrics import METRICS, Source, json_float, row_metrics
@@ -170,6 +170,7 @@ class Evaluation(dict):
     def __init__(self, *a, **k):
         super().__init__(*a, **k)
         self.series = {}
+        self.joint_names = []    # the clip's joint names, for the plot's bone labels
 
 
 def _key_settings(frames, steps, rate, key_sets):
@@ -280,6 +281,7 @@ def evaluate_clip(clip, *, steps=(2, 4, 8), rate=None, methods=None, objective="
         animated_joints=int(np.count_nonzero(clip.animated_rotation)),
         height=json_float(src.height), shell=json_float(src.shell), source_format=clip.source_format or "",
         objective=str(objective), translations=str(translations), results=[])
+    res.joint_names = list(clip.skeleton.names)
     total = len(settings) * len(specs) + (1 if against else 0)
     done = 0
     for st in settings:
@@ -431,6 +433,34 @@ def _container_keys(dec, frames, fps):
     return None
 
 
+def _common_frames(clip, src, dec, stored_keys, path, stored_fps=None):
+    """Both clips cut to the frames they share, with a warning.  ``dec`` was decoded
+    at the reference's rate, so its frame ``f`` is at the reference's frame time
+    ``f / fps``; a count that differs (a duration rounded differently, e.g. a
+    source read at another ``--fps`` than it was encoded at) leaves frames at the
+    end of one clip with nothing to compare against: those are dropped.  Durations
+    that differ by more than one frame of the container's rate plus one of the
+    reference's (``stored_fps``; two reference frames when unknown) are another
+    clip: refused."""
+    n = min(dec.frames, clip.frames)
+    fps = float(clip.fps)
+    slack = (1.0 / stored_fps if stored_fps else 1.0 / fps) + 1.0 / fps + 1e-9
+    if n < 1 or abs(dec.frames - clip.frames) / fps > slack:
+        raise GeoanimError(f"the container decodes to {dec.frames} frames at {fps:g} fps, the clip has "
+                           f"{clip.frames}: durations differ by more than a frame (another clip?)", path)
+    warn(f"the container decodes to {dec.frames} frames at {float(clip.fps):g} fps, the input has "
+         f"{clip.frames}: compared on the {n} frames both cover (0 to {(n - 1) / float(clip.fps):.4g} s)",
+         path)
+    if clip.frames != n:
+        clip = clip.window(0, n)
+        src = Source(clip, src.shell)
+    if dec.frames != n:
+        dec = dec.window(0, n)
+    if stored_keys is not None:
+        stored_keys = stored_keys[stored_keys < n]
+    return clip, src, dec, stored_keys
+
+
 def _container_row(clip, src, path):
     data = read_bytes(path)
     try:
@@ -438,8 +468,10 @@ def _container_row(clip, src, path):
     except GeoanimError as e:
         raise e.with_path(path)
     stored_keys = None
+    stored_fps = None
     try:  # the container's own key frames (source frames), when its grid is the clip's
         c = unpack(data, path)
+        stored_fps = float(c.fps)
         if c.frames == clip.frames and abs(float(c.fps) - float(clip.fps)) <= 1e-9 * float(clip.fps):
             stored_keys = np.asarray(c.key_frames, dtype=np.int64)
             km = getattr(c, "key_mask", None)      # per-bone key times (KMSK)
@@ -451,8 +483,7 @@ def _container_row(clip, src, path):
         raise GeoanimError("the container's skeleton does not match the clip's "
                            f"({dec.joints} joints vs {clip.joints})", path)
     if dec.frames != clip.frames:
-        raise GeoanimError(f"the container decodes to {dec.frames} frames, the clip has {clip.frames}",
-                           path)
+        clip, src, dec, stored_keys = _common_frames(clip, src, dec, stored_keys, path, stored_fps)
     ki = stored_keys if stored_keys is not None else _container_keys(dec, clip.frames, clip.fps)
     fm = np.ones(clip.frames, dtype=bool)
     if ki is not None:
@@ -662,6 +693,28 @@ def csv_rows(results) -> list:
     return out
 
 
+PLOT_HINT = ("--plot needs matplotlib, which is not installed: pip install matplotlib"
+             " (or pip install '.[plot]' in the geoanim checkout)")
+
+
+def have_matplotlib() -> bool:
+    """Whether :func:`plot` can run (matplotlib importable)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def bone_labels(res) -> list:
+    """The x labels of the per-bone panel of :func:`plot`: the joint names of the
+    evaluated clip (``res.joint_names``), else the joint indices."""
+    names = list(getattr(res, "joint_names", None) or [])
+    if len(names) == res["joints"]:
+        return [str(n) for n in names]
+    return [str(j) for j in range(res["joints"])]
+
+
 def plot(results, path) -> None:
     """One PNG: per key setting, the mean rotation error per frame of every
     method (left) and the mean error per bone of the best two methods by
@@ -672,7 +725,7 @@ def plot(results, path) -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise GeoanimError("--plot needs matplotlib: pip install 'geoanim[plot]'") from None
+        raise GeoanimError(PLOT_HINT) from None
     import io
     results = results if isinstance(results, list) else [results]
     blocks = []
@@ -712,7 +765,9 @@ def plot(results, path) -> None:
             a1.bar(np.arange(J) + (i - 0.5) * w, np.asarray(s["per_joint_rot_deg"]), width=w,
                    label=f"{r['method']} (q_rot {r['q_rot_deg']:.3f}°)")
         a1.set_title("mean rotation error per bone (in-between frames), best two", fontsize=9)
-        a1.set_xlabel("joint index")
+        a1.set_xticks(np.arange(J))
+        a1.set_xticklabels(bone_labels(res), rotation=90, fontsize=max(4, min(7, 400 // max(J, 1))))
+        a1.set_xlabel("bone")
         a1.set_ylabel("degrees")
         if ranked:
             a1.legend(fontsize=7)

@@ -8,16 +8,14 @@ BVH by ``HIERARCHY``.  Output formats are chosen by the output's extension
 
 from __future__ import annotations
 
-import json
 import os
-import struct
 
-from ..errors import FormatError, GeoanimError
+from ..errors import GeoanimError
 from ..fileio import read_bytes
+from ..format.contents import MAGIC as GEOANIM_MAGIC
 
 __all__ = ["detect", "read_clip", "write_clip", "output_format"]
 
-GEOANIM_MAGIC = b"GEOANIM\x00"
 
 
 def detect(data: bytes) -> str:
@@ -56,7 +54,23 @@ def read_clip(path: str, *, animation=None, fps: float | None = None, data: byte
         from ..decode import decode_bytes
         return decode_bytes(data, path, fps=fps)
     except GeoanimError as e:
-        raise e.with_path(path)
+        raise e.with_path(_shown(path))
+
+
+def animation_bytes(data: bytes, clip) -> int | None:
+    """Bytes of the source file's animation data, which compression ratios divide:
+    glTF/GLB: the animation accessors' bytes (:func:`geoanim.io.gltf.animation_data_bytes`);
+    BVH: the MOTION section (from the ``MOTION`` keyword to the end of the file);
+    None for other inputs."""
+    import re
+    kind = detect(data)
+    if kind in ("gltf", "glb"):
+        from .gltf import animation_data_bytes
+        return animation_data_bytes(data, clip)
+    if kind == "bvh":
+        m = re.search(rb"(?im)^[ \t]*MOTION\b", data)
+        return len(data) - m.start() if m else None
+    return None
 
 
 def output_format(path: str, explicit: str | None = None) -> str:
@@ -109,7 +123,7 @@ def info_record(path: str, animation, fps) -> dict:
     try:
         kind = detect(data)
     except GeoanimError as e:
-        raise e.with_path(path)
+        raise e.with_path(_shown(path))
     rec = {"file": path, "format": kind, "bytes": len(data)}
     if kind in ("gltf", "glb"):
         anims = animation_summaries(gltf_document(data, path))
@@ -123,17 +137,31 @@ def info_record(path: str, animation, fps) -> dict:
             return rec
     if kind == "geoanim":
         from ..decode import container_info
-        from .multi import is_multi, multi_info, pick
+        from ..format.multi import is_multi, unpack_multi
         if is_multi(data):                  # several animations: list them, describe one
             try:
-                rec.update(multi_info(data, path))
-                data = pick(data, path, animation if animation is not None else 0)
+                items = unpack_multi(data, path)
+                rec["version"], rec["animations"] = "2.0", []
+                for i, (name, blob) in enumerate(items):
+                    ci = container_info(blob, path)
+                    rec["animations"].append({"index": i, "name": name, "bytes": len(blob),
+                                              "frames": ci.get("frames"), "fps": ci.get("fps"),
+                                              "joints": ci.get("joints"), "channels": ci.get("joints"),
+                                              "keyframes": ci.get("keyframes"),
+                                              "duration_s": ci.get("duration_s")})
+                sel = 0 if animation is None else animation
+                names = [n for n, _ in items]
+                k = names.index(sel) if sel in names else int(sel) if str(sel).isdigit() else -1
+                if not 0 <= k < len(items):
+                    raise GeoanimError(f"no animation {sel!r} (available: "
+                                       + ", ".join(f"{i} {n!r}" for i, n in enumerate(names)) + ")")
+                data = items[k][1]
             except GeoanimError as e:
                 raise e.with_path(path)
         try:
             cinfo = container_info(data, path)
         except GeoanimError as e:
-            raise e.with_path(path)
+            raise e.with_path(_shown(path))
     clip = read_clip(path, animation=animation, fps=fps, data=data)
     counts, per = channel_record(clip)
     rec.update(joints=clip.joints, frames=clip.frames, fps=float(clip.fps),
@@ -141,6 +169,9 @@ def info_record(path: str, animation, fps) -> dict:
     above = root_parent_record(clip)
     if above is not None:
         rec["root_parent"] = above
+    ex = clip.extra if isinstance(clip.extra, dict) else {}
+    if isinstance(ex.get("gltf_time_grid"), dict):      # how the glTF key times became frames
+        rec["time_grid"] = dict(ex["gltf_time_grid"], time_offset_s=ex.get("gltf_time_offset"))
     if kind in ("gltf", "glb"):
         rec["animation"] = clip.name
         ex = clip.extra if isinstance(clip.extra, dict) else {}
@@ -149,6 +180,36 @@ def info_record(path: str, animation, fps) -> dict:
         for k, v in dict(cinfo).items():
             rec.setdefault(k, v)
     return rec
+
+
+def time_grid_text(tg: dict) -> str:
+    """One line on how glTF key times became frames (``clip.extra["gltf_time_grid"]``)."""
+    def err():
+        if tg.get("max_rot_deg") is None:
+            return ""
+        return (f", max resampling error {tg['max_rot_deg']:.3g} deg / {tg['max_rel']:.3g} of the height"
+                f" (bound {tg.get('bound_rot_deg', 0):g} deg / {tg.get('bound_rel', 0):g})")
+    kg, mode = tg.get("key_grid_fps"), tg.get("mode")
+    if mode == "keys":
+        text = f"keys on a {_fps_text(kg)} fps grid"
+        if tg.get("fps") != kg:
+            text += f", sampled at {_fps_text(tg.get('fps'))} fps (CUBICSPLINE)"
+    elif mode == "resampled":
+        text = ("non-uniform keys" if kg is None else f"keys only on a fine {_fps_text(kg)} fps grid")
+        text += f" resampled at {_fps_text(tg.get('fps'))} fps" + err()
+    elif mode == "fps":
+        text = f"keys resampled at --fps {_fps_text(tg.get('fps'))}" + err()
+    else:
+        text = "one key time"
+    off = tg.get("time_offset_s")
+    if isinstance(off, (int, float)) and off != 0:
+        text += (f"; first key at {off:.6g} s, shifted to 0"
+                 + (" (restored on glTF output)" if off > 0 else " (glTF output starts at 0 s)"))
+    return text
+
+
+def _fps_text(fps) -> str:
+    return "?" if fps is None else f"{round(float(fps), 3):g}"
 
 
 def root_parent_record(clip):
@@ -168,23 +229,19 @@ def root_parent_record(clip):
 
 
 def gltf_document(data: bytes, path: str) -> dict:
-    """The JSON of a .gltf or the JSON chunk of a .glb (without reading buffers)."""
-    if data[:4] == b"glTF":
-        if len(data) < 20:
-            raise FormatError("truncated GLB header", path)
-        length0, type0 = struct.unpack_from("<II", data, 12)
-        if type0 != 0x4E4F534A:
-            raise FormatError("GLB: the first chunk is not JSON", path)
-        raw = data[20:20 + length0]
-    else:
-        raw = data
+    """The JSON of a .gltf or the JSON chunk of a .glb (without reading buffers), checked by
+    the glTF reader's own container parser (:func:`geoanim.io.gltf.parse_container`), so that
+    ``info`` words a bad file as ``encode`` does."""
+    from .gltf import parse_container
     try:
-        doc = json.loads(raw.decode("utf-8-sig"))
-    except (UnicodeDecodeError, ValueError) as e:
-        raise FormatError(f"invalid glTF JSON: {e}", path) from None
-    if not isinstance(doc, dict):
-        raise FormatError("glTF JSON is not an object", path)
-    return doc
+        return parse_container(data, [])[0]
+    except GeoanimError as e:
+        raise e.with_path(_shown(path))
+
+
+def _shown(path: str) -> str:
+    """A path as messages show it (``-`` is ``stdin``)."""
+    return "stdin" if path == "-" else path
 
 
 def animation_summaries(doc: dict) -> list:
@@ -215,29 +272,3 @@ def animation_summaries(doc: dict) -> list:
                     "start_s": lo, "end_s": hi,
                     "duration_s": (hi - lo) if hi is not None else None})
     return out
-
-
-def encode_output_kind(output: str, folder: bool, container_options=()) -> str:
-    """What ``geoanim encode`` writes for the name ``output``: ``geoanim`` (``.geoanim``, a name
-    without extension, stdout, folders), ``glb`` / ``gltf`` (the whole model, compact) or ``bvh``
-    (the decoded clip); any other extension is refused (GeoanimError), and so are the
-    ``container_options`` given (``--step`` ...) with a glTF output (click.UsageError)."""
-    if folder or output == "-":
-        return "geoanim"
-    ext = os.path.splitext(output)[1].lower().lstrip(".")
-    if ext not in ("", "geoanim", "glb", "gltf", "bvh"):
-        raise GeoanimError("cannot tell what to write from the name: use .geoanim (container), "
-                           ".glb / .gltf (the whole model, compact) or .bvh", output)
-    if ext in ("glb", "gltf") and container_options:
-        import click
-        raise click.UsageError(f"{', '.join('--' + n for n in container_options)} applies to "
-                               f".geoanim output; a .{ext} output takes --max-error, --error-metric "
-                               "and --shell")
-    return ext or "geoanim"
-
-
-def decoded_bvh(blob: bytes, path: str) -> bytes:
-    """The BVH of a container's decoded clip (``geoanim encode X -o Y.bvh``)."""
-    from ..decode import decode_bytes
-    from .bvh import write_bvh
-    return write_bvh(decode_bytes(blob, path))

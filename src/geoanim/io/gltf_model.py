@@ -492,19 +492,22 @@ def encode_model_job(job: dict, data: bytes, shown: str) -> dict:
                                 animations=job["animation"] or None, fps=job["fps"],
                                 max_error=opts.get("max_error"), metric=opts.get("error_metric", "vv"),
                                 shell=opts.get("shell"))
-    return {"data": blob, "report": report, "source_bytes": len(data)}
+    src_anim = sum(a["source_animation_bytes"] for a in report["animations"])
+    return {"data": blob, "report": report, "source_bytes": len(data), "source_animation_bytes": src_anim}
 
 
 def model_summary(src: str, out: str, res: dict) -> str:
-    """The one-line summary of a whole-model encode."""
+    """The one-line summary of a whole-model encode, with ``%.1f`` for the seconds (``%`` of the
+    names escaped)."""
+    esc = lambda t: str(t).replace("%", "%%")        # noqa: E731
     parts = []
     for a in res["report"]["animations"]:
-        label = a["name"] or str(a["index"])
+        label = esc(a["name"] or a["index"])
         if a.get("kept"):
             parts.append(f"{label}: kept ({a['source_animation_bytes']} B, the source's is smaller)")
         else:
             parts.append(f"{label}: {a['frames']} frames -> {a['keys']} keys, "
                          f"{a['source_animation_bytes']} -> {a['animation_bytes']} B, "
                          f"max {a['metric']} {a['achieved']:.3g} <= {a['bound']:.3g}")
-    return (f"{src} -> {out}: {len(parts)} animation(s) ({'; '.join(parts)}), "
-            f"{res['source_bytes']} -> {len(res['data'])} B, {res['elapsed_s']:.1f} s")
+    return (f"{esc(src)} -> {esc(out)}: {len(parts)} animation(s) ({'; '.join(parts)}), "
+            f"{res['source_bytes']} -> {len(res['data'])} B, %.1f s")

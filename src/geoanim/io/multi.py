@@ -9,7 +9,8 @@ import tempfile
 from ..errors import GeoanimError
 from ..format.multi import is_multi, pack_multi, unpack_multi
 
-__all__ = ["encode_animations", "entries", "pick", "decode_all", "multi_info", "is_multi"]
+__all__ = ["encode_output_kind", "encode_outputs", "encode_animations", "entries", "pick", "decode_all",
+           "decode_job", "is_multi"]
 
 
 def encode_animations(data: bytes, path: str, animations, fps, options):
@@ -35,28 +36,70 @@ def encode_animations(data: bytes, path: str, animations, fps, options):
         out.append((clip.name, blob))
         reports.append(dict(report, animation=clip.name))
     if len(out) == 1:
-        return {"data": out[0][1], "report": reports[0], "source_bytes": len(data)}
+        return {"data": out[0][1], "report": reports[0], "source_bytes": len(data),
+                "source_animation_bytes": None}
     report = dict(reports[0])
     report["animations"] = reports
     report["bones"] = reports[0].get("bones")
     report["frames"] = sum(int(r.get("frames", 0)) for r in reports)
     report["keyframes"] = sum(int(r.get("keyframes", 0)) for r in reports)
-    return {"data": pack_multi(out), "report": report, "source_bytes": len(data)}
+    return {"data": pack_multi(out), "report": report, "source_bytes": len(data),
+            "source_animation_bytes": None}
+
+
+def encode_output_kind(output: str, folder: bool) -> str:
+    """What ``geoanim encode`` writes for the name ``output``: ``geoanim`` (``.geoanim``, a name
+    without extension, stdout, folders), ``glb`` / ``gltf`` (the whole model, compact) or ``bvh``
+    (the decoded clip); any other extension is refused (GeoanimError), and so are container
+    options given on the command line (``--step`` ...) with a glTF output (click.UsageError)."""
+    if folder or output == "-":
+        return "geoanim"
+    ext = os.path.splitext(output)[1].lower().lstrip(".")
+    if ext not in ("", "geoanim", "glb", "gltf", "bvh"):
+        raise GeoanimError("cannot tell what to write from the name: use .geoanim (container), "
+                           ".glb / .gltf (the whole model, compact) or .bvh", output)
+    if ext in ("glb", "gltf"):
+        import click
+        ctx = click.get_current_context(silent=True)
+        given = [n for n in ("step", "rate", "interp", "objective", "bits")
+                 if ctx is not None and ctx.get_parameter_source(n) not in
+                 (None, click.core.ParameterSource.DEFAULT)]
+        if given:
+            raise click.UsageError(f"{', '.join('--' + n for n in given)} applies to .geoanim output; "
+                                   f"a .{ext} output takes --max-error, --error-metric and --shell")
+    return ext or "geoanim"
 
 
 def encode_outputs(job: dict, data: bytes, shown: str):
-    """``(job, result)`` of ``geoanim encode`` before the single-animation path: a ``.glb`` /
-    ``.gltf`` output (the whole model) or several animations (a version-2 file) give the result;
-    otherwise the job with ``animation`` as one selector (or None) and no result."""
-    if job.get("kind") in ("glb", "gltf"):
-        from .gltf_model import encode_model_job
-        return job, encode_model_job(job, data, shown)
+    """The ``geoanim encode`` result when it is not one animation into one container: a ``.glb``
+    / ``.gltf`` output (the whole model), a ``.bvh`` output (the decoded clip) or several
+    animations (a version-2 file); else None, with ``job["animation"]`` set to one selector (or
+    None) for the single-animation path."""
     sel = tuple(job["animation"] or ())
+    if job.get("kind") in ("glb", "gltf"):
+        from .gltf_model import encode_model_job, model_summary
+        res = encode_model_job(job, data, shown)
+        res["summary"] = model_summary(shown, job["output"] if job["output"] != "-" else "stdout", res)
+        return res
     if job.get("kind", "geoanim") == "geoanim" and len(sel) != 1:
         res = encode_animations(data, job["input"], sel, job["fps"], job["options"])
         if res is not None:
-            return job, res
-    return dict(job, animation=(sel[0] if sel else None)), None
+            return res
+    job["animation"] = sel[0] if sel else None
+    if job.get("kind") == "bvh":
+        from ..decode import decode_bytes
+        from ..encoder import encode as codec
+        from .bvh import write_bvh
+        from .formats import read_clip
+        clip = read_clip(job["input"], animation=job["animation"], fps=job["fps"], data=data)
+        try:
+            blob, report = codec.encode_clip(clip, **job["options"])
+            out = write_bvh(decode_bytes(blob, shown))
+        except GeoanimError as e:
+            raise e.with_path(shown)
+        return {"data": out, "report": report, "source_bytes": len(data),
+                "source_animation_bytes": None}
+    return None
 
 
 def entries(data: bytes, path=None) -> list:
@@ -111,21 +154,12 @@ def decode_all(data: bytes, path, fmt: str, base, decode_kw: dict) -> tuple[byte
     return out, clips
 
 
-def multi_info(data: bytes, path) -> dict:
-    """``{"animations": [...]}`` for ``geoanim info``: per entry name, bytes, frames, fps, joints."""
-    from ..decode import container_info
-    out = []
-    for i, (name, blob) in enumerate(entries(data, path)):
-        ci = container_info(blob, path)
-        out.append({"index": i, "name": name, "bytes": len(blob),
-                    "frames": ci.get("frames"), "fps": ci.get("fps"), "joints": ci.get("joints")})
-    return {"version": "2.0", "animations": out}
-
-
 def decode_job(job: dict, data: bytes, shown: str):
-    """``(data, result)`` for ``geoanim decode`` of a ``.geoanim``: a version-2 file without
-    ``--animation`` gives the finished result (every animation in one glTF); with it, the chosen
-    entry's bytes and None (decoded as a version-1 file)."""
+    """For ``geoanim decode`` of a ``.geoanim``: the finished result (a dict) for a version-2 file
+    without ``--animation`` (every animation in one glTF), else the container bytes to decode (the
+    chosen entry of a version-2 file, or ``data`` itself)."""
+    if not is_multi(data) and job["animation"] is None:
+        return data
     try:
         if not is_multi(data):
             raise GeoanimError("--animation applies to glTF/GLB input or several-animation "
@@ -133,8 +167,8 @@ def decode_job(job: dict, data: bytes, shown: str):
         if job["animation"] is None:
             kw = {"fps": job["fps"], "metric": job["metric"], "force": job["force"]}
             blob, clips = decode_all(data, job["input"], job["format"], job["base"], kw)
-            return data, {"data": blob, "source_bytes": len(data), "joints": clips[0].joints,
-                          "frames": sum(c.frames for c in clips), "fps": float(clips[0].fps)}
-        return pick(data, job["input"], job["animation"]), None
+            return {"data": blob, "source_bytes": len(data), "joints": clips[0].joints,
+                    "frames": sum(c.frames for c in clips), "fps": float(clips[0].fps)}
+        return pick(data, job["input"], job["animation"])
     except GeoanimError as e:
         raise e.with_path(shown)
