@@ -145,7 +145,14 @@ def decode_all(data: bytes, path, fmt: str, base, decode_kw: dict) -> tuple[byte
                 extra = dict(clip.extra) if isinstance(clip.extra, dict) else {}
                 if k and cur != base:
                     extra.pop("gltf_animation_index", None)   # appended / matched by name
-                out = write_gltf(clip.copy_with(extra=extra), binary=True, base=cur)
+                try:
+                    out = write_gltf(clip.copy_with(extra=extra), binary=True, base=cur)
+                except GeoanimError as e:
+                    if base is not None:
+                        raise
+                    raise GeoanimError(f"animation {k} {clip.name!r} has another skeleton than the "
+                                       f"first ({e.message}): decode with --base MODEL, or one "
+                                       "with --animation NAME", path) from None
             cur = os.path.join(tmp, f"step{k}.glb")
             with open(cur, "wb") as f:
                 f.write(out)
