@@ -10,7 +10,7 @@ from geoanim.core import quaternion as qm
 from geoanim.curves import smooth
 from geoanim.errors import GeoanimError
 from geoanim.decode import decode_bytes, decode_contents
-from geoanim.encoder import smooth_fit
+from geoanim.encoder import bone_curves, smooth_fit
 
 from conftest import chain_clip, corpus_dir, one_sided_velocity
 
@@ -291,7 +291,7 @@ def test_fitted_metric_never_worse_than_its_biinvariant_case():
     assert np.any(fr.beta != 1.0) or np.any(fr.gamma != 1.0)     # the search moved some bone
     J = clip.joints
     kq = clip.rotations[ki]
-    ch = smooth_fit.fit_clip_scale(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective="rot")
+    ch = bone_curves.choose_bone_curves(clip, ki, kq, fr.beta, fr.gamma, fr.side, objective="rot")
     x = np.arange(F, dtype=float)
     mask = np.ones(F, dtype=bool)
     mask[ki] = False
@@ -392,7 +392,7 @@ def test_extreme_metrics_stay_finite():
 
 
 # ---------------------------------------------------------------------------
-# the pose-context choice of fit_clip_scale (default)
+# the pose-context choice of choose_bone_curves
 # ---------------------------------------------------------------------------
 
 def _clip_q(clip, rot_hat, kf):
@@ -418,7 +418,7 @@ def _decode_choice(clip, kf, ch):
 
 @pytest.mark.parametrize("seed", [3, 11])
 def test_pose_choice_lowers_the_clip_objective(seed):
-    """context="pose": bone by bone the score is at most the reference's ((1, 1, left), scale 1),
+    """Bone by bone the score is at most the reference's ((1, 1, left), scale 1),
     the clip-level q_rot/R0 + q_loc_rel/L0 is at most the reference's (2), and each moved bone's
     score difference is exactly the change of that clip-level objective in its context
     (ancestors at their choice, subtree at the reference): one root-down pass, spline rule."""
@@ -426,7 +426,7 @@ def test_pose_choice_lowers_the_clip_objective(seed):
     kf = ip.keyframe_indices(clip.frames, step=4)
     J = clip.joints
     b, g, sd = np.full(J, 1.6), np.full(J, 0.7), np.arange(J) % 2
-    ch = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid",
+    ch = bone_curves.choose_bone_curves(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid",
                                rules=(0,), passes=1)
     assert np.all(ch["score"] <= ch["score_reference"])
     ref = {"beta": np.ones(J), "gamma": np.ones(J), "side": np.zeros(J, int), "scale": np.ones(J)}
@@ -461,7 +461,7 @@ def test_pose_choice_default_never_above_reference(seed):
     kf = ip.keyframe_indices(clip.frames, step=4)
     J = clip.joints
     b, g, sd = np.full(J, 0.6), np.full(J, 1.8), np.arange(J) % 2
-    ch = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid")
+    ch = bone_curves.choose_bone_curves(clip, kf, clip.rotations[kf], b, g, sd, objective="hybrid")
     assert set(np.unique(ch["rule"])) <= {0, 2}
     assert np.all(ch["score"] <= ch["score_reference"])
     inb = np.setdiff1d(np.arange(clip.frames), kf)
@@ -501,20 +501,6 @@ def test_bessel_rule_is_squad_tangent_hermite():
         smooth.smooth_interpolate(kt, kq, kt, one, one, 0, rule=3)
 
 
-def test_pose_choice_rot_objective_matches_source_context():
-    """With the rot objective the bone choices are separable: both contexts agree (spline rule)."""
-    clip = _synthetic_clip(F=41, J=3, seed=5)
-    kf = ip.keyframe_indices(clip.frames, step=5)
-    J = clip.joints
-    b, g, sd = np.full(J, 0.6), np.full(J, 1.9), np.zeros(J, int)
-    a = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", rules=(0,))
-    c = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, objective="rot", context="source")
-    for k in ("scale", "beta", "gamma", "side"):
-        np.testing.assert_array_equal(a[k], c[k])
-    with pytest.raises(GeoanimError):
-        smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], b, g, sd, context="nope")
-
-
 def test_pose_choice_zero_scale_is_handled():
     """A zero scale above a bone makes its parent map singular: no error, still <= reference."""
     from geoanim.clip import Clip
@@ -524,6 +510,6 @@ def test_pose_choice_zero_scale_is_handled():
     clip = Clip(skeleton=base.skeleton, fps=30.0, rotations=base.rotations,
                 translations=base.translations, scales=sc)
     kf = ip.keyframe_indices(clip.frames, step=4)
-    ch = smooth_fit.fit_clip_scale(clip, kf, clip.rotations[kf], np.full(4, 1.5), np.full(4, 0.7),
+    ch = bone_curves.choose_bone_curves(clip, kf, clip.rotations[kf], np.full(4, 1.5), np.full(4, 0.7),
                                np.zeros(4, int))
     assert np.all(np.isfinite(ch["score"])) and ch["objective"] <= ch["objective_reference"]
