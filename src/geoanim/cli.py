@@ -1,15 +1,11 @@
 """Command-line interface: ``geoanim encode | decode | eval | info``.
 
-The CLI is an edge: it parses flags, calls the library and prints.  Errors in
-input become one line ``geoanim: error: <file>: <what is wrong>`` and exit
-status 2; internal errors exit 1 with a short message (the traceback only with
-``--debug``).  Data goes to stdout only when stdout is the output; summaries go
-to stderr.
-
-Batches (several inputs) run in worker processes (``-j N``); the workers only
-compute and hand back bytes, the main process writes every output atomically
-and prints the summary lines in input order, so an interrupted batch (Ctrl-C,
-SIGTERM) leaves no partial file behind.
+The CLI is an edge: it parses flags, calls the library and prints.  Errors in input become one
+line ``geoanim: error: <file>: <what is wrong>`` and exit status 2; internal errors exit 1 with a
+short message (the traceback only with ``--debug``).  Data goes to stdout only when stdout is the
+output; summaries go to stderr.  Batches (several inputs) run in worker processes (``-j N``); the
+workers only compute and hand back bytes, the main process writes every output atomically and prints
+the summary lines in input order, so an interrupted batch (Ctrl-C, SIGTERM) leaves no partial file.
 """
 
 from __future__ import annotations
@@ -26,6 +22,7 @@ import click
 
 from . import __version__, batch
 from .errors import GeoanimError, set_quiet
+from .io.multi import decode_job, encode_output_kind, encode_outputs   # glTF models, .bvh, N animations
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -518,6 +515,8 @@ def _encode_job(job) -> dict:
     data = read_bytes(inp)
     if (reencoded := data.startswith(MAGIC)) and not job.get("force"):   # generation loss
         raise GeoanimError(batch.REENCODE_REFUSED, _name(inp))
+    if (res := encode_outputs(job, data, _name(inp))) is not None:      # sets job["animation"]
+        return res
     clip = read_clip(inp, animation=job["animation"], fps=job["fps"], data=data)
     source_bytes = len(data)
     from .io.formats import animation_bytes
@@ -597,7 +596,7 @@ def _encode_summary(job, res) -> str:
               show_default=True, help="Error the per-bone metric fit minimises.")
 @click.option("--bits", type=click.IntRange(min=8, max=32), default=16, show_default=True,
               metavar="B", help="Bits per stored rotation component: 8 to 16, or 32.")
-@click.option("--animation", metavar="NAME|INDEX", help="glTF: the animation to encode (default: the first).")
+@click.option("--animation", metavar="NAME|INDEX", multiple=True, help="glTF: an animation to encode (repeatable).")
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), metavar="F",
               help="glTF: sampling rate of the source (BVH keeps its own).")
 @click.option("--interp", type=_ModeChoice(), default=None,
@@ -634,6 +633,7 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         raise click.BadParameter(f"{max_error!r}: a percentage (of the skeleton height) is for the"
                                  " vv and pos metrics; rot takes degrees", param_hint="'--max-error'")
     inputs, rels = batch.expand_inputs(inputs, batch.FOLDER_INPUTS["encode"], skip=output)
+    kind = encode_output_kind(output, len(inputs) > 1 or output.endswith(("/", os.sep)) or os.path.isdir(output))
     outs = _plan_outputs(inputs, output, "geoanim", rels)
     if max_error is None and step is None and rate is None and interp is None:
         from .encoder.encode import DEFAULT_MAX_ERROR_REL      # bounded by default
@@ -647,14 +647,14 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         options.update(max_error=max_error, error_metric=error_metric, shell=shell)
     elif shell is not None:
         raise click.UsageError("--shell needs --max-error (or no --step/--rate/--interp)")
-    jobs_ = [{"input": i, "output": o, "animation": _animation_arg(animation), "fps": fps,
+    jobs_ = [{"input": i, "output": o, "animation": tuple(animation), "fps": fps, "kind": kind,
               "options": options, "force": force, "subdir": r is not None}
              for i, o, r in zip(inputs, outs, rels)]
     tally = _Tally()
 
     def done(job, res):
         if not (as_json and job["output"] == "-"):
-            _say(_encode_summary(job, res))
+            _say(res["summary"] % res["elapsed_s"] if "summary" in res else _encode_summary(job, res))
         if as_json:
             rec = {"input": job["input"], "output": job["output"],
                    "source_bytes": res["source_bytes"],
@@ -687,10 +687,12 @@ def _decode_job(job) -> dict:
         kind = detect(data)
     except GeoanimError as e:
         raise e.with_path(_name(inp))
-    if job["animation"] is not None and kind not in ("gltf", "glb"):
+    if job["animation"] is not None and kind not in ("gltf", "glb", "geoanim"):
         raise GeoanimError("--animation applies to glTF/GLB input only", _name(inp))
     if kind == "geoanim":
         from .decode import decode_bytes
+        if isinstance(data := decode_job(job, data, _name(inp)), dict):  # every animation of a 2.0
+            return data
         try:
             clip = decode_bytes(data, inp, fps=job["fps"], metric=job["metric"], force=job["force"])
         except GeoanimError as e:

@@ -137,6 +137,27 @@ def info_record(path: str, animation, fps) -> dict:
             return rec
     if kind == "geoanim":
         from ..decode import container_info
+        from ..format.multi import is_multi, unpack_multi
+        if is_multi(data):                  # several animations: list them, describe one
+            try:
+                items = unpack_multi(data, path)
+                rec["version"], rec["animations"] = "2.0", []
+                for i, (name, blob) in enumerate(items):
+                    ci = container_info(blob, path)
+                    rec["animations"].append({"index": i, "name": name, "bytes": len(blob),
+                                              "frames": ci.get("frames"), "fps": ci.get("fps"),
+                                              "joints": ci.get("joints"), "channels": ci.get("joints"),
+                                              "keyframes": ci.get("keyframes"),
+                                              "duration_s": ci.get("duration_s")})
+                sel = 0 if animation is None else animation
+                names = [n for n, _ in items]
+                k = names.index(sel) if sel in names else int(sel) if str(sel).isdigit() else -1
+                if not 0 <= k < len(items):
+                    raise GeoanimError(f"no animation {sel!r} (available: "
+                                       + ", ".join(f"{i} {n!r}" for i, n in enumerate(names)) + ")")
+                data = items[k][1]
+            except GeoanimError as e:
+                raise e.with_path(path)
         try:
             cinfo = container_info(data, path)
         except GeoanimError as e:
