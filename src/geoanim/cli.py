@@ -142,10 +142,11 @@ def _metric_arg(ctx, param, value):
         raise click.BadParameter(f"{value!r}: BETA and GAMMA must be numbers")
     if not (beta > 0 and gamma > 0):
         raise click.BadParameter(f"{value!r}: BETA and GAMMA must be positive")
-    side = {"left": "left", "l": "left", "0": "left", "right": "right", "r": "right",
-            "1": "right"}.get(parts[2].lower())
-    if side is None:
-        raise click.BadParameter(f"{value!r}: SIDE is left or right")
+    from .curves.keys import parse_side          # the one side parser (NumPy loaded on use)
+    try:
+        side = ("left", "right")[parse_side(parts[2])]
+    except GeoanimError:
+        raise click.BadParameter(f"{value!r}: SIDE is left or right") from None
     return (beta, gamma, side)
 
 
