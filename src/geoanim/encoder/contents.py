@@ -3,9 +3,12 @@ stored constant, the writer hints it keeps, and the steps of the smooth mode's s
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..clip import Clip
+from ..curves.keys import SIDES
 from ..curves.sampling import constant_tracks
 from ..format import container as ct
 
@@ -64,3 +67,34 @@ def writer_extra(clip: Clip) -> dict:
     return out
 
 
+
+
+def encode_report(clip: Clip, c, data: bytes, kf, bits, interp, objective, *, step, rate,
+                  decoded, slerp, key_translations, key_scales, beta, gamma, side, fit,
+                  extra_rows=None) -> dict:
+    """The fields every encode report shares (uniform keys and ``--max-error`` alike).
+
+    ``c``: the contents written (its ``stored_compression``); ``decoded`` / ``slerp``: the
+    error blocks of the decoded container and of SLERP of its keys (``metrics.clip_errors``);
+    ``key_translations`` / ``key_scales``: the stored values at the key frames ``kf``, whose
+    largest difference from the source's is ``translation_error_max`` / ``scale_error_max``
+    (over every track, near-constant ones stored constant included); ``fit``: the metric
+    fit's summary; ``extra_rows``: further error blocks (the mode's beta = gamma = 1 case)."""
+    J = clip.joints
+    names = clip.skeleton.names
+    terr = float(np.max(np.abs(key_translations - clip.translations[kf])))
+    serr = 0.0
+    if clip.scales is not None:
+        serr = float(np.max(np.abs(key_scales - clip.scales[kf])))
+    return {
+        "bones": J, "frames": clip.frames, "keyframes": int(len(kf)), "bytes": len(data),
+        "raw_bytes": clip.frames * J * 40, "fps": float(clip.fps),
+        "duration_s": float(clip.duration), "objective": objective, "bits": int(bits),
+        "step": step, "rate": rate, "interp": interp, "compression": c.stored_compression,
+        "decoded": decoded, "slerp": slerp, **(extra_rows or {}),
+        "translation_error_max": terr, "scale_error_max": serr,
+        "rotation_error_bound_deg": math.degrees(ct.rotation_error_bound(int(bits))),
+        "fit": fit,
+        "metrics": [{"name": names[j], "beta": float(beta[j]), "gamma": float(gamma[j]),
+                     "side": SIDES[int(side[j])]} for j in range(J)],
+    }

@@ -10,7 +10,6 @@ container (:mod:`geoanim.format.container`) and reports the errors of the decode
 from __future__ import annotations
 
 import copy
-import math
 import time
 
 import numpy as np
@@ -18,7 +17,6 @@ import numpy as np
 from ..clip import Clip
 from ..core import quaternion as qm
 from ..curves import interpolation as ip
-from ..curves.keys import SIDES
 from ..curves.sampling import sample_vectors
 from ..curves.smooth_vectors import fitted_vectors
 from ..decode import decode_bytes, decode_contents
@@ -26,7 +24,7 @@ from ..errors import GeoanimError
 from ..format import container as ct
 from ..metrics import SHELL_FRACTION, chunked_errors, clip_errors, clip_transform_error
 from ..format.quantize import rate_quanta
-from .contents import build_contents
+from .contents import build_contents, encode_report
 from .fit import fit_metrics
 from .keyselect import encode_bounded, error_report
 from .smooth_fit import fit_clip_scale, fit_metrics_smooth
@@ -223,30 +221,16 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         bi = decode_contents(ref, max_samples=1 << 62)
         extra_rows[f"{interp}_bi_invariant"] = clip_errors(clip, bi, inb)
         del bi, ref                    # memory: the worst-error decode comes next
-    # over every track (near-constant ones stored constant included), at the keys
-    terr = float(np.max(np.abs(dec.translations - clip.translations[kf])))
-    serr = 0.0
-    if clip.scales is not None:
-        serr = float(np.max(np.abs(dec.scales - clip.scales[kf])))
-    J = clip.joints
-    names = clip.skeleton.names
-    report = {
-        "bones": J, "frames": clip.frames, "keyframes": int(len(kf)), "bytes": len(data),
-        "raw_bytes": clip.frames * J * 40, "fps": float(clip.fps),
-        "duration_s": float(clip.duration), "objective": objective, "bits": bits,
-        "step": None if step is None and rate is not None else
+    report = encode_report(
+        clip, c, data, kf, bits, interp, objective,
+        step=None if step is None and rate is not None else
         (int(step) if step is not None else ip.DEFAULT_STEP),
-        "rate": None if rate is None else float(rate), "interp": interp,
-        "compression": c.stored_compression,
-        "decoded": eg, "slerp": es, **extra_rows,
-        "translation_error_max": terr, "scale_error_max": serr,
-        "rotation_error_bound_deg": math.degrees(ct.rotation_error_bound(bits)),
-        "fit": {"score": float(np.mean(fit.score)), "score_slerp": float(np.mean(fit.score_slerp)),
-                "bones_fitted": int(np.sum((fit.beta != 1.0) | (fit.gamma != 1.0))),
-                "bones_searched": int(np.sum(fit.searched)), "evaluations": int(fit.evaluations)},
-        "metrics": [{"name": names[j], "beta": float(fit.beta[j]), "gamma": float(fit.gamma[j]),
-                     "side": SIDES[int(fit.side[j])]} for j in range(J)],
-    }
+        rate=None if rate is None else float(rate), decoded=eg, slerp=es,
+        key_translations=dec.translations, key_scales=dec.scales,
+        beta=fit.beta, gamma=fit.gamma, side=fit.side, extra_rows=extra_rows,
+        fit={"score": float(np.mean(fit.score)), "score_slerp": float(np.mean(fit.score_slerp)),
+             "bones_fitted": int(np.sum((fit.beta != 1.0) | (fit.gamma != 1.0))),
+             "bones_searched": int(np.sum(fit.searched)), "evaluations": int(fit.evaluations)})
     # the worst transform error of the written container, decoded by the real decoder
     shell_d = SHELL_FRACTION * float(clip.skeleton.height())
     summ = clip_transform_error(clip, decode_bytes(data, "<encoded>", max_samples=1 << 62), shell_d)

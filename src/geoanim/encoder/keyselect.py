@@ -71,14 +71,13 @@ import numpy as np
 from ..core import geodesic as gd
 from ..core import quaternion as qm
 from ..core.kinematics import forward
-from ..curves.keys import SIDES
 from ..decode import decode_bytes, decode_contents
 from ..errors import GeoanimError
 from ..format import container as ct
 from ..metrics import (ERROR_METRICS, REPORT_KEY, SHELL_FRACTION, achieved_error, clip_errors,
                        clip_transform_error, frame_errors, joint_error_summary,
                        joint_max_errors, shell_points)
-from .contents import build_contents
+from .contents import build_contents, encode_report
 from .fit import COARSE_GRID, fit_metrics
 from .key_problem import SEL_TOL, Problem, metric_arrays, select_keys
 from .per_bone import bone_track, key_mask_from, per_bone_removal, subtrees
@@ -797,26 +796,12 @@ def error_report(clip, summ, metric, bound, shell) -> dict:
 
 
 def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
-    """The fields of :func:`geoanim.codec.encode_clip`'s report for these keys."""
+    """The report of :func:`geoanim.encoder.encode.encode_clip` for these keys."""
     packed = ct.unpack(data)
     sl = decode_contents(packed, metric=(1.0, 1.0, 0), interp="geodesic", max_samples=1 << 62)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
-    J = clip.joints
-    names = clip.skeleton.names
-    # as codec.encode_clip: over every track (near-constant ones stored constant included)
-    terr = float(np.max(np.abs(packed.translations - clip.translations[kf])))
-    serr = 0.0
-    if clip.scales is not None:
-        serr = float(np.max(np.abs(packed.scales - clip.scales[kf])))
-    return {
-        "bones": J, "frames": clip.frames, "keyframes": int(len(kf)), "bytes": len(data),
-        "raw_bytes": clip.frames * J * 40, "fps": float(clip.fps),
-        "duration_s": float(clip.duration), "objective": objective, "bits": int(bits),
-        "step": None, "rate": None, "interp": interp, "compression": c.stored_compression,
-        "decoded": clip_errors(clip, dec, inb), "slerp": clip_errors(clip, sl, inb),
-        "translation_error_max": terr, "scale_error_max": serr,
-        "rotation_error_bound_deg": math.degrees(ct.rotation_error_bound(int(bits))),
-        "fit": {"bones_fitted": int(np.sum((b != 1.0) | (g != 1.0)))},
-        "metrics": [{"name": names[j], "beta": float(b[j]), "gamma": float(g[j]),
-                     "side": SIDES[int(s[j])]} for j in range(J)],
-    }
+    return encode_report(clip, c, data, kf, bits, interp, objective, step=None, rate=None,
+                         decoded=clip_errors(clip, dec, inb), slerp=clip_errors(clip, sl, inb),
+                         key_translations=packed.translations, key_scales=packed.scales,
+                         beta=b, gamma=g, side=s,
+                         fit={"bones_fitted": int(np.sum((b != 1.0) | (g != 1.0)))})
