@@ -34,9 +34,10 @@ def _dicts(v) -> list:
     return [x for x in v if isinstance(x, dict)] if isinstance(v, list) else []
 
 
-def accessor_refs(doc: dict):
+def accessor_refs(doc: dict, skip_anim: int | None = None):
     """(container, key) pairs holding accessor indices: meshes (attributes, indices, morph
-    targets), skins, animation samplers, EXT_mesh_gpu_instancing."""
+    targets), skins, animation samplers (but those of animation ``skip_anim``),
+    EXT_mesh_gpu_instancing."""
     for mesh in _dicts(doc.get("meshes")):
         for prim in _dicts(mesh.get("primitives")):
             if isinstance(prim.get("attributes"), dict):
@@ -50,7 +51,10 @@ def accessor_refs(doc: dict):
     for skin in _dicts(doc.get("skins")):
         if "inverseBindMatrices" in skin:
             yield skin, "inverseBindMatrices"
-    for anim in _dicts(doc.get("animations")):
+    anims = doc.get("animations")
+    for a, anim in enumerate(anims if isinstance(anims, list) else []):
+        if a == skip_anim or not isinstance(anim, dict):
+            continue
         for smp in _dicts(anim.get("samplers")):
             for k in ("input", "output"):
                 if k in smp:

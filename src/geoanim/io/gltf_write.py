@@ -17,7 +17,7 @@ from ..clip import Clip
 from ..core import quaternion as qm
 from ..errors import FormatError, GeoanimError, warn
 from ..fileio import read_bytes
-from .gltf_model import compact_views
+from .gltf_model import accessor_refs, compact_views, view_refs
 from .gltf import (SAFE_EXTENSION_PREFIXES, GltfDoc, as_dict, as_int, as_list, as_numbers, decompose_matrix, few,
                    flush_warnings, is_int, load_uri, node_name, parse_container, root_parent, trs_matrix)
 
@@ -308,51 +308,6 @@ def _dicts(v) -> list:
     return [x for x in _seq(v) if isinstance(x, dict)]
 
 
-def _accessor_refs(doc: dict, skip_anim: int | None):
-    """Yield (container, key) pairs holding accessor indices (core glTF + EXT_mesh_gpu_instancing)."""
-    for mesh in _dicts(doc.get("meshes")):
-        for prim in _dicts(mesh.get("primitives")):
-            if isinstance(prim.get("attributes"), dict):
-                for k in list(prim["attributes"]):
-                    yield prim["attributes"], k
-            if "indices" in prim:
-                yield prim, "indices"
-            for tg in _dicts(prim.get("targets")):
-                for k in list(tg):
-                    yield tg, k
-    for skin in _dicts(doc.get("skins")):
-        if "inverseBindMatrices" in skin:
-            yield skin, "inverseBindMatrices"
-    for a, anim in enumerate(_seq(doc.get("animations"))):
-        if a == skip_anim or not isinstance(anim, dict):
-            continue
-        for smp in _dicts(anim.get("samplers")):
-            for k in ("input", "output"):
-                if k in smp:
-                    yield smp, k
-    for node in _dicts(doc.get("nodes")):
-        ext = node.get("extensions")
-        inst = ext.get("EXT_mesh_gpu_instancing") if isinstance(ext, dict) else None
-        if isinstance(inst, dict) and isinstance(inst.get("attributes"), dict):
-            for k in list(inst["attributes"]):
-                yield inst["attributes"], k
-
-
-def _view_refs(doc: dict):
-    """Yield (container, key) pairs holding bufferView indices (core glTF)."""
-    for acc in _dicts(doc.get("accessors")):
-        if "bufferView" in acc:
-            yield acc, "bufferView"
-        sp = acc.get("sparse")
-        if isinstance(sp, dict):
-            for part in ("indices", "values"):
-                if isinstance(sp.get(part), dict) and "bufferView" in sp[part]:
-                    yield sp[part], "bufferView"
-    for img in _dicts(doc.get("images")):
-        if "bufferView" in img:
-            yield img, "bufferView"
-
-
 def _image_mime(raw: bytes, uri: str):
     if raw.startswith(b"\x89PNG"):
         return "image/png"
@@ -499,9 +454,9 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
     safe = all(e.startswith(SAFE_EXTENSION_PREFIXES) for e in exts)
     accessors = as_list(doc, "accessors", "glTF")
     nviews = len(as_list(doc, "bufferViews", "glTF"))
-    for c, k in _accessor_refs(doc, target):
+    for c, k in accessor_refs(doc, target):
         as_int(c[k], f"accessor reference {k!r}", hi=len(accessors))
-    for c, k in _view_refs(doc):
+    for c, k in view_refs(doc):
         as_int(c[k], "bufferView reference", hi=nviews)
     drop = set()
     if target is not None and safe:
@@ -510,7 +465,7 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
             for k in ("input", "output"):
                 if is_int(smp.get(k)) and 0 <= smp[k] < len(accessors):
                     old.add(smp[k])
-        used = {c[k] for c, k in _accessor_refs(doc, target) if is_int(c[k])}
+        used = {c[k] for c, k in accessor_refs(doc, target) if is_int(c[k])}
         used |= {smp[k] for smp in keep_smp for k in ("input", "output") if is_int(smp.get(k))}
         drop = old - used
     if drop:
@@ -520,7 +475,7 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
             if i not in drop:
                 remap[i] = len(kept)
                 kept.append(acc)
-        for c, k in list(_accessor_refs(doc, target)) + [(smp, k) for smp in keep_smp
+        for c, k in list(accessor_refs(doc, target)) + [(smp, k) for smp in keep_smp
                                                           for k in ("input", "output") if k in smp]:
             if is_int(c[k]) and c[k] in remap:
                 c[k] = remap[c[k]]
