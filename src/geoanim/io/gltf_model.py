@@ -269,7 +269,7 @@ def finish(doc: dict, blob: bytes, binary: bool) -> bytes:
         else:
             text = json.dumps(doc, sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
     except ValueError:
-        raise GeoanimError("cannot write glTF: NaN or infinite values") from None
+        raise GeoanimError("cannot write glTF: the clip contains NaN or infinite values") from None
     js = text.encode("utf-8")
     if not binary:
         return js

@@ -3,11 +3,9 @@ base model whose meshes, skins and materials are kept (``docs/gltf.md``)."""
 
 from __future__ import annotations
 
-import base64
 import json
 import math
 import os
-import struct
 
 import numpy as np
 import pygltflib
@@ -17,7 +15,7 @@ from ..clip import Clip
 from ..core import quaternion as qm
 from ..errors import FormatError, GeoanimError, warn
 from ..fileio import read_bytes
-from .gltf_model import accessor_refs, compact_views, view_refs
+from .gltf_model import accessor_refs, compact_views, doc_extensions, finish, view_refs
 from .gltf import (SAFE_EXTENSION_PREFIXES, GltfDoc, as_dict, as_int, as_list, as_numbers, decompose_matrix, few,
                    flush_warnings, is_int, load_uri, node_name, parse_container, root_parent, trs_matrix)
 
@@ -147,33 +145,6 @@ def _trs_fields(t, q, s) -> dict:
     return out
 
 
-def _finish(doc: dict, blob: bytes, binary: bool) -> bytes:
-    """Serialise ``doc`` with ``blob`` as its single buffer (GLB or embedded .gltf)."""
-    if blob:
-        buf = {"byteLength": len(blob)}
-        if not binary:
-            buf["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode("ascii")
-        doc["buffers"] = [buf]
-    else:
-        doc.pop("buffers", None)
-    try:
-        if binary:
-            text = json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
-                              allow_nan=False)
-        else:
-            text = json.dumps(doc, sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
-    except ValueError:
-        raise GeoanimError("cannot write glTF: the clip contains NaN or infinite values") from None
-    js = text.encode("utf-8")
-    if not binary:
-        return js
-    js += b" " * (-len(js) % 4)
-    chunks = struct.pack("<I4s", len(js), b"JSON") + js
-    if blob:
-        chunks += struct.pack("<I4s", len(blob), b"BIN\x00") + blob
-    return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
-
-
 def _asset() -> dict:
     return {"generator": f"geoanim {__version__}", "version": "2.0"}
 
@@ -280,24 +251,7 @@ def _write_skeleton(clip: Clip, binary: bool) -> bytes:
         # without tracks (a skin's joints need one common root)
         doc["skins"] = [_obj_dict(pygltflib.Skin(joints=list(range(sk.joints)), skeleton=roots[0],
                                                  name="geoanim"))]
-    return _finish(doc, blob.data(), binary)
-
-
-def _doc_extensions(doc: dict) -> set:
-    found = set(x for x in doc.get("extensionsUsed", []) if isinstance(x, str))
-
-    def walk(v):
-        if isinstance(v, dict):
-            ext = v.get("extensions")
-            if isinstance(ext, dict):
-                found.update(k for k in ext if isinstance(k, str))
-            for x in v.values():
-                walk(x)
-        elif isinstance(v, list):
-            for x in v:
-                walk(x)
-    walk({k: v for k, v in doc.items() if k not in ("accessors", "bufferViews")})
-    return found
+    return finish(doc, blob.data(), binary)
 
 
 def _seq(v) -> list:
@@ -450,7 +404,7 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
                                            len(as_list(doc, "accessors", "glTF")))
 
     # accessors used only by the replaced animation are dropped (when safe)
-    exts = _doc_extensions(doc)
+    exts = doc_extensions(doc)
     safe = all(e.startswith(SAFE_EXTENSION_PREFIXES) for e in exts)
     accessors = as_list(doc, "accessors", "glTF")
     nviews = len(as_list(doc, "bufferViews", "glTF"))
@@ -534,7 +488,4 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
     doc["bufferViews"] = blob.views
     if not doc["bufferViews"]:
         del doc["bufferViews"]
-    asset = dict(doc.get("asset", {}))
-    asset["generator"] = f"geoanim {__version__}"
-    doc["asset"] = asset
-    return _finish(doc, blob.data(), binary)
+    return finish(doc, blob.data(), binary)
