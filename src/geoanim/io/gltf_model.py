@@ -224,6 +224,19 @@ def compact_views(doc: dict, src: GltfDoc, blob: Blob, new_data: dict | None = N
         del doc["bufferViews"]
 
 
+def image_mime(raw: bytes):
+    """The MIME type of an image file by its first bytes (PNG, JPEG, WebP, KTX2), or None."""
+    if raw.startswith(b"\x89PNG"):
+        return "image/png"
+    if raw.startswith(b"\xff\xd8"):
+        return "image/jpeg"
+    if raw[:4] == b"RIFF" and raw[8:12] == b"WEBP":
+        return "image/webp"
+    if raw.startswith(b"\xabKTX 20"):
+        return "image/ktx2"
+    return None
+
+
 def embed_images(doc: dict, blob: Blob, base_dir, warnings: list) -> None:
     """External images go into the buffer so that the output is one file."""
     for i, img in enumerate(doc.get("images", []) or []):
@@ -237,8 +250,7 @@ def embed_images(doc: dict, blob: Blob, base_dir, warnings: list) -> None:
         except GeoanimError as e:
             warnings.append(f"image {i} kept as a reference to {uri!r}: {e.message}")
             continue
-        mime = img.get("mimeType") or ("image/png" if raw.startswith(b"\x89PNG") else
-                                       "image/jpeg" if raw.startswith(b"\xff\xd8") else None)
+        mime = img.get("mimeType") or image_mime(raw)
         if mime is None:
             warnings.append(f"image {i} kept as a reference to {uri!r} (unknown image type)")
             continue

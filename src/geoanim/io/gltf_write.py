@@ -15,36 +15,10 @@ from ..clip import Clip
 from ..core import quaternion as qm
 from ..errors import FormatError, GeoanimError, warn
 from ..fileio import read_bytes
-from .gltf_model import accessor_refs, compact_views, doc_extensions, finish, view_refs
+from .gltf_model import (Blob, accessor_refs, compact_views, doc_extensions, embed_images, finish,
+                         view_refs)
 from .gltf import (SAFE_EXTENSION_PREFIXES, GltfDoc, as_dict, as_int, as_list, as_numbers, decompose_matrix, few,
-                   flush_warnings, is_int, load_uri, node_name, parse_container, root_parent, trs_matrix)
-
-
-class _Blob:
-    """Binary buffer under construction (4-byte aligned views)."""
-
-    def __init__(self):
-        self.parts = []
-        self.size = 0
-        self.views = []
-
-    def add_view(self, raw: bytes, **fields) -> int:
-        pad = -self.size % 4
-        if pad:
-            self.parts.append(b"\x00" * pad)
-            self.size += pad
-        bv = {"buffer": 0, "byteOffset": self.size, "byteLength": len(raw)}
-        bv.update({k: v for k, v in fields.items() if v is not None})
-        if bv["byteOffset"] == 0:
-            del bv["byteOffset"]
-        self.parts.append(bytes(raw))
-        self.size += len(raw)
-        self.views.append(bv)
-        return len(self.views) - 1
-
-    def data(self) -> bytes:
-        raw = b"".join(self.parts)
-        return raw + b"\x00" * (-len(raw) % 4)
+                   flush_warnings, is_int, node_name, parse_container, root_parent, trs_matrix)
 
 
 def _obj_dict(obj) -> dict:
@@ -72,7 +46,7 @@ def _needs_track(clip: Clip):
     return rot, tra, sca
 
 
-def _animation_data(clip: Clip, targets, blob: _Blob, accessors: list, time_offset: float) -> dict:
+def _animation_data(clip: Clip, targets, blob: Blob, accessors: list, time_offset: float) -> dict:
     """Append the clip's samplers to ``blob`` / ``accessors``; returns the animation dict.
 
     ``targets``: node index per joint (None: joint not written).
@@ -234,7 +208,7 @@ def _write_skeleton(clip: Clip, binary: bool) -> bytes:
             node["children"] = [len(nodes) + k + 1] if k + 1 < len(chain) else roots
         scene_roots = [len(nodes)]
         nodes.extend(chain)
-    blob = _Blob()
+    blob = Blob()
     accessors: list = []
     anim = _animation_data(clip, list(range(sk.joints)), blob, accessors, _time_offset(clip))
     doc = {
@@ -260,18 +234,6 @@ def _seq(v) -> list:
 
 def _dicts(v) -> list:
     return [x for x in _seq(v) if isinstance(x, dict)]
-
-
-def _image_mime(raw: bytes, uri: str):
-    if raw.startswith(b"\x89PNG"):
-        return "image/png"
-    if raw.startswith(b"\xff\xd8"):
-        return "image/jpeg"
-    if raw[:4] == b"RIFF" and raw[8:12] == b"WEBP":
-        return "image/webp"
-    if raw.startswith(b"\xabKTX 20"):
-        return "image/ktx2"
-    return None
 
 
 def _map_joints(clip: Clip, doc: dict, nodes: list, need) -> list:
@@ -439,27 +401,9 @@ def _merge(clip, j, bin_chunk, base_dir, binary, warnings, base) -> bytes:
     # rebuild the binary buffer into buffer 0: only the bytes that kept accessors and images
     # reference (a view shared with the replaced animation's data keeps only the other spans)
     as_list(doc, "bufferViews", "glTF")
-    blob = _Blob()
+    blob = Blob()
     compact_views(doc, src, blob, keep_all=not safe)
-    # external images go into the buffer so that the output is one file
-    for i, img in enumerate(doc.get("images", []) or []):
-        if not isinstance(img, dict) or not isinstance(img.get("uri"), str):
-            continue
-        uri = img["uri"]
-        if uri.startswith("data:"):
-            continue
-        try:
-            raw = load_uri(uri, base_dir, f"image {i}")
-        except GeoanimError as e:
-            warnings.append(f"image {i} kept as a reference to {uri!r}: {e.message}")
-            continue
-        mime = img.get("mimeType") or _image_mime(raw, uri)
-        if mime is None:
-            warnings.append(f"image {i} kept as a reference to {uri!r} (unknown image type)")
-            continue
-        img["bufferView"] = blob.add_view(raw)
-        img["mimeType"] = mime
-        del img["uri"]
+    embed_images(doc, blob, base_dir, warnings)      # one file: external images in the buffer
 
     # the new animation
     anim = _animation_data(clip, targets, blob, accessors, _time_offset(clip))
