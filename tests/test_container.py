@@ -208,14 +208,14 @@ def test_unknown_major_version(small):
 
 def test_newer_minor_version_and_unknown_optional_section_are_accepted(small):
     p = _payload(small)
-    extra = ct._section(b"ZZZZ", b"future data" * 10, required=False)
+    extra = ct.section(b"ZZZZ", b"future data" * 10, required=False)
     d = ct.unpack(_rebuild(p + extra, minor=7))
     ref = ct.unpack(small)
     assert np.array_equal(d.rotations, ref.rotations) and d.version == (1, 7)
 
 
 def test_unknown_required_section_is_refused(small):
-    p = _payload(small) + ct._section(b"ZZZZ", b"x", required=True)
+    p = _payload(small) + ct.section(b"ZZZZ", b"x", required=True)
     with pytest.raises(FormatError, match="ZZZZ"):
         ct.unpack(_rebuild(p))
 
@@ -262,16 +262,16 @@ def test_lengths_claiming_more_than_the_file(small):
 
 
 def _replace_section(p: bytes, tag: bytes, body: bytes) -> bytes:
-    secs = ct._sections(p)
+    secs = ct.read_sections(p)
     out = []
     for name, (flags, b) in secs.items():
-        out.append(ct._section(name.encode(), body if name.encode() == tag else b, bool(flags & 1)))
+        out.append(ct.section(name.encode(), body if name.encode() == tag else b, bool(flags & 1)))
     return b"".join(out)
 
 
 def test_counts_larger_than_the_data_are_refused_before_allocating(small):
     p = _payload(small)
-    head = ct._sections(p)["HEAD"][1]
+    head = ct.read_sections(p)["HEAD"][1]
     for field, value in ((2, 1 << 27), (3, 60000), (4, 3)):     # frames, joints, keys
         vals = list(struct.unpack("<dIIIBBBBB", head[:25]))
         vals[field] = value
@@ -279,7 +279,7 @@ def test_counts_larger_than_the_data_are_refused_before_allocating(small):
         with pytest.raises(FormatError):
             ct.unpack(_rebuild(_replace_section(p, b"HEAD", newhead)))
     # the ROTS section one byte short, or with a bad track mode
-    rots = ct._sections(p)["ROTS"][1]
+    rots = ct.read_sections(p)["ROTS"][1]
     with pytest.raises(FormatError, match="ROTS"):
         ct.unpack(_rebuild(_replace_section(p, b"ROTS", rots[:-1])))
     with pytest.raises(FormatError, match="ROTS"):
@@ -288,26 +288,26 @@ def test_counts_larger_than_the_data_are_refused_before_allocating(small):
 
 def test_missing_and_duplicate_sections(small):
     p = _payload(small)
-    secs = ct._sections(p)
-    without = b"".join(ct._section(n.encode(), b, bool(f & 1)) for n, (f, b) in secs.items() if n != "METR")
+    secs = ct.read_sections(p)
+    without = b"".join(ct.section(n.encode(), b, bool(f & 1)) for n, (f, b) in secs.items() if n != "METR")
     with pytest.raises(FormatError, match="METR"):
         ct.unpack(_rebuild(without))
-    dup = p + ct._section(b"METR", secs["METR"][1])
+    dup = p + ct.section(b"METR", secs["METR"][1])
     with pytest.raises(FormatError, match="duplicate"):
         ct.unpack(_rebuild(dup))
 
 
 def test_bad_values_are_refused(small):
     p = _payload(small)
-    metr = bytearray(ct._sections(p)["METR"][1])
+    metr = bytearray(ct.read_sections(p)["METR"][1])
     metr[0:8] = struct.pack("<d", -1.0)
     with pytest.raises(FormatError, match="metric"):
         ct.unpack(_rebuild(_replace_section(p, b"METR", bytes(metr))))
-    metr = bytearray(ct._sections(p)["METR"][1])
+    metr = bytearray(ct.read_sections(p)["METR"][1])
     metr[16] = 2
     with pytest.raises(FormatError, match="side"):
         ct.unpack(_rebuild(_replace_section(p, b"METR", bytes(metr))))
-    keys = np.frombuffer(ct._sections(p)["KEYS"][1], "<u4").copy()
+    keys = np.frombuffer(ct.read_sections(p)["KEYS"][1], "<u4").copy()
     keys[1] = keys[0]
     with pytest.raises(FormatError, match="key frames"):
         ct.unpack(_rebuild(_replace_section(p, b"KEYS", keys.tobytes())))
@@ -365,7 +365,7 @@ def test_key_mask_roundtrip(bits, filt):
     c = _masked(bits=bits, filt=filt)
     data = ct.pack(c)
     d = ct.unpack(data)
-    assert d.version == (1, 1) and "KMSK" in ct._sections(ct.peek(data)[2])
+    assert d.version == (1, 1) and "KMSK" in ct.read_sections(ct.peek(data)[2])
     keyed = ~c.rot_const
     assert np.array_equal(d.key_mask[:, keyed], c.key_mask[:, keyed])
     assert d.key_mask[:, ~keyed].all()
@@ -379,8 +379,8 @@ def test_key_mask_roundtrip(bits, filt):
         q = d.rotations[km[:, j], j]
         assert np.all(np.sum(q[1:] * q[:-1], axis=-1) >= 0)
     # fewer stored rotations: smaller uncompressed ROTS
-    assert len(ct._sections(ct.peek(ct.pack(_masked(bits=bits, filt=filt)))[2])["ROTS"][1]) < \
-        len(ct._sections(ct.peek(ct.pack(build_contents(K=9, J=4, bits=bits, filt=filt, scales=False)))[2])["ROTS"][1])
+    assert len(ct.read_sections(ct.peek(ct.pack(_masked(bits=bits, filt=filt)))[2])["ROTS"][1]) < \
+        len(ct.read_sections(ct.peek(ct.pack(build_contents(K=9, J=4, bits=bits, filt=filt, scales=False)))[2])["ROTS"][1])
     # re-packing the unpacked contents is a fixed point (the NaN entries are not stored)
     d2 = ct.unpack(ct.pack(d))
     assert np.array_equal(d2.key_mask, d.key_mask)
@@ -416,7 +416,7 @@ def test_malformed_key_masks_are_refused():
     c = _masked(filt=0)
     c.compression = "none"
     p = _payload(ct.pack(c))
-    secs = ct._sections(p)
+    secs = ct.read_sections(p)
     kmsk = secs["KMSK"][1]
     T, row = 3, 2                    # 3 keyed joints, 9 keys -> 2 bytes per joint
     assert len(kmsk) == T * row
@@ -436,7 +436,7 @@ def test_malformed_key_masks_are_refused():
     with pytest.raises(FormatError, match="KMSK"):
         ct.unpack(_rebuild(_replace_section(p, b"HEAD", bytes(head)), minor=1))
     # without KMSK the shorter ROTS does not match the full key count either
-    without = b"".join(ct._section(n.encode(), b, bool(f & 1)) for n, (f, b) in secs.items() if n != "KMSK")
+    without = b"".join(ct.section(n.encode(), b, bool(f & 1)) for n, (f, b) in secs.items() if n != "KMSK")
     with pytest.raises(FormatError, match="ROTS"):
         ct.unpack(_rebuild(without))
 
@@ -447,7 +447,7 @@ def test_key_mask_cli_exit_status(tmp_path):
     c = _masked(filt=0)
     c.compression = "none"
     p = _payload(ct.pack(c))
-    kmsk = ct._sections(p)["KMSK"][1]
+    kmsk = ct.read_sections(p)["KMSK"][1]
     bad = tmp_path / "bad.geoanim"
     bad.write_bytes(_rebuild(_replace_section(p, b"KMSK", bytes([kmsk[0] & 0xFE]) + kmsk[1:]), minor=1))
     r = run_cli("info", bad)

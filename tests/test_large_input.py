@@ -282,7 +282,7 @@ def test_container_claiming_huge_frame_count(small_container):
     import struct
     import zlib
     _, _, payload = ct.peek(small_container)
-    secs = ct._sections(payload)
+    secs = ct.read_sections(payload)
     head = bytearray(secs["HEAD"][1])
     F = 1 << 28
     struct.pack_into("<I", head, 8, F)
@@ -291,7 +291,7 @@ def test_container_claiming_huge_frame_count(small_container):
     parts = []
     for name, (flags, body) in secs.items():
         body = bytes(head) if name == "HEAD" else keys.tobytes() if name == "KEYS" else body
-        parts.append(ct._section(name.encode(), body, bool(flags & 1)))
+        parts.append(ct.section(name.encode(), body, bool(flags & 1)))
     p = b"".join(parts)
     body = ct.MAGIC + struct.pack("<HHB3xQQ", 1, 0, 0, len(p), len(p)) + p
     data = body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)

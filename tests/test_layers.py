@@ -21,7 +21,7 @@ SRC = ROOT / "src"
 PKG = SRC / "geoanim"
 
 # the modules the decoder may reach: everything else is the encoder, the edges or the tools
-DECODER_ALLOWED = ("geoanim", "geoanim.decode", "geoanim.errors", "geoanim.jsonio", "geoanim.clip", "geoanim.core",
+DECODER_ALLOWED = ("geoanim.sampler", "geoanim", "geoanim.decode", "geoanim.errors", "geoanim.jsonio", "geoanim.clip", "geoanim.core",
                    "geoanim.curves", "geoanim.format")
 
 

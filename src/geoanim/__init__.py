@@ -20,7 +20,7 @@ import types as _types
 
 from .errors import GeoanimError
 
-__all__ = ["encode", "decode", "read", "write", "Clip", "Skeleton", "GeoanimError", "__version__"]
+__all__ = ["encode", "decode", "open", "read", "write", "Clip", "Skeleton", "GeoanimError", "__version__"]
 
 
 def __getattr__(name):
@@ -47,6 +47,15 @@ def decode(data: bytes, path=None, **options):
     :func:`geoanim.decode.decode_bytes`: ``fps``, ``metric``, ``max_samples``, ``force``)."""
     from .decode import decode_bytes
     return decode_bytes(data, path, **options)
+
+
+def open(source, animation=None):
+    """Random access to a version-3 ``.geoanim`` container (a path or bytes): an object with
+    ``joints`` (names), ``fps``, ``frames``, ``duration`` and ``sample(times)`` ->
+    ``(rotations (T, J, 4), translations (T, J, 3), scales (T, J, 3))``, each joint's local
+    transform at each time in seconds (:class:`geoanim.sampler.Animation`)."""
+    from .sampler import open_animation
+    return open_animation(source, animation)
 
 
 def read(path: str, *, animation=None, fps=None):

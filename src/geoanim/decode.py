@@ -17,6 +17,8 @@ from .curves.smooth import KEY_RULES, dequantize_rate_offsets, smooth_interpolat
 from .curves.smooth_vectors import smooth_vectors
 from .errors import GeoanimError
 from .format import container as ct
+from .format import v3
+from .sampler import Animation
 
 __all__ = ["decode_bytes", "decode_contents", "container_info", "fill_masked_keys", "DEFAULT_MAX_SAMPLES"]
 
@@ -169,6 +171,11 @@ def decode_bytes(data: bytes, path=None, *, fps=None, metric=None, max_samples=D
     keyframe exactly.  Raises :class:`~geoanim.errors.GeoanimError` for a
     malformed container or bad arguments.
     """
+    if v3.is_v3(data):
+        try:
+            return _decode_v3(data, path, fps, metric, max_samples, force)
+        except GeoanimError as e:
+            raise e.with_path(path) if path and not getattr(e, "path", None) else e
     c = ct.unpack(data, path)
     try:
         return decode_contents(c, fps=fps, metric=metric, max_samples=max_samples, force=force)
@@ -176,8 +183,34 @@ def decode_bytes(data: bytes, path=None, *, fps=None, metric=None, max_samples=D
         raise e.with_path(path) if path else e
 
 
+def _decode_v3(data, path, fps, metric, max_samples, force) -> Clip:
+    """A version-3 container decoded to frames by :class:`geoanim.sampler.Animation`."""
+    a = Animation(v3.unpack(data, path))
+    if metric is not None:
+        raise GeoanimError("a version-3 container stores its velocities in its own metrics;"
+                           " --metric applies to version-1 files")
+    out = a.fps if fps is None else _rate(fps)
+    n_est = (a.frames - 1) * out / a.fps + 1
+    if not force and n_est * len(a.joints) > max_samples:
+        raise GeoanimError(f"decoding at {out:g} fps gives {int(n_est)} frames x {len(a.joints)} joints,"
+                           f" more than {max_samples} samples (use --force)")
+    return a.to_clip(fps=out, positions=_output_positions(a.frames, a.fps, out))
+
+
+def _rate(fps) -> float:
+    try:
+        fps = float(fps)
+    except (TypeError, ValueError):
+        raise GeoanimError(f"frame rate {fps!r} is not a number") from None
+    if not (math.isfinite(fps) and fps > 0):
+        raise GeoanimError(f"frame rate {fps!r} must be a positive number")
+    return fps
+
+
 def container_info(data: bytes, path=None) -> dict:
     """Summary of a container, JSON-ready (``geoanim info X.geoanim --json``)."""
+    if v3.is_v3(data):
+        return _info_v3(v3.unpack(data, path), len(data))
     c = ct.unpack(data, path)
     J = c.joints
     K = c.keyframes
@@ -199,4 +232,27 @@ def container_info(data: bytes, path=None) -> dict:
                    "gamma": float(c.gamma[j]), "side": SIDES[int(c.side[j])],
                    "keyframes": 1 if c.rot_const[j] else int(km[:, j].sum())} for j in range(J)],
         **extra,
+    }
+
+
+def _info_v3(t: v3.Tracks, size: int) -> dict:
+    J = t.joints
+    keys = {j: len(t.key_lists[x.key_list]) for j, x in t.rot_tracks.items()}
+    bones = []
+    for j in range(J):
+        b = {"name": t.skeleton.names[j], "beta": float(t.beta[j]), "gamma": float(t.gamma[j]),
+             "side": SIDES[int(t.side[j])], "keyframes": keys.get(j, 1)}
+        if j in t.rot_tracks:
+            r = t.rot_tracks[j]
+            b.update(first_key_bits=r.qbits, velocity_bits=[int(x) for x in r.vbits], velocity_step=r.vstep)
+        bones.append(b)
+    return {
+        "format": "geoanim", "version": "3.0", "bytes": size, "compression": t.stored_compression,
+        "name": t.name, "source_format": t.source_format, "joints": J, "frames": t.frames, "fps": t.fps,
+        "source_fps": t.fps, "duration_s": (t.frames - 1) / t.fps,
+        "keyframes": max([len(k) for k in t.key_lists], default=1), "bits": None, "interp": "geodesic",
+        "objective": None, "scales": t.scale_const is not None, "key_times": "per-bone",
+        "key_lists": len(t.key_lists), "rotation_tracks": len(t.rot_tracks),
+        "translation_tracks": len(t.trans_tracks), "scale_tracks": len(t.scale_tracks),
+        "bones": bones,
     }

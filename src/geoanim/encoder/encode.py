@@ -26,6 +26,7 @@ from ..metrics import SHELL_FRACTION, chunked_errors, clip_errors, clip_transfor
 from ..format.quantize import rate_quanta
 from .contents import build_contents, encode_report
 from .fit import fit_metrics
+from .bounded3 import encode_bounded_v3
 from .keyselect import encode_bounded, error_report
 from .smooth_fit import fit_clip_scale, fit_metrics_smooth
 
@@ -94,7 +95,7 @@ def _smooth_translations(clip: Clip, kf, dec: ct.Contents, c: ct.Contents, inb) 
 
 
 def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DEFAULT_BITS,
-                interp=None, progress=None, max_error=None, error_metric="vv", shell=None):
+                interp=None, progress=None, max_error=None, error_metric="vv", shell=None, version=None):
     """Encode ``clip`` into ``.geoanim`` bytes.
 
     Parameters
@@ -113,7 +114,12 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
         ``max_error`` (not with ``step``/``rate``) the keys are chosen by
         :func:`geoanim.keyselect.encode_bounded` so that the decoded clip's
         ``error_metric`` error (``vv`` default, ``rot``, ``pos``) stays
-        ``<= max_error`` on every frame; the report gains ``max_error``.
+        ``<= max_error`` on every frame; the report gains ``max_error``.  With the ``vv``
+        metric and the default ``bits`` the file is a version-3 container
+        (:func:`geoanim.encoder.bounded3.encode_bounded_v3`: bits chosen per track by the
+        bound, decoding fixed by ``docs/format.md``); else version 1.
+    version : ``None`` (the rule above), 1 (always version 1) or 3 (refused where the rule
+        gives version 1).
 
     Returns
     -------
@@ -151,6 +157,11 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     if max_error is not None:     # error-bounded key selection (geoanim.keyselect)
         if step is not None or rate is not None:
             raise GeoanimError("give --max-error or --step/--rate, not both")
+        if error_metric == "vv" and bits == DEFAULT_BITS and version != 1:
+            return encode_bounded_v3(clip, max_error, shell=shell, objective=objective, progress=progress)
+        if version == 3:
+            raise GeoanimError("a version-3 container bounds the vv error and chooses its bits per track"
+                               " (not with --error-metric rot/pos or --bits)")
         return encode_bounded(clip, max_error, metric=error_metric, shell=shell, objective=objective,
                               bits=bits, interp=interp, progress=progress)
     kf = ip.keyframe_indices(clip.frames, step=step, rate=rate)

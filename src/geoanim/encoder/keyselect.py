@@ -167,15 +167,19 @@ _PROBE_ELEMENTS = 1 << 21    # probe frames x keyed bones x candidates in one ca
 _PTS_ELEMENTS = 1 << 20      # frames x candidates x subtree points per block of the candidate errors
 
 
-def candidate_metrics():
+def candidate_metrics(symmetric=False):
     """The metric candidates of the choice: ``(beta (C,), gamma (C,), side (C,))``.
 
     The fit's coarse grid (:data:`geoanim.fit.COARSE_GRID` squared, both sides): 49 distinct
-    metrics, candidate 0 is ``(1, 1, left)`` = SLERP."""
+    metrics, candidate 0 is ``(1, 1, left)`` = SLERP.  ``symmetric``: only the symmetric tops
+    of the grid (``beta == gamma``, ``beta == 1`` or ``gamma == 1``; 25 metrics), the metrics a
+    version-3 container stores."""
     c = [(1.0, 1.0, 0)]
     for sd in (0, 1):
         for b in COARSE_GRID:
             for g in COARSE_GRID:
+                if symmetric and not (b == g or b == 1.0 or g == 1.0):
+                    continue
                 if not (b == 1.0 and g == 1.0):
                     c.append((b, g, sd))
     c = np.array(c)
@@ -471,7 +475,7 @@ def _with_current(prob, m, grid):
                  for x, gx in zip(m, grid))
 
 
-def select_metric_aware(prob, target, keys=None, progress=None):
+def select_metric_aware(prob, target, keys=None, progress=None, symmetric=False):
     """Keys and per-bone metrics chosen together (the bound is on the maximum error).
 
     From ``keys`` (default: the SLERP selection) and SLERP, up to :data:`METRIC_ROUNDS`
@@ -484,7 +488,7 @@ def select_metric_aware(prob, target, keys=None, progress=None):
     gained.  ``info["rounds"]``: the key count each round's selection reached.
     ``progress(done, total)``: called after each half round, ``total = 2 * METRIC_ROUNDS``."""
     tick = progress or (lambda done, total: None)
-    grid = candidate_metrics()
+    grid = candidate_metrics(symmetric)
     if keys is None:
         keys, _ = select_keys(prob, target)
     best_k = np.asarray(keys, dtype=np.int64)
@@ -631,7 +635,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s, cache=None):
 
 def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
                    interp="geodesic", progress=None, mean_fit=False, fit=None, metrics=None,
-                   per_bone=None):
+                   per_bone=None, symmetric=False):
     """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E.
 
     Parameters
@@ -654,6 +658,8 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         (section KMSK, version 1.1) is verified by decoding it and kept if smaller.
     metrics : optional ``(beta (J,), gamma (J,), side (J,))`` to select with instead of
         fitting (e.g. the metrics an earlier encode of the same clip fitted).
+    symmetric : choose among symmetric-top metrics only (:func:`candidate_metrics`), as a
+        version-3 container needs.
 
     Returns
     -------
@@ -704,7 +710,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     elif fit and F > 2 and len(kf_s) < F:
         # 2.-3. metrics aimed at the maximum error, chosen with the keys (select_metric_aware)
         kf_1, m1, minfo = select_metric_aware(
-            prob, target, kf_s, progress=lambda d, t: tick(8 + (72 * d) // t, 100))
+            prob, target, kf_s, progress=lambda d, t: tick(8 + (72 * d) // t, 100), symmetric=symmetric)
         if minfo["bones_non_slerp"]:
             cands.append((len(kf_1), 1, kf_1, *m1, "max-error choice"))
         tick(80, 100)

@@ -66,7 +66,7 @@ __all__ = [
 # byte reader
 # ---------------------------------------------------------------------------
 
-class _Reader:
+class Reader:
     """Bounds-checked reader over a bytes object (every read checks the length first)."""
 
     def __init__(self, data: bytes, what: str):
@@ -114,7 +114,7 @@ class _Reader:
             raise FormatError(f"{self.what}: {self.remaining()} unexpected trailing bytes")
 
 
-def _s(text: str, width: str = "H") -> bytes:
+def str_bytes(text: str, width: str = "H") -> bytes:
     b = text.encode("utf-8")
     limit = 0xFFFF if width == "H" else 0xFFFFFFFF
     if len(b) > limit:
@@ -122,7 +122,7 @@ def _s(text: str, width: str = "H") -> bytes:
     return struct.pack("<" + width, len(b)) + b
 
 
-def _finite(a: np.ndarray, what: str):
+def check_finite(a: np.ndarray, what: str):
     if not np.all(np.isfinite(a)):
         raise FormatError(f"{what} contains a non-finite number")
 
@@ -136,14 +136,14 @@ def _head(c: Contents) -> bytes:
     return (struct.pack("<dIIIBBBBB", float(c.fps), int(c.frames), c.joints, c.keyframes,
                         int(c.bits), INTERP_CODES[c.interp], OBJECTIVE_CODES.get(c.objective, 255),
                         SOURCE_CODES.get(c.source_format, 0), flags)
-            + _s(c.name, "I"))
+            + str_bytes(c.name, "I"))
 
 
 def _keys(c: Contents) -> bytes:
     return np.asarray(c.key_frames, dtype="<u4").tobytes()
 
 
-def _skel(c: Contents) -> bytes:
+def skeleton_body(c: Contents) -> bytes:
     sk = c.skeleton
     J = sk.joints
     out = [struct.pack("<B", (1 if sk.bvh_channels is not None else 0)
@@ -155,7 +155,7 @@ def _skel(c: Contents) -> bytes:
         f = ((1 if c.animated_rotation[j] else 0) | (2 if c.animated_translation[j] else 0)
              | (4 if c.animated_scale[j] else 0) | (8 if end is not None else 0)
              | (16 if node is not None else 0) | (32 if chans is not None else 0))
-        out.append(_s(sk.names[j]))
+        out.append(str_bytes(sk.names[j]))
         out.append(struct.pack("<iB", int(sk.parents[j]), f))
         out.append(np.concatenate([sk.offsets[j], sk.rest_rotations[j], sk.rest_scales[j]])
                    .astype("<f8").tobytes())
@@ -169,7 +169,7 @@ def _skel(c: Contents) -> bytes:
                 raise GeoanimError(f"joint {sk.names[j]!r} has more than 255 BVH channels")
             out.append(struct.pack("<B", len(chans)))
             for ch in chans:
-                out.append(_s(str(ch)))
+                out.append(str_bytes(str(ch)))
     return b"".join(out)
 
 
@@ -302,7 +302,7 @@ def _vecs(values: np.ndarray, const: np.ndarray, K: int, tbits: int, filt: int) 
     return b"".join(out)
 
 
-def _xtra(c: Contents) -> bytes:
+def xtra_body(c: Contents) -> bytes:
     return json.dumps(json_ready(c.extra), sort_keys=True, separators=(",", ":"),
                       ensure_ascii=False, allow_nan=False).encode("utf-8")
 
@@ -403,7 +403,7 @@ def _read_ints(tag: str, body: bytes, jj: np.ndarray, J: int, K: int, qmax: floa
     return out, float(qn)
 
 
-def _section(tag: bytes, body: bytes, required: bool = True) -> bytes:
+def section(tag: bytes, body: bytes, required: bool = True) -> bytes:
     return tag + struct.pack("<IQ", FLAG_REQUIRED if required else 0, len(body)) + body
 
 
@@ -463,36 +463,36 @@ def _pack(c: Contents) -> bytes:
     tb = translation_bits(int(c.bits))
     sel = _key_selection(c)           # per-bone key mask (None: version 1.0 layout)
     parts = [
-        _section(b"HEAD", _head(c)),
-        _section(b"KEYS", _keys(c)),
-        _section(b"SKEL", _skel(c)),
-        _section(b"METR", _metr(c)),
-    ] + ([_section(b"KMSK", _kmsk(sel))] if sel is not None else []) + [
-        _section(b"ROTS", _rots(c, sel)),
-        _section(b"TRAN", _vecs(c.translations, c.trans_const, K, tb, c.filter)),
+        section(b"HEAD", _head(c)),
+        section(b"KEYS", _keys(c)),
+        section(b"SKEL", skeleton_body(c)),
+        section(b"METR", _metr(c)),
+    ] + ([section(b"KMSK", _kmsk(sel))] if sel is not None else []) + [
+        section(b"ROTS", _rots(c, sel)),
+        section(b"TRAN", _vecs(c.translations, c.trans_const, K, tb, c.filter)),
     ]
     if c.scales is not None:
-        parts.append(_section(b"SCAL", _vecs(c.scales, c.scale_const, K, tb, c.filter)))
+        parts.append(section(b"SCAL", _vecs(c.scales, c.scale_const, K, tb, c.filter)))
     if c.extra:
-        parts.append(_section(b"XTRA", _xtra(c), required=False))
+        parts.append(section(b"XTRA", xtra_body(c), required=False))
     has_vscl = c.vscale is not None and bool(np.any(np.asarray(c.vscale, dtype=np.float64) != 1.0))
     has_vrul = c.vrule is not None and bool(np.any(np.asarray(c.vrule) != 0))
     if (has_vscl or has_vrul) and c.interp != "smooth":
         raise GeoanimError("key-velocity scales and rules are only defined for the smooth mode")
     if has_vscl:
-        parts.append(_section(b"VSCL", _vscl(c)))
+        parts.append(section(b"VSCL", _vscl(c)))
     if has_vrul:
-        parts.append(_section(b"VRUL", _vrul(c)))
+        parts.append(section(b"VRUL", _vrul(c)))
     has_vrat = len(_rate_joints(c)) > 0
     if has_vrat:
         if c.vrate is None:
             raise GeoanimError("rule-2 joints need rate offsets")
-        parts.append(_section(b"VRAT", _vrat(c)))
+        parts.append(section(b"VRAT", _vrat(c)))
     has_trat = c.trate is not None and bool(np.any(~np.asarray(c.trans_const, dtype=bool)))
     if has_trat:
         if c.interp != "smooth":
             raise GeoanimError("translation slope offsets are only defined for the smooth mode")
-        parts.append(_section(b"TRAT", _trat(c)))
+        parts.append(section(b"TRAT", _trat(c)))
     payload = b"".join(parts)
     candidates = {}
     if c.compression in ("auto", "none"):
@@ -585,8 +585,8 @@ def _peek(data: bytes):
     return (major, minor), COMPRESSION[method], payload
 
 
-def _sections(payload: bytes):
-    r = _Reader(payload, "payload")
+def read_sections(payload: bytes):
+    r = Reader(payload, "payload")
     out = {}
     while r.remaining():
         tag = r.take(4)
@@ -624,7 +624,7 @@ def unpack(data: bytes, path: str | None = None) -> Contents:
 
 def _unpack(data: bytes) -> Contents:
     version, method, payload = _peek(data)
-    secs = _sections(payload)
+    secs = read_sections(payload)
     for name, (flags, _) in secs.items():
         if name not in KNOWN and flags & FLAG_REQUIRED:
             raise FormatError(f"unknown required section {name!r} (written by a newer geoanim)")
@@ -632,7 +632,7 @@ def _unpack(data: bytes) -> Contents:
         if name not in secs:
             raise FormatError(f"missing section {name}")
 
-    r = _Reader(secs["HEAD"][1], "HEAD")
+    r = Reader(secs["HEAD"][1], "HEAD")
     fps, F, J, K, bits, interp, objective, source, flags = r.unpack("dIIIBBBBB")
     name = r.string("I")
     r.done()
@@ -658,7 +658,7 @@ def _unpack(data: bytes) -> Contents:
     if key_frames[0] != 0 or key_frames[-1] != F - 1 or np.any(np.diff(key_frames) <= 0):
         raise FormatError("key frames are not strictly increasing from 0 to frames - 1")
 
-    skeleton, anim = _read_skel(secs["SKEL"][1], J)
+    skeleton, anim = read_skeleton(secs["SKEL"][1], J)
 
     mb = secs["METR"][1]
     if len(mb) != 17 * J:
@@ -741,8 +741,8 @@ def _unpack(data: bytes) -> Contents:
         key_mask=key_mask)
 
 
-def _read_skel(body: bytes, J: int):
-    r = _Reader(body, "SKEL")
+def read_skeleton(body: bytes, J: int):
+    r = Reader(body, "SKEL")
     sflags = r.u8()
     if sflags & ~3:
         raise FormatError(f"unknown skeleton flags {sflags:#x}")
@@ -758,7 +758,7 @@ def _read_skel(body: bytes, J: int):
             raise FormatError(f"joint {j}: unknown flags {f:#x}")
         parents.append(p)
         v = r.f64(10)
-        _finite(v, "SKEL")
+        check_finite(v, "SKEL")
         offsets.append(v[:3])
         rr = v[3:7]
         if not (0.5 < np.linalg.norm(rr) < 2.0):
@@ -768,7 +768,7 @@ def _read_skel(body: bytes, J: int):
         anim[:, j] = [bool(f & 1), bool(f & 2), bool(f & 4)]
         if f & 8:
             e = r.f64(3)
-            _finite(e, "SKEL")
+            check_finite(e, "SKEL")
             ends.append(e)
         else:
             ends.append(None)
@@ -792,7 +792,7 @@ def _read_skel(body: bytes, J: int):
     return sk, anim
 
 
-def _const_mask(r: _Reader, J: int) -> np.ndarray:
+def const_mask(r: Reader, J: int) -> np.ndarray:
     m = np.frombuffer(r.take(J), dtype=np.uint8)
     if np.any(m > 1):
         raise FormatError(f"{r.what}: track mode is not 0 or 1")
@@ -800,11 +800,11 @@ def _const_mask(r: _Reader, J: int) -> np.ndarray:
 
 
 def _read_rots(body: bytes, J: int, K: int, bits: int, kmsk: bytes | None = None):
-    r = _Reader(body, "ROTS")
+    r = Reader(body, "ROTS")
     filt = r.u8()
     if filt > 1:
         raise FormatError(f"ROTS: unknown filter {filt}")
-    const = _const_mask(r, J)
+    const = const_mask(r, J)
     C = int(const.sum())
     T = J - C
     if kmsk is not None:              # only the entries whose KMSK bit is 1
@@ -814,7 +814,7 @@ def _read_rots(body: bytes, J: int, K: int, bits: int, kmsk: bytes | None = None
     if r.remaining() != need:
         raise FormatError(f"ROTS has {r.remaining()} bytes of data, expected {need}")
     cv = r.f64(4 * C).reshape(C, 4)
-    _finite(cv, "ROTS")
+    check_finite(cv, "ROTS")
     nrm = np.linalg.norm(cv, axis=1)
     if np.any((nrm < 0.5) | (nrm > 2.0)):
         raise FormatError("ROTS: constant rotation is not a unit quaternion")
@@ -842,7 +842,7 @@ def _read_rots_masked(r, const, sel, J, K, bits, filt):
         raise FormatError(f"ROTS has {r.remaining()} bytes of data, expected {need} "
                           f"(KMSK keeps {N} keys)")
     cv = r.f64(4 * C).reshape(C, 4)
-    _finite(cv, "ROTS")
+    check_finite(cv, "ROTS")
     nrm = np.linalg.norm(cv, axis=1)
     if np.any((nrm < 0.5) | (nrm > 2.0)):
         raise FormatError("ROTS: constant rotation is not a unit quaternion")
@@ -865,25 +865,25 @@ def _read_rots_masked(r, const, sel, J, K, bits, filt):
 
 
 def _read_vecs(body: bytes, J: int, K: int, tbits: int, what: str):
-    r = _Reader(body, what)
+    r = Reader(body, what)
     filt, tb = r.unpack("BB")
     if filt > 1:
         raise FormatError(f"{what}: unknown filter {filt}")
     if tb != tbits:
         raise FormatError(f"{what}: {tb} bits per component, expected {tbits}")
-    const = _const_mask(r, J)
+    const = const_mask(r, J)
     C = int(const.sum())
     T = J - C
     need = 24 * C + (48 * T + 3 * stream_len(T * K, tb) if T else 0)
     if r.remaining() != need:
         raise FormatError(f"{what} has {r.remaining()} bytes of data, expected {need}")
     cv = r.f64(3 * C).reshape(C, 3)
-    _finite(cv, what)
+    check_finite(cv, what)
     out = np.empty((K, J, 3))
     out[:, const] = cv[None]
     if T:
         lohi = r.f64(6 * T).reshape(T, 6)
-        _finite(lohi, what)
+        check_finite(lohi, what)
         lo, hi = lohi[:, :3], lohi[:, 3:]
         if np.any(hi < lo):
             raise FormatError(f"{what}: track range with max < min")

@@ -183,3 +183,73 @@ def translation_scale(clip: Clip, kt: np.ndarray, keyed: np.ndarray) -> float:
     r = float(np.max(np.ptp(kt[:, keyed], axis=0))) if np.any(keyed) else 0.0
     s = max(h, r)
     return s if math.isfinite(s) and s > 0 else 1.0
+
+
+def pack_fields(values: np.ndarray, widths: np.ndarray) -> bytes:
+    """Fields of mixed widths as one LSB-first bit string, zero-padded to a byte.
+
+    ``values`` (n,) unsigned integers (each < 2^width), ``widths`` (n,) 0..32 bits; a field of
+    width 0 takes no bits (``docs/format.md`` §1)."""
+    v = np.ascontiguousarray(values, dtype=np.uint64).reshape(-1)
+    w = np.asarray(widths, dtype=np.int64).reshape(-1)
+    if len(v) != len(w):
+        raise ValueError("values and widths differ in length")
+    total = int(w.sum())
+    if total == 0:
+        return b""
+    owner = np.repeat(np.arange(len(v)), w)
+    start = np.cumsum(w) - w
+    bit = np.arange(total) - np.repeat(start, w)
+    bits = ((v[owner] >> bit.astype(np.uint64)) & np.uint64(1)).astype(np.uint8)
+    return np.packbits(bits, bitorder="little").tobytes()
+
+
+def unpack_fields(buf: bytes, widths: np.ndarray, what: str = "bit string") -> np.ndarray:
+    """Inverse of :func:`pack_fields`: (n,) uint64 values.  The buffer must be exactly
+    ``ceil(sum(widths) / 8)`` bytes with zero padding bits (else :class:`FormatError`)."""
+    w = np.asarray(widths, dtype=np.int64).reshape(-1)
+    total = int(w.sum())
+    if len(buf) != (total + 7) // 8:
+        raise FormatError(f"{what} has {len(buf)} bytes, expected {(total + 7) // 8}")
+    n = len(w)
+    if total == 0:
+        return np.zeros(n, dtype=np.uint64)
+    raw = np.unpackbits(np.frombuffer(buf, dtype=np.uint8), bitorder="little")
+    if np.any(raw[total:]):
+        raise FormatError(f"{what} has nonzero padding bits")
+    owner = np.repeat(np.arange(n), w)
+    start = np.cumsum(w) - w
+    bit = (np.arange(total) - np.repeat(start, w)).astype(np.uint64)
+    out = np.zeros(n, dtype=np.uint64)
+    np.add.at(out, owner, raw[:total].astype(np.uint64) << bit)
+    return out
+
+
+def signed_bits(s: np.ndarray) -> int:
+    """Fewest bits of a two's-complement field holding every value of ``s`` (0 when all 0)."""
+    s = np.asarray(s, dtype=np.int64)
+    if s.size == 0 or not np.any(s):
+        return 0
+    hi = int(max(s.max(), -s.min() - 1))
+    return hi.bit_length() + 1
+
+
+def unsigned_bits(u: np.ndarray) -> int:
+    """Fewest bits of an unsigned field holding every value of ``u`` (0 when all 0)."""
+    u = np.asarray(u, dtype=np.int64)
+    return 0 if u.size == 0 else int(u.max()).bit_length()
+
+
+def to_signed(u: np.ndarray, bits: np.ndarray) -> np.ndarray:
+    """Two's-complement fields (unsigned values of ``bits`` bits) -> int64; 0-bit fields are 0."""
+    u = np.asarray(u, dtype=np.int64)
+    b = np.asarray(bits, dtype=np.int64)
+    half = np.where(b > 0, np.left_shift(1, np.maximum(b - 1, 0)), 1)
+    return np.where((b > 0) & (u >= half), u - 2 * half, u)
+
+
+def from_signed(s: np.ndarray, bits: np.ndarray) -> np.ndarray:
+    """int64 values -> their two's-complement fields of ``bits`` bits (uint64)."""
+    s = np.asarray(s, dtype=np.int64)
+    b = np.asarray(bits, dtype=np.int64)
+    return np.where(s < 0, s + np.left_shift(1, b), s).astype(np.uint64)

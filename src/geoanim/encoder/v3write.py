@@ -1,0 +1,311 @@
+"""Version-3 tracks under a worst-case error bound: per-track quantization chosen by the bound.
+
+Given the key frames of every track (from the key selection) and the per-bone symmetric-top
+metrics, :func:`write_bounded` stores each keyed rotation as its first key and one velocity per
+segment, **closed loop**: each velocity is the metric logarithm from the *decoded* previous key
+to the source key, quantized, and the next decoded key is the metric exponential of the decoder
+(``core.top``), so quantization errors do not accumulate along a track.  Quantization steps are
+set per track from an error budget:
+
+1. ``B_d = E - e_d``: what the bound leaves for quantization at joint ``d`` (``e_d`` the
+   worst error of joint ``d`` with near-exact keys, measured).
+2. Every keyed track on the chain from the root to ``d`` gets an equal share ``B_d / n_d``
+   (``n_d`` keyed tracks on that chain), the smallest over its subtree.  A rotation share
+   ``c`` becomes an angle ``c / r`` (``r``: the farthest any point of its subtree gets from
+   the joint, plus the shell), and a velocity step ``2 / sqrt(3)`` times that angle.  A
+   translation or scale share becomes a step the same way.
+3. The shares are scaled by the largest factor (searched on a ladder) for which the decoded
+   file stays within E on every frame and joint.  The file is decoded with the real decoder
+   (:mod:`geoanim.sampler`) and measured with :func:`geoanim.metrics.transform_error`.
+
+Tracks whose every frame lies within their share of a single value are stored constant.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..core import geodesic as gd
+from ..core import quaternion as qm
+from ..core.kinematics import forward
+from ..core.top import top_exp
+from ..format import v3
+from ..format.quantize import dequantize_quaternions, quantize_quaternions, rotation_error_bound, signed_bits, unsigned_bits
+from ..metrics import transform_error
+from ..sampler import Animation
+from .contents import writer_extra
+
+LADDER = (1.0, 1.5, 2.25, 3.4, 5.0, 7.5, 11.0, 16.0)
+"""Factors tried on the budget shares (largest passing wins; below 1 the shares are halved)."""
+
+NEAR_EXACT = 1e-4
+"""Share factor of the near-exact reference encode that measures the interpolation error."""
+
+MAX_CODE = 2 ** 30
+
+
+def _f32(x) -> float:
+    return float(np.float32(x))
+
+
+def _f32_down(x) -> np.ndarray:
+    """float32 values <= x (elementwise)."""
+    f = np.asarray(x, dtype=np.float32)
+    return np.where(f.astype(np.float64) > x, np.nextafter(f, np.float32(-np.inf)), f).astype(np.float64)
+
+
+def levers(clip, shell: float) -> tuple:
+    """``(r (J,), lin (J,))``: the farthest any joint of each subtree gets from the joint over
+    the clip, plus the shell distance ``shell`` (times the world scale); and the largest world
+    scale of each joint's parent (1 at roots)."""
+    par = np.asarray(clip.skeleton.parents)
+    J, F = clip.joints, clip.frames
+    r = np.zeros(J)
+    lin_par = np.ones(J)
+    step = max(1, 200000 // max(1, J * J))
+    for a in range(0, F, step):
+        sl = slice(a, min(F, a + step))
+        pos, _, lin = forward(par, clip.rotations[sl], clip.translations[sl],
+                              None if clip.scales is None else clip.scales[sl])
+        sc = np.ones(pos.shape[:2]) if lin is None else np.linalg.norm(lin, ord=2, axis=(-2, -1))
+        for j in range(J):
+            sub = _subtree(par, j)
+            d = np.linalg.norm(pos[:, sub] - pos[:, j:j + 1], axis=-1) + shell * sc[:, sub]
+            r[j] = max(r[j], float(d.max()))
+            if par[j] >= 0:
+                lin_par[j] = max(lin_par[j], float(sc[:, par[j]].max()))
+    return np.maximum(r, 1e-12), lin_par
+
+
+_SUB = {}
+
+
+def _subtree(par, j):
+    key = (id(par), j)
+    if key not in _SUB:
+        inside = np.zeros(len(par), dtype=bool)
+        inside[j] = True
+        for k in range(j + 1, len(par)):
+            if par[k] >= 0 and inside[par[k]]:
+                inside[k] = True
+        _SUB[key] = np.nonzero(inside)[0]
+    return _SUB[key]
+
+
+def shares(parents, budget, keyed_rot, keyed_tra, keyed_scl) -> tuple:
+    """Per-track budget shares ``(rot (J,), tra (J,), scl (J,))`` of step 2 (file units)."""
+    par = np.asarray(parents)
+    J = len(par)
+    items = keyed_rot.astype(int) + keyed_tra.astype(int) + keyed_scl.astype(int)
+    n = np.zeros(J, dtype=int)
+    for j in range(J):
+        n[j] = items[j] + (n[par[j]] if par[j] >= 0 else 0)
+    per = np.where(n > 0, budget / np.maximum(n, 1), np.inf)
+    best = per.copy()
+    for j in range(J - 1, -1, -1):           # the smallest share over the subtree
+        if par[j] >= 0:
+            best[par[j]] = min(best[par[j]], best[j])
+    return (np.where(keyed_rot, best, np.inf), np.where(keyed_tra, best, np.inf),
+            np.where(keyed_scl, best, np.inf))
+
+
+def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, angle) -> dict:
+    """Closed-loop :class:`~geoanim.format.v3.RotTrack` of every keyed joint.
+
+    ``rot (F, J, 4)`` source rotations, ``key_frames {j: frames}``, ``angle (J,)`` the allowed
+    rotation error per track (radians)."""
+    js = sorted(key_frames)
+    out = {}
+    if not js:
+        return out
+    ns = np.array([len(key_frames[j]) - 1 for j in js])
+    T, nmax = len(js), int(ns.max())
+    tgt = np.zeros((T, nmax + 1, 4))
+    tgt[..., 0] = 1.0
+    for i, j in enumerate(js):
+        tgt[i, :ns[i] + 1] = rot[key_frames[j], j]
+    ang = np.array([angle[j] for j in js])
+    qbits = np.array([next((b for b in range(4, 32) if rotation_error_bound(b) <= a), 31) for a in ang])
+    vstep = np.array([_f32(max(2.0 * a / math.sqrt(3.0), 1e-9)) for a in ang])
+    q = np.empty((T, 4))
+    idx = np.zeros(T, dtype=np.uint8)
+    codes = np.zeros((T, 3), dtype=np.uint64)
+    for i in range(T):
+        ix, cd = quantize_quaternions(tgt[i, :1], int(qbits[i]))
+        idx[i], codes[i] = ix[0], cd[0]
+        q[i] = dequantize_quaternions(ix, cd, int(qbits[i]))[0]
+    b, g, s = beta[js], gamma[js], side[js]
+    S = np.zeros((T, nmax, 3), dtype=np.int64)
+    for k in range(nmax):
+        act = ns > k
+        tk = tgt[:, k + 1]
+        tk = np.where((np.sum(tk * q, axis=-1) < 0)[:, None], -tk, tk)
+        v, ok = gd.log(q, tk, b, g, s)
+        if not np.all(ok):
+            v = np.where(ok[:, None], v, _bi_log(q, tk, s))
+        sk = np.clip(np.rint(v / vstep[:, None]), -MAX_CODE, MAX_CODE).astype(np.int64)
+        sk[~act] = 0
+        S[:, k] = sk
+        e = top_exp(q, vstep[:, None] * sk, b, g, s)
+        e = e / np.linalg.norm(e, axis=-1, keepdims=True)
+        q = np.where(act[:, None], e, q)
+    for i, j in enumerate(js):
+        sj = S[i, :ns[i]]
+        vb = np.array([signed_bits(sj[:, c]) for c in range(3)], dtype=np.int64)
+        out[j] = v3.RotTrack(key_list=list_of[j], qbits=int(qbits[i]), q_index=int(idx[i]), q_codes=codes[i],
+                             vbits=vb, vstep=float(vstep[i]), s=sj)
+    return out
+
+
+def _bi_log(p, q, side):
+    """The bi-invariant logarithm (fallback where the metric's log does not converge)."""
+    rel = np.where(np.asarray(side, bool)[:, None], qm.mul(q, qm.conj(p)), qm.mul(qm.conj(p), q))
+    return qm.to_rotvec(rel)
+
+
+def vector_tracks(values, key_frames, list_index: int, joints, step_of) -> dict:
+    """:class:`~geoanim.format.v3.VecTrack` of each joint in ``joints``: its values at
+    ``key_frames`` with step ``step_of[j]`` (float32) above a float32 base."""
+    out = {}
+    for j in joints:
+        v = values[key_frames, j]
+        st = _f32(max(step_of[j], 1e-30))
+        base = _f32_down(v.min(axis=0))
+        u = np.rint((v - base[None]) / st)
+        if u.max() >= 2.0 ** 32:
+            raise ValueError("range too large for the step")
+        u = u.astype(np.uint64)
+        bits = np.array([unsigned_bits(u[:, c].astype(np.int64)) for c in range(3)], dtype=np.int64)
+        out[j] = v3.VecTrack(key_list=list_index, bits=bits, step=st, base=base, u=u)
+    return out
+
+
+class BoundedWriter:
+    """Builds version-3 tracks of ``clip`` for one set of keys and metrics, at any share factor."""
+
+    def __init__(self, clip, rot_keys: dict, vec_keys, beta, gamma, side, E, shell, rot_const, trans_const,
+                 scale_const):
+        self.clip, self.E, self.shell = clip, float(E), float(shell)
+        self.beta, self.gamma = np.asarray(beta, float), np.asarray(gamma, float)
+        self.side = np.asarray(side, np.int8)
+        self.rot_keys = {int(j): np.asarray(f, np.int64) for j, f in rot_keys.items()}
+        self.vec_keys = np.asarray(vec_keys, np.int64)
+        self.rot_const = np.asarray(rot_const, bool)
+        self.trans_const = np.asarray(trans_const, bool)
+        self.scale_const = None if clip.scales is None else np.asarray(scale_const, bool)
+        self.r, self.lin_par = levers(clip, self.shell)
+        self.rot = qm.make_continuous(clip.rotations, axis=0)
+
+    def tracks(self, rot_share, tra_share, scl_share) -> v3.Tracks:
+        c, J, F = self.clip, self.clip.joints, self.clip.frames
+        angle = rot_share / self.r
+        rc = self.rot_const.copy()
+        rv = np.zeros((J, 4))
+        rv[:, 0] = 1.0
+        rv[rc] = self.rot[0, rc]
+        for j in np.nonzero(~rc)[0]:              # constant within its share
+            d = np.abs(np.sum(self.rot[:, j] * self.rot[0, j], axis=-1))
+            if F == 1 or 2.0 * math.acos(min(1.0, float(d.min()))) <= angle[j]:
+                rc[j], rv[j] = True, self.rot[0, j]
+        if F == 1:
+            rc[:] = True
+        lists, index = [], {}
+
+        def list_id(fr):
+            key = fr.tobytes()
+            if key not in index:
+                index[key] = len(lists)
+                lists.append(fr)
+            return index[key]
+
+        rk = {j: self.rot_keys[j] for j in np.nonzero(~rc)[0]}
+        lid = {j: list_id(f) for j, f in rk.items()}
+        rt = rotation_tracks(self.rot, rk, lid, self.beta, self.gamma, self.side, angle)
+        tc, tv, tt = self._vectors(c.translations, self.trans_const, tra_share / self.lin_par, list_id)
+        out = v3.Tracks(fps=c.fps, frames=F, skeleton=c.skeleton,
+                        animated_rotation=np.asarray(c.animated_rotation if c.animated_rotation is not None
+                                                     else np.ones(J, bool)),
+                        animated_translation=np.asarray(c.animated_translation if c.animated_translation is not None
+                                                        else np.zeros(J, bool)),
+                        animated_scale=np.asarray(c.animated_scale if c.animated_scale is not None
+                                                  else np.zeros(J, bool)),
+                        beta=self.beta, gamma=self.gamma, side=self.side, key_lists=lists,
+                        rot_const=rc, rot_values=rv, rot_tracks=rt, trans_const=tc, trans_values=tv,
+                        trans_tracks=tt, name=c.name, source_format=c.source_format, extra=writer_extra(c))
+        if c.scales is not None:
+            out.scale_const, out.scale_values, out.scale_tracks = self._vectors(
+                c.scales, self.scale_const, scl_share / self.r, list_id)
+        return out
+
+    def _vectors(self, values, const, tol, list_id):
+        J, F = self.clip.joints, self.clip.frames
+        const = const.copy()
+        vals = np.zeros((J, 3))
+        for j in range(J):
+            if not const[j] and F > 1:
+                lo, hi = values[:, j].min(axis=0), values[:, j].max(axis=0)
+                if np.linalg.norm(hi - lo) / 2.0 <= tol[j]:
+                    const[j] = True
+                    vals[j] = (lo + hi) / 2.0
+                    continue
+            if const[j] or F == 1:
+                const[j] = True
+                vals[j] = values[0, j]
+        keyed = np.nonzero(~const)[0]
+        if not len(keyed):
+            return const, vals, {}
+        li = list_id(self.vec_keys)
+        step = {j: 2.0 * tol[j] / math.sqrt(3.0) for j in keyed}
+        return const, vals, vector_tracks(values, self.vec_keys, li, keyed, step)
+
+    def errors(self, data: bytes) -> np.ndarray:
+        """(F, J) transform errors of the decoded ``data`` against the source."""
+        dec = Animation(v3.unpack(data)).to_clip()
+        c = self.clip
+        return transform_error(c.skeleton.parents, c.rotations, c.translations, c.scales, dec.rotations,
+                               dec.translations, dec.scales, self.shell)
+
+
+def write_bounded(writer: BoundedWriter, progress=None):
+    """The smallest version-3 container of ``writer`` found within E: ``(data, info)``, or
+    ``(None, info)`` when even near-exact quantization exceeds E somewhere."""
+    c = writer.clip
+    J = c.joints
+    kr = ~writer.rot_const
+    kt = ~writer.trans_const
+    ks = np.zeros(J, bool) if writer.scale_const is None else ~writer.scale_const
+    one = shares(c.skeleton.parents, np.full(J, writer.E), kr, kt, ks)
+    ref = v3.pack(writer.tracks(*(x * NEAR_EXACT for x in one)))
+    e_ref = writer.errors(ref).max(axis=0)
+    info = {"interp_error_max": float(e_ref.max()), "factor": None, "tries": 1}
+    budget = writer.E * (1.0 - 1e-9) - e_ref
+    if np.any(budget <= 0):
+        return None, info
+    base = shares(c.skeleton.parents, budget, kr, kt, ks)
+    best = None
+    ladder = list(LADDER)
+    i = 0
+    f = ladder[0]
+    while True:
+        data = v3.pack(writer.tracks(*(x * f for x in base)))
+        info["tries"] += 1
+        ok = writer.errors(data).max() <= writer.E
+        if ok:
+            if best is None or len(data) < len(best[0]):
+                best = (data, f)
+            i += 1
+            if i >= len(ladder) or f < 1.0:
+                break
+            f = ladder[i]
+        else:
+            if best is not None:
+                break
+            f *= 0.5
+            if f < 1e-3:
+                break
+    if best is None:
+        return None, info
+    info["factor"] = best[1]
+    return best[0], info

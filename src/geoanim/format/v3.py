@@ -1,0 +1,396 @@
+"""Version 3.0 of the ``.geoanim`` container: bytes <-> :class:`Tracks` (``docs/format.md``).
+
+:func:`pack` serialises and :func:`unpack` parses and validates; neither interprets the
+tracks (the keys a decoder reconstructs from them, and the pose at a time, are
+:mod:`geoanim.sampler`).  Every count is checked against the bytes left before anything is
+allocated; a malformed file raises :class:`~geoanim.errors.FormatError`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import FormatError, GeoanimError
+from .container import Reader, check_finite, const_mask, read_sections, read_skeleton, section, \
+    skeleton_body, str_bytes, xtra_body
+from .contents import FLAG_REQUIRED, HEADER_SIZE, MAGIC, MAX_FRAMES, MAX_JOINTS, MAX_RAW, METRIC_RANGE, \
+    SOURCE_CODES, TRAILER_SIZE
+from .quantize import pack_fields, unpack_fields
+
+VERSION3 = (3, 0)
+
+KNOWN3 = ("HEAD", "SKEL", "METR", "KEYS", "ROTS", "TRAN", "SCAL", "XTRA")
+
+REQUIRED3 = {"HEAD": True, "SKEL": True, "METR": True, "KEYS": True, "ROTS": True, "TRAN": True,
+             "SCAL": True, "XTRA": False}
+
+DBITS_MAX = 28
+QBITS = (4, 31)
+VBITS_MAX = 31
+TBITS_MAX = 32
+
+
+@dataclass
+class RotTrack:
+    """A keyed rotation track: key list index, the first key's smallest-three fields and the
+    per-segment velocity codes ``s (n, 3)`` (int64) with their widths and quantum."""
+    key_list: int
+    qbits: int
+    q_index: int
+    q_codes: np.ndarray          # (3,) uint64
+    vbits: np.ndarray            # (3,) int
+    vstep: float                 # an exact float32 value
+    s: np.ndarray                # (n, 3) int64
+
+
+@dataclass
+class VecTrack:
+    """A keyed translation or scale track: key values ``base + step * u``."""
+    key_list: int
+    bits: np.ndarray             # (3,) int
+    step: float                  # float32 value
+    base: np.ndarray             # (3,) float32 values
+    u: np.ndarray                # (n + 1, 3) uint64
+
+
+@dataclass
+class Tracks:
+    """Everything a version-3 container holds, as stored.
+
+    ``key_lists``: list of (n + 1,) int64 key frames (first 0, last F - 1).
+    ``rot_const`` (J,) bool, ``rot_values`` (J, 4): the constant rotations (rows of keyed
+    joints unused); ``rot_tracks``: {joint: RotTrack}.  The same for translations and (when
+    ``scale_const`` is not None) scales, with :class:`VecTrack`."""
+    fps: float
+    frames: int
+    skeleton: object
+    animated_rotation: np.ndarray
+    animated_translation: np.ndarray
+    animated_scale: np.ndarray
+    beta: np.ndarray
+    gamma: np.ndarray
+    side: np.ndarray
+    key_lists: list
+    rot_const: np.ndarray
+    rot_values: np.ndarray
+    rot_tracks: dict
+    trans_const: np.ndarray
+    trans_values: np.ndarray
+    trans_tracks: dict
+    scale_const: np.ndarray | None = None
+    scale_values: np.ndarray | None = None
+    scale_tracks: dict = field(default_factory=dict)
+    name: str = ""
+    source_format: str = ""
+    extra: dict = field(default_factory=dict)
+    compression: str = "auto"
+    stored_compression: str = ""
+
+    @property
+    def joints(self) -> int:
+        return int(self.skeleton.joints)
+
+
+def is_v3(data: bytes) -> bool:
+    """True when ``data`` starts like a version-3 container (magic and major version 3)."""
+    return len(data) >= 10 and bytes(data[:8]) == MAGIC and struct.unpack("<H", bytes(data[8:10]))[0] == 3
+
+
+# ---------------------------------------------------------------------------
+# pack
+# ---------------------------------------------------------------------------
+
+def _key_list_body(frames: np.ndarray) -> bytes:
+    d = np.diff(np.asarray(frames, dtype=np.int64))
+    dmin = int(d.min())
+    c = d - dmin
+    dbits = int(c.max()).bit_length()
+    if dbits > DBITS_MAX:
+        raise GeoanimError("key spacing too large for the container")
+    return struct.pack("<IIB", len(d), dmin, dbits) + pack_fields(c, np.full(len(c), dbits))
+
+
+def _rot_track_body(t: RotTrack) -> bytes:
+    n = len(t.s)
+    vb = np.asarray(t.vbits, dtype=np.int64)
+    s = np.asarray(t.s, dtype=np.int64)
+    vals = np.concatenate([[t.q_index], np.asarray(t.q_codes, dtype=np.uint64),
+                           np.where(s < 0, s + np.left_shift(1, np.broadcast_to(vb, s.shape)), s)
+                           .reshape(-1).astype(np.uint64)]).astype(np.uint64)
+    widths = np.concatenate([[2], [t.qbits] * 3, np.tile(vb, n)])
+    return (struct.pack("<IB3Bf", t.key_list, t.qbits, *[int(x) for x in vb], t.vstep)
+            + pack_fields(vals, widths))
+
+
+def _vec_track_body(t: VecTrack) -> bytes:
+    b = np.asarray(t.bits, dtype=np.int64)
+    u = np.asarray(t.u, dtype=np.uint64)
+    return (struct.pack("<I3Bf3f", t.key_list, *[int(x) for x in b], t.step,
+                        *[float(x) for x in t.base])
+            + pack_fields(u.reshape(-1), np.tile(b, len(u))))
+
+
+def _vec_body(const, values, tracks) -> bytes:
+    const = np.asarray(const, dtype=bool)
+    out = [(~const).astype(np.uint8).tobytes(), np.asarray(values[const], dtype="<f8").tobytes()]
+    for j in np.nonzero(~const)[0]:
+        out.append(_vec_track_body(tracks[int(j)]))
+    return b"".join(out)
+
+
+def _check(t: Tracks):
+    J = t.joints
+    b, g = np.asarray(t.beta, float), np.asarray(t.gamma, float)
+    lo, hi = METRIC_RANGE
+    if not (np.all(b >= lo) and np.all(b <= hi) and np.all(g >= lo) and np.all(g <= hi)):
+        raise GeoanimError(f"metric parameters must be between {lo:g} and {hi:g}")
+    if not np.all((b == g) | (g == 1.0) | (b == 1.0)):
+        raise GeoanimError("version 3 stores only symmetric-top metrics (beta == gamma, beta == 1 or gamma == 1)")
+    if not (1 <= J <= MAX_JOINTS and 1 <= t.frames <= MAX_FRAMES):
+        raise GeoanimError(f"bad counts: {t.frames} frames, {J} joints")
+    for kl in t.key_lists:
+        if len(kl) < 2 or kl[0] != 0 or kl[-1] != t.frames - 1 or np.any(np.diff(kl) <= 0):
+            raise GeoanimError("a key list must rise strictly from frame 0 to the last frame")
+
+
+def pack(t: Tracks) -> bytes:
+    """Serialise ``t`` (``docs/format.md``).  Deterministic.  Compression ``auto`` keeps the
+    smaller of none and zlib (ties: none); sets ``t.stored_compression``."""
+    _check(t)
+    J = t.joints
+    head = (struct.pack("<dIIBB", float(t.fps), int(t.frames), J, 1 if t.scale_const is not None else 0,
+                        SOURCE_CODES.get(t.source_format, 0)) + str_bytes(t.name, "I"))
+    rec = np.zeros(J, dtype=np.dtype([("b", "<f8"), ("g", "<f8"), ("s", "u1")]))
+    rec["b"], rec["g"], rec["s"] = t.beta, t.gamma, t.side
+    keys = struct.pack("<I", len(t.key_lists)) + b"".join(_key_list_body(k) for k in t.key_lists)
+    rc = np.asarray(t.rot_const, dtype=bool)
+    rots = [(~rc).astype(np.uint8).tobytes(), np.asarray(t.rot_values[rc], dtype="<f8").tobytes()]
+    rots += [_rot_track_body(t.rot_tracks[int(j)]) for j in np.nonzero(~rc)[0]]
+    parts = [section(b"HEAD", head), section(b"SKEL", skeleton_body(t)), section(b"METR", rec.tobytes()),
+             section(b"KEYS", keys), section(b"ROTS", b"".join(rots)),
+             section(b"TRAN", _vec_body(t.trans_const, t.trans_values, t.trans_tracks))]
+    if t.scale_const is not None:
+        parts.append(section(b"SCAL", _vec_body(t.scale_const, t.scale_values, t.scale_tracks)))
+    if t.extra:
+        parts.append(section(b"XTRA", xtra_body(t), required=False))
+    payload = b"".join(parts)
+    cands = {}
+    if t.compression in ("auto", "none"):
+        cands[0] = payload
+    if t.compression in ("auto", "zlib"):
+        cands[1] = zlib.compress(payload, 9)
+    if not cands:
+        raise GeoanimError(f"unknown compression {t.compression!r} for version 3 (none, zlib)")
+    method = min(cands, key=lambda m: (len(cands[m]), m))
+    t.stored_compression = ("none", "zlib")[method]
+    body = MAGIC + struct.pack("<HHB3xQQ", VERSION3[0], VERSION3[1], method, len(cands[method]),
+                               len(payload)) + cands[method]
+    return body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)
+
+
+# ---------------------------------------------------------------------------
+# unpack
+# ---------------------------------------------------------------------------
+
+def unpack(data: bytes, path: str | None = None) -> Tracks:
+    """Parse and validate a version-3 container (``docs/format.md`` §2-§4)."""
+    try:
+        with np.errstate(all="ignore"):
+            return _unpack(bytes(data))
+    except GeoanimError as e:
+        raise e.with_path(path) if path else e
+
+
+def payload(data: bytes) -> bytes:
+    """The checked, decompressed payload of a version-3 container (§2)."""
+    if not data.startswith(MAGIC):
+        raise FormatError("not a .geoanim container (wrong magic)")
+    if len(data) < HEADER_SIZE + TRAILER_SIZE:
+        raise FormatError(f"truncated .geoanim container ({len(data)} bytes)")
+    major, minor, method, S, R = struct.unpack("<HHB3xQQ", data[8:HEADER_SIZE])
+    if major != 3:
+        raise FormatError(f"unsupported .geoanim major version {major}.{minor} (expected 3.x)")
+    if HEADER_SIZE + S + TRAILER_SIZE != len(data):
+        raise FormatError(f"truncated .geoanim container: header announces {HEADER_SIZE + S + TRAILER_SIZE}"
+                          f" bytes, the file has {len(data)}" if HEADER_SIZE + S + TRAILER_SIZE > len(data)
+                          else f".geoanim container has {len(data) - HEADER_SIZE - S - TRAILER_SIZE} bytes after its end")
+    if zlib.crc32(data[:-4]) & 0xFFFFFFFF != struct.unpack("<I", data[-4:])[0]:
+        raise FormatError("corrupted .geoanim container (checksum mismatch)")
+    if data[13:16] != b"\0\0\0":
+        raise FormatError("reserved header bytes are not 0")
+    if method not in (0, 1):
+        raise FormatError(f"unknown compression method {method} (version 3: 0 none, 1 zlib)")
+    if R > MAX_RAW:
+        raise FormatError(f"payload of {R} bytes is larger than the limit")
+    stored = data[HEADER_SIZE:HEADER_SIZE + S]
+    if method == 0:
+        if R != S:
+            raise FormatError("uncompressed payload length does not match the header")
+        return stored
+    try:
+        d = zlib.decompressobj()
+        out = d.decompress(stored, R + 1)
+        ok = d.eof and not d.unused_data and not d.unconsumed_tail
+    except zlib.error as e:
+        raise FormatError(f"payload does not decompress: {e}") from None
+    if not ok or len(out) != R:
+        raise FormatError("decompressed payload length does not match the header")
+    return out
+
+
+def _unpack(data: bytes) -> Tracks:
+    secs = read_sections(payload(data))
+    for name, (flags, _) in secs.items():
+        if name in REQUIRED3:
+            if bool(flags & FLAG_REQUIRED) != REQUIRED3[name] or flags & ~FLAG_REQUIRED:
+                raise FormatError(f"section {name} has wrong flags {flags:#x}")
+        elif flags & FLAG_REQUIRED:
+            raise FormatError(f"unknown required section {name!r} (written by a newer geoanim)")
+    for name in ("HEAD", "SKEL", "METR", "KEYS", "ROTS", "TRAN"):
+        if name not in secs:
+            raise FormatError(f"missing section {name}")
+    r = Reader(secs["HEAD"][1], "HEAD")
+    fps, F, J, flags, source = r.unpack("dIIBB")
+    name = r.string("I")
+    r.done()
+    if not (math.isfinite(fps) and fps > 0):
+        raise FormatError(f"frame rate {fps!r} is not finite and positive")
+    if not (1 <= F <= MAX_FRAMES and 1 <= J <= MAX_JOINTS):
+        raise FormatError(f"bad counts: {F} frames, {J} joints")
+    if flags & ~1:
+        raise FormatError(f"unknown clip flags {flags:#x}")
+    names = {v: k for k, v in SOURCE_CODES.items()}
+    if source not in names:
+        raise FormatError(f"unknown source format {source}")
+    if bool(flags & 1) != ("SCAL" in secs):
+        raise FormatError("SCAL must be present exactly when the clip has scales")
+    skeleton, anim = read_skeleton(secs["SKEL"][1], J)
+    mb = secs["METR"][1]
+    if len(mb) != 17 * J:
+        raise FormatError(f"METR has {len(mb)} bytes, expected {17 * J}")
+    rec = np.frombuffer(mb, dtype=np.dtype([("b", "<f8"), ("g", "<f8"), ("s", "u1")]))
+    beta, gamma, side = rec["b"].astype(float), rec["g"].astype(float), rec["s"].astype(np.int8)
+    lo, hi = METRIC_RANGE
+    if not (np.all(np.isfinite(beta)) and np.all(np.isfinite(gamma)) and np.all(beta >= lo) and np.all(beta <= hi)
+            and np.all(gamma >= lo) and np.all(gamma <= hi)):
+        raise FormatError(f"METR: metric parameters outside [{lo:g}, {hi:g}]")
+    if not np.all((beta == gamma) | (gamma == 1.0) | (beta == 1.0)):
+        raise FormatError("METR: a metric is not a symmetric top")
+    if np.any(rec["s"] > 1):
+        raise FormatError("METR: side is not 0 or 1")
+    key_lists = _read_keys(secs["KEYS"][1], F, J)
+    rc, rv, rt = _read_rots(secs["ROTS"][1], J, key_lists)
+    tc, tv, tt = _read_vecs(secs["TRAN"][1], J, key_lists, "TRAN")
+    sc = sv = None
+    st = {}
+    if "SCAL" in secs:
+        sc, sv, st = _read_vecs(secs["SCAL"][1], J, key_lists, "SCAL")
+    extra = {}
+    if "XTRA" in secs:
+        try:
+            extra = json.loads(secs["XTRA"][1].decode("utf-8"))
+        except (UnicodeDecodeError, ValueError):
+            raise FormatError("XTRA is not valid JSON") from None
+        if not isinstance(extra, dict):
+            raise FormatError("XTRA is not a JSON object")
+    return Tracks(fps=float(fps), frames=int(F), skeleton=skeleton, animated_rotation=anim[0],
+                  animated_translation=anim[1], animated_scale=anim[2], beta=beta, gamma=gamma, side=side,
+                  key_lists=key_lists, rot_const=rc, rot_values=rv, rot_tracks=rt, trans_const=tc,
+                  trans_values=tv, trans_tracks=tt, scale_const=sc, scale_values=sv, scale_tracks=st,
+                  name=name, source_format=names[source], extra=extra,
+                  stored_compression=("none", "zlib")[data[12]])
+
+
+def _read_keys(body: bytes, F: int, J: int) -> list:
+    r = Reader(body, "KEYS")
+    L = r.u32()
+    if L > 3 * J:
+        raise FormatError(f"KEYS: {L} key lists for {J} joints")
+    if F == 1 and L:
+        raise FormatError("KEYS: a one-frame clip has no key lists")
+    out = []
+    for i in range(L):
+        n, dmin, dbits = r.unpack("IIB")
+        if not (1 <= n <= F - 1) or dmin < 1 or dbits > DBITS_MAX:
+            raise FormatError(f"KEYS: list {i} has bad fields (n {n}, dmin {dmin}, dbits {dbits})")
+        c = unpack_fields(r.take((n * dbits + 7) // 8), np.full(n, dbits), f"KEYS list {i}").astype(np.int64)
+        f = np.concatenate([[0], np.cumsum(c + dmin)])
+        if f[-1] != F - 1:
+            raise FormatError(f"KEYS: list {i} ends at frame {f[-1]}, not {F - 1}")
+        out.append(f)
+    r.done()
+    return out
+
+
+def _list_of(r: Reader, lists: list) -> int:
+    k = r.u32()
+    if k >= len(lists):
+        raise FormatError(f"{r.what}: key list {k} does not exist ({len(lists)} lists)")
+    return k
+
+
+def _read_rots(body: bytes, J: int, lists: list):
+    r = Reader(body, "ROTS")
+    keyed = const_mask(r, J)
+    const = ~keyed
+    C = int(const.sum())
+    cv = r.f64(4 * C).reshape(C, 4)
+    check_finite(cv, "ROTS")
+    nrm = np.linalg.norm(cv, axis=1)
+    if np.any((nrm <= 0.5) | (nrm >= 2.0)):
+        raise FormatError("ROTS: constant rotation is not a unit quaternion")
+    values = np.zeros((J, 4))
+    values[:, 0] = 1.0
+    values[const] = cv / nrm[:, None]
+    tracks = {}
+    for j in np.nonzero(keyed)[0]:
+        k = _list_of(r, lists)
+        qbits, vx, vy, vz, vstep = r.unpack("B3Bf")
+        vb = np.array([vx, vy, vz], dtype=np.int64)
+        if not (QBITS[0] <= qbits <= QBITS[1]) or np.any(vb > VBITS_MAX):
+            raise FormatError(f"ROTS: joint {j}: bad bit widths")
+        if not (math.isfinite(vstep) and vstep > 0):
+            raise FormatError(f"ROTS: joint {j}: velocity quantum {vstep!r} is not finite and positive")
+        n = len(lists[k]) - 1
+        widths = np.concatenate([[2], [qbits] * 3, np.tile(vb, n)])
+        f = unpack_fields(r.take((int(widths.sum()) + 7) // 8), widths, f"ROTS joint {j}")
+        u = f[4:].reshape(n, 3).astype(np.int64)
+        half = np.where(vb > 0, np.left_shift(1, np.maximum(vb - 1, 0)), 1)
+        s = np.where((vb > 0) & (u >= half), u - 2 * half, u)
+        tracks[int(j)] = RotTrack(key_list=k, qbits=int(qbits), q_index=int(f[0]), q_codes=f[1:4].copy(),
+                                  vbits=vb, vstep=float(vstep), s=s)
+    r.done()
+    return const, values, tracks
+
+
+def _read_vecs(body: bytes, J: int, lists: list, what: str):
+    r = Reader(body, what)
+    keyed = const_mask(r, J)
+    const = ~keyed
+    C = int(const.sum())
+    cv = r.f64(3 * C).reshape(C, 3)
+    check_finite(cv, what)
+    values = np.zeros((J, 3))
+    values[const] = cv
+    tracks = {}
+    for j in np.nonzero(keyed)[0]:
+        k = _list_of(r, lists)
+        bx, by, bz, step, b0, b1, b2 = r.unpack("3Bf3f")
+        b = np.array([bx, by, bz], dtype=np.int64)
+        if np.any(b > TBITS_MAX):
+            raise FormatError(f"{what}: joint {j}: bad bit widths")
+        if not (math.isfinite(step) and step > 0 and all(math.isfinite(x) for x in (b0, b1, b2))):
+            raise FormatError(f"{what}: joint {j}: step or base is not finite (step > 0)")
+        n1 = len(lists[k])
+        widths = np.tile(b, n1)
+        u = unpack_fields(r.take((int(widths.sum()) + 7) // 8), widths, f"{what} joint {j}")
+        tracks[int(j)] = VecTrack(key_list=k, bits=b, step=float(step), base=np.array([b0, b1, b2]),
+                                  u=u.reshape(n1, 3))
+    r.done()
+    return const, values, tracks
