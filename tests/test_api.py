@@ -15,7 +15,7 @@ REF = ROOT / "tests" / "reference"
 
 
 def test_public_names():
-    assert sorted(geoanim.__all__) == sorted(["encode", "decode", "read", "write", "Clip", "Skeleton",
+    assert sorted(geoanim.__all__) == sorted(["encode", "decode", "open", "read", "write", "Clip", "Skeleton",
                                               "GeoanimError", "__version__"])
     for name in geoanim.__all__:
         assert getattr(geoanim, name) is not None

@@ -15,6 +15,7 @@ from geoanim.encoder import encode as codec
 from geoanim.encoder import keyselect as ks
 from geoanim.encoder import key_problem as kp
 from geoanim.format import container as ct
+from geoanim.format import v3
 from geoanim.core import quaternion as qm
 from geoanim.clip import Clip
 from geoanim.errors import GeoanimError
@@ -55,7 +56,7 @@ def test_corpus_bound_holds(path):
     for pct in (2.0, 0.5):
         E = pct / 100.0 * h
         if metrics is None:
-            data, rep = codec.encode_clip(clip, max_error=f"{pct}%")
+            data, rep = codec.encode_clip(clip, max_error=f"{pct}%", version=1)
             m = rep["metrics"]
             metrics = (np.array([x["beta"] for x in m]), np.array([x["gamma"] for x in m]),
                        np.array([0 if x["side"] == "left" else 1 for x in m]))
@@ -270,10 +271,16 @@ def test_reach_and_insertion_both_respect_the_target():
 def test_piecewise_slerp_motion_needs_only_its_breakpoints():
     breaks = [0, 20, 55, 96]
     clip = _piecewise_slerp_clip(breaks)
-    data, rep = codec.encode_clip(clip, max_error=1e-3)
+    data, rep = codec.encode_clip(clip, max_error=1e-3, version=1)
     keys = ct.unpack(data).key_frames
     assert set(breaks) <= set(keys.tolist()) and len(keys) <= len(breaks) + 1, keys
     assert measured(clip, data, "vv") <= 1e-3
+    # version 3 (the default): every keyed rotation track keeps at most the breakpoints
+    data3, _ = codec.encode_clip(clip, max_error=1e-3)
+    t = v3.unpack(data3)
+    for r in t.rot_tracks.values():
+        assert set(t.key_lists[r.key_list].tolist()) <= set(breaks) | {clip.frames - 1}
+    assert measured(clip, data3, "vv") <= 1e-3
 
 
 def test_verification_loop_restores_the_bound(monkeypatch):

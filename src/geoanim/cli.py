@@ -618,9 +618,11 @@ def _encode_summary(job, res) -> str:
               show_default=True, help="Error bounded by --max-error.")
 @click.option("--shell", "shell", metavar="D", callback=_amount_arg,
               help="vv: distance of the virtual vertices, file units or P% (default 2%).")
+@click.option("--container", "version", type=click.Choice(["1", "3"]), default=None,
+              help="Container version (default 3 for a vv bound, else 1; docs/format.md).")
 @_common_options
 def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, as_json, jobs,
-           max_error=None, error_metric="vv", shell=None, force=False):
+           max_error=None, error_metric="vv", shell=None, force=False, version=None):
     """Encode BVH or glTF/GLB clips into .geoanim containers.
 
     One summary line per input on stderr; outputs are written atomically.
@@ -641,7 +643,8 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         max_error = f"{100.0 * DEFAULT_MAX_ERROR_REL:g}%"
     if interp is None:            # --max-error (the default) bounds the piecewise mode
         interp = "geodesic" if max_error is not None else "smooth"
-    options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp}
+    options = {"step": step, "rate": rate, "objective": objective, "bits": bits, "interp": interp,
+               "version": None if version is None else int(version)}
     if max_error is not None:
         if step is not None or rate is not None:
             raise click.UsageError("give --max-error or --step/--rate, not both")

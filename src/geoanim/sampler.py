@@ -15,7 +15,7 @@ import os
 import numpy as np
 
 from .clip import Clip
-from .core.top import top_exp
+from .core.top import sample_tracks, top_exp
 from .errors import FormatError, GeoanimError
 from .format import v3
 from .format.contents import MAGIC
@@ -105,7 +105,10 @@ class Animation:
                                     for j in sorted(rk)]) if rk else np.zeros((0, 3))
         self._vel_start = np.concatenate([[0], np.cumsum([len(t.rot_tracks[j].s) for j in sorted(rk)])])[:-1]
         jr = self._rot.joints
-        self._metric = (t.beta[jr], t.gamma[jr], t.side[jr])
+        self._metric = (t.beta[jr].copy(), t.gamma[jr].copy(), t.side[jr].astype(np.int64))
+        self._rot_args = (np.ascontiguousarray(self._rot.values), np.ascontiguousarray(self._vel),
+                          self._rot.frames, self._rot.start.astype(np.int64), self._vel_start.astype(np.int64),
+                          self._rot.n.astype(np.int64), *self._metric)
         self._rot_const = np.asarray(t.rot_values, dtype=np.float64)
         tk = rebuild_vector_keys(t.trans_tracks)
         self._tra = _Keyed(sorted(tk), t.key_lists, {j: x.key_list for j, x in t.trans_tracks.items()}, tk, t.frames)
@@ -137,11 +140,7 @@ class Animation:
         T, J = len(x), len(self.joints)
         rot = np.broadcast_to(self._rot_const, (T, J, 4)).copy()
         if len(self._rot.n):
-            g, u, last = self._rot.locate(x)
-            seg = g - self._rot.start[None, :] + self._vel_start[None, :]
-            q = top_exp(self._rot.values[g], u[..., None] * self._vel[seg], *self._metric)
-            q = np.where(last[..., None], self._rot.values[g + 1], q)
-            rot[:, self._rot.joints] = q
+            rot[:, self._rot.joints] = sample_tracks(*self._rot_args, x)
         tra = self._vectors(self._tra, self._tra_const, x)
         scl = self._vectors(self._scl, self._scl_const, x) if self._scl is not None else \
             np.broadcast_to(self._scl_const, (T, J, 3)).copy()

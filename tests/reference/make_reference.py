@@ -31,6 +31,7 @@ CASES = {
     "walk_smooth": ("samples/walk.bvh", None, ["--step", "4"]),
     "walk_geodesic": ("samples/walk.bvh", None, ["--interp", "geodesic", "--step", "6"]),
     "walk_max_error": ("samples/walk.bvh", None, ["--max-error", "2%"]),
+    "walk_max_error_v1": ("samples/walk.bvh", None, ["--max-error", "2%", "--container", "1"]),
     "walk_glb_smooth": ("samples/walk.glb", None, ["--bits", "12", "--step", "4"]),
     "walk_glb_geodesic": ("samples/walk.glb", None, ["--interp", "geodesic", "--objective", "rot"]),
     "games105_walk_smooth": ("corpus:bvh/games-105/walk60.bvh", 90, ["--rate", "0.2"]),

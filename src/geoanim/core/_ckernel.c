@@ -1517,7 +1517,145 @@ done:
     return ret;
 }
 
+/* ---------------------------------------------------------------------------
+ * version-3 sampling (docs/format.md §5, §6): symmetric-top exponential and the
+ * segment lookup of keyed rotation tracks, for geoanim.sampler
+ * ------------------------------------------------------------------------- */
+
+static void top_expq(const double x[3], double q[4])
+{
+    double th2 = x[0] * x[0] + x[1] * x[1] + x[2] * x[2];
+    double th = sqrt(th2), s, c;
+    if (th < 1e-3) {
+        s = 0.5 - th2 / 48.0 + th2 * th2 / 3840.0;
+        c = 1.0 - th2 / 8.0 + th2 * th2 / 384.0;
+    } else {
+        s = sin(0.5 * th) / th;
+        c = cos(0.5 * th);
+    }
+    q[0] = c; q[1] = s * x[0]; q[2] = s * x[1]; q[3] = s * x[2];
+}
+
+static void top_qmul(const double a[4], const double b[4], double o[4])
+{
+    double w = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3];
+    double x = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2];
+    double y = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1];
+    double z = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0];
+    o[0] = w; o[1] = x; o[2] = y; o[3] = z;
+}
+
+/* EXP(p, f v) of docs/format.md §5 */
+static void top_exp1(const double p[4], const double v[3], double f, double beta, double gamma, int right,
+                     double out[4])
+{
+    int d;
+    double ip, idd;
+    if (beta == gamma) { d = 0; ip = beta; idd = 1.0; }
+    else if (gamma == 1.0) { d = 1; ip = 1.0; idd = beta; }
+    else { d = 2; ip = 1.0; idd = gamma; }
+    double sg = right ? -1.0 : 1.0;
+    double u[3] = {sg * (f * v[0]), sg * (f * v[1]), sg * (f * v[2])};
+    double m[3] = {u[0], beta * u[1], gamma * u[2]};
+    double a[4], b[4], g[4], e[3] = {0.0, 0.0, 0.0};
+    double mi[3] = {m[0] / ip, m[1] / ip, m[2] / ip};
+    top_expq(mi, a);
+    e[d] = (1.0 / idd - 1.0 / ip) * m[d];
+    top_expq(e, b);
+    top_qmul(a, b, g);
+    if (!right) {
+        top_qmul(p, g, out);
+    } else {
+        double gc[4] = {g[0], -g[1], -g[2], -g[3]};
+        top_qmul(gc, p, out);
+    }
+}
+
+static int rbuf(PyObject *o, Py_buffer *b, Py_ssize_t nbytes, const char *name)
+{
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS) < 0) return -1;
+    if (b->len != nbytes) {
+        PyErr_Format(PyExc_ValueError, "%s: buffer of %zd bytes, %zd expected", name, b->len, nbytes);
+        PyBuffer_Release(b);
+        return -1;
+    }
+    return 0;
+}
+
+/* top_sample(KEYS, VEL, FRAMES, START, VSTART, N, B, G, S, X, OUT): for T tracks and M
+ * positions, OUT[m, t] = the rotation of track t at frame position X[m] (already clamped):
+ * key start[t] + k with frames f_k <= x < f_{k+1} (binary search), u, EXP(q_k, u v_k); at or
+ * past the last key, the last key.  KEYS (Nk, 4) f64, VEL (Nv, 3) f64, FRAMES (Nk,) i64,
+ * START/VSTART/N/S (T,) i64, B/G (T,) f64, X (M,) f64, OUT (M, T, 4) f64. */
+static PyObject *ck_top_sample(PyObject *self, PyObject *args)
+{
+    PyObject *o[11];
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &o[7],
+                          &o[8], &o[9], &o[10]))
+        return NULL;
+    Py_buffer b[11];
+    int got = 0;
+    PyObject *ret = NULL;
+    Py_buffer probe;
+    if (PyObject_GetBuffer(o[0], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t nk = probe.len / 32;
+    PyBuffer_Release(&probe);
+    if (PyObject_GetBuffer(o[1], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t nv = probe.len / 24;
+    PyBuffer_Release(&probe);
+    if (PyObject_GetBuffer(o[3], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t T = probe.len / 8;
+    PyBuffer_Release(&probe);
+    if (PyObject_GetBuffer(o[9], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t M = probe.len / 8;
+    PyBuffer_Release(&probe);
+    const Py_ssize_t sizes[10] = {nk * 32, nv * 24, nk * 8, T * 8, T * 8, T * 8, T * 8, T * 8, T * 8, M * 8};
+    static const char *names[10] = {"KEYS", "VEL", "FRAMES", "START", "VSTART", "N", "B", "G", "S", "X"};
+    for (; got < 10; got++)
+        if (rbuf(o[got], &b[got], sizes[got], names[got])) goto done;
+    if (get_w(o[10], M * T * 32, &b[10], "OUT")) goto done;
+    got = 11;
+    {
+        const double *K = b[0].buf, *V = b[1].buf, *Bt = b[6].buf, *Gt = b[7].buf, *X = b[9].buf;
+        const long long *Fr = b[2].buf, *St = b[3].buf, *Vs = b[4].buf, *N = b[5].buf, *S = b[8].buf;
+        double *O = b[10].buf;
+        for (Py_ssize_t t = 0; t < T; t++) {
+            if (St[t] < 0 || N[t] < 1 || St[t] + N[t] >= nk || Vs[t] < 0 || Vs[t] + N[t] > nv) {
+                PyErr_SetString(PyExc_ValueError, "top_sample: track out of range");
+                goto done;
+            }
+        }
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t m = 0; m < M; m++) {
+            double x = X[m];
+            for (Py_ssize_t t = 0; t < T; t++) {
+                const long long *f = Fr + St[t];
+                long long n = N[t];
+                double *out = O + (m * T + t) * 4;
+                if (x >= (double)f[n]) {
+                    memcpy(out, K + (St[t] + n) * 4, 32);
+                    continue;
+                }
+                long long lo = 0, hi = n - 1;          /* largest k with f[k] <= x */
+                while (lo < hi) {
+                    long long mid = (lo + hi + 1) / 2;
+                    if ((double)f[mid] <= x) lo = mid; else hi = mid - 1;
+                }
+                double u = (x - (double)f[lo]) / ((double)f[lo + 1] - (double)f[lo]);
+                top_exp1(K + (St[t] + lo) * 4, V + (Vs[t] + lo) * 3, u, Bt[t], Gt[t], S[t] != 0, out);
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    ret = PyLong_FromLong(0);
+done:
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    return ret;
+}
+
 static PyMethodDef methods[] = {
+    {"top_sample", ck_top_sample, METH_VARARGS,
+     "top_sample(KEYS, VEL, FRAMES, START, VSTART, N, B, G, S, X, OUT) -> 0 (version-3 rotations)"},
     {"exp", ck_exp, METH_VARARGS, "exp(P, V, B, G, S, T, normalize, OUT, BAD) -> (code, nbad)"},
     {"log", ck_log, METH_VARARGS, "log(P, Q, B, G, S, tol, max_iter, normalize, V, ST) -> (code, nrejected)"},
     {"prep", ck_prep, METH_VARARGS, "prep(P, V, B, G, S, normalize, CONST) -> code"},

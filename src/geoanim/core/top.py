@@ -11,6 +11,8 @@ formulas of the specification operation by operation.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 SMALL_ANGLE = 1e-3
@@ -89,3 +91,45 @@ def top_exp(p: np.ndarray, v: np.ndarray, beta, gamma, side) -> np.ndarray:
     left_q = qmul(p, e)
     right_q = qmul(ec, p)
     return np.where(right[..., None], right_q, left_q)
+
+
+def _load_kernel():
+    if os.environ.get("GEOANIM_NO_CKERNEL") == "1":
+        return None
+    try:
+        from . import _ckernel
+    except ImportError:
+        return None
+    return _ckernel if hasattr(_ckernel, "top_sample") else None
+
+
+_CK = _load_kernel()
+
+
+def sample_tracks(keys, vel, frames, start, vstart, n, beta, gamma, side, x) -> np.ndarray:
+    """Rotations ``(M, T, 4)`` of ``T`` keyed tracks at frame positions ``x (M,)`` (already in
+    ``[0, F - 1]``; ``docs/format.md`` §6): track ``t`` has keys ``keys[start[t] : start[t] + n[t] + 1]``
+    at ``frames[...]`` and segment velocities ``vel[vstart[t] : vstart[t] + n[t]]``.  The C kernel
+    when built, else the NumPy path (the same formulas)."""
+    x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+    T = len(start)
+    if _CK is not None:
+        out = np.empty((len(x), T, 4))
+        _CK.top_sample(keys, vel, frames, start, vstart, n, beta, gamma, side, x, out)
+        return out
+    return sample_tracks_np(keys, vel, frames, start, vstart, n, beta, gamma, side, x)
+
+
+def sample_tracks_np(keys, vel, frames, start, vstart, n, beta, gamma, side, x) -> np.ndarray:
+    """The NumPy path of :func:`sample_tracks` (the reference)."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    T = len(start)
+    out = np.empty((len(x), T, 4))
+    for t in range(T):
+        f = frames[start[t]:start[t] + n[t] + 1]
+        k = np.clip(np.searchsorted(f, x, side="right") - 1, 0, n[t] - 1)
+        last = x >= f[-1]
+        u = (x - f[k]) / (f[k + 1] - f[k])
+        q = top_exp(keys[start[t] + k], u[:, None] * vel[vstart[t] + k], beta[t], gamma[t], side[t])
+        out[:, t] = np.where(last[:, None], keys[start[t] + n[t]], q)
+    return out

@@ -157,13 +157,16 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
     if max_error is not None:     # error-bounded key selection (geoanim.keyselect)
         if step is not None or rate is not None:
             raise GeoanimError("give --max-error or --step/--rate, not both")
-        if error_metric == "vv" and bits == DEFAULT_BITS and version != 1:
+        if error_metric == "vv" and bits == DEFAULT_BITS and interp == "geodesic" and version != 1:
             return encode_bounded_v3(clip, max_error, shell=shell, objective=objective, progress=progress)
         if version == 3:
             raise GeoanimError("a version-3 container bounds the vv error and chooses its bits per track"
                                " (not with --error-metric rot/pos or --bits)")
         return encode_bounded(clip, max_error, metric=error_metric, shell=shell, objective=objective,
                               bits=bits, interp=interp, progress=progress)
+    if version == 3:
+        raise GeoanimError("a version-3 container is written by the error-bounded encoder: give"
+                           " --max-error (not --step/--rate)")
     kf = ip.keyframe_indices(clip.frames, step=step, rate=rate)
     # progress in percent of the whole encode, by the measured share of each stage (01_01,
     # step 8): smooth fit 0-45, key-velocity scales 45-82, container and report 82-100;

@@ -36,6 +36,7 @@ from ..format.quantize import dequantize_quaternions, quantize_quaternions, rota
 from ..metrics import transform_error
 from ..sampler import Animation
 from .contents import writer_extra
+from .per_bone import subtrees
 
 LADDER = (1.0, 1.5, 2.25, 3.4, 5.0, 7.5, 11.0, 16.0)
 """Factors tried on the budget shares (largest passing wins; below 1 the shares are halved)."""
@@ -65,33 +66,19 @@ def levers(clip, shell: float) -> tuple:
     r = np.zeros(J)
     lin_par = np.ones(J)
     step = max(1, 200000 // max(1, J * J))
+    subs = subtrees(par)
     for a in range(0, F, step):
         sl = slice(a, min(F, a + step))
         pos, _, lin = forward(par, clip.rotations[sl], clip.translations[sl],
                               None if clip.scales is None else clip.scales[sl])
         sc = np.ones(pos.shape[:2]) if lin is None else np.linalg.norm(lin, ord=2, axis=(-2, -1))
         for j in range(J):
-            sub = _subtree(par, j)
+            sub = subs[j]
             d = np.linalg.norm(pos[:, sub] - pos[:, j:j + 1], axis=-1) + shell * sc[:, sub]
             r[j] = max(r[j], float(d.max()))
             if par[j] >= 0:
                 lin_par[j] = max(lin_par[j], float(sc[:, par[j]].max()))
     return np.maximum(r, 1e-12), lin_par
-
-
-_SUB = {}
-
-
-def _subtree(par, j):
-    key = (id(par), j)
-    if key not in _SUB:
-        inside = np.zeros(len(par), dtype=bool)
-        inside[j] = True
-        for k in range(j + 1, len(par)):
-            if par[k] >= 0 and inside[par[k]]:
-                inside[k] = True
-        _SUB[key] = np.nonzero(inside)[0]
-    return _SUB[key]
 
 
 def shares(parents, budget, keyed_rot, keyed_tra, keyed_scl) -> tuple:
