@@ -205,3 +205,29 @@ def test_crc_covers_the_whole_file():
         with pytest.raises(FormatError):
             v3.unpack(bytes(d))
     assert zlib.crc32(bytes(data[:-4])) == struct.unpack("<I", data[-4:])[0]
+
+
+def test_compiled_and_numpy_paths_agree():
+    """core.top's C kernel (top_exp, top_chain, top_sample) and its NumPy reference give the
+    same numbers (both follow docs/format.md §5 operation by operation)."""
+    from geoanim.core import top
+    if top._CK is None:
+        pytest.skip("the C extension is not built")
+    rng = np.random.default_rng(5)
+    n = 4000
+    p = rng.normal(size=(n, 4))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    v = rng.normal(size=(n, 3)) * rng.uniform(0, 3, size=(n, 1))
+    v[:50] *= 1e-5                                    # the series branch
+    grid = [(1.0, 1.0), (20.0, 20.0), (1.0, 0.05), (4.47, 1.0), (0.5, 0.5)]
+    bg = np.array([grid[i % len(grid)] for i in range(n)])
+    sd = rng.integers(0, 2, n)
+    a = top.top_exp(p, v, bg[:, 0], bg[:, 1], sd)
+    b = top.top_exp_np(p, v, bg[:, 0], bg[:, 1], sd)
+    assert np.abs(a - b).max() <= 1e-15
+    t = v3.unpack((HERE / "metrics_mixed_zlib.geoanim").read_bytes())
+    anim = Animation(t)
+    x = rng.uniform(0, t.frames - 1, 300)
+    ra = top.sample_tracks(*anim._rot_args, x)
+    rb = top.sample_tracks_np(*anim._rot_args, x)
+    assert np.abs(ra - rb).max() <= 1e-15

@@ -15,7 +15,7 @@ import os
 import numpy as np
 
 from .clip import Clip
-from .core.top import sample_tracks, top_exp
+from .core.top import chain, sample_tracks
 from .errors import FormatError, GeoanimError
 from .format import v3
 from .format.contents import MAGIC
@@ -41,10 +41,7 @@ def rebuild_rotation_keys(tracks: v3.Tracks) -> dict:
     v = np.zeros((T, nmax, 3))
     for i, t in enumerate(rt):
         v[i, :ns[i]] = t.vstep * t.s.astype(np.float64)
-    b, g, s = tracks.beta[js], tracks.gamma[js], tracks.side[js]
-    for k in range(nmax):
-        e = top_exp(q[:, k], v[:, k], b, g, s)
-        q[:, k + 1] = e / np.sqrt(np.sum(e * e, axis=-1, keepdims=True))
+    q = chain(q[:, 0], v, ns, tracks.beta[js], tracks.gamma[js], tracks.side[js])
     return {j: q[i, :ns[i] + 1].copy() for i, j in enumerate(js)}
 
 

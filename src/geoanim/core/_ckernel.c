@@ -1653,7 +1653,86 @@ done:
     return ret;
 }
 
+/* top_exp(P, V, B, G, S, OUT): OUT[i] = EXP(P[i], V[i]) (docs/format.md §5), n elements:
+ * P (n, 4), V (n, 3), B, G (n,) f64, S (n,) i64, OUT (n, 4) f64 */
+static PyObject *ck_top_exp(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    if (!PyArg_ParseTuple(args, "OOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5])) return NULL;
+    Py_buffer probe, b[6];
+    if (PyObject_GetBuffer(o[2], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t n = probe.len / 8;
+    PyBuffer_Release(&probe);
+    const Py_ssize_t sizes[5] = {n * 32, n * 24, n * 8, n * 8, n * 8};
+    static const char *names[5] = {"P", "V", "B", "G", "S"};
+    int got = 0;
+    PyObject *ret = NULL;
+    for (; got < 5; got++)
+        if (rbuf(o[got], &b[got], sizes[got], names[got])) goto done;
+    if (get_w(o[5], n * 32, &b[5], "OUT")) goto done;
+    got = 6;
+    {
+        const double *P = b[0].buf, *V = b[1].buf, *B = b[2].buf, *G = b[3].buf;
+        const long long *S = b[4].buf;
+        double *O = b[5].buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++)
+            top_exp1(P + 4 * i, V + 3 * i, 1.0, B[i], G[i], S[i] != 0, O + 4 * i);
+        Py_END_ALLOW_THREADS
+    }
+    ret = PyLong_FromLong(0);
+done:
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    return ret;
+}
+
+/* top_chain(Q, V, N, B, G, S): keys of T tracks rebuilt in place (docs/format.md §3.5):
+ * Q (T, K, 4) f64 with Q[t, 0] the first key, V (T, K - 1, 3) the segment velocities,
+ * N (T,) i64 segments per track (<= K - 1); Q[t, k + 1] = e / |e|, e = EXP(Q[t, k], V[t, k]) */
+static PyObject *ck_top_chain(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    Py_ssize_t K;
+    if (!PyArg_ParseTuple(args, "OOOOOOn", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &K)) return NULL;
+    Py_buffer probe, b[6];
+    if (PyObject_GetBuffer(o[2], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    Py_ssize_t T = probe.len / 8;
+    PyBuffer_Release(&probe);
+    int got = 0;
+    PyObject *ret = NULL;
+    if (K < 1) { PyErr_SetString(PyExc_ValueError, "top_chain: K < 1"); return NULL; }
+    if (get_w(o[0], T * K * 32, &b[0], "Q")) return NULL;
+    got = 1;
+    const Py_ssize_t sizes[6] = {0, T * (K - 1) * 24, T * 8, T * 8, T * 8, T * 8};
+    static const char *names[6] = {"Q", "V", "N", "B", "G", "S"};
+    for (; got < 6; got++)
+        if (rbuf(o[got], &b[got], sizes[got], names[got])) goto done;
+    {
+        double *Q = b[0].buf;
+        const double *V = b[1].buf, *B = b[3].buf, *G = b[4].buf;
+        const long long *N = b[2].buf, *S = b[5].buf;
+        for (Py_ssize_t t = 0; t < T; t++)
+            if (N[t] < 0 || N[t] > K - 1) { PyErr_SetString(PyExc_ValueError, "top_chain: N out of range"); goto done; }
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t t = 0; t < T; t++) {
+            for (long long k = 0; k < N[t]; k++) {
+                double *q = Q + (t * K + k) * 4, e[4];
+                top_exp1(q, V + (t * (K - 1) + k) * 3, 1.0, B[t], G[t], S[t] != 0, e);
+                double nn = sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2] + e[3] * e[3]);
+                q[4] = e[0] / nn; q[5] = e[1] / nn; q[6] = e[2] / nn; q[7] = e[3] / nn;
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    ret = PyLong_FromLong(0);
+done:
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    return ret;
+}
+
 static PyMethodDef methods[] = {
+    {"top_exp", ck_top_exp, METH_VARARGS, "top_exp(P, V, B, G, S, OUT) -> 0 (symmetric-top EXP)"},
+    {"top_chain", ck_top_chain, METH_VARARGS, "top_chain(Q, V, N, B, G, S, K) -> 0 (version-3 keys)"},
     {"top_sample", ck_top_sample, METH_VARARGS,
      "top_sample(KEYS, VEL, FRAMES, START, VSTART, N, B, G, S, X, OUT) -> 0 (version-3 rotations)"},
     {"exp", ck_exp, METH_VARARGS, "exp(P, V, B, G, S, T, normalize, OUT, BAD) -> (code, nbad)"},

@@ -77,6 +77,23 @@ def top_geodesic(u: np.ndarray, beta, gamma) -> np.ndarray:
 
 
 def top_exp(p: np.ndarray, v: np.ndarray, beta, gamma, side) -> np.ndarray:
+    """``EXP(p, v)`` (the C kernel when built, else :func:`top_exp_np`); see :func:`top_exp_np`."""
+    if _CK is None:
+        return top_exp_np(p, v, beta, gamma, side)
+    p = np.asarray(p, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    b = np.asarray(beta, dtype=np.float64)
+    g = np.asarray(gamma, dtype=np.float64)
+    sd = np.asarray(side).astype(np.int64)
+    shape = np.broadcast_shapes(p.shape[:-1], v.shape[:-1], b.shape, g.shape, sd.shape)
+    flat = [np.ascontiguousarray(np.broadcast_to(x, shape + tail)).reshape((-1,) + tail)
+            for x, tail in ((p, (4,)), (v, (3,)), (b, ()), (g, ()), (sd, ()))]
+    out = np.empty((flat[2].shape[0], 4))
+    _CK.top_exp(*flat, out)
+    return out.reshape(shape + (4,))
+
+
+def top_exp_np(p: np.ndarray, v: np.ndarray, beta, gamma, side) -> np.ndarray:
     """``EXP(p, v)`` of ``docs/format.md`` §5: ``p ⊗ G(v)`` (side 0, left; ``v`` the body
     velocity) or ``G(−v)* ⊗ p`` (side 1, right; ``v`` the spatial velocity).
 
@@ -130,6 +147,27 @@ def sample_tracks_np(keys, vel, frames, start, vstart, n, beta, gamma, side, x) 
         k = np.clip(np.searchsorted(f, x, side="right") - 1, 0, n[t] - 1)
         last = x >= f[-1]
         u = (x - f[k]) / (f[k + 1] - f[k])
-        q = top_exp(keys[start[t] + k], u[:, None] * vel[vstart[t] + k], beta[t], gamma[t], side[t])
+        q = top_exp_np(keys[start[t] + k], u[:, None] * vel[vstart[t] + k], beta[t], gamma[t], side[t])
         out[:, t] = np.where(last[:, None], keys[start[t] + n[t]], q)
     return out
+
+
+def chain(q0: np.ndarray, vel: np.ndarray, n: np.ndarray, beta, gamma, side) -> np.ndarray:
+    """Keys ``(T, K, 4)`` of ``T`` tracks from their first keys ``q0 (T, 4)`` and segment
+    velocities ``vel (T, K - 1, 3)``: ``q_{k+1} = e / |e|``, ``e = EXP(q_k, v_k)``, for the first
+    ``n[t]`` segments of track ``t`` (``docs/format.md`` §3.5; rows past ``n[t]`` are left 0)."""
+    T, K = vel.shape[0], vel.shape[1] + 1
+    q = np.zeros((T, K, 4))
+    q[:, 0] = q0
+    n = np.asarray(n, dtype=np.int64)
+    b = np.ascontiguousarray(beta, dtype=np.float64)
+    g = np.ascontiguousarray(gamma, dtype=np.float64)
+    sd = np.ascontiguousarray(side).astype(np.int64)
+    if _CK is not None:
+        _CK.top_chain(q, np.ascontiguousarray(vel, dtype=np.float64), n, b, g, sd, K)
+        return q
+    for k in range(K - 1):
+        e = top_exp_np(q[:, k], vel[:, k], b, g, sd)
+        e = e / np.sqrt(np.sum(e * e, axis=-1, keepdims=True))
+        q[:, k + 1] = np.where((n > k)[:, None], e, q[:, k + 1])
+    return q

@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import GeoanimError
 from ..format import container as ct
 from ..format import v3
-from ..metrics import clip_transform_error
+from ..metrics import clip_errors, clip_transform_error
 from ..sampler import Animation
 from .keyselect import encode_bounded, error_report, parse_max_error, parse_shell
 from .v3write import BoundedWriter, write_bounded
@@ -60,6 +60,8 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
         raise GeoanimError(f"internal error: achieved error {summ['error_max']:.6g} > {E:.6g}")
     t = v3.unpack(data)
     rep.update(error_report(clip, summ, "vv", E, d))
+    rep["decoded"] = clip_errors(clip, dec)
+    rep["keyframes"] = int(len(np.unique(np.concatenate(t.key_lists)))) if t.key_lists else 1
     rep["bytes"] = len(data)
     rep["version"] = "3.0"
     rep["compression"] = t.stored_compression
