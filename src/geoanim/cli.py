@@ -423,7 +423,7 @@ def _info_text(rec: dict) -> str:
     if rec["format"] == "geoanim":
         extra = []
         for k in ("keyframes", "key_times", "bits", "objective", "interp", "version"):  # key_times: per-bone or per-clip
-            if k in rec and not isinstance(rec[k], (dict, list)):
+            if rec.get(k) is not None and not isinstance(rec[k], (dict, list)):
                 extra.append(f"{k} {rec[k]}")
         if extra:
             lines.append("  " + ", ".join(extra))

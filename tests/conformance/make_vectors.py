@@ -24,7 +24,7 @@ import numpy as np
 from geoanim.clip import Skeleton
 from geoanim.encoder.encode import encode_clip
 from geoanim.format import v3
-from geoanim.format.quantize import quantize_quaternions, signed_bits, unsigned_bits
+from geoanim.format.quantize import quantize_quaternions, unsigned_bits
 from geoanim.io.formats import read_clip
 from geoanim.sampler import Animation
 
@@ -62,11 +62,11 @@ def _rot_track(rng, key_list, n, vmax, qbits=16, zero_axis=None):
     q /= np.linalg.norm(q)
     ix, cd = quantize_quaternions(q[None], qbits)
     vstep = float(np.float32(vmax / 1000.0))
-    s = np.rint(rng.uniform(-1, 1, size=(n, 3)) * 1000.0).astype(np.int64)
+    scale = rng.choice([1000.0, 8.0, 0.0], size=(n, 1), p=[0.6, 0.3, 0.1])   # blocks of other widths
+    s = np.rint(rng.uniform(-1, 1, size=(n, 3)) * scale).astype(np.int64)
     if zero_axis is not None:
         s[:, zero_axis] = 0
-    vb = np.array([signed_bits(s[:, c]) for c in range(3)])
-    return v3.RotTrack(key_list=key_list, qbits=qbits, q_index=int(ix[0]), q_codes=cd[0], vbits=vb,
+    return v3.RotTrack(key_list=key_list, qbits=qbits, q_index=int(ix[0]), q_codes=cd[0],
                        vstep=vstep, s=s)
 
 
@@ -104,7 +104,7 @@ def synthetic(name, seed, J, F, *, metrics, side, scales=False, compression="non
             tv[j] = rng.normal(size=3)
             sv[j] = rng.uniform(0.5, 2.0, size=3)
             continue
-        n = int(rng.integers(1, min(F - 1, 12) + 1))
+        n = int(rng.integers(1, min(F - 1, 40) + 1))
         lists.append(_frames(F, n, rng, uniform))
         rt[j] = _rot_track(rng, len(lists) - 1, len(lists[-1]) - 1, vmax, qbits,
                            zero_axis=(j % 3) if j % 4 == 1 else None)

@@ -23,7 +23,7 @@ from ..sampler import Animation
 from .keyselect import encode_bounded, error_report, parse_max_error, parse_shell
 from .v3write import BoundedWriter, write_bounded
 
-SELECT_FRACTION = 0.8
+SELECT_FRACTION = 0.85
 """Share of the bound E the key selection may use; the quantization gets the rest."""
 
 
@@ -38,18 +38,22 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
     d = parse_shell(shell, h)
     frac = SELECT_FRACTION if select_fraction is None else float(select_fraction)
     tick = progress or (lambda done, total: None)
-    data1, rep = encode_bounded(clip, frac * E, shell=d, objective=objective, bits=16,
-                                progress=lambda a, b: tick((80 * a) // max(b, 1), 100),
-                                per_bone=per_bone, fit=fit, symmetric=True)
-    c = ct.unpack(data1)
-    kf = np.asarray(c.key_frames, dtype=np.int64)
-    km = getattr(c, "key_mask", None)
-    keyed = ~np.asarray(c.rot_const, bool)
-    rot_keys = {int(j): kf if km is None else kf[np.asarray(km, bool)[:, j]] for j in np.nonzero(keyed)[0]}
-    sc = None if clip.scales is None else (np.asarray(c.scale_const, bool) if c.scale_const is not None
-                                           else np.ones(clip.joints, bool))
-    w = BoundedWriter(clip, rot_keys, kf, c.beta, c.gamma, c.side, E, d, c.rot_const, c.trans_const, sc)
-    data, info = write_bounded(w)
+    for f in (frac, 0.5 * frac, 0.25 * frac):     # a tighter selection when no quantization fits
+        data1, rep = encode_bounded(clip, f * E, shell=d, objective=objective, bits=16,
+                                    progress=lambda a, b: tick((80 * a) // max(b, 1), 100),
+                                    per_bone=per_bone, fit=fit, symmetric=True)
+        c = ct.unpack(data1)
+        kf = np.asarray(c.key_frames, dtype=np.int64)
+        km = getattr(c, "key_mask", None)
+        keyed = ~np.asarray(c.rot_const, bool)
+        rot_keys = {int(j): kf if km is None else kf[np.asarray(km, bool)[:, j]] for j in np.nonzero(keyed)[0]}
+        sc = None if clip.scales is None else (np.asarray(c.scale_const, bool) if c.scale_const is not None
+                                               else np.ones(clip.joints, bool))
+        w = BoundedWriter(clip, rot_keys, kf, c.beta, c.gamma, c.side, E, d, c.rot_const, c.trans_const, sc)
+        data, info = write_bounded(w)
+        if data is not None:
+            frac = f
+            break
     tick(98, 100)
     if data is None:
         raise GeoanimError(f"no version-3 container within the bound {E:.6g} was found "

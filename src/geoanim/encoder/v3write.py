@@ -32,7 +32,7 @@ from ..core import quaternion as qm
 from ..core.kinematics import forward
 from ..core.top import top_exp
 from ..format import v3
-from ..format.quantize import dequantize_quaternions, quantize_quaternions, rotation_error_bound, signed_bits, unsigned_bits
+from ..format.quantize import dequantize_quaternions, quantize_quaternions, rotation_error_bound, unsigned_bits
 from ..metrics import transform_error
 from ..sampler import Animation
 from .contents import writer_extra
@@ -40,6 +40,12 @@ from .per_bone import subtrees
 
 LADDER = (1.0, 1.5, 2.25, 3.4, 5.0, 7.5, 11.0, 16.0)
 """Factors tried on the budget shares (largest passing wins; below 1 the shares are halved)."""
+
+MIN_FACTOR = 1e-3
+"""Smallest share factor tried before giving up."""
+
+BISECT = 2
+"""Geometric bisections between the largest passing and the smallest failing factor."""
 
 NEAR_EXACT = 1e-4
 """Share factor of the near-exact reference encode that measures the interpolation error."""
@@ -140,9 +146,8 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
         q = np.where(act[:, None], e, q)
     for i, j in enumerate(js):
         sj = S[i, :ns[i]]
-        vb = np.array([signed_bits(sj[:, c]) for c in range(3)], dtype=np.int64)
         out[j] = v3.RotTrack(key_list=list_of[j], qbits=int(qbits[i]), q_index=int(idx[i]), q_codes=codes[i],
-                             vbits=vb, vstep=float(vstep[i]), s=sj)
+                             vstep=float(vstep[i]), s=sj)
     return out
 
 
@@ -267,31 +272,38 @@ def write_bounded(writer: BoundedWriter, progress=None):
     ref = v3.pack(writer.tracks(*(x * NEAR_EXACT for x in one)))
     e_ref = writer.errors(ref).max(axis=0)
     info = {"interp_error_max": float(e_ref.max()), "factor": None, "tries": 1}
-    budget = writer.E * (1.0 - 1e-9) - e_ref
-    if np.any(budget <= 0):
+    if np.any(e_ref > writer.E):
         return None, info
+    budget = np.maximum(writer.E * (1.0 - 1e-9) - e_ref, 1e-3 * writer.E)
     base = shares(c.skeleton.parents, budget, kr, kt, ks)
-    best = None
-    ladder = list(LADDER)
-    i = 0
-    f = ladder[0]
-    while True:
-        data = v3.pack(writer.tracks(*(x * f for x in base)))
-        info["tries"] += 1
-        ok = writer.errors(data).max() <= writer.E
-        if ok:
-            if best is None or len(data) < len(best[0]):
-                best = (data, f)
-            i += 1
-            if i >= len(ladder) or f < 1.0:
+    cache = {}
+
+    def attempt(f):
+        if f not in cache:
+            data = v3.pack(writer.tracks(*(x * f for x in base)))
+            info["tries"] += 1
+            cache[f] = data if writer.errors(data).max() <= writer.E else None
+        return cache[f]
+
+    best, fail = None, None           # (data, factor) of the largest passing factor; the smallest failing one
+    f = LADDER[0]
+    while f >= MIN_FACTOR:            # below the ladder: halve until one passes
+        if attempt(f) is not None:
+            best = (cache[f], f)
+            break
+        fail, f = f, f * 0.5
+    if best is not None and fail is None:
+        for f in LADDER[1:]:          # up the ladder until one fails
+            if attempt(f) is None:
+                fail = f
                 break
-            f = ladder[i]
+            best = (cache[f], f)
+    for _ in range(BISECT if best is not None and fail is not None else 0):
+        f = math.sqrt(best[1] * fail)
+        if attempt(f) is None:
+            fail = f
         else:
-            if best is not None:
-                break
-            f *= 0.5
-            if f < 1e-3:
-                break
+            best = (cache[f], f)
     if best is None:
         return None, info
     info["factor"] = best[1]

@@ -253,3 +253,31 @@ def from_signed(s: np.ndarray, bits: np.ndarray) -> np.ndarray:
     s = np.asarray(s, dtype=np.int64)
     b = np.asarray(bits, dtype=np.int64)
     return np.where(s < 0, s + np.left_shift(1, b), s).astype(np.uint64)
+
+
+def read_fields(bits: np.ndarray, start: int, widths, what: str = "bit string"):
+    """Fields of ``widths`` read from the unpacked bit array ``bits`` (LSB-first order, as
+    ``np.unpackbits(..., bitorder="little")``) at bit ``start``: ``(values uint64, next bit)``.
+    Raises :class:`FormatError` when the fields run past the end."""
+    w = np.asarray(widths, dtype=np.int64).reshape(-1)
+    total = int(w.sum())
+    if start + total > len(bits):
+        raise FormatError(f"{what}: needs {total} more bits, only {len(bits) - start} left")
+    out = np.zeros(len(w), dtype=np.uint64)
+    if total:
+        owner = np.repeat(np.arange(len(w)), w)
+        off = (np.arange(total) - np.repeat(np.cumsum(w) - w, w)).astype(np.uint64)
+        np.add.at(out, owner, bits[start:start + total].astype(np.uint64) << off)
+    return out, start + total
+
+
+BLOCK = 16
+"""Segments per block of a version-3 rotation track (each block has its own field widths)."""
+
+
+def block_widths(s: np.ndarray) -> np.ndarray:
+    """``(ceil(n / BLOCK), 3)`` fewest two's-complement widths of each block of ``s (n, 3)``."""
+    s = np.asarray(s, dtype=np.int64)
+    nb = (len(s) + BLOCK - 1) // BLOCK
+    return np.array([[signed_bits(s[b * BLOCK:(b + 1) * BLOCK, c]) for c in range(3)] for b in range(nb)],
+                    dtype=np.int64).reshape(nb, 3)

@@ -21,7 +21,7 @@ from .container import Reader, check_finite, const_mask, read_sections, read_ske
     skeleton_body, str_bytes, xtra_body
 from .contents import FLAG_REQUIRED, HEADER_SIZE, MAGIC, MAX_FRAMES, MAX_JOINTS, MAX_RAW, METRIC_RANGE, \
     SOURCE_CODES, TRAILER_SIZE
-from .quantize import pack_fields, unpack_fields
+from .quantize import BLOCK, block_widths, from_signed, pack_fields, read_fields, to_signed, unpack_fields
 
 VERSION3 = (3, 0)
 
@@ -32,21 +32,23 @@ REQUIRED3 = {"HEAD": True, "SKEL": True, "METR": True, "KEYS": True, "ROTS": Tru
 
 DBITS_MAX = 28
 QBITS = (4, 31)
-VBITS_MAX = 31
+WIDTH_BITS = 5
 TBITS_MAX = 32
 
 
 @dataclass
 class RotTrack:
-    """A keyed rotation track: key list index, the first key's smallest-three fields and the
-    per-segment velocity codes ``s (n, 3)`` (int64) with their widths and quantum."""
+    """A keyed rotation track: key list index, the first key's smallest-three fields, the
+    per-segment velocity codes ``s (n, 3)`` (int64) and their quantum.  ``vbits`` (blocks, 3):
+    the field widths of each block of :data:`~geoanim.format.quantize.BLOCK` segments (the
+    fewest that hold the codes; :func:`pack` computes them, :func:`unpack` returns them)."""
     key_list: int
     qbits: int
     q_index: int
     q_codes: np.ndarray          # (3,) uint64
-    vbits: np.ndarray            # (3,) int
     vstep: float                 # an exact float32 value
     s: np.ndarray                # (n, 3) int64
+    vbits: np.ndarray | None = None
 
 
 @dataclass
@@ -117,15 +119,17 @@ def _key_list_body(frames: np.ndarray) -> bytes:
 
 
 def _rot_track_body(t: RotTrack) -> bytes:
-    n = len(t.s)
-    vb = np.asarray(t.vbits, dtype=np.int64)
     s = np.asarray(t.s, dtype=np.int64)
-    vals = np.concatenate([[t.q_index], np.asarray(t.q_codes, dtype=np.uint64),
-                           np.where(s < 0, s + np.left_shift(1, np.broadcast_to(vb, s.shape)), s)
-                           .reshape(-1).astype(np.uint64)]).astype(np.uint64)
-    widths = np.concatenate([[2], [t.qbits] * 3, np.tile(vb, n)])
-    return (struct.pack("<IB3Bf", t.key_list, t.qbits, *[int(x) for x in vb], t.vstep)
-            + pack_fields(vals, widths))
+    wb = block_widths(s)
+    vals = [np.array([t.q_index], np.uint64), np.asarray(t.q_codes, dtype=np.uint64)]
+    widths = [np.array([2]), np.full(3, t.qbits)]
+    for b in range(len(wb)):
+        blk = s[b * BLOCK:(b + 1) * BLOCK]
+        w = np.broadcast_to(wb[b], blk.shape)
+        vals += [wb[b].astype(np.uint64), from_signed(blk, w).reshape(-1)]
+        widths += [np.full(3, WIDTH_BITS), w.reshape(-1)]
+    return struct.pack("<IBf", t.key_list, t.qbits, t.vstep) + pack_fields(np.concatenate(vals),
+                                                                           np.concatenate(widths))
 
 
 def _vec_track_body(t: VecTrack) -> bytes:
@@ -349,22 +353,32 @@ def _read_rots(body: bytes, J: int, lists: list):
     values[:, 0] = 1.0
     values[const] = cv / nrm[:, None]
     tracks = {}
+    bits = np.unpackbits(np.frombuffer(body, dtype=np.uint8), bitorder="little")
     for j in np.nonzero(keyed)[0]:
         k = _list_of(r, lists)
-        qbits, vx, vy, vz, vstep = r.unpack("B3Bf")
-        vb = np.array([vx, vy, vz], dtype=np.int64)
-        if not (QBITS[0] <= qbits <= QBITS[1]) or np.any(vb > VBITS_MAX):
-            raise FormatError(f"ROTS: joint {j}: bad bit widths")
+        qbits, vstep = r.unpack("Bf")
+        if not (QBITS[0] <= qbits <= QBITS[1]):
+            raise FormatError(f"ROTS: joint {j}: first-key width {qbits} outside {QBITS[0]}..{QBITS[1]}")
         if not (math.isfinite(vstep) and vstep > 0):
             raise FormatError(f"ROTS: joint {j}: velocity quantum {vstep!r} is not finite and positive")
         n = len(lists[k]) - 1
-        widths = np.concatenate([[2], [qbits] * 3, np.tile(vb, n)])
-        f = unpack_fields(r.take((int(widths.sum()) + 7) // 8), widths, f"ROTS joint {j}")
-        u = f[4:].reshape(n, 3).astype(np.int64)
-        half = np.where(vb > 0, np.left_shift(1, np.maximum(vb - 1, 0)), 1)
-        s = np.where((vb > 0) & (u >= half), u - 2 * half, u)
-        tracks[int(j)] = RotTrack(key_list=k, qbits=int(qbits), q_index=int(f[0]), q_codes=f[1:4].copy(),
-                                  vbits=vb, vstep=float(vstep), s=s)
+        what = f"ROTS joint {j}"
+        head, pos = read_fields(bits, 8 * r.pos, [2, qbits, qbits, qbits], what)
+        nb = (n + BLOCK - 1) // BLOCK
+        wb = np.zeros((nb, 3), dtype=np.int64)
+        s = np.zeros((n, 3), dtype=np.int64)
+        for b in range(nb):
+            w, pos = read_fields(bits, pos, [WIDTH_BITS] * 3, what)
+            m = min(n, (b + 1) * BLOCK) - b * BLOCK
+            u, pos = read_fields(bits, pos, np.tile(w.astype(np.int64), m), what)
+            wb[b] = w
+            s[b * BLOCK:b * BLOCK + m] = to_signed(u.reshape(m, 3), w.astype(np.int64)[None, :])
+        end = (pos + 7) // 8
+        if np.any(bits[pos:8 * end]):
+            raise FormatError(f"{what} has nonzero padding bits")
+        r.take(end - r.pos)
+        tracks[int(j)] = RotTrack(key_list=k, qbits=int(qbits), q_index=int(head[0]), q_codes=head[1:4].copy(),
+                                  vstep=float(vstep), s=s, vbits=wb)
     r.done()
     return const, values, tracks
 
