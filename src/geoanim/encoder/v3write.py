@@ -197,12 +197,23 @@ class BoundedWriter:
         rv = np.zeros((J, 4))
         rv[:, 0] = 1.0
         rv[rc] = self.rot[0, rc]
+        qb = np.full(J, 31, dtype=np.int64)       # exact constants: 31-bit smallest-three
         for j in np.nonzero(~rc)[0]:              # constant within its share
             d = np.abs(np.sum(self.rot[:, j] * self.rot[0, j], axis=-1))
-            if F == 1 or 2.0 * math.acos(min(1.0, float(d.min()))) <= angle[j]:
+            dev = 2.0 * math.acos(min(1.0, float(d.min())))
+            if F == 1 or dev <= 0.5 * angle[j]:
                 rc[j], rv[j] = True, self.rot[0, j]
+                qb[j] = next((b for b in range(4, 32) if rotation_error_bound(b) <= angle[j] - dev), 31)
         if F == 1:
             rc[:] = True
+            rv = self.rot[0].copy()
+        # stored as the rest rotation (no bytes): exact constants equal to it, and tracks
+        # within half their share of it on every frame
+        rest_q = np.asarray(c.skeleton.rest_rotations, float)
+        far = 2.0 * np.arccos(np.minimum(1.0, np.abs(np.sum(self.rot * rest_q[None], axis=-1)).min(axis=0)))
+        exact = np.all(self.rot == rest_q[None], axis=(0, 2)) | np.all(self.rot == -rest_q[None], axis=(0, 2))
+        rr = rc & np.where(self.rot_const, exact, far <= 0.5 * np.where(np.isfinite(angle), angle, 0.0))
+        rv[rr] = rest_q[rr]
         lists, index = [], {}
 
         def list_id(fr):
@@ -225,10 +236,13 @@ class BoundedWriter:
                                                   else np.zeros(J, bool)),
                         beta=self.beta, gamma=self.gamma, side=self.side, key_lists=lists,
                         rot_const=rc, rot_values=rv, rot_tracks=rt, trans_const=tc, trans_values=tv,
-                        trans_tracks=tt, name=c.name, source_format=c.source_format, extra=writer_extra(c))
+                        trans_tracks=tt, rot_rest=rr, rot_qbits=qb,
+                        trans_rest=tc & np.all(tv == np.asarray(c.skeleton.offsets, float), axis=1), name=c.name, source_format=c.source_format, extra=writer_extra(c))
         if c.scales is not None:
             out.scale_const, out.scale_values, out.scale_tracks = self._vectors(
                 c.scales, self.scale_const, scl_share / self.r, list_id)
+            out.scale_rest = out.scale_const & np.all(out.scale_values == np.asarray(c.skeleton.rest_scales, float),
+                                                      axis=1)
         return out
 
     def _vectors(self, values, const, tol, list_id):

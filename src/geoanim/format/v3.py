@@ -17,11 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import FormatError, GeoanimError
-from .container import Reader, check_finite, const_mask, read_sections, read_skeleton, section, \
-    skeleton_body, str_bytes, xtra_body
+from ..clip import Skeleton
+from .container import Reader, check_finite, read_sections, section, str_bytes, xtra_body
 from .contents import FLAG_REQUIRED, HEADER_SIZE, MAGIC, MAX_FRAMES, MAX_JOINTS, MAX_RAW, METRIC_RANGE, \
     SOURCE_CODES, TRAILER_SIZE
-from .quantize import BLOCK, block_widths, from_signed, pack_fields, read_fields, to_signed, unpack_fields
+from .quantize import BLOCK, dequantize_quaternions, quantize_quaternions, block_widths, from_signed, pack_fields, read_fields, to_signed, unpack_fields
 
 VERSION3 = (3, 0)
 
@@ -68,7 +68,11 @@ class Tracks:
     ``key_lists``: list of (n + 1,) int64 key frames (first 0, last F - 1).
     ``rot_const`` (J,) bool, ``rot_values`` (J, 4): the constant rotations (rows of keyed
     joints unused); ``rot_tracks``: {joint: RotTrack}.  The same for translations and (when
-    ``scale_const`` is not None) scales, with :class:`VecTrack`."""
+    ``scale_const`` is not None) scales, with :class:`VecTrack`.  ``rot_rest`` /
+    ``trans_rest`` / ``scale_rest`` (J,) bool or None: constant tracks stored as "the
+    skeleton's rest value" (mode 2, no bytes; the value must be that rest value).
+    ``rot_qbits`` (J,) int: the first-key width of each constant rotation stored by value
+    (mode 0, smallest-three; :func:`unpack` returns the dequantized value)."""
     fps: float
     frames: int
     skeleton: object
@@ -88,6 +92,10 @@ class Tracks:
     scale_const: np.ndarray | None = None
     scale_values: np.ndarray | None = None
     scale_tracks: dict = field(default_factory=dict)
+    rot_rest: np.ndarray | None = None
+    trans_rest: np.ndarray | None = None
+    scale_rest: np.ndarray | None = None
+    rot_qbits: np.ndarray | None = None
     name: str = ""
     source_format: str = ""
     extra: dict = field(default_factory=dict)
@@ -97,6 +105,140 @@ class Tracks:
     @property
     def joints(self) -> int:
         return int(self.skeleton.joints)
+
+
+CHANNEL_CODES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
+"""BVH channel names stored as one byte (their index); any other name is byte 255 and a str16."""
+
+
+DECIMALS_F64 = 255
+"""SKEL ``decimals`` byte of offsets stored as float64."""
+
+
+def offset_decimals(values: np.ndarray) -> int:
+    """The fewest decimals ``e`` (0..9) with ``round(v · 10^e) / 10^e == v`` exactly for every
+    value and ``|n| < 2^31``, or :data:`DECIMALS_F64`."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    for e in range(10):
+        n = np.rint(v * 10.0 ** e)
+        if np.all(np.abs(n) < 2.0 ** 31) and np.array_equal(n / 10.0 ** e, v):
+            return e
+    return DECIMALS_F64
+
+
+def _offsets_bytes(v, e) -> bytes:
+    v = np.asarray(v, dtype=np.float64).reshape(-1)
+    if e == DECIMALS_F64:
+        return v.astype("<f8").tobytes()
+    return np.rint(v * 10.0 ** e).astype("<i4").tobytes()
+
+
+def _read_offsets(r, e, n=3) -> np.ndarray:
+    if e == DECIMALS_F64:
+        v = r.f64(n)
+    else:
+        v = np.frombuffer(r.take(4 * n), dtype="<i4").astype(np.float64) / 10.0 ** e
+    check_finite(v, "SKEL")
+    return v
+
+
+def skeleton_v3(t) -> bytes:
+    """The version-3 SKEL body (``docs/format.md`` §3.2)."""
+    sk = t.skeleton
+    allv = [np.asarray(sk.offsets, float).reshape(-1)] + [np.asarray(e, float).reshape(-1) for e in
+                                                          (sk.end_sites or []) if e is not None]
+    dec = offset_decimals(np.concatenate(allv))
+    out = [struct.pack("<BB", (1 if sk.bvh_channels is not None else 0) | (2 if sk.gltf_nodes is not None else 0),
+                       dec)]
+    for j in range(sk.joints):
+        end = sk.end_sites[j] if sk.end_sites is not None else None
+        node = sk.gltf_nodes[j] if sk.gltf_nodes is not None else None
+        chans = sk.bvh_channels[j] if sk.bvh_channels is not None else None
+        rr, rs = np.asarray(sk.rest_rotations[j], float), np.asarray(sk.rest_scales[j], float)
+        ident = bool(np.array_equal(rr, [1.0, 0.0, 0.0, 0.0]))
+        unit = bool(np.array_equal(rs, [1.0, 1.0, 1.0]))
+        f = ((1 if t.animated_rotation[j] else 0) | (2 if t.animated_translation[j] else 0)
+             | (4 if t.animated_scale[j] else 0) | (8 if end is not None else 0)
+             | (16 if node is not None else 0) | (32 if chans is not None else 0)
+             | (64 if ident else 0) | (128 if unit else 0))
+        out += [str_bytes(sk.names[j]), struct.pack("<iB", int(sk.parents[j]), f),
+                _offsets_bytes(sk.offsets[j], dec)]
+        if not ident:
+            out.append(rr.astype("<f8").tobytes())
+        if not unit:
+            out.append(rs.astype("<f8").tobytes())
+        if end is not None:
+            out.append(_offsets_bytes(end, dec))
+        if node is not None:
+            out.append(struct.pack("<I", int(node)))
+        if chans is not None:
+            if len(chans) > 255:
+                raise GeoanimError(f"joint {sk.names[j]!r} has more than 255 BVH channels")
+            out.append(struct.pack("<B", len(chans)))
+            for ch in chans:
+                out.append(struct.pack("<B", CHANNEL_CODES.index(ch)) if ch in CHANNEL_CODES
+                           else b"\xff" + str_bytes(str(ch)))
+    return b"".join(out)
+
+
+def read_skeleton_v3(body: bytes, J: int):
+    """``(Skeleton, animated (3, J) bool)`` from a version-3 SKEL body."""
+    r = Reader(body, "SKEL")
+    sflags, dec = r.unpack("BB")
+    if sflags & ~3:
+        raise FormatError(f"unknown skeleton flags {sflags:#x}")
+    if dec > 9 and dec != DECIMALS_F64:
+        raise FormatError(f"SKEL: decimals {dec} is not 0..9 or 255")
+    names, parents, off, rot, scl, ends, nodes, chans = [], [], [], [], [], [], [], []
+    anim = np.zeros((3, J), dtype=bool)
+    for j in range(J):
+        names.append(r.string())
+        p, f = r.unpack("iB")
+        if not (-1 <= p < j):
+            raise FormatError(f"joint {j}: parent {p} is not before it")
+        parents.append(p)
+        off.append(_read_offsets(r, dec))
+        if f & 64:
+            rot.append(np.array([1.0, 0.0, 0.0, 0.0]))
+        else:
+            q = r.f64(4)
+            check_finite(q, "SKEL")
+            n = float(np.linalg.norm(q))
+            if not (0.5 < n < 2.0):
+                raise FormatError(f"joint {j}: rest rotation is not a unit quaternion")
+            rot.append(q / n)
+        if f & 128:
+            scl.append(np.ones(3))
+        else:
+            v = r.f64(3)
+            check_finite(v, "SKEL")
+            scl.append(v)
+        anim[:, j] = [bool(f & 1), bool(f & 2), bool(f & 4)]
+        ends.append(_read_offsets(r, dec) if f & 8 else None)
+        nodes.append(r.u32() if f & 16 else None)
+        if f & 32:
+            cl = []
+            for _ in range(r.u8()):
+                code = r.u8()
+                if code < len(CHANNEL_CODES):
+                    cl.append(CHANNEL_CODES[code])
+                elif code == 255:
+                    cl.append(r.string())
+                else:
+                    raise FormatError(f"joint {j}: unknown channel code {code}")
+            chans.append(tuple(cl))
+        else:
+            chans.append(None)
+    r.done()
+    if len(set(names)) != J:
+        raise FormatError("duplicate joint names")
+    try:
+        sk = Skeleton(names=names, parents=np.array(parents, dtype=np.int64), offsets=np.array(off),
+                      rest_rotations=np.array(rot), rest_scales=np.array(scl), end_sites=ends,
+                      bvh_channels=chans if sflags & 1 else None, gltf_nodes=nodes if sflags & 2 else None)
+    except GeoanimError as e:
+        raise FormatError(e.message) from None
+    return sk, anim
 
 
 def is_v3(data: bytes) -> bool:
@@ -140,10 +282,30 @@ def _vec_track_body(t: VecTrack) -> bytes:
             + pack_fields(u.reshape(-1), np.tile(b, len(u))))
 
 
-def _vec_body(const, values, tracks) -> bytes:
+def _modes(const, rest) -> np.ndarray:
+    """Track mode bytes: 0 constant, 1 keyed, 2 rest value."""
     const = np.asarray(const, dtype=bool)
-    out = [(~const).astype(np.uint8).tobytes(), np.asarray(values[const], dtype="<f8").tobytes()]
-    for j in np.nonzero(~const)[0]:
+    rest = np.zeros_like(const) if rest is None else np.asarray(rest, dtype=bool) & const
+    return np.where(~const, 1, np.where(rest, 2, 0)).astype(np.uint8)
+
+
+def _rot_body(t: Tracks) -> bytes:
+    m = _modes(t.rot_const, t.rot_rest)
+    out = [m.tobytes()]
+    for j in range(t.joints):
+        if m[j] == 0:
+            qb = 31 if t.rot_qbits is None else int(t.rot_qbits[j])
+            ix, cd = quantize_quaternions(np.asarray(t.rot_values[j], float)[None], qb)
+            out.append(struct.pack("<B", qb) + pack_fields(np.concatenate([ix.astype(np.uint64), cd[0]]),
+                                                           [2, qb, qb, qb]))
+    out += [_rot_track_body(t.rot_tracks[int(j)]) for j in np.nonzero(m == 1)[0]]
+    return b"".join(out)
+
+
+def _vec_body(const, values, tracks, rest=None) -> bytes:
+    m = _modes(const, rest)
+    out = [m.tobytes(), np.asarray(values[m == 0], dtype="<f8").tobytes()]
+    for j in np.nonzero(m == 1)[0]:
         out.append(_vec_track_body(tracks[int(j)]))
     return b"".join(out)
 
@@ -173,14 +335,12 @@ def pack(t: Tracks) -> bytes:
     rec = np.zeros(J, dtype=np.dtype([("b", "<f8"), ("g", "<f8"), ("s", "u1")]))
     rec["b"], rec["g"], rec["s"] = t.beta, t.gamma, t.side
     keys = struct.pack("<I", len(t.key_lists)) + b"".join(_key_list_body(k) for k in t.key_lists)
-    rc = np.asarray(t.rot_const, dtype=bool)
-    rots = [(~rc).astype(np.uint8).tobytes(), np.asarray(t.rot_values[rc], dtype="<f8").tobytes()]
-    rots += [_rot_track_body(t.rot_tracks[int(j)]) for j in np.nonzero(~rc)[0]]
-    parts = [section(b"HEAD", head), section(b"SKEL", skeleton_body(t)), section(b"METR", rec.tobytes()),
-             section(b"KEYS", keys), section(b"ROTS", b"".join(rots)),
-             section(b"TRAN", _vec_body(t.trans_const, t.trans_values, t.trans_tracks))]
+    rots = _rot_body(t)
+    parts = [section(b"HEAD", head), section(b"SKEL", skeleton_v3(t)), section(b"METR", rec.tobytes()),
+             section(b"KEYS", keys), section(b"ROTS", rots),
+             section(b"TRAN", _vec_body(t.trans_const, t.trans_values, t.trans_tracks, t.trans_rest))]
     if t.scale_const is not None:
-        parts.append(section(b"SCAL", _vec_body(t.scale_const, t.scale_values, t.scale_tracks)))
+        parts.append(section(b"SCAL", _vec_body(t.scale_const, t.scale_values, t.scale_tracks, t.scale_rest)))
     if t.extra:
         parts.append(section(b"XTRA", xtra_body(t), required=False))
     payload = b"".join(parts)
@@ -274,7 +434,7 @@ def _unpack(data: bytes) -> Tracks:
         raise FormatError(f"unknown source format {source}")
     if bool(flags & 1) != ("SCAL" in secs):
         raise FormatError("SCAL must be present exactly when the clip has scales")
-    skeleton, anim = read_skeleton(secs["SKEL"][1], J)
+    skeleton, anim = read_skeleton_v3(secs["SKEL"][1], J)
     mb = secs["METR"][1]
     if len(mb) != 17 * J:
         raise FormatError(f"METR has {len(mb)} bytes, expected {17 * J}")
@@ -289,12 +449,12 @@ def _unpack(data: bytes) -> Tracks:
     if np.any(rec["s"] > 1):
         raise FormatError("METR: side is not 0 or 1")
     key_lists = _read_keys(secs["KEYS"][1], F, J)
-    rc, rv, rt = _read_rots(secs["ROTS"][1], J, key_lists)
-    tc, tv, tt = _read_vecs(secs["TRAN"][1], J, key_lists, "TRAN")
-    sc = sv = None
+    rc, rv, rt, rr, rq = _read_rots(secs["ROTS"][1], J, key_lists, skeleton)
+    tc, tv, tt, tr = _read_vecs(secs["TRAN"][1], J, key_lists, "TRAN", skeleton.offsets)
+    sc = sv = sr = None
     st = {}
     if "SCAL" in secs:
-        sc, sv, st = _read_vecs(secs["SCAL"][1], J, key_lists, "SCAL")
+        sc, sv, st, sr = _read_vecs(secs["SCAL"][1], J, key_lists, "SCAL", skeleton.rest_scales)
     extra = {}
     if "XTRA" in secs:
         try:
@@ -307,6 +467,7 @@ def _unpack(data: bytes) -> Tracks:
                   animated_translation=anim[1], animated_scale=anim[2], beta=beta, gamma=gamma, side=side,
                   key_lists=key_lists, rot_const=rc, rot_values=rv, rot_tracks=rt, trans_const=tc,
                   trans_values=tv, trans_tracks=tt, scale_const=sc, scale_values=sv, scale_tracks=st,
+                  rot_rest=rr, trans_rest=tr, scale_rest=sr, rot_qbits=rq,
                   name=name, source_format=names[source], extra=extra,
                   stored_compression=("none", "zlib")[data[12]])
 
@@ -339,59 +500,68 @@ def _list_of(r: Reader, lists: list) -> int:
     return k
 
 
-def _read_rots(body: bytes, J: int, lists: list):
+def _read_modes(r: Reader, J: int) -> np.ndarray:
+    m = np.frombuffer(r.take(J), dtype=np.uint8).astype(np.int64)
+    if np.any(m > 2):
+        raise FormatError(f"{r.what}: track mode is not 0, 1 or 2")
+    return m
+
+
+def _read_rots(body: bytes, J: int, lists: list, skeleton):
     r = Reader(body, "ROTS")
-    keyed = const_mask(r, J)
+    m = _read_modes(r, J)
+    keyed = m == 1
     const = ~keyed
-    C = int(const.sum())
-    cv = r.f64(4 * C).reshape(C, 4)
-    check_finite(cv, "ROTS")
-    nrm = np.linalg.norm(cv, axis=1)
-    if np.any((nrm <= 0.5) | (nrm >= 2.0)):
-        raise FormatError("ROTS: constant rotation is not a unit quaternion")
-    values = np.zeros((J, 4))
-    values[:, 0] = 1.0
-    values[const] = cv / nrm[:, None]
+    values = np.asarray(skeleton.rest_rotations, dtype=np.float64).copy()
+    qbits = np.zeros(J, dtype=np.int64)
+    for j in np.nonzero(m == 0)[0]:
+        qb = r.u8()
+        if not (QBITS[0] <= qb <= QBITS[1]):
+            raise FormatError(f"ROTS: joint {j}: constant width {qb} outside {QBITS[0]}..{QBITS[1]}")
+        f = unpack_fields(r.take((2 + 3 * qb + 7) // 8), [2, qb, qb, qb], f"ROTS joint {j}")
+        values[j] = dequantize_quaternions(f[:1], f[1:][None], qb)[0]
+        qbits[j] = qb
     tracks = {}
     bits = np.unpackbits(np.frombuffer(body, dtype=np.uint8), bitorder="little")
     for j in np.nonzero(keyed)[0]:
         k = _list_of(r, lists)
-        qbits, vstep = r.unpack("Bf")
-        if not (QBITS[0] <= qbits <= QBITS[1]):
-            raise FormatError(f"ROTS: joint {j}: first-key width {qbits} outside {QBITS[0]}..{QBITS[1]}")
+        qk, vstep = r.unpack("Bf")
+        if not (QBITS[0] <= qk <= QBITS[1]):
+            raise FormatError(f"ROTS: joint {j}: first-key width {qk} outside {QBITS[0]}..{QBITS[1]}")
         if not (math.isfinite(vstep) and vstep > 0):
             raise FormatError(f"ROTS: joint {j}: velocity quantum {vstep!r} is not finite and positive")
         n = len(lists[k]) - 1
         what = f"ROTS joint {j}"
-        head, pos = read_fields(bits, 8 * r.pos, [2, qbits, qbits, qbits], what)
+        head, pos = read_fields(bits, 8 * r.pos, [2, qk, qk, qk], what)
         nb = (n + BLOCK - 1) // BLOCK
         wb = np.zeros((nb, 3), dtype=np.int64)
         s = np.zeros((n, 3), dtype=np.int64)
         for b in range(nb):
             w, pos = read_fields(bits, pos, [WIDTH_BITS] * 3, what)
-            m = min(n, (b + 1) * BLOCK) - b * BLOCK
-            u, pos = read_fields(bits, pos, np.tile(w.astype(np.int64), m), what)
+            cnt = min(n, (b + 1) * BLOCK) - b * BLOCK
+            u, pos = read_fields(bits, pos, np.tile(w.astype(np.int64), cnt), what)
             wb[b] = w
-            s[b * BLOCK:b * BLOCK + m] = to_signed(u.reshape(m, 3), w.astype(np.int64)[None, :])
+            s[b * BLOCK:b * BLOCK + cnt] = to_signed(u.reshape(cnt, 3), w.astype(np.int64)[None, :])
         end = (pos + 7) // 8
         if np.any(bits[pos:8 * end]):
             raise FormatError(f"{what} has nonzero padding bits")
         r.take(end - r.pos)
-        tracks[int(j)] = RotTrack(key_list=k, qbits=int(qbits), q_index=int(head[0]), q_codes=head[1:4].copy(),
+        tracks[int(j)] = RotTrack(key_list=k, qbits=int(qk), q_index=int(head[0]), q_codes=head[1:4].copy(),
                                   vstep=float(vstep), s=s, vbits=wb)
     r.done()
-    return const, values, tracks
+    return const, values, tracks, m == 2, qbits
 
 
-def _read_vecs(body: bytes, J: int, lists: list, what: str):
+def _read_vecs(body: bytes, J: int, lists: list, what: str, rest_values):
     r = Reader(body, what)
-    keyed = const_mask(r, J)
+    m = _read_modes(r, J)
+    keyed = m == 1
     const = ~keyed
-    C = int(const.sum())
+    C = int(np.sum(m == 0))
     cv = r.f64(3 * C).reshape(C, 3)
     check_finite(cv, what)
-    values = np.zeros((J, 3))
-    values[const] = cv
+    values = np.asarray(rest_values, dtype=np.float64).copy()
+    values[m == 0] = cv
     tracks = {}
     for j in np.nonzero(keyed)[0]:
         k = _list_of(r, lists)
@@ -407,4 +577,4 @@ def _read_vecs(body: bytes, J: int, lists: list, what: str):
         tracks[int(j)] = VecTrack(key_list=k, bits=b, step=float(step), base=np.array([b0, b1, b2]),
                                   u=u.reshape(n1, 3))
     r.done()
-    return const, values, tracks
+    return const, values, tracks, m == 2
