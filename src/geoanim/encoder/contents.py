@@ -17,7 +17,7 @@ def build_contents(clip: Clip, kf, bits, interp, objective) -> ct.Contents:
     J = clip.joints
     rc = constant_tracks(clip.rotations)
     # translations / scales varying less than the relative resolution of a keyed track of
-    # tbits bits (docs/format.md, TRAN) of their magnitude (translations: or of the
+    # tbits bits (docs/format-v1.md, TRAN) of their magnitude (translations: or of the
     # skeleton height) are stored constant (their first value)
     tol = vector_const_tolerance(bits)
     tc = constant_tracks(clip.translations, tol, clip.skeleton.height())

@@ -1,6 +1,6 @@
 """The ``.geoanim`` container: byte layout, quantization, validation.
 
-The format is specified in ``docs/format.md``; this module is its reference
+The format is specified in ``docs/format-v1.md`` (versions 1.x); this module is its reference
 implementation.  :func:`pack` turns a :class:`Contents` into bytes and
 :func:`unpack` turns bytes back into a :class:`Contents` whose key arrays are
 exactly what every decoder reconstructs (the encoder fits its metrics on
@@ -12,7 +12,7 @@ sections, and a CRC-32 of all preceding bytes.  Every length is checked
 against the bytes actually present before anything is allocated; any
 malformed file raises :class:`~geoanim.errors.FormatError`.
 
-Quantization (see ``docs/format.md`` for the formulas and error bounds):
+Quantization (see ``docs/format-v1.md`` for the formulas and error bounds):
 rotations by smallest-three with ``bits`` (8..16 or 32) bits per stored
 component; translations and scales by ``tbits`` (16, or 32 when ``bits`` is
 32) bits per component relative to each keyed track's [min, max] range.
@@ -437,7 +437,7 @@ def _validate(c: Contents):
 
 
 def pack(c: Contents) -> bytes:
-    """Serialise ``c`` (see ``docs/format.md``).  Deterministic: the same contents
+    """Serialise ``c`` (see ``docs/format-v1.md``).  Deterministic: the same contents
     give the same bytes.  ``c.filter`` -1 (auto) tries both filters and keeps
     the smaller file (ties: no filter).  Sets ``c.stored_compression``."""
     if c.filter not in (-1, 0, 1):

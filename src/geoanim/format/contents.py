@@ -1,5 +1,5 @@
 """What a ``.geoanim`` container holds (:class:`Contents`), its codes and its limits
-(``docs/format.md``)."""
+(``docs/format-v1.md``)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,9 @@
 """The multi-animation ``.geoanim`` container (version 2.0): N named animations, each a complete
-version-1 container (``docs/format.md``, "Version 2.0: several animations").
+version-1 or version-3 container (``docs/format-v1.md``, "Version 2.0: several animations").
 
-A file with one animation is written as a version-1 container (unchanged); this layout is used
-only for two or more.  Every entry is checked by :func:`geoanim.format.container.unpack` as a
-file of its own (magic, version, lengths, CRC, sections)."""
+A file with one animation is written as a single container; this layout is used only for two
+or more.  Each entry is checked as a file of its own (magic, version, lengths, CRC, sections)
+when it is decoded."""
 
 from __future__ import annotations
 

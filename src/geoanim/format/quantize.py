@@ -1,7 +1,7 @@
 """Every quantization step and clamp of the ``.geoanim`` format in one place: rotations by
 smallest-three, translations and scales relative to each keyed track's range, the bit
 streams and their deltas, and the steps of the smooth mode's stored rate offsets
-(``docs/format.md`` gives the formulas and error bounds)."""
+(``docs/format.md`` and ``docs/format-v1.md`` give the formulas and error bounds)."""
 
 from __future__ import annotations
 
