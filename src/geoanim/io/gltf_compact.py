@@ -22,6 +22,7 @@ from ..clip import Clip
 from ..core import quaternion as qm
 from ..core.kinematics import forward
 from ..metrics import SHELL_FRACTION, Source, frame_errors
+from . import gltf_meshopt as mo
 
 __all__ = ["Channel", "fit_clip", "evaluate_channel", "DEFAULT_BOUND_REL"]
 
@@ -43,15 +44,21 @@ class Channel:
     (the accessor's array: float32 or normalized integers, ``(x, y, z, w)`` for rotations),
     ``ctype`` (its componentType) and ``decoded`` (the values a runtime reads, float64)."""
 
-    __slots__ = ("joint", "path", "keys", "values", "ctype", "decoded", "interp")
+    __slots__ = ("joint", "path", "keys", "values", "ctype", "decoded", "interp", "filt", "enc", "est")
 
-    def __init__(self, joint, path, keys, values, ctype, decoded, interp="LINEAR"):
+    def __init__(self, joint, path, keys, values, ctype, decoded, interp="LINEAR", filt=None, enc=None):
         self.joint, self.path, self.keys = int(joint), path, np.asarray(keys, dtype=np.int64)
         self.values, self.ctype, self.decoded = values, ctype, decoded
         self.interp = interp
+        self.filt, self.enc = filt, enc       # meshopt: filter name and the filter's input array
+        self.est = None if enc is None else mo.group_bytes(enc.tobytes(), enc.itemsize * enc.shape[1])
 
     def nbytes(self) -> int:
         return int(self.values.nbytes)
+
+    def cost(self) -> int:
+        """Bytes of the output: stored, or its share of a meshopt stream (estimated)."""
+        return self.nbytes() if self.est is None else self.est
 
 
 def _store(vals: np.ndarray, path: str, ctype: int):
@@ -71,7 +78,9 @@ def _store(vals: np.ndarray, path: str, ctype: int):
 
 def _lerp_rot(qa, qb, u):
     """slerp and nlerp of unit ``(x, y, z, w)`` rows ``qa``, ``qb`` at fractions ``u``."""
-    d = np.clip(np.sum(qa * qb, axis=-1), -1.0, 1.0)
+    d = float(np.clip(np.sum(qa * qb, axis=-1), -1.0, 1.0))
+    if d < 0:                          # the shortest path (the glTF specification's slerp)
+        qb, d = -qb, -d
     lin = qa[None] * (1 - u)[:, None] + qb[None] * u[:, None]
     nl = lin / np.maximum(np.linalg.norm(lin, axis=-1, keepdims=True), 1e-300)
     th = math.acos(float(d))
@@ -90,22 +99,47 @@ def _rot_err(a, b):
 
 def evaluate_channel(ch: Channel, frames: int, spherical: bool = True) -> np.ndarray:
     """(frames, n) values a runtime plays at every source frame (rotations ``(x, y, z, w)``)."""
-    k, v = ch.keys, ch.decoded
-    out = np.empty((frames, v.shape[1]))
-    out[: k[0] + 1] = v[0]
-    out[k[-1]:] = v[-1]
-    for i in range(len(k) - 1):
-        a, b = k[i], k[i + 1]
-        if ch.interp == "STEP":
-            out[a:b] = v[i]
-            continue
-        u = (np.arange(a, b + 1) - a) / float(b - a)
-        if ch.path == "rotation":
-            sl, nl = _lerp_rot(v[i], v[i + 1], u)
-            out[a:b + 1] = sl if spherical else nl
-        else:
-            out[a:b + 1] = v[i][None] * (1 - u)[:, None] + v[i + 1][None] * u[:, None]
-    return out
+    vals = play(ch.keys, ch.decoded, frames, ch.path, ch.interp)
+    return vals[0] if spherical or len(vals) == 1 else vals[1]
+
+
+def play(keys, dec, frames: int, path: str, interp: str = "LINEAR"):
+    """Values a runtime plays at every frame ``0..frames-1`` from keys at frames ``keys`` with
+    values ``dec``: ``(values,)`` for translations / scales, ``(slerp, nlerp)`` for rotations
+    (shortest path, as the glTF specification's slerp)."""
+    keys = np.asarray(keys, dtype=np.int64)
+    f = np.arange(frames)
+    if len(keys) == 1:
+        v = np.repeat(dec[:1], frames, axis=0)
+        return (v, v) if path == "rotation" else (v,)
+    i = np.clip(np.searchsorted(keys, f, side="right") - 1, 0, len(keys) - 2)
+    a, b = keys[i], keys[i + 1]
+    u = np.clip((f - a) / (b - a).astype(np.float64), 0.0, 1.0)
+    if interp == "STEP":
+        v = dec[np.where(f >= b, i + 1, i)]
+        return (v, v) if path == "rotation" else (v,)
+    va, vb = dec[i], dec[i + 1]
+    if path != "rotation":
+        return (va * (1 - u)[:, None] + vb * u[:, None],)
+    d = np.sum(va * vb, axis=-1)
+    vb = np.where((d < 0)[:, None], -vb, vb)
+    d = np.clip(np.abs(d), 0.0, 1.0)
+    lin = va * (1 - u)[:, None] + vb * u[:, None]
+    nl = lin / np.maximum(np.linalg.norm(lin, axis=-1, keepdims=True), 1e-300)
+    th = np.arccos(d)
+    small = th < 1e-6
+    s = np.where(small, 1.0, np.sin(th))
+    sl = (va * (np.sin((1 - u) * th) / s)[:, None] + vb * (np.sin(u * th) / s)[:, None])
+    sl = np.where(small[:, None], nl, sl)
+    return sl, nl
+
+
+def _play_err(keys, dec, target, path, interp="LINEAR") -> float:
+    """Worst error of :func:`play` against ``target`` (radians, or file units)."""
+    vals = play(keys, dec, target.shape[0], path, interp)
+    if path == "rotation":
+        return float(max(_rot_err(v, target).max() for v in vals))
+    return float(np.abs(vals[0] - target).max())
 
 
 def _segment_ok(target, dec_a, dec_b, a, b, path, tol) -> bool:
@@ -341,6 +375,161 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None):
     return _share_times(chans, {(j, path): tg for j, path, tg in targets})
 
 
+MESHOPT_STEPS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40, 48, 64)
+"""Key grids of meshopt output: a key every ``s`` frames (and the last frame).  Uniform grids
+give shared inputs and small byte deltas (the attribute codec codes deltas between elements)."""
+
+
+def _grid(frames: int, s: int) -> np.ndarray:
+    k = np.arange(0, frames, s)
+    return k if k[-1] == frames - 1 else np.append(k, frames - 1)
+
+
+def _mo_rotation(tg, keys, bits, index):
+    """(filter input, int16 output, decoded unit rows) of rotation keys under the QUATERNION
+    filter with ``bits``."""
+    enc = mo.quat_encode(tg[keys], bits, index[keys])
+    st = mo.quat_decode(enc)
+    dec = np.maximum(st.astype(np.float64) / 32767.0, -1.0)
+    dec /= np.maximum(np.linalg.norm(dec, axis=-1, keepdims=True), 1e-300)
+    return enc, st, dec
+
+
+def _mo_exponent(tg, tol: float) -> int:
+    """The largest exponent whose step (``2**e``) stays within ``tol`` and whose mantissas fit."""
+    e = int(math.floor(math.log2(max(tol, 1e-30)))) if tol > 0 else -100
+    big = float(np.abs(tg).max())
+    if big > 0:
+        e = max(e, int(math.ceil(math.log2(big / ((1 << 23) - 1)))))
+    return int(min(max(e, -100), 100))
+
+
+def _mo_vector(tg, keys, e):
+    enc = mo.exp_encode(tg[keys], e)
+    st = mo.exp_decode(enc)
+    return enc, st, st.astype(np.float64)
+
+
+def _fit_channel_mo(j, path, tg, tol, interp, index):
+    """The cheapest meshopt channel (estimated compressed bytes) within ``tol``: a key grid of
+    :data:`MESHOPT_STEPS` (or one key when constant, or STEP keys for a STEP source) and the
+    coarsest quantization that keeps every frame within ``tol``."""
+    F = tg.shape[0]
+
+    def make(keys, q, it="LINEAR"):
+        if path == "rotation":
+            enc, st, dec = _mo_rotation(tg, keys, q, index)
+            return Channel(j, path, keys, st, SHORT, dec, it, "QUATERNION", enc)
+        enc, st, dec = _mo_vector(tg, keys, q)
+        return Channel(j, path, keys, st, FLOAT, dec, it, "EXPONENTIAL", enc)
+
+    if path == "rotation":
+        levels = list(range(mo.MIN_QUAT_BITS, mo.MAX_QUAT_BITS + 1))       # coarse .. fine
+    else:
+        e0 = _mo_exponent(tg, tol)
+        levels = [e for e in range(e0, e0 - 12, -1) if e >= -100 and
+                  _mo_exponent(tg, 0.0) <= e] or [_mo_exponent(tg, 0.0)]
+    finest = levels[-1]
+
+    def ok(keys, q, it="LINEAR"):
+        c = make(keys, q, it)
+        return c if _play_err(c.keys, c.decoded, tg, path, it) <= tol else None
+
+    def coarsest(keys, it="LINEAR"):
+        if ok(keys, finest, it) is None:
+            return None
+        lo, hi = 0, len(levels) - 1            # levels[hi] passes
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if ok(keys, levels[mid], it) is not None:
+                hi = mid
+            else:
+                lo = mid + 1
+        return make(keys, levels[hi], it)
+
+    one = coarsest(np.zeros(1, dtype=np.int64))
+    if one is not None:
+        return {1 << 30: one}
+    opts, fails = {}, 0
+    if interp == "STEP":
+        ref = make(np.arange(F), finest)
+        keys, cur = [0], ref.decoded[0]
+        for f in range(1, F):
+            e = (_rot_err(cur[None], tg[f:f + 1])[0] if path == "rotation"
+                 else float(np.abs(cur - tg[f]).max()))
+            if e > tol:
+                keys.append(f)
+                cur = ref.decoded[f]
+        c = coarsest(np.asarray(keys), "STEP")
+        if c is not None:
+            opts[tuple(keys)] = c
+    for st in MESHOPT_STEPS:
+        if st >= F - 1 and st > 1:
+            break
+        c = coarsest(_grid(F, st))
+        if c is None:
+            fails += 1
+            if fails >= 2:
+                break
+            continue
+        fails = 0
+        opts[st] = c
+    return opts
+
+
+def _time_cost(keys) -> int:
+    """Estimated compressed bytes of a float32 input of ``keys`` (frame indices)."""
+    return mo.group_bytes((np.asarray(keys, dtype=np.float64) / 60.0).astype("<f4").tobytes(), 4)
+
+
+def _pick_grids(options: list) -> list:
+    """One channel per entry of ``options`` (``{grid: Channel}``) so that outputs and the inputs
+    they need (one per grid, shared) cost the least: greedy in order of cost, then each channel
+    again against the grids the others use."""
+    tcost = {}
+
+    def tc(g, c):
+        if g not in tcost:
+            tcost[g] = _time_cost(c.keys)
+        return tcost[g]
+    order = sorted(range(len(options)), key=lambda i: -min(c.cost() for c in options[i].values()))
+    pick = [None] * len(options)
+    used = {}
+    for i in order:
+        g = min(options[i], key=lambda g: options[i][g].cost() + (0 if g in used else tc(g, options[i][g])))
+        pick[i] = g
+        used[g] = used.get(g, 0) + 1
+    for _ in range(2):
+        changed = False
+        for i in order:
+            used[pick[i]] -= 1
+            g = min(options[i], key=lambda g: options[i][g].cost() + (0 if used.get(g) else tc(g, options[i][g])))
+            changed |= g != pick[i]
+            pick[i] = g
+            used[g] = used.get(g, 0) + 1
+        if not changed:
+            break
+    return [options[i][g] for i, g in enumerate(pick)]
+
+
+def _fit_all_mo(targets, reach, tscale, budget, metric, bound, step, index):
+    chans = []
+    for j, path, tg in targets:
+        if metric == "rot":
+            tol = math.radians(bound) if path == "rotation" else 1e-7 * max(1.0, float(np.abs(tg).max()))
+        elif path == "translation":
+            tol = budget[j] / tscale[j]
+        else:
+            tol = budget[j] / max(reach[j], 1e-12)
+        opts = _fit_channel_mo(j, path, tg, tol, step.get((j, path)), index.get((j, path)))
+        if not opts:                            # even every frame at full precision: float32
+            keys = np.arange(tg.shape[0])
+            st, dec = _store(tg, path, FLOAT)
+            opts = {-1: Channel(j, path, keys, st, FLOAT, dec)}
+        chans.append(opts)
+    return _pick_grids(chans)
+
+
 def _with_keys(ch: Channel, keys, target) -> Channel:
     st, dec = _store(target[keys], ch.path, ch.ctype)
     return Channel(ch.joint, ch.path, keys, st, ch.ctype, dec, ch.interp)
@@ -388,19 +577,24 @@ def _share_times(chans: list, targets: dict) -> list:
 
 
 def _cost(chans) -> int:
-    """Bytes of the channels' outputs plus their distinct inputs (shared key times count once)."""
+    """Bytes of the channels' outputs plus their distinct inputs (shared key times count once);
+    meshopt channels: estimated compressed bytes, inputs as uniform grids (about 2 bytes a key)."""
     times = {tuple(c.keys.tolist()) for c in chans}
-    return sum(c.nbytes() for c in chans) + 4 * sum(len(t) for t in times)
+    if all(c.est is None for c in chans):
+        return sum(c.cost() for c in chans) + 4 * sum(len(t) for t in times)
+    return sum(c.cost() for c in chans) + sum(_time_cost(t) for t in times)
 
 
 def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: float | None = None,
-             keep=None):
+             keep=None, codec: str | None = None):
     """Compact channels of ``clip``'s animated tracks within ``bound``.
 
     ``bound``: worst ``metric`` error (``vv``/``pos`` file units, ``rot`` degrees); default
     :data:`DEFAULT_BOUND_REL` times the skeleton height.  Returns ``(channels, report)``,
     ``report = {"metric", "bound", "achieved", "keys", "channels"}``.  ``keep``: ``(joint, path)``
     pairs written even when at their rest value (default: all; see :func:`_targets`).
+    ``codec="meshopt"``: channels for EXT_meshopt_compression (uniform key grids, QUATERNION /
+    EXPONENTIAL filters at the coarsest precision within the bound, costs as compressed bytes).
     """
     h = float(clip.skeleton.height()) or 1.0
     if bound is None:
@@ -414,9 +608,13 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
     base = bound / through
     tried = {}
 
+    index = ({(j, p): mo.quat_index(tg) for j, p, tg in targets if p == "rotation"}
+             if codec == "meshopt" else None)
+
     def attempt(f):
         if f not in tried:
-            c = _fit_all(targets, reach, tscale, base * f, metric, bound, step)
+            c = (_fit_all_mo(targets, reach, tscale, base * f, metric, bound, step, index)
+                 if codec == "meshopt" else _fit_all(targets, reach, tscale, base * f, metric, bound, step))
             tried[f] = (c, achieved(clip, c, metric, src))
         return tried[f]
     lo, hi = None, None

@@ -21,6 +21,7 @@ from .. import __version__
 from ..errors import FormatError, GeoanimError, warn
 from .gltf import (SAFE_EXTENSION_PREFIXES, GltfDoc, as_list, flush_warnings, is_int, load_uri,
                    parse_container, read_gltf)
+from . import gltf_meshopt as mo
 from .gltf_compact import FLOAT, fit_clip
 
 __all__ = ["accessor_refs", "view_refs", "compact_views", "prune_accessors", "doc_extensions",
@@ -139,6 +140,17 @@ class Blob:
         self.views.append(bv)
         return len(self.views) - 1
 
+    def add_raw(self, raw: bytes) -> int:
+        """Append ``raw`` (4-byte aligned) without a bufferView; returns its offset."""
+        pad = -self.size % 4
+        if pad:
+            self.parts.append(b"\x00" * pad)
+            self.size += pad
+        off = self.size
+        self.parts.append(bytes(raw))
+        self.size += len(raw)
+        return off
+
     def data(self) -> bytes:
         raw = b"".join(self.parts)
         return raw + b"\x00" * (-len(raw) % 4)
@@ -216,12 +228,59 @@ def compact_views(doc: dict, src: GltfDoc, blob: Blob, new_data: dict | None = N
     for c, k in list(view_refs(doc)):
         if is_int(c[k]) and c[k] in vmap:
             c[k] = vmap[c[k]]
+    grouped = {}
     for i in sorted(new_data):
-        raw, target = new_data[i]
-        accessors[i]["bufferView"] = blob.add_view(raw)
+        raw, group = new_data[i]
+        if group is None:
+            accessors[i]["bufferView"] = blob.add_view(raw)
+        else:
+            grouped.setdefault((group["filter"], group["stride"]), []).append((i, raw, group["enc"]))
+    for (filt, stride), items in sorted(grouped.items()):
+        _meshopt_view(doc, blob, accessors, filt, stride, items)
     doc["bufferViews"] = blob.views
     if not blob.views:
         del doc["bufferViews"]
+
+
+MESHOPT_FALLBACK = "__geoanim_meshopt_fallback"
+
+
+def _meshopt_view(doc, blob: Blob, accessors, filt: str, stride: int, items) -> None:
+    """One bufferView for accessors ``items`` (``(index, bytes a runtime reads, filter input)``),
+    compressed with EXT_meshopt_compression (``ATTRIBUTES``, ``filt``) into buffer 0 when that is
+    smaller, the view itself in the fallback buffer (no data: the extension is required)."""
+    raw = b"".join(r for _, r, _ in items)
+    enc = b"".join(e for _, _, e in items)
+    packed = mo.encode_attributes(enc, stride)
+    if len(packed) >= len(raw):                # not worth it: plain, one view for the group
+        v = blob.add_view(raw)
+        off = 0
+        for i, r, _ in items:
+            accessors[i]["bufferView"] = v
+            if off:
+                accessors[i]["byteOffset"] = off
+            off += len(r)
+        return
+    fb = doc.setdefault(MESHOPT_FALLBACK, [0])
+    start = fb[0] + (-fb[0] % 4)
+    fb[0] = start + len(raw)
+    ext = {"buffer": 0, "byteLength": len(packed), "byteStride": stride, "count": len(raw) // stride,
+           "mode": "ATTRIBUTES"}
+    if filt != "NONE":
+        ext["filter"] = filt
+    off = blob.add_raw(packed)
+    if off:
+        ext["byteOffset"] = off
+    view = {"buffer": 1, "byteLength": len(raw), "extensions": {mo.EXT: ext}}
+    if start:
+        view["byteOffset"] = start
+    blob.views.append(view)
+    off = 0
+    for i, r, _ in items:
+        accessors[i]["bufferView"] = len(blob.views) - 1
+        if off:
+            accessors[i]["byteOffset"] = off
+        off += len(r)
 
 
 def image_mime(raw: bytes):
@@ -264,11 +323,17 @@ def embed_images(doc: dict, blob: Blob, base_dir, warnings: list) -> None:
 
 def finish(doc: dict, blob: bytes, binary: bool) -> bytes:
     """Serialise ``doc`` with ``blob`` as its single buffer (GLB, or .gltf with a data: URI)."""
-    if blob:
+    fallback = doc.pop(MESHOPT_FALLBACK, None)
+    if blob or fallback:
         buf = {"byteLength": len(blob)}
         if not binary:
             buf["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode("ascii")
         doc["buffers"] = [buf]
+        if fallback:                       # meshopt: the uncompressed views' placeholder, no data
+            doc["buffers"].append({"byteLength": fallback[0], "extensions": {mo.EXT: {"fallback": True}}})
+            for key in ("extensionsUsed", "extensionsRequired"):
+                names = [x for x in doc.get(key, []) if x != mo.EXT]
+                doc[key] = names + [mo.EXT]
     else:
         doc.pop("buffers", None)
     asset = dict(doc.get("asset", {}))
@@ -341,13 +406,20 @@ def _quant_fields(ctype: int) -> dict:
     return {} if ctype == FLOAT else {"normalized": True}
 
 
-def _add_accessor(doc, new_data, raw: bytes, ctype: int, count: int, atype: str, **extra) -> int:
+def _add_accessor(doc, new_data, raw: bytes, ctype: int, count: int, atype: str, group=None,
+                  **extra) -> int:
     acc = {"componentType": ctype, "count": int(count), "type": atype}
     acc.update(extra)
     doc.setdefault("accessors", []).append(acc)
     i = len(doc["accessors"]) - 1
-    new_data[i] = (raw, None)
+    new_data[i] = (raw, group)
     return i
+
+
+def _new_bytes(item) -> int:
+    """Bytes an accessor of ``new_data`` adds: stored, or its estimated meshopt share."""
+    raw, group = item
+    return len(raw) if group is None else mo.group_bytes(group["enc"], group["stride"])
 
 
 def _frame_times(clip, offset: float) -> np.ndarray:
@@ -379,16 +451,20 @@ def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
     table = _frame_times(clip, offset)
     inputs = {}
     samplers, channels, covered = [], [], set()
+    meshopt = any(ch.filt for ch in chans)
     for ch in chans:
         t = table[ch.keys]
         key = t.tobytes()
         if key not in inputs:
-            inputs[key] = _add_accessor(doc, new_data, key, FLOAT, len(t), "SCALAR",
+            grp = {"filter": "NONE", "stride": 4, "enc": key} if meshopt else None
+            inputs[key] = _add_accessor(doc, new_data, key, FLOAT, len(t), "SCALAR", group=grp,
                                         min=[float(t.min())], max=[float(t.max())])
         n = int(nodes[ch.joint])
         atype = "VEC4" if ch.path == "rotation" else "VEC3"
+        grp = None if not ch.filt else {"filter": ch.filt, "stride": ch.enc.itemsize * ch.enc.shape[1],
+                                        "enc": ch.enc.tobytes()}
         out = _add_accessor(doc, new_data, ch.values.tobytes(), ch.ctype, len(ch.keys), atype,
-                            **_quant_fields(ch.ctype))
+                            group=grp, **_quant_fields(ch.ctype))
         samplers.append({"input": inputs[key], "output": out, "interpolation": ch.interp})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": n, "path": ch.path}})
         covered.add((n, ch.path))
@@ -417,12 +493,14 @@ def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
 
 
 def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None, fps=None,
-                 max_error=None, metric: str = "vv", shell=None, progress=None):
+                 max_error=None, metric: str = "vv", shell=None, progress=None, meshopt: bool = False):
     """``(bytes, report)``: the model of ``data`` with every skeletal animation (or those in
     ``animations``) replaced by its compact LINEAR samplers within ``max_error``.
 
     ``max_error`` / ``shell``: file units or ``"P%"`` of the skeleton height (``rot``: degrees);
     default 0.1 % of the height (:data:`geoanim.io.gltf_compact.DEFAULT_BOUND_REL`).
+    ``meshopt``: the animation data compressed with EXT_meshopt_compression (then a required
+    extension: runtimes without a meshopt decoder, such as Blender 3.4's importer, refuse the file).
     """
     from ..encoder.keyselect import parse_max_error, parse_shell
     base_dir = os.path.dirname(os.path.abspath(path)) if path != "-" else os.getcwd()
@@ -450,11 +528,11 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
             nodes = clip.skeleton.gltf_nodes or ()
             keep = {(j, p) for j, n in enumerate(nodes) for p in ("translation", "rotation", "scale")
                     if (n, p) in others}
-            chans, rep = fit_clip(clip, bound, metric, sh, keep=keep)
+            chans, rep = fit_clip(clip, bound, metric, sh, keep=keep, codec="meshopt" if meshopt else None)
             old = anims[i] if isinstance(anims[i], dict) else {}
             n_acc = len(doc.get("accessors") or [])
             new_anim = _compact_animation(doc, new_data, clip, chans, old)
-            added = sum(len(new_data[k][0]) for k in range(n_acc, len(doc.get("accessors") or [])))
+            added = sum(_new_bytes(new_data[k]) for k in range(n_acc, len(doc.get("accessors") or [])))
             before = animation_data_bytes(doc, old)
             if added >= before:                    # the source's samplers are smaller: kept exact
                 for k in range(n_acc, len(doc["accessors"])):
