@@ -40,8 +40,8 @@ MAX_ZERO_ACCESSOR = 10_000_000    # elements of an accessor without bufferView
 UNIT_TOL = 1e-3                   # |‖q‖ - 1| above this: warn "not unit"
 ZERO_TOL = 1e-6                   # ‖q‖ below this: refuse
 
-REFUSED_EXTENSIONS = ("EXT_meshopt_compression", "KHR_meshopt_compression",
-                      "KHR_draco_mesh_compression")
+REFUSED_EXTENSIONS = ("KHR_meshopt_compression", "KHR_draco_mesh_compression")
+MESHOPT = "EXT_meshopt_compression"      # read: attribute streams (animation data) are decoded
 # Extensions known not to hold accessor or bufferView indices: with only these
 # in a base model, the writer may drop and renumber accessors / bufferViews.
 SAFE_EXTENSION_PREFIXES = ("KHR_materials_", "KHR_texture_transform", "KHR_lights_punctual",
@@ -237,11 +237,35 @@ class GltfDoc:
             stride = as_int(stride, f"bufferView {v} byteStride", lo=4)
             if stride > 252:
                 raise FormatError(f"bufferView {v} byteStride {stride} is over 252")
+        ext = bv.get("extensions")
+        ext = ext.get(MESHOPT) if isinstance(ext, dict) else None
+        if isinstance(ext, dict):
+            return self._meshopt_view(v, ext, ln), stride
         raw = self.buffer(b)
         if off + ln > len(raw):
             raise FormatError(f"bufferView {v} (bytes {off}..{off + ln}) is past the end of "
                               f"buffer {b} ({len(raw)} bytes)")
         return raw[off:off + ln], stride
+
+    def _meshopt_view(self, v: int, ext: dict, ln: int) -> bytes:
+        """The decompressed bytes of bufferView ``v`` (EXT_meshopt_compression ``ext``)."""
+        from .gltf_meshopt import decode_view
+        key = ("meshopt", v)
+        if key not in self._buffers:
+            b = as_int(ext.get("buffer"), f"bufferView {v} {MESHOPT} buffer", hi=len(self.buffers))
+            off = as_int(ext.get("byteOffset", 0), f"bufferView {v} {MESHOPT} byteOffset")
+            cl = as_int(ext.get("byteLength"), f"bufferView {v} {MESHOPT} byteLength", lo=1)
+            raw = self.buffer(b)
+            if off + cl > len(raw):
+                raise FormatError(f"bufferView {v}: compressed bytes {off}..{off + cl} are past the end "
+                                  f"of buffer {b} ({len(raw)} bytes)")
+            count = as_int(ext.get("count"), f"bufferView {v} {MESHOPT} count", lo=1, hi=MAX_ZERO_ACCESSOR)
+            stride = as_int(ext.get("byteStride"), f"bufferView {v} {MESHOPT} byteStride", lo=4)
+            if count * stride != ln:
+                raise FormatError(f"bufferView {v}: {MESHOPT} count x byteStride ({count} x {stride}) "
+                                  f"is not its byteLength {ln}")
+            self._buffers[key] = decode_view(ext, raw[off:off + cl], f"bufferView {v}")
+        return self._buffers[key]
 
     # -- accessors ---------------------------------------------------------
     def accessor_info(self, a: int, what: str):

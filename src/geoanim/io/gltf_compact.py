@@ -44,7 +44,8 @@ class Channel:
     (the accessor's array: float32 or normalized integers, ``(x, y, z, w)`` for rotations),
     ``ctype`` (its componentType) and ``decoded`` (the values a runtime reads, float64)."""
 
-    __slots__ = ("joint", "path", "keys", "values", "ctype", "decoded", "interp", "filt", "enc", "est")
+    __slots__ = ("joint", "path", "keys", "values", "ctype", "decoded", "interp", "filt", "enc", "est",
+                 "kt", "xs")
 
     def __init__(self, joint, path, keys, values, ctype, decoded, interp="LINEAR", filt=None, enc=None):
         self.joint, self.path, self.keys = int(joint), path, np.asarray(keys, dtype=np.int64)
@@ -52,7 +53,7 @@ class Channel:
         self.interp = interp
         self.filt, self.enc = filt, enc       # meshopt: filter name and the filter's input array
         self.est = None if enc is None else mo.group_bytes(enc.tobytes(), enc.itemsize * enc.shape[1])
-
+        self.kt = self.xs = None      # meshopt: the keys' stored times, the frames' times
     def nbytes(self) -> int:
         return int(self.values.nbytes)
 
@@ -99,24 +100,27 @@ def _rot_err(a, b):
 
 def evaluate_channel(ch: Channel, frames: int, spherical: bool = True) -> np.ndarray:
     """(frames, n) values a runtime plays at every source frame (rotations ``(x, y, z, w)``)."""
-    vals = play(ch.keys, ch.decoded, frames, ch.path, ch.interp)
+    xs = ch.xs
+    vals = play(ch.keys, ch.decoded, frames, ch.path, ch.interp, None if xs is None else ch.kt, xs)
     return vals[0] if spherical or len(vals) == 1 else vals[1]
 
 
-def play(keys, dec, frames: int, path: str, interp: str = "LINEAR"):
+def play(keys, dec, frames: int, path: str, interp: str = "LINEAR", kt=None, xs=None):
     """Values a runtime plays at every frame ``0..frames-1`` from keys at frames ``keys`` with
     values ``dec``: ``(values,)`` for translations / scales, ``(slerp, nlerp)`` for rotations
-    (shortest path, as the glTF specification's slerp)."""
+    (shortest path, as the glTF specification's slerp).  ``kt`` / ``xs``: the keys' stored times
+    and the frames' times when they are not the frame indices."""
     keys = np.asarray(keys, dtype=np.int64)
-    f = np.arange(frames)
+    if kt is None:
+        kt, xs = keys.astype(np.float64), np.arange(frames, dtype=np.float64)
     if len(keys) == 1:
         v = np.repeat(dec[:1], frames, axis=0)
         return (v, v) if path == "rotation" else (v,)
-    i = np.clip(np.searchsorted(keys, f, side="right") - 1, 0, len(keys) - 2)
-    a, b = keys[i], keys[i + 1]
-    u = np.clip((f - a) / (b - a).astype(np.float64), 0.0, 1.0)
+    i = np.clip(np.searchsorted(kt, xs, side="right") - 1, 0, len(keys) - 2)
+    a, b = kt[i], kt[i + 1]
+    u = np.clip((xs - a) / (b - a), 0.0, 1.0)
     if interp == "STEP":
-        v = dec[np.where(f >= b, i + 1, i)]
+        v = dec[np.where(xs >= b, i + 1, i)]
         return (v, v) if path == "rotation" else (v,)
     va, vb = dec[i], dec[i + 1]
     if path != "rotation":
@@ -134,9 +138,9 @@ def play(keys, dec, frames: int, path: str, interp: str = "LINEAR"):
     return sl, nl
 
 
-def _play_err(keys, dec, target, path, interp="LINEAR") -> float:
+def _play_err(keys, dec, target, path, interp="LINEAR", kt=None, xs=None) -> float:
     """Worst error of :func:`play` against ``target`` (radians, or file units)."""
-    vals = play(keys, dec, target.shape[0], path, interp)
+    vals = play(keys, dec, target.shape[0], path, interp, kt, xs)
     if path == "rotation":
         return float(max(_rot_err(v, target).max() for v in vals))
     return float(np.abs(vals[0] - target).max())
@@ -388,7 +392,7 @@ def _grid(frames: int, s: int) -> np.ndarray:
 def _mo_rotation(tg, keys, bits, index):
     """(filter input, int16 output, decoded unit rows) of rotation keys under the QUATERNION
     filter with ``bits``."""
-    enc = mo.quat_encode(tg[keys], bits, index[keys])
+    enc = mo.quat_encode(tg[keys], bits, index)
     st = mo.quat_decode(enc)
     dec = np.maximum(st.astype(np.float64) / 32767.0, -1.0)
     dec /= np.maximum(np.linalg.norm(dec, axis=-1, keepdims=True), 1e-300)
@@ -410,18 +414,44 @@ def _mo_vector(tg, keys, e):
     return enc, st, st.astype(np.float64)
 
 
-def _fit_channel_mo(j, path, tg, tol, interp, index):
+def _lsq_keys(tg: np.ndarray, keys) -> np.ndarray:
+    """Key values at frames ``keys`` whose linear interpolation is closest (least squares over
+    every frame) to ``tg``; rotations are normalized afterwards (the error is checked exactly)."""
+    F = tg.shape[0]
+    keys = np.asarray(keys, dtype=np.int64)
+    f = np.arange(F)
+    i = np.clip(np.searchsorted(keys, f, side="right") - 1, 0, len(keys) - 2)
+    u = np.clip((f - keys[i]) / (keys[i + 1] - keys[i]).astype(np.float64), 0.0, 1.0)
+    W = np.zeros((F, len(keys)))
+    W[f, i] = 1 - u
+    W[f, i + 1] += u
+    v = np.linalg.lstsq(W, tg, rcond=None)[0]
+    if tg.shape[1] == 4:
+        v /= np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+    return v
+
+
+def _fit_channel_mo(j, path, tg, tol, interp, index, times=None):
     """The cheapest meshopt channel (estimated compressed bytes) within ``tol``: a key grid of
     :data:`MESHOPT_STEPS` (or one key when constant, or STEP keys for a STEP source) and the
     coarsest quantization that keeps every frame within ``tol``."""
     F = tg.shape[0]
+    fitted = {}
 
     def make(keys, q, it="LINEAR"):
+        kk = tuple(keys.tolist())
+        if kk not in fitted:            # key values: least squares over the frames between keys
+            fitted[kk] = (tg[keys] if it != "LINEAR" or len(kk) in (1, F) else _lsq_keys(tg, keys))
+        vals = fitted[kk]
         if path == "rotation":
-            enc, st, dec = _mo_rotation(tg, keys, q, index)
-            return Channel(j, path, keys, st, SHORT, dec, it, "QUATERNION", enc)
-        enc, st, dec = _mo_vector(tg, keys, q)
-        return Channel(j, path, keys, st, FLOAT, dec, it, "EXPONENTIAL", enc)
+            enc, st, dec = _mo_rotation(vals, np.arange(len(kk)), q, index[keys])
+            c = Channel(j, path, keys, st, SHORT, dec, it, "QUATERNION", enc)
+        else:
+            enc, st, dec = _mo_vector(vals, np.arange(len(kk)), q)
+            c = Channel(j, path, keys, st, FLOAT, dec, it, "EXPONENTIAL", enc)
+        if times is not None:
+            c.kt, c.xs = times[1][keys], times[0]
+        return c
 
     if path == "rotation":
         levels = list(range(mo.MIN_QUAT_BITS, mo.MAX_QUAT_BITS + 1))       # coarse .. fine
@@ -433,7 +463,7 @@ def _fit_channel_mo(j, path, tg, tol, interp, index):
 
     def ok(keys, q, it="LINEAR"):
         c = make(keys, q, it)
-        return c if _play_err(c.keys, c.decoded, tg, path, it) <= tol else None
+        return c if _play_err(c.keys, c.decoded, tg, path, it, c.kt, c.xs) <= tol else None
 
     def coarsest(keys, it="LINEAR"):
         if ok(keys, finest, it) is None:
@@ -477,9 +507,31 @@ def _fit_channel_mo(j, path, tg, tol, interp, index):
     return opts
 
 
+def time_exponent(times) -> int | None:
+    """Exponent of meshopt inputs (EXPONENTIAL filter): a step of at most 1/256 of the smallest
+    frame interval of ``times`` (seconds), or None when float32 is needed (mantissas too long)."""
+    times = np.asarray(times, dtype=np.float64)
+    gap = float(np.diff(times).min()) if len(times) > 1 else 1.0
+    e = int(math.floor(math.log2(max(gap, 1e-30) / 256.0)))
+    big = float(np.abs(times).max())
+    if e < -100 or (big > 0 and big / 2.0 ** e > (1 << 23) - 1):
+        return None
+    return e
+
+
+def quantized_times(times):
+    """(exponent or None, the stored time of every frame) of meshopt inputs."""
+    e = time_exponent(times)
+    t = np.asarray(times, dtype=np.float64)
+    if e is None:
+        return None, t.astype("<f4").astype(np.float64)
+    return e, mo.exp_decode(mo.exp_encode(t, e)).astype(np.float64)
+
+
 def _time_cost(keys) -> int:
-    """Estimated compressed bytes of a float32 input of ``keys`` (frame indices)."""
-    return mo.group_bytes((np.asarray(keys, dtype=np.float64) / 60.0).astype("<f4").tobytes(), 4)
+    """Estimated compressed bytes of an input of ``keys`` (frame indices; 60 Hz, quantized)."""
+    t = np.asarray(keys, dtype=np.float64) / 60.0
+    return mo.group_bytes(mo.exp_encode(t, -14).tobytes(), 4)
 
 
 def _pick_grids(options: list) -> list:
@@ -512,22 +564,61 @@ def _pick_grids(options: list) -> list:
     return [options[i][g] for i, g in enumerate(pick)]
 
 
+def _tol(j, path, tg, reach, tscale, budget, metric, bound) -> float:
+    """Channel tolerance (radians or file units) of joint ``j``'s ``path`` for a world budget."""
+    if metric == "rot":
+        return math.radians(bound) if path == "rotation" else 1e-7 * max(1.0, float(np.abs(tg).max()))
+    if path == "translation":
+        return budget[j] / tscale[j]
+    return budget[j] / max(reach[j], 1e-12)
+
+
+def _options_mo(j, path, tg, tol, step, index) -> dict:
+    opts = _fit_channel_mo(j, path, tg, tol, step.get((j, path)), index.get((j, path)), index.get("times"))
+    if not opts:                                # even every frame at full precision: float32
+        keys = np.arange(tg.shape[0])
+        st, dec = _store(tg, path, FLOAT)
+        opts = {-1: Channel(j, path, keys, st, FLOAT, dec)}
+    return opts
+
+
 def _fit_all_mo(targets, reach, tscale, budget, metric, bound, step, index):
-    chans = []
-    for j, path, tg in targets:
-        if metric == "rot":
-            tol = math.radians(bound) if path == "rotation" else 1e-7 * max(1.0, float(np.abs(tg).max()))
-        elif path == "translation":
-            tol = budget[j] / tscale[j]
-        else:
-            tol = budget[j] / max(reach[j], 1e-12)
-        opts = _fit_channel_mo(j, path, tg, tol, step.get((j, path)), index.get((j, path)))
-        if not opts:                            # even every frame at full precision: float32
-            keys = np.arange(tg.shape[0])
-            st, dec = _store(tg, path, FLOAT)
-            opts = {-1: Channel(j, path, keys, st, FLOAT, dec)}
-        chans.append(opts)
-    return _pick_grids(chans)
+    return _pick_grids([_options_mo(j, path, tg, _tol(j, path, tg, reach, tscale, budget, metric, bound),
+                                    step, index) for j, path, tg in targets])
+
+
+def _grid_of(c: Channel):
+    return tuple(c.keys.tolist())
+
+
+def _refine_mo(clip, chans, targets, tols, step, index, metric, src, bound, err):
+    """Loosen one channel at a time (tolerance x2, x1.41, x1.19) while the whole animation stays
+    within ``bound`` and the estimated bytes drop (a new input grid counts its own bytes)."""
+    cur = list(chans)
+    tols = list(tols)
+    for mult in (2.0, 1.41, 1.19):
+        for i in sorted(range(len(cur)), key=lambda i: -cur[i].cost()):
+            j, path, tg = targets[i]
+            if len(cur[i].keys) == 1:
+                continue
+            opts = _options_mo(j, path, tg, tols[i] * mult, step, index)
+            others = {}
+            for k, c in enumerate(cur):
+                if k != i:
+                    others[_grid_of(c)] = 1
+
+            def total(c):
+                g = _grid_of(c)
+                return c.cost() + (0 if g in others else _time_cost(c.keys))
+            cand = min(opts.values(), key=total)
+            if total(cand) >= total(cur[i]):
+                continue
+            trial = cur[:i] + [cand] + cur[i + 1:]
+            e = achieved(clip, trial, metric, src)
+            if e <= bound:
+                cur, err = trial, e
+                tols[i] *= mult
+    return cur, err
 
 
 def _with_keys(ch: Channel, keys, target) -> Channel:
@@ -586,7 +677,7 @@ def _cost(chans) -> int:
 
 
 def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: float | None = None,
-             keep=None, codec: str | None = None):
+             keep=None, codec: str | None = None, times=None):
     """Compact channels of ``clip``'s animated tracks within ``bound``.
 
     ``bound``: worst ``metric`` error (``vv``/``pos`` file units, ``rot`` degrees); default
@@ -594,7 +685,9 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
     ``report = {"metric", "bound", "achieved", "keys", "channels"}``.  ``keep``: ``(joint, path)``
     pairs written even when at their rest value (default: all; see :func:`_targets`).
     ``codec="meshopt"``: channels for EXT_meshopt_compression (uniform key grids, QUATERNION /
-    EXPONENTIAL filters at the coarsest precision within the bound, costs as compressed bytes).
+    EXPONENTIAL filters at the coarsest precision within the bound, costs as compressed bytes);
+    ``times``: the frames' times as written (seconds): inputs are then stored quantized
+    (:func:`quantized_times`) and played as stored.
     """
     h = float(clip.skeleton.height()) or 1.0
     if bound is None:
@@ -610,6 +703,8 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
 
     index = ({(j, p): mo.quat_index(tg) for j, p, tg in targets if p == "rotation"}
              if codec == "meshopt" else None)
+    if codec == "meshopt" and times is not None and clip.frames > 1:
+        index["times"] = (np.asarray(times, dtype=np.float64), quantized_times(times)[1])
 
     def attempt(f):
         if f not in tried:
@@ -648,6 +743,10 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
             st, dec = _store(tg, path, FLOAT)
             best.append(Channel(j, path, list(range(clip.frames)), st, FLOAT, dec))
         best_err = achieved(clip, best, metric, src)
+    if codec == "meshopt" and ok:
+        f = min(ok, key=lambda t: (t[0], -t[1]))[1]
+        tols = [_tol(j, p, tg, reach, tscale, base * f, metric, bound) for j, p, tg in targets]
+        best, best_err = _refine_mo(clip, best, targets, tols, step, index, metric, src, bound, best_err)
     report = {"metric": metric, "bound": float(bound), "achieved": float(best_err),
               "keys": int(sum(len(c.keys) for c in best)), "channels": len(best)}
     return best, report

@@ -22,7 +22,7 @@ from ..errors import FormatError, GeoanimError, warn
 from .gltf import (SAFE_EXTENSION_PREFIXES, GltfDoc, as_list, flush_warnings, is_int, load_uri,
                    parse_container, read_gltf)
 from . import gltf_meshopt as mo
-from .gltf_compact import FLOAT, fit_clip
+from .gltf_compact import FLOAT, fit_clip, time_exponent
 
 __all__ = ["accessor_refs", "view_refs", "compact_views", "prune_accessors", "doc_extensions",
            "encode_model", "finish", "skeletal_animations"]
@@ -196,6 +196,12 @@ def compact_views(doc: dict, src: GltfDoc, blob: Blob, new_data: dict | None = N
         raw, _ = src.view_bytes(v)
         old = views[v]
         fields = {k: old[k] for k in old if k not in ("buffer", "byteOffset", "byteLength")}
+        ext = fields.get("extensions")
+        if isinstance(ext, dict) and mo.EXT in ext:       # copied decompressed
+            ext = {k: x for k, x in ext.items() if k != mo.EXT}
+            fields.pop("extensions")
+            if ext:
+                fields["extensions"] = ext
         if v in whole:
             vmap[v] = blob.add_view(raw, **fields)
             continue
@@ -331,11 +337,14 @@ def finish(doc: dict, blob: bytes, binary: bool) -> bytes:
         doc["buffers"] = [buf]
         if fallback:                       # meshopt: the uncompressed views' placeholder, no data
             doc["buffers"].append({"byteLength": fallback[0], "extensions": {mo.EXT: {"fallback": True}}})
-            for key in ("extensionsUsed", "extensionsRequired"):
-                names = [x for x in doc.get(key, []) if x != mo.EXT]
-                doc[key] = names + [mo.EXT]
     else:
         doc.pop("buffers", None)
+    for key in ("extensionsUsed", "extensionsRequired"):      # declared exactly when used
+        names = [x for x in doc.get(key, []) if x != mo.EXT] + ([mo.EXT] if fallback else [])
+        if names:
+            doc[key] = names
+        else:
+            doc.pop(key, None)
     asset = dict(doc.get("asset", {}))
     asset["generator"] = f"geoanim {__version__}"
     doc["asset"] = asset
@@ -437,10 +446,9 @@ def _frame_times(clip, offset: float) -> np.ndarray:
     return t
 
 
-def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
-    """The animation dict of ``chans`` (new accessors appended to ``doc``), with the channels of
-    ``old`` that the clip does not cover kept as they are."""
-    nodes = clip.skeleton.gltf_nodes
+def clip_times(clip) -> np.ndarray:
+    """float32 time of every frame of ``clip`` as written (:func:`_frame_times` from the source's
+    first key time)."""
     offset = clip.extra.get("gltf_time_offset", 0.0) if isinstance(clip.extra, dict) else 0.0
     try:
         offset = float(offset)
@@ -448,15 +456,29 @@ def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
         offset = 0.0
     if not np.isfinite(offset):
         offset = 0.0
-    table = _frame_times(clip, offset)
-    inputs = {}
+    return _frame_times(clip, offset)
+
+
+def _compact_animation(doc, new_data, clip, chans, old: dict, inputs=None) -> dict:
+    """The animation dict of ``chans`` (new accessors appended to ``doc``), with the channels of
+    ``old`` that the clip does not cover kept as they are.  ``inputs``: time accessors already
+    written (by their bytes), shared."""
+    nodes = clip.skeleton.gltf_nodes
+    table = clip_times(clip)
+    inputs = {} if inputs is None else inputs
     samplers, channels, covered = [], [], set()
     meshopt = any(ch.filt for ch in chans)
+    texp = time_exponent(table) if meshopt and clip.frames > 1 else None
     for ch in chans:
-        t = table[ch.keys]
+        if texp is not None:           # meshopt: times quantized (EXPONENTIAL), as fit_clip played them
+            enc = mo.exp_encode(table[ch.keys].astype(np.float64), texp)
+            t = mo.exp_decode(enc)
+            grp = {"filter": "EXPONENTIAL", "stride": 4, "enc": enc.tobytes()}
+        else:
+            t = table[ch.keys]
+            grp = {"filter": "NONE", "stride": 4, "enc": t.tobytes()} if meshopt else None
         key = t.tobytes()
         if key not in inputs:
-            grp = {"filter": "NONE", "stride": 4, "enc": key} if meshopt else None
             inputs[key] = _add_accessor(doc, new_data, key, FLOAT, len(t), "SCALAR", group=grp,
                                         min=[float(t.min())], max=[float(t.max())])
         n = int(nodes[ch.joint])
@@ -515,6 +537,7 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
         exts = doc_extensions(doc)
         safe = all(e.startswith(SAFE_EXTENSION_PREFIXES) for e in exts)
         new_data: dict = {}
+        shared_inputs: dict = {}           # time accessors by their bytes, over every animation
         anims = doc["animations"]
         report = {"animations": []}
         for i, clip in clips:
@@ -528,16 +551,20 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
             nodes = clip.skeleton.gltf_nodes or ()
             keep = {(j, p) for j, n in enumerate(nodes) for p in ("translation", "rotation", "scale")
                     if (n, p) in others}
-            chans, rep = fit_clip(clip, bound, metric, sh, keep=keep, codec="meshopt" if meshopt else None)
+            chans, rep = fit_clip(clip, bound, metric, sh, keep=keep, codec="meshopt" if meshopt else None,
+                                  times=clip_times(clip) if meshopt else None)
             old = anims[i] if isinstance(anims[i], dict) else {}
             n_acc = len(doc.get("accessors") or [])
-            new_anim = _compact_animation(doc, new_data, clip, chans, old)
+            saved_inputs = dict(shared_inputs)
+            new_anim = _compact_animation(doc, new_data, clip, chans, old, shared_inputs)
             added = sum(_new_bytes(new_data[k]) for k in range(n_acc, len(doc.get("accessors") or [])))
             before = animation_data_bytes(doc, old)
             if added >= before:                    # the source's samplers are smaller: kept exact
                 for k in range(n_acc, len(doc["accessors"])):
                     new_data.pop(k, None)
                 del doc["accessors"][n_acc:]
+                shared_inputs.clear()
+                shared_inputs.update(saved_inputs)
                 rep.update(achieved=0.0, keys=None, kept=True)
             else:
                 anims[i] = new_anim
