@@ -284,6 +284,11 @@ def test_compact_in_browser(compact, tmp_path):
     and the virtual-vertex points (shell 2 % of the height) at ten times per animation, against
     the source's frames interpolated as its LINEAR samplers say (``test_browser.points_at``).
     Uses the browser harness of ``tests/test_browser.py`` / ``tests/browser/``."""
+    check_in_browser(compact, tmp_path)
+
+
+def check_in_browser(compact, tmp_path):
+    """``compact``: {stem: (X path, Y path)}; see :func:`test_compact_in_browser`."""
     try:
         import test_browser as tb
     except ImportError:

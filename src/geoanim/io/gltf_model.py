@@ -517,12 +517,31 @@ def _compact_animation(doc, new_data, clip, chans, old: dict, inputs=None) -> di
 def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None, fps=None,
                  max_error=None, metric: str = "vv", shell=None, progress=None, meshopt: bool = False):
     """``(bytes, report)``: the model of ``data`` with every skeletal animation (or those in
+    ``animations``) replaced by its compact samplers within ``max_error``; see
+    :func:`_encode_model`.  ``meshopt``: the animation data compressed with
+    EXT_meshopt_compression (then a required extension: runtimes without a meshopt decoder, such
+    as Blender 3.4's importer, refuse the file), unless the plain output is the smaller file
+    (tiny animations: each compressed stream has a 33-byte header and tail)."""
+    kw = dict(binary=binary, animations=animations, fps=fps, max_error=max_error, metric=metric,
+              shell=shell, progress=progress)
+    out, report = _encode_model(data, path, meshopt=meshopt, **kw)
+    if meshopt:
+        plain, rep = _encode_model(data, path, meshopt=False, **dict(kw, progress=None))
+        report["meshopt"] = len(plain) > len(out)
+        if len(plain) <= len(out):
+            return plain, dict(rep, meshopt=False)
+    return out, report
+
+
+def _encode_model(data: bytes, path: str, *, binary: bool = True, animations=None, fps=None,
+                  max_error=None, metric: str = "vv", shell=None, progress=None, meshopt: bool = False):
+    """``(bytes, report)``: the model of ``data`` with every skeletal animation (or those in
     ``animations``) replaced by its compact LINEAR samplers within ``max_error``.
 
     ``max_error`` / ``shell``: file units or ``"P%"`` of the skeleton height (``rot``: degrees);
     default 0.1 % of the height (:data:`geoanim.io.gltf_compact.DEFAULT_BOUND_REL`).
-    ``meshopt``: the animation data compressed with EXT_meshopt_compression (then a required
-    extension: runtimes without a meshopt decoder, such as Blender 3.4's importer, refuse the file).
+    ``meshopt``: meshopt channels (:func:`geoanim.io.gltf_compact.fit_clip` ``codec``) in
+    EXT_meshopt_compression views.
     """
     from ..encoder.keyselect import parse_max_error, parse_shell
     base_dir = os.path.dirname(os.path.abspath(path)) if path != "-" else os.getcwd()
@@ -612,7 +631,7 @@ def encode_model_job(job: dict, data: bytes, shown: str) -> dict:
     blob, report = encode_model(data, job["input"], binary=(job["kind"] == "glb"),
                                 animations=job["animation"] or None, fps=job["fps"],
                                 max_error=opts.get("max_error"), metric=opts.get("error_metric", "vv"),
-                                shell=opts.get("shell"))
+                                shell=opts.get("shell"), meshopt=bool(job.get("meshopt")))
     src_anim = sum(a["source_animation_bytes"] for a in report["animations"])
     return {"data": blob, "report": report, "source_bytes": len(data), "source_animation_bytes": src_anim}
 
