@@ -11,7 +11,8 @@ For every corpus glTF model (``$GEOANIM_CORPUS/gltf/khronos/*/glTF-Binary/*.glb`
 3. ``geoanim encode X.glb -o Y.glb --max-error E`` with E = the smallest ``vv_max`` gltfpack reached
    over the model's animations, at most 1 % of the skeleton height (so geoanim's bound is at most
    gltfpack's error on every animation),
-   read back and measured the same way;
+   read back and measured the same way, and the same with ``--meshopt``
+   (``encode_model(..., meshopt=True)``);
 4. animation bytes of both files (``compare_peers.animation_bytes``: the bufferViews holding
    animation accessors, as stored, meshopt-compressed length for gltfpack).
 
@@ -92,25 +93,39 @@ def run_model(name, src: pathlib.Path, work: pathlib.Path, tools: dict) -> dict:
     y.write_bytes(out)
     ga_err = measure(refs, y)
     ga_bytes = cp.animation_bytes(cp.gltf_json(out))["bytes"]
+    t = time.perf_counter()                          # the same with --meshopt
+    mout, _ = encode_model(data, str(src), max_error=bound, meshopt=True)
+    mel = time.perf_counter() - t
+    z = mdir / "geoanim-meshopt.glb"
+    z.write_bytes(mout)
+    mo_err = measure(refs, z)
+    mo_bytes = cp.animation_bytes(cp.gltf_json(mout))["bytes"]
     src_bytes = cp.animation_bytes(cp.gltf_json(data))["bytes"]
     return {"name": name, "x": len(data), "y": len(out), "p": pk.stat().st_size,
             "anims": len(refs), "src_anim": src_bytes, "ga_anim": ga_bytes, "pk_anim": pk_bytes,
             "pk_plain": plain_bytes,
             "ga_vv": max(ga_err), "pk_vv": max(pk_err), "pk_vv_min": bound,
-            "ok": all(g <= p * (1 + 1e-9) for g, p in zip(ga_err, pk_err)), "seconds": el}
+            "ok": all(g <= p * (1 + 1e-9) for g, p in zip(ga_err, pk_err)), "seconds": el,
+            "z": len(mout), "mo_anim": mo_bytes, "mo_vv": max(mo_err), "mo_seconds": mel,
+            "mo_ok": all(g <= p * (1 + 1e-9) for g, p in zip(mo_err, pk_err))}
 
 
 def table(rows) -> str:
     L = [BEGIN, "",
          "| model | animations | X bytes | Y bytes (geoanim) | gltfpack -cc file | anim bytes X | "
          "anim bytes Y | anim bytes gltfpack -cc | Y / gltfpack -cc | anim bytes gltfpack (no -c) | "
-         "worst vv Y | worst vv gltfpack | Y ≤ gltfpack error on every animation | encode s |",
-         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+         "worst vv Y | worst vv gltfpack | Y ≤ gltfpack error on every animation | encode s | "
+         "anim bytes Y --meshopt | Y --meshopt / gltfpack -cc | worst vv Y --meshopt | "
+         "Y --meshopt ≤ gltfpack error on every animation | encode --meshopt s |",
+         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---:|"]
     for r in rows:
         L.append(f"| {r['name']} | {r['anims']} | {r['x']:,} | {r['y']:,} | {r['p']:,} | "
                  f"{r['src_anim']:,} | {r['ga_anim']:,} | {r['pk_anim']:,} | "
                  f"{100 * r['ga_anim'] / max(r['pk_anim'], 1):.0f} % | {r['pk_plain']:,} | {r['ga_vv']:.3g} | "
-                 f"{r['pk_vv']:.3g} | {'yes' if r['ok'] else 'no'} | {r['seconds']:.1f} |")
+                 f"{r['pk_vv']:.3g} | {'yes' if r['ok'] else 'no'} | {r['seconds']:.1f} | "
+                 + (f"{r['mo_anim']:,} | {100 * r['mo_anim'] / max(r['pk_anim'], 1):.0f} % | "
+                    f"{r['mo_vv']:.3g} | {'yes' if r['mo_ok'] else 'no'} | {r['mo_seconds']:.1f} |"
+                    if "mo_anim" in r else "| | | | |"))
     fewer = sum(r["ga_anim"] < r["pk_anim"] for r in rows)
     smaller = sum(r["y"] < r["x"] for r in rows)
     plain = sum(r["ga_anim"] < r["pk_plain"] for r in rows)
@@ -119,7 +134,16 @@ def table(rows) -> str:
           "each "
           f"at a worst virtual-vertex error at most gltfpack's on "
           f"{sum(r['ok'] for r in rows)} of {len(rows)}; Y is smaller than X on {smaller} of "
-          f"{len(rows)}.", "", END]
+          f"{len(rows)}."]
+    mo_rows = [r for r in rows if "mo_anim" in r]
+    if mo_rows:
+        L += ["", f"With `--meshopt` (EXT_meshopt_compression, a required extension: three.js with its "
+              f"MeshoptDecoder, not Blender 3.4), geoanim's animation bytes are fewer than gltfpack "
+              f"-cc's on {sum(r['mo_anim'] < r['pk_anim'] for r in mo_rows)} of {len(mo_rows)} models, "
+              f"each at a worst virtual-vertex error at most gltfpack's on "
+              f"{sum(r['mo_ok'] for r in mo_rows)} of {len(mo_rows)}; that file is smaller than X on "
+              f"{sum(r['z'] < r['x'] for r in mo_rows)} of {len(mo_rows)}."]
+    L += ["", END]
     return "\n".join(L)
 
 
@@ -150,7 +174,10 @@ def main(argv=None) -> int:
             "other columns are whole files (gltfpack also compresses meshes and textures' "
             "containers, geoanim keeps them as they are).  *worst vv*: largest virtual-vertex "
             "displacement over every source frame and animation (shell 2 % of the height, file "
-            "units), each animation read back by name.", "", block, ""]
+            "units), each animation read back by name.  *--meshopt*: `geoanim encode X.glb -o Y.glb "
+            "--meshopt --max-error E`, the animation data in EXT_meshopt_compression (attribute "
+            "codec, QUATERNION / EXPONENTIAL filters; docs/gltf.md), counted as stored (compressed).",
+            "", block, ""]
     pathlib.Path(args.out_md).write_text("\n".join(text), encoding="utf-8")
     print(block)
     return 0

@@ -23,6 +23,13 @@ def test_table_counts_and_markers():
     assert "at most gltfpack's on 1 of 2" in t
 
 
+def test_table_meshopt_columns():
+    r = dict(_row("A", 100, 200), z=800, mo_anim=50, mo_vv=0.0015, mo_seconds=0.2, mo_ok=True)
+    t = compare_glb.table([r, _row("B", 300, 200)])
+    assert "| 0.1 | 50 | 25 % | 0.0015 | yes | 0.2 |" in t
+    assert "fewer than gltfpack -cc's on 1 of 1 models" in t
+
+
 def test_page_is_generated():
     text = (ROOT / "docs" / "glb-output.md").read_text(encoding="utf-8")
     assert compare_glb.BEGIN in text and compare_glb.END in text

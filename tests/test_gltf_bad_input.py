@@ -242,13 +242,34 @@ def test_animation_without_skeleton_channels_and_no_animations():
     refuse(edited(lambda d: None), "no animation named 'B'.*A", animation="B")
 
 
-@pytest.mark.parametrize("ext", ["EXT_meshopt_compression", "KHR_meshopt_compression",
-                                 "KHR_draco_mesh_compression"])
+@pytest.mark.parametrize("ext", ["KHR_meshopt_compression", "KHR_draco_mesh_compression"])
 def test_required_compression_extensions_are_refused(ext):
     def req(doc):
         doc["extensionsUsed"] = [ext]
         doc["extensionsRequired"] = [ext]
     refuse(edited(req), ext)
+
+
+def test_meshopt_views_are_decoded_or_refused():
+    """EXT_meshopt_compression is read (its attribute streams: animation data, as geoanim encode
+    --meshopt writes them); a view in another mode, or a stream that is not one, is refused."""
+    ext = "EXT_meshopt_compression"
+
+    def req(doc):
+        doc["extensionsUsed"] = [ext]
+        doc["extensionsRequired"] = [ext]
+    read_gltf(edited(req), "ok.glb")                # declared, no compressed view: reads
+
+    def views(mode, stride=4):
+        def edit(doc):
+            req(doc)
+            for v in doc["bufferViews"]:
+                n = v["byteLength"]
+                v["extensions"] = {ext: {"buffer": 0, "byteOffset": v.get("byteOffset", 0), "byteLength": n,
+                                         "byteStride": stride, "count": n // stride, "mode": mode}}
+        return edit
+    refuse(edited(views("TRIANGLES")), "mode 'TRIANGLES' is not read")
+    refuse(edited(views("ATTRIBUTES")), "meshopt")   # the plain bytes are no attribute stream
 
 
 def test_mutated_files_never_raise_anything_else(tmp_path):
