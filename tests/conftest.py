@@ -172,12 +172,12 @@ def with_sections(payload: bytes, replace=None, drop=(), add=None) -> bytes:
     from geoanim.format import container as ct
     replace = replace or {}
     out = []
-    for name, (flags, body) in ct._sections(payload).items():
+    for name, (flags, body) in ct.read_sections(payload).items():
         if name in drop:
             continue
-        out.append(ct._section(name.encode(), replace.get(name, body), bool(flags & 1)))
+        out.append(ct.section(name.encode(), replace.get(name, body), bool(flags & 1)))
     for name, body in (add or {}).items():
-        out.append(ct._section(name.encode(), body, False))
+        out.append(ct.section(name.encode(), body, False))
     return b"".join(out)
 
 

@@ -490,7 +490,7 @@ def test_rate_code_widths_round_trip(encoded, big):
     c.vrate = c.vrate.copy()
     c.vrate[0, j] = [big, -big, 0]
     c.vrate[-1, j, 1] = -big
-    p = ct._sections(ct.peek(ct.pack(c))[2])
+    p = ct.read_sections(ct.peek(ct.pack(c))[2])
     width = p["VRAT"][1][8]
     assert width == (1 if big <= 127 else 2 if big <= 32767 else 4)
     c2 = ct.unpack(ct.pack(c))
@@ -504,7 +504,7 @@ def test_rate_code_widths_round_trip(encoded, big):
 def _malformed(data):
     """(label, file bytes, message fragment) of VRAT / VRUL damage, each with a valid CRC."""
     p = ct.peek(data)[2]
-    secs = ct._sections(p)
+    secs = ct.read_sections(p)
     vrat, vrul, head = secs["VRAT"][1], secs["VRUL"][1], secs["HEAD"][1]
     assert 2 in vrul
     width = vrat[8]
@@ -578,7 +578,7 @@ def test_cli_round_trip_of_a_fitted_rate_file(tmp_path):
     out = tmp_path / "syn.geoanim"
     run_cli("encode", src, "-o", out, "--interp", "smooth", "--step", "4", check=True)
     data = out.read_bytes()
-    assert ct.peek(data)[0] == (1, 2) and "VRAT" in ct._sections(ct.peek(data)[2])
+    assert ct.peek(data)[0] == (1, 2) and "VRAT" in ct.read_sections(ct.peek(data)[2])
     r = run_cli("info", out, check=True)
     assert b"1.2" in r.stdout
     bvh = tmp_path / "back.bvh"

@@ -229,7 +229,7 @@ def test_smooth_encode_writes_trat(encoded):
     assert report["interp"] == "smooth"
     c = ct.unpack(data)
     assert c.interp == "smooth" and c.version == (1, 2)
-    assert "TRAT" in ct._sections(ct.peek(data)[2])
+    assert "TRAT" in ct.read_sections(ct.peek(data)[2])
     keyed_t = ~np.asarray(c.trans_const, dtype=bool)
     assert keyed_t[0] and not keyed_t[1:].any()
     K, J = c.keyframes, c.joints
@@ -340,7 +340,7 @@ def test_smooth_file_without_trat_has_linear_translations(encoded):
     c = ct.unpack(data)
     c.trate = None
     c2 = ct.unpack(ct.pack(c))
-    assert c2.trate is None and "TRAT" not in ct._sections(ct.peek(ct.pack(c))[2])
+    assert c2.trate is None and "TRAT" not in ct.read_sections(ct.peek(ct.pack(c))[2])
     dec = decode_contents(c2)
     lin = sample_vectors(c2.key_frames, c2.translations, np.arange(c2.frames, dtype=float))
     np.testing.assert_allclose(dec.translations, lin, atol=1e-12, rtol=0)
@@ -359,7 +359,7 @@ def test_constant_translations_write_no_trat():
     assert c.interp == "smooth"
     assert np.all(c.trans_const)
     assert c.trate is None
-    assert "TRAT" not in ct._sections(ct.peek(data)[2])
+    assert "TRAT" not in ct.read_sections(ct.peek(data)[2])
     dec = decode_bytes(data)
     np.testing.assert_allclose(dec.translations, clip.translations, atol=1e-12)
 
@@ -370,12 +370,12 @@ def test_constant_translations_write_no_trat():
 
 def _trat_cases(data, geo_data, still_data):
     p = ct.peek(data)[2]
-    trat = ct._sections(p)["TRAT"][1]
+    trat = ct.read_sections(p)["TRAT"][1]
     width = trat[8]
     q = trat[:8]
     geo_p = ct.peek(geo_data)[2]
     still_p = ct.peek(still_data)[2]
-    assert "TRAT" not in ct._sections(geo_p) and "TRAT" not in ct._sections(still_p)
+    assert "TRAT" not in ct.read_sections(geo_p) and "TRAT" not in ct.read_sections(still_p)
     n_codes = (len(trat) - 9) // width
     return [
         ("width 3", with_sections(p, {"TRAT": trat[:8] + b"\x03" + trat[9:]}), "width"),
@@ -494,6 +494,8 @@ def test_encode_clip_default_interp():
     data, rep = codec.encode_clip(clip)
     assert rep["interp"] == "smooth" and ct.unpack(data).interp == "smooth"
     data, rep = codec.encode_clip(clip, max_error=0.05)
+    assert rep["interp"] == "geodesic" and rep["version"] == "3.0" and data[8] == 3
+    data, rep = codec.encode_clip(clip, max_error=0.05, version=1)
     assert rep["interp"] == "geodesic" and ct.unpack(data).interp == "geodesic"
 
 

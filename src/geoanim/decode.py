@@ -244,7 +244,9 @@ def _info_v3(t: v3.Tracks, size: int) -> dict:
              "side": SIDES[int(t.side[j])], "keyframes": keys.get(j, 1)}
         if j in t.rot_tracks:
             r = t.rot_tracks[j]
-            b.update(first_key_bits=r.qbits, velocity_bits=[int(x) for x in r.vbits], velocity_step=r.vstep)
+            wb = np.asarray(r.vbits).reshape(-1, 3)
+            b.update(first_key_bits=r.qbits, velocity_bits_max=[int(x) for x in wb.max(axis=0)],
+                     velocity_bits_mean=float(wb.sum(axis=1).mean()) if len(wb) else 0.0, velocity_step=r.vstep)
         bones.append(b)
     return {
         "format": "geoanim", "version": "3.0", "bytes": size, "compression": t.stored_compression,

@@ -39,6 +39,8 @@ with :func:`geoanim.fit.fit_clip` at that row's keys.
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +53,7 @@ from ..encoder.fit import fit_clip
 from ..encoder.smooth_fit import fit_clip_smooth, fitted_rows, fixed_rows
 from ..errors import GeoanimError, warn
 from ..fileio import read_bytes
+from ..format import v3
 from ..format.container import unpack
 from ..metrics import METRICS, Source, json_float, row_metrics
 # the whole of ``geoanim eval`` through this module: the command line calls these names here
@@ -460,24 +463,32 @@ def _common_frames(clip, src, dec, stored_keys, path, stored_fps=None):
     return clip, src, dec, stored_keys
 
 
+def _stored_keys(data, path, clip):
+    """``(fps, key frames)`` the container stores, the keys only when its grid is the clip's: a
+    frame where every keyed bone has a key (per-bone keys: KMSK in version 1, key lists in 3)."""
+    same = None
+    if v3.is_v3(data):
+        t = v3.unpack(data, path)
+        if t.frames == clip.frames and abs(t.fps - float(clip.fps)) <= 1e-9 * float(clip.fps):
+            lists = [t.key_lists[r.key_list] for r in t.rot_tracks.values()]
+            same = functools.reduce(np.intersect1d, lists) if lists else None
+        return float(t.fps), same
+    c = unpack(data, path)
+    if c.frames == clip.frames and abs(float(c.fps) - float(clip.fps)) <= 1e-9 * float(clip.fps):
+        same = np.asarray(c.key_frames, dtype=np.int64)
+        km = getattr(c, "key_mask", None)
+        if km is not None:
+            same = same[np.asarray(km)[:, ~np.asarray(c.rot_const, bool)].all(axis=1)]
+    return float(c.fps), same
+
+
 def _container_row(clip, src, path):
     data = read_bytes(path)
     try:
         dec = decode_bytes(data, path, fps=clip.fps)
     except GeoanimError as e:
         raise e.with_path(path)
-    stored_keys = None
-    stored_fps = None
-    try:  # the container's own key frames (source frames), when its grid is the clip's
-        c = unpack(data, path)
-        stored_fps = float(c.fps)
-        if c.frames == clip.frames and abs(float(c.fps) - float(clip.fps)) <= 1e-9 * float(clip.fps):
-            stored_keys = np.asarray(c.key_frames, dtype=np.int64)
-            km = getattr(c, "key_mask", None)      # per-bone key times (KMSK)
-            if km is not None:                     # a key frame only where every keyed bone has it
-                stored_keys = stored_keys[np.asarray(km)[:, ~np.asarray(c.rot_const, bool)].all(axis=1)]
-    except (ImportError, AttributeError):
-        pass
+    stored_fps, stored_keys = _stored_keys(data, path, clip)
     if dec.joints != clip.joints or list(dec.skeleton.names) != list(clip.skeleton.names):
         raise GeoanimError("the container's skeleton does not match the clip's "
                            f"({dec.joints} joints vs {clip.joints})", path)
