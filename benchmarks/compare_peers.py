@@ -66,6 +66,7 @@ if str(ROOT / "src") not in sys.path:
 
 from geoanim.encoder import encode as codec  # noqa: E402
 from geoanim.format import container as ct  # noqa: E402
+from geoanim.format import v3  # noqa: E402
 from geoanim.core import quaternion as qm  # noqa: E402
 from geoanim.clip import Clip  # noqa: E402
 from geoanim.errors import GeoanimError  # noqa: E402
@@ -82,6 +83,8 @@ TRANSFORM_TOLERANCES = (0.0001, 0.001, 0.01)
 GEOANIM_SETTINGS = ((1, 16),) + tuple((step, bits) for bits in (12, 10) for step in (1, 2, 4, 8, 16))
 """(step, bits) pairs: every key kept at 16 bits, then steps 1..16 at 12 and 10 bits (bits 16
 with step > 1 is dominated by 12 bits: a few % fewer bytes for the same error, measured)."""
+GEOANIM_BOUNDS = ("0.03%", "0.1%", "0.3%", "1%")
+"""``--max-error`` settings (version-3 containers, the default encoder at 0.1 %)."""
 DEFAULT_BVH = ("bvh/games-105/walk60.bvh", "bvh/animated-drawings/fair1_zombie.bvh",
                "bvh/cmu-cgspeed/01_01.bvh")
 QUICK_MODELS = ("CesiumMan",)
@@ -307,7 +310,8 @@ def container_core_bytes(data: bytes, drop=("SKEL", "XTRA")) -> int:
     :func:`geoanim.format.container.pack` chooses) + checksum.  An estimate of the
     bytes that hold only the animation, for comparison with glTF, whose
     skeleton (nodes) is not counted either."""
-    _, _, payload = ct.peek(data)
+    is3 = v3.is_v3(data)
+    payload = v3.payload(data) if is3 else ct.peek(data)[2]
     keep, pos = [], 0
     while pos + 16 <= len(payload):
         tag = payload[pos:pos + 4]
@@ -316,9 +320,10 @@ def container_core_bytes(data: bytes, drop=("SKEL", "XTRA")) -> int:
             keep.append(payload[pos:pos + 16 + n])
         pos += 16 + n
     body = b"".join(keep)
-    sizes = [len(body), len(zlib.compress(body, 9)),
-             len(lzma.compress(body, format=lzma.FORMAT_XZ, check=lzma.CHECK_NONE,
-                               preset=9 | lzma.PRESET_EXTREME))]
+    sizes = [len(body), len(zlib.compress(body, 9))]
+    if not is3:                      # version 3 stores none or zlib
+        sizes.append(len(lzma.compress(body, format=lzma.FORMAT_XZ, check=lzma.CHECK_NONE,
+                                       preset=9 | lzma.PRESET_EXTREME)))
     return ct.HEADER_SIZE + min(sizes) + ct.TRAILER_SIZE
 
 
@@ -642,13 +647,15 @@ def run_transform(model, run: Runner, tools: dict) -> list:
     return rows
 
 
-def run_geoanim(model, settings=GEOANIM_SETTINGS) -> list:
+def run_geoanim(model, settings=GEOANIM_SETTINGS, bounds=GEOANIM_BOUNDS) -> list:
     rows = []
     ref = model["ref"]
-    for k, (step, bits) in enumerate(settings):
-        row = _row("geoanim", f"--step {step} --bits {bits}", k)
+    runs = [(f"--step {step} --bits {bits}", {"step": step, "bits": bits}) for step, bits in settings]
+    runs += [(f"--max-error {b}", {"max_error": b}) for b in bounds]
+    for k, (setting, opts) in enumerate(runs):
+        row = _row("geoanim", setting, k)
         try:
-            data, _ = codec.encode_clip(ref, step=step, bits=bits)
+            data, _ = codec.encode_clip(ref, **opts)
             row["bytes"] = len(data)
             row["core_bytes"] = container_core_bytes(data)
             dec = decode_bytes(data, "<container>", fps=ref.fps)
@@ -913,6 +920,9 @@ def write_markdown(path, models, summ, info) -> None:
     L.append("| geoanim | STEP 1, 2, 4, 8, 16 × BITS 12, 10, and STEP 1 at BITS 16 | `encoder.encode.encode_clip(clip, step=STEP, "
              "bits=BITS)` (= `geoanim encode IN.glb -o OUT.geoanim --step STEP --bits BITS`), "
              "read back with `decode.decode_bytes(data, fps=clip.fps)` |")
+    L.append("| geoanim (bounded, version 3) | E " + ", ".join(GEOANIM_BOUNDS) + " of the height | "
+             "`encoder.encode.encode_clip(clip, max_error=E)` (= `geoanim encode IN.glb -o OUT.geoanim "
+             "--max-error E`; 0.1 % is the default), read back the same way |")
     L.append("")
     L.append("Every peer command the script ran is printed on its standard output.  "
              "`-kn` keeps named nodes so that joints are matched to the original by node name; "

@@ -525,7 +525,17 @@ def _fit(clip, kf, bits, interp, objective, progress=None):
                        objective=objective, interp=interp, progress=progress)
 
 
-def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None, cache=None):
+class PackCache(dict):
+    """The containers one encode packed (see :func:`_pack`), and the compression they use
+    (``auto``: the smallest of none, zlib and xz; ``zlib`` is faster where the bytes only rank
+    candidates)."""
+
+    def __init__(self, compression="auto"):
+        super().__init__()
+        self.compression = compression
+
+
+def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None, cache=None, compression="auto"):
     """``(contents, bytes)`` of the geodesic container with keys ``kf``, metrics ``(b, g, s)``
     and per-bone ``mask``.  ``cache``: a dict of earlier results of the same encode (the key is
     every input that varies), so that the candidate comparison and the verification pack (and
@@ -536,12 +546,14 @@ def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None, cache=None):
                None if mask is None else np.packbits(np.asarray(mask, dtype=bool)).tobytes() +
                str(np.shape(mask)).encode())
         if key not in cache:
-            cache[key] = _pack(clip, kf, bits, interp, objective, b, g, s, mask)
+            cache[key] = _pack(clip, kf, bits, interp, objective, b, g, s, mask,
+                               compression=getattr(cache, "compression", "auto"))
         return cache[key]
     c = build_contents(clip, kf, bits, interp, objective)
     c.beta, c.gamma, c.side = np.asarray(b, dtype=np.float64), np.asarray(g, dtype=np.float64), \
         np.asarray(s).astype(np.int8)
     c.key_mask = mask
+    c.compression = compression
     return c, ct.pack(c)
 
 
@@ -635,7 +647,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s, cache=None):
 
 def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
                    interp="geodesic", progress=None, mean_fit=False, fit=None, metrics=None,
-                   per_bone=None, symmetric=False):
+                   per_bone=None, symmetric=False, compression="auto"):
     """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E.
 
     Parameters
@@ -660,6 +672,8 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         fitting (e.g. the metrics an earlier encode of the same clip fitted).
     symmetric : choose among symmetric-top metrics only (:func:`candidate_metrics`), as a
         version-3 container needs.
+    compression : of the containers packed (``auto`` as :func:`geoanim.format.container.pack`;
+        ``zlib`` when they only rank key sets, as for version 3).
 
     Returns
     -------
@@ -724,7 +738,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     # per-bone key times each candidate is also packed with its per-bone key mask
     T = len(prob.keyed)
     use_pb = bool(PER_BONE if per_bone is None else per_bone) and T > 0 and clip.frames > 2
-    sized, masks, packs = [], [], {}
+    sized, masks, packs = [], [], PackCache(compression)
     for x in cands:
         n_clip = len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5], cache=packs)[1])
         n_pb, m = None, None
