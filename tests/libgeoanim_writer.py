@@ -104,6 +104,48 @@ def split_payload(payload: bytes):
     return out
 
 
+def rest_extremes(data: bytes) -> float:
+    """The largest magnitude of a rest translation, rest scale or End Site value in the
+    SKEL of a file that a reader accepted (0.0 when it cannot be parsed)."""
+    try:
+        secs = {t: b for t, _, b in split_payload(payload_of(data))}
+        J = struct.unpack_from("<I", secs[b"HEAD"], 12)[0]
+        b = secs[b"SKEL"]
+        pos, worst = 1, 0.0
+        for _ in range(J):
+            n = struct.unpack_from("<H", b, pos)[0]
+            pos += 2 + n
+            _, fl = struct.unpack_from("<iB", b, pos)
+            pos += 5
+            rest = struct.unpack_from("<10d", b, pos)
+            pos += 80
+            worst = max([worst] + [abs(v) for v in rest[:3] + rest[7:]])
+            if fl & 8:
+                worst = max([worst] + [abs(v) for v in struct.unpack_from("<3d", b, pos)])
+                pos += 24
+            if fl & 16:
+                pos += 4
+            if fl & 32:
+                nch = b[pos]
+                pos += 1
+                for _ in range(nch):
+                    pos += 2 + struct.unpack_from("<H", b, pos)[0]
+        return worst
+    except Exception:
+        return 0.0
+
+
+def xtra_body(data: bytes):
+    """The XTRA body of a well-formed file (None without XTRA or when unparsable)."""
+    try:
+        for t, _, b in split_payload(payload_of(data)):
+            if t == b"XTRA":
+                return b
+    except Exception:
+        pass
+    return None
+
+
 def join_payload(sections) -> bytes:
     return b"".join(t + struct.pack("<IQ", f, len(b)) + b for t, f, b in sections)
 
@@ -448,7 +490,8 @@ def geodesic_rk4(beta, gamma, side, p, v, T, steps=4000):
 
 
 def rotation_angle(q, r):
-    """The angle of spec 7 between quaternions q and r."""
+    """The rotation angle between quaternions q and r, ``2 acos(|<q, r>| / (|q| |r|))``
+    (the formula of spec 7 before it changed to an atan2 form)."""
     dot = abs(sum(a * b for a, b in zip(q, r)))
     nq = math.sqrt(sum(a * a for a in q))
     nr = math.sqrt(sum(a * a for a in r))

@@ -377,7 +377,20 @@ BAD = {
     "TRAN not required": _edit_secs(lambda s: [(t, 0 if t == b"TRAN" else f, b) for t, f, b in s]),
     "XTRA required": _edit_secs(lambda s: [(t, 1 if t == b"XTRA" else f, b) for t, f, b in s]),
     "flag bit 1": _edit_secs(lambda s: [(t, 3 if t == b"KEYS" else f, b) for t, f, b in s]),
-    "flag bit 31 of an unknown section": _edit_secs(lambda s: s + [(b"ZZZZ", 1 << 31, b"")]),
+    "flag bit 31 of an unknown required section": _edit_secs(lambda s: s + [(b"ZZZZ", 1 | 1 << 31, b"")]),
+    "flag bit 1 of XTRA": _edit_secs(lambda s: [(t, 2 if t == b"XTRA" else f, b) for t, f, b in s]),
+    # XTRA: a UTF-8 JSON object (RFC 8259)
+    **{f"XTRA {name}": _edit_secs(lambda s, body=body: [(t, f, body if t == b"XTRA" else b) for t, f, b in s])
+       for name, body in [("empty", b""), ("array", b"[]"), ("number", b"1"), ("string", b'"x"'),
+                          ("two values", b"{}{}"), ("trailing comma", b'{"a":1,}'),
+                          ("unquoted key", b"{a:1}"), ("single quotes", b"{'a':1}"),
+                          ("NaN", b'{"a":NaN}'), ("Infinity", b'{"a":-Infinity}'),
+                          ("bad escape", b'{"a":"\\x"}'), ("short \\u", b'{"a":"\\u12"}'),
+                          ("raw control character", b'{"a":"\x01"}'), ("leading zero", b'{"a":01}'),
+                          ("bare minus", b'{"a":-}'), ("dot without digits", b'{"a":1.}'),
+                          ("unclosed", b'{"a":[1,2}'), ("BOM", b"\xef\xbb\xbf{}"),
+                          ("invalid UTF-8", b'{"a":"\xff"}'), ("surrogate bytes", b'{"a":"\xed\xa0\x80"}'),
+                          ("tru", b'{"a":tru}')]},
     **{f"no {tag.decode()}": _edit_secs(lambda s, tag=tag: [x for x in s if x[0] != tag])
        for tag in (b"HEAD", b"SKEL", b"METR", b"KEYS", b"ROTS", b"TRAN", b"SCAL")},
     "SCAL without flag": _edit_body(b"HEAD", lambda b: b.__setitem__(16, 0) or b),
@@ -533,16 +546,23 @@ def test_older_versions_are_named(build, tmp_path, major, minor):
 
 
 def test_accepted_variants(build, tmp_path):
-    """Later minor versions, unknown optional sections, any section order, empty
-    XTRA-free payloads, a name with U+0000, forests."""
+    """Later minor versions, unknown optional sections (other flag bits of an unknown
+    optional section are not looked at), any section order, a name with U+0000,
+    forests, XTRA with any JSON object."""
     spec = _base()
-    spec.extra_sections = [(b"NEW1", 0, b"\x01\x02"), (b"ab\x00c", 0, b"")]
+    spec.extra_sections = [(b"NEW1", 0, b"\x01\x02"), (b"ab\x00c", 0, b""), (b"NEW2", 1 << 31, b"")]
+    spec.xtra = {"zzz": [1, -2.5e-3, {"q": None, "t": True, "f": False}], "\u00e9": "\u4e2d\\\"",
+                 "bvh_rotation_orders": None}
     spec.order = [b"TRAN", b"NEW1", b"SCAL", b"ROTS", b"KEYS", b"METR", b"SKEL", b"HEAD", b"XTRA"]
     spec.names = ["root", "sp\u0000ine", "h\u00e9ad"]
     spec.parents = [-1, -1, 1]
     p = tmp_path / "v.geoanim"
     p.write_bytes(spec.file(compression=1, minor=9))
     assert_matches_model(build, spec, p, spec_times(spec, random.Random(4)))
+    for body in (b" {} ", b'{"a":"\\u00e9\\ud800\\/\\b"}', b'{"a":[[],{},0,-0.0e+1,1E5]}', b"\t{\r\n}\n"):
+        secs = [(t, f, body if t == b"XTRA" else b) for t, f, b in spec.sections()]
+        p.write_bytes(gw.container(gw.join_payload(secs)))
+        dump(build, p, [0.0])
 
 
 def test_usage_and_unreadable(build, tmp_path):
@@ -576,7 +596,7 @@ def check_against(build, path, times, rotations, translations, scales, rot_tol, 
     worst_r = worst_v = 0.0
     for m in range(len(times)):
         for j in range(len(rot[m])):
-            worst_r = max(worst_r, gw.rotation_angle(rot[m][j], rotations[m][j]))
+            worst_r = max(worst_r, gw.precise_angle(rot[m][j], rotations[m][j]))
             for a, b in zip(tr[m][j], translations[m][j]):
                 worst_v = max(worst_v, abs(a - b))
             for a, b in zip(sc[m][j], scales[m][j]):
@@ -623,7 +643,7 @@ def fuzz_seeds(folder: pathlib.Path):
             p = folder / f"seed{i}_{comp}.geoanim"
             p.write_bytes(spec.file(compression=comp))
             out.append(p)
-    out += sorted(CONFORMANCE.glob("*.geoanim"))[:6] if CONFORMANCE.is_dir() else []
+    out += sorted(CONFORMANCE.glob("*.geoanim")) if CONFORMANCE.is_dir() else []
     return out
 
 
@@ -685,7 +705,8 @@ def test_refusal_parity_with_python(fuzz_binary, tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     verdicts = dict(line.split(" ", 1) for line in r.stdout.splitlines()[:-1])
-    mismatches = []
+    assert len(verdicts) == 1000
+    mismatches, known = [], {}
     for name, verdict in sorted(verdicts.items()):
         data = (out / f"{name}.geoanim").read_bytes()
         try:
@@ -696,20 +717,47 @@ def test_refusal_parity_with_python(fuzz_binary, tmp_path):
             py_ok = False
             py_msg = f"{type(e).__name__}: {e}"
         c_ok = verdict == "ok"
-        if c_ok != py_ok:
+        if c_ok == py_ok:
+            continue
+        why = known_divergence(data, c_ok)
+        if why:
+            known[why] = known.get(why, 0) + 1
+        else:
             mismatches.append((name, verdict, py_msg))
+    print(f"refusal parity: {len(verdicts)} mutated containers, "
+          f"{sum(v == 'ok' for v in verdicts.values())} opened by C; known divergences: {known or 'none'}")
     assert not mismatches, mismatches[:20]
+
+
+def known_divergence(data: bytes, c_ok: bool):
+    """Why C and the Python reader may differ on ``data`` (None when they must agree):
+    the Python reader bounds rest translations, rest scales and End Site offsets by
+    1e12, which docs/format.md does not (C accepts any finite value); and it takes
+    ``NaN`` and ``Infinity`` in XTRA, which RFC 8259 does not (C refuses them)."""
+    if c_ok and gw.rest_extremes(data) > 1e12:
+        return "rest or End Site value above 1e12"
+    body = gw.xtra_body(data)
+    if not c_ok and body is not None:
+        def no_constants(c):
+            raise ValueError(c)
+        try:
+            json.loads(body.decode())
+        except Exception:
+            return None
+        try:
+            json.loads(body.decode(), parse_constant=no_constants)
+        except ValueError:
+            return "NaN or Infinity in XTRA"
+    return None
 
 
 def _corpus_clips():
     d = CORPUS / "bvh"
     if not d.is_dir():
         return []
-    want = ["01_01.bvh", "02_01.bvh", "05_01.bvh"]
-    found = []
-    for w in want:
-        found += sorted(d.rglob(w))[:1]
-    return found
+    want = ["games-105/walk60.bvh", "animated-drawings/cmu1_jumping_jacks.bvh", "animated-drawings/fair1_dab.bvh",
+            "bvh-python/test_freebvh.bvh"]
+    return [d / w for w in want if (d / w).is_file()]
 
 
 def test_corpus_against_python(build, tmp_path):
@@ -735,20 +783,8 @@ def test_corpus_against_python(build, tmp_path):
         dur = float(info[3].split()[1])
         times = [rng.uniform(0, dur) for _ in range(50)]
         rot, tr, sc = _py_pose(anim, times)
-        H = _height(build, out)
-        check_against(build, out, times, rot, tr, sc, 1e-6, 1e-6 * max(1.0, H))
-
-
-def _height(build, path):
-    """The extent of the rest skeleton: the largest distance of a rest joint origin
-    from the first root, from geoanim-dump's rest pose (all times give the same
-    skeleton offsets only for constant translations, so the rest values are used
-    through the Python reader when available)."""
-    try:
-        import numpy as np
-        from geoanim.io.formats import read_clip
-        clip = read_clip(str(path))
-        off = np.asarray(clip.skeleton.offsets)
-        return float(np.abs(off).sum(axis=0).max())
-    except Exception:
-        return 1.0
+        H = float(anim.skeleton.height())
+        wr, wv = check_against(build, out, times, rot, tr, sc, 1e-6, 1e-6 * max(1.0, H),
+                               names=anim.joints)
+        print(f"{clip.name}: {len(anim.joints)} joints, {anim.frames} frames, H {H:.4g}: "
+              f"worst rotation angle {wr:.3g} rad, worst vector difference {wv:.3g}")

@@ -167,6 +167,174 @@ static int utf8_valid(const unsigned char *s, uint64_t n)
     return 1;
 }
 
+/* JSON (RFC 8259) syntax, for the XTRA body. */
+static size_t json_ws(const unsigned char *s, size_t n, size_t i)
+{
+    while (i < n && (s[i] == ' ' || s[i] == '\t' || s[i] == '\n' || s[i] == '\r'))
+        i++;
+    return i;
+}
+
+static int json_hex(unsigned c)
+{
+    return (c >= '0' && c <= '9') || (c >= 'a' && c <= 'f') || (c >= 'A' && c <= 'F');
+}
+
+/* The string starting at s[*i] == '"'; *i moves past its closing quote.  Bytes
+ * from 0x80 up are taken as they are (the body's UTF-8 is checked as a whole). */
+static int json_string(const unsigned char *s, size_t n, size_t *i)
+{
+    size_t k = *i + 1;
+    while (k < n) {
+        unsigned c = s[k];
+        if (c == '"') {
+            *i = k + 1;
+            return 1;
+        }
+        if (c < 0x20)
+            return 0;
+        if (c == '\\') {
+            if (k + 1 >= n)
+                return 0;
+            c = s[k + 1];
+            if (c == 'u') {
+                if (n - k < 6 || !json_hex(s[k + 2]) || !json_hex(s[k + 3]) || !json_hex(s[k + 4]) ||
+                    !json_hex(s[k + 5]))
+                    return 0;
+                k += 6;
+                continue;
+            }
+            if (!strchr("\"\\/bfnrt", (int)c) || c == 0)
+                return 0;
+            k += 2;
+            continue;
+        }
+        k++;
+    }
+    return 0;
+}
+
+static int json_digits(const unsigned char *s, size_t n, size_t *i)
+{
+    size_t k = *i;
+    while (k < n && s[k] >= '0' && s[k] <= '9')
+        k++;
+    if (k == *i)
+        return 0;
+    *i = k;
+    return 1;
+}
+
+/* The number starting at s[*i]: -? (0 | [1-9][0-9]*) (. [0-9]+)? ([eE] [+-]? [0-9]+)? */
+static int json_number(const unsigned char *s, size_t n, size_t *i)
+{
+    size_t k = *i;
+    if (k < n && s[k] == '-')
+        k++;
+    if (k < n && s[k] == '0')
+        k++;
+    else if (!json_digits(s, n, &k))
+        return 0;
+    if (k < n && s[k] == '.') {
+        k++;
+        if (!json_digits(s, n, &k))
+            return 0;
+    }
+    if (k < n && (s[k] == 'e' || s[k] == 'E')) {
+        k++;
+        if (k < n && (s[k] == '+' || s[k] == '-'))
+            k++;
+        if (!json_digits(s, n, &k))
+            return 0;
+    }
+    *i = k;
+    return 1;
+}
+
+/* 1 when s[0 .. n) is one JSON text (RFC 8259) whose value is an object.  The
+ * nesting is followed with a stack of n bytes at most, without recursion.
+ * Returns -1 when memory runs out. */
+static int json_object(const unsigned char *s, size_t n)
+{
+    enum { VALUE, VALUE_OR_END, KEY, KEY_OR_END, AFTER } st = VALUE;
+    unsigned char *stack;
+    size_t depth = 0, i = json_ws(s, n, 0);
+    int ok = 0;
+    if (i >= n || s[i] != '{')
+        return 0;
+    stack = (unsigned char *)malloc(n);
+    if (stack == NULL)
+        return -1;
+    for (;;) {
+        i = json_ws(s, n, i);
+        if (st == AFTER) {
+            if (depth == 0) {
+                ok = i == n;
+                break;
+            }
+            if (i >= n)
+                break;
+            if (s[i] == ',') {
+                i++;
+                st = stack[depth - 1] == '{' ? KEY : VALUE;
+            } else if (s[i] == (stack[depth - 1] == '{' ? '}' : ']')) {
+                i++;
+                depth--;
+            } else
+                break;
+            continue;
+        }
+        if (i >= n)
+            break;
+        if (st == KEY || st == KEY_OR_END) {
+            if (st == KEY_OR_END && s[i] == '}') {
+                i++;
+                depth--;
+                st = AFTER;
+                continue;
+            }
+            if (s[i] != '"' || !json_string(s, n, &i))
+                break;
+            i = json_ws(s, n, i);
+            if (i >= n || s[i] != ':')
+                break;
+            i++;
+            st = VALUE;
+            continue;
+        }
+        if (st == VALUE_OR_END && s[i] == ']') {
+            i++;
+            depth--;
+            st = AFTER;
+            continue;
+        }
+        /* a value */
+        if (s[i] == '{' || s[i] == '[') {
+            stack[depth++] = s[i];
+            st = s[i] == '{' ? KEY_OR_END : VALUE_OR_END;
+            i++;
+            continue;
+        }
+        if (s[i] == '"') {
+            if (!json_string(s, n, &i))
+                break;
+        } else if (s[i] == '-' || (s[i] >= '0' && s[i] <= '9')) {
+            if (!json_number(s, n, &i))
+                break;
+        } else if (n - i >= 4 && memcmp(s + i, "true", 4) == 0)
+            i += 4;
+        else if (n - i >= 5 && memcmp(s + i, "false", 5) == 0)
+            i += 5;
+        else if (n - i >= 4 && memcmp(s + i, "null", 4) == 0)
+            i += 4;
+        else
+            break;
+        st = AFTER;
+    }
+    free(stack);
+    return ok;
+}
+
 /* A string with a length prefix of lenbytes (2: str16, 4: str32); *s points into
  * the body. */
 static int rd_str(ga_ctx *cx, ga_rd *r, int lenbytes, const unsigned char **s, uint32_t *len,
@@ -1318,16 +1486,18 @@ static int parse_file(ga_ctx *cx, geoanim_clip *c, const unsigned char *data, si
                 FAIL("section tag '%s' at payload offset %llu is not 4 ASCII bytes", tag,
                      (unsigned long long)pos);
             }
-        if (flags & ~1u) {
-            free(tags);
-            FAIL("section '%s' has flags 0x%08lx with bits other than bit 0", tag,
-                 (unsigned long)flags);
-        }
         tags[ntags++] = le32(h);
         for (k = 0; k < S_KNOWN; k++)
             if (memcmp(h, known_tags[k], 4) == 0)
                 break;
+        /* a known section has flags 0 or 1; an unknown one is skipped or refused by
+           its bit 0 alone (its other bits are not looked at) */
         if (k < S_KNOWN) {
+            if (flags & ~1u) {
+                free(tags);
+                FAIL("section %s has flags 0x%08lx with bits other than bit 0", tag,
+                     (unsigned long)flags);
+            }
             if ((int)(flags & 1u) != known_required[k]) {
                 free(tags);
                 FAIL("section %s has required bit %lu, not %d", tag, (unsigned long)(flags & 1u),
@@ -1372,6 +1542,16 @@ static int parse_file(ga_ctx *cx, geoanim_clip *c, const unsigned char *data, si
     TRY(parse_vecs(cx, c, &sec[S_TRAN], "TRAN", &c->tran));
     if (c->has_scale)
         TRY(parse_vecs(cx, c, &sec[S_SCAL], "SCAL", &c->scal));
+    if (sec[S_XTRA].present) {
+        int ok;
+        if (!utf8_valid(sec[S_XTRA].body, sec[S_XTRA].len))
+            FAIL("XTRA: the body is not valid UTF-8");
+        ok = json_object(sec[S_XTRA].body, (size_t)sec[S_XTRA].len);
+        if (ok < 0)
+            FAIL("out of memory");
+        if (!ok)
+            FAIL("XTRA: the body is not a JSON object (RFC 8259)");
+    }
     return 0;
 }
 

@@ -17,7 +17,17 @@
  *     geoanim_close(clip);
  *
  * geoanim_open checks everything of spec sections 2 to 4 and refuses a file at
- * the first failure with a one-line message.  It reconstructs the rotation keys
+ * the first failure with a one-line message.  Readings of the specification
+ * where its text leaves a choice:
+ *   - a section tag with a byte above 0x7F is refused (a tag is 4 ASCII bytes);
+ *   - a known section must have flags 0 or 1; an unknown section is skipped or
+ *     refused by its bit 0 alone;
+ *   - the XTRA body, which this reader does not use otherwise, must be valid
+ *     UTF-8 and one RFC 8259 JSON text whose value is an object (so NaN and
+ *     Infinity are refused);
+ *   - the skeleton flags of SKEL are not compared with the joint flags: a joint
+ *     record's layout follows its own flags;
+ *   - the first key's index i is not required to name its largest component.  It reconstructs the rotation keys
  * of every keyed track once (spec 3.5).  Sampling (spec 6) then reads only the
  * opened clip: it allocates nothing, finds each track's segment by a binary
  * search over that track's key frames and decodes the translation and scale keys
