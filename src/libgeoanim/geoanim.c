@@ -872,6 +872,11 @@ static void geo_g(const ga_metric *m, double u0, double u1, double u2, double o[
     M[1] = m->beta * u1;
     M[2] = m->gamma * u2;
     expq(M[0] / m->iperp, M[1] / m->iperp, M[2] / m->iperp, A);
+    if (m->k == 0.0) {
+        /* w = 0: B = expq(0) = (1, 0, 0, 0) and A (x) B = A (up to the sign of a zero) */
+        memcpy(o, A, sizeof A);
+        return;
+    }
     e[m->axis] = m->k * M[m->axis];
     expq(e[0], e[1], e[2], B);
     qmul(A, B, o);
@@ -1619,7 +1624,8 @@ static double frame_pos(const geoanim_clip *c, double t)
 }
 
 /* Segment k of list kl holding x (f_k <= x < f_{k+1}) and u; returns -1 when
- * x >= f_n (the track gives key n). */
+ * x >= f_n (the track gives key n).  x is in [0, F - 1]; the key frames are
+ * integers, so f_k <= x exactly when f_k <= floor(x). */
 static long find_segment(const ga_list *kl, double x, double *u)
 {
     double fk, fk1;
@@ -1637,17 +1643,18 @@ static long find_segment(const ga_list *kl, double x, double *u)
         fk = (double)k * d;
         fk1 = (double)(k + 1) * d;
     } else {
-        uint32_t lo = 0, hi = kl->n;   /* f[lo] <= x < f[hi] */
-        if (x >= (double)kl->f[kl->n])
+        const uint32_t xi = (uint32_t)x, *base = kl->f;
+        uint32_t len = kl->n;
+        if (xi >= kl->f[kl->n])
             return -1;
-        while (hi - lo > 1) {
-            uint32_t mid = lo + (hi - lo) / 2;
-            if ((double)kl->f[mid] <= x)
-                lo = mid;
-            else
-                hi = mid;
+        /* binary search without branches on the data: the last k < n with
+           f_k <= xi lies in base[0 .. len) */
+        while (len > 1) {
+            uint32_t half = len / 2;
+            base = base[half] <= xi ? base + half : base;
+            len -= half;
         }
-        k = lo;
+        k = (uint32_t)(base - kl->f);
         fk = (double)kl->f[k];
         fk1 = (double)kl->f[k + 1];
     }
