@@ -16,8 +16,9 @@ tests
 * run the fuzz driver built with AddressSanitizer and UBSan on 10 000 mutated
   containers.
 
-Without a C compiler the tests skip; with ``GEOANIM_REQUIRE_CKERNEL=1`` a missing
-compiler or a failed build is a failure.
+Without a C compiler (or make) the tests skip, and the fuzz test skips when the
+compiler has no sanitizer runtime; with ``GEOANIM_REQUIRE_CKERNEL=1`` those are
+failures too.  A failed build is always a failure.
 """
 
 from __future__ import annotations
@@ -68,22 +69,26 @@ def build(tmp_path_factory):
             shutil.copy(p, d / p.name)
     r = subprocess.run(["make", "-C", str(d), f"CC={cc}"], capture_output=True, text=True)
     if r.returncode != 0:
-        msg = f"make -C src/libgeoanim failed:\n{r.stdout}\n{r.stderr}"
-        if REQUIRE:
-            pytest.fail(msg)
-        pytest.skip(msg)
+        pytest.fail(f"make -C src/libgeoanim failed:\n{r.stdout}\n{r.stderr}")
     return d
+
+
+SANFLAGS = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
 
 
 @pytest.fixture(scope="module")
 def fuzz_binary(build):
+    """geoanim-fuzz built by ``make fuzz``.  Skips when the compiler cannot link a
+    program with AddressSanitizer and UBSan at all (no sanitizer runtime)."""
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    probe = build / "probe.c"
+    probe.write_text("int main(void) { return 0; }\n")
+    r = subprocess.run([cc] + SANFLAGS + [str(probe), "-o", str(build / "probe")], capture_output=True, text=True)
+    if r.returncode != 0:
+        _unavailable(f"{cc} cannot link with {' '.join(SANFLAGS)} (no sanitizer runtime):\n{r.stderr}")
     r = subprocess.run(["make", "-C", str(build), f"CC={cc}", "fuzz"], capture_output=True, text=True)
     if r.returncode != 0:
-        msg = f"make fuzz (ASan/UBSan) failed:\n{r.stdout}\n{r.stderr}"
-        if REQUIRE:
-            pytest.fail(msg)
-        pytest.skip(msg)
+        pytest.fail(f"make fuzz (ASan/UBSan) failed:\n{r.stdout}\n{r.stderr}")
     return build / "geoanim-fuzz"
 
 
