@@ -11,6 +11,8 @@ formulas of the specification operation by operation.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 SMALL_ANGLE = 1e-3
@@ -75,6 +77,23 @@ def top_geodesic(u: np.ndarray, beta, gamma) -> np.ndarray:
 
 
 def top_exp(p: np.ndarray, v: np.ndarray, beta, gamma, side) -> np.ndarray:
+    """``EXP(p, v)`` (the C kernel when built, else :func:`top_exp_np`); see :func:`top_exp_np`."""
+    if _CK is None:
+        return top_exp_np(p, v, beta, gamma, side)
+    p = np.asarray(p, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    b = np.asarray(beta, dtype=np.float64)
+    g = np.asarray(gamma, dtype=np.float64)
+    sd = np.asarray(side).astype(np.int64)
+    shape = np.broadcast_shapes(p.shape[:-1], v.shape[:-1], b.shape, g.shape, sd.shape)
+    flat = [np.ascontiguousarray(np.broadcast_to(x, shape + tail)).reshape((-1,) + tail)
+            for x, tail in ((p, (4,)), (v, (3,)), (b, ()), (g, ()), (sd, ()))]
+    out = np.empty((flat[2].shape[0], 4))
+    _CK.top_exp(*flat, out)
+    return out.reshape(shape + (4,))
+
+
+def top_exp_np(p: np.ndarray, v: np.ndarray, beta, gamma, side) -> np.ndarray:
     """``EXP(p, v)`` of ``docs/format.md`` §5: ``p ⊗ G(v)`` (side 0, left; ``v`` the body
     velocity) or ``G(−v)* ⊗ p`` (side 1, right; ``v`` the spatial velocity).
 
@@ -89,3 +108,66 @@ def top_exp(p: np.ndarray, v: np.ndarray, beta, gamma, side) -> np.ndarray:
     left_q = qmul(p, e)
     right_q = qmul(ec, p)
     return np.where(right[..., None], right_q, left_q)
+
+
+def _load_kernel():
+    if os.environ.get("GEOANIM_NO_CKERNEL") == "1":
+        return None
+    try:
+        from . import _ckernel
+    except ImportError:
+        return None
+    return _ckernel if hasattr(_ckernel, "top_sample") else None
+
+
+_CK = _load_kernel()
+
+
+def sample_tracks(keys, vel, frames, start, vstart, n, beta, gamma, side, x) -> np.ndarray:
+    """Rotations ``(M, T, 4)`` of ``T`` keyed tracks at frame positions ``x (M,)`` (already in
+    ``[0, F - 1]``; ``docs/format.md`` §6): track ``t`` has keys ``keys[start[t] : start[t] + n[t] + 1]``
+    at ``frames[...]`` and segment velocities ``vel[vstart[t] : vstart[t] + n[t]]``.  The C kernel
+    when built, else the NumPy path (the same formulas)."""
+    x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+    T = len(start)
+    if _CK is not None:
+        out = np.empty((len(x), T, 4))
+        _CK.top_sample(keys, vel, frames, start, vstart, n, beta, gamma, side, x, out)
+        return out
+    return sample_tracks_np(keys, vel, frames, start, vstart, n, beta, gamma, side, x)
+
+
+def sample_tracks_np(keys, vel, frames, start, vstart, n, beta, gamma, side, x) -> np.ndarray:
+    """The NumPy path of :func:`sample_tracks` (the reference)."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    T = len(start)
+    out = np.empty((len(x), T, 4))
+    for t in range(T):
+        f = frames[start[t]:start[t] + n[t] + 1]
+        k = np.clip(np.searchsorted(f, x, side="right") - 1, 0, n[t] - 1)
+        last = x >= f[-1]
+        u = (x - f[k]) / (f[k + 1] - f[k])
+        q = top_exp_np(keys[start[t] + k], u[:, None] * vel[vstart[t] + k], beta[t], gamma[t], side[t])
+        out[:, t] = np.where(last[:, None], keys[start[t] + n[t]], q)
+    return out
+
+
+def chain(q0: np.ndarray, vel: np.ndarray, n: np.ndarray, beta, gamma, side) -> np.ndarray:
+    """Keys ``(T, K, 4)`` of ``T`` tracks from their first keys ``q0 (T, 4)`` and segment
+    velocities ``vel (T, K - 1, 3)``: ``q_{k+1} = e / |e|``, ``e = EXP(q_k, v_k)``, for the first
+    ``n[t]`` segments of track ``t`` (``docs/format.md`` §3.5; rows past ``n[t]`` are left 0)."""
+    T, K = vel.shape[0], vel.shape[1] + 1
+    q = np.zeros((T, K, 4))
+    q[:, 0] = q0
+    n = np.asarray(n, dtype=np.int64)
+    b = np.ascontiguousarray(beta, dtype=np.float64)
+    g = np.ascontiguousarray(gamma, dtype=np.float64)
+    sd = np.ascontiguousarray(side).astype(np.int64)
+    if _CK is not None:
+        _CK.top_chain(q, np.ascontiguousarray(vel, dtype=np.float64), n, b, g, sd, K)
+        return q
+    for k in range(K - 1):
+        e = top_exp_np(q[:, k], vel[:, k], b, g, sd)
+        e = e / np.sqrt(np.sum(e * e, axis=-1, keepdims=True))
+        q[:, k + 1] = np.where((n > k)[:, None], e, q[:, k + 1])
+    return q
