@@ -793,3 +793,44 @@ def test_corpus_against_python(build, tmp_path):
                                names=anim.joints)
         print(f"{clip.name}: {len(anim.joints)} joints, {anim.frames} frames, H {H:.4g}: "
               f"worst rotation angle {wr:.3g} rad, worst vector difference {wv:.3g}")
+
+
+def test_targeted_refusals_match_python():
+    """Every container of BAD is refused by the Python reader too, except those whose
+    XTRA holds NaN or Infinity (see known_divergence)."""
+    opener = python_reader()
+    if opener is None:
+        pytest.skip("the Python reader of version 3 (geoanim.open / geoanim.sampler) is not available")
+    accepted = []
+    for name, make in sorted(BAD.items()):
+        try:
+            opener(make())
+        except Exception:
+            continue
+        accepted.append(name)
+    assert accepted == ["XTRA Infinity", "XTRA NaN"]
+
+
+def test_random_clips_against_python(build, tmp_path):
+    """C and the Python reader on random valid clips (the edge cases of the writer:
+    0-bit lists and tracks, metrics at 1e-6 and 1e6, 31- and 32-bit fields)."""
+    opener = python_reader()
+    if opener is None:
+        pytest.skip("the Python reader of version 3 (geoanim.open / geoanim.sampler) is not available")
+    rng = random.Random(4242)
+    worst = 0.0
+    for i in range(60):
+        spec = gw.random_spec(rng)
+        p = tmp_path / f"r{i}.geoanim"
+        p.write_bytes(spec.file(compression=rng.randrange(2)))
+        times = [t for t in spec_times(spec, rng, 8) if abs(t) < 1e299]
+        rot, tr, sc = _py_pose(opener(p.read_bytes()), times)
+        wr, _ = check_against(build, p, times, rot, tr, sc, 1e-12, math.inf)
+        worst = max(worst, wr)
+        # vectors: relative to their magnitude (a step times a 32-bit code can be large)
+        _, ctr, csc = dump(build, p, times)
+        for m in range(len(times)):
+            for j in range(spec.J):
+                for a, b in zip(ctr[m][j] + csc[m][j], list(tr[m][j]) + list(sc[m][j])):
+                    assert abs(a - b) <= 1e-12 * max(1.0, abs(b)), (i, times[m], j)
+    print(f"60 random clips: worst rotation angle C vs Python {worst:.3g} rad")
