@@ -10,7 +10,8 @@
 // nearest samples) and decompresses every track into a float pose through the
 // `pose_writer` below (default sub-tracks come from the bind pose of the track
 // descriptions, as in acl_dump.cpp).  The loop runs REPEAT times (default 5);
-// prints the best as "ns_per_pose X", with "tracks J", "samples F" and a
+// prints the best in wall time as "ns_per_pose X" and in the process's CPU time
+// (std::clock) as "cpu_ns_per_pose X", with "tracks J", "samples F" and a
 // checksum of the poses.
 //
 // Exit status: 0 success, 1 bad input.
@@ -34,6 +35,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <ctime>
 #include <vector>
 
 namespace
@@ -128,10 +130,12 @@ int main(int argc, char** argv)
 	}
 
 	double best = 1e300;
+	double best_cpu = 1e300;
 	double sum = 0.0;
 	for (long r = 0; r < repeat; ++r)
 	{
 		const auto t0 = std::chrono::steady_clock::now();
+		const std::clock_t c0 = std::clock();
 		for (long i = 0; i < n; ++i)
 		{
 			context.seek(times[static_cast<size_t>(i)], acl::sample_rounding_policy::none);
@@ -139,11 +143,14 @@ int main(int argc, char** argv)
 			sum += double(rtm::quat_get_w(writer.pose[0].rotation)) + double(rtm::vector_get_x(writer.pose[num_tracks - 1].translation));
 		}
 		const double dt = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+		const double dc = double(std::clock() - c0) / CLOCKS_PER_SEC;
 		if (dt < best)
 			best = dt;
+		if (dc < best_cpu)
+			best_cpu = dc;
 	}
-	std::printf("tracks %u\nsamples %u\nns_per_pose %.3f\nchecksum %.17g\n", num_tracks,
-	            tracks->get_num_samples_per_track(), 1e9 * best / double(n), sum);
+	std::printf("tracks %u\nsamples %u\nns_per_pose %.3f\ncpu_ns_per_pose %.3f\nchecksum %.17g\n", num_tracks,
+	            tracks->get_num_samples_per_track(), 1e9 * best / double(n), 1e9 * best_cpu / double(n), sum);
 	allocator.deallocate(buffer, size);
 	return 0;
 }

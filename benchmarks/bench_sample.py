@@ -11,9 +11,10 @@ joints) the script
 * builds src/libgeoanim with its Makefile in a copy under ``--out-dir`` and runs
   ``geoanim-bench CLIP.geoanim N`` (src/libgeoanim/bench.c: N random times in
   [0, duration], every joint sampled with ``geoanim_sample``, best of 5 loops,
-  nanoseconds per pose; the open time separately);
+  nanoseconds per pose in wall time and in the process's CPU time; the open time
+  separately);
 * times ``geoanim.open(CLIP.geoanim).sample([t])``, one pose per call, at
-  ``--python-poses`` random times (best of 3 loops);
+  ``--python-poses`` random times (best of 3 loops, wall and CPU time);
 * with ``GEOANIM_ACL_COMPRESSOR`` and ``GEOANIM_ACL_SOURCE`` set (as for
   benchmarks/compare_acl.py), converts the clip to ACL's SJSON at precision 0.01
   (``compare_acl.clip_to_sjson``, shell distance 3), compresses it with
@@ -21,7 +22,9 @@ joints) the script
   of one pose at N random times with ``acl_bench`` (benchmarks/acl_bench.cpp,
   built with g++ against ACL's headers; ``sample_rounding_policy::none``);
 
-then prints per clip the times and the ratios Python / C and C / ACL.
+then prints per clip the times and the ratios Python / C and C / ACL, in CPU time
+(on a machine shared with other work the wall times also count waiting for a
+core; they are printed per clip).
 
 Usage::
 
@@ -101,20 +104,23 @@ def build_acl_bench(source: str, out_dir: pathlib.Path) -> pathlib.Path:
 
 
 def python_ns_per_pose(path: pathlib.Path, n: int, duration: float) -> tuple:
-    """(ns per pose of geoanim.open(path).sample([t]), open seconds)."""
+    """(wall ns per pose of geoanim.open(path).sample([t]), CPU ns per pose, open
+    seconds)."""
     import geoanim
     t0 = time.perf_counter()
     anim = geoanim.open(str(path))
     t_open = time.perf_counter() - t0
     rng = random.Random(1)
     times = [rng.uniform(0.0, duration) for _ in range(n)]
-    best = float("inf")
+    best = best_cpu = float("inf")
     for _ in range(3):
         t0 = time.perf_counter()
+        c0 = time.process_time()
         for t in times:
             anim.sample([t])
         best = min(best, time.perf_counter() - t0)
-    return 1e9 * best / n, t_open
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return 1e9 * best / n, 1e9 * best_cpu / n, t_open
 
 
 def main(argv=None) -> int:
@@ -183,9 +189,10 @@ def main(argv=None) -> int:
         from geoanim.io.formats import read_clip
         src = read_clip(str(clip_path))
         duration = (F - 1) / float(src.fps)
-        py_ns, py_open = python_ns_per_pose(ga, a.python_poses, duration)
-        row = {"clip": str(rel), "J": J, "F": F, "bytes": ga.stat().st_size, "c_ns": float(c["ns_per_pose"]),
-               "c_open_ms": float(c["open_ms"]), "py_ns": py_ns, "py_open_ms": 1e3 * py_open}
+        py_wall, py_ns, py_open = python_ns_per_pose(ga, a.python_poses, duration)
+        row = {"clip": str(rel), "J": J, "F": F, "bytes": ga.stat().st_size, "c_ns": float(c["cpu_ns_per_pose"]),
+               "c_wall": float(c["ns_per_pose"]), "c_open_ms": float(c["open_ms"]), "py_ns": py_ns,
+               "py_wall": py_wall, "py_open_ms": 1e3 * py_open}
         if acl_exe is not None:
             import compare_acl
             sj = out_dir / (clip_path.stem + ".acl.sjson")
@@ -193,15 +200,18 @@ def main(argv=None) -> int:
             acl_bin = out_dir / (clip_path.stem + ".acl")
             run([compressor, f"-acl={sj}", f"-out={acl_bin}", f"-level={compare_acl.LEVEL}"])
             r = keyvals(run([acl_exe, acl_bin, a.poses]))
-            row["acl_ns"] = float(r["ns_per_pose"])
+            row["acl_ns"] = float(r["cpu_ns_per_pose"])
+            row["acl_wall"] = float(r["ns_per_pose"])
             row["acl_bytes"] = acl_bin.stat().st_size
-        print(f"  C {row['c_ns']:.0f} ns/pose (open {row['c_open_ms']:.2f} ms); Python "
-              f"{row['py_ns'] / 1e3:.1f} us/pose (open {row['py_open_ms']:.1f} ms)"
-              + (f"; ACL {row['acl_ns']:.0f} ns/pose" if "acl_ns" in row else ""), flush=True)
+        print(f"  CPU (wall) ns per pose: C {row['c_ns']:.0f} ({row['c_wall']:.0f}), open "
+              f"{row['c_open_ms']:.2f} ms; Python {row['py_ns']:.0f} ({row['py_wall']:.0f}), open "
+              f"{row['py_open_ms']:.1f} ms"
+              + (f"; ACL {row['acl_ns']:.0f} ({row['acl_wall']:.0f})" if "acl_ns" in row else ""), flush=True)
         rows.append(row)
 
     print()
     head = "| clip | joints | frames | geoanim B | C ns/pose | Python ns/pose | Python / C |"
+    print("CPU time per pose:")
     sep = "|---|---:|---:|---:|---:|---:|---:|"
     if acl_exe is not None:
         head += " ACL B (0.01) | ACL ns/pose | C / ACL |"

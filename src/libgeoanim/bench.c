@@ -6,9 +6,11 @@
  * Opens the file once (the open time is printed separately), draws N times
  * uniformly in [0, duration] with a fixed-seed generator, then samples every
  * joint's rotation, translation and scale at each of them, REPEAT times
- * (default 5).  Prints the best of the repeats as "ns_per_pose X", the open time
- * as "open_ms X", "joints J", "frames F", and a checksum of the poses (so the
- * work cannot be optimised away).
+ * (default 5).  Prints the best of the repeats in wall time as "ns_per_pose X"
+ * and in the process's CPU time as "cpu_ns_per_pose X" (which does not count
+ * the time the process waits for a core on a loaded machine), the open time as
+ * "open_ms X", "joints J", "frames F", and a checksum of the poses (so the work
+ * cannot be optimised away).
  */
 #define _POSIX_C_SOURCE 199309L
 #include "geoanim.h"
@@ -21,12 +23,15 @@
 #include <string.h>
 #include <time.h>
 
-static double now_s(void)
+static double clock_s(clockid_t id)
 {
     struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
+    clock_gettime(id, &ts);
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
+
+static double now_s(void) { return clock_s(CLOCK_MONOTONIC); }
+static double cpu_s(void) { return clock_s(CLOCK_PROCESS_CPUTIME_ID); }
 
 int main(int argc, char **argv)
 {
@@ -35,7 +40,7 @@ int main(int argc, char **argv)
     geoanim_clip *clip;
     char err[512];
     long n, repeat = 5;
-    double *times, *rot, *trans, *scale, t0, best = 1e300, sum = 0.0, open_s;
+    double *times, *rot, *trans, *scale, t0, c0, best = 1e300, best_cpu = 1e300, sum = 0.0, open_s;
     uint64_t state = 0x9E3779B97F4A7C15ull;
     int J;
     if (argc < 3 || argc > 4) {
@@ -78,18 +83,23 @@ int main(int argc, char **argv)
         times[i] = (double)(z >> 11) / 9007199254740992.0 * geoanim_duration(clip);
     }
     for (long r = 0; r < repeat; r++) {
-        double dt;
+        double dt, dc;
         t0 = now_s();
+        c0 = cpu_s();
         for (long i = 0; i < n; i++) {
             geoanim_sample(clip, times[i], rot, trans, scale);
             sum += rot[0] + trans[3 * (J - 1)] + scale[0];
         }
         dt = now_s() - t0;
+        dc = cpu_s() - c0;
         if (dt < best)
             best = dt;
+        if (dc < best_cpu)
+            best_cpu = dc;
     }
-    printf("joints %d\nframes %ld\nopen_ms %.6f\nns_per_pose %.3f\nchecksum %.17g\n", J,
-           geoanim_frame_count(clip), 1e3 * open_s, 1e9 * best / (double)n, sum);
+    printf("joints %d\nframes %ld\nopen_ms %.6f\nns_per_pose %.3f\ncpu_ns_per_pose %.3f\n"
+           "checksum %.17g\n", J, geoanim_frame_count(clip), 1e3 * open_s, 1e9 * best / (double)n,
+           1e9 * best_cpu / (double)n, sum);
     free(times);
     free(rot);
     free(trans);
