@@ -32,7 +32,7 @@ from ..core import quaternion as qm
 from ..core.kinematics import forward
 from ..core.top import top_exp
 from ..format import v3
-from ..format.quantize import dequantize_quaternions, quantize_quaternions, rotation_error_bound, signed_bits, unsigned_bits
+from ..format.quantize import dequantize_quaternions, quantize_quaternions, rotation_error_bound, unsigned_bits
 from ..metrics import transform_error
 from ..sampler import Animation
 from .contents import writer_extra
@@ -40,6 +40,12 @@ from .per_bone import subtrees
 
 LADDER = (1.0, 1.5, 2.25, 3.4, 5.0, 7.5, 11.0, 16.0)
 """Factors tried on the budget shares (largest passing wins; below 1 the shares are halved)."""
+
+MIN_FACTOR = 1e-3
+"""Smallest share factor tried before giving up."""
+
+BISECT = 2
+"""Geometric bisections between the largest passing and the smallest failing factor."""
 
 NEAR_EXACT = 1e-4
 """Share factor of the near-exact reference encode that measures the interpolation error."""
@@ -140,9 +146,8 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
         q = np.where(act[:, None], e, q)
     for i, j in enumerate(js):
         sj = S[i, :ns[i]]
-        vb = np.array([signed_bits(sj[:, c]) for c in range(3)], dtype=np.int64)
         out[j] = v3.RotTrack(key_list=list_of[j], qbits=int(qbits[i]), q_index=int(idx[i]), q_codes=codes[i],
-                             vbits=vb, vstep=float(vstep[i]), s=sj)
+                             vstep=float(vstep[i]), s=sj)
     return out
 
 
@@ -192,12 +197,23 @@ class BoundedWriter:
         rv = np.zeros((J, 4))
         rv[:, 0] = 1.0
         rv[rc] = self.rot[0, rc]
+        qb = np.full(J, 31, dtype=np.int64)       # exact constants: 31-bit smallest-three
         for j in np.nonzero(~rc)[0]:              # constant within its share
             d = np.abs(np.sum(self.rot[:, j] * self.rot[0, j], axis=-1))
-            if F == 1 or 2.0 * math.acos(min(1.0, float(d.min()))) <= angle[j]:
+            dev = 2.0 * math.acos(min(1.0, float(d.min())))
+            if F == 1 or dev <= 0.5 * angle[j]:
                 rc[j], rv[j] = True, self.rot[0, j]
+                qb[j] = next((b for b in range(4, 32) if rotation_error_bound(b) <= angle[j] - dev), 31)
         if F == 1:
             rc[:] = True
+            rv = self.rot[0].copy()
+        # stored as the rest rotation (no bytes): exact constants equal to it, and tracks
+        # within half their share of it on every frame
+        rest_q = np.asarray(c.skeleton.rest_rotations, float)
+        far = 2.0 * np.arccos(np.minimum(1.0, np.abs(np.sum(self.rot * rest_q[None], axis=-1)).min(axis=0)))
+        exact = np.all(self.rot == rest_q[None], axis=(0, 2)) | np.all(self.rot == -rest_q[None], axis=(0, 2))
+        rr = rc & np.where(self.rot_const, exact, far <= 0.5 * np.where(np.isfinite(angle), angle, 0.0))
+        rv[rr] = rest_q[rr]
         lists, index = [], {}
 
         def list_id(fr):
@@ -220,10 +236,13 @@ class BoundedWriter:
                                                   else np.zeros(J, bool)),
                         beta=self.beta, gamma=self.gamma, side=self.side, key_lists=lists,
                         rot_const=rc, rot_values=rv, rot_tracks=rt, trans_const=tc, trans_values=tv,
-                        trans_tracks=tt, name=c.name, source_format=c.source_format, extra=writer_extra(c))
+                        trans_tracks=tt, rot_rest=rr, rot_qbits=qb,
+                        trans_rest=tc & np.all(tv == np.asarray(c.skeleton.offsets, float), axis=1), name=c.name, source_format=c.source_format, extra=writer_extra(c))
         if c.scales is not None:
             out.scale_const, out.scale_values, out.scale_tracks = self._vectors(
                 c.scales, self.scale_const, scl_share / self.r, list_id)
+            out.scale_rest = out.scale_const & np.all(out.scale_values == np.asarray(c.skeleton.rest_scales, float),
+                                                      axis=1)
         return out
 
     def _vectors(self, values, const, tol, list_id):
@@ -267,31 +286,38 @@ def write_bounded(writer: BoundedWriter, progress=None):
     ref = v3.pack(writer.tracks(*(x * NEAR_EXACT for x in one)))
     e_ref = writer.errors(ref).max(axis=0)
     info = {"interp_error_max": float(e_ref.max()), "factor": None, "tries": 1}
-    budget = writer.E * (1.0 - 1e-9) - e_ref
-    if np.any(budget <= 0):
+    if np.any(e_ref > writer.E):
         return None, info
+    budget = np.maximum(writer.E * (1.0 - 1e-9) - e_ref, 1e-3 * writer.E)
     base = shares(c.skeleton.parents, budget, kr, kt, ks)
-    best = None
-    ladder = list(LADDER)
-    i = 0
-    f = ladder[0]
-    while True:
-        data = v3.pack(writer.tracks(*(x * f for x in base)))
-        info["tries"] += 1
-        ok = writer.errors(data).max() <= writer.E
-        if ok:
-            if best is None or len(data) < len(best[0]):
-                best = (data, f)
-            i += 1
-            if i >= len(ladder) or f < 1.0:
+    cache = {}
+
+    def attempt(f):
+        if f not in cache:
+            data = v3.pack(writer.tracks(*(x * f for x in base)))
+            info["tries"] += 1
+            cache[f] = data if writer.errors(data).max() <= writer.E else None
+        return cache[f]
+
+    best, fail = None, None           # (data, factor) of the largest passing factor; the smallest failing one
+    f = LADDER[0]
+    while f >= MIN_FACTOR:            # below the ladder: halve until one passes
+        if attempt(f) is not None:
+            best = (cache[f], f)
+            break
+        fail, f = f, f * 0.5
+    if best is not None and fail is None:
+        for f in LADDER[1:]:          # up the ladder until one fails
+            if attempt(f) is None:
+                fail = f
                 break
-            f = ladder[i]
+            best = (cache[f], f)
+    for _ in range(BISECT if best is not None and fail is not None else 0):
+        f = math.sqrt(best[1] * fail)
+        if attempt(f) is None:
+            fail = f
         else:
-            if best is not None:
-                break
-            f *= 0.5
-            if f < 1e-3:
-                break
+            best = (cache[f], f)
     if best is None:
         return None, info
     info["factor"] = best[1]
