@@ -111,25 +111,43 @@ def rest_extremes(data: bytes) -> float:
         secs = {t: b for t, _, b in split_payload(payload_of(data))}
         J = struct.unpack_from("<I", secs[b"HEAD"], 12)[0]
         b = secs[b"SKEL"]
-        pos, worst = 1, 0.0
+        dec = b[1]
+        pos, worst = 2, 0.0
+
+        def offset():
+            nonlocal pos
+            if dec == 255:
+                v = struct.unpack_from("<3d", b, pos)
+                pos += 24
+            else:
+                v = tuple(n / 10 ** dec for n in struct.unpack_from("<3i", b, pos))
+                pos += 12
+            return v
+
         for _ in range(J):
             n = struct.unpack_from("<H", b, pos)[0]
             pos += 2 + n
             _, fl = struct.unpack_from("<iB", b, pos)
             pos += 5
-            rest = struct.unpack_from("<10d", b, pos)
-            pos += 80
-            worst = max([worst] + [abs(v) for v in rest[:3] + rest[7:]])
-            if fl & 8:
-                worst = max([worst] + [abs(v) for v in struct.unpack_from("<3d", b, pos)])
+            vals = list(offset())
+            if not fl & 64:
+                pos += 32
+            if not fl & 128:
+                vals += struct.unpack_from("<3d", b, pos)
                 pos += 24
+            if fl & 8:
+                vals += offset()
+            worst = max([worst] + [abs(v) for v in vals])
             if fl & 16:
                 pos += 4
             if fl & 32:
                 nch = b[pos]
                 pos += 1
                 for _ in range(nch):
-                    pos += 2 + struct.unpack_from("<H", b, pos)[0]
+                    code = b[pos]
+                    pos += 1
+                    if code == 255:
+                        pos += 2 + struct.unpack_from("<H", b, pos)[0]
         return worst
     except Exception:
         return 0.0
@@ -154,15 +172,27 @@ def join_payload(sections) -> bytes:
 # a clip as stored
 # ---------------------------------------------------------------------------
 
+REST = "rest"              # track mode 2: the joint's rest value
+CHANNELS = ["Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation"]
+
+
+@dataclasses.dataclass
+class RotConst:
+    """A mode-0 rotation: quantized like the first key of a keyed track."""
+    qbits: int
+    i: int
+    abc: tuple
+
+
 @dataclasses.dataclass
 class RotKeyed:
     list: int
     qbits: int
-    vbits: tuple
     vstep: float            # an f32 value
     i: int                  # index of the first key's largest component
     abc: tuple              # the codes of the other three components
     s: list                 # n tuples (s_x, s_y, s_z)
+    widths: list            # ceil(n / 16) tuples (w_x, w_y, w_z), one per block of 16 segments
 
 
 @dataclasses.dataclass
@@ -190,16 +220,18 @@ class ClipSpec:
     rest: list              # J x 10: translation, rotation (w x y z), scale
     metrics: list           # J x (beta, gamma, side)
     lists: list             # KeyList
-    rots: list              # J x (4-tuple constant | RotKeyed)
-    trans: list             # J x (3-tuple | VecKeyed)
+    rots: list              # J x (RotConst | RotKeyed | REST)
+    trans: list             # J x (3-tuple | VecKeyed | REST)
     scales: list | None = None
+    decimals: int = 255     # offsets as 3 x f64 (255) or 3 x i32 n with the value n / 10^decimals
+    compact: bool = False   # joint flag bits 6 and 7 where the rest rotation / scale is the identity
     source: int = 1
     anim_name: str = "clip"
     skel_flags: int = 0
     joint_flags: list | None = None     # J u8; default: animated bits from the tracks
     end_sites: dict = dataclasses.field(default_factory=dict)    # j -> 3 floats
     nodes: dict = dataclasses.field(default_factory=dict)        # j -> u32
-    channels: dict = dataclasses.field(default_factory=dict)     # j -> [names]
+    channels: dict = dataclasses.field(default_factory=dict)     # j -> [names, or int codes as written]
     xtra: dict | None = None
     extra_sections: list = dataclasses.field(default_factory=list)   # (tag, flags, body)
     order: list | None = None           # section tags in writing order
@@ -214,21 +246,57 @@ class ClipSpec:
         return struct.pack("<dIIBB", self.fps, self.F, self.J, flags, self.source) + \
             str32(self.anim_name)
 
+    def offset_codes(self, v):
+        """The i32 integers of an offset stored with ``decimals`` digits."""
+        return tuple(int(round(x * 10 ** self.decimals)) for x in v)
+
+    def offset_value(self, v):
+        """The value a reader gets for the offset v (spec 3.2)."""
+        if self.decimals == 255:
+            return tuple(float(x) for x in v)
+        return tuple(n / float(10 ** self.decimals) for n in self.offset_codes(v))
+
+    def pack_offset(self, v) -> bytes:
+        if self.decimals == 255:
+            return struct.pack("<3d", *v)
+        return struct.pack("<3i", *self.offset_codes(v))
+
     def skel(self) -> bytes:
-        out = [bytes([self.skel_flags])]
+        out = [bytes([self.skel_flags, self.decimals])]
         for j in range(self.J):
             fl = self.joint_flags[j] if self.joint_flags is not None else self._default_flags(j)
+            rest = self.rest[j]
             rec = str16(self.names[j]) + struct.pack("<iB", self.parents[j], fl) + \
-                struct.pack("<10d", *self.rest[j])
+                self.pack_offset(rest[:3])
+            if not fl & 64:
+                rec += struct.pack("<4d", *rest[3:7])
+            if not fl & 128:
+                rec += struct.pack("<3d", *rest[7:10])
             if fl & 8:
-                rec += struct.pack("<3d", *self.end_sites.get(j, (0.0, 0.0, 0.0)))
+                rec += self.pack_offset(self.end_sites.get(j, (0.0, 0.0, 0.0)))
             if fl & 16:
                 rec += struct.pack("<I", self.nodes.get(j, j))
             if fl & 32:
                 ch = self.channels.get(j, [])
-                rec += bytes([len(ch)]) + b"".join(str16(c) for c in ch)
+                rec += bytes([len(ch)])
+                for c in ch:
+                    if isinstance(c, int):
+                        rec += bytes([c])
+                    elif c in CHANNELS:
+                        rec += bytes([CHANNELS.index(c)])
+                    else:
+                        rec += b"\xff" + str16(c)
             out.append(rec)
         return b"".join(out)
+
+    def rest_rotation(self, j):
+        """Joint j's rest rotation as a reader has it (divided by its norm)."""
+        fl = self.joint_flags[j] if self.joint_flags is not None else self._default_flags(j)
+        return (1.0, 0.0, 0.0, 0.0) if fl & 64 else qnormalize(self.rest[j][3:7])
+
+    def rest_scale(self, j):
+        fl = self.joint_flags[j] if self.joint_flags is not None else self._default_flags(j)
+        return (1.0, 1.0, 1.0) if fl & 128 else tuple(float(x) for x in self.rest[j][7:10])
 
     def _default_flags(self, j):
         fl = 0
@@ -244,6 +312,10 @@ class ClipSpec:
             fl |= 16
         if j in self.channels:
             fl |= 32
+        if self.compact and tuple(self.rest[j][3:7]) == (1, 0, 0, 0):
+            fl |= 64
+        if self.compact and tuple(self.rest[j][7:10]) == (1, 1, 1):
+            fl |= 128
         return fl
 
     def metr(self) -> bytes:
@@ -257,26 +329,29 @@ class ClipSpec:
         return b"".join(out)
 
     def rots_body(self) -> bytes:
-        modes = bytes(1 if isinstance(t, RotKeyed) else 0 for t in self.rots)
+        modes = bytes(1 if isinstance(t, RotKeyed) else 2 if t == REST else 0 for t in self.rots)
         out = [modes]
         for t in self.rots:
-            if not isinstance(t, RotKeyed):
-                out.append(struct.pack("<4d", *t))
+            if isinstance(t, RotConst):
+                out.append(bytes([t.qbits]) + pack_bits([(t.i, 2)] + [(c, t.qbits) for c in t.abc]))
         for t in self.rots:
             if isinstance(t, RotKeyed):
-                out.append(struct.pack("<IB3Bf", t.list, t.qbits, *t.vbits, t.vstep))
+                out.append(struct.pack("<IBf", t.list, t.qbits, t.vstep))
                 fields = [(t.i, 2)] + [(c, t.qbits) for c in t.abc]
-                for sk in t.s:
-                    fields += [(signed_code(v, b), b) for v, b in zip(sk, t.vbits)]
+                for k, sk in enumerate(t.s):
+                    w = t.widths[k // 16]
+                    if k % 16 == 0:
+                        fields += [(b, 5) for b in w]
+                    fields += [(signed_code(v, b), b) for v, b in zip(sk, w)]
                 out.append(pack_bits(fields))
         return b"".join(out)
 
     @staticmethod
     def vec_body(tracks) -> bytes:
-        modes = bytes(1 if isinstance(t, VecKeyed) else 0 for t in tracks)
+        modes = bytes(1 if isinstance(t, VecKeyed) else 2 if t == REST else 0 for t in tracks)
         out = [modes]
         for t in tracks:
-            if not isinstance(t, VecKeyed):
+            if not isinstance(t, VecKeyed) and t != REST:
                 out.append(struct.pack("<3d", *t))
         for t in tracks:
             if isinstance(t, VecKeyed):
@@ -394,15 +469,17 @@ class Model:
         self.frames = [list_frames(kl) for kl in spec.lists]
         self.rot_keys = []
         for j, t in enumerate(spec.rots):
-            if isinstance(t, RotKeyed):
+            if t == REST:
+                self.rot_keys.append(spec.rest_rotation(j))
+            elif isinstance(t, RotConst):
+                self.rot_keys.append(first_key(t.qbits, t.i, t.abc))
+            elif isinstance(t, RotKeyed):
                 b, g, s = spec.metrics[j]
                 keys = [first_key(t.qbits, t.i, t.abc)]
                 for sk in t.s:
                     v = tuple(t.vstep * float(c) for c in sk)
                     keys.append(qnormalize(metric_exp(b, g, s, keys[-1], v)))
                 self.rot_keys.append(keys)
-            else:
-                self.rot_keys.append(qnormalize(t))
 
     def _segment(self, li, x):
         f = self.frames[li]
@@ -411,7 +488,9 @@ class Model:
         k = max(m for m in range(len(f) - 1) if f[m] <= x)
         return k, (x - f[k]) / (f[k + 1] - f[k])
 
-    def _vec(self, t, x):
+    def _vec(self, t, x, rest):
+        if t == REST:
+            return rest
         if not isinstance(t, VecKeyed):
             return tuple(t)
         k, u = self._segment(t.list, x)
@@ -440,8 +519,9 @@ class Model:
                     rots.append(metric_exp(b, g, s, keys[k], v))
             else:
                 rots.append(self.rot_keys[j])
-            trans.append(self._vec(sp.trans[j], x))
-            scales.append(self._vec(sp.scales[j], x) if sp.scales is not None else (1.0, 1.0, 1.0))
+            trans.append(self._vec(sp.trans[j], x, sp.offset_value(sp.rest[j][:3])))
+            scales.append(self._vec(sp.scales[j], x, sp.rest_scale(j)) if sp.scales is not None
+                          else (1.0, 1.0, 1.0))
         return rots, trans, scales
 
 
@@ -563,25 +643,35 @@ def random_list(rng: random.Random, F: int) -> KeyList:
     return KeyList(dmin=dmin, dbits=min(dbits, 28), codes=codes)
 
 
-def random_rot_track(rng: random.Random, lists, li):
+def random_rot_const(rng: random.Random):
+    qbits = rng.choice([4, 8, 12, 16, 20, 24, 31])
+    i, abc = quantize_quat(random_quat(rng), qbits)
+    return RotConst(qbits=qbits, i=i, abc=abc)
+
+
+def random_rot_track(rng: random.Random, lists, li, max_width=20):
     n = len(lists[li].codes)
     qbits = rng.choice([4, 8, 12, 16, 20, 24, 31])
-    vbits = tuple(rng.choice([0, 1, 3, 8, 12, 16, 20]) for _ in range(3))
-    if rng.random() < 0.1:
-        vbits = (0, 0, 0)
     vstep = f32(math.exp(rng.uniform(math.log(1e-6), math.log(0.05))))
     i, abc = quantize_quat(random_quat(rng), qbits)
+    widths = []
+    for _ in range((n + 15) // 16):
+        if rng.random() < 0.1:
+            widths.append((0, 0, 0))
+        else:
+            widths.append(tuple(rng.choice([w for w in (0, 1, 3, 8, 12, 16, 20, 31) if w <= max_width])
+                                for _ in range(3)))
     s = []
-    for _ in range(n):
+    for k in range(n):
         sk = []
-        for b in vbits:
+        for b in widths[k // 16]:
             if b == 0:
                 sk.append(0)
             else:
                 lim = 1 << (b - 1)
                 sk.append(rng.choice([-lim, lim - 1, 0, rng.randrange(-lim, lim)]))
         s.append(tuple(sk))
-    return RotKeyed(list=li, qbits=qbits, vbits=vbits, vstep=vstep, i=i, abc=abc, s=s)
+    return RotKeyed(list=li, qbits=qbits, vstep=vstep, i=i, abc=abc, s=s, widths=widths)
 
 
 def random_vec_track(rng: random.Random, lists, li, scale=False):
@@ -601,22 +691,23 @@ def random_spec(rng: random.Random, J: int | None = None, F: int | None = None) 
     rest = []
     for _ in range(J):
         nrm = rng.uniform(0.6, 1.9)
-        q = random_quat(rng)
-        rest.append(tuple(rng.uniform(-3, 3) for _ in range(3)) + tuple(c * nrm for c in q)
-                    + tuple(rng.uniform(0.5, 2) for _ in range(3)))
+        q = random_quat(rng) if rng.random() < 0.7 else (1.0, 0.0, 0.0, 0.0)
+        sc = tuple(rng.uniform(0.5, 2) for _ in range(3)) if rng.random() < 0.5 else (1.0, 1.0, 1.0)
+        rest.append(tuple(rng.uniform(-3, 3) for _ in range(3)) + tuple(c * nrm for c in q) + sc)
     metrics = [random_metric(rng) for _ in range(J)]
     L = 0 if F == 1 else rng.randint(1, min(3, 3 * J))
     lists = [random_list(rng, F) for _ in range(L)]
 
     def rot(j):
-        if L and rng.random() < 0.75:
+        if L and rng.random() < 0.7:
             return random_rot_track(rng, lists, rng.randrange(L))
-        nrm = rng.uniform(0.6, 1.9)
-        return tuple(c * nrm for c in random_quat(rng))
+        return REST if rng.random() < 0.4 else random_rot_const(rng)
 
     def vec(scale):
         if L and rng.random() < 0.5:
             return random_vec_track(rng, lists, rng.randrange(L), scale)
+        if rng.random() < 0.3:
+            return REST
         return tuple(rng.uniform(0.5, 2) if scale else rng.uniform(-5, 5) for _ in range(3))
 
     rots = [rot(j) for j in range(J)]
@@ -625,10 +716,12 @@ def random_spec(rng: random.Random, J: int | None = None, F: int | None = None) 
     spec = ClipSpec(fps=rng.choice([24.0, 30.0, 29.97, 120.0, 7.5]), F=F, names=names,
                     parents=parents, rest=rest, metrics=metrics, lists=lists, rots=rots,
                     trans=trans, scales=scales, source=rng.randrange(5),
-                    anim_name=rng.choice(["clip", "", "Take \u00e9"]))
+                    anim_name=rng.choice(["clip", "", "Take \u00e9"]),
+                    decimals=rng.choice([255, 255, 0, 3, 6, 8]), compact=rng.random() < 0.5)
     if rng.random() < 0.3:
         spec.skel_flags = 1
-        spec.channels = {j: ["Xrotation", "Yrotation", "Zrotation"] for j in range(J)}
+        spec.channels = {j: ["Xrotation", "Yrotation", "Zrotation"] + (["Wfoo\u00e9"] if j == 0 else [])
+                         for j in range(J)}
     if rng.random() < 0.3:
         spec.skel_flags |= 2
         spec.nodes = {j: 10 + j for j in range(J)}
@@ -648,20 +741,19 @@ def random_spec(rng: random.Random, J: int | None = None, F: int | None = None) 
 def three_joint_spec() -> ClipSpec:
     """A fixed 3-joint clip: a root with keyed rotation (right-invariant, beta = gamma
     case), translation and scale; a child with a left-invariant gamma == 1 metric and
-    a constant translation; a leaf with a beta == 1 metric, a constant rotation and a
-    keyed scale on a second, non-uniform key list."""
+    a constant translation; a leaf with a beta == 1 metric, its rest rotation and rest
+    translation (track mode 2) and a keyed scale on a second, non-uniform key list."""
     rng = random.Random(3)
     F = 31
     lists = [KeyList(dmin=5, dbits=0, codes=[0] * 6),
              KeyList(dmin=2, dbits=4, codes=[0, 3, 1, 2, 2, 0, 1, 2, 1])]
     assert list_frames(lists[1])[-1] == F - 1
-    rots = [random_rot_track(rng, lists, 0), random_rot_track(rng, lists, 1),
-            (0.0, 0.6, 0.0, 0.8)]
-    rots[0].vbits = (10, 10, 10)
+    rots = [random_rot_track(rng, lists, 0), random_rot_track(rng, lists, 1), REST]
+    rots[0].widths = [(10, 10, 10)]
     rots[0].s = [(rng.randrange(-512, 512), rng.randrange(-512, 512), rng.randrange(-512, 512))
                  for _ in range(6)]
     rots[0].vstep = f32(0.002)
-    trans = [random_vec_track(rng, lists, 0), (0.0, 1.5, 0.0), (0.0, 1.0, 0.0)]
+    trans = [random_vec_track(rng, lists, 0), (0.0, 1.5, 0.0), REST]
     scales = [random_vec_track(rng, lists, 0, True), (1.0, 1.0, 1.0),
               random_vec_track(rng, lists, 1, True)]
     return ClipSpec(fps=30.0, F=F, names=["root", "spine", "head"], parents=[-1, 0, 1],

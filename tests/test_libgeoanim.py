@@ -163,8 +163,8 @@ def test_three_joint_clip(build, tmp_path, compression):
     times = spec_times(spec, random.Random(1), 40)
     assert_matches_model(build, spec, p, times)
     rot, tr, sc = dump(build, p, [0.0])
-    # the constant leaf rotation is stored with norm 1; the constant spine translation
-    assert rot[0][2] == (0.0, 0.6, 0.0, 0.8)
+    # the leaf takes its rest rotation and translation (mode 2); the spine's constant translation
+    assert rot[0][2] == (0.8, 0.0, 0.6, 0.0) and tr[0][2] == (0.0, 1.0, 0.0)
     assert tr[0][1] == (0.0, 1.5, 0.0)
     info = subprocess.run([str(build / "geoanim-dump"), "--info", str(p)], capture_output=True,
                           text=True, check=True).stdout.splitlines()
@@ -211,7 +211,7 @@ def test_large_clip_and_uniform_lists(build, tmp_path):
     spec.lists.append(gw.KeyList(dmin=1, dbits=0, codes=[0] * 1999))
     spec.rots[3] = gw.random_rot_track(rng, spec.lists, len(spec.lists) - 1)
     spec.rots[4] = gw.random_rot_track(rng, spec.lists, len(spec.lists) - 1)
-    spec.rots[4].vbits = (0, 0, 0)
+    spec.rots[4].widths = [(0, 0, 0)] * 125
     spec.rots[4].s = [(0, 0, 0)] * 1999
     spec.trans[5] = gw.random_vec_track(rng, spec.lists, len(spec.lists) - 1)
     spec.trans[5].bits = (0, 0, 0)
@@ -248,8 +248,8 @@ def test_exponential_is_the_geodesic(build, tmp_path, metric, side):
     spec = gw.ClipSpec(
         fps=10.0, F=11, names=["a"], parents=[-1], rest=[(0, 0, 0, 1, 0, 0, 0, 1, 1, 1)],
         metrics=[(beta, gamma, side)], lists=[gw.KeyList(dmin=10, dbits=0, codes=[0])],
-        rots=[gw.RotKeyed(list=0, qbits=qbits, vbits=(12, 12, 12), vstep=vstep, i=i, abc=abc,
-                          s=[s])],
+        rots=[gw.RotKeyed(list=0, qbits=qbits, vstep=vstep, i=i, abc=abc, s=[s],
+                          widths=[(12, 12, 12)])],
         trans=[(0.0, 0.0, 0.0)])
     p = tmp_path / "g.geoanim"
     p.write_bytes(spec.file())
@@ -342,6 +342,20 @@ def _payload_file(payload, **kw):
 
 _P = _base().payload()
 
+
+def _const_rot_padding():
+    """A constant rotation of qbits 5 (17 bits) with bit 23 of its bit string set."""
+    spec = _base()
+    spec.rots[2] = gw.RotConst(5, 0, (1, 2, 3))
+    secs = []
+    for t, f, b in spec.sections():
+        if t == b"ROTS":
+            b = bytearray(b)
+            b[3 + 3] |= 0x80        # modes (3 bytes), qbits (1 byte), then 3 bytes of bits
+            b = bytes(b)
+        secs.append((t, f, b))
+    return gw.container(gw.join_payload(secs))
+
 BAD = {
     # spec 2
     "short file": _edit_file(lambda b: b[:35]),
@@ -426,8 +440,10 @@ BAD = {
     "parent after j": _edit(parents=[-1, 2, 1]),
     "parent -2": _edit(parents=[-1, 0, -2]),
     "root parent 0": _edit(parents=[0, 0, 1]),
-    "joint flag bit 6": _edit(joint_flags=[1 | 64, 0, 0]),
-    "joint flag bit 7": _edit(joint_flags=[0, 128, 0]),
+    "decimals 10": _edit_body(b"SKEL", lambda b: b.__setitem__(1, 10) or b),
+    "decimals 254": _edit_body(b"SKEL", lambda b: b.__setitem__(1, 254) or b),
+    "BVH channel code 6": _edit_spec(lambda s: s.channels.__setitem__(1, [6])),
+    "BVH channel code 254": _edit_spec(lambda s: s.channels.__setitem__(1, [3, 254])),
     "rest nan": _edit_spec(lambda s: _set(s, "rest", 1, (0, math.nan, 0, 1, 0, 0, 0, 1, 1, 1))),
     "rest scale inf": _edit_spec(lambda s: _set(s, "rest", 1, (0, 1, 0, 1, 0, 0, 0, 1, math.inf, 1))),
     "rest rotation norm 0.5": _edit_spec(lambda s: _set(s, "rest", 1, (0, 1, 0, 0.5, 0, 0, 0, 1, 1, 1))),
@@ -466,14 +482,15 @@ BAD = {
     "nonzero padding in KEYS": _edit_body(b"KEYS", lambda b: b.__setitem__(len(b) - 1, b[-1] | 0x80) or b),
     "KEYS trailing byte": _edit_body(b"KEYS", lambda b: b + b"\0"),
     # ROTS
-    "rotation mode 2": _edit_body(b"ROTS", lambda b: b.__setitem__(2, 2) or b),
-    "constant rotation norm 2": _edit_spec(lambda s: _set(s, "rots", 2, (2.0, 0, 0, 0))),
-    "constant rotation norm 0.5": _edit_spec(lambda s: _set(s, "rots", 2, (0.0, 0.3, 0.4, 0.0))),
-    "constant rotation nan": _edit_spec(lambda s: _set(s, "rots", 2, (math.nan, 0, 0, 0))),
+    "rotation mode 3": _edit_body(b"ROTS", lambda b: b.__setitem__(2, 3) or b),
+    "rotation mode 2 with its fields": _edit_body(b"ROTS", lambda b: b.__setitem__(0, 2) or b),
+    "constant rotation qbits 3": _edit_spec(lambda s: _set(s, "rots", 2, gw.RotConst(3, 0, (1, 2, 3)))),
+    "constant rotation qbits 32": _edit_spec(lambda s: _set(s, "rots", 2, gw.RotConst(32, 0, (1, 2, 3)))),
+    "constant rotation padding": _const_rot_padding,
     "rotation list >= L": _rot_set(0, list=2),
     "qbits 3": _rot_set(0, qbits=3, abc=(1, 2, 3)),
     "qbits 32": _rot_set(0, qbits=32),
-    "vbits 32": _rot_set(0, vbits=(32, 0, 0), s=[(0, 0, 0)] * 6),
+    "velocity fields cut short": _edit_body(b"ROTS", lambda b: b[:-2]),
     "vstep 0": _rot_set(0, vstep=0.0),
     "vstep negative": _rot_set(0, vstep=-0.001),
     "vstep inf": _rot_set(0, vstep=math.inf),
@@ -481,7 +498,8 @@ BAD = {
     "ROTS truncated": _edit_body(b"ROTS", lambda b: b[:-1]),
     "ROTS trailing byte": _edit_body(b"ROTS", lambda b: b + b"\0"),
     # TRAN / SCAL
-    "translation mode 2": _edit_body(b"TRAN", lambda b: b.__setitem__(1, 2) or b),
+    "translation mode 3": _edit_body(b"TRAN", lambda b: b.__setitem__(1, 3) or b),
+    "translation mode 2 with its fields": _edit_body(b"TRAN", lambda b: b.__setitem__(1, 2) or b),
     "constant translation inf": _edit_spec(lambda s: _set(s, "trans", 1, (0, math.inf, 0))),
     "translation list >= L": _vec_set("trans", 0, list=5),
     "translation bits 33": _vec_set("trans", 0, bits=(33, 0, 0), u=[(0, 0, 0)] * 7),
@@ -502,8 +520,8 @@ def _padding_cases():
     whose track bit strings end in a partial byte."""
     def clip(rot_pad=False, vec_pad=False):
         lists = [gw.KeyList(dmin=1, dbits=0, codes=[0])]
-        rot = gw.RotKeyed(list=0, qbits=4, vbits=(1, 0, 0), vstep=gw.f32(0.01), i=0, abc=(7, 7, 8),
-                          s=[(0,)*3])
+        rot = gw.RotKeyed(list=0, qbits=4, vstep=gw.f32(0.01), i=0, abc=(7, 7, 8), s=[(0, 0, 0)],
+                          widths=[(1, 0, 0)])
         vec = gw.VecKeyed(list=0, bits=(1, 1, 1), step=gw.f32(0.5), base=(0.0, 0.0, 0.0),
                           u=[(1, 0, 1), (0, 1, 1)])
         spec = gw.ClipSpec(fps=30.0, F=2, names=["a"], parents=[-1],
@@ -513,7 +531,7 @@ def _padding_cases():
         out = []
         for t, f, b in secs:
             b = bytearray(b)
-            # ROTS: 2 + 12 + 1 = 15 bits; TRAN: 6 bits
+            # ROTS: 2 + 12 + 15 + 1 = 30 bits; TRAN: 6 bits
             if t == b"ROTS" and rot_pad:
                 b[-1] |= 0x80
             if t == b"TRAN" and vec_pad:

@@ -923,13 +923,17 @@ typedef struct {
 } ga_list;
 
 typedef struct {
+    uint64_t off;          /* bit offset of the block's first segment fields */
+    uint8_t w[3];          /* the widths w_x, w_y, w_z */
+    uint8_t wsum;
+} ga_block;
+
+typedef struct {
     const ga_list *list;   /* NULL: the rotation is c at every time */
-    double c[4];           /* the constant value (divided by its norm), or q_0 of a keyed
-                              track all of whose velocity fields have 0 bits */
+    double c[4];           /* the value of a mode-0 or mode-2 track */
     double *keys;          /* q_0 .. q_n, 4 doubles each */
+    ga_block *blocks;      /* ceil(n / 16) velocity blocks */
     const unsigned char *bits;   /* the track's bit string (in the clip's payload) */
-    uint64_t voff;         /* bit offset of segment 0's velocity fields: 2 + 3 qbits */
-    unsigned vb[3], vsum;
     double vstep;
 } ga_rot;
 
@@ -1031,18 +1035,40 @@ static int name_cmp(const void *a, const void *b)
     return x->len ? memcmp(x->name, y->name, x->len) : 0;
 }
 
+/* An offset of SKEL (spec 3.2): 3 x f64 with decimals 255, else 3 x i32 n with
+ * the value n / 10^decimals. */
+static int rd_offset(ga_ctx *cx, ga_rd *r, unsigned decimals, double v[3], const char *field)
+{
+    static const double pow10[10] = {1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9};
+    for (int i = 0; i < 3; i++) {
+        if (decimals == 255)
+            TRY(rd_f64(cx, r, &v[i], field));
+        else {
+            uint32_t u;
+            int64_t n;
+            TRY(rd_u32(cx, r, &u, field));
+            n = u >= 0x80000000u ? (int64_t)u - ((int64_t)1 << 32) : (int64_t)u;
+            v[i] = (double)n / pow10[decimals];
+        }
+    }
+    return 0;
+}
+
 static int parse_skel(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
 {
     ga_rd r = {s->body, s->len, 0, "SKEL"};
-    unsigned skflags;
+    unsigned skflags, decimals;
     uint32_t J = c->J;
     size_t total = 0;
     const ga_joint **sorted;
     TRY(rd_u8(cx, &r, &skflags, "the skeleton flags"));
     if (skflags & ~3u)
         FAIL("SKEL: skeleton flags 0x%02x have bits other than bits 0 and 1", skflags);
-    /* a joint record has at least 2 + 4 + 1 + 80 bytes */
-    if (rd_left(&r) / 87 < J)
+    TRY(rd_u8(cx, &r, &decimals, "decimals"));
+    if (decimals > 9 && decimals != 255)
+        FAIL("SKEL: decimals %u is not 0 to 9 or 255", decimals);
+    /* a joint record has at least 2 + 4 + 1 bytes and its rest translation */
+    if (rd_left(&r) / (decimals == 255 ? 31 : 19) < J)
         FAIL("SKEL: a body of %llu bytes cannot hold %lu joint records",
              (unsigned long long)s->len, (unsigned long)J);
     c->joints = (ga_joint *)calloc(J, sizeof *c->joints);
@@ -1052,7 +1078,6 @@ static int parse_skel(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
         ga_joint *jt = &c->joints[j];
         uint32_t parent;
         unsigned flags;
-        double nrm;
         TRY(rd_str(cx, &r, 2, &jt->name, &jt->len, "a joint name"));
         TRY(rd_u32(cx, &r, &parent, "a parent index"));
         jt->parent = (int32_t)parent;
@@ -1063,21 +1088,33 @@ static int parse_skel(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
                  parent > 0x7FFFFFFFu ? -(long)(0xFFFFFFFFu - parent) - 1 : (long)parent,
                  (unsigned long)j);
         TRY(rd_u8(cx, &r, &flags, "joint flags"));
-        if (flags & 0xC0u)
-            FAIL("SKEL: joint %lu has flags 0x%02x with bit 6 or 7 set", (unsigned long)j, flags);
-        for (int i = 0; i < 10; i++)
-            TRY(rd_f64(cx, &r, &jt->rest[i], "the rest transform"));
-        if (!finite_all(jt->rest, 10))
-            FAIL("SKEL: joint %lu has a rest value that is not finite", (unsigned long)j);
-        nrm = qnorm(jt->rest + 3);
-        if (!(nrm > 0.5 && nrm < 2.0))
-            FAIL("SKEL: joint %lu has a rest rotation of norm %.17g, outside (0.5, 2)",
-                 (unsigned long)j, nrm);
-        qdiv(jt->rest + 3, nrm);
+        TRY(rd_offset(cx, &r, decimals, jt->rest, "a rest translation"));
+        if (flags & 64u) {
+            jt->rest[3] = 1.0;
+            jt->rest[4] = jt->rest[5] = jt->rest[6] = 0.0;
+        } else {
+            double nrm;
+            for (int i = 3; i < 7; i++)
+                TRY(rd_f64(cx, &r, &jt->rest[i], "a rest rotation"));
+            if (!finite_all(jt->rest + 3, 4))
+                FAIL("SKEL: joint %lu has a rest rotation that is not finite", (unsigned long)j);
+            nrm = qnorm(jt->rest + 3);
+            if (!(nrm > 0.5 && nrm < 2.0))
+                FAIL("SKEL: joint %lu has a rest rotation of norm %.17g, outside (0.5, 2)",
+                     (unsigned long)j, nrm);
+            qdiv(jt->rest + 3, nrm);
+        }
+        if (flags & 128u)
+            jt->rest[7] = jt->rest[8] = jt->rest[9] = 1.0;
+        else
+            for (int i = 7; i < 10; i++)
+                TRY(rd_f64(cx, &r, &jt->rest[i], "a rest scale"));
+        if (!finite_all(jt->rest, 3) || !finite_all(jt->rest + 7, 3))
+            FAIL("SKEL: joint %lu has a rest translation or scale that is not finite",
+                 (unsigned long)j);
         if (flags & 8u) {
             double es[3];
-            for (int i = 0; i < 3; i++)
-                TRY(rd_f64(cx, &r, &es[i], "an End Site offset"));
+            TRY(rd_offset(cx, &r, decimals, es, "an End Site offset"));
             if (!finite_all(es, 3))
                 FAIL("SKEL: joint %lu has an End Site offset that is not finite",
                      (unsigned long)j);
@@ -1090,9 +1127,15 @@ static int parse_skel(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
             unsigned nch;
             TRY(rd_u8(cx, &r, &nch, "a BVH channel count"));
             for (unsigned i = 0; i < nch; i++) {
-                const unsigned char *ch;
-                uint32_t chlen;
-                TRY(rd_str(cx, &r, 2, &ch, &chlen, "a BVH channel name"));
+                unsigned code;
+                TRY(rd_u8(cx, &r, &code, "a BVH channel code"));
+                if (code == 255) {
+                    const unsigned char *ch;
+                    uint32_t chlen;
+                    TRY(rd_str(cx, &r, 2, &ch, &chlen, "a BVH channel name"));
+                } else if (code > 5)
+                    FAIL("SKEL: joint %lu has BVH channel code %u, not 0 to 5 or 255",
+                         (unsigned long)j, code);
             }
         }
         total += (size_t)jt->len + 1;
@@ -1219,14 +1262,14 @@ static int parse_keys(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
     return rd_end(cx, &r);
 }
 
-/* The J track modes of ROTS, TRAN or SCAL. */
+/* The J track modes of ROTS, TRAN or SCAL: 0 constant, 1 keyed, 2 rest. */
 static int rd_modes(ga_ctx *cx, ga_rd *r, uint32_t J, const unsigned char **modes)
 {
     TRY(rd_need(cx, r, J, "the track modes"));
     *modes = r->p + r->i;
     for (uint32_t j = 0; j < J; j++)
-        if ((*modes)[j] > 1)
-            FAIL("%s: joint %lu has track mode %u, not 0 or 1", r->what, (unsigned long)j,
+        if ((*modes)[j] > 2)
+            FAIL("%s: joint %lu has track mode %u, not 0, 1 or 2", r->what, (unsigned long)j,
                  (*modes)[j]);
     r->i += J;
     return 0;
@@ -1244,6 +1287,97 @@ static int rd_list(ga_ctx *cx, const geoanim_clip *c, ga_rd *r, uint32_t j,
     return 0;
 }
 
+/* A quaternion from its largest component's index i (2 bits at bit 0 of bits) and
+ * the codes of the other three (qbits each, from bit 2): spec 3.5. */
+static void first_key(const unsigned char *bits, unsigned qbits, double q[4])
+{
+    const double N = (double)((1u << qbits) - 1u);
+    double other[3], sq;
+    unsigned i0 = bits_at(bits, 0, 2);
+    int o = 0;
+    for (int i = 0; i < 3; i++) {
+        double code = (double)bits_at(bits, 2 + (uint64_t)i * qbits, qbits);
+        other[i] = (2.0 * code / N - 1.0) / sqrt(2.0);
+    }
+    sq = 1.0 - other[0] * other[0] - other[1] * other[1] - other[2] * other[2];
+    for (unsigned i = 0; i < 4; i++)
+        q[i] = i == i0 ? sqrt(sq > 0.0 ? sq : 0.0) : other[o++];
+    qdiv(q, qnorm(q));
+}
+
+static int rd_qbits(ga_ctx *cx, ga_rd *r, uint32_t j, unsigned *qbits)
+{
+    TRY(rd_u8(cx, r, qbits, "qbits"));
+    if (*qbits < 4 || *qbits > 31)
+        FAIL("ROTS: joint %lu has qbits %u, outside [4, 31]", (unsigned long)j, *qbits);
+    return 0;
+}
+
+/* The keyed rotation track of joint j: its header, its bit string (the first key
+ * and the velocity blocks) and its keys. */
+static int rd_rot_track(ga_ctx *cx, geoanim_clip *c, ga_rd *r, uint32_t j)
+{
+    ga_rot *t = &c->rot[j];
+    const ga_list *kl;
+    const ga_metric *m = &c->metric[j];
+    unsigned qbits;
+    uint64_t nbits, avail, nblocks;
+    const unsigned char *bits;
+    TRY(rd_list(cx, c, r, j, &kl));
+    TRY(rd_qbits(cx, r, j, &qbits));
+    TRY(rd_f32(cx, r, &t->vstep, "vstep"));
+    if (!isfinite(t->vstep) || !(t->vstep > 0))
+        FAIL("ROTS: joint %lu has vstep %.9g, not finite and > 0", (unsigned long)j, t->vstep);
+    bits = r->p + r->i;
+    avail = 8 * rd_left(r);
+    nbits = 2 + 3 * (uint64_t)qbits;
+    nblocks = ((uint64_t)kl->n + 15) / 16;
+    /* each block takes 15 bits at least */
+    if (nbits + 15 * nblocks > avail)
+        FAIL("ROTS: body ends inside the bit string of joint %lu's rotation track",
+             (unsigned long)j);
+    t->blocks = (ga_block *)malloc((size_t)nblocks * sizeof *t->blocks);
+    t->keys = (double *)malloc(((size_t)kl->n + 1) * 4 * sizeof *t->keys);
+    if (t->blocks == NULL || t->keys == NULL)
+        FAIL("out of memory");
+    for (uint64_t b = 0; b < nblocks; b++) {
+        ga_block *bl = &t->blocks[b];
+        uint64_t cnt = (uint64_t)kl->n - 16 * b < 16 ? (uint64_t)kl->n - 16 * b : 16;
+        if (avail - nbits < 15)
+            FAIL("ROTS: body ends inside the bit string of joint %lu's rotation track",
+                 (unsigned long)j);
+        for (int i = 0; i < 3; i++)
+            bl->w[i] = (uint8_t)bits_at(bits, nbits + 5 * (uint64_t)i, 5);
+        nbits += 15;
+        bl->off = nbits;
+        bl->wsum = (uint8_t)(bl->w[0] + bl->w[1] + bl->w[2]);
+        if (bl->wsum != 0 && (avail - nbits) / bl->wsum < cnt)
+            FAIL("ROTS: body ends inside the bit string of joint %lu's rotation track",
+                 (unsigned long)j);
+        nbits += cnt * bl->wsum;
+    }
+    if ((nbits & 7) && (bits[nbits / 8] >> (nbits & 7)))
+        FAIL("ROTS: nonzero padding bits after joint %lu's rotation track", (unsigned long)j);
+    r->i += (nbits + 7) / 8;
+    t->bits = bits;
+    t->list = kl;
+
+    first_key(bits, qbits, t->keys);
+    for (uint32_t k = 0; k < kl->n; k++) {
+        const ga_block *bl = &t->blocks[k / 16];
+        uint64_t off = bl->off + (uint64_t)(k % 16) * bl->wsum;
+        double v[3], e[4];
+        for (int i = 0; i < 3; i++) {
+            v[i] = t->vstep * (double)sbits_at(bits, off, bl->w[i]);
+            off += bl->w[i];
+        }
+        geo_exp(m, t->keys + 4 * (size_t)k, v[0], v[1], v[2], e);
+        qdiv(e, qnorm(e));
+        memcpy(t->keys + 4 * ((size_t)k + 1), e, sizeof e);
+    }
+    return 0;
+}
+
 static int parse_rots(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
 {
     ga_rd r = {s->body, s->len, 0, "ROTS"};
@@ -1254,94 +1388,25 @@ static int parse_rots(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
         FAIL("out of memory");
     for (uint32_t j = 0; j < c->J; j++) {
         ga_rot *t = &c->rot[j];
-        double nrm;
+        unsigned qbits;
+        const unsigned char *bits;
+        if (modes[j] == 2)
+            memcpy(t->c, c->joints[j].rest + 3, sizeof t->c);
         if (modes[j] != 0)
             continue;
-        for (int i = 0; i < 4; i++)
-            TRY(rd_f64(cx, &r, &t->c[i], "a constant rotation"));
-        if (!finite_all(t->c, 4))
-            FAIL("ROTS: joint %lu has a constant rotation that is not finite", (unsigned long)j);
-        nrm = qnorm(t->c);
-        if (!(nrm > 0.5 && nrm < 2.0))
-            FAIL("ROTS: joint %lu has a constant rotation of norm %.17g, outside (0.5, 2)",
-                 (unsigned long)j, nrm);
-        qdiv(t->c, nrm);
+        TRY(rd_qbits(cx, &r, j, &qbits));
+        TRY(rd_bits(cx, &r, 2 + 3 * (uint64_t)qbits, &bits, "a constant rotation"));
+        first_key(bits, qbits, t->c);
     }
-    for (uint32_t j = 0; j < c->J; j++) {
-        ga_rot *t = &c->rot[j];
-        const ga_list *kl;
-        const ga_metric *m = &c->metric[j];
-        unsigned qbits, vb[3], i0;
-        uint64_t nbits, off;
-        const unsigned char *bits;
-        double q[4], nq, other[3], sq;
-        int o;
-        if (modes[j] != 1)
-            continue;
-        TRY(rd_list(cx, c, &r, j, &kl));
-        TRY(rd_u8(cx, &r, &qbits, "qbits"));
-        if (qbits < 4 || qbits > 31)
-            FAIL("ROTS: joint %lu has qbits %u, outside [4, 31]", (unsigned long)j, qbits);
-        for (int i = 0; i < 3; i++) {
-            TRY(rd_u8(cx, &r, &vb[i], "vbits"));
-            if (vb[i] > 31)
-                FAIL("ROTS: joint %lu has vbits %u, above 31", (unsigned long)j, vb[i]);
-        }
-        TRY(rd_f32(cx, &r, &t->vstep, "vstep"));
-        if (!isfinite(t->vstep) || !(t->vstep > 0))
-            FAIL("ROTS: joint %lu has vstep %.9g, not finite and > 0", (unsigned long)j,
-                 t->vstep);
-        t->vsum = vb[0] + vb[1] + vb[2];
-        nbits = 2 + 3 * (uint64_t)qbits + (uint64_t)kl->n * t->vsum;
-        TRY(rd_bits(cx, &r, nbits, &bits, "a rotation track's bit string"));
-
-        /* the first key */
-        {
-            const double N = (double)((1u << qbits) - 1u);
-            i0 = bits_at(bits, 0, 2);
-            for (int i = 0; i < 3; i++) {
-                double code = (double)bits_at(bits, 2 + (uint64_t)i * qbits, qbits);
-                other[i] = (2.0 * code / N - 1.0) / sqrt(2.0);
-            }
-            sq = 1.0 - other[0] * other[0] - other[1] * other[1] - other[2] * other[2];
-            o = 0;
-            for (unsigned i = 0; i < 4; i++)
-                q[i] = i == i0 ? sqrt(sq > 0.0 ? sq : 0.0) : other[o++];
-            nq = qnorm(q);
-            qdiv(q, nq);
-        }
-        t->bits = bits;
-        t->voff = 2 + 3 * (uint64_t)qbits;
-        t->vb[0] = vb[0];
-        t->vb[1] = vb[1];
-        t->vb[2] = vb[2];
-        if (t->vsum == 0) {
-            /* every velocity is 0: EXP(q, 0) = q, so every key and every pose is q_0 */
-            memcpy(t->c, q, sizeof q);
-            continue;
-        }
-        t->list = kl;
-        t->keys = (double *)malloc(((size_t)kl->n + 1) * 4 * sizeof *t->keys);
-        if (t->keys == NULL)
-            FAIL("out of memory");
-        memcpy(t->keys, q, sizeof q);
-        off = t->voff;
-        for (uint32_t k = 0; k < kl->n; k++) {
-            double v[3], e[4], ne;
-            for (int i = 0; i < 3; i++) {
-                v[i] = t->vstep * (double)sbits_at(bits, off, vb[i]);
-                off += vb[i];
-            }
-            geo_exp(m, t->keys + 4 * (size_t)k, v[0], v[1], v[2], e);
-            ne = qnorm(e);
-            qdiv(e, ne);
-            memcpy(t->keys + 4 * ((size_t)k + 1), e, sizeof e);
-        }
-    }
+    for (uint32_t j = 0; j < c->J; j++)
+        if (modes[j] == 1)
+            TRY(rd_rot_track(cx, c, &r, j));
     return rd_end(cx, &r);
 }
 
-static int parse_vecs(ga_ctx *cx, geoanim_clip *c, const ga_sec *s, const char *what,
+/* TRAN or SCAL; rest is the index in a joint's rest values of the ones a mode-2
+ * track takes (0: translation, 7: scale). */
+static int parse_vecs(ga_ctx *cx, geoanim_clip *c, const ga_sec *s, const char *what, int rest,
                       ga_vec **out)
 {
     ga_rd r = {s->body, s->len, 0, what};
@@ -1352,6 +1417,8 @@ static int parse_vecs(ga_ctx *cx, geoanim_clip *c, const ga_sec *s, const char *
     if (v == NULL)
         FAIL("out of memory");
     for (uint32_t j = 0; j < c->J; j++) {
+        if (modes[j] == 2)
+            memcpy(v[j].c, c->joints[j].rest + rest, sizeof v[j].c);
         if (modes[j] != 0)
             continue;
         for (int i = 0; i < 3; i++)
@@ -1544,9 +1611,9 @@ static int parse_file(ga_ctx *cx, geoanim_clip *c, const unsigned char *data, si
     TRY(parse_metr(cx, c, &sec[S_METR]));
     TRY(parse_keys(cx, c, &sec[S_KEYS]));
     TRY(parse_rots(cx, c, &sec[S_ROTS]));
-    TRY(parse_vecs(cx, c, &sec[S_TRAN], "TRAN", &c->tran));
+    TRY(parse_vecs(cx, c, &sec[S_TRAN], "TRAN", 0, &c->tran));
     if (c->has_scale)
-        TRY(parse_vecs(cx, c, &sec[S_SCAL], "SCAL", &c->scal));
+        TRY(parse_vecs(cx, c, &sec[S_SCAL], "SCAL", 7, &c->scal));
     if (sec[S_XTRA].present) {
         int ok;
         if (!utf8_valid(sec[S_XTRA].body, sec[S_XTRA].len))
@@ -1565,8 +1632,10 @@ void geoanim_close(geoanim_clip *c)
     if (c == NULL)
         return;
     if (c->rot != NULL)
-        for (uint32_t j = 0; j < c->J; j++)
+        for (uint32_t j = 0; j < c->J; j++) {
             free(c->rot[j].keys);
+            free(c->rot[j].blocks);
+        }
     if (c->lists != NULL)
         for (uint32_t i = 0; i < c->L; i++)
             free(c->lists[i].f);
@@ -1665,6 +1734,7 @@ static long find_segment(const ga_list *kl, double x, double *u)
 static void sample_rot(const geoanim_clip *c, uint32_t j, double x, double o[4])
 {
     const ga_rot *t = &c->rot[j];
+    const ga_block *bl;
     double u, v[3];
     long k;
     uint64_t off;
@@ -1677,10 +1747,11 @@ static void sample_rot(const geoanim_clip *c, uint32_t j, double x, double o[4])
         memcpy(o, t->keys + 4 * (size_t)t->list->n, 4 * sizeof *o);
         return;
     }
-    off = t->voff + (uint64_t)k * t->vsum;
+    bl = &t->blocks[k / 16];
+    off = bl->off + (uint64_t)(k % 16) * bl->wsum;
     for (int i = 0; i < 3; i++) {
-        v[i] = u * (t->vstep * (double)sbits_at(t->bits, off, t->vb[i]));
-        off += t->vb[i];
+        v[i] = u * (t->vstep * (double)sbits_at(t->bits, off, bl->w[i]));
+        off += bl->w[i];
     }
     geo_exp(&c->metric[j], t->keys + 4 * (size_t)k, v[0], v[1], v[2], o);
 }

@@ -35,12 +35,12 @@
  * modified, so several threads may sample the same clip at once.
  *
  * Memory of an opened clip: the payload after decompression, 32 bytes per key of
- * each keyed rotation track with velocity bits, 4 bytes per key frame of each
- * key list with dbits > 0, and a few hundred bytes per joint.  A key list or a
- * track whose fields all have 0 bits takes no memory per key (its key frames
- * are k dmin; its keys all equal the first one, or base for a vector track),
- * so a small file cannot make the reader allocate much more than its payload
- * through counts that its bytes do not hold.
+ * each keyed rotation track plus 16 bytes per block of 16 segments, 4 bytes per
+ * key frame of each key list with dbits > 0, and a few hundred bytes per joint.
+ * A key list with dbits = 0 (key frames k dmin) and a vector track take no
+ * memory per key (vector keys are decoded from their bit string when sampled).
+ * A rotation track's bit string holds at least 15 bits per 16 segments, so its
+ * keys take at most about 280 bytes per byte of the payload.
  *
  * Files of major version 1 or 2 are refused with a message naming the version.
  */
