@@ -21,7 +21,8 @@ from .. import __version__
 from ..errors import FormatError, GeoanimError, warn
 from .gltf import (SAFE_EXTENSION_PREFIXES, GltfDoc, as_list, flush_warnings, is_int, load_uri,
                    parse_container, read_gltf)
-from .gltf_compact import FLOAT, fit_clip
+from . import gltf_meshopt as mo
+from .gltf_compact import FLOAT, fit_clip, time_exponent
 
 __all__ = ["accessor_refs", "view_refs", "compact_views", "prune_accessors", "doc_extensions",
            "encode_model", "finish", "skeletal_animations"]
@@ -139,6 +140,17 @@ class Blob:
         self.views.append(bv)
         return len(self.views) - 1
 
+    def add_raw(self, raw: bytes) -> int:
+        """Append ``raw`` (4-byte aligned) without a bufferView; returns its offset."""
+        pad = -self.size % 4
+        if pad:
+            self.parts.append(b"\x00" * pad)
+            self.size += pad
+        off = self.size
+        self.parts.append(bytes(raw))
+        self.size += len(raw)
+        return off
+
     def data(self) -> bytes:
         raw = b"".join(self.parts)
         return raw + b"\x00" * (-len(raw) % 4)
@@ -184,6 +196,12 @@ def compact_views(doc: dict, src: GltfDoc, blob: Blob, new_data: dict | None = N
         raw, _ = src.view_bytes(v)
         old = views[v]
         fields = {k: old[k] for k in old if k not in ("buffer", "byteOffset", "byteLength")}
+        ext = fields.get("extensions")
+        if isinstance(ext, dict) and mo.EXT in ext:       # copied decompressed
+            ext = {k: x for k, x in ext.items() if k != mo.EXT}
+            fields.pop("extensions")
+            if ext:
+                fields["extensions"] = ext
         if v in whole:
             vmap[v] = blob.add_view(raw, **fields)
             continue
@@ -216,12 +234,59 @@ def compact_views(doc: dict, src: GltfDoc, blob: Blob, new_data: dict | None = N
     for c, k in list(view_refs(doc)):
         if is_int(c[k]) and c[k] in vmap:
             c[k] = vmap[c[k]]
+    grouped = {}
     for i in sorted(new_data):
-        raw, target = new_data[i]
-        accessors[i]["bufferView"] = blob.add_view(raw)
+        raw, group = new_data[i]
+        if group is None:
+            accessors[i]["bufferView"] = blob.add_view(raw)
+        else:
+            grouped.setdefault((group["filter"], group["stride"]), []).append((i, raw, group["enc"]))
+    for (filt, stride), items in sorted(grouped.items()):
+        _meshopt_view(doc, blob, accessors, filt, stride, items)
     doc["bufferViews"] = blob.views
     if not blob.views:
         del doc["bufferViews"]
+
+
+MESHOPT_FALLBACK = "__geoanim_meshopt_fallback"
+
+
+def _meshopt_view(doc, blob: Blob, accessors, filt: str, stride: int, items) -> None:
+    """One bufferView for accessors ``items`` (``(index, bytes a runtime reads, filter input)``),
+    compressed with EXT_meshopt_compression (``ATTRIBUTES``, ``filt``) into buffer 0 when that is
+    smaller, the view itself in the fallback buffer (no data: the extension is required)."""
+    raw = b"".join(r for _, r, _ in items)
+    enc = b"".join(e for _, _, e in items)
+    packed = mo.encode_attributes(enc, stride)
+    if len(packed) >= len(raw):                # not worth it: plain, one view for the group
+        v = blob.add_view(raw)
+        off = 0
+        for i, r, _ in items:
+            accessors[i]["bufferView"] = v
+            if off:
+                accessors[i]["byteOffset"] = off
+            off += len(r)
+        return
+    fb = doc.setdefault(MESHOPT_FALLBACK, [0])
+    start = fb[0] + (-fb[0] % 4)
+    fb[0] = start + len(raw)
+    ext = {"buffer": 0, "byteLength": len(packed), "byteStride": stride, "count": len(raw) // stride,
+           "mode": "ATTRIBUTES"}
+    if filt != "NONE":
+        ext["filter"] = filt
+    off = blob.add_raw(packed)
+    if off:
+        ext["byteOffset"] = off
+    view = {"buffer": 1, "byteLength": len(raw), "extensions": {mo.EXT: ext}}
+    if start:
+        view["byteOffset"] = start
+    blob.views.append(view)
+    off = 0
+    for i, r, _ in items:
+        accessors[i]["bufferView"] = len(blob.views) - 1
+        if off:
+            accessors[i]["byteOffset"] = off
+        off += len(r)
 
 
 def image_mime(raw: bytes):
@@ -264,13 +329,22 @@ def embed_images(doc: dict, blob: Blob, base_dir, warnings: list) -> None:
 
 def finish(doc: dict, blob: bytes, binary: bool) -> bytes:
     """Serialise ``doc`` with ``blob`` as its single buffer (GLB, or .gltf with a data: URI)."""
-    if blob:
+    fallback = doc.pop(MESHOPT_FALLBACK, None)
+    if blob or fallback:
         buf = {"byteLength": len(blob)}
         if not binary:
             buf["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode("ascii")
         doc["buffers"] = [buf]
+        if fallback:                       # meshopt: the uncompressed views' placeholder, no data
+            doc["buffers"].append({"byteLength": fallback[0], "extensions": {mo.EXT: {"fallback": True}}})
     else:
         doc.pop("buffers", None)
+    for key in ("extensionsUsed", "extensionsRequired"):      # declared exactly when used
+        names = [x for x in doc.get(key, []) if x != mo.EXT] + ([mo.EXT] if fallback else [])
+        if names:
+            doc[key] = names
+        else:
+            doc.pop(key, None)
     asset = dict(doc.get("asset", {}))
     asset["generator"] = f"geoanim {__version__}"
     doc["asset"] = asset
@@ -341,13 +415,20 @@ def _quant_fields(ctype: int) -> dict:
     return {} if ctype == FLOAT else {"normalized": True}
 
 
-def _add_accessor(doc, new_data, raw: bytes, ctype: int, count: int, atype: str, **extra) -> int:
+def _add_accessor(doc, new_data, raw: bytes, ctype: int, count: int, atype: str, group=None,
+                  **extra) -> int:
     acc = {"componentType": ctype, "count": int(count), "type": atype}
     acc.update(extra)
     doc.setdefault("accessors", []).append(acc)
     i = len(doc["accessors"]) - 1
-    new_data[i] = (raw, None)
+    new_data[i] = (raw, group)
     return i
+
+
+def _new_bytes(item) -> int:
+    """Bytes an accessor of ``new_data`` adds: stored, or its estimated meshopt share."""
+    raw, group = item
+    return len(raw) if group is None else mo.group_bytes(group["enc"], group["stride"])
 
 
 def _frame_times(clip, offset: float) -> np.ndarray:
@@ -365,10 +446,9 @@ def _frame_times(clip, offset: float) -> np.ndarray:
     return t
 
 
-def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
-    """The animation dict of ``chans`` (new accessors appended to ``doc``), with the channels of
-    ``old`` that the clip does not cover kept as they are."""
-    nodes = clip.skeleton.gltf_nodes
+def clip_times(clip) -> np.ndarray:
+    """float32 time of every frame of ``clip`` as written (:func:`_frame_times` from the source's
+    first key time)."""
     offset = clip.extra.get("gltf_time_offset", 0.0) if isinstance(clip.extra, dict) else 0.0
     try:
         offset = float(offset)
@@ -376,19 +456,37 @@ def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
         offset = 0.0
     if not np.isfinite(offset):
         offset = 0.0
-    table = _frame_times(clip, offset)
-    inputs = {}
+    return _frame_times(clip, offset)
+
+
+def _compact_animation(doc, new_data, clip, chans, old: dict, inputs=None) -> dict:
+    """The animation dict of ``chans`` (new accessors appended to ``doc``), with the channels of
+    ``old`` that the clip does not cover kept as they are.  ``inputs``: time accessors already
+    written (by their bytes), shared."""
+    nodes = clip.skeleton.gltf_nodes
+    table = clip_times(clip)
+    inputs = {} if inputs is None else inputs
     samplers, channels, covered = [], [], set()
+    meshopt = any(ch.filt for ch in chans)
+    texp = time_exponent(table) if meshopt and clip.frames > 1 else None
     for ch in chans:
-        t = table[ch.keys]
+        if texp is not None:           # meshopt: times quantized (EXPONENTIAL), as fit_clip played them
+            enc = mo.exp_encode(table[ch.keys].astype(np.float64), texp)
+            t = mo.exp_decode(enc)
+            grp = {"filter": "EXPONENTIAL", "stride": 4, "enc": enc.tobytes()}
+        else:
+            t = table[ch.keys]
+            grp = {"filter": "NONE", "stride": 4, "enc": t.tobytes()} if meshopt else None
         key = t.tobytes()
         if key not in inputs:
-            inputs[key] = _add_accessor(doc, new_data, key, FLOAT, len(t), "SCALAR",
+            inputs[key] = _add_accessor(doc, new_data, key, FLOAT, len(t), "SCALAR", group=grp,
                                         min=[float(t.min())], max=[float(t.max())])
         n = int(nodes[ch.joint])
         atype = "VEC4" if ch.path == "rotation" else "VEC3"
+        grp = None if not ch.filt else {"filter": ch.filt, "stride": ch.enc.itemsize * ch.enc.shape[1],
+                                        "enc": ch.enc.tobytes()}
         out = _add_accessor(doc, new_data, ch.values.tobytes(), ch.ctype, len(ch.keys), atype,
-                            **_quant_fields(ch.ctype))
+                            group=grp, **_quant_fields(ch.ctype))
         samplers.append({"input": inputs[key], "output": out, "interpolation": ch.interp})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": n, "path": ch.path}})
         covered.add((n, ch.path))
@@ -417,12 +515,33 @@ def _compact_animation(doc, new_data, clip, chans, old: dict) -> dict:
 
 
 def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None, fps=None,
-                 max_error=None, metric: str = "vv", shell=None, progress=None):
+                 max_error=None, metric: str = "vv", shell=None, progress=None, meshopt: bool = False):
+    """``(bytes, report)``: the model of ``data`` with every skeletal animation (or those in
+    ``animations``) replaced by its compact samplers within ``max_error``; see
+    :func:`_encode_model`.  ``meshopt``: the animation data compressed with
+    EXT_meshopt_compression (then a required extension: runtimes without a meshopt decoder, such
+    as Blender 3.4's importer, refuse the file), unless the plain output is the smaller file
+    (tiny animations: each compressed stream has a 33-byte header and tail)."""
+    kw = dict(binary=binary, animations=animations, fps=fps, max_error=max_error, metric=metric,
+              shell=shell, progress=progress)
+    out, report = _encode_model(data, path, meshopt=meshopt, **kw)
+    if meshopt:
+        plain, rep = _encode_model(data, path, meshopt=False, **dict(kw, progress=None))
+        report["meshopt"] = len(plain) > len(out)
+        if len(plain) <= len(out):
+            return plain, dict(rep, meshopt=False)
+    return out, report
+
+
+def _encode_model(data: bytes, path: str, *, binary: bool = True, animations=None, fps=None,
+                  max_error=None, metric: str = "vv", shell=None, progress=None, meshopt: bool = False):
     """``(bytes, report)``: the model of ``data`` with every skeletal animation (or those in
     ``animations``) replaced by its compact LINEAR samplers within ``max_error``.
 
     ``max_error`` / ``shell``: file units or ``"P%"`` of the skeleton height (``rot``: degrees);
     default 0.1 % of the height (:data:`geoanim.io.gltf_compact.DEFAULT_BOUND_REL`).
+    ``meshopt``: meshopt channels (:func:`geoanim.io.gltf_compact.fit_clip` ``codec``) in
+    EXT_meshopt_compression views.
     """
     from ..encoder.keyselect import parse_max_error, parse_shell
     base_dir = os.path.dirname(os.path.abspath(path)) if path != "-" else os.getcwd()
@@ -437,6 +556,7 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
         exts = doc_extensions(doc)
         safe = all(e.startswith(SAFE_EXTENSION_PREFIXES) for e in exts)
         new_data: dict = {}
+        shared_inputs: dict = {}           # time accessors by their bytes, over every animation
         anims = doc["animations"]
         report = {"animations": []}
         for i, clip in clips:
@@ -450,16 +570,20 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
             nodes = clip.skeleton.gltf_nodes or ()
             keep = {(j, p) for j, n in enumerate(nodes) for p in ("translation", "rotation", "scale")
                     if (n, p) in others}
-            chans, rep = fit_clip(clip, bound, metric, sh, keep=keep)
+            chans, rep = fit_clip(clip, bound, metric, sh, keep=keep, codec="meshopt" if meshopt else None,
+                                  times=clip_times(clip) if meshopt else None)
             old = anims[i] if isinstance(anims[i], dict) else {}
             n_acc = len(doc.get("accessors") or [])
-            new_anim = _compact_animation(doc, new_data, clip, chans, old)
-            added = sum(len(new_data[k][0]) for k in range(n_acc, len(doc.get("accessors") or [])))
+            saved_inputs = dict(shared_inputs)
+            new_anim = _compact_animation(doc, new_data, clip, chans, old, shared_inputs)
+            added = sum(_new_bytes(new_data[k]) for k in range(n_acc, len(doc.get("accessors") or [])))
             before = animation_data_bytes(doc, old)
             if added >= before:                    # the source's samplers are smaller: kept exact
                 for k in range(n_acc, len(doc["accessors"])):
                     new_data.pop(k, None)
                 del doc["accessors"][n_acc:]
+                shared_inputs.clear()
+                shared_inputs.update(saved_inputs)
                 rep.update(achieved=0.0, keys=None, kept=True)
             else:
                 anims[i] = new_anim
@@ -507,7 +631,7 @@ def encode_model_job(job: dict, data: bytes, shown: str) -> dict:
     blob, report = encode_model(data, job["input"], binary=(job["kind"] == "glb"),
                                 animations=job["animation"] or None, fps=job["fps"],
                                 max_error=opts.get("max_error"), metric=opts.get("error_metric", "vv"),
-                                shell=opts.get("shell"))
+                                shell=opts.get("shell"), meshopt=bool(job.get("meshopt")))
     src_anim = sum(a["source_animation_bytes"] for a in report["animations"])
     return {"data": blob, "report": report, "source_bytes": len(data), "source_animation_bytes": src_anim}
 
