@@ -104,66 +104,6 @@ def split_payload(payload: bytes):
     return out
 
 
-def rest_extremes(data: bytes) -> float:
-    """The largest magnitude of a rest translation, rest scale or End Site value in the
-    SKEL of a file that a reader accepted (0.0 when it cannot be parsed)."""
-    try:
-        secs = {t: b for t, _, b in split_payload(payload_of(data))}
-        J = struct.unpack_from("<I", secs[b"HEAD"], 12)[0]
-        b = secs[b"SKEL"]
-        dec = b[1]
-        pos, worst = 2, 0.0
-
-        def offset():
-            nonlocal pos
-            if dec == 255:
-                v = struct.unpack_from("<3d", b, pos)
-                pos += 24
-            else:
-                v = tuple(n / 10 ** dec for n in struct.unpack_from("<3i", b, pos))
-                pos += 12
-            return v
-
-        for _ in range(J):
-            n = struct.unpack_from("<H", b, pos)[0]
-            pos += 2 + n
-            _, fl = struct.unpack_from("<iB", b, pos)
-            pos += 5
-            vals = list(offset())
-            if not fl & 64:
-                pos += 32
-            if not fl & 128:
-                vals += struct.unpack_from("<3d", b, pos)
-                pos += 24
-            if fl & 8:
-                vals += offset()
-            worst = max([worst] + [abs(v) for v in vals])
-            if fl & 16:
-                pos += 4
-            if fl & 32:
-                nch = b[pos]
-                pos += 1
-                for _ in range(nch):
-                    code = b[pos]
-                    pos += 1
-                    if code == 255:
-                        pos += 2 + struct.unpack_from("<H", b, pos)[0]
-        return worst
-    except Exception:
-        return 0.0
-
-
-def xtra_body(data: bytes):
-    """The XTRA body of a well-formed file (None without XTRA or when unparsable)."""
-    try:
-        for t, _, b in split_payload(payload_of(data)):
-            if t == b"XTRA":
-                return b
-    except Exception:
-        pass
-    return None
-
-
 def join_payload(sections) -> bytes:
     return b"".join(t + struct.pack("<IQ", f, len(b)) + b for t, f, b in sections)
 

@@ -729,7 +729,7 @@ def test_refusal_parity_with_python(fuzz_binary, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     verdicts = dict(line.split(" ", 1) for line in r.stdout.splitlines()[:-1])
     assert len(verdicts) == 1000
-    mismatches, known = [], {}
+    mismatches = []
     for name, verdict in sorted(verdicts.items()):
         data = (out / f"{name}.geoanim").read_bytes()
         try:
@@ -740,38 +740,11 @@ def test_refusal_parity_with_python(fuzz_binary, tmp_path):
             py_ok = False
             py_msg = f"{type(e).__name__}: {e}"
         c_ok = verdict == "ok"
-        if c_ok == py_ok:
-            continue
-        why = known_divergence(data, c_ok)
-        if why:
-            known[why] = known.get(why, 0) + 1
-        else:
+        if c_ok != py_ok:
             mismatches.append((name, verdict, py_msg))
     print(f"refusal parity: {len(verdicts)} mutated containers, "
-          f"{sum(v == 'ok' for v in verdicts.values())} opened by C; known divergences: {known or 'none'}")
+          f"{sum(v == 'ok' for v in verdicts.values())} opened by C")
     assert not mismatches, mismatches[:20]
-
-
-def known_divergence(data: bytes, c_ok: bool):
-    """Why C and the Python reader may differ on ``data`` (None when they must agree):
-    the Python reader bounds rest translations, rest scales and End Site offsets by
-    1e12, which docs/format.md does not (C accepts any finite value); and it takes
-    ``NaN`` and ``Infinity`` in XTRA, which RFC 8259 does not (C refuses them)."""
-    if c_ok and gw.rest_extremes(data) > 1e12:
-        return "rest or End Site value above 1e12"
-    body = gw.xtra_body(data)
-    if not c_ok and body is not None:
-        def no_constants(c):
-            raise ValueError(c)
-        try:
-            json.loads(body.decode())
-        except Exception:
-            return None
-        try:
-            json.loads(body.decode(), parse_constant=no_constants)
-        except ValueError:
-            return "NaN or Infinity in XTRA"
-    return None
 
 
 def _corpus_clips():
@@ -814,8 +787,8 @@ def test_corpus_against_python(build, tmp_path):
 
 
 def test_targeted_refusals_match_python():
-    """Every container of BAD is refused by the Python reader too, except those whose
-    XTRA holds NaN or Infinity (see known_divergence)."""
+    """Every container of BAD is refused by the Python reader too (XTRA with NaN or
+    Infinity included: RFC 8259 has neither)."""
     opener = python_reader()
     if opener is None:
         pytest.skip("the Python reader of version 3 (geoanim.open / geoanim.sampler) is not available")
@@ -826,7 +799,7 @@ def test_targeted_refusals_match_python():
         except Exception:
             continue
         accepted.append(name)
-    assert accepted == ["XTRA Infinity", "XTRA NaN"]
+    assert accepted == []
 
 
 def test_random_clips_against_python(build, tmp_path):

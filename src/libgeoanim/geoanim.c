@@ -983,6 +983,15 @@ typedef struct {
     uint64_t len;
 } ga_sec;
 
+/* |v| <= 1e12 for every component (rest translations, rest scales, End Site offsets) */
+static int in_range(const double *v, int n)
+{
+    for (int i = 0; i < n; i++)
+        if (!(fabs(v[i]) <= 1e12))
+            return 0;
+    return 1;
+}
+
 static int finite_all(const double *v, int n)
 {
     for (int i = 0; i < n; i++)
@@ -1112,12 +1121,16 @@ static int parse_skel(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
         if (!finite_all(jt->rest, 3) || !finite_all(jt->rest + 7, 3))
             FAIL("SKEL: joint %lu has a rest translation or scale that is not finite",
                  (unsigned long)j);
+        if (!in_range(jt->rest, 3) || !in_range(jt->rest + 7, 3))
+            FAIL("SKEL: joint %lu has a rest translation or scale beyond 1e12", (unsigned long)j);
         if (flags & 8u) {
             double es[3];
             TRY(rd_offset(cx, &r, decimals, es, "an End Site offset"));
             if (!finite_all(es, 3))
                 FAIL("SKEL: joint %lu has an End Site offset that is not finite",
                      (unsigned long)j);
+            if (!in_range(es, 3))
+                FAIL("SKEL: joint %lu has an End Site offset beyond 1e12", (unsigned long)j);
         }
         if (flags & 16u) {
             uint32_t node;
@@ -1219,12 +1232,16 @@ static int parse_keys(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
     c->lists = (ga_list *)calloc(L, sizeof *c->lists);
     if (c->lists == NULL)
         FAIL("out of memory");
+    uint64_t total = 0;
     for (uint32_t i = 0; i < L; i++) {
         ga_list *kl = &c->lists[i];
         uint32_t n, dmin;
         unsigned dbits;
         const unsigned char *bits;
         TRY(rd_u32(cx, &r, &n, "a segment count"));
+        total += n;
+        if (total > ((uint64_t)1 << 24))
+            FAIL("KEYS: more than 2^24 segments in all");
         if (n < 1 || n > last)
             FAIL("KEYS: list %lu has %lu segments, outside [1, F - 1 = %llu]", (unsigned long)i,
                  (unsigned long)n, (unsigned long long)last);

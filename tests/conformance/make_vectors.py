@@ -218,7 +218,7 @@ def bad_vectors(good: dict) -> dict:
         "bad_side": (_edit_section(d, b"METR", lambda b: b[:16] + b"\2" + b[17:]), "side 2"),
         "keys_sum": (_edit_section(d, b"KEYS", lambda b: b[:8] + struct.pack("<I", struct.unpack("<I", b[8:12])[0] + 1)
                                    + b[12:]), "a key list that does not end at the last frame"),
-        "mode_byte": (_edit_section(d, b"ROTS", lambda b: b"\2" + b[1:]), "track mode 2"),
+        "mode_byte": (_edit_section(d, b"ROTS", lambda b: b"\3" + b[1:]), "track mode 3"),
         "head_flags": (_edit_section(d, b"HEAD", lambda b: b[:16] + b"\2" + b[17:]), "unknown clip flags"),
         "scal_without_flag": (_rewrap(d, v3.payload(d) + b"SCAL" + struct.pack("<IQ", 1, 10) + b"\0" * 10),
                               "SCAL without HEAD flag bit 0"),

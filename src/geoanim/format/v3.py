@@ -31,6 +31,8 @@ REQUIRED3 = {"HEAD": True, "SKEL": True, "METR": True, "KEYS": True, "ROTS": Tru
              "SCAL": True, "XTRA": False}
 
 DBITS_MAX = 28
+MAX_SEGMENTS = 1 << 24
+"""Most segments the key lists of one container hold together."""
 QBITS = (4, 31)
 WIDTH_BITS = 5
 TBITS_MAX = 32
@@ -458,9 +460,9 @@ def _unpack(data: bytes) -> Tracks:
     extra = {}
     if "XTRA" in secs:
         try:
-            extra = json.loads(secs["XTRA"][1].decode("utf-8"))
+            extra = json.loads(secs["XTRA"][1].decode("utf-8"), parse_constant=_no_constant)
         except (UnicodeDecodeError, ValueError):
-            raise FormatError("XTRA is not valid JSON") from None
+            raise FormatError("XTRA is not valid JSON (RFC 8259)") from None
         if not isinstance(extra, dict):
             raise FormatError("XTRA is not a JSON object")
     return Tracks(fps=float(fps), frames=int(F), skeleton=skeleton, animated_rotation=anim[0],
@@ -472,6 +474,10 @@ def _unpack(data: bytes) -> Tracks:
                   stored_compression=("none", "zlib")[data[12]])
 
 
+def _no_constant(name):
+    raise ValueError(f"{name} is not JSON")
+
+
 def _read_keys(body: bytes, F: int, J: int) -> list:
     r = Reader(body, "KEYS")
     L = r.u32()
@@ -480,8 +486,12 @@ def _read_keys(body: bytes, F: int, J: int) -> list:
     if F == 1 and L:
         raise FormatError("KEYS: a one-frame clip has no key lists")
     out = []
+    total = 0
     for i in range(L):
         n, dmin, dbits = r.unpack("IIB")
+        total += n
+        if total > MAX_SEGMENTS:
+            raise FormatError(f"KEYS: more than {MAX_SEGMENTS} segments in all")
         if not (1 <= n <= F - 1) or dmin < 1 or dbits > DBITS_MAX:
             raise FormatError(f"KEYS: list {i} has bad fields (n {n}, dmin {dmin}, dbits {dbits})")
         c = unpack_fields(r.take((n * dbits + 7) // 8), np.full(n, dbits), f"KEYS list {i}").astype(np.int64)
