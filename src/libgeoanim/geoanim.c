@@ -832,6 +832,14 @@ static void expq(double x0, double x1, double x2, double o[4])
         double t2 = th * th, t4 = t2 * t2;
         s = 0.5 - t2 / 48.0 + t4 / 3840.0;
         c = 1.0 - t2 / 8.0 + t4 / 384.0;
+    } else if (th < 0.5) {
+        /* sin(th/2)/th and cos(th/2) by their Taylor series to th^12: within 1e-17 of the
+           exact values below 0.5 rad (spec 7 allows 1e-6), without libm's sin and cos */
+        double t2 = th * th;
+        s = 0.5 + t2 * (-1.0 / 48.0 + t2 * (1.0 / 3840.0 + t2 * (-1.0 / 645120.0 + t2 * (1.0 / 185794560.0
+            + t2 * (-1.0 / 81749606400.0 + t2 * (1.0 / 51011754393600.0))))));
+        c = 1.0 + t2 * (-1.0 / 8.0 + t2 * (1.0 / 384.0 + t2 * (-1.0 / 46080.0 + t2 * (1.0 / 10321920.0
+            + t2 * (-1.0 / 3715891200.0 + t2 * (1.0 / 1961990553600.0))))));
     } else {
         s = sin(th / 2.0) / th;
         c = cos(th / 2.0);
@@ -920,6 +928,8 @@ typedef struct {
     uint32_t n;            /* segments */
     uint32_t dmin;
     uint32_t *f;           /* key frames f_0 .. f_n, or NULL when dbits == 0 (f_k = k dmin) */
+    uint32_t *look;        /* look[x >> shift]: the segment holding frame x >> shift << shift */
+    unsigned shift;
 } ga_list;
 
 typedef struct {
@@ -931,7 +941,8 @@ typedef struct {
 typedef struct {
     const ga_list *list;   /* NULL: the rotation is c at every time */
     double c[4];           /* the value of a mode-0 or mode-2 track */
-    double *keys;          /* q_0 .. q_n, 4 doubles each */
+    double *keys;          /* 8 doubles per key k: q_k (4), then v_k (3; k < n) and a pad, so
+                              that a sample reads one 64-byte line */
     ga_block *blocks;      /* ceil(n / 16) velocity blocks */
     const unsigned char *bits;   /* the track's bit string (in the clip's payload) */
     double vstep;
@@ -1212,6 +1223,29 @@ static int parse_metr(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
     return rd_end(cx, &r);
 }
 
+/* A table that starts the segment search near its end: one entry per 2^shift frames, about
+ * one per segment (so the scan after it takes a step or two on average). */
+static int build_lookup(ga_ctx *cx, ga_list *kl, uint64_t last)
+{
+    unsigned shift = 0;
+    uint64_t m;
+    uint32_t k = 0;
+    while (shift < 31 && (last >> shift) > 2 * (uint64_t)kl->n)
+        shift++;
+    m = (last >> shift) + 1;
+    kl->shift = shift;
+    kl->look = (uint32_t *)malloc((size_t)m * sizeof *kl->look);
+    if (kl->look == NULL)
+        FAIL("out of memory");
+    for (uint64_t b = 0; b < m; b++) {
+        uint64_t x = b << shift;
+        while (k + 1 < kl->n && kl->f[k + 1] <= x)
+            k++;
+        kl->look[b] = k;
+    }
+    return 0;
+}
+
 static int parse_keys(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
 {
     ga_rd r = {s->body, s->len, 0, "KEYS"};
@@ -1274,6 +1308,7 @@ static int parse_keys(ga_ctx *cx, geoanim_clip *c, const ga_sec *s)
             if (f != last)
                 FAIL("KEYS: list %lu ends at frame %llu, not F - 1 = %llu", (unsigned long)i,
                      (unsigned long long)f, (unsigned long long)last);
+            TRY(build_lookup(cx, kl, last));
         }
     }
     return rd_end(cx, &r);
@@ -1354,7 +1389,7 @@ static int rd_rot_track(ga_ctx *cx, geoanim_clip *c, ga_rd *r, uint32_t j)
         FAIL("ROTS: body ends inside the bit string of joint %lu's rotation track",
              (unsigned long)j);
     t->blocks = (ga_block *)malloc((size_t)nblocks * sizeof *t->blocks);
-    t->keys = (double *)malloc(((size_t)kl->n + 1) * 4 * sizeof *t->keys);
+    t->keys = (double *)calloc(((size_t)kl->n + 1) * 8, sizeof *t->keys);
     if (t->blocks == NULL || t->keys == NULL)
         FAIL("out of memory");
     for (uint64_t b = 0; b < nblocks; b++) {
@@ -1388,9 +1423,10 @@ static int rd_rot_track(ga_ctx *cx, geoanim_clip *c, ga_rd *r, uint32_t j)
             v[i] = t->vstep * (double)sbits_at(bits, off, bl->w[i]);
             off += bl->w[i];
         }
-        geo_exp(m, t->keys + 4 * (size_t)k, v[0], v[1], v[2], e);
+        geo_exp(m, t->keys + 8 * (size_t)k, v[0], v[1], v[2], e);
         qdiv(e, qnorm(e));
-        memcpy(t->keys + 4 * ((size_t)k + 1), e, sizeof e);
+        memcpy(t->keys + 8 * (size_t)k + 4, v, sizeof v);
+        memcpy(t->keys + 8 * ((size_t)k + 1), e, sizeof e);
     }
     return 0;
 }
@@ -1654,8 +1690,10 @@ void geoanim_close(geoanim_clip *c)
             free(c->rot[j].blocks);
         }
     if (c->lists != NULL)
-        for (uint32_t i = 0; i < c->L; i++)
+        for (uint32_t i = 0; i < c->L; i++) {
             free(c->lists[i].f);
+            free(c->lists[i].look);
+        }
     free(c->rot);
     free(c->tran);
     free(c->scal);
@@ -1729,18 +1767,14 @@ static long find_segment(const ga_list *kl, double x, double *u)
         fk = (double)k * d;
         fk1 = (double)(k + 1) * d;
     } else {
-        const uint32_t xi = (uint32_t)x, *base = kl->f;
-        uint32_t len = kl->n;
+        const uint32_t xi = (uint32_t)x;
         if (xi >= kl->f[kl->n])
             return -1;
-        /* binary search without branches on the data: the last k < n with
-           f_k <= xi lies in base[0 .. len) */
-        while (len > 1) {
-            uint32_t half = len / 2;
-            base = base[half] <= xi ? base + half : base;
-            len -= half;
-        }
-        k = (uint32_t)(base - kl->f);
+        /* the table's segment for the start of xi's bucket, then forward to the last
+           k < n with f_k <= xi */
+        k = kl->look[xi >> kl->shift];
+        while (kl->f[k + 1] <= xi)
+            k++;
         fk = (double)kl->f[k];
         fk1 = (double)kl->f[k + 1];
     }
@@ -1751,26 +1785,24 @@ static long find_segment(const ga_list *kl, double x, double *u)
 static void sample_rot(const geoanim_clip *c, uint32_t j, double x, double o[4])
 {
     const ga_rot *t = &c->rot[j];
-    const ga_block *bl;
     double u, v[3];
     long k;
-    uint64_t off;
     if (t->list == NULL) {
         memcpy(o, t->c, 4 * sizeof *o);
         return;
     }
     k = find_segment(t->list, x, &u);
     if (k < 0) {
-        memcpy(o, t->keys + 4 * (size_t)t->list->n, 4 * sizeof *o);
+        memcpy(o, t->keys + 8 * (size_t)t->list->n, 4 * sizeof *o);
         return;
     }
-    bl = &t->blocks[k / 16];
-    off = bl->off + (uint64_t)(k % 16) * bl->wsum;
-    for (int i = 0; i < 3; i++) {
-        v[i] = u * (t->vstep * (double)sbits_at(t->bits, off, bl->w[i]));
-        off += bl->w[i];
+    {
+        const double *kv = t->keys + 8 * (size_t)k;
+        v[0] = u * kv[4];
+        v[1] = u * kv[5];
+        v[2] = u * kv[6];
     }
-    geo_exp(&c->metric[j], t->keys + 4 * (size_t)k, v[0], v[1], v[2], o);
+    geo_exp(&c->metric[j], t->keys + 8 * (size_t)k, v[0], v[1], v[2], o);
 }
 
 static void vec_key(const ga_vec *t, uint64_t k, double a[3])
