@@ -33,7 +33,7 @@ from ..core.kinematics import forward
 from ..core.top import top_exp
 from ..format import v3
 from ..format.quantize import dequantize_quaternions, quantize_quaternions, rotation_error_bound, unsigned_bits
-from ..metrics import transform_error
+from ..metrics import FRAME_CHUNK, transform_error
 from ..sampler import Animation
 from .contents import writer_extra
 from .per_bone import subtrees
@@ -267,11 +267,22 @@ class BoundedWriter:
         return const, vals, vector_tracks(values, self.vec_keys, li, keyed, step)
 
     def errors(self, data: bytes) -> np.ndarray:
-        """(F, J) transform errors of the decoded ``data`` against the source."""
-        dec = Animation(v3.unpack(data)).to_clip()
+        """(J,) worst transform error of each joint of the decoded ``data`` over every frame,
+        decoded and measured :data:`~geoanim.metrics.FRAME_CHUNK` frames x joints at a time."""
+        anim = Animation(v3.unpack(data))
         c = self.clip
-        return transform_error(c.skeleton.parents, c.rotations, c.translations, c.scales, dec.rotations,
-                               dec.translations, dec.scales, self.shell)
+        F, J = c.frames, c.joints
+        worst = np.zeros(J)
+        step = max(1, FRAME_CHUNK // max(1, J))
+        for a in range(0, F, step):
+            b = min(F, a + step)
+            rot, tra, scl = anim.sample_positions(np.arange(a, b, dtype=np.float64))
+            sl = slice(a, b)
+            e = transform_error(c.skeleton.parents, c.rotations[sl], c.translations[sl],
+                                None if c.scales is None else c.scales[sl], rot, tra,
+                                None if c.scales is None else scl, self.shell)
+            worst = np.maximum(worst, e.max(axis=0))
+        return worst
 
 
 def write_bounded(writer: BoundedWriter, progress=None):
@@ -284,7 +295,7 @@ def write_bounded(writer: BoundedWriter, progress=None):
     ks = np.zeros(J, bool) if writer.scale_const is None else ~writer.scale_const
     one = shares(c.skeleton.parents, np.full(J, writer.E), kr, kt, ks)
     ref = v3.pack(writer.tracks(*(x * NEAR_EXACT for x in one)))
-    e_ref = writer.errors(ref).max(axis=0)
+    e_ref = writer.errors(ref)
     info = {"interp_error_max": float(e_ref.max()), "factor": None, "tries": 1}
     if np.any(e_ref > writer.E):
         return None, info
