@@ -941,8 +941,8 @@ typedef struct {
 typedef struct {
     const ga_list *list;   /* NULL: the rotation is c at every time */
     double c[4];           /* the value of a mode-0 or mode-2 track */
-    double *keys;          /* 8 doubles per key k: q_k (4), then v_k (3; k < n) and a pad, so
-                              that a sample reads one 64-byte line */
+    double *keys;          /* 8 doubles per key k: q_k (4), v_k / (f_{k+1} - f_k) (3; 0 at k = n)
+                              and f_k, so that a sample reads one 64-byte line */
     ga_block *blocks;      /* ceil(n / 16) velocity blocks */
     const unsigned char *bits;   /* the track's bit string (in the clip's payload) */
     double vstep;
@@ -1230,7 +1230,8 @@ static int build_lookup(ga_ctx *cx, ga_list *kl, uint64_t last)
     unsigned shift = 0;
     uint64_t m;
     uint32_t k = 0;
-    while (shift < 31 && (last >> shift) > 2 * (uint64_t)kl->n)
+    /* one entry per frame while that is at most 64 per segment; else coarser */
+    while (shift < 31 && (last >> shift) > 64 * (uint64_t)kl->n)
         shift++;
     m = (last >> shift) + 1;
     kl->shift = shift;
@@ -1239,9 +1240,9 @@ static int build_lookup(ga_ctx *cx, ga_list *kl, uint64_t last)
         FAIL("out of memory");
     for (uint64_t b = 0; b < m; b++) {
         uint64_t x = b << shift;
-        while (k + 1 < kl->n && kl->f[k + 1] <= x)
+        while (k < kl->n && kl->f[k + 1] <= x)
             k++;
-        kl->look[b] = k;
+        kl->look[b] = k;          /* n at the last frame */
     }
     return 0;
 }
@@ -1425,7 +1426,15 @@ static int rd_rot_track(ga_ctx *cx, geoanim_clip *c, ga_rd *r, uint32_t j)
         }
         geo_exp(m, t->keys + 8 * (size_t)k, v[0], v[1], v[2], e);
         qdiv(e, qnorm(e));
-        memcpy(t->keys + 8 * (size_t)k + 4, v, sizeof v);
+        {
+            double fk = kl->f ? (double)kl->f[k] : (double)k * (double)kl->dmin;
+            double fk1 = kl->f ? (double)kl->f[k + 1] : (double)(k + 1) * (double)kl->dmin;
+            double *kv = t->keys + 8 * (size_t)k;
+            kv[4] = v[0] / (fk1 - fk);
+            kv[5] = v[1] / (fk1 - fk);
+            kv[6] = v[2] / (fk1 - fk);
+            kv[7] = fk;
+        }
         memcpy(t->keys + 8 * ((size_t)k + 1), e, sizeof e);
     }
     return 0;
@@ -1774,7 +1783,7 @@ static long find_segment(const ga_list *kl, double x, double *u)
            k < n with f_k <= xi */
         k = kl->look[xi >> kl->shift];
         while (kl->f[k + 1] <= xi)
-            k++;
+            k++;          /* xi < f_n here, so k stays below n */
         fk = (double)kl->f[k];
         fk1 = (double)kl->f[k + 1];
     }
@@ -1782,27 +1791,51 @@ static long find_segment(const ga_list *kl, double x, double *u)
     return (long)k;
 }
 
+/* The segment of a rotation track at frame position x: the last k < n with f_k <= x, or n
+ * when x >= f_n (spec 6). */
+static uint32_t rot_segment(const ga_list *kl, double x)
+{
+    uint32_t k;
+    if (kl->f == NULL) {
+        double d = (double)kl->dmin, q;
+        if (x >= (double)kl->n * d)
+            return kl->n;
+        q = floor(x / d);
+        k = q < 0.0 ? 0 : (q >= (double)kl->n ? kl->n - 1 : (uint32_t)q);
+        if ((double)k * d > x && k > 0)
+            k--;
+        else if (k + 1 < kl->n && (double)(k + 1) * d <= x)
+            k++;
+        return k;
+    }
+    {
+        const uint32_t xi = (uint32_t)x;
+        k = kl->look[xi >> kl->shift];
+        while (k < kl->n && kl->f[k + 1] <= xi)
+            k++;
+        return k;
+    }
+}
+
 static void sample_rot(const geoanim_clip *c, uint32_t j, double x, double o[4])
 {
     const ga_rot *t = &c->rot[j];
-    double u, v[3];
-    long k;
+    const double *kv;
+    double d;
+    uint32_t k;
     if (t->list == NULL) {
         memcpy(o, t->c, 4 * sizeof *o);
         return;
     }
-    k = find_segment(t->list, x, &u);
-    if (k < 0) {
-        memcpy(o, t->keys + 8 * (size_t)t->list->n, 4 * sizeof *o);
+    k = rot_segment(t->list, x);
+    kv = t->keys + 8 * (size_t)k;
+    if (k == t->list->n) {
+        memcpy(o, kv, 4 * sizeof *o);
         return;
     }
-    {
-        const double *kv = t->keys + 8 * (size_t)k;
-        v[0] = u * kv[4];
-        v[1] = u * kv[5];
-        v[2] = u * kv[6];
-    }
-    geo_exp(&c->metric[j], t->keys + 8 * (size_t)k, v[0], v[1], v[2], o);
+    /* u v_k = (x - f_k) (v_k / (f_{k+1} - f_k)): within an ulp of spec 6's product */
+    d = x - kv[7];
+    geo_exp(&c->metric[j], kv, d * kv[4], d * kv[5], d * kv[6], o);
 }
 
 static void vec_key(const ga_vec *t, uint64_t k, double a[3])

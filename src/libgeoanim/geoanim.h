@@ -30,16 +30,18 @@
  *   - the first key's index i is not required to name its largest component.  It reconstructs the rotation keys
  * of every keyed track once (spec 3.5).  Sampling (spec 6) then reads only the
  * opened clip: it allocates nothing, finds each track's segment from a lookup
- * table over that track's key frames (about one entry per segment) and a short
- * forward scan, and decodes the translation and scale keys of that segment
- * directly from their bit strings.  An opened clip is never
+ * table over that track's key frames (one entry per frame, or per 2^s frames
+ * for long clips with few keys, then a short forward scan), reads a rotation's
+ * segment from one 64-byte line (its key, its velocity divided by the segment's
+ * length and its first frame), and decodes the translation and scale keys of
+ * that segment directly from their bit strings.  An opened clip is never
  * modified, so several threads may sample the same clip at once.
  *
  * Memory of an opened clip: the payload after decompression, 64 bytes per key of
  * each keyed rotation track (the key and its segment's velocity, one cache line)
  * plus 16 bytes per block of 16 segments, 4 bytes per key frame of each key list
- * with dbits > 0 and as much again for its lookup table, and a few hundred bytes
- * per joint.
+ * with dbits > 0, 4 bytes per entry of its lookup table (at most 64 per segment),
+ * and a few hundred bytes per joint.
  * A key list with dbits = 0 (key frames k dmin) and a vector track take no
  * memory per key (vector keys are decoded from their bit string when sampled).
  * A rotation track's bit string holds at least 15 bits per 16 segments, so its
