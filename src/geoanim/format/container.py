@@ -542,14 +542,29 @@ def peek(data: bytes, path: str | None = None):
 
 def _peek(data: bytes):
     data = bytes(data)
+    major, minor = framed_version(data)
+    if major != VERSION[0]:
+        raise FormatError(f"unsupported .geoanim major version {major}.{minor}"
+                          f" (this geoanim reads version {VERSION[0]}.x)")
+    method, payload = framed_payload(data, tuple(COMPRESSION))
+    return (major, minor), COMPRESSION[method], payload
+
+
+def framed_version(data: bytes) -> tuple:
+    """``(major, minor)`` of a container: checks the magic and that the header is there."""
     if len(data) < len(MAGIC) or not data.startswith(MAGIC):
         raise FormatError("not a .geoanim container (wrong magic)")
     if len(data) < HEADER_SIZE + TRAILER_SIZE:
         raise FormatError(f"truncated .geoanim container ({len(data)} bytes)")
-    major, minor, method, stored_len, raw_len = struct.unpack("<HHB3xQQ", data[8:HEADER_SIZE])
-    if major != VERSION[0]:
-        raise FormatError(f"unsupported .geoanim major version {major}.{minor}"
-                          f" (this geoanim reads version {VERSION[0]}.x)")
+    return struct.unpack("<HH", data[8:12])
+
+
+def framed_payload(data: bytes, methods: tuple, reserved_zero: bool = False) -> tuple:
+    """``(method, payload)``: checks the stored length against the file size, the CRC, (with
+    ``reserved_zero``) the reserved header bytes, that the compression is one of ``methods``
+    (0 none, 1 zlib, 2 xz) and ``R <= MAX_RAW``, and decompresses at most ``R + 1`` bytes: the
+    result must be exactly ``R`` bytes and the stream must end exactly at the payload's end."""
+    method, stored_len, raw_len = struct.unpack("<B3xQQ", data[12:HEADER_SIZE])
     expect = HEADER_SIZE + stored_len + TRAILER_SIZE
     if stored_len > len(data) or expect != len(data):
         if expect > len(data):
@@ -559,30 +574,32 @@ def _peek(data: bytes):
     crc = struct.unpack("<I", data[-4:])[0]
     if zlib.crc32(data[:-4]) & 0xFFFFFFFF != crc:
         raise FormatError("corrupted .geoanim container (checksum mismatch)")
-    if method not in COMPRESSION:
-        raise FormatError(f"unknown compression method {method}")
+    if reserved_zero and data[13:16] != b"\0\0\0":
+        raise FormatError("reserved header bytes are not 0")
+    if method not in methods:
+        raise FormatError(f"unknown compression method {method} (this version: "
+                          + ", ".join(f"{m} {COMPRESSION[m]}" for m in methods) + ")")
     if raw_len > MAX_RAW:
         raise FormatError(f"payload of {raw_len} bytes is larger than the limit")
     stored = data[HEADER_SIZE:HEADER_SIZE + stored_len]
     if method == 0:
         if raw_len != stored_len:
             raise FormatError("uncompressed payload length does not match the header")
-        payload = stored
-    else:
-        try:
-            if method == 1:
-                d = zlib.decompressobj()
-                payload = d.decompress(stored, raw_len + 1)
-                ok = d.eof and not d.unused_data
-            else:
-                d = lzma.LZMADecompressor(format=lzma.FORMAT_XZ, memlimit=1 << 28)
-                payload = d.decompress(stored, max_length=raw_len + 1)
-                ok = d.eof and not d.unused_data
-        except (zlib.error, lzma.LZMAError) as e:
-            raise FormatError(f"payload does not decompress: {e}") from None
-        if not ok or len(payload) != raw_len:
-            raise FormatError("decompressed payload length does not match the header")
-    return (major, minor), COMPRESSION[method], payload
+        return method, stored
+    try:
+        if method == 1:
+            d = zlib.decompressobj()
+            payload = d.decompress(stored, raw_len + 1)
+            ok = d.eof and not d.unused_data and not d.unconsumed_tail
+        else:
+            d = lzma.LZMADecompressor(format=lzma.FORMAT_XZ, memlimit=1 << 28)
+            payload = d.decompress(stored, max_length=raw_len + 1)
+            ok = d.eof and not d.unused_data
+    except (zlib.error, lzma.LZMAError) as e:
+        raise FormatError(f"payload does not decompress: {e}") from None
+    if not ok or len(payload) != raw_len:
+        raise FormatError("decompressed payload length does not match the header")
+    return method, payload
 
 
 def read_sections(payload: bytes):

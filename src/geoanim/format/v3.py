@@ -18,9 +18,9 @@ import numpy as np
 
 from ..errors import FormatError, GeoanimError
 from ..clip import Skeleton
-from .container import Reader, check_finite, read_sections, section, str_bytes, xtra_body
-from .contents import FLAG_REQUIRED, HEADER_SIZE, MAGIC, MAX_FRAMES, MAX_JOINTS, MAX_RAW, METRIC_RANGE, \
-    SOURCE_CODES, TRAILER_SIZE
+from .container import Reader, check_finite, framed_payload, framed_version, read_sections, section, \
+    str_bytes, xtra_body
+from .contents import FLAG_REQUIRED, MAGIC, MAX_FRAMES, MAX_JOINTS, METRIC_RANGE, SOURCE_CODES
 from .quantize import BLOCK, dequantize_quaternions, quantize_quaternions, block_widths, from_signed, pack_fields, read_fields, to_signed, unpack_fields
 
 VERSION3 = (3, 0)
@@ -375,39 +375,10 @@ def unpack(data: bytes, path: str | None = None) -> Tracks:
 
 def payload(data: bytes) -> bytes:
     """The checked, decompressed payload of a version-3 container (§2)."""
-    if not data.startswith(MAGIC):
-        raise FormatError("not a .geoanim container (wrong magic)")
-    if len(data) < HEADER_SIZE + TRAILER_SIZE:
-        raise FormatError(f"truncated .geoanim container ({len(data)} bytes)")
-    major, minor, method, S, R = struct.unpack("<HHB3xQQ", data[8:HEADER_SIZE])
+    major, minor = framed_version(data)
     if major != 3:
         raise FormatError(f"unsupported .geoanim major version {major}.{minor} (expected 3.x)")
-    if HEADER_SIZE + S + TRAILER_SIZE != len(data):
-        raise FormatError(f"truncated .geoanim container: header announces {HEADER_SIZE + S + TRAILER_SIZE}"
-                          f" bytes, the file has {len(data)}" if HEADER_SIZE + S + TRAILER_SIZE > len(data)
-                          else f".geoanim container has {len(data) - HEADER_SIZE - S - TRAILER_SIZE} bytes after its end")
-    if zlib.crc32(data[:-4]) & 0xFFFFFFFF != struct.unpack("<I", data[-4:])[0]:
-        raise FormatError("corrupted .geoanim container (checksum mismatch)")
-    if data[13:16] != b"\0\0\0":
-        raise FormatError("reserved header bytes are not 0")
-    if method not in (0, 1):
-        raise FormatError(f"unknown compression method {method} (version 3: 0 none, 1 zlib)")
-    if R > MAX_RAW:
-        raise FormatError(f"payload of {R} bytes is larger than the limit")
-    stored = data[HEADER_SIZE:HEADER_SIZE + S]
-    if method == 0:
-        if R != S:
-            raise FormatError("uncompressed payload length does not match the header")
-        return stored
-    try:
-        d = zlib.decompressobj()
-        out = d.decompress(stored, R + 1)
-        ok = d.eof and not d.unused_data and not d.unconsumed_tail
-    except zlib.error as e:
-        raise FormatError(f"payload does not decompress: {e}") from None
-    if not ok or len(out) != R:
-        raise FormatError("decompressed payload length does not match the header")
-    return out
+    return framed_payload(data, (0, 1), reserved_zero=True)[1]
 
 
 def _unpack(data: bytes) -> Tracks:
