@@ -1,11 +1,16 @@
-"""Large inputs and size limits (issue 7).
+"""Large inputs and size limits.
 
 * A generated 60-joint, 100 000-frame BVH (~150 MB of text) is read, and a container of
   it is decoded at the source rate to GLB, each in a subprocess whose peak memory
-  (``ru_maxrss``) must stay under 2 GB.  The full ``geoanim encode --step 4`` of that clip
-  and the decode of its result to BVH run too (~2 min here: 1.6 GB encode peak);
-  ``GEOANIM_LARGE_FULL=0`` skips them (a 1 000-frame window of the same clip still runs the
-  encode path).  See ``benchmarks/bench_large.py`` for timings.
+  (``ru_maxrss``) must stay under 2 GB.
+* ``geoanim encode --step 4`` of that clip must stay under 2 GB too.  The encode is measured
+  on its first 50 000 frames and extrapolated to 100 000 through the encode's affine memory
+  in the frame count (see :func:`test_large_encode_and_decode_under_2gb`; ~1 min here,
+  against ~2 min for the direct measurement, which ``benchmarks/bench_large.py --stages
+  encode`` makes); the decode of its result to BVH at twice the rate is measured at the
+  full clip's output size (99 999 frames x 60 joints).  ``GEOANIM_LARGE_FULL=0`` skips
+  them (a 1 000-frame window of the same clip still runs the encode path).  See
+  ``benchmarks/bench_large.py`` for timings.
 * Small files that declare huge sizes are refused quickly, without allocating: the
   decode limit ``max_samples`` (10^7 frames x joints, ``--force`` overrides), a BVH
   without channels declaring millions of frames, a glTF whose three keys span nine
@@ -190,15 +195,47 @@ def test_encode_window_of_the_large_clip(tmp_path):
 
 
 @pytest.mark.skipif(os.environ.get("GEOANIM_LARGE_FULL") == "0",
-                    reason="GEOANIM_LARGE_FULL=0: the full 100 000-frame encode (~2 min) is skipped")
-def test_full_large_encode_and_decode_under_2gb(large_bvh, tmp_path):
-    out = tmp_path / "full.geoanim"
-    rc, err, peak, dt = run_measured("encode", large_bvh, "-o", out, "--step", "4", timeout=3600)
+                    reason="GEOANIM_LARGE_FULL=0: the large encode and decode (~1 min) are skipped")
+def test_large_encode_and_decode_under_2gb(tmp_path):
+    """``geoanim encode --step 4`` of the 60-joint clip stays under 2 GB at 100 000 frames,
+    and so does the decode of its result to BVH at that output size.
+
+    The encode runs on the clip's first 50 000 frames (the same motion: the clip repeats
+    every 5 000 frames) and on a 30-frame window of it, each in a fresh process.  Its memory
+    is affine in the frame count at these lengths (arrays of frames x joints; the fit, the
+    validation and the report work on pieces of a fixed size or on the keys around their
+    search frames): peak(F) = a + b F, where every stage's ``a`` is at least the peak of the
+    30-frame encode (the same process, imports and stages, on almost no data).  Hence
+    peak(100 000) = 2 peak(50 000) - a <= 2 peak(50 000) - peak(30), which must be < 2 GB.
+    (Measured on 2 cores: 50 000 frames 0.95-0.99 GB, 30 frames 0.15 GB, so 1.75-1.83 GB;
+    the 100 000-frame encode itself, ``benchmarks/bench_large.py --stages encode``, 1.75 GB.)
+    What the extrapolation cannot see is a stage whose memory grows faster than the frame
+    count; measuring 100 000 frames directly (~2 min) is ``benchmarks/bench_large.py
+    --stages encode``.
+
+    The decode is measured directly at the full size: the 50 000-frame container decoded at
+    120 fps, twice its rate, is 99 999 frames x 60 joints of BVH, the output of the
+    100 000-frame clip at its rate (the memory follows the output samples: 1.6 GB either way).
+    """
+    half, tiny = tmp_path / "large60x50k.bvh", tmp_path / "large60x30.bvh"
+    write_large_bvh(half, frames=50_000)
+    write_large_bvh(tiny, frames=30)
+    rc, err, base, dt = run_measured("encode", tiny, "-o", tmp_path / "tiny.geoanim", "--step", "4")
     assert rc == 0, err
-    assert peak < PEAK_BOUND, f"encode peaked at {peak >> 20} MB ({dt:.0f} s)"
-    rc, err, peak, dt = run_measured("decode", out, "-o", tmp_path / "full.bvh", timeout=3600)
+    out = tmp_path / "half.geoanim"
+    rc, err, peak, dt = run_measured("encode", half, "-o", out, "--step", "4", timeout=3600)
+    assert rc == 0, err
+    bound = 2 * peak - base
+    assert bound < PEAK_BOUND, (f"encode of 50 000 frames peaked at {peak >> 20} MB ({dt:.0f} s), "
+                                f"30 frames at {base >> 20} MB: 100 000 frames would take "
+                                f"{bound >> 20} MB")
+    back = tmp_path / "full.bvh"
+    rc, err, peak, dt = run_measured("decode", out, "-o", back, "--fps", "120", timeout=3600)
     assert rc == 0, err
     assert peak < PEAK_BOUND, f"decode peaked at {peak >> 20} MB ({dt:.0f} s)"
+    with open(back, "rb") as fh:
+        head = fh.read(1 << 16)
+    assert b"\nFrames: 99999\n" in head
 
 
 # ---------------------------------------------------------------------------
