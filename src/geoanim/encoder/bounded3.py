@@ -39,7 +39,7 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
     frac = SELECT_FRACTION if select_fraction is None else float(select_fraction)
     tick = progress or (lambda done, total: None)
     for f in (frac, 0.5 * frac, 0.25 * frac):     # a tighter selection when no quantization fits
-        data1, rep = encode_bounded(clip, f * E, shell=d, objective=objective, bits=16,
+        data1, rep = encode_bounded(clip, f * E, shell=d, objective=objective, bits=32,
                                     progress=lambda a, b: tick((80 * a) // max(b, 1), 100),
                                     per_bone=per_bone, fit=fit, symmetric=True, compression="zlib")
         c = ct.unpack(data1)
