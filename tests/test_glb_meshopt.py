@@ -194,13 +194,13 @@ def test_meshopt_models(compressed, tmp_path):
             assert g == mine, (n, v, filt)
 
 
-def test_meshopt_flag_rules(tmp_path):
+def test_meshopt_flag_rules(compressed, tmp_path):
     src = tg.SAMPLES / "walk.glb"
     p = run_cli("encode", src, "-o", tmp_path / "w.geoanim", "--meshopt")
     assert p.returncode == 2 and "--meshopt" in p.stderr.decode() and not (tmp_path / "w.geoanim").exists()
-    # a meshopt output read as a base model or encoded again: decompressed, plain out
-    z = tmp_path / "w.glb"
-    run_cli("-q", "encode", src, "-o", z, "--meshopt", check=True)
+    # a meshopt output (the fixture's walk) encoded again: decompressed, plain out
+    z = compressed["walk"][2]
+    assert EXT in tg.gltf_json(z.read_bytes()).get("extensionsRequired", [])
     again = tmp_path / "again.glb"
     run_cli("-q", "encode", z, "-o", again, check=True)
     doc = tg.gltf_json(again.read_bytes())
