@@ -167,7 +167,9 @@ def chain(q0: np.ndarray, vel: np.ndarray, n: np.ndarray, beta, gamma, side) -> 
         _CK.top_chain(q, np.ascontiguousarray(vel, dtype=np.float64), n, b, g, sd, K)
         return q
     for k in range(K - 1):
-        e = top_exp_np(q[:, k], vel[:, k], b, g, sd)
-        e = e / np.sqrt(np.sum(e * e, axis=-1, keepdims=True))
-        q[:, k + 1] = np.where((n > k)[:, None], e, q[:, k + 1])
+        act = n > k                    # tracks with a segment k (the others are done)
+        if not np.any(act):
+            break
+        e = top_exp_np(q[act, k], vel[act, k], b[act], g[act], sd[act])
+        q[act, k + 1] = e / np.sqrt(np.sum(e * e, axis=-1, keepdims=True))
     return q
