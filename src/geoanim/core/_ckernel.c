@@ -1571,6 +1571,16 @@ static void top_exp1(const double p[4], const double v[3], double f, double beta
     }
 }
 
+/* the length of o's C-contiguous buffer in items of `size` bytes, or -1 with an exception */
+static Py_ssize_t buf_len(PyObject *o, Py_ssize_t size)
+{
+    Py_buffer b;
+    if (PyObject_GetBuffer(o, &b, PyBUF_C_CONTIGUOUS) < 0) return -1;
+    Py_ssize_t n = b.len / size;
+    PyBuffer_Release(&b);
+    return n;
+}
+
 static int rbuf(PyObject *o, Py_buffer *b, Py_ssize_t nbytes, const char *name)
 {
     if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS) < 0) return -1;
@@ -1596,19 +1606,14 @@ static PyObject *ck_top_sample(PyObject *self, PyObject *args)
     Py_buffer b[11];
     int got = 0;
     PyObject *ret = NULL;
-    Py_buffer probe;
-    if (PyObject_GetBuffer(o[0], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    Py_ssize_t nk = probe.len / 32;
-    PyBuffer_Release(&probe);
-    if (PyObject_GetBuffer(o[1], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    Py_ssize_t nv = probe.len / 24;
-    PyBuffer_Release(&probe);
-    if (PyObject_GetBuffer(o[3], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    Py_ssize_t T = probe.len / 8;
-    PyBuffer_Release(&probe);
-    if (PyObject_GetBuffer(o[9], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    Py_ssize_t M = probe.len / 8;
-    PyBuffer_Release(&probe);
+    Py_ssize_t nk = buf_len(o[0], 32);
+    if (nk < 0) return NULL;
+    Py_ssize_t nv = buf_len(o[1], 24);
+    if (nv < 0) return NULL;
+    Py_ssize_t T = buf_len(o[3], 8);
+    if (T < 0) return NULL;
+    Py_ssize_t M = buf_len(o[9], 8);
+    if (M < 0) return NULL;
     const Py_ssize_t sizes[10] = {nk * 32, nv * 24, nk * 8, T * 8, T * 8, T * 8, T * 8, T * 8, T * 8, M * 8};
     static const char *names[10] = {"KEYS", "VEL", "FRAMES", "START", "VSTART", "N", "B", "G", "S", "X"};
     for (; got < 10; got++)
@@ -1659,10 +1664,9 @@ static PyObject *ck_top_exp(PyObject *self, PyObject *args)
 {
     PyObject *o[6];
     if (!PyArg_ParseTuple(args, "OOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5])) return NULL;
-    Py_buffer probe, b[6];
-    if (PyObject_GetBuffer(o[2], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    Py_ssize_t n = probe.len / 8;
-    PyBuffer_Release(&probe);
+    Py_buffer b[6];
+    Py_ssize_t n = buf_len(o[2], 8);
+    if (n < 0) return NULL;
     const Py_ssize_t sizes[5] = {n * 32, n * 24, n * 8, n * 8, n * 8};
     static const char *names[5] = {"P", "V", "B", "G", "S"};
     int got = 0;
@@ -1694,10 +1698,9 @@ static PyObject *ck_top_chain(PyObject *self, PyObject *args)
     PyObject *o[6];
     Py_ssize_t K;
     if (!PyArg_ParseTuple(args, "OOOOOOn", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &K)) return NULL;
-    Py_buffer probe, b[6];
-    if (PyObject_GetBuffer(o[2], &probe, PyBUF_C_CONTIGUOUS) < 0) return NULL;
-    Py_ssize_t T = probe.len / 8;
-    PyBuffer_Release(&probe);
+    Py_buffer b[6];
+    Py_ssize_t T = buf_len(o[2], 8);
+    if (T < 0) return NULL;
     int got = 0;
     PyObject *ret = NULL;
     if (K < 1) { PyErr_SetString(PyExc_ValueError, "top_chain: K < 1"); return NULL; }
