@@ -556,8 +556,11 @@ def test_malformed_rate_sections_are_refused(encoded):
         ct.unpack(rebuild_container(cases[0][1]), "bad.geoanim")
 
 
-CLI_CASES = ["width 3, matching length", "one byte short", "quantum 0", "quantum nan", "quantum 2",
-             "VRAT without rule 2", "rule 2 without VRAT", "VRUL 3"]
+# Every case above is refused by ct.unpack with its own message (test_malformed_rate_sections_are_refused).
+# `geoanim info` and `geoanim decode` reach ct.unpack the same way for each of them and turn its
+# FormatError into the same one-line refusal, so through the CLI one damaged VRAT and one damaged
+# VRUL run that path.
+CLI_CASES = ["one byte short", "VRUL 3"]
 
 
 @pytest.mark.parametrize("label", CLI_CASES)

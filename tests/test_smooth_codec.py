@@ -415,8 +415,11 @@ def test_malformed_trat_is_refused(encoded, trat_cases):
                 ct.unpack(rebuild_container(payload, minor=minor))
 
 
-CLI_CASES = ["width 3", "byte short", "quantum 0", "quantum nan", "quantum -1",
-             "TRAT in a geodesic file", "TRAT without keyed translation"]
+# Every case is refused by ct.unpack with its own message (test_malformed_trat_is_refused).
+# `geoanim info` and `geoanim decode` reach ct.unpack the same way for each of them and turn its
+# FormatError into the same one-line refusal, so through the CLI one damaged TRAT body and one
+# TRAT that the header does not allow run that path.
+CLI_CASES = ["byte short", "TRAT in a geodesic file"]
 
 
 @pytest.mark.parametrize("label", CLI_CASES)
