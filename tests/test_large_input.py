@@ -204,18 +204,18 @@ def test_large_encode_and_decode_under_2gb(tmp_path):
     every 5 000 frames) and on a 30-frame window of it, each in a fresh process.  Its memory
     is affine in the frame count at these lengths (arrays of frames x joints; the fit, the
     validation and the report work on pieces of a fixed size or on the keys around their
-    search frames): peak(F) = a + b F, where every stage's ``a`` is at least the peak of the
-    30-frame encode (the same process, imports and stages, on almost no data).  Hence
-    peak(100 000) = 2 peak(50 000) - a <= 2 peak(50 000) - peak(30), which must be < 2 GB.
-    (Measured on 2 cores: 50 000 frames 0.95-0.99 GB, 30 frames 0.15 GB, so 1.75-1.83 GB;
-    the 100 000-frame encode itself, ``benchmarks/bench_large.py --stages encode``, 1.75 GB.)
-    What the extrapolation cannot see is a stage whose memory grows faster than the frame
-    count; measuring 100 000 frames directly (~2 min) is ``benchmarks/bench_large.py
-    --stages encode``.
+    search frames): peak(F) = a + b F, where ``a`` is at least what the process holds before
+    it reads any data (interpreter, imported modules), which is what the 30-frame encode
+    peaks at, give or take its few kB of data.  Hence peak(100 000) = 2 peak(50 000) - a
+    <= 2 peak(50 000) - peak(30), which must be < 2 GB.  (Measured on 2 cores: 50 000 frames
+    950-990 MB, 30 frames 150-170 MB, so 1 730-1 830 MB; the 100 000-frame encode itself
+    1 750 MB, 1 950 MB in another run: the direct peak varies as much.)  What the
+    extrapolation cannot see is a stage whose memory grows faster than the frame count;
+    ``benchmarks/bench_large.py --stages encode`` measures 100 000 frames directly (~2 min).
 
     The decode is measured directly at the full size: the 50 000-frame container decoded at
     120 fps, twice its rate, is 99 999 frames x 60 joints of BVH, the output of the
-    100 000-frame clip at its rate (the memory follows the output samples: 1.6 GB either way).
+    100 000-frame clip at its rate (the memory follows the output samples: 1 640 MB either way).
     """
     half, tiny = tmp_path / "large60x50k.bvh", tmp_path / "large60x30.bvh"
     write_large_bvh(half, frames=50_000)
