@@ -50,7 +50,12 @@ def test_readme_check_reads_the_two_setup_commands_from_readme():
     setup = README.split("## Set up", 1)[1].split("\n## ", 1)[0]
     for c in cmds:
         assert f"```\n{c}\n```" in setup
-    assert cmds[1].endswith("pytest") and "'.[test]'" in cmds[1]
+    # the test command installs the test extra, then runs the whole suite (pytest's testpaths),
+    # in worker processes only with pytest-xdist installed by the same command
+    install, _, tests = cmds[1].partition(" && ")
+    assert install.startswith("pip install ") and "'.[test]'" in install.split()
+    assert tests == "pytest" or re.fullmatch(r"pytest -n \d+ --dist loadfile", tests), tests
+    assert tests == "pytest" or "pytest-xdist" in install.split()
     run = (ROOT / ".ci" / "run").read_text()
     # CI's test run is the README check (no second pytest run of its own)
     assert re.search(r"^bash \.ci/readme_check$", run, flags=re.M)

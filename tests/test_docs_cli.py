@@ -71,7 +71,7 @@ def test_readme_links_and_commands():
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
     for doc in ("cli.md", "format.md", "geodesic.md", "evaluate.md", "results.md", "bvh.md", "gltf.md"):
         assert f"docs/{doc}" in readme, f"README does not link docs/{doc}"
-    assert "pip install '.[test]' && pytest" in readme
+    assert "pip install '.[test]' pytest-xdist && pytest -n 2 --dist loadfile" in readme
     assert "## Results" in readme
     ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
     # CI runs README's set-up commands, read from README.md by .ci/readme_check
