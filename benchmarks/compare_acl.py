@@ -295,10 +295,6 @@ def run_acl(clip, rel: str, precision: float, shell: float, acl: dict, dump_exe:
     key = _sha(json.dumps([CACHE_VERSION, rel, precision, shell, acl["bin_sha"],
                            _sha(text.encode()), file_sha(dump_exe)]).encode())[:24]
     cache = out_dir / "cache" / f"{key}.json"
-    if cache.is_file():
-        r = json.loads(cache.read_text())
-        r["cached"] = True
-        return r
     work = out_dir / "acl" / key
     work.mkdir(parents=True, exist_ok=True)
     src = work / "clip.acl.sjson"
@@ -306,6 +302,17 @@ def run_acl(clip, rel: str, precision: float, shell: float, acl: dict, dump_exe:
     stats_path, bin_path, dump_path = work / "stats.sjson", work / "clip.acl", work / "dump.bin"
     exe = acl["compressor"]
     cmd_stats = [exe, f"-acl={src}", f"-stats={stats_path}", f"-level={LEVEL}"]
+    if cache.is_file():
+        # bytes and errors from the cache; ACL is timed again, in this run, beside geoanim
+        r = json.loads(cache.read_text())
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd_stats, capture_output=True, text=True)
+        r["wall_stats"] = time.perf_counter() - t0
+        if p.returncode != 0:
+            raise RuntimeError(f"acl_compressor exited {p.returncode}: {(p.stdout + p.stderr)[-2000:]}")
+        r["compression_time"] = float(parse_sjson(stats_path.read_text())["runs"][0]["compression_time"])
+        r["cached"] = True
+        return r
     cmd_bin = [exe, f"-acl={src}", f"-out={bin_path}", f"-level={LEVEL}"]
     out = {}
     for name, cmd in (("stats", cmd_stats), ("bin", cmd_bin)):
@@ -352,21 +359,33 @@ def run_acl(clip, rel: str, precision: float, shell: float, acl: dict, dump_exe:
 # ---------------------------------------------------------------------------
 
 def geoanim_env():
+    """The environment of geoanim's runs: ``src/`` first on the path and bytecode cached in
+    ``PYTHONPYCACHEPREFIX`` (set by :func:`compile_geoanim`), as ``pip install`` compiles it,
+    so that no timed run pays for compiling."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT / "src") + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     return env
+
+
+def compile_geoanim(out_dir: pathlib.Path):
+    """Compile geoanim's modules once into a bytecode cache under ``out_dir``."""
+    os.environ["PYTHONPYCACHEPREFIX"] = str(out_dir / "pycache")
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "src" / "geoanim")],
+                   env=geoanim_env(), check=True, capture_output=True)
 
 
 def run_geoanim(clip, path: pathlib.Path, max_error: float, shell: float, out: pathlib.Path,
                 verbose=True) -> dict:
-    """``geoanim encode --max-error E --shell D`` (wall time of the process, Python
-    start-up included), then the decoded clip measured like ACL's."""
+    """``geoanim encode --max-error E --shell D --json`` (wall time of the process, Python
+    start-up included, and the report's ``seconds``: the encode itself, in the process, without
+    reading the file or writing the output), then the decoded clip measured like ACL's."""
     out.parent.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "geoanim", "encode", str(path), "--max-error", repr(float(max_error)),
-           "--shell", repr(float(shell)), "-o", str(out), "-q"]
+           "--shell", repr(float(shell)), "-o", str(out), "-q", "--json"]
     if verbose:
         print("  $ " + shlex.join(["python"] + cmd[1:4] + [os.path.relpath(path)] + cmd[5:9]
-                                  + ["-o", out.name, "-q"]), flush=True)
+                                  + ["-o", out.name, "-q", "--json"]), flush=True)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, env=geoanim_env())
     wall = time.perf_counter() - t0
@@ -379,7 +398,8 @@ def run_geoanim(clip, path: pathlib.Path, max_error: float, shell: float, out: p
     pe = te.point_errors(clip.skeleton.parents, clip.rotations, clip.translations, clip.scales,
                          dec.rotations, dec.translations, dec.scales, shell)
     v, f, j = te.worst(pe.max(axis=-1))
-    return {"bytes": out.stat().st_size, "wall": wall, "measured_error": v, "measured_frame": f,
+    return {"bytes": out.stat().st_size, "wall": wall, "encode_s": float(json.loads(p.stdout)["seconds"]),
+            "measured_error": v, "measured_frame": f,
             "measured_joint": j, "measured_error_shell": float(pe[..., 1:].max()),
             "measured_error_origin": float(pe[..., 0].max()), "error": None}
 
@@ -442,7 +462,7 @@ def derive(r: dict) -> dict:
     if not d["ok"]:
         return d
     d["bytes_ratio"] = g["bytes"] / a["bytes"]
-    d["time_ratio"] = g["wall"] / a["compression_time"] if a["compression_time"] > 0 else None
+    d["time_ratio"] = g["encode_s"] / a["compression_time"] if a["compression_time"] > 0 else None
     d["time_ratio_wall"] = g["wall"] / a["wall_stats"]
     d["err_ok"] = g["measured_error"] <= a["measured_error"] * (1 + 1e-9)
     d["ahead"] = d["err_ok"] and g["bytes"] < a["bytes"]
@@ -485,12 +505,15 @@ def table(rows, precisions, info) -> list:
     L = ["Command (" + info["when"] + f", {info['cores']} cores, geoanim {info['geoanim']}, "
          f"ACL {info['acl_version']}):", "", "```", info["command"], "```", "",
          f"Shell distance {info['shell']:g} clip units on every bone, ACL level `{LEVEL}`; P, errors "
-         "and the skeleton height (largest rest-pose extent) are in each clip's own units; Python "
-         f"start-up (`python -m geoanim --help`) {info['startup']:.2f} s, included in geoanim's times.",
+         "and the skeleton height (largest rest-pose extent) are in each clip's own units. Times: "
+         "*encode s* is the encode in the process (geoanim's `--json` `seconds`, like ACL's "
+         "`compression_time`: no file reading, writing or start-up); in brackets the whole "
+         f"process's wall time (Python start-up, `python -m geoanim --help`, {info['startup']:.2f} s "
+         "of it, bytecode compiled beforehand as an installed package has it).",
          "",
          "| clip | P | frames × joints | height | ACL B | ACL err reported | ACL err (shell pts) | ACL err | "
-         "geoanim B | geoanim err | geoanim err (shell pts) | B ratio | ACL time s (wall) | geoanim s | "
-         "time ratio |",
+         "geoanim B | geoanim err | geoanim err (shell pts) | B ratio | ACL encode s (wall) | "
+         "geoanim encode s (wall) | time ratio (wall) |",
          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         a, g, d = r.get("acl", {}), r.get("geoanim", {}), derive(r)
@@ -509,16 +532,18 @@ def table(rows, precisions, info) -> list:
         flag = "" if d["err_ok"] else " **error above ACL's**"
         L.append(head + acl_cells + f" {g['bytes']} | {g['measured_error']:.4g}{flag} | "
                  f"{fmt(g.get('measured_error_shell'))} | {d['bytes_ratio']:.3f} | {a['compression_time']:.3g} ({a['wall_stats']:.2f}) | "
-                 f"{g['wall']:.1f} | {fmt(d['time_ratio'], '.3g')} |")
+                 f"{g['encode_s']:.3g} ({g['wall']:.2f}) | {fmt(d['time_ratio'], '.3g')} "
+                 f"({fmt(d['time_ratio_wall'], '.3g')}) |")
     s = summary(rows, precisions)
     if any(r.get("acl", {}).get("looping") for r in rows):
         L += ["", "(loop): ACL's pre-processing found the last frame equal to the first, dropped it "
               "and stored the clip as looping; its reported error covers the frames it stores, the "
               "measured errors cover every source frame (the last one decoded from the first)."]
-    L += ["", "Geometric means over clips (B ratio = geoanim bytes / ACL bytes; time ratio = geoanim "
-          "encode wall time / ACL's reported compression time, in brackets / the acl_compressor "
-          "process's wall time); *ahead* = geoanim smaller at equal or lower measured error:", "",
-          "| P | points | B ratio | B ratio where geoanim err ≤ ACL err (points) | time ratio (vs ACL wall) | "
+    L += ["", "Geometric means over clips (B ratio = geoanim bytes / ACL bytes; time ratio = geoanim's "
+          "encode time / ACL's `compression_time`, in brackets geoanim's process wall time / the "
+          "acl_compressor process's wall time); *ahead* = geoanim smaller at equal or lower "
+          "measured error:", "",
+          "| P | points | B ratio | B ratio where geoanim err ≤ ACL err (points) | time ratio (wall) | "
           "ahead | behind | geoanim err > ACL err | max rel. diff. measured vs ACL reported |",
           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for key, agg in list(s["per_precision"].items()) + [("all", s["overall"])]:
@@ -593,6 +618,7 @@ def main(argv=None) -> int:
     print(f"command: {shown}")
     print(f"cores: {cores}; acl_compressor: {acl['compressor']}; ACL source: {acl['source']}")
     dump_exe = build_dump(acl, out_dir)
+    compile_geoanim(out_dir)
     startup = python_startup()
     print(f"python start-up (python -m geoanim --help): {startup:.2f} s")
     tasks = [(rel, path, p, a.shell, acl, dump_exe, out_dir) for rel, path in clips for p in precisions]

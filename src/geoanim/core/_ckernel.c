@@ -13,6 +13,10 @@
  *   log(P, Q, B, G, S, tol, max_iter, normalize, V, ST) -> (code, nrejected)
  *   prep(P, V, B, G, S, normalize, CONST) -> code
  *   prep_eval(CONST, IDX, T, OUT, BAD) -> (code, nbad)
+ *   forward(PARENTS, ROT, TRA, WROT, POS) -> 0
+ *       forward kinematics without scales (kinematics.forward): world rotations and positions.
+ *   shell_points(POS, WROT, SHELL, OUT) -> 0
+ *       the joint origin and the three shell points of kinematics.points (k = 4, no scales).
  *   joint_errors(PARENTS, ROT, TRA, REF, shell, K, OUT) -> code
  *       forward kinematics without scales and the per-joint error against the source
  *       points REF (N*J*K*3; K = 1: the origin, K = 4: origin and the three shell points
@@ -1419,6 +1423,148 @@ static PyObject *ck_carlson(PyObject *self, PyObject *args)
 /* ------------------------------------------------------------------------ */
 /* forward kinematics and the transform error (metrics.joint_max_errors)     */
 
+/* One joint of forward kinematics without scales: w = (world quaternion, position) from the
+   local rotation r, translation t and the parent's w (a, or NULL for a root); the arithmetic
+   of kinematics.forward (quaternion.rotate, quaternion.mul), expression by expression. */
+static inline void fk_joint(const double *r, const double *t, const double *a, double *w)
+{
+    if (!a) {
+        w[0] = r[0]; w[1] = r[1]; w[2] = r[2]; w[3] = r[3];
+        w[4] = t[0]; w[5] = t[1]; w[6] = t[2];
+        return;
+    }
+    double qw = a[0], ux = a[1], uy = a[2], uz = a[3];
+    double vx = t[0], vy = t[1], vz = t[2];
+    double tx = 2.0 * (uy * vz - uz * vy);
+    double ty = 2.0 * (uz * vx - ux * vz);
+    double tz = 2.0 * (ux * vy - uy * vx);
+    w[4] = a[4] + (vx + qw * tx + (uy * tz - uz * ty));
+    w[5] = a[5] + (vy + qw * ty + (uz * tx - ux * tz));
+    w[6] = a[6] + (vz + qw * tz + (ux * ty - uy * tx));
+    double bw = r[0], bx = r[1], by = r[2], bz = r[3];
+    w[0] = qw * bw - ux * bx - uy * by - uz * bz;
+    w[1] = qw * bx + ux * bw + uy * bz - uz * by;
+    w[2] = qw * by - ux * bz + uy * bw + uz * bx;
+    w[3] = qw * bz + ux * by - uy * bx + uz * bw;
+}
+
+/* The rotation matrix of unit quaternion q (quaternion.to_matrix). */
+static inline void quat_matrix(const double *q, double m[3][3])
+{
+    double qw = q[0], x = q[1], y = q[2], z = q[3];
+    m[0][0] = 1 - 2 * (y * y + z * z);
+    m[0][1] = 2 * (x * y - qw * z);
+    m[0][2] = 2 * (x * z + qw * y);
+    m[1][0] = 2 * (x * y + qw * z);
+    m[1][1] = 1 - 2 * (x * x + z * z);
+    m[1][2] = 2 * (y * z - qw * x);
+    m[2][0] = 2 * (x * z - qw * y);
+    m[2][1] = 2 * (y * z + qw * x);
+    m[2][2] = 1 - 2 * (x * x + y * y);
+}
+
+/* forward(PARENTS, ROT, TRA, WROT, POS) -> 0: kinematics.forward without scales; N*J poses. */
+static PyObject *ck_forward(PyObject *self, PyObject *args)
+{
+    PyObject *oPar, *oR, *oT, *oW, *oP;
+    if (!PyArg_ParseTuple(args, "OOOOO", &oPar, &oR, &oT, &oW, &oP)) return NULL;
+    Py_buffer bp, br, bt, bw, bo;
+    int got = 0;
+    PyObject *ret = NULL;
+    if (PyObject_GetBuffer(oPar, &bp, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    got = 1;
+    if (PyObject_GetBuffer(oR, &br, PyBUF_C_CONTIGUOUS) < 0) goto done;
+    got = 2;
+    if (PyObject_GetBuffer(oT, &bt, PyBUF_C_CONTIGUOUS) < 0) goto done;
+    got = 3;
+    if (PyObject_GetBuffer(oW, &bw, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto done;
+    got = 4;
+    if (PyObject_GetBuffer(oP, &bo, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto done;
+    got = 5;
+    Py_ssize_t J = bp.len / 8;
+    if (J < 1 || bp.len != J * 8 || br.len % (J * 32)) {
+        PyErr_SetString(PyExc_ValueError, "forward: PARENTS / ROT sizes"); goto done;
+    }
+    Py_ssize_t N = br.len / (J * 32);
+    if (bt.len != N * J * 24 || bw.len != N * J * 32 || bo.len != N * J * 24) {
+        PyErr_SetString(PyExc_ValueError, "forward: TRA / WROT / POS sizes"); goto done;
+    }
+    const int64_t *par = (const int64_t *)bp.buf;
+    for (Py_ssize_t j = 0; j < J; j++)
+        if (par[j] >= j) { PyErr_SetString(PyExc_ValueError, "forward: parents must come first"); goto done; }
+    const double *R = (const double *)br.buf, *T = (const double *)bt.buf;
+    double *W = (double *)bw.buf, *P = (double *)bo.buf;
+    double *wq = (double *)PyMem_Malloc((size_t)J * 7 * sizeof(double));
+    if (!wq) { PyErr_NoMemory(); goto done; }
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t n = 0; n < N; n++) {
+        for (Py_ssize_t j = 0; j < J; j++) {
+            double *w = wq + j * 7;
+            fk_joint(R + (n * J + j) * 4, T + (n * J + j) * 3, par[j] < 0 ? NULL : wq + par[j] * 7, w);
+            double *wo = W + (n * J + j) * 4, *po = P + (n * J + j) * 3;
+            wo[0] = w[0]; wo[1] = w[1]; wo[2] = w[2]; wo[3] = w[3];
+            po[0] = w[4]; po[1] = w[5]; po[2] = w[6];
+        }
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_Free(wq);
+    ret = PyLong_FromLong(0);
+done:
+    if (got >= 5) PyBuffer_Release(&bo);
+    if (got >= 4) PyBuffer_Release(&bw);
+    if (got >= 3) PyBuffer_Release(&bt);
+    if (got >= 2) PyBuffer_Release(&br);
+    if (got >= 1) PyBuffer_Release(&bp);
+    return ret;
+}
+
+/* shell_points(POS, WROT, SHELL, OUT) -> 0: kinematics.points with k = 4 and no scales: per pose
+   (M poses) the origin, then pos + shell * (column k of the world rotation), k = x, y, z;
+   SHELL holds 1 value or one per joint (J, the poses' last index running over joints). */
+static PyObject *ck_shell_points(PyObject *self, PyObject *args)
+{
+    PyObject *oP, *oW, *oS, *oO;
+    if (!PyArg_ParseTuple(args, "OOOO", &oP, &oW, &oS, &oO)) return NULL;
+    Py_buffer bp, bw, bs, bo;
+    int got = 0;
+    PyObject *ret = NULL;
+    if (PyObject_GetBuffer(oP, &bp, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    got = 1;
+    if (PyObject_GetBuffer(oW, &bw, PyBUF_C_CONTIGUOUS) < 0) goto done;
+    got = 2;
+    if (PyObject_GetBuffer(oS, &bs, PyBUF_C_CONTIGUOUS) < 0) goto done;
+    got = 3;
+    if (PyObject_GetBuffer(oO, &bo, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) goto done;
+    got = 4;
+    Py_ssize_t M = bp.len / 24, S = bs.len / 8;
+    if (bp.len != M * 24 || bw.len != M * 32 || bo.len != M * 96 || S < 1 || bs.len != S * 8 || M % S) {
+        PyErr_SetString(PyExc_ValueError, "shell_points: POS / WROT / SHELL / OUT sizes"); goto done;
+    }
+    const double *P = (const double *)bp.buf, *W = (const double *)bw.buf, *D = (const double *)bs.buf;
+    double *O = (double *)bo.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < M; i++) {
+        const double *p = P + 3 * i;
+        double d = D[S == 1 ? 0 : i % S], m[3][3];
+        quat_matrix(W + 4 * i, m);
+        double *o = O + 12 * i;
+        o[0] = p[0]; o[1] = p[1]; o[2] = p[2];
+        for (int k = 0; k < 3; k++) {
+            o[3 + 3 * k] = p[0] + d * m[0][k];
+            o[4 + 3 * k] = p[1] + d * m[1][k];
+            o[5 + 3 * k] = p[2] + d * m[2][k];
+        }
+    }
+    Py_END_ALLOW_THREADS
+    ret = PyLong_FromLong(0);
+done:
+    if (got >= 4) PyBuffer_Release(&bo);
+    if (got >= 3) PyBuffer_Release(&bs);
+    if (got >= 2) PyBuffer_Release(&bw);
+    if (got >= 1) PyBuffer_Release(&bp);
+    return ret;
+}
+
 static PyObject *ck_joint_errors(PyObject *self, PyObject *args)
 {
     PyObject *oPar, *oR, *oT, *oRef, *oOut;
@@ -1459,41 +1605,13 @@ static PyObject *ck_joint_errors(PyObject *self, PyObject *args)
         for (Py_ssize_t j = 0; j < J; j++) {
             const double *r = R + (n * J + j) * 4, *t = T + (n * J + j) * 3;
             double *w = wq + j * 7;              /* world quaternion (4), position (3) */
-            int64_t p = par[j];
-            if (p < 0) {
-                w[0] = r[0]; w[1] = r[1]; w[2] = r[2]; w[3] = r[3];
-                w[4] = t[0]; w[5] = t[1]; w[6] = t[2];
-            } else {
-                const double *a = wq + p * 7;
-                double qw = a[0], ux = a[1], uy = a[2], uz = a[3];
-                double vx = t[0], vy = t[1], vz = t[2];
-                double tx = 2.0 * (uy * vz - uz * vy);
-                double ty = 2.0 * (uz * vx - ux * vz);
-                double tz = 2.0 * (ux * vy - uy * vx);
-                w[4] = a[4] + (vx + qw * tx + (uy * tz - uz * ty));
-                w[5] = a[5] + (vy + qw * ty + (uz * tx - ux * tz));
-                w[6] = a[6] + (vz + qw * tz + (ux * ty - uy * tx));
-                double bw = r[0], bx = r[1], by = r[2], bz = r[3];
-                w[0] = qw * bw - ux * bx - uy * by - uz * bz;
-                w[1] = qw * bx + ux * bw + uy * bz - uz * by;
-                w[2] = qw * by - ux * bz + uy * bw + uz * bx;
-                w[3] = qw * bz + ux * by - uy * bx + uz * bw;
-            }
+            fk_joint(r, t, par[j] < 0 ? NULL : wq + par[j] * 7, w);
             const double *f = F + (n * J + j) * K * 3;
             double dx = w[4] - f[0], dy = w[5] - f[1], dz = w[6] - f[2];
             double e = sqrt(dx * dx + dy * dy + dz * dz);
             if (K == 4) {
-                double qw = w[0], x = w[1], y = w[2], z = w[3];
                 double m[3][3];
-                m[0][0] = 1 - 2 * (y * y + z * z);
-                m[0][1] = 2 * (x * y - qw * z);
-                m[0][2] = 2 * (x * z + qw * y);
-                m[1][0] = 2 * (x * y + qw * z);
-                m[1][1] = 1 - 2 * (x * x + z * z);
-                m[1][2] = 2 * (y * z - qw * x);
-                m[2][0] = 2 * (x * z - qw * y);
-                m[2][1] = 2 * (y * z + qw * x);
-                m[2][2] = 1 - 2 * (x * x + y * y);
+                quat_matrix(w, m);
                 for (int k = 0; k < 3; k++) {
                     const double *g = f + 3 * (k + 1);
                     double px = w[4] + shell * m[0][k], py = w[5] + shell * m[1][k], pz = w[6] + shell * m[2][k];
@@ -1742,6 +1860,8 @@ static PyMethodDef methods[] = {
     {"log", ck_log, METH_VARARGS, "log(P, Q, B, G, S, tol, max_iter, normalize, V, ST) -> (code, nrejected)"},
     {"prep", ck_prep, METH_VARARGS, "prep(P, V, B, G, S, normalize, CONST) -> code"},
     {"prep_eval", ck_prep_eval, METH_VARARGS, "prep_eval(CONST, IDX, T, OUT, BAD) -> (code, nbad)"},
+    {"forward", ck_forward, METH_VARARGS, "forward(PARENTS, ROT, TRA, WROT, POS) -> 0 (no scales)"},
+    {"shell_points", ck_shell_points, METH_VARARGS, "shell_points(POS, WROT, SHELL, OUT) -> 0"},
     {"joint_errors", ck_joint_errors, METH_VARARGS, "joint_errors(PARENTS, ROT, TRA, REF, shell, K, OUT) -> code"},
     {"_carlson", ck_carlson, METH_VARARGS, "_carlson(x, y, z, p) -> (R_F(x,y,z), R_J(x,y,z,p), K(1-p)) (tests)"},
     {NULL, NULL, 0, NULL}

@@ -24,13 +24,13 @@ def _load_ckernel():
         from . import _ckernel
     except ImportError:
         return None
-    return _ckernel if hasattr(_ckernel, "joint_errors") else None
+    return _ckernel if all(hasattr(_ckernel, f) for f in ("joint_errors", "forward", "shell_points")) else None
 
 
 _CK = _load_ckernel()
 
 
-def forward(parents, rotations, translations, scales=None):
+def forward(parents, rotations, translations, scales=None, use_c=True):
     """World positions, rotations and linear parts of every joint.
 
     parents:       (J,) parent indices, -1 for roots, parents before children.
@@ -40,12 +40,22 @@ def forward(parents, rotations, translations, scales=None):
 
     Returns ``(positions (..., J, 3), world_rotations (..., J, 4), linear)``
     where ``linear`` is ``None`` without scales, else the (..., J, 3, 3) world
-    linear maps (rotation times scale, exact also for non-uniform scales).
+    linear maps (rotation times scale, exact also for non-uniform scales).  Without scales
+    and with the compiled kernel built (and ``use_c``), one C pass of the same arithmetic
+    (bit for bit); otherwise NumPy, the reference.
     """
     parents = np.asarray(parents)
     rotations = np.asarray(rotations, dtype=np.float64)
     translations = np.asarray(translations, dtype=np.float64)
     J = parents.shape[0]
+    if (use_c and scales is None and _CK is not None and rotations.size and rotations.ndim >= 2
+            and translations.shape == rotations.shape[:-1] + (3,) and rotations.shape[-2] == J):
+        # one C pass, the same arithmetic (quaternion.rotate, quaternion.mul)
+        pos = np.empty(translations.shape)
+        rot = np.empty(rotations.shape)
+        _CK.forward(np.ascontiguousarray(parents, dtype=np.int64), np.ascontiguousarray(rotations),
+                    np.ascontiguousarray(translations), rot, pos)
+        return pos, rot, None
     pos = np.empty(translations.shape)
     rot = np.empty(rotations.shape)
     if scales is None:
@@ -139,14 +149,24 @@ def update_linear_forward(parents, joints, lin, pos, rotations, translations, sc
             pos[:, d] = pos[:, p] + _carry(lp, translations[:, d])
 
 
-def points(pos, wrot, lin, shell, k):
+def points(pos, wrot, lin, shell, k, use_c=True):
     """(..., J, k, 3) world points of every joint: ``k = 1`` its origin; ``k = 4`` the origin,
     then ``p + M (shell e_x)``, ``p + M (shell e_y)``, ``p + M (shell e_z)`` (``M`` the world
-    rotation ``wrot``, or the linear map ``lin`` with scales); ``shell`` a number or (J,)."""
+    rotation ``wrot``, or the linear map ``lin`` with scales); ``shell`` a number or (J,).
+    Without ``lin``, with the compiled kernel (and ``use_c``), one C pass, bit for bit the
+    NumPy arithmetic."""
     if k == 1:
         return pos[..., None, :]
-    m = qm.to_matrix(wrot) if lin is None else lin
     d = np.asarray(shell, dtype=np.float64)
+    pos = np.asarray(pos, dtype=np.float64)
+    if use_c and lin is None and _CK is not None and pos.ndim >= 2 and pos.size and d.ndim <= 1 \
+            and d.size in (1, pos.shape[-2]) and np.shape(wrot) == pos.shape[:-1] + (4,):
+        # one C pass, the same arithmetic (quaternion.to_matrix, then pos + shell * column)
+        out = np.empty(pos.shape[:-1] + (4, 3))
+        _CK.shell_points(np.ascontiguousarray(pos), np.ascontiguousarray(wrot, dtype=np.float64),
+                         np.ascontiguousarray(d.reshape(-1)), out)
+        return out
+    m = qm.to_matrix(wrot) if lin is None else lin
     d = d[..., None, None] if d.ndim else d
     return np.concatenate([pos[..., None, :], pos[..., None, :] + d * np.swapaxes(m, -1, -2)],
                           axis=-2)

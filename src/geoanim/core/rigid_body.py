@@ -6,7 +6,6 @@ helpers on component arrays.  The batched entry points are in :mod:`geoanim.core
 from __future__ import annotations
 
 import numpy as np
-from scipy import special
 
 EXP_CHUNK = 16384  # exp works in blocks of this many elements (16384: ~6 % faster than 8192)
 
@@ -81,6 +80,8 @@ def _ell_H(x, m, m1, kap, aa, bb):
     c2 = cx * cx
     s2 = sx * sx
     d2 = c2 + m1 * s2
+    from scipy import special          # imported on first use: 0.3 s that a symmetric-top run never needs
+
     rf = special.elliprf(c2, d2, 1.0)
     rj = special.elliprj(c2, d2, 1.0, 1.0 + (bb / aa) * s2)
     t1 = np.arctan2(np.sqrt(aa + bb) * sx, np.sqrt(aa) * cx) / np.sqrt(aa * (aa + bb))
@@ -328,6 +329,8 @@ def ell_eval(C, t, pre=None):
     longv = np.abs(nu) >= 0.5 * np.pi
     if np.any(longv):
         j = np.nonzero(longv)[0]
+        from scipy import special
+
         Kq = special.ellipkm1(m1s[j])
         jj = np.round(nu[j] / (2.0 * Kq))             # K = ∞ on the separatrix: jper = 0
         jper[j] = jj

@@ -1,0 +1,69 @@
+"""The compiled forward kinematics and shell points (``_ckernel.forward`` /
+``_ckernel.shell_points``) against kinematics.py's NumPy reference: the same
+arithmetic, so equal to the last bit, on batched, odd-shaped and forest inputs."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from geoanim.core import kinematics as kin
+from geoanim.core import quaternion as qm
+
+pytestmark = pytest.mark.skipif(
+    kin._load_ckernel() is None and os.environ.get("GEOANIM_REQUIRE_CKERNEL") != "1",
+    reason="the compiled kernel is not built (python setup.py build_ext --inplace)")
+
+
+def _pose(rng, lead, parents):
+    J = len(parents)
+    q = rng.normal(size=lead + (J, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    t = rng.normal(size=lead + (J, 3)) * 3.0
+    return q, t
+
+
+PARENTS = [np.array([-1, 0, 1, 2, 1, 4, 0, 6]), np.array([-1, 0, -1, 2, 3, 0]), np.array([-1])]
+
+
+@pytest.mark.parametrize("parents", PARENTS)
+@pytest.mark.parametrize("lead", [(1,), (17,), (3, 5), ()])
+def test_forward_c_equals_numpy_bit_for_bit(parents, lead):
+    assert kin._CK is not None, "GEOANIM_REQUIRE_CKERNEL=1 but the kernel is not built"
+    rng = np.random.default_rng(len(parents) * 10 + len(lead))
+    q, t = _pose(rng, lead, parents)
+    pc, rc, lc = kin.forward(parents, q, t)
+    pn, rn, ln = kin.forward(parents, q, t, use_c=False)
+    assert lc is None and ln is None
+    assert pc.shape == pn.shape and rc.shape == rn.shape
+    assert np.array_equal(pc, pn) and np.array_equal(rc, rn)
+    # the C pass really ran: a non-contiguous view gives the same again
+    pv, rv, _ = kin.forward(parents, np.asfortranarray(q), t)
+    assert np.array_equal(pv, pn) and np.array_equal(rv, rn)
+
+
+@pytest.mark.parametrize("shell", [0.7, "per joint"])
+@pytest.mark.parametrize("lead", [(1,), (9,), (2, 4)])
+def test_shell_points_c_equals_numpy_bit_for_bit(shell, lead):
+    parents = PARENTS[0]
+    rng = np.random.default_rng(7)
+    q, t = _pose(rng, lead, parents)
+    pos, wrot, _ = kin.forward(parents, q, t, use_c=False)
+    d = rng.uniform(0.5, 3.0, len(parents)) if shell == "per joint" else shell
+    c = kin.points(pos, wrot, None, d, 4)
+    n = kin.points(pos, wrot, None, d, 4, use_c=False)
+    assert c.shape == lead + (len(parents), 4, 3)
+    assert np.array_equal(c, n)
+    # the points are where they should be: origin, then shell along the world axes
+    m = qm.to_matrix(wrot)
+    dd = np.broadcast_to(np.asarray(d, dtype=float), (len(parents),))
+    for k in range(3):
+        assert np.allclose(c[..., k + 1, :] - c[..., 0, :], dd[:, None] * m[..., :, k], atol=1e-12)
+
+
+def test_forward_refuses_children_before_parents():
+    q, t = _pose(np.random.default_rng(0), (2,), [0, 1])
+    with pytest.raises(ValueError, match="parents must come first"):
+        kin._CK.forward(np.array([1, -1], dtype=np.int64), q, t, np.empty((2, 2, 4)), np.empty((2, 2, 3)))
