@@ -169,7 +169,8 @@ def test_three_joint_clip(build, tmp_path, compression):
     info = subprocess.run([str(build / "geoanim-dump"), "--info", str(p)], capture_output=True,
                           text=True, check=True).stdout.splitlines()
     assert info[:5] == ["joints 3", "frames 31", "fps 30", "duration 1", "scale 1"]
-    assert info[5:] == ["joint 0 -1 root", "joint 1 0 spine", "joint 2 1 head"]
+    assert info[5:7] == ["animations 1", "animation 0 "]
+    assert info[7:] == ["joint 0 -1 root", "joint 1 0 spine", "joint 2 1 head"]
 
 
 def test_zlib_and_none_give_the_same_bits(build, tmp_path):
@@ -561,7 +562,7 @@ def test_padding_ok_is_accepted(build, tmp_path):
     assert tr[0][0] == (0.5, 0.0, 0.5) and tr[1][0] == (0.0, 0.5, 0.5)
 
 
-@pytest.mark.parametrize("major,minor", [(1, 0), (1, 2), (2, 0)])
+@pytest.mark.parametrize("major,minor", [(1, 0), (1, 2)])
 def test_older_versions_are_named(build, tmp_path, major, minor):
     p = tmp_path / "old.geoanim"
     p.write_bytes(gw.container(b"\0" * 40, major=major, minor=minor))
@@ -629,7 +630,8 @@ def check_against(build, path, times, rotations, translations, scales, rot_tol, 
     if names is not None:
         info = subprocess.run([str(build / "geoanim-dump"), "--info", str(path)], capture_output=True,
                               text=True, check=True).stdout.splitlines()
-        got = [line.split(" ", 3)[3] if line.count(" ") >= 3 else "" for line in info[5:]]
+        assert info[5] == "animations 1" and info[6] == "animation 0 "
+        got = [line.split(" ", 3)[3] if line.count(" ") >= 3 else "" for line in info[7:]]
         assert got == list(names)
     return worst_r, worst_v
 
@@ -667,6 +669,9 @@ def fuzz_seeds(folder: pathlib.Path):
             p.write_bytes(spec.file(compression=comp))
             out.append(p)
     out += sorted(CONFORMANCE.glob("*.geoanim")) if CONFORMANCE.is_dir() else []
+    p = folder / "seed_wrapper.geoanim"         # several animations: the version-2.0 wrapper
+    p.write_bytes(wrapper(_three_entries()))
+    out.append(p)
     return out
 
 
@@ -733,7 +738,7 @@ def test_refusal_parity_with_python(fuzz_binary, tmp_path):
     for name, verdict in sorted(verdicts.items()):
         data = (out / f"{name}.geoanim").read_bytes()
         try:
-            opener(data)
+            opener(data, 0)          # the fuzzer opens animation 0 (the file itself, or an entry)
             py_ok = True
             py_msg = ""
         except Exception as e:   # the reader's refusal
@@ -825,3 +830,105 @@ def test_random_clips_against_python(build, tmp_path):
                 for a, b in zip(ctr[m][j] + csc[m][j], list(tr[m][j]) + list(sc[m][j])):
                     assert abs(a - b) <= 1e-12 * max(1.0, abs(b)), (i, times[m], j)
     print(f"60 random clips: worst rotation angle C vs Python {worst:.3g} rad")
+
+
+# ---------------------------------------------------------------------------
+# several animations: the version-2.0 wrapper (docs/format-v1.md section 5)
+# ---------------------------------------------------------------------------
+
+def wrapper_body(entries, n=None, tail=b"", extra=0):
+    """The payload of a version-2.0 file of ``[(name bytes, entry bytes)]``, written here from
+    the spec (``extra`` added to the last entry's announced length)."""
+    body = struct.pack("<I", len(entries) if n is None else n)
+    for i, (name, data) in enumerate(entries):
+        size = len(data) + (extra if i == len(entries) - 1 else 0)
+        body += struct.pack("<H", len(name)) + name + struct.pack("<Q", size) + data
+    return body + tail
+
+
+def wrapper(entries, n=None, tail=b"", **frame):
+    return gw.container(wrapper_body(entries, n, tail), major=2, minor=0, **frame)
+
+
+def _three_entries():
+    a, b, c = _base(), _base(), _base()
+    b.names = ["r", "s", "t"]
+    c.parents = [-1, -1, 1]
+    return [("walk".encode(), a.file()), (b"", b.file(compression=1)), ("h\u00e9".encode(), c.file(minor=4))]
+
+
+def test_several_animations_each_as_its_own_file(build, tmp_path):
+    """Every entry of a version-2.0 file samples exactly as the entry written alone, by the C
+    reader (--animation K) and by geoanim.open (index or name); --info names it."""
+    entries = _three_entries()
+    p = tmp_path / "three.geoanim"
+    p.write_bytes(wrapper(entries))
+    opener = python_reader()
+    times = [0.0, 0.37, 0.5, 1.0, 7.0]
+    exe = str(build / "geoanim-dump")
+    for k, (name, data) in enumerate(entries):
+        alone = tmp_path / f"e{k}.geoanim"
+        alone.write_bytes(data)
+        a = subprocess.run([exe, "--animation", str(k), str(p)] + [repr(t) for t in times],
+                           capture_output=True, text=True)
+        b = subprocess.run([exe, str(alone)] + [repr(t) for t in times], capture_output=True, text=True)
+        assert a.returncode == 0 and b.returncode == 0, (a.stderr, b.stderr)
+        assert a.stdout == b.stdout and a.stdout
+        info = subprocess.run([exe, "--info", "--animation", str(k), str(p)], capture_output=True,
+                              text=True, check=True).stdout.splitlines()
+        assert info[5:7] == ["animations 3", f"animation {k} {name.decode()}"]
+        if opener is not None:
+            import numpy as np
+            want = opener(data).sample(np.array(times))
+            for key in ([k, name.decode()] if name else [k]):
+                got = opener(p.read_bytes(), key).sample(np.array(times))
+                assert all(np.array_equal(x, y) for x, y in zip(got, want))
+    # the default is the first animation; an index past the end is refused by both readers
+    a = subprocess.run([exe, str(p), "0.5"], capture_output=True, text=True)
+    b = subprocess.run([exe, "--animation", "0", str(p), "0.5"], capture_output=True, text=True)
+    assert a.stdout == b.stdout and a.returncode == 0
+    r = subprocess.run([exe, "--animation", "3", str(p), "0"], capture_output=True, text=True)
+    assert r.returncode == 2 and "the file holds 3 animations (0 to 2)" in r.stderr
+    if opener is not None:
+        with pytest.raises(Exception, match="the file holds 3"):
+            opener(p.read_bytes(), 3)
+        with pytest.raises(Exception, match="the file holds 3 animations"):
+            opener(p.read_bytes())
+        with pytest.raises(Exception, match="no animation named"):
+            opener(p.read_bytes(), "run")
+
+
+def _bad_wrappers():
+    e = _three_entries()
+    one = e[0][1]
+    v1 = gw.container(b"\0" * 40, major=1, minor=2)
+    return {
+        "one animation": wrapper(e[:1]),
+        "no animation": wrapper([]),
+        "count above the entries": wrapper(e, n=4),
+        "count below the entries": wrapper(e, n=2),
+        "bytes after the last entry": wrapper(e, tail=b"\0"),
+        "name not UTF-8": wrapper([(b"\xff", one), (b"b", one)]),
+        "entry longer than the file": gw.container(wrapper_body(e, extra=1), major=2),
+        "name longer than the file": gw.container(struct.pack("<IH", 2, 9) + b"abc", major=2),
+        "compression 1": gw.container(wrapper_body(e), compression=1, major=2, stored=wrapper_body(e)),
+        "R differs from S": wrapper(e, R=10),
+        "wrong CRC": wrapper(e, crc=0),
+        "minor version 1": gw.container(wrapper(e)[32:-4], major=2, minor=1),
+        "a version-1 entry": wrapper([(b"a", v1), (b"b", one)]),
+        "a version-2 entry": wrapper([(b"a", wrapper(e)), (b"b", one)]),
+        "a broken entry": wrapper([(b"a", one[:-1] + bytes([one[-1] ^ 1])), (b"b", one)]),
+    }
+
+
+@pytest.mark.parametrize("name", sorted(_bad_wrappers()))
+def test_bad_wrappers_are_refused_by_both_readers(build, tmp_path, name):
+    data = _bad_wrappers()[name]
+    p = tmp_path / "bad.geoanim"
+    p.write_bytes(data)
+    msg = refusal(build, p)
+    assert msg
+    opener = python_reader()
+    if opener is not None:
+        with pytest.raises(Exception):
+            opener(data, 0)

@@ -53,7 +53,8 @@ def open(source, animation=None):
     """Random access to a version-3 ``.geoanim`` container (a path or bytes): an object with
     ``joints`` (names), ``fps``, ``frames``, ``duration`` and ``sample(times)`` ->
     ``(rotations (T, J, 4), translations (T, J, 3), scales (T, J, 3))``, each joint's local
-    transform at each time in seconds (:class:`geoanim.sampler.Animation`)."""
+    transform at each time in seconds (:class:`geoanim.sampler.Animation`).  ``animation`` (a
+    name or an index) picks one animation of a file of several."""
     from .sampler import open_animation
     return open_animation(source, animation)
 

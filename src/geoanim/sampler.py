@@ -19,6 +19,7 @@ from .core.top import chain, sample_tracks
 from .errors import FormatError, GeoanimError
 from .format import v3
 from .format.contents import MAGIC
+from .format.multi import is_multi, unpack_multi
 from .format.quantize import dequantize_quaternions
 
 __all__ = ["Animation", "open_animation", "rebuild_rotation_keys", "rebuild_vector_keys"]
@@ -181,11 +182,42 @@ def _continuous(q: np.ndarray) -> np.ndarray:
     return q
 
 
+def _is_index(a) -> bool:
+    return isinstance(a, (int, np.integer)) and not isinstance(a, bool)
+
+
+def _entry(entries: list, animation) -> bytes:
+    """The bytes of the animation of ``entries`` (``[(name, bytes)]``) named or numbered
+    ``animation``; a version-3 container."""
+    names = [n for n, _ in entries]
+    listed = ", ".join(repr(n) for n in names)
+    if animation is None:
+        raise GeoanimError(f"the file holds {len(entries)} animations ({listed}): "
+                           "choose one by name or index")
+    if _is_index(animation):
+        if not 0 <= animation < len(entries):
+            raise GeoanimError(f"animation {animation}: the file holds {len(entries)} "
+                               f"(0 to {len(entries) - 1})")
+        k = int(animation)
+    elif animation in names:
+        k = names.index(animation)
+    else:
+        raise GeoanimError(f"no animation named {animation!r} (the file has {listed})")
+    data = entries[k][1]
+    if not v3.is_v3(data):
+        raise FormatError(f"animation {k}: geoanim.open reads version-3 containers; decode older "
+                          "versions with geoanim.decode")
+    return data
+
+
 def open_animation(source, animation=None) -> Animation:
     """``geoanim.open``: an :class:`Animation` of a version-3 container given as a path or bytes.
 
-    Raises :class:`~geoanim.errors.FormatError` (with the path) for a malformed file and for
-    files of versions 1 and 2 (decode those with :func:`geoanim.decode`)."""
+    ``animation`` picks one animation of a file of several (the version-2.0 wrapper of
+    version-3 entries, ``docs/format-v1.md`` §5): its name or its index; such a file needs it.
+    A single container takes ``None`` (or 0).  Raises :class:`~geoanim.errors.FormatError`
+    (with the path) for a malformed file and for files of version 1 (decode those with
+    :func:`geoanim.decode`), :class:`~geoanim.errors.GeoanimError` for an unknown animation."""
     path = None
     try:
         if isinstance(source, (str, os.PathLike)):
@@ -197,7 +229,9 @@ def open_animation(source, animation=None) -> Animation:
                 raise GeoanimError(f"cannot read: {e.strerror or e}") from None
         else:
             data = bytes(source)
-        if animation is not None:
+        if is_multi(data):
+            data = _entry(unpack_multi(data), animation)
+        elif animation is not None and not (_is_index(animation) and animation == 0):
             raise GeoanimError("a version-3 container holds one animation (no --animation)")
         if data[:8] == MAGIC and not v3.is_v3(data):
             raise FormatError("geoanim.open reads version-3 containers; decode older versions with "

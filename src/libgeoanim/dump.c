@@ -1,7 +1,7 @@
 /*
  * geoanim-dump - prints the pose of a .geoanim 3.0 container at given times.
  *
- *     geoanim-dump FILE.geoanim T1 T2 ...
+ *     geoanim-dump [--animation K] FILE.geoanim T1 T2 ...
  *
  * For each time (in the order given) and each joint j, one line
  *
@@ -9,10 +9,11 @@
  *
  * with every number printed by %.17g.
  *
- *     geoanim-dump --info FILE.geoanim
+ *     geoanim-dump --info [--animation K] FILE.geoanim
  *
- * prints "joints J", "frames F", "fps X", "duration D", "scale 0|1", then one
- * line "joint j parent name" per joint.
+ * prints "joints J", "frames F", "fps X", "duration D", "scale 0|1",
+ * "animations N", "animation K NAME", then one line "joint j parent name" per joint.
+ * --animation K (default 0) picks one animation of a version-2.0 file.
  *
  * A file that cannot be read or is refused gives one line
  * "geoanim-dump: error: FILE: message" on stderr and exit status 2.
@@ -27,7 +28,8 @@
 
 static int usage(void)
 {
-    fprintf(stderr, "usage: geoanim-dump FILE.geoanim T1 [T2 ...] | geoanim-dump --info FILE.geoanim\n");
+    fprintf(stderr, "usage: geoanim-dump [--animation K] FILE.geoanim T1 [T2 ...] | "
+                    "geoanim-dump --info [--animation K] FILE.geoanim\n");
     return 2;
 }
 
@@ -38,16 +40,27 @@ int main(int argc, char **argv)
     size_t size;
     geoanim_clip *clip;
     char err[512];
-    int info = 0, first = 1, J;
+    int info = 0, first = 1, J, anim = 0, count;
     double *times, *rot, *trans, *scale;
     int ntimes;
 
-    if (argc >= 2 && strcmp(argv[1], "--info") == 0) {
-        info = 1;
-        first = 2;
-        if (argc != 3)
-            return usage();
-    } else if (argc < 3)
+    for (;;) {
+        if (first < argc && strcmp(argv[first], "--info") == 0 && !info) {
+            info = 1;
+            first++;
+        } else if (first + 1 < argc && strcmp(argv[first], "--animation") == 0) {
+            char *end;
+            long k = strtol(argv[first + 1], &end, 10);
+            if (end == argv[first + 1] || *end != '\0' || k < 0 || k > 65535) {
+                fprintf(stderr, "geoanim-dump: error: '%s' is not an animation index\n", argv[first + 1]);
+                return 2;
+            }
+            anim = (int)k;
+            first += 2;
+        } else
+            break;
+    }
+    if (info ? argc != first + 1 : argc < first + 2)
         return usage();
     path = argv[first];
     ntimes = info ? 0 : argc - first - 1;
@@ -72,7 +85,8 @@ int main(int argc, char **argv)
         free(times);
         return 2;
     }
-    if (geoanim_open(data, size, &clip, err, sizeof err) != 0) {
+    count = geoanim_animation_count(data, size, err, sizeof err);
+    if (count < 0 || geoanim_open_animation(data, size, anim, &clip, err, sizeof err) != 0) {
         fprintf(stderr, "geoanim-dump: error: %s: %s\n", path, err);
         free(data);
         free(times);
@@ -84,6 +98,7 @@ int main(int argc, char **argv)
         printf("joints %d\nframes %ld\nfps %.17g\nduration %.17g\nscale %d\n", J,
                geoanim_frame_count(clip), geoanim_fps(clip), geoanim_duration(clip),
                geoanim_has_scale(clip));
+        printf("animations %d\nanimation %d %s\n", count, anim, geoanim_animation_name(clip, NULL));
         for (int j = 0; j < J; j++)
             printf("joint %d %d %s\n", j, geoanim_joint_parent(clip, j),
                    geoanim_joint_name(clip, j, NULL));

@@ -4,7 +4,8 @@
  *     geoanim-fuzz [-n N] [-s SEED] [-w DIR] [-v] SEED1.geoanim [SEED2.geoanim ...]
  *
  * Makes N mutated containers from the seed containers (mutation i depends only
- * on SEED, i and the seeds), opens each with geoanim_open and, when it opens,
+ * on SEED, i and the seeds), opens each with geoanim_open_animation (animation 0:
+ * the file itself, or the first entry of a version-2.0 file) and, when it opens,
  * samples it at times that include 0, negative, huge and infinite values (never
  * NaN), through geoanim_sample and geoanim_sample_joint, and reads every
  * accessor.  A sampled pose must be finite with rotations of norm 1 within 1e-6
@@ -503,7 +504,7 @@ int main(int argc, char **argv)
             if (f == NULL || fwrite(exact, 1, m.n, f) != m.n || fclose(f) != 0)
                 die("cannot write a mutated container");
         }
-        rc = geoanim_open(exact, m.n, &c, err, sizeof err);
+        rc = geoanim_open_animation(exact, m.n, 0, &c, err, sizeof err);
         free(exact);
         if (rc == 0) {
             int J = geoanim_joint_count(c);

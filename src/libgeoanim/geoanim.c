@@ -973,6 +973,8 @@ struct geoanim_clip {
     int has_scale, source;
     char *source_name;
     uint32_t source_len;
+    char *anim_name;              /* the entry's name in a version-2.0 file, else "" */
+    size_t anim_len;
     char *names;                  /* J NUL-terminated names */
     size_t *name_off;
     ga_joint *joints;
@@ -1552,8 +1554,11 @@ static int parse_file(ga_ctx *cx, geoanim_clip *c, const unsigned char *data, si
         FAIL("a file of %zu bytes is too short for a .geoanim container (36 bytes at least)", size);
     major = le16(data + 8);
     minor = le16(data + 10);
-    if (major == 1 || major == 2)
+    if (major == 1)
         FAIL("version %u.%u containers are read by the Python geoanim only", major, minor);
+    if (major == 2)
+        FAIL("a version %u.%u file holds several animations: open one with "
+             "geoanim_open_animation", major, minor);
     if (major != 3)
         FAIL("container version %u.%u is not supported (this reader reads version 3)", major,
              minor);
@@ -1712,8 +1717,157 @@ void geoanim_close(geoanim_clip *c)
     free(c->names);
     free(c->name_off);
     free(c->source_name);
+    free(c->anim_name);
     free(c->payload);
     free(c);
+}
+
+/* The version-2.0 wrapper (docs/format-v1.md section 5), checked whole: magic, version 2.0,
+ * 32 + S + 4 == size, the CRC, compression 0, R == S <= 2^30, 2 <= N <= 65535, every name
+ * (UTF-8) and entry length against the bytes left, the entries ending exactly at the payload's
+ * end.  *n receives N; entry `want` (when 0 <= want < N) its name and bytes. */
+static int parse_wrapper(ga_ctx *cx, const unsigned char *data, size_t size, long want,
+                         uint32_t *n, const unsigned char **name, size_t *nlen,
+                         const unsigned char **entry, size_t *elen)
+{
+    static const unsigned char magic[8] = {'G', 'E', 'O', 'A', 'N', 'I', 'M', 0};
+    uint64_t S, R, p, end;
+    if (size < 8 || memcmp(data, magic, 8) != 0)
+        FAIL("not a .geoanim container (the magic does not match)");
+    if (size < 36)
+        FAIL("a file of %zu bytes is too short for a .geoanim container (36 bytes at least)", size);
+    if (le16(data + 8) != 2 || le16(data + 10) != 0)
+        FAIL("container version %u.%u is not the version-2.0 wrapper", le16(data + 8),
+             le16(data + 10));
+    S = le64(data + 16);
+    R = le64(data + 24);
+    if (S != (uint64_t)size - 36)
+        FAIL("the stored payload length S = %llu does not match the file size %zu "
+             "(32 + S + 4 bytes expected)", (unsigned long long)S, size);
+    if (crc32_of(data, size - 4) != le32(data + size - 4))
+        FAIL("the CRC-32 does not match");
+    if (data[12] != 0 || R != S)
+        FAIL("a version-2.0 file is stored uncompressed (compression 0, R = S)");
+    if (R > ((uint64_t)1 << 30))
+        FAIL("the payload length R = %llu is above 2^30", (unsigned long long)R);
+    p = 32;
+    end = 32 + S;
+    if (end - p < 4)
+        FAIL("version-2.0 file: the animation count is truncated");
+    *n = le32(data + p);
+    p += 4;
+    if (*n < 2 || *n > 65535)
+        FAIL("version-2.0 file: %lu animations (2 to 65535 allowed)", (unsigned long)*n);
+    for (uint32_t i = 0; i < *n; i++) {
+        uint64_t ln, len;
+        if (end - p < 2)
+            FAIL("animation %lu: name length truncated", (unsigned long)i);
+        ln = le16(data + p);
+        p += 2;
+        if (end - p < ln + 8)
+            FAIL("animation %lu: name or length truncated", (unsigned long)i);
+        if (!utf8_valid(data + p, ln))
+            FAIL("animation %lu: name is not UTF-8", (unsigned long)i);
+        if ((long)i == want) {
+            *name = data + p;
+            *nlen = (size_t)ln;
+        }
+        p += ln;
+        len = le64(data + p);
+        p += 8;
+        if (len > end - p)
+            FAIL("animation %lu: %llu bytes announced, %llu left", (unsigned long)i,
+                 (unsigned long long)len, (unsigned long long)(end - p));
+        if ((long)i == want) {
+            *entry = data + p;
+            *elen = (size_t)len;
+        }
+        p += len;
+    }
+    if (p != end)
+        FAIL("version-2.0 file: %llu bytes after the last animation", (unsigned long long)(end - p));
+    return 0;
+}
+
+static int is_wrapper(const unsigned char *data, size_t size)
+{
+    return data != NULL && size >= 12 && memcmp(data, "GEOANIM", 8) == 0 && le16(data + 8) == 2;
+}
+
+int geoanim_animation_count(const unsigned char *data, size_t size, char *err, size_t errlen)
+{
+    ga_ctx cx = {err, errlen};
+    uint32_t n = 0;
+    const unsigned char *name = NULL, *entry = NULL;
+    size_t nlen = 0, elen = 0;
+    if (err != NULL && errlen > 0)
+        err[0] = '\0';
+    if (data == NULL && size != 0) {
+        ga_fail(&cx, "no data");
+        return -1;
+    }
+    if (!is_wrapper(data, size))
+        return 1;
+    if (parse_wrapper(&cx, data, size, -1, &n, &name, &nlen, &entry, &elen) != 0)
+        return -1;
+    return (int)n;
+}
+
+int geoanim_open_animation(const unsigned char *data, size_t size, int index, geoanim_clip **out,
+                           char *err, size_t errlen)
+{
+    ga_ctx cx = {err, errlen};
+    uint32_t n = 0;
+    const unsigned char *name = NULL, *entry = NULL;
+    size_t nlen = 0, elen = 0;
+    int rc;
+    char sub[224];
+    if (out == NULL)
+        return -1;
+    *out = NULL;
+    if (err != NULL && errlen > 0)
+        err[0] = '\0';
+    if (!is_wrapper(data, size)) {
+        if (index != 0) {
+            ga_fail(&cx, "animation %d: the file holds one animation (index 0)", index);
+            return -1;
+        }
+        return geoanim_open(data, size, out, err, errlen);
+    }
+    if (parse_wrapper(&cx, data, size, index, &n, &name, &nlen, &entry, &elen) != 0)
+        return -1;
+    if (index < 0 || (uint32_t)index >= n) {
+        ga_fail(&cx, "animation %d: the file holds %lu animations (0 to %lu)", index,
+                (unsigned long)n, (unsigned long)n - 1);
+        return -1;
+    }
+    if (is_wrapper(entry, elen)) {
+        ga_fail(&cx, "animation %d: a version-2.0 entry inside a version-2.0 file", index);
+        return -1;
+    }
+    rc = geoanim_open(entry, elen, out, sub, sizeof sub);
+    if (rc != 0) {
+        ga_fail(&cx, "animation %d: %s", index, sub);
+        return rc;
+    }
+    (*out)->anim_name = (char *)malloc(nlen + 1);
+    if ((*out)->anim_name == NULL) {
+        geoanim_close(*out);
+        *out = NULL;
+        ga_fail(&cx, "out of memory");
+        return -1;
+    }
+    memcpy((*out)->anim_name, name, nlen);
+    (*out)->anim_name[nlen] = '\0';
+    (*out)->anim_len = nlen;
+    return 0;
+}
+
+const char *geoanim_animation_name(const geoanim_clip *c, size_t *len)
+{
+    if (len != NULL)
+        *len = c->anim_name ? c->anim_len : 0;
+    return c->anim_name ? c->anim_name : "";
 }
 
 int geoanim_open(const unsigned char *data, size_t size, geoanim_clip **out, char *err,

@@ -47,7 +47,9 @@
  * A rotation track's bit string holds at least 15 bits per 16 segments, so its
  * keys take at most about 550 bytes per byte of the payload.
  *
- * Files of major version 1 or 2 are refused with a message naming the version.
+ * Files of major version 1 are refused with a message naming the version.  A file of
+ * several animations (the version-2.0 wrapper, docs/format-v1.md section 5) is opened one
+ * animation at a time with geoanim_open_animation; geoanim_open refuses it.
  */
 #ifndef GEOANIM_H
 #define GEOANIM_H
@@ -70,7 +72,27 @@ typedef struct geoanim_clip geoanim_clip;
 int geoanim_open(const unsigned char *data, size_t size, geoanim_clip **out,
                  char *err, size_t errlen);
 
-/* Frees a clip returned by geoanim_open (NULL is allowed). */
+/*
+ * The number of animations in data[0 .. size): N (2 .. 65535) for a version-2.0 file, whose
+ * wrapper is checked whole (its entries are checked when opened); 1 for any other file
+ * (which geoanim_open then checks).  On a refusal of the wrapper returns -1 and writes the
+ * message to err as geoanim_open does.
+ */
+int geoanim_animation_count(const unsigned char *data, size_t size, char *err, size_t errlen);
+
+/*
+ * Opens animation `index` (0 .. N - 1) as geoanim_open opens a file: for a version-2.0 file,
+ * its entry (which must be a version-3 container) after the whole wrapper is checked; for any
+ * other file, index 0 is the file itself.  A refused entry's message starts "animation K: ".
+ */
+int geoanim_open_animation(const unsigned char *data, size_t size, int index,
+                           geoanim_clip **out, char *err, size_t errlen);
+
+/* The animation's name in its version-2.0 file (NUL-terminated UTF-8, *len its byte length);
+ * "" for a clip opened from a single container. */
+const char *geoanim_animation_name(const geoanim_clip *clip, size_t *len);
+
+/* Frees a clip returned by geoanim_open or geoanim_open_animation (NULL is allowed). */
 void geoanim_close(geoanim_clip *clip);
 
 /* J, the joint count (1 .. 65536). */
