@@ -47,16 +47,18 @@ def vector_const_tolerance(bits) -> float:
     return 1.0 / (2.0 * (2.0 ** tbits - 1.0))
 
 
-SOURCE_SAMPLE_KEYS = ("bvh_euler_deg", "gltf_channels", "gltf_time_grid")
+SOURCE_SAMPLE_KEYS = ("bvh_euler_deg", "bvh_rotation_orders", "gltf_channels", "gltf_time_grid")
 """``Clip.extra`` entries describing the source's own samples (not stored: they do
-not apply to a decoded clip, and storing them would defeat the compression)."""
+not apply to a decoded clip, and storing them would defeat the compression).
+``bvh_rotation_orders`` names the order of ``bvh_euler_deg``'s angles; the BVH writer
+takes a joint's order from its channels, which the skeleton keeps."""
 
 
 def writer_extra(clip: Clip) -> dict:
     """The part of ``clip.extra`` the container keeps: writer hints such as
-    ``bvh_rotation_orders``, ``gltf_time_offset``, ``gltf_animation_index``,
-    ``gltf_skin``; without :data:`SOURCE_SAMPLE_KEYS` and without per-frame
-    arrays (first axis of length ``clip.frames`` > 1)."""
+    ``gltf_time_offset``, ``gltf_animation_index``, ``gltf_skin``; without
+    :data:`SOURCE_SAMPLE_KEYS` and without per-frame arrays (first axis of length
+    ``clip.frames`` > 1)."""
     out = {}
     for k, v in (clip.extra or {}).items():
         if k in SOURCE_SAMPLE_KEYS or k == "geoanim":
