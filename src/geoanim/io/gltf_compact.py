@@ -23,6 +23,7 @@ from ..core import quaternion as qm
 from ..core.kinematics import forward
 from ..metrics import SHELL_FRACTION, Source, frame_errors
 from . import gltf_meshopt as mo
+from .gltf_cubic import cubic_keys, pack_cubic, play_cubic
 
 __all__ = ["Channel", "fit_clip", "evaluate_channel", "DEFAULT_BOUND_REL"]
 
@@ -35,6 +36,7 @@ plays it); the result is still verified against the source."""
 
 FLOAT, BYTE, SHORT = 5126, 5120, 5122
 _QUANT = {BYTE: (127.0, "<i1"), SHORT: (32767.0, "<i2")}
+_ITEM = {FLOAT: 4, BYTE: 1, SHORT: 2}
 _FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 _FACTORS_DOWN = (0.5, 0.25, 0.125, 0.0625, 0.03125)
 
@@ -45,7 +47,7 @@ class Channel:
     ``ctype`` (its componentType) and ``decoded`` (the values a runtime reads, float64)."""
 
     __slots__ = ("joint", "path", "keys", "values", "ctype", "decoded", "interp", "filt", "enc", "est",
-                 "kt", "xs")
+                 "kt", "xs", "tin", "tout")
 
     def __init__(self, joint, path, keys, values, ctype, decoded, interp="LINEAR", filt=None, enc=None):
         self.joint, self.path, self.keys = int(joint), path, np.asarray(keys, dtype=np.int64)
@@ -53,7 +55,8 @@ class Channel:
         self.interp = interp
         self.filt, self.enc = filt, enc       # meshopt: filter name and the filter's input array
         self.est = None if enc is None else mo.group_bytes(enc.tobytes(), enc.itemsize * enc.shape[1])
-        self.kt = self.xs = None      # meshopt: the keys' stored times, the frames' times
+        self.kt = self.xs = None      # the keys' stored times, the frames' times (meshopt, CUBICSPLINE)
+        self.tin = self.tout = None   # CUBICSPLINE: decoded in- / out-tangents per second (K, n)
     def nbytes(self) -> int:
         return int(self.values.nbytes)
 
@@ -101,6 +104,8 @@ def _rot_err(a, b):
 def evaluate_channel(ch: Channel, frames: int, spherical: bool = True) -> np.ndarray:
     """(frames, n) values a runtime plays at every source frame (rotations ``(x, y, z, w)``)."""
     xs = ch.xs
+    if ch.interp == "CUBICSPLINE":
+        return play_cubic(ch.kt, ch.decoded, ch.tin, ch.tout, xs, ch.path == "rotation")
     vals = play(ch.keys, ch.decoded, frames, ch.path, ch.interp, None if xs is None else ch.kt, xs)
     return vals[0] if spherical or len(vals) == 1 else vals[1]
 
@@ -343,7 +348,25 @@ def achieved(clip: Clip, chans: list, metric: str, src: Source) -> float:
     return e
 
 
-def _fit_all(targets, reach, tscale, budget, metric, bound, step=None):
+def _cubic_channel(j, path, tg, ct, tol, times):
+    """The CUBICSPLINE channel of ``tg`` in ``ctype`` ``ct`` within ``tol`` (or None): key values
+    as :func:`_store` stores them (rotations decoded without normalisation: the runtime
+    normalizes after the Hermite), tangents fitted per segment (:func:`gltf_cubic.cubic_keys`)."""
+    st_all, _ = _store(tg, "translation" if path == "rotation" else path, ct)
+    raw = st_all.astype(np.float64) if ct == FLOAT else np.maximum(st_all / _QUANT[ct][0], -1.0)
+    res = cubic_keys(tg, raw, times, path == "rotation", ct, tol)
+    if res is None:
+        return None
+    keys, tin, tout = res
+    c = Channel(j, path, keys, pack_cubic(st_all[keys], tin, tout, ct), ct, raw[keys], "CUBICSPLINE")
+    c.tin, c.tout, c.kt, c.xs = tin, tout, times[keys], times
+    return c
+
+
+def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=None):
+    """One channel per target within its tolerance, the fewest bytes of LINEAR (or STEP for a
+    STEP source) and CUBICSPLINE (``times``: the frames' times as written, seconds; without
+    them, LINEAR only)."""
     chans = []
     step = step or {}
     for j, path, tg in targets:
@@ -371,12 +394,24 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None):
                 cost = st.nbytes + 4 * len(keys)
                 if best is None or cost < best[0]:
                     best = (cost, Channel(j, path, keys, st, ct, dec, interp))
+        if times is not None and tg.shape[0] > 2 and step.get((j, path)) != "STEP":
+            for ct in modes:
+                # a cubic key costs three values: it must take under a third of the keys
+                if best is not None and 2 * (3 * tg.shape[1] * _ITEM[ct] + 4) >= best[0]:
+                    continue
+                c = _cubic_channel(j, path, tg, ct, tol, times)
+                if c is not None and (best is None or c.nbytes() + 4 * len(c.keys) < best[0]):
+                    best = (c.nbytes() + 4 * len(c.keys), c)
         if best is None:
             keys = list(range(tg.shape[0]))
             st, dec = _store(tg, path, FLOAT)
             best = (0, Channel(j, path, keys, st, FLOAT, dec))
         chans.append(best[1])
-    return _share_times(chans, {(j, path): tg for j, path, tg in targets})
+    out = _share_times(chans, {(j, path): tg for j, path, tg in targets})
+    if times is not None:                  # every channel played at the stored times
+        for c in out:
+            c.kt, c.xs = times[c.keys], times
+    return out
 
 
 MESHOPT_STEPS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40, 48, 64)
@@ -676,8 +711,38 @@ def _cost(chans) -> int:
     return sum(c.cost() for c in chans) + sum(_time_cost(t) for t in times)
 
 
+def halves(clip: Clip, times):
+    """``(clip2, times2)``: ``clip`` with a frame added halfway between every two frames (at twice
+    the rate), valued as the source plays there (LINEAR: the slerp / lerp midpoint; a STEP
+    channel holds the earlier frame), and their times (float32 midpoints of ``times``, as
+    float64).  CUBICSPLINE curves are judged on this grid: between two source frames a cubic is
+    not a straight line, while the source's samplers are."""
+    F = clip.frames
+    step = _source_interp(clip)
+    rot = qm.make_continuous(qm.normalize(clip.rotations), axis=0)
+    F2 = 2 * F - 1
+
+    def mid(a, path, rotation=False):
+        out = np.empty((F2,) + a.shape[1:])
+        out[0::2] = a
+        m = a[:-1] + a[1:]
+        out[1::2] = qm.normalize(m) if rotation else 0.5 * m
+        for j in range(clip.joints):
+            if step.get((j, path)) == "STEP":
+                out[1::2, j] = a[:-1, j]
+        return out
+    r2 = mid(rot, "rotation", True)
+    t2 = mid(clip.translations, "translation")
+    s2 = None if clip.scales is None else mid(clip.scales, "scale")
+    t = np.asarray(times, dtype="<f4").astype(np.float64)
+    tt = np.empty(F2)
+    tt[0::2] = t
+    tt[1::2] = (0.5 * (t[:-1] + t[1:])).astype("<f4")
+    return clip.copy_with(rotations=r2, translations=t2, scales=s2, fps=2.0 * clip.fps), tt
+
+
 def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: float | None = None,
-             keep=None, codec: str | None = None, times=None):
+             keep=None, codec: str | None = None, times=None, cubic: bool = False):
     """Compact channels of ``clip``'s animated tracks within ``bound``.
 
     ``bound``: worst ``metric`` error (``vv``/``pos`` file units, ``rot`` degrees); default
@@ -687,8 +752,16 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
     ``codec="meshopt"``: channels for EXT_meshopt_compression (uniform key grids, QUATERNION /
     EXPONENTIAL filters at the coarsest precision within the bound, costs as compressed bytes);
     ``times``: the frames' times as written (seconds): inputs are then stored quantized
-    (:func:`quantized_times`) and played as stored.
+    (:func:`quantized_times`) and played as stored.  ``cubic`` (not with meshopt): CUBICSPLINE
+    channels where they take fewer bytes than LINEAR; the clip is then judged at every frame and
+    halfway between frames (:func:`halves`), keys may lie at either, and every channel carries
+    its keys' times (``kt``).
     """
+    if cubic and codec != "meshopt" and clip.frames > 2:
+        ft = np.arange(clip.frames, dtype=np.float64) / clip.fps if times is None else times
+        clip, times = halves(clip, ft)
+    else:
+        cubic = False
     h = float(clip.skeleton.height()) or 1.0
     if bound is None:
         bound = DEFAULT_BOUND_REL * h
@@ -706,10 +779,14 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
     if codec == "meshopt" and times is not None and clip.frames > 1:
         index["times"] = (np.asarray(times, dtype=np.float64), quantized_times(times)[1])
 
+    ftimes = (np.arange(clip.frames, dtype=np.float64) / clip.fps if times is None
+              else np.asarray(times, dtype="<f4").astype(np.float64))
+
     def attempt(f):
         if f not in tried:
             c = (_fit_all_mo(targets, reach, tscale, base * f, metric, bound, step, index)
-                 if codec == "meshopt" else _fit_all(targets, reach, tscale, base * f, metric, bound, step))
+                 if codec == "meshopt" else _fit_all(targets, reach, tscale, base * f, metric, bound, step,
+                                                     ftimes if cubic else None))
             tried[f] = (c, achieved(clip, c, metric, src))
         return tried[f]
     lo, hi = None, None
@@ -747,6 +824,9 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
         f = min(ok, key=lambda t: (t[0], -t[1]))[1]
         tols = [_tol(j, p, tg, reach, tscale, base * f, metric, bound) for j, p, tg in targets]
         best, best_err = _refine_mo(clip, best, targets, tols, step, index, metric, src, bound, best_err)
+    if cubic:
+        for c in best:
+            c.kt, c.xs = ftimes[c.keys], ftimes
     report = {"metric": metric, "bound": float(bound), "achieved": float(best_err),
               "keys": int(sum(len(c.keys) for c in best)), "channels": len(best)}
     return best, report

@@ -475,7 +475,7 @@ def _compact_animation(doc, new_data, clip, chans, old: dict, inputs=None) -> di
             t = mo.exp_decode(enc)
             grp = {"filter": "EXPONENTIAL", "stride": 4, "enc": enc.tobytes()}
         else:
-            t = table[ch.keys]
+            t = table[ch.keys] if ch.kt is None else np.asarray(ch.kt, dtype="<f4")
             grp = {"filter": "NONE", "stride": 4, "enc": t.tobytes()} if meshopt else None
         key = t.tobytes()
         if key not in inputs:
@@ -485,7 +485,7 @@ def _compact_animation(doc, new_data, clip, chans, old: dict, inputs=None) -> di
         atype = "VEC4" if ch.path == "rotation" else "VEC3"
         grp = None if not ch.filt else {"filter": ch.filt, "stride": ch.enc.itemsize * ch.enc.shape[1],
                                         "enc": ch.enc.tobytes()}
-        out = _add_accessor(doc, new_data, ch.values.tobytes(), ch.ctype, len(ch.keys), atype,
+        out = _add_accessor(doc, new_data, ch.values.tobytes(), ch.ctype, len(ch.values), atype,
                             group=grp, **_quant_fields(ch.ctype))
         samplers.append({"input": inputs[key], "output": out, "interpolation": ch.interp})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": n, "path": ch.path}})
@@ -515,7 +515,8 @@ def _compact_animation(doc, new_data, clip, chans, old: dict, inputs=None) -> di
 
 
 def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None, fps=None,
-                 max_error=None, metric: str = "vv", shell=None, progress=None, meshopt: bool = False):
+                 max_error=None, metric: str = "vv", shell=None, progress=None, meshopt: bool = False,
+                 cubic: bool = False):
     """``(bytes, report)``: the model of ``data`` with every skeletal animation (or those in
     ``animations``) replaced by its compact samplers within ``max_error``; see
     :func:`_encode_model`.  ``meshopt``: the animation data compressed with
@@ -523,7 +524,7 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
     as Blender 3.4's importer, refuse the file), unless the plain output is the smaller file
     (tiny animations: each compressed stream has a 33-byte header and tail)."""
     kw = dict(binary=binary, animations=animations, fps=fps, max_error=max_error, metric=metric,
-              shell=shell, progress=progress)
+              shell=shell, progress=progress, cubic=cubic)
     out, report = _encode_model(data, path, meshopt=meshopt, **kw)
     if meshopt:
         plain, rep = _encode_model(data, path, meshopt=False, **dict(kw, progress=None))
@@ -534,14 +535,18 @@ def encode_model(data: bytes, path: str, *, binary: bool = True, animations=None
 
 
 def _encode_model(data: bytes, path: str, *, binary: bool = True, animations=None, fps=None,
-                  max_error=None, metric: str = "vv", shell=None, progress=None, meshopt: bool = False):
+                  max_error=None, metric: str = "vv", shell=None, progress=None, meshopt: bool = False,
+                  cubic: bool = False):
     """``(bytes, report)``: the model of ``data`` with every skeletal animation (or those in
-    ``animations``) replaced by its compact LINEAR samplers within ``max_error``.
+    ``animations``) replaced by its compact samplers within ``max_error``.
 
     ``max_error`` / ``shell``: file units or ``"P%"`` of the skeleton height (``rot``: degrees);
     default 0.1 % of the height (:data:`geoanim.io.gltf_compact.DEFAULT_BOUND_REL`).
     ``meshopt``: meshopt channels (:func:`geoanim.io.gltf_compact.fit_clip` ``codec``) in
-    EXT_meshopt_compression views.
+    EXT_meshopt_compression views.  ``cubic``: CUBICSPLINE samplers where they take fewer bytes
+    (``fit_clip(..., cubic=True)``; played with their tangents by three.js and the
+    specification, but Blender 3.4's importer drops CUBICSPLINE tangents, so it is not the
+    default).
     """
     from ..encoder.keyselect import parse_max_error, parse_shell
     base_dir = os.path.dirname(os.path.abspath(path)) if path != "-" else os.getcwd()
@@ -571,7 +576,7 @@ def _encode_model(data: bytes, path: str, *, binary: bool = True, animations=Non
             keep = {(j, p) for j, n in enumerate(nodes) for p in ("translation", "rotation", "scale")
                     if (n, p) in others}
             chans, rep = fit_clip(clip, bound, metric, sh, keep=keep, codec="meshopt" if meshopt else None,
-                                  times=clip_times(clip) if meshopt else None)
+                                  times=clip_times(clip), cubic=cubic and not meshopt)
             old = anims[i] if isinstance(anims[i], dict) else {}
             n_acc = len(doc.get("accessors") or [])
             saved_inputs = dict(shared_inputs)

@@ -1,0 +1,177 @@
+"""CUBICSPLINE samplers for compact glTF output: keys chosen per channel, tangents fitted.
+
+The glTF 2.0 CUBICSPLINE form (specification, Appendix C): the output holds
+``(in-tangent, value, out-tangent)`` per key; between keys ``k`` and ``k+1`` at times ``t_k``,
+``t_{k+1}`` (``td = t_{k+1} - t_k``, ``u`` the fraction of the interval) the value is the cubic
+Hermite ``h00 v_k + h10 td b_k + h01 v_{k+1} + h11 td a_{k+1}`` with ``b_k`` the out-tangent of
+key ``k`` and ``a_{k+1}`` the in-tangent of key ``k+1`` (units per second).  Rotations are
+evaluated component-wise on the stored ``(x, y, z, w)`` and then normalized (three.js'
+``GLTFCubicSplineQuaternionInterpolant``, the specification's note); key values are not
+normalized before that.
+
+Every segment has its own pair of tangents (the format stores in- and out-tangents apart), so a
+segment is fitted alone: the values at its ends are the (quantized) source values at the key
+frames, the two tangents are the least-squares fit of the Hermite to the source frames between
+them.  Normalized integer outputs (rotations, ``c / 127`` or ``c / 32767``) hold tangents in
+[-1, 1] per second only: a larger fitted tangent is clipped to that range before it is judged,
+so what is checked is what is stored.  Keys are chosen greedily as for LINEAR
+(:func:`geoanim.io.gltf_compact._fit_channel`'s doubling and bisection), each segment judged
+against every source frame it covers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["hermite", "play_cubic", "fit_segment", "cubic_keys", "pack_cubic"]
+
+FLOAT, BYTE, SHORT = 5126, 5120, 5122
+QUANT = {BYTE: 127.0, SHORT: 32767.0}
+RIDGE = 1e-9
+"""Weight pulling a segment's two fitted tangents towards the chord (so that a segment with one
+frame or none between its keys has a unique fit: the straight line)."""
+
+
+def hermite(v0, v1, m0, m1, u):
+    """Cubic Hermite at fractions ``u`` (..., T) of segments with end values ``v0``, ``v1`` and end
+    tangents ``m0``, ``m1`` already scaled by the interval (..., n): (..., T, n)."""
+    u = np.asarray(u, dtype=np.float64)[..., None]
+    u2 = u * u
+    u3 = u2 * u
+    h01 = -2.0 * u3 + 3.0 * u2
+    h11 = u3 - u2
+    h10 = h11 - u2 + u
+    h00 = 1.0 - h01
+    e = lambda x: np.asarray(x)[..., None, :]        # noqa: E731
+    return h00 * e(v0) + h10 * e(m0) + h01 * e(v1) + h11 * e(m1)
+
+
+def _normalize(x):
+    n = np.linalg.norm(x, axis=-1, keepdims=True)
+    return x / np.maximum(n, 1e-300)
+
+
+def play_cubic(kt, vals, tin, tout, xs, rotation: bool):
+    """Values a runtime plays at times ``xs`` (T,) from CUBICSPLINE keys at times ``kt`` (K,)
+    with values ``vals``, in-tangents ``tin`` and out-tangents ``tout`` (K, n), tangents per
+    second; rotations normalized after the component-wise Hermite.  Times outside the keys take
+    the first / last value (the specification's clamping)."""
+    kt = np.asarray(kt, dtype=np.float64)
+    xs = np.asarray(xs, dtype=np.float64)
+    K = len(kt)
+    if K == 1:
+        out = np.repeat(vals[:1], len(xs), axis=0)
+        return _normalize(out) if rotation else out
+    i = np.clip(np.searchsorted(kt, xs, side="right") - 1, 0, K - 2)
+    td = kt[i + 1] - kt[i]
+    u = np.clip((xs - kt[i]) / np.where(td > 0, td, 1.0), 0.0, 1.0)
+    u2 = u * u
+    u3 = u2 * u
+    h01 = (-2.0 * u3 + 3.0 * u2)[:, None]
+    h11 = (u3 - u2)[:, None]
+    h10 = h11 - u2[:, None] + u[:, None]
+    out = ((1.0 - h01) * vals[i] + h10 * (td[:, None] * tout[i]) + h01 * vals[i + 1]
+           + h11 * (td[:, None] * tin[i + 1]))
+    return _normalize(out) if rotation else out
+
+
+def store_tangents(m, ctype: int):
+    """(stored, decoded) tangents per second ``m`` (..., n) in ``ctype``: float32, or normalized
+    integers after clipping to [-1, 1]."""
+    if ctype == FLOAT:
+        st = np.asarray(m, dtype="<f4")
+        return st, st.astype(np.float64)
+    div = QUANT[ctype]
+    st = np.round(np.clip(m, -1.0, 1.0) * div)
+    return st, np.maximum(st / div, -1.0)
+
+
+def fit_segment(seg, v0, v1, xs, rotation: bool, ctype: int):
+    """The two tangents (per second, decoded as stored) of one segment and its worst error.
+
+    ``seg`` (T, n): source values at times ``xs`` (T,), from the first key's frame to the last's
+    inclusive; ``v0``, ``v1`` (n,): the decoded key values.  Error: radians between unit
+    quaternions for rotations, else the largest absolute component difference."""
+    td = float(xs[-1] - xs[0])
+    u = (xs - xs[0]) / td
+    u2 = u * u
+    u3 = u2 * u
+    h01 = -2.0 * u3 + 3.0 * u2
+    h11 = u3 - u2
+    h10 = h11 - u2 + u
+    r = seg - (1.0 - h01)[:, None] * v0 - h01[:, None] * v1          # (T, n)
+    chord = v1 - v0
+    A = np.array([[h10 @ h10 + RIDGE, h10 @ h11], [h10 @ h11, h11 @ h11 + RIDGE]])
+    rhs = np.stack([h10 @ r + RIDGE * chord, h11 @ r + RIDGE * chord])  # (2, n)
+    M = np.linalg.solve(A, rhs)                                       # scaled by td
+    _, m = store_tangents(M / td, ctype)
+    val = r - h10[:, None] * (m[0] * td) - h11[:, None] * (m[1] * td)   # target - curve
+    if rotation:
+        curve = _normalize(seg - val)
+        d = np.abs(np.sum(curve * seg, axis=-1))
+        err = float(2.0 * np.arccos(np.clip(d, -1.0, 1.0)).max())
+    else:
+        err = float(np.abs(val).max())
+    return m[0], m[1], err
+
+
+def cubic_keys(target, dec, xs, rotation: bool, ctype: int, tol: float):
+    """Greedy CUBICSPLINE keys of one channel: ``(keys, tin, tout)`` (decoded tangents per
+    second, (K, n)), or None when a segment between adjacent frames is not within ``tol``.
+
+    ``target`` (F, n): source values at times ``xs`` (F,); ``dec`` (F, n): the decoded values a
+    key at each frame would store.  From each key ``a`` the next is the farthest frame ``b``
+    whose segment ``a..b`` is within ``tol`` (doubling, then bisection)."""
+    F = target.shape[0]
+    n = target.shape[1]
+    fits = {}
+
+    def ok(a, b):
+        if (a, b) not in fits:
+            fits[(a, b)] = fit_segment(target[a:b + 1], dec[a], dec[b], xs[a:b + 1], rotation, ctype)
+        return fits[(a, b)][2] <= tol
+
+    keys, a = [0], 0
+    while a < F - 1:
+        if not ok(a, a + 1):
+            return None
+        lo, step, hi = a + 1, 1, None
+        while True:                                   # doubling
+            step *= 2
+            b = min(a + step, F - 1)
+            if b == lo:
+                break
+            if ok(a, b):
+                lo = b
+                if b == F - 1:
+                    break
+            else:
+                hi = b
+                break
+        while hi is not None and hi - lo > 1:         # bisection
+            mid = (lo + hi) // 2
+            if ok(a, mid):
+                lo = mid
+            else:
+                hi = mid
+        keys.append(lo)
+        a = lo
+    K = len(keys)
+    tin = np.zeros((K, n))
+    tout = np.zeros((K, n))
+    for k in range(K - 1):
+        m0, m1, _ = fits[(keys[k], keys[k + 1])]
+        tout[k], tin[k + 1] = m0, m1
+    return np.asarray(keys, dtype=np.int64), tin, tout
+
+
+def pack_cubic(stored_vals, tin, tout, ctype: int):
+    """The output accessor's array (3K, n): ``(in-tangent, value, out-tangent)`` per key, in the
+    stored type of ``stored_vals`` (K, n); tangents decoded per second (K, n) are stored as
+    :func:`store_tangents`."""
+    a, _ = store_tangents(tin, ctype)
+    b, _ = store_tangents(tout, ctype)
+    K, n = stored_vals.shape
+    out = np.empty((K, 3, n), dtype=stored_vals.dtype)
+    out[:, 0], out[:, 1], out[:, 2] = a, stored_vals, b
+    return np.ascontiguousarray(out.reshape(3 * K, n))
