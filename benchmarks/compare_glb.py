@@ -12,7 +12,8 @@ For every corpus glTF model (``$GEOANIM_CORPUS/gltf/khronos/*/glTF-Binary/*.glb`
    over the model's animations, at most 1 % of the skeleton height (so geoanim's bound is at most
    gltfpack's error on every animation),
    read back and measured the same way, and the same with ``--meshopt``
-   (``encode_model(..., meshopt=True)``);
+   (``encode_model(..., meshopt=True)``) and with CUBICSPLINE samplers
+   (``encode_model(..., cubic=True)``);
 4. animation bytes of both files (``compare_peers.animation_bytes``: the bufferViews holding
    animation accessors, as stored, meshopt-compressed length for gltfpack).
 
@@ -100,6 +101,13 @@ def run_model(name, src: pathlib.Path, work: pathlib.Path, tools: dict) -> dict:
     z.write_bytes(mout)
     mo_err = measure(refs, z)
     mo_bytes = cp.animation_bytes(cp.gltf_json(mout))["bytes"]
+    t = time.perf_counter()                          # the same with CUBICSPLINE samplers
+    cout, _ = encode_model(data, str(src), max_error=bound, cubic=True)
+    cel = time.perf_counter() - t
+    c = mdir / "geoanim-cubic.glb"
+    c.write_bytes(cout)
+    cu_err = measure(refs, c)
+    cu_bytes = cp.animation_bytes(cp.gltf_json(cout))["bytes"]
     src_bytes = cp.animation_bytes(cp.gltf_json(data))["bytes"]
     return {"name": name, "x": len(data), "y": len(out), "p": pk.stat().st_size,
             "anims": len(refs), "src_anim": src_bytes, "ga_anim": ga_bytes, "pk_anim": pk_bytes,
@@ -107,7 +115,9 @@ def run_model(name, src: pathlib.Path, work: pathlib.Path, tools: dict) -> dict:
             "ga_vv": max(ga_err), "pk_vv": max(pk_err), "pk_vv_min": bound,
             "ok": all(g <= p * (1 + 1e-9) for g, p in zip(ga_err, pk_err)), "seconds": el,
             "z": len(mout), "mo_anim": mo_bytes, "mo_vv": max(mo_err), "mo_seconds": mel,
-            "mo_ok": all(g <= p * (1 + 1e-9) for g, p in zip(mo_err, pk_err))}
+            "mo_ok": all(g <= p * (1 + 1e-9) for g, p in zip(mo_err, pk_err)),
+            "c": len(cout), "cu_anim": cu_bytes, "cu_vv": max(cu_err), "cu_seconds": cel,
+            "cu_ok": all(g <= p * (1 + 1e-9) for g, p in zip(cu_err, pk_err))}
 
 
 def table(rows) -> str:
@@ -116,8 +126,11 @@ def table(rows) -> str:
          "anim bytes Y | anim bytes gltfpack -cc | Y / gltfpack -cc | anim bytes gltfpack (no -c) | "
          "worst vv Y | worst vv gltfpack | Y ≤ gltfpack error on every animation | encode s | "
          "anim bytes Y --meshopt | Y --meshopt / gltfpack -cc | worst vv Y --meshopt | "
-         "Y --meshopt ≤ gltfpack error on every animation | encode --meshopt s |",
-         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---:|"]
+         "Y --meshopt ≤ gltfpack error on every animation | encode --meshopt s | "
+         "anim bytes Y cubic | Y cubic / gltfpack -cc | worst vv Y cubic | "
+         "Y cubic ≤ gltfpack error on every animation | encode cubic s |",
+         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---:|"
+         "---:|---:|---:|---|---:|"]
     for r in rows:
         L.append(f"| {r['name']} | {r['anims']} | {r['x']:,} | {r['y']:,} | {r['p']:,} | "
                  f"{r['src_anim']:,} | {r['ga_anim']:,} | {r['pk_anim']:,} | "
@@ -125,7 +138,10 @@ def table(rows) -> str:
                  f"{r['pk_vv']:.3g} | {'yes' if r['ok'] else 'no'} | {r['seconds']:.1f} | "
                  + (f"{r['mo_anim']:,} | {100 * r['mo_anim'] / max(r['pk_anim'], 1):.0f} % | "
                     f"{r['mo_vv']:.3g} | {'yes' if r['mo_ok'] else 'no'} | {r['mo_seconds']:.1f} |"
-                    if "mo_anim" in r else "| | | | |"))
+                    if "mo_anim" in r else "| | | | |")
+                 + (f" {r['cu_anim']:,} | {100 * r['cu_anim'] / max(r['pk_anim'], 1):.0f} % | "
+                    f"{r['cu_vv']:.3g} | {'yes' if r['cu_ok'] else 'no'} | {r['cu_seconds']:.1f} |"
+                    if "cu_anim" in r else " | | | | |"))
     fewer = sum(r["ga_anim"] < r["pk_anim"] for r in rows)
     smaller = sum(r["y"] < r["x"] for r in rows)
     plain = sum(r["ga_anim"] < r["pk_plain"] for r in rows)
@@ -143,6 +159,15 @@ def table(rows) -> str:
               f"each at a worst virtual-vertex error at most gltfpack's on "
               f"{sum(r['mo_ok'] for r in mo_rows)} of {len(mo_rows)}; that file is smaller than X on "
               f"{sum(r['z'] < r['x'] for r in mo_rows)} of {len(mo_rows)}."]
+    cu_rows = [r for r in rows if "cu_anim" in r]
+    if cu_rows:
+        L += ["", f"With CUBICSPLINE samplers (`encode_model(..., cubic=True)`; played with their "
+              f"tangents by three.js, not by Blender 3.4's importer, which drops them), geoanim's "
+              f"animation bytes are fewer than gltfpack -cc's on "
+              f"{sum(r['cu_anim'] < r['pk_anim'] for r in cu_rows)} of {len(cu_rows)} models and fewer "
+              f"than the default's on {sum(r['cu_anim'] < r['ga_anim'] for r in cu_rows)} of "
+              f"{len(cu_rows)}, each at a worst virtual-vertex error at most gltfpack's on "
+              f"{sum(r['cu_ok'] for r in cu_rows)} of {len(cu_rows)}."]
     L += ["", END]
     return "\n".join(L)
 
@@ -176,7 +201,9 @@ def main(argv=None) -> int:
             "displacement over every source frame and animation (shell 2 % of the height, file "
             "units), each animation read back by name.  *--meshopt*: `geoanim encode X.glb -o Y.glb "
             "--meshopt --max-error E`, the animation data in EXT_meshopt_compression (attribute "
-            "codec, QUATERNION / EXPONENTIAL filters; docs/gltf.md), counted as stored (compressed).",
+            "codec, QUATERNION / EXPONENTIAL filters; docs/gltf.md), counted as stored (compressed).  "
+            "*cubic*: `encode_model(X, max_error=E, cubic=True)` (no command-line flag yet), "
+            "CUBICSPLINE samplers where they take fewer bytes than LINEAR (docs/gltf.md).",
             "", block, ""]
     pathlib.Path(args.out_md).write_text("\n".join(text), encoding="utf-8")
     print(block)

@@ -112,3 +112,50 @@ def test_tangent_scaling_matters(smooth_glb):
             c.tout = np.concatenate([c.tout[:-1] * td, c.tout[-1:]])
         wrong.append(c)
     assert achieved(clip2, wrong, "vv", src) > 2 * bound
+
+
+@pytest.fixture(scope="module")
+def cubic_models(tmp_path_factory, smooth_glb):
+    """{stem: (X path, Y path)}, Y = ``encode_model(X, cubic=True)``."""
+    import make_samples
+    tmp = tmp_path_factory.mktemp("cubic_models")
+    three = tmp / "ThreeAnimations.glb"
+    three.write_bytes(make_samples.three_animation_model())
+    xs = [smooth_glb, SAMPLES / "walk.glb", three]
+    cm = corpus_dir("gltf/khronos") / "CesiumMan/glTF-Binary/CesiumMan.glb"
+    if cm.exists():
+        xs.append(cm)
+    res = {}
+    for x in xs:
+        out, _ = encode_model(x.read_bytes(), str(x), cubic=True)
+        y = tmp / f"{x.stem}.cubic.glb"
+        y.write_bytes(out)
+        res[x.stem] = (x, y)
+    return res
+
+
+def test_cubic_models_valid_and_within_bound(cubic_models):
+    import validator
+    names = sorted(cubic_models)
+    for n in names:
+        x, y = cubic_models[n]
+        xd, yd = x.read_bytes(), y.read_bytes()
+        assert "CUBICSPLINE" in _interps(yd), n
+        for i, ref in skeletal_animations(xd, str(x), base_dir=str(x.parent)):
+            back = read_gltf(yd, str(y), animation=i, fps=ref.fps).window(0, ref.frames)
+            bound = DEFAULT_BOUND_REL * ref.skeleton.height()
+            vv = compare_clips(ref, back)["vv_max"] or 0.0
+            assert vv <= bound * (1 + 1e-6) + 1e-9, f"{n} animation {i}: vv {vv} > {bound}"
+    reason = validator.available()
+    if reason:
+        pytest.skip(reason)
+    reports = validator.validate_many([cubic_models[n][1].read_bytes() for n in names])
+    for n, r in zip(names, reports):
+        assert r["issues"]["numErrors"] == 0, (n, validator.errors(r)[:5])
+
+
+def test_cubic_in_browser(cubic_models, tmp_path):
+    """three.js (GLTFCubicSplineInterpolant / ...QuaternionInterpolant) plays every animation
+    within the bound at times between frames (``test_glb_out.check_in_browser``)."""
+    from test_glb_out import check_in_browser
+    check_in_browser(cubic_models, tmp_path)

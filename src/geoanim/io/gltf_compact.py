@@ -349,16 +349,13 @@ def achieved(clip: Clip, chans: list, metric: str, src: Source) -> float:
 
 
 def _cubic_channel(j, path, tg, ct, tol, times):
-    """The CUBICSPLINE channel of ``tg`` in ``ctype`` ``ct`` within ``tol`` (or None): key values
-    as :func:`_store` stores them (rotations decoded without normalisation: the runtime
-    normalizes after the Hermite), tangents fitted per segment (:func:`gltf_cubic.cubic_keys`)."""
-    st_all, _ = _store(tg, "translation" if path == "rotation" else path, ct)
-    raw = st_all.astype(np.float64) if ct == FLOAT else np.maximum(st_all / _QUANT[ct][0], -1.0)
-    res = cubic_keys(tg, raw, times, path == "rotation", ct, tol)
+    """The CUBICSPLINE channel of ``tg`` in ``ctype`` ``ct`` within ``tol`` (or None): keys, end
+    values and tangents fitted per segment (:func:`gltf_cubic.cubic_keys`)."""
+    res = cubic_keys(tg, times, path == "rotation", ct, tol)
     if res is None:
         return None
-    keys, tin, tout = res
-    c = Channel(j, path, keys, pack_cubic(st_all[keys], tin, tout, ct), ct, raw[keys], "CUBICSPLINE")
+    keys, st, dec, tin, tout = res
+    c = Channel(j, path, keys, pack_cubic(st, tin, tout, ct), ct, dec, "CUBICSPLINE")
     c.tin, c.tout, c.kt, c.xs = tin, tout, times[keys], times
     return c
 
@@ -755,13 +752,20 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
     (:func:`quantized_times`) and played as stored.  ``cubic`` (not with meshopt): CUBICSPLINE
     channels where they take fewer bytes than LINEAR; the clip is then judged at every frame and
     halfway between frames (:func:`halves`), keys may lie at either, and every channel carries
-    its keys' times (``kt``).
+    its keys' times (``kt``); the LINEAR-only result is computed too and returned when it does
+    not cost more bytes.
     """
-    if cubic and codec != "meshopt" and clip.frames > 2:
-        ft = np.arange(clip.frames, dtype=np.float64) / clip.fps if times is None else times
-        clip, times = halves(clip, ft)
-    else:
-        cubic = False
+    if not (cubic and codec != "meshopt" and clip.frames > 2):
+        return _fit_clip(clip, bound, metric, shell, keep, codec, times, False)
+    plain = _fit_clip(clip, bound, metric, shell, keep, None, times, False)
+    ft = np.arange(clip.frames, dtype=np.float64) / clip.fps if times is None else times
+    clip2, times2 = halves(clip, ft)
+    cub = _fit_clip(clip2, bound, metric, shell, keep, None, times2, True)
+    return plain if _cost(plain[0]) <= _cost(cub[0]) else cub
+
+
+def _fit_clip(clip, bound, metric, shell, keep, codec, times, cubic):
+    """:func:`fit_clip` on ``clip`` as given (``cubic``: already on the :func:`halves` grid)."""
     h = float(clip.skeleton.height()) or 1.0
     if bound is None:
         bound = DEFAULT_BOUND_REL * h

@@ -10,9 +10,10 @@ evaluated component-wise on the stored ``(x, y, z, w)`` and then normalized (thr
 normalized before that.
 
 Every segment has its own pair of tangents (the format stores in- and out-tangents apart), so a
-segment is fitted alone: the values at its ends are the (quantized) source values at the key
-frames, the two tangents are the least-squares fit of the Hermite to the source frames between
-them.  Normalized integer outputs (rotations, ``c / 127`` or ``c / 32767``) hold tangents in
+segment is fitted alone, left to right: its first value is the previous segment's end (the
+source's first value for the first key), its end value and its two tangents the least-squares fit
+of the Hermite to the source frames it covers (the end value stored, then the tangents fitted
+again to it).  Normalized integer outputs (rotations, ``c / 127`` or ``c / 32767``) hold tangents in
 [-1, 1] per second only: a larger fitted tangent is clipped to that range before it is judged,
 so what is checked is what is stored.  Keys are chosen greedily as for LINEAR
 (:func:`geoanim.io.gltf_compact._fit_channel`'s doubling and bisection), each segment judged
@@ -23,7 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["hermite", "play_cubic", "fit_segment", "cubic_keys", "pack_cubic"]
+__all__ = ["hermite", "play_cubic", "fit_segment", "cubic_keys", "pack_cubic", "store_values",
+           "store_tangents"]
 
 FLOAT, BYTE, SHORT = 5126, 5120, 5122
 QUANT = {BYTE: 127.0, SHORT: 32767.0}
@@ -86,21 +88,51 @@ def store_tangents(m, ctype: int):
     return st, np.maximum(st / div, -1.0)
 
 
-def fit_segment(seg, v0, v1, xs, rotation: bool, ctype: int):
-    """The two tangents (per second, decoded as stored) of one segment and its worst error.
+def store_values(v, rotation: bool, ctype: int):
+    """(stored, decoded) key values ``v`` (..., n): rotations normalized first; float32, or
+    normalized integers (``c / 127``, ``c / 32767``, decoded without normalisation: the runtime
+    normalizes after the Hermite)."""
+    v = np.asarray(v, dtype=np.float64)
+    if rotation:
+        v = _normalize(v)
+    if ctype == FLOAT:
+        st = np.asarray(v, dtype="<f4")
+        return st, st.astype(np.float64)
+    div = QUANT[ctype]
+    st = np.round(np.clip(v, -1.0, 1.0) * div)
+    return st, np.maximum(st / div, -1.0)
 
-    ``seg`` (T, n): source values at times ``xs`` (T,), from the first key's frame to the last's
-    inclusive; ``v0``, ``v1`` (n,): the decoded key values.  Error: radians between unit
-    quaternions for rotations, else the largest absolute component difference."""
+
+def _basis(xs):
     td = float(xs[-1] - xs[0])
     u = (xs - xs[0]) / td
     u2 = u * u
     u3 = u2 * u
     h01 = -2.0 * u3 + 3.0 * u2
     h11 = u3 - u2
-    h10 = h11 - u2 + u
-    r = seg - (1.0 - h01)[:, None] * v0 - h01[:, None] * v1          # (T, n)
-    chord = v1 - v0
+    return td, 1.0 - h01, h11 - u2 + u, h01, h11
+
+
+def fit_segment(seg, v0, xs, rotation: bool, ctype: int, v1=None):
+    """One segment's end value (``v1``, fitted when None), its two tangents (per second) and its
+    worst error: ``(v1 stored, v1 decoded, m0, m1, err)``, everything as stored and decoded.
+
+    ``seg`` (T, n): source values at times ``xs`` (T,), from the first key's frame to the last's
+    inclusive; ``v0`` (n,): the decoded first value.  A free end value is the least-squares fit
+    together with the tangents, then stored (:func:`store_values`) and the tangents fitted again
+    to it.  Error: radians between unit quaternions for rotations, else the largest absolute
+    component difference."""
+    td, h00, h10, h01, h11 = _basis(xs)
+    if v1 is None:
+        B = np.stack([h01, h10, h11], axis=1)                        # (T, 3)
+        r = seg - h00[:, None] * v0
+        A = B.T @ B + RIDGE * np.eye(3)
+        chord = seg[-1] - v0
+        rhs = B.T @ r + RIDGE * np.stack([seg[-1], chord, chord])
+        v1 = np.linalg.solve(A, rhs)[0]
+    v1s, v1d = store_values(v1, rotation, ctype)
+    r = seg - h00[:, None] * v0 - h01[:, None] * v1d                  # (T, n)
+    chord = v1d - v0
     A = np.array([[h10 @ h10 + RIDGE, h10 @ h11], [h10 @ h11, h11 @ h11 + RIDGE]])
     rhs = np.stack([h10 @ r + RIDGE * chord, h11 @ r + RIDGE * chord])  # (2, n)
     M = np.linalg.solve(A, rhs)                                       # scaled by td
@@ -112,28 +144,32 @@ def fit_segment(seg, v0, v1, xs, rotation: bool, ctype: int):
         err = float(2.0 * np.arccos(np.clip(d, -1.0, 1.0)).max())
     else:
         err = float(np.abs(val).max())
-    return m[0], m[1], err
+    return v1s, v1d, m[0], m[1], err
 
 
-def cubic_keys(target, dec, xs, rotation: bool, ctype: int, tol: float):
-    """Greedy CUBICSPLINE keys of one channel: ``(keys, tin, tout)`` (decoded tangents per
-    second, (K, n)), or None when a segment between adjacent frames is not within ``tol``.
+def cubic_keys(target, xs, rotation: bool, ctype: int, tol: float):
+    """Greedy CUBICSPLINE keys of one channel: ``(keys, stored values, decoded values, tin,
+    tout)`` (decoded tangents per second, (K, n)), or None when a segment between adjacent
+    frames is not within ``tol``.
 
-    ``target`` (F, n): source values at times ``xs`` (F,); ``dec`` (F, n): the decoded values a
-    key at each frame would store.  From each key ``a`` the next is the farthest frame ``b``
-    whose segment ``a..b`` is within ``tol`` (doubling, then bisection)."""
+    ``target`` (F, n): source values at times ``xs`` (F,).  The first key stores the first
+    source value; from each key ``a`` the next is the farthest frame ``b`` whose segment
+    ``a..b`` (its end value fitted, :func:`fit_segment`) is within ``tol`` (doubling, then
+    bisection)."""
     F = target.shape[0]
     n = target.shape[1]
-    fits = {}
-
-    def ok(a, b):
-        if (a, b) not in fits:
-            fits[(a, b)] = fit_segment(target[a:b + 1], dec[a], dec[b], xs[a:b + 1], rotation, ctype)
-        return fits[(a, b)][2] <= tol
-
-    keys, a = [0], 0
+    st0, d0 = store_values(target[0], rotation, ctype)
+    keys, vst, vdec, tin, tout = [0], [st0], [d0], [np.zeros(n)], []
+    a = 0
     while a < F - 1:
-        if not ok(a, a + 1):
+        fits = {}
+        v0 = vdec[-1]
+
+        def ok(b):
+            if b not in fits:
+                fits[b] = fit_segment(target[a:b + 1], v0, xs[a:b + 1], rotation, ctype)
+            return fits[b][4] <= tol
+        if not ok(a + 1):
             return None
         lo, step, hi = a + 1, 1, None
         while True:                                   # doubling
@@ -141,7 +177,7 @@ def cubic_keys(target, dec, xs, rotation: bool, ctype: int, tol: float):
             b = min(a + step, F - 1)
             if b == lo:
                 break
-            if ok(a, b):
+            if ok(b):
                 lo = b
                 if b == F - 1:
                     break
@@ -150,19 +186,20 @@ def cubic_keys(target, dec, xs, rotation: bool, ctype: int, tol: float):
                 break
         while hi is not None and hi - lo > 1:         # bisection
             mid = (lo + hi) // 2
-            if ok(a, mid):
+            if ok(mid):
                 lo = mid
             else:
                 hi = mid
+        v1s, v1d, m0, m1, _ = fits[lo]
         keys.append(lo)
+        vst.append(v1s)
+        vdec.append(v1d)
+        tout.append(m0)
+        tin.append(m1)
         a = lo
-    K = len(keys)
-    tin = np.zeros((K, n))
-    tout = np.zeros((K, n))
-    for k in range(K - 1):
-        m0, m1, _ = fits[(keys[k], keys[k + 1])]
-        tout[k], tin[k + 1] = m0, m1
-    return np.asarray(keys, dtype=np.int64), tin, tout
+    tout.append(np.zeros(n))
+    return (np.asarray(keys, dtype=np.int64), np.stack(vst), np.stack(vdec), np.stack(tin),
+            np.stack(tout))
 
 
 def pack_cubic(stored_vals, tin, tout, ctype: int):
@@ -172,6 +209,7 @@ def pack_cubic(stored_vals, tin, tout, ctype: int):
     a, _ = store_tangents(tin, ctype)
     b, _ = store_tangents(tout, ctype)
     K, n = stored_vals.shape
-    out = np.empty((K, 3, n), dtype=stored_vals.dtype)
+    dt = "<f4" if ctype == FLOAT else ("<i1" if ctype == BYTE else "<i2")
+    out = np.empty((K, 3, n), dtype=dt)
     out[:, 0], out[:, 1], out[:, 2] = a, stored_vals, b
     return np.ascontiguousarray(out.reshape(3 * K, n))
