@@ -30,6 +30,14 @@ def test_table_meshopt_columns():
     assert "fewer than gltfpack -cc's on 1 of 1 models" in t
 
 
+def test_table_cubic_columns():
+    r = dict(_row("A", 100, 200), z=800, mo_anim=50, mo_vv=0.0015, mo_seconds=0.2, mo_ok=True,
+             c=850, cu_anim=80, cu_vv=0.0012, cu_seconds=0.3, cu_ok=True)
+    t = compare_glb.table([r, _row("B", 300, 200)])
+    assert "| 0.2 | 80 | 40 % | 0.0012 | yes | 0.3 |" in t
+    assert "CUBICSPLINE" in t and "fewer than the default's on 1 of 1" in t
+
+
 def test_page_is_generated():
     text = (ROOT / "docs" / "glb-output.md").read_text(encoding="utf-8")
     assert compare_glb.BEGIN in text and compare_glb.END in text

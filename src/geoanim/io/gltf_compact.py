@@ -6,10 +6,14 @@ The curve a glTF runtime plays is modelled exactly: key values decoded as the sp
 rotation; three.js, Babylon) and component-wise interpolation followed by normalisation (nlerp,
 the form some runtimes use); the error of a channel is the larger of the two.  Keys are chosen per
 channel by a greedy search (the longest segment whose every source frame stays within the
-channel's tolerance, found by doubling and bisection), and the whole animation is then judged in
+channel's tolerance, found by doubling and bisection; each segment's end value the least-squares
+fit over the frames it covers, :func:`geoanim.io.gltf_cubic.linear_keys`), and the whole
+animation is then judged in
 world space against the source clip with :func:`geoanim.metrics.frame_errors` (virtual vertices by
 default) — the channel tolerances are scaled by the largest factor of two whose result stays within
-the bound (``docs/gltf.md``, "Compact output").
+the bound (``docs/gltf.md``, "Compact output").  With ``cubic=True`` CUBICSPLINE channels
+(:mod:`geoanim.io.gltf_cubic`) are written where they take fewer bytes, the clip then judged at
+every frame and halfway between frames (:func:`halves`).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from ..core import quaternion as qm
 from ..core.kinematics import forward
 from ..metrics import SHELL_FRACTION, Source, frame_errors
 from . import gltf_meshopt as mo
-from .gltf_cubic import cubic_keys, pack_cubic, play_cubic
+from .gltf_cubic import cubic_keys, linear_keys, pack_cubic, play_cubic
 
 __all__ = ["Channel", "fit_clip", "evaluate_channel", "DEFAULT_BOUND_REL"]
 
@@ -39,6 +43,9 @@ _QUANT = {BYTE: (127.0, "<i1"), SHORT: (32767.0, "<i2")}
 _ITEM = {FLOAT: 4, BYTE: 1, SHORT: 2}
 _FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 _FACTORS_DOWN = (0.5, 0.25, 0.125, 0.0625, 0.03125)
+BISECTIONS = 3
+"""Bisection steps (geometric mean) of the tolerance factor between the last that passes and the
+first that fails."""
 
 
 class Channel:
@@ -78,21 +85,6 @@ def _store(vals: np.ndarray, path: str, ctype: int):
         n = np.linalg.norm(dec, axis=-1, keepdims=True)
         dec = dec / np.where(n > 0, n, 1.0)
     return st, dec
-
-
-def _lerp_rot(qa, qb, u):
-    """slerp and nlerp of unit ``(x, y, z, w)`` rows ``qa``, ``qb`` at fractions ``u``."""
-    d = float(np.clip(np.sum(qa * qb, axis=-1), -1.0, 1.0))
-    if d < 0:                          # the shortest path (the glTF specification's slerp)
-        qb, d = -qb, -d
-    lin = qa[None] * (1 - u)[:, None] + qb[None] * u[:, None]
-    nl = lin / np.maximum(np.linalg.norm(lin, axis=-1, keepdims=True), 1e-300)
-    th = math.acos(float(d))
-    if th < 1e-6:
-        return nl, nl
-    s = math.sin(th)
-    sl = (qa[None] * (np.sin((1 - u) * th) / s)[:, None] + qb[None] * (np.sin(u * th) / s)[:, None])
-    return sl, nl
 
 
 def _rot_err(a, b):
@@ -149,72 +141,6 @@ def _play_err(keys, dec, target, path, interp="LINEAR", kt=None, xs=None) -> flo
     if path == "rotation":
         return float(max(_rot_err(v, target).max() for v in vals))
     return float(np.abs(vals[0] - target).max())
-
-
-def _segment_ok(target, dec_a, dec_b, a, b, path, tol) -> bool:
-    u = (np.arange(a, b + 1) - a) / float(b - a) if b > a else np.zeros(1)
-    seg = target[a:b + 1]
-    if path == "rotation":
-        if np.dot(dec_a, dec_b) < 0:
-            return False
-        sl, nl = _lerp_rot(dec_a, dec_b, u)
-        return bool(max(_rot_err(sl, seg).max(), _rot_err(nl, seg).max()) <= tol)
-    val = dec_a[None] * (1 - u)[:, None] + dec_b[None] * u[:, None]
-    return bool(np.abs(val - seg).max() <= tol)
-
-
-def _fit_channel(target: np.ndarray, path: str, ctype: int, tol: float):
-    """Keys of one channel (``target`` (F, n), rotations unit, hemisphere-continuous), or
-    None when even adjacent frames exceed ``tol`` after quantization.
-
-    Greedy: from each key ``a`` the next is ``reach(a)``, the farthest frame ``b`` such that the
-    segment ``a..b`` is within ``tol`` (doubling, then bisection)."""
-    F = target.shape[0]
-    _, dec = _store(target, path, ctype)
-    # constant channel: one key
-    if _segment_ok(target, dec[0], dec[0], 0, F - 1, path, tol):
-        return [0]
-    memo = {}
-
-    def reach(a):
-        if a in memo:
-            return memo[a]
-        if a >= F - 1:
-            memo[a] = F - 1
-            return F - 1
-        if not _segment_ok(target, dec[a], dec[a + 1], a, a + 1, path, tol):
-            memo[a] = None
-            return None
-        lo, step, hi = a + 1, 1, None
-        while True:                                   # doubling
-            step *= 2
-            b = min(a + step, F - 1)
-            if b == lo:
-                break
-            if _segment_ok(target, dec[a], dec[b], a, b, path, tol):
-                lo = b
-                if b == F - 1:
-                    break
-            else:
-                hi = b
-                break
-        while hi is not None and hi - lo > 1:         # bisection
-            mid = (lo + hi) // 2
-            if _segment_ok(target, dec[a], dec[mid], a, mid, path, tol):
-                lo = mid
-            else:
-                hi = mid
-        memo[a] = lo
-        return lo
-
-    keys, a = [0], 0
-    while a < F - 1:
-        r = reach(a)
-        if r is None:
-            return None
-        keys.append(r)
-        a = r
-    return keys
 
 
 def _step_keys(target: np.ndarray, path: str, ctype: int, tol: float):
@@ -384,10 +310,17 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=Non
             for ct in modes:
                 if ct == FLOAT and best is not None:      # int16 fits: float32 costs more
                     continue
-                keys = (_step_keys if interp == "STEP" else _fit_channel)(tg, path, ct, tol)
-                if keys is None:
-                    continue
-                st, dec = _store(tg[keys], path, ct)
+                if interp == "LINEAR":
+                    res = linear_keys(tg, path == "rotation", ct, tol)
+                    if res is None:
+                        continue
+                    keys, st, dec = res
+                    st = np.ascontiguousarray(st, dtype="<f4" if ct == FLOAT else _QUANT[ct][1])
+                else:
+                    keys = _step_keys(tg, path, ct, tol)
+                    if keys is None:
+                        continue
+                    st, dec = _store(tg[keys], path, ct)
                 cost = st.nbytes + 4 * len(keys)
                 if best is None or cost < best[0]:
                     best = (cost, Channel(j, path, keys, st, ct, dec, interp))
@@ -810,7 +743,7 @@ def _fit_clip(clip, bound, metric, shell, keep, codec, times, cubic):
                 break
             hi = f
     if lo is not None and hi is not None:          # bisection in log scale between pass and fail
-        for _ in range(2):
+        for _ in range(BISECTIONS):
             mid = math.sqrt(lo * hi)
             if attempt(mid)[1] <= bound:
                 lo = mid

@@ -16,8 +16,8 @@ of the Hermite to the source frames it covers (the end value stored, then the ta
 again to it).  Normalized integer outputs (rotations, ``c / 127`` or ``c / 32767``) hold tangents in
 [-1, 1] per second only: a larger fitted tangent is clipped to that range before it is judged,
 so what is checked is what is stored.  Keys are chosen greedily as for LINEAR
-(:func:`geoanim.io.gltf_compact._fit_channel`'s doubling and bisection), each segment judged
-against every source frame it covers.
+(:func:`linear_keys`: doubling and bisection), each segment judged against every source frame
+it covers.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["hermite", "play_cubic", "fit_segment", "cubic_keys", "pack_cubic", "store_values",
-           "store_tangents"]
+           "store_tangents", "linear_keys"]
 
 FLOAT, BYTE, SHORT = 5126, 5120, 5122
 QUANT = {BYTE: 127.0, SHORT: 32767.0}
@@ -213,3 +213,84 @@ def pack_cubic(stored_vals, tin, tout, ctype: int):
     out = np.empty((K, 3, n), dtype=dt)
     out[:, 0], out[:, 1], out[:, 2] = a, stored_vals, b
     return np.ascontiguousarray(out.reshape(3 * K, n))
+
+
+def _lin_err(seg, v0, v1, rotation: bool) -> float:
+    """Worst error of the LINEAR segment ``v0 .. v1`` (unit rows for rotations: the larger of
+    slerp and nlerp, shortest path) against ``seg`` (T, n) at evenly spaced fractions."""
+    T = seg.shape[0]
+    u = np.linspace(0.0, 1.0, T)[:, None]
+    if not rotation:
+        return float(np.abs(v0 * (1 - u) + v1 * u - seg).max())
+    d = float(np.clip(v0 @ v1, -1.0, 1.0))
+    if d < 0:
+        return float("inf")
+    nl = _normalize(v0 * (1 - u) + v1 * u)
+    th = np.arccos(d)
+    if th < 1e-6:
+        sl = nl
+    else:
+        sl = (v0 * np.sin((1 - u) * th) + v1 * np.sin(u * th)) / np.sin(th)
+    e = 0.0
+    for c in (nl, sl):
+        dd = np.abs(np.sum(c * seg, axis=-1))
+        e = max(e, float(2.0 * np.arccos(np.clip(dd, -1.0, 1.0)).max()))
+    return e
+
+
+def linear_keys(target, rotation: bool, ctype: int, tol: float):
+    """Greedy LINEAR keys with fitted values: ``(keys, stored values, decoded values)`` or None.
+
+    One key when the first stored value is within ``tol`` of every frame.  Else the first key stores the first source value; a segment from key ``a`` (its stored value) to
+    frame ``b`` ends at the least-squares value over the frames it covers (normalized for
+    rotations, then stored: :func:`store_values`, decoded rotations normalized as the LINEAR
+    playback model does); from each key the next is the farthest ``b`` whose segment is within
+    ``tol`` at every frame (doubling, then bisection)."""
+    F = target.shape[0]
+    st0, d0 = store_values(target[0], rotation, ctype)
+    if rotation:
+        d0 = _normalize(d0)
+    keys, vst, vdec = [0], [st0], [d0]
+    if _lin_err(target, d0, d0, rotation) <= tol:          # constant channel: one key
+        return np.asarray(keys, dtype=np.int64), np.stack(vst), np.stack(vdec)
+    a = 0
+    while a < F - 1:
+        fits = {}
+        v0 = vdec[-1]
+
+        def ok(b):
+            if b not in fits:
+                seg = target[a:b + 1]
+                u = np.linspace(0.0, 1.0, b - a + 1)[:, None]
+                v1 = (u * (seg - (1 - u) * v0)).sum(axis=0) / float((u * u).sum())
+                s1, d1 = store_values(v1, rotation, ctype)
+                if rotation:
+                    d1 = _normalize(d1)
+                fits[b] = (s1, d1, _lin_err(seg, v0, d1, rotation))
+            return fits[b][2] <= tol
+        if not ok(a + 1):
+            return None
+        lo, step, hi = a + 1, 1, None
+        while True:                                   # doubling
+            step *= 2
+            b = min(a + step, F - 1)
+            if b == lo:
+                break
+            if ok(b):
+                lo = b
+                if b == F - 1:
+                    break
+            else:
+                hi = b
+                break
+        while hi is not None and hi - lo > 1:         # bisection
+            mid = (lo + hi) // 2
+            if ok(mid):
+                lo = mid
+            else:
+                hi = mid
+        keys.append(lo)
+        vst.append(fits[lo][0])
+        vdec.append(fits[lo][1])
+        a = lo
+    return np.asarray(keys, dtype=np.int64), np.stack(vst), np.stack(vdec)
