@@ -140,7 +140,9 @@ def test_cubic_models_valid_and_within_bound(cubic_models):
     for n in names:
         x, y = cubic_models[n]
         xd, yd = x.read_bytes(), y.read_bytes()
-        assert "CUBICSPLINE" in _interps(yd), n
+        if n in ("smooth", "walk"):          # elsewhere LINEAR may take fewer bytes
+            assert "CUBICSPLINE" in _interps(yd), n
+        assert len(yd) <= len(encode_model(xd, str(x))[0]), n
         for i, ref in skeletal_animations(xd, str(x), base_dir=str(x.parent)):
             back = read_gltf(yd, str(y), animation=i, fps=ref.fps).window(0, ref.frames)
             bound = DEFAULT_BOUND_REL * ref.skeleton.height()

@@ -587,14 +587,19 @@ def _refine_mo(clip, chans, targets, tols, step, index, metric, src, bound, err)
 
 
 def _with_keys(ch: Channel, keys, target) -> Channel:
-    st, dec = _store(target[keys], ch.path, ch.ctype)
+    """``ch`` on the key frames ``keys`` (a superset of its own): the source's values when
+    ``keys`` is every frame, else the channel's own curve sampled at ``keys``."""
+    F = target.shape[0]
+    vals = target[keys] if len(keys) == F else evaluate_channel(ch, F)[keys]
+    st, dec = _store(vals, ch.path, ch.ctype)
     return Channel(ch.joint, ch.path, keys, st, ch.ctype, dec, ch.interp)
 
 
 def _share_times(chans: list, targets: dict) -> list:
     """Fewer bytes by sharing input accessors: a LINEAR channel takes the keys of a key set that
-    is already written (or every frame) when that costs less than its own times; adding keys at
-    the target's values keeps every frame as close or closer (it is verified with the rest)."""
+    is already written (or every frame) when that costs less than its own times; the added keys
+    lie on the channel's own curve (or are the source's values at every frame), so the curve is
+    kept up to quantization (it is verified with the rest)."""
     if not chans:
         return chans
     F = next(iter(targets.values())).shape[0]
