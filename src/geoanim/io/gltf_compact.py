@@ -7,7 +7,8 @@ rotation; three.js, Babylon) and component-wise interpolation followed by normal
 the form some runtimes use); the error of a channel is the larger of the two.  Keys are chosen per
 channel by a greedy search (the longest segment whose every source frame stays within the
 channel's tolerance, found by doubling and bisection; each segment's end value the least-squares
-fit over the frames it covers, :func:`geoanim.io.gltf_cubic.linear_keys`), and the whole
+fit over the frames it covers or the source's value, whichever takes fewer keys,
+:func:`geoanim.io.gltf_cubic.linear_keys`), and the whole
 animation is then judged in
 world space against the source clip with :func:`geoanim.metrics.frame_errors` (virtual vertices by
 default) — the channel tolerances are scaled by the largest factor of two whose result stays within
@@ -311,10 +312,12 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=Non
                 if ct == FLOAT and best is not None:      # int16 fits: float32 costs more
                     continue
                 if interp == "LINEAR":
-                    res = linear_keys(tg, path == "rotation", ct, tol)
-                    if res is None:
+                    # fitted key values, or the source's at the key frames: the fewer keys
+                    res = [r for r in (linear_keys(tg, path == "rotation", ct, tol, fit)
+                                       for fit in (True, False)) if r is not None]
+                    if not res:
                         continue
-                    keys, st, dec = res
+                    keys, st, dec = min(res, key=lambda r: len(r[0]))
                     st = np.ascontiguousarray(st, dtype="<f4" if ct == FLOAT else _QUANT[ct][1])
                 else:
                     keys = _step_keys(tg, path, ct, tol)

@@ -238,14 +238,15 @@ def _lin_err(seg, v0, v1, rotation: bool) -> float:
     return e
 
 
-def linear_keys(target, rotation: bool, ctype: int, tol: float):
+def linear_keys(target, rotation: bool, ctype: int, tol: float, fit: bool = True):
     """Greedy LINEAR keys with fitted values: ``(keys, stored values, decoded values)`` or None.
 
     One key when the first stored value is within ``tol`` of every frame.  Else the first key stores the first source value; a segment from key ``a`` (its stored value) to
     frame ``b`` ends at the least-squares value over the frames it covers (normalized for
     rotations, then stored: :func:`store_values`, decoded rotations normalized as the LINEAR
     playback model does); from each key the next is the farthest ``b`` whose segment is within
-    ``tol`` at every frame (doubling, then bisection)."""
+    ``tol`` at every frame (doubling, then bisection).  ``fit=False``: every key stores the
+    source's value at its frame."""
     F = target.shape[0]
     st0, d0 = store_values(target[0], rotation, ctype)
     if rotation:
@@ -262,7 +263,7 @@ def linear_keys(target, rotation: bool, ctype: int, tol: float):
             if b not in fits:
                 seg = target[a:b + 1]
                 u = np.linspace(0.0, 1.0, b - a + 1)[:, None]
-                v1 = (u * (seg - (1 - u) * v0)).sum(axis=0) / float((u * u).sum())
+                v1 = (u * (seg - (1 - u) * v0)).sum(axis=0) / float((u * u).sum()) if fit else seg[-1]
                 s1, d1 = store_values(v1, rotation, ctype)
                 if rotation:
                     d1 = _normalize(d1)
