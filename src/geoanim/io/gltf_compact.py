@@ -46,7 +46,7 @@ _FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 _FACTORS_DOWN = (0.5, 0.25, 0.125, 0.0625, 0.03125)
 BISECTIONS = 3
 """Bisection steps (geometric mean) of the tolerance factor between the last that passes and the
-first that fails."""
+first that fails (meshopt output: two; its per-channel loosening follows)."""
 
 
 class Channel:
@@ -751,7 +751,7 @@ def _fit_clip(clip, bound, metric, shell, keep, codec, times, cubic):
                 break
             hi = f
     if lo is not None and hi is not None:          # bisection in log scale between pass and fail
-        for _ in range(BISECTIONS):
+        for _ in range(2 if codec == "meshopt" else BISECTIONS):
             mid = math.sqrt(lo * hi)
             if attempt(mid)[1] <= bound:
                 lo = mid
