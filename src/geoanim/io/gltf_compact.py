@@ -6,10 +6,15 @@ The curve a glTF runtime plays is modelled exactly: key values decoded as the sp
 rotation; three.js, Babylon) and component-wise interpolation followed by normalisation (nlerp,
 the form some runtimes use); the error of a channel is the larger of the two.  Keys are chosen per
 channel by a greedy search (the longest segment whose every source frame stays within the
-channel's tolerance, found by doubling and bisection), and the whole animation is then judged in
+channel's tolerance, found by doubling and bisection; each segment's end value the least-squares
+fit over the frames it covers or the source's value, whichever takes fewer keys,
+:func:`geoanim.io.gltf_cubic.linear_keys`), and the whole
+animation is then judged in
 world space against the source clip with :func:`geoanim.metrics.frame_errors` (virtual vertices by
 default) — the channel tolerances are scaled by the largest factor of two whose result stays within
-the bound (``docs/gltf.md``, "Compact output").
+the bound (``docs/gltf.md``, "Compact output").  With ``cubic=True`` CUBICSPLINE channels
+(:mod:`geoanim.io.gltf_cubic`) are written where they take fewer bytes, the clip then judged at
+every frame and halfway between frames (:func:`halves`).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from ..core import quaternion as qm
 from ..core.kinematics import forward
 from ..metrics import SHELL_FRACTION, Source, frame_errors
 from . import gltf_meshopt as mo
+from .gltf_cubic import cubic_keys, linear_keys, pack_cubic, play_cubic
 
 __all__ = ["Channel", "fit_clip", "evaluate_channel", "DEFAULT_BOUND_REL"]
 
@@ -35,8 +41,12 @@ plays it); the result is still verified against the source."""
 
 FLOAT, BYTE, SHORT = 5126, 5120, 5122
 _QUANT = {BYTE: (127.0, "<i1"), SHORT: (32767.0, "<i2")}
+_ITEM = {FLOAT: 4, BYTE: 1, SHORT: 2}
 _FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 _FACTORS_DOWN = (0.5, 0.25, 0.125, 0.0625, 0.03125)
+BISECTIONS = 3
+"""Bisection steps (geometric mean) of the tolerance factor between the last that passes and the
+first that fails (meshopt output: two; its per-channel loosening follows)."""
 
 
 class Channel:
@@ -45,7 +55,7 @@ class Channel:
     ``ctype`` (its componentType) and ``decoded`` (the values a runtime reads, float64)."""
 
     __slots__ = ("joint", "path", "keys", "values", "ctype", "decoded", "interp", "filt", "enc", "est",
-                 "kt", "xs")
+                 "kt", "xs", "tin", "tout")
 
     def __init__(self, joint, path, keys, values, ctype, decoded, interp="LINEAR", filt=None, enc=None):
         self.joint, self.path, self.keys = int(joint), path, np.asarray(keys, dtype=np.int64)
@@ -53,7 +63,8 @@ class Channel:
         self.interp = interp
         self.filt, self.enc = filt, enc       # meshopt: filter name and the filter's input array
         self.est = None if enc is None else mo.group_bytes(enc.tobytes(), enc.itemsize * enc.shape[1])
-        self.kt = self.xs = None      # meshopt: the keys' stored times, the frames' times
+        self.kt = self.xs = None      # the keys' stored times, the frames' times (meshopt, CUBICSPLINE)
+        self.tin = self.tout = None   # CUBICSPLINE: decoded in- / out-tangents per second (K, n)
     def nbytes(self) -> int:
         return int(self.values.nbytes)
 
@@ -77,21 +88,6 @@ def _store(vals: np.ndarray, path: str, ctype: int):
     return st, dec
 
 
-def _lerp_rot(qa, qb, u):
-    """slerp and nlerp of unit ``(x, y, z, w)`` rows ``qa``, ``qb`` at fractions ``u``."""
-    d = float(np.clip(np.sum(qa * qb, axis=-1), -1.0, 1.0))
-    if d < 0:                          # the shortest path (the glTF specification's slerp)
-        qb, d = -qb, -d
-    lin = qa[None] * (1 - u)[:, None] + qb[None] * u[:, None]
-    nl = lin / np.maximum(np.linalg.norm(lin, axis=-1, keepdims=True), 1e-300)
-    th = math.acos(float(d))
-    if th < 1e-6:
-        return nl, nl
-    s = math.sin(th)
-    sl = (qa[None] * (np.sin((1 - u) * th) / s)[:, None] + qb[None] * (np.sin(u * th) / s)[:, None])
-    return sl, nl
-
-
 def _rot_err(a, b):
     """Angle (radians) between unit ``(x, y, z, w)`` rows."""
     d = np.abs(np.sum(a * b, axis=-1))
@@ -101,6 +97,8 @@ def _rot_err(a, b):
 def evaluate_channel(ch: Channel, frames: int, spherical: bool = True) -> np.ndarray:
     """(frames, n) values a runtime plays at every source frame (rotations ``(x, y, z, w)``)."""
     xs = ch.xs
+    if ch.interp == "CUBICSPLINE":
+        return play_cubic(ch.kt, ch.decoded, ch.tin, ch.tout, xs, ch.path == "rotation")
     vals = play(ch.keys, ch.decoded, frames, ch.path, ch.interp, None if xs is None else ch.kt, xs)
     return vals[0] if spherical or len(vals) == 1 else vals[1]
 
@@ -144,72 +142,6 @@ def _play_err(keys, dec, target, path, interp="LINEAR", kt=None, xs=None) -> flo
     if path == "rotation":
         return float(max(_rot_err(v, target).max() for v in vals))
     return float(np.abs(vals[0] - target).max())
-
-
-def _segment_ok(target, dec_a, dec_b, a, b, path, tol) -> bool:
-    u = (np.arange(a, b + 1) - a) / float(b - a) if b > a else np.zeros(1)
-    seg = target[a:b + 1]
-    if path == "rotation":
-        if np.dot(dec_a, dec_b) < 0:
-            return False
-        sl, nl = _lerp_rot(dec_a, dec_b, u)
-        return bool(max(_rot_err(sl, seg).max(), _rot_err(nl, seg).max()) <= tol)
-    val = dec_a[None] * (1 - u)[:, None] + dec_b[None] * u[:, None]
-    return bool(np.abs(val - seg).max() <= tol)
-
-
-def _fit_channel(target: np.ndarray, path: str, ctype: int, tol: float):
-    """Keys of one channel (``target`` (F, n), rotations unit, hemisphere-continuous), or
-    None when even adjacent frames exceed ``tol`` after quantization.
-
-    Greedy: from each key ``a`` the next is ``reach(a)``, the farthest frame ``b`` such that the
-    segment ``a..b`` is within ``tol`` (doubling, then bisection)."""
-    F = target.shape[0]
-    _, dec = _store(target, path, ctype)
-    # constant channel: one key
-    if _segment_ok(target, dec[0], dec[0], 0, F - 1, path, tol):
-        return [0]
-    memo = {}
-
-    def reach(a):
-        if a in memo:
-            return memo[a]
-        if a >= F - 1:
-            memo[a] = F - 1
-            return F - 1
-        if not _segment_ok(target, dec[a], dec[a + 1], a, a + 1, path, tol):
-            memo[a] = None
-            return None
-        lo, step, hi = a + 1, 1, None
-        while True:                                   # doubling
-            step *= 2
-            b = min(a + step, F - 1)
-            if b == lo:
-                break
-            if _segment_ok(target, dec[a], dec[b], a, b, path, tol):
-                lo = b
-                if b == F - 1:
-                    break
-            else:
-                hi = b
-                break
-        while hi is not None and hi - lo > 1:         # bisection
-            mid = (lo + hi) // 2
-            if _segment_ok(target, dec[a], dec[mid], a, mid, path, tol):
-                lo = mid
-            else:
-                hi = mid
-        memo[a] = lo
-        return lo
-
-    keys, a = [0], 0
-    while a < F - 1:
-        r = reach(a)
-        if r is None:
-            return None
-        keys.append(r)
-        a = r
-    return keys
 
 
 def _step_keys(target: np.ndarray, path: str, ctype: int, tol: float):
@@ -343,7 +275,22 @@ def achieved(clip: Clip, chans: list, metric: str, src: Source) -> float:
     return e
 
 
-def _fit_all(targets, reach, tscale, budget, metric, bound, step=None):
+def _cubic_channel(j, path, tg, ct, tol, times):
+    """The CUBICSPLINE channel of ``tg`` in ``ctype`` ``ct`` within ``tol`` (or None): keys, end
+    values and tangents fitted per segment (:func:`gltf_cubic.cubic_keys`)."""
+    res = cubic_keys(tg, times, path == "rotation", ct, tol)
+    if res is None:
+        return None
+    keys, st, dec, tin, tout = res
+    c = Channel(j, path, keys, pack_cubic(st, tin, tout, ct), ct, dec, "CUBICSPLINE")
+    c.tin, c.tout, c.kt, c.xs = tin, tout, times[keys], times
+    return c
+
+
+def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=None):
+    """One channel per target within its tolerance, the fewest bytes of LINEAR (or STEP for a
+    STEP source) and CUBICSPLINE (``times``: the frames' times as written, seconds; without
+    them, LINEAR only)."""
     chans = []
     step = step or {}
     for j, path, tg in targets:
@@ -364,19 +311,40 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None):
             for ct in modes:
                 if ct == FLOAT and best is not None:      # int16 fits: float32 costs more
                     continue
-                keys = (_step_keys if interp == "STEP" else _fit_channel)(tg, path, ct, tol)
-                if keys is None:
-                    continue
-                st, dec = _store(tg[keys], path, ct)
+                if interp == "LINEAR":
+                    # fitted key values, or the source's at the key frames: the fewer keys
+                    res = [r for r in (linear_keys(tg, path == "rotation", ct, tol, fit)
+                                       for fit in (True, False)) if r is not None]
+                    if not res:
+                        continue
+                    keys, st, dec = min(res, key=lambda r: len(r[0]))
+                    st = np.ascontiguousarray(st, dtype="<f4" if ct == FLOAT else _QUANT[ct][1])
+                else:
+                    keys = _step_keys(tg, path, ct, tol)
+                    if keys is None:
+                        continue
+                    st, dec = _store(tg[keys], path, ct)
                 cost = st.nbytes + 4 * len(keys)
                 if best is None or cost < best[0]:
                     best = (cost, Channel(j, path, keys, st, ct, dec, interp))
+        if times is not None and tg.shape[0] > 2 and step.get((j, path)) != "STEP":
+            for ct in modes:
+                # a cubic key costs three values: it must take under a third of the keys
+                if best is not None and 2 * (3 * tg.shape[1] * _ITEM[ct] + 4) >= best[0]:
+                    continue
+                c = _cubic_channel(j, path, tg, ct, tol, times)
+                if c is not None and (best is None or c.nbytes() + 4 * len(c.keys) < best[0]):
+                    best = (c.nbytes() + 4 * len(c.keys), c)
         if best is None:
             keys = list(range(tg.shape[0]))
             st, dec = _store(tg, path, FLOAT)
             best = (0, Channel(j, path, keys, st, FLOAT, dec))
         chans.append(best[1])
-    return _share_times(chans, {(j, path): tg for j, path, tg in targets})
+    out = _share_times(chans, {(j, path): tg for j, path, tg in targets})
+    if times is not None:                  # every channel played at the stored times
+        for c in out:
+            c.kt, c.xs = times[c.keys], times
+    return out
 
 
 MESHOPT_STEPS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40, 48, 64)
@@ -622,14 +590,19 @@ def _refine_mo(clip, chans, targets, tols, step, index, metric, src, bound, err)
 
 
 def _with_keys(ch: Channel, keys, target) -> Channel:
-    st, dec = _store(target[keys], ch.path, ch.ctype)
+    """``ch`` on the key frames ``keys`` (a superset of its own): the source's values when
+    ``keys`` is every frame, else the channel's own curve sampled at ``keys``."""
+    F = target.shape[0]
+    vals = target[keys] if len(keys) == F else evaluate_channel(ch, F)[keys]
+    st, dec = _store(vals, ch.path, ch.ctype)
     return Channel(ch.joint, ch.path, keys, st, ch.ctype, dec, ch.interp)
 
 
 def _share_times(chans: list, targets: dict) -> list:
     """Fewer bytes by sharing input accessors: a LINEAR channel takes the keys of a key set that
-    is already written (or every frame) when that costs less than its own times; adding keys at
-    the target's values keeps every frame as close or closer (it is verified with the rest)."""
+    is already written (or every frame) when that costs less than its own times; the added keys
+    lie on the channel's own curve (or are the source's values at every frame), so the curve is
+    kept up to quantization (it is verified with the rest)."""
     if not chans:
         return chans
     F = next(iter(targets.values())).shape[0]
@@ -676,8 +649,38 @@ def _cost(chans) -> int:
     return sum(c.cost() for c in chans) + sum(_time_cost(t) for t in times)
 
 
+def halves(clip: Clip, times):
+    """``(clip2, times2)``: ``clip`` with a frame added halfway between every two frames (at twice
+    the rate), valued as the source plays there (LINEAR: the slerp / lerp midpoint; a STEP
+    channel holds the earlier frame), and their times (float32 midpoints of ``times``, as
+    float64).  CUBICSPLINE curves are judged on this grid: between two source frames a cubic is
+    not a straight line, while the source's samplers are."""
+    F = clip.frames
+    step = _source_interp(clip)
+    rot = qm.make_continuous(qm.normalize(clip.rotations), axis=0)
+    F2 = 2 * F - 1
+
+    def mid(a, path, rotation=False):
+        out = np.empty((F2,) + a.shape[1:])
+        out[0::2] = a
+        m = a[:-1] + a[1:]
+        out[1::2] = qm.normalize(m) if rotation else 0.5 * m
+        for j in range(clip.joints):
+            if step.get((j, path)) == "STEP":
+                out[1::2, j] = a[:-1, j]
+        return out
+    r2 = mid(rot, "rotation", True)
+    t2 = mid(clip.translations, "translation")
+    s2 = None if clip.scales is None else mid(clip.scales, "scale")
+    t = np.asarray(times, dtype="<f4").astype(np.float64)
+    tt = np.empty(F2)
+    tt[0::2] = t
+    tt[1::2] = (0.5 * (t[:-1] + t[1:])).astype("<f4")
+    return clip.copy_with(rotations=r2, translations=t2, scales=s2, fps=2.0 * clip.fps), tt
+
+
 def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: float | None = None,
-             keep=None, codec: str | None = None, times=None):
+             keep=None, codec: str | None = None, times=None, cubic: bool = False):
     """Compact channels of ``clip``'s animated tracks within ``bound``.
 
     ``bound``: worst ``metric`` error (``vv``/``pos`` file units, ``rot`` degrees); default
@@ -687,8 +690,23 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
     ``codec="meshopt"``: channels for EXT_meshopt_compression (uniform key grids, QUATERNION /
     EXPONENTIAL filters at the coarsest precision within the bound, costs as compressed bytes);
     ``times``: the frames' times as written (seconds): inputs are then stored quantized
-    (:func:`quantized_times`) and played as stored.
+    (:func:`quantized_times`) and played as stored.  ``cubic`` (not with meshopt): CUBICSPLINE
+    channels where they take fewer bytes than LINEAR; the clip is then judged at every frame and
+    halfway between frames (:func:`halves`), keys may lie at either, and every channel carries
+    its keys' times (``kt``); the LINEAR-only result is computed too and returned when it does
+    not cost more bytes.
     """
+    if not (cubic and codec != "meshopt" and clip.frames > 2):
+        return _fit_clip(clip, bound, metric, shell, keep, codec, times, False)
+    plain = _fit_clip(clip, bound, metric, shell, keep, None, times, False)
+    ft = np.arange(clip.frames, dtype=np.float64) / clip.fps if times is None else times
+    clip2, times2 = halves(clip, ft)
+    cub = _fit_clip(clip2, bound, metric, shell, keep, None, times2, True)
+    return plain if _cost(plain[0]) <= _cost(cub[0]) else cub
+
+
+def _fit_clip(clip, bound, metric, shell, keep, codec, times, cubic):
+    """:func:`fit_clip` on ``clip`` as given (``cubic``: already on the :func:`halves` grid)."""
     h = float(clip.skeleton.height()) or 1.0
     if bound is None:
         bound = DEFAULT_BOUND_REL * h
@@ -706,10 +724,14 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
     if codec == "meshopt" and times is not None and clip.frames > 1:
         index["times"] = (np.asarray(times, dtype=np.float64), quantized_times(times)[1])
 
+    ftimes = (np.arange(clip.frames, dtype=np.float64) / clip.fps if times is None
+              else np.asarray(times, dtype="<f4").astype(np.float64))
+
     def attempt(f):
         if f not in tried:
             c = (_fit_all_mo(targets, reach, tscale, base * f, metric, bound, step, index)
-                 if codec == "meshopt" else _fit_all(targets, reach, tscale, base * f, metric, bound, step))
+                 if codec == "meshopt" else _fit_all(targets, reach, tscale, base * f, metric, bound, step,
+                                                     ftimes if cubic else None))
             tried[f] = (c, achieved(clip, c, metric, src))
         return tried[f]
     lo, hi = None, None
@@ -729,7 +751,7 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
                 break
             hi = f
     if lo is not None and hi is not None:          # bisection in log scale between pass and fail
-        for _ in range(2):
+        for _ in range(2 if codec == "meshopt" else BISECTIONS):
             mid = math.sqrt(lo * hi)
             if attempt(mid)[1] <= bound:
                 lo = mid
@@ -747,6 +769,9 @@ def fit_clip(clip: Clip, bound: float | None = None, metric: str = "vv", shell: 
         f = min(ok, key=lambda t: (t[0], -t[1]))[1]
         tols = [_tol(j, p, tg, reach, tscale, base * f, metric, bound) for j, p, tg in targets]
         best, best_err = _refine_mo(clip, best, targets, tols, step, index, metric, src, bound, best_err)
+    if cubic:
+        for c in best:
+            c.kt, c.xs = ftimes[c.keys], ftimes
     report = {"metric": metric, "bound": float(bound), "achieved": float(best_err),
               "keys": int(sum(len(c.keys) for c in best)), "channels": len(best)}
     return best, report
