@@ -161,3 +161,20 @@ def test_cubic_in_browser(cubic_models, tmp_path):
     within the bound at times between frames (``test_glb_out.check_in_browser``)."""
     from test_glb_out import check_in_browser
     check_in_browser(cubic_models, tmp_path)
+
+
+def test_cubic_flag_on_the_command_line(smooth_glb, tmp_path):
+    """``geoanim encode X.glb -o Y.glb --cubic`` writes CUBICSPLINE samplers (the default does
+    not), the same bytes as ``encode_model(..., cubic=True)``; ``--cubic`` with a .geoanim
+    output is a usage error."""
+    from conftest import run_cli
+    out, plain = tmp_path / "c.glb", tmp_path / "p.glb"
+    run_cli("-q", "encode", smooth_glb, "-o", out, "--cubic", check=True)
+    run_cli("-q", "encode", smooth_glb, "-o", plain, check=True)
+    assert "CUBICSPLINE" in _interps(out.read_bytes())
+    assert "CUBICSPLINE" not in _interps(plain.read_bytes())
+    want, _ = encode_model(smooth_glb.read_bytes(), str(smooth_glb), cubic=True)
+    assert out.read_bytes() == want
+    p = run_cli("encode", smooth_glb, "-o", tmp_path / "x.geoanim", "--cubic")
+    assert p.returncode == 2 and "--cubic applies to .glb / .gltf output" in p.stderr.decode()
+    assert not (tmp_path / "x.geoanim").exists()

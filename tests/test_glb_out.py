@@ -89,8 +89,10 @@ def test_output_name_rule(tmp_path):
         err = p.stderr.decode()
         assert p.returncode == 2 and err.count("\n") == 1 and err.startswith("geoanim: error: "), err
         assert "Traceback" not in err and not (tmp_path / name).exists()
-    p = run_cli("encode", SAMPLES / "walk.bvh", "-o", tmp_path / "w.glb")      # no model to keep
-    assert p.returncode == 2 and "glTF" in p.stderr.decode() and not (tmp_path / "w.glb").exists()
+    g = tmp_path / "w.geoanim"
+    run_cli("-q", "encode", src, "-o", g, check=True)
+    p = run_cli("encode", g, "-o", tmp_path / "w.glb", "--force")            # a container: decode it
+    assert p.returncode == 2 and "geoanim decode" in p.stderr.decode() and not (tmp_path / "w.glb").exists()
     p = run_cli("encode", src, "-o", tmp_path / "s.glb", "--step", "4")      # container-only flag
     assert p.returncode == 2 and "--step" in p.stderr.decode() and not (tmp_path / "s.glb").exists()
     run_cli("-q", "encode", src, "-o", tmp_path / "w.bvh", check=True)          # .bvh: a BVH
@@ -331,3 +333,35 @@ def check_in_browser(compact, tmp_path):
             tol = (DEFAULT_BOUND_REL * 1.05 + 1e-4) * h
             print(f"{n} animation {i} {ref.name!r}: max |three.js - source| = {d:.3g} (bound {tol:.3g})")
             assert d <= tol, f"{n} animation {i}: three.js differs from the source by {d:.3g} > {tol:.3g}"
+
+
+def test_bvh_to_compact_glb(tmp_path):
+    """``geoanim encode clip.bvh -o clip.glb``: the BVH skeleton as a glTF model with the
+    compact animation, within the bound against the BVH itself; the ratio divides the MOTION
+    section; the validator finds no error."""
+    from geoanim.io.formats import read_clip, write_clip
+    from geoanim.clip import Clip
+    full = read_clip(str(SAMPLES / "walk.bvh"))
+    n = 60
+    clip = Clip(full.skeleton, full.fps, full.rotations[:n], full.translations[:n], None,
+                full.animated_rotation, full.animated_translation, None, name="walk60f")
+    src = tmp_path / "walk60f.bvh"
+    src.write_bytes(write_clip(clip, "bvh"))
+    out = tmp_path / "walk60f.glb"
+    p = run_cli("encode", src, "-o", out, "--json", check=True)
+    rec = json.loads(p.stdout)
+    data = out.read_bytes()
+    assert data[:4] == b"glTF" and len(data) < src.stat().st_size
+    body = src.read_bytes()
+    assert rec["source_bytes"] == len(body)
+    assert rec["source_animation_bytes"] == len(body) - body.index(b"MOTION")
+    ref = read_clip(str(src))
+    back = read_gltf(data, str(out), fps=ref.fps)
+    assert back.frames == ref.frames and list(back.skeleton.names) == list(ref.skeleton.names)
+    m = compare_clips(ref, back)
+    bound = DEFAULT_BOUND_REL * ref.skeleton.height()
+    assert m["vv_max"] <= bound * (1 + 1e-6), (m["vv_max"], bound)
+    import validator
+    if validator.available() is None:
+        rep = validator.validate_many([data])[0]
+        assert rep["issues"]["numErrors"] == 0, validator.errors(rep)[:5]

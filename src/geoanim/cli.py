@@ -620,11 +620,14 @@ def _encode_summary(job, res) -> str:
               help="vv: distance of the virtual vertices, file units or P% (default 2%).")
 @click.option("--meshopt", is_flag=True, help=".glb/.gltf output: animation data compressed with "
               "EXT_meshopt_compression (required; runtimes need a meshopt decoder; docs/glb-output.md).")
+@click.option("--cubic", is_flag=True, help=".glb/.gltf output: CUBICSPLINE samplers where they take "
+              "fewer bytes (three.js plays them; Blender 3.4 drops the tangents; docs/gltf.md).")
 @click.option("--container", "version", type=click.Choice(["1", "3"]), default=None,
               help="Container version (default 3 for a vv bound, else 1; docs/format.md).")
 @_common_options
 def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, as_json, jobs,
-           max_error=None, error_metric="vv", shell=None, force=False, version=None, meshopt=False):
+           max_error=None, error_metric="vv", shell=None, force=False, version=None, meshopt=False,
+           cubic=False):
     """Encode BVH or glTF/GLB clips into .geoanim containers.
 
     One summary line per input on stderr; outputs are written atomically.
@@ -653,10 +656,12 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
         options.update(max_error=max_error, error_metric=error_metric, shell=shell)
     elif shell is not None:
         raise click.UsageError("--shell needs --max-error (or no --step/--rate/--interp)")
-    if meshopt and kind not in ("glb", "gltf"):
-        raise click.UsageError("--meshopt applies to .glb / .gltf output")
+    for flag, on in (("--meshopt", meshopt), ("--cubic", cubic)):
+        if on and kind not in ("glb", "gltf"):
+            raise click.UsageError(f"{flag} applies to .glb / .gltf output")
     jobs_ = [{"input": i, "output": o, "animation": tuple(animation), "fps": fps, "kind": kind,
-              "options": options, "force": force, "subdir": r is not None, "meshopt": meshopt}
+              "options": options, "force": force, "subdir": r is not None, "meshopt": meshopt,
+              "cubic": cubic}
              for i, o, r in zip(inputs, outs, rels)]
     tally = _Tally()
 

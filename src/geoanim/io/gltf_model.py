@@ -630,13 +630,14 @@ def encode_model_job(job: dict, data: bytes, shown: str) -> dict:
     """The ``geoanim encode`` job of a ``.glb`` / ``.gltf`` output (``job["kind"]``)."""
     head = data[:4096].lstrip(b"\xef\xbb\xbf \t\r\n")
     if not (data.startswith(b"glTF") or head.startswith(b"{")):
-        raise GeoanimError(f"a .{job['kind']} output keeps the input's glTF model, and this is not a "
-                           "glTF/GLB file (write .geoanim or .bvh)", shown)
+        raise GeoanimError(f"a .{job['kind']} output is written from a glTF, GLB or BVH input "
+                           "(decode a .geoanim file with geoanim decode)", shown)
     opts = job["options"]
     blob, report = encode_model(data, job["input"], binary=(job["kind"] == "glb"),
                                 animations=job["animation"] or None, fps=job["fps"],
                                 max_error=opts.get("max_error"), metric=opts.get("error_metric", "vv"),
-                                shell=opts.get("shell"), meshopt=bool(job.get("meshopt")))
+                                shell=opts.get("shell"), meshopt=bool(job.get("meshopt")),
+                                cubic=bool(job.get("cubic")))
     src_anim = sum(a["source_animation_bytes"] for a in report["animations"])
     return {"data": blob, "report": report, "source_bytes": len(data), "source_animation_bytes": src_anim}
 

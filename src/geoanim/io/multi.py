@@ -77,8 +77,20 @@ def encode_outputs(job: dict, data: bytes, shown: str):
     None) for the single-animation path."""
     sel = tuple(job["animation"] or ())
     if job.get("kind") in ("glb", "gltf"):
+        from .formats import animation_bytes, detect, read_clip, write_clip
         from .gltf_model import encode_model_job, model_summary
+        src = data
+        if detect(data) == "bvh":
+            # no model to keep: the BVH skeleton as a glTF model (one node per joint, the
+            # animation as float32 keys at the BVH rate), then compacted like any model
+            clip = read_clip(job["input"], data=data)
+            data = write_clip(clip, "glb")
         res = encode_model_job(job, data, shown)
+        if src is not data:
+            res.update(source_bytes=len(src), source_animation_bytes=animation_bytes(src, clip))
+            res["report"]["source_bytes"] = len(src)
+            for a in res["report"]["animations"]:
+                a["source_animation_bytes"] = res["source_animation_bytes"]
         res["summary"] = model_summary(shown, job["output"] if job["output"] != "-" else "stdout", res)
         return res
     if job.get("kind", "geoanim") == "geoanim" and len(sel) != 1:
