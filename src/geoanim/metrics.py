@@ -126,10 +126,19 @@ def transform_error(parents, src_rot, src_trans, src_scale, dec_rot, dec_trans, 
     return np.sqrt(np.sum((a - b) ** 2, axis=-1)).max(axis=-1)
 
 
+def clip_rows(clip):
+    """``rows(a, b)`` -> ``(rotations, translations, scales or None)`` of ``clip``'s frames
+    ``a .. b - 1`` (the form :func:`transform_error_summary` and :func:`frame_errors_of` read)."""
+    def rows(a, b):
+        return (clip.rotations[a:b], clip.translations[a:b],
+                None if clip.scales is None else clip.scales[a:b])
+    return rows
+
+
 def clip_transform_error(reference, candidate, shell=None) -> dict:
     """Worst and mean :func:`transform_error` of ``candidate`` against ``reference`` (same
-    joints and frame count; frame f against frame f), over every frame and joint, computed
-    :data:`ERROR_CHUNK` frames at a time (memory does not grow with the clip).
+    joints and frame count; frame f against frame f), over every frame and joint
+    (:func:`transform_error_summary` of the candidate's frames).
 
     ``shell``: D in file units (default :data:`SHELL_FRACTION` of the reference's height).
     Returns ``{"error_max", "error_frame", "error_joint" (index), "error_mean", "shell"}``;
@@ -139,6 +148,16 @@ def clip_transform_error(reference, candidate, shell=None) -> dict:
     if candidate.joints != J or candidate.frames != F:
         raise GeoanimError(f"cannot compare clips of {candidate.frames} frames x {candidate.joints} "
                            f"joints with {F} frames x {J} joints")
+    return transform_error_summary(reference, clip_rows(candidate), shell)
+
+
+def transform_error_summary(reference, rows, shell=None) -> dict:
+    """:func:`clip_transform_error` of a candidate given by its frames: ``rows(a, b)`` ->
+    ``(rotations (b-a, J, 4), translations (b-a, J, 3), scales or None)`` of frames
+    ``a .. b - 1``, asked in order, :data:`FRAME_CHUNK` frames x joints at a time (e.g.
+    :class:`geoanim.encoder.rows.ContainerRows`: a container measured without decoding it
+    whole)."""
+    F, J = reference.frames, reference.joints
     d = SHELL_FRACTION * float(reference.skeleton.height()) if shell is None else float(shell)
     par = reference.skeleton.parents
     worst, wf, wj, total = -1.0, 0, 0, 0.0
@@ -146,10 +165,10 @@ def clip_transform_error(reference, candidate, shell=None) -> dict:
     for a in range(0, F, step):
         b = min(F, a + step)
         sl = slice(a, b)
+        rot, tra, sca = rows(a, b)
         e = transform_error(par, reference.rotations[sl], reference.translations[sl],
                             None if reference.scales is None else reference.scales[sl],
-                            candidate.rotations[sl], candidate.translations[sl],
-                            None if candidate.scales is None else candidate.scales[sl], d)
+                            rot, tra, sca, d)
         i = int(np.argmax(e))
         if e.flat[i] > worst:
             worst = float(e.flat[i])
@@ -343,19 +362,37 @@ def joint_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat, use
 def frame_errors(src: Source, decoded, metric) -> np.ndarray:
     """(F,) per-frame maximum ``metric`` error of a decoded clip on the source's frame grid
     (the NumPy reference arithmetic: this is the encoder's check of the file it writes)."""
-    F = src.clip.frames
-    if decoded.frames != F or decoded.joints != src.clip.joints:
+    if decoded.frames != src.clip.frames or decoded.joints != src.clip.joints:
         raise GeoanimError("the decoded clip does not match the source's frames and joints")
-    sca = decoded.scales
-    if src.clip.scales is not None and sca is None:
-        sca = np.ones(decoded.translations.shape)
+    return frame_errors_of(src, clip_rows(decoded), metric)
+
+
+def frame_errors_of(src: Source, rows, metric, over=None):
+    """:func:`frame_errors` of a reconstruction given by its frames (``rows(a, b)`` as
+    :func:`transform_error_summary` reads, asked in order, :data:`FRAME_CHUNK` frames x
+    joints at a time).  With ``over`` (a number) also the per-joint errors
+    (:func:`joint_max_errors`, compiled kernel when built) of the frames whose error exceeds
+    it: returns ``(errors (F,), frames (n,), joint errors (n, J))``."""
+    F, J = src.clip.frames, src.clip.joints
     out = np.empty(F)
-    step = max(1, FRAME_CHUNK // max(1, decoded.joints))
+    bad, ej = [], []
+    step = max(1, FRAME_CHUNK // max(1, J))
     for a in range(0, F, step):
         fr = np.arange(a, min(F, a + step))
-        out[fr] = frame_max_errors(src, metric, fr, decoded.rotations[fr], decoded.translations[fr],
-                                   None if sca is None else sca[fr], use_c=False)
-    return out
+        rot, tra, sca = rows(a, min(F, a + step))
+        if src.clip.scales is not None and sca is None:
+            sca = np.ones(tra.shape)
+        out[fr] = frame_max_errors(src, metric, fr, rot, tra, sca, use_c=False)
+        if over is not None:
+            i = np.nonzero(out[fr] > over)[0]
+            if len(i):
+                bad.append(fr[i])
+                ej.append(joint_max_errors(src, metric, fr[i], rot[i], tra[i],
+                                           None if sca is None else sca[i]))
+    if over is None:
+        return out
+    return (out, np.concatenate(bad) if bad else np.zeros(0, dtype=np.int64),
+            np.concatenate(ej) if ej else np.zeros((0, J)))
 
 
 def joint_error_summary(src: Source, decoded, metric) -> dict:
@@ -363,18 +400,23 @@ def joint_error_summary(src: Source, decoded, metric) -> dict:
     (:func:`joint_max_errors` over every frame and joint, :data:`FRAME_CHUNK` frames x joints
     at a time): ``{"error_max", "error_frame", "error_joint" (index), "error_mean"}``.  For
     ``vv`` the figures equal :func:`clip_transform_error`'s."""
-    F, J = src.clip.frames, src.clip.joints
-    if decoded.frames != F or decoded.joints != J:
+    if decoded.frames != src.clip.frames or decoded.joints != src.clip.joints:
         raise GeoanimError("the decoded clip does not match the source's frames and joints")
-    sca = decoded.scales
-    if src.clip.scales is not None and sca is None:
-        sca = np.ones(decoded.translations.shape)
+    return joint_error_summary_of(src, clip_rows(decoded), metric)
+
+
+def joint_error_summary_of(src: Source, rows, metric) -> dict:
+    """:func:`joint_error_summary` of a reconstruction given by its frames (``rows(a, b)`` as
+    :func:`transform_error_summary` reads, asked in order)."""
+    F, J = src.clip.frames, src.clip.joints
     worst, wf, wj, total = 0.0, 0, 0, 0.0
     step = max(1, FRAME_CHUNK // max(1, J))
     for a in range(0, F, step):
         fr = np.arange(a, min(F, a + step))
-        e = joint_max_errors(src, metric, fr, decoded.rotations[fr], decoded.translations[fr],
-                             None if sca is None else sca[fr], use_c=False)
+        rot, tra, sca = rows(a, min(F, a + step))
+        if src.clip.scales is not None and sca is None:
+            sca = np.ones(tra.shape)
+        e = joint_max_errors(src, metric, fr, rot, tra, sca, use_c=False)
         i = int(np.argmax(e))
         if e.flat[i] > worst:
             worst, wf, wj = float(e.flat[i]), a + i // J, i % J

@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import GeoanimError
 from ..format import container as ct
 from ..format import v3
-from ..metrics import clip_errors, clip_transform_error
+from ..metrics import chunked_errors, transform_error_summary
 from ..sampler import Animation
 from .keyselect import encode_bounded, error_report, parse_max_error, parse_shell
 from .v3write import BoundedWriter, write_bounded
@@ -50,7 +50,9 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
         sc = None if clip.scales is None else (np.asarray(c.scale_const, bool) if c.scale_const is not None
                                                else np.ones(clip.joints, bool))
         w = BoundedWriter(clip, rot_keys, kf, c.beta, c.gamma, c.side, E, d, c.rot_const, c.trans_const, sc)
+        del c, km                        # the selection's keys (memory)
         data, info = write_bounded(w)
+        del w
         if data is not None:
             frac = f
             break
@@ -58,13 +60,13 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
     if data is None:
         raise GeoanimError(f"no version-3 container within the bound {E:.6g} was found "
                            f"(the keys' own error reaches {info['interp_error_max']:.6g})")
-    dec = Animation(v3.unpack(data)).to_clip()
-    summ = clip_transform_error(clip, dec, d)
+    t = v3.unpack(data)
+    summ = transform_error_summary(clip, DecodedFrames(t), d)
     if summ["error_max"] > E:          # cannot happen: write_bounded measured the same file
         raise GeoanimError(f"internal error: achieved error {summ['error_max']:.6g} > {E:.6g}")
-    t = v3.unpack(data)
     rep.update(error_report(clip, summ, "vv", E, d))
-    rep["decoded"] = clip_errors(clip, dec)
+    frames = DecodedFrames(t)
+    rep["decoded"] = chunked_errors(clip, np.arange(clip.frames), lambda i0, i1: frames(i0, i1))
     rep["keyframes"] = int(len(np.unique(np.concatenate(t.key_lists)))) if t.key_lists else 1
     rep["bytes"] = len(data)
     rep["version"] = "3.0"
@@ -79,3 +81,22 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
     rep["seconds"] = time.perf_counter() - t0
     tick(100, 100)
     return data, rep
+
+
+class DecodedFrames:
+    """``frames(a, b)`` -> ``(rotations, translations, scales or None)`` of frames ``a .. b - 1``
+    of the version-3 ``tracks`` as ``Animation(tracks).to_clip()`` decodes them (sampled at the
+    source frames, normalized by ``to_clip`` and again by the clip), up to the sign of each
+    quaternion (which no error measure sees), without decoding the whole clip (memory)."""
+
+    def __init__(self, tracks):
+        self.anim = Animation(tracks)
+        self.scales = tracks.scale_const is not None
+
+    def __call__(self, a, b):
+        an = self.anim
+        x = np.minimum(np.arange(a, b) / an.fps * an.fps, an.frames - 1.0)      # to_clip's positions
+        rot, tra, scl = an.sample_positions(x)
+        rot = rot / np.linalg.norm(rot, axis=-1, keepdims=True)
+        rot /= np.linalg.norm(rot, axis=-1, keepdims=True)
+        return rot, tra, scl if self.scales else None

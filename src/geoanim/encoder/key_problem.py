@@ -34,6 +34,33 @@ SEL_TOL = 1e-10              # geodesic.log tolerance during selection (radians)
 CHUNK = 1 << 17             # (frames x joints) evaluated per batch (memory bound)
 
 
+class HeldVectors:
+    """(F, J, 3) translations or scales as the decoder reads them, gathered by frames: the
+    ``held`` tracks (stored constant) hold their first value, the others are ``values``.
+    ``[frames]`` (1-D int) or ``[frames[:, None], joints]`` returns the rows (a new array);
+    nothing of the clip's size is stored (memory)."""
+
+    def __init__(self, values, held):
+        self.values = values
+        self.held = np.asarray(held, dtype=bool)
+        self.shape = values.shape
+
+    def __getitem__(self, index):
+        out = np.array(self.values[index], dtype=np.float64)
+        if isinstance(index, tuple):
+            jj = np.asarray(index[1], dtype=np.int64).reshape(-1)
+            h = self.held[jj]
+            if h.any():
+                out[..., h, :] = self.values[0, jj[h]]
+        elif self.held.any():
+            out[..., self.held, :] = self.values[0, self.held]
+        return out
+
+    def copy(self):
+        """The whole (F, J, 3) array."""
+        return self[np.arange(self.shape[0])]
+
+
 class Problem:
     """Source data for fast segment evaluation.
 
@@ -64,14 +91,11 @@ class Problem:
         # constant hold their first value; keyed tracks are the source values, their
         # range quantization is bounded by ``vector_slack`` (subtracted from the target)
         tol = vector_const_tolerance(bits)
-        self.tra = clip.translations.copy()
         tc = constant_tracks(clip.translations, tol, clip.skeleton.height())
-        self.tra[:, tc] = clip.translations[0, tc][None]
+        self.tra = HeldVectors(clip.translations, tc)
         self.sca = None
         if clip.scales is not None:
-            self.sca = clip.scales.copy()
-            sc = constant_tracks(clip.scales, tol)
-            self.sca[:, sc] = clip.scales[0, sc][None]
+            self.sca = HeldVectors(clip.scales, constant_tracks(clip.scales, tol))
         self.vector_slack = self._vector_slack(tc, bits)
         self.evaluations = 0          # frames evaluated (for the report)
 

@@ -71,16 +71,16 @@ import numpy as np
 from ..core import geodesic as gd
 from ..core import quaternion as qm
 from ..core.kinematics import forward
-from ..decode import decode_bytes, decode_contents
 from ..errors import GeoanimError
 from ..format import container as ct
-from ..metrics import (ERROR_METRICS, REPORT_KEY, SHELL_FRACTION, achieved_error, clip_errors,
-                       clip_transform_error, frame_errors, joint_error_summary,
-                       joint_max_errors, shell_points)
+from ..metrics import (ERROR_METRICS, FRAME_CHUNK, REPORT_KEY, SHELL_FRACTION, achieved_error, chunked_errors,
+                       frame_errors, frame_errors_of, joint_error_summary_of, shell_points,
+                       transform_error_summary)
 from .contents import build_contents, encode_report
 from .fit import COARSE_GRID, fit_metrics
 from .key_problem import SEL_TOL, Problem, metric_arrays, select_keys
 from .per_bone import bone_track, key_mask_from, per_bone_removal, subtrees
+from .rows import ContainerRows
 
 __all__ = ["error_report", "ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
            "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded",
@@ -526,29 +526,35 @@ def _fit(clip, kf, bits, interp, objective, progress=None):
 
 
 class PackCache(dict):
-    """The containers one encode packed (see :func:`_pack`), and the compression they use
-    (``auto``: the smallest of none, zlib and xz; ``zlib`` is faster where the bytes only rank
-    candidates)."""
+    """The bytes of the containers one encode packed (see :func:`_packed`), and the
+    compression they use (``auto``: the smallest of none, zlib and xz; ``zlib`` is faster
+    where the bytes only rank candidates)."""
 
     def __init__(self, compression="auto"):
         super().__init__()
         self.compression = compression
 
 
-def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None, cache=None, compression="auto"):
+def _packed(clip, kf, bits, interp, objective, b, g, s, mask=None, cache=None) -> bytes:
+    """The bytes of :func:`_pack`.  ``cache``: a :class:`PackCache` of the same encode's
+    earlier results (the key is every input that varies; only the bytes are kept, memory), so
+    that the candidate comparison and the verification pack (and compress) each distinct
+    container once."""
+    if cache is None:
+        return _pack(clip, kf, bits, interp, objective, b, g, s, mask)[1]
+    key = (np.asarray(kf, dtype=np.int64).tobytes(), np.asarray(b, dtype=np.float64).tobytes(),
+           np.asarray(g, dtype=np.float64).tobytes(), np.asarray(s).astype(np.int8).tobytes(),
+           None if mask is None else np.packbits(np.asarray(mask, dtype=bool)).tobytes() +
+           str(np.shape(mask)).encode())
+    if key not in cache:
+        cache[key] = _pack(clip, kf, bits, interp, objective, b, g, s, mask,
+                           compression=cache.compression)[1]
+    return cache[key]
+
+
+def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None, compression="auto"):
     """``(contents, bytes)`` of the geodesic container with keys ``kf``, metrics ``(b, g, s)``
-    and per-bone ``mask``.  ``cache``: a dict of earlier results of the same encode (the key is
-    every input that varies), so that the candidate comparison and the verification pack (and
-    compress) each distinct container once."""
-    if cache is not None:
-        key = (np.asarray(kf, dtype=np.int64).tobytes(), np.asarray(b, dtype=np.float64).tobytes(),
-               np.asarray(g, dtype=np.float64).tobytes(), np.asarray(s).astype(np.int8).tobytes(),
-               None if mask is None else np.packbits(np.asarray(mask, dtype=bool)).tobytes() +
-               str(np.shape(mask)).encode())
-        if key not in cache:
-            cache[key] = _pack(clip, kf, bits, interp, objective, b, g, s, mask,
-                               compression=getattr(cache, "compression", "auto"))
-        return cache[key]
+    and per-bone ``mask``."""
     c = build_contents(clip, kf, bits, interp, objective)
     c.beta, c.gamma, c.side = np.asarray(b, dtype=np.float64), np.asarray(g, dtype=np.float64), \
         np.asarray(s).astype(np.int8)
@@ -576,22 +582,16 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, 
     one of the segment's two keys, the one with the longest own segment there gets both back
     (once every bone of the chain has both, x's error on that segment is the per-clip
     container's, which the per-clip verification measured within E); repeat.
-    Returns ``(mask, contents, data, decoded, errors, rounds)`` or None when
-    :data:`PER_BONE_ROUNDS` rounds did not reach E (the caller keeps the per-clip container)."""
+    The container is decoded and measured a piece of frames at a time (:func:`_measured`).
+    Returns ``(mask, data, errors, rounds)`` or None when :data:`PER_BONE_ROUNDS` rounds did
+    not reach E (the caller keeps the per-clip container)."""
     K = len(kf)
     chains = _chains(clip.skeleton.parents, prob.metric)
     for rnd in range(PER_BONE_ROUNDS):
-        c, data = _pack(clip, kf, bits, interp, objective, b, g, s, mask, cache)
-        dec = decode_bytes(data, "<encoded>", max_samples=1 << 62)
-        e = frame_errors(prob.src, dec, prob.metric)
-        bad = np.nonzero(e > E)[0]
+        data = _packed(clip, kf, bits, interp, objective, b, g, s, mask, cache)
+        e, bad, ej = _measured(prob, data, E)
         if not len(bad):
-            return mask, c, data, dec, e, rnd
-        sca = dec.scales
-        if clip.scales is not None and sca is None:
-            sca = np.ones(dec.translations.shape)
-        ej = joint_max_errors(prob.src, prob.metric, bad, dec.rotations[bad], dec.translations[bad],
-                           None if sca is None else sca[bad])
+            return mask, data, e, rnd
         seg = np.clip(np.searchsorted(kf, bad, side="right") - 1, 0, K - 2)
         new = mask.copy()
         # per violated common segment: its worst frame and joint; of the bones on that joint's
@@ -616,18 +616,32 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, 
     return None
 
 
-def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s, cache=None):
-    """Pack, decode, measure; insert keys until every frame is within E.
+def decoded_rows(data, metric=None, interp=None) -> ContainerRows:
+    """The frames of the version-1 container ``data`` as :func:`geoanim.decode.decode_bytes`
+    decodes them at the source rate, a range at a time (:class:`ContainerRows`)."""
+    return ContainerRows(ct.unpack(data, "<encoded>"), metric=metric, interp=interp)
 
-    Returns ``(keys, contents, data, decoded clip, per-frame errors, rounds)``."""
+
+def _measured(prob, data, over=None):
+    """Per-frame errors (F,) of the container ``data`` decoded (:func:`decoded_rows`) and
+    measured as :func:`geoanim.metrics.frame_errors` does, never holding the whole decoded
+    clip; with ``over`` also the frames over it and their per-joint errors
+    (:func:`geoanim.metrics.frame_errors_of`)."""
+    return frame_errors_of(prob.src, decoded_rows(data), prob.metric, over)
+
+
+def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s, cache=None):
+    """Pack, decode, measure (a piece of frames at a time, :func:`_measured`); insert keys
+    until every frame is within E.
+
+    Returns ``(keys, data, per-frame errors, rounds)``."""
     F = clip.frames
     for rnd in range(VERIFY_ROUNDS):
-        c, data = _pack(clip, kf, bits, interp, objective, b, g, s, cache=cache)
-        dec = decode_bytes(data, "<encoded>", max_samples=1 << 62)
-        e = frame_errors(prob.src, dec, prob.metric)
+        data = _packed(clip, kf, bits, interp, objective, b, g, s, cache=cache)
+        e = _measured(prob, data)
         bad = e > E
         if not bad.any():
-            return kf, c, data, dec, e, rnd
+            return kf, data, e, rnd
         keyset = np.zeros(F, dtype=bool)
         keyset[kf] = True
         if np.any(bad & keyset) or len(kf) == F:
@@ -740,11 +754,11 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     use_pb = bool(PER_BONE if per_bone is None else per_bone) and T > 0 and clip.frames > 2
     sized, masks, packs = [], [], PackCache(compression)
     for x in cands:
-        n_clip = len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5], cache=packs)[1])
+        n_clip = len(_packed(clip, x[2], bits, interp, objective, x[3], x[4], x[5], cache=packs))
         n_pb, m = None, None
         if use_pb and len(x[2]) > 2:
             m = key_mask_from(prob, x[2], per_bone_removal(prob, x[2], target, *x[3:6])[1])
-            n_pb = len(_pack(clip, x[2], bits, interp, objective, x[3], x[4], x[5], m, packs)[1])
+            n_pb = len(_packed(clip, x[2], bits, interp, objective, x[3], x[4], x[5], m, packs))
         sized.append((n_clip if n_pb is None else min(n_clip, n_pb),) + x + (n_clip, n_pb))
         masks.append(m)
     best = min(range(len(sized)), key=lambda i: (sized[i][0], sized[i][1], sized[i][2]))
@@ -752,7 +766,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     k_before = len(kf0)
     tick(85, 100)
     # 5. the guarantee: decode and measure, insert keys where the bound is violated
-    kf, c, data, dec, e, vrounds = _verify(prob, clip, kf0, E, bits, interp, objective, b, g, s, packs)
+    kf, data, e, vrounds = _verify(prob, clip, kf0, E, bits, interp, objective, b, g, s, packs)
     # 6. per-bone key times (KMSK), when the candidate's per-bone file was the smaller: from
     # the verified common keys, decode-and-verify the real per-bone container; kept if smaller
     key_times, pb, bytes_per_clip = "per-clip", None, len(data)
@@ -765,20 +779,22 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
               "verify_rounds": None, "key_tracks": None, "bytes": None}
         r = _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, packs)
         if r is not None:
-            pb.update(verify_rounds=int(r[5]), key_tracks=int(r[0][:, prob.keyed].sum()),
-                      bytes=len(r[2]))
-            if len(r[2]) < len(data):
-                _, c, data, dec, e, _ = r
+            pb.update(verify_rounds=int(r[3]), key_tracks=int(r[0][:, prob.keyed].sum()),
+                      bytes=len(r[1]))
+            if len(r[1]) < len(data):
+                _, data, e, _ = r
                 key_times = "per-bone"
-    # the written container, decoded by the real decoder, measured again over every frame
-    # and joint by the metric's own function (independent of the loop's frame_errors)
-    summ = clip_transform_error(clip, dec, d) if metric == "vv" else \
-        joint_error_summary(prob.src, dec, metric)
+    del packs
+    # the written container, decoded by the decoder's functions (a range of frames at a time),
+    # measured again over every frame and joint by the metric's own function (independent of
+    # the loop's frame_errors)
+    summ = transform_error_summary(clip, decoded_rows(data), d) if metric == "vv" else \
+        joint_error_summary_of(prob.src, decoded_rows(data), metric)
     achieved = summ["error_max"]
     if achieved > E:            # cannot happen: frame_errors is the same arithmetic
         raise GeoanimError(f"internal error: achieved {metric} error {achieved:.6g} > {E:.6g}")
     tick(100, 100)
-    rep = _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s)
+    rep = _report(clip, data, kf, bits, interp, objective, b, g, s)
     rep.update(error_report(clip, summ, metric, E, d))
     rep["bounded"] = {
         "metric": metric, "units": UNITS[metric], "bound": E,
@@ -815,13 +831,36 @@ def error_report(clip, summ, metric, bound, shell) -> dict:
             "shell": float(shell) if metric == "vv" else None}
 
 
-def _report(clip, c, data, dec, kf, bits, interp, objective, b, g, s):
-    """The report of :func:`geoanim.encoder.encode.encode_clip` for these keys."""
+def _report(clip, data, kf, bits, interp, objective, b, g, s):
+    """The report of :func:`geoanim.encoder.encode.encode_clip` for these keys (the decoded
+    container and SLERP of its keys measured a range of frames at a time)."""
     packed = ct.unpack(data)
-    sl = decode_contents(packed, metric=(1.0, 1.0, 0), interp="geodesic", max_samples=1 << 62)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
-    return encode_report(clip, c, data, kf, bits, interp, objective, step=None, rate=None,
-                         decoded=clip_errors(clip, dec, inb), slerp=clip_errors(clip, sl, inb),
+    return encode_report(clip, packed, data, kf, bits, interp, objective, step=None, rate=None,
+                         decoded=_rows_errors(clip, ContainerRows(packed), inb),
+                         slerp=_rows_errors(clip, ContainerRows(packed, (1.0, 1.0, 0), "geodesic"), inb),
                          key_translations=packed.translations, key_scales=packed.scales,
                          beta=b, gamma=g, side=s,
                          fit={"bones_fitted": int(np.sum((b != 1.0) | (g != 1.0)))})
+
+
+def _rows_errors(clip, rows, frames):
+    """:func:`geoanim.metrics.clip_errors` of the decoded frames ``rows`` (a
+    :class:`ContainerRows`) over the sorted ``frames``: every frame decoded in order, in
+    ranges of at most :data:`geoanim.metrics.FRAME_CHUNK` frames x joints, and the asked
+    frames taken."""
+    at = [0]
+    step = max(1, FRAME_CHUNK // max(1, clip.joints))
+
+    def decoded(i0, i1):
+        fr = frames[i0:i1]
+        parts = []
+        for a in range(at[0], int(fr[-1]) + 1, step):
+            b = min(int(fr[-1]) + 1, a + step)
+            rot, tr, sc = rows(a, b)
+            i = fr[(fr >= a) & (fr < b)] - a
+            parts.append((rot[i], tr[i], None if sc is None else sc[i]))
+        at[0] = int(fr[-1]) + 1
+        return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                None if parts[0][2] is None else np.concatenate([p[2] for p in parts]))
+    return chunked_errors(clip, frames, decoded)

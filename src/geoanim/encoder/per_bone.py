@@ -9,7 +9,7 @@ import numpy as np
 
 from ..core import geodesic as gd
 from ..core import quaternion as qm
-from ..core.kinematics import forward, joint_point_errors
+from ..core.kinematics import joint_point_errors
 from ..metrics import frame_max_errors
 from .key_problem import CHUNK, REMOVAL_SWEEPS, SEL_TOL, metric_arrays
 
@@ -84,14 +84,8 @@ def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None, subtr
     for t, j in enumerate(prob.keyed):
         rot[:, j] = bone_track(prob, t, keys, b[j], g[j], s[j], allf)
         own.append(keys.copy())
-    i = np.clip(np.searchsorted(keys, allf, side="right") - 1, 0, max(len(keys) - 2, 0))
-    if len(keys) >= 2:
-        w = ((allf - keys[i]) / (keys[i + 1] - keys[i]))[:, None, None]
-        tra = prob.tra[keys[i]] + w * (prob.tra[keys[i + 1]] - prob.tra[keys[i]])
-        sca = None if prob.sca is None else \
-            prob.sca[keys[i]] + w * (prob.sca[keys[i + 1]] - prob.sca[keys[i]])
-    else:
-        tra, sca = prob.tra.copy(), None if prob.sca is None else prob.sca.copy()
+    tra = KeyedVectors(prob.tra, keys)
+    sca = None if prob.sca is None else KeyedVectors(prob.sca, keys)
     out = np.ones(prob.J, dtype=np.int64)
     if subtree and prob.metric != "rot" and sca is None:
         # world-space metrics without scales: only bone j's subtree is evaluated (ancestors fixed)
@@ -133,13 +127,45 @@ def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None, subtr
     return out, dict(zip(prob.keyed.tolist(), own))
 
 
+class KeyedVectors:
+    """Translations (or scales) interpolated linearly between the common ``keys``, computed
+    for the frames asked (``[frames]``, a 1-D int array; memory: never the whole clip): row
+    ``f`` is ``v[k_i] + w (v[k_{i+1}] - v[k_i])``, ``w = (f - k_i) / (k_{i+1} - k_i)``, the
+    source values ``v[f]`` with fewer than two keys."""
+
+    def __init__(self, values, keys):
+        self.values, self.keys = values, np.asarray(keys, dtype=np.int64)
+
+    def __getitem__(self, frames):
+        return self.rows(frames)
+
+    def rows(self, frames, joints=None):
+        """(len(frames), J or len(joints), 3) values at ``frames`` (of ``joints``)."""
+        f = np.asarray(frames, dtype=np.int64)
+        keys, v = self.keys, self.values
+        jj = slice(None) if joints is None else np.asarray(joints, dtype=np.int64)
+        if len(keys) < 2:
+            return v[f] if joints is None else v[f[:, None], jj]
+        i = np.clip(np.searchsorted(keys, f, side="right") - 1, 0, len(keys) - 2)
+        w = ((f - keys[i]) / (keys[i + 1] - keys[i]))[:, None, None]
+        if joints is None:
+            a, c = v[keys[i]], v[keys[i + 1]]
+        else:
+            a, c = v[keys[i][:, None], jj], v[keys[i + 1][:, None], jj]
+        return a + w * (c - a)
+
+
 def _subtree_removal(prob, own, rot, tra, target, b, g, s):
     """:func:`per_bone_removal` for ``vv`` / ``pos`` without scales, the same decisions with
     less work: while bone ``j``'s keys are tried, the joints outside its subtree keep their
     current errors (kept per frame and joint) and its parent's world transform is fixed, so
     only the subtree is evaluated, with the parent's world transform as the root of a
     sub-skeleton (:func:`geoanim.core.kinematics.joint_point_errors`, compiled when built).
-    ``own`` (per keyed bone) and ``rot`` (the current reconstruction) are updated in place."""
+    ``own`` (per keyed bone) and ``rot`` (the current reconstruction) are updated in place;
+    ``tra`` (:class:`KeyedVectors`) gives the translations of the frames asked.  The parent's
+    world transforms are computed once, when its first keyed child is tried (its ancestors'
+    keys are final then: bones go root first), and kept while a keyed joint below it is left
+    (memory: the transforms of one chain of joints, not of the skeleton)."""
     F, J = prob.F, prob.J
     par = np.asarray(prob.clip.skeleton.parents, dtype=np.int64)
     allf = np.arange(F)
@@ -156,15 +182,41 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
     for i0 in range(0, F, step):
         fr = allf[i0:i0 + step]
         ecur[fr] = joint_point_errors(par, rot[fr], tra[fr], None, ref_at(fr, np.arange(J)), shell)
-    wpos, wrot = np.empty((F, J, 3)), np.empty((F, J, 4))
-    for i0 in range(0, F, step):
-        fr = allf[i0:i0 + step]
-        wpos[fr], wrot[fr], _ = forward(par, rot[fr], tra[fr])
     subs = subtrees(par)
+    # the last keyed bone below each joint (its world transforms are dropped after that one)
+    last_below = np.full(J, -1, dtype=np.int64)
+    for t, j in enumerate(prob.keyed):
+        x = int(par[j])
+        while x >= 0:
+            last_below[x] = t
+            x = int(par[x])
+    world = {}                       # joint -> (positions (F, 3), rotations (F, 4)), see world_of
+
+    def world_of(x):
+        """World position and rotation of joint ``x`` over every frame, with the current
+        ``rot`` (final for ``x`` and its ancestors when asked): the formulas of
+        :func:`geoanim.core.kinematics.forward`, from the parent's kept transforms."""
+        if x not in world:
+            q = int(par[x])
+            wp, wr = np.empty((F, 3)), np.empty((F, 4))
+            if q >= 0:
+                qp, qr = world_of(q)
+            for i0 in range(0, F, step):
+                fr = allf[i0:i0 + step]
+                tx = tra.rows(fr, [x])[:, 0]
+                if q < 0:
+                    wp[fr], wr[fr] = tx, rot[fr, x]
+                else:
+                    wp[fr] = qp[fr] + qm.rotate(qr[fr], tx)
+                    wr[fr] = qm.mul(qr[fr], rot[fr, x])
+            world[x] = (wp, wr)
+        return world[x]
+
     for t, j in enumerate(prob.keyed):
         j = int(j)
         sub = subs[j]
         p = int(par[j])
+        wpos_p, wrot_p = world_of(p) if p >= 0 else (None, None)
         # sub-skeleton: [pseudo-root = parent's world transform] + subtree (remapped parents)
         where = {int(x): i + 1 for i, x in enumerate(sub)}
         spar = np.array([-1] + [where.get(int(par[x]), 0) for x in sub], dtype=np.int64)
@@ -178,10 +230,10 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
             rs = np.empty((len(fr), len(sub) + 1, 4))
             ts = np.empty((len(fr), len(sub) + 1, 3))
             if p >= 0:
-                rs[:, 0], ts[:, 0] = wrot[fr, p], wpos[fr, p]
+                rs[:, 0], ts[:, 0] = wrot_p[fr], wpos_p[fr]
             else:
                 rs[:, 0], ts[:, 0] = (1.0, 0.0, 0.0, 0.0), 0.0
-            rs[:, 1:], ts[:, 1:] = rot[fr[:, None], sub], tra[fr[:, None], sub]
+            rs[:, 1:], ts[:, 1:] = rot[fr[:, None], sub], tra.rows(fr, sub)
             if rj is not None:
                 rs[:, 1] = rj
             return rs, ts
@@ -225,9 +277,5 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
             if not moved:
                 break
         own[t] = kt
-        # the subtree's world transforms under bone j's final keys (for the bones below)
-        for i0 in range(0, F, step):
-            fr = allf[i0:i0 + step]
-            rs, ts = sub_state(fr)
-            wp, wr, _ = forward(spar, rs, ts)
-            wpos[fr[:, None], sub], wrot[fr[:, None], sub] = wp[:, 1:], wr[:, 1:]
+        for x in [x for x in world if last_below[x] <= t]:       # no keyed bone left below x
+            del world[x]

@@ -174,6 +174,47 @@ def vector_tracks(values, key_frames, list_index: int, joints, step_of) -> dict:
     return out
 
 
+def continuous(q):
+    """``make_continuous(q, axis=0)``: ``q`` itself when no two consecutive quaternions have
+    a negative dot product (a clip's rotations are kept so; the same values, no copy),
+    checked :data:`~geoanim.metrics.FRAME_CHUNK` samples at a time."""
+    F = len(q)
+    step = max(1, FRAME_CHUNK // max(1, int(np.prod(q.shape[1:-1]))))
+    for a in range(0, max(F - 1, 0), step):
+        b = min(F, a + step + 1)
+        if np.any(np.sum(q[a + 1:b] * q[a:b - 1], axis=-1) < 0):
+            return qm.make_continuous(q, axis=0)
+    return q
+
+
+def rotation_spans(rot, rest_q) -> tuple:
+    """``(dev (J,), far (J,), exact (J,))`` of (F, J, 4) rotations: the largest angle of each
+    joint's rotation from its first frame and from ``rest_q`` (J, 4), and whether it equals
+    the rest rotation (or its negative) on every frame; :data:`~geoanim.metrics.FRAME_CHUNK`
+    samples at a time (minima and all-reductions: the values of the whole-clip arithmetic)."""
+    F, J = rot.shape[:2]
+    dmin = np.full(J, np.inf)
+    rmin = np.full(J, np.inf)
+    pos = np.ones(J, bool)
+    neg = np.ones(J, bool)
+    step = max(1, FRAME_CHUNK // max(1, J))
+    for a in range(0, F, step):
+        r = rot[a:a + step]
+        dmin = np.minimum(dmin, np.abs(np.sum(r * rot[0][None], axis=-1)).min(axis=0))
+        rmin = np.minimum(rmin, np.abs(np.sum(r * rest_q[None], axis=-1)).min(axis=0))
+        pos &= np.all(r == rest_q[None], axis=(0, 2))
+        neg &= np.all(r == -rest_q[None], axis=(0, 2))
+    dev = np.array([2.0 * math.acos(min(1.0, float(x))) for x in dmin])
+    far = 2.0 * np.arccos(np.minimum(1.0, rmin))
+    return dev, far, pos | neg
+
+
+def value_ranges(values) -> tuple:
+    """``(lo (J, 3), hi (J, 3))``: per track and component, the smallest and largest of
+    (F, J, 3) ``values`` over the frames."""
+    return values.min(axis=0), values.max(axis=0)
+
+
 class BoundedWriter:
     """Builds version-3 tracks of ``clip`` for one set of keys and metrics, at any share factor."""
 
@@ -188,7 +229,13 @@ class BoundedWriter:
         self.trans_const = np.asarray(trans_const, bool)
         self.scale_const = None if clip.scales is None else np.asarray(scale_const, bool)
         self.r, self.lin_par = levers(clip, self.shell)
-        self.rot = qm.make_continuous(clip.rotations, axis=0)
+        self.rot = continuous(clip.rotations)
+        # what tracks() reads of the whole clip, independent of the shares: each rotation's
+        # largest deviation from its first frame and from the rest pose, whether it equals
+        # the rest pose exactly, and each vector track's range (FRAME_CHUNK samples at a time)
+        self.dev, self.far, self.exact = rotation_spans(self.rot, np.asarray(clip.skeleton.rest_rotations, float))
+        self.trans_range = value_ranges(clip.translations)
+        self.scale_range = None if clip.scales is None else value_ranges(clip.scales)
 
     def tracks(self, rot_share, tra_share, scl_share) -> v3.Tracks:
         c, J, F = self.clip, self.clip.joints, self.clip.frames
@@ -199,8 +246,7 @@ class BoundedWriter:
         rv[rc] = self.rot[0, rc]
         qb = np.full(J, 31, dtype=np.int64)       # exact constants: 31-bit smallest-three
         for j in np.nonzero(~rc)[0]:              # constant within its share
-            d = np.abs(np.sum(self.rot[:, j] * self.rot[0, j], axis=-1))
-            dev = 2.0 * math.acos(min(1.0, float(d.min())))
+            dev = float(self.dev[j])
             if F == 1 or dev <= 0.5 * angle[j]:
                 rc[j], rv[j] = True, self.rot[0, j]
                 qb[j] = next((b for b in range(4, 32) if rotation_error_bound(b) <= angle[j] - dev), 31)
@@ -210,9 +256,7 @@ class BoundedWriter:
         # stored as the rest rotation (no bytes): exact constants equal to it, and tracks
         # within half their share of it on every frame
         rest_q = np.asarray(c.skeleton.rest_rotations, float)
-        far = 2.0 * np.arccos(np.minimum(1.0, np.abs(np.sum(self.rot * rest_q[None], axis=-1)).min(axis=0)))
-        exact = np.all(self.rot == rest_q[None], axis=(0, 2)) | np.all(self.rot == -rest_q[None], axis=(0, 2))
-        rr = rc & np.where(self.rot_const, exact, far <= 0.5 * np.where(np.isfinite(angle), angle, 0.0))
+        rr = rc & np.where(self.rot_const, self.exact, self.far <= 0.5 * np.where(np.isfinite(angle), angle, 0.0))
         rv[rr] = rest_q[rr]
         lists, index = [], {}
 
@@ -226,7 +270,8 @@ class BoundedWriter:
         rk = {j: self.rot_keys[j] for j in np.nonzero(~rc)[0]}
         lid = {j: list_id(f) for j, f in rk.items()}
         rt = rotation_tracks(self.rot, rk, lid, self.beta, self.gamma, self.side, angle)
-        tc, tv, tt = self._vectors(c.translations, self.trans_const, tra_share / self.lin_par, list_id)
+        tc, tv, tt = self._vectors(c.translations, self.trans_range, self.trans_const, tra_share / self.lin_par,
+                                   list_id)
         out = v3.Tracks(fps=c.fps, frames=F, skeleton=c.skeleton,
                         animated_rotation=np.asarray(c.animated_rotation if c.animated_rotation is not None
                                                      else np.ones(J, bool)),
@@ -240,18 +285,18 @@ class BoundedWriter:
                         trans_rest=tc & np.all(tv == np.asarray(c.skeleton.offsets, float), axis=1), name=c.name, source_format=c.source_format, extra=writer_extra(c))
         if c.scales is not None:
             out.scale_const, out.scale_values, out.scale_tracks = self._vectors(
-                c.scales, self.scale_const, scl_share / self.r, list_id)
+                c.scales, self.scale_range, self.scale_const, scl_share / self.r, list_id)
             out.scale_rest = out.scale_const & np.all(out.scale_values == np.asarray(c.skeleton.rest_scales, float),
                                                       axis=1)
         return out
 
-    def _vectors(self, values, const, tol, list_id):
+    def _vectors(self, values, ranges, const, tol, list_id):
         J, F = self.clip.joints, self.clip.frames
         const = const.copy()
         vals = np.zeros((J, 3))
         for j in range(J):
             if not const[j] and F > 1:
-                lo, hi = values[:, j].min(axis=0), values[:, j].max(axis=0)
+                lo, hi = ranges[0][j], ranges[1][j]
                 if np.linalg.norm(hi - lo) / 2.0 <= tol[j]:
                     const[j] = True
                     vals[j] = (lo + hi) / 2.0
