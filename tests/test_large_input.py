@@ -239,6 +239,55 @@ def test_large_encode_and_decode_under_2gb(tmp_path):
 
 
 # ---------------------------------------------------------------------------
+# the error-bounded encode's decoding in ranges of frames (its memory)
+# ---------------------------------------------------------------------------
+
+def test_bounded_verification_decodes_the_decoders_rows(tmp_path):
+    """The error-bounded encode decodes and measures its candidate containers a range of
+    frames at a time (``encoder.rows.ContainerRows``; never the whole decoded clip): the rows
+    equal ``decode_bytes``'s bit for bit (per-clip and per-bone keys, the stored and the
+    SLERP metric, any range length), and so do the per-frame errors and the summaries; the
+    version-3 stage's ranges (``bounded3.DecodedFrames``) give ``Animation.to_clip``'s figures."""
+    from geoanim.encoder import keyselect as ks
+    from geoanim.encoder.bounded3 import DecodedFrames, encode_bounded_v3
+    from geoanim.encoder.rows import ContainerRows
+    from geoanim.decode import decode_contents
+    from geoanim.format import v3
+    from geoanim import metrics
+    from geoanim.sampler import Animation
+    src = tmp_path / "w.bvh"
+    write_large_bvh(src, frames=400)
+    from geoanim.io.formats import read_clip
+    clip = read_clip(str(src))
+    set_quiet(True)
+    try:
+        for per_bone in (False, True):
+            data, rep = ks.encode_bounded(clip, "2%", bits=32, symmetric=True, per_bone=per_bone)
+            c = ct.unpack(data)
+            assert (c.key_mask is not None) == (rep["bounded"]["key_times"] == "per-bone")
+            for metric in (None, (1.0, 1.0, 0)):
+                dec = decode_contents(c, metric=metric, interp="geodesic")
+                for step in (1, 37, clip.frames):
+                    rows = ContainerRows(c, metric=metric)
+                    got = [rows(a, min(clip.frames, a + step)) for a in range(0, clip.frames, step)]
+                    assert np.array_equal(np.concatenate([g[0] for g in got]), dec.rotations)
+                    assert np.array_equal(np.concatenate([g[1] for g in got]), dec.translations)
+            src_m = metrics.Source(clip, rep["shell"])
+            dec = decode_bytes(data)
+            assert np.array_equal(metrics.frame_errors_of(src_m, ContainerRows(c), "vv"),
+                                  metrics.frame_errors(src_m, dec, "vv"))
+            assert (metrics.transform_error_summary(clip, ContainerRows(c), rep["shell"]) ==
+                    metrics.clip_transform_error(clip, dec, rep["shell"]))
+        data, rep = encode_bounded_v3(clip, "2%")
+        t = v3.unpack(data)
+        dec = Animation(t).to_clip()
+        assert (metrics.transform_error_summary(clip, DecodedFrames(t), rep["shell"]) ==
+                metrics.clip_transform_error(clip, dec, rep["shell"]))
+    finally:
+        set_quiet(False)
+
+
+# ---------------------------------------------------------------------------
 # small files declaring huge sizes
 # ---------------------------------------------------------------------------
 

@@ -34,10 +34,45 @@ SEL_TOL = 1e-10              # geodesic.log tolerance during selection (radians)
 CHUNK = 1 << 17             # (frames x joints) evaluated per batch (memory bound)
 
 
+class QuantizedKeys:
+    """(F, T, 4) key values of the keyed rotations ``rotations[:, keyed]``: their smallest-three
+    round trip at ``bits`` (what the decoder reads), stored as the codes (index and three
+    components per quaternion, 13 or 7 bytes instead of 32) and dequantized per request:
+    ``[frames]``, ``[frames, t]`` or ``[:, t]`` (the values of the whole-array round trip:
+    the dequantization works quaternion by quaternion).  Quantized
+    :data:`QUANT_BLOCK` frames at a time (memory)."""
+
+    def __init__(self, rotations, keyed, bits):
+        F, T = rotations.shape[0], len(keyed)
+        self.bits, self.shape = int(bits), (F, T, 4)
+        self.idx = np.empty((F, T), dtype=np.uint8)
+        self.codes = np.empty((F, T, 3), dtype=np.uint32 if self.bits > 16 else np.uint16)
+        step = max(1, QUANT_BLOCK // max(1, T))
+        for a in range(0, F if T else 0, step):
+            q = rotations[a:a + step][:, keyed].reshape(-1, 4)
+            i, n = ct.quantize_quaternions(q, self.bits)
+            m = len(q) // T
+            self.idx[a:a + m] = i.reshape(m, T)
+            self.codes[a:a + m] = n.reshape(m, T, 3)
+
+    def __len__(self):
+        return self.shape[0]
+
+    def __getitem__(self, index):
+        i, c = self.idx[index], self.codes[index]
+        q = ct.dequantize_quaternions(i.reshape(-1), c.reshape(-1, 3), self.bits)
+        return q.reshape(i.shape + (4,))
+
+
+QUANT_BLOCK = 1 << 16
+"""Quaternions quantized per block by :class:`QuantizedKeys`."""
+
+
 class HeldVectors:
     """(F, J, 3) translations or scales as the decoder reads them, gathered by frames: the
     ``held`` tracks (stored constant) hold their first value, the others are ``values``.
-    ``[frames]`` (1-D int) or ``[frames[:, None], joints]`` returns the rows (a new array);
+    ``[frames]`` (1-D int array) or ``[frames[:, None], joints]`` returns the rows (a new
+    array);
     nothing of the clip's size is stored (memory)."""
 
     def __init__(self, values, held):
@@ -46,7 +81,7 @@ class HeldVectors:
         self.shape = values.shape
 
     def __getitem__(self, index):
-        out = np.array(self.values[index], dtype=np.float64)
+        out = self.values[index]                    # fancy indexing: a new array
         if isinstance(index, tuple):
             jj = np.asarray(index[1], dtype=np.int64).reshape(-1)
             h = self.held[jj]
@@ -81,12 +116,7 @@ class Problem:
         self.rc = constant_tracks(clip.rotations)
         self.keyed = np.nonzero(~self.rc)[0]
         T = len(self.keyed)
-        if T:
-            q = clip.rotations[:, self.keyed].reshape(-1, 4)
-            idx, n = ct.quantize_quaternions(q, int(bits))
-            self.qk = ct.dequantize_quaternions(idx, n, int(bits)).reshape(self.F, T, 4)
-        else:
-            self.qk = np.zeros((self.F, 0, 4))
+        self.qk = QuantizedKeys(clip.rotations, self.keyed, int(bits))
         # translations / scales as the decoder reads them: tracks the container stores
         # constant hold their first value; keyed tracks are the source values, their
         # range quantization is bounded by ``vector_slack`` (subtracted from the target)

@@ -50,7 +50,8 @@ Per-bone key times (:func:`per_bone_removal`)
 
 Guarantee
     The chosen keys are packed, the container is decoded at the source rate
-    with :func:`geoanim.codec.decode_bytes`, and the error of every frame is
+    (the rows of :func:`geoanim.decode.decode_bytes`, a range of frames at a time:
+    :class:`~geoanim.encoder.rows.ContainerRows`), and the error of every frame is
     measured with the evaluator's functions; where it exceeds E a key is
     inserted at the worst frame of each violated segment and the loop repeats.
     The encoder never returns a container that violates the bound: if even

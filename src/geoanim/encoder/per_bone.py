@@ -39,18 +39,20 @@ def key_mask_from(prob, kf, own):
 def bone_track(prob, t, keys, b, g, s, frames):
     """(len(frames), 4) rotation of keyed bone ``t`` interpolated between its own ``keys``
     (quantized values; SLERP or the geodesic of ``(b, g, s)``, the decoder's SLERP fallback)."""
-    q = prob.qk[:, t]
     frames = np.asarray(frames, dtype=np.int64)
     i = np.clip(np.searchsorted(keys, frames, side="right") - 1, 0, len(keys) - 2)
     ka, kb = keys[i], keys[i + 1]
     u = (frames - ka) / (kb - ka)
-    p0, p1 = q[ka], q[kb]
+    # the key values of the segments used, dequantized once (prob.qk)
+    seg, inv = np.unique(i, return_inverse=True)
+    kk = np.union1d(seg, seg + 1)
+    qv = prob.qk[keys[kk], t]
+    p0, p1 = qv[np.searchsorted(kk, i)], qv[np.searchsorted(kk, i + 1)]
     p1 = np.where((np.sum(p0 * p1, axis=-1) < 0)[:, None], -p1, p1)
     if b == 1.0 and g == 1.0:
         out = qm.slerp(p0, p1, u)
     else:
-        seg, inv = np.unique(i, return_inverse=True)
-        pa, pb = q[keys[seg]], q[keys[seg + 1]]
+        pa, pb = qv[np.searchsorted(kk, seg)], qv[np.searchsorted(kk, seg + 1)]
         pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
         n = len(seg)
         v, ok = gd.log_or_zero(pa, pb, np.full(n, b), np.full(n, g), np.full(n, s), tol=SEL_TOL)
@@ -61,7 +63,7 @@ def bone_track(prob, t, keys, b, g, s, frames):
         if bad.any():
             out[bad] = qm.slerp(p0[bad], p1[bad], u[bad])
     at = frames == ka
-    out[at] = q[frames[at]]
+    out[at] = qv[np.searchsorted(kk, i[at])]
     return out
 
 
