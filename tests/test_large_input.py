@@ -11,6 +11,11 @@
   full clip's output size (99 999 frames x 60 joints).  ``GEOANIM_LARGE_FULL=0`` skips
   them (a 1 000-frame window of the same clip still runs the encode path).  See
   ``benchmarks/bench_large.py`` for timings.
+* The error-bounded encode (the default) decodes and measures its candidate containers a
+  range of frames at a time; those rows are the decoder's bit for bit
+  (:func:`test_bounded_verification_decodes_the_decoders_rows`).  Its peak memory is
+  measured by ``benchmarks/bench_bounded.py --memory`` (36 000 frames x 60 joints, a few
+  minutes), not here.
 * Small files that declare huge sizes are refused quickly, without allocating: the
   decode limit ``max_samples`` (10^7 frames x joints, ``--force`` overrides), a BVH
   without channels declaring millions of frames, a glTF whose three keys span nine
@@ -34,7 +39,6 @@ from geoanim.encoder import encode as codec
 from geoanim.format import container as ct
 from geoanim.decode import DEFAULT_MAX_SAMPLES, decode_bytes
 from geoanim.errors import GeoanimError, set_quiet
-from geoanim.decode import DEFAULT_MAX_SAMPLES, decode_bytes
 
 GB = 1 << 30
 PEAK_BOUND = 2 * GB

@@ -7,7 +7,11 @@
 - :func:`compare_clips`: those metrics for two clips on one frame grid;
 - :func:`transform_error` and :func:`clip_transform_error`: the transform error that
   ``--max-error`` bounds (joint origin and three shell points, object space, every frame
-  and joint).
+  and joint);
+- :func:`transform_error_summary`, :func:`frame_errors_of`, :func:`joint_error_summary_of`:
+  the same figures as :func:`clip_transform_error`, :func:`frame_errors` and
+  :func:`joint_error_summary` of a reconstruction given a range of frames at a time
+  (``rows(a, b)``, e.g. a container decoded in pieces: memory).
 """
 
 from __future__ import annotations

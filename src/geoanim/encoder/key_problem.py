@@ -115,7 +115,6 @@ class Problem:
         self.src = Source(clip, shell)
         self.rc = constant_tracks(clip.rotations)
         self.keyed = np.nonzero(~self.rc)[0]
-        T = len(self.keyed)
         self.qk = QuantizedKeys(clip.rotations, self.keyed, int(bits))
         # translations / scales as the decoder reads them: tracks the container stores
         # constant hold their first value; keyed tracks are the source values, their
