@@ -11,6 +11,11 @@
   full clip's output size (99 999 frames x 60 joints).  ``GEOANIM_LARGE_FULL=0`` skips
   them (a 1 000-frame window of the same clip still runs the encode path).  See
   ``benchmarks/bench_large.py`` for timings.
+* The error-bounded encode (the default) decodes and measures its candidate containers a
+  range of frames at a time; those rows are the decoder's bit for bit
+  (:func:`test_bounded_verification_decodes_the_decoders_rows`).  Its peak memory is
+  measured by ``benchmarks/bench_bounded.py --memory`` (36 000 frames x 60 joints, a few
+  minutes), not here.
 * Small files that declare huge sizes are refused quickly, without allocating: the
   decode limit ``max_samples`` (10^7 frames x joints, ``--force`` overrides), a BVH
   without channels declaring millions of frames, a glTF whose three keys span nine
@@ -34,7 +39,6 @@ from geoanim.encoder import encode as codec
 from geoanim.format import container as ct
 from geoanim.decode import DEFAULT_MAX_SAMPLES, decode_bytes
 from geoanim.errors import GeoanimError, set_quiet
-from geoanim.decode import DEFAULT_MAX_SAMPLES, decode_bytes
 
 GB = 1 << 30
 PEAK_BOUND = 2 * GB
@@ -236,6 +240,55 @@ def test_large_encode_and_decode_under_2gb(tmp_path):
     with open(back, "rb") as fh:
         head = fh.read(1 << 16)
     assert b"\nFrames: 99999\n" in head
+
+
+# ---------------------------------------------------------------------------
+# the error-bounded encode's decoding in ranges of frames (its memory)
+# ---------------------------------------------------------------------------
+
+def test_bounded_verification_decodes_the_decoders_rows(tmp_path):
+    """The error-bounded encode decodes and measures its candidate containers a range of
+    frames at a time (``encoder.rows.ContainerRows``; never the whole decoded clip): the rows
+    equal ``decode_bytes``'s bit for bit (per-clip and per-bone keys, the stored and the
+    SLERP metric, any range length), and so do the per-frame errors and the summaries; the
+    version-3 stage's ranges (``bounded3.DecodedFrames``) give ``Animation.to_clip``'s figures."""
+    from geoanim.encoder import keyselect as ks
+    from geoanim.encoder.bounded3 import DecodedFrames, encode_bounded_v3
+    from geoanim.encoder.rows import ContainerRows
+    from geoanim.decode import decode_contents
+    from geoanim.format import v3
+    from geoanim import metrics
+    from geoanim.sampler import Animation
+    src = tmp_path / "w.bvh"
+    write_large_bvh(src, frames=400)
+    from geoanim.io.formats import read_clip
+    clip = read_clip(str(src))
+    set_quiet(True)
+    try:
+        for per_bone in (False, True):
+            data, rep = ks.encode_bounded(clip, "2%", bits=32, symmetric=True, per_bone=per_bone)
+            c = ct.unpack(data)
+            assert (c.key_mask is not None) == (rep["bounded"]["key_times"] == "per-bone")
+            for metric in (None, (1.0, 1.0, 0)):
+                dec = decode_contents(c, metric=metric, interp="geodesic")
+                for step in (1, 37, clip.frames):
+                    rows = ContainerRows(c, metric=metric)
+                    got = [rows(a, min(clip.frames, a + step)) for a in range(0, clip.frames, step)]
+                    assert np.array_equal(np.concatenate([g[0] for g in got]), dec.rotations)
+                    assert np.array_equal(np.concatenate([g[1] for g in got]), dec.translations)
+            src_m = metrics.Source(clip, rep["shell"])
+            dec = decode_bytes(data)
+            assert np.array_equal(metrics.frame_errors_of(src_m, ContainerRows(c), "vv"),
+                                  metrics.frame_errors(src_m, dec, "vv"))
+            assert (metrics.transform_error_summary(clip, ContainerRows(c), rep["shell"]) ==
+                    metrics.clip_transform_error(clip, dec, rep["shell"]))
+        data, rep = encode_bounded_v3(clip, "2%")
+        t = v3.unpack(data)
+        dec = Animation(t).to_clip()
+        assert (metrics.transform_error_summary(clip, DecodedFrames(t), rep["shell"]) ==
+                metrics.clip_transform_error(clip, dec, rep["shell"]))
+    finally:
+        set_quiet(False)
 
 
 # ---------------------------------------------------------------------------
