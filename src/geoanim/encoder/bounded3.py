@@ -41,7 +41,8 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
     for f in (frac, 0.5 * frac, 0.25 * frac):     # a tighter selection when no quantization fits
         data1, rep = encode_bounded(clip, f * E, shell=d, objective=objective, bits=32,
                                     progress=lambda a, b: tick((80 * a) // max(b, 1), 100),
-                                    per_bone=per_bone, fit=fit, symmetric=True, compression="zlib")
+                                    per_bone=per_bone, fit=fit, symmetric=True, compression="zlib",
+                                    measure=False)
         c = ct.unpack(data1)
         kf = np.asarray(c.key_frames, dtype=np.int64)
         km = getattr(c, "key_mask", None)

@@ -662,7 +662,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s, cache=None):
 
 def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
                    interp="geodesic", progress=None, mean_fit=False, fit=None, metrics=None,
-                   per_bone=None, symmetric=False, compression="auto"):
+                   per_bone=None, symmetric=False, compression="auto", measure=True):
     """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E.
 
     Parameters
@@ -689,6 +689,10 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         version-3 container needs.
     compression : of the containers packed (``auto`` as :func:`geoanim.format.container.pack`;
         ``zlib`` when they only rank key sets, as for version 3).
+    measure : measure the written container again over every frame (the report's error
+        fields and ``decoded``); False when the caller writes another container from these keys
+        and measures that one (version 3): the report then has ``decoded`` None, no error
+        fields, and ``achieved`` is the verification loop's own measure.
 
     Returns
     -------
@@ -789,14 +793,19 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     # the written container, decoded by the decoder's functions (a range of frames at a time),
     # measured again over every frame and joint by the metric's own function (independent of
     # the loop's frame_errors)
-    summ = transform_error_summary(clip, decoded_rows(data), d) if metric == "vv" else \
-        joint_error_summary_of(prob.src, decoded_rows(data), metric)
-    achieved = summ["error_max"]
+    if measure:
+        summ = transform_error_summary(clip, decoded_rows(data), d) if metric == "vv" else \
+            joint_error_summary_of(prob.src, decoded_rows(data), metric)
+        achieved = summ["error_max"]
+    else:
+        summ, achieved = None, float(np.max(e))
     if achieved > E:            # cannot happen: frame_errors is the same arithmetic
         raise GeoanimError(f"internal error: achieved {metric} error {achieved:.6g} > {E:.6g}")
     tick(100, 100)
-    rep = _report(clip, data, kf, bits, interp, objective, b, g, s)
-    rep.update(error_report(clip, summ, metric, E, d))
+    evaluations = int(prob.evaluations)
+    rep = _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=measure)
+    if summ is not None:
+        rep.update(error_report(clip, summ, metric, E, d))
     rep["bounded"] = {
         "metric": metric, "units": UNITS[metric], "bound": E,
         "bound_rel": E / h if metric != "rot" else None,
@@ -807,7 +816,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         "per_bone": pb, "bytes_per_clip": int(bytes_per_clip),
         "keyframes": int(len(kf)), "keyframes_slerp": int(len(kf_s)),
         "keyframes_before_verify": int(k_before), "metrics_from": origin,
-        "verify_rounds": int(vrounds), "frames_evaluated": int(prob.evaluations),
+        "verify_rounds": int(vrounds), "frames_evaluated": evaluations,
         "target": float(target), "metric_rounds": None if minfo is None else minfo["rounds"],
         "candidates": [{"metrics_from": x[7], "keyframes": int(x[1]), "bytes": int(x[8]),
                         "bytes_per_bone": None if x[9] is None else int(x[9])} for x in sized],
@@ -832,13 +841,14 @@ def error_report(clip, summ, metric, bound, shell) -> dict:
             "shell": float(shell) if metric == "vv" else None}
 
 
-def _report(clip, data, kf, bits, interp, objective, b, g, s):
+def _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=True):
     """The report of :func:`geoanim.encoder.encode.encode_clip` for these keys (the decoded
-    container and SLERP of its keys measured a range of frames at a time)."""
+    container, unless not ``decoded``, and SLERP of its keys measured a range of frames at a
+    time)."""
     packed = ct.unpack(data)
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     return encode_report(clip, packed, data, kf, bits, interp, objective, step=None, rate=None,
-                         decoded=_rows_errors(clip, ContainerRows(packed), inb),
+                         decoded=_rows_errors(clip, ContainerRows(packed), inb) if decoded else None,
                          slerp=_rows_errors(clip, ContainerRows(packed, (1.0, 1.0, 0), "geodesic"), inb),
                          key_translations=packed.translations, key_scales=packed.scales,
                          beta=b, gamma=g, side=s,

@@ -209,6 +209,18 @@ def rotation_spans(rot, rest_q) -> tuple:
     return dev, far, pos | neg
 
 
+def rest_distances(values, rest) -> np.ndarray:
+    """(J,) the largest distance of each track of (F, J, 3) ``values`` from its rest value
+    ``rest`` (J, 3) over the frames, :data:`~geoanim.metrics.FRAME_CHUNK` samples at a time."""
+    F, J = values.shape[:2]
+    out = np.zeros(J)
+    step = max(1, FRAME_CHUNK // max(1, J))
+    for a in range(0, F, step):
+        d = np.linalg.norm(values[a:a + step] - rest[None], axis=-1).max(axis=0)
+        out = np.maximum(out, d)
+    return out
+
+
 def value_ranges(values) -> tuple:
     """``(lo (J, 3), hi (J, 3))``: per track and component, the smallest and largest of
     (F, J, 3) ``values`` over the frames."""
@@ -236,6 +248,10 @@ class BoundedWriter:
         self.dev, self.far, self.exact = rotation_spans(self.rot, np.asarray(clip.skeleton.rest_rotations, float))
         self.trans_range = value_ranges(clip.translations)
         self.scale_range = None if clip.scales is None else value_ranges(clip.scales)
+        self.trans_rest = np.asarray(clip.skeleton.offsets, float)
+        self.trans_rest_dist = rest_distances(clip.translations, self.trans_rest)
+        self.scale_rest = np.asarray(clip.skeleton.rest_scales, float)
+        self.scale_rest_dist = None if clip.scales is None else rest_distances(clip.scales, self.scale_rest)
 
     def tracks(self, rot_share, tra_share, scl_share) -> v3.Tracks:
         c, J, F = self.clip, self.clip.joints, self.clip.frames
@@ -270,7 +286,8 @@ class BoundedWriter:
         rk = {j: self.rot_keys[j] for j in np.nonzero(~rc)[0]}
         lid = {j: list_id(f) for j, f in rk.items()}
         rt = rotation_tracks(self.rot, rk, lid, self.beta, self.gamma, self.side, angle)
-        tc, tv, tt = self._vectors(c.translations, self.trans_range, self.trans_const, tra_share / self.lin_par,
+        tc, tv, tt = self._vectors(c.translations, self.trans_range, self.trans_rest,
+                                     self.trans_rest_dist, self.trans_const, tra_share / self.lin_par,
                                    list_id)
         out = v3.Tracks(fps=c.fps, frames=F, skeleton=c.skeleton,
                         animated_rotation=np.asarray(c.animated_rotation if c.animated_rotation is not None
@@ -285,16 +302,22 @@ class BoundedWriter:
                         trans_rest=tc & np.all(tv == np.asarray(c.skeleton.offsets, float), axis=1), name=c.name, source_format=c.source_format, extra=writer_extra(c))
         if c.scales is not None:
             out.scale_const, out.scale_values, out.scale_tracks = self._vectors(
-                c.scales, self.scale_range, self.scale_const, scl_share / self.r, list_id)
+                c.scales, self.scale_range, self.scale_rest, self.scale_rest_dist, self.scale_const, scl_share / self.r, list_id)
             out.scale_rest = out.scale_const & np.all(out.scale_values == np.asarray(c.skeleton.rest_scales, float),
                                                       axis=1)
         return out
 
-    def _vectors(self, values, ranges, const, tol, list_id):
+    def _vectors(self, values, ranges, rest, rest_dist, const, tol, list_id):
         J, F = self.clip.joints, self.clip.frames
         const = const.copy()
         vals = np.zeros((J, 3))
         for j in range(J):
+            # within its share of the rest value on every frame: stored as the rest (no bytes);
+            # an exact constant has a share only when write_bounded gave it one
+            if F > 1 and np.isfinite(tol[j]) and rest_dist[j] <= tol[j]:
+                const[j] = True
+                vals[j] = rest[j]
+                continue
             if not const[j] and F > 1:
                 lo, hi = ranges[0][j], ranges[1][j]
                 if np.linalg.norm(hi - lo) / 2.0 <= tol[j]:
@@ -338,14 +361,23 @@ def write_bounded(writer: BoundedWriter, progress=None):
     kr = ~writer.rot_const
     kt = ~writer.trans_const
     ks = np.zeros(J, bool) if writer.scale_const is None else ~writer.scale_const
-    one = shares(c.skeleton.parents, np.full(J, writer.E), kr, kt, ks)
+    # exact constants off their rest value (float noise of an exporter) get a share too; those
+    # farther from the rest than their share lose it again (shares computed once more)
+    ct_ = writer.trans_const & (writer.trans_rest_dist > 0)
+    cs_ = np.zeros(J, bool) if writer.scale_const is None else writer.scale_const & (writer.scale_rest_dist > 0)
+    one = shares(c.skeleton.parents, np.full(J, writer.E), kr, kt | ct_, ks | cs_)
     ref = v3.pack(writer.tracks(*(x * NEAR_EXACT for x in one)))
     e_ref = writer.errors(ref)
     info = {"interp_error_max": float(e_ref.max()), "factor": None, "tries": 1}
     if np.any(e_ref > writer.E):
         return None, info
     budget = np.maximum(writer.E * (1.0 - 1e-9) - e_ref, 1e-3 * writer.E)
-    base = shares(c.skeleton.parents, budget, kr, kt, ks)
+    base = shares(c.skeleton.parents, budget, kr, kt | ct_, ks | cs_)
+    if ct_.any() or cs_.any():
+        ct_ &= writer.trans_rest_dist <= base[1] / writer.lin_par
+        if writer.scale_const is not None:
+            cs_ &= writer.scale_rest_dist <= base[2] / writer.r
+        base = shares(c.skeleton.parents, budget, kr, kt | ct_, ks | cs_)
     cache = {}
 
     def attempt(f):

@@ -50,6 +50,11 @@ def rotation_error_bound(bits: int) -> float:
     return 4.0 * math.asin(min(1.0, math.sqrt(12.0) * d / 2.0))
 
 
+QUAT_BLOCK = 1 << 16
+"""Quaternions (de)quantized per block: the temporaries stay bounded; each quaternion's codes
+depend on it alone, so the results are those of one pass over all."""
+
+
 def quantize_quaternions(q: np.ndarray, bits: int):
     """Smallest-three quantization.
 
@@ -58,9 +63,21 @@ def quantize_quaternions(q: np.ndarray, bits: int):
     magnitude component, made positive by flipping the sign of q; ``codes``
     the other three components in increasing position order, each
     ``round((c * sqrt(2) + 1) / 2 * (2^bits - 1))`` clipped to
-    ``[0, 2^bits - 1]`` (round half to even).
+    ``[0, 2^bits - 1]`` (round half to even).  Blocks of :data:`QUAT_BLOCK`.
     """
-    q = qm.normalize(np.asarray(q, dtype=np.float64).reshape(-1, 4))
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+    N = len(q)
+    if N <= QUAT_BLOCK:
+        return _quantize_block(q, bits)
+    idx = np.empty(N, dtype=np.uint8)
+    codes = np.empty((N, 3), dtype=np.uint64)
+    for a in range(0, N, QUAT_BLOCK):
+        idx[a:a + QUAT_BLOCK], codes[a:a + QUAT_BLOCK] = _quantize_block(q[a:a + QUAT_BLOCK], bits)
+    return idx, codes
+
+
+def _quantize_block(q: np.ndarray, bits: int):
+    q = qm.normalize(q)
     idx = np.argmax(np.abs(q), axis=1)
     big = q[np.arange(len(q)), idx]
     q = np.where((big < 0)[:, None], -q, q)
@@ -78,9 +95,20 @@ def dequantize_quaternions(idx: np.ndarray, codes: np.ndarray, bits: int) -> np.
 
     ``c = (2 n / (2^bits - 1) - 1) / sqrt(2)`` for the three stored
     components, the largest is ``sqrt(max(0, 1 - sum c^2))``, then the
-    quaternion is divided by its norm.
+    quaternion is divided by its norm.  Blocks of :data:`QUAT_BLOCK`.
     """
     idx = np.asarray(idx, dtype=np.int64)
+    codes = np.asarray(codes)
+    N = len(idx)
+    if N <= QUAT_BLOCK:
+        return _dequantize_block(idx, codes, bits)
+    out = np.empty((N, 4))
+    for a in range(0, N, QUAT_BLOCK):
+        out[a:a + QUAT_BLOCK] = _dequantize_block(idx[a:a + QUAT_BLOCK], codes[a:a + QUAT_BLOCK], bits)
+    return out
+
+
+def _dequantize_block(idx: np.ndarray, codes: np.ndarray, bits: int) -> np.ndarray:
     scale = float(2 ** bits - 1)
     c = (2.0 * (codes.astype(np.float64) / scale) - 1.0) * SQRT1_2
     big = np.sqrt(np.maximum(0.0, 1.0 - np.sum(c * c, axis=1)))
