@@ -1537,6 +1537,20 @@ static int tag_cmp(const void *a, const void *b)
     return x < y ? -1 : x > y;
 }
 
+/* Spec 2's frame checks shared by every version: the stored length S against the file size and
+ * the CRC-32 (the caller has checked the magic, the 36 bytes and the version). */
+static int check_frame(ga_ctx *cx, const unsigned char *data, size_t size, uint64_t *S, uint64_t *R)
+{
+    *S = le64(data + 16);
+    *R = le64(data + 24);
+    if (*S != (uint64_t)size - 36)
+        FAIL("the stored payload length S = %llu does not match the file size %zu "
+             "(32 + S + 4 bytes expected)", (unsigned long long)*S, size);
+    if (crc32_of(data, size - 4) != le32(data + size - 4))
+        FAIL("the CRC-32 does not match");
+    return 0;
+}
+
 static int parse_file(ga_ctx *cx, geoanim_clip *c, const unsigned char *data, size_t size)
 {
     static const unsigned char magic[8] = {'G', 'E', 'O', 'A', 'N', 'I', 'M', 0};
@@ -1562,13 +1576,7 @@ static int parse_file(ga_ctx *cx, geoanim_clip *c, const unsigned char *data, si
     if (major != 3)
         FAIL("container version %u.%u is not supported (this reader reads version 3)", major,
              minor);
-    S = le64(data + 16);
-    R = le64(data + 24);
-    if (S != (uint64_t)size - 36)
-        FAIL("the stored payload length S = %llu does not match the file size %zu "
-             "(32 + S + 4 bytes expected)", (unsigned long long)S, size);
-    if (crc32_of(data, size - 4) != le32(data + size - 4))
-        FAIL("the CRC-32 does not match");
+    TRY(check_frame(cx, data, size, &S, &R));
     if (data[13] || data[14] || data[15])
         FAIL("the reserved header bytes are not 0");
     comp = data[12];
@@ -1739,13 +1747,7 @@ static int parse_wrapper(ga_ctx *cx, const unsigned char *data, size_t size, lon
     if (le16(data + 8) != 2 || le16(data + 10) != 0)
         FAIL("container version %u.%u is not the version-2.0 wrapper", le16(data + 8),
              le16(data + 10));
-    S = le64(data + 16);
-    R = le64(data + 24);
-    if (S != (uint64_t)size - 36)
-        FAIL("the stored payload length S = %llu does not match the file size %zu "
-             "(32 + S + 4 bytes expected)", (unsigned long long)S, size);
-    if (crc32_of(data, size - 4) != le32(data + size - 4))
-        FAIL("the CRC-32 does not match");
+    TRY(check_frame(cx, data, size, &S, &R));
     if (data[12] != 0 || R != S)
         FAIL("a version-2.0 file is stored uncompressed (compression 0, R = S)");
     if (R > ((uint64_t)1 << 30))

@@ -22,7 +22,7 @@ __all__ = [
     "identity", "normalize", "mul", "conj", "inverse", "rotate",
     "from_rotvec", "to_rotvec", "exp", "log", "to_matrix", "from_matrix",
     "angle", "relative", "make_continuous", "slerp", "from_scipy", "to_scipy",
-    "from_euler", "to_euler",
+    "from_euler", "to_euler", "normalize_continuous", "normalize_continuous_block",
 ]
 
 
@@ -196,17 +196,26 @@ def normalize_continuous(q: np.ndarray, block: int = 1 << 14) -> np.ndarray:
     F = out.shape[0]
     prev = None
     for f0 in range(0, F, block):
-        blk = out[f0:f0 + block]
-        blk /= np.linalg.norm(blk, axis=-1, keepdims=True)
-        # sign parity along axis 0, carried from the previous block's last (flipped) entry
-        ref = np.concatenate([prev[None], blk[:-1]], axis=0) if prev is not None else blk[:-1]
-        d = np.sum((blk if prev is not None else blk[1:]) * ref, axis=-1) < 0
-        flips = np.cumsum(d, axis=0) % 2
-        if prev is None:
-            flips = np.concatenate([np.zeros((1,) + flips.shape[1:], dtype=flips.dtype), flips], axis=0)
-        blk *= (1.0 - 2.0 * flips)[..., None]
-        prev = blk[-1].copy()
+        prev = normalize_continuous_block(out[f0:f0 + block], prev)
     return out
+
+
+def normalize_continuous_block(blk: np.ndarray, prev=None):
+    """One block of :func:`normalize_continuous`, in place: ``blk`` (n, ..., 4) normalized and
+    made hemisphere-continuous along axis 0, carried from ``prev`` (the previous block's last
+    entry, as returned here; None for the first block).  Returns the new last entry (a copy),
+    or ``prev`` for an empty block."""
+    if not len(blk):
+        return prev
+    blk /= np.linalg.norm(blk, axis=-1, keepdims=True)
+    # sign parity along axis 0, carried from the previous block's last (flipped) entry
+    ref = np.concatenate([prev[None], blk[:-1]], axis=0) if prev is not None else blk[:-1]
+    d = np.sum((blk if prev is not None else blk[1:]) * ref, axis=-1) < 0
+    flips = np.cumsum(d, axis=0) % 2
+    if prev is None:
+        flips = np.concatenate([np.zeros((1,) + flips.shape[1:], dtype=flips.dtype), flips], axis=0)
+    blk *= (1.0 - 2.0 * flips)[..., None]
+    return blk[-1].copy()
 
 
 def make_continuous(q: np.ndarray, axis: int = 0) -> np.ndarray:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core import quaternion as qm
 from ..curves.keys import check_keys
 from ..curves.sampling import sample_rotations, sample_vectors
 from ..decode import fill_masked_keys
@@ -119,13 +120,7 @@ class ContainerRows:
         """The clip's normalization and hemisphere continuity (:func:`geoanim.core.quaternion.
         normalize_continuous`), carried from the previous range when ``carry``."""
         prev = self.last if carry else None
-        blk /= np.linalg.norm(blk, axis=-1, keepdims=True)
+        last = qm.normalize_continuous_block(blk, prev)
         if len(blk):
-            ref = np.concatenate([prev[None], blk[:-1]], axis=0) if prev is not None else blk[:-1]
-            d = np.sum((blk if prev is not None else blk[1:]) * ref, axis=-1) < 0
-            flips = np.cumsum(d, axis=0) % 2
-            if prev is None:
-                flips = np.concatenate([np.zeros((1,) + flips.shape[1:], dtype=flips.dtype), flips], axis=0)
-            blk *= (1.0 - 2.0 * flips)[..., None]
-            self.last = blk[-1].copy()
+            self.last = last
         return blk
