@@ -147,6 +147,34 @@ def fit_segment(seg, v0, xs, rotation: bool, ctype: int, v1=None):
     return v1s, v1d, m[0], m[1], err
 
 
+def farthest_end(ok, a: int, F: int):
+    """The key after ``a``: the end ``b`` in ``a+1 .. F-1`` found by doubling the step from ``a``
+    while ``ok(b)``, then bisecting between the last end within and the first not (None when
+    ``ok(a + 1)`` fails)."""
+    if not ok(a + 1):
+        return None
+    lo, step, hi = a + 1, 1, None
+    while True:                                   # doubling
+        step *= 2
+        b = min(a + step, F - 1)
+        if b == lo:
+            break
+        if ok(b):
+            lo = b
+            if b == F - 1:
+                break
+        else:
+            hi = b
+            break
+    while hi is not None and hi - lo > 1:         # bisection
+        mid = (lo + hi) // 2
+        if ok(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 def cubic_keys(target, xs, rotation: bool, ctype: int, tol: float):
     """Greedy CUBICSPLINE keys of one channel: ``(keys, stored values, decoded values, tin,
     tout)`` (decoded tangents per second, (K, n)), or None when a segment between adjacent
@@ -169,27 +197,9 @@ def cubic_keys(target, xs, rotation: bool, ctype: int, tol: float):
             if b not in fits:
                 fits[b] = fit_segment(target[a:b + 1], v0, xs[a:b + 1], rotation, ctype)
             return fits[b][4] <= tol
-        if not ok(a + 1):
+        lo = farthest_end(ok, a, F)
+        if lo is None:
             return None
-        lo, step, hi = a + 1, 1, None
-        while True:                                   # doubling
-            step *= 2
-            b = min(a + step, F - 1)
-            if b == lo:
-                break
-            if ok(b):
-                lo = b
-                if b == F - 1:
-                    break
-            else:
-                hi = b
-                break
-        while hi is not None and hi - lo > 1:         # bisection
-            mid = (lo + hi) // 2
-            if ok(mid):
-                lo = mid
-            else:
-                hi = mid
         v1s, v1d, m0, m1, _ = fits[lo]
         keys.append(lo)
         vst.append(v1s)
@@ -269,27 +279,9 @@ def linear_keys(target, rotation: bool, ctype: int, tol: float, fit: bool = True
                     d1 = _normalize(d1)
                 fits[b] = (s1, d1, _lin_err(seg, v0, d1, rotation))
             return fits[b][2] <= tol
-        if not ok(a + 1):
+        lo = farthest_end(ok, a, F)
+        if lo is None:
             return None
-        lo, step, hi = a + 1, 1, None
-        while True:                                   # doubling
-            step *= 2
-            b = min(a + step, F - 1)
-            if b == lo:
-                break
-            if ok(b):
-                lo = b
-                if b == F - 1:
-                    break
-            else:
-                hi = b
-                break
-        while hi is not None and hi - lo > 1:         # bisection
-            mid = (lo + hi) // 2
-            if ok(mid):
-                lo = mid
-            else:
-                hi = mid
         keys.append(lo)
         vst.append(fits[lo][0])
         vdec.append(fits[lo][1])
