@@ -87,13 +87,15 @@ def test_summary_flags_geoanim_above_acl():
         return {"clip": "c", "precision": p, "frames": 1, "joints": 1,
                 "acl": {"bytes": 100, "measured_error": 1.0, "measured_error_shell": 1.0,
                         "reported_max_error": 1.0, "compression_time": 0.01, "wall_stats": 0.02},
-                "geoanim": {"bytes": gb, "measured_error": ge, "wall": 1.0, "error": None}}
+                "geoanim": {"bytes": gb, "measured_error": ge, "wall": 1.0, "encode_s": 0.8, "error": None}}
     rows = [row(0.1, 50, 0.9), row(0.1, 200, 0.5), row(1.0, 25, 1.5)]
     s = ca.summary(rows, [0.1, 1.0])
     assert s["per_precision"][0.1]["ahead"] == 1 and s["per_precision"][0.1]["behind"] == 1
     assert s["per_precision"][0.1]["bytes_ratio"] == pytest.approx(1.0)
     assert s["overall"]["err_over"] == 1 and s["overall"]["ahead"] == 1
-    assert s["overall"]["time_ratio"] == pytest.approx(100.0)
+    # in-process encode over ACL's compression_time; process wall over process wall
+    assert s["overall"]["time_ratio"] == pytest.approx(80.0)
+    assert s["overall"]["time_ratio_wall"] == pytest.approx(50.0)
     info = {"when": "d", "cores": 2, "geoanim": "x", "acl_version": "2.1.0", "command": "c",
             "shell": 3.0, "startup": 0.1}
     text = "\n".join(ca.table(rows, [0.1, 1.0], info))
