@@ -22,6 +22,8 @@ it covers.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 __all__ = ["hermite", "play_cubic", "fit_segment", "cubic_keys", "pack_cubic", "store_values",
@@ -49,8 +51,16 @@ def hermite(v0, v1, m0, m1, u):
 
 
 def _normalize(x):
-    n = np.linalg.norm(x, axis=-1, keepdims=True)
+    n = np.sqrt(np.sum(x * x, axis=-1, keepdims=True))        # np.linalg.norm's arithmetic
     return x / np.maximum(n, 1e-300)
+
+
+@functools.lru_cache(maxsize=4096)
+def _fractions(T: int) -> np.ndarray:
+    """``np.linspace(0, 1, T)[:, None]``, made once per ``T`` (read-only)."""
+    u = np.linspace(0.0, 1.0, T)[:, None]
+    u.flags.writeable = False
+    return u
 
 
 def play_cubic(kt, vals, tin, tout, xs, rotation: bool):
@@ -99,7 +109,7 @@ def store_values(v, rotation: bool, ctype: int):
         st = np.asarray(v, dtype="<f4")
         return st, st.astype(np.float64)
     div = QUANT[ctype]
-    st = np.round(np.clip(v, -1.0, 1.0) * div)
+    st = np.round(np.minimum(np.maximum(v, -1.0), 1.0) * div)      # np.clip's values
     return st, np.maximum(st / div, -1.0)
 
 
@@ -229,10 +239,10 @@ def _lin_err(seg, v0, v1, rotation: bool) -> float:
     """Worst error of the LINEAR segment ``v0 .. v1`` (unit rows for rotations: the larger of
     slerp and nlerp, shortest path) against ``seg`` (T, n) at evenly spaced fractions."""
     T = seg.shape[0]
-    u = np.linspace(0.0, 1.0, T)[:, None]
+    u = _fractions(T)
     if not rotation:
         return float(np.abs(v0 * (1 - u) + v1 * u - seg).max())
-    d = float(np.clip(v0 @ v1, -1.0, 1.0))
+    d = min(1.0, max(-1.0, float(v0 @ v1)))
     if d < 0:
         return float("inf")
     nl = _normalize(v0 * (1 - u) + v1 * u)
@@ -243,8 +253,8 @@ def _lin_err(seg, v0, v1, rotation: bool) -> float:
         sl = (v0 * np.sin((1 - u) * th) + v1 * np.sin(u * th)) / np.sin(th)
     e = 0.0
     for c in (nl, sl):
-        dd = np.abs(np.sum(c * seg, axis=-1))
-        e = max(e, float(2.0 * np.arccos(np.clip(dd, -1.0, 1.0)).max()))
+        dd = np.abs(np.sum(c * seg, axis=-1))             # >= 0 (or NaN): only the cap at 1 acts
+        e = max(e, float(2.0 * np.arccos(np.minimum(dd, 1.0)).max()))
     return e
 
 
@@ -272,7 +282,7 @@ def linear_keys(target, rotation: bool, ctype: int, tol: float, fit: bool = True
         def ok(b):
             if b not in fits:
                 seg = target[a:b + 1]
-                u = np.linspace(0.0, 1.0, b - a + 1)[:, None]
+                u = _fractions(b - a + 1)
                 v1 = (u * (seg - (1 - u) * v0)).sum(axis=0) / float((u * u).sum()) if fit else seg[-1]
                 s1, d1 = store_values(v1, rotation, ctype)
                 if rotation:
