@@ -1912,41 +1912,6 @@ static double frame_pos(const geoanim_clip *c, double t)
     return x < last ? x : last;
 }
 
-/* Segment k of list kl holding x (f_k <= x < f_{k+1}) and u; returns -1 when
- * x >= f_n (the track gives key n).  x is in [0, F - 1]; the key frames are
- * integers, so f_k <= x exactly when f_k <= floor(x). */
-static long find_segment(const ga_list *kl, double x, double *u)
-{
-    double fk, fk1;
-    uint32_t k;
-    if (kl->f == NULL) {
-        double d = (double)kl->dmin, q;
-        if (x >= (double)kl->n * d)
-            return -1;
-        q = floor(x / d);
-        k = q < 0.0 ? 0 : (q >= (double)kl->n ? kl->n - 1 : (uint32_t)q);
-        if ((double)k * d > x && k > 0)
-            k--;
-        else if (k + 1 < kl->n && (double)(k + 1) * d <= x)
-            k++;
-        fk = (double)k * d;
-        fk1 = (double)(k + 1) * d;
-    } else {
-        const uint32_t xi = (uint32_t)x;
-        if (xi >= kl->f[kl->n])
-            return -1;
-        /* the table's segment for the start of xi's bucket, then forward to the last
-           k < n with f_k <= xi */
-        k = kl->look[xi >> kl->shift];
-        while (kl->f[k + 1] <= xi)
-            k++;          /* xi < f_n here, so k stays below n */
-        fk = (double)kl->f[k];
-        fk1 = (double)kl->f[k + 1];
-    }
-    *u = (x - fk) / (fk1 - fk);
-    return (long)k;
-}
-
 /* The segment of a rotation track at frame position x: the last k < n with f_k <= x, or n
  * when x >= f_n (spec 6). */
 static uint32_t rot_segment(const ga_list *kl, double x)
@@ -1971,6 +1936,25 @@ static uint32_t rot_segment(const ga_list *kl, double x)
             k++;
         return k;
     }
+}
+
+/* Segment k of list kl holding x (f_k <= x < f_{k+1}) and u; returns -1 when
+ * x >= f_n (the track gives key n): rot_segment's k, with the key frames around it. */
+static long find_segment(const ga_list *kl, double x, double *u)
+{
+    double fk, fk1;
+    uint32_t k = rot_segment(kl, x);
+    if (k == kl->n)
+        return -1;
+    if (kl->f == NULL) {
+        fk = (double)k * (double)kl->dmin;
+        fk1 = (double)(k + 1) * (double)kl->dmin;
+    } else {
+        fk = (double)kl->f[k];
+        fk1 = (double)kl->f[k + 1];
+    }
+    *u = (x - fk) / (fk1 - fk);
+    return (long)k;
 }
 
 static void sample_rot(const geoanim_clip *c, uint32_t j, double x, double o[4])
