@@ -1808,6 +1808,87 @@ done:
     return ret;
 }
 
+/* top_close(Q0, TGT, N, B, G, S, VSTEP, tol, max_iter, K, CODES, FAIL) -> nfail: the
+ * closed-loop velocity codes of T version-3 rotation tracks (encoder.v3write.rotation_tracks).
+ * Q0 (T, 4) f64 each track's decoded first key, TGT (T, K, 4) f64 its source keys (TGT[t, 0]
+ * unused), N (T,) i64 segments per track (<= K - 1), B/G (T,) f64, S (T,) i64, VSTEP (T,) f64.
+ * For k < N[t], with q the decoded key k: the target is TGT[t, k + 1], negated when its dot
+ * product with q is negative; v the metric log from q to it (log_id_one on the normalized
+ * inputs, as geodesic.log); codes clip(rint(v / vstep), +-2^30); the next q is e / |e|,
+ * e = EXP(q, vstep * codes).  CODES (T, K - 1, 3) i64, zero past N[t].  A track whose log
+ * does not converge at some key stops there with FAIL[t] = 1 (its codes are incomplete). */
+static PyObject *ck_top_close(PyObject *self, PyObject *args)
+{
+    PyObject *o[9];
+    double tol;
+    int max_iter;
+    Py_ssize_t K;
+    if (!PyArg_ParseTuple(args, "OOOOOOOdinOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &tol,
+                          &max_iter, &K, &o[7], &o[8]))
+        return NULL;
+    if (K < 1) { PyErr_SetString(PyExc_ValueError, "top_close: K < 1"); return NULL; }
+    Py_ssize_t T = buf_len(o[3], 8);
+    if (T < 0) return NULL;
+    Py_buffer b[9];
+    const Py_ssize_t sizes[7] = {T * 32, T * K * 32, T * 8, T * 8, T * 8, T * 8, T * 8};
+    static const char *names[7] = {"Q0", "TGT", "N", "B", "G", "S", "VSTEP"};
+    int got = 0;
+    PyObject *ret = NULL;
+    for (; got < 7; got++)
+        if (rbuf(o[got], &b[got], sizes[got], names[got])) goto done;
+    if (get_w(o[7], T * (K - 1) * 24, &b[7], "CODES")) goto done;
+    got = 8;
+    if (get_w(o[8], T, &b[8], "FAIL")) goto done;
+    got = 9;
+    {
+        const double *Q0 = b[0].buf, *TG = b[1].buf, *B = b[3].buf, *G = b[4].buf, *VS = b[6].buf;
+        const long long *N = b[2].buf, *S = b[5].buf;
+        long long *C = b[7].buf;
+        char *F = b[8].buf;
+        Py_ssize_t nfail = 0;
+        for (Py_ssize_t t = 0; t < T; t++)
+            if (N[t] < 0 || N[t] > K - 1) { PyErr_SetString(PyExc_ValueError, "top_close: N out of range"); goto done; }
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t t = 0; t < T; t++) {
+            double q[4] = {Q0[4 * t], Q0[4 * t + 1], Q0[4 * t + 2], Q0[4 * t + 3]};
+            int right = S[t] != 0;
+            double I[3] = {1.0, B[t], G[t]}, vs = VS[t], sg = right ? -1.0 : 1.0;
+            long long *ct = C + t * (K - 1) * 3;
+            F[t] = 0;
+            for (Py_ssize_t k = 0; k < 3 * (K - 1); k++) ct[k] = 0;
+            for (long long k = 0; k < N[t]; k++) {
+                const double *g = TG + (t * K + k + 1) * 4;
+                double tk[4] = {g[0], g[1], g[2], g[3]};
+                if (tk[0] * q[0] + tk[1] * q[1] + tk[2] * q[2] + tk[3] * q[3] < 0) {
+                    tk[0] = -tk[0]; tk[1] = -tk[1]; tk[2] = -tk[2]; tk[3] = -tk[3];
+                }
+                double pn = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+                double tn = sqrt(tk[0] * tk[0] + tk[1] * tk[1] + tk[2] * tk[2] + tk[3] * tk[3]);
+                quat p = {q[0] / pn, q[1] / pn, q[2] / pn, q[3] / pn};
+                quat qt = {tk[0] / tn, tk[1] / tn, tk[2] / tn, tk[3] / tn};
+                quat r = right ? qmul(p, qconj(qt)) : qmul(qconj(p), qt);
+                double u[3], v[3], e[4];
+                if (!log_id_one(r, I, tol, max_iter, u)) { F[t] = 1; nfail++; break; }
+                for (int c = 0; c < 3; c++) {
+                    double x = nearbyint((sg * u[c]) / vs);
+                    if (x < -1073741824.0) x = -1073741824.0;
+                    if (x > 1073741824.0) x = 1073741824.0;
+                    ct[3 * k + c] = (long long)x;
+                    v[c] = vs * x;
+                }
+                top_exp1(q, v, 1.0, B[t], G[t], right, e);
+                double nn = sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2] + e[3] * e[3]);
+                q[0] = e[0] / nn; q[1] = e[1] / nn; q[2] = e[2] / nn; q[3] = e[3] / nn;
+            }
+        }
+        Py_END_ALLOW_THREADS
+        ret = Py_BuildValue("n", nfail);
+    }
+done:
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    return ret;
+}
+
 /* top_chain(Q, V, N, B, G, S): keys of T tracks rebuilt in place (docs/format.md §3.5):
  * Q (T, K, 4) f64 with Q[t, 0] the first key, V (T, K - 1, 3) the segment velocities,
  * N (T,) i64 segments per track (<= K - 1); Q[t, k + 1] = e / |e|, e = EXP(Q[t, k], V[t, k]) */
@@ -1853,6 +1934,8 @@ done:
 
 static PyMethodDef methods[] = {
     {"top_exp", ck_top_exp, METH_VARARGS, "top_exp(P, V, B, G, S, OUT) -> 0 (symmetric-top EXP)"},
+    {"top_close", ck_top_close, METH_VARARGS,
+     "top_close(Q0, TGT, N, B, G, S, VSTEP, tol, max_iter, K, CODES, FAIL) -> nfail (closed-loop codes)"},
     {"top_chain", ck_top_chain, METH_VARARGS, "top_chain(Q, V, N, B, G, S, K) -> 0 (version-3 keys)"},
     {"top_sample", ck_top_sample, METH_VARARGS,
      "top_sample(KEYS, VEL, FRAMES, START, VSTART, N, B, G, S, X, OUT) -> 0 (version-3 rotations)"},

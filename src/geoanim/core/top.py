@@ -173,3 +173,25 @@ def chain(q0: np.ndarray, vel: np.ndarray, n: np.ndarray, beta, gamma, side) -> 
         e = top_exp_np(q[act, k], vel[act, k], b[act], g[act], sd[act])
         q[act, k + 1] = e / np.sqrt(np.sum(e * e, axis=-1, keepdims=True))
     return q
+
+
+def closed_loop_codes(q0, tgt, n, beta, gamma, side, vstep, *, tol=1e-11, max_iter=30):
+    """The C kernel's closed-loop velocity codes of ``T`` version-3 rotation tracks, or None
+    without the kernel (:func:`geoanim.encoder.v3write.closed_loop_np` is the reference).
+
+    ``q0 (T, 4)`` decoded first keys, ``tgt (T, K, 4)`` source keys (``tgt[:, 0]`` unused),
+    ``n (T,)`` segments per track, ``beta``, ``gamma``, ``side``, ``vstep`` (T,).  Returns
+    ``(codes (T, K - 1, 3) int64, fail (T,) bool)``: ``fail`` marks tracks where the metric log
+    did not converge (their codes are incomplete)."""
+    if _CK is None or not hasattr(_CK, "top_close"):
+        return None
+    tgt = np.ascontiguousarray(tgt, dtype=np.float64)
+    T, K = tgt.shape[:2]
+    codes = np.empty((T, max(K - 1, 0), 3), dtype=np.int64)
+    fail = np.zeros(T, dtype=np.uint8)
+    _CK.top_close(np.ascontiguousarray(q0, dtype=np.float64), tgt, np.ascontiguousarray(n, dtype=np.int64),
+                  np.ascontiguousarray(beta, dtype=np.float64), np.ascontiguousarray(gamma, dtype=np.float64),
+                  np.ascontiguousarray(side).astype(np.int64), np.ascontiguousarray(vstep, dtype=np.float64),
+                  float(tol), int(max_iter), K, codes, fail)
+    return codes, fail.astype(bool)
+

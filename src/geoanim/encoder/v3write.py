@@ -30,7 +30,7 @@ import numpy as np
 from ..core import geodesic as gd
 from ..core import quaternion as qm
 from ..core.kinematics import forward
-from ..core.top import top_exp
+from ..core.top import closed_loop_codes, top_exp
 from ..format import v3
 from ..format.quantize import dequantize_quaternions, quantize_quaternions, rotation_error_bound, unsigned_bits
 from ..metrics import FRAME_CHUNK, transform_error
@@ -130,6 +130,30 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
         idx[i], codes[i] = ix[0], cd[0]
         q[i] = dequantize_quaternions(ix, cd, int(qbits[i]))[0]
     b, g, s = beta[js], gamma[js], side[js]
+    r = closed_loop_codes(q, tgt, ns, b, g, s, vstep)
+    if r is None:
+        S = closed_loop_np(q, tgt, ns, b, g, s, vstep)
+    else:
+        S, fail = r
+        if fail.any():                 # the metric log did not converge: NumPy's fallbacks
+            S[fail] = closed_loop_np(q[fail], tgt[fail], ns[fail], b[fail], g[fail], s[fail], vstep[fail])
+    for i, j in enumerate(js):
+        sj = S[i, :ns[i]]
+        out[j] = v3.RotTrack(key_list=list_of[j], qbits=int(qbits[i]), q_index=int(idx[i]), q_codes=codes[i],
+                             vstep=float(vstep[i]), s=sj)
+    return out
+
+
+def closed_loop_np(q, tgt, ns, b, g, s, vstep) -> np.ndarray:
+    """Velocity codes ``(T, K - 1, 3)`` of ``T`` rotation tracks, closed loop: from the decoded
+    first keys ``q (T, 4)``, code ``k`` of track ``t`` is ``rint(v / vstep[t])`` (clipped to
+    ±2^30) of the metric log ``v`` from the decoded key ``k`` to the source key ``tgt[t, k + 1]``
+    (on its hemisphere), and the decoded key ``k + 1`` is ``EXP`` of the decoded key ``k`` by
+    ``vstep · code``, normalized; for the first ``ns[t]`` segments (zero past them).  The
+    reference of :func:`geoanim.core.top.closed_loop_codes` (the same arithmetic); where the
+    metric log does not converge, the bi-invariant log."""
+    T, K = tgt.shape[:2]
+    nmax = K - 1
     S = np.zeros((T, nmax, 3), dtype=np.int64)
     for k in range(nmax):
         act = ns > k
@@ -144,11 +168,7 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
         e = top_exp(q, vstep[:, None] * sk, b, g, s)
         e = e / np.linalg.norm(e, axis=-1, keepdims=True)
         q = np.where(act[:, None], e, q)
-    for i, j in enumerate(js):
-        sj = S[i, :ns[i]]
-        out[j] = v3.RotTrack(key_list=list_of[j], qbits=int(qbits[i]), q_index=int(idx[i]), q_codes=codes[i],
-                             vstep=float(vstep[i]), s=sj)
-    return out
+    return S
 
 
 def _bi_log(p, q, side):
