@@ -354,23 +354,41 @@ class BoundedWriter:
         step = {j: 2.0 * tol[j] / math.sqrt(3.0) for j in keyed}
         return const, vals, vector_tracks(values, self.vec_keys, li, keyed, step)
 
-    def errors(self, data: bytes) -> np.ndarray:
+    def errors(self, data: bytes, limit=None) -> np.ndarray:
         """(J,) worst transform error of each joint of the decoded ``data`` over every frame,
-        decoded and measured :data:`~geoanim.metrics.FRAME_CHUNK` frames x joints at a time."""
+        decoded and measured :data:`~geoanim.metrics.FRAME_CHUNK` frames x joints at a time.
+
+        With ``limit``, the frames where the last whole measurement found each joint's worst
+        error are measured first, and when one of them exceeds ``limit`` the result is only
+        those frames' errors (their maximum is the answer to "is the file within ``limit``";
+        every frame's error depends on that frame alone)."""
         anim = Animation(v3.unpack(data))
         c = self.clip
         F, J = c.frames, c.joints
+        if limit is not None and getattr(self, "hot", None) is not None:
+            e = self._measure(anim, self.hot)
+            if e.max() > limit:
+                return e.max(axis=0)
         worst = np.zeros(J)
+        at = np.zeros(J, dtype=np.int64)
         step = max(1, FRAME_CHUNK // max(1, J))
         for a in range(0, F, step):
             b = min(F, a + step)
-            rot, tra, scl = anim.sample_positions(np.arange(a, b, dtype=np.float64))
-            sl = slice(a, b)
-            e = transform_error(c.skeleton.parents, c.rotations[sl], c.translations[sl],
-                                None if c.scales is None else c.scales[sl], rot, tra,
-                                None if c.scales is None else scl, self.shell)
-            worst = np.maximum(worst, e.max(axis=0))
+            e = self._measure(anim, np.arange(a, b))
+            i = np.argmax(e, axis=0)
+            m = e[i, np.arange(J)]
+            at = np.where(~(m <= worst), a + i, at)          # NaN counts as larger
+            worst = np.maximum(worst, m)
+        self.hot = np.unique(at)
         return worst
+
+    def _measure(self, anim, frames) -> np.ndarray:
+        """(len(frames), J) transform error of ``anim`` at the source ``frames``."""
+        c = self.clip
+        rot, tra, scl = anim.sample_positions(frames.astype(np.float64))
+        return transform_error(c.skeleton.parents, c.rotations[frames], c.translations[frames],
+                               None if c.scales is None else c.scales[frames], rot, tra,
+                               None if c.scales is None else scl, self.shell)
 
 
 def write_bounded(writer: BoundedWriter, progress=None):
@@ -404,7 +422,7 @@ def write_bounded(writer: BoundedWriter, progress=None):
         if f not in cache:
             data = v3.pack(writer.tracks(*(x * f for x in base)))
             info["tries"] += 1
-            cache[f] = data if writer.errors(data).max() <= writer.E else None
+            cache[f] = data if writer.errors(data, writer.E).max() <= writer.E else None
         return cache[f]
 
     best, fail = None, None           # (data, factor) of the largest passing factor; the smallest failing one

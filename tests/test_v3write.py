@@ -1,0 +1,59 @@
+"""The version-3 writer's measurement of candidate files (``BoundedWriter.errors``): with a
+limit it measures the last worst frames first and stops early only on a true failure, so the
+pass / fail answer equals the whole measurement's; the worst frames it keeps are the argmax."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geoanim.clip import Clip, Skeleton
+from geoanim.core import quaternion as qm
+from geoanim.encoder.v3write import BoundedWriter, shares
+from geoanim.format import v3
+from geoanim.sampler import Animation
+
+
+def _writer():
+    F, J = 240, 4
+    sk = Skeleton(names=[f"j{i}" for i in range(J)], parents=np.array([-1, 0, 1, 2]),
+                  offsets=np.array([[0.0, 1.0, 0.0]] + [[0.0, 0.5, 0.0]] * (J - 1)))
+    t = np.arange(F) / 30.0
+    rv = np.stack([np.sin(1.3 * t + j)[:, None] * np.array([0.4, 0.2, 0.1 * j]) for j in range(J)], axis=1)
+    rv[150:] *= 1.5                                             # the worst frames lie late
+    tra = np.repeat(sk.offsets[None], F, axis=0)
+    clip = Clip(sk, 30.0, qm.from_rotvec(rv), tra, None)
+    keys = np.arange(0, F, 8)
+    keys[-1] = F - 1
+    w = BoundedWriter(clip, {j: keys for j in range(J)}, keys, np.ones(J), np.ones(J), np.zeros(J, np.int8),
+                      0.05, 0.2, np.zeros(J, bool), np.ones(J, bool), None)
+    return clip, w
+
+
+def test_early_answer_equals_the_whole_measurement():
+    clip, w = _writer()
+    J = clip.joints
+    base = shares(clip.skeleton.parents, np.full(J, 0.05), np.ones(J, bool), np.zeros(J, bool), np.zeros(J, bool))
+    files = [v3.pack(w.tracks(*(x * f for x in base))) for f in (0.01, 1.0, 4.0, 30.0)]
+    whole = [w.errors(d) for d in files]                         # no limit: every frame
+    assert whole[0].max() < whole[-1].max()
+    w.errors(files[0])
+    hot = w.hot.copy()
+    assert len(hot) >= 1 and np.all(hot >= 0) and np.all(hot < clip.frames)
+    for d, e in zip(files, whole):
+        for limit in (0.5 * e.max(), e.max(), 2.0 * e.max()):
+            w.hot = hot.copy()
+            got = w.errors(d, limit)
+            assert (got.max() <= limit) == (e.max() <= limit)
+            if e.max() <= limit:
+                np.testing.assert_array_equal(got, e)          # a pass is the whole measurement
+
+
+def test_hot_frames_are_each_joints_worst_frame():
+    clip, w = _writer()
+    J = clip.joints
+    base = shares(clip.skeleton.parents, np.full(J, 0.05), np.ones(J, bool), np.zeros(J, bool), np.zeros(J, bool))
+    d = v3.pack(w.tracks(*(x * 10.0 for x in base)))
+    e = w.errors(d)
+    all_e = w._measure(Animation(v3.unpack(d)), np.arange(clip.frames))
+    np.testing.assert_array_equal(e, all_e.max(axis=0))
+    assert set(w.hot.tolist()) == set(np.argmax(all_e, axis=0).tolist())
