@@ -73,6 +73,7 @@ for _p in (str(ROOT / "src"), str(HERE)):
 from geoanim.io.formats import read_clip  # noqa: E402  (reads BVH and .geoanim)
 
 import transform_error as te  # noqa: E402
+from compare_peers import container_core_bytes  # noqa: E402  (the container without SKEL, XTRA)
 
 PRECISIONS = (0.01, 0.03, 0.1, 0.3, 1.0)
 SHELL = 3.0
@@ -398,7 +399,8 @@ def run_geoanim(clip, path: pathlib.Path, max_error: float, shell: float, out: p
     pe = te.point_errors(clip.skeleton.parents, clip.rotations, clip.translations, clip.scales,
                          dec.rotations, dec.translations, dec.scales, shell)
     v, f, j = te.worst(pe.max(axis=-1))
-    return {"bytes": out.stat().st_size, "wall": wall, "encode_s": float(json.loads(p.stdout)["seconds"]),
+    return {"bytes": out.stat().st_size, "bytes_core": container_core_bytes(out.read_bytes()),
+            "wall": wall, "encode_s": float(json.loads(p.stdout)["seconds"]),
             "measured_error": v, "measured_frame": f,
             "measured_joint": j, "measured_error_shell": float(pe[..., 1:].max()),
             "measured_error_origin": float(pe[..., 0].max()), "error": None}
@@ -462,6 +464,9 @@ def derive(r: dict) -> dict:
     if not d["ok"]:
         return d
     d["bytes_ratio"] = g["bytes"] / a["bytes"]
+    d["core_ratio"] = g["bytes_core"] / a["bytes"] if "bytes_core" in g else None
+    d["ahead_core"] = d["core_ratio"] is not None and g["measured_error"] <= a["measured_error"] * (1 + 1e-9) \
+        and g["bytes_core"] < a["bytes"]
     d["time_ratio"] = g["encode_s"] / a["compression_time"] if a["compression_time"] > 0 else None
     d["time_ratio_wall"] = g["wall"] / a["wall_stats"]
     d["err_ok"] = g["measured_error"] <= a["measured_error"] * (1 + 1e-9)
@@ -490,6 +495,8 @@ def summary(rows, precisions) -> dict:
                 "time_ratio": gmean([d["time_ratio"] for d in ok]),
                 "time_ratio_wall": gmean([d["time_ratio_wall"] for d in ok]),
                 "ahead": sum(d["ahead"] for d in ok),
+                "core_ratio": gmean([d["core_ratio"] for d in ok]),
+                "ahead_core": sum(d["ahead_core"] for d in ok),
                 "behind": sum(not d["ahead"] for d in ok),
                 "err_over": sum(not d["err_ok"] for d in ok),
                 "err_over_shell": sum(d["err_ok_shell"] is False for d in ok),
@@ -512,26 +519,28 @@ def table(rows, precisions, info) -> list:
          "of it, bytecode compiled beforehand as an installed package has it).",
          "",
          "| clip | P | frames × joints | height | ACL B | ACL err reported | ACL err (shell pts) | ACL err | "
-         "geoanim B | geoanim err | geoanim err (shell pts) | B ratio | ACL encode s (wall) | "
-         "geoanim encode s (wall) | time ratio (wall) |",
-         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+         "geoanim B | geoanim err | geoanim err (shell pts) | B ratio | geoanim B w/o skeleton (ratio) | "
+         "ACL encode s (wall) | geoanim encode s (wall) | time ratio (wall) |",
+         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         a, g, d = r.get("acl", {}), r.get("geoanim", {}), derive(r)
         loop = " (loop)" if a.get("looping") else ""
         head = (f"| {r['clip']} | {r['precision']:g} | {r['frames']} × {r['joints']}{loop} | "
                 f"{fmt(r.get('height'), '.3g')} |")
         if a.get("error"):
-            L.append(head + f" ACL failed: {a['error'][:80]} |" + " |" * 10)
+            L.append(head + f" ACL failed: {a['error'][:80]} |" + " |" * 11)
             continue
         acl_cells = (f" {a['bytes']} | {a['reported_max_error']:.4g} | {a['measured_error_shell']:.4g} | "
                      f"{a['measured_error']:.4g} |")
         if g.get("error") or not d["ok"]:
-            L.append(head + acl_cells + f" geoanim failed: {str(g.get('error'))[:80]} | | | | "
+            L.append(head + acl_cells + f" geoanim failed: {str(g.get('error'))[:80]} | | | | | "
                      f"{a['compression_time']:.3g} ({a['wall_stats']:.2f}) | | |")
             continue
         flag = "" if d["err_ok"] else " **error above ACL's**"
         L.append(head + acl_cells + f" {g['bytes']} | {g['measured_error']:.4g}{flag} | "
-                 f"{fmt(g.get('measured_error_shell'))} | {d['bytes_ratio']:.3f} | {a['compression_time']:.3g} ({a['wall_stats']:.2f}) | "
+                 f"{fmt(g.get('measured_error_shell'))} | {d['bytes_ratio']:.3f} | "
+                 f"{fmt(g.get('bytes_core'), 'd')} ({fmt(d['core_ratio'], '.3f')}) | "
+                 f"{a['compression_time']:.3g} ({a['wall_stats']:.2f}) | "
                  f"{g['encode_s']:.3g} ({g['wall']:.2f}) | {fmt(d['time_ratio'], '.3g')} "
                  f"({fmt(d['time_ratio_wall'], '.3g')}) |")
     s = summary(rows, precisions)
@@ -544,17 +553,20 @@ def table(rows, precisions, info) -> list:
           "acl_compressor process's wall time); *ahead* = geoanim smaller at equal or lower "
           "measured error:", "",
           "| P | points | B ratio | B ratio where geoanim err ≤ ACL err (points) | time ratio (wall) | "
-          "ahead | behind | geoanim err > ACL err | max rel. diff. measured vs ACL reported |",
-          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "ahead | behind | geoanim err > ACL err | B ratio w/o skeleton (ahead) | "
+          "max rel. diff. measured vs ACL reported |",
+          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for key, agg in list(s["per_precision"].items()) + [("all", s["overall"])]:
         label = f"{key:g}" if key != "all" else "**all**"
         L.append(f"| {label} | {agg['ok']} of {agg['points']} | {fmt(agg['bytes_ratio'], '.3f')} | "
                  f"{fmt(agg['bytes_ratio_within'], '.3f')} ({agg['within']}) | "
                  f"{fmt(agg['time_ratio'], '.3g')} ({fmt(agg['time_ratio_wall'], '.3g')}) | "
                  f"{agg['ahead']} | {agg['behind']} | {agg['err_over']} | "
+                 f"{fmt(agg['core_ratio'], '.3f')} ({agg['ahead_core']}) | "
                  f"{fmt(agg['check_max_rel'], '.2e')} |")
     o = s["overall"]
-    L += ["", f"geoanim is ahead at {o['ahead']} of {o['ok']} points and behind at {o['behind']}; its "
+    L += ["", f"geoanim is ahead at {o['ahead']} of {o['ok']} points and behind at {o['behind']} "
+          f"(without its skeleton section, ahead at {o['ahead_core']}); its "
           f"measured error exceeds ACL's at {o['err_over']} point(s)."
           + (" Those rows are marked **error above ACL's**; over the three shell points alone "
              f"(geoanim's own `--max-error` measure, which has no origin term) geoanim's error exceeds "

@@ -83,13 +83,17 @@ def test_parse_sjson_stats_shape():
 
 
 def test_summary_flags_geoanim_above_acl():
-    def row(p, gb, ge):
+    def row(p, gb, ge, core):
         return {"clip": "c", "precision": p, "frames": 1, "joints": 1,
                 "acl": {"bytes": 100, "measured_error": 1.0, "measured_error_shell": 1.0,
                         "reported_max_error": 1.0, "compression_time": 0.01, "wall_stats": 0.02},
-                "geoanim": {"bytes": gb, "measured_error": ge, "wall": 1.0, "encode_s": 0.8, "error": None}}
-    rows = [row(0.1, 50, 0.9), row(0.1, 200, 0.5), row(1.0, 25, 1.5)]
+                "geoanim": {"bytes": gb, "bytes_core": core, "measured_error": ge, "wall": 1.0, "encode_s": 0.8,
+                            "error": None}}
+    rows = [row(0.1, 50, 0.9, 40), row(0.1, 200, 0.5, 90), row(1.0, 25, 1.5, 20)]
     s = ca.summary(rows, [0.1, 1.0])
+    # without the skeleton section: the second row is ahead too, the third still above ACL's error
+    assert s["per_precision"][0.1]["ahead_core"] == 2 and s["overall"]["ahead_core"] == 2
+    assert s["per_precision"][0.1]["core_ratio"] == pytest.approx(0.6)
     assert s["per_precision"][0.1]["ahead"] == 1 and s["per_precision"][0.1]["behind"] == 1
     assert s["per_precision"][0.1]["bytes_ratio"] == pytest.approx(1.0)
     assert s["overall"]["err_over"] == 1 and s["overall"]["ahead"] == 1
