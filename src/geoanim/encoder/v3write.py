@@ -104,6 +104,18 @@ def shares(parents, budget, keyed_rot, keyed_tra, keyed_scl) -> tuple:
             np.where(keyed_scl, best, np.inf))
 
 
+_QBOUND = np.array([rotation_error_bound(b) for b in range(4, 32)])
+
+
+def quaternion_bits(angle) -> np.ndarray:
+    """(n,) int64: for each allowed rotation error ``angle`` (radians), the fewest smallest-three
+    bits from 4 to 31 whose :func:`~geoanim.format.quantize.rotation_error_bound` is within it
+    (31 when none is)."""
+    a = np.asarray(angle, dtype=np.float64).reshape(-1)
+    ok = _QBOUND[None, :] <= a[:, None]                  # the bound falls as the bits grow
+    return np.where(ok.any(axis=1), 4 + np.argmax(ok, axis=1), 31).astype(np.int64)
+
+
 def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, angle) -> dict:
     """Closed-loop :class:`~geoanim.format.v3.RotTrack` of every keyed joint.
 
@@ -119,16 +131,17 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
     tgt[..., 0] = 1.0
     for i, j in enumerate(js):
         tgt[i, :ns[i] + 1] = rot[key_frames[j], j]
-    ang = np.array([angle[j] for j in js])
-    qbits = np.array([next((b for b in range(4, 32) if rotation_error_bound(b) <= a), 31) for a in ang])
-    vstep = np.array([_f32(max(2.0 * a / math.sqrt(3.0), 1e-9)) for a in ang])
+    ang = np.asarray(angle, dtype=np.float64)[js]
+    qbits = quaternion_bits(ang)
+    vstep = np.maximum(2.0 * ang / math.sqrt(3.0), 1e-9).astype(np.float32).astype(np.float64)
     q = np.empty((T, 4))
     idx = np.zeros(T, dtype=np.uint8)
     codes = np.zeros((T, 3), dtype=np.uint64)
-    for i in range(T):
-        ix, cd = quantize_quaternions(tgt[i, :1], int(qbits[i]))
-        idx[i], codes[i] = ix[0], cd[0]
-        q[i] = dequantize_quaternions(ix, cd, int(qbits[i]))[0]
+    for qb in np.unique(qbits):                 # the first keys, quantized per bit count
+        sel = np.nonzero(qbits == qb)[0]
+        ix, cd = quantize_quaternions(tgt[sel, 0], int(qb))
+        idx[sel], codes[sel] = ix, cd
+        q[sel] = dequantize_quaternions(ix, cd, int(qb))
     b, g, s = beta[js], gamma[js], side[js]
     r = closed_loop_codes(q, tgt, ns, b, g, s, vstep)
     if r is None:
@@ -285,7 +298,7 @@ class BoundedWriter:
             dev = float(self.dev[j])
             if F == 1 or dev <= 0.5 * angle[j]:
                 rc[j], rv[j] = True, self.rot[0, j]
-                qb[j] = next((b for b in range(4, 32) if rotation_error_bound(b) <= angle[j] - dev), 31)
+                qb[j] = quaternion_bits(angle[j] - dev)[0]
         if F == 1:
             rc[:] = True
             rv = self.rot[0].copy()
