@@ -67,3 +67,45 @@ def test_forward_refuses_children_before_parents():
     q, t = _pose(np.random.default_rng(0), (2,), [0, 1])
     with pytest.raises(ValueError, match="parents must come first"):
         kin._CK.forward(np.array([1, -1], dtype=np.int64), q, t, np.empty((2, 2, 4)), np.empty((2, 2, 3)))
+
+
+def _clip(rng, F, parents):
+    from geoanim.clip import Clip, Skeleton
+    J = len(parents)
+    off = rng.normal(size=(J, 3))
+    sk = Skeleton(names=[f"j{i}" for i in range(J)], parents=np.asarray(parents), offsets=off)
+    t = np.arange(F)[:, None, None] / 30.0
+    rv = np.sin(t * rng.uniform(0.5, 3.0, size=(1, J, 3)) + rng.uniform(0, 6, size=(1, J, 3))) * 0.7
+    rv[:, 2] = 0.0                                             # a constant (unkeyed) joint
+    tra = np.repeat(off[None], F, axis=0) + 0.05 * np.sin(t * rng.uniform(1, 2, size=(1, J, 3)))
+    return Clip(sk, 30.0, qm.from_rotvec(rv), tra, None)
+
+
+@pytest.mark.parametrize("metric", ["vv", "pos"])
+@pytest.mark.parametrize("parents", PARENTS[:2])
+def test_segment_errors_c_equals_numpy_bit_for_bit(metric, parents):
+    """key_problem.Problem.segment_errors by the compiled kernel (seg_errors) and by NumPy."""
+    from geoanim.encoder.key_problem import Problem, metric_arrays
+    assert kin.has_segment_kernel(), "GEOANIM_REQUIRE_CKERNEL=1 but the kernel has no seg_errors"
+    rng = np.random.default_rng(len(parents) + len(metric))
+    clip = _clip(rng, 200, parents)
+    prob = Problem(clip, metric, 0.3, 16)
+    b, g, s = metric_arrays(clip.joints)
+    a = rng.integers(0, 190, 500)
+    e = np.minimum(a + rng.integers(1, 30, 500), 199)
+    e[:3] = a[:3] + 1                                          # segments without frames inside
+    assert prob._compiled(b, g)
+    ec, wc = prob.segment_errors(a, e, b, g, s)
+    n_c = prob.evaluations
+    prob.use_c = False
+    en, wn = prob.segment_errors(a, e, b, g, s)
+    np.testing.assert_array_equal(ec, en)
+    np.testing.assert_array_equal(wc, wn)
+    assert prob.evaluations == 2 * n_c and np.all(wc[:3] == -1) and np.all(ec[:3] == 0.0)
+    inner = e - a > 1
+    assert inner.sum() > 400 and np.all(ec[inner] > 0) and np.all((wc[inner] > a[inner]) & (wc[inner] < e[inner]))
+    assert np.all(wc[~inner] == -1)
+    g2 = g.copy()
+    g2[prob.keyed[0]] = 2.0                                    # a fitted metric: the NumPy path
+    prob.use_c = True
+    assert not prob._compiled(b, g2)

@@ -1808,6 +1808,131 @@ done:
     return ret;
 }
 
+/* seg_errors(PAR, KEYED, ROT0, P, LV, TA, TB, A, B, SPOS, SWROT, shell, K, ERR, WORST) -> 0:
+ * the worst error of S candidate segments of the key selection (encoder.key_problem, SLERP
+ * between keys, no scales).  Segment s runs from key frame A[s] to B[s]; each frame f strictly
+ * inside, u = (f - A) / (B - A), has the keyed joints KEYED (T,) at P[s, t] (x) Exp(u LV[s, t])
+ * (quaternion.slerp with its logarithm LV = Log(P* (x) Q) (S, T, 3) given), the other joints
+ * at ROT0 (J, 4), the
+ * translations TA[s] + u (TB[s] - TA[s]) (S, J, 3); its error is the largest over joints of
+ * the distance between the forward-kinematics points and the source's: the origin SPOS[f]
+ * (F, J, 3) and, with K = 4, the three points at `shell` along the axes of SWROT[f] (F, J, 4).
+ * ERR[s] is the largest over the frames (0 without frames), WORST[s] the first frame reaching
+ * it (-1 without frames). */
+static inline void quat_of_rotvec(const double *v, double *q)
+{
+    double th = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    double half = 0.5 * th, th2 = th * th, sc;
+    if (th < 1e-4) sc = 0.5 - th2 / 48.0 + th2 * th2 / 3840.0;
+    else sc = sin(half) / th;
+    q[0] = cos(half); q[1] = sc * v[0]; q[2] = sc * v[1]; q[3] = sc * v[2];
+}
+
+static PyObject *ck_seg_errors(PyObject *self, PyObject *args)
+{
+    PyObject *o[13];
+    double shell;
+    int K;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOdiOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &o[7],
+                          &o[8], &o[9], &o[10], &shell, &K, &o[11], &o[12]))
+        return NULL;
+    if (K != 1 && K != 4) { PyErr_SetString(PyExc_ValueError, "seg_errors: K must be 1 or 4"); return NULL; }
+    Py_ssize_t J = buf_len(o[0], 8), T = buf_len(o[1], 8), S = buf_len(o[7], 8), F = buf_len(o[9], 24);
+    if (J < 0 || T < 0 || S < 0 || F < 0) return NULL;
+    if (J < 1) { PyErr_SetString(PyExc_ValueError, "seg_errors: no joints"); return NULL; }
+    F /= J;
+    Py_buffer b[13];
+    const Py_ssize_t sizes[11] = {J * 8, T * 8, J * 32, S * T * 32, S * T * 24, S * J * 24, S * J * 24,
+                                  S * 8, S * 8, F * J * 24, F * J * 32};
+    static const char *names[11] = {"PAR", "KEYED", "ROT0", "P", "LV", "TA", "TB", "A", "B", "SPOS", "SWROT"};
+    int got = 0;
+    PyObject *ret = NULL;
+    double *scratch = NULL;
+    for (; got < 11; got++)
+        if (rbuf(o[got], &b[got], sizes[got], names[got])) goto done;
+    if (get_w(o[11], S * 8, &b[11], "ERR")) goto done;
+    got = 12;
+    if (get_w(o[12], S * 8, &b[12], "WORST")) goto done;
+    got = 13;
+    {
+        const long long *par = b[0].buf, *keyed = b[1].buf, *A = b[7].buf, *B = b[8].buf;
+        const double *R0 = b[2].buf, *P = b[3].buf, *LV = b[4].buf, *TA = b[5].buf, *TB = b[6].buf;
+        const double *SP = b[9].buf, *SW = b[10].buf;
+        double *ERR = b[11].buf;
+        long long *WORST = b[12].buf;
+        for (Py_ssize_t j = 0; j < J; j++)
+            if (par[j] >= j) { PyErr_SetString(PyExc_ValueError, "seg_errors: parents must come first"); goto done; }
+        for (Py_ssize_t t = 0; t < T; t++)
+            if (keyed[t] < 0 || keyed[t] >= J) { PyErr_SetString(PyExc_ValueError, "seg_errors: KEYED out of range"); goto done; }
+        for (Py_ssize_t i = 0; i < S; i++)
+            if (A[i] < 0 || B[i] < A[i] || B[i] > F) { PyErr_SetString(PyExc_ValueError, "seg_errors: A / B out of range"); goto done; }
+        /* rot (J, 4), tra (J, 3), world (J, 7) */
+        scratch = (double *)PyMem_Malloc((size_t)(J * 14 + 1) * sizeof(double));
+        if (!scratch) { PyErr_NoMemory(); goto done; }
+        double *rot = scratch, *tra = rot + 4 * J, *wq = tra + 3 * J;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t s = 0; s < S; s++) {
+            long long a = A[s], c = B[s];
+            double emax = -INFINITY;
+            long long worst = -1;
+            if (c - a - 1 <= 0) { ERR[s] = 0.0; WORST[s] = -1; continue; }
+            const double *lv = LV + s * T * 3;
+            for (Py_ssize_t j = 0; j < J; j++) {
+                rot[4 * j] = R0[4 * j]; rot[4 * j + 1] = R0[4 * j + 1];
+                rot[4 * j + 2] = R0[4 * j + 2]; rot[4 * j + 3] = R0[4 * j + 3];
+            }
+            for (long long f = a + 1; f < c; f++) {
+                double u = (double)(f - a) / (double)(c - a);
+                for (Py_ssize_t t = 0; t < T; t++) {
+                    const double *p = P + (s * T + t) * 4;
+                    double uv[3] = {u * lv[3 * t], u * lv[3 * t + 1], u * lv[3 * t + 2]}, e[4];
+                    quat_of_rotvec(uv, e);
+                    quat pa = {p[0], p[1], p[2], p[3]}, ee = {e[0], e[1], e[2], e[3]};
+                    quat r = qmul(pa, ee);
+                    double *o = rot + 4 * keyed[t];
+                    o[0] = r.w; o[1] = r.x; o[2] = r.y; o[3] = r.z;
+                }
+                const double *ta = TA + s * J * 3, *tb = TB + s * J * 3;
+                for (Py_ssize_t k = 0; k < 3 * J; k++) tra[k] = ta[k] + u * (tb[k] - ta[k]);
+                double ef = -INFINITY;
+                int nan = 0;
+                for (Py_ssize_t j = 0; j < J; j++) {
+                    double *w = wq + 7 * j;
+                    fk_joint(rot + 4 * j, tra + 3 * j, par[j] < 0 ? NULL : wq + 7 * par[j], w);
+                    const double *sp = SP + (f * J + j) * 3;
+                    double dx = w[4] - sp[0], dy = w[5] - sp[1], dz = w[6] - sp[2];
+                    double e = sqrt(dx * dx + dy * dy + dz * dz);
+                    if (K == 4) {
+                        double m[3][3], g[3][3];
+                        quat_matrix(w, m);
+                        quat_matrix(SW + (f * J + j) * 4, g);
+                        for (int k = 0; k < 3; k++) {
+                            double rx = sp[0] + shell * g[0][k], ry = sp[1] + shell * g[1][k], rz = sp[2] + shell * g[2][k];
+                            double px = w[4] + shell * m[0][k], py = w[5] + shell * m[1][k], pz = w[6] + shell * m[2][k];
+                            double ex = px - rx, ey = py - ry, ez = pz - rz;
+                            double d = sqrt(ex * ex + ey * ey + ez * ez);
+                            if (!(d <= e)) e = d;
+                        }
+                    }
+                    if (e != e) nan = 1;
+                    else if (e > ef) ef = e;
+                }
+                if (nan) ef = NAN;
+                if (ef != ef) { emax = NAN; worst = c - 1; break; }
+                if (ef > emax) { emax = ef; worst = f; }
+            }
+            ERR[s] = emax;
+            WORST[s] = worst;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    ret = PyLong_FromLong(0);
+done:
+    PyMem_Free(scratch);
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    return ret;
+}
+
 /* top_close(Q0, TGT, N, B, G, S, VSTEP, tol, max_iter, K, CODES, FAIL) -> nfail: the
  * closed-loop velocity codes of T version-3 rotation tracks (encoder.v3write.rotation_tracks).
  * Q0 (T, 4) f64 each track's decoded first key, TGT (T, K, 4) f64 its source keys (TGT[t, 0]
@@ -1945,6 +2070,8 @@ static PyMethodDef methods[] = {
     {"prep_eval", ck_prep_eval, METH_VARARGS, "prep_eval(CONST, IDX, T, OUT, BAD) -> (code, nbad)"},
     {"forward", ck_forward, METH_VARARGS, "forward(PARENTS, ROT, TRA, WROT, POS) -> 0 (no scales)"},
     {"shell_points", ck_shell_points, METH_VARARGS, "shell_points(POS, WROT, SHELL, OUT) -> 0"},
+    {"seg_errors", ck_seg_errors, METH_VARARGS,
+     "seg_errors(PAR, KEYED, ROT0, P, LV, TA, TB, A, B, SPOS, SWROT, shell, K, ERR, WORST) -> 0"},
     {"joint_errors", ck_joint_errors, METH_VARARGS, "joint_errors(PARENTS, ROT, TRA, REF, shell, K, OUT) -> code"},
     {"_carlson", ck_carlson, METH_VARARGS, "_carlson(x, y, z, p) -> (R_F(x,y,z), R_J(x,y,z,p), K(1-p)) (tests)"},
     {NULL, NULL, 0, NULL}

@@ -195,3 +195,34 @@ def joint_point_errors(parents, rotations, translations, scales, ref, shell, use
     pos, wrot, lin = forward(parents, rotations, translations, scales)
     pts = points(pos, wrot, lin, shell, k)
     return np.sqrt(np.sum((pts - ref) ** 2, axis=-1)).max(axis=-1)
+
+
+def slerp_segment_errors(parents, keyed, rot0, p, lv, ta, tb, a, b, ref_pos, ref_wrot, shell, k):
+    """``(err (S,), worst (S,))`` of S segments interpolated by SLERP, by the compiled kernel
+    (``_ckernel.seg_errors``), or None when it is not built.
+
+    Segment ``s`` runs from frame ``a[s]`` to ``b[s]``; at each frame ``f`` strictly inside,
+    ``u = (f - a) / (b - a)``, the keyed joints ``keyed (T,)`` are ``p[s, t] ⊗ Exp(u lv[s, t])``
+    (``p (S, T, 4)``, ``lv (S, T, 3)`` the logarithm of ``p* ⊗ q``: :func:`quaternion.slerp`),
+    the others ``rot0 (J, 4)``, the translations ``ta[s] + u (tb[s] - ta[s])`` (``(S, J, 3)``);
+    no scales.  The frame's error is :func:`joint_point_errors`' largest over joints against the
+    points of ``ref_pos (F, J, 3)`` / ``ref_wrot (F, J, 4)`` (``k`` = 1: origins, 4: also the
+    shell points at ``shell``).  ``err[s]`` is the largest over the frames (0 without frames)
+    and ``worst[s]`` the first frame reaching it (-1 without frames).  The same arithmetic as
+    those NumPy functions, frame by frame."""
+    if _CK is None or not hasattr(_CK, "seg_errors"):
+        return None
+    S = len(a)
+    err = np.empty(S)
+    worst = np.empty(S, dtype=np.int64)
+    c = np.ascontiguousarray
+    _CK.seg_errors(c(parents, dtype=np.int64), c(keyed, dtype=np.int64), c(rot0, dtype=np.float64),
+                   c(p, dtype=np.float64), c(lv, dtype=np.float64), c(ta, dtype=np.float64),
+                   c(tb, dtype=np.float64), c(a, dtype=np.int64), c(b, dtype=np.int64),
+                   c(ref_pos, dtype=np.float64), c(ref_wrot, dtype=np.float64), float(shell), int(k), err, worst)
+    return err, worst
+
+
+def has_segment_kernel() -> bool:
+    """Whether :func:`slerp_segment_errors` has its compiled kernel."""
+    return _CK is not None and hasattr(_CK, "seg_errors")

@@ -9,6 +9,7 @@ import math
 import numpy as np
 
 from ..core import geodesic as gd
+from ..core import kinematics as kin
 from ..core import quaternion as qm
 from ..curves.sampling import constant_tracks
 from ..errors import GeoanimError
@@ -32,6 +33,9 @@ SEL_TOL = 1e-10              # geodesic.log tolerance during selection (radians)
 
 
 CHUNK = 1 << 17             # (frames x joints) evaluated per batch (memory bound)
+
+
+SEGMENT_BLOCK = 4096        # segments per call of the compiled segment kernel (memory bound)
 
 
 class QuantizedKeys:
@@ -127,6 +131,7 @@ class Problem:
             self.sca = HeldVectors(clip.scales, constant_tracks(clip.scales, tol))
         self.vector_slack = self._vector_slack(tc, bits)
         self.evaluations = 0          # frames evaluated (for the report)
+        self.use_c = True             # the compiled segment kernel where it applies (False: NumPy)
 
     def _vector_slack(self, tc, bits):
         """Upper bound of the metric error the quantization of the keyed translation tracks
@@ -169,6 +174,12 @@ class Problem:
         err = np.zeros(S)
         worst = -np.ones(S, dtype=np.int64)
         n = np.maximum(b - a - 1, 0)
+        if self._compiled(beta, gamma):
+            for i in range(0, S, SEGMENT_BLOCK):
+                sl = slice(i, i + SEGMENT_BLOCK)
+                err[sl], worst[sl] = self._segments_c(a[sl], b[sl])
+            self.evaluations += int(n.sum())
+            return err, worst
         per = max(1, CHUNK // max(1, self.J))
         i = 0
         while i < S:
@@ -181,6 +192,24 @@ class Problem:
                 err[i:j], worst[i:j] = e, w
             i = j
         return err, worst
+
+    def _compiled(self, beta, gamma) -> bool:
+        """Whether :meth:`segment_errors` runs the compiled kernel: SLERP on every keyed
+        joint, no scales, a world-space metric, the kernel built."""
+        if self.metric == "rot" or self.sca is not None or self.src.lin is not None or not self.use_c:
+            return False
+        k = self.keyed
+        return bool(np.all(beta[k] == 1.0) and np.all(gamma[k] == 1.0)) and kin.has_segment_kernel()
+
+    def _segments_c(self, a, b):
+        """:meth:`_chunk`'s values by :func:`geoanim.core.kinematics.slerp_segment_errors`."""
+        p = self.qk[a]
+        q = self.qk[b]
+        q = np.where((np.sum(p * q, axis=-1) < 0)[..., None], -q, q)
+        lv = qm.to_rotvec(qm.mul(qm.conj(p), q))
+        return kin.slerp_segment_errors(self.clip.skeleton.parents, self.keyed, self.clip.rotations[0], p, lv,
+                                        self.tra[a], self.tra[b], a, b, self.src.pos, self.src.wrot,
+                                        self.src.shell, 4 if self.metric == "vv" else 1)
 
     def _chunk(self, a, b, n, beta, gamma, side):
         clip = self.clip
