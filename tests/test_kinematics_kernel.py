@@ -109,3 +109,56 @@ def test_segment_errors_c_equals_numpy_bit_for_bit(metric, parents):
     g2[prob.keyed[0]] = 2.0                                    # a fitted metric: the NumPy path
     prob.use_c = True
     assert not prob._compiled(b, g2)
+
+
+@pytest.mark.parametrize("k", [1, 4])
+@pytest.mark.parametrize("root", [False, True])
+@pytest.mark.parametrize("nkeys", [0, 2, 9])
+def test_subtree_errors_c_equals_numpy_bit_for_bit(k, root, nkeys):
+    """kinematics.subtree_point_errors against the NumPy composition it replaces in
+    per_bone._subtree_removal: the sub-skeleton's rotations and linearly keyed translations,
+    joint_point_errors against the source's points."""
+    rng = np.random.default_rng(k * 7 + root + nkeys)
+    par = np.array([-1, 0, 1, 2, 1, 4, 0, 6])
+    J, F = len(par), 60
+    rot, tra = _pose(rng, (F,), par)
+    src_pos, src_wrot, _ = kin.forward(par, *_pose(rng, (F,), par))
+    j = 0 if root else 1
+    sub = np.array([1, 2, 3, 4, 5]) if not root else np.arange(J)
+    where = {int(x): i + 1 for i, x in enumerate(sub)}
+    spar = np.array([-1] + [where.get(int(par[x]), 0) for x in sub], dtype=np.int64)
+    if root:
+        spar[1] = -1
+    wp, wr = (None, None) if root else (rng.normal(size=(F, 3)), qm.normalize(rng.normal(size=(F, 4))))
+    held = rng.random(J) < 0.3
+    keys = np.sort(rng.choice(F, nkeys, replace=False)) if nkeys else np.zeros(0, np.int64)
+    if nkeys == 2:
+        keys = np.array([0, F - 1])
+    frames = rng.integers(0, F, 40)
+    rj = qm.normalize(rng.normal(size=(40, 4)))
+    got = kin.subtree_point_errors(sub, spar, wp, wr, rot, rj, frames, tra, held, keys, src_pos, src_wrot, 0.7, k)
+    assert got is not None, "GEOANIM_REQUIRE_CKERNEL=1 but the kernel has no sub_errors"
+    # the NumPy composition
+    hv = np.where(held[None, :, None], tra[0][None], tra)
+    if len(keys) >= 2:
+        i = np.clip(np.searchsorted(keys, frames, side="right") - 1, 0, len(keys) - 2)
+        w = ((frames - keys[i]) / (keys[i + 1] - keys[i]))[:, None, None]
+        a, c = hv[keys[i][:, None], sub], hv[keys[i + 1][:, None], sub]
+        ts_sub = a + w * (c - a)
+    else:
+        ts_sub = hv[frames[:, None], sub]
+    n = len(frames)
+    rs = np.empty((n, len(sub) + 1, 4))
+    ts = np.empty((n, len(sub) + 1, 3))
+    if root:
+        rs[:, 0], ts[:, 0] = (1.0, 0.0, 0.0, 0.0), 0.0
+    else:
+        rs[:, 0], ts[:, 0] = wr[frames], wp[frames]
+    rs[:, 1:], ts[:, 1:] = rot[frames[:, None], sub], ts_sub
+    rs[:, 1] = rj
+    ref = np.zeros((n, len(sub) + 1, k, 3))
+    ix = (frames[:, None], sub)
+    ref[:, 1:] = kin.points(src_pos[ix], src_wrot[ix], None, 0.7, 4)[..., :k, :] if k == 4 else src_pos[ix][..., None, :]
+    want = kin.joint_point_errors(spar, rs, ts, None, ref, 0.7, use_c=False)[:, 1:]
+    np.testing.assert_array_equal(got, want)
+    assert np.all(got > 0)

@@ -1933,6 +1933,129 @@ done:
     return ret;
 }
 
+/* sub_errors(SUB, SPAR, HASP, WP, WR, ROT, RJ, FR, TVAL, HELD, KEYS, SPOS, SWROT, shell, K, ES) -> 0:
+ * the per-joint error of a subtree while one bone's keys are tried (encoder.per_bone, no
+ * scales).  SUB (m,) the subtree's joints (SUB[0] the tried bone), SPAR (m + 1,) their parents
+ * in the sub-skeleton whose joint 0 is a pseudo-root holding the bone's parent world transform
+ * WP (F, 3) / WR (F, 4) at each frame (the identity when HASP is 0; a joint of parent -1 is a
+ * root).  At frame FR[i] the bone
+ * has rotation RJ[i] (n, 4), the other subtree joints ROT[FR[i], SUB[k]] (ROT (F, J, 4)); the
+ * translations are TVAL (F, J, 3) interpolated linearly between the common key frames KEYS
+ * (K,) (per_bone.KeyedVectors; TVAL[f] itself when K < 2), a joint with HELD[j] taking its
+ * first frame's value.  ES[i, k] (n, m) is the largest distance between the subtree joint k's
+ * forward-kinematics points and the source's: the origin SPOS[f] (F, J, 3) and, with K = 4,
+ * the points at `shell` along the axes of SWROT[f] (F, J, 4) (kinematics.joint_point_errors). */
+static PyObject *ck_sub_errors(PyObject *self, PyObject *args)
+{
+    PyObject *o[16];
+    double shell;
+    int hasp, K;
+    if (!PyArg_ParseTuple(args, "OOiOOOOOOOOOOdiO", &o[0], &o[1], &hasp, &o[3], &o[4], &o[5], &o[6], &o[7],
+                          &o[8], &o[9], &o[10], &o[11], &o[12], &shell, &K, &o[15]))
+        return NULL;
+    if (K != 1 && K != 4) { PyErr_SetString(PyExc_ValueError, "sub_errors: K must be 1 or 4"); return NULL; }
+    Py_ssize_t m = buf_len(o[0], 8), n = buf_len(o[7], 8), J = buf_len(o[9], 1), NK = buf_len(o[10], 8);
+    Py_ssize_t FJ = buf_len(o[8], 24);
+    if (m < 0 || n < 0 || J < 0 || NK < 0 || FJ < 0) return NULL;
+    if (m < 1 || J < 1) { PyErr_SetString(PyExc_ValueError, "sub_errors: empty subtree"); return NULL; }
+    Py_ssize_t F = FJ / J;
+    Py_buffer b[16];
+    int idx[13] = {0, 1, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 15};
+    const Py_ssize_t sizes[12] = {m * 8, (m + 1) * 8, hasp ? F * 24 : -1, hasp ? F * 32 : -1, F * J * 32, n * 32,
+                                  n * 8, F * J * 24, J, NK * 8, F * J * 24, F * J * 32};
+    static const char *names[12] = {"SUB", "SPAR", "WP", "WR", "ROT", "RJ", "FR", "TVAL", "HELD", "KEYS", "SPOS", "SWROT"};
+    int got = 0;
+    PyObject *ret = NULL;
+    double *scratch = NULL;
+    for (; got < 12; got++) {
+        if (sizes[got] < 0) {          /* no parent transform: any buffer */
+            if (PyObject_GetBuffer(o[idx[got]], &b[got], PyBUF_C_CONTIGUOUS) < 0) goto done;
+        } else if (rbuf(o[idx[got]], &b[got], sizes[got], names[got])) goto done;
+    }
+    if (get_w(o[15], n * m * 8, &b[12], "ES")) goto done;
+    got = 13;
+    {
+        const long long *sub = b[0].buf, *spar = b[1].buf, *fr = b[6].buf, *keys = b[9].buf;
+        const double *WP = b[2].buf, *WR = b[3].buf, *ROT = b[4].buf, *RJ = b[5].buf, *TV = b[7].buf;
+        const unsigned char *held = b[8].buf;
+        const double *SP = b[10].buf, *SW = b[11].buf;
+        double *ES = b[12].buf;
+        for (Py_ssize_t k = 0; k < m; k++)
+            if (sub[k] < 0 || sub[k] >= J) { PyErr_SetString(PyExc_ValueError, "sub_errors: SUB out of range"); goto done; }
+        for (Py_ssize_t k = 0; k <= m; k++)
+            if (spar[k] >= k || spar[k] < -1 || (k == 0 && spar[k] != -1)) {
+                PyErr_SetString(PyExc_ValueError, "sub_errors: SPAR must start with -1, parents first"); goto done;
+            }
+        for (Py_ssize_t i = 0; i < n; i++)
+            if (fr[i] < 0 || fr[i] >= F) { PyErr_SetString(PyExc_ValueError, "sub_errors: FR out of range"); goto done; }
+        for (Py_ssize_t i = 0; i < NK; i++)
+            if (keys[i] < 0 || keys[i] >= F || (i && keys[i] <= keys[i - 1])) {
+                PyErr_SetString(PyExc_ValueError, "sub_errors: KEYS out of range or not increasing"); goto done;
+            }
+        scratch = (double *)PyMem_Malloc((size_t)((m + 1) * 7) * sizeof(double));
+        if (!scratch) { PyErr_NoMemory(); goto done; }
+        double *wq = scratch;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++) {
+            long long f = fr[i];
+            double *w0 = wq;
+            if (hasp) {
+                const double *r = WR + 4 * f, *t = WP + 3 * f;
+                w0[0] = r[0]; w0[1] = r[1]; w0[2] = r[2]; w0[3] = r[3]; w0[4] = t[0]; w0[5] = t[1]; w0[6] = t[2];
+            } else {
+                w0[0] = 1.0; w0[1] = w0[2] = w0[3] = 0.0; w0[4] = w0[5] = w0[6] = 0.0;
+            }
+            long long ka = 0, kb = 0;
+            double u = 0.0;
+            if (NK >= 2) {             /* searchsorted(keys, f, 'right') - 1, clipped to [0, NK - 2] */
+                Py_ssize_t lo = 0, hi = NK;
+                while (lo < hi) { Py_ssize_t mid = (lo + hi) / 2; if (keys[mid] <= f) lo = mid + 1; else hi = mid; }
+                Py_ssize_t s = lo - 1;
+                if (s < 0) s = 0;
+                if (s > NK - 2) s = NK - 2;
+                ka = keys[s]; kb = keys[s + 1];
+                u = (double)(f - ka) / (double)(kb - ka);
+            }
+            for (Py_ssize_t k = 0; k < m; k++) {
+                long long j = sub[k];
+                const double *r = k == 0 ? RJ + 4 * i : ROT + (f * J + j) * 4;
+                double t[3];
+                if (NK >= 2) {
+                    const double *va = TV + ((held[j] ? 0 : ka) * J + j) * 3, *vb = TV + ((held[j] ? 0 : kb) * J + j) * 3;
+                    for (int c = 0; c < 3; c++) t[c] = va[c] + u * (vb[c] - va[c]);
+                } else {
+                    const double *v = TV + ((held[j] ? 0 : f) * J + j) * 3;
+                    t[0] = v[0]; t[1] = v[1]; t[2] = v[2];
+                }
+                double *w = wq + 7 * (k + 1);
+                fk_joint(r, t, spar[k + 1] < 0 ? NULL : wq + 7 * spar[k + 1], w);
+                const double *sp = SP + (f * J + j) * 3;
+                double dx = w[4] - sp[0], dy = w[5] - sp[1], dz = w[6] - sp[2];
+                double e = sqrt(dx * dx + dy * dy + dz * dz);
+                if (K == 4) {
+                    double mm[3][3], g[3][3];
+                    quat_matrix(w, mm);
+                    quat_matrix(SW + (f * J + j) * 4, g);
+                    for (int c = 0; c < 3; c++) {
+                        double rx = sp[0] + shell * g[0][c], ry = sp[1] + shell * g[1][c], rz = sp[2] + shell * g[2][c];
+                        double px = w[4] + shell * mm[0][c], py = w[5] + shell * mm[1][c], pz = w[6] + shell * mm[2][c];
+                        double ex = px - rx, ey = py - ry, ez = pz - rz;
+                        double d = sqrt(ex * ex + ey * ey + ez * ez);
+                        if (!(d <= e)) e = d;
+                    }
+                }
+                ES[i * m + k] = e;
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    ret = PyLong_FromLong(0);
+done:
+    PyMem_Free(scratch);
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    return ret;
+}
+
 /* top_close(Q0, TGT, N, B, G, S, VSTEP, tol, max_iter, K, CODES, FAIL) -> nfail: the
  * closed-loop velocity codes of T version-3 rotation tracks (encoder.v3write.rotation_tracks).
  * Q0 (T, 4) f64 each track's decoded first key, TGT (T, K, 4) f64 its source keys (TGT[t, 0]
@@ -2072,6 +2195,8 @@ static PyMethodDef methods[] = {
     {"shell_points", ck_shell_points, METH_VARARGS, "shell_points(POS, WROT, SHELL, OUT) -> 0"},
     {"seg_errors", ck_seg_errors, METH_VARARGS,
      "seg_errors(PAR, KEYED, ROT0, P, LV, TA, TB, A, B, SPOS, SWROT, shell, K, ERR, WORST) -> 0"},
+    {"sub_errors", ck_sub_errors, METH_VARARGS,
+     "sub_errors(SUB, SPAR, HASP, WP, WR, ROT, RJ, FR, TVAL, HELD, KEYS, SPOS, SWROT, shell, K, ES) -> 0"},
     {"joint_errors", ck_joint_errors, METH_VARARGS, "joint_errors(PARENTS, ROT, TRA, REF, shell, K, OUT) -> code"},
     {"_carlson", ck_carlson, METH_VARARGS, "_carlson(x, y, z, p) -> (R_F(x,y,z), R_J(x,y,z,p), K(1-p)) (tests)"},
     {NULL, NULL, 0, NULL}

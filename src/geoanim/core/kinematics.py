@@ -226,3 +226,32 @@ def slerp_segment_errors(parents, keyed, rot0, p, lv, ta, tb, a, b, ref_pos, ref
 def has_segment_kernel() -> bool:
     """Whether :func:`slerp_segment_errors` has its compiled kernel."""
     return _CK is not None and hasattr(_CK, "seg_errors")
+
+
+def subtree_point_errors(sub, spar, wpos_p, wrot_p, rot, rj, frames, tval, held, keys, ref_pos, ref_wrot,
+                         shell, k):
+    """(n, m) per-joint errors of a subtree while one bone's rotation is replaced, by the
+    compiled kernel (``_ckernel.sub_errors``), or None when it is not built.
+
+    ``sub (m,)``: the subtree's joints, ``sub[0]`` the bone; ``spar (m + 1,)`` their parents in
+    a sub-skeleton whose joint 0 holds the bone's parent world transform ``wpos_p (F, 3)`` /
+    ``wrot_p (F, 4)`` (None: the bone is a root).  At ``frames[i]`` the bone has rotation
+    ``rj[i]``, the other joints ``rot[frames[i], sub]`` (``rot (F, J, 4)``); translations are
+    ``tval (F, J, 3)`` linear between the common key frames ``keys`` (``tval`` itself with fewer
+    than two), a ``held`` joint (J,) taking its first frame's value.  Errors as
+    :func:`joint_point_errors` against ``ref_pos (F, J, 3)`` / ``ref_wrot (F, J, 4)`` (``k``
+    = 1 or 4 points at ``shell``).  The same arithmetic as that NumPy composition."""
+    if _CK is None or not hasattr(_CK, "sub_errors"):
+        return None
+    c = np.ascontiguousarray
+    sub = c(sub, dtype=np.int64)
+    frames = c(frames, dtype=np.int64)
+    out = np.empty((len(frames), len(sub)))
+    hasp = wpos_p is not None
+    empty = np.zeros(0)
+    _CK.sub_errors(sub, c(spar, dtype=np.int64), int(hasp), c(wpos_p, dtype=np.float64) if hasp else empty,
+                   c(wrot_p, dtype=np.float64) if hasp else empty, c(rot, dtype=np.float64),
+                   c(rj, dtype=np.float64), frames, c(tval, dtype=np.float64), c(held, dtype=np.uint8),
+                   c(keys, dtype=np.int64), c(ref_pos, dtype=np.float64), c(ref_wrot, dtype=np.float64),
+                   float(shell), int(k), out)
+    return out
