@@ -28,7 +28,7 @@ from ..core import quaternion as qm
 from ..core.kinematics import forward
 from ..metrics import SHELL_FRACTION, Source, frame_errors
 from . import gltf_meshopt as mo
-from .gltf_cubic import cubic_keys, linear_keys, pack_cubic, play_cubic
+from .gltf_cubic import cubic_keys, linear_keys_many, pack_cubic, play_cubic
 
 __all__ = ["Channel", "fit_clip", "evaluate_channel", "DEFAULT_BOUND_REL"]
 
@@ -290,9 +290,11 @@ def _cubic_channel(j, path, tg, ct, tol, times):
 def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=None):
     """One channel per target within its tolerance, the fewest bytes of LINEAR (or STEP for a
     STEP source) and CUBICSPLINE (``times``: the frames' times as written, seconds; without
-    them, LINEAR only)."""
+    them, LINEAR only).  The LINEAR key searches every channel takes (each mode before float32,
+    float32 when it is the only one) run together (:func:`gltf_cubic.linear_keys_many`)."""
     chans = []
     step = step or {}
+    plan = []
     for j, path, tg in targets:
         if metric == "rot":
             tol = math.radians(bound) if path == "rotation" else 1e-7 * max(1.0, float(np.abs(tg).max()))
@@ -306,6 +308,14 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=Non
                 modes.insert(0, BYTE)
         else:
             modes = [FLOAT]
+        plan.append((tol, modes))
+    ahead = [(k, ct, fit) for k, ((j, path, tg), (tol, modes)) in enumerate(zip(targets, plan))
+             for ct in modes if ct != FLOAT or (len(modes) == 1 and step.get((j, path)) != "STEP")
+             for fit in (True, False)]
+    found = dict(zip(ahead, linear_keys_many([(targets[k][2], targets[k][1] == "rotation", ct,
+                                               plan[k][0], fit) for k, ct, fit in ahead])))
+    for k, (j, path, tg) in enumerate(targets):
+        tol, modes = plan[k]
         best = None
         for interp in (("STEP", "LINEAR") if step.get((j, path)) == "STEP" else ("LINEAR",)):
             for ct in modes:
@@ -313,8 +323,11 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=Non
                     continue
                 if interp == "LINEAR":
                     # fitted key values, or the source's at the key frames: the fewer keys
-                    res = [r for r in (linear_keys(tg, path == "rotation", ct, tol, fit)
-                                       for fit in (True, False)) if r is not None]
+                    if (k, ct, True) not in found:
+                        for fit, r in zip((True, False), linear_keys_many(
+                                [(tg, path == "rotation", ct, tol, fit) for fit in (True, False)])):
+                            found[(k, ct, fit)] = r
+                    res = [r for r in (found[(k, ct, fit)] for fit in (True, False)) if r is not None]
                     if not res:
                         continue
                     keys, st, dec = min(res, key=lambda r: len(r[0]))

@@ -27,7 +27,7 @@ import functools
 import numpy as np
 
 __all__ = ["hermite", "play_cubic", "fit_segment", "cubic_keys", "pack_cubic", "store_values",
-           "store_tangents", "linear_keys"]
+           "store_tangents", "linear_keys", "linear_keys_many", "linear_keys_reference"]
 
 FLOAT, BYTE, SHORT = 5126, 5120, 5122
 QUANT = {BYTE: 127.0, SHORT: 32767.0}
@@ -261,12 +261,21 @@ def _lin_err(seg, v0, v1, rotation: bool) -> float:
 def linear_keys(target, rotation: bool, ctype: int, tol: float, fit: bool = True):
     """Greedy LINEAR keys with fitted values: ``(keys, stored values, decoded values)`` or None.
 
-    One key when the first stored value is within ``tol`` of every frame.  Else the first key stores the first source value; a segment from key ``a`` (its stored value) to
-    frame ``b`` ends at the least-squares value over the frames it covers (normalized for
-    rotations, then stored: :func:`store_values`, decoded rotations normalized as the LINEAR
-    playback model does); from each key the next is the farthest ``b`` whose segment is within
-    ``tol`` at every frame (doubling, then bisection).  ``fit=False``: every key stores the
-    source's value at its frame."""
+    One key when the first stored value is within ``tol`` of every frame.  Else the first key
+    stores the first source value; a segment from key ``a`` (its stored value) to frame ``b`` ends
+    at the least-squares value over the frames it covers (normalized for rotations, then stored:
+    :func:`store_values`, decoded rotations normalized as the LINEAR playback model does); from
+    each key the next is the farthest ``b`` whose segment is within ``tol`` at every frame
+    (doubling, then bisection).  ``fit=False``: every key stores the source's value at its frame.
+
+    The search runs in :func:`linear_keys_many` (candidate segments judged in batches); its
+    result is that of :func:`linear_keys_reference`, which judges one segment at a time."""
+    return linear_keys_many([(target, rotation, ctype, tol, fit)])[0]
+
+
+def linear_keys_reference(target, rotation: bool, ctype: int, tol: float, fit: bool = True):
+    """:func:`linear_keys` judging one candidate segment per call (the reference the batched
+    search is tested against bit for bit)."""
     F = target.shape[0]
     st0, d0 = store_values(target[0], rotation, ctype)
     if rotation:
@@ -297,3 +306,342 @@ def linear_keys(target, rotation: bool, ctype: int, tol: float, fit: bool = True
         vdec.append(fits[lo][1])
         a = lo
     return np.asarray(keys, dtype=np.int64), np.stack(vst), np.stack(vdec)
+
+
+# -- the batched LINEAR key search ------------------------------------------------------------
+
+_UTAB = 64
+"""Segments of up to this many frames take their fractions from one table."""
+
+
+@functools.lru_cache(maxsize=4096)
+def _uu(T: int) -> float:
+    """``float((u * u).sum())`` of ``u = _fractions(T)`` (the fitted end value's denominator)."""
+    u = _fractions(T)
+    return float((u * u).sum())
+
+
+@functools.lru_cache(maxsize=1)
+def _utable():
+    """(fractions (``_UTAB + 1``, ``_UTAB``): row ``T`` is ``_fractions(T)`` padded with zeros,
+    denominators ``_uu(T)`` per row)."""
+    tab = np.zeros((_UTAB + 1, _UTAB))
+    uu = np.ones(_UTAB + 1)
+    for T in range(1, _UTAB + 1):
+        tab[T, :T] = _fractions(T)[:, 0]
+        uu[T] = _uu(T)
+    tab.flags.writeable = False
+    uu.flags.writeable = False
+    return tab, uu
+
+
+def _search(a: int, F: int, known: dict):
+    """:func:`farthest_end` from ``a`` replayed on the judged ends ``known`` (``{b: (ok, ...)}``):
+    ``(b, lo, hi)`` with ``b`` the next end to judge (``lo`` / ``hi`` the farthest end known
+    within and the nearest known not, or None), or ``(None, key, None)`` when the search is over
+    (``key`` None: ``a + 1`` is not within)."""
+    r = known.get(a + 1)
+    if r is None:
+        return a + 1, None, None
+    if not r[0]:
+        return None, None, None
+    lo, step, hi = a + 1, 1, None
+    while True:                                   # doubling
+        step *= 2
+        b = min(a + step, F - 1)
+        if b == lo:
+            break
+        r = known.get(b)
+        if r is None:
+            return b, lo, None
+        if r[0]:
+            lo = b
+            if b == F - 1:
+                break
+        else:
+            hi = b
+            break
+    while hi is not None and hi - lo > 1:         # bisection
+        mid = (lo + hi) // 2
+        r = known.get(mid)
+        if r is None:
+            return mid, lo, hi
+        if r[0]:
+            lo = mid
+        else:
+            hi = mid
+    return None, lo, None
+
+
+def _unit(x):
+    """:func:`_normalize` of component-major values ``x`` (4, ...): the same sum
+    (``((x0² + x1²) + x2²) + x3²``, NumPy's order over a last axis of four) and division."""
+    sq = x * x
+    n = np.sqrt(((sq[0] + sq[1]) + sq[2]) + sq[3])
+    return x / np.maximum(n, 1e-300)
+
+
+def _judge(allv, A, B, V0, fit, fl, div, tol, rot: bool):
+    """``(ok, stored, decoded)`` of candidate LINEAR segments ``A[i] .. B[i]`` (frame indices into
+    ``allv`` (n, frames), the targets of every search one after the other, component-major) from
+    decoded values ``V0`` (N, n): the arithmetic of :func:`linear_keys_reference` on every
+    candidate at once.  Arrays are (component, frame of the segment, candidate), rows padded to
+    the longest segment; every value is computed by the same operations on the same operands
+    (sums over frames in order, the padding adding -0.0; sums over components as NumPy's), so
+    the results have the same bits.  ``fit``: fitted end values (else the source's); ``fl``:
+    float32 values (else normalized integers ``c / div``); ``tol``: the searches' tolerances.
+    Stored and decoded values are (N, n), float32 ones as float64 (exact)."""
+    T = B - A + 1
+    N, Tm = len(B), int(T.max())
+    tab, uu = _utable()
+    if Tm <= _UTAB:
+        U = np.ascontiguousarray(tab[T, :Tm].T)                            # (Tm, N)
+        UU = uu[T]
+    else:
+        U = np.zeros((Tm, N))
+        UU = np.empty(N)
+        for i, t in enumerate(T.tolist()):
+            U[:t, i] = tab[t, :t] if t <= _UTAB else _fractions(t)[:, 0]
+            UU[i] = _uu(t)
+    steps = np.arange(Tm)[:, None]
+    mask = steps < T[None, :]                                               # (Tm, N)
+    seg = allv[:, np.minimum(A[None, :] + steps, B[None, :])]               # (n, Tm, N)
+    W = 1 - U
+    v0 = np.ascontiguousarray(V0.T)[:, None, :]                             # (n, 1, N)
+    V1 = allv[:, B]                                                         # the source's value
+    if fit.any():
+        x = U * (seg - W * v0)
+        x[:, ~mask] = -0.0                                   # x + (-0.0) is x: padding adds nothing
+        V1 = np.where(fit, x.sum(axis=1) / UU, V1)
+    if rot:
+        V1 = _unit(V1)
+    st = dec = None
+    if fl.any():
+        st = V1.astype("<f4").astype(np.float64)
+        dec = st
+    if not fl.all():
+        si = np.round(np.minimum(np.maximum(V1, -1.0), 1.0) * div)
+        di = np.maximum(si / div, -1.0)
+        st = si if st is None else np.where(fl, st, si)
+        dec = di if dec is None else np.where(fl, dec, di)
+    if rot:
+        dec = _unit(dec)
+    D = dec[:, None, :]
+    if not rot:
+        e = np.abs(v0 * W + D * U - seg)
+        err = np.where(mask, e, 0.0).max(axis=(0, 1))
+    else:
+        rows = np.ascontiguousarray(dec.T)
+        d = np.matmul(V0[:, None, :], rows[:, :, None])[:, 0, 0]           # v0 @ v1 per row
+        d = np.where(d > -1.0, d, -1.0)                    # max(-1.0, d), min(1.0, d) as Python's
+        d = np.where(d < 1.0, d, 1.0)
+        nl = _unit(v0 * W + D * U)
+        th = np.arccos(d)
+        with np.errstate(divide="ignore", invalid="ignore"):     # rows with small angles: nlerp
+            sl = (v0 * np.sin(W * th) + D * np.sin(U * th)) / np.sin(th)
+        sl = np.where(th < 1e-6, nl, sl)
+        errs = []
+        for c in (nl, sl):
+            p = c * seg
+            dd = np.abs(((p[0] + p[1]) + p[2]) + p[3])
+            ec = 2.0 * np.arccos(np.minimum(dd, 1.0))
+            errs.append(np.where(mask, ec, 0.0).max(axis=0))
+        e1 = np.where(errs[0] > 0.0, errs[0], 0.0)          # max(max(0.0, e_nl), e_sl) as Python's
+        err = np.where(errs[1] > e1, errs[1], e1)
+        err = np.where(d < 0, np.inf, err)
+    return err <= tol, st.T, dec.T
+
+
+def _wanted(a: int, F: int, width: int, known: dict, b: int, lo, hi) -> list:
+    """The ends judged next when the search from ``a`` asks for ``b`` (:func:`_search`): every
+    end up to ``width`` frames on, within a short bisection interval every end in it, else ``b``
+    alone."""
+    if b - a <= width:
+        return [e for e in range(a + 1, min(a + width, F - 1) + 1) if e not in known]
+    if hi is not None and hi - lo <= 17:
+        return [e for e in range(lo + 1, hi) if e not in known]
+    return [b]
+
+
+def _resolve(okm, K, kmax):
+    """:func:`farthest_end` of many searches at once on windows of judged ends: ``okm[i, k]``
+    whether the segment ``a_i .. a_i + k`` is within (``k = 1 .. K[i]``), ``kmax[i]`` the last
+    end's offset.  Returns ``(status, lo)``: status 0 the key at offset ``lo``, 1 no key (``k = 1``
+    fails), 2 the search leaves the window (judged further one end at a time)."""
+    L = okm.shape[0]
+    ar = np.arange(L)
+    lo = np.ones(L, dtype=np.intp)
+    hi = np.zeros(L, dtype=np.intp)
+    status = np.where(okm[:, 1], 0, 1)
+    run = okm[:, 1].copy()
+    bis = np.zeros(L, dtype=bool)
+    step = 1
+    top = okm.shape[1] - 1
+    while run.any():                              # doubling
+        step *= 2
+        b = np.minimum(step, kmax)
+        run &= b != lo
+        out = run & (b > K)
+        status[out] = 2
+        run &= ~out
+        q = okm[ar, np.minimum(b, top)]
+        up = run & q
+        lo = np.where(up, b, lo)
+        run &= ~(up & (b == kmax))
+        down = run & ~q
+        hi = np.where(down, b, hi)
+        bis |= down
+        run &= q
+    while True:                                   # bisection
+        m = bis & (hi - lo > 1)
+        if not m.any():
+            break
+        mid = (lo + hi) // 2
+        q = okm[ar, np.minimum(mid, top)]
+        lo = np.where(m & q, mid, lo)
+        hi = np.where(m & ~q, mid, hi)
+    return status, lo
+
+
+def linear_keys_many(problems) -> list:
+    """:func:`linear_keys` of every ``(target, rotation, ctype, tol, fit)`` in ``problems``.
+
+    The searches advance together, one key per round: every search judges the segments from its
+    key to each of the next ``width`` frames in one batch (:func:`_judge`, one call for the
+    rotations and one for the others; ``width`` about twice its last segment, 4 to 32 frames),
+    then takes the end :func:`farthest_end` would (:func:`_resolve`).  A search that leaves its
+    window goes on judging the ends the doubling and bisection ask for (:func:`_search`,
+    :func:`_wanted`) until its key is found."""
+    out = [None] * len(problems)
+    todo = []
+    for k, (tg, rot, ctype, tol, fit) in enumerate(problems):
+        tg = np.asarray(tg, dtype=np.float64)
+        st0, d0 = store_values(tg[0], rot, ctype)
+        if rot:
+            d0 = _normalize(d0)
+        if tg.shape[0] < 2 or _lin_err(tg, d0, d0, rot) <= tol:    # constant channel: one key
+            out[k] = (np.zeros(1, dtype=np.int64), np.stack([st0]), np.stack([d0]))
+        else:
+            todo.append((k, tg, bool(rot), ctype, float(tol), bool(fit), st0, d0))
+    if todo:
+        for (k, *_), res in zip(todo, _search_all(todo)):
+            out[k] = res
+    return out
+
+
+def _search_all(group) -> list:
+    """:func:`linear_keys_many`'s searches (each not constant, two frames or more)."""
+    L = len(group)
+    Fs = np.array([t[1].shape[0] for t in group], dtype=np.intp)
+    isrot = np.array([t[2] for t in group], dtype=bool)
+    off = np.zeros(L, dtype=np.intp)
+    allv = {}
+    for rot in (True, False):
+        sel = np.flatnonzero(isrot == rot)
+        if len(sel):
+            off[sel] = np.concatenate([[0], np.cumsum(Fs[sel])[:-1]])
+            allv[rot] = np.ascontiguousarray(np.concatenate([group[i][1] for i in sel]).T)  # (n, frames)
+    tol = np.array([t[4] for t in group])
+    fit = np.array([t[5] for t in group], dtype=bool)
+    fl = np.array([t[3] == FLOAT for t in group], dtype=bool)
+    div = np.array([QUANT.get(t[3], 1.0) for t in group])
+    Fm = int(Fs.max())
+    n = 4                                            # values of other channels: the first three
+    keys = np.zeros((L, Fm), dtype=np.int64)
+    vst = np.zeros((L, Fm, n))
+    vdec = np.zeros((L, Fm, n))
+    for i, t in enumerate(group):
+        vst[i, 0, :len(t[6])] = t[6]
+        vdec[i, 0, :len(t[7])] = t[7]
+    cnt = np.ones(L, dtype=np.intp)
+    a = np.zeros(L, dtype=np.intp)
+    width = np.full(L, 4, dtype=np.intp)
+    V0 = vdec[:, 0].copy()
+    live = np.ones(L, dtype=bool)
+    failed = np.zeros(L, dtype=bool)
+    slow = {}                                  # lane: ends judged from its key (left its window)
+
+    def judge(g, A, B):                        # candidates of lanes g: segments A .. B (own frames)
+        N = len(g)
+        ok = np.zeros(N, dtype=bool)
+        st = np.zeros((N, n))
+        dec = np.zeros((N, n))
+        r = isrot[g]
+        for rot, sel in ((True, np.flatnonzero(r)), (False, np.flatnonzero(~r))):
+            if len(sel):
+                gs = g[sel]
+                m = 4 if rot else 3
+                o, s1, d1 = _judge(allv[rot], off[gs] + A[sel], off[gs] + B[sel], V0[gs, :m],
+                                   fit[gs], fl[gs], div[gs], tol[gs], rot)
+                ok[sel] = o
+                st[sel, :m] = s1
+                dec[sel, :m] = d1
+        return ok, st, dec
+
+    def commit(i, lo, st, dec):                # lanes i (array) take keys at a + lo
+        c = cnt[i]
+        keys[i, c] = a[i] + lo
+        vst[i, c] = st
+        vdec[i, c] = dec
+        V0[i] = dec
+        cnt[i] = c + 1
+        width[i] = np.minimum(np.maximum(2 * lo, 4), 32)
+        a[i] += lo
+        live[i] &= a[i] < Fs[i] - 1
+
+    while live.any():
+        act = np.flatnonzero(live)
+        if slow:
+            act = act[~np.isin(act, list(slow))]
+        if len(act):
+            kmax = Fs[act] - 1 - a[act]
+            K = np.minimum(width[act], kmax)
+            N = int(K.sum())
+            li = np.repeat(np.arange(len(act)), K)
+            first = np.cumsum(K) - K
+            kk = np.arange(N) - first[li] + 1
+            g = act[li]
+            ok, st, dec = judge(g, a[g], a[g] + kk)
+            okm = np.zeros((len(act), int(K.max()) + 1), dtype=bool)
+            okm[li, kk] = ok
+            status, lo = _resolve(okm, K, kmax)
+            sel = status == 0
+            if sel.any():
+                rows = (first + lo - 1)[sel]
+                commit(act[sel], lo[sel], st[rows], dec[rows])
+            bad = status == 1
+            failed[act[bad]] = True
+            live[act[bad]] = False
+            for p in np.flatnonzero(status == 2).tolist():
+                i = int(act[p])
+                base, r0 = int(a[i]), int(first[p])
+                slow[i] = {base + k: (bool(ok[r0 + k - 1]), st[r0 + k - 1], dec[r0 + k - 1])
+                           for k in range(1, int(K[p]) + 1)}
+        if slow:
+            cl, cb = [], []
+            for i in list(slow):
+                known = slow[i]
+                b, lo, hi = _search(int(a[i]), int(Fs[i]), known)
+                if b is None:                            # the window's first end was within
+                    r = known[lo]
+                    del slow[i]
+                    commit(np.array([i]), np.array([lo - int(a[i])]), r[1][None], r[2][None])
+                    continue
+                for e in _wanted(int(a[i]), int(Fs[i]), int(width[i]), known, b, lo, hi):
+                    cl.append(i)
+                    cb.append(e)
+            if cl:
+                g = np.asarray(cl, dtype=np.intp)
+                ok, st, dec = judge(g, a[g], np.asarray(cb, dtype=np.intp))
+                okl = ok.tolist()
+                for r, (i, e) in enumerate(zip(cl, cb)):
+                    slow[i][e] = (okl[r], st[r], dec[r])
+    res = []
+    for i, t in enumerate(group):
+        if failed[i]:
+            res.append(None)
+            continue
+        c, m = int(cnt[i]), t[1].shape[1]
+        st = vst[i, :c, :m]
+        res.append((keys[i, :c].copy(), st.astype("<f4") if fl[i] else st.copy(), vdec[i, :c, :m].copy()))
+    return res
