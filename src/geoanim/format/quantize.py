@@ -213,6 +213,62 @@ def translation_scale(clip: Clip, kt: np.ndarray, keyed: np.ndarray) -> float:
     return s if math.isfinite(s) and s > 0 else 1.0
 
 
+_MASKS = np.array([(1 << w) - 1 for w in range(65)], dtype=np.uint64)
+
+
+def field_masks(widths) -> np.ndarray:
+    """``2^w - 1`` (uint64) of each width ``w`` (0..64)."""
+    return _MASKS[np.asarray(widths, dtype=np.int64)]
+
+
+def put_fields(words: np.ndarray, pos, values, widths):
+    """ORs fields into the LSB-first bit string ``words`` (uint64, little-endian bit order: bit
+    ``p`` is bit ``p % 64`` of word ``p // 64``), in place: field ``i`` holds the low
+    ``widths[i]`` (0..64) bits of ``values[i]`` at bit ``pos[i]``.  The positions must not
+    decrease and the fields must not overlap; ``words`` needs a word beyond the last field's."""
+    pos = np.asarray(pos, dtype=np.int64).reshape(-1)
+    w = np.asarray(widths, dtype=np.int64).reshape(-1)
+    if not len(pos):
+        return
+    v = np.asarray(values, dtype=np.uint64).reshape(-1) & field_masks(w)
+    i = pos >> 6
+    sh = pos & 63
+    lo = v << sh.astype(np.uint64)
+    first = np.flatnonzero(np.diff(i, prepend=-1))
+    words[i[first]] |= np.bitwise_or.reduceat(lo, first)
+    c = np.flatnonzero(sh + w > 64)
+    if len(c):
+        words[i[c] + 1] |= v[c] >> (64 - sh[c]).astype(np.uint64)
+
+
+def words_of(buf: bytes) -> np.ndarray:
+    """``buf`` as uint64 words of an LSB-first bit string (:func:`put_fields`), zero-padded
+    with at least one whole word past its end (what :func:`get_fields` reads)."""
+    out = np.zeros(len(buf) // 8 + 2, dtype="<u8")
+    out.view(np.uint8)[:len(buf)] = np.frombuffer(buf, dtype=np.uint8)
+    return out.astype(np.uint64, copy=False)
+
+
+def get_fields(words: np.ndarray, pos, widths) -> np.ndarray:
+    """Fields of ``widths`` (0..64 bits) at bit positions ``pos`` of the bit string ``words``
+    (:func:`words_of`): uint64 values, in the broadcast shape of ``pos`` and ``widths``."""
+    pos = np.asarray(pos, dtype=np.int64)
+    i = pos >> 6
+    sh = (pos & 63).astype(np.uint64)
+    v = words[i]
+    v >>= sh
+    hi = words[i + 1]
+    hi <<= np.uint64(1)
+    hi <<= np.uint64(63) - sh
+    v |= hi
+    return v & field_masks(widths)
+
+
+def words_bytes(words: np.ndarray, n: int) -> bytes:
+    """The first ``n`` bytes of the bit string ``words``."""
+    return words.astype("<u8", copy=False).tobytes()[:n]
+
+
 def pack_fields(values: np.ndarray, widths: np.ndarray) -> bytes:
     """Fields of mixed widths as one LSB-first bit string, zero-padded to a byte.
 
@@ -225,11 +281,9 @@ def pack_fields(values: np.ndarray, widths: np.ndarray) -> bytes:
     total = int(w.sum())
     if total == 0:
         return b""
-    owner = np.repeat(np.arange(len(v)), w)
-    start = np.cumsum(w) - w
-    bit = np.arange(total) - np.repeat(start, w)
-    bits = ((v[owner] >> bit.astype(np.uint64)) & np.uint64(1)).astype(np.uint8)
-    return np.packbits(bits, bitorder="little").tobytes()
+    words = np.zeros(total // 64 + 2, dtype=np.uint64)
+    put_fields(words, np.cumsum(w) - w, v, w)
+    return words_bytes(words, (total + 7) // 8)
 
 
 def unpack_fields(buf: bytes, widths: np.ndarray, what: str = "bit string") -> np.ndarray:
@@ -239,18 +293,11 @@ def unpack_fields(buf: bytes, widths: np.ndarray, what: str = "bit string") -> n
     total = int(w.sum())
     if len(buf) != (total + 7) // 8:
         raise FormatError(f"{what} has {len(buf)} bytes, expected {(total + 7) // 8}")
-    n = len(w)
     if total == 0:
-        return np.zeros(n, dtype=np.uint64)
-    raw = np.unpackbits(np.frombuffer(buf, dtype=np.uint8), bitorder="little")
-    if np.any(raw[total:]):
+        return np.zeros(len(w), dtype=np.uint64)
+    if total & 7 and buf[-1] >> (total & 7):
         raise FormatError(f"{what} has nonzero padding bits")
-    owner = np.repeat(np.arange(n), w)
-    start = np.cumsum(w) - w
-    bit = (np.arange(total) - np.repeat(start, w)).astype(np.uint64)
-    out = np.zeros(n, dtype=np.uint64)
-    np.add.at(out, owner, raw[:total].astype(np.uint64) << bit)
-    return out
+    return get_fields(words_of(buf), np.cumsum(w) - w, w)
 
 
 def signed_bits(s: np.ndarray) -> int:
@@ -303,9 +350,24 @@ BLOCK = 16
 """Segments per block of a version-3 rotation track (each block has its own field widths)."""
 
 
-def block_widths(s: np.ndarray) -> np.ndarray:
-    """``(ceil(n / BLOCK), 3)`` fewest two's-complement widths of each block of ``s (n, 3)``."""
-    s = np.asarray(s, dtype=np.int64)
-    nb = (len(s) + BLOCK - 1) // BLOCK
-    return np.array([[signed_bits(s[b * BLOCK:(b + 1) * BLOCK, c]) for c in range(3)] for b in range(nb)],
-                    dtype=np.int64).reshape(nb, 3)
+_POW2 = np.left_shift(np.int64(1), np.arange(63, dtype=np.int64))
+
+
+def bit_lengths(u) -> np.ndarray:
+    """``int.bit_length`` of each value of ``u`` (int64, >= 0)."""
+    return np.searchsorted(_POW2, u, side="right")
+
+
+def block_widths(s: np.ndarray, starts=None) -> np.ndarray:
+    """``(blocks, 3)`` fewest two's-complement widths (:func:`signed_bits`) of each block of
+    ``s (n, 3)``: the rows from each of ``starts`` (increasing, default every
+    :data:`BLOCK` rows) to the next start or the end."""
+    s = np.asarray(s, dtype=np.int64).reshape(-1, 3)
+    if starts is None:
+        starts = np.arange(0, len(s), BLOCK)
+    if not len(starts):
+        return np.zeros((0, 3), dtype=np.int64)
+    # x and -x - 1 (x < 0) need the same bits; doubled, plus 1 for any nonzero x, the bit
+    # length of a block's largest is its signed width
+    g = ((s ^ (s >> 63)) << 1) | (s != 0)
+    return bit_lengths(np.maximum.reduceat(g, starts, axis=0)).astype(np.int64)

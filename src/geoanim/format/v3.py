@@ -21,7 +21,8 @@ from ..clip import Skeleton
 from .container import Reader, check_finite, framed_payload, framed_version, read_sections, section, \
     str_bytes, xtra_body
 from .contents import FLAG_REQUIRED, MAGIC, MAX_FRAMES, MAX_JOINTS, METRIC_RANGE, SOURCE_CODES
-from .quantize import BLOCK, dequantize_quaternions, quantize_quaternions, block_widths, from_signed, pack_fields, read_fields, to_signed, unpack_fields
+from .quantize import BLOCK, block_widths, dequantize_quaternions, get_fields, pack_fields, put_fields, quantize_quaternions, \
+    unpack_fields, words_bytes, words_of
 
 VERSION3 = (3, 0)
 
@@ -262,26 +263,88 @@ def _key_list_body(frames: np.ndarray) -> bytes:
     return struct.pack("<IIB", len(d), dmin, dbits) + pack_fields(c, np.full(len(c), dbits))
 
 
-def _rot_track_body(t: RotTrack) -> bytes:
-    s = np.asarray(t.s, dtype=np.int64)
-    wb = block_widths(s)
-    vals = [np.array([t.q_index], np.uint64), np.asarray(t.q_codes, dtype=np.uint64)]
-    widths = [np.array([2]), np.full(3, t.qbits)]
-    for b in range(len(wb)):
-        blk = s[b * BLOCK:(b + 1) * BLOCK]
-        w = np.broadcast_to(wb[b], blk.shape)
-        vals += [wb[b].astype(np.uint64), from_signed(blk, w).reshape(-1)]
-        widths += [np.full(3, WIDTH_BITS), w.reshape(-1)]
-    return struct.pack("<IBf", t.key_list, t.qbits, t.vstep) + pack_fields(np.concatenate(vals),
-                                                                           np.concatenate(widths))
+SEGMENT_CHUNK = 1 << 12
+"""Segments whose velocity fields are (un)packed in one pass: the temporaries stay small
+(under 100 kB, reused from one pass to the next)."""
 
 
-def _vec_track_body(t: VecTrack) -> bytes:
-    b = np.asarray(t.bits, dtype=np.int64)
-    u = np.asarray(t.u, dtype=np.uint64)
-    return (struct.pack("<I3Bf3f", t.key_list, *[int(x) for x in b], t.step,
-                        *[float(x) for x in t.base])
-            + pack_fields(u.reshape(-1), np.tile(b, len(u))))
+_HALF = np.array([1] + [1 << (w - 1) for w in range(1, 64)], dtype=np.int64)
+"""``2^(w - 1)`` for a signed field of ``w`` bits (1 for ``w = 0``, whose value is 0)."""
+
+
+def _block_fields(W: np.ndarray, cnt: np.ndarray, start: np.ndarray):
+    """``(pos, widths)`` of the velocity fields of blocks of widths ``W (nb, 3)`` holding
+    ``cnt (nb,)`` segments whose fields start at bit ``start (nb,)``: flat bit positions and
+    widths in (block, segment, component) order."""
+    fw = np.repeat(W, cnt, axis=0).reshape(-1)
+    pos = np.cumsum(fw)
+    pos -= fw
+    pos += np.repeat(start - pos[3 * (np.cumsum(cnt) - cnt)], 3 * cnt)
+    return pos, fw
+
+
+def _rot_tracks_bytes(tracks: list) -> bytes:
+    """The keyed rotation tracks ``tracks``, in order: each its 9 bytes (list, qbits, vstep)
+    and its bit string padded to a byte (§3.5), all packed together."""
+    T = len(tracks)
+    if not T:
+        return b""
+    heads = np.frombuffer(b"".join(struct.pack("<IBf", t.key_list, t.qbits, t.vstep) for t in tracks),
+                          dtype=np.uint8).reshape(T, 9)
+    qk = np.array([int(t.qbits) for t in tracks], dtype=np.int64)
+    S = [np.asarray(t.s, dtype=np.int64).reshape(-1, 3) for t in tracks]
+    n = np.array([len(x) for x in S], dtype=np.int64)
+    s = np.concatenate(S)
+    nb = (n + BLOCK - 1) // BLOCK
+    NB = int(nb.sum())
+    boff = np.cumsum(nb) - nb                       # each track's first block
+    bt = np.repeat(np.arange(T), nb)                # each block's track
+    bk = np.arange(NB) - boff[bt]                   # its index in the track
+    bfirst = (np.cumsum(n) - n)[bt] + BLOCK * bk    # its first segment (row of s)
+    cnt = np.minimum(BLOCK, n[bt] - BLOCK * bk)
+    W = block_widths(s, bfirst)
+    wsum = W.sum(axis=1)
+    cb = np.concatenate([[0], np.cumsum(WIDTH_BITS * 3 + cnt * wsum)])
+    tbytes = (72 + 2 + 3 * qk + cb[boff + nb] - cb[boff] + 7) // 8
+    tstart = 8 * (np.cumsum(tbytes) - tbytes)      # each track's first bit
+    bpos = (tstart + 74 + 3 * qk - cb[boff])[bt] + cb[:-1]   # each block's width fields
+    size = int(tbytes.sum())
+    words = np.zeros(size // 8 + 2, dtype=np.uint64)
+    hv = np.concatenate([heads, np.array([[int(t.q_index)] for t in tracks], dtype=np.uint64),
+                         np.array([np.asarray(t.q_codes, dtype=np.uint64).reshape(3) for t in tracks])], axis=1)
+    hw = np.concatenate([np.full((T, 9), 8), np.full((T, 1), 2), np.repeat(qk[:, None], 3, axis=1)], axis=1)
+    put_fields(words, tstart[:, None] + (np.cumsum(hw, axis=1) - hw), hv, hw)
+    put_fields(words, bpos[:, None] + WIDTH_BITS * np.arange(3), W, WIDTH_BITS)
+    for b0 in range(0, NB, SEGMENT_CHUNK // BLOCK):
+        b1 = min(NB, b0 + SEGMENT_CHUNK // BLOCK)
+        pos, fw = _block_fields(W[b0:b1], cnt[b0:b1], bpos[b0:b1] + 3 * WIDTH_BITS)
+        put_fields(words, pos, s[bfirst[b0]:bfirst[b1 - 1] + cnt[b1 - 1]].view(np.uint64), fw)
+    return words_bytes(words, size)
+
+
+def _vec_tracks_bytes(tracks: list) -> bytes:
+    """The keyed vector tracks ``tracks``, in order: each its 23 bytes (list, bits, step, base)
+    and its bit string padded to a byte (§3.6), all packed together."""
+    T = len(tracks)
+    if not T:
+        return b""
+    b = np.array([np.asarray(t.bits, dtype=np.int64).reshape(3) for t in tracks])
+    heads = np.frombuffer(b"".join(struct.pack("<I3Bf3f", t.key_list, *[int(x) for x in bt], t.step,
+                                               *[float(x) for x in t.base]) for t, bt in zip(tracks, b)),
+                          dtype=np.uint8).reshape(T, 23)
+    U = [np.asarray(t.u, dtype=np.uint64).reshape(-1, 3) for t in tracks]
+    n1 = np.array([len(x) for x in U], dtype=np.int64)
+    bsum = b.sum(axis=1)
+    tbytes = 23 + (n1 * bsum + 7) // 8
+    tstart = 8 * (np.cumsum(tbytes) - tbytes)
+    size = int(tbytes.sum())
+    words = np.zeros(size // 8 + 2, dtype=np.uint64)
+    put_fields(words, tstart[:, None] + 8 * np.arange(23), heads, 8)
+    rt = np.repeat(np.arange(T), n1)
+    k = np.arange(len(rt)) - (np.cumsum(n1) - n1)[rt]
+    pos = (tstart[rt] + 8 * 23 + k * bsum[rt])[:, None] + (np.cumsum(b, axis=1) - b)[rt]
+    put_fields(words, pos, np.concatenate(U), b[rt])
+    return words_bytes(words, size)
 
 
 def _modes(const, rest) -> np.ndarray:
@@ -294,22 +357,25 @@ def _modes(const, rest) -> np.ndarray:
 def _rot_body(t: Tracks) -> bytes:
     m = _modes(t.rot_const, t.rot_rest)
     out = [m.tobytes()]
-    for j in range(t.joints):
-        if m[j] == 0:
-            qb = 31 if t.rot_qbits is None else int(t.rot_qbits[j])
-            ix, cd = quantize_quaternions(np.asarray(t.rot_values[j], float)[None], qb)
-            out.append(struct.pack("<B", qb) + pack_fields(np.concatenate([ix.astype(np.uint64), cd[0]]),
+    js = np.nonzero(m == 0)[0]
+    if len(js):
+        qbs = [31 if t.rot_qbits is None else int(t.rot_qbits[j]) for j in js]
+        values = np.array([np.asarray(t.rot_values[j], dtype=float) for j in js]).reshape(-1, 4)
+        ix, cd = np.zeros(len(js), dtype=np.uint8), np.zeros((len(js), 3), dtype=np.uint64)
+        for qb in set(qbs):
+            sel = np.array(qbs) == qb
+            ix[sel], cd[sel] = quantize_quaternions(values[sel], qb)
+        for i, qb in enumerate(qbs):
+            out.append(struct.pack("<B", qb) + pack_fields(np.concatenate([ix[i:i + 1].astype(np.uint64), cd[i]]),
                                                            [2, qb, qb, qb]))
-    out += [_rot_track_body(t.rot_tracks[int(j)]) for j in np.nonzero(m == 1)[0]]
+    out.append(_rot_tracks_bytes([t.rot_tracks[int(j)] for j in np.nonzero(m == 1)[0]]))
     return b"".join(out)
 
 
 def _vec_body(const, values, tracks, rest=None) -> bytes:
     m = _modes(const, rest)
-    out = [m.tobytes(), np.asarray(values[m == 0], dtype="<f8").tobytes()]
-    for j in np.nonzero(m == 1)[0]:
-        out.append(_vec_track_body(tracks[int(j)]))
-    return b"".join(out)
+    return b"".join([m.tobytes(), np.asarray(values[m == 0], dtype="<f8").tobytes(),
+                     _vec_tracks_bytes([tracks[int(j)] for j in np.nonzero(m == 1)[0]])])
 
 
 def _check(t: Tracks):
@@ -495,16 +561,38 @@ def _read_rots(body: bytes, J: int, lists: list, skeleton):
     const = ~keyed
     values = np.asarray(skeleton.rest_rotations, dtype=np.float64).copy()
     qbits = np.zeros(J, dtype=np.int64)
+    cj, cf = [], []
     for j in np.nonzero(m == 0)[0]:
         qb = r.u8()
         if not (QBITS[0] <= qb <= QBITS[1]):
             raise FormatError(f"ROTS: joint {j}: constant width {qb} outside {QBITS[0]}..{QBITS[1]}")
-        f = unpack_fields(r.take((2 + 3 * qb + 7) // 8), [2, qb, qb, qb], f"ROTS joint {j}")
-        values[j] = dequantize_quaternions(f[:1], f[1:][None], qb)[0]
+        x = int.from_bytes(r.take((2 + 3 * qb + 7) // 8), "little")
+        if x >> (2 + 3 * qb):
+            raise FormatError(f"ROTS joint {j} has nonzero padding bits")
+        mask = (1 << qb) - 1
+        cj.append(j)
+        cf.append((x & 3, x >> 2 & mask, x >> 2 + qb & mask, x >> 2 + 2 * qb & mask))
         qbits[j] = qb
-    tracks = {}
-    bits = np.unpackbits(np.frombuffer(body, dtype=np.uint8), bitorder="little")
-    for j in np.nonzero(keyed)[0]:
+    for qb in set(qbits[cj].tolist()):
+        sel = np.array(cj)[qbits[cj] == qb]
+        f = np.array([c for j, c in zip(cj, cf) if qbits[j] == qb], dtype=np.uint64)
+        values[sel] = dequantize_quaternions(f[:, 0], f[:, 1:], qb)
+    tracks = _read_rot_tracks(r, body, np.nonzero(keyed)[0], lists)
+    r.done()
+    return const, values, tracks, m == 2, qbits
+
+
+_WIDTH_SUM = [(h & 31) + (h >> 5 & 31) + (h >> 10 & 31) for h in range(1 << 3 * WIDTH_BITS)]
+"""Sum of the three 5-bit widths packed in each 15-bit block head."""
+
+
+def _read_rot_tracks(r: Reader, body: bytes, joints, lists: list) -> dict:
+    """The keyed rotation tracks of ``joints`` read from ``r`` (over ``body``) on, in order:
+    {joint: RotTrack}.  Each block's widths are read in turn (they set where the next block
+    starts); then every velocity field of every track in one pass."""
+    L = 8 * len(body)
+    heads, bpos, bw = [], [], []
+    for j in joints:
         k = _list_of(r, lists)
         qk, vstep = r.unpack("Bf")
         if not (QBITS[0] <= qk <= QBITS[1]):
@@ -513,24 +601,60 @@ def _read_rots(body: bytes, J: int, lists: list, skeleton):
             raise FormatError(f"ROTS: joint {j}: velocity quantum {vstep!r} is not finite and positive")
         n = len(lists[k]) - 1
         what = f"ROTS joint {j}"
-        head, pos = read_fields(bits, 8 * r.pos, [2, qk, qk, qk], what)
-        nb = (n + BLOCK - 1) // BLOCK
-        wb = np.zeros((nb, 3), dtype=np.int64)
-        s = np.zeros((n, 3), dtype=np.int64)
-        for b in range(nb):
-            w, pos = read_fields(bits, pos, [WIDTH_BITS] * 3, what)
-            cnt = min(n, (b + 1) * BLOCK) - b * BLOCK
-            u, pos = read_fields(bits, pos, np.tile(w.astype(np.int64), cnt), what)
-            wb[b] = w
-            s[b * BLOCK:b * BLOCK + cnt] = to_signed(u.reshape(cnt, 3), w.astype(np.int64)[None, :])
-        end = (pos + 7) // 8
-        if np.any(bits[pos:8 * end]):
+        pos = 8 * r.pos
+        need = 2 + 3 * qk
+        if pos + need > L:
+            raise FormatError(f"{what}: needs {need} more bits, only {L - pos} left")
+        x = int.from_bytes(body[r.pos:r.pos + 13], "little")
+        mask = (1 << qk) - 1
+        heads.append((int(j), k, qk, float(vstep), n, x & 3, (x >> 2 & mask, x >> 2 + qk & mask, x >> 2 + 2 * qk & mask)))
+        pos += need
+        last = n - BLOCK * ((n - 1) // BLOCK)   # segments in the last block
+        for b0 in range(0, n, BLOCK):
+            q = pos >> 3
+            h = int.from_bytes(body[q:q + 3], "little") >> (pos & 7) & 0x7FFF
+            need = (BLOCK if b0 + BLOCK < n else last) * _WIDTH_SUM[h]
+            if pos + 3 * WIDTH_BITS + need > L:
+                if pos + 3 * WIDTH_BITS > L:
+                    raise FormatError(f"{what}: needs {3 * WIDTH_BITS} more bits, only {L - pos} left")
+                raise FormatError(f"{what}: needs {need} more bits, only {L - pos - 3 * WIDTH_BITS} left")
+            pos += 3 * WIDTH_BITS
+            bpos.append(pos)
+            bw.append(h)
+            pos += need
+        if pos & 7 and body[pos >> 3] >> (pos & 7):
             raise FormatError(f"{what} has nonzero padding bits")
-        r.take(end - r.pos)
-        tracks[int(j)] = RotTrack(key_list=k, qbits=int(qk), q_index=int(head[0]), q_codes=head[1:4].copy(),
-                                  vstep=float(vstep), s=s, vbits=wb)
-    r.done()
-    return const, values, tracks, m == 2, qbits
+        r.take((pos + 7) // 8 - r.pos)
+    if not heads:
+        return {}
+    bpos = np.array(bpos, dtype=np.int64)
+    h = np.array(bw, dtype=np.int64)
+    W = np.stack([h & 31, h >> 5 & 31, h >> 10 & 31], axis=1)
+    NB = len(h)
+    n = np.array([x[4] for x in heads], dtype=np.int64)
+    nb = (n + BLOCK - 1) // BLOCK
+    cnt = np.full(NB, BLOCK, dtype=np.int64)
+    cnt[np.cumsum(nb) - 1] = n - BLOCK * (nb - 1)
+    s = np.empty((int(n.sum()), 3), dtype=np.int64)
+    words = words_of(body)
+    s0 = 0
+    for b0 in range(0, NB, SEGMENT_CHUNK // BLOCK):
+        b1 = min(NB, b0 + SEGMENT_CHUNK // BLOCK)
+        pos, fw = _block_fields(W[b0:b1], cnt[b0:b1], bpos[b0:b1])
+        u = get_fields(words, pos, fw).view(np.int64)
+        half = _HALF[fw]
+        u -= np.where(u >= half, half << 1, 0)
+        s.reshape(-1)[s0:s0 + len(u)] = u
+        s0 += len(u)
+    tracks = {}
+    seg = blk = 0
+    for j, k, qk, vstep, n, qi, qc in heads:
+        nb = (n + BLOCK - 1) // BLOCK
+        tracks[j] = RotTrack(key_list=k, qbits=int(qk), q_index=int(qi), q_codes=np.array(qc, dtype=np.uint64),
+                             vstep=vstep, s=s[seg:seg + n], vbits=W[blk:blk + nb])
+        seg += n
+        blk += nb
+    return tracks
 
 
 def _read_vecs(body: bytes, J: int, lists: list, what: str, rest_values):
@@ -543,19 +667,34 @@ def _read_vecs(body: bytes, J: int, lists: list, what: str, rest_values):
     check_finite(cv, what)
     values = np.asarray(rest_values, dtype=np.float64).copy()
     values[m == 0] = cv
-    tracks = {}
+    heads = []
     for j in np.nonzero(keyed)[0]:
         k = _list_of(r, lists)
         bx, by, bz, step, b0, b1, b2 = r.unpack("3Bf3f")
-        b = np.array([bx, by, bz], dtype=np.int64)
-        if np.any(b > TBITS_MAX):
+        if max(bx, by, bz) > TBITS_MAX:
             raise FormatError(f"{what}: joint {j}: bad bit widths")
         if not (math.isfinite(step) and step > 0 and all(math.isfinite(x) for x in (b0, b1, b2))):
             raise FormatError(f"{what}: joint {j}: step or base is not finite (step > 0)")
         n1 = len(lists[k])
-        widths = np.tile(b, n1)
-        u = unpack_fields(r.take((int(widths.sum()) + 7) // 8), widths, f"{what} joint {j}")
-        tracks[int(j)] = VecTrack(key_list=k, bits=b, step=float(step), base=np.array([b0, b1, b2]),
-                                  u=u.reshape(n1, 3))
+        nbits = n1 * (bx + by + bz)
+        start = r.pos
+        buf = r.take((nbits + 7) // 8)
+        if nbits & 7 and buf[-1] >> (nbits & 7):
+            raise FormatError(f"{what} joint {j} has nonzero padding bits")
+        heads.append((int(j), k, (bx, by, bz), float(step), (b0, b1, b2), n1, 8 * start))
+    if not heads:
+        r.done()
+        return const, values, {}, m == 2
+    b = np.array([h[2] for h in heads], dtype=np.int64)
+    n1 = np.array([h[5] for h in heads], dtype=np.int64)
+    start = np.array([h[6] for h in heads], dtype=np.int64)
+    rt = np.repeat(np.arange(len(heads)), n1)
+    k = np.arange(len(rt)) - (np.cumsum(n1) - n1)[rt]
+    pos = (start[rt] + k * b.sum(axis=1)[rt])[:, None] + (np.cumsum(b, axis=1) - b)[rt]
+    u = get_fields(words_of(body), pos, b[rt])
+    tracks = {}
+    for i, (j, k, _, step, base, n, _) in enumerate(heads):
+        a = int(n1[:i].sum())
+        tracks[j] = VecTrack(key_list=k, bits=b[i], step=step, base=np.array(base), u=u[a:a + n])
     r.done()
     return const, values, tracks, m == 2
