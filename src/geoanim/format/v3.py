@@ -21,8 +21,8 @@ from ..clip import Skeleton
 from .container import Reader, check_finite, framed_payload, framed_version, read_sections, section, \
     str_bytes, xtra_body
 from .contents import FLAG_REQUIRED, MAGIC, MAX_FRAMES, MAX_JOINTS, METRIC_RANGE, SOURCE_CODES
-from .quantize import BLOCK, block_widths, dequantize_quaternions, get_fields, pack_fields, put_fields, quantize_quaternions, \
-    unpack_fields, words_bytes, words_of
+from .quantize import BLOCK, bit_lengths, block_widths, dequantize_quaternions, get_fields, pack_fields, put_fields, \
+    quantize_quaternions, words_bytes, words_of
 
 VERSION3 = (3, 0)
 
@@ -253,14 +253,29 @@ def is_v3(data: bytes) -> bool:
 # pack
 # ---------------------------------------------------------------------------
 
-def _key_list_body(frames: np.ndarray) -> bytes:
-    d = np.diff(np.asarray(frames, dtype=np.int64))
-    dmin = int(d.min())
-    c = d - dmin
-    dbits = int(c.max()).bit_length()
-    if dbits > DBITS_MAX:
+def _keys_body(lists: list) -> bytes:
+    """The KEYS body (§3.4): the count, then each key list's ``n``, ``dmin``, ``dbits`` and its
+    codes (all lists' codes packed together)."""
+    L = len(lists)
+    if not L:
+        return struct.pack("<I", 0)
+    d = [np.diff(np.asarray(k, dtype=np.int64)) for k in lists]
+    n = np.array([len(x) for x in d], dtype=np.int64)
+    d = np.concatenate(d)
+    first = np.cumsum(n) - n
+    dmin = np.minimum.reduceat(d, first)
+    c = d - np.repeat(dmin, n)
+    dbits = bit_lengths(np.maximum.reduceat(c, first))
+    if np.any(dbits > DBITS_MAX):
         raise GeoanimError("key spacing too large for the container")
-    return struct.pack("<IIB", len(d), dmin, dbits) + pack_fields(c, np.full(len(c), dbits))
+    heads = [struct.pack("<IIB", int(a), int(b), int(w)) for a, b, w in zip(n, dmin, dbits)]
+    lbytes = 9 + (n * dbits + 7) // 8
+    lstart = 4 + np.cumsum(lbytes) - lbytes
+    words = np.zeros((4 + int(lbytes.sum())) // 8 + 2, dtype=np.uint64)
+    put_fields(words, 8 * (lstart[:, None] + np.arange(9)), np.frombuffer(b"".join(heads), dtype=np.uint8), 8)
+    fw = np.repeat(dbits, n)
+    put_fields(words, np.repeat(8 * (lstart + 9), n) + (np.arange(len(c)) - np.repeat(first, n)) * fw, c, fw)
+    return struct.pack("<I", L) + words_bytes(words, 4 + int(lbytes.sum()))[4:]
 
 
 SEGMENT_CHUNK = 1 << 12
@@ -362,7 +377,7 @@ def _rot_body(t: Tracks) -> bytes:
         qbs = [31 if t.rot_qbits is None else int(t.rot_qbits[j]) for j in js]
         values = np.array([np.asarray(t.rot_values[j], dtype=float) for j in js]).reshape(-1, 4)
         ix, cd = np.zeros(len(js), dtype=np.uint8), np.zeros((len(js), 3), dtype=np.uint64)
-        for qb in set(qbs):
+        for qb in set(qbs):                  # each quaternion's codes depend on it alone
             sel = np.array(qbs) == qb
             ix[sel], cd[sel] = quantize_quaternions(values[sel], qb)
         for i, qb in enumerate(qbs):
@@ -402,7 +417,7 @@ def pack(t: Tracks) -> bytes:
                         SOURCE_CODES.get(t.source_format, 0)) + str_bytes(t.name, "I"))
     rec = np.zeros(J, dtype=np.dtype([("b", "<f8"), ("g", "<f8"), ("s", "u1")]))
     rec["b"], rec["g"], rec["s"] = t.beta, t.gamma, t.side
-    keys = struct.pack("<I", len(t.key_lists)) + b"".join(_key_list_body(k) for k in t.key_lists)
+    keys = _keys_body(t.key_lists)
     rots = _rot_body(t)
     parts = [section(b"HEAD", head), section(b"SKEL", skeleton_v3(t)), section(b"METR", rec.tobytes()),
              section(b"KEYS", keys), section(b"ROTS", rots),
@@ -515,6 +530,10 @@ def _no_constant(name):
     raise ValueError(f"{name} is not JSON")
 
 
+KEYS_CHUNK = 1 << 12
+"""Segments of the key lists decoded in one pass (a longer list is decoded alone)."""
+
+
 def _read_keys(body: bytes, F: int, J: int) -> list:
     r = Reader(body, "KEYS")
     L = r.u32()
@@ -522,21 +541,54 @@ def _read_keys(body: bytes, F: int, J: int) -> list:
         raise FormatError(f"KEYS: {L} key lists for {J} joints")
     if F == 1 and L:
         raise FormatError("KEYS: a one-frame clip has no key lists")
-    out = []
+    heads = []
     total = 0
-    for i in range(L):
-        n, dmin, dbits = r.unpack("IIB")
-        total += n
-        if total > MAX_SEGMENTS:
-            raise FormatError(f"KEYS: more than {MAX_SEGMENTS} segments in all")
-        if not (1 <= n <= F - 1) or dmin < 1 or dbits > DBITS_MAX:
-            raise FormatError(f"KEYS: list {i} has bad fields (n {n}, dmin {dmin}, dbits {dbits})")
-        c = unpack_fields(r.take((n * dbits + 7) // 8), np.full(n, dbits), f"KEYS list {i}").astype(np.int64)
-        f = np.concatenate([[0], np.cumsum(c + dmin)])
-        if f[-1] != F - 1:
-            raise FormatError(f"KEYS: list {i} ends at frame {f[-1]}, not {F - 1}")
-        out.append(f)
-    r.done()
+    try:
+        for i in range(L):
+            n, dmin, dbits = r.unpack("IIB")
+            total += n
+            if total > MAX_SEGMENTS:
+                raise FormatError(f"KEYS: more than {MAX_SEGMENTS} segments in all")
+            if not (1 <= n <= F - 1) or dmin < 1 or dbits > DBITS_MAX:
+                raise FormatError(f"KEYS: list {i} has bad fields (n {n}, dmin {dmin}, dbits {dbits})")
+            start = r.pos
+            buf = r.take((n * dbits + 7) // 8)
+            if n * dbits & 7 and buf[-1] >> (n * dbits & 7):
+                raise FormatError(f"KEYS list {i} has nonzero padding bits")
+            heads.append((n, dmin, dbits, 8 * start))
+        r.done()
+    except FormatError as e:
+        # the lists before the refusal are checked first (each list is checked as it is read)
+        _key_frames(body, heads, F)
+        raise e
+    return _key_frames(body, heads, F)
+
+
+def _key_frames(body: bytes, heads: list, F: int) -> list:
+    """The key frames of the key lists ``heads`` ((n, dmin, dbits, first bit) each) of the KEYS
+    body ``body``; refuses the first that does not end at frame ``F - 1``."""
+    out = []
+    words = words_of(body) if heads else None
+    i = 0
+    while i < len(heads):
+        e, m = i + 1, heads[i][0]
+        while e < len(heads) and m + heads[e][0] <= KEYS_CHUNK:
+            m += heads[e][0]
+            e += 1
+        n, dmin, dbits, start = (np.array(x, dtype=np.int64) for x in zip(*heads[i:e]))
+        first = np.cumsum(n) - n
+        fw = np.repeat(dbits, n)
+        k = np.arange(int(n.sum())) - np.repeat(first, n)
+        c = get_fields(words, np.repeat(start, n) + k * fw, fw).astype(np.int64) + np.repeat(dmin, n)
+        cs = np.cumsum(c)
+        for a, m in zip(first.tolist(), n.tolist()):
+            f = np.empty(m + 1, dtype=np.int64)
+            f[0] = 0
+            f[1:] = cs[a:a + m] - (cs[a - 1] if a else 0)
+            if f[-1] != F - 1:
+                raise FormatError(f"KEYS: list {i} ends at frame {f[-1]}, not {F - 1}")
+            out.append(f)
+            i += 1
     return out
 
 
@@ -573,7 +625,7 @@ def _read_rots(body: bytes, J: int, lists: list, skeleton):
         cj.append(j)
         cf.append((x & 3, x >> 2 & mask, x >> 2 + qb & mask, x >> 2 + 2 * qb & mask))
         qbits[j] = qb
-    for qb in set(qbits[cj].tolist()):
+    for qb in set(qbits[cj].tolist()):       # each value depends on its own fields alone
         sel = np.array(cj)[qbits[cj] == qb]
         f = np.array([c for j, c in zip(cj, cf) if qbits[j] == qb], dtype=np.uint64)
         values[sel] = dequantize_quaternions(f[:, 0], f[:, 1:], qb)
@@ -607,7 +659,8 @@ def _read_rot_tracks(r: Reader, body: bytes, joints, lists: list) -> dict:
             raise FormatError(f"{what}: needs {need} more bits, only {L - pos} left")
         x = int.from_bytes(body[r.pos:r.pos + 13], "little")
         mask = (1 << qk) - 1
-        heads.append((int(j), k, qk, float(vstep), n, x & 3, (x >> 2 & mask, x >> 2 + qk & mask, x >> 2 + 2 * qk & mask)))
+        heads.append((int(j), k, qk, float(vstep), n, x & 3,
+                      (x >> 2 & mask, x >> 2 + qk & mask, x >> 2 + 2 * qk & mask)))
         pos += need
         last = n - BLOCK * ((n - 1) // BLOCK)   # segments in the last block
         for b0 in range(0, n, BLOCK):
