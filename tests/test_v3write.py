@@ -5,10 +5,13 @@ pass / fail answer equals the whole measurement's; the worst frames it keeps are
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from geoanim.clip import Clip, Skeleton
 from geoanim.core import quaternion as qm
-from geoanim.encoder.v3write import BoundedWriter, shares
+from geoanim.core.top import closed_loop_codes
+from geoanim.encoder.v3write import MAX_CODE, BoundedWriter, closed_loop_np, shares
+from geoanim.errors import GeoanimError
 from geoanim.format import v3
 from geoanim.sampler import Animation
 
@@ -57,3 +60,29 @@ def test_hot_frames_are_each_joints_worst_frame():
     all_e = w._measure(Animation(v3.unpack(d)), np.arange(clip.frames))
     np.testing.assert_array_equal(e, all_e.max(axis=0))
     assert set(w.hot.tolist()) == set(np.argmax(all_e, axis=0).tolist())
+
+
+def test_velocity_codes_fit_their_field():
+    """Codes are clipped to ±(2^30 - 1), the widest signed block field (31 bits); pack
+    refuses a code outside it instead of writing a truncated width."""
+    assert MAX_CODE == 2 ** 30 - 1
+    tgt = np.zeros((1, 2, 4))
+    tgt[0, 0] = (1.0, 0.0, 0.0, 0.0)
+    tgt[0, 1] = qm.from_rotvec(np.array([3.0, 0.0, 0.0]))
+    args = (tgt[:, 0], tgt, np.array([1]), np.ones(1), np.ones(1), np.zeros(1, np.int64), np.array([1e-9]))
+    ref = closed_loop_np(*args)
+    assert ref[0, 0, 0] == MAX_CODE
+    got = closed_loop_codes(*args)
+    if got is not None:
+        np.testing.assert_array_equal(got[0], ref)
+    clip, w = _writer()
+    t = w.tracks(*shares(clip.skeleton.parents, np.full(clip.joints, 0.05), np.ones(clip.joints, bool),
+                         np.zeros(clip.joints, bool), np.zeros(clip.joints, bool)))
+    j = next(iter(t.rot_tracks))
+    s = np.array(t.rot_tracks[j].s)
+    s[0, 0] = MAX_CODE
+    t.rot_tracks[j].s = s
+    v3.pack(t)
+    s[0, 0] = MAX_CODE + 1
+    with pytest.raises(GeoanimError, match="31 bits"):
+        v3.pack(t)

@@ -2062,7 +2062,7 @@ done:
  * unused), N (T,) i64 segments per track (<= K - 1), B/G (T,) f64, S (T,) i64, VSTEP (T,) f64.
  * For k < N[t], with q the decoded key k: the target is TGT[t, k + 1], negated when its dot
  * product with q is negative; v the metric log from q to it (log_id_one on the normalized
- * inputs, as geodesic.log); codes clip(rint(v / vstep), +-2^30); the next q is e / |e|,
+ * inputs, as geodesic.log); codes clip(rint(v / vstep), +-(2^30 - 1)); the next q is e / |e|,
  * e = EXP(q, vstep * codes).  CODES (T, K - 1, 3) i64, zero past N[t].  A track whose log
  * does not converge at some key stops there with FAIL[t] = 1 (its codes are incomplete). */
 static PyObject *ck_top_close(PyObject *self, PyObject *args)
@@ -2119,8 +2119,8 @@ static PyObject *ck_top_close(PyObject *self, PyObject *args)
                 if (!log_id_one(r, I, tol, max_iter, u)) { F[t] = 1; nfail++; break; }
                 for (int c = 0; c < 3; c++) {
                     double x = nearbyint((sg * u[c]) / vs);
-                    if (x < -1073741824.0) x = -1073741824.0;
-                    if (x > 1073741824.0) x = 1073741824.0;
+                    if (x < -1073741823.0) x = -1073741823.0;
+                    if (x > 1073741823.0) x = 1073741823.0;
                     ct[3 * k + c] = (long long)x;
                     v[c] = vs * x;
                 }

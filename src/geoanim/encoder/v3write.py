@@ -50,7 +50,8 @@ BISECT = 2
 NEAR_EXACT = 1e-4
 """Share factor of the near-exact reference encode that measures the interpolation error."""
 
-MAX_CODE = 2 ** 30
+MAX_CODE = 2 ** 30 - 1
+"""Largest velocity code magnitude: a code fits the 31-bit signed field of the widest block."""
 
 
 def _f32(x) -> float:
@@ -160,7 +161,7 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
 def closed_loop_np(q, tgt, ns, b, g, s, vstep) -> np.ndarray:
     """Velocity codes ``(T, K - 1, 3)`` of ``T`` rotation tracks, closed loop: from the decoded
     first keys ``q (T, 4)``, code ``k`` of track ``t`` is ``rint(v / vstep[t])`` (clipped to
-    ±2^30) of the metric log ``v`` from the decoded key ``k`` to the source key ``tgt[t, k + 1]``
+    ±(2^30 - 1)) of the metric log ``v`` from the decoded key ``k`` to the source key ``tgt[t, k + 1]``
     (on its hemisphere), and the decoded key ``k + 1`` is ``EXP`` of the decoded key ``k`` by
     ``vstep · code``, normalized; for the first ``ns[t]`` segments (zero past them).  The
     reference of :func:`geoanim.core.top.closed_loop_codes` (the same arithmetic); where the

@@ -406,6 +406,10 @@ def _check(t: Tracks):
     for kl in t.key_lists:
         if len(kl) < 2 or kl[0] != 0 or kl[-1] != t.frames - 1 or np.any(np.diff(kl) <= 0):
             raise GeoanimError("a key list must rise strictly from frame 0 to the last frame")
+    for tr in t.rot_tracks.values():
+        s = np.asarray(tr.s)
+        if s.size and (s.min() < -(1 << 30) or s.max() > (1 << 30) - 1):
+            raise GeoanimError("a velocity code does not fit 31 bits (-2^30 .. 2^30 - 1)")
 
 
 def pack(t: Tracks) -> bytes:
