@@ -48,7 +48,8 @@ def main(argv=None):
     ap.add_argument("--memory", action="store_true",
                     help="peak memory of the default encode (0.1%%) of a 5-minute 120 fps 60-joint "
                          "clip: rokoko_jesse_dance (60 joints) repeated back and forth to 36 000 "
-                         "frames at 120 fps, in a fresh process (ru_maxrss)")
+                         "frames at 120 fps, in a fresh process (ru_maxrss; before the encode: the "
+                         "peak of reading and building the clip, and what is resident then)")
     ap.add_argument("--before", metavar="SRC",
                     help="also time the encoder of another source tree (its src/ folder, e.g. an "
                          "exported earlier commit) in a subprocess; its file is measured here")
@@ -139,7 +140,7 @@ def _run(a):
 
 
 _MEMORY = """
-import resource, sys, time
+import gc, os, resource, sys, time
 sys.path.insert(0, sys.argv[1])
 import numpy as np
 from geoanim.clip import Clip
@@ -151,15 +152,18 @@ idx = np.arange(n) % (2 * c.frames - 2)
 idx = np.where(idx < c.frames, idx, 2 * c.frames - 2 - idx)        # back and forth
 big = Clip(c.skeleton, 120.0, c.rotations[idx], c.translations[idx], None, c.animated_rotation,
            c.animated_translation, None)
-del c
+del c, idx
+gc.collect()
 base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+with open("/proc/self/statm") as f:                 # resident now (the clip, the modules)
+    res = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
 t0 = time.perf_counter()
 data, rep = codec.encode_clip(big, max_error="0.1%")
 dt = time.perf_counter() - t0
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(f"memory: {big.frames} frames x {big.joints} joints, --max-error 0.1%: {dt:.1f} s, "
       f"{rep['keyframes']} keys, {len(data)} B, error_max {rep['error_max']:.4g} <= {rep['max_error']:.4g}, "
-      f"peak RSS {peak:.0f} MB (before the encode {base:.0f} MB)")
+      f"peak RSS {peak:.0f} MB (before the encode: peak {base:.0f} MB, resident {res:.0f} MB)")
 """
 
 

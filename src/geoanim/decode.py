@@ -50,7 +50,7 @@ def _output_positions(frames: int, src_fps: float, fps: float) -> np.ndarray:
     return np.minimum(x, frames - 1)
 
 
-def fill_masked_keys(c: ct.Contents, beta=None, gamma=None, side=None) -> np.ndarray:
+def fill_masked_keys(c: ct.Contents, beta=None, gamma=None, side=None, *, in_place=False) -> np.ndarray:
     """(K, J, 4) key rotations with the entries a per-bone key mask drops filled in.
 
     ``c.key_mask`` (K, J) bool or None (then ``c.rotations`` is returned as is).  Each joint
@@ -58,7 +58,8 @@ def fill_masked_keys(c: ct.Contents, beta=None, gamma=None, side=None) -> np.nda
     (``beta``, ``gamma``, ``side``: (J,) metrics, default the stored ones; the decoder's
     :func:`geoanim.fit.sample_rotations` path), at the dropped key times.  Decoding the full
     grid afterwards follows sub-arcs of the same geodesics: the same curve as interpolating
-    each joint between its own keys (docs/format.md, KMSK)."""
+    each joint between its own keys (docs/format.md, KMSK).  ``in_place``: fill
+    ``c.rotations`` itself (returned; memory) instead of a copy."""
     m = getattr(c, "key_mask", None)
     if m is None:
         return c.rotations
@@ -66,7 +67,7 @@ def fill_masked_keys(c: ct.Contents, beta=None, gamma=None, side=None) -> np.nda
     beta = c.beta if beta is None else beta
     gamma = c.gamma if gamma is None else gamma
     side = c.side if side is None else side
-    rot = np.array(c.rotations, dtype=np.float64)
+    rot = c.rotations if in_place and c.rotations.dtype == np.float64 else np.array(c.rotations, dtype=np.float64)
     kf = np.asarray(c.key_frames)
     keyed = ~np.asarray(c.rot_const, dtype=bool)
     for j in np.nonzero(keyed & ~m.all(axis=0))[0]:          # per joint: its own key times

@@ -47,7 +47,17 @@ def hybrid(rot_rad, loc_rel):
 
 
 class Source:
-    """World-space data of the source clip, computed once."""
+    """World-space data of the source clip.
+
+    :meth:`world`, :meth:`points` and :meth:`positions` give the source's world transforms
+    and points at the frames asked.  By default the whole clip's world transforms are
+    computed once, on first use, and kept (fast for the many small requests of the key
+    selection); after ``keep(False)`` (without scales) nothing of the clip's size is kept:
+    forward kinematics (:func:`geoanim.core.kinematics.forward`) runs on the frames asked,
+    and for a subset of joints only on those joints and their ancestors, per frame and joint
+    the same arithmetic as over the whole clip, so the same values to the last bit (memory).
+    ``pos``, ``wrot``, ``lin`` (the whole clip's), ``vv`` and ``jerk`` are computed on first
+    use and kept."""
 
     def __init__(self, clip, shell):
         self.clip = clip
@@ -55,10 +65,47 @@ class Source:
         self.shell = float(shell) if shell is not None else SHELL_FRACTION * self.height
         if not (math.isfinite(self.shell) and self.shell >= 0):
             raise GeoanimError(f"virtual-vertex shell {shell!r} must be a number >= 0")
-        self.pos, self.wrot, self.lin = forward(clip.skeleton.parents, clip.rotations,
-                                                clip.translations, clip.scales)
+        self._world = None
+        self._keep = True
         self._vv = None
-        self.jerk = mean_jerk(self.pos)
+        self._jerk = None
+        self._chains = {}
+
+    def keep(self, on=True):
+        """Keep the whole clip's world transforms (``on``, computed on the next request) or
+        drop them and compute each request's frames on their own (not with scales: there the
+        whole clip's are kept)."""
+        self._keep = bool(on) or self.clip.scales is not None
+        if not self._keep:
+            self._world = None
+
+    def _whole(self):
+        if self._world is None:
+            c = self.clip
+            self._world = forward(c.skeleton.parents, c.rotations, c.translations, c.scales)
+        return self._world
+
+    @property
+    def pos(self):
+        """(F, J, 3) world positions of the whole clip (computed on first use)."""
+        return self._whole()[0]
+
+    @property
+    def wrot(self):
+        """(F, J, 4) world rotations of the whole clip (computed on first use)."""
+        return self._whole()[1]
+
+    @property
+    def lin(self):
+        """(F, J, 3, 3) world linear maps with scales, else None."""
+        return self._whole()[2]
+
+    @property
+    def jerk(self):
+        """Mean jerk of the world positions (None under 4 frames), computed on first use."""
+        if self._jerk is None and self.clip.frames >= 4:
+            self._jerk = mean_jerk(self.pos)
+        return self._jerk
 
     @property
     def vv(self):
@@ -67,17 +114,47 @@ class Source:
             self._vv = virtual_vertices(self.pos, self.wrot, self.lin, self.shell)
         return self._vv
 
+    def _chain(self, joints):
+        """``(chain, parents, at)``: ``joints`` with their ancestors (sorted: parents first),
+        the parents remapped into that list, and where ``joints`` are in it."""
+        key = joints.tobytes()
+        if key not in self._chains:
+            par = self.clip.skeleton.parents
+            keep = set()
+            for j in joints.tolist():
+                while j >= 0 and j not in keep:
+                    keep.add(j)
+                    j = int(par[j])
+            chain = np.array(sorted(keep), dtype=np.int64)
+            where = {int(x): i for i, x in enumerate(chain)}
+            spar = np.array([where[int(par[x])] if par[x] >= 0 else -1 for x in chain], dtype=np.int64)
+            self._chains[key] = (chain, spar, np.searchsorted(chain, joints))
+        return self._chains[key]
+
+    def world(self, frames, joints=None):
+        """``(positions, rotations, linear or None)`` of the source's world transforms at
+        ``frames`` (1-D), all joints or ``joints``: (len(frames), J or len(joints), ...)."""
+        frames = np.asarray(frames, dtype=np.int64)
+        c = self.clip
+        if self._keep or self._world is not None:
+            pos, wrot, lin = self._whole()
+            ix = frames if joints is None else (frames[:, None], np.asarray(joints, dtype=np.int64))
+            return pos[ix], wrot[ix], None if lin is None else lin[ix]
+        if joints is None:
+            return forward(c.skeleton.parents, c.rotations[frames], c.translations[frames])
+        chain, spar, at = self._chain(np.asarray(joints, dtype=np.int64).reshape(-1))
+        ix = (frames[:, None], chain)
+        pos, wrot, _ = forward(spar, c.rotations[ix], c.translations[ix])
+        return pos[:, at], wrot[:, at], None
+
+    def positions(self, frames, joints=None):
+        """(len(frames), J or len(joints), 3) source world positions at ``frames``."""
+        return self.world(frames, joints)[0]
+
     def points(self, frames, joints=None):
         """(len(frames), J or len(joints), 4, 3) source :func:`shell_points` at ``frames``
         (of ``joints``), computed on demand (memory: never for the whole clip at once)."""
-        frames = np.asarray(frames, dtype=np.int64)
-        if joints is None:
-            pos, wrot = self.pos[frames], self.wrot[frames]
-            lin = None if self.lin is None else self.lin[frames]
-        else:
-            ix = (frames[:, None], np.asarray(joints, dtype=np.int64))
-            pos, wrot = self.pos[ix], self.wrot[ix]
-            lin = None if self.lin is None else self.lin[ix]
+        pos, wrot, lin = self.world(frames, joints)
         return shell_points(pos, wrot, lin, self.shell)
 
 
@@ -359,7 +436,7 @@ def joint_max_errors(src: Source, metric, frames, rot_hat, tra_hat, sca_hat, use
     if metric == "rot":
         e = np.degrees(qm.angle(clip.rotations[frames], rot_hat))
         return np.where(clip.animated_rotation[None, :], e, 0.0)
-    ref = src.points(frames) if metric == "vv" else src.pos[frames][..., None, :]
+    ref = src.points(frames) if metric == "vv" else src.positions(frames)[..., None, :]
     return joint_point_errors(clip.skeleton.parents, rot_hat, tra_hat, sca_hat, ref, src.shell, use_c)
 
 

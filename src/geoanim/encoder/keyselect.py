@@ -260,7 +260,7 @@ class _CandidateTable:
         if prob.metric == "vv":
             pts, ref = shell_points(pos, wrot, lin, prob.src.shell), prob.src.points(self.f)
         else:
-            pts, ref = pos[:, :, None, :].copy(), prob.src.pos[self.f][:, :, None, :]
+            pts, ref = pos[:, :, None, :].copy(), prob.src.positions(self.f)[:, :, None, :]
         st.update(pts=pts, ref=ref)
         st["ej"] = np.linalg.norm(pts - ref, axis=-1).max(axis=-1)          # (N, J)
         return st
@@ -564,6 +564,17 @@ def _pack(clip, kf, bits, interp, objective, b, g, s, mask=None, compression="au
     return c, ct.pack(c)
 
 
+def _per_bone_mask(prob, kf, target, b, g, s):
+    """The per-bone key mask over ``kf`` of :func:`per_bone_removal`, run with the source's
+    whole world transforms kept (:meth:`geoanim.metrics.Source.keep`), dropped afterwards."""
+    prob.src.keep(True)
+    try:
+        own = per_bone_removal(prob, kf, target, b, g, s)[1]
+    finally:
+        prob.src.keep(False)
+    return key_mask_from(prob, kf, own)
+
+
 def _chains(parents, metric) -> np.ndarray:
     """(J, J) bool: ``[x, a]`` = bone a's rotation moves joint x's error (a on x's chain,
     x included; ``rot``: only x itself)."""
@@ -620,7 +631,7 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, 
 def decoded_rows(data, metric=None, interp=None) -> ContainerRows:
     """The frames of the version-1 container ``data`` as :func:`geoanim.decode.decode_bytes`
     decodes them at the source rate, a range at a time (:class:`ContainerRows`)."""
-    return ContainerRows(ct.unpack(data, "<encoded>"), metric=metric, interp=interp)
+    return ContainerRows(ct.unpack(data, "<encoded>"), metric=metric, interp=interp, own=True)
 
 
 def _measured(prob, data, over=None):
@@ -753,6 +764,9 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
             kf_2, _ = select_keys(prob, target, fit1.beta, fit1.gamma, fit1.side)
             cands.append((len(kf_2), 2, kf_2, fit1.beta, fit1.gamma, fit1.side, "fit on slerp keys"))
     tick(80, 100)
+    # from here on the source's world transforms are computed for the frames each measure
+    # asks (memory), except during the per-bone removal (_per_bone_mask: many small requests)
+    prob.src.keep(False)
     # the candidate giving the fewest bytes (then fewest keys, then SLERP first); with
     # per-bone key times each candidate is also packed with its per-bone key mask
     T = len(prob.keyed)
@@ -762,7 +776,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         n_clip = len(_packed(clip, x[2], bits, interp, objective, x[3], x[4], x[5], cache=packs))
         n_pb, m = None, None
         if use_pb and len(x[2]) > 2:
-            m = key_mask_from(prob, x[2], per_bone_removal(prob, x[2], target, *x[3:6])[1])
+            m = _per_bone_mask(prob, x[2], target, *x[3:6])
             n_pb = len(_packed(clip, x[2], bits, interp, objective, x[3], x[4], x[5], m, packs))
         sized.append((n_clip if n_pb is None else min(n_clip, n_pb),) + x + (n_clip, n_pb))
         masks.append(m)
@@ -779,7 +793,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     if n_pb is not None and n_pb < sized[best][-2] and len(kf) > 2:
         mask = masks[best]
         if not np.array_equal(kf, kf0):        # the verification added common keys
-            mask = key_mask_from(prob, kf, per_bone_removal(prob, kf, target, b, g, s)[1])
+            mask = _per_bone_mask(prob, kf, target, b, g, s)
         pb = {"key_tracks_before_verify": int(mask[:, prob.keyed].sum()),
               "verify_rounds": None, "key_tracks": None, "bytes": None}
         r = _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, packs)
@@ -849,7 +863,8 @@ def _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=True):
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     return encode_report(clip, packed, data, kf, bits, interp, objective, step=None, rate=None,
                          decoded=_rows_errors(clip, ContainerRows(packed), inb) if decoded else None,
-                         slerp=_rows_errors(clip, ContainerRows(packed, (1.0, 1.0, 0), "geodesic"), inb),
+                         slerp=_rows_errors(clip, ContainerRows(packed, (1.0, 1.0, 0), "geodesic", own=True),
+                                            inb),
                          key_translations=packed.translations, key_scales=packed.scales,
                          beta=b, gamma=g, side=s,
                          fit={"bones_fitted": int(np.sum((b != 1.0) | (g != 1.0)))})

@@ -178,7 +178,7 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
     def ref_at(fr, joints):
         if k == 4:
             return prob.src.points(fr, joints)
-        return prob.src.pos[fr[:, None], joints][:, :, None, :]
+        return prob.src.positions(fr, joints)[:, :, None, :]
 
     ecur = np.empty((F, J))                                            # current error per joint
     for i0 in range(0, F, step):

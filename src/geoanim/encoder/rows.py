@@ -22,7 +22,7 @@ from ..errors import GeoanimError
 
 __all__ = ["ContainerRows", "KEY_BLOCK"]
 
-KEY_BLOCK = 1 << 14
+KEY_BLOCK = 1 << 12
 """Keys per block of the key normalization and hemisphere parity (memory)."""
 
 
@@ -35,9 +35,11 @@ class ContainerRows:
     bit; any other range is equal up to the sign of each quaternion.
 
     ``metric``: ``(beta, gamma, side)`` overriding every bone's stored metric (as the
-    decoder's ``metric``); ``interp``: the interpolation mode, which must be ``geodesic``."""
+    decoder's ``metric``); ``interp``: the interpolation mode, which must be ``geodesic``;
+    ``own``: ``c`` is not used elsewhere, so the keys a per-bone key mask drops are filled in
+    ``c.rotations`` itself (:func:`geoanim.decode.fill_masked_keys`, no copy: memory)."""
 
-    def __init__(self, c, metric=None, interp=None):
+    def __init__(self, c, metric=None, interp=None, own=False):
         mode = interp or c.interp
         if mode != "geodesic":
             raise ValueError(f"ContainerRows decodes the geodesic mode only (got {mode!r})")
@@ -54,7 +56,7 @@ class ContainerRows:
         self.kff = self.kf.astype(np.float64)
         self.const = np.asarray(c.rot_const, dtype=bool)
         self.keyed = np.nonzero(~self.const)[0]
-        self.krot = fill_masked_keys(c, self.beta, self.gamma, self.side)
+        self.krot = fill_masked_keys(c, self.beta, self.gamma, self.side, in_place=own)
         self.parity = self._parity()
         self.last = None            # last row returned (continuity carry)
         self.next = 0               # the frame a range must start at to carry it

@@ -277,13 +277,16 @@ def _ragged_undelta(d: np.ndarray, bits: int, first: np.ndarray) -> np.ndarray:
 
 
 def _ragged_continuous(q: np.ndarray, first: np.ndarray) -> np.ndarray:
-    """Hemisphere continuity along each track's kept keys (as ``make_continuous``)."""
+    """Hemisphere continuity along each track's kept keys (as ``make_continuous``), in place
+    (``q`` is returned)."""
     flip = np.zeros(len(q), dtype=np.int64)
     flip[1:] = np.sum(q[1:] * q[:-1], axis=-1) < 0
     flip[first] = 0
     par = np.cumsum(flip)
     par = (par - par[_track_start(first)]) % 2
-    return np.where(par[:, None] == 1, -q, q)
+    flip = par == 1
+    q[flip] = -q[flip]                   # in place: the values of np.where(flip, -q, q)
+    return q
 
 
 def _vecs(values: np.ndarray, const: np.ndarray, K: int, tbits: int, filt: int) -> bytes:
@@ -843,11 +846,20 @@ def _read_rots(body: bytes, J: int, K: int, bits: int, kmsk: bytes | None = None
         if filt:
             idx = undelta_codes(idx, 2, T, K)
             comps = [undelta_codes(n, bits, T, K) for n in comps]
-        q = dequantize_quaternions(idx, np.stack(comps, axis=1), bits)     # (T*K, 4)
-        q = qm.make_continuous(q.reshape(T, K, 4), axis=1)
-        out[:, ~const] = q.transpose(1, 0, 2)
+        keyed = np.nonzero(~const)[0]
+        step = max(1, ROT_READ_BLOCK // K)          # tracks per block (memory; per track exact)
+        for t0 in range(0, T, step):
+            t1 = min(T, t0 + step)
+            n = slice(t0 * K, t1 * K)
+            q = dequantize_quaternions(idx[n], np.stack([c[n] for c in comps], axis=1), bits)
+            q = qm.make_continuous(q.reshape(t1 - t0, K, 4), axis=1)
+            out[:, keyed[t0:t1]] = q.transpose(1, 0, 2)
     r.done()
     return out, const, filt, None
+
+
+ROT_READ_BLOCK = 1 << 18
+"""Quaternions dequantized per block by the ROTS reader (whole tracks; memory)."""
 
 
 def _read_rots_masked(r, const, sel, J, K, bits, filt):
@@ -871,10 +883,15 @@ def _read_rots_masked(r, const, sel, J, K, bits, filt):
     if filt:
         idx = _ragged_undelta(idx, 2, first)
         comps = [_ragged_undelta(n, bits, first) for n in comps]
-    q = _ragged_continuous(dequantize_quaternions(idx, np.stack(comps, axis=1), bits), first)
-    full = np.full((sel.shape[0], K, 4), np.nan)
-    full[sel] = q
-    out[:, ~const] = full.transpose(1, 0, 2)
+    q = dequantize_quaternions(idx, np.stack(comps, axis=1), bits)
+    del idx, comps
+    q = _ragged_continuous(q, first)
+    # the stored entries in track order (KMSK's order) into out[key, joint], without a
+    # (tracks, keys, 4) temporary (memory)
+    tt, kk = np.nonzero(sel)
+    at = kk * J + np.nonzero(~const)[0][tt]
+    del tt, kk
+    out.reshape(K * J, 4)[at] = q
     r.done()
     mask = np.ones((K, J), dtype=bool)
     mask[:, ~const] = sel.T
