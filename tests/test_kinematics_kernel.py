@@ -162,3 +162,29 @@ def test_subtree_errors_c_equals_numpy_bit_for_bit(k, root, nkeys):
     want = kin.joint_point_errors(spar, rs, ts, None, ref, 0.7, use_c=False)[:, 1:]
     np.testing.assert_array_equal(got, want)
     assert np.all(got > 0)
+
+
+@pytest.mark.parametrize("held_root", [False, True])
+def test_per_bone_removal_c_equals_numpy(held_root):
+    """per_bone.per_bone_removal with the compiled segment and subtree passes and without:
+    the same key sets (bit-for-bit errors make the same decisions)."""
+    from geoanim.encoder.key_problem import Problem, select_keys
+    from geoanim.encoder.per_bone import per_bone_removal
+    rng = np.random.default_rng(5 + held_root)
+    clip = _clip(rng, 240, PARENTS[0])
+    if held_root:
+        clip.translations[:, 0] = clip.translations[0, 0]
+    prob = Problem(clip, "vv", 0.3, 16)
+    assert prob.src.kept and kin.has_subtree_kernel()
+    target = 0.01
+    keys, _ = select_keys(prob, target)
+    counts_c, own_c = per_bone_removal(prob, keys, target)
+    prob.use_c = False
+    keys_n, _ = select_keys(prob, target)
+    counts_n, own_n = per_bone_removal(prob, keys, target)
+    np.testing.assert_array_equal(keys, keys_n)
+    np.testing.assert_array_equal(counts_c, counts_n)
+    assert own_c.keys() == own_n.keys()
+    for j in own_c:
+        np.testing.assert_array_equal(own_c[j], own_n[j])
+    assert 2 < len(keys) < clip.frames and counts_c.sum() < len(keys) * clip.joints

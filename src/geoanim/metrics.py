@@ -79,6 +79,12 @@ class Source:
         if not self._keep:
             self._world = None
 
+    @property
+    def kept(self) -> bool:
+        """Whether the whole clip's world transforms are kept (``pos`` / ``wrot`` are then read
+        without computing anything of the clip's size anew)."""
+        return self._keep or self._world is not None
+
     def _whole(self):
         if self._world is None:
             c = self.clip

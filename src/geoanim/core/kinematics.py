@@ -255,3 +255,8 @@ def subtree_point_errors(sub, spar, wpos_p, wrot_p, rot, rj, frames, tval, held,
                    c(keys, dtype=np.int64), c(ref_pos, dtype=np.float64), c(ref_wrot, dtype=np.float64),
                    float(shell), int(k), out)
     return out
+
+
+def has_subtree_kernel() -> bool:
+    """Whether :func:`subtree_point_errors` has its compiled kernel."""
+    return _CK is not None and hasattr(_CK, "sub_errors")

@@ -131,7 +131,7 @@ class Problem:
             self.sca = HeldVectors(clip.scales, constant_tracks(clip.scales, tol))
         self.vector_slack = self._vector_slack(tc, bits)
         self.evaluations = 0          # frames evaluated (for the report)
-        self.use_c = True             # the compiled segment kernel where it applies (False: NumPy)
+        self.use_c = True             # the compiled segment and subtree kernels where they apply (False: NumPy)
 
     def _vector_slack(self, tc, bits):
         """Upper bound of the metric error the quantization of the keyed translation tracks
@@ -195,8 +195,10 @@ class Problem:
 
     def _compiled(self, beta, gamma) -> bool:
         """Whether :meth:`segment_errors` runs the compiled kernel: SLERP on every keyed
-        joint, no scales, a world-space metric, the kernel built."""
-        if self.metric == "rot" or self.sca is not None or self.src.lin is not None or not self.use_c:
+        joint, no scales, a world-space metric, the source's whole world transforms kept
+        (:attr:`geoanim.metrics.Source.kept`), the kernel built."""
+        if self.metric == "rot" or self.sca is not None or self.clip.scales is not None or not self.use_c \
+                or not self.src.kept:
             return False
         k = self.keyed
         return bool(np.all(beta[k] == 1.0) and np.all(gamma[k] == 1.0)) and kin.has_segment_kernel()

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..core import geodesic as gd
 from ..core import quaternion as qm
-from ..core.kinematics import joint_point_errors
+from ..core.kinematics import has_subtree_kernel, joint_point_errors, subtree_point_errors
 from ..metrics import frame_max_errors
 from .key_problem import CHUNK, REMOVAL_SWEEPS, SEL_TOL, metric_arrays
 
@@ -180,6 +180,10 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
             return prob.src.points(fr, joints)
         return prob.src.positions(fr, joints)[:, :, None, :]
 
+    # the compiled subtree pass reads the source's kept world transforms and the common keys'
+    # linear translations (per_bone.KeyedVectors over key_problem.HeldVectors)
+    compiled = (prob.use_c and prob.src.kept and has_subtree_kernel()
+                and isinstance(tra, KeyedVectors) and hasattr(tra.values, "held"))
     ecur = np.empty((F, J))                                            # current error per joint
     for i0 in range(0, F, step):
         fr = allf[i0:i0 + step]
@@ -255,15 +259,19 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
                 f = a[seg] + (np.arange(int(n.sum())) - (np.cumsum(n) - n)[seg]) + 1
                 merged = np.delete(kt, idx)
                 rj = bone_track(prob, t, merged, b[j], g[j], s[j], f)
-                es = np.empty((len(f), len(sub)))
-                per = max(1, CHUNK // (len(sub) + 1))         # memory: frames x joints per batch
-                for i0 in range(0, len(f), per):
-                    fc = f[i0:i0 + per]
-                    rs, ts = sub_state(fc, rj[i0:i0 + per])
-                    ref = np.empty((len(fc), len(sub) + 1, k, 3))
-                    ref[:, 0] = 0.0
-                    ref[:, 1:] = ref_at(fc, sub)
-                    es[i0:i0 + per] = joint_point_errors(spar, rs, ts, None, ref, shell)[:, 1:]
+                if compiled:                                   # one C pass over the frames
+                    es = subtree_point_errors(sub, spar, wpos_p, wrot_p, rot, rj, f, tra.values.values,
+                                              tra.values.held, tra.keys, prob.src.pos, prob.src.wrot, shell, k)
+                else:
+                    es = np.empty((len(f), len(sub)))
+                    per = max(1, CHUNK // (len(sub) + 1))     # memory: frames x joints per batch
+                    for i0 in range(0, len(f), per):
+                        fc = f[i0:i0 + per]
+                        rs, ts = sub_state(fc, rj[i0:i0 + per])
+                        ref = np.empty((len(fc), len(sub) + 1, k, 3))
+                        ref[:, 0] = 0.0
+                        ref[:, 1:] = ref_at(fc, sub)
+                        es[i0:i0 + per] = joint_point_errors(spar, rs, ts, None, ref, shell)[:, 1:]
                 prob.evaluations += len(f)
                 e = np.maximum(eout[f], es.max(axis=1))
                 emax = np.full(len(idx), -np.inf)
