@@ -418,7 +418,7 @@ def write_bounded(writer: BoundedWriter, progress=None):
     ct_ = writer.trans_const & (writer.trans_rest_dist > 0)
     cs_ = np.zeros(J, bool) if writer.scale_const is None else writer.scale_const & (writer.scale_rest_dist > 0)
     one = shares(c.skeleton.parents, np.full(J, writer.E), kr, kt | ct_, ks | cs_)
-    ref = v3.pack(writer.tracks(*(x * NEAR_EXACT for x in one)))
+    ref = _measured_pack(writer.tracks(*(x * NEAR_EXACT for x in one)))
     e_ref = writer.errors(ref)
     info = {"interp_error_max": float(e_ref.max()), "factor": None, "tries": 1}
     if np.any(e_ref > writer.E):
@@ -430,35 +430,50 @@ def write_bounded(writer: BoundedWriter, progress=None):
         if writer.scale_const is not None:
             cs_ &= writer.scale_rest_dist <= base[2] / writer.r
         base = shares(c.skeleton.parents, budget, kr, kt | ct_, ks | cs_)
-    cache = {}
+    cache = {}                        # factor -> within E
+    held = [None]                     # (tracks, factor) of the last passing attempt: the best so far
 
     def attempt(f):
         if f not in cache:
-            data = v3.pack(writer.tracks(*(x * f for x in base)))
+            tr = writer.tracks(*(x * f for x in base))
             info["tries"] += 1
-            cache[f] = data if writer.errors(data, writer.E).max() <= writer.E else None
+            cache[f] = bool(writer.errors(_measured_pack(tr), writer.E).max() <= writer.E)
+            if cache[f]:
+                held[0] = (tr, f)
         return cache[f]
 
-    best, fail = None, None           # (data, factor) of the largest passing factor; the smallest failing one
+    best, fail = None, None           # the largest passing factor; the smallest failing one
     f = LADDER[0]
     while f >= MIN_FACTOR:            # below the ladder: halve until one passes
-        if attempt(f) is not None:
-            best = (cache[f], f)
+        if attempt(f):
+            best = f
             break
         fail, f = f, f * 0.5
     if best is not None and fail is None:
         for f in LADDER[1:]:          # up the ladder until one fails
-            if attempt(f) is None:
+            if not attempt(f):
                 fail = f
                 break
-            best = (cache[f], f)
+            best = f
     for _ in range(BISECT if best is not None and fail is not None else 0):
-        f = math.sqrt(best[1] * fail)
-        if attempt(f) is None:
+        f = math.sqrt(best * fail)
+        if not attempt(f):
             fail = f
         else:
-            best = (cache[f], f)
+            best = f
     if best is None:
         return None, info
-    info["factor"] = best[1]
-    return best[0], info
+    tr, f = held[0]
+    info["factor"] = best
+    return v3.pack(tr), info
+
+
+def _measured_pack(tracks) -> bytes:
+    """``tracks`` packed without compression, for measuring: the decoded values do not depend
+    on the compression, which the file written keeps (``tracks.compression`` is restored)."""
+    comp = tracks.compression
+    tracks.compression = "none"
+    try:
+        return v3.pack(tracks)
+    finally:
+        tracks.compression = comp
