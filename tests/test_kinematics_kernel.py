@@ -188,3 +188,24 @@ def test_per_bone_removal_c_equals_numpy(held_root):
     for j in own_c:
         np.testing.assert_array_equal(own_c[j], own_n[j])
     assert 2 < len(keys) < clip.frames and counts_c.sum() < len(keys) * clip.joints
+
+
+def test_bone_track_is_slerp_of_its_keys():
+    """per_bone.bone_track (SLERP, the logarithm once per segment) equals quaternion.slerp of
+    the quantized keys frame by frame, bit for bit, and the key values at key frames."""
+    from geoanim.encoder.key_problem import Problem
+    from geoanim.encoder.per_bone import bone_track
+    rng = np.random.default_rng(11)
+    clip = _clip(rng, 120, PARENTS[0])
+    prob = Problem(clip, "vv", 0.3, 16)
+    keys = np.array([0, 7, 8, 30, 61, 90, 119])
+    frames = np.arange(120)
+    for t in range(len(prob.keyed)):
+        got = bone_track(prob, t, keys, 1.0, 1.0, 0, frames)
+        i = np.clip(np.searchsorted(keys, frames, side="right") - 1, 0, len(keys) - 2)
+        p0, p1 = prob.qk[keys[i], t], prob.qk[keys[i + 1], t]
+        p1 = np.where((np.sum(p0 * p1, axis=-1) < 0)[:, None], -p1, p1)
+        want = qm.slerp(p0, p1, (frames - keys[i]) / (keys[i + 1] - keys[i]))
+        at = np.isin(frames, keys)
+        want[at] = prob.qk[frames[at], t]
+        np.testing.assert_array_equal(got, want)

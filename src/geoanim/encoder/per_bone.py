@@ -47,11 +47,15 @@ def bone_track(prob, t, keys, b, g, s, frames):
     seg, inv = np.unique(i, return_inverse=True)
     kk = np.union1d(seg, seg + 1)
     qv = prob.qk[keys[kk], t]
-    p0, p1 = qv[np.searchsorted(kk, i)], qv[np.searchsorted(kk, i + 1)]
-    p1 = np.where((np.sum(p0 * p1, axis=-1) < 0)[:, None], -p1, p1)
     if b == 1.0 and g == 1.0:
-        out = qm.slerp(p0, p1, u)
+        # qm.slerp(p0, p1, u) with the logarithm taken once per segment (the same values)
+        pa, pb = qv[np.searchsorted(kk, seg)], qv[np.searchsorted(kk, seg + 1)]
+        pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
+        v = qm.to_rotvec(qm.mul(qm.conj(pa), pb))
+        out = qm.mul(pa[inv], qm.from_rotvec(u[:, None] * v[inv]))
     else:
+        p0, p1 = qv[np.searchsorted(kk, i)], qv[np.searchsorted(kk, i + 1)]
+        p1 = np.where((np.sum(p0 * p1, axis=-1) < 0)[:, None], -p1, p1)
         pa, pb = qv[np.searchsorted(kk, seg)], qv[np.searchsorted(kk, seg + 1)]
         pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
         n = len(seg)
