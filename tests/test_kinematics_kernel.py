@@ -206,6 +206,6 @@ def test_bone_track_is_slerp_of_its_keys():
         p0, p1 = prob.qk[keys[i], t], prob.qk[keys[i + 1], t]
         p1 = np.where((np.sum(p0 * p1, axis=-1) < 0)[:, None], -p1, p1)
         want = qm.slerp(p0, p1, (frames - keys[i]) / (keys[i + 1] - keys[i]))
-        at = np.isin(frames, keys)
+        at = frames == keys[i]                        # the last key frame is slerp at u = 1
         want[at] = prob.qk[frames[at], t]
         np.testing.assert_array_equal(got, want)
