@@ -47,3 +47,21 @@ def test_rots_reader_blocks_and_in_place_fill(monkeypatch):
                 hi = min(clip.frames, lo + 50)
                 ra, rb = a(lo, hi), b(lo, hi)
                 assert ra[0].tobytes() == rb[0].tobytes() and ra[1].tobytes() == rb[1].tobytes()
+
+
+def test_quantized_keys_kept_dequantized_are_the_same_values():
+    """key_problem.QuantizedKeys: the values kept dequantized for small clips are those
+    dequantized per request, for every kind of index."""
+    import numpy as np
+
+    from geoanim.core import quaternion as qm
+    from geoanim.encoder import key_problem as kp
+    rng = np.random.default_rng(4)
+    rot = qm.normalize(rng.normal(size=(50, 6, 4)))
+    keyed = np.array([0, 2, 3, 5])
+    qk = kp.QuantizedKeys(rot, keyed, 16)
+    assert qk.values is not None
+    for index in (np.array([0, 7, 49, 7]), (np.array([3, 4]), 2), (slice(None), 1), (np.arange(50)[:, None], keyed[:2] * 0 + [0, 3])):
+        np.testing.assert_array_equal(qk[index], qk._dequantized(index))
+    big = kp.QuantizedKeys(qm.normalize(rng.normal(size=(kp.DEQUANTIZED_KEEP // 4 + 1, 6, 4))), keyed, 16)
+    assert big.values is None

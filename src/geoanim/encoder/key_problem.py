@@ -43,8 +43,8 @@ class QuantizedKeys:
     round trip at ``bits`` (what the decoder reads), stored as the codes (index and three
     components per quaternion, 13 or 7 bytes instead of 32) and dequantized per request:
     ``[frames]``, ``[frames, t]`` or ``[:, t]`` (the values of the whole-array round trip:
-    the dequantization works quaternion by quaternion).  Quantized
-    :data:`QUANT_BLOCK` frames at a time (memory)."""
+    the dequantization works quaternion by quaternion; up to :data:`DEQUANTIZED_KEEP` of them
+    are also kept dequantized).  Quantized :data:`QUANT_BLOCK` frames at a time (memory)."""
 
     def __init__(self, rotations, keyed, bits):
         F, T = rotations.shape[0], len(keyed)
@@ -58,11 +58,18 @@ class QuantizedKeys:
             m = len(q) // T
             self.idx[a:a + m] = i.reshape(m, T)
             self.codes[a:a + m] = n.reshape(m, T, 3)
+        # small clips: every value dequantized once (the same values; many small requests)
+        self.values = self._dequantized(np.s_[:]) if F * T <= DEQUANTIZED_KEEP else None
 
     def __len__(self):
         return self.shape[0]
 
     def __getitem__(self, index):
+        if self.values is not None:
+            return np.array(self.values[index])
+        return self._dequantized(index)
+
+    def _dequantized(self, index):
         i, c = self.idx[index], self.codes[index]
         q = ct.dequantize_quaternions(i.reshape(-1), c.reshape(-1, 3), self.bits)
         return q.reshape(i.shape + (4,))
@@ -70,6 +77,9 @@ class QuantizedKeys:
 
 QUANT_BLOCK = 1 << 16
 """Quaternions quantized per block by :class:`QuantizedKeys`."""
+
+DEQUANTIZED_KEEP = 1 << 18
+"""Up to this many quaternions (8 MB), :class:`QuantizedKeys` also keeps them dequantized."""
 
 
 class HeldVectors:
