@@ -61,7 +61,8 @@ def test_quantized_keys_kept_dequantized_are_the_same_values():
     keyed = np.array([0, 2, 3, 5])
     qk = kp.QuantizedKeys(rot, keyed, 16)
     assert qk.values is not None
-    for index in (np.array([0, 7, 49, 7]), (np.array([3, 4]), 2), (slice(None), 1), (np.arange(50)[:, None], keyed[:2] * 0 + [0, 3])):
+    for index in (np.array([0, 7, 49, 7]), (np.array([3, 4]), 2), (slice(None), 1),
+                  (np.arange(50)[:, None], np.array([0, 3]))):
         np.testing.assert_array_equal(qk[index], qk._dequantized(index))
     big = kp.QuantizedKeys(qm.normalize(rng.normal(size=(kp.DEQUANTIZED_KEEP // 4 + 1, 6, 4))), keyed, 16)
     assert big.values is None
