@@ -1945,6 +1945,63 @@ done:
  * first frame's value.  ES[i, k] (n, m) is the largest distance between the subtree joint k's
  * forward-kinematics points and the source's: the origin SPOS[f] (F, J, 3) and, with K = 4,
  * the points at `shell` along the axes of SWROT[f] (F, J, 4) (kinematics.joint_point_errors). */
+/* the subtree errors of one frame f (sub_errors / sub_sweep): es[k] for k < m, with the
+ * bone's rotation rj; wq scratch of (m + 1) * 7 doubles */
+static void sub_frame(long long f, const double *rj, Py_ssize_t m, Py_ssize_t J, const long long *sub,
+                      const long long *spar, int hasp, const double *WP, const double *WR, const double *ROT,
+                      const double *TV, const unsigned char *held, const long long *keys, Py_ssize_t NK,
+                      const double *SP, const double *SW, double shell, int K, double *wq, double *es)
+{
+    double *w0 = wq;
+    if (hasp) {
+        const double *r = WR + 4 * f, *t = WP + 3 * f;
+        w0[0] = r[0]; w0[1] = r[1]; w0[2] = r[2]; w0[3] = r[3]; w0[4] = t[0]; w0[5] = t[1]; w0[6] = t[2];
+    } else {
+        w0[0] = 1.0; w0[1] = w0[2] = w0[3] = 0.0; w0[4] = w0[5] = w0[6] = 0.0;
+    }
+    long long ka = 0, kb = 0;
+    double u = 0.0;
+    if (NK >= 2) {             /* searchsorted(keys, f, 'right') - 1, clipped to [0, NK - 2] */
+        Py_ssize_t lo = 0, hi = NK;
+        while (lo < hi) { Py_ssize_t mid = (lo + hi) / 2; if (keys[mid] <= f) lo = mid + 1; else hi = mid; }
+        Py_ssize_t s = lo - 1;
+        if (s < 0) s = 0;
+        if (s > NK - 2) s = NK - 2;
+        ka = keys[s]; kb = keys[s + 1];
+        u = (double)(f - ka) / (double)(kb - ka);
+    }
+    for (Py_ssize_t k = 0; k < m; k++) {
+        long long j = sub[k];
+        const double *r = k == 0 ? rj : ROT + (f * J + j) * 4;
+        double t[3];
+        if (NK >= 2) {
+            const double *va = TV + ((held[j] ? 0 : ka) * J + j) * 3, *vb = TV + ((held[j] ? 0 : kb) * J + j) * 3;
+            for (int c = 0; c < 3; c++) t[c] = va[c] + u * (vb[c] - va[c]);
+        } else {
+            const double *v = TV + ((held[j] ? 0 : f) * J + j) * 3;
+            t[0] = v[0]; t[1] = v[1]; t[2] = v[2];
+        }
+        double *w = wq + 7 * (k + 1);
+        fk_joint(r, t, spar[k + 1] < 0 ? NULL : wq + 7 * spar[k + 1], w);
+        const double *sp = SP + (f * J + j) * 3;
+        double dx = w[4] - sp[0], dy = w[5] - sp[1], dz = w[6] - sp[2];
+        double e = sqrt(dx * dx + dy * dy + dz * dz);
+        if (K == 4) {
+            double mm[3][3], g[3][3];
+            quat_matrix(w, mm);
+            quat_matrix(SW + (f * J + j) * 4, g);
+            for (int c = 0; c < 3; c++) {
+                double rx = sp[0] + shell * g[0][c], ry = sp[1] + shell * g[1][c], rz = sp[2] + shell * g[2][c];
+                double px = w[4] + shell * mm[0][c], py = w[5] + shell * mm[1][c], pz = w[6] + shell * mm[2][c];
+                double ex = px - rx, ey = py - ry, ez = pz - rz;
+                double d = sqrt(ex * ex + ey * ey + ez * ez);
+                if (!(d <= e)) e = d;
+            }
+        }
+        es[k] = e;
+    }
+}
+
 static PyObject *ck_sub_errors(PyObject *self, PyObject *args)
 {
     PyObject *o[16];
@@ -1996,60 +2053,131 @@ static PyObject *ck_sub_errors(PyObject *self, PyObject *args)
         if (!scratch) { PyErr_NoMemory(); goto done; }
         double *wq = scratch;
         Py_BEGIN_ALLOW_THREADS
-        for (Py_ssize_t i = 0; i < n; i++) {
-            long long f = fr[i];
-            double *w0 = wq;
-            if (hasp) {
-                const double *r = WR + 4 * f, *t = WP + 3 * f;
-                w0[0] = r[0]; w0[1] = r[1]; w0[2] = r[2]; w0[3] = r[3]; w0[4] = t[0]; w0[5] = t[1]; w0[6] = t[2];
-            } else {
-                w0[0] = 1.0; w0[1] = w0[2] = w0[3] = 0.0; w0[4] = w0[5] = w0[6] = 0.0;
+        for (Py_ssize_t i = 0; i < n; i++)
+            sub_frame(fr[i], RJ + 4 * i, m, J, sub, spar, hasp, WP, WR, ROT, TV, held, keys, NK, SP, SW, shell, K,
+                      wq, ES + i * m);
+        Py_END_ALLOW_THREADS
+    }
+    ret = PyLong_FromLong(0);
+done:
+    PyMem_Free(scratch);
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    return ret;
+}
+
+/* sub_sweep(SUB, SPAR, HASP, WP, WR, ROT, A, C, PA, LV, EOUT, ECUR, TVAL, HELD, KEYS, SPOS, SWROT,
+ * shell, K, target, DROP) -> frames evaluated: one pass of the per-bone removal
+ * (encoder.per_bone._subtree_removal) for bone SUB[0] (SLERP).  Segment s merges the bone's keys
+ * A[s] < C[s] (disjoint segments); at each frame f strictly inside, u = (f - A) / (C - A), the
+ * bone's rotation is PA[s] (x) Exp(u LV[s]) (quaternion.slerp, LV (S, 3) the logarithm of
+ * PA* (x) PB), the subtree's errors es are those of sub_errors, and the frame's error is
+ * max(EOUT[f], max_k es[k]) (F,).  DROP[s] = 1 when the largest over the segment's frames is
+ * <= target; then ROT[f, SUB[0]] (F, J, 4) and ECUR[f, SUB[k]] (F, J) take the frame's values. */
+static PyObject *ck_sub_sweep(PyObject *self, PyObject *args)
+{
+    PyObject *o[21];
+    double shell, target;
+    int hasp, K;
+    if (!PyArg_ParseTuple(args, "OOiOOOOOOOOOOOOOOdidO", &o[0], &o[1], &hasp, &o[3], &o[4], &o[5], &o[6], &o[7],
+                          &o[8], &o[9], &o[10], &o[11], &o[12], &o[13], &o[14], &o[15], &o[16], &shell, &K,
+                          &target, &o[20]))
+        return NULL;
+    if (K != 1 && K != 4) { PyErr_SetString(PyExc_ValueError, "sub_sweep: K must be 1 or 4"); return NULL; }
+    Py_ssize_t m = buf_len(o[0], 8), S = buf_len(o[6], 8), J = buf_len(o[13], 1), NK = buf_len(o[14], 8);
+    Py_ssize_t FJ = buf_len(o[12], 24);
+    if (m < 0 || S < 0 || J < 0 || NK < 0 || FJ < 0) return NULL;
+    if (m < 1 || J < 1) { PyErr_SetString(PyExc_ValueError, "sub_sweep: empty subtree"); return NULL; }
+    Py_ssize_t F = FJ / J;
+    Py_buffer b[18];
+    int idx[17] = {0, 1, 3, 4, 6, 7, 8, 9, 10, 12, 13, 14, 15, 16, 5, 11, 20};
+    const Py_ssize_t sizes[14] = {m * 8, (m + 1) * 8, hasp ? F * 24 : -1, hasp ? F * 32 : -1, S * 8, S * 8,
+                                  S * 32, S * 24, F * 8, F * J * 24, J, NK * 8, F * J * 24, F * J * 32};
+    static const char *names[14] = {"SUB", "SPAR", "WP", "WR", "A", "C", "PA", "LV", "EOUT", "TVAL", "HELD",
+                                    "KEYS", "SPOS", "SWROT"};
+    int got = 0;
+    PyObject *ret = NULL;
+    double *scratch = NULL;
+    Py_ssize_t evals = 0;
+    for (; got < 14; got++) {
+        if (sizes[got] < 0) {
+            if (PyObject_GetBuffer(o[idx[got]], &b[got], PyBUF_C_CONTIGUOUS) < 0) goto done;
+        } else if (rbuf(o[idx[got]], &b[got], sizes[got], names[got])) goto done;
+    }
+    if (get_w(o[5], F * J * 32, &b[14], "ROT")) goto done;
+    got = 15;
+    if (get_w(o[11], F * J * 8, &b[15], "ECUR")) goto done;
+    got = 16;
+    if (get_w(o[20], S, &b[16], "DROP")) goto done;
+    got = 17;
+    {
+        const long long *sub = b[0].buf, *spar = b[1].buf, *A = b[4].buf, *C = b[5].buf, *keys = b[11].buf;
+        const double *WP = b[2].buf, *WR = b[3].buf, *PA = b[6].buf, *LV = b[7].buf, *EOUT = b[8].buf;
+        const double *TV = b[9].buf, *SP = b[12].buf, *SW = b[13].buf;
+        const unsigned char *held = b[10].buf;
+        double *ROT = b[14].buf, *ECUR = b[15].buf;
+        unsigned char *DROP = b[16].buf;
+        for (Py_ssize_t k = 0; k < m; k++)
+            if (sub[k] < 0 || sub[k] >= J) { PyErr_SetString(PyExc_ValueError, "sub_sweep: SUB out of range"); goto done; }
+        for (Py_ssize_t k = 0; k <= m; k++)
+            if (spar[k] >= k || spar[k] < -1 || (k == 0 && spar[k] != -1)) {
+                PyErr_SetString(PyExc_ValueError, "sub_sweep: SPAR must start with -1, parents first"); goto done;
             }
-            long long ka = 0, kb = 0;
-            double u = 0.0;
-            if (NK >= 2) {             /* searchsorted(keys, f, 'right') - 1, clipped to [0, NK - 2] */
-                Py_ssize_t lo = 0, hi = NK;
-                while (lo < hi) { Py_ssize_t mid = (lo + hi) / 2; if (keys[mid] <= f) lo = mid + 1; else hi = mid; }
-                Py_ssize_t s = lo - 1;
-                if (s < 0) s = 0;
-                if (s > NK - 2) s = NK - 2;
-                ka = keys[s]; kb = keys[s + 1];
-                u = (double)(f - ka) / (double)(kb - ka);
+        Py_ssize_t longest = 0;
+        for (Py_ssize_t i = 0; i < S; i++) {
+            if (A[i] < 0 || C[i] <= A[i] || C[i] >= F || (i && A[i] < C[i - 1])) {
+                PyErr_SetString(PyExc_ValueError, "sub_sweep: segments out of range or overlapping"); goto done;
             }
-            for (Py_ssize_t k = 0; k < m; k++) {
-                long long j = sub[k];
-                const double *r = k == 0 ? RJ + 4 * i : ROT + (f * J + j) * 4;
-                double t[3];
-                if (NK >= 2) {
-                    const double *va = TV + ((held[j] ? 0 : ka) * J + j) * 3, *vb = TV + ((held[j] ? 0 : kb) * J + j) * 3;
-                    for (int c = 0; c < 3; c++) t[c] = va[c] + u * (vb[c] - va[c]);
-                } else {
-                    const double *v = TV + ((held[j] ? 0 : f) * J + j) * 3;
-                    t[0] = v[0]; t[1] = v[1]; t[2] = v[2];
+            if (C[i] - A[i] - 1 > longest) longest = C[i] - A[i] - 1;
+        }
+        for (Py_ssize_t i = 0; i < NK; i++)
+            if (keys[i] < 0 || keys[i] >= F || (i && keys[i] <= keys[i - 1])) {
+                PyErr_SetString(PyExc_ValueError, "sub_sweep: KEYS out of range or not increasing"); goto done;
+            }
+        /* world (m + 1) x 7, per frame of a segment: the bone's rotation (4) and errors (m) */
+        scratch = (double *)PyMem_Malloc((size_t)((m + 1) * 7 + (longest + 1) * (m + 4)) * sizeof(double));
+        if (!scratch) { PyErr_NoMemory(); goto done; }
+        double *wq = scratch, *fr = wq + (m + 1) * 7;
+        long long j0 = sub[0];
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t s = 0; s < S; s++) {
+            long long a = A[s], c = C[s];
+            const double *pa = PA + 4 * s, *lv = LV + 3 * s;
+            double emax = -INFINITY;
+            int nan = 0;
+            for (long long f = a + 1; f < c; f++) {
+                double *row = fr + (f - a - 1) * (m + 4);
+                double u = (double)(f - a) / (double)(c - a);
+                double uv[3] = {u * lv[0], u * lv[1], u * lv[2]}, e[4];
+                quat_of_rotvec(uv, e);
+                quat qa = {pa[0], pa[1], pa[2], pa[3]}, qe = {e[0], e[1], e[2], e[3]};
+                quat r = qmul(qa, qe);
+                row[0] = r.w; row[1] = r.x; row[2] = r.y; row[3] = r.z;
+                sub_frame(f, row, m, J, sub, spar, hasp, WP, WR, ROT, TV, held, keys, NK, SP, SW, shell, K, wq,
+                          row + 4);
+                double ef = EOUT[f];
+                if (ef != ef) nan = 1;
+                for (Py_ssize_t k = 0; k < m; k++) {
+                    double x = row[4 + k];
+                    if (x != x) nan = 1;
+                    else if (x > ef) ef = x;
                 }
-                double *w = wq + 7 * (k + 1);
-                fk_joint(r, t, spar[k + 1] < 0 ? NULL : wq + 7 * spar[k + 1], w);
-                const double *sp = SP + (f * J + j) * 3;
-                double dx = w[4] - sp[0], dy = w[5] - sp[1], dz = w[6] - sp[2];
-                double e = sqrt(dx * dx + dy * dy + dz * dz);
-                if (K == 4) {
-                    double mm[3][3], g[3][3];
-                    quat_matrix(w, mm);
-                    quat_matrix(SW + (f * J + j) * 4, g);
-                    for (int c = 0; c < 3; c++) {
-                        double rx = sp[0] + shell * g[0][c], ry = sp[1] + shell * g[1][c], rz = sp[2] + shell * g[2][c];
-                        double px = w[4] + shell * mm[0][c], py = w[5] + shell * mm[1][c], pz = w[6] + shell * mm[2][c];
-                        double ex = px - rx, ey = py - ry, ez = pz - rz;
-                        double d = sqrt(ex * ex + ey * ey + ez * ez);
-                        if (!(d <= e)) e = d;
-                    }
+                if (ef > emax) emax = ef;
+            }
+            evals += c - a - 1;
+            int drop = !nan && emax <= target;
+            DROP[s] = (unsigned char)drop;
+            if (drop) {
+                for (long long f = a + 1; f < c; f++) {
+                    const double *row = fr + (f - a - 1) * (m + 4);
+                    double *q = ROT + (f * J + j0) * 4;
+                    q[0] = row[0]; q[1] = row[1]; q[2] = row[2]; q[3] = row[3];
+                    for (Py_ssize_t k = 0; k < m; k++) ECUR[f * J + sub[k]] = row[4 + k];
                 }
-                ES[i * m + k] = e;
             }
         }
         Py_END_ALLOW_THREADS
     }
-    ret = PyLong_FromLong(0);
+    ret = PyLong_FromSsize_t(evals);
 done:
     PyMem_Free(scratch);
     for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
@@ -2195,6 +2323,9 @@ static PyMethodDef methods[] = {
     {"shell_points", ck_shell_points, METH_VARARGS, "shell_points(POS, WROT, SHELL, OUT) -> 0"},
     {"seg_errors", ck_seg_errors, METH_VARARGS,
      "seg_errors(PAR, KEYED, ROT0, P, LV, TA, TB, A, B, SPOS, SWROT, shell, K, ERR, WORST) -> 0"},
+    {"sub_sweep", ck_sub_sweep, METH_VARARGS,
+     "sub_sweep(SUB, SPAR, HASP, WP, WR, ROT, A, C, PA, LV, EOUT, ECUR, TVAL, HELD, KEYS, SPOS, SWROT, shell, K, "
+     "target, DROP) -> frames evaluated"},
     {"sub_errors", ck_sub_errors, METH_VARARGS,
      "sub_errors(SUB, SPAR, HASP, WP, WR, ROT, RJ, FR, TVAL, HELD, KEYS, SPOS, SWROT, shell, K, ES) -> 0"},
     {"joint_errors", ck_joint_errors, METH_VARARGS, "joint_errors(PARENTS, ROT, TRA, REF, shell, K, OUT) -> code"},

@@ -260,3 +260,39 @@ def subtree_point_errors(sub, spar, wpos_p, wrot_p, rot, rj, frames, tval, held,
 def has_subtree_kernel() -> bool:
     """Whether :func:`subtree_point_errors` has its compiled kernel."""
     return _CK is not None and hasattr(_CK, "sub_errors")
+
+
+def subtree_sweep(sub, spar, wpos_p, wrot_p, rot, a, c, pa, lv, eout, ecur, tval, held, keys, ref_pos, ref_wrot,
+                  shell, k, target):
+    """One removal pass of a bone interpolated by SLERP, by the compiled kernel
+    (``_ckernel.sub_sweep``), or None when it is not built.  Returns ``(drop (S,) bool, frames
+    evaluated)``.
+
+    Segment ``s`` merges the bone's keys ``a[s] < c[s]`` (disjoint, in order); at each frame
+    strictly inside, ``u = (f - a) / (c - a)``, the bone's rotation is ``pa[s] ⊗ Exp(u lv[s])``
+    (``lv`` the logarithm of ``pa* ⊗ pb``: :func:`quaternion.slerp`), the subtree's errors are
+    those of :func:`subtree_point_errors` (same arguments), and the frame's error is their
+    largest or ``eout[f]`` (F,), whichever is larger.  A segment whose frames all stay within
+    ``target`` is dropped: ``rot[f, sub[0]]`` and ``ecur[f, sub]`` ((F, J), updated in place)
+    then take those frames' values."""
+    if _CK is None or not hasattr(_CK, "sub_sweep"):
+        return None
+    cc = np.ascontiguousarray
+    drop = np.zeros(len(a), dtype=np.uint8)
+    hasp = wpos_p is not None
+    empty = np.zeros(0)
+    if not (rot.flags.c_contiguous and rot.dtype == np.float64 and ecur.flags.c_contiguous
+            and ecur.dtype == np.float64):
+        raise ValueError("subtree_sweep: rot and ecur must be C-contiguous float64 (updated in place)")
+    n = _CK.sub_sweep(cc(sub, dtype=np.int64), cc(spar, dtype=np.int64), int(hasp),
+                      cc(wpos_p, dtype=np.float64) if hasp else empty, cc(wrot_p, dtype=np.float64) if hasp else empty,
+                      rot, cc(a, dtype=np.int64), cc(c, dtype=np.int64), cc(pa, dtype=np.float64),
+                      cc(lv, dtype=np.float64), cc(eout, dtype=np.float64), ecur, cc(tval, dtype=np.float64),
+                      cc(held, dtype=np.uint8), cc(keys, dtype=np.int64), cc(ref_pos, dtype=np.float64),
+                      cc(ref_wrot, dtype=np.float64), float(shell), int(k), float(target), drop)
+    return drop.astype(bool), int(n)
+
+
+def has_sweep_kernel() -> bool:
+    """Whether :func:`subtree_sweep` has its compiled kernel."""
+    return _CK is not None and hasattr(_CK, "sub_sweep")

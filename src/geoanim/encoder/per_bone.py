@@ -9,7 +9,8 @@ import numpy as np
 
 from ..core import geodesic as gd
 from ..core import quaternion as qm
-from ..core.kinematics import has_subtree_kernel, joint_point_errors, subtree_point_errors
+from ..core.kinematics import (has_subtree_kernel, has_sweep_kernel, joint_point_errors, subtree_point_errors,
+                               subtree_sweep)
 from ..metrics import frame_max_errors
 from .key_problem import CHUNK, REMOVAL_SWEEPS, SEL_TOL, metric_arrays
 
@@ -249,6 +250,7 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
             return rs, ts
 
         kt = own[t]
+        sweep = compiled and b[j] == 1.0 and g[j] == 1.0 and has_sweep_kernel()
         for _ in range(REMOVAL_SWEEPS):
             moved = False
             for parity in (1, 2):
@@ -258,6 +260,18 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
                 if len(idx) == 0:
                     continue
                 a, c = kt[idx - 1], kt[idx + 1]
+                if sweep:                                      # the whole pass in one C call
+                    pa, pb = prob.qk[a, t], prob.qk[c, t]
+                    pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
+                    lv = qm.to_rotvec(qm.mul(qm.conj(pa), pb))
+                    drop, nev = subtree_sweep(sub, spar, wpos_p, wrot_p, rot, a, c, pa, lv, eout, ecur,
+                                              tra.values.values, tra.values.held, tra.keys, prob.src.pos,
+                                              prob.src.wrot, shell, k, target)
+                    prob.evaluations += nev
+                    if drop.any():
+                        kt = np.delete(kt, idx[drop])
+                        moved = True
+                    continue
                 n = c - a - 1
                 seg = np.repeat(np.arange(len(idx)), n)
                 f = a[seg] + (np.arange(int(n.sum())) - (np.cumsum(n) - n)[seg]) + 1
