@@ -37,6 +37,7 @@ def test_early_answer_equals_the_whole_measurement():
     J = clip.joints
     base = shares(clip.skeleton.parents, np.full(J, 0.05), np.ones(J, bool), np.zeros(J, bool), np.zeros(J, bool))
     files = [v3.pack(w.tracks(*(x * f for x in base))) for f in (0.01, 1.0, 4.0, 30.0)]
+    files = [v3.unpack(d) for d in files]
     whole = [w.errors(d) for d in files]                         # no limit: every frame
     assert whole[0].max() < whole[-1].max()
     w.errors(files[0])
@@ -55,9 +56,9 @@ def test_hot_frames_are_each_joints_worst_frame():
     clip, w = _writer()
     J = clip.joints
     base = shares(clip.skeleton.parents, np.full(J, 0.05), np.ones(J, bool), np.zeros(J, bool), np.zeros(J, bool))
-    d = v3.pack(w.tracks(*(x * 10.0 for x in base)))
+    d = v3.unpack(v3.pack(w.tracks(*(x * 10.0 for x in base))))
     e = w.errors(d)
-    all_e = w._measure(Animation(v3.unpack(d)), np.arange(clip.frames))
+    all_e = w._measure(Animation(d), np.arange(clip.frames))
     np.testing.assert_array_equal(e, all_e.max(axis=0))
     assert set(w.hot.tolist()) == set(np.argmax(all_e, axis=0).tolist())
 
@@ -86,3 +87,30 @@ def test_velocity_codes_fit_their_field():
     s[0, 0] = MAX_CODE + 1
     with pytest.raises(GeoanimError, match="31 bits"):
         v3.pack(t)
+
+
+def test_read_back_equals_unpack_of_pack():
+    """BoundedWriter.read_back (v3.reread after the first candidate) returns what unpack
+    returns for the packed candidate, field by field, at every share factor tried."""
+    import dataclasses
+    clip, w = _writer()
+    J = clip.joints
+    base = shares(clip.skeleton.parents, np.full(J, 0.05), np.ones(J, bool), np.ones(J, bool), np.zeros(J, bool))
+    for f in (1e-4, 0.3, 1.0, 5.0, 50.0):
+        tr = w.tracks(*(x * f for x in base))
+        got = w.read_back(tr)
+        want = v3.unpack(v3.pack(tr))
+        for fld in dataclasses.fields(v3.Tracks):
+            a, b = getattr(got, fld.name), getattr(want, fld.name)
+            if fld.name == "stored_compression":
+                continue
+            if isinstance(a, dict):
+                assert a.keys() == b.keys(), fld.name
+                for key in a:
+                    for g in dataclasses.fields(a[key]):
+                        np.testing.assert_array_equal(getattr(a[key], g.name), getattr(b[key], g.name))
+            elif isinstance(a, list) and fld.name == "key_lists":
+                assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+            elif isinstance(a, (np.ndarray, float, int, str)) or a is None:
+                np.testing.assert_array_equal(a, b, err_msg=fld.name)
+    assert len(w._first.rot_tracks) > 0

@@ -286,6 +286,8 @@ class BoundedWriter:
         self.trans_rest_dist = rest_distances(clip.translations, self.trans_rest)
         self.scale_rest = np.asarray(clip.skeleton.rest_scales, float)
         self.scale_rest_dist = None if clip.scales is None else rest_distances(clip.scales, self.scale_rest)
+        self.hot = None               # the frames of each joint's worst error in the last whole measure
+        self._first = None            # the first candidate as unpacked (read_back)
 
     def tracks(self, rot_share, tra_share, scl_share) -> v3.Tracks:
         c, J, F = self.clip, self.clip.joints, self.clip.frames
@@ -368,18 +370,28 @@ class BoundedWriter:
         step = {j: 2.0 * tol[j] / math.sqrt(3.0) for j in keyed}
         return const, vals, vector_tracks(values, self.vec_keys, li, keyed, step)
 
-    def errors(self, data: bytes, limit=None) -> np.ndarray:
-        """(J,) worst transform error of each joint of the decoded ``data`` over every frame,
-        decoded and measured :data:`~geoanim.metrics.FRAME_CHUNK` frames x joints at a time.
+    def read_back(self, tracks: v3.Tracks) -> v3.Tracks:
+        """What a reader gets from the file of ``tracks``: the first call packs and unpacks it,
+        the next ones :func:`geoanim.format.v3.reread` against that first file (the same
+        values; the skeleton and header are the same for every candidate of the clip)."""
+        if self._first is None:
+            self._first = v3.unpack(_measured_pack(tracks))
+            return self._first
+        return v3.reread(tracks, self._first)
+
+    def errors(self, decoded: v3.Tracks, limit=None) -> np.ndarray:
+        """(J,) worst transform error of each joint of the ``decoded`` file (what
+        :func:`geoanim.format.v3.unpack` returns) over every frame, sampled and measured
+        :data:`~geoanim.metrics.FRAME_CHUNK` frames x joints at a time.
 
         With ``limit``, the frames where the last whole measurement found each joint's worst
         error are measured first, and when one of them exceeds ``limit`` the result is only
         those frames' errors (their maximum is the answer to "is the file within ``limit``";
         every frame's error depends on that frame alone)."""
-        anim = Animation(v3.unpack(data))
+        anim = Animation(decoded)
         c = self.clip
         F, J = c.frames, c.joints
-        if limit is not None and getattr(self, "hot", None) is not None:
+        if limit is not None and self.hot is not None:
             e = self._measure(anim, self.hot)
             if e.max() > limit:
                 return e.max(axis=0)
@@ -418,8 +430,7 @@ def write_bounded(writer: BoundedWriter, progress=None):
     ct_ = writer.trans_const & (writer.trans_rest_dist > 0)
     cs_ = np.zeros(J, bool) if writer.scale_const is None else writer.scale_const & (writer.scale_rest_dist > 0)
     one = shares(c.skeleton.parents, np.full(J, writer.E), kr, kt | ct_, ks | cs_)
-    ref = _measured_pack(writer.tracks(*(x * NEAR_EXACT for x in one)))
-    e_ref = writer.errors(ref)
+    e_ref = writer.errors(writer.read_back(writer.tracks(*(x * NEAR_EXACT for x in one))))
     info = {"interp_error_max": float(e_ref.max()), "factor": None, "tries": 1}
     if np.any(e_ref > writer.E):
         return None, info
@@ -437,7 +448,7 @@ def write_bounded(writer: BoundedWriter, progress=None):
         if f not in cache:
             tr = writer.tracks(*(x * f for x in base))
             info["tries"] += 1
-            cache[f] = bool(writer.errors(_measured_pack(tr), writer.E).max() <= writer.E)
+            cache[f] = bool(writer.errors(writer.read_back(tr), writer.E).max() <= writer.E)
             if cache[f]:
                 held[0] = (tr, f)
         return cache[f]

@@ -12,7 +12,7 @@ import json
 import math
 import struct
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -443,6 +443,36 @@ def pack(t: Tracks) -> bytes:
     body = MAGIC + struct.pack("<HHB3xQQ", VERSION3[0], VERSION3[1], method, len(cands[method]),
                                len(payload)) + cands[method]
     return body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)
+
+
+def reread(t: Tracks, like: Tracks) -> Tracks:
+    """``unpack(pack(t))`` for an encoder that measures many candidates of one clip: ``like``
+    is ``unpack(pack(u))`` of Tracks ``u`` with the same frame rate, frame count, skeleton,
+    animated flags, name, source format and writer hints as ``t`` (which are taken from it);
+    the sections that differ (METR, KEYS, ROTS, TRAN, SCAL) are written and read back, with the
+    checks of :func:`pack` and the readers of :func:`unpack`.  ``stored_compression`` is
+    ``"none"`` (the values do not depend on the compression)."""
+    _check(t)
+    J, F = t.joints, t.frames
+    if like.joints != J or like.frames != F or (like.scale_const is None) != (t.scale_const is None):
+        raise GeoanimError("reread: the tracks do not match the clip of 'like'")
+    beta = np.asarray(t.beta, dtype="<f8").astype(float)
+    gamma = np.asarray(t.gamma, dtype="<f8").astype(float)
+    side = np.asarray(t.side).astype(np.uint8).astype(np.int8)
+    key_lists = _read_keys(_keys_body(t.key_lists), F, J)
+    sk = like.skeleton
+    rc, rv, rt, rr, rq = _read_rots(_rot_body(t), J, key_lists, sk)
+    tc, tv, tt, tr = _read_vecs(_vec_body(t.trans_const, t.trans_values, t.trans_tracks, t.trans_rest), J,
+                                key_lists, "TRAN", sk.offsets)
+    sc = sv = sr = None
+    st = {}
+    if t.scale_const is not None:
+        sc, sv, st, sr = _read_vecs(_vec_body(t.scale_const, t.scale_values, t.scale_tracks, t.scale_rest), J,
+                                    key_lists, "SCAL", sk.rest_scales)
+    return replace(like, beta=beta, gamma=gamma, side=side, key_lists=key_lists, rot_const=rc, rot_values=rv,
+                   rot_tracks=rt, trans_const=tc, trans_values=tv, trans_tracks=tt, scale_const=sc,
+                   scale_values=sv, scale_tracks=st, rot_rest=rr, trans_rest=tr, scale_rest=sr, rot_qbits=rq,
+                   stored_compression="none")
 
 
 # ---------------------------------------------------------------------------
