@@ -28,7 +28,7 @@ from ..core import quaternion as qm
 from ..core.kinematics import forward
 from ..metrics import SHELL_FRACTION, Source, frame_errors
 from . import gltf_meshopt as mo
-from .gltf_cubic import cubic_keys, linear_keys_many, pack_cubic, play_cubic
+from .gltf_cubic import cubic_keys, cubic_keys_many, linear_keys_many, pack_cubic, play_cubic
 
 __all__ = ["Channel", "fit_clip", "evaluate_channel", "DEFAULT_BOUND_REL"]
 
@@ -275,10 +275,12 @@ def achieved(clip: Clip, chans: list, metric: str, src: Source) -> float:
     return e
 
 
-def _cubic_channel(j, path, tg, ct, tol, times):
+def _cubic_channel(j, path, tg, ct, tol, times, res=False):
     """The CUBICSPLINE channel of ``tg`` in ``ctype`` ``ct`` within ``tol`` (or None): keys, end
-    values and tangents fitted per segment (:func:`gltf_cubic.cubic_keys`)."""
-    res = cubic_keys(tg, times, path == "rotation", ct, tol)
+    values and tangents fitted per segment (:func:`gltf_cubic.cubic_keys`; ``res``: its result
+    when already computed)."""
+    if res is False:
+        res = cubic_keys(tg, times, path == "rotation", ct, tol)
     if res is None:
         return None
     keys, st, dec, tin, tout = res
@@ -287,11 +289,18 @@ def _cubic_channel(j, path, tg, ct, tol, times):
     return c
 
 
+def _cubic_skip(best, tg, ct) -> bool:
+    """Whether a CUBICSPLINE channel in ``ct`` cannot beat ``best`` (bytes, channel): a cubic key
+    costs three values, it must take under a third of the keys."""
+    return best is not None and 2 * (3 * tg.shape[1] * _ITEM[ct] + 4) >= best[0]
+
+
 def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=None):
     """One channel per target within its tolerance, the fewest bytes of LINEAR (or STEP for a
     STEP source) and CUBICSPLINE (``times``: the frames' times as written, seconds; without
     them, LINEAR only).  The LINEAR key searches every channel takes (each mode before float32,
-    float32 when it is the only one) run together (:func:`gltf_cubic.linear_keys_many`)."""
+    float32 when it is the only one) run together (:func:`gltf_cubic.linear_keys_many`), and so
+    do the CUBICSPLINE searches (:func:`gltf_cubic.cubic_keys_many`)."""
     chans = []
     step = step or {}
     plan = []
@@ -314,6 +323,7 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=Non
              for fit in (True, False)]
     found = dict(zip(ahead, linear_keys_many([(targets[k][2], targets[k][1] == "rotation", ct,
                                                plan[k][0], fit) for k, ct, fit in ahead])))
+    bests = []
     for k, (j, path, tg) in enumerate(targets):
         tol, modes = plan[k]
         best = None
@@ -340,12 +350,25 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=Non
                 cost = st.nbytes + 4 * len(keys)
                 if best is None or cost < best[0]:
                     best = (cost, Channel(j, path, keys, st, ct, dec, interp))
+        bests.append(best)
+    # CUBICSPLINE where it may take fewer bytes: the searches every channel's LINEAR result lets
+    # through run together (:func:`gltf_cubic.cubic_keys_many`), then are taken in order
+    cub = []
+    for k, (j, path, tg) in enumerate(targets):
+        if times is not None and tg.shape[0] > 2 and step.get((j, path)) != "STEP":
+            for ct in plan[k][1]:
+                if not _cubic_skip(bests[k], tg, ct):
+                    cub.append((k, ct))
+    cres = dict(zip(cub, cubic_keys_many([(targets[k][2], times, targets[k][1] == "rotation", ct, plan[k][0])
+                                          for k, ct in cub])))
+    for k, (j, path, tg) in enumerate(targets):
+        tol, modes = plan[k]
+        best = bests[k]
         if times is not None and tg.shape[0] > 2 and step.get((j, path)) != "STEP":
             for ct in modes:
-                # a cubic key costs three values: it must take under a third of the keys
-                if best is not None and 2 * (3 * tg.shape[1] * _ITEM[ct] + 4) >= best[0]:
+                if _cubic_skip(best, tg, ct):      # best only shrinks: (k, ct) was searched above
                     continue
-                c = _cubic_channel(j, path, tg, ct, tol, times)
+                c = _cubic_channel(j, path, tg, ct, tol, times, cres[(k, ct)])
                 if c is not None and (best is None or c.nbytes() + 4 * len(c.keys) < best[0]):
                     best = (c.nbytes() + 4 * len(c.keys), c)
         if best is None:

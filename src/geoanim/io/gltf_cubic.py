@@ -26,8 +26,9 @@ import functools
 
 import numpy as np
 
-__all__ = ["hermite", "play_cubic", "fit_segment", "cubic_keys", "pack_cubic", "store_values",
-           "store_tangents", "linear_keys", "linear_keys_many", "linear_keys_reference"]
+__all__ = ["hermite", "play_cubic", "fit_segment", "fit_segments", "cubic_keys", "cubic_keys_many",
+           "cubic_keys_reference", "pack_cubic", "store_values", "store_tangents", "linear_keys",
+           "linear_keys_many", "linear_keys_reference"]
 
 FLOAT, BYTE, SHORT = 5126, 5120, 5122
 QUANT = {BYTE: 127.0, SHORT: 32767.0}
@@ -157,6 +158,83 @@ def fit_segment(seg, v0, xs, rotation: bool, ctype: int, v1=None):
     return v1s, v1d, m[0], m[1], err
 
 
+# -- batched CUBICSPLINE segment fits ---------------------------------------------------------
+
+def _store_many(v, fl, div, tangent: bool, rotation: bool = False):
+    """(stored, decoded) of :func:`store_values` (``tangent`` False) or :func:`store_tangents`
+    on rows ``v`` (N, ..., n) of candidates whose output is float32 where ``fl`` (N,), else
+    normalized integers ``c / div`` (N,): both forms computed elementwise and picked per row
+    (float32 ones held as float64, exact)."""
+    if rotation:
+        v = _normalize(v)
+    ex = (slice(None),) + (None,) * (v.ndim - 1)
+    fl, div = fl[ex], div[ex]
+    st = dec = None
+    if fl.any():
+        st = v.astype("<f4").astype(np.float64)
+        dec = st
+    if not fl.all():
+        c = np.clip(v, -1.0, 1.0) if tangent else np.minimum(np.maximum(v, -1.0), 1.0)
+        si = np.round(c * div)
+        di = np.maximum(si / div, -1.0)
+        st = si if st is None else np.where(fl, st, si)
+        dec = di if dec is None else np.where(fl, dec, di)
+    return st, dec
+
+
+def fit_segments(seg, v0, xs, rotation: bool, fl, div):
+    """:func:`fit_segment` (end value fitted) of N segments of one length T at once: ``seg``
+    (N, T, n), ``v0`` (N, n), ``xs`` (N, T); ``fl`` (N,) float32 outputs, else normalized integers
+    ``c / div`` (N,).  Returns ``(err (N,), v1 stored, v1 decoded, m0, m1)`` (N, n), stored float32
+    values as float64.  The same operations on the same operands: the products of the basis are
+    stacked ``np.matmul`` calls (NumPy calls the same BLAS routine on every matrix with the same
+    shapes and strides: syrk for ``B.T @ B``, gemm, gemv and dot), the solves stacked
+    ``np.linalg.solve`` (LAPACK's gesv per matrix), the rest elementwise or reductions over the
+    same axes; so every result has the bits :func:`fit_segment` gives."""
+    N = seg.shape[0]
+    td = xs[:, -1] - xs[:, 0]
+    u = (xs - xs[:, :1]) / td[:, None]
+    u2 = u * u
+    u3 = u2 * u
+    h01 = -2.0 * u3 + 3.0 * u2
+    h11 = u3 - u2
+    h00 = 1.0 - h01
+    h10 = h11 - u2 + u
+    B = np.stack([h01, h10, h11], axis=2)                                  # (N, T, 3)
+    Bt = B.transpose(0, 2, 1)
+    r = seg - h00[:, :, None] * v0[:, None, :]
+    A = np.matmul(Bt, B) + RIDGE * np.eye(3)
+    last = seg[:, -1]
+    chord = last - v0
+    rhs = np.matmul(Bt, r) + RIDGE * np.stack([last, chord, chord], axis=1)
+    v1 = np.linalg.solve(A, rhs)[:, 0]
+    v1s, v1d = _store_many(v1, fl, div, False, rotation)
+    r = seg - h00[:, :, None] * v0[:, None, :] - h01[:, :, None] * v1d[:, None, :]
+    chord = v1d - v0
+    a10, a11 = h10[:, None, :], h11[:, None, :]
+    d00 = np.matmul(a10, h10[:, :, None])[:, 0, 0]
+    d01 = np.matmul(a10, h11[:, :, None])[:, 0, 0]
+    d11 = np.matmul(a11, h11[:, :, None])[:, 0, 0]
+    A2 = np.empty((N, 2, 2))
+    A2[:, 0, 0] = d00 + RIDGE
+    A2[:, 0, 1] = d01
+    A2[:, 1, 0] = d01
+    A2[:, 1, 1] = d11 + RIDGE
+    rhs2 = np.stack([np.matmul(a10, r)[:, 0] + RIDGE * chord, np.matmul(a11, r)[:, 0] + RIDGE * chord], axis=1)
+    M = np.linalg.solve(A2, rhs2)                                           # (N, 2, n), scaled by td
+    _, m = _store_many(M / td[:, None, None], fl, div, True)
+    m0, m1 = m[:, 0], m[:, 1]
+    val = (r - h10[:, :, None] * (m0 * td[:, None])[:, None, :]
+           - h11[:, :, None] * (m1 * td[:, None])[:, None, :])
+    if rotation:
+        curve = _normalize(seg - val)
+        d = np.abs(np.sum(curve * seg, axis=-1))
+        err = (2.0 * np.arccos(np.clip(d, -1.0, 1.0))).max(axis=1)
+    else:
+        err = np.abs(val).max(axis=(1, 2))
+    return err, v1s, v1d, m0, m1
+
+
 def farthest_end(ok, a: int, F: int):
     """The key after ``a``: the end ``b`` in ``a+1 .. F-1`` found by doubling the step from ``a``
     while ``ok(b)``, then bisecting between the last end within and the first not (None when
@@ -187,6 +265,91 @@ def farthest_end(ok, a: int, F: int):
 
 def cubic_keys(target, xs, rotation: bool, ctype: int, tol: float):
     """Greedy CUBICSPLINE keys of one channel: ``(keys, stored values, decoded values, tin,
+    tout)`` (decoded tangents per second, (K, n)), or None when a segment between adjacent
+    frames is not within ``tol``.
+
+    ``target`` (F, n): source values at times ``xs`` (F,).  The first key stores the first
+    source value; from each key ``a`` the next is the farthest frame ``b`` whose segment
+    ``a..b`` (its end value fitted, :func:`fit_segment`) is within ``tol`` (doubling, then
+    bisection).  The search runs in :func:`cubic_keys_many` (candidate segments fitted in
+    batches); its result is that of :func:`cubic_keys_reference`."""
+    return cubic_keys_many([(target, xs, rotation, ctype, tol)])[0]
+
+
+def cubic_keys_many(problems) -> list:
+    """:func:`cubic_keys` of every ``(target, xs, rotation, ctype, tol)`` in ``problems``: the
+    searches advance together (:func:`_lockstep`), every round's candidate segments fitted at
+    once, those of one length and kind (rotations or not) in one :func:`fit_segments` call."""
+    out = [None] * len(problems)
+    group = []
+    for k, (tg, xs, rot, ctype, tol) in enumerate(problems):
+        tg = np.asarray(tg, dtype=np.float64)
+        if tg.shape[0] < 2:
+            out[k] = cubic_keys_reference(tg, xs, rot, ctype, tol)
+        else:
+            group.append((k, tg, np.asarray(xs, dtype=np.float64), bool(rot), ctype, float(tol)))
+    if not group:
+        return out
+    L = len(group)
+    n = 4
+    Fs = np.array([t[1].shape[0] for t in group], dtype=np.intp)
+    isrot = np.array([t[3] for t in group], dtype=bool)
+    off = np.zeros(L, dtype=np.intp)
+    allv, allx = {}, {}
+    for rot in (True, False):
+        sel = np.flatnonzero(isrot == rot)
+        if len(sel):
+            off[sel] = np.concatenate([[0], np.cumsum(Fs[sel])[:-1]])
+            allv[rot] = np.concatenate([group[i][1] for i in sel])                # (frames, n)
+            allx[rot] = np.concatenate([group[i][2] for i in sel])
+    tol = np.array([t[5] for t in group])
+    fl = np.array([t[4] == FLOAT for t in group], dtype=bool)
+    div = np.array([QUANT.get(t[4], 1.0) for t in group])
+    first = [store_values(t[1][0], t[3], t[4]) for t in group]
+    V0 = np.zeros((L, n))
+    for i, (_, d0) in enumerate(first):
+        V0[i, :len(d0)] = d0
+
+    def judge(g, A, B, V0g):
+        N = len(g)
+        err = np.zeros(N)
+        dec = np.zeros((N, n))
+        pay = np.zeros((N, 3 * n))
+        T = B - A + 1
+        r = isrot[g]
+        for rot in (True, False):
+            m = 4 if rot else 3
+            for t in np.unique(T[r == rot]).tolist():
+                sel = np.flatnonzero((r == rot) & (T == t))
+                gs = g[sel]
+                idx = (off[gs] + A[sel])[:, None] + np.arange(t)
+                e, v1s, v1d, m0, m1 = fit_segments(allv[rot][idx], V0g[sel, :m], allx[rot][idx], rot,
+                                                   fl[gs], div[gs])
+                err[sel] = e
+                dec[sel, :m] = v1d
+                pay[sel, :m] = v1s
+                pay[sel, n:n + m] = m0
+                pay[sel, 2 * n:2 * n + m] = m1
+        return err, dec, pay
+
+    for (k, tg, _, rot, ctype, _), (st0, _), r in zip(group, first, _lockstep(Fs, V0, tol, judge, 3 * n)):
+        if r is None:
+            continue
+        keys, dec, pay = r
+        m = tg.shape[1]
+        vst = pay[:, :m].copy()
+        vst[0] = st0
+        z = np.zeros((1, m))
+        out[k] = (keys, vst.astype("<f4") if ctype == FLOAT else vst, dec[:, :m].copy(),
+                  np.concatenate([z, pay[1:, 2 * n:2 * n + m]]), np.concatenate([pay[1:, n:n + m], z]))
+    return out
+
+
+def cubic_keys_reference(target, xs, rotation: bool, ctype: int, tol: float):
+    """:func:`cubic_keys` fitting one candidate segment per call (:func:`fit_segment`; the
+    reference the batched search is tested against bit for bit).
+
+    Greedy CUBICSPLINE keys of one channel: ``(keys, stored values, decoded values, tin,
     tout)`` (decoded tangents per second, (K, n)), or None when a segment between adjacent
     frames is not within ``tol``.
 
@@ -381,16 +544,15 @@ def _unit(x):
     return x / np.maximum(n, 1e-300)
 
 
-def _judge(allv, A, B, V0, fit, fl, div, tol, rot: bool):
-    """``(ok, stored, decoded)`` of candidate LINEAR segments ``A[i] .. B[i]`` (frame indices into
+def _judge(allv, A, B, V0, fit, fl, div, rot: bool):
+    """``(error, stored, decoded)`` of candidate LINEAR segments ``A[i] .. B[i]`` (frame indices into
     ``allv`` (n, frames), the targets of every search one after the other, component-major) from
     decoded values ``V0`` (N, n): the arithmetic of :func:`linear_keys_reference` on every
     candidate at once.  Arrays are (component, frame of the segment, candidate), rows padded to
     the longest segment; every value is computed by the same operations on the same operands
     (sums over frames in order, the padding adding -0.0; sums over components as NumPy's), so
     the results have the same bits.  ``fit``: fitted end values (else the source's); ``fl``:
-    float32 values (else normalized integers ``c / div``); ``tol``: the searches' tolerances.
-    Stored and decoded values are (N, n), float32 ones as float64 (exact)."""
+    float32 values (else normalized integers ``c / div``).  Stored and decoded values are (N, n), float32 ones as float64 (exact)."""
     T = B - A + 1
     N, Tm = len(B), int(T.max())
     tab, uu = _utable()
@@ -449,7 +611,7 @@ def _judge(allv, A, B, V0, fit, fl, div, tol, rot: bool):
         e1 = np.where(errs[0] > 0.0, errs[0], 0.0)          # max(max(0.0, e_nl), e_sl) as Python's
         err = np.where(errs[1] > e1, errs[1], e1)
         err = np.where(d < 0, np.inf, err)
-    return err <= tol, st.T, dec.T
+    return err, st.T, dec.T
 
 
 def _wanted(a: int, F: int, width: int, known: dict, b: int, lo, hi) -> list:
@@ -506,12 +668,12 @@ def _resolve(okm, K, kmax):
 def linear_keys_many(problems) -> list:
     """:func:`linear_keys` of every ``(target, rotation, ctype, tol, fit)`` in ``problems``.
 
-    The searches advance together, one key per round: every search judges the segments from its
-    key to each of the next ``width`` frames in one batch (:func:`_judge`, one call for the
-    rotations and one for the others; ``width`` about twice its last segment, 4 to 32 frames),
-    then takes the end :func:`farthest_end` would (:func:`_resolve`).  A search that leaves its
-    window goes on judging the ends the doubling and bisection ask for (:func:`_search`,
-    :func:`_wanted`) until its key is found."""
+    The searches advance together (:func:`_lockstep`): every round each search judges the
+    segments from its key to each of the next ``width`` frames in one batch (:func:`_judge`, one
+    call for the rotations and one for the others; ``width`` about twice its last segment, 4 to
+    32 frames), then takes the end :func:`farthest_end` would (:func:`_resolve`); a search that
+    leaves its window goes on judging the ends the doubling and bisection ask for
+    (:func:`_search`, :func:`_wanted`) until its key is found."""
     out = [None] * len(problems)
     todo = []
     for k, (tg, rot, ctype, tol, fit) in enumerate(problems):
@@ -529,60 +691,44 @@ def linear_keys_many(problems) -> list:
     return out
 
 
-def _search_all(group) -> list:
-    """:func:`linear_keys_many`'s searches (each not constant, two frames or more)."""
-    L = len(group)
-    Fs = np.array([t[1].shape[0] for t in group], dtype=np.intp)
-    isrot = np.array([t[2] for t in group], dtype=bool)
-    off = np.zeros(L, dtype=np.intp)
-    allv = {}
-    for rot in (True, False):
-        sel = np.flatnonzero(isrot == rot)
-        if len(sel):
-            off[sel] = np.concatenate([[0], np.cumsum(Fs[sel])[:-1]])
-            allv[rot] = np.ascontiguousarray(np.concatenate([group[i][1] for i in sel]).T)  # (n, frames)
-    tol = np.array([t[4] for t in group])
-    fit = np.array([t[5] for t in group], dtype=bool)
-    fl = np.array([t[3] == FLOAT for t in group], dtype=bool)
-    div = np.array([QUANT.get(t[3], 1.0) for t in group])
+def _lockstep(Fs, V0, tol, judge, P: int) -> list:
+    """:func:`farthest_end` searches of many lanes advancing together, one key per round.
+
+    Lane ``i`` has ``Fs[i]`` frames (two or more), its first key at frame 0 with state ``V0[i]``
+    (the decoded value the next segment starts from) and tolerance ``tol[i]``.
+    ``judge(g, A, B, V0g)`` gives ``(error (N,), state (N, n), payload (N, P))`` of the candidate
+    segments ``A[k] .. B[k]`` (the lane's own frames) of lanes ``g`` from states ``V0g``; a
+    segment is within when its error is at most the lane's tolerance.  Every round each lane
+    judges the segments from its key to each of the next ``width`` frames in one batch (``width``
+    about twice its last segment, 4 to 32 frames) and takes the end :func:`farthest_end` would
+    (:func:`_resolve`); a lane whose search leaves its window goes on judging the ends the
+    doubling and bisection ask for (:func:`_search`, :func:`_wanted`) until its key is found.
+    Returns per lane None (no segment from some key is within) or ``(keys, states (K, n),
+    payloads (K, P))`` (row 0 of the payloads unused)."""
+    L = len(Fs)
+    n = V0.shape[1]
     Fm = int(Fs.max())
-    n = 4                                            # values of other channels: the first three
     keys = np.zeros((L, Fm), dtype=np.int64)
-    vst = np.zeros((L, Fm, n))
     vdec = np.zeros((L, Fm, n))
-    for i, t in enumerate(group):
-        vst[i, 0, :len(t[6])] = t[6]
-        vdec[i, 0, :len(t[7])] = t[7]
+    vdec[:, 0] = V0
+    vpay = np.zeros((L, Fm, P))
     cnt = np.ones(L, dtype=np.intp)
     a = np.zeros(L, dtype=np.intp)
     width = np.full(L, 4, dtype=np.intp)
-    V0 = vdec[:, 0].copy()
+    V0 = np.array(V0, dtype=np.float64)
     live = np.ones(L, dtype=bool)
     failed = np.zeros(L, dtype=bool)
     slow = {}                                  # lane: ends judged from its key (left its window)
 
-    def judge(g, A, B):                        # candidates of lanes g: segments A .. B (own frames)
-        N = len(g)
-        ok = np.zeros(N, dtype=bool)
-        st = np.zeros((N, n))
-        dec = np.zeros((N, n))
-        r = isrot[g]
-        for rot, sel in ((True, np.flatnonzero(r)), (False, np.flatnonzero(~r))):
-            if len(sel):
-                gs = g[sel]
-                m = 4 if rot else 3
-                o, s1, d1 = _judge(allv[rot], off[gs] + A[sel], off[gs] + B[sel], V0[gs, :m],
-                                   fit[gs], fl[gs], div[gs], tol[gs], rot)
-                ok[sel] = o
-                st[sel, :m] = s1
-                dec[sel, :m] = d1
-        return ok, st, dec
+    def run(g, A, B):
+        err, dec, pay = judge(g, A, B, V0[g])
+        return err <= tol[g], dec, pay
 
-    def commit(i, lo, st, dec):                # lanes i (array) take keys at a + lo
+    def commit(i, lo, dec, pay):               # lanes i (array) take keys at a + lo
         c = cnt[i]
         keys[i, c] = a[i] + lo
-        vst[i, c] = st
         vdec[i, c] = dec
+        vpay[i, c] = pay
         V0[i] = dec
         cnt[i] = c + 1
         width[i] = np.minimum(np.maximum(2 * lo, 4), 32)
@@ -601,21 +747,21 @@ def _search_all(group) -> list:
             first = np.cumsum(K) - K
             kk = np.arange(N) - first[li] + 1
             g = act[li]
-            ok, st, dec = judge(g, a[g], a[g] + kk)
+            ok, dec, pay = run(g, a[g], a[g] + kk)
             okm = np.zeros((len(act), int(K.max()) + 1), dtype=bool)
             okm[li, kk] = ok
             status, lo = _resolve(okm, K, kmax)
             sel = status == 0
             if sel.any():
                 rows = (first + lo - 1)[sel]
-                commit(act[sel], lo[sel], st[rows], dec[rows])
+                commit(act[sel], lo[sel], dec[rows], pay[rows])
             bad = status == 1
             failed[act[bad]] = True
             live[act[bad]] = False
             for p in np.flatnonzero(status == 2).tolist():
                 i = int(act[p])
                 base, r0 = int(a[i]), int(first[p])
-                slow[i] = {base + k: (bool(ok[r0 + k - 1]), st[r0 + k - 1], dec[r0 + k - 1])
+                slow[i] = {base + k: (bool(ok[r0 + k - 1]), dec[r0 + k - 1], pay[r0 + k - 1])
                            for k in range(1, int(K[p]) + 1)}
         if slow:
             cl, cb = [], []
@@ -632,16 +778,64 @@ def _search_all(group) -> list:
                     cb.append(e)
             if cl:
                 g = np.asarray(cl, dtype=np.intp)
-                ok, st, dec = judge(g, a[g], np.asarray(cb, dtype=np.intp))
+                ok, dec, pay = run(g, a[g], np.asarray(cb, dtype=np.intp))
                 okl = ok.tolist()
                 for r, (i, e) in enumerate(zip(cl, cb)):
-                    slow[i][e] = (okl[r], st[r], dec[r])
+                    slow[i][e] = (okl[r], dec[r], pay[r])
     res = []
+    for i in range(L):
+        c = int(cnt[i])
+        res.append(None if failed[i] else (keys[i, :c].copy(), vdec[i, :c], vpay[i, :c]))
+    return res
+
+
+def _search_all(group) -> list:
+    """:func:`linear_keys_many`'s searches (each not constant, two frames or more), run by
+    :func:`_lockstep` with :func:`_judge` (one call for the rotations and one for the others)."""
+    L = len(group)
+    Fs = np.array([t[1].shape[0] for t in group], dtype=np.intp)
+    isrot = np.array([t[2] for t in group], dtype=bool)
+    off = np.zeros(L, dtype=np.intp)
+    allv = {}
+    for rot in (True, False):
+        sel = np.flatnonzero(isrot == rot)
+        if len(sel):
+            off[sel] = np.concatenate([[0], np.cumsum(Fs[sel])[:-1]])
+            allv[rot] = np.ascontiguousarray(np.concatenate([group[i][1] for i in sel]).T)  # (n, frames)
+    tol = np.array([t[4] for t in group])
+    fit = np.array([t[5] for t in group], dtype=bool)
+    fl = np.array([t[3] == FLOAT for t in group], dtype=bool)
+    div = np.array([QUANT.get(t[3], 1.0) for t in group])
+    n = 4                                            # values of other channels: the first three
+    V0 = np.zeros((L, n))
     for i, t in enumerate(group):
-        if failed[i]:
+        V0[i, :len(t[7])] = t[7]
+
+    def judge(g, A, B, V0g):
+        N = len(g)
+        err = np.zeros(N)
+        st = np.zeros((N, n))
+        dec = np.zeros((N, n))
+        r = isrot[g]
+        for rot, sel in ((True, np.flatnonzero(r)), (False, np.flatnonzero(~r))):
+            if len(sel):
+                gs = g[sel]
+                m = 4 if rot else 3
+                e, s1, d1 = _judge(allv[rot], off[gs] + A[sel], off[gs] + B[sel], V0g[sel, :m],
+                                   fit[gs], fl[gs], div[gs], rot)
+                err[sel] = e
+                st[sel, :m] = s1
+                dec[sel, :m] = d1
+        return err, dec, st
+
+    res = []
+    for t, r in zip(group, _lockstep(Fs, V0, tol, judge, n)):
+        if r is None:
             res.append(None)
             continue
-        c, m = int(cnt[i]), t[1].shape[1]
-        st = vst[i, :c, :m]
-        res.append((keys[i, :c].copy(), st.astype("<f4") if fl[i] else st.copy(), vdec[i, :c, :m].copy()))
+        k, dec, st = r
+        m = t[1].shape[1]
+        st = st[:, :m].copy()
+        st[0] = t[6]                                 # the first key: the source's first value
+        res.append((k, st.astype("<f4") if t[3] == FLOAT else st, dec[:, :m].copy()))
     return res
