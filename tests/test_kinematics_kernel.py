@@ -209,3 +209,24 @@ def test_bone_track_is_slerp_of_its_keys():
         at = frames == keys[i]                        # the last key frame is slerp at u = 1
         want[at] = prob.qk[frames[at], t]
         np.testing.assert_array_equal(got, want)
+
+
+def test_segment_errors_with_a_limit_answer_the_same_question():
+    """key_problem.Problem.segment_errors(limit=L) (the compiled pass stops a segment at its
+    first frame over L): err <= L exactly where the whole segment's error is; there the
+    value is the whole segment's, elsewhere a frame's error over L."""
+    from geoanim.encoder.key_problem import Problem, metric_arrays
+    rng = np.random.default_rng(21)
+    clip = _clip(rng, 300, PARENTS[0])
+    prob = Problem(clip, "vv", 0.3, 16)
+    b, g, s = metric_arrays(clip.joints)
+    a = rng.integers(0, 280, 400)
+    e = np.minimum(a + rng.integers(2, 60, 400), 299)
+    full, _ = prob.segment_errors(a, e, b, g, s)
+    for L in np.quantile(full, [0.1, 0.5, 0.9]):
+        got, worst = prob.segment_errors(a, e, b, g, s, limit=L)
+        np.testing.assert_array_equal(got <= L, full <= L)
+        np.testing.assert_array_equal(got[full <= L], full[full <= L])
+        over = full > L
+        assert np.all(got[over] > L) and np.all(got[over] <= full[over])
+        assert np.all((worst[over] > a[over]) & (worst[over] < e[over]))

@@ -1808,7 +1808,7 @@ done:
     return ret;
 }
 
-/* seg_errors(PAR, KEYED, ROT0, P, LV, TA, TB, A, B, SPOS, SWROT, shell, K, ERR, WORST) -> 0:
+/* seg_errors(PAR, KEYED, ROT0, P, LV, TA, TB, A, B, SPOS, SWROT, shell, K, limit, ERR, WORST) -> 0:
  * the worst error of S candidate segments of the key selection (encoder.key_problem, SLERP
  * between keys, no scales).  Segment s runs from key frame A[s] to B[s]; each frame f strictly
  * inside, u = (f - A) / (B - A), has the keyed joints KEYED (T,) at P[s, t] (x) Exp(u LV[s, t])
@@ -1818,7 +1818,9 @@ done:
  * the distance between the forward-kinematics points and the source's: the origin SPOS[f]
  * (F, J, 3) and, with K = 4, the three points at `shell` along the axes of SWROT[f] (F, J, 4).
  * ERR[s] is the largest over the frames (0 without frames), WORST[s] the first frame reaching
- * it (-1 without frames). */
+ * it (-1 without frames).  With a finite `limit` the frames run from the middle outwards and
+ * a segment stops at the first frame over it: ERR[s] <= limit exactly when the whole
+ * segment's maximum is, and over the limit it is that frame's error (WORST[s] that frame). */
 static inline void quat_of_rotvec(const double *v, double *q)
 {
     double th = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
@@ -1833,8 +1835,9 @@ static PyObject *ck_seg_errors(PyObject *self, PyObject *args)
     PyObject *o[13];
     double shell;
     int K;
-    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOdiOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &o[7],
-                          &o[8], &o[9], &o[10], &shell, &K, &o[11], &o[12]))
+    double limit;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOdidOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &o[7],
+                          &o[8], &o[9], &o[10], &shell, &K, &limit, &o[11], &o[12]))
         return NULL;
     if (K != 1 && K != 4) { PyErr_SetString(PyExc_ValueError, "seg_errors: K must be 1 or 4"); return NULL; }
     Py_ssize_t J = buf_len(o[0], 8), T = buf_len(o[1], 8), S = buf_len(o[7], 8), F = buf_len(o[9], 24);
@@ -1881,7 +1884,16 @@ static PyObject *ck_seg_errors(PyObject *self, PyObject *args)
                 rot[4 * j] = R0[4 * j]; rot[4 * j + 1] = R0[4 * j + 1];
                 rot[4 * j + 2] = R0[4 * j + 2]; rot[4 * j + 3] = R0[4 * j + 3];
             }
-            for (long long f = a + 1; f < c; f++) {
+            long long nf = c - a - 1, lo = a + (c - a) / 2, hi = lo + 1;
+            for (long long i = 0; i < nf; i++) {
+                /* frame order: a + 1 .. c - 1, or with a finite limit from the middle outwards
+                 * (alternately down from the middle and up from the frame after it), where a
+                 * failing segment fails soonest */
+                long long f = a + 1 + i;
+                if (limit < INFINITY) {
+                    if ((i % 2 == 0 && lo > a) || hi >= c) f = lo--;
+                    else f = hi++;
+                }
                 double u = (double)(f - a) / (double)(c - a);
                 for (Py_ssize_t t = 0; t < T; t++) {
                     const double *p = P + (s * T + t) * 4;
@@ -1920,6 +1932,7 @@ static PyObject *ck_seg_errors(PyObject *self, PyObject *args)
                 if (nan) ef = NAN;
                 if (ef != ef) { emax = NAN; worst = c - 1; break; }
                 if (ef > emax) { emax = ef; worst = f; }
+                if (emax > limit) break;          /* over the limit: the rest cannot bring it back */
             }
             ERR[s] = emax;
             WORST[s] = worst;
@@ -2322,7 +2335,7 @@ static PyMethodDef methods[] = {
     {"forward", ck_forward, METH_VARARGS, "forward(PARENTS, ROT, TRA, WROT, POS) -> 0 (no scales)"},
     {"shell_points", ck_shell_points, METH_VARARGS, "shell_points(POS, WROT, SHELL, OUT) -> 0"},
     {"seg_errors", ck_seg_errors, METH_VARARGS,
-     "seg_errors(PAR, KEYED, ROT0, P, LV, TA, TB, A, B, SPOS, SWROT, shell, K, ERR, WORST) -> 0"},
+     "seg_errors(PAR, KEYED, ROT0, P, LV, TA, TB, A, B, SPOS, SWROT, shell, K, limit, ERR, WORST) -> 0"},
     {"sub_sweep", ck_sub_sweep, METH_VARARGS,
      "sub_sweep(SUB, SPAR, HASP, WP, WR, ROT, A, C, PA, LV, EOUT, ECUR, TVAL, HELD, KEYS, SPOS, SWROT, shell, K, "
      "target, DROP) -> frames evaluated"},

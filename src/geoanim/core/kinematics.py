@@ -7,6 +7,7 @@ before children, so one pass over the joints suffices.  Vectorised over frames.
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -197,7 +198,7 @@ def joint_point_errors(parents, rotations, translations, scales, ref, shell, use
     return np.sqrt(np.sum((pts - ref) ** 2, axis=-1)).max(axis=-1)
 
 
-def slerp_segment_errors(parents, keyed, rot0, p, lv, ta, tb, a, b, ref_pos, ref_wrot, shell, k):
+def slerp_segment_errors(parents, keyed, rot0, p, lv, ta, tb, a, b, ref_pos, ref_wrot, shell, k, limit=None):
     """``(err (S,), worst (S,))`` of S segments interpolated by SLERP, by the compiled kernel
     (``_ckernel.seg_errors``), or None when it is not built.
 
@@ -209,7 +210,9 @@ def slerp_segment_errors(parents, keyed, rot0, p, lv, ta, tb, a, b, ref_pos, ref
     points of ``ref_pos (F, J, 3)`` / ``ref_wrot (F, J, 4)`` (``k`` = 1: origins, 4: also the
     shell points at ``shell``).  ``err[s]`` is the largest over the frames (0 without frames)
     and ``worst[s]`` the first frame reaching it (-1 without frames).  The same arithmetic as
-    those NumPy functions, frame by frame."""
+    those NumPy functions, frame by frame.  With ``limit``, a segment's frames run from the
+    middle outwards and stop at the first one over ``limit``: ``err[s] <= limit`` exactly when
+    the whole segment is within it (over it, ``err[s]`` and ``worst[s]`` are that frame's)."""
     if _CK is None or not hasattr(_CK, "seg_errors"):
         return None
     S = len(a)
@@ -219,7 +222,8 @@ def slerp_segment_errors(parents, keyed, rot0, p, lv, ta, tb, a, b, ref_pos, ref
     _CK.seg_errors(c(parents, dtype=np.int64), c(keyed, dtype=np.int64), c(rot0, dtype=np.float64),
                    c(p, dtype=np.float64), c(lv, dtype=np.float64), c(ta, dtype=np.float64),
                    c(tb, dtype=np.float64), c(a, dtype=np.int64), c(b, dtype=np.int64),
-                   c(ref_pos, dtype=np.float64), c(ref_wrot, dtype=np.float64), float(shell), int(k), err, worst)
+                   c(ref_pos, dtype=np.float64), c(ref_wrot, dtype=np.float64), float(shell), int(k),
+                   math.inf if limit is None else float(limit), err, worst)
     return err, worst
 
 

@@ -173,10 +173,12 @@ class Problem:
             return SCALES_MARGIN * E
         return SELECTION_MARGIN * max(E * (1.0 - 1e-6) - self.vector_slack, 0.5 * E)
 
-    def segment_errors(self, a, b, beta, gamma, side):
+    def segment_errors(self, a, b, beta, gamma, side, limit=None):
         """Worst error of each segment between keys ``a[i] < b[i]`` (frames strictly inside).
 
         beta, gamma, side: (J,) metrics of the geodesic between the keys.
+        limit: for callers that only ask ``err <= limit``: the compiled pass may stop a segment
+        at its first frame over ``limit`` (``err`` and ``worst`` are then that frame's).
         Returns ``(err (S,), worst (S,) frame index; -1 for empty segments)``."""
         a = np.asarray(a, dtype=np.int64)
         b = np.asarray(b, dtype=np.int64)
@@ -187,7 +189,7 @@ class Problem:
         if self._compiled(beta, gamma):
             for i in range(0, S, SEGMENT_BLOCK):
                 sl = slice(i, i + SEGMENT_BLOCK)
-                err[sl], worst[sl] = self._segments_c(a[sl], b[sl])
+                err[sl], worst[sl] = self._segments_c(a[sl], b[sl], limit)
             self.evaluations += int(n.sum())
             return err, worst
         per = max(1, CHUNK // max(1, self.J))
@@ -213,7 +215,7 @@ class Problem:
         k = self.keyed
         return bool(np.all(beta[k] == 1.0) and np.all(gamma[k] == 1.0)) and kin.has_segment_kernel()
 
-    def _segments_c(self, a, b):
+    def _segments_c(self, a, b, limit=None):
         """:meth:`_chunk`'s values by :func:`geoanim.core.kinematics.slerp_segment_errors`."""
         p = self.qk[a]
         q = self.qk[b]
@@ -221,7 +223,7 @@ class Problem:
         lv = qm.to_rotvec(qm.mul(qm.conj(p), q))
         return kin.slerp_segment_errors(self.clip.skeleton.parents, self.keyed, self.clip.rotations[0], p, lv,
                                         self.tra[a], self.tra[b], a, b, self.src.pos, self.src.wrot,
-                                        self.src.shell, 4 if self.metric == "vv" else 1)
+                                        self.src.shell, 4 if self.metric == "vv" else 1, limit)
 
     def _chunk(self, a, b, n, beta, gamma, side):
         clip = self.clip
@@ -324,7 +326,7 @@ def _remove(prob, keys, target, b, g, s):
             i = np.arange(parity, len(keys) - 1, 2)
             if len(i) == 0:
                 continue
-            err, _ = prob.segment_errors(keys[i - 1], keys[i + 1], b, g, s)
+            err, _ = prob.segment_errors(keys[i - 1], keys[i + 1], b, g, s, limit=target)
             drop = i[err <= target]
             if len(drop):
                 keys = np.delete(keys, drop)
@@ -408,7 +410,7 @@ def reach(prob, target, b, g, s):
             A = np.repeat(starts, W)
             B = A + np.tile(np.arange(1, W + 1), len(starts))
             valid = B <= F - 1
-            err, _ = prob.segment_errors(A[valid], B[valid], b, g, s)
+            err, _ = prob.segment_errors(A[valid], B[valid], b, g, s, limit=target)
             okm = np.zeros(len(A), dtype=bool)
             okm[valid] = err <= target
             pre[blk] = (int(starts[0]), okm.reshape(len(starts), W))
@@ -430,7 +432,7 @@ def reach(prob, target, b, g, s):
         while True:
             hi = min(F - 1, a + cap)
             ends = np.arange(a + 1, hi + 1)
-            err, _ = prob.segment_errors(np.full(len(ends), a), ends, b, g, s)
+            err, _ = prob.segment_errors(np.full(len(ends), a), ends, b, g, s, limit=target)
             ok = err <= target
             if ok.all() and hi < F - 1:
                 cap *= 2
