@@ -1808,6 +1808,47 @@ done:
     return ret;
 }
 
+/* The transform error of one joint: the distance between its forward-kinematics origin w[4..6]
+ * (w: world quaternion and position) and the source's sp, and with K = 4 the largest with the
+ * three points at `shell` along the axes of both (the source's world rotation sw); NaN wins. */
+static inline double point_error(const double *w, const double *sp, const double *sw, double shell, int K)
+{
+    double dx = w[4] - sp[0], dy = w[5] - sp[1], dz = w[6] - sp[2];
+    double e = sqrt(dx * dx + dy * dy + dz * dz);
+    if (K == 4) {
+        double mm[3][3], g[3][3];
+        quat_matrix(w, mm);
+        quat_matrix(sw, g);
+        for (int c = 0; c < 3; c++) {
+            double rx = sp[0] + shell * g[0][c], ry = sp[1] + shell * g[1][c], rz = sp[2] + shell * g[2][c];
+            double px = w[4] + shell * mm[0][c], py = w[5] + shell * mm[1][c], pz = w[6] + shell * mm[2][c];
+            double ex = px - rx, ey = py - ry, ez = pz - rz;
+            double d = sqrt(ex * ex + ey * ey + ez * ez);
+            if (!(d <= e)) e = d;
+        }
+    }
+    return e;
+}
+
+/* Checks of a subtree's arguments (sub_errors, sub_sweep): 0, or -1 with an exception. */
+static int check_subtree(const char *fn, const long long *sub, Py_ssize_t m, Py_ssize_t J, const long long *spar,
+                         const long long *keys, Py_ssize_t NK, Py_ssize_t F)
+{
+    for (Py_ssize_t k = 0; k < m; k++)
+        if (sub[k] < 0 || sub[k] >= J) { PyErr_Format(PyExc_ValueError, "%s: SUB out of range", fn); return -1; }
+    for (Py_ssize_t k = 0; k <= m; k++)
+        if (spar[k] >= k || spar[k] < -1 || (k == 0 && spar[k] != -1)) {
+            PyErr_Format(PyExc_ValueError, "%s: SPAR must start with -1, parents first", fn);
+            return -1;
+        }
+    for (Py_ssize_t i = 0; i < NK; i++)
+        if (keys[i] < 0 || keys[i] >= F || (i && keys[i] <= keys[i - 1])) {
+            PyErr_Format(PyExc_ValueError, "%s: KEYS out of range or not increasing", fn);
+            return -1;
+        }
+    return 0;
+}
+
 /* seg_errors(PAR, KEYED, ROT0, P, LV, TA, TB, A, B, SPOS, SWROT, shell, K, limit, ERR, WORST) -> 0:
  * the worst error of S candidate segments of the key selection (encoder.key_problem, SLERP
  * between keys, no scales).  Segment s runs from key frame A[s] to B[s]; each frame f strictly
@@ -1911,21 +1952,7 @@ static PyObject *ck_seg_errors(PyObject *self, PyObject *args)
                 for (Py_ssize_t j = 0; j < J; j++) {
                     double *w = wq + 7 * j;
                     fk_joint(rot + 4 * j, tra + 3 * j, par[j] < 0 ? NULL : wq + 7 * par[j], w);
-                    const double *sp = SP + (f * J + j) * 3;
-                    double dx = w[4] - sp[0], dy = w[5] - sp[1], dz = w[6] - sp[2];
-                    double e = sqrt(dx * dx + dy * dy + dz * dz);
-                    if (K == 4) {
-                        double m[3][3], g[3][3];
-                        quat_matrix(w, m);
-                        quat_matrix(SW + (f * J + j) * 4, g);
-                        for (int k = 0; k < 3; k++) {
-                            double rx = sp[0] + shell * g[0][k], ry = sp[1] + shell * g[1][k], rz = sp[2] + shell * g[2][k];
-                            double px = w[4] + shell * m[0][k], py = w[5] + shell * m[1][k], pz = w[6] + shell * m[2][k];
-                            double ex = px - rx, ey = py - ry, ez = pz - rz;
-                            double d = sqrt(ex * ex + ey * ey + ez * ez);
-                            if (!(d <= e)) e = d;
-                        }
-                    }
+                    double e = point_error(w, SP + (f * J + j) * 3, SW + (f * J + j) * 4, shell, K);
                     if (e != e) nan = 1;
                     else if (e > ef) ef = e;
                 }
@@ -1996,22 +2023,7 @@ static void sub_frame(long long f, const double *rj, Py_ssize_t m, Py_ssize_t J,
         }
         double *w = wq + 7 * (k + 1);
         fk_joint(r, t, spar[k + 1] < 0 ? NULL : wq + 7 * spar[k + 1], w);
-        const double *sp = SP + (f * J + j) * 3;
-        double dx = w[4] - sp[0], dy = w[5] - sp[1], dz = w[6] - sp[2];
-        double e = sqrt(dx * dx + dy * dy + dz * dz);
-        if (K == 4) {
-            double mm[3][3], g[3][3];
-            quat_matrix(w, mm);
-            quat_matrix(SW + (f * J + j) * 4, g);
-            for (int c = 0; c < 3; c++) {
-                double rx = sp[0] + shell * g[0][c], ry = sp[1] + shell * g[1][c], rz = sp[2] + shell * g[2][c];
-                double px = w[4] + shell * mm[0][c], py = w[5] + shell * mm[1][c], pz = w[6] + shell * mm[2][c];
-                double ex = px - rx, ey = py - ry, ez = pz - rz;
-                double d = sqrt(ex * ex + ey * ey + ez * ez);
-                if (!(d <= e)) e = d;
-            }
-        }
-        es[k] = e;
+        es[k] = point_error(w, SP + (f * J + j) * 3, SW + (f * J + j) * 4, shell, K);
     }
 }
 
@@ -2050,18 +2062,9 @@ static PyObject *ck_sub_errors(PyObject *self, PyObject *args)
         const unsigned char *held = b[8].buf;
         const double *SP = b[10].buf, *SW = b[11].buf;
         double *ES = b[12].buf;
-        for (Py_ssize_t k = 0; k < m; k++)
-            if (sub[k] < 0 || sub[k] >= J) { PyErr_SetString(PyExc_ValueError, "sub_errors: SUB out of range"); goto done; }
-        for (Py_ssize_t k = 0; k <= m; k++)
-            if (spar[k] >= k || spar[k] < -1 || (k == 0 && spar[k] != -1)) {
-                PyErr_SetString(PyExc_ValueError, "sub_errors: SPAR must start with -1, parents first"); goto done;
-            }
+        if (check_subtree("sub_errors", sub, m, J, spar, keys, NK, F)) goto done;
         for (Py_ssize_t i = 0; i < n; i++)
             if (fr[i] < 0 || fr[i] >= F) { PyErr_SetString(PyExc_ValueError, "sub_errors: FR out of range"); goto done; }
-        for (Py_ssize_t i = 0; i < NK; i++)
-            if (keys[i] < 0 || keys[i] >= F || (i && keys[i] <= keys[i - 1])) {
-                PyErr_SetString(PyExc_ValueError, "sub_errors: KEYS out of range or not increasing"); goto done;
-            }
         scratch = (double *)PyMem_Malloc((size_t)((m + 1) * 7) * sizeof(double));
         if (!scratch) { PyErr_NoMemory(); goto done; }
         double *wq = scratch;
@@ -2129,12 +2132,7 @@ static PyObject *ck_sub_sweep(PyObject *self, PyObject *args)
         const unsigned char *held = b[10].buf;
         double *ROT = b[14].buf, *ECUR = b[15].buf;
         unsigned char *DROP = b[16].buf;
-        for (Py_ssize_t k = 0; k < m; k++)
-            if (sub[k] < 0 || sub[k] >= J) { PyErr_SetString(PyExc_ValueError, "sub_sweep: SUB out of range"); goto done; }
-        for (Py_ssize_t k = 0; k <= m; k++)
-            if (spar[k] >= k || spar[k] < -1 || (k == 0 && spar[k] != -1)) {
-                PyErr_SetString(PyExc_ValueError, "sub_sweep: SPAR must start with -1, parents first"); goto done;
-            }
+        if (check_subtree("sub_sweep", sub, m, J, spar, keys, NK, F)) goto done;
         Py_ssize_t longest = 0;
         for (Py_ssize_t i = 0; i < S; i++) {
             if (A[i] < 0 || C[i] <= A[i] || C[i] >= F || (i && A[i] < C[i - 1])) {
@@ -2142,10 +2140,6 @@ static PyObject *ck_sub_sweep(PyObject *self, PyObject *args)
             }
             if (C[i] - A[i] - 1 > longest) longest = C[i] - A[i] - 1;
         }
-        for (Py_ssize_t i = 0; i < NK; i++)
-            if (keys[i] < 0 || keys[i] >= F || (i && keys[i] <= keys[i - 1])) {
-                PyErr_SetString(PyExc_ValueError, "sub_sweep: KEYS out of range or not increasing"); goto done;
-            }
         /* world (m + 1) x 7, per frame of a segment: the bone's rotation (4) and errors (m) */
         scratch = (double *)PyMem_Malloc((size_t)((m + 1) * 7 + (longest + 1) * (m + 4)) * sizeof(double));
         if (!scratch) { PyErr_NoMemory(); goto done; }
