@@ -202,8 +202,8 @@ def main(argv=None) -> int:
             "units), each animation read back by name.  *--meshopt*: `geoanim encode X.glb -o Y.glb "
             "--meshopt --max-error E`, the animation data in EXT_meshopt_compression (attribute "
             "codec, QUATERNION / EXPONENTIAL filters; docs/gltf.md), counted as stored (compressed).  "
-            "*cubic*: `encode_model(X, max_error=E, cubic=True)` (no command-line flag yet), "
-            "CUBICSPLINE samplers where they take fewer bytes than LINEAR (docs/gltf.md).",
+            "*cubic*: `geoanim encode X.glb -o Y.glb --cubic --max-error E` "
+            "(`encode_model(X, max_error=E, cubic=True)`), CUBICSPLINE samplers where they take fewer bytes than LINEAR (docs/gltf.md).",
             "", block, ""]
     pathlib.Path(args.out_md).write_text("\n".join(text), encoding="utf-8")
     print(block)
