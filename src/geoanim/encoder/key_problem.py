@@ -140,7 +140,7 @@ class Problem:
         if clip.scales is not None:
             self.sca = HeldVectors(clip.scales, constant_tracks(clip.scales, tol))
         self.vector_slack = self._vector_slack(tc, bits)
-        self.evaluations = 0          # frames evaluated (for the report)
+        self.evaluations = 0          # frames of the candidate segments (for the report)
         self.use_c = True             # the compiled segment and subtree kernels where they apply (False: NumPy)
 
     def _vector_slack(self, tc, bits):
