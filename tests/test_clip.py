@@ -20,3 +20,17 @@ def test_window_slices_tracks_and_per_frame_extras():
     np.testing.assert_array_equal(w.scales, clip.scales[2:7])
     np.testing.assert_array_equal(w.extra["bvh_euler_deg"], clip.extra["bvh_euler_deg"][2:7])
     assert w.extra["tag"] == "x"
+
+
+def test_height_is_kept_with_its_rest_pose():
+    """Skeleton.height() is computed once per rest pose: a changed offset gives the new value."""
+    import numpy as np
+
+    from geoanim.clip import Skeleton
+    sk = Skeleton(names=["a", "b", "c"], parents=np.array([-1, 0, 1]),
+                  offsets=np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 2.0, 0.0]]))
+    assert sk.height() == 3.0 and sk.height() == 3.0
+    sk.offsets[2, 1] = 5.0                      # changed in place: recomputed
+    assert sk.height() == 6.0
+    sk.offsets = sk.offsets * 2.0
+    assert sk.height() == 12.0

@@ -108,10 +108,21 @@ class Skeleton:
         """The skeleton's size: the largest extent of the rest-pose bounding box
         of joints and End Sites (1.0 for a single point).  Errors relative to the
         skeleton are divided by this, so they do not depend on the file's units
-        or its up axis."""
+        or its up axis.  Kept with the rest pose it was computed from (recomputed when
+        that changes)."""
+        def of(a):
+            a = np.asarray(a)
+            return a.dtype.str, a.shape, a.tobytes()
+        key = (of(self.parents), of(self.offsets), of(self.rest_rotations), of(self.rest_scales),
+               tuple(None if e is None else of(e) for e in self.end_sites))
+        memo = self.__dict__.get("_height")
+        if memo is not None and memo[0] == key:     # the same rest pose: the same value
+            return memo[1]
         p = self.rest_positions()
         h = float(np.max(p.max(axis=0) - p.min(axis=0))) if len(p) else 0.0
-        return h if h > 0 else 1.0
+        h = h if h > 0 else 1.0
+        self.__dict__["_height"] = (key, h)
+        return h
 
     def subset(self, keep) -> "Skeleton":
         """Skeleton restricted to joints ``keep`` (sorted indices; parents re-mapped
