@@ -380,9 +380,9 @@ def _rot_body(t: Tracks) -> bytes:
         for qb in set(qbs):                  # each quaternion's codes depend on it alone
             sel = np.array(qbs) == qb
             ix[sel], cd[sel] = quantize_quaternions(values[sel], qb)
-        for i, qb in enumerate(qbs):
-            out.append(struct.pack("<B", qb) + pack_fields(np.concatenate([ix[i:i + 1].astype(np.uint64), cd[i]]),
-                                                           [2, qb, qb, qb]))
+        for i, qb in enumerate(qbs):         # fields (2, qb, qb, qb) LSB first, as pack_fields
+            n = int(ix[i]) | int(cd[i, 0]) << 2 | int(cd[i, 1]) << (2 + qb) | int(cd[i, 2]) << (2 + 2 * qb)
+            out.append(struct.pack("<B", qb) + n.to_bytes((2 + 3 * qb + 7) // 8, "little"))
     out.append(_rot_tracks_bytes([t.rot_tracks[int(j)] for j in np.nonzero(m == 1)[0]]))
     return b"".join(out)
 
