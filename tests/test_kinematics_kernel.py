@@ -123,7 +123,6 @@ def test_subtree_errors_c_equals_numpy_bit_for_bit(k, root, nkeys):
     J, F = len(par), 60
     rot, tra = _pose(rng, (F,), par)
     src_pos, src_wrot, _ = kin.forward(par, *_pose(rng, (F,), par))
-    j = 0 if root else 1
     sub = np.array([1, 2, 3, 4, 5]) if not root else np.arange(J)
     where = {int(x): i + 1 for i, x in enumerate(sub)}
     spar = np.array([-1] + [where.get(int(par[x]), 0) for x in sub], dtype=np.int64)

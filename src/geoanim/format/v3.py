@@ -21,7 +21,7 @@ from ..clip import Skeleton
 from .container import Reader, check_finite, framed_payload, framed_version, read_sections, section, \
     str_bytes, xtra_body
 from .contents import FLAG_REQUIRED, MAGIC, MAX_FRAMES, MAX_JOINTS, METRIC_RANGE, SOURCE_CODES
-from .quantize import BLOCK, bit_lengths, block_widths, dequantize_quaternions, get_fields, pack_fields, put_fields, \
+from .quantize import BLOCK, bit_lengths, block_widths, dequantize_quaternions, get_fields, put_fields, \
     quantize_quaternions, words_bytes, words_of
 
 VERSION3 = (3, 0)
