@@ -114,3 +114,21 @@ def test_read_back_equals_unpack_of_pack():
             elif isinstance(a, (np.ndarray, float, int, str)) or a is None:
                 np.testing.assert_array_equal(a, b, err_msg=fld.name)
     assert len(w._first.rot_tracks) > 0
+
+
+def test_measure_with_kept_source_points_is_transform_error():
+    """BoundedWriter._measure keeps the source's shell points for small clips and measures
+    the decoded side against them: the values of metrics.transform_error, bit for bit."""
+    from geoanim.metrics import transform_error
+    clip, w = _writer()
+    J = clip.joints
+    base = shares(clip.skeleton.parents, np.full(J, 0.05), np.ones(J, bool), np.zeros(J, bool), np.zeros(J, bool))
+    anim = Animation(v3.unpack(v3.pack(w.tracks(*(x * 3.0 for x in base)))))
+    frames = np.array([0, 5, 17, 100, 239, 5])
+    got = w._measure(anim, frames)
+    assert w._ref is not None
+    rot, tra, _ = anim.sample_positions(frames.astype(np.float64))
+    want = transform_error(clip.skeleton.parents, clip.rotations[frames], clip.translations[frames], None,
+                           rot, tra, None, w.shell)
+    np.testing.assert_array_equal(got, want)
+    assert np.all(got > 0)

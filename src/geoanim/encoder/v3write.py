@@ -29,7 +29,7 @@ import numpy as np
 
 from ..core import geodesic as gd
 from ..core import quaternion as qm
-from ..core.kinematics import forward
+from ..core.kinematics import forward, joint_point_errors, points
 from ..core.top import closed_loop_codes, top_exp
 from ..format import v3
 from ..format.quantize import dequantize_quaternions, quantize_quaternions, rotation_error_bound, unsigned_bits
@@ -49,6 +49,9 @@ BISECT = 2
 
 NEAR_EXACT = 1e-4
 """Share factor of the near-exact reference encode that measures the interpolation error."""
+
+REF_KEEP = 1 << 18
+"""Frames x joints up to which a writer keeps the source's shell points (24 MB)."""
 
 MAX_CODE = 2 ** 30 - 1
 """Largest velocity code magnitude: a code fits the 31-bit signed field of the widest block."""
@@ -288,6 +291,7 @@ class BoundedWriter:
         self.scale_rest_dist = None if clip.scales is None else rest_distances(clip.scales, self.scale_rest)
         self.hot = None               # the frames of each joint's worst error in the last whole measure
         self._first = None            # the first candidate as unpacked (read_back)
+        self._ref = None              # the source's shell points (_measure), when kept
 
     def tracks(self, rot_share, tra_share, scl_share) -> v3.Tracks:
         c, J, F = self.clip, self.clip.joints, self.clip.frames
@@ -409,9 +413,18 @@ class BoundedWriter:
         return worst
 
     def _measure(self, anim, frames) -> np.ndarray:
-        """(len(frames), J) transform error of ``anim`` at the source ``frames``."""
+        """(len(frames), J) transform error of ``anim`` at the source ``frames``
+        (:func:`geoanim.metrics.transform_error`).  Without scales, up to :data:`REF_KEEP`
+        frames x joints, the source's points are computed once and kept, and the decoded side
+        runs :func:`geoanim.core.kinematics.joint_point_errors` against them (the same
+        arithmetic: the same values)."""
         c = self.clip
         rot, tra, scl = anim.sample_positions(frames.astype(np.float64))
+        if c.scales is None and c.frames * c.joints <= REF_KEEP:
+            if self._ref is None:
+                pos, wrot, _ = forward(c.skeleton.parents, c.rotations, c.translations)
+                self._ref = points(pos, wrot, None, self.shell, 4)
+            return joint_point_errors(c.skeleton.parents, rot, tra, None, self._ref[frames], self.shell)
         return transform_error(c.skeleton.parents, c.rotations[frames], c.translations[frames],
                                None if c.scales is None else c.scales[frames], rot, tra,
                                None if c.scales is None else scl, self.shell)
