@@ -230,6 +230,16 @@ def make_continuous(q: np.ndarray, axis: int = 0) -> np.ndarray:
     return np.moveaxis(q, 0, axis)
 
 
+def shortest_log(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``Log(p⁻¹ q')`` with ``q' = ±q`` on ``p``'s hemisphere (``p · q' >= 0``): the rotation
+    vector of the shortest arc from ``p`` to ``q``, which :func:`slerp` of ``p`` and ``q'``
+    scales by ``t``.  ``p``, ``q`` (..., 4)."""
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    q = np.where((np.sum(p * q, axis=-1) < 0)[..., None], -q, q)
+    return to_rotvec(mul(conj(p), q))
+
+
 def slerp(p: np.ndarray, q: np.ndarray, t) -> np.ndarray:
     """Spherical linear interpolation ``p · Exp(t · Log(p⁻¹ q))`` (shortest arc).
 

@@ -218,9 +218,7 @@ class Problem:
     def _segments_c(self, a, b, limit=None):
         """:meth:`_chunk`'s values by :func:`geoanim.core.kinematics.slerp_segment_errors`."""
         p = self.qk[a]
-        q = self.qk[b]
-        q = np.where((np.sum(p * q, axis=-1) < 0)[..., None], -q, q)
-        lv = qm.to_rotvec(qm.mul(qm.conj(p), q))
+        lv = qm.shortest_log(p, self.qk[b])
         return kin.slerp_segment_errors(self.clip.skeleton.parents, self.keyed, self.clip.rotations[0], p, lv,
                                         self.tra[a], self.tra[b], a, b, self.src.pos, self.src.wrot,
                                         self.src.shell, 4 if self.metric == "vv" else 1, limit)

@@ -50,9 +50,8 @@ def bone_track(prob, t, keys, b, g, s, frames):
     qv = prob.qk[keys[kk], t]
     if b == 1.0 and g == 1.0:
         # qm.slerp(p0, p1, u) with the logarithm taken once per segment (the same values)
-        pa, pb = qv[np.searchsorted(kk, seg)], qv[np.searchsorted(kk, seg + 1)]
-        pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
-        v = qm.to_rotvec(qm.mul(qm.conj(pa), pb))
+        pa = qv[np.searchsorted(kk, seg)]
+        v = qm.shortest_log(pa, qv[np.searchsorted(kk, seg + 1)])
         out = qm.mul(pa[inv], qm.from_rotvec(u[:, None] * v[inv]))
     else:
         p0, p1 = qv[np.searchsorted(kk, i)], qv[np.searchsorted(kk, i + 1)]
@@ -261,9 +260,8 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
                     continue
                 a, c = kt[idx - 1], kt[idx + 1]
                 if sweep:                                      # the whole pass in one C call
-                    pa, pb = prob.qk[a, t], prob.qk[c, t]
-                    pb = np.where((np.sum(pa * pb, axis=-1) < 0)[:, None], -pb, pb)
-                    lv = qm.to_rotvec(qm.mul(qm.conj(pa), pb))
+                    pa = prob.qk[a, t]
+                    lv = qm.shortest_log(pa, prob.qk[c, t])
                     drop, nev = subtree_sweep(sub, spar, wpos_p, wrot_p, rot, a, c, pa, lv, eout, ecur,
                                               tra.values.values, tra.values.held, tra.keys, prob.src.pos,
                                               prob.src.wrot, shell, k, target)

@@ -192,7 +192,7 @@ def _keyed_streams(codes_list, bits: int, T: int, K: int, filt: int) -> bytes:
 
 
 def _rots(c: Contents, sel=None) -> bytes:
-    J, K, bits = c.joints, c.keyframes, int(c.bits)
+    K, bits = c.keyframes, int(c.bits)
     const = np.asarray(c.rot_const, dtype=bool)
     keyed = np.nonzero(~const)[0]
     T = len(keyed)

@@ -25,7 +25,6 @@ import numpy as np
 
 from ..clip import Clip
 from ..core import quaternion as qm
-from ..core.kinematics import forward
 from ..metrics import SHELL_FRACTION, Source, frame_errors
 from . import gltf_meshopt as mo
 from .gltf_cubic import cubic_keys, cubic_keys_many, linear_keys_many, pack_cubic, play_cubic
