@@ -174,6 +174,57 @@ def test_interrupted_write_removes_the_temporary_file(capsysbinary, tmp_path, bv
     assert listing(out) == []                               # ...and removed
 
 
+def _swallowing(fn, sig):
+    """``fn`` preceded by signal ``sig``, whose handler's exception is then swallowed."""
+    def wrapped(*a, **k):
+        try:
+            signal.raise_signal(sig)
+            for _ in range(1000):                           # the handler runs between bytecodes
+                pass
+        except BaseException:
+            pass
+        return fn(*a, **k)
+    return wrapped
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("cmd", ["encode", "decode"])
+def test_signal_whose_exception_is_lost_still_stops(capsysbinary, monkeypatch, tmp_path, bvh_file,
+                                                    sig, cmd):
+    """A signal whose handler's exception is lost on the way (Python drops an exception
+    raised while a finalizer runs) still stops the run before any output is committed."""
+    import geoanim.cli as cli_module
+    import geoanim.io.formats as formats
+    src = tmp_path / "w.geoanim"
+    assert run(capsysbinary, "encode", bvh_file, "-o", src)[0] == 0
+    if cmd == "encode":
+        src = bvh_file
+        monkeypatch.setattr(formats, "read_clip", _swallowing(formats.read_clip, sig))
+    else:
+        monkeypatch.setattr(cli_module, "decode_job", _swallowing(cli_module.decode_job, sig))
+    out = tmp_path / "out"
+    out.mkdir()
+    rc, so, err = run(capsysbinary, cmd, src, "-o", out / ("x.geoanim" if cmd == "encode" else "x.bvh"))
+    assert rc == 128 + sig, err
+    assert f"interrupted ({signal.Signals(sig).name})" in one_error_line(err)
+    assert listing(out) == []
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler    # handlers restored
+
+
+def test_stop_request_refuses_to_commit(tmp_path):
+    from geoanim import fileio
+    fileio.request_stop(signal.SIGTERM)
+    try:
+        with pytest.raises(fileio.Interrupted) as e:
+            fileio.write_bytes_atomic(str(tmp_path / "x.bin"), b"data")
+        assert e.value.signum == signal.SIGTERM
+        assert listing(tmp_path) == []                      # nor its temporary file
+    finally:
+        fileio.clear_stop()
+    fileio.write_bytes_atomic(str(tmp_path / "x.bin"), b"data")
+    assert (tmp_path / "x.bin").read_bytes() == b"data"
+
+
 @pytest.fixture(scope="module")
 def long_clip(tmp_path_factory):
     """A clip long enough that encoding it takes several seconds (10000 frames, 20 joints)."""

@@ -22,6 +22,8 @@ import click
 
 from . import __version__, batch
 from .errors import GeoanimError, set_quiet
+from .fileio import (Interrupted, clear_stop, read_bytes, request_stop, same_file, stop_requested,
+                     write_bytes_atomic)
 from .io.multi import decode_job, encode_output_kind, encode_outputs   # glTF models, .bvh, N animations
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
@@ -200,7 +202,6 @@ _check_writable_folder = batch.check_writable_folder
 
 def _write(out: str, data: bytes, inputs) -> None:
     """Atomic write of one output; OS errors become GeoanimError (exit 2)."""
-    from .fileio import write_bytes_atomic
     try:
         write_bytes_atomic(out, data, inputs=tuple(i for i in inputs if i))
     except GeoanimError as e:
@@ -219,7 +220,6 @@ def _stdout_is_terminal() -> bool:
 
 
 def _same_file(a: str, b: str) -> bool:
-    from .fileio import same_file
     return a != "-" and b != "-" and same_file(a, b)
 
 
@@ -509,7 +509,6 @@ def _writer(tally, protect, done):
 
 
 def _encode_job(job) -> dict:
-    from .fileio import read_bytes
     from .format.contents import MAGIC
     from .io.formats import read_clip
     inp = job["input"]
@@ -692,7 +691,6 @@ def encode(inputs, output, step, rate, objective, bits, animation, fps, interp, 
 
 
 def _decode_job(job) -> dict:
-    from .fileio import read_bytes
     from .io.formats import detect, read_clip, write_clip
     inp = job["input"]
     data = read_bytes(inp)
@@ -930,7 +928,14 @@ class _Terminated(BaseException):
 
 def _on_signal(signum, frame):
     _State.signal = signum
+    request_stop(signum)      # no output is committed after this, even if the exception is lost
     raise _Terminated
+
+
+def _on_interrupt(signum, frame):
+    _State.signal = signum
+    request_stop(signum)
+    raise KeyboardInterrupt
 
 
 def _pacify_stdout() -> None:
@@ -948,13 +953,17 @@ def main(argv=None) -> int:
     _State.debug = "--debug" in args
     _State.quiet = False
     _State.signal = None
+    clear_stop()
     set_quiet(False)
     try:
         old_term = signal.signal(signal.SIGTERM, _on_signal)
+        old_int = signal.signal(signal.SIGINT, _on_interrupt)
     except ValueError:  # not in the main thread
-        old_term = None
+        old_term = old_int = None
     try:
         rv = cli.main(args=args, prog_name="geoanim", standalone_mode=False)
+        if stop_requested() is not None:    # the handler's exception was lost on the way
+            raise Interrupted(stop_requested())
         return rv if isinstance(rv, int) else EXIT_OK
     except GeoanimError as e:
         print(f"geoanim: error: {e}", file=sys.stderr)
@@ -965,8 +974,8 @@ def main(argv=None) -> int:
         # usage errors: click's own message (on stderr), status 2
         e.show()
         return EXIT_BAD_INPUT
-    except (click.exceptions.Abort, KeyboardInterrupt, _Terminated):
-        sig = _State.signal or signal.SIGINT
+    except (click.exceptions.Abort, KeyboardInterrupt, _Terminated, Interrupted):
+        sig = stop_requested() or _State.signal or signal.SIGINT
         print(f"geoanim: error: interrupted ({signal.Signals(sig).name})", file=sys.stderr)
         return 128 + int(sig)
     except BrokenPipeError:
@@ -991,6 +1000,7 @@ def main(argv=None) -> int:
         if old_term is not None:
             try:
                 signal.signal(signal.SIGTERM, old_term)
+                signal.signal(signal.SIGINT, old_int)
             except ValueError:
                 pass
 
