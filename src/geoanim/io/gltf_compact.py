@@ -12,7 +12,8 @@ fit over the frames it covers or the source's value, whichever takes fewer keys,
 animation is then judged in
 world space against the source clip with :func:`geoanim.metrics.frame_errors` (virtual vertices by
 default) — the channel tolerances are scaled by the largest factor of two whose result stays within
-the bound (``docs/gltf.md``, "Compact output").  With ``cubic=True`` CUBICSPLINE channels
+the bound, then loosened one channel at a time while the whole stays within it
+(``docs/gltf.md``, "Compact output").  With ``cubic=True`` CUBICSPLINE channels
 (:mod:`geoanim.io.gltf_cubic`) are written where they take fewer bytes, the clip then judged at
 every frame and halfway between frames (:func:`halves`).
 """
@@ -45,7 +46,11 @@ _FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 _FACTORS_DOWN = (0.5, 0.25, 0.125, 0.0625, 0.03125)
 BISECTIONS = 3
 """Bisection steps (geometric mean) of the tolerance factor between the last that passes and the
-first that fails (meshopt output: two; its per-channel loosening follows)."""
+first that fails (meshopt output: two); the per-channel loosening of :data:`LOOSEN` follows."""
+
+
+LOOSEN = (2.0, 1.41, 1.19)
+"""Per-channel tolerance multipliers tried, in order, after the common factor is chosen."""
 
 
 class Channel:
@@ -168,22 +173,29 @@ def _source_interp(clip: Clip) -> dict:
     return out
 
 
-def _at_rest(clip: Clip, j: int, path: str) -> bool:
-    """Whether joint ``j``'s ``path`` track is its rest value on every frame (within
-    :data:`REST_TOL`: radians, skeleton heights, relative scale)."""
+def _at_rest(clip: Clip, j: int, path: str, tol: float = 0.0) -> bool:
+    """Whether joint ``j``'s ``path`` track is its rest value on every frame within
+    ``max(tol, REST_TOL)`` (:data:`REST_TOL` in skeleton heights for translations; radians,
+    file units and relative scale otherwise)."""
     sk = clip.skeleton
     h = float(sk.height()) or 1.0
     if path == "rotation":
-        return bool(np.max(qm.angle(clip.rotations[:, j], sk.rest_rotations[j][None])) <= REST_TOL)
+        return bool(np.max(qm.angle(clip.rotations[:, j], sk.rest_rotations[j][None])) <= max(tol, REST_TOL))
     if path == "translation":
-        return bool(np.max(np.abs(clip.translations[:, j] - sk.offsets[j])) <= REST_TOL * h)
-    return bool(np.max(np.abs(clip.scales_or_ones()[:, j] - sk.rest_scales[j])) <= REST_TOL)
+        return bool(np.max(np.abs(clip.translations[:, j] - sk.offsets[j])) <= max(tol, REST_TOL * h))
+    return bool(np.max(np.abs(clip.scales_or_ones()[:, j] - sk.rest_scales[j])) <= max(tol, REST_TOL))
 
 
-def _targets(clip: Clip, keep=None):
+REST_SHARE = 1.0 / 16.0
+"""A track within this share of its channel's tolerance (at the common factor 1) of its rest
+value on every frame is not written either."""
+
+
+def _targets(clip: Clip, keep=None, rest_tol=None):
     """Per (joint, path) of an animated channel: the (F, n) source values the runtime must play.
-    A track at its rest value on every frame is left out (the node keeps its rest TRS) unless
-    ``(joint, path)`` is in ``keep`` (another animation moves it: the channel resets it)."""
+    A track at its rest value on every frame (:func:`_at_rest`, within ``rest_tol(j, path)``)
+    is left out (the node keeps its rest TRS) unless ``(joint, path)`` is in ``keep`` (another
+    animation moves it: the channel resets it)."""
     out = []
     keep = None if keep is None else set(keep)
     rot = qm.make_continuous(qm.normalize(clip.rotations), axis=0)
@@ -192,7 +204,8 @@ def _targets(clip: Clip, keep=None):
         for path, flags, vals in (("translation", clip.animated_translation, clip.translations),
                                   ("rotation", clip.animated_rotation, None),
                                   ("scale", clip.animated_scale, sca)):
-            if not flags[j] or (keep is not None and (j, path) not in keep and _at_rest(clip, j, path)):
+            if not flags[j] or (keep is not None and (j, path) not in keep and _at_rest(
+                    clip, j, path, 0.0 if rest_tol is None else rest_tol(j, path))):
                 continue
             out.append((j, path, rot[:, j][:, [1, 2, 3, 0]] if vals is None
                         else vals[:, j].astype(np.float64)))
@@ -294,7 +307,7 @@ def _cubic_skip(best, tg, ct) -> bool:
     return best is not None and 2 * (3 * tg.shape[1] * _ITEM[ct] + 4) >= best[0]
 
 
-def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=None):
+def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=None, mults=None, share=True):
     """One channel per target within its tolerance, the fewest bytes of LINEAR (or STEP for a
     STEP source) and CUBICSPLINE (``times``: the frames' times as written, seconds; without
     them, LINEAR only).  The LINEAR key searches every channel takes (each mode before float32,
@@ -303,16 +316,12 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=Non
     chans = []
     step = step or {}
     plan = []
-    for j, path, tg in targets:
-        if metric == "rot":
-            tol = math.radians(bound) if path == "rotation" else 1e-7 * max(1.0, float(np.abs(tg).max()))
-        elif path == "translation":
-            tol = budget[j] / tscale[j]
-        else:
-            tol = budget[j] / max(reach[j], 1e-12)
+    for k, (j, path, tg) in enumerate(targets):
+        m = 1.0 if mults is None else mults[k]
+        tol = _tol(j, path, tg, reach, tscale, budget, metric, bound) * m
         if path == "rotation":
             modes = [SHORT, FLOAT]
-            if reach[j] * 0.016 < budget[j]:
+            if reach[j] * 0.016 < budget[j] * m:
                 modes.insert(0, BYTE)
         else:
             modes = [FLOAT]
@@ -375,7 +384,7 @@ def _fit_all(targets, reach, tscale, budget, metric, bound, step=None, times=Non
             st, dec = _store(tg, path, FLOAT)
             best = (0, Channel(j, path, keys, st, FLOAT, dec))
         chans.append(best[1])
-    out = _share_times(chans, {(j, path): tg for j, path, tg in targets})
+    out = _share_times(chans, {(j, path): tg for j, path, tg in targets}) if share else chans
     if times is not None:                  # every channel played at the stored times
         for c in out:
             c.kt, c.xs = times[c.keys], times
@@ -599,7 +608,7 @@ def _refine_mo(clip, chans, targets, tols, step, index, metric, src, bound, err)
     within ``bound`` and the estimated bytes drop (a new input grid counts its own bytes)."""
     cur = list(chans)
     tols = list(tols)
-    for mult in (2.0, 1.41, 1.19):
+    for mult in LOOSEN:
         for i in sorted(range(len(cur)), key=lambda i: -cur[i].cost()):
             j, path, tg = targets[i]
             if len(cur[i].keys) == 1:
@@ -621,6 +630,32 @@ def _refine_mo(clip, chans, targets, tols, step, index, metric, src, bound, err)
             if e <= bound:
                 cur, err = trial, e
                 tols[i] *= mult
+    return cur, err
+
+
+def _refine(clip, chans, targets, fit, metric, src, bound, err):
+    """Loosen one channel at a time (tolerance x2, x1.41, x1.19 of its current one, the channels
+    that cost most first) while the whole animation stays within ``bound`` and the bytes of
+    :func:`_cost` drop; then share inputs again (:func:`_share_times`) where that passes too.
+    ``fit(ks, ms)``: the channels of targets ``ks`` at ``ms`` times their tolerances, each on
+    its own (one batched search per multiplier)."""
+    cur, cost = list(chans), _cost(chans)
+    mults = [1.0] * len(cur)
+    for mult in LOOSEN:
+        order = sorted((i for i in range(len(cur)) if len(cur[i].keys) > 1),
+                       key=lambda i: (-cur[i].cost() - 4 * len(cur[i].keys), i))
+        for i, cand in zip(order, fit(order, [mults[i] * mult for i in order])):
+            trial = cur[:i] + [cand] + cur[i + 1:]
+            c = _cost(trial)
+            if c >= cost:
+                continue
+            e = achieved(clip, trial, metric, src)
+            if e <= bound:
+                cur, cost, err = trial, c, e
+                mults[i] *= mult
+    shared = _share_times(cur, {(j, path): tg for j, path, tg in targets})
+    if _cost(shared) < cost and (e := achieved(clip, shared, metric, src)) <= bound:
+        cur, err = shared, e
     return cur, err
 
 
@@ -748,10 +783,11 @@ def _fit_clip(clip, bound, metric, shell, keep, codec, times, cubic):
     if shell is None:
         shell = SHELL_FRACTION * h
     src = Source(clip, shell)
-    targets = _targets(clip, keep)
-    step = _source_interp(clip)
     reach, tscale, through = _weights(clip, src, metric, shell)
     base = bound / through
+    targets = _targets(clip, keep, lambda j, path: REST_SHARE * _tol(j, path, np.zeros(1), reach, tscale,
+                                                                     base, metric, bound))
+    step = _source_interp(clip)
     tried = {}
 
     index = ({(j, p): mo.quat_index(tg) for j, p, tg in targets if p == "rotation"}
@@ -804,6 +840,13 @@ def _fit_clip(clip, bound, metric, shell, keep, codec, times, cubic):
         f = min(ok, key=lambda t: (t[0], -t[1]))[1]
         tols = [_tol(j, p, tg, reach, tscale, base * f, metric, bound) for j, p, tg in targets]
         best, best_err = _refine_mo(clip, best, targets, tols, step, index, metric, src, bound, best_err)
+    elif ok and metric != "rot" and not cubic:
+        f = min(ok, key=lambda t: (t[0], -t[1]))[1]
+
+        def fit(ks, ms):
+            return _fit_all([targets[k] for k in ks], reach, tscale, base * f, metric, bound, step, None,
+                            ms, share=False)
+        best, best_err = _refine(clip, best, targets, fit, metric, src, bound, best_err)
     if cubic:
         for c in best:
             c.kt, c.xs = ftimes[c.keys], ftimes
