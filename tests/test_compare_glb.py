@@ -42,3 +42,11 @@ def test_page_is_generated():
     text = (ROOT / "docs" / "glb-output.md").read_text(encoding="utf-8")
     assert compare_glb.BEGIN in text and compare_glb.END in text
     assert "python benchmarks/compare_glb.py" in text
+
+
+def test_table_counts_corpus_models_alone():
+    rows = [dict(_row("A", 100, 200), corpus=True), dict(_row("B", 300, 200), corpus=True),
+            dict(_row("C", 100, 200, ok=False), corpus=True), dict(_row("walk", 50, 200), corpus=False)]
+    t = compare_glb.table(rows)
+    assert "On the corpus models alone, fewer than gltfpack -cc's on 1 of 3" in t
+    assert "corpus models alone" not in compare_glb.table([_row("A", 100, 200)])
