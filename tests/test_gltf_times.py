@@ -78,6 +78,22 @@ def _key_error(clip, joint, path, times, values):
 # time offsets
 # ---------------------------------------------------------------------------
 
+@pytest.mark.parametrize("out", ["x.geoanim", "x.glb", "x.bvh"])
+def test_a_warning_is_printed_once_per_input(tmp_path, out):
+    """The reader runs more than once on one input (every animation listed, then the one
+    encoded): its warning is printed once, and once again for the same file in a batch."""
+    k = np.arange(25)
+    b = _two_joints(lambda b: [(0, "rotation", -0.5 + k / 24, _xyzw(k * 3.0), "LINEAR")])
+    src = tmp_path / "neg.glb"
+    src.write_bytes(b.glb())
+    line = "keyframe times start at -0.5 s (negative)"
+    err = run_cli("encode", src, "-o", tmp_path / out, check=True).stderr.decode()
+    assert err.count(line) == 1, err
+    (tmp_path / "again.glb").write_bytes(b.glb())
+    err = run_cli("encode", src, tmp_path / "again.glb", "-o", tmp_path / "batch/", check=True).stderr.decode()
+    assert err.count(line) == 2, err
+
+
 def test_negative_key_times_are_shifted_with_a_warning(capsys):
     k = np.arange(25)
     times = -0.5 + k / 24

@@ -21,7 +21,7 @@ import traceback
 import click
 
 from . import __version__, batch
-from .errors import GeoanimError, set_quiet
+from .errors import GeoanimError, forget_warnings, set_quiet
 from .fileio import (Interrupted, clear_stop, read_bytes, request_stop, same_file, stop_requested,
                      write_bytes_atomic)
 from .io.multi import decode_job, encode_output_kind, encode_outputs   # glTF models, .bvh, N animations
@@ -236,6 +236,7 @@ def _job_result(fn, job, capture: bool):
     t0 = time.perf_counter()
     buf = io.StringIO() if capture else None
     res = {"ok": False}
+    forget_warnings()                       # each input's warnings once, the same file again too
     try:
         with (contextlib.redirect_stderr(buf) if capture else contextlib.nullcontext()):
             res = fn(job)
@@ -954,6 +955,7 @@ def main(argv=None) -> int:
     _State.quiet = False
     _State.signal = None
     clear_stop()
+    forget_warnings()
     set_quiet(False)
     try:
         old_term = signal.signal(signal.SIGTERM, _on_signal)

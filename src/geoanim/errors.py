@@ -32,14 +32,25 @@ class FormatError(GeoanimError):
 
 
 def warn(message: str, path: str | None = None) -> None:
-    """Print ``geoanim: warning: <path>: <message>`` on stderr (silenced by ``-q``)."""
+    """Print ``geoanim: warning: <path>: <message>`` on stderr (silenced by ``-q``), once: the
+    same line again (a file read twice) is not repeated until :func:`forget_warnings`."""
     if _QUIET[0]:
         return
     where = f"{path}: " if path else ""
-    print(f"geoanim: warning: {where}{message}", file=sys.stderr)
+    line = f"geoanim: warning: {where}{message}"
+    if line in _SHOWN:
+        return
+    _SHOWN.add(line)
+    print(line, file=sys.stderr)
 
 
 _QUIET = [False]
+_SHOWN: set[str] = set()
+
+
+def forget_warnings() -> None:
+    """Let every warning be shown again (the CLI calls this at the start of each command)."""
+    _SHOWN.clear()
 
 
 def set_quiet(quiet: bool) -> None:
