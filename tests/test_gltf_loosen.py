@@ -95,3 +95,23 @@ def test_corpus_model_within_the_bound_and_smaller(monkeypatch, tmp_path):
         back = read_gltf(out, str(y), animation=i, fps=ref.fps).window(0, ref.frames)
         vv = compare_clips(ref, back)["vv_max"]
         assert vv <= bound * (1 + 1e-6), (i, vv)
+
+
+def test_trial_playback_matches_the_reference_measure():
+    """The loosening's trials update the played arrays one channel at a time and measure them
+    with the compiled kernel; that is the reference measure of the same channels."""
+    from geoanim.metrics import SHELL_FRACTION, Source
+    clip = _wavy_clip(frames=60, joints=5)
+    src = Source(clip, SHELL_FRACTION * clip.skeleton.height())
+    bound = 0.004 * clip.skeleton.height()
+    chans, _ = gc.fit_clip(clip, bound, keep=())
+    looser, _ = gc.fit_clip(clip, 4 * bound, keep=())
+    played = gc._played(clip, chans)
+    assert gc._played_error(played, "vv", src) == pytest.approx(gc.achieved(clip, chans, "vv", src), rel=1e-12)
+    i = max(range(len(chans)), key=lambda i: len(chans[i].keys))
+    cand = next(c for c in looser if (c.joint, c.path) == (chans[i].joint, chans[i].path))
+    old = gc._put(played, cand, clip.frames)
+    trial = chans[:i] + [cand] + chans[i + 1:]
+    assert gc._played_error(played, "vv", src) == pytest.approx(gc.achieved(clip, trial, "vv", src), rel=1e-12)
+    gc._restore(played, cand, old)
+    assert gc._played_error(played, "vv", src) == pytest.approx(gc.achieved(clip, chans, "vv", src), rel=1e-12)

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..clip import Clip
 from ..core import quaternion as qm
-from ..metrics import SHELL_FRACTION, Source, frame_errors
+from ..metrics import FRAME_CHUNK, SHELL_FRACTION, Source, frame_errors, frame_max_errors
 from . import gltf_meshopt as mo
 from .gltf_cubic import cubic_keys, cubic_keys_many, linear_keys_many, pack_cubic, play_cubic
 
@@ -44,9 +44,11 @@ _QUANT = {BYTE: (127.0, "<i1"), SHORT: (32767.0, "<i2")}
 _ITEM = {FLOAT: 4, BYTE: 1, SHORT: 2}
 _FACTORS_UP = (2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 _FACTORS_DOWN = (0.5, 0.25, 0.125, 0.0625, 0.03125)
-BISECTIONS = 3
-"""Bisection steps (geometric mean) of the tolerance factor between the last that passes and the
-first that fails (meshopt output: two); the per-channel loosening of :data:`LOOSEN` follows."""
+BISECTIONS = {"linear": 1, "meshopt": 2, "cubic": 3}
+"""Bisection steps (geometric mean) of the common tolerance factor between the last that passes
+and the first that fails.  LINEAR and meshopt output are then loosened per channel
+(:data:`LOOSEN`), which spends the rest of the bound better than more bisections (fewer bytes
+on the corpus models measured); the CUBICSPLINE search is not."""
 
 
 LOOSEN = (2.0, 1.41, 1.19)
@@ -284,6 +286,52 @@ def achieved(clip: Clip, chans: list, metric: str, src: Source) -> float:
     e = 0.0
     for spherical in (True, False):
         e = max(e, float(frame_errors(src, _decoded_clip(clip, chans, spherical), metric).max()))
+    return e
+
+
+def _played(clip: Clip, chans: list) -> dict:
+    """``{spherical: [rotations, translations, scales]}``: the arrays of :func:`_decoded_clip`
+    for slerp and nlerp playback, to be updated one channel at a time (:func:`_put`)."""
+    out = {}
+    for spherical in (True, False):
+        d = _decoded_clip(clip, chans, spherical)
+        sca = d.scales if d.scales is not None or clip.scales is None else np.ones(d.translations.shape)
+        out[spherical] = [d.rotations, d.translations, sca]
+    return out
+
+
+def _put(played: dict, ch: Channel, frames: int) -> list:
+    """Write channel ``ch``'s playback into ``played``; returns the columns it replaced."""
+    k = {"rotation": 0, "translation": 1, "scale": 2}[ch.path]
+    old = []
+    for spherical, arrs in played.items():
+        v = evaluate_channel(ch, frames, spherical)
+        if ch.path == "rotation":
+            v = v[:, [3, 0, 1, 2]]
+        if arrs[k] is None:
+            arrs[k] = np.ones(arrs[1].shape)
+        old.append(arrs[k][:, ch.joint].copy())
+        arrs[k][:, ch.joint] = v
+    return old
+
+
+def _restore(played: dict, ch: Channel, old: list) -> None:
+    k = {"rotation": 0, "translation": 1, "scale": 2}[ch.path]
+    for (spherical, arrs), col in zip(played.items(), old):
+        arrs[k][:, ch.joint] = col
+
+
+def _played_error(played: dict, metric: str, src: Source) -> float:
+    """Worst ``metric`` error of ``played`` (both playbacks; the compiled error kernel where it
+    is built, the same measure as :func:`achieved`)."""
+    F, J = src.clip.frames, src.clip.joints
+    step = max(1, FRAME_CHUNK // max(1, J))
+    e = 0.0
+    for rot, tra, sca in played.values():
+        for a in range(0, F, step):
+            fr = np.arange(a, min(F, a + step))
+            e = max(e, float(frame_max_errors(src, metric, fr, rot[fr], tra[fr],
+                                              None if sca is None else sca[fr]).max()))
     return e
 
 
@@ -641,6 +689,7 @@ def _refine(clip, chans, targets, fit, metric, src, bound, err):
     its own (one batched search per multiplier)."""
     cur, cost = list(chans), _cost(chans)
     mults = [1.0] * len(cur)
+    played = _played(clip, cur)
     for mult in LOOSEN:
         order = sorted((i for i in range(len(cur)) if len(cur[i].keys) > 1),
                        key=lambda i: (-cur[i].cost() - 4 * len(cur[i].keys), i))
@@ -649,14 +698,19 @@ def _refine(clip, chans, targets, fit, metric, src, bound, err):
             c = _cost(trial)
             if c >= cost:
                 continue
-            e = achieved(clip, trial, metric, src)
-            if e <= bound:
-                cur, cost, err = trial, c, e
+            old = _put(played, cand, clip.frames)
+            if _played_error(played, metric, src) <= bound:
+                cur, cost = trial, c
                 mults[i] *= mult
+            else:
+                _restore(played, cand, old)
     shared = _share_times(cur, {(j, path): tg for j, path, tg in targets})
-    if _cost(shared) < cost and (e := achieved(clip, shared, metric, src)) <= bound:
-        cur, err = shared, e
-    return cur, err
+    if _cost(shared) < cost and _played_error(_played(clip, shared), metric, src) <= bound:
+        cur, cost = shared, _cost(shared)
+    if cost == _cost(chans):
+        return list(chans), err
+    e = achieved(clip, cur, metric, src)          # the reference measure of what is written
+    return (cur, e) if e <= bound else (list(chans), err)
 
 
 def _with_keys(ch: Channel, keys, target) -> Channel:
@@ -822,7 +876,7 @@ def _fit_clip(clip, bound, metric, shell, keep, codec, times, cubic):
                 break
             hi = f
     if lo is not None and hi is not None:          # bisection in log scale between pass and fail
-        for _ in range(2 if codec == "meshopt" else BISECTIONS):
+        for _ in range(BISECTIONS["meshopt" if codec == "meshopt" else "cubic" if cubic else "linear"]):
             mid = math.sqrt(lo * hi)
             if attempt(mid)[1] <= bound:
                 lo = mid
