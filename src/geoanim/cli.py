@@ -21,7 +21,7 @@ import traceback
 import click
 
 from . import __version__, batch
-from .errors import GeoanimError, forget_warnings, set_quiet
+from .errors import GeoanimError, set_quiet, warnings_once
 from .fileio import (Interrupted, clear_stop, read_bytes, request_stop, same_file, stop_requested,
                      write_bytes_atomic)
 from .io.multi import decode_job, encode_output_kind, encode_outputs   # glTF models, .bvh, N animations
@@ -32,7 +32,6 @@ EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 class _State:
     debug = False
     quiet = False
-    signal = None  # number of the signal that stopped us (SIGTERM), if any
 
 
 def _set_quiet(ctx, param, value):
@@ -236,9 +235,8 @@ def _job_result(fn, job, capture: bool):
     t0 = time.perf_counter()
     buf = io.StringIO() if capture else None
     res = {"ok": False}
-    forget_warnings()                       # each input's warnings once, the same file again too
-    try:
-        with (contextlib.redirect_stderr(buf) if capture else contextlib.nullcontext()):
+    try:                                    # each warning line once per input
+        with warnings_once(), (contextlib.redirect_stderr(buf) if capture else contextlib.nullcontext()):
             res = fn(job)
             res["ok"] = True
     except GeoanimError as e:
@@ -928,15 +926,8 @@ class _Terminated(BaseException):
 
 
 def _on_signal(signum, frame):
-    _State.signal = signum
     request_stop(signum)      # no output is committed after this, even if the exception is lost
-    raise _Terminated
-
-
-def _on_interrupt(signum, frame):
-    _State.signal = signum
-    request_stop(signum)
-    raise KeyboardInterrupt
+    raise KeyboardInterrupt if signum == signal.SIGINT else _Terminated
 
 
 def _pacify_stdout() -> None:
@@ -953,13 +944,11 @@ def main(argv=None) -> int:
     args = list(argv) if argv is not None else sys.argv[1:]
     _State.debug = "--debug" in args
     _State.quiet = False
-    _State.signal = None
     clear_stop()
-    forget_warnings()
     set_quiet(False)
     try:
         old_term = signal.signal(signal.SIGTERM, _on_signal)
-        old_int = signal.signal(signal.SIGINT, _on_interrupt)
+        old_int = signal.signal(signal.SIGINT, _on_signal)
     except ValueError:  # not in the main thread
         old_term = old_int = None
     try:
@@ -977,7 +966,7 @@ def main(argv=None) -> int:
         e.show()
         return EXIT_BAD_INPUT
     except (click.exceptions.Abort, KeyboardInterrupt, _Terminated, Interrupted):
-        sig = stop_requested() or _State.signal or signal.SIGINT
+        sig = stop_requested() or signal.SIGINT
         print(f"geoanim: error: interrupted ({signal.Signals(sig).name})", file=sys.stderr)
         return 128 + int(sig)
     except BrokenPipeError:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 
 
@@ -32,25 +33,33 @@ class FormatError(GeoanimError):
 
 
 def warn(message: str, path: str | None = None) -> None:
-    """Print ``geoanim: warning: <path>: <message>`` on stderr (silenced by ``-q``), once: the
-    same line again (a file read twice) is not repeated until :func:`forget_warnings`."""
+    """Print ``geoanim: warning: <path>: <message>`` on stderr (silenced by ``-q``); inside
+    :func:`warnings_once`, a line already printed there is not printed again."""
     if _QUIET[0]:
         return
     where = f"{path}: " if path else ""
     line = f"geoanim: warning: {where}{message}"
-    if line in _SHOWN:
-        return
-    _SHOWN.add(line)
+    if _SHOWN[0] is not None:
+        if line in _SHOWN[0]:
+            return
+        _SHOWN[0].add(line)
     print(line, file=sys.stderr)
 
 
 _QUIET = [False]
-_SHOWN: set[str] = set()
+_SHOWN: list[set | None] = [None]
 
 
-def forget_warnings() -> None:
-    """Let every warning be shown again (the CLI calls this at the start of each command)."""
-    _SHOWN.clear()
+@contextlib.contextmanager
+def warnings_once():
+    """Each warning line at most once in this block (the CLI runs each input in one: a file the
+    readers go through twice warns once)."""
+    outer = _SHOWN[0]
+    _SHOWN[0] = set()
+    try:
+        yield
+    finally:
+        _SHOWN[0] = outer
 
 
 def set_quiet(quiet: bool) -> None:
