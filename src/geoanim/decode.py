@@ -12,7 +12,7 @@ import numpy as np
 
 from .clip import Clip
 from .curves.keys import SIDES, parse_side
-from .curves.sampling import sample_rotations, sample_vectors
+from .curves.sampling import CHUNK_SAMPLES, sample_own_keys, sample_rotations, sample_vectors
 from .curves.smooth import KEY_RULES, dequantize_rate_offsets, smooth_interpolate
 from .curves.smooth_vectors import smooth_vectors
 from .errors import GeoanimError
@@ -70,7 +70,25 @@ def fill_masked_keys(c: ct.Contents, beta=None, gamma=None, side=None, *, in_pla
     rot = c.rotations if in_place and c.rotations.dtype == np.float64 else np.array(c.rotations, dtype=np.float64)
     kf = np.asarray(c.key_frames)
     keyed = ~np.asarray(c.rot_const, dtype=bool)
-    for j in np.nonzero(keyed & ~m.all(axis=0))[0]:          # per joint: its own key times
+    fill = keyed & ~m.all(axis=0)
+    n = (~m).sum(axis=0)                          # entries to fill per joint
+    # joints keeping their first and last key, in groups of at most CHUNK_SAMPLES entries, a
+    # group in one pass (sample_own_keys: the values of the per-joint calls below, bit for bit)
+    batch = fill & m[0] & m[-1] & (n <= CHUNK_SAMPLES)
+    groups, size = [[]], 0
+    for j in np.nonzero(batch)[0]:
+        if size + n[j] > CHUNK_SAMPLES:
+            groups.append([])
+            size = 0
+        groups[-1].append(j)
+        size += int(n[j])
+    b, g, s = np.asarray(beta), np.asarray(gamma), np.asarray(side)
+    for js in groups:
+        if js:
+            js = np.array(js)
+            jd, idd = np.nonzero(~m[:, js].T)
+            rot[idd, js[jd]] = sample_own_keys(kf, rot[:, js], m[:, js], b[js], g[js], s[js])
+    for j in np.nonzero(fill & ~batch)[0]:       # per joint: its own key times
         kk = m[:, j]
         rot[~kk, j] = sample_rotations("geodesic", kf[kk], rot[kk, j:j + 1],
                                        kf[~kk].astype(np.float64), beta[j:j + 1],

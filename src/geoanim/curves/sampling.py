@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core import geodesic as gd
+from ..core import quaternion as qm
 from ..errors import GeoanimError
 from . import interpolation as ip
+from .keys import metric_array, side_array
 
 
 def constant_tracks(values: np.ndarray, rel_tol: float = 0.0, size: float = 0.0) -> np.ndarray:
@@ -84,3 +87,79 @@ def sample_vectors(key_frames, key_v, x) -> np.ndarray:
     """Linear interpolation of (K, J, 3) key translations / scales at positions ``x``."""
     return ip.interpolate_vectors(np.asarray(key_frames, dtype=np.float64), key_v,
                                   np.asarray(x, dtype=np.float64))
+
+
+def sample_own_keys(key_frames, key_q, mask, beta, gamma, side) -> np.ndarray:
+    """(n, 4) rotations at the entries ``~mask`` of ``key_q`` (K, J, 4), each joint interpolated
+    by its piecewise geodesic between its own keys (``mask[:, j]``), all joints in one pass.
+
+    ``key_frames`` (K,) strictly increasing; ``mask`` (K, J) bool, every joint keeping its first
+    and last key; ``beta``, ``gamma``, ``side`` (J,).  The entries come in ``np.nonzero(~mask.T)``
+    order (by joint, then key).  Each value equals, bit for bit, row ``i`` of
+    ``sample_rotations("geodesic", key_frames[kk], key_q[kk, j:j + 1], key_frames[~kk], ...)``
+    with ``kk = mask[:, j]``: the same checks and normalization of the kept keys (one pass:
+    a key :func:`geoanim.curves.keys.check_keys` normalizes is unit to 1e-12 when checked
+    again), each joint's keys aligned along its own keys, one metric log per segment used, the
+    samples by :func:`geoanim.core.geodesic.sample` with SLERP where the log failed, and the
+    results normalized and made hemisphere-continuous along each joint's own samples."""
+    kf = np.asarray(key_frames, dtype=np.float64)
+    kq = np.asarray(key_q, dtype=np.float64)
+    m = np.asarray(mask, dtype=bool)
+    K, J = m.shape
+    b = metric_array(beta, "beta", (J,))
+    g = metric_array(gamma, "gamma", (J,))
+    sd = side_array(side, (J,))
+    jk, ik = np.nonzero(m.T)                  # kept entries, by joint then key
+    jd, idd = np.nonzero(~m.T)                # the entries to fill, in the same order
+    if not len(jd):
+        return np.zeros((0, 4))
+    if np.any(m[0] == 0) or np.any(m[-1] == 0):
+        raise GeoanimError("a joint's first or last key is masked")
+    # check_keys on each joint's kept keys and query times
+    if not np.all(np.isfinite(kf)):
+        raise GeoanimError("key or query times are not finite")
+    same = jk[1:] == jk[:-1]
+    if not np.all(np.diff(kf[ik])[same] > 0):
+        raise GeoanimError("key times must be strictly increasing")
+    q = kq[ik, jk]
+    if not np.all(np.isfinite(q)):
+        raise GeoanimError("key rotations are not finite")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(n < 1e-12):
+        raise GeoanimError("key rotations contain a zero quaternion")
+    q = np.where(np.abs(n - 1.0) < 1e-12, q, q / n)
+    # align_next along each joint's own keys: cumulative sign parity, restarted per joint
+    flip = np.zeros(len(q), dtype=np.int64)
+    flip[1:] = (np.sum(q[1:] * q[:-1], axis=-1) < 0) & same
+    start = np.searchsorted(jk, jk)           # each kept entry's joint's first kept entry
+    par = np.cumsum(flip)
+    par = (par - par[start]) % 2
+    a = q * (1.0 - 2.0 * par)[:, None]
+    # each filled entry's segment of its joint's own keys: kept entries r - 1 and r
+    r = np.searchsorted(jk * K + ik, jd * K + idd)
+    seg, inv = np.unique(r, return_inverse=True)
+    p0, p1 = a[seg - 1], a[seg]
+    jj = jk[seg]
+    with np.errstate(all="ignore"):
+        v, ok = gd.log_or_zero(p0, p1, b[jj], g[jj], sd[jj])
+    t0 = kf[ik[r - 1]]
+    u = np.clip((kf[idd] - t0) / (kf[ik[r]] - t0), 0.0, 1.0)
+    jq = jk[r]
+    with np.errstate(all="ignore"):
+        out = np.asarray(gd.sample(p0[inv], v[inv], b[jq], g[jq], sd[jq], u), dtype=np.float64)
+        bad = ~ok[inv]
+        if np.any(bad):
+            out[bad] = qm.slerp(p0[inv][bad], p1[inv][bad], u[bad])
+    # finish_segments: unit norm, the keys themselves at u = 0 / 1, continuity per joint
+    nn = np.linalg.norm(out, axis=-1, keepdims=True)
+    out = np.where(np.abs(nn - 1.0) < 1e-15, out, out / nn)
+    for at, k in ((u == 0.0, r - 1), (u == 1.0, r)):
+        if np.any(at):
+            out[at] = q[k[at]]
+    sq = jd[1:] == jd[:-1]
+    flip = np.zeros(len(out), dtype=np.int64)
+    flip[1:] = (np.sum(out[1:] * out[:-1], axis=-1) < 0) & sq
+    start = np.searchsorted(jd, jd)
+    par = np.cumsum(flip)
+    par = (par - par[start]) % 2
+    return out * (1.0 - 2.0 * par)[:, None]
