@@ -4,6 +4,8 @@ pass / fail answer equals the whole measurement's; the worst frames it keeps are
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,10 @@ from geoanim.core.top import closed_loop_codes
 from geoanim.encoder.v3write import MAX_CODE, BoundedWriter, closed_loop_np, shares
 from geoanim.errors import GeoanimError
 from geoanim.format import v3
+from geoanim.io.formats import read_clip
 from geoanim.sampler import Animation
+
+from conftest import SAMPLES
 
 
 def _writer():
@@ -90,30 +95,65 @@ def test_velocity_codes_fit_their_field():
 
 
 def test_read_back_equals_unpack_of_pack():
-    """BoundedWriter.read_back (v3.reread after the first candidate) returns what unpack
-    returns for the packed candidate, field by field, at every share factor tried."""
-    import dataclasses
+    """BoundedWriter.read_back (v3.as_read after the first candidate) and v3.reread return what
+    unpack returns for the packed candidate, field by field (values and dtypes), at every share
+    factor tried."""
     clip, w = _writer()
     J = clip.joints
     base = shares(clip.skeleton.parents, np.full(J, 0.05), np.ones(J, bool), np.ones(J, bool), np.zeros(J, bool))
     for f in (1e-4, 0.3, 1.0, 5.0, 50.0):
         tr = w.tracks(*(x * f for x in base))
-        got = w.read_back(tr)
         want = v3.unpack(v3.pack(tr))
-        for fld in dataclasses.fields(v3.Tracks):
-            a, b = getattr(got, fld.name), getattr(want, fld.name)
-            if fld.name == "stored_compression":
-                continue
-            if isinstance(a, dict):
-                assert a.keys() == b.keys(), fld.name
-                for key in a:
-                    for g in dataclasses.fields(a[key]):
-                        np.testing.assert_array_equal(getattr(a[key], g.name), getattr(b[key], g.name))
-            elif isinstance(a, list) and fld.name == "key_lists":
-                assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
-            elif isinstance(a, (np.ndarray, float, int, str)) or a is None:
-                np.testing.assert_array_equal(a, b, err_msg=fld.name)
+        same_tracks(w.read_back(tr), want)
+        same_tracks(v3.reread(tr, w._first), want)
     assert len(w._first.rot_tracks) > 0
+
+
+def test_as_read_with_scales_rest_modes_and_constants():
+    """v3.as_read on a clip with scales, constant and rest-mode tracks of every kind: the values
+    unpack(pack(t)) returns."""
+    from geoanim.format.v3 import as_read
+    clip = read_clip(str(SAMPLES / "walk.bvh")).window(0, 40)
+    J = clip.joints
+    sc = np.ones((clip.frames, J, 3))
+    sc[:, 1] *= np.linspace(1.0, 1.2, clip.frames)[:, None]
+    clip.scales = sc
+    kf = np.array([0, 7, 20, 39])
+    keyed = np.arange(J) % 3 != 0
+    w = BoundedWriter(clip, {int(j): kf for j in np.nonzero(keyed)[0]}, kf, np.ones(J), np.ones(J),
+                      np.zeros(J, np.int8), 0.05, 0.5, ~keyed, np.arange(J) % 2 == 0, np.arange(J) != 1)
+    base = shares(clip.skeleton.parents, np.full(J, 0.05), keyed, np.arange(J) % 2 == 1, np.arange(J) == 1)
+    first = None
+    for f in (1e-4, 1.0, 30.0):
+        tr = w.tracks(*(x * f for x in base))
+        want = v3.unpack(v3.pack(tr))
+        first = first or want
+        same_tracks(as_read(tr, first), want)
+    assert want.scale_const is not None and want.rot_rest.any() and (~want.rot_const).any()
+
+
+def same_value(a, b, what):
+    np.testing.assert_array_equal(a, b, err_msg=what)
+    assert type(a) is type(b) and getattr(a, "dtype", None) == getattr(b, "dtype", None), what
+
+
+def same_tracks(got, want):
+    """Every field of two Tracks equal, with the same types and dtypes (track fields too)."""
+    for fld in dataclasses.fields(v3.Tracks):
+        a, b = getattr(got, fld.name), getattr(want, fld.name)
+        if fld.name == "stored_compression":
+            continue
+        if isinstance(a, dict) and fld.name.endswith("_tracks"):
+            assert list(a) == list(b), fld.name
+            for key in a:
+                for g in dataclasses.fields(a[key]):
+                    same_value(getattr(a[key], g.name), getattr(b[key], g.name), f"{fld.name}[{key}].{g.name}")
+        elif fld.name == "key_lists":
+            assert len(a) == len(b)
+            for x, y in zip(a, b):
+                same_value(x, y, fld.name)
+        elif isinstance(a, (np.ndarray, float, int, str)) or a is None:
+            same_value(a, b, fld.name)
 
 
 def test_measure_with_kept_source_points_is_transform_error():

@@ -376,12 +376,13 @@ class BoundedWriter:
 
     def read_back(self, tracks: v3.Tracks) -> v3.Tracks:
         """What a reader gets from the file of ``tracks``: the first call packs and unpacks it,
-        the next ones :func:`geoanim.format.v3.reread` against that first file (the same
-        values; the skeleton and header are the same for every candidate of the clip)."""
+        the next ones take :func:`geoanim.format.v3.as_read` of ``tracks`` against that first
+        file (the values of ``unpack(pack(tracks))`` without the bytes: these tracks are this
+        writer's own; the skeleton and header are the same for every candidate of the clip)."""
         if self._first is None:
             self._first = v3.unpack(_measured_pack(tracks))
             return self._first
-        return v3.reread(tracks, self._first)
+        return v3.as_read(tracks, self._first)
 
     def errors(self, decoded: v3.Tracks, limit=None) -> np.ndarray:
         """(J,) worst transform error of each joint of the ``decoded`` file (what

@@ -475,6 +475,74 @@ def reread(t: Tracks, like: Tracks) -> Tracks:
                    stored_compression="none")
 
 
+def as_read(t: Tracks, like: Tracks) -> Tracks:
+    """What :func:`reread` returns (``unpack(pack(t))``), computed from the values of ``t``
+    without writing them: for an encoder measuring many candidates it built itself (so the
+    bytes would hold exactly these values; the reader's checks of untrusted input are not
+    repeated, :func:`pack` runs its own checks on the file written).  ``like`` as for
+    :func:`reread`.  Against the values of ``t``, a reader gets: the track modes of the flags;
+    constant rotations stored by value dequantized from their smallest-three fields, tracks
+    in a rest mode and keyed tracks' constant rows at ``like``'s rest values; float32 steps,
+    bases and velocity quanta as Python floats; each rotation track's block widths."""
+    _check(t)
+    J = t.joints
+    if like.joints != J or like.frames != t.frames or (like.scale_const is None) != (t.scale_const is None):
+        raise GeoanimError("as_read: the tracks do not match the clip of 'like'")
+    sk = like.skeleton
+    m = _modes(t.rot_const, t.rot_rest)
+    rv = np.asarray(sk.rest_rotations, dtype=np.float64).copy()
+    rq = np.zeros(J, dtype=np.int64)
+    js = np.nonzero(m == 0)[0]
+    if len(js):
+        rq[js] = 31 if t.rot_qbits is None else np.asarray(t.rot_qbits)[js]
+        values = np.array([np.asarray(t.rot_values[j], dtype=float) for j in js]).reshape(-1, 4)
+        for qb in np.unique(rq[js]).tolist():        # each quaternion's codes depend on it alone
+            sel = rq[js] == qb
+            rv[js[sel]] = dequantize_quaternions(*quantize_quaternions(values[sel], qb), qb)
+    rt = {}
+    for j in np.nonzero(m == 1)[0].tolist():
+        x = t.rot_tracks[j]
+        sj = np.asarray(x.s, dtype=np.int64).reshape(-1, 3)
+        if len(sj) != len(t.key_lists[x.key_list]) - 1:
+            raise GeoanimError(f"joint {j}: {len(sj)} velocity codes for a key list of "
+                               f"{len(t.key_lists[x.key_list]) - 1} segments")
+        rt[j] = RotTrack(key_list=int(x.key_list), qbits=int(x.qbits), q_index=int(x.q_index),
+                         q_codes=np.asarray(x.q_codes, dtype=np.uint64).reshape(3).copy(),
+                         vstep=float(np.float32(x.vstep)), s=sj, vbits=block_widths(sj))
+    tc, tv, tt, tr = _vectors_as_read(t.trans_const, t.trans_values, t.trans_tracks, t.trans_rest, sk.offsets,
+                                      t.key_lists)
+    sc = sv = sr = None
+    st = {}
+    if t.scale_const is not None:
+        sc, sv, st, sr = _vectors_as_read(t.scale_const, t.scale_values, t.scale_tracks, t.scale_rest,
+                                          sk.rest_scales, t.key_lists)
+    return replace(like, beta=np.asarray(t.beta, dtype="<f8").astype(float),
+                   gamma=np.asarray(t.gamma, dtype="<f8").astype(float),
+                   side=np.asarray(t.side).astype(np.uint8).astype(np.int8),
+                   key_lists=[np.asarray(k, dtype=np.int64).copy() for k in t.key_lists],
+                   rot_const=m != 1, rot_values=rv, rot_tracks=rt, trans_const=tc, trans_values=tv,
+                   trans_tracks=tt, scale_const=sc, scale_values=sv, scale_tracks=st, rot_rest=m == 2,
+                   trans_rest=tr, scale_rest=sr, rot_qbits=rq, stored_compression="none")
+
+
+def _vectors_as_read(const, values, tracks, rest, rest_values, key_lists):
+    """:func:`_read_vecs` of :func:`_vec_body` of these values (see :func:`as_read`)."""
+    m = _modes(const, rest)
+    out = np.asarray(rest_values, dtype=np.float64).copy()
+    out[m == 0] = np.asarray(values, dtype="<f8")[m == 0]
+    vt = {}
+    for j in np.nonzero(m == 1)[0].tolist():
+        x = tracks[j]
+        u = np.asarray(x.u, dtype=np.uint64).reshape(-1, 3)
+        if len(u) != len(key_lists[x.key_list]):
+            raise GeoanimError(f"joint {j}: {len(u)} vector codes for a key list of {len(key_lists[x.key_list])} keys")
+        vt[j] = VecTrack(key_list=int(x.key_list), bits=np.asarray(x.bits, dtype=np.int64).reshape(3).copy(),
+                         step=float(np.float32(x.step)),
+                         base=np.array([float(np.float32(b)) for b in np.asarray(x.base).reshape(3)]),
+                         u=u)
+    return m != 1, out, vt, m == 2
+
+
 # ---------------------------------------------------------------------------
 # unpack
 # ---------------------------------------------------------------------------
