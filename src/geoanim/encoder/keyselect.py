@@ -594,16 +594,19 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, 
     one of the segment's two keys, the one with the longest own segment there gets both back
     (once every bone of the chain has both, x's error on that segment is the per-clip
     container's, which the per-clip verification measured within E); repeat.
-    The container is decoded and measured a piece of frames at a time (:func:`_measured`).
-    Returns ``(mask, data, errors, rounds)`` or None when :data:`PER_BONE_ROUNDS` rounds did
-    not reach E (the caller keeps the per-clip container)."""
+    The container is decoded (:func:`decoded_rows`) and measured a piece of frames at a time
+    (:func:`geoanim.metrics.frame_errors_of`).
+    Returns ``(mask, data, errors, rounds, decoded)`` (``decoded``: the :class:`ContainerRows`
+    of ``data`` measured) or None when :data:`PER_BONE_ROUNDS` rounds did not reach E (the caller
+    keeps the per-clip container)."""
     K = len(kf)
     chains = _chains(clip.skeleton.parents, prob.metric)
     for rnd in range(PER_BONE_ROUNDS):
         data = _packed(clip, kf, bits, interp, objective, b, g, s, mask, cache)
-        e, bad, ej = _measured(prob, data, E)
+        dec = decoded_rows(data)
+        e, bad, ej = frame_errors_of(prob.src, dec, prob.metric, E)
         if not len(bad):
-            return mask, data, e, rnd
+            return mask, data, e, rnd, dec
         seg = np.clip(np.searchsorted(kf, bad, side="right") - 1, 0, K - 2)
         new = mask.copy()
         # per violated common segment: its worst frame and joint; of the bones on that joint's
@@ -634,26 +637,20 @@ def decoded_rows(data, metric=None, interp=None) -> ContainerRows:
     return ContainerRows(ct.unpack(data, "<encoded>"), metric=metric, interp=interp, own=True)
 
 
-def _measured(prob, data, over=None):
-    """Per-frame errors (F,) of the container ``data`` decoded (:func:`decoded_rows`) and
-    measured as :func:`geoanim.metrics.frame_errors` does, never holding the whole decoded
-    clip; with ``over`` also the frames over it and their per-joint errors
-    (:func:`geoanim.metrics.frame_errors_of`)."""
-    return frame_errors_of(prob.src, decoded_rows(data), prob.metric, over)
-
-
 def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s, cache=None):
-    """Pack, decode, measure (a piece of frames at a time, :func:`_measured`); insert keys
-    until every frame is within E.
+    """Pack, decode (:func:`decoded_rows`), measure (a piece of frames at a time,
+    :func:`geoanim.metrics.frame_errors_of`); insert keys until every frame is within E.
 
-    Returns ``(keys, data, per-frame errors, rounds)``."""
+    Returns ``(keys, data, per-frame errors, rounds, decoded)`` (``decoded``: the
+    :class:`ContainerRows` of ``data`` measured)."""
     F = clip.frames
     for rnd in range(VERIFY_ROUNDS):
         data = _packed(clip, kf, bits, interp, objective, b, g, s, cache=cache)
-        e = _measured(prob, data)
+        dec = decoded_rows(data)
+        e = frame_errors_of(prob.src, dec, prob.metric)
         bad = e > E
         if not bad.any():
-            return kf, data, e, rnd
+            return kf, data, e, rnd, dec
         keyset = np.zeros(F, dtype=bool)
         keyset[kf] = True
         if np.any(bad & keyset) or len(kf) == F:
@@ -785,7 +782,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     k_before = len(kf0)
     tick(85, 100)
     # 5. the guarantee: decode and measure, insert keys where the bound is violated
-    kf, data, e, vrounds = _verify(prob, clip, kf0, E, bits, interp, objective, b, g, s, packs)
+    kf, data, e, vrounds, rows = _verify(prob, clip, kf0, E, bits, interp, objective, b, g, s, packs)
     # 6. per-bone key times (KMSK), when the candidate's per-bone file was the smaller: from
     # the verified common keys, decode-and-verify the real per-bone container; kept if smaller
     key_times, pb, bytes_per_clip = "per-clip", None, len(data)
@@ -796,20 +793,23 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
             mask = _per_bone_mask(prob, kf, target, b, g, s)
         pb = {"key_tracks_before_verify": int(mask[:, prob.keyed].sum()),
               "verify_rounds": None, "key_tracks": None, "bytes": None}
+        rows = None                    # memory: the per-bone container is decoded next
         r = _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, packs)
         if r is not None:
             pb.update(verify_rounds=int(r[3]), key_tracks=int(r[0][:, prob.keyed].sum()),
                       bytes=len(r[1]))
             if len(r[1]) < len(data):
-                _, data, e, _ = r
+                _, data, e, _, rows = r
                 key_times = "per-bone"
     del packs
+    if rows is None:                   # the per-clip container kept after the per-bone one's decode
+        rows = decoded_rows(data)
     # the written container, decoded by the decoder's functions (a range of frames at a time),
     # measured again over every frame and joint by the metric's own function (independent of
     # the loop's frame_errors)
     if measure:
-        summ = transform_error_summary(clip, decoded_rows(data), d) if metric == "vv" else \
-            joint_error_summary_of(prob.src, decoded_rows(data), metric)
+        summ = transform_error_summary(clip, rows, d) if metric == "vv" else \
+            joint_error_summary_of(prob.src, rows, metric)
         achieved = summ["error_max"]
     else:
         summ, achieved = None, float(np.max(e))
@@ -817,7 +817,8 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         raise GeoanimError(f"internal error: achieved {metric} error {achieved:.6g} > {E:.6g}")
     tick(100, 100)
     evaluations = int(prob.evaluations)
-    rep = _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=measure)
+    rep = _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=measure, rows=rows)
+    del rows
     if summ is not None:
         rep.update(error_report(clip, summ, metric, E, d))
     rep["bounded"] = {
@@ -855,16 +856,20 @@ def error_report(clip, summ, metric, bound, shell) -> dict:
             "shell": float(shell) if metric == "vv" else None}
 
 
-def _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=True):
+def _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=True, rows=None):
     """The report of :func:`geoanim.encoder.encode.encode_clip` for these keys (the decoded
     container, unless not ``decoded``, and SLERP of its keys measured a range of frames at a
-    time)."""
-    packed = ct.unpack(data)
+    time).  ``rows``: the verification's :class:`ContainerRows` of ``data`` (its own metrics),
+    which gives the decoded frames again, and SLERP's too when every stored metric is SLERP
+    (the same keys and geodesics: the same rows)."""
+    packed = ct.unpack(data) if rows is None else rows.c
     inb = np.setdiff1d(np.arange(clip.frames), kf)
+    dec = ContainerRows(packed) if rows is None else rows
+    slerp_stored = bool(np.all(packed.beta == 1.0) and np.all(packed.gamma == 1.0) and np.all(packed.side == 0))
+    sl = rows if rows is not None and slerp_stored else ContainerRows(packed, (1.0, 1.0, 0), "geodesic", own=True)
     return encode_report(clip, packed, data, kf, bits, interp, objective, step=None, rate=None,
-                         decoded=_rows_errors(clip, ContainerRows(packed), inb) if decoded else None,
-                         slerp=_rows_errors(clip, ContainerRows(packed, (1.0, 1.0, 0), "geodesic", own=True),
-                                            inb),
+                         decoded=_rows_errors(clip, dec, inb) if decoded else None,
+                         slerp=_rows_errors(clip, sl, inb),
                          key_translations=packed.translations, key_scales=packed.scales,
                          beta=b, gamma=g, side=s,
                          fit={"bones_fitted": int(np.sum((b != 1.0) | (g != 1.0)))})
