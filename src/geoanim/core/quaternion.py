@@ -104,20 +104,29 @@ def from_rotvec(v: np.ndarray) -> np.ndarray:
 def to_rotvec(q: np.ndarray) -> np.ndarray:
     """Log: unit quaternion to rotation vector with angle in [0, π]."""
     q = np.asarray(q, dtype=np.float64)
-    w = q[..., :1]
-    u = q[..., 1:]
+    w = q[..., 0]
     sign = np.where(w < 0, -1.0, 1.0)
-    w = w * sign
-    u = u * sign
-    n = np.linalg.norm(u, axis=-1, keepdims=True)
+    return _rotvec(w * sign, q[..., 1] * sign, q[..., 2] * sign, q[..., 3] * sign)
+
+
+def _rotvec(w, x, y, z) -> np.ndarray:
+    """(..., 3) rotation vector of the quaternion components ``w >= 0`` (or -0), ``x, y, z``."""
+    n = np.sqrt((x * x + y * y) + z * z)               # the order of np.linalg.norm(axis=-1)
     th = 2.0 * np.arctan2(n, w)
     small = n < 1e-8
-    # th / n  ->  2 / w  (1 - n^2 / (3 w^2)) near 0 (w > 0.99 there)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        ws = np.where(small, w, 1.0)
-        f = np.where(small, 2.0 / ws * (1.0 - n * n / (3.0 * ws * ws)),
-                     th / np.where(small, 1.0, n))
-    return f * u
+    if small.any():
+        # th / n  ->  2 / w  (1 - n^2 / (3 w^2)) near 0 (w > 0.99 there)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            ws = np.where(small, w, 1.0)
+            f = np.where(small, 2.0 / ws * (1.0 - n * n / (3.0 * ws * ws)),
+                         th / np.where(small, 1.0, n))
+    else:
+        f = th / n
+    out = np.empty(np.shape(w) + (3,))
+    out[..., 0] = f * x
+    out[..., 1] = f * y
+    out[..., 2] = f * z
+    return out
 
 
 exp = from_rotvec
@@ -236,8 +245,15 @@ def shortest_log(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     scales by ``t``.  ``p``, ``q`` (..., 4)."""
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
-    q = np.where((np.sum(p * q, axis=-1) < 0)[..., None], -q, q)
-    return to_rotvec(mul(conj(p), q))
+    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    dot = pw * qw + px * qx + py * qy + pz * qz        # the order of sum(axis=-1)
+    q = np.where((dot < 0)[..., None], -q, q)
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    # the components of mul(conj(p), q) (a - (-x) y is a + x y, bit for bit), whose w is >= 0
+    # (or -0, or NaN) here: to_rotvec's sign step would change nothing
+    return _rotvec(pw * qw + px * qx + py * qy + pz * qz, pw * qx - px * qw - py * qz + pz * qy,
+                   pw * qy + px * qz - py * qw - pz * qx, pw * qz - px * qy + py * qx - pz * qw)
 
 
 def slerp(p: np.ndarray, q: np.ndarray, t) -> np.ndarray:
