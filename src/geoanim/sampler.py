@@ -35,17 +35,14 @@ def rebuild_rotation_keys(tracks: v3.Tracks) -> dict:
     rt = [tracks.rot_tracks[j] for j in js]
     ns = np.array([len(t.s) for t in rt])
     T, nmax = len(js), int(ns.max())
-    q = np.empty((T, nmax + 1, 4))
     qb = np.array([t.qbits for t in rt])
     idx = np.array([t.q_index for t in rt])
     codes = np.array([np.asarray(t.q_codes, np.uint64) for t in rt]).reshape(T, 3)
-    for b in np.unique(qb):                    # the first keys, dequantized per bit count
-        sel = np.nonzero(qb == b)[0]
-        q[sel, 0] = dequantize_quaternions(idx[sel], codes[sel], int(b))
+    q0 = dequantize_quaternions(idx, codes, qb)          # the first keys, each with its bits
     v = np.zeros((T, nmax, 3))
     for i, t in enumerate(rt):
         v[i, :ns[i]] = t.vstep * t.s.astype(np.float64)
-    q = chain(q[:, 0], v, ns, tracks.beta[js], tracks.gamma[js], tracks.side[js])
+    q = chain(q0, v, ns, tracks.beta[js], tracks.gamma[js], tracks.side[js])
     return {j: q[i, :ns[i] + 1].copy() for i, j in enumerate(js)}
 
 

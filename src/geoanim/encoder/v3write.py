@@ -138,14 +138,8 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
     ang = np.asarray(angle, dtype=np.float64)[js]
     qbits = quaternion_bits(ang)
     vstep = np.maximum(2.0 * ang / math.sqrt(3.0), 1e-9).astype(np.float32).astype(np.float64)
-    q = np.empty((T, 4))
-    idx = np.zeros(T, dtype=np.uint8)
-    codes = np.zeros((T, 3), dtype=np.uint64)
-    for qb in np.unique(qbits):                 # the first keys, quantized per bit count
-        sel = np.nonzero(qbits == qb)[0]
-        ix, cd = quantize_quaternions(tgt[sel, 0], int(qb))
-        idx[sel], codes[sel] = ix, cd
-        q[sel] = dequantize_quaternions(ix, cd, int(qb))
+    idx, codes = quantize_quaternions(tgt[:, 0], qbits)          # the first keys, each its bits
+    q = dequantize_quaternions(idx, codes, qbits)
     b, g, s = beta[js], gamma[js], side[js]
     r = closed_loop_codes(q, tgt, ns, b, g, s, vstep)
     if r is None:

@@ -55,28 +55,40 @@ QUAT_BLOCK = 1 << 16
 depend on it alone, so the results are those of one pass over all."""
 
 
-def quantize_quaternions(q: np.ndarray, bits: int):
+def quantize_quaternions(q: np.ndarray, bits):
     """Smallest-three quantization.
 
-    q: (N, 4) unit quaternions.  Returns ``(index (N,) uint8, codes (N, 3)
-    uint64)``: ``index`` is the position (0..3 of w, x, y, z) of the largest
-    magnitude component, made positive by flipping the sign of q; ``codes``
-    the other three components in increasing position order, each
-    ``round((c * sqrt(2) + 1) / 2 * (2^bits - 1))`` clipped to
-    ``[0, 2^bits - 1]`` (round half to even).  Blocks of :data:`QUAT_BLOCK`.
+    q: (N, 4) unit quaternions; ``bits``: an int, or (N,) ints (each quaternion's own).
+    Returns ``(index (N,) uint8, codes (N, 3) uint64)``: ``index`` is the position (0..3 of
+    w, x, y, z) of the largest magnitude component, made positive by flipping the sign of q;
+    ``codes`` the other three components in increasing position order, each
+    ``round((c * sqrt(2) + 1) / 2 * (2^bits - 1))`` clipped to ``[0, 2^bits - 1]`` (round half
+    to even).  Blocks of :data:`QUAT_BLOCK`.
     """
     q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
     N = len(q)
+    scale = _scales(bits, N)
     if N <= QUAT_BLOCK:
-        return _quantize_block(q, bits)
+        return _quantize_block(q, scale)
     idx = np.empty(N, dtype=np.uint8)
     codes = np.empty((N, 3), dtype=np.uint64)
     for a in range(0, N, QUAT_BLOCK):
-        idx[a:a + QUAT_BLOCK], codes[a:a + QUAT_BLOCK] = _quantize_block(q[a:a + QUAT_BLOCK], bits)
+        sl = slice(a, a + QUAT_BLOCK)
+        idx[sl], codes[sl] = _quantize_block(q[sl], scale if np.ndim(scale) == 0 else scale[sl])
     return idx, codes
 
 
-def _quantize_block(q: np.ndarray, bits: int):
+def _scales(bits, n):
+    """``2^bits - 1`` as a float (``bits`` an int) or an (n, 1) float array (``bits`` (n,))."""
+    if np.ndim(bits) == 0:
+        return float(2 ** int(bits) - 1)
+    b = np.asarray(bits, dtype=np.int64).reshape(-1)
+    if len(b) != n:
+        raise ValueError(f"{len(b)} bit counts for {n} quaternions")
+    return (np.left_shift(np.int64(1), b) - 1).astype(np.float64)[:, None]
+
+
+def _quantize_block(q: np.ndarray, scale):
     q = qm.normalize(q)
     idx = np.argmax(np.abs(q), axis=1)
     big = q[np.arange(len(q)), idx]
@@ -84,14 +96,14 @@ def _quantize_block(q: np.ndarray, bits: int):
     keep = np.ones((len(q), 4), dtype=bool)
     keep[np.arange(len(q)), idx] = False
     others = q[keep].reshape(-1, 3)
-    scale = float(2 ** bits - 1)
     n = np.rint((others / SQRT1_2 + 1.0) * 0.5 * scale)
     n = np.clip(n, 0.0, scale).astype(np.uint64)
     return idx.astype(np.uint8), n
 
 
-def dequantize_quaternions(idx: np.ndarray, codes: np.ndarray, bits: int) -> np.ndarray:
-    """Inverse of :func:`quantize_quaternions`: (N,) index, (N, 3) codes -> (N, 4) unit.
+def dequantize_quaternions(idx: np.ndarray, codes: np.ndarray, bits) -> np.ndarray:
+    """Inverse of :func:`quantize_quaternions`: (N,) index, (N, 3) codes -> (N, 4) unit;
+    ``bits`` an int or (N,) ints.
 
     ``c = (2 n / (2^bits - 1) - 1) / sqrt(2)`` for the three stored
     components, the largest is ``sqrt(max(0, 1 - sum c^2))``, then the
@@ -100,16 +112,17 @@ def dequantize_quaternions(idx: np.ndarray, codes: np.ndarray, bits: int) -> np.
     idx = np.asarray(idx, dtype=np.int64)
     codes = np.asarray(codes)
     N = len(idx)
+    scale = _scales(bits, N)
     if N <= QUAT_BLOCK:
-        return _dequantize_block(idx, codes, bits)
+        return _dequantize_block(idx, codes, scale)
     out = np.empty((N, 4))
     for a in range(0, N, QUAT_BLOCK):
-        out[a:a + QUAT_BLOCK] = _dequantize_block(idx[a:a + QUAT_BLOCK], codes[a:a + QUAT_BLOCK], bits)
+        sl = slice(a, a + QUAT_BLOCK)
+        out[sl] = _dequantize_block(idx[sl], codes[sl], scale if np.ndim(scale) == 0 else scale[sl])
     return out
 
 
-def _dequantize_block(idx: np.ndarray, codes: np.ndarray, bits: int) -> np.ndarray:
-    scale = float(2 ** bits - 1)
+def _dequantize_block(idx: np.ndarray, codes: np.ndarray, scale) -> np.ndarray:
     c = (2.0 * (codes.astype(np.float64) / scale) - 1.0) * SQRT1_2
     big = np.sqrt(np.maximum(0.0, 1.0 - np.sum(c * c, axis=1)))
     N = len(idx)

@@ -376,10 +376,7 @@ def _rot_body(t: Tracks) -> bytes:
     if len(js):
         qbs = [31 if t.rot_qbits is None else int(t.rot_qbits[j]) for j in js]
         values = np.array([np.asarray(t.rot_values[j], dtype=float) for j in js]).reshape(-1, 4)
-        ix, cd = np.zeros(len(js), dtype=np.uint8), np.zeros((len(js), 3), dtype=np.uint64)
-        for qb in set(qbs):                  # each quaternion's codes depend on it alone
-            sel = np.array(qbs) == qb
-            ix[sel], cd[sel] = quantize_quaternions(values[sel], qb)
+        ix, cd = quantize_quaternions(values, np.array(qbs))      # each with its bits
         for i, qb in enumerate(qbs):         # fields (2, qb, qb, qb) LSB first, as pack_fields
             n = int(ix[i]) | int(cd[i, 0]) << 2 | int(cd[i, 1]) << (2 + qb) | int(cd[i, 2]) << (2 + 2 * qb)
             out.append(struct.pack("<B", qb) + n.to_bytes((2 + 3 * qb + 7) // 8, "little"))
@@ -496,9 +493,7 @@ def as_read(t: Tracks, like: Tracks) -> Tracks:
     if len(js):
         rq[js] = 31 if t.rot_qbits is None else np.asarray(t.rot_qbits)[js]
         values = np.array([np.asarray(t.rot_values[j], dtype=float) for j in js]).reshape(-1, 4)
-        for qb in np.unique(rq[js]).tolist():        # each quaternion's codes depend on it alone
-            sel = rq[js] == qb
-            rv[js[sel]] = dequantize_quaternions(*quantize_quaternions(values[sel], qb), qb)
+        rv[js] = dequantize_quaternions(*quantize_quaternions(values, rq[js]), rq[js])
     rt = {}
     for j in np.nonzero(m == 1)[0].tolist():
         x = t.rot_tracks[j]
@@ -727,10 +722,9 @@ def _read_rots(body: bytes, J: int, lists: list, skeleton):
         cj.append(j)
         cf.append((x & 3, x >> 2 & mask, x >> 2 + qb & mask, x >> 2 + 2 * qb & mask))
         qbits[j] = qb
-    for qb in set(qbits[cj].tolist()):       # each value depends on its own fields alone
-        sel = np.array(cj)[qbits[cj] == qb]
-        f = np.array([c for j, c in zip(cj, cf) if qbits[j] == qb], dtype=np.uint64)
-        values[sel] = dequantize_quaternions(f[:, 0], f[:, 1:], qb)
+    if cj:                                   # each value from its own fields and bits
+        f = np.array(cf, dtype=np.uint64)
+        values[cj] = dequantize_quaternions(f[:, 0], f[:, 1:], qbits[cj])
     tracks = _read_rot_tracks(r, body, np.nonzero(keyed)[0], lists)
     r.done()
     return const, values, tracks, m == 2, qbits
