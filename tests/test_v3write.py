@@ -172,3 +172,22 @@ def test_measure_with_kept_source_points_is_transform_error():
                            rot, tra, None, w.shell)
     np.testing.assert_array_equal(got, want)
     assert np.all(got > 0)
+
+
+def test_pack_refuses_bad_key_lists():
+    """pack and as_read check every key list: at least two keys, from frame 0 to the last
+    frame, rising strictly; a bad list after good ones is found."""
+    clip, w = _writer()
+    J = clip.joints
+    t = w.tracks(*shares(clip.skeleton.parents, np.full(J, 0.05), np.ones(J, bool), np.zeros(J, bool),
+                         np.zeros(J, bool)))
+    like = v3.unpack(v3.pack(t))
+    good = list(t.key_lists)
+    F = clip.frames
+    for bad in (np.array([0, 5, 5, F - 1]), np.array([1, 5, F - 1]), np.array([0, 5, F - 2]), np.array([0])):
+        t.key_lists = good + [np.array([0, F - 1]), bad]
+        for f in (v3.pack, lambda x: v3.as_read(x, like)):
+            with pytest.raises(GeoanimError, match="rise strictly"):
+                f(t)
+    t.key_lists = good + [np.array([0, 3, F - 1])]
+    v3.pack(t)

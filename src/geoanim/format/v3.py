@@ -400,13 +400,18 @@ def _check(t: Tracks):
         raise GeoanimError("version 3 stores only symmetric-top metrics (beta == gamma, beta == 1 or gamma == 1)")
     if not (1 <= J <= MAX_JOINTS and 1 <= t.frames <= MAX_FRAMES):
         raise GeoanimError(f"bad counts: {t.frames} frames, {J} joints")
-    for kl in t.key_lists:
-        if len(kl) < 2 or kl[0] != 0 or kl[-1] != t.frames - 1 or np.any(np.diff(kl) <= 0):
+    if t.key_lists:                 # every list at once: from 0 to F - 1, rising strictly
+        n = np.array([len(k) for k in t.key_lists], dtype=np.int64)
+        k = np.concatenate([np.asarray(x).reshape(-1) for x in t.key_lists])
+        end = np.cumsum(n) - 1
+        rise = np.diff(k) > 0
+        rise[end[:-1]] = True          # (the step from one list to the next)
+        if n.min() < 2 or np.any(k[end - n + 1] != 0) or np.any(k[end] != t.frames - 1) or not rise.all():
             raise GeoanimError("a key list must rise strictly from frame 0 to the last frame")
-    for tr in t.rot_tracks.values():
-        s = np.asarray(tr.s)
-        if s.size and (s.min() < -(1 << 30) or s.max() > (1 << 30) - 1):
-            raise GeoanimError("a velocity code does not fit 31 bits (-2^30 .. 2^30 - 1)")
+    s = [np.asarray(tr.s).reshape(-1) for tr in t.rot_tracks.values()]
+    s = np.concatenate(s) if s else np.zeros(0, dtype=np.int64)
+    if s.size and (s.min() < -(1 << 30) or s.max() > (1 << 30) - 1):
+        raise GeoanimError("a velocity code does not fit 31 bits (-2^30 .. 2^30 - 1)")
 
 
 def pack(t: Tracks) -> bytes:
@@ -495,15 +500,24 @@ def as_read(t: Tracks, like: Tracks) -> Tracks:
         values = np.array([np.asarray(t.rot_values[j], dtype=float) for j in js]).reshape(-1, 4)
         rv[js] = dequantize_quaternions(*quantize_quaternions(values, rq[js]), rq[js])
     rt = {}
-    for j in np.nonzero(m == 1)[0].tolist():
+    jr = np.nonzero(m == 1)[0].tolist()
+    S = [np.asarray(t.rot_tracks[j].s, dtype=np.int64).reshape(-1, 3) for j in jr]
+    for j, sj in zip(jr, S):
+        n = len(t.key_lists[t.rot_tracks[j].key_list]) - 1
+        if len(sj) != n:
+            raise GeoanimError(f"joint {j}: {len(sj)} velocity codes for a key list of {n} segments")
+    if jr:                        # every track's block widths in one pass (each block its own)
+        n = np.array([len(sj) for sj in S], dtype=np.int64)
+        nb = (n + BLOCK - 1) // BLOCK
+        first = np.cumsum(n) - n
+        bk = np.arange(int(nb.sum())) - np.repeat(np.cumsum(nb) - nb, nb)
+        W = block_widths(np.concatenate(S), np.repeat(first, nb) + BLOCK * bk)
+        W = np.split(W, np.cumsum(nb)[:-1])
+    for i, j in enumerate(jr):
         x = t.rot_tracks[j]
-        sj = np.asarray(x.s, dtype=np.int64).reshape(-1, 3)
-        if len(sj) != len(t.key_lists[x.key_list]) - 1:
-            raise GeoanimError(f"joint {j}: {len(sj)} velocity codes for a key list of "
-                               f"{len(t.key_lists[x.key_list]) - 1} segments")
         rt[j] = RotTrack(key_list=int(x.key_list), qbits=int(x.qbits), q_index=int(x.q_index),
                          q_codes=np.asarray(x.q_codes, dtype=np.uint64).reshape(3).copy(),
-                         vstep=float(np.float32(x.vstep)), s=sj, vbits=block_widths(sj))
+                         vstep=float(np.float32(x.vstep)), s=S[i], vbits=W[i])
     tc, tv, tt, tr = _vectors_as_read(t.trans_const, t.trans_values, t.trans_tracks, t.trans_rest, sk.offsets,
                                       t.key_lists)
     sc = sv = sr = None
