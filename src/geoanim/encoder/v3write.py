@@ -133,8 +133,8 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
     T, nmax = len(js), int(ns.max())
     tgt = np.zeros((T, nmax + 1, 4))
     tgt[..., 0] = 1.0
-    for i, j in enumerate(js):
-        tgt[i, :ns[i] + 1] = rot[key_frames[j], j]
+    tgt[np.repeat(np.arange(T), ns + 1), np.concatenate([np.arange(n + 1) for n in ns])] = \
+        rot[np.concatenate([key_frames[j] for j in js]), np.repeat(js, ns + 1)]
     ang = np.asarray(angle, dtype=np.float64)[js]
     qbits = quaternion_bits(ang)
     vstep = np.maximum(2.0 * ang / math.sqrt(3.0), 1e-9).astype(np.float32).astype(np.float64)
@@ -295,11 +295,9 @@ class BoundedWriter:
         rv[:, 0] = 1.0
         rv[rc] = self.rot[0, rc]
         qb = np.full(J, 31, dtype=np.int64)       # exact constants: 31-bit smallest-three
-        for j in np.nonzero(~rc)[0]:              # constant within its share
-            dev = float(self.dev[j])
-            if F == 1 or dev <= 0.5 * angle[j]:
-                rc[j], rv[j] = True, self.rot[0, j]
-                qb[j] = quaternion_bits(angle[j] - dev)[0]
+        near = ~rc & ((F == 1) | (self.dev <= 0.5 * angle))      # constant within its share
+        rc[near], rv[near] = True, self.rot[0, near]
+        qb[near] = quaternion_bits(angle[near] - self.dev[near])
         if F == 1:
             rc[:] = True
             rv = self.rot[0].copy()
@@ -343,24 +341,21 @@ class BoundedWriter:
 
     def _vectors(self, values, ranges, rest, rest_dist, const, tol, list_id):
         J, F = self.clip.joints, self.clip.frames
-        const = const.copy()
         vals = np.zeros((J, 3))
-        for j in range(J):
-            # within its share of the rest value on every frame: stored as the rest (no bytes);
-            # an exact constant has a share only when write_bounded gave it one
-            if F > 1 and np.isfinite(tol[j]) and rest_dist[j] <= tol[j]:
-                const[j] = True
-                vals[j] = rest[j]
-                continue
-            if not const[j] and F > 1:
-                lo, hi = ranges[0][j], ranges[1][j]
-                if np.linalg.norm(hi - lo) / 2.0 <= tol[j]:
-                    const[j] = True
-                    vals[j] = (lo + hi) / 2.0
-                    continue
-            if const[j] or F == 1:
-                const[j] = True
-                vals[j] = values[0, j]
+        # within its share of the rest value on every frame: stored as the rest (no bytes);
+        # an exact constant has a share only when write_bounded gave it one
+        at_rest = (F > 1) & np.isfinite(tol) & (rest_dist <= tol)
+        vals[at_rest] = rest[at_rest]
+        # a keyed track within its share of its range's middle: that constant
+        mid = np.zeros(J, bool)
+        for j in np.nonzero(~at_rest & ~const)[0] if F > 1 else ():
+            lo, hi = ranges[0][j], ranges[1][j]
+            if np.linalg.norm(hi - lo) / 2.0 <= tol[j]:
+                mid[j] = True
+                vals[j] = (lo + hi) / 2.0
+        first = ~at_rest & ~mid & (const | (F == 1))      # the first frame's value
+        vals[first] = values[0, first]
+        const = const | at_rest | mid | first
         keyed = np.nonzero(~const)[0]
         if not len(keyed):
             return const, vals, {}
