@@ -391,8 +391,9 @@ def reach(prob, target, b, g, s):
     """Greedy farthest reach: from each key, the next key is the farthest frame whose
     segment stays within ``target`` among the candidate ends ``a+1 .. a+cap``; the window
     ``cap`` starts at ``max(8, 2 × the previous step)`` and doubles while every candidate is
-    within and the clip goes on.  All candidate ends of a key are evaluated in one batch;
-    the smallest windows (``cap = 8``, where keys are dense) of :data:`REACH_BLOCK`
+    within and the clip goes on.  The candidate ends of a key are evaluated in one batch per
+    window, a doubled window only its ends past the smaller one's (all within); the smallest
+    windows (``cap = 8``, where keys are dense) of :data:`REACH_BLOCK`
     consecutive starts are evaluated together ahead of need (the same segments, so the same
     keys, with far fewer batches)."""
     F = prob.F
@@ -416,6 +417,7 @@ def reach(prob, target, b, g, s):
         return okm[a - s0, :min(F - 1, a + W) - a]
 
     while a < F - 1:
+        known = 0                  # the ends a+1 .. a+known are within (a smaller window's)
         if cap == W:
             ok = window_ok(a)
             hi = min(F - 1, a + W)
@@ -426,17 +428,21 @@ def reach(prob, target, b, g, s):
                 cap = max(W, 2 * (nxt - a))
                 a = nxt
                 continue
+            known = W
             cap *= 2
         while True:
+            # a doubled window evaluates its new ends only (the segments of the others, and
+            # so their errors, are those of the smaller window, all within)
             hi = min(F - 1, a + cap)
-            ends = np.arange(a + 1, hi + 1)
+            ends = np.arange(a + 1 + known, hi + 1)
             err, _ = prob.segment_errors(np.full(len(ends), a), ends, b, g, s, limit=target)
             ok = err <= target
             if ok.all() and hi < F - 1:
+                known = hi - a
                 cap *= 2
                 continue
             break
-        nxt = int(ends[ok].max()) if ok.any() else a + 1
+        nxt = int(ends[ok].max()) if ok.any() else (a + known if known else a + 1)
         keys.append(nxt)
         cap = max(W, 2 * (nxt - a))
         a = nxt
