@@ -1,7 +1,7 @@
 """The error-bounded encoder's version-3 output: keys chosen within a fraction of E, then
 per-track quantization within the rest (:mod:`geoanim.encoder.v3write`).
 
-:func:`encode_bounded_v3` runs :func:`geoanim.encoder.keyselect.encode_bounded` with the bound
+:func:`encode_bounded_v3` runs :func:`geoanim.encoder.keyselect.select_bounded` with the bound
 ``SELECT_FRACTION · E`` and symmetric-top metrics, takes its verified key frames (per bone when
 it chose per-bone keys) and metrics, and writes them as a version-3 container whose decoded
 error stays within E.  The report is the key selection's, with the bytes, the error fields
@@ -16,11 +16,10 @@ import time
 import numpy as np
 
 from ..errors import GeoanimError
-from ..format import container as ct
 from ..format import v3
 from ..metrics import chunked_errors, transform_error_summary
 from ..sampler import Animation
-from .keyselect import encode_bounded, error_report, parse_max_error, parse_shell
+from .keyselect import error_report, parse_max_error, parse_shell, select_bounded
 from .v3write import BoundedWriter, write_bounded
 
 SELECT_FRACTION = 0.85
@@ -39,11 +38,11 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
     frac = SELECT_FRACTION if select_fraction is None else float(select_fraction)
     tick = progress or (lambda done, total: None)
     for f in (frac, 0.5 * frac, 0.25 * frac):     # a tighter selection when no quantization fits
-        data1, rep = encode_bounded(clip, f * E, shell=d, objective=objective, bits=32,
-                                    progress=lambda a, b: tick((80 * a) // max(b, 1), 100),
-                                    per_bone=per_bone, fit=fit, symmetric=True, compression="zlib",
-                                    measure=False)
-        c = ct.unpack(data1)
+        # c: the selection's container (data1) as its verification unpacked it
+        data1, rep, c = select_bounded(clip, f * E, shell=d, objective=objective, bits=32,
+                                       progress=lambda a, b: tick((80 * a) // max(b, 1), 100),
+                                       per_bone=per_bone, fit=fit, symmetric=True, compression="zlib",
+                                       measure=False)
         kf = np.asarray(c.key_frames, dtype=np.int64)
         km = getattr(c, "key_mask", None)
         keyed = ~np.asarray(c.rot_const, bool)

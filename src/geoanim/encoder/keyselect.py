@@ -84,7 +84,7 @@ from .per_bone import bone_track, key_mask_from, per_bone_removal, subtrees
 from .rows import ContainerRows
 
 __all__ = ["error_report", "ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
-           "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded",
+           "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded", "select_bounded",
            "frame_errors", "achieved_error", "REPORT_KEY", "per_bone_removal", "key_mask_from",
            "bone_track", "subtrees"]
 
@@ -668,7 +668,13 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s, cache=None):
     raise GeoanimError(f"--max-error: the verification did not converge in {VERIFY_ROUNDS} rounds")
 
 
-def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
+def encode_bounded(clip, max_error, **options):
+    """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E:
+    ``(data, report)`` of :func:`select_bounded` (the same arguments)."""
+    return select_bounded(clip, max_error, **options)[:2]
+
+
+def select_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybrid", bits=16,
                    interp="geodesic", progress=None, mean_fit=False, fit=None, metrics=None,
                    per_bone=None, symmetric=False, compression="auto", measure=True):
     """Encode ``clip`` with the fewest common keys found whose decoded error stays ≤ E.
@@ -716,6 +722,9 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
         wins).  ``achieved`` is the evaluator's maximum
         (:func:`geoanim.evaluate.compare_clips`) over all frames of the decoded
         container at the source rate.
+    contents : the container as its verification unpacked it
+        (:func:`geoanim.format.container.unpack` of ``data``; the rotations a per-bone key mask
+        drops are filled in, :func:`geoanim.decode.fill_masked_keys`).
     """
     t0 = time.perf_counter()
     fit = METRIC_CHOICE if fit is None else bool(fit)
@@ -818,7 +827,6 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
     tick(100, 100)
     evaluations = int(prob.evaluations)
     rep = _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=measure, rows=rows)
-    del rows
     if summ is not None:
         rep.update(error_report(clip, summ, metric, E, d))
     rep["bounded"] = {
@@ -837,7 +845,7 @@ def encode_bounded(clip, max_error, *, metric="vv", shell=None, objective="hybri
                         "bytes_per_bone": None if x[9] is None else int(x[9])} for x in sized],
     }
     rep["seconds"] = time.perf_counter() - t0
-    return data, rep
+    return data, rep, rows.c
 
 
 def error_report(clip, summ, metric, bound, shell) -> dict:

@@ -75,19 +75,21 @@ def levers(clip, shell: float) -> tuple:
     J, F = clip.joints, clip.frames
     r = np.zeros(J)
     lin_par = np.ones(J)
-    step = max(1, 200000 // max(1, J * J))
+    # every pair (joint j, joint x of j's subtree), by j: the distances of all pairs at once
     subs = subtrees(par)
+    pj = np.repeat(np.arange(J), [len(s) for s in subs])
+    px = np.concatenate(subs)
+    first = np.searchsorted(pj, np.arange(J))
+    has_par = par >= 0
+    step = max(1, 200000 // max(1, len(px)))
     for a in range(0, F, step):
         sl = slice(a, min(F, a + step))
         pos, _, lin = forward(par, clip.rotations[sl], clip.translations[sl],
                               None if clip.scales is None else clip.scales[sl])
         sc = np.ones(pos.shape[:2]) if lin is None else np.linalg.norm(lin, ord=2, axis=(-2, -1))
-        for j in range(J):
-            sub = subs[j]
-            d = np.linalg.norm(pos[:, sub] - pos[:, j:j + 1], axis=-1) + shell * sc[:, sub]
-            r[j] = max(r[j], float(d.max()))
-            if par[j] >= 0:
-                lin_par[j] = max(lin_par[j], float(sc[:, par[j]].max()))
+        d = np.linalg.norm(pos[:, px] - pos[:, pj], axis=-1) + shell * sc[:, px]
+        r = np.maximum(r, np.maximum.reduceat(d.max(axis=0), first))
+        lin_par[has_par] = np.maximum(lin_par[has_par], sc[:, par[has_par]].max(axis=0))
     return np.maximum(r, 1e-12), lin_par
 
 
