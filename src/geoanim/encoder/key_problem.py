@@ -66,7 +66,9 @@ class QuantizedKeys:
 
     def __getitem__(self, index):
         if self.values is not None:
-            return np.array(self.values[index])
+            out = self.values[index]
+            # a new array (integer-array indexing gives one: no second copy)
+            return out.copy() if np.may_share_memory(out, self.values) else out
         return self._dequantized(index)
 
     def _dequantized(self, index):
@@ -384,7 +386,10 @@ def select_keys(prob: Problem, target, beta=None, gamma=None, side=None, *, star
 REACH_WINDOW = 8
 """Smallest candidate window of :func:`reach` (ends ``a+1 .. a+REACH_WINDOW``)."""
 REACH_BLOCK = 256
-"""Starts whose smallest windows :func:`reach` evaluates in one batch."""
+"""Most starts whose smallest windows :func:`reach` evaluates in one batch."""
+REACH_FIRST_BLOCK = 8
+"""Starts of :func:`reach`'s first batch of smallest windows (each next batch twice as many,
+up to :data:`REACH_BLOCK`)."""
 
 
 def reach(prob, target, b, g, s):
@@ -394,26 +399,28 @@ def reach(prob, target, b, g, s):
     within and the clip goes on.  The candidate ends of a key are evaluated in one batch per
     window, a doubled window only its ends past the smaller one's (all within); the smallest
     windows (``cap = 8``, where keys are dense) of :data:`REACH_BLOCK`
-    consecutive starts are evaluated together ahead of need (the same segments, so the same
-    keys, with far fewer batches)."""
+    consecutive starts are evaluated together ahead of need, from :data:`REACH_FIRST_BLOCK`
+    starts doubling to :data:`REACH_BLOCK` as they are used (the same segments, so the same
+    keys, with far fewer batches where keys are dense, few wasted where they are not)."""
     F = prob.F
     W = REACH_WINDOW
     keys = [0]
     a, cap = 0, W
-    pre = {}
+    pre = [0, 0, None]                # the batch evaluated last: first start, starts, ok (n, W)
+    block = [REACH_FIRST_BLOCK]
 
     def window_ok(a):
-        blk = a // REACH_BLOCK
-        if blk not in pre:
-            starts = np.arange(blk * REACH_BLOCK, min(F - 1, (blk + 1) * REACH_BLOCK))
+        if not pre[0] <= a < pre[0] + pre[1]:
+            starts = np.arange(a, min(F - 1, a + block[0]))
+            block[0] = min(REACH_BLOCK, 2 * block[0])
             A = np.repeat(starts, W)
             B = A + np.tile(np.arange(1, W + 1), len(starts))
             valid = B <= F - 1
             err, _ = prob.segment_errors(A[valid], B[valid], b, g, s, limit=target)
             okm = np.zeros(len(A), dtype=bool)
             okm[valid] = err <= target
-            pre[blk] = (int(starts[0]), okm.reshape(len(starts), W))
-        s0, okm = pre[blk]
+            pre[:] = [a, len(starts), okm.reshape(len(starts), W)]
+        s0, _, okm = pre
         return okm[a - s0, :min(F - 1, a + W) - a]
 
     while a < F - 1:
