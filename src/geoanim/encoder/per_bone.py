@@ -250,6 +250,10 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
 
         kt = own[t]
         sweep = compiled and b[j] == 1.0 and g[j] == 1.0 and has_sweep_kernel()
+        # merged segments (a, c) found over the target: asked again, the answer is the same
+        # (during bone j's sweeps what they read does not change: the other joints' rotations,
+        # the parent's world transforms and eout), so they are not evaluated again
+        over = set()
         for _ in range(REMOVAL_SWEEPS):
             moved = False
             for parity in (1, 2):
@@ -260,12 +264,19 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
                     continue
                 a, c = kt[idx - 1], kt[idx + 1]
                 if sweep:                                      # the whole pass in one C call
-                    pa = prob.qk[a, t]
-                    lv = qm.shortest_log(pa, prob.qk[c, t])
-                    drop, nev = subtree_sweep(sub, spar, wpos_p, wrot_p, rot, a, c, pa, lv, eout, ecur,
-                                              tra.values.values, tra.values.held, tra.keys, prob.src.pos,
-                                              prob.src.wrot, shell, k, target)
+                    ask = np.array([x not in over for x in zip(a.tolist(), c.tolist())], dtype=bool)
+                    if not ask.any():
+                        continue
+                    aa, cc = a[ask], c[ask]
+                    pa = prob.qk[aa, t]
+                    lv = qm.shortest_log(pa, prob.qk[cc, t])
+                    dropped, nev = subtree_sweep(sub, spar, wpos_p, wrot_p, rot, aa, cc, pa, lv, eout, ecur,
+                                                 tra.values.values, tra.values.held, tra.keys, prob.src.pos,
+                                                 prob.src.wrot, shell, k, target)
                     prob.evaluations += nev
+                    over.update(zip(aa[~dropped].tolist(), cc[~dropped].tolist()))
+                    drop = np.zeros(len(a), dtype=bool)
+                    drop[ask] = dropped
                     if drop.any():
                         kt = np.delete(kt, idx[drop])
                         moved = True
