@@ -61,11 +61,11 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
         raise GeoanimError(f"no version-3 container within the bound {E:.6g} was found "
                            f"(the keys' own error reaches {info['interp_error_max']:.6g})")
     t = v3.unpack(data)
-    summ = transform_error_summary(clip, DecodedFrames(t), d)
+    frames = DecodedFrames(t)
+    summ = transform_error_summary(clip, frames, d)
     if summ["error_max"] > E:          # cannot happen: write_bounded measured the same file
         raise GeoanimError(f"internal error: achieved error {summ['error_max']:.6g} > {E:.6g}")
     rep.update(error_report(clip, summ, "vv", E, d))
-    frames = DecodedFrames(t)
     rep["decoded"] = chunked_errors(clip, np.arange(clip.frames), lambda i0, i1: frames(i0, i1))
     rep["keyframes"] = int(len(np.unique(np.concatenate(t.key_lists)))) if t.key_lists else 1
     rep["bytes"] = len(data)

@@ -781,9 +781,10 @@ def read_skeleton(body: bytes, J: int):
         check_finite(v, "SKEL")
         offsets.append(v[:3])
         rr = v[3:7]
-        if not (0.5 < np.linalg.norm(rr) < 2.0):
+        n = np.linalg.norm(rr)
+        if not (0.5 < n < 2.0):
             raise FormatError(f"joint {j}: rest rotation is not a unit quaternion")
-        rest_r.append(rr / np.linalg.norm(rr))
+        rest_r.append(rr / n)
         rest_s.append(v[7:10])
         anim[:, j] = [bool(f & 1), bool(f & 2), bool(f & 4)]
         if f & 8:
