@@ -229,3 +229,43 @@ def test_segment_errors_with_a_limit_answer_the_same_question():
         over = full > L
         assert np.all(got[over] > L) and np.all(got[over] <= full[over])
         assert np.all((worst[over] > a[over]) & (worst[over] < e[over]))
+
+
+@pytest.mark.parametrize("table", [True, False])
+def test_slerp_logs_equal_the_per_pass_logarithms(monkeypatch, table):
+    """per_bone.SlerpLogs: the first key and SLERP logarithm of merged segments, from its table
+    (segments up to LOG_GAP common keys wide) or computed when asked, equal prob.qk and
+    quaternion.shortest_log of the segments asked, bit for bit; the removal's key sets are the
+    same with the table and without."""
+    from geoanim.core import quaternion as qm
+    from geoanim.encoder import per_bone
+    from geoanim.encoder.key_problem import Problem, select_keys
+    if not table:
+        monkeypatch.setattr(per_bone, "LOG_TABLE", 0)
+    rng = np.random.default_rng(17)
+    clip = _clip(rng, 240, PARENTS[0])
+    prob = Problem(clip, "vv", 0.3, 16)
+    keys, _ = select_keys(prob, 0.004)
+    logs = per_bone.SlerpLogs(prob, keys)
+    assert (logs.row is not None) == table and len(keys) > 12
+    for trial in range(40):
+        i = np.sort(rng.choice(len(keys), size=rng.integers(2, 8), replace=False))
+        wide = rng.random() < 0.3
+        ia = i[:-1:2] if len(i) > 2 else i[:1]
+        ic = np.minimum(ia + (rng.integers(2, 3 * per_bone.LOG_GAP if wide else per_bone.LOG_GAP + 1, len(ia))),
+                        len(keys) - 1)
+        keep = ic > ia + 1
+        if not keep.any():
+            continue
+        a, c = keys[ia[keep]], keys[ic[keep]]
+        t = int(rng.integers(len(prob.keyed)))
+        pa, lv = logs.get(t, a, c)
+        want = qm.shortest_log(prob.qk[a, t], prob.qk[c, t])
+        assert np.array_equal(pa.view(np.uint64), prob.qk[a, t].view(np.uint64))
+        assert np.array_equal(lv.view(np.uint64), want.view(np.uint64))
+    counts, own = per_bone.per_bone_removal(prob, keys, 0.004)
+    monkeypatch.setattr(per_bone, "LOG_TABLE", 0 if table else 1 << 17)
+    counts2, own2 = per_bone.per_bone_removal(prob, keys, 0.004)
+    np.testing.assert_array_equal(counts, counts2)
+    for j in own:
+        np.testing.assert_array_equal(own[j], own2[j])

@@ -55,7 +55,7 @@ def segments(key_times, times):
     K = kt.shape[0]
     if K == 1:
         return np.zeros(t.shape, dtype=np.int64), np.zeros(t.shape)
-    seg = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, K - 2).astype(np.int64)
+    seg = np.minimum(np.maximum(np.searchsorted(kt, t, side="right") - 1, 0), K - 2).astype(np.int64)
     t0 = kt[seg]
     u = (t - t0) / (kt[seg + 1] - t0)
     return seg, np.clip(u, 0.0, 1.0)

@@ -14,7 +14,14 @@ from ..core.kinematics import (has_subtree_kernel, has_sweep_kernel, joint_point
 from ..metrics import frame_max_errors
 from .key_problem import CHUNK, REMOVAL_SWEEPS, SEL_TOL, metric_arrays
 
-__all__ = ["bone_track", "key_mask_from", "per_bone_removal", "subtrees"]
+__all__ = ["bone_track", "key_mask_from", "per_bone_removal", "subtrees", "SlerpLogs", "LOG_GAP", "LOG_TABLE"]
+
+LOG_GAP = 8
+"""Widest merged segment, in common keys, whose SLERP logarithms :class:`SlerpLogs` computes
+ahead (most of the removal passes merge segments at most this wide)."""
+
+LOG_TABLE = 1 << 17
+"""Most (segment, bone) logarithms :class:`SlerpLogs` computes ahead (memory)."""
 
 
 def subtrees(parents):
@@ -41,7 +48,7 @@ def bone_track(prob, t, keys, b, g, s, frames):
     """(len(frames), 4) rotation of keyed bone ``t`` interpolated between its own ``keys``
     (quantized values; SLERP or the geodesic of ``(b, g, s)``, the decoder's SLERP fallback)."""
     frames = np.asarray(frames, dtype=np.int64)
-    i = np.clip(np.searchsorted(keys, frames, side="right") - 1, 0, len(keys) - 2)
+    i = np.minimum(np.maximum(np.searchsorted(keys, frames, side="right") - 1, 0), len(keys) - 2)
     ka, kb = keys[i], keys[i + 1]
     u = (frames - ka) / (kb - ka)
     # the key values of the segments used, dequantized once (prob.qk)
@@ -133,6 +140,39 @@ def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None, subtr
     return out, dict(zip(prob.keyed.tolist(), own))
 
 
+class SlerpLogs:
+    """The first key ``pa`` and SLERP logarithm ``shortest_log(pa, pc)`` of the merged segments
+    the removal passes try, per keyed bone ``t``: :meth:`get` ``(t, a, c) -> (pa (S, 4), lv
+    (S, 3))`` for key frames ``a < c`` (common keys, ``prob.qk`` values).  Segments at most
+    :data:`LOG_GAP` common keys wide are computed ahead for every bone in one pass (when
+    there are at most :data:`LOG_TABLE` of them), the others when asked; the values are the
+    same (the logarithm works quaternion by quaternion)."""
+
+    def __init__(self, prob, keys):
+        self.prob, self.keys = prob, np.asarray(keys, dtype=np.int64)
+        K, T = len(self.keys), len(prob.keyed)
+        self.row = None
+        if K > 2 and T and K * (LOG_GAP - 1) * T <= LOG_TABLE:
+            ia = np.repeat(np.arange(K), LOG_GAP - 1)
+            ic = ia + np.tile(np.arange(2, LOG_GAP + 1), K)
+            ok = ic < K
+            ia, ic = ia[ok], ic[ok]
+            self.row = np.full((K, LOG_GAP + 1), -1, dtype=np.int64)   # [first key, width]
+            self.row[ia, ic - ia] = np.arange(len(ia))
+            self.pa = prob.qk[self.keys[ia]]                         # (n, T, 4)
+            self.lv = qm.shortest_log(self.pa, prob.qk[self.keys[ic]])
+
+    def get(self, t, a, c):
+        if self.row is not None:
+            ia, ic = np.searchsorted(self.keys, a), np.searchsorted(self.keys, c)
+            w = ic - ia
+            if w.max() <= LOG_GAP:
+                r = self.row[ia, w]
+                return self.pa[r, t], self.lv[r, t]
+        pa = self.prob.qk[a, t]
+        return pa, qm.shortest_log(pa, self.prob.qk[c, t])
+
+
 class KeyedVectors:
     """Translations (or scales) interpolated linearly between the common ``keys``, computed
     for the frames asked (``[frames]``, a 1-D int array; memory: never the whole clip): row
@@ -152,7 +192,7 @@ class KeyedVectors:
         jj = slice(None) if joints is None else np.asarray(joints, dtype=np.int64)
         if len(keys) < 2:
             return v[f] if joints is None else v[f[:, None], jj]
-        i = np.clip(np.searchsorted(keys, f, side="right") - 1, 0, len(keys) - 2)
+        i = np.minimum(np.maximum(np.searchsorted(keys, f, side="right") - 1, 0), len(keys) - 2)
         w = ((f - keys[i]) / (keys[i + 1] - keys[i]))[:, None, None]
         if joints is None:
             a, c = v[keys[i]], v[keys[i + 1]]
@@ -193,6 +233,7 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
         fr = allf[i0:i0 + step]
         ecur[fr] = joint_point_errors(par, rot[fr], tra[fr], None, ref_at(fr, np.arange(J)), shell)
     subs = subtrees(par)
+    logs = SlerpLogs(prob, own[0]) if compiled and has_sweep_kernel() and len(own) else None
     # the last keyed bone below each joint (its world transforms are dropped after that one)
     last_below = np.full(J, -1, dtype=np.int64)
     for t, j in enumerate(prob.keyed):
@@ -268,8 +309,7 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
                     if not ask.any():
                         continue
                     aa, cc = a[ask], c[ask]
-                    pa = prob.qk[aa, t]
-                    lv = qm.shortest_log(pa, prob.qk[cc, t])
+                    pa, lv = logs.get(t, aa, cc)
                     dropped, nev = subtree_sweep(sub, spar, wpos_p, wrot_p, rot, aa, cc, pa, lv, eout, ecur,
                                                  tra.values.values, tra.values.held, tra.keys, prob.src.pos,
                                                  prob.src.wrot, shell, k, target)

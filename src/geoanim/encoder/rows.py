@@ -96,7 +96,7 @@ class ContainerRows:
         rot[:, self.const] = self.krot[0, self.const][None]
         keyed = self.keyed
         if len(keyed) and n:
-            ki = np.clip(np.searchsorted(kf, x), 0, K - 1)
+            ki = np.minimum(np.searchsorted(kf, x), K - 1)
             hit = kf[ki] == x
             if np.any(hit):
                 rot[np.ix_(np.nonzero(hit)[0], keyed)] = self.krot[ki[hit]][:, keyed]
