@@ -153,13 +153,16 @@ def skeleton_v3(t) -> bytes:
     dec = offset_decimals(np.concatenate(allv))
     out = [struct.pack("<BB", (1 if sk.bvh_channels is not None else 0) | (2 if sk.gltf_nodes is not None else 0),
                        dec)]
+    rest_r = np.asarray(sk.rest_rotations, float).reshape(-1, 4)
+    rest_s = np.asarray(sk.rest_scales, float).reshape(-1, 3)
+    idents = np.all(rest_r == [1.0, 0.0, 0.0, 0.0], axis=1).tolist()     # array_equal, every joint
+    units = np.all(rest_s == [1.0, 1.0, 1.0], axis=1).tolist()
     for j in range(sk.joints):
         end = sk.end_sites[j] if sk.end_sites is not None else None
         node = sk.gltf_nodes[j] if sk.gltf_nodes is not None else None
         chans = sk.bvh_channels[j] if sk.bvh_channels is not None else None
-        rr, rs = np.asarray(sk.rest_rotations[j], float), np.asarray(sk.rest_scales[j], float)
-        ident = bool(np.array_equal(rr, [1.0, 0.0, 0.0, 0.0]))
-        unit = bool(np.array_equal(rs, [1.0, 1.0, 1.0]))
+        rr, rs = rest_r[j], rest_s[j]
+        ident, unit = idents[j], units[j]
         f = ((1 if t.animated_rotation[j] else 0) | (2 if t.animated_translation[j] else 0)
              | (4 if t.animated_scale[j] else 0) | (8 if end is not None else 0)
              | (16 if node is not None else 0) | (32 if chans is not None else 0)
