@@ -463,3 +463,23 @@ def test_zero_frame_clip_is_refused_in_every_mode(tmp_path, extra):
     lines = p.stderr.decode().strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("geoanim: error: ") and "frame count 0" in lines[0]
     assert not out.exists()
+
+
+def test_report_errors_with_stored_metrics_and_a_key_mask():
+    """The report's ``decoded`` and ``slerp`` blocks (measured on the verification's decoded
+    rows) equal clip_errors of the decoded container and of its SLERP decode, also with
+    non-SLERP stored metrics and a per-bone key mask (the two fills of the masked keys apart)."""
+    from geoanim.decode import decode_contents
+    clip = read_clip(str(SAMPLES / "walk.bvh")).window(0, 90)
+    J = clip.joints
+    b = np.where(np.arange(J) % 2 == 0, 0.5, 1.0)      # (these metrics give the smaller file)
+    s = (np.arange(J) % 3 == 0).astype(np.int8)
+    data, rep = ks.encode_bounded(clip, 0.01 * clip.skeleton.height(), metrics=(b, b.copy(), s))
+    c = ct.unpack(data)
+    assert c.key_mask is not None and not np.all(c.beta == 1.0)
+    inb = np.setdiff1d(np.arange(clip.frames), c.key_frames)
+    want = metrics.clip_errors(clip, decode_bytes(data), inb)
+    slerp = metrics.clip_errors(clip, decode_contents(ct.unpack(data), metric=(1.0, 1.0, 0), interp="geodesic"), inb)
+    for k in want:
+        assert rep["decoded"][k] == pytest.approx(want[k], rel=1e-12, abs=1e-15), k
+        assert rep["slerp"][k] == pytest.approx(slerp[k], rel=1e-12, abs=1e-15), k

@@ -874,7 +874,9 @@ def _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=True, rows
     inb = np.setdiff1d(np.arange(clip.frames), kf)
     dec = ContainerRows(packed) if rows is None else rows
     slerp_stored = bool(np.all(packed.beta == 1.0) and np.all(packed.gamma == 1.0) and np.all(packed.side == 0))
-    sl = rows if rows is not None and slerp_stored else ContainerRows(packed, (1.0, 1.0, 0), "geodesic", own=True)
+    # (SLERP's own rows fill the masked keys in a copy when ``rows`` reads ``packed``'s)
+    sl = rows if rows is not None and slerp_stored else \
+        ContainerRows(packed, (1.0, 1.0, 0), "geodesic", own=rows is None)
     return encode_report(clip, packed, data, kf, bits, interp, objective, step=None, rate=None,
                          decoded=_rows_errors(clip, dec, inb) if decoded else None,
                          slerp=_rows_errors(clip, sl, inb),

@@ -245,6 +245,7 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
         fr = allf[i0:i0 + step]
         ecur[fr] = joint_point_errors(par, rot[fr], tra[fr], None, ref_at(fr, np.arange(J)), shell)
     subs = subtrees(par)
+    # every bone starts from the common keys (own[0]): the segments its passes merge are theirs
     logs = SlerpLogs(prob, own[0]) if compiled and has_sweep_kernel() and len(own) else None
     # the last keyed bone below each joint (its world transforms are dropped after that one)
     last_below = np.full(J, -1, dtype=np.int64)
