@@ -145,16 +145,19 @@ class SlerpLogs:
     the removal passes try, per keyed bone ``t``: :meth:`get` ``(t, a, c) -> (pa (S, 4), lv
     (S, 3))`` for key frames ``a < c`` (common keys, ``prob.qk`` values).  Segments at most
     :data:`LOG_GAP` common keys wide are computed ahead for every bone in one pass (when
-    there are at most :data:`LOG_TABLE` of them); then a wider segment is computed when first
-    asked, for every bone (bones that keep few keys ask the same wide segments), and kept;
-    without the table each pass's segments are computed for its bone alone.  The values are
+    there are at most :data:`LOG_TABLE` of them); the wider segments of a pass are computed
+    for its bone alone, or for every bone and kept when each was asked before (bones that keep
+    few keys ask the same wide segments); without the table each pass's segments are computed
+    for its bone alone.  The values are
     the same (the logarithm works quaternion by quaternion)."""
 
     def __init__(self, prob, keys):
         self.prob, self.keys = prob, np.asarray(keys, dtype=np.int64)
         K, T = len(self.keys), len(prob.keyed)
         self.row = None
-        self.wide = {}                # (a, c) -> (pa (T, 4), lv (T, 3)), with the table
+        self.wide = {}                # (a, c) -> row of wpa (n, T, 4) / wlv (n, T, 3), with the table
+        self.wpa = self.wlv = None
+        self.seen = set()             # the wide segments asked once
         if K > 2 and T and K * (LOG_GAP - 1) * T <= LOG_TABLE:
             ia = np.repeat(np.arange(K), LOG_GAP - 1)
             ic = ia + np.tile(np.arange(2, LOG_GAP + 1), K)
@@ -174,13 +177,21 @@ class SlerpLogs:
                 return self.pa[r, t], self.lv[r, t]
             pairs = list(zip(a.tolist(), c.tolist()))
             new = [x for x in dict.fromkeys(pairs) if x not in self.wide]
+            again = [x for x in new if x in self.seen]        # asked before (by another bone)
+            self.seen.update(new)
+            if len(again) < len(new):                         # not all for every bone yet
+                new = []
             if new:
                 na, nc = np.array(new).T
                 pa = self.prob.qk[na]
                 lv = qm.shortest_log(pa, self.prob.qk[nc])
-                self.wide.update(zip(new, zip(pa, lv)))
-            got = [self.wide[x] for x in pairs]
-            return np.array([x[0][t] for x in got]), np.array([x[1][t] for x in got])
+                n0 = len(self.wide)
+                self.wide.update((x, n0 + i) for i, x in enumerate(new))
+                self.wpa = pa if self.wpa is None else np.concatenate([self.wpa, pa])
+                self.wlv = lv if self.wlv is None else np.concatenate([self.wlv, lv])
+            if all(x in self.wide for x in pairs):
+                r = np.array([self.wide[x] for x in pairs])
+                return self.wpa[r, t], self.wlv[r, t]
         pa = self.prob.qk[a, t]
         return pa, qm.shortest_log(pa, self.prob.qk[c, t])
 
