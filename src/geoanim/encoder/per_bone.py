@@ -14,7 +14,14 @@ from ..core.kinematics import (has_subtree_kernel, has_sweep_kernel, joint_point
 from ..metrics import frame_max_errors
 from .key_problem import CHUNK, REMOVAL_SWEEPS, SEL_TOL, metric_arrays
 
-__all__ = ["bone_track", "key_mask_from", "per_bone_removal", "subtrees"]
+__all__ = ["bone_track", "key_mask_from", "per_bone_removal", "subtrees", "SlerpLogs", "LOG_GAP", "LOG_TABLE"]
+
+LOG_GAP = 8
+"""Widest merged segment, in common keys, whose SLERP logarithms :class:`SlerpLogs` computes
+ahead (most of the removal passes merge segments at most this wide)."""
+
+LOG_TABLE = 1 << 17
+"""Most (segment, bone) logarithms :class:`SlerpLogs` computes ahead (memory)."""
 
 
 def subtrees(parents):
@@ -41,7 +48,7 @@ def bone_track(prob, t, keys, b, g, s, frames):
     """(len(frames), 4) rotation of keyed bone ``t`` interpolated between its own ``keys``
     (quantized values; SLERP or the geodesic of ``(b, g, s)``, the decoder's SLERP fallback)."""
     frames = np.asarray(frames, dtype=np.int64)
-    i = np.clip(np.searchsorted(keys, frames, side="right") - 1, 0, len(keys) - 2)
+    i = np.minimum(np.maximum(np.searchsorted(keys, frames, side="right") - 1, 0), len(keys) - 2)
     ka, kb = keys[i], keys[i + 1]
     u = (frames - ka) / (kb - ka)
     # the key values of the segments used, dequantized once (prob.qk)
@@ -133,6 +140,62 @@ def per_bone_removal(prob, keys, target, beta=None, gamma=None, side=None, subtr
     return out, dict(zip(prob.keyed.tolist(), own))
 
 
+class SlerpLogs:
+    """The first key ``pa`` and SLERP logarithm ``shortest_log(pa, pc)`` of the merged segments
+    the removal passes try, per keyed bone ``t``: :meth:`get` ``(t, a, c) -> (pa (S, 4), lv
+    (S, 3))`` for key frames ``a < c`` (common keys, ``prob.qk`` values).  Segments at most
+    :data:`LOG_GAP` common keys wide are computed ahead for every bone in one pass (when
+    there are at most :data:`LOG_TABLE` of them); the wider segments of a pass are computed
+    for its bone alone, or for every bone and kept when each was asked before (bones that keep
+    few keys ask the same wide segments); without the table each pass's segments are computed
+    for its bone alone.  The values are
+    the same (the logarithm works quaternion by quaternion)."""
+
+    def __init__(self, prob, keys):
+        self.prob, self.keys = prob, np.asarray(keys, dtype=np.int64)
+        K, T = len(self.keys), len(prob.keyed)
+        self.row = None
+        self.wide = {}                # (a, c) -> row of wpa (n, T, 4) / wlv (n, T, 3), with the table
+        self.wpa = self.wlv = None
+        self.seen = set()             # the wide segments asked once
+        if K > 2 and T and K * (LOG_GAP - 1) * T <= LOG_TABLE:
+            ia = np.repeat(np.arange(K), LOG_GAP - 1)
+            ic = ia + np.tile(np.arange(2, LOG_GAP + 1), K)
+            ok = ic < K
+            ia, ic = ia[ok], ic[ok]
+            self.row = np.full((K, LOG_GAP + 1), -1, dtype=np.int64)   # [first key, width]
+            self.row[ia, ic - ia] = np.arange(len(ia))
+            self.pa = prob.qk[self.keys[ia]]                         # (n, T, 4)
+            self.lv = qm.shortest_log(self.pa, prob.qk[self.keys[ic]])
+
+    def get(self, t, a, c):
+        if self.row is not None:
+            ia, ic = np.searchsorted(self.keys, a), np.searchsorted(self.keys, c)
+            w = ic - ia
+            if w.max() <= LOG_GAP:
+                r = self.row[ia, w]
+                return self.pa[r, t], self.lv[r, t]
+            pairs = list(zip(a.tolist(), c.tolist()))
+            new = [x for x in dict.fromkeys(pairs) if x not in self.wide]
+            again = [x for x in new if x in self.seen]        # asked before (by another bone)
+            self.seen.update(new)
+            if len(again) < len(new):                         # not all for every bone yet
+                new = []
+            if new:
+                na, nc = np.array(new).T
+                pa = self.prob.qk[na]
+                lv = qm.shortest_log(pa, self.prob.qk[nc])
+                n0 = len(self.wide)
+                self.wide.update((x, n0 + i) for i, x in enumerate(new))
+                self.wpa = pa if self.wpa is None else np.concatenate([self.wpa, pa])
+                self.wlv = lv if self.wlv is None else np.concatenate([self.wlv, lv])
+            if all(x in self.wide for x in pairs):
+                r = np.array([self.wide[x] for x in pairs])
+                return self.wpa[r, t], self.wlv[r, t]
+        pa = self.prob.qk[a, t]
+        return pa, qm.shortest_log(pa, self.prob.qk[c, t])
+
+
 class KeyedVectors:
     """Translations (or scales) interpolated linearly between the common ``keys``, computed
     for the frames asked (``[frames]``, a 1-D int array; memory: never the whole clip): row
@@ -152,7 +215,7 @@ class KeyedVectors:
         jj = slice(None) if joints is None else np.asarray(joints, dtype=np.int64)
         if len(keys) < 2:
             return v[f] if joints is None else v[f[:, None], jj]
-        i = np.clip(np.searchsorted(keys, f, side="right") - 1, 0, len(keys) - 2)
+        i = np.minimum(np.maximum(np.searchsorted(keys, f, side="right") - 1, 0), len(keys) - 2)
         w = ((f - keys[i]) / (keys[i + 1] - keys[i]))[:, None, None]
         if joints is None:
             a, c = v[keys[i]], v[keys[i + 1]]
@@ -193,6 +256,8 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
         fr = allf[i0:i0 + step]
         ecur[fr] = joint_point_errors(par, rot[fr], tra[fr], None, ref_at(fr, np.arange(J)), shell)
     subs = subtrees(par)
+    # every bone starts from the common keys (own[0]): the segments its passes merge are theirs
+    logs = SlerpLogs(prob, own[0]) if compiled and has_sweep_kernel() and len(own) else None
     # the last keyed bone below each joint (its world transforms are dropped after that one)
     last_below = np.full(J, -1, dtype=np.int64)
     for t, j in enumerate(prob.keyed):
@@ -250,6 +315,10 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
 
         kt = own[t]
         sweep = compiled and b[j] == 1.0 and g[j] == 1.0 and has_sweep_kernel()
+        # merged segments (a, c) found over the target: asked again, the answer is the same
+        # (during bone j's sweeps what they read does not change: the other joints' rotations,
+        # the parent's world transforms and eout), so they are not evaluated again
+        over = set()
         for _ in range(REMOVAL_SWEEPS):
             moved = False
             for parity in (1, 2):
@@ -260,12 +329,18 @@ def _subtree_removal(prob, own, rot, tra, target, b, g, s):
                     continue
                 a, c = kt[idx - 1], kt[idx + 1]
                 if sweep:                                      # the whole pass in one C call
-                    pa = prob.qk[a, t]
-                    lv = qm.shortest_log(pa, prob.qk[c, t])
-                    drop, nev = subtree_sweep(sub, spar, wpos_p, wrot_p, rot, a, c, pa, lv, eout, ecur,
-                                              tra.values.values, tra.values.held, tra.keys, prob.src.pos,
-                                              prob.src.wrot, shell, k, target)
+                    ask = np.array([x not in over for x in zip(a.tolist(), c.tolist())], dtype=bool)
+                    if not ask.any():
+                        continue
+                    aa, cc = a[ask], c[ask]
+                    pa, lv = logs.get(t, aa, cc)
+                    dropped, nev = subtree_sweep(sub, spar, wpos_p, wrot_p, rot, aa, cc, pa, lv, eout, ecur,
+                                                 tra.values.values, tra.values.held, tra.keys, prob.src.pos,
+                                                 prob.src.wrot, shell, k, target)
                     prob.evaluations += nev
+                    over.update(zip(aa[~dropped].tolist(), cc[~dropped].tolist()))
+                    drop = np.zeros(len(a), dtype=bool)
+                    drop[ask] = dropped
                     if drop.any():
                         kt = np.delete(kt, idx[drop])
                         moved = True

@@ -75,19 +75,21 @@ def levers(clip, shell: float) -> tuple:
     J, F = clip.joints, clip.frames
     r = np.zeros(J)
     lin_par = np.ones(J)
-    step = max(1, 200000 // max(1, J * J))
+    # every pair (joint j, joint x of j's subtree), by j: the distances of all pairs at once
     subs = subtrees(par)
+    pj = np.repeat(np.arange(J), [len(s) for s in subs])
+    px = np.concatenate(subs)
+    first = np.searchsorted(pj, np.arange(J))
+    has_par = par >= 0
+    step = max(1, 200000 // max(1, len(px)))
     for a in range(0, F, step):
         sl = slice(a, min(F, a + step))
         pos, _, lin = forward(par, clip.rotations[sl], clip.translations[sl],
                               None if clip.scales is None else clip.scales[sl])
         sc = np.ones(pos.shape[:2]) if lin is None else np.linalg.norm(lin, ord=2, axis=(-2, -1))
-        for j in range(J):
-            sub = subs[j]
-            d = np.linalg.norm(pos[:, sub] - pos[:, j:j + 1], axis=-1) + shell * sc[:, sub]
-            r[j] = max(r[j], float(d.max()))
-            if par[j] >= 0:
-                lin_par[j] = max(lin_par[j], float(sc[:, par[j]].max()))
+        d = np.linalg.norm(pos[:, px] - pos[:, pj], axis=-1) + shell * sc[:, px]
+        r = np.maximum(r, np.maximum.reduceat(d.max(axis=0), first))
+        lin_par[has_par] = np.maximum(lin_par[has_par], sc[:, par[has_par]].max(axis=0))
     return np.maximum(r, 1e-12), lin_par
 
 
@@ -133,19 +135,13 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
     T, nmax = len(js), int(ns.max())
     tgt = np.zeros((T, nmax + 1, 4))
     tgt[..., 0] = 1.0
-    for i, j in enumerate(js):
-        tgt[i, :ns[i] + 1] = rot[key_frames[j], j]
+    tgt[np.repeat(np.arange(T), ns + 1), np.concatenate([np.arange(n + 1) for n in ns])] = \
+        rot[np.concatenate([key_frames[j] for j in js]), np.repeat(js, ns + 1)]
     ang = np.asarray(angle, dtype=np.float64)[js]
     qbits = quaternion_bits(ang)
     vstep = np.maximum(2.0 * ang / math.sqrt(3.0), 1e-9).astype(np.float32).astype(np.float64)
-    q = np.empty((T, 4))
-    idx = np.zeros(T, dtype=np.uint8)
-    codes = np.zeros((T, 3), dtype=np.uint64)
-    for qb in np.unique(qbits):                 # the first keys, quantized per bit count
-        sel = np.nonzero(qbits == qb)[0]
-        ix, cd = quantize_quaternions(tgt[sel, 0], int(qb))
-        idx[sel], codes[sel] = ix, cd
-        q[sel] = dequantize_quaternions(ix, cd, int(qb))
+    idx, codes = quantize_quaternions(tgt[:, 0], qbits)          # the first keys, each its bits
+    q = dequantize_quaternions(idx, codes, qbits)
     b, g, s = beta[js], gamma[js], side[js]
     r = closed_loop_codes(q, tgt, ns, b, g, s, vstep)
     if r is None:
@@ -301,11 +297,9 @@ class BoundedWriter:
         rv[:, 0] = 1.0
         rv[rc] = self.rot[0, rc]
         qb = np.full(J, 31, dtype=np.int64)       # exact constants: 31-bit smallest-three
-        for j in np.nonzero(~rc)[0]:              # constant within its share
-            dev = float(self.dev[j])
-            if F == 1 or dev <= 0.5 * angle[j]:
-                rc[j], rv[j] = True, self.rot[0, j]
-                qb[j] = quaternion_bits(angle[j] - dev)[0]
+        near = ~rc & ((F == 1) | (self.dev <= 0.5 * angle))      # constant within its share
+        rc[near], rv[near] = True, self.rot[0, near]
+        qb[near] = quaternion_bits(angle[near] - self.dev[near])
         if F == 1:
             rc[:] = True
             rv = self.rot[0].copy()
@@ -349,24 +343,21 @@ class BoundedWriter:
 
     def _vectors(self, values, ranges, rest, rest_dist, const, tol, list_id):
         J, F = self.clip.joints, self.clip.frames
-        const = const.copy()
         vals = np.zeros((J, 3))
-        for j in range(J):
-            # within its share of the rest value on every frame: stored as the rest (no bytes);
-            # an exact constant has a share only when write_bounded gave it one
-            if F > 1 and np.isfinite(tol[j]) and rest_dist[j] <= tol[j]:
-                const[j] = True
-                vals[j] = rest[j]
-                continue
-            if not const[j] and F > 1:
-                lo, hi = ranges[0][j], ranges[1][j]
-                if np.linalg.norm(hi - lo) / 2.0 <= tol[j]:
-                    const[j] = True
-                    vals[j] = (lo + hi) / 2.0
-                    continue
-            if const[j] or F == 1:
-                const[j] = True
-                vals[j] = values[0, j]
+        # within its share of the rest value on every frame: stored as the rest (no bytes);
+        # an exact constant has a share only when write_bounded gave it one
+        at_rest = (F > 1) & np.isfinite(tol) & (rest_dist <= tol)
+        vals[at_rest] = rest[at_rest]
+        # a keyed track within its share of its range's middle: that constant
+        mid = np.zeros(J, bool)
+        for j in np.nonzero(~at_rest & ~const)[0] if F > 1 else ():
+            lo, hi = ranges[0][j], ranges[1][j]
+            if np.linalg.norm(hi - lo) / 2.0 <= tol[j]:
+                mid[j] = True
+                vals[j] = (lo + hi) / 2.0
+        first = ~at_rest & ~mid & (const | (F == 1))      # the first frame's value
+        vals[first] = values[0, first]
+        const = const | at_rest | mid | first
         keyed = np.nonzero(~const)[0]
         if not len(keyed):
             return const, vals, {}
@@ -376,12 +367,13 @@ class BoundedWriter:
 
     def read_back(self, tracks: v3.Tracks) -> v3.Tracks:
         """What a reader gets from the file of ``tracks``: the first call packs and unpacks it,
-        the next ones :func:`geoanim.format.v3.reread` against that first file (the same
-        values; the skeleton and header are the same for every candidate of the clip)."""
+        the next ones take :func:`geoanim.format.v3.as_read` of ``tracks`` against that first
+        file (the values of ``unpack(pack(tracks))`` without the bytes: these tracks are this
+        writer's own; the skeleton and header are the same for every candidate of the clip)."""
         if self._first is None:
             self._first = v3.unpack(_measured_pack(tracks))
             return self._first
-        return v3.reread(tracks, self._first)
+        return v3.as_read(tracks, self._first)
 
     def errors(self, decoded: v3.Tracks, limit=None) -> np.ndarray:
         """(J,) worst transform error of each joint of the ``decoded`` file (what

@@ -153,13 +153,16 @@ def skeleton_v3(t) -> bytes:
     dec = offset_decimals(np.concatenate(allv))
     out = [struct.pack("<BB", (1 if sk.bvh_channels is not None else 0) | (2 if sk.gltf_nodes is not None else 0),
                        dec)]
+    rest_r = np.asarray(sk.rest_rotations, float).reshape(-1, 4)
+    rest_s = np.asarray(sk.rest_scales, float).reshape(-1, 3)
+    idents = np.all(rest_r == [1.0, 0.0, 0.0, 0.0], axis=1).tolist()     # array_equal, every joint
+    units = np.all(rest_s == [1.0, 1.0, 1.0], axis=1).tolist()
     for j in range(sk.joints):
         end = sk.end_sites[j] if sk.end_sites is not None else None
         node = sk.gltf_nodes[j] if sk.gltf_nodes is not None else None
         chans = sk.bvh_channels[j] if sk.bvh_channels is not None else None
-        rr, rs = np.asarray(sk.rest_rotations[j], float), np.asarray(sk.rest_scales[j], float)
-        ident = bool(np.array_equal(rr, [1.0, 0.0, 0.0, 0.0]))
-        unit = bool(np.array_equal(rs, [1.0, 1.0, 1.0]))
+        rr, rs = rest_r[j], rest_s[j]
+        ident, unit = idents[j], units[j]
         f = ((1 if t.animated_rotation[j] else 0) | (2 if t.animated_translation[j] else 0)
              | (4 if t.animated_scale[j] else 0) | (8 if end is not None else 0)
              | (16 if node is not None else 0) | (32 if chans is not None else 0)
@@ -376,10 +379,7 @@ def _rot_body(t: Tracks) -> bytes:
     if len(js):
         qbs = [31 if t.rot_qbits is None else int(t.rot_qbits[j]) for j in js]
         values = np.array([np.asarray(t.rot_values[j], dtype=float) for j in js]).reshape(-1, 4)
-        ix, cd = np.zeros(len(js), dtype=np.uint8), np.zeros((len(js), 3), dtype=np.uint64)
-        for qb in set(qbs):                  # each quaternion's codes depend on it alone
-            sel = np.array(qbs) == qb
-            ix[sel], cd[sel] = quantize_quaternions(values[sel], qb)
+        ix, cd = quantize_quaternions(values, np.array(qbs))      # each with its bits
         for i, qb in enumerate(qbs):         # fields (2, qb, qb, qb) LSB first, as pack_fields
             n = int(ix[i]) | int(cd[i, 0]) << 2 | int(cd[i, 1]) << (2 + qb) | int(cd[i, 2]) << (2 + 2 * qb)
             out.append(struct.pack("<B", qb) + n.to_bytes((2 + 3 * qb + 7) // 8, "little"))
@@ -403,13 +403,18 @@ def _check(t: Tracks):
         raise GeoanimError("version 3 stores only symmetric-top metrics (beta == gamma, beta == 1 or gamma == 1)")
     if not (1 <= J <= MAX_JOINTS and 1 <= t.frames <= MAX_FRAMES):
         raise GeoanimError(f"bad counts: {t.frames} frames, {J} joints")
-    for kl in t.key_lists:
-        if len(kl) < 2 or kl[0] != 0 or kl[-1] != t.frames - 1 or np.any(np.diff(kl) <= 0):
+    if t.key_lists:                 # every list at once: from 0 to F - 1, rising strictly
+        n = np.array([len(k) for k in t.key_lists], dtype=np.int64)
+        k = np.concatenate([np.asarray(x).reshape(-1) for x in t.key_lists])
+        end = np.cumsum(n) - 1
+        rise = np.diff(k) > 0
+        rise[end[:-1]] = True          # (the step from one list to the next)
+        if n.min() < 2 or np.any(k[end - n + 1] != 0) or np.any(k[end] != t.frames - 1) or not rise.all():
             raise GeoanimError("a key list must rise strictly from frame 0 to the last frame")
-    for tr in t.rot_tracks.values():
-        s = np.asarray(tr.s)
-        if s.size and (s.min() < -(1 << 30) or s.max() > (1 << 30) - 1):
-            raise GeoanimError("a velocity code does not fit 31 bits (-2^30 .. 2^30 - 1)")
+    s = [np.asarray(tr.s).reshape(-1) for tr in t.rot_tracks.values()]
+    s = np.concatenate(s) if s else np.zeros(0, dtype=np.int64)
+    if s.size and (s.min() < -(1 << 30) or s.max() > (1 << 30) - 1):
+        raise GeoanimError("a velocity code does not fit 31 bits (-2^30 .. 2^30 - 1)")
 
 
 def pack(t: Tracks) -> bytes:
@@ -473,6 +478,81 @@ def reread(t: Tracks, like: Tracks) -> Tracks:
                    rot_tracks=rt, trans_const=tc, trans_values=tv, trans_tracks=tt, scale_const=sc,
                    scale_values=sv, scale_tracks=st, rot_rest=rr, trans_rest=tr, scale_rest=sr, rot_qbits=rq,
                    stored_compression="none")
+
+
+def as_read(t: Tracks, like: Tracks) -> Tracks:
+    """What :func:`reread` returns (``unpack(pack(t))``), computed from the values of ``t``
+    without writing them: for an encoder measuring many candidates it built itself (so the
+    bytes would hold exactly these values; the reader's checks of untrusted input are not
+    repeated, :func:`pack` runs its own checks on the file written).  ``like`` as for
+    :func:`reread`.  Against the values of ``t``, a reader gets: the track modes of the flags;
+    constant rotations stored by value dequantized from their smallest-three fields, tracks
+    in a rest mode and keyed tracks' constant rows at ``like``'s rest values; float32 steps,
+    bases and velocity quanta as Python floats; each rotation track's block widths."""
+    _check(t)
+    J = t.joints
+    if like.joints != J or like.frames != t.frames or (like.scale_const is None) != (t.scale_const is None):
+        raise GeoanimError("as_read: the tracks do not match the clip of 'like'")
+    sk = like.skeleton
+    m = _modes(t.rot_const, t.rot_rest)
+    rv = np.asarray(sk.rest_rotations, dtype=np.float64).copy()
+    rq = np.zeros(J, dtype=np.int64)
+    js = np.nonzero(m == 0)[0]
+    if len(js):
+        rq[js] = 31 if t.rot_qbits is None else np.asarray(t.rot_qbits)[js]
+        values = np.array([np.asarray(t.rot_values[j], dtype=float) for j in js]).reshape(-1, 4)
+        rv[js] = dequantize_quaternions(*quantize_quaternions(values, rq[js]), rq[js])
+    rt = {}
+    jr = np.nonzero(m == 1)[0].tolist()
+    S = [np.asarray(t.rot_tracks[j].s, dtype=np.int64).reshape(-1, 3) for j in jr]
+    for j, sj in zip(jr, S):
+        n = len(t.key_lists[t.rot_tracks[j].key_list]) - 1
+        if len(sj) != n:
+            raise GeoanimError(f"joint {j}: {len(sj)} velocity codes for a key list of {n} segments")
+    if jr:                        # every track's block widths in one pass (each block its own)
+        n = np.array([len(sj) for sj in S], dtype=np.int64)
+        nb = (n + BLOCK - 1) // BLOCK
+        first = np.cumsum(n) - n
+        bk = np.arange(int(nb.sum())) - np.repeat(np.cumsum(nb) - nb, nb)
+        W = block_widths(np.concatenate(S), np.repeat(first, nb) + BLOCK * bk)
+        W = np.split(W, np.cumsum(nb)[:-1])
+    for i, j in enumerate(jr):
+        x = t.rot_tracks[j]
+        rt[j] = RotTrack(key_list=int(x.key_list), qbits=int(x.qbits), q_index=int(x.q_index),
+                         q_codes=np.asarray(x.q_codes, dtype=np.uint64).reshape(3).copy(),
+                         vstep=float(np.float32(x.vstep)), s=S[i], vbits=W[i])
+    tc, tv, tt, tr = _vectors_as_read(t.trans_const, t.trans_values, t.trans_tracks, t.trans_rest, sk.offsets,
+                                      t.key_lists)
+    sc = sv = sr = None
+    st = {}
+    if t.scale_const is not None:
+        sc, sv, st, sr = _vectors_as_read(t.scale_const, t.scale_values, t.scale_tracks, t.scale_rest,
+                                          sk.rest_scales, t.key_lists)
+    return replace(like, beta=np.asarray(t.beta, dtype="<f8").astype(float),
+                   gamma=np.asarray(t.gamma, dtype="<f8").astype(float),
+                   side=np.asarray(t.side).astype(np.uint8).astype(np.int8),
+                   key_lists=[np.asarray(k, dtype=np.int64).copy() for k in t.key_lists],
+                   rot_const=m != 1, rot_values=rv, rot_tracks=rt, trans_const=tc, trans_values=tv,
+                   trans_tracks=tt, scale_const=sc, scale_values=sv, scale_tracks=st, rot_rest=m == 2,
+                   trans_rest=tr, scale_rest=sr, rot_qbits=rq, stored_compression="none")
+
+
+def _vectors_as_read(const, values, tracks, rest, rest_values, key_lists):
+    """:func:`_read_vecs` of :func:`_vec_body` of these values (see :func:`as_read`)."""
+    m = _modes(const, rest)
+    out = np.asarray(rest_values, dtype=np.float64).copy()
+    out[m == 0] = np.asarray(values, dtype="<f8")[m == 0]
+    vt = {}
+    for j in np.nonzero(m == 1)[0].tolist():
+        x = tracks[j]
+        u = np.asarray(x.u, dtype=np.uint64).reshape(-1, 3)
+        if len(u) != len(key_lists[x.key_list]):
+            raise GeoanimError(f"joint {j}: {len(u)} vector codes for a key list of {len(key_lists[x.key_list])} keys")
+        vt[j] = VecTrack(key_list=int(x.key_list), bits=np.asarray(x.bits, dtype=np.int64).reshape(3).copy(),
+                         step=float(np.float32(x.step)),
+                         base=np.array([float(np.float32(b)) for b in np.asarray(x.base).reshape(3)]),
+                         u=u)
+    return m != 1, out, vt, m == 2
 
 
 # ---------------------------------------------------------------------------
@@ -659,10 +739,9 @@ def _read_rots(body: bytes, J: int, lists: list, skeleton):
         cj.append(j)
         cf.append((x & 3, x >> 2 & mask, x >> 2 + qb & mask, x >> 2 + 2 * qb & mask))
         qbits[j] = qb
-    for qb in set(qbits[cj].tolist()):       # each value depends on its own fields alone
-        sel = np.array(cj)[qbits[cj] == qb]
-        f = np.array([c for j, c in zip(cj, cf) if qbits[j] == qb], dtype=np.uint64)
-        values[sel] = dequantize_quaternions(f[:, 0], f[:, 1:], qb)
+    if cj:                                   # each value from its own fields and bits
+        f = np.array(cf, dtype=np.uint64)
+        values[cj] = dequantize_quaternions(f[:, 0], f[:, 1:], qbits[cj])
     tracks = _read_rot_tracks(r, body, np.nonzero(keyed)[0], lists)
     r.done()
     return const, values, tracks, m == 2, qbits
