@@ -191,3 +191,38 @@ def test_pack_refuses_bad_key_lists():
                 f(t)
     t.key_lists = good + [np.array([0, 3, F - 1])]
     v3.pack(t)
+
+
+def test_vector_step_widened_to_fit_32_bits():
+    """A step too fine for a track's range (a tolerance under a millionth of it) is widened to
+    the finest whose codes fit the format's 32 bits, instead of failing."""
+    from geoanim.encoder.v3write import vector_tracks
+    F = 50
+    vals = np.zeros((F, 2, 3))
+    vals[:, 1, 0] = np.linspace(-300.0, 400.0, F)            # a 700-unit range
+    vals[:, 1, 2] = np.linspace(0.0, 1.0, F)
+    keys = np.arange(F)
+    fine = vector_tracks(vals, keys, 0, [1], {1: 1e-6})[1]   # 700 / 1e-6 codes: fits
+    assert fine.step == pytest.approx(1e-6, rel=1e-6)
+    tr = vector_tracks(vals, keys, 0, [1], {1: 1e-9})[1]     # 7e11 codes: does not
+    assert tr.u.max() < 2 ** 32 and tr.bits.max() <= 32
+    back = tr.base[None] + tr.step * tr.u.astype(np.float64)
+    assert np.abs(back - vals[:, 1]).max() <= 700.0 / 2 ** 31
+
+
+def test_tight_bound_on_a_wide_clip(tmp_path):
+    """--max-error far under the translation range's float precision share (test_freebvh: a
+    194-unit skeleton at 0.001 units) writes a file within the bound (it raised before)."""
+    from conftest import corpus_dir
+    from geoanim.decode import decode_bytes
+    from geoanim.encoder.encode import encode_clip
+    from geoanim.io.formats import read_clip
+    from geoanim.metrics import clip_transform_error
+    path = corpus_dir("bvh/bvh-python") / "test_freebvh.bvh"
+    if not path.exists():
+        pytest.skip(f"{path} not in the corpus")
+    clip = read_clip(str(path))
+    data, rep = encode_clip(clip, max_error=0.001)
+    dec = decode_bytes(data, fps=clip.fps)
+    err = clip_transform_error(clip, dec)
+    assert err["error_max"] <= 0.001 * (1 + 1e-9), err

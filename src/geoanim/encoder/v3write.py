@@ -192,12 +192,17 @@ def _bi_log(p, q, side):
 
 def vector_tracks(values, key_frames, list_index: int, joints, step_of) -> dict:
     """:class:`~geoanim.format.v3.VecTrack` of each joint in ``joints``: its values at
-    ``key_frames`` with step ``step_of[j]`` (float32) above a float32 base."""
+    ``key_frames`` with step ``step_of[j]`` (float32) above a float32 base, or the smallest step
+    whose codes fit the format's 32 bits where the range is too wide for it (a tolerance of a
+    millionth of the range or finer; the file written is measured all the same)."""
     out = {}
     for j in joints:
         v = values[key_frames, j]
-        st = _f32(max(step_of[j], 1e-30))
         base = _f32_down(v.min(axis=0))
+        span = float((v - base[None]).max())
+        st = _f32(max(step_of[j], 1e-30, span / (2.0 ** 32 - 2.0)))
+        while np.rint(span / st) >= 2.0 ** 32 - 1.0:         # float32 rounding of the step
+            st = float(np.nextafter(np.float32(st), np.float32(np.inf)))
         u = np.rint((v - base[None]) / st)
         if u.max() >= 2.0 ** 32:
             raise ValueError("range too large for the step")
