@@ -226,3 +226,26 @@ def test_tight_bound_on_a_wide_clip(tmp_path):
     dec = decode_bytes(data, fps=clip.fps)
     err = clip_transform_error(clip, dec)
     assert err["error_max"] <= 0.001 * (1 + 1e-9), err
+
+
+def test_rotation_step_widened_where_codes_reach_the_widest_field():
+    """A rotation tolerance so fine (1e-14 rad) that velocity codes would pass 2^30 - 1 gets a
+    coarser step for that track only: no code is clipped, and the keys the reader rebuilds are
+    the targets to the step's precision; a track whose codes fit keeps its step."""
+    from geoanim.encoder.v3write import rotation_tracks
+    F = 5
+    angles = np.array([0.0, 2.5, -2.9, 1.0, 3.0])                  # large steps between keys
+    ax = np.array([0.3, 0.9, -0.2]) / np.linalg.norm([0.3, 0.9, -0.2])
+    rot = np.zeros((F, 2, 4))
+    rot[:, 0] = qm.from_rotvec(angles[:, None] * ax)
+    rot[:, 1] = qm.from_rotvec(0.01 * angles[:, None] * ax)       # small steps
+    rot = qm.make_continuous(rot, axis=0)
+    keys = {0: np.arange(F), 1: np.arange(F)}
+    tr = rotation_tracks(rot, keys, {0: 0, 1: 0}, np.ones(2), np.ones(2), np.zeros(2, np.int8),
+                         np.array([1e-14, 1e-9]))
+    assert np.abs(tr[0].s).max() < MAX_CODE and tr[0].vstep > 1e-9
+    assert tr[1].vstep == pytest.approx(2e-9 / np.sqrt(3), rel=1e-6)
+    q = rot[0, 0]
+    for k in range(F - 1):                                         # bi-invariant: q_{k+1} = q_k exp(v)
+        q = qm.mul(q, qm.from_rotvec(tr[0].vstep * tr[0].s[k].astype(float)))
+        assert qm.angle(q, rot[k + 1, 0]) < 1e-6

@@ -143,18 +143,31 @@ def rotation_tracks(rot, key_frames: dict, list_of: dict, beta, gamma, side, ang
     idx, codes = quantize_quaternions(tgt[:, 0], qbits)          # the first keys, each its bits
     q = dequantize_quaternions(idx, codes, qbits)
     b, g, s = beta[js], gamma[js], side[js]
-    r = closed_loop_codes(q, tgt, ns, b, g, s, vstep)
-    if r is None:
-        S = closed_loop_np(q, tgt, ns, b, g, s, vstep)
-    else:
-        S, fail = r
-        if fail.any():                 # the metric log did not converge: NumPy's fallbacks
-            S[fail] = closed_loop_np(q[fail], tgt[fail], ns[fail], b[fail], g[fail], s[fail], vstep[fail])
+    S = _loop_codes(q, tgt, ns, b, g, s, vstep)
+    # a step so fine that a code reached the widest field (a tolerance near 1e-9 rad): coarser
+    # steps for those tracks until none does
+    wide = np.abs(S).max(axis=(1, 2), initial=0) >= MAX_CODE
+    while wide.any():
+        vstep[wide] = (4.0 * vstep[wide]).astype(np.float32).astype(np.float64)
+        S[wide] = _loop_codes(q[wide], tgt[wide], ns[wide], b[wide], g[wide], s[wide], vstep[wide])
+        wide &= np.abs(S).max(axis=(1, 2), initial=0) >= MAX_CODE
     for i, j in enumerate(js):
         sj = S[i, :ns[i]]
         out[j] = v3.RotTrack(key_list=list_of[j], qbits=int(qbits[i]), q_index=int(idx[i]), q_codes=codes[i],
                              vstep=float(vstep[i]), s=sj)
     return out
+
+
+def _loop_codes(q, tgt, ns, b, g, s, vstep) -> np.ndarray:
+    """Closed-loop codes (T, nmax): the compiled pass, NumPy's where the metric log did not
+    converge or the kernel is not built."""
+    r = closed_loop_codes(q, tgt, ns, b, g, s, vstep)
+    if r is None:
+        return closed_loop_np(q, tgt, ns, b, g, s, vstep)
+    S, fail = r
+    if fail.any():
+        S[fail] = closed_loop_np(q[fail], tgt[fail], ns[fail], b[fail], g[fail], s[fail], vstep[fail])
+    return S
 
 
 def closed_loop_np(q, tgt, ns, b, g, s, vstep) -> np.ndarray:
