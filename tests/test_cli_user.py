@@ -353,11 +353,14 @@ def _run_on_pty(*args, env=None):
 
 
 def test_progress_on_a_terminal_with_time_left_and_not_on_a_pipe(tmp_path):
-    args = ("encode", WALK, "-o", tmp_path / "w.geoanim", "--max-error", "2%")
+    from test_cli import make_bvh
+    src = tmp_path / "long.bvh"              # an encode of about a second: the bar is redrawn
+    src.write_bytes(make_bvh(frames=3000, joints=20))
+    args = ("encode", src, "-o", tmp_path / "w.geoanim")
     rc, tty = _run_on_pty(*args)
     assert rc == 0, tty
     assert "\r" in tty and "elapsed" in tty and " left" in tty, tty
-    assert re.search(r"encode walk\.bvh \[[#-]{24}\] \d+/100 ", tty), tty
+    assert re.search(r"encode long\.bvh \[[#-]{24}\] \d+/100 ", tty), tty
     assert tty.rstrip("\r\n").endswith("s") or "->" in tty     # the summary line follows
     piped = run_cli(*args[:3], tmp_path / "w2.geoanim", *args[4:], env={"GEOANIM_PROGRESS_DELAY": "0"})
     assert piped.returncode == 0
