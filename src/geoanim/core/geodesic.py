@@ -78,6 +78,7 @@ import numpy as np
 from ..errors import GeoanimError
 from .log_solve import log_id
 from .rigid_body import EXP_CHUNK, NO_B0, ell_eval, ell_setup, ell_take, exp_id, exp_rk, exp_sym, qconj, qmul, steps
+from .indices import unique
 
 
 def _load_ckernel():
@@ -639,7 +640,7 @@ class Geodesics:
                 uu = tuple(u[g] * tt[jb] for u in self._U)
                 ii = tuple(c[g] for c in self._I)
                 ns = steps(*uu, *ii)
-                for N in np.unique(ns):
+                for N in unique(ns):
                     w = ns == N
                     r = exp_rk(*(x[w] for x in uu), *(x[w] for x in ii), int(N))
                     for q in range(4):

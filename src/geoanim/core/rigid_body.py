@@ -6,6 +6,7 @@ helpers on component arrays.  The batched entry points are in :mod:`geoanim.core
 from __future__ import annotations
 
 import numpy as np
+from .indices import unique
 
 EXP_CHUNK = 16384  # exp works in blocks of this many elements (16384: ~6 % faster than 8192)
 
@@ -543,7 +544,7 @@ def exp_id_block(ux, uy, uz, I1, I2, I3):
         if np.any(bad):
             idx = idx[bad]
             ns = steps(ux[idx], uy[idx], uz[idx], I1[idx], I2[idx], I3[idx])
-            for N in np.unique(ns):
+            for N in unique(ns):
                 j = idx[ns == N]
                 r = exp_rk(ux[j], uy[j], uz[j], I1[j], I2[j], I3[j], int(N))
                 for k in range(4):

@@ -94,6 +94,7 @@ from ..core import quaternion as qm
 from ..errors import GeoanimError
 from .keys import align_next, check_keys, finish_segments, metric_array, segments, side_array
 from .smooth import smooth_mode
+from ..core.indices import unique
 
 __all__ = [
     "DEFAULT_STEP", "GEODESIC_MODES", "keyframe_indices", "segments",
@@ -161,7 +162,7 @@ def keyframe_indices(frames, step=None, rate=None) -> np.ndarray:
     K = min(F, max(2, int(np.floor(r * F + 0.5))))
     idx = np.floor(np.arange(K) * ((F - 1) / (K - 1)) + 0.5).astype(np.int64)
     idx[-1] = F - 1
-    return np.unique(idx)
+    return unique(idx)
 
 
 # ---------------------------------------------------------------------------

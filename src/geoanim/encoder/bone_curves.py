@@ -22,6 +22,7 @@ from ..curves.smooth import (dequantize_rate_offsets, fit_rate_offsets, prepare,
                              scale_array)
 from ..errors import GeoanimError
 from .fit import MARGIN, decoded_key_defaults
+from ..core.indices import others, unique
 
 __all__ = ["choose_bone_curves", "Offer", "choice_frames", "candidate_curves", "choose_in_decoded_pose",
            "store_rates", "SCALE_GRID", "DEFAULT_RULES", "DEFAULT_SCALES", "CHOICE_FRAMES",
@@ -131,7 +132,7 @@ def choice_frames(inb):
     their indices into ``inb``."""
     pick_t = np.arange(len(inb))
     if len(inb) > CHOICE_FRAMES:
-        pick_t = np.unique(np.round(np.linspace(0, len(inb) - 1, CHOICE_FRAMES)).astype(np.int64))
+        pick_t = unique(np.round(np.linspace(0, len(inb) - 1, CHOICE_FRAMES)).astype(np.int64))
         inb = inb[pick_t]
     return inb, pick_t
 
@@ -273,7 +274,7 @@ def choose_bone_curves(clip, key_frames, key_q, beta, gamma, side, *, objective=
     """
     F, J = clip.frames, clip.joints
     kf = np.asarray(key_frames, dtype=np.int64)
-    inb = np.setdiff1d(np.arange(F), kf)
+    inb = others(F, kf)
     beta = np.array(np.broadcast_to(np.asarray(beta, dtype=np.float64), (J,)))
     gamma = np.array(np.broadcast_to(np.asarray(gamma, dtype=np.float64), (J,)))
     side = np.array(np.broadcast_to(np.asarray(side), (J,))).astype(np.int8)

@@ -21,6 +21,7 @@ from ..metrics import chunked_errors, transform_error_summary
 from ..sampler import Animation
 from .keyselect import error_report, parse_max_error, parse_shell, select_bounded
 from .v3write import BoundedWriter, write_bounded
+from ..core.indices import unique
 
 SELECT_FRACTION = 0.85
 """Share of the bound E the key selection may use; the quantization gets the rest."""
@@ -67,7 +68,7 @@ def encode_bounded_v3(clip, max_error, *, shell=None, objective="hybrid", progre
         raise GeoanimError(f"internal error: achieved error {summ['error_max']:.6g} > {E:.6g}")
     rep.update(error_report(clip, summ, "vv", E, d))
     rep["decoded"] = chunked_errors(clip, np.arange(clip.frames), lambda i0, i1: frames(i0, i1))
-    rep["keyframes"] = int(len(np.unique(np.concatenate(t.key_lists)))) if t.key_lists else 1
+    rep["keyframes"] = int(len(unique(np.concatenate(t.key_lists)))) if t.key_lists else 1
     rep["bytes"] = len(data)
     rep["version"] = "3.0"
     rep["compression"] = t.stored_compression

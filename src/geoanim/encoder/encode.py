@@ -29,6 +29,7 @@ from .fit import fit_metrics
 from .bounded3 import encode_bounded_v3
 from .keyselect import encode_bounded, error_report
 from .smooth_fit import fit_clip_scale, fit_metrics_smooth
+from ..core.indices import others
 
 __all__ = ["encode_clip", "DEFAULT_BITS", "DEFAULT_MAX_ERROR_REL"]
 
@@ -188,7 +189,7 @@ def encode_clip(clip: Clip, *, step=None, rate=None, objective="hybrid", bits=DE
                           objective=objective, interp=interp, progress=fit_tick, keep_samples=True)
     samples = fit.info.pop("samples", None)
     c.beta, c.gamma, c.side = fit.beta, fit.gamma, fit.side.astype(np.int8)
-    inb = np.setdiff1d(np.arange(clip.frames), kf)
+    inb = others(clip.frames, kf)
     if interp == "smooth":       # fitted key rates (geoanim.smooth)
         c.vrate_quantum = rate_quanta(kf, clip, dec.translations, ~np.asarray(c.trans_const))[0]
         t_hat = _smooth_translations(clip, kf, dec, c, inb)

@@ -55,6 +55,7 @@ from ..core.kinematics import depths, forward
 from ..curves import interpolation as ip
 from ..curves.sampling import constant_tracks, sample_rotations, sample_vectors
 from ..errors import GeoanimError
+from ..core.indices import others, unique
 
 __all__ = ["FitResult", "fit_clip", "fit_on_own_keys", "decoded_key_defaults", "fit_metrics", "bone_objectives", "sample_rotations",
            "sample_vectors", "constant_tracks", "OBJECTIVES", "SEGMENT_SAMPLERS", "BOUNDS",
@@ -328,7 +329,7 @@ def bone_objectives(clip, key_frames, q_self, q_context, t_hat=None, s_hat=None,
     if objective not in OBJECTIVES:
         raise GeoanimError(f"unknown objective {objective!r}")
     F, J = clip.frames, clip.joints
-    inb = np.setdiff1d(np.arange(F), np.asarray(key_frames))
+    inb = others(F, key_frames)
     th = (clip.translations if t_hat is None else t_hat)[inb]
     sh = None
     if clip.scales is not None or s_hat is not None:
@@ -407,17 +408,17 @@ def search_frames(key_frames, inb):
     """A deterministic subset of the in-between frames for the search stages."""
     kf = np.asarray(key_frames)
     seg = np.searchsorted(kf, inb, side="right") - 1
-    useg = np.unique(seg)
+    useg = unique(seg)
     if len(useg) > COARSE_SEGMENTS:
         pick = np.floor(np.arange(COARSE_SEGMENTS) * (len(useg) / COARSE_SEGMENTS) + 0.5)
-        useg = useg[np.unique(pick.astype(np.int64).clip(0, len(useg) - 1))]
+        useg = useg[unique(pick.astype(np.int64).clip(0, len(useg) - 1))]
     out = []
     for s in useg:
         fr = inb[seg == s]
         if len(fr) > COARSE_PER_SEGMENT:
             u = (fr - kf[s]) / (kf[s + 1] - kf[s])
             want = np.arange(1, COARSE_PER_SEGMENT + 1) / (COARSE_PER_SEGMENT + 1)
-            fr = np.unique(fr[np.argmin(np.abs(u[None, :] - want[:, None]), axis=1)])
+            fr = unique(fr[np.argmin(np.abs(u[None, :] - want[:, None]), axis=1)])
         out.append(fr)
     return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
 
@@ -574,7 +575,7 @@ class FitProblem:
         key_q = np.asarray(key_q, dtype=np.float64)
         key_t, key_s, rot_const = decoded_key_defaults(clip, kf, key_t, key_s, rot_const)
         keyed = np.nonzero(~rot_const)[0]
-        inb = np.setdiff1d(np.arange(F), kf)
+        inb = others(F, kf)
         aligned = qm.make_continuous(qm.normalize(key_q), axis=0)
         moving = ~rot_const & ~np.all(np.abs(aligned - aligned[:1]) == 0, axis=(0, 2))
         if len(kf) < 2 or len(inb) == 0:
@@ -624,7 +625,7 @@ def _coarse_search(prob: FitProblem, mv, info) -> _Search:
     skf, sal = kf, aligned
     if prob.sampler is _geodesic_segments:
         sx = np.searchsorted(kf, xs, side="right") - 1
-        ku = np.unique(np.concatenate([sx, sx + 1]))
+        ku = unique(np.concatenate([sx, sx + 1]))
         skf, sal = kf[ku], aligned[ku]
     Ks = len(skf)
     kq = sal[:, mv][:, :, None, :].repeat(C, axis=2).reshape(Ks, nm * C, 4)

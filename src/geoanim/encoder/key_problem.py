@@ -16,6 +16,7 @@ from ..errors import GeoanimError
 from ..format import container as ct
 from ..metrics import ERROR_METRICS, Source, frame_max_errors
 from .contents import vector_const_tolerance
+from ..core.indices import union
 
 
 SELECTION_MARGIN = 1.0
@@ -307,7 +308,7 @@ def _insert(prob, keys, target, b, g, s, check=None):
         if not bad.any():
             break
         w = worst[bad]
-        keys = np.union1d(keys, w)
+        keys = union(keys, w)
         a = np.concatenate([a[bad], w])
         bb = np.concatenate([w, bb[bad]])
         o = np.argsort(a, kind="stable")
@@ -367,7 +368,7 @@ def select_keys(prob: Problem, target, beta=None, gamma=None, side=None, *, star
     methods = SELECT_METHODS if methods is None else tuple(methods)
     if start is not None or "insertion" in methods or "reach" not in methods:
         keys = np.array([0, F - 1], dtype=np.int64) if start is None else \
-            np.union1d(np.asarray(start, dtype=np.int64), [0, F - 1])
+            union(np.asarray(start, dtype=np.int64), [0, F - 1])
         keys, rounds = _insert(prob, keys, target, b, g, s)
         k_ins = len(keys)
         keys = _remove(prob, keys, target, b, g, s)

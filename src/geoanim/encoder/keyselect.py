@@ -82,6 +82,7 @@ from .fit import COARSE_GRID, fit_metrics
 from .key_problem import SEL_TOL, Problem, metric_arrays, select_keys
 from .per_bone import bone_track, key_mask_from, per_bone_removal, subtrees
 from .rows import ContainerRows
+from ..core.indices import others, union, unique
 
 __all__ = ["error_report", "ERROR_METRICS", "parse_max_error", "parse_shell", "Problem", "select_keys",
            "select_metric_aware", "choose_metrics", "candidate_metrics", "encode_bounded", "select_bounded",
@@ -371,7 +372,7 @@ def _probe_segments(prob, keys, ncand):
     a = keys[:-1]
     L = np.diff(keys)
     if len(a) > PROBE_SEGMENTS:
-        pick = np.unique(np.rint(np.linspace(0, len(a) - 1, PROBE_SEGMENTS)).astype(np.int64))
+        pick = unique(np.rint(np.linspace(0, len(a) - 1, PROBE_SEGMENTS)).astype(np.int64))
         a, L = a[pick], L[pick]
     bs = []
     for x in PROBE_EXTEND:
@@ -612,7 +613,7 @@ def _verify_per_bone(prob, clip, kf, mask, E, bits, interp, objective, b, g, s, 
         # per violated common segment: its worst frame and joint; of the bones on that joint's
         # chain missing one of the segment's two keys, the one with the longest own segment
         # around the frame gets both back
-        for i in np.unique(seg):
+        for i in unique(seg):
             rows = np.nonzero(seg == i)[0]
             r, x = np.unravel_index(int(np.argmax(ej[rows])), (len(rows), ej.shape[1]))
             cand = np.nonzero(chains[x] & ~(mask[i] & mask[i + 1]))[0]
@@ -664,7 +665,7 @@ def _verify(prob, clip, kf, E, bits, interp, objective, b, g, s, cache=None):
         order = np.lexsort((-e[fr], seg))
         first = np.ones(len(order), dtype=bool)
         first[1:] = seg[order][1:] != seg[order][:-1]
-        kf = np.union1d(kf, fr[order][first])
+        kf = union(kf, fr[order][first])
     raise GeoanimError(f"--max-error: the verification did not converge in {VERIFY_ROUNDS} rounds")
 
 
@@ -871,7 +872,7 @@ def _report(clip, data, kf, bits, interp, objective, b, g, s, decoded=True, rows
     which gives the decoded frames again, and SLERP's too when every stored metric is SLERP
     (the same keys and geodesics: the same rows)."""
     packed = ct.unpack(data) if rows is None else rows.c
-    inb = np.setdiff1d(np.arange(clip.frames), kf)
+    inb = others(clip.frames, kf)
     dec = ContainerRows(packed) if rows is None else rows
     slerp_stored = bool(np.all(packed.beta == 1.0) and np.all(packed.gamma == 1.0) and np.all(packed.side == 0))
     # (SLERP's own rows fill the masked keys in a copy when ``rows`` reads ``packed``'s)

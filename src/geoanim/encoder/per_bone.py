@@ -13,6 +13,7 @@ from ..core.kinematics import (has_subtree_kernel, has_sweep_kernel, joint_point
                                subtree_sweep)
 from ..metrics import frame_max_errors
 from .key_problem import CHUNK, REMOVAL_SWEEPS, SEL_TOL, metric_arrays
+from ..core.indices import union
 
 __all__ = ["bone_track", "key_mask_from", "per_bone_removal", "subtrees", "SlerpLogs", "LOG_GAP", "LOG_TABLE"]
 
@@ -53,7 +54,7 @@ def bone_track(prob, t, keys, b, g, s, frames):
     u = (frames - ka) / (kb - ka)
     # the key values of the segments used, dequantized once (prob.qk)
     seg, inv = np.unique(i, return_inverse=True)
-    kk = np.union1d(seg, seg + 1)
+    kk = union(seg, seg + 1)
     qv = prob.qk[keys[kk], t]
     if b == 1.0 and g == 1.0:
         # qm.slerp(p0, p1, u) with the logarithm taken once per segment (the same values)

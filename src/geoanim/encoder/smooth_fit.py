@@ -14,6 +14,7 @@ from ..curves.sampling import constant_tracks
 from ..curves.smooth import fit_rate_offsets, smooth_interpolate
 from .bone_curves import choose_bone_curves
 from .fit import MARGIN, FitResult, candidates, fit_on_own_keys, search_frames
+from ..core.indices import others, unique
 
 
 RATE_SEARCH_ELEMENTS = 1 << 21
@@ -66,7 +67,7 @@ def _search_windows(kf, inb):
     else:
         run = SEARCH_RUN
         starts = np.floor(np.arange(SEARCH_WINDOWS) * ((S - run) / (SEARCH_WINDOWS - 1)) + 0.5)
-        starts = np.unique(starts.astype(np.int64))
+        starts = unique(starts.astype(np.int64))
     out = []
     for a in starts:
         a = int(a)
@@ -128,7 +129,7 @@ on up to :data:`SEARCH_WINDOWS` runs of :data:`SEARCH_RUN` consecutive key
     if rot_const is None:
         rot_const = constant_tracks(clip.rotations)
     moving = ~np.asarray(rot_const, dtype=bool) & ~np.all(np.abs(key_q - key_q[:1]) == 0, axis=(0, 2))
-    inb = np.setdiff1d(np.arange(F), kf)
+    inb = others(F, kf)
     out = {"beta": np.ones(J), "gamma": np.ones(J), "side": np.zeros(J, dtype=np.int8),
            "rot": np.zeros(J), "rot_reference": np.zeros(J), "searched": np.zeros(J, dtype=bool),
            "evaluations": 0}
@@ -188,7 +189,7 @@ def fixed_rows(clip, key_indices, beta, gamma, side, *, times=None):
     J = clip.joints
     if len(ki) < 2:
         return smooth_interpolate(times[ki], kq, times, beta, gamma, side), np.ones(J, dtype=bool)
-    inb = np.setdiff1d(np.arange(clip.frames), ki)
+    inb = others(clip.frames, ki)
     kt = clip.times[ki]
     with np.errstate(all="ignore"):
         o, good = fit_rate_offsets(kt, kq, clip.times[inb], clip.rotations[inb], beta, gamma, side)

@@ -37,6 +37,7 @@ from ..metrics import FRAME_CHUNK, transform_error
 from ..sampler import Animation
 from .contents import writer_extra
 from .per_bone import subtrees
+from ..core.indices import unique
 
 LADDER = (1.0, 1.5, 2.25, 3.4, 5.0, 7.5, 11.0, 16.0)
 """Factors tried on the budget shares (largest passing wins; below 1 the shares are halved)."""
@@ -419,7 +420,7 @@ class BoundedWriter:
             m = e[i, np.arange(J)]
             at = np.where(~(m <= worst), a + i, at)          # NaN counts as larger
             worst = np.maximum(worst, m)
-        self.hot = np.unique(at)
+        self.hot = unique(at)
         return worst
 
     def _measure(self, anim, frames) -> np.ndarray:
