@@ -289,6 +289,16 @@ def read_dump(path):
     return parents, rot, v[..., 4:7].copy(), v[..., 7:10].copy(), rate
 
 
+def time_acl(cmd_stats, stats_path) -> tuple:
+    """``(compression_time, wall)`` of one ``acl_compressor -stats`` run."""
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd_stats, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"acl_compressor exited {p.returncode}: {(p.stdout + p.stderr)[-2000:]}")
+    return float(parse_sjson(pathlib.Path(stats_path).read_text())["runs"][0]["compression_time"]), wall
+
+
 def run_acl(clip, rel: str, precision: float, shell: float, acl: dict, dump_exe: str,
             out_dir: pathlib.Path, verbose=True) -> dict:
     """ACL's result for one clip and precision (cached in ``out_dir/cache``)."""
@@ -306,13 +316,8 @@ def run_acl(clip, rel: str, precision: float, shell: float, acl: dict, dump_exe:
     if cache.is_file():
         # bytes and errors from the cache; ACL is timed again, in this run, beside geoanim
         r = json.loads(cache.read_text())
-        t0 = time.perf_counter()
-        p = subprocess.run(cmd_stats, capture_output=True, text=True)
-        r["wall_stats"] = time.perf_counter() - t0
-        if p.returncode != 0:
-            raise RuntimeError(f"acl_compressor exited {p.returncode}: {(p.stdout + p.stderr)[-2000:]}")
-        r["compression_time"] = float(parse_sjson(stats_path.read_text())["runs"][0]["compression_time"])
-        r["cached"] = True
+        r["compression_time"], r["wall_stats"] = time_acl(cmd_stats, stats_path)
+        r.update(cached=True, stats_cmd=cmd_stats, stats_path=str(stats_path))
         return r
     cmd_bin = [exe, f"-acl={src}", f"-out={bin_path}", f"-level={LEVEL}"]
     out = {}
@@ -352,6 +357,7 @@ def run_acl(clip, rel: str, precision: float, shell: float, acl: dict, dump_exe:
          "looping": bool(stats.get("looping", False)), "cached": False}
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(r))
+    r.update(stats_cmd=cmd_stats, stats_path=str(stats_path))
     return r
 
 
@@ -376,20 +382,30 @@ def compile_geoanim(out_dir: pathlib.Path):
                    env=geoanim_env(), check=True, capture_output=True)
 
 
+def geoanim_command(path, max_error: float, shell: float, out) -> list:
+    return [sys.executable, "-m", "geoanim", "encode", str(path), "--max-error", repr(float(max_error)),
+            "--shell", repr(float(shell)), "-o", str(out), "-q", "--json"]
+
+
+def geoanim_process(path, max_error: float, shell: float, out) -> tuple:
+    """``(completed process, wall seconds)`` of one ``geoanim encode ... --json``."""
+    t0 = time.perf_counter()
+    p = subprocess.run(geoanim_command(path, max_error, shell, out), capture_output=True, text=True,
+                       env=geoanim_env())
+    return p, time.perf_counter() - t0
+
+
 def run_geoanim(clip, path: pathlib.Path, max_error: float, shell: float, out: pathlib.Path,
                 verbose=True) -> dict:
     """``geoanim encode --max-error E --shell D --json`` (wall time of the process, Python
     start-up included, and the report's ``seconds``: the encode itself, in the process, without
     reading the file or writing the output), then the decoded clip measured like ACL's."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "geoanim", "encode", str(path), "--max-error", repr(float(max_error)),
-           "--shell", repr(float(shell)), "-o", str(out), "-q", "--json"]
+    cmd = geoanim_command(path, max_error, shell, out)
     if verbose:
         print("  $ " + shlex.join(["python"] + cmd[1:4] + [os.path.relpath(path)] + cmd[5:9]
                                   + ["-o", out.name, "-q", "--json"]), flush=True)
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, env=geoanim_env())
-    wall = time.perf_counter() - t0
+    p, wall = geoanim_process(path, max_error, shell, out)
     if p.returncode != 0:
         return {"error": (p.stderr.strip().splitlines() or ["?"])[-1], "wall": wall}
     dec = read_clip(str(out))
@@ -436,8 +452,9 @@ def corpus_clips(corpus: pathlib.Path, subset=None) -> list:
 
 
 def point(task) -> dict:
-    """One clip × precision: ACL, then geoanim at ACL's measured error."""
-    rel, path, precision, shell, acl, dump_exe, out_dir = task
+    """One clip × precision: ACL, then geoanim at ACL's measured error; with ``repeat`` > 1
+    both are timed that many times in turn and each keeps its best time (the same bytes)."""
+    rel, path, precision, shell, acl, dump_exe, out_dir, repeat = task
     clip = read_clip(str(path))
     r = {"clip": rel, "precision": precision, "frames": clip.frames, "joints": clip.joints,
          "fps": clip.fps, "height": clip.skeleton.height()}
@@ -447,8 +464,22 @@ def point(task) -> dict:
         r["acl"] = {"error": str(e)}
         return r
     tag = hashlib.sha1(rel.encode()).hexdigest()[:8]
-    r["geoanim"] = run_geoanim(clip, path, r["acl"]["measured_error"], shell,
-                               out_dir / "geoanim" / f"{pathlib.Path(rel).stem}-{tag}-{precision:g}.geoanim")
+    out = out_dir / "geoanim" / f"{pathlib.Path(rel).stem}-{tag}-{precision:g}.geoanim"
+    r["geoanim"] = g = run_geoanim(clip, path, r["acl"]["measured_error"], shell, out)
+    a = r["acl"]
+    for _ in range(repeat - 1):
+        if g.get("error") or "stats_cmd" not in a:
+            break
+        ct, wall = time_acl(a["stats_cmd"], a["stats_path"])
+        a["compression_time"], a["wall_stats"] = min(a["compression_time"], ct), min(a["wall_stats"], wall)
+        data = out.read_bytes()
+        p, wall = geoanim_process(path, r["acl"]["measured_error"], shell, out)
+        if p.returncode != 0 or out.read_bytes() != data:
+            raise RuntimeError(f"{rel} at {precision:g}: geoanim's second run differs")
+        g["encode_s"] = min(g["encode_s"], float(json.loads(p.stdout)["seconds"]))
+        g["wall"] = min(g["wall"], wall)
+    a.pop("stats_cmd", None)
+    a.pop("stats_path", None)
     return r
 
 
@@ -516,7 +547,9 @@ def table(rows, precisions, info) -> list:
          "*encode s* is the encode in the process (geoanim's `--json` `seconds`, like ACL's "
          "`compression_time`: no file reading, writing or start-up); in brackets the whole "
          f"process's wall time (Python start-up, `python -m geoanim --help`, {info['startup']:.2f} s "
-         "of it, bytecode compiled beforehand as an installed package has it).",
+         "of it, bytecode compiled beforehand as an installed package has it)"
+         + (f"; each the best of {info['repeat']} runs, ACL's and geoanim's in turn (the same bytes)."
+            if info.get("repeat", 1) > 1 else "."),
          "",
          "| clip | P | frames × joints | height | ACL B | ACL err reported | ACL err (shell pts) | ACL err | "
          "geoanim B | geoanim err | geoanim err (shell pts) | B ratio | geoanim B w/o skeleton (ratio) | "
@@ -594,6 +627,8 @@ def parse_args(argv):
     ap.add_argument("--precisions", default=",".join(f"{p:g}" for p in PRECISIONS))
     ap.add_argument("--shell", type=float, default=SHELL)
     ap.add_argument("--jobs", type=int, default=1, help="clip × precision points run at once (default 1)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="time ACL and geoanim this many times per point, in turn; each keeps its best")
     ap.add_argument("--out-dir", default=str(pathlib.Path(tempfile.gettempdir()) / "geoanim-compare-acl"))
     ap.add_argument("--acl-compressor", default=None, help=f"default ${ENV_COMPRESSOR}")
     ap.add_argument("--acl-source", default=None, help=f"default ${ENV_SOURCE}")
@@ -633,7 +668,8 @@ def main(argv=None) -> int:
     compile_geoanim(out_dir)
     startup = python_startup()
     print(f"python start-up (python -m geoanim --help): {startup:.2f} s")
-    tasks = [(rel, path, p, a.shell, acl, dump_exe, out_dir) for rel, path in clips for p in precisions]
+    tasks = [(rel, path, p, a.shell, acl, dump_exe, out_dir, max(1, a.repeat)) for rel, path in clips
+             for p in precisions]
     rows = []
     t_start = time.perf_counter()
     if a.jobs > 1:
@@ -648,7 +684,7 @@ def main(argv=None) -> int:
             rows.append(r)
             print_row(r)
     from geoanim import __version__
-    info = {"command": shown, "cores": cores, "geoanim": __version__, "shell": a.shell,
+    info = {"command": shown, "cores": cores, "geoanim": __version__, "shell": a.shell, "repeat": max(1, a.repeat),
             "acl_version": acl_version(acl["source"]), "startup": startup,
             "when": time.strftime("%Y-%m-%d", time.gmtime())}
     block = table(rows, precisions, info)

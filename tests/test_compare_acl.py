@@ -158,3 +158,19 @@ def test_end_to_end_looping_clip(tmp_path):
     r = ca.run_acl(clip, "loop", 0.01, 3.0, acl, dump, tmp_path, verbose=False)
     assert r["looping"] and r["acl_samples"] == F - 1
     assert r["measured_error_shell"] == pytest.approx(r["reported_max_error"], rel=1e-3, abs=1e-6)
+
+
+def test_point_best_of_repeat(tmp_path):
+    """--repeat 2: ACL and geoanim timed twice in turn, each keeping its best, the same bytes."""
+    acl = _acl_or_skip()
+    acl["bin_sha"] = ca.file_sha(acl["compressor"])
+    dump = ca.build_dump(acl, tmp_path)
+    clip = small_clip(frames=40)
+    src = tmp_path / "small.bvh"
+    src.write_bytes(write_clip(clip, "bvh"))
+    r = ca.point(("small", src, 0.01, 3.0, acl, dump, tmp_path, 2))
+    a, g = r["acl"], r["geoanim"]
+    assert g["error"] is None and a["compression_time"] > 0 and g["encode_s"] > 0
+    assert "stats_cmd" not in a                  # nothing of the runs' bookkeeping is reported
+    once = ca.point(("small", src, 0.01, 3.0, acl, dump, tmp_path, 1))
+    assert once["geoanim"]["bytes"] == g["bytes"] and once["acl"]["bytes"] == a["bytes"]
