@@ -918,16 +918,13 @@ def eval_(inputs, steps, rates, methods, objective, translations, shell, as_json
 # ---------------------------------------------------------------------------
 
 
-class _Terminated(BaseException):
-    """SIGTERM, raised in the main thread by :func:`_on_signal`.  Not a
-    KeyboardInterrupt: CPython ends a process whose KeyboardInterrupt reached
-    certain C-level code by killing itself with SIGINT, which would turn
-    SIGTERM's status 143 into a death by SIGINT."""
-
-
 def _on_signal(signum, frame):
+    """SIGINT as KeyboardInterrupt; SIGTERM as :class:`~geoanim.fileio.Interrupted`, not a
+    KeyboardInterrupt: CPython ends a process whose KeyboardInterrupt reached certain C-level
+    code by killing itself with SIGINT, which would turn SIGTERM's status 143 into a death by
+    SIGINT."""
     request_stop(signum)      # no output is committed after this, even if the exception is lost
-    raise KeyboardInterrupt if signum == signal.SIGINT else _Terminated
+    raise KeyboardInterrupt if signum == signal.SIGINT else Interrupted(signum)
 
 
 def _pacify_stdout() -> None:
@@ -965,7 +962,7 @@ def main(argv=None) -> int:
         # usage errors: click's own message (on stderr), status 2
         e.show()
         return EXIT_BAD_INPUT
-    except (click.exceptions.Abort, KeyboardInterrupt, _Terminated, Interrupted):
+    except (click.exceptions.Abort, KeyboardInterrupt, Interrupted):
         sig = stop_requested() or signal.SIGINT
         print(f"geoanim: error: interrupted ({signal.Signals(sig).name})", file=sys.stderr)
         return 128 + int(sig)

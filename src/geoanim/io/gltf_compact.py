@@ -289,6 +289,10 @@ def achieved(clip: Clip, chans: list, metric: str, src: Source) -> float:
     return e
 
 
+_PLAYED_COLUMN = {"rotation": 0, "translation": 1, "scale": 2}
+"""Where a channel's path lives in :func:`_played`'s ``[rotations, translations, scales]``."""
+
+
 def _played(clip: Clip, chans: list) -> dict:
     """``{spherical: [rotations, translations, scales]}``: the arrays of :func:`_decoded_clip`
     for slerp and nlerp playback, to be updated one channel at a time (:func:`_put`)."""
@@ -302,7 +306,7 @@ def _played(clip: Clip, chans: list) -> dict:
 
 def _put(played: dict, ch: Channel, frames: int) -> list:
     """Write channel ``ch``'s playback into ``played``; returns the columns it replaced."""
-    k = {"rotation": 0, "translation": 1, "scale": 2}[ch.path]
+    k = _PLAYED_COLUMN[ch.path]
     old = []
     for spherical, arrs in played.items():
         v = evaluate_channel(ch, frames, spherical)
@@ -316,7 +320,7 @@ def _put(played: dict, ch: Channel, frames: int) -> list:
 
 
 def _restore(played: dict, ch: Channel, old: list) -> None:
-    k = {"rotation": 0, "translation": 1, "scale": 2}[ch.path]
+    k = _PLAYED_COLUMN[ch.path]
     for (spherical, arrs), col in zip(played.items(), old):
         arrs[k][:, ch.joint] = col
 
